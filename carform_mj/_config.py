@@ -1,0 +1,200 @@
+"""Small helpers that validate TOML tables and name the offending key in every error.
+
+Every scenario section is parsed by the module that owns the concept (``graph``, ``trajectory``,
+``scenario``) with these helpers, so that an error always reads
+``"<where>.<key>: <what is wrong>; <how to fix it>"`` and is raised as a ``ValueError``.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+from collections.abc import Iterable, Mapping
+from typing import Any
+
+import numpy as np
+
+
+def key_error(where: str, key: str, message: str) -> ValueError:
+    """Build the ``ValueError`` for a bad value of ``where.key``."""
+    name = f"{where}.{key}" if where else key
+    return ValueError(f"{name}: {message}")
+
+
+def check_keys(table: Mapping[str, Any], allowed: Iterable[str], where: str) -> None:
+    """Reject keys of ``table`` that are not in ``allowed``, suggesting the closest known key.
+
+    Args:
+        table: the parsed TOML table.
+        allowed: the keys this table may hold.
+        where: dotted path of the table in the file (``"vehicle"``, ``"robots[2]"``), for messages.
+
+    Raises:
+        ValueError: naming the first unknown key and listing the accepted ones.
+    """
+    if not isinstance(table, Mapping):
+        raise ValueError(f"{where or 'scenario'}: expected a table, got {type(table).__name__}")
+    allowed = list(allowed)
+    for key in table:
+        if key not in allowed:
+            close = difflib.get_close_matches(key, allowed, n=1)
+            hint = f"did you mean '{close[0]}'? " if close else ""
+            raise key_error(where, key, f"unknown key; {hint}accepted keys: {', '.join(sorted(allowed))}")
+
+
+def get_float(
+    table: Mapping[str, Any],
+    key: str,
+    where: str,
+    default: float | None = None,
+    *,
+    required: bool = False,
+    positive: bool = False,
+    nonnegative: bool = False,
+    nonzero: bool = False,
+    maximum: float | None = None,
+    unit: str = "",
+) -> float | None:
+    """Read a finite real number (TOML int or float) from ``table[key]``.
+
+    Returns ``default`` when the key is absent and not ``required``.
+    """
+    if key not in table:
+        if required:
+            raise key_error(where, key, f"missing; give a number{f' in {unit}' if unit else ''}")
+        return default
+    value = table[key]
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise key_error(where, key, f"expected a number, got {type(value).__name__} {value!r}")
+    value = float(value)
+    if not math.isfinite(value):
+        raise key_error(where, key, f"must be finite, got {value!r}")
+    if positive and value <= 0:
+        raise key_error(where, key, f"must be > 0, got {value!r}")
+    if nonnegative and value < 0:
+        raise key_error(where, key, f"must be >= 0, got {value!r}")
+    if nonzero and value == 0:
+        raise key_error(where, key, "must be non-zero")
+    if maximum is not None and value > maximum:
+        raise key_error(where, key, f"must be <= {maximum!r}, got {value!r}")
+    return value
+
+
+def get_int(
+    table: Mapping[str, Any],
+    key: str,
+    where: str,
+    default: int | None = None,
+    *,
+    required: bool = False,
+    minimum: int | None = None,
+    maximum: int | None = None,
+) -> int | None:
+    """Read an integer from ``table[key]`` (bool is rejected), within [minimum, maximum]."""
+    if key not in table:
+        if required:
+            raise key_error(where, key, "missing; give an integer")
+        return default
+    value = table[key]
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise key_error(where, key, f"expected an integer, got {type(value).__name__} {value!r}")
+    if minimum is not None and value < minimum:
+        raise key_error(where, key, f"must be >= {minimum}, got {value}")
+    if maximum is not None and value > maximum:
+        raise key_error(where, key, f"must be <= {maximum}, got {value}")
+    return value
+
+
+def get_str(
+    table: Mapping[str, Any],
+    key: str,
+    where: str,
+    default: str | None = None,
+    *,
+    required: bool = False,
+    choices: Iterable[str] | None = None,
+) -> str | None:
+    """Read a string from ``table[key]``, optionally one of ``choices``."""
+    if key not in table:
+        if required:
+            hint = f" (one of {', '.join(repr(c) for c in choices)})" if choices is not None else ""
+            raise key_error(where, key, f"missing; give a string{hint}")
+        return default
+    value = table[key]
+    if not isinstance(value, str):
+        raise key_error(where, key, f"expected a string, got {type(value).__name__} {value!r}")
+    if choices is not None:
+        choices = list(choices)
+        if value not in choices:
+            close = difflib.get_close_matches(value, choices, n=1)
+            hint = f"did you mean {close[0]!r}? " if close else ""
+            raise key_error(
+                where, key, f"{value!r} is not known; {hint}use one of {', '.join(map(repr, choices))}"
+            )
+    return value
+
+
+def get_bool(table: Mapping[str, Any], key: str, where: str, default: bool) -> bool:
+    """Read a TOML boolean from ``table[key]``."""
+    if key not in table:
+        return default
+    value = table[key]
+    if not isinstance(value, bool):
+        raise key_error(where, key, f"expected true or false, got {value!r}")
+    return value
+
+
+def get_array(
+    table: Mapping[str, Any],
+    key: str,
+    where: str,
+    shape: tuple[int | None, ...],
+    default: Any = None,
+    *,
+    required: bool = False,
+    what: str = "",
+) -> np.ndarray | None:
+    """Read a (nested) list of finite numbers from ``table[key]`` as a float64 array.
+
+    Args:
+        shape: expected shape; ``None`` entries accept any length (e.g. ``(None, 2)`` for a list of
+            points).
+        what: a short description of one row for messages, e.g. ``"[x, y]"``.
+    """
+    if key not in table:
+        if required:
+            raise key_error(where, key, f"missing; give {_shape_text(shape, what)}")
+        return default
+    return as_array(table[key], f"{where}.{key}" if where else key, shape, what=what)
+
+
+def as_array(value: Any, name: str, shape: tuple[int | None, ...], *, what: str = "") -> np.ndarray:
+    """Convert ``value`` to a finite float64 array of the given shape or raise a named ``ValueError``."""
+    expected = _shape_text(shape, what)
+    if not _is_numeric_tree(value):
+        raise ValueError(f"{name}: expected {expected} of numbers, got {value!r}")
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError, OverflowError):
+        raise ValueError(f"{name}: expected {expected} (rows of equal length, within float range)") from None
+    if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape, strict=True)):
+        raise ValueError(f"{name}: expected {expected}, got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name}: every entry must be finite")
+    return arr
+
+
+def _is_numeric_tree(value: Any) -> bool:
+    if isinstance(value, bool):
+        return False
+    if isinstance(value, int | float):
+        return True
+    if isinstance(value, list | tuple):
+        return all(_is_numeric_tree(v) for v in value)
+    return False
+
+
+def _shape_text(shape: tuple[int | None, ...], what: str) -> str:
+    dims = " x ".join("N" if s is None else str(s) for s in shape)
+    base = f"an array of shape ({dims})" if shape else "a number"
+    return f"{base} {what}".strip()

@@ -1,0 +1,241 @@
+"""The paper's decentralized formation and marching laws on the control point α (eq. 13-20).
+
+Desired α-velocities (NOTES.md corrects the feedforward sign of eq. 15/18):
+
+* formation (13)/(17): ``α̇_i = −k Σ_{j∈N_i} (α_i − α_j − c_ji)`` for every robot i;
+* marching, corrected: ``α̇_i = −k Σ_{j∈N_i} (α_i − α_j − c_ji) + ṁ(t)`` for followers and
+  ``α̇_n = −k [Σ_{j∈N_n} (α_n − α_j − c_jn) + (α_n − m(t))] + ṁ(t)`` for the leader n. With
+  ``e_i = α_i − m(t) − d_i`` this gives exactly ``ė = −k (L + E_n) e``;
+* marching, paper-literal (``feedforward="paper"``, eq. 15 as printed):
+  ``(v, u) = −(k/2) A⁻¹ (∂γ_i/∂α_i + ṁ)``, i.e. the feedforward term becomes ``−(k/2)·ṁ``, which
+  never tracks a moving m(t). Kept only to reproduce the slip.
+
+The inputs follow from the decoupling matrix, ``(v, u) = A⁻¹(θ_i, β_i)·α̇_i``, then optional
+actuator limits, then the steering anti-windup of eq. (19)-(20):
+``β̇_i = u_i − k_s (β_i − sat(β_i))`` where β_i is the controller's steering state and
+``sat(β_i)`` the physical wheel angle.
+
+Which steering angle enters A and α is not said in the paper. ``steer_feedback="physical"``
+(default) uses the measured wheel angle ``sat(β_i)``: α is then the real control point of the car
+and the controller works on measured quantities only. ``"internal"`` uses the anti-windup state.
+
+Decentralized by construction: row i of every function below reads only robot i's own state,
+the α of its neighbours N_i (edges of the graph sorted by receiving robot) and -- leader only --
+m(t). ṁ(t) is known to every robot, as in the paper.
+
+Shapes: ``(..., N, k)`` with any leading batch dimensions; per-robot parameters broadcast against
+``(..., N)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from carform_mj import kinematics
+from carform_mj.graph import FormationGraph
+
+FEEDFORWARD = ("corrected", "paper")
+STEER_FEEDBACK = ("physical", "internal")
+MODES = ("formation", "marching")
+
+
+def sat(beta: ArrayLike, limit: ArrayLike) -> np.ndarray:
+    """Steering saturation, eq. (20): clip β to ``[−b*, b*]`` (``limit = inf`` means none)."""
+    limit = np.asarray(limit, dtype=np.float64)
+    return np.clip(np.asarray(beta, dtype=np.float64), -limit, limit)
+
+
+def consensus_term(alpha: ArrayLike, graph: FormationGraph) -> np.ndarray:
+    """``Σ_{j∈N_i} (α_i − α_j − c_ji)`` for every robot i (``½ ∂γ_i/∂α_i`` of eq. 14).
+
+    Args:
+        alpha: ``(..., N, 2)`` [m].
+        graph: the formation graph (edges ``(j, i)`` sorted by receiving robot i).
+
+    Returns:
+        ``(..., N, 2)`` [m]. Row i is a sum over robot i's own edges only, in a fixed order, so it
+        is bitwise independent of every robot outside ``N_i ∪ {i}``.
+    """
+    alpha = np.asarray(alpha, dtype=np.float64)
+    out = np.zeros_like(alpha)
+    if graph.num_edges == 0:
+        return out
+    j, i = graph.edges[:, 0], graph.edges[:, 1]
+    diff = alpha[..., i, :] - alpha[..., j, :] - graph.offsets
+    starts = graph.indptr[:-1]
+    has_edges = np.diff(graph.indptr) > 0
+    # reduceat sums each robot's contiguous block of edges; robots without edges are skipped
+    # because reduceat would return the next block's first element for an empty block.
+    sums = np.add.reduceat(diff, starts[has_edges], axis=-2)
+    out[..., has_edges, :] = sums
+    return out
+
+
+def formation_alpha_rate(alpha: ArrayLike, graph: FormationGraph, k: ArrayLike) -> np.ndarray:
+    """Desired α̇ of the formation law, eq. (17): ``−k Σ_{j∈N_i} (α_i − α_j − c_ji)``.
+
+    Args:
+        alpha: ``(..., N, 2)`` [m]; k: gain [1/s], broadcastable to ``(..., N)``.
+
+    Returns:
+        ``(..., N, 2)`` [m/s].
+    """
+    k = np.asarray(k, dtype=np.float64)
+    return -k[..., None] * consensus_term(alpha, graph)
+
+
+def marching_alpha_rate(
+    alpha: ArrayLike,
+    graph: FormationGraph,
+    k: ArrayLike,
+    leader: int,
+    m: ArrayLike,
+    m_dot: ArrayLike,
+    *,
+    feedforward: str = "corrected",
+) -> np.ndarray:
+    """Desired α̇ of the marching law (15)/(18); see the module docstring for both forms.
+
+    Args:
+        alpha: ``(..., N, 2)`` [m].
+        graph: formation graph; k: gain [1/s] broadcastable to ``(..., N)``.
+        leader: 0-based index of the robot that knows m(t).
+        m, m_dot: ``(..., 2)`` m(t) [m] and ṁ(t) [m/s]; ``m`` is read by the leader only.
+        feedforward: ``"corrected"`` (NOTES.md) or ``"paper"`` (eq. 15 as printed).
+
+    Returns:
+        ``(..., N, 2)`` [m/s].
+    """
+    if feedforward not in FEEDFORWARD:
+        raise ValueError(f"feedforward: {feedforward!r} is not known; use one of {FEEDFORWARD}")
+    alpha = np.asarray(alpha, dtype=np.float64)
+    k = np.broadcast_to(np.asarray(k, dtype=np.float64), alpha.shape[:-1])
+    m = np.asarray(m, dtype=np.float64)
+    m_dot = np.asarray(m_dot, dtype=np.float64)
+    grad = consensus_term(alpha, graph)
+    grad[..., leader, :] += alpha[..., leader, :] - m
+    ff_gain = 1.0 if feedforward == "corrected" else -0.5 * k[..., None]
+    return -k[..., None] * grad + ff_gain * m_dot[..., None, :]
+
+
+def apply_limits(
+    v: ArrayLike, u: ArrayLike, v_max: ArrayLike = np.inf, u_max: ArrayLike = np.inf
+) -> tuple[np.ndarray, np.ndarray]:
+    """Actuator limits, applied identically by every backend.
+
+    Each input saturates on its own, as two independent actuators would (drive speed and steering
+    rate): ``|v| ≤ v_max`` [1/s] (a front-wheel speed bound s_max [m/s] is ``v_max = s_max / l3``)
+    and ``|u| ≤ u_max`` [rad/s]. ``inf`` disables a limit.
+    """
+    v_max = np.asarray(v_max, dtype=np.float64)
+    u_max = np.asarray(u_max, dtype=np.float64)
+    return np.clip(v, -v_max, v_max), np.clip(u, -u_max, u_max)
+
+
+def steer_state_rate(steer_state: ArrayLike, u: ArrayLike, limit: ArrayLike, ks: ArrayLike) -> np.ndarray:
+    """Anti-windup steering dynamics, eq. (19): ``β̇ = u − k_s (β − sat(β))`` [rad/s]."""
+    steer_state = np.asarray(steer_state, dtype=np.float64)
+    return np.asarray(u, dtype=np.float64) - np.asarray(ks, dtype=np.float64) * (
+        steer_state - sat(steer_state, limit)
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class Controller:
+    """The decentralized law for a group of N robots, with everything it needs but the state.
+
+    Attributes:
+        graph: formation graph (offsets c_ji).
+        mode: ``"formation"`` or ``"marching"``.
+        k: formation/marching gain [1/s]; ks: anti-windup gain [1/s].
+        leader: 0-based index of the robot that knows m(t) (marching; ignored in formation).
+        l3, e: ``(N,)`` wheelbase and control-point offset [m].
+        steer_limit: ``(N,)`` b* [rad], ``inf`` for none.
+        v_max: ``(N,)`` bound on |v| [1/s], ``inf`` for none; u_max: ``(N,)`` bound on |u| [rad/s].
+        feedforward: ``"corrected"`` | ``"paper"``; steer_feedback: ``"physical"`` | ``"internal"``.
+    """
+
+    graph: FormationGraph
+    mode: str
+    k: float
+    ks: float
+    leader: int
+    l3: np.ndarray
+    e: np.ndarray
+    steer_limit: np.ndarray
+    v_max: np.ndarray
+    u_max: np.ndarray
+    feedforward: str = "corrected"
+    steer_feedback: str = "physical"
+
+    def __post_init__(self) -> None:
+        n = self.graph.n
+        if self.mode not in MODES:
+            raise ValueError(f"mode: {self.mode!r} is not known; use one of {MODES}")
+        if self.feedforward not in FEEDFORWARD:
+            raise ValueError(f"feedforward: {self.feedforward!r} is not known; use one of {FEEDFORWARD}")
+        if self.steer_feedback not in STEER_FEEDBACK:
+            raise ValueError(
+                f"steer_feedback: {self.steer_feedback!r} is not known; use one of {STEER_FEEDBACK}"
+            )
+        if not 0 <= self.leader < n:
+            raise ValueError(f"leader: robot {self.leader + 1} does not exist (robots are 1..{n})")
+        for name in ("l3", "e", "steer_limit", "v_max", "u_max"):
+            arr = np.array(np.broadcast_to(np.asarray(getattr(self, name), dtype=np.float64), (n,)))
+            arr.setflags(write=False)
+            object.__setattr__(self, name, arr)
+        kinematics.inputs_for_alpha_rate(np.zeros((n, 4)), np.zeros((n, 2)), self.l3, self.e)
+
+    @property
+    def num_robots(self) -> int:
+        """Number of robots N."""
+        return self.graph.n
+
+    def feedback_pose(self, pose: ArrayLike, steer_state: ArrayLike) -> np.ndarray:
+        """The pose the law is evaluated at: the measured one, or with the anti-windup state as β."""
+        pose = np.asarray(pose, dtype=np.float64)
+        if self.steer_feedback == "physical":
+            return pose
+        out = pose.copy()
+        out[..., 3] = steer_state
+        return out
+
+    def alpha_rate(self, alpha: ArrayLike, m: ArrayLike, m_dot: ArrayLike) -> np.ndarray:
+        """Desired α̇ ``(..., N, 2)`` [m/s] for α ``(..., N, 2)`` and m, ṁ ``(..., 2)``."""
+        if self.mode == "formation":
+            return formation_alpha_rate(alpha, self.graph, self.k)
+        return marching_alpha_rate(
+            alpha, self.graph, self.k, self.leader, m, m_dot, feedforward=self.feedforward
+        )
+
+    def command(
+        self, pose: ArrayLike, steer_state: ArrayLike, m: ArrayLike, m_dot: ArrayLike
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Limited inputs ``(v, u)``, each ``(..., N)``, from the measured state.
+
+        Args:
+            pose: ``(..., N, 4)`` measured (x, y, θ, β) with the physical wheel angle β.
+            steer_state: ``(..., N)`` anti-windup steering state [rad].
+            m, m_dot: ``(..., 2)`` m(t) and ṁ(t) (ignored in formation mode).
+        """
+        fb = self.feedback_pose(pose, steer_state)
+        a = kinematics.alpha(fb, self.l3, self.e)
+        v, u = kinematics.inputs_for_alpha_rate(fb, self.alpha_rate(a, m, m_dot), self.l3, self.e)
+        return apply_limits(v, u, self.v_max, self.u_max)
+
+    def closed_loop_rate(self, state: ArrayLike, m: ArrayLike, m_dot: ArrayLike) -> np.ndarray:
+        """Right-hand side of the ideal closed loop (eq. 2 + 19) for state (x, y, θ, β_state).
+
+        The car moves with the physical angle ``sat(β_state)``; the anti-windup state integrates
+        eq. (19). Returns ``(..., N, 4)``.
+        """
+        state = np.asarray(state, dtype=np.float64)
+        pose = state.copy()
+        pose[..., 3] = sat(state[..., 3], self.steer_limit)
+        v, u = self.command(pose, state[..., 3], m, m_dot)
+        rate = kinematics.pose_rate(pose, v, u, self.l3)
+        rate[..., 3] = steer_state_rate(state[..., 3], u, self.steer_limit, self.ks)
+        return rate

@@ -1,0 +1,975 @@
+"""Formation graph of Definition 1: who senses whom, and the desired relative positions.
+
+Conventions
+-----------
+Robots
+    The Python API indexes robots ``0 .. n-1`` (arrays, arguments such as ``leader``). Error
+    messages number robots from 1 like the paper and the scenario files: "robot 3" is index 2 and
+    "edge (2, 3)" is the 0-based row ``(j, i) = (1, 2)``. List positions in key paths of scenario
+    errors (``formation.offsets[2]``) are 0-based, as in Python.
+Edges
+    A row ``(j, i)`` of :attr:`FormationGraph.edges` means robot i senses robot j (j ∈ N_i), so
+    information flows ``j -> i``. An undirected graph stores every sensing pair in both directions.
+    Rows are sorted by ``(i, j)``, receiving robot first, so the edges of robot i are the contiguous
+    block ``indptr[i]:indptr[i + 1]`` (a CSR view by receiving robot).
+Offsets
+    ``c_ji`` (row-aligned with ``edges``) is the desired ``α_i − α_j`` in metres, in world axes:
+    the formation is a translation-only shape that does not turn with the direction of travel.
+Laplacian
+    ``L = D − A`` with row i describing what robot i senses: ``L_ii = |N_i|``, ``L_ij = −1`` for
+    ``j ∈ N_i``. In the linear region the formation error obeys ``ė = −k L e`` and the marching
+    error ``ė = −k (L + E_leader) e``.
+Well-defined graph (Definition 1)
+    Every constructor checks (1) the underlying undirected graph is connected, (2) no conflict:
+    ``c_ij = −c_ji`` wherever both are given, and (3) closed formation, eq. (11): the offsets sum to
+    zero around every cycle of the underlying undirected graph, a step ``a -> b`` adding the desired
+    ``α_b − α_a``. Cycles are taken undirected even for a directed graph, because that is exactly
+    what makes one shape satisfy every offset at once (the existence of the equilibrium). Offsets
+    agree, and a cycle closes, within ``TOLERANCE · max(1 m, largest offset component)``; the same
+    bound limits how far :meth:`FormationGraph.shape` may miss an offset.
+Directed graphs
+    Connectivity in the sense of Definition 1 (weak connectivity) does not make a directed graph
+    converge. Formation control needs a rooted spanning tree, some robot whose information reaches
+    every robot along sensing edges (:meth:`FormationGraph.check_formation`); marching needs the
+    leader itself to be such a root (:meth:`FormationGraph.check_marching`). These are checked on
+    request because which one applies depends on the control mode.
+
+Every invalid input raises ``ValueError`` whose message names the offending robots, edge or cycle.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import numbers
+from collections import deque
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from carform_mj import _config
+
+#: Relative tolerance for conflicting offsets and for closing cycles (see the module docstring).
+TOLERANCE = 1e-9
+
+# Offsets and shape coordinates above this are surely unit mistakes; the bound also keeps sums of
+# offsets along a spanning tree far from float overflow.
+_MAX_COORDINATE = 1e12  # [m]
+
+GRAPH_NAMES = ("complete", "ring", "path", "star")
+_CONFIG_KEYS = ("graph", "edges", "directed", "center", "offsets", "shape")
+
+
+@dataclass(frozen=True, eq=False)
+class FormationGraph:
+    """A validated formation graph G = {Q, E, C} of Definition 1.
+
+    Construct it with :meth:`from_offsets`, :meth:`from_shape` or :meth:`from_config`; calling the
+    class directly does the same as :meth:`from_offsets`. The arrays are canonicalised on
+    construction (reverse directions added for an undirected graph, rows sorted by receiving
+    robot) and made read-only.
+
+    Attributes
+    ----------
+    n : int
+        Number of robots.
+    edges : ndarray, shape (E, 2), int64
+        Rows ``(j, i)``, 0-based: robot i senses robot j (j ∈ N_i). Sorted by ``(i, j)``.
+    offsets : ndarray, shape (E, 2), float64
+        ``c_ji`` = desired ``α_i − α_j`` [m], aligned with ``edges``.
+    directed : bool
+        False: every sensing pair is two-way and stored in both directions with ``c_ij = −c_ji``.
+
+    Raises
+    ------
+    ValueError
+        If the input is malformed or the graph is not well-defined (see the module docstring).
+    """
+
+    n: int
+    edges: np.ndarray
+    offsets: np.ndarray
+    directed: bool = False
+    _shape: np.ndarray = field(init=False, repr=False)
+    _indptr: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        n = _check_count(self.n, "n")
+        if not isinstance(self.directed, bool | np.bool_):
+            raise ValueError(f"directed: expected True or False, got {self.directed!r}")
+        directed = bool(self.directed)
+        edges = _as_edges(self.edges, n)
+        offsets = _as_offsets(self.offsets, len(edges))
+        tol = _tolerance(offsets)
+        edges, offsets = _canonical(edges, offsets, directed, tol)
+        positions, parent, depth = _spanning_tree(n, edges, offsets)
+        _check_closed(edges, offsets, positions, parent, depth, tol, directed)
+
+        shape = positions - positions.mean(axis=0)
+        indptr = np.concatenate(([0], np.cumsum(np.bincount(edges[:, 1], minlength=n)))).astype(np.int64)
+        for arr in (edges, offsets, shape, indptr):
+            arr.setflags(write=False)
+        object.__setattr__(self, "n", n)
+        object.__setattr__(self, "directed", directed)
+        object.__setattr__(self, "edges", edges)
+        object.__setattr__(self, "offsets", offsets)
+        object.__setattr__(self, "_shape", shape)
+        object.__setattr__(self, "_indptr", indptr)
+
+    # -- constructors ----------------------------------------------------------------------------
+
+    @classmethod
+    def from_offsets(
+        cls, n: int, edges: ArrayLike, offsets: ArrayLike, *, directed: bool = False
+    ) -> FormationGraph:
+        """Build a graph from sensing edges and their desired offsets.
+
+        Parameters
+        ----------
+        n : int
+            Number of robots, >= 1.
+        edges : array_like, shape (E, 2), int
+            Rows ``(j, i)``, 0-based: robot i senses robot j. For an undirected graph a row stands
+            for the two-way pair; the reverse offset is derived. A pair may then be given in both
+            directions if the offsets agree (they are averaged so that ``c_ij = −c_ji`` exactly);
+            the same row twice is an error.
+        offsets : array_like, shape (E, 2), float
+            ``c_ji`` = desired ``α_i − α_j`` [m] for each row of ``edges``.
+        directed : bool, optional
+            True: each row is a one-way edge.
+
+        Returns
+        -------
+        FormationGraph
+
+        Raises
+        ------
+        ValueError
+            If the input is malformed or the graph is not well-defined.
+        """
+        return cls(n=n, edges=edges, offsets=offsets, directed=directed)
+
+    @classmethod
+    def from_shape(
+        cls, n: int, edges: ArrayLike, shape: ArrayLike, *, directed: bool = False
+    ) -> FormationGraph:
+        """Build a graph whose offsets are read off a desired shape: ``c_ji = shape[i] − shape[j]``.
+
+        Parameters
+        ----------
+        n : int
+            Number of robots, >= 1.
+        edges : array_like, shape (E, 2), int
+            Rows ``(j, i)``, 0-based: robot i senses robot j (see :meth:`from_offsets`).
+        shape : array_like, shape (n, 2), float
+            Desired α of every robot [m], up to a translation.
+        directed : bool, optional
+            True: each row of ``edges`` is a one-way edge.
+
+        Returns
+        -------
+        FormationGraph
+            A graph whose :meth:`shape` is ``shape`` minus its centroid.
+
+        Raises
+        ------
+        ValueError
+            If the input is malformed or the graph is not connected.
+        """
+        n = _check_count(n, "n")
+        edges = _as_edges(edges, n)
+        points = _as_points(shape, n, "shape")
+        if np.max(np.abs(points), initial=0.0) > _MAX_COORDINATE / 2:
+            # Half the offset bound, so that no difference of two coordinates exceeds it.
+            raise ValueError(f"shape: coordinates must be at most {_MAX_COORDINATE / 2:g} m in magnitude")
+        return cls(n=n, edges=edges, offsets=points[edges[:, 1]] - points[edges[:, 0]], directed=directed)
+
+    @classmethod
+    def from_config(cls, table: Mapping[str, Any], n: int, where: str = "formation") -> FormationGraph:
+        """Parse a scenario's ``[formation]`` TOML table.
+
+        Robot numbers in the table are 1-based, like the paper.
+
+        Parameters
+        ----------
+        table : mapping
+            Keys:
+
+            ``graph``
+                ``"complete"`` (default), ``"ring"``, ``"path"`` or ``"star"``; pairs as given by
+                :func:`complete`, :func:`ring`, :func:`path`, :func:`star` (rows ``(j, i)`` with
+                ``j < i``, star rows ``(center, i)``).
+            ``edges``
+                Instead of ``graph``: a list of ``[j, i]`` pairs.
+            ``directed``
+                Boolean, default false. True makes each pair ``[j, i]`` (listed or from ``graph``)
+                a one-way edge: robot i senses robot j.
+            ``center``
+                Hub robot of ``graph = "star"``, default 1.
+            ``offsets``
+                A list of ``[j, i, cx, cy]`` rows meaning ``α_i − α_j = (cx, cy)`` [m]; every edge
+                needs one (an undirected pair in either orientation) and none may be given for a
+                pair that is not an edge.
+            ``shape``
+                Instead of ``offsets``: one ``[x, y]`` per robot, the desired α up to translation.
+        n : int
+            Number of robots in the scenario.
+        where : str, optional
+            Key path of the table, prefixed to every error message.
+
+        Returns
+        -------
+        FormationGraph
+
+        Raises
+        ------
+        ValueError
+            Starting with the key path of the offending value and saying how to fix it.
+
+        Examples
+        --------
+        The paper's triangle (complete graph on 3 robots):
+
+        >>> g = FormationGraph.from_config(
+        ...     {"offsets": [[2, 1, 0.0, 11.0], [3, 2, 16.5, -11.0], [3, 1, 16.5, 0.0]]}, n=3
+        ... )
+        >>> g.relative_to(2).tolist()
+        [[16.5, 0.0], [16.5, -11.0], [0.0, 0.0]]
+        """
+        _config.check_keys(table, _CONFIG_KEYS, where)
+        n = _check_count(n, "n")
+        directed = _config.get_bool(table, "directed", where, False)
+        pairs = _config_edges(table, n, where, directed)
+        if ("offsets" in table) == ("shape" in table):
+            problem = "both 'offsets' and 'shape' are given" if "offsets" in table else "no formation given"
+            raise ValueError(
+                f"{where}: {problem}; give exactly one of 'offsets' (rows [j, i, cx, cy] meaning "
+                "α_i − α_j = (cx, cy)) or 'shape' (one [x, y] per robot)"
+            )
+        if "shape" in table:
+            shape = _config.get_array(table, "shape", where, (n, 2), what="(one [x, y] per robot)")
+            build = functools.partial(cls.from_shape, n, pairs, shape, directed=directed)
+        else:
+            edges, offsets = _config_offsets(table, n, where, pairs, directed)
+            build = functools.partial(cls.from_offsets, n, edges, offsets, directed=directed)
+        # The graph's own checks (connected, no conflict, closed) name robots and edges 1-based, as
+        # the table does; only the key path is missing.
+        try:
+            return build()
+        except ValueError as err:
+            raise ValueError(f"{where}: {err}") from None
+
+    # -- structure -------------------------------------------------------------------------------
+
+    @property
+    def num_edges(self) -> int:
+        """Number of rows of :attr:`edges` (an undirected pair counts twice, once per direction)."""
+        return len(self.edges)
+
+    @property
+    def indptr(self) -> np.ndarray:
+        """CSR row pointer by receiving robot, shape (n + 1,), int64.
+
+        The edges of robot i (what it senses) are ``edges[indptr[i]:indptr[i + 1]]``.
+        """
+        return self._indptr
+
+    def neighbours(self, i: int) -> np.ndarray:
+        """The robots robot ``i`` senses, N_i, as 0-based indices, shape (|N_i|,), int64, ascending."""
+        i = _check_index(i, self.n, "i")
+        return self.edges[self.indptr[i] : self.indptr[i + 1], 0]
+
+    def reachable_from(self, root: int) -> np.ndarray:
+        """Robots that ``root``'s information reaches along sensing edges (``j -> i`` over ``(j, i)``).
+
+        Parameters
+        ----------
+        root : int
+            0-based robot index.
+
+        Returns
+        -------
+        ndarray, shape (n,), bool
+            True for every robot reached, ``root`` included.
+        """
+        root = _check_index(root, self.n, "root")
+        sources, targets = self.edges[:, 0], self.edges[:, 1]
+        reached = np.zeros(self.n, dtype=bool)
+        reached[root] = True
+        while True:
+            grown = reached.copy()
+            grown[targets[reached[sources]]] = True
+            if np.array_equal(grown, reached):
+                return reached
+            reached = grown
+
+    def has_spanning_tree(self) -> bool:
+        """Whether some robot's information reaches every robot (a rooted spanning tree exists).
+
+        Always true for an undirected graph, which is connected by construction.
+        """
+        return not self.directed or any(self.reachable_from(root).all() for root in range(self.n))
+
+    def check_formation(self) -> None:
+        """Check that formation control can converge: raise unless :meth:`has_spanning_tree`.
+
+        Raises
+        ------
+        ValueError
+            Naming the groups of robots that receive no information from outside themselves; with
+            two or more of them the groups never agree on a common position.
+        """
+        if self.has_spanning_tree():
+            return
+        reach = np.array([self.reachable_from(root) for root in range(self.n)])
+        # A robot belongs to a group that nobody outside informs when every robot reaching it is
+        # also reached by it; robots reaching each other form one such group.
+        heads = [v for v in range(self.n) if np.all(reach[v] | ~reach[:, v])]
+        groups: list[list[int]] = []
+        for v in heads:
+            if not any(reach[group[0], v] for group in groups):
+                groups.append([u for u in heads if reach[u, v] and reach[v, u]])
+        listed = " and ".join("{" + ", ".join(str(u + 1) for u in group) + "}" for group in groups)
+        j, i = groups[0][0], groups[1][0]
+        raise ValueError(
+            "the directed formation graph has no rooted spanning tree, so formation control cannot "
+            f"converge: the robot groups {listed} receive no information from outside their group and "
+            "never agree on a common position (weak connectivity is not enough for a directed graph); "
+            f"add a sensing edge so that one group's information reaches the others, e.g. "
+            f"edge ({j + 1}, {i + 1}): robot {i + 1} senses robot {j + 1}"
+        )
+
+    def check_marching(self, leader: int) -> None:
+        """Check that marching control can converge with robot ``leader`` knowing m(t).
+
+        The leader's information must reach every robot along sensing edges; otherwise
+        ``L + E_leader`` has a zero eigenvalue and the robots it misses never track m(t).
+
+        Parameters
+        ----------
+        leader : int
+            0-based robot index.
+
+        Raises
+        ------
+        ValueError
+            Naming the robots the leader's information does not reach.
+        """
+        reached = self.reachable_from(leader)
+        if reached.all():
+            return
+        missed = np.flatnonzero(~reached)
+        raise ValueError(
+            f"{_robots_text(missed)} never {'receive' if len(missed) > 1 else 'receives'} the leader's "
+            f"(robot {leader + 1}) information along "
+            "sensing edges, so marching control cannot converge (L + E_leader has a zero eigenvalue); "
+            "add a sensing edge from a robot the leader reaches to one of them, or choose another leader"
+        )
+
+    # -- matrices ----------------------------------------------------------------------------------
+
+    def laplacian(self) -> np.ndarray:
+        """Graph Laplacian, shape (n, n), float64: ``L_ii = |N_i|``, ``L_ij = −1`` for j ∈ N_i.
+
+        Row i is what robot i senses; rows sum to zero; symmetric for an undirected graph.
+        """
+        lap = np.zeros((self.n, self.n))
+        lap[self.edges[:, 1], self.edges[:, 0]] = -1.0
+        lap[np.diag_indices(self.n)] = np.diff(self.indptr)
+        return lap
+
+    def spectrum(self) -> np.ndarray:
+        """Eigenvalues of :meth:`laplacian`, sorted by real part (then imaginary part).
+
+        Returns
+        -------
+        ndarray, shape (n,)
+            float64 for an undirected graph (L is symmetric), complex128 for a directed one.
+        """
+        lap = self.laplacian()
+        if not self.directed:
+            return np.linalg.eigvalsh(lap)
+        eig = np.linalg.eigvals(lap).astype(np.complex128)
+        return eig[np.lexsort((eig.imag, eig.real))]
+
+    def leader_matrix(self, leader: int) -> np.ndarray:
+        """``L + E_leader``, shape (n, n), float64: the marching error matrix, ``ė = −k (L + E) e``.
+
+        Parameters
+        ----------
+        leader : int
+            0-based index of the robot that knows m(t); ``E_leader`` is 1 at ``(leader, leader)``.
+        """
+        leader = _check_index(leader, self.n, "leader")
+        mat = self.laplacian()
+        mat[leader, leader] += 1.0
+        return mat
+
+    # -- desired positions -----------------------------------------------------------------------
+
+    def shape(self) -> np.ndarray:
+        """Desired α of every robot with centroid zero, shape (n, 2) [m], read-only.
+
+        ``shape()[i] − shape()[j] = c_ji`` for every edge (to ``TOLERANCE``).
+        """
+        return self._shape
+
+    def relative_to(self, leader: int) -> np.ndarray:
+        """Desired ``α_i − α_leader`` for every robot, shape (n, 2) [m] (d_i of the marching law).
+
+        Parameters
+        ----------
+        leader : int
+            0-based robot index; its own row is zero.
+        """
+        leader = _check_index(leader, self.n, "leader")
+        return self._shape - self._shape[leader]
+
+
+# -- topology builders -------------------------------------------------------------------------------
+# Each returns the undirected pairs once, as (E, 2) int64 rows (j, i), 0-based, ready for
+# FormationGraph.from_offsets / from_shape.
+
+
+def complete(n: int) -> np.ndarray:
+    """Every pair of robots, rows ``(j, i)`` with ``j < i``: shape (n(n−1)/2, 2), int64."""
+    n = _check_count(n, "n")
+    return np.stack(np.triu_indices(n, k=1), axis=1).astype(np.int64)
+
+
+def path(n: int) -> np.ndarray:
+    """Chain ``0 – 1 – … – n−1``, rows ``(k, k+1)``: shape (n−1, 2), int64."""
+    n = _check_count(n, "n")
+    k = np.arange(n - 1, dtype=np.int64)
+    return np.stack([k, k + 1], axis=1)
+
+
+def ring(n: int) -> np.ndarray:
+    """Cycle ``0 – 1 – … – n−1 – 0``, rows ``(k, k+1 mod n)``: shape (n, 2), int64.
+
+    A ring needs n >= 3; for n <= 2 it degenerates to :func:`path` (a pair cannot be linked twice).
+    """
+    n = _check_count(n, "n")
+    if n < 3:
+        return path(n)
+    k = np.arange(n, dtype=np.int64)
+    return np.stack([k, (k + 1) % n], axis=1)
+
+
+def star(n: int, center: int = 0) -> np.ndarray:
+    """Hub ``center`` linked to every other robot, rows ``(center, k)``: shape (n−1, 2), int64."""
+    n = _check_count(n, "n")
+    center = _check_index(center, n, "center")
+    others = np.delete(np.arange(n, dtype=np.int64), center)
+    return np.stack([np.full_like(others, center), others], axis=1)
+
+
+def knn(points: ArrayLike, k: int) -> np.ndarray:
+    """Link each robot to its ``k`` nearest by position, symmetrised.
+
+    Parameters
+    ----------
+    points : array_like, shape (n, 2)
+        Robot positions [m].
+    k : int
+        Neighbours per robot, ``1 <= k <= n − 1``. Ties are broken by the lower index.
+
+    Returns
+    -------
+    ndarray, shape (E, 2), int64
+        Unique pairs ``(j, i)`` with ``j < i``, sorted. The result is not connected in general
+        (two far-apart clusters stay apart).
+    """
+    pts = _as_points(points, None, "points")
+    n = len(pts)
+    if isinstance(k, bool) or not isinstance(k, numbers.Integral) or not 1 <= k <= n - 1:
+        raise ValueError(f"k: expected an integer from 1 to n − 1 = {n - 1}, got {k!r}")
+    dist = np.linalg.norm(pts[:, None, :] - pts[None, :, :], axis=-1)
+    np.fill_diagonal(dist, np.inf)
+    nearest = np.argsort(dist, axis=1, kind="stable")[:, :k]
+    pairs = np.stack([np.repeat(np.arange(n), k), nearest.ravel()], axis=1)
+    return np.unique(np.sort(pairs, axis=1), axis=0).astype(np.int64)
+
+
+def random_connected(n: int, extra_edges: int, rng: np.random.Generator) -> np.ndarray:
+    """A random connected graph: a random spanning tree plus ``extra_edges`` other random pairs.
+
+    The tree attaches the robots in a random order, each to a uniformly chosen robot attached
+    before it; the extra pairs are drawn uniformly without replacement from the rest.
+
+    Parameters
+    ----------
+    n : int
+        Number of robots, >= 1.
+    extra_edges : int
+        Pairs beyond the tree, ``0 <= extra_edges <= (n−1)(n−2)/2``.
+    rng : numpy.random.Generator
+        Source of randomness; the result depends only on its state.
+
+    Returns
+    -------
+    ndarray, shape (n − 1 + extra_edges, 2), int64
+        Unique pairs ``(j, i)`` with ``j < i``, sorted.
+    """
+    n = _check_count(n, "n")
+    room = (n - 1) * (n - 2) // 2
+    if (
+        isinstance(extra_edges, bool)
+        or not isinstance(extra_edges, numbers.Integral)
+        or not 0 <= extra_edges <= room
+    ):
+        raise ValueError(
+            f"extra_edges: expected an integer from 0 to {room} for {n} robots, got {extra_edges!r}"
+        )
+    if not isinstance(rng, np.random.Generator):
+        raise TypeError(f"rng: expected a numpy.random.Generator, got {type(rng).__name__}")
+    order = rng.permutation(n)
+    attach_to = order[rng.integers(0, np.arange(1, n))]
+    tree = np.sort(np.stack([attach_to, order[1:]], axis=1), axis=1)
+    candidates = complete(n)
+    # Pair (a, b) with a < b encoded as a * n + b to test membership in the tree.
+    others = candidates[~np.isin(candidates @ [n, 1], tree @ [n, 1])]
+    extra = others[rng.choice(len(others), size=int(extra_edges), replace=False)]
+    return np.unique(np.concatenate([tree, extra]), axis=0).astype(np.int64)
+
+
+# -- shape builders ----------------------------------------------------------------------------------
+# Each returns desired α positions, (n, 2) float64 [m], up to translation, for from_shape.
+
+
+def polygon(n: int, radius: float, rotation: float = 0.0) -> np.ndarray:
+    """Vertices of a regular n-gon centred at the origin, counter-clockwise.
+
+    Robot k sits at angle ``rotation + 2πk/n`` [rad] at distance ``radius`` > 0 [m].
+    """
+    n = _check_count(n, "n")
+    radius = _check_positive(radius, "radius")
+    rotation = _check_finite(rotation, "rotation")
+    angle = rotation + 2.0 * np.pi * np.arange(n) / n
+    return radius * np.stack([np.cos(angle), np.sin(angle)], axis=1)
+
+
+def line(n: int, spacing: float, heading: float = 0.0) -> np.ndarray:
+    """Robots in a line: robot k at ``k · spacing`` along the direction at angle ``heading`` [rad].
+
+    ``heading = π`` gives a column behind robot 0 for travel along +x, ``heading = π/2`` a line
+    abreast. ``spacing`` > 0 [m].
+    """
+    n = _check_count(n, "n")
+    spacing = _check_positive(spacing, "spacing")
+    heading = _check_finite(heading, "heading")
+    direction = np.array([np.cos(heading), np.sin(heading)])
+    return spacing * np.arange(n)[:, None] * direction
+
+
+def wedge(n: int, spacing: float, half_angle: float) -> np.ndarray:
+    """A V / chevron: robot 0 at the apex (origin), the arms trailing backwards along −x.
+
+    Robots ``2m − 1`` and ``2m`` are at distance ``m · spacing`` from the apex on the left (+y)
+    and right (−y) arm respectively, each arm at ``half_angle`` from the −x axis.
+
+    Parameters
+    ----------
+    n : int
+        Number of robots, >= 1.
+    spacing : float
+        Distance between consecutive robots on an arm [m], > 0.
+    half_angle : float
+        Angle of each arm from −x [rad], ``0 < half_angle <= π/2`` (π/2: a line abreast).
+    """
+    n = _check_count(n, "n")
+    spacing = _check_positive(spacing, "spacing")
+    half_angle = _check_finite(half_angle, "half_angle")
+    if not 0.0 < half_angle <= np.pi / 2:
+        raise ValueError(
+            f"half_angle: must be in (0, π/2] rad so that the arms trail backwards, got {half_angle!r}"
+        )
+    k = np.arange(1, n)
+    rank = (k + 1) // 2
+    side = np.where(k % 2 == 1, 1.0, -1.0)  # odd robots on the left arm
+    arms = np.stack([-rank * np.cos(half_angle), side * rank * np.sin(half_angle)], axis=1)
+    return spacing * np.concatenate([np.zeros((1, 2)), arms])
+
+
+def grid(rows: int, cols: int, spacing: float) -> np.ndarray:
+    """A rows × cols grid, row-major: robot ``r · cols + c`` at ``(c · spacing, r · spacing)`` [m]."""
+    rows = _check_count(rows, "rows")
+    cols = _check_count(cols, "cols")
+    spacing = _check_positive(spacing, "spacing")
+    r, c = np.divmod(np.arange(rows * cols), cols)
+    return spacing * np.stack([c, r], axis=1).astype(np.float64)
+
+
+# -- validation helpers ------------------------------------------------------------------------------
+
+
+def _robots_text(indices: Sequence[int] | np.ndarray) -> str:
+    """``"robot 3"`` or ``"robots 3, 4"`` for 0-based indices."""
+    numbers_text = ", ".join(str(int(v) + 1) for v in indices)
+    return f"robot{'s' if len(indices) > 1 else ''} {numbers_text}"
+
+
+def _vector_text(vec: np.ndarray) -> str:
+    return f"({vec[0]:.6g}, {vec[1]:.6g})"
+
+
+def _check_count(value: Any, name: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
+        raise ValueError(f"{name}: expected an integer >= 1, got {value!r}")
+    return int(value)
+
+
+def _check_index(value: Any, n: int, name: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise ValueError(f"{name}: expected an integer robot index, got {value!r}")
+    if not 0 <= value < n:
+        raise ValueError(
+            f"{name}: robot {value + 1} (index {value}) does not exist; "
+            f"robots are 1..{n} (indices 0..{n - 1})"
+        )
+    return int(value)
+
+
+def _check_finite(value: Any, name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
+        raise ValueError(f"{name}: expected a finite number, got {value!r}")
+    return float(value)
+
+
+def _check_positive(value: Any, name: str) -> float:
+    value = _check_finite(value, name)
+    if value <= 0:
+        raise ValueError(f"{name}: must be > 0, got {value!r}")
+    return value
+
+
+def _numeric_array(value: Any, name: str, expected: str) -> np.ndarray:
+    """``np.asarray(value)`` if it holds numbers only; an empty input counts as any shape."""
+    try:
+        arr = np.asarray(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: expected {expected} (rows of equal length)") from None
+    if arr.size > 0 and arr.dtype.kind not in "iuf":
+        raise ValueError(f"{name}: expected {expected} of numbers, got dtype {arr.dtype}")
+    return arr
+
+
+def _as_edges(value: Any, n: int) -> np.ndarray:
+    """Validate sensing edges: (E, 2) integer robot indices in range, no self-loops."""
+    arr = _numeric_array(value, "edges", "an (E, 2) array of robot indices")
+    if arr.ndim == 1 and arr.size == 0:  # [] has no second dimension
+        arr = arr.reshape(0, 2)
+    if arr.ndim != 2 or arr.shape[1] != 2:
+        raise ValueError(f"edges: expected shape (E, 2), got {arr.shape}")
+    if arr.size > 0 and arr.dtype.kind == "f":
+        raise ValueError("edges: expected integer robot indices, got floats")
+    bad = np.flatnonzero(((arr < 0) | (arr >= n)).any(axis=1))
+    if bad.size:
+        row = int(bad[0])
+        v = int(arr[row][(arr[row] < 0) | (arr[row] >= n)][0])
+        raise ValueError(
+            f"edges row {row}: robot {v + 1} (index {v}) does not exist; robots are 1..{n} "
+            f"(indices 0..{n - 1})"
+        )
+    arr = arr.astype(np.int64)
+    loops = np.flatnonzero(arr[:, 0] == arr[:, 1])
+    if loops.size:
+        row = int(loops[0])
+        raise ValueError(
+            f"edges row {row}: robot {arr[row, 0] + 1} cannot sense itself (self-loop); remove it"
+        )
+    return arr
+
+
+def _as_offsets(value: Any, num_edges: int) -> np.ndarray:
+    """Validate offsets: (E, 2) finite floats within ``_MAX_COORDINATE``."""
+    arr = _numeric_array(value, "offsets", "an (E, 2) array of offsets")
+    if arr.size == 0 and num_edges == 0:
+        return np.zeros((0, 2))
+    if arr.shape != (num_edges, 2):
+        raise ValueError(f"offsets: expected shape ({num_edges}, 2), one row per edge, got {arr.shape}")
+    arr = arr.astype(np.float64)
+    bad = np.flatnonzero(~(np.abs(arr) <= _MAX_COORDINATE).all(axis=1))
+    if bad.size:
+        row = int(bad[0])
+        raise ValueError(
+            f"offsets row {row} = {_vector_text(arr[row])}: must be finite and at most "
+            f"{_MAX_COORDINATE:g} m in magnitude"
+        )
+    return arr
+
+
+def _as_points(value: Any, n: int | None, name: str) -> np.ndarray:
+    """Validate positions: (n, 2) finite floats (any n >= 1 when ``n`` is None)."""
+    arr = _numeric_array(value, name, "an (n, 2) array of positions")
+    if arr.ndim != 2 or arr.shape[1] != 2 or len(arr) == 0 or (n is not None and len(arr) != n):
+        rows = "n" if n is None else str(n)
+        raise ValueError(f"{name}: expected shape ({rows}, 2), one [x, y] per robot, got {arr.shape}")
+    arr = arr.astype(np.float64)
+    if not np.isfinite(arr).all():
+        raise ValueError(f"{name}: every coordinate must be finite")
+    return arr
+
+
+def _tolerance(offsets: np.ndarray) -> float:
+    """Absolute tolerance on offsets: ``TOLERANCE`` relative to the largest component, 1 m at least."""
+    return TOLERANCE * max(1.0, float(np.max(np.abs(offsets), initial=0.0)))
+
+
+def _canonical(
+    edges: np.ndarray, offsets: np.ndarray, directed: bool, tol: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Reject repeated rows and conflicting two-way offsets; add reverse directions; sort by (i, j)."""
+    row_of: dict[tuple[int, int], int] = {}
+    for row, (j, i) in enumerate(edges.tolist()):
+        if (j, i) in row_of:
+            raise ValueError(
+                f"edge ({j + 1}, {i + 1}) is listed twice (edges rows {row_of[j, i]} and {row}); list it once"
+            )
+        row_of[j, i] = row
+    for (j, i), row in row_of.items():
+        reverse = row_of.get((i, j))
+        if reverse is not None and j < i and np.max(np.abs(offsets[row] + offsets[reverse])) > tol:
+            raise ValueError(
+                f"conflicting offsets (Definition 1 (2)): edge ({j + 1}, {i + 1}) has "
+                f"c_{j + 1},{i + 1} = {_vector_text(offsets[row])} but edge ({i + 1}, {j + 1}) has "
+                f"c_{i + 1},{j + 1} = {_vector_text(offsets[reverse])}; they must satisfy "
+                f"c_{i + 1},{j + 1} = −c_{j + 1},{i + 1}: fix one of them or give only one"
+            )
+    if not directed:
+        # One offset per pair, oriented from the lower to the higher index; a pair given both ways
+        # is averaged so that the stored c_ij = −c_ji holds exactly.
+        forward = edges[:, 0] < edges[:, 1]
+        oriented = np.where(forward[:, None], offsets, -offsets)
+        pairs, group = np.unique(np.sort(edges, axis=1), axis=0, return_inverse=True)
+        group = group.reshape(-1)
+        pair_offsets = np.zeros((len(pairs), 2))
+        np.add.at(pair_offsets, group, oriented)
+        pair_offsets /= np.bincount(group, minlength=len(pairs))[:, None]
+        edges = np.concatenate([pairs, pairs[:, ::-1]])
+        offsets = np.concatenate([pair_offsets, -pair_offsets]) + 0.0  # + 0.0 turns −0.0 into 0.0
+    order = np.lexsort((edges[:, 0], edges[:, 1]))
+    return np.ascontiguousarray(edges[order]), np.ascontiguousarray(offsets[order])
+
+
+def _spanning_tree(n: int, edges: np.ndarray, offsets: np.ndarray) -> tuple[np.ndarray, list[int], list[int]]:
+    """Breadth-first spanning tree of the underlying undirected graph, rooted at robot 0.
+
+    Returns the positions propagated along the tree (``s_i = s_j + c_ji`` over edge ``(j, i)``,
+    ``s_0 = 0``), and each robot's tree parent and depth. Raises if the graph is not connected.
+    """
+    adjacent: list[list[tuple[int, int, float]]] = [[] for _ in range(n)]
+    for e, (j, i) in enumerate(edges.tolist()):
+        adjacent[j].append((i, e, 1.0))  # along the edge: s_i = s_j + c_ji
+        adjacent[i].append((j, e, -1.0))  # against it:    s_j = s_i − c_ji
+    positions = np.zeros((n, 2))
+    parent = [-1] * n
+    depth = [-1] * n
+    depth[0] = 0
+    queue = deque([0])
+    while queue:
+        u = queue.popleft()
+        for v, e, sign in adjacent[u]:
+            if depth[v] < 0:
+                depth[v] = depth[u] + 1
+                parent[v] = u
+                positions[v] = positions[u] + sign * offsets[e]
+                queue.append(v)
+    unreached = [v for v in range(n) if depth[v] < 0]
+    if unreached:
+        raise ValueError(
+            f"the formation graph is not connected (Definition 1 (1)): {_robots_text(unreached)} "
+            f"{'are' if len(unreached) > 1 else 'is'} not connected to robot 1; add an edge between "
+            f"one of them and a connected robot, e.g. edge (1, {unreached[0] + 1})"
+        )
+    return positions, parent, depth
+
+
+def _tree_path(parent: list[int], depth: list[int], a: int, b: int) -> list[int]:
+    """Robots on the spanning-tree path from ``a`` to ``b``, both included."""
+    from_a, from_b = [a], [b]
+    while depth[a] > depth[b]:
+        a = parent[a]
+        from_a.append(a)
+    while depth[b] > depth[a]:
+        b = parent[b]
+        from_b.append(b)
+    while a != b:
+        a, b = parent[a], parent[b]
+        from_a.append(a)
+        from_b.append(b)
+    return from_a + from_b[-2::-1]  # both lists end at the common ancestor; keep it once
+
+
+def _check_closed(
+    edges: np.ndarray,
+    offsets: np.ndarray,
+    positions: np.ndarray,
+    parent: list[int],
+    depth: list[int],
+    tol: float,
+    directed: bool,
+) -> None:
+    """Eq. (11): every edge must agree with the tree positions, i.e. its fundamental cycle closes."""
+    # Residual of edge (j, i) = c_ji + (s_j − s_i) = the sum of offsets around the cycle
+    # j -> i -> (tree path) -> j, since the tree path from i to j adds s_j − s_i.
+    residual = positions[edges[:, 0]] + offsets - positions[edges[:, 1]]
+    bad = np.flatnonzero(np.max(np.abs(residual), axis=1, initial=0.0) > tol)
+    if not directed:
+        # Both directions of a pair fail together; report the one with j < i, which reads like
+        # the way pairs are usually written.
+        bad = bad[edges[bad, 0] < edges[bad, 1]]
+    if bad.size == 0:
+        return
+    e = int(bad[0])
+    j, i = (int(v) for v in edges[e])
+    cycle = " -> ".join(str(v + 1) for v in [j, *_tree_path(parent, depth, i, j)])
+    raise ValueError(
+        f"the offsets do not close the cycle {cycle} (Definition 1 (3), eq. (11)): going around it "
+        f"(each step a -> b adding the desired α_b − α_a) they sum to {_vector_text(residual[e])} "
+        f"instead of (0, 0); fix an offset on this cycle, e.g. that of edge ({j + 1}, {i + 1}), or give "
+        "the formation as a shape"
+    )
+
+
+# -- scenario parsing --------------------------------------------------------------------------------
+
+
+def _config_robot(value: Any, n: int, where: str, name: str) -> int:
+    """A 1-based robot number from the scenario, returned 0-based."""
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise _config.key_error(where, name, f"robot numbers must be integers 1..{n}, got {value!r}")
+    if value == 0:
+        raise _config.key_error(
+            where, name, "robot numbers start at 1, like the paper; got 0 (add 1 to 0-based indices)"
+        )
+    if not 1 <= value <= n:
+        raise _config.key_error(where, name, f"robot {value} does not exist; robots are 1..{n}")
+    return value - 1
+
+
+def _config_row(row: Any, n: int, where: str, name: str, layout: str) -> tuple[int, int, list[Any]]:
+    """Parse ``[j, i, ...]`` with 1-based, distinct robots; return 0-based j, i and the rest."""
+    length = len(layout.split(","))
+    if not isinstance(row, list | tuple) or len(row) != length:
+        raise _config.key_error(where, name, f"expected a row {layout}, got {row!r}")
+    j = _config_robot(row[0], n, where, name)
+    i = _config_robot(row[1], n, where, name)
+    if i == j:
+        raise _config.key_error(where, name, f"robot {i + 1} cannot sense itself; remove this row")
+    return j, i, list(row[2:])
+
+
+def _pair_key(j: int, i: int, directed: bool) -> tuple[int, int]:
+    """Identity of an edge: the ordered ``(j, i)`` when directed, the unordered pair otherwise."""
+    return (j, i) if directed else (min(j, i), max(j, i))
+
+
+def _config_edges(table: Mapping[str, Any], n: int, where: str, directed: bool) -> np.ndarray:
+    """The sensing pairs of a ``[formation]`` table, from ``graph`` or ``edges``, 0-based."""
+    if "edges" not in table:
+        name = _config.get_str(table, "graph", where, "complete", choices=GRAPH_NAMES)
+        if "center" in table and name != "star":
+            raise _config.key_error(
+                where, "center", f'only applies to graph = "star", not {name!r}; remove it'
+            )
+        if name == "star":
+            return star(n, _config.get_int(table, "center", where, 1, minimum=1, maximum=n) - 1)
+        return {"complete": complete, "ring": ring, "path": path}[name](n)
+    if "graph" in table:
+        raise _config.key_error(
+            where,
+            "edges",
+            f"cannot be combined with {where}.graph; give a graph name or an edge list, not both",
+        )
+    if "center" in table:
+        raise _config.key_error(where, "center", 'only applies to graph = "star"; remove it')
+    rows = table["edges"]
+    if not isinstance(rows, list):
+        raise _config.key_error(
+            where, "edges", f"expected a list of [j, i] pairs (robots 1..{n}), got {rows!r}"
+        )
+    pairs: list[tuple[int, int]] = []
+    row_of: dict[tuple[int, int], int] = {}
+    for k, row in enumerate(rows):
+        name = f"edges[{k}]"
+        j, i, _ = _config_row(row, n, where, name, "[j, i]")
+        edge = _pair_key(j, i, directed)
+        if edge in row_of:
+            raise _config.key_error(
+                where, name, f"repeats {where}.edges[{row_of[edge]}]; list each edge once"
+            )
+        row_of[edge] = k
+        pairs.append((j, i))
+    return np.array(pairs, dtype=np.int64).reshape(-1, 2)
+
+
+def _config_offsets(
+    table: Mapping[str, Any], n: int, where: str, pairs: np.ndarray, directed: bool
+) -> tuple[np.ndarray, np.ndarray]:
+    """Match the ``offsets`` rows to the graph's edges; return rows (j, i) and offsets, 0-based.
+
+    An undirected pair may get its offset in either orientation, or in both (the graph then checks
+    that they agree).
+    """
+    graph_edges = {_pair_key(j, i, directed) for j, i in pairs.tolist()}
+    rows = table["offsets"]
+    if not isinstance(rows, list):
+        raise _config.key_error(where, "offsets", f"expected a list of [j, i, cx, cy] rows, got {rows!r}")
+    edges: list[tuple[int, int]] = []
+    offsets: list[tuple[float, float]] = []
+    row_of: dict[tuple[int, int], int] = {}
+    for k, row in enumerate(rows):
+        name = f"offsets[{k}]"
+        j, i, vec = _config_row(row, n, where, name, "[j, i, cx, cy]")
+        offset = _config_vector(vec, where, name)
+        if (j, i) in row_of:
+            raise _config.key_error(
+                where,
+                name,
+                f"repeats {where}.offsets[{row_of[j, i]}] for edge ({j + 1}, {i + 1}); give it once",
+            )
+        row_of[j, i] = k
+        if _pair_key(j, i, directed) not in graph_edges:
+            if directed and (i, j) in graph_edges:
+                fix = (
+                    f"the graph is directed and has only edge ({i + 1}, {j + 1}) (robot {j + 1} senses "
+                    f"robot {i + 1}); give this offset as [{i + 1}, {j + 1}, -cx, -cy]"
+                )
+            else:
+                edge_list = f"{where}.edges" if "edges" in table else f"{where}.edges (instead of graph)"
+                fix = f"add the edge [{j + 1}, {i + 1}] to {edge_list} or give the formation as 'shape'"
+            raise _config.key_error(
+                where, name, f"robots {j + 1} and {i + 1} are not linked by an edge; {fix}"
+            )
+        edges.append((j, i))
+        offsets.append(offset)
+
+    given = {_pair_key(j, i, directed) for j, i in edges}
+    missing = [(j, i) for j, i in pairs.tolist() if _pair_key(j, i, directed) not in given]
+    if missing:
+        listed = ", ".join(f"({j + 1}, {i + 1})" for j, i in missing)
+        raise _config.key_error(
+            where,
+            "offsets",
+            f"no offset for edge{'s' if len(missing) > 1 else ''} {listed}; add a row [j, i, cx, cy] "
+            "(α_i − α_j = (cx, cy)) for each, or give the formation as 'shape'",
+        )
+    return np.array(edges, dtype=np.int64).reshape(-1, 2), np.array(offsets, dtype=np.float64).reshape(-1, 2)
+
+
+def _config_vector(values: list[Any], where: str, name: str) -> tuple[float, float]:
+    """The ``cx, cy`` of an offsets row: finite numbers [m]."""
+    for value in values:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise _config.key_error(where, name, f"cx and cy must be numbers (metres), got {value!r}")
+        try:
+            finite = math.isfinite(float(value))
+        except OverflowError:  # an int too large for a float
+            finite = False
+        if not finite:
+            raise _config.key_error(where, name, f"cx and cy must be finite, got {value!r}")
+    return float(values[0]), float(values[1])

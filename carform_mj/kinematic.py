@@ -1,0 +1,263 @@
+"""Kinematic backend: fixed-step RK4 of the ideal closed loop (eq. 2 + 19), compiled with numba.
+
+Why compiled: a numpy RK4 step over 3 robots costs ~50 µs in call overhead alone, so the paper's
+250 s scenario at the 1 ms step it needs for accuracy would take ~14 s. The kernel below is the
+same closed loop as :meth:`carform_mj.control.Controller.closed_loop_rate` (the numpy reference,
+which the tests compare it with to 1e-12) written as scalar loops, so one step over N robots costs
+a few hundred nanoseconds per robot and the paper scenario runs in tens of milliseconds. The
+kernel is cached on disk by numba (``cache=True``): only the first run on a machine pays the
+~2 s compilation. See ``docs/kinematic-backend.md``.
+
+Decentralization is kept inside the kernel: robot i's inputs are computed from its own state, the
+α of the robots in its CSR neighbour block, and m(t) only if it is the leader.
+
+Batches: the state has shape ``(B, N, 4)``; every per-robot parameter is ``(B, N)``, so B
+simulations of one graph (e.g. a gain sweep) run in one call and bit-for-bit equal B single runs.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+from carform_mj.control import Controller
+from carform_mj.trajectory import Trajectory
+
+DEFAULT_DT = 1e-3  # [s]: α error within 1e-6 relative of the closed form on the paper scenario
+DEFAULT_RECORD_DT = 1e-2  # [s]
+_SEGMENT_STEPS = 2000  # trajectory samples are tabulated per segment to bound memory for batches
+
+
+@numba.njit(cache=True)
+def _rates(state, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leader, internal, ff_paper,
+           scratch, rate, vu):  # fmt: skip
+    """Closed-loop rates of the N robots of batch entry ``b`` at one RK stage.
+
+    ``state`` ``(N, 4)``; m, ṁ are ``m_tab[bm, tm]``, ``md_tab[bm, tm]``; ``p`` the ``(7, B, N)``
+    parameter table (l3, e, b*, v_max, u_max, k, ks); ``scratch`` ``(N, 6)``. Writes ``rate``
+    ``(N, 4)`` and the applied inputs ``vu`` ``(N, 2)``.
+
+    Two choices keep this at tens of nanoseconds per robot: everything is indexed element by
+    element (an array view costs more reference counting than the arithmetic), and only four
+    trigonometric calls are made per robot (cos/sin of θ and of the fed-back β; θ+β by the
+    addition formulas).
+    """
+    n = state.shape[0]
+    # Pass 1: every robot's own α (what it broadcasts to its neighbours).
+    for i in range(n):
+        l3, e, lim = p[0, b, i], p[1, b, i], p[2, b, i]
+        beta_fb = state[i, 3] if internal else min(max(state[i, 3], -lim), lim)
+        ct, st = math.cos(state[i, 2]), math.sin(state[i, 2])
+        cb, sb = math.cos(beta_fb), math.sin(beta_fb)
+        c, s = ct * cb - st * sb, st * cb + ct * sb  # cos, sin of θ + β
+        scratch[i, 0] = state[i, 0] + l3 * ct + e * c
+        scratch[i, 1] = state[i, 1] + l3 * st + e * s
+        scratch[i, 2] = cb
+        scratch[i, 3] = sb
+        scratch[i, 4] = ct
+        scratch[i, 5] = st
+    # Pass 2: robot i's law from its own state, its neighbours' α and (leader only) m(t).
+    for i in range(n):
+        l3, e, lim, vmax, umax, k, ks = (p[0, b, i], p[1, b, i], p[2, b, i], p[3, b, i], p[4, b, i],
+                                         p[5, b, i], p[6, b, i])  # fmt: skip
+        gx = 0.0
+        gy = 0.0
+        for q in range(indptr[i], indptr[i + 1]):
+            j = nbr[q]
+            gx += scratch[i, 0] - scratch[j, 0] - off[b, q, 0]
+            gy += scratch[i, 1] - scratch[j, 1] - off[b, q, 1]
+        ax = -k * gx
+        ay = -k * gy
+        if marching:
+            if i == leader:
+                ax -= k * (scratch[i, 0] - m_tab[bm, tm, 0])
+                ay -= k * (scratch[i, 1] - m_tab[bm, tm, 1])
+            ff = -0.5 * k if ff_paper else 1.0
+            ax += ff * md_tab[bm, tm, 0]
+            ay += ff * md_tab[bm, tm, 1]
+        cb, sb, ct, st = scratch[i, 2], scratch[i, 3], scratch[i, 4], scratch[i, 5]
+        c, s = ct * cb - st * sb, st * cb + ct * sb
+        # (v, u) = A⁻¹(θ, β)·α̇ in closed form (det A = e·l3), then the actuator limits.
+        v = (c * ax + s * ay) / l3
+        u = (-(l3 * s + e * sb * c) * ax + (l3 * c - e * sb * s) * ay) / (e * l3)
+        v = min(max(v, -vmax), vmax)
+        u = min(max(u, -umax), umax)
+        # The car moves with the physical angle sat(β_state); eq. (2) and the anti-windup (19).
+        beta_state = state[i, 3]
+        beta = min(max(beta_state, -lim), lim)
+        if internal:
+            cb, sb = math.cos(beta), math.sin(beta)
+        speed = l3 * cb * v
+        rate[i, 0] = speed * ct
+        rate[i, 1] = speed * st
+        rate[i, 2] = sb * v
+        rate[i, 3] = u - ks * (beta_state - beta)
+        vu[i, 0] = v
+        vu[i, 1] = u
+
+
+@numba.njit(cache=True)
+def _rk4_segment(
+    state, step0, nsteps, h, every, m_tab, md_tab, p, indptr, nbr, off,
+    marching, leader, internal, ff_paper, out_state, out_vu,
+):  # fmt: skip
+    """Advance every batch entry ``nsteps`` RK4 steps in place, recording every ``every`` steps.
+
+    ``m_tab``/``md_tab`` hold m and ṁ at the half-step grid of this segment, ``(Bm, 2·nsteps+1, 2)``
+    with ``Bm`` 1 (shared trajectory) or B. A step with global index s is recorded (state and the
+    inputs of its first stage) at row ``s // every`` when ``s % every == 0``; ``nsteps = 0`` only
+    records the current state.
+    """
+    nb, n = state.shape[0], state.shape[1]
+    k1 = np.empty((n, 4))
+    k2 = np.empty((n, 4))
+    k3 = np.empty((n, 4))
+    k4 = np.empty((n, 4))
+    tmp = np.empty((n, 4))
+    vu = np.empty((n, 2))
+    vu_tmp = np.empty((n, 2))
+    scratch = np.empty((n, 6))
+    for b in range(nb):
+        bm = b if m_tab.shape[0] > 1 else 0
+        x = state[b]
+        for s in range(max(nsteps, 1)):
+            g = step0 + s
+            _rates(x, m_tab, md_tab, bm, 2 * s, p, b, indptr, nbr, off,
+                   marching, leader, internal, ff_paper, scratch, k1, vu)  # fmt: skip
+            if g % every == 0:
+                out_state[b, g // every] = x
+                out_vu[b, g // every] = vu
+            if nsteps == 0:
+                break
+            for i in range(n):
+                for d in range(4):
+                    tmp[i, d] = x[i, d] + 0.5 * h * k1[i, d]
+            _rates(tmp, m_tab, md_tab, bm, 2 * s + 1, p, b, indptr, nbr, off,
+                   marching, leader, internal, ff_paper, scratch, k2, vu_tmp)  # fmt: skip
+            for i in range(n):
+                for d in range(4):
+                    tmp[i, d] = x[i, d] + 0.5 * h * k2[i, d]
+            _rates(tmp, m_tab, md_tab, bm, 2 * s + 1, p, b, indptr, nbr, off,
+                   marching, leader, internal, ff_paper, scratch, k3, vu_tmp)  # fmt: skip
+            for i in range(n):
+                for d in range(4):
+                    tmp[i, d] = x[i, d] + h * k3[i, d]
+            _rates(tmp, m_tab, md_tab, bm, 2 * s + 2, p, b, indptr, nbr, off,
+                   marching, leader, internal, ff_paper, scratch, k4, vu_tmp)  # fmt: skip
+            for i in range(n):
+                for d in range(4):
+                    x[i, d] += h / 6.0 * (k1[i, d] + 2.0 * k2[i, d] + 2.0 * k3[i, d] + k4[i, d])
+
+
+@dataclass(frozen=True, eq=False)
+class KinematicResult:
+    """Recorded ideal closed loop: ``t`` (T,), ``state`` (B, T, N, 4) with the anti-windup steering
+    state in the last column, ``control`` (B, T, N, 2) applied (v, u)."""
+
+    t: np.ndarray
+    state: np.ndarray
+    control: np.ndarray
+
+
+def _param_table(controllers: list[Controller]) -> np.ndarray:
+    rows = ("l3", "e", "steer_limit", "v_max", "u_max")
+    p = np.empty((7, len(controllers), controllers[0].num_robots))
+    for b, c in enumerate(controllers):
+        for r, name in enumerate(rows):
+            p[r, b] = getattr(c, name)
+        p[5, b] = c.k
+        p[6, b] = c.ks
+    return p
+
+
+def simulate(
+    controller: Controller | list[Controller],
+    trajectory: Trajectory | list[Trajectory] | None,
+    state0: np.ndarray,
+    duration: float,
+    *,
+    dt: float = DEFAULT_DT,
+    record_dt: float = DEFAULT_RECORD_DT,
+    progress: Callable[[float], None] | None = None,
+) -> KinematicResult:
+    """Integrate the ideal closed loop with fixed-step RK4.
+
+    Args:
+        controller: the law, or one per batch entry (all on the same graph topology, mode, leader,
+            feedforward and steering interpretation; gains, offsets and vehicle parameters may differ).
+        trajectory: m(t) for marching (one, or one per batch entry); ``None`` in formation mode.
+        state0: ``(N, 4)`` or ``(B, N, 4)`` initial (x, y, θ, β) [m, m, rad, rad]; β is the initial
+            anti-windup state (the physical angle is its saturation).
+        duration: simulated time [s], a multiple of ``record_dt``.
+        dt: RK4 step [s]; must divide ``record_dt``.
+        record_dt: recording interval [s].
+        progress: called with the simulated time reached after each segment.
+
+    Returns:
+        A :class:`KinematicResult` with ``T = duration / record_dt + 1`` samples.
+    """
+    controllers = list(controller) if isinstance(controller, list | tuple) else [controller]
+    state = np.array(state0, dtype=np.float64, order="C")
+    if state.ndim == 2:
+        state = state[None]
+    nb, n = state.shape[0], state.shape[1]
+    if state.shape[2:] != (4,):
+        raise ValueError(f"state0: expected shape (N, 4) or (B, N, 4), got {np.shape(state0)}")
+    if len(controllers) == 1 and nb > 1:
+        controllers = controllers * nb
+    if len(controllers) != nb:
+        raise ValueError(f"controller: got {len(controllers)} controllers for {nb} batch entries")
+    ref = controllers[0]
+    for c in controllers:
+        if c.num_robots != n:
+            raise ValueError(f"state0: {n} robots but the controller has {c.num_robots}")
+        same = (c.mode, c.leader, c.feedforward, c.steer_feedback) == (
+            ref.mode, ref.leader, ref.feedforward, ref.steer_feedback)  # fmt: skip
+        if not same or not np.array_equal(c.graph.edges, ref.graph.edges):
+            raise ValueError("controller: batched controllers must share graph topology, mode and leader")
+    marching = ref.mode == "marching"
+    trajectories = list(trajectory) if isinstance(trajectory, list | tuple) else [trajectory]
+    if marching and any(tr is None for tr in trajectories):
+        raise ValueError("trajectory: marching mode needs m(t)")
+    if len(trajectories) not in (1, nb):
+        raise ValueError(f"trajectory: got {len(trajectories)} trajectories for {nb} batch entries")
+
+    every = round(record_dt / dt)
+    if every < 1 or not math.isclose(every * dt, record_dt, rel_tol=1e-9):
+        raise ValueError(f"sim.dt: the step {dt} s must divide record_dt = {record_dt} s")
+    n_rec = round(duration / record_dt)
+    if n_rec < 1 or not math.isclose(n_rec * record_dt, duration, rel_tol=1e-9):
+        raise ValueError(f"duration: {duration} s must be a positive multiple of record_dt = {record_dt} s")
+    total = n_rec * every
+
+    p = _param_table(controllers)
+    off = np.ascontiguousarray(np.stack([c.graph.offsets for c in controllers]))
+    indptr = np.ascontiguousarray(ref.graph.indptr, dtype=np.int64)
+    nbr = np.ascontiguousarray(ref.graph.edges[:, 0], dtype=np.int64)
+    out_state = np.empty((nb, n_rec + 1, n, 4))
+    out_vu = np.empty((nb, n_rec + 1, n, 2))
+    flags = (marching, ref.leader, ref.steer_feedback == "internal", ref.feedforward == "paper")
+
+    step = 0
+    while True:
+        nsteps = min(_SEGMENT_STEPS, total - step)
+        # Half-step grid computed from the global step index, so segmenting never shifts a sample time.
+        t_half = (2 * step + np.arange(2 * nsteps + 1)) * (0.5 * dt)
+        if marching:
+            m_tab = np.stack([tr.position(t_half) for tr in trajectories])
+            md_tab = np.stack([tr.velocity(t_half) for tr in trajectories])
+        else:
+            m_tab = md_tab = np.zeros((1, 2 * nsteps + 1, 2))
+        _rk4_segment(state, step, nsteps, dt, every, m_tab, md_tab, p, indptr, nbr, off, *flags,
+                     out_state, out_vu)  # fmt: skip
+        step += nsteps
+        if progress is not None:
+            progress(step * dt)
+        if nsteps == 0:
+            break
+    t = np.arange(n_rec + 1) * record_dt
+    return KinematicResult(t=t, state=out_state, control=out_vu)

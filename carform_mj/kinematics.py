@@ -1,0 +1,187 @@
+"""Ideal kinematics of the (1,1) car-like robot: eq. (2), (3), (6), (8)-(10) of the paper.
+
+Conventions (see ``docs/conventions.md``):
+
+* pose ``(x, y, θ, β)``: rear-axle midpoint [m], heading [rad], front-wheel steering angle [rad];
+* inputs ``(v, u)``: ``v`` [1/s] scales the front-wheel speed -- the front-wheel centre moves at
+  ``l3·v`` [m/s] along ``θ + β``, the rear-axle midpoint at ``l3·cos β·v``, and the yaw rate is
+  ``sin β·v`` -- while ``u = β̇`` [rad/s];
+* ``l1`` half rear track, ``l3`` wheelbase, ``e`` distance of the control point α ahead of the front
+  wheel along its heading, ``r`` wheel radius, all [m].
+
+Every function is vectorized: pose arrays have shape ``(..., 4)``, per-robot scalars broadcast
+against ``pose[..., 0]`` (e.g. ``(N,)`` for N robots, or ``(B, N)`` for B batched simulations).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+
+def _check_invertible(l3: np.ndarray, e: np.ndarray) -> None:
+    if np.any(l3 == 0) or np.any(e == 0):
+        raise ValueError(
+            "decoupling matrix A is singular: det A = e·l3 = 0; the control point needs e != 0 "
+            "(a point ahead of the front wheel) and a wheelbase l3 != 0"
+        )
+
+
+def alpha(pose: ArrayLike, l3: ArrayLike, e: ArrayLike) -> np.ndarray:
+    """Control point α, eq. (6).
+
+    Args:
+        pose: ``(..., 4)`` rows ``(x, y, θ, β)`` [m, m, rad, rad].
+        l3: wheelbase [m], broadcastable to ``pose[..., 0]``.
+        e: control-point offset ahead of the front wheel [m], same broadcasting.
+
+    Returns:
+        ``(..., 2)`` α [m].
+    """
+    pose = np.asarray(pose, dtype=np.float64)
+    x, y, th, be = np.moveaxis(pose, -1, 0)
+    l3 = np.asarray(l3, dtype=np.float64)
+    e = np.asarray(e, dtype=np.float64)
+    return np.stack(
+        (x + l3 * np.cos(th) + e * np.cos(th + be), y + l3 * np.sin(th) + e * np.sin(th + be)), axis=-1
+    )
+
+
+def decoupling_matrix(theta: ArrayLike, beta: ArrayLike, l3: ArrayLike, e: ArrayLike) -> np.ndarray:
+    """Decoupling matrix A(θ, β, l3, e) of eq. (9): ``α̇ = A·(v, u)``.
+
+    Args:
+        theta, beta: heading and steering angle [rad], any common shape ``S``.
+        l3, e: wheelbase and control-point offset [m], broadcastable to ``S``.
+
+    Returns:
+        ``S + (2, 2)``.
+    """
+    theta, beta, l3, e = np.broadcast_arrays(*(np.asarray(a, dtype=np.float64) for a in (theta, beta, l3, e)))
+    c, s, sb = np.cos(theta + beta), np.sin(theta + beta), np.sin(beta)
+    return np.stack(
+        (
+            np.stack((l3 * c - e * sb * s, -e * s), axis=-1),
+            np.stack((l3 * s + e * sb * c, e * c), axis=-1),
+        ),
+        axis=-2,
+    )
+
+
+def decoupling_inverse(theta: ArrayLike, beta: ArrayLike, l3: ArrayLike, e: ArrayLike) -> np.ndarray:
+    """Closed-form inverse of A, using det A = e·l3 (eq. 10).
+
+    Returns:
+        ``S + (2, 2)`` with ``A⁻¹ = 1/(e·l3) · [[e cos(θ+β), e sin(θ+β)],
+        [−l3 sin(θ+β) − e sin β cos(θ+β), l3 cos(θ+β) − e sin β sin(θ+β)]]``.
+
+    Raises:
+        ValueError: if any ``e`` or ``l3`` is zero (A is singular there).
+    """
+    theta, beta, l3, e = np.broadcast_arrays(*(np.asarray(a, dtype=np.float64) for a in (theta, beta, l3, e)))
+    _check_invertible(l3, e)
+    c, s, sb = np.cos(theta + beta), np.sin(theta + beta), np.sin(beta)
+    det = e * l3
+    return np.stack(
+        (
+            np.stack((e * c / det, e * s / det), axis=-1),
+            np.stack((-(l3 * s + e * sb * c) / det, (l3 * c - e * sb * s) / det), axis=-1),
+        ),
+        axis=-2,
+    )
+
+
+def inputs_for_alpha_rate(
+    pose: ArrayLike, alpha_rate: ArrayLike, l3: ArrayLike, e: ArrayLike
+) -> tuple[np.ndarray, np.ndarray]:
+    """Inputs ``(v, u) = A⁻¹(θ, β)·α̇`` that make α move at ``alpha_rate``.
+
+    Args:
+        pose: ``(..., 4)``; alpha_rate: ``(..., 2)`` [m/s]; l3, e broadcast to ``pose[..., 0]``.
+
+    Returns:
+        ``v`` [1/s] and ``u`` [rad/s], each of shape ``pose.shape[:-1]``.
+    """
+    pose = np.asarray(pose, dtype=np.float64)
+    ad = np.asarray(alpha_rate, dtype=np.float64)
+    th, be = pose[..., 2], pose[..., 3]
+    l3, e = np.broadcast_arrays(np.asarray(l3, dtype=np.float64), np.asarray(e, dtype=np.float64))
+    _check_invertible(l3, e)
+    # Written out rather than via decoupling_inverse(...) @ ad: the controller calls this every
+    # control step and the element-wise form avoids building (..., 2, 2) temporaries.
+    c, s, sb = np.cos(th + be), np.sin(th + be), np.sin(be)
+    v = (c * ad[..., 0] + s * ad[..., 1]) / l3
+    u = (-(l3 * s + e * sb * c) * ad[..., 0] + (l3 * c - e * sb * s) * ad[..., 1]) / (e * l3)
+    return v, u
+
+
+def alpha_rate(pose: ArrayLike, v: ArrayLike, u: ArrayLike, l3: ArrayLike, e: ArrayLike) -> np.ndarray:
+    """α̇ = A(θ, β)·(v, u), eq. (8). Returns ``(..., 2)`` [m/s]."""
+    pose = np.asarray(pose, dtype=np.float64)
+    a = decoupling_matrix(pose[..., 2], pose[..., 3], l3, e)
+    vu = np.stack(np.broadcast_arrays(np.asarray(v, np.float64), np.asarray(u, np.float64)), axis=-1)
+    return np.einsum("...ij,...j->...i", a, vu)
+
+
+def pose_rate(pose: ArrayLike, v: ArrayLike, u: ArrayLike, l3: ArrayLike) -> np.ndarray:
+    """Time derivative of the pose, eq. (2) with β̇ = u.
+
+    ``ẋ = l3 cos θ cos β·v``, ``ẏ = l3 sin θ cos β·v``, ``θ̇ = sin β·v``, ``β̇ = u``.
+
+    Returns:
+        ``(..., 4)`` [m/s, m/s, rad/s, rad/s].
+    """
+    pose = np.asarray(pose, dtype=np.float64)
+    th, be, v, u, l3 = np.broadcast_arrays(
+        pose[..., 2], pose[..., 3], *(np.asarray(a, dtype=np.float64) for a in (v, u, l3))
+    )
+    speed = l3 * np.cos(be) * v
+    return np.stack((speed * np.cos(th), speed * np.sin(th), np.sin(be) * v, u), axis=-1)
+
+
+def wheel_rates(beta: ArrayLike, v: ArrayLike, l1: ArrayLike, l3: ArrayLike, r: ArrayLike) -> np.ndarray:
+    """Wheel spin rates from eq. (3) with J2 = r·I and the J1 sign fixed (NOTES.md).
+
+    The paper's J1 prints ``−l1`` in both rear rows; the rear wheels sit at lateral ±l1, so the
+    left (inner for β > 0) wheel rolls at ``(l3 cos β − l1 sin β)·v / r`` and the right one at
+    ``(l3 cos β + l1 sin β)·v / r``.
+
+    Returns:
+        ``(..., 3)`` rates (rear-left, rear-right, front) [rad/s]; the front wheel turns at
+        ``l3·v / r``.
+    """
+    beta, v, l1, l3, r = np.broadcast_arrays(*(np.asarray(a, dtype=np.float64) for a in (beta, v, l1, l3, r)))
+    cb, sb = np.cos(beta), np.sin(beta)
+    return np.stack(((l3 * cb - l1 * sb) * v / r, (l3 * cb + l1 * sb) * v / r, l3 * v / r), axis=-1)
+
+
+def turning_radius(beta: ArrayLike, l3: ArrayLike) -> np.ndarray:
+    """Radius of the circle the rear-axle midpoint follows at a constant β: ``l3 / tan β`` [m].
+
+    Signed (positive for a left turn); ``inf`` at β = 0.
+    """
+    beta = np.asarray(beta, dtype=np.float64)
+    with np.errstate(divide="ignore"):
+        return np.asarray(l3, dtype=np.float64) / np.tan(beta)
+
+
+def ackermann_angles(beta: ArrayLike, l1: ArrayLike, l3: ArrayLike) -> np.ndarray:
+    """Left and right front-wheel angles of a four-wheel car steering like a centre wheel at β.
+
+    Geometric Ackermann relation with track ``2·l1`` and wheelbase ``l3`` (NOTES.md corrects the
+    paper's ``2·l1/l3``, which doubles the track): all wheel axes meet the rear-axle line at the
+    turning centre, at signed distance ``R = l3 / tan β`` from the rear-axle midpoint, so
+    ``tan β_left = l3 / (R − l1)`` and ``tan β_right = l3 / (R + l1)``; for β > 0 the left wheel is
+    the inner one (``cot β_i = cot β − l1/l3``).
+
+    Valid for |β| < π/2.
+
+    Returns:
+        ``(..., 2)`` (β_left, β_right) [rad]; both equal 0 at β = 0.
+    """
+    beta = np.asarray(beta, dtype=np.float64)
+    l1 = np.asarray(l1, dtype=np.float64)
+    l3 = np.asarray(l3, dtype=np.float64)
+    # Written with tan β rather than cot β so that β = 0 needs no special case.
+    tb = np.tan(beta)
+    return np.stack((np.arctan2(l3 * tb, l3 - l1 * tb), np.arctan2(l3 * tb, l3 + l1 * tb)), axis=-1)

@@ -1,0 +1,104 @@
+"""The rollout contract: what every backend records and writes to ``rollout.npz``.
+
+Other tools (figures, metrics, the renderer, sweeps) read only this, never a backend's internals.
+Arrays (T = recorded instants, N = robots), SI units:
+
+===============  ==========  ================================================================
+``t``            (T,)        time [s]
+``pose``         (T, N, 4)   x [m], y [m], θ [rad], β [rad] -- rear-axle midpoint, heading and the
+                             *physical* steering angle (``sat`` of the anti-windup state)
+``alpha``        (T, N, 2)   control point α, eq. (6) [m]
+``control``      (T, N, 2)   applied inputs (v [1/s], u [rad/s]) after actuator limits
+``ref``          (T, 2)      m(t) [m]; NaN in formation mode
+``alpha_ref``    (T, N, 2)   each robot's desired α [m]: m(t) + d_i in marching mode; in formation
+                             mode the shape anchored at the current α-centroid
+``steer_state``  (T, N)      anti-windup steering state β_i of eq. (19) [rad] (equals pose β when
+                             no saturation is active)
+``steer_limit``  (N,)        b* [rad]; +inf for an unlimited robot
+===============  ==========  ================================================================
+
+Backends may add diagnostics under other names (``extras``); readers ignore what they do not know.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from carform_mj import io
+
+CORE_FIELDS = ("t", "pose", "alpha", "control", "ref", "alpha_ref", "steer_state", "steer_limit")
+
+
+@dataclass(frozen=True, eq=False)
+class Rollout:
+    """Recorded closed-loop trajectory of N robots (see the module docstring for shapes/units)."""
+
+    t: np.ndarray
+    pose: np.ndarray
+    alpha: np.ndarray
+    control: np.ndarray
+    ref: np.ndarray
+    alpha_ref: np.ndarray
+    steer_state: np.ndarray
+    steer_limit: np.ndarray
+    extras: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        t_len, n = self.pose.shape[0], self.pose.shape[1]
+        expected = {
+            "t": (t_len,),
+            "pose": (t_len, n, 4),
+            "alpha": (t_len, n, 2),
+            "control": (t_len, n, 2),
+            "ref": (t_len, 2),
+            "alpha_ref": (t_len, n, 2),
+            "steer_state": (t_len, n),
+            "steer_limit": (n,),
+        }
+        for name, shape in expected.items():
+            got = getattr(self, name).shape
+            if got != shape:
+                raise ValueError(f"Rollout.{name}: expected shape {shape}, got {got}")
+        clash = set(self.extras) & set(CORE_FIELDS)
+        if clash:
+            raise ValueError(f"Rollout.extras: names {sorted(clash)} are reserved for core fields")
+
+    @property
+    def num_robots(self) -> int:
+        """Number of robots N."""
+        return self.pose.shape[1]
+
+    @property
+    def error(self) -> np.ndarray:
+        """α tracking/formation error α − α_ref, shape (T, N, 2) [m]."""
+        return self.alpha - self.alpha_ref
+
+    @property
+    def saturated(self) -> np.ndarray:
+        """Whether each robot's steering is saturated, |β_state| > b*, shape (T, N) bool."""
+        return np.abs(self.steer_state) > self.steer_limit
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """All arrays, core fields first, in a fixed order."""
+        out = {name: getattr(self, name) for name in CORE_FIELDS}
+        out.update(sorted(self.extras.items()))
+        return out
+
+    def save(self, path: str | os.PathLike[str]) -> Path:
+        """Write ``rollout.npz`` atomically; equal rollouts give bitwise-equal files."""
+        return io.write_npz(path, self.arrays())
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str]) -> Rollout:
+        """Read a rollout written by :meth:`save`."""
+        with np.load(path, allow_pickle=False) as data:
+            missing = [name for name in CORE_FIELDS if name not in data.files]
+            if missing:
+                raise ValueError(f"{path}: not a carform rollout, missing arrays {missing}")
+            core = {name: data[name] for name in CORE_FIELDS}
+            extras = {name: data[name] for name in data.files if name not in CORE_FIELDS}
+        return cls(**core, extras=extras)

@@ -1,0 +1,339 @@
+"""Scenarios: a TOML file (or a Python script returning the same table) describing one experiment.
+
+The schema is documented in ``docs/scenarios.md``. Each concern is a frozen dataclass validated on
+load; every error is a ``ValueError`` whose message starts with the offending key
+(``"vehicle.l3: must be > 0, got -1.0"``) and says how to fix it. Robots are numbered from 1 in
+files (like the paper); the Python API is 0-based.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from carform_mj import _config as cfg
+from carform_mj import trajectory as traj
+from carform_mj.control import FEEDFORWARD, MODES, STEER_FEEDBACK, Controller
+from carform_mj.graph import FormationGraph
+
+REPO_DIR = Path(__file__).resolve().parent.parent
+SCENARIOS_DIR = REPO_DIR / "scenarios"
+MODELS = ("tricycle", "ackermann")
+DEFAULT_WHEEL_RADIUS = 0.35  # [m]
+TOP_KEYS = ("name", "description", "duration", "seed", "vehicle", "control", "trajectory", "formation",
+            "robots", "sim", "metrics")  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Vehicle:
+    """Geometry and limits of one robot (``[vehicle]``, overridable per ``[[robots]]`` entry).
+
+    Attributes:
+        model: ``"tricycle"`` (the paper's (1,1) robot) or ``"ackermann"`` (four wheels).
+        l1: half rear track [m]; l3: wheelbase [m]; e: control point ahead of the front wheel [m].
+        wheel_radius: [m].
+        steer_limit: b* [rad] or ``None`` for no saturation.
+        max_speed: bound on the front-wheel speed l3·|v| [m/s], ``None`` for none.
+        max_steer_rate: bound on |u| = |β̇| [rad/s], ``None`` for none.
+    """
+
+    model: str = "tricycle"
+    l1: float = 1.5
+    l3: float = 3.0
+    e: float = 0.5
+    wheel_radius: float = DEFAULT_WHEEL_RADIUS
+    steer_limit: float | None = None
+    max_speed: float | None = None
+    max_steer_rate: float | None = None
+
+    KEYS = ("model", "l1", "l3", "e", "wheel_radius", "steer_limit", "max_speed", "max_steer_rate")
+
+    @classmethod
+    def from_config(cls, table: Mapping[str, Any], where: str, base: Vehicle | None = None) -> Vehicle:
+        """Parse a vehicle table; keys absent from ``table`` keep the values of ``base``."""
+        base = base or cls()
+        cfg.check_keys(table, cls.KEYS, where)
+        v = dict(
+            model=cfg.get_str(table, "model", where, base.model, choices=MODELS),
+            l1=cfg.get_float(table, "l1", where, base.l1, positive=True, unit="m"),
+            l3=cfg.get_float(table, "l3", where, base.l3, positive=True, unit="m"),
+            e=cfg.get_float(table, "e", where, base.e, nonzero=True, unit="m"),
+            wheel_radius=cfg.get_float(table, "wheel_radius", where, base.wheel_radius, positive=True),
+            steer_limit=cfg.get_float(table, "steer_limit", where, base.steer_limit, positive=True),
+            max_speed=cfg.get_float(table, "max_speed", where, base.max_speed, positive=True),
+            max_steer_rate=cfg.get_float(table, "max_steer_rate", where, base.max_steer_rate, positive=True),
+        )
+        if v["steer_limit"] is not None and v["steer_limit"] >= math.pi / 2:
+            raise cfg.key_error(
+                where,
+                "steer_limit",
+                f"must be below π/2 (a wheel turned 90° cannot roll), got {v['steer_limit']}",
+            )
+        return cls(**v)
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    """``[control]``: which law and its gains (eq. 13/15, 19)."""
+
+    mode: str
+    k: float
+    ks: float = 8.0
+    leader: int = 0  # 0-based
+    feedforward: str = "corrected"
+    steer_feedback: str = "physical"
+
+    KEYS = ("mode", "k", "ks", "leader", "feedforward", "steer_feedback")
+
+    @classmethod
+    def from_config(cls, table: Mapping[str, Any], n: int, where: str = "control") -> ControlConfig:
+        cfg.check_keys(table, cls.KEYS, where)
+        mode = cfg.get_str(table, "mode", where, required=True, choices=MODES)
+        leader = cfg.get_int(table, "leader", where, n, minimum=1, maximum=n)
+        if mode == "formation" and "leader" in table:
+            raise cfg.key_error(where, "leader", "only used in marching mode; remove it")
+        return cls(
+            mode=mode,
+            k=cfg.get_float(table, "k", where, required=True, positive=True, unit="1/s"),
+            ks=cfg.get_float(table, "ks", where, 8.0, nonnegative=True),
+            leader=leader - 1,
+            feedforward=cfg.get_str(table, "feedforward", where, "corrected", choices=FEEDFORWARD),
+            steer_feedback=cfg.get_str(table, "steer_feedback", where, "physical", choices=STEER_FEEDBACK),
+        )
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """``[sim]``: integration step and recording interval of the kinematic backend [s]."""
+
+    dt: float = 1e-3
+    record_dt: float = 1e-2
+
+    KEYS = ("dt", "record_dt")
+
+    @classmethod
+    def from_config(cls, table: Mapping[str, Any], where: str = "sim") -> SimConfig:
+        cfg.check_keys(table, cls.KEYS, where)
+        dt = cfg.get_float(table, "dt", where, cls.dt, positive=True, maximum=1.0)
+        record_dt = cfg.get_float(table, "record_dt", where, cls.record_dt, positive=True)
+        every = round(record_dt / dt)
+        if every < 1 or not math.isclose(every * dt, record_dt, rel_tol=1e-9):
+            raise cfg.key_error(
+                where, "record_dt", f"must be a whole multiple of sim.dt = {dt}, got {record_dt}"
+            )
+        return cls(dt=dt, record_dt=record_dt)
+
+
+@dataclass(frozen=True)
+class MetricsConfig:
+    """``[metrics]``: ``tol`` [m] is the α error below which a robot counts as converged."""
+
+    tol: float = 0.1
+
+    KEYS = ("tol",)
+
+    @classmethod
+    def from_config(cls, table: Mapping[str, Any], where: str = "metrics") -> MetricsConfig:
+        cfg.check_keys(table, cls.KEYS, where)
+        return cls(tol=cfg.get_float(table, "tol", where, cls.tol, positive=True))
+
+
+@dataclass(frozen=True, eq=False)
+class Scenario:
+    """A validated scenario. ``poses`` is ``(N, 4)`` initial (x, y, θ, β) [m, m, rad, rad]."""
+
+    name: str
+    description: str
+    duration: float
+    seed: int
+    vehicles: tuple[Vehicle, ...]
+    poses: np.ndarray
+    control: ControlConfig
+    trajectory: traj.Trajectory | None
+    graph: FormationGraph
+    sim: SimConfig
+    metrics: MetricsConfig
+    table: Mapping[str, Any]
+    source: Path | None = None
+
+    @property
+    def num_robots(self) -> int:
+        return len(self.vehicles)
+
+    def vehicle_array(self, key: str, none: float = np.inf) -> np.ndarray:
+        """``(N,)`` float array of a vehicle key across robots, ``none`` where it is unset."""
+        vals = [getattr(v, key) for v in self.vehicles]
+        return np.array([none if x is None else x for x in vals], dtype=np.float64)
+
+    def controller(self) -> Controller:
+        """The decentralized law of this scenario (limits included)."""
+        l3 = self.vehicle_array("l3")
+        return Controller(
+            graph=self.graph,
+            mode=self.control.mode,
+            k=self.control.k,
+            ks=self.control.ks,
+            leader=self.control.leader,
+            l3=l3,
+            e=self.vehicle_array("e"),
+            steer_limit=self.vehicle_array("steer_limit"),
+            v_max=self.vehicle_array("max_speed") / l3,
+            u_max=self.vehicle_array("max_steer_rate"),
+            feedforward=self.control.feedforward,
+            steer_feedback=self.control.steer_feedback,
+        )
+
+    def replace(self, **changes: Any) -> Scenario:
+        """A copy with some fields changed (e.g. ``duration``), re-validated."""
+        table = dict(self.table)
+        table.update(changes)
+        return from_table(table, source=self.source)
+
+
+def from_table(table: Mapping[str, Any], *, source: Path | None = None) -> Scenario:
+    """Validate a parsed scenario table (TOML or Python) into a :class:`Scenario`.
+
+    Raises:
+        ValueError: naming the first offending key and how to fix it.
+    """
+    cfg.check_keys(table, TOP_KEYS, "")
+    name = cfg.get_str(table, "name", "", required=True)
+    if not name or any(c in name for c in '/\\:*?"<>|') or name.startswith("."):
+        raise cfg.key_error("", "name", f"{name!r} must be a plain file name (it names the output folder)")
+    description = cfg.get_str(table, "description", "", "")
+    duration = cfg.get_float(table, "duration", "", required=True, positive=True, unit="s")
+    seed = cfg.get_int(table, "seed", "", 0, minimum=0)
+    base = Vehicle.from_config(table.get("vehicle", {}), "vehicle")
+
+    robots = table.get("robots")
+    if not isinstance(robots, list) or not robots:
+        raise ValueError("robots: missing; add one [[robots]] table per robot with pose = [x, y, θ, β]")
+    vehicles, poses = [], []
+    for idx, entry in enumerate(robots):
+        where = f"robots[{idx + 1}]"
+        if not isinstance(entry, Mapping):
+            raise ValueError(f"{where}: expected a table with pose = [x, y, θ, β]")
+        cfg.check_keys(entry, ("pose", *Vehicle.KEYS), where)
+        pose = cfg.get_array(entry, "pose", where, (4,), required=True, what="[x, y, θ, β]")
+        overrides = {k: v for k, v in entry.items() if k != "pose"}
+        vehicle = Vehicle.from_config(overrides, where, base)
+        if vehicle.steer_limit is not None and abs(pose[3]) > vehicle.steer_limit:
+            raise cfg.key_error(
+                where, "pose", f"initial β = {pose[3]} exceeds steer_limit = {vehicle.steer_limit}; reduce it"
+            )
+        vehicles.append(vehicle)
+        poses.append(pose)
+    n = len(vehicles)
+
+    if "control" not in table:
+        raise ValueError("control: missing; add a [control] table with mode and k")
+    control = ControlConfig.from_config(table["control"], n)
+    if "formation" not in table:
+        raise ValueError("formation: missing; add a [formation] table with graph and offsets (or shape)")
+    graph = FormationGraph.from_config(table["formation"], n)
+
+    trajectory = None
+    if control.mode == "marching":
+        if "trajectory" not in table:
+            raise ValueError("trajectory: missing; marching mode needs a [trajectory] table with m(t)")
+        trajectory = traj.from_config(table["trajectory"])
+        try:
+            graph.check_marching(control.leader)
+        except ValueError as err:
+            raise ValueError(f"formation: {err}; or choose another control.leader") from None
+    else:
+        if "trajectory" in table:
+            raise ValueError(
+                "trajectory: only used in marching mode; remove it or set control.mode = 'marching'"
+            )
+        try:
+            graph.check_formation()
+        except ValueError as err:
+            raise ValueError(f"formation: {err}") from None
+
+    sim = SimConfig.from_config(table.get("sim", {}))
+    every = round(duration / sim.record_dt)
+    if not math.isclose(every * sim.record_dt, duration, rel_tol=1e-9):
+        raise cfg.key_error("", "duration", f"must be a whole multiple of sim.record_dt = {sim.record_dt}")
+    metrics = MetricsConfig.from_config(table.get("metrics", {}))
+    return Scenario(
+        name=name,
+        description=description,
+        duration=duration,
+        seed=seed,
+        vehicles=tuple(vehicles),
+        poses=np.array(poses),
+        control=control,
+        trajectory=trajectory,
+        graph=graph,
+        sim=sim,
+        metrics=metrics,
+        table=dict(table),
+        source=source,
+    )
+
+
+def available() -> list[str]:
+    """Names of the scenarios shipped in ``scenarios/`` (TOML files and scenario scripts)."""
+    names = {p.stem for p in SCENARIOS_DIR.glob("*.toml")}
+    names |= {p.stem for p in SCENARIOS_DIR.glob("*.py") if _defines_scenario(p)}
+    return sorted(names)
+
+
+def _defines_scenario(path: Path) -> bool:
+    return "def scenario(" in path.read_text(encoding="utf-8")
+
+
+def resolve(ref: str | Path) -> Path:
+    """Find a scenario by path or by name in ``scenarios/`` (TOML preferred over a script)."""
+    path = Path(ref)
+    if path.suffix in (".toml", ".py"):
+        if path.is_file():
+            return path
+        raise ValueError(f"scenario: file {str(path)!r} not found")
+    for candidate in (SCENARIOS_DIR / f"{ref}.toml", SCENARIOS_DIR / f"{ref}.py"):
+        if candidate.is_file() and (candidate.suffix == ".toml" or _defines_scenario(candidate)):
+            return candidate
+    raise ValueError(
+        f"scenario: {str(ref)!r} is neither a .toml/.py file nor a shipped scenario; "
+        f"shipped: {', '.join(available())}"
+    )
+
+
+def load(ref: str | Path) -> Scenario:
+    """Load and validate a scenario by name (``paper_marching``) or by path (TOML or ``.py``).
+
+    A ``.py`` scenario defines ``scenario() -> dict`` returning the same table a TOML file holds.
+    """
+    path = resolve(ref)
+    if path.suffix == ".toml":
+        try:
+            table = tomllib.loads(path.read_text(encoding="utf-8"))
+        except tomllib.TOMLDecodeError as err:
+            raise ValueError(f"{path.name}: not valid TOML: {err}") from None
+    else:
+        table = _table_from_script(path)
+    return from_table(table, source=path)
+
+
+def _table_from_script(path: Path) -> dict[str, Any]:
+    spec = importlib.util.spec_from_file_location(f"carform_scenario_{path.stem}", path)
+    if spec is None or spec.loader is None:
+        raise ValueError(f"{path.name}: cannot import")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    if not callable(getattr(module, "scenario", None)):
+        raise ValueError(
+            f"{path.name}: a scenario script must define scenario() returning the scenario table"
+        )
+    table = module.scenario()
+    if not isinstance(table, Mapping):
+        raise ValueError(f"{path.name}: scenario() must return a dict, got {type(table).__name__}")
+    return dict(table)

@@ -1,0 +1,47 @@
+#!/usr/bin/env bash
+# One entry point for a fresh clone: creates .venv (if needed), installs the project into it, then
+#   ./dev.sh run [carform run options]   runs the main job (paper's saturated marching scenario)
+#   ./dev.sh test [pytest options]       lint + test suite (what CI runs)
+# Nothing needs activating by hand; re-running only reinstalls when pyproject.toml changed.
+set -euo pipefail
+cd "$(dirname "$0")"
+
+pick_python() {
+  for py in "${PYTHON:-}" python3.11 python3 python; do
+    [ -n "$py" ] || continue
+    if command -v "$py" >/dev/null 2>&1 &&
+       "$py" -c 'import sys; sys.exit(sys.version_info < (3, 11))' 2>/dev/null; then
+      echo "$py"; return 0
+    fi
+  done
+  echo "dev.sh: need Python >= 3.11 (set PYTHON=/path/to/python3.11)" >&2
+  return 1
+}
+
+setup() {
+  local py stamp want
+  if [ ! -x .venv/bin/python ]; then
+    py=$(pick_python)
+    echo "dev.sh: creating .venv with $py" >&2
+    "$py" -m venv .venv
+  fi
+  stamp=.venv/.carform-installed
+  want=$(sha256sum pyproject.toml | cut -d' ' -f1)
+  if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
+    echo "dev.sh: installing carform-mj and its dependencies into .venv" >&2
+    .venv/bin/python -m pip install --quiet --upgrade pip
+    .venv/bin/python -m pip install --quiet -e '.[test]'
+    echo "$want" > "$stamp"
+  fi
+}
+
+cmd=${1:-run}
+[ $# -gt 0 ] && shift
+case "$cmd" in
+  setup) setup ;;
+  run)   setup; exec .venv/bin/carform run paper_marching_saturated "$@" ;;
+  test)  setup
+         .venv/bin/ruff check .
+         exec .venv/bin/python -m pytest "$@" ;;
+  *) echo "usage: ./dev.sh [setup|run|test] [options]" >&2; exit 2 ;;
+esac

@@ -1,0 +1,477 @@
+"""Tests for carform_mj.graph: builders, spectra, Definition 1 checks and scenario parsing."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from numpy.testing import assert_allclose, assert_array_equal
+
+from carform_mj import graph
+from carform_mj.graph import FormationGraph
+
+# The paper's example, section 4: complete graph on 3 robots, rows [j, i, cx, cy] (1-based) with
+# α_i − α_j = (cx, cy).
+PAPER_TABLE = {"graph": "complete", "offsets": [[2, 1, 0.0, 11.0], [3, 2, 16.5, -11.0], [3, 1, 16.5, 0.0]]}
+
+
+def paper_graph() -> FormationGraph:
+    return FormationGraph.from_config(PAPER_TABLE, n=3)
+
+
+def shaped(n: int, pairs: np.ndarray, *, directed: bool = False) -> FormationGraph:
+    """A graph on ``pairs`` whose offsets come from a regular polygon (so cycles close)."""
+    return FormationGraph.from_shape(n, pairs, graph.polygon(n, 5.0), directed=directed)
+
+
+def assert_offsets_satisfied(g: FormationGraph) -> None:
+    d = g.shape()
+    scale = max(1.0, float(np.max(np.abs(g.offsets), initial=0.0)))
+    assert_allclose(d[g.edges[:, 1]] - d[g.edges[:, 0]], g.offsets, rtol=0, atol=graph.TOLERANCE * scale)
+
+
+def assert_canonical(g: FormationGraph) -> None:
+    assert g.edges.dtype == np.int64 and g.offsets.dtype == np.float64
+    assert g.edges.shape == g.offsets.shape == (g.num_edges, 2)
+    assert not g.edges.flags.writeable and not g.offsets.flags.writeable
+    order = np.lexsort((g.edges[:, 0], g.edges[:, 1]))
+    assert_array_equal(order, np.arange(g.num_edges))
+    assert_array_equal(np.diff(g.indptr), np.bincount(g.edges[:, 1], minlength=g.n))
+    if not g.directed:
+        reverse = {(j, i): k for k, (j, i) in enumerate(g.edges.tolist())}
+        for k, (j, i) in enumerate(g.edges.tolist()):
+            assert_array_equal(g.offsets[reverse[i, j]], -g.offsets[k])
+
+
+# -- topology builders -----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("builder", "count"),
+    [
+        (graph.complete, lambda n: n * (n - 1) // 2),
+        (graph.ring, lambda n: n if n >= 3 else n - 1),
+        (graph.path, lambda n: n - 1),
+        (graph.star, lambda n: n - 1),
+    ],
+)
+@pytest.mark.parametrize("n", [1, 2, 3, 4, 7])
+def test_builder_edge_counts_and_laplacian(builder, count, n):
+    pairs = builder(n)
+    assert pairs.dtype == np.int64 and pairs.shape == (count(n), 2)
+    assert len({frozenset(p) for p in pairs.tolist()}) == len(pairs)  # each pair once
+    g = shaped(n, pairs)
+    assert_canonical(g)
+    assert g.num_edges == 2 * len(pairs)
+    lap = g.laplacian()
+    assert_allclose(lap.sum(axis=1), 0.0)
+    assert_array_equal(lap, lap.T)
+    assert g.spectrum().dtype == np.float64
+
+
+@pytest.mark.parametrize("n", [2, 3, 5, 8])
+def test_complete_spectrum(n):
+    expected = np.r_[0.0, np.full(n - 1, float(n))]
+    assert_allclose(shaped(n, graph.complete(n)).spectrum(), expected, atol=1e-12)
+
+
+@pytest.mark.parametrize("n", [3, 4, 6, 9])
+def test_ring_spectrum(n):
+    expected = np.sort(2 - 2 * np.cos(2 * np.pi * np.arange(n) / n))
+    assert_allclose(shaped(n, graph.ring(n)).spectrum(), expected, atol=1e-12)
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 6])
+def test_path_spectrum(n):
+    expected = 2 - 2 * np.cos(np.pi * np.arange(n) / n)
+    assert_allclose(shaped(n, graph.path(n)).spectrum(), expected, atol=1e-12)
+
+
+def test_star_center_and_neighbours():
+    g = shaped(5, graph.star(5, center=2))
+    assert_array_equal(g.neighbours(2), [0, 1, 3, 4])
+    for i in (0, 1, 3, 4):
+        assert_array_equal(g.neighbours(i), [2])
+    with pytest.raises(ValueError, match="robot 6"):
+        graph.star(5, center=5)
+
+
+def test_knn_links_nearest_and_symmetrises():
+    points = np.array([[0.0, 0.0], [1.0, 0.0], [3.0, 0.0], [10.0, 0.0]])
+    # Nearest: 0->1, 1->0, 2->1, 3->2.
+    assert_array_equal(graph.knn(points, 1), [[0, 1], [1, 2], [2, 3]])
+    assert_array_equal(graph.knn(points, 3), graph.complete(4))
+    with pytest.raises(ValueError, match="k"):
+        graph.knn(points, 4)
+
+
+def test_random_connected_is_connected_and_deterministic():
+    for seed in range(20):
+        pairs = graph.random_connected(7, 4, np.random.default_rng(seed))
+        assert pairs.shape == (6 + 4, 2)
+        assert len({tuple(p) for p in pairs.tolist()}) == len(pairs)
+        shaped(7, pairs)  # raises if not connected
+        assert_array_equal(pairs, graph.random_connected(7, 4, np.random.default_rng(seed)))
+    assert_array_equal(graph.random_connected(5, 6, np.random.default_rng(0)), graph.complete(5))
+    with pytest.raises(ValueError, match="extra_edges"):
+        graph.random_connected(5, 7, np.random.default_rng(0))
+
+
+# -- shape builders --------------------------------------------------------------------------------
+
+
+def test_polygon_is_regular():
+    pts = graph.polygon(6, 2.0, rotation=0.3)
+    assert_allclose(np.linalg.norm(pts, axis=1), 2.0)
+    assert_allclose(np.linalg.norm(np.diff(pts, axis=0, append=pts[:1]), axis=1), 2.0)  # side = radius
+    assert_allclose(pts[0], 2.0 * np.array([np.cos(0.3), np.sin(0.3)]))
+
+
+def test_line_wedge_grid():
+    assert_allclose(graph.line(3, 2.0, heading=np.pi / 2), [[0, 0], [0, 2], [0, 4]], atol=1e-12)
+    h = np.pi / 6
+    wedge = graph.wedge(5, 2.0, h)
+    assert_allclose(wedge[0], [0.0, 0.0])
+    assert_allclose(wedge[1:3], [[-2 * np.cos(h), 2 * np.sin(h)], [-2 * np.cos(h), -2 * np.sin(h)]])
+    assert_allclose(wedge[3:5], 2 * wedge[1:3])
+    assert_allclose(graph.grid(2, 3, 1.5)[[0, 2, 3, 5]], [[0, 0], [3, 0], [0, 1.5], [3, 1.5]])
+
+
+@pytest.mark.parametrize(
+    ("call", "match"),
+    [
+        (lambda: graph.polygon(0, 1.0), "n"),
+        (lambda: graph.polygon(3, -1.0), "radius"),
+        (lambda: graph.line(3, 0.0), "spacing"),
+        (lambda: graph.wedge(3, 1.0, 0.0), "half_angle"),
+        (lambda: graph.wedge(3, 1.0, 2.0), "half_angle"),
+        (lambda: graph.grid(2, 0, 1.0), "cols"),
+        (lambda: graph.grid(2, 2, float("nan")), "spacing"),
+    ],
+)
+def test_shape_builders_validate(call, match):
+    with pytest.raises(ValueError, match=match):
+        call()
+
+
+# -- the paper's graph -----------------------------------------------------------------------------
+
+
+def test_paper_graph_closes_and_has_known_marching_spectrum():
+    g = paper_graph()
+    assert_canonical(g)
+    assert_offsets_satisfied(g)
+    # α_1 − α_3 = (16.5, 0), α_2 − α_3 = α_1 − α_3 − (α_1 − α_2) = (16.5, −11).
+    assert_allclose(g.relative_to(2), [[16.5, 0.0], [16.5, -11.0], [0.0, 0.0]], atol=1e-12)
+    assert_allclose(g.shape().mean(axis=0), 0.0, atol=1e-12)
+    eig = np.sort(np.linalg.eigvals(g.leader_matrix(2)).real)
+    assert_allclose(eig, [2 - np.sqrt(3), 3.0, 2 + np.sqrt(3)])
+    assert_allclose(eig, [0.268, 3.0, 3.732], atol=5e-4)
+    g.check_marching(2)
+    g.check_formation()
+
+
+def test_from_shape_round_trip():
+    shape = np.array([[3.0, 1.0], [-2.0, 4.0], [0.5, 0.5], [7.0, -1.0]])
+    g = FormationGraph.from_shape(4, graph.path(4), shape)
+    assert_allclose(g.shape(), shape - shape.mean(axis=0), atol=1e-12)
+    assert not g.shape().flags.writeable
+
+
+def test_undirected_pair_given_both_ways_is_averaged():
+    g = FormationGraph.from_offsets(2, [[0, 1], [1, 0]], [[1.0, 2.0], [-1.0, -2.0 + 1e-12]])
+    assert g.num_edges == 2
+    assert_array_equal(g.offsets[0], -g.offsets[1])
+
+
+def test_directed_graph_keeps_one_way_edges():
+    g = shaped(3, graph.path(3), directed=True)
+    assert_array_equal(g.edges, [[0, 1], [1, 2]])
+    assert_array_equal(g.neighbours(0), np.empty(0, dtype=np.int64))
+    assert_array_equal(g.laplacian(), [[0, 0, 0], [-1, 1, 0], [0, -1, 1]])
+    assert g.spectrum().dtype == np.complex128
+    assert_array_equal(g.reachable_from(0), [True, True, True])
+    assert_array_equal(g.reachable_from(1), [False, True, True])
+    assert g.has_spanning_tree()
+    g.check_marching(0)
+
+
+# -- Definition 1 violations ---------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("n", "edges", "offsets", "directed", "match"),
+    [
+        (
+            4,
+            [[0, 1], [2, 3]],
+            [[1, 0], [1, 0]],
+            False,
+            r"not connected.*robots 3, 4 are not connected to robot 1",
+        ),
+        (3, [[0, 1]], [[1, 0]], False, r"robot 3 is not connected to robot 1"),
+        (
+            2,
+            [[0, 1], [1, 0]],
+            [[1, 0], [1, 0]],
+            True,
+            r"conflicting offsets.*edge \(1, 2\).*edge \(2, 1\)",
+        ),
+        (
+            2,
+            [[0, 1], [1, 0]],
+            [[1, 0], [-1, 0.5]],
+            False,
+            r"conflicting offsets.*edge \(1, 2\).*\(1, 0\).*edge \(2, 1\).*\(-1, 0.5\)",
+        ),
+        (
+            3,
+            [[0, 1], [1, 2], [2, 0]],
+            [[1, 0], [0, 1], [0, 0]],
+            False,
+            r"do not close the cycle 2 -> 3 -> 1 -> 2.*sum to \(1, 1\)",
+        ),
+        (3, [[0, 0]], [[0, 0]], False, r"robot 1 cannot sense itself"),
+        (3, [[0, 3]], [[0, 0]], False, r"robot 4 \(index 3\) does not exist; robots are 1\.\.3"),
+        (3, [[-1, 2]], [[0, 0]], False, r"robot 0 \(index -1\) does not exist"),
+        (3, [[0, 1], [0, 1]], [[1, 0], [1, 0]], False, r"edge \(1, 2\) is listed twice"),
+        (3, [[0, 1]], [[1, 0], [0, 0]], False, r"offsets: expected shape \(1, 2\)"),
+        (2, [[0, 1]], [[np.inf, 0]], False, r"offsets row 0"),
+        (2, [[0.0, 1.0]], [[1, 0]], False, r"integer"),
+        (0, [], [], False, r"n: expected an integer >= 1"),
+    ],
+)
+def test_invalid_graphs_name_the_culprit(n, edges, offsets, directed, match):
+    with pytest.raises(ValueError, match=match):
+        FormationGraph.from_offsets(n, edges, offsets, directed=directed)
+
+
+def test_open_cycle_in_larger_graph_reports_a_closed_robot_sequence():
+    shape = graph.polygon(5, 3.0)
+    edges = graph.complete(5)
+    offsets = shape[edges[:, 1]] - shape[edges[:, 0]]
+    offsets[7] += [0.0, 0.25]
+    with pytest.raises(ValueError, match=r"cycle (\d) -> (\d -> )+\1 .*0\.25") as info:
+        FormationGraph.from_offsets(5, edges, offsets)
+    j, i = edges[7] + 1
+    assert f"{j} -> {i}" in str(info.value) or f"{i} -> {j}" in str(info.value)
+
+
+def test_directed_without_spanning_tree():
+    # Robots 1 and 3 both feed robot 2 but nobody informs them: two leaderless groups.
+    g = shaped(3, np.array([[0, 1], [2, 1]]), directed=True)
+    assert not g.has_spanning_tree()
+    with pytest.raises(ValueError, match=r"no rooted spanning tree.*\{1\} and \{3\}"):
+        g.check_formation()
+
+
+def test_marching_leader_must_reach_everyone():
+    g = shaped(3, graph.path(3), directed=True)
+    with pytest.raises(ValueError, match=r"robot 1 never receive.*leader's \(robot 2\)"):
+        g.check_marching(1)
+    with pytest.raises(ValueError, match=r"robot 4"):
+        g.check_marching(3)
+
+
+def test_index_arguments_are_validated():
+    g = paper_graph()
+    for call in (g.neighbours, g.leader_matrix, g.relative_to, g.reachable_from):
+        with pytest.raises(ValueError, match=r"robot 4 \(index 3\) does not exist"):
+            call(3)
+
+
+# -- scenario parsing ------------------------------------------------------------------------------
+
+
+def test_config_variants_agree_with_shape():
+    shape = [[0.0, 0.0], [2.0, 0.0], [2.0, 3.0], [0.0, 3.0]]
+    by_shape = FormationGraph.from_config({"graph": "ring", "shape": shape}, n=4)
+    rows = [
+        [j, i, shape[i - 1][0] - shape[j - 1][0], shape[i - 1][1] - shape[j - 1][1]]
+        for j, i in ((1, 2), (3, 2))
+    ]
+    rows += [[3, 4, -2.0, 0.0], [1, 4, 0.0, 3.0]]
+    by_offsets = FormationGraph.from_config({"edges": [[1, 2], [2, 3], [3, 4], [4, 1]], "offsets": rows}, n=4)
+    assert_allclose(by_offsets.shape(), by_shape.shape(), atol=1e-12)
+    assert_array_equal(by_offsets.edges, by_shape.edges)
+
+    star = FormationGraph.from_config({"graph": "star", "center": 2, "shape": shape}, n=4)
+    assert_array_equal(star.neighbours(1), [0, 2, 3])
+
+    directed = FormationGraph.from_config({"graph": "path", "directed": True, "shape": shape}, n=4)
+    assert directed.directed and directed.num_edges == 3
+    directed.check_marching(0)
+
+
+@pytest.mark.parametrize(
+    ("table", "match"),
+    [
+        ({"graf": "ring", "shape": [[0, 0]] * 3}, r"^formation\.graf: unknown key; did you mean 'graph'"),
+        (
+            {"offsets": PAPER_TABLE["offsets"], "shape": [[0, 0]] * 3},
+            r"^formation: both 'offsets' and 'shape' are given",
+        ),
+        ({"graph": "ring"}, r"^formation: no formation given"),
+        (
+            {"graph": "ring", "edges": [[1, 2]], "shape": [[0, 0]] * 3},
+            r"^formation\.edges: cannot be combined",
+        ),
+        ({"graph": "hexagon", "shape": [[0, 0]] * 3}, r"^formation\.graph: 'hexagon' is not known"),
+        ({"graph": "ring", "center": 2, "shape": [[0, 0]] * 3}, r"^formation\.center: only applies"),
+        (
+            {"offsets": PAPER_TABLE["offsets"][:2]},
+            r"^formation\.offsets: no offset for edge \(1, 3\); add a row \[j, i, cx, cy\].*'shape'",
+        ),
+        (
+            {"graph": "path", "offsets": PAPER_TABLE["offsets"]},
+            r"^formation\.offsets\[2\]: robots 3 and 1 are not linked by an edge; "
+            r"add the edge \[3, 1\].*'shape'",
+        ),
+        (
+            {"edges": [[1, 2], [2, 3]], "directed": True, "offsets": [[2, 1, 0, 1], [2, 3, 0, 1]]},
+            r"^formation\.offsets\[0\]: .*directed.*give this offset as \[1, 2, -cx, -cy\]",
+        ),
+        (
+            {"edges": [[0, 1], [1, 2]], "shape": [[0, 0]] * 3},
+            r"^formation\.edges\[0\]: robot numbers start at 1",
+        ),
+        ({"offsets": [[0, 1, 0.0, 11.0]]}, r"^formation\.offsets\[0\]: robot numbers start at 1"),
+        ({"offsets": [[2, 1, 0.0]]}, r"^formation\.offsets\[0\]: expected a row \[j, i, cx, cy\]"),
+        ({"edges": [[1, 2, 3]], "shape": [[0, 0]] * 3}, r"^formation\.edges\[0\]: expected a row \[j, i\]"),
+        ({"edges": [[1, 4]], "shape": [[0, 0]] * 3}, r"^formation\.edges\[0\]: robot 4 does not exist"),
+        ({"edges": [[2, 2]], "shape": [[0, 0]] * 3}, r"^formation\.edges\[0\]: robot 2 cannot sense itself"),
+        (
+            {"edges": [[1, 2], [2, 1], [2, 3]], "shape": [[0, 0]] * 3},
+            r"^formation\.edges\[1\]: repeats formation\.edges\[0\]",
+        ),
+        ({"offsets": [[2, 1, "0", 11.0]]}, r"^formation\.offsets\[0\]: cx and cy must be numbers"),
+        ({"shape": [[0, 0]] * 2}, r"^formation\.shape: expected an array of shape \(3 x 2\)"),
+        (
+            {"edges": [[1, 2]], "shape": [[0, 0]] * 3},
+            r"^formation: the formation graph is not connected.*robot 3 is not connected to robot 1",
+        ),
+        (
+            {"offsets": [[2, 1, 0.0, 11.0], [3, 2, 16.5, -11.0], [3, 1, 16.5, 1.0]]},
+            r"^formation: the offsets do not close the cycle .*sum to",
+        ),
+        (
+            {"offsets": [[2, 1, 0.0, 11.0], [1, 2, 0.0, 11.0], [3, 2, 16.5, -11.0], [3, 1, 16.5, 0.0]]},
+            r"^formation: conflicting offsets",
+        ),
+        ("complete", r"^formation: expected a table"),
+        ({"directed": "yes", "shape": [[0, 0]] * 3}, r"^formation\.directed: expected true or false"),
+    ],
+)
+def test_config_errors_start_with_key_path(table, match):
+    with pytest.raises(ValueError, match=match):
+        FormationGraph.from_config(table, n=3)
+
+
+# -- property test: valid graph or ValueError, nothing else --------------------------------------
+
+junk = st.one_of(
+    st.none(),
+    st.booleans(),
+    st.integers(-3, 10),
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.text(max_size=4),
+    st.lists(st.integers(-1, 9), max_size=4),
+    st.dictionaries(st.text(max_size=3), st.integers(), max_size=2),
+)
+coordinate = st.floats(-1e3, 1e3, allow_nan=False)
+
+
+@st.composite
+def offsets_case(draw):
+    """(n, edges, offsets, directed): connected or arbitrary edges, sometimes with a bad row;
+    offsets from a shape (closing), from a shape with one row nudged, or random."""
+    n = draw(st.integers(1, 8))
+    robot = st.integers(0, n - 1)
+    if draw(st.booleans()):
+        extra = draw(st.integers(0, (n - 1) * (n - 2) // 2))
+        pairs = graph.random_connected(n, extra, np.random.default_rng(draw(st.integers(0, 2**32 - 1))))
+        flips = draw(st.lists(st.booleans(), min_size=len(pairs), max_size=len(pairs)))
+        edges = [(i, j) if flip else (j, i) for (j, i), flip in zip(pairs.tolist(), flips, strict=True)]
+    else:
+        edges = draw(st.lists(st.tuples(robot, robot), unique=draw(st.booleans()), max_size=12))
+    if edges and draw(st.integers(0, 4)) == 0:
+        # One row that is a self-loop, a repeat, or names a robot that does not exist.
+        bad = draw(st.sampled_from([(0, 0), edges[0], (0, -1), (0, n), (n + 5, 0)]))
+        edges[draw(st.integers(0, len(edges) - 1))] = bad
+    edges_arr = np.array(edges, dtype=np.int64).reshape(-1, 2)
+    mode = draw(st.sampled_from(["shape", "nudged", "random"]))
+    if mode != "random" and ((edges_arr >= 0) & (edges_arr < n)).all():
+        shape = np.array(draw(st.lists(st.tuples(coordinate, coordinate), min_size=n, max_size=n)))
+        offsets = shape[edges_arr[:, 1]] - shape[edges_arr[:, 0]]
+        if mode == "nudged" and len(edges):
+            offsets[draw(st.integers(0, len(edges) - 1))] += draw(st.tuples(coordinate, coordinate))
+    else:
+        rows = st.lists(st.tuples(coordinate, coordinate), min_size=len(edges), max_size=len(edges))
+        offsets = np.array(draw(rows))
+    return n, edges_arr, offsets.reshape(-1, 2), draw(st.booleans())
+
+
+@st.composite
+def config_case(draw):
+    """(n, table) mixing plausible and junk values for every key."""
+    n = draw(st.integers(1, 8))
+    robot = st.integers(0, n + 1)
+    number = st.one_of(coordinate, st.integers(-5, 5))
+    shape_rows = st.lists(st.tuples(coordinate, coordinate), min_size=n, max_size=n)
+    values = {
+        "graph": st.one_of(st.sampled_from([*graph.GRAPH_NAMES, "grid"]), junk),
+        "edges": st.one_of(st.lists(st.lists(robot, min_size=1, max_size=3), max_size=8), junk),
+        "directed": st.one_of(st.booleans(), junk),
+        "center": st.one_of(robot, junk),
+        "offsets": st.one_of(
+            st.lists(
+                st.one_of(st.tuples(robot, robot, number, number).map(list), st.lists(number, max_size=5)),
+                max_size=8,
+            ),
+            junk,
+        ),
+        "shape": st.one_of(shape_rows.map(lambda rows: [list(r) for r in rows]), junk),
+        "extra": junk,
+    }
+    keys = draw(st.lists(st.sampled_from(sorted(values)), unique=True, max_size=4))
+    table = {key: draw(values[key]) for key in keys}
+    if draw(st.booleans()):
+        # A table that should load: a builder's pairs with offsets read off a random shape.
+        name = draw(st.sampled_from(graph.GRAPH_NAMES))
+        shape = np.array(draw(shape_rows))
+        pairs = {"complete": graph.complete, "ring": graph.ring, "path": graph.path, "star": graph.star}[
+            name
+        ](n)
+        c = shape[pairs[:, 1]] - shape[pairs[:, 0]]
+        table = {
+            "graph": name,
+            "offsets": [[int(j) + 1, int(i) + 1, *map(float, v)] for (j, i), v in zip(pairs, c, strict=True)],
+        }
+    return n, table
+
+
+@settings(max_examples=200, deadline=None)
+@given(offsets_case())
+def test_from_offsets_returns_valid_graph_or_value_error(case):
+    n, edges, offsets, directed = case
+    try:
+        g = FormationGraph.from_offsets(n, edges, offsets, directed=directed)
+    except ValueError:
+        return
+    assert_canonical(g)
+    assert_offsets_satisfied(g)
+
+
+@settings(max_examples=200, deadline=None)
+@given(config_case())
+def test_from_config_returns_valid_graph_or_value_error(case):
+    n, table = case
+    try:
+        g = FormationGraph.from_config(table, n)
+    except ValueError as err:
+        assert str(err).startswith("formation")
+        return
+    assert g.n == n
+    assert_canonical(g)
+    assert_offsets_satisfied(g)
