@@ -66,7 +66,10 @@ def get_float(
     value = table[key]
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise key_error(where, key, f"expected a number, got {type(value).__name__} {value!r}")
-    value = float(value)
+    try:
+        value = float(value)
+    except OverflowError:  # a Python int beyond float range (a TOML int is only 64-bit)
+        raise key_error(where, key, f"must be finite, got an integer of {value.bit_length()} bits") from None
     if not math.isfinite(value):
         raise key_error(where, key, f"must be finite, got {value!r}")
     if positive and value <= 0:

@@ -141,6 +141,12 @@ def run(
 
         leader = scenario.control.leader if scenario.control.mode == "marching" else None
         files += plots_mod.write_figures(
-            rollout, out_dir, name=scenario.name, mode=scenario.control.mode, leader=leader
+            rollout,
+            out_dir,
+            name=scenario.name,
+            mode=scenario.control.mode,
+            leader=leader,
+            wheelbase=scenario.vehicle_array("l3"),
+            half_track=scenario.vehicle_array("l1"),
         )
     return RunResult(out_dir=out_dir, rollout=rollout, metrics=summary, files=files)

@@ -1,0 +1,648 @@
+"""MuJoCo worlds of car-like robots: robot specs, assembly, state read-out and actuation.
+
+The robot files in ``models/`` hold the paper's default geometry (l1 = 1.5 m, l3 = 3.0 m,
+e = 0.5 m); :func:`robot_spec` loads one and edits it for a :class:`VehicleParams`, and
+:func:`build_world` attaches one such spec per robot to ``models/scene.xml`` with the prefixes
+``car0/``, ``car1/``, ... Conventions (paper, section 2.1, with the corrections of NOTES.md):
+
+* pose ``(x, y, θ, β)``: rear-axle midpoint, heading, steering angle of the (virtual) front wheel;
+* ``v`` is the paper's input: the front wheel centre moves at ``l3·v`` along ``θ + β``, the rear-axle
+  midpoint at ``l3·cos β·v``, and the yaw rate is ``sin β·v`` (so ``v`` has units 1/s);
+* ``α = (x, y) + l3·(cos θ, sin θ) + e·(cos(θ+β), sin(θ+β))``, eq. (6).
+
+The step loop uses a :class:`WorldIndex`, built once from the compiled model, and the vectorized
+helpers :func:`measured_pose`, :func:`measured_alpha` and :func:`apply_inputs`, which do array
+indexing only.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import mujoco
+import numpy as np
+from numpy.typing import ArrayLike
+
+from carform_mj import io
+from carform_mj._config import key_error
+
+MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
+"""The top-level ``models/`` folder of the source tree (robot files, scene, README)."""
+
+SCENE_XML = MODELS_DIR / "scene.xml"
+ROBOT_XML = {"tricycle": MODELS_DIR / "tricycle.xml", "ackermann": MODELS_DIR / "ackermann.xml"}
+
+DRIVES = ("front", "rear")
+# The drive each robot file is written with: the paper's type (1,1) robot is driven by its
+# steered wheel, whose rate l3·v/r does not depend on β; the car has a driven rear axle.
+NATIVE_DRIVE = {"tricycle": "front", "ackermann": "rear"}
+
+HOME_KEY = "home"
+"""Name of the keyframe that :func:`build_world` adds: every robot at its given pose."""
+
+# Wheel bodies of each model, in the column order of WorldIndex's wheel arrays. A wheel body
+# "<w>_wheel" has the joint "<w>_roll", the geoms "<w>_tyre" (visual) and "<w>_contact", and the
+# actuator "<w>_drive".
+WHEELS = {
+    "tricycle": ("front", "rear_left", "rear_right"),
+    "ackermann": ("front_left", "front_right", "rear_left", "rear_right"),
+}
+# Steering joints (and their position servos, of the same name), in column order.
+STEER_JOINTS = {"tricycle": ("steer",), "ackermann": ("steer_left", "steer_right")}
+# Which steering column turns each wheel (-1: the wheel is fixed to the chassis).
+_WHEEL_STEER = {"tricycle": (0, -1, -1), "ackermann": (0, 1, -1, -1)}
+# The site from which α is read: α itself on the tricycle's knuckle, the front-axle centre on the car.
+_ALPHA_SITE = {"tricycle": "alpha", "ackermann": "front_axle"}
+
+# Car i is painted in matplotlib's default colour C{i}, so that videos match the figures.
+PALETTE = (
+    (0.122, 0.467, 0.706),
+    (1.000, 0.498, 0.055),
+    (0.173, 0.627, 0.173),
+    (0.839, 0.153, 0.157),
+    (0.580, 0.404, 0.741),
+    (0.549, 0.337, 0.294),
+    (0.890, 0.467, 0.761),
+    (0.498, 0.498, 0.498),
+    (0.737, 0.741, 0.133),
+    (0.090, 0.745, 0.812),
+)
+
+# Layout of the chassis around the wheels [m], mirrored by the numbers marked [l1 l3 r] in the
+# robot files (tests/test_models.py checks that robot_spec(default) reproduces the files).
+_CLEARANCE = 0.15  # collision envelope: bottom above the floor
+_HEADROOM = 0.35  # collision envelope: top above the wheel tops
+_OVERHANG = 0.15  # collision envelope: beyond the tyres, front and rear
+_SIDE_MARGIN = 0.05  # collision envelope: beyond the tyres, left and right
+_DECK_LIFT = 0.15  # deck / car body centre above the wheel tops
+_MIN_L1 = 0.5  # the chassis visuals need a track of at least 1 m
+
+
+@dataclass(frozen=True)
+class VehicleParams:
+    """Geometry and actuator limits of one robot.
+
+    Attributes:
+        model: ``"tricycle"`` (the paper's robot: one steered front wheel) or ``"ackermann"``
+            (two steered front wheels).
+        l1: half the rear track [m] (also half the front track of the Ackermann car).
+        l3: wheelbase, rear axle to front wheel [m].
+        e: distance of the control point α ahead of the front wheel, along its heading [m];
+            must be non-zero (det A = e·l3, eq. 10).
+        wheel_radius: wheel radius r [m].
+        steer_limit: b* [rad], the steering range |β| <= b*, in (0, π/2); ``None`` for no limit
+            (the robot files have no steering stop).
+        max_wheel_speed: wheel-speed limit [rad/s], the ctrlrange of every wheel servo.
+        max_wheel_torque: wheel-torque limit [N m], the forcerange of every wheel servo.
+        max_steer_rate: steering-rate limit [rad/s] that :func:`apply_inputs` applies to the
+            steering target; ``None`` for no limit.
+        drive: ``"front"`` or ``"rear"``: which wheels are driven, the others roll freely.
+            ``None`` (the default) is the robot file's own: front for the tricycle, rear for the
+            Ackermann car; it is resolved on construction.
+
+    Raises:
+        ValueError: naming the field, for a value out of range.
+    """
+
+    model: str = "tricycle"
+    l1: float = 1.5
+    l3: float = 3.0
+    e: float = 0.5
+    wheel_radius: float = 0.35
+    steer_limit: float | None = None
+    max_wheel_speed: float = 40.0
+    max_wheel_torque: float = 400.0
+    max_steer_rate: float | None = None
+    drive: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.model not in ROBOT_XML:
+            raise _field_error("model", f"must be one of {', '.join(map(repr, ROBOT_XML))}, got {self.model!r}")
+        for name in ("l1", "l3", "e", "wheel_radius", "max_wheel_speed", "max_wheel_torque"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+                raise _field_error(name, f"must be a finite number, got {value!r}")
+        for name in ("l3", "wheel_radius", "max_wheel_speed", "max_wheel_torque"):
+            if getattr(self, name) <= 0:
+                raise _field_error(name, f"must be > 0, got {getattr(self, name)!r}")
+        if self.l1 < _MIN_L1:
+            raise _field_error("l1", f"must be >= {_MIN_L1} m (the chassis is modelled for it), got {self.l1!r}")
+        if self.e == 0:
+            raise _field_error("e", "must be non-zero: det A = e*l3 (eq. 10) vanishes at e = 0")
+        if self.steer_limit is not None and not 0 < self.steer_limit < math.pi / 2:
+            raise _field_error("steer_limit", f"must be in (0, pi/2) or None, got {self.steer_limit!r}")
+        if self.max_steer_rate is not None and not self.max_steer_rate > 0:
+            raise _field_error("max_steer_rate", f"must be > 0 or None, got {self.max_steer_rate!r}")
+        if self.drive is None:
+            object.__setattr__(self, "drive", NATIVE_DRIVE[self.model])
+        elif self.drive not in DRIVES:
+            raise _field_error("drive", f"must be one of {', '.join(map(repr, DRIVES))} or None, got {self.drive!r}")
+
+
+def _field_error(name: str, message: str) -> ValueError:
+    return key_error("VehicleParams", name, message)
+
+
+def robot_spec(params: VehicleParams | None = None) -> mujoco.MjSpec:
+    """Load the robot file of ``params.model`` and edit it to ``params``.
+
+    The file holds the defaults, so ``robot_spec(VehicleParams(model=m))`` is the file itself.
+    Edited: body positions (l1, l3), the α site (e), wheel geom sizes, wheel inertias and the
+    chassis height (r), the chassis envelope and its inertia (l1, l3, r), steering joint ranges
+    and servo ctrlranges (``steer_limit``), wheel servo ctrlrange and forcerange (speed and torque
+    limits). An undriven wheel's velocity servo gets zero gain (``kv = 0``: ``gainprm[0]`` and
+    ``biasprm[2]``), so it applies no torque and the wheel rolls freely, while every robot keeps
+    the same actuators.
+
+    Args:
+        params: the robot; ``None`` for ``VehicleParams()``.
+
+    Returns:
+        A fresh spec whose chassis has the free joint ``root``.
+    """
+    p = VehicleParams() if params is None else params
+    spec = mujoco.MjSpec.from_file(str(ROBOT_XML[p.model]))
+    _edit_chassis(spec, p)
+    if p.model == "tricycle":
+        _edit_tricycle(spec, p)
+    else:
+        _edit_ackermann(spec, p)
+    _edit_wheels(spec, p)
+    _edit_steering(spec, p)
+    return spec
+
+
+def _edit_chassis(spec: mujoco.MjSpec, p: VehicleParams) -> None:
+    r, half_width = p.wheel_radius, _tyre_half_width(spec, p)
+    spec.body("chassis").pos = [0.0, 0.0, r]
+    # The collision envelope encloses the wheels, which touch nothing but the floor, so that
+    # cars meet chassis to chassis. Its frame is the chassis frame, at wheel-centre height.
+    envelope = spec.geom("chassis_collision")
+    envelope.pos = [p.l3 / 2, 0.0, (_CLEARANCE + _HEADROOM) / 2]
+    envelope.size = [p.l3 / 2 + r + _OVERHANG, p.l1 + half_width + _SIDE_MARGIN, r + (_HEADROOM - _CLEARANCE) / 2]
+    chassis = spec.body("chassis")
+    chassis.ipos = list(envelope.pos)
+    chassis.inertia = _box_inertia(chassis.mass, 2 * np.asarray(envelope.size))
+    spec.geom("rear_axle").size = [0.05, p.l1, 0.05]
+
+
+def _edit_tricycle(spec: mujoco.MjSpec, p: VehicleParams) -> None:
+    r, l1, l3, half_width = p.wheel_radius, p.l1, p.l3, _tyre_half_width(spec, p)
+    deck_z = r + _DECK_LIFT
+    spec.geom("deck").pos = [0.2, 0.0, deck_z]
+    spec.geom("deck").size = [0.7, l1 - half_width - 0.1, 0.1]
+    spec.geom("spine").pos = [l3 / 2, 0.0, deck_z]
+    spec.geom("spine").size = [l3 / 2, 0.12, 0.06]
+    spec.geom("steer_head").pos = [l3, 0.0, deck_z]
+    spec.body("front_knuckle").pos = [l3, 0.0, 0.0]
+    # The fork's legs reach from the axle to just above the tyre.
+    leg = (r + 0.05) / 2
+    for side, sign in (("left", 1.0), ("right", -1.0)):
+        spec.geom(f"fork_{side}").pos = [0.0, sign * (half_width + 0.04), leg]
+        spec.geom(f"fork_{side}").size = [0.03, 0.02, leg]
+    spec.geom("fork_crown").pos = [0.0, 0.0, r + 0.05]
+    spec.site("alpha").pos = [p.e, 0.0, 0.0]
+
+
+def _edit_ackermann(spec: mujoco.MjSpec, p: VehicleParams) -> None:
+    r, l1, l3, half_width = p.wheel_radius, p.l1, p.l3, _tyre_half_width(spec, p)
+    spec.geom("front_axle").pos = [l3, 0.0, 0.0]
+    spec.geom("front_axle").size = [0.05, l1, 0.05]
+    spec.geom("body").pos = [l3 / 2, 0.0, r + _DECK_LIFT]
+    spec.geom("body").size = [l3 / 2 + 0.4, l1 - half_width - 0.1, 0.1]
+    spec.geom("cabin").pos = [l3 / 2 - 0.4, 0.0, r + _DECK_LIFT + 0.1]
+    spec.geom("cabin").size = [0.9, l1 - half_width - 0.3, 0.075]
+    spec.site("front_axle").pos = [l3, 0.0, 0.0]
+    spec.body("front_left_knuckle").pos = [l3, l1, 0.0]
+    spec.body("front_right_knuckle").pos = [l3, -l1, 0.0]
+
+
+def _edit_wheels(spec: mujoco.MjSpec, p: VehicleParams) -> None:
+    r = p.wheel_radius
+    spec.body("rear_left_wheel").pos = [0.0, p.l1, 0.0]
+    spec.body("rear_right_wheel").pos = [0.0, -p.l1, 0.0]
+    kv = spec.find_default("drive").actuator.gainprm[0]
+    for wheel in WHEELS[p.model]:
+        tyre = spec.geom(f"{wheel}_tyre")
+        tyre.size = [r, tyre.size[1], 0.0]
+        spec.geom(f"{wheel}_contact").size = [r, 0.0, 0.0]
+        body = spec.body(f"{wheel}_wheel")
+        # Solid cylinder of the tyre's width, axis along y.
+        axial = body.mass * r**2 / 2
+        diametral = body.mass * (3 * r**2 + (2 * tyre.size[1]) ** 2) / 12
+        body.inertia = [diametral, axial, diametral]
+        motor = spec.actuator(f"{wheel}_drive")
+        motor.ctrlrange = [-p.max_wheel_speed, p.max_wheel_speed]
+        motor.forcerange = [-p.max_wheel_torque, p.max_wheel_torque]
+        gain = kv if wheel.startswith(p.drive) else 0.0
+        motor.gainprm[0] = gain
+        motor.biasprm[2] = -gain
+
+
+def _edit_steering(spec: mujoco.MjSpec, p: VehicleParams) -> None:
+    if p.steer_limit is None:
+        return
+    if p.model == "tricycle":
+        ranges = {"steer": (-p.steer_limit, p.steer_limit)}
+    else:
+        # The virtual range ±b* maps to an asymmetric range of each knuckle: the wheel on the
+        # inside of the turn steers further.
+        left, right = ackermann_angles(np.array([-p.steer_limit, p.steer_limit]), p.l1, p.l3)
+        ranges = {"steer_left": tuple(left), "steer_right": tuple(right)}
+    for name, bounds in ranges.items():
+        joint = spec.joint(name)
+        joint.range = bounds
+        joint.limited = mujoco.mjtLimited.mjLIMITED_TRUE
+        servo = spec.actuator(name)
+        servo.ctrlrange = bounds
+        servo.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
+
+
+def _tyre_half_width(spec: mujoco.MjSpec, p: VehicleParams) -> float:
+    return float(spec.geom(f"{WHEELS[p.model][0]}_tyre").size[1])
+
+
+def _box_inertia(mass: float, dims: np.ndarray) -> list[float]:
+    """Principal moments of a uniform solid box of full side lengths ``dims``."""
+    sq = np.asarray(dims) ** 2
+    return [mass * (sq[1] + sq[2]) / 12, mass * (sq[0] + sq[2]) / 12, mass * (sq[0] + sq[1]) / 12]
+
+
+def ackermann_angles(beta: ArrayLike, l1: float, l3: float) -> tuple[np.ndarray, np.ndarray]:
+    """Knuckle angles (left, right) of a car whose virtual centre front wheel is at ``beta``.
+
+    Each front wheel is perpendicular to the line from the instantaneous centre of rotation, which
+    lies on the rear-axle line at ``l3·cot β`` to the left: ``cot β_left = cot β − l1/l3`` and
+    ``cot β_right = cot β + l1/l3`` for the track ``2·l1`` (NOTES.md: the paper's ``2·l1/l3`` is a
+    slip). Written with ``atan2``, which is regular at ``β = 0`` and continuous for ``|β| < π/2``.
+
+    Args:
+        beta: virtual steering angle(s) [rad], any shape, ``|β| < π/2``.
+        l1: half the track [m].
+        l3: wheelbase [m].
+
+    Returns:
+        ``(left, right)`` arrays of the shape of ``beta`` [rad].
+    """
+    beta = np.asarray(beta, dtype=np.float64)
+    s, c = np.sin(beta), np.cos(beta)
+    return np.arctan2(l3 * s, l3 * c - l1 * s), np.arctan2(l3 * s, l3 * c + l1 * s)
+
+
+def ackermann_beta(left: ArrayLike, right: ArrayLike, l1: float, l3: float) -> np.ndarray:
+    """Virtual steering angle β of measured knuckle angles: the inverse of :func:`ackermann_angles`.
+
+    Each knuckle gives β exactly when the steering is in Ackermann geometry; for measured angles,
+    which a servo holds only approximately, the two estimates are averaged.
+    """
+    left, right = np.asarray(left, dtype=np.float64), np.asarray(right, dtype=np.float64)
+    from_left = np.arctan2(l3 * np.sin(left), l3 * np.cos(left) + l1 * np.sin(left))
+    from_right = np.arctan2(l3 * np.sin(right), l3 * np.cos(right) - l1 * np.sin(right))
+    return (from_left + from_right) / 2
+
+
+def build_world(params: Sequence[VehicleParams], poses: ArrayLike) -> mujoco.MjSpec:
+    """Assemble the scene with one robot per entry of ``params``, each at its pose.
+
+    Robot ``i`` is ``robot_spec(params[i])`` attached with the prefix ``car{i}/`` to a frame at
+    ``(x, y, 0)`` turned by ``θ``, so that its rear-axle midpoint is at ``(x, y)`` with the wheels
+    on the floor: that is each free joint's ``qpos0``. The keyframe ``home`` (:data:`HOME_KEY`)
+    adds the steering angles ``β`` (joints and servo targets); start from it with
+    :func:`reset_home`.
+
+    Args:
+        params: one :class:`VehicleParams` per robot, all of the same ``model``.
+        poses: array (N, 4) of ``(x [m], y [m], θ [rad], β [rad])``.
+
+    Returns:
+        The world spec, not compiled.
+
+    Raises:
+        ValueError: for mismatched lengths, mixed models, or a β outside its steering limit.
+    """
+    params = tuple(params)
+    poses = np.asarray(poses, dtype=np.float64)
+    if not params:
+        raise ValueError("params: give at least one VehicleParams")
+    if poses.shape != (len(params), 4):
+        raise ValueError(f"poses: expected shape ({len(params)}, 4) for {len(params)} robots, got {poses.shape}")
+    if not np.all(np.isfinite(poses)):
+        raise ValueError("poses: every entry must be finite")
+    for i, p in enumerate(params):
+        if not isinstance(p, VehicleParams):
+            raise ValueError(f"params[{i}]: expected VehicleParams, got {type(p).__name__}")
+        if p.model != params[0].model:
+            raise ValueError(
+                f"params[{i}].model: {p.model!r} differs from params[0].model {params[0].model!r}; "
+                "a world holds robots of one model"
+            )
+        if p.steer_limit is not None and abs(poses[i, 3]) > p.steer_limit:
+            raise ValueError(f"poses[{i}][3]: |β| = {abs(poses[i, 3])!r} exceeds steer_limit {p.steer_limit!r}")
+
+    world = mujoco.MjSpec.from_file(str(SCENE_XML))
+    for i, (p, (x, y, theta, _)) in enumerate(zip(params, poses, strict=True)):
+        frame = world.worldbody.add_frame(pos=[x, y, 0.0], quat=_yaw_quat(theta))
+        world.attach(robot_spec(p), frame=frame, prefix=_prefix(i))
+        world.material(f"{_prefix(i)}paint").rgba = [*PALETTE[i % len(PALETTE)], 1.0]
+
+    # The keyframe needs the compiled layout of qpos and ctrl.
+    model = world.compile()
+    index = WorldIndex.from_model(model, params)
+    qpos, ctrl = model.qpos0.copy(), np.zeros(model.nu)
+    angles = _knuckle_angles(index, poses[:, 3])
+    qpos[index.steer_qpos] = angles
+    ctrl[index.steer_actuator] = angles
+    world.add_key(name=HOME_KEY, qpos=qpos, ctrl=ctrl)
+    return world
+
+
+def reset_home(model: mujoco.MjModel, data: mujoco.MjData) -> None:
+    """Reset ``data`` to the keyframe ``home`` of :func:`build_world` and compute its kinematics."""
+    mujoco.mj_resetDataKeyframe(model, data, model.key(HOME_KEY).id)
+    mujoco.mj_forward(model, data)
+
+
+def export_xml(spec: mujoco.MjSpec, path: str | os.PathLike[str]) -> Path:
+    """Write ``spec`` (compiled values, see ``MjSpec.to_xml``) as a self-contained MJCF file, atomically.
+
+    MuJoCo loads the file as is; ``dm_control.mjcf.from_path`` needs ``escape_separators=True``,
+    as dm_control reserves the ``/`` of the ``car{i}/`` prefixes for its own scopes.
+    """
+    return io.write_bytes(path, spec.to_xml().encode())
+
+
+def _prefix(i: int) -> str:
+    return f"car{i}/"
+
+
+def _yaw_quat(theta: float) -> list[float]:
+    return [math.cos(theta / 2), 0.0, 0.0, math.sin(theta / 2)]
+
+
+@dataclass(frozen=True, eq=False)
+class WorldIndex:
+    """Model addresses and geometry of the N robots of a world, resolved once by name.
+
+    Integer arrays index ``data.qpos``, ``data.qvel``, ``data.ctrl``, ``model.body_*`` etc.;
+    float arrays are per-robot parameters. S = steering joints per robot (tricycle 1, Ackermann
+    2: left, right); W = wheels per robot in the order of :data:`WHEELS` (tricycle: front,
+    rear left, rear right; Ackermann: front left, front right, rear left, rear right).
+    All arrays are read-only.
+
+    Attributes:
+        model: the robot model of every robot, ``"tricycle"`` or ``"ackermann"``.
+        free_qpos: (N,) qpos address of each free joint (x, y, z, qw, qx, qy, qz).
+        free_dof: (N,) dof address of each free joint.
+        steer_qpos, steer_dof, steer_actuator: (N, S) steering joints and their position servos.
+        wheel_dof, wheel_actuator, wheel_geom: (N, W) rolling joints, velocity servos, and
+            collision geoms of the wheels.
+        driven: (N, W) bool, whether each wheel's servo has a gain.
+        wheel_xy: (N, W, 2) wheel centres in the chassis frame [m].
+        wheel_steer: (W,) the steering column that turns each wheel, -1 for a fixed wheel.
+        chassis_body, chassis_geom: (N,) chassis body and its collision envelope.
+        alpha_site: (N,) site such that ``α = site_xy + alpha_offset·(cos(θ+β), sin(θ+β))``.
+        alpha_offset: (N,) 0 where the site is α itself (tricycle), e at the front-axle centre.
+        l1, l3, e, wheel_radius: (N,) geometry [m].
+        steer_limit: (N,) b* [rad], ``inf`` without limit.
+        max_wheel_speed: (N,) [rad/s].
+        max_steer_rate: (N,) [rad/s], ``inf`` without limit.
+    """
+
+    model: str
+    free_qpos: np.ndarray
+    free_dof: np.ndarray
+    steer_qpos: np.ndarray
+    steer_dof: np.ndarray
+    steer_actuator: np.ndarray
+    wheel_dof: np.ndarray
+    wheel_actuator: np.ndarray
+    wheel_geom: np.ndarray
+    driven: np.ndarray
+    wheel_xy: np.ndarray
+    wheel_steer: np.ndarray
+    chassis_body: np.ndarray
+    chassis_geom: np.ndarray
+    alpha_site: np.ndarray
+    alpha_offset: np.ndarray
+    l1: np.ndarray
+    l3: np.ndarray
+    e: np.ndarray
+    wheel_radius: np.ndarray
+    steer_limit: np.ndarray
+    max_wheel_speed: np.ndarray
+    max_steer_rate: np.ndarray
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, np.ndarray):
+                value.flags.writeable = False
+
+    @property
+    def num_robots(self) -> int:
+        """Number of robots N."""
+        return self.free_qpos.shape[0]
+
+    @classmethod
+    def from_model(cls, model: mujoco.MjModel, params: Sequence[VehicleParams]) -> WorldIndex:
+        """Resolve the names of robots ``car0/`` … ``car{N-1}/`` in ``model`` (N = ``len(params)``).
+
+        Args:
+            model: compiled from :func:`build_world` with the same ``params``.
+            params: the robots' parameters, for the geometry and limits.
+
+        Raises:
+            ValueError: if a robot or one of its elements is missing from ``model``.
+        """
+        params = tuple(params)
+        if not params:
+            raise ValueError("params: give at least one VehicleParams")
+        kind = params[0].model
+        if any(p.model != kind for p in params):
+            raise ValueError("params: a world holds robots of one model")
+        wheels, steers = WHEELS[kind], STEER_JOINTS[kind]
+
+        def ids(obj: mujoco.mjtObj, names: Sequence[str]) -> list[list[int]]:
+            out = []
+            for i in range(len(params)):
+                row = []
+                for name in names:
+                    full = f"{_prefix(i)}{name}"
+                    found = mujoco.mj_name2id(model, obj, full)
+                    if found < 0:
+                        raise ValueError(f"model: no {obj.name.removeprefix('mjOBJ_').lower()} named {full!r}")
+                    row.append(found)
+                out.append(row)
+            return out
+
+        joint = mujoco.mjtObj.mjOBJ_JOINT
+        free = np.array(ids(joint, ["root"]))[:, 0]
+        steer = np.array(ids(joint, steers))
+        roll = np.array(ids(joint, [f"{w}_roll" for w in wheels]))
+        wheel_actuator = np.array(ids(mujoco.mjtObj.mjOBJ_ACTUATOR, [f"{w}_drive" for w in wheels]))
+
+        def xy(p: VehicleParams) -> list[tuple[float, float]]:
+            front = [(p.l3, 0.0)] if kind == "tricycle" else [(p.l3, p.l1), (p.l3, -p.l1)]
+            return [*front, (0.0, p.l1), (0.0, -p.l1)]
+
+        def per_robot(get) -> np.ndarray:
+            return np.array([get(p) for p in params], dtype=np.float64)
+
+        return cls(
+            model=kind,
+            free_qpos=model.jnt_qposadr[free],
+            free_dof=model.jnt_dofadr[free],
+            steer_qpos=model.jnt_qposadr[steer],
+            steer_dof=model.jnt_dofadr[steer],
+            steer_actuator=np.array(ids(mujoco.mjtObj.mjOBJ_ACTUATOR, steers)),
+            wheel_dof=model.jnt_dofadr[roll],
+            wheel_actuator=wheel_actuator,
+            wheel_geom=np.array(ids(mujoco.mjtObj.mjOBJ_GEOM, [f"{w}_contact" for w in wheels])),
+            driven=model.actuator_gainprm[wheel_actuator, 0] != 0,
+            wheel_xy=per_robot(xy),
+            wheel_steer=np.array(_WHEEL_STEER[kind]),
+            chassis_body=np.array(ids(mujoco.mjtObj.mjOBJ_BODY, ["chassis"]))[:, 0],
+            chassis_geom=np.array(ids(mujoco.mjtObj.mjOBJ_GEOM, ["chassis_collision"]))[:, 0],
+            alpha_site=np.array(ids(mujoco.mjtObj.mjOBJ_SITE, [_ALPHA_SITE[kind]]))[:, 0],
+            alpha_offset=per_robot(lambda p: 0.0 if kind == "tricycle" else p.e),
+            l1=per_robot(lambda p: p.l1),
+            l3=per_robot(lambda p: p.l3),
+            e=per_robot(lambda p: p.e),
+            wheel_radius=per_robot(lambda p: p.wheel_radius),
+            steer_limit=per_robot(lambda p: math.inf if p.steer_limit is None else p.steer_limit),
+            max_wheel_speed=per_robot(lambda p: p.max_wheel_speed),
+            max_steer_rate=per_robot(lambda p: math.inf if p.max_steer_rate is None else p.max_steer_rate),
+        )
+
+
+def _knuckle_angles(index: WorldIndex, beta: np.ndarray) -> np.ndarray:
+    """Steering joint angles (N, S) that realise the (virtual) steering angles ``beta`` (N,)."""
+    if index.model == "tricycle":
+        return beta[:, None]
+    return np.stack(ackermann_angles(beta, index.l1, index.l3), axis=1)
+
+
+def _beta(index: WorldIndex, knuckles: np.ndarray) -> np.ndarray:
+    """(Virtual) steering angles (N,) of steering joint angles (N, S)."""
+    if index.model == "tricycle":
+        return knuckles[:, 0]
+    return ackermann_beta(knuckles[:, 0], knuckles[:, 1], index.l1, index.l3)
+
+
+def measured_pose(model: mujoco.MjModel, data: mujoco.MjData, index: WorldIndex) -> np.ndarray:
+    """Pose ``(x, y, θ, β)`` of every robot, shape (N, 4), at ``data.time``.
+
+    ``(x, y)`` and the heading θ (the yaw of the chassis quaternion, in (−π, π]) come from the free
+    joint, whose body frame is the rear-axle midpoint; β from the steering joint (Ackermann: the
+    virtual angle of the two knuckles, :func:`ackermann_beta`). Everything is read from
+    ``data.qpos``, so the pose is current right after ``mj_step`` too. ``model`` is not needed
+    today; it is taken so that every helper has mujoco's ``(model, data)`` order.
+    """
+    del model  # see the docstring
+    qpos = data.qpos
+    base = index.free_qpos
+    w, qx, qy, qz = (qpos[base + k] for k in range(3, 7))
+    # Yaw of a quaternion; this form is exact for any norm, not only unit quaternions.
+    theta = np.arctan2(2 * (w * qz + qx * qy), w**2 + qx**2 - qy**2 - qz**2)
+    beta = _beta(index, qpos[index.steer_qpos])
+    return np.stack([qpos[base], qpos[base + 1], theta, beta], axis=1)
+
+
+def measured_alpha(model: mujoco.MjModel, data: mujoco.MjData, index: WorldIndex) -> np.ndarray:
+    """Control point α of every robot, shape (N, 2), from its site, at ``data.time``.
+
+    Tricycle: the ``alpha`` site on the steering knuckle (at wheel-centre height; x, y are α).
+    Ackermann: the ``front_axle`` site plus ``e·(cos(θ+β), sin(θ+β))`` with the measured virtual β.
+    Runs ``mj_kinematics`` first, because ``mj_step`` leaves ``site_xpos`` at the start of the
+    step; it recomputes positions only and changes neither the state nor the next step.
+    """
+    mujoco.mj_kinematics(model, data)
+    alpha = data.site_xpos[index.alpha_site, :2].copy()
+    if np.any(index.alpha_offset):
+        pose = measured_pose(model, data, index)
+        heading = pose[:, 2] + pose[:, 3]
+        alpha += index.alpha_offset[:, None] * np.stack([np.cos(heading), np.sin(heading)], axis=1)
+    return alpha
+
+
+def wheel_rates(index: WorldIndex, beta: ArrayLike, knuckles: ArrayLike) -> np.ndarray:
+    """Wheel rates per unit ``v`` [rad/s per 1/s], shape (N, W), for rolling without slip.
+
+    The chassis moves as in eq. (2): the rear-axle midpoint at ``l3·cos β`` along x and the yaw rate
+    ``sin β`` per unit v. A wheel centre at ``(px, py)`` then moves at ``(l3 cos β − py sin β,
+    px sin β)``, and its rate is the component along the wheel's heading (its knuckle angle, 0 for a
+    fixed wheel) over r. This gives the paper's rates: front wheel ``l3/r``, rear left
+    ``(l3 cos β − l1 sin β)/r``, rear right ``(l3 cos β + l1 sin β)/r``.
+
+    Args:
+        index: the world.
+        beta: (N,) (virtual) steering angles [rad].
+        knuckles: (N, S) steering joint angles [rad].
+    """
+    beta = np.asarray(beta, dtype=np.float64)[:, None]
+    knuckles = np.asarray(knuckles, dtype=np.float64)
+    px, py = index.wheel_xy[..., 0], index.wheel_xy[..., 1]
+    vx = index.l3[:, None] * np.cos(beta) - py * np.sin(beta)
+    vy = px * np.sin(beta)
+    steered = index.wheel_steer >= 0
+    delta = np.where(steered, knuckles[:, np.maximum(index.wheel_steer, 0)], 0.0)
+    return (vx * np.cos(delta) + vy * np.sin(delta)) / index.wheel_radius[:, None]
+
+
+def apply_inputs(
+    model: mujoco.MjModel,
+    data: mujoco.MjData,
+    index: WorldIndex,
+    v: ArrayLike,
+    beta_cmd: ArrayLike,
+    *,
+    dt: float | None = None,
+) -> np.ndarray:
+    """Write the servo targets in ``data.ctrl`` for the inputs ``v`` and steering targets ``beta_cmd``.
+
+    Steering: ``beta_cmd`` (the integrated ``u``) is clipped to ±b* and, for robots with a
+    ``max_steer_rate``, moved from the previous target (the servo's current ctrl) by at most
+    ``max_steer_rate·dt``; the Ackermann knuckles get :func:`ackermann_angles` of it.
+    Wheels: every wheel servo gets the rate :func:`wheel_rates` for the measured steering, so that
+    driven wheels (front: ``l3·v/r``; rear: the electronic differential) and freely rolling ones
+    agree. If a driven wheel would exceed ``max_wheel_speed``, ``v`` is scaled down for the whole
+    robot, which keeps the wheel rates in ratio and the path unchanged.
+
+    Args:
+        model, data: the world.
+        index: its :class:`WorldIndex`.
+        v: (N,) paper input v [1/s].
+        beta_cmd: (N,) steering targets [rad].
+        dt: time since the previous call [s]; required if a robot has a ``max_steer_rate``.
+
+    Returns:
+        (N, 2) the applied ``(v, β target)`` after the limits.
+    """
+    del model  # kept for mujoco's (model, data) order; the index holds every address
+    v = np.asarray(v, dtype=np.float64)
+    beta_cmd = np.asarray(beta_cmd, dtype=np.float64)
+    n = index.num_robots
+    if v.shape != (n,) or beta_cmd.shape != (n,):
+        raise ValueError(f"v, beta_cmd: expected shapes ({n},) for {n} robots, got {v.shape} and {beta_cmd.shape}")
+
+    target = np.clip(beta_cmd, -index.steer_limit, index.steer_limit)
+    rate_limited = np.isfinite(index.max_steer_rate)
+    if np.any(rate_limited):
+        if dt is None or not dt > 0:
+            raise ValueError(f"dt: give the control period (> 0) when a robot has max_steer_rate, got {dt!r}")
+        previous = _beta(index, data.ctrl[index.steer_actuator])
+        step = index.max_steer_rate * dt
+        target = np.where(rate_limited, previous + np.clip(target - previous, -step, step), target)
+    data.ctrl[index.steer_actuator] = _knuckle_angles(index, target)
+
+    knuckles = data.qpos[index.steer_qpos]
+    rates = wheel_rates(index, _beta(index, knuckles), knuckles)
+    peak = np.max(np.abs(rates) * index.driven, axis=1) * np.abs(v)
+    scale = np.minimum(1.0, index.max_wheel_speed / np.maximum(peak, np.finfo(float).tiny))
+    v_applied = v * scale
+    data.ctrl[index.wheel_actuator] = rates * v_applied[:, None]
+    return np.stack([v_applied, target], axis=1)
