@@ -1,5 +1,7 @@
 """The kinematic backend: batching, segmenting, recording and the paper's Sim 2."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 from numpy.testing import assert_allclose, assert_array_equal
@@ -14,8 +16,8 @@ def sim2() -> scenario.Scenario:
 
 def test_batch_equals_single_runs_bitwise(sim2):
     base = sim2.controller()
-    controllers = [base, control.Controller(**{**base.__dict__, "k": 2.0}), control.Controller(**{**base.__dict__, "ks": 3.0})]
-    poses = np.stack([sim2.poses, sim2.poses + [1.0, -2.0, 0.1, 0.0], sim2.poses])
+    controllers = [base, dataclasses.replace(base, k=2.0), dataclasses.replace(base, ks=3.0)]
+    poses = np.stack([sim2.poses, sim2.poses + np.array([1.0, -2.0, 0.1, 0.0]), sim2.poses])
     batch = kinematic.simulate(controllers, sim2.trajectory, poses, 5.0)
     for b, ctrl in enumerate(controllers):
         single = kinematic.simulate(ctrl, sim2.trajectory, poses[b], 5.0)
