@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 
-from carform_mj import control, kinematic, runner, scenario
+from carform_mj import kinematic, runner, scenario
 
 
 @pytest.fixture(scope="module")
