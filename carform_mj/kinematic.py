@@ -5,8 +5,8 @@ Why compiled: a numpy RK4 step over 3 robots costs ~50 µs in call overhead alon
 same closed loop as :meth:`carform_mj.control.Controller.closed_loop_rate` (the numpy reference,
 which the tests compare it with to 1e-12) written as scalar loops, so one step over N robots costs
 a few hundred nanoseconds per robot and the paper scenario runs in tens of milliseconds. The
-kernel is cached on disk by numba (``cache=True``): only the first run on a machine pays the
-~2 s compilation. See ``docs/kinematic-backend.md``.
+kernel is cached on disk by numba (``cache=True``): only the first run on a checkout pays the
+~7 s compilation. See ``docs/kinematic-backend.md``.
 
 Decentralization is kept inside the kernel: robot i's inputs are computed from its own state, the
 α of the robots in its CSR neighbour block, and m(t) only if it is the leader.

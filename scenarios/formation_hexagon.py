@@ -26,7 +26,7 @@ def scenario() -> dict:
         "description": "Six robots into a hexagon on a ring graph (formation law 13)",
         "duration": 40.0,
         "seed": SEED,
-        "vehicle": {"l1": 1.5, "l3": 3.0, "e": 0.5, "steer_limit": np.pi / 6, "max_speed": 10.0},
+        "vehicle": {"l1": 1.5, "l3": 3.0, "e": 0.5, "max_speed": 10.0},
         "control": {"mode": "formation", "k": 1.0, "ks": 8.0},
         "formation": {"graph": "ring", "shape": polygon(NUM_ROBOTS, RADIUS).tolist()},
         "robots": [
