@@ -169,19 +169,29 @@ def ackermann_angles(beta: ArrayLike, l1: ArrayLike, l3: ArrayLike) -> np.ndarra
     """Left and right front-wheel angles of a four-wheel car steering like a centre wheel at β.
 
     Geometric Ackermann relation with track ``2·l1`` and wheelbase ``l3`` (NOTES.md corrects the
-    paper's ``2·l1/l3``, which doubles the track): all wheel axes meet the rear-axle line at the
-    turning centre, at signed distance ``R = l3 / tan β`` from the rear-axle midpoint, so
-    ``tan β_left = l3 / (R − l1)`` and ``tan β_right = l3 / (R + l1)``; for β > 0 the left wheel is
-    the inner one (``cot β_i = cot β − l1/l3``).
-
-    Valid for |β| < π/2.
+    paper's ``2·l1/l3``, which doubles the track): every wheel axis passes through the turning
+    centre on the rear-axle line, ``l3·cot β`` to the left of the rear-axle midpoint, so
+    ``cot β_left = cot β − l1/l3`` and ``cot β_right = cot β + l1/l3``; for β > 0 the left wheel
+    is the inner one. Written with ``atan2`` of sin/cos, regular at β = 0 and continuous for
+    ``|β| < π/2``.
 
     Returns:
-        ``(..., 2)`` (β_left, β_right) [rad]; both equal 0 at β = 0.
+        ``(..., 2)`` (β_left, β_right) [rad]; both 0 at β = 0.
     """
-    beta = np.asarray(beta, dtype=np.float64)
-    l1 = np.asarray(l1, dtype=np.float64)
-    l3 = np.asarray(l3, dtype=np.float64)
-    # Written with tan β rather than cot β so that β = 0 needs no special case.
-    tb = np.tan(beta)
-    return np.stack((np.arctan2(l3 * tb, l3 - l1 * tb), np.arctan2(l3 * tb, l3 + l1 * tb)), axis=-1)
+    beta, l1, l3 = np.broadcast_arrays(*(np.asarray(a, dtype=np.float64) for a in (beta, l1, l3)))
+    s, c = np.sin(beta), np.cos(beta)
+    return np.stack((np.arctan2(l3 * s, l3 * c - l1 * s), np.arctan2(l3 * s, l3 * c + l1 * s)), axis=-1)
+
+
+def ackermann_beta(left: ArrayLike, right: ArrayLike, l1: ArrayLike, l3: ArrayLike) -> np.ndarray:
+    """Virtual centre-wheel angle β of two knuckle angles: the inverse of :func:`ackermann_angles`.
+
+    Each knuckle gives β exactly when the steering is in Ackermann geometry; measured angles, which
+    a servo holds only approximately, give two estimates that are averaged.
+    """
+    left, right, l1, l3 = np.broadcast_arrays(
+        *(np.asarray(a, dtype=np.float64) for a in (left, right, l1, l3))
+    )
+    from_left = np.arctan2(l3 * np.sin(left), l3 * np.cos(left) + l1 * np.sin(left))
+    from_right = np.arctan2(l3 * np.sin(right), l3 * np.cos(right) - l1 * np.sin(right))
+    return (from_left + from_right) / 2

@@ -10,9 +10,9 @@ e = 0.5 m); :func:`robot_spec` loads one and edits it for a :class:`VehicleParam
   midpoint at ``l3·cos β·v``, and the yaw rate is ``sin β·v`` (so ``v`` has units 1/s);
 * ``α = (x, y) + l3·(cos θ, sin θ) + e·(cos(θ+β), sin(θ+β))``, eq. (6).
 
-The step loop uses a :class:`WorldIndex`, built once from the compiled model, and the vectorized
-helpers :func:`measured_pose`, :func:`measured_alpha` and :func:`apply_inputs`, which do array
-indexing only.
+The step loop uses a :class:`WorldIndex`, built once from the compiled model, and the helpers
+:func:`measured_pose`, :func:`measured_alpha` and :func:`apply_inputs`, vectorized over the robots
+with the index's arrays (no name look-ups).
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ import mujoco
 import numpy as np
 from numpy.typing import ArrayLike
 
-from carform_mj import io
+from carform_mj import io, kinematics
 from carform_mj._config import key_error
 
 MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
@@ -81,6 +81,8 @@ _SIDE_MARGIN = 0.05  # collision envelope: beyond the tyres, left and right
 _DECK_LIFT = 0.15  # deck / car body centre above the wheel tops
 _MIN_L1 = 0.5  # the chassis visuals need a track of at least 1 m
 
+_OPTIONAL_LIMITS = ("steer_limit", "max_steer_rate")  # VehicleParams fields where None means no limit
+
 
 @dataclass(frozen=True)
 class VehicleParams:
@@ -120,27 +122,34 @@ class VehicleParams:
     drive: str | None = None
 
     def __post_init__(self) -> None:
-        if self.model not in ROBOT_XML:
-            raise _field_error("model", f"must be one of {', '.join(map(repr, ROBOT_XML))}, got {self.model!r}")
-        for name in ("l1", "l3", "e", "wheel_radius", "max_wheel_speed", "max_wheel_torque"):
-            value = getattr(self, name)
+        if not isinstance(self.model, str) or self.model not in ROBOT_XML:
+            raise _field_error(
+                "model", f"must be one of {', '.join(map(repr, ROBOT_XML))}, got {self.model!r}"
+            )
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.name in ("model", "drive") or (value is None and f.name in _OPTIONAL_LIMITS):
+                continue
             if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-                raise _field_error(name, f"must be a finite number, got {value!r}")
-        for name in ("l3", "wheel_radius", "max_wheel_speed", "max_wheel_torque"):
-            if getattr(self, name) <= 0:
-                raise _field_error(name, f"must be > 0, got {getattr(self, name)!r}")
+                raise _field_error(f.name, f"must be a finite number, got {value!r}")
+        for name in ("l3", "wheel_radius", "max_wheel_speed", "max_wheel_torque", "max_steer_rate"):
+            value = getattr(self, name)
+            if value is not None and value <= 0:
+                raise _field_error(name, f"must be > 0, got {value!r}")
         if self.l1 < _MIN_L1:
-            raise _field_error("l1", f"must be >= {_MIN_L1} m (the chassis is modelled for it), got {self.l1!r}")
+            raise _field_error(
+                "l1", f"must be >= {_MIN_L1} m (the chassis is modelled for it), got {self.l1!r}"
+            )
         if self.e == 0:
             raise _field_error("e", "must be non-zero: det A = e*l3 (eq. 10) vanishes at e = 0")
         if self.steer_limit is not None and not 0 < self.steer_limit < math.pi / 2:
             raise _field_error("steer_limit", f"must be in (0, pi/2) or None, got {self.steer_limit!r}")
-        if self.max_steer_rate is not None and not self.max_steer_rate > 0:
-            raise _field_error("max_steer_rate", f"must be > 0 or None, got {self.max_steer_rate!r}")
         if self.drive is None:
             object.__setattr__(self, "drive", NATIVE_DRIVE[self.model])
         elif self.drive not in DRIVES:
-            raise _field_error("drive", f"must be one of {', '.join(map(repr, DRIVES))} or None, got {self.drive!r}")
+            raise _field_error(
+                "drive", f"must be one of {', '.join(map(repr, DRIVES))} or None, got {self.drive!r}"
+            )
 
 
 def _field_error(name: str, message: str) -> ValueError:
@@ -183,7 +192,11 @@ def _edit_chassis(spec: mujoco.MjSpec, p: VehicleParams) -> None:
     # cars meet chassis to chassis. Its frame is the chassis frame, at wheel-centre height.
     envelope = spec.geom("chassis_collision")
     envelope.pos = [p.l3 / 2, 0.0, (_CLEARANCE + _HEADROOM) / 2]
-    envelope.size = [p.l3 / 2 + r + _OVERHANG, p.l1 + half_width + _SIDE_MARGIN, r + (_HEADROOM - _CLEARANCE) / 2]
+    envelope.size = [
+        p.l3 / 2 + r + _OVERHANG,
+        p.l1 + half_width + _SIDE_MARGIN,
+        r + (_HEADROOM - _CLEARANCE) / 2,
+    ]
     chassis = spec.body("chassis")
     chassis.ipos = list(envelope.pos)
     chassis.inertia = _box_inertia(chassis.mass, 2 * np.asarray(envelope.size))
@@ -251,7 +264,9 @@ def _edit_steering(spec: mujoco.MjSpec, p: VehicleParams) -> None:
     else:
         # The virtual range ±b* maps to an asymmetric range of each knuckle: the wheel on the
         # inside of the turn steers further.
-        left, right = ackermann_angles(np.array([-p.steer_limit, p.steer_limit]), p.l1, p.l3)
+        left, right = np.moveaxis(
+            kinematics.ackermann_angles(np.array([-p.steer_limit, p.steer_limit]), p.l1, p.l3), -1, 0
+        )
         ranges = {"steer_left": tuple(left), "steer_right": tuple(right)}
     for name, bounds in ranges.items():
         joint = spec.joint(name)
@@ -272,54 +287,21 @@ def _box_inertia(mass: float, dims: np.ndarray) -> list[float]:
     return [mass * (sq[1] + sq[2]) / 12, mass * (sq[0] + sq[2]) / 12, mass * (sq[0] + sq[1]) / 12]
 
 
-def ackermann_angles(beta: ArrayLike, l1: float, l3: float) -> tuple[np.ndarray, np.ndarray]:
-    """Knuckle angles (left, right) of a car whose virtual centre front wheel is at ``beta``.
-
-    Each front wheel is perpendicular to the line from the instantaneous centre of rotation, which
-    lies on the rear-axle line at ``l3·cot β`` to the left: ``cot β_left = cot β − l1/l3`` and
-    ``cot β_right = cot β + l1/l3`` for the track ``2·l1`` (NOTES.md: the paper's ``2·l1/l3`` is a
-    slip). Written with ``atan2``, which is regular at ``β = 0`` and continuous for ``|β| < π/2``.
-
-    Args:
-        beta: virtual steering angle(s) [rad], any shape, ``|β| < π/2``.
-        l1: half the track [m].
-        l3: wheelbase [m].
-
-    Returns:
-        ``(left, right)`` arrays of the shape of ``beta`` [rad].
-    """
-    beta = np.asarray(beta, dtype=np.float64)
-    s, c = np.sin(beta), np.cos(beta)
-    return np.arctan2(l3 * s, l3 * c - l1 * s), np.arctan2(l3 * s, l3 * c + l1 * s)
-
-
-def ackermann_beta(left: ArrayLike, right: ArrayLike, l1: float, l3: float) -> np.ndarray:
-    """Virtual steering angle β of measured knuckle angles: the inverse of :func:`ackermann_angles`.
-
-    Each knuckle gives β exactly when the steering is in Ackermann geometry; for measured angles,
-    which a servo holds only approximately, the two estimates are averaged.
-    """
-    left, right = np.asarray(left, dtype=np.float64), np.asarray(right, dtype=np.float64)
-    from_left = np.arctan2(l3 * np.sin(left), l3 * np.cos(left) + l1 * np.sin(left))
-    from_right = np.arctan2(l3 * np.sin(right), l3 * np.cos(right) - l1 * np.sin(right))
-    return (from_left + from_right) / 2
-
-
 def build_world(params: Sequence[VehicleParams], poses: ArrayLike) -> mujoco.MjSpec:
     """Assemble the scene with one robot per entry of ``params``, each at its pose.
 
-    Robot ``i`` is ``robot_spec(params[i])`` attached with the prefix ``car{i}/`` to a frame at
-    ``(x, y, 0)`` turned by ``θ``, so that its rear-axle midpoint is at ``(x, y)`` with the wheels
-    on the floor: that is each free joint's ``qpos0``. The keyframe ``home`` (:data:`HOME_KEY`)
-    adds the steering angles ``β`` (joints and servo targets); start from it with
-    :func:`reset_home`.
+    Robot ``i`` is ``robot_spec(params[i])`` with its chassis moved to ``(x, y)``, turned by ``θ``
+    (the wheels stay on the floor), attached with the prefix ``car{i}/``: that is each free
+    joint's ``qpos0``. The keyframe ``home`` (:data:`HOME_KEY`) adds the steering angles ``β``
+    (joints and servo targets); start from it with :func:`reset_home`. Car ``i``'s paint is
+    :data:`PALETTE` ``[i]``.
 
     Args:
         params: one :class:`VehicleParams` per robot, all of the same ``model``.
         poses: array (N, 4) of ``(x [m], y [m], θ [rad], β [rad])``.
 
     Returns:
-        The world spec, not compiled.
+        The world spec; ``spec.compile()`` gives the model.
 
     Raises:
         ValueError: for mismatched lengths, mixed models, or a β outside its steering limit.
@@ -329,7 +311,9 @@ def build_world(params: Sequence[VehicleParams], poses: ArrayLike) -> mujoco.MjS
     if not params:
         raise ValueError("params: give at least one VehicleParams")
     if poses.shape != (len(params), 4):
-        raise ValueError(f"poses: expected shape ({len(params)}, 4) for {len(params)} robots, got {poses.shape}")
+        raise ValueError(
+            f"poses: expected shape ({len(params)}, 4) for {len(params)} robots, got {poses.shape}"
+        )
     if not np.all(np.isfinite(poses)):
         raise ValueError("poses: every entry must be finite")
     for i, p in enumerate(params):
@@ -341,12 +325,19 @@ def build_world(params: Sequence[VehicleParams], poses: ArrayLike) -> mujoco.MjS
                 "a world holds robots of one model"
             )
         if p.steer_limit is not None and abs(poses[i, 3]) > p.steer_limit:
-            raise ValueError(f"poses[{i}][3]: |β| = {abs(poses[i, 3])!r} exceeds steer_limit {p.steer_limit!r}")
+            raise ValueError(
+                f"poses[{i}][3]: |β| = {abs(poses[i, 3])!r} exceeds steer_limit {p.steer_limit!r}"
+            )
 
     world = mujoco.MjSpec.from_file(str(SCENE_XML))
     for i, (p, (x, y, theta, _)) in enumerate(zip(params, poses, strict=True)):
-        frame = world.worldbody.add_frame(pos=[x, y, 0.0], quat=_yaw_quat(theta))
-        world.attach(robot_spec(p), frame=frame, prefix=_prefix(i))
+        robot = robot_spec(p)
+        # The pose goes on the chassis itself rather than on the attachment frame: the saved
+        # MJCF then has no <frame> elements, which dm_control's parser does not know.
+        chassis = robot.body("chassis")
+        chassis.pos = [x, y, chassis.pos[2]]
+        chassis.quat = _yaw_quat(theta)
+        world.attach(robot, frame=world.worldbody.add_frame(), prefix=_prefix(i))
         world.material(f"{_prefix(i)}paint").rgba = [*PALETTE[i % len(PALETTE)], 1.0]
 
     # The keyframe needs the compiled layout of qpos and ctrl.
@@ -474,7 +465,9 @@ class WorldIndex:
                     full = f"{_prefix(i)}{name}"
                     found = mujoco.mj_name2id(model, obj, full)
                     if found < 0:
-                        raise ValueError(f"model: no {obj.name.removeprefix('mjOBJ_').lower()} named {full!r}")
+                        raise ValueError(
+                            f"model: no {obj.name.removeprefix('mjOBJ_').lower()} named {full!r}"
+                        )
                     row.append(found)
                 out.append(row)
             return out
@@ -523,14 +516,14 @@ def _knuckle_angles(index: WorldIndex, beta: np.ndarray) -> np.ndarray:
     """Steering joint angles (N, S) that realise the (virtual) steering angles ``beta`` (N,)."""
     if index.model == "tricycle":
         return beta[:, None]
-    return np.stack(ackermann_angles(beta, index.l1, index.l3), axis=1)
+    return kinematics.ackermann_angles(beta, index.l1, index.l3)
 
 
 def _beta(index: WorldIndex, knuckles: np.ndarray) -> np.ndarray:
     """(Virtual) steering angles (N,) of steering joint angles (N, S)."""
     if index.model == "tricycle":
         return knuckles[:, 0]
-    return ackermann_beta(knuckles[:, 0], knuckles[:, 1], index.l1, index.l3)
+    return kinematics.ackermann_beta(knuckles[:, 0], knuckles[:, 1], index.l1, index.l3)
 
 
 def measured_pose(model: mujoco.MjModel, data: mujoco.MjData, index: WorldIndex) -> np.ndarray:
@@ -538,18 +531,19 @@ def measured_pose(model: mujoco.MjModel, data: mujoco.MjData, index: WorldIndex)
 
     ``(x, y)`` and the heading θ (the yaw of the chassis quaternion, in (−π, π]) come from the free
     joint, whose body frame is the rear-axle midpoint; β from the steering joint (Ackermann: the
-    virtual angle of the two knuckles, :func:`ackermann_beta`). Everything is read from
+    virtual angle of the two knuckles, :func:`carform_mj.kinematics.ackermann_beta`). Everything is read from
     ``data.qpos``, so the pose is current right after ``mj_step`` too. ``model`` is not needed
     today; it is taken so that every helper has mujoco's ``(model, data)`` order.
     """
     del model  # see the docstring
-    qpos = data.qpos
-    base = index.free_qpos
-    w, qx, qy, qz = (qpos[base + k] for k in range(3, 7))
-    # Yaw of a quaternion; this form is exact for any norm, not only unit quaternions.
-    theta = np.arctan2(2 * (w * qz + qx * qy), w**2 + qx**2 - qy**2 - qz**2)
-    beta = _beta(index, qpos[index.steer_qpos])
-    return np.stack([qpos[base], qpos[base + 1], theta, beta], axis=1)
+    free = data.qpos[index.free_qpos[:, None] + np.arange(7)]  # (N, 7): x, y, z, qw, qx, qy, qz
+    pose = np.empty((index.num_robots, 4))
+    pose[:, :2] = free[:, :2]
+    w, qx, qy, qz = free[:, 3:].T
+    # Yaw of the quaternion; this form is exact for any norm, not only for unit quaternions.
+    pose[:, 2] = np.arctan2(2 * (w * qz + qx * qy), w * w + qx * qx - qy * qy - qz * qz)
+    pose[:, 3] = _beta(index, data.qpos[index.steer_qpos])
+    return pose
 
 
 def measured_alpha(model: mujoco.MjModel, data: mujoco.MjData, index: WorldIndex) -> np.ndarray:
@@ -606,7 +600,7 @@ def apply_inputs(
 
     Steering: ``beta_cmd`` (the integrated ``u``) is clipped to ±b* and, for robots with a
     ``max_steer_rate``, moved from the previous target (the servo's current ctrl) by at most
-    ``max_steer_rate·dt``; the Ackermann knuckles get :func:`ackermann_angles` of it.
+    ``max_steer_rate·dt``; the Ackermann knuckles get :func:`carform_mj.kinematics.ackermann_angles` of it.
     Wheels: every wheel servo gets the rate :func:`wheel_rates` for the measured steering, so that
     driven wheels (front: ``l3·v/r``; rear: the electronic differential) and freely rolling ones
     agree. If a driven wheel would exceed ``max_wheel_speed``, ``v`` is scaled down for the whole
@@ -627,7 +621,9 @@ def apply_inputs(
     beta_cmd = np.asarray(beta_cmd, dtype=np.float64)
     n = index.num_robots
     if v.shape != (n,) or beta_cmd.shape != (n,):
-        raise ValueError(f"v, beta_cmd: expected shapes ({n},) for {n} robots, got {v.shape} and {beta_cmd.shape}")
+        raise ValueError(
+            f"v, beta_cmd: expected shapes ({n},) for {n} robots, got {v.shape} and {beta_cmd.shape}"
+        )
 
     target = np.clip(beta_cmd, -index.steer_limit, index.steer_limit)
     rate_limited = np.isfinite(index.max_steer_rate)
@@ -642,7 +638,8 @@ def apply_inputs(
     knuckles = data.qpos[index.steer_qpos]
     rates = wheel_rates(index, _beta(index, knuckles), knuckles)
     peak = np.max(np.abs(rates) * index.driven, axis=1) * np.abs(v)
-    scale = np.minimum(1.0, index.max_wheel_speed / np.maximum(peak, np.finfo(float).tiny))
-    v_applied = v * scale
+    over = peak > index.max_wheel_speed
+    v_applied = v.copy()
+    v_applied[over] *= index.max_wheel_speed[over] / peak[over]
     data.ctrl[index.wheel_actuator] = rates * v_applied[:, None]
     return np.stack([v_applied, target], axis=1)

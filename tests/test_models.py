@@ -1,0 +1,436 @@
+"""Tests of the MuJoCo models (models/*.xml) and of carform_mj.world.
+
+Every simulation here also checks that MuJoCo raised no warning (``data.warning``), as the
+Menagerie model tests do.
+"""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+from scipy.stats import qmc
+
+from carform_mj import kinematics, world
+from carform_mj.world import VehicleParams
+
+MODELS = ("tricycle", "ackermann")
+# The paper's initial poses (section 4), with non-zero steering angles.
+PAPER_POSES = np.array(
+    [[-30.0, 0.0, math.pi / 10, 0.2], [0.0, 30.0, -math.pi / 10, -0.3], [30.0, 0.0, 3 * math.pi / 10, 0.0]]
+)
+
+
+def compile_world(params, poses):
+    """Compile ``build_world(params, poses)``; return model, data (at ``home``) and the index."""
+    model = world.build_world(params, poses).compile()
+    data = mujoco.MjData(model)
+    world.reset_home(model, data)
+    return model, data, world.WorldIndex.from_model(model, params)
+
+
+def assert_no_warnings(data):
+    raised = {mujoco.mjtWarning(i).name: data.warning[i].number for i in range(len(data.warning))}
+    assert not any(raised.values()), f"MuJoCo warnings: { {k: v for k, v in raised.items() if v} }"
+
+
+def wrap(angle):
+    return (np.asarray(angle) + math.pi) % (2 * math.pi) - math.pi
+
+
+def formula_alpha(pose, l3, e):
+    """Eq. (6)."""
+    x, y, theta, beta = np.asarray(pose).T
+    return np.stack(
+        [
+            x + l3 * np.cos(theta) + e * np.cos(theta + beta),
+            y + l3 * np.sin(theta) + e * np.sin(theta + beta),
+        ],
+        axis=-1,
+    )
+
+
+def unexpected_contacts(model, data, index):
+    """Contacts other than wheel-floor, chassis-floor and chassis-chassis of different cars."""
+    floor = model.geom("floor").id
+    owner = {}
+    for i in range(index.num_robots):
+        owner[int(index.chassis_geom[i])] = ("chassis", i)
+        owner.update({int(g): ("wheel", i) for g in index.wheel_geom[i]})
+
+    def kind(geom):
+        return ("floor", -1) if geom == floor else owner.get(int(geom), ("other", -1))
+
+    bad = []
+    for g1, g2 in data.contact.geom[: data.ncon]:
+        (k1, i1), (k2, i2) = sorted([kind(g1), kind(g2)])
+        ok = (k1, k2) in {("floor", "wheel"), ("chassis", "floor")} or (k1 == k2 == "chassis" and i1 != i2)
+        if not ok:
+            bad.append((model.geom(g1).name, model.geom(g2).name))
+    return bad
+
+
+def chassis_contacts(data, index):
+    chassis = set(index.chassis_geom.tolist())
+    return sum(1 for g1, g2 in data.contact.geom[: data.ncon] if g1 in chassis and g2 in chassis)
+
+
+def fit_circle(xy):
+    """Least-squares circle x² + y² + D x + E y + F = 0 through the points (M, 2): (centre, radius)."""
+    a = np.column_stack([xy, np.ones(len(xy))])
+    d, e, f = np.linalg.lstsq(a, -(xy**2).sum(axis=1), rcond=None)[0]
+    centre = np.array([-d / 2, -e / 2])
+    return centre, math.sqrt(centre @ centre - f)
+
+
+# --- files -------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("path", [world.SCENE_XML, *world.ROBOT_XML.values()], ids=lambda p: p.name)
+def test_model_files_compile(path):
+    model = mujoco.MjModel.from_xml_path(str(path))
+    assert model.nbody >= 1
+
+
+@pytest.mark.parametrize("kind", MODELS)
+def test_robot_spec_of_defaults_is_the_file(kind):
+    edited = world.robot_spec(VehicleParams(model=kind))
+    plain = mujoco.MjSpec.from_file(str(world.ROBOT_XML[kind]))
+    assert edited.to_xml() == plain.to_xml()
+    a, b = edited.compile(), plain.compile()
+    for name in ("body_pos", "body_ipos", "body_inertia", "body_mass", "geom_size", "geom_pos", "site_pos"):
+        assert_allclose(getattr(a, name), getattr(b, name), rtol=1e-12, atol=1e-12, err_msg=name)
+
+
+@pytest.mark.parametrize("kind", MODELS)
+def test_robot_elements_are_named(kind):
+    model = world.robot_spec(VehicleParams(model=kind)).compile()
+    for obj, count in [
+        (mujoco.mjtObj.mjOBJ_BODY, model.nbody),
+        (mujoco.mjtObj.mjOBJ_JOINT, model.njnt),
+        (mujoco.mjtObj.mjOBJ_GEOM, model.ngeom),
+        (mujoco.mjtObj.mjOBJ_SITE, model.nsite),
+        (mujoco.mjtObj.mjOBJ_ACTUATOR, model.nu),
+    ]:
+        first = 1 if obj == mujoco.mjtObj.mjOBJ_BODY else 0  # the world body has no name to give
+        assert all(mujoco.mj_id2name(model, obj, i) for i in range(first, count)), obj.name
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning")  # dm_control's import looks for a display
+@pytest.mark.parametrize("kind", MODELS)
+def test_exported_world_loads_in_mujoco_and_dm_control(kind, tmp_path):
+    from dm_control import mjcf
+
+    params = [VehicleParams(model=kind)] * 3
+    model = world.build_world(params, PAPER_POSES).compile()
+    path = world.export_xml(world.build_world(params, PAPER_POSES), tmp_path / "world.xml")
+    reloaded = mujoco.MjModel.from_xml_path(str(path))
+    physics = mjcf.Physics.from_mjcf_model(mjcf.from_path(str(path), escape_separators=True))
+    for loaded in (reloaded, physics.model):
+        assert (loaded.nq, loaded.nv, loaded.nu, loaded.nbody, loaded.ngeom) == (
+            model.nq,
+            model.nv,
+            model.nu,
+            model.nbody,
+            model.ngeom,
+        )
+    assert_allclose(reloaded.key(world.HOME_KEY).qpos, model.key(world.HOME_KEY).qpos, atol=1e-5)
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning")  # dm_control's import looks for a display
+@pytest.mark.parametrize("kind", MODELS)
+def test_robot_file_attaches_in_dm_control_without_its_free_joint(kind):
+    from dm_control import mjcf
+
+    arena = mjcf.from_path(str(world.SCENE_XML))
+    robot = mjcf.from_path(str(world.ROBOT_XML[kind]))
+    robot.find("joint", "root").remove()
+    arena.attach(robot).add("freejoint")
+    physics = mjcf.Physics.from_mjcf_model(arena)
+    reference = world.robot_spec(VehicleParams(model=kind)).compile()
+    assert (physics.model.nq, physics.model.nu) == (reference.nq, reference.nu)
+
+
+# --- simulation sanity (Menagerie-style) --------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("kind", "num_robots"), [("tricycle", 1), ("ackermann", 1), ("tricycle", 3), ("ackermann", 3)]
+)
+def test_quasi_random_controls_for_one_second(kind, num_robots):
+    # One robot with the paper's saturation b* = π/8 and one rear-driven, to cover both variants.
+    params = [
+        VehicleParams(model=kind),
+        VehicleParams(model=kind, steer_limit=math.pi / 8),
+        VehicleParams(model=kind, drive="front" if kind == "ackermann" else "rear"),
+    ][:num_robots]
+    model, data, index = compile_world(params, PAPER_POSES[:num_robots])
+    # Unlimited steering servos take targets in ±1 rad.
+    low = np.where(model.actuator_ctrllimited, model.actuator_ctrlrange[:, 0], -1.0)
+    high = np.where(model.actuator_ctrllimited, model.actuator_ctrlrange[:, 1], 1.0)
+    steps = round(1.0 / model.opt.timestep)
+    controls = low + (high - low) * qmc.Halton(d=model.nu, scramble=False).random(steps)
+    for ctrl in controls:
+        data.ctrl[:] = ctrl
+        mujoco.mj_step(model, data)
+        assert not unexpected_contacts(model, data, index)
+    assert_no_warnings(data)
+    assert np.all(np.isfinite(data.qpos))
+
+
+@pytest.mark.parametrize("kind", MODELS)
+def test_cars_meet_chassis_to_chassis_only(kind):
+    # Head-on at 2 m/s each: the envelopes must touch, a wheel never touches a chassis.
+    params = [VehicleParams(model=kind)] * 2
+    model, data, index = compile_world(params, [[0.0, 0.0, 0.0, 0.0], [12.0, 0.5, math.pi, 0.0]])
+    v = np.full(2, 2.0 / 3.0)  # front wheel speed l3·v = 2 m/s
+    met = 0
+    for step in range(round(5.0 / model.opt.timestep)):
+        if step % 10 == 0:
+            world.apply_inputs(model, data, index, v, np.zeros(2))
+        mujoco.mj_step(model, data)
+        assert not unexpected_contacts(model, data, index)
+        met += chassis_contacts(data, index)
+    assert met > 0, "the cars never touched"
+    assert_no_warnings(data)
+
+
+# --- rolling and steering accuracy ----------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("kind", "drive"),
+    [("tricycle", "front"), ("tricycle", "rear"), ("ackermann", "front"), ("ackermann", "rear")],
+)
+def test_straight_rolling_speed_is_omega_r(kind, drive):
+    params = [VehicleParams(model=kind, drive=drive)]
+    model, data, index = compile_world(params, [[0.0, 0.0, 0.3, 0.0]])
+    omega = 10.0  # driven wheel rate [rad/s]; at β = 0 every wheel turns at l3·v/r
+    v = omega * params[0].wheel_radius / params[0].l3
+    world.apply_inputs(model, data, index, [v], [0.0])
+    assert_allclose(data.ctrl[index.wheel_actuator], omega)
+    settle, measure = 3.0, 2.0
+    while data.time < settle:
+        mujoco.mj_step(model, data)
+    start = world.measured_pose(model, data, index)[0]
+    while data.time < settle + measure:
+        mujoco.mj_step(model, data)
+    end = world.measured_pose(model, data, index)[0]
+    speed = np.hypot(*(end[:2] - start[:2])) / measure
+    expected = omega * params[0].wheel_radius
+    assert speed == pytest.approx(expected, rel=0.02)
+    assert wrap(end[2] - 0.3) == pytest.approx(0.0, abs=1e-3)  # no drift of the heading
+    assert_no_warnings(data)
+
+
+@pytest.mark.parametrize("kind", MODELS)
+def test_held_steering_gives_the_kinematic_circle(kind):
+    beta = 0.3
+    params = [VehicleParams(model=kind)]
+    model, data, index = compile_world(params, [[0.0, 0.0, 0.0, beta]])
+    v = 2.0 / params[0].l3  # front wheel centre at 2 m/s
+    path = []
+    while data.time < 25.0:
+        world.apply_inputs(model, data, index, [v], [beta])
+        for _ in range(10):  # 50 Hz control
+            mujoco.mj_step(model, data)
+        if data.time > 5.0:  # after the start-up transient
+            path.append(world.measured_pose(model, data, index)[0, :2])
+    _, radius = fit_circle(np.array(path))
+    assert radius == pytest.approx(params[0].l3 / math.tan(beta), rel=0.03)
+    assert_no_warnings(data)
+
+
+# --- robot_spec edits, placement and read-out -----------------------------------------------------
+
+
+def chassis_frame(data, index, i, points):
+    """World points (M, 3) in the chassis frame of robot i."""
+    rot = data.xmat[index.chassis_body[i]].reshape(3, 3)
+    return (np.asarray(points) - data.xpos[index.chassis_body[i]]) @ rot
+
+
+@pytest.mark.parametrize("kind", MODELS)
+def test_robot_spec_moves_bodies_and_sites(kind):
+    p = VehicleParams(model=kind, l1=1.2, l3=2.5, e=0.8, wheel_radius=0.3)
+    poses = np.array([[1.0, -2.0, 0.7, 0.25]])
+    model, data, index = compile_world([p], poses)
+    chassis = index.chassis_body[0]
+    assert data.xpos[chassis, 2] == pytest.approx(p.wheel_radius)  # the wheels touch the floor
+    wheel_bodies = model.geom_bodyid[index.wheel_geom[0]]
+    centres = chassis_frame(data, index, 0, data.xpos[wheel_bodies])
+    expected = np.column_stack([index.wheel_xy[0], np.zeros(len(wheel_bodies))])
+    assert_allclose(centres, expected, atol=1e-12)
+    assert_allclose(index.wheel_xy[0, -2:], [[0.0, p.l1], [0.0, -p.l1]])
+    assert_allclose(model.geom_size[index.wheel_geom[0], 0], p.wheel_radius)
+    assert_allclose(world.measured_alpha(model, data, index), formula_alpha(poses, p.l3, p.e), atol=1e-12)
+    if kind == "tricycle":
+        site = chassis_frame(data, index, 0, data.site_xpos[index.alpha_site])
+        beta = poses[0, 3]
+        assert_allclose(site[0], [p.l3 + p.e * math.cos(beta), p.e * math.sin(beta), 0.0], atol=1e-12)
+    # The servos' limits follow the parameters too.
+    speed_range = np.tile([-p.max_wheel_speed, p.max_wheel_speed], (len(world.WHEELS[kind]), 1))
+    assert_allclose(model.actuator_ctrlrange[index.wheel_actuator[0]], speed_range)
+
+
+@pytest.mark.parametrize("kind", MODELS)
+def test_measured_pose_returns_the_placed_pose(kind):
+    poses = np.array([[-30.0, 0.0, math.pi / 10, 0.2], [0.0, 30.0, 3.5, -0.3], [30.0, -5.0, -2.9, 0.0]])
+    params = [
+        VehicleParams(model=kind),
+        VehicleParams(model=kind, steer_limit=0.4),
+        VehicleParams(model=kind),
+    ]
+    model, data, index = compile_world(params, poses)
+    pose = world.measured_pose(model, data, index)
+    assert_allclose(pose[:, [0, 1, 3]], poses[:, [0, 1, 3]], atol=1e-6)
+    assert_allclose(wrap(pose[:, 2] - poses[:, 2]), 0.0, atol=1e-6)
+    assert_allclose(world.measured_alpha(model, data, index), formula_alpha(poses, 3.0, 0.5), atol=1e-6)
+    # The steering servos start at β, so that the first step does not steer back to 0.
+    knuckles = poses[:, 3:] if kind == "tricycle" else kinematics.ackermann_angles(poses[:, 3], 1.5, 3.0)
+    assert_allclose(data.ctrl[index.steer_actuator], knuckles, atol=1e-12)
+
+
+def test_measured_alpha_is_current_after_a_step():
+    model, data, index = compile_world([VehicleParams()], [[0.0, 0.0, 0.0, 0.2]])
+    world.apply_inputs(model, data, index, [3.0], [0.2])
+    for _ in range(200):
+        mujoco.mj_step(model, data)
+    pose = world.measured_pose(model, data, index)
+    # The site is where the knuckle is now, not where it was at the start of the last step.
+    assert_allclose(world.measured_alpha(model, data, index), formula_alpha(pose, 3.0, 0.5), atol=1e-9)
+
+
+def test_drive_selects_the_motors():
+    for kind, drive, driven in [
+        ("tricycle", "front", [True, False, False]),
+        ("tricycle", "rear", [False, True, True]),
+        ("ackermann", "rear", [False, False, True, True]),
+        ("ackermann", "front", [True, True, False, False]),
+    ]:
+        model = world.robot_spec(VehicleParams(model=kind, drive=drive)).compile()
+        kv = model.actuator_gainprm[: len(driven), 0]
+        assert_allclose(kv, np.where(driven, 500.0, 0.0))
+        assert_allclose(model.actuator_biasprm[: len(driven), 2], -kv)
+    assert VehicleParams().drive == "front"
+    assert VehicleParams(model="ackermann").drive == "rear"
+
+
+@pytest.mark.parametrize("kind", MODELS)
+def test_steer_limit_sets_joint_and_servo_ranges(kind):
+    b = math.pi / 8
+    p = VehicleParams(model=kind, steer_limit=b)
+    model = world.robot_spec(p).compile()
+    names = world.STEER_JOINTS[kind]
+    ranges = np.array([model.joint(n).range for n in names])
+    assert np.all([model.joint(n).limited for n in names])
+    assert_allclose(np.array([model.actuator(n).ctrlrange for n in names]), ranges)
+    if kind == "tricycle":
+        assert_allclose(ranges, [[-b, b]])
+    else:
+        inner, outer = np.moveaxis(kinematics.ackermann_angles(b, p.l1, p.l3), -1, 0)
+        assert_allclose(ranges, [[-outer, inner], [-inner, outer]])
+    unlimited = world.robot_spec(VehicleParams(model=kind)).compile()
+    assert not np.any([unlimited.joint(n).limited for n in names])
+    with pytest.raises(ValueError, match=r"poses\[0\]\[3\]"):
+        world.build_world([p], [[0.0, 0.0, 0.0, 0.5]])
+
+
+# --- apply_inputs ---------------------------------------------------------------------------------
+
+
+def test_apply_inputs_gives_the_paper_wheel_rates():
+    beta = np.array([0.3, -0.2])
+    params = [VehicleParams(), VehicleParams(drive="rear", l1=1.2, l3=2.5, wheel_radius=0.3)]
+    model, data, index = compile_world(params, [[0.0, 0.0, 0.0, beta[0]], [20.0, 0.0, 0.0, beta[1]]])
+    v = np.array([0.5, -0.4])
+    applied = world.apply_inputs(model, data, index, v, beta)
+    assert_allclose(applied, np.column_stack([v, beta]))
+    l1, l3, r = index.l1, index.l3, index.wheel_radius
+    c, s = np.cos(beta), np.sin(beta)
+    expected = np.column_stack([l3 * v / r, (l3 * c - l1 * s) * v / r, (l3 * c + l1 * s) * v / r])
+    assert_allclose(data.ctrl[index.wheel_actuator], expected, rtol=1e-12)
+    assert_allclose(data.ctrl[index.steer_actuator[:, 0]], beta)
+
+
+def test_apply_inputs_limits_speed_steering_and_rate():
+    p = VehicleParams(drive="rear", steer_limit=0.3, max_wheel_speed=10.0, max_steer_rate=0.5)
+    model, data, index = compile_world([p], [[0.0, 0.0, 0.0, 0.3]])
+    rates = world.wheel_rates(index, [0.3], [[0.3]])
+    applied = world.apply_inputs(model, data, index, [100.0], [1.0], dt=0.1)
+    # The faster (outer, right) rear wheel is at the limit; the ratios of the wheels are kept.
+    assert np.max(np.abs(data.ctrl[index.wheel_actuator[0, 1:]])) == pytest.approx(10.0)
+    assert_allclose(data.ctrl[index.wheel_actuator[0]], rates[0] * applied[0, 0])
+    assert applied[0, 1] == pytest.approx(0.3)  # clipped to b*
+    applied = world.apply_inputs(model, data, index, [0.0], [-0.3], dt=0.1)
+    assert applied[0, 1] == pytest.approx(0.3 - 0.5 * 0.1)  # slewed by max_steer_rate·dt
+    with pytest.raises(ValueError, match="dt"):
+        world.apply_inputs(model, data, index, [0.0], [0.0])
+    with pytest.raises(ValueError, match="expected shapes"):
+        world.apply_inputs(model, data, index, [0.0, 1.0], [0.0], dt=0.1)
+
+
+# --- Ackermann geometry ---------------------------------------------------------------------------
+
+
+def test_ackermann_wheel_axes_meet_on_the_rear_axle_line():
+    l1, l3 = 1.5, 3.0
+    for beta in np.linspace(-1.2, 1.2, 25):
+        if abs(beta) < 1e-9:
+            continue
+        left, right = np.moveaxis(kinematics.ackermann_angles(beta, l1, l3), -1, 0)
+        # Each wheel axle: through the wheel centre, perpendicular to the wheel's heading.
+        points = np.array([[l3, l1], [l3, -l1]])
+        dirs = np.array([[-math.sin(left), math.cos(left)], [-math.sin(right), math.cos(right)]])
+        t = np.linalg.solve(np.column_stack([dirs[0], -dirs[1]]), points[1] - points[0])
+        meet = points[0] + t[0] * dirs[0]
+        assert meet[0] == pytest.approx(0.0, abs=1e-9)  # on the rear-axle line x = 0
+        assert meet[1] == pytest.approx(l3 / math.tan(beta), rel=1e-9)  # the virtual wheel's centre
+        assert 1 / math.tan(left) == pytest.approx(1 / math.tan(beta) - l1 / l3, rel=1e-9)
+        assert 1 / math.tan(right) == pytest.approx(1 / math.tan(beta) + l1 / l3, rel=1e-9)
+
+
+def test_ackermann_inverse_round_trip():
+    beta = np.linspace(-1.4, 1.4, 57)
+    for l1, l3 in [(1.5, 3.0), (0.8, 2.6)]:
+        left, right = np.moveaxis(kinematics.ackermann_angles(beta, l1, l3), -1, 0)
+        assert_allclose(kinematics.ackermann_beta(left, right, l1, l3), beta, atol=1e-12)
+    assert_allclose(kinematics.ackermann_angles(0.0, 1.5, 3.0), [0.0, 0.0])
+
+
+# --- VehicleParams --------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field"),
+    [
+        ({"model": "bicycle"}, "model"),
+        ({"l1": 0.1}, "l1"),
+        ({"l3": 0.0}, "l3"),
+        ({"e": 0.0}, "e"),
+        ({"wheel_radius": -0.3}, "wheel_radius"),
+        ({"wheel_radius": math.nan}, "wheel_radius"),
+        ({"steer_limit": 2.0}, "steer_limit"),
+        ({"max_wheel_speed": 0.0}, "max_wheel_speed"),
+        ({"max_wheel_torque": -1.0}, "max_wheel_torque"),
+        ({"max_steer_rate": 0.0}, "max_steer_rate"),
+        ({"drive": "all"}, "drive"),
+        ({"l3": "3"}, "l3"),
+    ],
+)
+def test_vehicle_params_errors_name_the_field(kwargs, field):
+    with pytest.raises(ValueError, match=rf"^VehicleParams\.{field}: "):
+        VehicleParams(**kwargs)
+
+
+def test_build_world_rejects_bad_input():
+    with pytest.raises(ValueError, match="poses"):
+        world.build_world([VehicleParams()], np.zeros((2, 4)))
+    with pytest.raises(ValueError, match=r"params\[1\]\.model"):
+        world.build_world([VehicleParams(), VehicleParams(model="ackermann")], np.zeros((2, 4)))
+    model = world.build_world([VehicleParams()], np.zeros((1, 4))).compile()
+    with pytest.raises(ValueError, match="car1/"):
+        world.WorldIndex.from_model(model, [VehicleParams()] * 2)
