@@ -8,7 +8,9 @@ Every scenario section is parsed by the module that owns the concept (``graph``,
 from __future__ import annotations
 
 import difflib
+import json
 import math
+import re
 from collections.abc import Iterable, Mapping
 from typing import Any
 
@@ -36,10 +38,15 @@ def check_keys(table: Mapping[str, Any], allowed: Iterable[str], where: str) -> 
         raise ValueError(f"{where or 'scenario'}: expected a table, got {type(table).__name__}")
     allowed = list(allowed)
     for key in table:
+        if not isinstance(key, str):
+            raise ValueError(f"{where or 'scenario'}: keys must be strings, got {key!r}")
         if key not in allowed:
             close = difflib.get_close_matches(key, allowed, n=1)
             hint = f"did you mean '{close[0]}'? " if close else ""
-            raise key_error(where, key, f"unknown key; {hint}accepted keys: {', '.join(sorted(allowed))}")
+            # A key that is not a bare TOML key (empty, spaces, newlines) is shown quoted, as TOML
+            # writes it, so that the message stays one readable line.
+            shown = key if re.fullmatch(r"[A-Za-z0-9_-]+", key) else json.dumps(key, ensure_ascii=False)
+            raise key_error(where, shown, f"unknown key; {hint}accepted keys: {', '.join(sorted(allowed))}")
 
 
 def get_float(

@@ -110,6 +110,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except OSError as err:
         print(f"carform: error: {err.strerror or err} ({err.filename or ''})", file=sys.stderr)
         return 2
+    except MemoryError as err:  # e.g. a --duration far too long for the recorded samples
+        print(f"carform: error: {err}; shorten the duration or raise sim.record_dt", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("carform: interrupted; files already written are complete and kept", file=sys.stderr)
         return 130

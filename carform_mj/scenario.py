@@ -205,7 +205,7 @@ def from_table(table: Mapping[str, Any], *, source: Path | None = None) -> Scena
     """
     cfg.check_keys(table, TOP_KEYS, "")
     name = cfg.get_str(table, "name", "", required=True)
-    if not name or any(c in name for c in '/\\:*?"<>|') or name.startswith("."):
+    if not name or any(c in name for c in '/\\:*?"<>|\0') or name.startswith("."):
         raise cfg.key_error("", "name", f"{name!r} must be a plain file name (it names the output folder)")
     description = cfg.get_str(table, "description", "", "")
     duration = cfg.get_float(table, "duration", "", required=True, positive=True, unit="s")
@@ -316,7 +316,7 @@ def load(ref: str | Path) -> Scenario:
     if path.suffix == ".toml":
         try:
             table = tomllib.loads(path.read_text(encoding="utf-8"))
-        except tomllib.TOMLDecodeError as err:
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
             raise ValueError(f"{path.name}: not valid TOML: {err}") from None
     else:
         table = _table_from_script(path)
@@ -328,12 +328,18 @@ def _table_from_script(path: Path) -> dict[str, Any]:
     if spec is None or spec.loader is None:
         raise ValueError(f"{path.name}: cannot import")
     module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    try:
+        spec.loader.exec_module(module)
+    except Exception as err:  # the user's script is input: report it in one line, keep the chain
+        raise ValueError(f"{path.name}: importing the script failed: {type(err).__name__}: {err}") from err
     if not callable(getattr(module, "scenario", None)):
         raise ValueError(
             f"{path.name}: a scenario script must define scenario() returning the scenario table"
         )
-    table = module.scenario()
+    try:
+        table = module.scenario()
+    except Exception as err:
+        raise ValueError(f"{path.name}: scenario() failed: {type(err).__name__}: {err}") from err
     if not isinstance(table, Mapping):
         raise ValueError(f"{path.name}: scenario() must return a dict, got {type(table).__name__}")
     return dict(table)
