@@ -27,6 +27,8 @@ REPO_DIR = Path(__file__).resolve().parent.parent
 SCENARIOS_DIR = REPO_DIR / "scenarios"
 MODELS = ("tricycle", "ackermann")
 DEFAULT_WHEEL_RADIUS = 0.35  # [m]
+MAX_RECORDED = 2e8  # robot-samples in one rollout (~6 GB of float64 state)
+MAX_STEPS = 1e10  # integration steps of one rollout
 TOP_KEYS = ("name", "description", "duration", "seed", "vehicle", "control", "trajectory", "formation",
             "robots", "sim", "metrics")  # fmt: skip
 
@@ -247,7 +249,7 @@ def from_table(table: Mapping[str, Any], *, source: Path | None = None) -> Scena
         try:
             graph.check_marching(control.leader)
         except ValueError as err:
-            raise ValueError(f"formation: {err}; or choose another control.leader") from None
+            raise ValueError(f"formation: {err} (control.leader)") from None
     else:
         if "trajectory" in table:
             raise ValueError(
@@ -259,9 +261,18 @@ def from_table(table: Mapping[str, Any], *, source: Path | None = None) -> Scena
             raise ValueError(f"formation: {err}") from None
 
     sim = SimConfig.from_config(table.get("sim", {}))
-    every = round(duration / sim.record_dt)
-    if not math.isclose(every * sim.record_dt, duration, rel_tol=1e-9):
+    samples = round(duration / sim.record_dt)
+    if not math.isclose(samples * sim.record_dt, duration, rel_tol=1e-9):
         raise cfg.key_error("", "duration", f"must be a whole multiple of sim.record_dt = {sim.record_dt}")
+    # Bounds that keep a typo from asking for terabytes or centuries: recorded arrays hold
+    # samples x robots x 4 floats, and the step count sets the run time.
+    if samples * n > MAX_RECORDED:
+        size = f"records {samples * n:.3g} robot-samples (limit {MAX_RECORDED:.0e})"
+        raise cfg.key_error("", "duration", f"{size}; shorten it or raise sim.record_dt")
+    if duration / sim.dt > MAX_STEPS:
+        raise cfg.key_error(
+            "sim", "dt", f"{duration / sim.dt:.3g} steps for {duration} s (limit {MAX_STEPS:.0e}); raise it"
+        )
     metrics = MetricsConfig.from_config(table.get("metrics", {}))
     return Scenario(
         name=name,
