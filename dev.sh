@@ -39,7 +39,7 @@ cmd=${1:-run}
 [ $# -gt 0 ] && shift
 case "$cmd" in
   setup) setup ;;
-  run)   setup; exec .venv/bin/carform run paper_marching_saturated "$@" ;;
+  run)   setup; exec .venv/bin/carform run paper_marching_saturated --backend physics "$@" ;;
   test)  setup
          .venv/bin/ruff check .
          exec .venv/bin/python -m pytest "$@" ;;

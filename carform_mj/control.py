@@ -212,7 +212,12 @@ class Controller:
         )
 
     def command(
-        self, pose: ArrayLike, steer_state: ArrayLike, m: ArrayLike, m_dot: ArrayLike
+        self,
+        pose: ArrayLike,
+        steer_state: ArrayLike,
+        m: ArrayLike,
+        m_dot: ArrayLike,
+        alpha: ArrayLike | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Limited inputs ``(v, u)``, each ``(..., N)``, from the measured state.
 
@@ -220,9 +225,11 @@ class Controller:
             pose: ``(..., N, 4)`` measured (x, y, θ, β) with the physical wheel angle β.
             steer_state: ``(..., N)`` anti-windup steering state [rad].
             m, m_dot: ``(..., 2)`` m(t) and ṁ(t) (ignored in formation mode).
+            alpha: ``(..., N, 2)`` measured control points (e.g. from a MuJoCo site); computed from
+                the fed-back pose by eq. (6) when omitted.
         """
         fb = self.feedback_pose(pose, steer_state)
-        a = kinematics.alpha(fb, self.l3, self.e)
+        a = kinematics.alpha(fb, self.l3, self.e) if alpha is None else np.asarray(alpha, dtype=np.float64)
         v, u = kinematics.inputs_for_alpha_rate(fb, self.alpha_rate(a, m, m_dot), self.l3, self.e)
         return apply_limits(v, u, self.v_max, self.u_max)
 

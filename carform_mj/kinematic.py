@@ -33,37 +33,19 @@ _SEGMENT_STEPS = 2000  # trajectory samples are tabulated per segment to bound m
 
 
 @numba.njit(cache=True)
-def _rates(state, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leader, internal, ff_paper,
-           scratch, rate, vu):  # fmt: skip
-    """Closed-loop rates of the N robots of batch entry ``b`` at one RK stage.
+def _law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leader, ff_paper, vu):
+    """Limited inputs ``vu`` ``(N, 2)`` of the N robots of batch entry ``b`` (the law of control.py).
 
-    ``state`` ``(N, 4)``; m, ṁ are ``m_tab[bm, tm]``, ``md_tab[bm, tm]``; ``p`` the ``(7, B, N)``
-    parameter table (l3, e, b*, v_max, u_max, k, ks); ``scratch`` ``(N, 6)``. Writes ``rate``
-    ``(N, 4)`` and the applied inputs ``vu`` ``(N, 2)``.
+    ``scratch`` ``(N, 6)`` holds each robot's α and cos/sin of its fed-back β and of θ; m, ṁ are
+    ``m_tab[bm, tm]``, ``md_tab[bm, tm]``; ``p`` is the ``(7, B, N)`` parameter table (l3, e, b*,
+    v_max, u_max, k, ks). Robot i reads its own row, the rows of its CSR neighbour block and, if
+    it is the leader, m(t).
 
-    Two choices keep this at tens of nanoseconds per robot: everything is indexed element by
-    element (an array view costs more reference counting than the arithmetic), and only four
-    trigonometric calls are made per robot (cos/sin of θ and of the fed-back β; θ+β by the
-    addition formulas).
+    Everything is indexed element by element: an array view in this inner loop costs more
+    reference counting than the arithmetic.
     """
-    n = state.shape[0]
-    # Pass 1: every robot's own α (what it broadcasts to its neighbours).
-    for i in range(n):
-        l3, e, lim = p[0, b, i], p[1, b, i], p[2, b, i]
-        beta_fb = state[i, 3] if internal else min(max(state[i, 3], -lim), lim)
-        ct, st = math.cos(state[i, 2]), math.sin(state[i, 2])
-        cb, sb = math.cos(beta_fb), math.sin(beta_fb)
-        c, s = ct * cb - st * sb, st * cb + ct * sb  # cos, sin of θ + β
-        scratch[i, 0] = state[i, 0] + l3 * ct + e * c
-        scratch[i, 1] = state[i, 1] + l3 * st + e * s
-        scratch[i, 2] = cb
-        scratch[i, 3] = sb
-        scratch[i, 4] = ct
-        scratch[i, 5] = st
-    # Pass 2: robot i's law from its own state, its neighbours' α and (leader only) m(t).
-    for i in range(n):
-        l3, e, lim, vmax, umax, k, ks = (p[0, b, i], p[1, b, i], p[2, b, i], p[3, b, i], p[4, b, i],
-                                         p[5, b, i], p[6, b, i])  # fmt: skip
+    for i in range(scratch.shape[0]):
+        l3, e, vmax, umax, k = p[0, b, i], p[1, b, i], p[3, b, i], p[4, b, i], p[5, b, i]
         gx = 0.0
         gy = 0.0
         for q in range(indptr[i], indptr[i + 1]):
@@ -80,24 +62,109 @@ def _rates(state, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leade
             ax += ff * md_tab[bm, tm, 0]
             ay += ff * md_tab[bm, tm, 1]
         cb, sb, ct, st = scratch[i, 2], scratch[i, 3], scratch[i, 4], scratch[i, 5]
-        c, s = ct * cb - st * sb, st * cb + ct * sb
+        c, s = ct * cb - st * sb, st * cb + ct * sb  # cos, sin of θ + β
         # (v, u) = A⁻¹(θ, β)·α̇ in closed form (det A = e·l3), then the actuator limits.
         v = (c * ax + s * ay) / l3
         u = (-(l3 * s + e * sb * c) * ax + (l3 * c - e * sb * s) * ay) / (e * l3)
-        v = min(max(v, -vmax), vmax)
-        u = min(max(u, -umax), umax)
-        # The car moves with the physical angle sat(β_state); eq. (2) and the anti-windup (19).
+        vu[i, 0] = min(max(v, -vmax), vmax)
+        vu[i, 1] = min(max(u, -umax), umax)
+
+
+@numba.njit(cache=True)
+def _rates(state, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leader, internal, ff_paper,
+           scratch, rate, vu):  # fmt: skip
+    """Closed-loop rates ``rate`` ``(N, 4)`` and inputs ``vu`` of batch entry ``b`` at one RK stage.
+
+    ``state`` ``(N, 4)`` is (x, y, θ, β_state). Four trigonometric calls per robot (cos/sin of θ
+    and of the fed-back β; θ+β by the addition formulas) keep this at tens of nanoseconds.
+    """
+    n = state.shape[0]
+    # Every robot's own α: what it broadcasts to its neighbours.
+    for i in range(n):
+        l3, e, lim = p[0, b, i], p[1, b, i], p[2, b, i]
+        beta_fb = state[i, 3] if internal else min(max(state[i, 3], -lim), lim)
+        ct, st = math.cos(state[i, 2]), math.sin(state[i, 2])
+        cb, sb = math.cos(beta_fb), math.sin(beta_fb)
+        scratch[i, 0] = state[i, 0] + l3 * ct + e * (ct * cb - st * sb)
+        scratch[i, 1] = state[i, 1] + l3 * st + e * (st * cb + ct * sb)
+        scratch[i, 2] = cb
+        scratch[i, 3] = sb
+        scratch[i, 4] = ct
+        scratch[i, 5] = st
+    _law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leader, ff_paper, vu)
+    # The car moves with the physical angle sat(β_state): eq. (2), and the anti-windup (19).
+    for i in range(n):
+        l3, lim, ks = p[0, b, i], p[2, b, i], p[6, b, i]
+        cb, sb, ct, st = scratch[i, 2], scratch[i, 3], scratch[i, 4], scratch[i, 5]
         beta_state = state[i, 3]
         beta = min(max(beta_state, -lim), lim)
         if internal:
             cb, sb = math.cos(beta), math.sin(beta)
+        v = vu[i, 0]
         speed = l3 * cb * v
         rate[i, 0] = speed * ct
         rate[i, 1] = speed * st
         rate[i, 2] = sb * v
-        rate[i, 3] = u - ks * (beta_state - beta)
-        vu[i, 0] = v
-        vu[i, 1] = u
+        rate[i, 3] = vu[i, 1] - ks * (beta_state - beta)
+
+
+@numba.njit(cache=True)
+def _measured_law(pose, alpha, steer_state, m_tab, md_tab, p, indptr, nbr, off, marching, leader, internal,
+                  ff_paper, scratch, vu):  # fmt: skip
+    """The law on a measured state: pose ``(N, 4)`` with the physical β, α ``(N, 2)`` as measured
+    (e.g. a MuJoCo site), the anti-windup state ``(N,)``; m, ṁ are ``m_tab[0, 0]``, ``md_tab[0, 0]``."""
+    for i in range(pose.shape[0]):
+        beta_fb = steer_state[i] if internal else pose[i, 3]
+        scratch[i, 0] = alpha[i, 0]
+        scratch[i, 1] = alpha[i, 1]
+        scratch[i, 2] = math.cos(beta_fb)
+        scratch[i, 3] = math.sin(beta_fb)
+        scratch[i, 4] = math.cos(pose[i, 2])
+        scratch[i, 5] = math.sin(pose[i, 2])
+    _law(scratch, m_tab, md_tab, 0, 0, p, 0, indptr, nbr, off, marching, leader, ff_paper, vu)
+
+
+class CompiledLaw:
+    """:meth:`Controller.command` compiled: the same law (tested to 1e-12) for a control loop.
+
+    One call costs a few microseconds instead of the numpy reference's ~200 µs, which matters in
+    the physics backend where the law runs every control period between MuJoCo steps.
+    """
+
+    def __init__(self, controller: Controller) -> None:
+        self.controller = controller
+        n = controller.num_robots
+        g = controller.graph
+        self._p = _param_table([controller])
+        self._indptr = np.ascontiguousarray(g.indptr, dtype=np.int64)
+        self._nbr = np.ascontiguousarray(g.edges[:, 0], dtype=np.int64)
+        self._off = np.ascontiguousarray(g.offsets[None])
+        c = controller
+        self._flags = (
+            c.mode == "marching",
+            c.leader,
+            c.steer_feedback == "internal",
+            c.feedforward == "paper",
+        )
+        self._m = np.zeros((1, 1, 2))
+        self._md = np.zeros((1, 1, 2))
+        self._scratch = np.empty((n, 6))
+
+    def command(
+        self, pose: np.ndarray, steer_state: np.ndarray, m: np.ndarray, m_dot: np.ndarray, alpha: np.ndarray
+    ) -> np.ndarray:
+        """Limited inputs ``(N, 2)`` (v, u) from the measured pose, anti-windup state and α."""
+        marching, leader, internal, ff_paper = self._flags
+        self._m[0, 0] = m
+        self._md[0, 0] = m_dot
+        vu = np.empty((pose.shape[0], 2))
+        pose, alpha, steer_state = (
+            np.ascontiguousarray(a, dtype=np.float64) for a in (pose, alpha, steer_state)
+        )
+        graph = (self._indptr, self._nbr, self._off)
+        _measured_law(pose, alpha, steer_state, self._m, self._md, self._p, *graph,
+                      marching, leader, internal, ff_paper, self._scratch, vu)  # fmt: skip
+        return vu
 
 
 @numba.njit(cache=True)

@@ -9,6 +9,10 @@ Definitions (per robot i, error ``ε_i(t) = |α_i(t) − α_ref,i(t)|`` in m):
   the last such sample (``None`` if never);
 * ``min_distance``: the smallest distance between two robots' rear-axle midpoints and between
   their control points α over all samples, with when and which robots (1-based).
+* ``physics`` (physics backend only): per-wheel slip statistics, contact normal forces, and the
+  fraction of time each actuator sat at its torque limit.
+
+:func:`compare` summarizes two rollouts of one scenario (``compare.json``).
 """
 
 from __future__ import annotations
@@ -101,7 +105,7 @@ def compute(rollout: Rollout, *, tol: float) -> dict[str, Any]:
             "time": float(t[ti]) if ti >= 0 else None,
             "robots": [a + 1, b + 1] if a >= 0 else None,
         }
-    return {
+    out = {
         "tol": tol,
         "final_error_max": float(err[-1].max()),
         "rms_error_max": max(r["rms_error"] for r in per_robot),
@@ -111,3 +115,74 @@ def compute(rollout: Rollout, *, tol: float) -> dict[str, Any]:
         "min_distance": distances,
         "robots": per_robot,
     }
+    if "wheel_slip" in rollout.extras:
+        out["physics"] = physics_summary(rollout)
+    return out
+
+
+def physics_summary(rollout: Rollout) -> dict[str, Any]:
+    """Per-robot, per-wheel diagnostics of a physics rollout (wheels in the model's order)."""
+    ex = rollout.extras
+    slip, angle, normal = ex["wheel_slip"], np.degrees(ex["wheel_slip_angle"]), ex["wheel_normal_force"]
+    saturated = ex["actuator_saturated"]
+    robots = []
+    for i in range(rollout.num_robots):
+        robots.append(
+            {
+                "robot": i + 1,
+                "slip_rms": np.sqrt(np.mean(slip[:, i] ** 2, axis=0)).tolist(),
+                "slip_max": np.abs(slip[:, i]).max(axis=0).tolist(),
+                "slip_angle_rms_deg": np.sqrt(np.mean(angle[:, i] ** 2, axis=0)).tolist(),
+                "slip_angle_max_deg": np.abs(angle[:, i]).max(axis=0).tolist(),
+                "normal_force_mean": normal[:, i].mean(axis=0).tolist(),
+                "normal_force_min": normal[:, i].min(axis=0).tolist(),
+                "actuator_saturated_fraction": saturated[:, i].mean(axis=0).tolist(),
+            }
+        )
+    return {
+        "slip_rms": float(np.sqrt(np.mean(slip**2))),
+        "slip_angle_rms_deg": float(np.sqrt(np.mean(angle**2))),
+        "wheel_lift_fraction": float((normal <= 0).mean()),
+        "actuator_saturated_fraction": float(saturated.any(axis=-1).mean()),
+        "robots": robots,
+    }
+
+
+def compare(a: Rollout, b: Rollout, *, tol: float) -> dict[str, Any]:
+    """How far rollout ``b`` (physics) strays from ``a`` (kinematic) of the same scenario.
+
+    Both must share the time grid. ``alpha_deviation`` is ``|α_b − α_a|`` per robot (RMS, max,
+    and when the max happens); errors and convergence times are those of :func:`compute`.
+    """
+    if a.t.shape != b.t.shape or not np.allclose(a.t, b.t):
+        raise ValueError("compare: the two rollouts must share their time grid")
+    dev = np.linalg.norm(b.alpha - a.alpha, axis=-1)
+    ma, mb = compute(a, tol=tol), compute(b, tol=tol)
+    robots = []
+    for i in range(a.num_robots):
+        k = int(np.argmax(dev[:, i]))
+        robots.append(
+            {
+                "robot": i + 1,
+                "alpha_deviation_rms": float(np.sqrt(np.mean(dev[:, i] ** 2))),
+                "alpha_deviation_max": float(dev[k, i]),
+                "alpha_deviation_max_time": float(a.t[k]),
+                "final_error": [ma["robots"][i]["final_error"], mb["robots"][i]["final_error"]],
+                "convergence_time": [
+                    ma["robots"][i]["convergence_time"],
+                    mb["robots"][i]["convergence_time"],
+                ],
+            }
+        )
+    out = {
+        "backends": ["kinematic", "physics"],
+        "alpha_deviation_rms": float(np.sqrt(np.mean(dev**2))),
+        "alpha_deviation_max": float(dev.max()),
+        "convergence_time": [ma["convergence_time"], mb["convergence_time"]],
+        "last_saturated_time": [ma["last_saturated_time"], mb["last_saturated_time"]],
+        "final_error_max": [ma["final_error_max"], mb["final_error_max"]],
+        "robots": robots,
+    }
+    if "physics" in mb:
+        out["physics"] = {k: v for k, v in mb["physics"].items() if k != "robots"}
+    return out

@@ -16,7 +16,7 @@ from carform_mj.control import sat
 from carform_mj.rollout import Rollout
 from carform_mj.scenario import REPO_DIR, Scenario
 
-BACKENDS = ("kinematic",)
+BACKENDS = ("kinematic", "physics")
 
 
 def reference(scenario: Scenario, t: np.ndarray, alpha: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -38,16 +38,23 @@ def reference(scenario: Scenario, t: np.ndarray, alpha: np.ndarray) -> tuple[np.
 def make_rollout(
     scenario: Scenario,
     t: np.ndarray,
-    state: np.ndarray,
+    pose: np.ndarray,
+    steer_state: np.ndarray,
     control: np.ndarray,
+    *,
+    alpha: np.ndarray | None = None,
     extras: dict[str, np.ndarray] | None = None,
 ) -> Rollout:
-    """Assemble the rollout contract from recorded ``state`` ``(T, N, 4)`` (last column the
-    anti-windup steering state) and applied ``control`` ``(T, N, 2)``."""
-    limit = scenario.vehicle_array("steer_limit")
-    pose = state.copy()
-    pose[..., 3] = sat(state[..., 3], limit)
-    alpha = kinematics.alpha(pose, scenario.vehicle_array("l3"), scenario.vehicle_array("e"))
+    """Assemble the rollout contract from what a backend recorded.
+
+    Args:
+        t: ``(T,)``; pose: ``(T, N, 4)`` with the physical steering angle; steer_state: ``(T, N)``
+            anti-windup state; control: ``(T, N, 2)`` applied (v, u).
+        alpha: ``(T, N, 2)`` measured control points; computed from ``pose`` by eq. (6) if omitted.
+        extras: backend diagnostics.
+    """
+    if alpha is None:
+        alpha = kinematics.alpha(pose, scenario.vehicle_array("l3"), scenario.vehicle_array("e"))
     ref, alpha_ref = reference(scenario, t, alpha)
     return Rollout(
         t=t,
@@ -56,8 +63,8 @@ def make_rollout(
         control=control,
         ref=ref,
         alpha_ref=alpha_ref,
-        steer_state=state[..., 3].copy(),
-        steer_limit=limit,
+        steer_state=steer_state,
+        steer_limit=scenario.vehicle_array("steer_limit"),
         extras=extras or {},
     )
 
@@ -68,6 +75,10 @@ def simulate(
     """Roll the scenario out on ``backend`` and return the recorded :class:`Rollout`."""
     if backend not in BACKENDS:
         raise ValueError(f"backend: {backend!r} is not available; use one of {BACKENDS}")
+    if backend == "physics":
+        from carform_mj import physics  # imports mujoco: only when asked for
+
+        return physics.simulate(scenario, progress=progress)
     result = kinematic.simulate(
         scenario.controller(),
         scenario.trajectory,
@@ -77,19 +88,27 @@ def simulate(
         record_dt=scenario.sim.record_dt,
         progress=progress,
     )
-    return make_rollout(scenario, result.t, result.state[0], result.control[0])
+    state = result.state[0]
+    pose = state.copy()
+    pose[..., 3] = sat(state[..., 3], scenario.vehicle_array("steer_limit"))
+    return make_rollout(scenario, result.t, pose, state[..., 3].copy(), result.control[0])
 
 
-def versions() -> dict[str, str]:
+def versions(backend: str = "kinematic") -> dict[str, str]:
     """Versions of the software that produced a result (written into metrics.json)."""
     import numba
 
-    return {
+    out = {
         "carform_mj": carform_mj.__version__,
         "python": platform.python_version(),
         "numpy": np.__version__,
         "numba": numba.__version__,
     }
+    if backend == "physics":
+        import mujoco
+
+        out["mujoco"] = mujoco.__version__
+    return out
 
 
 @dataclass
@@ -107,6 +126,66 @@ def default_out_dir(scenario: Scenario) -> Path:
     return REPO_DIR / "renders" / scenario.name
 
 
+def summarize(scenario: Scenario, rollout: Rollout, backend: str, error: str | None = None) -> dict[str, Any]:
+    """``metrics.json`` content: :func:`metrics.compute` plus provenance (and the error, if any)."""
+    summary = metrics.compute(rollout, tol=scenario.metrics.tol)
+    summary.update(
+        scenario=scenario.name,
+        scenario_table=scenario.table,
+        backend=backend,
+        seed=scenario.seed,
+        versions=versions(backend),
+        interpretation={
+            "feedforward": scenario.control.feedforward,
+            "steer_feedback": scenario.control.steer_feedback,
+        },
+        completed=error is None,
+        error=error,
+    )
+    return summary
+
+
+def write_outputs(
+    scenario: Scenario,
+    rollout: Rollout,
+    out_dir: Path,
+    backend: str,
+    *,
+    plots: bool,
+    error: str | None = None,
+) -> tuple[dict[str, Any], list[Path]]:
+    """Write ``rollout.npz``, ``metrics.json`` and the figures; the rollout first, so that a later
+    failure (plotting) never loses the simulation."""
+    files = [rollout.save(out_dir / "rollout.npz")]
+    summary = summarize(scenario, rollout, backend, error)
+    files.append(io.write_json(out_dir / "metrics.json", summary))
+    if plots and len(rollout.t) > 1:
+        from carform_mj import plots as plots_mod
+
+        files += plots_mod.write_figures(
+            rollout,
+            out_dir,
+            name=scenario.name,
+            mode=scenario.control.mode,
+            leader=_leader(scenario),
+            wheelbase=scenario.vehicle_array("l3"),
+            half_track=scenario.vehicle_array("l1"),
+        )
+    return summary, files
+
+
+def _leader(scenario: Scenario) -> int | None:
+    return scenario.control.leader if scenario.control.mode == "marching" else None
+
+
+class SimulationError(RuntimeError):
+    """A rollout stopped early (e.g. a MuJoCo warning); what it recorded was written to ``out_dir``."""
+
+    def __init__(self, message: str, out_dir: Path) -> None:
+        super().__init__(message)
+        self.out_dir = out_dir
+
+
 def run(
     scenario: Scenario,
     *,
@@ -117,36 +196,58 @@ def run(
 ) -> RunResult:
     """Simulate, then write ``rollout.npz``, ``metrics.json`` and (optionally) the figures.
 
-    Each file is written atomically, the rollout first, so an error while plotting never loses
-    the simulation.
+    Each file is written atomically. If the physics backend stops early, the samples it recorded
+    are written all the same (``metrics.json`` has ``completed: false`` and the error) and a
+    :class:`SimulationError` is raised.
     """
     out_dir = Path(out_dir) if out_dir is not None else default_out_dir(scenario)
-    rollout = simulate(scenario, backend, progress=progress)
-    files = [rollout.save(out_dir / "rollout.npz")]
-    summary = metrics.compute(rollout, tol=scenario.metrics.tol)
-    summary.update(
-        scenario=scenario.name,
-        scenario_table=scenario.table,
-        backend=backend,
-        seed=scenario.seed,
-        versions=versions(),
-        interpretation={
-            "feedforward": scenario.control.feedforward,
-            "steer_feedback": scenario.control.steer_feedback,
-        },
-    )
-    files.append(io.write_json(out_dir / "metrics.json", summary))
+    try:
+        rollout = simulate(scenario, backend, progress=progress)
+    except RuntimeError as err:
+        partial = getattr(err, "rollout", None)
+        if partial is None:
+            raise
+        write_outputs(scenario, partial, out_dir, backend, plots=plots, error=str(err))
+        raise SimulationError(
+            f"{err}; the {partial.t[-1]:.2f} s recorded before are in {out_dir}", out_dir
+        ) from err
+    summary, files = write_outputs(scenario, rollout, out_dir, backend, plots=plots)
+    return RunResult(out_dir=out_dir, rollout=rollout, metrics=summary, files=files)
+
+
+def compare(
+    scenario: Scenario,
+    *,
+    out_dir: Path | None = None,
+    plots: bool = True,
+    progress: Callable[[str, float], None] | None = None,
+) -> dict[str, Any]:
+    """Run the scenario on both backends from the same initial state and compare them.
+
+    Writes ``kinematic/`` and ``physics/`` (each a full :func:`run` output), ``compare.json`` and
+    the overlay figures ``NAME_compare_*.png`` into ``out_dir`` (default
+    ``renders/NAME/compare/``). The physics cars cannot exceed their wheel-speed limit, so a robot
+    without ``max_speed`` gets the physics model's effective bound in the kinematic run too, so
+    that the comparison isolates what actuator and contact dynamics add (recorded in
+    ``compare.json`` as ``kinematic_max_speed``).
+    """
+    from carform_mj import physics
+
+    out_dir = Path(out_dir) if out_dir is not None else default_out_dir(scenario) / "compare"
+    speed = physics.effective_max_speed(scenario)
+    kin_scenario = scenario.replace(robots=[{**r, "max_speed": float(s)} for r, s in zip(
+        scenario.table["robots"], speed, strict=True)])  # fmt: skip
+    results = {}
+    for backend, sc in (("kinematic", kin_scenario), ("physics", scenario)):
+        step = None if progress is None else (lambda t, b=backend: progress(b, t))
+        results[backend] = run(sc, backend=backend, out_dir=out_dir / backend, plots=plots, progress=step)
+    kin, phy = results["kinematic"].rollout, results["physics"].rollout
+    summary = metrics.compare(kin, phy, tol=scenario.metrics.tol)
+    summary.update(scenario=scenario.name, kinematic_max_speed=speed.tolist())
+    io.write_json(out_dir / "compare.json", summary)
     if plots:
         from carform_mj import plots as plots_mod
 
-        leader = scenario.control.leader if scenario.control.mode == "marching" else None
-        files += plots_mod.write_figures(
-            rollout,
-            out_dir,
-            name=scenario.name,
-            mode=scenario.control.mode,
-            leader=leader,
-            wheelbase=scenario.vehicle_array("l3"),
-            half_track=scenario.vehicle_array("l1"),
-        )
-    return RunResult(out_dir=out_dir, rollout=rollout, metrics=summary, files=files)
+        plots_mod.write_comparison_figures(kin, phy, out_dir, name=scenario.name, mode=scenario.control.mode,
+                                           leader=_leader(scenario))  # fmt: skip
+    return summary

@@ -27,10 +27,18 @@ REPO_DIR = Path(__file__).resolve().parent.parent
 SCENARIOS_DIR = REPO_DIR / "scenarios"
 MODELS = ("tricycle", "ackermann")
 DEFAULT_WHEEL_RADIUS = 0.35  # [m]
+DEFAULT_WHEEL_TORQUE = 400.0  # [N·m], the models' servo forcerange (models/README.md)
+DRIVES = ("front", "rear")
 MAX_RECORDED = 2e8  # robot-samples in one rollout (~6 GB of float64 state)
 MAX_STEPS = 1e10  # integration steps of one rollout
 TOP_KEYS = ("name", "description", "duration", "seed", "vehicle", "control", "trajectory", "formation",
-            "robots", "sim", "metrics")  # fmt: skip
+            "robots", "sim", "physics", "metrics")  # fmt: skip
+
+
+def is_multiple(value: float, step: float) -> bool:
+    """Whether ``value`` is a whole, positive multiple of ``step`` (to 1e-9 relative)."""
+    ratio = round(value / step)
+    return ratio >= 1 and math.isclose(ratio * step, value, rel_tol=1e-9)
 
 
 @dataclass(frozen=True)
@@ -42,8 +50,12 @@ class Vehicle:
         l1: half rear track [m]; l3: wheelbase [m]; e: control point ahead of the front wheel [m].
         wheel_radius: [m].
         steer_limit: b* [rad] or ``None`` for no saturation.
-        max_speed: bound on the front-wheel speed l3·|v| [m/s], ``None`` for none.
+        max_speed: bound on the front-wheel speed l3·|v| [m/s], ``None`` for none (the physics
+            backend then keeps the model's wheel-speed limit, 40 rad/s).
         max_steer_rate: bound on |u| = |β̇| [rad/s], ``None`` for none.
+        max_wheel_torque: wheel-motor torque limit [N·m] (physics backend).
+        drive: ``"front"`` | ``"rear"`` driven wheels (physics backend); ``None`` for the model's
+            own (front for the tricycle, rear for the Ackermann car).
     """
 
     model: str = "tricycle"
@@ -54,8 +66,11 @@ class Vehicle:
     steer_limit: float | None = None
     max_speed: float | None = None
     max_steer_rate: float | None = None
+    max_wheel_torque: float = DEFAULT_WHEEL_TORQUE
+    drive: str | None = None
 
-    KEYS = ("model", "l1", "l3", "e", "wheel_radius", "steer_limit", "max_speed", "max_steer_rate")
+    KEYS = ("model", "l1", "l3", "e", "wheel_radius", "steer_limit", "max_speed", "max_steer_rate",
+            "max_wheel_torque", "drive")  # fmt: skip
 
     @classmethod
     def from_config(cls, table: Mapping[str, Any], where: str, base: Vehicle | None = None) -> Vehicle:
@@ -71,6 +86,10 @@ class Vehicle:
             steer_limit=cfg.get_float(table, "steer_limit", where, base.steer_limit, positive=True),
             max_speed=cfg.get_float(table, "max_speed", where, base.max_speed, positive=True),
             max_steer_rate=cfg.get_float(table, "max_steer_rate", where, base.max_steer_rate, positive=True),
+            max_wheel_torque=cfg.get_float(
+                table, "max_wheel_torque", where, base.max_wheel_torque, positive=True
+            ),
+            drive=cfg.get_str(table, "drive", where, base.drive, choices=DRIVES),
         )
         if v["steer_limit"] is not None and v["steer_limit"] >= math.pi / 2:
             raise cfg.key_error(
@@ -125,12 +144,44 @@ class SimConfig:
         cfg.check_keys(table, cls.KEYS, where)
         dt = cfg.get_float(table, "dt", where, cls.dt, positive=True, maximum=1.0)
         record_dt = cfg.get_float(table, "record_dt", where, cls.record_dt, positive=True)
-        every = round(record_dt / dt)
-        if every < 1 or not math.isclose(every * dt, record_dt, rel_tol=1e-9):
+        if not is_multiple(record_dt, dt):
             raise cfg.key_error(
                 where, "record_dt", f"must be a whole multiple of sim.dt = {dt}, got {record_dt}"
             )
         return cls(dt=dt, record_dt=record_dt)
+
+
+@dataclass(frozen=True)
+class PhysicsConfig:
+    """``[physics]``: the MuJoCo backend's timestep, control period and tyre friction.
+
+    Attributes:
+        timestep: MuJoCo step [s] (2 ms: models/README.md says why it is stable).
+        control_dt: period of the controller [s], a multiple of ``timestep``; the law runs on the
+            measured state and its command is held until the next period (docs/physics.md).
+        friction: tyre–floor sliding friction coefficient.
+    """
+
+    timestep: float = 0.002
+    control_dt: float = 0.02
+    friction: float = 1.0
+
+    KEYS = ("timestep", "control_dt", "friction")
+
+    @classmethod
+    def from_config(cls, table: Mapping[str, Any], where: str = "physics") -> PhysicsConfig:
+        cfg.check_keys(table, cls.KEYS, where)
+        timestep = cfg.get_float(table, "timestep", where, cls.timestep, positive=True, maximum=0.01)
+        control_dt = cfg.get_float(table, "control_dt", where, cls.control_dt, positive=True, maximum=1.0)
+        if not is_multiple(control_dt, timestep):
+            raise cfg.key_error(
+                where, "control_dt", f"{control_dt} must be a whole multiple of physics.timestep = {timestep}"
+            )
+        return cls(
+            timestep=timestep,
+            control_dt=control_dt,
+            friction=cfg.get_float(table, "friction", where, cls.friction, positive=True),
+        )
 
 
 @dataclass(frozen=True)
@@ -161,6 +212,7 @@ class Scenario:
     trajectory: traj.Trajectory | None
     graph: FormationGraph
     sim: SimConfig
+    physics: PhysicsConfig
     metrics: MetricsConfig
     table: Mapping[str, Any]
     source: Path | None = None
@@ -273,6 +325,7 @@ def from_table(table: Mapping[str, Any], *, source: Path | None = None) -> Scena
         raise cfg.key_error(
             "sim", "dt", f"{duration / sim.dt:.3g} steps for {duration} s (limit {MAX_STEPS:.0e}); raise it"
         )
+    physics = PhysicsConfig.from_config(table.get("physics", {}))
     metrics = MetricsConfig.from_config(table.get("metrics", {}))
     return Scenario(
         name=name,
@@ -285,6 +338,7 @@ def from_table(table: Mapping[str, Any], *, source: Path | None = None) -> Scena
         trajectory=trajectory,
         graph=graph,
         sim=sim,
+        physics=physics,
         metrics=metrics,
         table=dict(table),
         source=source,

@@ -519,48 +519,60 @@ def _knuckle_angles(index: WorldIndex, beta: np.ndarray) -> np.ndarray:
     return kinematics.ackermann_angles(beta, index.l1, index.l3)
 
 
-def _beta(index: WorldIndex, knuckles: np.ndarray) -> np.ndarray:
-    """(Virtual) steering angles (N,) of steering joint angles (N, S)."""
+def steering_angle(index: WorldIndex, knuckles: np.ndarray) -> np.ndarray:
+    """(Virtual) steering angles ``(..., N)`` of steering joint angles ``(..., N, S)``."""
     if index.model == "tricycle":
-        return knuckles[:, 0]
-    return kinematics.ackermann_beta(knuckles[:, 0], knuckles[:, 1], index.l1, index.l3)
+        return knuckles[..., 0]
+    return kinematics.ackermann_beta(knuckles[..., 0], knuckles[..., 1], index.l1, index.l3)
 
 
-def measured_pose(model: mujoco.MjModel, data: mujoco.MjData, index: WorldIndex) -> np.ndarray:
-    """Pose ``(x, y, θ, β)`` of every robot, shape (N, 4), at ``data.time``.
+def pose_from_qpos(index: WorldIndex, qpos: np.ndarray) -> np.ndarray:
+    """Pose ``(x, y, θ, β)`` of every robot, shape ``(..., N, 4)``, from ``qpos`` ``(..., nq)``.
 
     ``(x, y)`` and the heading θ (the yaw of the chassis quaternion, in (−π, π]) come from the free
     joint, whose body frame is the rear-axle midpoint; β from the steering joint (Ackermann: the
-    virtual angle of the two knuckles, :func:`carform_mj.kinematics.ackermann_beta`). Everything is read from
-    ``data.qpos``, so the pose is current right after ``mj_step`` too. ``model`` is not needed
-    today; it is taken so that every helper has mujoco's ``(model, data)`` order.
+    virtual angle of the two knuckles, :func:`carform_mj.kinematics.ackermann_beta`). Works on one
+    state or on a recorded sequence of them.
     """
-    del model  # see the docstring
-    free = data.qpos[index.free_qpos[:, None] + np.arange(7)]  # (N, 7): x, y, z, qw, qx, qy, qz
-    pose = np.empty((index.num_robots, 4))
-    pose[:, :2] = free[:, :2]
-    w, qx, qy, qz = free[:, 3:].T
+    free = qpos[..., index.free_qpos[:, None] + np.arange(7)]  # (..., N, 7): x, y, z, qw, qx, qy, qz
+    w, qx, qy, qz = free[..., 3], free[..., 4], free[..., 5], free[..., 6]
+    pose = np.empty((*free.shape[:-1], 4))
+    pose[..., :2] = free[..., :2]
     # Yaw of the quaternion; this form is exact for any norm, not only for unit quaternions.
-    pose[:, 2] = np.arctan2(2 * (w * qz + qx * qy), w * w + qx * qx - qy * qy - qz * qz)
-    pose[:, 3] = _beta(index, data.qpos[index.steer_qpos])
+    pose[..., 2] = np.arctan2(2 * (w * qz + qx * qy), w * w + qx * qx - qy * qy - qz * qz)
+    pose[..., 3] = steering_angle(index, qpos[..., index.steer_qpos])
     return pose
 
 
-def measured_alpha(model: mujoco.MjModel, data: mujoco.MjData, index: WorldIndex) -> np.ndarray:
+def measured_pose(model: mujoco.MjModel, data: mujoco.MjData, index: WorldIndex) -> np.ndarray:
+    """Pose ``(x, y, θ, β)`` of every robot, shape (N, 4), at ``data.time`` (:func:`pose_from_qpos`).
+
+    Read from ``data.qpos``, so the pose is current right after ``mj_step`` too. ``model`` is not
+    needed today; it is taken so that every helper has mujoco's ``(model, data)`` order.
+    """
+    del model  # see the docstring
+    return pose_from_qpos(index, data.qpos)
+
+
+def measured_alpha(
+    model: mujoco.MjModel, data: mujoco.MjData, index: WorldIndex, *, refresh: bool = True
+) -> np.ndarray:
     """Control point α of every robot, shape (N, 2), from its site, at ``data.time``.
 
     Tricycle: the ``alpha`` site on the steering knuckle (at wheel-centre height; x, y are α).
     Ackermann: the ``front_axle`` site plus ``e·(cos(θ+β), sin(θ+β))`` with the measured virtual β.
-    Runs ``mj_kinematics`` first, because ``mj_step`` leaves ``site_xpos`` at the start of the
-    step; it recomputes positions only and changes neither the state nor the next step.
+    ``mj_step`` leaves ``site_xpos`` at the start of the step, so by default this runs
+    ``mj_kinematics`` first (positions only; the state and the next step are unchanged). Pass
+    ``refresh=False`` when the caller already ran it at this state.
     """
-    mujoco.mj_kinematics(model, data)
-    alpha = data.site_xpos[index.alpha_site, :2].copy()
-    if np.any(index.alpha_offset):
-        pose = measured_pose(model, data, index)
-        heading = pose[:, 2] + pose[:, 3]
-        alpha += index.alpha_offset[:, None] * np.stack([np.cos(heading), np.sin(heading)], axis=1)
-    return alpha
+    if refresh:
+        mujoco.mj_kinematics(model, data)
+    alpha = data.site_xpos[index.alpha_site, :2]
+    if index.model == "tricycle":
+        return alpha.copy()
+    pose = measured_pose(model, data, index)
+    heading = pose[:, 2] + pose[:, 3]
+    return alpha + index.alpha_offset[:, None] * np.stack([np.cos(heading), np.sin(heading)], axis=1)
 
 
 def wheel_rates(index: WorldIndex, beta: ArrayLike, knuckles: ArrayLike) -> np.ndarray:
@@ -579,11 +591,11 @@ def wheel_rates(index: WorldIndex, beta: ArrayLike, knuckles: ArrayLike) -> np.n
     """
     beta = np.asarray(beta, dtype=np.float64)[:, None]
     knuckles = np.asarray(knuckles, dtype=np.float64)
-    px, py = index.wheel_xy[..., 0], index.wheel_xy[..., 1]
-    vx = index.l3[:, None] * np.cos(beta) - py * np.sin(beta)
-    vy = px * np.sin(beta)
-    steered = index.wheel_steer >= 0
-    delta = np.where(steered, knuckles[:, np.maximum(index.wheel_steer, 0)], 0.0)
+    sb, cb = np.sin(beta), np.cos(beta)
+    vx = index.l3[:, None] * cb - index.wheel_xy[..., 1] * sb
+    vy = index.wheel_xy[..., 0] * sb
+    # A fixed wheel (wheel_steer −1) has heading 0: multiplying by the mask keeps this branch-free.
+    delta = knuckles[:, np.maximum(index.wheel_steer, 0)] * (index.wheel_steer >= 0)
     return (vx * np.cos(delta) + vy * np.sin(delta)) / index.wheel_radius[:, None]
 
 
@@ -625,21 +637,25 @@ def apply_inputs(
             f"v, beta_cmd: expected shapes ({n},) for {n} robots, got {v.shape} and {beta_cmd.shape}"
         )
 
-    target = np.clip(beta_cmd, -index.steer_limit, index.steer_limit)
+    # np.minimum/np.maximum rather than np.clip: this runs every control period and clip's
+    # argument handling costs more than the arithmetic on a few robots.
+    target = np.minimum(np.maximum(beta_cmd, -index.steer_limit), index.steer_limit)
     rate_limited = np.isfinite(index.max_steer_rate)
-    if np.any(rate_limited):
+    if rate_limited.any():
         if dt is None or not dt > 0:
             raise ValueError(f"dt: give the control period (> 0) when a robot has max_steer_rate, got {dt!r}")
-        previous = _beta(index, data.ctrl[index.steer_actuator])
+        previous = steering_angle(index, data.ctrl[index.steer_actuator])
         step = index.max_steer_rate * dt
-        target = np.where(rate_limited, previous + np.clip(target - previous, -step, step), target)
+        limited = previous + np.minimum(np.maximum(target - previous, -step), step)
+        target = np.where(rate_limited, limited, target)
     data.ctrl[index.steer_actuator] = _knuckle_angles(index, target)
 
     knuckles = data.qpos[index.steer_qpos]
-    rates = wheel_rates(index, _beta(index, knuckles), knuckles)
-    peak = np.max(np.abs(rates) * index.driven, axis=1) * np.abs(v)
+    rates = wheel_rates(index, steering_angle(index, knuckles), knuckles)
+    peak = np.abs(rates * index.driven).max(axis=1) * np.abs(v)
     over = peak > index.max_wheel_speed
     v_applied = v.copy()
-    v_applied[over] *= index.max_wheel_speed[over] / peak[over]
+    if over.any():
+        v_applied[over] *= index.max_wheel_speed[over] / peak[over]
     data.ctrl[index.wheel_actuator] = rates * v_applied[:, None]
     return np.stack([v_applied, target], axis=1)

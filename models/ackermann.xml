@@ -39,7 +39,13 @@
       </default>
       <!-- Knuckle hinges: no joint limit by default, as in tricycle.xml. -->
       <default class="steer">
-        <joint type="hinge" axis="0 0 1" armature="0.5"/>
+        <!--
+          Steering stop (robot_spec sets the range to +-b* when the scenario has a limit): solreflimit
+          5 ms (MuJoCo's default 20 ms; >= 2 timesteps stays stable) and solimplimit 0.99-0.999 make
+          it stiff, so a wheel swung into it overshoots b* by at most ~1.5 mrad, for a few samples
+          (paper Sim 2: 4 of 25 001 samples above 0.1 mrad).
+        -->
+        <joint type="hinge" axis="0 0 1" armature="0.5" solreflimit="0.005 1" solimplimit="0.99 0.999 0.001"/>
         <position kp="600" kv="60" forcerange="-300 300"/>
       </default>
     </default>
