@@ -206,7 +206,9 @@ def _warning_message(model: mujoco.MjModel, data: mujoco.MjData, t: float) -> st
         ):
             name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, int(model.dof_jntid[info])) or "?"
             robot, _, joint = name.partition("/")
-            where = f" at {robot.replace('car', 'robot ')} (0-based car prefix {robot}/), joint {joint!r}"
+            # Robots are numbered from 1 (files, metrics, messages); the prefix car{i}/ is 0-based.
+            number = f"robot {int(robot[3:]) + 1}" if robot[3:].isdigit() else robot
+            where = f" at {number} (car prefix {robot}/), joint {joint!r}"
             break
     return (
         f"physics: MuJoCo warning {', '.join(kinds)} at t = {t:.3f} s{where}; the state was not "
@@ -226,6 +228,17 @@ def simulate(scenario: Scenario, *, progress: Callable[[float], None] | None = N
         PhysicsError: on any MuJoCo warning, with the samples recorded so far.
         ValueError: for a scenario the physics backend cannot build.
     """
+    # MuJoCo's default handler would print each warning to stderr and append it to MUJOCO_LOG.TXT
+    # in the working directory; the run reports it itself (data.warning -> PhysicsError).
+    previous = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(lambda message: None)
+    try:
+        return _simulate(scenario, progress)
+    finally:
+        mujoco.set_mju_user_warning(previous)
+
+
+def _simulate(scenario: Scenario, progress: Callable[[float], None] | None) -> Rollout:
     sim, phys = scenario.sim, scenario.physics
     if not is_multiple(sim.record_dt, phys.timestep):
         raise ValueError(
