@@ -124,6 +124,17 @@ def _measured_law(pose, alpha, steer_state, m_tab, md_tab, p, indptr, nbr, off, 
     _law(scratch, m_tab, md_tab, 0, 0, p, 0, indptr, nbr, off, marching, leader, ff_paper, vu)
 
 
+@numba.njit(cache=True)
+def _anti_windup_euler(steer_state, vu, p, dt, out_state, out_target):
+    """One explicit-Euler step of eq. (19) per robot, and the saturated servo target."""
+    for i in range(steer_state.shape[0]):
+        lim, ks = p[2, 0, i], p[6, 0, i]
+        s = steer_state[i]
+        s_new = s + dt * (vu[i, 1] - ks * (s - min(max(s, -lim), lim)))
+        out_state[i] = s_new
+        out_target[i] = min(max(s_new, -lim), lim)
+
+
 class CompiledLaw:
     """:meth:`Controller.command` compiled: the same law (tested to 1e-12) for a control loop.
 
@@ -165,6 +176,25 @@ class CompiledLaw:
         _measured_law(pose, alpha, steer_state, self._m, self._md, self._p, *graph,
                       marching, leader, internal, ff_paper, self._scratch, vu)  # fmt: skip
         return vu
+
+    def step(
+        self,
+        pose: np.ndarray,
+        steer_state: np.ndarray,
+        m: np.ndarray,
+        m_dot: np.ndarray,
+        alpha: np.ndarray,
+        dt: float,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One control period: the inputs ``(N, 2)``, the anti-windup state after ``dt`` (explicit
+        Euler of eq. 19, as ``control.steer_state_rate``) and the servo target ``sat`` of it."""
+        vu = self.command(pose, steer_state, m, m_dot, alpha)
+        new_state = np.empty(vu.shape[0])
+        target = np.empty(vu.shape[0])
+        _anti_windup_euler(
+            np.ascontiguousarray(steer_state, dtype=np.float64), vu, self._p, dt, new_state, target
+        )
+        return vu, new_state, target
 
 
 @numba.njit(cache=True)

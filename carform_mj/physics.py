@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from carform_mj import control, kinematics, world
+from carform_mj import kinematics, world
 from carform_mj.kinematic import CompiledLaw
 from carform_mj.rollout import Rollout
 from carform_mj.scenario import Scenario, is_multiple
@@ -274,19 +274,11 @@ def _simulate(scenario: Scenario, progress: Callable[[float], None] | None) -> R
                 alpha = kinematics.alpha(fb, ctrl.l3, ctrl.e)
             else:
                 alpha = world.measured_alpha(model, data, index, refresh=False)
-            command = law.command(pose, steer_state, m_tab[k], md_tab[k], alpha)
-            # Explicit Euler of eq. (19) over the coming period; the servo tracks the saturated state.
-            steer_state = steer_state + phys.control_dt * control.steer_state_rate(
-                steer_state, command[:, 1], ctrl.steer_limit, ctrl.ks
+            # The law, then eq. (19) over the coming period; the servo tracks the saturated state.
+            command, steer_state, target = law.step(
+                pose, steer_state, m_tab[k], md_tab[k], alpha, phys.control_dt
             )
-            applied = world.apply_inputs(
-                model,
-                data,
-                index,
-                command[:, 0],
-                control.sat(steer_state, ctrl.steer_limit),
-                dt=phys.control_dt,
-            )
+            applied = world.apply_inputs(model, data, index, command[:, 0], target, dt=phys.control_dt)
             command[:, 0] = applied[:, 0]
             target = applied[:, 1]
         if step % per_record == 0:
@@ -298,9 +290,8 @@ def _simulate(scenario: Scenario, progress: Callable[[float], None] | None) -> R
         nxt = min((step // per_control + 1) * per_control, (step // per_record + 1) * per_record, total)
         mujoco.mj_step(model, data, nstep=nxt - step)
         step = nxt
+        # A non-finite state raises BADQPOS/BADQVEL/BADQACC, so the warnings cover divergence too.
         message = _warning_message(model, data, step * phys.timestep)
-        if message is None and not np.isfinite(data.qpos).all():
-            message = f"physics: the state became non-finite at t = {step * phys.timestep:.3f} s"
         if message is not None:
             raise PhysicsError(message, recorder.rollout(scenario, sim.record_dt))
     if progress is not None:
