@@ -1,0 +1,140 @@
+"""dm_control composer environments of the project's cars: ``formation`` and ``marching``.
+
+>>> from carform_mj import envs
+>>> env = envs.load("marching", scenario="paper_marching_saturated", random_state=0)
+>>> policy = envs.PaperController(env)
+>>> time_step = env.reset()
+>>> while not time_step.last():
+...     time_step = env.step(policy(time_step))
+
+See ``docs/envs.md`` for the observations, actions, reward, termination, the gymnasium and
+PettingZoo adapters (optional extra ``gym``) and rendering.
+"""
+
+from __future__ import annotations
+
+import inspect
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from dm_control import composer
+
+from carform_mj import scenario as scenario_mod
+from carform_mj.envs._defaults import default_scenario
+from carform_mj.envs.actuation import InputLayer
+from carform_mj.envs.arena import CarformArena
+from carform_mj.envs.policy import PaperController
+from carform_mj.envs.robot import CarLikeRobot, CarLikeRobotObservables
+from carform_mj.envs.tasks import ACTION_MODES, Formation, Marching
+from carform_mj.scenario import Scenario
+
+__all__ = [
+    "ACTION_MODES",
+    "TASKS",
+    "CarLikeRobot",
+    "CarLikeRobotObservables",
+    "CarformArena",
+    "Formation",
+    "InputLayer",
+    "Marching",
+    "PaperController",
+    "gym_env",
+    "load",
+    "parallel_env",
+]
+
+_TASK_CLASSES = {"formation": Formation, "marching": Marching}
+TASKS: tuple[str, ...] = tuple(_TASK_CLASSES)
+"""Names accepted by :func:`load`."""
+
+# composer.Environment arguments that load() passes through, with its own defaults. legacy_step is
+# not among them: the observables read site positions that only legacy stepping keeps current.
+_ENV_DEFAULTS: dict[str, Any] = {
+    "raise_exception_on_physics_error": False,
+    "strip_singleton_obs_buffer_dim": True,
+    "recompile_mjcf_every_episode": False,
+    "max_reset_attempts": 1,
+    "fixed_initial_state": False,
+}
+_TASK_KEYS = tuple(
+    name for name in inspect.signature(Formation.__init__).parameters if name not in ("self", "scenario")
+)
+
+
+def load(
+    task_name: str,
+    *,
+    scenario: str | Path | Scenario | None = None,
+    num_robots: int | None = None,
+    random_state: int | np.random.RandomState | None = None,
+    **overrides: Any,
+) -> composer.Environment:
+    """A ``composer.Environment`` of the task ``task_name`` (one of :data:`TASKS`), like ``suite.load``.
+
+    Args:
+        task_name: ``"formation"`` or ``"marching"``.
+        scenario: a scenario name or path (``carform_mj.scenario.load``) or a :class:`Scenario`,
+            whose ``control.mode`` must be the task's; ``None`` for the task's default
+            (``_defaults.py``: ``paper_marching_saturated`` / ``formation_hexagon``, or a generated
+            scenario of ``num_robots`` robots).
+        num_robots: robots of the default scenario; with a given scenario it must match it.
+        random_state: seed or ``RandomState`` of the initial-state noise (same seed, same episodes).
+        **overrides: task options (``time_limit``, ``action_mode``, ``reward_scale``,
+            ``position_noise``, ``heading_noise``, ``steer_noise``, ``steer_rate_bound``, ``markers``:
+            :class:`carform_mj.envs.tasks._CarformTask`) and ``composer.Environment`` options
+            (``raise_exception_on_physics_error``, default ``False``: a MuJoCo warning -- a diverging
+            or invalid state -- ends the episode with reward 0 and discount 0 and the next step
+            resets, logged as a warning; ``True`` raises ``dm_control.rl.control.PhysicsError``
+            instead; also ``strip_singleton_obs_buffer_dim`` (default ``True``),
+            ``recompile_mjcf_every_episode`` (default ``False``), ``max_reset_attempts``,
+            ``fixed_initial_state``).
+
+    Raises:
+        ValueError: for an unknown task, a scenario of the other mode, or mismatched num_robots.
+        TypeError: for an unknown override.
+    """
+    if task_name not in _TASK_CLASSES:
+        raise ValueError(f"task_name: {task_name!r} is not known; use one of {TASKS}")
+    unknown = sorted(set(overrides) - set(_TASK_KEYS) - set(_ENV_DEFAULTS))
+    if unknown:
+        raise TypeError(
+            f"load: unknown option(s) {', '.join(unknown)}; task options: {', '.join(_TASK_KEYS)}; "
+            f"environment options: {', '.join(_ENV_DEFAULTS)}"
+        )
+    if scenario is None:
+        sc = default_scenario(task_name, num_robots)
+    else:
+        sc = scenario if isinstance(scenario, Scenario) else scenario_mod.load(scenario)
+        if num_robots is not None and num_robots != sc.num_robots:
+            raise ValueError(f"num_robots: {num_robots} differs from the scenario's {sc.num_robots} robots")
+    task = _TASK_CLASSES[task_name](sc, **{k: v for k, v in overrides.items() if k in _TASK_KEYS})
+    env_kwargs = {**_ENV_DEFAULTS, **{k: v for k, v in overrides.items() if k in _ENV_DEFAULTS}}
+    return composer.Environment(task, random_state=random_state, legacy_step=True, **env_kwargs)
+
+
+def gym_env(task_name: str, *, render_mode: str | None = None, render_kwargs: dict | None = None, **kwargs):
+    """A gymnasium ``Env`` of :func:`load` through shimmy's ``DmControlCompatibilityV0``.
+
+    Needs the optional extra ``gym`` (``pip install 'carform-mj[gym]'``). Observations are a
+    ``Dict`` space of the dm_env observations, actions a ``Box``; a collision is ``terminated``, the
+    time limit ``truncated``. ``render_mode="rgb_array"`` renders with ``physics.render``
+    (``render_kwargs``: ``width``, ``height``, ``camera_id``).
+    """
+    try:
+        from shimmy import DmControlCompatibilityV0
+    except ImportError as err:  # pragma: no cover - depends on the installed extra
+        raise ImportError("gym_env needs the optional extra: pip install 'carform-mj[gym]'") from err
+    return DmControlCompatibilityV0(
+        load(task_name, **kwargs), render_mode=render_mode, render_kwargs=render_kwargs
+    )
+
+
+def parallel_env(task_name: str, *, render_mode: str | None = None, **kwargs):
+    """A PettingZoo ``ParallelEnv`` of :func:`load`: one agent per robot (``car0`` ...).
+
+    Needs the optional extra ``gym``. See :class:`carform_mj.envs.multiagent.CarformParallelEnv`.
+    """
+    from carform_mj.envs.multiagent import CarformParallelEnv
+
+    return CarformParallelEnv(load(task_name, **kwargs), render_mode=render_mode)

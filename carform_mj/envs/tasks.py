@@ -1,0 +1,509 @@
+"""Composer tasks ``Formation`` and ``Marching`` built from a :class:`carform_mj.scenario.Scenario`.
+
+Everything the CLI reads from a scenario is used as the CLI uses it: the robots
+(:func:`carform_mj.physics.vehicle_params`), their initial poses, the formation graph and offsets,
+m(t), the anti-windup gain k_s, the tyre friction and the physics timestep and control period.
+The law's gains k (and the law itself) are not part of the environment: an agent replaces them
+(:class:`carform_mj.envs.PaperController` is the paper's law as such an agent).
+
+Per control step (``physics.control_dt``):
+
+* **action** (``action_mode="inputs"``, default): ``(2N,)`` = ``(v_0, u_0, v_1, u_1, ...)``, the
+  paper's inputs, clipped to the action spec and passed through :class:`InputLayer` (the physics
+  backend's actuator layer). ``action_mode="raw"``: one target per actuator in model order
+  (wheel speeds [rad/s], steering angles [rad]), clipped to the spec, written to ``ctrl``.
+* **observations**, per robot ``car{i}/``: its own state (``CarLikeRobot``'s observables, plus
+  ``steer_state`` in inputs mode), its neighbours' relative α (``α_j − α_i`` for j ∈ N_i in the
+  order of ``graph.neighbours(i)``, zero-padded to the largest in-degree, with a mask and the
+  desired offsets c_ji), and in marching ṁ(t) (every robot) and m(t) (the leader; zeros and
+  ``is_leader = 0`` for the others).
+* **reward** ``mean_i exp(−|e_i|²/σ²)`` ∈ [0, 1] with ``e_i = α_i − α_ref,i``
+  (:func:`carform_mj.runner.reference`: ``m(t) + d_i`` marching, the shape at the α-centroid in
+  formation); σ = ``reward_scale`` [m].
+* **termination**: a car-car collision (the chassis envelopes of two different cars in contact,
+  checked after every physics substep) ends the episode with discount 0; the time limit ends it
+  with discount 1 (a truncation). Physics divergence: see :func:`carform_mj.envs.load`.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+
+import numpy as np
+from dm_control import composer, mjcf
+from dm_control.composer.observation import observable
+from dm_env import specs
+
+from carform_mj import physics as physics_backend
+from carform_mj import world
+from carform_mj.envs import _index
+from carform_mj.envs.actuation import InputLayer
+from carform_mj.envs.arena import CarformArena, half_size_for
+from carform_mj.envs.robot import CarLikeRobot
+from carform_mj.scenario import Scenario
+
+ACTION_MODES = ("inputs", "raw")
+DEFAULT_REWARD_SCALE = 10.0  # σ [m]: reward 0.99 at 1 m error, 0.37 at 10 m
+DEFAULT_POSITION_NOISE = 2.0  # [m] half-width of the uniform noise on x and y
+DEFAULT_HEADING_NOISE = 0.3  # [rad] half-width on θ
+DEFAULT_STEER_NOISE = 0.05  # [rad] half-width on β (then clipped to ±b*)
+DEFAULT_STEER_RATE_BOUND = 1.0  # [rad/s] |u| bound of the action spec where a vehicle has no max_steer_rate
+RAW_STEER_BOUND = math.pi / 2  # [rad] raw steering target bound where a vehicle has no steer_limit
+MAX_PLACEMENT_TRIES = 100
+_MARKERS = 72  # trajectory marker sites
+
+
+class _CarformTask(composer.Task):
+    """Common machinery of :class:`Formation` and :class:`Marching` (see the module docstring).
+
+    Args:
+        scenario: the scenario; its ``control.mode`` must match the task.
+        time_limit: episode length [s] (a whole number of control periods, rounded); ``None``
+            for ``scenario.duration``.
+        action_mode: ``"inputs"`` (v, u) or ``"raw"`` (actuator targets).
+        reward_scale: σ [m] of the reward.
+        position_noise, heading_noise, steer_noise: half-widths of the uniform noise added to
+            every robot's scenario pose (x, y [m], θ [rad], β [rad]) at each reset; zero for the
+            scenario's poses exactly. Draws whose chassis overlap are redrawn.
+        steer_rate_bound: |u| bound [rad/s] of the action spec for robots without
+            ``max_steer_rate`` (those with one use it).
+        markers: add the trajectory marker sites and the moving ``reference`` marker (marching).
+        terminate_on_collision: end the episode (discount 0) when two cars' chassis touch;
+            ``False`` lets them bump and go on (``collided`` still records it).
+    """
+
+    MODE = ""
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        *,
+        time_limit: float | None = None,
+        action_mode: str = "inputs",
+        reward_scale: float = DEFAULT_REWARD_SCALE,
+        position_noise: float = DEFAULT_POSITION_NOISE,
+        heading_noise: float = DEFAULT_HEADING_NOISE,
+        steer_noise: float = DEFAULT_STEER_NOISE,
+        steer_rate_bound: float = DEFAULT_STEER_RATE_BOUND,
+        markers: bool = True,
+        terminate_on_collision: bool = True,
+    ) -> None:
+        if not isinstance(scenario, Scenario):
+            raise TypeError(
+                f"scenario: expected a carform_mj.scenario.Scenario, got {type(scenario).__name__}"
+            )
+        if scenario.control.mode != self.MODE:
+            raise ValueError(
+                f"scenario: {scenario.name!r} has control.mode = {scenario.control.mode!r}; "
+                f"use the task {scenario.control.mode!r} or a {self.MODE} scenario"
+            )
+        if action_mode not in ACTION_MODES:
+            raise ValueError(f"action_mode: {action_mode!r} is not known; use one of {ACTION_MODES}")
+        for name, value in (
+            ("reward_scale", reward_scale),
+            ("steer_rate_bound", steer_rate_bound),
+        ):
+            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name}: must be a finite number > 0, got {value!r}")
+        for name, value in (
+            ("position_noise", position_noise),
+            ("heading_noise", heading_noise),
+            ("steer_noise", steer_noise),
+        ):
+            if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name}: must be a finite number >= 0, got {value!r}")
+        self._scenario = scenario
+        self._graph = scenario.graph
+        self._action_mode = action_mode
+        self._terminate_on_collision = bool(terminate_on_collision)
+        self._reward_scale = float(reward_scale)
+        self._noise = np.array([position_noise, position_noise, heading_noise, steer_noise], dtype=np.float64)
+        phys = scenario.physics
+        duration = scenario.duration if time_limit is None else time_limit
+        if not (isinstance(duration, int | float) and math.isfinite(duration) and duration > 0):
+            raise ValueError(f"time_limit: must be a finite number of seconds > 0, got {time_limit!r}")
+        self._max_steps = max(1, round(duration / phys.control_dt))
+
+        params = physics_backend.vehicle_params(scenario)
+        n = len(params)
+        self._params = params
+        # Action bounds: the speed the car can reach (the wheel-speed limit, or the scenario's
+        # max_speed, whichever applies: physics.effective_max_speed) and the steering rate.
+        l3 = scenario.vehicle_array("l3")
+        self._v_max = physics_backend.effective_max_speed(scenario) / l3
+        rate = scenario.vehicle_array("max_steer_rate")
+        self._u_max = np.where(np.isfinite(rate), rate, float(steer_rate_bound))
+
+        center, half, points = self._layout()
+        self._arena = CarformArena(
+            half_size=half,
+            center=center,
+            markers=points if markers else None,
+            reference=markers and scenario.trajectory is not None,
+        )
+        self._robots = []
+        for i, p in enumerate(params):
+            robot = CarLikeRobot(
+                p,
+                name=f"car{i}",
+                rgba=(*world.PALETTE[i % len(world.PALETTE)], 1.0),
+                friction=phys.friction,
+            )
+            self._arena.add_free_entity(robot)
+            robot.observables.enable_all()
+            self._robots.append(robot)
+        self.set_timesteps(control_timestep=phys.control_dt, physics_timestep=phys.timestep)
+
+        degree = np.diff(self._graph.indptr)
+        self._max_degree = int(degree.max(initial=0))
+        self._neighbours = [self._graph.neighbours(i) for i in range(n)]
+        offsets = np.zeros((n, self._max_degree, 2))
+        mask = np.zeros((n, self._max_degree))
+        for i in range(n):
+            block = slice(self._graph.indptr[i], self._graph.indptr[i + 1])
+            offsets[i, : degree[i]] = self._graph.offsets[block]
+            mask[i, : degree[i]] = 1.0
+        self._offsets, self._mask = offsets, mask
+        self._shape = self._graph.shape()
+        self._relative = self._graph.relative_to(scenario.control.leader)
+
+        self._steps = 0
+        self._collided = False
+        self._initial_poses = scenario.poses.copy()
+        self._index: world.WorldIndex | None = None
+        self._layer: InputLayer | None = None
+        self._robot_rewards = np.zeros(n)
+        self._m = np.zeros(2)
+        self._m_dot = np.zeros(2)
+        self._task_observables = self._build_task_observables()
+
+    # -- layout --------------------------------------------------------------------------------
+
+    def _layout(self) -> tuple[np.ndarray, float, np.ndarray | None]:
+        """Floor centre and half-width, and the trajectory marker points (or None)."""
+        sc = self._scenario
+        reach = [sc.poses[:, :2] + np.array([[-1.0, -1.0], [1.0, 1.0]])[:, None] * self._noise[:2].max()]
+        points = None
+        if sc.trajectory is not None:
+            t = np.linspace(0.0, sc.duration, 4 * _MARKERS + 1)
+            m = sc.trajectory.position(t)
+            d = self._graph.relative_to(sc.control.leader)
+            reach += [m, (m[:, None] + d[None]).reshape(-1, 2)]
+            points = m[:: max(1, len(t) // _MARKERS)][:_MARKERS]
+        else:
+            shape = self._graph.shape()
+            reach.append(sc.poses[:, None, :2].mean(axis=0) + shape)
+        stacked = np.concatenate([np.reshape(r, (-1, 2)) for r in reach])
+        center = np.round((stacked.min(axis=0) + stacked.max(axis=0)) / 2)
+        return center, half_size_for(stacked, center), points
+
+    # -- composer.Task ---------------------------------------------------------------------------
+
+    @property
+    def root_entity(self) -> CarformArena:
+        return self._arena
+
+    @property
+    def arena(self) -> CarformArena:
+        return self._arena
+
+    @property
+    def robots(self) -> tuple[CarLikeRobot, ...]:
+        return tuple(self._robots)
+
+    @property
+    def scenario(self) -> Scenario:
+        return self._scenario
+
+    @property
+    def num_robots(self) -> int:
+        return len(self._robots)
+
+    @property
+    def action_mode(self) -> str:
+        return self._action_mode
+
+    @property
+    def max_steps(self) -> int:
+        """Control steps per episode (the time limit)."""
+        return self._max_steps
+
+    @property
+    def max_degree(self) -> int:
+        """Neighbour slots per robot (the largest in-degree of the graph)."""
+        return self._max_degree
+
+    @property
+    def neighbours(self) -> list[np.ndarray]:
+        """``neighbours[i]``: the robots in robot i's slots, in order (``graph.neighbours(i)``)."""
+        return list(self._neighbours)
+
+    @property
+    def input_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(v_max, u_max)``, each ``(N,)``: the bounds of the inputs action spec."""
+        return self._v_max.copy(), self._u_max.copy()
+
+    @property
+    def steer_state(self) -> np.ndarray:
+        """The anti-windup steering states ``(N,)`` [rad] (inputs mode; zeros in raw mode)."""
+        return self._layer.steer_state.copy() if self._layer is not None else np.zeros(self.num_robots)
+
+    @property
+    def robot_rewards(self) -> np.ndarray:
+        """Each robot's reward term ``exp(−|e_i|²/σ²)`` at the last ``get_reward``."""
+        return self._robot_rewards.copy()
+
+    @property
+    def initial_poses(self) -> np.ndarray:
+        """The poses ``(N, 4)`` drawn at the last reset (the scenario's plus noise)."""
+        return self._initial_poses.copy()
+
+    @property
+    def collided(self) -> bool:
+        """Whether two cars' chassis touched in this episode (it then ends)."""
+        return self._collided
+
+    @property
+    def task_observables(self) -> collections.OrderedDict:
+        return self._task_observables
+
+    def action_spec(self, physics: mjcf.Physics) -> specs.BoundedArray:
+        n = self.num_robots
+        if self._action_mode == "inputs":
+            bounds = np.stack([self._v_max, self._u_max], axis=1).ravel()
+            names = [f"car{i}/{k}" for i in range(n) for k in ("v", "u")]
+            return specs.BoundedArray((2 * n,), np.float64, -bounds, bounds, name="\t".join(names))
+        low, high = self._raw_bounds(physics)
+        names = [physics.model.id2name(k, "actuator") for k in range(physics.model.nu)]
+        return specs.BoundedArray(low.shape, np.float64, low, high, name="\t".join(names))
+
+    @staticmethod
+    def _raw_bounds(physics: mjcf.Physics) -> tuple[np.ndarray, np.ndarray]:
+        """Every actuator's ctrlrange; ±RAW_STEER_BOUND for a steering servo without one."""
+        model = physics.model
+        low = model.actuator_ctrlrange[:, 0].copy()
+        high = model.actuator_ctrlrange[:, 1].copy()
+        free = model.actuator_ctrllimited == 0
+        low[free], high[free] = -RAW_STEER_BOUND, RAW_STEER_BOUND
+        return low, high
+
+    def after_compile(self, physics: mjcf.Physics, random_state: np.random.RandomState) -> None:
+        del random_state
+        free = physics.model.actuator_ctrllimited == 0
+        wheel = np.zeros(physics.model.nu, dtype=bool)
+        self._index = index = _index.world_index(physics, self._robots)
+        wheel[index.wheel_actuator.ravel()] = True
+        if np.any(free & wheel):
+            raise ValueError("a wheel servo has no ctrlrange; the robot files always give one")
+        self._chassis_of = np.full(physics.model.ngeom, -1)
+        self._chassis_of[index.chassis_geom] = np.arange(self.num_robots)
+        self._layer = (
+            InputLayer(index, ks=self._scenario.control.ks, control_dt=self.control_timestep)
+            if self._action_mode == "inputs"
+            else None
+        )
+        if self._layer is not None:
+            self._layer.reset(self._scenario.poses[:, 3])
+        self._raw_low, self._raw_high = self._raw_bounds(physics)
+        self._steps = 0
+        self._update_reference()
+
+    def initialize_episode(self, physics: mjcf.Physics, random_state: np.random.RandomState) -> None:
+        base = self._scenario.poses
+        limit = self._index.steer_limit
+        for _ in range(MAX_PLACEMENT_TRIES):
+            noise = random_state.uniform(-1.0, 1.0, size=base.shape) * self._noise
+            poses = base + noise
+            poses[:, 3] = np.clip(poses[:, 3], -limit, limit)
+            for robot, pose in zip(self._robots, poses, strict=True):
+                robot.set_planar_pose(physics, pose)
+            physics.forward()
+            if not self._car_contact(physics):
+                break
+        else:
+            raise composer.EpisodeInitializationError(
+                f"no placement without touching cars in {MAX_PLACEMENT_TRIES} draws; reduce position_noise"
+            )
+        self._initial_poses = poses
+        if self._layer is not None:
+            self._layer.reset(poses[:, 3])
+        self._steps = 0
+        self._collided = False
+        self._update_reference()
+        self._arena.set_reference(physics, self._m)
+
+    def before_step(
+        self, physics: mjcf.Physics, action: np.ndarray, random_state: np.random.RandomState
+    ) -> None:
+        del random_state
+        action = np.asarray(action, dtype=np.float64)
+        if self._layer is not None:
+            vu = action.reshape(self.num_robots, 2)
+            v = np.minimum(np.maximum(vu[:, 0], -self._v_max), self._v_max)
+            u = np.minimum(np.maximum(vu[:, 1], -self._u_max), self._u_max)
+            self._layer.apply(physics, v, u)
+        else:
+            physics.set_control(np.minimum(np.maximum(action, self._raw_low), self._raw_high))
+
+    def after_substep(self, physics: mjcf.Physics, random_state: np.random.RandomState) -> None:
+        del random_state
+        if not self._collided and self._car_contact(physics):
+            self._collided = True
+
+    def after_step(self, physics: mjcf.Physics, random_state: np.random.RandomState) -> None:
+        del random_state
+        self._steps += 1
+        self._update_reference()
+        self._arena.set_reference(physics, self._m)
+
+    def get_reward(self, physics: mjcf.Physics) -> float:
+        err = self.errors(physics)
+        self._robot_rewards = np.exp(-np.sum(err**2, axis=-1) / self._reward_scale**2)
+        return float(np.mean(self._robot_rewards))
+
+    def should_terminate_episode(self, physics: mjcf.Physics) -> bool:
+        del physics
+        return (self._collided and self._terminate_on_collision) or self._steps >= self._max_steps
+
+    def get_discount(self, physics: mjcf.Physics) -> float:
+        del physics
+        return 0.0 if self._collided and self._terminate_on_collision else 1.0
+
+    # -- state read-out --------------------------------------------------------------------------
+
+    @property
+    def time(self) -> float:
+        """The current control instant ``k·control_dt`` [s] (the time of m(t) in observations)."""
+        return self._steps * self.control_timestep
+
+    def alphas(self, physics: mjcf.Physics) -> np.ndarray:
+        """Every robot's measured α ``(N, 2)`` (:func:`carform_mj.world.measured_alpha`)."""
+        return world.measured_alpha(physics.model.ptr, physics.data.ptr, self._index, refresh=False)
+
+    def poses(self, physics: mjcf.Physics) -> np.ndarray:
+        """Every robot's measured pose ``(N, 4)`` (:func:`carform_mj.world.measured_pose`)."""
+        return world.measured_pose(physics.model.ptr, physics.data.ptr, self._index)
+
+    def errors(self, physics: mjcf.Physics) -> np.ndarray:
+        """``α − α_ref`` ``(N, 2)`` [m] at the current instant, as the rollout's ``error``."""
+        alpha = self.alphas(physics)
+        return alpha - self.reference_alpha(alpha)
+
+    def reference_alpha(self, alpha: np.ndarray) -> np.ndarray:
+        """Each robot's desired α ``(N, 2)`` now: :func:`carform_mj.runner.reference` at one instant.
+
+        Marching ``m(t) + d_i``; formation the shape at the α-centroid. Written out with the
+        offsets resolved once (the rollout function costs ~80 µs a call); tested equal to it.
+        """
+        if self._scenario.trajectory is not None:
+            return self._m + self._relative
+        return alpha.mean(axis=0) + self._shape
+
+    def _update_reference(self) -> None:
+        traj = self._scenario.trajectory
+        if traj is not None:
+            m, m_dot = traj.sample(self.time)
+            self._m, self._m_dot = np.asarray(m), np.asarray(m_dot)
+
+    def _car_contact(self, physics: mjcf.Physics) -> bool:
+        data = physics.data.ptr
+        ncon = data.ncon
+        if ncon == 0:
+            return False
+        cars = self._chassis_of[data.contact.geom[:ncon]]  # (ncon, 2): robot of each chassis geom, else -1
+        if cars.max() < 0:
+            return False
+        return bool(np.any((cars.min(axis=1) >= 0) & (cars[:, 0] != cars[:, 1])))
+
+    # -- observables -------------------------------------------------------------------------------
+
+    def _build_task_observables(self) -> collections.OrderedDict:
+        obs = collections.OrderedDict()
+        for i in range(self.num_robots):
+            p = f"car{i}/"
+            if self._action_mode == "inputs":
+                obs[p + "steer_state"] = observable.Generic(self._steer_state_obs(i))
+            obs[p + "neighbour_alpha"] = observable.Generic(self._neighbour_alpha_obs(i))
+            obs[p + "neighbour_offset"] = observable.Generic(self._constant(self._offsets[i]))
+            obs[p + "neighbour_mask"] = observable.Generic(self._constant(self._mask[i]))
+            obs.update(self._reference_observables(i))
+        for item in obs.values():
+            item.enabled = True
+        return obs
+
+    def _reference_observables(self, i: int) -> dict:
+        del i
+        return {}
+
+    def _steer_state_obs(self, i: int):
+        def read(physics: mjcf.Physics) -> np.ndarray:
+            del physics
+            return self._layer.steer_state[i : i + 1].copy()
+
+        return read
+
+    def _neighbour_alpha_obs(self, i: int):
+        nbr = self._neighbours[i]
+        pad = self._max_degree - len(nbr)
+
+        def read(physics: mjcf.Physics) -> np.ndarray:
+            alpha = self.alphas(physics)
+            rel = alpha[nbr] - alpha[i]
+            return np.concatenate([rel, np.zeros((pad, 2))]) if pad else rel
+
+        return read
+
+    @staticmethod
+    def _constant(value: np.ndarray):
+        value = np.array(value, dtype=np.float64)
+
+        def read(physics: mjcf.Physics) -> np.ndarray:
+            del physics
+            return value.copy()
+
+        return read
+
+
+class Formation(_CarformTask):
+    """Formation control (eq. 13): bring the robots' α into the graph's shape, anywhere.
+
+    The error is the formation error up to translation (the shape anchored at the α-centroid,
+    :func:`carform_mj.runner.reference`). Observations have no reference terms.
+    """
+
+    MODE = "formation"
+
+
+class Marching(_CarformTask):
+    """Marching control (eq. 15, corrected): the formation tracks m(t) with the leader at m(t).
+
+    Extra observations per robot: ``reference_velocity`` ṁ(t) (every robot), ``reference_position``
+    m(t) (the leader; zeros for the others) and ``is_leader`` (1.0 for the leader, else 0.0), at the
+    control instants ``t_k = k·control_dt``.
+    """
+
+    MODE = "marching"
+
+    @property
+    def leader(self) -> int:
+        """0-based index of the robot that knows m(t)."""
+        return self._scenario.control.leader
+
+    def _reference_observables(self, i: int) -> dict:
+        leader = i == self.leader
+        p = f"car{i}/"
+
+        def velocity(physics: mjcf.Physics) -> np.ndarray:
+            del physics
+            return self._m_dot.copy()
+
+        def position(physics: mjcf.Physics) -> np.ndarray:
+            del physics
+            return self._m.copy() if leader else np.zeros(2)
+
+        return {
+            p + "reference_velocity": observable.Generic(velocity),
+            p + "reference_position": observable.Generic(position),
+            p + "is_leader": observable.Generic(self._constant(np.array([1.0 if leader else 0.0]))),
+        }
