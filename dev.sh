@@ -18,6 +18,23 @@ pick_python() {
   return 1
 }
 
+# Headless rendering (MuJoCo's Renderer with MUJOCO_GL=egl, falling back to osmesa) needs Mesa's
+# EGL or OSMesa libraries, which a stock Debian/Ubuntu lacks (docs/rendering.md).
+GL_PACKAGES="libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libosmesa6"
+
+ensure_gl() {
+  if ldconfig -p 2>/dev/null | grep -q 'libEGL_mesa.so.0' && ldconfig -p 2>/dev/null | grep -q 'libOSMesa.so'; then
+    return 0
+  fi
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+    echo "dev.sh: installing the headless GL libraries: $GL_PACKAGES" >&2
+    apt-get update -qq >&2
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $GL_PACKAGES >&2
+  else
+    echo "dev.sh: videos need headless GL; install it with: sudo apt-get install $GL_PACKAGES" >&2
+  fi
+}
+
 setup() {
   local py stamp want
   if [ ! -x .venv/bin/python ]; then
@@ -26,11 +43,10 @@ setup() {
     "$py" -m venv .venv
   fi
   stamp=.venv/.carform-installed
-  want=$(sha256sum pyproject.toml | cut -d' ' -f1)
+  want=$(cat pyproject.toml dev.sh | sha256sum | cut -d' ' -f1)
   if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
     echo "dev.sh: installing carform-mj and its dependencies into .venv" >&2
-    .venv/bin/python -m pip install --quiet --upgrade pip
-    .venv/bin/python -m pip install --quiet -e '.[test]'
+    .venv/bin/python -m pip install --quiet -e '.[test,gym,cluster]'
     echo "$want" > "$stamp"
   fi
 }
@@ -38,9 +54,9 @@ setup() {
 cmd=${1:-run}
 [ $# -gt 0 ] && shift
 case "$cmd" in
-  setup) setup ;;
-  run)   setup; exec .venv/bin/carform run paper_marching_saturated --backend physics "$@" ;;
-  test)  setup
+  setup) setup; ensure_gl ;;
+  run)   setup; ensure_gl; exec .venv/bin/carform run paper_marching_saturated --backend physics "$@" ;;
+  test)  setup; ensure_gl
          .venv/bin/ruff check .
          exec .venv/bin/python -m pytest "$@" ;;
   *) echo "usage: ./dev.sh [setup|run|test] [options]" >&2; exit 2 ;;
