@@ -20,10 +20,10 @@ pick_python() {
 
 # Headless rendering (MuJoCo's Renderer with MUJOCO_GL=egl, falling back to osmesa) needs Mesa's
 # EGL or OSMesa libraries, which a stock Debian/Ubuntu lacks (docs/rendering.md).
-GL_PACKAGES="libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libosmesa6"
+GL_PACKAGES="libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 libosmesa6"
 
 ensure_gl() {
-  if ldconfig -p 2>/dev/null | grep -q 'libEGL_mesa.so.0' && ldconfig -p 2>/dev/null | grep -q 'libOSMesa.so'; then
+  if ldconfig -p 2>/dev/null | grep -q "libEGL_mesa.so.0" && ldconfig -p 2>/dev/null | grep -q "libOpenGL.so.0"; then
     return 0
   fi
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then

@@ -1,8 +1,9 @@
-"""``carform`` command line: run, compare, export, check and list scenarios.
+"""``carform`` command line: run, compare, render, view, export, check and list scenarios.
 
 Exit status: 0 success; 2 bad input (a scenario key, a path, an option), reported in one line
 naming what is wrong and how to fix it, without a traceback; 3 a simulation that stopped early
-(a MuJoCo warning), whose recorded part is written all the same; 130 interrupted. Files already
+(a MuJoCo warning), whose recorded part is written all the same; 4 a video that could not be
+made (no GL, encoder failure) after the simulation outputs were written; 130 interrupted. Files already
 written are kept: every output is written atomically.
 """
 
@@ -26,6 +27,19 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"carform: error: {message}\n")
 
 
+def _video_options(p: argparse.ArgumentParser, *, default_on: bool) -> None:
+    what = "on by default for --backend physics" if default_on else "with --video"
+    g = p.add_argument_group(f"video ({what}; docs/rendering.md)")
+    g.add_argument("--fps", type=float, default=30.0, help="frames per second of video (default 30)")
+    g.add_argument("--speed", type=float, help="playback speed-up (default: the video lasts at most ~30 s)")
+    g.add_argument("--camera", default="top", help="top | chase | a camera of the scene (e.g. oblique)")
+    g.add_argument("--chase-robot", type=int, default=1, help="robot the chase camera follows (1-based)")
+    g.add_argument("--size", default="640x480", help="frame size WxH, even numbers (default 640x480)")
+    g.add_argument("--quality", choices=("draft", "high"), default="draft",
+                   help="draft: no shadows/MSAA (fast on a CPU); high: shadows, 4x MSAA, skybox")  # fmt: skip
+    g.add_argument("--gif", action="store_true", help="write NAME.gif as well (or alone, with --no-video)")
+
+
 def _parser() -> argparse.ArgumentParser:
     from carform_mj.runner import BACKENDS
 
@@ -45,6 +59,9 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--out", type=Path, help="output folder (default renders/NAME/)")
     run.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     run.add_argument("--quiet", action="store_true", help="no progress bar or summary")
+    video_help = "write NAME.mp4 and NAME_final.png (default: on for physics, off for kinematic)"
+    run.add_argument("--video", action=argparse.BooleanOptionalAction, default=None, help=video_help)
+    _video_options(run, default_on=True)
 
     comp = sub.add_parser("compare", help="run both backends and compare (compare.json, overlay figures)")
     comp.add_argument("scenario")
@@ -52,6 +69,27 @@ def _parser() -> argparse.ArgumentParser:
     comp.add_argument("--out", type=Path, help="output folder (default renders/NAME/compare/)")
     comp.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     comp.add_argument("--quiet", action="store_true", help="no progress bar or summary")
+    comp.add_argument(
+        "--video", action="store_true", help="one video: physics cars with ideal-kinematics ghosts"
+    )
+    _video_options(comp, default_on=False)
+
+    rend = sub.add_parser(
+        "render", help="(re-)render a run folder's rollout.npz as video, without simulating"
+    )
+    rend.add_argument("run_dir", type=Path, help="a folder written by carform run (or carform compare)")
+    rend.add_argument("--out", type=Path, help="output folder (default: the run folder)")
+    rend.add_argument("--quiet", action="store_true", help="no progress bar")
+    rend.add_argument(
+        "--no-video", dest="video", action="store_false", help="only the final still (and --gif)"
+    )
+    _video_options(rend, default_on=True)
+
+    view = sub.add_parser("view", help="play a scenario in MuJoCo's interactive viewer (needs a display)")
+    view.add_argument("scenario")
+    view.add_argument("--backend", choices=BACKENDS, default="physics")
+    view.add_argument("--duration", type=float, help="override the scenario duration [s]")
+    view.add_argument("--speed", type=float, default=1.0, help="playback speed-up (default 1: real time)")
 
     export = sub.add_parser(
         "export", help="write the assembled MuJoCo world as MJCF (opens in MuJoCo's viewer)"
@@ -108,13 +146,41 @@ def _cmd_run(args: argparse.Namespace) -> int:
     finally:
         if bar is not None:
             bar.close()
+    video = args.video if args.video is not None else args.backend == "physics"
+    files = list(result.files)
+    if video or args.gif:
+        files += _render(args, sc, result.rollout, out_dir, name=sc.name, video=video)
     if not args.quiet:
         m = result.metrics
         print(f"{sc.name} ({args.backend}): final max error {m['final_error_max']:.3g} m, "
               f"converged (< {m['tol']} m) at {_when(m['convergence_time'])}, "
               f"last saturated at {_when(m['last_saturated_time'])}")  # fmt: skip
-        print(f"wrote {len(result.files)} files to {result.out_dir}")
+        print(f"wrote {len(files)} files to {result.out_dir}")
     return 0
+
+
+def _render(args: argparse.Namespace, sc: Scenario, rollout: Any, out_dir: Path, *, name: str, video: bool,
+            ghost: Any = None) -> list[Path]:  # fmt: skip
+    """Render with the video options of ``args``; the run's other files are already on disk."""
+    from carform_mj import render
+
+    size = render.parse_size(args.size)
+    bar = None if args.quiet else _frame_bar(f"{name} (video)")
+    try:
+        return render.render_rollout(
+            sc, rollout, out_dir, name=name, fps=args.fps, speed=args.speed, size=size, camera=args.camera,
+            chase_robot=args.chase_robot, quality=args.quality, gif=args.gif, video=video, ghost=ghost,
+            progress=None if bar is None else lambda k, n: (setattr(bar, "total", n), bar.update(k - bar.n)),
+        )  # fmt: skip
+    finally:
+        if bar is not None:
+            bar.close()
+
+
+def _frame_bar(desc: str) -> Any:
+    from tqdm import tqdm
+
+    return tqdm(desc=desc, unit="frame", leave=False)
 
 
 def _cmd_compare(args: argparse.Namespace) -> int:
@@ -137,12 +203,52 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     finally:
         for bar in bars.values():
             bar.close()
+    if args.video or args.gif:
+        from carform_mj import render
+
+        _, phy_rollout = render.load_run(out_dir / "physics")
+        _, kin_rollout = render.load_run(out_dir / "kinematic")
+        _render(
+            args, sc, phy_rollout, out_dir, name=f"{sc.name}_compare", video=args.video, ghost=kin_rollout
+        )
     if not args.quiet:
         kin, phy = summary["convergence_time"]
         print(f"{sc.name}: α deviation physics vs kinematic RMS {summary['alpha_deviation_rms']:.3g} m, "
               f"max {summary['alpha_deviation_max']:.3g} m; converged at {_when(kin)} (kinematic), "
               f"{_when(phy)} (physics)")  # fmt: skip
         print(f"wrote {out_dir}")
+    return 0
+
+
+def _cmd_render(args: argparse.Namespace) -> int:
+    from carform_mj import render
+
+    run_dir = args.run_dir
+    if not run_dir.is_dir():
+        raise ValueError(f"run_dir: {run_dir} is not a folder written by carform run")
+    out_dir = _check_out(args.out if args.out is not None else run_dir)
+    if (run_dir / "physics").is_dir() and (run_dir / "kinematic").is_dir():  # a compare folder
+        sc, rollout = render.load_run(run_dir / "physics")
+        _, ghost = render.load_run(run_dir / "kinematic")
+        name = f"{sc.name}_compare"
+    else:
+        sc, rollout = render.load_run(run_dir)
+        ghost, name = None, sc.name
+    files = _render(args, sc, rollout, out_dir, name=name, video=args.video, ghost=ghost)
+    if not args.quiet:
+        print(f"wrote {', '.join(str(f) for f in files)}")
+    return 0
+
+
+def _cmd_view(args: argparse.Namespace) -> int:
+    from carform_mj import render
+
+    sc = _load(args)
+    try:
+        render.check_display()
+    except render.RenderError as err:  # no display is a usage error here: exit 2
+        raise ValueError(str(err)) from None
+    render.view(sc, backend=args.backend, speed=args.speed)
     return 0
 
 
@@ -178,16 +284,22 @@ def _cmd_list(args: argparse.Namespace) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``carform`` console script; returns the exit status."""
     args = _parser().parse_args(argv)
-    commands = {"run": _cmd_run, "compare": _cmd_compare, "export": _cmd_export, "check": _cmd_check,
-                "list": _cmd_list}  # fmt: skip
+    commands = {"run": _cmd_run, "compare": _cmd_compare, "render": _cmd_render, "view": _cmd_view,
+                "export": _cmd_export, "check": _cmd_check, "list": _cmd_list}  # fmt: skip
     command = commands[args.command]
     try:
         return command(args)
     except ValueError as err:
         print(f"carform: error: {err}", file=sys.stderr)
         return 2
-    except RuntimeError as err:  # runner.SimulationError: the recorded part is on disk
-        if not hasattr(err, "out_dir"):
+    except RuntimeError as err:
+        from carform_mj.render import RenderError
+
+        if isinstance(err, RenderError):  # no GL, a failed encoder, a full disk: the run's files stay
+            print(f"carform: error: {err}; the simulation outputs are kept, re-render them with "
+                  "`carform render DIR`", file=sys.stderr)  # fmt: skip
+            return 4
+        if not hasattr(err, "out_dir"):  # runner.SimulationError: the recorded part is on disk
             raise
         print(f"carform: error: {err}", file=sys.stderr)
         return 3
