@@ -21,6 +21,7 @@ import math
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
+from functools import cached_property
 from pathlib import Path
 
 import mujoco
@@ -438,6 +439,27 @@ class WorldIndex:
         """Number of robots N."""
         return self.free_qpos.shape[0]
 
+    # Derived index arrays, computed once: the control loop uses them every period.
+    @cached_property
+    def free_qpos7(self) -> np.ndarray:
+        """(N, 7) qpos addresses of each free joint's x, y, z, qw, qx, qy, qz."""
+        return self.free_qpos[:, None] + np.arange(7)
+
+    @cached_property
+    def wheel_knuckle(self) -> np.ndarray:
+        """(W,) steering column of each wheel, 0 for a fixed wheel (masked by ``wheel_steered``)."""
+        return np.maximum(self.wheel_steer, 0)
+
+    @cached_property
+    def wheel_steered(self) -> np.ndarray:
+        """(W,) 1.0 for a steered wheel, 0.0 for a fixed one."""
+        return (self.wheel_steer >= 0).astype(np.float64)
+
+    @cached_property
+    def rate_limited(self) -> np.ndarray:
+        """(N,) bool: robots with a finite ``max_steer_rate``."""
+        return np.isfinite(self.max_steer_rate)
+
     @classmethod
     def from_model(cls, model: mujoco.MjModel, params: Sequence[VehicleParams]) -> WorldIndex:
         """Resolve the names of robots ``car0/`` … ``car{N-1}/`` in ``model`` (N = ``len(params)``).
@@ -534,7 +556,7 @@ def pose_from_qpos(index: WorldIndex, qpos: np.ndarray) -> np.ndarray:
     virtual angle of the two knuckles, :func:`carform_mj.kinematics.ackermann_beta`). Works on one
     state or on a recorded sequence of them.
     """
-    free = qpos[..., index.free_qpos[:, None] + np.arange(7)]  # (..., N, 7): x, y, z, qw, qx, qy, qz
+    free = qpos[..., index.free_qpos7]  # (..., N, 7): x, y, z, qw, qx, qy, qz
     w, qx, qy, qz = free[..., 3], free[..., 4], free[..., 5], free[..., 6]
     pose = np.empty((*free.shape[:-1], 4))
     pose[..., :2] = free[..., :2]
@@ -595,7 +617,7 @@ def wheel_rates(index: WorldIndex, beta: ArrayLike, knuckles: ArrayLike) -> np.n
     vx = index.l3[:, None] * cb - index.wheel_xy[..., 1] * sb
     vy = index.wheel_xy[..., 0] * sb
     # A fixed wheel (wheel_steer −1) has heading 0: multiplying by the mask keeps this branch-free.
-    delta = knuckles[:, np.maximum(index.wheel_steer, 0)] * (index.wheel_steer >= 0)
+    delta = knuckles[:, index.wheel_knuckle] * index.wheel_steered
     return (vx * np.cos(delta) + vy * np.sin(delta)) / index.wheel_radius[:, None]
 
 
@@ -640,7 +662,7 @@ def apply_inputs(
     # np.minimum/np.maximum rather than np.clip: this runs every control period and clip's
     # argument handling costs more than the arithmetic on a few robots.
     target = np.minimum(np.maximum(beta_cmd, -index.steer_limit), index.steer_limit)
-    rate_limited = np.isfinite(index.max_steer_rate)
+    rate_limited = index.rate_limited
     if rate_limited.any():
         if dt is None or not dt > 0:
             raise ValueError(f"dt: give the control period (> 0) when a robot has max_steer_rate, got {dt!r}")
