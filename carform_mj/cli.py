@@ -101,6 +101,10 @@ def _parser() -> argparse.ArgumentParser:
     check.add_argument("scenario")
 
     sub.add_parser("list", help="list the shipped scenarios")
+
+    from carform_mj import sweep  # its parser lives next to the code it drives
+
+    sweep.add_parser(sub)
     return p
 
 
@@ -284,8 +288,11 @@ def _cmd_list(args: argparse.Namespace) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``carform`` console script; returns the exit status."""
     args = _parser().parse_args(argv)
+    from carform_mj import sweep
+
     commands = {"run": _cmd_run, "compare": _cmd_compare, "render": _cmd_render, "view": _cmd_view,
-                "export": _cmd_export, "check": _cmd_check, "list": _cmd_list}  # fmt: skip
+                "export": _cmd_export, "check": _cmd_check, "list": _cmd_list,
+                "sweep": sweep.main}  # fmt: skip
     command = commands[args.command]
     try:
         return command(args)

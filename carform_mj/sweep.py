@@ -1403,6 +1403,13 @@ def _scatter_figure(spec: SweepSpec, rows: list[dict[str, Any]], varying: list[i
         fig.colorbar(sc, ax=ax, label="convergence time [s]")
     if (~conv).any():
         ax.scatter(xs[~conv], ys[~conv], marker="x", color="C3", s=22, label="not converged")
+    op = spec.operating_point()
+    if len(varying) > 1:
+        px, py = op[jx], op[varying[1]]
+        inside = all(isinstance(v, int | float) and not isinstance(v, bool) for v in (px, py))
+        if inside and xs.min() <= px <= xs.max() and ys.min() <= py <= ys.max():
+            ax.plot(px, py, **_STAR, label=f"base scenario ({spec.base})")
+    if ax.get_legend_handles_labels()[0]:
         ax.legend(fontsize=8)
     ax.set_xlabel(_label(spec.axes[jx]))
     ax.set_ylabel(_label(spec.axes[varying[1]]) if len(varying) > 1 else "final error [m]")

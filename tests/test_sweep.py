@@ -525,3 +525,21 @@ def test_shipped_sweep_specs_are_valid():
         spec.scenario(len(spec) - 1)
     assert {p.stem for p in sweep.SWEEPS_DIR.glob("*.toml")} >= {"basin_sim2", "basin_sim2_poses"}
     assert Path(sweep.SWEEPS_DIR / "basin_sim2.toml").is_file()
+
+
+def test_carform_sweep_is_wired(tmp_path, capsys):
+    from carform_mj import cli
+
+    spec_file = tmp_path / "tiny.toml"
+    spec_file.write_text(
+        'base = "paper_marching_saturated"\nduration = 1.0\nsettle = 0.1\n'
+        '[[axes]]\nkey = "control.k"\nvalues = [3.0, 5.0]\n',
+        encoding="utf-8",
+    )
+    out = tmp_path / "out"
+    assert (
+        cli.main(["sweep", str(spec_file), "--workers", "0", "--out", str(out), "--no-plots", "--quiet"]) == 0
+    )
+    assert len((out / "results.csv").read_text(encoding="utf-8").splitlines()) == 3  # header + 2 rows
+    assert cli.main(["sweep", str(tmp_path / "missing.toml")]) == 2
+    assert capsys.readouterr().err.startswith("carform: error:")
