@@ -322,14 +322,19 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def run_script(script: str | Path, argv: Sequence[str] | None = None) -> int:
-    """``python scenarios/NAME.py [options]``: ``carform run`` on the scenario the script belongs to.
+    """``python scenarios/NAME.py [options]``: ``carform run --video`` on the script's scenario.
 
     A script next to ``NAME.toml`` runs that file; a script defining ``scenario()`` runs itself.
+    Options pass through (``--backend physics``, ``--no-video``, ...).
     """
     script = Path(script)
     toml = script.with_suffix(".toml")
     target = toml if toml.is_file() else script
-    return main(["run", str(target), *(sys.argv[1:] if argv is None else argv)])
+    argv = list(sys.argv[1:] if argv is None else argv)
+    # A scenario script is the showcase path: it renders the video unless told not to.
+    if not any(a in ("--video", "--no-video") for a in argv):
+        argv.append("--video")
+    return main(["run", str(target), *argv])
 
 
 if __name__ == "__main__":

@@ -439,6 +439,8 @@ def test_script_entry_point_matches_the_cli(tmp_path: Path) -> None:
             str(tmp_path / "script"),
             "--quiet",
             "--no-plots",
+            "--size",
+            "160x120",
         ],
         cwd=REPO,
         capture_output=True,
@@ -448,6 +450,9 @@ def test_script_entry_point_matches_the_cli(tmp_path: Path) -> None:
     )
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout == "" and "Traceback" not in proc.stderr
+    # a scenario script renders the video by default (the showcase path)
+    assert (tmp_path / "script" / "paper_marching.mp4").is_file()
+    assert (tmp_path / "script" / "paper_marching_final.png").is_file()
     script_npz = (tmp_path / "script" / "rollout.npz").read_bytes()
     assert Rollout.load(tmp_path / "script" / "rollout.npz").t.shape == (101,)
     # Another process gives the same bytes as this one.

@@ -14,8 +14,14 @@ PettingZoo adapters (optional extra ``gym``) and rendering.
 from __future__ import annotations
 
 import inspect
+import os
 from pathlib import Path
 from typing import Any
+
+# dm_control picks its GL backend when first imported and defaults to GLFW, which needs a display:
+# without one, choose EGL (headless) unless the user chose a backend already.
+if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+    os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np
 from dm_control import composer
