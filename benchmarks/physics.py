@@ -35,40 +35,13 @@ import time
 import mujoco
 import numpy as np
 
-from carform_mj import graph, physics, scenario, world
+from carform_mj import graph, groups, physics, scenario, world
 
 
 def grid_march(rows: int, cols: int, duration: float, *, spacing: float = 12.0, seed: int = 0) -> dict:
-    """A scenario table: rows·cols robots on a grid marching (translation only) along a circle.
-
-    Robot 1 leads. The circle is centred so that the group's centroid circles the origin; every
-    robot starts heading along the circle's tangent with its α within 0.5 m of its place.
-    """
-    n = rows * cols
+    """A scenario table: rows·cols robots on a grid (4-NN graph) marching along a circle."""
     shape = graph.grid(rows, cols, spacing)
-    shape -= shape.mean(axis=0)
-    radius, speed, leader = 20.0, 2.0, 0
-    rng = np.random.default_rng(seed)
-    # m(0) = centre + (radius, 0), moving along +y; α_i = m + shape_i − shape_leader.
-    centre = shape[leader]
-    alpha = centre + np.array([radius, 0.0]) + shape - shape[leader] + rng.uniform(-0.5, 0.5, (n, 2))
-    theta = np.pi / 2 + rng.uniform(-0.1, 0.1, n)
-    reach = 3.0 + 0.5  # l3 + e at β = 0
-    x, y = alpha[:, 0] - reach * np.cos(theta), alpha[:, 1] - reach * np.sin(theta)
-    return {
-        "name": f"bench_grid_{n}",
-        "duration": duration,
-        "vehicle": {"steer_limit": np.pi / 6, "max_speed": 6.0},
-        "control": {"mode": "marching", "k": 1.0, "leader": leader + 1},
-        "trajectory": {
-            "type": "circle",
-            "center": centre.tolist(),
-            "radius": radius,
-            "omega": speed / radius,
-        },
-        "formation": {"edges": (graph.knn(shape, 4) + 1).tolist(), "shape": shape.tolist()},
-        "robots": [{"pose": [float(x[i]), float(y[i]), float(theta[i]), 0.0]} for i in range(n)],
-    }
+    return groups.marching_group(f"bench_grid_{rows * cols}", shape, graph.knn(shape, 4), duration, seed=seed)
 
 
 class _Instrument:

@@ -1,0 +1,40 @@
+"""Large-group scenarios (issue 6): the table builder and the shipped 30/100/300-robot scenarios."""
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+from carform_mj import graph, groups, kinematics, runner, scenario
+
+
+@pytest.mark.parametrize(
+    ("name", "n"), [("group_grid_30", 30), ("group_wedge_100", 100), ("group_random_300", 300)]
+)
+def test_shipped_groups_load_and_start_apart(name: str, n: int) -> None:
+    sc = scenario.load(name)
+    assert sc.num_robots == n and sc.control.mode == "marching"
+    axle = sc.poses[:, :2]
+    d = np.linalg.norm(axle[:, None] - axle[None], axis=-1) + np.eye(n) * 1e9
+    assert d.min() > 2 * sc.vehicles[0].l1  # wider than a car: nobody starts in a crash
+
+
+def test_marching_group_places_alpha_near_its_slot() -> None:
+    shape = graph.grid(3, 4, 10.0)
+    table = groups.marching_group("g", shape, graph.knn(shape, 3), 5.0, jitter=0.5, seed=3)
+    sc = scenario.from_table(table)
+    alpha = kinematics.alpha(sc.poses, 3.0, 0.5)
+    want = shape - shape.mean(axis=0)
+    assert np.abs(alpha - want).max() <= 0.5 + 1e-12
+    # the leader's slot is on m(0)
+    assert_allclose(sc.trajectory.position(0.0), want[0], atol=1e-12)
+
+
+def test_grid_30_converges_in_the_kinematic_backend() -> None:
+    rollout = runner.simulate(scenario.load("group_grid_30").replace(duration=10.0))
+    err = np.linalg.norm(rollout.error, axis=-1)
+    assert err[-1].max() < 0.1 < err[0].max()
+
+
+def test_grid_30_runs_in_physics_without_warnings() -> None:
+    rollout = runner.simulate(scenario.load("group_grid_30").replace(duration=1.0), "physics")
+    assert rollout.pose.shape == (101, 30, 4)  # physics.simulate raises on any MuJoCo warning
