@@ -17,6 +17,7 @@ import argparse
 import time
 
 import numpy as np
+from _timing import best_of  # benchmarks/ is on sys.path when a script runs
 
 from carform_mj import graph, kinematic, scenario
 from carform_mj.control import Controller
@@ -52,15 +53,6 @@ def grid_group(rows: int, cols: int, seed: int = 0) -> tuple[Controller, np.ndar
         steer_limit=np.full(n, np.pi / 6), v_max=np.full(n, 3.0), u_max=np.full(n, 1.0),
     )  # fmt: skip
     return ctrl, poses
-
-
-def best_of(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
 
 
 def main() -> None:

@@ -30,6 +30,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _timing import best_of  # benchmarks/ is on sys.path when a script runs
 
 from carform_mj import metrics, runner, scenario, sweep
 
@@ -48,15 +49,6 @@ def spec_table(n: int, duration: float) -> dict:
             {"key": "trajectory.omega", "range": [0.013, 0.6], "samples": side, "spacing": "log"},
         ],
     }
-
-
-def best_of(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
 
 
 def main() -> None:
