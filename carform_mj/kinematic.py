@@ -125,8 +125,12 @@ def _measured_law(pose, alpha, steer_state, m_tab, md_tab, p, indptr, nbr, off, 
 
 
 @numba.njit(cache=True)
-def _anti_windup_euler(steer_state, vu, p, dt, out_state, out_target):
-    """One explicit-Euler step of eq. (19) per robot, and the saturated servo target."""
+def _measured_step(pose, alpha, steer_state, m_tab, md_tab, p, indptr, nbr, off, marching, leader, internal,
+                   ff_paper, dt, scratch, vu, out_state, out_target):  # fmt: skip
+    """:func:`_measured_law`, then one explicit-Euler step of eq. (19) per robot over ``dt`` and the
+    saturated servo target, in one compiled call (the physics loop's whole controller)."""
+    _measured_law(pose, alpha, steer_state, m_tab, md_tab, p, indptr, nbr, off, marching, leader, internal,
+                  ff_paper, scratch, vu)  # fmt: skip
     for i in range(steer_state.shape[0]):
         lim, ks = p[2, 0, i], p[6, 0, i]
         s = steer_state[i]
@@ -165,17 +169,7 @@ class CompiledLaw:
         self, pose: np.ndarray, steer_state: np.ndarray, m: np.ndarray, m_dot: np.ndarray, alpha: np.ndarray
     ) -> np.ndarray:
         """Limited inputs ``(N, 2)`` (v, u) from the measured pose, anti-windup state and α."""
-        marching, leader, internal, ff_paper = self._flags
-        self._m[0, 0] = m
-        self._md[0, 0] = m_dot
-        vu = np.empty((pose.shape[0], 2))
-        pose, alpha, steer_state = (
-            np.ascontiguousarray(a, dtype=np.float64) for a in (pose, alpha, steer_state)
-        )
-        graph = (self._indptr, self._nbr, self._off)
-        _measured_law(pose, alpha, steer_state, self._m, self._md, self._p, *graph,
-                      marching, leader, internal, ff_paper, self._scratch, vu)  # fmt: skip
-        return vu
+        return self.step(pose, steer_state, m, m_dot, alpha, 0.0)[0]
 
     def step(
         self,
@@ -188,12 +182,17 @@ class CompiledLaw:
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """One control period: the inputs ``(N, 2)``, the anti-windup state after ``dt`` (explicit
         Euler of eq. 19, as ``control.steer_state_rate``) and the servo target ``sat`` of it."""
-        vu = self.command(pose, steer_state, m, m_dot, alpha)
-        new_state = np.empty(vu.shape[0])
-        target = np.empty(vu.shape[0])
-        _anti_windup_euler(
-            np.ascontiguousarray(steer_state, dtype=np.float64), vu, self._p, dt, new_state, target
+        marching, leader, internal, ff_paper = self._flags
+        self._m[0, 0] = m
+        self._md[0, 0] = m_dot
+        n = self._scratch.shape[0]
+        vu, new_state, target = np.empty((n, 2)), np.empty(n), np.empty(n)
+        pose, alpha, steer_state = (
+            np.ascontiguousarray(a, dtype=np.float64) for a in (pose, alpha, steer_state)
         )
+        graph = (self._indptr, self._nbr, self._off)
+        _measured_step(pose, alpha, steer_state, self._m, self._md, self._p, *graph, marching, leader,
+                       internal, ff_paper, dt, self._scratch, vu, new_state, target)  # fmt: skip
         return vu, new_state, target
 
 

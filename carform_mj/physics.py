@@ -18,6 +18,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import mujoco
+import numba
 import numpy as np
 
 from carform_mj import kinematics, world
@@ -102,6 +103,20 @@ class World:
         return cls(spec, model, data, world.WorldIndex.from_model(model, vehicle_params(scenario)))
 
 
+@numba.njit(cache=True)
+def _wheel_normal_forces(geom, efc_address, efc_force, geom_slot, out):
+    """Sum each wheel's contact normal forces into ``out`` (flat robot·wheel slots).
+
+    With elliptic cones the first constraint row of a contact is its normal force; a contact with
+    address −1 is excluded from the solver. Compiled: it runs every sample.
+    """
+    out[:] = 0.0
+    for c in range(geom.shape[0]):
+        slot = max(geom_slot[geom[c, 0]], geom_slot[geom[c, 1]])
+        if slot >= 0 and efc_address[c] >= 0:
+            out[slot] += efc_force[efc_address[c]]
+
+
 class _Recorder:
     """Raw state at each recorded instant, turned into the rollout contract and diagnostics at the end.
 
@@ -121,7 +136,7 @@ class _Recorder:
         self.steer_state = np.empty((capacity, n))
         self.steer_target = np.empty((capacity, n))
         self.actuators = np.concatenate((index.wheel_actuator, index.steer_actuator), axis=1)
-        self.force = np.empty((capacity, *self.actuators.shape))
+        self.force = np.empty((capacity, model.nu))  # all actuators: a plain copy per sample
         self.force_limit = np.abs(model.actuator_forcerange[self.actuators]).max(axis=-1)
         # geom id -> flat (robot, wheel) slot, -1 for every geom that is not a wheel contact
         self.geom_slot = np.full(model.ngeom, -1)
@@ -134,21 +149,17 @@ class _Recorder:
         self.qpos[r] = data.qpos
         self.qvel[r] = data.qvel
         self.alpha[r] = world.measured_alpha(model, data, self.index, refresh=False)
-        self.force[r] = data.actuator_force[self.actuators]
+        self.force[r] = data.actuator_force
         self.control[r] = control
         self.steer_state[r] = steer_state
         self.steer_target[r] = steer_target
         ncon = data.ncon
         if ncon:
-            geoms = data.contact.geom[:ncon]
-            slots = np.maximum(self.geom_slot[geoms[:, 0]], self.geom_slot[geoms[:, 1]])
-            address = data.contact.efc_address[:ncon]
-            hit = (slots >= 0) & (address >= 0)  # address −1: contact excluded from the solver
-            # With elliptic cones the first constraint row of a contact is its normal force. The
-            # contacts are those of the last step's start (mj_step does not recompute them after
-            # integrating): the forces lag the other samples by one timestep.
-            self.normal[r] = np.bincount(
-                slots[hit], data.efc_force[address[hit]], minlength=self.normal.shape[1]
+            # The contacts are those of the last step's start (mj_step does not recompute them
+            # after integrating): the forces lag the other samples by one timestep.
+            contact = data.contact
+            _wheel_normal_forces(
+                contact.geom, contact.efc_address, data.efc_force, self.geom_slot, self.normal[r]
             )
         self.rows += 1
 
@@ -185,7 +196,7 @@ class _Recorder:
             / np.maximum(np.maximum(np.abs(v_long), np.abs(rim)), _MIN_SLIP_SPEED),
             "wheel_slip_angle": np.arctan2(v_lat, np.maximum(np.abs(v_long), _MIN_SLIP_SPEED)),
             "wheel_normal_force": self.normal[:rows].reshape(rows, n, w),
-            "actuator_saturated": np.abs(self.force[:rows]) >= 0.999 * self.force_limit,
+            "actuator_saturated": np.abs(self.force[:rows][:, self.actuators]) >= 0.999 * self.force_limit,
             "steer_target": self.steer_target[:rows],
         }
         t = np.arange(rows) * record_dt
@@ -290,7 +301,8 @@ def _simulate(scenario: Scenario, progress: Callable[[float], None] | None) -> R
         nxt = min((step // per_control + 1) * per_control, (step // per_record + 1) * per_record, total)
         mujoco.mj_step(model, data, nstep=nxt - step)
         step = nxt
-        # A non-finite state raises BADQPOS/BADQVEL/BADQACC, so the warnings cover divergence too.
+        # Checked after every chunk, before the state is recorded or acted on. A non-finite state
+        # raises BADQPOS/BADQVEL/BADQACC, so the warnings cover divergence too.
         message = _warning_message(model, data, step * phys.timestep)
         if message is not None:
             raise PhysicsError(message, recorder.rollout(scenario, sim.record_dt))

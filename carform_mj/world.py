@@ -25,6 +25,7 @@ from functools import cached_property
 from pathlib import Path
 
 import mujoco
+import numba
 import numpy as np
 from numpy.typing import ArrayLike
 
@@ -441,11 +442,6 @@ class WorldIndex:
 
     # Derived index arrays, computed once: the control loop uses them every period.
     @cached_property
-    def free_qpos7(self) -> np.ndarray:
-        """(N, 7) qpos addresses of each free joint's x, y, z, qw, qx, qy, qz."""
-        return self.free_qpos[:, None] + np.arange(7)
-
-    @cached_property
     def wheel_knuckle(self) -> np.ndarray:
         """(W,) steering column of each wheel, 0 for a fixed wheel (masked by ``wheel_steered``)."""
         return np.maximum(self.wheel_steer, 0)
@@ -556,14 +552,39 @@ def pose_from_qpos(index: WorldIndex, qpos: np.ndarray) -> np.ndarray:
     virtual angle of the two knuckles, :func:`carform_mj.kinematics.ackermann_beta`). Works on one
     state or on a recorded sequence of them.
     """
-    free = qpos[..., index.free_qpos7]  # (..., N, 7): x, y, z, qw, qx, qy, qz
-    w, qx, qy, qz = free[..., 3], free[..., 4], free[..., 5], free[..., 6]
-    pose = np.empty((*free.shape[:-1], 4))
-    pose[..., :2] = free[..., :2]
-    # Yaw of the quaternion; this form is exact for any norm, not only for unit quaternions.
-    pose[..., 2] = np.arctan2(2 * (w * qz + qx * qy), w * w + qx * qx - qy * qy - qz * qz)
-    pose[..., 3] = steering_angle(index, qpos[..., index.steer_qpos])
-    return pose
+    qpos = np.asarray(qpos, dtype=np.float64)
+    flat = np.ascontiguousarray(qpos.reshape(-1, qpos.shape[-1]))
+    out = np.empty((flat.shape[0], index.num_robots, 4))
+    _poses(flat, index.free_qpos, index.steer_qpos, index.l1, index.l3, index.model == "ackermann", out)
+    return out.reshape(*qpos.shape[:-1], index.num_robots, 4)
+
+
+@numba.njit(cache=True)
+def _ackermann_beta(left, right, l1, l3):
+    """Scalar :func:`carform_mj.kinematics.ackermann_beta` for the compiled loops below."""
+    from_left = math.atan2(l3 * math.sin(left), l3 * math.cos(left) + l1 * math.sin(left))
+    from_right = math.atan2(l3 * math.sin(right), l3 * math.cos(right) - l1 * math.sin(right))
+    return 0.5 * (from_left + from_right)
+
+
+@numba.njit(cache=True)
+def _poses(qpos, free_qpos, steer_qpos, l1, l3, ackermann, out):
+    """The body of :func:`pose_from_qpos` for ``(M, nq)`` states, compiled: the control loop reads
+    the pose every period, where numpy's per-call overhead rivalled the MuJoCo steps."""
+    for m in range(qpos.shape[0]):
+        for i in range(free_qpos.shape[0]):
+            a = free_qpos[i]
+            w, qx, qy, qz = qpos[m, a + 3], qpos[m, a + 4], qpos[m, a + 5], qpos[m, a + 6]
+            out[m, i, 0] = qpos[m, a]
+            out[m, i, 1] = qpos[m, a + 1]
+            # Yaw of the quaternion; this form is exact for any norm, not only for unit quaternions.
+            out[m, i, 2] = math.atan2(2 * (w * qz + qx * qy), w * w + qx * qx - qy * qy - qz * qz)
+            if ackermann:
+                out[m, i, 3] = _ackermann_beta(
+                    qpos[m, steer_qpos[i, 0]], qpos[m, steer_qpos[i, 1]], l1[i], l3[i]
+                )
+            else:
+                out[m, i, 3] = qpos[m, steer_qpos[i, 0]]
 
 
 def measured_pose(model: mujoco.MjModel, data: mujoco.MjData, index: WorldIndex) -> np.ndarray:
@@ -621,6 +642,57 @@ def wheel_rates(index: WorldIndex, beta: ArrayLike, knuckles: ArrayLike) -> np.n
     return (vx * np.cos(delta) + vy * np.sin(delta)) / index.wheel_radius[:, None]
 
 
+@numba.njit(cache=True)
+def _servo_targets(v, beta_cmd, dt, ctrl, qpos, steer_actuator, steer_qpos, wheel_actuator, wheel_xy,
+                   wheel_steer, driven, l1, l3, r, steer_limit, max_steer_rate, max_wheel_speed, ackermann,
+                   applied):  # fmt: skip
+    """The body of :func:`apply_inputs`, compiled: it runs every control period, and on a few robots
+    numpy's per-call overhead was as large as the MuJoCo steps between two periods.
+
+    The Ackermann relations are those of :func:`carform_mj.kinematics.ackermann_angles` and
+    :func:`~carform_mj.kinematics.ackermann_beta`, written for scalars (tested equal).
+    """
+    for i in range(v.shape[0]):
+        target = min(max(beta_cmd[i], -steer_limit[i]), steer_limit[i])
+        if math.isfinite(max_steer_rate[i]):
+            if ackermann:
+                previous = _ackermann_beta(
+                    ctrl[steer_actuator[i, 0]], ctrl[steer_actuator[i, 1]], l1[i], l3[i]
+                )
+            else:
+                previous = ctrl[steer_actuator[i, 0]]
+            step = max_steer_rate[i] * dt
+            target = previous + min(max(target - previous, -step), step)
+        if ackermann:
+            s, c = math.sin(target), math.cos(target)
+            ctrl[steer_actuator[i, 0]] = math.atan2(l3[i] * s, l3[i] * c - l1[i] * s)
+            ctrl[steer_actuator[i, 1]] = math.atan2(l3[i] * s, l3[i] * c + l1[i] * s)
+            beta = _ackermann_beta(qpos[steer_qpos[i, 0]], qpos[steer_qpos[i, 1]], l1[i], l3[i])
+        else:
+            ctrl[steer_actuator[i, 0]] = target
+            beta = qpos[steer_qpos[i, 0]]
+        # No-slip rate per unit v of every wheel (see wheel_rates), and the fastest driven one.
+        sb, cb = math.sin(beta), math.cos(beta)
+        peak = 0.0
+        nw = wheel_actuator.shape[1]
+        rates = np.empty(nw)
+        for w in range(nw):
+            px, py = wheel_xy[i, w, 0], wheel_xy[i, w, 1]
+            vx = l3[i] * cb - py * sb
+            vy = px * sb
+            delta = qpos[steer_qpos[i, wheel_steer[w]]] if wheel_steer[w] >= 0 else 0.0
+            rates[w] = (vx * math.cos(delta) + vy * math.sin(delta)) / r[i]
+            if driven[i, w]:
+                peak = max(peak, abs(rates[w]))
+        vi = v[i]
+        if peak * abs(vi) > max_wheel_speed[i]:
+            vi *= max_wheel_speed[i] / (peak * abs(vi))
+        for w in range(nw):
+            ctrl[wheel_actuator[i, w]] = rates[w] * vi
+        applied[i, 0] = vi
+        applied[i, 1] = target
+
+
 def apply_inputs(
     model: mujoco.MjModel,
     data: mujoco.MjData,
@@ -659,25 +731,13 @@ def apply_inputs(
             f"v, beta_cmd: expected shapes ({n},) for {n} robots, got {v.shape} and {beta_cmd.shape}"
         )
 
-    # np.minimum/np.maximum rather than np.clip: this runs every control period and clip's
-    # argument handling costs more than the arithmetic on a few robots.
-    target = np.minimum(np.maximum(beta_cmd, -index.steer_limit), index.steer_limit)
-    rate_limited = index.rate_limited
-    if rate_limited.any():
-        if dt is None or not dt > 0:
-            raise ValueError(f"dt: give the control period (> 0) when a robot has max_steer_rate, got {dt!r}")
-        previous = steering_angle(index, data.ctrl[index.steer_actuator])
-        step = index.max_steer_rate * dt
-        limited = previous + np.minimum(np.maximum(target - previous, -step), step)
-        target = np.where(rate_limited, limited, target)
-    data.ctrl[index.steer_actuator] = _knuckle_angles(index, target)
-
-    knuckles = data.qpos[index.steer_qpos]
-    rates = wheel_rates(index, steering_angle(index, knuckles), knuckles)
-    peak = np.abs(rates * index.driven).max(axis=1) * np.abs(v)
-    over = peak > index.max_wheel_speed
-    v_applied = v.copy()
-    if over.any():
-        v_applied[over] *= index.max_wheel_speed[over] / peak[over]
-    data.ctrl[index.wheel_actuator] = rates * v_applied[:, None]
-    return np.stack([v_applied, target], axis=1)
+    if index.rate_limited.any() and (dt is None or not dt > 0):
+        raise ValueError(f"dt: give the control period (> 0) when a robot has max_steer_rate, got {dt!r}")
+    applied = np.empty((n, 2))
+    _servo_targets(
+        v, beta_cmd, 0.0 if dt is None else float(dt), data.ctrl, data.qpos, index.steer_actuator,
+        index.steer_qpos, index.wheel_actuator, index.wheel_xy, index.wheel_steer, index.driven, index.l1,
+        index.l3, index.wheel_radius, index.steer_limit, index.max_steer_rate, index.max_wheel_speed,
+        index.model == "ackermann", applied,
+    )  # fmt: skip
+    return applied

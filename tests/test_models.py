@@ -373,6 +373,31 @@ def test_apply_inputs_limits_speed_steering_and_rate():
         world.apply_inputs(model, data, index, [0.0, 1.0], [0.0], dt=0.1)
 
 
+def test_apply_inputs_ackermann_matches_the_numpy_relations():
+    """The compiled mapping against kinematics.ackermann_angles / ackermann_beta and wheel_rates."""
+    rng = np.random.default_rng(5)
+    params = [VehicleParams(model="ackermann", max_steer_rate=0.8, max_wheel_speed=15.0) for _ in range(3)]
+    poses = [[30.0 * i, 0.0, 0.0, b] for i, b in enumerate(rng.uniform(-0.4, 0.4, 3))]
+    model, data, index = compile_world(params, poses)
+    data.qpos[index.steer_qpos] += rng.uniform(-0.02, 0.02, index.steer_qpos.shape)  # off Ackermann a bit
+    previous = kinematics.ackermann_beta(
+        *np.moveaxis(data.ctrl[index.steer_actuator], -1, 0), index.l1, index.l3
+    )
+    beta_cmd, v = rng.uniform(-0.6, 0.6, 3), rng.uniform(-8.0, 8.0, 3)
+    applied = world.apply_inputs(model, data, index, v, beta_cmd, dt=0.05)
+    target = previous + np.clip(beta_cmd - previous, -0.04, 0.04)
+    assert_allclose(applied[:, 1], target, atol=1e-12)
+    assert_allclose(
+        data.ctrl[index.steer_actuator], kinematics.ackermann_angles(target, index.l1, index.l3), atol=1e-12
+    )
+    knuckles = data.qpos[index.steer_qpos]
+    rates = world.wheel_rates(index, world.steering_angle(index, knuckles), knuckles)
+    peak = np.abs(rates * index.driven).max(axis=1) * np.abs(v)
+    v_expected = np.where(peak > 15.0, v * 15.0 / peak, v)
+    assert_allclose(applied[:, 0], v_expected, rtol=1e-12)
+    assert_allclose(data.ctrl[index.wheel_actuator], rates * v_expected[:, None], rtol=1e-12, atol=1e-12)
+
+
 # --- Ackermann geometry ---------------------------------------------------------------------------
 
 
