@@ -204,10 +204,9 @@ class _Recorder:
                             alpha=self.alpha[:rows], extras=extras)  # fmt: skip
 
 
-def _warning_message(model: mujoco.MjModel, data: mujoco.MjData, t: float) -> str | None:
+def _warning_message(model: mujoco.MjModel, data: mujoco.MjData, t: float) -> str:
+    """One line naming the MuJoCo warnings raised so far, the time, and the robot/joint if known."""
     counts = data.warning.number
-    if not counts.any():
-        return None
     kinds = [mujoco.mjtWarning(k).name.removeprefix("mjWARN_") for k in np.flatnonzero(counts)]
     where = ""
     for k in np.flatnonzero(counts):
@@ -274,6 +273,7 @@ def _simulate(scenario: Scenario, progress: Callable[[float], None] | None) -> R
         m_tab = md_tab = np.zeros((len(t_control), 2))
 
     steer_state = scenario.poses[:, 3].copy()
+    warnings = data.warning.number  # a live view of MuJoCo's counters: one read per chunk is cheap
     step = 0
     while True:
         mujoco.mj_kinematics(model, data)  # site positions at this instant, for control and record
@@ -303,8 +303,8 @@ def _simulate(scenario: Scenario, progress: Callable[[float], None] | None) -> R
         step = nxt
         # Checked after every chunk, before the state is recorded or acted on. A non-finite state
         # raises BADQPOS/BADQVEL/BADQACC, so the warnings cover divergence too.
-        message = _warning_message(model, data, step * phys.timestep)
-        if message is not None:
+        if warnings.any():
+            message = _warning_message(model, data, step * phys.timestep)
             raise PhysicsError(message, recorder.rollout(scenario, sim.record_dt))
     if progress is not None:
         progress(scenario.duration)
