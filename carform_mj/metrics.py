@@ -139,7 +139,11 @@ def physics_summary(rollout: Rollout) -> dict[str, Any]:
                 "actuator_saturated_fraction": saturated[:, i].mean(axis=0).tolist(),
             }
         )
+    crashes = ex["car_contacts"]
+    crash_idx = np.flatnonzero(crashes)
     return {
+        "car_contact_fraction": float((crashes > 0).mean()),
+        "first_car_contact_time": float(rollout.t[crash_idx[0]]) if crash_idx.size else None,
         "slip_rms": float(np.sqrt(np.mean(slip**2))),
         "slip_angle_rms_deg": float(np.sqrt(np.mean(angle**2))),
         "wheel_lift_fraction": float((normal <= 0).mean()),

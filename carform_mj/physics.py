@@ -104,17 +104,23 @@ class World:
 
 
 @numba.njit(cache=True)
-def _wheel_normal_forces(geom, efc_address, efc_force, geom_slot, out):
-    """Sum each wheel's contact normal forces into ``out`` (flat robot·wheel slots).
+def _contact_forces(geom, efc_address, efc_force, geom_slot, chassis_robot, out):
+    """Sum each wheel's contact normal forces into ``out`` (flat robot·wheel slots) and return the
+    number of chassis–chassis contacts between two different cars (crashes).
 
     With elliptic cones the first constraint row of a contact is its normal force; a contact with
     address −1 is excluded from the solver. Compiled: it runs every sample.
     """
     out[:] = 0.0
+    crashes = 0
     for c in range(geom.shape[0]):
-        slot = max(geom_slot[geom[c, 0]], geom_slot[geom[c, 1]])
+        a, b = geom[c, 0], geom[c, 1]
+        slot = max(geom_slot[a], geom_slot[b])
         if slot >= 0 and efc_address[c] >= 0:
             out[slot] += efc_force[efc_address[c]]
+        elif chassis_robot[a] >= 0 and chassis_robot[b] >= 0 and chassis_robot[a] != chassis_robot[b]:
+            crashes += 1
+    return crashes
 
 
 class _Recorder:
@@ -141,6 +147,9 @@ class _Recorder:
         # geom id -> flat (robot, wheel) slot, -1 for every geom that is not a wheel contact
         self.geom_slot = np.full(model.ngeom, -1)
         self.geom_slot[index.wheel_geom.ravel()] = np.arange(n * w)
+        self.chassis_robot = np.full(model.ngeom, -1)  # geom id -> robot, for chassis envelopes
+        self.chassis_robot[index.chassis_geom] = np.arange(n)
+        self.car_contacts = np.zeros(capacity, dtype=np.int64)
         self.rows = 0
 
     def sample(self, model: mujoco.MjModel, data: mujoco.MjData, control: np.ndarray,
@@ -158,8 +167,13 @@ class _Recorder:
             # The contacts are those of the last step's start (mj_step does not recompute them
             # after integrating): the forces lag the other samples by one timestep.
             contact = data.contact
-            _wheel_normal_forces(
-                contact.geom, contact.efc_address, data.efc_force, self.geom_slot, self.normal[r]
+            self.car_contacts[r] = _contact_forces(
+                contact.geom,
+                contact.efc_address,
+                data.efc_force,
+                self.geom_slot,
+                self.chassis_robot,
+                self.normal[r],
             )
         self.rows += 1
 
@@ -198,6 +212,7 @@ class _Recorder:
             "wheel_normal_force": self.normal[:rows].reshape(rows, n, w),
             "actuator_saturated": np.abs(self.force[:rows][:, self.actuators]) >= 0.999 * self.force_limit,
             "steer_target": self.steer_target[:rows],
+            "car_contacts": self.car_contacts[:rows],
         }
         t = np.arange(rows) * record_dt
         return make_rollout(scenario, t, pose, self.steer_state[:rows], self.control[:rows],
@@ -232,7 +247,8 @@ def simulate(scenario: Scenario, *, progress: Callable[[float], None] | None = N
     Extras: ``wheel_slip`` (T, N, W) longitudinal slip ratio ``(ω·r − v_x)/max(|v_x|, |ω·r|)``,
     ``wheel_slip_angle`` (T, N, W) [rad], ``wheel_normal_force`` (T, N, W) [N],
     ``actuator_saturated`` (T, N, W+S) bool (wheel servos, then steering servos, at their torque
-    limit), ``steer_target`` (T, N) [rad]. Wheels in the order of :data:`carform_mj.world.WHEELS`.
+    limit), ``steer_target`` (T, N) [rad], ``car_contacts`` (T,) number of chassis–chassis contacts
+    between different cars (crashes). Wheels in the order of :data:`carform_mj.world.WHEELS`.
 
     Raises:
         PhysicsError: on any MuJoCo warning, with the samples recorded so far.

@@ -38,3 +38,4 @@ def test_grid_30_converges_in_the_kinematic_backend() -> None:
 def test_grid_30_runs_in_physics_without_warnings() -> None:
     rollout = runner.simulate(scenario.load("group_grid_30").replace(duration=1.0), "physics")
     assert rollout.pose.shape == (101, 30, 4)  # physics.simulate raises on any MuJoCo warning
+    assert not rollout.extras["car_contacts"].any()  # started apart, nobody crashes

@@ -524,3 +524,17 @@ def test_mixed_vehicle_models_are_refused_by_physics(sim2, tmp_path, capsys):
     assert cli.main(["export", str(script), str(tmp_path / "w.xml")]) == 2
     assert_one_error_line(capsys.readouterr().err, "exit 2", "vehicle.model")
     assert not (tmp_path / "w.xml").exists()
+
+
+def test_car_contacts_are_counted_where_the_paper_law_crashes() -> None:
+    """Without collision avoidance (not in the paper), Sim 2's robots 1 and 3 touch at ~5.7 s in
+    physics; the chassis–chassis contacts are recorded and summarized in metrics.json."""
+    from carform_mj import metrics
+
+    sc = scenario.load("paper_marching_saturated").replace(duration=8.0)
+    rollout = physics.simulate(sc)
+    crashes = rollout.extras["car_contacts"]
+    assert crashes.shape == rollout.t.shape and crashes.dtype.kind == "i"
+    summary = metrics.compute(rollout, tol=0.1)["physics"]
+    assert 5.0 < summary["first_car_contact_time"] < 7.0
+    assert 0 < summary["car_contact_fraction"] < 0.2
