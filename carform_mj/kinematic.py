@@ -197,18 +197,18 @@ class CompiledLaw:
 
 
 @numba.njit(cache=True)
-def _rk4_segment(
-    state, step0, nsteps, h, every, m_tab, md_tab, p, indptr, nbr, off,
+def _rk4_entry(
+    b, state, step0, nsteps, h, every, m_tab, md_tab, p, indptr, nbr, off,
     marching, leader, internal, ff_paper, out_state, out_vu,
 ):  # fmt: skip
-    """Advance every batch entry ``nsteps`` RK4 steps in place, recording every ``every`` steps.
+    """Advance batch entry ``b`` ``nsteps`` RK4 steps in place, recording every ``every`` steps.
 
     ``m_tab``/``md_tab`` hold m and ṁ at the half-step grid of this segment, ``(Bm, 2·nsteps+1, 2)``
     with ``Bm`` 1 (shared trajectory) or B. A step with global index s is recorded (state and the
     inputs of its first stage) at row ``s // every`` when ``s % every == 0``; ``nsteps = 0`` only
-    records the current state.
+    records the current state. Each entry has its own scratch, so entries may run in parallel.
     """
-    nb, n = state.shape[0], state.shape[1]
+    n = state.shape[1]
     k1 = np.empty((n, 4))
     k2 = np.empty((n, 4))
     k3 = np.empty((n, 4))
@@ -217,36 +217,55 @@ def _rk4_segment(
     vu = np.empty((n, 2))
     vu_tmp = np.empty((n, 2))
     scratch = np.empty((n, 6))
-    for b in range(nb):
-        bm = b if m_tab.shape[0] > 1 else 0
-        x = state[b]
-        for s in range(max(nsteps, 1)):
-            g = step0 + s
-            _rates(x, m_tab, md_tab, bm, 2 * s, p, b, indptr, nbr, off,
-                   marching, leader, internal, ff_paper, scratch, k1, vu)  # fmt: skip
-            if g % every == 0:
-                out_state[b, g // every] = x
-                out_vu[b, g // every] = vu
-            if nsteps == 0:
-                break
-            for i in range(n):
-                for d in range(4):
-                    tmp[i, d] = x[i, d] + 0.5 * h * k1[i, d]
-            _rates(tmp, m_tab, md_tab, bm, 2 * s + 1, p, b, indptr, nbr, off,
-                   marching, leader, internal, ff_paper, scratch, k2, vu_tmp)  # fmt: skip
-            for i in range(n):
-                for d in range(4):
-                    tmp[i, d] = x[i, d] + 0.5 * h * k2[i, d]
-            _rates(tmp, m_tab, md_tab, bm, 2 * s + 1, p, b, indptr, nbr, off,
-                   marching, leader, internal, ff_paper, scratch, k3, vu_tmp)  # fmt: skip
-            for i in range(n):
-                for d in range(4):
-                    tmp[i, d] = x[i, d] + h * k3[i, d]
-            _rates(tmp, m_tab, md_tab, bm, 2 * s + 2, p, b, indptr, nbr, off,
-                   marching, leader, internal, ff_paper, scratch, k4, vu_tmp)  # fmt: skip
-            for i in range(n):
-                for d in range(4):
-                    x[i, d] += h / 6.0 * (k1[i, d] + 2.0 * k2[i, d] + 2.0 * k3[i, d] + k4[i, d])
+    bm = b if m_tab.shape[0] > 1 else 0
+    x = state[b]
+    for s in range(max(nsteps, 1)):
+        g = step0 + s
+        _rates(x, m_tab, md_tab, bm, 2 * s, p, b, indptr, nbr, off,
+               marching, leader, internal, ff_paper, scratch, k1, vu)  # fmt: skip
+        if g % every == 0:
+            out_state[b, g // every] = x
+            out_vu[b, g // every] = vu
+        if nsteps == 0:
+            break
+        for i in range(n):
+            for d in range(4):
+                tmp[i, d] = x[i, d] + 0.5 * h * k1[i, d]
+        _rates(tmp, m_tab, md_tab, bm, 2 * s + 1, p, b, indptr, nbr, off,
+               marching, leader, internal, ff_paper, scratch, k2, vu_tmp)  # fmt: skip
+        for i in range(n):
+            for d in range(4):
+                tmp[i, d] = x[i, d] + 0.5 * h * k2[i, d]
+        _rates(tmp, m_tab, md_tab, bm, 2 * s + 1, p, b, indptr, nbr, off,
+               marching, leader, internal, ff_paper, scratch, k3, vu_tmp)  # fmt: skip
+        for i in range(n):
+            for d in range(4):
+                tmp[i, d] = x[i, d] + h * k3[i, d]
+        _rates(tmp, m_tab, md_tab, bm, 2 * s + 2, p, b, indptr, nbr, off,
+               marching, leader, internal, ff_paper, scratch, k4, vu_tmp)  # fmt: skip
+        for i in range(n):
+            for d in range(4):
+                x[i, d] += h / 6.0 * (k1[i, d] + 2.0 * k2[i, d] + 2.0 * k3[i, d] + k4[i, d])
+
+
+@numba.njit(cache=True)
+def _rk4_segment(state, step0, nsteps, h, every, m_tab, md_tab, p, indptr, nbr, off,
+                 marching, leader, internal, ff_paper, out_state, out_vu):  # fmt: skip
+    """:func:`_rk4_entry` for every batch entry, one after the other."""
+    for b in range(state.shape[0]):
+        _rk4_entry(b, state, step0, nsteps, h, every, m_tab, md_tab, p, indptr, nbr, off,
+                   marching, leader, internal, ff_paper, out_state, out_vu)  # fmt: skip
+
+
+@numba.njit(cache=True, parallel=True)
+def _rk4_segment_parallel(state, step0, nsteps, h, every, m_tab, md_tab, p, indptr, nbr, off,
+                          marching, leader, internal, ff_paper, out_state, out_vu):  # fmt: skip
+    """:func:`_rk4_entry` for every batch entry on numba's thread pool. The entries share nothing
+    but read-only inputs, so the result is bitwise that of :func:`_rk4_segment` at any thread count."""
+    for j in numba.prange(state.shape[0]):
+        b = np.int64(j)  # prange's index is unsigned; mixed with int64 it would widen to float
+        _rk4_entry(b, state, step0, nsteps, h, every, m_tab, md_tab, p, indptr, nbr, off,
+                   marching, leader, internal, ff_paper, out_state, out_vu)  # fmt: skip
 
 
 @dataclass(frozen=True, eq=False)
@@ -279,6 +298,7 @@ def simulate(
     dt: float = DEFAULT_DT,
     record_dt: float = DEFAULT_RECORD_DT,
     progress: Callable[[float], None] | None = None,
+    parallel: bool = True,
 ) -> KinematicResult:
     """Integrate the ideal closed loop with fixed-step RK4.
 
@@ -292,6 +312,8 @@ def simulate(
         dt: RK4 step [s]; must divide ``record_dt``.
         record_dt: recording interval [s].
         progress: called with the simulated time reached after each segment.
+        parallel: run batch entries on numba's thread pool (``numba.set_num_threads`` sets its
+            size); the result is bitwise the same either way.
 
     Returns:
         A :class:`KinematicResult` with ``T = duration / record_dt + 1`` samples.
@@ -337,6 +359,8 @@ def simulate(
     out_state = np.empty((nb, n_rec + 1, n, 4))
     out_vu = np.empty((nb, n_rec + 1, n, 2))
     flags = (marching, ref.leader, ref.steer_feedback == "internal", ref.feedforward == "paper")
+    # Threads only pay for several entries; one rollout stays on the serial kernel.
+    segment = _rk4_segment_parallel if parallel and nb > 1 else _rk4_segment
 
     step = 0
     while True:
@@ -348,8 +372,8 @@ def simulate(
             md_tab = np.stack([tr.velocity(t_half) for tr in trajectories])
         else:
             m_tab = md_tab = np.zeros((1, 2 * nsteps + 1, 2))
-        _rk4_segment(state, step, nsteps, dt, every, m_tab, md_tab, p, indptr, nbr, off, *flags,
-                     out_state, out_vu)  # fmt: skip
+        segment(state, step, nsteps, dt, every, m_tab, md_tab, p, indptr, nbr, off, *flags,
+                out_state, out_vu)  # fmt: skip
         step += nsteps
         if progress is not None:
             progress(step * dt)

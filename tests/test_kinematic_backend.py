@@ -72,3 +72,21 @@ def test_paper_sim2_saturates_then_converges(sim2):
     assert 25.0 < last < 40.0  # 32.3 s here; the paper reports ~93 s (docs/conventions.md)
     err = np.linalg.norm(rollout.error, axis=-1)
     assert err[rollout.t >= 200].max() < 1e-9
+
+
+def test_parallel_batch_is_bitwise_the_serial_one_at_any_thread_count(sim2):
+    import numba
+
+    base = sim2.controller()
+    controllers = [dataclasses.replace(base, k=k) for k in (1.0, 2.5, 5.0, 8.0)]
+    poses = np.repeat(sim2.poses[None], 4, axis=0)
+    serial = kinematic.simulate(controllers, sim2.trajectory, poses, 2.0, parallel=False)
+    threads = numba.get_num_threads()
+    try:
+        for n in sorted({1, threads}):
+            numba.set_num_threads(n)
+            par = kinematic.simulate(controllers, sim2.trajectory, poses, 2.0, parallel=True)
+            assert_array_equal(par.state, serial.state)
+            assert_array_equal(par.control, serial.control)
+    finally:
+        numba.set_num_threads(threads)
