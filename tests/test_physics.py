@@ -207,6 +207,7 @@ def test_smoke_rollout_has_the_contract_and_the_diagnostics(smoke, sim2):
         "wheel_normal_force": (t_len, n, 3),
         "actuator_saturated": (t_len, n, 4),
         "steer_target": (t_len, n),
+        "car_contacts": (t_len,),
     }
     assert {k: v.shape for k, v in rollout.extras.items()} == shapes
     assert rollout.extras["actuator_saturated"].dtype == bool
@@ -257,7 +258,8 @@ def test_metrics_compare_of_identical_rollouts_is_zero(smoke):
     assert summary["convergence_time"][0] == summary["convergence_time"][1]
     assert all(r["alpha_deviation_max"] == 0.0 for r in summary["robots"])
     assert set(summary["physics"]) == {"slip_rms", "slip_angle_rms_deg", "wheel_lift_fraction",
-                                       "actuator_saturated_fraction"}  # fmt: skip
+                                       "actuator_saturated_fraction", "car_contact_fraction",
+                                       "first_car_contact_time"}  # fmt: skip
     core = {k: getattr(rollout, k) for k in CORE_FIELDS}
     shorter = Rollout(**{k: v if k == "steer_limit" else v[:-1] for k, v in core.items()})
     with pytest.raises(ValueError, match="time grid"):
