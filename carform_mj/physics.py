@@ -302,6 +302,8 @@ def _simulate(scenario: Scenario, progress: Callable[[float], None] | None) -> R
             else:
                 alpha = world.measured_alpha(model, data, index, refresh=False)
             # The law, then eq. (19) over the coming period; the servo tracks the saturated state.
+            # The record keeps the state the command was computed from (held with the command).
+            steer_held = steer_state
             command, steer_state, target = law.step(
                 pose, steer_state, m_tab[k], md_tab[k], alpha, phys.control_dt
             )
@@ -309,7 +311,7 @@ def _simulate(scenario: Scenario, progress: Callable[[float], None] | None) -> R
             command[:, 0] = applied[:, 0]
             target = applied[:, 1]
         if step % per_record == 0:
-            recorder.sample(model, data, command, steer_state, target)
+            recorder.sample(model, data, command, steer_held, target)
             if progress is not None and recorder.rows % 500 == 0:
                 progress(step * phys.timestep)
         if step == total:
