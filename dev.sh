@@ -28,8 +28,10 @@ ensure_gl() {
   fi
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
     echo "dev.sh: installing the headless GL libraries: $GL_PACKAGES" >&2
-    apt-get update -qq >&2
-    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $GL_PACKAGES >&2
+    # Not fatal: without GL everything but the videos works, and the render tests say why they skip.
+    { apt-get update -qq && DEBIAN_FRONTEND=noninteractive \
+        apt-get install -y -qq --no-install-recommends $GL_PACKAGES; } >&2 ||
+      echo "dev.sh: could not install $GL_PACKAGES; videos will fail until they are installed" >&2
   else
     echo "dev.sh: videos need headless GL; install it with: sudo apt-get install $GL_PACKAGES" >&2
   fi
