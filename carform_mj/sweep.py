@@ -750,8 +750,11 @@ def result_row(recipe: Recipe, index: int, seed: int, params: Sequence[Any], sc:
             t_end=t_end,
         )
         if "physics" in m:
+            # Physics knows when two chassis actually touch: that replaces the distance proxy.
             row.update(
-                slip_rms=m["physics"]["slip_rms"], slip_angle_rms_deg=m["physics"]["slip_angle_rms_deg"]
+                slip_rms=m["physics"]["slip_rms"],
+                slip_angle_rms_deg=m["physics"]["slip_angle_rms_deg"],
+                collision=m["physics"]["car_contact_fraction"] > 0,
             )
     else:
         row.update(converged=False, t_end=0.0)
