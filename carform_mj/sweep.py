@@ -814,9 +814,21 @@ class InlineExecutor(cf.Executor):
         return future
 
 
+def _one_thread_per_worker() -> None:
+    """Pool initializer: the pool already spreads chunks over the cores, so numba's own thread pool
+    (the batched kinematic kernel) would only oversubscribe them. Results do not depend on it."""
+    import numba
+
+    numba.set_num_threads(1)
+
+
 def process_executor(workers: int) -> cf.ProcessPoolExecutor:
     """A spawn-context process pool (safe with numba, MuJoCo and threads in the parent)."""
-    return cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+    return cf.ProcessPoolExecutor(
+        max_workers=workers,
+        mp_context=multiprocessing.get_context("spawn"),
+        initializer=_one_thread_per_worker,
+    )
 
 
 def dask_executor(address: str) -> tuple[cf.Executor, Any]:
