@@ -494,13 +494,19 @@ def test_one_axis_line_figure(tmp_path):
 # -- command line ---------------------------------------------------------------------------------------
 
 
-def test_cli_entry_points(tmp_path, capsys):
-    spec_file = tmp_path / "tiny.toml"
+def tiny_spec_file(folder: Path) -> Path:
+    """A two-rollout sweep spec on disk, for the command-line tests."""
+    spec_file = folder / "tiny.toml"
     spec_file.write_text(
         'base = "paper_marching_saturated"\nduration = 1.0\nsettle = 0.1\n'
         '[[axes]]\nkey = "control.k"\nvalues = [3.0, 5.0]\n',
         encoding="utf-8",
     )
+    return spec_file
+
+
+def test_cli_entry_points(tmp_path, capsys):
+    spec_file = tiny_spec_file(tmp_path)
     parser = argparse.ArgumentParser()
     sweep.add_parser(parser.add_subparsers(dest="command"))
     args = parser.parse_args(["sweep", str(spec_file), "--workers", "0", "--out", str(tmp_path / "out")])
@@ -530,12 +536,7 @@ def test_shipped_sweep_specs_are_valid():
 def test_carform_sweep_is_wired(tmp_path, capsys):
     from carform_mj import cli
 
-    spec_file = tmp_path / "tiny.toml"
-    spec_file.write_text(
-        'base = "paper_marching_saturated"\nduration = 1.0\nsettle = 0.1\n'
-        '[[axes]]\nkey = "control.k"\nvalues = [3.0, 5.0]\n',
-        encoding="utf-8",
-    )
+    spec_file = tiny_spec_file(tmp_path)
     out = tmp_path / "out"
     assert (
         cli.main(["sweep", str(spec_file), "--workers", "0", "--out", str(out), "--no-plots", "--quiet"]) == 0
