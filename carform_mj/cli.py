@@ -270,9 +270,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
 
 
 def _cmd_check(args: argparse.Namespace) -> int:
-    from carform_mj import scenario
-
-    sc = scenario.load(args.scenario)
+    sc = _load(args)
     print(f"{sc.name}: ok ({sc.num_robots} robots, {sc.control.mode}, {sc.duration:g} s)")
     return 0
 

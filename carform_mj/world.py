@@ -625,7 +625,9 @@ def wheel_rates(index: WorldIndex, beta: ArrayLike, knuckles: ArrayLike) -> np.n
     ``sin β`` per unit v. A wheel centre at ``(px, py)`` then moves at ``(l3 cos β − py sin β,
     px sin β)``, and its rate is the component along the wheel's heading (its knuckle angle, 0 for a
     fixed wheel) over r. This gives the paper's rates: front wheel ``l3/r``, rear left
-    ``(l3 cos β − l1 sin β)/r``, rear right ``(l3 cos β + l1 sin β)/r``.
+    ``(l3 cos β − l1 sin β)/r``, rear right ``(l3 cos β + l1 sin β)/r``. :func:`apply_inputs`
+    computes the same rates in its compiled loop; this vectorized form is the reference it is
+    tested against.
 
     Args:
         index: the world.
