@@ -9,8 +9,8 @@ Cases: the paper's Sim 2 (3 robots, 250 s; ``--quick`` 50 s) and two groups buil
 4-nearest-neighbour graph, marching along a circle of 20 m at 2 m/s from near their places, so
 that they never meet. For each case:
 
-1. a logged run: :func:`carform_mj.physics.simulate` with ``world.apply_inputs`` wrapped to copy
-   ``data.ctrl`` after every control update (untimed; it also loads numba's cache);
+1. a logged run: :func:`carform_mj.physics.simulate` with the compiled control step wrapped to
+   copy ``data.ctrl`` after every control update (untimed; it also loads numba's cache);
 2. the timed full run: ``physics.simulate`` as ``carform run --backend physics`` calls it: world
    build, control law on the measured state, servo targets, recording, warning checks, and the
    diagnostics computed at the end. The build (``World.from_scenario``) is timed inside it and
@@ -45,7 +45,7 @@ def grid_march(rows: int, cols: int, duration: float, *, spacing: float = 12.0, 
 
 
 class _Instrument:
-    """Wraps ``World.from_scenario`` (time and keep each world) and, when logging, ``apply_inputs``."""
+    """Wraps ``World.from_scenario`` (time and keep each world) and, when logging, the control step."""
 
     def __init__(self, log_ctrl: bool) -> None:
         self.log_ctrl = log_ctrl
@@ -56,7 +56,7 @@ class _Instrument:
 
     def __enter__(self) -> _Instrument:
         self._from_scenario = physics.World.__dict__["from_scenario"]  # the classmethod object
-        self._apply = world.apply_inputs
+        self._step = physics._Plant.step
         real_build = physics.World.from_scenario
 
         def from_scenario(sc: scenario.Scenario) -> physics.World:
@@ -69,19 +69,18 @@ class _Instrument:
 
         physics.World.from_scenario = from_scenario
         if self.log_ctrl:
-            real_apply = self._apply
+            real_step = self._step
 
-            def apply_inputs(model, data, index, v, beta_cmd, *, dt=None):
-                out = real_apply(model, data, index, v, beta_cmd, dt=dt)
-                self.ctrl.append(data.ctrl.copy())
-                return out
+            def step(plant, active, qpos, ctrl, *args):
+                real_step(plant, active, qpos, ctrl, *args)
+                self.ctrl.append(ctrl.copy())
 
-            world.apply_inputs = apply_inputs
+            physics._Plant.step = step
         return self
 
     def __exit__(self, *exc: object) -> None:
         physics.World.from_scenario = self._from_scenario
-        world.apply_inputs = self._apply
+        physics._Plant.step = self._step
 
 
 def bare_replay(
@@ -93,7 +92,7 @@ def bare_replay(
     periods = -(-total // per_control)
     t0, c0 = time.perf_counter(), time.process_time()
     for k in range(periods):
-        data.ctrl[:] = ctrl[k]
+        data.ctrl[:] = ctrl[k][0]
         mujoco.mj_step(model, data, nstep=min(per_control, total - k * per_control))
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     if data.warning.number.any():

@@ -121,9 +121,13 @@ def compute(rollout: Rollout, *, tol: float) -> dict[str, Any]:
 
 
 def physics_summary(rollout: Rollout) -> dict[str, Any]:
-    """Per-robot, per-wheel diagnostics of a physics rollout (wheels in the model's order)."""
+    """Per-robot, per-wheel diagnostics of a physics rollout (wheels in the model's order).
+
+    The normal-force entries are ``None`` for a rollout recorded without ``wheel_normal_force``
+    (``physics.simulate_batch`` by default).
+    """
     ex = rollout.extras
-    slip, angle, normal = ex["wheel_slip"], np.degrees(ex["wheel_slip_angle"]), ex["wheel_normal_force"]
+    slip, angle, normal = ex["wheel_slip"], np.degrees(ex["wheel_slip_angle"]), ex.get("wheel_normal_force")
     saturated = ex["actuator_saturated"]
     robots = []
     for i in range(rollout.num_robots):
@@ -134,8 +138,8 @@ def physics_summary(rollout: Rollout) -> dict[str, Any]:
                 "slip_max": np.abs(slip[:, i]).max(axis=0).tolist(),
                 "slip_angle_rms_deg": np.sqrt(np.mean(angle[:, i] ** 2, axis=0)).tolist(),
                 "slip_angle_max_deg": np.abs(angle[:, i]).max(axis=0).tolist(),
-                "normal_force_mean": normal[:, i].mean(axis=0).tolist(),
-                "normal_force_min": normal[:, i].min(axis=0).tolist(),
+                "normal_force_mean": None if normal is None else normal[:, i].mean(axis=0).tolist(),
+                "normal_force_min": None if normal is None else normal[:, i].min(axis=0).tolist(),
                 "actuator_saturated_fraction": saturated[:, i].mean(axis=0).tolist(),
             }
         )
@@ -146,7 +150,7 @@ def physics_summary(rollout: Rollout) -> dict[str, Any]:
         "first_car_contact_time": float(rollout.t[crash_idx[0]]) if crash_idx.size else None,
         "slip_rms": float(np.sqrt(np.mean(slip**2))),
         "slip_angle_rms_deg": float(np.sqrt(np.mean(angle**2))),
-        "wheel_lift_fraction": float((normal <= 0).mean()),
+        "wheel_lift_fraction": None if normal is None else float((normal <= 0).mean()),
         "actuator_saturated_fraction": float(saturated.any(axis=-1).mean()),
         "robots": robots,
     }

@@ -11,10 +11,12 @@ the backend. :func:`run` executes it on any :class:`concurrent.futures.Executor`
 * ``scheduler="tcp://HOST:PORT"``: a Dask cluster through ``distributed.Client(...).get_executor()``;
 * ``executor=...``: any executor you already hold.
 
-Work is sent in chunks. On the kinematic backend a chunk holds rollouts that share graph topology,
-mode, leader and time grid, and runs as ONE batched :func:`carform_mj.kinematic.simulate` call with
-per-entry controllers, trajectories and initial states; the results equal single rollouts bit for
-bit (tested), so neither the chunking nor the worker count changes a number.
+Work is sent in chunks. A chunk holds rollouts that share graph topology, mode, leader and time
+grid (physics: also the robot count and vehicle model) and runs as ONE batched call with
+per-entry controllers, trajectories, initial states and, in physics, models: the kinematic
+:func:`carform_mj.kinematic.simulate` kernel, or :func:`carform_mj.physics.simulate_batch` on
+``mujoco.batch.Batch``. The results equal single rollouts bit for bit (tested), so neither the
+chunking nor the worker count changes a number.
 
 Reproducibility: rollout ``i`` gets the seed ``SeedSequence(seed).spawn(n)[i]`` (derived from the
 root seed and the index alone, :func:`rollout_seed`), which is stored in its row, written into
@@ -79,8 +81,8 @@ PARTS = "parts"
 MANIFEST = "sweep.json"
 MAX_ROLLOUTS = 10_000_000
 _DESIGN_KEY = 2**63  # spawn key of the random/lhs design stream (rollout streams use 0, 1, 2, ...)
-_CHUNK_BYTES = 256e6  # kinematic chunks are sized to record about this much state at most
-_MAX_CHUNK = 32  # rollouts per kinematic chunk at most (a batch gains little beyond)
+_CHUNK_BYTES = 256e6  # chunks are sized to record about this much state at most
+_MAX_CHUNK = 32  # rollouts per chunk at most (a batch gains little beyond)
 
 RESULT_COLUMNS = ("converged", "convergence_time", "final_error_max", "rms_error_max", "saturated_fraction",
                   "last_saturated_time", "min_axle_distance", "min_alpha_distance", "collision",
@@ -694,6 +696,15 @@ def batch_key(sc: scn.Scenario) -> tuple[Any, ...]:
             sc.sim.dt, sc.sim.record_dt)  # fmt: skip
 
 
+def physics_batch_key(sc: scn.Scenario) -> tuple[Any, ...]:
+    """Rollouts with equal keys can share one :func:`carform_mj.physics.simulate_batch` call."""
+    c = sc.control
+    edges = tuple(map(tuple, sc.graph.edges.tolist()))
+    models = tuple(v.model for v in sc.vehicles)
+    return (sc.num_robots, models, edges, c.mode, c.leader, c.feedforward, c.steer_feedback, sc.duration,
+            sc.sim.record_dt, sc.physics.timestep, sc.physics.control_dt)  # fmt: skip
+
+
 def _kinematic_rollout(sc: scn.Scenario, t: np.ndarray, state: np.ndarray, control: np.ndarray) -> Rollout:
     """The rollout of one batch entry, assembled exactly as :func:`runner.simulate` does."""
     pose = state.copy()
@@ -765,9 +776,11 @@ def result_row(recipe: Recipe, index: int, seed: int, params: Sequence[Any], sc:
 def run_chunk(recipe: Recipe, items: Sequence[tuple[int, int, int, int, list[Any]]]) -> list[dict[str, Any]]:
     """Simulate one chunk ``[(index, point, repeat, seed, params), ...]`` and return its rows.
 
-    Module-level (importable by spawned processes and Dask workers). Kinematic chunks run as one
-    batch; physics rollouts one after the other, a rollout stopped by a MuJoCo warning becoming a
-    row with ``completed = false`` and its ``error`` instead of failing the sweep.
+    Module-level (importable by spawned processes and Dask workers). A chunk runs as one batch
+    (kinematic: :func:`simulate_batch`; physics: :func:`carform_mj.physics.simulate_batch` on one
+    thread), each result equal to its single rollout bit for bit; a physics rollout stopped by a
+    MuJoCo warning becomes a row with ``completed = false`` and its ``error`` instead of failing
+    the sweep.
     """
     scenarios = [recipe.scenario(index, seed, params) for index, _, _, seed, params in items]
     rows = []
@@ -781,20 +794,28 @@ def run_chunk(recipe: Recipe, items: Sequence[tuple[int, int, int, int, list[Any
             row["wall_time_s"] = share + time.perf_counter() - t1
             rows.append(row)
         return rows
-    for (index, point, repeat, seed, params), sc in zip(items, scenarios, strict=True):
-        t0 = time.perf_counter()
-        error = None
+    from carform_mj import physics  # imports mujoco: only in workers that run physics
+
+    for (index, _, _, _, params), sc in zip(items, scenarios, strict=True):
         try:
-            rollout = runner.simulate(sc, recipe.backend)
+            physics.vehicle_params(sc)
         except ValueError as err:
             raise ValueError(f"rollout {index} ({recipe.describe(params)}): {err}") from None
-        except RuntimeError as err:  # physics.PhysicsError: keep what it recorded
-            if not hasattr(err, "rollout"):
-                raise
-            rollout, error = err.rollout, str(err)
+    t0 = time.perf_counter()
+    # One thread per chunk: the pool (or the cluster) already spreads chunks over the cores, and
+    # the results do not depend on the thread count.
+    outcomes = physics.simulate_batch(scenarios, nthread=1)
+    share = (time.perf_counter() - t0) / len(items)
+    for (index, point, repeat, seed, params), sc, out in zip(items, scenarios, outcomes, strict=True):
+        t1 = time.perf_counter()
+        error = None
+        if isinstance(out, physics.PhysicsError):  # keep what it recorded
+            rollout, error = out.rollout, str(out)
+        else:
+            rollout = out
         row = result_row(recipe, index, seed, params, sc, rollout, wall_time=0.0, error=error,
                          point=point, repeat=repeat)  # fmt: skip
-        row["wall_time_s"] = time.perf_counter() - t0
+        row["wall_time_s"] = share + time.perf_counter() - t1
         rows.append(row)
     return rows
 
@@ -866,9 +887,9 @@ def plan_chunks(spec: SweepSpec, todo: Sequence[int], slots: int, chunk_size: in
                 ) -> list[list[tuple[int, int, int, int, list[Any]]]]:  # fmt: skip
     """Validate every rollout in ``todo`` and split them into chunks.
 
-    Kinematic rollouts are grouped by :func:`batch_key` (one batched call per chunk), in index order
-    within a group; by default a chunk holds about a quarter of a group's share per slot, at most
-    32 rollouts and about 256 MB of recorded state. Physics chunks hold one rollout by default.
+    Rollouts are grouped by :func:`batch_key` (kinematic) or :func:`physics_batch_key` (one batched
+    call per chunk), in index order within a group; by default a chunk holds about a quarter of a
+    group's share per slot, at most 32 rollouts and about 256 MB of recorded state.
     """
     groups: dict[tuple[Any, ...], list[tuple[int, int, int, int, list[Any]]]] = {}
     sizes: dict[tuple[Any, ...], int] = {}
@@ -876,19 +897,21 @@ def plan_chunks(spec: SweepSpec, todo: Sequence[int], slots: int, chunk_size: in
         point, repeat = spec.point_of(index)
         seed, params = spec.seed_of(index), spec.params(index)
         sc = spec.recipe.scenario(index, seed, params)  # validates: a bad value fails before any work
-        key = batch_key(sc) if spec.backend == "kinematic" else ("physics",)
+        kinematic_backend = spec.backend == "kinematic"
+        key = batch_key(sc) if kinematic_backend else physics_batch_key(sc)
         groups.setdefault(key, []).append((index, point, repeat, seed, params))
-        sizes[key] = int(round(sc.duration / sc.sim.record_dt) + 1) * sc.num_robots * 6 * 8 * 4
+        # Recorded float64 values per robot and sample: state, control and rollout arrays; physics
+        # also keeps qpos, qvel and actuator forces until the end of the batch (~40 per robot).
+        per_robot = 6 * 4 if kinematic_backend else 6 * 4 + 40
+        sizes[key] = int(round(sc.duration / sc.sim.record_dt) + 1) * sc.num_robots * per_robot * 8
     chunks = []
     for key, items in groups.items():
         if chunk_size is not None:
             size = chunk_size
-        elif spec.backend == "kinematic":
+        else:
             size = max(
                 1, min(_MAX_CHUNK, math.ceil(len(items) / (4 * slots)), int(_CHUNK_BYTES // sizes[key]))
             )
-        else:
-            size = 1
         chunks += [items[i : i + size] for i in range(0, len(items), size)]
     return chunks
 

@@ -11,8 +11,8 @@ e = 0.5 m); :func:`robot_spec` loads one and edits it for a :class:`VehicleParam
 * ``α = (x, y) + l3·(cos θ, sin θ) + e·(cos(θ+β), sin(θ+β))``, eq. (6).
 
 The step loop uses a :class:`WorldIndex`, built once from the compiled model, and the helpers
-:func:`measured_pose`, :func:`measured_alpha` and :func:`apply_inputs`, vectorized over the robots
-with the index's arrays (no name look-ups).
+:func:`measured_pose`, :func:`measured_alpha` (or its closed form :func:`alpha_from_qpos`) and
+:func:`apply_inputs`, vectorized over the robots with the index's arrays (no name look-ups).
 """
 
 from __future__ import annotations
@@ -585,6 +585,59 @@ def _poses(qpos, free_qpos, steer_qpos, l1, l3, ackermann, out):
                 )
             else:
                 out[m, i, 3] = qpos[m, steer_qpos[i, 0]]
+
+
+def alpha_from_qpos(index: WorldIndex, qpos: np.ndarray) -> np.ndarray:
+    """Control point α ``(..., N, 2)`` of every robot from ``qpos`` ``(..., nq)``, without MuJoCo.
+
+    The rigid chain chassis → steering knuckle → ``alpha`` site of :func:`measured_alpha`, in closed
+    form: α = p + R(q)·(l3 + e·cos β, e·sin β, 0) for the tricycle (β the steering joint, q the
+    chassis quaternion with its roll and pitch), and the front-axle centre p + R(q)·(l3, 0, 0) plus
+    ``e·(cos(θ+β), sin(θ+β))`` for the Ackermann car. Equal to the site read-out to rounding
+    (tested to 1e-12 m), and current right after ``mj_step``, so the physics loop needs no
+    ``mj_kinematics`` per control period.
+    """
+    qpos = np.asarray(qpos, dtype=np.float64)
+    flat = np.ascontiguousarray(qpos.reshape(-1, qpos.shape[-1]))
+    n = index.num_robots
+    pose = np.empty((flat.shape[0], n, 4))
+    out = np.empty((flat.shape[0], n, 2))
+    ackermann = index.model == "ackermann"
+    _poses(flat, index.free_qpos, index.steer_qpos, index.l1, index.l3, ackermann, pose)
+    _alphas_many(flat, index.free_qpos, index.l3, index.e, ackermann, pose, out)
+    return out.reshape(*qpos.shape[:-1], n, 2)
+
+
+@numba.njit(cache=True)
+def _alphas_many(qpos, free_qpos, l3, e, ackermann, pose, out):
+    for m in range(qpos.shape[0]):
+        _alphas(qpos[m], free_qpos, l3, e, ackermann, pose[m], out[m])
+
+
+@numba.njit(cache=True)
+def _alphas(qpos, free_qpos, l3, e, ackermann, pose, out):
+    """The body of :func:`alpha_from_qpos` for one state ``qpos`` (nq,) with its ``pose`` (N, 4)."""
+    for i in range(free_qpos.shape[0]):
+        a = free_qpos[i]
+        w, qx, qy, qz = qpos[a + 3], qpos[a + 4], qpos[a + 5], qpos[a + 6]
+        # MuJoCo normalizes the free joint's quaternion before using it; so does this.
+        norm = math.sqrt(w * w + qx * qx + qy * qy + qz * qz)
+        w, qx, qy, qz = w / norm, qx / norm, qy / norm, qz / norm
+        r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
+        r01 = 2.0 * (qx * qy - w * qz)
+        r10 = 2.0 * (qx * qy + w * qz)
+        r11 = 1.0 - 2.0 * (qx * qx + qz * qz)
+        if ackermann:
+            vx, vy = l3[i], 0.0
+        else:
+            beta = pose[i, 3]
+            vx, vy = l3[i] + e[i] * math.cos(beta), e[i] * math.sin(beta)
+        out[i, 0] = qpos[a] + r00 * vx + r01 * vy
+        out[i, 1] = qpos[a + 1] + r10 * vx + r11 * vy
+        if ackermann:
+            heading = pose[i, 2] + pose[i, 3]
+            out[i, 0] += e[i] * math.cos(heading)
+            out[i, 1] += e[i] * math.sin(heading)
 
 
 def measured_pose(model: mujoco.MjModel, data: mujoco.MjData, index: WorldIndex) -> np.ndarray:

@@ -310,18 +310,15 @@ def inject_nan_qvel(monkeypatch, joint: str = "car1/front_roll", at: float = 1.0
 
 
 def inject_nan_ctrl(monkeypatch, at: float = 1.0) -> None:
-    """From t = ``at`` on, a NaN wheel-servo target (robot 3): MuJoCo's BADCTRL, no dof attached."""
-    from carform_mj import world
+    """From t = ``at`` on, a NaN wheel-servo target (robot 3's first wheel) before each step:
+    MuJoCo's BADCTRL, no dof attached."""
 
-    real = world.apply_inputs
-
-    def apply(model, data, index, v, beta, *, dt=None):
-        out = real(model, data, index, v, beta, dt=dt)
+    def step(model, data, nstep=1):
         if data.time >= at - 1e-9:
-            data.ctrl[index.wheel_actuator[2, 0]] = np.nan
-        return out
+            data.ctrl[model.actuator("car2/front_drive").id] = np.nan
+        REAL_MJ_STEP(model, data, nstep=nstep)
 
-    monkeypatch.setattr(world, "apply_inputs", apply)
+    monkeypatch.setattr(mujoco, "mj_step", step)
 
 
 @pytest.mark.parametrize(

@@ -363,13 +363,16 @@ def test_tiny_physics_sweep(tmp_path):
         "settle": 0.2,
         "axes": [{"key": "physics.friction", "values": [0.6, 1.0]}],
     }
-    result = sweep.run(table, out_dir=tmp_path, workers=0)
+    result = sweep.run(table, out_dir=tmp_path, workers=0, chunk_size=2)
     assert result.computed == 2
     for row in result.rows:
         assert row["completed"] and row["error"] is None and row["t_end"] == 1.0
         assert row["slip_rms"] is not None and row["slip_rms"] > 0 and row["slip_angle_rms_deg"] is not None
     assert result.rows[0]["final_error_max"] != result.rows[1]["final_error_max"]
     assert (tmp_path / "phys_convergence.png").read_bytes().startswith(PNG_MAGIC)
+    # Both rollouts in one batched chunk, or each alone: the same numbers (physics.simulate_batch).
+    alone = sweep.run(table, out_dir=tmp_path / "alone", workers=0, chunk_size=1)
+    assert strip(alone.rows) == strip(result.rows)
 
 
 # -- outputs and resuming -----------------------------------------------------------------------------
