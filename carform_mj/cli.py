@@ -56,6 +56,8 @@ def _parser() -> argparse.ArgumentParser:
         help="kinematic: ideal model (eq. 2), RK4; physics: MuJoCo cars through actuators",
     )
     run.add_argument("--duration", type=float, help="override the scenario duration [s]")
+    run.add_argument("--no-avoidance", action="store_true",
+                     help="drop the [avoidance] table (outputs in renders/NAME_plain/)")  # fmt: skip
     run.add_argument("--out", type=Path, help="output folder (default renders/NAME/)")
     run.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     run.add_argument("--quiet", action="store_true", help="no progress bar or summary")
@@ -66,6 +68,7 @@ def _parser() -> argparse.ArgumentParser:
     comp = sub.add_parser("compare", help="run both backends and compare (compare.json, overlay figures)")
     comp.add_argument("scenario")
     comp.add_argument("--duration", type=float, help="override the scenario duration [s]")
+    comp.add_argument("--no-avoidance", action="store_true", help="drop the scenario's [avoidance] table")
     comp.add_argument("--out", type=Path, help="output folder (default renders/NAME/compare/)")
     comp.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     comp.add_argument("--quiet", action="store_true", help="no progress bar or summary")
@@ -114,6 +117,12 @@ def _load(args: argparse.Namespace) -> Scenario:
     sc = scenario.load(args.scenario)
     if getattr(args, "duration", None) is not None:
         sc = sc.replace(duration=args.duration)
+    if getattr(args, "no_avoidance", False):
+        if sc.avoidance is None:
+            raise ValueError(f"--no-avoidance: scenario {sc.name!r} has no [avoidance] table")
+        # The plain law on the same scenario, written beside the avoiding run.
+        table = {k: v for k, v in sc.table.items() if k != "avoidance"}
+        sc = scenario.from_table({**table, "name": f"{sc.name}_plain"}, source=sc.source)
     return sc
 
 

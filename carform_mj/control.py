@@ -121,6 +121,74 @@ def marching_alpha_rate(
     return -k[..., None] * grad + ff_gain * m_dot[..., None, :]
 
 
+@dataclass(frozen=True)
+class Avoidance:
+    """Parameters of the repulsive avoidance field (:func:`avoidance_alpha_rate`).
+
+    Attributes:
+        radius: detection radius R [m]: the field acts only between control points closer than R.
+        safety: safety distance r < R [m]: the potential grows without bound as the distance → r.
+        gain: k_a [m²/s].
+        sensing_radius: a robot senses the α of every robot within this distance [m] (not only
+            its graph neighbours); the field uses ``min(R, sensing_radius)``. Default: R.
+        swirl: the repulsion is turned by this angle [rad] (positive counter-clockwise), which
+            breaks the dead-lock of two robots on one line of approach; 0 keeps the gradient.
+        max_rate: bound on the magnitude of each robot's avoidance velocity [m/s].
+    """
+
+    radius: float
+    safety: float
+    gain: float
+    sensing_radius: float = np.inf
+    swirl: float = 0.0
+    max_rate: float = 20.0
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.safety < self.radius:
+            raise ValueError(
+                f"avoidance: need 0 < safety < radius, got safety {self.safety}, radius {self.radius}"
+            )
+        if not self.gain > 0 or not self.max_rate > 0 or not self.sensing_radius > 0:
+            raise ValueError("avoidance: gain, max_rate and sensing_radius must be > 0")
+
+    @property
+    def reach(self) -> float:
+        """The distance within which the field acts, ``min(R, sensing_radius)`` [m]."""
+        return min(self.radius, self.sensing_radius)
+
+
+def avoidance_alpha_rate(alpha: ArrayLike, avoidance: Avoidance) -> np.ndarray:
+    """Repulsive α̇ ``(..., N, 2)`` [m/s] from every robot sensed within the detection radius.
+
+    The avoidance function of Stipanović et al. (the authors' earlier technique),
+    ``V_ij = (min(0, (d² − R²)/(d² − r²)))²`` with ``d = |α_i − α_j|``, is zero (with its gradient)
+    for ``d ≥ R`` and unbounded as ``d → r``. Robot i adds ``−k_a Σ_j ∂V_ij/∂α_i``, i.e.
+    ``k_a Σ_j 4 (R² − d²)(R² − r²)/(d² − r²)³ · (α_i − α_j)`` over the robots with ``d < reach``,
+    turned by ``swirl`` and bounded to ``max_rate`` in magnitude. Inside the safety distance
+    (``d ≤ r``) the denominator is held at ``10⁻³ (R² − r²)`` so that the push stays finite and
+    points away. Row i reads only robot i's α and the α it senses. The result goes through the
+    same ``A⁻¹`` decoupling as the formation term.
+    """
+    alpha = np.asarray(alpha, dtype=np.float64)
+    big, small = avoidance.radius**2, avoidance.safety**2
+    diff = alpha[..., :, None, :] - alpha[..., None, :, :]  # (..., N, N, 2): α_i − α_j
+    d2 = diff[..., 0] ** 2 + diff[..., 1] ** 2
+    n = alpha.shape[-2]
+    near = (d2 < avoidance.reach**2) & ~np.eye(n, dtype=bool)
+    den = np.maximum(d2 - small, 1e-3 * (big - small))
+    coef = np.where(near, 4.0 * (big - d2) * (big - small) / den**3, 0.0)
+    # Summed over j in index order, as the compiled kernel does.
+    push = np.zeros(alpha.shape)
+    for j in range(n):
+        push += coef[..., j, None] * diff[..., j, :]
+    c, s = np.cos(avoidance.swirl), np.sin(avoidance.swirl)
+    turned = np.stack([c * push[..., 0] - s * push[..., 1], s * push[..., 0] + c * push[..., 1]], axis=-1)
+    rate = avoidance.gain * turned
+    norm = np.hypot(rate[..., 0], rate[..., 1])
+    scale = np.where(norm > avoidance.max_rate, avoidance.max_rate / np.maximum(norm, 1e-300), 1.0)
+    return rate * scale[..., None]
+
+
 def apply_limits(
     v: ArrayLike, u: ArrayLike, v_max: ArrayLike = np.inf, u_max: ArrayLike = np.inf
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -156,6 +224,7 @@ class Controller:
         steer_limit: ``(N,)`` b* [rad], ``inf`` for none.
         v_max: ``(N,)`` bound on |v| [1/s], ``inf`` for none; u_max: ``(N,)`` bound on |u| [rad/s].
         feedforward: ``"corrected"`` | ``"paper"``; steer_feedback: ``"physical"`` | ``"internal"``.
+        avoidance: the repulsive field added to every robot's desired α̇, or ``None``.
     """
 
     graph: FormationGraph
@@ -170,6 +239,7 @@ class Controller:
     u_max: np.ndarray
     feedforward: str = "corrected"
     steer_feedback: str = "physical"
+    avoidance: Avoidance | None = None
 
     def __post_init__(self) -> None:
         n = self.graph.n
@@ -204,12 +274,17 @@ class Controller:
         return out
 
     def alpha_rate(self, alpha: ArrayLike, m: ArrayLike, m_dot: ArrayLike) -> np.ndarray:
-        """Desired α̇ ``(..., N, 2)`` [m/s] for α ``(..., N, 2)`` and m, ṁ ``(..., 2)``."""
+        """Desired α̇ ``(..., N, 2)`` [m/s] for α ``(..., N, 2)`` and m, ṁ ``(..., 2)``: the
+        formation or marching term plus, if configured, :func:`avoidance_alpha_rate`."""
         if self.mode == "formation":
-            return formation_alpha_rate(alpha, self.graph, self.k)
-        return marching_alpha_rate(
-            alpha, self.graph, self.k, self.leader, m, m_dot, feedforward=self.feedforward
-        )
+            rate = formation_alpha_rate(alpha, self.graph, self.k)
+        else:
+            rate = marching_alpha_rate(
+                alpha, self.graph, self.k, self.leader, m, m_dot, feedforward=self.feedforward
+            )
+        if self.avoidance is not None:
+            rate = rate + avoidance_alpha_rate(alpha, self.avoidance)
+        return rate
 
     def command(
         self,

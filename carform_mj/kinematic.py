@@ -37,9 +37,9 @@ def _law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leade
     """Limited inputs ``vu`` ``(N, 2)`` of the N robots of batch entry ``b`` (the law of control.py).
 
     ``scratch`` ``(N, 6)`` holds each robot's α and cos/sin of its fed-back β and of θ; m, ṁ are
-    ``m_tab[bm, tm]``, ``md_tab[bm, tm]``; ``p`` is the ``(7, B, N)`` parameter table (l3, e, b*,
-    v_max, u_max, k, ks). Robot i reads its own row, the rows of its CSR neighbour block and, if
-    it is the leader, m(t).
+    ``m_tab[bm, tm]``, ``md_tab[bm, tm]``; ``p`` is the ``(13, B, N)`` parameter table of
+    :func:`_param_table`. Robot i reads its own row, the rows of its CSR neighbour block, if it is
+    the leader m(t), and with avoidance on the α of every robot within its reach (sensed).
 
     Everything is indexed element by element: an array view in this inner loop costs more
     reference counting than the arithmetic.
@@ -61,6 +61,29 @@ def _law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leade
             ff = -0.5 * k if ff_paper else 1.0
             ax += ff * md_tab[bm, tm, 0]
             ay += ff * md_tab[bm, tm, 1]
+        if p[9, b, i] > 0.0:  # the avoidance field (control.avoidance_alpha_rate), any sensed robot
+            big, small, reach = p[7, b, i] ** 2, p[8, b, i] ** 2, p[10, b, i] ** 2
+            px = 0.0
+            py = 0.0
+            for j in range(scratch.shape[0]):
+                dx = scratch[i, 0] - scratch[j, 0]
+                dy = scratch[i, 1] - scratch[j, 1]
+                d2 = dx * dx + dy * dy
+                if j != i and d2 < reach:
+                    den = max(d2 - small, 1e-3 * (big - small))
+                    coef = 4.0 * (big - d2) * (big - small) / den**3
+                    px += coef * dx
+                    py += coef * dy
+            cs, sn, gain = math.cos(p[11, b, i]), math.sin(p[11, b, i]), p[9, b, i]
+            rx = gain * (cs * px - sn * py)
+            ry = gain * (sn * px + cs * py)
+            norm = math.hypot(rx, ry)
+            if norm > p[12, b, i]:
+                scale = p[12, b, i] / max(norm, 1e-300)
+                rx *= scale
+                ry *= scale
+            ax += rx
+            ay += ry
         cb, sb, ct, st = scratch[i, 2], scratch[i, 3], scratch[i, 4], scratch[i, 5]
         c, s = ct * cb - st * sb, st * cb + ct * sb  # cos, sin of θ + β
         # (v, u) = A⁻¹(θ, β)·α̇ in closed form (det A = e·l3), then the actuator limits.
@@ -279,13 +302,18 @@ class KinematicResult:
 
 
 def _param_table(controllers: list[Controller]) -> np.ndarray:
+    """``(13, B, N)``: l3, e, b*, v_max, u_max, k, ks, then the avoidance field's radius, safety
+    distance, gain (0: off), reach, swirl and max_rate."""
     rows = ("l3", "e", "steer_limit", "v_max", "u_max")
-    p = np.empty((7, len(controllers), controllers[0].num_robots))
+    p = np.zeros((13, len(controllers), controllers[0].num_robots))
     for b, c in enumerate(controllers):
         for r, name in enumerate(rows):
             p[r, b] = getattr(c, name)
         p[5, b] = c.k
         p[6, b] = c.ks
+        a = c.avoidance
+        if a is not None:
+            p[7:13, b] = np.array([a.radius, a.safety, a.gain, a.reach, a.swirl, a.max_rate])[:, None]
     return p
 
 

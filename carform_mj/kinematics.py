@@ -195,3 +195,34 @@ def ackermann_beta(left: ArrayLike, right: ArrayLike, l1: ArrayLike, l3: ArrayLi
     from_left = np.arctan2(l3 * np.sin(left), l3 * np.cos(left) + l1 * np.sin(left))
     from_right = np.arctan2(l3 * np.sin(right), l3 * np.cos(right) - l1 * np.sin(right))
     return (from_left + from_right) / 2
+
+
+# The chassis collision envelope of the MuJoCo models (world._edit_chassis builds it from these):
+# a box over the wheels, beyond the tyres by an overhang front and rear and a margin at the sides.
+CHASSIS_OVERHANG = 0.15  # [m] beyond the tyres, front and rear
+CHASSIS_SIDE_MARGIN = 0.05  # [m] beyond the tyres, left and right
+TYRE_HALF_WIDTH = 0.1  # [m] of the models' tyres
+
+
+def footprint(l1: ArrayLike, l3: ArrayLike, wheel_radius: ArrayLike) -> np.ndarray:
+    """The chassis footprint in the car frame (rear-axle midpoint, x forward), shape ``(..., 3)``:
+    centre x, half length, half width [m] of the rectangle the cars collide with."""
+    l1, l3, r = (np.asarray(a, dtype=np.float64) for a in (l1, l3, wheel_radius))
+    l1, l3, r = np.broadcast_arrays(l1, l3, r)
+    return np.stack(
+        [l3 / 2, l3 / 2 + r + CHASSIS_OVERHANG, l1 + TYRE_HALF_WIDTH + CHASSIS_SIDE_MARGIN], axis=-1
+    )
+
+
+def footprint_corners(pose: ArrayLike, shape: ArrayLike) -> np.ndarray:
+    """World corners ``(..., N, 4, 2)`` of the footprints ``shape`` ``(N, 3)`` at poses ``(..., N, 4)``,
+    counter-clockwise from the rear right."""
+    pose, shape = np.asarray(pose, dtype=np.float64), np.asarray(shape, dtype=np.float64)
+    local = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
+    pts = np.empty((*pose.shape[:-1], 4, 2))
+    cx, hl, hw = shape[..., 0, None], shape[..., 1, None], shape[..., 2, None]
+    px, py = cx + local[:, 0] * hl, local[:, 1] * hw  # (N, 4) in the car frame
+    c, s = np.cos(pose[..., 2:3]), np.sin(pose[..., 2:3])
+    pts[..., 0] = pose[..., 0:1] + c * px - s * py
+    pts[..., 1] = pose[..., 1:2] + s * px + c * py
+    return pts

@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import mujoco
@@ -24,7 +25,7 @@ import mujoco.batch
 import numba
 import numpy as np
 
-from carform_mj import world
+from carform_mj import kinematic, world
 from carform_mj.control import Controller
 from carform_mj.kinematic import _law, _param_table
 from carform_mj.rollout import Rollout
@@ -126,6 +127,22 @@ def _contact_forces(geom, efc_address, efc_force, geom_slot, chassis_robot, out)
             crashes += 1
     return crashes
 
+
+def _drop_stale_cache() -> None:
+    """Delete numba's cache index of this module when ``kinematic.py`` or ``world.py`` is newer.
+
+    numba keys a cached function on its own source file only, but :func:`_control_step` compiles
+    in the kernels of those two modules: after an edit there, the cached machine code would still
+    run the old law. (Only the default cache location, ``__pycache__`` next to the sources.)
+    """
+    here = Path(__file__)
+    newest = max(Path(m.__file__).stat().st_mtime for m in (kinematic, world))
+    for index in (here.parent / "__pycache__").glob(f"{here.stem}.*.nbi"):
+        if index.stat().st_mtime < newest:
+            index.unlink(missing_ok=True)
+
+
+_drop_stale_cache()
 
 _BLOCK = 1024  # control instants of m(t), ṁ(t) tabulated at once (same blocks in every loop)
 _CONTACT_SLACK = 1.0  # [m] how far a chassis may move in one timestep, for the contact gate

@@ -30,7 +30,7 @@ time series are thinned to a bounded number of vertices, so rendering time stays
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -175,6 +175,40 @@ def write_figures(
         "steering": lambda: _fig_steering([rollout], style, name=title, labels=None),
     }
     return [_save(builders[kind](), out_dir / f"{name}_{kind}.png", dpi) for kind in FIGURE_KINDS]
+
+
+def write_distance_figure(
+    rollouts: Mapping[str, Rollout],
+    path: str | os.PathLike[str],
+    *,
+    name: str,
+    safety: float | None = None,
+    dpi: int = 120,
+) -> Path:
+    """Smallest chassis-to-chassis distance over time of one or more rollouts (one line each).
+
+    Args:
+        rollouts: label -> rollout with the ``chassis_distance`` extra (every backend records it).
+        path: the PNG file to write.
+        name: the title.
+        safety: the avoidance safety distance on α [m], drawn for reference.
+    """
+    title = _check_name(name)
+    fig, (ax,) = _new_figure(1)
+    for k, (label, r) in enumerate(rollouts.items()):
+        _check_nonempty(r, label)
+        if "chassis_distance" not in r.extras:
+            raise ValueError(f"rollouts[{label!r}]: has no chassis_distance extra")
+        ax.plot(r.t, r.extras["chassis_distance"], lw=1.4, color=f"C{k}", label=_plain(label))
+    if safety is not None:
+        ax.axhline(safety, color="k", ls=":", lw=1.0, label=f"avoidance safety distance (on α) {safety:g} m")
+    ax.axhline(0.0, color="0.3", lw=0.8)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("min chassis distance [m]")
+    ax.set_title(f"{title}: closest pair of chassis (0 = touching)")
+    ax.set_ylim(bottom=-0.5)
+    ax.legend(loc="best", fontsize="small")
+    return _save(fig, Path(path), dpi)
 
 
 def write_comparison_figures(

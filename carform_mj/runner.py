@@ -51,11 +51,17 @@ def make_rollout(
         t: ``(T,)``; pose: ``(T, N, 4)`` with the physical steering angle; steer_state: ``(T, N)``
             anti-windup state; control: ``(T, N, 2)`` applied (v, u).
         alpha: ``(T, N, 2)`` measured control points; computed from ``pose`` by eq. (6) if omitted.
-        extras: backend diagnostics.
+        extras: backend diagnostics. Both backends also get ``chassis_distance`` ``(T,)`` [m], the
+            smallest chassis-to-chassis footprint distance (0 while two overlap), and
+            ``chassis_pair`` ``(T, 2)``, the 0-based robots it is between
+            (:func:`carform_mj.metrics.chassis_distance`).
     """
     if alpha is None:
         alpha = kinematics.alpha(pose, scenario.vehicle_array("l3"), scenario.vehicle_array("e"))
     ref, alpha_ref = reference(scenario, t, alpha)
+    shape = kinematics.footprint(*(scenario.vehicle_array(k) for k in ("l1", "l3", "wheel_radius")))
+    gap, pair = metrics.chassis_distance(pose, shape)
+    extras = {**(extras or {}), "chassis_distance": gap, "chassis_pair": pair}
     return Rollout(
         t=t,
         pose=pose,
@@ -65,7 +71,7 @@ def make_rollout(
         alpha_ref=alpha_ref,
         steer_state=steer_state,
         steer_limit=scenario.vehicle_array("steer_limit"),
-        extras=extras or {},
+        extras=extras,
     )
 
 
@@ -171,6 +177,11 @@ def write_outputs(
             wheelbase=scenario.vehicle_array("l3"),
             half_track=scenario.vehicle_array("l1"),
         )
+        if scenario.avoidance is not None or scenario.num_robots > 1:
+            safety = None if scenario.avoidance is None else scenario.avoidance.safety
+            files.append(plots_mod.write_distance_figure(
+                {backend: rollout}, out_dir / f"{scenario.name}_distance.png", name=scenario.name,
+                safety=safety))  # fmt: skip
     return summary, files
 
 

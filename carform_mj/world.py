@@ -78,8 +78,6 @@ PALETTE = (
 # robot files (tests/test_models.py checks that robot_spec(default) reproduces the files).
 _CLEARANCE = 0.15  # collision envelope: bottom above the floor
 _HEADROOM = 0.35  # collision envelope: top above the wheel tops
-_OVERHANG = 0.15  # collision envelope: beyond the tyres, front and rear
-_SIDE_MARGIN = 0.05  # collision envelope: beyond the tyres, left and right
 _DECK_LIFT = 0.15  # deck / car body centre above the wheel tops
 _MIN_L1 = 0.5  # the chassis visuals need a track of at least 1 m
 
@@ -195,8 +193,8 @@ def _edit_chassis(spec: mujoco.MjSpec, p: VehicleParams) -> None:
     envelope = spec.geom("chassis_collision")
     envelope.pos = [p.l3 / 2, 0.0, (_CLEARANCE + _HEADROOM) / 2]
     envelope.size = [
-        p.l3 / 2 + r + _OVERHANG,
-        p.l1 + half_width + _SIDE_MARGIN,
+        p.l3 / 2 + r + kinematics.CHASSIS_OVERHANG,
+        p.l1 + half_width + kinematics.CHASSIS_SIDE_MARGIN,
         r + (_HEADROOM - _CLEARANCE) / 2,
     ]
     chassis = spec.body("chassis")

@@ -158,9 +158,10 @@ def test_run_writes_metrics_consistent_with_the_rollout(sim2_run: Path) -> None:
     assert m["min_distance"]["axle"]["time"] == pytest.approx(r.t[ti])
 
 
-def test_run_writes_four_figures(sim2_run: Path) -> None:
+def test_run_writes_the_figures(sim2_run: Path) -> None:
     pngs = sorted(sim2_run.glob("*.png"))
-    assert len(pngs) == 4, pngs
+    kinds = ("controls", "distance", "error", "steering", "trajectories")
+    assert [p.name for p in pngs] == [f"{SATURATED}_{k}.png" for k in kinds]
     for png in pngs:
         assert png.name.startswith(SATURATED)
         data = png.read_bytes()

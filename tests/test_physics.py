@@ -208,6 +208,8 @@ def test_smoke_rollout_has_the_contract_and_the_diagnostics(smoke, sim2):
         "actuator_saturated": (t_len, n, 4),
         "steer_target": (t_len, n),
         "car_contacts": (t_len,),
+        "chassis_distance": (t_len,),
+        "chassis_pair": (t_len, 2),
     }
     assert {k: v.shape for k, v in rollout.extras.items()} == shapes
     assert rollout.extras["actuator_saturated"].dtype == bool
