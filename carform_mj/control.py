@@ -185,8 +185,7 @@ def avoidance_alpha_rate(alpha: ArrayLike, avoidance: Avoidance) -> np.ndarray:
     turned = np.stack([c * push[..., 0] - s * push[..., 1], s * push[..., 0] + c * push[..., 1]], axis=-1)
     rate = avoidance.gain * turned
     norm = np.hypot(rate[..., 0], rate[..., 1])
-    scale = np.where(norm > avoidance.max_rate, avoidance.max_rate / np.maximum(norm, 1e-300), 1.0)
-    return rate * scale[..., None]
+    return rate * (avoidance.max_rate / np.maximum(norm, avoidance.max_rate))[..., None]
 
 
 def apply_limits(

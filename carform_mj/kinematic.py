@@ -79,7 +79,7 @@ def _law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leade
             ry = gain * (sn * px + cs * py)
             norm = math.hypot(rx, ry)
             if norm > p[12, b, i]:
-                scale = p[12, b, i] / max(norm, 1e-300)
+                scale = p[12, b, i] / norm
                 rx *= scale
                 ry *= scale
             ax += rx
