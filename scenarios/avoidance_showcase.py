@@ -1,0 +1,70 @@
+"""Collision avoidance, beyond the paper: the crossing scenarios with and without the field.
+
+Runs ``head_on_swap``, ``swap_square`` and ``march_crossing`` with their ``[avoidance]`` table and
+without it (the paper's plain law), on both backends, with videos (unless ``--no-video``)::
+
+    python scenarios/avoidance_showcase.py [--no-video] [--backend kinematic|physics] [--only NAME]
+
+Writes every run to ``renders/NAME/<backend>/`` and ``renders/NAME_plain/<backend>/``, and a
+summary to ``renders/avoidance/``: ``summary.json`` (minimum chassis and α distances, car–car
+contacts, convergence times) and ``NAME_distance.png`` (the closest pair of chassis over time,
+plain vs avoiding, both backends). See ``docs/avoidance.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from carform_mj import io, plots, render, runner, scenario
+
+SCENARIOS = ("head_on_swap", "swap_square", "march_crossing")
+BACKENDS = ("kinematic", "physics")
+
+
+def plain(sc: scenario.Scenario) -> scenario.Scenario:
+    """The same scenario without its [avoidance] table: the paper's law."""
+    table = {k: v for k, v in sc.table.items() if k != "avoidance"}
+    return scenario.from_table({**table, "name": f"{sc.name}_plain"}, source=sc.source)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--video", action=argparse.BooleanOptionalAction, default=True)
+    parser.add_argument("--backend", choices=BACKENDS, action="append", help="default: both")
+    parser.add_argument("--only", choices=SCENARIOS, action="append", help="default: all three")
+    args = parser.parse_args(argv)
+    out = runner.REPO_DIR / "renders" / "avoidance"
+    summary = {}
+    for name in args.only or SCENARIOS:
+        avoiding = scenario.load(name)
+        curves = {}
+        for label, sc in (("plain", plain(avoiding)), ("avoidance", avoiding)):
+            for backend in args.backend or BACKENDS:
+                run_dir = runner.default_out_dir(sc) / backend
+                result = runner.run(sc, backend=backend, out_dir=run_dir)
+                if args.video:
+                    render.render_rollout(sc, result.rollout, run_dir)
+                m = result.metrics
+                contacts = result.rollout.extras.get("car_contacts")
+                summary[f"{name}/{label}/{backend}"] = {
+                    "min_chassis_distance": m["min_distance"]["chassis"]["distance"],
+                    "min_alpha_distance": m["min_distance"]["alpha"]["distance"],
+                    "chassis_overlap_fraction": m["min_distance"]["chassis"]["contact_fraction"],
+                    "car_contact_samples": None if contacts is None else int((contacts > 0).sum()),
+                    "convergence_time": m["convergence_time"],
+                    "final_error_max": m["final_error_max"],
+                }
+                curves[f"{label}, {backend}"] = result.rollout
+                print(f"{name:15s} {label:9s} {backend:9s} min chassis "
+                      f"{m['min_distance']['chassis']['distance']:6.2f} m, converged at "
+                      f"{m['convergence_time']} s", flush=True)  # fmt: skip
+        plots.write_distance_figure(curves, out / f"{name}_distance.png", name=name,
+                                    safety=avoiding.avoidance.safety)  # fmt: skip
+    io.write_json(out / "summary.json", summary)
+    print(f"summary: {out / 'summary.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
