@@ -18,28 +18,38 @@ simulations of one graph (e.g. a gain sweep) run in one call and bit-for-bit equ
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numba
 import numpy as np
 
+from carform_mj import kinematics
 from carform_mj.control import Controller
+from carform_mj.network import Channel, is_ideal
+from carform_mj.scenario import NetworkConfig
 from carform_mj.trajectory import Trajectory
 
 DEFAULT_DT = 1e-3  # [s]: α error within 1e-6 relative of the closed form on the paper scenario
 DEFAULT_RECORD_DT = 1e-2  # [s]
 _SEGMENT_STEPS = 2000  # trajectory samples are tabulated per segment to bound memory for batches
+# The network arguments of a run without a channel: the law then reads the neighbours' current α.
+NO_NET = (False, np.zeros((1, 1, 2)), np.ones((1, 1), dtype=np.bool_))
+NO_NOISE = np.zeros((1, 1, 3))
 
 
 @numba.njit(cache=True)
-def _law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leader, ff_paper, vu):
+def _law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leader, ff_paper, net, vu):
     """Limited inputs ``vu`` ``(N, 2)`` of the N robots of batch entry ``b`` (the law of control.py).
 
-    ``scratch`` ``(N, 6)`` holds each robot's α and cos/sin of its fed-back β and of θ; m, ṁ are
+    ``scratch`` ``(N, 8)`` holds each robot's α as it measures it, cos/sin of its fed-back β and of
+    its measured θ, and its true α (what the others sense, for the avoidance field); m, ṁ are
     ``m_tab[bm, tm]``, ``md_tab[bm, tm]``; ``p`` is the ``(13, B, N)`` parameter table of
     :func:`_param_table`. Robot i reads its own row, the rows of its CSR neighbour block, if it is
     the leader m(t), and with avoidance on the α of every robot within its reach (sensed).
+    ``net = (use_net, recv, on)``: with ``use_net`` the neighbours' α are the values last received
+    over each edge, ``recv[b, q]``, and edges with ``on[b, q]`` false drop out
+    (:class:`carform_mj.network.Channel`); otherwise their current α.
 
     Everything is indexed element by element: an array view in this inner loop costs more
     reference counting than the arithmetic.
@@ -48,10 +58,17 @@ def _law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leade
         l3, e, vmax, umax, k = p[0, b, i], p[1, b, i], p[3, b, i], p[4, b, i], p[5, b, i]
         gx = 0.0
         gy = 0.0
+        use_net, recv, on = net
         for q in range(indptr[i], indptr[i + 1]):
             j = nbr[q]
-            gx += scratch[i, 0] - scratch[j, 0] - off[b, q, 0]
-            gy += scratch[i, 1] - scratch[j, 1] - off[b, q, 1]
+            if use_net:  # what robot i last received over edge q (network.Channel), if in use
+                if not on[b, q]:
+                    continue
+                ajx, ajy = recv[b, q, 0], recv[b, q, 1]
+            else:
+                ajx, ajy = scratch[j, 0], scratch[j, 1]
+            gx += scratch[i, 0] - ajx - off[b, q, 0]
+            gy += scratch[i, 1] - ajy - off[b, q, 1]
         ax = -k * gx
         ay = -k * gy
         if marching:
@@ -66,8 +83,8 @@ def _law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leade
             px = 0.0
             py = 0.0
             for j in range(scratch.shape[0]):
-                dx = scratch[i, 0] - scratch[j, 0]
-                dy = scratch[i, 1] - scratch[j, 1]
+                dx = scratch[i, 6] - scratch[j, 6]
+                dy = scratch[i, 7] - scratch[j, 7]
                 d2 = dx * dx + dy * dy
                 if j != i and d2 < reach:
                     den = max(d2 - small, 1e-3 * (big - small))
@@ -94,8 +111,21 @@ def _law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leade
 
 
 @numba.njit(cache=True)
+def _measure_noisy(scratch, i, x, y, theta, noise):
+    """Robot i's own measurement with pose error ``noise`` (x, y, θ): α becomes
+    ``(p + n_xy) + R(n_θ)·(α − p)`` and the heading ``θ + n_θ`` (network.py). The true α stays in
+    columns 6 and 7."""
+    c, s = math.cos(noise[2]), math.sin(noise[2])
+    dx, dy = scratch[i, 6] - x, scratch[i, 7] - y
+    scratch[i, 0] = x + noise[0] + c * dx - s * dy
+    scratch[i, 1] = y + noise[1] + s * dx + c * dy
+    scratch[i, 4] = math.cos(theta + noise[2])
+    scratch[i, 5] = math.sin(theta + noise[2])
+
+
+@numba.njit(cache=True)
 def _rates(state, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leader, internal, ff_paper,
-           scratch, rate, vu):  # fmt: skip
+           net, noise, scratch, rate, vu):  # fmt: skip
     """Closed-loop rates ``rate`` ``(N, 4)`` and inputs ``vu`` of batch entry ``b`` at one RK stage.
 
     ``state`` ``(N, 4)`` is (x, y, θ, β_state). Four trigonometric calls per robot (cos/sin of θ
@@ -114,11 +144,17 @@ def _rates(state, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leade
         scratch[i, 3] = sb
         scratch[i, 4] = ct
         scratch[i, 5] = st
-    _law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leader, ff_paper, vu)
+        scratch[i, 6] = scratch[i, 0]
+        scratch[i, 7] = scratch[i, 1]
+        if net[0]:
+            _measure_noisy(scratch, i, state[i, 0], state[i, 1], state[i, 2], noise[b, i])
+    _law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leader, ff_paper, net, vu)
     # The car moves with the physical angle sat(β_state): eq. (2), and the anti-windup (19).
     for i in range(n):
         l3, lim, ks = p[0, b, i], p[2, b, i], p[6, b, i]
         cb, sb, ct, st = scratch[i, 2], scratch[i, 3], scratch[i, 4], scratch[i, 5]
+        if net[0]:  # the law saw the measured heading; the car turns with its true one
+            ct, st = math.cos(state[i, 2]), math.sin(state[i, 2])
         beta_state = state[i, 3]
         beta = min(max(beta_state, -lim), lim)
         if internal:
@@ -133,7 +169,7 @@ def _rates(state, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leade
 
 @numba.njit(cache=True)
 def _measured_law(pose, alpha, steer_state, m_tab, md_tab, p, indptr, nbr, off, marching, leader, internal,
-                  ff_paper, scratch, vu):  # fmt: skip
+                  ff_paper, net, scratch, vu):  # fmt: skip
     """The law on a measured state: pose ``(N, 4)`` with the physical β, α ``(N, 2)`` as measured
     (e.g. a MuJoCo site), the anti-windup state ``(N,)``; m, ṁ are ``m_tab[0, 0]``, ``md_tab[0, 0]``."""
     for i in range(pose.shape[0]):
@@ -144,16 +180,18 @@ def _measured_law(pose, alpha, steer_state, m_tab, md_tab, p, indptr, nbr, off, 
         scratch[i, 3] = math.sin(beta_fb)
         scratch[i, 4] = math.cos(pose[i, 2])
         scratch[i, 5] = math.sin(pose[i, 2])
-    _law(scratch, m_tab, md_tab, 0, 0, p, 0, indptr, nbr, off, marching, leader, ff_paper, vu)
+        scratch[i, 6] = alpha[i, 0]
+        scratch[i, 7] = alpha[i, 1]
+    _law(scratch, m_tab, md_tab, 0, 0, p, 0, indptr, nbr, off, marching, leader, ff_paper, net, vu)
 
 
 @numba.njit(cache=True)
 def _measured_step(pose, alpha, steer_state, m_tab, md_tab, p, indptr, nbr, off, marching, leader, internal,
-                   ff_paper, dt, scratch, vu, out_state, out_target):  # fmt: skip
+                   ff_paper, net, dt, scratch, vu, out_state, out_target):  # fmt: skip
     """:func:`_measured_law`, then one explicit-Euler step of eq. (19) per robot over ``dt`` and the
     saturated servo target, in one compiled call (the physics loop's whole controller)."""
     _measured_law(pose, alpha, steer_state, m_tab, md_tab, p, indptr, nbr, off, marching, leader, internal,
-                  ff_paper, scratch, vu)  # fmt: skip
+                  ff_paper, net, scratch, vu)  # fmt: skip
     for i in range(steer_state.shape[0]):
         lim, ks = p[2, 0, i], p[6, 0, i]
         s = steer_state[i]
@@ -186,7 +224,7 @@ class CompiledLaw:
         )
         self._m = np.zeros((1, 1, 2))
         self._md = np.zeros((1, 1, 2))
-        self._scratch = np.empty((n, 6))
+        self._scratch = np.empty((n, 8))
 
     def command(
         self, pose: np.ndarray, steer_state: np.ndarray, m: np.ndarray, m_dot: np.ndarray, alpha: np.ndarray
@@ -215,14 +253,14 @@ class CompiledLaw:
         )
         graph = (self._indptr, self._nbr, self._off)
         _measured_step(pose, alpha, steer_state, self._m, self._md, self._p, *graph, marching, leader,
-                       internal, ff_paper, dt, self._scratch, vu, new_state, target)  # fmt: skip
+                       internal, ff_paper, NO_NET, dt, self._scratch, vu, new_state, target)  # fmt: skip
         return vu, new_state, target
 
 
 @numba.njit(cache=True)
 def _rk4_entry(
     b, state, step0, nsteps, h, every, m_tab, md_tab, p, indptr, nbr, off,
-    marching, leader, internal, ff_paper, out_state, out_vu,
+    marching, leader, internal, ff_paper, net, noise, out_state, out_vu,
 ):  # fmt: skip
     """Advance batch entry ``b`` ``nsteps`` RK4 steps in place, recording every ``every`` steps.
 
@@ -239,13 +277,13 @@ def _rk4_entry(
     tmp = np.empty((n, 4))
     vu = np.empty((n, 2))
     vu_tmp = np.empty((n, 2))
-    scratch = np.empty((n, 6))
+    scratch = np.empty((n, 8))
     bm = b if m_tab.shape[0] > 1 else 0
     x = state[b]
     for s in range(max(nsteps, 1)):
         g = step0 + s
         _rates(x, m_tab, md_tab, bm, 2 * s, p, b, indptr, nbr, off,
-               marching, leader, internal, ff_paper, scratch, k1, vu)  # fmt: skip
+               marching, leader, internal, ff_paper, net, noise, scratch, k1, vu)  # fmt: skip
         if g % every == 0:
             out_state[b, g // every] = x
             out_vu[b, g // every] = vu
@@ -255,17 +293,17 @@ def _rk4_entry(
             for d in range(4):
                 tmp[i, d] = x[i, d] + 0.5 * h * k1[i, d]
         _rates(tmp, m_tab, md_tab, bm, 2 * s + 1, p, b, indptr, nbr, off,
-               marching, leader, internal, ff_paper, scratch, k2, vu_tmp)  # fmt: skip
+               marching, leader, internal, ff_paper, net, noise, scratch, k2, vu_tmp)  # fmt: skip
         for i in range(n):
             for d in range(4):
                 tmp[i, d] = x[i, d] + 0.5 * h * k2[i, d]
         _rates(tmp, m_tab, md_tab, bm, 2 * s + 1, p, b, indptr, nbr, off,
-               marching, leader, internal, ff_paper, scratch, k3, vu_tmp)  # fmt: skip
+               marching, leader, internal, ff_paper, net, noise, scratch, k3, vu_tmp)  # fmt: skip
         for i in range(n):
             for d in range(4):
                 tmp[i, d] = x[i, d] + h * k3[i, d]
         _rates(tmp, m_tab, md_tab, bm, 2 * s + 2, p, b, indptr, nbr, off,
-               marching, leader, internal, ff_paper, scratch, k4, vu_tmp)  # fmt: skip
+               marching, leader, internal, ff_paper, net, noise, scratch, k4, vu_tmp)  # fmt: skip
         for i in range(n):
             for d in range(4):
                 x[i, d] += h / 6.0 * (k1[i, d] + 2.0 * k2[i, d] + 2.0 * k3[i, d] + k4[i, d])
@@ -273,22 +311,22 @@ def _rk4_entry(
 
 @numba.njit(cache=True)
 def _rk4_segment(state, step0, nsteps, h, every, m_tab, md_tab, p, indptr, nbr, off,
-                 marching, leader, internal, ff_paper, out_state, out_vu):  # fmt: skip
+                 marching, leader, internal, ff_paper, net, noise, out_state, out_vu):  # fmt: skip
     """:func:`_rk4_entry` for every batch entry, one after the other."""
     for b in range(state.shape[0]):
         _rk4_entry(b, state, step0, nsteps, h, every, m_tab, md_tab, p, indptr, nbr, off,
-                   marching, leader, internal, ff_paper, out_state, out_vu)  # fmt: skip
+                   marching, leader, internal, ff_paper, net, noise, out_state, out_vu)  # fmt: skip
 
 
 @numba.njit(cache=True, parallel=True)
 def _rk4_segment_parallel(state, step0, nsteps, h, every, m_tab, md_tab, p, indptr, nbr, off,
-                          marching, leader, internal, ff_paper, out_state, out_vu):  # fmt: skip
+                          marching, leader, internal, ff_paper, net, noise, out_state, out_vu):  # fmt: skip
     """:func:`_rk4_entry` for every batch entry on numba's thread pool. The entries share nothing
     but read-only inputs, so the result is bitwise that of :func:`_rk4_segment` at any thread count."""
     for j in numba.prange(state.shape[0]):
         b = np.int64(j)  # prange's index is unsigned; mixed with int64 it would widen to float
         _rk4_entry(b, state, step0, nsteps, h, every, m_tab, md_tab, p, indptr, nbr, off,
-                   marching, leader, internal, ff_paper, out_state, out_vu)  # fmt: skip
+                   marching, leader, internal, ff_paper, net, noise, out_state, out_vu)  # fmt: skip
 
 
 @dataclass(frozen=True, eq=False)
@@ -327,6 +365,8 @@ def simulate(
     record_dt: float = DEFAULT_RECORD_DT,
     progress: Callable[[float], None] | None = None,
     parallel: bool = True,
+    network: NetworkConfig | Sequence[NetworkConfig] | None = None,
+    seed: int | Sequence[int] = 0,
 ) -> KinematicResult:
     """Integrate the ideal closed loop with fixed-step RK4.
 
@@ -342,6 +382,9 @@ def simulate(
         progress: called with the simulated time reached after each segment.
         parallel: run batch entries on numba's thread pool (``numba.set_num_threads`` sets its
             size); the result is bitwise the same either way.
+        network: imperfect communication and sensing (:mod:`carform_mj.network`), one for all or
+            one per batch entry (sharing ``period``); ``None`` or ideal ones: the plain law.
+        seed: the scenario seed of each entry (or one for all): the network's random stream.
 
     Returns:
         A :class:`KinematicResult` with ``T = duration / record_dt + 1`` samples.
@@ -390,9 +433,32 @@ def simulate(
     # Threads only pay for several entries; one rollout stays on the serial kernel.
     segment = _rk4_segment_parallel if parallel and nb > 1 else _rk4_segment
 
+    configs = [] if network is None else (list(network) if isinstance(network, list | tuple) else [network])
+    channel = None
+    if configs and not is_ideal(configs):
+        configs = configs * nb if len(configs) == 1 else configs
+        seeds = [seed] * nb if isinstance(seed, int) else list(seed)
+        channel = Channel(configs, ref.graph, seeds)
+        per_exchange = round(channel.period / dt)
+        if per_exchange < 1 or not math.isclose(per_exchange * dt, channel.period, rel_tol=1e-9):
+            raise ValueError(f"network.period: {channel.period} s must be a multiple of sim.dt = {dt} s")
+    net, noise = NO_NET, NO_NOISE
+    if channel is not None:
+        net, noise = (True, channel.recv, channel.on), channel.noise
+        limits = np.stack([c.steer_limit for c in controllers])
+        l3s, es = np.stack([c.l3 for c in controllers]), np.stack([c.e for c in controllers])
+        internal = ref.steer_feedback == "internal"
+
     step = 0
     while True:
         nsteps = min(_SEGMENT_STEPS, total - step)
+        if channel is not None:
+            if step % per_exchange == 0:  # every robot's true α now, over the channel
+                pose = state.copy()
+                if not internal:
+                    pose[..., 3] = np.clip(state[..., 3], -limits, limits)
+                channel.exchange(step * dt, kinematics.alpha(pose, l3s, es))
+            nsteps = min(nsteps, per_exchange - step % per_exchange)
         # Half-step grid computed from the global step index, so segmenting never shifts a sample time.
         t_half = (2 * step + np.arange(2 * nsteps + 1)) * (0.5 * dt)
         if marching:
@@ -400,7 +466,7 @@ def simulate(
             md_tab = np.stack([tr.velocity(t_half) for tr in trajectories])
         else:
             m_tab = md_tab = np.zeros((1, 2 * nsteps + 1, 2))
-        segment(state, step, nsteps, dt, every, m_tab, md_tab, p, indptr, nbr, off, *flags,
+        segment(state, step, nsteps, dt, every, m_tab, md_tab, p, indptr, nbr, off, *flags, net, noise,
                 out_state, out_vu)  # fmt: skip
         step += nsteps
         if progress is not None:

@@ -27,7 +27,8 @@ import numpy as np
 
 from carform_mj import kinematic, world
 from carform_mj.control import Controller
-from carform_mj.kinematic import _law, _param_table
+from carform_mj.kinematic import NO_NET, NO_NOISE, _law, _measure_noisy, _param_table
+from carform_mj.network import Channel, is_ideal
 from carform_mj.rollout import Rollout
 from carform_mj.scenario import Scenario, is_multiple
 
@@ -149,10 +150,29 @@ _CONTACT_SLACK = 1.0  # [m] how far a chassis may move in one timestep, for the 
 
 
 @numba.njit(cache=True)
+def _measure(active, qpos, state, internal, free_qpos, steer_qpos, l1, l3, e, ackermann, pose, alpha):
+    """Pose ``(B, N, 4)`` and α ``(B, N, 2)`` of every active simulation from ``qpos[b]`` alone:
+    :func:`carform_mj.world.pose_from_qpos` and :func:`carform_mj.world.alpha_from_qpos` (with
+    ``internal``, α is the point of the pose with the anti-windup state as β)."""
+    n = free_qpos.shape[0]
+    for b in range(qpos.shape[0]):
+        if not active[b]:
+            continue
+        world._poses(qpos[b : b + 1], free_qpos, steer_qpos, l1[b], l3[b], ackermann, pose[b : b + 1])
+        if internal:  # α is then the point of the fed-back pose, not the site
+            for i in range(n):
+                th, h = pose[b, i, 2], pose[b, i, 2] + state[b, i]
+                alpha[b, i, 0] = pose[b, i, 0] + l3[b, i] * math.cos(th) + e[b, i] * math.cos(h)
+                alpha[b, i, 1] = pose[b, i, 1] + l3[b, i] * math.sin(th) + e[b, i] * math.sin(h)
+        else:
+            world._alphas(qpos[b], free_qpos, l3[b], e[b], ackermann, pose[b], alpha[b])
+
+
+@numba.njit(cache=True)
 def _control_step(active, qpos, ctrl, state, held, m_tab, md_tab, tk, p, indptr, nbr, off, marching, leader,
-                  internal, ff_paper, dt, free_qpos, steer_qpos, steer_actuator, wheel_actuator, wheel_steer,
-                  wheel_xy, driven, l1, l3, e, r, steer_limit, max_steer_rate, max_wheel_speed, ackermann,
-                  scratch, applied, pose, alpha, vu, target):  # fmt: skip
+                  internal, ff_paper, net, noise, measured, dt, free_qpos, steer_qpos, steer_actuator,
+                  wheel_actuator, wheel_steer, wheel_xy, driven, l1, l3, e, r, steer_limit, max_steer_rate,
+                  max_wheel_speed, ackermann, scratch, applied, pose, alpha, vu, target):  # fmt: skip
     """One control period of every active simulation ``b``: the whole controller, compiled.
 
     From ``qpos[b]`` (nq,) alone: the measured pose (:func:`carform_mj.world.pose_from_qpos`) and α
@@ -166,17 +186,11 @@ def _control_step(active, qpos, ctrl, state, held, m_tab, md_tab, tk, p, indptr,
     which is why the two agree bit for bit.
     """
     n = free_qpos.shape[0]
+    if not measured:
+        _measure(active, qpos, state, internal, free_qpos, steer_qpos, l1, l3, e, ackermann, pose, alpha)
     for b in range(qpos.shape[0]):
         if not active[b]:
             continue
-        world._poses(qpos[b : b + 1], free_qpos, steer_qpos, l1[b], l3[b], ackermann, pose[b : b + 1])
-        if internal:  # α is then the point of the fed-back pose, not the site
-            for i in range(n):
-                th, h = pose[b, i, 2], pose[b, i, 2] + state[b, i]
-                alpha[b, i, 0] = pose[b, i, 0] + l3[b, i] * math.cos(th) + e[b, i] * math.cos(h)
-                alpha[b, i, 1] = pose[b, i, 1] + l3[b, i] * math.sin(th) + e[b, i] * math.sin(h)
-        else:
-            world._alphas(qpos[b], free_qpos, l3[b], e[b], ackermann, pose[b], alpha[b])
         for i in range(n):
             beta_fb = state[b, i] if internal else pose[b, i, 3]
             scratch[i, 0] = alpha[b, i, 0]
@@ -185,7 +199,11 @@ def _control_step(active, qpos, ctrl, state, held, m_tab, md_tab, tk, p, indptr,
             scratch[i, 3] = math.sin(beta_fb)
             scratch[i, 4] = math.cos(pose[b, i, 2])
             scratch[i, 5] = math.sin(pose[b, i, 2])
-        _law(scratch, m_tab, md_tab, b, tk, p, b, indptr, nbr, off, marching, leader, ff_paper, vu[b])
+            scratch[i, 6] = alpha[b, i, 0]
+            scratch[i, 7] = alpha[b, i, 1]
+            if net[0]:
+                _measure_noisy(scratch, i, pose[b, i, 0], pose[b, i, 1], pose[b, i, 2], noise[b, i])
+        _law(scratch, m_tab, md_tab, b, tk, p, b, indptr, nbr, off, marching, leader, ff_paper, net, vu[b])
         for i in range(n):
             lim, ks = p[2, b, i], p[6, b, i]
             s = state[b, i]
@@ -258,24 +276,36 @@ class _Plant:
         self.reach = np.stack([
             np.linalg.norm(m.geom_pos[g], axis=-1) + m.geom_rbound[g] + m.geom_margin[g] for m in models
         ]) + 0.5 * _CONTACT_SLACK  # fmt: skip
-        self.scratch = np.empty((n, 6))
+        self.scratch = np.empty((n, 8))
         self.applied = np.empty((n, 2))
         self.pose = np.empty((self.nsim, n, 4))
         self.alpha = np.empty((self.nsim, n, 2))
         self.held = np.empty((self.nsim, n))
         self.vu = np.zeros((self.nsim, n, 2))
         self.target = np.zeros((self.nsim, n))
+        self.channel: Channel | None = None  # set by the loop for a non-ideal [network]
+
+    def measure(self, active: np.ndarray, qpos: np.ndarray, state: np.ndarray) -> None:
+        """:func:`_measure` into ``self.pose`` and ``self.alpha``."""
+        ix, g = self.index, self.geometry
+        _measure(active, qpos, state, self.flags[2], ix.free_qpos, ix.steer_qpos, g["l1"], g["l3"], g["e"],
+                 self.ackermann, self.pose, self.alpha)  # fmt: skip
 
     def step(self, active: np.ndarray, qpos: np.ndarray, ctrl: np.ndarray, state: np.ndarray,
              m_tab: np.ndarray, md_tab: np.ndarray, tk: int, dt: float) -> None:  # fmt: skip
-        """:func:`_control_step` on the live ``qpos``, ``ctrl`` (B, nq), (B, nu) arrays."""
+        """:func:`_control_step` on the live ``qpos``, ``ctrl`` (B, nq), (B, nu) arrays. With a
+        channel (:attr:`channel`), the caller measured first (:meth:`measure`) and exchanged."""
         ix, g = self.index, self.geometry
+        if self.channel is None:
+            net, noise, measured = NO_NET, NO_NOISE, False
+        else:
+            net, noise, measured = (True, self.channel.recv, self.channel.on), self.channel.noise, True
         _control_step(active, qpos, ctrl, state, self.held, m_tab, md_tab, tk, self.p, self.indptr, self.nbr,
-                      self.off, *self.flags, dt, ix.free_qpos, ix.steer_qpos, ix.steer_actuator,
-                      ix.wheel_actuator, ix.wheel_steer, g["wheel_xy"], self.driven, g["l1"], g["l3"], g["e"],
-                      g["wheel_radius"], g["steer_limit"], g["max_steer_rate"], g["max_wheel_speed"],
-                      self.ackermann, self.scratch, self.applied, self.pose, self.alpha, self.vu,
-                      self.target)  # fmt: skip
+                      self.off, *self.flags, net, noise, measured, dt, ix.free_qpos, ix.steer_qpos,
+                      ix.steer_actuator, ix.wheel_actuator, ix.wheel_steer, g["wheel_xy"], self.driven,
+                      g["l1"], g["l3"], g["e"], g["wheel_radius"], g["steer_limit"], g["max_steer_rate"],
+                      g["max_wheel_speed"], self.ackermann, self.scratch, self.applied, self.pose, self.alpha,
+                      self.vu, self.target)  # fmt: skip
 
 
 def _quat_to_mat(quat: np.ndarray) -> np.ndarray:
@@ -604,6 +634,13 @@ def _run(sim: _Single | _Batched, scenarios: list[Scenario], progress: Callable[
             raise ValueError(f"scenarios[{i}]: a batch shares the graph topology, mode, leader, feedforward "
                              "and steer_feedback of scenarios[0]")  # fmt: skip
     plant = _Plant(sim.models, indices, controllers)
+    networks = [sc.network for sc in scenarios]
+    per_exchange = 0
+    if not is_ideal(networks):
+        if any(nw.ideal for nw in networks):
+            raise ValueError("scenarios: a batch runs a [network] channel for every entry or for none")
+        plant.channel = Channel(networks, c0.graph, [sc.seed for sc in scenarios])
+        per_exchange = round(plant.channel.period / phys.control_dt)
     nsim = plant.nsim
 
     per_record = round(sim_cfg.record_dt / phys.timestep)
@@ -631,6 +668,10 @@ def _run(sim: _Single | _Batched, scenarios: list[Scenario], progress: Callable[
                     tabs = [tr.sample(t_block) for tr in trajectories]
                     m_tab = np.ascontiguousarray(np.stack([a for a, _ in tabs]))
                     md_tab = np.ascontiguousarray(np.stack([b for _, b in tabs]))
+            if plant.channel is not None:  # measure, exchange over the channel, then the law
+                plant.measure(active, sim.qpos, state)
+                if k % per_exchange == 0:
+                    plant.channel.exchange(k * phys.control_dt, plant.alpha, active)
             plant.step(active, sim.qpos, sim.ctrl, state, m_tab, md_tab, k - k0, phys.control_dt)
         if step % per_record == 0:
             recorder.sample(sim.qpos, sim.qvel, sim.force)

@@ -93,6 +93,8 @@ def simulate(
         dt=scenario.sim.dt,
         record_dt=scenario.sim.record_dt,
         progress=progress,
+        network=scenario.network,
+        seed=scenario.seed,
     )
     state = result.state[0]
     pose = state.copy()

@@ -693,7 +693,12 @@ def batch_key(sc: scn.Scenario) -> tuple[Any, ...]:
     c = sc.control
     edges = tuple(map(tuple, sc.graph.edges.tolist()))
     return (sc.num_robots, edges, c.mode, c.leader, c.feedforward, c.steer_feedback, sc.duration,
-            sc.sim.dt, sc.sim.record_dt)  # fmt: skip
+            sc.sim.dt, sc.sim.record_dt, _network_key(sc))  # fmt: skip
+
+
+def _network_key(sc: scn.Scenario) -> tuple[Any, ...]:
+    """A channel runs for every entry of a batch or for none, on one exchange period."""
+    return ("ideal",) if sc.network.ideal else ("channel", sc.network.period)
 
 
 def physics_batch_key(sc: scn.Scenario) -> tuple[Any, ...]:
@@ -702,7 +707,7 @@ def physics_batch_key(sc: scn.Scenario) -> tuple[Any, ...]:
     edges = tuple(map(tuple, sc.graph.edges.tolist()))
     models = tuple(v.model for v in sc.vehicles)
     return (sc.num_robots, models, edges, c.mode, c.leader, c.feedforward, c.steer_feedback, sc.duration,
-            sc.sim.record_dt, sc.physics.timestep, sc.physics.control_dt)  # fmt: skip
+            sc.sim.record_dt, sc.physics.timestep, sc.physics.control_dt, _network_key(sc))  # fmt: skip
 
 
 def _kinematic_rollout(sc: scn.Scenario, t: np.ndarray, state: np.ndarray, control: np.ndarray) -> Rollout:
@@ -726,7 +731,8 @@ def simulate_batch(scenarios: Sequence[scn.Scenario]) -> list[Rollout]:
     trajectories = None if ref.trajectory is None else [sc.trajectory for sc in scenarios]
     result = kinematic.simulate([sc.controller() for sc in scenarios], trajectories,
                                 np.stack([sc.poses for sc in scenarios]), ref.duration, dt=ref.sim.dt,
-                                record_dt=ref.sim.record_dt)  # fmt: skip
+                                record_dt=ref.sim.record_dt, network=[sc.network for sc in scenarios],
+                                seed=[sc.seed for sc in scenarios])  # fmt: skip
     return [
         _kinematic_rollout(sc, result.t, result.state[b], result.control[b]) for b, sc in enumerate(scenarios)
     ]
