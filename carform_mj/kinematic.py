@@ -34,7 +34,7 @@ DEFAULT_DT = 1e-3  # [s]: α error within 1e-6 relative of the closed form on th
 DEFAULT_RECORD_DT = 1e-2  # [s]
 _SEGMENT_STEPS = 2000  # trajectory samples are tabulated per segment to bound memory for batches
 # The network arguments of a run without a channel: the law then reads the neighbours' current α.
-NO_NET = (False, np.zeros((1, 1, 2)), np.ones((1, 1), dtype=np.bool_))
+NO_NET = (False, np.zeros((1, 1, 2)), np.ones((1, 1), dtype=np.bool_), False, np.zeros((1, 1, 2)))
 NO_NOISE = np.zeros((1, 1, 3))
 
 
@@ -47,9 +47,10 @@ def _law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leade
     ``m_tab[bm, tm]``, ``md_tab[bm, tm]``; ``p`` is the ``(13, B, N)`` parameter table of
     :func:`_param_table`. Robot i reads its own row, the rows of its CSR neighbour block, if it is
     the leader m(t), and with avoidance on the α of every robot within its reach (sensed).
-    ``net = (use_net, recv, on)``: with ``use_net`` the neighbours' α are the values last received
-    over each edge, ``recv[b, q]``, and edges with ``on[b, q]`` false drop out
-    (:class:`carform_mj.network.Channel`); otherwise their current α.
+    ``net = (use_net, recv, on, use_own, own)``: with ``use_net`` the neighbours' α are the values
+    last received over each edge, ``recv[b, q]``, and edges with ``on[b, q]`` false drop out
+    (:class:`carform_mj.network.Channel`); otherwise their current α. The caller puts robot i's
+    own α as its law sees it in ``scratch[i, 0:2]`` (:func:`_measure_noisy`).
 
     Everything is indexed element by element: an array view in this inner loop costs more
     reference counting than the arithmetic.
@@ -58,7 +59,7 @@ def _law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leade
         l3, e, vmax, umax, k = p[0, b, i], p[1, b, i], p[3, b, i], p[4, b, i], p[5, b, i]
         gx = 0.0
         gy = 0.0
-        use_net, recv, on = net
+        use_net, recv, on = net[0], net[1], net[2]
         for q in range(indptr[i], indptr[i + 1]):
             j = nbr[q]
             if use_net:  # what robot i last received over edge q (network.Channel), if in use
@@ -111,12 +112,15 @@ def _law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leade
 
 
 @numba.njit(cache=True)
-def _measure_noisy(scratch, i, x, y, theta, noise):
+def _measure_noisy(scratch, i, x, y, theta, noise, net, b):
     """Robot i's own measurement with pose error ``noise`` (x, y, θ): α becomes
-    ``(p + n_xy) + R(n_θ)·(α − p)`` and the heading ``θ + n_θ`` (network.py). The true α stays in
-    columns 6 and 7."""
+    ``(p + n_xy) + R(n_θ)·(α − p)`` and the heading ``θ + n_θ`` (network.py), with α its own α of
+    ``own_delay`` earlier when ``net`` has one. The true α stays in columns 6 and 7."""
     c, s = math.cos(noise[2]), math.sin(noise[2])
-    dx, dy = scratch[i, 6] - x, scratch[i, 7] - y
+    ax, ay = scratch[i, 6], scratch[i, 7]
+    if net[3]:
+        ax, ay = net[4][b, i, 0], net[4][b, i, 1]
+    dx, dy = ax - x, ay - y
     scratch[i, 0] = x + noise[0] + c * dx - s * dy
     scratch[i, 1] = y + noise[1] + s * dx + c * dy
     scratch[i, 4] = math.cos(theta + noise[2])
@@ -147,7 +151,7 @@ def _rates(state, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leade
         scratch[i, 6] = scratch[i, 0]
         scratch[i, 7] = scratch[i, 1]
         if net[0]:
-            _measure_noisy(scratch, i, state[i, 0], state[i, 1], state[i, 2], noise[b, i])
+            _measure_noisy(scratch, i, state[i, 0], state[i, 1], state[i, 2], noise[b, i], net, b)
     _law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leader, ff_paper, net, vu)
     # The car moves with the physical angle sat(β_state): eq. (2), and the anti-windup (19).
     for i in range(n):
@@ -444,7 +448,7 @@ def simulate(
             raise ValueError(f"network.period: {channel.period} s must be a multiple of sim.dt = {dt} s")
     net, noise = NO_NET, NO_NOISE
     if channel is not None:
-        net, noise = (True, channel.recv, channel.on), channel.noise
+        net, noise = (True, channel.recv, channel.on, channel.use_own, channel.own), channel.noise
         limits = np.stack([c.steer_limit for c in controllers])
         l3s, es = np.stack([c.l3 for c in controllers]), np.stack([c.e for c in controllers])
         internal = ref.steer_feedback == "internal"

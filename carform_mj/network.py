@@ -12,7 +12,9 @@ the last value it received, held until the next exchange. Per edge and exchange:
 * **noise**: a received value carries Gaussian noise of σ ``alpha_noise`` [m] per axis;
 * **sensing radius**: the edge exists only while ``|α_i − α_j| ≤ sensing_radius`` (true
   positions at the exchange); an absent edge drops out of robot i's consensus sum;
-* **switching topology**: ``schedule`` switches the set of edges in use at given times.
+* **switching topology**: ``schedule`` switches the set of edges in use at given times;
+* **own latency** (``own_delay``): robot i's law uses its own α from ``own_delay`` earlier as well
+  (a sensing or processing latency of the whole loop), held like the messages.
 
 Each robot's own pose is measured with Gaussian noise ``pose_noise = (σx, σy, σθ)``, drawn at
 every exchange and held: its own α becomes ``(p + n_xy) + R(n_θ)·(α − p)`` (p the rear-axle
@@ -47,6 +49,8 @@ class Channel:
         recv: ``(B, E, 2)`` the last α received over each edge [m].
         on: ``(B, E)`` whether each edge is in use.
         noise: ``(B, N, 3)`` each robot's own-pose measurement error (x, y [m], θ [rad]).
+        own: ``(B, N, 2)`` each robot's own α as its law uses it with ``own_delay`` (else unused).
+        use_own: whether any simulation has an ``own_delay``.
     """
 
     def __init__(self, configs: Sequence[NetworkConfig], graph: FormationGraph, seeds: Sequence[int]) -> None:
@@ -62,11 +66,14 @@ class Channel:
         self.receiver = graph.edges[:, 1].copy()
         self.lag = np.array([[round(d / self.period) for d in c.delay] for c in configs], dtype=np.int64)
         self.lag = self.lag.reshape(b, e)
-        depth = int(self.lag.max(initial=0)) + 1
+        self.own_lag = np.array([round(c.own_delay / self.period) for c in configs], dtype=np.int64)
+        self.use_own = bool(self.own_lag.any())
+        depth = int(max(self.lag.max(initial=0), self.own_lag.max(initial=0))) + 1
         self.history = np.zeros((b, depth, n, 2))
         self.recv = np.zeros((b, e, 2))
         self.on = np.ones((b, e), dtype=np.bool_)
         self.noise = np.zeros((b, n, 3))
+        self.own = np.zeros((b, n, 2))
         self._rng = [np.random.default_rng([int(s), NETWORK_STREAM]) for s in seeds]
         self._loss = np.array([c.loss for c in configs])
         self._alpha_sigma = np.array([c.alpha_noise for c in configs])
@@ -96,6 +103,7 @@ class Channel:
             self.noise[b] = rng.standard_normal((n, 3)) * self._pose_sigma[b]
             slot = (k - np.minimum(self.lag[b], k)) % depth
             sent = self.history[b, slot, self.sender]
+            self.own[b] = self.history[b, (k - min(int(self.own_lag[b]), k)) % depth]
             update = np.ones(e, dtype=bool) if k == 0 else ~lost
             self.recv[b, update] = sent[update] + jitter[update]
             on = np.ones(e, dtype=bool)

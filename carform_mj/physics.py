@@ -202,7 +202,7 @@ def _control_step(active, qpos, ctrl, state, held, m_tab, md_tab, tk, p, indptr,
             scratch[i, 6] = alpha[b, i, 0]
             scratch[i, 7] = alpha[b, i, 1]
             if net[0]:
-                _measure_noisy(scratch, i, pose[b, i, 0], pose[b, i, 1], pose[b, i, 2], noise[b, i])
+                _measure_noisy(scratch, i, pose[b, i, 0], pose[b, i, 1], pose[b, i, 2], noise[b, i], net, b)
         _law(scratch, m_tab, md_tab, b, tk, p, b, indptr, nbr, off, marching, leader, ff_paper, net, vu[b])
         for i in range(n):
             lim, ks = p[2, b, i], p[6, b, i]
@@ -299,7 +299,8 @@ class _Plant:
         if self.channel is None:
             net, noise, measured = NO_NET, NO_NOISE, False
         else:
-            net, noise, measured = (True, self.channel.recv, self.channel.on), self.channel.noise, True
+            c = self.channel
+            net, noise, measured = (True, c.recv, c.on, c.use_own, c.own), c.noise, True
         _control_step(active, qpos, ctrl, state, self.held, m_tab, md_tab, tk, self.p, self.indptr, self.nbr,
                       self.off, *self.flags, net, noise, measured, dt, ix.free_qpos, ix.steer_qpos,
                       ix.steer_actuator, ix.wheel_actuator, ix.wheel_steer, g["wheel_xy"], self.driven,

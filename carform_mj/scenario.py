@@ -229,6 +229,9 @@ class NetworkConfig:
         period: exchange period [s]; a multiple of ``sim.dt`` and of ``physics.control_dt``.
         delay: ``(E,)`` per-edge delay [s], each a whole multiple of ``period`` (``delay`` sets all,
             ``delays = [[j, i, seconds], ...]`` overrides single edges).
+        own_delay: latency [s] of each robot's own α in its law (a multiple of ``period``): with it
+            the law acts on ``α_i(t − own_delay)`` too, the classical delayed consensus whose gain
+            is bounded (docs/network.md); 0: its own α is current.
         loss: probability that one edge's message of one exchange is lost (the last received
             value is held).
         alpha_noise: σ [m] of the Gaussian noise on every received α.
@@ -241,19 +244,22 @@ class NetworkConfig:
 
     period: float = 0.02
     delay: tuple[float, ...] = ()
+    own_delay: float = 0.0
     loss: float = 0.0
     alpha_noise: float = 0.0
     pose_noise: tuple[float, float, float] = (0.0, 0.0, 0.0)
     sensing_radius: float = math.inf
     schedule: tuple[tuple[float, tuple[bool, ...]], ...] = ()
 
-    KEYS = ("period", "delay", "delays", "loss", "alpha_noise", "pose_noise", "sensing_radius", "schedule")
+    KEYS = ("period", "delay", "delays", "own_delay", "loss", "alpha_noise", "pose_noise", "sensing_radius",
+            "schedule")  # fmt: skip
 
     @property
     def ideal(self) -> bool:
         """No imperfection at all: the plain law, continuously informed (the network is bypassed)."""
         return (
             not any(self.delay)
+            and self.own_delay == 0.0
             and self.loss == 0.0
             and self.alpha_noise == 0.0
             and not any(self.pose_noise)
@@ -323,9 +329,11 @@ class NetworkConfig:
             for pair in pairs:
                 active[edge_of(pair, f"schedule[{k + 1}].edges")] = True
             schedule.append((t0, tuple(active)))
+        own = multiple(cfg.get_float(table, "own_delay", where, 0.0, nonnegative=True, unit="s"), "own_delay")
         return cls(
             period=period,
             delay=tuple(delay),
+            own_delay=own,
             loss=loss,
             alpha_noise=cfg.get_float(table, "alpha_noise", where, 0.0, nonnegative=True, unit="m"),
             pose_noise=tuple(float(x) for x in pose_noise),

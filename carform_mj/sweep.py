@@ -72,8 +72,9 @@ AXIS_KEYS = ("key", "values", "range", "samples", "spacing")
 PERTURB_KEYS = ("pose_sigma",)
 MODES = ("grid", "random", "lhs")
 SPACINGS = ("linear", "log")
-DERIVED_KEYS = ("initial.heading_offset", "initial.distance_scale")
-"""Axis keys that are not table paths but documented transforms of every robot's initial pose."""
+DERIVED_KEYS = ("initial.heading_offset", "initial.distance_scale", "network.loop_delay")
+"""Axis keys that are not table paths but documented transforms: of every robot's initial pose,
+and ``network.loop_delay``, which sets both ``network.delay`` and ``network.own_delay``."""
 
 DEFAULT_SETTLE = 10.0  # [s] a converged rollout stays within tol for at least this long at the end
 SWEEPS_DIR = scn.SCENARIOS_DIR / "sweeps"
@@ -228,6 +229,8 @@ def _allowed_keys(schema: tuple[str, ...], node: Mapping[str, Any]) -> tuple[str
         ("sim",): scn.SimConfig.KEYS,
         ("physics",): scn.PhysicsConfig.KEYS,
         ("metrics",): scn.MetricsConfig.KEYS,
+        ("avoidance",): scn.AVOIDANCE_KEYS,
+        ("network",): scn.NetworkConfig.KEYS,
         ("formation",): getattr(graph_mod, "_CONFIG_KEYS", None),
     }
     if schema == ("trajectory",):
@@ -307,6 +310,9 @@ class Recipe:
                 robot["pose"][2] += float(derived["initial.heading_offset"])
         if "initial.distance_scale" in derived:
             _scale_initial_error(table, float(derived["initial.distance_scale"]))
+        if "network.loop_delay" in derived:  # the whole loop delayed: delayed consensus ẋ = −kL x(t−τ)
+            value = float(derived["network.loop_delay"])
+            table["network"] = {**table.get("network", {}), "delay": value, "own_delay": value}
         if self.pose_sigma is not None:
             rng = np.random.default_rng(seed)
             noise = rng.standard_normal((len(table["robots"]), 3)) * self.pose_sigma
@@ -430,6 +436,8 @@ class SweepSpec:
                 out.append(0.0)
             elif axis.key == "initial.distance_scale":
                 out.append(1.0)
+            elif axis.key == "network.loop_delay":
+                out.append(self.recipe.base_table.get("network", {}).get("own_delay", 0.0))
             else:
                 assert axis.path is not None
                 out.append(axis.path.get(self.recipe.base_table))
@@ -606,7 +614,7 @@ def _axes(table: Mapping[str, Any], mode: str, base_table: dict[str, Any]) -> tu
             raise cfg.key_error(where, "key", f"{key!r} is already an axis; each key may vary along one axis")
         seen.add(key)
         path = None
-        if key.startswith("initial."):
+        if key.startswith("initial.") or key in DERIVED_KEYS:
             if key not in DERIVED_KEYS:
                 raise cfg.key_error(
                     where, "key", f"{key!r} is not known; the initial.* keys are {', '.join(DERIVED_KEYS)}"
@@ -1223,7 +1231,8 @@ def _save(fig: Any, path: Path) -> Path:
 def _label(axis: Axis) -> str:
     units = {"vehicle.steer_limit": "b* [rad]", "trajectory.omega": "ω [rad/s]", "control.k": "k [1/s]",
              "initial.heading_offset": "initial heading offset [rad]",
-             "initial.distance_scale": "initial α-error scale [-]"}  # fmt: skip
+             "initial.distance_scale": "initial α-error scale [-]", "network.delay": "delay τ [s]",
+             "network.loop_delay": "loop delay τ (own and neighbours') [s]"}  # fmt: skip
     return units.get(axis.key, axis.key)
 
 
