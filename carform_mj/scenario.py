@@ -276,8 +276,10 @@ class NetworkConfig:
         slot = {(j, i): q for q, (j, i) in enumerate(edges)}
 
         def edge_of(pair: Any, key: str) -> int:
-            if not isinstance(pair, list | tuple) or len(pair) < 2 or not all(
-                isinstance(x, int) and not isinstance(x, bool) for x in pair[:2]
+            if (
+                not isinstance(pair, list | tuple)
+                or len(pair) < 2
+                or not all(isinstance(x, int) and not isinstance(x, bool) for x in pair[:2])
             ):
                 raise cfg.key_error(where, key, f"expected [j, i, ...] with robot numbers, got {pair!r}")
             j, i = pair[0] - 1, pair[1] - 1
