@@ -123,17 +123,23 @@ def marching_alpha_rate(
 
 @dataclass(frozen=True)
 class Avoidance:
-    """Parameters of the repulsive avoidance field (:func:`avoidance_alpha_rate`).
+    """Parameters of inter-robot collision avoidance: the repulsive field
+    (:func:`avoidance_alpha_rate`) and/or the control-barrier-function filter (:func:`cbf_filter`).
 
     Attributes:
-        radius: detection radius R [m]: the field acts only between control points closer than R.
-        safety: safety distance r < R [m]: the potential grows without bound as the distance → r.
-        gain: k_a [m²/s].
+        radius: detection radius R [m]: the field acts only between control points closer than R,
+            and the filter constrains only pairs closer than R.
+        safety: safety distance r < R [m]: the potential grows without bound as the distance → r;
+            the filter keeps the distance above r.
+        gain: k_a [m²/s] of the field; 0 turns the field off (allowed with the filter only).
         sensing_radius: a robot senses the α of every robot within this distance [m] (not only
-            its graph neighbours); the field uses ``min(R, sensing_radius)``. Default: R.
+            its graph neighbours); both use ``min(R, sensing_radius)``. Default: R.
         swirl: the repulsion is turned by this angle [rad] (positive counter-clockwise), which
             breaks the dead-lock of two robots on one line of approach; 0 keeps the gradient.
         max_rate: bound on the magnitude of each robot's avoidance velocity [m/s].
+        filter: ``"none"`` or ``"cbf"``: minimally modify each robot's desired α̇ so that
+            ``h_ij = |α_i − α_j|² − r²`` obeys ``ḣ_ij ≥ −γ h_ij`` (each robot taking half).
+        cbf_rate: γ [1/s] of the filter.
     """
 
     radius: float
@@ -142,19 +148,101 @@ class Avoidance:
     sensing_radius: float = np.inf
     swirl: float = 0.0
     max_rate: float = 20.0
+    filter: str = "none"
+    cbf_rate: float = 1.0
 
     def __post_init__(self) -> None:
         if not 0.0 < self.safety < self.radius:
             raise ValueError(
                 f"avoidance: need 0 < safety < radius, got safety {self.safety}, radius {self.radius}"
             )
-        if not self.gain > 0 or not self.max_rate > 0 or not self.sensing_radius > 0:
-            raise ValueError("avoidance: gain, max_rate and sensing_radius must be > 0")
+        if self.filter not in FILTERS:
+            raise ValueError(f"avoidance.filter: {self.filter!r} is not known; use one of {FILTERS}")
+        if self.gain < 0 or (self.gain == 0 and self.filter == "none"):
+            raise ValueError("avoidance.gain: must be > 0 (0 only with filter = 'cbf')")
+        if not self.max_rate > 0 or not self.sensing_radius > 0 or not self.cbf_rate > 0:
+            raise ValueError("avoidance: max_rate, sensing_radius and cbf_rate must be > 0")
 
     @property
     def reach(self) -> float:
-        """The distance within which the field acts, ``min(R, sensing_radius)`` [m]."""
+        """The distance within which the field and the filter act, ``min(R, sensing_radius)`` [m]."""
         return min(self.radius, self.sensing_radius)
+
+
+FILTERS = ("none", "cbf")
+
+
+def cbf_filter(alpha: ArrayLike, rate: ArrayLike, avoidance: Avoidance) -> np.ndarray:
+    """The control-barrier-function safety filter: each robot's α̇ closest to its desired one that
+    keeps every sensed pair safe, ``(N, 2)`` [m/s].
+
+    Robot i solves ``min |x − rate_i|²`` subject to ``2(α_i − α_j)·x ≥ −(γ/2)(d_ij² − r²)`` for every
+    robot j within ``reach``: the barrier ``h_ij = d_ij² − r²`` then satisfies ``ḣ_ij ≥ −γ h_ij``
+    when both robots of a pair do their half, so ``h ≥ 0`` is forward invariant for single
+    integrators α̇ = x. Only local information: robot i's α, its desired rate and the α it senses.
+
+    Solver: the exact solution of a 2-D quadratic program by enumerating its active sets: the
+    unconstrained optimum if feasible, else the best feasible projection onto one constraint
+    line, or vertex of two. Exact, with no iterations, tolerances or dependencies, and cheap for the
+    few constraints a robot has (O(m³) in the m robots it senses, in the compiled kernel too).
+    If no candidate is feasible (only possible once a pair is already inside r), the candidate
+    with the smallest worst violation is used.
+    """
+    alpha = np.asarray(alpha, dtype=np.float64)
+    rate = np.broadcast_to(np.asarray(rate, dtype=np.float64), alpha.shape)
+    out = rate.copy()
+    n = alpha.shape[-2]
+    small, reach2 = avoidance.safety**2, avoidance.reach**2
+    flat_alpha, flat_out = alpha.reshape(-1, n, 2), out.reshape(-1, n, 2)
+    for a, o in zip(flat_alpha, flat_out, strict=True):  # any leading batch dimensions
+        desired = o.copy()
+        for i in range(n):
+            cons = []
+            for j in range(n):
+                dx, dy = a[i, 0] - a[j, 0], a[i, 1] - a[j, 1]
+                d2 = dx * dx + dy * dy
+                if j != i and d2 < reach2:
+                    cons.append((2.0 * dx, 2.0 * dy, -0.5 * avoidance.cbf_rate * (d2 - small)))
+            if cons:
+                o[i] = _qp2(desired[i, 0], desired[i, 1], np.array(cons))
+    return out
+
+
+def _qp2(ux: float, uy: float, cons: np.ndarray) -> tuple[float, float]:
+    """``argmin |x − u|²`` s.t. ``cons[k, :2]·x ≥ cons[k, 2]``, by active-set enumeration (2-D)."""
+    m = cons.shape[0]
+
+    def worst(x: float, y: float) -> float:
+        return max(cons[k, 2] - cons[k, 0] * x - cons[k, 1] * y for k in range(m))
+
+    scale = max(1.0, float(np.abs(cons).max()))
+    tol = 1e-12 * scale
+    if worst(ux, uy) <= tol:
+        return ux, uy
+    best, best_cost = (ux, uy), np.inf
+    least, least_worst = (ux, uy), np.inf
+    candidates = []
+    for k in range(m):
+        ax, ay, c = cons[k]
+        nn = ax * ax + ay * ay
+        if nn > 0.0:
+            t = (c - ax * ux - ay * uy) / nn
+            candidates.append((ux + t * ax, uy + t * ay))
+    for k in range(m):
+        for q in range(k + 1, m):
+            a0, a1, c0 = cons[k]
+            b0, b1, c1 = cons[q]
+            det = a0 * b1 - a1 * b0
+            if abs(det) > 1e-12 * scale * scale:
+                candidates.append(((c0 * b1 - a1 * c1) / det, (a0 * c1 - c0 * b0) / det))
+    for x, y in candidates:
+        w = worst(x, y)
+        cost = (x - ux) ** 2 + (y - uy) ** 2
+        if w <= tol and cost < best_cost:
+            best, best_cost = (x, y), cost
+        if w < least_worst:
+            least, least_worst = (x, y), w
+    return best if np.isfinite(best_cost) else least
 
 
 def avoidance_alpha_rate(alpha: ArrayLike, avoidance: Avoidance) -> np.ndarray:
@@ -281,8 +369,12 @@ class Controller:
             rate = marching_alpha_rate(
                 alpha, self.graph, self.k, self.leader, m, m_dot, feedforward=self.feedforward
             )
-        if self.avoidance is not None:
-            rate = rate + avoidance_alpha_rate(alpha, self.avoidance)
+        a = self.avoidance
+        if a is not None:
+            if a.gain > 0:
+                rate = rate + avoidance_alpha_rate(alpha, a)
+            if a.filter == "cbf":
+                rate = cbf_filter(alpha, rate, a)
         return rate
 
     def command(

@@ -36,6 +36,63 @@ _SEGMENT_STEPS = 2000  # trajectory samples are tabulated per segment to bound m
 # The network arguments of a run without a channel: the law then reads the neighbours' current α.
 NO_NET = (False, np.zeros((1, 1, 2)), np.ones((1, 1), dtype=np.bool_), False, np.zeros((1, 1, 2)))
 NO_NOISE = np.zeros((1, 1, 3))
+# Columns of the law's per-robot scratch: α as measured (0, 1), cos/sin of the fed-back β (2, 3)
+# and of the measured θ (4, 5), the true α (6, 7), and the CBF filter's constraint rows (8..10).
+SCRATCH = 11
+
+
+@numba.njit(cache=True)
+def _worst(cons, x, y):
+    out = -np.inf
+    for k in range(cons.shape[0]):
+        out = max(out, cons[k, 2] - cons[k, 0] * x - cons[k, 1] * y)
+    return out
+
+
+@numba.njit(cache=True)
+def _qp2(ux, uy, cons):
+    """:func:`carform_mj.control._qp2` compiled: ``argmin |x − u|²`` s.t. ``cons[k, :2]·x ≥ cons[k, 2]``,
+    by enumerating the active sets of the 2-D QP (the same candidates in the same order)."""
+    m = cons.shape[0]
+    scale = 1.0
+    for k in range(m):
+        for c in range(3):
+            scale = max(scale, abs(cons[k, c]))
+    tol = 1e-12 * scale
+    if _worst(cons, ux, uy) <= tol:
+        return ux, uy
+    bx, by, best_cost = ux, uy, np.inf
+    lx, ly, least_worst = ux, uy, np.inf
+    for k in range(m + m * (m - 1) // 2):
+        if k < m:  # projection onto constraint line k
+            ax, ay, c = cons[k, 0], cons[k, 1], cons[k, 2]
+            nn = ax * ax + ay * ay
+            if not nn > 0.0:
+                continue
+            t = (c - ax * ux - ay * uy) / nn
+            x, y = ux + t * ax, uy + t * ay
+        else:  # vertex of constraint lines (q, r), in the order of control._qp2
+            idx = k - m
+            q = 0
+            while idx >= m - 1 - q:
+                idx -= m - 1 - q
+                q += 1
+            r = q + 1 + idx
+            a0, a1, c0 = cons[q, 0], cons[q, 1], cons[q, 2]
+            b0, b1, c1 = cons[r, 0], cons[r, 1], cons[r, 2]
+            det = a0 * b1 - a1 * b0
+            if not abs(det) > 1e-12 * scale * scale:
+                continue
+            x, y = (c0 * b1 - a1 * c1) / det, (a0 * c1 - c0 * b0) / det
+        w = _worst(cons, x, y)
+        cost = (x - ux) ** 2 + (y - uy) ** 2
+        if w <= tol and cost < best_cost:
+            bx, by, best_cost = x, y, cost
+        if w < least_worst:
+            lx, ly, least_worst = x, y, w
+    if best_cost < np.inf:
+        return bx, by
+    return lx, ly
 
 
 @numba.njit(cache=True)
@@ -102,6 +159,20 @@ def _law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leade
                 ry *= scale
             ax += rx
             ay += ry
+        if p[13, b, i] > 0.0:  # the CBF safety filter (control.cbf_filter)
+            small, reach = p[8, b, i] ** 2, p[10, b, i] ** 2
+            m = 0
+            for j in range(scratch.shape[0]):
+                dx = scratch[i, 6] - scratch[j, 6]
+                dy = scratch[i, 7] - scratch[j, 7]
+                d2 = dx * dx + dy * dy
+                if j != i and d2 < reach:
+                    scratch[m, 8] = 2.0 * dx
+                    scratch[m, 9] = 2.0 * dy
+                    scratch[m, 10] = -0.5 * p[13, b, i] * (d2 - small)
+                    m += 1
+            if m > 0:
+                ax, ay = _qp2(ax, ay, scratch[:m, 8:11])
         cb, sb, ct, st = scratch[i, 2], scratch[i, 3], scratch[i, 4], scratch[i, 5]
         c, s = ct * cb - st * sb, st * cb + ct * sb  # cos, sin of θ + β
         # (v, u) = A⁻¹(θ, β)·α̇ in closed form (det A = e·l3), then the actuator limits.
@@ -228,7 +299,7 @@ class CompiledLaw:
         )
         self._m = np.zeros((1, 1, 2))
         self._md = np.zeros((1, 1, 2))
-        self._scratch = np.empty((n, 8))
+        self._scratch = np.empty((n, SCRATCH))
 
     def command(
         self, pose: np.ndarray, steer_state: np.ndarray, m: np.ndarray, m_dot: np.ndarray, alpha: np.ndarray
@@ -281,7 +352,7 @@ def _rk4_entry(
     tmp = np.empty((n, 4))
     vu = np.empty((n, 2))
     vu_tmp = np.empty((n, 2))
-    scratch = np.empty((n, 8))
+    scratch = np.empty((n, SCRATCH))
     bm = b if m_tab.shape[0] > 1 else 0
     x = state[b]
     for s in range(max(nsteps, 1)):
@@ -344,10 +415,10 @@ class KinematicResult:
 
 
 def _param_table(controllers: list[Controller]) -> np.ndarray:
-    """``(13, B, N)``: l3, e, b*, v_max, u_max, k, ks, then the avoidance field's radius, safety
-    distance, gain (0: off), reach, swirl and max_rate."""
+    """``(14, B, N)``: l3, e, b*, v_max, u_max, k, ks, then the avoidance field's radius, safety
+    distance, gain (0: off), reach, swirl and max_rate, and the CBF filter's γ (0: off)."""
     rows = ("l3", "e", "steer_limit", "v_max", "u_max")
-    p = np.zeros((13, len(controllers), controllers[0].num_robots))
+    p = np.zeros((14, len(controllers), controllers[0].num_robots))
     for b, c in enumerate(controllers):
         for r, name in enumerate(rows):
             p[r, b] = getattr(c, name)
@@ -356,6 +427,7 @@ def _param_table(controllers: list[Controller]) -> np.ndarray:
         a = c.avoidance
         if a is not None:
             p[7:13, b] = np.array([a.radius, a.safety, a.gain, a.reach, a.swirl, a.max_rate])[:, None]
+            p[13, b] = a.cbf_rate if a.filter == "cbf" else 0.0
     return p
 
 

@@ -27,7 +27,7 @@ import numpy as np
 
 from carform_mj import kinematic, world
 from carform_mj.control import Controller
-from carform_mj.kinematic import NO_NET, NO_NOISE, _law, _measure_noisy, _param_table
+from carform_mj.kinematic import NO_NET, NO_NOISE, SCRATCH, _law, _measure_noisy, _param_table
 from carform_mj.network import Channel, is_ideal
 from carform_mj.rollout import Rollout
 from carform_mj.scenario import Scenario, is_multiple
@@ -276,7 +276,7 @@ class _Plant:
         self.reach = np.stack([
             np.linalg.norm(m.geom_pos[g], axis=-1) + m.geom_rbound[g] + m.geom_margin[g] for m in models
         ]) + 0.5 * _CONTACT_SLACK  # fmt: skip
-        self.scratch = np.empty((n, 8))
+        self.scratch = np.empty((n, SCRATCH))
         self.applied = np.empty((n, 2))
         self.pose = np.empty((self.nsim, n, 4))
         self.alpha = np.empty((self.nsim, n, 2))

@@ -198,7 +198,7 @@ class MetricsConfig:
         return cls(tol=cfg.get_float(table, "tol", where, cls.tol, positive=True))
 
 
-AVOIDANCE_KEYS = ("radius", "safety", "gain", "sensing_radius", "swirl", "max_rate")
+AVOIDANCE_KEYS = ("radius", "safety", "gain", "sensing_radius", "swirl", "max_rate", "filter", "cbf_rate")
 
 
 def avoidance_from_config(table: Mapping[str, Any], where: str = "avoidance") -> Avoidance:
@@ -208,10 +208,19 @@ def avoidance_from_config(table: Mapping[str, Any], where: str = "avoidance") ->
     safety = cfg.get_float(table, "safety", where, required=True, positive=True, unit="m")
     if safety >= radius:
         raise cfg.key_error(where, "safety", f"must be below radius = {radius}, got {safety}")
+    from carform_mj.control import FILTERS
+
+    method = cfg.get_str(table, "filter", where, "none", choices=FILTERS)
+    if method == "cbf":  # the filter alone, or the field and the filter
+        gain = cfg.get_float(table, "gain", where, 0.0, nonnegative=True, unit="m²/s")
+    else:
+        gain = cfg.get_float(table, "gain", where, required=True, positive=True, unit="m²/s")
     return Avoidance(
         radius=radius,
         safety=safety,
-        gain=cfg.get_float(table, "gain", where, required=True, positive=True, unit="m²/s"),
+        gain=gain,
+        filter=method,
+        cbf_rate=cfg.get_float(table, "cbf_rate", where, 1.0, positive=True, unit="1/s"),
         sensing_radius=cfg.get_float(table, "sensing_radius", where, math.inf, positive=True),
         swirl=cfg.get_float(table, "swirl", where, 0.0, maximum=math.pi / 2),
         max_rate=cfg.get_float(table, "max_rate", where, 20.0, positive=True),

@@ -1,14 +1,16 @@
-"""Collision avoidance, beyond the paper: the crossing scenarios with and without the field.
+"""Collision avoidance, beyond the paper: the crossing scenarios with and without it.
 
-Runs ``head_on_swap``, ``swap_square`` and ``march_crossing`` with their ``[avoidance]`` table and
-without it (the paper's plain law), on both backends, with videos (unless ``--no-video``)::
+Runs ``head_on_swap``, ``swap_square`` and ``march_crossing`` with four laws -- ``plain`` (the
+paper's, no ``[avoidance]``), ``field`` (the scenario as shipped: the repulsive field), ``cbf``
+(the control-barrier-function filter alone) and ``field+cbf`` -- on both backends, with videos
+(unless ``--no-video``)::
 
-    python scenarios/avoidance_showcase.py [--no-video] [--backend kinematic|physics] [--only NAME]
+    python scenarios/avoidance_showcase.py [--no-video] [--backend B] [--only NAME] [--law L]
 
-Writes every run to ``renders/NAME/<backend>/`` and ``renders/NAME_plain/<backend>/``, and a
-summary to ``renders/avoidance/``: ``summary.json`` (minimum chassis and α distances, car–car
-contacts, convergence times) and ``NAME_distance.png`` (the closest pair of chassis over time,
-plain vs avoiding, both backends). See ``docs/avoidance.md``.
+Writes every run to ``renders/NAME_LAW/<backend>/`` (``renders/NAME/<backend>/`` for the field),
+and a summary to ``renders/avoidance/``: ``summary.json`` (minimum chassis and α distances,
+car–car contacts, convergence times) and ``NAME_distance.png`` (the closest pair of chassis over
+time, every law and backend). See ``docs/avoidance.md``.
 """
 
 from __future__ import annotations
@@ -20,12 +22,23 @@ from carform_mj import io, plots, render, runner, scenario
 
 SCENARIOS = ("head_on_swap", "swap_square", "march_crossing")
 BACKENDS = ("kinematic", "physics")
+LAWS = ("plain", "field", "cbf", "field+cbf")
+CBF_RATE = 1.0  # [1/s] γ of the filter
 
 
-def plain(sc: scenario.Scenario) -> scenario.Scenario:
-    """The same scenario without its [avoidance] table: the paper's law."""
+def variant(sc: scenario.Scenario, law: str) -> scenario.Scenario:
+    """The scenario with one of :data:`LAWS` (its own [avoidance] table is the field)."""
     table = {k: v for k, v in sc.table.items() if k != "avoidance"}
-    return scenario.from_table({**table, "name": f"{sc.name}_plain"}, source=sc.source)
+    field = sc.table["avoidance"]
+    if law == "field":
+        return sc
+    if law == "cbf":
+        table["avoidance"] = {"radius": field["radius"], "safety": field["safety"], "filter": "cbf",
+                              "cbf_rate": CBF_RATE}  # fmt: skip
+    elif law == "field+cbf":
+        table["avoidance"] = {**field, "filter": "cbf", "cbf_rate": CBF_RATE}
+    suffix = law.replace("+", "_")
+    return scenario.from_table({**table, "name": f"{sc.name}_{suffix}"}, source=sc.source)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -33,13 +46,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--video", action=argparse.BooleanOptionalAction, default=True)
     parser.add_argument("--backend", choices=BACKENDS, action="append", help="default: both")
     parser.add_argument("--only", choices=SCENARIOS, action="append", help="default: all three")
+    parser.add_argument("--law", choices=LAWS, action="append", help="default: all four")
     args = parser.parse_args(argv)
     out = runner.REPO_DIR / "renders" / "avoidance"
     summary = {}
     for name in args.only or SCENARIOS:
         avoiding = scenario.load(name)
         curves = {}
-        for label, sc in (("plain", plain(avoiding)), ("avoidance", avoiding)):
+        for label in args.law or LAWS:
+            sc = variant(avoiding, label)
             for backend in args.backend or BACKENDS:
                 run_dir = runner.default_out_dir(sc) / backend
                 result = runner.run(sc, backend=backend, out_dir=run_dir)
@@ -57,8 +72,10 @@ def main(argv: list[str] | None = None) -> int:
                 }
                 curves[f"{label}, {backend}"] = result.rollout
                 print(f"{name:15s} {label:9s} {backend:9s} min chassis "
-                      f"{m['min_distance']['chassis']['distance']:6.2f} m, converged at "
-                      f"{m['convergence_time']} s", flush=True)  # fmt: skip
+                      f"{m['min_distance']['chassis']['distance']:6.2f} m, min α "
+                      f"{m['min_distance']['alpha']['distance']:6.2f} m, converged at "
+                      f"{m['convergence_time']} s, final error {m['final_error_max']:.3f} m",
+                      flush=True)  # fmt: skip
         plots.write_distance_figure(curves, out / f"{name}_distance.png", name=name,
                                     safety=avoiding.avoidance.safety)  # fmt: skip
     io.write_json(out / "summary.json", summary)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from carform_mj import control, kinematics, metrics, runner, scenario
+from carform_mj import control, kinematic, kinematics, metrics, runner, scenario
 from carform_mj.kinematic import CompiledLaw
 
 FIELD = control.Avoidance(radius=10.0, safety=4.0, gain=30.0, swirl=-0.3, max_rate=40.0)
@@ -193,3 +193,78 @@ def test_head_on_plain_law_collides_and_the_field_keeps_the_safety_distance(head
     if backend == "physics":
         assert plain.extras["car_contacts"].sum() > 0
         assert avoid.extras["car_contacts"].sum() == 0
+
+
+# -- the CBF safety filter --------------------------------------------------------------------------
+
+CBF = control.Avoidance(radius=12.0, safety=5.0, gain=0.0, filter="cbf", cbf_rate=1.5)
+
+
+def test_qp_solver_is_the_optimum_of_the_quadratic_program():
+    from scipy.optimize import minimize
+
+    rng = np.random.default_rng(2)
+    checked = 0
+    for _ in range(300):
+        m = int(rng.integers(1, 6))
+        cons = np.column_stack((rng.normal(size=(m, 2)), rng.normal(size=m) - 0.5))
+        u = rng.normal(size=2) * 3
+        got = np.array(control._qp2(u[0], u[1], cons))
+        ref = minimize(lambda x, u=u: np.sum((x - u) ** 2), np.zeros(2), method="SLSQP",
+                       constraints=[{"type": "ineq", "fun": lambda x, c=c: c[:2] @ x - c[2]} for c in cons],
+                       options={"ftol": 1e-14, "maxiter": 500})  # fmt: skip
+        feasible = ref.success and (cons[:, :2] @ ref.x - cons[:, 2]).min() > -1e-9
+        if not feasible:
+            continue
+        assert (cons[:, :2] @ got - cons[:, 2]).min() > -1e-9  # feasible
+        assert np.sum((got - u) ** 2) <= np.sum((ref.x - u) ** 2) + 1e-7  # and optimal
+        checked += 1
+        # the compiled solver: the same candidates in the same order
+        assert np.array_equal(got, np.array(kinematic._qp2(u[0], u[1], cons)))
+    assert checked > 200
+
+
+def test_filter_leaves_safe_rates_alone_and_stops_an_approach():
+    alpha = np.array([[0.0, 0.0], [8.0, 0.0]])
+    away = np.array([[-1.0, 0.0], [1.0, 0.0]])
+    assert np.array_equal(control.cbf_filter(alpha, away, CBF), away)
+    toward = np.array([[10.0, 2.0], [-10.0, 0.0]])
+    out = control.cbf_filter(alpha, toward, CBF)
+    h = 64.0 - 25.0
+    # robot 1's half of ḣ ≥ −γh: 2(α_1 − α_2)·x ≥ −γh/2, active, and the tangential part kept
+    assert 2 * (alpha[0] - alpha[1]) @ out[0] == pytest.approx(-0.5 * CBF.cbf_rate * h)
+    assert out[0, 1] == pytest.approx(2.0)
+
+
+@pytest.mark.parametrize("mode", ["formation", "marching"])
+def test_compiled_filter_equals_the_numpy_reference(mode):
+    rng = np.random.default_rng(12)
+    sc = scenario.load("paper_marching_saturated" if mode == "marching" else "formation_wedge")
+    for avoidance in (CBF, dataclasses.replace(FIELD, filter="cbf", cbf_rate=0.7)):
+        ctrl = dataclasses.replace(sc.controller(), avoidance=avoidance)
+        law = CompiledLaw(ctrl)
+        n = ctrl.num_robots
+        for _ in range(30):
+            pose = np.column_stack((rng.uniform(-9, 9, (n, 2)), rng.uniform(-np.pi, np.pi, n),
+                                    rng.uniform(-0.3, 0.3, n)))  # fmt: skip
+            m, m_dot = rng.uniform(-5, 5, 2), rng.uniform(-1, 1, 2)
+            alpha = kinematics.alpha(pose, ctrl.l3, ctrl.e)
+            v, u = ctrl.command(pose, pose[:, 3], m, m_dot, alpha)
+            got = law.command(pose, pose[:, 3], m, m_dot, alpha)
+            assert_allclose(got[:, 0], v, rtol=1e-12, atol=1e-12)
+            assert_allclose(got[:, 1], u, rtol=1e-12, atol=1e-12)
+
+
+def test_filter_keeps_the_safety_distance_when_inputs_do_not_saturate():
+    # head_on_swap without speed or steering limits: α is then a single integrator of the filtered
+    # rate, and h = d² − r² ≥ 0 is forward invariant up to the RK4 step.
+    t = scenario.load("head_on_swap").table
+    table = {**t, "duration": 20.0, "vehicle": {"model": "tricycle"},
+             "avoidance": {"radius": 14.0, "safety": 6.0, "filter": "cbf"}}  # fmt: skip
+    sc = scenario.from_table(table)
+    r = runner.simulate(sc)
+    d = np.linalg.norm(r.alpha[:, 0] - r.alpha[:, 1], axis=-1)
+    assert d.min() > 6.0 - 1e-6
+    assert metrics.compute(r, tol=0.1)["min_distance"]["chassis"]["distance"] > 0
+    plain = runner.simulate(without_field(sc))  # the constraint mattered: the plain law passes through
+    assert np.linalg.norm(plain.alpha[:, 0] - plain.alpha[:, 1], axis=-1).min() < 1.0

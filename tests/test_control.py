@@ -147,7 +147,7 @@ def test_kernel_matches_numpy_reference(mode, feedforward, steer_feedback):
     state[:, 3] = rng.uniform(-0.9, 0.9, g.n)  # some beyond the limit: wound-up anti-windup states
     m, md = np.array([2.0, -1.0]), np.array([0.5, 0.2])
     expected = ctrl.closed_loop_rate(state, m, md)
-    rate, vu, scratch = np.empty((g.n, 4)), np.empty((g.n, 2)), np.empty((g.n, 8))
+    rate, vu, scratch = np.empty((g.n, 4)), np.empty((g.n, 2)), np.empty((g.n, kinematic.SCRATCH))
     kinematic._rates(state, m[None, None], md[None, None], 0, 0, kinematic._param_table([ctrl]), 0, g.indptr,
                      g.edges[:, 0].copy(), g.offsets[None].copy(), mode == "marching", 2,
                      steer_feedback == "internal", feedforward == "paper", kinematic.NO_NET,
