@@ -86,7 +86,8 @@ _CHUNK_BYTES = 256e6  # chunks are sized to record about this much state at most
 _MAX_CHUNK = 32  # rollouts per chunk at most (a batch gains little beyond)
 
 RESULT_COLUMNS = ("converged", "convergence_time", "final_error_max", "rms_error_max", "saturated_fraction",
-                  "last_saturated_time", "min_axle_distance", "min_alpha_distance", "collision",
+                  "last_saturated_time", "min_axle_distance", "min_alpha_distance", "min_chassis_distance",
+                  "collision",
                   "slip_rms", "slip_angle_rms_deg", "completed", "t_end", "error", "wall_time_s")  # fmt: skip
 """Columns after ``index, point, repeat, seed`` and one column per axis key (docs/sweeps.md)."""
 
@@ -771,6 +772,7 @@ def result_row(recipe: Recipe, index: int, seed: int, params: Sequence[Any], sc:
             last_saturated_time=m["last_saturated_time"],
             min_axle_distance=axle,
             min_alpha_distance=alpha,
+            min_chassis_distance=m["min_distance"].get("chassis", {}).get("distance"),
             collision=axle is not None and axle < threshold,
             t_end=t_end,
         )
