@@ -519,3 +519,8 @@ def test_robot_mjcf_is_robot_spec_exactly(params: world.VehicleParams) -> None:
                 )
             checked += 1
     assert checked > 20
+
+
+def test_tasks_refuse_a_network_they_do_not_model() -> None:
+    with pytest.raises(ValueError, match=r"\[network\] table"):
+        envs.load("formation", scenario="delay_square")

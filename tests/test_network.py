@@ -156,3 +156,15 @@ def test_neighbour_delay_keeps_convergence_a_loop_delay_bounds_the_gain(square):
         m = metrics.compute(runner.simulate(sc), tol=0.1)
         assert (m["final_error_max"] < 0.1) == converges, (k, loop, k * tau * lam)
         assert (k * tau * lam < np.pi / 2) == converges or not loop
+
+
+def test_jointly_connected_switching_topology_converges(square):
+    """Neither edge set alone connects the four robots; alternating every second, their union does."""
+    a = [[1, 2], [2, 1], [2, 3], [3, 2]]  # robot 4 alone
+    b = [[3, 4], [4, 3], [1, 4], [4, 1]]  # robot 2 alone; the union of both is a ring
+    schedule = [{"t": float(t), "edges": a if t % 2 == 0 else b} for t in range(20)]
+    sc = with_network(square.replace(duration=20.0), schedule=schedule)
+    m = metrics.compute(runner.simulate(sc), tol=0.1)
+    assert m["final_error_max"] < 0.1
+    only_a = with_network(square.replace(duration=20.0), schedule=[{"t": 0.0, "edges": a}])
+    assert metrics.compute(runner.simulate(only_a), tol=0.1)["final_error_max"] > 0.5

@@ -98,6 +98,12 @@ class _CarformTask(composer.Task):
                 f"scenario: {scenario.name!r} has control.mode = {scenario.control.mode!r}; "
                 f"use the task {scenario.control.mode!r} or a {self.MODE} scenario"
             )
+        if not scenario.network.ideal:
+            # The observations are exact; a channel in them would be the agent's business.
+            raise ValueError(
+                f"scenario: {scenario.name!r} has a [network] table, which the dm-control tasks do not "
+                "model (observations are exact); remove it"
+            )
         if action_mode not in ACTION_MODES:
             raise ValueError(f"action_mode: {action_mode!r} is not known; use one of {ACTION_MODES}")
         for name, value in (
