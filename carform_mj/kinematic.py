@@ -33,9 +33,6 @@ from carform_mj.trajectory import Trajectory
 DEFAULT_DT = 1e-3  # [s]: α error within 1e-6 relative of the closed form on the paper scenario
 DEFAULT_RECORD_DT = 1e-2  # [s]
 _SEGMENT_STEPS = 2000  # trajectory samples are tabulated per segment to bound memory for batches
-# The network arguments of a run without a channel: the law then reads the neighbours' current α.
-NO_NET = (False, np.zeros((1, 1, 2)), np.ones((1, 1), dtype=np.bool_), False, np.zeros((1, 1, 2)))
-NO_NOISE = np.zeros((1, 1, 3))
 # Columns of the law's per-robot scratch: α as measured (0, 1), cos/sin of the fed-back β (2, 3)
 # and of the measured θ (4, 5), the true α (6, 7), and the CBF filter's constraint rows (8..10).
 SCRATCH = 11
@@ -96,7 +93,7 @@ def _qp2(ux, uy, cons):
 
 
 @numba.njit(cache=True)
-def _law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leader, ff_paper, net, vu):
+def _law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leader, ff_paper, net, av, vu):
     """Limited inputs ``vu`` ``(N, 2)`` of the N robots of batch entry ``b`` (the law of control.py).
 
     ``scratch`` ``(N, 8)`` holds each robot's α as it measures it, cos/sin of its fed-back β and of
@@ -104,10 +101,13 @@ def _law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leade
     ``m_tab[bm, tm]``, ``md_tab[bm, tm]``; ``p`` is the ``(13, B, N)`` parameter table of
     :func:`_param_table`. Robot i reads its own row, the rows of its CSR neighbour block, if it is
     the leader m(t), and with avoidance on the α of every robot within its reach (sensed).
-    ``net = (use_net, recv, on, use_own, own)``: with ``use_net`` the neighbours' α are the values
-    last received over each edge, ``recv[b, q]``, and edges with ``on[b, q]`` false drop out
-    (:class:`carform_mj.network.Channel`); otherwise their current α. The caller puts robot i's
-    own α as its law sees it in ``scratch[i, 0:2]`` (:func:`_measure_noisy`).
+    ``net``: ``None`` (the neighbours' current α) or ``(True, recv, on, use_own, own)``: the
+    neighbours' α are then the values last received over each edge, ``recv[b, q]``, and edges with
+    ``on[b, q]`` false drop out (:class:`carform_mj.network.Channel`); the caller puts robot i's
+    own α as its law sees it in ``scratch[i, 0:2]`` (:func:`_measure_noisy`). ``av``: ``None``
+    (no robot has avoidance) or anything else (the field and filter of the table rows 7-13).
+    Both are ``None`` on the plain path so that numba compiles it without those branches (it
+    prunes ``is None`` tests of ``None``-typed arguments): the paper's law costs what it did.
 
     Everything is indexed element by element: an array view in this inner loop costs more
     reference counting than the arithmetic.
@@ -116,13 +116,12 @@ def _law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leade
         l3, e, vmax, umax, k = p[0, b, i], p[1, b, i], p[3, b, i], p[4, b, i], p[5, b, i]
         gx = 0.0
         gy = 0.0
-        use_net, recv, on = net[0], net[1], net[2]
         for q in range(indptr[i], indptr[i + 1]):
             j = nbr[q]
-            if use_net:  # what robot i last received over edge q (network.Channel), if in use
-                if not on[b, q]:
+            if net is not None:  # what robot i last received over edge q (network.Channel), if in use
+                if not net[2][b, q]:
                     continue
-                ajx, ajy = recv[b, q, 0], recv[b, q, 1]
+                ajx, ajy = net[1][b, q, 0], net[1][b, q, 1]
             else:
                 ajx, ajy = scratch[j, 0], scratch[j, 1]
             gx += scratch[i, 0] - ajx - off[b, q, 0]
@@ -136,7 +135,7 @@ def _law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leade
             ff = -0.5 * k if ff_paper else 1.0
             ax += ff * md_tab[bm, tm, 0]
             ay += ff * md_tab[bm, tm, 1]
-        if p[9, b, i] > 0.0:  # the avoidance field (control.avoidance_alpha_rate), any sensed robot
+        if av is not None and p[9, b, i] > 0.0:  # the field (control.avoidance_alpha_rate), any sensed robot
             big, small, reach = p[7, b, i] ** 2, p[8, b, i] ** 2, p[10, b, i] ** 2
             px = 0.0
             py = 0.0
@@ -159,7 +158,7 @@ def _law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leade
                 ry *= scale
             ax += rx
             ay += ry
-        if p[13, b, i] > 0.0:  # the CBF safety filter (control.cbf_filter)
+        if av is not None and p[13, b, i] > 0.0:  # the CBF safety filter (control.cbf_filter)
             small, reach = p[8, b, i] ** 2, p[10, b, i] ** 2
             m = 0
             for j in range(scratch.shape[0]):
@@ -200,7 +199,7 @@ def _measure_noisy(scratch, i, x, y, theta, noise, net, b):
 
 @numba.njit(cache=True)
 def _rates(state, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leader, internal, ff_paper,
-           net, noise, scratch, rate, vu):  # fmt: skip
+           net, av, noise, scratch, rate, vu):  # fmt: skip
     """Closed-loop rates ``rate`` ``(N, 4)`` and inputs ``vu`` of batch entry ``b`` at one RK stage.
 
     ``state`` ``(N, 4)`` is (x, y, θ, β_state). Four trigonometric calls per robot (cos/sin of θ
@@ -219,16 +218,17 @@ def _rates(state, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leade
         scratch[i, 3] = sb
         scratch[i, 4] = ct
         scratch[i, 5] = st
-        scratch[i, 6] = scratch[i, 0]
-        scratch[i, 7] = scratch[i, 1]
-        if net[0]:
+        if net is not None or av is not None:  # the true α, which the others sense
+            scratch[i, 6] = scratch[i, 0]
+            scratch[i, 7] = scratch[i, 1]
+        if net is not None:
             _measure_noisy(scratch, i, state[i, 0], state[i, 1], state[i, 2], noise[b, i], net, b)
-    _law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leader, ff_paper, net, vu)
+    _law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leader, ff_paper, net, av, vu)
     # The car moves with the physical angle sat(β_state): eq. (2), and the anti-windup (19).
     for i in range(n):
         l3, lim, ks = p[0, b, i], p[2, b, i], p[6, b, i]
         cb, sb, ct, st = scratch[i, 2], scratch[i, 3], scratch[i, 4], scratch[i, 5]
-        if net[0]:  # the law saw the measured heading; the car turns with its true one
+        if net is not None:  # the law saw the measured heading; the car turns with its true one
             ct, st = math.cos(state[i, 2]), math.sin(state[i, 2])
         beta_state = state[i, 3]
         beta = min(max(beta_state, -lim), lim)
@@ -244,7 +244,7 @@ def _rates(state, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leade
 
 @numba.njit(cache=True)
 def _measured_law(pose, alpha, steer_state, m_tab, md_tab, p, indptr, nbr, off, marching, leader, internal,
-                  ff_paper, net, scratch, vu):  # fmt: skip
+                  ff_paper, net, av, scratch, vu):  # fmt: skip
     """The law on a measured state: pose ``(N, 4)`` with the physical β, α ``(N, 2)`` as measured
     (e.g. a MuJoCo site), the anti-windup state ``(N,)``; m, ṁ are ``m_tab[0, 0]``, ``md_tab[0, 0]``."""
     for i in range(pose.shape[0]):
@@ -257,16 +257,16 @@ def _measured_law(pose, alpha, steer_state, m_tab, md_tab, p, indptr, nbr, off, 
         scratch[i, 5] = math.sin(pose[i, 2])
         scratch[i, 6] = alpha[i, 0]
         scratch[i, 7] = alpha[i, 1]
-    _law(scratch, m_tab, md_tab, 0, 0, p, 0, indptr, nbr, off, marching, leader, ff_paper, net, vu)
+    _law(scratch, m_tab, md_tab, 0, 0, p, 0, indptr, nbr, off, marching, leader, ff_paper, net, av, vu)
 
 
 @numba.njit(cache=True)
 def _measured_step(pose, alpha, steer_state, m_tab, md_tab, p, indptr, nbr, off, marching, leader, internal,
-                   ff_paper, net, dt, scratch, vu, out_state, out_target):  # fmt: skip
+                   ff_paper, net, av, dt, scratch, vu, out_state, out_target):  # fmt: skip
     """:func:`_measured_law`, then one explicit-Euler step of eq. (19) per robot over ``dt`` and the
     saturated servo target, in one compiled call (the physics loop's whole controller)."""
     _measured_law(pose, alpha, steer_state, m_tab, md_tab, p, indptr, nbr, off, marching, leader, internal,
-                  ff_paper, net, scratch, vu)  # fmt: skip
+                  ff_paper, net, av, scratch, vu)  # fmt: skip
     for i in range(steer_state.shape[0]):
         lim, ks = p[2, 0, i], p[6, 0, i]
         s = steer_state[i]
@@ -287,6 +287,7 @@ class CompiledLaw:
         n = controller.num_robots
         g = controller.graph
         self._p = _param_table([controller])
+        self._av = None if controller.avoidance is None else self._p  # see _law: None prunes it
         self._indptr = np.ascontiguousarray(g.indptr, dtype=np.int64)
         self._nbr = np.ascontiguousarray(g.edges[:, 0], dtype=np.int64)
         self._off = np.ascontiguousarray(g.offsets[None])
@@ -328,14 +329,15 @@ class CompiledLaw:
         )
         graph = (self._indptr, self._nbr, self._off)
         _measured_step(pose, alpha, steer_state, self._m, self._md, self._p, *graph, marching, leader,
-                       internal, ff_paper, NO_NET, dt, self._scratch, vu, new_state, target)  # fmt: skip
+                       internal, ff_paper, None, self._av, dt, self._scratch, vu, new_state,
+                       target)  # fmt: skip
         return vu, new_state, target
 
 
 @numba.njit(cache=True)
 def _rk4_entry(
     b, state, step0, nsteps, h, every, m_tab, md_tab, p, indptr, nbr, off,
-    marching, leader, internal, ff_paper, net, noise, out_state, out_vu,
+    marching, leader, internal, ff_paper, net, av, noise, out_state, out_vu,
 ):  # fmt: skip
     """Advance batch entry ``b`` ``nsteps`` RK4 steps in place, recording every ``every`` steps.
 
@@ -358,7 +360,7 @@ def _rk4_entry(
     for s in range(max(nsteps, 1)):
         g = step0 + s
         _rates(x, m_tab, md_tab, bm, 2 * s, p, b, indptr, nbr, off,
-               marching, leader, internal, ff_paper, net, noise, scratch, k1, vu)  # fmt: skip
+               marching, leader, internal, ff_paper, net, av, noise, scratch, k1, vu)  # fmt: skip
         if g % every == 0:
             out_state[b, g // every] = x
             out_vu[b, g // every] = vu
@@ -368,17 +370,17 @@ def _rk4_entry(
             for d in range(4):
                 tmp[i, d] = x[i, d] + 0.5 * h * k1[i, d]
         _rates(tmp, m_tab, md_tab, bm, 2 * s + 1, p, b, indptr, nbr, off,
-               marching, leader, internal, ff_paper, net, noise, scratch, k2, vu_tmp)  # fmt: skip
+               marching, leader, internal, ff_paper, net, av, noise, scratch, k2, vu_tmp)  # fmt: skip
         for i in range(n):
             for d in range(4):
                 tmp[i, d] = x[i, d] + 0.5 * h * k2[i, d]
         _rates(tmp, m_tab, md_tab, bm, 2 * s + 1, p, b, indptr, nbr, off,
-               marching, leader, internal, ff_paper, net, noise, scratch, k3, vu_tmp)  # fmt: skip
+               marching, leader, internal, ff_paper, net, av, noise, scratch, k3, vu_tmp)  # fmt: skip
         for i in range(n):
             for d in range(4):
                 tmp[i, d] = x[i, d] + h * k3[i, d]
         _rates(tmp, m_tab, md_tab, bm, 2 * s + 2, p, b, indptr, nbr, off,
-               marching, leader, internal, ff_paper, net, noise, scratch, k4, vu_tmp)  # fmt: skip
+               marching, leader, internal, ff_paper, net, av, noise, scratch, k4, vu_tmp)  # fmt: skip
         for i in range(n):
             for d in range(4):
                 x[i, d] += h / 6.0 * (k1[i, d] + 2.0 * k2[i, d] + 2.0 * k3[i, d] + k4[i, d])
@@ -386,22 +388,23 @@ def _rk4_entry(
 
 @numba.njit(cache=True)
 def _rk4_segment(state, step0, nsteps, h, every, m_tab, md_tab, p, indptr, nbr, off,
-                 marching, leader, internal, ff_paper, net, noise, out_state, out_vu):  # fmt: skip
+                 marching, leader, internal, ff_paper, net, av, noise, out_state, out_vu):  # fmt: skip
     """:func:`_rk4_entry` for every batch entry, one after the other."""
     for b in range(state.shape[0]):
         _rk4_entry(b, state, step0, nsteps, h, every, m_tab, md_tab, p, indptr, nbr, off,
-                   marching, leader, internal, ff_paper, net, noise, out_state, out_vu)  # fmt: skip
+                   marching, leader, internal, ff_paper, net, av, noise, out_state, out_vu)  # fmt: skip
 
 
 @numba.njit(cache=True, parallel=True)
 def _rk4_segment_parallel(state, step0, nsteps, h, every, m_tab, md_tab, p, indptr, nbr, off,
-                          marching, leader, internal, ff_paper, net, noise, out_state, out_vu):  # fmt: skip
+                          marching, leader, internal, ff_paper, net, av, noise, out_state,
+                          out_vu):  # fmt: skip
     """:func:`_rk4_entry` for every batch entry on numba's thread pool. The entries share nothing
     but read-only inputs, so the result is bitwise that of :func:`_rk4_segment` at any thread count."""
     for j in numba.prange(state.shape[0]):
         b = np.int64(j)  # prange's index is unsigned; mixed with int64 it would widen to float
         _rk4_entry(b, state, step0, nsteps, h, every, m_tab, md_tab, p, indptr, nbr, off,
-                   marching, leader, internal, ff_paper, net, noise, out_state, out_vu)  # fmt: skip
+                   marching, leader, internal, ff_paper, net, av, noise, out_state, out_vu)  # fmt: skip
 
 
 @dataclass(frozen=True, eq=False)
@@ -518,7 +521,8 @@ def simulate(
         per_exchange = round(channel.period / dt)
         if per_exchange < 1 or not math.isclose(per_exchange * dt, channel.period, rel_tol=1e-9):
             raise ValueError(f"network.period: {channel.period} s must be a multiple of sim.dt = {dt} s")
-    net, noise = NO_NET, NO_NOISE
+    net = noise = None  # no channel: the law reads the neighbours' current α (see _law)
+    av = p if any(c.avoidance is not None for c in controllers) else None
     if channel is not None:
         net, noise = (True, channel.recv, channel.on, channel.use_own, channel.own), channel.noise
         limits = np.stack([c.steer_limit for c in controllers])
@@ -542,7 +546,7 @@ def simulate(
             md_tab = np.stack([tr.velocity(t_half) for tr in trajectories])
         else:
             m_tab = md_tab = np.zeros((1, 2 * nsteps + 1, 2))
-        segment(state, step, nsteps, dt, every, m_tab, md_tab, p, indptr, nbr, off, *flags, net, noise,
+        segment(state, step, nsteps, dt, every, m_tab, md_tab, p, indptr, nbr, off, *flags, net, av, noise,
                 out_state, out_vu)  # fmt: skip
         step += nsteps
         if progress is not None:

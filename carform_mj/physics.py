@@ -27,7 +27,7 @@ import numpy as np
 
 from carform_mj import kinematic, world
 from carform_mj.control import Controller
-from carform_mj.kinematic import NO_NET, NO_NOISE, SCRATCH, _law, _measure_noisy, _param_table
+from carform_mj.kinematic import SCRATCH, _law, _measure_noisy, _param_table
 from carform_mj.network import Channel, is_ideal
 from carform_mj.rollout import Rollout
 from carform_mj.scenario import Scenario, is_multiple
@@ -170,7 +170,7 @@ def _measure(active, qpos, state, internal, free_qpos, steer_qpos, l1, l3, e, ac
 
 @numba.njit(cache=True)
 def _control_step(active, qpos, ctrl, state, held, m_tab, md_tab, tk, p, indptr, nbr, off, marching, leader,
-                  internal, ff_paper, net, noise, measured, dt, free_qpos, steer_qpos, steer_actuator,
+                  internal, ff_paper, net, av, noise, measured, dt, free_qpos, steer_qpos, steer_actuator,
                   wheel_actuator, wheel_steer, wheel_xy, driven, l1, l3, e, r, steer_limit, max_steer_rate,
                   max_wheel_speed, ackermann, scratch, applied, pose, alpha, vu, target):  # fmt: skip
     """One control period of every active simulation ``b``: the whole controller, compiled.
@@ -201,9 +201,10 @@ def _control_step(active, qpos, ctrl, state, held, m_tab, md_tab, tk, p, indptr,
             scratch[i, 5] = math.sin(pose[b, i, 2])
             scratch[i, 6] = alpha[b, i, 0]
             scratch[i, 7] = alpha[b, i, 1]
-            if net[0]:
+            if net is not None:
                 _measure_noisy(scratch, i, pose[b, i, 0], pose[b, i, 1], pose[b, i, 2], noise[b, i], net, b)
-        _law(scratch, m_tab, md_tab, b, tk, p, b, indptr, nbr, off, marching, leader, ff_paper, net, vu[b])
+        _law(scratch, m_tab, md_tab, b, tk, p, b, indptr, nbr, off, marching, leader, ff_paper, net, av,
+             vu[b])  # fmt: skip
         for i in range(n):
             lim, ks = p[2, b, i], p[6, b, i]
             s = state[b, i]
@@ -265,6 +266,7 @@ class _Plant:
         self.geometry = {name: stack(name) for name in names}
         self.driven = stack("driven")
         self.p = _param_table(list(controllers))
+        self.av = self.p if any(c.avoidance is not None for c in controllers) else None
         self.off = np.ascontiguousarray(np.stack([c.graph.offsets for c in controllers]))
         self.indptr = np.ascontiguousarray(ref.graph.indptr, dtype=np.int64)
         self.nbr = np.ascontiguousarray(ref.graph.edges[:, 0], dtype=np.int64)
@@ -297,12 +299,12 @@ class _Plant:
         channel (:attr:`channel`), the caller measured first (:meth:`measure`) and exchanged."""
         ix, g = self.index, self.geometry
         if self.channel is None:
-            net, noise, measured = NO_NET, NO_NOISE, False
+            net, noise, measured = None, None, False
         else:
             c = self.channel
             net, noise, measured = (True, c.recv, c.on, c.use_own, c.own), c.noise, True
         _control_step(active, qpos, ctrl, state, self.held, m_tab, md_tab, tk, self.p, self.indptr, self.nbr,
-                      self.off, *self.flags, net, noise, measured, dt, ix.free_qpos, ix.steer_qpos,
+                      self.off, *self.flags, net, self.av, noise, measured, dt, ix.free_qpos, ix.steer_qpos,
                       ix.steer_actuator, ix.wheel_actuator, ix.wheel_steer, g["wheel_xy"], self.driven,
                       g["l1"], g["l3"], g["e"], g["wheel_radius"], g["steer_limit"], g["max_steer_rate"],
                       g["max_wheel_speed"], self.ackermann, self.scratch, self.applied, self.pose, self.alpha,

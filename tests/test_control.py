@@ -150,8 +150,8 @@ def test_kernel_matches_numpy_reference(mode, feedforward, steer_feedback):
     rate, vu, scratch = np.empty((g.n, 4)), np.empty((g.n, 2)), np.empty((g.n, kinematic.SCRATCH))
     kinematic._rates(state, m[None, None], md[None, None], 0, 0, kinematic._param_table([ctrl]), 0, g.indptr,
                      g.edges[:, 0].copy(), g.offsets[None].copy(), mode == "marching", 2,
-                     steer_feedback == "internal", feedforward == "paper", kinematic.NO_NET,
-                     kinematic.NO_NOISE, scratch, rate, vu)  # fmt: skip
+                     steer_feedback == "internal", feedforward == "paper", None, None, None, scratch,
+                     rate, vu)  # fmt: skip
     assert_allclose(rate, expected, rtol=1e-12, atol=1e-12)
     pose = state.copy()
     pose[:, 3] = control.sat(state[:, 3], 0.4)
