@@ -8,19 +8,23 @@ Prints, for 3, 30 and 300 robots, RK4 steps per second and robot-steps per secon
 kernel and of the numpy reference loop (``Controller.closed_loop_rate`` in a Python RK4 loop),
 and their ratio; then the wall time of the paper's 250 s scenario (Sim 2), whose target is
 "well under a second". Timings are the best of a few repeats, compilation excluded (reported on
-its own line).
+its own line). Last, what the extensions beyond the paper cost on the same cases (avoidance field,
+field + CBF filter, a network channel), as ratios to the plain law in the same run.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import functools
 import time
 
 import numpy as np
 from _timing import best_of  # benchmarks/ is on sys.path when a script runs
 
-from carform_mj import graph, kinematic, scenario
+from carform_mj import control, graph, kinematic, scenario
 from carform_mj.control import Controller
+from carform_mj.scenario import NetworkConfig
 
 
 def numpy_rk4(ctrl: Controller, trajectory, state0: np.ndarray, duration: float, dt: float) -> np.ndarray:
@@ -91,6 +95,34 @@ def main() -> None:
     print(f"\npaper Sim 2 ({sim2.duration:g} s simulated, {sim2.duration / dt:.0f} steps): "
           f"{t_paper:.3f} s wall; the numpy reference loop would take ~{t_numpy:.1f} s "
           f"(ratio {t_numpy / t_paper:.0f}x)")  # fmt: skip
+    beyond_the_paper(cases, dt, quick=args.quick)
+
+
+def beyond_the_paper(cases: list, dt: float, *, quick: bool) -> None:
+    """What the extensions cost on the same cases: the avoidance field, field + CBF filter (both
+    O(N²) per robot-step: every robot checks every other), and a network channel (delay 0.1 s,
+    loss 0.1, exchange every 20 ms: one kernel call per exchange), each against the plain law."""
+    field = control.Avoidance(radius=8.0, safety=4.0, gain=20.0)
+    variants = {
+        "field": (dataclasses.replace, {"avoidance": field}, None),
+        "field+cbf": (dataclasses.replace, {"avoidance": dataclasses.replace(field, filter="cbf")}, None),
+        "network": (None, None, NetworkConfig(period=0.02, loss=0.1)),
+    }
+    print("\nextensions, wall time relative to the plain law on the same case (same run):")
+    print("{:<12} {:>4} {:>8} {:>10} {:>8}".format("case", "N", "field", "field+cbf", "network"))
+    for label, ctrl, traj, poses in cases:
+        n = ctrl.num_robots
+        duration = max(1.0, round((0.2 if quick else 0.6) * 1e6 * dt / n, 1))
+        plain = best_of(lambda: kinematic.simulate(ctrl, traj, poses, duration, dt=dt), 2)  # noqa: B023
+        ratios = []
+        for replace, changes, net in variants.values():
+            c = replace(ctrl, **changes) if replace is not None else ctrl
+            if net is not None:
+                net = dataclasses.replace(net, delay=(0.1,) * ctrl.graph.num_edges)
+            kinematic.simulate(c, traj, poses, 0.02, dt=dt, network=net)  # compile
+            run = functools.partial(kinematic.simulate, c, traj, poses, duration, dt=dt, network=net)
+            ratios.append(best_of(run, 2) / plain)
+        print(f"{label:<12} {n:>4} {ratios[0]:>8.2f} {ratios[1]:>10.2f} {ratios[2]:>8.2f}")
 
 
 if __name__ == "__main__":
