@@ -93,6 +93,53 @@ def _qp2(ux, uy, cons):
 
 
 @numba.njit(cache=True)
+def _field(scratch, i, p, b):
+    """Robot i's avoidance field (:func:`carform_mj.control.avoidance_alpha_rate`): the sum over the
+    robots within its reach (true α in ``scratch[:, 6:8]``), turned by the swirl, bounded."""
+    big, small, reach = p[7, b, i] ** 2, p[8, b, i] ** 2, p[10, b, i] ** 2
+    px = 0.0
+    py = 0.0
+    for j in range(scratch.shape[0]):
+        dx = scratch[i, 6] - scratch[j, 6]
+        dy = scratch[i, 7] - scratch[j, 7]
+        d2 = dx * dx + dy * dy
+        if j != i and d2 < reach:
+            den = max(d2 - small, 1e-3 * (big - small))
+            coef = 4.0 * (big - d2) * (big - small) / den**3
+            px += coef * dx
+            py += coef * dy
+    cs, sn, gain = math.cos(p[11, b, i]), math.sin(p[11, b, i]), p[9, b, i]
+    rx = gain * (cs * px - sn * py)
+    ry = gain * (sn * px + cs * py)
+    norm = math.hypot(rx, ry)
+    if norm > p[12, b, i]:
+        scale = p[12, b, i] / norm
+        rx *= scale
+        ry *= scale
+    return rx, ry
+
+
+@numba.njit(cache=True)
+def _cbf(scratch, i, p, b, ax, ay):
+    """Robot i's desired α̇ through the CBF filter (:func:`carform_mj.control.cbf_filter`); the
+    constraint rows go in ``scratch[:, 8:11]``."""
+    small, reach = p[8, b, i] ** 2, p[10, b, i] ** 2
+    m = 0
+    for j in range(scratch.shape[0]):
+        dx = scratch[i, 6] - scratch[j, 6]
+        dy = scratch[i, 7] - scratch[j, 7]
+        d2 = dx * dx + dy * dy
+        if j != i and d2 < reach:
+            scratch[m, 8] = 2.0 * dx
+            scratch[m, 9] = 2.0 * dy
+            scratch[m, 10] = -0.5 * p[13, b, i] * (d2 - small)
+            m += 1
+    if m == 0:
+        return ax, ay
+    return _qp2(ax, ay, scratch[:m, 8:11])
+
+
+@numba.njit(cache=True)
 def _law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leader, ff_paper, net, av, vu):
     """Limited inputs ``vu`` ``(N, 2)`` of the N robots of batch entry ``b`` (the law of control.py).
 
@@ -135,43 +182,13 @@ def _law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leade
             ff = -0.5 * k if ff_paper else 1.0
             ax += ff * md_tab[bm, tm, 0]
             ay += ff * md_tab[bm, tm, 1]
-        if av is not None and p[9, b, i] > 0.0:  # the field (control.avoidance_alpha_rate), any sensed robot
-            big, small, reach = p[7, b, i] ** 2, p[8, b, i] ** 2, p[10, b, i] ** 2
-            px = 0.0
-            py = 0.0
-            for j in range(scratch.shape[0]):
-                dx = scratch[i, 6] - scratch[j, 6]
-                dy = scratch[i, 7] - scratch[j, 7]
-                d2 = dx * dx + dy * dy
-                if j != i and d2 < reach:
-                    den = max(d2 - small, 1e-3 * (big - small))
-                    coef = 4.0 * (big - d2) * (big - small) / den**3
-                    px += coef * dx
-                    py += coef * dy
-            cs, sn, gain = math.cos(p[11, b, i]), math.sin(p[11, b, i]), p[9, b, i]
-            rx = gain * (cs * px - sn * py)
-            ry = gain * (sn * px + cs * py)
-            norm = math.hypot(rx, ry)
-            if norm > p[12, b, i]:
-                scale = p[12, b, i] / norm
-                rx *= scale
-                ry *= scale
-            ax += rx
-            ay += ry
-        if av is not None and p[13, b, i] > 0.0:  # the CBF safety filter (control.cbf_filter)
-            small, reach = p[8, b, i] ** 2, p[10, b, i] ** 2
-            m = 0
-            for j in range(scratch.shape[0]):
-                dx = scratch[i, 6] - scratch[j, 6]
-                dy = scratch[i, 7] - scratch[j, 7]
-                d2 = dx * dx + dy * dy
-                if j != i and d2 < reach:
-                    scratch[m, 8] = 2.0 * dx
-                    scratch[m, 9] = 2.0 * dy
-                    scratch[m, 10] = -0.5 * p[13, b, i] * (d2 - small)
-                    m += 1
-            if m > 0:
-                ax, ay = _qp2(ax, ay, scratch[:m, 8:11])
+        if av is not None:  # avoidance of every sensed robot: the field, then the CBF filter
+            if p[9, b, i] > 0.0:
+                rx, ry = _field(scratch, i, p, b)
+                ax += rx
+                ay += ry
+            if p[13, b, i] > 0.0:
+                ax, ay = _cbf(scratch, i, p, b, ax, ay)
         cb, sb, ct, st = scratch[i, 2], scratch[i, 3], scratch[i, 4], scratch[i, 5]
         c, s = ct * cb - st * sb, st * cb + ct * sb  # cos, sin of θ + β
         # (v, u) = A⁻¹(θ, β)·α̇ in closed form (det A = e·l3), then the actuator limits.
