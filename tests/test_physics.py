@@ -280,7 +280,7 @@ def test_full_sim2_saturates_then_converges(sim2):
     assert err[rollout.t >= 200].max() < 0.01
     assert np.abs(rollout.pose[..., 3]).max() <= B_STAR + STOP_OVERSHOOT
     last_saturated = rollout.t[np.flatnonzero(rollout.saturated.any(axis=1))[-1]]
-    assert 70.0 < last_saturated < 100.0  # sensitive to rounding-level changes: see docs/physics.md
+    assert 80.0 < last_saturated < 100.0
     summary = metrics.compute(rollout, tol=0.1)
     assert summary["convergence_time"] is not None and summary["convergence_time"] < 100.0
     recorded = rollout.extras["wheel_normal_force"].sum(axis=-1)
