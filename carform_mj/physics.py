@@ -278,6 +278,11 @@ class _Plant:
         self.reach = np.stack([
             np.linalg.norm(m.geom_pos[g], axis=-1) + m.geom_rbound[g] + m.geom_margin[g] for m in models
         ]) + 0.5 * _CONTACT_SLACK  # fmt: skip
+        # Wheel servos, then steering servos, and each one's torque limit per simulation.
+        self.actuators = np.concatenate((ix.wheel_actuator, ix.steer_actuator), axis=1)
+        self.force_limit = np.stack(
+            [np.abs(m.actuator_forcerange[self.actuators]).max(axis=-1) for m in models]
+        )
         self.scratch = np.empty((n, SCRATCH))
         self.applied = np.empty((n, 2))
         self.pose = np.empty((self.nsim, n, 4))
@@ -339,7 +344,6 @@ class _Recorder:
         self.control = np.empty((capacity, b, n, 2))
         self.steer_state = np.empty((capacity, b, n))
         self.steer_target = np.empty((capacity, b, n))
-        self.actuators = np.concatenate((ix.wheel_actuator, ix.steer_actuator), axis=1)
         self.force = np.empty((capacity, b, model.nu))  # all actuators: a plain copy per sample
         self.normal = np.zeros((capacity, b, n * w)) if normal_forces else None
         self._discard = np.empty(n * w)  # the normal forces of a contact check that does not keep them
@@ -402,7 +406,7 @@ class _Recorder:
         v_lat = -v_wheel[..., 0] * np.sin(heading) + v_wheel[..., 1] * np.cos(heading)
         rim = qvel[:, ix.wheel_dof] * ix.wheel_radius[:, None]
         force = self.force[:rows, b]
-        force_limit = np.abs(self.plant.force_limit[b])
+        force_limit = self.plant.force_limit[b]
         extras = {
             "wheel_slip": (rim - v_long)
             / np.maximum(np.maximum(np.abs(v_long), np.abs(rim)), _MIN_SLIP_SPEED),
@@ -411,7 +415,7 @@ class _Recorder:
         if self.normal is not None:
             extras["wheel_normal_force"] = self.normal[:rows, b].reshape(rows, n, w)
         extras.update(
-            actuator_saturated=np.abs(force[:, self.actuators]) >= 0.999 * force_limit,
+            actuator_saturated=np.abs(force[:, self.plant.actuators]) >= 0.999 * force_limit,
             steer_target=self.steer_target[:rows, b],
             car_contacts=self.car_contacts[:rows, b],
         )
@@ -466,7 +470,7 @@ def simulate(scenario: Scenario, *, progress: Callable[[float], None] | None = N
         PhysicsError: on any MuJoCo warning, with the samples recorded so far.
         ValueError: for a scenario the physics backend cannot build.
     """
-    _check_timing(scenario, "scenario")
+    _check_timing(scenario, "")
     w = World.from_scenario(scenario)
     with _Quiet():
         out = _run(_Single(w), [scenario], progress, normal_forces=True)[0]
@@ -515,7 +519,7 @@ def simulate_batch(
     if not scenarios:
         raise ValueError("scenarios: give at least one scenario")
     for i, sc in enumerate(scenarios):
-        _check_timing(sc, f"scenarios[{i}]")
+        _check_timing(sc, f"scenarios[{i}].")
     ref = scenarios[0]
     timing = ("duration", "sim.record_dt", "physics.timestep", "physics.control_dt")
 
@@ -538,10 +542,11 @@ def simulate_batch(
         return _run(_Batched(per_sim, nthread), scenarios, progress, normal_forces=normal_forces)
 
 
-def _check_timing(scenario: Scenario, where: str) -> None:
+def _check_timing(scenario: Scenario, prefix: str) -> None:
+    """The recording grid must fall on physics steps; the message starts with the key."""
     if not is_multiple(scenario.sim.record_dt, scenario.physics.timestep):
         raise ValueError(
-            f"{where}: sim.record_dt = {scenario.sim.record_dt} must be a whole multiple of "
+            f"{prefix}sim.record_dt: {scenario.sim.record_dt} must be a whole multiple of "
             f"physics.timestep = {scenario.physics.timestep}"
         )
 
@@ -651,9 +656,6 @@ def _run(sim: _Single | _Batched, scenarios: list[Scenario], progress: Callable[
     n_rec = round(ref.duration / sim_cfg.record_dt)
     total = n_rec * per_record
     recorder = _Recorder(sim.models[0], plant, n_rec + 1, normal_forces=normal_forces)
-    plant.force_limit = np.stack(
-        [np.abs(m.actuator_forcerange[recorder.actuators]).max(axis=-1) for m in sim.models]
-    )
     trajectories = [sc.trajectory for sc in scenarios]
     state = np.ascontiguousarray(np.stack([sc.poses[:, 3] for sc in scenarios]))
     active = np.ones(nsim, dtype=np.bool_)
