@@ -120,9 +120,7 @@ def _load(args: argparse.Namespace) -> Scenario:
     if getattr(args, "no_avoidance", False):
         if sc.avoidance is None:
             raise ValueError(f"--no-avoidance: scenario {sc.name!r} has no [avoidance] table")
-        # The plain law on the same scenario, written beside the avoiding run.
-        table = {k: v for k, v in sc.table.items() if k != "avoidance"}
-        sc = scenario.from_table({**table, "name": f"{sc.name}_plain"}, source=sc.source)
+        sc = sc.without_avoidance()
     return sc
 
 

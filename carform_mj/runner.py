@@ -179,7 +179,7 @@ def write_outputs(
             wheelbase=scenario.vehicle_array("l3"),
             half_track=scenario.vehicle_array("l1"),
         )
-        if scenario.avoidance is not None or scenario.num_robots > 1:
+        if scenario.num_robots > 1:
             safety = None if scenario.avoidance is None else scenario.avoidance.safety
             files.append(plots_mod.write_distance_figure(
                 {backend: rollout}, out_dir / f"{scenario.name}_distance.png", name=scenario.name,

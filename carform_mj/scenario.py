@@ -402,6 +402,12 @@ class Scenario:
             avoidance=self.avoidance,
         )
 
+    def without_avoidance(self, suffix: str = "_plain") -> Scenario:
+        """The same scenario without its ``[avoidance]`` table (the paper's law), named
+        ``NAME + suffix`` so that its outputs land beside the avoiding run's."""
+        table = {k: v for k, v in self.table.items() if k != "avoidance"}
+        return from_table({**table, "name": f"{self.name}{suffix}"}, source=self.source)
+
     def replace(self, **changes: Any) -> Scenario:
         """A copy with some fields changed (e.g. ``duration``), re-validated."""
         table = dict(self.table)

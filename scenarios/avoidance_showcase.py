@@ -28,17 +28,17 @@ CBF_RATE = 1.0  # [1/s] γ of the filter
 
 def variant(sc: scenario.Scenario, law: str) -> scenario.Scenario:
     """The scenario with one of :data:`LAWS` (its own [avoidance] table is the field)."""
-    table = {k: v for k, v in sc.table.items() if k != "avoidance"}
     field = sc.table["avoidance"]
     if law == "field":
         return sc
+    if law == "plain":
+        return sc.without_avoidance()
     if law == "cbf":
-        table["avoidance"] = {"radius": field["radius"], "safety": field["safety"], "filter": "cbf",
-                              "cbf_rate": CBF_RATE}  # fmt: skip
-    elif law == "field+cbf":
-        table["avoidance"] = {**field, "filter": "cbf", "cbf_rate": CBF_RATE}
-    suffix = law.replace("+", "_")
-    return scenario.from_table({**table, "name": f"{sc.name}_{suffix}"}, source=sc.source)
+        avoidance = {"radius": field["radius"], "safety": field["safety"], "filter": "cbf",
+                     "cbf_rate": CBF_RATE}  # fmt: skip
+    else:  # field+cbf
+        avoidance = {**field, "filter": "cbf", "cbf_rate": CBF_RATE}
+    return sc.replace(avoidance=avoidance, name=f"{sc.name}_{law.replace('+', '_')}")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -177,13 +177,9 @@ def head_on() -> scenario.Scenario:
     return scenario.load("head_on_swap").replace(duration=20.0)
 
 
-def without_field(sc: scenario.Scenario) -> scenario.Scenario:
-    return scenario.from_table({k: v for k, v in sc.table.items() if k != "avoidance"})
-
-
 @pytest.mark.parametrize("backend", ["kinematic", "physics"])
 def test_head_on_plain_law_collides_and_the_field_keeps_the_safety_distance(head_on, backend):
-    plain = runner.simulate(without_field(head_on), backend)
+    plain = runner.simulate(head_on.without_avoidance(), backend)
     avoid = runner.simulate(head_on, backend)
     m0, m1 = metrics.compute(plain, tol=0.1), metrics.compute(avoid, tol=0.1)
     assert m0["min_distance"]["chassis"]["distance"] == 0.0
@@ -266,5 +262,5 @@ def test_filter_keeps_the_safety_distance_when_inputs_do_not_saturate():
     d = np.linalg.norm(r.alpha[:, 0] - r.alpha[:, 1], axis=-1)
     assert d.min() > 6.0 - 1e-6
     assert metrics.compute(r, tol=0.1)["min_distance"]["chassis"]["distance"] > 0
-    plain = runner.simulate(without_field(sc))  # the constraint mattered: the plain law passes through
+    plain = runner.simulate(sc.without_avoidance())  # the constraint mattered: the plain law passes through
     assert np.linalg.norm(plain.alpha[:, 0] - plain.alpha[:, 1], axis=-1).min() < 1.0
