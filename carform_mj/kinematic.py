@@ -24,7 +24,6 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from carform_mj import kinematics
 from carform_mj.control import Controller
 from carform_mj.network import Channel, is_ideal
 from carform_mj.scenario import NetworkConfig
@@ -404,6 +403,20 @@ def _rk4_entry(
 
 
 @numba.njit(cache=True)
+def _alphas_now(state, p, internal, out):
+    """Every robot's α ``(B, N, 2)`` at ``state`` ``(B, N, 4)``, as :func:`_rates` computes it for
+    the law (the physical β ``sat(β_state)``, or the state itself with ``internal``)."""
+    for b in range(state.shape[0]):
+        for i in range(state.shape[1]):
+            l3, e, lim = p[0, b, i], p[1, b, i], p[2, b, i]
+            beta = state[b, i, 3] if internal else min(max(state[b, i, 3], -lim), lim)
+            ct, st = math.cos(state[b, i, 2]), math.sin(state[b, i, 2])
+            cb, sb = math.cos(beta), math.sin(beta)
+            out[b, i, 0] = state[b, i, 0] + l3 * ct + e * (ct * cb - st * sb)
+            out[b, i, 1] = state[b, i, 1] + l3 * st + e * (st * cb + ct * sb)
+
+
+@numba.njit(cache=True)
 def _rk4_segment(state, step0, nsteps, h, every, m_tab, md_tab, p, indptr, nbr, off,
                  marching, leader, internal, ff_paper, net, av, noise, out_state, out_vu):  # fmt: skip
     """:func:`_rk4_entry` for every batch entry, one after the other."""
@@ -542,27 +555,30 @@ def simulate(
     av = p if any(c.avoidance is not None for c in controllers) else None
     if channel is not None:
         net, noise = (True, channel.recv, channel.on, channel.use_own, channel.own), channel.noise
-        limits = np.stack([c.steer_limit for c in controllers])
-        l3s, es = np.stack([c.l3 for c in controllers]), np.stack([c.e for c in controllers])
-        internal = ref.steer_feedback == "internal"
+        alpha_now = np.empty((nb, n, 2))
 
     step = 0
+    table_start, table_steps = 0, -1  # the m(t), ṁ(t) tables cover steps [start, start + steps)
     while True:
         nsteps = min(_SEGMENT_STEPS, total - step)
         if channel is not None:
-            if step % per_exchange == 0:  # every robot's true α now, over the channel
-                pose = state.copy()
-                if not internal:
-                    pose[..., 3] = np.clip(state[..., 3], -limits, limits)
-                channel.exchange(step * dt, kinematics.alpha(pose, l3s, es))
+            if step % per_exchange == 0:  # every robot's α now (what the plain law would read), sent
+                _alphas_now(state, p, flags[2], alpha_now)
+                channel.exchange(step * dt, alpha_now)
             nsteps = min(nsteps, per_exchange - step % per_exchange)
-        # Half-step grid computed from the global step index, so segmenting never shifts a sample time.
-        t_half = (2 * step + np.arange(2 * nsteps + 1)) * (0.5 * dt)
-        if marching:
-            m_tab = np.stack([tr.position(t_half) for tr in trajectories])
-            md_tab = np.stack([tr.velocity(t_half) for tr in trajectories])
-        else:
-            m_tab = md_tab = np.zeros((1, 2 * nsteps + 1, 2))
+        if step + nsteps > table_start + table_steps:
+            # Half-step grid computed from the global step index, so segmenting never shifts a sample
+            # time; tabulated for up to _SEGMENT_STEPS steps at once, sliced for shorter segments.
+            table_start, table_steps = step, min(_SEGMENT_STEPS, total - step)
+            t_half = (2 * step + np.arange(2 * table_steps + 1)) * (0.5 * dt)
+            if marching:
+                m_all = np.stack([tr.position(t_half) for tr in trajectories])
+                md_all = np.stack([tr.velocity(t_half) for tr in trajectories])
+            else:
+                m_all = md_all = np.zeros((1, 2 * table_steps + 1, 2))
+        first = 2 * (step - table_start)
+        m_tab = np.ascontiguousarray(m_all[:, first : first + 2 * nsteps + 1])
+        md_tab = np.ascontiguousarray(md_all[:, first : first + 2 * nsteps + 1])
         segment(state, step, nsteps, dt, every, m_tab, md_tab, p, indptr, nbr, off, *flags, net, av, noise,
                 out_state, out_vu)  # fmt: skip
         step += nsteps
