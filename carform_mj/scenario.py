@@ -20,7 +20,7 @@ import numpy as np
 
 from carform_mj import _config as cfg
 from carform_mj import trajectory as traj
-from carform_mj.control import FEEDFORWARD, MODES, STEER_FEEDBACK, Avoidance, Controller
+from carform_mj.control import FEEDFORWARD, FILTERS, MODES, STEER_FEEDBACK, Avoidance, Controller
 from carform_mj.graph import FormationGraph
 
 REPO_DIR = Path(__file__).resolve().parent.parent
@@ -202,19 +202,20 @@ AVOIDANCE_KEYS = ("radius", "safety", "gain", "sensing_radius", "swirl", "max_ra
 
 
 def avoidance_from_config(table: Mapping[str, Any], where: str = "avoidance") -> Avoidance:
-    """``[avoidance]``: the repulsive field of :class:`carform_mj.control.Avoidance`."""
+    """``[avoidance]``: the repulsive field and the CBF filter of :class:`carform_mj.control.Avoidance`."""
     cfg.check_keys(table, AVOIDANCE_KEYS, where)
     radius = cfg.get_float(table, "radius", where, required=True, positive=True, unit="m")
     safety = cfg.get_float(table, "safety", where, required=True, positive=True, unit="m")
     if safety >= radius:
         raise cfg.key_error(where, "safety", f"must be below radius = {radius}, got {safety}")
-    from carform_mj.control import FILTERS
-
     method = cfg.get_str(table, "filter", where, "none", choices=FILTERS)
     if method == "cbf":  # the filter alone, or the field and the filter
         gain = cfg.get_float(table, "gain", where, 0.0, nonnegative=True, unit="m²/s")
     else:
         gain = cfg.get_float(table, "gain", where, required=True, positive=True, unit="m²/s")
+    swirl = cfg.get_float(table, "swirl", where, 0.0, unit="rad")
+    if abs(swirl) > math.pi / 2:
+        raise cfg.key_error(where, "swirl", f"must be within ±π/2 (a turn of the repulsion), got {swirl}")
     return Avoidance(
         radius=radius,
         safety=safety,
@@ -222,7 +223,7 @@ def avoidance_from_config(table: Mapping[str, Any], where: str = "avoidance") ->
         filter=method,
         cbf_rate=cfg.get_float(table, "cbf_rate", where, 1.0, positive=True, unit="1/s"),
         sensing_radius=cfg.get_float(table, "sensing_radius", where, math.inf, positive=True),
-        swirl=cfg.get_float(table, "swirl", where, 0.0, maximum=math.pi / 2),
+        swirl=swirl,
         max_rate=cfg.get_float(table, "max_rate", where, 20.0, positive=True),
     )
 

@@ -84,6 +84,12 @@ def test_avoidance_parameters_are_validated():
         scenario.from_table({**base, "avoidance": {**base["avoidance"], "gian": 1.0}})
     with pytest.raises(ValueError, match=r"^avoidance\.gain: missing"):
         scenario.from_table({**base, "avoidance": {"radius": 10.0, "safety": 4.0}})
+    with pytest.raises(ValueError, match=r"^avoidance\.swirl: must be within"):
+        scenario.from_table({**base, "avoidance": {**base["avoidance"], "swirl": -2.0}})
+    with pytest.raises(ValueError, match=r"^avoidance\.filter"):
+        scenario.from_table({**base, "avoidance": {**base["avoidance"], "filter": "qp"}})
+    cbf_only = scenario.from_table({**base, "avoidance": {"radius": 10.0, "safety": 4.0, "filter": "cbf"}})
+    assert cbf_only.avoidance.gain == 0.0 and cbf_only.avoidance.filter == "cbf"
 
 
 @pytest.mark.parametrize("mode", ["formation", "marching"])
