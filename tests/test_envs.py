@@ -524,3 +524,9 @@ def test_robot_mjcf_is_robot_spec_exactly(params: world.VehicleParams) -> None:
 def test_tasks_refuse_a_network_they_do_not_model() -> None:
     with pytest.raises(ValueError, match=r"\[network\] table"):
         envs.load("formation", scenario="delay_square")
+
+
+def test_paper_controller_refuses_avoidance_it_cannot_observe() -> None:
+    env = envs.load("formation", scenario="head_on_swap", random_state=0, time_limit=0.2)
+    with pytest.raises(ValueError, match="observations carry the graph neighbours' only"):
+        envs.PaperController(env)

@@ -51,6 +51,14 @@ class PaperController:
         n = task.num_robots
         if self.controller.num_robots != n:
             raise ValueError(f"controller: has {self.controller.num_robots} robots, the environment {n}")
+        if self.controller.avoidance is not None:
+            # The observations hold the graph neighbours' α only; the field and the CBF filter need
+            # every robot a car senses, which the rebuilt local states below do not have.
+            raise ValueError(
+                "controller: has [avoidance], which needs the α of every sensed robot; the "
+                "observations carry the graph neighbours' only. Pass "
+                "controller=dataclasses.replace(scenario.controller(), avoidance=None)"
+            )
         self._n = n
         self._slots = task.neighbours
         self._marching = self.controller.mode == "marching"
