@@ -76,7 +76,7 @@ __all__ = [
 ]
 
 CAMERAS = ("top", "chase")
-"""Cameras of our own; any fixed camera of ``models/scene.xml`` (``oblique``) is accepted too."""
+"""Cameras of our own; any fixed camera of ``models/arena.xml`` (``oblique``) is accepted too."""
 
 TRAIL_SECONDS = 20.0
 """Length of the fading α trails [s of simulated time]."""

@@ -14,7 +14,7 @@ import carform_mj
 from carform_mj import io, kinematic, kinematics, metrics
 from carform_mj.control import sat
 from carform_mj.rollout import Rollout
-from carform_mj.scenario import REPO_DIR, Scenario
+from carform_mj.scenario import Scenario
 
 BACKENDS = ("kinematic", "physics")
 
@@ -130,8 +130,9 @@ class RunResult:
 
 
 def default_out_dir(scenario: Scenario) -> Path:
-    """``renders/NAME/`` at the top of the repository."""
-    return REPO_DIR / "renders" / scenario.name
+    """``./renders/NAME/``, relative to the current working directory (in a clone's root, the
+    top-level ``renders/``); never inside the installed package."""
+    return Path.cwd() / "renders" / scenario.name
 
 
 def summarize(scenario: Scenario, rollout: Rollout, backend: str, error: str | None = None) -> dict[str, Any]:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import importlib.util
 import math
+import os
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -22,9 +23,10 @@ from carform_mj import _config as cfg
 from carform_mj import trajectory as traj
 from carform_mj.control import FEEDFORWARD, FILTERS, MODES, STEER_FEEDBACK, Avoidance, Controller
 from carform_mj.graph import FormationGraph
+from carform_mj.resources import SCENARIOS_DIR
 
-REPO_DIR = Path(__file__).resolve().parent.parent
-SCENARIOS_DIR = REPO_DIR / "scenarios"
+SCENARIO_PATH_ENV = "CARFORM_SCENARIO_PATH"
+"""Environment variable: more folders to look up scenario names in (``os.pathsep``-separated)."""
 MODELS = ("tricycle", "ackermann")
 DEFAULT_WHEEL_RADIUS = 0.35  # [m]
 DEFAULT_WHEEL_TORQUE = 400.0  # [N·m], the models' servo forcerange (models/README.md)
@@ -520,29 +522,51 @@ def from_table(table: Mapping[str, Any], *, source: Path | None = None) -> Scena
 
 
 def available() -> list[str]:
-    """Names of the scenarios shipped in ``scenarios/`` (TOML files and scenario scripts)."""
-    names = {p.stem for p in SCENARIOS_DIR.glob("*.toml")}
-    names |= {p.stem for p in SCENARIOS_DIR.glob("*.py") if _defines_scenario(p)}
-    return sorted(names)
+    """Names of the scenarios shipped with the package (TOML files and scenario scripts)."""
+    return sorted(_names_in(SCENARIOS_DIR))
+
+
+def _names_in(folder: Path) -> set[str]:
+    names = {p.stem for p in folder.glob("*.toml")}
+    return names | {p.stem for p in folder.glob("*.py") if _defines_scenario(p)}
 
 
 def _defines_scenario(path: Path) -> bool:
     return "def scenario(" in path.read_text(encoding="utf-8")
 
 
+def search_path() -> list[Path]:
+    """Where a scenario *name* is looked up, in order: the current folder, the folders of
+    ``$CARFORM_SCENARIO_PATH`` (``os.pathsep``-separated), then the shipped scenarios."""
+    extra = [Path(p) for p in os.environ.get(SCENARIO_PATH_ENV, "").split(os.pathsep) if p]
+    return [Path.cwd(), *extra, SCENARIOS_DIR]
+
+
 def resolve(ref: str | Path) -> Path:
-    """Find a scenario by path or by name in ``scenarios/`` (TOML preferred over a script)."""
+    """Find a scenario by path, or by name along :func:`search_path` (TOML before a script).
+
+    A reference ending in ``.toml`` or ``.py`` is a path. A name ``NAME`` is ``NAME.toml``, or a
+    ``NAME.py`` that defines ``scenario()``, in the first folder of :func:`search_path` that has one.
+
+    Raises:
+        ValueError: naming the file that is missing, or every folder searched for a name.
+    """
     path = Path(ref)
     if path.suffix in (".toml", ".py"):
         if path.is_file():
             return path
         raise ValueError(f"scenario: file {str(path)!r} not found")
-    for candidate in (SCENARIOS_DIR / f"{ref}.toml", SCENARIOS_DIR / f"{ref}.py"):
-        if candidate.is_file() and (candidate.suffix == ".toml" or _defines_scenario(candidate)):
-            return candidate
+    if path.name != str(ref) or not str(ref):
+        raise ValueError(f"scenario: {str(ref)!r} is not a scenario name; give a name or a .toml/.py path")
+    folders = search_path()
+    for folder in folders:
+        for candidate in (folder / f"{ref}.toml", folder / f"{ref}.py"):
+            if candidate.is_file() and (candidate.suffix == ".toml" or _defines_scenario(candidate)):
+                return candidate
+    searched = ", ".join(str(f) for f in folders)
     raise ValueError(
-        f"scenario: {str(ref)!r} is neither a .toml/.py file nor a shipped scenario; "
-        f"shipped: {', '.join(available())}"
+        f"scenario: {str(ref)!r} is neither a .toml/.py file nor a scenario in {searched} "
+        f"(${SCENARIO_PATH_ENV} adds folders); shipped: {', '.join(available())}"
     )
 
 

@@ -64,6 +64,7 @@ from carform_mj import _config as cfg
 from carform_mj import io, kinematic, kinematics, metrics, runner
 from carform_mj import scenario as scn
 from carform_mj.control import sat
+from carform_mj.resources import SWEEPS_DIR
 from carform_mj.rollout import Rollout
 
 SPEC_KEYS = ("name", "description", "base", "base_overrides", "base_remove", "duration", "axes", "mode",
@@ -77,7 +78,7 @@ DERIVED_KEYS = ("initial.heading_offset", "initial.distance_scale", "network.loo
 and ``network.loop_delay``, which sets both ``network.delay`` and ``network.own_delay``."""
 
 DEFAULT_SETTLE = 10.0  # [s] a converged rollout stays within tol for at least this long at the end
-SWEEPS_DIR = scn.SCENARIOS_DIR / "sweeps"
+
 PARTS = "parts"
 MANIFEST = "sweep.json"
 MAX_ROLLOUTS = 10_000_000
@@ -947,8 +948,8 @@ class SweepResult:
 
 
 def default_out_dir(spec: SweepSpec) -> Path:
-    """``renders/sweeps/NAME/`` at the top of the repository."""
-    return scn.REPO_DIR / "renders" / "sweeps" / spec.name
+    """``./renders/sweeps/NAME/``, relative to the current working directory."""
+    return Path.cwd() / "renders" / "sweeps" / spec.name
 
 
 def columns(spec: SweepSpec) -> list[str]:

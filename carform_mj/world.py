@@ -2,7 +2,7 @@
 
 The robot files in ``models/`` hold the paper's default geometry (l1 = 1.5 m, l3 = 3.0 m,
 e = 0.5 m); :func:`robot_spec` loads one and edits it for a :class:`VehicleParams`, and
-:func:`build_world` attaches one such spec per robot to ``models/scene.xml`` with the prefixes
+:func:`build_world` attaches one such spec per robot to ``models/arena.xml`` with the prefixes
 ``car0/``, ``car1/``, ... Conventions (paper, section 2.1, with the corrections of NOTES.md):
 
 * pose ``(x, y, θ, β)``: rear-axle midpoint, heading, steering angle of the (virtual) front wheel;
@@ -31,11 +31,9 @@ from numpy.typing import ArrayLike
 
 from carform_mj import io, kinematics
 from carform_mj._config import key_error
+from carform_mj.resources import MODELS_DIR
 
-MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
-"""The top-level ``models/`` folder of the source tree (robot files, scene, README)."""
-
-SCENE_XML = MODELS_DIR / "scene.xml"
+SCENE_XML = MODELS_DIR / "arena.xml"
 ROBOT_XML = {"tricycle": MODELS_DIR / "tricycle.xml", "ackermann": MODELS_DIR / "ackermann.xml"}
 
 DRIVES = ("front", "rear")

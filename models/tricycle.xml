@@ -8,7 +8,7 @@
 
     Frame: the chassis frame origin is the rear-axle midpoint (the paper's (x, y)), x forward,
     y left, z up, at wheel-centre height, so the chassis body sits at z = r above the floor.
-    This file holds only the robot; models/scene.xml is the arena. Units: SI, angles in radians.
+    This file holds only the robot; models/arena.xml is the arena. Units: SI, angles in radians.
   -->
   <compiler angle="radian" autolimits="true"/>
 

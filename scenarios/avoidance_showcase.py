@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from carform_mj import io, plots, render, runner, scenario
 
@@ -48,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--only", choices=SCENARIOS, action="append", help="default: all three")
     parser.add_argument("--law", choices=LAWS, action="append", help="default: all four")
     args = parser.parse_args(argv)
-    out = runner.REPO_DIR / "renders" / "avoidance"
+    out = Path.cwd() / "renders" / "avoidance"
     summary = {}
     for name in args.only or SCENARIOS:
         avoiding = scenario.load(name)

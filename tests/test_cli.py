@@ -15,7 +15,7 @@ import pytest
 from carform_mj import cli, kinematics, runner, scenario
 from carform_mj.rollout import CORE_FIELDS, Rollout
 
-REPO = scenario.REPO_DIR
+REPO = Path(__file__).resolve().parent.parent
 SATURATED = "paper_marching_saturated"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -193,7 +193,7 @@ def test_no_plots_writes_no_png(tmp_path: Path) -> None:
 
 
 def test_default_out_dir_is_renders_name(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(runner, "REPO_DIR", tmp_path)
+    monkeypatch.chdir(tmp_path)  # outputs go where the user is, not into the package
     assert runner.default_out_dir(scenario.load("paper_marching")) == tmp_path / "renders" / "paper_marching"
     run_ok("paper_marching", "--duration", "1", "--quiet", "--no-plots")
     out = tmp_path / "renders" / "paper_marching"

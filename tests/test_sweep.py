@@ -17,6 +17,7 @@ import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 
 from carform_mj import kinematics, runner, scenario, sweep
+from carform_mj.resources import SWEEPS_DIR
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 BASE = "paper_marching_saturated"
@@ -528,12 +529,12 @@ def test_cli_entry_points(tmp_path, capsys):
 
 
 def test_shipped_sweep_specs_are_valid():
-    for path in sorted(sweep.SWEEPS_DIR.glob("*.toml")):
+    for path in sorted(SWEEPS_DIR.glob("*.toml")):
         spec = sweep.load_spec(path)
         assert len(spec) >= 1
         spec.scenario(len(spec) - 1)
-    assert {p.stem for p in sweep.SWEEPS_DIR.glob("*.toml")} >= {"basin_sim2", "basin_sim2_poses"}
-    assert Path(sweep.SWEEPS_DIR / "basin_sim2.toml").is_file()
+    assert {p.stem for p in SWEEPS_DIR.glob("*.toml")} >= {"basin_sim2", "basin_sim2_poses"}
+    assert Path(SWEEPS_DIR / "basin_sim2.toml").is_file()
 
 
 def test_carform_sweep_is_wired(tmp_path, capsys):

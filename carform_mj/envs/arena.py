@@ -1,4 +1,4 @@
-"""``CarformArena``: the project's scene (``models/scene.xml``) as a composer arena.
+"""``CarformArena``: the project's scene (``models/arena.xml``) as a composer arena.
 
 The floor, sky, lights, cameras and physics options are those of the scene file; the floor is
 resized to the scenario, and optional markers show the marching reference: fixed small sites

@@ -1,4 +1,4 @@
-<mujoco model="carform scene">
+<mujoco model="carform arena">
   <!--
     The arena only: floor, sky, lights, cameras and the physics options. No robot is included here;
     carform_mj.world.build_world attaches one robot spec per car (prefixes car0/, car1/, ...).
