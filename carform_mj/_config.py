@@ -208,3 +208,9 @@ def _shape_text(shape: tuple[int | None, ...], what: str) -> str:
     dims = " x ".join("N" if s is None else str(s) for s in shape)
     base = f"an array of shape ({dims})" if shape else "a number"
     return f"{base} {what}".strip()
+
+
+def is_multiple(value: float, step: float) -> bool:
+    """Whether ``value`` is a whole, positive multiple of ``step`` (to 1e-9 relative)."""
+    ratio = round(value / step)
+    return ratio >= 1 and math.isclose(ratio * step, value, rel_tol=1e-9)

@@ -204,11 +204,11 @@ def cbf_filter(alpha: ArrayLike, rate: ArrayLike, avoidance: Avoidance) -> np.nd
                 if j != i and d2 < reach2:
                     cons.append((2.0 * dx, 2.0 * dy, -0.5 * avoidance.cbf_rate * (d2 - small)))
             if cons:
-                o[i] = _qp2(desired[i, 0], desired[i, 1], np.array(cons))
+                o[i] = qp2(desired[i, 0], desired[i, 1], np.array(cons))
     return out
 
 
-def _qp2(ux: float, uy: float, cons: np.ndarray) -> tuple[float, float]:
+def qp2(ux: float, uy: float, cons: np.ndarray) -> tuple[float, float]:
     """``argmin |x − u|²`` s.t. ``cons[k, :2]·x ≥ cons[k, 2]``, by active-set enumeration (2-D)."""
     m = cons.shape[0]
 

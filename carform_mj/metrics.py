@@ -19,14 +19,14 @@ Definitions (per robot i, error ``ε_i(t) = |α_i(t) − α_ref,i(t)|`` in m):
 
 from __future__ import annotations
 
-import math
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import numba
 import numpy as np
 
-from carform_mj import kinematics
-from carform_mj.rollout import Rollout
+from carform_mj import kernels, kinematics
+
+if TYPE_CHECKING:  # the rollout module imports this one for chassis_distance
+    from carform_mj.rollout import Rollout
 
 _DISTANCE_CHUNK = 4_000_000  # pair-distance entries computed per chunk, bounding memory for large N
 
@@ -100,69 +100,8 @@ def chassis_distance(pose: np.ndarray, shape: np.ndarray) -> tuple[np.ndarray, n
     radius = np.hypot(shape[:, 1], shape[:, 2])
     dist = np.full(pose.shape[0], np.inf)
     pair = np.full((pose.shape[0], 2), -1, dtype=np.int64)
-    _chassis_distance(corners, np.ascontiguousarray(centre), radius, dist, pair)
+    kernels.chassis_distance(corners, np.ascontiguousarray(centre), radius, dist, pair)
     return dist, pair
-
-
-@numba.njit(cache=True)
-def _segment_distance(px, py, ax, ay, bx, by):
-    dx, dy = bx - ax, by - ay
-    length2 = dx * dx + dy * dy
-    s = 0.0 if length2 == 0.0 else min(max(((px - ax) * dx + (py - ay) * dy) / length2, 0.0), 1.0)
-    ex, ey = px - ax - s * dx, py - ay - s * dy
-    return math.sqrt(ex * ex + ey * ey)
-
-
-@numba.njit(cache=True)
-def _separated(a, b):
-    """Whether convex quadrilaterals ``a`` and ``b`` (4, 2) have a separating edge normal."""
-    for poly, other in ((a, b), (b, a)):
-        for k in range(4):
-            nx, ny = poly[(k + 1) % 4, 1] - poly[k, 1], poly[k, 0] - poly[(k + 1) % 4, 0]
-            lo_p = hi_p = poly[0, 0] * nx + poly[0, 1] * ny
-            for m in range(1, 4):
-                v = poly[m, 0] * nx + poly[m, 1] * ny
-                lo_p, hi_p = min(lo_p, v), max(hi_p, v)
-            lo_o = hi_o = other[0, 0] * nx + other[0, 1] * ny
-            for m in range(1, 4):
-                v = other[m, 0] * nx + other[m, 1] * ny
-                lo_o, hi_o = min(lo_o, v), max(hi_o, v)
-            if hi_o < lo_p or hi_p < lo_o:
-                return True
-    return False
-
-
-@numba.njit(cache=True)
-def _quad_distance(a, b):
-    """Distance between convex quadrilaterals ``a``, ``b`` (4, 2): 0 if they overlap, else the
-    smallest corner-to-edge distance."""
-    if not _separated(a, b):
-        return 0.0
-    d = np.inf
-    for poly, other in ((a, b), (b, a)):
-        for m in range(4):
-            for k in range(4):
-                q = (k + 1) % 4
-                d = min(d, _segment_distance(poly[m, 0], poly[m, 1], other[k, 0], other[k, 1], other[q, 0],
-                                             other[q, 1]))  # fmt: skip
-    return d
-
-
-@numba.njit(cache=True)
-def _chassis_distance(corners, centre, radius, dist, pair):
-    n = corners.shape[1]
-    for t in range(corners.shape[0]):
-        best = np.inf
-        for i in range(n):
-            for j in range(i + 1, n):
-                dx, dy = centre[t, i, 0] - centre[t, j, 0], centre[t, i, 1] - centre[t, j, 1]
-                if math.sqrt(dx * dx + dy * dy) - radius[i] - radius[j] >= best:
-                    continue
-                d = _quad_distance(corners[t, i], corners[t, j])
-                if d < best:
-                    best = d
-                    pair[t, 0], pair[t, 1] = i, j
-        dist[t] = best
 
 
 def compute(rollout: Rollout, *, tol: float) -> dict[str, Any]:

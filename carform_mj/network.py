@@ -32,14 +32,145 @@ Pure numpy; the compiled kernels read the channel's ``recv``, ``on`` and ``noise
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
+from carform_mj import _config as cfg
+from carform_mj._config import is_multiple
 from carform_mj.graph import FormationGraph
-from carform_mj.scenario import NetworkConfig
 
 NETWORK_STREAM = 0x6E6574  # "net": the network's random stream of a scenario seed
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    """``[network]``: imperfect sensing and communication of the neighbours' α (docs/network.md).
+
+    Messages (each robot's α) are exchanged every ``period``; a robot's law uses, for every graph
+    edge, the last value it received, held between exchanges. Its own α is measured continuously.
+
+    Attributes:
+        period: exchange period [s]; a multiple of ``sim.dt`` and of ``physics.control_dt``.
+        delay: ``(E,)`` per-edge delay [s], each a whole multiple of ``period`` (``delay`` sets all,
+            ``delays = [[j, i, seconds], ...]`` overrides single edges).
+        own_delay: latency [s] of each robot's own α in its law (a multiple of ``period``): with it
+            the law acts on ``α_i(t − own_delay)`` too, the classical delayed consensus whose gain
+            is bounded (docs/network.md); 0: its own α is current.
+        loss: probability that one edge's message of one exchange is lost (the last received
+            value is held).
+        alpha_noise: σ [m] of the Gaussian noise on every received α.
+        pose_noise: ``(3,)`` σ of the noise on the robot's own measured x, y [m] and θ [rad],
+            drawn per exchange and held.
+        sensing_radius: an edge exists only while its two robots' α are within this distance [m].
+        schedule: switching topology: ``((t_start, (E,) bool active edges), ...)``, t increasing
+            from 0; the edges are those of the formation graph.
+    """
+
+    period: float = 0.02
+    delay: tuple[float, ...] = ()
+    own_delay: float = 0.0
+    loss: float = 0.0
+    alpha_noise: float = 0.0
+    pose_noise: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    sensing_radius: float = math.inf
+    schedule: tuple[tuple[float, tuple[bool, ...]], ...] = ()
+
+    KEYS = ("period", "delay", "delays", "own_delay", "loss", "alpha_noise", "pose_noise", "sensing_radius",
+            "schedule")  # fmt: skip
+
+    @property
+    def ideal(self) -> bool:
+        """No imperfection at all: the plain law, continuously informed (the network is bypassed)."""
+        return (
+            not any(self.delay)
+            and self.own_delay == 0.0
+            and self.loss == 0.0
+            and self.alpha_noise == 0.0
+            and not any(self.pose_noise)
+            and math.isinf(self.sensing_radius)
+            and not self.schedule
+        )
+
+    @classmethod
+    def from_config(cls, table: Mapping[str, Any], graph: FormationGraph, where: str = "network"
+                    ) -> NetworkConfig:  # fmt: skip
+        cfg.check_keys(table, cls.KEYS, where)
+        period = cfg.get_float(table, "period", where, cls.period, positive=True, unit="s")
+        edges = [tuple(int(x) for x in e) for e in graph.edges.tolist()]
+        slot = {(j, i): q for q, (j, i) in enumerate(edges)}
+
+        def edge_of(pair: Any, key: str) -> int:
+            if (
+                not isinstance(pair, list | tuple)
+                or len(pair) < 2
+                or not all(isinstance(x, int) and not isinstance(x, bool) for x in pair[:2])
+            ):
+                raise cfg.key_error(where, key, f"expected [j, i, ...] with robot numbers, got {pair!r}")
+            j, i = pair[0] - 1, pair[1] - 1
+            if (j, i) not in slot:
+                message = f"[{pair[0]}, {pair[1]}] is not an edge of the formation graph"
+                raise cfg.key_error(where, key, f"{message} (edges are [j, i]: robot i uses α_j)")
+            return slot[(j, i)]
+
+        def multiple(value: float, key: str) -> float:
+            if not is_multiple(value, period) and value != 0.0:
+                message = f"{value} s must be a whole multiple of network.period = {period}"
+                raise cfg.key_error(where, key, message)
+            return value
+
+        base = multiple(cfg.get_float(table, "delay", where, 0.0, nonnegative=True, unit="s"), "delay")
+        delay = [base] * len(edges)
+        overrides = table.get("delays", [])
+        if not isinstance(overrides, list):
+            raise cfg.key_error(where, "delays", "expected a list of [j, i, seconds]")
+        for entry in overrides:
+            q = edge_of(entry, "delays")
+            if len(entry) != 3 or not isinstance(entry[2], int | float) or not entry[2] >= 0:
+                raise cfg.key_error(where, "delays", f"expected [j, i, seconds >= 0], got {entry!r}")
+            delay[q] = multiple(float(entry[2]), "delays")
+        loss = cfg.get_float(table, "loss", where, 0.0, nonnegative=True)
+        if loss >= 1.0:
+            raise cfg.key_error(where, "loss", f"must be a probability below 1, got {loss}")
+        pose_noise = cfg.get_array(table, "pose_noise", where, (3,), what="[σx, σy, σθ]")
+        if pose_noise is None:
+            pose_noise = np.zeros(3)
+        if (pose_noise < 0).any():
+            raise cfg.key_error(where, "pose_noise", f"σ must be >= 0, got {pose_noise.tolist()}")
+        schedule = []
+        entries = table.get("schedule", [])
+        if not isinstance(entries, list):
+            raise cfg.key_error(where, "schedule", "expected a list of {t = seconds, edges = [[j, i], ...]}")
+        for k, entry in enumerate(entries):
+            at = f"{where}.schedule[{k + 1}]"
+            if not isinstance(entry, Mapping):
+                raise ValueError(f"{at}: expected a table {{t = seconds, edges = [[j, i], ...]}}")
+            cfg.check_keys(entry, ("t", "edges"), at)
+            t0 = cfg.get_float(entry, "t", at, required=True, nonnegative=True, unit="s")
+            if (k == 0 and t0 != 0.0) or (k > 0 and t0 <= schedule[-1][0]):
+                raise cfg.key_error(at, "t", "the first entry starts at 0 and the times increase")
+            active = [False] * len(edges)
+            pairs = entry.get("edges")
+            if not isinstance(pairs, list):
+                raise cfg.key_error(at, "edges", "expected a list of [j, i] edges of the formation graph")
+            for pair in pairs:
+                active[edge_of(pair, f"schedule[{k + 1}].edges")] = True
+            schedule.append((t0, tuple(active)))
+        own = multiple(cfg.get_float(table, "own_delay", where, 0.0, nonnegative=True, unit="s"), "own_delay")
+        return cls(
+            period=period,
+            delay=tuple(delay),
+            own_delay=own,
+            loss=loss,
+            alpha_noise=cfg.get_float(table, "alpha_noise", where, 0.0, nonnegative=True, unit="m"),
+            pose_noise=tuple(float(x) for x in pose_noise),
+            sensing_radius=cfg.get_float(table, "sensing_radius", where, math.inf, positive=True, unit="m"),
+            schedule=tuple(schedule),
+        )
+
 
 
 class Channel:

@@ -25,10 +25,14 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from carform_mj import io
+from carform_mj import io, kinematics, metrics
+
+if TYPE_CHECKING:
+    from carform_mj.scenario import Scenario
 
 CORE_FIELDS = ("t", "pose", "alpha", "control", "ref", "alpha_ref", "steer_state", "steer_limit")
 
@@ -102,3 +106,68 @@ class Rollout:
             core = {name: data[name] for name in CORE_FIELDS}
             extras = {name: data[name] for name in data.files if name not in CORE_FIELDS}
         return cls(**core, extras=extras)
+
+
+class RolloutError(RuntimeError):
+    """A rollout stopped early (divergence, a MuJoCo warning); ``rollout`` holds what was recorded
+    before, or ``None``."""
+
+    def __init__(self, message: str, rollout: Rollout | None) -> None:
+        super().__init__(message)
+        self.rollout = rollout
+
+
+def reference(scenario: Scenario, t: np.ndarray, alpha: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """m(t) ``(T, 2)`` (NaN in formation mode) and each robot's desired α ``(T, N, 2)``.
+
+    Marching: ``m(t) + d_i`` with ``d_i`` the desired offset of robot i from the leader.
+    Formation: the shape anchored at the current α-centroid, so the error is the formation error
+    up to translation (what the formation law controls).
+    """
+    graph = scenario.graph
+    if scenario.trajectory is not None:
+        m = scenario.trajectory.position(t)
+        d = graph.relative_to(scenario.control.leader)
+        return m, m[:, None, :] + d[None]
+    centroid = alpha.mean(axis=1, keepdims=True)
+    return np.full((len(t), 2), np.nan), centroid + graph.shape()[None]
+
+
+def make_rollout(
+    scenario: Scenario,
+    t: np.ndarray,
+    pose: np.ndarray,
+    steer_state: np.ndarray,
+    control: np.ndarray,
+    *,
+    alpha: np.ndarray | None = None,
+    extras: dict[str, np.ndarray] | None = None,
+) -> Rollout:
+    """Assemble the rollout contract from what a backend recorded.
+
+    Args:
+        t: ``(T,)``; pose: ``(T, N, 4)`` with the physical steering angle; steer_state: ``(T, N)``
+            anti-windup state; control: ``(T, N, 2)`` applied (v, u).
+        alpha: ``(T, N, 2)`` measured control points; computed from ``pose`` by eq. (6) if omitted.
+        extras: backend diagnostics. Both backends also get ``chassis_distance`` ``(T,)`` [m], the
+            smallest chassis-to-chassis footprint distance (0 while two overlap), and
+            ``chassis_pair`` ``(T, 2)``, the 0-based robots it is between
+            (:func:`carform_mj.metrics.chassis_distance`).
+    """
+    if alpha is None:
+        alpha = kinematics.alpha(pose, scenario.vehicle_array("l3"), scenario.vehicle_array("e"))
+    ref, alpha_ref = reference(scenario, t, alpha)
+    shape = kinematics.footprint(*(scenario.vehicle_array(k) for k in ("l1", "l3", "wheel_radius")))
+    gap, pair = metrics.chassis_distance(pose, shape)
+    extras = {**(extras or {}), "chassis_distance": gap, "chassis_pair": pair}
+    return Rollout(
+        t=t,
+        pose=pose,
+        alpha=alpha,
+        control=control,
+        ref=ref,
+        alpha_ref=alpha_ref,
+        steer_state=steer_state,
+        steer_limit=scenario.vehicle_array("steer_limit"),
+        extras=extras,
+    )

@@ -11,95 +11,19 @@ from typing import Any
 import numpy as np
 
 import carform_mj
-from carform_mj import io, kinematic, kinematics, metrics
-from carform_mj.control import sat
-from carform_mj.rollout import Rollout
+from carform_mj import backends, io, metrics
+from carform_mj.backends import BACKENDS as BACKENDS  # re-exported: the CLI's choices
+from carform_mj.rollout import Rollout, RolloutError
+from carform_mj.rollout import make_rollout as make_rollout  # their home before 0.2
+from carform_mj.rollout import reference as reference
 from carform_mj.scenario import Scenario
-
-BACKENDS = ("kinematic", "physics")
-
-
-def reference(scenario: Scenario, t: np.ndarray, alpha: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """m(t) ``(T, 2)`` (NaN in formation mode) and each robot's desired α ``(T, N, 2)``.
-
-    Marching: ``m(t) + d_i`` with ``d_i`` the desired offset of robot i from the leader.
-    Formation: the shape anchored at the current α-centroid, so the error is the formation error
-    up to translation (what the formation law controls).
-    """
-    graph = scenario.graph
-    if scenario.trajectory is not None:
-        m = scenario.trajectory.position(t)
-        d = graph.relative_to(scenario.control.leader)
-        return m, m[:, None, :] + d[None]
-    centroid = alpha.mean(axis=1, keepdims=True)
-    return np.full((len(t), 2), np.nan), centroid + graph.shape()[None]
-
-
-def make_rollout(
-    scenario: Scenario,
-    t: np.ndarray,
-    pose: np.ndarray,
-    steer_state: np.ndarray,
-    control: np.ndarray,
-    *,
-    alpha: np.ndarray | None = None,
-    extras: dict[str, np.ndarray] | None = None,
-) -> Rollout:
-    """Assemble the rollout contract from what a backend recorded.
-
-    Args:
-        t: ``(T,)``; pose: ``(T, N, 4)`` with the physical steering angle; steer_state: ``(T, N)``
-            anti-windup state; control: ``(T, N, 2)`` applied (v, u).
-        alpha: ``(T, N, 2)`` measured control points; computed from ``pose`` by eq. (6) if omitted.
-        extras: backend diagnostics. Both backends also get ``chassis_distance`` ``(T,)`` [m], the
-            smallest chassis-to-chassis footprint distance (0 while two overlap), and
-            ``chassis_pair`` ``(T, 2)``, the 0-based robots it is between
-            (:func:`carform_mj.metrics.chassis_distance`).
-    """
-    if alpha is None:
-        alpha = kinematics.alpha(pose, scenario.vehicle_array("l3"), scenario.vehicle_array("e"))
-    ref, alpha_ref = reference(scenario, t, alpha)
-    shape = kinematics.footprint(*(scenario.vehicle_array(k) for k in ("l1", "l3", "wheel_radius")))
-    gap, pair = metrics.chassis_distance(pose, shape)
-    extras = {**(extras or {}), "chassis_distance": gap, "chassis_pair": pair}
-    return Rollout(
-        t=t,
-        pose=pose,
-        alpha=alpha,
-        control=control,
-        ref=ref,
-        alpha_ref=alpha_ref,
-        steer_state=steer_state,
-        steer_limit=scenario.vehicle_array("steer_limit"),
-        extras=extras,
-    )
 
 
 def simulate(
     scenario: Scenario, backend: str = "kinematic", *, progress: Callable[[float], None] | None = None
 ) -> Rollout:
-    """Roll the scenario out on ``backend`` and return the recorded :class:`Rollout`."""
-    if backend not in BACKENDS:
-        raise ValueError(f"backend: {backend!r} is not available; use one of {BACKENDS}")
-    if backend == "physics":
-        from carform_mj import physics  # imports mujoco: only when asked for
-
-        return physics.simulate(scenario, progress=progress)
-    result = kinematic.simulate(
-        scenario.controller(),
-        scenario.trajectory,
-        scenario.poses,
-        scenario.duration,
-        dt=scenario.sim.dt,
-        record_dt=scenario.sim.record_dt,
-        progress=progress,
-        network=scenario.network,
-        seed=scenario.seed,
-    )
-    state = result.state[0]
-    pose = state.copy()
-    pose[..., 3] = sat(state[..., 3], scenario.vehicle_array("steer_limit"))
-    return make_rollout(scenario, result.t, pose, state[..., 3].copy(), result.control[0])
+    """Roll the scenario out on ``backend`` (:data:`BACKENDS`) and return the recorded :class:`Rollout`."""
+    return backends.get(backend).simulate(scenario, progress=progress)
 
 
 def versions(backend: str = "kinematic") -> dict[str, str]:
@@ -217,8 +141,8 @@ def run(
     out_dir = Path(out_dir) if out_dir is not None else default_out_dir(scenario)
     try:
         rollout = simulate(scenario, backend, progress=progress)
-    except RuntimeError as err:
-        partial = getattr(err, "rollout", None)
+    except RolloutError as err:
+        partial = err.rollout
         if partial is None:
             raise
         write_outputs(scenario, partial, out_dir, backend, plots=plots, error=str(err))
@@ -245,10 +169,10 @@ def compare(
     that the comparison isolates what actuator and contact dynamics add (recorded in
     ``compare.json`` as ``kinematic_max_speed``).
     """
-    from carform_mj import physics
+    from carform_mj import world  # imports mujoco: only for a comparison
 
     out_dir = Path(out_dir) if out_dir is not None else default_out_dir(scenario) / "compare"
-    speed = physics.effective_max_speed(scenario)
+    speed = world.effective_max_speed(scenario)
     kin_scenario = scenario.replace(robots=[{**r, "max_speed": float(s)} for r, s in zip(
         scenario.table["robots"], speed, strict=True)])  # fmt: skip
     results = {}

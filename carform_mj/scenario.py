@@ -13,7 +13,7 @@ import math
 import os
 import tomllib
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -21,85 +21,20 @@ import numpy as np
 
 from carform_mj import _config as cfg
 from carform_mj import trajectory as traj
+from carform_mj._config import is_multiple
 from carform_mj.control import FEEDFORWARD, FILTERS, MODES, STEER_FEEDBACK, Avoidance, Controller
 from carform_mj.graph import FormationGraph
+from carform_mj.network import NetworkConfig
 from carform_mj.resources import SCENARIOS_DIR
+from carform_mj.vehicle import KEYS as VEHICLE_KEYS
+from carform_mj.vehicle import Vehicle
 
 SCENARIO_PATH_ENV = "CARFORM_SCENARIO_PATH"
 """Environment variable: more folders to look up scenario names in (``os.pathsep``-separated)."""
-MODELS = ("tricycle", "ackermann")
-DEFAULT_WHEEL_RADIUS = 0.35  # [m]
-DEFAULT_WHEEL_TORQUE = 400.0  # [N·m], the models' servo forcerange (models/README.md)
-DRIVES = ("front", "rear")
 MAX_RECORDED = 2e8  # robot-samples in one rollout (~6 GB of float64 state)
 MAX_STEPS = 1e10  # integration steps of one rollout
 TOP_KEYS = ("name", "description", "duration", "seed", "vehicle", "control", "trajectory", "formation",
             "robots", "sim", "physics", "metrics", "avoidance", "network")  # fmt: skip
-
-
-def is_multiple(value: float, step: float) -> bool:
-    """Whether ``value`` is a whole, positive multiple of ``step`` (to 1e-9 relative)."""
-    ratio = round(value / step)
-    return ratio >= 1 and math.isclose(ratio * step, value, rel_tol=1e-9)
-
-
-@dataclass(frozen=True)
-class Vehicle:
-    """Geometry and limits of one robot (``[vehicle]``, overridable per ``[[robots]]`` entry).
-
-    Attributes:
-        model: ``"tricycle"`` (the paper's (1,1) robot) or ``"ackermann"`` (four wheels).
-        l1: half rear track [m]; l3: wheelbase [m]; e: control point ahead of the front wheel [m].
-        wheel_radius: [m].
-        steer_limit: b* [rad] or ``None`` for no saturation.
-        max_speed: bound on the front-wheel speed l3·|v| [m/s], ``None`` for none (the physics
-            backend then keeps the model's wheel-speed limit, 40 rad/s).
-        max_steer_rate: bound on |u| = |β̇| [rad/s], ``None`` for none.
-        max_wheel_torque: wheel-motor torque limit [N·m] (physics backend).
-        drive: ``"front"`` | ``"rear"`` driven wheels (physics backend); ``None`` for the model's
-            own (front for the tricycle, rear for the Ackermann car).
-    """
-
-    model: str = "tricycle"
-    l1: float = 1.5
-    l3: float = 3.0
-    e: float = 0.5
-    wheel_radius: float = DEFAULT_WHEEL_RADIUS
-    steer_limit: float | None = None
-    max_speed: float | None = None
-    max_steer_rate: float | None = None
-    max_wheel_torque: float = DEFAULT_WHEEL_TORQUE
-    drive: str | None = None
-
-    KEYS = ("model", "l1", "l3", "e", "wheel_radius", "steer_limit", "max_speed", "max_steer_rate",
-            "max_wheel_torque", "drive")  # fmt: skip
-
-    @classmethod
-    def from_config(cls, table: Mapping[str, Any], where: str, base: Vehicle | None = None) -> Vehicle:
-        """Parse a vehicle table; keys absent from ``table`` keep the values of ``base``."""
-        base = base or cls()
-        cfg.check_keys(table, cls.KEYS, where)
-        v = dict(
-            model=cfg.get_str(table, "model", where, base.model, choices=MODELS),
-            l1=cfg.get_float(table, "l1", where, base.l1, positive=True, unit="m"),
-            l3=cfg.get_float(table, "l3", where, base.l3, positive=True, unit="m"),
-            e=cfg.get_float(table, "e", where, base.e, nonzero=True, unit="m"),
-            wheel_radius=cfg.get_float(table, "wheel_radius", where, base.wheel_radius, positive=True),
-            steer_limit=cfg.get_float(table, "steer_limit", where, base.steer_limit, positive=True),
-            max_speed=cfg.get_float(table, "max_speed", where, base.max_speed, positive=True),
-            max_steer_rate=cfg.get_float(table, "max_steer_rate", where, base.max_steer_rate, positive=True),
-            max_wheel_torque=cfg.get_float(
-                table, "max_wheel_torque", where, base.max_wheel_torque, positive=True
-            ),
-            drive=cfg.get_str(table, "drive", where, base.drive, choices=DRIVES),
-        )
-        if v["steer_limit"] is not None and v["steer_limit"] >= math.pi / 2:
-            raise cfg.key_error(
-                where,
-                "steer_limit",
-                f"must be below π/2 (a wheel turned 90° cannot roll), got {v['steer_limit']}",
-            )
-        return cls(**v)
 
 
 @dataclass(frozen=True)
@@ -230,132 +165,6 @@ def avoidance_from_config(table: Mapping[str, Any], where: str = "avoidance") ->
     )
 
 
-@dataclass(frozen=True)
-class NetworkConfig:
-    """``[network]``: imperfect sensing and communication of the neighbours' α (docs/network.md).
-
-    Messages (each robot's α) are exchanged every ``period``; a robot's law uses, for every graph
-    edge, the last value it received, held between exchanges. Its own α is measured continuously.
-
-    Attributes:
-        period: exchange period [s]; a multiple of ``sim.dt`` and of ``physics.control_dt``.
-        delay: ``(E,)`` per-edge delay [s], each a whole multiple of ``period`` (``delay`` sets all,
-            ``delays = [[j, i, seconds], ...]`` overrides single edges).
-        own_delay: latency [s] of each robot's own α in its law (a multiple of ``period``): with it
-            the law acts on ``α_i(t − own_delay)`` too, the classical delayed consensus whose gain
-            is bounded (docs/network.md); 0: its own α is current.
-        loss: probability that one edge's message of one exchange is lost (the last received
-            value is held).
-        alpha_noise: σ [m] of the Gaussian noise on every received α.
-        pose_noise: ``(3,)`` σ of the noise on the robot's own measured x, y [m] and θ [rad],
-            drawn per exchange and held.
-        sensing_radius: an edge exists only while its two robots' α are within this distance [m].
-        schedule: switching topology: ``((t_start, (E,) bool active edges), ...)``, t increasing
-            from 0; the edges are those of the formation graph.
-    """
-
-    period: float = 0.02
-    delay: tuple[float, ...] = ()
-    own_delay: float = 0.0
-    loss: float = 0.0
-    alpha_noise: float = 0.0
-    pose_noise: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    sensing_radius: float = math.inf
-    schedule: tuple[tuple[float, tuple[bool, ...]], ...] = ()
-
-    KEYS = ("period", "delay", "delays", "own_delay", "loss", "alpha_noise", "pose_noise", "sensing_radius",
-            "schedule")  # fmt: skip
-
-    @property
-    def ideal(self) -> bool:
-        """No imperfection at all: the plain law, continuously informed (the network is bypassed)."""
-        return (
-            not any(self.delay)
-            and self.own_delay == 0.0
-            and self.loss == 0.0
-            and self.alpha_noise == 0.0
-            and not any(self.pose_noise)
-            and math.isinf(self.sensing_radius)
-            and not self.schedule
-        )
-
-    @classmethod
-    def from_config(cls, table: Mapping[str, Any], graph: FormationGraph, where: str = "network"
-                    ) -> NetworkConfig:  # fmt: skip
-        cfg.check_keys(table, cls.KEYS, where)
-        period = cfg.get_float(table, "period", where, cls.period, positive=True, unit="s")
-        edges = [tuple(int(x) for x in e) for e in graph.edges.tolist()]
-        slot = {(j, i): q for q, (j, i) in enumerate(edges)}
-
-        def edge_of(pair: Any, key: str) -> int:
-            if (
-                not isinstance(pair, list | tuple)
-                or len(pair) < 2
-                or not all(isinstance(x, int) and not isinstance(x, bool) for x in pair[:2])
-            ):
-                raise cfg.key_error(where, key, f"expected [j, i, ...] with robot numbers, got {pair!r}")
-            j, i = pair[0] - 1, pair[1] - 1
-            if (j, i) not in slot:
-                message = f"[{pair[0]}, {pair[1]}] is not an edge of the formation graph"
-                raise cfg.key_error(where, key, f"{message} (edges are [j, i]: robot i uses α_j)")
-            return slot[(j, i)]
-
-        def multiple(value: float, key: str) -> float:
-            if not is_multiple(value, period) and value != 0.0:
-                message = f"{value} s must be a whole multiple of network.period = {period}"
-                raise cfg.key_error(where, key, message)
-            return value
-
-        base = multiple(cfg.get_float(table, "delay", where, 0.0, nonnegative=True, unit="s"), "delay")
-        delay = [base] * len(edges)
-        overrides = table.get("delays", [])
-        if not isinstance(overrides, list):
-            raise cfg.key_error(where, "delays", "expected a list of [j, i, seconds]")
-        for entry in overrides:
-            q = edge_of(entry, "delays")
-            if len(entry) != 3 or not isinstance(entry[2], int | float) or not entry[2] >= 0:
-                raise cfg.key_error(where, "delays", f"expected [j, i, seconds >= 0], got {entry!r}")
-            delay[q] = multiple(float(entry[2]), "delays")
-        loss = cfg.get_float(table, "loss", where, 0.0, nonnegative=True)
-        if loss >= 1.0:
-            raise cfg.key_error(where, "loss", f"must be a probability below 1, got {loss}")
-        pose_noise = cfg.get_array(table, "pose_noise", where, (3,), what="[σx, σy, σθ]")
-        if pose_noise is None:
-            pose_noise = np.zeros(3)
-        if (pose_noise < 0).any():
-            raise cfg.key_error(where, "pose_noise", f"σ must be >= 0, got {pose_noise.tolist()}")
-        schedule = []
-        entries = table.get("schedule", [])
-        if not isinstance(entries, list):
-            raise cfg.key_error(where, "schedule", "expected a list of {t = seconds, edges = [[j, i], ...]}")
-        for k, entry in enumerate(entries):
-            at = f"{where}.schedule[{k + 1}]"
-            if not isinstance(entry, Mapping):
-                raise ValueError(f"{at}: expected a table {{t = seconds, edges = [[j, i], ...]}}")
-            cfg.check_keys(entry, ("t", "edges"), at)
-            t0 = cfg.get_float(entry, "t", at, required=True, nonnegative=True, unit="s")
-            if (k == 0 and t0 != 0.0) or (k > 0 and t0 <= schedule[-1][0]):
-                raise cfg.key_error(at, "t", "the first entry starts at 0 and the times increase")
-            active = [False] * len(edges)
-            pairs = entry.get("edges")
-            if not isinstance(pairs, list):
-                raise cfg.key_error(at, "edges", "expected a list of [j, i] edges of the formation graph")
-            for pair in pairs:
-                active[edge_of(pair, f"schedule[{k + 1}].edges")] = True
-            schedule.append((t0, tuple(active)))
-        own = multiple(cfg.get_float(table, "own_delay", where, 0.0, nonnegative=True, unit="s"), "own_delay")
-        return cls(
-            period=period,
-            delay=tuple(delay),
-            own_delay=own,
-            loss=loss,
-            alpha_noise=cfg.get_float(table, "alpha_noise", where, 0.0, nonnegative=True, unit="m"),
-            pose_noise=tuple(float(x) for x in pose_noise),
-            sensing_radius=cfg.get_float(table, "sensing_radius", where, math.inf, positive=True, unit="m"),
-            schedule=tuple(schedule),
-        )
-
-
 @dataclass(frozen=True, eq=False)
 class Scenario:
     """A validated scenario. ``poses`` is ``(N, 4)`` initial (x, y, θ, β) [m, m, rad, rad]."""
@@ -375,7 +184,7 @@ class Scenario:
     table: Mapping[str, Any]
     source: Path | None = None
     avoidance: Avoidance | None = None
-    network: NetworkConfig = NetworkConfig()
+    network: NetworkConfig = field(default_factory=NetworkConfig)
 
     @property
     def num_robots(self) -> int:
@@ -441,7 +250,7 @@ def from_table(table: Mapping[str, Any], *, source: Path | None = None) -> Scena
         where = f"robots[{idx + 1}]"
         if not isinstance(entry, Mapping):
             raise ValueError(f"{where}: expected a table with pose = [x, y, θ, β]")
-        cfg.check_keys(entry, ("pose", *Vehicle.KEYS), where)
+        cfg.check_keys(entry, ("pose", *VEHICLE_KEYS), where)
         pose = cfg.get_array(entry, "pose", where, (4,), required=True, what="[x, y, θ, β]")
         overrides = {k: v for k, v in entry.items() if k != "pose"}
         vehicle = Vehicle.from_config(overrides, where, base)

@@ -1,7 +1,7 @@
 """MuJoCo worlds of car-like robots: robot specs, assembly, state read-out and actuation.
 
 The robot files in ``models/`` hold the paper's default geometry (l1 = 1.5 m, l3 = 3.0 m,
-e = 0.5 m); :func:`robot_spec` loads one and edits it for a :class:`VehicleParams`, and
+e = 0.5 m); :func:`robot_spec` loads one and edits it for a :class:`~carform_mj.vehicle.Vehicle`, and
 :func:`build_world` attaches one such spec per robot to ``models/arena.xml`` with the prefixes
 ``car0/``, ``car1/``, ... Conventions (paper, section 2.1, with the corrections of NOTES.md):
 
@@ -23,23 +23,22 @@ from collections.abc import Sequence
 from dataclasses import dataclass, fields
 from functools import cached_property
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import mujoco
-import numba
 import numpy as np
 from numpy.typing import ArrayLike
 
-from carform_mj import io, kinematics
+if TYPE_CHECKING:
+    from carform_mj.scenario import Scenario
+
+from carform_mj import io, kernels, kinematics
 from carform_mj._config import key_error
 from carform_mj.resources import MODELS_DIR
+from carform_mj.vehicle import Vehicle
 
 SCENE_XML = MODELS_DIR / "arena.xml"
 ROBOT_XML = {"tricycle": MODELS_DIR / "tricycle.xml", "ackermann": MODELS_DIR / "ackermann.xml"}
-
-DRIVES = ("front", "rear")
-# The drive each robot file is written with: the paper's type (1,1) robot is driven by its
-# steered wheel, whose rate l3·v/r does not depend on β; the car has a driven rear axle.
-NATIVE_DRIVE = {"tricycle": "front", "ackermann": "rear"}
 
 HOME_KEY = "home"
 """Name of the keyframe that :func:`build_world` adds: every robot at its given pose."""
@@ -77,87 +76,29 @@ PALETTE = (
 _CLEARANCE = 0.15  # collision envelope: bottom above the floor
 _HEADROOM = 0.35  # collision envelope: top above the wheel tops
 _DECK_LIFT = 0.15  # deck / car body centre above the wheel tops
-_MIN_L1 = 0.5  # the chassis visuals need a track of at least 1 m
-
-_OPTIONAL_LIMITS = ("steer_limit", "max_steer_rate")  # VehicleParams fields where None means no limit
+MIN_L1 = 0.5  # [m] the chassis visuals need a track of at least 1 m
 
 
-@dataclass(frozen=True)
-class VehicleParams:
-    """Geometry and actuator limits of one robot.
+VehicleParams = Vehicle
+"""The robot type of earlier releases, now :class:`carform_mj.vehicle.Vehicle` (one type for the
+scenario and the world); kept for one release."""
 
-    Attributes:
-        model: ``"tricycle"`` (the paper's robot: one steered front wheel) or ``"ackermann"``
-            (two steered front wheels).
-        l1: half the rear track [m] (also half the front track of the Ackermann car).
-        l3: wheelbase, rear axle to front wheel [m].
-        e: distance of the control point α ahead of the front wheel, along its heading [m];
-            must be non-zero (det A = e·l3, eq. 10).
-        wheel_radius: wheel radius r [m].
-        steer_limit: b* [rad], the steering range |β| <= b*, in (0, π/2); ``None`` for no limit
-            (the robot files have no steering stop).
-        max_wheel_speed: wheel-speed limit [rad/s], the ctrlrange of every wheel servo.
-        max_wheel_torque: wheel-torque limit [N m], the forcerange of every wheel servo.
-        max_steer_rate: steering-rate limit [rad/s] that :func:`apply_inputs` applies to the
-            steering target; ``None`` for no limit.
-        drive: ``"front"`` or ``"rear"``: which wheels are driven, the others roll freely.
-            ``None`` (the default) is the robot file's own: front for the tricycle, rear for the
-            Ackermann car; it is resolved on construction.
 
-    Raises:
-        ValueError: naming the field, for a value out of range.
+def check_buildable(vehicle: Vehicle) -> None:
+    """Raise a ``ValueError`` naming the field if the MuJoCo robot cannot be built for ``vehicle``.
+
+    The kinematic laws accept any :class:`~carform_mj.vehicle.Vehicle`; the robot files' chassis
+    visuals need a half track ``l1`` of at least :data:`MIN_L1`.
     """
-
-    model: str = "tricycle"
-    l1: float = 1.5
-    l3: float = 3.0
-    e: float = 0.5
-    wheel_radius: float = 0.35
-    steer_limit: float | None = None
-    max_wheel_speed: float = 40.0
-    max_wheel_torque: float = 400.0
-    max_steer_rate: float | None = None
-    drive: str | None = None
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.model, str) or self.model not in ROBOT_XML:
-            raise _field_error(
-                "model", f"must be one of {', '.join(map(repr, ROBOT_XML))}, got {self.model!r}"
-            )
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if f.name in ("model", "drive") or (value is None and f.name in _OPTIONAL_LIMITS):
-                continue
-            if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-                raise _field_error(f.name, f"must be a finite number, got {value!r}")
-        for name in ("l3", "wheel_radius", "max_wheel_speed", "max_wheel_torque", "max_steer_rate"):
-            value = getattr(self, name)
-            if value is not None and value <= 0:
-                raise _field_error(name, f"must be > 0, got {value!r}")
-        if self.l1 < _MIN_L1:
-            raise _field_error(
-                "l1", f"must be >= {_MIN_L1} m (the chassis is modelled for it), got {self.l1!r}"
-            )
-        if self.e == 0:
-            raise _field_error("e", "must be non-zero: det A = e*l3 (eq. 10) vanishes at e = 0")
-        if self.steer_limit is not None and not 0 < self.steer_limit < math.pi / 2:
-            raise _field_error("steer_limit", f"must be in (0, pi/2) or None, got {self.steer_limit!r}")
-        if self.drive is None:
-            object.__setattr__(self, "drive", NATIVE_DRIVE[self.model])
-        elif self.drive not in DRIVES:
-            raise _field_error(
-                "drive", f"must be one of {', '.join(map(repr, DRIVES))} or None, got {self.drive!r}"
-            )
+    if vehicle.l1 < MIN_L1:
+        message = f"must be >= {MIN_L1} m (the chassis is modelled for it), got {vehicle.l1!r}"
+        raise key_error("Vehicle", "l1", message)
 
 
-def _field_error(name: str, message: str) -> ValueError:
-    return key_error("VehicleParams", name, message)
-
-
-def robot_spec(params: VehicleParams | None = None) -> mujoco.MjSpec:
+def robot_spec(params: Vehicle | None = None) -> mujoco.MjSpec:
     """Load the robot file of ``params.model`` and edit it to ``params``.
 
-    The file holds the defaults, so ``robot_spec(VehicleParams(model=m))`` is the file itself.
+    The file holds the defaults, so ``robot_spec(Vehicle(model=m))`` is the file itself.
     Edited: body positions (l1, l3), the α site (e), wheel geom sizes, wheel inertias and the
     chassis height (r), the chassis envelope and its inertia (l1, l3, r), steering joint ranges
     and servo ctrlranges (``steer_limit``), wheel servo ctrlrange and forcerange (speed and torque
@@ -166,12 +107,13 @@ def robot_spec(params: VehicleParams | None = None) -> mujoco.MjSpec:
     the same actuators.
 
     Args:
-        params: the robot; ``None`` for ``VehicleParams()``.
+        params: the robot; ``None`` for ``Vehicle()``.
 
     Returns:
         A fresh spec whose chassis has the free joint ``root``.
     """
-    p = VehicleParams() if params is None else params
+    p = Vehicle() if params is None else params
+    check_buildable(p)
     spec = mujoco.MjSpec.from_file(str(ROBOT_XML[p.model]))
     _edit_chassis(spec, p)
     if p.model == "tricycle":
@@ -183,7 +125,7 @@ def robot_spec(params: VehicleParams | None = None) -> mujoco.MjSpec:
     return spec
 
 
-def _edit_chassis(spec: mujoco.MjSpec, p: VehicleParams) -> None:
+def _edit_chassis(spec: mujoco.MjSpec, p: Vehicle) -> None:
     r, half_width = p.wheel_radius, _tyre_half_width(spec, p)
     spec.body("chassis").pos = [0.0, 0.0, r]
     # The collision envelope encloses the wheels, which touch nothing but the floor, so that
@@ -201,7 +143,7 @@ def _edit_chassis(spec: mujoco.MjSpec, p: VehicleParams) -> None:
     spec.geom("rear_axle").size = [0.05, p.l1, 0.05]
 
 
-def _edit_tricycle(spec: mujoco.MjSpec, p: VehicleParams) -> None:
+def _edit_tricycle(spec: mujoco.MjSpec, p: Vehicle) -> None:
     r, l1, l3, half_width = p.wheel_radius, p.l1, p.l3, _tyre_half_width(spec, p)
     deck_z = r + _DECK_LIFT
     spec.geom("deck").pos = [0.2, 0.0, deck_z]
@@ -219,7 +161,7 @@ def _edit_tricycle(spec: mujoco.MjSpec, p: VehicleParams) -> None:
     spec.site("alpha").pos = [p.e, 0.0, 0.0]
 
 
-def _edit_ackermann(spec: mujoco.MjSpec, p: VehicleParams) -> None:
+def _edit_ackermann(spec: mujoco.MjSpec, p: Vehicle) -> None:
     r, l1, l3, half_width = p.wheel_radius, p.l1, p.l3, _tyre_half_width(spec, p)
     spec.geom("front_axle").pos = [l3, 0.0, 0.0]
     spec.geom("front_axle").size = [0.05, l1, 0.05]
@@ -232,7 +174,7 @@ def _edit_ackermann(spec: mujoco.MjSpec, p: VehicleParams) -> None:
     spec.body("front_right_knuckle").pos = [l3, -l1, 0.0]
 
 
-def _edit_wheels(spec: mujoco.MjSpec, p: VehicleParams) -> None:
+def _edit_wheels(spec: mujoco.MjSpec, p: Vehicle) -> None:
     r = p.wheel_radius
     spec.body("rear_left_wheel").pos = [0.0, p.l1, 0.0]
     spec.body("rear_right_wheel").pos = [0.0, -p.l1, 0.0]
@@ -249,12 +191,12 @@ def _edit_wheels(spec: mujoco.MjSpec, p: VehicleParams) -> None:
         motor = spec.actuator(f"{wheel}_drive")
         motor.ctrlrange = [-p.max_wheel_speed, p.max_wheel_speed]
         motor.forcerange = [-p.max_wheel_torque, p.max_wheel_torque]
-        gain = kv if wheel.startswith(p.drive) else 0.0
+        gain = kv if wheel.startswith(p.drive_axle) else 0.0
         motor.gainprm[0] = gain
         motor.biasprm[2] = -gain
 
 
-def _edit_steering(spec: mujoco.MjSpec, p: VehicleParams) -> None:
+def _edit_steering(spec: mujoco.MjSpec, p: Vehicle) -> None:
     if p.steer_limit is None:
         return
     if p.model == "tricycle":
@@ -275,7 +217,7 @@ def _edit_steering(spec: mujoco.MjSpec, p: VehicleParams) -> None:
         servo.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
 
 
-def _tyre_half_width(spec: mujoco.MjSpec, p: VehicleParams) -> float:
+def _tyre_half_width(spec: mujoco.MjSpec, p: Vehicle) -> float:
     return float(spec.geom(f"{WHEELS[p.model][0]}_tyre").size[1])
 
 
@@ -285,7 +227,7 @@ def _box_inertia(mass: float, dims: np.ndarray) -> list[float]:
     return [mass * (sq[1] + sq[2]) / 12, mass * (sq[0] + sq[2]) / 12, mass * (sq[0] + sq[1]) / 12]
 
 
-def build_world(params: Sequence[VehicleParams], poses: ArrayLike) -> mujoco.MjSpec:
+def build_world(params: Sequence[Vehicle], poses: ArrayLike) -> mujoco.MjSpec:
     """Assemble the scene with one robot per entry of ``params``, each at its pose.
 
     Robot ``i`` is ``robot_spec(params[i])`` with its chassis moved to ``(x, y)``, turned by ``θ``
@@ -295,7 +237,7 @@ def build_world(params: Sequence[VehicleParams], poses: ArrayLike) -> mujoco.MjS
     :data:`PALETTE` ``[i]``.
 
     Args:
-        params: one :class:`VehicleParams` per robot, all of the same ``model``.
+        params: one :class:`Vehicle` per robot, all of the same ``model``.
         poses: array (N, 4) of ``(x [m], y [m], θ [rad], β [rad])``.
 
     Returns:
@@ -307,7 +249,7 @@ def build_world(params: Sequence[VehicleParams], poses: ArrayLike) -> mujoco.MjS
     params = tuple(params)
     poses = np.asarray(poses, dtype=np.float64)
     if not params:
-        raise ValueError("params: give at least one VehicleParams")
+        raise ValueError("params: give at least one Vehicle")
     if poses.shape != (len(params), 4):
         raise ValueError(
             f"poses: expected shape ({len(params)}, 4) for {len(params)} robots, got {poses.shape}"
@@ -315,8 +257,8 @@ def build_world(params: Sequence[VehicleParams], poses: ArrayLike) -> mujoco.MjS
     if not np.all(np.isfinite(poses)):
         raise ValueError("poses: every entry must be finite")
     for i, p in enumerate(params):
-        if not isinstance(p, VehicleParams):
-            raise ValueError(f"params[{i}]: expected VehicleParams, got {type(p).__name__}")
+        if not isinstance(p, Vehicle):
+            raise ValueError(f"params[{i}]: expected Vehicle, got {type(p).__name__}")
         if p.model != params[0].model:
             raise ValueError(
                 f"params[{i}].model: {p.model!r} differs from params[0].model {params[0].model!r}; "
@@ -347,6 +289,67 @@ def build_world(params: Sequence[VehicleParams], poses: ArrayLike) -> mujoco.MjS
     ctrl[index.steer_actuator] = angles
     world.add_key(name=HOME_KEY, qpos=qpos, ctrl=ctrl)
     return world
+
+
+def vehicles(scenario: Scenario) -> list[Vehicle]:
+    """The robots of ``scenario``, checked buildable as MuJoCo robots of one model.
+
+    Raises:
+        ValueError: naming the robot (``robots[i]: ...``, numbered from 1) and the field.
+    """
+    out = list(scenario.vehicles)
+    for i, v in enumerate(out):
+        try:
+            check_buildable(v)
+        except ValueError as err:
+            raise ValueError(f"robots[{i + 1}]: {err}") from None
+    if any(v.model != out[0].model for v in out):
+        raise ValueError("robots: a MuJoCo world needs every robot of one vehicle.model")
+    return out
+
+
+def effective_max_speed(scenario: Scenario) -> np.ndarray:
+    """``(N,)`` front-wheel speed bound [m/s] the MuJoCo cars obey: ``max_speed`` where the
+    scenario sets it, else the model's wheel-speed limit times the wheel radius."""
+    return np.array([v.effective_max_speed for v in vehicles(scenario)])
+
+
+def build_spec(scenario: Scenario) -> mujoco.MjSpec:
+    """The assembled world of ``scenario``: the arena with one attached robot per car at its pose,
+    the scenario's ``physics.timestep`` and tyre ``physics.friction``."""
+    spec = build_world(vehicles(scenario), scenario.poses)
+    spec.option.timestep = scenario.physics.timestep
+    for i in range(scenario.num_robots):
+        for geom in spec.geoms:
+            if geom.name.startswith(f"car{i}/") and geom.name.endswith("_contact"):
+                geom.friction[0] = scenario.physics.friction
+    return spec
+
+
+@dataclass
+class World:
+    """A compiled world with its data and name index, ready to step from the scenario's poses.
+
+    Attributes:
+        spec: the assembled :class:`mujoco.MjSpec` (:func:`build_spec`).
+        model: its compiled model.
+        data: its data, reset to the ``home`` keyframe (:func:`reset_home`).
+        index: the robots' addresses and geometry (:class:`WorldIndex`).
+    """
+
+    spec: mujoco.MjSpec
+    model: mujoco.MjModel
+    data: mujoco.MjData
+    index: WorldIndex
+
+    @classmethod
+    def from_scenario(cls, scenario: Scenario) -> World:
+        """Build, compile and reset the world of ``scenario``."""
+        spec = build_spec(scenario)
+        model = spec.compile()
+        data = mujoco.MjData(model)
+        reset_home(model, data)
+        return cls(spec, model, data, WorldIndex.from_model(model, vehicles(scenario)))
 
 
 def reset_home(model: mujoco.MjModel, data: mujoco.MjData) -> None:
@@ -453,7 +456,7 @@ class WorldIndex:
         return np.isfinite(self.max_steer_rate)
 
     @classmethod
-    def from_model(cls, model: mujoco.MjModel, params: Sequence[VehicleParams]) -> WorldIndex:
+    def from_model(cls, model: mujoco.MjModel, params: Sequence[Vehicle]) -> WorldIndex:
         """Resolve the names of robots ``car0/`` … ``car{N-1}/`` in ``model`` (N = ``len(params)``).
 
         Args:
@@ -465,7 +468,7 @@ class WorldIndex:
         """
         params = tuple(params)
         if not params:
-            raise ValueError("params: give at least one VehicleParams")
+            raise ValueError("params: give at least one Vehicle")
         kind = params[0].model
         if any(p.model != kind for p in params):
             raise ValueError("params: a world holds robots of one model")
@@ -492,7 +495,7 @@ class WorldIndex:
         roll = np.array(ids(joint, [f"{w}_roll" for w in wheels]))
         wheel_actuator = np.array(ids(mujoco.mjtObj.mjOBJ_ACTUATOR, [f"{w}_drive" for w in wheels]))
 
-        def xy(p: VehicleParams) -> list[tuple[float, float]]:
+        def xy(p: Vehicle) -> list[tuple[float, float]]:
             front = [(p.l3, 0.0)] if kind == "tricycle" else [(p.l3, p.l1), (p.l3, -p.l1)]
             return [*front, (0.0, p.l1), (0.0, -p.l1)]
 
@@ -551,36 +554,10 @@ def pose_from_qpos(index: WorldIndex, qpos: np.ndarray) -> np.ndarray:
     qpos = np.asarray(qpos, dtype=np.float64)
     flat = np.ascontiguousarray(qpos.reshape(-1, qpos.shape[-1]))
     out = np.empty((flat.shape[0], index.num_robots, 4))
-    _poses(flat, index.free_qpos, index.steer_qpos, index.l1, index.l3, index.model == "ackermann", out)
+    kernels.poses_from_qpos(
+        flat, index.free_qpos, index.steer_qpos, index.l1, index.l3, index.model == "ackermann", out
+    )
     return out.reshape(*qpos.shape[:-1], index.num_robots, 4)
-
-
-@numba.njit(cache=True)
-def _ackermann_beta(left, right, l1, l3):
-    """Scalar :func:`carform_mj.kinematics.ackermann_beta` for the compiled loops below."""
-    from_left = math.atan2(l3 * math.sin(left), l3 * math.cos(left) + l1 * math.sin(left))
-    from_right = math.atan2(l3 * math.sin(right), l3 * math.cos(right) - l1 * math.sin(right))
-    return 0.5 * (from_left + from_right)
-
-
-@numba.njit(cache=True)
-def _poses(qpos, free_qpos, steer_qpos, l1, l3, ackermann, out):
-    """The body of :func:`pose_from_qpos` for ``(M, nq)`` states, compiled: the control loop reads
-    the pose every period, where numpy's per-call overhead rivalled the MuJoCo steps."""
-    for m in range(qpos.shape[0]):
-        for i in range(free_qpos.shape[0]):
-            a = free_qpos[i]
-            w, qx, qy, qz = qpos[m, a + 3], qpos[m, a + 4], qpos[m, a + 5], qpos[m, a + 6]
-            out[m, i, 0] = qpos[m, a]
-            out[m, i, 1] = qpos[m, a + 1]
-            # Yaw of the quaternion; this form is exact for any norm, not only for unit quaternions.
-            out[m, i, 2] = math.atan2(2 * (w * qz + qx * qy), w * w + qx * qx - qy * qy - qz * qz)
-            if ackermann:
-                out[m, i, 3] = _ackermann_beta(
-                    qpos[m, steer_qpos[i, 0]], qpos[m, steer_qpos[i, 1]], l1[i], l3[i]
-                )
-            else:
-                out[m, i, 3] = qpos[m, steer_qpos[i, 0]]
 
 
 def alpha_from_qpos(index: WorldIndex, qpos: np.ndarray) -> np.ndarray:
@@ -599,41 +576,9 @@ def alpha_from_qpos(index: WorldIndex, qpos: np.ndarray) -> np.ndarray:
     pose = np.empty((flat.shape[0], n, 4))
     out = np.empty((flat.shape[0], n, 2))
     ackermann = index.model == "ackermann"
-    _poses(flat, index.free_qpos, index.steer_qpos, index.l1, index.l3, ackermann, pose)
-    _alphas_many(flat, index.free_qpos, index.l3, index.e, ackermann, pose, out)
+    kernels.poses_from_qpos(flat, index.free_qpos, index.steer_qpos, index.l1, index.l3, ackermann, pose)
+    kernels.alphas_from_qpos_many(flat, index.free_qpos, index.l3, index.e, ackermann, pose, out)
     return out.reshape(*qpos.shape[:-1], n, 2)
-
-
-@numba.njit(cache=True)
-def _alphas_many(qpos, free_qpos, l3, e, ackermann, pose, out):
-    for m in range(qpos.shape[0]):
-        _alphas(qpos[m], free_qpos, l3, e, ackermann, pose[m], out[m])
-
-
-@numba.njit(cache=True)
-def _alphas(qpos, free_qpos, l3, e, ackermann, pose, out):
-    """The body of :func:`alpha_from_qpos` for one state ``qpos`` (nq,) with its ``pose`` (N, 4)."""
-    for i in range(free_qpos.shape[0]):
-        a = free_qpos[i]
-        w, qx, qy, qz = qpos[a + 3], qpos[a + 4], qpos[a + 5], qpos[a + 6]
-        # MuJoCo normalizes the free joint's quaternion before using it; so does this.
-        norm = math.sqrt(w * w + qx * qx + qy * qy + qz * qz)
-        w, qx, qy, qz = w / norm, qx / norm, qy / norm, qz / norm
-        r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
-        r01 = 2.0 * (qx * qy - w * qz)
-        r10 = 2.0 * (qx * qy + w * qz)
-        r11 = 1.0 - 2.0 * (qx * qx + qz * qz)
-        if ackermann:
-            vx, vy = l3[i], 0.0
-        else:
-            beta = pose[i, 3]
-            vx, vy = l3[i] + e[i] * math.cos(beta), e[i] * math.sin(beta)
-        out[i, 0] = qpos[a] + r00 * vx + r01 * vy
-        out[i, 1] = qpos[a + 1] + r10 * vx + r11 * vy
-        if ackermann:
-            heading = pose[i, 2] + pose[i, 3]
-            out[i, 0] += e[i] * math.cos(heading)
-            out[i, 1] += e[i] * math.sin(heading)
 
 
 def measured_pose(model: mujoco.MjModel, data: mujoco.MjData, index: WorldIndex) -> np.ndarray:
@@ -693,57 +638,6 @@ def wheel_rates(index: WorldIndex, beta: ArrayLike, knuckles: ArrayLike) -> np.n
     return (vx * np.cos(delta) + vy * np.sin(delta)) / index.wheel_radius[:, None]
 
 
-@numba.njit(cache=True)
-def _servo_targets(v, beta_cmd, dt, ctrl, qpos, steer_actuator, steer_qpos, wheel_actuator, wheel_xy,
-                   wheel_steer, driven, l1, l3, r, steer_limit, max_steer_rate, max_wheel_speed, ackermann,
-                   applied):  # fmt: skip
-    """The body of :func:`apply_inputs`, compiled: it runs every control period, and on a few robots
-    numpy's per-call overhead was as large as the MuJoCo steps between two periods.
-
-    The Ackermann relations are those of :func:`carform_mj.kinematics.ackermann_angles` and
-    :func:`~carform_mj.kinematics.ackermann_beta`, written for scalars (tested equal).
-    """
-    for i in range(v.shape[0]):
-        target = min(max(beta_cmd[i], -steer_limit[i]), steer_limit[i])
-        if math.isfinite(max_steer_rate[i]):
-            if ackermann:
-                previous = _ackermann_beta(
-                    ctrl[steer_actuator[i, 0]], ctrl[steer_actuator[i, 1]], l1[i], l3[i]
-                )
-            else:
-                previous = ctrl[steer_actuator[i, 0]]
-            step = max_steer_rate[i] * dt
-            target = previous + min(max(target - previous, -step), step)
-        if ackermann:
-            s, c = math.sin(target), math.cos(target)
-            ctrl[steer_actuator[i, 0]] = math.atan2(l3[i] * s, l3[i] * c - l1[i] * s)
-            ctrl[steer_actuator[i, 1]] = math.atan2(l3[i] * s, l3[i] * c + l1[i] * s)
-            beta = _ackermann_beta(qpos[steer_qpos[i, 0]], qpos[steer_qpos[i, 1]], l1[i], l3[i])
-        else:
-            ctrl[steer_actuator[i, 0]] = target
-            beta = qpos[steer_qpos[i, 0]]
-        # No-slip rate per unit v of every wheel (see wheel_rates), and the fastest driven one.
-        sb, cb = math.sin(beta), math.cos(beta)
-        peak = 0.0
-        nw = wheel_actuator.shape[1]
-        rates = np.empty(nw)
-        for w in range(nw):
-            px, py = wheel_xy[i, w, 0], wheel_xy[i, w, 1]
-            vx = l3[i] * cb - py * sb
-            vy = px * sb
-            delta = qpos[steer_qpos[i, wheel_steer[w]]] if wheel_steer[w] >= 0 else 0.0
-            rates[w] = (vx * math.cos(delta) + vy * math.sin(delta)) / r[i]
-            if driven[i, w]:
-                peak = max(peak, abs(rates[w]))
-        vi = v[i]
-        if peak * abs(vi) > max_wheel_speed[i]:
-            vi *= max_wheel_speed[i] / (peak * abs(vi))
-        for w in range(nw):
-            ctrl[wheel_actuator[i, w]] = rates[w] * vi
-        applied[i, 0] = vi
-        applied[i, 1] = target
-
-
 def apply_inputs(
     model: mujoco.MjModel,
     data: mujoco.MjData,
@@ -785,7 +679,7 @@ def apply_inputs(
     if index.rate_limited.any() and (dt is None or not dt > 0):
         raise ValueError(f"dt: give the control period (> 0) when a robot has max_steer_rate, got {dt!r}")
     applied = np.empty((n, 2))
-    _servo_targets(
+    kernels.servo_targets(
         v, beta_cmd, 0.0 if dt is None else float(dt), data.ctrl, data.qpos, index.steer_actuator,
         index.steer_qpos, index.wheel_actuator, index.wheel_xy, index.wheel_steer, index.driven, index.l1,
         index.l3, index.wheel_radius, index.steer_limit, index.max_steer_rate, index.max_wheel_speed,

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from carform_mj import control, kinematic, kinematics, metrics, runner, scenario
-from carform_mj.kinematic import CompiledLaw
+from carform_mj import control, kernels, kinematics, metrics, runner, scenario
+from carform_mj.kernels import CompiledLaw
 
 FIELD = control.Avoidance(radius=10.0, safety=4.0, gain=30.0, swirl=-0.3, max_rate=40.0)
 
@@ -159,9 +159,9 @@ def test_chassis_distance_matches_brute_force_on_random_groups():
         best = np.inf
         for i in range(n):
             for j in range(i + 1, n):
-                best = min(best, metrics._quad_distance(corners[t, i], corners[t, j]))
+                best = min(best, kernels.quad_distance(corners[t, i], corners[t, j]))
         assert d[t] == best
-        assert metrics._quad_distance(corners[t, pair[t, 0]], corners[t, pair[t, 1]]) == d[t]
+        assert kernels.quad_distance(corners[t, pair[t, 0]], corners[t, pair[t, 1]]) == d[t]
 
 
 def test_footprint_is_the_models_collision_box():
@@ -211,7 +211,7 @@ def test_qp_solver_is_the_optimum_of_the_quadratic_program():
         m = int(rng.integers(1, 6))
         cons = np.column_stack((rng.normal(size=(m, 2)), rng.normal(size=m) - 0.5))
         u = rng.normal(size=2) * 3
-        got = np.array(control._qp2(u[0], u[1], cons))
+        got = np.array(control.qp2(u[0], u[1], cons))
         ref = minimize(lambda x, u=u: np.sum((x - u) ** 2), np.zeros(2), method="SLSQP",
                        constraints=[{"type": "ineq", "fun": lambda x, c=c: c[:2] @ x - c[2]} for c in cons],
                        options={"ftol": 1e-14, "maxiter": 500})  # fmt: skip
@@ -222,7 +222,7 @@ def test_qp_solver_is_the_optimum_of_the_quadratic_program():
         assert np.sum((got - u) ** 2) <= np.sum((ref.x - u) ** 2) + 1e-7  # and optimal
         checked += 1
         # the compiled solver: the same candidates in the same order
-        assert np.array_equal(got, np.array(kinematic._qp2(u[0], u[1], cons)))
+        assert np.array_equal(got, np.array(kernels.qp2(u[0], u[1], cons)))
     assert checked > 200
 
 

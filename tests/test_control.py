@@ -5,7 +5,8 @@ import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 from scipy.linalg import expm
 
-from carform_mj import control, graph, kinematic, kinematics
+from carform_mj import control, graph, kernels, kinematics
+from carform_mj.backends.kinematic import integrate
 from carform_mj.control import Controller
 from carform_mj.trajectory import Ellipse, Line
 
@@ -37,7 +38,7 @@ def test_marching_linear_error_decay_matches_expm():
     """Paper Sim 1 (no saturation): e(t) = expm(−k(L+E_n)t)·e(0) to 1e-4 relative."""
     g = paper_graph()
     ctrl = make_controller(g)
-    res = kinematic.simulate(ctrl, PAPER_M, PAPER_POSES, 4.0)
+    res = integrate(ctrl, PAPER_M, PAPER_POSES, 4.0)
     alpha = kinematics.alpha(res.state[0], 3.0, 0.5)
     err = tracking_error(g, 2, alpha, PAPER_M.position(res.t))
     m = ctrl.k * g.leader_matrix(2)
@@ -58,7 +59,7 @@ def test_formation_centroid_is_invariant_for_undirected_graph():
     poses = np.column_stack((rng.uniform(-30, 30, (n, 2)), rng.uniform(-np.pi, np.pi, n), np.zeros(n)))
     drift = {}
     for dt in (1e-3, 5e-4):
-        res = kinematic.simulate(ctrl, None, poses, 5.0, dt=dt)
+        res = integrate(ctrl, None, poses, 5.0, dt=dt)
         alpha = kinematics.alpha(res.state[0], 3.0, 0.5)
         centroid = alpha.mean(axis=1)
         drift[dt] = np.abs(centroid - centroid[0]).max()
@@ -79,7 +80,7 @@ def test_paper_literal_feedforward_has_the_predicted_steady_state_error():
     poses[:, 2] = 0.25  # aligned with the line so the cars stay in the linear region
     for ff, expect_zero in (("paper", False), ("corrected", True)):
         ctrl = make_controller(g, feedforward=ff)
-        res = kinematic.simulate(ctrl, m, poses, 25.0)
+        res = integrate(ctrl, m, poses, 25.0)
         alpha = kinematics.alpha(res.state[0, -1], 3.0, 0.5)
         err = tracking_error(g, 2, alpha[None], m.position(res.t[-1:]))[0]
         if expect_zero:
@@ -147,11 +148,11 @@ def test_kernel_matches_numpy_reference(mode, feedforward, steer_feedback):
     state[:, 3] = rng.uniform(-0.9, 0.9, g.n)  # some beyond the limit: wound-up anti-windup states
     m, md = np.array([2.0, -1.0]), np.array([0.5, 0.2])
     expected = ctrl.closed_loop_rate(state, m, md)
-    rate, vu, scratch = np.empty((g.n, 4)), np.empty((g.n, 2)), np.empty((g.n, kinematic.SCRATCH))
-    kinematic._rates(state, m[None, None], md[None, None], 0, 0, kinematic._param_table([ctrl]), 0, g.indptr,
-                     g.edges[:, 0].copy(), g.offsets[None].copy(), mode == "marching", 2,
-                     steer_feedback == "internal", feedforward == "paper", None, None, None, scratch,
-                     rate, vu)  # fmt: skip
+    rate, vu, scratch = np.empty((g.n, 4)), np.empty((g.n, 2)), np.empty((g.n, kernels.SCRATCH))
+    kernels.closed_loop_rates(state, m[None, None], md[None, None], 0, 0, kernels.param_table([ctrl]), 0,
+                              g.indptr, g.edges[:, 0].copy(), g.offsets[None].copy(), mode == "marching", 2,
+                              steer_feedback == "internal", feedforward == "paper", None, None, None, scratch,
+                              rate, vu)  # fmt: skip
     assert_allclose(rate, expected, rtol=1e-12, atol=1e-12)
     pose = state.copy()
     pose[:, 3] = control.sat(state[:, 3], 0.4)
@@ -169,7 +170,7 @@ def test_anti_windup_keeps_physical_angle_bounded_and_state_unwinds():
 def test_saturated_run_respects_limits():
     g = paper_graph()
     ctrl = make_controller(g, limit=np.pi / 8, v_max=2.0, u_max=0.5)
-    res = kinematic.simulate(ctrl, PAPER_M, PAPER_POSES, 10.0)
+    res = integrate(ctrl, PAPER_M, PAPER_POSES, 10.0)
     physical = control.sat(res.state[0, :, :, 3], np.pi / 8)
     assert np.abs(physical).max() <= np.pi / 8
     assert np.abs(res.control[0, :, :, 0]).max() <= 2.0

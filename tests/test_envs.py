@@ -23,9 +23,11 @@ from dm_control import mjcf
 from dm_control.rl import control as rl_control
 from dm_env import test_utils
 
-from carform_mj import envs, physics, runner, scenario, world
+from carform_mj import envs, physics, scenario, world
+from carform_mj import rollout as rollout_mod
 from carform_mj.envs import _index
 from carform_mj.envs.tasks import DEFAULT_STEER_RATE_BOUND
+from carform_mj.vehicle import Vehicle
 
 QUIET = {"position_noise": 0.0, "heading_noise": 0.0, "steer_noise": 0.0}
 
@@ -240,13 +242,13 @@ def test_observations_are_the_backend_read_out() -> None:
         np.testing.assert_allclose(obs[p + "neighbour_offset"][:degree], shape[i] - shape[nbr], atol=1e-9)
         wheels = ph.data.qvel[index.wheel_dof[i]]
         np.testing.assert_array_equal(obs[p + "wheel_speeds"], wheels)
-    # The reward's error is the rollout contract's (runner.reference) at this instant.
+    # The reward's error is the rollout contract's (rollout.reference) at this instant.
     _, ref = rollout_reference(task, alpha)
     np.testing.assert_allclose(task.errors(ph), alpha - ref, atol=1e-12)
 
 
 def rollout_reference(task, alpha):
-    m, ref = runner.reference(task.scenario, np.array([task.time]), alpha[None])
+    m, ref = rollout_mod.reference(task.scenario, np.array([task.time]), alpha[None])
     return m[0], ref[0]
 
 
@@ -489,11 +491,11 @@ def test_step_type_sequence_of_a_policy_episode() -> None:
 @pytest.mark.parametrize(
     "params",
     [
-        world.VehicleParams(steer_limit=math.pi / 8, e=0.123456789, l3=3.14159265, max_wheel_speed=10 / 0.35),
-        world.VehicleParams(model="ackermann", l1=1.23456789, steer_limit=0.5, wheel_radius=0.3333333),
+        Vehicle(steer_limit=math.pi / 8, e=0.123456789, l3=3.14159265, max_speed=10.0),
+        Vehicle(model="ackermann", l1=1.23456789, steer_limit=0.5, wheel_radius=0.3333333),
     ],
 )
-def test_robot_mjcf_is_robot_spec_exactly(params: world.VehicleParams) -> None:
+def test_robot_mjcf_is_robot_spec_exactly(params: Vehicle) -> None:
     """The composer robot compiles to robot_spec's numbers bit for bit (no XML rounding)."""
     mine = mjcf.Physics.from_mjcf_model(envs.CarLikeRobot(params).mjcf_model).model.ptr
     spec = world.robot_spec(params).compile()

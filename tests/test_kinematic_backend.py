@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 
-from carform_mj import kinematic, runner, scenario
+from carform_mj import runner, scenario
+from carform_mj.backends import kinematic as kinematic_backend
+from carform_mj.backends.kinematic import integrate
 
 
 @pytest.fixture(scope="module")
@@ -18,25 +20,25 @@ def test_batch_equals_single_runs_bitwise(sim2):
     base = sim2.controller()
     controllers = [base, dataclasses.replace(base, k=2.0), dataclasses.replace(base, ks=3.0)]
     poses = np.stack([sim2.poses, sim2.poses + np.array([1.0, -2.0, 0.1, 0.0]), sim2.poses])
-    batch = kinematic.simulate(controllers, sim2.trajectory, poses, 5.0)
+    batch = integrate(controllers, sim2.trajectory, poses, 5.0)
     for b, ctrl in enumerate(controllers):
-        single = kinematic.simulate(ctrl, sim2.trajectory, poses[b], 5.0)
+        single = integrate(ctrl, sim2.trajectory, poses[b], 5.0)
         assert_array_equal(batch.state[b], single.state[0])
         assert_array_equal(batch.control[b], single.control[0])
     assert not np.array_equal(batch.state[0], batch.state[1])
 
 
 def test_segment_length_does_not_change_the_result(sim2, monkeypatch):
-    ref = kinematic.simulate(sim2.controller(), sim2.trajectory, sim2.poses, 3.0)
-    monkeypatch.setattr(kinematic, "_SEGMENT_STEPS", 7)  # not a divisor of the record interval
-    seg = kinematic.simulate(sim2.controller(), sim2.trajectory, sim2.poses, 3.0)
+    ref = integrate(sim2.controller(), sim2.trajectory, sim2.poses, 3.0)
+    monkeypatch.setattr(kinematic_backend, "SEGMENT_STEPS", 7)  # not a divisor of the record interval
+    seg = integrate(sim2.controller(), sim2.trajectory, sim2.poses, 3.0)
     assert_array_equal(seg.state, ref.state)
     assert_array_equal(seg.control, ref.control)
 
 
 def test_recording_grid_and_first_sample(sim2):
     ctrl = sim2.controller()
-    res = kinematic.simulate(ctrl, sim2.trajectory, sim2.poses, 1.0, dt=5e-4, record_dt=0.05)
+    res = integrate(ctrl, sim2.trajectory, sim2.poses, 1.0, dt=5e-4, record_dt=0.05)
     assert_allclose(res.t, np.arange(21) * 0.05)
     assert res.state.shape == (1, 21, 3, 4) and res.control.shape == (1, 21, 3, 2)
     assert_array_equal(res.state[0, 0], sim2.poses)
@@ -52,12 +54,12 @@ def test_recording_grid_and_first_sample(sim2):
 def test_bad_steps_are_named(sim2, kwargs, match):
     duration = kwargs.pop("duration", 1.0)
     with pytest.raises(ValueError, match=match):
-        kinematic.simulate(sim2.controller(), sim2.trajectory, sim2.poses, duration, **kwargs)
+        integrate(sim2.controller(), sim2.trajectory, sim2.poses, duration, **kwargs)
 
 
 def test_marching_needs_a_trajectory(sim2):
     with pytest.raises(ValueError, match="trajectory"):
-        kinematic.simulate(sim2.controller(), None, sim2.poses, 1.0)
+        integrate(sim2.controller(), None, sim2.poses, 1.0)
 
 
 def test_paper_sim2_saturates_then_converges(sim2):
@@ -80,12 +82,12 @@ def test_parallel_batch_is_bitwise_the_serial_one_at_any_thread_count(sim2):
     base = sim2.controller()
     controllers = [dataclasses.replace(base, k=k) for k in (1.0, 2.5, 5.0, 8.0)]
     poses = np.repeat(sim2.poses[None], 4, axis=0)
-    serial = kinematic.simulate(controllers, sim2.trajectory, poses, 2.0, parallel=False)
+    serial = integrate(controllers, sim2.trajectory, poses, 2.0, parallel=False)
     threads = numba.get_num_threads()
     try:
         for n in sorted({1, threads}):
             numba.set_num_threads(n)
-            par = kinematic.simulate(controllers, sim2.trajectory, poses, 2.0, parallel=True)
+            par = integrate(controllers, sim2.trajectory, poses, 2.0, parallel=True)
             assert_array_equal(par.state, serial.state)
             assert_array_equal(par.control, serial.control)
     finally:

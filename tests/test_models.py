@@ -15,7 +15,7 @@ from numpy.testing import assert_allclose
 from scipy.stats import qmc
 
 from carform_mj import kinematics, world
-from carform_mj.world import VehicleParams
+from carform_mj.vehicle import Vehicle
 
 MODELS = ("tricycle", "ackermann")
 # The paper's initial poses (section 4), with non-zero steering angles.
@@ -97,7 +97,7 @@ def test_model_files_compile(path):
 
 @pytest.mark.parametrize("kind", MODELS)
 def test_robot_spec_of_defaults_is_the_file(kind):
-    edited = world.robot_spec(VehicleParams(model=kind))
+    edited = world.robot_spec(Vehicle(model=kind))
     plain = mujoco.MjSpec.from_file(str(world.ROBOT_XML[kind]))
     assert edited.to_xml() == plain.to_xml()
     a, b = edited.compile(), plain.compile()
@@ -107,7 +107,7 @@ def test_robot_spec_of_defaults_is_the_file(kind):
 
 @pytest.mark.parametrize("kind", MODELS)
 def test_robot_elements_are_named(kind):
-    model = world.robot_spec(VehicleParams(model=kind)).compile()
+    model = world.robot_spec(Vehicle(model=kind)).compile()
     for obj, count in [
         (mujoco.mjtObj.mjOBJ_BODY, model.nbody),
         (mujoco.mjtObj.mjOBJ_JOINT, model.njnt),
@@ -124,7 +124,7 @@ def test_robot_elements_are_named(kind):
 def test_exported_world_loads_in_mujoco_and_dm_control(kind, tmp_path):
     from dm_control import mjcf
 
-    params = [VehicleParams(model=kind)] * 3
+    params = [Vehicle(model=kind)] * 3
     model = world.build_world(params, PAPER_POSES).compile()
     path = world.export_xml(world.build_world(params, PAPER_POSES), tmp_path / "world.xml")
     reloaded = mujoco.MjModel.from_xml_path(str(path))
@@ -150,7 +150,7 @@ def test_robot_file_attaches_in_dm_control_without_its_free_joint(kind):
     robot.find("joint", "root").remove()
     arena.attach(robot).add("freejoint")
     physics = mjcf.Physics.from_mjcf_model(arena)
-    reference = world.robot_spec(VehicleParams(model=kind)).compile()
+    reference = world.robot_spec(Vehicle(model=kind)).compile()
     assert (physics.model.nq, physics.model.nu) == (reference.nq, reference.nu)
 
 
@@ -163,9 +163,9 @@ def test_robot_file_attaches_in_dm_control_without_its_free_joint(kind):
 def test_quasi_random_controls_for_one_second(kind, num_robots):
     # One robot with the paper's saturation b* = π/8 and one rear-driven, to cover both variants.
     params = [
-        VehicleParams(model=kind),
-        VehicleParams(model=kind, steer_limit=math.pi / 8),
-        VehicleParams(model=kind, drive="front" if kind == "ackermann" else "rear"),
+        Vehicle(model=kind),
+        Vehicle(model=kind, steer_limit=math.pi / 8),
+        Vehicle(model=kind, drive="front" if kind == "ackermann" else "rear"),
     ][:num_robots]
     model, data, index = compile_world(params, PAPER_POSES[:num_robots])
     # Unlimited steering servos take targets in ±1 rad.
@@ -184,7 +184,7 @@ def test_quasi_random_controls_for_one_second(kind, num_robots):
 @pytest.mark.parametrize("kind", MODELS)
 def test_cars_meet_chassis_to_chassis_only(kind):
     # Head-on at 2 m/s each: the envelopes must touch, a wheel never touches a chassis.
-    params = [VehicleParams(model=kind)] * 2
+    params = [Vehicle(model=kind)] * 2
     model, data, index = compile_world(params, [[0.0, 0.0, 0.0, 0.0], [12.0, 0.5, math.pi, 0.0]])
     v = np.full(2, 2.0 / 3.0)  # front wheel speed l3·v = 2 m/s
     met = 0
@@ -206,7 +206,7 @@ def test_cars_meet_chassis_to_chassis_only(kind):
     [("tricycle", "front"), ("tricycle", "rear"), ("ackermann", "front"), ("ackermann", "rear")],
 )
 def test_straight_rolling_speed_is_omega_r(kind, drive):
-    params = [VehicleParams(model=kind, drive=drive)]
+    params = [Vehicle(model=kind, drive=drive)]
     model, data, index = compile_world(params, [[0.0, 0.0, 0.3, 0.0]])
     omega = 10.0  # driven wheel rate [rad/s]; at β = 0 every wheel turns at l3·v/r
     v = omega * params[0].wheel_radius / params[0].l3
@@ -229,7 +229,7 @@ def test_straight_rolling_speed_is_omega_r(kind, drive):
 @pytest.mark.parametrize("kind", MODELS)
 def test_held_steering_gives_the_kinematic_circle(kind):
     beta = 0.3
-    params = [VehicleParams(model=kind)]
+    params = [Vehicle(model=kind)]
     model, data, index = compile_world(params, [[0.0, 0.0, 0.0, beta]])
     v = 2.0 / params[0].l3  # front wheel centre at 2 m/s
     path = []
@@ -255,7 +255,7 @@ def chassis_frame(data, index, i, points):
 
 @pytest.mark.parametrize("kind", MODELS)
 def test_robot_spec_moves_bodies_and_sites(kind):
-    p = VehicleParams(model=kind, l1=1.2, l3=2.5, e=0.8, wheel_radius=0.3)
+    p = Vehicle(model=kind, l1=1.2, l3=2.5, e=0.8, wheel_radius=0.3)
     poses = np.array([[1.0, -2.0, 0.7, 0.25]])
     model, data, index = compile_world([p], poses)
     chassis = index.chassis_body[0]
@@ -280,9 +280,9 @@ def test_robot_spec_moves_bodies_and_sites(kind):
 def test_measured_pose_returns_the_placed_pose(kind):
     poses = np.array([[-30.0, 0.0, math.pi / 10, 0.2], [0.0, 30.0, 3.5, -0.3], [30.0, -5.0, -2.9, 0.0]])
     params = [
-        VehicleParams(model=kind),
-        VehicleParams(model=kind, steer_limit=0.4),
-        VehicleParams(model=kind),
+        Vehicle(model=kind),
+        Vehicle(model=kind, steer_limit=0.4),
+        Vehicle(model=kind),
     ]
     model, data, index = compile_world(params, poses)
     pose = world.measured_pose(model, data, index)
@@ -295,7 +295,7 @@ def test_measured_pose_returns_the_placed_pose(kind):
 
 
 def test_measured_alpha_is_current_after_a_step():
-    model, data, index = compile_world([VehicleParams()], [[0.0, 0.0, 0.0, 0.2]])
+    model, data, index = compile_world([Vehicle()], [[0.0, 0.0, 0.0, 0.2]])
     world.apply_inputs(model, data, index, [3.0], [0.2])
     for _ in range(200):
         mujoco.mj_step(model, data)
@@ -311,18 +311,18 @@ def test_drive_selects_the_motors():
         ("ackermann", "rear", [False, False, True, True]),
         ("ackermann", "front", [True, True, False, False]),
     ]:
-        model = world.robot_spec(VehicleParams(model=kind, drive=drive)).compile()
+        model = world.robot_spec(Vehicle(model=kind, drive=drive)).compile()
         kv = model.actuator_gainprm[: len(driven), 0]
         assert_allclose(kv, np.where(driven, 500.0, 0.0))
         assert_allclose(model.actuator_biasprm[: len(driven), 2], -kv)
-    assert VehicleParams().drive == "front"
-    assert VehicleParams(model="ackermann").drive == "rear"
+    assert Vehicle().drive_axle == "front"
+    assert Vehicle(model="ackermann").drive_axle == "rear"
 
 
 @pytest.mark.parametrize("kind", MODELS)
 def test_steer_limit_sets_joint_and_servo_ranges(kind):
     b = math.pi / 8
-    p = VehicleParams(model=kind, steer_limit=b)
+    p = Vehicle(model=kind, steer_limit=b)
     model = world.robot_spec(p).compile()
     names = world.STEER_JOINTS[kind]
     ranges = np.array([model.joint(n).range for n in names])
@@ -333,7 +333,7 @@ def test_steer_limit_sets_joint_and_servo_ranges(kind):
     else:
         inner, outer = np.moveaxis(kinematics.ackermann_angles(b, p.l1, p.l3), -1, 0)
         assert_allclose(ranges, [[-outer, inner], [-inner, outer]])
-    unlimited = world.robot_spec(VehicleParams(model=kind)).compile()
+    unlimited = world.robot_spec(Vehicle(model=kind)).compile()
     assert not np.any([unlimited.joint(n).limited for n in names])
     with pytest.raises(ValueError, match=r"poses\[0\]\[3\]"):
         world.build_world([p], [[0.0, 0.0, 0.0, 0.5]])
@@ -344,7 +344,7 @@ def test_steer_limit_sets_joint_and_servo_ranges(kind):
 
 def test_apply_inputs_gives_the_paper_wheel_rates():
     beta = np.array([0.3, -0.2])
-    params = [VehicleParams(), VehicleParams(drive="rear", l1=1.2, l3=2.5, wheel_radius=0.3)]
+    params = [Vehicle(), Vehicle(drive="rear", l1=1.2, l3=2.5, wheel_radius=0.3)]
     model, data, index = compile_world(params, [[0.0, 0.0, 0.0, beta[0]], [20.0, 0.0, 0.0, beta[1]]])
     v = np.array([0.5, -0.4])
     applied = world.apply_inputs(model, data, index, v, beta)
@@ -357,7 +357,7 @@ def test_apply_inputs_gives_the_paper_wheel_rates():
 
 
 def test_apply_inputs_limits_speed_steering_and_rate():
-    p = VehicleParams(drive="rear", steer_limit=0.3, max_wheel_speed=10.0, max_steer_rate=0.5)
+    p = Vehicle(drive="rear", steer_limit=0.3, max_speed=10.0 * 0.35, max_steer_rate=0.5)  # 10 rad/s
     model, data, index = compile_world([p], [[0.0, 0.0, 0.0, 0.3]])
     rates = world.wheel_rates(index, [0.3], [[0.3]])
     applied = world.apply_inputs(model, data, index, [100.0], [1.0], dt=0.1)
@@ -376,7 +376,7 @@ def test_apply_inputs_limits_speed_steering_and_rate():
 def test_apply_inputs_ackermann_matches_the_numpy_relations():
     """The compiled mapping against kinematics.ackermann_angles / ackermann_beta and wheel_rates."""
     rng = np.random.default_rng(5)
-    params = [VehicleParams(model="ackermann", max_steer_rate=0.8, max_wheel_speed=15.0) for _ in range(3)]
+    params = [Vehicle(model="ackermann", max_steer_rate=0.8, max_speed=15.0 * 0.35) for _ in range(3)]
     poses = [[30.0 * i, 0.0, 0.0, b] for i, b in enumerate(rng.uniform(-0.4, 0.4, 3))]
     model, data, index = compile_world(params, poses)
     data.qpos[index.steer_qpos] += rng.uniform(-0.02, 0.02, index.steer_qpos.shape)  # off Ackermann a bit
@@ -393,7 +393,8 @@ def test_apply_inputs_ackermann_matches_the_numpy_relations():
     knuckles = data.qpos[index.steer_qpos]
     rates = world.wheel_rates(index, world.steering_angle(index, knuckles), knuckles)
     peak = np.abs(rates * index.driven).max(axis=1) * np.abs(v)
-    v_expected = np.where(peak > 15.0, v * 15.0 / peak, v)
+    limit = params[0].max_wheel_speed  # 15 rad/s
+    v_expected = np.where(peak > limit, v * limit / peak, v)
     assert_allclose(applied[:, 0], v_expected, rtol=1e-12)
     assert_allclose(data.ctrl[index.wheel_actuator], rates * v_expected[:, None], rtol=1e-12, atol=1e-12)
 
@@ -426,7 +427,7 @@ def test_ackermann_inverse_round_trip():
     assert_allclose(kinematics.ackermann_angles(0.0, 1.5, 3.0), [0.0, 0.0])
 
 
-# --- VehicleParams --------------------------------------------------------------------------------
+# --- Vehicle --------------------------------------------------------------------------------
 
 
 @pytest.mark.parametrize(
@@ -439,23 +440,23 @@ def test_ackermann_inverse_round_trip():
         ({"wheel_radius": -0.3}, "wheel_radius"),
         ({"wheel_radius": math.nan}, "wheel_radius"),
         ({"steer_limit": 2.0}, "steer_limit"),
-        ({"max_wheel_speed": 0.0}, "max_wheel_speed"),
+        ({"max_speed": 0.0}, "max_speed"),
         ({"max_wheel_torque": -1.0}, "max_wheel_torque"),
         ({"max_steer_rate": 0.0}, "max_steer_rate"),
         ({"drive": "all"}, "drive"),
         ({"l3": "3"}, "l3"),
     ],
 )
-def test_vehicle_params_errors_name_the_field(kwargs, field):
-    with pytest.raises(ValueError, match=rf"^VehicleParams\.{field}: "):
-        VehicleParams(**kwargs)
+def test_vehicle_errors_name_the_field(kwargs, field):
+    with pytest.raises(ValueError, match=rf"^Vehicle\.{field}: "):
+        world.robot_spec(Vehicle(**kwargs))  # l1 is the world's own bound (the chassis visuals)
 
 
 def test_build_world_rejects_bad_input():
     with pytest.raises(ValueError, match="poses"):
-        world.build_world([VehicleParams()], np.zeros((2, 4)))
+        world.build_world([Vehicle()], np.zeros((2, 4)))
     with pytest.raises(ValueError, match=r"params\[1\]\.model"):
-        world.build_world([VehicleParams(), VehicleParams(model="ackermann")], np.zeros((2, 4)))
-    model = world.build_world([VehicleParams()], np.zeros((1, 4))).compile()
+        world.build_world([Vehicle(), Vehicle(model="ackermann")], np.zeros((2, 4)))
+    model = world.build_world([Vehicle()], np.zeros((1, 4))).compile()
     with pytest.raises(ValueError, match="car1/"):
-        world.WorldIndex.from_model(model, [VehicleParams()] * 2)
+        world.WorldIndex.from_model(model, [Vehicle()] * 2)

@@ -32,7 +32,7 @@ from numpy.testing import assert_allclose
 
 from carform_mj import cli, graph, kinematics, metrics, physics, runner, scenario
 from carform_mj.control import Controller
-from carform_mj.kinematic import CompiledLaw
+from carform_mj.kernels import CompiledLaw
 from carform_mj.rollout import CORE_FIELDS, Rollout
 
 SATURATED = "paper_marching_saturated"

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from carform_mj import control, kinematics, physics, scenario, world
+from carform_mj.backends import physics as physics_backend
 
 DURATION = 1.5  # [s]: 750 steps, enough for the servos, contacts and the law to act
 
@@ -95,7 +96,7 @@ def test_ackermann_batch_equals_single():
 
 
 def test_a_warning_stops_only_its_simulation(sim2, singles, monkeypatch):
-    real = physics._Batched.step
+    real = physics_backend.BatchSim.step
 
     def step(self, active, nstep):
         # From t = 0.5 s on, simulation 1 gets a NaN wheel speed before each step: MuJoCo's BADQVEL.
@@ -103,7 +104,7 @@ def test_a_warning_stops_only_its_simulation(sim2, singles, monkeypatch):
             self.qvel[1, self.models[1].joint("car1/front_roll").dofadr[0]] = np.nan
         return real(self, active, nstep)
 
-    monkeypatch.setattr(physics._Batched, "step", step)
+    monkeypatch.setattr(physics_backend.BatchSim, "step", step)
     out = physics.simulate_batch(variants(sim2)[:3], nthread=2)
     assert isinstance(out[1], physics.PhysicsError)
     assert "BADQVEL" in str(out[1]) and "robot 2" in str(out[1])
@@ -120,7 +121,7 @@ def test_control_step_is_the_numpy_reference_law(sim2):
     sc = sim2
     w = physics.World.from_scenario(sc)
     ctrl = sc.controller()
-    plant = physics._Plant([w.model], [w.index], [ctrl])
+    plant = physics_backend.Plant([w.model], [w.index], [ctrl])
     qpos = w.data.qpos.copy()
     n = sc.num_robots
     pose0 = sc.poses + rng.normal(scale=[1.0, 1.0, 0.3, 0.1], size=(n, 4))

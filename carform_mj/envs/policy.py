@@ -1,8 +1,10 @@
 """``PaperController``: the paper's decentralized law as a policy of the environments.
 
 It acts from the observations alone, as a learned agent would, and computes each robot's action
-with :meth:`carform_mj.control.Controller.command` itself, the law the CLI backends run. Robot
-i's row of ``command`` reads only robot i's pose, steering state and α, the α of its neighbours
+with :class:`carform_mj.kernels.CompiledLaw`, i.e. :func:`carform_mj.kernels.control_step`, the
+very control step the physics backend runs (and the numpy reference
+:meth:`carform_mj.control.Controller.command` is tested against). Robot i's row of the law
+reads only robot i's pose, steering state and α, the α of its neighbours
 and -- the leader only -- m(t), plus ṁ(t) (``control.py``: decentralized by construction). So for
 each robot i the policy rebuilds, from robot i's own observations only, a state in which those
 quantities are what robot i observes:
@@ -13,7 +15,7 @@ quantities are what robot i observes:
 * m(t) = ``reference_position`` (the leader's own observation), ṁ(t) = ``reference_velocity``;
 
 every other robot's row is filled with robot i's own values (finite, and unread by row i). The N
-rebuilt states are one batch of ``command``, and robot i's action is row i of batch entry i.
+rebuilt states are one batch of the compiled law, and robot i's action is row i of batch entry i.
 Up to the rounding of ``α_i + (α_j − α_i)`` (~1e-15 relative) this is ``command`` on the true
 state (tested).
 
@@ -28,6 +30,7 @@ import dm_env
 import numpy as np
 
 from carform_mj import control, kinematics
+from carform_mj.kernels import CompiledLaw
 
 
 class PaperController:
@@ -60,6 +63,7 @@ class PaperController:
                 "controller=dataclasses.replace(scenario.controller(), avoidance=None)"
             )
         self._n = n
+        self._law = CompiledLaw(self.controller, batch=n)  # entry b: robot b's view of the group
         self._slots = task.neighbours
         self._marching = self.controller.mode == "marching"
         spec = env.action_spec()
@@ -94,9 +98,9 @@ class PaperController:
             nbr = self._slots[b]
             rel = np.asarray(observation[f"car{b}/neighbour_alpha"], dtype=np.float64)[: len(nbr)]
             b_alpha[b, nbr] = alpha[b] + rel
-        v, u = self.controller.command(b_pose, b_steer, m, m_dot, alpha=b_alpha)
+        vu = self._law.command(b_pose, b_steer, m, m_dot, b_alpha)
         diag = np.arange(n)
-        return v[diag, diag], u[diag, diag]
+        return vu[diag, diag, 0], vu[diag, diag, 1]
 
     def _own(self, observation):
         n = self._n

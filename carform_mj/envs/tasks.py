@@ -1,7 +1,7 @@
 """Composer tasks ``Formation`` and ``Marching`` built from a :class:`carform_mj.scenario.Scenario`.
 
 Everything the CLI reads from a scenario is used as the CLI uses it: the robots
-(:func:`carform_mj.physics.vehicle_params`), their initial poses, the formation graph and offsets,
+(:func:`carform_mj.world.vehicles`), their initial poses, the formation graph and offsets,
 m(t), the anti-windup gain k_s, the tyre friction and the physics timestep and control period.
 The law's gains k (and the law itself) are not part of the environment: an agent replaces them
 (:class:`carform_mj.envs.PaperController` is the paper's law as such an agent).
@@ -18,7 +18,7 @@ Per control step (``physics.control_dt``):
   desired offsets c_ji), and in marching ṁ(t) (every robot) and m(t) (the leader; zeros and
   ``is_leader = 0`` for the others).
 * **reward** ``mean_i exp(−|e_i|²/σ²)`` ∈ [0, 1] with ``e_i = α_i − α_ref,i``
-  (:func:`carform_mj.runner.reference`: ``m(t) + d_i`` marching, the shape at the α-centroid in
+  (:func:`carform_mj.rollout.reference`: ``m(t) + d_i`` marching, the shape at the α-centroid in
   formation); σ = ``reward_scale`` [m].
 * **termination**: a car-car collision (the chassis envelopes of two different cars in contact,
   checked after every physics substep) ends the episode with discount 0; the time limit ends it
@@ -35,7 +35,6 @@ from dm_control import composer, mjcf
 from dm_control.composer.observation import observable
 from dm_env import specs
 
-from carform_mj import physics as physics_backend
 from carform_mj import world
 from carform_mj.envs import _index
 from carform_mj.envs.actuation import InputLayer
@@ -131,13 +130,13 @@ class _CarformTask(composer.Task):
             raise ValueError(f"time_limit: must be a finite number of seconds > 0, got {time_limit!r}")
         self._max_steps = max(1, round(duration / phys.control_dt))
 
-        params = physics_backend.vehicle_params(scenario)
+        params = world.vehicles(scenario)
         n = len(params)
         self._params = params
         # Action bounds: the speed the car can reach (the wheel-speed limit, or the scenario's
-        # max_speed, whichever applies: physics.effective_max_speed) and the steering rate.
+        # max_speed, whichever applies: world.effective_max_speed) and the steering rate.
         l3 = scenario.vehicle_array("l3")
-        self._v_max = physics_backend.effective_max_speed(scenario) / l3
+        self._v_max = world.effective_max_speed(scenario) / l3
         rate = scenario.vehicle_array("max_steer_rate")
         self._u_max = np.where(np.isfinite(rate), rate, float(steer_rate_bound))
 
@@ -397,7 +396,7 @@ class _CarformTask(composer.Task):
         return alpha - self.reference_alpha(alpha)
 
     def reference_alpha(self, alpha: np.ndarray) -> np.ndarray:
-        """Each robot's desired α ``(N, 2)`` now: :func:`carform_mj.runner.reference` at one instant.
+        """Each robot's desired α ``(N, 2)`` now: :func:`carform_mj.rollout.reference` at one instant.
 
         Marching ``m(t) + d_i``; formation the shape at the α-centroid. Written out with the
         offsets resolved once (the rollout function costs ~80 µs a call); tested equal to it.
@@ -475,7 +474,7 @@ class Formation(_CarformTask):
     """Formation control (eq. 13): bring the robots' α into the graph's shape, anywhere.
 
     The error is the formation error up to translation (the shape anchored at the α-centroid,
-    :func:`carform_mj.runner.reference`). Observations have no reference terms.
+    :func:`carform_mj.rollout.reference`). Observations have no reference terms.
     """
 
     MODE = "formation"

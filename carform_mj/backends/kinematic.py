@@ -1,0 +1,246 @@
+"""Kinematic backend: fixed-step RK4 of the ideal closed loop (eq. 2 + 19), compiled with numba.
+
+Why compiled: a numpy RK4 step over 3 robots costs ~50 µs in call overhead alone, so the paper's
+250 s scenario at the 1 ms step it needs for accuracy would take ~14 s. The kernel below is the
+same closed loop as :meth:`carform_mj.control.Controller.closed_loop_rate` (the numpy reference,
+which the tests compare it with to 1e-12) written as scalar loops in :mod:`carform_mj.kernels`
+(:func:`~carform_mj.kernels.rk4_segment`), so one step over N robots costs a few hundred
+nanoseconds per robot and the paper scenario runs in tens of milliseconds. The kernels are cached
+on disk by numba (``cache=True``): only the first run of an install pays the compilation. See
+``docs/kinematic-backend.md``.
+
+:func:`simulate` and :func:`simulate_batch` are this backend's side of the interface every backend
+offers; :func:`integrate` is the integrator under them, on controllers and initial states.
+
+Decentralization is kept inside the kernel: robot i's inputs are computed from its own state, the
+α of the robots in its CSR neighbour block, and m(t) only if it is the leader.
+
+Batches: the state has shape ``(B, N, 4)``; every per-robot parameter is ``(B, N)``, so B
+simulations of one graph (e.g. a gain sweep) run in one call and bit-for-bit equal B single runs.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from carform_mj import kernels
+from carform_mj.control import Controller, sat
+from carform_mj.network import Channel, NetworkConfig, is_ideal
+from carform_mj.rollout import Rollout, make_rollout
+from carform_mj.scenario import Scenario
+from carform_mj.trajectory import Trajectory
+
+NAME = "kinematic"
+DEFAULT_DT = 1e-3  # [s]: α error within 1e-6 relative of the closed form on the paper scenario
+DEFAULT_RECORD_DT = 1e-2  # [s]
+SEGMENT_STEPS = 2000  # trajectory samples are tabulated per segment to bound memory for batches
+
+
+@dataclass(frozen=True, eq=False)
+class KinematicResult:
+    """Recorded ideal closed loop: ``t`` (T,), ``state`` (B, T, N, 4) with the anti-windup steering
+    state in the last column, ``control`` (B, T, N, 2) applied (v, u)."""
+
+    t: np.ndarray
+    state: np.ndarray
+    control: np.ndarray
+
+
+def integrate(
+    controller: Controller | list[Controller],
+    trajectory: Trajectory | list[Trajectory] | None,
+    state0: np.ndarray,
+    duration: float,
+    *,
+    dt: float = DEFAULT_DT,
+    record_dt: float = DEFAULT_RECORD_DT,
+    progress: Callable[[float], None] | None = None,
+    parallel: bool = True,
+    network: NetworkConfig | Sequence[NetworkConfig] | None = None,
+    seed: int | Sequence[int] = 0,
+) -> KinematicResult:
+    """Integrate the ideal closed loop with fixed-step RK4.
+
+    Args:
+        controller: the law, or one per batch entry (all on the same graph topology, mode, leader,
+            feedforward and steering interpretation; gains, offsets and vehicle parameters may differ).
+        trajectory: m(t) for marching (one, or one per batch entry); ``None`` in formation mode.
+        state0: ``(N, 4)`` or ``(B, N, 4)`` initial (x, y, θ, β) [m, m, rad, rad]; β is the initial
+            anti-windup state (the physical angle is its saturation).
+        duration: simulated time [s], a multiple of ``record_dt``.
+        dt: RK4 step [s]; must divide ``record_dt``.
+        record_dt: recording interval [s].
+        progress: called with the simulated time reached after each segment.
+        parallel: run batch entries on numba's thread pool (``numba.set_num_threads`` sets its
+            size); the result is bitwise the same either way.
+        network: imperfect communication and sensing (:mod:`carform_mj.network`), one for all or
+            one per batch entry (sharing ``period``); ``None`` or ideal ones: the plain law.
+        seed: the scenario seed of each entry (or one for all): the network's random stream.
+
+    Returns:
+        A :class:`KinematicResult` with ``T = duration / record_dt + 1`` samples.
+    """
+    controllers = list(controller) if isinstance(controller, list | tuple) else [controller]
+    state = np.array(state0, dtype=np.float64, order="C")
+    if state.ndim == 2:
+        state = state[None]
+    nb, n = state.shape[0], state.shape[1]
+    if state.shape[2:] != (4,):
+        raise ValueError(f"state0: expected shape (N, 4) or (B, N, 4), got {np.shape(state0)}")
+    if len(controllers) == 1 and nb > 1:
+        controllers = controllers * nb
+    if len(controllers) != nb:
+        raise ValueError(f"controller: got {len(controllers)} controllers for {nb} batch entries")
+    ref = controllers[0]
+    for c in controllers:
+        if c.num_robots != n:
+            raise ValueError(f"state0: {n} robots but the controller has {c.num_robots}")
+        same = (c.mode, c.leader, c.feedforward, c.steer_feedback) == (
+            ref.mode, ref.leader, ref.feedforward, ref.steer_feedback)  # fmt: skip
+        if not same or not np.array_equal(c.graph.edges, ref.graph.edges):
+            raise ValueError("controller: batched controllers must share graph topology, mode and leader")
+    marching = ref.mode == "marching"
+    trajectories = list(trajectory) if isinstance(trajectory, list | tuple) else [trajectory]
+    if marching and any(tr is None for tr in trajectories):
+        raise ValueError("trajectory: marching mode needs m(t)")
+    if len(trajectories) not in (1, nb):
+        raise ValueError(f"trajectory: got {len(trajectories)} trajectories for {nb} batch entries")
+
+    every = round(record_dt / dt)
+    if every < 1 or not math.isclose(every * dt, record_dt, rel_tol=1e-9):
+        raise ValueError(f"sim.dt: the step {dt} s must divide record_dt = {record_dt} s")
+    n_rec = round(duration / record_dt)
+    if n_rec < 1 or not math.isclose(n_rec * record_dt, duration, rel_tol=1e-9):
+        raise ValueError(f"duration: {duration} s must be a positive multiple of record_dt = {record_dt} s")
+    total = n_rec * every
+
+    p = kernels.param_table(controllers)
+    off = np.ascontiguousarray(np.stack([c.graph.offsets for c in controllers]))
+    indptr = np.ascontiguousarray(ref.graph.indptr, dtype=np.int64)
+    nbr = np.ascontiguousarray(ref.graph.edges[:, 0], dtype=np.int64)
+    out_state = np.empty((nb, n_rec + 1, n, 4))
+    out_vu = np.empty((nb, n_rec + 1, n, 2))
+    flags = (marching, ref.leader, ref.steer_feedback == "internal", ref.feedforward == "paper")
+    # Threads only pay for several entries; one rollout stays on the serial kernel.
+    segment = kernels.rk4_segment_parallel if parallel and nb > 1 else kernels.rk4_segment
+
+    configs = [] if network is None else (list(network) if isinstance(network, list | tuple) else [network])
+    channel = None
+    if configs and not is_ideal(configs):
+        configs = configs * nb if len(configs) == 1 else configs
+        seeds = [seed] * nb if isinstance(seed, int) else list(seed)
+        channel = Channel(configs, ref.graph, seeds)
+        per_exchange = round(channel.period / dt)
+        if per_exchange < 1 or not math.isclose(per_exchange * dt, channel.period, rel_tol=1e-9):
+            raise ValueError(f"network.period: {channel.period} s must be a multiple of sim.dt = {dt} s")
+    net = noise = None  # no channel: the law reads the neighbours' current α (see _law)
+    av = p if any(c.avoidance is not None for c in controllers) else None
+    if channel is not None:
+        net = kernels.NetView(channel.recv, channel.on, channel.use_own, channel.own)
+        noise = channel.noise
+        alpha_now = np.empty((nb, n, 2))
+
+    step = 0
+    table_start, table_steps = 0, -1  # the m(t), ṁ(t) tables cover steps [start, start + steps)
+    while True:
+        nsteps = min(SEGMENT_STEPS, total - step)
+        if channel is not None:
+            if step % per_exchange == 0:  # every robot's α now (what the plain law would read), sent
+                kernels.alphas_now(state, p, flags[2], alpha_now)
+                channel.exchange(step * dt, alpha_now)
+            nsteps = min(nsteps, per_exchange - step % per_exchange)
+        if step + nsteps > table_start + table_steps:
+            # Half-step grid computed from the global step index, so segmenting never shifts a sample
+            # time; tabulated for up to SEGMENT_STEPS steps at once, sliced for shorter segments.
+            table_start, table_steps = step, min(SEGMENT_STEPS, total - step)
+            t_half = (2 * step + np.arange(2 * table_steps + 1)) * (0.5 * dt)
+            if marching:
+                m_all = np.stack([tr.position(t_half) for tr in trajectories])
+                md_all = np.stack([tr.velocity(t_half) for tr in trajectories])
+            else:
+                m_all = md_all = np.zeros((1, 2 * table_steps + 1, 2))
+        first = 2 * (step - table_start)
+        m_tab = np.ascontiguousarray(m_all[:, first : first + 2 * nsteps + 1])
+        md_tab = np.ascontiguousarray(md_all[:, first : first + 2 * nsteps + 1])
+        segment(state, step, nsteps, dt, every, m_tab, md_tab, p, indptr, nbr, off, *flags, net, av, noise,
+                out_state, out_vu)  # fmt: skip
+        step += nsteps
+        if progress is not None:
+            progress(step * dt)
+        if nsteps == 0:
+            break
+    t = np.arange(n_rec + 1) * record_dt
+    return KinematicResult(t=t, state=out_state, control=out_vu)
+
+
+def batch_key(sc: Scenario) -> tuple[object, ...]:
+    """Scenarios with equal keys can share one :func:`simulate_batch` call (one kernel call)."""
+    c = sc.control
+    edges = tuple(map(tuple, sc.graph.edges.tolist()))
+    network = ("ideal",) if sc.network.ideal else ("channel", sc.network.period)
+    return (sc.num_robots, edges, c.mode, c.leader, c.feedforward, c.steer_feedback, sc.duration,
+            sc.sim.dt, sc.sim.record_dt, network)  # fmt: skip
+
+
+def simulate(scenario: Scenario, *, progress: Callable[[float], None] | None = None) -> Rollout:
+    """Roll ``scenario`` out on the ideal kinematics and return its :class:`~carform_mj.rollout.Rollout`.
+
+    Args:
+        scenario: the scenario.
+        progress: called with the simulated time reached after each segment [s].
+    """
+    return _simulate([scenario], progress=progress, parallel=False)[0]
+
+
+def simulate_batch(scenarios: Sequence[Scenario], *, nthread: int | None = None) -> list[Rollout]:
+    """Roll many scenarios out in ONE batched kernel call; each equals :func:`simulate` bit for bit.
+
+    Args:
+        scenarios: B scenarios sharing :func:`batch_key` (graph topology, mode, leader, time grid,
+            network period); gains, poses, geometry, limits and trajectories may differ.
+        nthread: numba threads for the batch entries (``None``: numba's current setting; the
+            result does not depend on it).
+
+    Raises:
+        ValueError: for scenarios that cannot share a batch.
+    """
+    scenarios = list(scenarios)
+    if not scenarios:
+        return []
+    key = batch_key(scenarios[0])
+    for i, sc in enumerate(scenarios):
+        if batch_key(sc) != key:
+            raise ValueError(f"scenarios[{i}]: a kinematic batch needs the graph topology, mode, leader, "
+                             "time grid and network period of scenarios[0]")  # fmt: skip
+    if nthread is None:
+        return _simulate(scenarios, progress=None, parallel=True)
+    import numba
+
+    previous = numba.get_num_threads()
+    numba.set_num_threads(max(1, min(int(nthread), numba.config.NUMBA_NUM_THREADS)))
+    try:
+        return _simulate(scenarios, progress=None, parallel=True)
+    finally:
+        numba.set_num_threads(previous)
+
+
+def _simulate(scenarios: list[Scenario], *, progress: Callable[[float], None] | None,
+              parallel: bool) -> list[Rollout]:  # fmt: skip
+    ref = scenarios[0]
+    trajectories = None if ref.trajectory is None else [sc.trajectory for sc in scenarios]
+    controllers = [sc.controller() for sc in scenarios]
+    result = integrate(controllers, trajectories, np.stack([sc.poses for sc in scenarios]), ref.duration,
+                       dt=ref.sim.dt, record_dt=ref.sim.record_dt, progress=progress, parallel=parallel,
+                       network=[sc.network for sc in scenarios],
+                       seed=[sc.seed for sc in scenarios])  # fmt: skip
+    out = []
+    for b, sc in enumerate(scenarios):
+        state = result.state[b]
+        pose = state.copy()
+        pose[..., 3] = sat(state[..., 3], sc.vehicle_array("steer_limit"))
+        out.append(make_rollout(sc, result.t, pose, state[..., 3].copy(), result.control[b]))
+    return out

@@ -1,0 +1,507 @@
+"""Physics backend: the scenario's cars in MuJoCo, moved only by their wheel and steering servos.
+
+Every control period the decentralized law of :mod:`carform_mj.control` runs on the *measured*
+state -- rear-axle pose and yaw from the chassis free joint, β from the steering joint, α from the
+``alpha`` site -- never on an ideal model's state. The anti-windup steering state of eq. (19) is
+integrated by the controller over each period; the steering position servo tracks its saturated
+value, the wheel velocity servos the wheel rates for the commanded v (front drive:
+``φ̇ = l3·v/r``; rear drive: the electronic differential), and the command is held until the next
+period. See ``docs/physics.md``.
+
+Any MuJoCo warning (BADQACC, which also silently resets the state, BADQPOS, ...) stops the run
+with a :class:`PhysicsError` naming the robot and joint, carrying what was recorded so far.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import mujoco
+import mujoco.batch
+import numpy as np
+
+from carform_mj import kernels, world
+from carform_mj._config import is_multiple
+from carform_mj.control import Controller
+from carform_mj.network import Channel, is_ideal
+from carform_mj.rollout import Rollout, RolloutError, make_rollout
+from carform_mj.scenario import Scenario
+
+_MIN_SLIP_SPEED = 0.1  # [m/s] below this, slip ratios and angles are not meaningful
+
+
+class PhysicsError(RolloutError):
+    """The simulation diverged or MuJoCo warned; ``rollout`` holds the samples recorded before."""
+
+
+_BLOCK = 1024  # control instants of m(t), ṁ(t) tabulated at once (same blocks in every loop)
+_CONTACT_SLACK = 1.0  # [m] how far a chassis may move in one timestep, for the contact gate
+
+
+class Plant:
+    """B simulations of one layout as the compiled control step sees them.
+
+    Addresses (qpos, actuators, geoms) come from the first :class:`~carform_mj.world.WorldIndex` and
+    must be those of every simulation; per-robot parameters are stacked ``(B, N)``, so the
+    simulations may differ in geometry, limits, gains and trajectory.
+    """
+
+    def __init__(self, models: Sequence[mujoco.MjModel], indices: Sequence[world.WorldIndex],
+                 controllers: Sequence[Controller]) -> None:  # fmt: skip
+        ix = indices[0]
+        self.index = ix
+        self.indices = list(indices)
+        self.nsim, n = len(indices), ix.num_robots
+        ref = controllers[0]
+
+        def stack(name: str) -> np.ndarray:
+            return np.ascontiguousarray(np.stack([getattr(i, name) for i in indices]))
+
+        names = ("l1", "l3", "e", "wheel_radius", "steer_limit", "max_steer_rate", "max_wheel_speed",
+                 "wheel_xy")  # fmt: skip
+        self.geometry = {name: stack(name) for name in names}
+        self.driven = stack("driven")
+        self.p = kernels.param_table(list(controllers))
+        self.av = self.p if any(c.avoidance is not None for c in controllers) else None
+        self.off = np.ascontiguousarray(np.stack([c.graph.offsets for c in controllers]))
+        self.indptr = np.ascontiguousarray(ref.graph.indptr, dtype=np.int64)
+        self.nbr = np.ascontiguousarray(ref.graph.edges[:, 0], dtype=np.int64)
+        self.flags = (ref.mode == "marching", ref.leader, ref.steer_feedback == "internal",
+                      ref.feedforward == "paper")  # fmt: skip
+        self.ackermann = ix.model == "ackermann"
+        # Reach of each chassis collision geom from its car's origin, for the contact gate.
+        g = ix.chassis_geom
+        self.reach = np.stack([
+            np.linalg.norm(m.geom_pos[g], axis=-1) + m.geom_rbound[g] + m.geom_margin[g] for m in models
+        ]) + 0.5 * _CONTACT_SLACK  # fmt: skip
+        # Wheel servos, then steering servos, and each one's torque limit per simulation.
+        self.actuators = np.concatenate((ix.wheel_actuator, ix.steer_actuator), axis=1)
+        self.force_limit = np.stack(
+            [np.abs(m.actuator_forcerange[self.actuators]).max(axis=-1) for m in models]
+        )
+        self.scratch = np.empty((n, kernels.SCRATCH))
+        self.applied = np.empty((n, 2))
+        self.pose = np.empty((self.nsim, n, 4))
+        self.alpha = np.empty((self.nsim, n, 2))
+        self.held = np.empty((self.nsim, n))
+        self.vu = np.zeros((self.nsim, n, 2))
+        self.target = np.zeros((self.nsim, n))
+        self.channel: Channel | None = None  # set by the loop for a non-ideal [network]
+
+    def measure(self, active: np.ndarray, qpos: np.ndarray, state: np.ndarray) -> None:
+        """:func:`carform_mj.kernels.measure_qpos` into ``self.pose`` and ``self.alpha``."""
+        ix, g = self.index, self.geometry
+        kernels.measure_qpos(active, qpos, state, self.flags[2], ix.free_qpos, ix.steer_qpos, g["l1"],
+                             g["l3"], g["e"], self.ackermann, self.pose, self.alpha)  # fmt: skip
+
+    def step(self, active: np.ndarray, qpos: np.ndarray, ctrl: np.ndarray, state: np.ndarray,
+             m_tab: np.ndarray, md_tab: np.ndarray, tk: int, dt: float) -> None:  # fmt: skip
+        """:func:`carform_mj.kernels.physics_control_step` on the live ``qpos``, ``ctrl`` (B, nq),
+        (B, nu) arrays. With a channel (:attr:`channel`), the caller measured first
+        (:meth:`measure`) and exchanged."""
+        ix, g = self.index, self.geometry
+        if self.channel is None:
+            net, noise, measured = None, None, False
+        else:
+            c = self.channel
+            net, noise, measured = kernels.NetView(c.recv, c.on, c.use_own, c.own), c.noise, True
+        kernels.physics_control_step(
+            active, qpos, ctrl, state, self.held, m_tab, md_tab, tk, self.p, self.indptr, self.nbr, self.off,
+            *self.flags, net, self.av, noise, measured, dt, ix.free_qpos, ix.steer_qpos, ix.steer_actuator,
+            ix.wheel_actuator, ix.wheel_steer, g["wheel_xy"], self.driven, g["l1"], g["l3"], g["e"],
+            g["wheel_radius"], g["steer_limit"], g["max_steer_rate"], g["max_wheel_speed"], self.ackermann,
+            self.scratch, self.applied, self.pose, self.alpha, self.vu, self.target,
+        )  # fmt: skip
+
+
+def _quat_to_mat(quat: np.ndarray) -> np.ndarray:
+    """Rotation matrices ``(M, 3, 3)`` of quaternions ``(M, 4)`` (w, x, y, z), normalized first: the
+    vectorized ``mju_quat2Mat`` (equal to rounding), for whole recordings at once."""
+    w, x, y, z = (quat / np.linalg.norm(quat, axis=-1, keepdims=True)).T
+    return np.stack([
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+    ], axis=-1).reshape(-1, 3, 3)  # fmt: skip
+
+
+class Recorder:
+    """Raw state of B simulations at each recorded instant, turned into rollouts at the end.
+
+    Per sample only whole-array copies are taken (qpos, qvel, actuator forces, commands; per-wheel
+    normal forces and car–car contacts where the loop fills them); poses, α, slip and saturation
+    are derived afterwards, vectorized over time, so that recording costs little next to ``mj_step``.
+    """
+
+    def __init__(self, model: mujoco.MjModel, plant: Plant, capacity: int, *, normal_forces: bool) -> None:
+        ix, b = plant.index, plant.nsim
+        n, w = ix.wheel_geom.shape
+        self.plant = plant
+        self.qpos = np.empty((capacity, b, model.nq))
+        self.qvel = np.empty((capacity, b, model.nv))
+        self.control = np.empty((capacity, b, n, 2))
+        self.steer_state = np.empty((capacity, b, n))
+        self.steer_target = np.empty((capacity, b, n))
+        self.force = np.empty((capacity, b, model.nu))  # all actuators: a plain copy per sample
+        self.normal = np.zeros((capacity, b, n * w)) if normal_forces else None
+        self._discard = np.empty(n * w)  # the normal forces of a contact check that does not keep them
+        # geom id -> flat (robot, wheel) slot, -1 for every geom that is not a wheel contact
+        self.geom_slot = np.full(model.ngeom, -1)
+        self.geom_slot[ix.wheel_geom.ravel()] = np.arange(n * w)
+        self.chassis_robot = np.full(model.ngeom, -1)  # geom id -> robot, for chassis envelopes
+        self.chassis_robot[ix.chassis_geom] = np.arange(n)
+        self.car_contacts = np.zeros((capacity, b), dtype=np.int64)
+        self.rows = 0
+        self.rows_of = np.full(b, -1)  # rows of a simulation stopped early, -1 while it runs
+
+    def sample(self, qpos: np.ndarray, qvel: np.ndarray, force: np.ndarray) -> None:
+        r, plant = self.rows, self.plant
+        self.qpos[r] = qpos
+        self.qvel[r] = qvel
+        self.force[r] = force
+        self.control[r] = plant.vu
+        self.steer_state[r] = plant.held
+        self.steer_target[r] = plant.target
+        self.rows += 1
+
+    def contacts(self, data: mujoco.MjData, b: int) -> None:
+        """Fill the current row's contact diagnostics of simulation ``b`` from its ``data``.
+
+        The contacts are those of the last step's start (mj_step does not recompute them after
+        integrating): the forces lag the other samples by one timestep.
+        """
+        if data.ncon:
+            contact = data.contact
+            normal = self.normal[self.rows - 1, b] if self.normal is not None else self._discard
+            self.car_contacts[self.rows - 1, b] = kernels.contact_forces(
+                contact.geom, contact.efc_address, data.efc_force, self.geom_slot, self.chassis_robot, normal
+            )
+
+    def rollout(self, scenario: Scenario, record_dt: float, b: int = 0) -> Rollout:
+        """The rollout contract of simulation ``b``'s samples, with the physics diagnostics as extras."""
+        ix = self.plant.indices[b]
+        rows = self.rows if self.rows_of[b] < 0 else self.rows_of[b]
+        n, w = ix.wheel_geom.shape
+        qpos, qvel = self.qpos[:rows, b], self.qvel[:rows, b]
+        pose = world.pose_from_qpos(ix, qpos)
+        knuckles = qpos[:, ix.steer_qpos]  # (T, N, S)
+        quat = qpos[:, ix.free_qpos[:, None] + np.arange(3, 7)].reshape(-1, 4)
+
+        # Wheel-centre velocities: the chassis's linear velocity (world frame) plus its angular
+        # velocity (body frame in qvel, rotated to the world) crossed with the fixed wheel offset.
+        v_origin = qvel[:, ix.free_dof[:, None] + np.arange(3)]
+        omega_local = qvel[:, ix.free_dof[:, None] + np.arange(3, 6)]
+        rot = _quat_to_mat(quat).reshape(rows, n, 3, 3)
+        omega = np.einsum("tnij,tnj->tni", rot, omega_local)
+        offset = np.concatenate((ix.wheel_xy, np.zeros((n, w, 1))), axis=-1)  # (N, W, 3) chassis frame
+        arm = np.einsum("tnij,nwj->tnwi", rot, offset)
+        v_wheel = v_origin[:, :, None] + np.cross(omega[:, :, None], arm)
+        delta = np.where(ix.wheel_steer >= 0, knuckles[..., np.maximum(ix.wheel_steer, 0)], 0.0)
+        heading = pose[..., 2:3] + delta
+        v_long = v_wheel[..., 0] * np.cos(heading) + v_wheel[..., 1] * np.sin(heading)
+        v_lat = -v_wheel[..., 0] * np.sin(heading) + v_wheel[..., 1] * np.cos(heading)
+        rim = qvel[:, ix.wheel_dof] * ix.wheel_radius[:, None]
+        force = self.force[:rows, b]
+        force_limit = self.plant.force_limit[b]
+        extras = {
+            "wheel_slip": (rim - v_long)
+            / np.maximum(np.maximum(np.abs(v_long), np.abs(rim)), _MIN_SLIP_SPEED),
+            "wheel_slip_angle": np.arctan2(v_lat, np.maximum(np.abs(v_long), _MIN_SLIP_SPEED)),
+        }
+        if self.normal is not None:
+            extras["wheel_normal_force"] = self.normal[:rows, b].reshape(rows, n, w)
+        extras.update(
+            actuator_saturated=np.abs(force[:, self.plant.actuators]) >= 0.999 * force_limit,
+            steer_target=self.steer_target[:rows, b],
+            car_contacts=self.car_contacts[:rows, b],
+        )
+        t = np.arange(rows) * record_dt
+        return make_rollout(scenario, t, pose, self.steer_state[:rows, b], self.control[:rows, b],
+                            alpha=world.alpha_from_qpos(ix, qpos), extras=extras)  # fmt: skip
+
+
+def _warning_message(model: mujoco.MjModel, counts: np.ndarray, lastinfo: np.ndarray, t: float) -> str:
+    """One line naming the MuJoCo warnings raised so far, the time, and the robot/joint if known."""
+    kinds = [mujoco.mjtWarning(k).name.removeprefix("mjWARN_") for k in np.flatnonzero(counts)]
+    where = ""
+    for k in np.flatnonzero(counts):
+        info = int(lastinfo[k])
+        if mujoco.mjtWarning(k) in (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQVEL) and (
+            0 <= info < model.nv
+        ):
+            name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, int(model.dof_jntid[info])) or "?"
+            robot, _, joint = name.partition("/")
+            # Robots are numbered from 1 (files, metrics, messages); the prefix car{i}/ is 0-based.
+            number = f"robot {int(robot[3:]) + 1}" if robot[3:].isdigit() else robot
+            where = f" at {number} (car prefix {robot}/), joint {joint!r}"
+            break
+    return (
+        f"physics: MuJoCo warning {', '.join(kinds)} at t = {t:.3f} s{where}; the state was not "
+        "trusted past this point (try a smaller physics.timestep, lower gains or limits)"
+    )
+
+
+class QuietWarnings:
+    """MuJoCo's default handler would print each warning to stderr and append it to MUJOCO_LOG.TXT
+    in the working directory; the runs report warnings themselves (``PhysicsError``)."""
+
+    def __enter__(self) -> None:
+        self.previous = mujoco.get_mju_user_warning()
+        mujoco.set_mju_user_warning(lambda message: None)
+
+    def __exit__(self, *exc: object) -> None:
+        mujoco.set_mju_user_warning(self.previous)
+
+
+def simulate(scenario: Scenario, *, progress: Callable[[float], None] | None = None) -> Rollout:
+    """Roll the scenario out in MuJoCo and record the rollout contract plus diagnostics.
+
+    Extras: ``wheel_slip`` (T, N, W) longitudinal slip ratio ``(ω·r − v_x)/max(|v_x|, |ω·r|)``,
+    ``wheel_slip_angle`` (T, N, W) [rad], ``wheel_normal_force`` (T, N, W) [N],
+    ``actuator_saturated`` (T, N, W+S) bool (wheel servos, then steering servos, at their torque
+    limit), ``steer_target`` (T, N) [rad], ``car_contacts`` (T,) number of chassis–chassis contacts
+    between different cars (crashes). Wheels in the order of :data:`carform_mj.world.WHEELS`.
+
+    Raises:
+        PhysicsError: on any MuJoCo warning, with the samples recorded so far.
+        ValueError: for a scenario the physics backend cannot build.
+    """
+    _check_timing(scenario, "")
+    w = world.World.from_scenario(scenario)
+    with QuietWarnings():
+        out = run_loop(SingleSim(w), [scenario], progress, normal_forces=True)[0]
+    if isinstance(out, PhysicsError):
+        raise out
+    return out
+
+
+def simulate_batch(
+    scenarios: Sequence[Scenario],
+    *,
+    nthread: int = 0,
+    normal_forces: bool = False,
+    progress: Callable[[float], None] | None = None,
+) -> list[Rollout | PhysicsError]:
+    """Roll many scenarios of one world layout out at once on :class:`mujoco.batch.Batch`.
+
+    Every simulation steps on the batch's thread pool; between steps, one compiled call runs the
+    controller of every simulation (:func:`carform_mj.kernels.physics_control_step`, vectorized over
+    simulations × robots) and one copy per field records them. Each result equals :func:`simulate`
+    of the same scenario **bit for bit**, at any ``nthread``: the controller is the same compiled
+    body, MuJoCo's batch steps bit-identically to ``mj_step``, and the car–car contact count reads
+    the same contacts.
+
+    The scenarios must share the robot count, vehicle model, graph topology, mode, leader,
+    feedforward and steering interpretation, and the timing (duration, ``sim.record_dt``,
+    ``physics.timestep``, ``physics.control_dt``). Anything else may differ: initial poses, gains,
+    trajectory, steering limits, geometry, friction (scenarios whose worlds differ run on their
+    own compiled models, ``Batch.set_models``).
+
+    Args:
+        scenarios: the B scenarios.
+        nthread: the batch's threads (0: all CPUs).
+        normal_forces: also record ``wheel_normal_force``, which needs each simulation's contacts
+            at every sample (a copy of its ``MjData``, ~20 µs for 3 robots); off by default, the
+            other diagnostics are always recorded.
+        progress: called with the simulated time reached, every ~500 samples.
+
+    Returns:
+        One entry per scenario: its :class:`~carform_mj.rollout.Rollout`, or the
+        :class:`PhysicsError` that stopped it (with the rollout recorded before); the others run on.
+
+    Raises:
+        ValueError: for scenarios that cannot share a batch (naming the entry and the field).
+    """
+    scenarios = list(scenarios)
+    if not scenarios:
+        raise ValueError("scenarios: give at least one scenario")
+    for i, sc in enumerate(scenarios):
+        _check_timing(sc, f"scenarios[{i}].")
+    ref = scenarios[0]
+    timing = ("duration", "sim.record_dt", "physics.timestep", "physics.control_dt")
+
+    def values(sc: Scenario) -> tuple[float, ...]:
+        return (sc.duration, sc.sim.record_dt, sc.physics.timestep, sc.physics.control_dt)
+
+    for i, sc in enumerate(scenarios):
+        for key, a, b in zip(timing, values(ref), values(sc), strict=True):
+            if a != b:
+                raise ValueError(f"scenarios[{i}].{key}: {b!r} differs from scenarios[0]'s {a!r}; "
+                                 "a batch steps every simulation on one schedule")  # fmt: skip
+    models: dict[tuple[Any, ...], mujoco.MjModel] = {}
+    per_sim = []
+    for sc in scenarios:
+        key = (tuple(world.vehicles(sc)), sc.poses.tobytes(), sc.physics.timestep, sc.physics.friction)
+        if key not in models:
+            models[key] = world.build_spec(sc).compile()
+        per_sim.append(models[key])
+    with QuietWarnings():
+        return run_loop(BatchSim(per_sim, nthread), scenarios, progress, normal_forces=normal_forces)
+
+
+def _check_timing(scenario: Scenario, prefix: str) -> None:
+    """The recording grid must fall on physics steps; the message starts with the key."""
+    if not is_multiple(scenario.sim.record_dt, scenario.physics.timestep):
+        raise ValueError(
+            f"{prefix}sim.record_dt: {scenario.sim.record_dt} must be a whole multiple of "
+            f"physics.timestep = {scenario.physics.timestep}"
+        )
+
+
+class SingleSim:
+    """One simulation on one ``MjData``, stepped with ``mj_step``: the (1, ...) views of the loop."""
+
+    def __init__(self, w: world.World) -> None:
+        self.models, self.data = [w.model], w.data
+        self.qpos, self.qvel, self.ctrl = w.data.qpos[None], w.data.qvel[None], w.data.ctrl[None]
+        self.force = w.data.actuator_force[None]
+        self._warnings = w.data.warning.number  # a live view of MuJoCo's counters
+
+    def step(self, active: np.ndarray, nstep: int) -> dict[int, str]:
+        mujoco.mj_step(self.models[0], self.data, nstep=nstep)
+        return {}
+
+    def warned(self) -> np.ndarray:
+        return self._warnings.any()[None]
+
+    def warning_stat(self, b: int) -> tuple[np.ndarray, np.ndarray]:
+        return self.data.warning.number.copy(), self.data.warning.lastinfo.copy()
+
+    def contacts(self, recorder: Recorder, active: np.ndarray, plant: Plant) -> None:
+        recorder.contacts(self.data, 0)
+
+
+class BatchSim:
+    """B simulations on a persistent :class:`mujoco.batch.Batch` (one ``MjData`` each, so that a
+    simulation's contacts can be read back), reset to each model's ``home`` keyframe."""
+
+    def __init__(self, models: Sequence[mujoco.MjModel], nthread: int) -> None:
+        first = models[0]
+        for i, m in enumerate(models):
+            sizes = ("nq", "nv", "nu", "nbody", "ngeom", "nsite")
+            for size in sizes:
+                if getattr(m, size) != getattr(first, size):
+                    raise ValueError(f"scenarios[{i}]: its world has another layout ({size} "
+                                     f"{getattr(m, size)} vs {getattr(first, size)}); batch worlds of "
+                                     "one robot count and vehicle model")  # fmt: skip
+        self.models = list(models)
+        self.batch = mujoco.batch.Batch(first, len(models), nthread=nthread, persistent=True)
+        if any(m is not first for m in models):
+            self.batch.set_models(self.models)
+        self.batch.reset(keyframe=np.array([m.key(world.HOME_KEY).id for m in models]))
+        b = self.batch
+        self.qpos, self.qvel, self.ctrl = b.bind("qpos"), b.bind("qvel"), b.bind("ctrl")
+        self.force = b.bind("actuator_force")
+        self._scratch = mujoco.MjData(first)
+        self._near = np.zeros(len(models), dtype=np.bool_)
+
+    def step(self, active: np.ndarray, nstep: int) -> dict[int, str]:
+        """Step the active simulations; return ``{sim: message}`` for those MuJoCo raised in."""
+        try:
+            self.batch.step(ids=np.flatnonzero(active), nstep=nstep)
+        except mujoco.batch.SimulationError as err:
+            return {int(i): self.batch.error(int(i)) for i in err.ids}
+        return {}
+
+    def warned(self) -> np.ndarray:
+        return self.batch.warning[:, :, 1].any(axis=1)
+
+    def warning_stat(self, b: int) -> tuple[np.ndarray, np.ndarray]:
+        return self.batch.warning[b, :, 1].copy(), self.batch.warning[b, :, 0].copy()
+
+    def contacts(self, recorder: Recorder, active: np.ndarray, plant: Plant) -> None:
+        # Copying a simulation's MjData costs about a step, so only where two chassis are near
+        # enough to touch (exact: a contact needs their bounding spheres to overlap), or always
+        # when the wheel normal forces are recorded.
+        if recorder.normal is None:
+            kernels.chassis_near(self.qpos, active, plant.index.free_qpos, plant.reach, self._near)
+            which = np.flatnonzero(self._near)
+        else:
+            which = np.flatnonzero(active)
+        for b in which:
+            self.batch.get_data(int(b), self._scratch)
+            recorder.contacts(self._scratch, int(b))
+
+
+def run_loop(sim: SingleSim | BatchSim, scenarios: list[Scenario], progress: Callable[[float], None] | None,
+         *, normal_forces: bool) -> list[Rollout | PhysicsError]:  # fmt: skip
+    """The physics loop of :func:`simulate` and :func:`simulate_batch`, for B simulations at once."""
+    ref = scenarios[0]
+    sim_cfg, phys = ref.sim, ref.physics
+    controllers = [sc.controller() for sc in scenarios]
+    pairs = zip(sim.models, scenarios, strict=True)
+    indices = [world.WorldIndex.from_model(m, world.vehicles(sc)) for m, sc in pairs]
+    c0 = controllers[0]
+    for i, c in enumerate(controllers):
+        same = (c.mode, c.leader, c.feedforward, c.steer_feedback) == (
+            c0.mode, c0.leader, c0.feedforward, c0.steer_feedback)  # fmt: skip
+        if not same or not np.array_equal(c.graph.edges, c0.graph.edges):
+            raise ValueError(f"scenarios[{i}]: a batch shares the graph topology, mode, leader, feedforward "
+                             "and steer_feedback of scenarios[0]")  # fmt: skip
+    plant = Plant(sim.models, indices, controllers)
+    networks = [sc.network for sc in scenarios]
+    per_exchange = 0
+    if not is_ideal(networks):
+        if any(nw.ideal for nw in networks):
+            raise ValueError("scenarios: a batch runs a [network] channel for every entry or for none")
+        plant.channel = Channel(networks, c0.graph, [sc.seed for sc in scenarios])
+        per_exchange = round(plant.channel.period / phys.control_dt)
+    nsim = plant.nsim
+
+    per_record = round(sim_cfg.record_dt / phys.timestep)
+    per_control = round(phys.control_dt / phys.timestep)
+    n_rec = round(ref.duration / sim_cfg.record_dt)
+    total = n_rec * per_record
+    recorder = Recorder(sim.models[0], plant, n_rec + 1, normal_forces=normal_forces)
+    trajectories = [sc.trajectory for sc in scenarios]
+    state = np.ascontiguousarray(np.stack([sc.poses[:, 3] for sc in scenarios]))
+    active = np.ones(nsim, dtype=np.bool_)
+    out: list[Rollout | PhysicsError | None] = [None] * nsim
+    m_tab = md_tab = np.zeros((nsim, _BLOCK, 2))
+    k0 = -_BLOCK
+    step = 0
+    while True:
+        if step % per_control == 0:
+            k = step // per_control
+            if k >= k0 + _BLOCK:  # m(t), ṁ(t) at the next block of control instants, per simulation
+                k0 = k
+                t_block = np.arange(k0, k0 + _BLOCK) * phys.control_dt
+                if trajectories[0] is not None:
+                    tabs = [tr.sample(t_block) for tr in trajectories]
+                    m_tab = np.ascontiguousarray(np.stack([a for a, _ in tabs]))
+                    md_tab = np.ascontiguousarray(np.stack([b for _, b in tabs]))
+            if plant.channel is not None:  # measure, exchange over the channel, then the law
+                plant.measure(active, sim.qpos, state)
+                if k % per_exchange == 0:
+                    plant.channel.exchange(k * phys.control_dt, plant.alpha, active)
+            plant.step(active, sim.qpos, sim.ctrl, state, m_tab, md_tab, k - k0, phys.control_dt)
+        if step % per_record == 0:
+            recorder.sample(sim.qpos, sim.qvel, sim.force)
+            sim.contacts(recorder, active, plant)
+            if progress is not None and recorder.rows % 500 == 0:
+                progress(step * phys.timestep)
+        if step == total or not active.any():
+            break
+        nxt = min((step // per_control + 1) * per_control, (step // per_record + 1) * per_record, total)
+        raised = sim.step(active, nxt - step)
+        step = nxt
+        # Checked after every chunk, before the state is recorded or acted on. A non-finite state
+        # raises BADQPOS/BADQVEL/BADQACC, so the warnings cover divergence too.
+        stopped = {b: msg for b, msg in raised.items() if active[b]}
+        for b in np.flatnonzero(sim.warned() & active):
+            if b not in stopped:
+                counts, lastinfo = sim.warning_stat(int(b))
+                stopped[int(b)] = _warning_message(sim.models[b], counts, lastinfo, step * phys.timestep)
+        for b, message in stopped.items():
+            if not message.startswith("physics:"):
+                message = f"physics: MuJoCo error at t = {step * phys.timestep:.3f} s: {message}"
+            active[b] = False
+            recorder.rows_of[b] = recorder.rows
+            out[b] = PhysicsError(message, recorder.rollout(scenarios[b], sim_cfg.record_dt, b))
+    if progress is not None:
+        progress(ref.duration)
+    for b in range(nsim):
+        if out[b] is None:
+            out[b] = recorder.rollout(scenarios[b], sim_cfg.record_dt, b)
+    return out  # type: ignore[return-value]

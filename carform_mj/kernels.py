@@ -1,0 +1,807 @@
+"""Every compiled kernel of carform-mj, with public names: one module, one numba cache.
+
+The backends (:mod:`carform_mj.backends.kinematic`, :mod:`carform_mj.backends.physics`), the
+MuJoCo world read-outs (:mod:`carform_mj.world`), the metrics and the dm-control
+``PaperController`` call these functions; each has a numpy reference elsewhere that the tests
+compare it with on random inputs (``control.py`` for the laws, ``kinematics.py`` for eq. 6 and the
+Ackermann relations, ``world.wheel_rates`` for the wheel rates, brute force for the distances).
+
+**The one control step.** :func:`law` is the decentralized law of :mod:`carform_mj.control`
+(formation 13 / marching 15, the avoidance field and the CBF filter, A⁻¹ in closed form, the
+actuator limits). :func:`control_step` runs it on a measured state and advances the anti-windup
+state of eq. (19) by one explicit-Euler period: the physics backend (single and batched, through
+:func:`physics_control_step`) and :class:`CompiledLaw` (the envs' ``PaperController``) call it;
+the kinematic backend calls :func:`law` at every RK4 stage (:func:`closed_loop_rates`).
+
+**Layouts.** Per-robot parameters travel as one ``(NUM_PARAMS, B, N)`` table, built by
+:func:`param_table`, whose rows are named:
+
+==================  ==========================================================================
+``P_L3, P_E``       wheelbase l3, control-point distance e [m]
+``P_STEER_LIMIT``   b* [rad] (``inf``: none)
+``P_V_MAX``         bound on |v| [1/s] (``inf``: none); ``P_U_MAX``: bound on |u| [rad/s]
+``P_K, P_KS``       law gain k [1/s], anti-windup gain k_s [1/s]
+``P_RADIUS``        avoidance radius R [m]; ``P_SAFETY``: safety distance r [m]
+``P_GAIN``          avoidance gain [m²/s] (0: no field); ``P_REACH``: sensing reach [m]
+``P_SWIRL``         turn of the repulsion [rad]; ``P_MAX_RATE``: its bound [m/s]
+``P_CBF_RATE``      CBF rate γ [1/s] (0: no filter)
+==================  ==========================================================================
+
+The law's per-robot work array ``scratch`` ``(N, SCRATCH)`` has the columns ``S_AX, S_AY`` (α as
+the robot measures it), ``S_CB, S_SB`` (cos/sin of its fed-back β), ``S_CT, S_ST`` (of its measured
+θ), ``S_TX, S_TY`` (its true α, which the others sense) and three columns from ``S_CBF`` (the CBF
+filter's constraint rows). A non-ideal network travels as a :class:`NetView`.
+
+Optional features are ``None``-typed arguments (``net``, ``av``) so that numba compiles the plain
+law without their branches: the paper's law costs what it did. Everything is indexed element by
+element: an array view in an inner loop costs more reference counting than the arithmetic.
+Compiled with ``cache=True``: numba keys its cache on this file, which holds every kernel, so an
+edit anywhere here recompiles everything that could depend on it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, NamedTuple
+
+import numba
+import numpy as np
+
+if TYPE_CHECKING:
+    from carform_mj.control import Controller
+
+# Rows of the parameter table (param_table).
+P_L3, P_E, P_STEER_LIMIT, P_V_MAX, P_U_MAX, P_K, P_KS = 0, 1, 2, 3, 4, 5, 6
+P_RADIUS, P_SAFETY, P_GAIN, P_REACH, P_SWIRL, P_MAX_RATE, P_CBF_RATE = 7, 8, 9, 10, 11, 12, 13
+NUM_PARAMS = 14
+
+# Columns of the law's scratch array.
+S_AX, S_AY, S_CB, S_SB, S_CT, S_ST, S_TX, S_TY, S_CBF = 0, 1, 2, 3, 4, 5, 6, 7, 8
+SCRATCH = 11
+
+
+class NetView(NamedTuple):
+    """What the kernels read of a :class:`carform_mj.network.Channel` (its live arrays).
+
+    Attributes:
+        recv: ``(B, E, 2)`` the α last received over each edge [m].
+        on: ``(B, E)`` bool, whether each edge is in use now.
+        use_own: whether each robot's own α is the delayed ``own`` (``own_delay`` > 0).
+        own: ``(B, N, 2)`` each robot's own α as its law sees it [m].
+    """
+
+    recv: np.ndarray
+    on: np.ndarray
+    use_own: bool
+    own: np.ndarray
+
+
+def param_table(controllers: Sequence[Controller]) -> np.ndarray:
+    """The ``(NUM_PARAMS, B, N)`` parameter table of B laws on N robots (rows ``P_*`` above)."""
+    rows = {P_L3: "l3", P_E: "e", P_STEER_LIMIT: "steer_limit", P_V_MAX: "v_max", P_U_MAX: "u_max"}
+    p = np.zeros((NUM_PARAMS, len(controllers), controllers[0].num_robots))
+    for b, c in enumerate(controllers):
+        for r, name in rows.items():
+            p[r, b] = getattr(c, name)
+        p[P_K, b] = c.k
+        p[P_KS, b] = c.ks
+        a = c.avoidance
+        if a is not None:
+            field = (a.radius, a.safety, a.gain, a.reach, a.swirl, a.max_rate)
+            p[P_RADIUS : P_MAX_RATE + 1, b] = np.array(field)[:, None]
+            p[P_CBF_RATE, b] = a.cbf_rate if a.filter == "cbf" else 0.0
+    return p
+
+
+@numba.njit(cache=True)
+def alpha_point(x, y, ct, st, cb, sb, l3, e):
+    """Eq. (6), the one compiled form: α = (x, y) + l3·(cos θ, sin θ) + e·(cos(θ+β), sin(θ+β)),
+    from cos/sin of θ (``ct``, ``st``) and of β (``cb``, ``sb``), θ+β by the addition formulas.
+    :func:`carform_mj.kinematics.alpha` is its numpy reference."""
+    return x + l3 * ct + e * (ct * cb - st * sb), y + l3 * st + e * (st * cb + ct * sb)
+
+
+@numba.njit(cache=True)
+def _qp_worst(cons, x, y):
+    out = -np.inf
+    for k in range(cons.shape[0]):
+        out = max(out, cons[k, 2] - cons[k, 0] * x - cons[k, 1] * y)
+    return out
+
+
+@numba.njit(cache=True)
+def qp2(ux, uy, cons):
+    """:func:`carform_mj.control.qp2` compiled: ``argmin |x − u|²`` s.t. ``cons[k, :2]·x ≥ cons[k, 2]``,
+    by enumerating the active sets of the 2-D QP (the same candidates in the same order)."""
+    m = cons.shape[0]
+    scale = 1.0
+    for k in range(m):
+        for c in range(3):
+            scale = max(scale, abs(cons[k, c]))
+    tol = 1e-12 * scale
+    if _qp_worst(cons, ux, uy) <= tol:
+        return ux, uy
+    bx, by, best_cost = ux, uy, np.inf
+    lx, ly, least_worst = ux, uy, np.inf
+    for k in range(m + m * (m - 1) // 2):
+        if k < m:  # projection onto constraint line k
+            ax, ay, c = cons[k, 0], cons[k, 1], cons[k, 2]
+            nn = ax * ax + ay * ay
+            if not nn > 0.0:
+                continue
+            t = (c - ax * ux - ay * uy) / nn
+            x, y = ux + t * ax, uy + t * ay
+        else:  # vertex of constraint lines (q, r), in the order of control._qp2
+            idx = k - m
+            q = 0
+            while idx >= m - 1 - q:
+                idx -= m - 1 - q
+                q += 1
+            r = q + 1 + idx
+            a0, a1, c0 = cons[q, 0], cons[q, 1], cons[q, 2]
+            b0, b1, c1 = cons[r, 0], cons[r, 1], cons[r, 2]
+            det = a0 * b1 - a1 * b0
+            if not abs(det) > 1e-12 * scale * scale:
+                continue
+            x, y = (c0 * b1 - a1 * c1) / det, (a0 * c1 - c0 * b0) / det
+        w = _qp_worst(cons, x, y)
+        cost = (x - ux) ** 2 + (y - uy) ** 2
+        if w <= tol and cost < best_cost:
+            bx, by, best_cost = x, y, cost
+        if w < least_worst:
+            lx, ly, least_worst = x, y, w
+    if best_cost < np.inf:
+        return bx, by
+    return lx, ly
+
+
+@numba.njit(cache=True)
+def avoidance_field(scratch, i, p, b):
+    """Robot i's avoidance field (:func:`carform_mj.control.avoidance_alpha_rate`): the sum over the
+    robots within its reach (true α in ``scratch[:, S_TX : S_TY + 1]``), turned by the swirl, bounded."""
+    big, small, reach = p[P_RADIUS, b, i] ** 2, p[P_SAFETY, b, i] ** 2, p[P_REACH, b, i] ** 2
+    px = 0.0
+    py = 0.0
+    for j in range(scratch.shape[0]):
+        dx = scratch[i, S_TX] - scratch[j, S_TX]
+        dy = scratch[i, S_TY] - scratch[j, S_TY]
+        d2 = dx * dx + dy * dy
+        if j != i and d2 < reach:
+            den = max(d2 - small, 1e-3 * (big - small))
+            coef = 4.0 * (big - d2) * (big - small) / den**3
+            px += coef * dx
+            py += coef * dy
+    cs, sn, gain = math.cos(p[P_SWIRL, b, i]), math.sin(p[P_SWIRL, b, i]), p[P_GAIN, b, i]
+    rx = gain * (cs * px - sn * py)
+    ry = gain * (sn * px + cs * py)
+    norm = math.hypot(rx, ry)
+    if norm > p[P_MAX_RATE, b, i]:
+        scale = p[P_MAX_RATE, b, i] / norm
+        rx *= scale
+        ry *= scale
+    return rx, ry
+
+
+@numba.njit(cache=True)
+def cbf_filter(scratch, i, p, b, ax, ay):
+    """Robot i's desired α̇ through the CBF filter (:func:`carform_mj.control.cbf_filter`); the
+    constraint rows go in ``scratch[:, S_CBF : S_CBF + 3]``."""
+    small, reach = p[P_SAFETY, b, i] ** 2, p[P_REACH, b, i] ** 2
+    m = 0
+    for j in range(scratch.shape[0]):
+        dx = scratch[i, S_TX] - scratch[j, S_TX]
+        dy = scratch[i, S_TY] - scratch[j, S_TY]
+        d2 = dx * dx + dy * dy
+        if j != i and d2 < reach:
+            scratch[m, S_CBF] = 2.0 * dx
+            scratch[m, S_CBF + 1] = 2.0 * dy
+            scratch[m, S_CBF + 2] = -0.5 * p[P_CBF_RATE, b, i] * (d2 - small)
+            m += 1
+    if m == 0:
+        return ax, ay
+    return qp2(ax, ay, scratch[:m, S_CBF : S_CBF + 3])
+
+
+@numba.njit(cache=True)
+def law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leader, ff_paper, net, av, vu):
+    """Limited inputs ``vu`` ``(N, 2)`` of the N robots of batch entry ``b`` (the law of control.py).
+
+    ``scratch`` ``(N, SCRATCH)`` holds each robot's α as it measures it, cos/sin of its fed-back β
+    and of its measured θ, and its true α (what the others sense, for the avoidance field); m, ṁ
+    are ``m_tab[bm, tm]``, ``md_tab[bm, tm]``; ``p`` is the ``(NUM_PARAMS, B, N)`` parameter table
+    of :func:`param_table`. Robot i reads its own row, the rows of its CSR neighbour block, if it is
+    the leader m(t), and with avoidance on the α of every robot within its reach (sensed).
+    ``net``: ``None`` (the neighbours' current α) or a :class:`NetView`: the
+    neighbours' α are then the values last received over each edge, ``recv[b, q]``, and edges with
+    ``on[b, q]`` false drop out (:class:`carform_mj.network.Channel`); the caller puts robot i's
+    own α as its law sees it in ``scratch[i, S_AX : S_AY + 1]`` (:func:`measure_noisy`). ``av``:
+    ``None`` (no robot has avoidance) or anything else (the field and filter of the rows
+    ``P_RADIUS`` … ``P_CBF_RATE``).
+    Both are ``None`` on the plain path so that numba compiles it without those branches (it
+    prunes ``is None`` tests of ``None``-typed arguments): the paper's law costs what it did.
+
+    Everything is indexed element by element: an array view in this inner loop costs more
+    reference counting than the arithmetic.
+    """
+    for i in range(scratch.shape[0]):
+        l3, e, vmax, umax, k = p[P_L3, b, i], p[P_E, b, i], p[P_V_MAX, b, i], p[P_U_MAX, b, i], p[P_K, b, i]
+        gx = 0.0
+        gy = 0.0
+        for q in range(indptr[i], indptr[i + 1]):
+            j = nbr[q]
+            if net is not None:  # what robot i last received over edge q (network.Channel), if in use
+                if not net.on[b, q]:
+                    continue
+                ajx, ajy = net.recv[b, q, 0], net.recv[b, q, 1]
+            else:
+                ajx, ajy = scratch[j, S_AX], scratch[j, S_AY]
+            gx += scratch[i, S_AX] - ajx - off[b, q, 0]
+            gy += scratch[i, S_AY] - ajy - off[b, q, 1]
+        ax = -k * gx
+        ay = -k * gy
+        if marching:
+            if i == leader:
+                ax -= k * (scratch[i, S_AX] - m_tab[bm, tm, 0])
+                ay -= k * (scratch[i, S_AY] - m_tab[bm, tm, 1])
+            ff = -0.5 * k if ff_paper else 1.0
+            ax += ff * md_tab[bm, tm, 0]
+            ay += ff * md_tab[bm, tm, 1]
+        if av is not None:  # avoidance of every sensed robot: the field, then the CBF filter
+            if p[P_GAIN, b, i] > 0.0:
+                rx, ry = avoidance_field(scratch, i, p, b)
+                ax += rx
+                ay += ry
+            if p[P_CBF_RATE, b, i] > 0.0:
+                ax, ay = cbf_filter(scratch, i, p, b, ax, ay)
+        cb, sb, ct, st = scratch[i, S_CB], scratch[i, S_SB], scratch[i, S_CT], scratch[i, S_ST]
+        c, s = ct * cb - st * sb, st * cb + ct * sb  # cos, sin of θ + β
+        # (v, u) = A⁻¹(θ, β)·α̇ in closed form (det A = e·l3), then the actuator limits.
+        v = (c * ax + s * ay) / l3
+        u = (-(l3 * s + e * sb * c) * ax + (l3 * c - e * sb * s) * ay) / (e * l3)
+        vu[i, 0] = min(max(v, -vmax), vmax)
+        vu[i, 1] = min(max(u, -umax), umax)
+
+
+@numba.njit(cache=True)
+def measure_noisy(scratch, i, x, y, theta, noise, net, b):
+    """Robot i's own measurement with pose error ``noise`` (x, y, θ): α becomes
+    ``(p + n_xy) + R(n_θ)·(α − p)`` and the heading ``θ + n_θ`` (network.py), with α its own α of
+    ``own_delay`` earlier when ``net`` has one. The true α stays in ``S_TX``, ``S_TY``."""
+    c, s = math.cos(noise[2]), math.sin(noise[2])
+    ax, ay = scratch[i, S_TX], scratch[i, S_TY]
+    if net.use_own:
+        ax, ay = net.own[b, i, 0], net.own[b, i, 1]
+    dx, dy = ax - x, ay - y
+    scratch[i, S_AX] = x + noise[0] + c * dx - s * dy
+    scratch[i, S_AY] = y + noise[1] + s * dx + c * dy
+    scratch[i, S_CT] = math.cos(theta + noise[2])
+    scratch[i, S_ST] = math.sin(theta + noise[2])
+
+
+@numba.njit(cache=True)
+def closed_loop_rates(state, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leader, internal,
+                      ff_paper, net, av, noise, scratch, rate, vu):  # fmt: skip
+    """Closed-loop rates ``rate`` ``(N, 4)`` and inputs ``vu`` of batch entry ``b`` at one RK stage.
+
+    ``state`` ``(N, 4)`` is (x, y, θ, β_state). Four trigonometric calls per robot (cos/sin of θ
+    and of the fed-back β; θ+β by the addition formulas) keep this at tens of nanoseconds.
+    """
+    n = state.shape[0]
+    # Every robot's own α: what it broadcasts to its neighbours.
+    for i in range(n):
+        l3, e, lim = p[P_L3, b, i], p[P_E, b, i], p[P_STEER_LIMIT, b, i]
+        beta_fb = state[i, 3] if internal else min(max(state[i, 3], -lim), lim)
+        ct, st = math.cos(state[i, 2]), math.sin(state[i, 2])
+        cb, sb = math.cos(beta_fb), math.sin(beta_fb)
+        scratch[i, S_AX], scratch[i, S_AY] = alpha_point(state[i, 0], state[i, 1], ct, st, cb, sb, l3, e)
+        scratch[i, S_CB] = cb
+        scratch[i, S_SB] = sb
+        scratch[i, S_CT] = ct
+        scratch[i, S_ST] = st
+        if net is not None or av is not None:  # the true α, which the others sense
+            scratch[i, S_TX] = scratch[i, S_AX]
+            scratch[i, S_TY] = scratch[i, S_AY]
+        if net is not None:
+            measure_noisy(scratch, i, state[i, 0], state[i, 1], state[i, 2], noise[b, i], net, b)
+    law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leader, ff_paper, net, av, vu)
+    # The car moves with the physical angle sat(β_state): eq. (2), and the anti-windup (19).
+    for i in range(n):
+        l3, lim, ks = p[P_L3, b, i], p[P_STEER_LIMIT, b, i], p[P_KS, b, i]
+        cb, sb, ct, st = scratch[i, S_CB], scratch[i, S_SB], scratch[i, S_CT], scratch[i, S_ST]
+        if net is not None:  # the law saw the measured heading; the car turns with its true one
+            ct, st = math.cos(state[i, 2]), math.sin(state[i, 2])
+        beta_state = state[i, 3]
+        beta = min(max(beta_state, -lim), lim)
+        if internal:
+            cb, sb = math.cos(beta), math.sin(beta)
+        v = vu[i, 0]
+        speed = l3 * cb * v
+        rate[i, 0] = speed * ct
+        rate[i, 1] = speed * st
+        rate[i, 2] = sb * v
+        rate[i, 3] = vu[i, 1] - ks * (beta_state - beta)
+
+
+@numba.njit(cache=True)
+def control_step(b, pose, alpha, state, m_tab, md_tab, bm, tm, p, indptr, nbr, off, marching, leader,
+                 internal, ff_paper, net, av, noise, dt, scratch, vu, held, target):  # fmt: skip
+    """One control period of batch entry ``b`` on a measured state: THE control step.
+
+    The physics backend (one simulation or a batch, :func:`physics_control_step`) and
+    :class:`CompiledLaw` (the dm-control ``PaperController``) run exactly this; the kinematic
+    backend runs the same :func:`law` inside :func:`closed_loop_rates`, where RK4 integrates the
+    anti-windup state instead of this explicit-Euler step.
+
+    Args:
+        b: the batch entry.
+        pose: ``(B, N, 4)`` measured (x, y, θ, β) with the physical β [m, m, rad, rad].
+        alpha: ``(B, N, 2)`` measured α [m] (a MuJoCo site, or eq. 6 of the fed-back pose).
+        state: ``(B, N)`` anti-windup steering states β of eq. (19) [rad]; row ``b`` is advanced by
+            one explicit-Euler step over ``dt`` in place.
+        m_tab, md_tab: m(t), ṁ(t) tables; the law reads ``m_tab[bm, tm]``, ``md_tab[bm, tm]``.
+        p: ``(NUM_PARAMS, B, N)`` parameter table (:func:`param_table`, rows ``P_*``).
+        indptr, nbr, off: the graph in CSR form by receiving robot, and ``(B, E, 2)`` offsets.
+        marching, leader, internal, ff_paper: mode, leader (0-based), steering feedback
+            ``"internal"``, paper-literal feedforward.
+        net: ``None``, or the channel's :class:`NetView`; ``noise``: ``(B, N, 3)`` own-pose noise.
+        av: ``None`` (no avoidance: the branch is compiled out) or the table ``p``.
+        dt: the control period [s].
+        scratch: ``(N, SCRATCH)`` work array.
+        vu: ``(B, N, 2)`` out: the limited inputs (v [1/s], u [rad/s]) of entry ``b``.
+        held: ``(B, N)`` out: the state the command was computed from.
+        target: ``(B, N)`` out: ``sat`` of the new state, the steering servo's target [rad].
+    """
+    n = pose.shape[1]
+    for i in range(n):
+        beta_fb = state[b, i] if internal else pose[b, i, 3]
+        scratch[i, S_AX] = alpha[b, i, 0]
+        scratch[i, S_AY] = alpha[b, i, 1]
+        scratch[i, S_CB] = math.cos(beta_fb)
+        scratch[i, S_SB] = math.sin(beta_fb)
+        scratch[i, S_CT] = math.cos(pose[b, i, 2])
+        scratch[i, S_ST] = math.sin(pose[b, i, 2])
+        scratch[i, S_TX] = alpha[b, i, 0]
+        scratch[i, S_TY] = alpha[b, i, 1]
+        if net is not None:
+            measure_noisy(scratch, i, pose[b, i, 0], pose[b, i, 1], pose[b, i, 2], noise[b, i], net, b)
+    law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leader, ff_paper, net, av, vu[b])
+    for i in range(n):
+        lim, ks = p[P_STEER_LIMIT, b, i], p[P_KS, b, i]
+        s = state[b, i]
+        held[b, i] = s
+        s_new = s + dt * (vu[b, i, 1] - ks * (s - min(max(s, -lim), lim)))
+        state[b, i] = s_new
+        target[b, i] = min(max(s_new, -lim), lim)
+
+
+@numba.njit(cache=True)
+def control_steps(active, pose, alpha, state, m_tab, md_tab, tm, p, indptr, nbr, off, marching, leader,
+                  internal, ff_paper, net, av, noise, dt, scratch, vu, held, target):  # fmt: skip
+    """:func:`control_step` of every active entry ``b``, each with its own m(t) row ``m_tab[b, tm]``."""
+    for b in range(pose.shape[0]):
+        if active[b]:
+            control_step(b, pose, alpha, state, m_tab, md_tab, b, tm, p, indptr, nbr, off, marching, leader,
+                         internal, ff_paper, net, av, noise, dt, scratch, vu, held, target)  # fmt: skip
+
+
+@numba.njit(cache=True)
+def rk4_entry(
+    b, state, step0, nsteps, h, every, m_tab, md_tab, p, indptr, nbr, off,
+    marching, leader, internal, ff_paper, net, av, noise, out_state, out_vu,
+):  # fmt: skip
+    """Advance batch entry ``b`` ``nsteps`` RK4 steps in place, recording every ``every`` steps.
+
+    ``m_tab``/``md_tab`` hold m and ṁ at the half-step grid of this segment, ``(Bm, 2·nsteps+1, 2)``
+    with ``Bm`` 1 (shared trajectory) or B. A step with global index s is recorded (state and the
+    inputs of its first stage) at row ``s // every`` when ``s % every == 0``; ``nsteps = 0`` only
+    records the current state. Each entry has its own scratch, so entries may run in parallel.
+    """
+    n = state.shape[1]
+    k1 = np.empty((n, 4))
+    k2 = np.empty((n, 4))
+    k3 = np.empty((n, 4))
+    k4 = np.empty((n, 4))
+    tmp = np.empty((n, 4))
+    vu = np.empty((n, 2))
+    vu_tmp = np.empty((n, 2))
+    scratch = np.empty((n, SCRATCH))
+    bm = b if m_tab.shape[0] > 1 else 0
+    x = state[b]
+    for s in range(max(nsteps, 1)):
+        g = step0 + s
+        closed_loop_rates(x, m_tab, md_tab, bm, 2 * s, p, b, indptr, nbr, off,
+               marching, leader, internal, ff_paper, net, av, noise, scratch, k1, vu)  # fmt: skip
+        if g % every == 0:
+            out_state[b, g // every] = x
+            out_vu[b, g // every] = vu
+        if nsteps == 0:
+            break
+        for i in range(n):
+            for d in range(4):
+                tmp[i, d] = x[i, d] + 0.5 * h * k1[i, d]
+        closed_loop_rates(tmp, m_tab, md_tab, bm, 2 * s + 1, p, b, indptr, nbr, off,
+               marching, leader, internal, ff_paper, net, av, noise, scratch, k2, vu_tmp)  # fmt: skip
+        for i in range(n):
+            for d in range(4):
+                tmp[i, d] = x[i, d] + 0.5 * h * k2[i, d]
+        closed_loop_rates(tmp, m_tab, md_tab, bm, 2 * s + 1, p, b, indptr, nbr, off,
+               marching, leader, internal, ff_paper, net, av, noise, scratch, k3, vu_tmp)  # fmt: skip
+        for i in range(n):
+            for d in range(4):
+                tmp[i, d] = x[i, d] + h * k3[i, d]
+        closed_loop_rates(tmp, m_tab, md_tab, bm, 2 * s + 2, p, b, indptr, nbr, off,
+               marching, leader, internal, ff_paper, net, av, noise, scratch, k4, vu_tmp)  # fmt: skip
+        for i in range(n):
+            for d in range(4):
+                x[i, d] += h / 6.0 * (k1[i, d] + 2.0 * k2[i, d] + 2.0 * k3[i, d] + k4[i, d])
+
+
+@numba.njit(cache=True)
+def alphas_now(state, p, internal, out):
+    """Every robot's α ``(B, N, 2)`` at ``state`` ``(B, N, 4)``, as :func:`closed_loop_rates` computes it for
+    the law (the physical β ``sat(β_state)``, or the state itself with ``internal``)."""
+    for b in range(state.shape[0]):
+        for i in range(state.shape[1]):
+            l3, e, lim = p[P_L3, b, i], p[P_E, b, i], p[P_STEER_LIMIT, b, i]
+            beta = state[b, i, 3] if internal else min(max(state[b, i, 3], -lim), lim)
+            ct, st = math.cos(state[b, i, 2]), math.sin(state[b, i, 2])
+            cb, sb = math.cos(beta), math.sin(beta)
+            out[b, i, 0], out[b, i, 1] = alpha_point(state[b, i, 0], state[b, i, 1], ct, st, cb, sb, l3, e)
+
+
+@numba.njit(cache=True)
+def rk4_segment(state, step0, nsteps, h, every, m_tab, md_tab, p, indptr, nbr, off,
+                 marching, leader, internal, ff_paper, net, av, noise, out_state, out_vu):  # fmt: skip
+    """:func:`rk4_entry` for every batch entry, one after the other."""
+    for b in range(state.shape[0]):
+        rk4_entry(b, state, step0, nsteps, h, every, m_tab, md_tab, p, indptr, nbr, off,
+                   marching, leader, internal, ff_paper, net, av, noise, out_state, out_vu)  # fmt: skip
+
+
+@numba.njit(cache=True, parallel=True)
+def rk4_segment_parallel(state, step0, nsteps, h, every, m_tab, md_tab, p, indptr, nbr, off,
+                          marching, leader, internal, ff_paper, net, av, noise, out_state,
+                          out_vu):  # fmt: skip
+    """:func:`rk4_entry` for every batch entry on numba's thread pool. The entries share nothing
+    but read-only inputs, so the result is bitwise that of :func:`rk4_segment` at any thread count."""
+    for j in numba.prange(state.shape[0]):
+        b = np.int64(j)  # prange's index is unsigned; mixed with int64 it would widen to float
+        rk4_entry(b, state, step0, nsteps, h, every, m_tab, md_tab, p, indptr, nbr, off,
+                   marching, leader, internal, ff_paper, net, av, noise, out_state, out_vu)  # fmt: skip
+
+
+@numba.njit(cache=True)
+def ackermann_beta(left, right, l1, l3):
+    """Scalar :func:`carform_mj.kinematics.ackermann_beta` for the compiled loops below."""
+    from_left = math.atan2(l3 * math.sin(left), l3 * math.cos(left) + l1 * math.sin(left))
+    from_right = math.atan2(l3 * math.sin(right), l3 * math.cos(right) - l1 * math.sin(right))
+    return 0.5 * (from_left + from_right)
+
+
+@numba.njit(cache=True)
+def poses_from_qpos(qpos, free_qpos, steer_qpos, l1, l3, ackermann, out):
+    """The body of :func:`pose_from_qpos` for ``(M, nq)`` states, compiled: the control loop reads
+    the pose every period, where numpy's per-call overhead rivalled the MuJoCo steps."""
+    for m in range(qpos.shape[0]):
+        for i in range(free_qpos.shape[0]):
+            a = free_qpos[i]
+            w, qx, qy, qz = qpos[m, a + 3], qpos[m, a + 4], qpos[m, a + 5], qpos[m, a + 6]
+            out[m, i, 0] = qpos[m, a]
+            out[m, i, 1] = qpos[m, a + 1]
+            # Yaw of the quaternion; this form is exact for any norm, not only for unit quaternions.
+            out[m, i, 2] = math.atan2(2 * (w * qz + qx * qy), w * w + qx * qx - qy * qy - qz * qz)
+            if ackermann:
+                out[m, i, 3] = ackermann_beta(
+                    qpos[m, steer_qpos[i, 0]], qpos[m, steer_qpos[i, 1]], l1[i], l3[i]
+                )
+            else:
+                out[m, i, 3] = qpos[m, steer_qpos[i, 0]]
+
+
+@numba.njit(cache=True)
+def alphas_from_qpos_many(qpos, free_qpos, l3, e, ackermann, pose, out):
+    for m in range(qpos.shape[0]):
+        alphas_from_qpos(qpos[m], free_qpos, l3, e, ackermann, pose[m], out[m])
+
+
+@numba.njit(cache=True)
+def alphas_from_qpos(qpos, free_qpos, l3, e, ackermann, pose, out):
+    """The body of :func:`alpha_from_qpos` for one state ``qpos`` (nq,) with its ``pose`` (N, 4)."""
+    for i in range(free_qpos.shape[0]):
+        a = free_qpos[i]
+        w, qx, qy, qz = qpos[a + 3], qpos[a + 4], qpos[a + 5], qpos[a + 6]
+        # MuJoCo normalizes the free joint's quaternion before using it; so does this.
+        norm = math.sqrt(w * w + qx * qx + qy * qy + qz * qz)
+        w, qx, qy, qz = w / norm, qx / norm, qy / norm, qz / norm
+        r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
+        r01 = 2.0 * (qx * qy - w * qz)
+        r10 = 2.0 * (qx * qy + w * qz)
+        r11 = 1.0 - 2.0 * (qx * qx + qz * qz)
+        if ackermann:
+            vx, vy = l3[i], 0.0
+        else:
+            beta = pose[i, 3]
+            vx, vy = l3[i] + e[i] * math.cos(beta), e[i] * math.sin(beta)
+        out[i, 0] = qpos[a] + r00 * vx + r01 * vy
+        out[i, 1] = qpos[a + 1] + r10 * vx + r11 * vy
+        if ackermann:
+            heading = pose[i, 2] + pose[i, 3]
+            out[i, 0] += e[i] * math.cos(heading)
+            out[i, 1] += e[i] * math.sin(heading)
+
+
+@numba.njit(cache=True)
+def servo_targets(v, beta_cmd, dt, ctrl, qpos, steer_actuator, steer_qpos, wheel_actuator, wheel_xy,
+                   wheel_steer, driven, l1, l3, r, steer_limit, max_steer_rate, max_wheel_speed, ackermann,
+                   applied):  # fmt: skip
+    """The body of :func:`apply_inputs`, compiled: it runs every control period, and on a few robots
+    numpy's per-call overhead was as large as the MuJoCo steps between two periods.
+
+    The Ackermann relations are those of :func:`carform_mj.kinematics.ackermann_angles` and
+    :func:`~carform_mj.kinematics.ackermann_beta`, written for scalars (tested equal).
+    """
+    for i in range(v.shape[0]):
+        target = min(max(beta_cmd[i], -steer_limit[i]), steer_limit[i])
+        if math.isfinite(max_steer_rate[i]):
+            if ackermann:
+                previous = ackermann_beta(
+                    ctrl[steer_actuator[i, 0]], ctrl[steer_actuator[i, 1]], l1[i], l3[i]
+                )
+            else:
+                previous = ctrl[steer_actuator[i, 0]]
+            step = max_steer_rate[i] * dt
+            target = previous + min(max(target - previous, -step), step)
+        if ackermann:
+            s, c = math.sin(target), math.cos(target)
+            ctrl[steer_actuator[i, 0]] = math.atan2(l3[i] * s, l3[i] * c - l1[i] * s)
+            ctrl[steer_actuator[i, 1]] = math.atan2(l3[i] * s, l3[i] * c + l1[i] * s)
+            beta = ackermann_beta(qpos[steer_qpos[i, 0]], qpos[steer_qpos[i, 1]], l1[i], l3[i])
+        else:
+            ctrl[steer_actuator[i, 0]] = target
+            beta = qpos[steer_qpos[i, 0]]
+        # No-slip rate per unit v of every wheel (see wheel_rates), and the fastest driven one.
+        sb, cb = math.sin(beta), math.cos(beta)
+        peak = 0.0
+        nw = wheel_actuator.shape[1]
+        rates = np.empty(nw)
+        for w in range(nw):
+            px, py = wheel_xy[i, w, 0], wheel_xy[i, w, 1]
+            vx = l3[i] * cb - py * sb
+            vy = px * sb
+            delta = qpos[steer_qpos[i, wheel_steer[w]]] if wheel_steer[w] >= 0 else 0.0
+            rates[w] = (vx * math.cos(delta) + vy * math.sin(delta)) / r[i]
+            if driven[i, w]:
+                peak = max(peak, abs(rates[w]))
+        vi = v[i]
+        if peak * abs(vi) > max_wheel_speed[i]:
+            vi *= max_wheel_speed[i] / (peak * abs(vi))
+        for w in range(nw):
+            ctrl[wheel_actuator[i, w]] = rates[w] * vi
+        applied[i, 0] = vi
+        applied[i, 1] = target
+
+
+@numba.njit(cache=True)
+def measure_qpos(active, qpos, state, internal, free_qpos, steer_qpos, l1, l3, e, ackermann, pose, alpha):
+    """Pose ``(B, N, 4)`` and α ``(B, N, 2)`` of every active simulation from ``qpos[b]`` alone:
+    :func:`carform_mj.world.pose_from_qpos` and :func:`carform_mj.world.alpha_from_qpos` (with
+    ``internal``, α is the point of the pose with the anti-windup state as β)."""
+    n = free_qpos.shape[0]
+    for b in range(qpos.shape[0]):
+        if not active[b]:
+            continue
+        poses_from_qpos(qpos[b : b + 1], free_qpos, steer_qpos, l1[b], l3[b], ackermann, pose[b : b + 1])
+        if internal:  # α is then the point of the fed-back pose, not the site
+            for i in range(n):
+                th, s = pose[b, i, 2], state[b, i]
+                alpha[b, i, 0], alpha[b, i, 1] = alpha_point(pose[b, i, 0], pose[b, i, 1], math.cos(th),
+                                                             math.sin(th), math.cos(s), math.sin(s), l3[b, i],
+                                                             e[b, i])  # fmt: skip
+        else:
+            alphas_from_qpos(qpos[b], free_qpos, l3[b], e[b], ackermann, pose[b], alpha[b])
+
+
+@numba.njit(cache=True)
+def physics_control_step(active, qpos, ctrl, state, held, m_tab, md_tab, tk, p, indptr, nbr, off, marching,
+                         leader, internal, ff_paper, net, av, noise, measured, dt, free_qpos, steer_qpos,
+                         steer_actuator, wheel_actuator, wheel_steer, wheel_xy, driven, l1, l3, e, r,
+                         steer_limit, max_steer_rate, max_wheel_speed, ackermann, scratch, applied, pose,
+                         alpha, vu, target):  # fmt: skip
+    """One control period of every active simulation ``b``: the whole controller, compiled.
+
+    From ``qpos[b]`` (nq,) alone: the measured pose (:func:`carform_mj.world.pose_from_qpos`) and α
+    (:func:`carform_mj.world.alpha_from_qpos`, or with ``internal`` the point of the pose with the
+    anti-windup state as β), the law (:func:`control_step`) with m, ṁ =
+    ``m_tab[b, tk]``, ``md_tab[b, tk]``, one explicit-Euler step of eq. (19) over ``dt`` (the
+    anti-windup ``state`` (B, N) is updated in place, ``held`` keeps the state the command was
+    computed from), and the servo targets written to ``ctrl[b]``
+    (:func:`carform_mj.world.apply_inputs`). Outputs: ``vu`` (B, N, 2) with the applied v,
+    ``target`` (B, N) the applied steering target. One body for one simulation and for a batch,
+    which is why the two agree bit for bit.
+    """
+    n = free_qpos.shape[0]
+    if not measured:
+        measure_qpos(active, qpos, state, internal, free_qpos, steer_qpos, l1, l3, e, ackermann, pose, alpha)
+    for b in range(qpos.shape[0]):
+        if not active[b]:
+            continue
+        control_step(b, pose, alpha, state, m_tab, md_tab, b, tk, p, indptr, nbr, off, marching, leader,
+                     internal, ff_paper, net, av, noise, dt, scratch, vu, held, target)  # fmt: skip
+        servo_targets(vu[b, :, 0], target[b], dt, ctrl[b], qpos[b], steer_actuator, steer_qpos,
+                      wheel_actuator, wheel_xy[b], wheel_steer, driven[b], l1[b], l3[b], r[b], steer_limit[b],
+                      max_steer_rate[b], max_wheel_speed[b], ackermann, applied)  # fmt: skip
+        for i in range(n):
+            vu[b, i, 0] = applied[i, 0]
+            target[b, i] = applied[i, 1]
+
+
+@numba.njit(cache=True)
+def chassis_near(qpos, active, free_qpos, reach, out):
+    """``out[b]``: whether two chassis of simulation ``b`` are within ``reach[b, i] + reach[b, j]``
+    of each other (their rear-axle origins; ``reach`` includes the slack of one step's motion)."""
+    n = free_qpos.shape[0]
+    for b in range(qpos.shape[0]):
+        out[b] = False
+        if not active[b]:
+            continue
+        for i in range(n):
+            xi, yi = qpos[b, free_qpos[i]], qpos[b, free_qpos[i] + 1]
+            for j in range(i + 1, n):
+                dx, dy = qpos[b, free_qpos[j]] - xi, qpos[b, free_qpos[j] + 1] - yi
+                limit = reach[b, i] + reach[b, j]
+                if dx * dx + dy * dy < limit * limit:
+                    out[b] = True
+                    break
+            if out[b]:
+                break
+
+
+@numba.njit(cache=True)
+def contact_forces(geom, efc_address, efc_force, geom_slot, chassis_robot, out):
+    """Sum each wheel's contact normal forces into ``out`` (flat robot·wheel slots) and return the
+    number of chassis–chassis contacts between two different cars (crashes).
+
+    With elliptic cones the first constraint row of a contact is its normal force; a contact with
+    address −1 is excluded from the solver. Compiled: it runs every sample.
+    """
+    out[:] = 0.0
+    crashes = 0
+    for c in range(geom.shape[0]):
+        a, b = geom[c, 0], geom[c, 1]
+        slot = max(geom_slot[a], geom_slot[b])
+        if slot >= 0 and efc_address[c] >= 0:
+            out[slot] += efc_force[efc_address[c]]
+        elif chassis_robot[a] >= 0 and chassis_robot[b] >= 0 and chassis_robot[a] != chassis_robot[b]:
+            crashes += 1
+    return crashes
+
+
+@numba.njit(cache=True)
+def _segment_distance(px, py, ax, ay, bx, by):
+    dx, dy = bx - ax, by - ay
+    length2 = dx * dx + dy * dy
+    s = 0.0 if length2 == 0.0 else min(max(((px - ax) * dx + (py - ay) * dy) / length2, 0.0), 1.0)
+    ex, ey = px - ax - s * dx, py - ay - s * dy
+    return math.sqrt(ex * ex + ey * ey)
+
+
+@numba.njit(cache=True)
+def _separated(a, b):
+    """Whether convex quadrilaterals ``a`` and ``b`` (4, 2) have a separating edge normal."""
+    for poly, other in ((a, b), (b, a)):
+        for k in range(4):
+            nx, ny = poly[(k + 1) % 4, 1] - poly[k, 1], poly[k, 0] - poly[(k + 1) % 4, 0]
+            lo_p = hi_p = poly[0, 0] * nx + poly[0, 1] * ny
+            for m in range(1, 4):
+                v = poly[m, 0] * nx + poly[m, 1] * ny
+                lo_p, hi_p = min(lo_p, v), max(hi_p, v)
+            lo_o = hi_o = other[0, 0] * nx + other[0, 1] * ny
+            for m in range(1, 4):
+                v = other[m, 0] * nx + other[m, 1] * ny
+                lo_o, hi_o = min(lo_o, v), max(hi_o, v)
+            if hi_o < lo_p or hi_p < lo_o:
+                return True
+    return False
+
+
+@numba.njit(cache=True)
+def quad_distance(a, b):
+    """Distance between convex quadrilaterals ``a``, ``b`` (4, 2): 0 if they overlap, else the
+    smallest corner-to-edge distance."""
+    if not _separated(a, b):
+        return 0.0
+    d = np.inf
+    for poly, other in ((a, b), (b, a)):
+        for m in range(4):
+            for k in range(4):
+                q = (k + 1) % 4
+                d = min(d, _segment_distance(poly[m, 0], poly[m, 1], other[k, 0], other[k, 1], other[q, 0],
+                                             other[q, 1]))  # fmt: skip
+    return d
+
+
+@numba.njit(cache=True)
+def chassis_distance(corners, centre, radius, dist, pair):
+    n = corners.shape[1]
+    for t in range(corners.shape[0]):
+        best = np.inf
+        for i in range(n):
+            for j in range(i + 1, n):
+                dx, dy = centre[t, i, 0] - centre[t, j, 0], centre[t, i, 1] - centre[t, j, 1]
+                if math.sqrt(dx * dx + dy * dy) - radius[i] - radius[j] >= best:
+                    continue
+                d = quad_distance(corners[t, i], corners[t, j])
+                if d < best:
+                    best = d
+                    pair[t, 0], pair[t, 1] = i, j
+        dist[t] = best
+
+
+class CompiledLaw:
+    """:meth:`carform_mj.control.Controller.command` compiled: :func:`control_step` for a control loop.
+
+    The same law as the numpy reference (tested to 1e-12 over every combination of mode, steering
+    feedback, feedforward, limits and avoidance). One call costs microseconds instead of the
+    reference's hundreds, which matters where the law runs every control period.
+
+    Args:
+        controller: the law.
+        batch: evaluate it on this many states at once (B): ``PaperController`` passes each
+            robot's own view of the group as one batch entry.
+    """
+
+    def __init__(self, controller: Controller, *, batch: int = 1) -> None:
+        self.controller = controller
+        self.batch = int(batch)
+        n, g = controller.num_robots, controller.graph
+        self._p = np.ascontiguousarray(np.repeat(param_table([controller]), self.batch, axis=1))
+        self._av = None if controller.avoidance is None else self._p  # None compiles the branch out
+        self._indptr = np.ascontiguousarray(g.indptr, dtype=np.int64)
+        self._nbr = np.ascontiguousarray(g.edges[:, 0], dtype=np.int64)
+        self._off = np.ascontiguousarray(np.broadcast_to(g.offsets, (self.batch, *g.offsets.shape)))
+        c = controller
+        self._flags = (
+            c.mode == "marching",
+            c.leader,
+            c.steer_feedback == "internal",
+            c.feedforward == "paper",
+        )
+        self._active = np.ones(self.batch, dtype=np.bool_)
+        self._scratch = np.empty((n, SCRATCH))
+
+    def command(
+        self, pose: np.ndarray, steer_state: np.ndarray, m: np.ndarray, m_dot: np.ndarray, alpha: np.ndarray
+    ) -> np.ndarray:
+        """Limited inputs ``([B,] N, 2)`` (v [1/s], u [rad/s]) from the measured pose ``([B,] N, 4)``,
+        anti-windup state ``([B,] N)``, m, ṁ ``([B,] 2)`` [m, m/s] and α ``([B,] N, 2)`` [m]."""
+        return self.step(pose, steer_state, m, m_dot, alpha, 0.0)[0]
+
+    def step(
+        self,
+        pose: np.ndarray,
+        steer_state: np.ndarray,
+        m: np.ndarray,
+        m_dot: np.ndarray,
+        alpha: np.ndarray,
+        dt: float,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One control period: the inputs ``([B,] N, 2)``, the anti-windup state after ``dt``
+        (explicit Euler of eq. 19, as :func:`carform_mj.control.steer_state_rate`) and the servo
+        target ``sat`` of it, both ``([B,] N)``. Shapes as in :meth:`command`."""
+        n, nb = self._scratch.shape[0], self.batch
+        single = np.ndim(pose) == 2
+        pose = np.ascontiguousarray(np.broadcast_to(pose, (nb, n, 4)), dtype=np.float64)
+        alpha = np.ascontiguousarray(np.broadcast_to(alpha, (nb, n, 2)), dtype=np.float64)
+        state = np.array(np.broadcast_to(steer_state, (nb, n)), dtype=np.float64)
+        m_tab = np.ascontiguousarray(np.broadcast_to(m, (nb, 2)), dtype=np.float64)[:, None]
+        md_tab = np.ascontiguousarray(np.broadcast_to(m_dot, (nb, 2)), dtype=np.float64)[:, None]
+        vu, held, target = np.empty((nb, n, 2)), np.empty((nb, n)), np.empty((nb, n))
+        marching, leader, internal, ff_paper = self._flags
+        graph = (self._indptr, self._nbr, self._off)
+        control_steps(self._active, pose, alpha, state, m_tab, md_tab, 0, self._p, *graph, marching, leader,
+                      internal, ff_paper, None, self._av, None, dt, self._scratch, vu, held,
+                      target)  # fmt: skip
+        if single:
+            return vu[0], state[0], target[0]
+        return vu, state, target

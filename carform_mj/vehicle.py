@@ -1,0 +1,141 @@
+"""One robot's geometry and actuator limits: the one type of the scenario, the laws and the MuJoCo world.
+
+A scenario's ``[vehicle]`` table (overridable per ``[[robots]]`` entry) parses into a
+:class:`Vehicle`; the kinematic backend reads its geometry and limits, and
+:mod:`carform_mj.world` builds the MuJoCo robot from the same object. Pure Python: importing it
+does not import MuJoCo.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
+from typing import Any
+
+from carform_mj import _config as cfg
+
+MODELS = ("tricycle", "ackermann")
+DRIVES = ("front", "rear")
+NATIVE_DRIVE = {"tricycle": "front", "ackermann": "rear"}
+"""The drive each robot file is written with: the paper's type (1,1) robot is driven by its
+steered wheel, whose rate l3·v/r does not depend on β; the car has a driven rear axle."""
+
+DEFAULT_WHEEL_RADIUS = 0.35  # [m]
+DEFAULT_WHEEL_TORQUE = 400.0  # [N·m], the models' servo forcerange (models/README.md)
+MODEL_WHEEL_SPEED = 40.0
+"""[rad/s] the robot files' wheel-servo ctrlrange: the wheel-speed limit of a robot without
+``max_speed`` (14 m/s at the default 0.35 m wheel; models/README.md)."""
+
+KEYS = ("model", "l1", "l3", "e", "wheel_radius", "steer_limit", "max_speed", "max_steer_rate",
+        "max_wheel_torque", "drive")  # fmt: skip
+_OPTIONAL = ("steer_limit", "max_speed", "max_steer_rate")  # None means no limit
+
+
+@dataclass(frozen=True)
+class Vehicle:
+    """Geometry and limits of one robot.
+
+    Attributes:
+        model: ``"tricycle"`` (the paper's (1,1) robot: one steered front wheel) or
+            ``"ackermann"`` (two steered front wheels).
+        l1: half the rear track [m] (also half the front track of the Ackermann car).
+        l3: wheelbase, rear axle to front wheel [m].
+        e: distance of the control point α ahead of the front wheel, along its heading [m];
+            non-zero (det A = e·l3, eq. 10).
+        wheel_radius: wheel radius r [m].
+        steer_limit: b* [rad], the steering range |β| ≤ b*, in (0, π/2); ``None`` for no limit.
+        max_speed: bound on the front-wheel speed l3·|v| [m/s]; ``None`` for none in the kinematic
+            backend, while the MuJoCo car keeps its wheel servos' limit
+            (:data:`MODEL_WHEEL_SPEED` rad/s, :attr:`max_wheel_speed`).
+        max_steer_rate: bound on |u| = |β̇| [rad/s]; ``None`` for none.
+        max_wheel_torque: wheel-motor torque limit [N·m] (MuJoCo world).
+        drive: ``"front"`` or ``"rear"`` driven wheels (MuJoCo world); ``None`` for the model's own
+            (:data:`NATIVE_DRIVE`, resolved by :attr:`drive_axle`).
+
+    Raises:
+        ValueError: naming the field, for a value out of range.
+    """
+
+    model: str = "tricycle"
+    l1: float = 1.5
+    l3: float = 3.0
+    e: float = 0.5
+    wheel_radius: float = DEFAULT_WHEEL_RADIUS
+    steer_limit: float | None = None
+    max_speed: float | None = None
+    max_steer_rate: float | None = None
+    max_wheel_torque: float = DEFAULT_WHEEL_TORQUE
+    drive: str | None = None
+
+    KEYS = KEYS  # the table keys, also as a class attribute (not a field: no annotation)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.model, str) or self.model not in MODELS:
+            raise _error("model", f"must be one of {', '.join(map(repr, MODELS))}, got {self.model!r}")
+        if self.drive is not None and self.drive not in DRIVES:
+            choices = ", ".join(map(repr, DRIVES))
+            raise _error("drive", f"must be one of {choices} or None, got {self.drive!r}")
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.name in ("model", "drive") or (value is None and f.name in _OPTIONAL):
+                continue
+            if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+                raise _error(f.name, f"must be a finite number, got {value!r}")
+            if f.name != "e" and value <= 0:
+                raise _error(f.name, f"must be > 0, got {value!r}")
+        if self.e == 0:
+            raise _error("e", "must be non-zero: det A = e*l3 (eq. 10) vanishes at e = 0")
+        if self.steer_limit is not None and not self.steer_limit < math.pi / 2:
+            message = f"must be below π/2 (a wheel turned 90° cannot roll), got {self.steer_limit!r}"
+            raise _error("steer_limit", message)
+
+    @property
+    def drive_axle(self) -> str:
+        """``"front"`` or ``"rear"``: :attr:`drive`, or the model's own when it is ``None``."""
+        return NATIVE_DRIVE[self.model] if self.drive is None else self.drive
+
+    @property
+    def max_wheel_speed(self) -> float:
+        """Wheel-speed limit of the MuJoCo car [rad/s]: ``max_speed / r``, else the model's own."""
+        return MODEL_WHEEL_SPEED if self.max_speed is None else self.max_speed / self.wheel_radius
+
+    @property
+    def effective_max_speed(self) -> float:
+        """Front-wheel speed bound [m/s] the MuJoCo car obeys: :attr:`max_wheel_speed` · r."""
+        return self.max_wheel_speed * self.wheel_radius
+
+    @classmethod
+    def from_config(cls, table: Mapping[str, Any], where: str, base: Vehicle | None = None) -> Vehicle:
+        """Parse a ``[vehicle]`` or ``[[robots]]`` table; keys absent from ``table`` keep ``base``'s values.
+
+        Raises:
+            ValueError: starting with ``where.key``, for an unknown key or a bad value.
+        """
+        base = base or cls()
+        cfg.check_keys(table, KEYS, where)
+        v = dict(
+            model=cfg.get_str(table, "model", where, base.model, choices=MODELS),
+            l1=cfg.get_float(table, "l1", where, base.l1, positive=True, unit="m"),
+            l3=cfg.get_float(table, "l3", where, base.l3, positive=True, unit="m"),
+            e=cfg.get_float(table, "e", where, base.e, nonzero=True, unit="m"),
+            wheel_radius=cfg.get_float(table, "wheel_radius", where, base.wheel_radius, positive=True),
+            steer_limit=cfg.get_float(table, "steer_limit", where, base.steer_limit, positive=True),
+            max_speed=cfg.get_float(table, "max_speed", where, base.max_speed, positive=True),
+            max_steer_rate=cfg.get_float(table, "max_steer_rate", where, base.max_steer_rate, positive=True),
+            max_wheel_torque=cfg.get_float(
+                table, "max_wheel_torque", where, base.max_wheel_torque, positive=True
+            ),
+            drive=cfg.get_str(table, "drive", where, base.drive, choices=DRIVES),
+        )
+        if v["steer_limit"] is not None and v["steer_limit"] >= math.pi / 2:
+            raise cfg.key_error(
+                where,
+                "steer_limit",
+                f"must be below π/2 (a wheel turned 90° cannot roll), got {v['steer_limit']}",
+            )
+        return cls(**v)
+
+
+def _error(name: str, message: str) -> ValueError:
+    return cfg.key_error("Vehicle", name, message)
