@@ -15,9 +15,12 @@ from numpy.testing import assert_allclose
 from scipy.stats import qmc
 
 from carform_mj import kinematics, world
+from carform_mj.resources import MODELS_DIR
 from carform_mj.world import VehicleParams
 
 MODELS = ("tricycle", "ackermann")
+# One robot in the arena, for the viewer (models/README.md, "Scenes").
+SCENE_XML = {kind: MODELS_DIR / f"scene_{kind}.xml" for kind in MODELS}
 # The paper's initial poses (section 4), with non-zero steering angles.
 PAPER_POSES = np.array(
     [[-30.0, 0.0, math.pi / 10, 0.2], [0.0, 30.0, -math.pi / 10, -0.3], [30.0, 0.0, 3 * math.pi / 10, 0.0]]
@@ -35,6 +38,19 @@ def compile_world(params, poses):
 def assert_no_warnings(data):
     raised = {mujoco.mjtWarning(i).name: data.warning[i].number for i in range(len(data.warning))}
     assert not any(raised.values()), f"MuJoCo warnings: { {k: v for k, v in raised.items() if v} }"
+
+
+def halton_controls(model, steps):
+    """Quasi-random controls (steps, nu) as in Menagerie's model_test: an unscrambled Halton
+    sequence spread over each actuator's ctrlrange, or over ±1 (rad, for the steering servos)
+    where it has none."""
+    low = np.where(model.actuator_ctrllimited, model.actuator_ctrlrange[:, 0], -1.0)
+    high = np.where(model.actuator_ctrllimited, model.actuator_ctrlrange[:, 1], 1.0)
+    return low + (high - low) * qmc.Halton(d=model.nu, scramble=False).random(steps)
+
+
+def names(model, obj, count):
+    return [mujoco.mj_id2name(model, obj, i) for i in range(count)]
 
 
 def wrap(angle):
@@ -89,10 +105,99 @@ def fit_circle(xy):
 # --- files -------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("path", [world.SCENE_XML, *world.ROBOT_XML.values()], ids=lambda p: p.name)
+@pytest.mark.parametrize(
+    "path", [world.SCENE_XML, *world.ROBOT_XML.values(), *SCENE_XML.values()], ids=lambda p: p.name
+)
 def test_model_files_compile(path):
     model = mujoco.MjModel.from_xml_path(str(path))
     assert model.nbody >= 1
+
+
+def test_model_files_have_the_same_compiler_settings():
+    # A scene includes a robot file and the arena, each with its own <compiler>; MuJoCo applies the
+    # last value of each attribute to the whole model (and dm_control refuses differing ones), so
+    # the files must agree, or one of them would be read with the other's angle unit.
+    def settings(path):
+        c = mujoco.MjSpec.from_file(str(path)).compiler
+        return (
+            c.degree, c.autolimits, list(c.eulerseq), c.inertiafromgeom, c.balanceinertia, c.boundmass,
+            c.boundinertia, c.settotalmass, c.fusestatic, c.alignfree, c.discardvisual, c.fitaabb,
+        )  # fmt: skip
+
+    arena = settings(world.SCENE_XML)
+    assert arena[:2] == (False, True)  # radians, autolimits: what the numbers in the files assume
+    for path in world.ROBOT_XML.values():
+        assert settings(path) == arena, path.name
+
+
+@pytest.mark.parametrize("kind", MODELS)
+def test_scene_home_keyframe_rests_on_the_wheels(kind):
+    model = mujoco.MjModel.from_xml_path(str(SCENE_XML[kind]))
+    data = mujoco.MjData(model)
+    key = model.key(world.HOME_KEY)
+    r = model.geom_size[model.geom(f"{world.WHEELS[kind][0]}_contact").id, 0]
+    free = model.joint("root").qposadr[0]
+    assert_allclose(key.qpos[free : free + 7], [0.0, 0.0, r, 1.0, 0.0, 0.0, 0.0])
+    assert not np.any(np.delete(key.qpos, np.s_[free : free + 7]))  # steering 0, wheels at 0
+    assert not np.any(key.ctrl)
+    assert_allclose(key.qpos, model.qpos0)  # so the viewer, which starts at qpos0, opens at home
+    # The viewer's free camera looks at the car: the statistic centre is over the chassis.
+    envelope = model.geom("chassis_collision")
+    assert np.all(np.abs(model.stat.center[:2] - envelope.pos[:2]) < envelope.size[:2])
+    assert model.stat.extent < 2 * np.linalg.norm(envelope.size)
+
+    mujoco.mj_resetDataKeyframe(model, data, key.id)
+    chassis = model.body("chassis").id
+    while data.time < 1.0:
+        mujoco.mj_step(model, data)
+    # At rest: the tyres sink 0.08 mm (solref 10 ms), and the car does not creep.
+    assert data.xpos[chassis, 2] == pytest.approx(r, abs=2e-4)
+    assert_allclose(data.xpos[chassis, :2], 0.0, atol=1e-4)
+    assert_no_warnings(data)
+
+
+@pytest.mark.parametrize("kind", MODELS)
+def test_scene_steps_under_quasi_random_controls(kind):
+    model = mujoco.MjModel.from_xml_path(str(SCENE_XML[kind]))
+    data = mujoco.MjData(model)
+    mujoco.mj_resetDataKeyframe(model, data, model.key(world.HOME_KEY).id)
+    chassis = model.body("chassis").id
+    rest = model.key(world.HOME_KEY).qpos[model.joint("root").qposadr[0] + 2]
+    height, upright = [], []
+    for ctrl in halton_controls(model, 500):
+        data.ctrl[:] = ctrl
+        mujoco.mj_step(model, data)
+        height.append(data.xpos[chassis, 2])
+        upright.append(data.xmat[chassis, 8])  # z component of the chassis z axis
+    assert_no_warnings(data)
+    assert np.all(np.isfinite(data.qpos)) and np.all(np.isfinite(data.qvel))
+    # On its wheels: measured within 0.1 mm of the rest height and 0.002 degrees of level.
+    assert_allclose(height, rest, atol=1e-3)
+    assert min(upright) > math.cos(math.radians(1.0))
+
+
+@pytest.mark.parametrize("kind", MODELS)
+def test_scene_robot_is_robot_spec_of_defaults(kind):
+    scene = mujoco.MjModel.from_xml_path(str(SCENE_XML[kind]))
+    robot = world.robot_spec(VehicleParams(model=kind)).compile()
+    for obj, count in [
+        (mujoco.mjtObj.mjOBJ_BODY, "nbody"),
+        (mujoco.mjtObj.mjOBJ_JOINT, "njnt"),
+        (mujoco.mjtObj.mjOBJ_ACTUATOR, "nu"),
+        (mujoco.mjtObj.mjOBJ_SITE, "nsite"),
+    ]:
+        assert names(scene, obj, getattr(scene, count)) == names(robot, obj, getattr(robot, count)), obj.name
+    geoms = names(scene, mujoco.mjtObj.mjOBJ_GEOM, scene.ngeom)
+    assert [g for g in geoms if g != "floor"] == names(robot, mujoco.mjtObj.mjOBJ_GEOM, robot.ngeom)
+    for name in ("body_mass", "body_inertia", "actuator_gainprm", "actuator_biasprm", "actuator_ctrlrange"):
+        assert_allclose(getattr(scene, name), getattr(robot, name), rtol=1e-12, err_msg=name)
+    assert mujoco.mj_getTotalmass(scene) == pytest.approx({"tricycle": 442.0, "ackermann": 476.0}[kind])
+    # And the scene is build_world's world of that car at the origin: same physics, same home.
+    built = world.build_world([VehicleParams(model=kind)], [[0.0, 0.0, 0.0, 0.0]]).compile()
+    for option in ("timestep", "integrator", "cone", "impratio"):
+        assert getattr(scene.opt, option) == getattr(built.opt, option), option
+    assert_allclose(scene.key(world.HOME_KEY).qpos, built.key(world.HOME_KEY).qpos, atol=1e-12)
+    assert_allclose(scene.key(world.HOME_KEY).ctrl, built.key(world.HOME_KEY).ctrl, atol=1e-12)
 
 
 @pytest.mark.parametrize("kind", MODELS)
@@ -168,12 +273,7 @@ def test_quasi_random_controls_for_one_second(kind, num_robots):
         VehicleParams(model=kind, drive="front" if kind == "ackermann" else "rear"),
     ][:num_robots]
     model, data, index = compile_world(params, PAPER_POSES[:num_robots])
-    # Unlimited steering servos take targets in ±1 rad.
-    low = np.where(model.actuator_ctrllimited, model.actuator_ctrlrange[:, 0], -1.0)
-    high = np.where(model.actuator_ctrllimited, model.actuator_ctrlrange[:, 1], 1.0)
-    steps = round(1.0 / model.opt.timestep)
-    controls = low + (high - low) * qmc.Halton(d=model.nu, scramble=False).random(steps)
-    for ctrl in controls:
+    for ctrl in halton_controls(model, round(1.0 / model.opt.timestep)):
         data.ctrl[:] = ctrl
         mujoco.mj_step(model, data)
         assert not unexpected_contacts(model, data, index)
