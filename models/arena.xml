@@ -1,7 +1,8 @@
 <mujoco model="carform arena">
   <!--
     The arena only: floor, sky, lights, cameras and the physics options. No robot is included here;
-    carform_mj.world.build_world attaches one robot spec per car (prefixes car0/, car1/, ...).
+    carform_mj.world.build_world attaches one robot spec per car (prefixes car0/, car1/, ...), and
+    scene_tricycle.xml / scene_ackermann.xml include it with one robot for the viewer.
     See models/README.md for why each number is what it is.
   -->
   <compiler angle="radian" autolimits="true"/>

@@ -1,14 +1,16 @@
 <mujoco model="tricycle">
   <!--
-    Car-like robot of type (1,1) from the paper (section 2.1): two rear wheels on a fixed axle and
-    one steered, driven front wheel. Paper defaults: l1 = 1.5 m (half the rear track),
-    l3 = 3.0 m (wheelbase), e = 0.5 m (control point alpha ahead of the front wheel), r = 0.35 m.
+    Car-like robot of type (1,1) from the paper "Motion Coordination of Groups of Car-like Robots"
+    (section 2.1): two rear wheels on a fixed axle and one steered, driven front wheel. Paper
+    defaults: l1 = 1.5 m (half the rear track), l3 = 3.0 m (wheelbase), e = 0.5 m (control point
+    alpha ahead of the front wheel), r = 0.35 m.
     carform_mj.world.robot_spec() loads this file and edits the geometry for other VehicleParams;
     numbers that depend on l1, l3, e or r are marked [l1], [l3], [e], [r] in the comments.
 
     Frame: the chassis frame origin is the rear-axle midpoint (the paper's (x, y)), x forward,
     y left, z up, at wheel-centre height, so the chassis body sits at z = r above the floor.
-    This file holds only the robot; models/arena.xml is the arena. Units: SI, angles in radians.
+    This file holds only the robot; models/arena.xml is the arena, and scene_tricycle.xml puts the
+    two together for the viewer. Units: SI, angles in radians.
   -->
   <compiler angle="radian" autolimits="true"/>
 
