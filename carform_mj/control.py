@@ -1,6 +1,6 @@
 """The paper's decentralized formation and marching laws on the control point α (eq. 13-20).
 
-Desired α-velocities (NOTES.md corrects the feedforward sign of eq. 15/18):
+Desired α-velocities (docs/conventions.md corrects the feedforward sign of eq. 15/18):
 
 * formation (13)/(17): ``α̇_i = −k Σ_{j∈N_i} (α_i − α_j − c_ji)`` for every robot i;
 * marching, corrected: ``α̇_i = −k Σ_{j∈N_i} (α_i − α_j − c_ji) + ṁ(t)`` for followers and
@@ -48,12 +48,21 @@ def sat(beta: ArrayLike, limit: ArrayLike) -> np.ndarray:
     return np.clip(np.asarray(beta, dtype=np.float64), -limit, limit)
 
 
-def consensus_term(alpha: ArrayLike, graph: FormationGraph) -> np.ndarray:
+def consensus_term(
+    alpha: ArrayLike,
+    graph: FormationGraph,
+    *,
+    received: ArrayLike | None = None,
+    on: ArrayLike | None = None,
+) -> np.ndarray:
     """``Σ_{j∈N_i} (α_i − α_j − c_ji)`` for every robot i (``½ ∂γ_i/∂α_i`` of eq. 14).
 
     Args:
-        alpha: ``(..., N, 2)`` [m].
+        alpha: ``(..., N, 2)`` [m]: each robot's own α.
         graph: the formation graph (edges ``(j, i)`` sorted by receiving robot i).
+        received: ``(..., E, 2)`` [m]: the α_j robot i last received over each edge (a
+            :class:`carform_mj.network.Channel`); ``None``: the neighbours' current ``alpha``.
+        on: ``(..., E)`` bool: the edges in use; an edge that is off drops out of its sum.
 
     Returns:
         ``(..., N, 2)`` [m]. Row i is a sum over robot i's own edges only, in a fixed order, so it
@@ -64,7 +73,10 @@ def consensus_term(alpha: ArrayLike, graph: FormationGraph) -> np.ndarray:
     if graph.num_edges == 0:
         return out
     j, i = graph.edges[:, 0], graph.edges[:, 1]
-    diff = alpha[..., i, :] - alpha[..., j, :] - graph.offsets
+    neighbour = alpha[..., j, :] if received is None else np.asarray(received, dtype=np.float64)
+    diff = alpha[..., i, :] - neighbour - graph.offsets
+    if on is not None:
+        diff = np.where(np.asarray(on, dtype=bool)[..., None], diff, 0.0)
     starts = graph.indptr[:-1]
     has_edges = np.diff(graph.indptr) > 0
     # reduceat sums each robot's contiguous block of edges; robots without edges are skipped
@@ -74,17 +86,20 @@ def consensus_term(alpha: ArrayLike, graph: FormationGraph) -> np.ndarray:
     return out
 
 
-def formation_alpha_rate(alpha: ArrayLike, graph: FormationGraph, k: ArrayLike) -> np.ndarray:
+def formation_alpha_rate(
+    alpha: ArrayLike, graph: FormationGraph, k: ArrayLike, **network: ArrayLike | None
+) -> np.ndarray:
     """Desired α̇ of the formation law, eq. (17): ``−k Σ_{j∈N_i} (α_i − α_j − c_ji)``.
 
     Args:
         alpha: ``(..., N, 2)`` [m]; k: gain [1/s], broadcastable to ``(..., N)``.
+        network: ``received``, ``on`` of :func:`consensus_term`.
 
     Returns:
         ``(..., N, 2)`` [m/s].
     """
     k = np.asarray(k, dtype=np.float64)
-    return -k[..., None] * consensus_term(alpha, graph)
+    return -k[..., None] * consensus_term(alpha, graph, **network)
 
 
 def marching_alpha_rate(
@@ -96,6 +111,7 @@ def marching_alpha_rate(
     m_dot: ArrayLike,
     *,
     feedforward: str = "corrected",
+    **network: ArrayLike | None,
 ) -> np.ndarray:
     """Desired α̇ of the marching law (15)/(18); see the module docstring for both forms.
 
@@ -104,7 +120,8 @@ def marching_alpha_rate(
         graph: formation graph; k: gain [1/s] broadcastable to ``(..., N)``.
         leader: 0-based index of the robot that knows m(t).
         m, m_dot: ``(..., 2)`` m(t) [m] and ṁ(t) [m/s]; ``m`` is read by the leader only.
-        feedforward: ``"corrected"`` (NOTES.md) or ``"paper"`` (eq. 15 as printed).
+        feedforward: ``"corrected"`` (docs/conventions.md) or ``"paper"`` (eq. 15 as printed).
+        network: ``received``, ``on`` of :func:`consensus_term`.
 
     Returns:
         ``(..., N, 2)`` [m/s].
@@ -115,7 +132,7 @@ def marching_alpha_rate(
     k = np.broadcast_to(np.asarray(k, dtype=np.float64), alpha.shape[:-1])
     m = np.asarray(m, dtype=np.float64)
     m_dot = np.asarray(m_dot, dtype=np.float64)
-    grad = consensus_term(alpha, graph)
+    grad = consensus_term(alpha, graph, **network)
     grad[..., leader, :] += alpha[..., leader, :] - m
     ff_gain = 1.0 if feedforward == "corrected" else -0.5 * k[..., None]
     return -k[..., None] * grad + ff_gain * m_dot[..., None, :]
@@ -360,21 +377,41 @@ class Controller:
         out[..., 3] = steer_state
         return out
 
-    def alpha_rate(self, alpha: ArrayLike, m: ArrayLike, m_dot: ArrayLike) -> np.ndarray:
+    def alpha_rate(
+        self,
+        alpha: ArrayLike,
+        m: ArrayLike,
+        m_dot: ArrayLike,
+        *,
+        received: ArrayLike | None = None,
+        on: ArrayLike | None = None,
+        sensed: ArrayLike | None = None,
+    ) -> np.ndarray:
         """Desired α̇ ``(..., N, 2)`` [m/s] for α ``(..., N, 2)`` and m, ṁ ``(..., 2)``: the
-        formation or marching term plus, if configured, :func:`avoidance_alpha_rate`."""
+        formation or marching term plus, if configured, :func:`avoidance_alpha_rate` and
+        :func:`cbf_filter`.
+
+        Args:
+            alpha, m, m_dot: each robot's own α as its law sees it, m(t), ṁ(t).
+            received, on: the neighbours' α as received over each edge and the edges in use
+                (:func:`consensus_term`); ``None``: the neighbours' current ``alpha``.
+            sensed: ``(..., N, 2)`` the α that the avoidance senses (the robots' true α);
+                ``None``: ``alpha``.
+        """
+        network = {"received": received, "on": on}
         if self.mode == "formation":
-            rate = formation_alpha_rate(alpha, self.graph, self.k)
+            rate = formation_alpha_rate(alpha, self.graph, self.k, **network)
         else:
             rate = marching_alpha_rate(
-                alpha, self.graph, self.k, self.leader, m, m_dot, feedforward=self.feedforward
+                alpha, self.graph, self.k, self.leader, m, m_dot, feedforward=self.feedforward, **network
             )
         a = self.avoidance
         if a is not None:
+            true_alpha = alpha if sensed is None else sensed
             if a.gain > 0:
-                rate = rate + avoidance_alpha_rate(alpha, a)
+                rate = rate + avoidance_alpha_rate(true_alpha, a)
             if a.filter == "cbf":
-                rate = cbf_filter(alpha, rate, a)
+                rate = cbf_filter(true_alpha, rate, a)
         return rate
 
     def command(
@@ -384,6 +421,7 @@ class Controller:
         m: ArrayLike,
         m_dot: ArrayLike,
         alpha: ArrayLike | None = None,
+        **network: ArrayLike | None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Limited inputs ``(v, u)``, each ``(..., N)``, from the measured state.
 
@@ -393,10 +431,12 @@ class Controller:
             m, m_dot: ``(..., 2)`` m(t) and ṁ(t) (ignored in formation mode).
             alpha: ``(..., N, 2)`` measured control points (e.g. from a MuJoCo site); computed from
                 the fed-back pose by eq. (6) when omitted.
+            network: ``received``, ``on``, ``sensed`` of :meth:`alpha_rate` (imperfect sensing
+                and communication, :mod:`carform_mj.network`).
         """
         fb = self.feedback_pose(pose, steer_state)
         a = kinematics.alpha(fb, self.l3, self.e) if alpha is None else np.asarray(alpha, dtype=np.float64)
-        v, u = kinematics.inputs_for_alpha_rate(fb, self.alpha_rate(a, m, m_dot), self.l3, self.e)
+        v, u = kinematics.inputs_for_alpha_rate(fb, self.alpha_rate(a, m, m_dot, **network), self.l3, self.e)
         return apply_limits(v, u, self.v_max, self.u_max)
 
     def closed_loop_rate(self, state: ArrayLike, m: ArrayLike, m_dot: ArrayLike) -> np.ndarray:

@@ -140,7 +140,7 @@ def pose_rate(pose: ArrayLike, v: ArrayLike, u: ArrayLike, l3: ArrayLike) -> np.
 
 
 def wheel_rates(beta: ArrayLike, v: ArrayLike, l1: ArrayLike, l3: ArrayLike, r: ArrayLike) -> np.ndarray:
-    """Wheel spin rates from eq. (3) with J2 = r·I and the J1 sign fixed (NOTES.md).
+    """Wheel spin rates from eq. (3) with J2 = r·I and the J1 sign fixed (docs/conventions.md).
 
     The paper's J1 prints ``−l1`` in both rear rows; the rear wheels sit at lateral ±l1, so the
     left (inner for β > 0) wheel rolls at ``(l3 cos β − l1 sin β)·v / r`` and the right one at
@@ -168,7 +168,7 @@ def turning_radius(beta: ArrayLike, l3: ArrayLike) -> np.ndarray:
 def ackermann_angles(beta: ArrayLike, l1: ArrayLike, l3: ArrayLike) -> np.ndarray:
     """Left and right front-wheel angles of a four-wheel car steering like a centre wheel at β.
 
-    Geometric Ackermann relation with track ``2·l1`` and wheelbase ``l3`` (NOTES.md corrects the
+    Geometric Ackermann relation with track ``2·l1`` and wheelbase ``l3`` (docs/conventions.md corrects the
     paper's ``2·l1/l3``, which doubles the track): every wheel axis passes through the turning
     centre on the rear-axle line, ``l3·cot β`` to the left of the rear-axle midpoint, so
     ``cot β_left = cot β − l1/l3`` and ``cot β_right = cot β + l1/l3``; for β > 0 the left wheel

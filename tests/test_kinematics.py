@@ -120,7 +120,7 @@ def test_ackermann_angles_meet_at_the_turning_centre():
     # Each wheel at (l3, ±l1) has its axis through the centre: tan(angle) = l3 / (centre_y ∓ l1).
     assert_allclose(np.tan(left), l3 / (centre_y - l1), rtol=1e-12)
     assert_allclose(np.tan(right), l3 / (centre_y + l1), rtol=1e-12)
-    # Corrected relation (NOTES.md): cot β_o − cot β_i = track / wheelbase = 2 l1 / l3.
+    # Corrected relation (docs/conventions.md): cot β_o − cot β_i = track / wheelbase = 2 l1 / l3.
     inner = np.where(beta > 0, left, right)
     outer = np.where(beta > 0, right, left)
     assert_allclose(np.abs(1 / np.tan(outer) - 1 / np.tan(inner)), 2 * l1 / l3, rtol=1e-10)
