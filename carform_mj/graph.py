@@ -1,56 +1,58 @@
 """Formation graph of Definition 1: who senses whom, and the desired relative positions.
 
-Conventions
------------
-Robots
-    The Python API indexes robots ``0 .. n-1`` (arrays, arguments such as ``leader``). Error
-    messages number robots from 1 like the paper and the scenario files: "robot 3" is index 2 and
-    "edge (2, 3)" is the 0-based row ``(j, i) = (1, 2)``. List positions in key paths of scenario
-    errors (``formation.offsets[2]``) are 0-based, as in Python.
-Edges
-    A row ``(j, i)`` of :attr:`FormationGraph.edges` means robot i senses robot j (j ∈ N_i), so
-    information flows ``j -> i``. An undirected graph stores every sensing pair in both directions.
-    Rows are sorted by ``(i, j)``, receiving robot first, so the edges of robot i are the contiguous
-    block ``indptr[i]:indptr[i + 1]`` (a CSR view by receiving robot).
-Offsets
-    ``c_ji`` (row-aligned with ``edges``) is the desired ``α_i − α_j`` in metres, in world axes:
-    the formation is a translation-only shape that does not turn with the direction of travel.
-Laplacian
-    ``L = D − A`` with row i describing what robot i senses: ``L_ii = |N_i|``, ``L_ij = −1`` for
-    ``j ∈ N_i``. In the linear region the formation error obeys ``ė = −k L e`` and the marching
-    error ``ė = −k (L + E_leader) e``.
-Well-defined graph (Definition 1)
-    Every constructor checks (1) the underlying undirected graph is connected, (2) no conflict:
-    ``c_ij = −c_ji`` wherever both are given, and (3) closed formation, eq. (11): the offsets sum to
-    zero around every cycle of the underlying undirected graph, a step ``a -> b`` adding the desired
-    ``α_b − α_a``. Cycles are taken undirected even for a directed graph, because that is exactly
-    what makes one shape satisfy every offset at once (the existence of the equilibrium). Offsets
-    agree, and a cycle closes, within ``TOLERANCE · max(1 m, largest offset component)``; the same
-    bound limits how far :meth:`FormationGraph.shape` may miss an offset.
-Directed graphs
-    Connectivity in the sense of Definition 1 (weak connectivity) does not make a directed graph
-    converge. Formation control needs a rooted spanning tree, some robot whose information reaches
-    every robot along sensing edges (:meth:`FormationGraph.check_formation`); marching needs the
-    leader itself to be such a root (:meth:`FormationGraph.check_marching`). These are checked on
-    request because which one applies depends on the control mode.
+Conventions:
+
+* **Robots.** The Python API indexes robots ``0 .. n-1`` (arrays, arguments such as ``leader``).
+  Error messages number robots from 1 like the paper and the scenario files: "robot 3" is index 2
+  and "edge (2, 3)" is the 0-based row ``(j, i) = (1, 2)``. List positions in key paths of scenario
+  errors (``formation.offsets[2]``) are 0-based, as in Python.
+* **Edges.** A row ``(j, i)`` of :attr:`FormationGraph.edges` means robot i senses robot j
+  (j ∈ N_i), so information flows ``j -> i``. An undirected graph stores every sensing pair in
+  both directions. Rows are sorted by ``(i, j)``, receiving robot first, so the edges of robot i
+  are the contiguous block ``indptr[i]:indptr[i + 1]`` (a CSR view by receiving robot).
+* **Offsets.** ``c_ji`` (row-aligned with ``edges``) is the desired ``α_i − α_j`` in metres, in
+  world axes: the formation is a translation-only shape that does not turn with the direction of
+  travel.
+* **Laplacian.** ``L = D − A`` with row i describing what robot i senses: ``L_ii = |N_i|``,
+  ``L_ij = −1`` for ``j ∈ N_i``. In the linear region the formation error obeys ``ė = −k L e`` and
+  the marching error ``ė = −k (L + E_leader) e``.
+* **Well-defined graph (Definition 1).** Every constructor checks (1) the underlying undirected
+  graph is connected, (2) no conflict: ``c_ij = −c_ji`` wherever both are given, and (3) closed
+  formation, eq. (11): the offsets sum to zero around every cycle of the underlying undirected
+  graph, a step ``a -> b`` adding the desired ``α_b − α_a``. Cycles are taken undirected even for
+  a directed graph, because that is exactly what makes one shape satisfy every offset at once (the
+  existence of the equilibrium). Offsets agree, and a cycle closes, within
+  ``TOLERANCE · max(1 m, largest offset component)``; the same bound limits how far
+  :meth:`FormationGraph.shape` may miss an offset.
+* **Directed graphs.** Connectivity in the sense of Definition 1 (weak connectivity) does not make
+  a directed graph converge. Formation control needs a rooted spanning tree, some robot whose
+  information reaches every robot along sensing edges (:meth:`FormationGraph.check_formation`);
+  marching needs the leader itself to be such a root (:meth:`FormationGraph.check_marching`).
+  These are checked on request because which one applies depends on the control mode.
 
 Every invalid input raises ``ValueError`` whose message names the offending robots, edge or cycle.
+
+Graph searches run in ``scipy.sparse.csgraph`` and kNN queries in ``scipy.spatial``, both imported
+on first use: importing them costs about 0.2 s, more than the rest of this module.
 """
 
 from __future__ import annotations
 
 import functools
+import itertools
 import math
 import numbers
-from collections import deque
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import ArrayLike
 
 from carform_mj import _config
+
+if TYPE_CHECKING:
+    from scipy.sparse import csr_matrix
 
 #: Relative tolerance for conflicting offsets and for closing cycles (see the module docstring).
 TOLERANCE = 1e-9
@@ -58,6 +60,10 @@ TOLERANCE = 1e-9
 # Offsets and shape coordinates above this are surely unit mistakes; the bound also keeps sums of
 # offsets along a spanning tree far from float overflow.
 _MAX_COORDINATE = 1e12  # [m]
+
+# KDTree squares coordinate differences and refuses data whose squares could overflow; points
+# beyond this (absurd, but accepted) take knn's dense path instead.
+_KDTREE_MAX_COORDINATE = 1e150  # [m]
 
 GRAPH_NAMES = ("complete", "ring", "path", "star")
 _CONFIG_KEYS = ("graph", "edges", "directed", "center", "offsets", "shape")
@@ -72,21 +78,17 @@ class FormationGraph:
     construction (reverse directions added for an undirected graph, rows sorted by receiving
     robot) and made read-only.
 
-    Attributes
-    ----------
-    n : int
-        Number of robots.
-    edges : ndarray, shape (E, 2), int64
-        Rows ``(j, i)``, 0-based: robot i senses robot j (j ∈ N_i). Sorted by ``(i, j)``.
-    offsets : ndarray, shape (E, 2), float64
-        ``c_ji`` = desired ``α_i − α_j`` [m], aligned with ``edges``.
-    directed : bool
-        False: every sensing pair is two-way and stored in both directions with ``c_ij = −c_ji``.
+    Attributes:
+        n: number of robots.
+        edges: ``(E, 2)`` int64 rows ``(j, i)``, 0-based: robot i senses robot j (j ∈ N_i). Sorted
+            by ``(i, j)``.
+        offsets: ``(E, 2)`` float64 ``c_ji`` = desired ``α_i − α_j`` [m], aligned with ``edges``.
+        directed: False: every sensing pair is two-way and stored in both directions with
+            ``c_ij = −c_ji``.
 
-    Raises
-    ------
-    ValueError
-        If the input is malformed or the graph is not well-defined (see the module docstring).
+    Raises:
+        ValueError: if the input is malformed or the graph is not well-defined (see the module
+            docstring).
     """
 
     n: int
@@ -95,6 +97,8 @@ class FormationGraph:
     directed: bool = False
     _shape: np.ndarray = field(init=False, repr=False)
     _indptr: np.ndarray = field(init=False, repr=False)
+    # The sensing matrix of _sensing_matrix(), built on first use (most graphs never need it).
+    _sensing: csr_matrix | None = field(init=False, repr=False, default=None)
 
     def __post_init__(self) -> None:
         n = _check_count(self.n, "n")
@@ -127,28 +131,21 @@ class FormationGraph:
     ) -> FormationGraph:
         """Build a graph from sensing edges and their desired offsets.
 
-        Parameters
-        ----------
-        n : int
-            Number of robots, >= 1.
-        edges : array_like, shape (E, 2), int
-            Rows ``(j, i)``, 0-based: robot i senses robot j. For an undirected graph a row stands
-            for the two-way pair; the reverse offset is derived. A pair may then be given in both
-            directions if the offsets agree (they are averaged so that ``c_ij = −c_ji`` exactly);
-            the same row twice is an error.
-        offsets : array_like, shape (E, 2), float
-            ``c_ji`` = desired ``α_i − α_j`` [m] for each row of ``edges``.
-        directed : bool, optional
-            True: each row is a one-way edge.
+        Args:
+            n: number of robots, >= 1.
+            edges: ``(E, 2)`` int rows ``(j, i)``, 0-based: robot i senses robot j. For an
+                undirected graph a row stands for the two-way pair; the reverse offset is derived.
+                A pair may then be given in both directions if the offsets agree (they are
+                averaged so that ``c_ij = −c_ji`` exactly); the same row twice is an error.
+            offsets: ``(E, 2)`` float ``c_ji`` = desired ``α_i − α_j`` [m] for each row of
+                ``edges``.
+            directed: True: each row is a one-way edge.
 
-        Returns
-        -------
-        FormationGraph
+        Returns:
+            The validated graph.
 
-        Raises
-        ------
-        ValueError
-            If the input is malformed or the graph is not well-defined.
+        Raises:
+            ValueError: if the input is malformed or the graph is not well-defined.
         """
         return cls(n=n, edges=edges, offsets=offsets, directed=directed)
 
@@ -158,26 +155,18 @@ class FormationGraph:
     ) -> FormationGraph:
         """Build a graph whose offsets are read off a desired shape: ``c_ji = shape[i] − shape[j]``.
 
-        Parameters
-        ----------
-        n : int
-            Number of robots, >= 1.
-        edges : array_like, shape (E, 2), int
-            Rows ``(j, i)``, 0-based: robot i senses robot j (see :meth:`from_offsets`).
-        shape : array_like, shape (n, 2), float
-            Desired α of every robot [m], up to a translation.
-        directed : bool, optional
-            True: each row of ``edges`` is a one-way edge.
+        Args:
+            n: number of robots, >= 1.
+            edges: ``(E, 2)`` int rows ``(j, i)``, 0-based: robot i senses robot j (see
+                :meth:`from_offsets`).
+            shape: ``(n, 2)`` desired α of every robot [m], up to a translation.
+            directed: True: each row of ``edges`` is a one-way edge.
 
-        Returns
-        -------
-        FormationGraph
+        Returns:
             A graph whose :meth:`shape` is ``shape`` minus its centroid.
 
-        Raises
-        ------
-        ValueError
-            If the input is malformed or the graph is not connected.
+        Raises:
+            ValueError: if the input is malformed or the graph is not connected.
         """
         n = _check_count(n, "n")
         edges = _as_edges(edges, n)
@@ -191,53 +180,40 @@ class FormationGraph:
     def from_config(cls, table: Mapping[str, Any], n: int, where: str = "formation") -> FormationGraph:
         """Parse a scenario's ``[formation]`` TOML table.
 
-        Robot numbers in the table are 1-based, like the paper.
+        Robot numbers in the table are 1-based, like the paper. The table's keys:
 
-        Parameters
-        ----------
-        table : mapping
-            Keys:
+        * ``graph``: ``"complete"`` (default), ``"ring"``, ``"path"`` or ``"star"``; pairs as given
+          by :func:`complete`, :func:`ring`, :func:`path`, :func:`star` (rows ``(j, i)`` with
+          ``j < i``, star rows ``(center, i)``).
+        * ``edges``: instead of ``graph``, a list of ``[j, i]`` pairs.
+        * ``directed``: boolean, default false. True makes each pair ``[j, i]`` (listed or from
+          ``graph``) a one-way edge: robot i senses robot j.
+        * ``center``: hub robot of ``graph = "star"``, default 1.
+        * ``offsets``: a list of ``[j, i, cx, cy]`` rows meaning ``α_i − α_j = (cx, cy)`` [m];
+          every edge needs one (an undirected pair in either orientation) and none may be given
+          for a pair that is not an edge.
+        * ``shape``: instead of ``offsets``, one ``[x, y]`` per robot, the desired α up to
+          translation.
 
-            ``graph``
-                ``"complete"`` (default), ``"ring"``, ``"path"`` or ``"star"``; pairs as given by
-                :func:`complete`, :func:`ring`, :func:`path`, :func:`star` (rows ``(j, i)`` with
-                ``j < i``, star rows ``(center, i)``).
-            ``edges``
-                Instead of ``graph``: a list of ``[j, i]`` pairs.
-            ``directed``
-                Boolean, default false. True makes each pair ``[j, i]`` (listed or from ``graph``)
-                a one-way edge: robot i senses robot j.
-            ``center``
-                Hub robot of ``graph = "star"``, default 1.
-            ``offsets``
-                A list of ``[j, i, cx, cy]`` rows meaning ``α_i − α_j = (cx, cy)`` [m]; every edge
-                needs one (an undirected pair in either orientation) and none may be given for a
-                pair that is not an edge.
-            ``shape``
-                Instead of ``offsets``: one ``[x, y]`` per robot, the desired α up to translation.
-        n : int
-            Number of robots in the scenario.
-        where : str, optional
-            Key path of the table, prefixed to every error message.
+        Args:
+            table: the ``[formation]`` table (keys above).
+            n: number of robots in the scenario.
+            where: key path of the table, prefixed to every error message.
 
-        Returns
-        -------
-        FormationGraph
+        Returns:
+            The validated graph.
 
-        Raises
-        ------
-        ValueError
-            Starting with the key path of the offending value and saying how to fix it.
+        Raises:
+            ValueError: starting with the key path of the offending value and saying how to fix it.
 
-        Examples
-        --------
-        The paper's triangle (complete graph on 3 robots):
+        Examples:
+            The paper's triangle (complete graph on 3 robots):
 
-        >>> g = FormationGraph.from_config(
-        ...     {"offsets": [[2, 1, 0.0, 11.0], [3, 2, 16.5, -11.0], [3, 1, 16.5, 0.0]]}, n=3
-        ... )
-        >>> g.relative_to(2).tolist()
-        [[16.5, 0.0], [16.5, -11.0], [0.0, 0.0]]
+            >>> g = FormationGraph.from_config(
+            ...     {"offsets": [[2, 1, 0.0, 11.0], [3, 2, 16.5, -11.0], [3, 1, 16.5, 0.0]]}, n=3
+            ... )
+            >>> g.relative_to(2).tolist()
+            [[16.5, 0.0], [16.5, -11.0], [0.0, 0.0]]
         """
         _config.check_keys(table, _CONFIG_KEYS, where)
         n = _check_count(n, "n")
@@ -282,58 +258,85 @@ class FormationGraph:
         i = _check_index(i, self.n, "i")
         return self.edges[self.indptr[i] : self.indptr[i + 1], 0]
 
+    def _sensing_matrix(self) -> csr_matrix:
+        """The information flow as a sparse ``(n, n)`` matrix: entry ``(j, i)`` for every edge ``(j, i)``.
+
+        Row j holds the robots that sense robot j, so a search along rows follows information. Built
+        once per graph and kept.
+        """
+        if self._sensing is None:
+            from scipy.sparse import csr_matrix
+
+            sender, receiver = self.edges[:, 0], self.edges[:, 1]
+            by_sender = np.argsort(sender, kind="stable")
+            indptr = np.concatenate(([0], np.cumsum(np.bincount(sender, minlength=self.n))))
+            data = np.ones(self.num_edges)
+            sensing = csr_matrix((data, receiver[by_sender], indptr), shape=(self.n, self.n))
+            object.__setattr__(self, "_sensing", sensing)
+        return self._sensing
+
     def reachable_from(self, root: int) -> np.ndarray:
         """Robots that ``root``'s information reaches along sensing edges (``j -> i`` over ``(j, i)``).
 
-        Parameters
-        ----------
-        root : int
-            0-based robot index.
+        Args:
+            root: 0-based robot index.
 
-        Returns
-        -------
-        ndarray, shape (n,), bool
-            True for every robot reached, ``root`` included.
+        Returns:
+            ``(n,)`` bool: True for every robot reached, ``root`` included.
+
+        Raises:
+            ValueError: if ``root`` is not a robot index.
         """
+        from scipy.sparse import csgraph
+
         root = _check_index(root, self.n, "root")
-        sources, targets = self.edges[:, 0], self.edges[:, 1]
+        order = csgraph.breadth_first_order(
+            self._sensing_matrix(), root, directed=True, return_predecessors=False
+        )
         reached = np.zeros(self.n, dtype=bool)
-        reached[root] = True
-        while True:
-            grown = reached.copy()
-            grown[targets[reached[sources]]] = True
-            if np.array_equal(grown, reached):
-                return reached
-            reached = grown
+        reached[order] = True
+        return reached
+
+    def _source_groups(self) -> list[np.ndarray]:
+        """The groups of robots that receive no information from outside themselves.
+
+        These are the strongly connected components that no edge enters from another component
+        (the sources of the condensation). Each is sorted, and the groups by their lowest robot.
+        Every robot is reached from some source group, so a rooted spanning tree exists exactly
+        when there is one source group, and its robots are the possible roots.
+        """
+        from scipy.sparse import csgraph
+
+        count, labels = csgraph.connected_components(
+            self._sensing_matrix(), directed=True, connection="strong"
+        )
+        sender, receiver = labels[self.edges[:, 0]], labels[self.edges[:, 1]]
+        informed = np.zeros(count, dtype=bool)
+        informed[receiver[sender != receiver]] = True
+        groups = [np.flatnonzero(labels == label) for label in np.flatnonzero(~informed)]
+        return sorted(groups, key=lambda group: int(group[0]))
 
     def has_spanning_tree(self) -> bool:
         """Whether some robot's information reaches every robot (a rooted spanning tree exists).
 
         Always true for an undirected graph, which is connected by construction.
         """
-        return not self.directed or any(self.reachable_from(root).all() for root in range(self.n))
+        return not self.directed or len(self._source_groups()) == 1
 
     def check_formation(self) -> None:
         """Check that formation control can converge: raise unless :meth:`has_spanning_tree`.
 
-        Raises
-        ------
-        ValueError
-            Naming the groups of robots that receive no information from outside themselves; with
-            two or more of them the groups never agree on a common position.
+        Raises:
+            ValueError: naming the groups of robots that receive no information from outside
+                themselves; with two or more of them the groups never agree on a common position.
         """
-        if self.has_spanning_tree():
+        if not self.directed:
             return
-        reach = np.array([self.reachable_from(root) for root in range(self.n)])
-        # A robot belongs to a group that nobody outside informs when every robot reaching it is
-        # also reached by it; robots reaching each other form one such group.
-        heads = [v for v in range(self.n) if np.all(reach[v] | ~reach[:, v])]
-        groups: list[list[int]] = []
-        for v in heads:
-            if not any(reach[group[0], v] for group in groups):
-                groups.append([u for u in heads if reach[u, v] and reach[v, u]])
+        groups = self._source_groups()
+        if len(groups) == 1:
+            return
         listed = " and ".join("{" + ", ".join(str(u + 1) for u in group) + "}" for group in groups)
-        j, i = groups[0][0], groups[1][0]
+        j, i = int(groups[0][0]), int(groups[1][0])
         raise ValueError(
             "the directed formation graph has no rooted spanning tree, so formation control cannot "
             f"converge: the robot groups {listed} receive no information from outside their group and "
@@ -348,15 +351,11 @@ class FormationGraph:
         The leader's information must reach every robot along sensing edges; otherwise
         ``L + E_leader`` has a zero eigenvalue and the robots it misses never track m(t).
 
-        Parameters
-        ----------
-        leader : int
-            0-based robot index.
+        Args:
+            leader: 0-based robot index.
 
-        Raises
-        ------
-        ValueError
-            Naming the robots the leader's information does not reach.
+        Raises:
+            ValueError: naming the robots the leader's information does not reach.
         """
         reached = self.reachable_from(leader)
         if reached.all():
@@ -384,10 +383,9 @@ class FormationGraph:
     def spectrum(self) -> np.ndarray:
         """Eigenvalues of :meth:`laplacian`, sorted by real part (then imaginary part).
 
-        Returns
-        -------
-        ndarray, shape (n,)
-            float64 for an undirected graph (L is symmetric), complex128 for a directed one.
+        Returns:
+            ``(n,)``: float64 for an undirected graph (L is symmetric), complex128 for a directed
+            one.
         """
         lap = self.laplacian()
         if not self.directed:
@@ -398,10 +396,12 @@ class FormationGraph:
     def leader_matrix(self, leader: int) -> np.ndarray:
         """``L + E_leader``, shape (n, n), float64: the marching error matrix, ``ė = −k (L + E) e``.
 
-        Parameters
-        ----------
-        leader : int
-            0-based index of the robot that knows m(t); ``E_leader`` is 1 at ``(leader, leader)``.
+        Args:
+            leader: 0-based index of the robot that knows m(t); ``E_leader`` is 1 at
+                ``(leader, leader)``.
+
+        Returns:
+            The ``(n, n)`` matrix.
         """
         leader = _check_index(leader, self.n, "leader")
         mat = self.laplacian()
@@ -420,10 +420,11 @@ class FormationGraph:
     def relative_to(self, leader: int) -> np.ndarray:
         """Desired ``α_i − α_leader`` for every robot, shape (n, 2) [m] (d_i of the marching law).
 
-        Parameters
-        ----------
-        leader : int
-            0-based robot index; its own row is zero.
+        Args:
+            leader: 0-based robot index; its own row is zero.
+
+        Returns:
+            The ``(n, 2)`` offsets [m].
         """
         leader = _check_index(leader, self.n, "leader")
         return self._shape - self._shape[leader]
@@ -470,28 +471,70 @@ def star(n: int, center: int = 0) -> np.ndarray:
 def knn(points: ArrayLike, k: int) -> np.ndarray:
     """Link each robot to its ``k`` nearest by position, symmetrised.
 
-    Parameters
-    ----------
-    points : array_like, shape (n, 2)
-        Robot positions [m].
-    k : int
-        Neighbours per robot, ``1 <= k <= n − 1``. Ties are broken by the lower index.
+    Nearest means by the distance ``np.linalg.norm(points[a] − points[b])``, ties broken by the
+    lower index, exactly: a KD-tree only proposes the candidates.
 
-    Returns
-    -------
-    ndarray, shape (E, 2), int64
-        Unique pairs ``(j, i)`` with ``j < i``, sorted. The result is not connected in general
-        (two far-apart clusters stay apart).
+    Args:
+        points: ``(n, 2)`` robot positions [m].
+        k: neighbours per robot, ``1 <= k <= n − 1``.
+
+    Returns:
+        ``(E, 2)`` int64 unique pairs ``(j, i)`` with ``j < i``, sorted. The result is not connected
+        in general (two far-apart clusters stay apart).
+
+    Raises:
+        ValueError: if ``points`` is not an ``(n, 2)`` array of finite numbers or ``k`` is out of range.
     """
     pts = _as_points(points, None, "points")
     n = len(pts)
     if isinstance(k, bool) or not isinstance(k, numbers.Integral) or not 1 <= k <= n - 1:
         raise ValueError(f"k: expected an integer from 1 to n − 1 = {n - 1}, got {k!r}")
+    k = int(k)
+    if np.max(np.abs(pts)) > _KDTREE_MAX_COORDINATE:
+        rows, nearest = _knn_dense(pts, k)
+    else:
+        rows, nearest = _knn_tree(pts, k)
+    pairs = np.stack([rows, nearest], axis=1)
+    return np.unique(np.sort(pairs, axis=1), axis=0).astype(np.int64)
+
+
+def _knn_dense(pts: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Each robot's ``k`` nearest others from all n² distances: rows ``(robot, neighbour)``."""
+    n = len(pts)
     dist = np.linalg.norm(pts[:, None, :] - pts[None, :, :], axis=-1)
     np.fill_diagonal(dist, np.inf)
     nearest = np.argsort(dist, axis=1, kind="stable")[:, :k]
-    pairs = np.stack([np.repeat(np.arange(n), k), nearest.ravel()], axis=1)
-    return np.unique(np.sort(pairs, axis=1), axis=0).astype(np.int64)
+    return np.repeat(np.arange(n), k), nearest.ravel()
+
+
+def _knn_tree(pts: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """What :func:`_knn_dense` returns (up to row order), from the candidates of a KD-tree.
+
+    The tree's distances may differ from numpy's by an ulp and it breaks ties its own way, so it
+    only bounds the search: the (k+1)-th nearest point, the robot itself among them, is no closer
+    than the k-th nearest other robot, and every robot within that radius (with slack for the ulps)
+    is a candidate. The candidates are then ranked by the exact distance and index.
+    """
+    from scipy.spatial import KDTree
+
+    n = len(pts)
+    tree = KDTree(pts)
+    bound = tree.query(pts, k=[k + 1])[0][:, 0]
+    # Relative slack for rounding; absolute slack for squares that underflow (distances < 1e-154 m).
+    radius = bound * (1.0 + 1e-9) + 1e-100
+    found = tree.query_ball_point(pts, radius, return_sorted=False)
+    counts = np.fromiter(map(len, found), dtype=np.int64, count=n)
+    rows = np.repeat(np.arange(n), counts)
+    cols = np.fromiter(itertools.chain.from_iterable(found), dtype=np.int64, count=int(counts.sum()))
+    others = rows != cols
+    rows, cols = rows[others], cols[others]
+    # The very expression of _knn_dense, so that equal distances are equal here too.
+    dist = np.linalg.norm(pts[rows] - pts[cols], axis=-1)
+    order = np.lexsort((cols, dist, rows))
+    rows, cols = rows[order], cols[order]
+    start = np.concatenate(([0], np.cumsum(np.bincount(rows, minlength=n))[:-1]))
+    first_k = np.arange(len(rows)) - start[rows] < k
+    return rows[first_k], cols[first_k]
 
 
 def random_connected(n: int, extra_edges: int, rng: np.random.Generator) -> np.ndarray:
@@ -500,19 +543,17 @@ def random_connected(n: int, extra_edges: int, rng: np.random.Generator) -> np.n
     The tree attaches the robots in a random order, each to a uniformly chosen robot attached
     before it; the extra pairs are drawn uniformly without replacement from the rest.
 
-    Parameters
-    ----------
-    n : int
-        Number of robots, >= 1.
-    extra_edges : int
-        Pairs beyond the tree, ``0 <= extra_edges <= (n−1)(n−2)/2``.
-    rng : numpy.random.Generator
-        Source of randomness; the result depends only on its state.
+    Args:
+        n: number of robots, >= 1.
+        extra_edges: pairs beyond the tree, ``0 <= extra_edges <= (n−1)(n−2)/2``.
+        rng: source of randomness; the result depends only on its state.
 
-    Returns
-    -------
-    ndarray, shape (n − 1 + extra_edges, 2), int64
-        Unique pairs ``(j, i)`` with ``j < i``, sorted.
+    Returns:
+        ``(n − 1 + extra_edges, 2)`` int64 unique pairs ``(j, i)`` with ``j < i``, sorted.
+
+    Raises:
+        ValueError: if ``n`` or ``extra_edges`` is out of range.
+        TypeError: if ``rng`` is not a ``numpy.random.Generator``.
     """
     n = _check_count(n, "n")
     room = (n - 1) * (n - 2) // 2
@@ -571,14 +612,16 @@ def wedge(n: int, spacing: float, half_angle: float) -> np.ndarray:
     Robots ``2m − 1`` and ``2m`` are at distance ``m · spacing`` from the apex on the left (+y)
     and right (−y) arm respectively, each arm at ``half_angle`` from the −x axis.
 
-    Parameters
-    ----------
-    n : int
-        Number of robots, >= 1.
-    spacing : float
-        Distance between consecutive robots on an arm [m], > 0.
-    half_angle : float
-        Angle of each arm from −x [rad], ``0 < half_angle <= π/2`` (π/2: a line abreast).
+    Args:
+        n: number of robots, >= 1.
+        spacing: distance between consecutive robots on an arm [m], > 0.
+        half_angle: angle of each arm from −x [rad], ``0 < half_angle <= π/2`` (π/2: a line abreast).
+
+    Returns:
+        ``(n, 2)`` positions [m].
+
+    Raises:
+        ValueError: if an argument is out of range.
     """
     n = _check_count(n, "n")
     spacing = _check_positive(spacing, "spacing")
@@ -758,34 +801,69 @@ def _canonical(
 def _spanning_tree(n: int, edges: np.ndarray, offsets: np.ndarray) -> tuple[np.ndarray, list[int], list[int]]:
     """Breadth-first spanning tree of the underlying undirected graph, rooted at robot 0.
 
-    Returns the positions propagated along the tree (``s_i = s_j + c_ji`` over edge ``(j, i)``,
-    ``s_0 = 0``), and each robot's tree parent and depth. Raises if the graph is not connected.
+    Each robot's edges, either way, are searched in the order of the rows of ``edges``, and a robot
+    joins the tree over the first of them that reaches it; this fixes the tree, hence the positions
+    to the last bit and which cycle a closure error names.
+
+    Args:
+        n: number of robots.
+        edges: ``(E, 2)`` canonical rows ``(j, i)`` (sorted by ``(i, j)``).
+        offsets: ``(E, 2)`` the ``c_ji`` of the rows [m].
+
+    Returns:
+        The positions propagated along the tree, ``(n, 2)`` [m] (``s_i = s_j + c_ji`` over edge
+        ``(j, i)``, ``s_0 = 0``), and each robot's tree parent and depth (−1 and 0 for robot 0).
+
+    Raises:
+        ValueError: if the graph is not connected.
     """
-    adjacent: list[list[tuple[int, int, float]]] = [[] for _ in range(n)]
-    for e, (j, i) in enumerate(edges.tolist()):
-        adjacent[j].append((i, e, 1.0))  # along the edge: s_i = s_j + c_ji
-        adjacent[i].append((j, e, -1.0))  # against it:    s_j = s_i − c_ji
-    positions = np.zeros((n, 2))
-    parent = [-1] * n
-    depth = [-1] * n
-    depth[0] = 0
-    queue = deque([0])
-    while queue:
-        u = queue.popleft()
-        for v, e, sign in adjacent[u]:
-            if depth[v] < 0:
-                depth[v] = depth[u] + 1
-                parent[v] = u
-                positions[v] = positions[u] + sign * offsets[e]
-                queue.append(v)
-    unreached = [v for v in range(n) if depth[v] < 0]
-    if unreached:
+    from scipy.sparse import csgraph, csr_matrix
+
+    num = len(edges)
+    # Every edge read both ways: from robot ``tail`` to robot ``head`` over row ``row``, stored
+    # in a symmetric CSR matrix whose row u lists u's edges in row order. csgraph's search takes
+    # each row's entries in stored order, which is what makes its tree the one described above.
+    tail = np.concatenate([edges[:, 0], edges[:, 1]])
+    head = np.concatenate([edges[:, 1], edges[:, 0]])
+    row = np.concatenate([np.arange(num), np.arange(num)])
+    order = np.lexsort((row, tail))
+    indptr = np.concatenate(([0], np.cumsum(np.bincount(tail, minlength=n))))
+    both_ways = csr_matrix((np.ones(2 * num), head[order], indptr), shape=(n, n))
+    visit, pred = csgraph.breadth_first_order(both_ways, 0, directed=True, return_predecessors=True)
+    if len(visit) < n:
+        reached = np.zeros(n, dtype=bool)
+        reached[visit] = True
+        unreached = np.flatnonzero(~reached).tolist()
         raise ValueError(
             f"the formation graph is not connected (Definition 1 (1)): {_robots_text(unreached)} "
             f"{'are' if len(unreached) > 1 else 'is'} not connected to robot 1; add an edge between "
             f"one of them and a connected robot, e.g. edge (1, {unreached[0] + 1})"
         )
-    return positions, parent, depth
+
+    # The tree edge of each robot v with parent u: the first row of u's list that reaches v, i.e.
+    # the lower of row (u, v), along the edge, and row (v, u), against it. Rows are sorted by
+    # (i, j), so the key i·n + j is sorted and a binary search finds a row.
+    child = visit[1:].astype(np.int64)
+    parent_of = pred[child].astype(np.int64)
+    key = edges[:, 1] * n + edges[:, 0]
+    along = np.minimum(np.searchsorted(key, child * n + parent_of), max(num - 1, 0))
+    against = np.minimum(np.searchsorted(key, parent_of * n + child), max(num - 1, 0))
+    along = np.where(key[along] == child * n + parent_of, along, num)  # num: no such row
+    against = np.where(key[against] == parent_of * n + child, against, num)
+    use_along = along < against
+    tree_row = np.where(use_along, along, against).tolist()
+    sign = np.where(use_along, 1.0, -1.0).tolist()
+
+    # s_v = s_u ± c_e in plain float arithmetic, the same IEEE operations as numpy's.
+    cx, cy = offsets[:, 0].tolist(), offsets[:, 1].tolist()
+    px, py = [0.0] * n, [0.0] * n
+    parent, depth = [-1] * n, [0] * n
+    for v, u, e, sg in zip(child.tolist(), parent_of.tolist(), tree_row, sign, strict=True):
+        px[v] = px[u] + sg * cx[e]
+        py[v] = py[u] + sg * cy[e]
+        parent[v] = u
+        depth[v] = depth[u] + 1
+    return np.array([px, py]).T.copy(), parent, depth
 
 
 def _tree_path(parent: list[int], depth: list[int], a: int, b: int) -> list[int]:

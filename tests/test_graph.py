@@ -475,3 +475,217 @@ def test_from_config_returns_valid_graph_or_value_error(case):
     assert g.n == n
     assert_canonical(g)
     assert_offsets_satisfied(g)
+
+
+# -- graph searches (scipy.sparse.csgraph) against brute force -----------------------------------
+
+
+def reference_tree(n: int, edges: np.ndarray, offsets: np.ndarray):
+    """The plain-Python breadth-first tree that graph._spanning_tree must reproduce bit for bit:
+    robot u's edges (either way) searched in row order, the first one reaching a robot wins.
+    Returns (positions, parent, depth), or None if robot 0 does not reach every robot."""
+    adjacent: list[list[tuple[int, int, float]]] = [[] for _ in range(n)]
+    for e, (j, i) in enumerate(edges.tolist()):
+        adjacent[j].append((i, e, 1.0))
+        adjacent[i].append((j, e, -1.0))
+    positions = np.zeros((n, 2))
+    parent, depth = [-1] * n, [-1] * n
+    depth[0] = 0
+    queue = [0]
+    for u in queue:
+        for v, e, sign in adjacent[u]:
+            if depth[v] < 0:
+                depth[v], parent[v] = depth[u] + 1, u
+                positions[v] = positions[u] + sign * offsets[e]
+                queue.append(v)
+    return None if min(depth) < 0 else (positions, parent, depth)
+
+
+def reference_reach(n: int, edges: np.ndarray) -> np.ndarray:
+    """reach[r, v]: robot r's information reaches robot v along edges (j -> i), by boolean closure."""
+    reach = np.eye(n, dtype=bool)
+    reach[edges[:, 0], edges[:, 1]] = True
+    while True:
+        grown = reach | ((reach.astype(np.int64) @ reach.astype(np.int64)) > 0)
+        if np.array_equal(grown, reach):
+            return reach
+        reach = grown
+
+
+def reference_groups(reach: np.ndarray) -> list[list[int]]:
+    """Robots no outsider informs, as mutually reaching groups sorted by their lowest robot."""
+    n = len(reach)
+    heads = [v for v in range(n) if all(reach[v, u] for u in range(n) if reach[u, v])]
+    groups: list[list[int]] = []
+    for v in heads:
+        if not any(reach[group[0], v] for group in groups):
+            groups.append([u for u in heads if reach[u, v] and reach[v, u]])
+    return groups
+
+
+def random_case(rng: np.random.Generator):
+    """(n, edges, offsets, directed): sparse or dense, connected or not, some pairs both ways
+    (with offsets that agree to within rounding, so the choice of tree edge shows in the bits)."""
+    n = int(rng.integers(1, 25))
+    if rng.random() < 0.5:
+        pairs = graph.random_connected(n, int(rng.integers(0, (n - 1) * (n - 2) // 2 + 1) // 3), rng)
+    else:
+        pairs = rng.integers(0, n, (int(rng.integers(0, 2 * n + 1)), 2))
+        pairs = np.unique(np.sort(pairs[pairs[:, 0] != pairs[:, 1]], axis=1), axis=0)
+    flip = rng.random(len(pairs)) < 0.5
+    edges = np.where(flip[:, None], pairs[:, ::-1], pairs)
+    directed = bool(rng.random() < 0.7)
+    if directed and len(edges):
+        twice = edges[rng.random(len(edges)) < 0.3]
+        edges = np.concatenate([edges, twice[:, ::-1]])
+    edges = edges[rng.permutation(len(edges))].reshape(-1, 2)
+    shape = rng.normal(0.0, 10.0, (n, 2))
+    offsets = shape[edges[:, 1]] - shape[edges[:, 0]] + rng.normal(0.0, 1e-12, (len(edges), 2))
+    return n, edges, offsets, directed
+
+
+def test_graph_searches_agree_with_brute_force():
+    rng = np.random.default_rng(20240611)
+    seen = {"disconnected": 0, "undirected": 0, "rooted": 0, "unrooted": 0}
+    for _ in range(400):
+        n, edges, offsets, directed = random_case(rng)
+        tol = graph._tolerance(offsets)
+        canon_edges, canon_offsets = graph._canonical(graph._as_edges(edges, n), offsets, directed, tol)
+        expected = reference_tree(n, canon_edges, canon_offsets)
+        if expected is None:
+            seen["disconnected"] += 1
+            unreached = np.flatnonzero(~reference_reach(n, np.concatenate([edges, edges[:, ::-1]]))[0])
+            listed = ", ".join(str(v + 1) for v in unreached)
+            with pytest.raises(
+                ValueError, match=rf"not connected \(Definition 1 \(1\)\): robots? {listed} (is|are)"
+            ):
+                FormationGraph.from_offsets(n, edges, offsets, directed=directed)
+            continue
+        positions, parent, depth = graph._spanning_tree(n, canon_edges, canon_offsets)
+        assert positions.tobytes() == expected[0].tobytes()
+        assert (parent, depth) == (expected[1], expected[2])
+
+        g = FormationGraph.from_offsets(n, edges, offsets, directed=directed)
+        reach = reference_reach(n, g.edges)
+        for root in range(n):
+            assert_array_equal(g.reachable_from(root), reach[root])
+            if reach[root].all():
+                g.check_marching(root)
+            else:
+                missed = ", ".join(str(v + 1) for v in np.flatnonzero(~reach[root]))
+                with pytest.raises(ValueError, match=rf"^robots? {missed} never receives? the leader's"):
+                    g.check_marching(root)
+        rooted = bool(reach.all(axis=1).any())
+        assert g.has_spanning_tree() == rooted
+        seen["undirected" if not directed else "rooted" if rooted else "unrooted"] += 1
+        if rooted:
+            g.check_formation()
+        else:
+            groups = reference_groups(reach)
+            listed = " and ".join("{" + ", ".join(str(u + 1) for u in group) + "}" for group in groups)
+            j, i = groups[0][0] + 1, groups[1][0] + 1
+            with pytest.raises(ValueError, match=r"no rooted spanning tree") as info:
+                g.check_formation()
+            assert f"the robot groups {listed} receive no information" in str(info.value)
+            assert str(info.value).endswith(f"e.g. edge ({j}, {i}): robot {i} senses robot {j}")
+    assert min(seen.values()) >= 20, seen  # every kind of graph was exercised
+
+
+def test_open_cycle_is_named_along_the_reference_tree():
+    # Which cycle an open formation reports depends on the spanning tree; the tree must be the
+    # plain breadth-first one, so the message is the one that tree gives.
+    rng = np.random.default_rng(7)
+    for _ in range(150):
+        n, edges, offsets, directed = random_case(rng)
+        if len(edges) == 0:
+            continue
+        offsets[rng.integers(len(edges))] += rng.normal(0.0, 1.0, 2)
+        tol = graph._tolerance(offsets)
+        try:
+            canon = graph._canonical(graph._as_edges(edges, n), offsets, directed, tol)
+        except ValueError:
+            continue  # the nudge made a two-way pair conflict
+        expected = reference_tree(n, *canon)
+        if expected is None:
+            continue
+        try:
+            graph._check_closed(*canon, *expected, tol, directed)
+        except ValueError as err:
+            message = str(err)
+        else:
+            continue  # the nudged edge is on no cycle
+        with pytest.raises(ValueError) as info:
+            FormationGraph.from_offsets(n, edges, offsets, directed=directed)
+        assert str(info.value) == message
+
+
+def test_sensing_matrix_is_built_once():
+    g = shaped(4, graph.path(4), directed=True)
+    assert g._sensing is None  # not built until a search needs it
+    g.reachable_from(1)
+    matrix = g._sensing
+    g.has_spanning_tree()
+    g.check_marching(0)
+    assert g._sensing is matrix
+
+
+def test_directed_path_both_ways_and_ring():
+    for n in (1, 2, 5, 40):
+        forward = shaped(n, graph.path(n), directed=True)
+        backward = shaped(n, graph.path(n)[:, ::-1], directed=True)
+        assert forward.has_spanning_tree() and backward.has_spanning_tree()
+        forward.check_marching(0)
+        backward.check_marching(n - 1)
+        if n > 1:
+            with pytest.raises(ValueError, match=r"leader's \(robot 1\)"):
+                backward.check_marching(0)
+    ring = shaped(6, graph.ring(6), directed=True)
+    for leader in range(6):
+        ring.check_marching(leader)
+
+
+# -- kNN against brute force -------------------------------------------------------------------------
+
+
+def brute_knn(points: np.ndarray, k: int) -> np.ndarray:
+    """Each robot's k nearest others by (distance, index), symmetrised: unique sorted pairs j < i."""
+    n = len(points)
+    dist = np.linalg.norm(points[:, None, :] - points[None, :, :], axis=-1)
+    pairs = set()
+    for a in range(n):
+        for b in sorted((b for b in range(n) if b != a), key=lambda b: (dist[a, b], b))[:k]:
+            pairs.add((min(a, b), max(a, b)))
+    return np.array(sorted(pairs), dtype=np.int64).reshape(-1, 2)
+
+
+@pytest.mark.parametrize("layout", ["random", "lattice", "duplicates", "circle", "grid", "tiny", "huge"])
+def test_knn_equals_brute_force_including_ties(layout):
+    rng = np.random.default_rng(sum(map(ord, layout)))
+    for _ in range(25):
+        n = int(rng.integers(2, 45))
+        if layout == "random":
+            points = rng.normal(0.0, 5.0, (n, 2))
+        elif layout == "lattice":  # integer coordinates: many equal distances
+            points = rng.integers(0, 6, (n, 2)).astype(np.float64)
+        elif layout == "duplicates":  # robots on the same spot (distance 0)
+            points = rng.integers(0, 3, (n, 2)).astype(np.float64)
+        elif layout == "circle":  # a centre robot equidistant from all others
+            points = np.concatenate([np.zeros((1, 2)), graph.polygon(max(n - 1, 1), 4.0)])
+            n = len(points)
+        elif layout == "grid":
+            points = graph.grid(int(rng.integers(1, 7)), int(rng.integers(2, 8)), 1.5)
+            n = len(points)
+        elif layout == "tiny":  # squared distances underflow
+            points = rng.integers(0, 4, (n, 2)) * 1e-170
+        else:  # beyond the KD-tree's range: the dense path
+            points = rng.integers(0, 4, (n, 2)) * 3e152
+        k = int(rng.integers(1, n))
+        assert_array_equal(graph.knn(points, k), brute_knn(points, k))
+
+
+def test_knn_matches_on_the_shipped_group_layouts():
+    # The layouts of scenarios/group_*.py and the benchmarks: 4-NN on grids, jittered or not.
+    jittered = graph.grid(15, 20, 10.0) + np.random.default_rng(2).uniform(-2.5, 2.5, (300, 2))
+    for points in (graph.grid(5, 6, 8.0), graph.grid(10, 10, 8.0), jittered):
+        for k in (3, 4):
+            assert_array_equal(graph.knn(points, k), brute_knn(points, k))
