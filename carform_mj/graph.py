@@ -511,9 +511,9 @@ def _knn_tree(pts: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     """What :func:`_knn_dense` returns (up to row order), from the candidates of a KD-tree.
 
     The tree's distances may differ from numpy's by an ulp and it breaks ties its own way, so it
-    only bounds the search: the (k+1)-th nearest point, the robot itself among them, is no closer
-    than the k-th nearest other robot, and every robot within that radius (with slack for the ulps)
-    is a candidate. The candidates are then ranked by the exact distance and index.
+    only bounds the search: the distance to a robot's (k+1)-th nearest point, the robot itself
+    counted, is at least that to its k-th nearest other robot, so every robot within it (with slack
+    for the ulps) is a candidate. The candidates are then ranked by the exact distance and index.
     """
     from scipy.spatial import KDTree
 
@@ -766,22 +766,37 @@ def _canonical(
     edges: np.ndarray, offsets: np.ndarray, directed: bool, tol: float
 ) -> tuple[np.ndarray, np.ndarray]:
     """Reject repeated rows and conflicting two-way offsets; add reverse directions; sort by (i, j)."""
-    row_of: dict[tuple[int, int], int] = {}
-    for row, (j, i) in enumerate(edges.tolist()):
-        if (j, i) in row_of:
-            raise ValueError(
-                f"edge ({j + 1}, {i + 1}) is listed twice (edges rows {row_of[j, i]} and {row}); list it once"
-            )
-        row_of[j, i] = row
-    for (j, i), row in row_of.items():
-        reverse = row_of.get((i, j))
-        if reverse is not None and j < i and np.max(np.abs(offsets[row] + offsets[reverse])) > tol:
-            raise ValueError(
-                f"conflicting offsets (Definition 1 (2)): edge ({j + 1}, {i + 1}) has "
-                f"c_{j + 1},{i + 1} = {_vector_text(offsets[row])} but edge ({i + 1}, {j + 1}) has "
-                f"c_{i + 1},{j + 1} = {_vector_text(offsets[reverse])}; they must satisfy "
-                f"c_{i + 1},{j + 1} = −c_{j + 1},{i + 1}: fix one of them or give only one"
-            )
+    # Rows as keys j·span + i; a stable sort keeps the copies of a key in row order.
+    span = int(edges.max(initial=0)) + 1
+    key = edges[:, 0] * span + edges[:, 1]
+    by_key = np.argsort(key, kind="stable")
+    sorted_key = key[by_key]
+    later = np.flatnonzero(sorted_key[1:] == sorted_key[:-1]) + 1  # every copy but the first
+    if later.size:
+        # The first row that repeats an earlier one, and that earlier row (the first of its key).
+        row = int(np.min(by_key[later]))
+        first = int(by_key[np.searchsorted(sorted_key, key[row])])
+        j, i = (int(v) for v in edges[row])
+        raise ValueError(
+            f"edge ({j + 1}, {i + 1}) is listed twice (edges rows {first} and {row}); list it once"
+        )
+    # Two-way pairs, each seen from its row with j < i: the first such row, in row order, whose
+    # offsets disagree is reported.
+    rows = np.flatnonzero(edges[:, 0] < edges[:, 1])
+    reverse_key = edges[rows, 1] * span + edges[rows, 0]
+    at = np.minimum(np.searchsorted(sorted_key, reverse_key), max(len(key) - 1, 0))
+    two_way = sorted_key[at] == reverse_key
+    rows, reverses = rows[two_way], by_key[at[two_way]]
+    conflict = np.flatnonzero(np.max(np.abs(offsets[rows] + offsets[reverses]), axis=1, initial=0.0) > tol)
+    if conflict.size:
+        row, reverse = int(rows[conflict[0]]), int(reverses[conflict[0]])
+        j, i = (int(v) for v in edges[row])
+        raise ValueError(
+            f"conflicting offsets (Definition 1 (2)): edge ({j + 1}, {i + 1}) has "
+            f"c_{j + 1},{i + 1} = {_vector_text(offsets[row])} but edge ({i + 1}, {j + 1}) has "
+            f"c_{i + 1},{j + 1} = {_vector_text(offsets[reverse])}; they must satisfy "
+            f"c_{i + 1},{j + 1} = −c_{j + 1},{i + 1}: fix one of them or give only one"
+        )
     if not directed:
         # One offset per pair, oriented from the lower to the higher index; a pair given both ways
         # is averaged so that the stored c_ij = −c_ji holds exactly.

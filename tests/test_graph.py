@@ -689,3 +689,44 @@ def test_knn_matches_on_the_shipped_group_layouts():
     for points in (graph.grid(5, 6, 8.0), graph.grid(10, 10, 8.0), jittered):
         for k in (3, 4):
             assert_array_equal(graph.knn(points, k), brute_knn(points, k))
+
+
+def reference_canonical_error(edges: np.ndarray, offsets: np.ndarray, tol: float) -> str | None:
+    """The repeated-row and conflicting-offset checks as a plain loop over the rows."""
+    row_of: dict[tuple[int, int], int] = {}
+    for row, (j, i) in enumerate(edges.tolist()):
+        if (j, i) in row_of:
+            return f"edge ({j + 1}, {i + 1}) is listed twice (edges rows {row_of[j, i]} and {row})"
+        row_of[j, i] = row
+    for (j, i), row in row_of.items():
+        reverse = row_of.get((i, j))
+        if reverse is not None and j < i and np.max(np.abs(offsets[row] + offsets[reverse])) > tol:
+            return f"conflicting offsets (Definition 1 (2)): edge ({j + 1}, {i + 1}) has"
+    return None
+
+
+def test_repeated_and_conflicting_rows_are_reported_as_a_row_by_row_scan_would():
+    rng = np.random.default_rng(3)
+    seen = {"repeat": 0, "conflict": 0, "none": 0}
+    for _ in range(600):
+        n = int(rng.integers(2, 9))
+        edges = rng.integers(0, n, (int(rng.integers(1, 3 * n)), 2))
+        edges = edges[edges[:, 0] != edges[:, 1]].reshape(-1, 2)
+        if rng.random() < 0.6:
+            edges = np.unique(edges, axis=0)
+            edges = edges[rng.permutation(len(edges))]
+        shape = rng.normal(0.0, 5.0, (n, 2))
+        offsets = shape[edges[:, 1]] - shape[edges[:, 0]]
+        if rng.random() < 0.5:  # nudge some rows: several two-way pairs may disagree
+            nudged = rng.random(len(edges)) < 0.4
+            offsets[nudged] += rng.normal(0.0, 1.0, (int(nudged.sum()), 2))
+        directed = bool(rng.random() < 0.5)
+        expected = reference_canonical_error(edges, offsets, graph._tolerance(offsets))
+        seen["none" if expected is None else "repeat" if "twice" in expected else "conflict"] += 1
+        try:
+            graph._canonical(edges, offsets, directed, graph._tolerance(offsets))
+        except ValueError as err:
+            assert expected is not None and str(err).startswith(expected)
+        else:
+            assert expected is None
+    assert min(seen.values()) >= 50, seen
