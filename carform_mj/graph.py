@@ -802,14 +802,16 @@ def _canonical(
         # is averaged so that the stored c_ij = −c_ji holds exactly.
         forward = edges[:, 0] < edges[:, 1]
         oriented = np.where(forward[:, None], offsets, -offsets)
-        pairs, group = np.unique(np.sort(edges, axis=1), axis=0, return_inverse=True)
+        low, high = np.minimum(edges[:, 0], edges[:, 1]), np.maximum(edges[:, 0], edges[:, 1])
+        pair_key, group = np.unique(low * span + high, return_inverse=True)  # pairs sorted by (low, high)
+        pairs = np.stack([pair_key // span, pair_key % span], axis=1)
         group = group.reshape(-1)
         pair_offsets = np.zeros((len(pairs), 2))
         np.add.at(pair_offsets, group, oriented)
         pair_offsets /= np.bincount(group, minlength=len(pairs))[:, None]
         edges = np.concatenate([pairs, pairs[:, ::-1]])
         offsets = np.concatenate([pair_offsets, -pair_offsets]) + 0.0  # + 0.0 turns −0.0 into 0.0
-    order = np.lexsort((edges[:, 0], edges[:, 1]))
+    order = np.argsort(edges[:, 1] * span + edges[:, 0])  # by (i, j); the rows are distinct by now
     return np.ascontiguousarray(edges[order]), np.ascontiguousarray(offsets[order])
 
 
