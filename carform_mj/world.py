@@ -1,9 +1,10 @@
 """MuJoCo worlds of car-like robots: robot specs, assembly, state read-out and actuation.
 
 The robot files in ``models/`` hold the paper's default geometry (l1 = 1.5 m, l3 = 3.0 m,
-e = 0.5 m); :func:`robot_spec` loads one and edits it for a :class:`~carform_mj.vehicle.Vehicle`, and
-:func:`build_world` attaches one such spec per robot to ``models/arena.xml`` with the prefixes
-``car0/``, ``car1/``, ... Conventions (paper, section 2.1, with the corrections listed in docs/conventions.md):
+e = 0.5 m); :func:`robot_spec` loads one and edits it for a :class:`~carform_mj.vehicle.Vehicle`,
+and :func:`build_world` attaches one such spec per robot to ``models/arena.xml`` with the prefixes
+``car0/``, ``car1/``, ... Conventions (paper, section 2.1, with the corrections listed in
+docs/conventions.md):
 
 * pose ``(x, y, θ, β)``: rear-axle midpoint, heading, steering angle of the (virtual) front wheel;
 * ``v`` is the paper's input: the front wheel centre moves at ``l3·v`` along ``θ + β``, the rear-axle
