@@ -27,6 +27,23 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"carform: error: {message}\n")
 
 
+def _nonnegative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
+
+
+def _positive_int(text: str) -> int:
+    value = _nonnegative_int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
 def _video_options(p: argparse.ArgumentParser, *, default_on: bool) -> None:
     what = "on by default for --backend physics" if default_on else "with --video"
     g = p.add_argument_group(f"video ({what}; docs/rendering.md)")
@@ -105,10 +122,21 @@ def _parser() -> argparse.ArgumentParser:
 
     sub.add_parser("list", help="list the shipped scenarios")
 
-    from carform_mj import sweep  # its parser lives next to the code it drives
-
-    sweep.add_parser(sub)
+    _sweep_parser(sub)
     return p
+
+
+def _sweep_parser(sub: Any) -> None:
+    """``carform sweep SPEC [--workers N] [--scheduler tcp://HOST:PORT] [--out DIR] ...``."""
+    p = sub.add_parser("sweep", help="run a parameter sweep from a sweep spec (docs/sweeps.md)")
+    p.add_argument("spec", help="sweep spec TOML, or the name of a shipped one (see `carform list`)")
+    p.add_argument("--workers", type=_nonnegative_int, help="local worker processes (default: all cores; "
+                   "0: in this process)")  # fmt: skip
+    p.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="run on this Dask scheduler instead")
+    p.add_argument("--out", type=Path, help="output folder (default renders/sweeps/NAME/); rerun to resume")
+    p.add_argument("--chunk-size", type=_positive_int, help="rollouts per task (default: automatic)")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
 
 
 def _load(args: argparse.Namespace) -> Scenario:
@@ -290,14 +318,45 @@ def _cmd_list(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    """Run or resume a sweep; a ValueError (bad spec, out dir or value) goes to :func:`main`."""
+    from carform_mj import sweep
+
+    spec = sweep.load_spec(args.spec)
+    bar = None
+    if not args.quiet:
+        from tqdm import tqdm
+
+        bar = tqdm(desc=f"{spec.name} ({spec.backend})", unit="rollout", leave=False)
+
+    def progress(done: int, total: int) -> None:
+        if bar is not None:
+            bar.total = total
+            bar.update(done - bar.n)
+
+    try:
+        result = sweep.run(
+            spec, out_dir=args.out, workers=args.workers, scheduler=args.scheduler,
+            chunk_size=args.chunk_size, plots=not args.no_plots, progress=progress,
+        )  # fmt: skip
+    finally:
+        if bar is not None:
+            bar.close()
+    if not args.quiet:
+        s = sweep.summarize(result.rows)
+        print(f"{spec.name}: {s['rollouts']} rollouts ({result.computed} computed, {result.skipped} already "
+              f"done) in {result.wall_time:.1f} s; {s['converged']} converged, {s['collisions']} with the "
+              f"collision proxy, {s['stopped_early']} stopped early")  # fmt: skip
+        print(f"wrote {result.out_dir / 'results.csv'} and {len(result.files) - 1} other files")
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``carform`` console script; returns the exit status."""
     args = _parser().parse_args(argv)
-    from carform_mj import sweep
-
     commands = {"run": _cmd_run, "compare": _cmd_compare, "render": _cmd_render, "view": _cmd_view,
                 "export": _cmd_export, "check": _cmd_check, "list": _cmd_list,
-                "sweep": sweep.main}  # fmt: skip
+                "sweep": _cmd_sweep}  # fmt: skip
     command = commands[args.command]
     try:
         return command(args)
@@ -322,7 +381,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"carform: error: {err}; shorten the duration or raise sim.record_dt", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("carform: interrupted; files already written are complete and kept", file=sys.stderr)
+        if args.command == "sweep":
+            print(
+                "carform: interrupted; finished chunks are kept in OUT/parts/; rerun to resume",
+                file=sys.stderr,
+            )
+        else:
+            print("carform: interrupted; files already written are complete and kept", file=sys.stderr)
         return 130
 
 

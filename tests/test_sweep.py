@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import copy
 import csv
 import json
@@ -418,7 +417,7 @@ def test_interrupted_sweep_resumes_without_recomputing(clean, tmp_path, monkeypa
         calls.append([item[0] for item in items])
         return real(recipe, items)
 
-    monkeypatch.setattr(sweep, "run_chunk", flaky)
+    monkeypatch.setattr(sweep.execute, "run_chunk", flaky)
     with pytest.raises(KeyboardInterrupt):
         sweep.run(small(), out_dir=tmp_path, workers=0, chunk_size=2, plots=False)
     assert sorted(p.name for p in (tmp_path / "parts").iterdir()) == [
@@ -429,7 +428,9 @@ def test_interrupted_sweep_resumes_without_recomputing(clean, tmp_path, monkeypa
 
     calls.clear()
     monkeypatch.setattr(
-        sweep, "run_chunk", lambda recipe, items: calls.append([i[0] for i in items]) or real(recipe, items)
+        sweep.execute,
+        "run_chunk",
+        lambda recipe, items: calls.append([i[0] for i in items]) or real(recipe, items),
     )
     resumed = sweep.run(small(), out_dir=tmp_path, workers=0, plots=False)
     assert sorted(i for c in calls for i in c) == [4, 5]
@@ -448,7 +449,7 @@ def test_a_failed_chunk_keeps_the_finished_ones(tmp_path, monkeypatch):
             raise RuntimeError("boom")
         return real(recipe, items)
 
-    monkeypatch.setattr(sweep, "run_chunk", failing)
+    monkeypatch.setattr(sweep.execute, "run_chunk", failing)
     with pytest.raises(RuntimeError, match="boom"):
         sweep.run(small(), out_dir=tmp_path, workers=0, chunk_size=2, plots=False)
     assert [p.name for p in sorted((tmp_path / "parts").iterdir())] == ["part-00000000.jsonl"]
@@ -510,11 +511,10 @@ def tiny_spec_file(folder: Path) -> Path:
 
 
 def test_cli_entry_points(tmp_path, capsys):
+    from carform_mj import cli
+
     spec_file = tiny_spec_file(tmp_path)
-    parser = argparse.ArgumentParser()
-    sweep.add_parser(parser.add_subparsers(dest="command"))
-    args = parser.parse_args(["sweep", str(spec_file), "--workers", "0", "--out", str(tmp_path / "out")])
-    assert sweep.main(args) == 0
+    assert cli.main(["sweep", str(spec_file), "--workers", "0", "--out", str(tmp_path / "out")]) == 0
     out = capsys.readouterr().out
     assert "tiny: 2 rollouts (2 computed, 0 already done)" in out
     assert (tmp_path / "out" / "results.csv").is_file()
