@@ -1,4 +1,9 @@
-"""``carform`` command line: run, compare, render, view, export, check and list scenarios.
+"""``carform`` command line: run, compare, render, view, export, check and list scenarios; sweeps.
+
+The commands that load a scenario take ``--set KEY=VALUE`` (any key a sweep axis takes,
+``control.k=2``, ``robots[2].pose[1]=-3``; VALUE read as TOML) and ``--seed N``; the changed
+scenario is validated as a whole. ``carform sweep SPEC`` runs a parameter sweep
+(:mod:`carform_mj.sweep`; also ``python -m carform_mj.sweep SPEC``).
 
 Exit status: 0 success; 2 bad input (a scenario key, a path, an option), reported in one line
 naming what is wrong and how to fix it, without a traceback; 3 a simulation that stopped early
@@ -10,7 +15,10 @@ written are kept: every output is written atomically.
 from __future__ import annotations
 
 import argparse
+import datetime
+import json
 import sys
+import tomllib
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -25,6 +33,23 @@ class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:  # argparse exits 2 too; keep its one-line format
         self.print_usage(sys.stderr)
         self.exit(2, f"carform: error: {message}\n")
+
+
+class _CommandParser(_Parser):
+    """A subcommand's parser: an argument it does not know is its own error, under its own usage.
+
+    argparse hands a subparser's leftover arguments up to the root parser, which reports them
+    under the top-level usage (``carform [-h] [--version] {run,...}``): no word of the options
+    the subcommand does take.
+    """
+
+    def parse_known_args(
+        self, args: Any = None, namespace: Any = None
+    ) -> tuple[argparse.Namespace, list[str]]:
+        namespace, extras = super().parse_known_args(args, namespace)
+        if extras:
+            self.error(f"unrecognized arguments: {' '.join(extras)}")
+        return namespace, extras
 
 
 def _nonnegative_int(text: str) -> int:
@@ -42,6 +67,39 @@ def _positive_int(text: str) -> int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
     return value
+
+
+def _setting(text: str) -> tuple[str, Any]:
+    """``KEY=VALUE`` of ``--set``: VALUE read as a TOML value, else kept as the bare string."""
+    key, sep, raw = text.partition("=")
+    if not sep or not key.strip():
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, e.g. control.k=2, got {text!r}")
+    return key.strip(), _toml_value(raw.strip())
+
+
+def _toml_value(text: str) -> Any:
+    """``0.5`` → 0.5, ``"paper"`` / ``paper`` → 'paper', ``[1, 2]`` → [1, 2], ``true`` → True."""
+    try:
+        parsed = tomllib.loads(f"value = {text}")
+    except tomllib.TOMLDecodeError:
+        return text
+    value = parsed.get("value")
+    # Only one whole value counts ("1\nx = 2" is two); no scenario key takes a date or a time.
+    if list(parsed) != ["value"] or isinstance(value, datetime.date | datetime.time):
+        return text
+    return value
+
+
+def _scenario_options(p: argparse.ArgumentParser) -> None:
+    """The options that change the loaded scenario before it runs (see :func:`_load`)."""
+    p.add_argument("--duration", type=float, help="override the scenario duration [s]")
+    p.add_argument(
+        "--set", dest="settings", action="append", default=[], type=_setting, metavar="KEY=VALUE",
+        help="set a scenario key, named as in a sweep axis (control.k=2, vehicle.steer_limit=0.5, "
+        "robots[2].pose[1]=-3, network.loop_delay=0.1); VALUE is TOML (0.5, \"paper\", [1, 2], true), "
+        "else a bare string; repeatable",
+    )  # fmt: skip
+    p.add_argument("--seed", type=_nonnegative_int, help="the scenario's seed (network loss and noise draws)")
 
 
 def _video_options(p: argparse.ArgumentParser, *, default_on: bool) -> None:
@@ -62,17 +120,20 @@ def _parser() -> argparse.ArgumentParser:
 
     p = _Parser(prog="carform", description="Formation and marching control of car-like robots.")
     p.add_argument("--version", action="version", version=f"carform-mj {__version__}")
-    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    sub = p.add_subparsers(
+        dest="command", required=True, parser_class=_CommandParser, help="what to do (carform COMMAND -h)"
+    )
+    scenario_help = "a shipped scenario name (see `carform list`) or a .toml/.py path"
 
     run = sub.add_parser("run", help="simulate a scenario and write rollout, metrics and figures")
-    run.add_argument("scenario", help="a shipped scenario name (see `carform list`) or a .toml/.py path")
+    run.add_argument("scenario", help=scenario_help)
     run.add_argument(
         "--backend",
         choices=BACKENDS,
         default="kinematic",
         help="kinematic: ideal model (eq. 2), RK4; physics: MuJoCo cars through actuators",
     )
-    run.add_argument("--duration", type=float, help="override the scenario duration [s]")
+    _scenario_options(run)
     run.add_argument("--no-avoidance", action="store_true",
                      help="drop the [avoidance] table (outputs in renders/NAME_plain/)")  # fmt: skip
     run.add_argument("--out", type=Path, help="output folder (default renders/NAME/)")
@@ -83,8 +144,8 @@ def _parser() -> argparse.ArgumentParser:
     _video_options(run, default_on=True)
 
     comp = sub.add_parser("compare", help="run both backends and compare (compare.json, overlay figures)")
-    comp.add_argument("scenario")
-    comp.add_argument("--duration", type=float, help="override the scenario duration [s]")
+    comp.add_argument("scenario", help=scenario_help)
+    _scenario_options(comp)
     comp.add_argument("--no-avoidance", action="store_true", help="drop the scenario's [avoidance] table")
     comp.add_argument("--out", type=Path, help="output folder (default renders/NAME/compare/)")
     comp.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
@@ -106,21 +167,24 @@ def _parser() -> argparse.ArgumentParser:
     _video_options(rend, default_on=True)
 
     view = sub.add_parser("view", help="play a scenario in MuJoCo's interactive viewer (needs a display)")
-    view.add_argument("scenario")
+    view.add_argument("scenario", help=scenario_help)
     view.add_argument("--backend", choices=BACKENDS, default="physics")
-    view.add_argument("--duration", type=float, help="override the scenario duration [s]")
+    _scenario_options(view)
     view.add_argument("--speed", type=float, default=1.0, help="playback speed-up (default 1: real time)")
 
     export = sub.add_parser(
         "export", help="write the assembled MuJoCo world as MJCF (opens in MuJoCo's viewer)"
     )
-    export.add_argument("scenario")
+    export.add_argument("scenario", help=scenario_help)
     export.add_argument("output", type=Path, help="the .xml file to write")
+    _scenario_options(export)
 
     check = sub.add_parser("check", help="validate a scenario without running it")
-    check.add_argument("scenario")
+    check.add_argument("scenario", help=scenario_help)
+    _scenario_options(check)
 
-    sub.add_parser("list", help="list the shipped scenarios")
+    lst = sub.add_parser("list", help="list the shipped scenarios and sweep specs, one line each")
+    lst.add_argument("--json", action="store_true", help="as JSON: name, kind, description, source")
 
     _sweep_parser(sub)
     return p
@@ -140,11 +204,23 @@ def _sweep_parser(sub: Any) -> None:
 
 
 def _load(args: argparse.Namespace) -> Scenario:
+    """The scenario of ``args``: loaded, then ``--set`` in order, ``--duration`` and ``--seed``
+    (one validation of the changed table), then ``--no-avoidance``."""
     from carform_mj import scenario
 
     sc = scenario.load(args.scenario)
-    if getattr(args, "duration", None) is not None:
-        sc = sc.replace(duration=args.duration)
+    settings = list(getattr(args, "settings", None) or [])
+    for option, key in (("--duration", "duration"), ("--seed", "seed")):
+        value = getattr(args, key, None)
+        if value is not None:
+            if any(k == key for k, _ in settings):
+                raise ValueError(f"{option}: also given as --set {key}=...; keep one")
+            settings.append((key, value))
+    if settings:
+        from carform_mj import sweep  # the keys and their messages are the sweep axes'
+
+        table = sweep.apply_settings(sc.table, settings, where="--set")
+        sc = scenario.from_table(table, source=sc.source)  # the changed scenario, checked as a whole
     if getattr(args, "no_avoidance", False):
         if sc.avoidance is None:
             raise ValueError(f"--no-avoidance: scenario {sc.name!r} has no [avoidance] table")
@@ -167,8 +243,17 @@ def _progress_bar(total: float, desc: str, quiet: bool) -> Any:
     return tqdm(total=total, desc=desc, leave=False, bar_format=bar_format)
 
 
-def _when(value: float | None) -> str:
-    return "never" if value is None else f"{value:.2f} s"
+def _plural(n: int, noun: str) -> str:
+    return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
+
+
+def _converged(t: float | None, tol: float | None = None) -> str:
+    within = "" if tol is None else f" (< {tol} m)"
+    return f"not converged{within}" if t is None else f"converged{within} at {t:.2f} s"
+
+
+def _saturated(t: float | None) -> str:
+    return "never saturated" if t is None else f"last saturated at {t:.2f} s"
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
@@ -191,10 +276,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
         files += _render(args, sc, result.rollout, out_dir, name=sc.name, video=video)
     if not args.quiet:
         m = result.metrics
-        print(f"{sc.name} ({args.backend}): final max error {m['final_error_max']:.3g} m, "
-              f"converged (< {m['tol']} m) at {_when(m['convergence_time'])}, "
-              f"last saturated at {_when(m['last_saturated_time'])}")  # fmt: skip
-        print(f"wrote {len(files)} files to {result.out_dir}")
+        error = f"final max error {m['final_error_max']:.3g} m"
+        converged = _converged(m["convergence_time"], m["tol"])
+        print(f"{sc.name} ({args.backend}): {error}, {converged}, {_saturated(m['last_saturated_time'])}")
+        print(f"wrote {_plural(len(files), 'file')} to {result.out_dir}")
     return 0
 
 
@@ -253,8 +338,8 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     if not args.quiet:
         kin, phy = summary["convergence_time"]
         print(f"{sc.name}: α deviation physics vs kinematic RMS {summary['alpha_deviation_rms']:.3g} m, "
-              f"max {summary['alpha_deviation_max']:.3g} m; converged at {_when(kin)} (kinematic), "
-              f"{_when(phy)} (physics)")  # fmt: skip
+              f"max {summary['alpha_deviation_max']:.3g} m; {_converged(kin)} (kinematic), "
+              f"{_converged(phy)} (physics)")  # fmt: skip
         print(f"wrote {out_dir}")
     return 0
 
@@ -300,22 +385,67 @@ def _cmd_export(args: argparse.Namespace) -> int:
     if args.output.is_dir():
         raise ValueError(f"output: {args.output} is a folder; give a file name ending in .xml")
     path = world.export_xml(physics.build_spec(sc), args.output)
-    print(f"wrote {path} ({sc.num_robots} robots); open it with: python -m mujoco.viewer --mjcf={path}")
+    robots = _plural(sc.num_robots, "robot")
+    print(f"wrote {path} ({robots}); open it with: python -m mujoco.viewer --mjcf={path}")
     return 0
 
 
 def _cmd_check(args: argparse.Namespace) -> int:
     sc = _load(args)
-    print(f"{sc.name}: ok ({sc.num_robots} robots, {sc.control.mode}, {sc.duration:g} s)")
+    print(f"{sc.name}: ok ({_plural(sc.num_robots, 'robot')}, {sc.control.mode}, {sc.duration:g} s)")
     return 0
 
 
 def _cmd_list(args: argparse.Namespace) -> int:
-    from carform_mj import scenario
-
-    for name in scenario.available():
-        print(name)
+    entries = _catalogue()
+    if args.json:
+        print(json.dumps(entries, indent=2, ensure_ascii=False))
+        return 0
+    width = max(len(e["name"]) for e in entries) + 2
+    for kind, title in (
+        ("scenario", "scenarios (carform run NAME)"),
+        ("sweep", "sweep specs (carform sweep NAME)"),
+    ):
+        print(f"{title}:")
+        for e in entries:
+            if e["kind"] == kind:
+                print(f"  {e['name']:<{width}}{e['description']}")
     return 0
+
+
+def _catalogue() -> list[dict[str, str]]:
+    """The shipped scenarios and sweep specs: ``name`` (what the commands take), ``kind``
+    (``scenario`` / ``sweep``), a one-line ``description`` and the ``source`` file."""
+    from carform_mj import scenario
+    from carform_mj.resources import SCENARIOS_DIR, SWEEPS_DIR
+
+    entries = []
+    for name in scenario.available():
+        path = SCENARIOS_DIR / f"{name}.toml"  # a name is its TOML file before a script of that name
+        if not path.is_file():
+            path = SCENARIOS_DIR / f"{name}.py"
+        sc = scenario.load(path)  # by path: a scenario of that name in the working folder is not shipped
+        description = sc.description or (_first_comment(path) if path.suffix == ".toml" else "") or name
+        entries.append({"name": name, "kind": "scenario", "description": description, "source": str(path)})
+    for path in sorted(SWEEPS_DIR.glob("*.toml")):
+        try:
+            table = tomllib.loads(path.read_text(encoding="utf-8"))
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
+            raise ValueError(f"{path.name}: not valid TOML: {err}") from None
+        description = table.get("description")
+        if not isinstance(description, str) or not description:
+            description = _first_comment(path) or path.stem
+        entries.append({"name": path.stem, "kind": "sweep", "description": description, "source": str(path)})
+    return entries
+
+
+def _first_comment(path: Path) -> str:
+    """The text of the first non-empty ``#`` comment line of a TOML file ('' if none)."""
+    for line in path.read_text(encoding="utf-8").splitlines():
+        text = line.strip()
+        if text.startswith("#") and text.lstrip("#").strip():
+            return text.lstrip("#").strip()
+    return ""
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
@@ -344,10 +474,12 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
             bar.close()
     if not args.quiet:
         s = sweep.summarize(result.rows)
-        print(f"{spec.name}: {s['rollouts']} rollouts ({result.computed} computed, {result.skipped} already "
-              f"done) in {result.wall_time:.1f} s; {s['converged']} converged, {s['collisions']} with the "
-              f"collision proxy, {s['stopped_early']} stopped early")  # fmt: skip
-        print(f"wrote {result.out_dir / 'results.csv'} and {len(result.files) - 1} other files")
+        rollouts = _plural(s["rollouts"], "rollout")
+        print(f"{spec.name}: {rollouts} ({result.computed} computed, {result.skipped} already done) in "
+              f"{result.wall_time:.1f} s; {s['converged']} converged, {s['collisions']} with the collision "
+              f"proxy, {s['stopped_early']} stopped early")  # fmt: skip
+        others = _plural(len(result.files) - 1, "other file")
+        print(f"wrote {result.out_dir / 'results.csv'} and {others}")
     return 0
 
 

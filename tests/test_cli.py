@@ -1,7 +1,9 @@
-"""Tests for the ``carform`` command line: outputs, determinism, errors, atomic files, entry points."""
+"""Tests for the ``carform`` command line: outputs, determinism, errors, atomic files, entry points,
+``--set`` / ``--seed``, ``list``."""
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import os
@@ -12,7 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from carform_mj import cli, kinematics, runner, scenario
+from carform_mj import cli, kinematics, runner, scenario, sweep
+from carform_mj.resources import SWEEPS_DIR
 from carform_mj.rollout import CORE_FIELDS, Rollout
 
 REPO = Path(__file__).resolve().parent.parent
@@ -308,6 +311,10 @@ def test_out_below_an_existing_file(capsys: pytest.CaptureFixture[str], tmp_path
         (["run"], "the following arguments are required: scenario"),
         ([], "the following arguments are required: command"),
         (["frobnicate"], "invalid choice: 'frobnicate'"),
+        (["run", "paper_marching", "--set", "control.k"], "argument --set: expected KEY=VALUE"),
+        (["run", "paper_marching", "--set", "=2"], "argument --set: expected KEY=VALUE"),
+        (["compare", "paper_marching", "--seed", "-1"], "argument --seed: must be >= 0, got -1"),
+        (["run", "paper_marching", "--seed", "x"], "argument --seed: expected an integer, got 'x'"),
     ],
 )
 def test_argparse_errors(capsys: pytest.CaptureFixture[str], argv: list[str], needle: str) -> None:
@@ -320,6 +327,234 @@ def test_argparse_errors(capsys: pytest.CaptureFixture[str], argv: list[str], ne
     errors = [line for line in err.splitlines() if "error" in line]
     assert len(errors) == 1, err
     assert errors[0].startswith("carform: error: ") and needle in errors[0], err
+
+
+@pytest.mark.parametrize(
+    ("argv", "unknown"),
+    [
+        (["run", "paper_marching", "--bogus"], "--bogus"),
+        (["run", "paper_marching", "--duration", "1", "extra"], "extra"),
+        (["compare", "paper_marching", "--bogus", "1"], "--bogus 1"),
+        (["check", "paper_marching", "--frobnicate"], "--frobnicate"),
+        (["list", "--bogus"], "--bogus"),
+        (["sweep", "basin_sim2", "--bogus"], "--bogus"),
+        (["render", "renders/x", "--bogus"], "--bogus"),
+    ],
+)
+def test_a_bad_flag_after_a_subcommand_prints_that_subcommands_usage(
+    capsys: pytest.CaptureFixture[str], argv: list[str], unknown: str
+) -> None:
+    with pytest.raises(SystemExit) as info:
+        cli.main(argv)
+    assert info.value.code == 2
+    out, err = capsys.readouterr()
+    assert out == "" and "Traceback" not in err
+    assert err.startswith(f"usage: carform {argv[0]} [-h]"), err
+    assert "{run,compare" not in err  # not the top-level usage
+    errors = [line for line in err.splitlines() if "error" in line]
+    assert errors == [f"carform: error: unrecognized arguments: {unknown}"]
+
+
+def test_a_bad_flag_before_the_subcommand_prints_the_top_level_usage(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    with pytest.raises(SystemExit) as info:
+        cli.main(["--bogus", "list"])
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("usage: carform [-h] [--version]")
+    assert err.strip().splitlines()[-1] == "carform: error: unrecognized arguments: --bogus"
+
+
+def test_every_positional_argument_has_help() -> None:
+    root = cli._parser()
+    parsers = {"carform": root}
+    for action in root._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            parsers.update({f"carform {name}": p for name, p in action.choices.items()})
+    assert {"carform run", "carform compare", "carform sweep", "carform list"} <= set(parsers)
+    for prog, parser in parsers.items():
+        for action in parser._actions:
+            if not action.option_strings:  # a positional (or the subcommand)
+                assert action.help and action.help.strip(), f"{prog}: {action.dest} has no help"
+        parser.format_help()  # every help string formats
+
+
+# -- --set KEY=VALUE and --seed N ------------------------------------------------------------------
+
+
+def metrics_of(folder: Path) -> dict:
+    return json.loads((folder / "metrics.json").read_text(encoding="utf-8"))
+
+
+def test_set_changes_the_rollout_and_is_recorded(tmp_path: Path) -> None:
+    common = ["--duration", "1", "--no-plots", "--quiet"]
+    run_ok("paper_marching", *common, "--out", str(tmp_path / "base"))
+    run_ok("paper_marching", *common, "--set", "control.k=2", "--out", str(tmp_path / "k2"))
+    m = metrics_of(tmp_path / "k2")
+    assert m["scenario_table"]["control"]["k"] == 2
+    assert metrics_of(tmp_path / "base")["scenario_table"]["control"]["k"] == 5.0
+    base, k2 = Rollout.load(tmp_path / "base" / "rollout.npz"), Rollout.load(tmp_path / "k2" / "rollout.npz")
+    assert not np.array_equal(base.pose, k2.pose)
+    # exactly the rollout of the scenario with k = 2, and nothing else changed
+    sc = scenario.load("paper_marching")
+    expected = runner.simulate(sc.replace(duration=1.0, control={**sc.table["control"], "k": 2}))
+    for name, value in expected.arrays().items():
+        np.testing.assert_array_equal(k2.arrays()[name], value, err_msg=name)
+    table = dict(m["scenario_table"])
+    assert {k: v for k, v in table.items() if k != "control"} == {
+        k: v for k, v in metrics_of(tmp_path / "base")["scenario_table"].items() if k != "control"
+    }
+
+
+def test_set_reads_values_as_toml_and_takes_the_sweep_keys(tmp_path: Path) -> None:
+    run_ok(
+        SATURATED, "--duration", "1", "--no-plots", "--quiet", "--out", str(tmp_path),
+        "--set", "control.feedforward=paper",  # a bare string
+        "--set", 'description="set from the command line"',  # a TOML string
+        "--set", "robots[*].max_speed=5",  # an integer, every robot
+        "--set", "robots[2].pose=[1.0, 2.0, 0.5, 0.0]",  # a list
+        "--set", "vehicle.steer_limit=0.5",  # a float
+        "--set", "physics.friction=0.8",  # a key the scenario leaves unset
+        "--set", "initial.heading_offset=0.25",  # a derived key, after the paths
+        "--set", "metrics={ tol = 0.2 }",  # an inline table
+    )  # fmt: skip
+    table = metrics_of(tmp_path)["scenario_table"]
+    base = scenario.load(SATURATED).table
+    assert table["control"]["feedforward"] == "paper"
+    assert table["description"] == "set from the command line"
+    assert [r["max_speed"] for r in table["robots"]] == [5, 5, 5]
+    assert table["robots"][1]["pose"] == [1.0, 2.0, 0.75, 0.0]
+    assert table["robots"][0]["pose"][2] == pytest.approx(base["robots"][0]["pose"][2] + 0.25)
+    assert table["vehicle"]["steer_limit"] == 0.5
+    assert table["physics"] == {"friction": 0.8}
+    assert table["metrics"] == {"tol": 0.2} and metrics_of(tmp_path)["tol"] == 0.2
+
+
+@pytest.mark.parametrize(
+    ("value", "parsed"),
+    [
+        ("0.5", 0.5),
+        ("2", 2),
+        ('"paper"', "paper"),
+        ("paper", "paper"),
+        ("[1, 2]", [1, 2]),
+        ("true", True),
+        ("", ""),
+        ("a b", "a b"),
+        ("2024-01-01", "2024-01-01"),  # no scenario key takes a date
+        ("1\nname = 'x'", "1\nname = 'x'"),  # one value only
+        ("x=y", "x=y"),  # the first '=' splits the key
+    ],
+)
+def test_set_value_parsing(value: str, parsed: object) -> None:
+    args = cli._parser().parse_args(["check", "paper_marching", "--set", f"control.mode={value}"])
+    assert args.settings == [("control.mode", parsed)]
+
+
+@pytest.mark.parametrize(
+    ("command", "settings", "needles"),
+    [
+        ("run", ["control.gain=2"], ("--set: 'control.gain': 'gain' does not exist in control",
+                                    "accepted keys: feedforward, k, ks, leader, mode, steer_feedback")),
+        ("compare", ["control.gain=2"], ("--set: 'control.gain': 'gain' does not exist in control",)),
+        ("run", ["robots[4].pose[1]=2"], ("--set: 'robots[4].pose[1]': robots[4] does not exist: robots has "
+                                         "3 entries (indices are 1-based)",)),
+        ("run", ["robots[2].x=3"], ("--set: 'robots[2].x': 'x' does not exist in robots[2]",
+                                   "x, y, θ, β are pose[1] .. pose[4]")),
+        ("run", ["robots[0].pose=1"], ("--set: 'robots[0].pose': [0] is not a list index", "1-based")),
+        ("run", ["vehicle..l3=3"], ("--set: 'vehicle..l3': cannot read ''",)),
+        ("run", ["vehicle.l3.x=3"], ("--set: 'vehicle.l3.x': 'vehicle.l3' is a number, not a table",)),
+        ("run", ["initial.yaw=1"], ("--set: 'initial.yaw' is not known", "initial.heading_offset")),
+        ("run", ["initial.distance_scale=far"], ("--set: initial.distance_scale takes a number, got 'far'",)),
+        ("run", ["control.k=2", "control.k=3"], ("--set: 'control.k' is given twice; keep one",)),
+        # the changed scenario is validated as a whole
+        ("run", ["control.k=-1"], ("control.k: must be > 0",)),
+        ("compare", ["control.mode=sideways"], ("control.mode: 'sideways' is not known",)),
+        ("run", ["robots[1].pose[4]=1.0"], ("robots[1].pose: initial β = 1.0 exceeds steer_limit",)),
+        ("run", ["robots[2].pose[4]=0.3", "vehicle.steer_limit=0.2"],
+         ("robots[2].pose: initial β = 0.3 exceeds steer_limit = 0.2",)),
+    ],
+)  # fmt: skip
+def test_set_bad_keys_and_values(
+    capsys: pytest.CaptureFixture[str],
+    tmp_path: Path,
+    command: str,
+    settings: list[str],
+    needles: tuple[str, ...],
+) -> None:
+    argv = [command, SATURATED, "--duration", "1", "--quiet", "--out", str(tmp_path / "o")]
+    for setting in settings:
+        argv += ["--set", setting]
+    line = assert_cli_error(capsys, argv, *needles)
+    assert line.startswith("carform: error: " + needles[0])
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize(
+    ("argv", "needle"),
+    [
+        (
+            ["--set", "duration=2", "--duration", "1"],
+            "--duration: also given as --set duration=...; keep one",
+        ),
+        (["--set", "seed=2", "--seed", "1"], "--seed: also given as --set seed=...; keep one"),
+    ],
+)
+def test_an_option_and_set_of_the_same_key(
+    capsys: pytest.CaptureFixture[str], argv: list[str], needle: str
+) -> None:
+    assert_cli_error(capsys, ["check", "paper_marching", *argv], needle)
+
+
+def test_seed_changes_a_seeded_scenario(tmp_path: Path) -> None:
+    # delay_square with packet loss: which messages are lost is drawn from the scenario's seed
+    common = ["delay_square", "--duration", "2", "--set", "network.loss=0.5", "--no-plots", "--quiet"]
+    for name, seed in (("a", "1"), ("b", "2"), ("c", "1")):
+        run_ok(*common, "--seed", seed, "--out", str(tmp_path / name))
+    assert (
+        metrics_of(tmp_path / "a")["seed"] == 1 and metrics_of(tmp_path / "a")["scenario_table"]["seed"] == 1
+    )
+    assert metrics_of(tmp_path / "b")["seed"] == 2
+    a, b = Rollout.load(tmp_path / "a" / "rollout.npz"), Rollout.load(tmp_path / "b" / "rollout.npz")
+    assert not np.array_equal(a.pose, b.pose)
+    assert (tmp_path / "a" / "rollout.npz").read_bytes() == (tmp_path / "c" / "rollout.npz").read_bytes()
+    sc = scenario.load("delay_square")
+    table = {**sc.table, "duration": 2.0, "seed": 2, "network": {**sc.table["network"], "loss": 0.5}}
+    np.testing.assert_array_equal(runner.simulate(scenario.from_table(table)).pose, b.pose)
+
+
+def test_compare_takes_set_and_seed(tmp_path: Path) -> None:
+    argv = ["compare", "paper_marching", "--duration", "0.5", "--set", "control.k=2", "--seed", "3"]
+    assert cli.main([*argv, "--no-plots", "--quiet", "--out", str(tmp_path)]) == 0
+    for backend in ("kinematic", "physics"):
+        m = metrics_of(tmp_path / backend)
+        assert m["scenario_table"]["control"]["k"] == 2 and m["seed"] == 3, backend
+
+
+# -- summary wording -------------------------------------------------------------------------------
+
+
+def test_summary_wording_without_saturation(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # paper_marching has no steering limit, and 1 s is far from converged
+    assert cli.main(["run", "paper_marching", "--duration", "1", "--out", str(tmp_path), "--no-plots"]) == 0
+    out = capsys.readouterr().out
+    assert "not converged (< 0.1 m), never saturated" in out
+    assert "never s" not in out.replace("never saturated", "") and "at never" not in out
+
+
+def test_one_robot_is_not_robots(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "solo.toml"
+    path.write_text(
+        'name = "solo"\nduration = 2.0\n[control]\nmode = "marching"\nk = 1.0\n'
+        '[trajectory]\ntype = "circle"\nradius = 10.0\nomega = 0.1\n'
+        '[formation]\ngraph = "complete"\nshape = [[0.0, 0.0]]\n[[robots]]\npose = [0.0, 0.0, 0.0, 0.0]\n',
+        encoding="utf-8",
+    )
+    assert cli.main(["check", str(path)]) == 0
+    assert capsys.readouterr().out == "solo: ok (1 robot, marching, 2 s)\n"
+    assert cli.main(["check", SATURATED, "--set", "duration=2"]) == 0
+    assert capsys.readouterr().out == f"{SATURATED}: ok (3 robots, marching, 2 s)\n"
 
 
 # -- nothing already produced is lost --------------------------------------------------------------
@@ -388,11 +623,59 @@ def test_check_unknown(capsys: pytest.CaptureFixture[str]) -> None:
     assert_cli_error(capsys, ["check", "nope"], "scenario: 'nope'")
 
 
+def shipped_sweeps() -> list[str]:
+    return sorted(p.stem for p in SWEEPS_DIR.glob("*.toml"))
+
+
 def test_list(capsys: pytest.CaptureFixture[str]) -> None:
     assert cli.main(["list"]) == 0
-    out = capsys.readouterr().out
-    assert out.splitlines() == scenario.available()
-    assert SATURATED in out.splitlines()
+    lines = capsys.readouterr().out.splitlines()
+    scenarios, sweeps = scenario.available(), shipped_sweeps()
+    assert lines[0] == "scenarios (carform run NAME):"
+    assert lines[1 + len(scenarios)] == "sweep specs (carform sweep NAME):"
+    assert len(lines) == 2 + len(scenarios) + len(sweeps)
+    for line, name in zip(lines[1 : 1 + len(scenarios)], scenarios, strict=True):
+        assert line.split()[0] == name
+        assert line.endswith(scenario.load(name).description)
+    for line, name in zip(lines[2 + len(scenarios) :], sweeps, strict=True):
+        assert line.split()[0] == name
+        assert line.endswith(sweep.load_spec(name).description)
+    assert any(line.split()[0] == SATURATED and "Sim 2" in line for line in lines)
+
+
+def test_list_json(capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main(["list", "--json"]) == 0
+    entries = json.loads(capsys.readouterr().out)
+    assert [(e["name"], e["kind"]) for e in entries] == [
+        *((name, "scenario") for name in scenario.available()),
+        *((name, "sweep") for name in shipped_sweeps()),
+    ]
+    for e in entries:
+        assert set(e) == {"name", "kind", "description", "source"}
+        assert e["description"] and "\n" not in e["description"]
+        source = Path(e["source"])
+        assert source.is_file() and source.stem == e["name"]
+        if e["kind"] == "scenario":
+            assert scenario.load(source).description == e["description"]
+        else:
+            assert source.parent == SWEEPS_DIR and sweep.load_spec(source).description == e["description"]
+    assert next(e for e in entries if e["name"] == "paper_marching")["source"].endswith("paper_marching.toml")
+    assert next(e for e in entries if e["name"] == "group_grid_30")["source"].endswith("group_grid_30.py")
+
+
+def test_list_describes_a_sweep_spec_without_a_description(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from carform_mj import resources
+
+    (tmp_path / "commented.toml").write_text("\n#\n# Gain sweep around Sim 1.\n# more\nbase = 'x'\n")
+    (tmp_path / "bare.toml").write_text("base = 'paper_marching'\n")
+    monkeypatch.setattr(resources, "SWEEPS_DIR", tmp_path)
+    assert cli.main(["list", "--json"]) == 0
+    sweeps = {
+        e["name"]: e["description"] for e in json.loads(capsys.readouterr().out) if e["kind"] == "sweep"
+    }
+    assert sweeps == {"bare": "bare", "commented": "Gain sweep around Sim 1."}
 
 
 def test_version(capsys: pytest.CaptureFixture[str]) -> None:

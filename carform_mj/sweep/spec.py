@@ -3,7 +3,8 @@
 A :class:`KeyPath` addresses values of a scenario table (``robots[2].pose[3]``); an :class:`Axis`
 is one ``[[axes]]`` entry; a :class:`Recipe` is what a worker needs to build any rollout's scenario
 table from the resolved base; a :class:`SweepSpec` is the whole validated spec
-(:func:`load_spec`).
+(:func:`load_spec`). :func:`apply_settings` sets key-path values on a scenario table outside a
+sweep, with the same checks and messages (``carform run --set KEY=VALUE``).
 """
 
 from __future__ import annotations
@@ -112,6 +113,8 @@ class KeyPath:
                         allowed = _allowed_keys(schema, node)
                         if allowed is None or arg not in allowed:
                             accepted = f" (accepted keys: {', '.join(sorted(allowed))})" if allowed else ""
+                            if schema == ("robots", "[]") and arg in _POSE_NAMES:
+                                accepted += "; x, y, θ, β are pose[1] .. pose[4]"
                             raise ValueError(f"{self.text!r}: {arg!r} does not exist in {here}{accepted}")
                         if n < last:
                             if not create:
@@ -157,6 +160,9 @@ class KeyPath:
     def set(self, table: dict[str, Any], value: Any) -> None:
         for container, key in self.targets(table, create=True):
             container[key] = copy.deepcopy(value)
+
+
+_POSE_NAMES = ("x", "y", "theta", "θ", "beta", "β")  # what people try before pose[i]
 
 
 def _kind_of(value: Any) -> str:
@@ -339,6 +345,44 @@ def check_key(key: str, where: str, table: dict[str, Any]) -> KeyPath | None:
     except ValueError as err:
         raise ValueError(f"{where}: {err}") from None
     return path
+
+
+def apply_settings(
+    table: Mapping[str, Any], settings: Iterable[tuple[str, Any]], where: str = "--set"
+) -> dict[str, Any]:
+    """A copy of a scenario table with values set at sweep keys (``carform run --set KEY=VALUE``).
+
+    Every key is one a sweep axis takes, checked by :func:`check_key` against the table as the
+    settings before it left it (so ``trajectory = {...}`` may precede ``trajectory.radius``). Key
+    paths are set in the order given, then the derived keys are applied as in a sweep rollout
+    (:func:`apply_derived`). The result is not validated: pass it to
+    :func:`carform_mj.scenario.from_table`, which checks the scenario as a whole.
+
+    Args:
+        table: a scenario table (not changed).
+        settings: ``(key, value)`` pairs; a derived key takes a number.
+        where: the start of every message (the option that gave the settings).
+
+    Raises:
+        ValueError: ``WHERE: ...`` naming a key that does not exist (and what does), a key given
+            twice, or a derived key's value that is not a number.
+    """
+    out = copy.deepcopy(dict(table))
+    derived: dict[str, float] = {}
+    seen: set[str] = set()
+    for key, value in settings:
+        if key in seen:
+            raise ValueError(f"{where}: {key!r} is given twice; keep one")
+        seen.add(key)
+        path = check_key(key, where, out)
+        if path is None:
+            if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+                raise ValueError(f"{where}: {key} takes a number, got {value!r}")
+            derived[key] = float(value)
+        else:
+            path.set(out, value)
+    apply_derived(out, derived)
+    return out
 
 
 @dataclass(frozen=True, eq=False)
