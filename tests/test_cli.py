@@ -491,6 +491,15 @@ def test_set_bad_keys_and_values(
     assert not (tmp_path / "o").exists()
 
 
+def test_set_checks_each_key_against_the_settings_before_it(capsys: pytest.CaptureFixture[str]) -> None:
+    circle = 'trajectory={type = "circle", radius = 20.0, omega = 0.05}'
+    assert_cli_error(
+        capsys, ["check", "paper_marching", "--set", "trajectory.radius=10"], "'radius' does not exist"
+    )
+    assert cli.main(["check", "paper_marching", "--set", circle, "--set", "trajectory.radius=10"]) == 0
+    assert capsys.readouterr().out == "paper_marching: ok (3 robots, marching, 250 s)\n"
+
+
 @pytest.mark.parametrize(
     ("argv", "needle"),
     [
