@@ -14,6 +14,10 @@ from __future__ import annotations
 
 import importlib
 from types import ModuleType
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from carform_mj.scenario import Scenario
 
 BACKENDS = ("kinematic", "physics")
 """Names accepted by :func:`get`, the CLI's ``--backend`` and the sweeps' ``backend``."""
@@ -28,3 +32,24 @@ def get(name: str) -> ModuleType:
     if name not in BACKENDS:
         raise ValueError(f"backend: {name!r} is not available; use one of {BACKENDS}")
     return importlib.import_module(f"carform_mj.backends.{name}")
+
+
+def batch_key(scenario: Scenario, backend: str) -> tuple[Any, ...]:
+    """Scenarios with equal keys can share one ``simulate_batch`` call of ``backend``.
+
+    Both backends batch one graph topology, mode, leader, feedforward and steering feedback on one
+    time grid, with a network channel for every entry or for none (on one exchange period).
+    Physics also needs one robot count and vehicle model (one world layout) and one
+    ``physics.timestep`` / ``control_dt``; the kinematic backend one ``sim.dt``.
+    """
+    c = scenario.control
+    edges = tuple(map(tuple, scenario.graph.edges.tolist()))
+    network = ("ideal",) if scenario.network.ideal else ("channel", scenario.network.period)
+    law = (scenario.num_robots, edges, c.mode, c.leader, c.feedforward, c.steer_feedback, scenario.duration)
+    if backend == "kinematic":
+        return (*law, scenario.sim.dt, scenario.sim.record_dt, network)
+    if backend == "physics":
+        models = tuple(v.model for v in scenario.vehicles)
+        phys = scenario.physics
+        return (*law, models, scenario.sim.record_dt, phys.timestep, phys.control_dt, network)
+    raise ValueError(f"backend: {backend!r} is not available; use one of {BACKENDS}")

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from carform_mj import kernels
+from carform_mj.backends import batch_key
 from carform_mj.control import Controller, sat
 from carform_mj.network import Channel, NetworkConfig, is_ideal
 from carform_mj.rollout import Rollout, make_rollout
@@ -177,15 +178,6 @@ def integrate(
     return KinematicResult(t=t, state=out_state, control=out_vu)
 
 
-def batch_key(sc: Scenario) -> tuple[object, ...]:
-    """Scenarios with equal keys can share one :func:`simulate_batch` call (one kernel call)."""
-    c = sc.control
-    edges = tuple(map(tuple, sc.graph.edges.tolist()))
-    network = ("ideal",) if sc.network.ideal else ("channel", sc.network.period)
-    return (sc.num_robots, edges, c.mode, c.leader, c.feedforward, c.steer_feedback, sc.duration,
-            sc.sim.dt, sc.sim.record_dt, network)  # fmt: skip
-
-
 def simulate(scenario: Scenario, *, progress: Callable[[float], None] | None = None) -> Rollout:
     """Roll ``scenario`` out on the ideal kinematics and return its :class:`~carform_mj.rollout.Rollout`.
 
@@ -200,8 +192,9 @@ def simulate_batch(scenarios: Sequence[Scenario], *, nthread: int | None = None)
     """Roll many scenarios out in ONE batched kernel call; each equals :func:`simulate` bit for bit.
 
     Args:
-        scenarios: B scenarios sharing :func:`batch_key` (graph topology, mode, leader, time grid,
-            network period); gains, poses, geometry, limits and trajectories may differ.
+        scenarios: B scenarios sharing :func:`carform_mj.backends.batch_key` (graph topology, mode,
+            leader, time grid, network period); gains, poses, geometry, limits and trajectories
+            may differ.
         nthread: numba threads for the batch entries (``None``: numba's current setting; the
             result does not depend on it).
 
@@ -211,9 +204,9 @@ def simulate_batch(scenarios: Sequence[Scenario], *, nthread: int | None = None)
     scenarios = list(scenarios)
     if not scenarios:
         return []
-    key = batch_key(scenarios[0])
+    key = batch_key(scenarios[0], NAME)
     for i, sc in enumerate(scenarios):
-        if batch_key(sc) != key:
+        if batch_key(sc, NAME) != key:
             raise ValueError(f"scenarios[{i}]: a kinematic batch needs the graph topology, mode, leader, "
                              "time grid and network period of scenarios[0]")  # fmt: skip
     if nthread is None:

@@ -23,12 +23,12 @@ from typing import Any
 
 import numpy as np
 
-from carform_mj import io, kinematic, metrics, runner
+from carform_mj import backends, io, metrics, runner
 from carform_mj import scenario as scn
-from carform_mj.control import sat
-from carform_mj.rollout import Rollout
+from carform_mj.backends.kinematic import simulate_batch as simulate_batch  # the sweep's name since 0.1
+from carform_mj.rollout import Rollout, RolloutError
 from carform_mj.sweep.figures import write_figures
-from carform_mj.sweep.plan import RolloutItem, batch_key, plan_chunks
+from carform_mj.sweep.plan import RolloutItem, plan_chunks
 from carform_mj.sweep.spec import Recipe, SweepSpec, load_spec
 
 PARTS = "parts"
@@ -41,34 +41,6 @@ RESULT_COLUMNS = ("converged", "convergence_time", "final_error_max", "rms_error
 
 
 # --------------------------------------------------------------------------- simulation
-
-
-def _kinematic_rollout(sc: scn.Scenario, t: np.ndarray, state: np.ndarray, control: np.ndarray) -> Rollout:
-    """The rollout of one batch entry, assembled exactly as :func:`runner.simulate` does."""
-    pose = state.copy()
-    pose[..., 3] = sat(state[..., 3], sc.vehicle_array("steer_limit"))
-    return runner.make_rollout(sc, t, pose, state[..., 3].copy(), control)
-
-
-def simulate_batch(scenarios: Sequence[scn.Scenario]) -> list[Rollout]:
-    """Kinematic rollouts of scenarios sharing :func:`batch_key`, in ONE batched kernel call.
-
-    Each equals ``runner.simulate(sc, "kinematic")`` bit for bit.
-    """
-    if not scenarios:
-        return []
-    key = batch_key(scenarios[0])
-    if any(batch_key(sc) != key for sc in scenarios):
-        raise ValueError("scenarios: a batch needs one graph topology, mode, leader and time grid")
-    ref = scenarios[0]
-    trajectories = None if ref.trajectory is None else [sc.trajectory for sc in scenarios]
-    result = kinematic.simulate([sc.controller() for sc in scenarios], trajectories,
-                                np.stack([sc.poses for sc in scenarios]), ref.duration, dt=ref.sim.dt,
-                                record_dt=ref.sim.record_dt, network=[sc.network for sc in scenarios],
-                                seed=[sc.seed for sc in scenarios])  # fmt: skip
-    return [
-        _kinematic_rollout(sc, result.t, result.state[b], result.control[b]) for b, sc in enumerate(scenarios)
-    ]
 
 
 def result_row(recipe: Recipe, index: int, seed: int, params: Sequence[Any], sc: scn.Scenario,
@@ -117,39 +89,31 @@ def run_chunk(recipe: Recipe, items: Sequence[RolloutItem]) -> list[dict[str, An
     """Simulate one chunk ``[(index, point, repeat, seed, params), ...]`` and return its rows.
 
     Module-level (importable by spawned processes and Dask workers). A chunk runs as one batch
-    (kinematic: :func:`simulate_batch`; physics: :func:`carform_mj.physics.simulate_batch` on one
-    thread), each result equal to its single rollout bit for bit; a physics rollout stopped by a
-    MuJoCo warning becomes a row with ``completed = false`` and its ``error`` instead of failing
-    the sweep.
+    (the backend's ``simulate_batch`` on one thread), each result equal to its single rollout bit
+    for bit; a rollout stopped early (a MuJoCo warning) becomes a row with ``completed = false``
+    and its ``error`` instead of failing the sweep.
     """
     scenarios = [recipe.scenario(index, seed, params) for index, _, _, seed, params in items]
-    rows = []
-    if recipe.backend == "kinematic":
-        t0 = time.perf_counter()
-        rollouts = simulate_batch(scenarios)
-        share = (time.perf_counter() - t0) / len(items)
-        for (index, point, repeat, seed, params), sc, r in zip(items, scenarios, rollouts, strict=True):
-            t1 = time.perf_counter()
-            row = result_row(recipe, index, seed, params, sc, r, wall_time=0.0, point=point, repeat=repeat)
-            row["wall_time_s"] = share + time.perf_counter() - t1
-            rows.append(row)
-        return rows
-    from carform_mj import physics  # imports mujoco: only in workers that run physics
+    if recipe.backend == "physics":
+        from carform_mj import world  # imports mujoco: only in workers that run physics
 
-    for (index, _, _, _, params), sc in zip(items, scenarios, strict=True):
-        try:
-            physics.vehicle_params(sc)
-        except ValueError as err:
-            raise ValueError(f"rollout {index} ({recipe.describe(params)}): {err}") from None
+        for (index, _, _, _, params), sc in zip(items, scenarios, strict=True):
+            try:
+                world.vehicles(sc)
+            except ValueError as err:
+                raise ValueError(f"rollout {index} ({recipe.describe(params)}): {err}") from None
     t0 = time.perf_counter()
-    # One thread per chunk: the pool (or the cluster) already spreads chunks over the cores, and
-    # the results do not depend on the thread count.
-    outcomes = physics.simulate_batch(scenarios, nthread=1)
+    # Physics: one thread per chunk, as the pool (or the cluster) already spreads chunks over the
+    # cores; a kinematic chunk keeps numba's setting (one thread in a pool worker, all inline).
+    # The results do not depend on the thread count.
+    nthread = 1 if recipe.backend == "physics" else None
+    outcomes = backends.get(recipe.backend).simulate_batch(scenarios, nthread=nthread)
     share = (time.perf_counter() - t0) / len(items)
+    rows = []
     for (index, point, repeat, seed, params), sc, out in zip(items, scenarios, outcomes, strict=True):
         t1 = time.perf_counter()
         error = None
-        if isinstance(out, physics.PhysicsError):  # keep what it recorded
+        if isinstance(out, RolloutError):  # keep what it recorded
             rollout, error = out.rollout, str(out)
         else:
             rollout = out

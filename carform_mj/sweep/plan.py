@@ -13,6 +13,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from carform_mj import backends
+
 if TYPE_CHECKING:  # spec.py imports this module: the types only, never at run time
     from carform_mj import scenario as scn
     from carform_mj.sweep.spec import Axis, SweepSpec
@@ -70,25 +72,13 @@ def grid_params(axes: Sequence[Axis], point: int) -> list[Any]:
 
 
 def batch_key(sc: scn.Scenario) -> tuple[Any, ...]:
-    """Rollouts with equal keys can share one batched kinematic call."""
-    c = sc.control
-    edges = tuple(map(tuple, sc.graph.edges.tolist()))
-    return (sc.num_robots, edges, c.mode, c.leader, c.feedforward, c.steer_feedback, sc.duration,
-            sc.sim.dt, sc.sim.record_dt, _network_key(sc))  # fmt: skip
-
-
-def _network_key(sc: scn.Scenario) -> tuple[Any, ...]:
-    """A channel runs for every entry of a batch or for none, on one exchange period."""
-    return ("ideal",) if sc.network.ideal else ("channel", sc.network.period)
+    """Rollouts with equal keys can share one batched kinematic call (:func:`backends.batch_key`)."""
+    return backends.batch_key(sc, "kinematic")
 
 
 def physics_batch_key(sc: scn.Scenario) -> tuple[Any, ...]:
-    """Rollouts with equal keys can share one :func:`carform_mj.physics.simulate_batch` call."""
-    c = sc.control
-    edges = tuple(map(tuple, sc.graph.edges.tolist()))
-    models = tuple(v.model for v in sc.vehicles)
-    return (sc.num_robots, models, edges, c.mode, c.leader, c.feedforward, c.steer_feedback, sc.duration,
-            sc.sim.record_dt, sc.physics.timestep, sc.physics.control_dt, _network_key(sc))  # fmt: skip
+    """Rollouts with equal keys can share one physics ``simulate_batch`` call."""
+    return backends.batch_key(sc, "physics")
 
 
 def plan_chunks(spec: SweepSpec, todo: Sequence[int], slots: int, chunk_size: int | None = None
