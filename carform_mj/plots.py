@@ -18,9 +18,9 @@ and the physics backend) in ``NAME_compare_{paths,error,controls,steering}.png``
 
 Only the :class:`~carform_mj.rollout.Rollout` contract is read. Figures are built on
 :class:`matplotlib.figure.Figure` with an explicit Agg canvas -- never pyplot's global state -- so
-plotting works headless and from several threads at once. Every file is written atomically through
-:func:`carform_mj.io.atomic_path`: an interrupted call leaves either the previous file or the
-complete new one, never a partial or temporary file.
+plotting works headless and from several threads at once (:func:`carform_mj.common.new_figure`).
+Every file is written atomically (:func:`carform_mj.common.save_figure`): an interrupted call
+leaves either the previous file or the complete new one, never a partial or temporary file.
 
 Robots are labelled R1..Rn (1-based, as in the paper) and keep the same colour in every figure.
 Large groups (hundreds of robots, long runs) are drawn with one collection per figure element and
@@ -37,13 +37,12 @@ from typing import Any
 import numpy as np
 from matplotlib import colormaps
 from matplotlib.axes import Axes
-from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.collections import LineCollection, PolyCollection
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch, Polygon
 
-from carform_mj import io
+from carform_mj.common import check_name, new_figure, save_figure
 from carform_mj.rollout import Rollout
 
 __all__ = [
@@ -65,7 +64,7 @@ FIGURE_KINDS = ("trajectories", "error", "controls", "steering")
 COMPARISON_KINDS = ("compare_paths", "compare_error", "compare_controls", "compare_steering")
 """File suffixes written by :func:`write_comparison_figures`, in the order returned."""
 
-FIGSIZE = (8.0, 6.0)
+FIGSIZE = (8.0, 6.0)  # [inch]
 LEGEND_MAX_ROBOTS = 10  # above this, robots get no legend entries (colours still cycle)
 _VERTEX_BUDGET = 400_000  # vertices per line collection before time series are thinned
 _MAX_POINTS = 4000  # at most this many samples per line
@@ -80,14 +79,10 @@ _LOG_FLOOR = 1e-12  # log panels show at most this many decades below the peak
 def robot_colors(n: int) -> np.ndarray:
     """Colours of robots 0..n-1, the same in every figure.
 
-    Parameters
-    ----------
-    n : int
-        Number of robots.
+    Args:
+        n: number of robots.
 
-    Returns
-    -------
-    numpy.ndarray
+    Returns:
         RGBA colours, shape ``(n, 4)``: ``tab10`` for up to 10 robots, ``tab20`` cycled beyond.
     """
     cmap = colormaps["tab10" if n <= 10 else "tab20"]
@@ -98,16 +93,12 @@ def robot_colors(n: int) -> np.ndarray:
 def robot_labels(n: int, leader: int | None = None) -> list[str]:
     """Labels ``R1``..``Rn`` (1-based like the paper), the leader suffixed ``(leader)``.
 
-    Parameters
-    ----------
-    n : int
-        Number of robots.
-    leader : int or None
-        0-based index of the marching leader, or None.
+    Args:
+        n: number of robots.
+        leader: 0-based index of the marching leader, or None.
 
-    Returns
-    -------
-    list of str
+    Returns:
+        The ``n`` labels, in robot order.
     """
     return [f"R{i + 1} (leader)" if i == leader else f"R{i + 1}" for i in range(n)]
 
@@ -128,39 +119,29 @@ def write_figures(
 ) -> list[Path]:
     """Write the paper-style figures of one rollout as PNG files.
 
-    Parameters
-    ----------
-    rollout : Rollout
-        The recorded trajectory.
-    out_dir : path-like
-        Destination folder (created if missing).
-    name : str
-        Scenario name: the file prefix and part of every title.
-    mode : {"marching", "formation"}
-        Control mode; in marching mode the reference m(t) is drawn where it is finite.
-    leader : int or None
-        0-based index of the marching leader, labelled "(leader)".
-    dpi : int
-        Resolution of the PNG files.
-    wheelbase, half_track : float or array of shape (N,), optional
-        Car dimensions l3 and l1 [m] for the footprints in the trajectory figure. By default l3
-        (and the control-point offset e) are recovered from ``pose`` and ``alpha`` by least
-        squares on eq. (6), and l1 = l3 / 2 (the paper's proportions).
+    Args:
+        rollout: the recorded trajectory.
+        out_dir: destination folder (created if missing).
+        name: scenario name: the file prefix and part of every title.
+        mode: ``"marching"`` or ``"formation"``, the control mode; in marching mode the reference
+            m(t) is drawn where it is finite.
+        leader: 0-based index of the marching leader, labelled "(leader)".
+        dpi: resolution of the PNG files.
+        wheelbase, half_track: car dimensions l3 and l1 [m] (a number, or an array of shape (N,))
+            for the footprints in the trajectory figure. By default l3 (and the control-point
+            offset e) are recovered from ``pose`` and ``alpha`` by least squares on eq. (6), and
+            l1 = l3 / 2 (the paper's proportions).
 
-    Returns
-    -------
-    list of pathlib.Path
+    Returns:
         ``NAME_trajectories.png``, ``NAME_error.png``, ``NAME_controls.png``,
         ``NAME_steering.png`` in that order.
 
-    Raises
-    ------
-    ValueError
-        On an unknown ``mode``, a ``leader`` outside ``0..N-1``, a ``name`` that is empty or holds a
-        path separator, or an empty rollout.
+    Raises:
+        ValueError: on an unknown ``mode``, a ``leader`` outside ``0..N-1``, a ``name`` that is not
+            a plain file name (:func:`carform_mj.common.check_name`), or an empty rollout.
     """
     _check_mode(mode)
-    title = _check_name(name)
+    title = _plain(check_name(name))
     _check_nonempty(rollout, "rollout")
     n = rollout.num_robots
     _check_leader(leader, n)
@@ -174,7 +155,7 @@ def write_figures(
         "controls": lambda: _fig_controls([rollout], style, name=title, labels=None),
         "steering": lambda: _fig_steering([rollout], style, name=title, labels=None),
     }
-    return [_save(builders[kind](), out_dir / f"{name}_{kind}.png", dpi) for kind in FIGURE_KINDS]
+    return [save_figure(builders[kind](), out_dir / f"{name}_{kind}.png", dpi) for kind in FIGURE_KINDS]
 
 
 def write_distance_figure(
@@ -192,9 +173,17 @@ def write_distance_figure(
         path: the PNG file to write.
         name: the title.
         safety: the avoidance safety distance on α [m], drawn for reference.
+        dpi: resolution of the PNG file.
+
+    Returns:
+        ``path``.
+
+    Raises:
+        ValueError: on a ``name`` that is not a plain file name, an empty rollout, or one without
+            the ``chassis_distance`` extra.
     """
-    title = _check_name(name)
-    fig, (ax,) = _new_figure(1)
+    title = _plain(check_name(name))
+    fig, (ax,) = new_figure(1, size=FIGSIZE, sharex=True)
     for k, (label, r) in enumerate(rollouts.items()):
         _check_nonempty(r, label)
         if "chassis_distance" not in r.extras:
@@ -208,7 +197,7 @@ def write_distance_figure(
     ax.set_title(f"{title}: closest pair of chassis (0 = touching)")
     ax.set_ylim(bottom=-0.5)
     ax.legend(loc="best", fontsize="small")
-    return _save(fig, Path(path), dpi)
+    return save_figure(fig, path, dpi)
 
 
 def write_comparison_figures(
@@ -226,37 +215,25 @@ def write_comparison_figures(
 
     The two rollouts must have the same robots but may be sampled on different time grids.
 
-    Parameters
-    ----------
-    a, b : Rollout
-        The two rollouts, e.g. the kinematic and the physics backend.
-    out_dir : path-like
-        Destination folder (created if missing).
-    name : str
-        Scenario name: the file prefix and part of every title.
-    labels : tuple of two str
-        Legend names of ``a`` and ``b``.
-    mode : {"marching", "formation"}
-        Control mode.
-    leader : int or None
-        0-based index of the marching leader.
-    dpi : int
-        Resolution of the PNG files.
+    Args:
+        a, b: the two rollouts, e.g. the kinematic and the physics backend.
+        out_dir: destination folder (created if missing).
+        name: scenario name: the file prefix and part of every title.
+        labels: legend names of ``a`` and ``b``.
+        mode: ``"marching"`` or ``"formation"``, the control mode.
+        leader: 0-based index of the marching leader.
+        dpi: resolution of the PNG files.
 
-    Returns
-    -------
-    list of pathlib.Path
+    Returns:
         ``NAME_compare_paths.png``, ``NAME_compare_error.png``, ``NAME_compare_controls.png``,
         ``NAME_compare_steering.png`` in that order.
 
-    Raises
-    ------
-    ValueError
-        On an unknown ``mode``, a bad ``leader``, two labels not given, or rollouts with different
-        numbers of robots.
+    Raises:
+        ValueError: on an unknown ``mode``, a bad ``leader`` or ``name``, two labels not given, an
+            empty rollout, or rollouts with different numbers of robots.
     """
     _check_mode(mode)
-    title = _check_name(name)
+    title = _plain(check_name(name))
     _check_nonempty(a, "a")
     _check_nonempty(b, "b")
     if a.num_robots != b.num_robots:
@@ -278,7 +255,7 @@ def write_comparison_figures(
         "compare_controls": lambda: _fig_controls(pair, style, name=title, labels=labs),
         "compare_steering": lambda: _fig_steering(pair, style, name=title, labels=labs),
     }
-    return [_save(builders[kind](), out_dir / f"{name}_{kind}.png", dpi) for kind in COMPARISON_KINDS]
+    return [save_figure(builders[kind](), out_dir / f"{name}_{kind}.png", dpi) for kind in COMPARISON_KINDS]
 
 
 # --------------------------------------------------------------------------- figures
@@ -316,7 +293,7 @@ def _fig_trajectories(
     wheelbase: Any,
     half_track: Any,
 ) -> Figure:
-    fig, (ax,) = _new_figure(1)
+    fig, (ax,) = new_figure(1, size=FIGSIZE, sharex=True)
     idx = _thin(len(r.t), r.num_robots)
     alpha = r.alpha
     _add_lines(ax, alpha[idx, :, 0], alpha[idx, :, 1], style.colors, lw=style.lw, zorder=2)
@@ -378,7 +355,7 @@ def _fig_trajectories(
 def _fig_compare_paths(
     pair: Sequence[Rollout], style: _Style, *, name: str, mode: str, labels: tuple[str, str]
 ) -> Figure:
-    fig, (ax,) = _new_figure(1)
+    fig, (ax,) = new_figure(1, size=FIGSIZE, sharex=True)
     lines: list[Any] = []
     markers: list[Any] = []
     end_markers = ("o", "s")
@@ -430,7 +407,7 @@ def _fig_compare_paths(
 def _fig_error(
     rollouts: Sequence[Rollout], style: _Style, *, name: str, mode: str, labels: tuple[str, str] | None
 ) -> Figure:
-    fig, (ax_lin, ax_log) = _new_figure(2)
+    fig, (ax_lin, ax_log) = new_figure(2, size=FIGSIZE, sharex=True)
     what = "tracking error" if mode == "marching" else "formation error"
     hi = 0.0
     lo = np.inf
@@ -478,7 +455,7 @@ def _fig_error(
 def _fig_controls(
     rollouts: Sequence[Rollout], style: _Style, *, name: str, labels: tuple[str, str] | None
 ) -> Figure:
-    fig, (ax_v, ax_u) = _new_figure(2)
+    fig, (ax_v, ax_u) = new_figure(2, size=FIGSIZE, sharex=True)
     for k, r in enumerate(rollouts):
         idx = _thin(len(r.t), r.num_robots)
         t = r.t[idx]
@@ -513,7 +490,9 @@ def _fig_steering(
         and state_range is not None
         and (state_range[0] < view[0] - 0.25 * _width(view) or state_range[1] > view[1] + 0.25 * _width(view))
     )
-    fig, axes = _new_figure(2 if split else 1, height_ratios=(2.0, 1.0) if split else None)
+    fig, axes = new_figure(
+        2 if split else 1, size=FIGSIZE, sharex=True, height_ratios=(2.0, 1.0) if split else None
+    )
     ax = axes[0]
     extra: list[Any] = _rollout_handles(labels)
     if not compare:
@@ -577,20 +556,6 @@ def _width(rng: tuple[float, float]) -> float:
 # --------------------------------------------------------------------------- drawing helpers
 
 
-def _new_figure(nrows: int, height_ratios: Sequence[float] | None = None) -> tuple[Figure, list[Axes]]:
-    fig = Figure(figsize=FIGSIZE, layout="constrained")
-    FigureCanvasAgg(fig)
-    gridspec_kw = {"height_ratios": list(height_ratios)} if height_ratios is not None else None
-    axes = fig.subplots(nrows, 1, sharex=True, squeeze=False, gridspec_kw=gridspec_kw)[:, 0]
-    return fig, list(axes)
-
-
-def _save(fig: Figure, path: Path, dpi: int) -> Path:
-    with io.atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=dpi)
-    return path
-
-
 def _check_mode(mode: str) -> None:
     if mode not in MODES:
         raise ValueError(f"mode: expected one of {', '.join(MODES)}, got {mode!r}")
@@ -599,13 +564,6 @@ def _check_mode(mode: str) -> None:
 def _check_nonempty(r: Rollout, what: str) -> None:
     if len(r.t) == 0 or r.num_robots == 0:
         raise ValueError(f"{what}: nothing to plot ({len(r.t)} samples of {r.num_robots} robots)")
-
-
-def _check_name(name: str) -> str:
-    """Validate a scenario name used as a file prefix; return it safe for matplotlib text."""
-    if not isinstance(name, str) or not name or "/" in name or os.sep in name:
-        raise ValueError(f"name: expected a non-empty file-name prefix without path separators, got {name!r}")
-    return _plain(name)
 
 
 def _plain(text: object) -> str:
@@ -895,17 +853,12 @@ def _draw_cars(ax: Axes, r: Rollout, style: _Style, *, wheelbase: Any, half_trac
 def _last_finite(arr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Each robot's last sample whose entries are all finite.
 
-    Parameters
-    ----------
-    arr : numpy.ndarray
-        Shape ``(T, N, k)``.
+    Args:
+        arr: shape ``(T, N, k)``.
 
-    Returns
-    -------
-    values : numpy.ndarray
-        Shape ``(N, k)``; NaN for a robot that is never finite.
-    index : numpy.ndarray
-        Shape ``(N,)``, the time index of each value (0 where none).
+    Returns:
+        ``(values, index)``: ``values`` of shape ``(N, k)``, NaN for a robot that is never finite;
+        ``index`` of shape ``(N,)``, the time index of each value (0 where none).
     """
     ok = np.isfinite(arr).all(axis=-1)  # (T, N)
     t_len = arr.shape[0]
