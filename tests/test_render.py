@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import stat
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +16,7 @@ import pytest
 from PIL import Image
 
 from carform_mj import render, runner, scenario, world
+from carform_mj.render import gl as render_gl
 from carform_mj.rollout import Rollout
 
 SIZE = (160, 120)
@@ -108,12 +110,12 @@ def test_rollout_of_another_scenario_is_refused(sc, rollout, tmp_path):
 
 
 def test_no_gl_backend_names_the_packages(monkeypatch):
-    monkeypatch.setattr(render, "_gl_backend", None)
+    monkeypatch.setattr(render_gl, "_gl_backend", None)
     monkeypatch.delenv("MUJOCO_GL", raising=False)
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
-    monkeypatch.setattr(render, "_pyopengl_platform", lambda: None)
-    monkeypatch.setattr(render, "_probe", lambda name: f"lib{name} not found")
+    monkeypatch.setattr(render_gl, "_pyopengl_platform", lambda: None)
+    monkeypatch.setattr(render_gl, "_probe", lambda name: f"lib{name} not found")
     with pytest.raises(render.RenderError, match="no OpenGL backend") as info:
         render.ensure_gl()
     message = str(info.value)
@@ -124,7 +126,7 @@ def test_no_gl_backend_names_the_packages(monkeypatch):
 def test_view_without_display_is_a_clear_error(monkeypatch, sc):
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
-    monkeypatch.setattr(render.sys, "platform", "linux")
+    monkeypatch.setattr(sys, "platform", "linux")
     with pytest.raises(render.RenderError, match="no display"):
         render.view(sc)
 
