@@ -337,3 +337,63 @@ def test_load_run_rebuilds_scenario_and_rollout(sc, tmp_path):
     np.testing.assert_array_equal(rollout.pose, result.rollout.pose)
     with pytest.raises(ValueError, match="not a carform run folder"):
         render.load_run(tmp_path)
+
+
+def test_view_replays_with_overlays_and_texts(monkeypatch, sc, rollout):
+    # No window here: a stand-in for launch_passive's handle records what the replay loop draws.
+    import contextlib
+
+    import mujoco
+    import mujoco.viewer
+
+    from carform_mj.physics import vehicle_params
+
+    class Handle:
+        def __init__(self, model, data):
+            self.model, self.data = model, data
+            self.cam = mujoco.MjvCamera()
+            self.user_scn = mujoco.MjvScene(model, maxgeom=2000)
+            self.frames, self.texts, self.geoms = 0, [], []
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return False
+
+        def is_running(self):
+            return self.frames < 3
+
+        def lock(self):
+            return contextlib.nullcontext()
+
+        def set_texts(self, texts):
+            self.texts.append(texts)
+            self.geoms.append(self.user_scn.ngeom)
+
+        def sync(self):
+            self.frames += 1
+
+    handles = []
+
+    def launch_passive(model, data):
+        handles.append(Handle(model, data))
+        return handles[-1]
+
+    monkeypatch.setenv("DISPLAY", ":99")
+    monkeypatch.setattr(mujoco.viewer, "launch_passive", launch_passive)
+    # At 10⁶x real time every frame after the first 1/60 s pause is past the end: without loop,
+    # the replay holds the last instant.
+    render.view(sc, rollout, speed=1e6, loop=False)
+    (handle,) = handles
+    assert handle.frames == 3 and handle.model.nbody > sc.num_robots * 4
+    assert all(n > 3 * 12 for n in handle.geoms)  # the desired-α rings alone are 12 lines a robot
+    index = world.WorldIndex.from_model(handle.model, vehicle_params(sc))
+    got, want = world.pose_from_qpos(index, handle.data.qpos), rollout.pose[-1]
+    assert np.allclose(got[:, :2], want[:, :2], atol=1e-9)
+    assert np.allclose(np.angle(np.exp(1j * (got[:, 2:] - want[:, 2:]))), 0.0, atol=1e-9)
+    sat = np.flatnonzero(np.abs(rollout.steer_state[-1]) > rollout.steer_limit)
+    names = " ".join(f"R{i + 1}" for i in sat) or "none"
+    _, _, labels, values = handle.texts[-1]
+    assert labels == "t\nmean error\nsaturated"
+    assert values.startswith(f"{rollout.t[-1]:.2f} s\n") and values.endswith(f" m\n{names}")
