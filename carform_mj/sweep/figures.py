@@ -11,8 +11,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from carform_mj import io
 from carform_mj import scenario as scn
+from carform_mj.common import new_figure, save_figure
 
 if TYPE_CHECKING:
     from carform_mj.sweep.spec import Axis, SweepSpec
@@ -28,22 +28,6 @@ def write_figures(spec: SweepSpec, rows: list[dict[str, Any]], out_dir: Path) ->
     if spec.mode != "grid" and len(varying) >= 1:
         return [_scatter_figure(spec, rows, varying[:2], out_dir / f"{spec.name}_samples.png")]
     return []
-
-
-# _new_figure and _save mirror carform_mj.plots' helpers (a row of panels here, a column there).
-def _new_figure(ncols: int, size: tuple[float, float]) -> tuple[Any, list[Any]]:
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=size, layout="constrained")
-    FigureCanvasAgg(fig)
-    return fig, list(np.atleast_1d(fig.subplots(1, ncols, squeeze=False)[0]))
-
-
-def _save(fig: Any, path: Path) -> Path:
-    with io.atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=120)
-    return path
 
 
 def _label(axis: Axis) -> str:
@@ -125,7 +109,7 @@ def _map_figure(spec: SweepSpec, rows: list[dict[str, Any]], varying: list[int],
     frac_g, t_g, c_g = frac_g[np.ix_(oy, ox)], t_g[np.ix_(oy, ox)], c_g[np.ix_(oy, ox)]
     xs, ys = np.sort(x) if xlabels is None else x, np.sort(y) if ylabels is None else y
 
-    fig, (left, right) = _new_figure(2, (12.0, 5.2))
+    fig, (left, right) = new_figure(1, 2, size=(12.0, 5.2))
     if spec.repeats == 1:
         cmap = ListedColormap(["#d9534f", "#5cb85c"])
         left.pcolormesh(xe, ye, frac_g, cmap=cmap, vmin=0, vmax=1, edgecolors="white", linewidth=0.5)
@@ -169,7 +153,7 @@ def _map_figure(spec: SweepSpec, rows: list[dict[str, Any]], varying: list[int],
                  f"least the last {spec.recipe.settle:g} s")  # fmt: skip
     fig.legend(handles=_legend_handles(spec, marked, bool(c_g.any())), loc="outside lower center", ncols=2,
                fontsize=8, frameon=False)  # fmt: skip
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def _inside(edges: np.ndarray, f: float, log: bool) -> np.ndarray:
@@ -233,7 +217,7 @@ def _line_figure(spec: SweepSpec, rows: list[dict[str, Any]], j: int, path: Path
                                for r in rows[p * spec.repeats : (p + 1) * spec.repeats]])
                     for p in range(spec.num_points)])  # fmt: skip
     order = np.argsort(x) if labels is None else np.arange(len(x))
-    fig, (top, bottom) = _new_figure(2, (11.0, 4.5))
+    fig, (top, bottom) = new_figure(1, 2, size=(11.0, 4.5))
     xs = x[order]
     top.plot(xs, tconv[order], "o-", color="C0", label="convergence time")
     bad = frac[order] < 1
@@ -256,11 +240,11 @@ def _line_figure(spec: SweepSpec, rows: list[dict[str, Any]], j: int, path: Path
             ax.axvline(op, color="goldenrod", lw=1.5, label="base scenario")
         ax.legend(fontsize=8)
     fig.suptitle(f"{spec.name} ({spec.backend})")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def _scatter_figure(spec: SweepSpec, rows: list[dict[str, Any]], varying: list[int], path: Path) -> Path:
-    fig, (ax,) = _new_figure(1, (7.5, 5.5))
+    fig, (ax,) = new_figure(1, 1, size=(7.5, 5.5))
     jx = varying[0]
     xs = np.array([float(spec.params(r["index"])[jx]) for r in rows])
     if len(varying) > 1:
@@ -288,4 +272,4 @@ def _scatter_figure(spec: SweepSpec, rows: list[dict[str, Any]], varying: list[i
         if j is not None and _log_scale(spec.axes[j]):
             setter("log")
     fig.suptitle(f"{spec.name} ({spec.backend}, {spec.mode}, {len(rows)} rollouts)")
-    return _save(fig, path)
+    return save_figure(fig, path)
