@@ -49,7 +49,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from carform_mj import _config
+from carform_mj import config
 
 if TYPE_CHECKING:
     from scipy.sparse import csr_matrix
@@ -66,7 +66,8 @@ _MAX_COORDINATE = 1e12  # [m]
 _KDTREE_MAX_COORDINATE = 1e150  # [m]
 
 GRAPH_NAMES = ("complete", "ring", "path", "star")
-_CONFIG_KEYS = ("graph", "edges", "directed", "center", "offsets", "shape")
+CONFIG_KEYS = ("graph", "edges", "directed", "center", "offsets", "shape")
+"""Keys of a ``[formation]`` table (:meth:`FormationGraph.from_config`)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -215,9 +216,9 @@ class FormationGraph:
             >>> g.relative_to(2).tolist()
             [[16.5, 0.0], [16.5, -11.0], [0.0, 0.0]]
         """
-        _config.check_keys(table, _CONFIG_KEYS, where)
+        config.check_keys(table, CONFIG_KEYS, where)
         n = _check_count(n, "n")
-        directed = _config.get_bool(table, "directed", where, False)
+        directed = config.get_bool(table, "directed", where, False)
         pairs = _config_edges(table, n, where, directed)
         if ("offsets" in table) == ("shape" in table):
             problem = "both 'offsets' and 'shape' are given" if "offsets" in table else "no formation given"
@@ -226,7 +227,7 @@ class FormationGraph:
                 "α_i − α_j = (cx, cy)) or 'shape' (one [x, y] per robot)"
             )
         if "shape" in table:
-            shape = _config.get_array(table, "shape", where, (n, 2), what="(one [x, y] per robot)")
+            shape = config.get_array(table, "shape", where, (n, 2), what="(one [x, y] per robot)")
             build = functools.partial(cls.from_shape, n, pairs, shape, directed=directed)
         else:
             edges, offsets = _config_offsets(table, n, where, pairs, directed)
@@ -936,13 +937,13 @@ def _check_closed(
 def _config_robot(value: Any, n: int, where: str, name: str) -> int:
     """A 1-based robot number from the scenario, returned 0-based."""
     if isinstance(value, bool) or not isinstance(value, int):
-        raise _config.key_error(where, name, f"robot numbers must be integers 1..{n}, got {value!r}")
+        raise config.key_error(where, name, f"robot numbers must be integers 1..{n}, got {value!r}")
     if value == 0:
-        raise _config.key_error(
+        raise config.key_error(
             where, name, "robot numbers start at 1, like the paper; got 0 (add 1 to 0-based indices)"
         )
     if not 1 <= value <= n:
-        raise _config.key_error(where, name, f"robot {value} does not exist; robots are 1..{n}")
+        raise config.key_error(where, name, f"robot {value} does not exist; robots are 1..{n}")
     return value - 1
 
 
@@ -950,11 +951,11 @@ def _config_row(row: Any, n: int, where: str, name: str, layout: str) -> tuple[i
     """Parse ``[j, i, ...]`` with 1-based, distinct robots; return 0-based j, i and the rest."""
     length = len(layout.split(","))
     if not isinstance(row, list | tuple) or len(row) != length:
-        raise _config.key_error(where, name, f"expected a row {layout}, got {row!r}")
+        raise config.key_error(where, name, f"expected a row {layout}, got {row!r}")
     j = _config_robot(row[0], n, where, name)
     i = _config_robot(row[1], n, where, name)
     if i == j:
-        raise _config.key_error(where, name, f"robot {i + 1} cannot sense itself; remove this row")
+        raise config.key_error(where, name, f"robot {i + 1} cannot sense itself; remove this row")
     return j, i, list(row[2:])
 
 
@@ -966,25 +967,25 @@ def _pair_key(j: int, i: int, directed: bool) -> tuple[int, int]:
 def _config_edges(table: Mapping[str, Any], n: int, where: str, directed: bool) -> np.ndarray:
     """The sensing pairs of a ``[formation]`` table, from ``graph`` or ``edges``, 0-based."""
     if "edges" not in table:
-        name = _config.get_str(table, "graph", where, "complete", choices=GRAPH_NAMES)
+        name = config.get_str(table, "graph", where, "complete", choices=GRAPH_NAMES)
         if "center" in table and name != "star":
-            raise _config.key_error(
+            raise config.key_error(
                 where, "center", f'only applies to graph = "star", not {name!r}; remove it'
             )
         if name == "star":
-            return star(n, _config.get_int(table, "center", where, 1, minimum=1, maximum=n) - 1)
+            return star(n, config.get_int(table, "center", where, 1, minimum=1, maximum=n) - 1)
         return {"complete": complete, "ring": ring, "path": path}[name](n)
     if "graph" in table:
-        raise _config.key_error(
+        raise config.key_error(
             where,
             "edges",
             f"cannot be combined with {where}.graph; give a graph name or an edge list, not both",
         )
     if "center" in table:
-        raise _config.key_error(where, "center", 'only applies to graph = "star"; remove it')
+        raise config.key_error(where, "center", 'only applies to graph = "star"; remove it')
     rows = table["edges"]
     if not isinstance(rows, list):
-        raise _config.key_error(
+        raise config.key_error(
             where, "edges", f"expected a list of [j, i] pairs (robots 1..{n}), got {rows!r}"
         )
     pairs: list[tuple[int, int]] = []
@@ -994,9 +995,7 @@ def _config_edges(table: Mapping[str, Any], n: int, where: str, directed: bool) 
         j, i, _ = _config_row(row, n, where, name, "[j, i]")
         edge = _pair_key(j, i, directed)
         if edge in row_of:
-            raise _config.key_error(
-                where, name, f"repeats {where}.edges[{row_of[edge]}]; list each edge once"
-            )
+            raise config.key_error(where, name, f"repeats {where}.edges[{row_of[edge]}]; list each edge once")
         row_of[edge] = k
         pairs.append((j, i))
     return np.array(pairs, dtype=np.int64).reshape(-1, 2)
@@ -1013,7 +1012,7 @@ def _config_offsets(
     graph_edges = {_pair_key(j, i, directed) for j, i in pairs.tolist()}
     rows = table["offsets"]
     if not isinstance(rows, list):
-        raise _config.key_error(where, "offsets", f"expected a list of [j, i, cx, cy] rows, got {rows!r}")
+        raise config.key_error(where, "offsets", f"expected a list of [j, i, cx, cy] rows, got {rows!r}")
     edges: list[tuple[int, int]] = []
     offsets: list[tuple[float, float]] = []
     row_of: dict[tuple[int, int], int] = {}
@@ -1022,7 +1021,7 @@ def _config_offsets(
         j, i, vec = _config_row(row, n, where, name, "[j, i, cx, cy]")
         offset = _config_vector(vec, where, name)
         if (j, i) in row_of:
-            raise _config.key_error(
+            raise config.key_error(
                 where,
                 name,
                 f"repeats {where}.offsets[{row_of[j, i]}] for edge ({j + 1}, {i + 1}); give it once",
@@ -1037,7 +1036,7 @@ def _config_offsets(
             else:
                 edge_list = f"{where}.edges" if "edges" in table else f"{where}.edges (instead of graph)"
                 fix = f"add the edge [{j + 1}, {i + 1}] to {edge_list} or give the formation as 'shape'"
-            raise _config.key_error(
+            raise config.key_error(
                 where, name, f"robots {j + 1} and {i + 1} are not linked by an edge; {fix}"
             )
         edges.append((j, i))
@@ -1047,7 +1046,7 @@ def _config_offsets(
     missing = [(j, i) for j, i in pairs.tolist() if _pair_key(j, i, directed) not in given]
     if missing:
         listed = ", ".join(f"({j + 1}, {i + 1})" for j, i in missing)
-        raise _config.key_error(
+        raise config.key_error(
             where,
             "offsets",
             f"no offset for edge{'s' if len(missing) > 1 else ''} {listed}; add a row [j, i, cx, cy] "
@@ -1060,11 +1059,11 @@ def _config_vector(values: list[Any], where: str, name: str) -> tuple[float, flo
     """The ``cx, cy`` of an offsets row: finite numbers [m]."""
     for value in values:
         if isinstance(value, bool) or not isinstance(value, int | float):
-            raise _config.key_error(where, name, f"cx and cy must be numbers (metres), got {value!r}")
+            raise config.key_error(where, name, f"cx and cy must be numbers (metres), got {value!r}")
         try:
             finite = math.isfinite(float(value))
         except OverflowError:  # an int too large for a float
             finite = False
         if not finite:
-            raise _config.key_error(where, name, f"cx and cy must be finite, got {value!r}")
+            raise config.key_error(where, name, f"cx and cy must be finite, got {value!r}")
     return float(values[0]), float(values[1])

@@ -37,6 +37,11 @@ law without their branches: the paper's law costs what it did. Everything is ind
 element: an array view in an inner loop costs more reference counting than the arithmetic.
 Compiled with ``cache=True``: numba keys its cache on this file, which holds every kernel, so an
 edit anywhere here recompiles everything that could depend on it.
+
+Why one module: numba's on-disk cache tracks a function's own source file only. A kernel that
+calls a kernel of another file keeps running the old callee's machine code after that file
+changes (this project once deleted cache files at import to work around it). With every kernel
+in this file, the cache is always consistent, so its length is by design.
 """
 
 from __future__ import annotations

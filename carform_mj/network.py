@@ -39,8 +39,8 @@ from typing import Any
 
 import numpy as np
 
-from carform_mj import _config as cfg
-from carform_mj._config import is_multiple
+from carform_mj import config as cfg
+from carform_mj.config import is_multiple
 from carform_mj.graph import FormationGraph
 
 NETWORK_STREAM = 0x6E6574  # "net": the network's random stream of a scenario seed
@@ -170,7 +170,6 @@ class NetworkConfig:
             sensing_radius=cfg.get_float(table, "sensing_radius", where, math.inf, positive=True, unit="m"),
             schedule=tuple(schedule),
         )
-
 
 
 class Channel:

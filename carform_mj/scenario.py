@@ -19,9 +19,9 @@ from typing import Any
 
 import numpy as np
 
-from carform_mj import _config as cfg
+from carform_mj import config as cfg
 from carform_mj import trajectory as traj
-from carform_mj._config import is_multiple
+from carform_mj.config import is_multiple
 from carform_mj.control import FEEDFORWARD, FILTERS, MODES, STEER_FEEDBACK, Avoidance, Controller
 from carform_mj.graph import FormationGraph
 from carform_mj.network import NetworkConfig

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from carform_mj._config import check_keys, get_array, get_bool, get_float, get_str, key_error
+from carform_mj.config import check_keys, get_array, get_bool, get_float, get_str, key_error
 
 __all__ = ["Circle", "Constant", "Ellipse", "Lemniscate", "Line", "Spline", "Trajectory", "from_config"]
 
@@ -428,7 +428,7 @@ def _vector(value: Any, name: str, *, positive: bool = False) -> tuple[float, fl
 
 # ----------------------------------------------------------------------------- configuration
 
-_TYPES: dict[str, type[Trajectory]] = {
+TYPES: dict[str, type[Trajectory]] = {
     "ellipse": Ellipse,
     "circle": Circle,
     "line": Line,
@@ -436,8 +436,8 @@ _TYPES: dict[str, type[Trajectory]] = {
     "constant": Constant,
     "spline": Spline,
 }
-# TOML key of a field where the two differ.
-_KEY_OF_FIELD = {"vel": "velocity"}
+KEY_OF_FIELD = {"vel": "velocity"}
+"""The TOML key of a trajectory's field, where the two differ."""
 
 
 def _pair(what: str) -> Callable[[Mapping[str, Any], str, str], Any]:
@@ -485,17 +485,17 @@ def from_config(table: Mapping[str, Any], where: str = "trajectory") -> Trajecto
     """
     if not isinstance(table, Mapping):
         raise ValueError(f"{where}: expected a table, got {type(table).__name__}")
-    kind = get_str(table, "type", where, required=True, choices=_TYPES)
-    cls = _TYPES[kind]
+    kind = get_str(table, "type", where, required=True, choices=TYPES)
+    cls = TYPES[kind]
     init_fields = [f for f in dataclasses.fields(cls) if f.init]
-    check_keys(table, ["type", *(_KEY_OF_FIELD.get(f.name, f.name) for f in init_fields)], where)
+    check_keys(table, ["type", *(KEY_OF_FIELD.get(f.name, f.name) for f in init_fields)], where)
     table = {"center": [0.0, 0.0], **table}  # the centred curves default to the origin, as in eq. (21)
     kwargs = {}
     for f in init_fields:
-        key = _KEY_OF_FIELD.get(f.name, f.name)
+        key = KEY_OF_FIELD.get(f.name, f.name)
         if key in table or f.default is dataclasses.MISSING:
             kwargs[f.name] = _READERS[f.name](table, key, where)
     try:
         return cls(**kwargs)
     except _FieldError as err:
-        raise key_error(where, _KEY_OF_FIELD.get(err.name, err.name), err.message) from None
+        raise key_error(where, KEY_OF_FIELD.get(err.name, err.name), err.message) from None

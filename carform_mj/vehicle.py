@@ -13,7 +13,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from typing import Any
 
-from carform_mj import _config as cfg
+from carform_mj import config as cfg
 
 MODELS = ("tricycle", "ackermann")
 DRIVES = ("front", "rear")

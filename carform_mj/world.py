@@ -34,7 +34,7 @@ if TYPE_CHECKING:
     from carform_mj.scenario import Scenario
 
 from carform_mj import io, kernels, kinematics
-from carform_mj._config import key_error
+from carform_mj.config import key_error
 from carform_mj.resources import MODELS_DIR
 from carform_mj.vehicle import Vehicle
 

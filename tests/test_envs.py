@@ -25,7 +25,7 @@ from dm_env import test_utils
 
 from carform_mj import envs, physics, scenario, world
 from carform_mj import rollout as rollout_mod
-from carform_mj.envs import _index
+from carform_mj.envs import index as world_index
 from carform_mj.envs.tasks import DEFAULT_STEER_RATE_BOUND
 from carform_mj.vehicle import Vehicle
 
@@ -224,7 +224,7 @@ def test_observations_are_the_backend_read_out() -> None:
     time_step = run_episode(env, random_policy(env, 0))[-1]
     task, ph = env.task, env.physics
     obs = time_step.observation
-    index = _index.world_index(ph, task.robots)
+    index = world_index.world_index(ph, task.robots)
     pose = world.measured_pose(ph.model.ptr, ph.data.ptr, index)
     alpha = world.measured_alpha(ph.model.ptr, ph.data.ptr, index)  # refreshes the kinematics
     for i, nbr in enumerate(task.neighbours):
@@ -254,7 +254,7 @@ def rollout_reference(task, alpha):
 
 def test_index_names_the_same_elements() -> None:
     env = envs.load("formation", scenario="formation_wedge", time_limit=0.1)
-    model, index = env.physics.model, _index.world_index(env.physics, env.task.robots)
+    model, index = env.physics.model, world_index.world_index(env.physics, env.task.robots)
     for i in range(env.task.num_robots):
         assert model.id2name(int(index.steer_actuator[i, 0]), "actuator") == f"car{i}/steer"
         assert model.id2name(int(index.chassis_geom[i]), "geom") == f"car{i}/chassis_collision"

@@ -22,7 +22,7 @@ import mujoco.batch
 import numpy as np
 
 from carform_mj import kernels, world
-from carform_mj._config import is_multiple
+from carform_mj.config import is_multiple
 from carform_mj.control import Controller
 from carform_mj.network import Channel, is_ideal
 from carform_mj.rollout import Rollout, RolloutError, make_rollout

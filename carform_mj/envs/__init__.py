@@ -27,9 +27,9 @@ import numpy as np
 from dm_control import composer
 
 from carform_mj import scenario as scenario_mod
-from carform_mj.envs._defaults import default_scenario
 from carform_mj.envs.actuation import InputLayer
 from carform_mj.envs.arena import CarformArena
+from carform_mj.envs.defaults import default_scenario
 from carform_mj.envs.policy import PaperController
 from carform_mj.envs.robot import CarLikeRobot, CarLikeRobotObservables
 from carform_mj.envs.tasks import ACTION_MODES, Formation, Marching
@@ -82,7 +82,7 @@ def load(
         task_name: ``"formation"`` or ``"marching"``.
         scenario: a scenario name or path (``carform_mj.scenario.load``) or a :class:`Scenario`,
             whose ``control.mode`` must be the task's; ``None`` for the task's default
-            (``_defaults.py``: ``paper_marching_saturated`` / ``formation_hexagon``, or a generated
+            (``defaults.py``: ``paper_marching_saturated`` / ``formation_hexagon``, or a generated
             scenario of ``num_robots`` robots).
         num_robots: robots of the default scenario; with a given scenario it must match it.
         random_state: seed or ``RandomState`` of the initial-state noise (same seed, same episodes).

@@ -29,7 +29,7 @@ class InputLayer:
 
     Args:
         index: the robots' :class:`~carform_mj.world.WorldIndex` in the physics
-            (:func:`carform_mj.envs._index.world_index`, or ``CarLikeRobot.index`` for one robot).
+            (:func:`carform_mj.envs.index.world_index`, or ``CarLikeRobot.index`` for one robot).
         ks: anti-windup gain k_s [1/s] (``scenario.control.ks``).
         control_dt: the control period Δt [s].
     """

@@ -34,7 +34,7 @@ from dm_control import composer, mjcf
 from dm_control.composer.observation import observable
 
 from carform_mj import kinematics, world
-from carform_mj.envs import _index
+from carform_mj.envs import index as world_index
 
 
 class CarLikeRobotObservables(composer.Observables):
@@ -155,7 +155,7 @@ class CarLikeRobot(composer.Robot):
         """This robot's one-row :class:`~carform_mj.world.WorldIndex` in ``physics`` (cached per model)."""
         model = physics.model.ptr
         if self._index_cache is None or self._index_cache[0] is not model:
-            ix = _index.world_index(physics, [self])
+            ix = world_index.world_index(physics, [self])
             # The qpos entries the pose is a function of: the free joint and the steering joints.
             state = np.concatenate([ix.free_qpos[0] + np.arange(7), ix.steer_qpos[0]])
             self._index_cache = (model, ix, state)

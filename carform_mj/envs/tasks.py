@@ -36,7 +36,7 @@ from dm_control.composer.observation import observable
 from dm_env import specs
 
 from carform_mj import world
-from carform_mj.envs import _index
+from carform_mj.envs import index as world_index
 from carform_mj.envs.actuation import InputLayer
 from carform_mj.envs.arena import CarformArena, half_size_for
 from carform_mj.envs.robot import CarLikeRobot
@@ -297,7 +297,7 @@ class _CarformTask(composer.Task):
         del random_state
         free = physics.model.actuator_ctrllimited == 0
         wheel = np.zeros(physics.model.nu, dtype=bool)
-        self._index = index = _index.world_index(physics, self._robots)
+        self._index = index = world_index.world_index(physics, self._robots)
         wheel[index.wheel_actuator.ravel()] = True
         if np.any(free & wheel):
             raise ValueError("a wheel servo has no ctrlrange; the robot files always give one")

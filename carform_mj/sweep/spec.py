@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from carform_mj import _config as cfg
+from carform_mj import config as cfg
 from carform_mj import kinematics, runner
 from carform_mj import scenario as scn
 from carform_mj.control import sat
@@ -191,7 +191,7 @@ def _allowed_keys(schema: tuple[str, ...], node: Mapping[str, Any]) -> tuple[str
         ("metrics",): scn.MetricsConfig.KEYS,
         ("avoidance",): scn.AVOIDANCE_KEYS,
         ("network",): scn.NetworkConfig.KEYS,
-        ("formation",): getattr(graph_mod, "_CONFIG_KEYS", None),
+        ("formation",): graph_mod.CONFIG_KEYS,
     }
     if schema == ("trajectory",):
         return _trajectory_keys(node.get("type"))
@@ -202,9 +202,7 @@ def _allowed_keys(schema: tuple[str, ...], node: Mapping[str, Any]) -> tuple[str
 def _trajectory_keys(kind: Any) -> tuple[str, ...] | None:
     from carform_mj import trajectory as traj
 
-    types, rename = getattr(traj, "_TYPES", {}), getattr(traj, "_KEY_OF_FIELD", {})
-    if not types:
-        return None
+    types, rename = traj.TYPES, traj.KEY_OF_FIELD
     # a table still being built (no type yet) may take the keys of any curve; from_table decides
     kinds = [kind] if kind in types else list(types)
     keys = {rename.get(f.name, f.name) for k in kinds for f in dataclasses.fields(types[k]) if f.init}

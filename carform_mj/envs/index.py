@@ -59,7 +59,7 @@ def _check_fields() -> None:
     if names != known:
         raise TypeError(
             "carform_mj.envs: WorldIndex fields changed "
-            f"(new: {sorted(names - known)}, gone: {sorted(known - names)}); classify them in envs/_index.py"
+            f"(new: {sorted(names - known)}, gone: {sorted(known - names)}); classify them in envs/index.py"
         )
 
 

@@ -1,0 +1,178 @@
+"""The package's shape, read from its source: imports point one way, names stay private, one compiled core.
+
+docs/architecture.md states these rules; this module enforces them on every ``carform_mj`` module
+by parsing its source (nothing is imported), so a cycle hidden in a function-level (lazy) import
+is found as well as a top-level one.
+"""
+
+from __future__ import annotations
+
+import ast
+import tomllib
+from pathlib import Path
+
+import pytest
+
+PACKAGE = Path(__file__).resolve().parent.parent / "carform_mj"
+ROOT = PACKAGE.parent
+MAX_LINES = 800
+LONG_REASON = "Why one module:"  # the docstring line a longer module must have
+
+
+def _module_name(path: Path) -> str:
+    parts = path.relative_to(ROOT).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+MODULES = {_module_name(p): p for p in sorted(PACKAGE.rglob("*.py"))}
+
+
+def _is_package(name: str) -> bool:
+    return MODULES[name].name == "__init__.py"
+
+
+def _type_checking_only(node: ast.AST, parents: dict[ast.AST, ast.AST]) -> bool:
+    """Whether ``node`` sits under ``if TYPE_CHECKING:`` (never executed: not an import at run time)."""
+    while node in parents:
+        node = parents[node]
+        if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
+            return True
+    return False
+
+
+def _imports(name: str) -> list[tuple[str, list[str], int]]:
+    """``(module imported, names taken from it, line)`` for every run-time import in module ``name``,
+    lazy ones included; relative imports resolved; only ``carform_mj`` targets."""
+    tree = ast.parse(MODULES[name].read_text(encoding="utf-8"))
+    parents = {child: node for node in ast.walk(tree) for child in ast.iter_child_nodes(node)}
+    here = name if _is_package(name) else name.rpartition(".")[0]
+    out = []
+    for node in ast.walk(tree):
+        if _type_checking_only(node, parents):
+            continue
+        if isinstance(node, ast.Import):
+            out += [(a.name, [], node.lineno) for a in node.names if a.name.split(".")[0] == "carform_mj"]
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                anchor = here.split(".")[: len(here.split(".")) - node.level + 1]
+                base = ".".join([*anchor, base] if base else anchor)
+            if base.split(".")[0] != "carform_mj":
+                continue
+            names = [a.name for a in node.names]
+            submodules = [f"{base}.{n}" for n in names if f"{base}.{n}" in MODULES]
+            out += [(m, [], node.lineno) for m in submodules]
+            rest = [n for n in names if f"{base}.{n}" not in MODULES]
+            if rest or not submodules:
+                out.append((base, rest, node.lineno))
+    return out
+
+
+def _graph() -> dict[str, set[str]]:
+    return {name: {target for target, _, _ in _imports(name) if target in MODULES} for name in MODULES}
+
+
+def test_the_package_has_no_import_cycle():
+    graph = _graph()
+    state: dict[str, int] = {}  # 1: on the current path, 2: done
+    cycles: list[list[str]] = []
+
+    def visit(node: str, path: list[str]) -> None:
+        state[node] = 1
+        for nxt in sorted(graph[node]):
+            if state.get(nxt) == 1:
+                cycles.append([*path[path.index(nxt) :], nxt])
+            elif nxt not in state:
+                visit(nxt, [*path, nxt])
+        state[node] = 2
+
+    for name in sorted(graph):
+        if name not in state:
+            visit(name, [name])
+    assert not cycles, "import cycles: " + "; ".join(" -> ".join(c) for c in cycles)
+
+
+def test_no_module_imports_a_private_name_of_another():
+    bad = []
+    for name, path in MODULES.items():
+        tree = ast.parse(path.read_text(encoding="utf-8"))
+        aliases = {}  # local name -> carform_mj module it is bound to
+        for target, names, line in _imports(name):
+            if target.rpartition(".")[2].startswith("_") and not target.endswith("__init__"):
+                bad.append(f"{name}:{line} imports the private module {target}")
+            bad += [f"{name}:{line} imports {target}.{n}" for n in names if n.startswith("_") and n[1] != "_"]
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("carform_mj"):
+                for a in node.names:
+                    if f"{node.module}.{a.name}" in MODULES:
+                        aliases[a.asname or a.name] = f"{node.module}.{a.name}"
+            elif isinstance(node, ast.Import):
+                for a in node.names:
+                    if a.name in MODULES and a.asname:
+                        aliases[a.asname] = a.name
+        for node in ast.walk(tree):
+            if (isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name)
+                    and node.value.id in aliases and node.attr.startswith("_")
+                    and not node.attr.startswith("__")):  # fmt: skip
+                bad.append(f"{name}:{node.lineno} reads {aliases[node.value.id]}.{node.attr}")
+            if _private_getattr(node, aliases):
+                bad.append(f"{name}:{node.lineno} reads {aliases[node.args[0].id]}.{node.args[1].value}")
+    assert not bad, "\n".join(bad)
+
+
+def _private_getattr(node: ast.AST, aliases: dict[str, str]) -> bool:
+    """``getattr(module, "_name", ...)`` on a carform_mj module."""
+    if not (isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id == "getattr"):
+        return False
+    if len(node.args) < 2 or not isinstance(node.args[0], ast.Name) or node.args[0].id not in aliases:
+        return False
+    key = node.args[1]
+    return (
+        isinstance(key, ast.Constant)
+        and str(key.value).startswith("_")
+        and not str(key.value).startswith("__")
+    )
+
+
+def test_every_compiled_kernel_lives_in_the_kernels_module():
+    outside = []
+    for name, path in MODULES.items():
+        if name == "carform_mj.kernels":
+            continue
+        tree = ast.parse(path.read_text(encoding="utf-8"))
+        for node in ast.walk(tree):
+            if isinstance(node, ast.FunctionDef | ast.ClassDef):
+                for deco in node.decorator_list:
+                    if any(word in ast.unparse(deco) for word in ("njit", "jit", "vectorize", "jitclass")):
+                        outside.append(f"{name}.{node.name}")
+    assert not outside, f"compiled outside carform_mj/kernels.py: {outside}"
+
+
+def test_long_modules_say_why():
+    long = []
+    for name, path in MODULES.items():
+        text = path.read_text(encoding="utf-8")
+        if text.count("\n") > MAX_LINES:
+            doc = ast.get_docstring(ast.parse(text)) or ""
+            if LONG_REASON not in doc:
+                long.append(f"{name} ({text.count(chr(10))} lines)")
+    assert not long, f"over {MAX_LINES} lines without a '{LONG_REASON}' paragraph in the docstring: {long}"
+
+
+def test_every_package_ships():
+    """The packages list in pyproject.toml is explicit (models/ and scenarios/ are mapped into the
+    package): every folder of carform_mj with an __init__.py must be on it."""
+    listed = set(
+        tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))["tool"]["setuptools"]["packages"]
+    )
+    folders = {name for name in MODULES if _is_package(name)}
+    assert folders - listed == set()
+    assert {"carform_mj.models", "carform_mj.scenarios"} <= listed
+
+
+@pytest.mark.parametrize("cycle", [["a", "b", "a"]])
+def test_the_cycle_finder_finds_a_cycle(cycle, monkeypatch):
+    """The finder above is not vacuous: a two-module cycle is reported."""
+    monkeypatch.setattr(__import__(__name__), "_graph", lambda: {"a": {"b"}, "b": {"a"}})
+    with pytest.raises(AssertionError, match="a -> b -> a"):
+        test_the_package_has_no_import_cycle()
