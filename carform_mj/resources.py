@@ -15,7 +15,12 @@ from pathlib import Path
 
 
 def _folder(package: str) -> Path:
-    path = Path(str(resources.files(package)))
+    try:
+        path = Path(str(resources.files(package)))
+    except ModuleNotFoundError:
+        # A source tree on sys.path without an install (``python -m`` in an unpacked sdist or a
+        # clone): the data is the top-level folder beside the package, as in git.
+        path = Path(__file__).resolve().parent.parent / package.rpartition(".")[2]
     if not path.is_dir():  # a zip import: MuJoCo's XML parser needs files on disk
         raise RuntimeError(f"{package}: the shipped data must be installed as files, found {path}")
     return path
