@@ -14,13 +14,18 @@ for N = 100, 300, 1000 and 3000 robots (``--quick``: up to 1000):
 * ``4-NN``: undirected 4-nearest-neighbour graph of a jittered grid (the layout of
   ``scenarios/group_random_300.py``).
 
-The baseline does the same validation with plain-Python breadth-first searches, the algorithms of
-the graph code before csgraph: the spanning tree of Definition 1 by a BFS from robot 1, and the
-rooted spanning tree by a search from each robot in turn until one reaches every robot (so
-``path <-``, whose root is tried last, costs it O(N²)). That code grew each robot's reach by
-numpy sweeps over all edges, one sweep per step of distance, which is slower still on long paths;
-the baseline is the faster form of the same searches. Both share the canonicalisation (repeated
-rows, conflicts) and the closure check, and must agree on the answer. A second table times
+Both sides validate the same inputs: each case's canonical edges and offsets (reverse directions
+added, rows sorted by receiving robot), read once, untimed, off a ``FormationGraph``. The csgraph
+side is what the package does with them, ``FormationGraph.from_offsets(...)`` (canonicalisation,
+spanning tree, closure check) + ``has_spanning_tree``. The baseline does the searches in plain
+Python, the algorithms of the graph code before csgraph: the spanning tree of Definition 1 by a
+BFS from robot 1 with the positions propagated along it, the closure check of every edge against
+those positions (eq. (11), the same tolerance), and the rooted spanning tree by a search from each
+robot in turn until one reaches every robot (so ``path <-``, whose root is tried last, costs it
+O(N²)). That code grew each robot's reach by numpy sweeps over all edges, one sweep per step of
+distance, which is slower still on long paths; the baseline is the faster form of the same
+searches. It skips the canonicalisation, which the csgraph side still pays, so the ratio is if
+anything low. Both must agree on the answer and on the shape, bit for bit. A second table times
 building the 4-NN graph (``graph.knn``, KD-tree candidates) against the dense O(N²) distance matrix
 it replaced.
 
@@ -39,7 +44,7 @@ from collections.abc import Callable
 import numpy as np
 
 from carform_mj import graph
-from carform_mj.graph import FormationGraph
+from carform_mj.graph import TOLERANCE, FormationGraph
 
 TARGET_MS = 20.0  # validation of a 1000-robot directed path
 
@@ -68,43 +73,61 @@ def bfs_reachable(n: int, out_edges: list[list[int]], root: int) -> list[bool]:
     return reached
 
 
-def bfs_tree(n: int, edges: np.ndarray, offsets: np.ndarray) -> tuple[np.ndarray, list[int], list[int]]:
+def bfs_tree(
+    n: int, edges: list[list[int]], cx: list[float], cy: list[float]
+) -> tuple[list[float], list[float]]:
     """Plain-Python BFS spanning tree of the underlying undirected graph from robot 0, positions
-    propagated along it (the pre-csgraph ``graph._spanning_tree``)."""
+    propagated along it: ``s_i = s_j + c_ji`` over edge ``(j, i)``, ``s_0 = 0`` [m].
+
+    Each robot's edges, either way, are searched in row order, the tree the package builds, so the
+    positions agree with its shape to the last bit.
+    """
     adjacent: list[list[tuple[int, int, float]]] = [[] for _ in range(n)]
-    for e, (j, i) in enumerate(edges.tolist()):
+    for e, (j, i) in enumerate(edges):
         adjacent[j].append((i, e, 1.0))
         adjacent[i].append((j, e, -1.0))
-    positions = np.zeros((n, 2))
-    parent, depth = [-1] * n, [-1] * n
-    depth[0] = 0
+    px, py = [0.0] * n, [0.0] * n
+    seen = [False] * n
+    seen[0] = True
     queue = deque([0])
     while queue:
         u = queue.popleft()
         for v, e, sign in adjacent[u]:
-            if depth[v] < 0:
-                depth[v], parent[v] = depth[u] + 1, u
-                positions[v] = positions[u] + sign * offsets[e]
+            if not seen[v]:
+                seen[v] = True
+                px[v] = px[u] + sign * cx[e]
+                py[v] = py[u] + sign * cy[e]
                 queue.append(v)
-    if min(depth) < 0:
+    if not all(seen):
         raise ValueError("the formation graph is not connected")
-    return positions, parent, depth
+    return px, py
 
 
-def baseline_validate(n: int, pairs: np.ndarray, shape: np.ndarray, directed: bool) -> bool:
-    """``from_shape(...).has_spanning_tree()`` with plain-Python BFS; returns the latter."""
-    edges = graph._as_edges(pairs, n)
-    offsets = shape[edges[:, 1]] - shape[edges[:, 0]]
-    tol = graph._tolerance(offsets)
-    edges, offsets = graph._canonical(edges, offsets, directed, tol)
-    positions, parent, depth = bfs_tree(n, edges, offsets)
-    graph._check_closed(edges, offsets, positions, parent, depth, tol, directed)
+def baseline_validate(
+    n: int, edges: np.ndarray, offsets: np.ndarray, directed: bool
+) -> tuple[bool, np.ndarray]:
+    """Definition 1 and the rooted-spanning-tree check of canonical ``edges``/``offsets``, in plain
+    Python: the spanning tree, the closure of every cycle (each edge against the tree positions)
+    and, for a directed graph, a search from each robot in turn.
+
+    Returns:
+        ``(has_spanning_tree, shape)``: the answer and the positions with centroid zero, ``(n, 2)`` [m].
+    """
+    rows = edges.tolist()
+    cx, cy = offsets[:, 0].tolist(), offsets[:, 1].tolist()
+    tol = TOLERANCE * max(1.0, max(map(abs, cx), default=0.0), max(map(abs, cy), default=0.0))
+    px, py = bfs_tree(n, rows, cx, cy)
+    for (j, i), ox, oy in zip(rows, cx, cy, strict=True):
+        if abs(px[j] + ox - px[i]) > tol or abs(py[j] + oy - py[i]) > tol:
+            raise ValueError(f"the offsets do not close a cycle through edge ({j + 1}, {i + 1})")
+    positions = np.array([px, py]).T.copy()  # C order, so that the mean sums in the same order
+    shape = positions - positions.mean(axis=0)  # the package's centring, for the bitwise comparison
     if not directed:
-        return True
+        return True, shape
     out_edges: list[list[int]] = [[] for _ in range(n)]
-    for j, i in edges.tolist():
+    for j, i in rows:
         out_edges[j].append(i)
-    return any(all(bfs_reachable(n, out_edges, root)) for root in range(n))
+    return any(all(bfs_reachable(n, out_edges, root)) for root in range(n)), shape
 
 
 def dense_knn(points: np.ndarray, k: int) -> np.ndarray:
@@ -117,9 +140,15 @@ def dense_knn(points: np.ndarray, k: int) -> np.ndarray:
     return np.unique(np.sort(pairs, axis=1), axis=0).astype(np.int64)
 
 
-def csgraph_validate(n: int, pairs: np.ndarray, shape: np.ndarray, directed: bool) -> bool:
+def csgraph_validate(n: int, edges: np.ndarray, offsets: np.ndarray, directed: bool) -> bool:
     """What a scenario load does: build and validate the graph, then look for a rooted spanning tree."""
-    return FormationGraph.from_shape(n, pairs, shape, directed=directed).has_spanning_tree()
+    return FormationGraph.from_offsets(n, edges, offsets, directed=directed).has_spanning_tree()
+
+
+def canonical(n: int, pairs: np.ndarray, shape: np.ndarray, directed: bool) -> tuple[np.ndarray, np.ndarray]:
+    """The validated graph's edges and offsets, the inputs both sides time (writable copies)."""
+    g = FormationGraph.from_shape(n, pairs, shape, directed=directed)
+    return g.edges.copy(), g.offsets.copy()
 
 
 def grid_points(n: int) -> np.ndarray:
@@ -148,17 +177,21 @@ def main() -> None:
     sizes = (100, 300, 1000) if args.quick else (100, 300, 1000, 3000)
     repeats = max(args.repeats, 1)
 
-    csgraph_validate(3, graph.path(3), graph.polygon(3, 1.0), True)  # import scipy once, untimed
+    # Import scipy once, untimed.
+    csgraph_validate(3, *canonical(3, graph.path(3), graph.polygon(3, 1.0), True), True)
     graph.knn(grid_points(12), 4)
-    print(f"graph validation (from_shape + has_spanning_tree), min / median of {repeats} runs [ms],")
-    print("ratio = python BFS / csgraph on the minima")
+    print(f"graph validation (from_offsets + has_spanning_tree), min / median of {repeats} runs [ms],")
+    print("ratio = python BFS / csgraph on the minima; both on the same canonical edges and offsets")
     header = ("case", "N", "csgraph min", "median", "python BFS min", "median", "ratio")
     print("{:<8} {:>5} {:>12} {:>8} {:>15} {:>8} {:>7}".format(*header))
     for n in sizes:
         for label, pairs, shape, directed in cases(n):
-            assert csgraph_validate(n, pairs, shape, directed) == baseline_validate(n, pairs, shape, directed)
-            new = min_and_median(lambda: csgraph_validate(n, pairs, shape, directed), repeats)  # noqa: B023
-            old = min_and_median(lambda: baseline_validate(n, pairs, shape, directed), repeats)  # noqa: B023
+            edges, offsets = canonical(n, pairs, shape, directed)
+            answer, positions = baseline_validate(n, edges, offsets, directed)
+            g = FormationGraph.from_offsets(n, edges, offsets, directed=directed)
+            assert g.has_spanning_tree() == answer and np.array_equal(g.shape(), positions), label
+            new = min_and_median(lambda: csgraph_validate(n, edges, offsets, directed), repeats)  # noqa: B023
+            old = min_and_median(lambda: baseline_validate(n, edges, offsets, directed), repeats)  # noqa: B023
             print(f"{label:<8} {n:>5} {new[0]:>12.2f} {new[1]:>8.2f} {old[0]:>15.2f} {old[1]:>8.2f} "
                   f"{old[0] / new[0]:>7.1f}")  # fmt: skip
             if label == "path ->" and n == 1000:
