@@ -11,6 +11,7 @@ from matplotlib import image as mpimg
 from matplotlib.figure import Figure
 
 from carform_mj import plots
+from carform_mj.plots import paper
 from carform_mj.rollout import Rollout
 
 L3, E = 3.0, 0.5
@@ -184,7 +185,7 @@ def test_failure_leaves_no_partial_file(tmp_path: Path, monkeypatch: pytest.Monk
 
 
 def test_vehicle_geometry_recovered_from_eq6() -> None:
-    l3, e = plots._vehicle_geometry(circle_rollout())
+    l3, e = paper._vehicle_geometry(circle_rollout())
     np.testing.assert_allclose(l3, L3, atol=1e-9)
     np.testing.assert_allclose(e, E, atol=1e-9)
 

@@ -1,41 +1,18 @@
-"""Publication-style PNG figures of a rollout, after the paper's section 4.
+"""The paper's figures of one rollout (section 4: Figs. 2-5 without saturation, Figs. 7-10 with it).
 
-:func:`write_figures` draws one rollout the way the paper does (Figs. 2-5 without saturation,
-Figs. 7-10 with it):
-
-===========================  ===========================================================
-``NAME_trajectories.png``    α paths, reference m(t), start markers, final formation and
-                             car footprints (Fig. 2 / 7)
-``NAME_error.png``           per-robot error norm |α_i − α_i*| vs t, linear and log panels
-                             (Fig. 3 / 8)
-``NAME_controls.png``        v and u per robot vs t (Fig. 4 / 9)
-``NAME_steering.png``        physical β, anti-windup state, ±b* and saturated spans
-                             (Fig. 5 / 10)
-===========================  ===========================================================
-
-:func:`write_comparison_figures` overlays two rollouts of one scenario (typically the kinematic
-and the physics backend) in ``NAME_compare_{paths,error,controls,steering}.png``.
-
-Only the :class:`~carform_mj.rollout.Rollout` contract is read. Figures are built on
-:class:`matplotlib.figure.Figure` with an explicit Agg canvas -- never pyplot's global state -- so
-plotting works headless and from several threads at once (:func:`carform_mj.common.new_figure`).
-Every file is written atomically (:func:`carform_mj.common.save_figure`): an interrupted call
-leaves either the previous file or the complete new one, never a partial or temporary file.
-
-Robots are labelled R1..Rn (1-based, as in the paper) and keep the same colour in every figure.
-Large groups (hundreds of robots, long runs) are drawn with one collection per figure element and
-time series are thinned to a bounded number of vertices, so rendering time stays bounded.
+:func:`write_figures` writes all four; the time-series figures (:func:`error_figure`,
+:func:`controls_figure`, :func:`steering_figure`) also draw the two rollouts of a comparison
+(:mod:`carform_mj.plots.comparison`).
 """
 
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from matplotlib import colormaps
 from matplotlib.axes import Axes
 from matplotlib.collections import LineCollection, PolyCollection
 from matplotlib.figure import Figure
@@ -43,67 +20,31 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Patch, Polygon
 
 from carform_mj.common import check_name, new_figure, save_figure
+from carform_mj.plots.style import (
+    FIGSIZE,
+    LINESTYLES,
+    Style,
+    add_lines,
+    check_leader,
+    check_mode,
+    check_nonempty,
+    has_ref,
+    legend,
+    marker_handle,
+    plain,
+    rollout_handles,
+    thin,
+    time_limits,
+)
 from carform_mj.rollout import Rollout
-
-__all__ = [
-    "COMPARISON_KINDS",
-    "FIGURE_KINDS",
-    "MODES",
-    "robot_colors",
-    "robot_labels",
-    "write_comparison_figures",
-    "write_figures",
-]
-
-MODES = ("marching", "formation")
-"""Accepted values of ``mode``."""
 
 FIGURE_KINDS = ("trajectories", "error", "controls", "steering")
 """File suffixes written by :func:`write_figures`, in the order returned."""
 
-COMPARISON_KINDS = ("compare_paths", "compare_error", "compare_controls", "compare_steering")
-"""File suffixes written by :func:`write_comparison_figures`, in the order returned."""
+__all__ = ["FIGURE_KINDS", "controls_figure", "error_figure", "steering_figure", "write_figures"]
 
-FIGSIZE = (8.0, 6.0)  # [inch]
-LEGEND_MAX_ROBOTS = 10  # above this, robots get no legend entries (colours still cycle)
-_VERTEX_BUDGET = 400_000  # vertices per line collection before time series are thinned
-_MAX_POINTS = 4000  # at most this many samples per line
-_MIN_POINTS = 500  # ... and never fewer than this (unless the rollout is shorter)
 _STAR_POLYGON_MAX = 20  # up to this N the final formation polygon visits every robot
 _LOG_FLOOR = 1e-12  # log panels show at most this many decades below the peak
-
-
-# --------------------------------------------------------------------------- public helpers
-
-
-def robot_colors(n: int) -> np.ndarray:
-    """Colours of robots 0..n-1, the same in every figure.
-
-    Args:
-        n: number of robots.
-
-    Returns:
-        RGBA colours, shape ``(n, 4)``: ``tab10`` for up to 10 robots, ``tab20`` cycled beyond.
-    """
-    cmap = colormaps["tab10" if n <= 10 else "tab20"]
-    k = cmap.N
-    return np.asarray([cmap(i % k) for i in range(n)], dtype=float).reshape(n, 4)
-
-
-def robot_labels(n: int, leader: int | None = None) -> list[str]:
-    """Labels ``R1``..``Rn`` (1-based like the paper), the leader suffixed ``(leader)``.
-
-    Args:
-        n: number of robots.
-        leader: 0-based index of the marching leader, or None.
-
-    Returns:
-        The ``n`` labels, in robot order.
-    """
-    return [f"R{i + 1} (leader)" if i == leader else f"R{i + 1}" for i in range(n)]
-
-
-# --------------------------------------------------------------------------- entry points
 
 
 def write_figures(
@@ -140,153 +81,30 @@ def write_figures(
         ValueError: on an unknown ``mode``, a ``leader`` outside ``0..N-1``, a ``name`` that is not
             a plain file name (:func:`carform_mj.common.check_name`), or an empty rollout.
     """
-    _check_mode(mode)
-    title = _plain(check_name(name))
-    _check_nonempty(rollout, "rollout")
+    check_mode(mode)
+    title = plain(check_name(name))
+    check_nonempty(rollout, "rollout")
     n = rollout.num_robots
-    _check_leader(leader, n)
+    check_leader(leader, n)
     out_dir = Path(out_dir)
-    style = _Style(n, leader)
+    style = Style(n, leader)
     builders = {
         "trajectories": lambda: _fig_trajectories(
             rollout, style, name=title, mode=mode, wheelbase=wheelbase, half_track=half_track
         ),
-        "error": lambda: _fig_error([rollout], style, name=title, mode=mode, labels=None),
-        "controls": lambda: _fig_controls([rollout], style, name=title, labels=None),
-        "steering": lambda: _fig_steering([rollout], style, name=title, labels=None),
+        "error": lambda: error_figure([rollout], style, name=title, mode=mode, labels=None),
+        "controls": lambda: controls_figure([rollout], style, name=title, labels=None),
+        "steering": lambda: steering_figure([rollout], style, name=title, labels=None),
     }
     return [save_figure(builders[kind](), out_dir / f"{name}_{kind}.png", dpi) for kind in FIGURE_KINDS]
 
 
-def write_distance_figure(
-    rollouts: Mapping[str, Rollout],
-    path: str | os.PathLike[str],
-    *,
-    name: str,
-    safety: float | None = None,
-    dpi: int = 120,
-) -> Path:
-    """Smallest chassis-to-chassis distance over time of one or more rollouts (one line each).
-
-    Args:
-        rollouts: label -> rollout with the ``chassis_distance`` extra (every backend records it).
-        path: the PNG file to write.
-        name: the title.
-        safety: the avoidance safety distance on α [m], drawn for reference.
-        dpi: resolution of the PNG file.
-
-    Returns:
-        ``path``.
-
-    Raises:
-        ValueError: on a ``name`` that is not a plain file name, an empty rollout, or one without
-            the ``chassis_distance`` extra.
-    """
-    title = _plain(check_name(name))
-    fig, (ax,) = new_figure(1, size=FIGSIZE, sharex=True)
-    for k, (label, r) in enumerate(rollouts.items()):
-        _check_nonempty(r, label)
-        if "chassis_distance" not in r.extras:
-            raise ValueError(f"rollouts[{label!r}]: has no chassis_distance extra")
-        ax.plot(r.t, r.extras["chassis_distance"], lw=1.4, color=f"C{k}", label=_plain(label))
-    if safety is not None:
-        ax.axhline(safety, color="k", ls=":", lw=1.0, label=f"avoidance safety distance (on α) {safety:g} m")
-    ax.axhline(0.0, color="0.3", lw=0.8)
-    ax.set_xlabel("t [s]")
-    ax.set_ylabel("min chassis distance [m]")
-    ax.set_title(f"{title}: closest pair of chassis (0 = touching)")
-    ax.set_ylim(bottom=-0.5)
-    ax.legend(loc="best", fontsize="small")
-    return save_figure(fig, path, dpi)
-
-
-def write_comparison_figures(
-    a: Rollout,
-    b: Rollout,
-    out_dir: str | os.PathLike[str],
-    *,
-    name: str,
-    labels: tuple[str, str] = ("kinematic", "physics"),
-    mode: str,
-    leader: int | None = None,
-    dpi: int = 120,
-) -> list[Path]:
-    """Overlay two rollouts of the same scenario (``a`` solid, ``b`` dashed).
-
-    The two rollouts must have the same robots but may be sampled on different time grids.
-
-    Args:
-        a, b: the two rollouts, e.g. the kinematic and the physics backend.
-        out_dir: destination folder (created if missing).
-        name: scenario name: the file prefix and part of every title.
-        labels: legend names of ``a`` and ``b``.
-        mode: ``"marching"`` or ``"formation"``, the control mode.
-        leader: 0-based index of the marching leader.
-        dpi: resolution of the PNG files.
-
-    Returns:
-        ``NAME_compare_paths.png``, ``NAME_compare_error.png``, ``NAME_compare_controls.png``,
-        ``NAME_compare_steering.png`` in that order.
-
-    Raises:
-        ValueError: on an unknown ``mode``, a bad ``leader`` or ``name``, two labels not given, an
-            empty rollout, or rollouts with different numbers of robots.
-    """
-    _check_mode(mode)
-    title = _plain(check_name(name))
-    _check_nonempty(a, "a")
-    _check_nonempty(b, "b")
-    if a.num_robots != b.num_robots:
-        raise ValueError(
-            f"write_comparison_figures: rollouts have {a.num_robots} and {b.num_robots} robots; "
-            "compare two rollouts of the same scenario"
-        )
-    if len(labels) != 2:
-        raise ValueError(f"write_comparison_figures: labels must name the two rollouts, got {labels!r}")
-    n = a.num_robots
-    _check_leader(leader, n)
-    out_dir = Path(out_dir)
-    style = _Style(n, leader)
-    pair = [a, b]
-    labs = (_plain(labels[0]), _plain(labels[1]))
-    builders = {
-        "compare_paths": lambda: _fig_compare_paths(pair, style, name=title, mode=mode, labels=labs),
-        "compare_error": lambda: _fig_error(pair, style, name=title, mode=mode, labels=labs),
-        "compare_controls": lambda: _fig_controls(pair, style, name=title, labels=labs),
-        "compare_steering": lambda: _fig_steering(pair, style, name=title, labels=labs),
-    }
-    return [save_figure(builders[kind](), out_dir / f"{name}_{kind}.png", dpi) for kind in COMPARISON_KINDS]
-
-
 # --------------------------------------------------------------------------- figures
-
-_LINESTYLES = ("-", "--")  # rollout a, rollout b in comparison figures
-
-
-class _Style:
-    """Per-robot colours, labels and line widths shared by all figures of one call."""
-
-    def __init__(self, n: int, leader: int | None) -> None:
-        self.n = n
-        self.leader = leader
-        self.colors = robot_colors(n)
-        self.labels = robot_labels(n, leader)
-        self.legend = n <= LEGEND_MAX_ROBOTS
-        self.lw = 1.5 if n <= LEGEND_MAX_ROBOTS else (0.9 if n <= 50 else 0.5)
-        self.marker_size = 40.0 if n <= LEGEND_MAX_ROBOTS else (16.0 if n <= 50 else 6.0)
-
-    def robot_handles(self) -> list[Any]:
-        if not self.legend:
-            return []
-        return [
-            Line2D([], [], color=c, lw=2.0, label=lab)
-            for c, lab in zip(self.colors, self.labels, strict=True)
-        ]
 
 
 def _fig_trajectories(
     r: Rollout,
-    style: _Style,
+    style: Style,
     *,
     name: str,
     mode: str,
@@ -294,11 +112,11 @@ def _fig_trajectories(
     half_track: Any,
 ) -> Figure:
     fig, (ax,) = new_figure(1, size=FIGSIZE, sharex=True)
-    idx = _thin(len(r.t), r.num_robots)
+    idx = thin(len(r.t), r.num_robots)
     alpha = r.alpha
-    _add_lines(ax, alpha[idx, :, 0], alpha[idx, :, 1], style.colors, lw=style.lw, zorder=2)
+    add_lines(ax, alpha[idx, :, 0], alpha[idx, :, 1], style.colors, lw=style.lw, zorder=2)
     extra: list[Any] = []
-    if _has_ref(r, mode):
+    if has_ref(r, mode):
         ax.plot(r.ref[idx, 0], r.ref[idx, 1], color="k", ls="--", lw=1.2, zorder=3)
         extra.append(Line2D([], [], color="k", ls="--", lw=1.2, label="reference $m(t)$"))
 
@@ -312,7 +130,7 @@ def _fig_trajectories(
         linewidths=1.2,
         zorder=5,
     )
-    extra.append(_marker_handle("o", "white", "start"))
+    extra.append(marker_handle("o", "white", "start"))
 
     final, _ = _last_finite(alpha)
     ok = np.all(np.isfinite(final), axis=1)
@@ -336,7 +154,7 @@ def _fig_trajectories(
             linewidths=1.0,
             zorder=6,
         )
-        extra.append(_marker_handle("x", "k", r"desired $\alpha_i^*$ (final)"))
+        extra.append(marker_handle("x", "k", r"desired $\alpha_i^*$ (final)"))
 
     car_t = _draw_cars(ax, r, style, wheelbase=wheelbase, half_track=half_track)
     if car_t is not None:
@@ -348,65 +166,25 @@ def _fig_trajectories(
     ax.set_ylabel("y [m]")
     ax.grid(True, alpha=0.3)
     ax.set_title(f"{name}: trajectories of the control points α ({mode})")
-    _legend(fig, style, extra)
+    legend(fig, style, extra)
     return fig
 
 
-def _fig_compare_paths(
-    pair: Sequence[Rollout], style: _Style, *, name: str, mode: str, labels: tuple[str, str]
+def error_figure(
+    rollouts: Sequence[Rollout], style: Style, *, name: str, mode: str, labels: tuple[str, str] | None
 ) -> Figure:
-    fig, (ax,) = new_figure(1, size=FIGSIZE, sharex=True)
-    lines: list[Any] = []
-    markers: list[Any] = []
-    end_markers = ("o", "s")
-    for k, r in enumerate(pair):
-        idx = _thin(len(r.t), r.num_robots)
-        _add_lines(
-            ax, r.alpha[idx, :, 0], r.alpha[idx, :, 1], style.colors, lw=style.lw, ls=_LINESTYLES[k], zorder=2
-        )
-        end = r.alpha[-1]
-        ax.scatter(
-            end[:, 0],
-            end[:, 1],
-            s=style.marker_size,
-            marker=end_markers[k],
-            facecolors=style.colors if k == 0 else "none",
-            edgecolors=style.colors,
-            linewidths=1.2,
-            zorder=5,
-        )
-        lines.append(Line2D([], [], color="0.2", ls=_LINESTYLES[k], lw=1.5, label=labels[k]))
-        markers.append(_marker_handle(end_markers[k], "0.2" if k == 0 else "white", f"end ({labels[k]})"))
-    ref_rollout = next((r for r in pair if _has_ref(r, mode)), None)
-    if ref_rollout is not None:
-        idx = _thin(len(ref_rollout.t), 1)
-        ax.plot(ref_rollout.ref[idx, 0], ref_rollout.ref[idx, 1], color="k", ls=":", lw=1.4, zorder=3)
-        lines.append(Line2D([], [], color="k", ls=":", lw=1.4, label="reference $m(t)$"))
-    start = pair[0].alpha[0]
-    ax.scatter(
-        start[:, 0],
-        start[:, 1],
-        s=style.marker_size,
-        facecolors="white",
-        edgecolors=style.colors,
-        marker="^",
-        linewidths=1.0,
-        zorder=5,
-    )
-    markers.insert(0, _marker_handle("^", "white", "start"))
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.autoscale_view()
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.grid(True, alpha=0.3)
-    ax.set_title(f"{name}: α paths, {labels[0]} vs {labels[1]} ({mode})")
-    _legend(fig, style, lines + markers)
-    return fig
+    """Per-robot error norm |α_i − α_i*| [m] against t [s], linear (top) and log (bottom) panels (Fig. 3 / 8).
 
+    Args:
+        rollouts: one rollout, or the two of a comparison (the second drawn dashed).
+        style: colours, labels and line widths of the robots.
+        name: the title's prefix, already escaped (:func:`carform_mj.plots.style.plain`).
+        mode: ``"marching"`` (tracking error) or ``"formation"`` (formation error).
+        labels: legend names of the two rollouts of a comparison; None for one rollout.
 
-def _fig_error(
-    rollouts: Sequence[Rollout], style: _Style, *, name: str, mode: str, labels: tuple[str, str] | None
-) -> Figure:
+    Returns:
+        The figure, not yet saved.
+    """
     fig, (ax_lin, ax_log) = new_figure(2, size=FIGSIZE, sharex=True)
     what = "tracking error" if mode == "marching" else "formation error"
     hi = 0.0
@@ -415,11 +193,11 @@ def _fig_error(
     for k, r in enumerate(rollouts):
         with np.errstate(invalid="ignore"):
             err = np.linalg.norm(r.error, axis=-1)
-        idx = _thin(len(r.t), r.num_robots)
+        idx = thin(len(r.t), r.num_robots)
         t, e = r.t[idx], err[idx]
-        _add_lines(ax_lin, t, e, style.colors, lw=style.lw, ls=_LINESTYLES[k])
+        add_lines(ax_lin, t, e, style.colors, lw=style.lw, ls=LINESTYLES[k])
         pos = np.where(np.isfinite(e) & (e > 0), e, np.nan)
-        _add_lines(ax_log, t, pos, style.colors, lw=style.lw, ls=_LINESTYLES[k])
+        add_lines(ax_log, t, pos, style.colors, lw=style.lw, ls=LINESTYLES[k])
         any_finite = any_finite or bool(np.isfinite(err).any())
         full_pos = err[np.isfinite(err) & (err > 0)]
         if full_pos.size:
@@ -445,22 +223,33 @@ def _fig_error(
     ax_lin.set_ylabel(r"$|\alpha_i - \alpha_i^*|$ [m]")
     ax_log.set_ylabel(r"$|\alpha_i - \alpha_i^*|$ [m] (log)")
     ax_log.set_xlabel("t [s]")
-    _time_limits(ax_log, rollouts)
+    time_limits(ax_log, rollouts)
     suffix = f", {labels[0]} vs {labels[1]}" if labels else ""
     ax_lin.set_title(f"{name}: {what} per robot{suffix} ({mode})")
-    _legend(fig, style, _rollout_handles(labels))
+    legend(fig, style, rollout_handles(labels))
     return fig
 
 
-def _fig_controls(
-    rollouts: Sequence[Rollout], style: _Style, *, name: str, labels: tuple[str, str] | None
+def controls_figure(
+    rollouts: Sequence[Rollout], style: Style, *, name: str, labels: tuple[str, str] | None
 ) -> Figure:
+    """Control signals v_i [1/s] (top) and u_i [rad/s] (bottom) of every robot against t [s] (Fig. 4 / 9).
+
+    Args:
+        rollouts: one rollout, or the two of a comparison (the second drawn dashed).
+        style: colours, labels and line widths of the robots.
+        name: the title's prefix, already escaped (:func:`carform_mj.plots.style.plain`).
+        labels: legend names of the two rollouts of a comparison; None for one rollout.
+
+    Returns:
+        The figure, not yet saved.
+    """
     fig, (ax_v, ax_u) = new_figure(2, size=FIGSIZE, sharex=True)
     for k, r in enumerate(rollouts):
-        idx = _thin(len(r.t), r.num_robots)
+        idx = thin(len(r.t), r.num_robots)
         t = r.t[idx]
-        _add_lines(ax_v, t, r.control[idx, :, 0], style.colors, lw=style.lw, ls=_LINESTYLES[k])
-        _add_lines(ax_u, t, r.control[idx, :, 1], style.colors, lw=style.lw, ls=_LINESTYLES[k])
+        add_lines(ax_v, t, r.control[idx, :, 0], style.colors, lw=style.lw, ls=LINESTYLES[k])
+        add_lines(ax_u, t, r.control[idx, :, 1], style.colors, lw=style.lw, ls=LINESTYLES[k])
     for ax in (ax_v, ax_u):
         ax.autoscale_view()
         ax.grid(True, alpha=0.3)
@@ -468,16 +257,28 @@ def _fig_controls(
     ax_v.set_ylabel("$v_i$ [1/s]")
     ax_u.set_ylabel("$u_i$ [rad/s]")
     ax_u.set_xlabel("t [s]")
-    _time_limits(ax_u, rollouts)
+    time_limits(ax_u, rollouts)
     suffix = f", {labels[0]} vs {labels[1]}" if labels else ""
     ax_v.set_title(f"{name}: control signals $v_i$, $u_i${suffix}")
-    _legend(fig, style, _rollout_handles(labels))
+    legend(fig, style, rollout_handles(labels))
     return fig
 
 
-def _fig_steering(
-    rollouts: Sequence[Rollout], style: _Style, *, name: str, labels: tuple[str, str] | None
+def steering_figure(
+    rollouts: Sequence[Rollout], style: Style, *, name: str, labels: tuple[str, str] | None
 ) -> Figure:
+    """Turning angles β_i [rad] against t [s] with ±b*, saturated spans and, for one rollout, the
+    anti-windup state (in a panel of its own when it winds up far beyond β) (Fig. 5 / 10).
+
+    Args:
+        rollouts: one rollout, or the two of a comparison (the second drawn dashed).
+        style: colours, labels and line widths of the robots.
+        name: the title's prefix, already escaped (:func:`carform_mj.plots.style.plain`).
+        labels: legend names of the two rollouts of a comparison; None for one rollout.
+
+    Returns:
+        The figure, not yet saved.
+    """
     compare = labels is not None
     limits = np.unique(np.concatenate([np.abs(r.steer_limit) for r in rollouts]))
     limits = limits[np.isfinite(limits)]
@@ -494,17 +295,17 @@ def _fig_steering(
         2 if split else 1, size=FIGSIZE, sharex=True, height_ratios=(2.0, 1.0) if split else None
     )
     ax = axes[0]
-    extra: list[Any] = _rollout_handles(labels)
+    extra: list[Any] = rollout_handles(labels)
     if not compare:
         extra.append(Line2D([], [], color="0.2", lw=style.lw, label=r"physical $\beta_i$"))
         extra.append(Line2D([], [], color="0.2", lw=0.9, ls=":", label="anti-windup state"))
     for k, r in enumerate(rollouts):
-        idx = _thin(len(r.t), r.num_robots)
+        idx = thin(len(r.t), r.num_robots)
         t = r.t[idx]
-        _add_lines(ax, t, r.pose[idx, :, 3], style.colors, lw=style.lw, ls=_LINESTYLES[k], zorder=3)
+        add_lines(ax, t, r.pose[idx, :, 3], style.colors, lw=style.lw, ls=LINESTYLES[k], zorder=3)
         if not compare:
             for a in axes:
-                _add_lines(a, t, r.steer_state[idx], style.colors, lw=0.9, ls=":", zorder=2)
+                add_lines(a, t, r.steer_state[idx], style.colors, lw=0.9, ls=":", zorder=2)
             shaded = [_shade_saturation(a, r, style, strips=a is ax) for a in axes]
             if any(shaded):
                 extra.append(Patch(facecolor="0.5", alpha=0.2, label="saturated (any robot)"))
@@ -531,10 +332,10 @@ def _fig_steering(
     if split:
         axes[1].set_ylabel("anti-windup\nstate [rad]")
     axes[-1].set_xlabel("t [s]")
-    _time_limits(axes[-1], rollouts)
+    time_limits(axes[-1], rollouts)
     suffix = f", {labels[0]} vs {labels[1]}" if labels else ""
     ax.set_title(f"{name}: turning angles $\\beta_i${suffix}")
-    _legend(fig, style, extra)
+    legend(fig, style, extra)
     return fig
 
 
@@ -556,96 +357,6 @@ def _width(rng: tuple[float, float]) -> float:
 # --------------------------------------------------------------------------- drawing helpers
 
 
-def _check_mode(mode: str) -> None:
-    if mode not in MODES:
-        raise ValueError(f"mode: expected one of {', '.join(MODES)}, got {mode!r}")
-
-
-def _check_nonempty(r: Rollout, what: str) -> None:
-    if len(r.t) == 0 or r.num_robots == 0:
-        raise ValueError(f"{what}: nothing to plot ({len(r.t)} samples of {r.num_robots} robots)")
-
-
-def _plain(text: object) -> str:
-    """``text`` with ``$`` escaped, so user strings are never parsed as mathtext."""
-    return str(text).replace("$", r"\$")
-
-
-def _check_leader(leader: int | None, n: int) -> None:
-    if leader is None:
-        return
-    if isinstance(leader, bool) or not isinstance(leader, int | np.integer) or not 0 <= leader < n:
-        raise ValueError(f"leader: expected a 0-based robot index in 0..{n - 1}, got {leader!r}")
-
-
-def _has_ref(r: Rollout, mode: str) -> bool:
-    return mode == "marching" and bool(np.isfinite(r.ref).any())
-
-
-def _thin(t_len: int, n_lines: int) -> np.ndarray:
-    """Indices of an evenly strided subsample (first and last kept) bounding vertices per figure."""
-    budget = int(np.clip(_VERTEX_BUDGET // max(n_lines, 1), _MIN_POINTS, _MAX_POINTS))
-    if t_len <= budget:
-        return np.arange(t_len)
-    step = int(np.ceil((t_len - 1) / (budget - 1)))
-    idx = np.arange(0, t_len, step)
-    if idx[-1] != t_len - 1:
-        idx = np.append(idx, t_len - 1)
-    return idx
-
-
-def _add_lines(ax: Axes, x: np.ndarray, y: np.ndarray, colors: np.ndarray, **kw: Any) -> LineCollection:
-    """Draw column ``i`` of ``y`` against ``x`` (``(T,)`` or ``(T, N)``) in ``colors[i]``, as one artist."""
-    y = np.asarray(y, dtype=float)
-    x = np.broadcast_to(np.asarray(x, dtype=float).reshape(len(y), -1), y.shape)
-    segs = np.stack([x.T, y.T], axis=-1)  # (N, T, 2); NaNs break a line
-    lc = LineCollection(list(segs), colors=colors, **kw)
-    ax.add_collection(lc, autolim=False)
-    finite = np.isfinite(segs).all(axis=-1)
-    if finite.any():
-        pts = segs[finite]
-        ax.update_datalim(np.array([pts.min(axis=0), pts.max(axis=0)]))
-    return lc
-
-
-def _time_limits(ax: Axes, rollouts: Sequence[Rollout]) -> None:
-    t0 = min(float(r.t[0]) for r in rollouts if len(r.t))
-    t1 = max(float(r.t[-1]) for r in rollouts if len(r.t))
-    if t1 > t0:
-        ax.set_xlim(t0, t1)
-
-
-def _marker_handle(marker: str, face: Any, label: str) -> Line2D:
-    return Line2D(
-        [],
-        [],
-        ls="none",
-        marker=marker,
-        markersize=7,
-        markerfacecolor=face,
-        markeredgecolor="0.2",
-        label=label,
-    )
-
-
-def _rollout_handles(labels: tuple[str, str] | None) -> list[Any]:
-    if labels is None:
-        return []
-    return [
-        Line2D([], [], color="0.2", ls=ls, lw=1.5, label=lab)
-        for ls, lab in zip(_LINESTYLES, labels, strict=True)
-    ]
-
-
-def _legend(fig: Figure, style: _Style, extra: list[Any]) -> None:
-    handles = style.robot_handles() + extra
-    title = None if style.legend else f"{style.n} robots\n(colours cycle)"
-    if handles or title:
-        fig.legend(
-            handles=handles, loc="outside right upper", fontsize="small", title=title, title_fontsize="small"
-        )
-
-
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     """Half-open index ranges ``[i0, i1)`` where the 1-D boolean ``mask`` is True."""
     padded = np.concatenate([[False], mask.astype(bool), [False]])
@@ -662,7 +373,7 @@ def _spans(t: np.ndarray, mask: np.ndarray) -> list[tuple[float, float]]:
     return out
 
 
-def _shade_saturation(ax: Axes, r: Rollout, style: _Style, *, strips: bool = True) -> bool:
+def _shade_saturation(ax: Axes, r: Rollout, style: Style, *, strips: bool = True) -> bool:
     """Shade the time spans where any robot saturates (grey, full height).
 
     With ``strips`` and a robot legend, each saturating robot also gets a thin strip in its colour
@@ -767,7 +478,7 @@ def _per_robot(value: Any, n: int, what: str) -> np.ndarray:
     return arr
 
 
-def _draw_cars(ax: Axes, r: Rollout, style: _Style, *, wheelbase: Any, half_track: Any) -> str | None:
+def _draw_cars(ax: Axes, r: Rollout, style: Style, *, wheelbase: Any, half_track: Any) -> str | None:
     """Car footprints (body, steered front wheel, heading arrow) at each robot's last finite pose.
 
     Returns the legend label (which instant is drawn), or None when no pose is finite.

@@ -1,0 +1,148 @@
+"""Comparison figures: two rollouts of one scenario overlaid, ``a`` solid and ``b`` dashed.
+
+``NAME_compare_paths.png`` overlays the α paths; ``NAME_compare_{error,controls,steering}.png`` are
+the paper's time-series figures of :mod:`carform_mj.plots.paper` drawn for both rollouts.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+
+from carform_mj.common import check_name, new_figure, save_figure
+from carform_mj.plots.paper import controls_figure, error_figure, steering_figure
+from carform_mj.plots.style import (
+    FIGSIZE,
+    LINESTYLES,
+    Style,
+    add_lines,
+    check_leader,
+    check_mode,
+    check_nonempty,
+    has_ref,
+    legend,
+    marker_handle,
+    plain,
+    thin,
+)
+from carform_mj.rollout import Rollout
+
+COMPARISON_KINDS = ("compare_paths", "compare_error", "compare_controls", "compare_steering")
+"""File suffixes written by :func:`write_comparison_figures`, in the order returned."""
+
+__all__ = ["COMPARISON_KINDS", "write_comparison_figures"]
+
+
+def write_comparison_figures(
+    a: Rollout,
+    b: Rollout,
+    out_dir: str | os.PathLike[str],
+    *,
+    name: str,
+    labels: tuple[str, str] = ("kinematic", "physics"),
+    mode: str,
+    leader: int | None = None,
+    dpi: int = 120,
+) -> list[Path]:
+    """Overlay two rollouts of the same scenario (``a`` solid, ``b`` dashed).
+
+    The two rollouts must have the same robots but may be sampled on different time grids.
+
+    Args:
+        a, b: the two rollouts, e.g. the kinematic and the physics backend.
+        out_dir: destination folder (created if missing).
+        name: scenario name: the file prefix and part of every title.
+        labels: legend names of ``a`` and ``b``.
+        mode: ``"marching"`` or ``"formation"``, the control mode.
+        leader: 0-based index of the marching leader.
+        dpi: resolution of the PNG files.
+
+    Returns:
+        ``NAME_compare_paths.png``, ``NAME_compare_error.png``, ``NAME_compare_controls.png``,
+        ``NAME_compare_steering.png`` in that order.
+
+    Raises:
+        ValueError: on an unknown ``mode``, a bad ``leader`` or ``name``, two labels not given, an
+            empty rollout, or rollouts with different numbers of robots.
+    """
+    check_mode(mode)
+    title = plain(check_name(name))
+    check_nonempty(a, "a")
+    check_nonempty(b, "b")
+    if a.num_robots != b.num_robots:
+        raise ValueError(
+            f"write_comparison_figures: rollouts have {a.num_robots} and {b.num_robots} robots; "
+            "compare two rollouts of the same scenario"
+        )
+    if len(labels) != 2:
+        raise ValueError(f"write_comparison_figures: labels must name the two rollouts, got {labels!r}")
+    n = a.num_robots
+    check_leader(leader, n)
+    out_dir = Path(out_dir)
+    style = Style(n, leader)
+    pair = [a, b]
+    labs = (plain(labels[0]), plain(labels[1]))
+    builders = {
+        "compare_paths": lambda: _fig_compare_paths(pair, style, name=title, mode=mode, labels=labs),
+        "compare_error": lambda: error_figure(pair, style, name=title, mode=mode, labels=labs),
+        "compare_controls": lambda: controls_figure(pair, style, name=title, labels=labs),
+        "compare_steering": lambda: steering_figure(pair, style, name=title, labels=labs),
+    }
+    return [save_figure(builders[kind](), out_dir / f"{name}_{kind}.png", dpi) for kind in COMPARISON_KINDS]
+
+
+def _fig_compare_paths(
+    pair: Sequence[Rollout], style: Style, *, name: str, mode: str, labels: tuple[str, str]
+) -> Figure:
+    fig, (ax,) = new_figure(1, size=FIGSIZE, sharex=True)
+    lines: list[Any] = []
+    markers: list[Any] = []
+    end_markers = ("o", "s")
+    for k, r in enumerate(pair):
+        idx = thin(len(r.t), r.num_robots)
+        add_lines(
+            ax, r.alpha[idx, :, 0], r.alpha[idx, :, 1], style.colors, lw=style.lw, ls=LINESTYLES[k], zorder=2
+        )
+        end = r.alpha[-1]
+        ax.scatter(
+            end[:, 0],
+            end[:, 1],
+            s=style.marker_size,
+            marker=end_markers[k],
+            facecolors=style.colors if k == 0 else "none",
+            edgecolors=style.colors,
+            linewidths=1.2,
+            zorder=5,
+        )
+        lines.append(Line2D([], [], color="0.2", ls=LINESTYLES[k], lw=1.5, label=labels[k]))
+        markers.append(marker_handle(end_markers[k], "0.2" if k == 0 else "white", f"end ({labels[k]})"))
+    ref_rollout = next((r for r in pair if has_ref(r, mode)), None)
+    if ref_rollout is not None:
+        idx = thin(len(ref_rollout.t), 1)
+        ax.plot(ref_rollout.ref[idx, 0], ref_rollout.ref[idx, 1], color="k", ls=":", lw=1.4, zorder=3)
+        lines.append(Line2D([], [], color="k", ls=":", lw=1.4, label="reference $m(t)$"))
+    start = pair[0].alpha[0]
+    ax.scatter(
+        start[:, 0],
+        start[:, 1],
+        s=style.marker_size,
+        facecolors="white",
+        edgecolors=style.colors,
+        marker="^",
+        linewidths=1.0,
+        zorder=5,
+    )
+    markers.insert(0, marker_handle("^", "white", "start"))
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.autoscale_view()
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.grid(True, alpha=0.3)
+    ax.set_title(f"{name}: α paths, {labels[0]} vs {labels[1]} ({mode})")
+    legend(fig, style, lines + markers)
+    return fig
