@@ -29,6 +29,7 @@ Shapes: ``(..., N, k)`` with any leading batch dimensions; per-robot parameters 
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -38,6 +39,7 @@ from carform_mj import kinematics
 from carform_mj.graph import FormationGraph
 
 FEEDFORWARD = ("corrected", "paper")
+LAWS = ("paper", "saturation_aware")
 STEER_FEEDBACK = ("physical", "internal")
 MODES = ("formation", "marching")
 
@@ -293,6 +295,88 @@ def avoidance_alpha_rate(alpha: ArrayLike, avoidance: Avoidance) -> np.ndarray:
     return rate * (avoidance.max_rate / np.maximum(norm, avoidance.max_rate))[..., None]
 
 
+def speed_bound(l3: ArrayLike, sin_beta: ArrayLike, v_max: ArrayLike, lateral_accel: ArrayLike) -> np.ndarray:
+    """The saturation-aware law's bound on |α̇| ``(..., N)`` [m/s]; 0 where there is none.
+
+    ``l3·v_max`` (the speed of α when the car drives straight at its speed limit), and where a
+    lateral acceleration bound ``a_lat`` is set the speed at which the current steering β keeps the
+    front wheel's lateral acceleration ``l3·v²·|sin β|`` within it: ``l3·sqrt(a_lat / (l3·|sin β|))``.
+    """
+    l3 = np.asarray(l3, dtype=np.float64)
+    v_max, lateral = np.asarray(v_max, dtype=np.float64), np.asarray(lateral_accel, dtype=np.float64)
+    bound = np.where(np.isfinite(v_max), l3 * v_max, 0.0)
+    sb = np.abs(np.asarray(sin_beta, dtype=np.float64))
+    limited = np.isfinite(lateral) & (sb > 0)
+    grip = l3 * np.sqrt(np.where(limited, lateral, 0.0) / (l3 * np.where(limited, sb, 1.0)))
+    return np.where(limited, np.where(bound > 0, np.minimum(bound, grip), grip), bound)
+
+
+def capped_feedback(feedback: ArrayLike, feedforward: ArrayLike, bound: ArrayLike) -> np.ndarray:
+    """``feedforward + feedback`` ``(..., N, 2)`` [m/s], the feedback's norm capped at the speed left
+    beside the feedforward, ``bound − |feedforward|``; where ``bound`` is 0 there is no cap."""
+    fb = np.asarray(feedback, dtype=np.float64)
+    ff = np.asarray(feedforward, dtype=np.float64)
+    bound = np.asarray(bound, dtype=np.float64)
+    norm = np.hypot(fb[..., 0], fb[..., 1])
+    cap = np.maximum(bound - np.hypot(ff[..., 0], ff[..., 1]), 0.0)
+    scale = np.where((bound > 0) & (norm > cap), cap / np.where(norm > 0, norm, 1.0), 1.0)
+    return ff + fb * scale[..., None]
+
+
+def steer_side(steer_state: ArrayLike, limit: ArrayLike) -> np.ndarray:
+    """``(..., N)``: +1 (−1) while the anti-windup state is at or beyond the upper (lower) steering
+    limit, else 0."""
+    state, limit = np.asarray(steer_state, dtype=np.float64), np.asarray(limit, dtype=np.float64)
+    return np.where(state >= limit, 1.0, np.where(state <= -limit, -1.0, 0.0))
+
+
+def aware_inputs(
+    pose: ArrayLike,
+    rate: ArrayLike,
+    side: ArrayLike,
+    l3: ArrayLike,
+    e: ArrayLike,
+    bound: ArrayLike,
+    stall_speed: float,
+    *,
+    speed: ArrayLike | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The saturation-aware allocation of a desired α̇: inputs ``(v, u)``, each ``(..., N)``.
+
+    1. ``(v, u) = A⁻¹ α̇`` (eq. 10); with a measured ``speed``, u is the one that gives α̇'s normal
+       component at the car's actual speed, ``u = (α̇·n)/e − sin β·speed``: a car whose drive
+       cannot follow a speed command at once still moves α where the law wants it.
+    2. Where the anti-windup state is at the steering limit (``side`` ±1) and u would push it
+       further, the wheel holds (``u = 0``) and v is the least-squares speed along what the held
+       wheel can do, ``g = l3·d + e·sin β·n`` (d the wheel's heading, n its normal):
+       ``v = g·α̇ / |g|²``.
+    3. If that v is below ``stall_speed·bound/l3`` (α̇ across the held wheel: the target is inside
+       the circle the car turns at its limit), the car drives on at that speed around the circle
+       instead of stalling there.
+
+    Args:
+        pose: ``(..., N, 4)`` the fed-back pose (x, y, θ, β) [m, m, rad, rad].
+        rate: ``(..., N, 2)`` desired α̇ [m/s]; side: ``(..., N)`` :func:`steer_side`.
+        l3, e: per robot [m]; bound: ``(..., N)`` the α̇ bound [m/s] (:func:`speed_bound`, 0: none).
+        stall_speed: the stall escape's speed, a fraction of ``bound``.
+        speed: ``(..., N)`` measured v [1/s] or ``None``.
+    """
+    pose = np.asarray(pose, dtype=np.float64)
+    rate = np.asarray(rate, dtype=np.float64)
+    l3, e = np.asarray(l3, dtype=np.float64), np.asarray(e, dtype=np.float64)
+    v, u = kinematics.inputs_for_alpha_rate(pose, rate, l3, e)
+    heading, sb = pose[..., 2] + pose[..., 3], np.sin(pose[..., 3])
+    c, s = np.cos(heading), np.sin(heading)
+    if speed is not None:
+        u = (-s * rate[..., 0] + c * rate[..., 1]) / e - sb * np.asarray(speed, dtype=np.float64)
+    hold = u * np.asarray(side, dtype=np.float64) > 0
+    gx, gy = l3 * c - e * sb * s, l3 * s + e * sb * c
+    held = (gx * rate[..., 0] + gy * rate[..., 1]) / (gx * gx + gy * gy)
+    creep = stall_speed * np.asarray(bound, dtype=np.float64) / l3
+    held = np.where(np.abs(held) < creep, creep, held)
+    return np.where(hold, held, v), np.where(hold, 0.0, u)
+
+
 def apply_limits(
     v: ArrayLike, u: ArrayLike, v_max: ArrayLike = np.inf, u_max: ArrayLike = np.inf
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -344,6 +428,9 @@ class Controller:
     feedforward: str = "corrected"
     steer_feedback: str = "physical"
     avoidance: Avoidance | None = None
+    law: str = "paper"
+    lateral_accel: np.ndarray = np.inf
+    stall_speed: float = 0.2
 
     def __post_init__(self) -> None:
         n = self.graph.n
@@ -351,13 +438,18 @@ class Controller:
             raise ValueError(f"mode: {self.mode!r} is not known; use one of {MODES}")
         if self.feedforward not in FEEDFORWARD:
             raise ValueError(f"feedforward: {self.feedforward!r} is not known; use one of {FEEDFORWARD}")
+        if self.law not in LAWS:
+            raise ValueError(f"law: {self.law!r} is not known; use one of {LAWS}")
         if self.steer_feedback not in STEER_FEEDBACK:
             raise ValueError(
                 f"steer_feedback: {self.steer_feedback!r} is not known; use one of {STEER_FEEDBACK}"
             )
         if not 0 <= self.leader < n:
             raise ValueError(f"leader: robot {self.leader + 1} does not exist (robots are 1..{n})")
-        for name in ("l3", "e", "steer_limit", "v_max", "u_max"):
+        if not 0.0 <= self.stall_speed <= 1.0:
+            message = f"must be in [0, 1] (a fraction of the speed bound), got {self.stall_speed}"
+            raise ValueError(f"stall_speed: {message}")
+        for name in ("l3", "e", "steer_limit", "v_max", "u_max", "lateral_accel"):
             arr = np.array(np.broadcast_to(np.asarray(getattr(self, name), dtype=np.float64), (n,)))
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)
@@ -367,6 +459,11 @@ class Controller:
     def num_robots(self) -> int:
         """Number of robots N."""
         return self.graph.n
+
+    @property
+    def plain(self) -> bool:
+        """The paper's law as published: no avoidance, no saturation-aware allocation."""
+        return self.avoidance is None and self.law == "paper"
 
     def feedback_pose(self, pose: ArrayLike, steer_state: ArrayLike) -> np.ndarray:
         """The pose the law is evaluated at: the measured one, or with the anti-windup state as β."""
@@ -421,6 +518,8 @@ class Controller:
         m: ArrayLike,
         m_dot: ArrayLike,
         alpha: ArrayLike | None = None,
+        *,
+        speed: ArrayLike | None = None,
         **network: ArrayLike | None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Limited inputs ``(v, u)``, each ``(..., N)``, from the measured state.
@@ -431,13 +530,58 @@ class Controller:
             m, m_dot: ``(..., 2)`` m(t) and ṁ(t) (ignored in formation mode).
             alpha: ``(..., N, 2)`` measured control points (e.g. from a MuJoCo site); computed from
                 the fed-back pose by eq. (6) when omitted.
+            speed: ``(..., N)`` each car's measured v [1/s], which the saturation-aware law's
+                steering corrects for (a physical car's speed lags its command); ``None``: the car
+                moves at its command (the ideal model).
             network: ``received``, ``on``, ``sensed`` of :meth:`alpha_rate` (imperfect sensing
                 and communication, :mod:`carform_mj.network`).
         """
         fb = self.feedback_pose(pose, steer_state)
         a = kinematics.alpha(fb, self.l3, self.e) if alpha is None else np.asarray(alpha, dtype=np.float64)
-        v, u = kinematics.inputs_for_alpha_rate(fb, self.alpha_rate(a, m, m_dot, **network), self.l3, self.e)
+        if self.law == "saturation_aware":
+            rate, bound = self.aware_alpha_rate(a, fb, m, m_dot, **network)
+            side = steer_side(steer_state, self.steer_limit)
+            v, u = aware_inputs(fb, rate, side, self.l3, self.e, bound, self.stall_speed, speed=speed)
+        else:
+            rate = self.alpha_rate(a, m, m_dot, **network)
+            v, u = kinematics.inputs_for_alpha_rate(fb, rate, self.l3, self.e)
         return apply_limits(v, u, self.v_max, self.u_max)
+
+    def aware_alpha_rate(
+        self,
+        alpha: ArrayLike,
+        pose: ArrayLike,
+        m: ArrayLike,
+        m_dot: ArrayLike,
+        *,
+        received: ArrayLike | None = None,
+        on: ArrayLike | None = None,
+        sensed: ArrayLike | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The saturation-aware law's desired α̇ ``(..., N, 2)`` [m/s] and its bound ``(..., N)``.
+
+        The paper's feedback (eq. 13 / 15) is capped by :func:`capped_feedback` within
+        :func:`speed_bound` of the fed-back ``pose``, the feedforward kept; then the avoidance as in
+        :meth:`alpha_rate`, and the whole α̇ is capped by the bound again (docs/laws.md).
+        """
+        alpha = np.asarray(alpha, dtype=np.float64)
+        pose = np.asarray(pose, dtype=np.float64)
+        paper = dataclasses.replace(self, avoidance=None, law="paper")
+        total = paper.alpha_rate(alpha, m, m_dot, received=received, on=on)
+        ff = np.zeros(alpha.shape)
+        if self.mode == "marching":
+            gain = 1.0 if self.feedforward == "corrected" else -0.5 * self.k
+            ff = np.broadcast_to(gain * np.asarray(m_dot, dtype=np.float64)[..., None, :], alpha.shape)
+        bound = speed_bound(self.l3, np.sin(pose[..., 3]), self.v_max, self.lateral_accel)
+        rate = capped_feedback(total - ff, ff, bound)
+        a = self.avoidance
+        if a is not None:
+            true_alpha = alpha if sensed is None else sensed
+            if a.gain > 0:
+                rate = rate + avoidance_alpha_rate(true_alpha, a)
+            if a.filter == "cbf":
+                rate = cbf_filter(true_alpha, rate, a)
+        return capped_feedback(rate, np.zeros(rate.shape), bound), bound
 
     def closed_loop_rate(self, state: ArrayLike, m: ArrayLike, m_dot: ArrayLike) -> np.ndarray:
         """Right-hand side of the ideal closed loop (eq. 2 + 19) for state (x, y, θ, β_state).

@@ -32,7 +32,7 @@ the robot measures it), ``S_CB, S_SB`` (cos/sin of its fed-back β), ``S_CT, S_S
 θ), ``S_TX, S_TY`` (its true α, which the others sense) and three columns from ``S_CBF`` (the CBF
 filter's constraint rows). A non-ideal network travels as a :class:`NetView`.
 
-Optional features are ``None``-typed arguments (``net``, ``av``) so that numba compiles the plain
+Optional features are ``None``-typed arguments (``net``, ``ext``) so that numba compiles the plain
 law without their branches: the paper's law costs what it did. Everything is indexed element by
 element: an array view in an inner loop costs more reference counting than the arithmetic.
 Compiled with ``cache=True``: numba keys its cache on this file, which holds every kernel, so an
@@ -59,11 +59,12 @@ if TYPE_CHECKING:
 # Rows of the parameter table (param_table).
 P_L3, P_E, P_STEER_LIMIT, P_V_MAX, P_U_MAX, P_K, P_KS = 0, 1, 2, 3, 4, 5, 6
 P_RADIUS, P_SAFETY, P_GAIN, P_REACH, P_SWIRL, P_MAX_RATE, P_CBF_RATE = 7, 8, 9, 10, 11, 12, 13
-NUM_PARAMS = 14
+P_AWARE, P_ALPHA_SPEED, P_LATERAL, P_STALL = 14, 15, 16, 17
+NUM_PARAMS = 18
 
 # Columns of the law's scratch array.
-S_AX, S_AY, S_CB, S_SB, S_CT, S_ST, S_TX, S_TY, S_CBF = 0, 1, 2, 3, 4, 5, 6, 7, 8
-SCRATCH = 11
+S_AX, S_AY, S_CB, S_SB, S_CT, S_ST, S_TX, S_TY, S_CBF, S_SAT, S_SPD = 0, 1, 2, 3, 4, 5, 6, 7, 8, 11, 12
+SCRATCH = 13
 
 
 class NetView(NamedTuple):
@@ -96,6 +97,11 @@ def param_table(controllers: Sequence[Controller]) -> np.ndarray:
             field = (a.radius, a.safety, a.gain, a.reach, a.swirl, a.max_rate)
             p[P_RADIUS : P_MAX_RATE + 1, b] = np.array(field)[:, None]
             p[P_CBF_RATE, b] = a.cbf_rate if a.filter == "cbf" else 0.0
+        if c.law == "saturation_aware":
+            p[P_AWARE, b] = 1.0
+            p[P_ALPHA_SPEED, b] = np.where(np.isfinite(c.v_max), c.l3 * c.v_max, 0.0)
+            p[P_LATERAL, b] = np.where(np.isfinite(c.lateral_accel), c.lateral_accel, 0.0)
+            p[P_STALL, b] = c.stall_speed
     return p
 
 
@@ -209,7 +215,7 @@ def cbf_filter(scratch, i, p, b, ax, ay):
 
 
 @numba.njit(cache=True)
-def law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leader, ff_paper, net, av, vu):
+def law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leader, ff_paper, net, ext, vu):
     """Limited inputs ``vu`` ``(N, 2)`` of the N robots of batch entry ``b`` (the law of control.py).
 
     ``scratch`` ``(N, SCRATCH)`` holds each robot's α as it measures it, cos/sin of its fed-back β
@@ -220,7 +226,7 @@ def law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leader
     ``net``: ``None`` (the neighbours' current α) or a :class:`NetView`: the
     neighbours' α are then the values last received over each edge, ``recv[b, q]``, and edges with
     ``on[b, q]`` false drop out (:class:`carform_mj.network.Channel`); the caller puts robot i's
-    own α as its law sees it in ``scratch[i, S_AX : S_AY + 1]`` (:func:`measure_noisy`). ``av``:
+    own α as its law sees it in ``scratch[i, S_AX : S_AY + 1]`` (:func:`measure_noisy`). ``ext``:
     ``None`` (no robot has avoidance) or anything else (the field and filter of the rows
     ``P_RADIUS`` … ``P_CBF_RATE``).
     Both are ``None`` on the plain path so that numba compiles it without those branches (it
@@ -231,8 +237,10 @@ def law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leader
     """
     for i in range(scratch.shape[0]):
         l3, e, vmax, umax, k = p[P_L3, b, i], p[P_E, b, i], p[P_V_MAX, b, i], p[P_U_MAX, b, i], p[P_K, b, i]
+        aware = ext is not None and p[P_AWARE, b, i] > 0.0
         gx = 0.0
         gy = 0.0
+        terms = 0  # the consensus sum's terms in use (the saturation-aware shaping's degree)
         for q in range(indptr[i], indptr[i + 1]):
             j = nbr[q]
             if net is not None:  # what robot i last received over edge q (network.Channel), if in use
@@ -243,29 +251,107 @@ def law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leader
                 ajx, ajy = scratch[j, S_AX], scratch[j, S_AY]
             gx += scratch[i, S_AX] - ajx - off[b, q, 0]
             gy += scratch[i, S_AY] - ajy - off[b, q, 1]
+            terms += 1
         ax = -k * gx
         ay = -k * gy
+        fx = 0.0
+        fy = 0.0
         if marching:
             if i == leader:
                 ax -= k * (scratch[i, S_AX] - m_tab[bm, tm, 0])
                 ay -= k * (scratch[i, S_AY] - m_tab[bm, tm, 1])
+                terms += 1
             ff = -0.5 * k if ff_paper else 1.0
-            ax += ff * md_tab[bm, tm, 0]
-            ay += ff * md_tab[bm, tm, 1]
-        if av is not None:  # avoidance of every sensed robot: the field, then the CBF filter
+            fx = ff * md_tab[bm, tm, 0]
+            fy = ff * md_tab[bm, tm, 1]
+            ax += fx
+            ay += fy
+        if ext is not None:
+            bound = 0.0
+            if aware:  # the feedback capped within what the car can do now, the feedforward kept
+                bound = speed_bound(l3, scratch[i, S_SB], p[P_ALPHA_SPEED, b, i], p[P_LATERAL, b, i])
+                if bound > 0.0:
+                    ax, ay = capped_feedback(ax - fx, ay - fy, fx, fy, bound)
+            # avoidance of every sensed robot: the field, then the CBF filter
             if p[P_GAIN, b, i] > 0.0:
                 rx, ry = avoidance_field(scratch, i, p, b)
                 ax += rx
                 ay += ry
             if p[P_CBF_RATE, b, i] > 0.0:
                 ax, ay = cbf_filter(scratch, i, p, b, ax, ay)
+            if bound > 0.0:  # the whole α̇ within the bound, its direction kept
+                norm = math.hypot(ax, ay)
+                if norm > bound:
+                    ax *= bound / norm
+                    ay *= bound / norm
         cb, sb, ct, st = scratch[i, S_CB], scratch[i, S_SB], scratch[i, S_CT], scratch[i, S_ST]
         c, s = ct * cb - st * sb, st * cb + ct * sb  # cos, sin of θ + β
         # (v, u) = A⁻¹(θ, β)·α̇ in closed form (det A = e·l3), then the actuator limits.
         v = (c * ax + s * ay) / l3
         u = (-(l3 * s + e * sb * c) * ax + (l3 * c - e * sb * s) * ay) / (e * l3)
+        if aware:
+            v, u = aware_inputs(v, u, ax, ay, c, s, sb, l3, e, scratch[i, S_SAT], scratch[i, S_SPD], bound,
+                                p[P_STALL, b, i])  # fmt: skip
         vu[i, 0] = min(max(v, -vmax), vmax)
         vu[i, 1] = min(max(u, -umax), umax)
+
+
+@numba.njit(cache=True)
+def speed_bound(l3, sin_beta, alpha_speed, lateral):
+    """The saturation-aware law's bound on |α̇| [m/s]: ``alpha_speed`` (l3·v_max), and where a lateral
+    acceleration bound is set the speed at which the current steering stays within it,
+    ``l3·sqrt(lateral / (l3·|sin β|))``; 0 for no bound (:func:`carform_mj.control.speed_bound`)."""
+    bound = alpha_speed
+    if lateral > 0.0 and sin_beta != 0.0:
+        grip = l3 * math.sqrt(lateral / (l3 * abs(sin_beta)))
+        bound = grip if bound <= 0.0 else min(bound, grip)
+    return bound
+
+
+@numba.njit(cache=True)
+def capped_feedback(fbx, fby, ffx, ffy, bound):
+    """The feedforward ``ff`` plus the feedback ``fb``, the feedback's norm capped at the speed left
+    beside the feedforward, ``bound − |ff|`` [m/s] (:func:`carform_mj.control.capped_feedback`)."""
+    norm = math.hypot(fbx, fby)
+    cap = max(bound - math.hypot(ffx, ffy), 0.0)
+    if norm > cap:
+        scale = cap / norm
+        fbx *= scale
+        fby *= scale
+    return ffx + fbx, ffy + fby
+
+
+@numba.njit(cache=True)
+def aware_inputs(v, u, ax, ay, c, s, sb, l3, e, side, speed, bound, stall):
+    """The saturation-aware allocation of α̇ ``(ax, ay)`` (:func:`carform_mj.control.aware_inputs`).
+
+    ``(v, u)`` is ``A⁻¹ α̇``; ``c, s`` the cos/sin of the wheel's heading θ + β, ``sb`` sin β;
+    ``side`` +1/−1 while the anti-windup state is at the upper/lower limit (:func:`steer_side`);
+    ``speed`` the car's measured v (NaN where the state has none: the ideal model moves at its
+    command); ``bound`` the α̇ bound; ``stall`` the stall-escape speed as a fraction of it.
+    """
+    if speed == speed:  # the measured speed: the steering corrects α's normal motion for it
+        u = (-s * ax + c * ay) / e - sb * speed
+    if u * side > 0.0:
+        # At the limit and u would push further: the wheel holds (u = 0) and v moves α as close to
+        # α̇ as the held wheel allows, along g = l3·d + e·sin β·n (d, n: the wheel's heading, normal).
+        gx, gy = l3 * c - e * sb * s, l3 * s + e * sb * c
+        v = (gx * ax + gy * ay) / (gx * gx + gy * gy)
+        u = 0.0
+        creep = stall * bound / l3
+        if abs(v) < creep:  # stalled with α̇ across the wheel: drive on around the lock circle
+            v = creep
+    return v, u
+
+
+@numba.njit(cache=True)
+def steer_side(state, limit):
+    """+1 (−1) while the anti-windup state is at or beyond the upper (lower) steering limit, else 0."""
+    if state >= limit:
+        return 1.0
+    if state <= -limit:
+        return -1.0
+    return 0.0
 
 
 @numba.njit(cache=True)
@@ -286,7 +372,7 @@ def measure_noisy(scratch, i, x, y, theta, noise, net, b):
 
 @numba.njit(cache=True)
 def closed_loop_rates(state, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leader, internal,
-                      ff_paper, net, av, noise, scratch, rate, vu):  # fmt: skip
+                      ff_paper, net, ext, noise, scratch, rate, vu):  # fmt: skip
     """Closed-loop rates ``rate`` ``(N, 4)`` and inputs ``vu`` of batch entry ``b`` at one RK stage.
 
     ``state`` ``(N, 4)`` is (x, y, θ, β_state). Four trigonometric calls per robot (cos/sin of θ
@@ -304,12 +390,15 @@ def closed_loop_rates(state, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marc
         scratch[i, S_SB] = sb
         scratch[i, S_CT] = ct
         scratch[i, S_ST] = st
-        if net is not None or av is not None:  # the true α, which the others sense
+        if ext is not None:
+            scratch[i, S_SAT] = steer_side(state[i, 3], lim)
+            scratch[i, S_SPD] = math.nan
+        if net is not None or ext is not None:  # the true α, which the others sense
             scratch[i, S_TX] = scratch[i, S_AX]
             scratch[i, S_TY] = scratch[i, S_AY]
         if net is not None:
             measure_noisy(scratch, i, state[i, 0], state[i, 1], state[i, 2], noise[b, i], net, b)
-    law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leader, ff_paper, net, av, vu)
+    law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leader, ff_paper, net, ext, vu)
     # The car moves with the physical angle sat(β_state): eq. (2), and the anti-windup (19).
     for i in range(n):
         l3, lim, ks = p[P_L3, b, i], p[P_STEER_LIMIT, b, i], p[P_KS, b, i]
@@ -330,7 +419,7 @@ def closed_loop_rates(state, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marc
 
 @numba.njit(cache=True)
 def control_step(b, pose, alpha, state, m_tab, md_tab, bm, tm, p, indptr, nbr, off, marching, leader,
-                 internal, ff_paper, net, av, noise, dt, scratch, vu, held, target):  # fmt: skip
+                 internal, ff_paper, net, ext, noise, dt, scratch, vu, held, target, speed):  # fmt: skip
     """One control period of batch entry ``b`` on a measured state: THE control step.
 
     The physics backend (one simulation or a batch, :func:`physics_control_step`) and
@@ -350,12 +439,14 @@ def control_step(b, pose, alpha, state, m_tab, md_tab, bm, tm, p, indptr, nbr, o
         marching, leader, internal, ff_paper: mode, leader (0-based), steering feedback
             ``"internal"``, paper-literal feedforward.
         net: ``None``, or the channel's :class:`NetView`; ``noise``: ``(B, N, 3)`` own-pose noise.
-        av: ``None`` (no avoidance: the branch is compiled out) or the table ``p``.
+        ext: ``None`` (no avoidance: the branch is compiled out) or the table ``p``.
         dt: the control period [s].
         scratch: ``(N, SCRATCH)`` work array.
         vu: ``(B, N, 2)`` out: the limited inputs (v [1/s], u [rad/s]) of entry ``b``.
         held: ``(B, N)`` out: the state the command was computed from.
         target: ``(B, N)`` out: ``sat`` of the new state, the steering servo's target [rad].
+        speed: ``None``, or ``(B, N)`` each car's measured v [1/s] (:func:`measure_speed`), which
+            the saturation-aware law's steering corrects for.
     """
     n = pose.shape[1]
     for i in range(n):
@@ -368,9 +459,12 @@ def control_step(b, pose, alpha, state, m_tab, md_tab, bm, tm, p, indptr, nbr, o
         scratch[i, S_ST] = math.sin(pose[b, i, 2])
         scratch[i, S_TX] = alpha[b, i, 0]
         scratch[i, S_TY] = alpha[b, i, 1]
+        if ext is not None:
+            scratch[i, S_SAT] = steer_side(state[b, i], p[P_STEER_LIMIT, b, i])
+            scratch[i, S_SPD] = math.nan if speed is None else speed[b, i]
         if net is not None:
             measure_noisy(scratch, i, pose[b, i, 0], pose[b, i, 1], pose[b, i, 2], noise[b, i], net, b)
-    law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leader, ff_paper, net, av, vu[b])
+    law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leader, ff_paper, net, ext, vu[b])
     for i in range(n):
         lim, ks = p[P_STEER_LIMIT, b, i], p[P_KS, b, i]
         s = state[b, i]
@@ -382,18 +476,19 @@ def control_step(b, pose, alpha, state, m_tab, md_tab, bm, tm, p, indptr, nbr, o
 
 @numba.njit(cache=True)
 def control_steps(active, pose, alpha, state, m_tab, md_tab, tm, p, indptr, nbr, off, marching, leader,
-                  internal, ff_paper, net, av, noise, dt, scratch, vu, held, target):  # fmt: skip
+                  internal, ff_paper, net, ext, noise, dt, scratch, vu, held, target):  # fmt: skip
     """:func:`control_step` of every active entry ``b``, each with its own m(t) row ``m_tab[b, tm]``."""
     for b in range(pose.shape[0]):
         if active[b]:
             control_step(b, pose, alpha, state, m_tab, md_tab, b, tm, p, indptr, nbr, off, marching, leader,
-                         internal, ff_paper, net, av, noise, dt, scratch, vu, held, target)  # fmt: skip
+                         internal, ff_paper, net, ext, noise, dt, scratch, vu, held, target,
+                         None)  # fmt: skip
 
 
 @numba.njit(cache=True)
 def rk4_entry(
     b, state, step0, nsteps, h, every, m_tab, md_tab, p, indptr, nbr, off,
-    marching, leader, internal, ff_paper, net, av, noise, out_state, out_vu,
+    marching, leader, internal, ff_paper, net, ext, noise, out_state, out_vu,
 ):  # fmt: skip
     """Advance batch entry ``b`` ``nsteps`` RK4 steps in place, recording every ``every`` steps.
 
@@ -416,7 +511,7 @@ def rk4_entry(
     for s in range(max(nsteps, 1)):
         g = step0 + s
         closed_loop_rates(x, m_tab, md_tab, bm, 2 * s, p, b, indptr, nbr, off,
-               marching, leader, internal, ff_paper, net, av, noise, scratch, k1, vu)  # fmt: skip
+               marching, leader, internal, ff_paper, net, ext, noise, scratch, k1, vu)  # fmt: skip
         if g % every == 0:
             out_state[b, g // every] = x
             out_vu[b, g // every] = vu
@@ -426,17 +521,17 @@ def rk4_entry(
             for d in range(4):
                 tmp[i, d] = x[i, d] + 0.5 * h * k1[i, d]
         closed_loop_rates(tmp, m_tab, md_tab, bm, 2 * s + 1, p, b, indptr, nbr, off,
-               marching, leader, internal, ff_paper, net, av, noise, scratch, k2, vu_tmp)  # fmt: skip
+               marching, leader, internal, ff_paper, net, ext, noise, scratch, k2, vu_tmp)  # fmt: skip
         for i in range(n):
             for d in range(4):
                 tmp[i, d] = x[i, d] + 0.5 * h * k2[i, d]
         closed_loop_rates(tmp, m_tab, md_tab, bm, 2 * s + 1, p, b, indptr, nbr, off,
-               marching, leader, internal, ff_paper, net, av, noise, scratch, k3, vu_tmp)  # fmt: skip
+               marching, leader, internal, ff_paper, net, ext, noise, scratch, k3, vu_tmp)  # fmt: skip
         for i in range(n):
             for d in range(4):
                 tmp[i, d] = x[i, d] + h * k3[i, d]
         closed_loop_rates(tmp, m_tab, md_tab, bm, 2 * s + 2, p, b, indptr, nbr, off,
-               marching, leader, internal, ff_paper, net, av, noise, scratch, k4, vu_tmp)  # fmt: skip
+               marching, leader, internal, ff_paper, net, ext, noise, scratch, k4, vu_tmp)  # fmt: skip
         for i in range(n):
             for d in range(4):
                 x[i, d] += h / 6.0 * (k1[i, d] + 2.0 * k2[i, d] + 2.0 * k3[i, d] + k4[i, d])
@@ -457,23 +552,23 @@ def alphas_now(state, p, internal, out):
 
 @numba.njit(cache=True)
 def rk4_segment(state, step0, nsteps, h, every, m_tab, md_tab, p, indptr, nbr, off,
-                 marching, leader, internal, ff_paper, net, av, noise, out_state, out_vu):  # fmt: skip
+                 marching, leader, internal, ff_paper, net, ext, noise, out_state, out_vu):  # fmt: skip
     """:func:`rk4_entry` for every batch entry, one after the other."""
     for b in range(state.shape[0]):
         rk4_entry(b, state, step0, nsteps, h, every, m_tab, md_tab, p, indptr, nbr, off,
-                   marching, leader, internal, ff_paper, net, av, noise, out_state, out_vu)  # fmt: skip
+                   marching, leader, internal, ff_paper, net, ext, noise, out_state, out_vu)  # fmt: skip
 
 
 @numba.njit(cache=True, parallel=True)
 def rk4_segment_parallel(state, step0, nsteps, h, every, m_tab, md_tab, p, indptr, nbr, off,
-                          marching, leader, internal, ff_paper, net, av, noise, out_state,
+                          marching, leader, internal, ff_paper, net, ext, noise, out_state,
                           out_vu):  # fmt: skip
     """:func:`rk4_entry` for every batch entry on numba's thread pool. The entries share nothing
     but read-only inputs, so the result is bitwise that of :func:`rk4_segment` at any thread count."""
     for j in numba.prange(state.shape[0]):
         b = np.int64(j)  # prange's index is unsigned; mixed with int64 it would widen to float
         rk4_entry(b, state, step0, nsteps, h, every, m_tab, md_tab, p, indptr, nbr, off,
-                   marching, leader, internal, ff_paper, net, av, noise, out_state, out_vu)  # fmt: skip
+                   marching, leader, internal, ff_paper, net, ext, noise, out_state, out_vu)  # fmt: skip
 
 
 @numba.njit(cache=True)
@@ -609,10 +704,10 @@ def measure_qpos(active, qpos, state, internal, free_qpos, steer_qpos, l1, l3, e
 
 @numba.njit(cache=True)
 def physics_control_step(active, qpos, ctrl, state, held, m_tab, md_tab, tk, p, indptr, nbr, off, marching,
-                         leader, internal, ff_paper, net, av, noise, measured, dt, free_qpos, steer_qpos,
+                         leader, internal, ff_paper, net, ext, noise, measured, dt, free_qpos, steer_qpos,
                          steer_actuator, wheel_actuator, wheel_steer, wheel_xy, driven, l1, l3, e, r,
                          steer_limit, max_steer_rate, max_wheel_speed, ackermann, scratch, applied, pose,
-                         alpha, vu, target):  # fmt: skip
+                         alpha, vu, target, qvel, free_dof, speed):  # fmt: skip
     """One control period of every active simulation ``b``: the whole controller, compiled.
 
     From ``qpos[b]`` (nq,) alone: the measured pose (:func:`carform_mj.world.pose_from_qpos`) and α
@@ -622,8 +717,9 @@ def physics_control_step(active, qpos, ctrl, state, held, m_tab, md_tab, tk, p, 
     anti-windup ``state`` (B, N) is updated in place, ``held`` keeps the state the command was
     computed from), and the servo targets written to ``ctrl[b]``
     (:func:`carform_mj.world.apply_inputs`). Outputs: ``vu`` (B, N, 2) with the applied v,
-    ``target`` (B, N) the applied steering target. One body for one simulation and for a batch,
-    which is why the two agree bit for bit.
+    ``target`` (B, N) the applied steering target. With ``speed`` (B, N) (the saturation-aware law)
+    each car's v is first measured from ``qvel`` (B, nv) (:func:`measure_speed`). One body for one
+    simulation and for a batch, which is why the two agree bit for bit.
     """
     n = free_qpos.shape[0]
     if not measured:
@@ -631,14 +727,31 @@ def physics_control_step(active, qpos, ctrl, state, held, m_tab, md_tab, tk, p, 
     for b in range(qpos.shape[0]):
         if not active[b]:
             continue
+        if speed is not None:
+            measure_speed(qvel[b], free_dof, pose[b], l3[b], speed[b])
         control_step(b, pose, alpha, state, m_tab, md_tab, b, tk, p, indptr, nbr, off, marching, leader,
-                     internal, ff_paper, net, av, noise, dt, scratch, vu, held, target)  # fmt: skip
+                     internal, ff_paper, net, ext, noise, dt, scratch, vu, held, target, speed)  # fmt: skip
         servo_targets(vu[b, :, 0], target[b], dt, ctrl[b], qpos[b], steer_actuator, steer_qpos,
                       wheel_actuator, wheel_xy[b], wheel_steer, driven[b], l1[b], l3[b], r[b], steer_limit[b],
                       max_steer_rate[b], max_wheel_speed[b], ackermann, applied)  # fmt: skip
         for i in range(n):
             vu[b, i, 0] = applied[i, 0]
             target[b, i] = applied[i, 1]
+
+
+@numba.njit(cache=True)
+def measure_speed(qvel, free_dof, pose, l3, out):
+    """Each robot's measured input v ``(N,)`` [1/s] from one simulation's ``qvel`` (nv,): the velocity
+    of the (virtual) front wheel's centre, l3 ahead of the rear-axle origin of the free joint,
+    along the wheel's heading θ + β, over l3 (eq. 2: it moves at l3·v). The free joint's linear
+    velocity is in the world frame, its angular velocity in the chassis frame (z: the yaw rate of
+    a level chassis)."""
+    for i in range(free_dof.shape[0]):
+        d = free_dof[i]
+        th, beta, yaw_rate = pose[i, 2], pose[i, 3], qvel[d + 5]
+        fx = qvel[d] - yaw_rate * l3[i] * math.sin(th)
+        fy = qvel[d + 1] + yaw_rate * l3[i] * math.cos(th)
+        out[i] = (fx * math.cos(th + beta) + fy * math.sin(th + beta)) / l3[i]
 
 
 @numba.njit(cache=True)
@@ -761,7 +874,7 @@ class CompiledLaw:
         self.batch = int(batch)
         n, g = controller.num_robots, controller.graph
         self._p = np.ascontiguousarray(np.repeat(param_table([controller]), self.batch, axis=1))
-        self._av = None if controller.avoidance is None else self._p  # None compiles the branch out
+        self._ext = None if controller.plain else self._p  # None compiles the extensions out
         self._indptr = np.ascontiguousarray(g.indptr, dtype=np.int64)
         self._nbr = np.ascontiguousarray(g.edges[:, 0], dtype=np.int64)
         self._off = np.ascontiguousarray(np.broadcast_to(g.offsets, (self.batch, *g.offsets.shape)))
@@ -805,7 +918,7 @@ class CompiledLaw:
         marching, leader, internal, ff_paper = self._flags
         graph = (self._indptr, self._nbr, self._off)
         control_steps(self._active, pose, alpha, state, m_tab, md_tab, 0, self._p, *graph, marching, leader,
-                      internal, ff_paper, None, self._av, None, dt, self._scratch, vu, held,
+                      internal, ff_paper, None, self._ext, None, dt, self._scratch, vu, held,
                       target)  # fmt: skip
         if single:
             return vu[0], state[0], target[0]

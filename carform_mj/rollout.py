@@ -142,6 +142,7 @@ def make_rollout(
     *,
     alpha: np.ndarray | None = None,
     extras: dict[str, np.ndarray] | None = None,
+    steer_limit: np.ndarray | None = None,
 ) -> Rollout:
     """Assemble the rollout contract from what a backend recorded.
 
@@ -153,7 +154,11 @@ def make_rollout(
             smallest chassis-to-chassis footprint distance (0 while two overlap), and
             ``chassis_pair`` ``(T, 2)``, the 0-based robots it is between
             (:func:`carform_mj.metrics.chassis_distance`).
+        steer_limit: ``(N,)`` the b* the robots steered within [rad] (physics: a robot without
+            ``steer_limit`` has its model's mechanical range); default the scenario's (``inf``
+            where unset).
     """
+    limit = scenario.vehicle_array("steer_limit") if steer_limit is None else np.asarray(steer_limit)
     if alpha is None:
         alpha = kinematics.alpha(pose, scenario.vehicle_array("l3"), scenario.vehicle_array("e"))
     ref, alpha_ref = reference(scenario, t, alpha)
@@ -168,6 +173,6 @@ def make_rollout(
         ref=ref,
         alpha_ref=alpha_ref,
         steer_state=steer_state,
-        steer_limit=scenario.vehicle_array("steer_limit"),
+        steer_limit=limit,
         extras=extras,
     )

@@ -22,7 +22,7 @@ import numpy as np
 from carform_mj import config as cfg
 from carform_mj import trajectory as traj
 from carform_mj.config import is_multiple
-from carform_mj.control import FEEDFORWARD, FILTERS, MODES, STEER_FEEDBACK, Avoidance, Controller
+from carform_mj.control import FEEDFORWARD, FILTERS, LAWS, MODES, STEER_FEEDBACK, Avoidance, Controller
 from carform_mj.graph import FormationGraph
 from carform_mj.network import NetworkConfig
 from carform_mj.resources import SCENARIOS_DIR
@@ -47,8 +47,10 @@ class ControlConfig:
     leader: int = 0  # 0-based
     feedforward: str = "corrected"
     steer_feedback: str = "physical"
+    law: str = "paper"
+    stall_speed: float = 0.2
 
-    KEYS = ("mode", "k", "ks", "leader", "feedforward", "steer_feedback")
+    KEYS = ("mode", "k", "ks", "leader", "feedforward", "steer_feedback", "law", "stall_speed")
 
     @classmethod
     def from_config(cls, table: Mapping[str, Any], n: int, where: str = "control") -> ControlConfig:
@@ -57,6 +59,9 @@ class ControlConfig:
         leader = cfg.get_int(table, "leader", where, n, minimum=1, maximum=n)
         if mode == "formation" and "leader" in table:
             raise cfg.key_error(where, "leader", "only used in marching mode; remove it")
+        law = cfg.get_str(table, "law", where, "paper", choices=LAWS)
+        if "stall_speed" in table and law != "saturation_aware":
+            raise cfg.key_error(where, "stall_speed", 'only used by law = "saturation_aware"; remove it')
         return cls(
             mode=mode,
             k=cfg.get_float(table, "k", where, required=True, positive=True, unit="1/s"),
@@ -64,6 +69,8 @@ class ControlConfig:
             leader=leader - 1,
             feedforward=cfg.get_str(table, "feedforward", where, "corrected", choices=FEEDFORWARD),
             steer_feedback=cfg.get_str(table, "steer_feedback", where, "physical", choices=STEER_FEEDBACK),
+            law=law,
+            stall_speed=cfg.get_float(table, "stall_speed", where, 0.2, nonnegative=True, maximum=1.0),
         )
 
 
@@ -212,6 +219,9 @@ class Scenario:
             feedforward=self.control.feedforward,
             steer_feedback=self.control.steer_feedback,
             avoidance=self.avoidance,
+            law=self.control.law,
+            lateral_accel=self.vehicle_array("max_lateral_accel"),
+            stall_speed=self.control.stall_speed,
         )
 
     def without_avoidance(self, suffix: str = "_plain") -> Scenario:

@@ -23,13 +23,23 @@ steered wheel, whose rate l3·v/r does not depend on β; the car has a driven re
 
 DEFAULT_WHEEL_RADIUS = 0.35  # [m]
 DEFAULT_WHEEL_TORQUE = 400.0  # [N·m], the models' servo forcerange (models/README.md)
+LATERAL_GRIP = 0.35
+"""The fraction of the tyres' friction limit μ·g that the saturation-aware law uses as lateral
+acceleration bound on a MuJoCo car without ``max_lateral_accel`` (docs/laws.md: the front wheel
+also drives, and a third of its grip sideways left the cars' drive and steering controllable over
+the perturbed starts of Sim 2)."""
 MODEL_WHEEL_SPEED = 40.0
 """[rad/s] the robot files' wheel-servo ctrlrange: the wheel-speed limit of a robot without
 ``max_speed`` (14 m/s at the default 0.35 m wheel; models/README.md)."""
 
+MECHANICAL_STEER_LIMIT = {"tricycle": math.pi / 3, "ackermann": 0.55}
+"""[rad] the steering stop of each robot file, the range of a MuJoCo robot without ``steer_limit``
+(models/README.md gives the reasons): the tricycle's fork turns ±60°, the car's virtual wheel
+±0.55 rad (inner road wheel 41.5°, outer 25.1° at the default geometry)."""
+
 KEYS = ("model", "l1", "l3", "e", "wheel_radius", "steer_limit", "max_speed", "max_steer_rate",
-        "max_wheel_torque", "drive")  # fmt: skip
-_OPTIONAL = ("steer_limit", "max_speed", "max_steer_rate")  # None means no limit
+        "max_wheel_torque", "drive", "max_lateral_accel")  # fmt: skip
+_OPTIONAL = ("steer_limit", "max_speed", "max_steer_rate", "max_lateral_accel")  # None: no limit
 
 
 @dataclass(frozen=True)
@@ -44,12 +54,17 @@ class Vehicle:
         e: distance of the control point α ahead of the front wheel, along its heading [m];
             non-zero (det A = e·l3, eq. 10).
         wheel_radius: wheel radius r [m].
-        steer_limit: b* [rad], the steering range |β| ≤ b*, in (0, π/2); ``None`` for no limit.
+        steer_limit: b* [rad], the steering range |β| ≤ b*, in (0, π/2); ``None`` for no limit in
+            the kinematic backend, while the MuJoCo robot keeps its mechanical stop
+            (:attr:`physical_steer_limit`).
         max_speed: bound on the front-wheel speed l3·|v| [m/s]; ``None`` for none in the kinematic
             backend, while the MuJoCo car keeps its wheel servos' limit
             (:data:`MODEL_WHEEL_SPEED` rad/s, :attr:`max_wheel_speed`).
         max_steer_rate: bound on |u| = |β̇| [rad/s]; ``None`` for none.
         max_wheel_torque: wheel-motor torque limit [N·m] (MuJoCo world).
+        max_lateral_accel: the lateral acceleration [m/s²] the saturation-aware law keeps the
+            front wheel within, ``l3·v²·|sin β|`` (docs/laws.md); ``None``: none in the kinematic
+            backend, and in physics :data:`LATERAL_GRIP` of the tyre friction's limit.
         drive: ``"front"`` or ``"rear"`` driven wheels (MuJoCo world); ``None`` for the model's own
             (:data:`NATIVE_DRIVE`, resolved by :attr:`drive_axle`).
 
@@ -67,6 +82,7 @@ class Vehicle:
     max_steer_rate: float | None = None
     max_wheel_torque: float = DEFAULT_WHEEL_TORQUE
     drive: str | None = None
+    max_lateral_accel: float | None = None
 
     KEYS = KEYS  # the table keys, also as a class attribute (not a field: no annotation)
 
@@ -94,6 +110,13 @@ class Vehicle:
     def drive_axle(self) -> str:
         """``"front"`` or ``"rear"``: :attr:`drive`, or the model's own when it is ``None``."""
         return NATIVE_DRIVE[self.model] if self.drive is None else self.drive
+
+    @property
+    def physical_steer_limit(self) -> float:
+        """The steering range b* [rad] of the MuJoCo robot: ``steer_limit``, else the robot file's
+        mechanical stop (:data:`MECHANICAL_STEER_LIMIT`). Only the kinematic backend steers
+        without a limit."""
+        return MECHANICAL_STEER_LIMIT[self.model] if self.steer_limit is None else self.steer_limit
 
     @property
     def max_wheel_speed(self) -> float:
@@ -127,6 +150,9 @@ class Vehicle:
                 table, "max_wheel_torque", where, base.max_wheel_torque, positive=True
             ),
             drive=cfg.get_str(table, "drive", where, base.drive, choices=DRIVES),
+            max_lateral_accel=cfg.get_float(
+                table, "max_lateral_accel", where, base.max_lateral_accel, positive=True, unit="m/s²"
+            ),
         )
         if v["steer_limit"] is not None and v["steer_limit"] >= math.pi / 2:
             raise cfg.key_error(

@@ -198,24 +198,19 @@ def _edit_wheels(spec: mujoco.MjSpec, p: Vehicle) -> None:
 
 
 def _edit_steering(spec: mujoco.MjSpec, p: Vehicle) -> None:
-    if p.steer_limit is None:
-        return
+    limit = p.physical_steer_limit
     if p.model == "tricycle":
-        ranges = {"steer": (-p.steer_limit, p.steer_limit)}
+        ranges = {"steer": (-limit, limit)}
     else:
         # The virtual range ±b* maps to an asymmetric range of each knuckle: the wheel on the
         # inside of the turn steers further.
-        left, right = np.moveaxis(
-            kinematics.ackermann_angles(np.array([-p.steer_limit, p.steer_limit]), p.l1, p.l3), -1, 0
-        )
+        left, right = np.moveaxis(kinematics.ackermann_angles(np.array([-limit, limit]), p.l1, p.l3), -1, 0)
         ranges = {"steer_left": tuple(left), "steer_right": tuple(right)}
     for name, bounds in ranges.items():
-        joint = spec.joint(name)
-        joint.range = bounds
-        joint.limited = mujoco.mjtLimited.mjLIMITED_TRUE
-        servo = spec.actuator(name)
-        servo.ctrlrange = bounds
-        servo.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
+        # The files' joints and servos carry their mechanical range, so the compiler's autolimits
+        # already make them limited.
+        spec.joint(name).range = bounds
+        spec.actuator(name).ctrlrange = bounds
 
 
 def _tyre_half_width(spec: mujoco.MjSpec, p: Vehicle) -> float:
@@ -265,10 +260,9 @@ def build_world(params: Sequence[Vehicle], poses: ArrayLike) -> mujoco.MjSpec:
                 f"params[{i}].model: {p.model!r} differs from params[0].model {params[0].model!r}; "
                 "a world holds robots of one model"
             )
-        if p.steer_limit is not None and abs(poses[i, 3]) > p.steer_limit:
-            raise ValueError(
-                f"poses[{i}][3]: |β| = {abs(poses[i, 3])!r} exceeds steer_limit {p.steer_limit!r}"
-            )
+        limit = p.physical_steer_limit
+        if abs(poses[i, 3]) > limit:
+            raise ValueError(f"poses[{i}][3]: |β| = {abs(poses[i, 3])!r} exceeds the steering range {limit!r}")
 
     world = mujoco.MjSpec.from_file(str(SCENE_XML))
     for i, (p, (x, y, theta, _)) in enumerate(zip(params, poses, strict=True)):
@@ -400,7 +394,7 @@ class WorldIndex:
         alpha_site: (N,) site such that ``α = site_xy + alpha_offset·(cos(θ+β), sin(θ+β))``.
         alpha_offset: (N,) 0 where the site is α itself (tricycle), e at the front-axle centre.
         l1, l3, e, wheel_radius: (N,) geometry [m].
-        steer_limit: (N,) b* [rad], ``inf`` without limit.
+        steer_limit: (N,) b* [rad]: ``steer_limit``, else the robot file's mechanical stop.
         max_wheel_speed: (N,) [rad/s].
         max_steer_rate: (N,) [rad/s], ``inf`` without limit.
     """
@@ -524,7 +518,7 @@ class WorldIndex:
             l3=per_robot(lambda p: p.l3),
             e=per_robot(lambda p: p.e),
             wheel_radius=per_robot(lambda p: p.wheel_radius),
-            steer_limit=per_robot(lambda p: math.inf if p.steer_limit is None else p.steer_limit),
+            steer_limit=per_robot(lambda p: p.physical_steer_limit),
             max_wheel_speed=per_robot(lambda p: p.max_wheel_speed),
             max_steer_rate=per_robot(lambda p: math.inf if p.max_steer_rate is None else p.max_steer_rate),
         )

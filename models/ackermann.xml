@@ -38,7 +38,10 @@
         <joint type="hinge" axis="0 1 0" armature="0.1" damping="0.1"/>
         <velocity kv="500" ctrlrange="-40 40" forcerange="-400 400"/>
       </default>
-      <!-- Knuckle hinges: no joint limit by default, as in tricycle.xml. -->
+      <!--
+        Knuckle hinges. Their stops are the mechanical range of the virtual wheel, +-0.55 rad, in the
+        Ackermann relation: the inner wheel 41.5 deg, the outer 25.1 deg (README, "Steering limit").
+      -->
       <default class="steer">
         <!--
           Steering stop (robot_spec sets the range to +-b* when the scenario has a limit): solreflimit
@@ -91,7 +94,7 @@
       <!-- Knuckles at the front wheel centres (zero scrub radius): 10 kg each, as in tricycle.xml. -->
       <body name="front_left_knuckle" pos="3 1.5 0">
         <inertial pos="0 0 0" mass="10" diaginertia="0.24375 0.1875 0.09375"/>
-        <joint name="steer_left" class="steer"/>
+        <joint name="steer_left" class="steer" range="-0.438749797834893 0.723983762921343"/>
         <body name="front_left_wheel">
           <inertial pos="0 0 0" mass="24" diaginertia="0.815 1.47 0.815"/>
           <joint name="front_left_roll" class="drive"/>
@@ -101,7 +104,7 @@
       </body>
       <body name="front_right_knuckle" pos="3 -1.5 0">
         <inertial pos="0 0 0" mass="10" diaginertia="0.24375 0.1875 0.09375"/>
-        <joint name="steer_right" class="steer"/>
+        <joint name="steer_right" class="steer" range="-0.723983762921343 0.438749797834893"/>
         <body name="front_right_wheel">
           <inertial pos="0 0 0" mass="24" diaginertia="0.815 1.47 0.815"/>
           <joint name="front_right_roll" class="drive"/>
@@ -121,7 +124,7 @@
     <velocity name="front_right_drive" class="drive" joint="front_right_roll" kv="0"/>
     <velocity name="rear_left_drive" class="drive" joint="rear_left_roll"/>
     <velocity name="rear_right_drive" class="drive" joint="rear_right_roll"/>
-    <position name="steer_left" class="steer" joint="steer_left"/>
-    <position name="steer_right" class="steer" joint="steer_right"/>
+    <position name="steer_left" class="steer" joint="steer_left" ctrlrange="-0.438749797834893 0.723983762921343"/>
+    <position name="steer_right" class="steer" joint="steer_right" ctrlrange="-0.723983762921343 0.438749797834893"/>
   </actuator>
 </mujoco>

@@ -49,8 +49,8 @@
         <velocity kv="500" ctrlrange="-40 40" forcerange="-400 400"/>
       </default>
       <!--
-        Steering hinge about z; no joint limit (the paper's unsaturated model), see README.
-        kp, kv: critically damped, 20 rad/s on the 1.5 kg m^2 steering inertia.
+        Steering hinge about z; its stop is the fork's mechanical range, +-60 deg (README,
+        "Steering limit"). kp, kv: critically damped, 20 rad/s on the 1.5 kg m^2 steering inertia.
       -->
       <default class="steer">
         <!--
@@ -113,7 +113,8 @@
       -->
       <body name="front_knuckle" pos="3 0 0">
         <inertial pos="0 0 0" mass="10" diaginertia="0.24375 0.1875 0.09375"/>
-        <joint name="steer" class="steer"/>
+        <!-- Mechanical steering range +-pi/3 (README, "Steering limit"). -->
+        <joint name="steer" class="steer" range="-1.0471975511965976 1.0471975511965976"/>
         <geom name="fork_left" class="visual" type="box" pos="0 0.14 0.2" size="0.03 0.02 0.2" material="metal"/>
         <geom name="fork_right" class="visual" type="box" pos="0 -0.14 0.2" size="0.03 0.02 0.2"
           material="metal"/>
@@ -138,6 +139,6 @@
     <velocity name="front_drive" class="drive" joint="front_roll"/>
     <velocity name="rear_left_drive" class="drive" joint="rear_left_roll" kv="0"/>
     <velocity name="rear_right_drive" class="drive" joint="rear_right_roll" kv="0"/>
-    <position name="steer" class="steer" joint="steer"/>
+    <position name="steer" class="steer" joint="steer" ctrlrange="-1.0471975511965976 1.0471975511965976"/>
   </actuator>
 </mujoco>

@@ -27,7 +27,9 @@ FEEDFORWARD = ("corrected", "paper")
 LIMITS = ("unlimited", "limited")
 AVOIDANCE = ("none", "field", "cbf", "field+cbf")
 NETWORK = ("ideal", "channel")
-COMBINATIONS = list(itertools.product(MODES, FEEDBACK, FEEDFORWARD, LIMITS, AVOIDANCE, NETWORK))
+LAWS = ("paper", "saturation_aware")
+COMBINATIONS = list(itertools.product(MODES, FEEDBACK, FEEDFORWARD, LIMITS, AVOIDANCE, NETWORK, LAWS))
+ARGS = ("mode", "feedback", "feedforward", "limits", "avoidance", "network", "law")
 ATOL = RTOL = 1e-12
 
 
@@ -40,7 +42,7 @@ def _avoidance(kind: str) -> Avoidance | None:
 
 
 def _controller(rng: np.random.Generator, mode: str, feedback: str, feedforward: str, limits: str,
-                avoidance: str) -> Controller:  # fmt: skip
+                avoidance: str, law: str = "paper") -> Controller:  # fmt: skip
     n = int(rng.integers(3, 7))
     if rng.random() < 0.5:
         edges = graph.random_connected(n, int(rng.integers(0, (n - 1) * (n - 2) // 2 + 1)), rng)
@@ -58,7 +60,8 @@ def _controller(rng: np.random.Generator, mode: str, feedback: str, feedforward:
         steer_limit=rng.uniform(0.2, 1.2, n) if limited else inf,
         v_max=rng.uniform(0.3, 3.0, n) if limited else inf,
         u_max=rng.uniform(0.3, 3.0, n) if limited else inf,
-        feedforward=feedforward, steer_feedback=feedback, avoidance=_avoidance(avoidance),
+        feedforward=feedforward, steer_feedback=feedback, avoidance=_avoidance(avoidance), law=law,
+        lateral_accel=rng.uniform(2.0, 8.0, n) if limited else inf, stall_speed=float(rng.uniform(0.1, 0.5)),
     )  # fmt: skip
 
 
@@ -105,10 +108,10 @@ def _measured(pose: np.ndarray, true_alpha: np.ndarray, ch: _Channel | None) -> 
     return measured, alpha
 
 
-def _reference_inputs(ctrl, pose, steer, m, m_dot, true_alpha, ch):
+def _reference_inputs(ctrl, pose, steer, m, m_dot, true_alpha, ch, speed=None):
     measured, alpha = _measured(pose, true_alpha, ch)
     network = {} if ch is None else {"received": ch.recv, "on": ch.on}
-    return ctrl.command(measured, steer, m, m_dot, alpha, sensed=true_alpha, **network)
+    return ctrl.command(measured, steer, m, m_dot, alpha, sensed=true_alpha, speed=speed, **network)
 
 
 def _graph_arrays(ctrl: Controller) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -130,15 +133,15 @@ def _seed(*parts: str) -> int:
     return zlib.crc32(" ".join(parts).encode())
 
 
-@pytest.mark.parametrize(("mode", "feedback", "feedforward", "limits", "avoidance", "network"), COMBINATIONS)
-def test_control_step_is_the_numpy_law(mode, feedback, feedforward, limits, avoidance, network):
+@pytest.mark.parametrize(ARGS, COMBINATIONS)
+def test_control_step_is_the_numpy_law(mode, feedback, feedforward, limits, avoidance, network, law):
     """The production control step: inputs, anti-windup Euler step and servo target."""
-    rng = np.random.default_rng(_seed(mode, feedback, feedforward, limits, avoidance, network))
-    exercised = {"clipped": 0, "field": 0, "dropped": 0}
+    rng = np.random.default_rng(_seed(mode, feedback, feedforward, limits, avoidance, network, law))
+    exercised = {"clipped": 0, "field": 0, "dropped": 0, "held": 0}
     for _ in range(4):
-        ctrl = _controller(rng, mode, feedback, feedforward, limits, avoidance)
+        ctrl = _controller(rng, mode, feedback, feedforward, limits, avoidance, law)
         n, p = ctrl.num_robots, kernels.param_table([ctrl])
-        av = None if ctrl.avoidance is None else p
+        av = None if ctrl.plain else p  # None: the plain law, its extensions compiled out
         for _ in range(5):
             steer = rng.uniform(-1.5, 1.5, n)
             pose = np.column_stack((rng.uniform(-8, 8, (n, 2)), rng.uniform(-np.pi, np.pi, n),
@@ -149,8 +152,10 @@ def test_control_step_is_the_numpy_law(mode, feedback, feedforward, limits, avoi
             m, m_dot = rng.uniform(-10, 10, 2), rng.uniform(-3, 3, 2)
             ch = _channel(rng, ctrl, true_alpha) if network == "channel" else None
             dt = float(rng.uniform(0.005, 0.05))
+            # A physical car's measured speed (the saturation-aware law corrects its steering for it).
+            speed = rng.uniform(-3, 3, n) if law == "saturation_aware" and rng.random() < 0.5 else None
 
-            v, u = _reference_inputs(ctrl, pose, steer, m, m_dot, true_alpha, ch)
+            v, u = _reference_inputs(ctrl, pose, steer, m, m_dot, true_alpha, ch, speed)
             state_ref = steer + dt * control.steer_state_rate(steer, u, ctrl.steer_limit, ctrl.ks)
 
             state, vu = steer[None].copy(), np.empty((1, n, 2))
@@ -159,7 +164,8 @@ def test_control_step_is_the_numpy_law(mode, feedback, feedforward, limits, avoi
             noise = None if ch is None else ch.noise[None].copy()
             kernels.control_step(0, pose[None].copy(), true_alpha[None].copy(), state, m[None, None].copy(),
                                  m_dot[None, None].copy(), 0, 0, p, *_graph_arrays(ctrl), *_flags(ctrl), net,
-                                 av, noise, dt, np.empty((n, kernels.SCRATCH)), vu, held, target)  # fmt: skip
+                                 av, noise, dt, np.empty((n, kernels.SCRATCH)), vu, held, target,
+                                 None if speed is None else speed[None].copy())  # fmt: skip
             assert_allclose(vu[0, :, 0], v, rtol=RTOL, atol=ATOL)
             assert_allclose(vu[0, :, 1], u, rtol=RTOL, atol=ATOL)
             assert_array_equal(held[0], steer)
@@ -173,21 +179,26 @@ def test_control_step_is_the_numpy_law(mode, feedback, feedforward, limits, avoi
                 exercised["field"] += int((d < ctrl.avoidance.reach).any())  # someone within reach
             if ch is not None:
                 exercised["dropped"] += int(not ch.on.all())
+            exercised["held"] += int(np.sum(control.steer_side(steer, ctrl.steer_limit) != 0))
     # The draws reach what each combination is about: limits that clip, robots within reach,
-    # dropped edges.
+    # dropped edges, steering held at its limit.
     assert (exercised["clipped"] > 0) == (limits == "limited")
+    if limits == "limited":
+        assert exercised["held"] > 0
     if avoidance != "none":
         assert exercised["field"] > 0
     if network == "channel":
         assert exercised["dropped"] > 0
 
 
-@pytest.mark.parametrize(("mode", "feedback", "feedforward", "limits", "avoidance", "network"), COMBINATIONS)
-def test_closed_loop_rates_are_the_numpy_closed_loop(mode, feedback, feedforward, limits, avoidance, network):
+@pytest.mark.parametrize(ARGS, COMBINATIONS)
+def test_closed_loop_rates_are_the_numpy_closed_loop(
+    mode, feedback, feedforward, limits, avoidance, network, law
+):
     """What the kinematic backend integrates: eq. (2) with the law and the anti-windup (19)."""
-    rng = np.random.default_rng(_seed("rates", mode, feedback, feedforward, limits, avoidance, network))
+    rng = np.random.default_rng(_seed("rates", mode, feedback, feedforward, limits, avoidance, network, law))
     for _ in range(4):
-        ctrl = _controller(rng, mode, feedback, feedforward, limits, avoidance)
+        ctrl = _controller(rng, mode, feedback, feedforward, limits, avoidance, law)
         n, p = ctrl.num_robots, kernels.param_table([ctrl])
         for _ in range(5):
             state = np.column_stack((rng.uniform(-8, 8, (n, 2)), rng.uniform(-np.pi, np.pi, n),
@@ -206,7 +217,7 @@ def test_closed_loop_rates_are_the_numpy_closed_loop(mode, feedback, feedforward
             rate, vu = np.empty((n, 4)), np.empty((n, 2))
             net = None if ch is None else ch.view()
             noise = None if ch is None else ch.noise[None].copy()
-            av = None if ctrl.avoidance is None else p
+            av = None if ctrl.plain else p  # None: the plain law, its extensions compiled out
             kernels.closed_loop_rates(state, m[None, None], m_dot[None, None], 0, 0, p, 0,
                                       *_graph_arrays(ctrl), *_flags(ctrl), net, av, noise,
                                       np.empty((n, kernels.SCRATCH)), rate, vu)  # fmt: skip

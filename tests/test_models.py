@@ -16,7 +16,7 @@ from scipy.stats import qmc
 
 from carform_mj import kinematics, world
 from carform_mj.resources import MODELS_DIR
-from carform_mj.vehicle import Vehicle
+from carform_mj.vehicle import MECHANICAL_STEER_LIMIT, Vehicle
 
 MODELS = ("tricycle", "ackermann")
 # One robot in the arena, for the viewer (models/README.md, "Scenes").
@@ -433,8 +433,19 @@ def test_steer_limit_sets_joint_and_servo_ranges(kind):
     else:
         inner, outer = np.moveaxis(kinematics.ackermann_angles(b, p.l1, p.l3), -1, 0)
         assert_allclose(ranges, [[-outer, inner], [-inner, outer]])
-    unlimited = world.robot_spec(Vehicle(model=kind)).compile()
-    assert not np.any([unlimited.joint(n).limited for n in names])
+    # Without steer_limit the robot keeps its mechanical stop, the file's range.
+    default = world.robot_spec(Vehicle(model=kind)).compile()
+    stop = MECHANICAL_STEER_LIMIT[kind]
+    assert np.all([default.joint(n).limited for n in names])
+    mechanical = np.array([default.joint(n).range for n in names])
+    if kind == "tricycle":
+        assert_allclose(mechanical, [[-stop, stop]])
+    else:
+        inner, outer = np.moveaxis(kinematics.ackermann_angles(stop, p.l1, p.l3), -1, 0)
+        assert_allclose(mechanical, [[-outer, inner], [-inner, outer]])
+    assert_allclose(np.array([default.actuator(n).ctrlrange for n in names]), mechanical)
+    file_model = mujoco.MjModel.from_xml_path(str(world.ROBOT_XML[kind]))
+    assert_allclose(np.array([file_model.joint(n).range for n in names]), mechanical, atol=1e-15)
     with pytest.raises(ValueError, match=r"poses\[0\]\[3\]"):
         world.build_world([p], [[0.0, 0.0, 0.0, 0.5]])
 

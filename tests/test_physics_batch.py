@@ -136,7 +136,8 @@ def test_control_step_is_the_numpy_reference_law(sim2):
     m, md = rng.normal(size=2), rng.normal(size=2)
     tab = np.broadcast_to(m, (1, 4, 2)).copy(), np.broadcast_to(md, (1, 4, 2)).copy()
     ctrl_out = w.data.ctrl.copy()[None]
-    plant.step(np.ones(1, bool), qpos[None], ctrl_out, state, tab[0], tab[1], 2, sc.physics.control_dt)
+    plant.step(np.ones(1, bool), qpos[None], np.zeros((1, w.model.nv)), ctrl_out, state, tab[0], tab[1], 2,
+               sc.physics.control_dt)  # fmt: skip
 
     pose = world.pose_from_qpos(w.index, qpos)
     alpha = world.alpha_from_qpos(w.index, qpos)

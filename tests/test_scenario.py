@@ -162,7 +162,7 @@ def test_unknown_key_in_a_robot_entry_names_the_robot_1_based() -> None:
 def test_unknown_key_without_a_close_match_lists_accepted_keys() -> None:
     table = paper()
     table["control"]["zzzz"] = 1
-    msg = raises(table, "control.zzzz: unknown key", "accepted keys: feedforward, k, ks, leader, mode")
+    msg = raises(table, "control.zzzz: unknown key", "accepted keys: feedforward, k, ks, law, leader, mode")
     assert "did you mean" not in msg
 
 

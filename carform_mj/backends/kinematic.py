@@ -139,7 +139,7 @@ def integrate(
         if per_exchange < 1 or not math.isclose(per_exchange * dt, channel.period, rel_tol=1e-9):
             raise ValueError(f"network.period: {channel.period} s must be a multiple of sim.dt = {dt} s")
     net = noise = None  # no channel: the law reads the neighbours' current α (see _law)
-    av = p if any(c.avoidance is not None for c in controllers) else None
+    ext = None if all(c.plain for c in controllers) else p  # None: the plain law, extensions compiled out
     if channel is not None:
         net = kernels.NetView(channel.recv, channel.on, channel.use_own, channel.own)
         noise = channel.noise
@@ -167,7 +167,7 @@ def integrate(
         first = 2 * (step - table_start)
         m_tab = np.ascontiguousarray(m_all[:, first : first + 2 * nsteps + 1])
         md_tab = np.ascontiguousarray(md_all[:, first : first + 2 * nsteps + 1])
-        segment(state, step, nsteps, dt, every, m_tab, md_tab, p, indptr, nbr, off, *flags, net, av, noise,
+        segment(state, step, nsteps, dt, every, m_tab, md_tab, p, indptr, nbr, off, *flags, net, ext, noise,
                 out_state, out_vu)  # fmt: skip
         step += nsteps
         if progress is not None:

@@ -14,6 +14,7 @@ with a :class:`PhysicsError` naming the robot and joint, carrying what was recor
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -27,8 +28,10 @@ from carform_mj.control import Controller
 from carform_mj.network import Channel, is_ideal
 from carform_mj.rollout import Rollout, RolloutError, make_rollout
 from carform_mj.scenario import Scenario
+from carform_mj.vehicle import LATERAL_GRIP
 
 _MIN_SLIP_SPEED = 0.1  # [m/s] below this, slip ratios and angles are not meaningful
+GRAVITY = 9.81  # [m/s²] MuJoCo's default gravity, which models/arena.xml keeps
 
 
 class PhysicsError(RolloutError):
@@ -63,7 +66,7 @@ class Plant:
         self.geometry = {name: stack(name) for name in names}
         self.driven = stack("driven")
         self.p = kernels.param_table(list(controllers))
-        self.av = self.p if any(c.avoidance is not None for c in controllers) else None
+        self.ext = None if all(c.plain for c in controllers) else self.p  # None: the plain law
         self.off = np.ascontiguousarray(np.stack([c.graph.offsets for c in controllers]))
         self.indptr = np.ascontiguousarray(ref.graph.indptr, dtype=np.int64)
         self.nbr = np.ascontiguousarray(ref.graph.edges[:, 0], dtype=np.int64)
@@ -88,6 +91,9 @@ class Plant:
         self.vu = np.zeros((self.nsim, n, 2))
         self.target = np.zeros((self.nsim, n))
         self.channel: Channel | None = None  # set by the loop for a non-ideal [network]
+        # Each car's measured v, for the saturation-aware law's steering (None: not measured).
+        aware = any(c.law == "saturation_aware" for c in controllers)
+        self.speed = np.zeros((self.nsim, n)) if aware else None
 
     def measure(self, active: np.ndarray, qpos: np.ndarray, state: np.ndarray) -> None:
         """:func:`carform_mj.kernels.measure_qpos` into ``self.pose`` and ``self.alpha``."""
@@ -95,10 +101,11 @@ class Plant:
         kernels.measure_qpos(active, qpos, state, self.flags[2], ix.free_qpos, ix.steer_qpos, g["l1"],
                              g["l3"], g["e"], self.ackermann, self.pose, self.alpha)  # fmt: skip
 
-    def step(self, active: np.ndarray, qpos: np.ndarray, ctrl: np.ndarray, state: np.ndarray,
-             m_tab: np.ndarray, md_tab: np.ndarray, tk: int, dt: float) -> None:  # fmt: skip
-        """:func:`carform_mj.kernels.physics_control_step` on the live ``qpos``, ``ctrl`` (B, nq),
-        (B, nu) arrays. With a channel (:attr:`channel`), the caller measured first
+    def step(self, active: np.ndarray, qpos: np.ndarray, qvel: np.ndarray, ctrl: np.ndarray,
+             state: np.ndarray, m_tab: np.ndarray, md_tab: np.ndarray, tk: int,
+             dt: float) -> None:  # fmt: skip
+        """:func:`carform_mj.kernels.physics_control_step` on the live ``qpos``, ``qvel``, ``ctrl``
+        (B, nq), (B, nv), (B, nu) arrays. With a channel (:attr:`channel`), the caller measured first
         (:meth:`measure`) and exchanged."""
         ix, g = self.index, self.geometry
         if self.channel is None:
@@ -108,10 +115,11 @@ class Plant:
             net, noise, measured = kernels.NetView(c.recv, c.on, c.use_own, c.own), c.noise, True
         kernels.physics_control_step(
             active, qpos, ctrl, state, self.held, m_tab, md_tab, tk, self.p, self.indptr, self.nbr, self.off,
-            *self.flags, net, self.av, noise, measured, dt, ix.free_qpos, ix.steer_qpos, ix.steer_actuator,
+            *self.flags, net, self.ext, noise, measured, dt, ix.free_qpos, ix.steer_qpos, ix.steer_actuator,
             ix.wheel_actuator, ix.wheel_steer, g["wheel_xy"], self.driven, g["l1"], g["l3"], g["e"],
             g["wheel_radius"], g["steer_limit"], g["max_steer_rate"], g["max_wheel_speed"], self.ackermann,
-            self.scratch, self.applied, self.pose, self.alpha, self.vu, self.target,
+            self.scratch, self.applied, self.pose, self.alpha, self.vu, self.target, qvel, ix.free_dof,
+            self.speed,
         )  # fmt: skip
 
 
@@ -218,7 +226,29 @@ class Recorder:
         )
         t = np.arange(rows) * record_dt
         return make_rollout(scenario, t, pose, self.steer_state[:rows, b], self.control[:rows, b],
-                            alpha=world.alpha_from_qpos(ix, qpos), extras=extras)  # fmt: skip
+                            alpha=world.alpha_from_qpos(ix, qpos), extras=extras,
+                            steer_limit=ix.steer_limit)  # fmt: skip
+
+
+def physical_controller(scenario: Scenario, index: world.WorldIndex) -> Controller:
+    """The scenario's law as the MuJoCo cars run it.
+
+    A robot without ``steer_limit`` steers within its model's mechanical range
+    (:attr:`carform_mj.vehicle.Vehicle.physical_steer_limit`), and the law runs its anti-windup
+    at that range. The saturation-aware law also bounds its α̇ by what the wheels can do: its
+    ``v_max`` is the cars' effective front-wheel speed bound over l3
+    (:func:`carform_mj.world.effective_max_speed`), and a robot without ``max_lateral_accel`` keeps
+    its front wheel within :data:`carform_mj.vehicle.LATERAL_GRIP` of the tyres' friction limit.
+    """
+    c = scenario.controller()
+    changes: dict[str, Any] = {}
+    if not np.array_equal(c.steer_limit, index.steer_limit):
+        changes["steer_limit"] = index.steer_limit
+    if c.law == "saturation_aware":
+        changes["v_max"] = np.minimum(c.v_max, index.max_wheel_speed * index.wheel_radius / index.l3)
+        grip = LATERAL_GRIP * scenario.physics.friction * GRAVITY
+        changes["lateral_accel"] = np.where(np.isfinite(c.lateral_accel), c.lateral_accel, grip)
+    return dataclasses.replace(c, **changes) if changes else c
 
 
 def _warning_message(model: mujoco.MjModel, counts: np.ndarray, lastinfo: np.ndarray, t: float) -> str:
@@ -429,9 +459,9 @@ def run_loop(sim: SingleSim | BatchSim, scenarios: list[Scenario], progress: Cal
     """The physics loop of :func:`simulate` and :func:`simulate_batch`, for B simulations at once."""
     ref = scenarios[0]
     sim_cfg, phys = ref.sim, ref.physics
-    controllers = [sc.controller() for sc in scenarios]
     pairs = zip(sim.models, scenarios, strict=True)
     indices = [world.WorldIndex.from_model(m, world.vehicles(sc)) for m, sc in pairs]
+    controllers = [physical_controller(sc, ix) for sc, ix in zip(scenarios, indices, strict=True)]
     c0 = controllers[0]
     for i, c in enumerate(controllers):
         same = (c.mode, c.leader, c.feedforward, c.steer_feedback) == (
@@ -475,7 +505,7 @@ def run_loop(sim: SingleSim | BatchSim, scenarios: list[Scenario], progress: Cal
                 plant.measure(active, sim.qpos, state)
                 if k % per_exchange == 0:
                     plant.channel.exchange(k * phys.control_dt, plant.alpha, active)
-            plant.step(active, sim.qpos, sim.ctrl, state, m_tab, md_tab, k - k0, phys.control_dt)
+            plant.step(active, sim.qpos, sim.qvel, sim.ctrl, state, m_tab, md_tab, k - k0, phys.control_dt)
         if step % per_record == 0:
             recorder.sample(sim.qpos, sim.qvel, sim.force)
             sim.contacts(recorder, active, plant)
