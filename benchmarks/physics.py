@@ -9,7 +9,7 @@ Cases: the paper's Sim 2 (3 robots, 250 s; ``--quick`` 50 s) and two groups buil
 4-nearest-neighbour graph, marching along a circle of 20 m at 2 m/s from near their places, so
 that they never meet. For each case:
 
-1. a logged run: :func:`carform_mj.physics.simulate` with the compiled control step wrapped to
+1. a logged run: :func:`carform_mj.backends.physics.simulate` with the compiled control step wrapped to
    copy ``data.ctrl`` after every control update (untimed; it also loads numba's cache);
 2. the timed full run: ``physics.simulate`` as ``carform run --backend physics`` calls it: world
    build, control law on the measured state, servo targets, recording, warning checks, and the
@@ -35,7 +35,8 @@ import time
 import mujoco
 import numpy as np
 
-from carform_mj import graph, groups, physics, scenario, world
+from carform_mj import graph, groups, scenario, world
+from carform_mj.backends import physics
 
 
 def grid_march(rows: int, cols: int, duration: float, *, spacing: float = 12.0, seed: int = 0) -> dict:
@@ -50,16 +51,16 @@ class _Instrument:
     def __init__(self, log_ctrl: bool) -> None:
         self.log_ctrl = log_ctrl
         self.ctrl: list[np.ndarray] = []
-        self.worlds: list[physics.World] = []
+        self.worlds: list[world.World] = []
         self.build_s = 0.0
         self.build_cpu = 0.0
 
     def __enter__(self) -> _Instrument:
-        self._from_scenario = physics.World.__dict__["from_scenario"]  # the classmethod object
-        self._step = physics._Plant.step
-        real_build = physics.World.from_scenario
+        self._from_scenario = world.World.__dict__["from_scenario"]  # the classmethod object
+        self._step = physics.Plant.step
+        real_build = world.World.from_scenario
 
-        def from_scenario(sc: scenario.Scenario) -> physics.World:
+        def from_scenario(sc: scenario.Scenario) -> world.World:
             t0, c0 = time.perf_counter(), time.process_time()
             w = real_build(sc)
             self.build_s += time.perf_counter() - t0
@@ -67,20 +68,20 @@ class _Instrument:
             self.worlds.append(w)
             return w
 
-        physics.World.from_scenario = from_scenario
+        world.World.from_scenario = from_scenario
         if self.log_ctrl:
             real_step = self._step
 
-            def step(plant, active, qpos, ctrl, *args):
-                real_step(plant, active, qpos, ctrl, *args)
+            def step(plant, active, qpos, qvel, ctrl, *args):
+                real_step(plant, active, qpos, qvel, ctrl, *args)
                 self.ctrl.append(ctrl.copy())
 
-            physics._Plant.step = step
+            physics.Plant.step = step
         return self
 
     def __exit__(self, *exc: object) -> None:
-        physics.World.from_scenario = self._from_scenario
-        physics._Plant.step = self._step
+        world.World.from_scenario = self._from_scenario
+        physics.Plant.step = self._step
 
 
 def bare_replay(

@@ -8,9 +8,9 @@ The case: ``--rollouts`` copies of the paper's Sim 2 (3 robots, saturated marchi
 own gain k (spread over 4 … 6) so that every simulation moves differently, for ``--duration``
 simulated seconds. All run on one compiled world (same initial poses). Timed, in the same run:
 
-1. **loop**: the single-rollout physics loop (:func:`carform_mj.physics.simulate`'s, one ``MjData``
+1. **loop**: the single-rollout physics loop (:func:`carform_mj.backends.physics.simulate`'s, one ``MjData``
    and ``mj_step``) over the rollouts one after the other, worlds built beforehand (untimed);
-2. **batched**: :func:`carform_mj.physics.simulate_batch`'s loop on a persistent ``Batch`` with
+2. **batched**: :func:`carform_mj.backends.physics.simulate_batch`'s loop on a persistent ``Batch`` with
    ``--threads`` threads: one compiled controller call for all simulations per control period,
    one copy per recorded field, the contact gate, warning checks and the diagnostics at the end;
 3. **bare**: the same ``Batch`` stepping the same simulations with nothing else, writing the
@@ -32,7 +32,8 @@ import mujoco
 import mujoco.batch
 import numpy as np
 
-from carform_mj import physics, scenario, world
+from carform_mj import scenario, world
+from carform_mj.backends import physics
 
 
 def cases(n: int, duration: float) -> list[scenario.Scenario]:
@@ -41,34 +42,34 @@ def cases(n: int, duration: float) -> list[scenario.Scenario]:
     return [base.replace(control={**control, "k": 4.0 + 2.0 * i / max(n - 1, 1)}) for i in range(n)]
 
 
-def run_loop(worlds: list[physics.World], scenarios: list[scenario.Scenario]) -> list:
-    with physics._Quiet():
-        return [physics._run(physics._Single(w), [sc], None, normal_forces=True)[0]
+def run_loop(worlds: list[world.World], scenarios: list[scenario.Scenario]) -> list:
+    with physics.QuietWarnings():
+        return [physics.run_loop(physics.SingleSim(w), [sc], None, normal_forces=True)[0]
                 for w, sc in zip(worlds, scenarios, strict=True)]  # fmt: skip
 
 
 def run_batched(model: mujoco.MjModel, scenarios: list[scenario.Scenario], threads: int) -> list:
-    sim = physics._Batched([model] * len(scenarios), threads)  # built outside the timing below
+    sim = physics.BatchSim([model] * len(scenarios), threads)  # built outside the timing below
     t0 = time.perf_counter()
-    with physics._Quiet():
-        out = physics._run(sim, scenarios, None, normal_forces=False)
+    with physics.QuietWarnings():
+        out = physics.run_loop(sim, scenarios, None, normal_forces=False)
     return out, time.perf_counter() - t0
 
 
 def logged_ctrl(model: mujoco.MjModel, scenarios: list[scenario.Scenario], threads: int) -> list[np.ndarray]:
     """The servo targets of every control period of the batched run, (B, nu) each."""
     log: list[np.ndarray] = []
-    real = physics._Plant.step
+    real = physics.Plant.step
 
-    def step(plant, active, qpos, ctrl, *args):
-        real(plant, active, qpos, ctrl, *args)
+    def step(plant, active, qpos, qvel, ctrl, *args):
+        real(plant, active, qpos, qvel, ctrl, *args)
         log.append(ctrl.copy())
 
-    physics._Plant.step = step
+    physics.Plant.step = step
     try:
         run_batched(model, scenarios, threads)
     finally:
-        physics._Plant.step = real
+        physics.Plant.step = real
     return log
 
 
@@ -96,7 +97,7 @@ def main() -> None:
     args = parser.parse_args()
     scenarios = cases(args.rollouts, args.duration)
     ref = scenarios[0]
-    worlds = [physics.World.from_scenario(sc) for sc in scenarios]
+    worlds = [world.World.from_scenario(sc) for sc in scenarios]
     model = worlds[0].model
     index = worlds[0].index
     per_control = round(ref.physics.control_dt / ref.physics.timestep)
@@ -106,7 +107,7 @@ def main() -> None:
 
     t_loop = t_batch = t_bare = np.inf
     for _ in range(args.repeats):
-        fresh = [physics.World.from_scenario(sc) for sc in scenarios]
+        fresh = [world.World.from_scenario(sc) for sc in scenarios]
         t0 = time.perf_counter()
         looped = run_loop(fresh, scenarios)
         t_loop = min(t_loop, time.perf_counter() - t0)

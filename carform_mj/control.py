@@ -336,7 +336,6 @@ def aware_inputs(
     side: ArrayLike,
     l3: ArrayLike,
     e: ArrayLike,
-    bound: ArrayLike,
     stall_speed: float,
     *,
     speed: ArrayLike | None = None,
@@ -350,15 +349,15 @@ def aware_inputs(
        further, the wheel holds (``u = 0``) and v is the least-squares speed along what the held
        wheel can do, ``g = l3·d + e·sin β·n`` (d the wheel's heading, n its normal):
        ``v = g·α̇ / |g|²``.
-    3. If that v is below ``stall_speed·bound/l3`` (α̇ across the held wheel: the target is inside
+    3. If that v is below ``stall_speed·|α̇|/l3`` (α̇ across the held wheel: the target is inside
        the circle the car turns at its limit), the car drives on at that speed around the circle
-       instead of stalling there.
+       instead of stalling there; near the target |α̇| is small, and so is this speed.
 
     Args:
         pose: ``(..., N, 4)`` the fed-back pose (x, y, θ, β) [m, m, rad, rad].
         rate: ``(..., N, 2)`` desired α̇ [m/s]; side: ``(..., N)`` :func:`steer_side`.
-        l3, e: per robot [m]; bound: ``(..., N)`` the α̇ bound [m/s] (:func:`speed_bound`, 0: none).
-        stall_speed: the stall escape's speed, a fraction of ``bound``.
+        l3, e: per robot [m].
+        stall_speed: the stall escape's speed, a fraction of the desired |α̇|.
         speed: ``(..., N)`` measured v [1/s] or ``None``.
     """
     pose = np.asarray(pose, dtype=np.float64)
@@ -372,7 +371,7 @@ def aware_inputs(
     hold = u * np.asarray(side, dtype=np.float64) > 0
     gx, gy = l3 * c - e * sb * s, l3 * s + e * sb * c
     held = (gx * rate[..., 0] + gy * rate[..., 1]) / (gx * gx + gy * gy)
-    creep = stall_speed * np.asarray(bound, dtype=np.float64) / l3
+    creep = stall_speed * np.hypot(rate[..., 0], rate[..., 1]) / l3
     held = np.where(np.abs(held) < creep, creep, held)
     return np.where(hold, held, v), np.where(hold, 0.0, u)
 
@@ -539,9 +538,9 @@ class Controller:
         fb = self.feedback_pose(pose, steer_state)
         a = kinematics.alpha(fb, self.l3, self.e) if alpha is None else np.asarray(alpha, dtype=np.float64)
         if self.law == "saturation_aware":
-            rate, bound = self.aware_alpha_rate(a, fb, m, m_dot, **network)
+            rate = self.aware_alpha_rate(a, fb, m, m_dot, **network)
             side = steer_side(steer_state, self.steer_limit)
-            v, u = aware_inputs(fb, rate, side, self.l3, self.e, bound, self.stall_speed, speed=speed)
+            v, u = aware_inputs(fb, rate, side, self.l3, self.e, self.stall_speed, speed=speed)
         else:
             rate = self.alpha_rate(a, m, m_dot, **network)
             v, u = kinematics.inputs_for_alpha_rate(fb, rate, self.l3, self.e)
@@ -557,8 +556,8 @@ class Controller:
         received: ArrayLike | None = None,
         on: ArrayLike | None = None,
         sensed: ArrayLike | None = None,
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """The saturation-aware law's desired α̇ ``(..., N, 2)`` [m/s] and its bound ``(..., N)``.
+    ) -> np.ndarray:
+        """The saturation-aware law's desired α̇ ``(..., N, 2)`` [m/s].
 
         The paper's feedback (eq. 13 / 15) is capped by :func:`capped_feedback` within
         :func:`speed_bound` of the fed-back ``pose``, the feedforward kept; then the avoidance as in
@@ -581,7 +580,7 @@ class Controller:
                 rate = rate + avoidance_alpha_rate(true_alpha, a)
             if a.filter == "cbf":
                 rate = cbf_filter(true_alpha, rate, a)
-        return capped_feedback(rate, np.zeros(rate.shape), bound), bound
+        return capped_feedback(rate, np.zeros(rate.shape), bound)
 
     def closed_loop_rate(self, state: ArrayLike, m: ArrayLike, m_dot: ArrayLike) -> np.ndarray:
         """Right-hand side of the ideal closed loop (eq. 2 + 19) for state (x, y, θ, β_state).

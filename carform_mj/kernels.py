@@ -290,7 +290,7 @@ def law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leader
         v = (c * ax + s * ay) / l3
         u = (-(l3 * s + e * sb * c) * ax + (l3 * c - e * sb * s) * ay) / (e * l3)
         if aware:
-            v, u = aware_inputs(v, u, ax, ay, c, s, sb, l3, e, scratch[i, S_SAT], scratch[i, S_SPD], bound,
+            v, u = aware_inputs(v, u, ax, ay, c, s, sb, l3, e, scratch[i, S_SAT], scratch[i, S_SPD],
                                 p[P_STALL, b, i])  # fmt: skip
         vu[i, 0] = min(max(v, -vmax), vmax)
         vu[i, 1] = min(max(u, -umax), umax)
@@ -322,13 +322,13 @@ def capped_feedback(fbx, fby, ffx, ffy, bound):
 
 
 @numba.njit(cache=True)
-def aware_inputs(v, u, ax, ay, c, s, sb, l3, e, side, speed, bound, stall):
+def aware_inputs(v, u, ax, ay, c, s, sb, l3, e, side, speed, stall):
     """The saturation-aware allocation of α̇ ``(ax, ay)`` (:func:`carform_mj.control.aware_inputs`).
 
     ``(v, u)`` is ``A⁻¹ α̇``; ``c, s`` the cos/sin of the wheel's heading θ + β, ``sb`` sin β;
     ``side`` +1/−1 while the anti-windup state is at the upper/lower limit (:func:`steer_side`);
     ``speed`` the car's measured v (NaN where the state has none: the ideal model moves at its
-    command); ``bound`` the α̇ bound; ``stall`` the stall-escape speed as a fraction of it.
+    command); ``stall`` the stall-escape speed as a fraction of the desired |α̇|.
     """
     if speed == speed:  # the measured speed: the steering corrects α's normal motion for it
         u = (-s * ax + c * ay) / e - sb * speed
@@ -338,7 +338,7 @@ def aware_inputs(v, u, ax, ay, c, s, sb, l3, e, side, speed, bound, stall):
         gx, gy = l3 * c - e * sb * s, l3 * s + e * sb * c
         v = (gx * ax + gy * ay) / (gx * gx + gy * gy)
         u = 0.0
-        creep = stall * bound / l3
+        creep = stall * math.hypot(ax, ay) / l3
         if abs(v) < creep:  # stalled with α̇ across the wheel: drive on around the lock circle
             v = creep
     return v, u

@@ -262,7 +262,8 @@ def build_world(params: Sequence[Vehicle], poses: ArrayLike) -> mujoco.MjSpec:
             )
         limit = p.physical_steer_limit
         if abs(poses[i, 3]) > limit:
-            raise ValueError(f"poses[{i}][3]: |β| = {abs(poses[i, 3])!r} exceeds the steering range {limit!r}")
+            message = f"|β| = {abs(poses[i, 3])!r} exceeds the steering range {limit!r}"
+            raise ValueError(f"poses[{i}][3]: {message}")
 
     world = mujoco.MjSpec.from_file(str(SCENE_XML))
     for i, (p, (x, y, theta, _)) in enumerate(zip(params, poses, strict=True)):
