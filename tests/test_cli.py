@@ -456,7 +456,8 @@ def test_set_value_parsing(value: str, parsed: object) -> None:
     ("command", "settings", "needles"),
     [
         ("run", ["control.gain=2"], ("--set: 'control.gain': 'gain' does not exist in control",
-                                    "accepted keys: feedforward, k, ks, law, leader, mode, stall_speed, steer_feedback")),
+                                    "accepted keys: feedforward, k, ks, law, leader, mode, stall_speed, "
+                                    "steer_feedback")),
         ("compare", ["control.gain=2"], ("--set: 'control.gain': 'gain' does not exist in control",)),
         ("run", ["robots[4].pose[1]=2"], ("--set: 'robots[4].pose[1]': robots[4] does not exist: robots has "
                                          "3 entries (indices are 1-based)",)),
