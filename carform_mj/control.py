@@ -311,6 +311,33 @@ def speed_bound(l3: ArrayLike, sin_beta: ArrayLike, v_max: ArrayLike, lateral_ac
     return np.where(limited, np.where(bound > 0, np.minimum(bound, grip), grip), bound)
 
 
+FIELD_STEER_SHARE = 0.15
+"""The share of the avoidance field's component across the wheel that the saturation-aware law keeps
+(:func:`shaped_field`)."""
+
+
+def shaped_field(field: ArrayLike, heading: ArrayLike, share: float) -> np.ndarray:
+    """The avoidance field ``(..., N, 2)`` [m/s] with its component across the wheel scaled by ``share``.
+
+    The saturation-aware law's shaping of the field (docs/laws.md): α moves across the wheel only
+    through the steering, at ``e·u``, so a field that changes quickly with α closes a loop of gain
+    ``∂field/∂α`` through the steering servo's lag, and the steering chatters between its limits (the
+    paper's law reverses u ~60 times in 10 s in the square swap in physics). Along the wheel the field
+    acts through the speed, with no such lag; across it only ``share`` of it is kept.
+
+    Args:
+        field: :func:`avoidance_alpha_rate`.
+        heading: ``(..., N)`` the wheel's heading θ + β [rad].
+        share: the kept fraction of the across-wheel component, in [0, 1].
+    """
+    field = np.asarray(field, dtype=np.float64)
+    h = np.asarray(heading, dtype=np.float64)
+    c, s = np.cos(h), np.sin(h)
+    along = field[..., 0] * c + field[..., 1] * s
+    across = (-field[..., 0] * s + field[..., 1] * c) * share
+    return np.stack([along * c - across * s, along * s + across * c], axis=-1)
+
+
 def capped_feedback(feedback: ArrayLike, feedforward: ArrayLike, bound: ArrayLike) -> np.ndarray:
     """``feedforward + feedback`` ``(..., N, 2)`` [m/s], the feedback's norm capped at the speed left
     beside the feedforward, ``bound − |feedforward|``; where ``bound`` is 0 there is no cap."""
@@ -430,6 +457,7 @@ class Controller:
     law: str = "paper"
     lateral_accel: np.ndarray = np.inf
     stall_speed: float = 0.2
+    field_steer_share: float = FIELD_STEER_SHARE
 
     def __post_init__(self) -> None:
         n = self.graph.n
@@ -577,7 +605,8 @@ class Controller:
         if a is not None:
             true_alpha = alpha if sensed is None else sensed
             if a.gain > 0:
-                rate = rate + avoidance_alpha_rate(true_alpha, a)
+                field = avoidance_alpha_rate(true_alpha, a)
+                rate = rate + shaped_field(field, pose[..., 2] + pose[..., 3], self.field_steer_share)
             if a.filter == "cbf":
                 rate = cbf_filter(true_alpha, rate, a)
         return capped_feedback(rate, np.zeros(rate.shape), bound)

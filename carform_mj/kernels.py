@@ -59,8 +59,8 @@ if TYPE_CHECKING:
 # Rows of the parameter table (param_table).
 P_L3, P_E, P_STEER_LIMIT, P_V_MAX, P_U_MAX, P_K, P_KS = 0, 1, 2, 3, 4, 5, 6
 P_RADIUS, P_SAFETY, P_GAIN, P_REACH, P_SWIRL, P_MAX_RATE, P_CBF_RATE = 7, 8, 9, 10, 11, 12, 13
-P_AWARE, P_ALPHA_SPEED, P_LATERAL, P_STALL = 14, 15, 16, 17
-NUM_PARAMS = 18
+P_AWARE, P_ALPHA_SPEED, P_LATERAL, P_STALL, P_FIELD_STEER = 14, 15, 16, 17, 18
+NUM_PARAMS = 19
 
 # Columns of the law's scratch array.
 S_AX, S_AY, S_CB, S_SB, S_CT, S_ST, S_TX, S_TY, S_CBF, S_SAT, S_SPD = 0, 1, 2, 3, 4, 5, 6, 7, 8, 11, 12
@@ -102,6 +102,7 @@ def param_table(controllers: Sequence[Controller]) -> np.ndarray:
             p[P_ALPHA_SPEED, b] = np.where(np.isfinite(c.v_max), c.l3 * c.v_max, 0.0)
             p[P_LATERAL, b] = np.where(np.isfinite(c.lateral_accel), c.lateral_accel, 0.0)
             p[P_STALL, b] = c.stall_speed
+            p[P_FIELD_STEER, b] = c.field_steer_share
     return p
 
 
@@ -275,6 +276,9 @@ def law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leader
             # avoidance of every sensed robot: the field, then the CBF filter
             if p[P_GAIN, b, i] > 0.0:
                 rx, ry = avoidance_field(scratch, i, p, b)
+                if aware:  # the field's part across the wheel shaped down (docs/laws.md: no chatter)
+                    rx, ry = shaped_field(rx, ry, scratch[i, S_CT], scratch[i, S_ST], scratch[i, S_CB],
+                                          scratch[i, S_SB], p[P_FIELD_STEER, b, i])  # fmt: skip
                 ax += rx
                 ay += ry
             if p[P_CBF_RATE, b, i] > 0.0:
@@ -306,6 +310,16 @@ def speed_bound(l3, sin_beta, alpha_speed, lateral):
         grip = l3 * math.sqrt(lateral / (l3 * abs(sin_beta)))
         bound = grip if bound <= 0.0 else min(bound, grip)
     return bound
+
+
+@numba.njit(cache=True)
+def shaped_field(rx, ry, ct, st, cb, sb, share):
+    """The avoidance field ``(rx, ry)`` with its component across the wheel (heading θ + β, from the
+    cos/sin of θ and β) scaled by ``share`` (:func:`carform_mj.control.shaped_field`)."""
+    dc, ds = ct * cb - st * sb, st * cb + ct * sb
+    along = rx * dc + ry * ds
+    across = (-rx * ds + ry * dc) * share
+    return along * dc - across * ds, along * ds + across * dc
 
 
 @numba.njit(cache=True)
