@@ -252,6 +252,20 @@ def _converged(t: float | None, tol: float | None = None) -> str:
     return f"not converged{within}" if t is None else f"converged{within} at {t:.2f} s"
 
 
+def _outcome(m: dict[str, Any]) -> str:
+    """The summary's verdict: converged when, or not and why (metrics.json's ``outcome``)."""
+    o = m["outcome"]
+    if o["converged"]:
+        return _converged(m["convergence_time"], m["tol"])
+    if o["reason"] == "stopped early":
+        return f"not converged (< {m['tol']} m): stopped early"
+    why = "; ".join(
+        f"{reason} ({'robot' if len(ids) == 1 else 'robots'} {', '.join(map(str, ids))})"
+        for reason, ids in o["robots"].items()
+    )
+    return f"not converged (< {m['tol']} m): {why}"
+
+
 def _saturated(t: float | None) -> str:
     return "never saturated" if t is None else f"last saturated at {t:.2f} s"
 
@@ -277,8 +291,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if not args.quiet:
         m = result.metrics
         error = f"final max error {m['final_error_max']:.3g} m"
-        converged = _converged(m["convergence_time"], m["tol"])
-        print(f"{sc.name} ({args.backend}): {error}, {converged}, {_saturated(m['last_saturated_time'])}")
+        print(f"{sc.name} ({args.backend}): {error}, {_outcome(m)}, {_saturated(m['last_saturated_time'])}")
         print(f"wrote {_plural(len(files), 'file')} to {result.out_dir}")
     return 0
 
@@ -478,6 +491,8 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         print(f"{spec.name}: {rollouts} ({result.computed} computed, {result.skipped} already done) in "
               f"{result.wall_time:.1f} s; {s['converged']} converged, {s['collisions']} with the collision "
               f"proxy, {s['stopped_early']} stopped early")  # fmt: skip
+        if s["points"] < s["rollouts"]:  # repeats: the robust count per design point
+            print(f"{s['points_converged_all']} of {_plural(s['points'], 'point')} converged in every repeat")
         others = _plural(len(result.files) - 1, "other file")
         print(f"wrote {result.out_dir / 'results.csv'} and {others}")
     return 0

@@ -104,8 +104,54 @@ def chassis_distance(pose: np.ndarray, shape: np.ndarray) -> tuple[np.ndarray, n
     return dist, pair
 
 
-def compute(rollout: Rollout, *, tol: float) -> dict[str, Any]:
-    """All metrics of ``rollout`` as a JSON-ready dict (``None`` for undefined values)."""
+SETTLE = 10.0
+"""[s] a converged run's error stays within tol for at least this long before the end (at most half
+the run); the sweeps' ``settle`` default."""
+STALL_SPEED = 0.05
+"""[m/s] a car whose rear axle moves slower than this on average over the final window stands."""
+REASONS = ("stall", "saturated to the end", "error above tol")
+"""Why a robot did not converge, in order of precedence (:func:`outcome`)."""
+
+
+def outcome(rollout: Rollout, err: np.ndarray, conv: np.ndarray, *, settle: float = SETTLE) -> dict[str, Any]:
+    """Whether the run converged and, if not, why: per robot and for the group.
+
+    A robot converged when its error stays within tol (``conv`` from :func:`convergence_time`) for
+    the final ``settle`` seconds (at most half the run). One that did not is, in this order:
+
+    * ``"stall"``: its rear axle moved slower than :data:`STALL_SPEED` on average over that window;
+    * ``"saturated to the end"``: its steering was saturated for most of that window;
+    * ``"error above tol"``: otherwise (it moves, steers freely, and still misses).
+
+    Returns:
+        ``{"converged", "settle", "reason", "robots"}``: ``reason`` the first of :data:`REASONS`
+        any robot has (``None`` when converged), ``robots`` maps each reason to its robots (1-based).
+    """
+    t = rollout.t
+    t_end = float(t[-1]) if len(t) else 0.0
+    window = min(settle, 0.5 * t_end)
+    late = t >= t_end - window
+    duration = max(float(t[late][-1] - t[late][0]), 1e-9) if late.any() else 1e-9
+    moved = np.linalg.norm(np.diff(rollout.pose[late, :, :2], axis=0), axis=-1).sum(axis=0)
+    saturated = rollout.saturated[late].mean(axis=0) if late.any() else np.zeros(rollout.num_robots)
+    robots: dict[str, list[int]] = {reason: [] for reason in REASONS}
+    for i in range(rollout.num_robots):
+        if np.isfinite(conv[i]) and conv[i] <= t_end - window:
+            continue
+        if moved[i] / duration < STALL_SPEED:
+            robots["stall"].append(i + 1)
+        elif saturated[i] > 0.5:
+            robots["saturated to the end"].append(i + 1)
+        else:
+            robots["error above tol"].append(i + 1)
+    reason = next((r for r in REASONS if robots[r]), None)
+    return {"converged": reason is None, "settle": window, "reason": reason,
+            "robots": {r: robots[r] for r in REASONS if robots[r]}}  # fmt: skip
+
+
+def compute(rollout: Rollout, *, tol: float, settle: float = SETTLE) -> dict[str, Any]:
+    """All metrics of ``rollout`` as a JSON-ready dict (``None`` for undefined values); ``outcome``
+    says whether it converged and, if not, why (:func:`outcome`)."""
     t = rollout.t
     err = np.linalg.norm(rollout.error, axis=-1)
     conv = convergence_time(t, err, tol)
@@ -151,6 +197,7 @@ def compute(rollout: Rollout, *, tol: float) -> dict[str, Any]:
         "saturated_fraction": float(sat.mean()),
         "last_saturated_time": float(t[any_sat[-1]]) if any_sat.size else None,
         "min_distance": distances,
+        "outcome": outcome(rollout, err, conv, settle=settle),
         "robots": per_robot,
     }
     if "wheel_slip" in rollout.extras:

@@ -60,7 +60,11 @@ def default_out_dir(scenario: Scenario) -> Path:
 
 
 def summarize(scenario: Scenario, rollout: Rollout, backend: str, error: str | None = None) -> dict[str, Any]:
-    """``metrics.json`` content: :func:`metrics.compute` plus provenance (and the error, if any)."""
+    """``metrics.json`` content: :func:`metrics.compute` plus provenance (and the error, if any).
+
+    ``completed`` says only that the simulation ran to its end; ``outcome`` whether it converged
+    and, if not, why (:func:`carform_mj.metrics.outcome`, or ``"stopped early"``).
+    """
     summary = metrics.compute(rollout, tol=scenario.metrics.tol)
     summary.update(
         scenario=scenario.name,
@@ -69,12 +73,15 @@ def summarize(scenario: Scenario, rollout: Rollout, backend: str, error: str | N
         seed=scenario.seed,
         versions=versions(backend),
         interpretation={
+            "law": scenario.control.law,
             "feedforward": scenario.control.feedforward,
             "steer_feedback": scenario.control.steer_feedback,
         },
         completed=error is None,
         error=error,
     )
+    if error is not None:  # stopped before its end: whatever the samples say, it did not converge
+        summary["outcome"] = {**summary["outcome"], "converged": False, "reason": "stopped early"}
     return summary
 
 

@@ -418,10 +418,19 @@ def _execute(recipe: Recipe, executor: cf.Executor, chunks: list[list[RolloutIte
 
 
 def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
-    """Counts over the table: rollouts, converged, collisions, errors, wall time."""
+    """Counts over the table: rollouts, converged, collisions, errors, wall time, and per design point
+    (a point's repeats share its parameters): ``points_converged_all``, the points whose every
+    repeat converged (the robust count: with ``[perturb]`` each repeat starts elsewhere), and
+    ``points_converged_any``."""
     conv = [r["convergence_time"] for r in rows if r["converged"]]
+    per_point: dict[int, list[bool]] = {}
+    for r in rows:
+        per_point.setdefault(int(r["point"]), []).append(bool(r["converged"]))
     return {
         "rollouts": len(rows),
+        "points": len(per_point),
+        "points_converged_all": sum(all(v) for v in per_point.values()),
+        "points_converged_any": sum(any(v) for v in per_point.values()),
         "converged": sum(bool(r["converged"]) for r in rows),
         "collisions": sum(bool(r["collision"]) for r in rows),
         "stopped_early": sum(not r["completed"] for r in rows),

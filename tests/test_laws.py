@@ -1,0 +1,188 @@
+"""The saturation-aware law (docs/laws.md): what it keeps of the paper's law, what it adds, and the
+outcome and feasibility reports it is measured with."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+from scipy.linalg import expm
+
+from carform_mj import control, feasibility, graph, kernels, kinematics, metrics, scenario, sweep
+from carform_mj.backends import kinematic, physics
+from carform_mj.control import Controller
+from carform_mj.rollout import Rollout
+
+SIGMA = (0.05, 0.05, 0.01)  # [m, m, rad] the perturbation of the issue's robust counts
+
+
+def perturbed(sc: scenario.Scenario, n: int, seed: int = 0, **changes) -> list[scenario.Scenario]:
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        poses = sc.poses.copy()
+        poses[:, :3] += rng.normal(0.0, SIGMA, (sc.num_robots, 3))
+        robots = [{**r, "pose": p.tolist()} for r, p in zip(sc.table["robots"], poses, strict=True)]
+        out.append(sc.replace(robots=robots, **changes))
+    return out
+
+
+def with_law(sc: scenario.Scenario, law: str) -> scenario.Scenario:
+    return sc.replace(control={**sc.table["control"], "law": law})
+
+
+# -- the linear region: the paper's law exactly ---------------------------------------------------
+
+
+def test_in_the_linear_region_the_command_is_the_paper_laws():
+    """Small errors, steering inside its range, α̇ within every bound: the same (v, u) to 1e-12."""
+    rng = np.random.default_rng(4)
+    g = graph.FormationGraph.from_shape(4, graph.ring(4), graph.polygon(4, 8.0))
+    common = dict(graph=g, mode="marching", k=1.5, ks=8.0, leader=2, l3=np.full(4, 3.0), e=np.full(4, 0.5),
+                  steer_limit=np.full(4, 0.6), v_max=np.full(4, 4.0), u_max=np.full(4, 3.0))  # fmt: skip
+    paper = Controller(**common)
+    aware = Controller(**common, law="saturation_aware", lateral_accel=np.full(4, 3.4))
+    compiled = {law: kernels.CompiledLaw(c) for law, c in (("paper", paper), ("aware", aware))}
+    checked = 0
+    for _ in range(200):
+        pose = np.column_stack((rng.uniform(-20, 20, (4, 2)), rng.uniform(-np.pi, np.pi, 4),
+                                rng.uniform(-0.2, 0.2, 4)))  # fmt: skip
+        alpha = kinematics.alpha(pose, 3.0, 0.5)
+        m = alpha[2] + rng.normal(0, 0.05, 2)
+        # The neighbours' α near their slots: the consensus errors are a few cm.
+        shape = g.shape()
+        alpha = alpha[2] + (shape - shape[2]) + rng.normal(0, 0.05, (4, 2))
+        m_dot = rng.uniform(-0.5, 0.5, 2)
+        steer = pose[:, 3].copy()
+        v_p, u_p = paper.command(pose, steer, m, m_dot, alpha)
+        v_a, u_a = aware.command(pose, steer, m, m_dot, alpha)
+        rate = paper.alpha_rate(alpha, m, m_dot)
+        bound = control.speed_bound(aware.l3, np.sin(pose[:, 3]), aware.v_max, aware.lateral_accel)
+        inside = (np.hypot(*rate.T) < bound - np.hypot(*m_dot)).all() and (np.abs(u_p) < 3.0).all()
+        if not inside:
+            continue
+        checked += 1
+        assert_allclose(v_a, v_p, rtol=1e-12, atol=1e-12)
+        assert_allclose(u_a, u_p, rtol=1e-12, atol=1e-12)
+        got = [compiled[law].command(pose, steer, m, m_dot, alpha) for law in ("paper", "aware")]
+        assert_allclose(got[1], got[0], rtol=1e-12, atol=1e-12)
+    assert checked > 50
+
+
+def test_in_the_linear_region_the_error_decays_as_expm():
+    """From near the formation, aligned with ṁ: e(t) = expm(−k(L+E)t)·e(0), as for the paper's law."""
+    base = scenario.load("paper_marching_saturated")
+    sc = base.replace(duration=8.0, vehicle={**base.table["vehicle"], "max_speed": 14.0,
+                                               "max_lateral_accel": 3.4})  # fmt: skip
+    d = sc.graph.relative_to(sc.control.leader)
+    t0_vel = sc.trajectory.velocity(np.zeros(1))[0]
+    heading = math.atan2(t0_vel[1], t0_vel[0])
+    m0 = sc.trajectory.position(np.zeros(1))[0]
+    rng = np.random.default_rng(0)
+    alpha0 = m0 + d + rng.normal(0, 0.3, d.shape)  # 30 cm off its slot
+    ahead = 3.0 + 0.5
+    poses = np.column_stack((alpha0 - ahead * np.array([math.cos(heading), math.sin(heading)]),
+                             np.full(3, heading), np.zeros(3)))  # fmt: skip
+    robots = [{**r, "pose": p.tolist()} for r, p in zip(sc.table["robots"], poses, strict=True)]
+    results = {}
+    for law in ("paper", "saturation_aware"):
+        results[law] = kinematic.simulate(with_law(sc.replace(robots=robots), law))
+    assert_allclose(results["saturation_aware"].pose, results["paper"].pose, rtol=0, atol=1e-12)
+    r = results["saturation_aware"]
+    assert not r.saturated.any()
+    lead = sc.control.leader
+    m_mat = sc.graph.laplacian() + np.diag(np.eye(3)[lead])
+    for k in (100, 300, 800):
+        expected = expm(-sc.control.k * m_mat * r.t[k]) @ r.error[0]
+        assert_allclose(r.error[k], expected, atol=2e-3)
+
+
+# -- what it adds ---------------------------------------------------------------------------------
+
+
+def test_sim2_in_physics_converges_from_perturbed_starts():
+    """The paper's law stalls from most perturbed starts (docs/physics.md); the new law does not."""
+    sc = scenario.load("paper_marching_saturated").replace(duration=120.0)
+    starts = perturbed(sc, 4)
+    aware = physics.simulate_batch([with_law(s, "saturation_aware") for s in starts], nthread=2)
+    outcomes = [metrics.compute(r, tol=0.1)["outcome"] for r in aware]
+    assert all(o["converged"] for o in outcomes), outcomes
+
+
+def test_a_car_without_steer_limit_keeps_its_mechanical_range_in_physics():
+    sc = scenario.load("paper_marching").replace(duration=20.0)
+    r = physics.simulate(sc)
+    stop = np.pi / 3
+    assert_allclose(r.steer_limit, stop)
+    assert np.abs(r.pose[..., 3]).max() <= stop + 2e-3  # the stop overshoots by ~1.5 mrad at most
+    assert np.isinf(kinematic.simulate(sc.replace(duration=1.0)).steer_limit).all()
+
+
+def steering_reversals(
+    u: np.ndarray, dt: float, *, deadband: float = 0.05, window: float = 10.0
+) -> np.ndarray:
+    """Per robot, the most sign changes of u (beyond ±deadband [rad/s]) in any ``window`` seconds."""
+    out = []
+    for column in u.T:
+        signs = np.sign(column) * (np.abs(column) > deadband)
+        significant = np.flatnonzero(signs)
+        flips = significant[1:][np.diff(signs[significant]) != 0] * dt
+        out.append(max((np.sum((flips >= t) & (flips < t + window)) for t in flips), default=0))
+    return np.array(out)
+
+
+def test_the_shaped_field_does_not_chatter_and_keeps_the_cars_apart():
+    """swap_square in physics: the paper's law reverses u ~60 times per robot in 10 s; ≤ 5 now."""
+    sc = scenario.load("swap_square").replace(duration=40.0)
+    starts = perturbed(sc, 2)
+    runs = physics.simulate_batch(starts + [with_law(s, "saturation_aware") for s in starts], nthread=2)
+    paper, aware = runs[:2], runs[2:]
+    for r in aware:
+        assert steering_reversals(r.control[..., 1], r.t[1] - r.t[0]).max() <= 5
+        assert r.extras["chassis_distance"].min() > 0.0
+        assert metrics.compute(r, tol=0.1)["outcome"]["converged"]
+    assert min(steering_reversals(r.control[..., 1], r.t[1] - r.t[0]).max() for r in paper) > 20
+
+
+# -- outcome and feasibility ----------------------------------------------------------------------
+
+
+def _rollout(pose: np.ndarray, err: np.ndarray, state: np.ndarray, limit: float) -> Rollout:
+    t_len, n = pose.shape[:2]
+    alpha = np.zeros((t_len, n, 2))
+    return Rollout(t=np.arange(t_len) * 0.1, pose=pose, alpha=alpha + err, control=np.zeros((t_len, n, 2)),
+                   ref=np.zeros((t_len, 2)), alpha_ref=alpha, steer_state=state,
+                   steer_limit=np.full(n, limit))  # fmt: skip
+
+
+def test_outcome_names_why_a_run_did_not_converge():
+    t_len = 300  # 30 s
+    pose = np.zeros((t_len, 4, 4))
+    pose[:, 1, 0] = np.linspace(0, 60, t_len)  # robot 2 drives on
+    pose[:, 2, 0] = np.linspace(0, 60, t_len)  # robot 3 drives on, saturated
+    pose[:, 3, 0] = np.linspace(0, 60, t_len)  # robot 4 converges
+    err = np.zeros((t_len, 4, 2))
+    err[:, :3, 0] = 5.0
+    err[: t_len // 2, 3, 0] = 5.0
+    state = np.zeros((t_len, 4))
+    state[:, 2] = 0.5
+    r = _rollout(pose, err, state, 0.4)
+    o = metrics.compute(r, tol=0.1)["outcome"]
+    assert o == {"converged": False, "settle": 10.0, "reason": "stall",
+                 "robots": {"stall": [1], "saturated to the end": [3], "error above tol": [2]}}  # fmt: skip
+    err[:] = 0.0
+    assert metrics.compute(_rollout(pose, err, state, 0.4), tol=0.1)["outcome"]["converged"]
+
+
+def test_feasibility_of_the_basin_grids():
+    """The issue's counts: 108 kinematic nodes and 99 physics nodes of the 144 are trackable."""
+    assert [round(feasibility.alpha_turn_radius(3.0, 0.5, k * math.pi / 32), 1) for k in (1, 2, 3)] == [
+        30.6, 15.4, 10.3]  # fmt: skip
+    for name, backend, count in (("basin_sim2", "kinematic", 108), ("basin_sim2_physics", "physics", 99)):
+        spec = sweep.load_spec(name)
+        feasible = [feasibility.feasibility(sweep.replay(spec, i), backend) for i in range(len(spec))]
+        assert sum(f.feasible for f in feasible) == count
+    sim2 = feasibility.feasibility(scenario.load("paper_marching_saturated"), "physics")
+    assert sim2.feasible and sim2.reference_radius == pytest.approx(15.0**2 / 30.0, rel=1e-3)
