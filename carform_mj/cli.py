@@ -5,25 +5,30 @@ The commands that load a scenario take ``--set KEY=VALUE`` (any key a sweep axis
 scenario is validated as a whole. ``carform sweep SPEC`` runs a parameter sweep
 (:mod:`carform_mj.sweep`; also ``python -m carform_mj.sweep SPEC``).
 
-Exit status: 0 success; 2 bad input (a scenario key, a path, an option), reported in one line
-naming what is wrong and how to fix it, without a traceback; 3 a simulation that stopped early
-(a MuJoCo warning), whose recorded part is written all the same; 4 a video that could not be
-made (no GL, encoder failure) after the simulation outputs were written; 130 interrupted. Files already
-written are kept: every output is written atomically.
+Exit status: 0 success; 2 bad input (a scenario key, a path, an option, a damaged file, work
+refused before it starts), reported in one line naming what is wrong and how to fix it, without a
+traceback; 3 a simulation that stopped early (a MuJoCo warning, a kinematic divergence), whose
+recorded part is written all the same; 4 a video that could not be made (no GL, encoder failure)
+after the simulation outputs were written; 128 + the signal when interrupted (130 SIGINT, 143
+SIGTERM, 129 SIGHUP: all three stop the same clean way). An output folder changes as a unit
+(docs/outputs.md): it holds the previous run or the new one, never a mix, and no temporary files.
+Warnings (doubtful inputs, MuJoCo's, Python's) are one ``carform: warning:`` line each.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime
 import json
 import sys
 import tomllib
-from collections.abc import Sequence
+import warnings
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from carform_mj import __version__
+from carform_mj import __version__, config, processes
 
 if TYPE_CHECKING:  # the CLI imports the heavy modules only for the command it runs
     from carform_mj.scenario import Scenario
@@ -100,6 +105,16 @@ def _scenario_options(p: argparse.ArgumentParser) -> None:
         "else a bare string; repeatable",
     )  # fmt: skip
     p.add_argument("--seed", type=_nonnegative_int, help="the scenario's seed (network loss and noise draws)")
+    _force_option(p)
+
+
+def _force_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="run what the up-front checks refuse (too big, an "
+        "unstable step, overlapping starts; docs/outputs.md)",
+    )
 
 
 def _video_options(p: argparse.ArgumentParser, *, default_on: bool) -> None:
@@ -201,6 +216,7 @@ def _sweep_parser(sub: Any) -> None:
     p.add_argument("--chunk-size", type=_positive_int, help="rollouts per task (default: automatic)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
+    _force_option(p)
 
 
 def _load(args: argparse.Namespace) -> Scenario:
@@ -256,30 +272,79 @@ def _saturated(t: float | None) -> str:
     return "never saturated" if t is None else f"last saturated at {t:.2f} s"
 
 
+def _warn(message: str) -> None:
+    print(f"carform: warning: {' '.join(str(message).split())}", file=sys.stderr)
+
+
+def _input_warnings(sc: Scenario, backend: str | None) -> None:
+    from carform_mj import scenario
+
+    for message in scenario.input_warnings(sc, backend):
+        _warn(message)
+
+
+def _phase_printer(sc: Scenario, quiet: bool) -> Any:
+    """Say which long phase a big run is in (metrics of a big group, its figures); quiet otherwise."""
+    samples = round(sc.duration / sc.sim.record_dt) + 1
+    big = sc.num_robots >= 200 or samples * sc.num_robots >= 5e6
+    if quiet or not big:
+        return None
+    sizes = f"{sc.num_robots} robots x {samples:,} samples"
+
+    def phase(name: str) -> None:
+        print(f"carform: {sc.name}: writing the {name} of {sizes}...", file=sys.stderr, flush=True)
+
+    return phase
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     from carform_mj import runner
 
     sc = _load(args)
     out_dir = _check_out(args.out if args.out is not None else runner.default_out_dir(sc))
+    _input_warnings(sc, args.backend)
+    video = args.video if args.video is not None else args.backend == "physics"
+    extra = None
+    if video or args.gif:
+
+        def extra(
+            rollout: Any, folder: Path
+        ) -> list[Path]:  # into the staging folder, committed with the run
+            return _render(args, sc, rollout, folder, name=sc.name, video=video)
+
     bar = _progress_bar(sc.duration, f"{sc.name} ({args.backend})", args.quiet)
+
+    def progress(t: float) -> None:
+        if bar is not None:
+            bar.update(t - bar.n)
+            if t >= sc.duration:
+                bar.close()
+
     try:
         result = runner.run(
-            sc, backend=args.backend, out_dir=out_dir, plots=not args.no_plots,
-            progress=None if bar is None else lambda t: bar.update(t - bar.n),
+            sc, backend=args.backend, out_dir=out_dir, plots=not args.no_plots, progress=progress,
+            extra=extra, phase=_phase_printer(sc, args.quiet),
         )  # fmt: skip
     finally:
         if bar is not None:
             bar.close()
-    video = args.video if args.video is not None else args.backend == "physics"
-    files = list(result.files)
-    if video or args.gif:
-        files += _render(args, sc, result.rollout, out_dir, name=sc.name, video=video)
     if not args.quiet:
+        if result.removed:
+            names = ", ".join(p.name for p in result.removed)
+            print(
+                f"carform: removed {_plural(len(result.removed), 'output')} of an older run from "
+                f"{result.out_dir}: {names}",
+                file=sys.stderr,
+            )
         m = result.metrics
-        error = f"final max error {m['final_error_max']:.3g} m"
+        error = (
+            "final max error undefined"
+            if m["final_error_max"] is None
+            else (f"final max error {m['final_error_max']:.3g} m")
+        )
         converged = _converged(m["convergence_time"], m["tol"])
         print(f"{sc.name} ({args.backend}): {error}, {converged}, {_saturated(m['last_saturated_time'])}")
-        print(f"wrote {_plural(len(files), 'file')} to {result.out_dir}")
+        print(f"wrote {_plural(len(result.files), 'file')} to {result.out_dir}")
     return 0
 
 
@@ -312,6 +377,7 @@ def _cmd_compare(args: argparse.Namespace) -> int:
 
     sc = _load(args)
     out_dir = _check_out(args.out if args.out is not None else runner.default_out_dir(sc) / "compare")
+    _input_warnings(sc, "physics")
     bars: dict = {}
 
     def progress(backend: str, t: float) -> None:
@@ -321,20 +387,33 @@ def _cmd_compare(args: argparse.Namespace) -> int:
             bars[backend] = _progress_bar(sc.duration, f"{sc.name} ({backend})", False)
         bars[backend].update(t - bars[backend].n)
 
+    extra = None
+    if args.video or args.gif:
+
+        def extra(rollouts: dict[str, Any], folder: Path) -> list[Path]:
+            for bar in bars.values():
+                bar.close()
+            return _render(
+                args,
+                sc,
+                rollouts["physics"],
+                folder,
+                name=f"{sc.name}_compare",
+                video=args.video,
+                ghost=rollouts["kinematic"],
+            )
+
     try:
-        summary = runner.compare(sc, out_dir=out_dir, plots=not args.no_plots,
-                                 progress=None if args.quiet else progress)  # fmt: skip
+        summary = runner.compare(
+            sc,
+            out_dir=out_dir,
+            plots=not args.no_plots,
+            progress=None if args.quiet else progress,
+            extra=extra,
+        )
     finally:
         for bar in bars.values():
             bar.close()
-    if args.video or args.gif:
-        from carform_mj import render
-
-        _, phy_rollout = render.load_run(out_dir / "physics")
-        _, kin_rollout = render.load_run(out_dir / "kinematic")
-        _render(
-            args, sc, phy_rollout, out_dir, name=f"{sc.name}_compare", video=args.video, ghost=kin_rollout
-        )
     if not args.quiet:
         kin, phy = summary["convergence_time"]
         print(f"{sc.name}: α deviation physics vs kinematic RMS {summary['alpha_deviation_rms']:.3g} m, "
@@ -354,6 +433,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
     if (run_dir / "physics").is_dir() and (run_dir / "kinematic").is_dir():  # a compare folder
         sc, rollout = render.load_run(run_dir / "physics")
         _, ghost = render.load_run(run_dir / "kinematic")
+        _check_compare(run_dir, {"physics": rollout.run_id, "kinematic": ghost.run_id})
         name = f"{sc.name}_compare"
     else:
         sc, rollout = render.load_run(run_dir)
@@ -362,6 +442,24 @@ def _cmd_render(args: argparse.Namespace) -> int:
     if not args.quiet:
         print(f"wrote {', '.join(str(f) for f in files)}")
     return 0
+
+
+def _check_compare(run_dir: Path, ids: dict[str, str | None]) -> None:
+    """A comparison folder's ``compare.json`` must name the runs in its ``physics/`` and ``kinematic/``."""
+    path = run_dir / "compare.json"
+    try:
+        recorded = json.loads(path.read_bytes().decode("utf-8")).get("run_ids")
+    except FileNotFoundError:
+        recorded = None
+    except (OSError, ValueError, AttributeError, RecursionError) as err:
+        raise ValueError(f"{path}: not readable ({type(err).__name__}); run the comparison again") from None
+    if recorded is None and all(v is None for v in ids.values()):
+        return  # written before run ids
+    if recorded != ids:
+        raise ValueError(
+            f"{run_dir}: compare.json and the runs in physics/ and kinematic/ come from different "
+            "comparisons (an interrupted or mixed copy); run carform compare again into it"
+        )
 
 
 def _cmd_view(args: argparse.Namespace) -> int:
@@ -391,7 +489,17 @@ def _cmd_export(args: argparse.Namespace) -> int:
 
 
 def _cmd_check(args: argparse.Namespace) -> int:
+    from carform_mj import runner, scenario
+
     sc = _load(args)
+    seen = set()
+    for backend in ("kinematic", "physics"):
+        for message in scenario.input_warnings(sc, backend):
+            if message not in seen:
+                seen.add(message)
+                _warn(message if backend == "kinematic" else f"({backend}) {message}")
+        for message in runner.preflight(sc, backend):
+            _warn(f"a {backend} run would be refused: {message} (--force runs it anyway)")
     print(f"{sc.name}: ok ({_plural(sc.num_robots, 'robot')}, {sc.control.mode}, {sc.duration:g} s)")
     return 0
 
@@ -464,14 +572,29 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
             bar.total = total
             bar.update(done - bar.n)
 
+    checking: dict[str, Any] = {}
+
+    def validating(done: int, total: int) -> None:  # a big sweep validates for a while: show it
+        if args.quiet or total < 5000:
+            return
+        if "bar" not in checking:
+            from tqdm import tqdm
+
+            checking["bar"] = tqdm(total=total, desc=f"{spec.name} (validating)", unit="rollout", leave=False)
+        checking["bar"].update(done - checking["bar"].n)
+        if done >= total:
+            checking["bar"].close()
+
     try:
         result = sweep.run(
             spec, out_dir=args.out, workers=args.workers, scheduler=args.scheduler,
-            chunk_size=args.chunk_size, plots=not args.no_plots, progress=progress,
+            chunk_size=args.chunk_size, plots=not args.no_plots, progress=progress, validating=validating,
         )  # fmt: skip
     finally:
         if bar is not None:
             bar.close()
+        if "bar" in checking:
+            checking["bar"].close()
     if not args.quiet:
         s = sweep.summarize(result.rows)
         rollouts = _plural(s["rollouts"], "rollout")
@@ -483,6 +606,20 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     return 0
 
 
+@contextlib.contextmanager
+def _one_line_warnings() -> Iterator[None]:
+    """Python's warnings (numpy's, MuJoCo's through :func:`carform_mj.world.mujoco_warnings`) as one
+    ``carform: warning:`` line each, without the source line Python would add."""
+
+    def show(message: Warning | str, category: type[Warning], *rest: Any, **kw: Any) -> None:
+        label = "" if category.__module__.startswith("carform_mj") else f"{category.__name__}: "
+        _warn(f"{label}{message}")
+
+    with warnings.catch_warnings():
+        warnings.showwarning = show
+        yield
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``carform`` console script; returns the exit status."""
     args = _parser().parse_args(argv)
@@ -490,6 +627,15 @@ def main(argv: Sequence[str] | None = None) -> int:
                 "export": _cmd_export, "check": _cmd_check, "list": _cmd_list,
                 "sweep": _cmd_sweep}  # fmt: skip
     command = commands[args.command]
+    with contextlib.ExitStack() as stack:
+        stack.enter_context(processes.interrupts())  # SIGTERM, SIGHUP: the same clean stop as SIGINT
+        stack.enter_context(_one_line_warnings())
+        if getattr(args, "force", False):
+            stack.enter_context(config.forcing())
+        return _dispatch(command, args)
+
+
+def _dispatch(command: Any, args: argparse.Namespace) -> int:
     try:
         return command(args)
     except ValueError as err:
@@ -507,20 +653,31 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"carform: error: {err}", file=sys.stderr)
         return 3
     except OSError as err:
-        print(f"carform: error: {err.strerror or err} ({err.filename or ''})", file=sys.stderr)
+        where = f"{err.filename}: " if err.filename else ""
+        print(f"carform: error: {where}{err.strerror or err}", file=sys.stderr)
         return 2
     except MemoryError as err:  # e.g. a --duration far too long for the recorded samples
         print(f"carform: error: {err}; shorten the duration or raise sim.record_dt", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as err:
+        how = processes.signal_name(err)
         if args.command == "sweep":
             print(
-                "carform: interrupted; finished chunks are kept in OUT/parts/; rerun to resume",
+                f"carform: interrupted ({how}); finished chunks are kept in OUT/parts/ and the workers "
+                "stopped; rerun to resume",
+                file=sys.stderr,
+            )
+        elif args.command in ("run", "compare"):
+            print(
+                f"carform: interrupted ({how}); the output folder holds the previous run or this run's "
+                "complete rollout and metrics, never a mix, and no temporary files",
                 file=sys.stderr,
             )
         else:
-            print("carform: interrupted; files already written are complete and kept", file=sys.stderr)
-        return 130
+            print(
+                f"carform: interrupted ({how}); files already written are complete and kept", file=sys.stderr
+            )
+        return processes.exit_status(err)
 
 
 def run_script(script: str | Path, argv: Sequence[str] | None = None) -> int:

@@ -18,10 +18,17 @@ Arrays (T = recorded instants, N = robots), SI units:
 ===============  ==========  ================================================================
 
 Backends may add diagnostics under other names (``extras``); readers ignore what they do not know.
+A written file also holds ``run_id``, a string naming the run it belongs to (the same id is in the
+run's ``metrics.json``; :func:`run_id`), which readers compare before they use the pair.
+
+:meth:`Rollout.load` trusts nothing: a truncated, empty or damaged file, a member of the wrong type
+or shape, is a ``ValueError`` naming the file and what is wrong (:func:`carform_mj.io.read_npz`).
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,6 +42,8 @@ if TYPE_CHECKING:
     from carform_mj.scenario import Scenario
 
 CORE_FIELDS = ("t", "pose", "alpha", "control", "ref", "alpha_ref", "steer_state", "steer_limit")
+RUN_ID = "run_id"
+"""Name of the string member of ``rollout.npz`` (and key of ``metrics.json``) that ties a run's files."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -50,6 +59,8 @@ class Rollout:
     steer_state: np.ndarray
     steer_limit: np.ndarray
     extras: dict[str, np.ndarray] = field(default_factory=dict)
+    run_id: str | None = None
+    """The id of the run this rollout was written by (:func:`run_id`); ``None`` before it is saved."""
 
     def __post_init__(self) -> None:
         t_len, n = self.pose.shape[0], self.pose.shape[1]
@@ -67,7 +78,7 @@ class Rollout:
             got = getattr(self, name).shape
             if got != shape:
                 raise ValueError(f"Rollout.{name}: expected shape {shape}, got {got}")
-        clash = set(self.extras) & set(CORE_FIELDS)
+        clash = set(self.extras) & {*CORE_FIELDS, RUN_ID}
         if clash:
             raise ValueError(f"Rollout.extras: names {sorted(clash)} are reserved for core fields")
 
@@ -92,20 +103,54 @@ class Rollout:
         out.update(sorted(self.extras.items()))
         return out
 
-    def save(self, path: str | os.PathLike[str]) -> Path:
-        """Write ``rollout.npz`` atomically; equal rollouts give bitwise-equal files."""
-        return io.write_npz(path, self.arrays())
+    def save(self, path: str | os.PathLike[str], *, run_id: str | None = None) -> Path:
+        """Write ``rollout.npz`` atomically, with ``run_id`` (default :attr:`run_id`) if there is one;
+        equal rollouts give bitwise-equal files."""
+        run_id = self.run_id if run_id is None else run_id
+        arrays = self.arrays()
+        if run_id is not None:
+            arrays[RUN_ID] = np.array(str(run_id))
+        return io.write_npz(path, arrays)
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> Rollout:
-        """Read a rollout written by :meth:`save`."""
-        with np.load(path, allow_pickle=False) as data:
-            missing = [name for name in CORE_FIELDS if name not in data.files]
-            if missing:
-                raise ValueError(f"{path}: not a carform rollout, missing arrays {missing}")
-            core = {name: data[name] for name in CORE_FIELDS}
-            extras = {name: data[name] for name in data.files if name not in CORE_FIELDS}
-        return cls(**core, extras=extras)
+        """Read a rollout written by :meth:`save`.
+
+        Raises:
+            ValueError: starting with ``path``, for a file that is not a complete carform rollout
+                (truncated, empty, not a zip, an array missing, of the wrong type or shape, a time
+                axis that is not finite and increasing).
+        """
+        data = io.read_npz(path, text=(RUN_ID,))
+        missing = [name for name in CORE_FIELDS if name not in data]
+        if missing:
+            raise ValueError(f"{path}: not a carform rollout, missing arrays {missing}; write it again")
+        core = {}
+        for name in CORE_FIELDS:
+            value = data[name]
+            if value.dtype.kind != "f":
+                raise ValueError(
+                    f"{path}: array {name!r} holds {value.dtype} values, not floats; write it again"
+                )
+            core[name] = value.astype(np.float64, copy=False)
+        t = core["t"]
+        if (
+            t.ndim != 1
+            or t.size == 0
+            or not np.isfinite(t).all()
+            or (t.size > 1 and not (np.diff(t) > 0).all())
+        ):
+            raise ValueError(
+                f"{path}: array 't' must be a non-empty, finite, increasing time axis; write it again"
+            )
+        if core["pose"].ndim != 3:
+            raise ValueError(f"{path}: array 'pose' must be (T, N, 4), got shape {core['pose'].shape}")
+        run = data.pop(RUN_ID, None)
+        extras = {name: value for name, value in data.items() if name not in CORE_FIELDS}
+        try:
+            return cls(**core, extras=extras, run_id=None if run is None else str(run))
+        except ValueError as err:
+            raise ValueError(f"{path}: {err}; write it again") from None
 
 
 class RolloutError(RuntimeError):
@@ -115,6 +160,15 @@ class RolloutError(RuntimeError):
     def __init__(self, message: str, rollout: Rollout | None) -> None:
         super().__init__(message)
         self.rollout = rollout
+
+
+def run_id(rollout: Rollout, **provenance: object) -> str:
+    """The id of a run: 16 hex digits of the SHA-256 of the rollout's arrays and ``provenance``
+    (scenario table, backend, error), so that a rerun of the same scenario gets the same id (its
+    files stay bitwise equal) and any two runs that differ get different ones."""
+    digest = hashlib.sha256(io.npz_bytes(rollout.arrays()))
+    digest.update(json.dumps(io.strict(provenance), sort_keys=True, default=str).encode())
+    return digest.hexdigest()[:16]
 
 
 def reference(scenario: Scenario, t: np.ndarray, alpha: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

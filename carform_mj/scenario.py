@@ -33,6 +33,24 @@ SCENARIO_PATH_ENV = "CARFORM_SCENARIO_PATH"
 """Environment variable: more folders to look up scenario names in (``os.pathsep``-separated)."""
 MAX_RECORDED = 2e8  # robot-samples in one rollout (~6 GB of float64 state)
 MAX_STEPS = 1e10  # integration steps of one rollout
+MAX_EDGES = 1_000_000
+"""Sensing edges of a formation graph above which validation is refused unless forced (``--force``):
+checking Definition 1 costs about :data:`EDGE_SECONDS` and :data:`EDGE_BYTES` per edge, and every
+control step of every robot sums over its edges (a complete graph of 1000 robots has 999,000)."""
+EDGE_SECONDS = 5e-6  # [s] validation time per sensing edge (measured 1.8-5.6 µs)
+EDGE_BYTES = 400  # [B] peak memory per sensing edge while validating (measured ~370 B)
+MAX_RUN_SECONDS = 3600.0
+"""[s] estimated simulation and metrics time of one run above which it is refused unless forced."""
+MAX_RUN_MEMORY_FRACTION = 0.5
+"""Estimated peak memory of one run, as a fraction of the machine's RAM (8 GB where unknown), above
+which it is refused unless forced."""
+# Cost model of :func:`estimate` (measured on one core, docs/outputs.md): the kinematic RK4 per
+# step and robot-or-edge, a MuJoCo step per robot, metrics per robot pair and sample, and the
+# float64 values held per robot and recorded sample (state, inputs, rollout arrays, metrics).
+_KINEMATIC_SECONDS = 1.5e-7
+_PHYSICS_SECONDS = 2.5e-5
+_PAIR_SECONDS = 4e-9
+_SAMPLE_BYTES = {"kinematic": 256, "physics": 640}
 TOP_KEYS = ("name", "description", "duration", "seed", "vehicle", "control", "trajectory", "formation",
             "robots", "sim", "physics", "metrics", "avoidance", "network")  # fmt: skip
 
@@ -277,6 +295,7 @@ def from_table(table: Mapping[str, Any], *, source: Path | None = None) -> Scena
     control = ControlConfig.from_config(table["control"], n)
     if "formation" not in table:
         raise ValueError("formation: missing; add a [formation] table with graph and offsets (or shape)")
+    _check_graph_size(table["formation"], n)
     graph = FormationGraph.from_config(table["formation"], n)
 
     trajectory = None
@@ -338,6 +357,239 @@ def from_table(table: Mapping[str, Any], *, source: Path | None = None) -> Scena
         avoidance=avoidance,
         network=network,
     )
+
+
+def edge_count(formation: Mapping[str, Any], n: int) -> int:
+    """Sensing edges the ``[formation]`` table asks for, counted before anything is built (both
+    directions of an undirected pair)."""
+    if not isinstance(formation, Mapping):
+        return 0
+    if isinstance(formation.get("edges"), list):
+        pairs = len(formation["edges"])
+    else:
+        name = formation.get("graph", "complete")
+        pairs = {"complete": n * (n - 1) // 2, "ring": n if n >= 3 else n - 1}.get(name, n - 1)
+    return pairs if formation.get("directed") is True else 2 * pairs
+
+
+def _check_graph_size(formation: Any, n: int) -> None:
+    edges = edge_count(formation, n)
+    if edges <= MAX_EDGES or cfg.forced():
+        return
+    what = (
+        f"a {formation.get('graph', 'complete')} graph of {n} robots"
+        if "edges" not in formation
+        else (f"{len(formation['edges'])} listed pairs")
+    )
+    raise cfg.key_error(
+        "formation",
+        "edges" if "edges" in formation else "graph",
+        f"{what} has {edges:,} sensing edges (limit {MAX_EDGES:,}): checking it takes about "
+        f"{edges * EDGE_SECONDS:.0f} s and {_size(edges * EDGE_BYTES)}, and every control step sums over "
+        "them; use a sparser graph (ring, path, star, or an edges list), or pass --force",
+    )
+
+
+def _size(nbytes: float) -> str:
+    for unit, scale in (("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if nbytes >= scale:
+            return f"{nbytes / scale:.1f} {unit}"
+    return f"{nbytes:.0f} B"
+
+
+def _time(seconds: float) -> str:
+    if seconds >= 3600:
+        return f"{seconds / 3600:.1f} h"
+    if seconds >= 60:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds:.1f} s"
+
+
+def machine_memory() -> float:
+    """[B] the machine's physical memory (8 GB where the platform does not say)."""
+    try:
+        return float(os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError, AttributeError):
+        return 8e9
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """What one run of a scenario is expected to cost: peak memory [B] and time [s] (simulation and
+    metrics), from the cost model of :func:`estimate`."""
+
+    memory: float
+    seconds: float
+    what: str
+
+    def refusal(self) -> str | None:
+        """The message refusing this run (above :data:`MAX_RUN_SECONDS` or the memory limit), or ``None``."""
+        limit = MAX_RUN_MEMORY_FRACTION * machine_memory()
+        if self.memory <= limit and self.seconds <= MAX_RUN_SECONDS:
+            return None
+        return (
+            f"duration: {self.what} needs about {_size(self.memory)} of memory and {_time(self.seconds)} "
+            f"(limits {_size(limit)}, {_time(MAX_RUN_SECONDS)}); shorten it, raise sim.record_dt or use "
+            "fewer robots"
+        )
+
+
+def estimate(scenario: Scenario, backend: str = "kinematic") -> Estimate:
+    """The expected peak memory and time of one run of ``scenario`` on ``backend``.
+
+    Simulation: RK4 steps × (robots + edges) (kinematic) or MuJoCo steps × robots (physics);
+    metrics: recorded samples × robot pairs (the smallest pair distances); memory: recorded samples ×
+    robots × the values held per robot and sample.
+    """
+    n, samples = scenario.num_robots, round(scenario.duration / scenario.sim.record_dt) + 1
+    if backend == "physics":
+        sim = scenario.duration / scenario.physics.timestep * n * _PHYSICS_SECONDS
+    else:
+        sim = scenario.duration / scenario.sim.dt * (n + scenario.graph.num_edges) * _KINEMATIC_SECONDS
+    seconds = sim + 2 * samples * n * (n - 1) / 2 * _PAIR_SECONDS
+    memory = samples * n * _SAMPLE_BYTES.get(backend, 640)
+    what = f"{scenario.duration:g} s of {n} robots ({samples:,} samples, {backend})"
+    return Estimate(memory=memory, seconds=seconds, what=what)
+
+
+RK4_LIMIT = 2.785
+"""|h·λ| at which RK4 stops being stable on the negative real axis (the closed loop's α modes)."""
+
+
+def _rk4_gain(z: np.ndarray) -> np.ndarray:
+    """|R(z)| of RK4, R(z) = 1 + z + z²/2 + z³/6 + z⁴/24: a mode ż = λz grows per step by this."""
+    return np.abs(1 + z + z**2 / 2 + z**3 / 6 + z**4 / 24)
+
+
+def rk4_bound(scenario: Scenario) -> str | None:
+    """Whether the kinematic backend's fixed RK4 step is stable for the scenario's gains.
+
+    Linearized, the α errors obey ``ė = −k M e`` with M the graph Laplacian L (formation) or
+    L + E_leader (marching), and the anti-windup state decays at ``ks``; RK4 with step ``sim.dt``
+    is stable if ``|R(−k·λ·dt)| ≤ 1`` for every eigenvalue λ of M (and for ``ks``): for real λ,
+    ``k·λ_max·dt ≤`` :data:`RK4_LIMIT`.
+
+    Returns:
+        A message naming the bound and how to meet it, or ``None`` when the step is stable.
+    """
+    graph, c, dt = scenario.graph, scenario.control, scenario.sim.dt
+    marching = c.mode == "marching"
+    degree = np.diff(graph.indptr).astype(np.float64)
+    if marching:
+        degree[c.leader] += 1.0
+    # Gershgorin: every eigenvalue lies in a disc centred at d_i of radius d_i (L), so k·dt·max d_i ≤ 1
+    # puts every −k·λ·dt in the disc |z + 1| ≤ 1, inside RK4's region: stable without an eigensolve.
+    steer = float(_rk4_gain(np.array(-c.ks * dt))) > 1 + 1e-12
+    if c.k * dt * degree.max(initial=0.0) <= 1.0 and not steer:
+        return None
+    if steer:
+        return (
+            f"control.ks: ks·dt = {c.ks:g}·{dt:g} = {c.ks * dt:.3g} exceeds RK4's stability limit "
+            f"{RK4_LIMIT} (sim.dt = {dt:g} s); lower control.ks below {RK4_LIMIT / dt:.3g} or sim.dt below "
+            f"{RK4_LIMIT / max(c.ks, 1e-300):.3g} s"
+        )
+    lam = _spectrum(graph.leader_matrix(c.leader) if marching else graph.laplacian(), graph.directed)
+    if lam.size == 0 or float(_rk4_gain(-c.k * dt * lam).max()) <= 1 + 1e-12:
+        return None
+    top = float(np.abs(lam).max())
+    of = "L + E_leader" if marching else "L"
+    return (
+        f"control.k: k·λ_max·dt = {c.k:g}·{top:.4g}·{dt:g} = {c.k * top * dt:.3g} exceeds RK4's stability "
+        f"limit {RK4_LIMIT} (λ_max of {of} of the formation graph, sim.dt = {dt:g} s): the kinematic run "
+        f"would diverge; lower control.k below {RK4_LIMIT / (top * dt):.3g} or sim.dt below "
+        f"{RK4_LIMIT / (c.k * top):.3g} s"
+    )
+
+
+def _spectrum(matrix: np.ndarray, directed: bool) -> np.ndarray:
+    """The eigenvalues of ``matrix`` that decide RK4's stability: all of them up to 600 robots, else
+    the few of largest magnitude (ARPACK)."""
+    if matrix.shape[0] <= 600:
+        return np.linalg.eigvals(matrix) if directed else np.linalg.eigvalsh(matrix)
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.linalg import eigs, eigsh
+
+    sparse = csr_matrix(matrix)
+    if directed:
+        return eigs(sparse, k=4, which="LM", return_eigenvectors=False)
+    return eigsh(sparse, k=2, which="LA", return_eigenvectors=False)
+
+
+def input_warnings(scenario: Scenario, backend: str | None = None) -> list[str]:
+    """One-line warnings about inputs the scenario takes but that are probably not what was meant.
+
+    * ``e < 0``: the control point behind the front wheel (the paper's linearization takes
+      ``e > 0``; at ``e = −l3`` it sits on the rear axle, which cannot move sideways);
+    * a trajectory whose speed exceeds a robot's ``max_speed``, or that turns tighter than a robot
+      can at its steering limit (in physics also the cars' wheel-speed limit and mechanical stop);
+    * an ``omega`` so fast that m(t) turns by more than half a radian per integration step.
+
+    Args:
+        backend: ``"physics"`` adds the MuJoCo cars' own limits; ``None`` or ``"kinematic"``: the
+            scenario's keys only.
+    """
+    out = []
+    robots = scenario.table.get("robots", [])
+    for i, v in enumerate(scenario.vehicles):
+        if v.e < 0:
+            where = (
+                f"robots[{i + 1}].e" if isinstance(robots[i], Mapping) and "e" in robots[i] else "vehicle.e"
+            )
+            at_axle = (
+                " (at e = -l3 it sits on the rear axle, which cannot move sideways)"
+                if v.e <= -0.5 * v.l3
+                else ""
+            )
+            message = (
+                f"{where}: {v.e:g} m puts α behind the front wheel{at_axle}; the paper's linearization "
+                "takes e > 0"
+            )
+            if message not in out:
+                out.append(message)
+    tr = scenario.trajectory
+    if tr is None:
+        return out
+    physics = backend == "physics"
+    step = scenario.physics.control_dt if physics else scenario.sim.dt
+    omega = getattr(tr, "omega", None)
+    if isinstance(omega, float) and abs(omega) * step > 0.5:
+        key = "physics.control_dt" if physics else "sim.dt"
+        out.append(
+            f"trajectory.omega: {omega:g} rad/s turns m(t) by {abs(omega) * step:.3g} rad per {key} "
+            f"= {step:g} s step, so the law sees it aliased; lower omega or {key}"
+        )
+    t = np.linspace(0.0, scenario.duration, 4097)
+    _, vel = tr.sample(t)
+    speed = np.hypot(vel[:, 0], vel[:, 1])
+    top = float(speed.max())
+    limits = [
+        (v.effective_max_speed if physics and v.max_speed is None else v.max_speed, i)
+        for i, v in enumerate(scenario.vehicles)
+    ]
+    known = [(s, i) for s, i in limits if s is not None]
+    if known and math.isfinite(top):
+        slowest, i = min(known)
+        if top > slowest * (1 + 1e-9):
+            out.append(
+                f"trajectory: m(t) moves at up to {top:.3g} m/s but robot {i + 1} reaches at most "
+                f"{slowest:.3g} m/s (max_speed); the formation cannot keep up"
+            )
+    acc = np.gradient(vel, t, axis=0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        curvature = np.abs(vel[:, 0] * acc[:, 1] - vel[:, 1] * acc[:, 0]) / speed**3
+    kappa = float(np.nanmax(np.where(speed > 1e-9, curvature, 0.0)))
+    for i, v in enumerate(scenario.vehicles):
+        limit = v.physical_steer_limit if physics else v.steer_limit
+        if limit is None or not kappa > 0:
+            continue
+        radius = math.hypot(v.l3 / math.sin(limit), v.e)  # α's smallest turning radius
+        if 1.0 / kappa < radius * (1 - 1e-6):
+            out.append(
+                f"trajectory: m(t) turns on a radius down to {1 / kappa:.3g} m, tighter than robot "
+                f"{i + 1} can (about {radius:.3g} m at steer_limit = {limit:g} rad)"
+            )
+            break
+    return out
 
 
 def available() -> list[str]:
@@ -405,23 +657,36 @@ def load(ref: str | Path) -> Scenario:
     return from_table(table, source=path)
 
 
+def _raised(err: BaseException) -> str:
+    if isinstance(err, SystemExit):
+        return f"it called sys.exit({err.code!r}); a scenario script must return its table, not exit"
+    return f"{type(err).__name__}: {err}"
+
+
 def _table_from_script(path: Path) -> dict[str, Any]:
     spec = importlib.util.spec_from_file_location(f"carform_scenario_{path.stem}", path)
     if spec is None or spec.loader is None:
         raise ValueError(f"{path.name}: cannot import")
     module = importlib.util.module_from_spec(spec)
+    # The user's script is input: whatever it raises -- sys.exit() and any other BaseException
+    # included, which would otherwise end the command with its status as if it had succeeded --
+    # is reported in one line (the chain kept). Only an interrupt stays an interrupt.
     try:
         spec.loader.exec_module(module)
-    except Exception as err:  # the user's script is input: report it in one line, keep the chain
-        raise ValueError(f"{path.name}: importing the script failed: {type(err).__name__}: {err}") from err
+    except KeyboardInterrupt:
+        raise
+    except BaseException as err:
+        raise ValueError(f"{path.name}: importing the script failed: {_raised(err)}") from err
     if not callable(getattr(module, "scenario", None)):
         raise ValueError(
             f"{path.name}: a scenario script must define scenario() returning the scenario table"
         )
     try:
         table = module.scenario()
-    except Exception as err:
-        raise ValueError(f"{path.name}: scenario() failed: {type(err).__name__}: {err}") from err
+    except KeyboardInterrupt:
+        raise
+    except BaseException as err:
+        raise ValueError(f"{path.name}: scenario() failed: {_raised(err)}") from err
     if not isinstance(table, Mapping):
         raise ValueError(f"{path.name}: scenario() must return a dict, got {type(table).__name__}")
     return dict(table)

@@ -37,6 +37,15 @@ MECHANICAL_STEER_LIMIT = {"tricycle": math.pi / 3, "ackermann": 0.55}
 (models/README.md gives the reasons): the tricycle's fork turns ±60°, the car's virtual wheel
 ±0.55 rad (inner road wheel 41.5°, outer 25.1° at the default geometry)."""
 
+MIN_LENGTH = 1e-3
+"""[m] the shortest ``l1``, ``l3``, ``wheel_radius`` and ``|e|`` a vehicle takes: below a millimetre the
+decoupling matrix (det A = e·l3, eq. 10) and the wheel rates (l3·v/r) reach absurd magnitudes (e = 1e-300
+asks for u ~ 1e302 rad/s)."""
+MIN_STEER_LIMIT = 0.01
+"""[rad] the smallest ``steer_limit`` (0.57°): below it a 3 m car turns on a radius of more than 300 m
+and the anti-windup state of eq. (19) is saturated all the time."""
+_LENGTHS = ("l1", "l3", "wheel_radius", "e")
+
 KEYS = ("model", "l1", "l3", "e", "wheel_radius", "steer_limit", "max_speed", "max_steer_rate",
         "max_wheel_torque", "drive", "max_lateral_accel")  # fmt: skip
 _OPTIONAL = ("steer_limit", "max_speed", "max_steer_rate", "max_lateral_accel")  # None: no limit
@@ -105,6 +114,7 @@ class Vehicle:
         if self.steer_limit is not None and not self.steer_limit < math.pi / 2:
             message = f"must be below π/2 (a wheel turned 90° cannot roll), got {self.steer_limit!r}"
             raise _error("steer_limit", message)
+        _check_scale(vars(self), "Vehicle")
 
     @property
     def drive_axle(self) -> str:
@@ -160,7 +170,29 @@ class Vehicle:
                 "steer_limit",
                 f"must be below π/2 (a wheel turned 90° cannot roll), got {v['steer_limit']}",
             )
+        _check_scale(v, where)
         return cls(**v)
+
+
+def _check_scale(values: Mapping[str, Any], where: str) -> None:
+    """Lengths of at least :data:`MIN_LENGTH` and a steering range of at least :data:`MIN_STEER_LIMIT`."""
+    for name in _LENGTHS:
+        value = values[name]
+        if isinstance(value, int | float) and 0 < abs(value) < MIN_LENGTH:
+            raise cfg.key_error(
+                where,
+                name,
+                f"{value:g} m is below {MIN_LENGTH * 1e3:g} mm, where the law's "
+                "rates grow without bound; give it in metres (a car is metres long)",
+            )
+    limit = values["steer_limit"]
+    if isinstance(limit, int | float) and 0 < limit < MIN_STEER_LIMIT:
+        raise cfg.key_error(
+            where,
+            "steer_limit",
+            f"{limit:g} rad is below the minimum {MIN_STEER_LIMIT} rad "
+            "(0.57°), at which the car can hardly turn; raise it, or remove it for no limit",
+        )
 
 
 def _error(name: str, message: str) -> ValueError:

@@ -18,9 +18,11 @@ The step loop uses a :class:`WorldIndex`, built once from the compiled model, an
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
-from collections.abc import Sequence
+import warnings
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, fields
 from functools import cached_property
 from pathlib import Path
@@ -320,6 +322,28 @@ def build_spec(scenario: Scenario) -> mujoco.MjSpec:
             if geom.name.startswith(f"car{i}/") and geom.name.endswith("_contact"):
                 geom.friction[0] = scenario.physics.friction
     return spec
+
+
+class MujocoWarning(UserWarning):
+    """A warning MuJoCo raised outside a simulation (a render's full geom buffer, ...)."""
+
+
+@contextlib.contextmanager
+def mujoco_warnings() -> Iterator[None]:
+    """MuJoCo's warnings as one-line Python :class:`MujocoWarning` s for the block.
+
+    MuJoCo's own handler prints each warning over several lines and appends it to
+    ``MUJOCO_LOG.TXT`` in the working directory; this one writes no file, and Python shows each
+    distinct warning once (the CLI as one ``carform: warning:`` line).
+    """
+    previous = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(
+        lambda message: warnings.warn(f"MuJoCo: {' '.join(message.split())}", MujocoWarning, stacklevel=2)
+    )
+    try:
+        yield
+    finally:
+        mujoco.set_mju_user_warning(previous)
 
 
 @dataclass

@@ -400,8 +400,9 @@ def test_rerun_with_deleted_parts_computes_only_those(clean, tmp_path):
     assert first.computed == 6
     again = sweep.run(small(), out_dir=tmp_path, workers=0, plots=False)
     assert (again.computed, again.skipped) == (0, 6)
-    for part in ("part-00000001.jsonl", "part-00000004.jsonl"):
-        (tmp_path / "parts" / part).unlink()
+    for start in (1, 4):  # parts are named after their first rollout and a hash of their indices
+        (part,) = (tmp_path / "parts").glob(f"part-{start:08d}-*.jsonl")
+        part.unlink()
     resumed = sweep.run(small(), out_dir=tmp_path, workers=0, plots=False)
     assert (resumed.computed, resumed.skipped) == (2, 4)
     assert strip(resumed.rows) == strip(clean.rows)
@@ -420,10 +421,7 @@ def test_interrupted_sweep_resumes_without_recomputing(clean, tmp_path, monkeypa
     monkeypatch.setattr(sweep.execute, "run_chunk", flaky)
     with pytest.raises(KeyboardInterrupt):
         sweep.run(small(), out_dir=tmp_path, workers=0, chunk_size=2, plots=False)
-    assert sorted(p.name for p in (tmp_path / "parts").iterdir()) == [
-        "part-00000000.jsonl",
-        "part-00000002.jsonl",
-    ]
+    assert sorted(p.name[:13] for p in (tmp_path / "parts").iterdir()) == ["part-00000000", "part-00000002"]
     assert json.loads((tmp_path / "sweep.json").read_text())["status"] == "running"
 
     calls.clear()
@@ -452,7 +450,7 @@ def test_a_failed_chunk_keeps_the_finished_ones(tmp_path, monkeypatch):
     monkeypatch.setattr(sweep.execute, "run_chunk", failing)
     with pytest.raises(RuntimeError, match="boom"):
         sweep.run(small(), out_dir=tmp_path, workers=0, chunk_size=2, plots=False)
-    assert [p.name for p in sorted((tmp_path / "parts").iterdir())] == ["part-00000000.jsonl"]
+    assert [p.name[:14] for p in sorted((tmp_path / "parts").iterdir())] == ["part-00000000-"]
 
 
 def test_another_spec_in_the_same_out_dir_is_refused(clean, tmp_path):

@@ -17,6 +17,12 @@ Decentralization is kept inside the kernel: robot i's inputs are computed from i
 
 Batches: the state has shape ``(B, N, 4)``; every per-robot parameter is ``(B, N)``, so B
 simulations of one graph (e.g. a gain sweep) run in one call and bit-for-bit equal B single runs.
+
+Divergence is detected the way the physics backend detects it: after every segment the recorded
+states and inputs are checked for non-finite values. An entry that diverged keeps its record up to
+the last finite sample (:attr:`KinematicResult.valid`), and the run stops once every entry has;
+:func:`simulate` raises a :class:`DivergenceError` carrying that record, :func:`simulate_batch`
+returns one in the entry's place.
 """
 
 from __future__ import annotations
@@ -31,7 +37,7 @@ from carform_mj import kernels
 from carform_mj.backends import batch_key
 from carform_mj.control import Controller, sat
 from carform_mj.network import Channel, NetworkConfig, is_ideal
-from carform_mj.rollout import Rollout, make_rollout
+from carform_mj.rollout import Rollout, RolloutError, make_rollout
 from carform_mj.scenario import Scenario
 from carform_mj.trajectory import Trajectory
 
@@ -41,14 +47,30 @@ DEFAULT_RECORD_DT = 1e-2  # [s]
 SEGMENT_STEPS = 2000  # trajectory samples are tabulated per segment to bound memory for batches
 
 
+class DivergenceError(RolloutError):
+    """The kinematic closed loop produced a non-finite state or input; ``rollout`` holds the samples
+    recorded before (at least the first)."""
+
+
 @dataclass(frozen=True, eq=False)
 class KinematicResult:
     """Recorded ideal closed loop: ``t`` (T,), ``state`` (B, T, N, 4) with the anti-windup steering
-    state in the last column, ``control`` (B, T, N, 2) applied (v, u)."""
+    state in the last column, ``control`` (B, T, N, 2) applied (v, u). ``valid`` (B,): how many
+    leading samples of each entry are finite (T unless it diverged; NaN after them), ``robot`` (B,):
+    the 0-based robot whose state or input was first non-finite (−1 if none)."""
 
     t: np.ndarray
     state: np.ndarray
     control: np.ndarray
+    valid: np.ndarray | None = None
+    robot: np.ndarray | None = None
+
+    @property
+    def diverged(self) -> np.ndarray:
+        """(B,) bool: the entries whose state or inputs became non-finite."""
+        if self.valid is None:
+            return np.zeros(self.state.shape[0], dtype=bool)
+        return self.valid < len(self.t)
 
 
 def integrate(
@@ -147,6 +169,8 @@ def integrate(
 
     step = 0
     table_start, table_steps = 0, -1  # the m(t), ṁ(t) tables cover steps [start, start + steps)
+    valid = np.full(nb, n_rec + 1, dtype=np.int64)
+    robot = np.full(nb, -1, dtype=np.int64)
     while True:
         nsteps = min(SEGMENT_STEPS, total - step)
         if channel is not None:
@@ -169,13 +193,44 @@ def integrate(
         md_tab = np.ascontiguousarray(md_all[:, first : first + 2 * nsteps + 1])
         segment(state, step, nsteps, dt, every, m_tab, md_tab, p, indptr, nbr, off, *flags, net, ext, noise,
                 out_state, out_vu)  # fmt: skip
+        lo = -(-step // every)  # the rows this segment recorded
+        hi = -(-(step + nsteps) // every) if nsteps else lo + 1
+        _check_finite(out_state, out_vu, state, lo, hi, valid, robot)
         step += nsteps
         if progress is not None:
             progress(step * dt)
         if nsteps == 0:
             break
+        if (valid <= n_rec).all():  # every entry diverged: nothing left worth integrating
+            break
+    for b in np.flatnonzero(valid <= n_rec):  # past a divergence the record is undefined
+        out_state[b, valid[b] :] = np.nan
+        out_vu[b, valid[b] :] = np.nan
     t = np.arange(n_rec + 1) * record_dt
-    return KinematicResult(t=t, state=out_state, control=out_vu)
+    return KinematicResult(t=t, state=out_state, control=out_vu, valid=valid, robot=robot)
+
+
+def _check_finite(
+    out_state: np.ndarray,
+    out_vu: np.ndarray,
+    state: np.ndarray,
+    lo: int,
+    hi: int,
+    valid: np.ndarray,
+    robot: np.ndarray,
+) -> None:
+    """Mark, in ``valid`` and ``robot`` (−1: not yet diverged), the entries whose rows ``lo:hi`` or
+    current state are not finite."""
+    rows = np.isfinite(out_state[:, lo:hi]).all(axis=-1) & np.isfinite(out_vu[:, lo:hi]).all(axis=-1)
+    now = np.isfinite(state).all(axis=-1)  # (B, N): the state after the segment, recorded next
+    for b in np.flatnonzero((robot < 0) & ~(rows.all(axis=(1, 2)) & now.all(axis=1))):
+        bad = np.flatnonzero(~rows[b].all(axis=1))
+        if bad.size:
+            valid[b] = lo + bad[0]
+            robot[b] = int(np.flatnonzero(~rows[b, bad[0]])[0])
+        else:
+            valid[b] = hi
+            robot[b] = int(np.flatnonzero(~now[b])[0])
 
 
 def simulate(scenario: Scenario, *, progress: Callable[[float], None] | None = None) -> Rollout:
@@ -184,11 +239,19 @@ def simulate(scenario: Scenario, *, progress: Callable[[float], None] | None = N
     Args:
         scenario: the scenario.
         progress: called with the simulated time reached after each segment [s].
+
+    Raises:
+        DivergenceError: the state or an input became non-finite, with the samples recorded before.
     """
-    return _simulate([scenario], progress=progress, parallel=False)[0]
+    out = _simulate([scenario], progress=progress, parallel=False)[0]
+    if isinstance(out, DivergenceError):
+        raise out
+    return out
 
 
-def simulate_batch(scenarios: Sequence[Scenario], *, nthread: int | None = None) -> list[Rollout]:
+def simulate_batch(
+    scenarios: Sequence[Scenario], *, nthread: int | None = None
+) -> list[Rollout | DivergenceError]:
     """Roll many scenarios out in ONE batched kernel call; each equals :func:`simulate` bit for bit.
 
     Args:
@@ -197,6 +260,10 @@ def simulate_batch(scenarios: Sequence[Scenario], *, nthread: int | None = None)
             may differ.
         nthread: numba threads for the batch entries (``None``: numba's current setting; the
             result does not depend on it).
+
+    Returns:
+        One entry per scenario: its rollout, or the :class:`DivergenceError` that stopped it (with
+        the samples recorded before); the others run on.
 
     Raises:
         ValueError: for scenarios that cannot share a batch.
@@ -221,8 +288,9 @@ def simulate_batch(scenarios: Sequence[Scenario], *, nthread: int | None = None)
         numba.set_num_threads(previous)
 
 
-def _simulate(scenarios: list[Scenario], *, progress: Callable[[float], None] | None,
-              parallel: bool) -> list[Rollout]:  # fmt: skip
+def _simulate(
+    scenarios: list[Scenario], *, progress: Callable[[float], None] | None, parallel: bool
+) -> list[Rollout | DivergenceError]:
     ref = scenarios[0]
     trajectories = None if ref.trajectory is None else [sc.trajectory for sc in scenarios]
     controllers = [sc.controller() for sc in scenarios]
@@ -230,10 +298,22 @@ def _simulate(scenarios: list[Scenario], *, progress: Callable[[float], None] | 
                        dt=ref.sim.dt, record_dt=ref.sim.record_dt, progress=progress, parallel=parallel,
                        network=[sc.network for sc in scenarios],
                        seed=[sc.seed for sc in scenarios])  # fmt: skip
-    out = []
+    out: list[Rollout | DivergenceError] = []
     for b, sc in enumerate(scenarios):
-        state = result.state[b]
+        keep = max(1, int(result.valid[b]))  # the first sample is the initial state: always kept
+        state = result.state[b, :keep]
         pose = state.copy()
         pose[..., 3] = sat(state[..., 3], sc.vehicle_array("steer_limit"))
-        out.append(make_rollout(sc, result.t, pose, state[..., 3].copy(), result.control[b]))
+        rollout = make_rollout(sc, result.t[:keep], pose, state[..., 3].copy(), result.control[b, :keep])
+        if result.diverged[b]:
+            at = result.t[min(int(result.valid[b]), len(result.t) - 1)]
+            message = (
+                f"kinematic: the state or inputs of robot {int(result.robot[b]) + 1} became non-finite "
+                f"(the closed loop diverged) by t = {at:.3f} s; the record up to "
+                f"t = {result.t[keep - 1]:.3f} s is kept (lower control.k, shorten sim.dt, or set "
+                "vehicle limits)"
+            )
+            out.append(DivergenceError(message, rollout))
+        else:
+            out.append(rollout)
     return out

@@ -265,14 +265,17 @@ class RolloutRenderer(RolloutScene):
 
     def render(self, t: float) -> np.ndarray:
         """The frame at simulated time ``t``: ``(height, width, 3)`` uint8 RGB."""
+        from carform_mj import world  # mujoco is imported by now (the GL backend is chosen)
+
         state = self.pose(t)
         cam = self._camera(state, t)
-        self.renderer.update_scene(self.data, cam)
-        if self._plan is not None:
-            geoms = self._geoms.begin(self.renderer.scene)
-            draw_overlays(geoms, self._plan, t, state)
-            geoms.end()
-        frame = self.renderer.render()
+        with world.mujoco_warnings():  # one line each, and no MUJOCO_LOG.TXT in the working folder
+            self.renderer.update_scene(self.data, cam)
+            if self._plan is not None:
+                geoms = self._geoms.begin(self.renderer.scene)
+                draw_overlays(geoms, self._plan, t, state)
+                geoms.end()
+            frame = self.renderer.render()
         if self._text is not None:
             err = np.linalg.norm(state["alpha"] - state["alpha_ref"], axis=-1)
             error = float(err.mean()) if np.isfinite(err).all() else math.nan
@@ -607,18 +610,48 @@ def load_run(run_dir: str | os.PathLike[str]) -> tuple[Scenario, Rollout]:
     ``scenario_table`` of ``metrics.json``), for re-rendering it.
 
     Raises:
-        ValueError: if the folder does not hold a run.
+        ValueError: if the folder does not hold a run, a file is damaged (naming it and what is
+            wrong), or ``rollout.npz`` and ``metrics.json`` belong to different runs (their
+            ``run_id`` differs).
     """
     import json
 
+    from carform_mj import config
     from carform_mj import scenario as scenario_mod
+    from carform_mj.rollout import RUN_ID
 
     run_dir = Path(run_dir)
     missing = [f for f in ("rollout.npz", "metrics.json") if not (run_dir / f).is_file()]
     if missing:
         raise ValueError(f"{run_dir}: not a carform run folder (no {' or '.join(missing)})")
+    path = run_dir / "metrics.json"
     try:
-        table = json.loads((run_dir / "metrics.json").read_text(encoding="utf-8"))["scenario_table"]
-    except (json.JSONDecodeError, KeyError, TypeError, UnicodeDecodeError) as err:
-        raise ValueError(f"{run_dir / 'metrics.json'}: no readable scenario_table ({err})") from None
-    return scenario_mod.from_table(table), Rollout.load(run_dir / "rollout.npz")
+        summary = json.loads(path.read_bytes().decode("utf-8"))
+        table = summary["scenario_table"]
+    except (OSError, ValueError, KeyError, TypeError, RecursionError) as err:
+        raise ValueError(
+            f"{path}: no readable scenario_table ({type(err).__name__}: {err}); run it again"
+        ) from None
+    if not isinstance(table, dict):
+        raise ValueError(f"{path}: scenario_table is not a table; run it again")
+    rollout = Rollout.load(run_dir / "rollout.npz")
+    recorded = summary.get(RUN_ID) if isinstance(summary, dict) else None
+    if recorded != rollout.run_id:
+        raise ValueError(
+            f"{run_dir}: rollout.npz (run_id {rollout.run_id}) and metrics.json (run_id {recorded}) were "
+            "written by different runs (an interrupted or mixed copy); run the scenario again into this "
+            "folder"
+        )
+    try:
+        with config.forcing():  # it ran: the up-front size limits do not apply to its record
+            sc = scenario_mod.from_table(table)
+    except ValueError as err:
+        raise ValueError(
+            f"{path}: its scenario_table is not a valid scenario ({err}); run it again"
+        ) from None
+    if sc.num_robots != rollout.num_robots:
+        raise ValueError(
+            f"{run_dir}: metrics.json describes {sc.num_robots} robots, rollout.npz holds "
+            f"{rollout.num_robots}; run the scenario again into this folder"
+        )
+    return sc, rollout

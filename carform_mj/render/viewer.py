@@ -55,7 +55,9 @@ def view(
     plan = OverlayPlan.make(rr.track, rr.ghost_track, scenario.graph, float(rr.index.wheel_radius[0]), 720)
     overlay = OverlayGeoms()
     t0, t1 = rr.t_start, rr.t_end
-    with mujoco.viewer.launch_passive(rr.model, rr.data) as handle:
+    from carform_mj import world
+
+    with world.mujoco_warnings(), mujoco.viewer.launch_passive(rr.model, rr.data) as handle:
         handle.cam.lookat[:] = (*np.nanmean(rollout.alpha[0], axis=0), 0.0)
         handle.cam.distance = 120.0
         handle.cam.elevation = -60.0

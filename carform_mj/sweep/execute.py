@@ -11,8 +11,10 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import csv
+import hashlib
 import io as _stdio
 import json
+import math
 import multiprocessing
 import os
 import time
@@ -23,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from carform_mj import backends, io, metrics, runner
+from carform_mj import backends, config, io, metrics, processes, runner
 from carform_mj import scenario as scn
 from carform_mj.backends.kinematic import simulate_batch as simulate_batch  # the sweep's name since 0.1
 from carform_mj.rollout import Rollout, RolloutError
@@ -31,6 +33,10 @@ from carform_mj.sweep.figures import write_figures
 from carform_mj.sweep.plan import RolloutItem, plan_chunks
 from carform_mj.sweep.spec import Recipe, SweepSpec, load_spec
 
+MAX_UNFORCED_ROLLOUTS = 100_000
+"""Rollouts one sweep run takes without ``--force``: each is validated before any work starts
+(about :data:`VALIDATE_SECONDS`), so a typo in a count should not mean hours of silent validation."""
+VALIDATE_SECONDS = 2e-3  # [s] validating one rollout's scenario (measured 1.6 ms, Sim 2)
 PARTS = "parts"
 MANIFEST = "sweep.json"
 RESULT_COLUMNS = ("converged", "convergence_time", "final_error_max", "rms_error_max", "saturated_fraction",
@@ -139,21 +145,37 @@ class InlineExecutor(cf.Executor):
         return future
 
 
-def _one_thread_per_worker() -> None:
-    """Pool initializer: the pool already spreads chunks over the cores, so numba's own thread pool
-    (the batched kinematic kernel) would only oversubscribe them. Results do not depend on it."""
+def start_worker(group: Any = None, parent: int = 0) -> None:
+    """Pool initializer: join the sweep's worker group (:func:`carform_mj.processes.join_worker_group`:
+    die with the parent, no terminal interrupts), and one numba thread, as the pool already spreads
+    chunks over the cores (numba's own pool would only oversubscribe them; results do not depend on it)."""
+    if group is not None:
+        processes.join_worker_group(group, parent)
     import numba
 
     numba.set_num_threads(1)
 
 
 def process_executor(workers: int) -> cf.ProcessPoolExecutor:
-    """A spawn-context process pool (safe with numba, MuJoCo and threads in the parent)."""
-    return cf.ProcessPoolExecutor(
-        max_workers=workers,
-        mp_context=multiprocessing.get_context("spawn"),
-        initializer=_one_thread_per_worker,
+    """A spawn-context process pool (safe with numba, MuJoCo and threads in the parent) whose workers
+    form one process group that dies with this process; :func:`stop_workers` kills them at once.
+    ``executor.worker_group`` holds the group id (0 until the first worker started)."""
+    context = multiprocessing.get_context("spawn")
+    group = context.Value("q", 0)
+    executor = cf.ProcessPoolExecutor(
+        max_workers=workers, mp_context=context, initializer=start_worker, initargs=(group, os.getpid())
     )
+    executor.worker_group = group  # type: ignore[attr-defined]
+    return executor
+
+
+def stop_workers(executor: cf.Executor) -> None:
+    """Kill a :func:`process_executor`'s workers now (an interrupt: the chunks in flight are lost,
+    the parts of finished ones are on disk) and shut the pool down without waiting."""
+    group = getattr(executor, "worker_group", None)
+    pids = list(getattr(executor, "_processes", None) or {})  # a worker that has not joined the group yet
+    processes.kill_group(group, pids)
+    executor.shutdown(wait=False, cancel_futures=True)
 
 
 def dask_executor(address: str) -> tuple[cf.Executor, Any]:
@@ -210,25 +232,128 @@ def columns(spec: SweepSpec) -> list[str]:
     return ["index", "point", "repeat", "seed", *(a.key for a in spec.axes), *RESULT_COLUMNS]
 
 
-def read_parts(out_dir: str | os.PathLike[str]) -> dict[int, dict[str, Any]]:
-    """Rows of every part file in ``OUT/parts/`` by rollout index."""
+_INT_COLUMNS = ("index", "point", "repeat", "seed")
+_BOOL_COLUMNS = ("converged", "collision", "completed")
+_TEXT_COLUMNS = ("error",)
+SPEC_TAG = "sweep"
+"""Key of every part-file row holding the first 16 hex digits of the spec hash (checked on reading)."""
+
+
+def check_row(
+    row: Any, axis_keys: Sequence[str] | None = None, spec_hash: str | None = None
+) -> dict[str, Any]:
+    """Validate one part-file row against the row schema (docs/sweeps.md) and return it.
+
+    ``index``, ``point``, ``repeat``, ``seed``: integers ≥ 0; ``converged``, ``collision``,
+    ``completed``: booleans (``collision`` may be null); ``error``: text or null; every other
+    result column a number or null (a non-finite number, from files written before 0.3, reads as
+    null); axis columns a number, a boolean or text. ``axis_keys`` (the spec's) makes the column
+    set exact; ``spec_hash`` must match the row's ``sweep`` tag where it has one.
+
+    Raises:
+        ValueError: naming the column and what is wrong (the caller adds the file and line).
+    """
+    if not isinstance(row, dict):
+        raise ValueError(f"expected a JSON object (one result row), got {type(row).__name__}")
+    fixed = (*_INT_COLUMNS, *RESULT_COLUMNS)
+    missing = [c for c in fixed if c not in row]
+    if axis_keys is not None:
+        missing += [k for k in axis_keys if k not in row]
+    if missing:
+        raise ValueError(f"columns {missing[:4]} are missing")
+    extra = [k for k in row if k not in fixed and k != SPEC_TAG and (axis_keys is None or k not in axis_keys)]
+    if axis_keys is not None and extra:
+        raise ValueError(f"columns {extra[:4]} are not columns of this sweep")
+    out: dict[str, Any] = {}
+    for key, value in row.items():
+        if key == SPEC_TAG:
+            if not isinstance(value, str) or (spec_hash is not None and not spec_hash.startswith(value)):
+                raise ValueError(f"was written by another sweep ({SPEC_TAG} = {str(value)[:16]!r})")
+            continue
+        if key in _INT_COLUMNS:
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ValueError(f"column {key!r} must be an integer >= 0, got {_short(value)}")
+        elif key in _BOOL_COLUMNS:
+            if not isinstance(value, bool) and not (value is None and key == "collision"):
+                raise ValueError(f"column {key!r} must be true or false, got {_short(value)}")
+        elif key in _TEXT_COLUMNS:
+            if value is not None and not isinstance(value, str):
+                raise ValueError(f"column {key!r} must be text or null, got {_short(value)}")
+        elif key in RESULT_COLUMNS:
+            if value is not None and (isinstance(value, bool) or not isinstance(value, int | float)):
+                raise ValueError(f"column {key!r} must be a number or null, got {_short(value)}")
+            if isinstance(value, float) and not math.isfinite(value):
+                value = None
+        elif not isinstance(value, str | int | float | bool):
+            raise ValueError(f"column {key!r} must be a number, a boolean or text, got {_short(value)}")
+        out[key] = value
+    return out
+
+
+def _short(value: Any) -> str:
+    text = json.dumps(value, default=str) if not isinstance(value, float) else repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def read_parts(out_dir: str | os.PathLike[str], spec: SweepSpec | None = None) -> dict[int, dict[str, Any]]:
+    """Rows of every part file in ``OUT/parts/`` by rollout index, each checked by :func:`check_row`.
+
+    With ``spec``, the columns must be exactly the spec's and the rows must carry its hash (where
+    tagged). Two parts holding one rollout must agree on it (up to ``wall_time_s``).
+
+    Raises:
+        ValueError: naming the part file and line of the first bad row and what is wrong, and that
+            deleting the file recomputes its rollouts.
+    """
     rows: dict[int, dict[str, Any]] = {}
+    where: dict[int, Path] = {}
+    axis_keys = None if spec is None else [a.key for a in spec.axes]
+    spec_hash = None if spec is None else spec.hash
     for part in sorted((Path(out_dir) / PARTS).glob("part-*.jsonl")):
-        for n, line in enumerate(part.read_text(encoding="utf-8").splitlines()):
+        fix = "delete the file to recompute its rollouts"
+        try:
+            text = part.read_bytes().decode("utf-8")
+        except (OSError, UnicodeDecodeError) as err:
+            raise ValueError(f"{part}: cannot be read as UTF-8 text ({err}); {fix}") from None
+        for n, line in enumerate(text.splitlines()):
             try:
-                row = json.loads(line)
-                rows[int(row["index"])] = row
-            except (ValueError, KeyError, TypeError):
+                value = json.loads(line)
+            except (ValueError, RecursionError):  # JSONDecodeError, a number too long, nesting too deep
+                raise ValueError(f"{part}: line {n + 1} is not JSON; {fix}") from None
+            try:
+                row = check_row(value, axis_keys, spec_hash)
+            except ValueError as err:
                 raise ValueError(
-                    f"{part}: line {n + 1} is not a result row; delete the file to recompute it"
+                    f"{part}: line {n + 1} is not a result row of this sweep: {err}; {fix}"
                 ) from None
+            index = row["index"]
+            if index in rows and _results(rows[index]) != _results(row):
+                raise ValueError(
+                    f"{part}: line {n + 1} holds rollout {index}, which {where[index]} holds with "
+                    f"other results; {fix}"
+                )
+            rows[index], where[index] = row, part
     return rows
 
 
-def _write_part(out_dir: Path, rows: list[dict[str, Any]]) -> Path:
-    first = min(r["index"] for r in rows)
-    text = "".join(json.dumps(r, allow_nan=True) + "\n" for r in sorted(rows, key=lambda r: r["index"]))
-    return io.write_bytes(out_dir / PARTS / f"part-{first:08d}.jsonl", text.encode())
+def _results(row: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in row.items() if k != "wall_time_s"}
+
+
+def part_name(rows: Sequence[dict[str, Any]]) -> str:
+    """``part-IIIIIIII-HHHHHHHH.jsonl``: the first rollout index and 8 hex digits of the SHA-256 of
+    every index in the chunk, so that two different chunks never share a file."""
+    indices = sorted(int(r["index"]) for r in rows)
+    digest = hashlib.sha256(",".join(map(str, indices)).encode()).hexdigest()[:8]
+    return f"part-{indices[0]:08d}-{digest}.jsonl"
+
+
+def _write_part(out_dir: Path, rows: list[dict[str, Any]], spec_hash: str) -> Path:
+    lines = [
+        io.json_text({**r, SPEC_TAG: spec_hash[:16]}, indent=None) + "\n"
+        for r in sorted(rows, key=lambda r: r["index"])
+    ]
+    return io.write_bytes(out_dir / PARTS / part_name(rows), "".join(lines).encode())
 
 
 def _prepare(spec: SweepSpec, out_dir: Path) -> dict[int, dict[str, Any]]:
@@ -251,7 +376,7 @@ def _prepare(spec: SweepSpec, out_dir: Path) -> dict[int, dict[str, Any]]:
             )
     elif any((out_dir / PARTS).glob("part-*.jsonl")):
         raise ValueError(f"--out: {out_dir / PARTS} holds results but no {MANIFEST}; choose another --out")
-    done = read_parts(out_dir)
+    done = read_parts(out_dir, spec)
     stray = [i for i in done if not 0 <= i < len(spec)]
     if stray:
         raise ValueError(
@@ -296,6 +421,7 @@ def run(
     chunk_size: int | None = None,
     plots: bool = True,
     progress: Callable[[int, int], None] | None = None,
+    validating: Callable[[int, int], None] | None = None,
 ) -> SweepResult:
     """Run (or resume) a sweep and write its outputs into ``out_dir``.
 
@@ -309,10 +435,14 @@ def run(
         chunk_size: rollouts per chunk (default: see :func:`plan_chunks`).
         plots: write the convergence figures.
         progress: called as ``progress(done, total)`` after each chunk (rollouts of this run).
+        validating: called as ``validating(done, total)`` while the rollouts are validated, before
+            any runs (every 1000 rollouts).
 
     Raises:
-        ValueError: a bad spec, out dir or rollout value, naming it. Parts of finished chunks are
-            kept on any error or interrupt; running again resumes.
+        ValueError: a bad spec, out dir or rollout value, naming it; more than
+            :data:`MAX_UNFORCED_ROLLOUTS` rollouts to run, unless forced. Parts of finished chunks
+            are kept on any error or interrupt (an interrupt kills the pool's workers at once);
+            running again resumes.
     """
     if not isinstance(spec, SweepSpec):
         spec = load_spec(spec)
@@ -326,8 +456,9 @@ def run(
     out = Path(out_dir) if out_dir is not None else default_out_dir(spec)
     t_start = time.perf_counter()
     done = _prepare(spec, out)
-    io.write_json(out / MANIFEST, _manifest(spec, "running"))
     todo = [i for i in range(len(spec)) if i not in done]
+    _check_size(spec, len(todo), workers)
+    io.write_json(out / MANIFEST, _manifest(spec, "running"))
 
     client = None
     own = executor is None
@@ -339,23 +470,30 @@ def run(
         else:
             n = workers or os.cpu_count() or 1
             executor = process_executor(min(n, len(todo)))
+    interrupted = False
     try:
         slots = _slots(executor)
-        chunks = plan_chunks(spec, todo, slots, chunk_size)
+        chunks = plan_chunks(spec, todo, slots, chunk_size, progress=validating)
         # in-process, one chunk at a time: each part is written before the next chunk starts
         window = 1 if isinstance(executor, InlineExecutor) else 2 * slots
-        _execute(spec.recipe, executor, chunks, out, window, len(todo), progress)
+        _execute(spec.recipe, executor, chunks, out, window, len(todo), progress, spec.hash)
+    except BaseException as err:
+        interrupted = not isinstance(err, Exception)
+        raise
     finally:
         try:
             if isinstance(executor, cf.ProcessPoolExecutor) and own:
-                executor.shutdown(wait=True, cancel_futures=True)
+                if interrupted:  # stop now: waiting for the chunks in flight would hold the caller
+                    stop_workers(executor)
+                else:
+                    executor.shutdown(wait=True, cancel_futures=True)
             elif own:
-                executor.shutdown(wait=True)
+                executor.shutdown(wait=not interrupted)
         finally:
             if client is not None:
                 client.close()
 
-    rows_by_index = read_parts(out)
+    rows_by_index = read_parts(out, spec)
     missing = [i for i in range(len(spec)) if i not in rows_by_index]
     if missing:  # cannot happen unless part files were removed while running
         raise ValueError(f"--out: rollouts {missing[:5]} are missing from {out / PARTS}; run the sweep again")
@@ -371,8 +509,39 @@ def run(
                        files=files, wall_time=time.perf_counter() - t_start)  # fmt: skip
 
 
-def _execute(recipe: Recipe, executor: cf.Executor, chunks: list[list[RolloutItem]], out: Path, window: int,
-             total: int, progress: Callable[[int, int], None] | None) -> None:  # fmt: skip
+def _check_size(spec: SweepSpec, count: int, workers: int | None) -> None:
+    """Refuse more than :data:`MAX_UNFORCED_ROLLOUTS` rollouts unless forced, with the estimates."""
+    if count <= MAX_UNFORCED_ROLLOUTS or config.forced():
+        return
+    one = scn.estimate(spec.scenario(0), spec.backend).seconds
+    slots = workers or os.cpu_count() or 1
+    raise ValueError(
+        f"axes: the sweep has {count:,} rollouts to run (limit {MAX_UNFORCED_ROLLOUTS:,} without --force): "
+        f"validating them takes about {_hours(count * VALIDATE_SECONDS)} and running them about "
+        f"{_hours(count * one / slots)} on {slots} workers; use fewer samples, or pass --force"
+    )
+
+
+def _hours(seconds: float) -> str:
+    return (
+        f"{seconds / 3600:.1f} h"
+        if seconds >= 3600
+        else f"{seconds / 60:.0f} min"
+        if seconds >= 60
+        else (f"{seconds:.0f} s")
+    )
+
+
+def _execute(
+    recipe: Recipe,
+    executor: cf.Executor,
+    chunks: list[list[RolloutItem]],
+    out: Path,
+    window: int,
+    total: int,
+    progress: Callable[[int, int], None] | None,
+    spec_hash: str,
+) -> None:
     """Submit chunks (at most ``window`` in flight), writing each part file as its chunk completes.
 
     After a failed chunk no new chunk is submitted, the chunks in flight are still collected (and
@@ -401,7 +570,7 @@ def _execute(recipe: Recipe, executor: cf.Executor, chunks: list[list[RolloutIte
                 except Exception as err:
                     first_error = first_error or err
                     continue
-                _write_part(out, rows)
+                _write_part(out, rows, spec_hash)
                 finished += len(chunk)
                 if progress is not None:
                     progress(finished, total)

@@ -8,7 +8,7 @@ from its index alone (so any rollout can be replayed without the others), and
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -81,17 +81,25 @@ def physics_batch_key(sc: scn.Scenario) -> tuple[Any, ...]:
     return backends.batch_key(sc, "physics")
 
 
-def plan_chunks(spec: SweepSpec, todo: Sequence[int], slots: int, chunk_size: int | None = None
-                ) -> list[list[RolloutItem]]:  # fmt: skip
+def plan_chunks(
+    spec: SweepSpec,
+    todo: Sequence[int],
+    slots: int,
+    chunk_size: int | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> list[list[RolloutItem]]:
     """Validate every rollout in ``todo`` and split them into chunks.
 
     Rollouts are grouped by :func:`batch_key` (kinematic) or :func:`physics_batch_key` (one batched
     call per chunk), in index order within a group; by default a chunk holds about a quarter of a
-    group's share per slot, at most 32 rollouts and about 256 MB of recorded state.
+    group's share per slot, at most 32 rollouts and about 256 MB of recorded state. ``progress``
+    is called as ``progress(validated, total)`` every 1000 rollouts and at the end.
     """
     groups: dict[tuple[Any, ...], list[RolloutItem]] = {}
     sizes: dict[tuple[Any, ...], int] = {}
-    for index in todo:
+    for count, index in enumerate(todo):
+        if progress is not None and count % 1000 == 0:
+            progress(count, len(todo))
         point, repeat = spec.point_of(index)
         seed, params = spec.seed_of(index), spec.params(index)
         sc = spec.recipe.scenario(index, seed, params)  # validates: a bad value fails before any work
@@ -102,6 +110,8 @@ def plan_chunks(spec: SweepSpec, todo: Sequence[int], slots: int, chunk_size: in
         # also keeps qpos, qvel and actuator forces until the end of the batch (~40 per robot).
         per_robot = 6 * 4 if kinematic_backend else 6 * 4 + 40
         sizes[key] = int(round(sc.duration / sc.sim.record_dt) + 1) * sc.num_robots * per_robot * 8
+    if progress is not None:
+        progress(len(todo), len(todo))
     chunks = []
     for key, items in groups.items():
         if chunk_size is not None:
