@@ -856,6 +856,35 @@ def chassis_distance(corners, centre, radius, dist, pair):
         dist[t] = best
 
 
+@numba.njit(cache=True)
+def min_pair_distance(points):
+    """:func:`carform_mj.metrics.min_pair_distance` compiled: ``(distance, time index, a, b)`` of the
+    closest two of ``(T, N, 2)`` points over all samples, the same numbers as its numpy reference.
+
+    Pairs are visited in its order (sample, then ``a < b`` as ``numpy.triu_indices``) and a pair
+    replaces the best only if strictly closer, so ties go to the first, as ``argmin``; distances are
+    ``math.hypot`` of the same differences (libm's, as ``numpy.hypot``). The squared distance only
+    screens pairs, with a margin far above its rounding, so that no candidate is missed. NaN
+    points never count. ``(inf, -1, -1, -1)`` if no pair is finite.
+    """
+    n_t, n = points.shape[0], points.shape[1]
+    best, bt, ba, bb = np.inf, -1, -1, -1
+    bound = np.inf
+    for ti in range(n_t):
+        for a in range(n - 1):
+            ax, ay = points[ti, a, 0], points[ti, a, 1]
+            for b in range(a + 1, n):
+                dx = ax - points[ti, b, 0]
+                dy = ay - points[ti, b, 1]
+                sq = dx * dx + dy * dy
+                if sq <= bound or (sq == np.inf and dx == dx and dy == dy):
+                    d = math.hypot(dx, dy)
+                    if d < best:
+                        best, bt, ba, bb = d, ti, a, b
+                        bound = best * best * (1.0 + 1e-9)
+    return best, bt, ba, bb
+
+
 class CompiledLaw:
     """:meth:`carform_mj.control.Controller.command` compiled: :func:`control_step` for a control loop.
 

@@ -54,6 +54,10 @@ def convergence_time(t: np.ndarray, err: np.ndarray, tol: float) -> np.ndarray:
 def min_pair_distance(points: np.ndarray) -> tuple[float, float, int, int]:
     """Smallest distance between any two of N points over time.
 
+    Compiled (:func:`carform_mj.kernels.min_pair_distance`): a group of 2000 robots over 500
+    samples takes about a second, where the vectorized form took minutes. :func:`min_pair_distance_numpy`
+    is its reference.
+
     Args:
         points: ``(T, N, 2)`` [m].
 
@@ -61,6 +65,15 @@ def min_pair_distance(points: np.ndarray) -> tuple[float, float, int, int]:
         ``(distance [m], time index, robot a, robot b)`` with 0-based robots; ``(inf, -1, -1, -1)``
         for a single robot.
     """
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    if points.shape[1] < 2:
+        return float("inf"), -1, -1, -1
+    d, ti, a, b = kernels.min_pair_distance(points)
+    return float(d), int(ti), int(a), int(b)
+
+
+def min_pair_distance_numpy(points: np.ndarray) -> tuple[float, float, int, int]:
+    """The numpy reference of :func:`min_pair_distance` (every pair at every sample, in chunks)."""
     n_t, n = points.shape[:2]
     if n < 2:
         return float("inf"), -1, -1, -1

@@ -161,12 +161,33 @@ def process_executor(workers: int) -> cf.ProcessPoolExecutor:
     form one process group that dies with this process; :func:`stop_workers` kills them at once.
     ``executor.worker_group`` holds the group id (0 until the first worker started)."""
     context = multiprocessing.get_context("spawn")
+    _quiet_resource_tracker()
     group = context.Value("q", 0)
     executor = cf.ProcessPoolExecutor(
         max_workers=workers, mp_context=context, initializer=start_worker, initargs=(group, os.getpid())
     )
     executor.worker_group = group  # type: ignore[attr-defined]
     return executor
+
+
+def _quiet_resource_tracker() -> None:
+    """Start multiprocessing's resource tracker (if not yet running) with its leak warning off.
+
+    After a SIGKILL of this process the tracker still unlinks the pool's semaphores, but it would
+    also print a two-line warning about them into the caller's terminal; the clean-up is the point.
+    """
+    from multiprocessing import resource_tracker
+
+    previous = os.environ.get("PYTHONWARNINGS")
+    quiet = "ignore::UserWarning:multiprocessing.resource_tracker"
+    os.environ["PYTHONWARNINGS"] = quiet if not previous else f"{previous},{quiet}"
+    try:
+        resource_tracker.ensure_running()
+    finally:
+        if previous is None:
+            os.environ.pop("PYTHONWARNINGS", None)
+        else:
+            os.environ["PYTHONWARNINGS"] = previous
 
 
 def stop_workers(executor: cf.Executor) -> None:
