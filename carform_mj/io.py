@@ -27,11 +27,9 @@ import os
 import re
 import shutil
 import signal
-import struct
 import tempfile
 import threading
 import zipfile
-import zlib
 from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
@@ -220,23 +218,16 @@ def read_npz(path: str | os.PathLike[str], *, text: Iterable[str] = ()) -> dict[
     except _ReadError:
         raise
     except (zipfile.BadZipFile, zipfile.LargeZipFile) as err:
-        raise _npz_error(
-            path, f"is not a complete .npz archive (truncated or not a zip file: {err})"
-        ) from None
-    except (
-        EOFError,
-        zlib.error,
-        struct.error,
-        KeyError,
-        NotImplementedError,
-        RuntimeError,
-        ValueError,
-    ) as err:
-        raise _npz_error(path, f"is damaged ({type(err).__name__}: {err})") from None
+        what = f"is not a complete .npz archive (truncated or not a zip file: {err})"
+        raise _npz_error(path, what) from None
+    except FileNotFoundError:
+        raise _npz_error(path, "does not exist") from None
     except OSError as err:
         raise _npz_error(path, f"cannot be read ({err.strerror or err})") from None
     except MemoryError:
         raise _npz_error(path, "declares arrays larger than the memory") from None
+    except Exception as err:  # zlib, struct, EOF, a bad member name: whatever a damaged archive raises
+        raise _npz_error(path, f"is damaged ({type(err).__name__}: {err})") from None
     return out
 
 
@@ -268,13 +259,13 @@ def _read_member(path: Path, member: Any, info: zipfile.ZipInfo, is_text: bool) 
     elif dtype.kind not in _NPZ_KINDS:
         raise _npz_error(path, f"{label} holds {dtype} values, not numbers")
     count = math.prod(shape)
-    if any(d < 0 for d in shape) or count * dtype.itemsize > info.file_size:
-        raise _npz_error(
-            path, f"{label} declares shape {shape} of {dtype}, more than the {info.file_size} bytes it stores"
-        )
-    data = member.read(count * dtype.itemsize)
-    if len(data) != count * dtype.itemsize:
-        raise _npz_error(path, f"{label} is truncated ({len(data)} of {count * dtype.itemsize} bytes)")
+    stored = info.file_size - member.tell()  # the bytes after the header
+    if any(d < 0 for d in shape) or count * dtype.itemsize != stored:
+        what = f"{label} declares shape {shape} of {dtype}, which does not match the {stored} bytes it stores"
+        raise _npz_error(path, what)
+    data = member.read(stored)  # to the member's end, where zipfile checks its CRC
+    if len(data) != stored:
+        raise _npz_error(path, f"{label} is truncated ({len(data)} of {stored} bytes)")
     array = np.frombuffer(data, dtype=dtype).copy()
     return array.reshape(shape[::-1]).T if fortran else array.reshape(shape)
 

@@ -477,8 +477,8 @@ def run(
     out = Path(out_dir) if out_dir is not None else default_out_dir(spec)
     t_start = time.perf_counter()
     done = _prepare(spec, out)
+    _check_size(spec, len(spec) - len(done), workers)  # before anything that costs per rollout
     todo = [i for i in range(len(spec)) if i not in done]
-    _check_size(spec, len(todo), workers)
     io.write_json(out / MANIFEST, _manifest(spec, "running"))
 
     client = None
@@ -534,7 +534,7 @@ def _check_size(spec: SweepSpec, count: int, workers: int | None) -> None:
     """Refuse more than :data:`MAX_UNFORCED_ROLLOUTS` rollouts unless forced, with the estimates."""
     if count <= MAX_UNFORCED_ROLLOUTS or config.forced():
         return
-    one = scn.estimate(spec.scenario(0), spec.backend).seconds
+    one = scn.estimate(scn.from_table(spec.recipe.base_table), spec.backend).seconds
     slots = workers or os.cpu_count() or 1
     raise ValueError(
         f"axes: the sweep has {count:,} rollouts to run (limit {MAX_UNFORCED_ROLLOUTS:,} without --force): "
