@@ -54,9 +54,9 @@ def convergence_time(t: np.ndarray, err: np.ndarray, tol: float) -> np.ndarray:
 def min_pair_distance(points: np.ndarray) -> tuple[float, float, int, int]:
     """Smallest distance between any two of N points over time.
 
-    Compiled (:func:`carform_mj.kernels.min_pair_distance`): a group of 2000 robots over 500
-    samples takes about a second, where the vectorized form took minutes. :func:`min_pair_distance_numpy`
-    is its reference.
+    Compiled (:func:`carform_mj.kernels.min_pair_distance`): a group of 2000 robots over 501
+    samples takes about 2 s, where the vectorized form took about a minute
+    (:func:`min_pair_distance_numpy`, its reference).
 
     Args:
         points: ``(T, N, 2)`` [m].
