@@ -344,6 +344,9 @@ class StagedFolder:
 
     def __init__(self, target: str | os.PathLike[str]) -> None:
         self.target = Path(target)
+        # The folders this creates, removed again by discard() if they stay empty: a run refused
+        # after this point (a bad value the backend finds) leaves no empty output folder behind.
+        self._created = [p for p in (self.target, *self.target.parents) if not p.exists()]
         try:
             self.target.mkdir(parents=True, exist_ok=True)
             self.path = Path(tempfile.mkdtemp(prefix=f"{STAGE_PREFIX}{os.getpid()}-", dir=self.target))
@@ -395,8 +398,14 @@ class StagedFolder:
         return committed
 
     def discard(self) -> None:
-        """Remove the staging folder and everything in it; the target keeps what it held."""
+        """Remove the staging folder and everything in it; the target keeps what it held (a target
+        this created, and left empty, is removed)."""
         shutil.rmtree(self.path, ignore_errors=True)
+        for folder in self._created:
+            try:
+                folder.rmdir()
+            except OSError:  # not empty (another writer), or gone: leave it
+                break
 
     def __enter__(self) -> StagedFolder:
         return self

@@ -452,6 +452,9 @@ def estimate(scenario: Scenario, backend: str = "kinematic") -> Estimate:
     return Estimate(memory=memory, seconds=seconds, what=what)
 
 
+TURN_MARGIN = 0.9
+"""A trajectory draws a warning when it turns on a radius below this fraction of the smallest one a
+robot can drive at its steering limit (a few percent less only costs tracking error at the bends)."""
 RK4_LIMIT = 2.785
 """|h·λ| at which RK4 stops being stable on the negative real axis (the closed loop's α modes)."""
 
@@ -520,8 +523,9 @@ def input_warnings(scenario: Scenario, backend: str | None = None) -> list[str]:
 
     * ``e < 0``: the control point behind the front wheel (the paper's linearization takes
       ``e > 0``; at ``e = −l3`` it sits on the rear axle, which cannot move sideways);
-    * a trajectory whose speed exceeds a robot's ``max_speed``, or that turns tighter than a robot
-      can at its steering limit (in physics also the cars' wheel-speed limit and mechanical stop);
+    * a trajectory whose speed exceeds a robot's ``max_speed``, or that turns clearly tighter than a
+      robot can at its steering limit (:data:`TURN_MARGIN`; in physics also the cars' wheel-speed
+      limit and mechanical stop);
     * an ``omega`` so fast that m(t) turns by more than half a radian per integration step.
 
     Args:
@@ -583,7 +587,7 @@ def input_warnings(scenario: Scenario, backend: str | None = None) -> list[str]:
         if limit is None or not kappa > 0:
             continue
         radius = math.hypot(v.l3 / math.sin(limit), v.e)  # α's smallest turning radius
-        if 1.0 / kappa < radius * (1 - 1e-6):
+        if 1.0 / kappa < TURN_MARGIN * radius:  # the paper's Sim 2 asks 7.5 m of 7.86 m: not flagged
             out.append(
                 f"trajectory: m(t) turns on a radius down to {1 / kappa:.3g} m, tighter than robot "
                 f"{i + 1} can (about {radius:.3g} m at steer_limit = {limit:g} rad)"

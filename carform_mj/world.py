@@ -375,7 +375,8 @@ class World:
 def reset_home(model: mujoco.MjModel, data: mujoco.MjData) -> None:
     """Reset ``data`` to the keyframe ``home`` of :func:`build_world` and compute its kinematics."""
     mujoco.mj_resetDataKeyframe(model, data, model.key(HOME_KEY).id)
-    mujoco.mj_forward(model, data)
+    with mujoco_warnings():  # a warning here also stays in data.warning, where the backend reads it
+        mujoco.mj_forward(model, data)
 
 
 def export_xml(spec: mujoco.MjSpec, path: str | os.PathLike[str]) -> Path:

@@ -814,6 +814,15 @@ def test_part_names_never_collide_and_a_resumed_chunk_loses_nothing(swept, tmp_p
     }
 
 
+def test_a_resumed_sweep_removes_what_a_killed_one_left(swept, tmp_path):
+    out = _sweep_copy(swept, tmp_path / "out")
+    stale = out / "parts" / f".part-00000099-abcdef01.jsonl.{2**22 + 1}-xyz.tmp"  # a kill mid-write
+    stale.write_text('{"index": 99, "half a row')
+    result = sweep.run(SMALL, out_dir=out, workers=0, plots=False)
+    assert (result.computed, result.skipped) == (0, 4) and not stale.exists()
+    assert leftovers(out / "parts") == [] and (out / "results.csv").is_file()
+
+
 def test_part_rows_are_strict_json_with_the_spec_tag(swept):
     spec = sweep.load_spec(SMALL)
     for part in (swept / "parts").iterdir():

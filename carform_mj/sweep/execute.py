@@ -477,6 +477,8 @@ def run(
     out = Path(out_dir) if out_dir is not None else default_out_dir(spec)
     t_start = time.perf_counter()
     done = _prepare(spec, out)
+    for folder in (out, out / PARTS):  # what a killed sweep left half-written
+        io.remove_stale(folder)
     _check_size(spec, len(spec) - len(done), workers)  # before anything that costs per rollout
     todo = [i for i in range(len(spec)) if i not in done]
     io.write_json(out / MANIFEST, _manifest(spec, "running"))
