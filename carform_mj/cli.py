@@ -112,8 +112,8 @@ def _force_option(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--force",
         action="store_true",
-        help="run what the up-front checks refuse (too big, an "
-        "unstable step, overlapping starts; docs/outputs.md)",
+        help="run what the up-front checks refuse (too big, an unstable step, overlapping starts; "
+        "docs/outputs.md)",
     )
 
 
@@ -306,10 +306,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     video = args.video if args.video is not None else args.backend == "physics"
     extra = None
     if video or args.gif:
-
-        def extra(
-            rollout: Any, folder: Path
-        ) -> list[Path]:  # into the staging folder, committed with the run
+        # The video goes into the staging folder, to be committed with the rest of the run.
+        def extra(rollout: Any, folder: Path) -> list[Path]:
             return _render(args, sc, rollout, folder, name=sc.name, video=video)
 
     bar = _progress_bar(sc.duration, f"{sc.name} ({args.backend})", args.quiet)
@@ -337,11 +335,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
                 file=sys.stderr,
             )
         m = result.metrics
-        error = (
-            "final max error undefined"
-            if m["final_error_max"] is None
-            else (f"final max error {m['final_error_max']:.3g} m")
-        )
+        final = m["final_error_max"]
+        error = "final max error undefined" if final is None else f"final max error {final:.3g} m"
         converged = _converged(m["convergence_time"], m["tol"])
         print(f"{sc.name} ({args.backend}): {error}, {converged}, {_saturated(m['last_saturated_time'])}")
         print(f"wrote {_plural(len(result.files), 'file')} to {result.out_dir}")

@@ -160,8 +160,8 @@ def preflight(scenario: Scenario, backend: str) -> list[str]:
 
     * the kinematic backend's RK4 step beyond its stability limit (:func:`carform_mj.scenario.rk4_bound`);
     * physics: robots whose chassis overlap at t = 0 (MuJoCo would push them apart at once);
-    * a run estimated above :data:`carform_mj.scenario.MAX_RUN_BYTES` of memory or
-      :data:`carform_mj.scenario.MAX_RUN_SECONDS` (:func:`carform_mj.scenario.estimate`).
+    * a run estimated above :data:`carform_mj.scenario.MAX_RUN_MEMORY_FRACTION` of the machine's
+      memory or :data:`carform_mj.scenario.MAX_RUN_SECONDS` (:func:`carform_mj.scenario.estimate`).
 
     :func:`run` and :func:`compare` refuse such a run unless forced (``--force``,
     :func:`carform_mj.config.forcing`).
