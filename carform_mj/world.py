@@ -18,9 +18,11 @@ The step loop uses a :class:`WorldIndex`, built once from the compiled model, an
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
-from collections.abc import Sequence
+import warnings
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, fields
 from functools import cached_property
 from pathlib import Path
@@ -322,6 +324,28 @@ def build_spec(scenario: Scenario) -> mujoco.MjSpec:
     return spec
 
 
+class MujocoWarning(UserWarning):
+    """A warning MuJoCo raised outside a simulation (a render's full geom buffer, ...)."""
+
+
+@contextlib.contextmanager
+def mujoco_warnings() -> Iterator[None]:
+    """MuJoCo's warnings as one-line Python :class:`MujocoWarning` s for the block.
+
+    MuJoCo's own handler prints each warning over several lines and appends it to
+    ``MUJOCO_LOG.TXT`` in the working directory; this one writes no file, and Python shows each
+    distinct warning once (the CLI as one ``carform: warning:`` line).
+    """
+    previous = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(
+        lambda message: warnings.warn(f"MuJoCo: {' '.join(message.split())}", MujocoWarning, stacklevel=2)
+    )
+    try:
+        yield
+    finally:
+        mujoco.set_mju_user_warning(previous)
+
+
 @dataclass
 class World:
     """A compiled world with its data and name index, ready to step from the scenario's poses.
@@ -351,7 +375,8 @@ class World:
 def reset_home(model: mujoco.MjModel, data: mujoco.MjData) -> None:
     """Reset ``data`` to the keyframe ``home`` of :func:`build_world` and compute its kinematics."""
     mujoco.mj_resetDataKeyframe(model, data, model.key(HOME_KEY).id)
-    mujoco.mj_forward(model, data)
+    with mujoco_warnings():  # a warning here also stays in data.warning, where the backend reads it
+        mujoco.mj_forward(model, data)
 
 
 def export_xml(spec: mujoco.MjSpec, path: str | os.PathLike[str]) -> Path:

@@ -549,7 +549,7 @@ def test_summary_wording_without_saturation(tmp_path: Path, capsys: pytest.Captu
     # paper_marching has no steering limit, and 1 s is far from converged
     assert cli.main(["run", "paper_marching", "--duration", "1", "--out", str(tmp_path), "--no-plots"]) == 0
     out = capsys.readouterr().out
-    assert "not converged (< 0.1 m), never saturated" in out
+    assert "not converged (< 0.1 m): error above tol (robots 1, 2, 3), never saturated" in out
     assert "never s" not in out.replace("never saturated", "") and "at never" not in out
 
 
