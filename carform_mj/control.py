@@ -18,6 +18,9 @@ actuator limits, then the steering anti-windup of eq. (19)-(20):
 Which steering angle enters A and α is not said in the paper. ``steer_feedback="physical"``
 (default) uses the measured wheel angle ``sat(β_i)``: α is then the real control point of the car
 and the controller works on measured quantities only. ``"internal"`` uses the anti-windup state.
+``"commanded"`` uses its saturation, the angle the steering servo is told to reach: in the ideal
+model that is the wheel itself (``"physical"``); on a physical car it keeps the servo's lag out
+of the loop (the saturation-aware law's default, docs/laws.md).
 
 Decentralized by construction: row i of every function below reads only robot i's own state,
 the α of its neighbours N_i (edges of the graph sorted by receiving robot) and -- leader only --
@@ -40,7 +43,7 @@ from carform_mj.graph import FormationGraph
 
 FEEDFORWARD = ("corrected", "paper")
 LAWS = ("paper", "saturation_aware")
-STEER_FEEDBACK = ("physical", "internal")
+STEER_FEEDBACK = ("physical", "internal", "commanded")
 MODES = ("formation", "marching")
 
 
@@ -493,12 +496,14 @@ class Controller:
         return self.avoidance is None and self.law == "paper"
 
     def feedback_pose(self, pose: ArrayLike, steer_state: ArrayLike) -> np.ndarray:
-        """The pose the law is evaluated at: the measured one, or with the anti-windup state as β."""
+        """The pose the law is evaluated at: the measured one, or with the anti-windup state (or
+        its saturation, ``"commanded"``) as β."""
         pose = np.asarray(pose, dtype=np.float64)
         if self.steer_feedback == "physical":
             return pose
         out = pose.copy()
-        out[..., 3] = steer_state
+        state = np.asarray(steer_state, dtype=np.float64)
+        out[..., 3] = state if self.steer_feedback == "internal" else sat(state, self.steer_limit)
         return out
 
     def alpha_rate(

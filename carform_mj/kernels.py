@@ -62,6 +62,11 @@ P_RADIUS, P_SAFETY, P_GAIN, P_REACH, P_SWIRL, P_MAX_RATE, P_CBF_RATE = 7, 8, 9, 
 P_AWARE, P_ALPHA_SPEED, P_LATERAL, P_STALL, P_FIELD_STEER = 14, 15, 16, 17, 18
 NUM_PARAMS = 19
 
+# The steering angle the law feeds back (``internal`` argument): the measured wheel, the anti-windup
+# state, or its saturation, the servo's target (control.STEER_FEEDBACK).
+FB_PHYSICAL, FB_INTERNAL, FB_COMMANDED = 0, 1, 2
+FEEDBACK = {"physical": FB_PHYSICAL, "internal": FB_INTERNAL, "commanded": FB_COMMANDED}
+
 # Columns of the law's scratch array.
 S_AX, S_AY, S_CB, S_SB, S_CT, S_ST, S_TX, S_TY, S_CBF, S_SAT, S_SPD = 0, 1, 2, 3, 4, 5, 6, 7, 8, 11, 12
 SCRATCH = 13
@@ -396,7 +401,7 @@ def closed_loop_rates(state, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marc
     # Every robot's own α: what it broadcasts to its neighbours.
     for i in range(n):
         l3, e, lim = p[P_L3, b, i], p[P_E, b, i], p[P_STEER_LIMIT, b, i]
-        beta_fb = state[i, 3] if internal else min(max(state[i, 3], -lim), lim)
+        beta_fb = state[i, 3] if internal == FB_INTERNAL else min(max(state[i, 3], -lim), lim)
         ct, st = math.cos(state[i, 2]), math.sin(state[i, 2])
         cb, sb = math.cos(beta_fb), math.sin(beta_fb)
         scratch[i, S_AX], scratch[i, S_AY] = alpha_point(state[i, 0], state[i, 1], ct, st, cb, sb, l3, e)
@@ -421,7 +426,7 @@ def closed_loop_rates(state, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marc
             ct, st = math.cos(state[i, 2]), math.sin(state[i, 2])
         beta_state = state[i, 3]
         beta = min(max(beta_state, -lim), lim)
-        if internal:
+        if internal == FB_INTERNAL:
             cb, sb = math.cos(beta), math.sin(beta)
         v = vu[i, 0]
         speed = l3 * cb * v
@@ -450,8 +455,8 @@ def control_step(b, pose, alpha, state, m_tab, md_tab, bm, tm, p, indptr, nbr, o
         m_tab, md_tab: m(t), ṁ(t) tables; the law reads ``m_tab[bm, tm]``, ``md_tab[bm, tm]``.
         p: ``(NUM_PARAMS, B, N)`` parameter table (:func:`param_table`, rows ``P_*``).
         indptr, nbr, off: the graph in CSR form by receiving robot, and ``(B, E, 2)`` offsets.
-        marching, leader, internal, ff_paper: mode, leader (0-based), steering feedback
-            ``"internal"``, paper-literal feedforward.
+        marching, leader, internal, ff_paper: mode, leader (0-based), the steering feedback
+            (:data:`FEEDBACK` code), paper-literal feedforward.
         net: ``None``, or the channel's :class:`NetView`; ``noise``: ``(B, N, 3)`` own-pose noise.
         ext: ``None`` (no avoidance: the branch is compiled out) or the table ``p``.
         dt: the control period [s].
@@ -464,7 +469,12 @@ def control_step(b, pose, alpha, state, m_tab, md_tab, bm, tm, p, indptr, nbr, o
     """
     n = pose.shape[1]
     for i in range(n):
-        beta_fb = state[b, i] if internal else pose[b, i, 3]
+        if internal == FB_INTERNAL:
+            beta_fb = state[b, i]
+        elif internal == FB_COMMANDED:  # the servo's target, sat of the state
+            beta_fb = min(max(state[b, i], -p[P_STEER_LIMIT, b, i]), p[P_STEER_LIMIT, b, i])
+        else:
+            beta_fb = pose[b, i, 3]
         scratch[i, S_AX] = alpha[b, i, 0]
         scratch[i, S_AY] = alpha[b, i, 1]
         scratch[i, S_CB] = math.cos(beta_fb)
@@ -558,7 +568,7 @@ def alphas_now(state, p, internal, out):
     for b in range(state.shape[0]):
         for i in range(state.shape[1]):
             l3, e, lim = p[P_L3, b, i], p[P_E, b, i], p[P_STEER_LIMIT, b, i]
-            beta = state[b, i, 3] if internal else min(max(state[b, i, 3], -lim), lim)
+            beta = state[b, i, 3] if internal == FB_INTERNAL else min(max(state[b, i, 3], -lim), lim)
             ct, st = math.cos(state[b, i, 2]), math.sin(state[b, i, 2])
             cb, sb = math.cos(beta), math.sin(beta)
             out[b, i, 0], out[b, i, 1] = alpha_point(state[b, i, 0], state[b, i, 1], ct, st, cb, sb, l3, e)
@@ -697,18 +707,22 @@ def servo_targets(v, beta_cmd, dt, ctrl, qpos, steer_actuator, steer_qpos, wheel
 
 
 @numba.njit(cache=True)
-def measure_qpos(active, qpos, state, internal, free_qpos, steer_qpos, l1, l3, e, ackermann, pose, alpha):
+def measure_qpos(active, qpos, state, internal, free_qpos, steer_qpos, l1, l3, e, steer_limit, ackermann,
+                 pose, alpha):  # fmt: skip
     """Pose ``(B, N, 4)`` and α ``(B, N, 2)`` of every active simulation from ``qpos[b]`` alone:
-    :func:`carform_mj.world.pose_from_qpos` and :func:`carform_mj.world.alpha_from_qpos` (with
-    ``internal``, α is the point of the pose with the anti-windup state as β)."""
+    :func:`carform_mj.world.pose_from_qpos` and :func:`carform_mj.world.alpha_from_qpos`. With the
+    feedback ``internal`` (:data:`FB_INTERNAL`) α is the point of the pose with the anti-windup state
+    as β, with :data:`FB_COMMANDED` with its saturation ``steer_limit`` (B, N), the servo's target."""
     n = free_qpos.shape[0]
     for b in range(qpos.shape[0]):
         if not active[b]:
             continue
         poses_from_qpos(qpos[b : b + 1], free_qpos, steer_qpos, l1[b], l3[b], ackermann, pose[b : b + 1])
-        if internal:  # α is then the point of the fed-back pose, not the site
+        if internal != FB_PHYSICAL:  # α is then the point of the fed-back pose, not the site
             for i in range(n):
                 th, s = pose[b, i, 2], state[b, i]
+                if internal == FB_COMMANDED:
+                    s = min(max(s, -steer_limit[b, i]), steer_limit[b, i])
                 alpha[b, i, 0], alpha[b, i, 1] = alpha_point(pose[b, i, 0], pose[b, i, 1], math.cos(th),
                                                              math.sin(th), math.cos(s), math.sin(s), l3[b, i],
                                                              e[b, i])  # fmt: skip
@@ -737,7 +751,8 @@ def physics_control_step(active, qpos, ctrl, state, held, m_tab, md_tab, tk, p, 
     """
     n = free_qpos.shape[0]
     if not measured:
-        measure_qpos(active, qpos, state, internal, free_qpos, steer_qpos, l1, l3, e, ackermann, pose, alpha)
+        measure_qpos(active, qpos, state, internal, free_qpos, steer_qpos, l1, l3, e, steer_limit, ackermann,
+                     pose, alpha)  # fmt: skip
     for b in range(qpos.shape[0]):
         if not active[b]:
             continue
@@ -925,7 +940,7 @@ class CompiledLaw:
         self._flags = (
             c.mode == "marching",
             c.leader,
-            c.steer_feedback == "internal",
+            FEEDBACK[c.steer_feedback],
             c.feedforward == "paper",
         )
         self._active = np.ones(self.batch, dtype=np.bool_)

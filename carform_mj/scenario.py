@@ -78,6 +78,10 @@ class ControlConfig:
         if mode == "formation" and "leader" in table:
             raise cfg.key_error(where, "leader", "only used in marching mode; remove it")
         law = cfg.get_str(table, "law", where, "paper", choices=LAWS)
+        # The saturation-aware law evaluates A and α at the steering angle it commands (the servo's
+        # target): a steering servo lags its target, and with the measured angle the α loop closes
+        # through that lag (docs/laws.md). The paper's law keeps the measured angle.
+        feedback = "commanded" if law == "saturation_aware" else "physical"
         if "stall_speed" in table and law != "saturation_aware":
             raise cfg.key_error(where, "stall_speed", 'only used by law = "saturation_aware"; remove it')
         return cls(
@@ -86,7 +90,7 @@ class ControlConfig:
             ks=cfg.get_float(table, "ks", where, 8.0, nonnegative=True),
             leader=leader - 1,
             feedforward=cfg.get_str(table, "feedforward", where, "corrected", choices=FEEDFORWARD),
-            steer_feedback=cfg.get_str(table, "steer_feedback", where, "physical", choices=STEER_FEEDBACK),
+            steer_feedback=cfg.get_str(table, "steer_feedback", where, feedback, choices=STEER_FEEDBACK),
             law=law,
             stall_speed=cfg.get_float(table, "stall_speed", where, 0.2, nonnegative=True, maximum=1.0),
         )

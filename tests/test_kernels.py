@@ -22,7 +22,7 @@ from carform_mj import control, graph, kernels, kinematics
 from carform_mj.control import Avoidance, Controller
 
 MODES = ("formation", "marching")
-FEEDBACK = ("physical", "internal")
+FEEDBACK = ("physical", "internal", "commanded")
 FEEDFORWARD = ("corrected", "paper")
 LIMITS = ("unlimited", "limited")
 AVOIDANCE = ("none", "field", "cbf", "field+cbf")

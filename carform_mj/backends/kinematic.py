@@ -147,7 +147,7 @@ def integrate(
     nbr = np.ascontiguousarray(ref.graph.edges[:, 0], dtype=np.int64)
     out_state = np.empty((nb, n_rec + 1, n, 4))
     out_vu = np.empty((nb, n_rec + 1, n, 2))
-    flags = (marching, ref.leader, ref.steer_feedback == "internal", ref.feedforward == "paper")
+    flags = (marching, ref.leader, kernels.FEEDBACK[ref.steer_feedback], ref.feedforward == "paper")
     # Threads only pay for several entries; one rollout stays on the serial kernel.
     segment = kernels.rk4_segment_parallel if parallel and nb > 1 else kernels.rk4_segment
 

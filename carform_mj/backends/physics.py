@@ -70,7 +70,7 @@ class Plant:
         self.off = np.ascontiguousarray(np.stack([c.graph.offsets for c in controllers]))
         self.indptr = np.ascontiguousarray(ref.graph.indptr, dtype=np.int64)
         self.nbr = np.ascontiguousarray(ref.graph.edges[:, 0], dtype=np.int64)
-        self.flags = (ref.mode == "marching", ref.leader, ref.steer_feedback == "internal",
+        self.flags = (ref.mode == "marching", ref.leader, kernels.FEEDBACK[ref.steer_feedback],
                       ref.feedforward == "paper")  # fmt: skip
         self.ackermann = ix.model == "ackermann"
         # Reach of each chassis collision geom from its car's origin, for the contact gate.
@@ -99,7 +99,8 @@ class Plant:
         """:func:`carform_mj.kernels.measure_qpos` into ``self.pose`` and ``self.alpha``."""
         ix, g = self.index, self.geometry
         kernels.measure_qpos(active, qpos, state, self.flags[2], ix.free_qpos, ix.steer_qpos, g["l1"],
-                             g["l3"], g["e"], self.ackermann, self.pose, self.alpha)  # fmt: skip
+                             g["l3"], g["e"], g["steer_limit"], self.ackermann, self.pose,
+                             self.alpha)  # fmt: skip
 
     def step(self, active: np.ndarray, qpos: np.ndarray, qvel: np.ndarray, ctrl: np.ndarray,
              state: np.ndarray, m_tab: np.ndarray, md_tab: np.ndarray, tk: int,

@@ -90,7 +90,7 @@ class PaperController:
         b_pose = np.broadcast_to(pose[:, None, :], (n, n, 4)).copy()
         b_steer = np.broadcast_to(steer[:, None], (n, n)).copy()
         own_alpha = alpha
-        if self.controller.steer_feedback == "internal":
+        if self.controller.steer_feedback != "physical":
             own_alpha = kinematics.alpha(self.controller.feedback_pose(pose, steer), self.controller.l3,
                                          self.controller.e)  # fmt: skip
         b_alpha = np.broadcast_to(own_alpha[:, None, :], (n, n, 2)).copy()

@@ -1,0 +1,206 @@
+"""The paper's law against the saturation-aware law on every shipped scenario, over perturbed starts.
+
+    python scenarios/law_study.py                      # physics, 5 starts per scenario and law
+    python scenarios/law_study.py --only paper_marching_saturated --starts 20
+    python scenarios/law_study.py --backend kinematic
+    python scenarios/law_study.py --maps docs/media/laws_basins.png   # the robust basin sweeps
+    python scenarios/law_study.py --random 80          # both laws on 80 random formations (kinematic)
+
+``--maps`` reads ``./renders/sweeps/basin_sim2{,_physics}_{robust,aware}/results.csv`` (run them with
+``carform sweep NAME``) and draws each node's converged repeats with the feasibility boundary
+(:mod:`carform_mj.feasibility`).
+
+Each scenario runs from its shipped start moved by σ = (5 cm, 5 cm, 0.01 rad) per robot (the same
+starts for both laws), all starts of one law in one batched call. Writes
+``./renders/laws/scenarios_BACKEND.json`` (every run's outcome) and prints the markdown table of
+docs/laws.md: converged starts, median convergence time, the closest two chassis came, and why the
+others did not converge.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from carform_mj import backends, io, metrics, scenario
+from carform_mj.rollout import RolloutError
+
+SIGMA = (0.05, 0.05, 0.01)  # [m, m, rad]
+LAWS = ("paper", "saturation_aware")
+
+
+def starts(sc: scenario.Scenario, n: int) -> list[scenario.Scenario]:
+    """``n`` copies of ``sc`` from perturbed starts, seeded by the scenario's own seed."""
+    rng = np.random.default_rng([sc.seed, 0x1A_57])
+    out = []
+    for _ in range(n):
+        poses = sc.poses.copy()
+        poses[:, :3] += rng.normal(0.0, SIGMA, (sc.num_robots, 3))
+        robots = [{**r, "pose": p.tolist()} for r, p in zip(sc.table["robots"], poses, strict=True)]
+        out.append(sc.replace(robots=robots))
+    return out
+
+
+def with_law(sc: scenario.Scenario, law: str) -> scenario.Scenario:
+    return sc.replace(control={**sc.table["control"], "law": law})
+
+
+def study(name: str, backend: str, n: int) -> dict:
+    sc = scenario.load(name)
+    base = starts(sc, n)
+    row: dict = {"scenario": name, "robots": sc.num_robots, "duration": sc.duration}
+    for law in LAWS:
+        t0 = time.perf_counter()
+        outs = backends.get(backend).simulate_batch([with_law(s, law) for s in base], nthread=2)
+        runs = []
+        for out in outs:
+            rollout, error = (out.rollout, str(out)) if isinstance(out, RolloutError) else (out, None)
+            m = metrics.compute(rollout, tol=sc.metrics.tol)
+            chassis = m["min_distance"].get("chassis", {}).get("distance")
+            runs.append({"converged": bool(m["outcome"]["converged"]) and error is None,
+                         "convergence_time": m["convergence_time"], "reason": m["outcome"]["reason"],
+                         "final_error_max": m["final_error_max"], "min_chassis_distance": chassis,
+                         "error": error})  # fmt: skip
+        row[law] = {"runs": runs, "wall_time_s": time.perf_counter() - t0}
+    return row
+
+
+def cell(result: dict) -> str:
+    runs = result["runs"]
+    ok = [r for r in runs if r["converged"]]
+    times = [r["convergence_time"] for r in ok]
+    median = f", median {np.median(times):.1f} s" if times else ""
+    why = sorted({r["reason"] or "stopped" for r in runs if not r["converged"]})
+    chassis = [r["min_chassis_distance"] for r in runs if r["min_chassis_distance"] is not None]
+    gap = f"; chassis ≥ {min(chassis):.2f} m" if chassis else ""
+    return f"{len(ok)}/{len(runs)}{median}{gap}" + (f" ({', '.join(why)})" if why else "")
+
+
+MAP_SWEEPS = {
+    ("kinematic", "paper"): "basin_sim2_robust",
+    ("kinematic", "saturation_aware"): "basin_sim2_aware",
+    ("physics", "paper"): "basin_sim2_physics_robust",
+    ("physics", "saturation_aware"): "basin_sim2_physics_aware",
+}
+
+
+def basin_maps(path: Path) -> Path:
+    """The 2 × 2 figure of the robust basin sweeps: backends × laws, feasibility boundary drawn."""
+    import csv
+
+    from carform_mj import feasibility, sweep
+    from carform_mj.common import new_figure, save_figure
+
+    fig, axes = new_figure(2, 2, size=(11.0, 9.0))
+    for ax, ((backend, law), name) in zip(axes, MAP_SWEEPS.items(), strict=True):
+        spec = sweep.load_spec(name)
+        b_axis, w_axis = spec.axes
+        nb, nw = len(b_axis.values), len(w_axis.values)
+        done = np.zeros((nb, nw))
+        feasible = np.zeros((nb, nw), dtype=bool)
+        rows = list(csv.DictReader((Path.cwd() / "renders" / "sweeps" / name / "results.csv").open()))
+        for r in rows:
+            i, j = divmod(int(r["point"]), nw)
+            done[i, j] += r["converged"] == "true"
+        for point in range(nb * nw):
+            i, j = divmod(point, nw)
+            feasible[i, j] = feasibility.feasibility(
+                sweep.replay(spec, point * spec.repeats), backend
+            ).feasible
+        image = ax.imshow(done / spec.repeats, origin="lower", cmap="viridis", vmin=0, vmax=1, aspect="auto")
+        ax.contour(feasible.astype(float), levels=[0.5], colors="white", linewidths=2)
+        robust = int(np.sum(done == spec.repeats))
+        ax.set_title(f"{backend}, {law.replace('_', '-')} law: {robust}/{nb * nw} robust "
+                     f"({int(feasible.sum())} feasible)", fontsize=10)  # fmt: skip
+        ax.set_xticks(range(nw), [f"{w:.3g}" for w in w_axis.values], rotation=60, fontsize=7)
+        ax.set_yticks(range(nb), [f"{k + 1}π/32" for k in range(nb)], fontsize=7)
+        ax.set_xlabel("ω of the ellipse [rad/s]")
+        ax.set_ylabel("steering limit b*")
+    fig.colorbar(image, ax=axes, shrink=0.6, label="fraction of the 4 perturbed starts that converged")
+    return save_figure(fig, path)
+
+
+def random_case(seed: int) -> scenario.Scenario:
+    """3–6 cars, a random connected formation graph on a polygon, a circle within their limits
+    (radius > 1.1× their tightest turn, speed < 0.8× their limit) and random starts within ±60 m."""
+    import math
+
+    from carform_mj import graph
+
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(3, 7))
+    limit, speed = float(rng.uniform(0.2, 0.7)), float(rng.uniform(4.0, 12.0))
+    shape = graph.polygon(n, float(rng.uniform(6.0, 12.0)), float(rng.uniform(0, 6)))
+    edges = graph.random_connected(n, int(rng.integers(0, (n - 1) * (n - 2) // 2 + 1)), rng)
+    turn = 3.0 / math.tan(limit)
+    radius = float(rng.uniform(1.1 * turn, 1.1 * turn + 30.0))
+    omega = float(rng.uniform(0.02, 0.8 * speed / radius))
+    xs, ys, ths = rng.uniform(-60, 60, n), rng.uniform(-60, 60, n), rng.uniform(-np.pi, np.pi, n)
+    robots = [{"pose": [float(x), float(y), float(th), 0.0]} for x, y, th in zip(xs, ys, ths, strict=True)]
+    return scenario.from_table({
+        "name": f"random_{seed}", "duration": 120.0,
+        "vehicle": {"steer_limit": limit, "max_speed": speed},
+        "control": {"mode": "marching", "k": float(rng.uniform(0.5, 5.0)), "leader": 1},
+        "trajectory": {"type": "circle", "center": [0.0, 0.0], "radius": radius, "omega": omega},
+        "formation": {"edges": [[int(j) + 1, int(i) + 1] for j, i in edges], "shape": shape.tolist()},
+        "robots": robots,
+    })  # fmt: skip
+
+
+def random_formations(count: int) -> dict:
+    """Both laws on ``count`` :func:`random_case` scenarios in the kinematic backend."""
+    kinematic = backends.get("kinematic")
+    out = {"paper": [], "saturation_aware": []}
+    for seed in range(count):
+        sc = random_case(seed)
+        for law in LAWS:
+            m = metrics.compute(kinematic.simulate(with_law(sc, law)), tol=0.1)
+            out[law].append(bool(m["outcome"]["converged"]))
+    paper, aware = np.array(out["paper"]), np.array(out["saturation_aware"])
+    return {"cases": count, "paper": int(paper.sum()), "saturation_aware": int(aware.sum()),
+            "only_paper": np.flatnonzero(paper & ~aware).tolist(),
+            "only_saturation_aware": np.flatnonzero(aware & ~paper).tolist()}  # fmt: skip
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--backend", choices=("physics", "kinematic"), default="physics")
+    parser.add_argument("--starts", type=int, default=5, help="perturbed starts per scenario and law")
+    parser.add_argument("--only", action="append", help="scenario name (repeatable; default: all shipped)")
+    parser.add_argument(
+        "--maps",
+        type=Path,
+        metavar="PNG",
+        help="draw the robust basin maps into PNG instead (docs: docs/media/laws_basins.png)",
+    )
+    parser.add_argument(
+        "--random", type=int, metavar="N", help="both laws on N random formations (kinematic)"
+    )
+    args = parser.parse_args(argv)
+    if args.random:
+        print(json.dumps(random_formations(args.random)))
+        return 0
+    if args.maps is not None:
+        print(f"wrote {basin_maps(args.maps)}")
+        return 0
+    names = args.only or scenario.available()
+    out = Path.cwd() / "renders" / "laws" / f"scenarios_{args.backend}.json"
+    done = json.loads(out.read_text()) if out.is_file() else {}
+    for name in names:
+        print(f"{name} ...", file=sys.stderr, flush=True)
+        done[name] = study(name, args.backend, args.starts)
+        io.write_json(out, done)  # after every scenario: an interrupt keeps the finished ones
+    print("| scenario | robots | paper's law | saturation-aware law |\n|---|---|---|---|")
+    for name, row in done.items():
+        print(f"| {name} | {row['robots']} | {cell(row['paper'])} | {cell(row['saturation_aware'])} |")
+    print(f"wrote {out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
