@@ -18,6 +18,7 @@ The step loop uses a :class:`WorldIndex`, built once from the compiled model, an
 
 from __future__ import annotations
 
+import copy
 import math
 import os
 from collections.abc import Sequence
@@ -223,18 +224,34 @@ def _box_inertia(mass: float, dims: np.ndarray) -> list[float]:
     return [mass * (sq[1] + sq[2]) / 12, mass * (sq[0] + sq[2]) / 12, mass * (sq[0] + sq[1]) / 12]
 
 
-def build_world(params: Sequence[Vehicle], poses: ArrayLike) -> mujoco.MjSpec:
+def build_world(
+    params: Sequence[Vehicle],
+    poses: ArrayLike,
+    *,
+    friction: float | None = None,
+    colours: ArrayLike | None = None,
+    opacity: ArrayLike | None = None,
+) -> mujoco.MjSpec:
     """Assemble the scene with one robot per entry of ``params``, each at its pose.
 
     Robot ``i`` is ``robot_spec(params[i])`` with its chassis moved to ``(x, y)``, turned by ``θ``
     (the wheels stay on the floor), attached with the prefix ``car{i}/``: that is each free
     joint's ``qpos0``. The keyframe ``home`` (:data:`HOME_KEY`) adds the steering angles ``β``
     (joints and servo targets); start from it with :func:`reset_home`. Car ``i``'s paint is
-    :data:`PALETTE` ``[i]``.
+    :data:`PALETTE` ``[colours[i]]``.
+
+    The cars share their materials: one per role of the robot file (``paint`` in each colour used,
+    ``metal``, ``tyre``, ``marker``) and opacity, named by :func:`material_name`, rather than four
+    per car, so that a world of any size stays within the renderer's material limit (999 with a
+    skybox). :func:`assemble` is the same with the compiled model.
 
     Args:
         params: one :class:`Vehicle` per robot, all of the same ``model``.
         poses: array (N, 4) of ``(x [m], y [m], θ [rad], β [rad])``.
+        friction: the tyres' sliding friction coefficient (the wheel contact geoms'
+            ``friction[0]``); ``None`` keeps the robot file's.
+        colours: (N,) index into :data:`PALETTE` of each car's paint; default ``i mod 10``.
+        opacity: (N,) alpha of each car's materials in (0, 1]; default 1 (opaque).
 
     Returns:
         The world spec; ``spec.compile()`` gives the model.
@@ -242,14 +259,90 @@ def build_world(params: Sequence[Vehicle], poses: ArrayLike) -> mujoco.MjSpec:
     Raises:
         ValueError: for mismatched lengths, mixed models, or a β outside its steering limit.
     """
+    return assemble(params, poses, friction=friction, colours=colours, opacity=opacity)[0]
+
+
+def material_name(role: str, colour: int, opacity: float = 1.0) -> str:
+    """The name of the cars' shared material of ``role`` (a material of the robot file: ``"paint"``,
+    ``"metal"``, ``"tyre"``, ``"marker"``, ``"glass"``) for cars painted :data:`PALETTE`
+    ``[colour]`` with ``opacity``: ``"car_paint_C3"``, ``"car_metal"``, ``"car_tyre_a0.3"``. Only
+    the paint depends on the colour."""
+    name = f"{_GROUP_PREFIX}_{role}_C{colour}" if role == PAINT else f"{_GROUP_PREFIX}_{role}"
+    return name if opacity == 1.0 else f"{name}_a{opacity:g}"
+
+
+# The prefix under which the groups of robots are attached (robot i's own is "{i}/" in its group),
+# so that their elements are named car{i}/…; the shared materials start with it too (see assemble).
+_GROUP_PREFIX = "car"
+
+
+PAINT = "paint"
+"""The robot files' material that carries the car's colour (:data:`PALETTE`)."""
+
+
+@dataclass(frozen=True, eq=False)
+class _Template:
+    """One robot, edited once (:func:`robot_spec` plus the tyre friction), without its materials:
+    ``uses`` lists the ``(kind, name, role)`` of every geom and site that referred to one, and
+    ``materials`` each role's attributes, so that the world can give every car shared ones."""
+
+    spec: mujoco.MjSpec
+    uses: tuple[tuple[str, str, str], ...]
+    materials: dict[str, dict[str, object]]
+
+
+_MATERIAL_FIELDS = ("rgba", "emission", "specular", "shininess", "reflectance", "metallic", "roughness",
+                    "texrepeat", "texuniform")  # fmt: skip
+
+
+def _template(p: Vehicle, friction: float | None) -> _Template:
+    spec = robot_spec(p)
+    if friction is not None:
+        for wheel in WHEELS[p.model]:
+            spec.geom(f"{wheel}_contact").friction[0] = friction
+    uses = []
+    for kind, elements in (("geom", spec.geoms), ("site", spec.sites)):
+        for element in elements:
+            if element.material:
+                uses.append((kind, element.name, element.material))
+                element.material = ""
+    materials = {}
+    for material in list(spec.materials):
+        materials[material.name] = {f: copy.copy(getattr(material, f)) for f in _MATERIAL_FIELDS}
+        spec.delete(material)
+    return _Template(spec, tuple(uses), materials)
+
+
+def assemble(
+    params: Sequence[Vehicle],
+    poses: ArrayLike,
+    *,
+    friction: float | None = None,
+    timestep: float | None = None,
+    colours: ArrayLike | None = None,
+    opacity: ArrayLike | None = None,
+) -> tuple[mujoco.MjSpec, mujoco.MjModel]:
+    """:func:`build_world` and its compiled model, compiled once; ``timestep`` [s] sets the world's
+    ``option.timestep`` (``None``: the arena's).
+
+    The model is bit for bit ``spec.compile()`` (tested): its ``home`` keyframe is written into the
+    compiled arrays as into the spec, so that a caller that steps the world needs no second
+    compilation (MuJoCo's compiler is the part of the build that grows fastest with N).
+
+    Why the robots are attached in groups: ``MjSpec.attach`` re-indexes every element of the parent
+    spec, so attaching N robots one by one into the world costs O(N²) (17 s at 1000 robots). They
+    are attached ~√N at a time into a group spec, and each group into the world: O(N^1.5) in all,
+    with the same element order, names and compiled model as attaching them one by one. Each
+    group adds one empty default class named for its cars, ``car{first}-{last}/``, that the robots'
+    classes (``car{i}/main`` …) nest in.
+    """
     params = tuple(params)
     poses = np.asarray(poses, dtype=np.float64)
+    n = len(params)
     if not params:
         raise ValueError("params: give at least one Vehicle")
-    if poses.shape != (len(params), 4):
-        raise ValueError(
-            f"poses: expected shape ({len(params)}, 4) for {len(params)} robots, got {poses.shape}"
-        )
+    if poses.shape != (n, 4):
+        raise ValueError(f"poses: expected shape ({n}, 4) for {n} robots, got {poses.shape}")
     if not np.all(np.isfinite(poses)):
         raise ValueError("poses: every entry must be finite")
     for i, p in enumerate(params):
@@ -264,27 +357,70 @@ def build_world(params: Sequence[Vehicle], poses: ArrayLike) -> mujoco.MjSpec:
         if abs(poses[i, 3]) > limit:
             message = f"|β| = {abs(poses[i, 3])!r} exceeds the steering range {limit!r}"
             raise ValueError(f"poses[{i}][3]: {message}")
+    colours = np.arange(n) % len(PALETTE) if colours is None else np.asarray(colours)
+    if colours.shape != (n,) or colours.dtype.kind not in "iu" or not np.all((colours >= 0) & (colours < 10)):
+        raise ValueError(f"colours: expected ({n},) integers in [0, {len(PALETTE)}), got {colours!r}")
+    opacity = np.ones(n) if opacity is None else np.asarray(opacity, dtype=np.float64)
+    if opacity.shape != (n,) or not np.all((opacity > 0.0) & (opacity <= 1.0)):
+        raise ValueError(f"opacity: expected ({n},) values in (0, 1], got {opacity!r}")
 
+    templates: dict[Vehicle, _Template] = {}
+    for p in params:
+        if p not in templates:
+            templates[p] = _template(p, friction)
     world = mujoco.MjSpec.from_file(str(SCENE_XML))
-    for i, (p, (x, y, theta, _)) in enumerate(zip(params, poses, strict=True)):
-        robot = robot_spec(p)
-        # The pose goes on the chassis itself rather than on the attachment frame: the saved
-        # MJCF then has no <frame> elements, which dm_control's parser does not know.
-        chassis = robot.body("chassis")
-        chassis.pos = [x, y, chassis.pos[2]]
-        chassis.quat = _yaw_quat(theta)
-        world.attach(robot, frame=world.worldbody.add_frame(), prefix=_prefix(i))
-        world.material(f"{_prefix(i)}paint").rgba = [*PALETTE[i % len(PALETTE)], 1.0]
+    if timestep is not None:
+        world.option.timestep = timestep
+    shared: dict[str, str] = {}  # shared material name -> role, for every material a car uses
 
-    # The keyframe needs the compiled layout of qpos and ctrl.
+    def material_of(i: int, role: str) -> str:
+        name = material_name(role, int(colours[i]), float(opacity[i]))
+        if name not in shared:
+            shared[name] = role
+            material = world.add_material(name=name)
+            for field, value in templates[params[i]].materials[role].items():
+                setattr(material, field, value)
+            rgba = list(material.rgba)
+            if role == PAINT:
+                rgba[:3] = PALETTE[colours[i]]
+            rgba[3] = opacity[i]
+            material.rgba = rgba
+        return name
+
+    per_group = math.isqrt(n - 1) + 1  # ⌈√N⌉
+    for first in range(0, n, per_group):
+        last = min(first + per_group, n) - 1
+        group = mujoco.MjSpec()
+        group.default.name = f"{first}-{last}/"  # prefixed below: car{first}-{last}/
+        for i in range(first, last + 1):
+            template = templates[params[i]]
+            robot = template.spec.copy()
+            # The pose goes on the chassis itself rather than on the attachment frame: the saved
+            # MJCF then has no <frame> elements, which dm_control's parser does not know.
+            chassis = robot.body("chassis")
+            x, y, theta = poses[i, :3]
+            chassis.pos = [x, y, chassis.pos[2]]
+            chassis.quat = _yaw_quat(theta)
+            group.attach(robot, frame=group.worldbody.add_frame(), prefix=f"{i}/")
+            # Each reference is set in the group, whose name look-ups are short (MjSpec searches
+            # by name linearly); attaching the group prefixes it to the world's material.
+            for kind, name, role in template.uses:
+                reference = material_of(i, role).removeprefix(_GROUP_PREFIX)
+                getattr(group, kind)(f"{i}/{name}").material = reference
+        world.attach(group, frame=world.worldbody.add_frame(), prefix=_GROUP_PREFIX)
+
+    # The keyframe needs the compiled layout of qpos and ctrl: it is compiled with qpos0 and no
+    # control, then the steering angles are written into both the spec and the compiled model.
+    home = world.add_key(name=HOME_KEY)
     model = world.compile()
     index = WorldIndex.from_model(model, params)
     qpos, ctrl = model.qpos0.copy(), np.zeros(model.nu)
     angles = _knuckle_angles(index, poses[:, 3])
     qpos[index.steer_qpos] = angles
     ctrl[index.steer_actuator] = angles
-    world.add_key(name=HOME_KEY, qpos=qpos, ctrl=ctrl)
-    return world
+    home.qpos, home.ctrl = qpos, ctrl
+    model.key_qpos[0], model.key_ctrl[0] = qpos, ctrl
+    return world, model
 
 
 def vehicles(scenario: Scenario) -> list[Vehicle]:
@@ -313,13 +449,13 @@ def effective_max_speed(scenario: Scenario) -> np.ndarray:
 def build_spec(scenario: Scenario) -> mujoco.MjSpec:
     """The assembled world of ``scenario``: the arena with one attached robot per car at its pose,
     the scenario's ``physics.timestep`` and tyre ``physics.friction``."""
-    spec = build_world(vehicles(scenario), scenario.poses)
-    spec.option.timestep = scenario.physics.timestep
-    for i in range(scenario.num_robots):
-        for geom in spec.geoms:
-            if geom.name.startswith(f"car{i}/") and geom.name.endswith("_contact"):
-                geom.friction[0] = scenario.physics.friction
-    return spec
+    return assemble_scenario(scenario)[0]
+
+
+def assemble_scenario(scenario: Scenario) -> tuple[mujoco.MjSpec, mujoco.MjModel]:
+    """:func:`build_spec` and its compiled model, compiled once (:func:`assemble`)."""
+    physics = scenario.physics
+    return assemble(vehicles(scenario), scenario.poses, friction=physics.friction, timestep=physics.timestep)
 
 
 @dataclass
@@ -341,8 +477,7 @@ class World:
     @classmethod
     def from_scenario(cls, scenario: Scenario) -> World:
         """Build, compile and reset the world of ``scenario``."""
-        spec = build_spec(scenario)
-        model = spec.compile()
+        spec, model = assemble_scenario(scenario)
         data = mujoco.MjData(model)
         reset_home(model, data)
         return cls(spec, model, data, WorldIndex.from_model(model, vehicles(scenario)))

@@ -364,7 +364,7 @@ def simulate_batch(
     for sc in scenarios:
         key = (tuple(world.vehicles(sc)), sc.poses.tobytes(), sc.physics.timestep, sc.physics.friction)
         if key not in models:
-            models[key] = world.build_spec(sc).compile()
+            models[key] = world.assemble_scenario(sc)[1]
         per_sim.append(models[key])
     with QuietWarnings():
         return run_loop(BatchSim(per_sim, nthread), scenarios, progress, normal_forces=normal_forces)

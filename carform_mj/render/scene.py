@@ -25,9 +25,19 @@ if TYPE_CHECKING:  # mujoco is imported only once a GL backend is chosen (gl.ens
     from carform_mj.scenario import Scenario
     from carform_mj.world import WorldIndex
 
-__all__ = ["QUALITIES", "SHADOW_HALF_WIDTH", "Quality", "RolloutScene", "Track", "build_render_world"]
+__all__ = [
+    "GHOST_OPACITY",
+    "QUALITIES",
+    "SHADOW_HALF_WIDTH",
+    "Quality",
+    "RolloutScene",
+    "Track",
+    "assemble_render_world",
+    "build_render_world",
+]
 
 SHADOW_HALF_WIDTH = 18.0  # [m] half-width of the shadow-casting box, centred on the group each frame
+GHOST_OPACITY = 0.3  # alpha of every material of a ghost car
 
 
 @dataclass(frozen=True)
@@ -67,7 +77,9 @@ def build_render_world(scenario: Scenario, *, ghosts: bool = False, size: tuple[
                        quality: str = "draft") -> mujoco.MjSpec:  # fmt: skip
     """The scenario's world for rendering: its N cars, plus N translucent ghost cars if ``ghosts``.
 
-    Ghost car ``N + i`` has robot ``i``'s colour at 30 % opacity (tyres and metal too). The
+    Ghost car ``N + i`` has robot ``i``'s colour at :data:`GHOST_OPACITY` (tyres and metal too): the
+    cars share one material per colour, role and opacity (:func:`carform_mj.world.build_world`), so
+    a world of a thousand cars, ghosts included, stays within the renderer's material limit. The
     offscreen buffer is enlarged to ``size`` if the scene's is smaller, and multisampling is set
     from the ``quality`` preset.
 
@@ -80,30 +92,33 @@ def build_render_world(scenario: Scenario, *, ghosts: bool = False, size: tuple[
     Returns:
         The uncompiled :class:`mujoco.MjSpec`.
     """
+    return assemble_render_world(scenario, ghosts=ghosts, size=size, quality=quality)[0]
+
+
+def assemble_render_world(scenario: Scenario, *, ghosts: bool = False, size: tuple[int, int] = (640, 480),
+                          quality: str = "draft") -> tuple[mujoco.MjSpec, mujoco.MjModel]:  # fmt: skip
+    """:func:`build_render_world` and its compiled model, compiled once
+    (:func:`carform_mj.world.assemble`; the visual settings are written into both)."""
     from carform_mj import world
 
     params = world.vehicles(scenario)
     n = len(params)
     copies = 2 if ghosts else 1
-    spec = world.build_world(params * copies, np.concatenate([scenario.poses] * copies))
-    for i in range(n, n * copies):
-        colour = world.PALETTE[(i - n) % len(world.PALETTE)]
-        for material in ("paint", "metal", "tyre", "marker"):
-            mat = spec.material(f"car{i}/{material}")
-            rgba = list(mat.rgba)
-            if material == "paint":
-                rgba[:3] = colour
-            rgba[3] = 0.3
-            mat.rgba = rgba
-    glob = spec.visual.global_
-    glob.offwidth = max(glob.offwidth, size[0])
-    glob.offheight = max(glob.offheight, size[1])
-    spec.visual.quality.offsamples = QUALITIES[quality].msaa
-    # A directional light's shadow map spans ±shadowclip·extent around the light's axis; over the
-    # whole 160 m field its 4096² texels (3 cm) give shadow acne on the floor under llvmpipe. The
-    # renderer moves the light's axis onto the group each frame, so a ±SHADOW_HALF_WIDTH box suffices.
-    spec.visual.map.shadowclip = SHADOW_HALF_WIDTH / spec.stat.extent
-    return spec
+    colours = np.tile(np.arange(n) % len(world.PALETTE), copies)
+    opacity = np.repeat([1.0, GHOST_OPACITY][:copies], n)
+    spec, model = world.assemble(params * copies, np.concatenate([scenario.poses] * copies), colours=colours,
+                                 opacity=opacity)  # fmt: skip
+    for vis in (spec.visual, model.vis):
+        glob = vis.global_
+        glob.offwidth = max(glob.offwidth, size[0])
+        glob.offheight = max(glob.offheight, size[1])
+        vis.quality.offsamples = QUALITIES[quality].msaa
+        # A directional light's shadow map spans ±shadowclip·extent around the light's axis; over
+        # the whole 160 m field its 4096² texels (3 cm) give shadow acne on the floor under
+        # llvmpipe. The renderer moves the light's axis onto the group each frame, so a
+        # ±SHADOW_HALF_WIDTH box suffices.
+        vis.map.shadowclip = SHADOW_HALF_WIDTH / spec.stat.extent
+    return spec, model
 
 
 @dataclass
@@ -235,8 +250,7 @@ class RolloutScene:
         self._mj = mujoco
         self.scenario, self.rollout, self.ghost = scenario, rollout, ghost
         self.quality = QUALITIES[quality]
-        spec = build_render_world(scenario, ghosts=ghost is not None, size=size, quality=quality)
-        self.model = spec.compile()
+        self.model = assemble_render_world(scenario, ghosts=ghost is not None, size=size, quality=quality)[1]
         self.data = mujoco.MjData(self.model)
         world.reset_home(self.model, self.data)
         copies = 2 if ghost is not None else 1

@@ -119,6 +119,20 @@ def frame_times(t_start: float, t_end: float, fps: float, speed: float) -> np.nd
 # --------------------------------------------------------------------------- the renderer
 
 
+@contextlib.contextmanager
+def renderer_errors(what: str) -> Iterator[None]:
+    """Turn MuJoCo's fatal renderer errors (a scene over the renderer's limits, a lost GL context)
+    into :class:`RenderError` with a one-line message: the CLI then keeps the run's files and exits 4
+    rather than printing a traceback."""
+    import mujoco
+
+    try:
+        yield
+    except mujoco.FatalError as err:
+        detail = " ".join(str(err).split()) or type(err).__name__
+        raise RenderError(f"render: MuJoCo's renderer failed ({what}): {detail}") from err
+
+
 class RolloutRenderer(RolloutScene):
     """Renders a rollout (and optionally a ghost rollout) of one scenario at any simulated instant.
 
@@ -212,7 +226,8 @@ class RolloutRenderer(RolloutScene):
         self._sun_height = {i: float(self.model.light_pos[i, 2]) for i in self._suns}
 
         max_geom = self.model.ngeom + self.model.nsite + self._budget + 64
-        self.renderer = mujoco.Renderer(self.model, h, w, max_geom=max_geom)
+        with renderer_errors(f"{w}x{h} renderer of {self.model.ngeom} geoms"):
+            self.renderer = mujoco.Renderer(self.model, h, w, max_geom=max_geom)
         flags = self.renderer.scene.flags
         q = self.quality
         flags[mujoco.mjtRndFlag.mjRND_SHADOW] = q.shadows
@@ -267,12 +282,13 @@ class RolloutRenderer(RolloutScene):
         """The frame at simulated time ``t``: ``(height, width, 3)`` uint8 RGB."""
         state = self.pose(t)
         cam = self._camera(state, t)
-        self.renderer.update_scene(self.data, cam)
-        if self._plan is not None:
-            geoms = self._geoms.begin(self.renderer.scene)
-            draw_overlays(geoms, self._plan, t, state)
-            geoms.end()
-        frame = self.renderer.render()
+        with renderer_errors(f"frame at t = {t:g} s"):
+            self.renderer.update_scene(self.data, cam)
+            if self._plan is not None:
+                geoms = self._geoms.begin(self.renderer.scene)
+                draw_overlays(geoms, self._plan, t, state)
+                geoms.end()
+            frame = self.renderer.render()
         if self._text is not None:
             err = np.linalg.norm(state["alpha"] - state["alpha_ref"], axis=-1)
             error = float(err.mean()) if np.isfinite(err).all() else math.nan
