@@ -776,6 +776,51 @@ def chassis_near(qpos, active, free_qpos, reach, out):
 
 
 @numba.njit(cache=True)
+def wheel_slips(qpos, qvel, free_qpos, free_dof, wheel_dof, steer_qpos, wheel_xy, wheel_steer, radius, pose,
+                min_speed, slip, slip_angle):  # fmt: skip
+    """Each wheel's longitudinal slip ratio and slip angle at every recorded state, ``(T, N, W)``.
+
+    A wheel centre at ``wheel_xy[i, w]`` (chassis frame) moves at the chassis origin's velocity
+    (world frame in ``qvel``) plus its angular velocity (chassis frame, rotated to the world by the
+    normalized free-joint quaternion) × the offset; ``v_long``, ``v_lat`` are its components along
+    and across the wheel's heading θ + δ (δ its knuckle angle, 0 for a fixed wheel), and the rim
+    moves at ``φ̇·r``: slip = (rim − v_long) / max(|v_long|, |rim|, min_speed), slip angle =
+    atan2(v_lat, max(|v_long|, min_speed)) (``min_speed`` [m/s]: below it slips mean nothing).
+    Compiled: vectorized over (T, N, W) with numpy it took ~5 % of a 100-robot run;
+    tests/test_physics_loop.py has the numpy reference.
+    """
+    nt, n, nw = slip.shape
+    for t in range(nt):
+        for i in range(n):
+            a, d = free_qpos[i], free_dof[i]
+            qw, qx, qy, qz = qpos[t, a + 3], qpos[t, a + 4], qpos[t, a + 5], qpos[t, a + 6]
+            norm = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+            qw, qx, qy, qz = qw / norm, qx / norm, qy / norm, qz / norm
+            r00, r01 = 1.0 - 2.0 * (qy * qy + qz * qz), 2.0 * (qx * qy - qw * qz)
+            r10, r11 = 2.0 * (qx * qy + qw * qz), 1.0 - 2.0 * (qx * qx + qz * qz)
+            r20, r21 = 2.0 * (qx * qz - qw * qy), 2.0 * (qy * qz + qw * qx)
+            r02, r12 = 2.0 * (qx * qz + qw * qy), 2.0 * (qy * qz - qw * qx)
+            r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
+            lx, ly, lz = qvel[t, d + 3], qvel[t, d + 4], qvel[t, d + 5]
+            ox = r00 * lx + r01 * ly + r02 * lz
+            oy = r10 * lx + r11 * ly + r12 * lz
+            oz = r20 * lx + r21 * ly + r22 * lz
+            for w in range(nw):
+                px, py = wheel_xy[i, w, 0], wheel_xy[i, w, 1]
+                ax, ay, az = r00 * px + r01 * py, r10 * px + r11 * py, r20 * px + r21 * py
+                vx = qvel[t, d] + (oy * az - oz * ay)
+                vy = qvel[t, d + 1] + (oz * ax - ox * az)
+                k = wheel_steer[w]
+                heading = pose[t, i, 2] + (qpos[t, steer_qpos[i, k]] if k >= 0 else 0.0)
+                c, s = math.cos(heading), math.sin(heading)
+                v_long = vx * c + vy * s
+                v_lat = -vx * s + vy * c
+                rim = qvel[t, wheel_dof[i, w]] * radius[i]
+                slip[t, i, w] = (rim - v_long) / max(max(abs(v_long), abs(rim)), min_speed)
+                slip_angle[t, i, w] = math.atan2(v_lat, max(abs(v_long), min_speed))
+
+
+@numba.njit(cache=True)
 def contact_forces(geom, efc_address, efc_force, geom_slot, chassis_robot, out):
     """Sum each wheel's contact normal forces into ``out`` (flat robot·wheel slots) and return the
     number of chassis–chassis contacts between two different cars (crashes).

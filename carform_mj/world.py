@@ -224,37 +224,27 @@ def _box_inertia(mass: float, dims: np.ndarray) -> list[float]:
     return [mass * (sq[1] + sq[2]) / 12, mass * (sq[0] + sq[2]) / 12, mass * (sq[0] + sq[1]) / 12]
 
 
-def build_world(
-    params: Sequence[Vehicle],
-    poses: ArrayLike,
-    *,
-    friction: float | None = None,
-    colours: ArrayLike | None = None,
-    opacity: ArrayLike | None = None,
-) -> mujoco.MjSpec:
+def build_world(params: Sequence[Vehicle], poses: ArrayLike, *, friction: float | None = None,
+                colours: ArrayLike | None = None, opacity: ArrayLike | None = None,
+                ) -> mujoco.MjSpec:  # fmt: skip
     """Assemble the scene with one robot per entry of ``params``, each at its pose.
 
     Robot ``i`` is ``robot_spec(params[i])`` with its chassis moved to ``(x, y)``, turned by ``θ``
     (the wheels stay on the floor), attached with the prefix ``car{i}/``: that is each free
     joint's ``qpos0``. The keyframe ``home`` (:data:`HOME_KEY`) adds the steering angles ``β``
-    (joints and servo targets); start from it with :func:`reset_home`. Car ``i``'s paint is
-    :data:`PALETTE` ``[colours[i]]``.
-
-    The cars share their materials: one per role of the robot file (``paint`` in each colour used,
-    ``metal``, ``tyre``, ``marker``) and opacity, named by :func:`material_name`, rather than four
-    per car, so that a world of any size stays within the renderer's material limit (999 with a
-    skybox). :func:`assemble` is the same with the compiled model.
+    (joints and servo targets); start from it with :func:`reset_home`. The cars share their
+    materials, one per role of the robot file, colour and opacity (:func:`material_name`), so that
+    a world of any size stays within the renderer's limit (999 materials with a skybox).
 
     Args:
         params: one :class:`Vehicle` per robot, all of the same ``model``.
         poses: array (N, 4) of ``(x [m], y [m], θ [rad], β [rad])``.
-        friction: the tyres' sliding friction coefficient (the wheel contact geoms'
-            ``friction[0]``); ``None`` keeps the robot file's.
+        friction: the tyres' sliding friction (the wheel contacts' ``friction[0]``); ``None``: the file's.
         colours: (N,) index into :data:`PALETTE` of each car's paint; default ``i mod 10``.
-        opacity: (N,) alpha of each car's materials in (0, 1]; default 1 (opaque).
+        opacity: (N,) alpha in (0, 1] of each car's materials; default 1 (opaque).
 
     Returns:
-        The world spec; ``spec.compile()`` gives the model.
+        The world spec; ``spec.compile()`` gives the model (:func:`assemble` returns both).
 
     Raises:
         ValueError: for mismatched lengths, mixed models, or a β outside its steering limit.
@@ -274,25 +264,20 @@ def material_name(role: str, colour: int, opacity: float = 1.0) -> str:
 # The prefix under which the groups of robots are attached (robot i's own is "{i}/" in its group),
 # so that their elements are named car{i}/…; the shared materials start with it too (see assemble).
 _GROUP_PREFIX = "car"
-
-
 PAINT = "paint"
 """The robot files' material that carries the car's colour (:data:`PALETTE`)."""
+_MATERIAL_FIELDS = ("rgba", "emission", "specular", "shininess", "reflectance", "metallic", "roughness",
+                    "texrepeat", "texuniform")  # fmt: skip
 
 
 @dataclass(frozen=True, eq=False)
 class _Template:
-    """One robot, edited once (:func:`robot_spec` plus the tyre friction), without its materials:
-    ``uses`` lists the ``(kind, name, role)`` of every geom and site that referred to one, and
-    ``materials`` each role's attributes, so that the world can give every car shared ones."""
+    """One robot edited once (:func:`robot_spec`, the tyre friction) without its materials: ``uses``
+    are the ``(kind, name, role)`` of the geoms and sites that had one, ``materials`` each role's."""
 
     spec: mujoco.MjSpec
     uses: tuple[tuple[str, str, str], ...]
     materials: dict[str, dict[str, object]]
-
-
-_MATERIAL_FIELDS = ("rgba", "emission", "specular", "shininess", "reflectance", "metallic", "roughness",
-                    "texrepeat", "texuniform")  # fmt: skip
 
 
 def _template(p: Vehicle, friction: float | None) -> _Template:
@@ -325,20 +310,17 @@ def assemble(
     """:func:`build_world` and its compiled model, compiled once; ``timestep`` [s] sets the world's
     ``option.timestep`` (``None``: the arena's).
 
-    The model is bit for bit ``spec.compile()`` (tested): its ``home`` keyframe is written into the
-    compiled arrays as into the spec, so that a caller that steps the world needs no second
-    compilation (MuJoCo's compiler is the part of the build that grows fastest with N).
+    The model is bit for bit ``spec.compile()`` (tested): the ``home`` keyframe is written into it as
+    into the spec, so that no caller compiles twice (MuJoCo's compiler grows fastest with N).
 
     Why the robots are attached in groups: ``MjSpec.attach`` re-indexes every element of the parent
-    spec, so attaching N robots one by one into the world costs O(N²) (17 s at 1000 robots). They
-    are attached ~√N at a time into a group spec, and each group into the world: O(N^1.5) in all,
-    with the same element order, names and compiled model as attaching them one by one. Each
-    group adds one empty default class named for its cars, ``car{first}-{last}/``, that the robots'
-    classes (``car{i}/main`` …) nest in.
+    spec, so attaching N robots one by one costs O(N²) (17 s at 1000 robots). They are attached ~√N
+    at a time into a group spec, and each group into the world: O(N^1.5), with the element order,
+    names and model of attaching them one by one (tested). Each group adds an empty default class
+    named for its cars, ``car{first}-{last}/``, that the robots' classes (``car{i}/main`` …) nest in.
     """
     params = tuple(params)
-    poses = np.asarray(poses, dtype=np.float64)
-    n = len(params)
+    poses, n = np.asarray(poses, dtype=np.float64), len(params)
     if not params:
         raise ValueError("params: give at least one Vehicle")
     if poses.shape != (n, 4):
@@ -364,10 +346,7 @@ def assemble(
     if opacity.shape != (n,) or not np.all((opacity > 0.0) & (opacity <= 1.0)):
         raise ValueError(f"opacity: expected ({n},) values in (0, 1], got {opacity!r}")
 
-    templates: dict[Vehicle, _Template] = {}
-    for p in params:
-        if p not in templates:
-            templates[p] = _template(p, friction)
+    templates = {p: _template(p, friction) for p in dict.fromkeys(params)}  # one per distinct robot
     world = mujoco.MjSpec.from_file(str(SCENE_XML))
     if timestep is not None:
         world.option.timestep = timestep

@@ -123,17 +123,6 @@ class Plant:
         )  # fmt: skip
 
 
-def _quat_to_mat(quat: np.ndarray) -> np.ndarray:
-    """Rotation matrices ``(M, 3, 3)`` of quaternions ``(M, 4)`` (w, x, y, z), normalized first: the
-    vectorized ``mju_quat2Mat`` (equal to rounding), for whole recordings at once."""
-    w, x, y, z = (quat / np.linalg.norm(quat, axis=-1, keepdims=True)).T
-    return np.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    ], axis=-1).reshape(-1, 3, 3)  # fmt: skip
-
-
 class Recorder:
     """Raw state of B simulations at each recorded instant, turned into rollouts at the end.
 
@@ -193,30 +182,13 @@ class Recorder:
         n, w = ix.wheel_geom.shape
         qpos, qvel = self.qpos[:rows, b], self.qvel[:rows, b]
         pose = world.pose_from_qpos(ix, qpos)
-        knuckles = qpos[:, ix.steer_qpos]  # (T, N, S)
-        quat = qpos[:, ix.free_qpos[:, None] + np.arange(3, 7)].reshape(-1, 4)
-
-        # Wheel-centre velocities: the chassis's linear velocity (world frame) plus its angular
-        # velocity (body frame in qvel, rotated to the world) crossed with the fixed wheel offset.
-        v_origin = qvel[:, ix.free_dof[:, None] + np.arange(3)]
-        omega_local = qvel[:, ix.free_dof[:, None] + np.arange(3, 6)]
-        rot = _quat_to_mat(quat).reshape(rows, n, 3, 3)
-        omega = np.einsum("tnij,tnj->tni", rot, omega_local)
-        offset = np.concatenate((ix.wheel_xy, np.zeros((n, w, 1))), axis=-1)  # (N, W, 3) chassis frame
-        arm = np.einsum("tnij,nwj->tnwi", rot, offset)
-        v_wheel = v_origin[:, :, None] + np.cross(omega[:, :, None], arm)
-        delta = np.where(ix.wheel_steer >= 0, knuckles[..., np.maximum(ix.wheel_steer, 0)], 0.0)
-        heading = pose[..., 2:3] + delta
-        v_long = v_wheel[..., 0] * np.cos(heading) + v_wheel[..., 1] * np.sin(heading)
-        v_lat = -v_wheel[..., 0] * np.sin(heading) + v_wheel[..., 1] * np.cos(heading)
-        rim = qvel[:, ix.wheel_dof] * ix.wheel_radius[:, None]
+        slip, slip_angle = np.empty((rows, n, w)), np.empty((rows, n, w))
+        kernels.wheel_slips(np.ascontiguousarray(qpos), np.ascontiguousarray(qvel), ix.free_qpos, ix.free_dof,
+                            ix.wheel_dof, ix.steer_qpos, ix.wheel_xy, ix.wheel_steer, ix.wheel_radius, pose,
+                            _MIN_SLIP_SPEED, slip, slip_angle)  # fmt: skip
         force = self.force[:rows, b]
         force_limit = self.plant.force_limit[b]
-        extras = {
-            "wheel_slip": (rim - v_long)
-            / np.maximum(np.maximum(np.abs(v_long), np.abs(rim)), _MIN_SLIP_SPEED),
-            "wheel_slip_angle": np.arctan2(v_lat, np.maximum(np.abs(v_long), _MIN_SLIP_SPEED)),
-        }
+        extras = {"wheel_slip": slip, "wheel_slip_angle": slip_angle}
         if self.normal is not None:
             extras["wheel_normal_force"] = self.normal[:rows, b].reshape(rows, n, w)
         extras.update(
@@ -379,6 +351,10 @@ def _check_timing(scenario: Scenario, prefix: str) -> None:
         )
 
 
+_NO_ERRORS: dict[int, str] = {}
+_FIRST, _NONE = (0,), ()
+
+
 class SingleSim:
     """One simulation on one ``MjData``, stepped with ``mj_step``: the (1, ...) views of the loop."""
 
@@ -390,10 +366,11 @@ class SingleSim:
 
     def step(self, active: np.ndarray, nstep: int) -> dict[int, str]:
         mujoco.mj_step(self.models[0], self.data, nstep=nstep)
-        return {}
+        return _NO_ERRORS
 
-    def warned(self) -> np.ndarray:
-        return self._warnings.any()[None]
+    def warned(self, active: np.ndarray) -> Sequence[int]:
+        """The active simulations whose MuJoCo warning counters are set: ``[0]`` or ``[]``."""
+        return _FIRST if self._warnings.any() else _NONE
 
     def warning_stat(self, b: int) -> tuple[np.ndarray, np.ndarray]:
         return self.data.warning.number.copy(), self.data.warning.lastinfo.copy()
@@ -434,8 +411,9 @@ class BatchSim:
             return {int(i): self.batch.error(int(i)) for i in err.ids}
         return {}
 
-    def warned(self) -> np.ndarray:
-        return self.batch.warning[:, :, 1].any(axis=1)
+    def warned(self, active: np.ndarray) -> Sequence[int]:
+        """The active simulations whose MuJoCo warning counters are set."""
+        return np.flatnonzero(self.batch.warning[:, :, 1].any(axis=1) & active)
 
     def warning_stat(self, b: int) -> tuple[np.ndarray, np.ndarray]:
         return self.batch.warning[b, :, 1].copy(), self.batch.warning[b, :, 0].copy()
@@ -491,6 +469,7 @@ def run_loop(sim: SingleSim | BatchSim, scenarios: list[Scenario], progress: Cal
     m_tab = md_tab = np.zeros((nsim, _BLOCK, 2))
     k0 = -_BLOCK
     step = 0
+    running = nsim
     while True:
         if step % per_control == 0:
             k = step // per_control
@@ -511,7 +490,7 @@ def run_loop(sim: SingleSim | BatchSim, scenarios: list[Scenario], progress: Cal
             sim.contacts(recorder, active, plant)
             if progress is not None and recorder.rows % 500 == 0:
                 progress(step * phys.timestep)
-        if step == total or not active.any():
+        if step == total or not running:
             break
         nxt = min((step // per_control + 1) * per_control, (step // per_record + 1) * per_record, total)
         raised = sim.step(active, nxt - step)
@@ -519,7 +498,7 @@ def run_loop(sim: SingleSim | BatchSim, scenarios: list[Scenario], progress: Cal
         # Checked after every chunk, before the state is recorded or acted on. A non-finite state
         # raises BADQPOS/BADQVEL/BADQACC, so the warnings cover divergence too.
         stopped = {b: msg for b, msg in raised.items() if active[b]}
-        for b in np.flatnonzero(sim.warned() & active):
+        for b in sim.warned(active):
             if b not in stopped:
                 counts, lastinfo = sim.warning_stat(int(b))
                 stopped[int(b)] = _warning_message(sim.models[b], counts, lastinfo, step * phys.timestep)
@@ -527,6 +506,7 @@ def run_loop(sim: SingleSim | BatchSim, scenarios: list[Scenario], progress: Cal
             if not message.startswith("physics:"):
                 message = f"physics: MuJoCo error at t = {step * phys.timestep:.3f} s: {message}"
             active[b] = False
+            running -= 1
             recorder.rows_of[b] = recorder.rows
             out[b] = PhysicsError(message, recorder.rollout(scenarios[b], sim_cfg.record_dt, b))
     if progress is not None:
