@@ -80,3 +80,18 @@ def test_rollout_slips_are_the_reference_of_its_own_record() -> None:
     slip, angle = wheel_slips_numpy(w.index, np.array(qpos), np.array(qvel), 0.1)
     assert_allclose(rollout.extras["wheel_slip"], slip, rtol=0, atol=1e-12)
     assert_allclose(rollout.extras["wheel_slip_angle"], angle, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("persistent", [True, False])
+def test_both_batch_kinds_record_the_single_loops_contacts(persistent: bool) -> None:
+    # Robots 1 and 3 of Sim 2 touch at 5.73 s; every wheel's normal force is read at every sample.
+    sc = scenario.load("paper_marching_saturated").replace(duration=6.0)
+    single = physics.simulate(sc)
+    model = world.assemble_scenario(sc)[1]
+    with physics.QuietWarnings():
+        (batched,) = physics.run_loop(physics.BatchSim([model], 1, persistent=persistent), [sc], None,
+                                      normal_forces=True)  # fmt: skip
+    assert single.extras["car_contacts"].sum() > 0
+    for key in ("car_contacts", "wheel_normal_force", "actuator_saturated", "wheel_slip"):
+        assert np.array_equal(batched.extras[key], single.extras[key]), key
+    assert np.array_equal(batched.pose, single.pose)

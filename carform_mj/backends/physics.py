@@ -162,16 +162,18 @@ class Recorder:
         self.steer_target[r] = plant.target
         self.rows += 1
 
-    def contacts(self, data: mujoco.MjData, b: int) -> None:
-        """Fill the current row's contact diagnostics of simulation ``b`` from its ``data``.
+    def contacts(self, data: mujoco.MjData, b: int, row: int | None = None) -> None:
+        """Fill row ``row`` (default: the current one) of simulation ``b``'s contact diagnostics from
+        its ``data``.
 
         The contacts are those of the last step's start (mj_step does not recompute them after
         integrating): the forces lag the other samples by one timestep.
         """
         if data.ncon:
+            row = self.rows - 1 if row is None else row
             contact = data.contact
-            normal = self.normal[self.rows - 1, b] if self.normal is not None else self._discard
-            self.car_contacts[self.rows - 1, b] = kernels.contact_forces(
+            normal = self.normal[row, b] if self.normal is not None else self._discard
+            self.car_contacts[row, b] = kernels.contact_forces(
                 contact.geom, contact.efc_address, data.efc_force, self.geom_slot, self.chassis_robot, normal
             )
 
@@ -339,7 +341,8 @@ def simulate_batch(
             models[key] = world.assemble_scenario(sc)[1]
         per_sim.append(models[key])
     with QuietWarnings():
-        return run_loop(BatchSim(per_sim, nthread), scenarios, progress, normal_forces=normal_forces)
+        sim = BatchSim(per_sim, nthread, persistent=normal_forces)
+        return run_loop(sim, scenarios, progress, normal_forces=normal_forces)
 
 
 def _check_timing(scenario: Scenario, prefix: str) -> None:
@@ -380,10 +383,18 @@ class SingleSim:
 
 
 class BatchSim:
-    """B simulations on a persistent :class:`mujoco.batch.Batch` (one ``MjData`` each, so that a
-    simulation's contacts can be read back), reset to each model's ``home`` keyframe."""
+    """B simulations on a :class:`mujoco.batch.Batch`, reset to each model's ``home`` keyframe.
 
-    def __init__(self, models: Sequence[mujoco.MjModel], nthread: int) -> None:
+    ``persistent`` keeps one ``MjData`` per simulation, whose contacts are then read back after
+    each chunk. Without it (what :func:`simulate_batch` uses unless the wheel normal forces are
+    recorded) the batch steps every simulation on one ``MjData`` per thread, which costs ~10 %
+    less CPU per step (256 persistent ``MjData`` do not stay in the cache between calls); the
+    contacts a sample records, those ``mj_step`` found at the start of the chunk's last substep,
+    are then recomputed there (``mj_forward`` of that state, bit for bit ``mj_step``'s) for the
+    simulations whose chassis are near enough to touch, which takes the chunk in two calls.
+    """
+
+    def __init__(self, models: Sequence[mujoco.MjModel], nthread: int, *, persistent: bool = True) -> None:
         first = models[0]
         for i, m in enumerate(models):
             sizes = ("nq", "nv", "nu", "nbody", "ngeom", "nsite")
@@ -393,7 +404,8 @@ class BatchSim:
                                      f"{getattr(m, size)} vs {getattr(first, size)}); batch worlds of "
                                      "one robot count and vehicle model")  # fmt: skip
         self.models = list(models)
-        self.batch = mujoco.batch.Batch(first, len(models), nthread=nthread, persistent=True)
+        self.persistent = persistent
+        self.batch = mujoco.batch.Batch(first, len(models), nthread=nthread, persistent=persistent)
         if any(m is not first for m in models):
             self.batch.set_models(self.models)
         self.batch.reset(keyframe=np.array([m.key(world.HOME_KEY).id for m in models]))
@@ -402,14 +414,50 @@ class BatchSim:
         self.force = b.bind("actuator_force")
         self._scratch = mujoco.MjData(first)
         self._near = np.zeros(len(models), dtype=np.bool_)
+        self._mask = np.zeros(len(models), dtype=np.bool_)
+        self._steps = 0
+        self._schedule: tuple[Plant, Recorder, int] | None = None
+
+    def prepare(self, plant: Plant, recorder: Recorder, per_record: int) -> None:
+        """Tell the batch the loop's plant, recorder and recording interval [steps]."""
+        self._schedule = (plant, recorder, per_record)
 
     def step(self, active: np.ndarray, nstep: int) -> dict[int, str]:
         """Step the active simulations; return ``{sim: message}`` for those MuJoCo raised in."""
+        ids = np.flatnonzero(active)
+        self._steps += nstep
+        if self.persistent or self._schedule is None or self._steps % self._schedule[2]:
+            return self._call(ids, nstep)
+        # A sample follows: read the contacts at the start of the last substep, then take it.
+        errors = self._call(ids, nstep - 1) if nstep > 1 else {}
+        if errors:
+            ids = np.array([b for b in ids if b not in errors], dtype=np.int64)
+        self._read_contacts(ids, self._schedule[1].rows)
+        errors.update(self._call(ids, 1))
+        return errors
+
+    def _call(self, ids: np.ndarray, nstep: int) -> dict[int, str]:
         try:
-            self.batch.step(ids=np.flatnonzero(active), nstep=nstep)
+            self.batch.step(ids=ids, nstep=nstep)
         except mujoco.batch.SimulationError as err:
             return {int(i): self.batch.error(int(i)) for i in err.ids}
         return {}
+
+    def _read_contacts(self, ids: np.ndarray, row: int) -> None:
+        """Recorder row ``row``'s contact diagnostics of the simulations ``ids`` (a non-persistent
+        batch), from ``mj_forward`` of each one's current state where the gate lets it through."""
+        plant, recorder, _ = self._schedule
+        self._mask[:] = False
+        self._mask[ids] = True
+        if recorder.normal is None:
+            kernels.chassis_near(self.qpos, self._mask, plant.index.free_qpos, plant.reach, self._near)
+            which = np.flatnonzero(self._near)
+        else:
+            which = ids
+        for b in which:
+            self.batch.get_data(int(b), self._scratch)
+            mujoco.mj_forward(self.models[b], self._scratch)
+            recorder.contacts(self._scratch, int(b), row)
 
     def warned(self, active: np.ndarray) -> Sequence[int]:
         """The active simulations whose MuJoCo warning counters are set."""
@@ -419,6 +467,10 @@ class BatchSim:
         return self.batch.warning[b, :, 1].copy(), self.batch.warning[b, :, 0].copy()
 
     def contacts(self, recorder: Recorder, active: np.ndarray, plant: Plant) -> None:
+        if not self.persistent:  # read in step, before the chunk's last substep; at the start here
+            if self._steps == 0:
+                self._read_contacts(np.flatnonzero(active), recorder.rows - 1)
+            return
         # Copying a simulation's MjData costs about a step, so only where two chassis are near
         # enough to touch (exact: a contact needs their bounding spheres to overlap), or always
         # when the wheel normal forces are recorded.
@@ -462,6 +514,8 @@ def run_loop(sim: SingleSim | BatchSim, scenarios: list[Scenario], progress: Cal
     n_rec = round(ref.duration / sim_cfg.record_dt)
     total = n_rec * per_record
     recorder = Recorder(sim.models[0], plant, n_rec + 1, normal_forces=normal_forces)
+    if isinstance(sim, BatchSim):
+        sim.prepare(plant, recorder, per_record)
     trajectories = [sc.trajectory for sc in scenarios]
     state = np.ascontiguousarray(np.stack([sc.poses[:, 3] for sc in scenarios]))
     active = np.ones(nsim, dtype=np.bool_)
