@@ -211,6 +211,12 @@ class Channel:
         self._radius = np.array([c.sensing_radius for c in configs])
         self.exchanges = 0
 
+    @property
+    def generators(self) -> list[np.random.Generator]:
+        """Each simulation's random stream; :func:`carform_mj.kernels.channel_exchange` draws from
+        the same objects, so the compiled exchange and :meth:`exchange` continue each other."""
+        return self._rng
+
     def exchange(self, t: float, alpha: np.ndarray, active: np.ndarray | None = None) -> None:
         """The exchange at time ``t`` [s], given every robot's true α ``(B, N, 2)`` [m] now.
 

@@ -141,19 +141,19 @@ def integrate(
     net = noise = None  # no channel: the law reads the neighbours' current α (see _law)
     ext = None if all(c.plain for c in controllers) else p  # None: the plain law, extensions compiled out
     if channel is not None:
-        net = kernels.NetView(channel.recv, channel.on, channel.use_own, channel.own)
-        noise = channel.noise
+        # The exchanges run inside the compiled segment (kernels.rk4_channel_entry), from the
+        # channel's own arrays and generators: one call per segment, as without a channel.
+        net, chan = kernels.net_view(channel), kernels.channel_state(channel)
+        noise = np.zeros((nb, n, 5))  # the pose errors and the cos, sin of the heading's
+        noise[..., 3] = 1.0
         alpha_now = np.empty((nb, n, 2))
+        threaded = parallel and nb > 1
+        through = kernels.rk4_channel_segment_parallel if threaded else kernels.rk4_channel_segment
 
     step = 0
     table_start, table_steps = 0, -1  # the m(t), ṁ(t) tables cover steps [start, start + steps)
     while True:
         nsteps = min(SEGMENT_STEPS, total - step)
-        if channel is not None:
-            if step % per_exchange == 0:  # every robot's α now (what the plain law would read), sent
-                kernels.alphas_now(state, p, flags[2], alpha_now)
-                channel.exchange(step * dt, alpha_now)
-            nsteps = min(nsteps, per_exchange - step % per_exchange)
         if step + nsteps > table_start + table_steps:
             # Half-step grid computed from the global step index, so segmenting never shifts a sample
             # time; tabulated for up to SEGMENT_STEPS steps at once, sliced for shorter segments.
@@ -167,8 +167,12 @@ def integrate(
         first = 2 * (step - table_start)
         m_tab = np.ascontiguousarray(m_all[:, first : first + 2 * nsteps + 1])
         md_tab = np.ascontiguousarray(md_all[:, first : first + 2 * nsteps + 1])
-        segment(state, step, nsteps, dt, every, m_tab, md_tab, p, indptr, nbr, off, *flags, net, ext, noise,
-                out_state, out_vu)  # fmt: skip
+        if channel is None:
+            segment(state, step, nsteps, dt, every, m_tab, md_tab, p, indptr, nbr, off, *flags, net, ext,
+                    noise, out_state, out_vu)  # fmt: skip
+        else:
+            through(state, step, nsteps, dt, every, per_exchange, m_tab, md_tab, p, indptr, nbr, off, *flags,
+                    net, ext, noise, chan, alpha_now, out_state, out_vu)  # fmt: skip
         step += nsteps
         if progress is not None:
             progress(step * dt)

@@ -101,6 +101,21 @@ class Plant:
         kernels.measure_qpos(active, qpos, state, self.flags[2], ix.free_qpos, ix.steer_qpos, g["l1"],
                              g["l3"], g["e"], self.ackermann, self.pose, self.alpha)  # fmt: skip
 
+    def connect(self, channel: Channel) -> None:
+        """Run the law through ``channel`` (a non-ideal ``[network]``): :meth:`measure_exchange` then
+        exchanges compiled, on the channel's own arrays and generators."""
+        self.channel = channel
+        self._net, self._chan = kernels.net_view(channel), kernels.channel_state(channel)
+
+    def measure_exchange(self, active: np.ndarray, qpos: np.ndarray, state: np.ndarray, k: int | None,
+                         t: float) -> None:  # fmt: skip
+        """:meth:`measure`, then exchange ``k`` at time ``t`` [s] over the channel unless ``k`` is
+        ``None`` (:func:`carform_mj.kernels.measure_exchange`: one compiled call)."""
+        ix, g, c = self.index, self.geometry, self.channel
+        kernels.measure_exchange(active, qpos, state, self.flags[2], ix.free_qpos, ix.steer_qpos, g["l1"],
+                                 g["l3"], g["e"], self.ackermann, self.pose, self.alpha, k is not None,
+                                 0 if k is None else k, t, self._net, c.noise, self._chan)  # fmt: skip
+
     def step(self, active: np.ndarray, qpos: np.ndarray, qvel: np.ndarray, ctrl: np.ndarray,
              state: np.ndarray, m_tab: np.ndarray, md_tab: np.ndarray, tk: int,
              dt: float) -> None:  # fmt: skip
@@ -111,8 +126,7 @@ class Plant:
         if self.channel is None:
             net, noise, measured = None, None, False
         else:
-            c = self.channel
-            net, noise, measured = kernels.NetView(c.recv, c.on, c.use_own, c.own), c.noise, True
+            net, noise, measured = self._net, self.channel.noise, True
         kernels.physics_control_step(
             active, qpos, ctrl, state, self.held, m_tab, md_tab, tk, self.p, self.indptr, self.nbr, self.off,
             *self.flags, net, self.ext, noise, measured, dt, ix.free_qpos, ix.steer_qpos, ix.steer_actuator,
@@ -505,7 +519,7 @@ def run_loop(sim: SingleSim | BatchSim, scenarios: list[Scenario], progress: Cal
     if not is_ideal(networks):
         if any(nw.ideal for nw in networks):
             raise ValueError("scenarios: a batch runs a [network] channel for every entry or for none")
-        plant.channel = Channel(networks, c0.graph, [sc.seed for sc in scenarios])
+        plant.connect(Channel(networks, c0.graph, [sc.seed for sc in scenarios]))
         per_exchange = round(plant.channel.period / phys.control_dt)
     nsim = plant.nsim
 
@@ -535,9 +549,8 @@ def run_loop(sim: SingleSim | BatchSim, scenarios: list[Scenario], progress: Cal
                     m_tab = np.ascontiguousarray(np.stack([a for a, _ in tabs]))
                     md_tab = np.ascontiguousarray(np.stack([b for _, b in tabs]))
             if plant.channel is not None:  # measure, exchange over the channel, then the law
-                plant.measure(active, sim.qpos, state)
-                if k % per_exchange == 0:
-                    plant.channel.exchange(k * phys.control_dt, plant.alpha, active)
+                exchange = k // per_exchange if k % per_exchange == 0 else None
+                plant.measure_exchange(active, sim.qpos, state, exchange, k * phys.control_dt)
             plant.step(active, sim.qpos, sim.qvel, sim.ctrl, state, m_tab, md_tab, k - k0, phys.control_dt)
         if step % per_record == 0:
             recorder.sample(sim.qpos, sim.qvel, sim.force)
