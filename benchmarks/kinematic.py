@@ -2,14 +2,16 @@
 
 Usage::
 
-    .venv/bin/python benchmarks/kinematic.py [--quick]
+    .venv/bin/python benchmarks/kinematic.py [--quick] [--repeats R] [--only-extensions]
 
 Prints, for 3, 30 and 300 robots, RK4 steps per second and robot-steps per second of the compiled
 kernel and of the numpy reference loop (``Controller.closed_loop_rate`` in a Python RK4 loop),
 and their ratio; then the wall time of the paper's 250 s scenario (Sim 2), whose target is
 "well under a second". Timings are the best of a few repeats, compilation excluded (reported on
-its own line). Last, what the extensions beyond the paper cost on the same cases (avoidance field,
-field + CBF filter, a network channel), as ratios to the plain law in the same run.
+its own line). Last, what the extensions beyond the paper cost on the same cases and on 1000
+robots (avoidance field, field + CBF filter, a network channel with and without pose noise), as
+ratios to the plain law measured in the same repeat: min / median of R (default 3) alternating
+repeats, in CPU time.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ import functools
 import time
 
 import numpy as np
-from _timing import best_of  # benchmarks/ is on sys.path when a script runs
+from _timing import alternating, best_of, min_med  # benchmarks/ is on sys.path when a script runs
 
 from carform_mj import control, graph, kinematic, scenario
 from carform_mj.control import Controller
@@ -61,7 +63,9 @@ def grid_group(rows: int, cols: int, seed: int = 0) -> tuple[Controller, np.ndar
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="shorter runs (noisier numbers)")
+    parser.add_argument("--quick", action="store_true", help="shorter runs, no 1000 robots (noisier numbers)")
+    parser.add_argument("--repeats", type=int, default=3, help="alternating repeats of the extensions")
+    parser.add_argument("--only-extensions", action="store_true", help="only the extensions' table")
     args = parser.parse_args()
     dt = kinematic.DEFAULT_DT
     sim2 = scenario.load("paper_marching_saturated")
@@ -74,6 +78,13 @@ def main() -> None:
     for rows, cols in ((5, 6), (15, 20)):
         ctrl, poses = grid_group(rows, cols)
         cases.append((f"grid {ctrl.num_robots}", ctrl, None, poses))
+    large = []
+    if not args.quick:
+        ctrl, poses = grid_group(25, 40)
+        large.append(("grid 1000", ctrl, None, poses))
+    if args.only_extensions:
+        beyond_the_paper(cases + large, dt, quick=args.quick, repeats=args.repeats)
+        return
     print(f"\nRK4 step dt = {dt} s; kernel vs numpy reference loop (ratio = kernel speed-up)")
     header = ("case", "N", "kernel steps/s", "robot-steps/s", "numpy steps/s", "ratio")
     print("{:<12} {:>4} {:>15} {:>14} {:>14} {:>7}".format(*header))
@@ -95,34 +106,45 @@ def main() -> None:
     print(f"\npaper Sim 2 ({sim2.duration:g} s simulated, {sim2.duration / dt:.0f} steps): "
           f"{t_paper:.3f} s wall; the numpy reference loop would take ~{t_numpy:.1f} s "
           f"(ratio {t_numpy / t_paper:.0f}x)")  # fmt: skip
-    beyond_the_paper(cases, dt, quick=args.quick)
+    beyond_the_paper(cases + large, dt, quick=args.quick, repeats=args.repeats)
 
 
-def beyond_the_paper(cases: list, dt: float, *, quick: bool) -> None:
-    """What the extensions cost on the same cases: the avoidance field, field + CBF filter (both
-    O(N²) per robot-step: every robot checks every other), and a network channel (delay 0.1 s,
-    loss 0.1, exchange every 20 ms: one kernel call per exchange), each against the plain law."""
+def beyond_the_paper(cases: list, dt: float, *, quick: bool, repeats: int = 3) -> None:
+    """What the extensions cost on the same cases: the avoidance field and field + CBF filter (the
+    robots within reach found on a spatial grid from kernels.GRID_MIN robots on, all pairs below),
+    and a network channel (delay 0.1 s, loss 0.1, exchange every 20 ms, with and without pose noise;
+    the exchanges run inside the compiled segment), each against the plain law: min / median over
+    ``repeats`` alternating repeats of the ratio to the plain law in the same repeat, in CPU time
+    (the kernels are single-threaded here; CPU time is the steadier number on a shared machine)."""
     field = control.Avoidance(radius=8.0, safety=4.0, gain=20.0)
-    variants = {
-        "field": (dataclasses.replace, {"avoidance": field}, None),
-        "field+cbf": (dataclasses.replace, {"avoidance": dataclasses.replace(field, filter="cbf")}, None),
-        "network": (None, None, NetworkConfig(period=0.02, loss=0.1)),
-    }
-    print("\nextensions, wall time relative to the plain law on the same case (same run):")
-    print("{:<12} {:>4} {:>8} {:>10} {:>8}".format("case", "N", "field", "field+cbf", "network"))
+    print(f"\nextensions, CPU time relative to the plain law on the same case, min / median of {repeats} "
+          "alternating repeats:")  # fmt: skip
+    head = ("case", "N", "plain s", "field", "field+cbf", "network", "net+pose noise")
+    fmt = "{:<12} {:>5} {:>8} {:>12} {:>12} {:>12} {:>15}"
+    print(fmt.format(*head))
     for label, ctrl, traj, poses in cases:
         n = ctrl.num_robots
         duration = max(1.0, round((0.2 if quick else 0.6) * 1e6 * dt / n, 1))
-        plain = best_of(lambda: kinematic.simulate(ctrl, traj, poses, duration, dt=dt), 2)  # noqa: B023
-        ratios = []
-        for replace, changes, net in variants.values():
-            c = replace(ctrl, **changes) if replace is not None else ctrl
-            if net is not None:
-                net = dataclasses.replace(net, delay=(0.1,) * ctrl.graph.num_edges)
-            kinematic.simulate(c, traj, poses, 0.02, dt=dt, network=net)  # compile
-            run = functools.partial(kinematic.simulate, c, traj, poses, duration, dt=dt, network=net)
-            ratios.append(best_of(run, 2) / plain)
-        print(f"{label:<12} {n:>4} {ratios[0]:>8.2f} {ratios[1]:>10.2f} {ratios[2]:>8.2f}")
+        delays = (0.1,) * ctrl.graph.num_edges
+        net = NetworkConfig(period=0.02, loss=0.1, delay=delays)
+        noisy = NetworkConfig(period=0.02, loss=0.1, delay=delays, pose_noise=(0.05, 0.05, 0.01))
+        variants = {
+            "plain": (ctrl, None),
+            "field": (dataclasses.replace(ctrl, avoidance=field), None),
+            "field+cbf": (
+                dataclasses.replace(ctrl, avoidance=dataclasses.replace(field, filter="cbf")),
+                None,
+            ),
+            "network": (ctrl, net),
+            "noisy": (ctrl, noisy),
+        }
+        runs = {}
+        for name, (c, nw) in variants.items():
+            kinematic.simulate(c, traj, poses, 0.02, dt=dt, network=nw)  # compile or load the cache
+            runs[name] = functools.partial(kinematic.simulate, c, traj, poses, duration, dt=dt, network=nw)
+        t = alternating(runs, repeats)
+        cells = [min_med(t.ratio(name, "plain", cpu=True)) for name in list(variants)[1:]]
+        print(fmt.format(label, n, f"{t.min('plain', cpu=True):.3f}", *cells), flush=True)
 
 
 if __name__ == "__main__":

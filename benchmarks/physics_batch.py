@@ -1,36 +1,47 @@
-"""Batched physics speed: many controlled rollouts on ``mujoco.batch.Batch`` against the alternatives.
+"""Batched physics speed: many controlled rollouts on ``mujoco.batch.Batch`` against the Python loop,
+against the bare ``Batch.step``, and against the cores' limit (threads × one ``mj_step``).
 
 Usage::
 
-    .venv/bin/python benchmarks/physics_batch.py [--rollouts 256] [--duration 4] [--threads 2]
+    .venv/bin/python benchmarks/physics_batch.py [--rollouts 256] [--duration 4] [--threads 2] [--repeats 3]
 
 The case: ``--rollouts`` copies of the paper's Sim 2 (3 robots, saturated marching), each with its
 own gain k (spread over 4 … 6) so that every simulation moves differently, for ``--duration``
-simulated seconds. All run on one compiled world (same initial poses). Timed, in the same run:
+simulated seconds, on one compiled world. Timed, alternating, ``--repeats`` times (min / median):
 
-1. **loop**: the single-rollout physics loop (:func:`carform_mj.backends.physics.simulate`'s, one ``MjData``
-   and ``mj_step``) over the rollouts one after the other, worlds built beforehand (untimed);
-2. **batched**: :func:`carform_mj.backends.physics.simulate_batch`'s loop on a persistent ``Batch`` with
-   ``--threads`` threads: one compiled controller call for all simulations per control period,
-   one copy per recorded field, the contact gate, warning checks and the diagnostics at the end;
-3. **bare**: the same ``Batch`` stepping the same simulations with nothing else, writing the
-   servo targets the batched run applied (logged in an untimed run) once per control period.
+1. **loop**: the single-rollout physics loop (:func:`carform_mj.backends.physics.simulate`'s, one
+   ``MjData`` and ``mj_step``) over the rollouts one after the other, worlds built beforehand (and
+   reset to their keyframe);
+2. **batched**: :func:`carform_mj.backends.physics.simulate_batch`'s loop on ``--threads`` threads
+   (a non-persistent ``Batch``: one ``MjData`` per thread): one compiled controller call for all
+   simulations per control period, one copy per recorded field, the contact gate, warning checks
+   and the diagnostics at the end;
+3. **bare**: the same ``Batch`` stepping the same simulations with nothing else, writing the servo
+   targets the batched run applied (logged in an untimed run) once per control period, in the
+   batched run's chunks (a sample every 5 steps); **bare persistent**: the same on a persistent
+   ``Batch`` (one ``MjData`` per simulation, what the batch used before); **bare rollout**: the
+   same with ``Batch.rollout``, a whole control period (10 steps) per call, recording every step;
+4. **single**: one ``MjData`` stepped by ``mj_step`` in the same chunks, ``--threads`` × fewer
+   steps, and **concurrent**: ``--threads`` Python threads doing that at once (``mj_step`` releases
+   the GIL): what the cores give one ``mj_step`` stream each, now.
 
-``speed-up = loop / batched`` (aim ≥ 2.5 on 2 threads) and ``efficiency = bare / batched``, the
-share of a bare ``Batch.step``'s throughput the controlled batch keeps (aim ≥ 0.85). The replay
-reproduces the batched run bit for bit (``same``: final poses equal), so bare and batched do the
-same motion with the same contacts. Every batched rollout is also checked bitwise against its
-loop rollout. Timings are the best of ``--repeats``.
+Reported per sim-step, wall and CPU (``time.process_time``, every thread of the process): the
+speed-up loop / batched (aim ≥ 3), the efficiency bare / batched (aim ≥ 0.9), and the bare
+batch against the cores' limit, ``single / threads`` per step (aim ≥ 0.8) -- in wall time, which
+counts the cores other work on the machine takes, and in CPU time, which does not. The replay
+reproduces the batched run bit for bit (``same``), and every batched rollout is checked bitwise
+against its loop rollout.
 """
 
 from __future__ import annotations
 
 import argparse
-import time
+import threading
 
 import mujoco
 import mujoco.batch
 import numpy as np
+from _timing import alternating, min_med  # benchmarks/ is on sys.path when a script runs
 
 from carform_mj import scenario, world
 from carform_mj.backends import physics
@@ -49,11 +60,9 @@ def run_loop(worlds: list[world.World], scenarios: list[scenario.Scenario]) -> l
 
 
 def run_batched(model: mujoco.MjModel, scenarios: list[scenario.Scenario], threads: int) -> list:
-    sim = physics.BatchSim([model] * len(scenarios), threads)  # built outside the timing below
-    t0 = time.perf_counter()
+    sim = physics.BatchSim([model] * len(scenarios), threads, persistent=False)
     with physics.QuietWarnings():
-        out = physics.run_loop(sim, scenarios, None, normal_forces=False)
-    return out, time.perf_counter() - t0
+        return physics.run_loop(sim, scenarios, None, normal_forces=False)
 
 
 def logged_ctrl(model: mujoco.MjModel, scenarios: list[scenario.Scenario], threads: int) -> list[np.ndarray]:
@@ -73,19 +82,49 @@ def logged_ctrl(model: mujoco.MjModel, scenarios: list[scenario.Scenario], threa
     return log
 
 
-def bare(model: mujoco.MjModel, nsim: int, ctrl: list[np.ndarray], per_control: int, total: int,
-         threads: int) -> tuple[float, np.ndarray]:  # fmt: skip
-    b = mujoco.batch.Batch(model, nsim, nthread=threads, persistent=True)
+def bare(model: mujoco.MjModel, ctrl: list[np.ndarray], per_control: int, per_record: int, total: int,
+         threads: int, *, persistent: bool = False, rollout: bool = False) -> np.ndarray:  # fmt: skip
+    """The batch stepping alone over the logged targets, in the loop's chunks (or one Batch.rollout
+    per control period); returns the final qpos."""
+    nsim = ctrl[0].shape[0]
+    b = mujoco.batch.Batch(model, nsim, nthread=threads, persistent=persistent)
     b.reset(keyframe=np.full(nsim, model.key(world.HOME_KEY).id))
-    target = b.bind("ctrl")
-    t0 = time.perf_counter()
+    target, _ = b.bind("ctrl"), b.bind("actuator_force")  # the loop binds the actuator forces too
+    out = None
+    if rollout:
+        out = {name: np.empty((nsim, per_control, size)) for name, size in
+               (("qpos", model.nq), ("qvel", model.nv), ("actuator_force", model.nu))}  # fmt: skip
     for k in range(-(-total // per_control)):
         target[:] = ctrl[k]
-        b.step(nstep=min(per_control, total - k * per_control))
-    wall = time.perf_counter() - t0
+        steps = min(per_control, total - k * per_control)
+        if rollout and steps == per_control:
+            b.rollout(steps, record=tuple(out), out=out)
+            continue
+        done = 0
+        while done < steps:
+            chunk = min(per_record, steps - done)
+            b.step(nstep=chunk)
+            done += chunk
     if b.warning[:, :, 1].any():
         raise RuntimeError("bare replay: MuJoCo warned")
-    return wall, b.bind("qpos").copy()
+    return b.bind("qpos").copy()
+
+
+def single(model: mujoco.MjModel, ctrl: np.ndarray, steps: int, per_record: int) -> None:
+    """One MjData stepping ``steps`` steps in chunks of ``per_record``, at a held control."""
+    data = mujoco.MjData(model)
+    world.reset_home(model, data)
+    data.ctrl[:] = ctrl
+    for _ in range(steps // per_record):
+        mujoco.mj_step(model, data, nstep=per_record)
+
+
+def concurrent(model: mujoco.MjModel, ctrl: np.ndarray, steps: int, per_record: int, threads: int) -> None:
+    workers = [threading.Thread(target=single, args=(model, ctrl, steps, per_record)) for _ in range(threads)]
+    for w in workers:
+        w.start()
+    for w in workers:
+        w.join()
 
 
 def main() -> None:
@@ -93,43 +132,82 @@ def main() -> None:
     parser.add_argument("--rollouts", type=int, default=256)
     parser.add_argument("--duration", type=float, default=4.0, help="simulated seconds per rollout")
     parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--repeats", type=int, default=2, help="timed rounds, best of")
+    parser.add_argument("--repeats", type=int, default=3, help="alternating repeats (min / median)")
     args = parser.parse_args()
     scenarios = cases(args.rollouts, args.duration)
     ref = scenarios[0]
     worlds = [world.World.from_scenario(sc) for sc in scenarios]
-    model = worlds[0].model
-    index = worlds[0].index
+    model, index = worlds[0].model, worlds[0].index
     per_control = round(ref.physics.control_dt / ref.physics.timestep)
+    per_record = round(ref.sim.record_dt / ref.physics.timestep)
     total = round(ref.duration / ref.physics.timestep)
     run_loop(worlds[:1], scenarios[:1])  # loads numba's cache
     ctrl = logged_ctrl(model, scenarios, args.threads)
+    nsim, threads = len(scenarios), args.threads
+    # The single-stream references step as much as 1/8 of the batch, split over the threads.
+    ref_steps = max(per_record, nsim * total // 8 // threads // per_record * per_record)
+    held = ctrl[len(ctrl) // 2][0]
+    out: dict[str, object] = {}
 
-    t_loop = t_batch = t_bare = np.inf
-    for _ in range(args.repeats):
-        fresh = [world.World.from_scenario(sc) for sc in scenarios]
-        t0 = time.perf_counter()
-        looped = run_loop(fresh, scenarios)
-        t_loop = min(t_loop, time.perf_counter() - t0)
-        batched, wall = run_batched(model, scenarios, args.threads)
-        t_batch = min(t_batch, wall)
-        wall, qpos = bare(model, len(scenarios), ctrl, per_control, total, args.threads)
-        t_bare = min(t_bare, wall)
-    final = world.pose_from_qpos(index, qpos)
-    same = all(np.array_equal(final[b], r.pose[-1]) for b, r in enumerate(batched))
+    def loop() -> None:
+        for w in worlds:  # each world back at its home keyframe, as built (~20 µs each)
+            world.reset_home(w.model, w.data)
+        out["loop"] = run_loop(worlds, scenarios)
+
+    variants = {
+        "loop": loop,
+        "batched": lambda: out.__setitem__("batched", run_batched(model, scenarios, threads)),
+        "bare": lambda: out.__setitem__("qpos", bare(model, ctrl, per_control, per_record, total, threads)),
+        "bare persistent": lambda: bare(
+            model, ctrl, per_control, per_record, total, threads, persistent=True
+        ),
+        "bare rollout": lambda: bare(model, ctrl, per_control, per_record, total, threads, rollout=True),
+        "single": lambda: single(model, held, ref_steps * threads, per_record),
+        "concurrent": lambda: concurrent(model, held, ref_steps, per_record, threads),
+    }
+    t = alternating(variants, args.repeats)
+    steps = {name: nsim * total for name in variants}
+    steps["single"] = steps["concurrent"] = ref_steps * threads
+
+    final = world.pose_from_qpos(index, out["qpos"])
+    same = all(np.array_equal(final[b], r.pose[-1]) for b, r in enumerate(out["batched"]))
     equal = all(np.array_equal(a.pose, b.pose) and np.array_equal(a.control, b.control)
-                for a, b in zip(looped, batched, strict=True))  # fmt: skip
-    steps = len(scenarios) * total
-    print(f"mujoco {mujoco.__version__}; {len(scenarios)} rollouts of paper Sim 2 (3 robots), "
-          f"{args.duration:g} s each ({total} steps of {ref.physics.timestep * 1e3:g} ms); "
-          f"batch threads {args.threads}")  # fmt: skip
-    fmt = "{:<9} {:>8} {:>12}"
-    print(fmt.format("loop", f"{t_loop:.2f} s", f"{t_loop / steps * 1e6:.1f} µs/sim-step"))
-    print(fmt.format("batched", f"{t_batch:.2f} s", f"{t_batch / steps * 1e6:.1f} µs/sim-step"))
-    print(fmt.format("bare", f"{t_bare:.2f} s", f"{t_bare / steps * 1e6:.1f} µs/sim-step"))
-    print(f"speed-up loop/batched {t_loop / t_batch:.2f} (aim >= 2.5); efficiency bare/batched "
-          f"{t_bare / t_batch:.2f} (aim >= 0.85); replay same: {'yes' if same else 'NO'}; "
-          f"batched == loop bitwise: {'yes' if equal else 'NO'}")  # fmt: skip
+                for a, b in zip(out["loop"], out["batched"], strict=True))  # fmt: skip
+    print(f"mujoco {mujoco.__version__}; {nsim} rollouts of paper Sim 2 (3 robots), {args.duration:g} s each "
+          f"({total} steps of {ref.physics.timestep * 1e3:g} ms); batch threads {threads}; "
+          f"{args.repeats} alternating repeats")  # fmt: skip
+    fmt = "{:<16} {:>19} {:>19}"
+    print(fmt.format("µs per sim-step", "wall min / median", "CPU min / median"))
+    for name in variants:
+        per = 1e6 / steps[name]
+        wall, cpu = t.stats(name), t.stats(name, cpu=True)
+        print(
+            fmt.format(
+                name, min_med((wall[0] * per, wall[1] * per), 1), min_med((cpu[0] * per, cpu[1] * per), 1)
+            )
+        )
+
+    def per_step(name: str, cpu: bool) -> list[float]:
+        return [x / steps[name] for x in (t.cpu if cpu else t.wall)[name]]
+
+    def rel(a: str, b: str, cpu: bool = False, scale: float = 1.0) -> str:
+        pairs = [scale * x / y for x, y in zip(per_step(a, cpu), per_step(b, cpu), strict=True)]
+        return min_med((min(pairs), float(np.median(pairs))))
+
+    print(f"speed-up loop / batched: {rel('loop', 'batched')} (aim >= 3)")
+    efficiency = f"{rel('bare', 'batched')} wall, {rel('bare', 'batched', True)} CPU"
+    print(f"efficiency bare / batched: {efficiency} (aim >= 0.9)")
+    print(
+        f"bare batch against the cores' limit, (single / {threads}) / bare per step: "
+        f"{rel('single', 'bare', scale=1 / threads)} wall, {rel('single', 'bare', True)} CPU (aim >= 0.8)"
+    )
+    print(f"controlled batch against the cores' limit: {rel('single', 'batched', scale=1 / threads)} wall, "
+          f"{rel('single', 'batched', True)} CPU")  # fmt: skip
+    print(f"the machine now: concurrent / single per step {rel('concurrent', 'single')} wall "
+          f"({threads} streams at once against one: 1/{threads} if the cores were free)")  # fmt: skip
+    print(f"persistent / non-persistent bare: {rel('bare persistent', 'bare', True)} CPU; "
+          f"rollout (10 steps a call) / step: {rel('bare rollout', 'bare', True)} CPU")  # fmt: skip
+    print(f"replay same: {'yes' if same else 'NO'}; batched == loop bitwise: {'yes' if equal else 'NO'}")
 
 
 if __name__ == "__main__":

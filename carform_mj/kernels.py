@@ -360,11 +360,13 @@ def avoidance_field(scratch, i, p, b):
     cs, sn = (1.0, swirl) if swirl == 0.0 else (math.cos(swirl), math.sin(swirl))  # cos, sin of ±0 exactly
     rx = gain * (cs * px - sn * py)
     ry = gain * (sn * px + cs * py)
-    norm = math.hypot(rx, ry)
-    if norm > p[P_MAX_RATE, b, i]:
-        scale = p[P_MAX_RATE, b, i] / norm
-        rx *= scale
-        ry *= scale
+    bound = p[P_MAX_RATE, b, i]
+    if not rx * rx + ry * ry < 0.98 * bound * bound:  # else |r| ≤ bound for sure: no hypot needed
+        norm = math.hypot(rx, ry)
+        if norm > bound:
+            scale = bound / norm
+            rx *= scale
+            ry *= scale
     return rx, ry
 
 
@@ -385,17 +387,20 @@ def cbf_filter(scratch, i, p, b, ax, ay):
         else:
             k = grid_candidates(scratch, i, reach)
     m = 0
+    scale = 1.0  # qp2's scale and its worst constraint at (ax, ay), in its order: as it would find
+    worst = -np.inf
     for q in range(n if k < 0 else k):
         j = q if k < 0 else np.int64(scratch[q, S_LIST])
         dx = scratch[i, S_TX] - scratch[j, S_TX]
         dy = scratch[i, S_TY] - scratch[j, S_TY]
         d2 = dx * dx + dy * dy
         if j != i and d2 < reach:
-            scratch[m, S_CBF] = 2.0 * dx
-            scratch[m, S_CBF + 1] = 2.0 * dy
-            scratch[m, S_CBF + 2] = -0.5 * p[P_CBF_RATE, b, i] * (d2 - small)
+            r0, r1, r2 = 2.0 * dx, 2.0 * dy, -0.5 * p[P_CBF_RATE, b, i] * (d2 - small)
+            scratch[m, S_CBF], scratch[m, S_CBF + 1], scratch[m, S_CBF + 2] = r0, r1, r2
+            scale = max(max(max(scale, abs(r0)), abs(r1)), abs(r2))
+            worst = max(worst, r2 - r0 * ax - r1 * ay)
             m += 1
-    if m == 0:
+    if m == 0 or worst <= 1e-12 * scale:  # no constraint is active: qp2 returns (ax, ay) itself
         return ax, ay
     return qp2(ax, ay, scratch[:m, S_CBF : S_CBF + 3])
 
