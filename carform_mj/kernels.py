@@ -1168,35 +1168,6 @@ def contact_forces(geom, efc_address, efc_force, geom_slot, chassis_robot, out):
 
 
 @numba.njit(cache=True)
-def min_pair_distance(points, out):
-    """The smallest distance between any two of N points over time, ``points`` ``(T, N, 2)``:
-    returned, with ``out`` = (time index, robot a, robot b), the first such pair in (t, a < b)
-    order (:func:`carform_mj.metrics.min_pair_distance`, bitwise: ``np.hypot`` as numpy's).
-
-    All pairs, but a pair whose |dx| or |dy| alone exceeds the best so far is skipped before the
-    hypot (hypot ≥ both), so that a 300-robot record costs tens of milliseconds, not seconds.
-    """
-    best = np.inf
-    out[0], out[1], out[2] = -1, -1, -1
-    n = points.shape[1]
-    for t in range(points.shape[0]):
-        for a in range(n):
-            xa, ya = points[t, a, 0], points[t, a, 1]
-            for b in range(a + 1, n):
-                dx = xa - points[t, b, 0]
-                if abs(dx) > best:
-                    continue
-                dy = ya - points[t, b, 1]
-                if abs(dy) > best:
-                    continue
-                d = np.hypot(dx, dy)
-                if d < best:
-                    best = d
-                    out[0], out[1], out[2] = t, a, b
-    return best
-
-
-@numba.njit(cache=True)
 def _segment_distance(px, py, ax, ay, bx, by):
     dx, dy = bx - ax, by - ay
     length2 = dx * dx + dy * dy

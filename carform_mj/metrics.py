@@ -64,10 +64,6 @@ def min_pair_distance(points: np.ndarray) -> tuple[float, float, int, int]:
     n_t, n = points.shape[:2]
     if n < 2:
         return float("inf"), -1, -1, -1
-    if np.isfinite(points).all():  # compiled, the same result (a NaN would hide a chunk's minimum)
-        where = np.empty(3, dtype=np.int64)
-        d = kernels.min_pair_distance(np.ascontiguousarray(points, dtype=np.float64), where)
-        return float(d), int(where[0]), int(where[1]), int(where[2])
     ia, ib = np.triu_indices(n, k=1)
     best = (float("inf"), -1, -1, -1)
     step = max(1, _DISTANCE_CHUNK // ia.size)
