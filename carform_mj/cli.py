@@ -618,7 +618,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
 @contextlib.contextmanager
 def _one_line_warnings() -> Iterator[None]:
-    """Python's warnings (numpy's, MuJoCo's through :func:`carform_mj.world.mujoco_warnings`) as one
+    """Python's warnings (numpy's, MuJoCo's through :func:`carform_mj.mjlog.mujoco_warnings`) as one
     ``carform: warning:`` line each, without the source line Python would add."""
 
     def show(message: Warning | str, category: type[Warning], *rest: Any, **kw: Any) -> None:

@@ -29,8 +29,10 @@ the kinematic backend calls :func:`law` at every RK4 stage (:func:`closed_loop_r
 
 The law's per-robot work array ``scratch`` ``(N, SCRATCH)`` has the columns ``S_AX, S_AY`` (α as
 the robot measures it), ``S_CB, S_SB`` (cos/sin of its fed-back β), ``S_CT, S_ST`` (of its measured
-θ), ``S_TX, S_TY`` (its true α, which the others sense) and three columns from ``S_CBF`` (the CBF
-filter's constraint rows). A non-ideal network travels as a :class:`NetView`.
+θ), ``S_TX, S_TY`` (its true α, which the others sense), three columns from ``S_CBF`` (the CBF
+filter's constraint rows) and, last, ``S_HEAD, S_NEXT, S_LIST, S_META`` (the avoidance grid's
+buckets, chains, candidate list and cell size, :func:`grid_build`). A non-ideal network travels as
+a :class:`NetView`.
 
 Optional features are ``None``-typed arguments (``net``, ``ext``) so that numba compiles the plain
 law without their branches: the paper's law costs what it did. Everything is indexed element by
@@ -55,6 +57,7 @@ import numpy as np
 
 if TYPE_CHECKING:
     from carform_mj.control import Controller
+    from carform_mj.network import Channel
 
 # Rows of the parameter table (param_table).
 P_L3, P_E, P_STEER_LIMIT, P_V_MAX, P_U_MAX, P_K, P_KS = 0, 1, 2, 3, 4, 5, 6
@@ -70,6 +73,13 @@ FEEDBACK = {"physical": FB_PHYSICAL, "internal": FB_INTERNAL, "commanded": FB_CO
 # Columns of the law's scratch array.
 S_AX, S_AY, S_CB, S_SB, S_CT, S_ST, S_TX, S_TY, S_CBF, S_SAT, S_SPD = 0, 1, 2, 3, 4, 5, 6, 7, 8, 11, 12
 SCRATCH = 13
+# The spatial grid of the avoidance field and the CBF filter (grid_build) keeps its bucket lists in
+# four more columns after the law's own, wherever those end.
+S_HEAD, S_NEXT, S_LIST, S_META = SCRATCH, SCRATCH + 1, SCRATCH + 2, SCRATCH + 3
+SCRATCH += 4
+GRID_MIN = 64
+"""Robots from which the avoidance field and the CBF filter find the robots within reach on a
+spatial grid (O(N) per law call) instead of scanning all pairs (O(N²)); the same result, bitwise."""
 
 
 class NetView(NamedTuple):
@@ -86,6 +96,76 @@ class NetView(NamedTuple):
     on: np.ndarray
     use_own: bool
     own: np.ndarray
+
+
+class ChannelState(NamedTuple):
+    """The rest of a :class:`carform_mj.network.Channel` that :func:`channel_exchange` needs, beside
+    its :class:`NetView` and ``noise`` (built by :func:`channel_state`).
+
+    Attributes:
+        history: ``(B, D, N, 2)`` the α sent at the last D exchanges, slot ``k mod D`` [m].
+        lag, own_lag: ``(B, E)``, ``(B,)`` the edges' and the own delay in exchanges.
+        sender, receiver: ``(E,)`` each edge's robots j → i.
+        loss, alpha_sigma, radius: ``(B,)`` loss probability, α noise σ [m], sensing radius [m].
+        pose_sigma: ``(B, 3)`` own-pose noise σ (x, y [m], θ [rad]).
+        sched_t: ``(B, S)`` the schedule's start times [s] (``inf`` past the last), and
+        sched_on: ``(B, S, E)`` its edges in use; ``nsched`` ``(B,)`` entries (0: no schedule).
+        period: the exchange period [s].
+        rngs: one ``numpy.random.Generator`` per entry (a ``numba.typed.List``): the channel's own
+            streams, which the compiled exchange advances as :meth:`~carform_mj.network.Channel.exchange`
+            would.
+    """
+
+    history: np.ndarray
+    lag: np.ndarray
+    own_lag: np.ndarray
+    sender: np.ndarray
+    receiver: np.ndarray
+    loss: np.ndarray
+    alpha_sigma: np.ndarray
+    pose_sigma: np.ndarray
+    radius: np.ndarray
+    sched_t: np.ndarray
+    sched_on: np.ndarray
+    nsched: np.ndarray
+    period: float
+    rngs: object
+
+
+def net_view(channel: Channel) -> NetView:
+    """The :class:`NetView` of ``channel``'s live arrays, which the law reads."""
+    return NetView(channel.recv, channel.on, channel.use_own, channel.own)
+
+
+def channel_state(channel: Channel) -> ChannelState:
+    """The :class:`ChannelState` of ``channel``: views of its live arrays, its configurations'
+    parameters per entry, and its generators, so that :func:`channel_exchange` continues it."""
+    from numba.typed import List
+
+    configs = channel.configs
+    b, e = channel.recv.shape[:2]
+    nsched = np.array([len(c.schedule) for c in configs], dtype=np.int64)
+    sched_t = np.full((b, max(1, int(nsched.max()))), np.inf)
+    sched_on = np.ones((b, sched_t.shape[1], e), dtype=np.bool_)
+    for k, c in enumerate(configs):
+        for j, (start, edges) in enumerate(c.schedule):
+            sched_t[k, j], sched_on[k, j] = start, edges
+    return ChannelState(
+        history=channel.history,
+        lag=np.ascontiguousarray(channel.lag, dtype=np.int64),
+        own_lag=np.ascontiguousarray(channel.own_lag, dtype=np.int64),
+        sender=np.ascontiguousarray(channel.sender, dtype=np.int64),
+        receiver=np.ascontiguousarray(channel.receiver, dtype=np.int64),
+        loss=np.array([c.loss for c in configs]),
+        alpha_sigma=np.array([c.alpha_noise for c in configs]),
+        pose_sigma=np.array([c.pose_noise for c in configs], dtype=np.float64).reshape(b, 3),
+        radius=np.array([c.sensing_radius for c in configs]),
+        sched_t=sched_t,
+        sched_on=sched_on,
+        nsched=nsched,
+        period=float(channel.period),
+        rngs=List(channel.generators),
+    )
 
 
 def param_table(controllers: Sequence[Controller]) -> np.ndarray:
@@ -174,13 +254,106 @@ def qp2(ux, uy, cons):
 
 
 @numba.njit(cache=True)
+def first_with(p, row, b):
+    """The first robot of entry ``b`` whose parameter ``row`` is > 0 (N if none)."""
+    n = p.shape[2]
+    for j in range(n):
+        if p[row, b, j] > 0.0:
+            return j
+    return n
+
+
+@numba.njit(cache=True)
+def grid_build(scratch, p, b):
+    """Put every robot's true α (``S_TX, S_TY``) of entry ``b`` on a grid of at most N square cells
+    at least a little wider than the largest sensing reach: ``S_HEAD`` holds each cell's first
+    robot, ``S_NEXT`` the next one in its cell (−1 at the end; each list in increasing j), and
+    ``S_META`` rows 0-6 the cell size, the grid's corner, its columns and rows, and the robot whose
+    candidates ``S_LIST`` holds (−1: none) and their number. Every robot
+    within reach of robot i is then in one of the 9 cells around i's. A non-finite position or
+    reach leaves the cell size 0: :func:`grid_candidates` then says "scan all pairs"."""
+    n = scratch.shape[0]
+    reach = 0.0
+    for j in range(n):
+        reach = max(reach, p[P_REACH, b, j])
+    x0, y0, x1, y1 = np.inf, np.inf, -np.inf, -np.inf
+    for j in range(n):
+        x0, x1 = min(x0, scratch[j, S_TX]), max(x1, scratch[j, S_TX])
+        y0, y1 = min(y0, scratch[j, S_TY]), max(y1, scratch[j, S_TY])
+    width, height = x1 - x0, y1 - y0
+    # |Δx| < reach ≤ cell/1.001: the two cells' indices differ by at most 1 after rounding.
+    cell = reach * 1.001
+    if not (math.isfinite(cell) and cell > 0.0 and math.isfinite(width) and math.isfinite(height)):
+        scratch[0, S_META] = 0.0
+        return
+    cell = max(cell, 1e-9 * max(width, height))  # the cell indices stay far within an int64
+    cols, rows = np.int64(width / cell) + 1, np.int64(height / cell) + 1
+    while cols * rows > n:  # at most N cells: one column of the scratch array holds their heads
+        cell *= 1.25
+        cols, rows = np.int64(width / cell) + 1, np.int64(height / cell) + 1
+    scratch[0, S_META], scratch[1, S_META], scratch[2, S_META] = cell, x0, y0
+    scratch[3, S_META], scratch[4, S_META] = cols, rows
+    scratch[5, S_META] = -1.0  # no robot's candidates in S_LIST yet (see cbf_filter)
+    for h in range(cols * rows):
+        scratch[h, S_HEAD] = -1.0
+    for j in range(n - 1, -1, -1):  # pushed in decreasing j: each cell's list in increasing j
+        h = np.int64((scratch[j, S_TX] - x0) / cell) * rows + np.int64((scratch[j, S_TY] - y0) / cell)
+        scratch[j, S_NEXT] = scratch[h, S_HEAD]
+        scratch[h, S_HEAD] = j
+
+
+@numba.njit(cache=True)
+def grid_candidates(scratch, i, reach2):
+    """The robots j ≠ i whose true α is within ``sqrt(reach2)`` of robot i's (the all-pairs test,
+    ``d2 < reach2``, on the same numbers), in increasing j in ``S_LIST`` rows 0 … k−1: returns k, or
+    −1 without a usable grid (:func:`grid_build`)."""
+    cell = scratch[0, S_META]
+    if cell == 0.0:
+        return -1
+    x0, y0 = scratch[1, S_META], scratch[2, S_META]
+    cols, rows = np.int64(scratch[3, S_META]), np.int64(scratch[4, S_META])
+    xi, yi = scratch[i, S_TX], scratch[i, S_TY]
+    cx, cy = np.int64((xi - x0) / cell), np.int64((yi - y0) / cell)
+    k = 0
+    for gx in range(max(cx - 1, 0), min(cx + 2, cols)):
+        for gy in range(max(cy - 1, 0), min(cy + 2, rows)):
+            j = np.int64(scratch[gx * rows + gy, S_HEAD])
+            while j >= 0:
+                dx = xi - scratch[j, S_TX]
+                dy = yi - scratch[j, S_TY]
+                if j != i and dx * dx + dy * dy < reach2:
+                    at = k  # insertion: the list stays in increasing j, the all-pairs order
+                    while at > 0 and scratch[at - 1, S_LIST] > j:
+                        scratch[at, S_LIST] = scratch[at - 1, S_LIST]
+                        at -= 1
+                    scratch[at, S_LIST] = j
+                    k += 1
+                j = np.int64(scratch[j, S_NEXT])
+    return k
+
+
+@numba.njit(cache=True)
 def avoidance_field(scratch, i, p, b):
     """Robot i's avoidance field (:func:`carform_mj.control.avoidance_alpha_rate`): the sum over the
-    robots within its reach (true α in ``scratch[:, S_TX : S_TY + 1]``), turned by the swirl, bounded."""
+    robots within its reach (true α in ``scratch[:, S_TX : S_TY + 1]``), turned by the swirl, bounded.
+
+    From :data:`GRID_MIN` robots on, the robots within reach come from the spatial grid
+    (:func:`grid_candidates`), built at the first avoidance call of each law call (the law visits
+    the robots in order, the field before the filter), and are summed in increasing j as the
+    all-pairs scan does: the same terms in the same order, so the same result, bitwise.
+    """
     big, small, reach = p[P_RADIUS, b, i] ** 2, p[P_SAFETY, b, i] ** 2, p[P_REACH, b, i] ** 2
+    n = scratch.shape[0]
+    k = -1
+    if n >= GRID_MIN:
+        if i == first_with(p, P_GAIN, b) and i <= first_with(p, P_CBF_RATE, b):
+            grid_build(scratch, p, b)
+        k = grid_candidates(scratch, i, reach)
+        scratch[5, S_META], scratch[6, S_META] = i, k  # the filter, next, reuses robot i's candidates
     px = 0.0
     py = 0.0
-    for j in range(scratch.shape[0]):
+    for m in range(n if k < 0 else k):
+        j = m if k < 0 else np.int64(scratch[m, S_LIST])
         dx = scratch[i, S_TX] - scratch[j, S_TX]
         dy = scratch[i, S_TY] - scratch[j, S_TY]
         d2 = dx * dx + dy * dy
@@ -189,33 +362,51 @@ def avoidance_field(scratch, i, p, b):
             coef = 4.0 * (big - d2) * (big - small) / den**3
             px += coef * dx
             py += coef * dy
-    cs, sn, gain = math.cos(p[P_SWIRL, b, i]), math.sin(p[P_SWIRL, b, i]), p[P_GAIN, b, i]
+    swirl, gain = p[P_SWIRL, b, i], p[P_GAIN, b, i]
+    cs, sn = (1.0, swirl) if swirl == 0.0 else (math.cos(swirl), math.sin(swirl))  # cos, sin of ±0 exactly
     rx = gain * (cs * px - sn * py)
     ry = gain * (sn * px + cs * py)
-    norm = math.hypot(rx, ry)
-    if norm > p[P_MAX_RATE, b, i]:
-        scale = p[P_MAX_RATE, b, i] / norm
-        rx *= scale
-        ry *= scale
+    bound = p[P_MAX_RATE, b, i]
+    if not rx * rx + ry * ry < 0.98 * bound * bound:  # else |r| ≤ bound for sure: no hypot needed
+        norm = math.hypot(rx, ry)
+        if norm > bound:
+            scale = bound / norm
+            rx *= scale
+            ry *= scale
     return rx, ry
 
 
 @numba.njit(cache=True)
 def cbf_filter(scratch, i, p, b, ax, ay):
     """Robot i's desired α̇ through the CBF filter (:func:`carform_mj.control.cbf_filter`); the
-    constraint rows go in ``scratch[:, S_CBF : S_CBF + 3]``."""
+    constraint rows go in ``scratch[:, S_CBF : S_CBF + 3]``, one per robot within reach in
+    increasing j, found on the spatial grid from :data:`GRID_MIN` robots on (see
+    :func:`avoidance_field`; the grid is built here when no field call came first)."""
     small, reach = p[P_SAFETY, b, i] ** 2, p[P_REACH, b, i] ** 2
+    n = scratch.shape[0]
+    k = -1
+    if n >= GRID_MIN:
+        if i == first_with(p, P_CBF_RATE, b) and i < first_with(p, P_GAIN, b):
+            grid_build(scratch, p, b)
+        if scratch[5, S_META] == i:  # the field's candidates for robot i, a moment ago
+            k = np.int64(scratch[6, S_META])
+        else:
+            k = grid_candidates(scratch, i, reach)
     m = 0
-    for j in range(scratch.shape[0]):
+    scale = 1.0  # qp2's scale and its worst constraint at (ax, ay), in its order: as it would find
+    worst = -np.inf
+    for q in range(n if k < 0 else k):
+        j = q if k < 0 else np.int64(scratch[q, S_LIST])
         dx = scratch[i, S_TX] - scratch[j, S_TX]
         dy = scratch[i, S_TY] - scratch[j, S_TY]
         d2 = dx * dx + dy * dy
         if j != i and d2 < reach:
-            scratch[m, S_CBF] = 2.0 * dx
-            scratch[m, S_CBF + 1] = 2.0 * dy
-            scratch[m, S_CBF + 2] = -0.5 * p[P_CBF_RATE, b, i] * (d2 - small)
+            r0, r1, r2 = 2.0 * dx, 2.0 * dy, -0.5 * p[P_CBF_RATE, b, i] * (d2 - small)
+            scratch[m, S_CBF], scratch[m, S_CBF + 1], scratch[m, S_CBF + 2] = r0, r1, r2
+            scale = max(max(max(scale, abs(r0)), abs(r1)), abs(r2))
+            worst = max(worst, r2 - r0 * ax - r1 * ay)
             m += 1
-    if m == 0:
+    if m == 0 or worst <= 1e-12 * scale:  # no constraint is active: qp2 returns (ax, ay) itself
         return ax, ay
     return qp2(ax, ay, scratch[:m, S_CBF : S_CBF + 3])
 
@@ -390,6 +581,85 @@ def measure_noisy(scratch, i, x, y, theta, noise, net, b):
 
 
 @numba.njit(cache=True)
+def noisy_measurement(x, y, theta, ct, st, ax, ay, nx, ny, nt, c, s):
+    """:func:`measure_noisy` on scalars: robot i's α ``(ax, ay)`` and heading θ (cos/sin ``ct``,
+    ``st``) measured with the pose error ``(nx, ny, nt)`` (cos/sin ``c``, ``s``) about its rear
+    axle ``(x, y)``: the measured α and cos, sin of θ + nt (without a heading error, the true ones:
+    θ + 0 is θ, bitwise, but for θ = −0). Scalars only, so that the RK stage inlines it: a call with
+    array arguments costs their reference counting, ~0.1 µs per robot and stage."""
+    dx, dy = ax - x, ay - y
+    mx = x + nx + c * dx - s * dy
+    my = y + ny + s * dx + c * dy
+    if nt == 0.0 and theta != 0.0:
+        return mx, my, ct, st
+    return mx, my, math.cos(theta + nt), math.sin(theta + nt)
+
+
+@numba.njit(cache=True)
+def channel_exchange(b, k, t, alpha, net, noise, chan):
+    """Exchange ``k`` (at time ``t`` [s]) of entry ``b`` given every robot's true α ``(N, 2)`` now:
+    :meth:`carform_mj.network.Channel.exchange`, compiled, bit for bit (the same draws from the
+    entry's generator in the same order: losses, α noise, pose noise; the same arithmetic). A
+    ``(B, N, 5)`` ``noise`` also gets the cos and sin of each heading error (:func:`closed_loop_rates`)."""
+    history, depth = chan.history, chan.history.shape[1]
+    n, e = alpha.shape[0], chan.sender.shape[0]
+    rng = chan.rngs[b]
+    slot_now = k % depth
+    for i in range(n):
+        for d in range(2):
+            if k == 0:  # every slot: α(0) until real messages arrive
+                for slot in range(depth):
+                    history[b, slot, i, d] = alpha[i, d]
+            else:
+                history[b, slot_now, i, d] = alpha[i, d]
+    lost = rng.random(e) < chan.loss[b]
+    jitter = rng.standard_normal((e, 2))
+    pose = rng.standard_normal((n, 3))
+    for i in range(n):
+        for d in range(3):
+            noise[b, i, d] = pose[i, d] * chan.pose_sigma[b, d]
+        if noise.shape[2] == 5:  # held until the next exchange: computed once, not per RK stage
+            noise[b, i, 3], noise[b, i, 4] = math.cos(noise[b, i, 2]), math.sin(noise[b, i, 2])
+    own = (k - min(chan.own_lag[b], k)) % depth
+    for i in range(n):
+        net.own[b, i, 0] = history[b, own, i, 0]
+        net.own[b, i, 1] = history[b, own, i, 1]
+    current = -1
+    if chan.nsched[b] > 0:  # the last schedule entry started by t (np.searchsorted, side "right")
+        x = t + 1e-9 * chan.period
+        for j in range(chan.nsched[b]):
+            if chan.sched_t[b, j] <= x:
+                current = j
+    for q in range(e):
+        if k == 0 or not lost[q]:
+            slot = (k - min(chan.lag[b, q], k)) % depth
+            j = chan.sender[q]
+            net.recv[b, q, 0] = history[b, slot, j, 0] + jitter[q, 0] * chan.alpha_sigma[b]
+            net.recv[b, q, 1] = history[b, slot, j, 1] + jitter[q, 1] * chan.alpha_sigma[b]
+        on = True
+        if current >= 0:
+            on = chan.sched_on[b, current, q]
+        if math.isfinite(chan.radius[b]):
+            i, j = chan.receiver[q], chan.sender[q]
+            on = on and np.hypot(alpha[i, 0] - alpha[j, 0], alpha[i, 1] - alpha[j, 1]) <= chan.radius[b]
+        net.on[b, q] = on
+
+
+@numba.njit(cache=True)
+def measure_exchange(active, qpos, state, internal, free_qpos, steer_qpos, l1, l3, e, steer_limit, ackermann,
+                     pose, alpha, exchange, k, t, net, noise, chan):  # fmt: skip
+    """The physics loop's channel step before the law: :func:`measure_qpos`, then with ``exchange``
+    exchange ``k`` at time ``t`` [s] of every active simulation (:func:`channel_exchange` of the
+    measured α) -- one call where the loop measured, then ran the channel in numpy."""
+    measure_qpos(active, qpos, state, internal, free_qpos, steer_qpos, l1, l3, e, steer_limit, ackermann,
+                 pose, alpha)  # fmt: skip
+    if exchange:
+        for b in range(qpos.shape[0]):
+            if active[b]:
+                channel_exchange(b, k, t, alpha[b], net, noise, chan)
+
+
+@numba.njit(cache=True)
 def closed_loop_rates(state, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leader, internal,
                       ff_paper, net, ext, noise, scratch, rate, vu):  # fmt: skip
     """Closed-loop rates ``rate`` ``(N, 4)`` and inputs ``vu`` of batch entry ``b`` at one RK stage.
@@ -415,15 +685,26 @@ def closed_loop_rates(state, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marc
         if net is not None or ext is not None:  # the true α, which the others sense
             scratch[i, S_TX] = scratch[i, S_AX]
             scratch[i, S_TY] = scratch[i, S_AY]
-        if net is not None:
-            measure_noisy(scratch, i, state[i, 0], state[i, 1], state[i, 2], noise[b, i], net, b)
+        if net is not None:  # its own measurement (measure_noisy), with the errors drawn at the exchange
+            rate[i, 0], rate[i, 1] = ct, st  # the true heading's, kept for the motion below
+            ax, ay = scratch[i, S_TX], scratch[i, S_TY]
+            if net.use_own:
+                ax, ay = net.own[b, i, 0], net.own[b, i, 1]
+            nt = noise[b, i, 2]
+            if noise.shape[2] == 5:  # cos, sin of the heading error, computed at the exchange
+                c, s = noise[b, i, 3], noise[b, i, 4]
+            else:
+                c, s = math.cos(nt), math.sin(nt)
+            x, y, nx, ny = state[i, 0], state[i, 1], noise[b, i, 0], noise[b, i, 1]
+            measured = noisy_measurement(x, y, state[i, 2], ct, st, ax, ay, nx, ny, nt, c, s)
+            scratch[i, S_AX], scratch[i, S_AY], scratch[i, S_CT], scratch[i, S_ST] = measured
     law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leader, ff_paper, net, ext, vu)
     # The car moves with the physical angle sat(β_state): eq. (2), and the anti-windup (19).
     for i in range(n):
         l3, lim, ks = p[P_L3, b, i], p[P_STEER_LIMIT, b, i], p[P_KS, b, i]
         cb, sb, ct, st = scratch[i, S_CB], scratch[i, S_SB], scratch[i, S_CT], scratch[i, S_ST]
         if net is not None:  # the law saw the measured heading; the car turns with its true one
-            ct, st = math.cos(state[i, 2]), math.sin(state[i, 2])
+            ct, st = rate[i, 0], rate[i, 1]
         beta_state = state[i, 3]
         beta = min(max(beta_state, -lim), lim)
         if internal == FB_INTERNAL:
@@ -593,6 +874,53 @@ def rk4_segment_parallel(state, step0, nsteps, h, every, m_tab, md_tab, p, indpt
         b = np.int64(j)  # prange's index is unsigned; mixed with int64 it would widen to float
         rk4_entry(b, state, step0, nsteps, h, every, m_tab, md_tab, p, indptr, nbr, off,
                    marching, leader, internal, ff_paper, net, ext, noise, out_state, out_vu)  # fmt: skip
+
+
+@numba.njit(cache=True)
+def rk4_channel_entry(b, state, step0, nsteps, h, every, per_exchange, m_tab, md_tab, p, indptr, nbr, off,
+                      marching, leader, internal, ff_paper, net, ext, noise, chan, alpha, out_state,
+                      out_vu):  # fmt: skip
+    """:func:`rk4_entry` through a network channel: at every step ``g`` that is a multiple of
+    ``per_exchange`` (the channel's period in steps) entry ``b`` first sends every robot's α at its
+    state (:func:`alphas_now`, into ``alpha`` ``(B, N, 2)``) over :func:`channel_exchange` (exchange
+    ``g // per_exchange`` at ``g·h``), then integrates on to the next one. Bit for bit the loop that
+    stopped the compiled segment at every exchange to run the channel in numpy, without leaving it."""
+    g, end = step0, step0 + nsteps
+    while True:
+        if g % per_exchange == 0:
+            alphas_now(state[b : b + 1], p[:, b : b + 1], internal, alpha[b : b + 1])
+            channel_exchange(b, g // per_exchange, g * h, alpha[b], net, noise, chan)
+        ns = min(end - g, per_exchange - g % per_exchange)
+        first = 2 * (g - step0)
+        rk4_entry(b, state, g, ns, h, every, m_tab[:, first:], md_tab[:, first:], p, indptr, nbr, off,
+                  marching, leader, internal, ff_paper, net, ext, noise, out_state, out_vu)  # fmt: skip
+        g += ns
+        if g >= end:
+            break
+
+
+@numba.njit(cache=True)
+def rk4_channel_segment(state, step0, nsteps, h, every, per_exchange, m_tab, md_tab, p, indptr, nbr, off,
+                        marching, leader, internal, ff_paper, net, ext, noise, chan, alpha, out_state,
+                        out_vu):  # fmt: skip
+    """:func:`rk4_channel_entry` for every batch entry, one after the other."""
+    for b in range(state.shape[0]):
+        rk4_channel_entry(b, state, step0, nsteps, h, every, per_exchange, m_tab, md_tab, p, indptr, nbr, off,
+                          marching, leader, internal, ff_paper, net, ext, noise, chan, alpha, out_state,
+                          out_vu)  # fmt: skip
+
+
+@numba.njit(cache=True, parallel=True)
+def rk4_channel_segment_parallel(state, step0, nsteps, h, every, per_exchange, m_tab, md_tab, p, indptr, nbr,
+                                 off, marching, leader, internal, ff_paper, net, ext, noise, chan, alpha,
+                                 out_state, out_vu):  # fmt: skip
+    """:func:`rk4_channel_entry` for every batch entry on numba's thread pool: each entry draws from
+    its own generator and writes its own rows, so the result is bitwise the serial one."""
+    for j in numba.prange(state.shape[0]):
+        b = np.int64(j)
+        rk4_channel_entry(b, state, step0, nsteps, h, every, per_exchange, m_tab, md_tab, p, indptr, nbr, off,
+                          marching, leader, internal, ff_paper, net, ext, noise, chan, alpha, out_state,
+                          out_vu)  # fmt: skip
 
 
 @numba.njit(cache=True)
@@ -802,6 +1130,51 @@ def chassis_near(qpos, active, free_qpos, reach, out):
                     break
             if out[b]:
                 break
+
+
+@numba.njit(cache=True)
+def wheel_slips(qpos, qvel, free_qpos, free_dof, wheel_dof, steer_qpos, wheel_xy, wheel_steer, radius, pose,
+                min_speed, slip, slip_angle):  # fmt: skip
+    """Each wheel's longitudinal slip ratio and slip angle at every recorded state, ``(T, N, W)``.
+
+    A wheel centre at ``wheel_xy[i, w]`` (chassis frame) moves at the chassis origin's velocity
+    (world frame in ``qvel``) plus its angular velocity (chassis frame, rotated to the world by the
+    normalized free-joint quaternion) × the offset; ``v_long``, ``v_lat`` are its components along
+    and across the wheel's heading θ + δ (δ its knuckle angle, 0 for a fixed wheel), and the rim
+    moves at ``φ̇·r``: slip = (rim − v_long) / max(|v_long|, |rim|, min_speed), slip angle =
+    atan2(v_lat, max(|v_long|, min_speed)) (``min_speed`` [m/s]: below it slips mean nothing).
+    Compiled: vectorized over (T, N, W) with numpy it took ~5 % of a 100-robot run;
+    tests/test_physics_loop.py has the numpy reference.
+    """
+    nt, n, nw = slip.shape
+    for t in range(nt):
+        for i in range(n):
+            a, d = free_qpos[i], free_dof[i]
+            qw, qx, qy, qz = qpos[t, a + 3], qpos[t, a + 4], qpos[t, a + 5], qpos[t, a + 6]
+            norm = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+            qw, qx, qy, qz = qw / norm, qx / norm, qy / norm, qz / norm
+            r00, r01 = 1.0 - 2.0 * (qy * qy + qz * qz), 2.0 * (qx * qy - qw * qz)
+            r10, r11 = 2.0 * (qx * qy + qw * qz), 1.0 - 2.0 * (qx * qx + qz * qz)
+            r20, r21 = 2.0 * (qx * qz - qw * qy), 2.0 * (qy * qz + qw * qx)
+            r02, r12 = 2.0 * (qx * qz + qw * qy), 2.0 * (qy * qz - qw * qx)
+            r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
+            lx, ly, lz = qvel[t, d + 3], qvel[t, d + 4], qvel[t, d + 5]
+            ox = r00 * lx + r01 * ly + r02 * lz
+            oy = r10 * lx + r11 * ly + r12 * lz
+            oz = r20 * lx + r21 * ly + r22 * lz
+            for w in range(nw):
+                px, py = wheel_xy[i, w, 0], wheel_xy[i, w, 1]
+                ax, ay, az = r00 * px + r01 * py, r10 * px + r11 * py, r20 * px + r21 * py
+                vx = qvel[t, d] + (oy * az - oz * ay)
+                vy = qvel[t, d + 1] + (oz * ax - ox * az)
+                k = wheel_steer[w]
+                heading = pose[t, i, 2] + (qpos[t, steer_qpos[i, k]] if k >= 0 else 0.0)
+                c, s = math.cos(heading), math.sin(heading)
+                v_long = vx * c + vy * s
+                v_lat = -vx * s + vy * c
+                rim = qvel[t, wheel_dof[i, w]] * radius[i]
+                slip[t, i, w] = (rim - v_long) / max(max(abs(v_long), abs(rim)), min_speed)
+                slip_angle[t, i, w] = math.atan2(v_lat, max(abs(v_long), min_speed))
 
 
 @numba.njit(cache=True)

@@ -962,7 +962,7 @@ def test_fuzzed_rollout_files_never_raise_a_traceback(npz_bytes, tmp_path_factor
 def test_mujoco_warnings_are_python_warnings_and_write_no_log(tmp_path, monkeypatch):
     import mujoco
 
-    from carform_mj import world
+    from carform_mj import mjlog
 
     monkeypatch.chdir(tmp_path)
     model = mujoco.MjModel.from_xml_string(
@@ -970,8 +970,8 @@ def test_mujoco_warnings_are_python_warnings_and_write_no_log(tmp_path, monkeypa
     )
     data = mujoco.MjData(model)
     data.qpos[0] = np.nan
-    with pytest.warns(world.MujocoWarning, match=r"^MuJoCo: Nan, Inf or huge value in QPOS") as caught:
-        with world.mujoco_warnings():
+    with pytest.warns(mjlog.MujocoWarning, match=r"^MuJoCo: Nan, Inf or huge value in QPOS") as caught:
+        with mjlog.mujoco_warnings():
             mujoco.mj_step(model, data)
     assert len(caught) == 1 and "\n" not in str(caught[0].message)
     assert list(tmp_path.iterdir()) == []  # no MUJOCO_LOG.TXT

@@ -137,8 +137,9 @@ def test_the_shaped_field_does_not_chatter_and_keeps_the_cars_apart():
     """swap_square in physics: the paper's law reverses u ~60 times per robot in 10 s; ≤ 5 now."""
     sc = scenario.load("swap_square").replace(duration=40.0)
     starts = perturbed(sc, 2)
-    runs = physics.simulate_batch(starts + [with_law(s, "saturation_aware") for s in starts], nthread=2)
-    paper, aware = runs[:2], runs[2:]
+    # One batch per law: a batch shares the steering feedback, and the two laws' defaults differ.
+    paper = physics.simulate_batch(starts, nthread=2)
+    aware = physics.simulate_batch([with_law(s, "saturation_aware") for s in starts], nthread=2)
     for r in aware:
         assert steering_reversals(r.control[..., 1], r.t[1] - r.t[0]).max() <= 5
         assert r.extras["chassis_distance"].min() > 0.0

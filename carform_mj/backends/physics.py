@@ -102,6 +102,22 @@ class Plant:
                              g["l3"], g["e"], g["steer_limit"], self.ackermann, self.pose,
                              self.alpha)  # fmt: skip
 
+    def connect(self, channel: Channel) -> None:
+        """Run the law through ``channel`` (a non-ideal ``[network]``): :meth:`measure_exchange` then
+        exchanges compiled, on the channel's own arrays and generators."""
+        self.channel = channel
+        self._net, self._chan = kernels.net_view(channel), kernels.channel_state(channel)
+
+    def measure_exchange(self, active: np.ndarray, qpos: np.ndarray, state: np.ndarray, k: int | None,
+                         t: float) -> None:  # fmt: skip
+        """:meth:`measure`, then exchange ``k`` at time ``t`` [s] over the channel unless ``k`` is
+        ``None`` (:func:`carform_mj.kernels.measure_exchange`: one compiled call)."""
+        ix, g, c = self.index, self.geometry, self.channel
+        kernels.measure_exchange(active, qpos, state, self.flags[2], ix.free_qpos, ix.steer_qpos, g["l1"],
+                                 g["l3"], g["e"], g["steer_limit"], self.ackermann, self.pose, self.alpha,
+                                 k is not None, 0 if k is None else k, t, self._net, c.noise,
+                                 self._chan)  # fmt: skip
+
     def step(self, active: np.ndarray, qpos: np.ndarray, qvel: np.ndarray, ctrl: np.ndarray,
              state: np.ndarray, m_tab: np.ndarray, md_tab: np.ndarray, tk: int,
              dt: float) -> None:  # fmt: skip
@@ -112,8 +128,7 @@ class Plant:
         if self.channel is None:
             net, noise, measured = None, None, False
         else:
-            c = self.channel
-            net, noise, measured = kernels.NetView(c.recv, c.on, c.use_own, c.own), c.noise, True
+            net, noise, measured = self._net, self.channel.noise, True
         kernels.physics_control_step(
             active, qpos, ctrl, state, self.held, m_tab, md_tab, tk, self.p, self.indptr, self.nbr, self.off,
             *self.flags, net, self.ext, noise, measured, dt, ix.free_qpos, ix.steer_qpos, ix.steer_actuator,
@@ -122,17 +137,6 @@ class Plant:
             self.scratch, self.applied, self.pose, self.alpha, self.vu, self.target, qvel, ix.free_dof,
             self.speed,
         )  # fmt: skip
-
-
-def _quat_to_mat(quat: np.ndarray) -> np.ndarray:
-    """Rotation matrices ``(M, 3, 3)`` of quaternions ``(M, 4)`` (w, x, y, z), normalized first: the
-    vectorized ``mju_quat2Mat`` (equal to rounding), for whole recordings at once."""
-    w, x, y, z = (quat / np.linalg.norm(quat, axis=-1, keepdims=True)).T
-    return np.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    ], axis=-1).reshape(-1, 3, 3)  # fmt: skip
 
 
 class Recorder:
@@ -174,16 +178,18 @@ class Recorder:
         self.steer_target[r] = plant.target
         self.rows += 1
 
-    def contacts(self, data: mujoco.MjData, b: int) -> None:
-        """Fill the current row's contact diagnostics of simulation ``b`` from its ``data``.
+    def contacts(self, data: mujoco.MjData, b: int, row: int | None = None) -> None:
+        """Fill row ``row`` (default: the current one) of simulation ``b``'s contact diagnostics from
+        its ``data``.
 
         The contacts are those of the last step's start (mj_step does not recompute them after
         integrating): the forces lag the other samples by one timestep.
         """
         if data.ncon:
+            row = self.rows - 1 if row is None else row
             contact = data.contact
-            normal = self.normal[self.rows - 1, b] if self.normal is not None else self._discard
-            self.car_contacts[self.rows - 1, b] = kernels.contact_forces(
+            normal = self.normal[row, b] if self.normal is not None else self._discard
+            self.car_contacts[row, b] = kernels.contact_forces(
                 contact.geom, contact.efc_address, data.efc_force, self.geom_slot, self.chassis_robot, normal
             )
 
@@ -194,30 +200,13 @@ class Recorder:
         n, w = ix.wheel_geom.shape
         qpos, qvel = self.qpos[:rows, b], self.qvel[:rows, b]
         pose = world.pose_from_qpos(ix, qpos)
-        knuckles = qpos[:, ix.steer_qpos]  # (T, N, S)
-        quat = qpos[:, ix.free_qpos[:, None] + np.arange(3, 7)].reshape(-1, 4)
-
-        # Wheel-centre velocities: the chassis's linear velocity (world frame) plus its angular
-        # velocity (body frame in qvel, rotated to the world) crossed with the fixed wheel offset.
-        v_origin = qvel[:, ix.free_dof[:, None] + np.arange(3)]
-        omega_local = qvel[:, ix.free_dof[:, None] + np.arange(3, 6)]
-        rot = _quat_to_mat(quat).reshape(rows, n, 3, 3)
-        omega = np.einsum("tnij,tnj->tni", rot, omega_local)
-        offset = np.concatenate((ix.wheel_xy, np.zeros((n, w, 1))), axis=-1)  # (N, W, 3) chassis frame
-        arm = np.einsum("tnij,nwj->tnwi", rot, offset)
-        v_wheel = v_origin[:, :, None] + np.cross(omega[:, :, None], arm)
-        delta = np.where(ix.wheel_steer >= 0, knuckles[..., np.maximum(ix.wheel_steer, 0)], 0.0)
-        heading = pose[..., 2:3] + delta
-        v_long = v_wheel[..., 0] * np.cos(heading) + v_wheel[..., 1] * np.sin(heading)
-        v_lat = -v_wheel[..., 0] * np.sin(heading) + v_wheel[..., 1] * np.cos(heading)
-        rim = qvel[:, ix.wheel_dof] * ix.wheel_radius[:, None]
+        slip, slip_angle = np.empty((rows, n, w)), np.empty((rows, n, w))
+        kernels.wheel_slips(np.ascontiguousarray(qpos), np.ascontiguousarray(qvel), ix.free_qpos, ix.free_dof,
+                            ix.wheel_dof, ix.steer_qpos, ix.wheel_xy, ix.wheel_steer, ix.wheel_radius, pose,
+                            _MIN_SLIP_SPEED, slip, slip_angle)  # fmt: skip
         force = self.force[:rows, b]
         force_limit = self.plant.force_limit[b]
-        extras = {
-            "wheel_slip": (rim - v_long)
-            / np.maximum(np.maximum(np.abs(v_long), np.abs(rim)), _MIN_SLIP_SPEED),
-            "wheel_slip_angle": np.arctan2(v_lat, np.maximum(np.abs(v_long), _MIN_SLIP_SPEED)),
-        }
+        extras = {"wheel_slip": slip, "wheel_slip_angle": slip_angle}
         if self.normal is not None:
             extras["wheel_normal_force"] = self.normal[:rows, b].reshape(rows, n, w)
         extras.update(
@@ -365,10 +354,11 @@ def simulate_batch(
     for sc in scenarios:
         key = (tuple(world.vehicles(sc)), sc.poses.tobytes(), sc.physics.timestep, sc.physics.friction)
         if key not in models:
-            models[key] = world.build_spec(sc).compile()
+            models[key] = world.assemble_scenario(sc)[1]
         per_sim.append(models[key])
     with QuietWarnings():
-        return run_loop(BatchSim(per_sim, nthread), scenarios, progress, normal_forces=normal_forces)
+        sim = BatchSim(per_sim, nthread, persistent=normal_forces)
+        return run_loop(sim, scenarios, progress, normal_forces=normal_forces)
 
 
 def _check_timing(scenario: Scenario, prefix: str) -> None:
@@ -378,6 +368,10 @@ def _check_timing(scenario: Scenario, prefix: str) -> None:
             f"{prefix}sim.record_dt: {scenario.sim.record_dt} must be a whole multiple of "
             f"physics.timestep = {scenario.physics.timestep}"
         )
+
+
+_NO_ERRORS: dict[int, str] = {}
+_FIRST, _NONE = (0,), ()
 
 
 class SingleSim:
@@ -391,10 +385,11 @@ class SingleSim:
 
     def step(self, active: np.ndarray, nstep: int) -> dict[int, str]:
         mujoco.mj_step(self.models[0], self.data, nstep=nstep)
-        return {}
+        return _NO_ERRORS
 
-    def warned(self) -> np.ndarray:
-        return self._warnings.any()[None]
+    def warned(self, active: np.ndarray) -> Sequence[int]:
+        """The active simulations whose MuJoCo warning counters are set: ``[0]`` or ``[]``."""
+        return _FIRST if self._warnings.any() else _NONE
 
     def warning_stat(self, b: int) -> tuple[np.ndarray, np.ndarray]:
         return self.data.warning.number.copy(), self.data.warning.lastinfo.copy()
@@ -404,10 +399,18 @@ class SingleSim:
 
 
 class BatchSim:
-    """B simulations on a persistent :class:`mujoco.batch.Batch` (one ``MjData`` each, so that a
-    simulation's contacts can be read back), reset to each model's ``home`` keyframe."""
+    """B simulations on a :class:`mujoco.batch.Batch`, reset to each model's ``home`` keyframe.
 
-    def __init__(self, models: Sequence[mujoco.MjModel], nthread: int) -> None:
+    ``persistent`` keeps one ``MjData`` per simulation, whose contacts are then read back after
+    each chunk. Without it (what :func:`simulate_batch` uses unless the wheel normal forces are
+    recorded) the batch steps every simulation on one ``MjData`` per thread, which costs ~10 %
+    less CPU per step (256 persistent ``MjData`` do not stay in the cache between calls); the
+    contacts a sample records, those ``mj_step`` found at the start of the chunk's last substep,
+    are then recomputed there (``mj_forward`` of that state, bit for bit ``mj_step``'s) for the
+    simulations whose chassis are near enough to touch, which takes the chunk in two calls.
+    """
+
+    def __init__(self, models: Sequence[mujoco.MjModel], nthread: int, *, persistent: bool = True) -> None:
         first = models[0]
         for i, m in enumerate(models):
             sizes = ("nq", "nv", "nu", "nbody", "ngeom", "nsite")
@@ -417,7 +420,8 @@ class BatchSim:
                                      f"{getattr(m, size)} vs {getattr(first, size)}); batch worlds of "
                                      "one robot count and vehicle model")  # fmt: skip
         self.models = list(models)
-        self.batch = mujoco.batch.Batch(first, len(models), nthread=nthread, persistent=True)
+        self.persistent = persistent
+        self.batch = mujoco.batch.Batch(first, len(models), nthread=nthread, persistent=persistent)
         if any(m is not first for m in models):
             self.batch.set_models(self.models)
         self.batch.reset(keyframe=np.array([m.key(world.HOME_KEY).id for m in models]))
@@ -426,22 +430,63 @@ class BatchSim:
         self.force = b.bind("actuator_force")
         self._scratch = mujoco.MjData(first)
         self._near = np.zeros(len(models), dtype=np.bool_)
+        self._mask = np.zeros(len(models), dtype=np.bool_)
+        self._steps = 0
+        self._schedule: tuple[Plant, Recorder, int] | None = None
+
+    def prepare(self, plant: Plant, recorder: Recorder, per_record: int) -> None:
+        """Tell the batch the loop's plant, recorder and recording interval [steps]."""
+        self._schedule = (plant, recorder, per_record)
 
     def step(self, active: np.ndarray, nstep: int) -> dict[int, str]:
         """Step the active simulations; return ``{sim: message}`` for those MuJoCo raised in."""
+        ids = np.flatnonzero(active)
+        self._steps += nstep
+        if self.persistent or self._schedule is None or self._steps % self._schedule[2]:
+            return self._call(ids, nstep)
+        # A sample follows: read the contacts at the start of the last substep, then take it.
+        errors = self._call(ids, nstep - 1) if nstep > 1 else {}
+        if errors:
+            ids = np.array([b for b in ids if b not in errors], dtype=np.int64)
+        self._read_contacts(ids, self._schedule[1].rows)
+        errors.update(self._call(ids, 1))
+        return errors
+
+    def _call(self, ids: np.ndarray, nstep: int) -> dict[int, str]:
         try:
-            self.batch.step(ids=np.flatnonzero(active), nstep=nstep)
+            self.batch.step(ids=ids, nstep=nstep)
         except mujoco.batch.SimulationError as err:
             return {int(i): self.batch.error(int(i)) for i in err.ids}
         return {}
 
-    def warned(self) -> np.ndarray:
-        return self.batch.warning[:, :, 1].any(axis=1)
+    def _read_contacts(self, ids: np.ndarray, row: int) -> None:
+        """Recorder row ``row``'s contact diagnostics of the simulations ``ids`` (a non-persistent
+        batch), from ``mj_forward`` of each one's current state where the gate lets it through."""
+        plant, recorder, _ = self._schedule
+        self._mask[:] = False
+        self._mask[ids] = True
+        if recorder.normal is None:
+            kernels.chassis_near(self.qpos, self._mask, plant.index.free_qpos, plant.reach, self._near)
+            which = np.flatnonzero(self._near)
+        else:
+            which = ids
+        for b in which:
+            self.batch.get_data(int(b), self._scratch)
+            mujoco.mj_forward(self.models[b], self._scratch)
+            recorder.contacts(self._scratch, int(b), row)
+
+    def warned(self, active: np.ndarray) -> Sequence[int]:
+        """The active simulations whose MuJoCo warning counters are set."""
+        return np.flatnonzero(self.batch.warning[:, :, 1].any(axis=1) & active)
 
     def warning_stat(self, b: int) -> tuple[np.ndarray, np.ndarray]:
         return self.batch.warning[b, :, 1].copy(), self.batch.warning[b, :, 0].copy()
 
     def contacts(self, recorder: Recorder, active: np.ndarray, plant: Plant) -> None:
+        if not self.persistent:  # read in step, before the chunk's last substep; at the start here
+            if self._steps == 0:
+                self._read_contacts(np.flatnonzero(active), recorder.rows - 1)
+            return
         # Copying a simulation's MjData costs about a step, so only where two chassis are near
         # enough to touch (exact: a contact needs their bounding spheres to overlap), or always
         # when the wheel normal forces are recorded.
@@ -476,7 +521,7 @@ def run_loop(sim: SingleSim | BatchSim, scenarios: list[Scenario], progress: Cal
     if not is_ideal(networks):
         if any(nw.ideal for nw in networks):
             raise ValueError("scenarios: a batch runs a [network] channel for every entry or for none")
-        plant.channel = Channel(networks, c0.graph, [sc.seed for sc in scenarios])
+        plant.connect(Channel(networks, c0.graph, [sc.seed for sc in scenarios]))
         per_exchange = round(plant.channel.period / phys.control_dt)
     nsim = plant.nsim
 
@@ -485,6 +530,8 @@ def run_loop(sim: SingleSim | BatchSim, scenarios: list[Scenario], progress: Cal
     n_rec = round(ref.duration / sim_cfg.record_dt)
     total = n_rec * per_record
     recorder = Recorder(sim.models[0], plant, n_rec + 1, normal_forces=normal_forces)
+    if isinstance(sim, BatchSim):
+        sim.prepare(plant, recorder, per_record)
     trajectories = [sc.trajectory for sc in scenarios]
     state = np.ascontiguousarray(np.stack([sc.poses[:, 3] for sc in scenarios]))
     active = np.ones(nsim, dtype=np.bool_)
@@ -492,6 +539,7 @@ def run_loop(sim: SingleSim | BatchSim, scenarios: list[Scenario], progress: Cal
     m_tab = md_tab = np.zeros((nsim, _BLOCK, 2))
     k0 = -_BLOCK
     step = 0
+    running = nsim
     while True:
         if step % per_control == 0:
             k = step // per_control
@@ -503,16 +551,15 @@ def run_loop(sim: SingleSim | BatchSim, scenarios: list[Scenario], progress: Cal
                     m_tab = np.ascontiguousarray(np.stack([a for a, _ in tabs]))
                     md_tab = np.ascontiguousarray(np.stack([b for _, b in tabs]))
             if plant.channel is not None:  # measure, exchange over the channel, then the law
-                plant.measure(active, sim.qpos, state)
-                if k % per_exchange == 0:
-                    plant.channel.exchange(k * phys.control_dt, plant.alpha, active)
+                exchange = k // per_exchange if k % per_exchange == 0 else None
+                plant.measure_exchange(active, sim.qpos, state, exchange, k * phys.control_dt)
             plant.step(active, sim.qpos, sim.qvel, sim.ctrl, state, m_tab, md_tab, k - k0, phys.control_dt)
         if step % per_record == 0:
             recorder.sample(sim.qpos, sim.qvel, sim.force)
             sim.contacts(recorder, active, plant)
             if progress is not None and recorder.rows % 500 == 0:
                 progress(step * phys.timestep)
-        if step == total or not active.any():
+        if step == total or not running:
             break
         nxt = min((step // per_control + 1) * per_control, (step // per_record + 1) * per_record, total)
         raised = sim.step(active, nxt - step)
@@ -520,7 +567,7 @@ def run_loop(sim: SingleSim | BatchSim, scenarios: list[Scenario], progress: Cal
         # Checked after every chunk, before the state is recorded or acted on. A non-finite state
         # raises BADQPOS/BADQVEL/BADQACC, so the warnings cover divergence too.
         stopped = {b: msg for b, msg in raised.items() if active[b]}
-        for b in np.flatnonzero(sim.warned() & active):
+        for b in sim.warned(active):
             if b not in stopped:
                 counts, lastinfo = sim.warning_stat(int(b))
                 stopped[int(b)] = _warning_message(sim.models[b], counts, lastinfo, step * phys.timestep)
@@ -528,6 +575,7 @@ def run_loop(sim: SingleSim | BatchSim, scenarios: list[Scenario], progress: Cal
             if not message.startswith("physics:"):
                 message = f"physics: MuJoCo error at t = {step * phys.timestep:.3f} s: {message}"
             active[b] = False
+            running -= 1
             recorder.rows_of[b] = recorder.rows
             out[b] = PhysicsError(message, recorder.rollout(scenarios[b], sim_cfg.record_dt, b))
     if progress is not None:

@@ -196,7 +196,8 @@ def stop_workers(executor: cf.Executor) -> None:
     group = getattr(executor, "worker_group", None)
     pids = list(getattr(executor, "_processes", None) or {})  # a worker that has not joined the group yet
     processes.kill_group(group, pids)
-    executor.shutdown(wait=False, cancel_futures=True)
+    # No cancel_futures: the killed pool fails every future it still holds (see _execute).
+    executor.shutdown(wait=False)
 
 
 def dask_executor(address: str) -> tuple[cf.Executor, Any]:
@@ -499,7 +500,8 @@ def run(
         chunks = plan_chunks(spec, todo, slots, chunk_size, progress=validating)
         # in-process, one chunk at a time: each part is written before the next chunk starts
         window = 1 if isinstance(executor, InlineExecutor) else 2 * slots
-        _execute(spec.recipe, executor, chunks, out, window, len(todo), progress, spec.hash)
+        killed = isinstance(executor, cf.ProcessPoolExecutor) and own  # by stop_workers
+        _execute(spec.recipe, executor, chunks, out, window, len(todo), progress, spec.hash, killed)
     except BaseException as err:
         interrupted = not isinstance(err, Exception)
         raise
@@ -564,11 +566,14 @@ def _execute(
     total: int,
     progress: Callable[[int, int], None] | None,
     spec_hash: str,
+    killed_on_interrupt: bool = False,
 ) -> None:
     """Submit chunks (at most ``window`` in flight), writing each part file as its chunk completes.
 
     After a failed chunk no new chunk is submitted, the chunks in flight are still collected (and
-    written), then the first error is raised. An interrupt cancels what has not started.
+    written), then the first error is raised. An interrupt cancels what has not started, unless
+    ``killed_on_interrupt`` (the caller kills the pool, which fails every future it holds: Python
+    3.11's process pool raises InvalidStateError in its manager thread on a cancelled one).
     """
     pending: dict[cf.Future, list[RolloutItem]] = {}
     queue = iter(chunks)
@@ -599,8 +604,9 @@ def _execute(
                     progress(finished, total)
             fill()
     except BaseException:
-        for future in pending:
-            future.cancel()
+        if not killed_on_interrupt:
+            for future in pending:
+                future.cancel()
         raise
     if first_error is not None:
         raise first_error
