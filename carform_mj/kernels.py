@@ -923,3 +923,215 @@ class CompiledLaw:
         if single:
             return vu[0], state[0], target[0]
         return vu, state, target
+
+
+# -- the learning environments (carform_mj.envs) -------------------------------------------------------------
+
+
+@numba.njit(cache=True)
+def env_observe(active, qpos, qvel, free_qpos, free_dof, steer_qpos, wheel_dof, l1, l3, e, ackermann, slots,
+                anchor, marching, m, m_dot, leader, sigma, radius, pose, alpha, wheels, body_velocity, speed,
+                neighbour_alpha, sensed_alpha, sensed_heading, sensed_mask, reference_velocity,
+                reference_position, errors, robot_rewards, reward):  # fmt: skip
+    """Every observation and the reward of B environments × N robots from their ``qpos`` (B, nq) and
+    ``qvel`` (B, nv): the one read-out of :mod:`carform_mj.envs` (single and vector environments).
+
+    Per active environment ``b`` and robot ``i`` (the state read-out is the physics backend's):
+
+    * ``pose[b, i]`` (x, y, θ, β) by :func:`poses_from_qpos`, ``alpha[b, i]`` by :func:`alphas_from_qpos`,
+      ``speed[b, i]`` the measured v [1/s] by :func:`measure_speed`;
+    * ``wheels[b, i]`` the spin rates ``qvel[wheel_dof]``; ``body_velocity[b, i]`` the free joint's
+      world-frame velocity in the chassis frame (forward, leftward [m/s]) and the yaw rate [rad/s];
+    * ``neighbour_alpha[b, i, k]`` = α_j − α_i for j = ``slots[i, k]`` (0 where ``slots`` is −1);
+    * the robots sensed within ``radius`` of α_i (|α_j − α_i| < radius, j ≠ i), nearest first (ties by
+      index), in the K slots: ``sensed_alpha`` α_j − α_i, ``sensed_heading`` θ_j − θ_i in (−π, π],
+      ``sensed_mask`` 1 (padding: 0, 0, 0);
+    * ``errors[b, i]`` = α_i − α_ref,i with α_ref,i = m(t) + ``anchor[i]`` (marching: the offsets from
+      the leader) or the α-centroid + ``anchor[i]`` (formation: the shape);
+      ``robot_rewards[b, i]`` = exp(−|e_i|²/σ²) and ``reward[b]`` their mean;
+    * marching: ``reference_velocity[b, i]`` = ṁ (every robot), ``reference_position[b, i]`` = m for
+      the leader, 0 for the others; ``m``, ``m_dot`` are (B, 2).
+    """
+    n = free_qpos.shape[0]
+    nk = sensed_mask.shape[2]
+    big = radius * radius
+    d2 = np.empty(n)
+    taken = np.empty(n, dtype=np.bool_)
+    for b in range(qpos.shape[0]):
+        if not active[b]:
+            continue
+        poses_from_qpos(qpos[b : b + 1], free_qpos, steer_qpos, l1, l3, ackermann, pose[b : b + 1])
+        alphas_from_qpos(qpos[b], free_qpos, l3, e, ackermann, pose[b], alpha[b])
+        measure_speed(qvel[b], free_dof, pose[b], l3, speed[b])
+        cx = 0.0
+        cy = 0.0
+        for i in range(n):
+            for w in range(wheel_dof.shape[1]):
+                wheels[b, i, w] = qvel[b, wheel_dof[i, w]]
+            d = free_dof[i]
+            c, s = math.cos(pose[b, i, 2]), math.sin(pose[b, i, 2])
+            vx, vy = qvel[b, d], qvel[b, d + 1]
+            body_velocity[b, i, 0] = c * vx + s * vy
+            body_velocity[b, i, 1] = -s * vx + c * vy
+            body_velocity[b, i, 2] = qvel[b, d + 5]
+            for k in range(slots.shape[1]):
+                j = slots[i, k]
+                if j < 0:
+                    neighbour_alpha[b, i, k, 0] = 0.0
+                    neighbour_alpha[b, i, k, 1] = 0.0
+                else:
+                    neighbour_alpha[b, i, k, 0] = alpha[b, j, 0] - alpha[b, i, 0]
+                    neighbour_alpha[b, i, k, 1] = alpha[b, j, 1] - alpha[b, i, 1]
+            cx += alpha[b, i, 0]
+            cy += alpha[b, i, 1]
+        cx /= n
+        cy /= n
+        for i in range(n):
+            for j in range(n):
+                dx, dy = alpha[b, j, 0] - alpha[b, i, 0], alpha[b, j, 1] - alpha[b, i, 1]
+                d2[j] = dx * dx + dy * dy
+                taken[j] = j == i or not d2[j] < big
+            for k in range(nk):  # the nearest robot not yet taken, the lowest index among equals
+                best = -1
+                for j in range(n):
+                    if not taken[j] and (best < 0 or d2[j] < d2[best]):
+                        best = j
+                if best < 0:
+                    sensed_alpha[b, i, k, 0] = 0.0
+                    sensed_alpha[b, i, k, 1] = 0.0
+                    sensed_heading[b, i, k] = 0.0
+                    sensed_mask[b, i, k] = 0.0
+                    continue
+                taken[best] = True
+                sensed_alpha[b, i, k, 0] = alpha[b, best, 0] - alpha[b, i, 0]
+                sensed_alpha[b, i, k, 1] = alpha[b, best, 1] - alpha[b, i, 1]
+                turn = pose[b, best, 2] - pose[b, i, 2]
+                sensed_heading[b, i, k] = math.atan2(math.sin(turn), math.cos(turn))
+                sensed_mask[b, i, k] = 1.0
+        total = 0.0
+        for i in range(n):
+            if marching:
+                rx, ry = m[b, 0] + anchor[i, 0], m[b, 1] + anchor[i, 1]
+                reference_velocity[b, i, 0] = m_dot[b, 0]
+                reference_velocity[b, i, 1] = m_dot[b, 1]
+                reference_position[b, i, 0] = m[b, 0] if i == leader else 0.0
+                reference_position[b, i, 1] = m[b, 1] if i == leader else 0.0
+            else:
+                rx, ry = cx + anchor[i, 0], cy + anchor[i, 1]
+            ex, ey = alpha[b, i, 0] - rx, alpha[b, i, 1] - ry
+            errors[b, i, 0] = ex
+            errors[b, i, 1] = ey
+            robot_rewards[b, i] = math.exp(-(ex * ex + ey * ey) / (sigma * sigma))
+            total += robot_rewards[b, i]
+        reward[b] = total / n
+
+
+@numba.njit(cache=True)
+def env_actuate(active, action, v_max, u_max, ks, dt, steer_state, ctrl, qpos, steer_actuator, steer_qpos,
+                wheel_actuator, wheel_xy, wheel_steer, driven, l1, l3, r, steer_limit, max_steer_rate,
+                max_wheel_speed, ackermann, applied):  # fmt: skip
+    """The environments' input layer for B environments at once: actions ``(B, 2N)`` = (v_0, u_0, …)
+    clipped to ``±v_max``, ``±u_max`` (N,), the anti-windup state ``steer_state`` (B, N) advanced by one
+    explicit-Euler period of eq. (19) in place (:func:`carform_mj.control.steer_state_rate`), then
+    :func:`servo_targets` of v and sat(β_s) into ``ctrl[b]``; ``applied`` (B, N, 2) gets (v, target)."""
+    n = v_max.shape[0]
+    v = np.empty(n)
+    beta = np.empty(n)
+    for b in range(action.shape[0]):
+        if not active[b]:
+            continue
+        for i in range(n):
+            v[i] = min(max(action[b, 2 * i], -v_max[i]), v_max[i])
+            u = min(max(action[b, 2 * i + 1], -u_max[i]), u_max[i])
+            s, lim = steer_state[b, i], steer_limit[i]
+            s = s + dt * (u - ks * (s - min(max(s, -lim), lim)))
+            steer_state[b, i] = s
+            beta[i] = min(max(s, -lim), lim)
+        servo_targets(v, beta, dt, ctrl[b], qpos[b], steer_actuator, steer_qpos, wheel_actuator, wheel_xy,
+                      wheel_steer, driven, l1, l3, r, steer_limit, max_steer_rate, max_wheel_speed, ackermann,
+                      applied[b])  # fmt: skip
+
+
+@numba.njit(cache=True)
+def observed_law(pose, steer_state, alpha, neighbour_alpha, slots, sensed_alpha, sensed_mask, m, m_dot, speed,
+                 p, indptr, nbr, off, marching, leader, internal, ff_paper, ext, far, vu_out):  # fmt: skip
+    """The law of :func:`control_step` for every robot of B environments from its observations only:
+    the envs' ``PaperController``, in one call.
+
+    For environment ``b`` and robot ``i`` a local view of the group is built in which row i holds
+    robot i's own pose (B, N, 4), anti-windup state (B, N), α (B, N, 2) (with ``internal``: the point of
+    the fed-back pose, eq. 6) and measured ``speed`` (B, N, or ``None``); the row of the robot in its
+    neighbour slot k (``slots[i, k]``, −1 for padding) holds ``α_i + neighbour_alpha[b, i, k]``; with
+    avoidance (``ext`` not ``None``) every sensed robot (``sensed_mask`` 1) that is not a graph
+    neighbour (its relative α differs from every neighbour slot's) takes one of the remaining rows at
+    ``α_i + sensed_alpha[b, i, k]``, and the rows left over sit ``far`` [m] apart, beyond any reach;
+    without avoidance they hold robot i's own values (unread by row i). m(t) and ṁ(t) are robot i's
+    own ``m[b, i]``, ``m_dot[b, i]`` (B, N, 2). ``vu_out[b, i]`` is row i of :func:`control_step` on
+    that view, with ``p`` (NUM_PARAMS, 1, N) and ``off`` (1, E, 2) the law's tables.
+    """
+    nb, n = pose.shape[0], pose.shape[1]
+    v_pose = np.empty((1, n, 4))
+    v_alpha = np.empty((1, n, 2))
+    v_state = np.empty((1, n))
+    v_speed = np.empty((1, n))
+    m_tab = np.empty((1, 1, 2))
+    md_tab = np.empty((1, 1, 2))
+    vu = np.empty((1, n, 2))
+    held = np.empty((1, n))
+    target = np.empty((1, n))
+    scratch = np.empty((n, SCRATCH))
+    used = np.empty(n, dtype=np.bool_)
+    for b in range(nb):
+        for i in range(n):
+            ax, ay = alpha[b, i, 0], alpha[b, i, 1]
+            if internal:  # the law's own α is the point of the fed-back pose
+                th, st = pose[b, i, 2], steer_state[b, i]
+                ax, ay = alpha_point(pose[b, i, 0], pose[b, i, 1], math.cos(th), math.sin(th), math.cos(st),
+                                     math.sin(st), p[P_L3, 0, i], p[P_E, 0, i])  # fmt: skip
+            for j in range(n):
+                for c in range(4):
+                    v_pose[0, j, c] = pose[b, i, c]
+                v_state[0, j] = steer_state[b, i]
+                if speed is not None:
+                    v_speed[0, j] = speed[b, i]
+                offset = far * (j + 1) if ext is not None and j != i else 0.0
+                v_alpha[0, j, 0] = ax + offset
+                v_alpha[0, j, 1] = ay
+                used[j] = j == i
+            for k in range(slots.shape[1]):
+                j = slots[i, k]
+                if j >= 0:
+                    v_alpha[0, j, 0] = alpha[b, i, 0] + neighbour_alpha[b, i, k, 0]
+                    v_alpha[0, j, 1] = alpha[b, i, 1] + neighbour_alpha[b, i, k, 1]
+                    used[j] = True
+            if ext is not None:
+                free = 0
+                for k in range(sensed_mask.shape[2]):
+                    if sensed_mask[b, i, k] == 0.0:
+                        continue
+                    rx, ry = sensed_alpha[b, i, k, 0], sensed_alpha[b, i, k, 1]
+                    known = False
+                    for q in range(slots.shape[1]):
+                        if slots[i, q] >= 0 and neighbour_alpha[b, i, q, 0] == rx and (
+                            neighbour_alpha[b, i, q, 1] == ry
+                        ):
+                            known = True
+                    if known:
+                        continue
+                    while used[free]:
+                        free += 1
+                    used[free] = True
+                    v_alpha[0, free, 0] = alpha[b, i, 0] + rx
+                    v_alpha[0, free, 1] = alpha[b, i, 1] + ry
+            m_tab[0, 0, 0], m_tab[0, 0, 1] = m[b, i, 0], m[b, i, 1]
+            md_tab[0, 0, 0], md_tab[0, 0, 1] = m_dot[b, i, 0], m_dot[b, i, 1]
+            if speed is None:
+                control_step(0, v_pose, v_alpha, v_state, m_tab, md_tab, 0, 0, p, indptr, nbr, off, marching,
+                             leader, internal, ff_paper, None, ext, None, 0.0, scratch, vu, held, target,
+                             None)  # fmt: skip
+            else:
+                control_step(0, v_pose, v_alpha, v_state, m_tab, md_tab, 0, 0, p, indptr, nbr, off, marching,
+                             leader, internal, ff_paper, None, ext, None, 0.0, scratch, vu, held, target,
+                             v_speed)  # fmt: skip
+            vu_out[b, i, 0] = vu[0, i, 0]
+            vu_out[b, i, 1] = vu[0, i, 1]

@@ -16,6 +16,7 @@ from __future__ import annotations
 import inspect
 import os
 from pathlib import Path
+from collections.abc import Sequence
 from typing import Any
 
 # dm_control picks its GL backend when first imported and defaults to GLFW, which needs a display:
@@ -30,6 +31,7 @@ from carform_mj import scenario as scenario_mod
 from carform_mj.envs.actuation import InputLayer
 from carform_mj.envs.arena import CarformArena
 from carform_mj.envs.defaults import default_scenario
+from carform_mj.envs.environment import CarformEnvironment
 from carform_mj.envs.policy import PaperController
 from carform_mj.envs.robot import CarLikeRobot, CarLikeRobotObservables
 from carform_mj.envs.tasks import ACTION_MODES, Formation, Marching
@@ -41,6 +43,7 @@ __all__ = [
     "CarLikeRobot",
     "CarLikeRobotObservables",
     "CarformArena",
+    "CarformEnvironment",
     "Formation",
     "InputLayer",
     "Marching",
@@ -48,6 +51,7 @@ __all__ = [
     "gym_env",
     "load",
     "parallel_env",
+    "vector_env",
 ]
 
 _TASK_CLASSES = {"formation": Formation, "marching": Marching}
@@ -116,7 +120,7 @@ def load(
             raise ValueError(f"num_robots: {num_robots} differs from the scenario's {sc.num_robots} robots")
     task = _TASK_CLASSES[task_name](sc, **{k: v for k, v in overrides.items() if k in _TASK_KEYS})
     env_kwargs = {**_ENV_DEFAULTS, **{k: v for k, v in overrides.items() if k in _ENV_DEFAULTS}}
-    return composer.Environment(task, random_state=random_state, legacy_step=True, **env_kwargs)
+    return CarformEnvironment(task, random_state=random_state, legacy_step=True, **env_kwargs)
 
 
 def gym_env(task_name: str, *, render_mode: str | None = None, render_kwargs: dict | None = None, **kwargs):
@@ -144,3 +148,31 @@ def parallel_env(task_name: str, *, render_mode: str | None = None, **kwargs):
     from carform_mj.envs.multiagent import CarformParallelEnv
 
     return CarformParallelEnv(load(task_name, **kwargs), render_mode=render_mode)
+
+
+def vector_env(
+    task_name: str,
+    num_envs: int,
+    *,
+    scenario: str | Path | Scenario | None = None,
+    random_state: int | Sequence[int] | None = None,
+    nthread: int = 0,
+    **overrides: Any,
+):
+    """A ``gymnasium.vector.VectorEnv`` of ``num_envs`` environments of a task on one MuJoCo batch.
+
+    Needs the optional extra ``gym``. Environment i equals :func:`gym_env` of the same arguments
+    reset with seed ``random_state + i`` (or ``random_state[i]``) and stepped with the same actions,
+    bit for bit; ``reset(seed=s)`` reseeds environment i with ``s + i``. Autoreset: gymnasium 1.x
+    ``NEXT_STEP``. See :class:`carform_mj.envs.vector.CarformVectorEnv`.
+
+    Args:
+        task_name, scenario, **overrides: as :func:`load` (task and environment options).
+        num_envs: B.
+        random_state: ``None``, a seed s (environment i gets s + i) or one seed per environment.
+        nthread: the batch's threads (0: every CPU).
+    """
+    from carform_mj.envs.vector import CarformVectorEnv
+
+    env = load(task_name, scenario=scenario, random_state=0, **overrides)
+    return CarformVectorEnv(env, num_envs, random_state=random_state, nthread=nthread)

@@ -3,6 +3,7 @@
 :class:`InputLayer` does, per control period and for every robot at once, what
 :func:`carform_mj.physics.simulate` does after its controller has produced (v, u):
 
+0. the action is clipped to the action spec's bounds;
 1. the anti-windup steering state of eq. (19) is integrated over the coming period by explicit
    Euler, ``β_s ← β_s + Δt·(u − k_s (β_s − sat(β_s)))`` (:func:`carform_mj.control.steer_state_rate`);
 2. :func:`carform_mj.world.apply_inputs` writes the servo targets: the steering position servo
@@ -21,34 +22,46 @@ import numpy as np
 from dm_control import mjcf
 from numpy.typing import ArrayLike
 
-from carform_mj import control, world
+from carform_mj import kernels, world
 
 
 class InputLayer:
-    """(v, u) → servo targets of N robots, with the anti-windup steering state.
+    """(v, u) → servo targets of N robots in B environments, with the anti-windup steering state.
+
+    One compiled call per control period (:func:`carform_mj.kernels.env_actuate`) for every
+    environment: the single environment's layer has B = 1, the vector environment's B = ``num_envs``.
 
     Args:
         index: the robots' :class:`~carform_mj.world.WorldIndex` in the physics
             (:func:`carform_mj.envs.index.world_index`, or ``CarLikeRobot.index`` for one robot).
         ks: anti-windup gain k_s [1/s] (``scenario.control.ks``).
         control_dt: the control period Δt [s].
+        v_max, u_max: ``(N,)`` bounds of the inputs [1/s], [rad/s]; actions are clipped to them
+            (``inf``: none).
+        num_envs: B.
     """
 
-    def __init__(self, index: world.WorldIndex, *, ks: float, control_dt: float) -> None:
+    def __init__(self, index: world.WorldIndex, *, ks: float, control_dt: float, v_max: ArrayLike = np.inf,
+                 u_max: ArrayLike = np.inf, num_envs: int = 1) -> None:  # fmt: skip
+        n = index.num_robots
         self.index = index
         self.ks = float(ks)
         self.control_dt = float(control_dt)
         self.steer_limit = index.steer_limit
-        self.steer_state = np.zeros(index.num_robots)
-        self.applied = np.zeros((index.num_robots, 2))
+        self.v_max = np.ascontiguousarray(np.broadcast_to(np.asarray(v_max, dtype=np.float64), (n,)))
+        self.u_max = np.ascontiguousarray(np.broadcast_to(np.asarray(u_max, dtype=np.float64), (n,)))
+        self.num_envs = int(num_envs)
+        self.steer_state = np.zeros((self.num_envs, n))
+        self.applied = np.zeros((self.num_envs, n, 2))
+        self._all = np.ones(self.num_envs, dtype=np.bool_)
 
-    def reset(self, beta: ArrayLike) -> None:
-        """Start the anti-windup state at the robots' steering angles β ``(N,)`` [rad]."""
-        self.steer_state = np.array(beta, dtype=np.float64).reshape(self.index.num_robots)
-        self.applied = np.zeros((self.index.num_robots, 2))
+    def reset(self, beta: ArrayLike, env: int = 0) -> None:
+        """Start environment ``env``'s anti-windup state at the robots' steering angles β ``(N,)`` [rad]."""
+        self.steer_state[env] = np.asarray(beta, dtype=np.float64).reshape(self.index.num_robots)
+        self.applied[env] = 0.0
 
     def apply(self, physics: mjcf.Physics, v: ArrayLike, u: ArrayLike) -> np.ndarray:
-        """Integrate the steering state over one period and write the servo targets.
+        """Integrate the steering state over one period and write the servo targets (B = 1).
 
         Args:
             physics: the composer physics.
@@ -57,16 +70,22 @@ class InputLayer:
         Returns:
             ``(N, 2)`` the applied ``(v, steering target)`` of :func:`carform_mj.world.apply_inputs`.
         """
-        u = np.asarray(u, dtype=np.float64)
-        self.steer_state = self.steer_state + self.control_dt * control.steer_state_rate(
-            self.steer_state, u, self.steer_limit, self.ks
-        )
-        self.applied = world.apply_inputs(
-            physics.model.ptr,
-            physics.data.ptr,
-            self.index,
-            np.asarray(v, dtype=np.float64),
-            control.sat(self.steer_state, self.steer_limit),
-            dt=self.control_dt,
-        )
-        return self.applied
+        action = np.stack([np.asarray(v, dtype=np.float64), np.asarray(u, dtype=np.float64)], axis=-1)
+        return self.apply_action(physics, action.ravel())
+
+    def apply_action(self, physics: mjcf.Physics, action: np.ndarray) -> np.ndarray:
+        """:meth:`actuate` of the ``(2N,)`` action ``(v_0, u_0, v_1, …)`` on the single ``physics``."""
+        data = physics.data.ptr
+        self.actuate(self._all, np.asarray(action, dtype=np.float64).reshape(1, -1), data.ctrl[None],
+                     data.qpos[None])  # fmt: skip
+        return self.applied[0].copy()
+
+    def actuate(self, active: np.ndarray, action: np.ndarray, ctrl: np.ndarray, qpos: np.ndarray) -> None:
+        """Clip the actions ``(B, 2N)`` to the bounds, integrate the steering states, write ``ctrl`` (B, nu)
+        from ``qpos`` (B, nq) for the ``active`` environments (B,)."""
+        ix = self.index
+        kernels.env_actuate(active, np.ascontiguousarray(action, dtype=np.float64), self.v_max, self.u_max,
+                            self.ks, self.control_dt, self.steer_state, ctrl, qpos, ix.steer_actuator,
+                            ix.steer_qpos, ix.wheel_actuator, ix.wheel_xy, ix.wheel_steer, ix.driven, ix.l1,
+                            ix.l3, ix.wheel_radius, ix.steer_limit, ix.max_steer_rate, ix.max_wheel_speed,
+                            ix.model == "ackermann", self.applied)  # fmt: skip

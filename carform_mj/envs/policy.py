@@ -1,119 +1,161 @@
 """``PaperController``: the paper's decentralized law as a policy of the environments.
 
 It acts from the observations alone, as a learned agent would, and computes each robot's action
-with :class:`carform_mj.kernels.CompiledLaw`, i.e. :func:`carform_mj.kernels.control_step`, the
+with :func:`carform_mj.kernels.observed_law`, which runs :func:`carform_mj.kernels.control_step`, the
 very control step the physics backend runs (and the numpy reference
-:meth:`carform_mj.control.Controller.command` is tested against). Robot i's row of the law
-reads only robot i's pose, steering state and α, the α of its neighbours
+:meth:`carform_mj.control.Controller.command` is tested against), on the law the physics backend
+builds: :func:`carform_mj.backends.physics.physical_controller` (the mechanical steering range
+where a robot has no ``steer_limit``; for ``law = "saturation_aware"`` also the wheels' speed bound
+and the tyres' lateral grip). Robot i's row of the law reads only robot i's pose, steering state,
+α and measured speed, the α of its neighbours, -- with avoidance -- the α of the robots it senses,
 and -- the leader only -- m(t), plus ṁ(t) (``control.py``: decentralized by construction). So for
-each robot i the policy rebuilds, from robot i's own observations only, a state in which those
-quantities are what robot i observes:
+each robot i the policy rebuilds, from robot i's own observations only, a view of the group in
+which those quantities are what robot i observes:
 
-* own pose ``(x, y, θ)`` + ``steering_angle`` β, ``steer_state``, ``alpha``;
+* own pose ``(x, y, θ)`` + ``steering_angle`` β, ``steer_state``, ``alpha``, ``speed``;
 * neighbour j's α as ``α_i + neighbour_alpha[k]`` for the k-th slot (slot order is
   ``graph.neighbours(i)``, which the policy knows like it knows the offsets and gains);
-* m(t) = ``reference_position`` (the leader's own observation), ṁ(t) = ``reference_velocity``;
+* with avoidance, every sensed robot that is not a neighbour at ``α_i + sensed_alpha[k]`` in one
+  of the remaining rows; the rows left over sit far beyond any reach;
+* m(t) = ``reference_position`` (the leader's own observation), ṁ(t) = ``reference_velocity``.
 
-every other robot's row is filled with robot i's own values (finite, and unread by row i). The N
-rebuilt states are one batch of the compiled law, and robot i's action is row i of batch entry i.
-Up to the rounding of ``α_i + (α_j − α_i)`` (~1e-15 relative) this is ``command`` on the true
-state (tested).
-
-With ``steer_feedback = "internal"`` the law's own α is that of the fed-back pose (eq. 6 with the
-anti-windup state), as in the physics backend, but the neighbours' α are the measured ones (the
-observation), where the physics backend uses every robot's internal α.
+The N views of every environment are one compiled call, and robot i's action is row i of view i.
+Up to the rounding of ``α_i + (α_j − α_i)`` (~1e-15 relative) and the order of the avoidance sum,
+this is the backend's law on the true state (tested to 1e-9).
 """
 
 from __future__ import annotations
 
+import dataclasses
+
 import dm_env
 import numpy as np
 
-from carform_mj import control, kinematics
-from carform_mj.kernels import CompiledLaw
+from carform_mj import control, kernels
+from carform_mj.backends.physics import physical_controller
+from carform_mj.control import Avoidance
+
+FAR = 1.0e9  # [m] where the rows of robots a car neither senses nor talks to are put
+DEFAULT_AVOIDANCE = {"safety": 5.0, "gain": 40.0, "swirl": -0.6, "max_rate": 20.0}
+"""The avoidance field of ``avoidance=True`` for a scenario without ``[avoidance]``: radius = the
+environment's sensing radius, safety distance 5 m (a car is 4.4 m long with its envelope), the
+field's gain 40 m²/s, turned by −0.6 rad (so two cars on one line pass each other), at most 20 m/s."""
 
 
 class PaperController:
     """The scenario's decentralized law as a policy: ``policy(time_step) -> action``.
 
     Args:
-        env: an environment of :func:`carform_mj.envs.load` in the ``inputs`` action mode.
-        controller: the law; ``None`` for ``env.task.scenario.controller()`` (the CLI's, with the
-            scenario's gains, limits, feedforward and steering feedback).
+        env: an environment of :func:`carform_mj.envs.load` in the ``inputs`` action mode (or the
+            :func:`carform_mj.envs.vector_env` of one: then :meth:`action` takes its batched
+            observations).
+        controller: the law; ``None`` for the scenario's, as the physics backend builds it
+            (:func:`carform_mj.backends.physics.physical_controller`).
+        law: ``None`` (the controller's), ``"paper"`` or ``"saturation_aware"`` (control.LAWS).
+        avoidance: ``None`` (the controller's), ``False`` (none), ``True`` (the scenario's
+            ``[avoidance]``, else :data:`DEFAULT_AVOIDANCE` with the environment's sensing radius) or
+            an :class:`~carform_mj.control.Avoidance`.
         clip: clip the action to the action spec (what the environment applies); ``False``
-            returns ``command``'s output unchanged.
+            returns the law's output unchanged.
+
+    Raises:
+        ValueError: for a raw-action environment, a controller of another size, an unknown law, or an
+            avoidance that reaches farther than the environment senses.
 
     Works with ``dm_control.viewer.launch(env, policy=PaperController(env))``.
     """
 
-    def __init__(self, env, controller: control.Controller | None = None, *, clip: bool = True) -> None:
+    def __init__(self, env, controller: control.Controller | None = None, *, law: str | None = None,
+                 avoidance: bool | Avoidance | None = None, clip: bool = True) -> None:  # fmt: skip
         task = env.task
         if getattr(task, "action_mode", None) != "inputs":
             raise ValueError("PaperController: the environment must use action_mode='inputs' (v, u)")
-        self.controller = task.scenario.controller() if controller is None else controller
+        if task.index is None:
+            env.reset()  # the model is compiled, and the robots indexed, at the first reset
+        base = physical_controller(task.scenario, task.index) if controller is None else controller
+        if law is not None:
+            if law not in control.LAWS:
+                raise ValueError(f"law: {law!r} is not known; use one of {control.LAWS}")
+            if law != base.law:
+                table = {**task.scenario.table["control"], "law": law}
+                if law != "saturation_aware":
+                    table.pop("stall_speed", None)
+                base = physical_controller(task.scenario.replace(control=table), task.index)
+        if avoidance is not None:
+            if avoidance is True:
+                scenario_avoidance = task.scenario.controller().avoidance
+                avoidance = scenario_avoidance or Avoidance(radius=task.sensing_radius, **DEFAULT_AVOIDANCE)
+            base = dataclasses.replace(base, avoidance=avoidance or None)
+        self.controller = c = base
         n = task.num_robots
-        if self.controller.num_robots != n:
-            raise ValueError(f"controller: has {self.controller.num_robots} robots, the environment {n}")
-        if self.controller.avoidance is not None:
-            # The observations hold the graph neighbours' α only; the field and the CBF filter need
-            # every robot a car senses, which the rebuilt local states below do not have.
+        if c.num_robots != n:
+            raise ValueError(f"controller: has {c.num_robots} robots, the environment {n}")
+        if c.avoidance is not None and c.avoidance.reach > task.sensing_radius:
             raise ValueError(
-                "controller: has [avoidance], which needs the α of every sensed robot; the "
-                "observations carry the graph neighbours' only. Pass "
-                "controller=dataclasses.replace(scenario.controller(), avoidance=None)"
+                f"avoidance: reaches {c.avoidance.reach} m, farther than the environment senses "
+                f"({task.sensing_radius} m); load the environment with sensing_radius={c.avoidance.reach}"
             )
         self._n = n
-        self._law = CompiledLaw(self.controller, batch=n)  # entry b: robot b's view of the group
-        self._slots = task.neighbours
-        self._marching = self.controller.mode == "marching"
-        spec = env.action_spec()
-        self._low, self._high = spec.minimum.copy(), spec.maximum.copy()
+        self._p = np.ascontiguousarray(kernels.param_table([c]))
+        self._ext = None if c.plain else self._p  # None compiles the extensions out
+        self._indptr = np.ascontiguousarray(c.graph.indptr, dtype=np.int64)
+        self._nbr = np.ascontiguousarray(c.graph.edges[:, 0], dtype=np.int64)
+        self._off = np.ascontiguousarray(c.graph.offsets[None], dtype=np.float64)
+        self._flags = (
+            c.mode == "marching",
+            c.leader,
+            c.steer_feedback == "internal",
+            c.feedforward == "paper",
+        )
+        self._slots = np.ascontiguousarray(task.neighbour_slots, dtype=np.int64)
+        self._speed = c.law == "saturation_aware"
+        spec = env.action_spec() if hasattr(env, "action_spec") else None
+        if spec is None:
+            bounds = np.stack(task.input_bounds, axis=1).ravel()
+            self._low, self._high = -bounds, bounds
+        else:
+            self._low, self._high = spec.minimum.copy(), spec.maximum.copy()
         self.clip = clip
 
     def __call__(self, time_step: dm_env.TimeStep) -> np.ndarray:
         return self.action(time_step.observation)
 
     def action(self, observation) -> np.ndarray:
-        """The action ``(2N,)`` = ``(v_0, u_0, v_1, u_1, ...)`` for an observation dict."""
-        v, u = self.inputs(observation)
-        action = np.stack([v, u], axis=1).ravel()
+        """The action ``(2N,)`` = ``(v_0, u_0, v_1, u_1, ...)`` for an observation dict, or ``(B, 2N)``
+        for a vector environment's batched observations."""
+        vu = self.inputs(observation)
+        action = vu.reshape(*vu.shape[:-2], 2 * self._n)
         if self.clip:
             action = np.minimum(np.maximum(action, self._low), self._high)
         return action
 
-    def inputs(self, observation) -> tuple[np.ndarray, np.ndarray]:
-        """``(v, u)``, each ``(N,)``, of the law for every robot, unclipped by the action spec."""
-        n = self._n
-        pose, steer, alpha, m, m_dot = self._own(observation)
-        # Batch entry b is robot b's local view: every row holds robot b's own values, and the
-        # rows of its neighbours their α as robot b observes them.
-        b_pose = np.broadcast_to(pose[:, None, :], (n, n, 4)).copy()
-        b_steer = np.broadcast_to(steer[:, None], (n, n)).copy()
-        own_alpha = alpha
-        if self.controller.steer_feedback == "internal":
-            own_alpha = kinematics.alpha(self.controller.feedback_pose(pose, steer), self.controller.l3,
-                                         self.controller.e)  # fmt: skip
-        b_alpha = np.broadcast_to(own_alpha[:, None, :], (n, n, 2)).copy()
-        for b in range(n):
-            nbr = self._slots[b]
-            rel = np.asarray(observation[f"car{b}/neighbour_alpha"], dtype=np.float64)[: len(nbr)]
-            b_alpha[b, nbr] = alpha[b] + rel
-        vu = self._law.command(b_pose, b_steer, m, m_dot, b_alpha)
-        diag = np.arange(n)
-        return vu[diag, diag, 0], vu[diag, diag, 1]
-
-    def _own(self, observation):
+    def inputs(self, observation) -> np.ndarray:
+        """``(v, u)`` of the law for every robot, ``(N, 2)`` (batched: ``(B, N, 2)``), unclipped."""
+        single = np.ndim(observation["car0/pose"]) == 1
         n = self._n
 
-        def get(key: str, size: int) -> np.ndarray:
-            return np.stack([np.asarray(observation[f"car{i}/{key}"], dtype=np.float64).reshape(size)
-                             for i in range(n)])  # fmt: skip
+        def get(key: str, *shape: int) -> np.ndarray:
+            rows = [np.asarray(observation[f"car{i}/{key}"], dtype=np.float64) for i in range(n)]
+            return np.ascontiguousarray(np.stack(rows, axis=-1 - len(shape)).reshape(-1, n, *shape))
 
-        pose = np.concatenate([get("pose", 3), get("steering_angle", 1)], axis=1)
-        steer = get("steer_state", 1)[:, 0]
+        pose = np.concatenate([get("pose", 3), get("steering_angle", 1)], axis=-1)
+        b = pose.shape[0]
+        steer = get("steer_state", 1)[..., 0]
         alpha = get("alpha", 2)
-        if self._marching:
+        nbr = get("neighbour_alpha", self._slots.shape[1], 2)
+        if self._ext is not None:
+            k = np.shape(observation["car0/sensed_mask"])[-1]
+            sensed, mask = get("sensed_alpha", k, 2), get("sensed_mask", k)
+        else:
+            sensed, mask = np.zeros((b, n, 0, 2)), np.zeros((b, n, 0))
+        if self._flags[0]:
             m, m_dot = get("reference_position", 2), get("reference_velocity", 2)
         else:
-            m = m_dot = np.zeros((n, 2))
-        return pose, steer, alpha, m, m_dot
+            m = m_dot = np.zeros((b, n, 2))
+        speed = get("speed", 1)[..., 0] if self._speed else None
+        vu = np.empty((b, n, 2))
+        marching, leader, internal, ff_paper = self._flags
+        kernels.observed_law(pose, steer, alpha, nbr, self._slots, sensed, mask, m, m_dot, speed, self._p,
+                             self._indptr, self._nbr, self._off, marching, leader, internal, ff_paper, self._ext,
+                             FAR, vu)  # fmt: skip
+        return vu[0] if single else vu

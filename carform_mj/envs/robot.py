@@ -209,18 +209,28 @@ class CarLikeRobot(composer.Robot):
         ``(x, y, 0)`` with yaw θ (the chassis body sits at z = r above it), the steering joints and
         their servo targets at the knuckle angles of β, every velocity zero.
         """
-        x, y, theta, beta = (float(p) for p in pose)
         ix = self.index(physics)
-        qa, da = ix.free_qpos[0], ix.free_dof[0]
         data = physics.data
-        data.qpos[qa : qa + 7] = [x, y, 0.0, math.cos(theta / 2), 0.0, 0.0, math.sin(theta / 2)]
-        data.qvel[da : da + 6] = 0.0
+        self.write_planar_pose(ix.free_qpos[0], ix.free_dof[0], ix.steer_qpos[0], ix.steer_dof[0], ix.wheel_dof[0],
+                               ix.steer_actuator[0], ix.wheel_actuator[0], data.qpos, data.qvel, data.ctrl,
+                               pose)  # fmt: skip
+
+    def write_planar_pose(self, free_qpos: int, free_dof: int, steer_qpos: np.ndarray, steer_dof: np.ndarray,
+                          wheel_dof: np.ndarray, steer_actuator: np.ndarray, wheel_actuator: np.ndarray,
+                          qpos: np.ndarray, qvel: np.ndarray, ctrl: np.ndarray,
+                          pose: Sequence[float]) -> None:  # fmt: skip
+        """:meth:`set_planar_pose` on the arrays of one state, at this robot's addresses (the vector
+        environment writes its batch's rows with it)."""
+        x, y, theta, beta = (float(p) for p in pose)
+        qa, da = int(free_qpos), int(free_dof)
+        qpos[qa : qa + 7] = [x, y, 0.0, math.cos(theta / 2), 0.0, 0.0, math.sin(theta / 2)]
+        qvel[da : da + 6] = 0.0
         knuckles = self.knuckle_angles(beta)
-        data.qpos[ix.steer_qpos[0]] = knuckles
-        data.qvel[ix.steer_dof[0]] = 0.0
-        data.qvel[ix.wheel_dof[0]] = 0.0
-        data.ctrl[ix.steer_actuator[0]] = knuckles
-        data.ctrl[ix.wheel_actuator[0]] = 0.0
+        qpos[steer_qpos] = knuckles
+        qvel[steer_dof] = 0.0
+        qvel[wheel_dof] = 0.0
+        ctrl[steer_actuator] = knuckles
+        ctrl[wheel_actuator] = 0.0
 
     def knuckle_angles(self, beta: float) -> np.ndarray:
         """Steering joint angles that realise the (virtual) steering angle β, shape (S,)."""

@@ -35,10 +35,11 @@ from dm_control import composer, mjcf
 from dm_control.composer.observation import observable
 from dm_env import specs
 
-from carform_mj import world
+from carform_mj import kernels, world
 from carform_mj.envs import index as world_index
 from carform_mj.envs.actuation import InputLayer
 from carform_mj.envs.arena import CarformArena, half_size_for
+from carform_mj.envs.readout import GRAPH_KEYS, REFERENCE_KEYS, ROBOT_KEYS, SENSED_KEYS, Readout
 from carform_mj.envs.robot import CarLikeRobot
 from carform_mj.scenario import Scenario
 
@@ -49,6 +50,10 @@ DEFAULT_HEADING_NOISE = 0.3  # [rad] half-width on θ
 DEFAULT_STEER_NOISE = 0.05  # [rad] half-width on β (then clipped to ±b*)
 DEFAULT_STEER_RATE_BOUND = 1.0  # [rad/s] |u| bound of the action spec where a vehicle has no max_steer_rate
 RAW_STEER_BOUND = math.pi / 2  # [rad] raw steering target bound where a vehicle has no steer_limit
+DEFAULT_SENSING_RADIUS = 20.0  # [m] sensing radius where the scenario has no [avoidance]
+MAX_SENSED = 8  # most sensed-robot slots by default
+DEFAULT_SUCCESS_ERROR = 1.0  # [m] mean |e_i| at the end of a successful episode
+CONTACT_SLACK = 0.5  # [m] tilt and one substep's motion, in the gate of the collision check
 MAX_PLACEMENT_TRIES = 100
 _MARKERS = 72  # trajectory marker sites
 
@@ -70,6 +75,12 @@ class _CarformTask(composer.Task):
         markers: add the trajectory marker sites and the moving ``reference`` marker (marching).
         terminate_on_collision: end the episode (discount 0) when two cars' chassis touch;
             ``False`` lets them bump and go on (``collided`` still records it).
+        sensing_radius: robots within this distance [m] of a robot's α are in its ``sensed_*``
+            observations; ``None``: the scenario's avoidance reach, else :data:`DEFAULT_SENSING_RADIUS`.
+        sensed_robots: sensed-robot slots K (nearest first); ``None``: ``min(N − 1, MAX_SENSED)``, at
+            least 1.
+        success_error: an episode succeeds (``success``) if it ends without a collision and with the
+            mean |e_i| below this [m].
     """
 
     MODE = ""
@@ -87,6 +98,9 @@ class _CarformTask(composer.Task):
         steer_rate_bound: float = DEFAULT_STEER_RATE_BOUND,
         markers: bool = True,
         terminate_on_collision: bool = True,
+        sensing_radius: float | None = None,
+        sensed_robots: int | None = None,
+        success_error: float = DEFAULT_SUCCESS_ERROR,
     ) -> None:
         if not isinstance(scenario, Scenario):
             raise TypeError(
@@ -105,9 +119,14 @@ class _CarformTask(composer.Task):
             )
         if action_mode not in ACTION_MODES:
             raise ValueError(f"action_mode: {action_mode!r} is not known; use one of {ACTION_MODES}")
+        avoidance = scenario.controller().avoidance
+        if sensing_radius is None:
+            sensing_radius = avoidance.reach if avoidance is not None else DEFAULT_SENSING_RADIUS
         for name, value in (
             ("reward_scale", reward_scale),
             ("steer_rate_bound", steer_rate_bound),
+            ("sensing_radius", sensing_radius),
+            ("success_error", success_error),
         ):
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
                 raise ValueError(f"{name}: must be a finite number > 0, got {value!r}")
@@ -118,11 +137,19 @@ class _CarformTask(composer.Task):
         ):
             if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name}: must be a finite number >= 0, got {value!r}")
+        n = scenario.num_robots
+        if sensed_robots is None:
+            sensed_robots = max(1, min(n - 1, MAX_SENSED))
+        if isinstance(sensed_robots, bool) or not isinstance(sensed_robots, int) or sensed_robots < 1:
+            raise ValueError(f"sensed_robots: must be an integer >= 1, got {sensed_robots!r}")
         self._scenario = scenario
         self._graph = scenario.graph
         self._action_mode = action_mode
         self._terminate_on_collision = bool(terminate_on_collision)
         self._reward_scale = float(reward_scale)
+        self._sensing_radius = float(sensing_radius)
+        self._sensed_robots = int(sensed_robots)
+        self._success_error = float(success_error)
         self._noise = np.array([position_noise, position_noise, heading_noise, steer_noise], dtype=np.float64)
         phys = scenario.physics
         duration = scenario.duration if time_limit is None else time_limit
@@ -131,7 +158,6 @@ class _CarformTask(composer.Task):
         self._max_steps = max(1, round(duration / phys.control_dt))
 
         params = world.vehicles(scenario)
-        n = len(params)
         self._params = params
         # Action bounds: the speed the car can reach (the wheel-speed limit, or the scenario's
         # max_speed, whichever applies: world.effective_max_speed) and the steering rate.
@@ -155,8 +181,9 @@ class _CarformTask(composer.Task):
                 rgba=(*world.PALETTE[i % len(world.PALETTE)], 1.0),
                 friction=phys.friction,
             )
+            # The robots' own observables stay disabled: the task's read every robot in one
+            # compiled call (readout.py), under the same names car{i}/pose, ...
             self._arena.add_free_entity(robot)
-            robot.observables.enable_all()
             self._robots.append(robot)
         self.set_timesteps(control_timestep=phys.control_dt, physics_timestep=phys.timestep)
 
@@ -165,22 +192,34 @@ class _CarformTask(composer.Task):
         self._neighbours = [self._graph.neighbours(i) for i in range(n)]
         offsets = np.zeros((n, self._max_degree, 2))
         mask = np.zeros((n, self._max_degree))
+        slots = np.full((n, self._max_degree), -1, dtype=np.int64)
         for i in range(n):
             block = slice(self._graph.indptr[i], self._graph.indptr[i + 1])
             offsets[i, : degree[i]] = self._graph.offsets[block]
             mask[i, : degree[i]] = 1.0
-        self._offsets, self._mask = offsets, mask
+            slots[i, : degree[i]] = self._neighbours[i]
+        self._offsets, self._mask, self._slots = offsets, mask, slots
         self._shape = self._graph.shape()
         self._relative = self._graph.relative_to(scenario.control.leader)
+        # m(t), ṁ(t) at every control instant t_k = k·control_dt of an episode, tabulated once (the
+        # vector environment reads the same table, so both see the very same numbers).
+        k = np.arange(self._max_steps + 1) * phys.control_dt
+        if scenario.trajectory is not None:
+            m_tab, md_tab = scenario.trajectory.sample(k)
+            self._m_tab, self._md_tab = (
+                np.asarray(m_tab, dtype=np.float64),
+                np.asarray(md_tab, dtype=np.float64),
+            )
+        else:
+            self._m_tab = self._md_tab = np.zeros((k.size, 2))
 
         self._steps = 0
         self._collided = False
         self._initial_poses = scenario.poses.copy()
         self._index: world.WorldIndex | None = None
         self._layer: InputLayer | None = None
-        self._robot_rewards = np.zeros(n)
-        self._m = np.zeros(2)
-        self._m_dot = np.zeros(2)
+        self._readout: Readout | None = None
+        self._stamp: tuple | None = None
         self._task_observables = self._build_task_observables()
 
     # -- layout --------------------------------------------------------------------------------
@@ -235,6 +274,11 @@ class _CarformTask(composer.Task):
         return self._max_steps
 
     @property
+    def steps(self) -> int:
+        """Control steps taken in this episode."""
+        return self._steps
+
+    @property
     def max_degree(self) -> int:
         """Neighbour slots per robot (the largest in-degree of the graph)."""
         return self._max_degree
@@ -245,6 +289,26 @@ class _CarformTask(composer.Task):
         return list(self._neighbours)
 
     @property
+    def neighbour_slots(self) -> np.ndarray:
+        """``(N, D)`` the robot in each neighbour slot, −1 for padding."""
+        return self._slots.copy()
+
+    @property
+    def sensing_radius(self) -> float:
+        """Robots within this α distance [m] are sensed (``sensed_*`` observations)."""
+        return self._sensing_radius
+
+    @property
+    def sensed_robots(self) -> int:
+        """Sensed-robot slots K per robot."""
+        return self._sensed_robots
+
+    @property
+    def index(self) -> world.WorldIndex:
+        """The robots' :class:`~carform_mj.world.WorldIndex` in the compiled composer model."""
+        return self._index
+
+    @property
     def input_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """``(v_max, u_max)``, each ``(N,)``: the bounds of the inputs action spec."""
         return self._v_max.copy(), self._u_max.copy()
@@ -252,12 +316,12 @@ class _CarformTask(composer.Task):
     @property
     def steer_state(self) -> np.ndarray:
         """The anti-windup steering states ``(N,)`` [rad] (inputs mode; zeros in raw mode)."""
-        return self._layer.steer_state.copy() if self._layer is not None else np.zeros(self.num_robots)
+        return self._layer.steer_state[0].copy() if self._layer is not None else np.zeros(self.num_robots)
 
     @property
     def robot_rewards(self) -> np.ndarray:
-        """Each robot's reward term ``exp(−|e_i|²/σ²)`` at the last ``get_reward``."""
-        return self._robot_rewards.copy()
+        """Each robot's reward term ``exp(−|e_i|²/σ²)`` at the current state."""
+        return self._readout.values["robot_rewards"][0].copy()
 
     @property
     def initial_poses(self) -> np.ndarray:
@@ -268,6 +332,11 @@ class _CarformTask(composer.Task):
     def collided(self) -> bool:
         """Whether two cars' chassis touched in this episode (it then ends)."""
         return self._collided
+
+    @property
+    def success(self) -> bool:
+        """No collision so far and the mean |e_i| below ``success_error`` now (judge it at the end)."""
+        return not self._collided and self.formation_error() < self._success_error
 
     @property
     def task_observables(self) -> collections.OrderedDict:
@@ -293,18 +362,38 @@ class _CarformTask(composer.Task):
         low[free], high[free] = -RAW_STEER_BOUND, RAW_STEER_BOUND
         return low, high
 
+    @property
+    def raw_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(low, high)`` of the raw action spec (after the model is compiled)."""
+        return self._raw_low.copy(), self._raw_high.copy()
+
     def after_compile(self, physics: mjcf.Physics, random_state: np.random.RandomState) -> None:
         del random_state
-        free = physics.model.actuator_ctrllimited == 0
-        wheel = np.zeros(physics.model.nu, dtype=bool)
+        model = physics.model.ptr
+        free = model.actuator_ctrllimited == 0
+        wheel = np.zeros(model.nu, dtype=bool)
         self._index = index = world_index.world_index(physics, self._robots)
         wheel[index.wheel_actuator.ravel()] = True
         if np.any(free & wheel):
             raise ValueError("a wheel servo has no ctrlrange; the robot files always give one")
-        self._chassis_of = np.full(physics.model.ngeom, -1)
+        self._chassis_of = np.full(model.ngeom, -1)
         self._chassis_of[index.chassis_geom] = np.arange(self.num_robots)
+        # How far each chassis envelope reaches from its car's free joint (body offset, geom offset,
+        # bounding radius, margin, and slack for a tilt): two cars farther apart cannot touch.
+        g = index.chassis_geom
+        body = model.geom_bodyid[g]
+        self._reach = np.ascontiguousarray(
+            (np.linalg.norm(model.body_pos[body], axis=-1) + np.linalg.norm(model.geom_pos[g], axis=-1)
+             + model.geom_rbound[g] + model.geom_margin[g] + CONTACT_SLACK)[None]
+        )  # fmt: skip
         self._layer = (
-            InputLayer(index, ks=self._scenario.control.ks, control_dt=self.control_timestep)
+            InputLayer(
+                index,
+                ks=self._scenario.control.ks,
+                control_dt=self.control_timestep,
+                v_max=self._v_max,
+                u_max=self._u_max,
+            )  # fmt: skip
             if self._action_mode == "inputs"
             else None
         )
@@ -312,19 +401,58 @@ class _CarformTask(composer.Task):
             self._layer.reset(self._scenario.poses[:, 3])
         self._raw_low, self._raw_high = self._raw_bounds(physics)
         self._steps = 0
-        self._update_reference()
+        self._readout = self.make_readout(1)
+        self._stamp = None
+
+    def make_readout(self, num_envs: int) -> Readout:
+        """A :class:`~carform_mj.envs.readout.Readout` of this task for ``num_envs`` environments."""
+        keys = list(self._task_observables)
+        return Readout(self._index, slots=self._slots, offsets=self._offsets, mask=self._mask,
+                       anchor=self._relative if self._scenario.trajectory is not None else self._shape,
+                       m_tab=self._m_tab, md_tab=self._md_tab, marching=self._scenario.trajectory is not None,
+                       leader=self._scenario.control.leader, sigma=self._reward_scale, radius=self._sensing_radius,
+                       sensed=self._sensed_robots, num_envs=num_envs, keys=keys,
+                       steer_state=self._action_mode == "inputs")  # fmt: skip
+
+    def draw_poses(self, random_state: np.random.RandomState) -> np.ndarray:
+        """One draw of the initial poses ``(N, 4)``: the scenario's plus the uniform noise, β clipped."""
+        noise = random_state.uniform(-1.0, 1.0, size=self._scenario.poses.shape) * self._noise
+        poses = self._scenario.poses + noise
+        limit = self._index.steer_limit
+        poses[:, 3] = np.clip(poses[:, 3], -limit, limit)
+        return poses
+
+    def place(self, qpos: np.ndarray, qvel: np.ndarray, ctrl: np.ndarray, poses: np.ndarray) -> None:
+        """Write ``poses`` ``(N, 4)`` into one state (``qpos``, ``qvel``, ``ctrl``), at rest
+        (:meth:`CarLikeRobot.set_planar_pose` for every robot)."""
+        ix = self._index
+        for i, robot in enumerate(self._robots):
+            robot.write_planar_pose(ix.free_qpos[i], ix.free_dof[i], ix.steer_qpos[i], ix.steer_dof[i],
+                                    ix.wheel_dof[i], ix.steer_actuator[i], ix.wheel_actuator[i], qpos, qvel, ctrl,
+                                    poses[i])  # fmt: skip
+
+    def car_contact(self, data) -> bool:
+        """Whether the chassis envelopes of two different cars are in contact in ``data`` (an ``MjData``)."""
+        ncon = data.ncon
+        if ncon == 0:
+            return False
+        cars = self._chassis_of[data.contact.geom[:ncon]]  # (ncon, 2): robot of each chassis geom, else -1
+        if cars.max() < 0:
+            return False
+        return bool(np.any((cars.min(axis=1) >= 0) & (cars[:, 0] != cars[:, 1])))
+
+    @property
+    def chassis_reach(self) -> np.ndarray:
+        """``(1, N)`` how far each chassis envelope reaches from its car's origin [m] (contact gate)."""
+        return self._reach
 
     def initialize_episode(self, physics: mjcf.Physics, random_state: np.random.RandomState) -> None:
-        base = self._scenario.poses
-        limit = self._index.steer_limit
+        data = physics.data.ptr
         for _ in range(MAX_PLACEMENT_TRIES):
-            noise = random_state.uniform(-1.0, 1.0, size=base.shape) * self._noise
-            poses = base + noise
-            poses[:, 3] = np.clip(poses[:, 3], -limit, limit)
-            for robot, pose in zip(self._robots, poses, strict=True):
-                robot.set_planar_pose(physics, pose)
+            poses = self.draw_poses(random_state)
+            self.place(data.qpos, data.qvel, data.ctrl, poses)
             physics.forward()
-            if not self._car_contact(physics):
+            if not self.car_contact(data):
                 break
         else:
             raise composer.EpisodeInitializationError(
@@ -335,8 +463,8 @@ class _CarformTask(composer.Task):
             self._layer.reset(poses[:, 3])
         self._steps = 0
         self._collided = False
-        self._update_reference()
-        self._arena.set_reference(physics, self._m)
+        self._arena.set_reference(physics, self._m_tab[0])
+        self.refresh(physics)
 
     def before_step(
         self, physics: mjcf.Physics, action: np.ndarray, random_state: np.random.RandomState
@@ -344,28 +472,47 @@ class _CarformTask(composer.Task):
         del random_state
         action = np.asarray(action, dtype=np.float64)
         if self._layer is not None:
-            vu = action.reshape(self.num_robots, 2)
-            v = np.minimum(np.maximum(vu[:, 0], -self._v_max), self._v_max)
-            u = np.minimum(np.maximum(vu[:, 1], -self._u_max), self._u_max)
-            self._layer.apply(physics, v, u)
+            self._layer.apply_action(physics, action)
         else:
             physics.set_control(np.minimum(np.maximum(action, self._raw_low), self._raw_high))
 
     def after_substep(self, physics: mjcf.Physics, random_state: np.random.RandomState) -> None:
         del random_state
-        if not self._collided and self._car_contact(physics):
+        if not self._collided and self._near(physics) and self.car_contact(physics.data.ptr):
             self._collided = True
+
+    def _near(self, physics: mjcf.Physics) -> bool:
+        out = self._near_out
+        kernels.chassis_near(physics.data.ptr.qpos[None], _ONE, self._index.free_qpos, self._reach, out)
+        return bool(out[0])
+
+    _near_out = np.zeros(1, dtype=np.bool_)
 
     def after_step(self, physics: mjcf.Physics, random_state: np.random.RandomState) -> None:
         del random_state
         self._steps += 1
-        self._update_reference()
-        self._arena.set_reference(physics, self._m)
+        self._arena.set_reference(physics, self._m_tab[min(self._steps, self._max_steps)])
+        self.refresh(physics)
+
+    def refresh(self, physics: mjcf.Physics) -> None:
+        """Read the observations and the reward of the current state (one compiled call)."""
+        data = physics.data.ptr
+        self._readout.compute(_ONE, data.qpos[None], data.qvel[None], np.array([self._steps]))
+        self._stamp = (id(data), self._steps, data.time)
+
+    def _values(self, physics: mjcf.Physics) -> dict[str, np.ndarray]:
+        data = physics.data.ptr
+        if self._stamp != (id(data), self._steps, data.time):
+            self.refresh(physics)
+        return self._readout.values
+
+    def observation(self) -> dict[str, np.ndarray]:
+        """The observation of the last read-out (:meth:`refresh`), as the environment returns it."""
+        state = self._layer.steer_state if self._layer is not None else None
+        return self._readout.observation(state, 0)
 
     def get_reward(self, physics: mjcf.Physics) -> float:
-        err = self.errors(physics)
-        self._robot_rewards = np.exp(-np.sum(err**2, axis=-1) / self._reward_scale**2)
-        return float(np.mean(self._robot_rewards))
+        return float(self._values(physics)["reward"][0])
 
     def should_terminate_episode(self, physics: mjcf.Physics) -> bool:
         del physics
@@ -383,43 +530,30 @@ class _CarformTask(composer.Task):
         return self._steps * self.control_timestep
 
     def alphas(self, physics: mjcf.Physics) -> np.ndarray:
-        """Every robot's measured α ``(N, 2)`` (:func:`carform_mj.world.measured_alpha`)."""
-        return world.measured_alpha(physics.model.ptr, physics.data.ptr, self._index, refresh=False)
+        """Every robot's measured α ``(N, 2)`` (:func:`carform_mj.world.alpha_from_qpos`)."""
+        return self._values(physics)["alpha"][0].copy()
 
     def poses(self, physics: mjcf.Physics) -> np.ndarray:
         """Every robot's measured pose ``(N, 4)`` (:func:`carform_mj.world.measured_pose`)."""
-        return world.measured_pose(physics.model.ptr, physics.data.ptr, self._index)
+        return self._values(physics)["pose4"][0].copy()
 
     def errors(self, physics: mjcf.Physics) -> np.ndarray:
         """``α − α_ref`` ``(N, 2)`` [m] at the current instant, as the rollout's ``error``."""
-        alpha = self.alphas(physics)
-        return alpha - self.reference_alpha(alpha)
+        return self._values(physics)["errors"][0].copy()
+
+    def formation_error(self, physics: mjcf.Physics | None = None) -> float:
+        """The mean over robots of |e_i| [m] at the last read-out (or of ``physics`` now)."""
+        values = self._readout.values if physics is None else self._values(physics)
+        return float(np.mean(np.hypot(values["errors"][0, :, 0], values["errors"][0, :, 1])))
 
     def reference_alpha(self, alpha: np.ndarray) -> np.ndarray:
         """Each robot's desired α ``(N, 2)`` now: :func:`carform_mj.rollout.reference` at one instant.
 
-        Marching ``m(t) + d_i``; formation the shape at the α-centroid. Written out with the
-        offsets resolved once (the rollout function costs ~80 µs a call); tested equal to it.
+        Marching ``m(t) + d_i``; formation the shape at the α-centroid. Tested equal to it.
         """
         if self._scenario.trajectory is not None:
-            return self._m + self._relative
+            return self._m_tab[min(self._steps, self._max_steps)] + self._relative
         return alpha.mean(axis=0) + self._shape
-
-    def _update_reference(self) -> None:
-        traj = self._scenario.trajectory
-        if traj is not None:
-            m, m_dot = traj.sample(self.time)
-            self._m, self._m_dot = np.asarray(m), np.asarray(m_dot)
-
-    def _car_contact(self, physics: mjcf.Physics) -> bool:
-        data = physics.data.ptr
-        ncon = data.ncon
-        if ncon == 0:
-            return False
-        cars = self._chassis_of[data.contact.geom[:ncon]]  # (ncon, 2): robot of each chassis geom, else -1
-        if cars.max() < 0:
-            return False
-        return bool(np.any((cars.min(axis=1) >= 0) & (cars[:, 0] != cars[:, 1])))
 
     # -- observables -------------------------------------------------------------------------------
 
@@ -427,47 +561,42 @@ class _CarformTask(composer.Task):
         obs = collections.OrderedDict()
         for i in range(self.num_robots):
             p = f"car{i}/"
+            for name in ROBOT_KEYS:
+                obs[p + name] = observable.Generic(self._reader(p + name))
             if self._action_mode == "inputs":
                 obs[p + "steer_state"] = observable.Generic(self._steer_state_obs(i))
-            obs[p + "neighbour_alpha"] = observable.Generic(self._neighbour_alpha_obs(i))
-            obs[p + "neighbour_offset"] = observable.Generic(self._constant(self._offsets[i]))
-            obs[p + "neighbour_mask"] = observable.Generic(self._constant(self._mask[i]))
-            obs.update(self._reference_observables(i))
+            for name in (*GRAPH_KEYS, *SENSED_KEYS):
+                obs[p + name] = observable.Generic(self._reader(p + name))
+            if self.MODE == "marching":
+                for name in REFERENCE_KEYS:
+                    obs[p + name] = observable.Generic(self._reader(p + name))
         for item in obs.values():
             item.enabled = True
         return obs
 
-    def _reference_observables(self, i: int) -> dict:
-        del i
-        return {}
+    def read(self, physics: mjcf.Physics, key: str) -> np.ndarray:
+        """The current value of observation ``key`` (a copy), from the compiled read-out."""
+        self._values(physics)
+        robot, _, name = key.partition("/")
+        i = int(robot[3:])
+        state = self._layer.steer_state if self._layer is not None else None
+        return np.array(self._readout._value(self._readout.values, name, i, 0, state))
+
+    def _reader(self, key: str):
+        def read(physics: mjcf.Physics) -> np.ndarray:
+            return self.read(physics, key)
+
+        return read
 
     def _steer_state_obs(self, i: int):
         def read(physics: mjcf.Physics) -> np.ndarray:
             del physics
-            return self._layer.steer_state[i : i + 1].copy()
+            return self._layer.steer_state[0, i : i + 1].copy()
 
         return read
 
-    def _neighbour_alpha_obs(self, i: int):
-        nbr = self._neighbours[i]
-        pad = self._max_degree - len(nbr)
 
-        def read(physics: mjcf.Physics) -> np.ndarray:
-            alpha = self.alphas(physics)
-            rel = alpha[nbr] - alpha[i]
-            return np.concatenate([rel, np.zeros((pad, 2))]) if pad else rel
-
-        return read
-
-    @staticmethod
-    def _constant(value: np.ndarray):
-        value = np.array(value, dtype=np.float64)
-
-        def read(physics: mjcf.Physics) -> np.ndarray:
-            del physics
-            return value.copy()
-
-        return read
+_ONE = np.ones(1, dtype=np.bool_)
 
 
 class Formation(_CarformTask):
@@ -494,21 +623,3 @@ class Marching(_CarformTask):
     def leader(self) -> int:
         """0-based index of the robot that knows m(t)."""
         return self._scenario.control.leader
-
-    def _reference_observables(self, i: int) -> dict:
-        leader = i == self.leader
-        p = f"car{i}/"
-
-        def velocity(physics: mjcf.Physics) -> np.ndarray:
-            del physics
-            return self._m_dot.copy()
-
-        def position(physics: mjcf.Physics) -> np.ndarray:
-            del physics
-            return self._m.copy() if leader else np.zeros(2)
-
-        return {
-            p + "reference_velocity": observable.Generic(velocity),
-            p + "reference_position": observable.Generic(position),
-            p + "is_leader": observable.Generic(self._constant(np.array([1.0 if leader else 0.0]))),
-        }

@@ -1,0 +1,74 @@
+"""``CarformEnvironment``: the composer environment of the carform tasks, with a lean step.
+
+``composer.Environment.step`` runs, per physics substep, every entity's hooks, a context manager
+that checks MuJoCo's warnings, and an update of every observable; with ~15 observables per robot
+that Python work cost twice the MuJoCo steps it surrounds. The tasks of :mod:`carform_mj.envs`
+need none of it between substeps: their robots and arena have no step hooks, and their
+observations are read once per control step in one compiled call
+(:class:`carform_mj.envs.readout.Readout`). So :meth:`CarformEnvironment.step` does, per control
+step:
+
+1. ``task.before_step`` (the input layer: one compiled call);
+2. per substep, ``mj_step2`` then ``mj_step1`` (exactly ``Physics.step`` with ``legacy_step``, so the
+   kinematics of the current state stay in ``data``), then the task's collision check (a compiled
+   gate on the chassis' distances, then ``data.contact`` only when two cars are near) and a check
+   of MuJoCo's warning counters;
+3. ``task.after_step`` (the read-out), the reward, discount and termination.
+
+Resets are composer's own (``initialize_episode``; the observation comes from the same read-out),
+and so are the specs. A MuJoCo warning during a substep is a ``PhysicsError`` as in composer: with
+``raise_exception_on_physics_error=False`` the step is ``LAST`` with reward 0 and discount 0 (logged),
+else it raises.
+"""
+
+from __future__ import annotations
+
+import dm_env
+import mujoco
+import numpy as np
+from absl import logging
+from dm_control import composer
+from dm_control.rl import control
+
+
+class CarformEnvironment(composer.Environment):
+    """A ``composer.Environment`` of a :mod:`carform_mj.envs` task (see the module docstring)."""
+
+    def reset(self) -> dm_env.TimeStep:
+        time_step = super().reset()
+        return time_step._replace(observation=self._task.observation())
+
+    def step(self, action) -> dm_env.TimeStep:
+        if self._reset_next_step:
+            self._reset_next_step = False
+            return self.reset()
+        task, physics = self._task, self._physics
+        task.before_step(physics, action, self._random_state)
+        model, data = physics.model.ptr, physics.data.ptr
+        warnings = data.warning.number
+        before = warnings.copy()
+        diverged = None
+        for _ in range(self._n_sub_steps):
+            mujoco.mj_step2(model, data)
+            mujoco.mj_step1(model, data)
+            task.after_substep(physics, self._random_state)
+            if (warnings > before).any():
+                names = [mujoco.mjtWarning(k).name for k in np.flatnonzero(warnings > before)]
+                diverged = control.PhysicsError(
+                    f"Physics state is invalid. Warning(s) raised: {', '.join(names)}"
+                )
+                break
+        if diverged is not None and self._raise_exception_on_physics_error:
+            raise diverged
+        task.after_step(physics, self._random_state)
+        obs = task.observation()
+        if diverged is not None:
+            logging.warning(diverged)
+            self._reset_next_step = True
+            return dm_env.TimeStep(dm_env.StepType.LAST, 0.0, 0.0, obs)
+        reward = task.get_reward(physics)
+        discount = task.get_discount(physics)
+        if task.should_terminate_episode(physics) or physics.time() >= self._time_limit:
+            self._reset_next_step = True
+            return dm_env.TimeStep(dm_env.StepType.LAST, reward, discount, obs)
+        return dm_env.TimeStep(dm_env.StepType.MID, reward, discount, obs)

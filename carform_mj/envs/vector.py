@@ -1,0 +1,237 @@
+"""``CarformVectorEnv``: B environments of one task on one ``mujoco.batch.Batch``.
+
+A ``gymnasium.vector.VectorEnv`` (optional extra ``gym``) whose environments are those of
+:func:`carform_mj.envs.gym_env` stepped side by side:
+
+* every environment steps on one persistent :class:`mujoco.batch.Batch` of the task's compiled
+  composer model, one substep per call with the position and velocity stages computed after it (as
+  composer's legacy ``Physics.step``, ``mj_step2`` then ``mj_step1``), so that the car–car collision
+  check after every substep reads the same contacts (a compiled gate on the chassis' distances,
+  then the contacts of the environments where two cars are near);
+* the input layer (:func:`carform_mj.kernels.env_actuate`) and the observations and rewards
+  (:func:`carform_mj.kernels.env_observe`) are one compiled call each over environments × robots;
+* gymnasium 1.x autoreset (``AutoresetMode.NEXT_STEP``): the step after an environment's episode
+  ended resets it (its action is ignored) and returns its first observation with reward 0,
+  ``terminated`` and ``truncated`` false;
+* each environment has its own ``RandomState`` for the initial-state noise: ``reset(seed=s)`` seeds
+  environment i with ``s + i`` (a list seeds each), as ``SyncVectorEnv`` and shimmy do; the draws
+  and the placement are the single environment's (:meth:`_CarformTask.draw_poses`, ``place``);
+* the spaces are the single environment's, batched (``gymnasium.vector.utils.batch_space``).
+
+Environment i therefore equals ``gym_env(task, ...)`` reset with ``seed = s + i`` and stepped with
+the same actions, bit for bit (tested over 200 steps with resets).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import gymnasium
+import mujoco
+import mujoco.batch
+import numpy as np
+from gymnasium.vector import AutoresetMode
+from gymnasium.vector.utils import batch_space
+from shimmy.utils.dm_env import dm_spec2gym_space
+
+from carform_mj import kernels
+from carform_mj.envs.actuation import InputLayer
+
+_VEL = mujoco.mjtStage.mjSTAGE_VEL
+_NONE = mujoco.mjtStage.mjSTAGE_NONE
+
+
+class CarformVectorEnv(gymnasium.vector.VectorEnv):
+    """``num_envs`` environments of one carform task on one ``mujoco.batch.Batch``.
+
+    Args:
+        env: a single environment of the task (:func:`carform_mj.envs.load`): its task, model and
+            options are the template of every environment (its own state is not used).
+        num_envs: B.
+        random_state: ``None`` (fresh entropy), a seed s (environment i gets ``s + i``) or one seed
+            per environment.
+        nthread: the batch's threads (0: every CPU).
+
+    Attributes:
+        task: the template environment's task (scenario, bounds, index, ...).
+        steer_state: ``(B, N)`` the anti-windup states (inputs mode).
+        collided: ``(B,)`` whether each environment's current episode had a car–car contact.
+    """
+
+    metadata: dict[str, Any] = {"autoreset_mode": AutoresetMode.NEXT_STEP}  # noqa: RUF012 - gymnasium's
+
+    def __init__(self, env, num_envs: int, *, random_state: int | Sequence[int] | None = None,
+                 nthread: int = 0) -> None:  # fmt: skip
+        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"num_envs: must be an integer >= 1, got {num_envs!r}")
+        self._template = env
+        env.reset()  # compiles the model composer steps
+        task = self.task = env.task
+        physics = env.physics
+        self.num_envs = b = num_envs
+        self.single_observation_space = dm_spec2gym_space(env.observation_spec())
+        self.single_action_space = dm_spec2gym_space(env.action_spec())
+        self.observation_space = batch_space(self.single_observation_space, b)
+        self.action_space = batch_space(self.single_action_space, b)
+        self.render_mode = None
+        self.model = model = physics.model.ptr
+        self.batch = mujoco.batch.Batch(model, b, nthread=nthread, persistent=True)
+        bt = self.batch
+        self._qpos, self._qvel, self._ctrl = bt.bind("qpos"), bt.bind("qvel"), bt.bind("ctrl")
+        self._mocap_pos = bt.bind("mocap_pos")
+        self._index = ix = task.index
+        self._n_sub = int(round(task.control_timestep / task.physics_timestep))
+        self._inputs = task.action_mode == "inputs"
+        self._layer = InputLayer(ix, ks=task.scenario.control.ks, control_dt=task.control_timestep,
+                                 v_max=task.input_bounds[0], u_max=task.input_bounds[1],
+                                 num_envs=b)  # fmt: skip
+        if not self._inputs:
+            self._raw_low, self._raw_high = task.raw_bounds
+        self._readout = task.make_readout(b)
+        reference = task.arena.reference_body
+        self._mocap = int(physics.bind(reference).mocapid) if reference is not None else -1
+        self._reach = np.ascontiguousarray(np.repeat(task.chassis_reach, b, axis=0))
+        self._scratch = mujoco.MjData(model)
+        self._probe = mujoco.MjData(model)
+        self._terminate = task._terminate_on_collision
+        self.steps = np.zeros(b, dtype=np.int64)
+        self.collided = np.zeros(b, dtype=bool)
+        self._done = np.zeros(b, dtype=bool)
+        self._near = np.zeros(b, dtype=np.bool_)
+        self._all = np.ones(b, dtype=np.bool_)
+        self._rng = self._seeded(random_state)
+        self._needs_reset = True
+
+    # -- seeding and resets ------------------------------------------------------------------------
+
+    def _seeded(self, seed) -> list[np.random.RandomState]:
+        b = self.num_envs
+        if seed is None:
+            return [np.random.RandomState() for _ in range(b)]
+        if isinstance(seed, int | np.integer) and not isinstance(seed, bool):
+            return [np.random.RandomState(int(seed) + i) for i in range(b)]
+        seeds = list(seed)
+        if len(seeds) != b:
+            raise ValueError(f"seed: give one seed per environment ({b}), got {len(seeds)}")
+        return [np.random.RandomState(int(s)) for s in seeds]
+
+    def _reset_envs(self, ids: np.ndarray) -> None:
+        """New episodes of environments ``ids``: the single environment's draw and placement."""
+        task, model, scratch = self.task, self.model, self._scratch
+        self.batch.reset(ids=ids, stage=_NONE)
+        for b in ids:
+            mujoco.mj_resetData(model, scratch)
+            for _ in range(100):  # tasks.MAX_PLACEMENT_TRIES, as composer's reset tries
+                poses = task.draw_poses(self._rng[b])
+                task.place(scratch.qpos, scratch.qvel, scratch.ctrl, poses)
+                mujoco.mj_forward(model, scratch)
+                if not task.car_contact(scratch):
+                    break
+            else:
+                raise RuntimeError(
+                    f"environment {b}: no placement without touching cars; reduce position_noise"
+                )
+            self._qpos[b] = scratch.qpos
+            self._qvel[b] = scratch.qvel
+            self._ctrl[b] = scratch.ctrl
+            self._mocap_pos[b] = scratch.mocap_pos
+            if self._mocap >= 0:
+                self._mocap_pos[b, self._mocap, :2] = self._readout.m_tab[0]
+            self._layer.reset(poses[:, 3], b)
+        self.batch.forward(ids=ids, stage=_VEL)
+        self.steps[ids] = 0
+        self.collided[ids] = False
+        self._done[ids] = False
+
+    def reset(self, *, seed: int | Sequence[int] | None = None, options: dict | None = None):
+        """Reset every environment; ``seed`` reseeds them (``s + i``, or one each)."""
+        del options
+        if seed is not None:
+            self._rng = self._seeded(seed)
+        self._reset_envs(np.arange(self.num_envs))
+        self._needs_reset = False
+        self._readout.compute(self._all, self._qpos, self._qvel, self.steps)
+        return self._observation(), self._info()
+
+    # -- stepping ------------------------------------------------------------------------------------
+
+    def step(self, actions):
+        """One control step of every environment (those whose episode ended are reset instead)."""
+        if self._needs_reset:
+            raise RuntimeError("reset the vector environment before stepping it")
+        actions = np.asarray(actions, dtype=np.float64).reshape(self.num_envs, -1)
+        restart = np.flatnonzero(self._done)
+        if restart.size:
+            self._reset_envs(restart)
+        active = np.ones(self.num_envs, dtype=np.bool_)
+        active[restart] = False
+        if self._inputs:
+            self._layer.actuate(active, actions, self._ctrl, self._qpos)
+        else:
+            limited = np.minimum(np.maximum(actions, self._raw_low), self._raw_high)
+            self._ctrl[active] = limited[active]
+        diverged = np.zeros(self.num_envs, dtype=bool)
+        warnings = self.batch.warning[:, :, 1]
+        before = warnings.copy()
+        for _ in range(self._n_sub):
+            ids = np.flatnonzero(active)
+            if ids.size == 0:
+                break
+            try:
+                self.batch.step(ids=ids, nstep=1, stage=_VEL)
+            except mujoco.batch.SimulationError as err:
+                diverged[err.ids] = True
+            diverged |= (warnings > before).any(axis=1) & active
+            active &= ~diverged
+            self._check_contacts(active)
+        stepped = np.ones(self.num_envs, dtype=bool)
+        stepped[restart] = False
+        self.steps[stepped] += 1
+        if self._mocap >= 0:
+            m = self._readout.m_tab[np.minimum(self.steps, self._readout.m_tab.shape[0] - 1)]
+            self._mocap_pos[:, self._mocap, :2] = m
+        values = self._readout.compute(self._all, self._qpos, self._qvel, self.steps)
+        reward = values["reward"].copy()
+        terminated = (self.collided & self._terminate) | diverged
+        truncated = (self.steps >= self.task.max_steps) & ~terminated
+        reward[restart] = 0.0
+        reward[diverged] = 0.0
+        terminated[restart] = truncated[restart] = False
+        self._done = terminated | truncated
+        return self._observation(), reward, terminated, truncated, self._info(diverged)
+
+    def _check_contacts(self, active: np.ndarray) -> None:
+        """Mark the active environments whose chassis touch (as the task's ``after_substep``)."""
+        gate = active & ~self.collided
+        if not gate.any():
+            return
+        kernels.chassis_near(self._qpos, gate, self._index.free_qpos, self._reach, self._near)
+        for b in np.flatnonzero(self._near):
+            self.batch.get_data(int(b), self._probe)
+            if self.task.car_contact(self._probe):
+                self.collided[b] = True
+
+    # -- outputs -------------------------------------------------------------------------------------
+
+    def _observation(self) -> dict[str, np.ndarray]:
+        return self._readout.observation(self._layer.steer_state if self._inputs else None)
+
+    def _info(self, diverged: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        errors = self._readout.values["errors"]
+        info = {
+            "formation_error": np.hypot(errors[..., 0], errors[..., 1]).mean(axis=1),
+            "collided": self.collided.copy(),
+            "robot_rewards": self._readout.values["robot_rewards"].copy(),
+        }
+        if diverged is not None:
+            info["diverged"] = diverged.copy()
+        return info
+
+    @property
+    def steer_state(self) -> np.ndarray:
+        """``(B, N)`` the anti-windup steering states [rad]."""
+        return self._layer.steer_state.copy()
+
+    def close_extras(self, **kwargs: Any) -> None:
+        self._template.close()
