@@ -1135,3 +1135,43 @@ def observed_law(pose, steer_state, alpha, neighbour_alpha, slots, sensed_alpha,
                              v_speed)  # fmt: skip
             vu_out[b, i, 0] = vu[0, i, 0]
             vu_out[b, i, 1] = vu[0, i, 1]
+
+
+@numba.njit(cache=True)
+def chassis_spheres_near(qpos, active, free_qpos, offset, reach, out):
+    """``out[b]``: whether the bounding spheres of two cars' chassis envelopes overlap in state
+    ``qpos[b]`` (B, nq), for the ``active`` states: a necessary condition of their contact.
+
+    The centre of car i's envelope is its free joint's position plus the joint's rotation (its
+    quaternion, normalized) of ``offset[i]`` (3,) (the envelope's centre in the joint's frame); the
+    spheres' radii are ``reach[i]`` (the envelope's bounding radius and margin, with some slack).
+    """
+    n = free_qpos.shape[0]
+    cx = np.empty(n)
+    cy = np.empty(n)
+    for b in range(qpos.shape[0]):
+        out[b] = False
+        if not active[b]:
+            continue
+        for i in range(n):
+            a = free_qpos[i]
+            w, qx, qy, qz = qpos[b, a + 3], qpos[b, a + 4], qpos[b, a + 5], qpos[b, a + 6]
+            norm = w * w + qx * qx + qy * qy + qz * qz
+            ox, oy, oz = offset[i, 0], offset[i, 1], offset[i, 2]
+            r00 = 1.0 - 2.0 * (qy * qy + qz * qz) / norm
+            r01 = 2.0 * (qx * qy - w * qz) / norm
+            r02 = 2.0 * (qx * qz + w * qy) / norm
+            r10 = 2.0 * (qx * qy + w * qz) / norm
+            r11 = 1.0 - 2.0 * (qx * qx + qz * qz) / norm
+            r12 = 2.0 * (qy * qz - w * qx) / norm
+            cx[i] = qpos[b, a] + r00 * ox + r01 * oy + r02 * oz
+            cy[i] = qpos[b, a + 1] + r10 * ox + r11 * oy + r12 * oz
+        for i in range(n):
+            for j in range(i + 1, n):
+                dx, dy = cx[j] - cx[i], cy[j] - cy[i]
+                limit = reach[i] + reach[j]
+                if dx * dx + dy * dy < limit * limit:
+                    out[b] = True
+                    break
+            if out[b]:
+                break

@@ -30,7 +30,7 @@ from dm_control import composer
 from carform_mj import scenario as scenario_mod
 from carform_mj.envs.actuation import InputLayer
 from carform_mj.envs.arena import CarformArena
-from carform_mj.envs.defaults import default_scenario
+from carform_mj.envs.defaults import VARIANTS, default_scenario
 from carform_mj.envs.environment import CarformEnvironment
 from carform_mj.envs.policy import PaperController
 from carform_mj.envs.robot import CarLikeRobot, CarLikeRobotObservables
@@ -40,6 +40,7 @@ from carform_mj.scenario import Scenario
 __all__ = [
     "ACTION_MODES",
     "TASKS",
+    "VARIANTS",
     "CarLikeRobot",
     "CarLikeRobotObservables",
     "CarformArena",
@@ -83,15 +84,17 @@ def load(
     """A ``composer.Environment`` of the task ``task_name`` (one of :data:`TASKS`), like ``suite.load``.
 
     Args:
-        task_name: ``"formation"`` or ``"marching"``.
+        task_name: ``"formation"`` or ``"marching"``, or a variant of :data:`VARIANTS`
+            (``"paper_sim2"``: the paper's Sim 2 exactly, without noise).
         scenario: a scenario name or path (``carform_mj.scenario.load``) or a :class:`Scenario`,
             whose ``control.mode`` must be the task's; ``None`` for the task's default
-            (``defaults.py``: ``paper_marching_saturated`` / ``formation_hexagon``, or a generated
+            (``defaults.py``: ``marching_near_slots`` / ``formation_ring_6``, or a generated
             scenario of ``num_robots`` robots).
         num_robots: robots of the default scenario; with a given scenario it must match it.
         random_state: seed or ``RandomState`` of the initial-state noise (same seed, same episodes).
         **overrides: task options (``time_limit``, ``action_mode``, ``reward_scale``,
-            ``position_noise``, ``heading_noise``, ``steer_noise``, ``steer_rate_bound``, ``markers``:
+            ``position_noise``, ``heading_noise``, ``steer_noise``, ``steer_rate_bound``, ``markers``,
+            ``terminate_on_collision``, ``sensing_radius``, ``sensed_robots``, ``success_error``:
             :class:`carform_mj.envs.tasks._CarformTask`) and ``composer.Environment`` options
             (``raise_exception_on_physics_error``, default ``False``: a MuJoCo warning -- a diverging
             or invalid state -- ends the episode with reward 0 and discount 0 and the next step
@@ -104,8 +107,12 @@ def load(
         ValueError: for an unknown task, a scenario of the other mode, or mismatched num_robots.
         TypeError: for an unknown override.
     """
+    if task_name in VARIANTS:
+        task_name, variant_scenario, options = VARIANTS[task_name]
+        scenario = variant_scenario if scenario is None else scenario
+        overrides = {**options, **overrides}
     if task_name not in _TASK_CLASSES:
-        raise ValueError(f"task_name: {task_name!r} is not known; use one of {TASKS}")
+        raise ValueError(f"task_name: {task_name!r} is not known; use one of {TASKS} or a variant {tuple(VARIANTS)}")
     unknown = sorted(set(overrides) - set(_TASK_KEYS) - set(_ENV_DEFAULTS))
     if unknown:
         raise TypeError(

@@ -34,6 +34,10 @@ from dm_control.rl import control
 class CarformEnvironment(composer.Environment):
     """A ``composer.Environment`` of a :mod:`carform_mj.envs` task (see the module docstring)."""
 
+    def __init__(self, task, *args, **kwargs) -> None:
+        super().__init__(task, *args, **kwargs)
+        task.set_observation_keys(list(self.observation_spec()))
+
     def reset(self) -> dm_env.TimeStep:
         time_step = super().reset()
         return time_step._replace(observation=self._task.observation())
@@ -47,12 +51,13 @@ class CarformEnvironment(composer.Environment):
         model, data = physics.model.ptr, physics.data.ptr
         warnings = data.warning.number
         before = warnings.copy()
+        clean = not before.any()  # the usual case: then any warning at all is a new one
         diverged = None
         for _ in range(self._n_sub_steps):
             mujoco.mj_step2(model, data)
             mujoco.mj_step1(model, data)
             task.after_substep(physics, self._random_state)
-            if (warnings > before).any():
+            if warnings.any() if clean else (warnings > before).any():
                 names = [mujoco.mjtWarning(k).name for k in np.flatnonzero(warnings > before)]
                 diverged = control.PhysicsError(
                     f"Physics state is invalid. Warning(s) raised: {', '.join(names)}"

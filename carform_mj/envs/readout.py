@@ -13,6 +13,7 @@ share memory, and the observation dicts are views of them.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 
 import numpy as np
@@ -109,26 +110,49 @@ class Readout:
         environment), or of all B (``None``: a leading axis B). Values are views of fresh arrays."""
         v = self.values
         sel = slice(None) if env is None else env
-        state = None if steer_state is None else np.array(steer_state, dtype=np.float64).reshape(self.num_envs,
-                                                                                                  self.n)  # fmt: skip
+        state = None
+        if steer_state is not None:
+            state = np.array(steer_state, dtype=np.float64).reshape(self.num_envs, self.n, 1)
+        single = env is not None
         out = {}
+        for key, source, i, cols in self._plan:
+            if source == "const":
+                out[key] = cols[i].copy() if single else np.repeat(cols[i][None], self.num_envs, axis=0)
+            elif source == "steer_state":
+                out[key] = state[sel, i]
+            else:
+                out[key] = v[source][sel, i, cols] if cols is not None else v[source][sel, i]
+        return out
+
+    @functools.cached_property
+    def _plan(self) -> list[tuple[str, str, int, object]]:
+        """For each observation name: the array it is read from, the robot, and the columns (or the
+        constant table)."""
+        plan = []
+        const = {"neighbour_mask": self.mask, "neighbour_offset": self.offsets, "is_leader": self.leader_flag}
         for key in self.keys:
             robot, _, name = key.partition("/")
             i = int(robot[3:])
-            out[key] = self._value(v, name, i, sel, state)
-        return out
+            if name == "pose":
+                plan.append((key, "pose4", i, slice(0, 3)))
+            elif name == "steering_angle":
+                plan.append((key, "pose4", i, slice(3, 4)))
+            elif name in const:
+                plan.append((key, "const", i, const[name]))
+            elif name == "steer_state":
+                plan.append((key, "steer_state", i, None))
+            else:
+                plan.append((key, name, i, None))
+        return plan
 
-    def _value(self, v: dict, name: str, i: int, sel, state: np.ndarray | None) -> np.ndarray:
-        if name == "pose":
-            return v["pose4"][sel, i, :3]
-        if name == "steering_angle":
-            return v["pose4"][sel, i, 3:]
-        if name == "steer_state":
-            return state[sel, i : i + 1]
-        if name in ("neighbour_mask", "neighbour_offset", "is_leader"):
-            const = {"neighbour_mask": self.mask, "neighbour_offset": self.offsets,
-                     "is_leader": self.leader_flag}[name][i]  # fmt: skip
-            return (
-                const.copy() if not isinstance(sel, slice) else np.repeat(const[None], self.num_envs, axis=0)
-            )
-        return v[name][sel, i]
+    def value(self, key: str, steer_state: np.ndarray | None, env: int = 0) -> np.ndarray:
+        """One observation of environment ``env`` (a copy)."""
+        for name, source, i, cols in self._plan:
+            if name == key:
+                if source == "const":
+                    return cols[i].copy()
+                if source == "steer_state":
+                    return np.array(steer_state[env, i : i + 1], dtype=np.float64)
+                arr = self.values[source][env, i]
+                return np.array(arr[cols] if cols is not None else arr)
+        raise KeyError(key)

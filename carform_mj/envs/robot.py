@@ -15,7 +15,11 @@ Observables (all float64, read from the current MuJoCo state; see ``docs/envs.md
 ``wheel_speeds``    (W,)   wheel spin rates [rad/s], in the order of ``world.WHEELS[model]``
 ``body_velocity``   (3,)   forward and leftward speed of the rear-axle midpoint [m/s] in the
                            chassis frame, and the yaw rate [rad/s]
+``speed``           (1,)   the measured input v [1/s] (front wheel centre's speed along its
+                           heading over l3, :func:`carform_mj.kernels.measure_speed`)
 ==================  =====  ==================================================================
+
+In the tasks the values come from the task's compiled read-out of all robots (``reader``).
 
 Pose, β and α come from :func:`carform_mj.world.measured_pose` and
 :func:`~carform_mj.world.measured_alpha` on a one-robot :class:`~carform_mj.world.WorldIndex`,
@@ -33,36 +37,46 @@ import numpy as np
 from dm_control import composer, mjcf
 from dm_control.composer.observation import observable
 
-from carform_mj import kinematics, world
+from carform_mj import kernels, kinematics, world
 from carform_mj.envs import index as world_index
 
 
 class CarLikeRobotObservables(composer.Observables):
     """The robot's observables; all are enabled by the tasks of :mod:`carform_mj.envs`."""
 
+    def _read(self, name: str, own):
+        reader = self._entity.reader
+        if reader is None:
+            return observable.Generic(own)
+        return observable.Generic(lambda physics: reader(physics, name))
+
     @composer.observable
     def pose(self):
-        return observable.Generic(lambda physics: self._entity.measured_pose(physics)[:3])
+        return self._read("pose", lambda physics: self._entity.measured_pose(physics)[:3])
 
     @composer.observable
     def steering_angle(self):
-        return observable.Generic(lambda physics: self._entity.measured_pose(physics)[3:])
+        return self._read("steering_angle", lambda physics: self._entity.measured_pose(physics)[3:])
 
     @composer.observable
     def alpha(self):
-        return observable.Generic(self._entity.measured_alpha)
+        return self._read("alpha", self._entity.measured_alpha)
 
     @composer.observable
     def wheel_speeds(self):
-        return observable.Generic(self._entity.wheel_speeds)
+        return self._read("wheel_speeds", self._entity.wheel_speeds)
 
     @composer.observable
     def body_velocity(self):
-        return observable.Generic(self._entity.body_velocity)
+        return self._read("body_velocity", self._entity.body_velocity)
+
+    @composer.observable
+    def speed(self):
+        return self._read("speed", self._entity.speed)
 
     @property
     def proprioception(self) -> list:
-        return [self.pose, self.steering_angle, self.alpha, self.wheel_speeds, self.body_velocity]
+        return [self.pose, self.steering_angle, self.alpha, self.wheel_speeds, self.body_velocity, self.speed]
 
 
 class CarLikeRobot(composer.Robot):
@@ -75,6 +89,8 @@ class CarLikeRobot(composer.Robot):
         name: the MJCF model name, which prefixes every element (``car0/chassis``).
         rgba: paint colour of the body, or ``None`` for the robot file's.
         friction: tyre-floor sliding friction coefficient, or ``None`` for the file's (1.0).
+        reader: ``None`` (the observables compute their values), or ``reader(physics, name)`` giving
+            them (the tasks pass their compiled read-out of every robot at once).
     """
 
     def _build(
@@ -84,7 +100,9 @@ class CarLikeRobot(composer.Robot):
         name: str = "car",
         rgba: Sequence[float] | None = None,
         friction: float | None = None,
+        reader=None,
     ) -> None:
+        self._reader = reader
         self._params = world.VehicleParams() if params is None else params
         spec = world.robot_spec(self._params)
         if friction is not None:
@@ -117,6 +135,11 @@ class CarLikeRobot(composer.Robot):
     @property
     def mjcf_model(self) -> mjcf.RootElement:
         return self._mjcf_root
+
+    @property
+    def reader(self):
+        """The task's read-out of this robot's observables, or ``None``."""
+        return self._reader
 
     @property
     def params(self) -> world.VehicleParams:
@@ -201,6 +224,14 @@ class CarLikeRobot(composer.Robot):
         c, s = math.cos(theta), math.sin(theta)
         vx, vy = qvel[dof], qvel[dof + 1]
         return np.array([c * vx + s * vy, -s * vx + c * vy, qvel[dof + 5]])
+
+    def speed(self, physics: mjcf.Physics) -> np.ndarray:
+        """The measured input v [1/s], shape (1,): :func:`carform_mj.kernels.measure_speed`."""
+        ix = self.index(physics)
+        out = np.zeros(1)
+        pose = self.measured_pose(physics)[None]
+        kernels.measure_speed(physics.data.qvel, ix.free_dof, pose, ix.l3, out)
+        return out
 
     def set_planar_pose(self, physics: mjcf.Physics, pose: Sequence[float]) -> None:
         """Place the robot at ``(x, y, θ, β)`` at rest, wheels on the floor, steering servo at β.

@@ -53,7 +53,7 @@ RAW_STEER_BOUND = math.pi / 2  # [rad] raw steering target bound where a vehicle
 DEFAULT_SENSING_RADIUS = 20.0  # [m] sensing radius where the scenario has no [avoidance]
 MAX_SENSED = 8  # most sensed-robot slots by default
 DEFAULT_SUCCESS_ERROR = 1.0  # [m] mean |e_i| at the end of a successful episode
-CONTACT_SLACK = 0.5  # [m] tilt and one substep's motion, in the gate of the collision check
+CONTACT_SLACK = 0.05  # [m] added to the bounding radii in the gate of the collision check (rounding)
 MAX_PLACEMENT_TRIES = 100
 _MARKERS = 72  # trajectory marker sites
 
@@ -180,10 +180,10 @@ class _CarformTask(composer.Task):
                 name=f"car{i}",
                 rgba=(*world.PALETTE[i % len(world.PALETTE)], 1.0),
                 friction=phys.friction,
+                reader=self._robot_reader(i),
             )
-            # The robots' own observables stay disabled: the task's read every robot in one
-            # compiled call (readout.py), under the same names car{i}/pose, ...
             self._arena.add_free_entity(robot)
+            robot.observables.enable_all()
             self._robots.append(robot)
         self.set_timesteps(control_timestep=phys.control_dt, physics_timestep=phys.timestep)
 
@@ -220,6 +220,7 @@ class _CarformTask(composer.Task):
         self._layer: InputLayer | None = None
         self._readout: Readout | None = None
         self._stamp: tuple | None = None
+        self._keys: list[str] | None = None
         self._task_observables = self._build_task_observables()
 
     # -- layout --------------------------------------------------------------------------------
@@ -378,14 +379,15 @@ class _CarformTask(composer.Task):
             raise ValueError("a wheel servo has no ctrlrange; the robot files always give one")
         self._chassis_of = np.full(model.ngeom, -1)
         self._chassis_of[index.chassis_geom] = np.arange(self.num_robots)
-        # How far each chassis envelope reaches from its car's free joint (body offset, geom offset,
-        # bounding radius, margin, and slack for a tilt): two cars farther apart cannot touch.
+        # The chassis envelopes' bounding spheres (centre in the free joint's frame, radius with the
+        # margin and slack for rounding): two cars whose spheres do not overlap cannot touch.
         g = index.chassis_geom
         body = model.geom_bodyid[g]
-        self._reach = np.ascontiguousarray(
-            (np.linalg.norm(model.body_pos[body], axis=-1) + np.linalg.norm(model.geom_pos[g], axis=-1)
-             + model.geom_rbound[g] + model.geom_margin[g] + CONTACT_SLACK)[None]
-        )  # fmt: skip
+        if np.any(np.abs(model.body_quat[body] - [1.0, 0.0, 0.0, 0.0]) > 0):
+            raise ValueError("robots: a chassis body is rotated in its frame; the contact gate assumes not")
+        self._sphere_offset = np.ascontiguousarray(model.body_pos[body] + model.geom_pos[g])
+        self._reach = np.ascontiguousarray(model.geom_rbound[g] + model.geom_margin[g] + CONTACT_SLACK)
+        self._near_out = np.zeros(1, dtype=np.bool_)
         self._layer = (
             InputLayer(
                 index,
@@ -406,7 +408,8 @@ class _CarformTask(composer.Task):
 
     def make_readout(self, num_envs: int) -> Readout:
         """A :class:`~carform_mj.envs.readout.Readout` of this task for ``num_envs`` environments."""
-        keys = list(self._task_observables)
+        keys = self._keys or [f"car{i}/{name}" for i in range(self.num_robots) for name in ROBOT_KEYS]
+        keys += [] if self._keys else list(self._task_observables)
         return Readout(self._index, slots=self._slots, offsets=self._offsets, mask=self._mask,
                        anchor=self._relative if self._scenario.trajectory is not None else self._shape,
                        m_tab=self._m_tab, md_tab=self._md_tab, marching=self._scenario.trajectory is not None,
@@ -441,10 +444,10 @@ class _CarformTask(composer.Task):
             return False
         return bool(np.any((cars.min(axis=1) >= 0) & (cars[:, 0] != cars[:, 1])))
 
-    @property
-    def chassis_reach(self) -> np.ndarray:
-        """``(1, N)`` how far each chassis envelope reaches from its car's origin [m] (contact gate)."""
-        return self._reach
+    def chassis_near(self, qpos: np.ndarray, active: np.ndarray, out: np.ndarray) -> None:
+        """``out[b]``: whether two chassis envelopes' bounding spheres overlap in ``qpos[b]`` (B, nq):
+        the gate of the collision check (:func:`carform_mj.kernels.chassis_spheres_near`)."""
+        kernels.chassis_spheres_near(qpos, active, self._index.free_qpos, self._sphere_offset, self._reach, out)
 
     def initialize_episode(self, physics: mjcf.Physics, random_state: np.random.RandomState) -> None:
         data = physics.data.ptr
@@ -483,10 +486,8 @@ class _CarformTask(composer.Task):
 
     def _near(self, physics: mjcf.Physics) -> bool:
         out = self._near_out
-        kernels.chassis_near(physics.data.ptr.qpos[None], _ONE, self._index.free_qpos, self._reach, out)
+        self.chassis_near(physics.data.ptr.qpos[None], _ONE, out)
         return bool(out[0])
-
-    _near_out = np.zeros(1, dtype=np.bool_)
 
     def after_step(self, physics: mjcf.Physics, random_state: np.random.RandomState) -> None:
         del random_state
@@ -561,8 +562,6 @@ class _CarformTask(composer.Task):
         obs = collections.OrderedDict()
         for i in range(self.num_robots):
             p = f"car{i}/"
-            for name in ROBOT_KEYS:
-                obs[p + name] = observable.Generic(self._reader(p + name))
             if self._action_mode == "inputs":
                 obs[p + "steer_state"] = observable.Generic(self._steer_state_obs(i))
             for name in (*GRAPH_KEYS, *SENSED_KEYS):
@@ -577,10 +576,21 @@ class _CarformTask(composer.Task):
     def read(self, physics: mjcf.Physics, key: str) -> np.ndarray:
         """The current value of observation ``key`` (a copy), from the compiled read-out."""
         self._values(physics)
-        robot, _, name = key.partition("/")
-        i = int(robot[3:])
         state = self._layer.steer_state if self._layer is not None else None
-        return np.array(self._readout._value(self._readout.values, name, i, 0, state))
+        return self._readout.value(key, state)
+
+    def _robot_reader(self, i: int):
+        # The robots' observables read every robot's state from one compiled call (readout.py).
+        def read(physics: mjcf.Physics, name: str) -> np.ndarray:
+            return self.read(physics, f"car{i}/{name}")
+
+        return read
+
+    def set_observation_keys(self, keys: list[str]) -> None:
+        """The environment's observation names in its spec's order (the order of the read-out's dicts)."""
+        self._keys = list(keys)
+        self._readout = self.make_readout(1)
+        self._stamp = None
 
     def _reader(self, key: str):
         def read(physics: mjcf.Physics) -> np.ndarray:

@@ -4,10 +4,10 @@ A ``gymnasium.vector.VectorEnv`` (optional extra ``gym``) whose environments are
 :func:`carform_mj.envs.gym_env` stepped side by side:
 
 * every environment steps on one persistent :class:`mujoco.batch.Batch` of the task's compiled
-  composer model, one substep per call with the position and velocity stages computed after it (as
-  composer's legacy ``Physics.step``, ``mj_step2`` then ``mj_step1``), so that the car–car collision
-  check after every substep reads the same contacts (a compiled gate on the chassis' distances,
-  then the contacts of the environments where two cars are near);
+  composer model, all substeps of a control step in one ``Batch.rollout`` call that records each
+  substep's ``qpos``; the car–car collision check after every substep is then that of the single
+  environment: a compiled gate on the chassis envelopes' bounding spheres, and MuJoCo's own
+  collision (``mj_fwdPosition``) of the recorded states the gate lets pass (rare);
 * the input layer (:func:`carform_mj.kernels.env_actuate`) and the observations and rewards
   (:func:`carform_mj.kernels.env_observe`) are one compiled call each over environments × robots;
 * gymnasium 1.x autoreset (``AutoresetMode.NEXT_STEP``): the step after an environment's episode
@@ -91,14 +91,12 @@ class CarformVectorEnv(gymnasium.vector.VectorEnv):
         self._readout = task.make_readout(b)
         reference = task.arena.reference_body
         self._mocap = int(physics.bind(reference).mocapid) if reference is not None else -1
-        self._reach = np.ascontiguousarray(np.repeat(task.chassis_reach, b, axis=0))
         self._scratch = mujoco.MjData(model)
         self._probe = mujoco.MjData(model)
         self._terminate = task._terminate_on_collision
         self.steps = np.zeros(b, dtype=np.int64)
         self.collided = np.zeros(b, dtype=bool)
         self._done = np.zeros(b, dtype=bool)
-        self._near = np.zeros(b, dtype=np.bool_)
         self._all = np.ones(b, dtype=np.bool_)
         self._rng = self._seeded(random_state)
         self._needs_reset = True
@@ -172,19 +170,18 @@ class CarformVectorEnv(gymnasium.vector.VectorEnv):
             limited = np.minimum(np.maximum(actions, self._raw_low), self._raw_high)
             self._ctrl[active] = limited[active]
         diverged = np.zeros(self.num_envs, dtype=bool)
-        warnings = self.batch.warning[:, :, 1]
-        before = warnings.copy()
-        for _ in range(self._n_sub):
-            ids = np.flatnonzero(active)
-            if ids.size == 0:
-                break
+        ids = np.flatnonzero(active)
+        if ids.size:
+            warnings = self.batch.warning[:, :, 1]
+            before = warnings.copy()
             try:
-                self.batch.step(ids=ids, nstep=1, stage=_VEL)
+                record = self.batch.rollout(nstep=self._n_sub, record=("qpos",), ids=ids)["qpos"]
             except mujoco.batch.SimulationError as err:
-                diverged[err.ids] = True
+                diverged[ids[np.asarray(err.ids)]] = True
+                record = None
             diverged |= (warnings > before).any(axis=1) & active
-            active &= ~diverged
-            self._check_contacts(active)
+            if record is not None:
+                self._check_contacts(ids, record)
         stepped = np.ones(self.num_envs, dtype=bool)
         stepped[restart] = False
         self.steps[stepped] += 1
@@ -201,15 +198,25 @@ class CarformVectorEnv(gymnasium.vector.VectorEnv):
         self._done = terminated | truncated
         return self._observation(), reward, terminated, truncated, self._info(diverged)
 
-    def _check_contacts(self, active: np.ndarray) -> None:
-        """Mark the active environments whose chassis touch (as the task's ``after_substep``)."""
-        gate = active & ~self.collided
-        if not gate.any():
+    def _check_contacts(self, ids: np.ndarray, record: np.ndarray) -> None:
+        """Mark the environments ``ids`` whose chassis touched after any substep (as the task's
+        ``after_substep``), from the recorded states ``record`` (len(ids), substeps, nq): a compiled
+        gate on the envelopes' bounding spheres, then MuJoCo's collision of the states it lets pass."""
+        live = ~self.collided[ids]
+        if not live.any():
             return
-        kernels.chassis_near(self._qpos, gate, self._index.free_qpos, self._reach, self._near)
-        for b in np.flatnonzero(self._near):
-            self.batch.get_data(int(b), self._probe)
-            if self.task.car_contact(self._probe):
+        flat = record.reshape(-1, record.shape[-1])
+        gate = np.repeat(live, record.shape[1])
+        near = np.zeros(flat.shape[0], dtype=np.bool_)
+        self.task.chassis_near(flat, gate, near)
+        probe = self._probe
+        for row in np.flatnonzero(near):
+            b = ids[row // record.shape[1]]
+            if self.collided[b]:
+                continue
+            probe.qpos[:] = flat[row]
+            mujoco.mj_fwdPosition(self.model, probe)
+            if self.task.car_contact(probe):
                 self.collided[b] = True
 
     # -- outputs -------------------------------------------------------------------------------------
