@@ -38,11 +38,18 @@ def episodes(task: str, seeds: int, policy: str, **options) -> dict:
         error[end], collided[end] = info["formation_error"][end], info["collided"][end]
         done |= end
     vec.close()
-    success = ~collided & (error < vec.task._success_error)
-    return {"task": task, "policy": policy, "seeds": seeds, "success_rate": float(success.mean()),
-            "mean_return": float(returns.mean()), "collisions": int(collided.sum()),
-            "final_error_median": float(np.median(error)), "steps": int(vec.task.max_steps),
-            "mean_length": float(length.mean())}  # fmt: skip
+    success = ~collided & (error < vec.task.success_error)
+    return {
+        "task": task,
+        "policy": policy,
+        "seeds": seeds,
+        "success_rate": float(success.mean()),
+        "mean_return": float(returns.mean()),
+        "collisions": int(collided.sum()),
+        "final_error_median": float(np.median(error)),
+        "steps": int(vec.task.max_steps),
+        "mean_length": float(length.mean()),
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -59,8 +66,11 @@ def main(argv: list[str] | None = None) -> int:
     print("| task | policy | seeds | success | mean return | collisions | median final error | steps |")
     print("|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['task']} | {r['policy']} | {r['seeds']} | {r['success_rate']:.0%} | {r['mean_return']:.1f} "
-              f"| {r['collisions']} | {r['final_error_median']:.2f} m | {r['mean_length']:.0f} / {r['steps']} |")
+        print(
+            f"| {r['task']} | {r['policy']} | {r['seeds']} | {r['success_rate']:.0%} "
+            f"| {r['mean_return']:.1f} "
+            f"| {r['collisions']} | {r['final_error_median']:.2f} m | {r['mean_length']:.0f} / {r['steps']} |"
+        )
     print(f"({time.perf_counter() - start:.0f} s)")
     if args.json:
         with open(args.json, "w") as f:

@@ -18,7 +18,7 @@ The keyword arguments of ``gymnasium.make`` are those of :func:`carform_mj.envs.
 ``render_mode`` and ``render_kwargs`` of :func:`carform_mj.envs.gym_env`.
 
 **Episode length.** The horizon is ``round(time_limit / control_dt)`` control steps, ``time_limit``
-defaulting to the scenario's ``duration``: 250 s / 20 ms = 12500 steps for the default marching
+defaulting to the scenario's ``duration``: 40 s / 20 ms = 2000 steps for the default marching
 scenario, 40 s / 20 ms = 2000 for the default formation scenario, but another for every scenario
 or ``time_limit`` passed to ``make``. A registered ``max_episode_steps`` is one number for every
 kwargs (it would cut a longer scenario short), so the ids register none; instead each made env

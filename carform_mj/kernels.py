@@ -929,16 +929,46 @@ class CompiledLaw:
 
 
 @numba.njit(cache=True)
-def env_observe(active, qpos, qvel, free_qpos, free_dof, steer_qpos, wheel_dof, l1, l3, e, ackermann, slots,
-                anchor, marching, m, m_dot, leader, sigma, radius, pose, alpha, wheels, body_velocity, speed,
-                neighbour_alpha, sensed_alpha, sensed_heading, sensed_mask, reference_velocity,
+def alphas_from_qpos_at(qpos, free_qpos, l3, e, height, ackermann, pose, out):
+    """:func:`alphas_from_qpos` for a free joint ``height[i]`` [m] below the α site (the composer
+    robots' joint sits on the floor, the chassis frame at the wheel centres' height r above it): the
+    rigid chain adds R(q)·(0, 0, height), which the chassis' roll and pitch turn into the plane."""
+    for i in range(free_qpos.shape[0]):
+        a = free_qpos[i]
+        w, qx, qy, qz = qpos[a + 3], qpos[a + 4], qpos[a + 5], qpos[a + 6]
+        norm = math.sqrt(w * w + qx * qx + qy * qy + qz * qz)
+        w, qx, qy, qz = w / norm, qx / norm, qy / norm, qz / norm
+        r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
+        r01 = 2.0 * (qx * qy - w * qz)
+        r02 = 2.0 * (qx * qz + w * qy)
+        r10 = 2.0 * (qx * qy + w * qz)
+        r11 = 1.0 - 2.0 * (qx * qx + qz * qz)
+        r12 = 2.0 * (qy * qz - w * qx)
+        if ackermann:
+            vx, vy = l3[i], 0.0
+        else:
+            beta = pose[i, 3]
+            vx, vy = l3[i] + e[i] * math.cos(beta), e[i] * math.sin(beta)
+        out[i, 0] = qpos[a] + r00 * vx + r01 * vy + r02 * height[i]
+        out[i, 1] = qpos[a + 1] + r10 * vx + r11 * vy + r12 * height[i]
+        if ackermann:
+            heading = pose[i, 2] + pose[i, 3]
+            out[i, 0] += e[i] * math.cos(heading)
+            out[i, 1] += e[i] * math.sin(heading)
+
+
+@numba.njit(cache=True)
+def env_observe(active, qpos, qvel, free_qpos, free_dof, steer_qpos, wheel_dof, l1, l3, e, height, ackermann,
+                slots, anchor, marching, m, m_dot, leader, sigma, radius, pose, alpha, wheels, body_velocity,
+                speed, neighbour_alpha, sensed_alpha, sensed_heading, sensed_mask, reference_velocity,
                 reference_position, errors, robot_rewards, reward):  # fmt: skip
     """Every observation and the reward of B environments × N robots from their ``qpos`` (B, nq) and
     ``qvel`` (B, nv): the one read-out of :mod:`carform_mj.envs` (single and vector environments).
 
     Per active environment ``b`` and robot ``i`` (the state read-out is the physics backend's):
 
-    * ``pose[b, i]`` (x, y, θ, β) by :func:`poses_from_qpos`, ``alpha[b, i]`` by :func:`alphas_from_qpos`,
+    * ``pose[b, i]`` (x, y, θ, β) by :func:`poses_from_qpos`, ``alpha[b, i]`` by :func:`alphas_from_qpos_at`
+      (the α site ``height`` (N,) above the free joint),
       ``speed[b, i]`` the measured v [1/s] by :func:`measure_speed`;
     * ``wheels[b, i]`` the spin rates ``qvel[wheel_dof]``; ``body_velocity[b, i]`` the free joint's
       world-frame velocity in the chassis frame (forward, leftward [m/s]) and the yaw rate [rad/s];
@@ -961,7 +991,7 @@ def env_observe(active, qpos, qvel, free_qpos, free_dof, steer_qpos, wheel_dof, 
         if not active[b]:
             continue
         poses_from_qpos(qpos[b : b + 1], free_qpos, steer_qpos, l1, l3, ackermann, pose[b : b + 1])
-        alphas_from_qpos(qpos[b], free_qpos, l3, e, ackermann, pose[b], alpha[b])
+        alphas_from_qpos_at(qpos[b], free_qpos, l3, e, height, ackermann, pose[b], alpha[b])
         measure_speed(qvel[b], free_dof, pose[b], l3, speed[b])
         cx = 0.0
         cy = 0.0

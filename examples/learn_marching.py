@@ -55,10 +55,19 @@ def features(obs: dict, n: int) -> np.ndarray:
         grad += obs[p + "is_leader"] * (obs[p + "alpha"] - obs[p + "reference_position"])
         near = obs[p + "sensed_alpha"][:, 0] * obs[p + "sensed_mask"][:, :1]
         beta = obs[p + "steering_angle"][:, 0]
-        rows.append(np.column_stack([
-            local(grad), local(obs[p + "reference_velocity"]), beta, obs[p + "steer_state"][:, 0] - beta,
-            obs[p + "speed"][:, 0], local(near), np.ones_like(beta),
-        ]))  # fmt: skip
+        rows.append(
+            np.column_stack(
+                [
+                    local(grad),
+                    local(obs[p + "reference_velocity"]),
+                    beta,
+                    obs[p + "steer_state"][:, 0] - beta,
+                    obs[p + "speed"][:, 0],
+                    local(near),
+                    np.ones_like(beta),
+                ]
+            )
+        )
     return np.stack(rows, axis=1) / SCALES
 
 
@@ -80,7 +89,9 @@ class Residual:
         return (base + delta).reshape(base.shape[0], -1)
 
 
-def run_episodes(vec, policy: Residual, weights: np.ndarray, seeds: list[int], *, record: bool = False) -> dict:
+def run_episodes(
+    vec, policy: Residual, weights: np.ndarray, seeds: list[int], *, record: bool = False
+) -> dict:
     """One episode per environment of ``vec`` (seeded ``seeds``) under ``weights``."""
     b = vec.num_envs
     obs, _ = vec.reset(seed=seeds)
@@ -100,12 +111,19 @@ def run_episodes(vec, policy: Residual, weights: np.ndarray, seeds: list[int], *
         end = (terminated | truncated) & live
         final[end], collided[end] = info["formation_error"][end], info["collided"][end]
         done |= end
-    out = {"return": ret, "collided": collided, "final_error": final, "mean_error": errors / steps,
-           "saturation": saturated / steps}  # fmt: skip
+    out = {
+        "return": ret,
+        "collided": collided,
+        "final_error": final,
+        "mean_error": errors / steps,
+        "saturation": saturated / steps,
+    }
     return out
 
 
-def train(minutes: float, pairs: int, sigma: float, lr: float, seed: int) -> tuple[np.ndarray, list[dict], float]:
+def train(
+    minutes: float, pairs: int, sigma: float, lr: float, seed: int
+) -> tuple[np.ndarray, list[dict], float]:
     vec = envs.vector_env("marching", 2 * pairs, nthread=2, time_limit=TRAIN_TIME)
     policy = Residual(vec)
     rng = np.random.default_rng(seed)
@@ -129,11 +147,21 @@ def train(minutes: float, pairs: int, sigma: float, lr: float, seed: int) -> tup
         m = 0.9 * m + 0.1 * grad
         v = 0.999 * v + 0.001 * grad**2
         w = w + lr * (m / (1 - 0.9**gen)) / (np.sqrt(v / (1 - 0.999**gen)) + 1e-8)
-        curve.append({"generation": gen, "seconds": time.perf_counter() - start,
-                      "mean_return": float(res["return"].mean()), "best_return": float(res["return"].max()),
-                      "collisions": int(res["collided"].sum()), "norm_w": float(np.linalg.norm(w))})  # fmt: skip
-        print(f"gen {gen:4d}  {curve[-1]['seconds']:6.0f} s  mean return {curve[-1]['mean_return']:7.1f}  "
-              f"collisions {curve[-1]['collisions']}  |W| {curve[-1]['norm_w']:.3f}", flush=True)
+        curve.append(
+            {
+                "generation": gen,
+                "seconds": time.perf_counter() - start,
+                "mean_return": float(res["return"].mean()),
+                "best_return": float(res["return"].max()),
+                "collisions": int(res["collided"].sum()),
+                "norm_w": float(np.linalg.norm(w)),
+            }
+        )
+        print(
+            f"gen {gen:4d}  {curve[-1]['seconds']:6.0f} s  mean return {curve[-1]['mean_return']:7.1f}  "
+            f"collisions {curve[-1]['collisions']}  |W| {curve[-1]['norm_w']:.3f}",
+            flush=True,
+        )
     vec.close()
     return w, curve, float(baseline["return"].mean())
 
@@ -142,15 +170,22 @@ def evaluate(w: np.ndarray, seeds: int) -> dict:
     vec = envs.vector_env("marching", seeds, nthread=2)
     policy = Residual(vec)
     held_out = [HELD_OUT + i for i in range(seeds)]
-    results = {"paper": run_episodes(vec, policy, np.zeros_like(w), held_out),
-               "learned": run_episodes(vec, policy, w, held_out)}  # fmt: skip
+    results = {
+        "paper": run_episodes(vec, policy, np.zeros_like(w), held_out),
+        "learned": run_episodes(vec, policy, w, held_out),
+    }
     vec.close()
     summary = {}
     for name, r in results.items():
-        summary[name] = {"return": float(r["return"].mean()), "return_std": float(r["return"].std()),
-                         "final_error": float(r["final_error"].mean()), "mean_error": float(r["mean_error"].mean()),
-                         "collisions": int(r["collided"].sum()), "saturation": float(r["saturation"].mean()),
-                         "seeds": seeds}  # fmt: skip
+        summary[name] = {
+            "return": float(r["return"].mean()),
+            "return_std": float(r["return"].std()),
+            "final_error": float(r["final_error"].mean()),
+            "mean_error": float(r["mean_error"].mean()),
+            "collisions": int(r["collided"].sum()),
+            "saturation": float(r["saturation"].mean()),
+            "seeds": seeds,
+        }
     wins = results["learned"]["return"] > results["paper"]["return"]
     summary["learned_better_on"] = int(wins.sum())
     return summary
@@ -222,25 +257,36 @@ def main(argv: list[str] | None = None) -> int:
     w, curve, baseline = train(args.minutes, args.pairs, args.sigma, args.lr, args.seed)
     np.savez(out / "policy.npz", weights=w, scales=SCALES)
     summary = evaluate(w, args.eval_seeds)
-    summary["training"] = {"generations": len(curve), "minutes": curve[-1]["seconds"] / 60 if curve else 0.0,
-                           "pairs": args.pairs, "sigma": args.sigma, "lr": args.lr}  # fmt: skip
+    summary["training"] = {
+        "generations": len(curve),
+        "minutes": curve[-1]["seconds"] / 60 if curve else 0.0,
+        "pairs": args.pairs,
+        "sigma": args.sigma,
+        "lr": args.lr,
+    }
     plot_curve(curve, baseline, out / "curve.png")
     summary["training"]["paper_return_20s"] = baseline
     (out / "curve.json").write_text(json.dumps(curve))
     summary["video"] = video(w, out / "side_by_side.mp4")
     summary["total_minutes"] = (time.perf_counter() - start) / 60
     (out / "evaluation.json").write_text(json.dumps(summary, indent=1))
-    rows = ["| policy | return (mean ± sd) | final error | mean error | collisions | saturation time |",
-            "|---|---|---|---|---|---|"]  # fmt: skip
+    rows = [
+        "| policy | return (mean ± sd) | final error | mean error | collisions | saturation time |",
+        "|---|---|---|---|---|---|",
+    ]
     for name in ("paper", "learned"):
         s = summary[name]
-        rows.append(f"| {name} | {s['return']:.1f} ± {s['return_std']:.1f} | {s['final_error']:.3f} m "
-                    f"| {s['mean_error']:.3f} m | {s['collisions']} / {s['seeds']} | {s['saturation']:.1%} |")
+        rows.append(
+            f"| {name} | {s['return']:.1f} ± {s['return_std']:.1f} | {s['final_error']:.3f} m "
+            f"| {s['mean_error']:.3f} m | {s['collisions']} / {s['seeds']} | {s['saturation']:.1%} |"
+        )
     table = "\n".join(rows)
     (out / "evaluation.md").write_text(table + "\n")
     print(table)
-    print(f"learned better on {summary['learned_better_on']} of {args.eval_seeds} seeds; {summary['video']}; "
-          f"{summary['total_minutes']:.1f} min in all")
+    print(
+        f"learned better on {summary['learned_better_on']} of {args.eval_seeds} seeds; {summary['video']}; "
+        f"{summary['total_minutes']:.1f} min in all"
+    )
     return 0
 
 

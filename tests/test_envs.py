@@ -23,8 +23,10 @@ from dm_control import mjcf
 from dm_control.rl import control as rl_control
 from dm_env import test_utils
 
-from carform_mj import envs, physics, scenario, world
+from carform_mj import envs, kernels, physics, scenario, world
 from carform_mj import rollout as rollout_mod
+from carform_mj.backends.physics import physical_controller
+from carform_mj.control import Avoidance
 from carform_mj.envs import index as world_index
 from carform_mj.envs.tasks import DEFAULT_STEER_RATE_BOUND
 from carform_mj.vehicle import Vehicle
@@ -211,7 +213,7 @@ def test_different_seeds_different_initial_states() -> None:
         again = env.reset().observation  # and the next episode of one seed differs too
         assert not np.array_equal(again["car0/pose"], first[seed][0]["car0/pose"])
     assert not np.array_equal(first[1][0]["car1/pose"], first[2][0]["car1/pose"])
-    noise = first[1][1] - scenario.load("paper_marching_saturated").poses
+    noise = first[1][1] - envs.defaults.marching_near_slots().poses
     assert np.all(np.abs(noise[:, :2]) <= 2.0) and np.all(np.abs(noise[:, 2]) <= 0.3)
     assert np.all(np.abs(first[1][1][:, 3]) <= math.pi / 8)
 
@@ -377,26 +379,84 @@ def test_ackermann_cars() -> None:
 
 
 @pytest.mark.parametrize(
-    ("task", "name"), [("marching", "paper_marching_saturated"), ("formation", "formation_wedge")]
+    ("task", "name", "options"),
+    [
+        ("marching", "paper_marching_saturated", {}),
+        ("formation", "formation_wedge", {}),
+        ("marching", "paper_marching_saturated", {"law": "saturation_aware"}),
+        ("marching", None, {}),  # the default: saturation-aware with the avoidance field
+        ("formation", None, {"law": "saturation_aware", "avoidance": True}),
+        ("formation", "head_on_swap", {}),  # the scenario's [avoidance]
+        (
+            "formation",
+            "formation_wedge",
+            {"avoidance": Avoidance(radius=15.0, safety=5.0, gain=0.0, filter="cbf")},
+        ),
+    ],
 )
-def test_paper_controller_is_the_core_law(task: str, name: str) -> None:
-    env = envs.load(task, scenario=name, random_state=5, time_limit=1.0)
-    policy = envs.PaperController(env)
-    raw = envs.PaperController(env, clip=False)
-    law = env.task.scenario.controller()
+def test_paper_controller_is_the_core_law(task: str, name: str | None, options: dict) -> None:
+    """From the observations alone, the backend's law on the true measured state (speed included) to 1e-9."""
+    env = envs.load(task, scenario=name, random_state=5, time_limit=1.0, sensing_radius=20.0)
+    policy = envs.PaperController(env, **options)
+    raw = envs.PaperController(env, clip=False, **options)
+    law = raw.controller
+    assert options.get("law", law.law) == law.law
+    if options.get("avoidance"):
+        assert law.avoidance is not None
+    expected_law = physical_controller(env.task.scenario, env.task.index)
+    if not options:
+        assert law.law == expected_law.law and law.avoidance == expected_law.avoidance
+        np.testing.assert_array_equal(law.v_max, expected_law.v_max)
     low, high = env.action_spec().minimum, env.action_spec().maximum
     time_step, checked = env.reset(), 0
     while not time_step.last():
         ph, t = env.physics, env.task
         traj = t.scenario.trajectory
         m, m_dot = traj.sample(t.time) if traj is not None else (np.zeros(2), np.zeros(2))
-        v, u = law.command(t.poses(ph), t.steer_state, m, m_dot, alpha=t.alphas(ph))
+        pose = t.poses(ph)
+        speed = np.zeros(t.num_robots)
+        kernels.measure_speed(ph.data.qvel, t.index.free_dof, pose, t.index.l3, speed)
+        speed = speed if law.law == "saturation_aware" else None
+        v, u = law.command(pose, t.steer_state, m, m_dot, alpha=t.alphas(ph), speed=speed)
         expected = np.stack([v, u], axis=1).ravel()
         np.testing.assert_allclose(raw.action(time_step.observation), expected, rtol=1e-9, atol=1e-9)
         np.testing.assert_allclose(policy(time_step), np.clip(expected, low, high), rtol=1e-9, atol=1e-9)
         checked += 1
         time_step = env.step(policy(time_step))
     assert checked >= 20  # formation_wedge's closest pair may collide before the time limit
+
+
+def test_paper_controller_options() -> None:
+    env = envs.load("formation", scenario="formation_wedge", time_limit=0.1)
+    assert envs.PaperController(env).controller.avoidance is None
+    default = envs.PaperController(env, avoidance=True).controller.avoidance
+    assert default == Avoidance(radius=env.task.sensing_radius, **envs.policy.DEFAULT_AVOIDANCE)
+    assert (
+        envs.PaperController(envs.load("formation", time_limit=0.1), avoidance=False).controller.avoidance
+        is None
+    )
+    with pytest.raises(ValueError, match="law"):
+        envs.PaperController(env, law="fastest")
+    with pytest.raises(ValueError, match="action_mode"):
+        envs.PaperController(envs.load("marching", action_mode="raw", time_limit=0.1))
+
+
+def test_saturation_aware_law_matches_the_physics_backend() -> None:
+    """The saturation-aware law from the observations (measured speed included) drives the cars as
+    physics.simulate does (not bitwise: dm_control's attachment frame changes the rounding)."""
+    sc = near_slot_scenario(duration=5.0, max_steer_rate=1.0)
+    sc = sc.replace(control={**sc.table["control"], "law": "saturation_aware"})
+    reference = physics.simulate(sc)
+    env = envs.load("marching", scenario=sc, **QUIET)
+    policy = envs.PaperController(env)
+    assert policy.controller.law == "saturation_aware" and np.isfinite(policy.controller.lateral_accel).all()
+    time_step = env.reset()
+    alphas = [env.task.alphas(env.physics)]
+    while not time_step.last():
+        time_step = env.step(policy(time_step))
+        alphas.append(env.task.alphas(env.physics))
+    record = reference.alpha[:: round(sc.physics.control_dt / sc.sim.record_dt)]
+    assert np.abs(np.array(alphas) - record).max() < 1e-4
 
 
 def test_paper_controller_tracks_the_marching_reference() -> None:
@@ -529,6 +589,103 @@ def test_tasks_refuse_a_network_they_do_not_model() -> None:
 
 
 def test_paper_controller_refuses_avoidance_it_cannot_observe() -> None:
-    env = envs.load("formation", scenario="head_on_swap", random_state=0, time_limit=0.2)
-    with pytest.raises(ValueError, match="observations carry the graph neighbours' only"):
-        envs.PaperController(env)
+    env = envs.load("formation", scenario="head_on_swap", random_state=0, time_limit=0.2, sensing_radius=10.0)
+    with pytest.raises(ValueError, match="farther than the environment senses"):
+        envs.PaperController(env)  # the scenario's field reaches 14 m
+    envs.PaperController(env, avoidance=False)
+
+
+# -- avoidance observations, default tasks, variants ------------------------------------------------------
+
+
+def test_sensed_robots_are_the_nearest_within_the_radius() -> None:
+    env = envs.load(
+        "formation",
+        scenario="formation_wedge",
+        random_state=2,
+        time_limit=0.2,
+        sensing_radius=25.0,
+        sensed_robots=4,
+    )
+    time_step = run_episode(env, random_policy(env, 2))[-1]
+    obs, n = time_step.observation, env.task.num_robots
+    alpha = np.array([obs[f"car{i}/alpha"] for i in range(n)])
+    theta = np.array([obs[f"car{i}/pose"][2] for i in range(n)])
+    for i in range(n):
+        d = np.hypot(*(alpha - alpha[i]).T)
+        inside = [j for j in np.argsort(d, kind="stable") if j != i and d[j] < 25.0][:4]
+        k = len(inside)
+        p = f"car{i}/"
+        np.testing.assert_array_equal(obs[p + "sensed_mask"], [1.0] * k + [0.0] * (4 - k))
+        np.testing.assert_allclose(obs[p + "sensed_alpha"][:k], alpha[inside] - alpha[i], atol=1e-12)
+        turn = np.angle(np.exp(1j * (theta[inside] - theta[i])))
+        np.testing.assert_allclose(obs[p + "sensed_heading"][:k], turn, atol=1e-12)
+        np.testing.assert_array_equal(obs[p + "sensed_alpha"][k:], 0.0)
+    assert any(obs[f"car{i}/sensed_mask"].sum() < 4 for i in range(n))  # some pad slots were checked
+
+
+def test_the_collision_gate_never_misses_a_contact() -> None:
+    """Wherever MuJoCo reports two chassis in contact, the bounding-sphere gate is open."""
+    env = envs.load("formation", scenario=head_on_scenario(), terminate_on_collision=False, **QUIET)
+    forward = np.tile([env.task.input_bounds[0][0], 0.0], 2)
+    env.reset()
+    touching = 0
+    out = np.zeros(1, dtype=np.bool_)
+    for _ in range(100):
+        env.step(forward)
+        data = env.physics.data.ptr
+        env.task.chassis_near(data.qpos[None], np.ones(1, dtype=np.bool_), out)
+        if env.task.car_contact(data):
+            touching += 1
+            assert out[0]
+    assert touching > 0 and env.task.collided
+
+
+@pytest.mark.parametrize("task", envs.TASKS)
+def test_paper_controller_beats_a_random_policy(task: str) -> None:
+    """Over 10 s of the default task, 3 seeds: the paper's law (with the task's avoidance) earns more
+    than a uniformly random policy and never collides (docs/envs.md has the 20-seed table)."""
+    pytest.importorskip("gymnasium")
+    returns = {}
+    for name in ("paper", "random"):
+        vec = envs.vector_env(task, 3, random_state=0, nthread=1, time_limit=10.0)
+        obs, _ = vec.reset()
+        policy = envs.PaperController(vec) if name == "paper" else None
+        rng = np.random.default_rng(0)
+        total, done = np.zeros(3), np.zeros(3, dtype=bool)
+        while not done.all():
+            low, high = vec.single_action_space.low, vec.single_action_space.high
+            action = policy.action(obs) if policy else rng.uniform(low, high, (3, low.size))
+            obs, reward, terminated, truncated, info = vec.step(action)
+            total += np.where(done, 0.0, reward)
+            if name == "paper":
+                assert not info["collided"].any()
+            done |= terminated | truncated
+        returns[name] = total
+    assert returns["paper"].min() > returns["random"].max()
+
+
+def test_paper_sim2_variant_is_the_paper_exactly() -> None:
+    env = envs.load("paper_sim2", time_limit=0.1)
+    sc = scenario.load("paper_marching_saturated")
+    env.reset()
+    np.testing.assert_array_equal(env.task.initial_poses, sc.poses)
+    assert env.task.scenario.name == sc.name and env.task.scenario.duration == 250.0
+    assert "paper_sim2" not in envs.TASKS and "paper_sim2" in envs.VARIANTS
+
+
+class AvoidancePolicyContractTest(test_utils.EnvironmentTestMixin, absltest.TestCase):
+    """dm_env's contract, the actions from PaperController(avoidance=True) on its observations."""
+
+    def make_object_under_test(self):
+        return envs.load("formation", random_state=0, time_limit=0.2)
+
+    def make_action_sequence(self):
+        policy = envs.PaperController(self.environment, avoidance=True)
+        time_step = self.environment.reset()
+        for _ in range(25):
+            action = policy(time_step)
+            yield action
+            time_step = self.environment.step(action)
+            if time_step.last():
+                time_step = self.environment.reset()

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 # Importing carform_mj registers the ids (now, or once gymnasium is imported).
-from carform_mj import scenario
+import carform_mj  # noqa: F401
 from carform_mj.gym_registration import ENV_IDS, register_envs
 
 gymnasium = pytest.importorskip("gymnasium")
@@ -142,12 +142,13 @@ def test_make_vec_sync_steps() -> None:
 def test_max_episode_steps_is_the_task_horizon() -> None:
     # Registered without one: it would be a single number for every scenario.
     assert all(gymnasium.spec(env_id).max_episode_steps is None for env_id in IDS)
-    # The default scenarios: duration / control_dt.
-    for env_id, name, steps in (
-        ("carform/Marching-v0", "paper_marching_saturated", 12500),
-        ("carform/Formation-v0", "formation_hexagon", 2000),
+    from carform_mj.envs import defaults
+
+    # The default scenarios (carform_mj.envs.defaults): duration / control_dt.
+    for env_id, sc, steps in (
+        ("carform/Marching-v0", defaults.marching_near_slots(), 2000),
+        ("carform/Formation-v0", defaults.formation_ring(6), 2000),
     ):
-        sc = scenario.load(name)
         assert round(sc.duration / sc.physics.control_dt) == steps
         assert gymnasium.make(env_id).spec.max_episode_steps == steps
     # A scenario longer than the default (80 s) keeps its own horizon, and so does a time_limit.
@@ -172,8 +173,11 @@ def test_kwargs_reach_the_task() -> None:
     a, b, c = first(random_state=0), first(random_state=0), first(random_state=1)
     assert all(np.array_equal(a[k], b[k]) for k in a)
     assert not np.array_equal(a["car0/pose"], c["car0/pose"])
+    from carform_mj.envs import defaults
+
     quiet = first(**QUIET)
-    np.testing.assert_array_equal(quiet["car0/pose"], scenario.load("paper_marching_saturated").poses[0, :3])
+    # θ passes through the free joint's quaternion: equal to rounding.
+    np.testing.assert_allclose(quiet["car0/pose"], defaults.marching_near_slots().poses[0, :3], atol=1e-12)
 
     wedge = gymnasium.make("carform/Formation-v0", scenario="formation_wedge", **SHORT)
     names = wedge.observation_space.spaces

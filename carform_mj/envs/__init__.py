@@ -15,8 +15,8 @@ from __future__ import annotations
 
 import inspect
 import os
-from pathlib import Path
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 # dm_control picks its GL backend when first imported and defaults to GLFW, which needs a display:
@@ -112,7 +112,9 @@ def load(
         scenario = variant_scenario if scenario is None else scenario
         overrides = {**options, **overrides}
     if task_name not in _TASK_CLASSES:
-        raise ValueError(f"task_name: {task_name!r} is not known; use one of {TASKS} or a variant {tuple(VARIANTS)}")
+        raise ValueError(
+            f"task_name: {task_name!r} is not known; use one of {TASKS} or a variant {tuple(VARIANTS)}"
+        )
     unknown = sorted(set(overrides) - set(_TASK_KEYS) - set(_ENV_DEFAULTS))
     if unknown:
         raise TypeError(

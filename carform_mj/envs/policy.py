@@ -65,8 +65,15 @@ class PaperController:
     Works with ``dm_control.viewer.launch(env, policy=PaperController(env))``.
     """
 
-    def __init__(self, env, controller: control.Controller | None = None, *, law: str | None = None,
-                 avoidance: bool | Avoidance | None = None, clip: bool = True) -> None:  # fmt: skip
+    def __init__(
+        self,
+        env,
+        controller: control.Controller | None = None,
+        *,
+        law: str | None = None,
+        avoidance: bool | Avoidance | None = None,
+        clip: bool = True,
+    ) -> None:
         task = env.task
         if getattr(task, "action_mode", None) != "inputs":
             raise ValueError("PaperController: the environment must use action_mode='inputs' (v, u)")
@@ -155,7 +162,27 @@ class PaperController:
         speed = get("speed", 1)[..., 0] if self._speed else None
         vu = np.empty((b, n, 2))
         marching, leader, internal, ff_paper = self._flags
-        kernels.observed_law(pose, steer, alpha, nbr, self._slots, sensed, mask, m, m_dot, speed, self._p,
-                             self._indptr, self._nbr, self._off, marching, leader, internal, ff_paper, self._ext,
-                             FAR, vu)  # fmt: skip
+        kernels.observed_law(
+            pose,
+            steer,
+            alpha,
+            nbr,
+            self._slots,
+            sensed,
+            mask,
+            m,
+            m_dot,
+            speed,
+            self._p,
+            self._indptr,
+            self._nbr,
+            self._off,
+            marching,
+            leader,
+            internal,
+            ff_paper,
+            self._ext,
+            FAR,
+            vu,
+        )
         return vu[0] if single else vu

@@ -42,12 +42,30 @@ class Readout:
         num_envs: B.
         keys: the observation names in the order of the single environment's spec.
         steer_state: whether the observations include ``steer_state`` (inputs action mode).
+        height: ``(N,)`` the α site's height above each car's free joint [m] (the wheel radius for the
+            composer robots, whose free joint is on the floor).
     """
 
-    def __init__(self, index: world.WorldIndex, *, slots: np.ndarray, offsets: np.ndarray, mask: np.ndarray,
-                 anchor: np.ndarray, m_tab: np.ndarray, md_tab: np.ndarray, marching: bool, leader: int,
-                 sigma: float, radius: float, sensed: int, num_envs: int, keys: Sequence[str],
-                 steer_state: bool) -> None:  # fmt: skip
+    def __init__(
+        self,
+        index: world.WorldIndex,
+        *,
+        slots: np.ndarray,
+        offsets: np.ndarray,
+        mask: np.ndarray,
+        anchor: np.ndarray,
+        m_tab: np.ndarray,
+        md_tab: np.ndarray,
+        marching: bool,
+        leader: int,
+        sigma: float,
+        radius: float,
+        sensed: int,
+        num_envs: int,
+        keys: Sequence[str],
+        steer_state: bool,
+        height: np.ndarray | float = 0.0,
+    ) -> None:
         self.index = index
         self.n = n = index.num_robots
         self.num_envs = num_envs
@@ -62,6 +80,7 @@ class Readout:
         self.keys = tuple(keys)
         self.has_steer_state = steer_state
         self.wheel_dof = np.ascontiguousarray(index.wheel_dof)
+        self.height = np.ascontiguousarray(np.broadcast_to(np.asarray(height, dtype=np.float64), (n,)))
         self.ackermann = index.model == "ackermann"
         self.leader_flag = np.zeros((n, 1))
         if self.marching:
@@ -69,8 +88,9 @@ class Readout:
         self.values: dict[str, np.ndarray] = {}
         self.compute(np.zeros(num_envs, dtype=np.bool_), None, None, np.zeros(num_envs, dtype=np.int64))
 
-    def compute(self, active: np.ndarray, qpos: np.ndarray | None, qvel: np.ndarray | None,
-                steps: np.ndarray) -> dict[str, np.ndarray]:  # fmt: skip
+    def compute(
+        self, active: np.ndarray, qpos: np.ndarray | None, qvel: np.ndarray | None, steps: np.ndarray
+    ) -> dict[str, np.ndarray]:
         """Fresh output arrays for B environments, filled for the ``active`` ones from ``qpos`` (B, nq) and
         ``qvel`` (B, nv) at control steps ``steps`` (B,); the rows of inactive ones are zeros."""
         b, n, ix = self.num_envs, self.n, self.index
@@ -95,13 +115,41 @@ class Readout:
             steps = np.minimum(steps, self.m_tab.shape[0] - 1)
             m, md = self.m_tab[steps], self.md_tab[steps]
             kernels.env_observe(
-                active, qpos, qvel, ix.free_qpos, ix.free_dof, ix.steer_qpos, self.wheel_dof, ix.l1, ix.l3, ix.e,
-                self.ackermann, self.slots, self.anchor, self.marching, m, md, self.leader, self.sigma,
-                self.radius, out["pose4"], out["alpha"], out["wheel_speeds"], out["body_velocity"],
-                out["speed"][..., 0], out["neighbour_alpha"], out["sensed_alpha"], out["sensed_heading"],
-                out["sensed_mask"], out["reference_velocity"], out["reference_position"], out["errors"],
-                out["robot_rewards"], out["reward"],
-            )  # fmt: skip
+                active,
+                qpos,
+                qvel,
+                ix.free_qpos,
+                ix.free_dof,
+                ix.steer_qpos,
+                self.wheel_dof,
+                ix.l1,
+                ix.l3,
+                ix.e,
+                self.height,
+                self.ackermann,
+                self.slots,
+                self.anchor,
+                self.marching,
+                m,
+                md,
+                self.leader,
+                self.sigma,
+                self.radius,
+                out["pose4"],
+                out["alpha"],
+                out["wheel_speeds"],
+                out["body_velocity"],
+                out["speed"][..., 0],
+                out["neighbour_alpha"],
+                out["sensed_alpha"],
+                out["sensed_heading"],
+                out["sensed_mask"],
+                out["reference_velocity"],
+                out["reference_position"],
+                out["errors"],
+                out["robot_rewards"],
+                out["reward"],
+            )
         self.values = out
         return out
 

@@ -242,14 +242,34 @@ class CarLikeRobot(composer.Robot):
         """
         ix = self.index(physics)
         data = physics.data
-        self.write_planar_pose(ix.free_qpos[0], ix.free_dof[0], ix.steer_qpos[0], ix.steer_dof[0], ix.wheel_dof[0],
-                               ix.steer_actuator[0], ix.wheel_actuator[0], data.qpos, data.qvel, data.ctrl,
-                               pose)  # fmt: skip
+        self.write_planar_pose(
+            ix.free_qpos[0],
+            ix.free_dof[0],
+            ix.steer_qpos[0],
+            ix.steer_dof[0],
+            ix.wheel_dof[0],
+            ix.steer_actuator[0],
+            ix.wheel_actuator[0],
+            data.qpos,
+            data.qvel,
+            data.ctrl,
+            pose,
+        )
 
-    def write_planar_pose(self, free_qpos: int, free_dof: int, steer_qpos: np.ndarray, steer_dof: np.ndarray,
-                          wheel_dof: np.ndarray, steer_actuator: np.ndarray, wheel_actuator: np.ndarray,
-                          qpos: np.ndarray, qvel: np.ndarray, ctrl: np.ndarray,
-                          pose: Sequence[float]) -> None:  # fmt: skip
+    def write_planar_pose(
+        self,
+        free_qpos: int,
+        free_dof: int,
+        steer_qpos: np.ndarray,
+        steer_dof: np.ndarray,
+        wheel_dof: np.ndarray,
+        steer_actuator: np.ndarray,
+        wheel_actuator: np.ndarray,
+        qpos: np.ndarray,
+        qvel: np.ndarray,
+        ctrl: np.ndarray,
+        pose: Sequence[float],
+    ) -> None:
         """:meth:`set_planar_pose` on the arrays of one state, at this robot's addresses (the vector
         environment writes its batch's rows with it)."""
         x, y, theta, beta = (float(p) for p in pose)

@@ -305,6 +305,16 @@ class _CarformTask(composer.Task):
         return self._sensed_robots
 
     @property
+    def terminate_on_collision(self) -> bool:
+        """Whether a car–car contact ends the episode."""
+        return self._terminate_on_collision
+
+    @property
+    def success_error(self) -> float:
+        """The mean |e_i| [m] below which an episode that ends without a collision succeeded."""
+        return self._success_error
+
+    @property
     def index(self) -> world.WorldIndex:
         """The robots' :class:`~carform_mj.world.WorldIndex` in the compiled composer model."""
         return self._index
@@ -388,6 +398,8 @@ class _CarformTask(composer.Task):
         self._sphere_offset = np.ascontiguousarray(model.body_pos[body] + model.geom_pos[g])
         self._reach = np.ascontiguousarray(model.geom_rbound[g] + model.geom_margin[g] + CONTACT_SLACK)
         self._near_out = np.zeros(1, dtype=np.bool_)
+        # The α site sits at the chassis frame's height above the free joint (on the floor).
+        self._alpha_height = np.ascontiguousarray(model.body_pos[index.chassis_body, 2])
         self._layer = (
             InputLayer(
                 index,
@@ -395,7 +407,7 @@ class _CarformTask(composer.Task):
                 control_dt=self.control_timestep,
                 v_max=self._v_max,
                 u_max=self._u_max,
-            )  # fmt: skip
+            )
             if self._action_mode == "inputs"
             else None
         )
@@ -410,12 +422,24 @@ class _CarformTask(composer.Task):
         """A :class:`~carform_mj.envs.readout.Readout` of this task for ``num_envs`` environments."""
         keys = self._keys or [f"car{i}/{name}" for i in range(self.num_robots) for name in ROBOT_KEYS]
         keys += [] if self._keys else list(self._task_observables)
-        return Readout(self._index, slots=self._slots, offsets=self._offsets, mask=self._mask,
-                       anchor=self._relative if self._scenario.trajectory is not None else self._shape,
-                       m_tab=self._m_tab, md_tab=self._md_tab, marching=self._scenario.trajectory is not None,
-                       leader=self._scenario.control.leader, sigma=self._reward_scale, radius=self._sensing_radius,
-                       sensed=self._sensed_robots, num_envs=num_envs, keys=keys,
-                       steer_state=self._action_mode == "inputs")  # fmt: skip
+        return Readout(
+            self._index,
+            slots=self._slots,
+            offsets=self._offsets,
+            mask=self._mask,
+            anchor=self._relative if self._scenario.trajectory is not None else self._shape,
+            m_tab=self._m_tab,
+            md_tab=self._md_tab,
+            marching=self._scenario.trajectory is not None,
+            leader=self._scenario.control.leader,
+            sigma=self._reward_scale,
+            radius=self._sensing_radius,
+            sensed=self._sensed_robots,
+            num_envs=num_envs,
+            keys=keys,
+            steer_state=self._action_mode == "inputs",
+            height=self._alpha_height,
+        )
 
     def draw_poses(self, random_state: np.random.RandomState) -> np.ndarray:
         """One draw of the initial poses ``(N, 4)``: the scenario's plus the uniform noise, β clipped."""
@@ -430,9 +454,19 @@ class _CarformTask(composer.Task):
         (:meth:`CarLikeRobot.set_planar_pose` for every robot)."""
         ix = self._index
         for i, robot in enumerate(self._robots):
-            robot.write_planar_pose(ix.free_qpos[i], ix.free_dof[i], ix.steer_qpos[i], ix.steer_dof[i],
-                                    ix.wheel_dof[i], ix.steer_actuator[i], ix.wheel_actuator[i], qpos, qvel, ctrl,
-                                    poses[i])  # fmt: skip
+            robot.write_planar_pose(
+                ix.free_qpos[i],
+                ix.free_dof[i],
+                ix.steer_qpos[i],
+                ix.steer_dof[i],
+                ix.wheel_dof[i],
+                ix.steer_actuator[i],
+                ix.wheel_actuator[i],
+                qpos,
+                qvel,
+                ctrl,
+                poses[i],
+            )
 
     def car_contact(self, data) -> bool:
         """Whether the chassis envelopes of two different cars are in contact in ``data`` (an ``MjData``)."""
@@ -447,7 +481,9 @@ class _CarformTask(composer.Task):
     def chassis_near(self, qpos: np.ndarray, active: np.ndarray, out: np.ndarray) -> None:
         """``out[b]``: whether two chassis envelopes' bounding spheres overlap in ``qpos[b]`` (B, nq):
         the gate of the collision check (:func:`carform_mj.kernels.chassis_spheres_near`)."""
-        kernels.chassis_spheres_near(qpos, active, self._index.free_qpos, self._sphere_offset, self._reach, out)
+        kernels.chassis_spheres_near(
+            qpos, active, self._index.free_qpos, self._sphere_offset, self._reach, out
+        )
 
     def initialize_episode(self, physics: mjcf.Physics, random_state: np.random.RandomState) -> None:
         data = physics.data.ptr

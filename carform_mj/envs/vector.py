@@ -35,7 +35,6 @@ from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 from shimmy.utils.dm_env import dm_spec2gym_space
 
-from carform_mj import kernels
 from carform_mj.envs.actuation import InputLayer
 
 _VEL = mujoco.mjtStage.mjSTAGE_VEL
@@ -61,8 +60,9 @@ class CarformVectorEnv(gymnasium.vector.VectorEnv):
 
     metadata: dict[str, Any] = {"autoreset_mode": AutoresetMode.NEXT_STEP}  # noqa: RUF012 - gymnasium's
 
-    def __init__(self, env, num_envs: int, *, random_state: int | Sequence[int] | None = None,
-                 nthread: int = 0) -> None:  # fmt: skip
+    def __init__(
+        self, env, num_envs: int, *, random_state: int | Sequence[int] | None = None, nthread: int = 0
+    ) -> None:
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs: must be an integer >= 1, got {num_envs!r}")
         self._template = env
@@ -81,11 +81,16 @@ class CarformVectorEnv(gymnasium.vector.VectorEnv):
         self._qpos, self._qvel, self._ctrl = bt.bind("qpos"), bt.bind("qvel"), bt.bind("ctrl")
         self._mocap_pos = bt.bind("mocap_pos")
         self._index = ix = task.index
-        self._n_sub = int(round(task.control_timestep / task.physics_timestep))
+        self._n_sub = round(task.control_timestep / task.physics_timestep)
         self._inputs = task.action_mode == "inputs"
-        self._layer = InputLayer(ix, ks=task.scenario.control.ks, control_dt=task.control_timestep,
-                                 v_max=task.input_bounds[0], u_max=task.input_bounds[1],
-                                 num_envs=b)  # fmt: skip
+        self._layer = InputLayer(
+            ix,
+            ks=task.scenario.control.ks,
+            control_dt=task.control_timestep,
+            v_max=task.input_bounds[0],
+            u_max=task.input_bounds[1],
+            num_envs=b,
+        )
         if not self._inputs:
             self._raw_low, self._raw_high = task.raw_bounds
         self._readout = task.make_readout(b)
@@ -93,7 +98,7 @@ class CarformVectorEnv(gymnasium.vector.VectorEnv):
         self._mocap = int(physics.bind(reference).mocapid) if reference is not None else -1
         self._scratch = mujoco.MjData(model)
         self._probe = mujoco.MjData(model)
-        self._terminate = task._terminate_on_collision
+        self._terminate = task.terminate_on_collision
         self.steps = np.zeros(b, dtype=np.int64)
         self.collided = np.zeros(b, dtype=bool)
         self._done = np.zeros(b, dtype=bool)
