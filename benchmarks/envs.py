@@ -12,7 +12,9 @@ task (3 robots, 10 substeps of 2 ms per step), the same uniformly random actions
    other in a Python loop (resetting any that ends), ``--steps`` steps each;
 3. **env.step vs substeps**: one composer ``env.step`` against its bare substeps (``mj_step2`` +
    ``mj_step1`` × 10 on the same model and data, the actuation written the same way), interleaved
-   on one environment (``--steps`` of each per repeat).
+   on one environment (``--steps`` of each per repeat);
+4. **bare batch**: ``Batch.step(nstep=10)`` of the same model and environments with 1 and with
+   ``--threads`` threads and nothing else: what bounds (1) on this machine.
 
 Reported: env-steps per second of (1) and (2) and their ratio (aim ≥ 3 at 64 environments and 2
 threads), and the ratio of (3) (aim ≤ 1.5). Policy time is not included in any.
@@ -25,6 +27,7 @@ import statistics
 import time
 
 import mujoco
+import mujoco.batch
 import numpy as np
 
 from carform_mj import envs
@@ -98,7 +101,18 @@ def main(argv: list[str] | None = None) -> int:
     singles_case(singles, actions[0, :2], done)
     step_case(one, actions[0, :5, 0])
     t_vec, t_one, t_full, t_bare = [], [], [], []
+    bare_batch = {1: [], args.threads: []}
+    batches = {}
+    for threads in bare_batch:
+        batches[threads] = mujoco.batch.Batch(vec.model, b, nthread=threads, persistent=True)
+        batches[threads].state[:] = vec.batch.state
+        batches[threads].step(nstep=10)
     for r in range(args.repeats):
+        for threads, batch in batches.items():
+            t0 = time.perf_counter()
+            for _ in range(steps):
+                batch.step(nstep=10)
+            bare_batch[threads].append(time.perf_counter() - t0)
         t_vec.append(vector_case(vec, actions[r]))
         t_one.append(singles_case(singles, actions[r], done))
         full, bare = step_case(one, actions[r, :, 0])
@@ -116,6 +130,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"vector env        env-steps/s: {mm(rate_vec, '.0f')}")
     print(f"{b} single envs   env-steps/s: {mm(rate_one, '.0f')}")
     print(f"vector / singles  ratio:       {mm(ratio, '.2f')}   (aim >= 3)")
+    for threads, times in bare_batch.items():
+        rates = [b * steps / t for t in times]
+        print(f"bare Batch.step, {threads} thread(s), env-steps/s: {mm(rates, '.0f')}")
     print(f"env.step [us]:                 {mm([1e6 * t / steps for t in t_full], '.0f')}")
     print(f"bare substeps [us]:            {mm([1e6 * t / steps for t in t_bare], '.0f')}")
     print(f"env.step / substeps:           {mm(overhead, '.2f')}   (aim <= 1.5)")

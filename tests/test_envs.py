@@ -23,7 +23,7 @@ from dm_control import mjcf
 from dm_control.rl import control as rl_control
 from dm_env import test_utils
 
-from carform_mj import envs, kernels, physics, scenario, world
+from carform_mj import control, envs, kernels, physics, scenario, world
 from carform_mj import rollout as rollout_mod
 from carform_mj.backends.physics import physical_controller
 from carform_mj.control import Avoidance
@@ -689,3 +689,32 @@ class AvoidancePolicyContractTest(test_utils.EnvironmentTestMixin, absltest.Test
             time_step = self.environment.step(action)
             if time_step.last():
                 time_step = self.environment.reset()
+
+
+def test_input_layer_is_the_backend_actuator_layer() -> None:
+    """kernels.env_actuate (B environments at once) against control.steer_state_rate and
+    world.apply_inputs, bit for bit, on random actions and steering states."""
+    env = envs.load("formation", scenario="formation_wedge", random_state=1, time_limit=0.1)
+    env.reset()
+    task, data = env.task, env.physics.data.ptr
+    index = task.index
+    v_max, u_max = task.input_bounds
+    layer = envs.InputLayer(index, ks=8.0, control_dt=0.02, v_max=v_max, u_max=u_max, num_envs=3)
+    rng = np.random.default_rng(3)
+    n = task.num_robots
+    layer.steer_state[:] = rng.uniform(-0.6, 0.6, size=(3, n))
+    before = layer.steer_state.copy()
+    actions = rng.uniform(-8.0, 8.0, size=(3, 2 * n))
+    ctrl = np.repeat(data.ctrl[None], 3, axis=0)
+    qpos = np.repeat(data.qpos[None], 3, axis=0)
+    layer.actuate(np.array([True, False, True]), actions, ctrl, qpos)
+    for b in (0, 2):
+        vu = actions[b].reshape(n, 2)
+        v, u = np.clip(vu[:, 0], -v_max, v_max), np.clip(vu[:, 1], -u_max, u_max)
+        state = before[b] + 0.02 * control.steer_state_rate(before[b], u, index.steer_limit, 8.0)
+        np.testing.assert_array_equal(layer.steer_state[b], state)
+        data.ctrl[:] = ctrl[1]
+        applied = world.apply_inputs(None, data, index, v, control.sat(state, index.steer_limit), dt=0.02)
+        np.testing.assert_array_equal(ctrl[b], data.ctrl)
+        np.testing.assert_array_equal(layer.applied[b], applied)
+    np.testing.assert_array_equal(layer.steer_state[1], before[1])  # inactive: untouched

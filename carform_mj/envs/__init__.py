@@ -1,14 +1,16 @@
 """dm_control composer environments of the project's cars: ``formation`` and ``marching``.
 
 >>> from carform_mj import envs
->>> env = envs.load("marching", scenario="paper_marching_saturated", random_state=0)
+>>> env = envs.load("marching", random_state=0)
 >>> policy = envs.PaperController(env)
 >>> time_step = env.reset()
 >>> while not time_step.last():
 ...     time_step = env.step(policy(time_step))
 
-See ``docs/envs.md`` for the observations, actions, reward, termination, the gymnasium and
-PettingZoo adapters (optional extra ``gym``) and rendering.
+``vector_env(task, num_envs)`` steps many environments of a task on one ``mujoco.batch.Batch``
+(a gymnasium ``VectorEnv``, bit for bit the single environments). See ``docs/envs.md`` for the
+default tasks, observations, actions, reward, termination, the gymnasium and PettingZoo adapters
+(optional extra ``gym``) and rendering.
 """
 
 from __future__ import annotations

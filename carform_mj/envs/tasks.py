@@ -15,14 +15,18 @@ Per control step (``physics.control_dt``):
 * **observations**, per robot ``car{i}/``: its own state (``CarLikeRobot``'s observables, plus
   ``steer_state`` in inputs mode), its neighbours' relative α (``α_j − α_i`` for j ∈ N_i in the
   order of ``graph.neighbours(i)``, zero-padded to the largest in-degree, with a mask and the
-  desired offsets c_ji), and in marching ṁ(t) (every robot) and m(t) (the leader; zeros and
-  ``is_leader = 0`` for the others).
+  desired offsets c_ji), the robots it senses within ``sensing_radius`` (relative α and heading,
+  nearest first, with a mask), and in marching ṁ(t) (every robot) and m(t) (the leader; zeros and
+  ``is_leader = 0`` for the others). All of them, and the reward, come from one compiled call over
+  every robot per control step (:class:`carform_mj.envs.readout.Readout`), which the vector
+  environment runs over all its environments at once.
 * **reward** ``mean_i exp(−|e_i|²/σ²)`` ∈ [0, 1] with ``e_i = α_i − α_ref,i``
   (:func:`carform_mj.rollout.reference`: ``m(t) + d_i`` marching, the shape at the α-centroid in
   formation); σ = ``reward_scale`` [m].
 * **termination**: a car-car collision (the chassis envelopes of two different cars in contact,
   checked after every physics substep) ends the episode with discount 0; the time limit ends it
-  with discount 1 (a truncation). Physics divergence: see :func:`carform_mj.envs.load`.
+  with discount 1 (a truncation); ``success`` is no collision and a mean |e_i| below
+  ``success_error`` at the end. Physics divergence: see :func:`carform_mj.envs.load`.
 """
 
 from __future__ import annotations
