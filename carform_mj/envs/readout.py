@@ -195,12 +195,14 @@ class Readout:
 
     def value(self, key: str, steer_state: np.ndarray | None, env: int = 0) -> np.ndarray:
         """One observation of environment ``env`` (a copy)."""
-        for name, source, i, cols in self._plan:
-            if name == key:
-                if source == "const":
-                    return cols[i].copy()
-                if source == "steer_state":
-                    return np.array(steer_state[env, i : i + 1], dtype=np.float64)
-                arr = self.values[source][env, i]
-                return np.array(arr[cols] if cols is not None else arr)
-        raise KeyError(key)
+        source, i, cols = self._plan_of[key]
+        if source == "const":
+            return cols[i].copy()
+        if source == "steer_state":
+            return np.array(steer_state[env, i : i + 1], dtype=np.float64)
+        arr = self.values[source][env, i]
+        return np.array(arr[cols] if cols is not None else arr)
+
+    @functools.cached_property
+    def _plan_of(self) -> dict[str, tuple[str, int, object]]:
+        return {key: (source, i, cols) for key, source, i, cols in self._plan}
