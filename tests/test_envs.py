@@ -1,8 +1,11 @@
 """dm_control composer environments (``carform_mj.envs``): dm_env contract, suite-style checks,
-the actuator layer against the physics backend, the PaperController, gymnasium and PettingZoo.
+the read-out and the actuator layer against the physics backend, the sensed-robot observations,
+the PaperController (laws, avoidance) against the backend's law, the default tasks against a random
+policy, gymnasium and PettingZoo.
 
-Fast (~40 s on 2 shared cores): short episodes through ``time_limit``; the longest run is one 30 s
-marching episode under the PaperController.
+Fast (~45 s on 2 shared cores): short episodes through ``time_limit``; the longest runs are one
+25 s marching episode under the PaperController and 3 × 10 s of each default task on the vector
+environment.
 """
 
 from __future__ import annotations
