@@ -1,6 +1,6 @@
 """A learned-vs-analytic baseline: evolution strategies train a residual policy on the marching task.
 
-    python examples/learn_marching.py [--minutes 25] [--out renders/learn_marching]
+    python examples/learn_marching.py [--minutes 22] [--out renders/learn_marching]
 
 The policy is **residual** on the paper's law: each robot acts with ``PaperController``'s (v, u)
 plus ``W·f_i``, where ``f_i`` are 10 features of robot i's own observations (its consensus error and
@@ -11,8 +11,8 @@ is what is learned. ``W = 0`` is the paper's law, so training starts at the anal
 Training: OpenAI-style evolution strategies in numpy (antithetic pairs, rank-normalized returns,
 Adam), on :func:`carform_mj.envs.vector_env` (one ``mujoco.batch.Batch``, 2 threads): every
 generation, ``2·pairs`` environments run one 20 s episode each, a pair on the same seed. Fitness
-is the episode's return minus 100 per collision. No GPU and nothing beyond numpy; about 25 minutes
-on a 2-core machine (``--minutes``).
+is the episode's return minus 100 per collision. No GPU and nothing beyond numpy: the training
+budget (``--minutes``, 22) plus about 5 minutes of evaluation and video on a 2-core machine.
 
 Outputs in ``--out``: ``curve.png`` (the learning curve), ``policy.npz`` (W and the feature
 scales), ``evaluation.json`` / ``evaluation.md`` (learned vs ``PaperController`` on 20 held-out
@@ -243,7 +243,7 @@ def video(w: np.ndarray, path: Path, seconds: float = 40.0, fps: int = 10) -> st
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--minutes", type=float, default=25.0, help="training budget (wall clock)")
+    parser.add_argument("--minutes", type=float, default=22.0, help="training budget (wall clock)")
     parser.add_argument("--pairs", type=int, default=16, help="antithetic pairs per generation")
     parser.add_argument("--sigma", type=float, default=0.05)
     parser.add_argument("--lr", type=float, default=0.02)
