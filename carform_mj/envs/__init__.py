@@ -1,20 +1,23 @@
 """dm_control composer environments of the project's cars: ``formation`` and ``marching``.
 
 >>> from carform_mj import envs
->>> env = envs.load("marching", scenario="paper_marching_saturated", random_state=0)
+>>> env = envs.load("marching", random_state=0)
 >>> policy = envs.PaperController(env)
 >>> time_step = env.reset()
 >>> while not time_step.last():
 ...     time_step = env.step(policy(time_step))
 
-See ``docs/envs.md`` for the observations, actions, reward, termination, the gymnasium and
-PettingZoo adapters (optional extra ``gym``) and rendering.
+``vector_env(task, num_envs)`` steps many environments of a task on one ``mujoco.batch.Batch``
+(a gymnasium ``VectorEnv``, bit for bit the single environments). See ``docs/envs.md`` for the
+default tasks, observations, actions, reward, termination, the gymnasium and PettingZoo adapters
+(optional extra ``gym``) and rendering.
 """
 
 from __future__ import annotations
 
 import inspect
 import os
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -29,7 +32,8 @@ from dm_control import composer
 from carform_mj import scenario as scenario_mod
 from carform_mj.envs.actuation import InputLayer
 from carform_mj.envs.arena import CarformArena
-from carform_mj.envs.defaults import default_scenario
+from carform_mj.envs.defaults import VARIANTS, default_scenario
+from carform_mj.envs.environment import CarformEnvironment
 from carform_mj.envs.policy import PaperController
 from carform_mj.envs.robot import CarLikeRobot, CarLikeRobotObservables
 from carform_mj.envs.tasks import ACTION_MODES, Formation, Marching
@@ -38,9 +42,11 @@ from carform_mj.scenario import Scenario
 __all__ = [
     "ACTION_MODES",
     "TASKS",
+    "VARIANTS",
     "CarLikeRobot",
     "CarLikeRobotObservables",
     "CarformArena",
+    "CarformEnvironment",
     "Formation",
     "InputLayer",
     "Marching",
@@ -48,6 +54,7 @@ __all__ = [
     "gym_env",
     "load",
     "parallel_env",
+    "vector_env",
 ]
 
 _TASK_CLASSES = {"formation": Formation, "marching": Marching}
@@ -79,15 +86,17 @@ def load(
     """A ``composer.Environment`` of the task ``task_name`` (one of :data:`TASKS`), like ``suite.load``.
 
     Args:
-        task_name: ``"formation"`` or ``"marching"``.
+        task_name: ``"formation"`` or ``"marching"``, or a variant of :data:`VARIANTS`
+            (``"paper_sim2"``: the paper's Sim 2 exactly, without noise).
         scenario: a scenario name or path (``carform_mj.scenario.load``) or a :class:`Scenario`,
             whose ``control.mode`` must be the task's; ``None`` for the task's default
-            (``defaults.py``: ``paper_marching_saturated`` / ``formation_hexagon``, or a generated
+            (``defaults.py``: ``marching_near_slots`` / ``formation_ring_6``, or a generated
             scenario of ``num_robots`` robots).
         num_robots: robots of the default scenario; with a given scenario it must match it.
         random_state: seed or ``RandomState`` of the initial-state noise (same seed, same episodes).
         **overrides: task options (``time_limit``, ``action_mode``, ``reward_scale``,
-            ``position_noise``, ``heading_noise``, ``steer_noise``, ``steer_rate_bound``, ``markers``:
+            ``position_noise``, ``heading_noise``, ``steer_noise``, ``steer_rate_bound``, ``markers``,
+            ``terminate_on_collision``, ``sensing_radius``, ``sensed_robots``, ``success_error``:
             :class:`carform_mj.envs.tasks._CarformTask`) and ``composer.Environment`` options
             (``raise_exception_on_physics_error``, default ``False``: a MuJoCo warning -- a diverging
             or invalid state -- ends the episode with reward 0 and discount 0 and the next step
@@ -100,8 +109,14 @@ def load(
         ValueError: for an unknown task, a scenario of the other mode, or mismatched num_robots.
         TypeError: for an unknown override.
     """
+    if task_name in VARIANTS:
+        task_name, variant_scenario, options = VARIANTS[task_name]
+        scenario = variant_scenario if scenario is None else scenario
+        overrides = {**options, **overrides}
     if task_name not in _TASK_CLASSES:
-        raise ValueError(f"task_name: {task_name!r} is not known; use one of {TASKS}")
+        raise ValueError(
+            f"task_name: {task_name!r} is not known; use one of {TASKS} or a variant {tuple(VARIANTS)}"
+        )
     unknown = sorted(set(overrides) - set(_TASK_KEYS) - set(_ENV_DEFAULTS))
     if unknown:
         raise TypeError(
@@ -116,7 +131,7 @@ def load(
             raise ValueError(f"num_robots: {num_robots} differs from the scenario's {sc.num_robots} robots")
     task = _TASK_CLASSES[task_name](sc, **{k: v for k, v in overrides.items() if k in _TASK_KEYS})
     env_kwargs = {**_ENV_DEFAULTS, **{k: v for k, v in overrides.items() if k in _ENV_DEFAULTS}}
-    return composer.Environment(task, random_state=random_state, legacy_step=True, **env_kwargs)
+    return CarformEnvironment(task, random_state=random_state, legacy_step=True, **env_kwargs)
 
 
 def gym_env(task_name: str, *, render_mode: str | None = None, render_kwargs: dict | None = None, **kwargs):
@@ -144,3 +159,31 @@ def parallel_env(task_name: str, *, render_mode: str | None = None, **kwargs):
     from carform_mj.envs.multiagent import CarformParallelEnv
 
     return CarformParallelEnv(load(task_name, **kwargs), render_mode=render_mode)
+
+
+def vector_env(
+    task_name: str,
+    num_envs: int,
+    *,
+    scenario: str | Path | Scenario | None = None,
+    random_state: int | Sequence[int] | None = None,
+    nthread: int = 0,
+    **overrides: Any,
+):
+    """A ``gymnasium.vector.VectorEnv`` of ``num_envs`` environments of a task on one MuJoCo batch.
+
+    Needs the optional extra ``gym``. Environment i equals :func:`gym_env` of the same arguments
+    reset with seed ``random_state + i`` (or ``random_state[i]``) and stepped with the same actions,
+    bit for bit; ``reset(seed=s)`` reseeds environment i with ``s + i``. Autoreset: gymnasium 1.x
+    ``NEXT_STEP``. See :class:`carform_mj.envs.vector.CarformVectorEnv`.
+
+    Args:
+        task_name, scenario, **overrides: as :func:`load` (task and environment options).
+        num_envs: B.
+        random_state: ``None``, a seed s (environment i gets s + i) or one seed per environment.
+        nthread: the batch's threads (0: every CPU).
+    """
+    from carform_mj.envs.vector import CarformVectorEnv
+
+    env = load(task_name, scenario=scenario, random_state=0, **overrides)
+    return CarformVectorEnv(env, num_envs, random_state=random_state, nthread=nthread)
