@@ -958,29 +958,38 @@ def alphas_from_qpos_many(qpos, free_qpos, l3, e, ackermann, pose, out):
 
 
 @numba.njit(cache=True)
+def alpha_of_free_joint(qpos, a, l3, e, theta, beta, height, ackermann):
+    """α ``(x, y)`` of one robot whose free joint's qpos starts at ``a``, ``height`` [m] below the α
+    site (0 for the backend's robots): the site's offset (l3 + e·cos β, e·sin β, height) in the chassis
+    frame turned by the joint's quaternion (Ackermann: the offset (l3, 0, height), then e along θ + β)."""
+    w, qx, qy, qz = qpos[a + 3], qpos[a + 4], qpos[a + 5], qpos[a + 6]
+    # MuJoCo normalizes the free joint's quaternion before using it; so does this.
+    norm = math.sqrt(w * w + qx * qx + qy * qy + qz * qz)
+    w, qx, qy, qz = w / norm, qx / norm, qy / norm, qz / norm
+    r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
+    r01 = 2.0 * (qx * qy - w * qz)
+    r02 = 2.0 * (qx * qz + w * qy)
+    r10 = 2.0 * (qx * qy + w * qz)
+    r11 = 1.0 - 2.0 * (qx * qx + qz * qz)
+    r12 = 2.0 * (qy * qz - w * qx)
+    if ackermann:
+        vx, vy = l3, 0.0
+    else:
+        vx, vy = l3 + e * math.cos(beta), e * math.sin(beta)
+    x = qpos[a] + r00 * vx + r01 * vy + r02 * height  # + 0.0 exactly where height is 0
+    y = qpos[a + 1] + r10 * vx + r11 * vy + r12 * height
+    if ackermann:
+        x += e * math.cos(theta + beta)
+        y += e * math.sin(theta + beta)
+    return x, y
+
+
+@numba.njit(cache=True)
 def alphas_from_qpos(qpos, free_qpos, l3, e, ackermann, pose, out):
     """The body of :func:`alpha_from_qpos` for one state ``qpos`` (nq,) with its ``pose`` (N, 4)."""
     for i in range(free_qpos.shape[0]):
-        a = free_qpos[i]
-        w, qx, qy, qz = qpos[a + 3], qpos[a + 4], qpos[a + 5], qpos[a + 6]
-        # MuJoCo normalizes the free joint's quaternion before using it; so does this.
-        norm = math.sqrt(w * w + qx * qx + qy * qy + qz * qz)
-        w, qx, qy, qz = w / norm, qx / norm, qy / norm, qz / norm
-        r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
-        r01 = 2.0 * (qx * qy - w * qz)
-        r10 = 2.0 * (qx * qy + w * qz)
-        r11 = 1.0 - 2.0 * (qx * qx + qz * qz)
-        if ackermann:
-            vx, vy = l3[i], 0.0
-        else:
-            beta = pose[i, 3]
-            vx, vy = l3[i] + e[i] * math.cos(beta), e[i] * math.sin(beta)
-        out[i, 0] = qpos[a] + r00 * vx + r01 * vy
-        out[i, 1] = qpos[a + 1] + r10 * vx + r11 * vy
-        if ackermann:
-            heading = pose[i, 2] + pose[i, 3]
-            out[i, 0] += e[i] * math.cos(heading)
-            out[i, 1] += e[i] * math.sin(heading)
+        th, b = pose[i, 2], pose[i, 3]
+        out[i, 0], out[i, 1] = alpha_of_free_joint(qpos, free_qpos[i], l3[i], e[i], th, b, 0.0, ackermann)
 
 
 @numba.njit(cache=True)
@@ -1365,27 +1374,9 @@ def alphas_from_qpos_at(qpos, free_qpos, l3, e, height, ackermann, pose, out):
     robots' joint sits on the floor, the chassis frame at the wheel centres' height r above it): the
     rigid chain adds R(q)·(0, 0, height), which the chassis' roll and pitch turn into the plane."""
     for i in range(free_qpos.shape[0]):
-        a = free_qpos[i]
-        w, qx, qy, qz = qpos[a + 3], qpos[a + 4], qpos[a + 5], qpos[a + 6]
-        norm = math.sqrt(w * w + qx * qx + qy * qy + qz * qz)
-        w, qx, qy, qz = w / norm, qx / norm, qy / norm, qz / norm
-        r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
-        r01 = 2.0 * (qx * qy - w * qz)
-        r02 = 2.0 * (qx * qz + w * qy)
-        r10 = 2.0 * (qx * qy + w * qz)
-        r11 = 1.0 - 2.0 * (qx * qx + qz * qz)
-        r12 = 2.0 * (qy * qz - w * qx)
-        if ackermann:
-            vx, vy = l3[i], 0.0
-        else:
-            beta = pose[i, 3]
-            vx, vy = l3[i] + e[i] * math.cos(beta), e[i] * math.sin(beta)
-        out[i, 0] = qpos[a] + r00 * vx + r01 * vy + r02 * height[i]
-        out[i, 1] = qpos[a + 1] + r10 * vx + r11 * vy + r12 * height[i]
-        if ackermann:
-            heading = pose[i, 2] + pose[i, 3]
-            out[i, 0] += e[i] * math.cos(heading)
-            out[i, 1] += e[i] * math.sin(heading)
+        theta, beta = pose[i, 2], pose[i, 3]
+        out[i, 0], out[i, 1] = alpha_of_free_joint(qpos, free_qpos[i], l3[i], e[i], theta, beta, height[i],
+                                                   ackermann)  # fmt: skip
 
 
 @numba.njit(cache=True)
