@@ -111,6 +111,24 @@ def test_sim2_in_physics_converges_from_perturbed_starts():
     assert all(o["converged"] for o in outcomes), outcomes
 
 
+def test_the_commanded_steering_angle_keeps_the_servo_lag_out_of_the_loop():
+    """The saturation-aware law's default feedback: A and α at the servo's target. With the measured
+    wheel angle the α loop closes through the steering servo's lag and leaves a steady error."""
+    sc = scenario.load("paper_marching_saturated")
+    assert with_law(sc, "saturation_aware").controller().steer_feedback == "commanded"
+    assert sc.controller().steer_feedback == "physical"  # the paper's law keeps the measured angle
+    sc = with_law(sc, "saturation_aware").replace(  # a node of basin_sim2_physics: b* = 7π/32
+        duration=150.0,
+        vehicle={**sc.table["vehicle"], "steer_limit": 7 * np.pi / 32},
+        trajectory={**sc.table["trajectory"], "omega": 0.148},
+    )
+    late = {}
+    for feedback in ("commanded", "physical"):
+        r = physics.simulate(sc.replace(control={**sc.table["control"], "steer_feedback": feedback}))
+        late[feedback] = np.linalg.norm(r.error[r.t > 80.0], axis=-1).max()
+    assert late["commanded"] < 0.1 < late["physical"], late
+
+
 def test_a_car_without_steer_limit_keeps_its_mechanical_range_in_physics():
     sc = scenario.load("paper_marching").replace(duration=20.0)
     r = physics.simulate(sc)
