@@ -57,19 +57,6 @@ def near_slot_scenario(k: float = 1.0, duration: float = 30.0, **vehicle) -> sce
     )
 
 
-def head_on_scenario() -> scenario.Scenario:
-    """Two robots 12 m apart facing each other."""
-    return scenario.from_table(
-        {
-            "name": "head_on",
-            "duration": 5.0,
-            "control": {"mode": "formation", "k": 1.0},
-            "formation": {"graph": "complete", "shape": [[0.0, 0.0], [20.0, 0.0]]},
-            "robots": [{"pose": [0.0, 0.0, 0.0, 0.0]}, {"pose": [12.0, 0.0, math.pi, 0.0]}],
-        }
-    )
-
-
 def run_episode(env, policy, max_steps: int = 100_000):
     time_step = env.reset()
     steps = [time_step]
@@ -290,9 +277,9 @@ def test_matches_the_physics_backend() -> None:
     assert np.abs(alphas - record).max() < 1e-4
 
 
-def test_collision_terminates_with_zero_discount() -> None:
+def test_collision_terminates_with_zero_discount(head_on_pair) -> None:
     for terminate in (True, False):
-        env = envs.load("formation", scenario=head_on_scenario(), terminate_on_collision=terminate, **QUIET)
+        env = envs.load("formation", scenario=head_on_pair, terminate_on_collision=terminate, **QUIET)
         forward = np.tile([env.task.input_bounds[0][0], 0.0], 2)
         steps = run_episode(env, lambda ts, a=forward: a)
         assert env.task.collided
@@ -642,9 +629,9 @@ def test_sensed_robots_are_the_nearest_within_the_radius() -> None:
     assert any(obs[f"car{i}/sensed_mask"].sum() < 4 for i in range(n))  # some pad slots were checked
 
 
-def test_the_collision_gate_never_misses_a_contact() -> None:
+def test_the_collision_gate_never_misses_a_contact(head_on_pair) -> None:
     """Wherever MuJoCo reports two chassis in contact, the bounding-sphere gate is open."""
-    env = envs.load("formation", scenario=head_on_scenario(), terminate_on_collision=False, **QUIET)
+    env = envs.load("formation", scenario=head_on_pair, terminate_on_collision=False, **QUIET)
     forward = np.tile([env.task.input_bounds[0][0], 0.0], 2)
     env.reset()
     touching = 0

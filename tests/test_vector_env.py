@@ -3,29 +3,15 @@ gymnasium 1.x autoreset, per-environment seeds, batched spaces. Needs the option
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
 
 pytest.importorskip("shimmy")
 gymnasium = pytest.importorskip("gymnasium")
 
-from carform_mj import envs, scenario  # noqa: E402
+from carform_mj import envs  # noqa: E402
 
 SHORT = {"time_limit": 1.0}  # 50 control steps: 200 steps cross three resets
-
-
-def head_on() -> scenario.Scenario:
-    return scenario.from_table(
-        {
-            "name": "head_on",
-            "duration": 5.0,
-            "control": {"mode": "formation", "k": 1.0},
-            "formation": {"graph": "complete", "shape": [[0.0, 0.0], [20.0, 0.0]]},
-            "robots": [{"pose": [0.0, 0.0, 0.0, 0.0]}, {"pose": [12.0, 0.0, math.pi, 0.0]}],
-        }
-    )
 
 
 def lockstep(task: str, b: int, seed: int, steps: int, actions, **options) -> dict:
@@ -71,9 +57,9 @@ def test_env_i_equals_a_single_env_bitwise_over_200_steps() -> None:
     assert seen["resets"] >= 9
 
 
-def test_collisions_terminate_alike() -> None:
+def test_collisions_terminate_alike(head_on_pair) -> None:
     """Cars driven head on: the collision (checked after every substep) ends both alike."""
-    sc = head_on()
+    sc = head_on_pair
     noise = {"position_noise": 1.0, "heading_noise": 0.2}
 
     def actions(t: int, obs: dict) -> np.ndarray:
