@@ -372,6 +372,7 @@ def edge_count(formation: Mapping[str, Any], n: int) -> int:
         pairs = len(formation["edges"])
     else:
         name = formation.get("graph", "complete")
+        name = name if isinstance(name, str) else None  # a wrong type is reported by the graph's parser
         pairs = {"complete": n * (n - 1) // 2, "ring": n if n >= 3 else n - 1}.get(name, n - 1)
     return pairs if formation.get("directed") is True else 2 * pairs
 

@@ -757,6 +757,14 @@ def test_from_table_raises_only_value_error(table: dict[str, Any]) -> None:
     _check_from_table(table)
 
 
+def test_a_formation_graph_of_the_wrong_type_is_a_value_error() -> None:
+    """Found by the fuzzer above: the graph-size check ran before the parser and hashed the list."""
+    table = scenario.load("paper_marching_saturated").table
+    formation = {**table["formation"], "graph": []}
+    with pytest.raises(ValueError, match=r"^formation\.graph: expected a string"):
+        scenario.from_table({**table, "formation": formation})
+
+
 @settings(max_examples=30, deadline=None)
 @given(st.one_of(_JUNK, st.dictionaries(_KEYS, _JUNK, max_size=6)))
 def test_from_table_on_pure_junk(table: Any) -> None:
