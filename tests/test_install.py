@@ -145,10 +145,12 @@ def test_the_sdist_carries_the_project_and_its_tests_run(installed):
         assert (source / name).is_file(), name
     bin_dir = _venv(base / "venv-sdist")
     _run(bin_dir / "python", "-m", "pip", "install", "--quiet", f"{source}[test]", cwd=base)
+    # Pure-Python modules: the installed kernels are compiled and run by the runs test above, and
+    # test_kernels here would spend ~40 s compiling them cold once more.
     tests = [
         "tests/test_scenario.py",
         "tests/test_models.py",
-        "tests/test_kernels.py",
+        "tests/test_kinematics.py",
         "tests/test_architecture.py",
     ]
     # The pytest script, not `python -m pytest`: the tests import the installed package, not the
