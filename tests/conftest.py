@@ -25,3 +25,14 @@ def head_on_pair():
             "robots": [{"pose": [0.0, 0.0, 0.0, 0.0]}, {"pose": [12.0, 0.0, math.pi, 0.0]}],
         }
     )
+
+
+@pytest.fixture(scope="session")
+def gl() -> str:
+    """The headless OpenGL backend (:func:`carform_mj.render.ensure_gl`), or skip the test without one."""
+    from carform_mj import render
+
+    try:
+        return render.ensure_gl()
+    except render.RenderError as err:
+        pytest.skip(f"no OpenGL backend for headless rendering: {err}")

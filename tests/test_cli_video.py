@@ -6,18 +6,10 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 
-from carform_mj import cli, render
+from carform_mj import cli
 
 SATURATED = "paper_marching_saturated"
 VIDEO = ["--size", "160x120", "--fps", "10", "--quiet"]
-
-
-@pytest.fixture(scope="module")
-def gl() -> str:
-    try:
-        return render.ensure_gl()
-    except render.RenderError as err:
-        pytest.skip(f"no headless GL here: {err}")
 
 
 @pytest.fixture(scope="module")

@@ -32,14 +32,6 @@ def rollout(sc):
     return runner.simulate(sc, "physics")
 
 
-@pytest.fixture(scope="module")
-def gl():
-    try:
-        return render.ensure_gl()
-    except render.RenderError as err:
-        pytest.skip(f"no OpenGL backend for headless rendering: {err}")
-
-
 def _frames(sc, ro, **kw):
     kw.setdefault("size", SIZE)
     return list(render.frames(sc, ro, **kw))

@@ -14,14 +14,6 @@ from carform_mj import cli, graph, groups, render, runner, scenario
 
 
 @pytest.fixture(scope="module")
-def gl() -> str:
-    try:
-        return render.ensure_gl()
-    except render.RenderError as err:
-        pytest.skip(f"no OpenGL backend for headless rendering: {err}")
-
-
-@pytest.fixture(scope="module")
 def thousand() -> tuple[scenario.Scenario, object]:
     shape = graph.grid(25, 40, 10.0)
     sc = scenario.from_table(groups.marching_group("group_1000", shape, graph.knn(shape, 4), 1.0))
