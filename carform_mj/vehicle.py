@@ -23,6 +23,7 @@ steered wheel, whose rate l3·v/r does not depend on β; the car has a driven re
 
 DEFAULT_WHEEL_RADIUS = 0.35  # [m]
 DEFAULT_WHEEL_TORQUE = 400.0  # [N·m], the models' servo forcerange (models/README.md)
+GRAVITY = 9.81  # [m/s²] MuJoCo's default gravity, which models/arena.xml keeps
 LATERAL_GRIP = 0.35
 """The fraction of the tyres' friction limit μ·g that the saturation-aware law uses as lateral
 acceleration bound on a MuJoCo car without ``max_lateral_accel`` (docs/laws.md: the front wheel

@@ -19,6 +19,7 @@ The step loop uses a :class:`WorldIndex`, built once from the compiled model, an
 from __future__ import annotations
 
 import copy
+import functools
 import math
 import os
 from collections.abc import Sequence
@@ -425,6 +426,14 @@ def effective_max_speed(scenario: Scenario) -> np.ndarray:
     return np.array([v.effective_max_speed for v in vehicles(scenario)])
 
 
+@functools.lru_cache(maxsize=64)
+def traction_limit(vehicle: Vehicle) -> float:
+    """The longitudinal acceleration [m/s²] the robot's driven wheels can give it on level ground,
+    ``Σ τ_max / (M·r)`` (:attr:`WorldIndex.drive_accel`), read off a one-robot world of it."""
+    _, model = assemble([vehicle], np.zeros((1, 4)))
+    return float(WorldIndex.from_model(model, [vehicle]).drive_accel[0])
+
+
 def build_spec(scenario: Scenario) -> mujoco.MjSpec:
     """The assembled world of ``scenario``: the arena with one attached robot per car at its pose,
     the scenario's ``physics.timestep`` and tyre ``physics.friction``."""
@@ -513,6 +522,12 @@ class WorldIndex:
         steer_limit: (N,) b* [rad]: ``steer_limit``, else the robot file's mechanical stop.
         max_wheel_speed: (N,) [rad/s].
         max_steer_rate: (N,) [rad/s], ``inf`` without limit.
+        rolling_mass: (N,) M [kg], the mass that rolling straight moves: the robot's bodies plus
+            each wheel's axle inertia and armature over r² (:func:`rolling_mass`).
+        drive_lead: (N,) ``M·r/Σkv`` [s] over the driven wheels' velocity-servo gains: the
+            feedforward that cancels their rate deficit under acceleration
+            (:func:`carform_mj.kernels.drive_feedforward`).
+        drive_accel: (N,) the driven wheels' traction limit ``Σ τ_max/(M·r)`` [m/s²].
     """
 
     model: str
@@ -538,6 +553,9 @@ class WorldIndex:
     steer_limit: np.ndarray
     max_wheel_speed: np.ndarray
     max_steer_rate: np.ndarray
+    rolling_mass: np.ndarray
+    drive_lead: np.ndarray
+    drive_accel: np.ndarray
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -613,6 +631,11 @@ class WorldIndex:
         def per_robot(get) -> np.ndarray:
             return np.array([get(p) for p in params], dtype=np.float64)
 
+        radius = per_robot(lambda p: p.wheel_radius)
+        mass = rolling_mass(model, free, roll, radius)
+        driven = model.actuator_gainprm[wheel_actuator, 0] != 0
+        kv = np.where(driven, model.actuator_gainprm[wheel_actuator, 0], 0.0).sum(axis=1)
+        torque = np.where(driven, np.abs(model.actuator_forcerange[wheel_actuator]).min(axis=-1), 0.0)
         return cls(
             model=kind,
             free_qpos=model.jnt_qposadr[free],
@@ -623,7 +646,7 @@ class WorldIndex:
             wheel_dof=model.jnt_dofadr[roll],
             wheel_actuator=wheel_actuator,
             wheel_geom=np.array(ids(mujoco.mjtObj.mjOBJ_GEOM, [f"{w}_contact" for w in wheels])),
-            driven=model.actuator_gainprm[wheel_actuator, 0] != 0,
+            driven=driven,
             wheel_xy=per_robot(xy),
             wheel_steer=np.array(_WHEEL_STEER[kind]),
             chassis_body=np.array(ids(mujoco.mjtObj.mjOBJ_BODY, ["chassis"]))[:, 0],
@@ -633,10 +656,13 @@ class WorldIndex:
             l1=per_robot(lambda p: p.l1),
             l3=per_robot(lambda p: p.l3),
             e=per_robot(lambda p: p.e),
-            wheel_radius=per_robot(lambda p: p.wheel_radius),
+            wheel_radius=radius,
             steer_limit=per_robot(lambda p: p.physical_steer_limit),
             max_wheel_speed=per_robot(lambda p: p.max_wheel_speed),
             max_steer_rate=per_robot(lambda p: math.inf if p.max_steer_rate is None else p.max_steer_rate),
+            rolling_mass=mass,
+            drive_lead=mass * radius / kv,
+            drive_accel=torque.sum(axis=1) / (mass * radius),
         )
 
 
@@ -749,6 +775,38 @@ def wheel_rates(index: WorldIndex, beta: ArrayLike, knuckles: ArrayLike) -> np.n
     return (vx * np.cos(delta) + vy * np.sin(delta)) / index.wheel_radius[:, None]
 
 
+def rolling_mass(model: mujoco.MjModel, free_joint: np.ndarray, wheel_joint: np.ndarray,
+                 radius: np.ndarray) -> np.ndarray:  # fmt: skip
+    """The mass [kg] each robot's wheels accelerate when it rolls straight ahead: ``2·KE/v²`` of the
+    motion at speed v with every wheel rolling without slip, ``M + Σ_w (I_w + armature_w)/r²``.
+
+    It is read off MuJoCo's joint-space inertia at ``qpos0`` (``qvelᵀ M(q) qvel`` with the free
+    joint moving forward at 1 m/s and each wheel's hinge at 1/r rad/s), so every body of the robot
+    (chassis, knuckle, wheels) and every armature counts as the model has it.
+
+    Args:
+        model: a compiled world.
+        free_joint: (N,) each robot's free joint.
+        wheel_joint: (N, W) each robot's rolling hinges (axle along the chassis' y: forward rolling
+            is a positive rate).
+        radius: (N,) wheel radius r [m].
+    """
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    inertia_qvel = np.empty(model.nv)
+    out = np.empty(len(free_joint))
+    for i, (joint, wheels) in enumerate(zip(free_joint, wheel_joint, strict=True)):
+        qw, qx, qy, qz = model.qpos0[model.jnt_qposadr[joint] + 3 : model.jnt_qposadr[joint] + 7]
+        heading = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+        qvel = np.zeros(model.nv)
+        dof = model.jnt_dofadr[joint]
+        qvel[dof : dof + 2] = math.cos(heading), math.sin(heading)  # the free joint's world-frame velocity
+        qvel[model.jnt_dofadr[wheels]] = 1.0 / radius[i]
+        mujoco.mj_mulM(model, data, inertia_qvel, qvel)
+        out[i] = qvel @ inertia_qvel
+    return out
+
+
 def apply_inputs(
     model: mujoco.MjModel,
     data: mujoco.MjData,
@@ -757,6 +815,7 @@ def apply_inputs(
     beta_cmd: ArrayLike,
     *,
     dt: float | None = None,
+    previous_v: ArrayLike | None = None,
 ) -> np.ndarray:
     """Write the servo targets in ``data.ctrl`` for the inputs ``v`` and steering targets ``beta_cmd``.
 
@@ -773,7 +832,12 @@ def apply_inputs(
         index: its :class:`WorldIndex`.
         v: (N,) paper input v [1/s].
         beta_cmd: (N,) steering targets [rad].
-        dt: time since the previous call [s]; required if a robot has a ``max_steer_rate``.
+        dt: time since the previous call [s]; required if a robot has a ``max_steer_rate``, or
+            with ``previous_v``.
+        previous_v: (N,) the v applied at the previous call [1/s]: with it, each driven wheel's
+            target leads by the drive feedforward :func:`carform_mj.kernels.drive_feedforward` of
+            :attr:`WorldIndex.drive_lead` (what the saturation-aware law's cars run); ``None``:
+            no lead.
 
     Returns:
         (N, 2) the applied ``(v, β target)`` after the limits.
@@ -789,11 +853,20 @@ def apply_inputs(
 
     if index.rate_limited.any() and (dt is None or not dt > 0):
         raise ValueError(f"dt: give the control period (> 0) when a robot has max_steer_rate, got {dt!r}")
+    if previous_v is None:
+        lead, previous = np.zeros(n), v
+    else:
+        previous = np.asarray(previous_v, dtype=np.float64)
+        if previous.shape != (n,):
+            raise ValueError(f"previous_v: expected shape ({n},) for {n} robots, got {previous.shape}")
+        if dt is None or not dt > 0:
+            raise ValueError(f"dt: give the control period (> 0) with previous_v, got {dt!r}")
+        lead = index.drive_lead
     applied = np.empty((n, 2))
     kernels.servo_targets(
         v, beta_cmd, 0.0 if dt is None else float(dt), data.ctrl, data.qpos, index.steer_actuator,
         index.steer_qpos, index.wheel_actuator, index.wheel_xy, index.wheel_steer, index.driven, index.l1,
         index.l3, index.wheel_radius, index.steer_limit, index.max_steer_rate, index.max_wheel_speed,
-        index.model == "ackermann", applied,
+        index.model == "ackermann", lead, index.drive_accel, np.ascontiguousarray(previous), applied,
     )  # fmt: skip
     return applied

@@ -10,7 +10,18 @@ import pytest
 from numpy.testing import assert_allclose
 from scipy.linalg import expm
 
-from carform_mj import control, feasibility, graph, kernels, kinematics, metrics, scenario, sweep
+from carform_mj import (
+    control,
+    feasibility,
+    graph,
+    kernels,
+    kinematics,
+    metrics,
+    scenario,
+    sweep,
+    vehicle,
+    world,
+)
 from carform_mj.backends import kinematic, physics
 from carform_mj.control import Controller
 from carform_mj.rollout import Rollout
@@ -196,10 +207,17 @@ def test_outcome_names_why_a_run_did_not_converge():
 
 
 def test_feasibility_of_the_basin_grids():
-    """The issue's counts: 108 kinematic nodes and 99 physics nodes of the 144 are trackable."""
+    """108 kinematic nodes of the 144 are trackable (geometry); in physics 99 by geometry and speed,
+    and 90 once the motors' traction limit counts: ω = 0.419 asks 2.63 m/s² of speed change, the
+    tricycle's one 400 N·m front motor gives 400 / (480.4 kg · 0.35 m) = 2.38 m/s²."""
     assert [round(feasibility.alpha_turn_radius(3.0, 0.5, k * math.pi / 32), 1) for k in (1, 2, 3)] == [
         30.6, 15.4, 10.3]  # fmt: skip
-    for name, backend, count in (("basin_sim2", "kinematic", 108), ("basin_sim2_physics", "physics", 99)):
+    assert world.traction_limit(vehicle.Vehicle()) == pytest.approx(400.0 / (480.449 * 0.35), rel=1e-4)
+    omega = sweep.replay(sweep.load_spec("basin_sim2_physics"), 4 * 12 + 10)  # b* = 5π/32, ω = 0.419
+    f = feasibility.feasibility(omega, "physics")
+    assert f.geometry and f.speed and not f.acceleration
+    assert f.reference_tangential == pytest.approx(0.5 * 30.0 * 0.41887902**2, rel=0.01)  # a/2·ω² for a = 2b
+    for name, backend, count in (("basin_sim2", "kinematic", 108), ("basin_sim2_physics", "physics", 90)):
         spec = sweep.load_spec(name)
         feasible = [feasibility.feasibility(sweep.replay(spec, i), backend) for i in range(len(spec))]
         assert sum(f.feasible for f in feasible) == count

@@ -510,6 +510,88 @@ def test_apply_inputs_ackermann_matches_the_numpy_relations():
     assert_allclose(data.ctrl[index.wheel_actuator], rates * v_expected[:, None], rtol=1e-12, atol=1e-12)
 
 
+# --- drive feedforward ----------------------------------------------------------------------------
+
+
+def axle_inertia(model, body, axis):
+    """A body's inertia [kg·m²] about ``axis`` (its frame) from its principal inertia and iquat."""
+    rot = np.empty(9)
+    mujoco.mju_quat2Mat(rot, model.body_iquat[body])
+    along = rot.reshape(3, 3).T @ axis
+    return float(model.body_inertia[body] @ along**2)
+
+
+@pytest.mark.parametrize(
+    ("kind", "drive"), [("tricycle", "front"), ("tricycle", "rear"), ("ackermann", "rear")]
+)
+def test_rolling_mass_drive_lead_and_traction_limit(kind, drive):
+    """M = Σ body masses + Σ_w (I_axle + armature)/r², from the bodies themselves (the index reads
+    it off MuJoCo's inertia matrix); lead = M·r/Σkv and the traction limit Σ τ_max/(M·r)."""
+    p = Vehicle(model=kind, drive=drive)
+    model, _, index = compile_world([p, p], [[0.0, 0.0, 0.4, 0.0], [20.0, 5.0, -2.0, 0.0]])
+    r = p.wheel_radius
+    wheels = model.jnt_bodyid[model.dof_jntid[index.wheel_dof[0]]]
+    spin = sum(axle_inertia(model, b, np.array([0.0, 1.0, 0.0])) for b in wheels)
+    mass = (
+        model.body_subtreemass[index.chassis_body[0]]
+        + (spin + model.dof_armature[index.wheel_dof[0]].sum()) / r**2
+    )
+    assert_allclose(index.rolling_mass, mass, rtol=1e-9)
+    if kind == "tricycle":
+        assert mass == pytest.approx(
+            442.0 + 3 * 1.57 / r**2, rel=2e-3
+        )  # models/README.md: 1.57 kg m² a wheel
+    driven = int(index.driven[0].sum())
+    assert driven == (1 if drive == "front" and kind == "tricycle" else 2)
+    assert_allclose(index.drive_lead, mass * r / (500.0 * driven), rtol=1e-12)
+    assert_allclose(index.drive_accel, 400.0 * driven / (mass * r), rtol=1e-12)
+
+
+def test_apply_inputs_drive_feedforward_is_the_closed_form():
+    """With ``previous_v`` each driven wheel's target leads by lead·clip(its rolling acceleration,
+    ±traction limit); undriven wheels and the steering are as without it."""
+    beta = np.array([0.3, -0.2])
+    params = [Vehicle(), Vehicle(drive="rear")]
+    model, data, index = compile_world(params, [[0.0, 0.0, 0.0, beta[0]], [20.0, 0.0, 0.0, beta[1]]])
+    v, previous, dt = np.array([0.5, -0.4]), np.array([0.49, -0.1]), 0.02
+    world.apply_inputs(model, data, index, v, beta)
+    plain = data.ctrl.copy()
+    world.apply_inputs(model, data, index, v, beta, dt=dt, previous_v=previous)
+    rates = plain[index.wheel_actuator] / v[:, None]  # rolling rate per unit v [rad/s]
+    accel = rates * index.wheel_radius[:, None] * (v - previous)[:, None] / dt
+    bound = index.drive_accel[:, None]
+    lead = np.where(index.driven, index.drive_lead[:, None] * np.clip(accel, -bound, bound), 0.0)
+    assert_allclose(data.ctrl[index.wheel_actuator], plain[index.wheel_actuator] + lead, rtol=1e-12)
+    assert np.all(np.abs(accel[1]) > bound[1]) and np.all(np.abs(accel[0, 0]) < bound[0])  # both branches
+    assert_allclose(data.ctrl[index.steer_actuator], plain[index.steer_actuator])
+    with pytest.raises(ValueError, match="previous_v"):
+        world.apply_inputs(model, data, index, v, beta, dt=dt, previous_v=[0.0])
+    with pytest.raises(ValueError, match="dt"):
+        world.apply_inputs(model, data, index, v, beta, previous_v=previous)
+
+
+def test_drive_feedforward_removes_the_speed_lag_of_a_ramp():
+    """A 1.5 m/s² ramp of the front-wheel speed: the velocity servo alone lags it by M·r·a/kv of
+    wheel rate (0.5 rad/s, 0.18 m/s); with the lead the car keeps up."""
+    p = Vehicle()
+    lags = []
+    for lead in (False, True):
+        model, data, index = compile_world([p], [[0.0, 0.0, 0.0, 0.0]])
+        dt, accel, previous = 0.02, 1.5, np.zeros(1)
+        every = round(dt / model.opt.timestep)
+        for k in range(round(3.0 / dt)):
+            v = np.array([accel * (k + 1) * dt / p.l3])
+            world.apply_inputs(model, data, index, v, [0.0], dt=dt, previous_v=previous if lead else None)
+            previous = v
+            for _ in range(every):
+                mujoco.mj_step(model, data)
+        speed = data.qvel[index.free_dof[0]]  # rolling straight along x
+        lags.append(p.l3 * previous[0] - speed)
+        assert_no_warnings(data)
+    assert lags[0] == pytest.approx(0.336 * accel * p.wheel_radius, rel=0.15)
+    assert abs(lags[1]) < 0.1 * lags[0]
+
+
 # --- Ackermann geometry ---------------------------------------------------------------------------
 
 

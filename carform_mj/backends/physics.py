@@ -28,10 +28,9 @@ from carform_mj.control import Controller
 from carform_mj.network import Channel, is_ideal
 from carform_mj.rollout import Rollout, RolloutError, make_rollout
 from carform_mj.scenario import Scenario
-from carform_mj.vehicle import LATERAL_GRIP
+from carform_mj.vehicle import GRAVITY, LATERAL_GRIP
 
 _MIN_SLIP_SPEED = 0.1  # [m/s] below this, slip ratios and angles are not meaningful
-GRAVITY = 9.81  # [m/s²] MuJoCo's default gravity, which models/arena.xml keeps
 
 
 class PhysicsError(RolloutError):
@@ -94,6 +93,12 @@ class Plant:
         # Each car's measured v, for the saturation-aware law's steering (None: not measured).
         aware = any(c.law == "saturation_aware" for c in controllers)
         self.speed = np.zeros((self.nsim, n)) if aware else None
+        # The drive feedforward (kernels.drive_feedforward) is part of the saturation-aware law's
+        # bounded-acceleration design; the paper law's cars keep the plain velocity servos.
+        uses_lead = np.array([[c.law == "saturation_aware"] for c in controllers])
+        self.lead = np.ascontiguousarray(np.where(uses_lead, stack("drive_lead"), 0.0))
+        self.accel = stack("drive_accel")
+        self.previous = np.empty(n)
 
     def measure(self, active: np.ndarray, qpos: np.ndarray, state: np.ndarray) -> None:
         """:func:`carform_mj.kernels.measure_qpos` into ``self.pose`` and ``self.alpha``."""
@@ -134,8 +139,8 @@ class Plant:
             *self.flags, net, self.ext, noise, measured, dt, ix.free_qpos, ix.steer_qpos, ix.steer_actuator,
             ix.wheel_actuator, ix.wheel_steer, g["wheel_xy"], self.driven, g["l1"], g["l3"], g["e"],
             g["wheel_radius"], g["steer_limit"], g["max_steer_rate"], g["max_wheel_speed"], self.ackermann,
-            self.scratch, self.applied, self.pose, self.alpha, self.vu, self.target, qvel, ix.free_dof,
-            self.speed,
+            self.lead, self.accel, self.scratch, self.applied, self.previous, self.pose, self.alpha, self.vu,
+            self.target, qvel, ix.free_dof, self.speed,
         )  # fmt: skip
 
 

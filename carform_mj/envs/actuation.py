@@ -10,7 +10,8 @@
    tracks ``sat(β_s)`` (:func:`carform_mj.control.sat`; the Ackermann knuckles their Ackermann
    angles; slew-limited by the vehicle's ``max_steer_rate``), every wheel velocity servo gets the
    no-slip wheel rate for v at the measured steering, and v is scaled down for the whole robot if
-   a driven wheel would exceed its speed limit.
+   a driven wheel would exceed its speed limit; with ``drive_lead`` (the saturation-aware law's
+   cars) each driven wheel's target leads by :func:`carform_mj.kernels.drive_feedforward`.
 
 The targets are then held for the period (the composer environment steps the physics
 ``control_dt / timestep`` times).
@@ -39,11 +40,14 @@ class InputLayer:
         v_max, u_max: ``(N,)`` bounds of the inputs [1/s], [rad/s]; actions are clipped to them
             (``inf``: none).
         num_envs: B.
+        drive_lead: the driven wheels lead their servos under acceleration as the saturation-aware
+            law's cars do in the physics backend (:attr:`carform_mj.world.WorldIndex.drive_lead`).
     """
 
     def __init__(self, index: world.WorldIndex, *, ks: float, control_dt: float, v_max: ArrayLike = np.inf,
-                 u_max: ArrayLike = np.inf, num_envs: int = 1) -> None:  # fmt: skip
+                 u_max: ArrayLike = np.inf, num_envs: int = 1, drive_lead: bool = False) -> None:  # fmt: skip
         n = index.num_robots
+        self.lead = np.ascontiguousarray(index.drive_lead if drive_lead else np.zeros(n))
         self.index = index
         self.ks = float(ks)
         self.control_dt = float(control_dt)
@@ -88,4 +92,4 @@ class InputLayer:
                             self.ks, self.control_dt, self.steer_state, ctrl, qpos, ix.steer_actuator,
                             ix.steer_qpos, ix.wheel_actuator, ix.wheel_xy, ix.wheel_steer, ix.driven, ix.l1,
                             ix.l3, ix.wheel_radius, ix.steer_limit, ix.max_steer_rate, ix.max_wheel_speed,
-                            ix.model == "ackermann", self.applied)  # fmt: skip
+                            ix.model == "ackermann", self.lead, ix.drive_accel, self.applied)  # fmt: skip

@@ -49,6 +49,9 @@ _COPIED_FIELDS = (
     "steer_limit",
     "max_wheel_speed",
     "max_steer_rate",
+    "rolling_mass",
+    "drive_lead",
+    "drive_accel",
 )
 _TEMPLATE_ROOT = "root"  # the free joint of robot_spec, stripped from the dm_control entities
 

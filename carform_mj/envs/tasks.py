@@ -411,6 +411,7 @@ class _CarformTask(composer.Task):
                 control_dt=self.control_timestep,
                 v_max=self._v_max,
                 u_max=self._u_max,
+                drive_lead=self._scenario.control.law == "saturation_aware",
             )
             if self._action_mode == "inputs"
             else None

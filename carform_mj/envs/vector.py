@@ -90,6 +90,7 @@ class CarformVectorEnv(gymnasium.vector.VectorEnv):
             v_max=task.input_bounds[0],
             u_max=task.input_bounds[1],
             num_envs=b,
+            drive_lead=task.scenario.control.law == "saturation_aware",
         )
         if not self._inputs:
             self._raw_low, self._raw_high = task.raw_bounds
