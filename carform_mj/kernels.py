@@ -924,6 +924,89 @@ def rk4_channel_segment_parallel(state, step0, nsteps, h, every, per_exchange, m
 
 
 @numba.njit(cache=True)
+def open_loop_rates(x, vu, l3, out):
+    """Rates ``out`` ``(N, 4)`` of eq. (2) with β̇ = u at the state ``x`` ``(N, 4)`` (x, y, θ, β) and
+    inputs ``vu`` ``(N, 2)`` (v [1/s], u [rad/s]): :func:`carform_mj.kinematics.pose_rate`, compiled."""
+    for i in range(x.shape[0]):
+        v = vu[i, 0]
+        speed = l3[i] * math.cos(x[i, 3]) * v
+        out[i, 0] = speed * math.cos(x[i, 2])
+        out[i, 1] = speed * math.sin(x[i, 2])
+        out[i, 2] = math.sin(x[i, 3]) * v
+        out[i, 3] = vu[i, 1]
+
+
+@numba.njit(cache=True)
+def open_loop_entry(b, state, step0, nsteps, h, every, starts, v_tab, beta_tab, l3, u_max, out_state,
+                    out_vu):  # fmt: skip
+    """Advance batch entry ``b`` of the ideal open loop ``nsteps`` RK4 steps in place (eq. 2).
+
+    Row ``r`` of the entry's input table holds from global step ``starts[b, r]`` on (``starts``
+    ``(B, K)`` increasing, padded with a step never reached): v = ``v_tab[b, r]`` [1/s] and the
+    steering target ``beta_tab[b, r]`` [rad] ``(B, K, N)``. Over each step the steering rate is
+    held at ``u = clip((target − β)/h, ±u_max)`` (``u_max`` ``(B, N)``, ``inf``: the target is
+    reached in one step), :func:`carform_mj.kinematics.open_loop_steer_rate`. Recorded like
+    :func:`rk4_entry`: at step s with ``s % every == 0``, the state and that step's inputs.
+    """
+    n = state.shape[1]
+    k1 = np.empty((n, 4))
+    k2 = np.empty((n, 4))
+    k3 = np.empty((n, 4))
+    k4 = np.empty((n, 4))
+    tmp = np.empty((n, 4))
+    vu = np.empty((n, 2))
+    x = state[b]
+    r = 0
+    for s in range(max(nsteps, 1)):
+        g = step0 + s
+        while r + 1 < starts.shape[1] and starts[b, r + 1] <= g:
+            r += 1
+        for i in range(n):
+            vu[i, 0] = v_tab[b, r, i]
+            vu[i, 1] = min(max((beta_tab[b, r, i] - x[i, 3]) / h, -u_max[b, i]), u_max[b, i])
+        if g % every == 0:
+            out_state[b, g // every] = x
+            out_vu[b, g // every] = vu
+        if nsteps == 0:
+            break
+        open_loop_rates(x, vu, l3[b], k1)
+        for i in range(n):
+            for d in range(4):
+                tmp[i, d] = x[i, d] + 0.5 * h * k1[i, d]
+        open_loop_rates(tmp, vu, l3[b], k2)
+        for i in range(n):
+            for d in range(4):
+                tmp[i, d] = x[i, d] + 0.5 * h * k2[i, d]
+        open_loop_rates(tmp, vu, l3[b], k3)
+        for i in range(n):
+            for d in range(4):
+                tmp[i, d] = x[i, d] + h * k3[i, d]
+        open_loop_rates(tmp, vu, l3[b], k4)
+        for i in range(n):
+            for d in range(4):
+                x[i, d] += h / 6.0 * (k1[i, d] + 2.0 * k2[i, d] + 2.0 * k3[i, d] + k4[i, d])
+
+
+@numba.njit(cache=True)
+def open_loop_segment(state, step0, nsteps, h, every, starts, v_tab, beta_tab, l3, u_max, out_state,
+                      out_vu):  # fmt: skip
+    """:func:`open_loop_entry` for every batch entry, one after the other."""
+    for b in range(state.shape[0]):
+        open_loop_entry(b, state, step0, nsteps, h, every, starts, v_tab, beta_tab, l3, u_max, out_state,
+                        out_vu)  # fmt: skip
+
+
+@numba.njit(cache=True, parallel=True)
+def open_loop_segment_parallel(state, step0, nsteps, h, every, starts, v_tab, beta_tab, l3, u_max, out_state,
+                               out_vu):  # fmt: skip
+    """:func:`open_loop_entry` for every batch entry on numba's thread pool (bitwise the serial one)."""
+    for j in numba.prange(state.shape[0]):
+        b = np.int64(j)
+        open_loop_entry(b, state, step0, nsteps, h, every, starts, v_tab, beta_tab, l3, u_max, out_state,
+                        out_vu)  # fmt: skip
+
+
+@numba.njit(cache=True)
 def ackermann_beta(left, right, l1, l3):
     """Scalar :func:`carform_mj.kinematics.ackermann_beta` for the compiled loops below."""
     from_left = math.atan2(l3 * math.sin(left), l3 * math.cos(left) + l1 * math.sin(left))
@@ -1102,6 +1185,33 @@ def physics_control_step(active, qpos, ctrl, state, held, m_tab, md_tab, tk, p, 
                       max_steer_rate[b], max_wheel_speed[b], ackermann, applied)  # fmt: skip
         for i in range(n):
             vu[b, i, 0] = applied[i, 0]
+            target[b, i] = applied[i, 1]
+
+
+@numba.njit(cache=True)
+def open_loop_servo_step(active, qpos, ctrl, v, beta, dt, steer_actuator, steer_qpos, wheel_actuator,
+                         wheel_xy, wheel_steer, driven, l1, l3, r, steer_limit, max_steer_rate,
+                         max_wheel_speed, ackermann, applied, vu, held, target):  # fmt: skip
+    """One open-loop control period of every active simulation ``b``: the inputs ``v`` (B, N) [1/s]
+    and steering targets ``beta`` (B, N) [rad] through :func:`servo_targets` into ``ctrl[b]`` (the
+    same wheel-speed, steering and rate limits as the law's commands).
+
+    Outputs: ``vu`` (B, N, 2) the applied v and u = (new − previous applied target)/``dt``;
+    ``held`` (B, N) the previous applied target (the ideal steering angle at this instant);
+    ``target`` (B, N), on entry the previous applied target, on return the new one.
+    Reference: :func:`carform_mj.world.apply_inputs` of each simulation.
+    """
+    n = v.shape[1]
+    for b in range(qpos.shape[0]):
+        if not active[b]:
+            continue
+        servo_targets(v[b], beta[b], dt, ctrl[b], qpos[b], steer_actuator, steer_qpos, wheel_actuator,
+                      wheel_xy[b], wheel_steer, driven[b], l1[b], l3[b], r[b], steer_limit[b],
+                      max_steer_rate[b], max_wheel_speed[b], ackermann, applied)  # fmt: skip
+        for i in range(n):
+            held[b, i] = target[b, i]
+            vu[b, i, 0] = applied[i, 0]
+            vu[b, i, 1] = (applied[i, 1] - target[b, i]) / dt
             target[b, i] = applied[i, 1]
 
 

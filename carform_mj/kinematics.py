@@ -139,6 +139,20 @@ def pose_rate(pose: ArrayLike, v: ArrayLike, u: ArrayLike, l3: ArrayLike) -> np.
     return np.stack((speed * np.cos(th), speed * np.sin(th), np.sin(be) * v, u), axis=-1)
 
 
+def open_loop_steer_rate(beta: ArrayLike, target: ArrayLike, h: float, u_max: ArrayLike) -> np.ndarray:
+    """The open loop's steering rate over one step of length ``h`` [s]: toward ``target`` at most at
+    ``u_max`` [rad/s], reaching it within the step where it can, ``u = clip((target − β)/h, ±u_max)``.
+
+    The ideal model's steering (the kinematic backend, :func:`carform_mj.kernels.open_loop_entry`):
+    with ``u_max = inf`` β jumps to each new target within one step.
+
+    Returns:
+        ``(...,)`` u [rad/s].
+    """
+    beta, target, u_max = (np.asarray(a, dtype=np.float64) for a in (beta, target, u_max))
+    return np.minimum(np.maximum((target - beta) / h, -u_max), u_max)
+
+
 def wheel_rates(beta: ArrayLike, v: ArrayLike, l1: ArrayLike, l3: ArrayLike, r: ArrayLike) -> np.ndarray:
     """Wheel spin rates from eq. (3) with J2 = r·I and the J1 sign fixed (docs/conventions.md).
 

@@ -11,6 +11,9 @@ Definitions (per robot i, error ``ε_i(t) = |α_i(t) − α_ref,i(t)|`` in m):
   their control points α and between their chassis footprints (``chassis``, from the rollout's
   ``chassis_distance`` extra; 0 while two overlap) over all samples, with when and which robots
   (1-based).
+* an open-loop run (``[control] mode = "open_loop"``) has no desired α (``alpha_ref`` is NaN,
+  :func:`has_reference`): its errors and convergence times are ``None`` and ``outcome.converged``
+  is ``None`` with the reason :data:`NO_REFERENCE`, never a convergence claim;
 * ``physics`` (physics backend only): per-wheel slip statistics, contact normal forces, and the
   fraction of time each actuator sat at its torque limit.
 
@@ -124,6 +127,14 @@ STALL_SPEED = 0.05
 """[m/s] a car whose rear axle moves slower than this on average over the final window stands."""
 REASONS = ("stall", "saturated to the end", "error above tol")
 """Why a robot did not converge, in order of precedence (:func:`outcome`)."""
+NO_REFERENCE = "open loop: no desired α to converge to"
+"""``outcome.reason`` of a rollout without a reference (an open-loop run), whose ``converged`` is
+``None``: convergence does not apply."""
+
+
+def has_reference(rollout: Rollout) -> bool:
+    """Whether ``rollout`` has a desired α; an open-loop run's ``alpha_ref`` is NaN throughout."""
+    return bool(np.isfinite(rollout.alpha_ref).any())
 
 
 def outcome(rollout: Rollout, err: np.ndarray, conv: np.ndarray, *, settle: float = SETTLE) -> dict[str, Any]:
@@ -166,8 +177,9 @@ def compute(rollout: Rollout, *, tol: float, settle: float = SETTLE) -> dict[str
     """All metrics of ``rollout`` as a JSON-ready dict (``None`` for undefined values); ``outcome``
     says whether it converged and, if not, why (:func:`outcome`)."""
     t = rollout.t
-    err = np.linalg.norm(rollout.error, axis=-1)
-    conv = convergence_time(t, err, tol)
+    reference = has_reference(rollout)
+    err = np.linalg.norm(rollout.error, axis=-1)  # all NaN without a reference: reported as None
+    conv = convergence_time(t, err, tol) if reference else np.full(rollout.num_robots, np.nan)
     sat = rollout.saturated
     per_robot = []
     for i in range(rollout.num_robots):
@@ -175,9 +187,9 @@ def compute(rollout: Rollout, *, tol: float, settle: float = SETTLE) -> dict[str
         per_robot.append(
             {
                 "robot": i + 1,
-                "final_error": float(err[-1, i]),
-                "rms_error": float(np.sqrt(np.mean(err[:, i] ** 2))),
-                "max_error": float(err[:, i].max()),
+                "final_error": float(err[-1, i]) if reference else None,
+                "rms_error": float(np.sqrt(np.mean(err[:, i] ** 2))) if reference else None,
+                "max_error": float(err[:, i].max()) if reference else None,
                 "convergence_time": _opt(conv[i]),
                 "saturated_fraction": float(sat[:, i].mean()),
                 "last_saturated_time": float(t[sat_idx[-1]]) if sat_idx.size else None,
@@ -202,15 +214,19 @@ def compute(rollout: Rollout, *, tol: float, settle: float = SETTLE) -> dict[str
             "robots": [int(pair[ti, 0]) + 1, int(pair[ti, 1]) + 1] if ti >= 0 else None,
             "contact_fraction": float((d <= 0).mean()),
         }
+    if reference:
+        verdict = outcome(rollout, err, conv, settle=settle)
+    else:
+        verdict = {"converged": None, "settle": None, "reason": NO_REFERENCE, "robots": {}}
     out = {
         "tol": tol,
-        "final_error_max": float(err[-1].max()),
-        "rms_error_max": max(r["rms_error"] for r in per_robot),
+        "final_error_max": float(err[-1].max()) if reference else None,
+        "rms_error_max": max(r["rms_error"] for r in per_robot) if reference else None,
         "convergence_time": None if np.isnan(conv).any() else float(conv.max()),
         "saturated_fraction": float(sat.mean()),
         "last_saturated_time": float(t[any_sat[-1]]) if any_sat.size else None,
         "min_distance": distances,
-        "outcome": outcome(rollout, err, conv, settle=settle),
+        "outcome": verdict,
         "robots": per_robot,
     }
     if "wheel_slip" in rollout.extras:

@@ -9,11 +9,13 @@ Arrays (T = recorded instants, N = robots), SI units:
                              *physical* steering angle (``sat`` of the anti-windup state)
 ``alpha``        (T, N, 2)   control point α, eq. (6) [m]
 ``control``      (T, N, 2)   applied inputs (v [1/s], u [rad/s]) after actuator limits
-``ref``          (T, 2)      m(t) [m]; NaN in formation mode
+``ref``          (T, 2)      m(t) [m]; NaN in formation and open-loop mode
 ``alpha_ref``    (T, N, 2)   each robot's desired α [m]: m(t) + d_i in marching mode; in formation
-                             mode the shape anchored at the current α-centroid
+                             mode the shape anchored at the current α-centroid; NaN in open-loop
+                             mode (no desired α: the metrics then report no error)
 ``steer_state``  (T, N)      anti-windup steering state β_i of eq. (19) [rad] (equals pose β when
-                             no saturation is active)
+                             no saturation is active); in open-loop mode the steering angle of the
+                             ideal model, the target followed at ``max_steer_rate``
 ``steer_limit``  (N,)        b* [rad]; +inf for an unlimited robot
 ===============  ==========  ================================================================
 
@@ -176,9 +178,11 @@ def reference(scenario: Scenario, t: np.ndarray, alpha: np.ndarray) -> tuple[np.
 
     Marching: ``m(t) + d_i`` with ``d_i`` the desired offset of robot i from the leader.
     Formation: the shape anchored at the current α-centroid, so the error is the formation error
-    up to translation (what the formation law controls).
+    up to translation (what the formation law controls). Open loop: both NaN (no reference).
     """
     graph = scenario.graph
+    if scenario.control.open_loop or graph is None:
+        return np.full((len(t), 2), np.nan), np.full(alpha.shape, np.nan)
     if scenario.trajectory is not None:
         m = scenario.trajectory.position(t)
         d = graph.relative_to(scenario.control.leader)

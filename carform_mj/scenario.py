@@ -12,7 +12,7 @@ import importlib.util
 import math
 import os
 import tomllib
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -55,9 +55,42 @@ TOP_KEYS = ("name", "description", "duration", "seed", "vehicle", "control", "tr
             "robots", "sim", "physics", "metrics", "avoidance", "network")  # fmt: skip
 
 
+OPEN_LOOP = "open_loop"
+"""``[control] mode`` of driving without a law: every robot follows a table of inputs
+(:class:`InputRow`), in every backend (docs/scenarios.md, "Open-loop driving")."""
+CONTROL_MODES = (*MODES, OPEN_LOOP)
+"""The accepted ``[control] mode`` values: the laws' modes and ``"open_loop"``."""
+INPUT_KEYS = ("t", "speed", "steer", "robot")
+LAW_KEYS = ("k", "ks", "leader", "feedforward", "steer_feedback", "law", "stall_speed")
+"""``[control]`` keys of the laws, refused in open-loop mode."""
+
+
+@dataclass(frozen=True)
+class InputRow:
+    """One ``[[control.inputs]]`` row of an open-loop scenario: from ``t`` on, the front-wheel speed
+    and the steering-angle target of one robot, or of every robot.
+
+    Attributes:
+        t: when the row takes effect [s], >= 0.
+        speed: front-wheel speed ``l3·v`` [m/s] (negative: reversing).
+        steer: steering-angle target β [rad].
+        robot: the 0-based robot it applies to; ``None`` for every robot.
+    """
+
+    t: float
+    speed: float
+    steer: float
+    robot: int | None = None
+
+
 @dataclass(frozen=True)
 class ControlConfig:
-    """``[control]``: which law and its gains (eq. 13/15, 19)."""
+    """``[control]``: which law and its gains (eq. 13/15, 19), or the open-loop input table.
+
+    With ``mode = "open_loop"`` no law runs: ``inputs`` holds the rows of the table
+    (:meth:`schedule` resolves them per robot) and the law's fields keep their defaults, unused
+    (``k`` is 0).
+    """
 
     mode: str
     k: float
@@ -67,13 +100,60 @@ class ControlConfig:
     steer_feedback: str = "physical"
     law: str = "paper"
     stall_speed: float = 0.2
+    inputs: tuple[InputRow, ...] = ()
 
-    KEYS = ("mode", "k", "ks", "leader", "feedforward", "steer_feedback", "law", "stall_speed")
+    KEYS = ("mode", "k", "ks", "leader", "feedforward", "steer_feedback", "law", "stall_speed", "inputs")
+
+    @property
+    def open_loop(self) -> bool:
+        """Whether the robots follow :attr:`inputs` instead of a law."""
+        return self.mode == OPEN_LOOP
+
+    def schedule(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The open-loop inputs of ``n`` robots, piecewise constant on the union of the rows' times.
+
+        At time t, robot i follows the latest row (largest ``row.t <= t``) among the rows for every
+        robot and its own rows; at equal times its own row wins.
+
+        Returns:
+            ``t`` ``(K,)`` increasing from 0 [s], ``speed`` ``(K, N)`` front-wheel speeds [m/s] and
+            ``steer`` ``(K, N)`` steering targets [rad]: robot i's inputs from ``t[k]`` until
+            ``t[k + 1]`` (the last until the end).
+        """
+        times = sorted({row.t for row in self.inputs})
+        slot = {t: k for k, t in enumerate(times)}
+        speed = np.full((len(times), n), np.nan)
+        steer = np.full((len(times), n), np.nan)
+        # In time order, each row from its slot on; a robot's own row after the shared one of its t.
+        for row in sorted(self.inputs, key=lambda r: (r.t, r.robot is not None)):
+            cols = slice(None) if row.robot is None else row.robot
+            speed[slot[row.t] :, cols] = row.speed
+            steer[slot[row.t] :, cols] = row.steer
+        return np.array(times, dtype=np.float64), speed, steer
 
     @classmethod
-    def from_config(cls, table: Mapping[str, Any], n: int, where: str = "control") -> ControlConfig:
+    def from_config(
+        cls,
+        table: Mapping[str, Any],
+        n: int,
+        where: str = "control",
+        *,
+        vehicles: Sequence[Vehicle] | None = None,
+    ) -> ControlConfig:
+        """Parse ``[control]`` for ``n`` robots; ``vehicles`` (one per robot) bound the open-loop
+        inputs by their ``max_speed`` and ``steer_limit``."""
         cfg.check_keys(table, cls.KEYS, where)
-        mode = cfg.get_str(table, "mode", where, required=True, choices=MODES)
+        mode = cfg.get_str(table, "mode", where, required=True, choices=CONTROL_MODES)
+        if mode == OPEN_LOOP:
+            for key in LAW_KEYS:
+                if key in table:
+                    raise cfg.key_error(where, key, "not used in open_loop mode (no law runs: the robots "
+                                        "follow control.inputs); remove it")  # fmt: skip
+            return cls(mode=mode, k=0.0, inputs=input_rows(table, n, where, vehicles))
+        if "inputs" in table:
+            raise cfg.key_error(
+                where, "inputs", 'only used in open_loop mode; remove it or set mode = "open_loop"'
+            )
         leader = cfg.get_int(table, "leader", where, n, minimum=1, maximum=n)
         if mode == "formation" and "leader" in table:
             raise cfg.key_error(where, "leader", "only used in marching mode; remove it")
@@ -94,6 +174,92 @@ class ControlConfig:
             law=law,
             stall_speed=cfg.get_float(table, "stall_speed", where, 0.2, nonnegative=True, maximum=1.0),
         )
+
+
+def input_rows(
+    table: Mapping[str, Any], n: int, where: str = "control", vehicles: Sequence[Vehicle] | None = None
+) -> tuple[InputRow, ...]:
+    """Validate ``[[control.inputs]]`` (``table["inputs"]``) into :class:`InputRow`\\ s.
+
+    Each row is ``{t, speed, steer}`` with an optional 1-based ``robot``. The rows for every robot,
+    and each robot's own rows, are listed in increasing ``t``; every robot has a row at t = 0 (its
+    own or one for all: nothing is assumed before it). ``|steer| < π/2``; with ``vehicles``, a
+    robot's ``|speed|`` stays within its ``max_speed`` and ``|steer|`` within its ``steer_limit``
+    where those are set (the physics backend's own limits clip, as in closed loop).
+
+    Raises:
+        ValueError: naming the row's key (``control.inputs[2].t: ...``) and the fix.
+    """
+    entries = table.get("inputs")
+    if not isinstance(entries, list) or not entries:
+        raise cfg.key_error(where, "inputs", "missing; open_loop mode needs [[control.inputs]] rows "
+                            "{ t = 0.0, speed = m/s, steer = rad } (optionally robot = i)")  # fmt: skip
+    rows: list[InputRow] = []
+    last: dict[int | None, float] = {}
+    for k, entry in enumerate(entries):
+        at = f"{where}.inputs[{k + 1}]"
+        if not isinstance(entry, Mapping):
+            raise ValueError(f"{at}: expected a table {{ t = s, speed = m/s, steer = rad }}")
+        cfg.check_keys(entry, INPUT_KEYS, at)
+        t = cfg.get_float(entry, "t", at, required=True, nonnegative=True, unit="s")
+        speed = cfg.get_float(entry, "speed", at, required=True, unit="m/s (front-wheel speed)")
+        steer = cfg.get_float(entry, "steer", at, required=True, unit="rad")
+        robot = cfg.get_int(entry, "robot", at, None, minimum=1, maximum=n)
+        key = None if robot is None else robot - 1
+        if key in last and t <= last[key]:
+            whose = "the rows for every robot" if key is None else f"robot {robot}'s rows"
+            raise cfg.key_error(at, "t", f"{t:g} s does not come after {last[key]:g} s: list {whose} in "
+                                "increasing t (one row per time)")  # fmt: skip
+        last[key] = t
+        if not abs(steer) < math.pi / 2:
+            raise cfg.key_error(
+                at, "steer", f"must be within ±π/2 (a wheel turned 90° cannot roll), got {steer:g}"
+            )
+        for i in range(n) if key is None else (key,):
+            v = None if vehicles is None else vehicles[i]
+            if v is not None and v.max_speed is not None and abs(speed) > v.max_speed:
+                raise cfg.key_error(at, "speed", f"|{speed:g}| m/s exceeds robot {i + 1}'s max_speed = "
+                                    f"{v.max_speed:g} m/s; lower it or raise max_speed")  # fmt: skip
+            if v is not None and v.steer_limit is not None and abs(steer) > v.steer_limit:
+                raise cfg.key_error(at, "steer", f"|{steer:g}| rad exceeds robot {i + 1}'s steer_limit = "
+                                    f"{v.steer_limit:g} rad; lower it or raise steer_limit")  # fmt: skip
+        rows.append(InputRow(t=t, speed=speed, steer=steer, robot=key))
+    # Each key's rows increase in t, so its first row is its earliest.
+    first = {r.robot: r.t for r in reversed(rows)}
+    missing = [] if first.get(None) == 0.0 else [i + 1 for i in range(n) if first.get(i) != 0.0]
+    if missing:
+        who = f"robot {missing[0]}" if len(missing) == 1 else f"robots {', '.join(map(str, missing))}"
+        has = "has" if len(missing) == 1 else "have"
+        raise cfg.key_error(where, "inputs", f"{who} {has} no row at t = 0 (nothing is assumed before a "
+                            "robot's first row); start with a row { t = 0.0, speed = ..., steer = ... } "
+                            "for every robot, or one per robot")  # fmt: skip
+    return tuple(rows)
+
+
+def open_loop_tables(scenarios: Sequence[Scenario], step: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The open-loop input tables of B scenarios on a grid of ``step`` [s] (RK4 steps, control periods).
+
+    A row takes effect at the first step at or after its ``t`` (to 1e-9 of a step, so that a ``t``
+    on the grid is not moved by rounding). Entries with fewer rows are padded with rows that start
+    at a step never reached.
+
+    Returns:
+        ``starts`` ``(B, K)`` int64 first step of each row, ``v`` ``(B, K, N)`` inputs v = speed / l3
+        [1/s], ``beta`` ``(B, K, N)`` steering targets [rad].
+    """
+    tables = [sc.control.schedule(sc.num_robots) for sc in scenarios]
+    rows = max(len(t) for t, _, _ in tables)
+    nb, n = len(scenarios), scenarios[0].num_robots
+    starts = np.full((nb, rows), np.iinfo(np.int64).max // 2, dtype=np.int64)
+    v = np.zeros((nb, rows, n))
+    beta = np.zeros((nb, rows, n))
+    for b, ((t, speed, steer), sc) in enumerate(zip(tables, scenarios, strict=True)):
+        k = len(t)
+        starts[b, :k] = np.ceil(t / step - 1e-9).astype(np.int64)
+        v[b, :k] = speed / sc.vehicle_array("l3")
+        beta[b, :k] = steer
+        v[b, k:], beta[b, k:] = v[b, k - 1], beta[b, k - 1]
+    return starts, v, beta
 
 
 @dataclass(frozen=True)
@@ -196,7 +362,11 @@ def avoidance_from_config(table: Mapping[str, Any], where: str = "avoidance") ->
 
 @dataclass(frozen=True, eq=False)
 class Scenario:
-    """A validated scenario. ``poses`` is ``(N, 4)`` initial (x, y, θ, β) [m, m, rad, rad]."""
+    """A validated scenario. ``poses`` is ``(N, 4)`` initial (x, y, θ, β) [m, m, rad, rad].
+
+    ``graph`` is ``None`` only in open-loop mode without a ``[formation]`` table (no law reads it;
+    with one, it is validated and drawn, nothing else).
+    """
 
     name: str
     description: str
@@ -206,7 +376,7 @@ class Scenario:
     poses: np.ndarray
     control: ControlConfig
     trajectory: traj.Trajectory | None
-    graph: FormationGraph
+    graph: FormationGraph | None
     sim: SimConfig
     physics: PhysicsConfig
     metrics: MetricsConfig
@@ -225,7 +395,13 @@ class Scenario:
         return np.array([none if x is None else x for x in vals], dtype=np.float64)
 
     def controller(self) -> Controller:
-        """The decentralized law of this scenario (limits included)."""
+        """The decentralized law of this scenario (limits included).
+
+        Raises:
+            ValueError: in open-loop mode, which runs no law.
+        """
+        if self.control.open_loop or self.graph is None:
+            raise ValueError(f"control.mode: {self.name!r} is open_loop and runs no law (no controller)")
         l3 = self.vehicle_array("l3")
         return Controller(
             graph=self.graph,
@@ -296,11 +472,19 @@ def from_table(table: Mapping[str, Any], *, source: Path | None = None) -> Scena
 
     if "control" not in table:
         raise ValueError("control: missing; add a [control] table with mode and k")
-    control = ControlConfig.from_config(table["control"], n)
-    if "formation" not in table:
+    control = ControlConfig.from_config(table["control"], n, vehicles=vehicles)
+    if control.open_loop:
+        # No law: the tables the laws read are refused, except [formation], which is drawn.
+        for key in ("trajectory", "avoidance", "network"):
+            if key in table:
+                raise ValueError(f"{key}: not used in open_loop mode (no law runs: the robots follow "
+                                 "control.inputs); remove it")  # fmt: skip
+    elif "formation" not in table:
         raise ValueError("formation: missing; add a [formation] table with graph and offsets (or shape)")
-    _check_graph_size(table["formation"], n)
-    graph = FormationGraph.from_config(table["formation"], n)
+    graph = None
+    if "formation" in table:
+        _check_graph_size(table["formation"], n)
+        graph = FormationGraph.from_config(table["formation"], n)
 
     trajectory = None
     if control.mode == "marching":
@@ -311,7 +495,7 @@ def from_table(table: Mapping[str, Any], *, source: Path | None = None) -> Scena
             graph.check_marching(control.leader)
         except ValueError as err:
             raise ValueError(f"formation: {err} (control.leader)") from None
-    else:
+    elif graph is not None:  # formation mode, or a drawn graph in open loop (well-defined all the same)
         if "trajectory" in table:
             raise ValueError(
                 "trajectory: only used in marching mode; remove it or set control.mode = 'marching'"
@@ -337,7 +521,7 @@ def from_table(table: Mapping[str, Any], *, source: Path | None = None) -> Scena
     physics = PhysicsConfig.from_config(table.get("physics", {}))
     metrics = MetricsConfig.from_config(table.get("metrics", {}))
     avoidance = None if "avoidance" not in table else avoidance_from_config(table["avoidance"])
-    network = NetworkConfig.from_config(table.get("network", {}), graph)
+    network = NetworkConfig() if graph is None else NetworkConfig.from_config(table.get("network", {}), graph)
     if not network.ideal:
         for key, step in (("sim.dt", sim.dt), ("physics.control_dt", physics.control_dt)):
             if not is_multiple(network.period, step):
@@ -450,7 +634,8 @@ def estimate(scenario: Scenario, backend: str = "kinematic") -> Estimate:
     if backend == "physics":
         sim = scenario.duration / scenario.physics.timestep * n * _PHYSICS_SECONDS
     else:
-        sim = scenario.duration / scenario.sim.dt * (n + scenario.graph.num_edges) * _KINEMATIC_SECONDS
+        edges = 0 if scenario.control.open_loop or scenario.graph is None else scenario.graph.num_edges
+        sim = scenario.duration / scenario.sim.dt * (n + edges) * _KINEMATIC_SECONDS
     seconds = sim + 2 * samples * n * (n - 1) / 2 * _PAIR_SECONDS
     memory = samples * n * _SAMPLE_BYTES.get(backend, 640)
     what = f"{scenario.duration:g} s of {n} robots ({samples:,} samples, {backend})"
@@ -481,6 +666,8 @@ def rk4_bound(scenario: Scenario) -> str | None:
         A message naming the bound and how to meet it, or ``None`` when the step is stable.
     """
     graph, c, dt = scenario.graph, scenario.control, scenario.sim.dt
+    if c.open_loop or graph is None:  # no law, no α modes: RK4 of eq. (2) at held inputs
+        return None
     marching = c.mode == "marching"
     degree = np.diff(graph.indptr).astype(np.float64)
     if marching:
@@ -537,6 +724,8 @@ def input_warnings(scenario: Scenario, backend: str | None = None) -> list[str]:
         backend: ``"physics"`` adds the MuJoCo cars' own limits; ``None`` or ``"kinematic"``: the
             scenario's keys only.
     """
+    if scenario.control.open_loop:
+        return open_loop_warnings(scenario, backend)
     out = []
     robots = scenario.table.get("robots", [])
     for i, v in enumerate(scenario.vehicles):
@@ -598,6 +787,31 @@ def input_warnings(scenario: Scenario, backend: str | None = None) -> list[str]:
                 f"{i + 1} can (about {radius:.3g} m at steer_limit = {limit:g} rad)"
             )
             break
+    return out
+
+
+def open_loop_warnings(scenario: Scenario, backend: str | None = None) -> list[str]:
+    """:func:`input_warnings` of an open-loop scenario: in physics, input rows beyond the MuJoCo
+    cars' own limits, which the servos clip (a speed above the wheel-speed limit, a steering
+    target beyond the mechanical stop of a robot without ``steer_limit``); none otherwise (the
+    scenario's own limits are checked on loading)."""
+    if backend != "physics":
+        return []
+    out = []
+    for k, row in enumerate(scenario.control.inputs):
+        at = f"control.inputs[{k + 1}]"
+        robots = range(scenario.num_robots) if row.robot is None else (row.robot,)
+        for i in robots:
+            v = scenario.vehicles[i]
+            if abs(row.speed) > v.effective_max_speed * (1 + 1e-12):
+                out.append(f"{at}.speed: {row.speed:g} m/s is beyond robot {i + 1}'s wheel-speed limit "
+                           f"in physics ({v.effective_max_speed:.3g} m/s); its servos drive it at that "
+                           "limit")  # fmt: skip
+                break
+            if abs(row.steer) > v.physical_steer_limit:
+                out.append(f"{at}.steer: {row.steer:g} rad is beyond robot {i + 1}'s steering stop in "
+                           f"physics ({v.physical_steer_limit:.3g} rad); its servo stops there")  # fmt: skip
+                break
     return out
 
 

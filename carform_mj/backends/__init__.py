@@ -38,12 +38,14 @@ def batch_key(scenario: Scenario, backend: str) -> tuple[Any, ...]:
     """Scenarios with equal keys can share one ``simulate_batch`` call of ``backend``.
 
     Both backends batch one graph topology, mode, leader, feedforward and steering feedback on one
-    time grid, with a network channel for every entry or for none (on one exchange period).
+    time grid, with a network channel for every entry or for none (on one exchange period);
+    open-loop scenarios (no law, no graph) batch with each other, whatever their input tables.
     Physics also needs one robot count and vehicle model (one world layout) and one
     ``physics.timestep`` / ``control_dt``; the kinematic backend one ``sim.dt``.
     """
     c = scenario.control
-    edges = tuple(map(tuple, scenario.graph.edges.tolist()))
+    graph = None if scenario.control.open_loop else scenario.graph  # open loop: no law reads a graph
+    edges = () if graph is None else tuple(map(tuple, graph.edges.tolist()))
     network = ("ideal",) if scenario.network.ideal else ("channel", scenario.network.period)
     law = (scenario.num_robots, edges, c.mode, c.leader, c.feedforward, c.steer_feedback, scenario.duration)
     if backend == "kinematic":

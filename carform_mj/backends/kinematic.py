@@ -18,6 +18,11 @@ Decentralization is kept inside the kernel: robot i's inputs are computed from i
 Batches: the state has shape ``(B, N, 4)``; every per-robot parameter is ``(B, N)``, so B
 simulations of one graph (e.g. a gain sweep) run in one call and bit-for-bit equal B single runs.
 
+Open loop (``[control] mode = "open_loop"``): no law runs; :func:`integrate_open_loop` integrates
+eq. (2) with each robot's input table (:meth:`carform_mj.scenario.ControlConfig.schedule`) in the
+compiled :func:`~carform_mj.kernels.open_loop_segment`: v = speed / l3 from each row's first step on,
+and β driven toward the row's steering target at ``max_steer_rate`` (in one step without one).
+
 Divergence is detected the way the physics backend detects it: after every segment the recorded
 states and inputs are checked for non-finite values. An entry that diverged keeps its record up to
 the last finite sample (:attr:`KinematicResult.valid`), and the run stops once every entry has;
@@ -38,7 +43,7 @@ from carform_mj.backends import batch_key
 from carform_mj.control import Controller, sat
 from carform_mj.network import Channel, NetworkConfig, is_ideal
 from carform_mj.rollout import Rollout, RolloutError, make_rollout
-from carform_mj.scenario import Scenario
+from carform_mj.scenario import Scenario, open_loop_tables
 from carform_mj.trajectory import Trajectory
 
 NAME = "kinematic"
@@ -214,6 +219,53 @@ def integrate(
     return KinematicResult(t=t, state=out_state, control=out_vu, valid=valid, robot=robot)
 
 
+def integrate_open_loop(
+    scenarios: Sequence[Scenario],
+    *,
+    progress: Callable[[float], None] | None = None,
+    parallel: bool = True,
+) -> KinematicResult:
+    """Integrate the ideal open loop of B open-loop scenarios (one robot count and time grid) with
+    fixed-step RK4 at ``sim.dt``: eq. (2) under each one's input table
+    (:func:`carform_mj.scenario.open_loop_tables`).
+
+    The steering angle follows each target at the robot's ``max_steer_rate`` (u held over each
+    step, :func:`carform_mj.kinematics.open_loop_steer_rate`), and within one step without one.
+
+    Returns:
+        A :class:`KinematicResult` (state's last column: β; ``control``: the applied (v, u)).
+    """
+    ref = scenarios[0]
+    dt, record_dt = ref.sim.dt, ref.sim.record_dt
+    every = round(record_dt / dt)
+    n_rec = round(ref.duration / record_dt)
+    total = n_rec * every
+    state = np.ascontiguousarray(np.stack([sc.poses for sc in scenarios]), dtype=np.float64)
+    nb, n = state.shape[:2]
+    starts, v_tab, beta_tab = open_loop_tables(scenarios, dt)
+    l3 = np.ascontiguousarray(np.stack([sc.vehicle_array("l3") for sc in scenarios]))
+    u_max = np.ascontiguousarray(np.stack([sc.vehicle_array("max_steer_rate") for sc in scenarios]))
+    out_state = np.empty((nb, n_rec + 1, n, 4))
+    out_vu = np.empty((nb, n_rec + 1, n, 2))
+    segment = kernels.open_loop_segment_parallel if parallel and nb > 1 else kernels.open_loop_segment
+    valid = np.full(nb, n_rec + 1, dtype=np.int64)
+    robot = np.full(nb, -1, dtype=np.int64)
+    step = 0
+    while True:
+        nsteps = min(SEGMENT_STEPS, total - step)
+        segment(state, step, nsteps, dt, every, starts, v_tab, beta_tab, l3, u_max, out_state, out_vu)
+        lo = -(-step // every)
+        hi = -(-(step + nsteps) // every) if nsteps else lo + 1
+        _check_finite(out_state, out_vu, state, lo, hi, valid, robot)
+        step += nsteps
+        if progress is not None:
+            progress(step * dt)
+        if nsteps == 0:
+            break
+    t = np.arange(n_rec + 1) * record_dt
+    return KinematicResult(t=t, state=out_state, control=out_vu, valid=valid, robot=robot)
+
+
 def _check_finite(
     out_state: np.ndarray,
     out_vu: np.ndarray,
@@ -296,12 +348,15 @@ def _simulate(
     scenarios: list[Scenario], *, progress: Callable[[float], None] | None, parallel: bool
 ) -> list[Rollout | DivergenceError]:
     ref = scenarios[0]
-    trajectories = None if ref.trajectory is None else [sc.trajectory for sc in scenarios]
-    controllers = [sc.controller() for sc in scenarios]
-    result = integrate(controllers, trajectories, np.stack([sc.poses for sc in scenarios]), ref.duration,
-                       dt=ref.sim.dt, record_dt=ref.sim.record_dt, progress=progress, parallel=parallel,
-                       network=[sc.network for sc in scenarios],
-                       seed=[sc.seed for sc in scenarios])  # fmt: skip
+    if ref.control.open_loop:
+        result = integrate_open_loop(scenarios, progress=progress, parallel=parallel)
+    else:
+        trajectories = None if ref.trajectory is None else [sc.trajectory for sc in scenarios]
+        controllers = [sc.controller() for sc in scenarios]
+        result = integrate(controllers, trajectories, np.stack([sc.poses for sc in scenarios]), ref.duration,
+                           dt=ref.sim.dt, record_dt=ref.sim.record_dt, progress=progress, parallel=parallel,
+                           network=[sc.network for sc in scenarios],
+                           seed=[sc.seed for sc in scenarios])  # fmt: skip
     out: list[Rollout | DivergenceError] = []
     for b, sc in enumerate(scenarios):
         keep = max(1, int(result.valid[b]))  # the first sample is the initial state: always kept

@@ -8,6 +8,11 @@ value, the wheel velocity servos the wheel rates for the commanded v (front driv
 ``φ̇ = l3·v/r``; rear drive: the electronic differential), and the command is held until the next
 period. See ``docs/physics.md``.
 
+Open loop (``[control] mode = "open_loop"``): no law runs; every control period each car's row
+of its input table (:func:`carform_mj.scenario.open_loop_tables`) goes to the same servos, through
+the same limits (:class:`OpenLoopDrive`, :func:`carform_mj.kernels.open_loop_servo_step`), and is
+held until the next period.
+
 Any MuJoCo warning (BADQACC, which also silently resets the state, BADQPOS, ...) stops the run
 with a :class:`PhysicsError` naming the robot and joint, carrying what was recorded so far.
 """
@@ -27,7 +32,7 @@ from carform_mj.config import is_multiple
 from carform_mj.control import Controller
 from carform_mj.network import Channel, is_ideal
 from carform_mj.rollout import Rollout, RolloutError, make_rollout
-from carform_mj.scenario import Scenario
+from carform_mj.scenario import Scenario, open_loop_tables
 from carform_mj.vehicle import LATERAL_GRIP
 
 _MIN_SLIP_SPEED = 0.1  # [m/s] below this, slip ratios and angles are not meaningful
@@ -47,16 +52,16 @@ class Plant:
 
     Addresses (qpos, actuators, geoms) come from the first :class:`~carform_mj.world.WorldIndex` and
     must be those of every simulation; per-robot parameters are stacked ``(B, N)``, so the
-    simulations may differ in geometry, limits, gains and trajectory.
+    simulations may differ in geometry, limits, gains and trajectory. ``controllers`` is ``None``
+    in open loop (no law; :class:`OpenLoopDrive` sets the servos, and :meth:`step` is not used).
     """
 
     def __init__(self, models: Sequence[mujoco.MjModel], indices: Sequence[world.WorldIndex],
-                 controllers: Sequence[Controller]) -> None:  # fmt: skip
+                 controllers: Sequence[Controller] | None) -> None:  # fmt: skip
         ix = indices[0]
         self.index = ix
         self.indices = list(indices)
         self.nsim, n = len(indices), ix.num_robots
-        ref = controllers[0]
 
         def stack(name: str) -> np.ndarray:
             return np.ascontiguousarray(np.stack([getattr(i, name) for i in indices]))
@@ -65,13 +70,15 @@ class Plant:
                  "wheel_xy")  # fmt: skip
         self.geometry = {name: stack(name) for name in names}
         self.driven = stack("driven")
-        self.p = kernels.param_table(list(controllers))
-        self.ext = None if all(c.plain for c in controllers) else self.p  # None: the plain law
-        self.off = np.ascontiguousarray(np.stack([c.graph.offsets for c in controllers]))
-        self.indptr = np.ascontiguousarray(ref.graph.indptr, dtype=np.int64)
-        self.nbr = np.ascontiguousarray(ref.graph.edges[:, 0], dtype=np.int64)
-        self.flags = (ref.mode == "marching", ref.leader, kernels.FEEDBACK[ref.steer_feedback],
-                      ref.feedforward == "paper")  # fmt: skip
+        if controllers is not None:
+            ref = controllers[0]
+            self.p = kernels.param_table(list(controllers))
+            self.ext = None if all(c.plain for c in controllers) else self.p  # None: the plain law
+            self.off = np.ascontiguousarray(np.stack([c.graph.offsets for c in controllers]))
+            self.indptr = np.ascontiguousarray(ref.graph.indptr, dtype=np.int64)
+            self.nbr = np.ascontiguousarray(ref.graph.edges[:, 0], dtype=np.int64)
+            self.flags = (ref.mode == "marching", ref.leader, kernels.FEEDBACK[ref.steer_feedback],
+                          ref.feedforward == "paper")  # fmt: skip
         self.ackermann = ix.model == "ackermann"
         # Reach of each chassis collision geom from its car's origin, for the contact gate.
         g = ix.chassis_geom
@@ -92,7 +99,7 @@ class Plant:
         self.target = np.zeros((self.nsim, n))
         self.channel: Channel | None = None  # set by the loop for a non-ideal [network]
         # Each car's measured v, for the saturation-aware law's steering (None: not measured).
-        aware = any(c.law == "saturation_aware" for c in controllers)
+        aware = controllers is not None and any(c.law == "saturation_aware" for c in controllers)
         self.speed = np.zeros((self.nsim, n)) if aware else None
 
     def measure(self, active: np.ndarray, qpos: np.ndarray, state: np.ndarray) -> None:
@@ -137,6 +144,36 @@ class Plant:
             self.scratch, self.applied, self.pose, self.alpha, self.vu, self.target, qvel, ix.free_dof,
             self.speed,
         )  # fmt: skip
+
+
+class OpenLoopDrive:
+    """The open-loop input tables of a :class:`Plant`'s B simulations, set on the servos every
+    control period (:func:`carform_mj.kernels.open_loop_servo_step`).
+
+    Row r of a simulation's table holds from the first control period at or after its ``t``
+    (:func:`carform_mj.scenario.open_loop_tables`). The plant's ``vu`` gets the applied v and u
+    (the rate of the applied steering target), ``held`` the previous target (the ideal steering
+    angle, recorded as ``steer_state``) and ``target`` the new one, which starts at each car's
+    initial β.
+    """
+
+    def __init__(self, scenarios: Sequence[Scenario], plant: Plant, control_dt: float) -> None:
+        self.plant = plant
+        self.starts, self.v, self.beta = open_loop_tables(scenarios, control_dt)
+        self.entries = np.arange(plant.nsim)
+        plant.target[:] = np.stack([sc.poses[:, 3] for sc in scenarios])
+
+    def step(self, active: np.ndarray, qpos: np.ndarray, ctrl: np.ndarray, k: int, dt: float) -> None:
+        """Set the servos of the active simulations for control period ``k`` (of ``dt`` [s])."""
+        row = (self.starts <= k).sum(axis=1) - 1  # (B,): the row in force at period k
+        v = np.ascontiguousarray(self.v[self.entries, row])
+        beta = np.ascontiguousarray(self.beta[self.entries, row])
+        plant, ix, g = self.plant, self.plant.index, self.plant.geometry
+        kernels.open_loop_servo_step(active, qpos, ctrl, v, beta, dt, ix.steer_actuator, ix.steer_qpos,
+                                     ix.wheel_actuator, g["wheel_xy"], ix.wheel_steer, plant.driven, g["l1"],
+                                     g["l3"], g["wheel_radius"], g["steer_limit"], g["max_steer_rate"],
+                                     g["max_wheel_speed"], plant.ackermann, plant.applied, plant.vu,
+                                     plant.held, plant.target)  # fmt: skip
 
 
 class Recorder:
@@ -507,15 +544,21 @@ def run_loop(sim: SingleSim | BatchSim, scenarios: list[Scenario], progress: Cal
     sim_cfg, phys = ref.sim, ref.physics
     pairs = zip(sim.models, scenarios, strict=True)
     indices = [world.WorldIndex.from_model(m, world.vehicles(sc)) for m, sc in pairs]
-    controllers = [physical_controller(sc, ix) for sc, ix in zip(scenarios, indices, strict=True)]
-    c0 = controllers[0]
-    for i, c in enumerate(controllers):
-        same = (c.mode, c.leader, c.feedforward, c.steer_feedback) == (
-            c0.mode, c0.leader, c0.feedforward, c0.steer_feedback)  # fmt: skip
-        if not same or not np.array_equal(c.graph.edges, c0.graph.edges):
-            raise ValueError(f"scenarios[{i}]: a batch shares the graph topology, mode, leader, feedforward "
-                             "and steer_feedback of scenarios[0]")  # fmt: skip
+    open_loop = [sc.control.open_loop for sc in scenarios]
+    if any(open_loop) and not all(open_loop):
+        raise ValueError("scenarios: a batch is open-loop for every entry or for none")
+    controllers = None
+    if not open_loop[0]:
+        controllers = [physical_controller(sc, ix) for sc, ix in zip(scenarios, indices, strict=True)]
+        c0 = controllers[0]
+        for i, c in enumerate(controllers):
+            same = (c.mode, c.leader, c.feedforward, c.steer_feedback) == (
+                c0.mode, c0.leader, c0.feedforward, c0.steer_feedback)  # fmt: skip
+            if not same or not np.array_equal(c.graph.edges, c0.graph.edges):
+                raise ValueError(f"scenarios[{i}]: a batch shares the graph topology, mode, leader, "
+                                 "feedforward and steer_feedback of scenarios[0]")  # fmt: skip
     plant = Plant(sim.models, indices, controllers)
+    drive = OpenLoopDrive(scenarios, plant, phys.control_dt) if controllers is None else None
     networks = [sc.network for sc in scenarios]
     per_exchange = 0
     if not is_ideal(networks):
@@ -550,10 +593,15 @@ def run_loop(sim: SingleSim | BatchSim, scenarios: list[Scenario], progress: Cal
                     tabs = [tr.sample(t_block) for tr in trajectories]
                     m_tab = np.ascontiguousarray(np.stack([a for a, _ in tabs]))
                     md_tab = np.ascontiguousarray(np.stack([b for _, b in tabs]))
-            if plant.channel is not None:  # measure, exchange over the channel, then the law
-                exchange = k // per_exchange if k % per_exchange == 0 else None
-                plant.measure_exchange(active, sim.qpos, state, exchange, k * phys.control_dt)
-            plant.step(active, sim.qpos, sim.qvel, sim.ctrl, state, m_tab, md_tab, k - k0, phys.control_dt)
+            if drive is not None:  # open loop: the input tables, no law
+                drive.step(active, sim.qpos, sim.ctrl, k, phys.control_dt)
+            else:
+                if plant.channel is not None:  # measure, exchange over the channel, then the law
+                    exchange = k // per_exchange if k % per_exchange == 0 else None
+                    plant.measure_exchange(active, sim.qpos, state, exchange, k * phys.control_dt)
+                plant.step(
+                    active, sim.qpos, sim.qvel, sim.ctrl, state, m_tab, md_tab, k - k0, phys.control_dt
+                )
         if step % per_record == 0:
             recorder.sample(sim.qpos, sim.qvel, sim.force)
             sim.contacts(recorder, active, plant)
