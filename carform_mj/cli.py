@@ -271,6 +271,8 @@ def _converged(t: float | None, tol: float | None = None) -> str:
 def _outcome(m: dict[str, Any]) -> str:
     """The summary's verdict: converged when, or not and why (metrics.json's ``outcome``)."""
     o = m["outcome"]
+    if o["converged"] is None:  # an open-loop run: no reference, convergence does not apply
+        return "open loop (no reference)" + (": stopped early" if o["reason"] == "stopped early" else "")
     if o["converged"]:
         return _converged(m["convergence_time"], m["tol"])
     if o["reason"] == "stopped early":
@@ -351,7 +353,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         m = result.metrics
         final = m["final_error_max"]
         error = "final max error undefined" if final is None else f"final max error {final:.3g} m"
-        print(f"{sc.name} ({args.backend}): {error}, {_outcome(m)}, {_saturated(m['last_saturated_time'])}")
+        verdict = _outcome(m) if sc.control.open_loop else f"{error}, {_outcome(m)}"
+        print(f"{sc.name} ({args.backend}): {verdict}, {_saturated(m['last_saturated_time'])}")
         print(f"wrote {_plural(len(result.files), 'file')} to {result.out_dir}")
     return 0
 
@@ -424,9 +427,13 @@ def _cmd_compare(args: argparse.Namespace) -> int:
             bar.close()
     if not args.quiet:
         kin, phy = summary["convergence_time"]
+        verdict = (
+            "open loop"
+            if sc.control.open_loop
+            else f"{_converged(kin)} (kinematic), {_converged(phy)} (physics)"
+        )
         print(f"{sc.name}: α deviation physics vs kinematic RMS {summary['alpha_deviation_rms']:.3g} m, "
-              f"max {summary['alpha_deviation_max']:.3g} m; {_converged(kin)} (kinematic), "
-              f"{_converged(phy)} (physics)")  # fmt: skip
+              f"max {summary['alpha_deviation_max']:.3g} m; {verdict}")  # fmt: skip
         print(f"wrote {out_dir}")
     return 0
 

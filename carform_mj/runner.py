@@ -93,17 +93,23 @@ def summarize(
         backend=backend,
         seed=scenario.seed,
         versions=versions(backend),
-        interpretation={
-            "law": scenario.control.law,
-            "feedforward": scenario.control.feedforward,
-            "steer_feedback": scenario.control.steer_feedback,
-        },
+        interpretation=interpretation(scenario),
         completed=error is None,
         error=error,
     )
     if error is not None:  # stopped before its end: whatever the samples say, it did not converge
-        summary["outcome"] = {**summary["outcome"], "converged": False, "reason": "stopped early"}
+        converged = None if scenario.control.open_loop else False  # open loop: still does not apply
+        summary["outcome"] = {**summary["outcome"], "converged": converged, "reason": "stopped early"}
     return summary
+
+
+def interpretation(scenario: Scenario) -> dict[str, Any]:
+    """``metrics.json``'s ``interpretation``: the law's variant (``law``, ``feedforward``,
+    ``steer_feedback``), each ``None`` in open-loop mode, which runs no law (``mode`` says so)."""
+    c = scenario.control
+    if c.open_loop:
+        return {"mode": c.mode, "law": None, "feedforward": None, "steer_feedback": None}
+    return {"law": c.law, "feedforward": c.feedforward, "steer_feedback": c.steer_feedback}
 
 
 def write_outputs(

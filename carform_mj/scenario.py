@@ -141,7 +141,7 @@ class ControlConfig:
         vehicles: Sequence[Vehicle] | None = None,
     ) -> ControlConfig:
         """Parse ``[control]`` for ``n`` robots; ``vehicles`` (one per robot) bound the open-loop
-        inputs by their ``max_speed`` and ``steer_limit``."""
+        steering targets by their ``steer_limit`` (:func:`input_rows`)."""
         cfg.check_keys(table, cls.KEYS, where)
         mode = cfg.get_str(table, "mode", where, required=True, choices=CONTROL_MODES)
         if mode == OPEN_LOOP:
@@ -183,9 +183,10 @@ def input_rows(
 
     Each row is ``{t, speed, steer}`` with an optional 1-based ``robot``. The rows for every robot,
     and each robot's own rows, are listed in increasing ``t``; every robot has a row at t = 0 (its
-    own or one for all: nothing is assumed before it). ``|steer| < π/2``; with ``vehicles``, a
-    robot's ``|speed|`` stays within its ``max_speed`` and ``|steer|`` within its ``steer_limit``
-    where those are set (the physics backend's own limits clip, as in closed loop).
+    own or one for all: nothing is assumed before it). ``|steer| < π/2``, and with ``vehicles``
+    within each robot's ``steer_limit`` where it is set. A speed beyond a robot's ``max_speed`` is
+    taken and clipped to it, as the law's commands are (:func:`open_loop_tables`; a warning,
+    :func:`open_loop_warnings`), so that ``carform compare``'s speed bound applies to it too.
 
     Raises:
         ValueError: naming the row's key (``control.inputs[2].t: ...``) and the fix.
@@ -217,9 +218,6 @@ def input_rows(
             )
         for i in range(n) if key is None else (key,):
             v = None if vehicles is None else vehicles[i]
-            if v is not None and v.max_speed is not None and abs(speed) > v.max_speed:
-                raise cfg.key_error(at, "speed", f"|{speed:g}| m/s exceeds robot {i + 1}'s max_speed = "
-                                    f"{v.max_speed:g} m/s; lower it or raise max_speed")  # fmt: skip
             if v is not None and v.steer_limit is not None and abs(steer) > v.steer_limit:
                 raise cfg.key_error(at, "steer", f"|{steer:g}| rad exceeds robot {i + 1}'s steer_limit = "
                                     f"{v.steer_limit:g} rad; lower it or raise steer_limit")  # fmt: skip
@@ -241,11 +239,12 @@ def open_loop_tables(scenarios: Sequence[Scenario], step: float) -> tuple[np.nda
 
     A row takes effect at the first step at or after its ``t`` (to 1e-9 of a step, so that a ``t``
     on the grid is not moved by rounding). Entries with fewer rows are padded with rows that start
-    at a step never reached.
+    at a step never reached. Speeds are clipped to each robot's ``max_speed``, as the law's
+    commands are (``v_max = max_speed / l3``).
 
     Returns:
-        ``starts`` ``(B, K)`` int64 first step of each row, ``v`` ``(B, K, N)`` inputs v = speed / l3
-        [1/s], ``beta`` ``(B, K, N)`` steering targets [rad].
+        ``starts`` ``(B, K)`` int64 first step of each row, ``v`` ``(B, K, N)`` inputs
+        v = speed / l3 [1/s], ``beta`` ``(B, K, N)`` steering targets [rad].
     """
     tables = [sc.control.schedule(sc.num_robots) for sc in scenarios]
     rows = max(len(t) for t, _, _ in tables)
@@ -256,7 +255,8 @@ def open_loop_tables(scenarios: Sequence[Scenario], step: float) -> tuple[np.nda
     for b, ((t, speed, steer), sc) in enumerate(zip(tables, scenarios, strict=True)):
         k = len(t)
         starts[b, :k] = np.ceil(t / step - 1e-9).astype(np.int64)
-        v[b, :k] = speed / sc.vehicle_array("l3")
+        top = sc.vehicle_array("max_speed")
+        v[b, :k] = np.clip(speed, -top, top) / sc.vehicle_array("l3")
         beta[b, :k] = steer
         v[b, k:], beta[b, k:] = v[b, k - 1], beta[b, k - 1]
     return starts, v, beta
@@ -791,18 +791,22 @@ def input_warnings(scenario: Scenario, backend: str | None = None) -> list[str]:
 
 
 def open_loop_warnings(scenario: Scenario, backend: str | None = None) -> list[str]:
-    """:func:`input_warnings` of an open-loop scenario: in physics, input rows beyond the MuJoCo
-    cars' own limits, which the servos clip (a speed above the wheel-speed limit, a steering
-    target beyond the mechanical stop of a robot without ``steer_limit``); none otherwise (the
-    scenario's own limits are checked on loading)."""
-    if backend != "physics":
-        return []
+    """:func:`input_warnings` of an open-loop scenario: input rows beyond a robot's limits, which
+    the backends clip: a speed above its ``max_speed`` and, in physics, above the MuJoCo car's
+    wheel-speed limit, or a steering target beyond the mechanical stop of a robot without
+    ``steer_limit`` (a target beyond ``steer_limit`` is an error, :func:`input_rows`)."""
     out = []
     for k, row in enumerate(scenario.control.inputs):
         at = f"control.inputs[{k + 1}]"
         robots = range(scenario.num_robots) if row.robot is None else (row.robot,)
         for i in robots:
             v = scenario.vehicles[i]
+            if v.max_speed is not None and abs(row.speed) > v.max_speed:
+                out.append(f"{at}.speed: {row.speed:g} m/s exceeds robot {i + 1}'s max_speed = "
+                           f"{v.max_speed:g} m/s; it drives at max_speed")  # fmt: skip
+                break
+            if backend != "physics":
+                continue
             if abs(row.speed) > v.effective_max_speed * (1 + 1e-12):
                 out.append(f"{at}.speed: {row.speed:g} m/s is beyond robot {i + 1}'s wheel-speed limit "
                            f"in physics ({v.effective_max_speed:.3g} m/s); its servos drive it at that "

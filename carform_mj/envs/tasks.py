@@ -110,6 +110,11 @@ class _CarformTask(composer.Task):
             raise TypeError(
                 f"scenario: expected a carform_mj.scenario.Scenario, got {type(scenario).__name__}"
             )
+        if scenario.control.open_loop:  # its inputs are the table's; an agent's actions would replace them
+            raise ValueError(
+                f"scenario: {scenario.name!r} is open_loop (control.inputs drive it); the tasks take a "
+                f"formation or marching scenario, e.g. a {self.MODE} one"
+            )
         if scenario.control.mode != self.MODE:
             raise ValueError(
                 f"scenario: {scenario.name!r} has control.mode = {scenario.control.mode!r}; "

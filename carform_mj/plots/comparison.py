@@ -58,12 +58,13 @@ def write_comparison_figures(
         out_dir: destination folder (created if missing).
         name: scenario name: the file prefix and part of every title.
         labels: legend names of ``a`` and ``b``.
-        mode: ``"marching"`` or ``"formation"``, the control mode.
+        mode: ``"marching"``, ``"formation"`` or ``"open_loop"`` (no error figure), the control mode.
         leader: 0-based index of the marching leader.
         dpi: resolution of the PNG files.
 
     Returns:
-        ``NAME_compare_paths.png``, ``NAME_compare_error.png``, ``NAME_compare_controls.png``,
+        ``NAME_compare_paths.png``, ``NAME_compare_error.png`` (not in open-loop mode),
+        ``NAME_compare_controls.png``,
         ``NAME_compare_steering.png`` in that order.
 
     Raises:
@@ -93,7 +94,8 @@ def write_comparison_figures(
         "compare_controls": lambda: controls_figure(pair, style, name=title, labels=labs),
         "compare_steering": lambda: steering_figure(pair, style, name=title, labels=labs),
     }
-    return [save_figure(builders[kind](), out_dir / f"{name}_{kind}.png", dpi) for kind in COMPARISON_KINDS]
+    kinds = [k for k in COMPARISON_KINDS if not (k == "compare_error" and mode == "open_loop")]
+    return [save_figure(builders[kind](), out_dir / f"{name}_{kind}.png", dpi) for kind in kinds]
 
 
 def _fig_compare_paths(

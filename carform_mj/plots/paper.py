@@ -64,8 +64,9 @@ def write_figures(
         rollout: the recorded trajectory.
         out_dir: destination folder (created if missing).
         name: scenario name: the file prefix and part of every title.
-        mode: ``"marching"`` or ``"formation"``, the control mode; in marching mode the reference
-            m(t) is drawn where it is finite.
+        mode: ``"marching"``, ``"formation"`` or ``"open_loop"``, the control mode; in marching
+            mode the reference m(t) is drawn where it is finite; in open-loop mode there is no
+            error figure and no final formation (no desired α).
         leader: 0-based index of the marching leader, labelled "(leader)".
         dpi: resolution of the PNG files.
         wheelbase, half_track: car dimensions l3 and l1 [m] (a number, or an array of shape (N,))
@@ -74,7 +75,7 @@ def write_figures(
             l1 = l3 / 2 (the paper's proportions).
 
     Returns:
-        ``NAME_trajectories.png``, ``NAME_error.png``, ``NAME_controls.png``,
+        ``NAME_trajectories.png``, ``NAME_error.png`` (not in open-loop mode), ``NAME_controls.png``,
         ``NAME_steering.png`` in that order.
 
     Raises:
@@ -96,7 +97,8 @@ def write_figures(
         "controls": lambda: controls_figure([rollout], style, name=title, labels=None),
         "steering": lambda: steering_figure([rollout], style, name=title, labels=None),
     }
-    return [save_figure(builders[kind](), out_dir / f"{name}_{kind}.png", dpi) for kind in FIGURE_KINDS]
+    kinds = [k for k in FIGURE_KINDS if not (k == "error" and mode == "open_loop")]
+    return [save_figure(builders[kind](), out_dir / f"{name}_{kind}.png", dpi) for kind in kinds]
 
 
 # --------------------------------------------------------------------------- figures
@@ -133,7 +135,7 @@ def _fig_trajectories(
     extra.append(marker_handle("o", "white", "start"))
 
     final, _ = _last_finite(alpha)
-    ok = np.all(np.isfinite(final), axis=1)
+    ok = np.all(np.isfinite(final), axis=1) & (mode != "open_loop")  # open loop: no formation to show
     if ok.sum() >= 3:
         verts = final[ok][_polygon_order(final[ok])]
         ax.add_patch(Polygon(verts, closed=True, facecolor="0.6", alpha=0.18, edgecolor="none", zorder=1))

@@ -19,8 +19,8 @@ from matplotlib.lines import Line2D
 
 from carform_mj.rollout import Rollout
 
-MODES = ("marching", "formation")
-"""Accepted values of ``mode``."""
+MODES = ("marching", "formation", "open_loop")
+"""Accepted values of ``mode``; an ``"open_loop"`` run has no error figure (no desired α)."""
 
 FIGSIZE = (8.0, 6.0)  # [inch]
 LEGEND_MAX_ROBOTS = 10  # above this, robots get no legend entries (colours still cycle)
