@@ -709,7 +709,7 @@ def test_every_shipped_scenario_runs(name: str, tmp_path: Path) -> None:
     assert np.all(np.isfinite(r.pose)) and np.all(np.isfinite(r.control))
     # The robots move (no rollout stuck at its initial pose).
     assert np.max(np.abs(r.pose[-1, :, :2] - r.pose[0, :, :2])) > 1e-3
-    assert np.all(np.isnan(r.ref)) == (sc.control.mode == "formation")
+    assert np.all(np.isnan(r.ref)) == (sc.control.mode in ("formation", "open_loop"))
     assert not list(tmp_path.glob("*.png"))
 
 

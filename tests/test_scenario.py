@@ -71,14 +71,20 @@ def test_every_shipped_scenario_loads(name: str) -> None:
     assert sc.poses.shape == (sc.num_robots, 4)
     assert np.all(np.isfinite(sc.poses))
     assert sc.duration > 0
-    assert len(sc.vehicles) == sc.graph.n == sc.num_robots
+    assert len(sc.vehicles) == sc.num_robots
+    # Only an open-loop scenario may go without a formation graph (it runs no law).
+    assert sc.graph.n == sc.num_robots if sc.graph is not None else sc.control.open_loop
     # Initial steering within the limit, and the limit below π/2.
     limit = sc.vehicle_array("steer_limit")
     assert np.all(np.abs(sc.poses[:, 3]) <= limit)
     assert np.all(limit < math.pi / 2) or np.all(np.isinf(limit))
     steps = sc.duration / sc.sim.record_dt
     assert steps == pytest.approx(round(steps), rel=1e-9)
-    assert (sc.trajectory is None) == (sc.control.mode == "formation")
+    assert (sc.trajectory is None) == (sc.control.mode != "marching")
+    if sc.control.open_loop:  # no law; its input table resolves for every robot from t = 0
+        t, speed, steer = sc.control.schedule(sc.num_robots)
+        assert t[0] == 0.0 and np.isfinite(speed).all() and np.isfinite(steer).all()
+        return
     controller = sc.controller()
     assert controller is not None
 

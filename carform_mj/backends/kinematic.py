@@ -42,8 +42,9 @@ from carform_mj import kernels
 from carform_mj.backends import batch_key
 from carform_mj.control import Controller, sat
 from carform_mj.network import Channel, NetworkConfig, is_ideal
+from carform_mj.openloop import tables as open_loop_tables
 from carform_mj.rollout import Rollout, RolloutError, make_rollout
-from carform_mj.scenario import Scenario, open_loop_tables
+from carform_mj.scenario import Scenario
 from carform_mj.trajectory import Trajectory
 
 NAME = "kinematic"
@@ -227,7 +228,7 @@ def integrate_open_loop(
 ) -> KinematicResult:
     """Integrate the ideal open loop of B open-loop scenarios (one robot count and time grid) with
     fixed-step RK4 at ``sim.dt``: eq. (2) under each one's input table
-    (:func:`carform_mj.scenario.open_loop_tables`).
+    (:func:`carform_mj.openloop.tables`).
 
     The steering angle follows each target at the robot's ``max_steer_rate`` (u held over each
     step, :func:`carform_mj.kinematics.open_loop_steer_rate`), and within one step without one.

@@ -9,7 +9,7 @@ value, the wheel velocity servos the wheel rates for the commanded v (front driv
 period. See ``docs/physics.md``.
 
 Open loop (``[control] mode = "open_loop"``): no law runs; every control period each car's row
-of its input table (:func:`carform_mj.scenario.open_loop_tables`) goes to the same servos, through
+of its input table (:func:`carform_mj.openloop.tables`) goes to the same servos, through
 the same limits (:class:`OpenLoopDrive`, :func:`carform_mj.kernels.open_loop_servo_step`), and is
 held until the next period.
 
@@ -31,8 +31,9 @@ from carform_mj import kernels, world
 from carform_mj.config import is_multiple
 from carform_mj.control import Controller
 from carform_mj.network import Channel, is_ideal
+from carform_mj.openloop import tables as open_loop_tables
 from carform_mj.rollout import Rollout, RolloutError, make_rollout
-from carform_mj.scenario import Scenario, open_loop_tables
+from carform_mj.scenario import Scenario
 from carform_mj.vehicle import LATERAL_GRIP
 
 _MIN_SLIP_SPEED = 0.1  # [m/s] below this, slip ratios and angles are not meaningful
@@ -151,7 +152,7 @@ class OpenLoopDrive:
     control period (:func:`carform_mj.kernels.open_loop_servo_step`).
 
     Row r of a simulation's table holds from the first control period at or after its ``t``
-    (:func:`carform_mj.scenario.open_loop_tables`). The plant's ``vu`` gets the applied v and u
+    (:func:`carform_mj.openloop.tables`). The plant's ``vu`` gets the applied v and u
     (the rate of the applied steering target), ``held`` the previous target (the ideal steering
     angle, recorded as ``steer_state``) and ``target`` the new one, which starts at each car's
     initial β.
