@@ -13,6 +13,10 @@ state of eq. (19) by one explicit-Euler period: the physics backend (single and 
 :func:`physics_control_step`) and :class:`CompiledLaw` (the envs' ``PaperController``) call it;
 the kinematic backend calls :func:`law` at every RK4 stage (:func:`closed_loop_rates`).
 
+**Open loop.** :func:`open_loop_segment` (RK4 of eq. 2 under input tables) and
+:func:`open_loop_servo_step` (the tables through :func:`servo_targets`) drive the scenarios that
+run no law (:mod:`carform_mj.openloop`).
+
 **Layouts.** Per-robot parameters travel as one ``(NUM_PARAMS, B, N)`` table, built by
 :func:`param_table`, whose rows are named:
 
@@ -1007,6 +1011,33 @@ def open_loop_segment_parallel(state, step0, nsteps, h, every, starts, v_tab, be
 
 
 @numba.njit(cache=True)
+def open_loop_servo_step(active, qpos, ctrl, v, beta, dt, steer_actuator, steer_qpos, wheel_actuator,
+                         wheel_xy, wheel_steer, driven, l1, l3, r, steer_limit, max_steer_rate,
+                         max_wheel_speed, ackermann, applied, vu, held, target):  # fmt: skip
+    """One open-loop control period of every active simulation ``b``: the inputs ``v`` (B, N) [1/s]
+    and steering targets ``beta`` (B, N) [rad] through :func:`servo_targets` into ``ctrl[b]`` (the
+    same wheel-speed, steering and rate limits as the law's commands).
+
+    Outputs: ``vu`` (B, N, 2) the applied v and u = (new − previous applied target)/``dt``;
+    ``held`` (B, N) the previous applied target (the ideal steering angle at this instant);
+    ``target`` (B, N), on entry the previous applied target, on return the new one.
+    Reference: :func:`carform_mj.world.apply_inputs` of each simulation.
+    """
+    n = v.shape[1]
+    for b in range(qpos.shape[0]):
+        if not active[b]:
+            continue
+        servo_targets(v[b], beta[b], dt, ctrl[b], qpos[b], steer_actuator, steer_qpos, wheel_actuator,
+                      wheel_xy[b], wheel_steer, driven[b], l1[b], l3[b], r[b], steer_limit[b],
+                      max_steer_rate[b], max_wheel_speed[b], ackermann, applied)  # fmt: skip
+        for i in range(n):
+            held[b, i] = target[b, i]
+            vu[b, i, 0] = applied[i, 0]
+            vu[b, i, 1] = (applied[i, 1] - target[b, i]) / dt
+            target[b, i] = applied[i, 1]
+
+
+@numba.njit(cache=True)
 def ackermann_beta(left, right, l1, l3):
     """Scalar :func:`carform_mj.kinematics.ackermann_beta` for the compiled loops below."""
     from_left = math.atan2(l3 * math.sin(left), l3 * math.cos(left) + l1 * math.sin(left))
@@ -1185,33 +1216,6 @@ def physics_control_step(active, qpos, ctrl, state, held, m_tab, md_tab, tk, p, 
                       max_steer_rate[b], max_wheel_speed[b], ackermann, applied)  # fmt: skip
         for i in range(n):
             vu[b, i, 0] = applied[i, 0]
-            target[b, i] = applied[i, 1]
-
-
-@numba.njit(cache=True)
-def open_loop_servo_step(active, qpos, ctrl, v, beta, dt, steer_actuator, steer_qpos, wheel_actuator,
-                         wheel_xy, wheel_steer, driven, l1, l3, r, steer_limit, max_steer_rate,
-                         max_wheel_speed, ackermann, applied, vu, held, target):  # fmt: skip
-    """One open-loop control period of every active simulation ``b``: the inputs ``v`` (B, N) [1/s]
-    and steering targets ``beta`` (B, N) [rad] through :func:`servo_targets` into ``ctrl[b]`` (the
-    same wheel-speed, steering and rate limits as the law's commands).
-
-    Outputs: ``vu`` (B, N, 2) the applied v and u = (new − previous applied target)/``dt``;
-    ``held`` (B, N) the previous applied target (the ideal steering angle at this instant);
-    ``target`` (B, N), on entry the previous applied target, on return the new one.
-    Reference: :func:`carform_mj.world.apply_inputs` of each simulation.
-    """
-    n = v.shape[1]
-    for b in range(qpos.shape[0]):
-        if not active[b]:
-            continue
-        servo_targets(v[b], beta[b], dt, ctrl[b], qpos[b], steer_actuator, steer_qpos, wheel_actuator,
-                      wheel_xy[b], wheel_steer, driven[b], l1[b], l3[b], r[b], steer_limit[b],
-                      max_steer_rate[b], max_wheel_speed[b], ackermann, applied)  # fmt: skip
-        for i in range(n):
-            held[b, i] = target[b, i]
-            vu[b, i, 0] = applied[i, 0]
-            vu[b, i, 1] = (applied[i, 1] - target[b, i]) / dt
             target[b, i] = applied[i, 1]
 
 
