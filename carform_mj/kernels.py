@@ -1024,12 +1024,14 @@ def open_loop_servo_step(active, qpos, ctrl, v, beta, dt, steer_actuator, steer_
     Reference: :func:`carform_mj.world.apply_inputs` of each simulation.
     """
     n = v.shape[1]
+    no_lead = np.zeros(n)  # open loop drives the plain servos (no drive feedforward)
     for b in range(qpos.shape[0]):
         if not active[b]:
             continue
         servo_targets(v[b], beta[b], dt, ctrl[b], qpos[b], steer_actuator, steer_qpos, wheel_actuator,
                       wheel_xy[b], wheel_steer, driven[b], l1[b], l3[b], r[b], steer_limit[b],
-                      max_steer_rate[b], max_wheel_speed[b], ackermann, applied)  # fmt: skip
+                      max_steer_rate[b], max_wheel_speed[b], ackermann, no_lead, no_lead, v[b],
+                      applied)  # fmt: skip
         for i in range(n):
             held[b, i] = target[b, i]
             vu[b, i, 0] = applied[i, 0]

@@ -103,7 +103,8 @@ class Plant:
         self.speed = np.zeros((self.nsim, n)) if aware else None
         # The drive feedforward (kernels.drive_feedforward) is part of the saturation-aware law's
         # bounded-acceleration design; the paper law's cars keep the plain velocity servos.
-        uses_lead = np.array([[c.law == "saturation_aware"] for c in controllers])
+        laws = ["open_loop"] * self.nsim if controllers is None else [c.law for c in controllers]
+        uses_lead = np.array([[law == "saturation_aware"] for law in laws])
         self.lead = np.ascontiguousarray(np.where(uses_lead, stack("drive_lead"), 0.0))
         self.accel = stack("drive_accel")
         self.previous = np.empty(n)
