@@ -1632,3 +1632,84 @@ def chassis_spheres_near(qpos, active, free_qpos, offset, reach, out):
                     break
             if out[b]:
                 break
+
+
+TYRE_MIN_LAMBDA = 0.05
+"""The smallest Dugoff λ = 1 / (2·C_S·|σ|) a slip tyre's carcass reaches (:func:`slip_tyre_forces`):
+there its force is 97.5 % of μ·Fz, and a deflection beyond it would only be slid off again."""
+
+
+@numba.njit(cache=True)
+def slip_tyre_forces(active, qpos, qvel, cfrc_ext, xfrc, free_qpos, free_dof, wheel_dof, wheel_body,
+                     steer_qpos, wheel_xy, wheel_steer, radius, stiffness, friction, relaxation, h,
+                     deflection):  # fmt: skip
+    """The slip tyre of :mod:`carform_mj.tyres` for one physics step of B simulations: advance each
+    wheel's carcass deflection and write its tyre force, at the contact point, into ``xfrc``.
+
+    Per wheel (N robots × W wheels): the wheel centre's velocity (as :func:`wheel_slips`), its
+    components along and across the wheel's heading θ + δ, and the rim speed φ̇·r give the slip
+    velocities ``(φ̇·r − v_long, −v_lat)`` [m/s]; the deflection ``u`` [m] (B, N, W, 2) relaxes
+    towards them, ``u̇ = slip − |v_long|·u/L``, exactly over ``h`` [s]; the transient slip σ = u/L
+    gives the Dugoff force of load ``Fz`` (``cfrc_ext[b, body, 5]``, the floor's normal force on the
+    wheel body) and ``xfrc[b, body]`` gets it, horizontal at the floor point under the wheel centre,
+    with its moment about the wheel's centre of mass. ``stiffness`` C_S [1/rad], ``friction`` μ:
+    (B,); ``radius`` (B, N); ``wheel_xy`` (B, N, W, 2); ``relaxation`` L [m]. Inactive simulations
+    are left as they are. Compiled: it runs at every physics step. The numpy reference is
+    :func:`carform_mj.tyres.tyre_forces_reference`.
+    """
+    nsim, n, nw = deflection.shape[0], deflection.shape[1], deflection.shape[2]
+    for b in range(nsim):
+        if not active[b]:
+            continue
+        c_s, mu = stiffness[b], friction[b]
+        limit = relaxation / (2.0 * c_s * TYRE_MIN_LAMBDA)  # the largest |u|: Dugoff's λ at its floor
+        for i in range(n):
+            a, d = free_qpos[i], free_dof[i]
+            qw, qx, qy, qz = qpos[b, a + 3], qpos[b, a + 4], qpos[b, a + 5], qpos[b, a + 6]
+            norm = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+            qw, qx, qy, qz = qw / norm, qx / norm, qy / norm, qz / norm
+            r00, r01 = 1.0 - 2.0 * (qy * qy + qz * qz), 2.0 * (qx * qy - qw * qz)
+            r10, r11 = 2.0 * (qx * qy + qw * qz), 1.0 - 2.0 * (qx * qx + qz * qz)
+            r20, r21 = 2.0 * (qx * qz - qw * qy), 2.0 * (qy * qz + qw * qx)
+            r02, r12 = 2.0 * (qx * qz + qw * qy), 2.0 * (qy * qz - qw * qx)
+            r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
+            theta = math.atan2(2 * (qw * qz + qx * qy), qw * qw + qx * qx - qy * qy - qz * qz)
+            lx, ly, lz = qvel[b, d + 3], qvel[b, d + 4], qvel[b, d + 5]
+            ox = r00 * lx + r01 * ly + r02 * lz
+            oy = r10 * lx + r11 * ly + r12 * lz
+            oz = r20 * lx + r21 * ly + r22 * lz
+            for w in range(nw):
+                px, py = wheel_xy[b, i, w, 0], wheel_xy[b, i, w, 1]
+                ax, ay, az = r00 * px + r01 * py, r10 * px + r11 * py, r20 * px + r21 * py
+                vx = qvel[b, d] + (oy * az - oz * ay)
+                vy = qvel[b, d + 1] + (oz * ax - ox * az)
+                k = wheel_steer[w]
+                heading = theta + (qpos[b, steer_qpos[i, k]] if k >= 0 else 0.0)
+                c, s = math.cos(heading), math.sin(heading)
+                v_long = vx * c + vy * s
+                v_lat = -vx * s + vy * c
+                slip_x = qvel[b, wheel_dof[i, w]] * radius[b, i] - v_long
+                slip_y = -v_lat
+                # u(t + h) = u e^{-kh} + slip (1 − e^{-kh}) / k, k = |v_long| / L (→ slip·h as k → 0)
+                rate = abs(v_long) / relaxation
+                if rate * h < 1e-9:
+                    gain, keep = h, 1.0
+                else:
+                    gain, keep = -math.expm1(-rate * h) / rate, math.exp(-rate * h)
+                ux = deflection[b, i, w, 0] * keep + slip_x * gain
+                uy = deflection[b, i, w, 1] * keep + slip_y * gain
+                size = math.sqrt(ux * ux + uy * uy)
+                if size > limit:  # sliding: the carcass deflects no further
+                    ux, uy, size = ux * limit / size, uy * limit / size, limit
+                deflection[b, i, w, 0], deflection[b, i, w, 1] = ux, uy
+                body = wheel_body[i, w]
+                load = max(cfrc_ext[b, body, 5], 0.0)
+                fx = fy = 0.0
+                if size > 0.0 and load > 0.0:
+                    lam = relaxation / (2.0 * c_s * size)  # Dugoff's λ = 1 / (2 C_S |σ|)
+                    scale = mu * c_s * load / relaxation * (lam * (2.0 - lam) if lam < 1.0 else 1.0)
+                    f_long, f_lat = scale * ux, scale * uy
+                    fx, fy = f_long * c - f_lat * s, f_long * s + f_lat * c
+                height = qpos[b, a + 2] + r20 * px + r21 * py  # wheel centre above the floor
+                xfrc[b, body, 0], xfrc[b, body, 1], xfrc[b, body, 2] = fx, fy, 0.0
+                xfrc[b, body, 3], xfrc[b, body, 4], xfrc[b, body, 5] = height * fy, -height * fx, 0.0

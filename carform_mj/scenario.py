@@ -117,6 +117,13 @@ class SimConfig:
         return cls(dt=dt, record_dt=record_dt)
 
 
+TYRES = ("contact", "slip")
+"""``[physics] tyre``: MuJoCo's friction contact (the default) or the slip tyre of :mod:`carform_mj.tyres`."""
+DEFAULT_TYRE_STIFFNESS = 20.89
+"""[1/rad] ``[physics] tyre_stiffness``, C_S: commonroad-vehicle-models' vehicle1 tyre (Ford Escort),
+C_S = −p_ky1/p_dy1 = 21.92/1.0489 (its parameters_tire.yaml); models/README.md."""
+
+
 @dataclass(frozen=True)
 class PhysicsConfig:
     """``[physics]``: the MuJoCo backend's timestep, control period and tyre friction.
@@ -125,14 +132,18 @@ class PhysicsConfig:
         timestep: MuJoCo step [s] (2 ms: models/README.md says why it is stable).
         control_dt: period of the controller [s], a multiple of ``timestep``; the law runs on the
             measured state and its command is held until the next period (docs/physics.md).
-        friction: tyre–floor sliding friction coefficient.
+        friction: tyre–floor sliding friction coefficient (the slip tyre's μ).
+        tyre: ``"contact"`` (MuJoCo's friction contact) or ``"slip"`` (:mod:`carform_mj.tyres`).
+        tyre_stiffness: the slip tyre's C_S [1/rad]: its cornering stiffness is μ·C_S·Fz [N/rad].
     """
 
     timestep: float = 0.002
     control_dt: float = 0.02
     friction: float = 1.0
+    tyre: str = "contact"
+    tyre_stiffness: float = DEFAULT_TYRE_STIFFNESS
 
-    KEYS = ("timestep", "control_dt", "friction")
+    KEYS = ("timestep", "control_dt", "friction", "tyre", "tyre_stiffness")
 
     @classmethod
     def from_config(cls, table: Mapping[str, Any], where: str = "physics") -> PhysicsConfig:
@@ -143,10 +154,18 @@ class PhysicsConfig:
             raise cfg.key_error(
                 where, "control_dt", f"{control_dt} must be a whole multiple of physics.timestep = {timestep}"
             )
+        tyre = cfg.get_str(table, "tyre", where, cls.tyre, choices=TYRES)
+        if tyre != "slip" and "tyre_stiffness" in table:
+            message = 'is the slip tyre\'s parameter: set tyre = "slip" too, or remove it'
+            raise cfg.key_error(where, "tyre_stiffness", message)
         return cls(
             timestep=timestep,
             control_dt=control_dt,
             friction=cfg.get_float(table, "friction", where, cls.friction, positive=True),
+            tyre=tyre,
+            tyre_stiffness=cfg.get_float(
+                table, "tyre_stiffness", where, cls.tyre_stiffness, positive=True, unit="1/rad"
+            ),
         )
 
 

@@ -34,7 +34,7 @@ from numpy.typing import ArrayLike
 if TYPE_CHECKING:
     from carform_mj.scenario import Scenario
 
-from carform_mj import io, kernels, kinematics, mjlog
+from carform_mj import io, kernels, kinematics, mjlog, tyres
 from carform_mj.config import key_error
 from carform_mj.resources import MODELS_DIR
 from carform_mj.vehicle import Vehicle
@@ -280,11 +280,12 @@ class _Template:
     materials: dict[str, dict[str, object]]
 
 
-def _template(p: Vehicle, friction: float | None) -> _Template:
+def _template(p: Vehicle, friction: float | None, tyre: str = "contact") -> _Template:
     spec = robot_spec(p)
     if friction is not None:
         for wheel in WHEELS[p.model]:
             spec.geom(f"{wheel}_contact").friction[0] = friction
+    tyres.edit_spec(spec, WHEELS[p.model], tyre)
     uses = []
     for kind, elements in (("geom", spec.geoms), ("site", spec.sites)):
         for element in elements:
@@ -306,9 +307,10 @@ def assemble(
     timestep: float | None = None,
     colours: ArrayLike | None = None,
     opacity: ArrayLike | None = None,
+    tyre: str = "contact",
 ) -> tuple[mujoco.MjSpec, mujoco.MjModel]:
     """:func:`build_world` and its compiled model, compiled once; ``timestep`` [s] sets the world's
-    ``option.timestep`` (``None``: the arena's).
+    ``option.timestep`` (``None``: the arena's), ``tyre`` the tyres (``"slip"``: :mod:`carform_mj.tyres`).
 
     The model is bit for bit ``spec.compile()`` (tested): the ``home`` keyframe is written into it as
     into the spec, so that no caller compiles twice (MuJoCo's compiler grows fastest with N).
@@ -346,7 +348,7 @@ def assemble(
     if opacity.shape != (n,) or not np.all((opacity > 0.0) & (opacity <= 1.0)):
         raise ValueError(f"opacity: expected ({n},) values in (0, 1], got {opacity!r}")
 
-    templates = {p: _template(p, friction) for p in dict.fromkeys(params)}  # one per distinct robot
+    templates = {p: _template(p, friction, tyre) for p in dict.fromkeys(params)}  # one per distinct robot
     world = mujoco.MjSpec.from_file(str(SCENE_XML))
     if timestep is not None:
         world.option.timestep = timestep
@@ -426,15 +428,14 @@ def effective_max_speed(scenario: Scenario) -> np.ndarray:
 
 
 def build_spec(scenario: Scenario) -> mujoco.MjSpec:
-    """The assembled world of ``scenario``: the arena with one attached robot per car at its pose,
-    the scenario's ``physics.timestep`` and tyre ``physics.friction``."""
+    """The assembled world of ``scenario``: the arena, one robot per car at its pose, its ``[physics]``."""
     return assemble_scenario(scenario)[0]
 
 
 def assemble_scenario(scenario: Scenario) -> tuple[mujoco.MjSpec, mujoco.MjModel]:
     """:func:`build_spec` and its compiled model, compiled once (:func:`assemble`)."""
-    physics = scenario.physics
-    return assemble(vehicles(scenario), scenario.poses, friction=physics.friction, timestep=physics.timestep)
+    p = scenario.physics
+    return assemble(vehicles(scenario), scenario.poses, friction=p.friction, timestep=p.timestep, tyre=p.tyre)
 
 
 @dataclass

@@ -40,7 +40,7 @@ def batch_key(scenario: Scenario, backend: str) -> tuple[Any, ...]:
     Both backends batch one graph topology, mode, leader, feedforward and steering feedback on one
     time grid, with a network channel for every entry or for none (on one exchange period).
     Physics also needs one robot count and vehicle model (one world layout) and one
-    ``physics.timestep`` / ``control_dt``; the kinematic backend one ``sim.dt``.
+    ``physics.timestep`` / ``control_dt`` / ``tyre``; the kinematic backend one ``sim.dt``.
     """
     c = scenario.control
     edges = tuple(map(tuple, scenario.graph.edges.tolist()))
@@ -51,5 +51,5 @@ def batch_key(scenario: Scenario, backend: str) -> tuple[Any, ...]:
     if backend == "physics":
         models = tuple(v.model for v in scenario.vehicles)
         phys = scenario.physics
-        return (*law, models, scenario.sim.record_dt, phys.timestep, phys.control_dt, network)
+        return (*law, models, scenario.sim.record_dt, phys.timestep, phys.control_dt, network, phys.tyre)
     raise ValueError(f"backend: {backend!r} is not available; use one of {BACKENDS}")

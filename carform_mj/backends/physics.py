@@ -22,7 +22,7 @@ import mujoco
 import mujoco.batch
 import numpy as np
 
-from carform_mj import kernels, world
+from carform_mj import kernels, tyres, world
 from carform_mj.config import is_multiple
 from carform_mj.control import Controller
 from carform_mj.network import Channel, is_ideal
@@ -352,7 +352,8 @@ def simulate_batch(
     models: dict[tuple[Any, ...], mujoco.MjModel] = {}
     per_sim = []
     for sc in scenarios:
-        key = (tuple(world.vehicles(sc)), sc.poses.tobytes(), sc.physics.timestep, sc.physics.friction)
+        key = (tuple(world.vehicles(sc)), sc.poses.tobytes(), sc.physics.timestep, sc.physics.friction,
+               sc.physics.tyre)  # fmt: skip
         if key not in models:
             models[key] = world.assemble_scenario(sc)[1]
         per_sim.append(models[key])
@@ -382,9 +383,22 @@ class SingleSim:
         self.qpos, self.qvel, self.ctrl = w.data.qpos[None], w.data.qvel[None], w.data.ctrl[None]
         self.force = w.data.actuator_force[None]
         self._warnings = w.data.warning.number  # a live view of MuJoCo's counters
+        self.tyres: tyres.SlipTyres | None = None  # the slip tyre (use_tyres)
+
+    def use_tyres(self, slip: tyres.SlipTyres) -> None:
+        """Step with the slip tyre: its forces before every step, from the loads of ``cfrc_ext``
+        (current since :func:`carform_mj.world.reset_home`'s ``mj_forward``)."""
+        self.tyres = slip
 
     def step(self, active: np.ndarray, nstep: int) -> dict[int, str]:
-        mujoco.mj_step(self.models[0], self.data, nstep=nstep)
+        if self.tyres is None:
+            mujoco.mj_step(self.models[0], self.data, nstep=nstep)
+            return _NO_ERRORS
+        # The slip tyre: its forces before every step (tyres.SlipTyres), from the state it starts at.
+        d, cfrc, xfrc = self.data, self.data.cfrc_ext[None], self.data.xfrc_applied[None]
+        for _ in range(nstep):
+            self.tyres.apply(active, self.qpos, self.qvel, cfrc, xfrc)
+            mujoco.mj_step(self.models[0], d)
         return _NO_ERRORS
 
     def warned(self, active: np.ndarray) -> Sequence[int]:
@@ -433,6 +447,14 @@ class BatchSim:
         self._mask = np.zeros(len(models), dtype=np.bool_)
         self._steps = 0
         self._schedule: tuple[Plant, Recorder, int] | None = None
+        self.tyres: tyres.SlipTyres | None = None  # the slip tyre (use_tyres)
+
+    def use_tyres(self, slip: tyres.SlipTyres) -> None:
+        """Step with the slip tyre (:class:`SingleSim`'s). ``cfrc_ext`` is bound now and filled by
+        ``mj_forward`` of the reset state (bit for bit the reset's), so the first step has its loads."""
+        self.tyres = slip
+        self._cfrc, self._xfrc = self.batch.bind("cfrc_ext"), self.batch.bind("xfrc_applied")
+        self.batch.forward()
 
     def prepare(self, plant: Plant, recorder: Recorder, per_record: int) -> None:
         """Tell the batch the loop's plant, recorder and recording interval [steps]."""
@@ -453,11 +475,30 @@ class BatchSim:
         return errors
 
     def _call(self, ids: np.ndarray, nstep: int) -> dict[int, str]:
+        if self.tyres is not None:
+            return self._call_slip(ids, nstep)
         try:
             self.batch.step(ids=ids, nstep=nstep)
         except mujoco.batch.SimulationError as err:
             return {int(i): self.batch.error(int(i)) for i in err.ids}
         return {}
+
+    def _call_slip(self, ids: np.ndarray, nstep: int) -> dict[int, str]:
+        """:meth:`_call` with the slip tyre: one step at a time, its forces before each (as
+        :class:`SingleSim`); a simulation that raises is not stepped further."""
+        b, cfrc, xfrc = self.batch, self._cfrc, self._xfrc
+        stepping = np.zeros(len(self.models), dtype=np.bool_)
+        stepping[ids] = True
+        errors: dict[int, str] = {}
+        for _ in range(nstep):
+            self.tyres.apply(stepping, self.qpos, self.qvel, cfrc, xfrc)
+            try:
+                b.step(ids=ids, nstep=1)
+            except mujoco.batch.SimulationError as err:
+                errors.update({int(i): b.error(int(i)) for i in err.ids})
+                stepping[list(errors)] = False
+                ids = np.flatnonzero(stepping)
+        return errors
 
     def _read_contacts(self, ids: np.ndarray, row: int) -> None:
         """Recorder row ``row``'s contact diagnostics of the simulations ``ids`` (a non-persistent
@@ -516,6 +557,11 @@ def run_loop(sim: SingleSim | BatchSim, scenarios: list[Scenario], progress: Cal
             raise ValueError(f"scenarios[{i}]: a batch shares the graph topology, mode, leader, feedforward "
                              "and steer_feedback of scenarios[0]")  # fmt: skip
     plant = Plant(sim.models, indices, controllers)
+    if any(sc.physics.tyre != phys.tyre for sc in scenarios):
+        raise ValueError('scenarios: a batch runs one physics.tyre ("contact" or "slip") for every entry')
+    if phys.tyre == "slip":
+        sim.use_tyres(tyres.SlipTyres(sim.models, indices, [sc.physics.tyre_stiffness for sc in scenarios],
+                                      [sc.physics.friction for sc in scenarios], phys.timestep))  # fmt: skip
     networks = [sc.network for sc in scenarios]
     per_exchange = 0
     if not is_ideal(networks):
