@@ -313,10 +313,10 @@ def simulate_batch(
     the same contacts.
 
     The scenarios must share the robot count, vehicle model, graph topology, mode, leader,
-    feedforward and steering interpretation, and the timing (duration, ``sim.record_dt``,
-    ``physics.timestep``, ``physics.control_dt``). Anything else may differ: initial poses, gains,
-    trajectory, steering limits, geometry, friction (scenarios whose worlds differ run on their
-    own compiled models, ``Batch.set_models``).
+    feedforward and steering interpretation, the timing (duration, ``sim.record_dt``,
+    ``physics.timestep``, ``physics.control_dt``) and ``physics.tyre``. Anything else may differ:
+    initial poses, gains, trajectory, steering limits, geometry, friction, tyre stiffness (scenarios
+    whose worlds differ run on their own compiled models, ``Batch.set_models``).
 
     Args:
         scenarios: the B scenarios.
@@ -349,6 +349,9 @@ def simulate_batch(
             if a != b:
                 raise ValueError(f"scenarios[{i}].{key}: {b!r} differs from scenarios[0]'s {a!r}; "
                                  "a batch steps every simulation on one schedule")  # fmt: skip
+        if sc.physics.tyre != ref.physics.tyre:
+            raise ValueError(f"scenarios[{i}].physics.tyre: {sc.physics.tyre!r} differs from scenarios[0]'s "
+                             f"{ref.physics.tyre!r}; a batch runs one tyre model")  # fmt: skip
     models: dict[tuple[Any, ...], mujoco.MjModel] = {}
     per_sim = []
     for sc in scenarios:
@@ -557,8 +560,6 @@ def run_loop(sim: SingleSim | BatchSim, scenarios: list[Scenario], progress: Cal
             raise ValueError(f"scenarios[{i}]: a batch shares the graph topology, mode, leader, feedforward "
                              "and steer_feedback of scenarios[0]")  # fmt: skip
     plant = Plant(sim.models, indices, controllers)
-    if any(sc.physics.tyre != phys.tyre for sc in scenarios):
-        raise ValueError('scenarios: a batch runs one physics.tyre ("contact" or "slip") for every entry')
     if phys.tyre == "slip":
         sim.use_tyres(tyres.SlipTyres(sim.models, indices, [sc.physics.tyre_stiffness for sc in scenarios],
                                       [sc.physics.friction for sc in scenarios], phys.timestep))  # fmt: skip

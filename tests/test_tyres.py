@@ -1,0 +1,273 @@
+"""The slip tyre (``[physics] tyre = "slip"``): the kernel against its numpy reference, the tyre's
+closed forms, its scenario keys, the physics loop with it, and the paper's tricycle cornering
+against commonroad-vehicle-models' single-track model ``vehicle_dynamics_st``."""
+
+from __future__ import annotations
+
+import math
+import types
+
+import mujoco
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose, assert_array_equal
+
+from carform_mj import kernels, scenario, tyres, world
+from carform_mj.backends import physics
+from carform_mj.vehicle import Vehicle
+
+G = 9.81
+VEHICLE1 = (20.89, 1.0489)  # commonroad's vehicle1 tyre: C_S = -p_ky1/p_dy1 [1/rad], μ = p_dy1
+
+
+def slip_world(model: str = "tricycle", n: int = 1, friction: float = VEHICLE1[1]):
+    vehicles = [Vehicle(model=model)] * n
+    poses = np.zeros((n, 4))
+    poses[:, 1] = 20.0 * np.arange(n)
+    spec, m = world.assemble(vehicles, poses, friction=friction, tyre="slip")
+    d = mujoco.MjData(m)
+    world.reset_home(m, d)
+    return world.World(spec, m, d, world.WorldIndex.from_model(m, vehicles))
+
+
+@pytest.mark.parametrize("model", ["tricycle", "ackermann"])
+def test_compiled_tyre_forces_equal_the_numpy_reference(model: str) -> None:
+    w = slip_world(model, 2)
+    ix, m = w.index, w.model
+    rng = np.random.default_rng(7)
+    nsim = 3
+    qpos = np.tile(w.data.qpos, (nsim, 1)) + rng.normal(0.0, 0.05, (nsim, m.nq))
+    qvel = rng.normal(0.0, 3.0, (nsim, m.nv))
+    cfrc = rng.normal(1000.0, 800.0, (nsim, m.nbody, 6))  # some loads negative: wheels off the floor
+    deflection = rng.normal(0.0, 0.01, (nsim, *ix.wheel_geom.shape, 2))
+    deflection[0, 0, 0] = [0.3, -0.2]  # beyond the sliding limit
+    slow = qvel[1]
+    slow[ix.free_dof] = 0.0  # a standing chassis: the deflection integrates the slip velocity
+    stiffness, friction = np.array([20.89, 12.0, 30.0]), np.array([1.0489, 0.7, 1.2])
+    xfrc = np.zeros((nsim, m.nbody, 6))
+    slip = tyres.SlipTyres([m] * nsim, [ix] * nsim, stiffness, friction, 0.002)
+    slip.deflection[:] = deflection
+    active = np.array([True, True, False])
+    slip.apply(active, qpos, qvel, cfrc, xfrc)
+    body = slip.wheel_body
+    for b in range(2):
+        ref, u = tyres.tyre_forces_reference(ix, body, qpos[b], qvel[b], cfrc[b], deflection[b], stiffness[b],
+                                             friction[b], 0.002)  # fmt: skip
+        assert_allclose(xfrc[b][body], ref, rtol=1e-10, atol=1e-9)
+        assert_allclose(slip.deflection[b], u, rtol=1e-12, atol=1e-15)
+        assert np.any(ref[..., :2] != 0.0)
+    assert_array_equal(slip.deflection[2], deflection[2])  # an inactive simulation is left alone
+    assert not xfrc[2].any()
+    others = np.setdiff1d(np.arange(m.nbody), body.ravel())
+    assert not xfrc[:, others].any()  # only the wheel bodies get forces
+    limit = tyres.RELAXATION_LENGTH / (2 * stiffness[0] * kernels.TYRE_MIN_LAMBDA)
+    assert np.linalg.norm(slip.deflection[0, 0, 0]) == pytest.approx(limit)
+
+
+def test_dugoff_is_linear_to_half_the_limit_then_saturates_on_the_ellipse() -> None:
+    c_s, mu, load = 20.89, 1.05, 2000.0
+    direction = np.array([0.6, -0.8])
+    small = np.linspace(0.0, 1.0 / (2 * c_s), 20)[:, None] * direction  # λ ≥ 1: the linear range
+    assert_allclose(tyres.dugoff_force(small, load, c_s, mu), mu * c_s * load * small, rtol=1e-14)
+    large = np.geomspace(1.0 / (2 * c_s), 10.0, 200)[:, None] * direction
+    force = tyres.dugoff_force(large, load, c_s, mu)
+    size = np.linalg.norm(force, axis=-1)
+    assert np.all(np.diff(size) > 0) and np.all(size < mu * load)  # rises towards μ·Fz, never above
+    assert size[-1] == pytest.approx(mu * load, rel=3e-3)
+    assert_allclose(force / size[:, None], np.tile(direction, (200, 1)), rtol=1e-12)  # along σ
+    assert not tyres.dugoff_force(large, -5.0, c_s, mu).any()  # no load, no force
+
+
+def test_relaxed_deflection_settles_on_the_steady_slip() -> None:
+    slip, speed, length, h = np.array([[0.3, -0.5]]), np.array([4.0]), 0.1, 0.002
+    u = np.zeros((1, 2))
+    for _ in range(500):
+        u = tyres.relax(u, slip, speed, length, h)
+    assert_allclose(u / length, slip / speed[:, None], rtol=1e-12)  # σ: slip velocity over speed
+    assert_allclose(
+        tyres.relax(u, slip, np.zeros(1), length, h), u + slip * h, rtol=1e-15
+    )  # standstill: a spring
+
+
+@pytest.mark.parametrize(
+    ("physics_table", "needle"),
+    [
+        ({"tyre": "soft"}, "physics.tyre"),
+        (
+            {"tyre_stiffness": 20.0},
+            'physics.tyre_stiffness: is the slip tyre\'s parameter: set tyre = "slip"',
+        ),
+        ({"tyre": "slip", "tyre_stiffness": -1.0}, "physics.tyre_stiffness"),
+    ],
+)
+def test_bad_tyre_keys_are_named(physics_table: dict, needle: str) -> None:
+    base = scenario.load("paper_marching_saturated")
+    with pytest.raises(ValueError, match=needle.replace("(", r"\(")):
+        base.replace(physics=physics_table)
+
+
+def test_slip_tyre_batch_equals_single_runs_bit_for_bit() -> None:
+    base = scenario.load("paper_marching_saturated").replace(duration=1.0)
+    control = base.table["control"]
+    runs = [base.replace(physics={"tyre": "slip", "tyre_stiffness": s}, control={**control, "k": k})
+            for s, k in ((20.89, 5.0), (12.0, 4.0))]  # fmt: skip
+    singles = [physics.simulate(sc) for sc in runs]
+    contact = physics.simulate(base)
+    assert not np.array_equal(singles[0].alpha, contact.alpha)  # the tyre acts
+    for nthread, normal in ((1, False), (2, True)):
+        batch = physics.simulate_batch(runs, nthread=nthread, normal_forces=normal)
+        for one, many in zip(singles, batch, strict=True):
+            assert_array_equal(one.alpha, many.alpha)
+            assert_array_equal(one.pose, many.pose)
+            assert_array_equal(one.extras["wheel_slip"], many.extras["wheel_slip"])
+    mixed = [runs[0], base]
+    with pytest.raises(ValueError, match=r"scenarios\[1\]\.physics\.tyre: 'contact' differs"):
+        physics.simulate_batch(mixed)
+    # The wheels carry the weight through their frictionless contacts.
+    load = singles[0].extras["wheel_normal_force"][-1].sum()
+    assert load == pytest.approx(3 * 442.0 * G, rel=0.02)
+
+
+# --- cornering against commonroad-vehicle-models' single-track model ---------------------------------
+
+
+def mjcf_vehicle(w: world.World) -> dict[str, float]:
+    """Mass, yaw inertia about the centre of mass, axle distances and CoM height of car 0, from the
+    compiled model at rest (the free joint's frame is the rear-axle midpoint, heading +x)."""
+    m, d, ix = w.model, w.data, w.index
+    chassis = ix.chassis_body[0]
+    mass = m.body_subtreemass[chassis]
+    com = d.subtree_com[chassis] - d.qpos[ix.free_qpos[0] : ix.free_qpos[0] + 3]
+    full = np.zeros((m.nv, m.nv))
+    mujoco.mj_fullM(m, d, full)
+    yaw = ix.free_dof[0] + 5
+    inertia = full[yaw, yaw] - mass * (com[0] ** 2 + com[1] ** 2)  # about the origin's z, then the CoM's
+    height = d.subtree_com[chassis][2]
+    return {"m": mass, "I_z": inertia, "a": ix.l3[0] - com[0], "b": com[0], "h": height}
+
+
+def st_params(car: dict[str, float], c_s: float, mu: float) -> types.SimpleNamespace:
+    """commonroad's parameter structure for vehicle_dynamics_st: the car's body, the tyre (C_S, μ),
+    and wide input limits (the test feeds the measured steering angle)."""
+    ns = types.SimpleNamespace
+    return ns(a=car["a"], b=car["b"], h_s=car["h"], m=car["m"], I_z=car["I_z"],
+              tire=ns(p_dy1=mu, p_ky1=-c_s * mu), steering=ns(min=-1.0, max=1.0, v_min=-50.0, v_max=50.0),
+              longitudinal=ns(v_switch=100.0, a_max=100.0, v_min=-100.0, v_max=100.0))  # fmt: skip
+
+
+def st_steady(st, p, v: float, delta: float) -> tuple[float, float]:
+    """The single-track model's steady yaw rate [rad/s] and body slip angle [rad] at CoM speed ``v``
+    and steering ``delta``: its yaw and slip equations are affine in (ψ̇, β), solved exactly."""
+
+    def rates(r: float, beta: float) -> np.ndarray:
+        return np.array(st([0.0, 0.0, delta, v, 0.0, r, beta], [0.0, 0.0], p)[5:7])
+
+    f0 = rates(0.0, 0.0)
+    jac = np.column_stack((rates(1.0, 0.0) - f0, rates(0.0, 1.0) - f0))
+    r, beta = np.linalg.solve(jac, -f0)
+    return float(r), float(beta)
+
+
+def drive(w: world.World, speed: float, steer: float, seconds: float, steer_at: float = 0.0) -> np.ndarray:
+    """Drive car 0 open loop with the slip tyre: front-wheel speed ``speed`` [m/s], steering target
+    ``steer`` [rad] from ``steer_at`` [s], through world.apply_inputs every 20 ms. Rows per 2 ms step:
+    t, yaw rate, rear-axle speed, CoM speed, CoM slip angle, steering angle."""
+    m, d, ix = w.model, w.data, w.index
+    sim = physics.SingleSim(w)
+    sim.use_tyres(tyres.SlipTyres([m], [ix], [VEHICLE1[0]], [VEHICLE1[1]], m.opt.timestep))
+    b_cg = mjcf_vehicle(w)["b"]
+    active, rows = np.ones(1, dtype=np.bool_), []
+    per = round(0.02 / m.opt.timestep)
+    with physics.QuietWarnings():
+        for k in range(round(seconds / 0.02)):
+            target = steer if k * 0.02 >= steer_at - 1e-9 else 0.0
+            world.apply_inputs(m, d, ix, np.array([speed / ix.l3[0]]), np.array([target]), dt=0.02)
+            for _ in range(per):
+                sim.step(active, 1)
+                q, v = d.qpos, d.qvel
+                theta = math.atan2(2 * (q[3] * q[6] + q[4] * q[5]), 1 - 2 * (q[5] ** 2 + q[6] ** 2))
+                cg = v[:2] + v[5] * b_cg * np.array([-math.sin(theta), math.cos(theta)])
+                slip = (math.atan2(cg[1], cg[0]) - theta + math.pi) % (2 * math.pi) - math.pi
+                rows.append(
+                    (d.time, v[5], math.hypot(v[0], v[1]), math.hypot(*cg), slip, q[ix.steer_qpos[0, 0]])
+                )
+    assert not d.warning.number.any(), d.warning.number
+    return np.array(rows)
+
+
+def rise_time(t: np.ndarray, y: np.ndarray) -> float:
+    """10 % → 90 % of the step from ``y[0]`` to the mean of the last 0.4 s."""
+    final, start = y[-200:].mean(), y[0]
+    frac = (y - start) / (final - start)
+    return float(t[np.argmax(frac >= 0.9)] - t[np.argmax(frac >= 0.1)])
+
+
+@pytest.fixture(scope="module")
+def st():
+    return pytest.importorskip(
+        "vehiclemodels.vehicle_dynamics_st", reason="pip install '.[test]'"
+    ).vehicle_dynamics_st
+
+
+def test_mjcf_body_is_the_issues_single_track_body() -> None:
+    car = mjcf_vehicle(slip_world())
+    for key, value in {"m": 442.0, "I_z": 1100.7, "a": 1.548, "b": 1.452, "h": 0.554}.items():
+        assert car[key] == pytest.approx(value, rel=2e-3), key
+
+
+def test_steady_cornering_matches_the_single_track_model(st) -> None:
+    """Open-loop circles of the tricycle with commonroad's vehicle1 tyre, lateral acceleration ≤ 0.7 g.
+
+    Measured (β = 0.1 | 0.2 rad): the low-speed radius is l3/tan β within 0.04 %; the CoM slip angle
+    falls with speed as the single-track model's within 2 % (0.1 rad, 5–12 m/s) and 12 % (0.2 rad at
+    10 m/s, 0.67 g, where Dugoff's tyre leaves its linear range). docs/physics.md has the radius
+    growth, which the two models do not share (second order in δ·α: the single-track model's
+    small-angle front axle and the tricycle's rear load transfer are of that order).
+    """
+    p = None
+    for steer, speeds in ((0.1, (2.0, 5.0, 8.0, 10.0, 12.0)), (0.2, (2.0, 5.0, 8.0, 10.0))):
+        base = None
+        for v in speeds:
+            w = slip_world()
+            if p is None:
+                p = st_params(mjcf_vehicle(w), *VEHICLE1)
+            rows = drive(w, v, steer, 11.0)[-1000:]  # the last 2 s: steady
+            yaw, speed, v_cg, slip, delta = (rows[:, i].mean() for i in range(1, 6))
+            assert v_cg * yaw <= 0.7 * G
+            yaw_st, slip_st = st_steady(st, p, v_cg, delta)
+            assert yaw == pytest.approx(yaw_st, rel=0.03)  # the yaw-rate gain: ≤ 2.3 % apart (measured)
+            if base is None:
+                base = (slip, slip_st)
+                assert speed / yaw == pytest.approx(w.index.l3[0] / math.tan(delta), rel=0.01)
+                continue
+            assert slip - base[0] == pytest.approx(slip_st - base[1], rel=0.25), (steer, v)
+
+
+def test_step_steer_yaw_rate_rises_as_the_single_track_models(st) -> None:
+    """A 0.1 rad steering step at 5 and 10 m/s; the single-track model is fed the steering angle the
+    MuJoCo car measured (its servo takes ~0.18 s). Measured: rise times 0.168 vs 0.190 s (5 m/s) and
+    0.216 vs 0.228 s (10 m/s); steady yaw rates within 0.2 %."""
+    for v in (5.0, 10.0):
+        w = slip_world()
+        p = st_params(mjcf_vehicle(w), *VEHICLE1)
+        rows = drive(w, v, 0.1, 10.0, steer_at=7.0)
+        rows = rows[rows[:, 0] >= 7.0 - 1e-9]
+        t, yaw, v_cg, delta = rows[:, 0], rows[:, 1], rows[:, 3], rows[:, 5]
+        x = np.array([0.0, 0.0, delta[0], v_cg[0], 0.0, yaw[0], rows[0, 4]])
+        out = [x[5]]
+        for k in range(len(t) - 1):  # RK4 on the measured steering, piecewise linear
+            h = t[k + 1] - t[k]
+            u = [(delta[k + 1] - delta[k]) / h, 0.0]
+
+            def f(x, u=u, p=p):
+                return np.array(st(list(x), u, p))
+
+            k1 = f(x)
+            k2 = f(x + h / 2 * k1)
+            k3 = f(x + h / 2 * k2)
+            k4 = f(x + h * k3)
+            x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+            out.append(x[5])
+        ref = np.array(out)
+        assert yaw[-200:].mean() == pytest.approx(ref[-200:].mean(), rel=0.01)
+        assert rise_time(t, yaw) == pytest.approx(rise_time(t, ref), rel=0.15), v
