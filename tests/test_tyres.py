@@ -271,3 +271,26 @@ def test_step_steer_yaw_rate_rises_as_the_single_track_models(st) -> None:
         ref = np.array(out)
         assert yaw[-200:].mean() == pytest.approx(ref[-200:].mean(), rel=0.01)
         assert rise_time(t, yaw) == pytest.approx(rise_time(t, ref), rel=0.15), v
+
+
+def test_dm_control_env_applies_the_slip_tyre() -> None:
+    """The single dm-control environment applies the tyre forces before every physics substep
+    (composer's before_substep); the vector environment refuses the slip tyre by name."""
+    envs = pytest.importorskip("carform_mj.envs")
+    base = scenario.load("paper_marching_saturated")
+    sc = base.replace(physics={"tyre": "slip", "tyre_stiffness": 20.89})
+    env = envs.load(
+        "marching", scenario=sc, random_state=0, time_limit=0.4, raise_exception_on_physics_error=True
+    )
+    step = env.reset()
+    action = 0.5 * env.action_spec().maximum  # drive and steer
+    for _ in range(10):
+        step = env.step(action)
+    data = env.physics.data.ptr
+    wheels = env.physics.model.ptr.geom_bodyid[env.task.index.wheel_geom]
+    assert np.abs(data.xfrc_applied[wheels, :2]).max() > 1.0  # tyre forces on the wheel bodies
+    assert env.physics.model.ptr.geom_condim[env.task.index.wheel_geom].max() == 1
+    assert not data.warning.number.any() and np.isfinite(step.reward)
+    vector = pytest.importorskip("carform_mj.envs.vector")
+    with pytest.raises(ValueError, match=r'physics\.tyre: "slip" runs in the single environments'):
+        vector.CarformVectorEnv(env, 2)

@@ -9,10 +9,11 @@ observations are read once per control step in one compiled call
 step:
 
 1. ``task.before_step`` (the input layer: one compiled call);
-2. per substep, ``mj_step2`` then ``mj_step1`` (exactly ``Physics.step`` with ``legacy_step``, so the
-   kinematics of the current state stay in ``data``), then the task's collision check (a compiled
-   gate on the chassis' distances, then ``data.contact`` only when two cars are near) and a check
-   of MuJoCo's warning counters;
+2. per substep (with the slip tyre, first ``task.before_substep``: its forces), ``mj_step2`` then
+   ``mj_step1`` (exactly ``Physics.step`` with ``legacy_step``, so the kinematics of the current
+   state stay in ``data``), then the task's collision check (a compiled gate on the chassis'
+   distances, then ``data.contact`` only when two cars are near) and a check of MuJoCo's warning
+   counters;
 3. ``task.after_step`` (the read-out), the reward, discount and termination.
 
 Resets are composer's own (``initialize_episode``; the observation comes from the same read-out),
@@ -53,7 +54,10 @@ class CarformEnvironment(composer.Environment):
         before = warnings.copy()
         clean = not before.any()  # the usual case: then any warning at all is a new one
         diverged = None
+        slip = task.slip_tyres is not None
         for _ in range(self._n_sub_steps):
+            if slip:  # the slip tyre's forces, before every physics step (tasks.py, tyres.py)
+                task.before_substep(physics, action, self._random_state)
             mujoco.mj_step2(model, data)
             mujoco.mj_step1(model, data)
             task.after_substep(physics, self._random_state)

@@ -37,7 +37,7 @@ import numpy as np
 from dm_control import composer, mjcf
 from dm_control.composer.observation import observable
 
-from carform_mj import kernels, kinematics, world
+from carform_mj import kernels, kinematics, tyres, world
 from carform_mj.envs import index as world_index
 
 
@@ -89,6 +89,8 @@ class CarLikeRobot(composer.Robot):
         name: the MJCF model name, which prefixes every element (``car0/chassis``).
         rgba: paint colour of the body, or ``None`` for the robot file's.
         friction: tyre-floor sliding friction coefficient, or ``None`` for the file's (1.0).
+        tyre: ``"contact"`` or ``"slip"`` (:func:`carform_mj.tyres.edit_spec`; the task applies the
+            slip tyre's forces).
         reader: ``None`` (the observables compute their values), or ``reader(physics, name)`` giving
             them (the tasks pass their compiled read-out of every robot at once).
     """
@@ -101,6 +103,7 @@ class CarLikeRobot(composer.Robot):
         rgba: Sequence[float] | None = None,
         friction: float | None = None,
         reader=None,
+        tyre: str = "contact",
     ) -> None:
         self._reader = reader
         self._params = world.VehicleParams() if params is None else params
@@ -109,6 +112,7 @@ class CarLikeRobot(composer.Robot):
             # As carform_mj.physics.build_spec does: the wheels' sliding coefficient only.
             for wheel in world.WHEELS[self._params.model]:
                 spec.geom(f"{wheel}_contact").friction[0] = friction
+        tyres.edit_spec(spec, world.WHEELS[self._params.model], tyre)
         root = mjcf.from_xml_string(spec.to_xml())
         root.find("joint", "root").remove()
         _restore_precision(root, spec)

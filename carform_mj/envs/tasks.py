@@ -39,7 +39,7 @@ from dm_control import composer, mjcf
 from dm_control.composer.observation import observable
 from dm_env import specs
 
-from carform_mj import kernels, world
+from carform_mj import kernels, tyres, world
 from carform_mj.envs import index as world_index
 from carform_mj.envs.actuation import InputLayer
 from carform_mj.envs.arena import CarformArena, half_size_for
@@ -185,6 +185,7 @@ class _CarformTask(composer.Task):
                 rgba=(*world.PALETTE[i % len(world.PALETTE)], 1.0),
                 friction=phys.friction,
                 reader=self._robot_reader(i),
+                tyre=phys.tyre,
             )
             self._arena.add_free_entity(robot)
             robot.observables.enable_all()
@@ -221,6 +222,7 @@ class _CarformTask(composer.Task):
         self._collided = False
         self._initial_poses = scenario.poses.copy()
         self._index: world.WorldIndex | None = None
+        self._tyres: tyres.SlipTyres | None = None  # [physics] tyre = "slip": applied every substep
         self._layer: InputLayer | None = None
         self._readout: Readout | None = None
         self._stamp: tuple | None = None
@@ -388,6 +390,10 @@ class _CarformTask(composer.Task):
         free = model.actuator_ctrllimited == 0
         wheel = np.zeros(model.nu, dtype=bool)
         self._index = index = world_index.world_index(physics, self._robots)
+        phys = self._scenario.physics
+        if phys.tyre == "slip":
+            stiffness, friction = [phys.tyre_stiffness], [phys.friction]
+            self._tyres = tyres.SlipTyres([model], [index], stiffness, friction, phys.timestep)
         wheel[index.wheel_actuator.ravel()] = True
         if np.any(free & wheel):
             raise ValueError("a wheel servo has no ctrlrange; the robot files always give one")
@@ -502,6 +508,8 @@ class _CarformTask(composer.Task):
                 f"no placement without touching cars in {MAX_PLACEMENT_TRIES} draws; reduce position_noise"
             )
         self._initial_poses = poses
+        if self._tyres is not None:
+            self._tyres.deflection[:] = 0.0  # the tyres start relaxed; physics.forward() gave their loads
         if self._layer is not None:
             self._layer.reset(poses[:, 3])
         self._steps = 0
@@ -518,6 +526,19 @@ class _CarformTask(composer.Task):
             self._layer.apply_action(physics, action)
         else:
             physics.set_control(np.minimum(np.maximum(action, self._raw_low), self._raw_high))
+
+    @property
+    def slip_tyres(self) -> tyres.SlipTyres | None:
+        """The slip tyres (``[physics] tyre = "slip"``), applied before every physics substep; ``None``."""
+        return self._tyres
+
+    def before_substep(
+        self, physics: mjcf.Physics, action: np.ndarray, random_state: np.random.RandomState
+    ) -> None:
+        del action, random_state
+        if self._tyres is not None:  # the slip tyre's forces for the coming physics step
+            d = physics.data.ptr
+            self._tyres.apply(_ONE, d.qpos[None], d.qvel[None], d.cfrc_ext[None], d.xfrc_applied[None])
 
     def after_substep(self, physics: mjcf.Physics, random_state: np.random.RandomState) -> None:
         del random_state

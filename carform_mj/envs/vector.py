@@ -65,6 +65,10 @@ class CarformVectorEnv(gymnasium.vector.VectorEnv):
     ) -> None:
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs: must be an integer >= 1, got {num_envs!r}")
+        if env.task.scenario.physics.tyre != "contact":
+            # Batch.step / Batch.rollout step whole control periods; the slip tyre needs its forces
+            # before every physics step (the single environments apply them in before_substep).
+            raise ValueError('physics.tyre: "slip" runs in the single environments, not in CarformVectorEnv')
         self._template = env
         env.reset()  # compiles the model composer steps
         task = self.task = env.task
