@@ -25,7 +25,10 @@
       </default>
       <default class="collision">
         <geom group="3"/>
-        <!-- Collision bits as in tricycle.xml: 1 = world, 2 = chassis; wheels touch the world only. -->
+        <!--
+          Collision bits as in tricycle.xml: 1 = world, 2 = chassis; wheels touch the world only.
+          The wheel class is tricycle.xml's, and so is the slip tyre that sets its condim to 1.
+        -->
         <default class="chassis">
           <geom type="box" contype="2" conaffinity="3" condim="3" friction="0.5 0.005 0.0001"/>
         </default>

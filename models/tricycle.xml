@@ -36,6 +36,10 @@
           A sphere gives one contact point under the wheel centre: the rolling radius is r, and
           steering meets no scrub torque. priority 1: the tyre's friction and solref govern its
           contact with the floor. condim 3: sliding friction only (friction[1:] are unused).
+          The slip tyre ([physics] tyre = "slip", carform_mj/tyres.py) sets condim 1 here: the
+          contact carries the normal load only, and a Dugoff tyre force is applied at it every step,
+          cornering stiffness mu C_S Fz with C_S = 20.89 /rad and mu = friction (commonroad
+          vehicle1: 21.92 / 1.0489, 1.0489), relaxation length 0.1 m (README, "Slip tyre").
         -->
         <default class="wheel">
           <geom type="sphere" contype="0" conaffinity="1" condim="3" priority="1" friction="1 0.005 0.0001"

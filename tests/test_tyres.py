@@ -219,7 +219,7 @@ def test_steady_cornering_matches_the_single_track_model(st) -> None:
     """Open-loop circles of the tricycle with commonroad's vehicle1 tyre, lateral acceleration ≤ 0.7 g.
 
     Measured (β = 0.1 | 0.2 rad): the low-speed radius is l3/tan β within 0.04 %; the CoM slip angle
-    falls with speed as the single-track model's within 2 % (0.1 rad, 5–12 m/s) and 12 % (0.2 rad at
+    falls with speed as the single-track model's within 2 % (0.1 rad, 5–12 m/s) and 16 % (0.2 rad at
     10 m/s, 0.67 g, where Dugoff's tyre leaves its linear range). docs/physics.md has the radius
     growth, which the two models do not share (second order in δ·α: the single-track model's
     small-angle front axle and the tricycle's rear load transfer are of that order).
