@@ -243,6 +243,58 @@ def test_steady_cornering_matches_the_single_track_model(st) -> None:
             assert slip - base[0] == pytest.approx(slip_st - base[1], rel=0.25), (steer, v)
 
 
+def exact_single_track_radius(car: dict[str, float], v_x: float, delta: float) -> float:
+    """The steady rear-axle radius [m] of a single-track car with exact kinematics and this tyre:
+    the front force along the wheel with the drive force that holds the speed, slips tan α, static
+    loads (no load transfer), Dugoff's force on each axle (C_S, μ of vehicle1); CoM speed ``v_x``
+    along the chassis [m/s], steering ``delta`` [rad]."""
+    from scipy.optimize import fsolve
+
+    m, a, b = car["m"], car["a"], car["b"]
+    load_f, load_r = m * G * b / (a + b), m * G * a / (a + b)
+    c_s, mu = VEHICLE1
+
+    def equations(z: np.ndarray) -> list[float]:
+        v_y, r, slip_f = z
+        v_long = v_x * math.cos(delta) + (v_y + a * r) * math.sin(delta)
+        v_lat = -v_x * math.sin(delta) + (v_y + a * r) * math.cos(delta)
+        f_long, f_lat = tyres.dugoff_force(np.array([slip_f, -v_lat / v_long]), load_f, c_s, mu)
+        f_rear = tyres.dugoff_force(np.array([0.0, -(v_y - b * r) / v_x]), load_r, c_s, mu)[1]
+        f_x = f_long * math.cos(delta) - f_lat * math.sin(delta)
+        f_y = f_long * math.sin(delta) + f_lat * math.cos(delta)
+        return [f_x + m * r * v_y, f_y + f_rear - m * r * v_x, a * f_y - b * f_rear]
+
+    v_y, r, _ = fsolve(equations, [0.0, v_x * math.tan(delta) / (a + b), 0.0], xtol=1e-12)
+    return math.hypot(v_x, v_y - b * r) / r
+
+
+def test_radius_growth_without_load_transfer_is_the_exact_single_tracks() -> None:
+    """Where the radius growth comes from (docs/physics.md): with its CoM lowered to 7 cm, the
+    tricycle's growth is that of a single-track car with exact kinematics and the same tyre. Measured:
+    −2 / −9 / −18 % at 5 / 8 / 10 m/s (β = 0.1 rad) and +7 / −1 % at 5 / 8 m/s (0.2 rad, ≤ 0.43 g);
+    commonroad's small-angle single-track model grows about a third as much."""
+    for steer, speeds in ((0.1, (2.0, 5.0, 8.0, 10.0)), (0.2, (2.0, 5.0, 8.0))):
+        base = None
+        for v in speeds:
+            w = slip_world()
+            car = mjcf_vehicle(w)
+            chassis = w.spec.body("car0/chassis")
+            chassis.ipos = [chassis.ipos[0], chassis.ipos[1], 0.006 - w.index.wheel_radius[0]]  # CoM 6 mm up
+            model = w.spec.compile()
+            data = mujoco.MjData(model)
+            world.reset_home(model, data)
+            low = world.World(w.spec, model, data, w.index)
+            assert mjcf_vehicle(low)["h"] < 0.08
+            rows = drive(low, v, steer, 11.0)[-1000:]
+            yaw, speed, v_cg, slip, delta = (rows[:, i].mean() for i in range(1, 6))
+            radius, exact = speed / yaw, exact_single_track_radius(car, v_cg * math.cos(slip), delta)
+            if base is None:
+                base = (radius, exact)
+                continue
+            growth, expected = radius / base[0] - 1, exact / base[1] - 1
+            assert growth == pytest.approx(expected, rel=0.25), (steer, v, growth, expected)
+
+
 def test_step_steer_yaw_rate_rises_as_the_single_track_models(st) -> None:
     """A 0.1 rad steering step at 5 and 10 m/s; the single-track model is fed the steering angle the
     MuJoCo car measured (its servo takes ~0.18 s). Measured: rise times 0.168 vs 0.190 s (5 m/s) and
