@@ -211,7 +211,7 @@ def ackermann_beta(left: ArrayLike, right: ArrayLike, l1: ArrayLike, l3: ArrayLi
     return (from_left + from_right) / 2
 
 
-# The chassis collision envelope of the MuJoCo models (world._edit_chassis builds it from these):
+# The chassis collision envelope of the MuJoCo models (robots.robot_spec builds it from these):
 # a box over the wheels, beyond the tyres by an overhang front and rear and a margin at the sides.
 CHASSIS_OVERHANG = 0.15  # [m] beyond the tyres, front and rear
 CHASSIS_SIDE_MARGIN = 0.05  # [m] beyond the tyres, left and right

@@ -14,7 +14,7 @@ import pytest
 from numpy.testing import assert_allclose
 from scipy.stats import qmc
 
-from carform_mj import kinematics, world
+from carform_mj import kinematics, robots, world
 from carform_mj.resources import MODELS_DIR
 from carform_mj.vehicle import MECHANICAL_STEER_LIMIT, Vehicle
 
@@ -106,7 +106,7 @@ def fit_circle(xy):
 
 
 @pytest.mark.parametrize(
-    "path", [world.SCENE_XML, *world.ROBOT_XML.values(), *SCENE_XML.values()], ids=lambda p: p.name
+    "path", [world.SCENE_XML, *robots.ROBOT_XML.values(), *SCENE_XML.values()], ids=lambda p: p.name
 )
 def test_model_files_compile(path):
     model = mujoco.MjModel.from_xml_path(str(path))
@@ -126,7 +126,7 @@ def test_model_files_have_the_same_compiler_settings():
 
     arena = settings(world.SCENE_XML)
     assert arena[:2] == (False, True)  # radians, autolimits: what the numbers in the files assume
-    for path in world.ROBOT_XML.values():
+    for path in robots.ROBOT_XML.values():
         assert settings(path) == arena, path.name
 
 
@@ -203,7 +203,7 @@ def test_scene_robot_is_robot_spec_of_defaults(kind):
 @pytest.mark.parametrize("kind", MODELS)
 def test_robot_spec_of_defaults_is_the_file(kind):
     edited = world.robot_spec(Vehicle(model=kind))
-    plain = mujoco.MjSpec.from_file(str(world.ROBOT_XML[kind]))
+    plain = mujoco.MjSpec.from_file(str(robots.ROBOT_XML[kind]))
     assert edited.to_xml() == plain.to_xml()
     a, b = edited.compile(), plain.compile()
     for name in ("body_pos", "body_ipos", "body_inertia", "body_mass", "geom_size", "geom_pos", "site_pos"):
@@ -251,7 +251,7 @@ def test_robot_file_attaches_in_dm_control_without_its_free_joint(kind):
     from dm_control import mjcf
 
     arena = mjcf.from_path(str(world.SCENE_XML))
-    robot = mjcf.from_path(str(world.ROBOT_XML[kind]))
+    robot = mjcf.from_path(str(robots.ROBOT_XML[kind]))
     robot.find("joint", "root").remove()
     arena.attach(robot).add("freejoint")
     physics = mjcf.Physics.from_mjcf_model(arena)
@@ -444,7 +444,7 @@ def test_steer_limit_sets_joint_and_servo_ranges(kind):
         inner, outer = np.moveaxis(kinematics.ackermann_angles(stop, p.l1, p.l3), -1, 0)
         assert_allclose(mechanical, [[-outer, inner], [-inner, outer]])
     assert_allclose(np.array([default.actuator(n).ctrlrange for n in names]), mechanical)
-    file_model = mujoco.MjModel.from_xml_path(str(world.ROBOT_XML[kind]))
+    file_model = mujoco.MjModel.from_xml_path(str(robots.ROBOT_XML[kind]))
     assert_allclose(np.array([file_model.joint(n).range for n in names]), mechanical, atol=1e-15)
     with pytest.raises(ValueError, match=r"poses\[0\]\[3\]"):
         world.build_world([p], [[0.0, 0.0, 0.0, 0.5]])

@@ -41,7 +41,7 @@ def batch_key(scenario: Scenario, backend: str) -> tuple[Any, ...]:
     time grid, with a network channel for every entry or for none (on one exchange period);
     open-loop scenarios (no law, no graph) batch with each other, whatever their input tables.
     Physics also needs one robot count and vehicle model (one world layout) and one
-    ``physics.timestep`` / ``control_dt``; the kinematic backend one ``sim.dt``.
+    ``physics.timestep`` / ``control_dt`` / ``tyre``; the kinematic backend one ``sim.dt``.
     """
     c = scenario.control
     graph = None if scenario.control.open_loop else scenario.graph  # open loop: no law reads a graph
@@ -53,5 +53,5 @@ def batch_key(scenario: Scenario, backend: str) -> tuple[Any, ...]:
     if backend == "physics":
         models = tuple(v.model for v in scenario.vehicles)
         phys = scenario.physics
-        return (*law, models, scenario.sim.record_dt, phys.timestep, phys.control_dt, network)
+        return (*law, models, scenario.sim.record_dt, phys.timestep, phys.control_dt, network, phys.tyre)
     raise ValueError(f"backend: {backend!r} is not available; use one of {BACKENDS}")
