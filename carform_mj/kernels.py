@@ -1030,7 +1030,7 @@ def open_loop_servo_step(active, qpos, ctrl, v, beta, dt, steer_actuator, steer_
             continue
         servo_targets(v[b], beta[b], dt, ctrl[b], qpos[b], steer_actuator, steer_qpos, wheel_actuator,
                       wheel_xy[b], wheel_steer, driven[b], l1[b], l3[b], r[b], steer_limit[b],
-                      max_steer_rate[b], max_wheel_speed[b], ackermann, no_lead, no_lead, v[b],
+                      max_steer_rate[b], max_wheel_speed[b], ackermann, no_lead, no_lead, no_lead,
                       applied)  # fmt: skip
         for i in range(n):
             held[b, i] = target[b, i]
@@ -1111,14 +1111,14 @@ def alphas_from_qpos(qpos, free_qpos, l3, e, ackermann, pose, out):
 @numba.njit(cache=True)
 def servo_targets(v, beta_cmd, dt, ctrl, qpos, steer_actuator, steer_qpos, wheel_actuator, wheel_xy,
                    wheel_steer, driven, l1, l3, r, steer_limit, max_steer_rate, max_wheel_speed, ackermann,
-                   lead, accel, v_prev, applied):  # fmt: skip
+                   lead, accel, ref_accel, applied):  # fmt: skip
     """The body of :func:`apply_inputs`, compiled: it runs every control period, and on a few robots
     numpy's per-call overhead was as large as the MuJoCo steps between two periods.
 
     The Ackermann relations are those of :func:`carform_mj.kinematics.ackermann_angles` and
     :func:`~carform_mj.kinematics.ackermann_beta`, written for scalars (tested equal). ``lead``,
-    ``accel``, ``v_prev`` (N,): the drive feedforward (:func:`drive_feedforward`; ``lead`` 0: none)
-    from the previous period's applied v.
+    ``accel``, ``ref_accel`` (N,): the drive feedforward (:func:`drive_feedforward`; ``lead`` 0:
+    none) of the rate of change of speed ``ref_accel`` [m/s²] that the reference asks.
     """
     for i in range(v.shape[0]):
         target = min(max(beta_cmd[i], -steer_limit[i]), steer_limit[i])
@@ -1158,26 +1158,38 @@ def servo_targets(v, beta_cmd, dt, ctrl, qpos, steer_actuator, steer_qpos, wheel
         for w in range(nw):
             ctrl[wheel_actuator[i, w]] = rates[w] * vi
             if lead[i] > 0.0 and driven[i, w]:
-                ctrl[wheel_actuator[i, w]] += drive_feedforward(rates[w] * r[i], vi, v_prev[i], dt, lead[i],
-                                                                accel[i])  # fmt: skip
+                # The reference's speed change, at this wheel's share of the front wheel's speed.
+                wheel_accel = rates[w] * r[i] / l3[i] * ref_accel[i]
+                ctrl[wheel_actuator[i, w]] += drive_feedforward(wheel_accel, lead[i], accel[i])
         applied[i, 0] = vi
         applied[i, 1] = target
 
 
 @numba.njit(cache=True)
-def drive_feedforward(rate, v, v_prev, dt, lead, accel):
+def drive_feedforward(wheel_accel, lead, accel):
     """The wheel-rate lead [rad/s] of a driven wheel's velocity servo while the car accelerates.
 
-    A velocity servo ``τ = kv·(φ̇_target − φ̇)`` delivers torque only from a rate deficit: accelerating
-    the car's rolling mass M at ``a`` takes ``M·r·a`` of wheel torque in all, so without a lead each of
-    the ``n`` driven wheels lags its target by ``M·r·a/(n·kv)``, and the car lags the law's speed. The
-    lead adds that deficit to the target: ``lead·a`` with ``lead = M·r/Σkv`` [s]
-    (:attr:`carform_mj.world.WorldIndex.drive_lead`) and ``a = rate·(v − v_prev)/dt`` the wheel's
-    commanded rolling acceleration [m/s²], ``rate`` its rolling speed per unit v [m], clipped to the
-    motors' traction limit ``accel`` [m/s²] (beyond it the servo saturates in any case).
+    A velocity servo ``τ = kv·(φ̇_target − φ̇)`` delivers torque only from a rate deficit:
+    accelerating the car's rolling mass M at ``a`` takes ``M·r·a`` of wheel torque in all, so
+    without a lead each of the ``n`` driven wheels lags its target by ``M·r·a/(n·kv)``, and the car
+    lags the speed the law commands. The lead adds that deficit to the target: ``lead·a`` with
+    ``lead = M·r/Σkv`` [s] (:attr:`carform_mj.world.WorldIndex.drive_lead`) and ``a`` =
+    ``wheel_accel``, the wheel's rolling acceleration [m/s²] the reference asks (the
+    saturation-aware law: d|ṁ|/dt, :func:`reference_accel`), clipped to the motors' traction limit
+    ``accel`` [m/s²] (beyond it the servo saturates in any case).
     """
-    a = rate * (v - v_prev) / dt
-    return lead * min(max(a, -accel), accel)
+    return lead * min(max(wheel_accel, -accel), accel)
+
+
+@numba.njit(cache=True)
+def reference_accel(md_now, md_prev, dt):
+    """d|ṁ|/dt [m/s²] over one control period ``dt`` from ṁ now and one period before (each
+    ``(2,)`` [m/s]; NaN before the first period: 0). Every robot's α follows a translated copy of
+    m(t), so this is the speed change the reference asks of each car
+    (:func:`carform_mj.trajectory.speed_change` is the numpy reference)."""
+    if md_prev[0] != md_prev[0]:
+        return 0.0
+    return (math.hypot(md_now[0], md_now[1]) - math.hypot(md_prev[0], md_prev[1])) / dt
 
 
 @numba.njit(cache=True)
@@ -1209,7 +1221,8 @@ def physics_control_step(active, qpos, ctrl, state, held, m_tab, md_tab, tk, p, 
                          leader, internal, ff_paper, net, ext, noise, measured, dt, free_qpos, steer_qpos,
                          steer_actuator, wheel_actuator, wheel_steer, wheel_xy, driven, l1, l3, e, r,
                          steer_limit, max_steer_rate, max_wheel_speed, ackermann, lead, accel, scratch,
-                         applied, previous, pose, alpha, vu, target, qvel, free_dof, speed):  # fmt: skip
+                         applied, ref, pose, alpha, vu, target, qvel, free_dof, speed,
+                         md_prev):  # fmt: skip
     """One control period of every active simulation ``b``: the whole controller, compiled.
 
     From ``qpos[b]`` (nq,) alone: the measured pose (:func:`carform_mj.world.pose_from_qpos`) and α
@@ -1221,9 +1234,10 @@ def physics_control_step(active, qpos, ctrl, state, held, m_tab, md_tab, tk, p, 
     (:func:`carform_mj.world.apply_inputs`). Outputs: ``vu`` (B, N, 2) with the applied v,
     ``target`` (B, N) the applied steering target. With ``speed`` (B, N) (the saturation-aware law)
     each car's v is first measured from ``qvel`` (B, nv) (:func:`measure_speed`). ``lead``, ``accel``
-    (B, N): the drive feedforward of :func:`drive_feedforward` (``lead`` 0: none), from the v applied
-    in the previous period (``vu`` on entry; ``previous`` (N,) is its work copy). One body for one
-    simulation and for a batch, which is why the two agree bit for bit.
+    (B, N): the drive feedforward of :func:`drive_feedforward` (``lead`` 0: none) of the reference's
+    speed change :func:`reference_accel` (marching only), from ṁ now and ``md_prev`` (B, 2), ṁ one
+    period before (NaN at the start; updated here); ``ref`` (N,) is a work array. One body for
+    one simulation and for a batch, which is why the two agree bit for bit.
     """
     n = free_qpos.shape[0]
     if not measured:
@@ -1234,13 +1248,15 @@ def physics_control_step(active, qpos, ctrl, state, held, m_tab, md_tab, tk, p, 
             continue
         if speed is not None:
             measure_speed(qvel[b], free_dof, pose[b], l3[b], speed[b])
+        a_ref = reference_accel(md_tab[b, tk], md_prev[b], dt) if marching else 0.0
+        md_prev[b, 0], md_prev[b, 1] = md_tab[b, tk, 0], md_tab[b, tk, 1]
         for i in range(n):
-            previous[i] = vu[b, i, 0]
+            ref[i] = a_ref
         control_step(b, pose, alpha, state, m_tab, md_tab, b, tk, p, indptr, nbr, off, marching, leader,
                      internal, ff_paper, net, ext, noise, dt, scratch, vu, held, target, speed)  # fmt: skip
         servo_targets(vu[b, :, 0], target[b], dt, ctrl[b], qpos[b], steer_actuator, steer_qpos,
                       wheel_actuator, wheel_xy[b], wheel_steer, driven[b], l1[b], l3[b], r[b], steer_limit[b],
-                      max_steer_rate[b], max_wheel_speed[b], ackermann, lead[b], accel[b], previous,
+                      max_steer_rate[b], max_wheel_speed[b], ackermann, lead[b], accel[b], ref,
                       applied)  # fmt: skip
         for i in range(n):
             vu[b, i, 0] = applied[i, 0]
@@ -1623,21 +1639,22 @@ def env_observe(active, qpos, qvel, free_qpos, free_dof, steer_qpos, wheel_dof, 
 @numba.njit(cache=True)
 def env_actuate(active, action, v_max, u_max, ks, dt, steer_state, ctrl, qpos, steer_actuator, steer_qpos,
                 wheel_actuator, wheel_xy, wheel_steer, driven, l1, l3, r, steer_limit, max_steer_rate,
-                max_wheel_speed, ackermann, lead, accel, applied):  # fmt: skip
+                max_wheel_speed, ackermann, lead, accel, ref_accel, applied):  # fmt: skip
     """The environments' input layer for B environments at once: actions ``(B, 2N)`` = (v_0, u_0, …)
     clipped to ``±v_max``, ``±u_max`` (N,), the anti-windup state ``steer_state`` (B, N) advanced by one
     explicit-Euler period of eq. (19) in place (:func:`carform_mj.control.steer_state_rate`), then
     :func:`servo_targets` of v and sat(β_s) into ``ctrl[b]``, with the drive feedforward ``lead``,
-    ``accel`` (N,) from the v applied the period before; ``applied`` (B, N, 2) gets (v, target)."""
+    ``accel`` (N,) of the reference's speed change ``ref_accel`` (B,) [m/s²]; ``applied``
+    (B, N, 2) gets (v, target)."""
     n = v_max.shape[0]
     v = np.empty(n)
     beta = np.empty(n)
-    previous = np.empty(n)
+    ref = np.empty(n)  # the reference's speed change, the same for every robot
     for b in range(action.shape[0]):
         if not active[b]:
             continue
         for i in range(n):
-            previous[i] = applied[b, i, 0]
+            ref[i] = ref_accel[b]
             v[i] = min(max(action[b, 2 * i], -v_max[i]), v_max[i])
             u = min(max(action[b, 2 * i + 1], -u_max[i]), u_max[i])
             s, lim = steer_state[b, i], steer_limit[i]
@@ -1646,7 +1663,7 @@ def env_actuate(active, action, v_max, u_max, ks, dt, steer_state, ctrl, qpos, s
             beta[i] = min(max(s, -lim), lim)
         servo_targets(v, beta, dt, ctrl[b], qpos[b], steer_actuator, steer_qpos, wheel_actuator, wheel_xy,
                       wheel_steer, driven, l1, l3, r, steer_limit, max_steer_rate, max_wheel_speed, ackermann,
-                      lead, accel, previous, applied[b])  # fmt: skip
+                      lead, accel, ref, applied[b])  # fmt: skip
 
 
 @numba.njit(cache=True)

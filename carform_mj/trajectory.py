@@ -356,6 +356,17 @@ class _Clock:
         return u, du_dx / dt
 
 
+def speed_change(md_tab: ArrayLike, dt: float) -> np.ndarray:
+    """d|ṁ|/dt [m/s²] over each control period from ṁ sampled every ``dt`` [s]: ``(K, 2)`` →
+    ``(K,)``, ``(|ṁ_k| − |ṁ_{k−1}|)/dt`` and 0 at k = 0. The speed change every robot's α must
+    follow (each tracks a translated copy of m(t)); the saturation-aware law's drives lead by it
+    (:func:`carform_mj.kernels.reference_accel`, the compiled version)."""
+    speed = np.hypot(*np.moveaxis(np.asarray(md_tab, dtype=np.float64), -1, 0))
+    out = np.zeros_like(speed)
+    out[..., 1:] = np.diff(speed, axis=-1) / dt
+    return out
+
+
 def _log_mean(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(b - a) / ln(b / a), the mean speed over an interval where speed is linear in distance."""
     ratio = b / a

@@ -2,9 +2,9 @@
 
 The robot files in ``models/`` hold the paper's default geometry (l1 = 1.5 m, l3 = 3.0 m,
 e = 0.5 m); :func:`carform_mj.robots.robot_spec` loads one and edits it for a
-:class:`~carform_mj.vehicle.Vehicle`, and :func:`build_world` attaches one such spec per robot to ``models/arena.xml`` with the prefixes
-``car0/``, ``car1/``, ... Conventions (paper, section 2.1, with the corrections listed in
-docs/conventions.md):
+:class:`~carform_mj.vehicle.Vehicle`, and :func:`build_world` attaches one such spec per robot to
+``models/arena.xml`` with the prefixes ``car0/``, ``car1/``, ... Conventions (paper, section 2.1,
+with the corrections listed in docs/conventions.md):
 
 * pose ``(x, y, θ, β)``: rear-axle midpoint, heading, steering angle of the (virtual) front wheel;
 * ``v`` is the paper's input: the front wheel centre moves at ``l3·v`` along ``θ + β``, the rear-axle
@@ -660,7 +660,7 @@ def apply_inputs(
     beta_cmd: ArrayLike,
     *,
     dt: float | None = None,
-    previous_v: ArrayLike | None = None,
+    accel: ArrayLike | None = None,
 ) -> np.ndarray:
     """Write the servo targets in ``data.ctrl`` for the inputs ``v`` and steering targets ``beta_cmd``.
 
@@ -677,12 +677,11 @@ def apply_inputs(
         index: its :class:`WorldIndex`.
         v: (N,) paper input v [1/s].
         beta_cmd: (N,) steering targets [rad].
-        dt: time since the previous call [s]; required if a robot has a ``max_steer_rate``, or
-            with ``previous_v``.
-        previous_v: (N,) the v applied at the previous call [1/s]: with it, each driven wheel's
-            target leads by the drive feedforward :func:`carform_mj.kernels.drive_feedforward` of
-            :attr:`WorldIndex.drive_lead` (what the saturation-aware law's cars run); ``None``:
-            no lead.
+        dt: time since the previous call [s]; required if a robot has a ``max_steer_rate``.
+        accel: (N,) a front-wheel speed change [m/s²]: with it, each driven wheel's target leads
+            by the drive feedforward :func:`carform_mj.kernels.drive_feedforward` of
+            :attr:`WorldIndex.drive_lead` (what the saturation-aware law's cars run with the
+            reference's speed change); ``None``: no lead.
 
     Returns:
         (N, 2) the applied ``(v, β target)`` after the limits.
@@ -698,20 +697,18 @@ def apply_inputs(
 
     if index.rate_limited.any() and (dt is None or not dt > 0):
         raise ValueError(f"dt: give the control period (> 0) when a robot has max_steer_rate, got {dt!r}")
-    if previous_v is None:
-        lead, previous = np.zeros(n), v
+    if accel is None:
+        lead, ref = np.zeros(n), np.zeros(n)
     else:
-        previous = np.asarray(previous_v, dtype=np.float64)
-        if previous.shape != (n,):
-            raise ValueError(f"previous_v: expected shape ({n},) for {n} robots, got {previous.shape}")
-        if dt is None or not dt > 0:
-            raise ValueError(f"dt: give the control period (> 0) with previous_v, got {dt!r}")
+        ref = np.ascontiguousarray(accel, dtype=np.float64)
+        if ref.shape != (n,):
+            raise ValueError(f"accel: expected shape ({n},) for {n} robots, got {ref.shape}")
         lead = index.drive_lead
     applied = np.empty((n, 2))
     kernels.servo_targets(
         v, beta_cmd, 0.0 if dt is None else float(dt), data.ctrl, data.qpos, index.steer_actuator,
         index.steer_qpos, index.wheel_actuator, index.wheel_xy, index.wheel_steer, index.driven, index.l1,
         index.l3, index.wheel_radius, index.steer_limit, index.max_steer_rate, index.max_wheel_speed,
-        index.model == "ackermann", lead, index.drive_accel, np.ascontiguousarray(previous), applied,
+        index.model == "ackermann", lead, index.drive_accel, ref, applied,
     )  # fmt: skip
     return applied

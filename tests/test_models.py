@@ -14,7 +14,7 @@ import pytest
 from numpy.testing import assert_allclose
 from scipy.stats import qmc
 
-from carform_mj import kinematics, robots, world
+from carform_mj import kernels, kinematics, robots, scenario, trajectory, world
 from carform_mj.resources import MODELS_DIR
 from carform_mj.vehicle import MECHANICAL_STEER_LIMIT, Vehicle
 
@@ -548,48 +548,57 @@ def test_rolling_mass_drive_lead_and_traction_limit(kind, drive):
 
 
 def test_apply_inputs_drive_feedforward_is_the_closed_form():
-    """With ``previous_v`` each driven wheel's target leads by lead·clip(its rolling acceleration,
+    """With ``accel`` each driven wheel's target leads by lead·clip(its share of the speed change,
     ±traction limit); undriven wheels and the steering are as without it."""
     beta = np.array([0.3, -0.2])
     params = [Vehicle(), Vehicle(drive="rear")]
     model, data, index = compile_world(params, [[0.0, 0.0, 0.0, beta[0]], [20.0, 0.0, 0.0, beta[1]]])
-    v, previous, dt = np.array([0.5, -0.4]), np.array([0.49, -0.1]), 0.02
+    v, accel = np.array([0.5, -0.4]), np.array([1.2, -5.0])
     world.apply_inputs(model, data, index, v, beta)
     plain = data.ctrl.copy()
-    world.apply_inputs(model, data, index, v, beta, dt=dt, previous_v=previous)
+    world.apply_inputs(model, data, index, v, beta, accel=accel)
     rates = plain[index.wheel_actuator] / v[:, None]  # rolling rate per unit v [rad/s]
-    accel = rates * index.wheel_radius[:, None] * (v - previous)[:, None] / dt
+    share = rates * index.wheel_radius[:, None] / index.l3[:, None] * accel[:, None]  # each wheel's [m/s²]
     bound = index.drive_accel[:, None]
-    lead = np.where(index.driven, index.drive_lead[:, None] * np.clip(accel, -bound, bound), 0.0)
+    lead = np.where(index.driven, index.drive_lead[:, None] * np.clip(share, -bound, bound), 0.0)
     assert_allclose(data.ctrl[index.wheel_actuator], plain[index.wheel_actuator] + lead, rtol=1e-12)
-    assert np.all(np.abs(accel[1]) > bound[1]) and np.all(np.abs(accel[0, 0]) < bound[0])  # both branches
+    clipped = np.abs(share) > bound
+    assert (clipped & index.driven).any() and (~clipped & index.driven).any()  # both branches
     assert_allclose(data.ctrl[index.steer_actuator], plain[index.steer_actuator])
-    with pytest.raises(ValueError, match="previous_v"):
-        world.apply_inputs(model, data, index, v, beta, dt=dt, previous_v=[0.0])
-    with pytest.raises(ValueError, match="dt"):
-        world.apply_inputs(model, data, index, v, beta, previous_v=previous)
+    with pytest.raises(ValueError, match="accel"):
+        world.apply_inputs(model, data, index, v, beta, accel=[0.0])
 
 
 def test_drive_feedforward_removes_the_speed_lag_of_a_ramp():
     """A 1.5 m/s² ramp of the front-wheel speed: the velocity servo alone lags it by M·r·a/kv of
-    wheel rate (0.5 rad/s, 0.18 m/s); with the lead the car keeps up."""
+    wheel rate (0.5 rad/s, 0.18 m/s); leading by the ramp's acceleration the car keeps up."""
     p = Vehicle()
     lags = []
     for lead in (False, True):
         model, data, index = compile_world([p], [[0.0, 0.0, 0.0, 0.0]])
-        dt, accel, previous = 0.02, 1.5, np.zeros(1)
+        dt, accel = 0.02, 1.5
         every = round(dt / model.opt.timestep)
         for k in range(round(3.0 / dt)):
             v = np.array([accel * (k + 1) * dt / p.l3])
-            world.apply_inputs(model, data, index, v, [0.0], dt=dt, previous_v=previous if lead else None)
-            previous = v
+            world.apply_inputs(model, data, index, v, [0.0], accel=[accel] if lead else None)
             for _ in range(every):
                 mujoco.mj_step(model, data)
         speed = data.qvel[index.free_dof[0]]  # rolling straight along x
-        lags.append(p.l3 * previous[0] - speed)
+        lags.append(p.l3 * v[0] - speed)
         assert_no_warnings(data)
     assert lags[0] == pytest.approx(0.336 * accel * p.wheel_radius, rel=0.15)
     assert abs(lags[1]) < 0.1 * lags[0]
+
+
+def test_reference_accel_kernel_matches_speed_change():
+    """kernels.reference_accel (the physics loop's) against trajectory.speed_change (numpy)."""
+    sc = scenario.load("paper_marching_saturated")
+    dt = 0.02
+    _, md = sc.trajectory.sample(np.arange(400) * dt)
+    expected = trajectory.speed_change(md, dt)
+    got = [kernels.reference_accel(md[k], md[k - 1] if k else np.full(2, np.nan), dt) for k in range(400)]
+    assert_allclose(got, expected, rtol=1e-12, atol=1e-15)
+    assert expected[0] == 0.0 and np.abs(expected).max() > 0.01
 
 
 # --- Ackermann geometry ---------------------------------------------------------------------------

@@ -107,7 +107,8 @@ class Plant:
         uses_lead = np.array([[law == "saturation_aware"] for law in laws])
         self.lead = np.ascontiguousarray(np.where(uses_lead, stack("drive_lead"), 0.0))
         self.accel = stack("drive_accel")
-        self.previous = np.empty(n)
+        self.ref = np.empty(n)
+        self.md_prev = np.full((self.nsim, 2), np.nan)  # ṁ one period before (the drive lead's)
 
     def measure(self, active: np.ndarray, qpos: np.ndarray, state: np.ndarray) -> None:
         """:func:`carform_mj.kernels.measure_qpos` into ``self.pose`` and ``self.alpha``."""
@@ -148,8 +149,8 @@ class Plant:
             *self.flags, net, self.ext, noise, measured, dt, ix.free_qpos, ix.steer_qpos, ix.steer_actuator,
             ix.wheel_actuator, ix.wheel_steer, g["wheel_xy"], self.driven, g["l1"], g["l3"], g["e"],
             g["wheel_radius"], g["steer_limit"], g["max_steer_rate"], g["max_wheel_speed"], self.ackermann,
-            self.lead, self.accel, self.scratch, self.applied, self.previous, self.pose, self.alpha, self.vu,
-            self.target, qvel, ix.free_dof, self.speed,
+            self.lead, self.accel, self.scratch, self.applied, self.ref, self.pose, self.alpha, self.vu,
+            self.target, qvel, ix.free_dof, self.speed, self.md_prev,
         )  # fmt: skip
 
 

@@ -58,6 +58,7 @@ class InputLayer:
         self.steer_state = np.zeros((self.num_envs, n))
         self.applied = np.zeros((self.num_envs, n, 2))
         self._all = np.ones(self.num_envs, dtype=np.bool_)
+        self._no_accel = np.zeros(self.num_envs)
 
     def reset(self, beta: ArrayLike, env: int = 0) -> None:
         """Start environment ``env``'s anti-windup state at the robots' steering angles β ``(N,)`` [rad]."""
@@ -77,19 +78,24 @@ class InputLayer:
         action = np.stack([np.asarray(v, dtype=np.float64), np.asarray(u, dtype=np.float64)], axis=-1)
         return self.apply_action(physics, action.ravel())
 
-    def apply_action(self, physics: mjcf.Physics, action: np.ndarray) -> np.ndarray:
+    def apply_action(self, physics: mjcf.Physics, action: np.ndarray, ref_accel: float = 0.0) -> np.ndarray:
         """:meth:`actuate` of the ``(2N,)`` action ``(v_0, u_0, v_1, …)`` on the single ``physics``."""
         data = physics.data.ptr
         self.actuate(self._all, np.asarray(action, dtype=np.float64).reshape(1, -1), data.ctrl[None],
-                     data.qpos[None])  # fmt: skip
+                     data.qpos[None], np.array([ref_accel]))  # fmt: skip
         return self.applied[0].copy()
 
-    def actuate(self, active: np.ndarray, action: np.ndarray, ctrl: np.ndarray, qpos: np.ndarray) -> None:
+    def actuate(self, active: np.ndarray, action: np.ndarray, ctrl: np.ndarray, qpos: np.ndarray,
+                ref_accel: np.ndarray | None = None) -> None:  # fmt: skip
         """Clip the actions ``(B, 2N)`` to the bounds, integrate the steering states, write ``ctrl`` (B, nu)
-        from ``qpos`` (B, nq) for the ``active`` environments (B,)."""
+        from ``qpos`` (B, nq) for the ``active`` environments (B,); with ``drive_lead`` the driven
+        wheels lead by the reference's speed change ``ref_accel`` (B,) [m/s²]
+        (:func:`carform_mj.trajectory.speed_change`; ``None``: 0)."""
         ix = self.index
+        ref_accel = self._no_accel if ref_accel is None else np.ascontiguousarray(ref_accel, dtype=np.float64)
         kernels.env_actuate(active, np.ascontiguousarray(action, dtype=np.float64), self.v_max, self.u_max,
                             self.ks, self.control_dt, self.steer_state, ctrl, qpos, ix.steer_actuator,
                             ix.steer_qpos, ix.wheel_actuator, ix.wheel_xy, ix.wheel_steer, ix.driven, ix.l1,
                             ix.l3, ix.wheel_radius, ix.steer_limit, ix.max_steer_rate, ix.max_wheel_speed,
-                            ix.model == "ackermann", self.lead, ix.drive_accel, self.applied)  # fmt: skip
+                            ix.model == "ackermann", self.lead, ix.drive_accel, ref_accel,
+                            self.applied)  # fmt: skip

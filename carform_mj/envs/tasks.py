@@ -46,6 +46,7 @@ from carform_mj.envs.arena import CarformArena, half_size_for
 from carform_mj.envs.readout import GRAPH_KEYS, REFERENCE_KEYS, ROBOT_KEYS, SENSED_KEYS, Readout
 from carform_mj.envs.robot import CarLikeRobot
 from carform_mj.scenario import Scenario
+from carform_mj.trajectory import speed_change
 
 ACTION_MODES = ("inputs", "raw")
 DEFAULT_REWARD_SCALE = 10.0  # σ [m]: reward 0.99 at 1 m error, 0.37 at 10 m
@@ -222,6 +223,9 @@ class _CarformTask(composer.Task):
             )
         else:
             self._m_tab = self._md_tab = np.zeros((k.size, 2))
+        # The speed change the reference asks at each instant, which the saturation-aware law's
+        # drives lead by (InputLayer's drive_lead; the physics backend's kernels.reference_accel).
+        self._ref_accel = speed_change(self._md_tab, phys.control_dt)
 
         self._steps = 0
         self._collided = False
@@ -279,6 +283,11 @@ class _CarformTask(composer.Task):
     @property
     def action_mode(self) -> str:
         return self._action_mode
+
+    @property
+    def reference_accel(self) -> np.ndarray:
+        """``(K + 1,)`` the reference's speed change d|ṁ|/dt at each control instant [m/s²]."""
+        return self._ref_accel
 
     @property
     def max_steps(self) -> int:
@@ -529,7 +538,7 @@ class _CarformTask(composer.Task):
         del random_state
         action = np.asarray(action, dtype=np.float64)
         if self._layer is not None:
-            self._layer.apply_action(physics, action)
+            self._layer.apply_action(physics, action, self._ref_accel[min(self._steps, self._max_steps)])
         else:
             physics.set_control(np.minimum(np.maximum(action, self._raw_low), self._raw_high))
 

@@ -175,7 +175,8 @@ class CarformVectorEnv(gymnasium.vector.VectorEnv):
         active = np.ones(self.num_envs, dtype=np.bool_)
         active[restart] = False
         if self._inputs:
-            self._layer.actuate(active, actions, self._ctrl, self._qpos)
+            accel = self.task.reference_accel[np.minimum(self.steps, self.task.max_steps)]
+            self._layer.actuate(active, actions, self._ctrl, self._qpos, accel)
         else:
             limited = np.minimum(np.maximum(actions, self._raw_low), self._raw_high)
             self._ctrl[active] = limited[active]
