@@ -146,7 +146,8 @@ def _parser() -> argparse.ArgumentParser:
         "--backend",
         choices=BACKENDS,
         default="kinematic",
-        help="kinematic: ideal model (eq. 2), RK4; physics: MuJoCo cars through actuators",
+        help="kinematic: ideal model (eq. 2), RK4; physics: MuJoCo cars through actuators; actuated: the "
+        "ideal model behind the cars' servos and control period",
     )
     _scenario_options(run)
     run.add_argument("--no-avoidance", action="store_true",
@@ -200,6 +201,11 @@ def _parser() -> argparse.ArgumentParser:
 
     lst = sub.add_parser("list", help="list the shipped scenarios and sweep specs, one line each")
     lst.add_argument("--json", action="store_true", help="as JSON: name, kind, description, source")
+
+    ident = sub.add_parser("identify", help="fit the actuated model's inertias to MuJoCo step responses")
+    ident.add_argument("model", choices=("tricycle", "ackermann"), help="the robot file")
+    ident.add_argument("--out", type=Path, help="the JSON to write (default identified_MODEL.json here; "
+                       "the shipped constants are models/identified_MODEL.json)")  # fmt: skip
 
     _sweep_parser(sub)
     return p
@@ -512,6 +518,20 @@ def _cmd_check(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_identify(args: argparse.Namespace) -> int:
+    from carform_mj import identify, io
+
+    record = identify.identify(args.model)
+    path = io.write_json(args.out or Path(f"identified_{args.model}.json"), record)
+    for name in ("steer_inertia", "roll_inertia"):
+        fit = record[name]
+        worst = max(fit["residual_relative"].values())
+        print(f"{args.model} {name}: {fit['value']:.4g} kg m^2 (mass matrix {fit['mass_matrix']:.4g}), "
+              f"residual RMS at most {100 * worst:.2g} % of the step")  # fmt: skip
+    print(f"wrote {path}")
+    return 0
+
+
 def _cmd_list(args: argparse.Namespace) -> int:
     entries = _catalogue()
     if args.json:
@@ -635,7 +655,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     commands = {"run": _cmd_run, "compare": _cmd_compare, "render": _cmd_render, "view": _cmd_view,
                 "export": _cmd_export, "check": _cmd_check, "list": _cmd_list,
-                "sweep": _cmd_sweep}  # fmt: skip
+                "sweep": _cmd_sweep, "identify": _cmd_identify}  # fmt: skip
     command = commands[args.command]
     with contextlib.ExitStack() as stack:
         stack.enter_context(processes.interrupts())  # SIGTERM, SIGHUP: the same clean stop as SIGINT

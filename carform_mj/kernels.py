@@ -1632,3 +1632,215 @@ def chassis_spheres_near(qpos, active, free_qpos, offset, reach, out):
                     break
             if out[b]:
                 break
+
+
+# The actuated backend (carform_mj.backends.actuated): the ideal car of eq. (2) behind its actuators.
+# Rows of its per-robot actuator table ``a`` (NUM_ACT, B, N), built by carform_mj.actuators.act_table.
+A_STEER_INERTIA, A_STEER_KP, A_STEER_KV, A_STEER_FORCE, A_V_INERTIA = 0, 1, 2, 3, 4
+A_L1, A_L3, A_RADIUS, A_STEER_LIMIT, A_MAX_STEER_RATE, A_MAX_WHEEL_SPEED = 5, 6, 7, 8, 9, 10
+NUM_ACT = 11
+# Columns of its state ``x`` (B, N, ACT_STATE): the pose of eq. (2), the steering rate, the input v.
+X_X, X_Y, X_THETA, X_BETA, X_BETA_RATE, X_V = 0, 1, 2, 3, 4, 5
+ACT_STATE = 6
+
+
+@numba.njit(cache=True)
+def knuckle_angle(beta, wheel_steer, l1, l3, ackermann):
+    """The steering-joint angle [rad] that turns a wheel with steering column ``wheel_steer`` (−1:
+    a fixed wheel, 0 rad) when the car's (virtual) steering angle is ``beta``: β itself on the
+    tricycle, the Ackermann left (column 0) and right (1) angles of
+    :func:`carform_mj.kinematics.ackermann_angles` (the scalar forms of :func:`servo_targets`)."""
+    if wheel_steer < 0:
+        return 0.0
+    if not ackermann:
+        return beta
+    s, c = math.sin(beta), math.cos(beta)
+    if wheel_steer == 0:
+        return math.atan2(l3 * s, l3 * c - l1 * s)
+    return math.atan2(l3 * s, l3 * c + l1 * s)
+
+
+@numba.njit(cache=True)
+def rolling_rate(px, py, delta, cb, sb, l3, r):
+    """A wheel's no-slip rate per unit v [rad/s per 1/s]: the wheel centre ``(px, py)`` moves at
+    ``(l3 cos β − py sin β, px sin β)`` (eq. 2), its component along the wheel's heading ``delta``
+    over r (:func:`carform_mj.world.wheel_rates` is the reference; :func:`servo_targets` inlines it)."""
+    return ((l3 * cb - py * sb) * math.cos(delta) + px * sb * math.sin(delta)) / r
+
+
+@numba.njit(cache=True)
+def actuated_rates(x, steer_cmd, wheel_cmd, a, b, wheel_kv, wheel_force, wheel_xy, wheel_steer, ackermann,
+                   rate):  # fmt: skip
+    """Rates ``rate`` (N, ACT_STATE) of entry ``b``'s state ``x`` (N, ACT_STATE) under held commands.
+
+    Eq. (2) with the actual steering angle β and input v; the steering position servo (MuJoCo's
+    ``position`` actuator: ``kp·(target − β) − kv·β̇`` clipped to its force range, on the steering
+    inertia); the wheel velocity servos (``kv_w·(ω_w* − ρ_w·v)`` clipped to each one's force range,
+    ``ρ_w`` the wheel's no-slip rate per unit v, :func:`rolling_rate`) on the car's rolling inertia
+    referred to v, ``A_V_INERTIA``. ``steer_cmd`` (B, N) the steering target [rad], ``wheel_cmd``
+    (B, N, W) the wheel-rate targets [rad/s], both held over the control period;
+    ``wheel_kv``/``wheel_force`` (B, N, W) the servos' gains [N·m·s/rad] (0: an undriven wheel) and
+    torque limits [N·m]. :func:`carform_mj.actuators.actuated_rates` is the numpy reference.
+    """
+    for i in range(x.shape[0]):
+        th, beta, beta_rate, v = x[i, X_THETA], x[i, X_BETA], x[i, X_BETA_RATE], x[i, X_V]
+        l3 = a[A_L3, b, i]
+        cb, sb = math.cos(beta), math.sin(beta)
+        speed = l3 * cb * v
+        rate[i, X_X] = speed * math.cos(th)
+        rate[i, X_Y] = speed * math.sin(th)
+        rate[i, X_THETA] = sb * v
+        rate[i, X_BETA] = beta_rate
+        f = a[A_STEER_FORCE, b, i]
+        torque = a[A_STEER_KP, b, i] * (steer_cmd[b, i] - beta) - a[A_STEER_KV, b, i] * beta_rate
+        rate[i, X_BETA_RATE] = min(max(torque, -f), f) / a[A_STEER_INERTIA, b, i]
+        force = 0.0  # generalized force on v: Σ ρ_w·τ_w
+        for w in range(wheel_kv.shape[2]):
+            kv = wheel_kv[b, i, w]
+            if kv == 0.0:
+                continue
+            delta = knuckle_angle(beta, wheel_steer[w], a[A_L1, b, i], l3, ackermann)
+            px, py = wheel_xy[b, i, w, 0], wheel_xy[b, i, w, 1]
+            rho = rolling_rate(px, py, delta, cb, sb, l3, a[A_RADIUS, b, i])
+            fw = wheel_force[b, i, w]
+            force += rho * min(max(kv * (wheel_cmd[b, i, w] - rho * v), -fw), fw)
+        rate[i, X_V] = force / a[A_V_INERTIA, b, i]
+
+
+@numba.njit(cache=True)
+def actuated_targets(b, x, vu, target, steer_cmd, wheel_cmd, a, dt, wheel_kv, wheel_xy, wheel_steer,
+                     ackermann):  # fmt: skip
+    """The servo targets of entry ``b`` for the law's ``vu[b]`` and ``target[b]`` (the saturated
+    steering state): :func:`servo_targets` on the actuated state. The steering target moves from
+    the held one (``steer_cmd``) by at most ``max_steer_rate·dt``; every wheel gets its no-slip rate
+    at the current β times v, v scaled down so that no driven wheel exceeds ``max_wheel_speed``.
+    Writes ``steer_cmd[b]``, ``wheel_cmd[b]``, and the applied v and target into ``vu[b, :, 0]``,
+    ``target[b]``."""
+    nw = wheel_cmd.shape[2]
+    for i in range(x.shape[1]):
+        lim = a[A_STEER_LIMIT, b, i]
+        goal = min(max(target[b, i], -lim), lim)
+        rate = a[A_MAX_STEER_RATE, b, i]
+        if math.isfinite(rate):
+            previous = steer_cmd[b, i]
+            goal = previous + min(max(goal - previous, -rate * dt), rate * dt)
+        steer_cmd[b, i] = goal
+        beta = x[b, i, X_BETA]
+        cb, sb = math.cos(beta), math.sin(beta)
+        l1, l3, r = a[A_L1, b, i], a[A_L3, b, i], a[A_RADIUS, b, i]
+        peak = 0.0
+        for w in range(nw):
+            delta = knuckle_angle(beta, wheel_steer[w], l1, l3, ackermann)
+            px, py = wheel_xy[b, i, w, 0], wheel_xy[b, i, w, 1]
+            wheel_cmd[b, i, w] = rolling_rate(px, py, delta, cb, sb, l3, r)
+            if wheel_kv[b, i, w] != 0.0:
+                peak = max(peak, abs(wheel_cmd[b, i, w]))
+        v = vu[b, i, 0]
+        if peak * abs(v) > a[A_MAX_WHEEL_SPEED, b, i]:
+            v *= a[A_MAX_WHEEL_SPEED, b, i] / (peak * abs(v))
+        for w in range(nw):
+            # The per-unit-v rate times v. A drive feedforward adds its lead times the wheel's
+            # commanded rolling acceleration here, one term (as the physics backend's would).
+            wheel_cmd[b, i, w] = wheel_cmd[b, i, w] * v
+        vu[b, i, 0] = v
+        target[b, i] = goal
+
+
+@numba.njit(cache=True)
+def actuated_entry(b, x, state, steer_cmd, wheel_cmd, step0, nsteps, final, h, per_control, every, m_tab,
+                   md_tab, k0, p, indptr, nbr, off, marching, leader, internal, ff_paper, ext, a, wheel_kv,
+                   wheel_force, wheel_xy, wheel_steer, ackermann, pose, alpha, vu, held, target, speed,
+                   out_pose, out_held, out_vu, out_target):  # fmt: skip
+    """Advance entry ``b`` of the actuated closed loop ``nsteps`` RK4 steps of ``h`` from step ``step0``.
+
+    At every step ``g`` that is a multiple of ``per_control`` (the control period ``per_control·h``)
+    the law runs as the physics backend runs it: the measured pose and α of the state
+    (:func:`measure_qpos`'s rules for the feedback ``internal``), each car's v for the
+    saturation-aware law (``speed``, or ``None``), :func:`control_step` with m, ṁ =
+    ``m_tab[bm, g // per_control − k0]``, then :func:`actuated_targets`; the commands are held
+    until the next period (the zero-order hold). At every multiple of ``every`` the pose, the
+    state the command was computed from, the applied (v, u) and the steering target are recorded
+    at row ``g // every``. RK4 then integrates :func:`actuated_rates` under the held commands.
+    With ``final`` the step ``step0 + nsteps`` is also controlled and recorded (the run's last sample).
+    """
+    n = x.shape[1]
+    k1 = np.empty((n, ACT_STATE))
+    k2 = np.empty((n, ACT_STATE))
+    k3 = np.empty((n, ACT_STATE))
+    k4 = np.empty((n, ACT_STATE))
+    tmp = np.empty((n, ACT_STATE))
+    scratch = np.empty((n, SCRATCH))
+    bm = b if m_tab.shape[0] > 1 else 0
+    dt = per_control * h
+    xb = x[b]
+    for s in range(nsteps + 1):
+        if s == nsteps and not final:
+            break
+        g = step0 + s
+        if g % per_control == 0:
+            for i in range(n):
+                for d in range(4):
+                    pose[b, i, d] = xb[i, d]
+                th, beta = xb[i, X_THETA], xb[i, X_BETA]
+                if internal == FB_INTERNAL:
+                    beta = state[b, i]
+                elif internal == FB_COMMANDED:
+                    beta = min(max(state[b, i], -p[P_STEER_LIMIT, b, i]), p[P_STEER_LIMIT, b, i])
+                ax, ay = alpha_point(xb[i, X_X], xb[i, X_Y], math.cos(th), math.sin(th), math.cos(beta),
+                                     math.sin(beta), p[P_L3, b, i], p[P_E, b, i])  # fmt: skip
+                alpha[b, i, 0], alpha[b, i, 1] = ax, ay
+                if speed is not None:
+                    speed[b, i] = xb[i, X_V]
+            control_step(b, pose, alpha, state, m_tab, md_tab, bm, g // per_control - k0, p, indptr, nbr, off,
+                         marching, leader, internal, ff_paper, None, ext, None, dt, scratch, vu, held, target,
+                         speed)  # fmt: skip
+            actuated_targets(b, x, vu, target, steer_cmd, wheel_cmd, a, dt, wheel_kv, wheel_xy, wheel_steer,
+                             ackermann)  # fmt: skip
+        if g % every == 0:
+            row = g // every
+            for i in range(n):
+                for d in range(4):
+                    out_pose[b, row, i, d] = xb[i, d]
+                out_held[b, row, i] = held[b, i]
+                out_vu[b, row, i, 0] = vu[b, i, 0]
+                out_vu[b, row, i, 1] = vu[b, i, 1]
+                out_target[b, row, i] = target[b, i]
+        if s == nsteps:
+            break
+        actuated_rates(xb, steer_cmd, wheel_cmd, a, b, wheel_kv, wheel_force, wheel_xy, wheel_steer,
+                       ackermann, k1)  # fmt: skip
+        for i in range(n):
+            for d in range(ACT_STATE):
+                tmp[i, d] = xb[i, d] + 0.5 * h * k1[i, d]
+        actuated_rates(tmp, steer_cmd, wheel_cmd, a, b, wheel_kv, wheel_force, wheel_xy, wheel_steer,
+                       ackermann, k2)  # fmt: skip
+        for i in range(n):
+            for d in range(ACT_STATE):
+                tmp[i, d] = xb[i, d] + 0.5 * h * k2[i, d]
+        actuated_rates(tmp, steer_cmd, wheel_cmd, a, b, wheel_kv, wheel_force, wheel_xy, wheel_steer,
+                       ackermann, k3)  # fmt: skip
+        for i in range(n):
+            for d in range(ACT_STATE):
+                tmp[i, d] = xb[i, d] + h * k3[i, d]
+        actuated_rates(tmp, steer_cmd, wheel_cmd, a, b, wheel_kv, wheel_force, wheel_xy, wheel_steer,
+                       ackermann, k4)  # fmt: skip
+        for i in range(n):
+            for d in range(ACT_STATE):
+                xb[i, d] += h / 6.0 * (k1[i, d] + 2.0 * k2[i, d] + 2.0 * k3[i, d] + k4[i, d])
+
+
+@numba.njit(cache=True, parallel=True)
+def actuated_segment(active, x, state, steer_cmd, wheel_cmd, step0, nsteps, final, h, per_control, every,
+                     m_tab, md_tab, k0, p, indptr, nbr, off, marching, leader, internal, ff_paper, ext, a,
+                     wheel_kv, wheel_force, wheel_xy, wheel_steer, ackermann, pose, alpha, vu, held, target,
+                     speed, out_pose, out_held, out_vu, out_target):  # fmt: skip
+    """:func:`actuated_entry` for every active batch entry on numba's thread pool (one thread:
+    one after the other). The entries share only read-only inputs and write their own rows, so
+    the result is bitwise the same at any thread count."""
+    for j in numba.prange(x.shape[0]):
+        b = np.int64(j)
+        if active[b]:
+            actuated_entry(b, x, state, steer_cmd, wheel_cmd, step0, nsteps, final, h, per_control, every,
+                           m_tab, md_tab, k0, p, indptr, nbr, off, marching, leader, internal, ff_paper, ext,
+                           a, wheel_kv, wheel_force, wheel_xy, wheel_steer, ackermann, pose, alpha, vu, held,
+                           target, speed, out_pose, out_held, out_vu, out_target)  # fmt: skip

@@ -1,4 +1,4 @@
-"""The backends: one scenario, rolled out on the ideal kinematics or in MuJoCo physics.
+"""The backends: one scenario, rolled out on the ideal kinematics, the actuated model or in MuJoCo physics.
 
 Every backend module offers the same two functions:
 
@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from carform_mj.scenario import Scenario
 
-BACKENDS = ("kinematic", "physics")
+BACKENDS = ("kinematic", "physics", "actuated")
 """Names accepted by :func:`get`, the CLI's ``--backend`` and the sweeps' ``backend``."""
 
 
@@ -40,7 +40,8 @@ def batch_key(scenario: Scenario, backend: str) -> tuple[Any, ...]:
     Both backends batch one graph topology, mode, leader, feedforward and steering feedback on one
     time grid, with a network channel for every entry or for none (on one exchange period).
     Physics also needs one robot count and vehicle model (one world layout) and one
-    ``physics.timestep`` / ``control_dt``; the kinematic backend one ``sim.dt``.
+    ``physics.timestep`` / ``control_dt``; the kinematic backend one ``sim.dt``; the actuated
+    backend one robot count and model, ``sim.dt`` and ``physics.control_dt``.
     """
     c = scenario.control
     edges = tuple(map(tuple, scenario.graph.edges.tolist()))
@@ -48,6 +49,10 @@ def batch_key(scenario: Scenario, backend: str) -> tuple[Any, ...]:
     law = (scenario.num_robots, edges, c.mode, c.leader, c.feedforward, c.steer_feedback, scenario.duration)
     if backend == "kinematic":
         return (*law, scenario.sim.dt, scenario.sim.record_dt, network)
+    if backend == "actuated":  # one robot count and model (one actuator layout), on one time grid
+        models = tuple(v.model for v in scenario.vehicles)
+        timing = (scenario.sim.dt, scenario.sim.record_dt, scenario.physics.control_dt)
+        return (*law, models, *timing, network)
     if backend == "physics":
         models = tuple(v.model for v in scenario.vehicles)
         phys = scenario.physics

@@ -14,7 +14,6 @@ with a :class:`PhysicsError` naming the robot and joint, carrying what was recor
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -23,15 +22,15 @@ import mujoco.batch
 import numpy as np
 
 from carform_mj import kernels, world
+from carform_mj.actuators import GRAVITY as GRAVITY  # re-exported: it was defined here
+from carform_mj.actuators import physical_controller as physical_controller  # re-exported: the envs' import
 from carform_mj.config import is_multiple
 from carform_mj.control import Controller
 from carform_mj.network import Channel, is_ideal
 from carform_mj.rollout import Rollout, RolloutError, make_rollout
 from carform_mj.scenario import Scenario
-from carform_mj.vehicle import LATERAL_GRIP
 
 _MIN_SLIP_SPEED = 0.1  # [m/s] below this, slip ratios and angles are not meaningful
-GRAVITY = 9.81  # [m/s²] MuJoCo's default gravity, which models/arena.xml keeps
 
 
 class PhysicsError(RolloutError):
@@ -218,27 +217,6 @@ class Recorder:
         return make_rollout(scenario, t, pose, self.steer_state[:rows, b], self.control[:rows, b],
                             alpha=world.alpha_from_qpos(ix, qpos), extras=extras,
                             steer_limit=ix.steer_limit)  # fmt: skip
-
-
-def physical_controller(scenario: Scenario, index: world.WorldIndex) -> Controller:
-    """The scenario's law as the MuJoCo cars run it.
-
-    A robot without ``steer_limit`` steers within its model's mechanical range
-    (:attr:`carform_mj.vehicle.Vehicle.physical_steer_limit`), and the law runs its anti-windup
-    at that range. The saturation-aware law also bounds its α̇ by what the wheels can do: its
-    ``v_max`` is the cars' effective front-wheel speed bound over l3
-    (:func:`carform_mj.world.effective_max_speed`), and a robot without ``max_lateral_accel`` keeps
-    its front wheel within :data:`carform_mj.vehicle.LATERAL_GRIP` of the tyres' friction limit.
-    """
-    c = scenario.controller()
-    changes: dict[str, Any] = {}
-    if not np.array_equal(c.steer_limit, index.steer_limit):
-        changes["steer_limit"] = index.steer_limit
-    if c.law == "saturation_aware":
-        changes["v_max"] = np.minimum(c.v_max, index.max_wheel_speed * index.wheel_radius / index.l3)
-        grip = LATERAL_GRIP * scenario.physics.friction * GRAVITY
-        changes["lateral_accel"] = np.where(np.isfinite(c.lateral_accel), c.lateral_accel, grip)
-    return dataclasses.replace(c, **changes) if changes else c
 
 
 def _warning_message(model: mujoco.MjModel, counts: np.ndarray, lastinfo: np.ndarray, t: float) -> str:

@@ -1,0 +1,274 @@
+"""The MuJoCo cars' actuators as a model: the constants the actuated backend runs on, and its references.
+
+Three things both the physics backend and the actuated backend (:mod:`carform_mj.backends.actuated`)
+need, kept here so that neither imports the other:
+
+* :func:`physical_controller`, the scenario's law as the MuJoCo cars run it (their steering range,
+  the saturation-aware law's speed bounds);
+* :class:`Actuators`, every robot's actuator constants, read from the compiled MJCF (servo gains,
+  torque and speed limits, geometry) and from the identified inertias shipped with the models
+  (``models/identified_<model>.json``, written by ``carform identify``, see models/README.md);
+* the numpy references of the compiled actuated dynamics: :func:`actuated_rates` (of
+  :func:`carform_mj.kernels.actuated_rates`) and :func:`servo_commands` (of
+  :func:`carform_mj.kernels.actuated_targets`).
+
+The model, per robot (docs/actuated-backend.md): the pose of eq. (2) driven by the actual steering
+angle β and input v; β behind the steering position servo (``kp``, ``kv``, its force range) on the
+steering inertia J_s; v behind the wheel velocity servos (``kv`` and force range per driven wheel)
+on the rolling inertia referred to v, ``J_v = J_roll·(l3/r)²``, ``J_roll`` the inertia referred to a
+driven wheel's rate (M·r² + ΣI_wheel for the tricycle). The law runs every ``physics.control_dt``
+and its commands are held in between.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import mujoco
+import numpy as np
+
+from carform_mj import kernels, kinematics, world
+from carform_mj.resources import MODELS_DIR
+from carform_mj.vehicle import LATERAL_GRIP, Vehicle
+
+if TYPE_CHECKING:
+    from carform_mj.control import Controller
+    from carform_mj.scenario import Scenario
+
+GRAVITY = 9.81  # [m/s²] MuJoCo's default gravity, which models/arena.xml keeps
+
+
+def identified_path(model: str) -> Path:
+    """The shipped identified constants of robot file ``model`` (``"tricycle"``, ``"ackermann"``)."""
+    return MODELS_DIR / f"identified_{model}.json"
+
+
+@functools.cache
+def identified(model: str) -> dict[str, Any]:
+    """The identified constants of robot file ``model`` (:func:`identified_path`), as written by
+    :func:`carform_mj.identify.identify`.
+
+    Raises:
+        ValueError: for a model without shipped constants (naming the file and how to write it).
+    """
+    path = identified_path(model)
+    if not path.is_file():
+        raise ValueError(f"vehicle.model: no identified actuator constants for {model!r} ({path.name}); "
+                         f"write them with `carform identify {model}`")  # fmt: skip
+    return json.loads(path.read_text(encoding="utf-8"))
+
+
+def physical_controller(scenario: Scenario, index: world.WorldIndex) -> Controller:
+    """The scenario's law as the MuJoCo cars run it.
+
+    A robot without ``steer_limit`` steers within its model's mechanical range
+    (:attr:`carform_mj.vehicle.Vehicle.physical_steer_limit`), and the law runs its anti-windup
+    at that range. The saturation-aware law also bounds its α̇ by what the wheels can do: its
+    ``v_max`` is the cars' effective front-wheel speed bound over l3
+    (:func:`carform_mj.world.effective_max_speed`), and a robot without ``max_lateral_accel`` keeps
+    its front wheel within :data:`carform_mj.vehicle.LATERAL_GRIP` of the tyres' friction limit.
+    The physics and the actuated backends both run this law.
+    """
+    c = scenario.controller()
+    changes: dict[str, Any] = {}
+    if not np.array_equal(c.steer_limit, index.steer_limit):
+        changes["steer_limit"] = index.steer_limit
+    if c.law == "saturation_aware":
+        changes["v_max"] = np.minimum(c.v_max, index.max_wheel_speed * index.wheel_radius / index.l3)
+        grip = LATERAL_GRIP * scenario.physics.friction * GRAVITY
+        changes["lateral_accel"] = np.where(np.isfinite(c.lateral_accel), c.lateral_accel, grip)
+    return dataclasses.replace(c, **changes) if changes else c
+
+
+@functools.lru_cache(maxsize=16)
+def vehicle_world(vehicles: tuple[Vehicle, ...]) -> tuple[mujoco.MjModel, world.WorldIndex]:
+    """The compiled world of ``vehicles`` (cars 10 m apart, at rest) and its index: what the actuated
+    backend reads its constants from. Cached: a sweep's scenarios share their robots."""
+    poses = np.zeros((len(vehicles), 4))
+    poses[:, 0] = 10.0 * np.arange(len(vehicles))
+    _, model = world.assemble(list(vehicles), poses)
+    return model, world.WorldIndex.from_model(model, vehicles)
+
+
+def mass_matrix_inertias(model: mujoco.MjModel, index: world.WorldIndex) -> tuple[np.ndarray, np.ndarray]:
+    """``(J_s, J_roll)`` (N,) [kg·m²] of every robot from MuJoCo's joint-space inertia at rest:
+    the steering joint's diagonal entry (the first steering joint), and ``uᵀMu·(r/l3)²`` for the
+    rolling motion ``u`` at β = 0 (the chassis moving at l3 along its heading, every wheel at its
+    no-slip rate l3/r), i.e. the inertia referred to a driven wheel's rate."""
+    data = mujoco.MjData(model)
+    world.reset_home(model, data)
+    full = np.zeros((model.nv, model.nv))
+    mujoco.mj_fullM(model, data, full)
+    n = index.num_robots
+    steer = full[index.steer_dof[:, 0], index.steer_dof[:, 0]]
+    roll = np.empty(n)
+    for i in range(n):
+        u = np.zeros(model.nv)
+        d, th = index.free_dof[i], 0.0
+        u[d : d + 2] = index.l3[i] * np.array([math.cos(th), math.sin(th)])
+        u[index.wheel_dof[i]] = index.l3[i] / index.wheel_radius[i]
+        roll[i] = u @ full @ u * (index.wheel_radius[i] / index.l3[i]) ** 2
+    return steer, roll
+
+
+@dataclass(frozen=True, eq=False)
+class Actuators:
+    """Every robot's actuator constants, ``(N,)`` unless noted (N robots, W wheels per robot).
+
+    Attributes:
+        steer_inertia: J_s [kg·m²]; steer_kp [N·m/rad], steer_kv [N·m·s/rad], steer_force [N·m]:
+            the steering position servo (MJCF ``position``: kp, kv, forcerange).
+        roll_inertia: J_roll [kg·m²], the rolling inertia referred to a driven wheel's rate.
+        wheel_kv, wheel_force: ``(N, W)`` each wheel servo's gain [N·m·s/rad] (0: not driven) and
+            torque limit [N·m] (MJCF ``velocity``).
+        wheel_xy: ``(N, W, 2)`` wheel centres [m]; wheel_steer: ``(W,)`` their steering columns.
+        l1, l3, wheel_radius [m]; steer_limit [rad]; max_steer_rate [rad/s] (``inf``: none);
+            max_wheel_speed [rad/s].
+        ackermann: whether the robots are Ackermann cars.
+    """
+
+    steer_inertia: np.ndarray
+    steer_kp: np.ndarray
+    steer_kv: np.ndarray
+    steer_force: np.ndarray
+    roll_inertia: np.ndarray
+    wheel_kv: np.ndarray
+    wheel_force: np.ndarray
+    wheel_xy: np.ndarray
+    wheel_steer: np.ndarray
+    l1: np.ndarray
+    l3: np.ndarray
+    wheel_radius: np.ndarray
+    steer_limit: np.ndarray
+    max_steer_rate: np.ndarray
+    max_wheel_speed: np.ndarray
+    ackermann: bool
+
+    @classmethod
+    def from_model(cls, model: mujoco.MjModel, index: world.WorldIndex,
+                   inertias: tuple[np.ndarray, np.ndarray] | None = None) -> Actuators:  # fmt: skip
+        """Read the servos and limits of ``index``'s robots from ``model``.
+
+        Args:
+            inertias: ``(J_s, J_roll)`` (N,) to use; ``None``: the identified ones of the robot file
+                (:func:`identified`), scaled by the ratio of this model's mass-matrix inertias to
+                those of the shipped file (:func:`mass_matrix_inertias`), so that a robot with
+                another geometry keeps the identified correction.
+        """
+        if inertias is None:
+            fit = identified(index.model)
+            steer_mm, roll_mm = mass_matrix_inertias(model, index)
+            steer = fit["steer_inertia"]["value"] * steer_mm / fit["steer_inertia"]["mass_matrix"]
+            roll = fit["roll_inertia"]["value"] * roll_mm / fit["roll_inertia"]["mass_matrix"]
+        else:
+            steer, roll = (np.asarray(x, dtype=np.float64) for x in inertias)
+        s, w = index.steer_actuator[:, 0], index.wheel_actuator
+        return cls(
+            steer_inertia=np.asarray(steer, dtype=np.float64),
+            steer_kp=model.actuator_gainprm[s, 0].copy(),
+            steer_kv=-model.actuator_biasprm[s, 2],  # MuJoCo's position servo: bias −kp·q − kv·q̇
+            steer_force=np.abs(model.actuator_forcerange[s]).max(axis=-1),
+            roll_inertia=np.asarray(roll, dtype=np.float64),
+            wheel_kv=model.actuator_gainprm[w, 0].copy(),
+            wheel_force=np.abs(model.actuator_forcerange[w]).max(axis=-1),
+            wheel_xy=np.array(index.wheel_xy),
+            wheel_steer=np.array(index.wheel_steer, dtype=np.int64),
+            l1=np.array(index.l1),
+            l3=np.array(index.l3),
+            wheel_radius=np.array(index.wheel_radius),
+            steer_limit=np.array(index.steer_limit),
+            max_steer_rate=np.array(index.max_steer_rate),
+            max_wheel_speed=np.array(index.max_wheel_speed),
+            ackermann=index.model == "ackermann",
+        )
+
+    @property
+    def v_inertia(self) -> np.ndarray:
+        """``(N,)`` J_v = J_roll·(l3/r)² [kg·m²]: the rolling inertia referred to v [1/s]."""
+        return self.roll_inertia * (self.l3 / self.wheel_radius) ** 2
+
+
+def act_table(actuators: list[Actuators]) -> np.ndarray:
+    """The ``(NUM_ACT, B, N)`` table of B batch entries' actuators (rows ``kernels.A_*``)."""
+    rows = {
+        kernels.A_STEER_INERTIA: "steer_inertia", kernels.A_STEER_KP: "steer_kp",
+        kernels.A_STEER_KV: "steer_kv", kernels.A_STEER_FORCE: "steer_force",
+        kernels.A_V_INERTIA: "v_inertia", kernels.A_L1: "l1", kernels.A_L3: "l3",
+        kernels.A_RADIUS: "wheel_radius", kernels.A_STEER_LIMIT: "steer_limit",
+        kernels.A_MAX_STEER_RATE: "max_steer_rate", kernels.A_MAX_WHEEL_SPEED: "max_wheel_speed",
+    }  # fmt: skip
+    a = np.zeros((kernels.NUM_ACT, len(actuators), len(actuators[0].l3)))
+    for b, act in enumerate(actuators):
+        for r, name in rows.items():
+            a[r, b] = getattr(act, name)
+    return a
+
+
+def knuckle_angles(act: Actuators, beta: np.ndarray) -> np.ndarray:
+    """``(N, W)`` each wheel's steering-joint angle [rad] at the steering angles ``beta`` (N,)."""
+    if act.ackermann:
+        knuckles = kinematics.ackermann_angles(beta, act.l1, act.l3)
+    else:
+        knuckles = beta[:, None]
+    steered = act.wheel_steer >= 0
+    return np.where(steered, knuckles[:, np.maximum(act.wheel_steer, 0)], 0.0)
+
+
+def rolling_rates(act: Actuators, beta: np.ndarray) -> np.ndarray:
+    """``(N, W)`` every wheel's no-slip rate per unit v [rad] at ``beta`` (N,): the car moves as in
+    eq. (2) and each wheel rolls along its heading (:func:`carform_mj.world.wheel_rates`)."""
+    sb, cb = np.sin(beta)[:, None], np.cos(beta)[:, None]
+    vx = act.l3[:, None] * cb - act.wheel_xy[..., 1] * sb
+    vy = act.wheel_xy[..., 0] * sb
+    delta = knuckle_angles(act, beta)
+    return (vx * np.cos(delta) + vy * np.sin(delta)) / act.wheel_radius[:, None]
+
+
+def actuated_rates(act: Actuators, x: np.ndarray, steer_cmd: np.ndarray, wheel_cmd: np.ndarray) -> np.ndarray:
+    """The actuated car's rates, the numpy reference of :func:`carform_mj.kernels.actuated_rates`.
+
+    Args:
+        act: the N robots' actuators.
+        x: ``(N, 6)`` state (x, y, θ, β, β̇, v) [m, m, rad, rad, rad/s, 1/s].
+        steer_cmd: ``(N,)`` held steering targets [rad].
+        wheel_cmd: ``(N, W)`` held wheel-rate targets [rad/s].
+
+    Returns:
+        ``(N, 6)`` the time derivative of ``x``.
+    """
+    th, beta, beta_rate, v = x[:, 2], x[:, 3], x[:, 4], x[:, 5]
+    speed = act.l3 * np.cos(beta) * v
+    torque = np.clip(act.steer_kp * (steer_cmd - beta) - act.steer_kv * beta_rate, -act.steer_force,
+                     act.steer_force)  # fmt: skip
+    rho = rolling_rates(act, beta)
+    wheel = np.clip(act.wheel_kv * (wheel_cmd - rho * v[:, None]), -act.wheel_force, act.wheel_force)
+    force = (rho * wheel * (act.wheel_kv != 0)).sum(axis=1)
+    return np.stack([speed * np.cos(th), speed * np.sin(th), np.sin(beta) * v, beta_rate,
+                     torque / act.steer_inertia, force / act.v_inertia], axis=1)  # fmt: skip
+
+
+def servo_commands(act: Actuators, x: np.ndarray, v: np.ndarray, target: np.ndarray, steer_cmd: np.ndarray,
+                   dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """The servo targets for the law's ``v`` (N,) [1/s] and steering ``target`` (N,) [rad], the numpy
+    reference of :func:`carform_mj.kernels.actuated_targets` (that of
+    :func:`carform_mj.world.apply_inputs` on the actuated state ``x`` (N, 6)).
+
+    Returns:
+        ``(steer_cmd, wheel_cmd, v)``: the new steering target (moved from the held ``steer_cmd``
+        by at most ``max_steer_rate·dt``), the wheel-rate targets (N, W) [rad/s], the applied v.
+    """
+    goal = np.clip(target, -act.steer_limit, act.steer_limit)
+    step = act.max_steer_rate * dt
+    limited = np.isfinite(act.max_steer_rate)
+    goal = np.where(limited, steer_cmd + np.clip(goal - steer_cmd, -step, step), goal)
+    rho = rolling_rates(act, x[:, 3])
+    peak = np.where(act.wheel_kv != 0, np.abs(rho), 0.0).max(axis=1)
+    over = peak * np.abs(v) > act.max_wheel_speed
+    v = np.where(over, v * act.max_wheel_speed / np.where(over, peak * np.abs(v), 1.0), v)
+    return goal, rho * v[:, None], v

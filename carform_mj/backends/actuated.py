@@ -1,0 +1,224 @@
+"""Actuated backend: the ideal car of eq. (2) behind the MuJoCo cars' actuators, compiled with numba.
+
+Between the ideal closed loop (:mod:`carform_mj.backends.kinematic`) and MuJoCo
+(:mod:`carform_mj.backends.physics`): the car moves by eq. (2), without slip, but with the actual
+steering angle and speed its servos reach, and under the physics backend's control schedule.
+
+* **The law as in physics.** Every ``physics.control_dt`` the law of
+  :func:`carform_mj.actuators.physical_controller` (the same controller the physics backend
+  builds) runs through :func:`carform_mj.kernels.control_step`, the same compiled step, on the
+  model's state read as the physics backend reads MuJoCo's (pose, α, and v for the
+  saturation-aware law); its anti-windup state advances by the same explicit-Euler period.
+* **The servo targets as in physics.** The steering target moves by at most
+  ``max_steer_rate·control_dt``; every wheel gets its no-slip rate at the current β, v scaled
+  down so that no driven wheel exceeds its speed limit (:func:`carform_mj.kernels.actuated_targets`,
+  :func:`~carform_mj.kernels.servo_targets`'s rules). The targets are held over the period (the
+  zero-order hold).
+* **The actuators.** Between periods RK4 at ``sim.dt`` integrates the steering position servo on
+  the steering inertia and the wheel velocity servos, torque-limited, on the rolling inertia
+  (:func:`carform_mj.kernels.actuated_rates`), with the constants of :class:`carform_mj.actuators.Actuators`:
+  the servos and limits read from the compiled MJCF, the inertias identified in MuJoCo
+  (``carform identify``, models/README.md).
+
+The state per robot is (x, y, θ, β, β̇, v); the law's anti-windup state and the held targets
+travel beside it. Batches: ``(B, N, 6)``, one kernel call per segment of control periods, each
+entry on numba's thread pool and bitwise equal to its single run. The constants come from a
+compiled MuJoCo model of the robots (built once per set of robots, cached), so this backend
+imports MuJoCo but never steps it. See ``docs/actuated-backend.md``.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from carform_mj import actuators, kernels, world
+from carform_mj.backends import batch_key
+from carform_mj.config import is_multiple
+from carform_mj.network import is_ideal
+from carform_mj.rollout import Rollout, RolloutError, make_rollout
+from carform_mj.scenario import Scenario
+from carform_mj.vehicle import Vehicle
+
+NAME = "actuated"
+_BLOCK = 1024  # control periods per kernel call: m(t), ṁ(t) are tabulated per block
+
+
+class DivergenceError(RolloutError):
+    """The actuated closed loop produced a non-finite state or input; ``rollout`` holds the samples
+    recorded before (at least the first)."""
+
+
+@functools.lru_cache(maxsize=16)
+def plant(vehicles: tuple[Vehicle, ...]) -> tuple[world.WorldIndex, actuators.Actuators]:
+    """The world index and the :class:`~carform_mj.actuators.Actuators` of ``vehicles`` (cached)."""
+    model, index = actuators.vehicle_world(vehicles)
+    return index, actuators.Actuators.from_model(model, index)
+
+
+def check(scenario: Scenario, prefix: str = "") -> None:
+    """What this backend cannot run, as a ``ValueError`` that starts with the key.
+
+    Raises:
+        ValueError: for a non-ideal ``[network]``, or a ``physics.control_dt`` or ``sim.record_dt``
+            off the ``sim.dt`` grid.
+    """
+    if not is_ideal([scenario.network]):
+        raise ValueError(f"{prefix}network: the actuated backend runs the ideal network only; remove the "
+                         "[network] table or use --backend kinematic or physics")  # fmt: skip
+    if not is_multiple(scenario.physics.control_dt, scenario.sim.dt):
+        raise ValueError(f"{prefix}physics.control_dt: {scenario.physics.control_dt} s must be a whole "
+                         f"multiple of sim.dt = {scenario.sim.dt} s (the actuated step)")  # fmt: skip
+
+
+def simulate(scenario: Scenario, *, progress: Callable[[float], None] | None = None) -> Rollout:
+    """Roll ``scenario`` out on the actuated model and return its :class:`~carform_mj.rollout.Rollout`.
+
+    Extras: ``steer_target`` (T, N) the held steering servo target [rad]; ``control`` holds the
+    applied (v, u) as in physics (v after the wheel-speed limit), ``pose`` the β the servo reached.
+
+    Raises:
+        DivergenceError: the state or an input became non-finite, with the samples recorded before.
+        ValueError: for a scenario this backend cannot run (:func:`check`).
+    """
+    check(scenario)
+    out = _simulate([scenario], progress=progress)[0]
+    if isinstance(out, DivergenceError):
+        raise out
+    return out
+
+
+def simulate_batch(
+    scenarios: Sequence[Scenario], *, nthread: int | None = None
+) -> list[Rollout | DivergenceError]:
+    """Roll many scenarios out in one batched kernel call per segment; each equals :func:`simulate`
+    bit for bit.
+
+    Args:
+        scenarios: B scenarios sharing :func:`carform_mj.backends.batch_key` (robot count and
+            model, graph topology, mode, leader, time grid); gains, poses, geometry, limits and
+            trajectories may differ.
+        nthread: numba threads for the batch entries (``None``: numba's current setting; the
+            result does not depend on it).
+
+    Returns:
+        One entry per scenario: its rollout, or the :class:`DivergenceError` that stopped it.
+
+    Raises:
+        ValueError: for scenarios that cannot share a batch, or that this backend cannot run.
+    """
+    scenarios = list(scenarios)
+    if not scenarios:
+        return []
+    key = batch_key(scenarios[0], NAME)
+    for i, sc in enumerate(scenarios):
+        check(sc, f"scenarios[{i}].")
+        if batch_key(sc, NAME) != key:
+            raise ValueError(f"scenarios[{i}]: an actuated batch needs the robot count and model, graph "
+                             "topology, mode, leader and time grid of scenarios[0]")  # fmt: skip
+    if nthread is None:
+        return _simulate(scenarios, progress=None)
+    import numba
+
+    previous = numba.get_num_threads()
+    numba.set_num_threads(max(1, min(int(nthread), numba.config.NUMBA_NUM_THREADS)))
+    try:
+        return _simulate(scenarios, progress=None)
+    finally:
+        numba.set_num_threads(previous)
+
+
+def _simulate(
+    scenarios: list[Scenario], *, progress: Callable[[float], None] | None
+) -> list[Rollout | DivergenceError]:
+    ref = scenarios[0]
+    plants = [plant(tuple(world.vehicles(sc))) for sc in scenarios]
+    controllers = [
+        actuators.physical_controller(sc, ix) for sc, (ix, _) in zip(scenarios, plants, strict=True)
+    ]
+    c0 = controllers[0]
+    nb, n = len(scenarios), ref.num_robots
+    p = kernels.param_table(controllers)
+    ext = None if all(c.plain for c in controllers) else p  # None: the plain law, extensions compiled out
+    off = np.ascontiguousarray(np.stack([c.graph.offsets for c in controllers]))
+    indptr = np.ascontiguousarray(c0.graph.indptr, dtype=np.int64)
+    nbr = np.ascontiguousarray(c0.graph.edges[:, 0], dtype=np.int64)
+    flags = (c0.mode == "marching", c0.leader, kernels.FEEDBACK[c0.steer_feedback], c0.feedforward == "paper")
+    acts = [act for _, act in plants]
+    a = actuators.act_table(acts)
+    wheel_kv = np.ascontiguousarray(np.stack([act.wheel_kv for act in acts]))
+    wheel_force = np.ascontiguousarray(np.stack([act.wheel_force for act in acts]))
+    wheel_xy = np.ascontiguousarray(np.stack([act.wheel_xy for act in acts]))
+    wheel_steer = np.ascontiguousarray(acts[0].wheel_steer, dtype=np.int64)
+    ackermann = acts[0].ackermann
+
+    poses = np.stack([sc.poses for sc in scenarios])
+    x = np.zeros((nb, n, kernels.ACT_STATE))
+    x[..., :4] = poses  # at rest, steered to the initial β, as the physics world's home keyframe
+    state = np.ascontiguousarray(poses[..., 3])
+    steer_cmd = state.copy()
+    wheel_cmd = np.zeros(wheel_kv.shape)
+    pose, alpha, vu = np.zeros((nb, n, 4)), np.zeros((nb, n, 2)), np.zeros((nb, n, 2))
+    held, target = np.zeros((nb, n)), np.zeros((nb, n))
+    speed = np.zeros((nb, n)) if any(c.law == "saturation_aware" for c in controllers) else None
+
+    h, control_dt, record_dt = ref.sim.dt, ref.physics.control_dt, ref.sim.record_dt
+    per_control, every = round(control_dt / h), round(record_dt / h)
+    n_rec = round(ref.duration / record_dt)
+    total = n_rec * every
+    out_pose = np.full((nb, n_rec + 1, n, 4), np.nan)
+    out_held = np.full((nb, n_rec + 1, n), np.nan)
+    out_vu = np.full((nb, n_rec + 1, n, 2), np.nan)
+    out_target = np.full((nb, n_rec + 1, n), np.nan)
+    trajectories = [sc.trajectory for sc in scenarios]
+    active = np.ones(nb, dtype=np.bool_)
+    valid = np.full(nb, n_rec + 1, dtype=np.int64)
+    m_tab = md_tab = np.zeros((1, _BLOCK + 1, 2))
+    step = 0
+    while True:
+        k0 = step // per_control
+        nsteps = min(_BLOCK * per_control, total - step)
+        final = step + nsteps == total
+        if trajectories[0] is not None:  # m(t), ṁ(t) at this block's control instants
+            tabs = [tr.sample((k0 + np.arange(_BLOCK + 1)) * control_dt) for tr in trajectories]
+            m_tab = np.ascontiguousarray(np.stack([m for m, _ in tabs]))
+            md_tab = np.ascontiguousarray(np.stack([md for _, md in tabs]))
+        kernels.actuated_segment(active, x, state, steer_cmd, wheel_cmd, step, nsteps, final, h, per_control,
+                                 every, m_tab, md_tab, k0, p, indptr, nbr, off, *flags, ext, a, wheel_kv,
+                                 wheel_force, wheel_xy, wheel_steer, ackermann, pose, alpha, vu, held, target,
+                                 speed, out_pose, out_held, out_vu, out_target)  # fmt: skip
+        lo, hi = -(-step // every), (step + nsteps) // every + (1 if final else 0)
+        hi = max(hi, lo)
+        rows = np.isfinite(out_pose[:, lo:hi]).all(axis=(-1, -2)) & np.isfinite(out_vu[:, lo:hi]).all(
+            axis=(-1, -2)
+        )
+        for b in np.flatnonzero(active & ~(rows.all(axis=1) & np.isfinite(x).all(axis=(1, 2)))):
+            bad = np.flatnonzero(~rows[b])
+            valid[b] = lo + bad[0] if bad.size else hi
+            active[b] = False
+        step += nsteps
+        if progress is not None:
+            progress(step * h)
+        if final or not active.any():
+            break
+    out: list[Rollout | DivergenceError] = []
+    t = np.arange(n_rec + 1) * record_dt
+    for b, sc in enumerate(scenarios):
+        keep = max(1, int(valid[b]))
+        index = plants[b][0]
+        extras = {"steer_target": out_target[b, :keep].copy()}
+        rollout = make_rollout(sc, t[:keep], out_pose[b, :keep].copy(), out_held[b, :keep].copy(),
+                               out_vu[b, :keep].copy(), extras=extras,
+                               steer_limit=index.steer_limit)  # fmt: skip
+        if valid[b] <= n_rec:
+            message = (
+                f"actuated: the state or inputs became non-finite (the closed loop diverged) by "
+                f"t = {t[min(int(valid[b]), n_rec)]:.3f} s; the record up to t = {t[keep - 1]:.3f} s is kept "
+                "(lower control.k or physics.control_dt, or set vehicle limits)"
+            )
+            out.append(DivergenceError(message, rollout))
+        else:
+            out.append(rollout)
+    return out
