@@ -96,25 +96,58 @@ def vehicle_world(vehicles: tuple[Vehicle, ...]) -> tuple[mujoco.MjModel, world.
     return model, world.WorldIndex.from_model(model, vehicles)
 
 
-def mass_matrix_inertias(model: mujoco.MjModel, index: world.WorldIndex) -> tuple[np.ndarray, np.ndarray]:
-    """``(J_s, J_roll)`` (N,) [kg·m²] of every robot from MuJoCo's joint-space inertia at rest:
-    the steering joint's diagonal entry (the first steering joint), and ``uᵀMu·(r/l3)²`` for the
-    rolling motion ``u`` at β = 0 (the chassis moving at l3 along its heading, every wheel at its
-    no-slip rate l3/r), i.e. the inertia referred to a driven wheel's rate."""
+TURN_BETA = 0.4
+"""[rad] the steering angle at which :func:`mass_matrix_inertias` evaluates the turning car's
+rolling inertia (J(β) = J(0) + J_turn·sin²β holds exactly for both robot files, tested)."""
+
+
+def rolling_inertia(model: mujoco.MjModel, index: world.WorldIndex, beta: float) -> np.ndarray:
+    """``(N,)`` ``u(β)ᵀ·M·u(β)`` [kg·m²]: the rolling inertia referred to v [1/s] at steering angle
+    ``beta`` [rad], from MuJoCo's joint-space inertia M with the knuckles turned to ``beta``; ``u`` is
+    the motion of eq. (2) per unit v (the rear axle at l3·cos β along the heading, the yaw rate
+    sin β, every wheel at its no-slip rate, no steering motion)."""
+    data = mujoco.MjData(model)
+    world.reset_home(model, data)
+    n = index.num_robots
+    betas = np.full(n, float(beta))
+    knuckles = (
+        kinematics.ackermann_angles(betas, index.l1, index.l3)
+        if index.model == "ackermann"
+        else betas[:, None]
+    )
+    data.qpos[index.steer_qpos] = knuckles
+    mujoco.mj_forward(model, data)
+    full = np.zeros((model.nv, model.nv))
+    mujoco.mj_fullM(model, data, full)
+    rates = world.wheel_rates(index, betas, knuckles)
+    out = np.empty(n)
+    for i in range(n):
+        u = np.zeros(model.nv)
+        d = index.free_dof[i]
+        u[d] = index.l3[i] * math.cos(beta)  # the car stands at θ = 0 (vehicle_world)
+        u[d + 5] = math.sin(beta)  # the free joint's angular velocity is in the body frame
+        u[index.wheel_dof[i]] = rates[i]
+        out[i] = u @ full @ u
+    return out
+
+
+def mass_matrix_inertias(
+    model: mujoco.MjModel, index: world.WorldIndex
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(J_s, J_roll, J_turn)`` (N,) [kg·m²] of every robot from MuJoCo's joint-space inertia: the
+    steering joint's diagonal entry (the first steering joint) at rest; the rolling inertia at β = 0
+    referred to a driven wheel's rate, :func:`rolling_inertia` times (r/l3)²; and the change of that
+    rolling inertia per sin²β (negative: a turning car's chassis moves less per unit v), evaluated
+    at :data:`TURN_BETA`."""
     data = mujoco.MjData(model)
     world.reset_home(model, data)
     full = np.zeros((model.nv, model.nv))
     mujoco.mj_fullM(model, data, full)
-    n = index.num_robots
     steer = full[index.steer_dof[:, 0], index.steer_dof[:, 0]]
-    roll = np.empty(n)
-    for i in range(n):
-        u = np.zeros(model.nv)
-        d, th = index.free_dof[i], 0.0
-        u[d : d + 2] = index.l3[i] * np.array([math.cos(th), math.sin(th)])
-        u[index.wheel_dof[i]] = index.l3[i] / index.wheel_radius[i]
-        roll[i] = u @ full @ u * (index.wheel_radius[i] / index.l3[i]) ** 2
-    return steer, roll
+    scale = (index.wheel_radius / index.l3) ** 2
+    straight = rolling_inertia(model, index, 0.0)
+    turn = (rolling_inertia(model, index, TURN_BETA) - straight) / math.sin(TURN_BETA) ** 2
+    return steer, straight * scale, turn * scale
 
 
 @dataclass(frozen=True, eq=False)
@@ -124,7 +157,8 @@ class Actuators:
     Attributes:
         steer_inertia: J_s [kg·m²]; steer_kp [N·m/rad], steer_kv [N·m·s/rad], steer_force [N·m]:
             the steering position servo (MJCF ``position``: kp, kv, forcerange).
-        roll_inertia: J_roll [kg·m²], the rolling inertia referred to a driven wheel's rate.
+        roll_inertia: J_roll [kg·m²], the rolling inertia referred to a driven wheel's rate (β = 0).
+        roll_turn: its change per sin²β [kg·m²] (:func:`mass_matrix_inertias`).
         wheel_kv, wheel_force: ``(N, W)`` each wheel servo's gain [N·m·s/rad] (0: not driven) and
             torque limit [N·m] (MJCF ``velocity``).
         wheel_xy: ``(N, W, 2)`` wheel centres [m]; wheel_steer: ``(W,)`` their steering columns.
@@ -138,6 +172,7 @@ class Actuators:
     steer_kv: np.ndarray
     steer_force: np.ndarray
     roll_inertia: np.ndarray
+    roll_turn: np.ndarray
     wheel_kv: np.ndarray
     wheel_force: np.ndarray
     wheel_xy: np.ndarray
@@ -159,11 +194,12 @@ class Actuators:
             inertias: ``(J_s, J_roll)`` (N,) to use; ``None``: the identified ones of the robot file
                 (:func:`identified`), scaled by the ratio of this model's mass-matrix inertias to
                 those of the shipped file (:func:`mass_matrix_inertias`), so that a robot with
-                another geometry keeps the identified correction.
+                another geometry keeps the identified correction. ``J_turn`` is the mass matrix's,
+                scaled as ``J_roll``.
         """
+        steer_mm, roll_mm, turn_mm = mass_matrix_inertias(model, index)
         if inertias is None:
             fit = identified(index.model)
-            steer_mm, roll_mm = mass_matrix_inertias(model, index)
             steer = fit["steer_inertia"]["value"] * steer_mm / fit["steer_inertia"]["mass_matrix"]
             roll = fit["roll_inertia"]["value"] * roll_mm / fit["roll_inertia"]["mass_matrix"]
         else:
@@ -175,6 +211,7 @@ class Actuators:
             steer_kv=-model.actuator_biasprm[s, 2],  # MuJoCo's position servo: bias −kp·q − kv·q̇
             steer_force=np.abs(model.actuator_forcerange[s]).max(axis=-1),
             roll_inertia=np.asarray(roll, dtype=np.float64),
+            roll_turn=turn_mm * np.asarray(roll, dtype=np.float64) / roll_mm,
             wheel_kv=model.actuator_gainprm[w, 0].copy(),
             wheel_force=np.abs(model.actuator_forcerange[w]).max(axis=-1),
             wheel_xy=np.array(index.wheel_xy),
@@ -190,8 +227,13 @@ class Actuators:
 
     @property
     def v_inertia(self) -> np.ndarray:
-        """``(N,)`` J_v = J_roll·(l3/r)² [kg·m²]: the rolling inertia referred to v [1/s]."""
+        """``(N,)`` J_v = J_roll·(l3/r)² [kg·m²]: the rolling inertia referred to v [1/s] at β = 0."""
         return self.roll_inertia * (self.l3 / self.wheel_radius) ** 2
+
+    @property
+    def v_turn(self) -> np.ndarray:
+        """``(N,)`` the change of J_v per sin²β [kg·m²]: ``J_v(β) = v_inertia + v_turn·sin²β``."""
+        return self.roll_turn * (self.l3 / self.wheel_radius) ** 2
 
 
 def act_table(actuators: list[Actuators]) -> np.ndarray:
@@ -199,7 +241,7 @@ def act_table(actuators: list[Actuators]) -> np.ndarray:
     rows = {
         kernels.A_STEER_INERTIA: "steer_inertia", kernels.A_STEER_KP: "steer_kp",
         kernels.A_STEER_KV: "steer_kv", kernels.A_STEER_FORCE: "steer_force",
-        kernels.A_V_INERTIA: "v_inertia", kernels.A_L1: "l1", kernels.A_L3: "l3",
+        kernels.A_V_INERTIA: "v_inertia", kernels.A_V_TURN: "v_turn", kernels.A_L1: "l1", kernels.A_L3: "l3",
         kernels.A_RADIUS: "wheel_radius", kernels.A_STEER_LIMIT: "steer_limit",
         kernels.A_MAX_STEER_RATE: "max_steer_rate", kernels.A_MAX_WHEEL_SPEED: "max_wheel_speed",
     }  # fmt: skip
@@ -249,8 +291,10 @@ def actuated_rates(act: Actuators, x: np.ndarray, steer_cmd: np.ndarray, wheel_c
     rho = rolling_rates(act, beta)
     wheel = np.clip(act.wheel_kv * (wheel_cmd - rho * v[:, None]), -act.wheel_force, act.wheel_force)
     force = (rho * wheel * (act.wheel_kv != 0)).sum(axis=1)
-    return np.stack([speed * np.cos(th), speed * np.sin(th), np.sin(beta) * v, beta_rate,
-                     torque / act.steer_inertia, force / act.v_inertia], axis=1)  # fmt: skip
+    sb, cb = np.sin(beta), np.cos(beta)
+    accel = (force - act.v_turn * sb * cb * beta_rate * v) / (act.v_inertia + act.v_turn * sb**2)
+    return np.stack([speed * np.cos(th), speed * np.sin(th), sb * v, beta_rate, torque / act.steer_inertia,
+                     accel], axis=1)  # fmt: skip
 
 
 def servo_commands(act: Actuators, x: np.ndarray, v: np.ndarray, target: np.ndarray, steer_cmd: np.ndarray,

@@ -181,7 +181,7 @@ def identify(model_name: str, *, physics: PhysicsConfig | None = None) -> dict[s
     physics = physics or PhysicsConfig()
     vehicle = Vehicle(model=model_name)
     model, index = actuators.vehicle_world((vehicle,))
-    steer_mm, roll_mm = (float(x[0]) for x in actuators.mass_matrix_inertias(model, index))
+    steer_mm, roll_mm, _ = (float(x[0]) for x in actuators.mass_matrix_inertias(model, index))
     exps = experiments(model, index, vehicle)
     responses = {e.name: run_experiment(vehicle, e, physics) for e in exps}
     h, l3 = physics.timestep, float(index.l3[0])

@@ -1636,9 +1636,9 @@ def chassis_spheres_near(qpos, active, free_qpos, offset, reach, out):
 
 # The actuated backend (carform_mj.backends.actuated): the ideal car of eq. (2) behind its actuators.
 # Rows of its per-robot actuator table ``a`` (NUM_ACT, B, N), built by carform_mj.actuators.act_table.
-A_STEER_INERTIA, A_STEER_KP, A_STEER_KV, A_STEER_FORCE, A_V_INERTIA = 0, 1, 2, 3, 4
-A_L1, A_L3, A_RADIUS, A_STEER_LIMIT, A_MAX_STEER_RATE, A_MAX_WHEEL_SPEED = 5, 6, 7, 8, 9, 10
-NUM_ACT = 11
+A_STEER_INERTIA, A_STEER_KP, A_STEER_KV, A_STEER_FORCE, A_V_INERTIA, A_V_TURN = 0, 1, 2, 3, 4, 5
+A_L1, A_L3, A_RADIUS, A_STEER_LIMIT, A_MAX_STEER_RATE, A_MAX_WHEEL_SPEED = 6, 7, 8, 9, 10, 11
+NUM_ACT = 12
 # Columns of its state ``x`` (B, N, ACT_STATE): the pose of eq. (2), the steering rate, the input v.
 X_X, X_Y, X_THETA, X_BETA, X_BETA_RATE, X_V = 0, 1, 2, 3, 4, 5
 ACT_STATE = 6
@@ -1677,7 +1677,9 @@ def actuated_rates(x, steer_cmd, wheel_cmd, a, b, wheel_kv, wheel_force, wheel_x
     ``position`` actuator: ``kp·(target − β) − kv·β̇`` clipped to its force range, on the steering
     inertia); the wheel velocity servos (``kv_w·(ω_w* − ρ_w·v)`` clipped to each one's force range,
     ``ρ_w`` the wheel's no-slip rate per unit v, :func:`rolling_rate`) on the car's rolling inertia
-    referred to v, ``A_V_INERTIA``. ``steer_cmd`` (B, N) the steering target [rad], ``wheel_cmd``
+    referred to v, ``J(β) = A_V_INERTIA + A_V_TURN·sin²β`` (a turning car moves its chassis less per
+    unit v); Kane's equation for v is ``J(β)·v̇ + ½·J'(β)·β̇·v = Σ ρ_w·τ_w``, so that steering
+    exchanges no energy with the rolling motion. ``steer_cmd`` (B, N) the steering target [rad], ``wheel_cmd``
     (B, N, W) the wheel-rate targets [rad/s], both held over the control period;
     ``wheel_kv``/``wheel_force`` (B, N, W) the servos' gains [N·m·s/rad] (0: an undriven wheel) and
     torque limits [N·m]. :func:`carform_mj.actuators.actuated_rates` is the numpy reference.
@@ -1704,7 +1706,8 @@ def actuated_rates(x, steer_cmd, wheel_cmd, a, b, wheel_kv, wheel_force, wheel_x
             rho = rolling_rate(px, py, delta, cb, sb, l3, a[A_RADIUS, b, i])
             fw = wheel_force[b, i, w]
             force += rho * min(max(kv * (wheel_cmd[b, i, w] - rho * v), -fw), fw)
-        rate[i, X_V] = force / a[A_V_INERTIA, b, i]
+        turn = a[A_V_TURN, b, i]
+        rate[i, X_V] = (force - turn * sb * cb * beta_rate * v) / (a[A_V_INERTIA, b, i] + turn * sb * sb)
 
 
 @numba.njit(cache=True)

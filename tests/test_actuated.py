@@ -1,0 +1,173 @@
+"""The actuated backend: its compiled dynamics against the numpy references, batching, the law it
+shares with physics, and the identified constants the shipped models come with."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose, assert_array_equal
+
+from carform_mj import actuators, identify, kernels, kinematics, runner, scenario, world
+from carform_mj.backends import actuated, kinematic, physics
+from carform_mj.vehicle import Vehicle
+
+
+@pytest.fixture(scope="module")
+def sim2() -> scenario.Scenario:
+    return scenario.load("paper_marching_saturated")
+
+
+ROBOTS = [
+    Vehicle(model="tricycle"),
+    Vehicle(model="tricycle", drive="rear", max_steer_rate=1.5, l3=2.5, wheel_radius=0.3),
+    Vehicle(model="ackermann"),
+    Vehicle(model="ackermann", drive="front", l1=1.2),
+]
+
+
+def _random_state(rng: np.random.Generator, n: int, limit: float) -> np.ndarray:
+    x = np.empty((n, kernels.ACT_STATE))
+    x[:, :2] = rng.uniform(-20, 20, (n, 2))
+    x[:, kernels.X_THETA] = rng.uniform(-math.pi, math.pi, n)
+    x[:, kernels.X_BETA] = rng.uniform(-limit, limit, n)
+    x[:, kernels.X_BETA_RATE] = rng.normal(0.0, 2.0, n)
+    x[:, kernels.X_V] = rng.normal(0.0, 2.0, n)
+    return x
+
+
+@pytest.mark.parametrize("vehicle", ROBOTS, ids=lambda v: f"{v.model}-{v.drive_axle}")
+def test_compiled_dynamics_and_targets_match_the_numpy_references(vehicle):
+    n = 3
+    model, index = actuators.vehicle_world((vehicle,) * n)
+    act = actuators.Actuators.from_model(model, index)
+    a = actuators.act_table([act])
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        x = _random_state(rng, n, act.steer_limit[0])
+        steer_cmd = rng.uniform(-1, 1, n) * act.steer_limit
+        wheel_cmd = rng.normal(0.0, 20.0, act.wheel_kv.shape)  # large errors: the torque limits act
+        rate = np.empty((n, kernels.ACT_STATE))
+        kernels.actuated_rates(x, steer_cmd[None], wheel_cmd[None], a, 0, act.wheel_kv[None],
+                               act.wheel_force[None], act.wheel_xy[None], act.wheel_steer, act.ackermann,
+                               rate)  # fmt: skip
+        assert_allclose(rate, actuators.actuated_rates(act, x, steer_cmd, wheel_cmd), rtol=1e-12, atol=1e-12)
+
+        v = rng.normal(0.0, 6.0, n)  # up to ~3x the wheel-speed limit: v is scaled down
+        target = rng.uniform(-1.5, 1.5, n) * act.steer_limit
+        previous = rng.uniform(-1, 1, n) * act.steer_limit
+        vu = np.stack([v, np.zeros(n)], axis=-1)[None].copy()
+        tgt, cmd, wheel = target[None].copy(), previous[None].copy(), np.zeros((1, *act.wheel_kv.shape))
+        kernels.actuated_targets(0, x[None], vu, tgt, cmd, wheel, a, 0.02, act.wheel_kv[None],
+                                 act.wheel_xy[None], act.wheel_steer, act.ackermann)  # fmt: skip
+        goal, wheel_ref, v_ref = actuators.servo_commands(act, x, v, target, previous, 0.02)
+        assert_allclose(cmd[0], goal, rtol=1e-13, atol=1e-15)
+        assert_allclose(tgt[0], goal, rtol=1e-13, atol=1e-15)
+        assert_allclose(wheel[0], wheel_ref, rtol=1e-12, atol=1e-12)
+        assert_allclose(vu[0, :, 0], v_ref, rtol=1e-13, atol=1e-15)
+    # The wheel rates per unit v are those the physics backend commands (world.wheel_rates).
+    beta = rng.uniform(-1, 1, n) * act.steer_limit
+    knuckles = kinematics.ackermann_angles(beta, act.l1, act.l3) if act.ackermann else beta[:, None]
+    assert_allclose(actuators.rolling_rates(act, beta), world.wheel_rates(index, beta, knuckles), rtol=1e-13)
+
+
+@pytest.mark.parametrize("model", ["tricycle", "ackermann"])
+def test_the_turning_inertia_is_exact_in_sin_squared_beta(model):
+    m, index = actuators.vehicle_world((Vehicle(model=model),))
+    _, roll, turn = actuators.mass_matrix_inertias(m, index)
+    scale = (index.l3 / index.wheel_radius) ** 2
+    for beta in (0.15, 0.3, 0.5):
+        expected = scale * (roll + turn * math.sin(beta) ** 2)
+        assert_allclose(actuators.rolling_inertia(m, index, beta), expected, rtol=1e-9)
+    assert turn[0] < 0  # a turning car moves its heavy chassis less per unit v
+
+
+@pytest.mark.parametrize("model", ["tricycle", "ackermann"])
+def test_the_shipped_constants_re_identify_within_tolerance(model):
+    shipped = json.loads(actuators.identified_path(model).read_text(encoding="utf-8"))
+    fresh = identify.identify(model)
+    for name in ("steer_inertia", "roll_inertia"):
+        assert fresh[name]["value"] == pytest.approx(shipped[name]["value"], rel=0.01), name
+        assert fresh[name]["mass_matrix"] == pytest.approx(shipped[name]["mass_matrix"], rel=1e-6), name
+        # The model follows MuJoCo's step responses to within 1 % of each step.
+        assert max(fresh[name]["residual_relative"].values()) < 0.01, fresh[name]
+    assert fresh["servos"] == shipped["servos"]
+    # The fit is not the mass matrix's value in disguise: a 20 % wrong inertia fits clearly worse.
+    vehicle = Vehicle(model=model)
+    m, index = actuators.vehicle_world((vehicle,))
+    exp = identify.experiments(m, index, vehicle)[0]
+    response = identify.run_experiment(vehicle, exp, scenario.PhysicsConfig())
+    j = fresh["steer_inertia"]["value"]
+    roll = np.array([fresh["roll_inertia"]["value"]])
+
+    def rms(js: float) -> float:
+        act = actuators.Actuators.from_model(m, index, inertias=(np.array([js]), roll))
+        x = identify.replay(act, response, 0.002)
+        return float(np.sqrt(np.mean((x[:, kernels.X_BETA] - response.beta) ** 2)))
+
+    assert rms(1.2 * j) > 3 * rms(j)
+
+
+def test_batch_equals_single_runs_bitwise_at_any_thread_count(sim2):
+    short = sim2.replace(duration=4.0)
+    variants = [
+        short,
+        short.replace(control={**short.table["control"], "k": 2.0}),
+        short.replace(
+            robots=[{**r, "pose": [r["pose"][0] + 1.0, *r["pose"][1:]]} for r in short.table["robots"]]
+        ),
+    ]
+    singles = [actuated.simulate(sc) for sc in variants]
+    for nthread in (1, 2):
+        batch = actuated.simulate_batch(variants, nthread=nthread)
+        for single, entry in zip(singles, batch, strict=True):
+            assert_array_equal(entry.pose, single.pose)
+            assert_array_equal(entry.control, single.control)
+            assert_array_equal(entry.steer_state, single.steer_state)
+    assert not np.array_equal(singles[0].pose, singles[1].pose)
+
+
+def test_the_law_is_the_physics_backends_and_the_start_follows_physics(sim2):
+    """Same controller (physical_controller), same first command; over the first second, while the
+    servos and the torque limit shape the motion, the actuated cars stay within centimetres of
+    MuJoCo's, where the ideal ones are tens of metres off."""
+    short = sim2.replace(duration=1.0)
+    ph, ac = physics.simulate(short), actuated.simulate(short)
+    kin = kinematic.simulate(short)
+    assert_allclose(ac.control[0], ph.control[0], rtol=1e-9)
+    assert_allclose(ac.extras["steer_target"][0], ph.extras["steer_target"][0], atol=1e-9)
+    assert_allclose(ac.steer_limit, ph.steer_limit)
+    err = np.linalg.norm(ac.alpha - ph.alpha, axis=-1)
+    ideal = np.linalg.norm(kin.alpha - ph.alpha, axis=-1)
+    rms = float(np.sqrt(np.mean(err**2)))
+    # Measured: 0.055 m RMS, 0.2 m at most (robot 1, whose steering chatters at b*); ideal: 38 m RMS.
+    assert rms < 0.1 and err.max() < 0.3, (rms, err.max())
+    assert np.sqrt(np.mean(ideal**2)) > 100 * rms
+
+
+def test_the_servo_limits_shape_the_motion(sim2):
+    """The steering target moves by at most max_steer_rate·control_dt per period; the wheels never
+    pass their speed limit; the front wheel accelerates no faster than the torque limit allows."""
+    rate = 0.5
+    sc = sim2.replace(duration=3.0, vehicle={**sim2.table["vehicle"], "max_steer_rate": rate})
+    r = runner.simulate(sc, "actuated")
+    target = r.extras["steer_target"]
+    dt = sc.physics.control_dt
+    every = round(dt / sc.sim.record_dt) if dt >= sc.sim.record_dt else 1
+    assert np.abs(np.diff(target[::every], axis=0)).max() <= rate * dt * every * (1 + 1e-9)
+    assert np.abs(np.diff(target[::every], axis=0)).max() > 0.5 * rate * dt * every
+    front = 3.0 * np.abs(r.control[..., 0])  # the commanded front-wheel speed l3·|v| [m/s]
+    assert front.max() <= 40.0 * 0.35 * (1 + 1e-12)
+    fx = r.pose[..., 0] + 3.0 * np.cos(r.pose[..., 2])
+    fy = r.pose[..., 1] + 3.0 * np.sin(r.pose[..., 2])
+    speed = np.hypot(np.diff(fx, axis=0), np.diff(fy, axis=0)) / np.diff(r.t)[:, None]
+    # 400 N·m on J_roll (plus the chassis' turning relief at b* = π/8): at most ~2.6 m/s² at the rim.
+    accel = np.diff(speed[:100], axis=0) / np.diff(r.t[1:101])[:, None]
+    assert accel.max() < 400.0 / 59.0 * 0.35 * 1.15
+
+
+def test_refusals_name_the_key(sim2):
+    with pytest.raises(ValueError, match=r"^network: the actuated backend"):
+        actuated.simulate(sim2.replace(network={"delay": 0.1}))
+    with pytest.raises(ValueError, match=r"^physics\.control_dt: "):
+        actuated.simulate(sim2.replace(duration=3.0, sim={"dt": 0.003, "record_dt": 0.03}))
