@@ -52,7 +52,7 @@ def versions(backend: str = "kinematic") -> dict[str, str]:
         "numpy": np.__version__,
         "numba": numba.__version__,
     }
-    if backend == "physics":
+    if backend in ("physics", "actuated"):  # the actuated backend reads its constants from the MJCF
         import mujoco
 
         out["mujoco"] = mujoco.__version__
