@@ -26,6 +26,7 @@ import dataclasses
 import functools
 import json
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -64,8 +65,9 @@ def identified(model: str) -> dict[str, Any]:
     return json.loads(path.read_text(encoding="utf-8"))
 
 
-def physical_controller(scenario: Scenario, index: world.WorldIndex) -> Controller:
-    """The scenario's law as the MuJoCo cars run it.
+def physical_controller(scenario: Scenario, index: world.WorldIndex | Actuators) -> Controller:
+    """The scenario's law as the MuJoCo cars run it, on ``index``'s (N,) ``steer_limit``,
+    ``max_wheel_speed``, ``wheel_radius`` and ``l3`` (a world's index, or the robots' actuators).
 
     A robot without ``steer_limit`` steers within its model's mechanical range
     (:attr:`carform_mj.vehicle.Vehicle.physical_steer_limit`), and the law runs its anti-windup
@@ -225,6 +227,18 @@ class Actuators:
             ackermann=index.model == "ackermann",
         )
 
+    @classmethod
+    def of_vehicles(cls, vehicles: Sequence[Vehicle]) -> Actuators:
+        """The actuators of robots ``vehicles`` (of one model), each read from a one-car world of its
+        own parameters (:func:`vehicle_actuators`, cached): the cost does not grow with N² as one
+        world's mass matrix would."""
+        parts = [vehicle_actuators(v) for v in vehicles]
+        if any(p.ackermann != parts[0].ackermann for p in parts):
+            raise ValueError("robots: the actuated backend needs every robot of one vehicle.model")
+        arrays = {f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in dataclasses.fields(cls)
+                  if f.name not in ("wheel_steer", "ackermann")}  # fmt: skip
+        return cls(**arrays, wheel_steer=parts[0].wheel_steer, ackermann=parts[0].ackermann)
+
     @property
     def v_inertia(self) -> np.ndarray:
         """``(N,)`` J_v = J_roll·(l3/r)² [kg·m²]: the rolling inertia referred to v [1/s] at β = 0."""
@@ -234,6 +248,12 @@ class Actuators:
     def v_turn(self) -> np.ndarray:
         """``(N,)`` the change of J_v per sin²β [kg·m²]: ``J_v(β) = v_inertia + v_turn·sin²β``."""
         return self.roll_turn * (self.l3 / self.wheel_radius) ** 2
+
+
+@functools.lru_cache(maxsize=64)
+def vehicle_actuators(vehicle: Vehicle) -> Actuators:
+    """The (1-robot) :class:`Actuators` of ``vehicle``, from its one-car world (cached)."""
+    return Actuators.from_model(*vehicle_world((vehicle,)))
 
 
 def act_table(actuators: list[Actuators]) -> np.ndarray:

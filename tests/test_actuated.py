@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 
-from carform_mj import actuators, identify, kernels, kinematics, runner, scenario, world
+from carform_mj import actuators, cli, identify, kernels, kinematics, runner, scenario, world
 from carform_mj.backends import actuated, kinematic, physics
 from carform_mj.vehicle import Vehicle
 
@@ -83,9 +83,12 @@ def test_the_turning_inertia_is_exact_in_sin_squared_beta(model):
 
 
 @pytest.mark.parametrize("model", ["tricycle", "ackermann"])
-def test_the_shipped_constants_re_identify_within_tolerance(model):
+def test_the_shipped_constants_re_identify_within_tolerance(model, tmp_path, capsys):
     shipped = json.loads(actuators.identified_path(model).read_text(encoding="utf-8"))
-    fresh = identify.identify(model)
+    out = tmp_path / "fit.json"
+    assert cli.main(["identify", model, "--out", str(out)]) == 0
+    assert f"wrote {out}" in capsys.readouterr().out
+    fresh = json.loads(out.read_text(encoding="utf-8"))
     for name in ("steer_inertia", "roll_inertia"):
         assert fresh[name]["value"] == pytest.approx(shipped[name]["value"], rel=0.01), name
         assert fresh[name]["mass_matrix"] == pytest.approx(shipped[name]["mass_matrix"], rel=1e-6), name

@@ -23,8 +23,8 @@ steering angle and speed its servos reach, and under the physics backend's contr
 The state per robot is (x, y, θ, β, β̇, v); the law's anti-windup state and the held targets
 travel beside it. Batches: ``(B, N, 6)``, one kernel call per segment of control periods, each
 entry on numba's thread pool and bitwise equal to its single run. The constants come from a
-compiled MuJoCo model of the robots (built once per set of robots, cached), so this backend
-imports MuJoCo but never steps it. See ``docs/actuated-backend.md``.
+compiled one-car MuJoCo model of each distinct robot (cached), so this backend imports MuJoCo but
+never steps it. See ``docs/actuated-backend.md``.
 """
 
 from __future__ import annotations
@@ -52,10 +52,10 @@ class DivergenceError(RolloutError):
 
 
 @functools.lru_cache(maxsize=16)
-def plant(vehicles: tuple[Vehicle, ...]) -> tuple[world.WorldIndex, actuators.Actuators]:
-    """The world index and the :class:`~carform_mj.actuators.Actuators` of ``vehicles`` (cached)."""
-    model, index = actuators.vehicle_world(vehicles)
-    return index, actuators.Actuators.from_model(model, index)
+def plant(vehicles: tuple[Vehicle, ...]) -> actuators.Actuators:
+    """The :class:`~carform_mj.actuators.Actuators` of ``vehicles`` (cached: a sweep's scenarios
+    share their robots)."""
+    return actuators.Actuators.of_vehicles(vehicles)
 
 
 def check(scenario: Scenario, prefix: str = "") -> None:
@@ -135,9 +135,7 @@ def _simulate(
 ) -> list[Rollout | DivergenceError]:
     ref = scenarios[0]
     plants = [plant(tuple(world.vehicles(sc))) for sc in scenarios]
-    controllers = [
-        actuators.physical_controller(sc, ix) for sc, (ix, _) in zip(scenarios, plants, strict=True)
-    ]
+    controllers = [actuators.physical_controller(sc, act) for sc, act in zip(scenarios, plants, strict=True)]
     c0 = controllers[0]
     nb, n = len(scenarios), ref.num_robots
     p = kernels.param_table(controllers)
@@ -146,7 +144,7 @@ def _simulate(
     indptr = np.ascontiguousarray(c0.graph.indptr, dtype=np.int64)
     nbr = np.ascontiguousarray(c0.graph.edges[:, 0], dtype=np.int64)
     flags = (c0.mode == "marching", c0.leader, kernels.FEEDBACK[c0.steer_feedback], c0.feedforward == "paper")
-    acts = [act for _, act in plants]
+    acts = plants
     a = actuators.act_table(acts)
     wheel_kv = np.ascontiguousarray(np.stack([act.wheel_kv for act in acts]))
     wheel_force = np.ascontiguousarray(np.stack([act.wheel_force for act in acts]))
@@ -207,11 +205,10 @@ def _simulate(
     t = np.arange(n_rec + 1) * record_dt
     for b, sc in enumerate(scenarios):
         keep = max(1, int(valid[b]))
-        index = plants[b][0]
         extras = {"steer_target": out_target[b, :keep].copy()}
         rollout = make_rollout(sc, t[:keep], out_pose[b, :keep].copy(), out_held[b, :keep].copy(),
                                out_vu[b, :keep].copy(), extras=extras,
-                               steer_limit=index.steer_limit)  # fmt: skip
+                               steer_limit=plants[b].steer_limit)  # fmt: skip
         if valid[b] <= n_rec:
             message = (
                 f"actuated: the state or inputs became non-finite (the closed loop diverged) by "
