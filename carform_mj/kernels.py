@@ -1733,18 +1733,20 @@ def actuated_targets(b, x, vu, target, steer_cmd, wheel_cmd, a, dt, wheel_kv, wh
         l1, l3, r = a[A_L1, b, i], a[A_L3, b, i], a[A_RADIUS, b, i]
         peak = 0.0
         for w in range(nw):
-            delta = knuckle_angle(beta, wheel_steer[w], l1, l3, ackermann)
-            px, py = wheel_xy[b, i, w, 0], wheel_xy[b, i, w, 1]
-            wheel_cmd[b, i, w] = rolling_rate(px, py, delta, cb, sb, l3, r)
             if wheel_kv[b, i, w] != 0.0:
-                peak = max(peak, abs(wheel_cmd[b, i, w]))
+                delta = knuckle_angle(beta, wheel_steer[w], l1, l3, ackermann)
+                px, py = wheel_xy[b, i, w, 0], wheel_xy[b, i, w, 1]
+                peak = max(peak, abs(rolling_rate(px, py, delta, cb, sb, l3, r)))
         v = vu[b, i, 0]
         if peak * abs(v) > a[A_MAX_WHEEL_SPEED, b, i]:
             v *= a[A_MAX_WHEEL_SPEED, b, i] / (peak * abs(v))
         for w in range(nw):
-            # The per-unit-v rate times v. A drive feedforward adds its lead times the wheel's
-            # commanded rolling acceleration here, one term (as the physics backend's would).
-            wheel_cmd[b, i, w] = wheel_cmd[b, i, w] * v
+            delta = knuckle_angle(beta, wheel_steer[w], l1, l3, ackermann)
+            px, py = wheel_xy[b, i, w, 0], wheel_xy[b, i, w, 1]
+            omega = rolling_rate(px, py, delta, cb, sb, l3, r) * v  # [rad/s] the wheel's no-slip rate
+            # A drive feedforward is one term here, while wheel_cmd[b, i, w] still holds the previous
+            # period's target: omega += lead * (the commanded rolling acceleration, clipped).
+            wheel_cmd[b, i, w] = omega
         vu[b, i, 0] = v
         target[b, i] = goal
 
