@@ -336,3 +336,51 @@ def servo_commands(act: Actuators, x: np.ndarray, v: np.ndarray, target: np.ndar
     over = peak * np.abs(v) > act.max_wheel_speed
     v = np.where(over, v * act.max_wheel_speed / np.where(over, peak * np.abs(v), 1.0), v)
     return goal, rho * v[:, None], v
+
+
+def reference_rollout(controller: Controller, act: Actuators, trajectory: Any, poses: np.ndarray,
+                      duration: float, *, h: float,
+                      control_dt: float) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """The actuated closed loop in numpy: the reference of :func:`carform_mj.kernels.actuated_entry`.
+
+    Every ``control_dt`` (a multiple of ``h``): :meth:`~carform_mj.control.Controller.command` on
+    the state's pose (α by eq. 6 of the fed-back pose; v measured for the saturation-aware law),
+    one explicit-Euler period of the anti-windup state, :func:`servo_commands`; in between, RK4 of
+    :func:`actuated_rates` with step ``h`` under the held targets. Slow (numpy per step): for tests.
+
+    Args:
+        controller: the law (:func:`physical_controller`); act: the N robots' actuators.
+        trajectory: m(t) (``sample(t) -> (m, ṁ)``), or ``None`` in formation mode.
+        poses: ``(N, 4)`` start poses, β the initial steering angle and anti-windup state.
+
+    Returns:
+        ``(t, x)``: the control instants ``(K,)`` [s] and the state ``(K, N, 6)`` at each, before
+        its control step.
+    """
+    x = np.zeros((len(poses), kernels.ACT_STATE))
+    x[:, :4] = poses
+    state = np.array(poses[:, 3], dtype=np.float64)
+    steer_cmd, wheel_cmd = state.copy(), np.zeros(act.wheel_kv.shape)
+    per_control = round(control_dt / h)
+    times, states = [], []
+    ks = controller.ks
+    for k in range(round(duration / control_dt) + 1):
+        t = k * control_dt
+        times.append(t)
+        states.append(x.copy())
+        m, m_dot = (np.zeros(2), np.zeros(2)) if trajectory is None else trajectory.sample(np.array([t]))
+        m, m_dot = np.asarray(m).reshape(-1, 2)[0], np.asarray(m_dot).reshape(-1, 2)[0]
+        speed = x[:, kernels.X_V] if controller.law == "saturation_aware" else None
+        v, u = controller.command(x[:, :4], state, m, m_dot, speed=speed)
+        limit = controller.steer_limit
+        state = state + control_dt * (u - ks * (state - np.clip(state, -limit, limit)))
+        steer_cmd, wheel_cmd, _ = servo_commands(
+            act, x, v, np.clip(state, -limit, limit), steer_cmd, control_dt
+        )
+        for _ in range(per_control):
+            k1 = actuated_rates(act, x, steer_cmd, wheel_cmd)
+            k2 = actuated_rates(act, x + 0.5 * h * k1, steer_cmd, wheel_cmd)
+            k3 = actuated_rates(act, x + 0.5 * h * k2, steer_cmd, wheel_cmd)
+            k4 = actuated_rates(act, x + h * k3, steer_cmd, wheel_cmd)
+            x = x + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return np.array(times), np.array(states)

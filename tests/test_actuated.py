@@ -174,3 +174,18 @@ def test_refusals_name_the_key(sim2):
         actuated.simulate(sim2.replace(network={"delay": 0.1}))
     with pytest.raises(ValueError, match=r"^physics\.control_dt: "):
         actuated.simulate(sim2.replace(duration=3.0, sim={"dt": 0.003, "record_dt": 0.03}))
+
+
+@pytest.mark.parametrize("law", ["paper", "saturation_aware"])
+def test_the_compiled_loop_matches_its_numpy_reference(sim2, law):
+    """actuated_entry (law at control instants, hold, servo targets, RK4 of the actuators) against
+    actuators.reference_rollout over 2 s of Sim 2, on the 20 ms grid the two share."""
+    sc = sim2.replace(duration=2.0, sim={"dt": 0.002, "record_dt": 0.02},
+                      control={**sim2.table["control"], "law": law})  # fmt: skip
+    act = actuators.Actuators.of_vehicles(tuple(world.vehicles(sc)))
+    controller = actuators.physical_controller(sc, act)
+    t, x = actuators.reference_rollout(controller, act, sc.trajectory, sc.poses, sc.duration, h=0.002,
+                                       control_dt=0.02)  # fmt: skip
+    r = actuated.simulate(sc)
+    assert_allclose(r.t, t)
+    assert_allclose(r.pose, x[..., :4], rtol=0, atol=1e-10)  # measured: 4e-13 m
