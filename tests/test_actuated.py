@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 
-from carform_mj import actuators, cli, identify, kernels, kinematics, runner, scenario, world
+from carform_mj import actuators, cli, identify, kernels, kinematics, metrics, runner, scenario, world
 from carform_mj.backends import actuated, kinematic, physics
 from carform_mj.vehicle import Vehicle
 
@@ -189,3 +189,21 @@ def test_the_compiled_loop_matches_its_numpy_reference(sim2, law):
     r = actuated.simulate(sc)
     assert_allclose(r.t, t)
     assert_allclose(r.pose, x[..., :4], rtol=0, atol=1e-10)  # measured: 4e-13 m
+
+
+def test_a_sweep_runs_on_the_actuated_backend(tmp_path, sim2):
+    """`backend = "actuated"` in a spec: one batch per chunk, each row the single rollout's."""
+    spec_file = tmp_path / "tiny.toml"
+    spec = 'base = "paper_marching_saturated"\nbackend = "actuated"\nduration = 2.0\nsettle = 0.1\n'
+    spec_file.write_text(spec + '[[axes]]\nkey = "control.k"\nvalues = [3.0, 5.0]\n', encoding="utf-8")
+    out = tmp_path / "out"
+    assert (
+        cli.main(["sweep", str(spec_file), "--workers", "0", "--out", str(out), "--no-plots", "--quiet"]) == 0
+    )
+    rows = (out / "results.csv").read_text(encoding="utf-8").splitlines()
+    header = rows[0].split(",")
+    last = header.index("final_error_max")
+    single = actuated.simulate(sim2.replace(duration=2.0))
+    expected = metrics.compute(single, tol=sim2.metrics.tol)["final_error_max"]
+    assert len(rows) == 3
+    assert float(rows[2].split(",")[last]) == pytest.approx(expected, rel=1e-12)  # k = 5, the base's
