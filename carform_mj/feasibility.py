@@ -89,8 +89,9 @@ class Feasibility:
 def feasibility(scenario: Scenario, backend: str = "kinematic") -> Feasibility:
     """The two conditions of the module docstring for ``scenario`` on ``backend``.
 
-    On the physics backend a robot without ``steer_limit`` steers within its mechanical range and
-    moves no faster than its wheels allow; on the kinematic backend the scenario's limits are all.
+    On the physics and actuated backends a robot without ``steer_limit`` steers within its
+    mechanical range and moves no faster than its wheels allow; on the kinematic backend the
+    scenario's limits are all.
 
     Raises:
         ValueError: for a scenario without a trajectory (formation mode).
@@ -98,7 +99,7 @@ def feasibility(scenario: Scenario, backend: str = "kinematic") -> Feasibility:
     if scenario.trajectory is None:
         raise ValueError("feasibility: a formation scenario has no reference m(t) to track")
     l3, e = scenario.vehicle_array("l3"), scenario.vehicle_array("e")
-    if backend == "physics":
+    if backend in ("physics", "actuated"):  # the MuJoCo cars' limits, which the actuated model keeps
         limits = np.array([v.physical_steer_limit for v in scenario.vehicles])
         speed_limit = np.array([v.effective_max_speed for v in scenario.vehicles])
     else:

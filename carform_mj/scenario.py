@@ -534,8 +534,8 @@ def input_warnings(scenario: Scenario, backend: str | None = None) -> list[str]:
     * an ``omega`` so fast that m(t) turns by more than half a radian per integration step.
 
     Args:
-        backend: ``"physics"`` adds the MuJoCo cars' own limits; ``None`` or ``"kinematic"``: the
-            scenario's keys only.
+        backend: ``"physics"`` or ``"actuated"`` adds the MuJoCo cars' own limits; ``None`` or
+            ``"kinematic"``: the scenario's keys only.
     """
     out = []
     robots = scenario.table.get("robots", [])
@@ -558,7 +558,7 @@ def input_warnings(scenario: Scenario, backend: str | None = None) -> list[str]:
     tr = scenario.trajectory
     if tr is None:
         return out
-    physics = backend == "physics"
+    physics = backend in ("physics", "actuated")  # the cars' own limits and the law's control period
     step = scenario.physics.control_dt if physics else scenario.sim.dt
     omega = getattr(tr, "omega", None)
     if isinstance(omega, float) and abs(omega) * step > 0.5:
