@@ -176,7 +176,8 @@ def test_refusals_name_the_key(sim2):
         actuated.simulate(sim2.replace(duration=3.0, sim={"dt": 0.003, "record_dt": 0.03}))
 
 
-@pytest.mark.parametrize("law", ["paper", "saturation_aware"])
+# The saturation-aware law compiles its own specialization of the actuated loop (~10 s cold).
+@pytest.mark.parametrize("law", ["paper", pytest.param("saturation_aware", marks=pytest.mark.slow)])
 def test_the_compiled_loop_matches_its_numpy_reference(sim2, law):
     """actuated_entry (law at control instants, hold, servo targets, RK4 of the actuators) against
     actuators.reference_rollout over 2 s of Sim 2, on the 20 ms grid the two share."""
