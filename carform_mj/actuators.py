@@ -36,13 +36,11 @@ import numpy as np
 
 from carform_mj import kernels, kinematics, world
 from carform_mj.resources import MODELS_DIR
-from carform_mj.vehicle import LATERAL_GRIP, Vehicle
+from carform_mj.vehicle import GRAVITY, LATERAL_GRIP, Vehicle
 
 if TYPE_CHECKING:
     from carform_mj.control import Controller
     from carform_mj.scenario import Scenario
-
-GRAVITY = 9.81  # [m/s²] MuJoCo's default gravity, which models/arena.xml keeps
 
 
 def identified_path(model: str) -> Path:
@@ -166,6 +164,8 @@ class Actuators:
         wheel_xy: ``(N, W, 2)`` wheel centres [m]; wheel_steer: ``(W,)`` their steering columns.
         l1, l3, wheel_radius [m]; steer_limit [rad]; max_steer_rate [rad/s] (``inf``: none);
             max_wheel_speed [rad/s].
+        drive_lead [s], drive_accel [m/s²]: the physics backend's drive feedforward for the
+            saturation-aware law (:func:`carform_mj.kernels.drive_feedforward`, ``WorldIndex``).
         ackermann: whether the robots are Ackermann cars.
     """
 
@@ -185,6 +185,8 @@ class Actuators:
     steer_limit: np.ndarray
     max_steer_rate: np.ndarray
     max_wheel_speed: np.ndarray
+    drive_lead: np.ndarray
+    drive_accel: np.ndarray
     ackermann: bool
 
     @classmethod
@@ -224,6 +226,8 @@ class Actuators:
             steer_limit=np.array(index.steer_limit),
             max_steer_rate=np.array(index.max_steer_rate),
             max_wheel_speed=np.array(index.max_wheel_speed),
+            drive_lead=np.array(index.drive_lead),
+            drive_accel=np.array(index.drive_accel),
             ackermann=index.model == "ackermann",
         )
 
@@ -256,19 +260,24 @@ def vehicle_actuators(vehicle: Vehicle) -> Actuators:
     return Actuators.from_model(*vehicle_world((vehicle,)))
 
 
-def act_table(actuators: list[Actuators]) -> np.ndarray:
-    """The ``(NUM_ACT, B, N)`` table of B batch entries' actuators (rows ``kernels.A_*``)."""
+def act_table(actuators: list[Actuators], laws: Sequence[str] | None = None) -> np.ndarray:
+    """The ``(NUM_ACT, B, N)`` table of B batch entries' actuators (rows ``kernels.A_*``); the drive
+    feedforward's lead only for entries whose law (``laws``, default none) is saturation-aware,
+    as in the physics backend."""
     rows = {
         kernels.A_STEER_INERTIA: "steer_inertia", kernels.A_STEER_KP: "steer_kp",
         kernels.A_STEER_KV: "steer_kv", kernels.A_STEER_FORCE: "steer_force",
         kernels.A_V_INERTIA: "v_inertia", kernels.A_V_TURN: "v_turn", kernels.A_L1: "l1", kernels.A_L3: "l3",
         kernels.A_RADIUS: "wheel_radius", kernels.A_STEER_LIMIT: "steer_limit",
         kernels.A_MAX_STEER_RATE: "max_steer_rate", kernels.A_MAX_WHEEL_SPEED: "max_wheel_speed",
+        kernels.A_LEAD: "drive_lead", kernels.A_ACCEL: "drive_accel",
     }  # fmt: skip
     a = np.zeros((kernels.NUM_ACT, len(actuators), len(actuators[0].l3)))
     for b, act in enumerate(actuators):
         for r, name in rows.items():
             a[r, b] = getattr(act, name)
+        if laws is None or laws[b] != "saturation_aware":
+            a[kernels.A_LEAD, b] = 0.0
     return a
 
 
@@ -318,10 +327,14 @@ def actuated_rates(act: Actuators, x: np.ndarray, steer_cmd: np.ndarray, wheel_c
 
 
 def servo_commands(act: Actuators, x: np.ndarray, v: np.ndarray, target: np.ndarray, steer_cmd: np.ndarray,
-                   dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+                   dt: float, previous: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
     """The servo targets for the law's ``v`` (N,) [1/s] and steering ``target`` (N,) [rad], the numpy
     reference of :func:`carform_mj.kernels.actuated_targets` (that of
     :func:`carform_mj.world.apply_inputs` on the actuated state ``x`` (N, 6)).
+
+    With ``previous`` (N,), the v applied in the last period, each driven wheel's target also
+    gets the drive feedforward ``drive_lead·clip(ρ·r·(v − previous)/dt, ±drive_accel)``.
 
     Returns:
         ``(steer_cmd, wheel_cmd, v)``: the new steering target (moved from the held ``steer_cmd``
@@ -335,7 +348,12 @@ def servo_commands(act: Actuators, x: np.ndarray, v: np.ndarray, target: np.ndar
     peak = np.where(act.wheel_kv != 0, np.abs(rho), 0.0).max(axis=1)
     over = peak * np.abs(v) > act.max_wheel_speed
     v = np.where(over, v * act.max_wheel_speed / np.where(over, peak * np.abs(v), 1.0), v)
-    return goal, rho * v[:, None], v
+    wheel = rho * v[:, None]
+    if previous is not None:
+        accel = np.clip(rho * act.wheel_radius[:, None] * ((v - previous) / dt)[:, None],
+                        -act.drive_accel[:, None], act.drive_accel[:, None])  # fmt: skip
+        wheel = wheel + np.where(act.wheel_kv != 0, act.drive_lead[:, None] * accel, 0.0)
+    return goal, wheel, v
 
 
 def reference_rollout(controller: Controller, act: Actuators, trajectory: Any, poses: np.ndarray,
@@ -361,6 +379,7 @@ def reference_rollout(controller: Controller, act: Actuators, trajectory: Any, p
     x[:, :4] = poses
     state = np.array(poses[:, 3], dtype=np.float64)
     steer_cmd, wheel_cmd = state.copy(), np.zeros(act.wheel_kv.shape)
+    applied = np.zeros(len(poses))  # the v applied in the last period (none before the first)
     per_control = round(control_dt / h)
     times, states = [], []
     ks = controller.ks
@@ -374,9 +393,9 @@ def reference_rollout(controller: Controller, act: Actuators, trajectory: Any, p
         v, u = controller.command(x[:, :4], state, m, m_dot, speed=speed)
         limit = controller.steer_limit
         state = state + control_dt * (u - ks * (state - np.clip(state, -limit, limit)))
-        steer_cmd, wheel_cmd, _ = servo_commands(
-            act, x, v, np.clip(state, -limit, limit), steer_cmd, control_dt
-        )
+        previous = applied if controller.law == "saturation_aware" else None  # the drive feedforward
+        steer_cmd, wheel_cmd, applied = servo_commands(act, x, v, np.clip(state, -limit, limit), steer_cmd,
+                                                       control_dt, previous)  # fmt: skip
         for _ in range(per_control):
             k1 = actuated_rates(act, x, steer_cmd, wheel_cmd)
             k2 = actuated_rates(act, x + 0.5 * h * k1, steer_cmd, wheel_cmd)

@@ -13,6 +13,10 @@ state of eq. (19) by one explicit-Euler period: the physics backend (single and 
 :func:`physics_control_step`) and :class:`CompiledLaw` (the envs' ``PaperController``) call it;
 the kinematic backend calls :func:`law` at every RK4 stage (:func:`closed_loop_rates`).
 
+**Open loop.** :func:`open_loop_segment` (RK4 of eq. 2 under input tables) and
+:func:`open_loop_servo_step` (the tables through :func:`servo_targets`) drive the scenarios that
+run no law (:mod:`carform_mj.openloop`).
+
 **Layouts.** Per-robot parameters travel as one ``(NUM_PARAMS, B, N)`` table, built by
 :func:`param_table`, whose rows are named:
 
@@ -924,6 +928,118 @@ def rk4_channel_segment_parallel(state, step0, nsteps, h, every, per_exchange, m
 
 
 @numba.njit(cache=True)
+def open_loop_rates(x, vu, l3, out):
+    """Rates ``out`` ``(N, 4)`` of eq. (2) with β̇ = u at the state ``x`` ``(N, 4)`` (x, y, θ, β) and
+    inputs ``vu`` ``(N, 2)`` (v [1/s], u [rad/s]): :func:`carform_mj.kinematics.pose_rate`, compiled."""
+    for i in range(x.shape[0]):
+        v = vu[i, 0]
+        speed = l3[i] * math.cos(x[i, 3]) * v
+        out[i, 0] = speed * math.cos(x[i, 2])
+        out[i, 1] = speed * math.sin(x[i, 2])
+        out[i, 2] = math.sin(x[i, 3]) * v
+        out[i, 3] = vu[i, 1]
+
+
+@numba.njit(cache=True)
+def open_loop_entry(b, state, step0, nsteps, h, every, starts, v_tab, beta_tab, l3, u_max, out_state,
+                    out_vu):  # fmt: skip
+    """Advance batch entry ``b`` of the ideal open loop ``nsteps`` RK4 steps in place (eq. 2).
+
+    Row ``r`` of the entry's input table holds from global step ``starts[b, r]`` on (``starts``
+    ``(B, K)`` increasing, padded with a step never reached): v = ``v_tab[b, r]`` [1/s] and the
+    steering target ``beta_tab[b, r]`` [rad] ``(B, K, N)``. Over each step the steering rate is
+    held at ``u = clip((target − β)/h, ±u_max)`` (``u_max`` ``(B, N)``, ``inf``: the target is
+    reached in one step), :func:`carform_mj.kinematics.open_loop_steer_rate`. Recorded like
+    :func:`rk4_entry`: at step s with ``s % every == 0``, the state and that step's inputs.
+    """
+    n = state.shape[1]
+    k1 = np.empty((n, 4))
+    k2 = np.empty((n, 4))
+    k3 = np.empty((n, 4))
+    k4 = np.empty((n, 4))
+    tmp = np.empty((n, 4))
+    vu = np.empty((n, 2))
+    x = state[b]
+    r = 0
+    for s in range(max(nsteps, 1)):
+        g = step0 + s
+        while r + 1 < starts.shape[1] and starts[b, r + 1] <= g:
+            r += 1
+        for i in range(n):
+            vu[i, 0] = v_tab[b, r, i]
+            vu[i, 1] = min(max((beta_tab[b, r, i] - x[i, 3]) / h, -u_max[b, i]), u_max[b, i])
+        if g % every == 0:
+            out_state[b, g // every] = x
+            out_vu[b, g // every] = vu
+        if nsteps == 0:
+            break
+        open_loop_rates(x, vu, l3[b], k1)
+        for i in range(n):
+            for d in range(4):
+                tmp[i, d] = x[i, d] + 0.5 * h * k1[i, d]
+        open_loop_rates(tmp, vu, l3[b], k2)
+        for i in range(n):
+            for d in range(4):
+                tmp[i, d] = x[i, d] + 0.5 * h * k2[i, d]
+        open_loop_rates(tmp, vu, l3[b], k3)
+        for i in range(n):
+            for d in range(4):
+                tmp[i, d] = x[i, d] + h * k3[i, d]
+        open_loop_rates(tmp, vu, l3[b], k4)
+        for i in range(n):
+            for d in range(4):
+                x[i, d] += h / 6.0 * (k1[i, d] + 2.0 * k2[i, d] + 2.0 * k3[i, d] + k4[i, d])
+
+
+@numba.njit(cache=True)
+def open_loop_segment(state, step0, nsteps, h, every, starts, v_tab, beta_tab, l3, u_max, out_state,
+                      out_vu):  # fmt: skip
+    """:func:`open_loop_entry` for every batch entry, one after the other."""
+    for b in range(state.shape[0]):
+        open_loop_entry(b, state, step0, nsteps, h, every, starts, v_tab, beta_tab, l3, u_max, out_state,
+                        out_vu)  # fmt: skip
+
+
+@numba.njit(cache=True, parallel=True)
+def open_loop_segment_parallel(state, step0, nsteps, h, every, starts, v_tab, beta_tab, l3, u_max, out_state,
+                               out_vu):  # fmt: skip
+    """:func:`open_loop_entry` for every batch entry on numba's thread pool (bitwise the serial one)."""
+    for j in numba.prange(state.shape[0]):
+        b = np.int64(j)
+        open_loop_entry(b, state, step0, nsteps, h, every, starts, v_tab, beta_tab, l3, u_max, out_state,
+                        out_vu)  # fmt: skip
+
+
+@numba.njit(cache=True)
+def open_loop_servo_step(active, qpos, ctrl, v, beta, dt, steer_actuator, steer_qpos, wheel_actuator,
+                         wheel_xy, wheel_steer, driven, l1, l3, r, steer_limit, max_steer_rate,
+                         max_wheel_speed, ackermann, applied, vu, held, target):  # fmt: skip
+    """One open-loop control period of every active simulation ``b``: the inputs ``v`` (B, N) [1/s]
+    and steering targets ``beta`` (B, N) [rad] through :func:`servo_targets` into ``ctrl[b]`` (the
+    same wheel-speed, steering and rate limits as the law's commands).
+
+    Outputs: ``vu`` (B, N, 2) the applied v and u = (new − previous applied target)/``dt``;
+    ``held`` (B, N) the previous applied target (the ideal steering angle at this instant);
+    ``target`` (B, N), on entry the previous applied target, on return the new one.
+    Reference: :func:`carform_mj.world.apply_inputs` of each simulation.
+    """
+    n = v.shape[1]
+    no_lead = np.zeros(n)  # open loop drives the plain servos (no drive feedforward)
+    for b in range(qpos.shape[0]):
+        if not active[b]:
+            continue
+        servo_targets(v[b], beta[b], dt, ctrl[b], qpos[b], steer_actuator, steer_qpos, wheel_actuator,
+                      wheel_xy[b], wheel_steer, driven[b], l1[b], l3[b], r[b], steer_limit[b],
+                      max_steer_rate[b], max_wheel_speed[b], ackermann, no_lead, no_lead, v[b],
+                      applied)  # fmt: skip
+        for i in range(n):
+            held[b, i] = target[b, i]
+            vu[b, i, 0] = applied[i, 0]
+            vu[b, i, 1] = (applied[i, 1] - target[b, i]) / dt
+            target[b, i] = applied[i, 1]
+
+
+@numba.njit(cache=True)
 def ackermann_beta(left, right, l1, l3):
     """Scalar :func:`carform_mj.kinematics.ackermann_beta` for the compiled loops below."""
     from_left = math.atan2(l3 * math.sin(left), l3 * math.cos(left) + l1 * math.sin(left))
@@ -995,12 +1111,14 @@ def alphas_from_qpos(qpos, free_qpos, l3, e, ackermann, pose, out):
 @numba.njit(cache=True)
 def servo_targets(v, beta_cmd, dt, ctrl, qpos, steer_actuator, steer_qpos, wheel_actuator, wheel_xy,
                    wheel_steer, driven, l1, l3, r, steer_limit, max_steer_rate, max_wheel_speed, ackermann,
-                   applied):  # fmt: skip
+                   lead, accel, v_prev, applied):  # fmt: skip
     """The body of :func:`apply_inputs`, compiled: it runs every control period, and on a few robots
     numpy's per-call overhead was as large as the MuJoCo steps between two periods.
 
     The Ackermann relations are those of :func:`carform_mj.kinematics.ackermann_angles` and
-    :func:`~carform_mj.kinematics.ackermann_beta`, written for scalars (tested equal).
+    :func:`~carform_mj.kinematics.ackermann_beta`, written for scalars (tested equal). ``lead``,
+    ``accel``, ``v_prev`` (N,): the drive feedforward (:func:`drive_feedforward`; ``lead`` 0: none)
+    from the previous period's applied v.
     """
     for i in range(v.shape[0]):
         target = min(max(beta_cmd[i], -steer_limit[i]), steer_limit[i])
@@ -1039,8 +1157,27 @@ def servo_targets(v, beta_cmd, dt, ctrl, qpos, steer_actuator, steer_qpos, wheel
             vi *= max_wheel_speed[i] / (peak * abs(vi))
         for w in range(nw):
             ctrl[wheel_actuator[i, w]] = rates[w] * vi
+            if lead[i] > 0.0 and driven[i, w]:
+                ctrl[wheel_actuator[i, w]] += drive_feedforward(rates[w] * r[i], vi, v_prev[i], dt, lead[i],
+                                                                accel[i])  # fmt: skip
         applied[i, 0] = vi
         applied[i, 1] = target
+
+
+@numba.njit(cache=True)
+def drive_feedforward(rate, v, v_prev, dt, lead, accel):
+    """The wheel-rate lead [rad/s] of a driven wheel's velocity servo while the car accelerates.
+
+    A velocity servo ``τ = kv·(φ̇_target − φ̇)`` delivers torque only from a rate deficit: accelerating
+    the car's rolling mass M at ``a`` takes ``M·r·a`` of wheel torque in all, so without a lead each of
+    the ``n`` driven wheels lags its target by ``M·r·a/(n·kv)``, and the car lags the law's speed. The
+    lead adds that deficit to the target: ``lead·a`` with ``lead = M·r/Σkv`` [s]
+    (:attr:`carform_mj.world.WorldIndex.drive_lead`) and ``a = rate·(v − v_prev)/dt`` the wheel's
+    commanded rolling acceleration [m/s²], ``rate`` its rolling speed per unit v [m], clipped to the
+    motors' traction limit ``accel`` [m/s²] (beyond it the servo saturates in any case).
+    """
+    a = rate * (v - v_prev) / dt
+    return lead * min(max(a, -accel), accel)
 
 
 @numba.njit(cache=True)
@@ -1071,8 +1208,8 @@ def measure_qpos(active, qpos, state, internal, free_qpos, steer_qpos, l1, l3, e
 def physics_control_step(active, qpos, ctrl, state, held, m_tab, md_tab, tk, p, indptr, nbr, off, marching,
                          leader, internal, ff_paper, net, ext, noise, measured, dt, free_qpos, steer_qpos,
                          steer_actuator, wheel_actuator, wheel_steer, wheel_xy, driven, l1, l3, e, r,
-                         steer_limit, max_steer_rate, max_wheel_speed, ackermann, scratch, applied, pose,
-                         alpha, vu, target, qvel, free_dof, speed):  # fmt: skip
+                         steer_limit, max_steer_rate, max_wheel_speed, ackermann, lead, accel, scratch,
+                         applied, previous, pose, alpha, vu, target, qvel, free_dof, speed):  # fmt: skip
     """One control period of every active simulation ``b``: the whole controller, compiled.
 
     From ``qpos[b]`` (nq,) alone: the measured pose (:func:`carform_mj.world.pose_from_qpos`) and α
@@ -1083,7 +1220,9 @@ def physics_control_step(active, qpos, ctrl, state, held, m_tab, md_tab, tk, p, 
     computed from), and the servo targets written to ``ctrl[b]``
     (:func:`carform_mj.world.apply_inputs`). Outputs: ``vu`` (B, N, 2) with the applied v,
     ``target`` (B, N) the applied steering target. With ``speed`` (B, N) (the saturation-aware law)
-    each car's v is first measured from ``qvel`` (B, nv) (:func:`measure_speed`). One body for one
+    each car's v is first measured from ``qvel`` (B, nv) (:func:`measure_speed`). ``lead``, ``accel``
+    (B, N): the drive feedforward of :func:`drive_feedforward` (``lead`` 0: none), from the v applied
+    in the previous period (``vu`` on entry; ``previous`` (N,) is its work copy). One body for one
     simulation and for a batch, which is why the two agree bit for bit.
     """
     n = free_qpos.shape[0]
@@ -1095,11 +1234,14 @@ def physics_control_step(active, qpos, ctrl, state, held, m_tab, md_tab, tk, p, 
             continue
         if speed is not None:
             measure_speed(qvel[b], free_dof, pose[b], l3[b], speed[b])
+        for i in range(n):
+            previous[i] = vu[b, i, 0]
         control_step(b, pose, alpha, state, m_tab, md_tab, b, tk, p, indptr, nbr, off, marching, leader,
                      internal, ff_paper, net, ext, noise, dt, scratch, vu, held, target, speed)  # fmt: skip
         servo_targets(vu[b, :, 0], target[b], dt, ctrl[b], qpos[b], steer_actuator, steer_qpos,
                       wheel_actuator, wheel_xy[b], wheel_steer, driven[b], l1[b], l3[b], r[b], steer_limit[b],
-                      max_steer_rate[b], max_wheel_speed[b], ackermann, applied)  # fmt: skip
+                      max_steer_rate[b], max_wheel_speed[b], ackermann, lead[b], accel[b], previous,
+                      applied)  # fmt: skip
         for i in range(n):
             vu[b, i, 0] = applied[i, 0]
             target[b, i] = applied[i, 1]
@@ -1481,18 +1623,21 @@ def env_observe(active, qpos, qvel, free_qpos, free_dof, steer_qpos, wheel_dof, 
 @numba.njit(cache=True)
 def env_actuate(active, action, v_max, u_max, ks, dt, steer_state, ctrl, qpos, steer_actuator, steer_qpos,
                 wheel_actuator, wheel_xy, wheel_steer, driven, l1, l3, r, steer_limit, max_steer_rate,
-                max_wheel_speed, ackermann, applied):  # fmt: skip
+                max_wheel_speed, ackermann, lead, accel, applied):  # fmt: skip
     """The environments' input layer for B environments at once: actions ``(B, 2N)`` = (v_0, u_0, …)
     clipped to ``±v_max``, ``±u_max`` (N,), the anti-windup state ``steer_state`` (B, N) advanced by one
     explicit-Euler period of eq. (19) in place (:func:`carform_mj.control.steer_state_rate`), then
-    :func:`servo_targets` of v and sat(β_s) into ``ctrl[b]``; ``applied`` (B, N, 2) gets (v, target)."""
+    :func:`servo_targets` of v and sat(β_s) into ``ctrl[b]``, with the drive feedforward ``lead``,
+    ``accel`` (N,) from the v applied the period before; ``applied`` (B, N, 2) gets (v, target)."""
     n = v_max.shape[0]
     v = np.empty(n)
     beta = np.empty(n)
+    previous = np.empty(n)
     for b in range(action.shape[0]):
         if not active[b]:
             continue
         for i in range(n):
+            previous[i] = applied[b, i, 0]
             v[i] = min(max(action[b, 2 * i], -v_max[i]), v_max[i])
             u = min(max(action[b, 2 * i + 1], -u_max[i]), u_max[i])
             s, lim = steer_state[b, i], steer_limit[i]
@@ -1501,7 +1646,7 @@ def env_actuate(active, action, v_max, u_max, ks, dt, steer_state, ctrl, qpos, s
             beta[i] = min(max(s, -lim), lim)
         servo_targets(v, beta, dt, ctrl[b], qpos[b], steer_actuator, steer_qpos, wheel_actuator, wheel_xy,
                       wheel_steer, driven, l1, l3, r, steer_limit, max_steer_rate, max_wheel_speed, ackermann,
-                      applied[b])  # fmt: skip
+                      lead, accel, previous, applied[b])  # fmt: skip
 
 
 @numba.njit(cache=True)
@@ -1634,11 +1779,93 @@ def chassis_spheres_near(qpos, active, free_qpos, offset, reach, out):
                 break
 
 
+TYRE_MIN_LAMBDA = 0.05
+"""The smallest Dugoff λ = 1 / (2·C_S·|σ|) a slip tyre's carcass reaches (:func:`slip_tyre_forces`):
+there its force is 97.5 % of μ·Fz, and a deflection beyond it would only be slid off again."""
+
+
+@numba.njit(cache=True)
+def slip_tyre_forces(active, qpos, qvel, cfrc_ext, xfrc, free_qpos, free_dof, wheel_dof, wheel_body,
+                     steer_qpos, wheel_xy, wheel_steer, radius, stiffness, friction, relaxation, h,
+                     deflection):  # fmt: skip
+    """The slip tyre of :mod:`carform_mj.tyres` for one physics step of B simulations: advance each
+    wheel's carcass deflection and write its tyre force, at the contact point, into ``xfrc``.
+
+    Per wheel (N robots × W wheels): the wheel centre's velocity (as :func:`wheel_slips`), its
+    components along and across the wheel's heading θ + δ, and the rim speed φ̇·r give the slip
+    velocities ``(φ̇·r − v_long, −v_lat)`` [m/s]; the deflection ``u`` [m] (B, N, W, 2) relaxes
+    towards them, ``u̇ = slip − |v_long|·u/L``, exactly over ``h`` [s]; the transient slip σ = u/L
+    gives the Dugoff force of load ``Fz`` (``cfrc_ext[b, body, 5]``, the floor's normal force on the
+    wheel body) and ``xfrc[b, body]`` gets it, horizontal at the floor point under the wheel centre,
+    with its moment about the wheel's centre of mass. ``stiffness`` C_S [1/rad], ``friction`` μ:
+    (B,); ``radius`` (B, N); ``wheel_xy`` (B, N, W, 2); ``relaxation`` L [m]. Inactive simulations
+    are left as they are. Compiled: it runs at every physics step. The numpy reference is
+    :func:`carform_mj.tyres.tyre_forces_reference`.
+    """
+    nsim, n, nw = deflection.shape[0], deflection.shape[1], deflection.shape[2]
+    for b in range(nsim):
+        if not active[b]:
+            continue
+        c_s, mu = stiffness[b], friction[b]
+        limit = relaxation / (2.0 * c_s * TYRE_MIN_LAMBDA)  # the largest |u|: Dugoff's λ at its floor
+        for i in range(n):
+            a, d = free_qpos[i], free_dof[i]
+            qw, qx, qy, qz = qpos[b, a + 3], qpos[b, a + 4], qpos[b, a + 5], qpos[b, a + 6]
+            norm = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+            qw, qx, qy, qz = qw / norm, qx / norm, qy / norm, qz / norm
+            r00, r01 = 1.0 - 2.0 * (qy * qy + qz * qz), 2.0 * (qx * qy - qw * qz)
+            r10, r11 = 2.0 * (qx * qy + qw * qz), 1.0 - 2.0 * (qx * qx + qz * qz)
+            r20, r21 = 2.0 * (qx * qz - qw * qy), 2.0 * (qy * qz + qw * qx)
+            r02, r12 = 2.0 * (qx * qz + qw * qy), 2.0 * (qy * qz - qw * qx)
+            r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
+            theta = math.atan2(2 * (qw * qz + qx * qy), qw * qw + qx * qx - qy * qy - qz * qz)
+            lx, ly, lz = qvel[b, d + 3], qvel[b, d + 4], qvel[b, d + 5]
+            ox = r00 * lx + r01 * ly + r02 * lz
+            oy = r10 * lx + r11 * ly + r12 * lz
+            oz = r20 * lx + r21 * ly + r22 * lz
+            for w in range(nw):
+                px, py = wheel_xy[b, i, w, 0], wheel_xy[b, i, w, 1]
+                ax, ay, az = r00 * px + r01 * py, r10 * px + r11 * py, r20 * px + r21 * py
+                vx = qvel[b, d] + (oy * az - oz * ay)
+                vy = qvel[b, d + 1] + (oz * ax - ox * az)
+                k = wheel_steer[w]
+                heading = theta + (qpos[b, steer_qpos[i, k]] if k >= 0 else 0.0)
+                c, s = math.cos(heading), math.sin(heading)
+                v_long = vx * c + vy * s
+                v_lat = -vx * s + vy * c
+                slip_x = qvel[b, wheel_dof[i, w]] * radius[b, i] - v_long
+                slip_y = -v_lat
+                # u(t + h) = u e^{-kh} + slip (1 − e^{-kh}) / k, k = |v_long| / L (→ slip·h as k → 0)
+                rate = abs(v_long) / relaxation
+                if rate * h < 1e-9:
+                    gain, keep = h, 1.0
+                else:
+                    gain, keep = -math.expm1(-rate * h) / rate, math.exp(-rate * h)
+                ux = deflection[b, i, w, 0] * keep + slip_x * gain
+                uy = deflection[b, i, w, 1] * keep + slip_y * gain
+                size = math.sqrt(ux * ux + uy * uy)
+                if size > limit:  # sliding: the carcass deflects no further
+                    ux, uy, size = ux * limit / size, uy * limit / size, limit
+                deflection[b, i, w, 0], deflection[b, i, w, 1] = ux, uy
+                body = wheel_body[i, w]
+                load = max(cfrc_ext[b, body, 5], 0.0)
+                fx = fy = 0.0
+                if size > 0.0 and load > 0.0:
+                    lam = relaxation / (2.0 * c_s * size)  # Dugoff's λ = 1 / (2 C_S |σ|)
+                    scale = mu * c_s * load / relaxation * (lam * (2.0 - lam) if lam < 1.0 else 1.0)
+                    f_long, f_lat = scale * ux, scale * uy
+                    fx, fy = f_long * c - f_lat * s, f_long * s + f_lat * c
+                height = qpos[b, a + 2] + r20 * px + r21 * py  # wheel centre above the floor
+                xfrc[b, body, 0], xfrc[b, body, 1], xfrc[b, body, 2] = fx, fy, 0.0
+                xfrc[b, body, 3], xfrc[b, body, 4], xfrc[b, body, 5] = height * fy, -height * fx, 0.0
+
+
 # The actuated backend (carform_mj.backends.actuated): the ideal car of eq. (2) behind its actuators.
 # Rows of its per-robot actuator table ``a`` (NUM_ACT, B, N), built by carform_mj.actuators.act_table.
 A_STEER_INERTIA, A_STEER_KP, A_STEER_KV, A_STEER_FORCE, A_V_INERTIA, A_V_TURN = 0, 1, 2, 3, 4, 5
 A_L1, A_L3, A_RADIUS, A_STEER_LIMIT, A_MAX_STEER_RATE, A_MAX_WHEEL_SPEED = 6, 7, 8, 9, 10, 11
-NUM_ACT = 12
+A_LEAD, A_ACCEL = 12, 13  # the drive feedforward's lead [s] (0: none) and traction limit [m/s²]
+NUM_ACT = 14
 # Columns of its state ``x`` (B, N, ACT_STATE): the pose of eq. (2), the steering rate, the input v.
 X_X, X_Y, X_THETA, X_BETA, X_BETA_RATE, X_V = 0, 1, 2, 3, 4, 5
 ACT_STATE = 6
@@ -1712,21 +1939,23 @@ def actuated_rates(x, steer_cmd, wheel_cmd, a, b, wheel_kv, wheel_force, wheel_x
 
 @numba.njit(cache=True)
 def actuated_targets(b, x, vu, target, steer_cmd, wheel_cmd, a, dt, wheel_kv, wheel_xy, wheel_steer,
-                     ackermann):  # fmt: skip
+                     ackermann, previous):  # fmt: skip
     """The servo targets of entry ``b`` for the law's ``vu[b]`` and ``target[b]`` (the saturated
     steering state): :func:`servo_targets` on the actuated state. The steering target moves from
     the held one (``steer_cmd``) by at most ``max_steer_rate·dt``; every wheel gets its no-slip rate
     at the current β times v, v scaled down so that no driven wheel exceeds ``max_wheel_speed``.
     Writes ``steer_cmd[b]``, ``wheel_cmd[b]``, and the applied v and target into ``vu[b, :, 0]``,
-    ``target[b]``."""
+    ``target[b]``. Where ``A_LEAD`` > 0 (the saturation-aware law) each driven wheel's target gets
+    the physics backend's drive feedforward (:func:`drive_feedforward`) from the v applied in the
+    previous period, ``previous`` (N,)."""
     nw = wheel_cmd.shape[2]
     for i in range(x.shape[1]):
         lim = a[A_STEER_LIMIT, b, i]
         goal = min(max(target[b, i], -lim), lim)
         rate = a[A_MAX_STEER_RATE, b, i]
         if math.isfinite(rate):
-            previous = steer_cmd[b, i]
-            goal = previous + min(max(goal - previous, -rate * dt), rate * dt)
+            held_goal = steer_cmd[b, i]
+            goal = held_goal + min(max(goal - held_goal, -rate * dt), rate * dt)
         steer_cmd[b, i] = goal
         beta = x[b, i, X_BETA]
         cb, sb = math.cos(beta), math.sin(beta)
@@ -1743,9 +1972,11 @@ def actuated_targets(b, x, vu, target, steer_cmd, wheel_cmd, a, dt, wheel_kv, wh
         for w in range(nw):
             delta = knuckle_angle(beta, wheel_steer[w], l1, l3, ackermann)
             px, py = wheel_xy[b, i, w, 0], wheel_xy[b, i, w, 1]
-            omega = rolling_rate(px, py, delta, cb, sb, l3, r) * v  # [rad/s] the wheel's no-slip rate
-            # A drive feedforward is one term here, while wheel_cmd[b, i, w] still holds the previous
-            # period's target: omega += lead * (the commanded rolling acceleration, clipped).
+            rho = rolling_rate(px, py, delta, cb, sb, l3, r)
+            omega = rho * v  # [rad/s] the wheel's no-slip rate
+            lead = a[A_LEAD, b, i]
+            if lead > 0.0 and wheel_kv[b, i, w] != 0.0:  # as servo_targets adds it
+                omega += drive_feedforward(rho * r, v, previous[i], dt, lead, a[A_ACCEL, b, i])
             wheel_cmd[b, i, w] = omega
         vu[b, i, 0] = v
         target[b, i] = goal
@@ -1759,7 +1990,7 @@ def actuated_entry(b, x, state, steer_cmd, wheel_cmd, step0, nsteps, final, h, p
     """Advance entry ``b`` of the actuated closed loop ``nsteps`` RK4 steps of ``h`` from step ``step0``.
 
     At every step ``g`` that is a multiple of ``per_control`` (the control period ``per_control·h``)
-    the law runs as the physics backend runs it: the measured pose and α of the state
+    the law runs as :func:`physics_control_step` runs it: the measured pose and α of the state
     (:func:`measure_qpos`'s rules for the feedback ``internal``), each car's v for the
     saturation-aware law (``speed``, or ``None``), :func:`control_step` with m, ṁ =
     ``m_tab[bm, g // per_control − k0]``, then :func:`actuated_targets`; the commands are held
@@ -1775,6 +2006,7 @@ def actuated_entry(b, x, state, steer_cmd, wheel_cmd, step0, nsteps, final, h, p
     k4 = np.empty((n, ACT_STATE))
     tmp = np.empty((n, ACT_STATE))
     scratch = np.empty((n, SCRATCH))
+    previous = np.empty(n)
     bm = b if m_tab.shape[0] > 1 else 0
     dt = per_control * h
     xb = x[b]
@@ -1796,11 +2028,12 @@ def actuated_entry(b, x, state, steer_cmd, wheel_cmd, step0, nsteps, final, h, p
                 alpha[b, i, 0], alpha[b, i, 1] = ax, ay
                 if speed is not None:
                     speed[b, i] = xb[i, X_V]
+                previous[i] = vu[b, i, 0]  # the v applied in the last period, for the drive feedforward
             control_step(b, pose, alpha, state, m_tab, md_tab, bm, g // per_control - k0, p, indptr, nbr, off,
                          marching, leader, internal, ff_paper, None, ext, None, dt, scratch, vu, held, target,
                          speed)  # fmt: skip
             actuated_targets(b, x, vu, target, steer_cmd, wheel_cmd, a, dt, wheel_kv, wheel_xy, wheel_steer,
-                             ackermann)  # fmt: skip
+                             ackermann, previous)  # fmt: skip
         if g % every == 0:
             row = g // every
             for i in range(n):

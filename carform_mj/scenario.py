@@ -12,7 +12,7 @@ import importlib.util
 import math
 import os
 import tomllib
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -20,11 +20,13 @@ from typing import Any
 import numpy as np
 
 from carform_mj import config as cfg
+from carform_mj import openloop
 from carform_mj import trajectory as traj
 from carform_mj.config import is_multiple
 from carform_mj.control import FEEDFORWARD, FILTERS, LAWS, MODES, STEER_FEEDBACK, Avoidance, Controller
 from carform_mj.graph import FormationGraph
 from carform_mj.network import NetworkConfig
+from carform_mj.openloop import LAW_KEYS, OPEN_LOOP, InputRow
 from carform_mj.resources import SCENARIOS_DIR
 from carform_mj.vehicle import KEYS as VEHICLE_KEYS
 from carform_mj.vehicle import Vehicle
@@ -55,9 +57,19 @@ TOP_KEYS = ("name", "description", "duration", "seed", "vehicle", "control", "tr
             "robots", "sim", "physics", "metrics", "avoidance", "network")  # fmt: skip
 
 
+CONTROL_MODES = (*MODES, OPEN_LOOP)
+"""The accepted ``[control] mode`` values: the laws' modes and ``"open_loop"``
+(:mod:`carform_mj.openloop`)."""
+
+
 @dataclass(frozen=True)
 class ControlConfig:
-    """``[control]``: which law and its gains (eq. 13/15, 19)."""
+    """``[control]``: which law and its gains (eq. 13/15, 19), or the open-loop input table.
+
+    With ``mode = "open_loop"`` no law runs: ``inputs`` holds the rows of the table
+    (:meth:`schedule` resolves them per robot) and the law's fields keep their defaults, unused
+    (``k`` is 0).
+    """
 
     mode: str
     k: float
@@ -67,13 +79,45 @@ class ControlConfig:
     steer_feedback: str = "physical"
     law: str = "paper"
     stall_speed: float = 0.2
+    inputs: tuple[InputRow, ...] = ()
 
     KEYS = ("mode", "k", "ks", "leader", "feedforward", "steer_feedback", "law", "stall_speed")
+    """The keys of the laws' modes; ``"open_loop"`` takes ``mode`` and ``inputs`` (the unknown-key
+    message lists the keys of the table's mode)."""
+
+    @property
+    def open_loop(self) -> bool:
+        """Whether the robots follow :attr:`inputs` instead of a law."""
+        return self.mode == OPEN_LOOP
+
+    def schedule(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The open-loop inputs of ``n`` robots: :func:`carform_mj.openloop.schedule` of :attr:`inputs`."""
+        return openloop.schedule(self.inputs, n)
 
     @classmethod
-    def from_config(cls, table: Mapping[str, Any], n: int, where: str = "control") -> ControlConfig:
-        cfg.check_keys(table, cls.KEYS, where)
-        mode = cfg.get_str(table, "mode", where, required=True, choices=MODES)
+    def from_config(
+        cls,
+        table: Mapping[str, Any],
+        n: int,
+        where: str = "control",
+        *,
+        vehicles: Sequence[Vehicle] | None = None,
+    ) -> ControlConfig:
+        """Parse ``[control]`` for ``n`` robots; ``vehicles`` (one per robot) bound the open-loop
+        steering targets by their ``steer_limit`` (:func:`carform_mj.openloop.input_rows`)."""
+        open_loop = isinstance(table, Mapping) and table.get("mode") == OPEN_LOOP
+        if isinstance(table, Mapping) and "inputs" in table and not open_loop:
+            raise cfg.key_error(
+                where, "inputs", 'only used in open_loop mode; remove it or set mode = "open_loop"'
+            )
+        cfg.check_keys(table, (*cls.KEYS, "inputs") if open_loop else cls.KEYS, where)
+        mode = cfg.get_str(table, "mode", where, required=True, choices=CONTROL_MODES)
+        if mode == OPEN_LOOP:
+            for key in LAW_KEYS:
+                if key in table:
+                    raise cfg.key_error(where, key, "not used in open_loop mode (no law runs: the robots "
+                                        "follow control.inputs); remove it")  # fmt: skip
+            return cls(mode=mode, k=0.0, inputs=openloop.input_rows(table, n, where, vehicles))
         leader = cfg.get_int(table, "leader", where, n, minimum=1, maximum=n)
         if mode == "formation" and "leader" in table:
             raise cfg.key_error(where, "leader", "only used in marching mode; remove it")
@@ -117,6 +161,13 @@ class SimConfig:
         return cls(dt=dt, record_dt=record_dt)
 
 
+TYRES = ("contact", "slip")
+"""``[physics] tyre``: MuJoCo's friction contact (the default) or the slip tyre of :mod:`carform_mj.tyres`."""
+DEFAULT_TYRE_STIFFNESS = 20.89
+"""[1/rad] ``[physics] tyre_stiffness``, C_S: commonroad-vehicle-models' vehicle1 tyre (Ford Escort),
+C_S = −p_ky1/p_dy1 = 21.92/1.0489 (its parameters_tire.yaml); models/README.md."""
+
+
 @dataclass(frozen=True)
 class PhysicsConfig:
     """``[physics]``: the MuJoCo backend's timestep, control period and tyre friction.
@@ -125,14 +176,18 @@ class PhysicsConfig:
         timestep: MuJoCo step [s] (2 ms: models/README.md says why it is stable).
         control_dt: period of the controller [s], a multiple of ``timestep``; the law runs on the
             measured state and its command is held until the next period (docs/physics.md).
-        friction: tyre–floor sliding friction coefficient.
+        friction: tyre–floor sliding friction coefficient (the slip tyre's μ).
+        tyre: ``"contact"`` (MuJoCo's friction contact) or ``"slip"`` (:mod:`carform_mj.tyres`).
+        tyre_stiffness: the slip tyre's C_S [1/rad]: its cornering stiffness is μ·C_S·Fz [N/rad].
     """
 
     timestep: float = 0.002
     control_dt: float = 0.02
     friction: float = 1.0
+    tyre: str = "contact"
+    tyre_stiffness: float = DEFAULT_TYRE_STIFFNESS
 
-    KEYS = ("timestep", "control_dt", "friction")
+    KEYS = ("timestep", "control_dt", "friction", "tyre", "tyre_stiffness")
 
     @classmethod
     def from_config(cls, table: Mapping[str, Any], where: str = "physics") -> PhysicsConfig:
@@ -143,10 +198,18 @@ class PhysicsConfig:
             raise cfg.key_error(
                 where, "control_dt", f"{control_dt} must be a whole multiple of physics.timestep = {timestep}"
             )
+        tyre = cfg.get_str(table, "tyre", where, cls.tyre, choices=TYRES)
+        if tyre != "slip" and "tyre_stiffness" in table:
+            message = 'is the slip tyre\'s parameter: set tyre = "slip" too, or remove it'
+            raise cfg.key_error(where, "tyre_stiffness", message)
         return cls(
             timestep=timestep,
             control_dt=control_dt,
             friction=cfg.get_float(table, "friction", where, cls.friction, positive=True),
+            tyre=tyre,
+            tyre_stiffness=cfg.get_float(
+                table, "tyre_stiffness", where, cls.tyre_stiffness, positive=True, unit="1/rad"
+            ),
         )
 
 
@@ -196,7 +259,11 @@ def avoidance_from_config(table: Mapping[str, Any], where: str = "avoidance") ->
 
 @dataclass(frozen=True, eq=False)
 class Scenario:
-    """A validated scenario. ``poses`` is ``(N, 4)`` initial (x, y, θ, β) [m, m, rad, rad]."""
+    """A validated scenario. ``poses`` is ``(N, 4)`` initial (x, y, θ, β) [m, m, rad, rad].
+
+    ``graph`` is ``None`` only in open-loop mode without a ``[formation]`` table (no law reads it;
+    with one, it is validated and drawn, nothing else).
+    """
 
     name: str
     description: str
@@ -206,7 +273,7 @@ class Scenario:
     poses: np.ndarray
     control: ControlConfig
     trajectory: traj.Trajectory | None
-    graph: FormationGraph
+    graph: FormationGraph | None
     sim: SimConfig
     physics: PhysicsConfig
     metrics: MetricsConfig
@@ -225,7 +292,13 @@ class Scenario:
         return np.array([none if x is None else x for x in vals], dtype=np.float64)
 
     def controller(self) -> Controller:
-        """The decentralized law of this scenario (limits included)."""
+        """The decentralized law of this scenario (limits included).
+
+        Raises:
+            ValueError: in open-loop mode, which runs no law.
+        """
+        if self.control.open_loop or self.graph is None:
+            raise ValueError(f"control.mode: {self.name!r} is open_loop and runs no law (no controller)")
         l3 = self.vehicle_array("l3")
         return Controller(
             graph=self.graph,
@@ -296,11 +369,19 @@ def from_table(table: Mapping[str, Any], *, source: Path | None = None) -> Scena
 
     if "control" not in table:
         raise ValueError("control: missing; add a [control] table with mode and k")
-    control = ControlConfig.from_config(table["control"], n)
-    if "formation" not in table:
+    control = ControlConfig.from_config(table["control"], n, vehicles=vehicles)
+    if control.open_loop:
+        # No law: the tables the laws read are refused, except [formation], which is drawn.
+        for key in ("trajectory", "avoidance", "network"):
+            if key in table:
+                raise ValueError(f"{key}: not used in open_loop mode (no law runs: the robots follow "
+                                 "control.inputs); remove it")  # fmt: skip
+    elif "formation" not in table:
         raise ValueError("formation: missing; add a [formation] table with graph and offsets (or shape)")
-    _check_graph_size(table["formation"], n)
-    graph = FormationGraph.from_config(table["formation"], n)
+    graph = None
+    if "formation" in table:
+        _check_graph_size(table["formation"], n)
+        graph = FormationGraph.from_config(table["formation"], n)
 
     trajectory = None
     if control.mode == "marching":
@@ -311,7 +392,7 @@ def from_table(table: Mapping[str, Any], *, source: Path | None = None) -> Scena
             graph.check_marching(control.leader)
         except ValueError as err:
             raise ValueError(f"formation: {err} (control.leader)") from None
-    else:
+    elif graph is not None:  # formation mode, or a drawn graph in open loop (well-defined all the same)
         if "trajectory" in table:
             raise ValueError(
                 "trajectory: only used in marching mode; remove it or set control.mode = 'marching'"
@@ -337,7 +418,7 @@ def from_table(table: Mapping[str, Any], *, source: Path | None = None) -> Scena
     physics = PhysicsConfig.from_config(table.get("physics", {}))
     metrics = MetricsConfig.from_config(table.get("metrics", {}))
     avoidance = None if "avoidance" not in table else avoidance_from_config(table["avoidance"])
-    network = NetworkConfig.from_config(table.get("network", {}), graph)
+    network = NetworkConfig() if graph is None else NetworkConfig.from_config(table.get("network", {}), graph)
     if not network.ideal:
         for key, step in (("sim.dt", sim.dt), ("physics.control_dt", physics.control_dt)):
             if not is_multiple(network.period, step):
@@ -450,7 +531,8 @@ def estimate(scenario: Scenario, backend: str = "kinematic") -> Estimate:
     if backend == "physics":
         sim = scenario.duration / scenario.physics.timestep * n * _PHYSICS_SECONDS
     else:
-        sim = scenario.duration / scenario.sim.dt * (n + scenario.graph.num_edges) * _KINEMATIC_SECONDS
+        edges = 0 if scenario.control.open_loop or scenario.graph is None else scenario.graph.num_edges
+        sim = scenario.duration / scenario.sim.dt * (n + edges) * _KINEMATIC_SECONDS
     seconds = sim + 2 * samples * n * (n - 1) / 2 * _PAIR_SECONDS
     memory = samples * n * _SAMPLE_BYTES.get(backend, 640)
     what = f"{scenario.duration:g} s of {n} robots ({samples:,} samples, {backend})"
@@ -481,6 +563,8 @@ def rk4_bound(scenario: Scenario) -> str | None:
         A message naming the bound and how to meet it, or ``None`` when the step is stable.
     """
     graph, c, dt = scenario.graph, scenario.control, scenario.sim.dt
+    if c.open_loop or graph is None:  # no law, no α modes: RK4 of eq. (2) at held inputs
+        return None
     marching = c.mode == "marching"
     degree = np.diff(graph.indptr).astype(np.float64)
     if marching:
@@ -537,6 +621,8 @@ def input_warnings(scenario: Scenario, backend: str | None = None) -> list[str]:
         backend: ``"physics"`` or ``"actuated"`` adds the MuJoCo cars' own limits; ``None`` or
             ``"kinematic"``: the scenario's keys only.
     """
+    if scenario.control.open_loop:
+        return openloop.warnings(scenario, backend)
     out = []
     robots = scenario.table.get("robots", [])
     for i, v in enumerate(scenario.vehicles):

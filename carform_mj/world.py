@@ -1,8 +1,8 @@
 """MuJoCo worlds of car-like robots: robot specs, assembly, state read-out and actuation.
 
 The robot files in ``models/`` hold the paper's default geometry (l1 = 1.5 m, l3 = 3.0 m,
-e = 0.5 m); :func:`robot_spec` loads one and edits it for a :class:`~carform_mj.vehicle.Vehicle`,
-and :func:`build_world` attaches one such spec per robot to ``models/arena.xml`` with the prefixes
+e = 0.5 m); :func:`carform_mj.robots.robot_spec` loads one and edits it for a
+:class:`~carform_mj.vehicle.Vehicle`, and :func:`build_world` attaches one such spec per robot to ``models/arena.xml`` with the prefixes
 ``car0/``, ``car1/``, ... Conventions (paper, section 2.1, with the corrections listed in
 docs/conventions.md):
 
@@ -19,6 +19,7 @@ The step loop uses a :class:`WorldIndex`, built once from the compiled model, an
 from __future__ import annotations
 
 import copy
+import functools
 import math
 import os
 from collections.abc import Sequence
@@ -34,26 +35,16 @@ from numpy.typing import ArrayLike
 if TYPE_CHECKING:
     from carform_mj.scenario import Scenario
 
-from carform_mj import io, kernels, kinematics, mjlog
-from carform_mj.config import key_error
+from carform_mj import io, kernels, kinematics, mjlog, tyres
 from carform_mj.resources import MODELS_DIR
+from carform_mj.robots import STEER_JOINTS, WHEELS, check_buildable, robot_spec
 from carform_mj.vehicle import Vehicle
 
 SCENE_XML = MODELS_DIR / "arena.xml"
-ROBOT_XML = {"tricycle": MODELS_DIR / "tricycle.xml", "ackermann": MODELS_DIR / "ackermann.xml"}
 
 HOME_KEY = "home"
 """Name of the keyframe that :func:`build_world` adds: every robot at its given pose."""
 
-# Wheel bodies of each model, in the column order of WorldIndex's wheel arrays. A wheel body
-# "<w>_wheel" has the joint "<w>_roll", the geoms "<w>_tyre" (visual) and "<w>_contact", and the
-# actuator "<w>_drive".
-WHEELS = {
-    "tricycle": ("front", "rear_left", "rear_right"),
-    "ackermann": ("front_left", "front_right", "rear_left", "rear_right"),
-}
-# Steering joints (and their position servos, of the same name), in column order.
-STEER_JOINTS = {"tricycle": ("steer",), "ackermann": ("steer_left", "steer_right")}
 # Which steering column turns each wheel (-1: the wheel is fixed to the chassis).
 _WHEEL_STEER = {"tricycle": (0, -1, -1), "ackermann": (0, 1, -1, -1)}
 # The site from which α is read: α itself on the tricycle's knuckle, the front-axle centre on the car.
@@ -73,155 +64,9 @@ PALETTE = (
     (0.090, 0.745, 0.812),
 )
 
-# Layout of the chassis around the wheels [m], mirrored by the numbers marked [l1 l3 r] in the
-# robot files (tests/test_models.py checks that robot_spec(default) reproduces the files).
-_CLEARANCE = 0.15  # collision envelope: bottom above the floor
-_HEADROOM = 0.35  # collision envelope: top above the wheel tops
-_DECK_LIFT = 0.15  # deck / car body centre above the wheel tops
-MIN_L1 = 0.5  # [m] the chassis visuals need a track of at least 1 m
-
-
 VehicleParams = Vehicle
 """The robot type of earlier releases, now :class:`carform_mj.vehicle.Vehicle` (one type for the
 scenario and the world); kept for one release."""
-
-
-def check_buildable(vehicle: Vehicle) -> None:
-    """Raise a ``ValueError`` naming the field if the MuJoCo robot cannot be built for ``vehicle``.
-
-    The kinematic laws accept any :class:`~carform_mj.vehicle.Vehicle`; the robot files' chassis
-    visuals need a half track ``l1`` of at least :data:`MIN_L1`.
-    """
-    if vehicle.l1 < MIN_L1:
-        message = f"must be >= {MIN_L1} m (the chassis is modelled for it), got {vehicle.l1!r}"
-        raise key_error("Vehicle", "l1", message)
-
-
-def robot_spec(params: Vehicle | None = None) -> mujoco.MjSpec:
-    """Load the robot file of ``params.model`` and edit it to ``params``.
-
-    The file holds the defaults, so ``robot_spec(Vehicle(model=m))`` is the file itself.
-    Edited: body positions (l1, l3), the α site (e), wheel geom sizes, wheel inertias and the
-    chassis height (r), the chassis envelope and its inertia (l1, l3, r), steering joint ranges
-    and servo ctrlranges (``steer_limit``), wheel servo ctrlrange and forcerange (speed and torque
-    limits). An undriven wheel's velocity servo gets zero gain (``kv = 0``: ``gainprm[0]`` and
-    ``biasprm[2]``), so it applies no torque and the wheel rolls freely, while every robot keeps
-    the same actuators.
-
-    Args:
-        params: the robot; ``None`` for ``Vehicle()``.
-
-    Returns:
-        A fresh spec whose chassis has the free joint ``root``.
-    """
-    p = Vehicle() if params is None else params
-    check_buildable(p)
-    spec = mujoco.MjSpec.from_file(str(ROBOT_XML[p.model]))
-    _edit_chassis(spec, p)
-    if p.model == "tricycle":
-        _edit_tricycle(spec, p)
-    else:
-        _edit_ackermann(spec, p)
-    _edit_wheels(spec, p)
-    _edit_steering(spec, p)
-    return spec
-
-
-def _edit_chassis(spec: mujoco.MjSpec, p: Vehicle) -> None:
-    r, half_width = p.wheel_radius, _tyre_half_width(spec, p)
-    spec.body("chassis").pos = [0.0, 0.0, r]
-    # The collision envelope encloses the wheels, which touch nothing but the floor, so that
-    # cars meet chassis to chassis. Its frame is the chassis frame, at wheel-centre height.
-    envelope = spec.geom("chassis_collision")
-    envelope.pos = [p.l3 / 2, 0.0, (_CLEARANCE + _HEADROOM) / 2]
-    envelope.size = [
-        p.l3 / 2 + r + kinematics.CHASSIS_OVERHANG,
-        p.l1 + half_width + kinematics.CHASSIS_SIDE_MARGIN,
-        r + (_HEADROOM - _CLEARANCE) / 2,
-    ]
-    chassis = spec.body("chassis")
-    chassis.ipos = list(envelope.pos)
-    chassis.inertia = _box_inertia(chassis.mass, 2 * np.asarray(envelope.size))
-    spec.geom("rear_axle").size = [0.05, p.l1, 0.05]
-
-
-def _edit_tricycle(spec: mujoco.MjSpec, p: Vehicle) -> None:
-    r, l1, l3, half_width = p.wheel_radius, p.l1, p.l3, _tyre_half_width(spec, p)
-    deck_z = r + _DECK_LIFT
-    spec.geom("deck").pos = [0.2, 0.0, deck_z]
-    spec.geom("deck").size = [0.7, l1 - half_width - 0.1, 0.1]
-    spec.geom("spine").pos = [l3 / 2, 0.0, deck_z]
-    spec.geom("spine").size = [l3 / 2, 0.12, 0.06]
-    spec.geom("steer_head").pos = [l3, 0.0, deck_z]
-    spec.body("front_knuckle").pos = [l3, 0.0, 0.0]
-    # The fork's legs reach from the axle to just above the tyre.
-    leg = (r + 0.05) / 2
-    for side, sign in (("left", 1.0), ("right", -1.0)):
-        spec.geom(f"fork_{side}").pos = [0.0, sign * (half_width + 0.04), leg]
-        spec.geom(f"fork_{side}").size = [0.03, 0.02, leg]
-    spec.geom("fork_crown").pos = [0.0, 0.0, r + 0.05]
-    spec.site("alpha").pos = [p.e, 0.0, 0.0]
-
-
-def _edit_ackermann(spec: mujoco.MjSpec, p: Vehicle) -> None:
-    r, l1, l3, half_width = p.wheel_radius, p.l1, p.l3, _tyre_half_width(spec, p)
-    spec.geom("front_axle").pos = [l3, 0.0, 0.0]
-    spec.geom("front_axle").size = [0.05, l1, 0.05]
-    spec.geom("body").pos = [l3 / 2, 0.0, r + _DECK_LIFT]
-    spec.geom("body").size = [l3 / 2 + 0.4, l1 - half_width - 0.1, 0.1]
-    spec.geom("cabin").pos = [l3 / 2 - 0.4, 0.0, r + _DECK_LIFT + 0.1]
-    spec.geom("cabin").size = [0.9, l1 - half_width - 0.3, 0.075]
-    spec.site("front_axle").pos = [l3, 0.0, 0.0]
-    spec.body("front_left_knuckle").pos = [l3, l1, 0.0]
-    spec.body("front_right_knuckle").pos = [l3, -l1, 0.0]
-
-
-def _edit_wheels(spec: mujoco.MjSpec, p: Vehicle) -> None:
-    r = p.wheel_radius
-    spec.body("rear_left_wheel").pos = [0.0, p.l1, 0.0]
-    spec.body("rear_right_wheel").pos = [0.0, -p.l1, 0.0]
-    kv = spec.find_default("drive").actuator.gainprm[0]
-    for wheel in WHEELS[p.model]:
-        tyre = spec.geom(f"{wheel}_tyre")
-        tyre.size = [r, tyre.size[1], 0.0]
-        spec.geom(f"{wheel}_contact").size = [r, 0.0, 0.0]
-        body = spec.body(f"{wheel}_wheel")
-        # Solid cylinder of the tyre's width, axis along y.
-        axial = body.mass * r**2 / 2
-        diametral = body.mass * (3 * r**2 + (2 * tyre.size[1]) ** 2) / 12
-        body.inertia = [diametral, axial, diametral]
-        motor = spec.actuator(f"{wheel}_drive")
-        motor.ctrlrange = [-p.max_wheel_speed, p.max_wheel_speed]
-        motor.forcerange = [-p.max_wheel_torque, p.max_wheel_torque]
-        gain = kv if wheel.startswith(p.drive_axle) else 0.0
-        motor.gainprm[0] = gain
-        motor.biasprm[2] = -gain
-
-
-def _edit_steering(spec: mujoco.MjSpec, p: Vehicle) -> None:
-    limit = p.physical_steer_limit
-    if p.model == "tricycle":
-        ranges = {"steer": (-limit, limit)}
-    else:
-        # The virtual range ±b* maps to an asymmetric range of each knuckle: the wheel on the
-        # inside of the turn steers further.
-        left, right = np.moveaxis(kinematics.ackermann_angles(np.array([-limit, limit]), p.l1, p.l3), -1, 0)
-        ranges = {"steer_left": tuple(left), "steer_right": tuple(right)}
-    for name, bounds in ranges.items():
-        # The files' joints and servos carry their mechanical range, so the compiler's autolimits
-        # already make them limited.
-        spec.joint(name).range = bounds
-        spec.actuator(name).ctrlrange = bounds
-
-
-def _tyre_half_width(spec: mujoco.MjSpec, p: Vehicle) -> float:
-    return float(spec.geom(f"{WHEELS[p.model][0]}_tyre").size[1])
-
-
-def _box_inertia(mass: float, dims: np.ndarray) -> list[float]:
-    """Principal moments of a uniform solid box of full side lengths ``dims``."""
-    sq = np.asarray(dims) ** 2
-    return [mass * (sq[1] + sq[2]) / 12, mass * (sq[0] + sq[2]) / 12, mass * (sq[0] + sq[1]) / 12]
 
 
 def build_world(params: Sequence[Vehicle], poses: ArrayLike, *, friction: float | None = None,
@@ -280,11 +125,12 @@ class _Template:
     materials: dict[str, dict[str, object]]
 
 
-def _template(p: Vehicle, friction: float | None) -> _Template:
+def _template(p: Vehicle, friction: float | None, tyre: str = "contact") -> _Template:
     spec = robot_spec(p)
     if friction is not None:
         for wheel in WHEELS[p.model]:
             spec.geom(f"{wheel}_contact").friction[0] = friction
+    tyres.edit_spec(spec, WHEELS[p.model], tyre)
     uses = []
     for kind, elements in (("geom", spec.geoms), ("site", spec.sites)):
         for element in elements:
@@ -306,9 +152,10 @@ def assemble(
     timestep: float | None = None,
     colours: ArrayLike | None = None,
     opacity: ArrayLike | None = None,
+    tyre: str = "contact",
 ) -> tuple[mujoco.MjSpec, mujoco.MjModel]:
     """:func:`build_world` and its compiled model, compiled once; ``timestep`` [s] sets the world's
-    ``option.timestep`` (``None``: the arena's).
+    ``option.timestep`` (``None``: the arena's), ``tyre`` the tyres (``"slip"``: :mod:`carform_mj.tyres`).
 
     The model is bit for bit ``spec.compile()`` (tested): the ``home`` keyframe is written into it as
     into the spec, so that no caller compiles twice (MuJoCo's compiler grows fastest with N).
@@ -346,7 +193,7 @@ def assemble(
     if opacity.shape != (n,) or not np.all((opacity > 0.0) & (opacity <= 1.0)):
         raise ValueError(f"opacity: expected ({n},) values in (0, 1], got {opacity!r}")
 
-    templates = {p: _template(p, friction) for p in dict.fromkeys(params)}  # one per distinct robot
+    templates = {p: _template(p, friction, tyre) for p in dict.fromkeys(params)}  # one per distinct robot
     world = mujoco.MjSpec.from_file(str(SCENE_XML))
     if timestep is not None:
         world.option.timestep = timestep
@@ -425,16 +272,23 @@ def effective_max_speed(scenario: Scenario) -> np.ndarray:
     return np.array([v.effective_max_speed for v in vehicles(scenario)])
 
 
+@functools.lru_cache(maxsize=64)
+def traction_limit(vehicle: Vehicle) -> float:
+    """The longitudinal acceleration [m/s²] the robot's driven wheels can give it on level ground,
+    ``Σ τ_max / (M·r)`` (:attr:`WorldIndex.drive_accel`), read off a one-robot world of it."""
+    _, model = assemble([vehicle], np.zeros((1, 4)))
+    return float(WorldIndex.from_model(model, [vehicle]).drive_accel[0])
+
+
 def build_spec(scenario: Scenario) -> mujoco.MjSpec:
-    """The assembled world of ``scenario``: the arena with one attached robot per car at its pose,
-    the scenario's ``physics.timestep`` and tyre ``physics.friction``."""
+    """The assembled world of ``scenario``: the arena, one robot per car at its pose, its ``[physics]``."""
     return assemble_scenario(scenario)[0]
 
 
 def assemble_scenario(scenario: Scenario) -> tuple[mujoco.MjSpec, mujoco.MjModel]:
     """:func:`build_spec` and its compiled model, compiled once (:func:`assemble`)."""
-    physics = scenario.physics
-    return assemble(vehicles(scenario), scenario.poses, friction=physics.friction, timestep=physics.timestep)
+    p = scenario.physics
+    return assemble(vehicles(scenario), scenario.poses, friction=p.friction, timestep=p.timestep, tyre=p.tyre)
 
 
 @dataclass
@@ -513,6 +367,12 @@ class WorldIndex:
         steer_limit: (N,) b* [rad]: ``steer_limit``, else the robot file's mechanical stop.
         max_wheel_speed: (N,) [rad/s].
         max_steer_rate: (N,) [rad/s], ``inf`` without limit.
+        rolling_mass: (N,) M [kg], the mass that rolling straight moves: the robot's bodies plus
+            each wheel's axle inertia and armature over r² (:func:`rolling_mass`).
+        drive_lead: (N,) ``M·r/Σkv`` [s] over the driven wheels' velocity-servo gains: the
+            feedforward that cancels their rate deficit under acceleration
+            (:func:`carform_mj.kernels.drive_feedforward`).
+        drive_accel: (N,) the driven wheels' traction limit ``Σ τ_max/(M·r)`` [m/s²].
     """
 
     model: str
@@ -538,6 +398,9 @@ class WorldIndex:
     steer_limit: np.ndarray
     max_wheel_speed: np.ndarray
     max_steer_rate: np.ndarray
+    rolling_mass: np.ndarray
+    drive_lead: np.ndarray
+    drive_accel: np.ndarray
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -613,6 +476,11 @@ class WorldIndex:
         def per_robot(get) -> np.ndarray:
             return np.array([get(p) for p in params], dtype=np.float64)
 
+        radius = per_robot(lambda p: p.wheel_radius)
+        mass = rolling_mass(model, free, roll, radius)
+        driven = model.actuator_gainprm[wheel_actuator, 0] != 0
+        kv = np.where(driven, model.actuator_gainprm[wheel_actuator, 0], 0.0).sum(axis=1)
+        torque = np.where(driven, np.abs(model.actuator_forcerange[wheel_actuator]).min(axis=-1), 0.0)
         return cls(
             model=kind,
             free_qpos=model.jnt_qposadr[free],
@@ -623,7 +491,7 @@ class WorldIndex:
             wheel_dof=model.jnt_dofadr[roll],
             wheel_actuator=wheel_actuator,
             wheel_geom=np.array(ids(mujoco.mjtObj.mjOBJ_GEOM, [f"{w}_contact" for w in wheels])),
-            driven=model.actuator_gainprm[wheel_actuator, 0] != 0,
+            driven=driven,
             wheel_xy=per_robot(xy),
             wheel_steer=np.array(_WHEEL_STEER[kind]),
             chassis_body=np.array(ids(mujoco.mjtObj.mjOBJ_BODY, ["chassis"]))[:, 0],
@@ -633,10 +501,13 @@ class WorldIndex:
             l1=per_robot(lambda p: p.l1),
             l3=per_robot(lambda p: p.l3),
             e=per_robot(lambda p: p.e),
-            wheel_radius=per_robot(lambda p: p.wheel_radius),
+            wheel_radius=radius,
             steer_limit=per_robot(lambda p: p.physical_steer_limit),
             max_wheel_speed=per_robot(lambda p: p.max_wheel_speed),
             max_steer_rate=per_robot(lambda p: math.inf if p.max_steer_rate is None else p.max_steer_rate),
+            rolling_mass=mass,
+            drive_lead=mass * radius / kv,
+            drive_accel=torque.sum(axis=1) / (mass * radius),
         )
 
 
@@ -749,6 +620,38 @@ def wheel_rates(index: WorldIndex, beta: ArrayLike, knuckles: ArrayLike) -> np.n
     return (vx * np.cos(delta) + vy * np.sin(delta)) / index.wheel_radius[:, None]
 
 
+def rolling_mass(model: mujoco.MjModel, free_joint: np.ndarray, wheel_joint: np.ndarray,
+                 radius: np.ndarray) -> np.ndarray:  # fmt: skip
+    """The mass [kg] each robot's wheels accelerate when it rolls straight ahead: ``2·KE/v²`` of the
+    motion at speed v with every wheel rolling without slip, ``M + Σ_w (I_w + armature_w)/r²``.
+
+    It is read off MuJoCo's joint-space inertia at ``qpos0`` (``qvelᵀ M(q) qvel`` with the free
+    joint moving forward at 1 m/s and each wheel's hinge at 1/r rad/s), so every body of the robot
+    (chassis, knuckle, wheels) and every armature counts as the model has it.
+
+    Args:
+        model: a compiled world.
+        free_joint: (N,) each robot's free joint.
+        wheel_joint: (N, W) each robot's rolling hinges (axle along the chassis' y: forward rolling
+            is a positive rate).
+        radius: (N,) wheel radius r [m].
+    """
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    inertia_qvel = np.empty(model.nv)
+    out = np.empty(len(free_joint))
+    for i, (joint, wheels) in enumerate(zip(free_joint, wheel_joint, strict=True)):
+        qw, qx, qy, qz = model.qpos0[model.jnt_qposadr[joint] + 3 : model.jnt_qposadr[joint] + 7]
+        heading = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+        qvel = np.zeros(model.nv)
+        dof = model.jnt_dofadr[joint]
+        qvel[dof : dof + 2] = math.cos(heading), math.sin(heading)  # the free joint's world-frame velocity
+        qvel[model.jnt_dofadr[wheels]] = 1.0 / radius[i]
+        mujoco.mj_mulM(model, data, inertia_qvel, qvel)
+        out[i] = qvel @ inertia_qvel
+    return out
+
+
 def apply_inputs(
     model: mujoco.MjModel,
     data: mujoco.MjData,
@@ -757,6 +660,7 @@ def apply_inputs(
     beta_cmd: ArrayLike,
     *,
     dt: float | None = None,
+    previous_v: ArrayLike | None = None,
 ) -> np.ndarray:
     """Write the servo targets in ``data.ctrl`` for the inputs ``v`` and steering targets ``beta_cmd``.
 
@@ -773,7 +677,12 @@ def apply_inputs(
         index: its :class:`WorldIndex`.
         v: (N,) paper input v [1/s].
         beta_cmd: (N,) steering targets [rad].
-        dt: time since the previous call [s]; required if a robot has a ``max_steer_rate``.
+        dt: time since the previous call [s]; required if a robot has a ``max_steer_rate``, or
+            with ``previous_v``.
+        previous_v: (N,) the v applied at the previous call [1/s]: with it, each driven wheel's
+            target leads by the drive feedforward :func:`carform_mj.kernels.drive_feedforward` of
+            :attr:`WorldIndex.drive_lead` (what the saturation-aware law's cars run); ``None``:
+            no lead.
 
     Returns:
         (N, 2) the applied ``(v, β target)`` after the limits.
@@ -789,11 +698,20 @@ def apply_inputs(
 
     if index.rate_limited.any() and (dt is None or not dt > 0):
         raise ValueError(f"dt: give the control period (> 0) when a robot has max_steer_rate, got {dt!r}")
+    if previous_v is None:
+        lead, previous = np.zeros(n), v
+    else:
+        previous = np.asarray(previous_v, dtype=np.float64)
+        if previous.shape != (n,):
+            raise ValueError(f"previous_v: expected shape ({n},) for {n} robots, got {previous.shape}")
+        if dt is None or not dt > 0:
+            raise ValueError(f"dt: give the control period (> 0) with previous_v, got {dt!r}")
+        lead = index.drive_lead
     applied = np.empty((n, 2))
     kernels.servo_targets(
         v, beta_cmd, 0.0 if dt is None else float(dt), data.ctrl, data.qpos, index.steer_actuator,
         index.steer_qpos, index.wheel_actuator, index.wheel_xy, index.wheel_steer, index.driven, index.l1,
         index.l3, index.wheel_radius, index.steer_limit, index.max_steer_rate, index.max_wheel_speed,
-        index.model == "ackermann", applied,
+        index.model == "ackermann", lead, index.drive_accel, np.ascontiguousarray(previous), applied,
     )  # fmt: skip
     return applied

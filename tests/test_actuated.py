@@ -41,7 +41,8 @@ def test_compiled_dynamics_and_targets_match_the_numpy_references(vehicle):
     n = 3
     model, index = actuators.vehicle_world((vehicle,) * n)
     act = actuators.Actuators.from_model(model, index)
-    a = actuators.act_table([act])
+    a = actuators.act_table([act], ["saturation_aware"])  # with the drive feedforward
+    assert (a[kernels.A_LEAD] > 0).all() and not actuators.act_table([act])[kernels.A_LEAD].any()
     rng = np.random.default_rng(7)
     for _ in range(20):
         x = _random_state(rng, n, act.steer_limit[0])
@@ -58,9 +59,10 @@ def test_compiled_dynamics_and_targets_match_the_numpy_references(vehicle):
         previous = rng.uniform(-1, 1, n) * act.steer_limit
         vu = np.stack([v, np.zeros(n)], axis=-1)[None].copy()
         tgt, cmd, wheel = target[None].copy(), previous[None].copy(), np.zeros((1, *act.wheel_kv.shape))
+        v_last = rng.normal(0.0, 4.0, n)  # the last period's v: the feedforward, clipped at times
         kernels.actuated_targets(0, x[None], vu, tgt, cmd, wheel, a, 0.02, act.wheel_kv[None],
-                                 act.wheel_xy[None], act.wheel_steer, act.ackermann)  # fmt: skip
-        goal, wheel_ref, v_ref = actuators.servo_commands(act, x, v, target, previous, 0.02)
+                                 act.wheel_xy[None], act.wheel_steer, act.ackermann, v_last)  # fmt: skip
+        goal, wheel_ref, v_ref = actuators.servo_commands(act, x, v, target, previous, 0.02, v_last)
         assert_allclose(cmd[0], goal, rtol=1e-13, atol=1e-15)
         assert_allclose(tgt[0], goal, rtol=1e-13, atol=1e-15)
         assert_allclose(wheel[0], wheel_ref, rtol=1e-12, atol=1e-12)

@@ -38,13 +38,15 @@ def batch_key(scenario: Scenario, backend: str) -> tuple[Any, ...]:
     """Scenarios with equal keys can share one ``simulate_batch`` call of ``backend``.
 
     Both backends batch one graph topology, mode, leader, feedforward and steering feedback on one
-    time grid, with a network channel for every entry or for none (on one exchange period).
+    time grid, with a network channel for every entry or for none (on one exchange period);
+    open-loop scenarios (no law, no graph) batch with each other, whatever their input tables.
     Physics also needs one robot count and vehicle model (one world layout) and one
-    ``physics.timestep`` / ``control_dt``; the kinematic backend one ``sim.dt``; the actuated
-    backend one robot count and model, ``sim.dt`` and ``physics.control_dt``.
+    ``physics.timestep`` / ``control_dt`` / ``tyre``; the kinematic backend one ``sim.dt``; the
+    actuated backend one robot count and model, ``sim.dt`` and ``physics.control_dt``.
     """
     c = scenario.control
-    edges = tuple(map(tuple, scenario.graph.edges.tolist()))
+    graph = None if scenario.control.open_loop else scenario.graph  # open loop: no law reads a graph
+    edges = () if graph is None else tuple(map(tuple, graph.edges.tolist()))
     network = ("ideal",) if scenario.network.ideal else ("channel", scenario.network.period)
     law = (scenario.num_robots, edges, c.mode, c.leader, c.feedforward, c.steer_feedback, scenario.duration)
     if backend == "kinematic":
@@ -56,5 +58,5 @@ def batch_key(scenario: Scenario, backend: str) -> tuple[Any, ...]:
     if backend == "physics":
         models = tuple(v.model for v in scenario.vehicles)
         phys = scenario.physics
-        return (*law, models, scenario.sim.record_dt, phys.timestep, phys.control_dt, network)
+        return (*law, models, scenario.sim.record_dt, phys.timestep, phys.control_dt, network, phys.tyre)
     raise ValueError(f"backend: {backend!r} is not available; use one of {BACKENDS}")

@@ -65,6 +65,9 @@ def check(scenario: Scenario, prefix: str = "") -> None:
         ValueError: for a non-ideal ``[network]``, or a ``physics.control_dt`` or ``sim.record_dt``
             off the ``sim.dt`` grid.
     """
+    if scenario.control.open_loop:
+        raise ValueError(f"{prefix}control.mode: open_loop is not available on the actuated backend; use "
+                         "--backend kinematic or physics")  # fmt: skip
     if not is_ideal([scenario.network]):
         raise ValueError(f"{prefix}network: the actuated backend runs the ideal network only; remove the "
                          "[network] table or use --backend kinematic or physics")  # fmt: skip
@@ -145,7 +148,7 @@ def _simulate(
     nbr = np.ascontiguousarray(c0.graph.edges[:, 0], dtype=np.int64)
     flags = (c0.mode == "marching", c0.leader, kernels.FEEDBACK[c0.steer_feedback], c0.feedforward == "paper")
     acts = plants
-    a = actuators.act_table(acts)
+    a = actuators.act_table(acts, [c.law for c in controllers])
     wheel_kv = np.ascontiguousarray(np.stack([act.wheel_kv for act in acts]))
     wheel_force = np.ascontiguousarray(np.stack([act.wheel_force for act in acts]))
     wheel_xy = np.ascontiguousarray(np.stack([act.wheel_xy for act in acts]))

@@ -8,6 +8,11 @@ value, the wheel velocity servos the wheel rates for the commanded v (front driv
 ``φ̇ = l3·v/r``; rear drive: the electronic differential), and the command is held until the next
 period. See ``docs/physics.md``.
 
+Open loop (``[control] mode = "open_loop"``): no law runs; every control period each car's row
+of its input table (:func:`carform_mj.openloop.tables`) goes to the same servos, through
+the same limits (:class:`OpenLoopDrive`, :func:`carform_mj.kernels.open_loop_servo_step`), and is
+held until the next period.
+
 Any MuJoCo warning (BADQACC, which also silently resets the state, BADQPOS, ...) stops the run
 with a :class:`PhysicsError` naming the robot and joint, carrying what was recorded so far.
 """
@@ -21,14 +26,15 @@ import mujoco
 import mujoco.batch
 import numpy as np
 
-from carform_mj import kernels, world
-from carform_mj.actuators import GRAVITY as GRAVITY  # re-exported: it was defined here
+from carform_mj import kernels, tyres, world
 from carform_mj.actuators import physical_controller as physical_controller  # re-exported: the envs' import
 from carform_mj.config import is_multiple
 from carform_mj.control import Controller
 from carform_mj.network import Channel, is_ideal
+from carform_mj.openloop import tables as open_loop_tables
 from carform_mj.rollout import Rollout, RolloutError, make_rollout
 from carform_mj.scenario import Scenario
+from carform_mj.vehicle import GRAVITY as GRAVITY  # re-exported: it was defined here
 
 _MIN_SLIP_SPEED = 0.1  # [m/s] below this, slip ratios and angles are not meaningful
 
@@ -46,16 +52,16 @@ class Plant:
 
     Addresses (qpos, actuators, geoms) come from the first :class:`~carform_mj.world.WorldIndex` and
     must be those of every simulation; per-robot parameters are stacked ``(B, N)``, so the
-    simulations may differ in geometry, limits, gains and trajectory.
+    simulations may differ in geometry, limits, gains and trajectory. ``controllers`` is ``None``
+    in open loop (no law; :class:`OpenLoopDrive` sets the servos, and :meth:`step` is not used).
     """
 
     def __init__(self, models: Sequence[mujoco.MjModel], indices: Sequence[world.WorldIndex],
-                 controllers: Sequence[Controller]) -> None:  # fmt: skip
+                 controllers: Sequence[Controller] | None) -> None:  # fmt: skip
         ix = indices[0]
         self.index = ix
         self.indices = list(indices)
         self.nsim, n = len(indices), ix.num_robots
-        ref = controllers[0]
 
         def stack(name: str) -> np.ndarray:
             return np.ascontiguousarray(np.stack([getattr(i, name) for i in indices]))
@@ -64,13 +70,15 @@ class Plant:
                  "wheel_xy")  # fmt: skip
         self.geometry = {name: stack(name) for name in names}
         self.driven = stack("driven")
-        self.p = kernels.param_table(list(controllers))
-        self.ext = None if all(c.plain for c in controllers) else self.p  # None: the plain law
-        self.off = np.ascontiguousarray(np.stack([c.graph.offsets for c in controllers]))
-        self.indptr = np.ascontiguousarray(ref.graph.indptr, dtype=np.int64)
-        self.nbr = np.ascontiguousarray(ref.graph.edges[:, 0], dtype=np.int64)
-        self.flags = (ref.mode == "marching", ref.leader, kernels.FEEDBACK[ref.steer_feedback],
-                      ref.feedforward == "paper")  # fmt: skip
+        if controllers is not None:
+            ref = controllers[0]
+            self.p = kernels.param_table(list(controllers))
+            self.ext = None if all(c.plain for c in controllers) else self.p  # None: the plain law
+            self.off = np.ascontiguousarray(np.stack([c.graph.offsets for c in controllers]))
+            self.indptr = np.ascontiguousarray(ref.graph.indptr, dtype=np.int64)
+            self.nbr = np.ascontiguousarray(ref.graph.edges[:, 0], dtype=np.int64)
+            self.flags = (ref.mode == "marching", ref.leader, kernels.FEEDBACK[ref.steer_feedback],
+                          ref.feedforward == "paper")  # fmt: skip
         self.ackermann = ix.model == "ackermann"
         # Reach of each chassis collision geom from its car's origin, for the contact gate.
         g = ix.chassis_geom
@@ -91,8 +99,15 @@ class Plant:
         self.target = np.zeros((self.nsim, n))
         self.channel: Channel | None = None  # set by the loop for a non-ideal [network]
         # Each car's measured v, for the saturation-aware law's steering (None: not measured).
-        aware = any(c.law == "saturation_aware" for c in controllers)
+        aware = controllers is not None and any(c.law == "saturation_aware" for c in controllers)
         self.speed = np.zeros((self.nsim, n)) if aware else None
+        # The drive feedforward (kernels.drive_feedforward) is part of the saturation-aware law's
+        # bounded-acceleration design; the paper law's cars keep the plain velocity servos.
+        laws = ["open_loop"] * self.nsim if controllers is None else [c.law for c in controllers]
+        uses_lead = np.array([[law == "saturation_aware"] for law in laws])
+        self.lead = np.ascontiguousarray(np.where(uses_lead, stack("drive_lead"), 0.0))
+        self.accel = stack("drive_accel")
+        self.previous = np.empty(n)
 
     def measure(self, active: np.ndarray, qpos: np.ndarray, state: np.ndarray) -> None:
         """:func:`carform_mj.kernels.measure_qpos` into ``self.pose`` and ``self.alpha``."""
@@ -133,9 +148,39 @@ class Plant:
             *self.flags, net, self.ext, noise, measured, dt, ix.free_qpos, ix.steer_qpos, ix.steer_actuator,
             ix.wheel_actuator, ix.wheel_steer, g["wheel_xy"], self.driven, g["l1"], g["l3"], g["e"],
             g["wheel_radius"], g["steer_limit"], g["max_steer_rate"], g["max_wheel_speed"], self.ackermann,
-            self.scratch, self.applied, self.pose, self.alpha, self.vu, self.target, qvel, ix.free_dof,
-            self.speed,
+            self.lead, self.accel, self.scratch, self.applied, self.previous, self.pose, self.alpha, self.vu,
+            self.target, qvel, ix.free_dof, self.speed,
         )  # fmt: skip
+
+
+class OpenLoopDrive:
+    """The open-loop input tables of a :class:`Plant`'s B simulations, set on the servos every
+    control period (:func:`carform_mj.kernels.open_loop_servo_step`).
+
+    Row r of a simulation's table holds from the first control period at or after its ``t``
+    (:func:`carform_mj.openloop.tables`). The plant's ``vu`` gets the applied v and u
+    (the rate of the applied steering target), ``held`` the previous target (the ideal steering
+    angle, recorded as ``steer_state``) and ``target`` the new one, which starts at each car's
+    initial β.
+    """
+
+    def __init__(self, scenarios: Sequence[Scenario], plant: Plant, control_dt: float) -> None:
+        self.plant = plant
+        self.starts, self.v, self.beta = open_loop_tables(scenarios, control_dt)
+        self.entries = np.arange(plant.nsim)
+        plant.target[:] = np.stack([sc.poses[:, 3] for sc in scenarios])
+
+    def step(self, active: np.ndarray, qpos: np.ndarray, ctrl: np.ndarray, k: int, dt: float) -> None:
+        """Set the servos of the active simulations for control period ``k`` (of ``dt`` [s])."""
+        row = (self.starts <= k).sum(axis=1) - 1  # (B,): the row in force at period k
+        v = np.ascontiguousarray(self.v[self.entries, row])
+        beta = np.ascontiguousarray(self.beta[self.entries, row])
+        plant, ix, g = self.plant, self.plant.index, self.plant.geometry
+        kernels.open_loop_servo_step(active, qpos, ctrl, v, beta, dt, ix.steer_actuator, ix.steer_qpos,
+                                     ix.wheel_actuator, g["wheel_xy"], ix.wheel_steer, plant.driven, g["l1"],
+                                     g["l3"], g["wheel_radius"], g["steer_limit"], g["max_steer_rate"],
+                                     g["max_wheel_speed"], plant.ackermann, plant.applied, plant.vu,
+                                     plant.held, plant.target)  # fmt: skip
 
 
 class Recorder:
@@ -291,10 +336,10 @@ def simulate_batch(
     the same contacts.
 
     The scenarios must share the robot count, vehicle model, graph topology, mode, leader,
-    feedforward and steering interpretation, and the timing (duration, ``sim.record_dt``,
-    ``physics.timestep``, ``physics.control_dt``). Anything else may differ: initial poses, gains,
-    trajectory, steering limits, geometry, friction (scenarios whose worlds differ run on their
-    own compiled models, ``Batch.set_models``).
+    feedforward and steering interpretation, the timing (duration, ``sim.record_dt``,
+    ``physics.timestep``, ``physics.control_dt``) and ``physics.tyre``. Anything else may differ:
+    initial poses, gains, trajectory, steering limits, geometry, friction, tyre stiffness (scenarios
+    whose worlds differ run on their own compiled models, ``Batch.set_models``).
 
     Args:
         scenarios: the B scenarios.
@@ -327,10 +372,14 @@ def simulate_batch(
             if a != b:
                 raise ValueError(f"scenarios[{i}].{key}: {b!r} differs from scenarios[0]'s {a!r}; "
                                  "a batch steps every simulation on one schedule")  # fmt: skip
+        if sc.physics.tyre != ref.physics.tyre:
+            raise ValueError(f"scenarios[{i}].physics.tyre: {sc.physics.tyre!r} differs from scenarios[0]'s "
+                             f"{ref.physics.tyre!r}; a batch runs one tyre model")  # fmt: skip
     models: dict[tuple[Any, ...], mujoco.MjModel] = {}
     per_sim = []
     for sc in scenarios:
-        key = (tuple(world.vehicles(sc)), sc.poses.tobytes(), sc.physics.timestep, sc.physics.friction)
+        key = (tuple(world.vehicles(sc)), sc.poses.tobytes(), sc.physics.timestep, sc.physics.friction,
+               sc.physics.tyre)  # fmt: skip
         if key not in models:
             models[key] = world.assemble_scenario(sc)[1]
         per_sim.append(models[key])
@@ -360,9 +409,22 @@ class SingleSim:
         self.qpos, self.qvel, self.ctrl = w.data.qpos[None], w.data.qvel[None], w.data.ctrl[None]
         self.force = w.data.actuator_force[None]
         self._warnings = w.data.warning.number  # a live view of MuJoCo's counters
+        self.tyres: tyres.SlipTyres | None = None  # the slip tyre (use_tyres)
+
+    def use_tyres(self, slip: tyres.SlipTyres) -> None:
+        """Step with the slip tyre: its forces before every step, from the loads of ``cfrc_ext``
+        (current since :func:`carform_mj.world.reset_home`'s ``mj_forward``)."""
+        self.tyres = slip
 
     def step(self, active: np.ndarray, nstep: int) -> dict[int, str]:
-        mujoco.mj_step(self.models[0], self.data, nstep=nstep)
+        if self.tyres is None:
+            mujoco.mj_step(self.models[0], self.data, nstep=nstep)
+            return _NO_ERRORS
+        # The slip tyre: its forces before every step (tyres.SlipTyres), from the state it starts at.
+        d, cfrc, xfrc = self.data, self.data.cfrc_ext[None], self.data.xfrc_applied[None]
+        for _ in range(nstep):
+            self.tyres.apply(active, self.qpos, self.qvel, cfrc, xfrc)
+            mujoco.mj_step(self.models[0], d)
         return _NO_ERRORS
 
     def warned(self, active: np.ndarray) -> Sequence[int]:
@@ -411,6 +473,14 @@ class BatchSim:
         self._mask = np.zeros(len(models), dtype=np.bool_)
         self._steps = 0
         self._schedule: tuple[Plant, Recorder, int] | None = None
+        self.tyres: tyres.SlipTyres | None = None  # the slip tyre (use_tyres)
+
+    def use_tyres(self, slip: tyres.SlipTyres) -> None:
+        """Step with the slip tyre (:class:`SingleSim`'s). ``cfrc_ext`` is bound now and filled by
+        ``mj_forward`` of the reset state (bit for bit the reset's), so the first step has its loads."""
+        self.tyres = slip
+        self._cfrc, self._xfrc = self.batch.bind("cfrc_ext"), self.batch.bind("xfrc_applied")
+        self.batch.forward()
 
     def prepare(self, plant: Plant, recorder: Recorder, per_record: int) -> None:
         """Tell the batch the loop's plant, recorder and recording interval [steps]."""
@@ -431,11 +501,30 @@ class BatchSim:
         return errors
 
     def _call(self, ids: np.ndarray, nstep: int) -> dict[int, str]:
+        if self.tyres is not None:
+            return self._call_slip(ids, nstep)
         try:
             self.batch.step(ids=ids, nstep=nstep)
         except mujoco.batch.SimulationError as err:
             return {int(i): self.batch.error(int(i)) for i in err.ids}
         return {}
+
+    def _call_slip(self, ids: np.ndarray, nstep: int) -> dict[int, str]:
+        """:meth:`_call` with the slip tyre: one step at a time, its forces before each (as
+        :class:`SingleSim`); a simulation that raises is not stepped further."""
+        b, cfrc, xfrc = self.batch, self._cfrc, self._xfrc
+        stepping = np.zeros(len(self.models), dtype=np.bool_)
+        stepping[ids] = True
+        errors: dict[int, str] = {}
+        for _ in range(nstep):
+            self.tyres.apply(stepping, self.qpos, self.qvel, cfrc, xfrc)
+            try:
+                b.step(ids=ids, nstep=1)
+            except mujoco.batch.SimulationError as err:
+                errors.update({int(i): b.error(int(i)) for i in err.ids})
+                stepping[list(errors)] = False
+                ids = np.flatnonzero(stepping)
+        return errors
 
     def _read_contacts(self, ids: np.ndarray, row: int) -> None:
         """Recorder row ``row``'s contact diagnostics of the simulations ``ids`` (a non-persistent
@@ -485,15 +574,24 @@ def run_loop(sim: SingleSim | BatchSim, scenarios: list[Scenario], progress: Cal
     sim_cfg, phys = ref.sim, ref.physics
     pairs = zip(sim.models, scenarios, strict=True)
     indices = [world.WorldIndex.from_model(m, world.vehicles(sc)) for m, sc in pairs]
-    controllers = [physical_controller(sc, ix) for sc, ix in zip(scenarios, indices, strict=True)]
-    c0 = controllers[0]
-    for i, c in enumerate(controllers):
-        same = (c.mode, c.leader, c.feedforward, c.steer_feedback) == (
-            c0.mode, c0.leader, c0.feedforward, c0.steer_feedback)  # fmt: skip
-        if not same or not np.array_equal(c.graph.edges, c0.graph.edges):
-            raise ValueError(f"scenarios[{i}]: a batch shares the graph topology, mode, leader, feedforward "
-                             "and steer_feedback of scenarios[0]")  # fmt: skip
+    open_loop = [sc.control.open_loop for sc in scenarios]
+    if any(open_loop) and not all(open_loop):
+        raise ValueError("scenarios: a batch is open-loop for every entry or for none")
+    controllers = None
+    if not open_loop[0]:
+        controllers = [physical_controller(sc, ix) for sc, ix in zip(scenarios, indices, strict=True)]
+        c0 = controllers[0]
+        for i, c in enumerate(controllers):
+            same = (c.mode, c.leader, c.feedforward, c.steer_feedback) == (
+                c0.mode, c0.leader, c0.feedforward, c0.steer_feedback)  # fmt: skip
+            if not same or not np.array_equal(c.graph.edges, c0.graph.edges):
+                raise ValueError(f"scenarios[{i}]: a batch shares the graph topology, mode, leader, "
+                                 "feedforward and steer_feedback of scenarios[0]")  # fmt: skip
     plant = Plant(sim.models, indices, controllers)
+    drive = OpenLoopDrive(scenarios, plant, phys.control_dt) if controllers is None else None
+    if phys.tyre == "slip":
+        sim.use_tyres(tyres.SlipTyres(sim.models, indices, [sc.physics.tyre_stiffness for sc in scenarios],
+                                      [sc.physics.friction for sc in scenarios], phys.timestep))  # fmt: skip
     networks = [sc.network for sc in scenarios]
     per_exchange = 0
     if not is_ideal(networks):
@@ -528,10 +626,15 @@ def run_loop(sim: SingleSim | BatchSim, scenarios: list[Scenario], progress: Cal
                     tabs = [tr.sample(t_block) for tr in trajectories]
                     m_tab = np.ascontiguousarray(np.stack([a for a, _ in tabs]))
                     md_tab = np.ascontiguousarray(np.stack([b for _, b in tabs]))
-            if plant.channel is not None:  # measure, exchange over the channel, then the law
-                exchange = k // per_exchange if k % per_exchange == 0 else None
-                plant.measure_exchange(active, sim.qpos, state, exchange, k * phys.control_dt)
-            plant.step(active, sim.qpos, sim.qvel, sim.ctrl, state, m_tab, md_tab, k - k0, phys.control_dt)
+            if drive is not None:  # open loop: the input tables, no law
+                drive.step(active, sim.qpos, sim.ctrl, k, phys.control_dt)
+            else:
+                if plant.channel is not None:  # measure, exchange over the channel, then the law
+                    exchange = k // per_exchange if k % per_exchange == 0 else None
+                    plant.measure_exchange(active, sim.qpos, state, exchange, k * phys.control_dt)
+                plant.step(
+                    active, sim.qpos, sim.qvel, sim.ctrl, state, m_tab, md_tab, k - k0, phys.control_dt
+                )
         if step % per_record == 0:
             recorder.sample(sim.qpos, sim.qvel, sim.force)
             sim.contacts(recorder, active, plant)
