@@ -174,6 +174,8 @@ def test_the_servo_limits_shape_the_motion(sim2):
 def test_refusals_name_the_key(sim2):
     with pytest.raises(ValueError, match=r"^network: the actuated backend"):
         actuated.simulate(sim2.replace(network={"delay": 0.1}))
+    with pytest.raises(ValueError, match=r"^control\.mode: open_loop is not available"):
+        actuated.simulate(scenario.load("open_loop_step_steer"))
     with pytest.raises(ValueError, match=r"^physics\.control_dt: "):
         actuated.simulate(sim2.replace(duration=3.0, sim={"dt": 0.003, "record_dt": 0.03}))
 
