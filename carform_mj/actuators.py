@@ -36,6 +36,7 @@ import numpy as np
 
 from carform_mj import kernels, kinematics, world
 from carform_mj.resources import MODELS_DIR
+from carform_mj.trajectory import speed_change
 from carform_mj.vehicle import GRAVITY, LATERAL_GRIP, Vehicle
 
 if TYPE_CHECKING:
@@ -327,14 +328,15 @@ def actuated_rates(act: Actuators, x: np.ndarray, steer_cmd: np.ndarray, wheel_c
 
 
 def servo_commands(act: Actuators, x: np.ndarray, v: np.ndarray, target: np.ndarray, steer_cmd: np.ndarray,
-                   dt: float, previous: np.ndarray | None = None
+                   dt: float, ref_accel: float | None = None
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
     """The servo targets for the law's ``v`` (N,) [1/s] and steering ``target`` (N,) [rad], the numpy
     reference of :func:`carform_mj.kernels.actuated_targets` (that of
     :func:`carform_mj.world.apply_inputs` on the actuated state ``x`` (N, 6)).
 
-    With ``previous`` (N,), the v applied in the last period, each driven wheel's target also
-    gets the drive feedforward ``drive_lead·clip(ρ·r·(v − previous)/dt, ±drive_accel)``.
+    With ``ref_accel``, the reference's speed change d|ṁ|/dt [m/s²]
+    (:func:`carform_mj.trajectory.speed_change`), each driven wheel's target also gets the drive
+    feedforward ``drive_lead·clip(ρ·r/l3·ref_accel, ±drive_accel)``.
 
     Returns:
         ``(steer_cmd, wheel_cmd, v)``: the new steering target (moved from the held ``steer_cmd``
@@ -349,9 +351,9 @@ def servo_commands(act: Actuators, x: np.ndarray, v: np.ndarray, target: np.ndar
     over = peak * np.abs(v) > act.max_wheel_speed
     v = np.where(over, v * act.max_wheel_speed / np.where(over, peak * np.abs(v), 1.0), v)
     wheel = rho * v[:, None]
-    if previous is not None:
-        accel = np.clip(rho * act.wheel_radius[:, None] * ((v - previous) / dt)[:, None],
-                        -act.drive_accel[:, None], act.drive_accel[:, None])  # fmt: skip
+    if ref_accel is not None:
+        accel = np.clip(rho * (act.wheel_radius / act.l3)[:, None] * ref_accel, -act.drive_accel[:, None],
+                        act.drive_accel[:, None])  # fmt: skip
         wheel = wheel + np.where(act.wheel_kv != 0, act.drive_lead[:, None] * accel, 0.0)
     return goal, wheel, v
 
@@ -379,23 +381,30 @@ def reference_rollout(controller: Controller, act: Actuators, trajectory: Any, p
     x[:, :4] = poses
     state = np.array(poses[:, 3], dtype=np.float64)
     steer_cmd, wheel_cmd = state.copy(), np.zeros(act.wheel_kv.shape)
-    applied = np.zeros(len(poses))  # the v applied in the last period (none before the first)
     per_control = round(control_dt / h)
     times, states = [], []
     ks = controller.ks
-    for k in range(round(duration / control_dt) + 1):
-        t = k * control_dt
-        times.append(t)
+    steps = round(duration / control_dt) + 1
+    if trajectory is None:
+        m_tab, md_tab = np.zeros((steps, 2)), np.zeros((steps, 2))
+    else:
+        m_tab, md_tab = (
+            np.asarray(tab).reshape(-1, 2) for tab in trajectory.sample(np.arange(steps) * control_dt)
+        )
+    # The drive lead follows the reference's speed change (0 at the first instant and in formation).
+    lead = controller.mode == "marching" and controller.law == "saturation_aware"
+    ref_accel = speed_change(md_tab, control_dt) if lead else None
+    for k in range(steps):
+        times.append(k * control_dt)
         states.append(x.copy())
-        m, m_dot = (np.zeros(2), np.zeros(2)) if trajectory is None else trajectory.sample(np.array([t]))
-        m, m_dot = np.asarray(m).reshape(-1, 2)[0], np.asarray(m_dot).reshape(-1, 2)[0]
+        m, m_dot = m_tab[k], md_tab[k]
         speed = x[:, kernels.X_V] if controller.law == "saturation_aware" else None
         v, u = controller.command(x[:, :4], state, m, m_dot, speed=speed)
         limit = controller.steer_limit
         state = state + control_dt * (u - ks * (state - np.clip(state, -limit, limit)))
-        previous = applied if controller.law == "saturation_aware" else None  # the drive feedforward
-        steer_cmd, wheel_cmd, applied = servo_commands(act, x, v, np.clip(state, -limit, limit), steer_cmd,
-                                                       control_dt, previous)  # fmt: skip
+        lead_k = None if ref_accel is None else ref_accel[k]
+        steer_cmd, wheel_cmd, _ = servo_commands(act, x, v, np.clip(state, -limit, limit), steer_cmd,
+                                                 control_dt, lead_k)  # fmt: skip
         for _ in range(per_control):
             k1 = actuated_rates(act, x, steer_cmd, wheel_cmd)
             k2 = actuated_rates(act, x + 0.5 * h * k1, steer_cmd, wheel_cmd)

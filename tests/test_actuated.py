@@ -4,6 +4,7 @@ shares with physics, and the identified constants the shipped models come with."
 import json
 import math
 
+import mujoco
 import numpy as np
 import pytest
 from numpy.testing import assert_allclose, assert_array_equal
@@ -59,14 +60,26 @@ def test_compiled_dynamics_and_targets_match_the_numpy_references(vehicle):
         previous = rng.uniform(-1, 1, n) * act.steer_limit
         vu = np.stack([v, np.zeros(n)], axis=-1)[None].copy()
         tgt, cmd, wheel = target[None].copy(), previous[None].copy(), np.zeros((1, *act.wheel_kv.shape))
-        v_last = rng.normal(0.0, 4.0, n)  # the last period's v: the feedforward, clipped at times
+        ref_accel = rng.normal(0.0, 4.0)  # the reference's speed change [m/s²]: the lead, clipped at times
         kernels.actuated_targets(0, x[None], vu, tgt, cmd, wheel, a, 0.02, act.wheel_kv[None],
-                                 act.wheel_xy[None], act.wheel_steer, act.ackermann, v_last)  # fmt: skip
-        goal, wheel_ref, v_ref = actuators.servo_commands(act, x, v, target, previous, 0.02, v_last)
+                                 act.wheel_xy[None], act.wheel_steer, act.ackermann, ref_accel)  # fmt: skip
+        goal, wheel_ref, v_ref = actuators.servo_commands(act, x, v, target, previous, 0.02, ref_accel)
         assert_allclose(cmd[0], goal, rtol=1e-13, atol=1e-15)
         assert_allclose(tgt[0], goal, rtol=1e-13, atol=1e-15)
         assert_allclose(wheel[0], wheel_ref, rtol=1e-12, atol=1e-12)
         assert_allclose(vu[0, :, 0], v_ref, rtol=1e-13, atol=1e-15)
+        plain = actuators.servo_commands(act, x, v, target, previous, 0.02)[1]
+        assert np.abs(wheel[0] - plain).max() > 1e-3  # the lead acts
+        # The lead and the wheel targets are the physics backend's (world.apply_inputs on MuJoCo's
+        # steering joints at the same β, with the same speed change for every robot).
+        data = mujoco.MjData(model)
+        steer = actuators.knuckle_angles(act, x[:, kernels.X_BETA])
+        for i in range(n):
+            for w, col in enumerate(act.wheel_steer):
+                if col >= 0:
+                    data.qpos[index.steer_qpos[i, col]] = steer[i, w]
+        world.apply_inputs(model, data, index, v, target, dt=0.02, accel=np.full(n, ref_accel))
+        assert_allclose(data.ctrl[index.wheel_actuator], wheel[0], rtol=1e-12, atol=1e-12)
     # The wheel rates per unit v are those the physics backend commands (world.wheel_rates).
     beta = rng.uniform(-1, 1, n) * act.steer_limit
     knuckles = kinematics.ackermann_angles(beta, act.l1, act.l3) if act.ackermann else beta[:, None]
@@ -132,11 +145,18 @@ def test_batch_equals_single_runs_bitwise_at_any_thread_count(sim2):
     assert not np.array_equal(singles[0].pose, singles[1].pose)
 
 
-def test_the_law_is_the_physics_backends_and_the_start_follows_physics(sim2):
-    """Same controller (physical_controller), same first command; over the first second, while the
-    servos and the torque limit shape the motion, the actuated cars stay within centimetres of
-    MuJoCo's, where the ideal ones are tens of metres off."""
-    short = sim2.replace(duration=1.0)
+# Measured over the first second, RMS / max [m]: the paper's law 0.055 / 0.2 (robot 1, whose
+# steering chatters at b*); the saturation-aware law, with the drive lead, 0.0027 / 0.0055.
+@pytest.mark.parametrize(
+    ("law", "bound"),
+    [("paper", (0.1, 0.3)), pytest.param("saturation_aware", (0.01, 0.02), marks=pytest.mark.slow)],
+)
+def test_the_law_is_the_physics_backends_and_the_start_follows_physics(sim2, law, bound):
+    """Same controller (physical_controller), same first command (no drive lead yet: the
+    reference's speed change is 0 at the first period); over the first second, while the servos
+    and the torque limit shape the motion, the actuated cars stay within centimetres of MuJoCo's,
+    where the ideal ones are tens of metres off."""
+    short = sim2.replace(duration=1.0, control={**sim2.table["control"], "law": law})
     ph, ac = physics.simulate(short), actuated.simulate(short)
     kin = kinematic.simulate(short)
     assert_allclose(ac.control[0], ph.control[0], rtol=1e-9)
@@ -145,8 +165,7 @@ def test_the_law_is_the_physics_backends_and_the_start_follows_physics(sim2):
     err = np.linalg.norm(ac.alpha - ph.alpha, axis=-1)
     ideal = np.linalg.norm(kin.alpha - ph.alpha, axis=-1)
     rms = float(np.sqrt(np.mean(err**2)))
-    # Measured: 0.055 m RMS, 0.2 m at most (robot 1, whose steering chatters at b*); ideal: 38 m RMS.
-    assert rms < 0.1 and err.max() < 0.3, (rms, err.max())
+    assert rms < bound[0] and err.max() < bound[1], (rms, err.max())
     assert np.sqrt(np.mean(ideal**2)) > 100 * rms
 
 
@@ -182,9 +201,11 @@ def test_refusals_name_the_key(sim2):
 
 # The saturation-aware law compiles its own specialization of the actuated loop (~10 s cold).
 @pytest.mark.parametrize("law", ["paper", pytest.param("saturation_aware", marks=pytest.mark.slow)])
-def test_the_compiled_loop_matches_its_numpy_reference(sim2, law):
+def test_the_compiled_loop_matches_its_numpy_reference(sim2, law, monkeypatch):
     """actuated_entry (law at control instants, hold, servo targets, RK4 of the actuators) against
-    actuators.reference_rollout over 2 s of Sim 2, on the 20 ms grid the two share."""
+    actuators.reference_rollout over 2 s of Sim 2, on the 20 ms grid the two share; the drive
+    lead's ṁ of the last control instant carries across the kernel's segments (blocks of 7
+    periods give the same rollout bit for bit)."""
     sc = sim2.replace(duration=2.0, sim={"dt": 0.002, "record_dt": 0.02},
                       control={**sim2.table["control"], "law": law})  # fmt: skip
     act = actuators.Actuators.of_vehicles(tuple(world.vehicles(sc)))
@@ -193,7 +214,11 @@ def test_the_compiled_loop_matches_its_numpy_reference(sim2, law):
                                        control_dt=0.02)  # fmt: skip
     r = actuated.simulate(sc)
     assert_allclose(r.t, t)
-    assert_allclose(r.pose, x[..., :4], rtol=0, atol=1e-10)  # measured: 4e-13 m
+    assert_allclose(r.pose, x[..., :4], rtol=0, atol=1e-10)  # measured: 4e-13 m (the lead: 1.4 mm)
+    monkeypatch.setattr(actuated, "_BLOCK", 7)
+    blocks = actuated.simulate(sc)
+    assert_array_equal(blocks.pose, r.pose)
+    assert_array_equal(blocks.control, r.control)
 
 
 def test_a_sweep_runs_on_the_actuated_backend(tmp_path, sim2):

@@ -163,6 +163,7 @@ def _simulate(
     wheel_cmd = np.zeros(wheel_kv.shape)
     pose, alpha, vu = np.zeros((nb, n, 4)), np.zeros((nb, n, 2)), np.zeros((nb, n, 2))
     held, target = np.zeros((nb, n)), np.zeros((nb, n))
+    md_prev = np.full((nb, 2), np.nan)  # ṁ one control instant before (the drive lead's), as physics' Plant
     speed = np.zeros((nb, n)) if any(c.law == "saturation_aware" for c in controllers) else None
 
     h, control_dt, record_dt = ref.sim.dt, ref.physics.control_dt, ref.sim.record_dt
@@ -189,7 +190,7 @@ def _simulate(
         kernels.actuated_segment(active, x, state, steer_cmd, wheel_cmd, step, nsteps, final, h, per_control,
                                  every, m_tab, md_tab, k0, p, indptr, nbr, off, *flags, ext, a, wheel_kv,
                                  wheel_force, wheel_xy, wheel_steer, ackermann, pose, alpha, vu, held, target,
-                                 speed, out_pose, out_held, out_vu, out_target)  # fmt: skip
+                                 speed, md_prev, out_pose, out_held, out_vu, out_target)  # fmt: skip
         lo, hi = -(-step // every), (step + nsteps) // every + (1 if final else 0)
         hi = max(hi, lo)
         rows = np.isfinite(out_pose[:, lo:hi]).all(axis=(-1, -2)) & np.isfinite(out_vu[:, lo:hi]).all(
