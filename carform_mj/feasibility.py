@@ -127,9 +127,9 @@ class Feasibility:
 def feasibility(scenario: Scenario, backend: str = "kinematic") -> Feasibility:
     """The conditions of the module docstring for ``scenario`` on ``backend``.
 
-    On the physics backend a robot without ``steer_limit`` steers within its mechanical range,
-    moves no faster than its wheels allow and accelerates no harder than its motors and tyres
-    allow; on the kinematic backend the scenario's limits are all.
+    On the physics and actuated backends a robot without ``steer_limit`` steers within its
+    mechanical range, moves no faster than its wheels allow and accelerates no harder than its
+    motors and tyres allow; on the kinematic backend the scenario's limits are all.
 
     Raises:
         ValueError: for a scenario without a trajectory (formation mode).
@@ -138,8 +138,8 @@ def feasibility(scenario: Scenario, backend: str = "kinematic") -> Feasibility:
         raise ValueError("feasibility: a formation scenario has no reference m(t) to track")
     l3, e = scenario.vehicle_array("l3"), scenario.vehicle_array("e")
     n = len(scenario.vehicles)
-    if backend == "physics":
-        from carform_mj import world  # the MuJoCo model's masses and motors; only physics needs it
+    if backend in ("physics", "actuated"):  # the MuJoCo cars' limits, which the actuated model keeps
+        from carform_mj import world  # the MuJoCo model's masses and motors
 
         limits = np.array([v.physical_steer_limit for v in scenario.vehicles])
         speed_limit = np.array([v.effective_max_speed for v in scenario.vehicles])
