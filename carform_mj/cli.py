@@ -164,6 +164,12 @@ def _parser() -> argparse.ArgumentParser:
     _scenario_options(comp)
     comp.add_argument("--no-avoidance", action="store_true", help="drop the scenario's [avoidance] table")
     comp.add_argument("--out", type=Path, help="output folder (default renders/NAME/compare/)")
+    comp.add_argument(
+        "--ladder",
+        action="store_true",
+        help="run the fidelity ladder: ideal, + speed bound, actuated, physics (contact tyre), physics (slip "
+        "tyre), each against physics with the contact tyre, beside a 10 µm noise floor (docs/fidelity.md)",
+    )
     comp.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     comp.add_argument("--quiet", action="store_true", help="no progress bar or summary")
     comp.add_argument(
@@ -394,6 +400,12 @@ def _cmd_compare(args: argparse.Namespace) -> int:
 
     sc = _load(args)
     out_dir = _check_out(args.out if args.out is not None else runner.default_out_dir(sc) / "compare")
+    if args.ladder:
+        tyre = next((k for k, _ in args.settings if k in ("physics.tyre", "physics")), None)
+        if tyre is not None:
+            raise ValueError(
+                f'--ladder: runs physics with tyre = "contact" and with "slip" itself; drop --set {tyre}=...'
+            )
     _input_warnings(sc, "physics")
     bars: dict = {}
 
@@ -427,6 +439,7 @@ def _cmd_compare(args: argparse.Namespace) -> int:
             plots=not args.no_plots,
             progress=None if args.quiet else progress,
             extra=extra,
+            ladder=args.ladder,
         )
     finally:
         for bar in bars.values():
@@ -440,8 +453,30 @@ def _cmd_compare(args: argparse.Namespace) -> int:
         )
         print(f"{sc.name}: α deviation physics vs kinematic RMS {summary['alpha_deviation_rms']:.3g} m, "
               f"max {summary['alpha_deviation_max']:.3g} m; {verdict}")  # fmt: skip
+        if args.ladder:
+            print(_ladder_table(summary))
         print(f"wrote {out_dir}")
     return 0
+
+
+def _ladder_table(summary: dict[str, Any]) -> str:
+    """``compare.json``'s ladder and floor as a text table, one row per rung."""
+
+    def when(t: float | None) -> str:
+        return "-" if t is None else f"{t:.2f}"
+
+    rows = [("rung", "α dev RMS [m]", "α dev max [m]", "converged", "conv. time [s]", "last sat. [s]")]
+    for e in [*summary["ladder"], summary["floor"]]:
+        converged = {True: "yes", False: "no", None: "n/a"}[e["converged"]]
+        rows.append((e["label"], f"{e['alpha_deviation_rms']:.3g}", f"{e['alpha_deviation_max']:.3g}",
+                     converged, when(e["convergence_time"]), when(e["last_saturated_time"])))  # fmt: skip
+    widths = [max(len(r[k]) for r in rows) for k in range(len(rows[0]))]
+    cells = [[c.ljust(w) if k == 0 else c.rjust(w) for k, (c, w) in enumerate(zip(r, widths, strict=True))]
+             for r in rows]  # fmt: skip
+    lines = ["  ".join(r) for r in cells]
+    lines.insert(1, "-" * len(lines[0]))
+    lines.insert(-1, "-" * len(lines[0]))  # the floor below the rungs: what chaos alone gives
+    return "\n".join(lines)
 
 
 def _cmd_render(args: argparse.Namespace) -> int:
@@ -476,6 +511,11 @@ def _check_compare(run_dir: Path, ids: dict[str, str | None]) -> None:
         raise ValueError(f"{path}: not readable ({type(err).__name__}); run the comparison again") from None
     if recorded is None and all(v is None for v in ids.values()):
         return  # written before run ids
+    if isinstance(recorded, dict) and set(recorded) > set(ids):  # a ladder: its other rungs too
+        from carform_mj import runner
+
+        runner.check_compare(run_dir)
+        recorded = {k: recorded[k] for k in ids}
     if recorded != ids:
         raise ValueError(
             f"{run_dir}: compare.json and the runs in physics/ and kinematic/ come from different "

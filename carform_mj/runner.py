@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import json
 import platform
+import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -330,6 +331,7 @@ def compare(
     plots: bool = True,
     progress: Callable[[str, float], None] | None = None,
     extra: Callable[[dict[str, Rollout], Path], list[Path]] | None = None,
+    ladder: bool = False,
 ) -> dict[str, Any]:
     """Run the scenario on both backends from the same initial state and compare them.
 
@@ -341,6 +343,13 @@ def compare(
     cars cannot exceed their wheel-speed limit, so a robot without ``max_speed`` gets the physics
     model's effective bound in the kinematic run too, so that the comparison isolates what
     actuator and contact dynamics add (recorded in ``compare.json`` as ``kinematic_max_speed``).
+
+    ``ladder``: run the five rungs of :data:`LADDER` and the noise floor (:data:`FLOOR`) instead,
+    each into its own folder (``ideal/``, ``kinematic/``, ``actuated/``, ``physics/``,
+    ``physics_slip/``, ``physics_floor/``; ``progress`` and ``run_ids`` are keyed by these names),
+    and add ``compare.json``'s ``ladder`` (one entry per rung, :func:`ladder_entry`) and ``floor``.
+    Its ``physics/`` run has the contact tyre whatever the scenario's ``[physics] tyre``, and the
+    plain keys compare ``kinematic/`` with it. ``extra`` gets every rung's rollout.
     """
     from carform_mj import world  # imports mujoco: only for a comparison
 
@@ -348,21 +357,25 @@ def compare(
     speed = world.effective_max_speed(scenario)
     kin_scenario = scenario.replace(robots=[{**r, "max_speed": float(s)} for r, s in zip(
         scenario.table["robots"], speed, strict=True)])  # fmt: skip
-    for backend, sc in (("kinematic", kin_scenario), ("physics", scenario)):
+    if ladder:
+        runs = ladder_scenarios(scenario)
+    else:
+        runs = {"kinematic": ("kinematic", kin_scenario), "physics": ("physics", scenario)}
+    for backend, sc in runs.values():
         check_start(sc, backend)
     removed: list[Path] = []
     with _stage(out_dir) as stage:
         results = {}
-        for backend, sc in (("kinematic", kin_scenario), ("physics", scenario)):
-            step = None if progress is None else (lambda t, b=backend: progress(b, t))
+        for folder, (backend, sc) in runs.items():
+            step = None if progress is None else (lambda t, b=folder: progress(b, t))
             try:
-                results[backend] = run(
-                    sc, backend=backend, out_dir=stage.path / backend, plots=plots, progress=step
+                results[folder] = run(
+                    sc, backend=backend, out_dir=stage.path / folder, plots=plots, progress=step
                 )
             except SimulationError as err:  # the record of the run that stopped is kept, in place
                 _commit(stage, scenario, removed)
                 raise SimulationError(
-                    str(err).replace(str(err.out_dir), str(out_dir / backend)), out_dir / backend
+                    str(err).replace(str(err.out_dir), str(out_dir / folder)), out_dir / folder
                 ) from err
         kin, phy = results["kinematic"].rollout, results["physics"].rollout
         summary = metrics.compare(kin, phy, tol=scenario.metrics.tol)
@@ -371,6 +384,17 @@ def compare(
             kinematic_max_speed=speed.tolist(),
             run_ids={b: r.metrics[RUN_ID] for b, r in results.items()},
         )
+        if ladder:
+            tol = scenario.metrics.tol
+            summary["ladder"] = [
+                ladder_entry(name, results[name].rollout, results[name].metrics, phy, tol=tol)
+                for name in LADDER
+            ]
+            floor = results[FLOOR]
+            summary["floor"] = {
+                **ladder_entry(FLOOR, floor.rollout, floor.metrics, phy, tol=tol),
+                "perturbation": {"robot": 1, "pose": "y", "delta": FLOOR_DELTA},
+            }
         try:
             io.write_json(stage.path / "compare.json", summary)
             if plots:
@@ -384,8 +408,15 @@ def compare(
                     mode=scenario.control.mode,
                     leader=_leader(scenario),
                 )
+                if ladder:
+                    plots_mod.write_ladder_figure(
+                        {LADDER[name]: results[name].rollout for name in LADDER},
+                        stage.path / f"{scenario.name}_ladder_paths.png",
+                        name=scenario.name,
+                        mode=scenario.control.mode,
+                    )
             if extra is not None:
-                extra({"kinematic": kin, "physics": phy}, stage.path)
+                extra({b: r.rollout for b, r in results.items()}, stage.path)
         except OSError as err:
             raise _lost(err, stage, f"the comparison of {scenario.name}") from err
         except BaseException:
@@ -394,3 +425,146 @@ def compare(
             raise
         _commit(stage, scenario, removed)
     return summary
+
+
+LADDER = {
+    "ideal": "ideal",
+    "kinematic": "ideal + speed bound",
+    "actuated": "actuated",
+    "physics": "physics (contact tyre)",
+    "physics_slip": "physics (slip tyre)",
+}
+"""The rungs of ``carform compare --ladder``, in order: folder (and ``compare.json`` name) -> label.
+
+``ideal``: the kinematic backend on the scenario as written; ``kinematic``: the same with every
+robot's ``max_speed`` set to the physics cars' bound (:func:`carform_mj.world.effective_max_speed`),
+as a plain comparison runs it; ``actuated``: the actuated backend; ``physics``: MuJoCo with
+``[physics] tyre = "contact"``, the reference every rung is measured against; ``physics_slip``:
+MuJoCo with ``tyre = "slip"``."""
+
+FLOOR = "physics_floor"
+"""The noise floor's folder: ``physics`` from a start with robot 1's y moved by :data:`FLOOR_DELTA`."""
+
+FLOOR_DELTA = 1e-5
+"""[m] The floor's start perturbation (robot 1's y): the saturated transient is chaotic, so a
+rung's deviation means something only beside physics' own spread."""
+
+
+def _with_tyre(scenario: Scenario, tyre: str) -> Scenario:
+    """``scenario`` with ``[physics] tyre = tyre``; the contact tyre drops the slip tyre's stiffness."""
+    table = dict(scenario.table.get("physics", {}))
+    table["tyre"] = tyre
+    if tyre != "slip":
+        table.pop("tyre_stiffness", None)
+    return scenario.replace(physics=table)
+
+
+def ladder_scenarios(scenario: Scenario) -> dict[str, tuple[str, Scenario]]:
+    """The runs of ``carform compare --ladder``: folder -> (backend, scenario), the :data:`LADDER`
+    rungs in order, then :data:`FLOOR`."""
+    from carform_mj import world  # imports mujoco
+
+    speed = world.effective_max_speed(scenario)
+    robots = scenario.table["robots"]
+    bounded = scenario.replace(
+        robots=[{**r, "max_speed": float(s)} for r, s in zip(robots, speed, strict=True)]
+    )
+    contact = _with_tyre(scenario, "contact")
+    pose = [float(x) for x in robots[0]["pose"]]
+    pose[1] += FLOOR_DELTA
+    moved = contact.replace(robots=[{**robots[0], "pose": pose}, *robots[1:]])
+    return {
+        "ideal": ("kinematic", scenario),
+        "kinematic": ("kinematic", bounded),
+        "actuated": ("actuated", contact),
+        "physics": ("physics", contact),
+        "physics_slip": ("physics", _with_tyre(scenario, "slip")),
+        FLOOR: ("physics", moved),
+    }
+
+
+def ladder_entry(
+    name: str, rollout: Rollout, run_metrics: dict[str, Any], reference: Rollout, *, tol: float
+) -> dict[str, Any]:
+    """One rung of ``compare.json``'s ``ladder``: ``rollout``'s α deviation from ``reference``
+    (physics with the contact tyre; :func:`carform_mj.metrics.compare`: RMS and max [m] over all
+    samples and robots, and per robot) and the rung's own outcome from its ``metrics.json``."""
+    dev = metrics.compare(reference, rollout, tol=tol)
+    return {
+        "rung": name,
+        "label": LADDER.get(name, "physics, start moved by 10 µm"),
+        "backend": run_metrics["backend"],
+        "run_id": run_metrics[RUN_ID],
+        "alpha_deviation_rms": dev["alpha_deviation_rms"],
+        "alpha_deviation_max": dev["alpha_deviation_max"],
+        "converged": run_metrics["outcome"]["converged"],
+        "reason": run_metrics["outcome"]["reason"],
+        "convergence_time": run_metrics["convergence_time"],
+        "last_saturated_time": run_metrics["last_saturated_time"],
+        "final_error_max": run_metrics["final_error_max"],
+        "robots": [
+            {
+                k: r[k]
+                for k in ("robot", "alpha_deviation_rms", "alpha_deviation_max", "alpha_deviation_max_time")
+            }
+            for r in dev["robots"]
+        ],
+    }
+
+
+def check_compare(run_dir: Path) -> dict[str, Any]:
+    """Read a comparison folder's ``compare.json`` and check that every run it names is there.
+
+    Each folder of ``run_ids`` must hold a ``metrics.json`` and a ``rollout.npz`` with that run's
+    id, and a ladder's every rung and its floor must be among them, so that an interrupted copy,
+    a folder with a rung removed or one mixing two comparisons is refused.
+
+    Returns:
+        ``compare.json``'s content.
+
+    Raises:
+        ValueError: naming the folder, what is wrong, and to run ``carform compare`` again.
+    """
+    run_dir = Path(run_dir)
+    path = run_dir / "compare.json"
+    again = "run carform compare again into it"
+    try:
+        summary = json.loads(path.read_bytes().decode("utf-8"))
+    except FileNotFoundError:
+        raise ValueError(
+            f"{run_dir}: no compare.json (not a comparison folder, or interrupted); {again}"
+        ) from None
+    except (OSError, ValueError, RecursionError) as err:
+        raise ValueError(f"{path}: not readable ({type(err).__name__}); {again}") from None
+    ids = summary.get("run_ids") if isinstance(summary, dict) else None
+    if not isinstance(ids, dict):
+        raise ValueError(f"{path}: no run_ids (written before run ids, or damaged); {again}")
+    wanted = {"kinematic", "physics"}
+    if "ladder" in summary:
+        try:
+            wanted |= {e["rung"] for e in summary["ladder"]} | {summary["floor"]["rung"]}
+        except (KeyError, TypeError):
+            raise ValueError(f"{path}: its ladder is damaged; {again}") from None
+    for folder in sorted(wanted | set(ids)):
+        found = [
+            _recorded_id(run_dir / folder / "metrics.json"),
+            _recorded_id(run_dir / folder / "rollout.npz"),
+        ]
+        if folder not in ids or found != [ids[folder]] * 2:
+            raise ValueError(
+                f"{run_dir}: compare.json and the run in {folder}/ come from different comparisons "
+                f"(an interrupted, incomplete or mixed copy); {again}"
+            )
+    return summary
+
+
+def _recorded_id(path: Path) -> str | None:
+    """The ``run_id`` a ``metrics.json`` or ``rollout.npz`` holds; ``None`` if missing or unreadable."""
+    try:
+        if path.suffix == ".npz":
+            with np.load(path, allow_pickle=False) as z:
+                return str(z[RUN_ID]) if RUN_ID in z.files else None
+        value = json.loads(path.read_bytes().decode("utf-8")).get(RUN_ID)
+    except (OSError, ValueError, AttributeError, RecursionError, KeyError, EOFError, zipfile.BadZipFile):
+        return None
+    return value if isinstance(value, str) else None

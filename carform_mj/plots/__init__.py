@@ -14,7 +14,8 @@ Figs. 7-10 with it):
 ===========================  ===========================================================
 
 :func:`write_comparison_figures` overlays two rollouts of one scenario (typically the kinematic
-and the physics backend) in ``NAME_compare_{paths,error,controls,steering}.png``, and
+and the physics backend) in ``NAME_compare_{paths,error,controls,steering}.png``,
+:func:`write_ladder_figure` the α paths of the rungs of ``carform compare --ladder``, and
 :func:`write_distance_figure` draws the closest chassis-to-chassis distance of one or more rollouts
 over time.
 
@@ -37,7 +38,12 @@ time series are thinned to a bounded number of vertices, so rendering time stays
 
 from __future__ import annotations
 
-from carform_mj.plots.comparison import COMPARISON_KINDS, write_comparison_figures
+from carform_mj.plots.comparison import (
+    COMPARISON_KINDS,
+    LADDER_LINESTYLES,
+    write_comparison_figures,
+    write_ladder_figure,
+)
 from carform_mj.plots.distance import write_distance_figure
 from carform_mj.plots.paper import FIGURE_KINDS, write_figures
 from carform_mj.plots.style import FIGSIZE, LEGEND_MAX_ROBOTS, MODES, robot_colors, robot_labels
@@ -46,6 +52,7 @@ __all__ = [
     "COMPARISON_KINDS",
     "FIGSIZE",
     "FIGURE_KINDS",
+    "LADDER_LINESTYLES",
     "LEGEND_MAX_ROBOTS",
     "MODES",
     "robot_colors",
@@ -53,4 +60,5 @@ __all__ = [
     "write_comparison_figures",
     "write_distance_figure",
     "write_figures",
+    "write_ladder_figure",
 ]

@@ -2,6 +2,8 @@
 
 ``NAME_compare_paths.png`` overlays the α paths; ``NAME_compare_{error,controls,steering}.png`` are
 the paper's time-series figures of :mod:`carform_mj.plots.paper` drawn for both rollouts.
+``NAME_ladder_paths.png`` (:func:`write_ladder_figure`) overlays the α paths of the rungs of
+``carform compare --ladder``, one line style per rung.
 """
 
 from __future__ import annotations
@@ -35,7 +37,10 @@ from carform_mj.rollout import Rollout
 COMPARISON_KINDS = ("compare_paths", "compare_error", "compare_controls", "compare_steering")
 """File suffixes written by :func:`write_comparison_figures`, in the order returned."""
 
-__all__ = ["COMPARISON_KINDS", "write_comparison_figures"]
+LADDER_LINESTYLES = ("-", "--", "-.", (0, (1, 1.5)), (0, (6, 1.5, 1, 1.5, 1, 1.5)))
+"""Line styles of the ladder's rungs, in order (the first two those of a two-rollout comparison)."""
+
+__all__ = ["COMPARISON_KINDS", "LADDER_LINESTYLES", "write_comparison_figures", "write_ladder_figure"]
 
 
 def write_comparison_figures(
@@ -148,3 +153,77 @@ def _fig_compare_paths(
     ax.set_title(f"{name}: α paths, {labels[0]} vs {labels[1]} ({mode})")
     legend(fig, style, lines + markers)
     return fig
+
+
+def write_ladder_figure(
+    rollouts: dict[str, Rollout],
+    path: str | os.PathLike[str],
+    *,
+    name: str,
+    mode: str,
+    leader: int | None = None,
+    dpi: int = 120,
+) -> Path:
+    """Overlay the α paths of several rollouts of one scenario: robot colours, one line style and
+    end marker per rollout (:data:`LADDER_LINESTYLES`), the reference m(t) dotted black.
+
+    Args:
+        rollouts: legend label -> rollout, in the order drawn (at most five; same robots).
+        path: the PNG file to write (atomically).
+        name: scenario name, part of the title.
+        mode: ``"marching"``, ``"formation"`` or ``"open_loop"``.
+        leader: 0-based index of the marching leader.
+        dpi: resolution.
+
+    Returns:
+        ``path``.
+
+    Raises:
+        ValueError: no rollouts or more than five, an empty one, different robot counts, a bad
+            ``mode``, ``leader`` or ``name``.
+    """
+    check_mode(mode)
+    title = plain(check_name(name))
+    if not 1 <= len(rollouts) <= len(LADDER_LINESTYLES):
+        raise ValueError(
+            f"write_ladder_figure: give 1 to {len(LADDER_LINESTYLES)} rollouts, got {len(rollouts)}"
+        )
+    runs = list(rollouts.values())
+    for label, r in rollouts.items():
+        check_nonempty(r, label)
+    if len({r.num_robots for r in runs}) > 1:
+        raise ValueError(
+            "write_ladder_figure: the rollouts have different numbers of robots; draw one scenario's"
+        )
+    n = runs[0].num_robots
+    check_leader(leader, n)
+    style = Style(n, leader)
+    fig, (ax,) = new_figure(1, size=FIGSIZE, sharex=True)
+    lines: list[Any] = []
+    markers = ("o", "s", "D", "v", "P")
+    for k, (label, r) in enumerate(rollouts.items()):
+        idx = thin(len(r.t), r.num_robots * len(runs))
+        ls = LADDER_LINESTYLES[k]
+        add_lines(ax, r.alpha[idx, :, 0], r.alpha[idx, :, 1], style.colors, lw=style.lw, ls=ls, zorder=2)
+        end = r.alpha[-1]
+        ax.scatter(end[:, 0], end[:, 1], s=style.marker_size, marker=markers[k], facecolors="none",
+                   edgecolors=style.colors, linewidths=1.0, zorder=5)  # fmt: skip
+        lines.append(
+            Line2D([], [], color="0.2", ls=ls, lw=1.5, marker=markers[k], mfc="none", label=plain(label))
+        )
+    ref_rollout = next((r for r in runs if has_ref(r, mode)), None)
+    if ref_rollout is not None:
+        idx = thin(len(ref_rollout.t), 1)
+        ax.plot(ref_rollout.ref[idx, 0], ref_rollout.ref[idx, 1], color="k", ls=":", lw=1.4, zorder=3)
+        lines.append(Line2D([], [], color="k", ls=":", lw=1.4, label="reference $m(t)$"))
+    start = runs[0].alpha[0]
+    ax.scatter(start[:, 0], start[:, 1], s=style.marker_size, facecolors="white", edgecolors=style.colors,
+               marker="^", linewidths=1.0, zorder=5)  # fmt: skip
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.autoscale_view()
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.grid(True, alpha=0.3)
+    ax.set_title(f"{title}: α paths of the fidelity ladder ({mode})")
+    legend(fig, style, [marker_handle("^", "white", "start"), *lines])
+    return save_figure(fig, Path(path), dpi)
