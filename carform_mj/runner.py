@@ -550,6 +550,8 @@ def check_compare(run_dir: Path) -> dict[str, Any]:
             _recorded_id(run_dir / folder / "metrics.json"),
             _recorded_id(run_dir / folder / "rollout.npz"),
         ]
+        if not (run_dir / folder).is_dir():
+            raise ValueError(f"{run_dir}: {folder}/ is missing (an interrupted or incomplete copy); {again}")
         if folder not in ids or found != [ids[folder]] * 2:
             raise ValueError(
                 f"{run_dir}: compare.json and the run in {folder}/ come from different comparisons "
