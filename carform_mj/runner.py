@@ -359,6 +359,13 @@ def compare(
         scenario.table["robots"], speed, strict=True)])  # fmt: skip
     if ladder:
         runs = ladder_scenarios(scenario)
+        try:  # what the actuated rung cannot run, refused before any rung runs
+            backends.get("actuated").check(runs["actuated"][1])
+        except ValueError as err:
+            why = str(err).split(";")[0]
+            raise ValueError(
+                f"--ladder: {why}, so its actuated rung cannot run {scenario.name}; compare without --ladder"
+            ) from None
     else:
         runs = {"kinematic": ("kinematic", kin_scenario), "physics": ("physics", scenario)}
     for backend, sc in runs.values():

@@ -131,6 +131,40 @@ def test_ladder_refuses_a_tyre_setting(capsys: pytest.CaptureFixture[str], tmp_p
     assert not (tmp_path / "x").exists()
 
 
+def test_ladder_refuses_what_the_actuated_rung_cannot_run(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    argv = ["compare", "open_loop_step_steer", "--ladder", "--out", str(tmp_path / "x"), "--quiet"]
+    assert cli.main(argv) == 2
+    out, err = capsys.readouterr()
+    assert out == "" and err.count("\n") == 1, err
+    assert err.startswith("carform: error: --ladder: control.mode: open_loop") and "without --ladder" in err
+    assert not (tmp_path / "x").exists()
+
+
+def test_ladder_scenarios_set_the_tyre_and_keep_the_slip_stiffness() -> None:
+    sc = scenario.load(SATURATED)
+    slip = sc.replace(physics={"tyre": "slip", "tyre_stiffness": 15.0})
+    runs = runner.ladder_scenarios(slip)
+    assert list(runs) == FOLDERS
+    assert [b for b, _ in runs.values()] == [
+        "kinematic",
+        "kinematic",
+        "actuated",
+        "physics",
+        "physics",
+        "physics",
+    ]
+    tyres = {f: s.physics.tyre for f, (_, s) in runs.items()}
+    assert tyres == {**tyres, "physics": "contact", "physics_slip": "slip", runner.FLOOR: "contact"}
+    assert runs["physics_slip"][1].physics.tyre_stiffness == 15.0
+    assert runs["physics"][1].physics.tyre_stiffness == scenario.DEFAULT_TYRE_STIFFNESS
+    assert runs["ideal"][1].table == slip.table  # the scenario as written
+    assert (
+        runs[runner.FLOOR][1].poses - runs["physics"][1].poses == [[0, 1e-5, 0, 0], [0] * 4, [0] * 4]
+    ).all()
+
+
 def test_ladder_figure_draws_the_rungs_and_refuses_too_many(ladder: tuple[Path, str], tmp_path: Path) -> None:
     out, _ = ladder
     rollouts = {label: Rollout.load(out / f / "rollout.npz") for f, label in runner.LADDER.items()}
