@@ -1300,6 +1300,22 @@ def chassis_near(qpos, active, free_qpos, reach, out):
 
 
 @numba.njit(cache=True)
+def free_rotation(qpos, a):
+    """The normalized quaternion (w, x, y, z) of the free joint at qpos address ``a`` in ``qpos``
+    (nq,) and its rotation matrix, row by row: ``(qw, qx, qy, qz, r00, r01, r02, r10, …, r22)``
+    (body frame to world)."""
+    qw, qx, qy, qz = qpos[a + 3], qpos[a + 4], qpos[a + 5], qpos[a + 6]
+    norm = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+    qw, qx, qy, qz = qw / norm, qx / norm, qy / norm, qz / norm
+    r00, r01 = 1.0 - 2.0 * (qy * qy + qz * qz), 2.0 * (qx * qy - qw * qz)
+    r10, r11 = 2.0 * (qx * qy + qw * qz), 1.0 - 2.0 * (qx * qx + qz * qz)
+    r20, r21 = 2.0 * (qx * qz - qw * qy), 2.0 * (qy * qz + qw * qx)
+    r02, r12 = 2.0 * (qx * qz + qw * qy), 2.0 * (qy * qz - qw * qx)
+    r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
+    return qw, qx, qy, qz, r00, r01, r02, r10, r11, r12, r20, r21, r22
+
+
+@numba.njit(cache=True)
 def wheel_slips(qpos, qvel, free_qpos, free_dof, wheel_dof, steer_qpos, wheel_xy, wheel_steer, radius, pose,
                 min_speed, slip, slip_angle):  # fmt: skip
     """Each wheel's longitudinal slip ratio and slip angle at every recorded state, ``(T, N, W)``.
@@ -1317,14 +1333,7 @@ def wheel_slips(qpos, qvel, free_qpos, free_dof, wheel_dof, steer_qpos, wheel_xy
     for t in range(nt):
         for i in range(n):
             a, d = free_qpos[i], free_dof[i]
-            qw, qx, qy, qz = qpos[t, a + 3], qpos[t, a + 4], qpos[t, a + 5], qpos[t, a + 6]
-            norm = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
-            qw, qx, qy, qz = qw / norm, qx / norm, qy / norm, qz / norm
-            r00, r01 = 1.0 - 2.0 * (qy * qy + qz * qz), 2.0 * (qx * qy - qw * qz)
-            r10, r11 = 2.0 * (qx * qy + qw * qz), 1.0 - 2.0 * (qx * qx + qz * qz)
-            r20, r21 = 2.0 * (qx * qz - qw * qy), 2.0 * (qy * qz + qw * qx)
-            r02, r12 = 2.0 * (qx * qz + qw * qy), 2.0 * (qy * qz - qw * qx)
-            r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
+            _, _, _, _, r00, r01, r02, r10, r11, r12, r20, r21, r22 = free_rotation(qpos[t], a)
             lx, ly, lz = qvel[t, d + 3], qvel[t, d + 4], qvel[t, d + 5]
             ox = r00 * lx + r01 * ly + r02 * lz
             oy = r10 * lx + r11 * ly + r12 * lz
@@ -1827,14 +1836,7 @@ def slip_tyre_forces(active, qpos, qvel, cfrc_ext, xfrc, free_qpos, free_dof, wh
         limit = relaxation / (2.0 * c_s * TYRE_MIN_LAMBDA)  # the largest |u|: Dugoff's λ at its floor
         for i in range(n):
             a, d = free_qpos[i], free_dof[i]
-            qw, qx, qy, qz = qpos[b, a + 3], qpos[b, a + 4], qpos[b, a + 5], qpos[b, a + 6]
-            norm = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
-            qw, qx, qy, qz = qw / norm, qx / norm, qy / norm, qz / norm
-            r00, r01 = 1.0 - 2.0 * (qy * qy + qz * qz), 2.0 * (qx * qy - qw * qz)
-            r10, r11 = 2.0 * (qx * qy + qw * qz), 1.0 - 2.0 * (qx * qx + qz * qz)
-            r20, r21 = 2.0 * (qx * qz - qw * qy), 2.0 * (qy * qz + qw * qx)
-            r02, r12 = 2.0 * (qx * qz + qw * qy), 2.0 * (qy * qz - qw * qx)
-            r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
+            qw, qx, qy, qz, r00, r01, r02, r10, r11, r12, r20, r21, r22 = free_rotation(qpos[b], a)
             theta = math.atan2(2 * (qw * qz + qx * qy), qw * qw + qx * qx - qy * qy - qz * qz)
             lx, ly, lz = qvel[b, d + 3], qvel[b, d + 4], qvel[b, d + 5]
             ox = r00 * lx + r01 * ly + r02 * lz
