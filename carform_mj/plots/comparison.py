@@ -26,10 +26,11 @@ from carform_mj.plots.style import (
     check_leader,
     check_mode,
     check_nonempty,
-    has_ref,
     legend,
     marker_handle,
     plain,
+    plane_axes,
+    reference_line,
     thin,
 )
 from carform_mj.rollout import Rollout
@@ -128,11 +129,9 @@ def _fig_compare_paths(
         )
         lines.append(Line2D([], [], color="0.2", ls=LINESTYLES[k], lw=1.5, label=labels[k]))
         markers.append(marker_handle(end_markers[k], "0.2" if k == 0 else "white", f"end ({labels[k]})"))
-    ref_rollout = next((r for r in pair if has_ref(r, mode)), None)
-    if ref_rollout is not None:
-        idx = thin(len(ref_rollout.t), 1)
-        ax.plot(ref_rollout.ref[idx, 0], ref_rollout.ref[idx, 1], color="k", ls=":", lw=1.4, zorder=3)
-        lines.append(Line2D([], [], color="k", ls=":", lw=1.4, label="reference $m(t)$"))
+    reference = reference_line(ax, pair, mode)
+    if reference is not None:
+        lines.append(reference)
     start = pair[0].alpha[0]
     ax.scatter(
         start[:, 0],
@@ -145,11 +144,7 @@ def _fig_compare_paths(
         zorder=5,
     )
     markers.insert(0, marker_handle("^", "white", "start"))
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.autoscale_view()
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.grid(True, alpha=0.3)
+    plane_axes(ax)
     ax.set_title(f"{name}: α paths, {labels[0]} vs {labels[1]} ({mode})")
     legend(fig, style, lines + markers)
     return fig
@@ -211,19 +206,13 @@ def write_ladder_figure(
         lines.append(
             Line2D([], [], color="0.2", ls=ls, lw=1.5, marker=markers[k], mfc="none", label=plain(label))
         )
-    ref_rollout = next((r for r in runs if has_ref(r, mode)), None)
-    if ref_rollout is not None:
-        idx = thin(len(ref_rollout.t), 1)
-        ax.plot(ref_rollout.ref[idx, 0], ref_rollout.ref[idx, 1], color="k", ls=":", lw=1.4, zorder=3)
-        lines.append(Line2D([], [], color="k", ls=":", lw=1.4, label="reference $m(t)$"))
+    reference = reference_line(ax, runs, mode)
+    if reference is not None:
+        lines.append(reference)
     start = runs[0].alpha[0]
     ax.scatter(start[:, 0], start[:, 1], s=style.marker_size, facecolors="white", edgecolors=style.colors,
                marker="^", linewidths=1.0, zorder=5)  # fmt: skip
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.autoscale_view()
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.grid(True, alpha=0.3)
+    plane_axes(ax)
     ax.set_title(f"{title}: α paths of the fidelity ladder ({mode})")
     legend(fig, style, [marker_handle("^", "white", "start"), *lines])
     return save_figure(fig, Path(path), dpi)

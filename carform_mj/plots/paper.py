@@ -32,6 +32,7 @@ from carform_mj.plots.style import (
     legend,
     marker_handle,
     plain,
+    plane_axes,
     rollout_handles,
     thin,
     time_limits,
@@ -162,11 +163,7 @@ def _fig_trajectories(
     if car_t is not None:
         extra.append(Patch(facecolor=(0.5, 0.5, 0.5, 0.4), edgecolor="0.3", label=car_t))
 
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.autoscale_view()
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.grid(True, alpha=0.3)
+    plane_axes(ax)
     ax.set_title(f"{name}: trajectories of the control points α ({mode})")
     legend(fig, style, extra)
     return fig

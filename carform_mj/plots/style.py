@@ -150,6 +150,26 @@ def time_limits(ax: Axes, rollouts: Sequence[Rollout]) -> None:
         ax.set_xlim(t0, t1)
 
 
+def plane_axes(ax: Axes) -> None:
+    """Finish a top view of the plane: equal scales fitted to the data, x, y [m] labels, a light grid."""
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.autoscale_view()
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.grid(True, alpha=0.3)
+
+
+def reference_line(ax: Axes, rollouts: Sequence[Rollout], mode: str) -> Line2D | None:
+    """Draw m(t) of the first of ``rollouts`` that has a reference (:func:`has_ref`), dotted black;
+    its legend handle, or ``None`` when none has one."""
+    r = next((r for r in rollouts if has_ref(r, mode)), None)
+    if r is None:
+        return None
+    idx = thin(len(r.t), 1)
+    ax.plot(r.ref[idx, 0], r.ref[idx, 1], color="k", ls=":", lw=1.4, zorder=3)
+    return Line2D([], [], color="k", ls=":", lw=1.4, label="reference $m(t)$")
+
+
 def marker_handle(marker: str, face: Any, label: str) -> Line2D:
     """A legend entry showing ``marker`` filled with ``face``."""
     return Line2D(
