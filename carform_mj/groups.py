@@ -22,6 +22,7 @@ def marching_group(
     *,
     radius: float = 20.0,
     speed: float = 2.0,
+    ramp: float = 3.0,
     leader: int = 0,
     jitter: float = 0.5,
     seed: int = 0,
@@ -38,6 +39,12 @@ def marching_group(
         duration: [s].
         radius, speed: the circle m(t) [m] and the speed along it [m/s]; the leader's slot starts
             on it at angle 0, moving counter-clockwise.
+        ramp: [s] m(t) starts from rest and reaches ``speed`` after this long (``[trajectory] ramp``;
+            0: at full speed from t = 0). The cars start at rest, and in physics a reference
+            already at speed leaves every car ~1 m behind its slot in the first second; that
+            common-mode error decays only at the slowest rate of k(L+E), e-folds of 44–604 s for
+            the shipped groups. 3 s keeps the speed change at ≤ 1.5·speed/ramp = 1 m/s², under the
+            MuJoCo tricycle's 2.38 m/s² traction limit.
         leader: 0-based robot that knows m(t).
         jitter: half-width of the uniform initial α offset from the slot [m]; headings vary ±0.1 rad.
         seed: seeds the initial offsets.
@@ -65,6 +72,7 @@ def marching_group(
             "center": centre.tolist(),
             "radius": radius,
             "omega": speed / radius,
+            **({"ramp": float(ramp)} if ramp > 0 else {}),
         },
         "formation": {"edges": (np.asarray(edges) + 1).tolist(), "shape": shape.tolist()},
         "robots": [{"pose": [float(x[i]), float(y[i]), float(theta[i]), 0.0]} for i in range(n)],

@@ -31,7 +31,17 @@ from numpy.typing import ArrayLike
 
 from carform_mj.config import check_keys, get_array, get_bool, get_float, get_str, key_error
 
-__all__ = ["Circle", "Constant", "Ellipse", "Lemniscate", "Line", "Spline", "Trajectory", "from_config"]
+__all__ = [
+    "Circle",
+    "Constant",
+    "Ellipse",
+    "Lemniscate",
+    "Line",
+    "Ramped",
+    "Spline",
+    "Trajectory",
+    "from_config",
+]
 
 
 class Trajectory(abc.ABC):
@@ -356,6 +366,45 @@ class _Clock:
         return u, du_dx / dt
 
 
+@dataclass(frozen=True)
+class Ramped(Trajectory):
+    """``inner`` started from rest: m(t) = inner(τ(t)), with the clock τ ramping up over ``ramp`` [s].
+
+    τ'(t) = 3s² − 2s³ for s = t/ramp ∈ [0, 1] and 1 after, so τ(t) = t³/ramp² − t⁴/(2·ramp³) and
+    then t − ramp/2: the reference starts at rest, reaches the inner curve's speed at t = ramp and
+    then runs ramp/2 behind the inner clock. ṁ = inner'(τ)·τ' and m̈ are continuous (τ'' = 6s(1 − s)
+    /ramp is 0 at both ends); the ramp adds at most 1.5·|inner'|/ramp to the speed change. Before
+    t = 0 the reference stands at inner(0).
+
+    Physical cars start at rest (the MuJoCo backend's cars have zero velocity at t = 0); a reference
+    that already moves asks them for an infinite acceleration. ``[trajectory] ramp`` makes it one
+    they can give.
+    """
+
+    inner: Trajectory
+    ramp: float
+
+    def __post_init__(self) -> None:
+        _set(self, ramp=_number(self.ramp, "ramp", positive=True))
+
+    @property
+    def omega(self) -> float | None:
+        """The inner curve's angular speed [rad/s] (after the ramp), or None if it has none."""
+        return getattr(self.inner, "omega", None)
+
+    def clock(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(τ(t) [s], τ'(t) [1]) for the float array ``t`` [s]."""
+        s = np.clip(t / self.ramp, 0.0, 1.0)
+        rising = self.ramp * (s**3 - 0.5 * s**4)
+        tau = np.where(t < self.ramp, rising, t - 0.5 * self.ramp)
+        return tau, s * s * (3.0 - 2.0 * s)
+
+    def _evaluate(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        tau, rate = self.clock(t)
+        position, velocity = self.inner.sample(tau)
+        return position, velocity * rate[..., None]
+
+
 def speed_change(md_tab: ArrayLike, dt: float) -> np.ndarray:
     """d|ṁ|/dt [m/s²] over each control period from ṁ sampled every ``dt`` [s]: ``(K, 2)`` →
     ``(K,)``, ``(|ṁ_k| − |ṁ_{k−1}|)/dt`` and 0 at k = 0. The speed change every robot's α must
@@ -499,7 +548,8 @@ def from_config(table: Mapping[str, Any], where: str = "trajectory") -> Trajecto
     kind = get_str(table, "type", where, required=True, choices=TYPES)
     cls = TYPES[kind]
     init_fields = [f for f in dataclasses.fields(cls) if f.init]
-    check_keys(table, ["type", *(KEY_OF_FIELD.get(f.name, f.name) for f in init_fields)], where)
+    check_keys(table, ["type", "ramp", *(KEY_OF_FIELD.get(f.name, f.name) for f in init_fields)], where)
+    ramp = get_float(table, "ramp", where, 0.0, nonnegative=True, unit="s")
     table = {"center": [0.0, 0.0], **table}  # the centred curves default to the origin, as in eq. (21)
     kwargs = {}
     for f in init_fields:
@@ -507,6 +557,7 @@ def from_config(table: Mapping[str, Any], where: str = "trajectory") -> Trajecto
         if key in table or f.default is dataclasses.MISSING:
             kwargs[f.name] = _READERS[f.name](table, key, where)
     try:
-        return cls(**kwargs)
+        inner = cls(**kwargs)
     except _FieldError as err:
         raise key_error(where, KEY_OF_FIELD.get(err.name, err.name), err.message) from None
+    return Ramped(inner, ramp) if ramp > 0.0 else inner

@@ -15,6 +15,7 @@ from carform_mj.trajectory import (
     Ellipse,
     Lemniscate,
     Line,
+    Ramped,
     Spline,
     Trajectory,
     from_config,
@@ -36,6 +37,8 @@ EXAMPLES = {
     "spline-open": Spline(TURNS, TURN_SPEEDS),
     "spline-closed": Spline(TURNS, TURN_SPEEDS, closed=True),
     "spline-two-points": Spline([[0, 0], [3, 4]], [1.0, 3.0]),
+    "ramped-circle": Ramped(Circle((1, 2), 4.0, 0.3, phase=-0.4), 5.0),
+    "ramped-spline": Ramped(Spline(TURNS, TURN_SPEEDS), 2.0),
 }
 
 
@@ -305,11 +308,11 @@ _SPLINE = {"type": "spline", "waypoints": TURNS, "speed": 1}
         ({**_ELLIPSE, "omgea": 2}, "omgea: unknown key; did you mean 'omega'"),
         (
             {**_ELLIPSE, "type": "circle", "radius": 1},
-            "radii: unknown key; .*center, omega, phase, radius, type",
+            "radii: unknown key; .*center, omega, phase, radius, ramp, type",
         ),
         (
             {"type": "line", "start": [0, 0], "vel": [1, 0]},
-            "vel: unknown key; accepted keys: start, type, velocity",
+            "vel: unknown key; accepted keys: ramp, start, type, velocity",
         ),
         ({"type": "ellipse", "radii": [1, 1]}, "omega: missing; give a number in rad/s"),
         ({"type": "spline", "waypoints": TURNS}, "speed: missing"),
@@ -329,6 +332,8 @@ _SPLINE = {"type": "spline", "waypoints": TURNS, "speed": 1}
             "waypoints: waypoints 3 and 0 coincide .*closed path returns to its first waypoint",
         ),
         ({**_SPLINE, "closed": 1}, "closed: expected true or false"),
+        ({**_ELLIPSE, "ramp": -1.0}, "ramp: must be >= 0"),
+        ({**_ELLIPSE, "ramp": "slow"}, "ramp: expected a number, got str"),
     ],
 )
 def test_from_config_errors(table, match):
@@ -417,3 +422,38 @@ def test_from_config_never_fails_unexpectedly(table):
     position, velocity = traj.sample(t)
     assert position.shape == velocity.shape == (4, 2)
     assert np.all(np.isfinite(position)) and np.all(np.isfinite(velocity))
+
+
+def test_ramp_starts_from_rest_and_then_runs_half_a_ramp_behind():
+    inner = Circle((1, 2), 4.0, 0.5, phase=0.3)
+    ramp = 3.0
+    traj = Ramped(inner, ramp)
+    t0, md0 = traj.sample(0.0)
+    np.testing.assert_array_equal(t0, inner.position(0.0))
+    np.testing.assert_array_equal(md0, [0.0, 0.0])
+    np.testing.assert_array_equal(traj.position(-2.0), inner.position(0.0))  # stands before t = 0
+    after = np.linspace(ramp, 40.0, 101)
+    np.testing.assert_allclose(traj.position(after), inner.position(after - ramp / 2), atol=1e-12)
+    np.testing.assert_allclose(traj.velocity(after), inner.velocity(after - ramp / 2), atol=1e-12)
+
+
+def test_ramp_speed_closed_form_on_a_circle():
+    # |ṁ| = v·τ'(t), τ' = 3s² − 2s³: its largest change is 1.5·v/ramp, at s = 1/2.
+    v, ramp = 2.0, 4.0
+    traj = Ramped(Circle((0, 0), 20.0, v / 20.0), ramp)
+    t = np.linspace(0.0, ramp, 401)
+    s = t / ramp
+    np.testing.assert_allclose(np.linalg.norm(traj.velocity(t), axis=-1), v * s * s * (3 - 2 * s), atol=1e-12)
+    tau, rate = traj.clock(ramp / 2)  # half way up, at half the speed
+    assert rate == 0.5
+    np.testing.assert_allclose(traj.velocity(ramp / 2), Circle((0, 0), 20.0, 0.1).velocity(tau) / 2)
+    change = np.diff(np.linalg.norm(traj.velocity(t), axis=-1)) / np.diff(t)
+    assert change.max() == pytest.approx(1.5 * v / ramp, rel=1e-4)
+
+
+def test_from_config_ramp():
+    assert isinstance(from_config({**PAPER, "ramp": 0.0}), Ellipse)  # 0 (the default): no wrapper
+    traj = from_config({**PAPER, "ramp": 6.0})
+    assert traj == Ramped(Ellipse((0, 0), (30, 15), math.pi / 60), 6.0)
+    assert traj.omega == math.pi / 60  # the scenario's aliasing check reads the inner curve's omega
+    assert Ramped(Line((0, 0), (1, 0)), 1.0).omega is None
