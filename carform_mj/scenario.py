@@ -672,7 +672,9 @@ def input_warnings(scenario: Scenario, backend: str | None = None) -> list[str]:
     acc = np.gradient(vel, t, axis=0)
     with np.errstate(divide="ignore", invalid="ignore"):
         curvature = np.abs(vel[:, 0] * acc[:, 1] - vel[:, 1] * acc[:, 0]) / speed**3
-    kappa = float(np.nanmax(np.where(speed > 1e-9, curvature, 0.0)))
+    # Where m(t) crawls (a ramp from rest) the differenced acceleration's error over speed³ swamps
+    # the curve's true bend: read the curvature where it moves at 1 % of its top speed or more.
+    kappa = float(np.nanmax(np.where(speed > max(1e-9, 1e-2 * top), curvature, 0.0)))
     for i, v in enumerate(scenario.vehicles):
         limit = v.physical_steer_limit if physics else v.steer_limit
         if limit is None or not kappa > 0:

@@ -997,3 +997,14 @@ def test_a_warning_is_one_line(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert proc.stderr.splitlines() == ["carform: warning: UserWarning: check this table"]
     assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
+
+
+@pytest.mark.parametrize("backend", ["kinematic", "physics"])
+def test_a_reference_ramping_up_from_rest_draws_no_turn_warning(backend):
+    # From rest the differenced curvature of m(t) is noise over speed³; the ramped 20 m circle of
+    # the shipped groups bends as gently as the circle itself.
+    sc = scenario.load("group_grid_30")
+    assert sc.table["trajectory"]["ramp"] > 0
+    assert scenario.input_warnings(sc, backend) == []
+    tight = sc.replace(trajectory={**sc.table["trajectory"], "radius": 4.0})
+    assert any("tighter than robot 1 can" in w for w in scenario.input_warnings(tight, backend))
