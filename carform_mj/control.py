@@ -314,9 +314,12 @@ def speed_bound(l3: ArrayLike, sin_beta: ArrayLike, v_max: ArrayLike, lateral_ac
     return np.where(limited, np.where(bound > 0, np.minimum(bound, grip), grip), bound)
 
 
-FIELD_STEER_SHARE = 0.15
+FIELD_STEER_SHARE = 0.2
 """The share of the avoidance field's component across the wheel that the saturation-aware law keeps
-(:func:`shaped_field`)."""
+(:func:`shaped_field`). Measured in physics over 5 perturbed starts (docs/laws.md): at 0.15
+``march_crossing`` converged in 4 of 5 (median 69.6 s) and at 0.2 in 5 of 5 (54.0 s, the paper
+law's 54.5 s), while ``swap_square``'s steering reverses at most 4 and 5 times per robot in 10 s
+(the paper law: ~60); 0.25–0.5 cross no faster (55.7–58.4 s) and keep 5 reversals."""
 
 
 def shaped_field(field: ArrayLike, heading: ArrayLike, share: float) -> np.ndarray:
