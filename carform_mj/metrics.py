@@ -125,7 +125,7 @@ SETTLE = 10.0
 the run); the sweeps' ``settle`` default."""
 STALL_SPEED = 0.05
 """[m/s] a car whose rear axle moves slower than this on average over the final window stands."""
-REASONS = ("stall", "saturated to the end", "error above tol")
+REASONS = ("jammed", "stall", "saturated to the end", "error above tol")
 """Why a robot did not converge, in order of precedence (:func:`outcome`)."""
 NO_REFERENCE = "open loop: no desired α to converge to"
 """``outcome.reason`` of a rollout without a reference (an open-loop run), whose ``converged`` is
@@ -143,6 +143,10 @@ def outcome(rollout: Rollout, err: np.ndarray, conv: np.ndarray, *, settle: floa
     A robot converged when its error stays within tol (``conv`` from :func:`convergence_time`) for
     the final ``settle`` seconds (at most half the run). One that did not is, in this order:
 
+    * ``"jammed"``: its chassis was in contact with another car's for most of that window (physics:
+      MuJoCo reports car–car contacts, ``car_contacts``, and the footprints of the closest pair,
+      ``chassis_pair``, overlap with this robot in it). Cars that pass through each other, as the
+      kinematic ones do, never jam;
     * ``"stall"``: its rear axle moved slower than :data:`STALL_SPEED` on average over that window;
     * ``"saturated to the end"``: its steering was saturated for most of that window;
     * ``"error above tol"``: otherwise (it moves, steers freely, and still misses).
@@ -158,11 +162,14 @@ def outcome(rollout: Rollout, err: np.ndarray, conv: np.ndarray, *, settle: floa
     duration = max(float(t[late][-1] - t[late][0]), 1e-9) if late.any() else 1e-9
     moved = np.linalg.norm(np.diff(rollout.pose[late, :, :2], axis=0), axis=-1).sum(axis=0)
     saturated = rollout.saturated[late].mean(axis=0) if late.any() else np.zeros(rollout.num_robots)
+    in_contact = _contact_share(rollout, late)
     robots: dict[str, list[int]] = {reason: [] for reason in REASONS}
     for i in range(rollout.num_robots):
         if np.isfinite(conv[i]) and conv[i] <= t_end - window:
             continue
-        if moved[i] / duration < STALL_SPEED:
+        if in_contact[i] > 0.5:
+            robots["jammed"].append(i + 1)
+        elif moved[i] / duration < STALL_SPEED:
             robots["stall"].append(i + 1)
         elif saturated[i] > 0.5:
             robots["saturated to the end"].append(i + 1)
@@ -171,6 +178,20 @@ def outcome(rollout: Rollout, err: np.ndarray, conv: np.ndarray, *, settle: floa
     reason = next((r for r in REASONS if robots[r]), None)
     return {"converged": reason is None, "settle": window, "reason": reason,
             "robots": {r: robots[r] for r in REASONS if robots[r]}}  # fmt: skip
+
+
+def _contact_share(rollout: Rollout, late: np.ndarray) -> np.ndarray:
+    """``(N,)`` the share of the ``late`` samples in which each robot's chassis touched another car:
+    MuJoCo reported a car–car contact and the robot is one of the closest (overlapping) pair. Zero
+    without the physics backend's ``car_contacts``."""
+    ex = rollout.extras
+    share = np.zeros(rollout.num_robots)
+    if not late.any() or "car_contacts" not in ex or "chassis_pair" not in ex:
+        return share
+    touching = (np.asarray(ex["car_contacts"])[late] > 0) & (np.asarray(ex["chassis_distance"])[late] <= 0)
+    pair = np.asarray(ex["chassis_pair"])[late][touching]
+    np.add.at(share, pair[pair >= 0], 1.0)
+    return share / late.sum()
 
 
 def compute(rollout: Rollout, *, tol: float, settle: float = SETTLE) -> dict[str, Any]:

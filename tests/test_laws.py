@@ -3,6 +3,7 @@ outcome and feasibility reports it is measured with."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -204,6 +205,29 @@ def test_outcome_names_why_a_run_did_not_converge():
                  "robots": {"stall": [1], "saturated to the end": [3], "error above tol": [2]}}  # fmt: skip
     err[:] = 0.0
     assert metrics.compute(_rollout(pose, err, state, 0.4), tol=0.1)["outcome"]["converged"]
+
+
+def test_outcome_names_a_jam_before_a_stall():
+    """A car held against another (physics: MuJoCo reports car-car contacts, and the pair's
+    footprints overlap) is jammed, not stalled; cars whose footprints overlap without a contact
+    (the kinematic ones pass through each other) are not."""
+    t_len = 300  # 30 s
+    pose = np.zeros((t_len, 3, 4))
+    pose[:, 2, 0] = np.linspace(0, 60, t_len)  # robot 3 drives on
+    err = np.full((t_len, 3, 2), 5.0)
+    r = _rollout(pose, err, np.zeros((t_len, 3)), 0.4)
+    gap = np.full(t_len, 3.0)
+    gap[-80:] = 0.0  # robots 1 and 2 touch for the last 8 s of the 10 s window
+    pair = np.tile([0, 1], (t_len, 1))
+    contacts = (gap <= 0).astype(np.int64)
+    extras = {"chassis_distance": gap, "chassis_pair": pair, "car_contacts": contacts}
+    jam = dataclasses.replace(r, extras=extras)
+    o = metrics.compute(jam, tol=0.1)["outcome"]
+    assert o["reason"] == "jammed" and o["robots"] == {"jammed": [1, 2], "error above tol": [3]}
+    ghost = dataclasses.replace(jam, extras={**jam.extras, "car_contacts": np.zeros(t_len, dtype=np.int64)})
+    assert metrics.compute(ghost, tol=0.1)["outcome"]["robots"] == {"stall": [1, 2], "error above tol": [3]}
+    brief = dataclasses.replace(jam, extras={**jam.extras, "car_contacts": np.roll(contacts, -60)})
+    assert metrics.compute(brief, tol=0.1)["outcome"]["reason"] == "stall"  # 4 s of the 10: not a jam
 
 
 def test_feasibility_of_the_basin_grids():
