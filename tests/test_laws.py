@@ -163,6 +163,19 @@ def steering_reversals(
     return np.array(out)
 
 
+def test_the_paper_laws_sim2_failure_in_physics_is_a_jam():
+    """From a start moved by σ, Sim 2's robots 1 and 3 meet in the saturated transient and, under
+    the paper's law, stay chassis against chassis (docs/laws.md: 17 of 20 starts end so); the
+    saturation-aware law gets out of the same meeting and converges."""
+    start = perturbed(scenario.load("paper_marching_saturated").replace(duration=60.0), 2)[1]
+    paper, aware = (physics.simulate(with_law(start, law)) for law in ("paper", "saturation_aware"))
+    jam = metrics.compute(paper, tol=0.1)
+    assert jam["outcome"]["robots"] == {"jammed": [1, 3], "saturated to the end": [2]}
+    assert jam["min_distance"]["chassis"]["contact_fraction"] > 0.8
+    out = metrics.compute(aware, tol=0.1)
+    assert out["outcome"]["converged"] and out["min_distance"]["chassis"]["distance"] == 0.0  # they met too
+
+
 def test_the_shaped_field_does_not_chatter_and_keeps_the_cars_apart():
     """swap_square in physics: the paper's law reverses u ~60 times per robot in 10 s; ≤ 5 now."""
     sc = scenario.load("swap_square").replace(duration=40.0)
