@@ -327,7 +327,7 @@ def test_step_steer_yaw_rate_rises_as_the_single_track_models(st) -> None:
 
 def test_dm_control_env_applies_the_slip_tyre() -> None:
     """The single dm-control environment applies the tyre forces before every physics substep
-    (composer's before_substep); the vector environment refuses the slip tyre by name."""
+    (composer's before_substep); the vector environment's: tests/test_vector_env.py."""
     envs = pytest.importorskip("carform_mj.envs")
     base = scenario.load("paper_marching_saturated")
     sc = base.replace(physics={"tyre": "slip", "tyre_stiffness": 20.89})
@@ -343,6 +343,3 @@ def test_dm_control_env_applies_the_slip_tyre() -> None:
     assert np.abs(data.xfrc_applied[wheels, :2]).max() > 1.0  # tyre forces on the wheel bodies
     assert env.physics.model.ptr.geom_condim[env.task.index.wheel_geom].max() == 1
     assert not data.warning.number.any() and np.isfinite(step.reward)
-    vector = pytest.importorskip("carform_mj.envs.vector")
-    with pytest.raises(ValueError, match=r'physics\.tyre: "slip" runs in the single environments'):
-        vector.CarformVectorEnv(env, 2)

@@ -113,3 +113,25 @@ def test_autoreset_next_step() -> None:
     assert not terminated.any() and not truncated.any()
     np.testing.assert_array_equal(vec.steps, 0)
     np.testing.assert_array_equal(obs["car0/speed"], 0.0)  # at rest: the action was ignored
+
+
+def test_the_slip_tyre_env_i_equals_a_single_env_bitwise() -> None:
+    """[physics] tyre = "slip": the tyre forces before every substep, the tyres relaxed at every
+    reset, as in the single environment (two resets per environment)."""
+    from carform_mj import scenario
+
+    sc = scenario.load("paper_marching_saturated").replace(physics={"tyre": "slip", "tyre_stiffness": 20.89})
+    options = {"scenario": sc, "time_limit": 0.4}
+    rng = np.random.default_rng(1)
+
+    def actions(t: int, obs: dict) -> np.ndarray:
+        return np.tile([4.0, 0.3, 4.0, -0.3, 4.0, 0.0], (2, 1)) + rng.normal(0.0, 0.5, size=(2, 6))
+
+    seen = lockstep("marching", 2, 3, 45, actions, **options)
+    assert seen["resets"] >= 4
+    vec = envs.vector_env("marching", 2, nthread=2, **options)
+    vec.reset(seed=0)
+    vec.step(np.tile([4.0, 0.3, 4.0, -0.3, 4.0, 0.0], (2, 1)))
+    wheels = vec.model.geom_bodyid[vec.task.index.wheel_geom]
+    assert np.abs(vec._xfrc[:, wheels, :2]).max() > 1.0  # tyre forces on the wheel bodies
+    vec.close()

@@ -5,9 +5,11 @@ A ``gymnasium.vector.VectorEnv`` (optional extra ``gym``) whose environments are
 
 * every environment steps on one persistent :class:`mujoco.batch.Batch` of the task's compiled
   composer model, all substeps of a control step in one ``Batch.rollout`` call that records each
-  substep's ``qpos``; the car–car collision check after every substep is then that of the single
-  environment: a compiled gate on the chassis envelopes' bounding spheres, and MuJoCo's own
-  collision (``mj_fwdPosition``) of the recorded states the gate lets pass (rare);
+  substep's ``qpos`` (with the slip tyre, ``[physics] tyre = "slip"``, one ``Batch.step`` per
+  substep with the tyre forces before it, as the single environment's ``before_substep``); the
+  car–car collision check after every substep is then that of the single environment: a
+  compiled gate on the chassis envelopes' bounding spheres, and MuJoCo's own collision
+  (``mj_fwdPosition``) of the recorded states the gate lets pass (rare);
 * the input layer (:func:`carform_mj.kernels.env_actuate`) and the observations and rewards
   (:func:`carform_mj.kernels.env_observe`) are one compiled call each over environments × robots;
 * gymnasium 1.x autoreset (``AutoresetMode.NEXT_STEP``): the step after an environment's episode
@@ -35,6 +37,7 @@ from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 from shimmy.utils.dm_env import dm_spec2gym_space
 
+from carform_mj import tyres
 from carform_mj.envs.actuation import InputLayer
 
 _VEL = mujoco.mjtStage.mjSTAGE_VEL
@@ -65,10 +68,6 @@ class CarformVectorEnv(gymnasium.vector.VectorEnv):
     ) -> None:
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs: must be an integer >= 1, got {num_envs!r}")
-        if env.task.scenario.physics.tyre != "contact":
-            # Batch.step / Batch.rollout step whole control periods; the slip tyre needs its forces
-            # before every physics step (the single environments apply them in before_substep).
-            raise ValueError('physics.tyre: "slip" runs in the single environments, not in CarformVectorEnv')
         self._template = env
         env.reset()  # compiles the model composer steps
         task = self.task = env.task
@@ -85,6 +84,12 @@ class CarformVectorEnv(gymnasium.vector.VectorEnv):
         self._qpos, self._qvel, self._ctrl = bt.bind("qpos"), bt.bind("qvel"), bt.bind("ctrl")
         self._mocap_pos = bt.bind("mocap_pos")
         self._index = ix = task.index
+        phys = task.scenario.physics
+        self._tyres: tyres.SlipTyres | None = None
+        if phys.tyre == "slip":  # its forces before every substep, as the single env's before_substep
+            stiffness, friction = [phys.tyre_stiffness] * b, [phys.friction] * b
+            self._tyres = tyres.SlipTyres([model] * b, [ix] * b, stiffness, friction, phys.timestep)
+            self._cfrc, self._xfrc = bt.bind("cfrc_ext"), bt.bind("xfrc_applied")
         self._n_sub = round(task.control_timestep / task.physics_timestep)
         self._inputs = task.action_mode == "inputs"
         self._layer = InputLayer(
@@ -147,7 +152,11 @@ class CarformVectorEnv(gymnasium.vector.VectorEnv):
             if self._mocap >= 0:
                 self._mocap_pos[b, self._mocap, :2] = self._readout.m_tab[0]
             self._layer.reset(poses[:, 3], b)
-        self.batch.forward(ids=ids, stage=_VEL)
+        if self._tyres is None:
+            self.batch.forward(ids=ids, stage=_VEL)
+        else:  # the tyres start relaxed, with the loads of cfrc_ext (mj_forward's, as the single env)
+            self._tyres.deflection[ids] = 0.0
+            self.batch.forward(ids=ids)
         self.steps[ids] = 0
         self.collided[ids] = False
         self._done[ids] = False
@@ -185,11 +194,14 @@ class CarformVectorEnv(gymnasium.vector.VectorEnv):
         if ids.size:
             warnings = self.batch.warning[:, :, 1]
             before = warnings.copy()
-            try:
-                record = self.batch.rollout(nstep=self._n_sub, record=("qpos",), ids=ids)["qpos"]
-            except mujoco.batch.SimulationError as err:
-                diverged[ids[np.asarray(err.ids)]] = True
-                record = None
+            if self._tyres is None:
+                try:
+                    record = self.batch.rollout(nstep=self._n_sub, record=("qpos",), ids=ids)["qpos"]
+                except mujoco.batch.SimulationError as err:  # err.ids: simulation ids, not positions
+                    diverged[np.asarray(err.ids)] = True
+                    record = None
+            else:
+                ids, record = self._step_slip(active, ids, diverged)
             diverged |= (warnings > before).any(axis=1) & active
             if record is not None:
                 self._check_contacts(ids, record)
@@ -208,6 +220,26 @@ class CarformVectorEnv(gymnasium.vector.VectorEnv):
         terminated[restart] = truncated[restart] = False
         self._done = terminated | truncated
         return self._observation(), reward, terminated, truncated, self._info(diverged)
+
+    def _step_slip(
+        self, active: np.ndarray, ids: np.ndarray, diverged: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """The substeps of a control step with the slip tyre: one ``Batch.step`` each, its forces
+        before it. Returns the environments that stepped every substep and their recorded ``qpos``
+        (len, substeps, nq); one that raises is marked in ``diverged`` and stepped no further."""
+        stepping = active.copy()
+        record = np.empty((self.num_envs, self._n_sub, self.model.nq))
+        for k in range(self._n_sub):
+            self._tyres.apply(stepping, self._qpos, self._qvel, self._cfrc, self._xfrc)
+            try:
+                self.batch.step(ids=ids, nstep=1)
+            except mujoco.batch.SimulationError as err:
+                failed = np.asarray(err.ids)  # simulation ids
+                diverged[failed] = True
+                stepping[failed] = False
+                ids = np.flatnonzero(stepping)
+            record[ids, k] = self._qpos[ids]
+        return ids, (record[ids] if ids.size else None)
 
     def _check_contacts(self, ids: np.ndarray, record: np.ndarray) -> None:
         """Mark the environments ``ids`` whose chassis touched after any substep (as the task's
