@@ -238,6 +238,8 @@ class CarformVectorEnv(gymnasium.vector.VectorEnv):
                 diverged[failed] = True
                 stepping[failed] = False
                 ids = np.flatnonzero(stepping)
+                if not ids.size:
+                    return ids, None
             record[ids, k] = self._qpos[ids]
         return ids, (record[ids] if ids.size else None)
 
