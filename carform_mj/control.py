@@ -322,6 +322,65 @@ law's 54.5 s), while ``swap_square``'s steering reverses at most 4 and 5 times p
 (the paper law: ~60); 0.25–0.5 cross no faster (55.7–58.4 s) and keep 5 reversals."""
 
 
+BLOCKED_COMMAND = 0.2
+"""A drive counts as blocked only while its command |v| exceeds this share of ``v_max``
+(:func:`blocked_escape`)."""
+BLOCKED_RATIO = 0.1
+"""... and the car's measured |v| stays below this share of the command."""
+BLOCKED_TIME = 1.0
+"""[s] ... for this long. From rest the 2.38 m/s² motor reaches a tenth of a 14 m/s command in
+0.6 s, so a start is not a block."""
+ESCAPE_TIME = 2.0
+"""[s] how long a blocked car backs off."""
+ESCAPE_SPEED = 0.3
+"""The speed it backs off at, a share of ``v_max``, against the direction it was blocked in."""
+
+
+ESCAPE = (BLOCKED_COMMAND, BLOCKED_RATIO, BLOCKED_TIME, ESCAPE_TIME, ESCAPE_SPEED)
+"""The escape's constants in :func:`blocked_escape`'s order (``Controller.escape``)."""
+
+
+def blocked_escape(
+    v: ArrayLike,
+    measured: ArrayLike,
+    v_max: ArrayLike,
+    timer: ArrayLike,
+    direction: ArrayLike,
+    dt: float,
+    escape: tuple[float, float, float, float, float] = ESCAPE,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The saturation-aware law's escape from a blocked drive (physics): ``(v, timer, direction)``.
+
+    A car that commands ``|v| > BLOCKED_COMMAND·v_max`` while it moves at less than
+    ``BLOCKED_RATIO`` of that command for ``BLOCKED_TIME`` is held by something: on the MuJoCo cars,
+    another car's chassis (two cars that meet in a saturated transient otherwise push into each
+    other for the rest of the run, ``metrics.outcome``'s ``jammed``). It then backs off for
+    ``ESCAPE_TIME`` at ``ESCAPE_SPEED·v_max`` against the blocked direction, steering as the law
+    says, and the law resumes. Uses only the car's own measured speed. In the ideal model the car
+    moves at its command and is never blocked.
+
+    Args:
+        v: ``(..., N)`` the law's commanded v [1/s]; measured: the car's measured v [1/s].
+        v_max: ``(..., N)`` the bound on |v| [1/s].
+        timer: ``(..., N)`` [s] the time blocked so far (≥ 0), or while backing off, minus the time
+            left (< 0); direction: ``(..., N)`` ±1, the sign of the command that was blocked.
+        dt: the control period [s].
+        escape: the constants (:data:`ESCAPE`).
+    """
+    command, ratio, t_block, t_escape, s_escape = escape
+    v, measured = np.asarray(v, dtype=np.float64), np.asarray(measured, dtype=np.float64)
+    v_max, timer = np.asarray(v_max, dtype=np.float64), np.asarray(timer, dtype=np.float64)
+    direction = np.asarray(direction, dtype=np.float64)
+    escaping = timer < 0.0
+    pushing = (np.abs(v) > command * v_max) & (np.abs(measured) < ratio * np.abs(v))
+    blocked = np.where(pushing, timer + dt, 0.0)
+    starts = ~escaping & pushing & (blocked > t_block)
+    new_timer = np.where(escaping, np.minimum(timer + dt, 0.0), np.where(starts, -t_escape, blocked))
+    new_direction = np.where(starts, np.where(v > 0, 1.0, -1.0), direction)
+    new_v = np.where(escaping, -direction * s_escape * v_max, v)
+    return new_v, new_timer, new_direction
+
+
 def shaped_field(field: ArrayLike, heading: ArrayLike, share: float) -> np.ndarray:
     """The avoidance field ``(..., N, 2)`` [m/s] with its component across the wheel scaled by ``share``.
 
@@ -464,6 +523,7 @@ class Controller:
     lateral_accel: np.ndarray = np.inf
     stall_speed: float = 0.2
     field_steer_share: float = FIELD_STEER_SHARE
+    escape: tuple[float, float, float, float, float] = ESCAPE
 
     def __post_init__(self) -> None:
         n = self.graph.n

@@ -67,7 +67,9 @@ if TYPE_CHECKING:
 P_L3, P_E, P_STEER_LIMIT, P_V_MAX, P_U_MAX, P_K, P_KS = 0, 1, 2, 3, 4, 5, 6
 P_RADIUS, P_SAFETY, P_GAIN, P_REACH, P_SWIRL, P_MAX_RATE, P_CBF_RATE = 7, 8, 9, 10, 11, 12, 13
 P_AWARE, P_ALPHA_SPEED, P_LATERAL, P_STALL, P_FIELD_STEER = 14, 15, 16, 17, 18
-NUM_PARAMS = 19
+# The saturation-aware law's blocked-drive escape (control.blocked_escape: its constants).
+P_BLOCK_COMMAND, P_BLOCK_RATIO, P_BLOCK_TIME, P_ESCAPE_TIME, P_ESCAPE_SPEED = 19, 20, 21, 22, 23
+NUM_PARAMS = 24
 
 # The steering angle the law feeds back (``internal`` argument): the measured wheel, the anti-windup
 # state, or its saturation, the servo's target (control.STEER_FEEDBACK).
@@ -192,6 +194,7 @@ def param_table(controllers: Sequence[Controller]) -> np.ndarray:
             p[P_LATERAL, b] = np.where(np.isfinite(c.lateral_accel), c.lateral_accel, 0.0)
             p[P_STALL, b] = c.stall_speed
             p[P_FIELD_STEER, b] = c.field_steer_share
+            p[P_BLOCK_COMMAND : P_ESCAPE_SPEED + 1, b] = np.array(c.escape)[:, None]
     return p
 
 
@@ -520,6 +523,21 @@ def shaped_field(rx, ry, ct, st, cb, sb, share):
     along = rx * dc + ry * ds
     across = (-rx * ds + ry * dc) * share
     return along * dc - across * ds, along * ds + across * dc
+
+
+@numba.njit(cache=True)
+def blocked_escape(v, measured, v_max, timer, direction, dt, command, ratio, t_block, t_escape, s_escape):
+    """The escape from a blocked drive for one car: ``(v, timer, direction)``
+    (:func:`carform_mj.control.blocked_escape`, its numpy reference, whose constants are
+    ``command, ratio, t_block, t_escape, s_escape``: rows ``P_BLOCK_COMMAND`` … ``P_ESCAPE_SPEED``)."""
+    if timer < 0.0:  # backing off
+        return -direction * s_escape * v_max, min(timer + dt, 0.0), direction
+    if abs(v) > command * v_max and abs(measured) < ratio * abs(v):
+        timer += dt
+        if timer > t_block:
+            return v, -t_escape, 1.0 if v > 0 else -1.0
+        return v, timer, direction
+    return v, 0.0, direction
 
 
 @numba.njit(cache=True)
@@ -1222,7 +1240,7 @@ def physics_control_step(active, qpos, ctrl, state, held, m_tab, md_tab, tk, p, 
                          steer_actuator, wheel_actuator, wheel_steer, wheel_xy, driven, l1, l3, e, r,
                          steer_limit, max_steer_rate, max_wheel_speed, ackermann, lead, accel, scratch,
                          applied, ref, pose, alpha, vu, target, qvel, free_dof, speed,
-                         md_prev):  # fmt: skip
+                         md_prev, blocked):  # fmt: skip
     """One control period of every active simulation ``b``: the whole controller, compiled.
 
     From ``qpos[b]`` (nq,) alone: the measured pose (:func:`carform_mj.world.pose_from_qpos`) and α
@@ -1236,8 +1254,10 @@ def physics_control_step(active, qpos, ctrl, state, held, m_tab, md_tab, tk, p, 
     each car's v is first measured from ``qvel`` (B, nv) (:func:`measure_speed`). ``lead``, ``accel``
     (B, N): the drive feedforward of :func:`drive_feedforward` (``lead`` 0: none) of the reference's
     speed change :func:`reference_accel` (marching only), from ṁ now and ``md_prev`` (B, 2), ṁ one
-    period before (NaN at the start; updated here); ``ref`` (N,) is a work array. One body for
-    one simulation and for a batch, which is why the two agree bit for bit.
+    period before (NaN at the start; updated here); ``ref`` (N,) is a work array. With ``speed``,
+    ``blocked`` (B, N, 2) is each car's :func:`blocked_escape` state (timer, direction; zero at the
+    start; updated here). One body for one simulation and for a batch, which is why the two agree
+    bit for bit.
     """
     n = free_qpos.shape[0]
     if not measured:
@@ -1254,6 +1274,12 @@ def physics_control_step(active, qpos, ctrl, state, held, m_tab, md_tab, tk, p, 
             ref[i] = a_ref
         control_step(b, pose, alpha, state, m_tab, md_tab, b, tk, p, indptr, nbr, off, marching, leader,
                      internal, ff_paper, net, ext, noise, dt, scratch, vu, held, target, speed)  # fmt: skip
+        if speed is not None:  # the saturation-aware law: a car held by another backs off
+            for i in range(n):
+                vu[b, i, 0], blocked[b, i, 0], blocked[b, i, 1] = blocked_escape(
+                    vu[b, i, 0], speed[b, i], p[P_ALPHA_SPEED, b, i] / l3[b, i], blocked[b, i, 0],
+                    blocked[b, i, 1], dt, p[P_BLOCK_COMMAND, b, i], p[P_BLOCK_RATIO, b, i],
+                    p[P_BLOCK_TIME, b, i], p[P_ESCAPE_TIME, b, i], p[P_ESCAPE_SPEED, b, i])  # fmt: skip
         servo_targets(vu[b, :, 0], target[b], dt, ctrl[b], qpos[b], steer_actuator, steer_qpos,
                       wheel_actuator, wheel_xy[b], wheel_steer, driven[b], l1[b], l3[b], r[b], steer_limit[b],
                       max_steer_rate[b], max_wheel_speed[b], ackermann, lead[b], accel[b], ref,

@@ -176,6 +176,55 @@ def test_the_paper_laws_sim2_failure_in_physics_is_a_jam():
     assert out["outcome"]["converged"] and out["min_distance"]["chassis"]["distance"] == 0.0  # they met too
 
 
+def test_blocked_escape_kernel_equals_its_reference():
+    rng = np.random.default_rng(7)
+    n = 400
+    v = rng.normal(0.0, 3.0, n)
+    measured = v * rng.choice([0.0, 0.05, 0.5, 1.0], n) + rng.normal(0.0, 0.01, n)
+    v_max = rng.uniform(1.0, 5.0, n)
+    timer = rng.choice([0.0, 0.5, 0.99, 1.5, -0.01, -1.0, -2.0], n)
+    direction = rng.choice([-1.0, 1.0], n)
+    want = control.blocked_escape(v, measured, v_max, timer, direction, 0.02)
+    got = np.array([kernels.blocked_escape(*args, 0.02, *control.ESCAPE)
+                    for args in zip(v, measured, v_max, timer, direction, strict=True)])  # fmt: skip
+    for k in range(3):
+        np.testing.assert_array_equal(got[:, k], want[k])
+    # closed forms: a car pushing at full command without moving backs off after BLOCKED_TIME,
+    # for ESCAPE_TIME at ESCAPE_SPEED·v_max against its push, and then follows the law again
+    t, d, out = np.zeros(1), np.zeros(1), []
+    for _ in range(200):
+        vv, t, d = control.blocked_escape(np.array([3.0]), np.array([0.0]), np.array([3.0]), t, d, 0.02)
+        out.append(vv[0])
+    out = np.array(out)
+    first = int(np.argmax(out < 0))
+    assert abs(first - control.BLOCKED_TIME / 0.02) <= 1  # the timer sums 0.02 s steps
+    assert np.all(out[first : first + 99] == -control.ESCAPE_SPEED * 3.0)
+    assert out[first + 101] == 3.0 and np.sum(out < 0) <= 2 * 101  # then the law, and blocked again
+    # a car that moves is never blocked, and the ideal model moves at its command
+    assert control.blocked_escape(np.array([3.0]), np.array([3.0]), np.array([3.0]), np.array([0.9]),
+                                  np.array([1.0]), 0.02)[1][0] == 0.0  # fmt: skip
+
+
+def test_the_escape_gets_two_jammed_cars_out_of_the_corner(monkeypatch):
+    """b* = 11π/32, ω = 0.013 rad/s (the basin's corner): robots 1 and 3 meet at ~4.5 s. Without
+    the escape they push into each other to the end; with it they back off and converge."""
+    sc = scenario.load("paper_marching_saturated").replace(duration=150.0)
+    sc = sc.replace(vehicle={**sc.table["vehicle"], "steer_limit": 11 * math.pi / 32},
+                    trajectory={**sc.table["trajectory"], "omega": 0.01308996938995747})  # fmt: skip
+    start = with_law(perturbed(sc, 1, seed=3)[0], "saturation_aware")
+    out = metrics.compute(physics.simulate(start), tol=0.1)
+    assert out["outcome"]["converged"], out["outcome"]
+    no_escape = physics.physical_controller
+
+    def without(scenario_, index):
+        c = no_escape(scenario_, index)
+        return dataclasses.replace(c, escape=(*control.ESCAPE[:2], math.inf, *control.ESCAPE[3:]))
+
+    monkeypatch.setattr(physics, "physical_controller", without)
+    jam = metrics.compute(physics.simulate(start), tol=0.1)
+    assert jam["outcome"]["reason"] == "jammed", jam["outcome"]
+
+
 def test_the_shaped_field_does_not_chatter_and_keeps_the_cars_apart():
     """swap_square in physics: the paper's law reverses u ~60 times per robot in 10 s; ≤ 5 now."""
     sc = scenario.load("swap_square").replace(duration=40.0)

@@ -109,6 +109,8 @@ class Plant:
         self.accel = stack("drive_accel")
         self.ref = np.empty(n)
         self.md_prev = np.full((self.nsim, 2), np.nan)  # ṁ one period before (the drive lead's)
+        # The saturation-aware law's blocked-drive escape: each car's timer and direction.
+        self.blocked = np.zeros((self.nsim, n, 2))
 
     def measure(self, active: np.ndarray, qpos: np.ndarray, state: np.ndarray) -> None:
         """:func:`carform_mj.kernels.measure_qpos` into ``self.pose`` and ``self.alpha``."""
@@ -150,7 +152,7 @@ class Plant:
             ix.wheel_actuator, ix.wheel_steer, g["wheel_xy"], self.driven, g["l1"], g["l3"], g["e"],
             g["wheel_radius"], g["steer_limit"], g["max_steer_rate"], g["max_wheel_speed"], self.ackermann,
             self.lead, self.accel, self.scratch, self.applied, self.ref, self.pose, self.alpha, self.vu,
-            self.target, qvel, ix.free_dof, self.speed, self.md_prev,
+            self.target, qvel, ix.free_dof, self.speed, self.md_prev, self.blocked,
         )  # fmt: skip
 
 
