@@ -178,12 +178,11 @@ def integrate(
         threaded = parallel and nb > 1
         through = kernels.rk4_channel_segment_parallel if threaded else kernels.rk4_channel_segment
 
-    step = 0
     table_start, table_steps = 0, -1  # the m(t), ṁ(t) tables cover steps [start, start + steps)
-    valid = np.full(nb, n_rec + 1, dtype=np.int64)
-    robot = np.full(nb, -1, dtype=np.int64)
-    while True:
-        nsteps = min(SEGMENT_STEPS, total - step)
+    m_all = md_all = np.empty((1, 0, 2))
+
+    def advance(step: int, nsteps: int) -> None:
+        nonlocal table_start, table_steps, m_all, md_all
         if step + nsteps > table_start + table_steps:
             # Half-step grid computed from the global step index, so segmenting never shifts a sample
             # time; tabulated for up to SEGMENT_STEPS steps at once, sliced for shorter segments.
@@ -203,19 +202,8 @@ def integrate(
         else:
             through(state, step, nsteps, dt, every, per_exchange, m_tab, md_tab, p, indptr, nbr, off, *flags,
                     net, ext, noise, chan, alpha_now, out_state, out_vu)  # fmt: skip
-        lo = -(-step // every)  # the rows this segment recorded
-        hi = -(-(step + nsteps) // every) if nsteps else lo + 1
-        _check_finite(out_state, out_vu, state, lo, hi, valid, robot)
-        step += nsteps
-        if progress is not None:
-            progress(step * dt)
-        if nsteps == 0:
-            break
-        if (valid <= n_rec).all():  # every entry diverged: nothing left worth integrating
-            break
-    for b in np.flatnonzero(valid <= n_rec):  # past a divergence the record is undefined
-        out_state[b, valid[b] :] = np.nan
-        out_vu[b, valid[b] :] = np.nan
+
+    valid, robot = _run_segments(advance, state, out_state, out_vu, total, every, dt, progress)
     t = np.arange(n_rec + 1) * record_dt
     return KinematicResult(t=t, state=out_state, control=out_vu, valid=valid, robot=robot)
 
@@ -249,13 +237,39 @@ def integrate_open_loop(
     out_state = np.empty((nb, n_rec + 1, n, 4))
     out_vu = np.empty((nb, n_rec + 1, n, 2))
     segment = kernels.open_loop_segment_parallel if parallel and nb > 1 else kernels.open_loop_segment
+
+    def advance(step: int, nsteps: int) -> None:
+        segment(state, step, nsteps, dt, every, starts, v_tab, beta_tab, l3, u_max, out_state, out_vu)
+
+    valid, robot = _run_segments(advance, state, out_state, out_vu, total, every, dt, progress)
+    t = np.arange(n_rec + 1) * record_dt
+    return KinematicResult(t=t, state=out_state, control=out_vu, valid=valid, robot=robot)
+
+
+def _run_segments(
+    advance: Callable[[int, int], None],
+    state: np.ndarray,
+    out_state: np.ndarray,
+    out_vu: np.ndarray,
+    total: int,
+    every: int,
+    dt: float,
+    progress: Callable[[float], None] | None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Integrate ``total`` steps of ``dt`` in segments of at most :data:`SEGMENT_STEPS`:
+    ``advance(step, nsteps)`` runs the compiled segment from global step ``step`` (recording every
+    ``every`` steps into ``out_state``/``out_vu`` (B, T, ...)); after each one the recorded rows are
+    checked (:func:`_check_finite`) and ``progress`` is told the time reached. Stops once every
+    entry diverged; past a divergence the record is NaN. Returns ``(valid, robot)``
+    (:class:`KinematicResult`)."""
+    nb, n_rec = out_state.shape[0], out_state.shape[1] - 1
     valid = np.full(nb, n_rec + 1, dtype=np.int64)
     robot = np.full(nb, -1, dtype=np.int64)
     step = 0
     while True:
         nsteps = min(SEGMENT_STEPS, total - step)
-        segment(state, step, nsteps, dt, every, starts, v_tab, beta_tab, l3, u_max, out_state, out_vu)
-        lo = -(-step // every)
+        advance(step, nsteps)
+        lo = -(-step // every)  # the rows this segment recorded
         hi = -(-(step + nsteps) // every) if nsteps else lo + 1
         _check_finite(out_state, out_vu, state, lo, hi, valid, robot)
         step += nsteps
@@ -263,8 +277,12 @@ def integrate_open_loop(
             progress(step * dt)
         if nsteps == 0:
             break
-    t = np.arange(n_rec + 1) * record_dt
-    return KinematicResult(t=t, state=out_state, control=out_vu, valid=valid, robot=robot)
+        if (valid <= n_rec).all():  # every entry diverged: nothing left worth integrating
+            break
+    for b in np.flatnonzero(valid <= n_rec):  # past a divergence the record is undefined
+        out_state[b, valid[b] :] = np.nan
+        out_vu[b, valid[b] :] = np.nan
+    return valid, robot
 
 
 def _check_finite(
