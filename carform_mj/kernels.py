@@ -541,6 +541,20 @@ def blocked_escape(v, measured, v_max, timer, direction, dt, command, ratio, t_b
 
 
 @numba.njit(cache=True)
+def escape_robots(vu, speed, l3, p, pb, blocked, dt):
+    """:func:`blocked_escape` of every robot of one simulation, in place: ``vu`` (N, 2) the law's
+    ``(v, u)``, whose v becomes the escape's; ``speed`` (N,) the measured v [1/s]; ``l3`` (N,) [m];
+    ``p`` the param table, read at column ``pb``; ``blocked`` (N, 2) the state (timer [s], direction),
+    updated; ``dt`` the control period [s]. The physics backend and the envs' ``PaperController`` both
+    run this."""
+    for i in range(vu.shape[0]):
+        vu[i, 0], blocked[i, 0], blocked[i, 1] = blocked_escape(
+            vu[i, 0], speed[i], p[P_ALPHA_SPEED, pb, i] / l3[i], blocked[i, 0], blocked[i, 1], dt,
+            p[P_BLOCK_COMMAND, pb, i], p[P_BLOCK_RATIO, pb, i], p[P_BLOCK_TIME, pb, i],
+            p[P_ESCAPE_TIME, pb, i], p[P_ESCAPE_SPEED, pb, i])  # fmt: skip
+
+
+@numba.njit(cache=True)
 def capped_feedback(fbx, fby, ffx, ffy, bound):
     """The feedforward ``ff`` plus the feedback ``fb``, the feedback's norm capped at the speed left
     beside the feedforward, ``bound − |ff|`` [m/s] (:func:`carform_mj.control.capped_feedback`)."""
@@ -1275,11 +1289,7 @@ def physics_control_step(active, qpos, ctrl, state, held, m_tab, md_tab, tk, p, 
         control_step(b, pose, alpha, state, m_tab, md_tab, b, tk, p, indptr, nbr, off, marching, leader,
                      internal, ff_paper, net, ext, noise, dt, scratch, vu, held, target, speed)  # fmt: skip
         if speed is not None:  # the saturation-aware law: a car held by another backs off
-            for i in range(n):
-                vu[b, i, 0], blocked[b, i, 0], blocked[b, i, 1] = blocked_escape(
-                    vu[b, i, 0], speed[b, i], p[P_ALPHA_SPEED, b, i] / l3[b, i], blocked[b, i, 0],
-                    blocked[b, i, 1], dt, p[P_BLOCK_COMMAND, b, i], p[P_BLOCK_RATIO, b, i],
-                    p[P_BLOCK_TIME, b, i], p[P_ESCAPE_TIME, b, i], p[P_ESCAPE_SPEED, b, i])  # fmt: skip
+            escape_robots(vu[b], speed[b], l3[b], p, b, blocked[b], dt)
         servo_targets(vu[b, :, 0], target[b], dt, ctrl[b], qpos[b], steer_actuator, steer_qpos,
                       wheel_actuator, wheel_xy[b], wheel_steer, driven[b], l1[b], l3[b], r[b], steer_limit[b],
                       max_steer_rate[b], max_wheel_speed[b], ackermann, lead[b], accel[b], ref,
@@ -1703,7 +1713,8 @@ def env_actuate(active, action, v_max, u_max, ks, dt, steer_state, ctrl, qpos, s
 
 @numba.njit(cache=True)
 def observed_law(pose, steer_state, alpha, neighbour_alpha, slots, sensed_alpha, sensed_mask, m, m_dot, speed,
-                 p, indptr, nbr, off, marching, leader, internal, ff_paper, ext, far, vu_out):  # fmt: skip
+                 p, indptr, nbr, off, marching, leader, internal, ff_paper, ext, far, blocked, dt,
+                 vu_out):  # fmt: skip
     """The law of :func:`control_step` for every robot of B environments from its observations only:
     the envs' ``PaperController``, in one call.
 
@@ -1717,7 +1728,9 @@ def observed_law(pose, steer_state, alpha, neighbour_alpha, slots, sensed_alpha,
     ``far`` [m] apart, beyond any reach; without avoidance they hold robot i's own values (unread by row
     i). m(t) and ṁ(t) are robot i's own ``m[b, i]``, ``m_dot[b, i]`` (B, N, 2). ``vu_out[b, i]`` is row i
     of :func:`control_step` on that view, with ``p`` (NUM_PARAMS, 1, N) and ``off`` (1, E, 2) the law's
-    tables.
+    tables. With ``blocked`` (B, N, 2) (the saturation-aware law, with ``speed``) each robot's v then
+    passes its blocked-drive escape (:func:`escape_robots`, the physics backend's) over the control
+    period ``dt`` [s], and ``blocked`` is updated; ``None``: no escape.
     """
     nb, n = pose.shape[0], pose.shape[1]
     v_pose = np.empty((1, n, 4))
@@ -1789,6 +1802,8 @@ def observed_law(pose, steer_state, alpha, neighbour_alpha, slots, sensed_alpha,
                              v_speed)  # fmt: skip
             vu_out[b, i, 0] = vu[0, i, 0]
             vu_out[b, i, 1] = vu[0, i, 1]
+        if blocked is not None and speed is not None:
+            escape_robots(vu_out[b], speed[b], p[P_L3, 0], p, 0, blocked[b], dt)
 
 
 @numba.njit(cache=True)

@@ -95,6 +95,7 @@ def run_episodes(
     """One episode per environment of ``vec`` (seeded ``seeds``) under ``weights``."""
     b = vec.num_envs
     obs, _ = vec.reset(seed=seeds)
+    policy.paper.reset()  # the law's escape timers start with the episodes
     done = np.zeros(b, dtype=bool)
     ret, collided = np.zeros(b), np.zeros(b, dtype=bool)
     final, errors, saturated, steps = np.zeros(b), np.zeros(b), np.zeros(b), np.zeros(b)

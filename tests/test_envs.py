@@ -399,6 +399,7 @@ def test_paper_controller_is_the_core_law(task: str, name: str | None, options: 
         np.testing.assert_array_equal(law.v_max, expected_law.v_max)
     low, high = env.action_spec().minimum, env.action_spec().maximum
     time_step, checked = env.reset(), 0
+    timer, direction = np.zeros(env.task.num_robots), np.zeros(env.task.num_robots)
     while not time_step.last():
         ph, t = env.physics, env.task
         traj = t.scenario.trajectory
@@ -418,12 +419,60 @@ def test_paper_controller_is_the_core_law(task: str, name: str | None, options: 
                 view[i] = own[i]
                 vi, ui = law.command(pose, t.steer_state, m, m_dot, alpha=view, speed=speed)
                 v[i], u[i] = vi[i], ui[i]
+        if speed is not None:
+            dt = t.control_timestep
+            v, timer, direction = control.blocked_escape(v, speed, law.v_max, timer, direction, dt)
         expected = np.stack([v, u], axis=1).ravel()
         np.testing.assert_allclose(raw.action(time_step.observation), expected, rtol=1e-9, atol=1e-9)
         np.testing.assert_allclose(policy(time_step), np.clip(expected, low, high), rtol=1e-9, atol=1e-9)
         checked += 1
         time_step = env.step(policy(time_step))
     assert checked >= 20  # formation_wedge's closest pair may collide before the time limit
+
+
+def test_paper_controller_runs_the_escape_and_forgets_it_at_an_episode_start() -> None:
+    """A car that pushes without moving backs off as in the physics backend (its numpy reference,
+    fed the same observation with every car at rest); the timers are per environment and reset at
+    ``first``."""
+    env = envs.load("marching", scenario="paper_marching_saturated", random_state=1, time_limit=1.0)
+    policy = envs.PaperController(env, law="saturation_aware", clip=False)
+    law, dt = policy.controller, env.task.control_timestep
+    obs = {key: np.array(value) for key, value in env.reset().observation.items()}
+    for i in range(env.task.num_robots):
+        obs[f"car{i}/speed"][:] = 0.0  # every car held where it stands
+    v_law = policy.action(obs, first=True)[0::2]
+    pushing = np.abs(v_law) > control.ESCAPE[0] * law.v_max
+    assert pushing.any()
+    timer, direction = np.zeros_like(v_law), np.zeros_like(v_law)
+    _, timer, direction = control.blocked_escape(v_law, 0.0, law.v_max, timer, direction, dt)
+    backed_off = np.zeros_like(pushing)
+    for _ in range(200):  # 4 s: blocked for 1 s, then 2 s backing off, then the law again
+        got = policy.action(obs)[0::2]
+        want, timer, direction = control.blocked_escape(v_law, 0.0, law.v_max, timer, direction, dt)
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(policy.blocked[0], np.stack([timer, direction], axis=1), atol=1e-12)
+        backed_off |= np.sign(got) == -np.sign(v_law)
+    np.testing.assert_array_equal(backed_off, pushing)
+    # Batched: environment 0 starts an episode, environment 1 keeps its timers.
+    batch = {key: np.stack([value, value]) for key, value in obs.items()}
+    two = envs.PaperController(env, law="saturation_aware", clip=False)
+    for _ in range(60):
+        two.action(batch)
+    held = two.blocked[1].copy()
+    assert (held[pushing, 0] < 0).all()  # backing off
+    two.action(batch, first=np.array([True, False]))
+    np.testing.assert_allclose(two.blocked[0], policy_step(v_law, law, dt), atol=1e-12)
+    assert (two.blocked[1, pushing, 0] > held[pushing, 0]).all()  # still counting up
+    # The time step's first() resets a single environment's timers.
+    policy.action(obs)
+    assert policy(env.reset()) is not None and np.abs(policy.blocked[0, :, 0]).max() <= dt
+
+
+def policy_step(v_law, law, dt):
+    """The escape state after one control period of cars held at rest, from zero."""
+    zero = np.zeros_like(v_law)
+    _, timer, direction = control.blocked_escape(v_law, 0.0, law.v_max, zero, zero, dt)
+    return np.stack([timer, direction], axis=1)
 
 
 def test_paper_controller_options() -> None:

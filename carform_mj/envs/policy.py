@@ -25,6 +25,13 @@ this is the backend's law on the true state (tested to 1e-9). With a fed-back st
 (``steer_feedback`` ``"internal"`` or ``"commanded"``, the saturation-aware law's default) robot i's
 own α is that of its fed-back pose and its neighbours' the observed sites, where the physics backend
 exchanges every robot's fed-back α.
+
+The saturation-aware law's blocked-drive escape (:func:`carform_mj.control.blocked_escape`) keeps a
+timer per car across control periods, from the car's own measured speed and command. The policy keeps
+it (:attr:`PaperController.blocked`, the physics backend's kernel :func:`carform_mj.kernels.escape_robots`
+updates it), so it is stateful: it forgets the timers at an episode's first time step (``__call__``),
+and :meth:`PaperController.reset` or ``action(observation, first=...)`` do it for direct calls (a
+vector environment's autoreset: the environments whose previous step ended their episode).
 """
 
 from __future__ import annotations
@@ -33,6 +40,7 @@ import dataclasses
 
 import dm_env
 import numpy as np
+from numpy.typing import ArrayLike
 
 from carform_mj import control, kernels
 from carform_mj.backends.physics import physical_controller
@@ -64,6 +72,11 @@ class PaperController:
     Raises:
         ValueError: for a raw-action environment, a controller of another size, an unknown law, or an
             avoidance that reaches farther than the environment senses.
+
+    Attributes:
+        blocked: ``(B, N, 2)`` the saturation-aware law's blocked-drive escape state per environment
+            and car (timer [s], direction; :func:`carform_mj.control.blocked_escape`), zeros at an
+            episode's start; ``None`` before the first action. The paper law has none (always zeros).
 
     Works with ``dm_control.viewer.launch(env, policy=PaperController(env))``.
     """
@@ -119,6 +132,8 @@ class PaperController:
         )
         self._slots = np.ascontiguousarray(task.neighbour_slots, dtype=np.int64)
         self._speed = c.law == "saturation_aware"
+        self._dt = float(task.control_timestep)
+        self.blocked: np.ndarray | None = None
         spec = env.action_spec() if hasattr(env, "action_spec") else None
         if spec is None:
             bounds = np.stack(task.input_bounds, axis=1).ravel()
@@ -128,11 +143,30 @@ class PaperController:
         self.clip = clip
 
     def __call__(self, time_step: dm_env.TimeStep) -> np.ndarray:
-        return self.action(time_step.observation)
+        return self.action(time_step.observation, first=time_step.first())
 
-    def action(self, observation) -> np.ndarray:
+    def reset(self, envs: ArrayLike | None = None) -> None:
+        """Forget the escape timers: of every environment (``None``), or of the environments ``envs``
+        (indices, or a ``(B,)`` boolean mask)."""
+        if self.blocked is None:
+            return
+        if envs is None:
+            self.blocked[:] = 0.0
+        else:
+            self.blocked[np.asarray(envs)] = 0.0
+
+    def action(self, observation, first: bool | ArrayLike = False) -> np.ndarray:
         """The action ``(2N,)`` = ``(v_0, u_0, v_1, u_1, ...)`` for an observation dict, or ``(B, 2N)``
-        for a vector environment's batched observations."""
+        for a vector environment's batched observations.
+
+        Args:
+            observation: the environment's observation dict (batched for a vector environment).
+            first: this observation starts an episode (for a vector environment a ``(B,)`` mask of
+                the environments that do): their escape timers are reset before the action.
+        """
+        first = np.asarray(first, dtype=bool)
+        if first.any():
+            self.reset(None if first.ndim == 0 else first)
         vu = self.inputs(observation)
         action = vu.reshape(*vu.shape[:-2], 2 * self._n)
         if self.clip:
@@ -140,7 +174,10 @@ class PaperController:
         return action
 
     def inputs(self, observation) -> np.ndarray:
-        """``(v, u)`` of the law for every robot, ``(N, 2)`` (batched: ``(B, N, 2)``), unclipped."""
+        """``(v, u)`` of the law for every robot, ``(N, 2)`` (batched: ``(B, N, 2)``), unclipped.
+
+        One control period: with the saturation-aware law it advances the escape timers
+        (:attr:`blocked`), so call it once per environment step."""
         single = np.ndim(observation["car0/pose"]) == 1
         n = self._n
 
@@ -163,6 +200,8 @@ class PaperController:
         else:
             m = m_dot = np.zeros((b, n, 2))
         speed = get("speed", 1)[..., 0] if self._speed else None
+        if self.blocked is None or self.blocked.shape[0] != b:
+            self.blocked = np.zeros((b, n, 2))
         vu = np.empty((b, n, 2))
         marching, leader, internal, ff_paper = self._flags
         kernels.observed_law(
@@ -186,6 +225,8 @@ class PaperController:
             ff_paper,
             self._ext,
             FAR,
+            self.blocked if self._speed else None,
+            self._dt,
             vu,
         )
         return vu[0] if single else vu
