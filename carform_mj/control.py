@@ -655,21 +655,20 @@ class Controller:
     ) -> np.ndarray:
         """The saturation-aware law's desired α̇ ``(..., N, 2)`` [m/s].
 
-        The paper's feedback (eq. 13 / 15) is capped by :func:`capped_feedback` within
-        :func:`speed_bound` of the fed-back ``pose``, the feedforward kept; then the avoidance as in
-        :meth:`alpha_rate`, and the whole α̇ is capped by the bound again (docs/laws.md).
+        The paper's α̇ (eq. 13 / 15, feedforward plus feedback) scaled down to :func:`speed_bound`
+        of the fed-back ``pose``, its direction kept. With avoidance it is capped before the field
+        is added (so that a large feedback cannot drown the field), the field and the filter act as
+        in :meth:`alpha_rate`, and the whole α̇ is capped by the bound again (docs/laws.md).
         """
         alpha = np.asarray(alpha, dtype=np.float64)
         pose = np.asarray(pose, dtype=np.float64)
         paper = dataclasses.replace(self, avoidance=None, law="paper")
         total = paper.alpha_rate(alpha, m, m_dot, received=received, on=on)
-        ff = np.zeros(alpha.shape)
-        if self.mode == "marching":
-            gain = 1.0 if self.feedforward == "corrected" else -0.5 * self.k
-            ff = np.broadcast_to(gain * np.asarray(m_dot, dtype=np.float64)[..., None, :], alpha.shape)
         bound = speed_bound(self.l3, np.sin(pose[..., 3]), self.v_max, self.lateral_accel)
-        rate = capped_feedback(total - ff, ff, bound)
+        rate = total
         a = self.avoidance
+        if a is not None and (a.gain > 0 or a.filter == "cbf"):
+            rate = capped_feedback(rate, np.zeros(rate.shape), bound)
         if a is not None:
             true_alpha = alpha if sensed is None else sensed
             if a.gain > 0:

@@ -3,6 +3,7 @@
     python scenarios/law_study.py                      # physics, 5 starts per scenario and law
     python scenarios/law_study.py --only paper_marching_saturated --starts 20
     python scenarios/law_study.py --backend kinematic
+    python scenarios/law_study.py --law saturation_aware   # rerun one law, keep the other's rows
     python scenarios/law_study.py --maps docs/media/laws_basins.png   # the robust basin sweeps
     python scenarios/law_study.py --random 80          # both laws on 80 random formations (kinematic)
 
@@ -50,11 +51,13 @@ def with_law(sc: scenario.Scenario, law: str) -> scenario.Scenario:
     return sc.replace(control={**sc.table["control"], "law": law})
 
 
-def study(name: str, backend: str, n: int) -> dict:
+def study(name: str, backend: str, n: int, laws: tuple[str, ...] = LAWS, row: dict | None = None) -> dict:
+    """Both ``laws`` on ``n`` perturbed starts of scenario ``name``; into ``row`` (a previous row whose
+    other laws are kept) or a new one."""
     sc = scenario.load(name)
     base = starts(sc, n)
-    row: dict = {"scenario": name, "robots": sc.num_robots, "duration": sc.duration}
-    for law in LAWS:
+    row = {**(row or {}), "scenario": name, "robots": sc.num_robots, "duration": sc.duration}
+    for law in laws:
         t0 = time.perf_counter()
         outs = backends.get(backend).simulate_batch([with_law(s, law) for s in base], nthread=2)
         runs = []
@@ -172,6 +175,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--backend", choices=("physics", "kinematic"), default="physics")
     parser.add_argument("--starts", type=int, default=5, help="perturbed starts per scenario and law")
     parser.add_argument("--only", action="append", help="scenario name (repeatable; default: all shipped)")
+    parser.add_argument("--law", choices=LAWS, help="run this law only; the other's results are kept")
     parser.add_argument(
         "--maps",
         type=Path,
@@ -193,7 +197,11 @@ def main(argv: list[str] | None = None) -> int:
     done = json.loads(out.read_text()) if out.is_file() else {}
     for name in names:
         print(f"{name} ...", file=sys.stderr, flush=True)
-        done[name] = study(name, args.backend, args.starts)
+        previous = done.get(name, {})
+        # --law reruns one law where the other's row has as many starts; otherwise both run
+        same = all(len(previous.get(law, {}).get("runs", ())) == args.starts for law in LAWS)
+        laws = (args.law,) if args.law and same else LAWS
+        done[name] = study(name, args.backend, args.starts, laws, previous if len(laws) == 1 else None)
         io.write_json(out, done)  # after every scenario: an interrupt keeps the finished ones
     print("| scenario | robots | paper's law | saturation-aware law |\n|---|---|---|---|")
     for name, row in done.items():
