@@ -656,9 +656,10 @@ class Controller:
         """The saturation-aware law's desired α̇ ``(..., N, 2)`` [m/s].
 
         The paper's α̇ (eq. 13 / 15, feedforward plus feedback) scaled down to :func:`speed_bound`
-        of the fed-back ``pose``, its direction kept. With avoidance it is capped before the field
-        is added (so that a large feedback cannot drown the field), the field and the filter act as
-        in :meth:`alpha_rate`, and the whole α̇ is capped by the bound again (docs/laws.md).
+        of the fed-back ``pose``, its direction kept. With avoidance, first the feedback alone is
+        capped by :func:`capped_feedback` beside the whole feedforward (so that a large feedback
+        cannot drown the field), the field and the filter act as in :meth:`alpha_rate`, and then
+        the whole α̇ is capped by the bound (docs/laws.md, item 1).
         """
         alpha = np.asarray(alpha, dtype=np.float64)
         pose = np.asarray(pose, dtype=np.float64)
@@ -668,7 +669,11 @@ class Controller:
         rate = total
         a = self.avoidance
         if a is not None and (a.gain > 0 or a.filter == "cbf"):
-            rate = capped_feedback(rate, np.zeros(rate.shape), bound)
+            ff = np.zeros(alpha.shape)
+            if self.mode == "marching":
+                gain = 1.0 if self.feedforward == "corrected" else -0.5 * self.k
+                ff = np.broadcast_to(gain * np.asarray(m_dot, dtype=np.float64)[..., None, :], alpha.shape)
+            rate = capped_feedback(total - ff, ff, bound)
         if a is not None:
             true_alpha = alpha if sensed is None else sensed
             if a.gain > 0:

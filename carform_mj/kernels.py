@@ -475,8 +475,9 @@ def law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leader
             if aware:  # α̇ within what the car can do now: capped below, its direction kept
                 bound = speed_bound(l3, scratch[i, S_SB], p[P_ALPHA_SPEED, b, i], p[P_LATERAL, b, i])
                 if bound > 0.0 and (p[P_GAIN, b, i] > 0.0 or p[P_CBF_RATE, b, i] > 0.0):
-                    # capped before the avoidance too, so that a large feedback cannot drown the field
-                    ax, ay = capped_feedback(ax, ay, 0.0, 0.0, bound)
+                    # with avoidance: the feedback capped beside the whole feedforward before the
+                    # field is added, so that a large feedback cannot drown the field (measured)
+                    ax, ay = capped_feedback(ax - fx, ay - fy, fx, fy, bound)
             # avoidance of every sensed robot: the field, then the CBF filter
             if p[P_GAIN, b, i] > 0.0:
                 rx, ry = avoidance_field(scratch, i, p, b)

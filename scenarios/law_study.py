@@ -192,7 +192,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.maps is not None:
         print(f"wrote {basin_maps(args.maps)}")
         return 0
-    names = args.only or scenario.available()
+    # an open-loop scenario runs no law
+    names = args.only or [n for n in scenario.available() if not scenario.load(n).control.open_loop]
     out = Path.cwd() / "renders" / "laws" / f"scenarios_{args.backend}.json"
     done = json.loads(out.read_text()) if out.is_file() else {}
     for name in names:
