@@ -326,7 +326,9 @@ BLOCKED_COMMAND = 0.2
 """A drive counts as blocked only while its command |v| exceeds this share of ``v_max``
 (:func:`blocked_escape`)."""
 BLOCKED_RATIO = 0.1
-"""... and the car's measured |v| stays below this share of the command."""
+"""... and the car's measured v along the command stays below this share of the command, and above
+minus half of it: a car moving against its command faster than that is braking, not blocked (a
+full-speed reversal passes through the whole ±share band in 1.2 s, longer than ``BLOCKED_TIME``)."""
 BLOCKED_TIME = 1.0
 """[s] ... for this long. From rest the 2.38 m/s² motor reaches a tenth of a 14 m/s command in
 0.6 s, so a start is not a block."""
@@ -352,9 +354,10 @@ def blocked_escape(
     """The saturation-aware law's escape from a blocked drive (physics): ``(v, timer, direction)``.
 
     A car that commands ``|v| > BLOCKED_COMMAND·v_max`` while it moves at less than
-    ``BLOCKED_RATIO`` of that command for ``BLOCKED_TIME`` is held by something: on the MuJoCo cars,
-    another car's chassis (two cars that meet in a saturated transient otherwise push into each
-    other for the rest of the run, ``metrics.outcome``'s ``jammed``). It then backs off for
+    ``BLOCKED_RATIO`` of that command (and not braking against it faster than half of that) for
+    ``BLOCKED_TIME`` is held by something: on the MuJoCo cars, another car's chassis (two cars that
+    meet in a saturated transient otherwise push into each other for the rest of the run,
+    ``metrics.outcome``'s ``jammed``). It then backs off for
     ``ESCAPE_TIME`` at ``ESCAPE_SPEED·v_max`` against the blocked direction, steering as the law
     says, and the law resumes. Uses only the car's own measured speed. In the ideal model the car
     moves at its command and is never blocked.
@@ -372,7 +375,8 @@ def blocked_escape(
     v_max, timer = np.asarray(v_max, dtype=np.float64), np.asarray(timer, dtype=np.float64)
     direction = np.asarray(direction, dtype=np.float64)
     escaping = timer < 0.0
-    pushing = (np.abs(v) > command * v_max) & (np.abs(measured) < ratio * np.abs(v))
+    along = np.where(v > 0, measured, -measured)  # the car's speed in the commanded direction
+    pushing = (np.abs(v) > command * v_max) & (-0.5 * ratio * np.abs(v) < along) & (along < ratio * np.abs(v))
     blocked = np.where(pushing, timer + dt, 0.0)
     starts = ~escaping & pushing & (blocked > t_block)
     new_timer = np.where(escaping, np.minimum(timer + dt, 0.0), np.where(starts, -t_escape, blocked))

@@ -534,7 +534,8 @@ def blocked_escape(v, measured, v_max, timer, direction, dt, command, ratio, t_b
     ``command, ratio, t_block, t_escape, s_escape``: rows ``P_BLOCK_COMMAND`` … ``P_ESCAPE_SPEED``)."""
     if timer < 0.0:  # backing off
         return -direction * s_escape * v_max, min(timer + dt, 0.0), direction
-    if abs(v) > command * v_max and abs(measured) < ratio * abs(v):
+    along = measured if v > 0 else -measured  # the car's speed in the commanded direction
+    if abs(v) > command * v_max and -0.5 * ratio * abs(v) < along < ratio * abs(v):
         timer += dt
         if timer > t_block:
             return v, -t_escape, 1.0 if v > 0 else -1.0

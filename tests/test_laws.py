@@ -180,7 +180,7 @@ def test_blocked_escape_kernel_equals_its_reference():
     rng = np.random.default_rng(7)
     n = 400
     v = rng.normal(0.0, 3.0, n)
-    measured = v * rng.choice([0.0, 0.05, 0.5, 1.0], n) + rng.normal(0.0, 0.01, n)
+    measured = v * rng.choice([-0.2, -0.04, -0.06, 0.0, 0.05, 0.5, 1.0], n) + rng.normal(0.0, 0.01, n)
     v_max = rng.uniform(1.0, 5.0, n)
     timer = rng.choice([0.0, 0.5, 0.99, 1.5, -0.01, -1.0, -2.0], n)
     direction = rng.choice([-1.0, 1.0], n)
@@ -203,6 +203,21 @@ def test_blocked_escape_kernel_equals_its_reference():
     # a car that moves is never blocked, and the ideal model moves at its command
     assert control.blocked_escape(np.array([3.0]), np.array([3.0]), np.array([3.0]), np.array([0.9]),
                                   np.array([1.0]), 0.02)[1][0] == 0.0  # fmt: skip
+
+
+def test_a_full_speed_reversal_is_not_a_block():
+    """Commanded from +v_max to −v_max, the MuJoCo car's 2.38 m/s² motor takes 2·0.1·14 / 2.38 =
+    1.18 s to pass through a tenth of the command. Braking (moving against the command) counts only
+    within half that band, so the timer stays under BLOCKED_TIME and the law is left alone."""
+    l3, v_max, accel, dt = 3.0, 14.0 / 3.0, 2.38, 0.02
+    t, d = np.zeros(1), np.zeros(1)
+    speed, longest = v_max, 0.0
+    for _ in range(int(2 * v_max * l3 / accel / dt) + 50):
+        v, t, d = control.blocked_escape(np.array([-v_max]), np.array([speed]), np.array([v_max]), t, d, dt)
+        assert v[0] == -v_max  # never backs off
+        longest = max(longest, t[0])
+        speed = max(speed - accel * dt / l3, -v_max)
+    assert 0.5 < longest < control.BLOCKED_TIME  # it counted, but not long enough
 
 
 def test_the_escape_gets_two_jammed_cars_out_of_the_corner(monkeypatch):
