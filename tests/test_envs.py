@@ -443,8 +443,7 @@ def test_paper_controller_runs_the_escape_and_forgets_it_at_an_episode_start() -
     v_law = policy.action(obs, first=True)[0::2]
     pushing = np.abs(v_law) > control.ESCAPE[0] * law.v_max
     assert pushing.any()
-    timer, direction = np.zeros_like(v_law), np.zeros_like(v_law)
-    _, timer, direction = control.blocked_escape(v_law, 0.0, law.v_max, timer, direction, dt)
+    timer, direction = policy_step(v_law, law, dt).T  # the first call was one period
     backed_off = np.zeros_like(pushing)
     for _ in range(200):  # 4 s: blocked for 1 s, then 2 s backing off, then the law again
         got = policy.action(obs)[0::2]
