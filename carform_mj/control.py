@@ -659,8 +659,10 @@ class Controller:
     ) -> np.ndarray:
         """The saturation-aware law's desired α̇ ``(..., N, 2)`` [m/s].
 
-        The paper's α̇ (eq. 13 / 15, feedforward plus feedback) scaled down to :func:`speed_bound`
-        of the fed-back ``pose``, its direction kept. With avoidance, first the feedback alone is
+        Without avoidance, the paper's α̇ (eq. 13 / 15, feedforward plus feedback) scaled down to
+        the grip part of :func:`speed_bound` of the fed-back ``pose`` (none without a
+        ``lateral_accel``), its direction kept; the speed limit then clips v as in the paper's law.
+        With avoidance, the bound is the whole :func:`speed_bound`: first the feedback alone is
         capped by :func:`capped_feedback` beside the whole feedforward (so that a large feedback
         cannot drown the field), the field and the filter act as in :meth:`alpha_rate`, and then
         the whole α̇ is capped by the bound (docs/laws.md, item 1).
@@ -669,10 +671,12 @@ class Controller:
         pose = np.asarray(pose, dtype=np.float64)
         paper = dataclasses.replace(self, avoidance=None, law="paper")
         total = paper.alpha_rate(alpha, m, m_dot, received=received, on=on)
-        bound = speed_bound(self.l3, np.sin(pose[..., 3]), self.v_max, self.lateral_accel)
-        rate = total
         a = self.avoidance
-        if a is not None and (a.gain > 0 or a.filter == "cbf"):
+        field = a is not None and (a.gain > 0 or a.filter == "cbf")
+        v_max = self.v_max if field else np.full(np.shape(self.v_max), np.inf)
+        bound = speed_bound(self.l3, np.sin(pose[..., 3]), v_max, self.lateral_accel)
+        rate = total
+        if field:
             ff = np.zeros(alpha.shape)
             if self.mode == "marching":
                 gain = 1.0 if self.feedforward == "corrected" else -0.5 * self.k

@@ -473,8 +473,12 @@ def law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leader
         if ext is not None:
             bound = 0.0
             if aware:  # α̇ within what the car can do now: capped below, its direction kept
-                bound = speed_bound(l3, scratch[i, S_SB], p[P_ALPHA_SPEED, b, i], p[P_LATERAL, b, i])
-                if bound > 0.0 and (p[P_GAIN, b, i] > 0.0 or p[P_CBF_RATE, b, i] > 0.0):
+                field = p[P_GAIN, b, i] > 0.0 or p[P_CBF_RATE, b, i] > 0.0
+                # without avoidance only the grip bounds α̇, and the speed limit clips v as in the
+                # paper's law; with it the speed bound too (docs/laws.md item 1: both measured)
+                bound = speed_bound(l3, scratch[i, S_SB], p[P_ALPHA_SPEED, b, i] if field else 0.0,
+                                    p[P_LATERAL, b, i])  # fmt: skip
+                if bound > 0.0 and field:
                     # with avoidance: the feedback capped beside the whole feedforward before the
                     # field is added, so that a large feedback cannot drown the field (measured)
                     ax, ay = capped_feedback(ax - fx, ay - fy, fx, fy, bound)

@@ -83,6 +83,38 @@ def test_in_the_linear_region_the_command_is_the_paper_laws():
     assert checked > 50
 
 
+def test_without_a_field_only_the_grip_bounds_the_alpha_rate():
+    """Item 1 without avoidance: the paper's α̇ is scaled down to the grip bound
+    ``l3·sqrt(a_lat / (l3·|sin β|))`` only. Over the speed bound alone nothing is scaled: with the
+    steering inside its range the command is the paper's, whose v the speed limit clips."""
+    rng = np.random.default_rng(7)
+    g = graph.FormationGraph.from_shape(3, graph.complete(3), graph.polygon(3, 8.0))
+    common = dict(graph=g, mode="marching", k=2.0, ks=8.0, leader=0, l3=np.full(3, 3.0), e=np.full(3, 0.5),
+                  steer_limit=np.full(3, 0.6), v_max=np.full(3, 2.0), u_max=np.full(3, np.inf))  # fmt: skip
+    paper = Controller(**common)
+    ideal = Controller(**common, law="saturation_aware")  # no lateral bound: the kinematic backend's
+    gripped = Controller(**common, law="saturation_aware", lateral_accel=np.full(3, 2.0))
+    scaled = 0
+    for _ in range(100):
+        pose = np.column_stack((rng.uniform(-30, 30, (3, 2)), rng.uniform(-np.pi, np.pi, 3),
+                                rng.uniform(-0.5, 0.5, 3)))  # fmt: skip
+        alpha = kinematics.alpha(pose, 3.0, 0.5)
+        m, m_dot = rng.uniform(-30, 30, 2), rng.uniform(-3, 3, 2)
+        rate = paper.alpha_rate(alpha, m, m_dot)
+        assert (np.hypot(*rate.T) > 3.0 * 2.0).any()  # errors of metres: α̇ over l3·v_max
+        assert_allclose(ideal.aware_alpha_rate(alpha, pose, m, m_dot), rate, rtol=0, atol=1e-12)
+        steer = pose[:, 3].copy()  # inside the ±0.6 range: no hold
+        for got, want in zip(ideal.command(pose, steer, m, m_dot, alpha),
+                             paper.command(pose, steer, m, m_dot, alpha), strict=True):  # fmt: skip
+            assert_allclose(got, want, rtol=0, atol=1e-12)
+        grip = 3.0 * np.sqrt(2.0 / (3.0 * np.abs(np.sin(pose[:, 3]))))
+        norm = np.hypot(*rate.T)
+        want = rate * np.minimum(1.0, grip / norm)[:, None]
+        assert_allclose(gripped.aware_alpha_rate(alpha, pose, m, m_dot), want, rtol=1e-12, atol=1e-12)
+        scaled += int((norm > grip).sum())
+    assert scaled > 30
+
+
 def test_in_the_linear_region_the_error_decays_as_expm():
     """From near the formation, aligned with ṁ: e(t) = expm(−k(L+E)t)·e(0), as for the paper's law."""
     base = scenario.load("paper_marching_saturated")
