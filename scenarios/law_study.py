@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from carform_mj import backends, io, metrics, scenario
+from carform_mj import backends, groups, io, metrics, scenario
 from carform_mj.rollout import RolloutError
 
 SIGMA = (0.05, 0.05, 0.01)  # [m, m, rad]
@@ -129,32 +129,8 @@ def basin_maps(path: Path) -> Path:
 
 
 def random_case(seed: int) -> scenario.Scenario:
-    """3–6 cars, a random connected formation graph on a polygon, a circle within their limits
-    (radius > 1.1× the circle α runs on at full lock, speed < 0.8× their limit) and random starts
-    within ±60 m."""
-    from carform_mj import feasibility, graph, vehicle
-
-    rng = np.random.default_rng(seed)
-    n = int(rng.integers(3, 7))
-    limit, speed = float(rng.uniform(0.2, 0.7)), float(rng.uniform(4.0, 12.0))
-    shape = graph.polygon(n, float(rng.uniform(6.0, 12.0)), float(rng.uniform(0, 6)))
-    edges = graph.random_connected(n, int(rng.integers(0, (n - 1) * (n - 2) // 2 + 1)), rng)
-    car = vehicle.Vehicle()  # the default car: the scenarios below set only its limits
-    # α's own full-lock circle, not the rear axle's l3/tan b*, which is smaller: with it 2 of the
-    # first 80 circles were tighter than α can follow at all, and 3 more within 10 % of it
-    turn = feasibility.alpha_turn_radius(car.l3, car.e, limit)
-    radius = float(rng.uniform(1.1 * turn, 1.1 * turn + 30.0))
-    omega = float(rng.uniform(0.02, 0.8 * speed / radius))
-    xs, ys, ths = rng.uniform(-60, 60, n), rng.uniform(-60, 60, n), rng.uniform(-np.pi, np.pi, n)
-    robots = [{"pose": [float(x), float(y), float(th), 0.0]} for x, y, th in zip(xs, ys, ths, strict=True)]
-    return scenario.from_table({
-        "name": f"random_{seed}", "duration": 120.0,
-        "vehicle": {"steer_limit": limit, "max_speed": speed},
-        "control": {"mode": "marching", "k": float(rng.uniform(0.5, 5.0)), "leader": 1},
-        "trajectory": {"type": "circle", "center": [0.0, 0.0], "radius": radius, "omega": omega},
-        "formation": {"edges": [[int(j) + 1, int(i) + 1] for j, i in edges], "shape": shape.tolist()},
-        "robots": robots,
-    })  # fmt: skip
+    """The random formation :func:`carform_mj.groups.random_marching` of ``seed``."""
+    return scenario.from_table(groups.random_marching(seed))
 
 
 def random_formations(count: int) -> dict:

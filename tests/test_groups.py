@@ -63,3 +63,22 @@ def test_grid_30_marches_from_rest_in_physics() -> None:
     assert _grid_30_physics("saturation_aware", 3.0)[-1] < 0.1
     assert _grid_30_physics("saturation_aware", None)[-1] > 0.5
     assert _grid_30_physics("paper", 3.0)[-1] > 0.2
+
+
+def test_random_marching_draws_formations_within_the_cars_limits():
+    """The draws the two laws are compared on: connected graphs of 3–6 cars, circles that α can
+    follow at full lock with a 10 % margin, slower than 0.8 of the speed limit; seeded."""
+    from carform_mj import feasibility
+
+    sizes = set()
+    for seed in range(40):
+        table = groups.random_marching(seed)
+        assert table == groups.random_marching(seed)
+        sc = scenario.from_table(table)
+        sizes.add(sc.num_robots)
+        v, tr = sc.vehicles[0], sc.trajectory
+        assert tr.radius >= 1.1 * feasibility.alpha_turn_radius(v.l3, v.e, v.steer_limit)
+        assert tr.radius * tr.omega <= 0.8 * v.max_speed
+        assert feasibility.feasibility(sc).feasible
+        assert np.all(np.abs(sc.poses[:, :2]) <= 60.0)
+    assert sizes == {3, 4, 5, 6}

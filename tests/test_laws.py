@@ -15,6 +15,7 @@ from carform_mj import (
     control,
     feasibility,
     graph,
+    groups,
     kernels,
     kinematics,
     metrics,
@@ -113,6 +114,20 @@ def test_without_a_field_only_the_grip_bounds_the_alpha_rate():
         assert_allclose(gripped.aware_alpha_rate(alpha, pose, m, m_dot), want, rtol=1e-12, atol=1e-12)
         scaled += int((norm > grip).sum())
     assert scaled > 30
+
+
+@pytest.mark.slow
+def test_on_random_formations_the_new_law_converges_more_often():
+    """docs/laws.md, "Not a global result": over the first 80 draws of ``groups.random_marching``
+    (kinematic, 120 s) the saturation-aware law converges in more than the paper's law (74 and 67
+    when written). Not a superset: 2 converge only with the paper's law, which no test asserts."""
+    scenarios = [scenario.from_table(groups.random_marching(seed)) for seed in range(80)]
+    converged = {}
+    for law in ("paper", "saturation_aware"):
+        runs = [kinematic.simulate(with_law(sc, law)) for sc in scenarios]
+        converged[law] = np.array([metrics.compute(r, tol=0.1)["outcome"]["converged"] for r in runs])
+    only_paper = np.flatnonzero(converged["paper"] & ~converged["saturation_aware"]).tolist()
+    assert converged["saturation_aware"].sum() > converged["paper"].sum(), only_paper
 
 
 def test_in_the_linear_region_the_error_decays_as_expm():
