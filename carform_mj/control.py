@@ -673,7 +673,7 @@ class Controller:
         total = paper.alpha_rate(alpha, m, m_dot, received=received, on=on)
         a = self.avoidance
         field = a is not None and (a.gain > 0 or a.filter == "cbf")
-        v_max = self.v_max if field else np.full(np.shape(self.v_max), np.inf)
+        v_max = self.v_max if field else np.inf  # without a field only the grip bounds α̇
         bound = speed_bound(self.l3, np.sin(pose[..., 3]), v_max, self.lateral_accel)
         rate = total
         if field:
