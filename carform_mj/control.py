@@ -442,15 +442,12 @@ def aware_inputs(
        component at the car's actual speed, ``u = (α̇·n)/e − sin β·speed``: a car whose drive
        cannot follow a speed command at once still moves α where the law wants it.
     2. Where the anti-windup state is at the steering limit (``side`` ±1) and u would push it
-       further, v is the least-squares speed along what the wheel at its limit can do,
-       ``g = l3·d + e·sin β·n`` (d the wheel's heading, n its normal): ``v = g·α̇ / |g|²``.
-       Driving forward, the wheel holds (``u = 0``). Reversing faster than the speed of item 3,
-       u stays: it winds the state past the limit as in the paper's law, and the wheel leaves
-       the stop only once the state has unwound.
-    3. If that v is within ``±stall_speed·|α̇|/l3`` (α̇ across the held wheel: the target is
-       inside the circle the car turns at its limit), the car drives forward at that speed
-       around the circle, its wheel held, instead of stalling there; near the target |α̇| is
-       small, and so is this speed.
+       further, the wheel holds (``u = 0``) and v is the least-squares speed along what the held
+       wheel can do, ``g = l3·d + e·sin β·n`` (d the wheel's heading, n its normal):
+       ``v = g·α̇ / |g|²``.
+    3. If that v is below ``stall_speed·|α̇|/l3`` (α̇ across the held wheel: the target is inside
+       the circle the car turns at its limit), the car drives on at that speed around the circle
+       instead of stalling there; near the target |α̇| is small, and so is this speed.
 
     Args:
         pose: ``(..., N, 4)`` the fed-back pose (x, y, θ, β) [m, m, rad, rad].
@@ -471,9 +468,8 @@ def aware_inputs(
     gx, gy = l3 * c - e * sb * s, l3 * s + e * sb * c
     held = (gx * rate[..., 0] + gy * rate[..., 1]) / (gx * gx + gy * gy)
     creep = stall_speed * np.hypot(rate[..., 0], rate[..., 1]) / l3
-    reverse = held < -creep
-    held = np.where(reverse | (held >= creep), held, creep)
-    return np.where(hold, held, v), np.where(hold & ~reverse, 0.0, u)
+    held = np.where(np.abs(held) < creep, creep, held)
+    return np.where(hold, held, v), np.where(hold, 0.0, u)
 
 
 def apply_limits(

@@ -586,16 +586,14 @@ def aware_inputs(v, u, ax, ay, c, s, sb, l3, e, side, speed, stall):
     if speed == speed:  # the measured speed: the steering corrects α's normal motion for it
         u = (-s * ax + c * ay) / e - sb * speed
     if u * side > 0.0:
-        # At the limit and u would push further: v moves α as close to α̇ as the wheel at its limit
-        # allows, along g = l3·d + e·sin β·n (d, n: the wheel's heading, normal).
+        # At the limit and u would push further: the wheel holds (u = 0) and v moves α as close to
+        # α̇ as the held wheel allows, along g = l3·d + e·sin β·n (d, n: the wheel's heading, normal).
         gx, gy = l3 * c - e * sb * s, l3 * s + e * sb * c
         v = (gx * ax + gy * ay) / (gx * gx + gy * gy)
+        u = 0.0
         creep = stall * math.hypot(ax, ay) / l3
-        if v < -creep:  # reversing: u winds the state past the limit, as in the paper's law
-            return v, u
-        if v < creep:  # stalled with α̇ across the wheel: drive on around the lock circle
+        if abs(v) < creep:  # stalled with α̇ across the wheel: drive on around the lock circle
             v = creep
-        u = 0.0  # driving forward: the wheel holds
     return v, u
 
 

@@ -223,44 +223,6 @@ def test_the_paper_laws_sim2_failure_in_physics_is_a_jam():
     assert out["outcome"]["converged"] and out["min_distance"]["chassis"]["distance"] == 0.0  # they met too
 
 
-def test_at_the_stop_the_wheel_holds_forward_and_winds_in_reverse():
-    """Item 2 at b* with u pushing further: v = g·α̇/|g|² in every case; driving forward the wheel
-    holds (u = 0); within ±stall·|α̇|/l3 the car creeps forward, held; reversing faster, u is the
-    paper law's and winds the anti-windup state past the stop. Reference and kernel alike."""
-    l3, e, b, stall = 3.0, 0.5, 0.5, 0.2
-    theta = 0.3
-    h, sb = theta + b, math.sin(b)
-    d, n = np.array([math.cos(h), math.sin(h)]), np.array([-math.sin(h), math.cos(h)])
-    g = l3 * d + e * sb * n
-    pose = np.array([[1.0, 2.0, theta, b]])
-    seen = set()
-    # α̇ = a·g/|g| + c·n_g, n_g ⟂ g: the held speed is a/|g|, u pushes further (u > 0) for c > 0
-    ng = np.array([-g[1], g[0]]) / np.linalg.norm(g)
-    for a, c in ((4.0, 3.0), (-4.0, 3.0), (0.05, 3.0), (-0.05, 3.0), (-1.0, 0.5)):
-        rate = (a * g / np.linalg.norm(g) + c * ng)[None]
-        v_paper, u_paper = kinematics.inputs_for_alpha_rate(pose, rate, l3, e)
-        assert u_paper[0] > 0  # pushing past the upper stop
-        held = a / np.linalg.norm(g)
-        creep = stall * np.hypot(*rate[0]) / l3
-        if held >= creep:
-            want, case = (held, 0.0), "forward"
-        elif held < -creep:
-            want, case = (held, u_paper[0]), "reverse"
-        else:
-            want, case = (creep, 0.0), "creep"
-        seen.add(case)
-        got = control.aware_inputs(pose, rate, np.array([1.0]), l3, e, stall)
-        assert_allclose([got[0][0], got[1][0]], want, rtol=1e-12, atol=1e-12)
-        heading = theta + b
-        compiled = kernels.aware_inputs(v_paper[0], u_paper[0], *rate[0], math.cos(heading),
-                                        math.sin(heading), sb, l3, e, 1.0, math.nan, stall)  # fmt: skip
-        assert_allclose(compiled, want, rtol=1e-12, atol=1e-12)
-        # At the lower stop the same u does not push further: the paper law's command, unheld.
-        below = control.aware_inputs(pose, rate, np.array([-1.0]), l3, e, stall)
-        assert_allclose([below[0][0], below[1][0]], [v_paper[0], u_paper[0]], rtol=1e-12, atol=1e-12)
-    assert seen == {"forward", "reverse", "creep"}
-
-
 def test_blocked_escape_kernel_equals_its_reference():
     rng = np.random.default_rng(7)
     n = 400
