@@ -24,7 +24,8 @@ The slip tyre is a brush-type tyre with a cornering stiffness and a friction ell
   linear, with the cornering stiffness μ·C_S·Fz [N/rad], up to half the friction limit and then
   saturates smoothly on the friction ellipse |F| ≤ μ·Fz (a circle: one μ, one stiffness for both
   directions). C_S is commonroad-vehicle-models' convention (its single-track model's lateral force
-  is μ·C_S·Fz·α), so its vehicle1 tyre is C_S = 20.89 /rad, μ = 1.0489 (models/README.md).
+  is μ·C_S·Fz·α), so its vehicle1 tyre is C_S = 20.89 /rad, μ = 1.0489 (models/README.md). The
+  same tyre's longitudinal slip stiffness, p_kx1·Fz = 22.30·Fz, is within 1.8 % of μ·C_S·Fz.
 
 Why applied forces and not MuJoCo's own soft friction: a MuJoCo friction constraint's softness
 (solref, solimp, impratio) makes its force a function of the slip *velocity* (and of the solver's

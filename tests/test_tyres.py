@@ -78,6 +78,26 @@ def test_dugoff_is_linear_to_half_the_limit_then_saturates_on_the_ellipse() -> N
     assert not tyres.dugoff_force(large, -5.0, c_s, mu).any()  # no load, no force
 
 
+def test_one_stiffness_for_both_directions_is_vehicle1s_magic_formula() -> None:
+    """The isotropic tyre against the source of its numbers, vehicle1's Magic Formula coefficients
+    (commonroad-vehicle-models' tyre): the default C_S is −p_ky1/p_dy1, as its single-track model
+    takes it; the force law's slope in slip ratio, μ·C_S·Fz, is the longitudinal slip stiffness
+    K_x = p_kx1·Fz within 2 % (its ``formula_longitudinal`` takes K_x = p_kx1·Fz at any load); and
+    the friction circle's μ = p_dy1 is the lower of the tyre's two peaks (μ_x = p_dx1)."""
+    tire = (
+        pytest.importorskip("vehiclemodels.parameters_vehicle1", reason="pip install '.[test]'")
+        .parameters_vehicle1()
+        .tire
+    )
+    assert scenario.DEFAULT_TYRE_STIFFNESS == pytest.approx(-tire.p_ky1 / tire.p_dy1, rel=1e-3)
+    assert VEHICLE1 == pytest.approx((-tire.p_ky1 / tire.p_dy1, tire.p_dy1), rel=1e-3)
+    for load in (500.0, 2100.0, 6000.0):
+        kappa = np.array([[1e-4, 0.0]])  # a slip ratio well inside the linear range
+        fx = tyres.dugoff_force(kappa, load, scenario.DEFAULT_TYRE_STIFFNESS, tire.p_dy1)[0, 0]
+        assert fx / (1e-4 * load) == pytest.approx(tire.p_kx1, rel=0.02)
+    assert tire.p_dy1 <= tire.p_dx1
+
+
 def test_relaxed_deflection_settles_on_the_steady_slip() -> None:
     slip, speed, length, h = np.array([[0.3, -0.5]]), np.array([4.0]), 0.1, 0.002
     u = np.zeros((1, 2))
