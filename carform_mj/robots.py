@@ -77,6 +77,21 @@ def robot_spec(params: Vehicle | None = None) -> mujoco.MjSpec:
     return spec
 
 
+WORLD_BIT = 1
+"""The collision bit of the world (the floor keeps MuJoCo's default contype = conaffinity = 1);
+the chassis envelopes have bit 2 (the robot files' ``chassis`` class, models/README.md)."""
+
+
+def pass_through(spec: mujoco.MjSpec) -> None:
+    """Let a robot's chassis pass through other cars' (``[physics] car_contacts = false``), in place.
+
+    Its collision envelope keeps its type bit 2 but is left affine to the world's bit alone: it
+    still rests on the floor, and two envelopes, each of type 2 and neither affine to 2, never
+    collide (MuJoCo collides two geoms if ``contype1 & conaffinity2 || contype2 & conaffinity1``).
+    """
+    spec.geom("chassis_collision").conaffinity = WORLD_BIT
+
+
 def _edit_chassis(spec: mujoco.MjSpec, p: Vehicle) -> None:
     r, half_width = p.wheel_radius, _tyre_half_width(spec, p)
     spec.body("chassis").pos = [0.0, 0.0, r]

@@ -179,6 +179,8 @@ class PhysicsConfig:
         friction: tyre–floor sliding friction coefficient (the slip tyre's μ).
         tyre: ``"contact"`` (MuJoCo's friction contact) or ``"slip"`` (:mod:`carform_mj.tyres`).
         tyre_stiffness: the slip tyre's C_S [1/rad]: its cornering stiffness is μ·C_S·Fz [N/rad].
+        car_contacts: whether the cars' chassis collide with each other (the default), or pass
+            through each other as the paper's simulated cars do; either way they rest on the floor.
     """
 
     timestep: float = 0.002
@@ -186,8 +188,9 @@ class PhysicsConfig:
     friction: float = 1.0
     tyre: str = "contact"
     tyre_stiffness: float = DEFAULT_TYRE_STIFFNESS
+    car_contacts: bool = True
 
-    KEYS = ("timestep", "control_dt", "friction", "tyre", "tyre_stiffness")
+    KEYS = ("timestep", "control_dt", "friction", "tyre", "tyre_stiffness", "car_contacts")
 
     @classmethod
     def from_config(cls, table: Mapping[str, Any], where: str = "physics") -> PhysicsConfig:
@@ -210,6 +213,7 @@ class PhysicsConfig:
             tyre_stiffness=cfg.get_float(
                 table, "tyre_stiffness", where, cls.tyre_stiffness, positive=True, unit="1/rad"
             ),
+            car_contacts=cfg.get_bool(table, "car_contacts", where, cls.car_contacts),
         )
 
 

@@ -37,7 +37,7 @@ if TYPE_CHECKING:
 
 from carform_mj import io, kernels, kinematics, mjlog, tyres
 from carform_mj.resources import MODELS_DIR
-from carform_mj.robots import STEER_JOINTS, WHEELS, check_buildable, robot_spec
+from carform_mj.robots import STEER_JOINTS, WHEELS, check_buildable, pass_through, robot_spec
 from carform_mj.vehicle import Vehicle
 
 SCENE_XML = MODELS_DIR / "arena.xml"
@@ -125,12 +125,16 @@ class _Template:
     materials: dict[str, dict[str, object]]
 
 
-def _template(p: Vehicle, friction: float | None, tyre: str = "contact") -> _Template:
+def _template(
+    p: Vehicle, friction: float | None, tyre: str = "contact", car_contacts: bool = True
+) -> _Template:
     spec = robot_spec(p)
     if friction is not None:
         for wheel in WHEELS[p.model]:
             spec.geom(f"{wheel}_contact").friction[0] = friction
     tyres.edit_spec(spec, WHEELS[p.model], tyre)
+    if not car_contacts:
+        pass_through(spec)
     uses = []
     for kind, elements in (("geom", spec.geoms), ("site", spec.sites)):
         for element in elements:
@@ -153,9 +157,11 @@ def assemble(
     colours: ArrayLike | None = None,
     opacity: ArrayLike | None = None,
     tyre: str = "contact",
+    car_contacts: bool = True,
 ) -> tuple[mujoco.MjSpec, mujoco.MjModel]:
     """:func:`build_world` and its compiled model, compiled once; ``timestep`` [s] sets the world's
-    ``option.timestep`` (``None``: the arena's), ``tyre`` the tyres (``"slip"``: :mod:`carform_mj.tyres`).
+    ``option.timestep`` (``None``: the arena's), ``tyre`` the tyres (``"slip"``: :mod:`carform_mj.tyres`),
+    ``car_contacts = False`` lets the cars pass through each other (:func:`carform_mj.robots.pass_through`).
 
     The model is bit for bit ``spec.compile()`` (tested): the ``home`` keyframe is written into it as
     into the spec, so that no caller compiles twice (MuJoCo's compiler grows fastest with N).
@@ -193,7 +199,8 @@ def assemble(
     if opacity.shape != (n,) or not np.all((opacity > 0.0) & (opacity <= 1.0)):
         raise ValueError(f"opacity: expected ({n},) values in (0, 1], got {opacity!r}")
 
-    templates = {p: _template(p, friction, tyre) for p in dict.fromkeys(params)}  # one per distinct robot
+    # one template per distinct robot
+    templates = {p: _template(p, friction, tyre, car_contacts) for p in dict.fromkeys(params)}
     world = mujoco.MjSpec.from_file(str(SCENE_XML))
     if timestep is not None:
         world.option.timestep = timestep
@@ -288,7 +295,8 @@ def build_spec(scenario: Scenario) -> mujoco.MjSpec:
 def assemble_scenario(scenario: Scenario) -> tuple[mujoco.MjSpec, mujoco.MjModel]:
     """:func:`build_spec` and its compiled model, compiled once (:func:`assemble`)."""
     p = scenario.physics
-    return assemble(vehicles(scenario), scenario.poses, friction=p.friction, timestep=p.timestep, tyre=p.tyre)
+    return assemble(vehicles(scenario), scenario.poses, friction=p.friction, timestep=p.timestep, tyre=p.tyre,
+                    car_contacts=p.car_contacts)  # fmt: skip
 
 
 @dataclass

@@ -289,6 +289,18 @@ def test_collision_terminates_with_zero_discount(head_on_pair) -> None:
             assert len(steps) - 1 == env.task.max_steps and steps[-1].discount == 1.0
 
 
+def test_without_car_contacts_the_cars_drive_through_each_other(head_on_pair) -> None:
+    """``[physics] car_contacts = false`` reaches the environment's cars: driven head on, they pass
+    through each other and nothing collides."""
+    ghost = head_on_pair.replace(physics={"car_contacts": False})
+    env = envs.load("formation", scenario=ghost, terminate_on_collision=True, **QUIET)
+    forward = np.tile([env.task.input_bounds[0][0], 0.0], 2)
+    steps = run_episode(env, lambda ts, a=forward: a)
+    assert not env.task.collided and len(steps) - 1 == env.task.max_steps
+    x0, x1 = (steps[-1].observation[f"car{i}/pose"][0] for i in (0, 1))
+    assert x0 > 12.0 and x1 < 0.0  # each past the other's start
+
+
 def test_driving_straight_reads_back_the_input() -> None:
     """v = 1/s straight ahead: the front wheel rolls at l3·v/r, the car moves at l3·v = 3 m/s."""
     env = envs.load("marching", scenario=straight_line_scenario(), time_limit=3.0, **QUIET)

@@ -30,7 +30,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from carform_mj import cli, graph, kinematics, metrics, physics, runner, scenario
+from carform_mj import cli, graph, kinematics, metrics, physics, runner, scenario, world
 from carform_mj.control import Controller
 from carform_mj.kernels import CompiledLaw
 from carform_mj.rollout import CORE_FIELDS, Rollout
@@ -477,8 +477,9 @@ def test_max_speed_limits_the_front_wheel(sim2, drive, monkeypatch):
         ({"timestep": 0.002, "control_dt": 0.005}, ("physics.control_dt", "0.005")),
         ({"tmestep": 0.002}, ("physics.tmestep", "unknown key", "timestep")),
         ({"timestep": 0.02}, ("physics.timestep",)),
+        ({"car_contacts": "no"}, ("physics.car_contacts", "true or false")),
     ],
-    ids=["control_dt", "unknown-key", "timestep-too-long"],
+    ids=["control_dt", "unknown-key", "timestep-too-long", "car_contacts"],
 )
 def test_bad_physics_table_is_named(sim2, tmp_path, capsys, physics_table, needles):
     table = dict(sim2.table) | {"physics": physics_table, "duration": 1.0}
@@ -539,3 +540,24 @@ def test_car_contacts_are_counted_where_the_paper_law_crashes() -> None:
     summary = metrics.compute(rollout, tol=0.1)["physics"]
     assert 5.0 < summary["first_car_contact_time"] < 7.0
     assert 0 < summary["car_contact_fraction"] < 0.2
+
+
+def test_without_car_contacts_the_cars_pass_through_each_other() -> None:
+    """``[physics] car_contacts = false``: Sim 2's robots 1 and 3, which crash at ~5.7 s, drive
+    through each other (their footprints overlap, MuJoCo reports no contact), the wheels still carry
+    the weight, and a batch holding both settings runs each as its single run does."""
+    sc = scenario.load("paper_marching_saturated").replace(duration=8.0)
+    ghost = sc.replace(physics={"car_contacts": False})
+    assert not ghost.physics.car_contacts and sc.physics.car_contacts
+    model = world.assemble_scenario(ghost)[1]
+    chassis = [g for g in range(model.ngeom) if model.geom_contype[g] == 2]
+    assert len(chassis) == 3 and all(model.geom_conaffinity[g] == 1 for g in chassis)
+    runs = physics.simulate_batch([sc, ghost], nthread=2, normal_forces=True)
+    crash, through = runs
+    assert crash.extras["car_contacts"].any() and not through.extras["car_contacts"].any()
+    assert through.extras["chassis_distance"].min() == 0.0  # the footprints overlap
+    assert metrics.compute(through, tol=0.1)["physics"]["first_car_contact_time"] is None
+    load = through.extras["wheel_normal_force"][1:].sum(axis=(1, 2))  # (T,): all wheels, every sample
+    assert load.mean() == pytest.approx(3 * TRICYCLE_MASS * G, rel=0.02)  # nothing sinks or floats
+    single = physics.simulate(ghost)
+    np.testing.assert_array_equal(single.pose, through.pose)

@@ -382,7 +382,7 @@ def simulate_batch(
     per_sim = []
     for sc in scenarios:
         key = (tuple(world.vehicles(sc)), sc.poses.tobytes(), sc.physics.timestep, sc.physics.friction,
-               sc.physics.tyre)  # fmt: skip
+               sc.physics.tyre, sc.physics.car_contacts)  # fmt: skip
         if key not in models:
             models[key] = world.assemble_scenario(sc)[1]
         per_sim.append(models[key])

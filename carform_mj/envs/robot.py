@@ -91,6 +91,8 @@ class CarLikeRobot(composer.Robot):
         friction: tyre-floor sliding friction coefficient, or ``None`` for the file's (1.0).
         tyre: ``"contact"`` or ``"slip"`` (:func:`carform_mj.tyres.edit_spec`; the task applies the
             slip tyre's forces).
+        car_contacts: ``False``: its chassis passes through other cars'
+            (:func:`carform_mj.world.pass_through`).
         reader: ``None`` (the observables compute their values), or ``reader(physics, name)`` giving
             them (the tasks pass their compiled read-out of every robot at once).
     """
@@ -104,6 +106,7 @@ class CarLikeRobot(composer.Robot):
         friction: float | None = None,
         reader=None,
         tyre: str = "contact",
+        car_contacts: bool = True,
     ) -> None:
         self._reader = reader
         self._params = world.VehicleParams() if params is None else params
@@ -113,6 +116,8 @@ class CarLikeRobot(composer.Robot):
             for wheel in world.WHEELS[self._params.model]:
                 spec.geom(f"{wheel}_contact").friction[0] = friction
         tyres.edit_spec(spec, world.WHEELS[self._params.model], tyre)
+        if not car_contacts:
+            world.pass_through(spec)
         root = mjcf.from_xml_string(spec.to_xml())
         root.find("joint", "root").remove()
         _restore_precision(root, spec)

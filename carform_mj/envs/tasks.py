@@ -192,6 +192,7 @@ class _CarformTask(composer.Task):
                 friction=phys.friction,
                 reader=self._robot_reader(i),
                 tyre=phys.tyre,
+                car_contacts=phys.car_contacts,
             )
             self._arena.add_free_entity(robot)
             robot.observables.enable_all()
