@@ -401,10 +401,12 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     sc = _load(args)
     out_dir = _check_out(args.out if args.out is not None else runner.default_out_dir(sc) / "compare")
     if args.ladder:
-        tyre = next((k for k, _ in args.settings if k in ("physics.tyre", "physics")), None)
-        if tyre is not None:
+        keys = ("physics.tyre", "physics.car_contacts", "physics")
+        key = next((k for k, _ in args.settings if k in keys), None)
+        if key is not None:
             raise ValueError(
-                f'--ladder: runs physics with tyre = "contact" and with "slip" itself; drop --set {tyre}=...'
+                f'--ladder: runs physics with tyre = "contact" and "slip", with and without car contacts, '
+                f"itself; drop --set {key}=..."
             )
     _input_warnings(sc, "physics")
     bars: dict = {}

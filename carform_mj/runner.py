@@ -344,12 +344,13 @@ def compare(
     model's effective bound in the kinematic run too, so that the comparison isolates what
     actuator and contact dynamics add (recorded in ``compare.json`` as ``kinematic_max_speed``).
 
-    ``ladder``: run the five rungs of :data:`LADDER` and the noise floor (:data:`FLOOR`) instead,
-    each into its own folder (``ideal/``, ``kinematic/``, ``actuated/``, ``physics/``,
-    ``physics_slip/``, ``physics_floor/``; ``progress`` and ``run_ids`` are keyed by these names),
-    and add ``compare.json``'s ``ladder`` (one entry per rung, :func:`ladder_entry`) and ``floor``.
-    Its ``physics/`` run has the contact tyre whatever the scenario's ``[physics] tyre``, and the
-    plain keys compare ``kinematic/`` with it. ``extra`` gets every rung's rollout.
+    ``ladder``: run the six rungs of :data:`LADDER` and the noise floor (:data:`FLOOR`) instead,
+    each into its own folder (``ideal/``, ``kinematic/``, ``actuated/``, ``physics_through/``,
+    ``physics/``, ``physics_slip/``, ``physics_floor/``; ``progress`` and ``run_ids`` are keyed by
+    these names), and add ``compare.json``'s ``ladder`` (one entry per rung, :func:`ladder_entry`)
+    and ``floor``. Its ``physics/`` run has the contact tyre and crashing cars whatever the
+    scenario's ``[physics] tyre`` and ``car_contacts``, and the plain keys compare ``kinematic/``
+    with it. ``extra`` gets every rung's rollout.
     """
     from carform_mj import world  # imports mujoco: only for a comparison
 
@@ -438,6 +439,7 @@ LADDER = {
     "ideal": "ideal",
     "kinematic": "ideal + speed bound",
     "actuated": "actuated",
+    "physics_through": "physics (cars pass through)",
     "physics": "physics (contact tyre)",
     "physics_slip": "physics (slip tyre)",
 }
@@ -445,9 +447,10 @@ LADDER = {
 
 ``ideal``: the kinematic backend on the scenario as written; ``kinematic``: the same with every
 robot's ``max_speed`` set to the physics cars' bound (:func:`carform_mj.world.effective_max_speed`),
-as a plain comparison runs it; ``actuated``: the actuated backend; ``physics``: MuJoCo with
-``[physics] tyre = "contact"``, the reference every rung is measured against; ``physics_slip``:
-MuJoCo with ``tyre = "slip"``."""
+as a plain comparison runs it; ``actuated``: the actuated backend; ``physics_through``: MuJoCo
+with ``[physics] car_contacts = false``, the cars passing through each other as the actuated ones
+do; ``physics``: MuJoCo with ``tyre = "contact"`` and crashing cars, the reference every rung is
+measured against; ``physics_slip``: MuJoCo with ``tyre = "slip"``."""
 
 FLOOR = "physics_floor"
 """The noise floor's folder: ``physics`` from a start with robot 1's y moved by :data:`FLOOR_DELTA`."""
@@ -457,10 +460,12 @@ FLOOR_DELTA = 1e-5
 rung's deviation means something only beside physics' own spread."""
 
 
-def _with_tyre(scenario: Scenario, tyre: str) -> Scenario:
-    """``scenario`` with ``[physics] tyre = tyre``; the contact tyre drops the slip tyre's stiffness."""
+def _with_tyre(scenario: Scenario, tyre: str, car_contacts: bool = True) -> Scenario:
+    """``scenario`` with ``[physics] tyre = tyre`` and ``car_contacts``; the contact tyre drops the
+    slip tyre's stiffness."""
     table = dict(scenario.table.get("physics", {}))
     table["tyre"] = tyre
+    table["car_contacts"] = car_contacts
     if tyre != "slip":
         table.pop("tyre_stiffness", None)
     return scenario.replace(physics=table)
@@ -484,6 +489,7 @@ def ladder_scenarios(scenario: Scenario) -> dict[str, tuple[str, Scenario]]:
         "ideal": ("kinematic", scenario),
         "kinematic": ("kinematic", bounded),
         "actuated": ("actuated", contact),
+        "physics_through": ("physics", _with_tyre(scenario, "contact", car_contacts=False)),
         "physics": ("physics", contact),
         "physics_slip": ("physics", _with_tyre(scenario, "slip")),
         FLOOR: ("physics", moved),

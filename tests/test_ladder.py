@@ -39,7 +39,8 @@ def test_ladder_compare_json_has_every_rung_and_the_floor(ladder: tuple[Path, st
         assert key in summary, key  # a plain comparison's keys stay
     rungs = summary["ladder"]
     assert [e["rung"] for e in rungs] == list(runner.LADDER)
-    assert [e["backend"] for e in rungs] == ["kinematic", "kinematic", "actuated", "physics", "physics"]
+    backends = ["kinematic", "kinematic", "actuated", "physics", "physics", "physics"]
+    assert [e["backend"] for e in rungs] == backends
     assert set(summary["run_ids"]) == set(FOLDERS)
     for e in [*rungs, summary["floor"]]:
         sub = json.loads((out / e["rung"] / "metrics.json").read_text())
@@ -67,6 +68,10 @@ def test_ladder_compare_json_has_every_rung_and_the_floor(ladder: tuple[Path, st
     tables = {f: json.loads((out / f / "metrics.json").read_text())["scenario_table"] for f in FOLDERS}
     tyres = {f: tables[f].get("physics", {}).get("tyre") for f in ("physics", "physics_slip", runner.FLOOR)}
     assert tyres == {"physics": "contact", "physics_slip": "slip", runner.FLOOR: "contact"}
+    contacts = {f: tables[f]["physics"]["car_contacts"] for f in FOLDERS if f not in ("ideal", "kinematic")}
+    assert contacts == {**dict.fromkeys(contacts, True), "physics_through": False}
+    through = json.loads((out / "physics_through" / "metrics.json").read_text())["physics"]
+    assert through["car_contact_fraction"] == 0.0  # and the reference's cars may crash
     assert all("max_speed" not in r for r in tables["ideal"]["robots"])  # Sim 2 sets none: no bound
     assert [r["max_speed"] for r in tables["kinematic"]["robots"]] == pytest.approx([14.0] * 3)
     moved = Rollout.load(out / runner.FLOOR / "rollout.npz").pose[0]
@@ -122,12 +127,14 @@ def test_ladder_folder_missing_a_rung_or_mixed_is_refused(ladder: tuple[Path, st
 
 
 def test_ladder_refuses_a_tyre_setting(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
-    for setting in ('physics.tyre="slip"', "physics.tyre=contact"):
+    for setting in ('physics.tyre="slip"', "physics.tyre=contact", "physics.car_contacts=false"):
         argv = ["compare", SATURATED, "--ladder", "--set", setting, "--out", str(tmp_path / "x")]
         assert cli.main(argv) == 2
         out, err = capsys.readouterr()
         assert out == "" and "Traceback" not in err
-        assert err.startswith("carform: error: --ladder:") and "drop --set physics.tyre" in err, err
+        assert err.startswith("carform: error: --ladder:") and f"drop --set {setting.split('=')[0]}" in err, (
+            err
+        )
     assert not (tmp_path / "x").exists()
 
 
@@ -154,12 +161,17 @@ def test_ladder_scenarios_set_the_tyre_and_keep_the_slip_stiffness() -> None:
         "physics",
         "physics",
         "physics",
+        "physics",
     ]
     tyres = {f: s.physics.tyre for f, (_, s) in runs.items()}
     assert tyres == {**tyres, "physics": "contact", "physics_slip": "slip", runner.FLOOR: "contact"}
     assert runs["physics_slip"][1].physics.tyre_stiffness == 15.0
     assert runs["physics"][1].physics.tyre_stiffness == scenario.DEFAULT_TYRE_STIFFNESS
     assert runs["ideal"][1].table == slip.table  # the scenario as written
+    contacts = {f: s.physics.car_contacts for f, (_, s) in runs.items()}
+    assert contacts == {**dict.fromkeys(FOLDERS, True), "physics_through": False}
+    ghost = runner.ladder_scenarios(sc.replace(physics={"car_contacts": False}))
+    assert ghost["physics"][1].physics.car_contacts  # the reference's cars crash, whatever the file says
     assert (
         runs[runner.FLOOR][1].poses - runs["physics"][1].poses == [[0, 1e-5, 0, 0], [0] * 4, [0] * 4]
     ).all()
@@ -171,8 +183,8 @@ def test_ladder_figure_draws_the_rungs_and_refuses_too_many(ladder: tuple[Path, 
     path = plots.write_ladder_figure(rollouts, tmp_path / "l.png", name=SATURATED, mode="marching", leader=2)
     assert path.read_bytes().startswith(b"\x89PNG\r\n\x1a\n")
     r = rollouts[runner.LADDER["physics"]]
-    with pytest.raises(ValueError, match="1 to 5 rollouts"):
+    with pytest.raises(ValueError, match="1 to 6 rollouts"):
         plots.write_ladder_figure(
-            {str(k): r for k in range(6)}, tmp_path / "x.png", name="x", mode="marching"
+            {str(k): r for k in range(7)}, tmp_path / "x.png", name="x", mode="marching"
         )
     assert not (tmp_path / "x.png").exists()
