@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 
-from carform_mj import kernels, scenario, tyres, world
+from carform_mj import kernels, kinematics, scenario, tyres, world
 from carform_mj.backends import physics
 from carform_mj.vehicle import Vehicle
 
@@ -261,6 +261,41 @@ def test_steady_cornering_matches_the_single_track_model(st) -> None:
                 assert speed / yaw == pytest.approx(w.index.l3[0] / math.tan(delta), rel=0.01)
                 continue
             assert slip - base[0] == pytest.approx(slip_st - base[1], rel=0.25), (steer, v)
+
+
+def test_the_ackermann_cars_radius_grows_as_the_single_tracks_at_low_lateral_acceleration(st) -> None:
+    """The four-wheel car with the slip tyre understeers as commonroad's single-track model does:
+    its rear-axle radius grows with speed (the tricycle's shrinks from 8 m/s on: its single front
+    wheel leaves the whole roll moment to the rear axle, docs/physics.md). Measured at β = 0.1 rad,
+    5 / 8 / 10 / 12 m/s: +0.019 / +0.040 / +0.055 / +0.073 % against the single-track model's
+    +0.017 / +0.048 / +0.077 / +0.112 %; at 0.2 rad, 5 / 8 / 10 m/s: +0.059 / +0.140 / +0.140 %
+    against +0.066 / +0.188 / +0.299 %. Within 25 % of it up to 0.22 g, 26–53 % short from 0.34 g."""
+    p = None
+    for steer, speeds in ((0.1, (2.0, 5.0, 8.0)), (0.2, (2.0, 5.0))):
+        base = None
+        for v in speeds:
+            w = slip_world("ackermann")
+            car = mjcf_vehicle(w)
+            if p is None:
+                p = st_params(car, *VEHICLE1)
+            rows = drive(w, v, steer, 11.0)[-1000:]  # the last 2 s: steady
+            yaw, speed, v_cg = (rows[:, i].mean() for i in range(1, 4))
+            ix = w.index
+            left, right = w.data.qpos[ix.steer_qpos[0]]
+            delta = float(kinematics.ackermann_beta(left, right, ix.l1[0], ix.l3[0]))
+            yaw_st, slip_st = st_steady(st, p, v_cg, delta)
+            v_y = v_cg * math.sin(slip_st)
+            radius, radius_st = (
+                speed / yaw,
+                math.hypot(v_cg * math.cos(slip_st), v_y - car["b"] * yaw_st) / yaw_st,
+            )
+            if base is None:
+                base = (radius, radius_st)
+                assert radius == pytest.approx(ix.l3[0] / math.tan(delta), rel=0.01)
+                continue
+            assert v_cg * yaw <= 0.25 * G
+            growth, growth_st = radius / base[0] - 1, radius_st / base[1] - 1
+            assert growth > 0 and growth == pytest.approx(growth_st, rel=0.25), (steer, v, growth, growth_st)
 
 
 def exact_single_track_radius(car: dict[str, float], v_x: float, delta: float) -> float:
