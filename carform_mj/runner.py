@@ -173,7 +173,8 @@ def preflight(scenario: Scenario, backend: str) -> list[str]:
     """What makes a run of ``scenario`` on ``backend`` unsafe to start, one message per problem.
 
     * the kinematic backend's RK4 step beyond its stability limit (:func:`carform_mj.scenario.rk4_bound`);
-    * physics: robots whose chassis overlap at t = 0 (MuJoCo would push them apart at once);
+    * physics: robots whose chassis overlap at t = 0 (MuJoCo would push them apart at once), unless
+      the cars pass through each other (``[physics] car_contacts = false``);
     * a run estimated above :data:`carform_mj.scenario.MAX_RUN_MEMORY_FRACTION` of the machine's
       memory or :data:`carform_mj.scenario.MAX_RUN_SECONDS` (:func:`carform_mj.scenario.estimate`).
 
@@ -185,7 +186,7 @@ def preflight(scenario: Scenario, backend: str) -> list[str]:
         problem = scn.rk4_bound(scenario)
         if problem is not None:
             problems.append(problem)
-    if backend == "physics" and scenario.num_robots > 1:
+    if backend == "physics" and scenario.num_robots > 1 and scenario.physics.car_contacts:
         problem = overlapping_start(scenario)
         if problem is not None:
             problems.append(problem)

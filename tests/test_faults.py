@@ -588,8 +588,10 @@ def test_overlapping_and_identical_starts_name_the_robots(tmp_path, capsys):
     with pytest.raises(ValueError, match=r"robots\[1\]\.pose: robots 1 and 3 .*--force"):
         runner.run(sc, backend="physics", out_dir=tmp_path, plots=False)
     assert runner.overlapping_start(scenario.load("paper_marching")) is None
-    # a kinematic run has no chassis to collide: not refused
+    # a kinematic run has no chassis to collide, nor has a physics run whose cars pass through
+    # each other: not refused
     assert runner.preflight(sc, "kinematic") == []
+    assert runner.preflight(sc.replace(physics={"car_contacts": False}), "physics") == []
 
 
 def test_every_shipped_scenario_passes_the_preflight():
