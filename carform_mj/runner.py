@@ -463,10 +463,12 @@ rung's deviation means something only beside physics' own spread."""
 
 def _with_tyre(scenario: Scenario, tyre: str, car_contacts: bool = True) -> Scenario:
     """``scenario`` with ``[physics] tyre = tyre`` and ``car_contacts``; the contact tyre drops the
-    slip tyre's stiffness."""
+    slip tyre's stiffness. The default ``car_contacts = true`` is written only over a file's own
+    key, so that a rung's table (and so its ``run_id``) is the one it had before the key existed."""
     table = dict(scenario.table.get("physics", {}))
     table["tyre"] = tyre
-    table["car_contacts"] = car_contacts
+    if not car_contacts or "car_contacts" in table:
+        table["car_contacts"] = car_contacts
     if tyre != "slip":
         table.pop("tyre_stiffness", None)
     return scenario.replace(physics=table)

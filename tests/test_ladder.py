@@ -68,8 +68,11 @@ def test_ladder_compare_json_has_every_rung_and_the_floor(ladder: tuple[Path, st
     tables = {f: json.loads((out / f / "metrics.json").read_text())["scenario_table"] for f in FOLDERS}
     tyres = {f: tables[f].get("physics", {}).get("tyre") for f in ("physics", "physics_slip", runner.FLOOR)}
     assert tyres == {"physics": "contact", "physics_slip": "slip", runner.FLOOR: "contact"}
-    contacts = {f: tables[f]["physics"]["car_contacts"] for f in FOLDERS if f not in ("ideal", "kinematic")}
+    contacts = {
+        f: tables[f]["physics"].get("car_contacts", True) for f in FOLDERS if f not in ("ideal", "kinematic")
+    }
     assert contacts == {**dict.fromkeys(contacts, True), "physics_through": False}
+    assert "car_contacts" not in tables["physics"]["physics"]  # the reference's table as before the key
     through = json.loads((out / "physics_through" / "metrics.json").read_text())["physics"]
     assert through["car_contact_fraction"] == 0.0  # and the reference's cars may crash
     assert all("max_speed" not in r for r in tables["ideal"]["robots"])  # Sim 2 sets none: no bound
