@@ -74,8 +74,9 @@ def _positive_int(text: str) -> int:
     return value
 
 
-def _setting(text: str) -> tuple[str, Any]:
-    """``KEY=VALUE`` of ``--set``: VALUE read as a TOML value, else kept as the bare string."""
+def parse_setting(text: str) -> tuple[str, Any]:
+    """``KEY=VALUE`` of ``--set``: VALUE read as a TOML value, else kept as the bare string (an
+    ``argparse`` type, also for the scripts under ``scenarios/``)."""
     key, sep, raw = text.partition("=")
     if not sep or not key.strip():
         raise argparse.ArgumentTypeError(f"expected KEY=VALUE, e.g. control.k=2, got {text!r}")
@@ -99,7 +100,7 @@ def _scenario_options(p: argparse.ArgumentParser) -> None:
     """The options that change the loaded scenario before it runs (see :func:`_load`)."""
     p.add_argument("--duration", type=float, help="override the scenario duration [s]")
     p.add_argument(
-        "--set", dest="settings", action="append", default=[], type=_setting, metavar="KEY=VALUE",
+        "--set", dest="settings", action="append", default=[], type=parse_setting, metavar="KEY=VALUE",
         help="set a scenario key, named as in a sweep axis (control.k=2, vehicle.steer_limit=0.5, "
         "robots[2].pose[1]=-3, network.loop_delay=0.1); VALUE is TOML (0.5, \"paper\", [1, 2], true), "
         "else a bare string; repeatable",

@@ -6,6 +6,7 @@
     python scenarios/law_study.py --law saturation_aware   # rerun one law, keep the other's rows
     python scenarios/law_study.py --maps docs/media/laws_basins.png   # the robust basin sweeps
     python scenarios/law_study.py --random 80          # both laws on 80 random formations (kinematic)
+    python scenarios/law_study.py --only paper_marching_saturated --starts 20 --set physics.tyre=slip
 
 ``--maps`` reads ``./renders/sweeps/basin_sim2{,_physics}_{robust,aware}/results.csv`` (run them with
 ``carform sweep NAME``) and draws each node's converged repeats with the feasibility boundary
@@ -28,7 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
-from carform_mj import backends, groups, io, metrics, scenario
+from carform_mj import backends, groups, io, metrics, scenario, sweep
+from carform_mj.cli import parse_setting
 from carform_mj.rollout import RolloutError
 
 SIGMA = (0.05, 0.05, 0.01)  # [m, m, rad]
@@ -51,10 +53,20 @@ def with_law(sc: scenario.Scenario, law: str) -> scenario.Scenario:
     return sc.replace(control={**sc.table["control"], "law": law})
 
 
-def study(name: str, backend: str, n: int, laws: tuple[str, ...] = LAWS, row: dict | None = None) -> dict:
-    """Both ``laws`` on ``n`` perturbed starts of scenario ``name``; into ``row`` (a previous row whose
-    other laws are kept) or a new one."""
+def study(
+    name: str,
+    backend: str,
+    n: int,
+    laws: tuple[str, ...] = LAWS,
+    row: dict | None = None,
+    settings: list[tuple[str, object]] | None = None,
+) -> dict:
+    """Both ``laws`` on ``n`` perturbed starts of scenario ``name``, changed by ``settings`` (``--set``
+    pairs; the starts stay the scenario's); into ``row`` (a previous row whose other laws are kept)
+    or a new one."""
     sc = scenario.load(name)
+    if settings:
+        sc = scenario.from_table(sweep.apply_settings(sc.table, settings, where="--set"), source=sc.source)
     base = starts(sc, n)
     row = {**(row or {}), "scenario": name, "robots": sc.num_robots, "duration": sc.duration}
     for law in laws:
@@ -155,6 +167,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--only", action="append", help="scenario name (repeatable; default: all shipped)")
     parser.add_argument("--law", choices=LAWS, help="run this law only; the other's results are kept")
     parser.add_argument(
+        "--set", dest="settings", action="append", default=[], type=parse_setting, metavar="KEY=VALUE",
+        help="change every scenario as carform's --set does, e.g. physics.tyre=slip (repeatable); "
+        "the results go to their own file",
+    )  # fmt: skip
+    parser.add_argument(
         "--maps",
         type=Path,
         metavar="PNG",
@@ -172,7 +189,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     # an open-loop scenario runs no law
     names = args.only or [n for n in scenario.available() if not scenario.load(n).control.open_loop]
-    out = Path.cwd() / "renders" / "laws" / f"scenarios_{args.backend}.json"
+    tag = "".join(f"_{key}={value}" for key, value in args.settings).replace("/", "-")
+    out = Path.cwd() / "renders" / "laws" / f"scenarios_{args.backend}{tag}.json"
     done = json.loads(out.read_text()) if out.is_file() else {}
     for name in names:
         print(f"{name} ...", file=sys.stderr, flush=True)
@@ -180,7 +198,12 @@ def main(argv: list[str] | None = None) -> int:
         # --law reruns one law where the other's row has as many starts; otherwise both run
         same = all(len(previous.get(law, {}).get("runs", ())) == args.starts for law in LAWS)
         laws = (args.law,) if args.law and same else LAWS
-        done[name] = study(name, args.backend, args.starts, laws, previous if len(laws) == 1 else None)
+        row = previous if len(laws) == 1 else None
+        try:
+            done[name] = study(name, args.backend, args.starts, laws, row, args.settings)
+        except ValueError as err:  # a bad --set: the key and the fix, as carform says them
+            print(f"law_study: error: {err}", file=sys.stderr)
+            return 2
         io.write_json(out, done)  # after every scenario: an interrupt keeps the finished ones
     print("| scenario | robots | paper's law | saturation-aware law |\n|---|---|---|---|")
     for name, row in done.items():
