@@ -14,7 +14,8 @@
 
 Each scenario runs from its shipped start moved by σ = (5 cm, 5 cm, 0.01 rad) per robot (the same
 starts for both laws), all starts of one law in one batched call. Writes
-``./renders/laws/scenarios_BACKEND.json`` (every run's outcome) and prints the markdown table of
+``./renders/laws/scenarios_BACKEND.json`` (every run's outcome; with ``--set``,
+``scenarios_BACKEND_KEY=VALUE.json``) and prints the markdown table of
 docs/laws.md: converged starts, median convergence time, the closest two chassis came, and why the
 others did not converge.
 """
