@@ -125,9 +125,12 @@ class _Template:
     materials: dict[str, dict[str, object]]
 
 
-def _template(
-    p: Vehicle, friction: float | None, tyre: str = "contact", car_contacts: bool = True
-) -> _Template:
+def physical_robot_spec(
+    p: Vehicle, friction: float | None = None, tyre: str = "contact", car_contacts: bool = True
+) -> mujoco.MjSpec:
+    """:func:`robot_spec` with the scenario's ``[physics]`` edits, for a world and for the dm-control
+    entity alike: the wheels' sliding coefficient ``friction`` (``None``: the file's), the ``tyre``
+    (:func:`carform_mj.tyres.edit_spec`) and, without ``car_contacts``, :func:`pass_through`."""
     spec = robot_spec(p)
     if friction is not None:
         for wheel in WHEELS[p.model]:
@@ -135,6 +138,13 @@ def _template(
     tyres.edit_spec(spec, WHEELS[p.model], tyre)
     if not car_contacts:
         pass_through(spec)
+    return spec
+
+
+def _template(
+    p: Vehicle, friction: float | None, tyre: str = "contact", car_contacts: bool = True
+) -> _Template:
+    spec = physical_robot_spec(p, friction, tyre, car_contacts)
     uses = []
     for kind, elements in (("geom", spec.geoms), ("site", spec.sites)):
         for element in elements:

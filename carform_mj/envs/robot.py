@@ -37,7 +37,7 @@ import numpy as np
 from dm_control import composer, mjcf
 from dm_control.composer.observation import observable
 
-from carform_mj import kernels, kinematics, tyres, world
+from carform_mj import kernels, kinematics, world
 from carform_mj.envs import index as world_index
 
 
@@ -92,7 +92,7 @@ class CarLikeRobot(composer.Robot):
         tyre: ``"contact"`` or ``"slip"`` (:func:`carform_mj.tyres.edit_spec`; the task applies the
             slip tyre's forces).
         car_contacts: ``False``: its chassis passes through other cars'
-            (:func:`carform_mj.world.pass_through`).
+            (:func:`carform_mj.robots.pass_through`).
         reader: ``None`` (the observables compute their values), or ``reader(physics, name)`` giving
             them (the tasks pass their compiled read-out of every robot at once).
     """
@@ -110,14 +110,7 @@ class CarLikeRobot(composer.Robot):
     ) -> None:
         self._reader = reader
         self._params = world.VehicleParams() if params is None else params
-        spec = world.robot_spec(self._params)
-        if friction is not None:
-            # As carform_mj.physics.build_spec does: the wheels' sliding coefficient only.
-            for wheel in world.WHEELS[self._params.model]:
-                spec.geom(f"{wheel}_contact").friction[0] = friction
-        tyres.edit_spec(spec, world.WHEELS[self._params.model], tyre)
-        if not car_contacts:
-            world.pass_through(spec)
+        spec = world.physical_robot_spec(self._params, friction, tyre, car_contacts)  # as a world's cars
         root = mjcf.from_xml_string(spec.to_xml())
         root.find("joint", "root").remove()
         _restore_precision(root, spec)
