@@ -1859,6 +1859,38 @@ there its force is 97.5 % of μ·Fz, and a deflection beyond it would only be sl
 
 
 @numba.njit(cache=True)
+def tyre_deflection(ux, uy, slip_x, slip_y, v_long, relaxation, h, limit):
+    """One wheel's carcass deflection ``(u_long, u_lat, |u|)`` [m] after ``h`` [s] of
+    ``u̇ = slip − |v_long|·u/L`` from ``(ux, uy)``, exact for the slip velocities ``(slip_x, slip_y)``
+    [m/s] and ``v_long`` [m/s] held over the step, then clipped to ``|u| ≤ limit`` (sliding: the
+    carcass deflects no further). The slip tyre's step, in MuJoCo (:func:`slip_tyre_forces`) and in
+    the actuated backend's dynamic body (:func:`dynamic_tyres`); numpy: :func:`carform_mj.tyres.relax`."""
+    # u(t + h) = u e^{-kh} + slip (1 − e^{-kh}) / k, k = |v_long| / L (→ slip·h as k → 0)
+    rate = abs(v_long) / relaxation
+    if rate * h < 1e-9:
+        gain, keep = h, 1.0
+    else:
+        gain, keep = -math.expm1(-rate * h) / rate, math.exp(-rate * h)
+    ux = ux * keep + slip_x * gain
+    uy = uy * keep + slip_y * gain
+    size = math.sqrt(ux * ux + uy * uy)
+    if size > limit:
+        ux, uy, size = ux * limit / size, uy * limit / size, limit
+    return ux, uy, size
+
+
+@numba.njit(cache=True)
+def dugoff(ux, uy, size, load, c_s, mu, relaxation):
+    """Dugoff's force ``(F_long, F_lat)`` [N] of a carcass deflection ``(ux, uy)`` of length ``size``
+    [m] (the transient slip σ = u/L) on the load ``load`` > 0 [N]: ``μ·C_S·Fz·σ·f(λ)``,
+    ``λ = 1/(2·C_S·|σ|)``, ``f = λ(2 − λ)`` for λ < 1 else 1 (numpy:
+    :func:`carform_mj.tyres.dugoff_force`)."""
+    lam = relaxation / (2.0 * c_s * size)  # Dugoff's λ = 1 / (2 C_S |σ|)
+    scale = mu * c_s * load / relaxation * (lam * (2.0 - lam) if lam < 1.0 else 1.0)
+    return scale * ux, scale * uy
+
+
+@numba.njit(cache=True)
 def slip_tyre_forces(active, qpos, qvel, cfrc_ext, xfrc, free_qpos, free_dof, wheel_dof, wheel_body,
                      steer_qpos, wheel_xy, wheel_steer, radius, stiffness, friction, relaxation, h,
                      deflection):  # fmt: skip
@@ -1902,25 +1934,14 @@ def slip_tyre_forces(active, qpos, qvel, cfrc_ext, xfrc, free_qpos, free_dof, wh
                 v_lat = -vx * s + vy * c
                 slip_x = qvel[b, wheel_dof[i, w]] * radius[b, i] - v_long
                 slip_y = -v_lat
-                # u(t + h) = u e^{-kh} + slip (1 − e^{-kh}) / k, k = |v_long| / L (→ slip·h as k → 0)
-                rate = abs(v_long) / relaxation
-                if rate * h < 1e-9:
-                    gain, keep = h, 1.0
-                else:
-                    gain, keep = -math.expm1(-rate * h) / rate, math.exp(-rate * h)
-                ux = deflection[b, i, w, 0] * keep + slip_x * gain
-                uy = deflection[b, i, w, 1] * keep + slip_y * gain
-                size = math.sqrt(ux * ux + uy * uy)
-                if size > limit:  # sliding: the carcass deflects no further
-                    ux, uy, size = ux * limit / size, uy * limit / size, limit
+                ux, uy, size = tyre_deflection(deflection[b, i, w, 0], deflection[b, i, w, 1], slip_x, slip_y,
+                                               v_long, relaxation, h, limit)  # fmt: skip
                 deflection[b, i, w, 0], deflection[b, i, w, 1] = ux, uy
                 body = wheel_body[i, w]
                 load = max(cfrc_ext[b, body, 5], 0.0)
                 fx = fy = 0.0
                 if size > 0.0 and load > 0.0:
-                    lam = relaxation / (2.0 * c_s * size)  # Dugoff's λ = 1 / (2 C_S |σ|)
-                    scale = mu * c_s * load / relaxation * (lam * (2.0 - lam) if lam < 1.0 else 1.0)
-                    f_long, f_lat = scale * ux, scale * uy
+                    f_long, f_lat = dugoff(ux, uy, size, load, c_s, mu, relaxation)
                     fx, fy = f_long * c - f_lat * s, f_long * s + f_lat * c
                 height = qpos[b, a + 2] + r20 * px + r21 * py  # wheel centre above the floor
                 xfrc[b, body, 0], xfrc[b, body, 1], xfrc[b, body, 2] = fx, fy, 0.0
@@ -2050,11 +2071,153 @@ def actuated_targets(b, x, vu, target, steer_cmd, wheel_cmd, a, dt, wheel_kv, wh
         target[b, i] = goal
 
 
+# The actuated backend's dynamic body (with ``[physics] tyre = "slip"``, :mod:`carform_mj.dynamics`):
+# the car as a planar rigid body on slip tyres. Rows of its per-robot table ``dyn`` (NUM_DYN, B, N):
+D_MASS, D_YAW_INERTIA, D_CG_X, D_CG_Y, D_CG_HEIGHT, D_STIFFNESS, D_FRICTION = 0, 1, 2, 3, 4, 5, 6
+NUM_DYN = 7
+# Columns of its state (B, N, DYN_BASE + 3·W) after the pose, β and β̇ (X_X … X_BETA_RATE): the centre
+# of mass's velocity in the chassis frame [m/s] and the yaw rate [rad/s]; the tyre forces' acceleration
+# of the centre of mass at the last step, chassis frame [m/s²] (the loads' transfer); then per wheel
+# w its spin [rad/s] at X_SPIN + w and its carcass deflection [m] at X_SPIN + W + w (along the wheel)
+# and X_SPIN + 2·W + w (across).
+X_U, X_W, X_R, X_AX, X_AY, X_SPIN = 5, 6, 7, 8, 9, 10
+DYN_BASE = 10
+GRAVITY_ACCEL = 9.81  # [m/s²] as carform_mj.vehicle.GRAVITY (kernels import nothing of the project)
+
+
+@numba.njit(cache=True)
+def dynamic_tyres(b, x, a, dyn, load_map, wheel_xy, wheel_steer, ackermann, relaxation, h, force):
+    """The slip tyres of entry ``b``'s dynamic body for one step of ``h`` [s]: advance every wheel's
+    carcass deflection in ``x`` (N, DYN_BASE + 3W) and write its force into ``force`` (N, W, 3):
+    ``(F_x, F_y)`` in the chassis frame and ``F_long`` along the wheel [N]; then ``x[:, X_AX:X_AY+1]``
+    gets ΣF/M, the centre of mass's acceleration that sets the next step's loads.
+
+    As :func:`slip_tyre_forces` does in MuJoCo: the wheel centre's velocity (chassis frame, from the
+    centre of mass's ``(X_U, X_W)`` and the yaw rate), its components along and across the wheel's
+    knuckle angle (:func:`knuckle_angle`), the slip velocities ``(ω·r − v_long, −v_lat)``, the
+    relaxed deflection (:func:`tyre_deflection`) and Dugoff's force (:func:`dugoff`). The load of
+    each wheel is ``load_map[b, i, w] · (1, a_x, a_y)``, clipped at 0: the static load and the quasi-
+    static load transfer of the last step's acceleration (the MuJoCo tyre also reads the load of the
+    step before). :func:`carform_mj.dynamics.tyre_step` is the numpy reference."""
+    nw = wheel_xy.shape[2]
+    for i in range(x.shape[0]):
+        mass, cx, cy = dyn[D_MASS, b, i], dyn[D_CG_X, b, i], dyn[D_CG_Y, b, i]
+        c_s, mu = dyn[D_STIFFNESS, b, i], dyn[D_FRICTION, b, i]
+        limit = relaxation / (2.0 * c_s * TYRE_MIN_LAMBDA)
+        beta, u, w, r = x[i, X_BETA], x[i, X_U], x[i, X_W], x[i, X_R]
+        ax, ay = x[i, X_AX], x[i, X_AY]
+        fx_sum = fy_sum = 0.0
+        for k in range(nw):
+            px, py = wheel_xy[b, i, k, 0], wheel_xy[b, i, k, 1]
+            vx, vy = u - r * (py - cy), w + r * (px - cx)
+            delta = knuckle_angle(beta, wheel_steer[k], a[A_L1, b, i], a[A_L3, b, i], ackermann)
+            c, s = math.cos(delta), math.sin(delta)
+            v_long, v_lat = vx * c + vy * s, -vx * s + vy * c
+            slip_x = x[i, X_SPIN + k] * a[A_RADIUS, b, i] - v_long
+            col_x, col_y = X_SPIN + nw + k, X_SPIN + 2 * nw + k
+            ux, uy, size = tyre_deflection(x[i, col_x], x[i, col_y], slip_x, -v_lat, v_long, relaxation, h,
+                                           limit)  # fmt: skip
+            x[i, col_x], x[i, col_y] = ux, uy
+            load = max(load_map[b, i, k, 0] + load_map[b, i, k, 1] * ax + load_map[b, i, k, 2] * ay, 0.0)
+            f_long = f_lat = 0.0
+            if size > 0.0 and load > 0.0:
+                f_long, f_lat = dugoff(ux, uy, size, load, c_s, mu, relaxation)
+            fx, fy = f_long * c - f_lat * s, f_long * s + f_lat * c
+            force[i, k, 0], force[i, k, 1], force[i, k, 2] = fx, fy, f_long
+            fx_sum += fx
+            fy_sum += fy
+        x[i, X_AX], x[i, X_AY] = fx_sum / mass, fy_sum / mass
+
+
+@numba.njit(cache=True)
+def dynamic_rates(x, force, steer_cmd, wheel_cmd, a, b, dyn, spin, wheel_kv, wheel_force, wheel_xy, rate):
+    """Rates ``rate`` (N, DYN_BASE + 3W) of entry ``b``'s dynamic body ``x`` under held servo targets
+    and the step's tyre forces ``force`` (N, W, 3) (:func:`dynamic_tyres`).
+
+    The planar rigid body (mass M, yaw inertia I_z about the centre of mass c, chassis frame):
+    ``M·(u̇ − r·w) = ΣF_x``, ``M·(ẇ + r·u) = ΣF_y``, ``I_z·ṙ = Σ (p − c) × F``; the pose moves with
+    the rear-axle origin's velocity ``(u + r·c_y, w − r·c_x)``; the steering servo as in
+    :func:`actuated_rates`; each wheel's spin ``J_w·ω̇ = clip(kv·(ω* − ω), ±F_w) − d_w·ω − r·F_long``
+    (``spin`` (2, B, N, W): J_w [kg·m²], the joint damping d_w [N·m·s/rad]). The deflections and the
+    stored acceleration do not change here. :func:`carform_mj.dynamics.body_rates` is the numpy
+    reference."""
+    nw = wheel_xy.shape[2]
+    for i in range(x.shape[0]):
+        mass, cx, cy = dyn[D_MASS, b, i], dyn[D_CG_X, b, i], dyn[D_CG_Y, b, i]
+        th, beta, beta_rate = x[i, X_THETA], x[i, X_BETA], x[i, X_BETA_RATE]
+        u, w, r = x[i, X_U], x[i, X_W], x[i, X_R]
+        vx, vy = u + r * cy, w - r * cx  # the rear-axle origin
+        ct, st = math.cos(th), math.sin(th)
+        rate[i, X_X] = vx * ct - vy * st
+        rate[i, X_Y] = vx * st + vy * ct
+        rate[i, X_THETA] = r
+        rate[i, X_BETA] = beta_rate
+        f = a[A_STEER_FORCE, b, i]
+        torque = a[A_STEER_KP, b, i] * (steer_cmd[b, i] - beta) - a[A_STEER_KV, b, i] * beta_rate
+        rate[i, X_BETA_RATE] = min(max(torque, -f), f) / a[A_STEER_INERTIA, b, i]
+        fx_sum = fy_sum = moment = 0.0
+        for k in range(nw):
+            fx, fy = force[i, k, 0], force[i, k, 1]
+            fx_sum += fx
+            fy_sum += fy
+            moment += (wheel_xy[b, i, k, 0] - cx) * fy - (wheel_xy[b, i, k, 1] - cy) * fx
+            omega = x[i, X_SPIN + k]
+            kv, fw = wheel_kv[b, i, k], wheel_force[b, i, k]
+            drive = min(max(kv * (wheel_cmd[b, i, k] - omega), -fw), fw) if kv != 0.0 else 0.0
+            torque = drive - spin[1, b, i, k] * omega - a[A_RADIUS, b, i] * force[i, k, 2]
+            rate[i, X_SPIN + k] = torque / spin[0, b, i, k]
+            rate[i, X_SPIN + nw + k] = 0.0
+            rate[i, X_SPIN + 2 * nw + k] = 0.0
+        rate[i, X_U] = fx_sum / mass + r * w
+        rate[i, X_W] = fy_sum / mass - r * u
+        rate[i, X_R] = moment / dyn[D_YAW_INERTIA, b, i]
+        rate[i, X_AX] = 0.0
+        rate[i, X_AY] = 0.0
+
+
+@numba.njit(cache=True)
+def dynamic_step(b, xb, h, steer_cmd, wheel_cmd, a, dyn, spin, load_map, wheel_kv, wheel_force, wheel_xy,
+                 wheel_steer, ackermann, relaxation, force, k1, k2, k3, k4, tmp):  # fmt: skip
+    """One step of ``h`` [s] of entry ``b``'s dynamic body ``xb`` (N, DYN_BASE + 3W): the tyres
+    (:func:`dynamic_tyres`, their forces held over the step, as MuJoCo holds ``xfrc_applied``), then
+    RK4 of :func:`dynamic_rates`. ``force`` (N, W, 3) and ``k1``… ``tmp`` (N, DYN_BASE + 3W) are
+    work arrays."""
+    n, m = xb.shape[0], xb.shape[1]
+    dynamic_tyres(b, xb, a, dyn, load_map, wheel_xy, wheel_steer, ackermann, relaxation, h, force)
+    dynamic_rates(xb, force, steer_cmd, wheel_cmd, a, b, dyn, spin, wheel_kv, wheel_force, wheel_xy, k1)
+    for i in range(n):
+        for d in range(m):
+            tmp[i, d] = xb[i, d] + 0.5 * h * k1[i, d]
+    dynamic_rates(tmp, force, steer_cmd, wheel_cmd, a, b, dyn, spin, wheel_kv, wheel_force, wheel_xy, k2)
+    for i in range(n):
+        for d in range(m):
+            tmp[i, d] = xb[i, d] + 0.5 * h * k2[i, d]
+    dynamic_rates(tmp, force, steer_cmd, wheel_cmd, a, b, dyn, spin, wheel_kv, wheel_force, wheel_xy, k3)
+    for i in range(n):
+        for d in range(m):
+            tmp[i, d] = xb[i, d] + h * k3[i, d]
+    dynamic_rates(tmp, force, steer_cmd, wheel_cmd, a, b, dyn, spin, wheel_kv, wheel_force, wheel_xy, k4)
+    for i in range(n):
+        for d in range(m):
+            xb[i, d] += h / 6.0 * (k1[i, d] + 2.0 * k2[i, d] + 2.0 * k3[i, d] + k4[i, d])
+
+
+@numba.njit(cache=True)
+def dynamic_speed(xb, i, l3, cx, cy):
+    """Robot ``i``'s measured input v [1/s] of the dynamic body ``xb``, as :func:`measure_speed` reads
+    MuJoCo's: the velocity of the point l3 ahead of the rear-axle origin along the heading θ + β, over
+    l3 (chassis frame: the origin moves at ``(u + r·c_y, w − r·c_x)``, :func:`dynamic_rates`; ``cx, cy``
+    the centre of mass [m])."""
+    beta, u, w, r = xb[i, X_BETA], xb[i, X_U], xb[i, X_W], xb[i, X_R]
+    return ((u + r * cy) * math.cos(beta) + (w - r * cx + r * l3) * math.sin(beta)) / l3
+
+
 @numba.njit(cache=True)
 def actuated_entry(b, x, state, steer_cmd, wheel_cmd, step0, nsteps, final, h, per_control, every, m_tab,
                    md_tab, k0, p, indptr, nbr, off, marching, leader, internal, ff_paper, ext, a, wheel_kv,
                    wheel_force, wheel_xy, wheel_steer, ackermann, pose, alpha, vu, held, target, speed,
-                   md_prev, out_pose, out_held, out_vu, out_target):  # fmt: skip
+                   md_prev, out_pose, out_held, out_vu, out_target, dyn, spin, load_map,
+                   relaxation):  # fmt: skip
     """Advance entry ``b`` of the actuated closed loop ``nsteps`` RK4 steps of ``h`` from step ``step0``.
 
     At every step ``g`` that is a multiple of ``per_control`` (the control period ``per_control·h``)
@@ -2068,13 +2231,18 @@ def actuated_entry(b, x, state, steer_cmd, wheel_cmd, step0, nsteps, final, h, p
     state the command was computed from, the applied (v, u) and the steering target are recorded
     at row ``g // every``. RK4 then integrates :func:`actuated_rates` under the held commands.
     With ``final`` the step ``step0 + nsteps`` is also controlled and recorded (the run's last sample).
+
+    With ``dyn`` (``None``: the rolling body, compiled out) the body is the dynamic one of
+    :func:`dynamic_step` on the slip tyre (``spin``, ``load_map``, ``relaxation`` L [m]): ``x`` is
+    (B, N, DYN_BASE + 3W), and the saturation-aware law's v is :func:`dynamic_speed`.
     """
     n = x.shape[1]
-    k1 = np.empty((n, ACT_STATE))
-    k2 = np.empty((n, ACT_STATE))
-    k3 = np.empty((n, ACT_STATE))
-    k4 = np.empty((n, ACT_STATE))
-    tmp = np.empty((n, ACT_STATE))
+    k1 = np.empty((n, x.shape[2]))
+    k2 = np.empty((n, x.shape[2]))
+    k3 = np.empty((n, x.shape[2]))
+    k4 = np.empty((n, x.shape[2]))
+    tmp = np.empty((n, x.shape[2]))
+    force = np.empty((n, wheel_xy.shape[2], 3))
     scratch = np.empty((n, SCRATCH))
     bm = b if m_tab.shape[0] > 1 else 0
     dt = per_control * h
@@ -2096,7 +2264,11 @@ def actuated_entry(b, x, state, steer_cmd, wheel_cmd, step0, nsteps, final, h, p
                                      math.sin(beta), p[P_L3, b, i], p[P_E, b, i])  # fmt: skip
                 alpha[b, i, 0], alpha[b, i, 1] = ax, ay
                 if speed is not None:
-                    speed[b, i] = xb[i, X_V]
+                    if dyn is None:
+                        speed[b, i] = xb[i, X_V]
+                    else:
+                        cx, cy = dyn[D_CG_X, b, i], dyn[D_CG_Y, b, i]
+                        speed[b, i] = dynamic_speed(xb, i, a[A_L3, b, i], cx, cy)
             tk = g // per_control - k0
             # The drive lead's reference speed change, as physics_control_step takes it: ṁ of the
             # last control instant lives in md_prev[b] across segments (their tables start anew).
@@ -2118,6 +2290,11 @@ def actuated_entry(b, x, state, steer_cmd, wheel_cmd, step0, nsteps, final, h, p
                 out_target[b, row, i] = target[b, i]
         if s == nsteps:
             break
+        if dyn is not None:
+            dynamic_step(b, xb, h, steer_cmd, wheel_cmd, a, dyn, spin, load_map, wheel_kv, wheel_force,
+                         wheel_xy, wheel_steer, ackermann, relaxation, force, k1, k2, k3, k4,
+                         tmp)  # fmt: skip
+            continue
         actuated_rates(xb, steer_cmd, wheel_cmd, a, b, wheel_kv, wheel_force, wheel_xy, wheel_steer,
                        ackermann, k1)  # fmt: skip
         for i in range(n):
@@ -2144,7 +2321,8 @@ def actuated_entry(b, x, state, steer_cmd, wheel_cmd, step0, nsteps, final, h, p
 def actuated_segment(active, x, state, steer_cmd, wheel_cmd, step0, nsteps, final, h, per_control, every,
                      m_tab, md_tab, k0, p, indptr, nbr, off, marching, leader, internal, ff_paper, ext, a,
                      wheel_kv, wheel_force, wheel_xy, wheel_steer, ackermann, pose, alpha, vu, held, target,
-                     speed, md_prev, out_pose, out_held, out_vu, out_target):  # fmt: skip
+                     speed, md_prev, out_pose, out_held, out_vu, out_target, dyn, spin, load_map,
+                     relaxation):  # fmt: skip
     """:func:`actuated_entry` for every active batch entry on numba's thread pool (one thread:
     one after the other). The entries share only read-only inputs and write their own rows, so
     the result is bitwise the same at any thread count."""
@@ -2154,4 +2332,5 @@ def actuated_segment(active, x, state, steer_cmd, wheel_cmd, step0, nsteps, fina
             actuated_entry(b, x, state, steer_cmd, wheel_cmd, step0, nsteps, final, h, per_control, every,
                            m_tab, md_tab, k0, p, indptr, nbr, off, marching, leader, internal, ff_paper, ext,
                            a, wheel_kv, wheel_force, wheel_xy, wheel_steer, ackermann, pose, alpha, vu, held,
-                           target, speed, md_prev, out_pose, out_held, out_vu, out_target)  # fmt: skip
+                           target, speed, md_prev, out_pose, out_held, out_vu, out_target, dyn, spin,
+                           load_map, relaxation)  # fmt: skip

@@ -42,7 +42,7 @@ def batch_key(scenario: Scenario, backend: str) -> tuple[Any, ...]:
     open-loop scenarios (no law, no graph) batch with each other, whatever their input tables.
     Physics also needs one robot count and vehicle model (one world layout) and one
     ``physics.timestep`` / ``control_dt`` / ``tyre``; the kinematic backend one ``sim.dt``; the
-    actuated backend one robot count and model, ``sim.dt`` and ``physics.control_dt``.
+    actuated backend one robot count and model, ``sim.dt``, ``physics.control_dt`` and ``tyre`` (its body).
     """
     c = scenario.control
     graph = None if scenario.control.open_loop else scenario.graph  # open loop: no law reads a graph
@@ -54,7 +54,7 @@ def batch_key(scenario: Scenario, backend: str) -> tuple[Any, ...]:
     if backend == "actuated":  # one robot count and model (one actuator layout), on one time grid
         models = tuple(v.model for v in scenario.vehicles)
         timing = (scenario.sim.dt, scenario.sim.record_dt, scenario.physics.control_dt)
-        return (*law, models, *timing, network)
+        return (*law, models, *timing, network, scenario.physics.tyre)  # the tyre: the body's state
     if backend == "physics":
         models = tuple(v.model for v in scenario.vehicles)
         phys = scenario.physics

@@ -34,7 +34,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from carform_mj import actuators, kernels, world
+from carform_mj import actuators, dynamics, kernels, world
 from carform_mj.backends import batch_key
 from carform_mj.config import is_multiple
 from carform_mj.network import is_ideal
@@ -52,6 +52,12 @@ class DivergenceError(RolloutError):
 
 
 @functools.lru_cache(maxsize=16)
+def body(vehicles: tuple[Vehicle, ...]) -> dynamics.Body:
+    """The :class:`~carform_mj.dynamics.Body` of ``vehicles`` (cached, as :func:`plant`)."""
+    return dynamics.Body.of_vehicles(vehicles)
+
+
+@functools.lru_cache(maxsize=16)
 def plant(vehicles: tuple[Vehicle, ...]) -> actuators.Actuators:
     """The :class:`~carform_mj.actuators.Actuators` of ``vehicles`` (cached: a sweep's scenarios
     share their robots)."""
@@ -62,8 +68,9 @@ def check(scenario: Scenario, prefix: str = "") -> None:
     """What this backend cannot run, as a ``ValueError`` that starts with the key.
 
     Raises:
-        ValueError: for a non-ideal ``[network]``, or a ``physics.control_dt`` or ``sim.record_dt``
-            off the ``sim.dt`` grid.
+        ValueError: for a non-ideal ``[network]``, a ``physics.control_dt`` or ``sim.record_dt``
+            off the ``sim.dt`` grid, or, with the slip tyre, a ``sim.dt`` above
+            :data:`carform_mj.dynamics.MAX_STEP`.
     """
     if scenario.control.open_loop:
         raise ValueError(f"{prefix}control.mode: open_loop is not available on the actuated backend; use "
@@ -71,6 +78,10 @@ def check(scenario: Scenario, prefix: str = "") -> None:
     if not is_ideal([scenario.network]):
         raise ValueError(f"{prefix}network: the actuated backend runs the ideal network only; remove the "
                          "[network] table or use --backend kinematic or physics")  # fmt: skip
+    if scenario.physics.tyre == "slip" and scenario.sim.dt > dynamics.MAX_STEP + 1e-12:
+        raise ValueError(f"{prefix}sim.dt: {scenario.sim.dt} s is too long for the actuated backend's "
+                         f"dynamic body (physics.tyre = \"slip\"): its tyres need sim.dt <= "
+                         f"{dynamics.MAX_STEP} s; lower sim.dt")  # fmt: skip
     if not is_multiple(scenario.physics.control_dt, scenario.sim.dt):
         raise ValueError(f"{prefix}physics.control_dt: {scenario.physics.control_dt} s must be a whole "
                          f"multiple of sim.dt = {scenario.sim.dt} s (the actuated step)")  # fmt: skip
@@ -120,7 +131,8 @@ def simulate_batch(
         check(sc, f"scenarios[{i}].")
         if batch_key(sc, NAME) != key:
             raise ValueError(f"scenarios[{i}]: an actuated batch needs the robot count and model, graph "
-                             "topology, mode, leader and time grid of scenarios[0]")  # fmt: skip
+                             "topology, mode, leader, time grid and physics.tyre of "
+                             "scenarios[0]")  # fmt: skip
     if nthread is None:
         return _simulate(scenarios, progress=None)
     import numba
@@ -156,8 +168,19 @@ def _simulate(
     ackermann = acts[0].ackermann
 
     poses = np.stack([sc.poses for sc in scenarios])
-    x = np.zeros((nb, n, kernels.ACT_STATE))
-    x[..., :4] = poses  # at rest, steered to the initial β, as the physics world's home keyframe
+    dynamic = ref.physics.tyre == "slip"  # the batch key holds one tyre
+    if dynamic:  # the planar rigid body on slip tyres (carform_mj.dynamics)
+        bodies = [body(tuple(world.vehicles(sc))) for sc in scenarios]
+        dyn = dynamics.dyn_table(bodies, [sc.physics.tyre_stiffness for sc in scenarios],
+                                 [sc.physics.friction for sc in scenarios])  # fmt: skip
+        spin = np.ascontiguousarray(np.stack([np.stack([bd.spin_inertia for bd in bodies]),
+                                              np.stack([bd.spin_damping for bd in bodies])]))  # fmt: skip
+        load_map = np.ascontiguousarray(np.stack([bd.load_map for bd in bodies]))
+        x = dynamics.initial_state(poses, wheel_kv.shape[2])
+    else:  # the rolling body of eq. (2); the dynamic body's tables are unused
+        dyn, spin, load_map = None, np.zeros((2, 1, 1, 1)), np.zeros((1, 1, 1, 3))
+        x = np.zeros((nb, n, kernels.ACT_STATE))
+        x[..., :4] = poses  # at rest, steered to the initial β, as the physics world's home keyframe
     state = np.ascontiguousarray(poses[..., 3])
     steer_cmd = state.copy()
     wheel_cmd = np.zeros(wheel_kv.shape)
@@ -190,7 +213,8 @@ def _simulate(
         kernels.actuated_segment(active, x, state, steer_cmd, wheel_cmd, step, nsteps, final, h, per_control,
                                  every, m_tab, md_tab, k0, p, indptr, nbr, off, *flags, ext, a, wheel_kv,
                                  wheel_force, wheel_xy, wheel_steer, ackermann, pose, alpha, vu, held, target,
-                                 speed, md_prev, out_pose, out_held, out_vu, out_target)  # fmt: skip
+                                 speed, md_prev, out_pose, out_held, out_vu, out_target, dyn, spin, load_map,
+                                 dynamics.RELAXATION_LENGTH)  # fmt: skip
         lo, hi = -(-step // every), (step + nsteps) // every + (1 if final else 0)
         hi = max(hi, lo)
         rows = np.isfinite(out_pose[:, lo:hi]).all(axis=(-1, -2)) & np.isfinite(out_vu[:, lo:hi]).all(

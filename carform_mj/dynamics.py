@@ -1,0 +1,260 @@
+"""The actuated backend's dynamic body: the car as a planar rigid body on slip tyres.
+
+With ``[physics] tyre = "slip"`` the actuated backend (:mod:`carform_mj.backends.actuated`) drops
+eq. (2)'s rolling constraint: its car is the MuJoCo car's planar rigid body, and the slip tyre of
+:mod:`carform_mj.tyres` (Dugoff's force on a relaxed carcass deflection, the same compiled step,
+:func:`carform_mj.kernels.tyre_deflection` and :func:`~carform_mj.kernels.dugoff`) carries it. So it
+can side-slip, yaw on its own, spin a wheel and slide, which the rolling body cannot
+(docs/actuated-backend.md, "The dynamic body").
+
+Per robot (chassis frame: origin at the rear-axle midpoint, x forward; c the centre of mass):
+
+==========================  =======================================================================
+state (columns ``X_*``)     pose (x, y, θ) of the origin, β, β̇ as the rolling body; the centre of
+                            mass's velocity (u, w) [m/s] and the yaw rate r [rad/s]; the last
+                            step's acceleration (a_x, a_y) of c [m/s²]; per wheel its spin ω
+                            [rad/s] and carcass deflection (u_long, u_lat) [m]
+rigid body                  ``M·(u̇ − r·w) = ΣF_x``, ``M·(ẇ + r·u) = ΣF_y``, ``I_z·ṙ = Σ (p_w − c) × F_w``
+wheel spin                  ``J_w·ω̇ = clip(kv·(ω* − ω), ±τ_max) − d_w·ω − r_w·F_long``
+loads                       ``Fz = Fz⁰ − M·h_c·(P_x·a_x + P_y·a_y)``, clipped at 0: static loads and
+                            the quasi-static transfer of the last step's acceleration
+steering                    the position servo on J_s, as the rolling body
+==========================  =======================================================================
+
+Each step of ``sim.dt`` first advances the tyres (deflections, forces; held over the step, as
+MuJoCo holds ``xfrc_applied``) and then integrates the rest by RK4. The constants (:class:`Body`)
+come from the compiled one-car MuJoCo model: M and c are the chassis subtree's mass and centre,
+I_z the yaw entry of MuJoCo's joint-space inertia about c, h_c the centre's height, J_w and d_w each
+rolling joint's inertia (with armature) and damping. The load map ``(Fz⁰, P)`` is the least-norm
+split of the weight and of the transfer moments over the wheels: exact for the three-wheeled car,
+and for the four-wheeled one it leaves out the diagonal (warp) mode that a rigid chassis does not
+fix.
+
+Not modelled: roll and pitch (the loads follow the acceleration at once), the steering's reaction
+to yaw and the tyres' aligning torque, wheel lift beyond a zero load (the car never tips), and
+contacts between cars.
+
+:func:`tyre_step` and :func:`body_rates` are the numpy references of
+:func:`carform_mj.kernels.dynamic_tyres` and :func:`carform_mj.kernels.dynamic_rates`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from carform_mj import actuators, kernels, tyres, world
+from carform_mj.vehicle import GRAVITY, Vehicle
+
+RELAXATION_LENGTH = tyres.RELAXATION_LENGTH
+"""[m] the tyres' relaxation length, the slip tyre's in MuJoCo."""
+MAX_STEP = 0.002
+"""[s] the longest ``sim.dt`` of the dynamic body: the MuJoCo timestep its tyres are designed for. A
+wheel's spin against its carcass spring (μ·C_S·Fz·r²/L on J_w) rings at ~160 rad/s at a 2.1 kN
+load, and the tyre forces are held over each step (:func:`tyre_step`), which stays stable for
+ω·h < 2."""
+
+
+@dataclass(frozen=True, eq=False)
+class Body:
+    """Every robot's rigid body and wheels, ``(N,)`` unless noted (W wheels per robot).
+
+    Attributes:
+        mass: M [kg], the car's whole mass (chassis, knuckles, wheels).
+        yaw_inertia: I_z [kg·m²] about the centre of mass.
+        cg: ``(N, 2)`` the centre of mass in the chassis frame [m]; cg_height: its height [m].
+        spin_inertia, spin_damping: ``(N, W)`` each rolling joint's inertia [kg·m²] (with its
+            armature) and damping [N·m·s/rad].
+        load_map: ``(N, W, 3)`` each wheel's load ``Fz = load_map·(1, a_x, a_y)`` [N, N·s²/m]: its
+            static load and its change with the centre of mass's acceleration (chassis frame).
+    """
+
+    mass: np.ndarray
+    yaw_inertia: np.ndarray
+    cg: np.ndarray
+    cg_height: np.ndarray
+    spin_inertia: np.ndarray
+    spin_damping: np.ndarray
+    load_map: np.ndarray
+
+    @classmethod
+    def from_model(cls, model: mujoco.MjModel, index: world.WorldIndex) -> Body:
+        """Read the bodies of ``index``'s robots from ``model`` at its home keyframe (level, at rest)."""
+        data = mujoco.MjData(model)
+        world.reset_home(model, data)
+        mujoco.mj_forward(model, data)
+        full = np.zeros((model.nv, model.nv))
+        mujoco.mj_fullM(model, data, full)
+        n = index.num_robots
+        mass, yaw, height = np.empty(n), np.empty(n), np.empty(n)
+        cg = np.empty((n, 2))
+        for i in range(n):
+            chassis = index.chassis_body[i]
+            a = index.free_qpos[i]
+            origin, quat = data.qpos[a : a + 3], data.qpos[a + 3 : a + 7]
+            rot = np.empty(9)
+            mujoco.mju_quat2Mat(rot, quat)
+            offset = rot.reshape(3, 3).T @ (data.subtree_com[chassis] - origin)
+            mass[i] = model.body_subtreemass[chassis]
+            cg[i] = offset[:2]
+            height[i] = data.subtree_com[chassis][2]
+            d = index.free_dof[i] + 5  # the free joint's yaw rate (body frame; the car stands level)
+            yaw[i] = full[d, d] - mass[i] * (cg[i] @ cg[i])  # about the origin's z, then about c's
+        dof = index.wheel_dof
+        spin = full[dof, dof]
+        return cls(mass=mass, yaw_inertia=yaw, cg=cg, cg_height=height, spin_inertia=spin,
+                   spin_damping=model.dof_damping[dof].copy(),
+                   load_map=load_map(index.wheel_xy, cg, height, mass))  # fmt: skip
+
+    @classmethod
+    def of_vehicles(cls, vehicles: Sequence[Vehicle]) -> Body:
+        """The bodies of robots ``vehicles``, each from a one-car world of its own parameters (cached)."""
+        parts = [vehicle_body(v) for v in vehicles]
+        fields = dataclasses.fields(cls)
+        return cls(**{f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in fields})
+
+
+@functools.lru_cache(maxsize=64)
+def vehicle_body(vehicle: Vehicle) -> Body:
+    """The (1-robot) :class:`Body` of ``vehicle``, from its one-car world (cached)."""
+    return Body.from_model(*actuators.vehicle_world((vehicle,)))
+
+
+def load_map(wheel_xy: np.ndarray, cg: np.ndarray, height: np.ndarray, mass: np.ndarray) -> np.ndarray:
+    """``(N, W, 3)`` each wheel's load as ``load_map·(1, a_x, a_y)`` [N].
+
+    The loads balance the weight and the moments of the inertial force ``−M·a`` at the centre of
+    mass, ``h`` above the floor: ``ΣFz = M·g``, ``Σ Fz·(x_w − c_x) = −M·h·a_x``,
+    ``Σ Fz·(y_w − c_y) = −M·h·a_y``; the least-norm solution (exact for three wheels).
+
+    Args:
+        wheel_xy: ``(N, W, 2)`` wheel centres [m]; cg: ``(N, 2)`` the centre of mass [m];
+        height: ``(N,)`` its height [m]; mass: ``(N,)`` [kg].
+    """
+    rel = wheel_xy - cg[:, None, :]
+    rows = np.concatenate([np.ones((*rel.shape[:2], 1)), rel], axis=-1).transpose(0, 2, 1)  # (N, 3, W)
+    split = np.linalg.pinv(rows)  # (N, W, 3): the least-norm loads per unit of each balance
+    scale = np.stack([mass * GRAVITY, -mass * height, -mass * height], axis=-1)  # (N, 3)
+    return split * scale[:, None, :]
+
+
+def dyn_table(bodies: Sequence[Body], stiffness: Sequence[float], friction: Sequence[float]) -> np.ndarray:
+    """The ``(NUM_DYN, B, N)`` table of B batch entries' bodies and tyres (rows ``kernels.D_*``):
+    ``stiffness`` C_S [1/rad] and ``friction`` μ per entry."""
+    n = len(bodies[0].mass)
+    out = np.zeros((kernels.NUM_DYN, len(bodies), n))
+    for b, body in enumerate(bodies):
+        out[kernels.D_MASS, b] = body.mass
+        out[kernels.D_YAW_INERTIA, b] = body.yaw_inertia
+        out[kernels.D_CG_X, b], out[kernels.D_CG_Y, b] = body.cg[:, 0], body.cg[:, 1]
+        out[kernels.D_CG_HEIGHT, b] = body.cg_height
+        out[kernels.D_STIFFNESS, b] = stiffness[b]
+        out[kernels.D_FRICTION, b] = friction[b]
+    return out
+
+
+def state_size(num_wheels: int) -> int:
+    """The dynamic body's state columns per robot: ``DYN_BASE`` and three per wheel."""
+    return kernels.DYN_BASE + 3 * num_wheels
+
+
+def initial_state(poses: np.ndarray, num_wheels: int) -> np.ndarray:
+    """``(..., N, state_size)``: at ``poses`` (..., N, 4) (x, y, θ, β), at rest, tyres relaxed."""
+    x = np.zeros((*poses.shape[:-1], state_size(num_wheels)))
+    x[..., :4] = poses
+    return x
+
+
+def tyre_step(body: Body, act: actuators.Actuators, x: np.ndarray, stiffness: float, friction: float,
+              h: float) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """The tyres of one step, the numpy reference of :func:`carform_mj.kernels.dynamic_tyres`.
+
+    Args:
+        body, act: the N robots' bodies and actuators.
+        x: ``(N, state_size)`` the state before the step.
+        stiffness, friction: C_S [1/rad] and μ; h: the step [s].
+
+    Returns:
+        ``(x, force)``: the state with the new deflections and acceleration, and the forces
+        ``(N, W, 3)`` (F_x, F_y in the chassis frame, F_long along the wheel) [N].
+    """
+    x = np.array(x, dtype=np.float64)
+    nw = act.wheel_xy.shape[1]
+    u, w, r = x[:, kernels.X_U, None], x[:, kernels.X_W, None], x[:, kernels.X_R, None]
+    rel = act.wheel_xy - body.cg[:, None, :]
+    vx, vy = u - r * rel[..., 1], w + r * rel[..., 0]
+    delta = actuators.knuckle_angles(act, x[:, kernels.X_BETA])
+    c, s = np.cos(delta), np.sin(delta)
+    v_long, v_lat = vx * c + vy * s, -vx * s + vy * c
+    spin = x[:, kernels.X_SPIN : kernels.X_SPIN + nw]
+    deflection = np.stack([x[:, kernels.X_SPIN + nw : kernels.X_SPIN + 2 * nw],
+                           x[:, kernels.X_SPIN + 2 * nw : kernels.X_SPIN + 3 * nw]], axis=-1)  # fmt: skip
+    slip = np.stack([spin * act.wheel_radius[:, None] - v_long, -v_lat], axis=-1)
+    deflection = tyres.relax(deflection, slip, v_long, RELAXATION_LENGTH, h)
+    limit = RELAXATION_LENGTH / (2.0 * stiffness * kernels.TYRE_MIN_LAMBDA)
+    size = np.linalg.norm(deflection, axis=-1, keepdims=True)
+    deflection = np.where(size > limit, deflection * limit / np.where(size > 0, size, 1.0), deflection)
+    accel = np.stack([np.ones(len(x)), x[:, kernels.X_AX], x[:, kernels.X_AY]], axis=-1)
+    load = np.maximum(np.einsum("nwk,nk->nw", body.load_map, accel), 0.0)
+    f = tyres.dugoff_force(deflection / RELAXATION_LENGTH, load, stiffness, friction)
+    fx, fy = f[..., 0] * c - f[..., 1] * s, f[..., 0] * s + f[..., 1] * c
+    x[:, kernels.X_SPIN + nw : kernels.X_SPIN + 2 * nw] = deflection[..., 0]
+    x[:, kernels.X_SPIN + 2 * nw : kernels.X_SPIN + 3 * nw] = deflection[..., 1]
+    x[:, kernels.X_AX] = fx.sum(axis=1) / body.mass
+    x[:, kernels.X_AY] = fy.sum(axis=1) / body.mass
+    return x, np.stack([fx, fy, f[..., 0]], axis=-1)
+
+
+def body_rates(body: Body, act: actuators.Actuators, x: np.ndarray, force: np.ndarray, steer_cmd: np.ndarray,
+               wheel_cmd: np.ndarray) -> np.ndarray:  # fmt: skip
+    """The dynamic body's rates under held forces, the numpy reference of
+    :func:`carform_mj.kernels.dynamic_rates`.
+
+    Args:
+        body, act: the N robots' bodies and actuators.
+        x: ``(N, state_size)`` the state; force: ``(N, W, 3)`` the step's tyre forces (:func:`tyre_step`).
+        steer_cmd: ``(N,)`` held steering targets [rad]; wheel_cmd: ``(N, W)`` wheel-rate targets [rad/s].
+
+    Returns:
+        ``(N, state_size)`` the time derivative of ``x`` (0 for the deflections and the acceleration).
+    """
+    nw = act.wheel_xy.shape[1]
+    th, beta, beta_rate = x[:, kernels.X_THETA], x[:, kernels.X_BETA], x[:, kernels.X_BETA_RATE]
+    u, w, r = x[:, kernels.X_U], x[:, kernels.X_W], x[:, kernels.X_R]
+    cx, cy = body.cg[:, 0], body.cg[:, 1]
+    vx, vy = u + r * cy, w - r * cx
+    out = np.zeros_like(x)
+    out[:, kernels.X_X] = vx * np.cos(th) - vy * np.sin(th)
+    out[:, kernels.X_Y] = vx * np.sin(th) + vy * np.cos(th)
+    out[:, kernels.X_THETA] = r
+    out[:, kernels.X_BETA] = beta_rate
+    torque = np.clip(act.steer_kp * (steer_cmd - beta) - act.steer_kv * beta_rate, -act.steer_force,
+                     act.steer_force)  # fmt: skip
+    out[:, kernels.X_BETA_RATE] = torque / act.steer_inertia
+    fx, fy = force[..., 0], force[..., 1]
+    rel = act.wheel_xy - body.cg[:, None, :]
+    out[:, kernels.X_U] = fx.sum(axis=1) / body.mass + r * w
+    out[:, kernels.X_W] = fy.sum(axis=1) / body.mass - r * u
+    out[:, kernels.X_R] = (rel[..., 0] * fy - rel[..., 1] * fx).sum(axis=1) / body.yaw_inertia
+    spin = x[:, kernels.X_SPIN : kernels.X_SPIN + nw]
+    drive = np.clip(act.wheel_kv * (wheel_cmd - spin), -act.wheel_force, act.wheel_force)
+    torque = drive - body.spin_damping * spin - act.wheel_radius[:, None] * force[..., 2]
+    out[:, kernels.X_SPIN : kernels.X_SPIN + nw] = torque / body.spin_inertia
+    return out
+
+
+def step(body: Body, act: actuators.Actuators, x: np.ndarray, steer_cmd: np.ndarray, wheel_cmd: np.ndarray,
+         stiffness: float, friction: float, h: float) -> np.ndarray:  # fmt: skip
+    """One step of ``h`` [s] in numpy, the reference of :func:`carform_mj.kernels.dynamic_step`:
+    :func:`tyre_step`, then RK4 of :func:`body_rates` under its forces."""
+    x, force = tyre_step(body, act, x, stiffness, friction, h)
+    k1 = body_rates(body, act, x, force, steer_cmd, wheel_cmd)
+    k2 = body_rates(body, act, x + 0.5 * h * k1, force, steer_cmd, wheel_cmd)
+    k3 = body_rates(body, act, x + 0.5 * h * k2, force, steer_cmd, wheel_cmd)
+    k4 = body_rates(body, act, x + h * k3, force, steer_cmd, wheel_cmd)
+    return x + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)

@@ -1,0 +1,230 @@
+"""The actuated backend's dynamic body (``[physics] tyre = "slip"``): its compiled step against the
+numpy reference, its constants and loads against MuJoCo's, steady cornering against the MuJoCo car
+with the same slip tyre, and the closed loop against slip-tyre physics."""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose, assert_array_equal
+
+from carform_mj import actuators, dynamics, kernels, scenario, tyres, world
+from carform_mj.backends import actuated, physics
+from carform_mj.vehicle import GRAVITY, Vehicle
+
+VEHICLE1 = (20.89, 1.0489)  # commonroad's vehicle1 tyre: C_S [1/rad], μ
+ROBOTS = [
+    Vehicle(model="tricycle"),
+    Vehicle(model="tricycle", drive="rear", l3=2.5, wheel_radius=0.3),
+    Vehicle(model="ackermann"),
+    Vehicle(model="ackermann", drive="front", l1=1.2),
+]
+
+
+def _tables(vehicles: tuple[Vehicle, ...], c_s: float = VEHICLE1[0], mu: float = VEHICLE1[1]):
+    act, body = actuators.Actuators.of_vehicles(vehicles), dynamics.Body.of_vehicles(vehicles)
+    tables = {
+        "a": actuators.act_table([act]),
+        "dyn": dynamics.dyn_table([body], [c_s], [mu]),
+        "spin": np.stack([body.spin_inertia[None], body.spin_damping[None]]),
+        "load_map": body.load_map[None],
+    }
+    return act, body, tables
+
+
+def _with(sc: scenario.Scenario, table: str, **keys) -> scenario.Scenario:
+    """``sc`` with ``keys`` set in its ``[table]``."""
+    return sc.replace(**{table: {**sc.table.get(table, {}), **keys}})
+
+
+def _step(act, body, t, x, h, steer_cmd, wheel_cmd):
+    """One compiled step of batch entry 0's tables on ``x`` (N, S), in place."""
+    n, size = x.shape
+    work = [np.empty((n, size)) for _ in range(5)]
+    force = np.empty((n, act.wheel_xy.shape[1], 3))
+    kernels.dynamic_step(0, x, h, steer_cmd[None], wheel_cmd[None], t["a"], t["dyn"], t["spin"],
+                         t["load_map"], act.wheel_kv[None], act.wheel_force[None], act.wheel_xy[None],
+                         act.wheel_steer, act.ackermann, dynamics.RELAXATION_LENGTH, force,
+                         *work)  # fmt: skip
+    return x
+
+
+@pytest.mark.parametrize("vehicle", ROBOTS, ids=lambda v: f"{v.model}-{v.drive_axle}")
+def test_the_compiled_step_matches_the_numpy_reference(vehicle: Vehicle) -> None:
+    n = 3
+    act, body, t = _tables((vehicle,) * n)
+    nw = act.wheel_xy.shape[1]
+    rng = np.random.default_rng(3)
+    for trial in range(20):
+        x = dynamics.initial_state(np.zeros((n, 4)), nw)
+        x[:, :2] = rng.uniform(-20, 20, (n, 2))
+        x[:, kernels.X_THETA] = rng.uniform(-math.pi, math.pi, n)
+        x[:, kernels.X_BETA] = rng.uniform(-1, 1, n) * act.steer_limit
+        x[:, kernels.X_BETA_RATE] = rng.normal(0.0, 2.0, n)
+        x[:, kernels.X_U] = rng.normal(0.0, 8.0, n)
+        x[:, kernels.X_W] = rng.normal(0.0, 1.0, n)
+        x[:, kernels.X_R] = rng.normal(0.0, 0.5, n)
+        x[:, kernels.X_AX : kernels.X_AY + 1] = rng.normal(0.0, 6.0, (n, 2))  # some loads clip at 0
+        x[:, kernels.X_SPIN : kernels.X_SPIN + nw] = rng.normal(0.0, 20.0, (n, nw))
+        x[:, kernels.X_SPIN + nw :] = rng.normal(0.0, 0.02, (n, 2 * nw))  # some beyond the sliding limit
+        if trial == 0:
+            x[0, kernels.X_U : kernels.X_R + 1] = 0.0  # at rest: the deflection integrates the slip
+        steer_cmd = rng.uniform(-1, 1, n) * act.steer_limit
+        wheel_cmd = rng.normal(0.0, 30.0, (n, nw))  # large errors: the torque limits act
+        ref = dynamics.step(body, act, x, steer_cmd, wheel_cmd, *VEHICLE1, 0.001)
+        mine = _step(act, body, t, x.copy(), 0.001, steer_cmd, wheel_cmd)
+        assert_allclose(mine, ref, rtol=1e-11, atol=1e-11)
+    _, force = dynamics.tyre_step(body, act, x, *VEHICLE1, 0.001)
+    assert np.abs(force).max() > 100.0  # the comparison saw real forces
+
+
+def slip_world(model: str) -> world.World:
+    spec, m = world.assemble([Vehicle(model=model)], np.zeros((1, 4)), friction=VEHICLE1[1], tyre="slip")
+    d = mujoco.MjData(m)
+    world.reset_home(m, d)
+    return world.World(spec, m, d, world.WorldIndex.from_model(m, [Vehicle(model=model)]))
+
+
+@pytest.mark.parametrize("model", ["tricycle", "ackermann"])
+def test_the_body_and_its_static_loads_are_mujocos(model: str) -> None:
+    body = dynamics.vehicle_body(Vehicle(model=model))
+    assert body.mass[0] == pytest.approx(442.0 if model == "tricycle" else 466.0, abs=30.0)
+    if model == "tricycle":  # the single-track body of issue 17 (tests/test_tyres.py measures it there)
+        assert body.yaw_inertia[0] == pytest.approx(1100.7, rel=2e-3)
+        assert body.cg[0, 0] == pytest.approx(1.452, rel=2e-3)
+        assert body.cg_height[0] == pytest.approx(0.554, rel=2e-3)
+    assert body.cg[0, 1] == pytest.approx(0.0, abs=1e-12)
+    assert_allclose(body.spin_inertia, 1.47 + 0.1, rtol=1e-9)  # the wheel's axial inertia and armature
+    # The weight on the wheels: what the slip tyre reads from MuJoCo at rest (cfrc_ext).
+    w = slip_world(model)
+    sim = physics.SingleSim(w)
+    sim.use_tyres(tyres.SlipTyres([w.model], [w.index], [VEHICLE1[0]], [VEHICLE1[1]], w.model.opt.timestep))
+    with physics.QuietWarnings():
+        for _ in range(500):
+            sim.step(np.ones(1, dtype=np.bool_), 1)
+    assert not w.data.warning.number.any()
+    bodies = w.model.geom_bodyid[w.index.wheel_geom[0]]
+    assert_allclose(body.load_map[0, :, 0], w.data.cfrc_ext[bodies, 5], rtol=0.01)
+
+
+def test_the_load_map_balances_weight_and_transfer() -> None:
+    rng = np.random.default_rng(5)
+    for nw in (3, 4):
+        xy = rng.uniform(-1.5, 3.0, (2, nw, 2))
+        cg, height, mass = rng.uniform(0.2, 1.0, (2, 2)), rng.uniform(0.3, 0.8, 2), rng.uniform(300, 600, 2)
+        lm = dynamics.load_map(xy, cg, height, mass)
+        for ax, ay in ((0.0, 0.0), (2.0, -3.0)):
+            load = lm @ np.array([1.0, ax, ay])
+            assert_allclose(load.sum(axis=1), mass * GRAVITY, rtol=1e-12)
+            rel = xy - cg[:, None]
+            assert_allclose((load * rel[..., 0]).sum(axis=1), -mass * height * ax, atol=1e-8)
+            assert_allclose((load * rel[..., 1]).sum(axis=1), -mass * height * ay, atol=1e-8)
+    # The tricycle: braking at 1 m/s² moves M·h/l3 per m/s² onto the front wheel.
+    body = dynamics.vehicle_body(Vehicle(model="tricycle"))
+    front = np.flatnonzero(actuators.vehicle_actuators(Vehicle(model="tricycle")).wheel_steer >= 0)[0]
+    assert body.load_map[0, front, 1] == pytest.approx(-body.mass[0] * body.cg_height[0] / 3.0, rel=1e-9)
+
+
+def drive_dynamic(model: str, speed: float, steer: float, seconds: float, dt: float = 0.02) -> np.ndarray:
+    """Open loop, as tests/test_tyres.py drives the MuJoCo car: steering target ``steer``, every wheel's
+    target its no-slip rate at front-wheel speed ``speed`` every ``dt``. Rows per 1 ms step: rear-axle
+    speed, yaw rate, the centre of mass's slip angle."""
+    act, body, t = _tables((Vehicle(model=model),))
+    x = dynamics.initial_state(np.zeros((1, 4)), act.wheel_xy.shape[1])
+    rows = []
+    for _ in range(round(seconds / dt)):
+        wheel_cmd = actuators.rolling_rates(act, x[:, kernels.X_BETA]) * speed / act.l3[:, None]
+        for _ in range(round(dt / 0.001)):
+            x = _step(act, body, t, x, 0.001, np.array([steer]), wheel_cmd)
+            u, w, r = x[0, kernels.X_U : kernels.X_R + 1]
+            rows.append((math.hypot(u, w - r * body.cg[0, 0]), r, math.atan2(w, u)))
+    return np.array(rows)
+
+
+def drive_mujoco(model: str, speed: float, steer: float, seconds: float) -> np.ndarray:
+    """The MuJoCo car with the slip tyre under the same inputs (world.apply_inputs every 20 ms)."""
+    w = slip_world(model)
+    m, d, ix = w.model, w.data, w.index
+    sim = physics.SingleSim(w)
+    sim.use_tyres(tyres.SlipTyres([m], [ix], [VEHICLE1[0]], [VEHICLE1[1]], m.opt.timestep))
+    cx = dynamics.vehicle_body(Vehicle(model=model)).cg[0, 0]
+    rows, active = [], np.ones(1, dtype=np.bool_)
+    with physics.QuietWarnings():
+        for _ in range(round(seconds / 0.02)):
+            world.apply_inputs(m, d, ix, np.array([speed / ix.l3[0]]), np.array([steer]), dt=0.02)
+            for _ in range(10):
+                sim.step(active, 1)
+                theta = math.atan2(2 * (d.qpos[3] * d.qpos[6] + d.qpos[4] * d.qpos[5]),
+                                   1 - 2 * (d.qpos[5] ** 2 + d.qpos[6] ** 2))  # fmt: skip
+                c, s = math.cos(theta), math.sin(theta)
+                u, w_ref = d.qvel[0] * c + d.qvel[1] * s, -d.qvel[0] * s + d.qvel[1] * c
+                rows.append((math.hypot(u, w_ref), d.qvel[5], math.atan2(w_ref + d.qvel[5] * cx, u)))
+    assert not d.warning.number.any()
+    return np.array(rows)
+
+
+@pytest.mark.parametrize("model", ["tricycle", "ackermann"])
+def test_steady_circles_are_the_mujoco_cars_with_the_slip_tyre(model: str) -> None:
+    """Radius and body slip angle of the steady circle at β = 0.2 rad (last 2 s of 11 s).
+
+    Measured, tricycle / Ackermann: radius 0.000 / 0.000 % apart at 2 m/s, 0.005 / 0.002 % at 5,
+    0.13 / 0.04 % at 10 m/s (0.67 g); slip angle within 0.3 %. The rolling body's radius is
+    l3/tan β at any speed: 1.1 % too large at 10 m/s."""
+    l3 = 3.0
+    base = None
+    for speed in (2.0, 5.0, 10.0):
+        mine = drive_dynamic(model, speed, 0.2, 11.0)[-2000:].mean(axis=0)
+        ref = drive_mujoco(model, speed, 0.2, 11.0)[-1000:].mean(axis=0)
+        radius, radius_ref = mine[0] / mine[1], ref[0] / ref[1]
+        assert radius == pytest.approx(radius_ref, rel=2e-3), speed
+        assert mine[2] == pytest.approx(ref[2], rel=1e-2), speed
+        if base is None:
+            base = radius
+            if model == "tricycle":  # the low-speed radius: the rolling one (the issue's 1 %)
+                assert radius == pytest.approx(l3 / math.tan(0.2), rel=1e-2)
+    if model == "tricycle":  # it oversteers at 0.67 g, as the MuJoCo tricycle does (docs/physics.md)
+        assert radius / base - 1 < -0.005
+
+
+@pytest.fixture(scope="module")
+def sim2_slip() -> scenario.Scenario:
+    sc = scenario.load("paper_marching_saturated")
+    return _with(sc.replace(duration=8.0), "physics", tyre="slip", car_contacts=False)
+
+
+def test_the_closed_loop_follows_slip_tyre_physics(sim2_slip: scenario.Scenario) -> None:
+    """Sim 2 with the saturation-aware law: the dynamic body stays within 0.1 m of slip-tyre physics
+    (cars passing through, as the model's do) for 8 s; the rolling body leaves it by over 1 m
+    (measured over 4 perturbed starts: the dynamic body parts by 0.1 m at 8.3–8.4 s and never by
+    1 m in 30 s; the rolling body parts by 1 m at 2.7–2.8 s)."""
+    sc = _with(sim2_slip, "control", law="saturation_aware")
+    ref = physics.simulate(sc)
+    mine = actuated.simulate(sc)
+    rolling = actuated.simulate(_with(sc, "physics", tyre="contact"))
+    gap = np.linalg.norm(mine.alpha - ref.alpha, axis=-1).max()
+    assert gap < 0.1
+    assert np.linalg.norm(rolling.alpha - ref.alpha, axis=-1).max() > 1.0
+
+
+def test_batches_equal_single_runs_and_keep_one_tyre(sim2_slip: scenario.Scenario) -> None:
+    runs = [_with(sim2_slip.replace(duration=2.0), "physics", friction=mu) for mu in (1.0489, 0.8)]
+    runs.append(_with(runs[0], "control", k=4.0))
+    runs.append(_with(runs[0], "physics", tyre_stiffness=12.0))
+    many = actuated.simulate_batch(runs, nthread=2)
+    for sc, batch in zip(runs, many, strict=True):
+        one = actuated.simulate(sc)
+        assert_array_equal(one.alpha, batch.alpha)
+        assert_array_equal(one.pose, batch.pose)
+    assert not np.array_equal(many[0].alpha, many[1].alpha)
+    assert not np.array_equal(many[0].alpha, many[3].alpha)
+    with pytest.raises(ValueError, match=r"scenarios\[1\].*physics\.tyre"):
+        contact = {k: v for k, v in runs[0].table["physics"].items() if k != "tyre_stiffness"}
+        actuated.simulate_batch([runs[0], runs[0].replace(physics={**contact, "tyre": "contact"})])
+
+
+def test_a_long_step_is_refused_with_the_key(sim2_slip: scenario.Scenario) -> None:
+    with pytest.raises(ValueError, match=r"^sim\.dt: .*lower sim\.dt"):
+        actuated.simulate(sim2_slip.replace(sim={"dt": 0.005, "record_dt": 0.01}))
