@@ -4,7 +4,9 @@ Usage::
 
     .venv/bin/python benchmarks/actuated.py [--quick] [--repeats R]
 
-The target (issue 17): ``actuated`` costs at most 3x ``kinematic`` per rollout. Both run through
+The target (issue 17): ``actuated`` costs at most 3x ``kinematic`` per rollout, with the rolling
+body (the contact tyre, the default) and with the dynamic body (``[physics] tyre = "slip"``,
+:mod:`carform_mj.dynamics`: 10 + 3 states per wheel and robot, the tyres at every step). All run through
 their scenario-level ``simulate`` (what ``carform run`` and the sweeps call, rollout assembly
 included) on the same scenarios: paper Sim 2 (250 s, 3 robots), ``group_grid_30`` (60 s, 30
 robots), and a batch of 16 perturbed Sim 2 starts through ``simulate_batch`` on one thread (a
@@ -36,6 +38,11 @@ def perturbed(sc: scenario.Scenario, count: int, seed: int = 0) -> list[scenario
     return out
 
 
+def slip(sc: scenario.Scenario) -> scenario.Scenario:
+    """``sc`` with the slip tyre: the actuated backend's dynamic body."""
+    return sc.replace(physics={**sc.table.get("physics", {}), "tyre": "slip"})
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="shorter runs (noisier numbers)")
@@ -51,24 +58,26 @@ def main() -> None:
         f"group_grid_30, {grid.duration:g} s": ([grid], False),
         f"Sim 2 batch of {len(batch)} (per rollout)": (batch, True),
     }
-    print(f"wall time per rollout [s], min / median of {args.repeats} alternating repeats; ratio actuated / "
+    print(f"wall time per rollout [s], min / median of {args.repeats} alternating repeats; ratios to "
           "kinematic per repeat (min / median)")  # fmt: skip
-    fmt = "{:<34} {:>17} {:>17} {:>13}"
-    print(fmt.format("case", "kinematic", "actuated", "ratio"))
+    fmt = "{:<34} {:>17} {:>17} {:>13} {:>17} {:>13}"
+    print(fmt.format("case", "kinematic", "actuated", "ratio", "actuated, slip", "ratio"))
     for label, (scs, batched) in cases.items():
         runs = {}
-        for name, backend in (("kinematic", kinematic), ("actuated", actuated)):
+        for name, backend, tyred in (("kinematic", kinematic, scs), ("actuated", actuated, scs),
+                                     ("actuated_slip", actuated, [slip(s) for s in scs])):  # fmt: skip
             if batched:
-                fn = functools.partial(backend.simulate_batch, scs, nthread=1)
+                fn = functools.partial(backend.simulate_batch, tyred, nthread=1)
             else:
-                fn = functools.partial(backend.simulate, scs[0])
-            (backend.simulate_batch(scs[:2], nthread=1) if batched else backend.simulate(scs[0].replace(
+                fn = functools.partial(backend.simulate, tyred[0])
+            (backend.simulate_batch(tyred[:2], nthread=1) if batched else backend.simulate(tyred[0].replace(
                 duration=1.0)))  # fmt: skip
             runs[name] = fn
         t = alternating(runs, args.repeats)
         per = len(scs)
-        cells = [f"{t.min(n) / per:.4f} / {t.median(n) / per:.4f}" for n in ("kinematic", "actuated")]
-        print(fmt.format(label, *cells, min_med(t.ratio("actuated", "kinematic"))), flush=True)
+        cells = [f"{t.min(n) / per:.4f} / {t.median(n) / per:.4f}" for n in runs]
+        ratios = [min_med(t.ratio(n, "kinematic")) for n in ("actuated", "actuated_slip")]
+        print(fmt.format(label, cells[0], cells[1], ratios[0], cells[2], ratios[1]), flush=True)
 
 
 if __name__ == "__main__":

@@ -168,8 +168,9 @@ def _parser() -> argparse.ArgumentParser:
     comp.add_argument(
         "--ladder",
         action="store_true",
-        help="run the fidelity ladder: ideal, + speed bound, actuated, physics (contact tyre), physics (slip "
-        "tyre), each against physics with the contact tyre, beside a 10 µm noise floor (docs/fidelity.md)",
+        help="run the fidelity ladder: ideal, + speed bound, actuated, physics (cars pass through, contact "
+        "tyre, slip tyre), actuated (slip tyre), each against physics with the contact tyre, beside a 10 µm "
+        "noise floor (docs/fidelity.md)",
     )
     comp.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     comp.add_argument("--quiet", action="store_true", help="no progress bar or summary")

@@ -345,13 +345,13 @@ def compare(
     model's effective bound in the kinematic run too, so that the comparison isolates what
     actuator and contact dynamics add (recorded in ``compare.json`` as ``kinematic_max_speed``).
 
-    ``ladder``: run the six rungs of :data:`LADDER` and the noise floor (:data:`FLOOR`) instead,
+    ``ladder``: run the seven rungs of :data:`LADDER` and the noise floor (:data:`FLOOR`) instead,
     each into its own folder (``ideal/``, ``kinematic/``, ``actuated/``, ``physics_through/``,
-    ``physics/``, ``physics_slip/``, ``physics_floor/``; ``progress`` and ``run_ids`` are keyed by
-    these names), and add ``compare.json``'s ``ladder`` (one entry per rung, :func:`ladder_entry`)
-    and ``floor``. Its ``physics/`` run has the contact tyre and crashing cars whatever the
-    scenario's ``[physics] tyre`` and ``car_contacts``, and the plain keys compare ``kinematic/``
-    with it. ``extra`` gets every rung's rollout.
+    ``physics/``, ``physics_slip/``, ``actuated_slip/``, ``physics_floor/``; ``progress`` and
+    ``run_ids`` are keyed by these names), and add ``compare.json``'s ``ladder`` (one entry per
+    rung, :func:`ladder_entry`) and ``floor``. Its ``physics/`` run has the contact tyre and
+    crashing cars whatever the scenario's ``[physics] tyre`` and ``car_contacts``, and the plain
+    keys compare ``kinematic/`` with it. ``extra`` gets every rung's rollout.
     """
     from carform_mj import world  # imports mujoco: only for a comparison
 
@@ -361,8 +361,9 @@ def compare(
         scenario.table["robots"], speed, strict=True)])  # fmt: skip
     if ladder:
         runs = ladder_scenarios(scenario)
-        try:  # what the actuated rung cannot run, refused before any rung runs
+        try:  # what the actuated rungs cannot run, refused before any rung runs
             backends.get("actuated").check(runs["actuated"][1])
+            backends.get("actuated").check(runs["actuated_slip"][1])
         except ValueError as err:
             why = str(err).split(";")[0]
             raise ValueError(
@@ -443,6 +444,7 @@ LADDER = {
     "physics_through": "physics (cars pass through)",
     "physics": "physics (contact tyre)",
     "physics_slip": "physics (slip tyre)",
+    "actuated_slip": "actuated (slip tyre)",
 }
 """The rungs of ``carform compare --ladder``, in order: folder (and ``compare.json`` name) -> label.
 
@@ -451,7 +453,9 @@ robot's ``max_speed`` set to the physics cars' bound (:func:`carform_mj.world.ef
 as a plain comparison runs it; ``actuated``: the actuated backend; ``physics_through``: MuJoCo
 with ``[physics] car_contacts = false``, the cars passing through each other as the actuated ones
 do; ``physics``: MuJoCo with ``tyre = "contact"`` and crashing cars, the reference every rung is
-measured against; ``physics_slip``: MuJoCo with ``tyre = "slip"``."""
+measured against; ``physics_slip``: MuJoCo with ``tyre = "slip"``; ``actuated_slip``: the actuated
+backend with ``tyre = "slip"``, its dynamic body (:mod:`carform_mj.dynamics`), the model of
+``physics_slip``."""
 
 FLOOR = "physics_floor"
 """The noise floor's folder: ``physics`` from a start with robot 1's y moved by :data:`FLOOR_DELTA`."""
@@ -495,6 +499,7 @@ def ladder_scenarios(scenario: Scenario) -> dict[str, tuple[str, Scenario]]:
         "physics_through": ("physics", _with_tyre(scenario, "contact", car_contacts=False)),
         "physics": ("physics", contact),
         "physics_slip": ("physics", _with_tyre(scenario, "slip")),
+        "actuated_slip": ("actuated", _with_tyre(scenario, "slip")),
         FLOOR: ("physics", moved),
     }
 

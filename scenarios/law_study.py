@@ -2,7 +2,7 @@
 
     python scenarios/law_study.py                      # physics, 5 starts per scenario and law
     python scenarios/law_study.py --only paper_marching_saturated --starts 20
-    python scenarios/law_study.py --backend kinematic
+    python scenarios/law_study.py --backend kinematic   # or actuated
     python scenarios/law_study.py --law saturation_aware   # rerun one law, keep the other's rows
     python scenarios/law_study.py --maps docs/media/laws_basins.png   # the robust basin sweeps
     python scenarios/law_study.py --random 80          # both laws on 80 random formations (kinematic)
@@ -163,7 +163,7 @@ def random_formations(count: int) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--backend", choices=("physics", "kinematic"), default="physics")
+    parser.add_argument("--backend", choices=("physics", "actuated", "kinematic"), default="physics")
     parser.add_argument("--starts", type=int, default=5, help="perturbed starts per scenario and law")
     parser.add_argument("--only", action="append", help="scenario name (repeatable; default: all shipped)")
     parser.add_argument("--law", choices=LAWS, help="run this law only; the other's results are kept")

@@ -10,6 +10,7 @@ import math
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from carform_mj import cli, plots, runner, scenario
@@ -39,7 +40,7 @@ def test_ladder_compare_json_has_every_rung_and_the_floor(ladder: tuple[Path, st
         assert key in summary, key  # a plain comparison's keys stay
     rungs = summary["ladder"]
     assert [e["rung"] for e in rungs] == list(runner.LADDER)
-    backends = ["kinematic", "kinematic", "actuated", "physics", "physics", "physics"]
+    backends = ["kinematic", "kinematic", "actuated", "physics", "physics", "physics", "actuated"]
     assert [e["backend"] for e in rungs] == backends
     assert set(summary["run_ids"]) == set(FOLDERS)
     for e in [*rungs, summary["floor"]]:
@@ -66,8 +67,15 @@ def test_ladder_compare_json_has_every_rung_and_the_floor(ladder: tuple[Path, st
     assert floor["perturbation"] == {"robot": 1, "pose": "y", "delta": 1e-5}
     assert floor["alpha_deviation_max"] >= 1e-5 * (1 - 1e-9)  # at least the start's offset
     tables = {f: json.loads((out / f / "metrics.json").read_text())["scenario_table"] for f in FOLDERS}
-    tyres = {f: tables[f].get("physics", {}).get("tyre") for f in ("physics", "physics_slip", runner.FLOOR)}
-    assert tyres == {"physics": "contact", "physics_slip": "slip", runner.FLOOR: "contact"}
+    rungs_with_tyres = ("physics", "physics_slip", "actuated_slip", runner.FLOOR)
+    tyres = {f: tables[f].get("physics", {}).get("tyre") for f in rungs_with_tyres}
+    assert tyres == {"physics": "contact", "physics_slip": "slip", "actuated_slip": "slip",
+                     runner.FLOOR: "contact"}  # fmt: skip
+    # the dynamic body follows its physics rung closer than the rolling body does
+    models = ("actuated_slip", "actuated")
+    alpha = {f: Rollout.load(out / f / "rollout.npz").alpha for f in ("physics_slip", *models)}
+    gap = {f: np.abs(alpha[f] - alpha["physics_slip"]).max() for f in models}
+    assert gap["actuated_slip"] < 0.5 * gap["actuated"], gap
     contacts = {
         f: tables[f]["physics"].get("car_contacts", True) for f in FOLDERS if f not in ("ideal", "kinematic")
     }
@@ -164,11 +172,14 @@ def test_ladder_scenarios_set_the_tyre_and_keep_the_slip_stiffness() -> None:
         "physics",
         "physics",
         "physics",
+        "actuated",
         "physics",
     ]
     tyres = {f: s.physics.tyre for f, (_, s) in runs.items()}
     assert tyres == {**tyres, "physics": "contact", "physics_slip": "slip", runner.FLOOR: "contact"}
+    assert tyres["actuated"] == "contact" and tyres["actuated_slip"] == "slip"  # rolling and dynamic body
     assert runs["physics_slip"][1].physics.tyre_stiffness == 15.0
+    assert runs["actuated_slip"][1].table == runs["physics_slip"][1].table  # the model of that rung
     assert runs["physics"][1].physics.tyre_stiffness == scenario.DEFAULT_TYRE_STIFFNESS
     assert runs["ideal"][1].table == slip.table  # the scenario as written
     contacts = {f: s.physics.car_contacts for f, (_, s) in runs.items()}
@@ -186,8 +197,8 @@ def test_ladder_figure_draws_the_rungs_and_refuses_too_many(ladder: tuple[Path, 
     path = plots.write_ladder_figure(rollouts, tmp_path / "l.png", name=SATURATED, mode="marching", leader=2)
     assert path.read_bytes().startswith(b"\x89PNG\r\n\x1a\n")
     r = rollouts[runner.LADDER["physics"]]
-    with pytest.raises(ValueError, match="1 to 6 rollouts"):
+    with pytest.raises(ValueError, match="1 to 7 rollouts"):
         plots.write_ladder_figure(
-            {str(k): r for k in range(7)}, tmp_path / "x.png", name="x", mode="marching"
+            {str(k): r for k in range(8)}, tmp_path / "x.png", name="x", mode="marching"
         )
     assert not (tmp_path / "x.png").exists()

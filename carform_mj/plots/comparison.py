@@ -38,7 +38,15 @@ from carform_mj.rollout import Rollout
 COMPARISON_KINDS = ("compare_paths", "compare_error", "compare_controls", "compare_steering")
 """File suffixes written by :func:`write_comparison_figures`, in the order returned."""
 
-LADDER_LINESTYLES = ("-", "--", "-.", (0, (3, 1, 1, 1, 1, 1)), (0, (1, 1.5)), (0, (6, 1.5, 1, 1.5, 1, 1.5)))
+LADDER_LINESTYLES = (
+    "-",
+    "--",
+    "-.",
+    (0, (3, 1, 1, 1, 1, 1)),
+    (0, (1, 1.5)),
+    (0, (6, 1.5, 1, 1.5, 1, 1.5)),
+    (0, (2, 2.5)),
+)
 """Line styles of the ladder's rungs, in order (the first two those of a two-rollout comparison)."""
 
 __all__ = ["COMPARISON_KINDS", "LADDER_LINESTYLES", "write_comparison_figures", "write_ladder_figure"]
@@ -163,7 +171,7 @@ def write_ladder_figure(
     end marker per rollout (:data:`LADDER_LINESTYLES`), the reference m(t) dotted black.
 
     Args:
-        rollouts: legend label -> rollout, in the order drawn (at most six; same robots).
+        rollouts: legend label -> rollout, in the order drawn (at most seven; same robots).
         path: the PNG file to write (atomically).
         name: scenario name, part of the title.
         mode: ``"marching"``, ``"formation"`` or ``"open_loop"``.
@@ -174,7 +182,7 @@ def write_ladder_figure(
         ``path``.
 
     Raises:
-        ValueError: no rollouts or more than six, an empty one, different robot counts, a bad
+        ValueError: no rollouts or more than seven, an empty one, different robot counts, a bad
             ``mode``, ``leader`` or ``name``.
     """
     check_mode(mode)
@@ -195,7 +203,7 @@ def write_ladder_figure(
     style = Style(n, leader)
     fig, (ax,) = new_figure(1, size=FIGSIZE, sharex=True)
     lines: list[Any] = []
-    markers = ("o", "s", "D", "X", "v", "P")  # as LADDER_LINESTYLES: physics keeps "v", its slip tyre "P"
+    markers = ("o", "s", "D", "X", "v", "P", "*")  # as LADDER_LINESTYLES: physics "v", its slip tyre "P"
     for k, (label, r) in enumerate(rollouts.items()):
         idx = thin(len(r.t), r.num_robots * len(runs))
         ls = LADDER_LINESTYLES[k]
