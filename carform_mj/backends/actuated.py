@@ -19,8 +19,13 @@ steering angle and speed its servos reach, and under the physics backend's contr
   (:func:`carform_mj.kernels.actuated_rates`), with the constants of :class:`carform_mj.actuators.Actuators`:
   the servos and limits read from the compiled MJCF, the inertias identified in MuJoCo
   (``carform identify``, models/README.md).
+* **The body.** With the contact tyre (the default), eq. (2)'s rolling body, as above. With
+  ``[physics] tyre = "slip"``, the MuJoCo car's planar rigid body on the same slip tyre
+  (:mod:`carform_mj.dynamics`: side slip, yaw, every wheel's spin, Dugoff's forces on relaxed
+  deflections; :func:`carform_mj.kernels.dynamic_step`), state ``(B, N, 10 + 3W)``; the law, the
+  targets and the servos stay.
 
-The state per robot is (x, y, θ, β, β̇, v); the law's anti-windup state and the held targets
+The state per robot (rolling body) is (x, y, θ, β, β̇, v); the law's anti-windup state and the held targets
 travel beside it. Batches: ``(B, N, 6)``, one kernel call per segment of control periods, each
 entry on numba's thread pool and bitwise equal to its single run. The constants come from a
 compiled one-car MuJoCo model of each distinct robot (cached), so this backend imports MuJoCo but
