@@ -19,23 +19,30 @@ wheel spin                  ``J_w·ω̇ = clip(kv·(ω* − ω), ±τ_max) − d
 loads                       ``Fz = Fz⁰ − M·h_c·(P_x·a_x + P_y·a_y)``, clipped at 0: static loads and
                             the quasi-static transfer of the last step's acceleration
 steering                    the position servo on J_s, as the rolling body
+chassis contacts            where two chassis boxes overlap by δ (separating axes), a spring-damper
+                            of the chassis geom's MuJoCo ``solref`` (τ, ζ) on the pair's effective
+                            mass, ``F_n = m_eff·(δ/τ² − 2ζ·v_n/τ)``, and Coulomb friction with
+                            sticking (μ the chassis geom's), at the mean of the corners inside
+                            the other box; none with ``[physics] car_contacts = false``
 ==========================  =======================================================================
 
-Each step of ``sim.dt`` first advances the tyres (deflections, forces; held over the step, as
-MuJoCo holds ``xfrc_applied``) and then integrates the rest by RK4. The constants (:class:`Body`)
-come from the compiled one-car MuJoCo model: M and c are the chassis subtree's mass and centre,
-I_z the yaw entry of MuJoCo's joint-space inertia about c, h_c the centre's height, J_w and d_w each
-rolling joint's inertia (with armature) and damping. The load map ``(Fz⁰, P)`` is the least-norm
-split of the weight and of the transfer moments over the wheels: exact for the three-wheeled car,
-and for the four-wheeled one it leaves out the diagonal (warp) mode that a rigid chassis does not
-fix.
+Each step of ``sim.dt`` first advances the tyres (deflections, forces) and the chassis contacts
+(held over the step, as MuJoCo holds ``xfrc_applied``) and then integrates the rest by RK4. The
+pairs that could touch are listed once per control period
+(:func:`carform_mj.kernels.contact_pairs`). The constants (:class:`Body`) come from the compiled
+one-car MuJoCo model: M and c are the chassis subtree's mass and centre, I_z the yaw entry of
+MuJoCo's joint-space inertia about c, h_c the centre's height, J_w and d_w each rolling joint's
+inertia (with armature) and damping. The load map ``(Fz⁰, P)`` is the least-norm split of the weight
+and of the transfer moments over the wheels: exact for the three-wheeled car, and for the
+four-wheeled one it leaves out the diagonal (warp) mode that a rigid chassis does not fix.
 
-Not modelled: roll and pitch (the loads follow the acceleration at once), the steering's reaction
-to yaw and the tyres' aligning torque, wheel lift beyond a zero load (the car never tips), and
-contacts between cars.
+Not modelled: roll and pitch (the loads follow the acceleration at once, and a contact force
+neither tilts nor lifts a car), the steering's reaction to yaw and the tyres' aligning torque, and
+wheel lift beyond a zero load (the car never tips).
 
-:func:`tyre_step` and :func:`body_rates` are the numpy references of
-:func:`carform_mj.kernels.dynamic_tyres` and :func:`carform_mj.kernels.dynamic_rates`.
+:func:`tyre_step`, :func:`contact_forces` and :func:`body_rates` are the numpy references of
+:func:`carform_mj.kernels.dynamic_tyres`, :func:`~carform_mj.kernels.chassis_contacts` and
+:func:`~carform_mj.kernels.dynamic_rates`.
 """
 
 from __future__ import annotations
@@ -72,6 +79,10 @@ class Body:
             armature) and damping [N·m·s/rad].
         load_map: ``(N, W, 3)`` each wheel's load ``Fz = load_map·(1, a_x, a_y)`` [N, N·s²/m]: its
             static load and its change with the centre of mass's acceleration (chassis frame).
+        box: ``(N, 3)`` the chassis collision box's centre x, half length and half width [m]
+            (``chassis_collision``, the footprint of :func:`carform_mj.kinematics.footprint`).
+        box_friction: its sliding friction; box_solref: ``(N, 2)`` its MuJoCo ``solref``
+            (time constant [s], damping ratio).
     """
 
     mass: np.ndarray
@@ -81,6 +92,9 @@ class Body:
     spin_inertia: np.ndarray
     spin_damping: np.ndarray
     load_map: np.ndarray
+    box: np.ndarray
+    box_friction: np.ndarray
+    box_solref: np.ndarray
 
     @classmethod
     def from_model(cls, model: mujoco.MjModel, index: world.WorldIndex) -> Body:
@@ -107,9 +121,13 @@ class Body:
             yaw[i] = full[d, d] - mass[i] * (cg[i] @ cg[i])  # about the origin's z, then about c's
         dof = index.wheel_dof
         spin = full[dof, dof]
+        geom = index.chassis_geom
+        box = np.stack([model.geom_pos[geom, 0], model.geom_size[geom, 0], model.geom_size[geom, 1]], axis=-1)
         return cls(mass=mass, yaw_inertia=yaw, cg=cg, cg_height=height, spin_inertia=spin,
                    spin_damping=model.dof_damping[dof].copy(),
-                   load_map=load_map(index.wheel_xy, cg, height, mass))  # fmt: skip
+                   load_map=load_map(index.wheel_xy, cg, height, mass), box=box,
+                   box_friction=model.geom_friction[geom, 0].copy(),
+                   box_solref=model.geom_solref[geom].copy())  # fmt: skip
 
     @classmethod
     def of_vehicles(cls, vehicles: Sequence[Vehicle]) -> Body:
@@ -143,9 +161,11 @@ def load_map(wheel_xy: np.ndarray, cg: np.ndarray, height: np.ndarray, mass: np.
     return split * scale[:, None, :]
 
 
-def dyn_table(bodies: Sequence[Body], stiffness: Sequence[float], friction: Sequence[float]) -> np.ndarray:
+def dyn_table(bodies: Sequence[Body], stiffness: Sequence[float], friction: Sequence[float],
+              contacts: Sequence[bool] | None = None) -> np.ndarray:  # fmt: skip
     """The ``(NUM_DYN, B, N)`` table of B batch entries' bodies and tyres (rows ``kernels.D_*``):
-    ``stiffness`` C_S [1/rad] and ``friction`` μ per entry."""
+    ``stiffness`` C_S [1/rad], ``friction`` μ and ``contacts`` (``[physics] car_contacts``; default
+    all) per entry."""
     n = len(bodies[0].mass)
     out = np.zeros((kernels.NUM_DYN, len(bodies), n))
     for b, body in enumerate(bodies):
@@ -155,6 +175,11 @@ def dyn_table(bodies: Sequence[Body], stiffness: Sequence[float], friction: Sequ
         out[kernels.D_CG_HEIGHT, b] = body.cg_height
         out[kernels.D_STIFFNESS, b] = stiffness[b]
         out[kernels.D_FRICTION, b] = friction[b]
+        out[kernels.D_BOX_X, b], out[kernels.D_BOX_HALF_LENGTH, b] = body.box[:, 0], body.box[:, 1]
+        out[kernels.D_BOX_HALF_WIDTH, b] = body.box[:, 2]
+        out[kernels.D_BOX_FRICTION, b] = body.box_friction
+        out[kernels.D_BOX_TIMECONST, b], out[kernels.D_BOX_DAMPRATIO, b] = body.box_solref.T
+        out[kernels.D_CONTACTS, b] = 1.0 if contacts is None or contacts[b] else 0.0
     return out
 
 
@@ -210,8 +235,78 @@ def tyre_step(body: Body, act: actuators.Actuators, x: np.ndarray, stiffness: fl
     return x, np.stack([fx, fy, f[..., 0]], axis=-1)
 
 
+def _box(body: Body, x: np.ndarray, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Robot ``i``'s box: centre (2,), axes (2, 2) (rows: along, across), half extents (2,)."""
+    c, s = np.cos(x[i, kernels.X_THETA]), np.sin(x[i, kernels.X_THETA])
+    axes = np.array([[c, s], [-s, c]])
+    return x[i, :2] + body.box[i, 0] * axes[0], axes, body.box[i, 1:]
+
+
+def contact_forces(body: Body, x: np.ndarray, h: float, contacts: bool = True) -> np.ndarray:
+    """``(N, 3)`` every robot's chassis contact force ``(F_x, F_y)`` [N] (its chassis frame) and
+    moment [N·m] about its centre of mass for a step of ``h`` [s], over every pair of robots (no
+    candidate list), the numpy reference of :func:`carform_mj.kernels.chassis_contacts`; zero
+    without ``contacts``."""
+    n = len(x)
+    out = np.zeros((n, 3))
+    if not contacts:
+        return out
+    corners = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], dtype=np.float64)
+    for i in range(n):
+        for j in range(i + 1, n):
+            (ca, axa, ha), (cb, axb, hb) = _box(body, x, i), _box(body, x, j)
+            best, normal = np.inf, None
+            for u in (*axa, *axb):
+                ra, rb = np.abs(axa @ u) @ ha, np.abs(axb @ u) @ hb
+                d = (cb - ca) @ u
+                overlap = ra + rb - abs(d)
+                if overlap <= 0:
+                    best = None
+                    break
+                if overlap < best:
+                    best, normal = overlap, (u if d >= 0 else -u)
+            if best is None:
+                continue
+            pb = cb + (corners * hb) @ axb  # (4, 2) world corners
+            pa = ca + (corners * ha) @ axa
+            inside_b = [q for q in pb if (np.abs(axa @ (q - ca)) <= ha).all()]
+            inside_a = [q for q in pa if (np.abs(axb @ (q - cb)) <= hb).all()]
+            points = inside_b + inside_a
+            p = np.mean(points, axis=0) if points else 0.5 * (ca + cb)
+            ga, gb = (x[k, :2] + body.cg[k] @ _box(body, x, k)[1] for k in (i, j))
+            ra_, rb_ = p - ga, p - gb
+
+            def velocity(k: int, r: np.ndarray) -> np.ndarray:
+                c, s = np.cos(x[k, kernels.X_THETA]), np.sin(x[k, kernels.X_THETA])
+                u, w, yaw = x[k, kernels.X_U], x[k, kernels.X_W], x[k, kernels.X_R]
+                return np.array([c * u - s * w - yaw * r[1], s * u + c * w + yaw * r[0]])
+
+            v = velocity(j, rb_) - velocity(i, ra_)
+            vn = v @ normal
+            cross = [r[0] * normal[1] - r[1] * normal[0] for r in (ra_, rb_)]
+            inv = (1 / body.mass[i] + 1 / body.mass[j] + cross[0] ** 2 / body.yaw_inertia[i]
+                   + cross[1] ** 2 / body.yaw_inertia[j])  # fmt: skip
+            tau, zeta = body.box_solref[i]
+            fn = (best / tau**2 - 2 * zeta * vn / tau) / inv
+            if fn <= 0:
+                continue
+            tangent = np.array([-normal[1], normal[0]])
+            vt = v @ tangent
+            mu = max(body.box_friction[i], body.box_friction[j])
+            lever = [r[0] * tangent[1] - r[1] * tangent[0] for r in (ra_, rb_)]
+            inv_t = (1 / body.mass[i] + 1 / body.mass[j] + lever[0] ** 2 / body.yaw_inertia[i]
+                     + lever[1] ** 2 / body.yaw_inertia[j])  # fmt: skip
+            ft = np.clip(-vt / (h * inv_t), -mu * fn, mu * fn)  # Coulomb, sticking within the step
+            f = fn * normal + ft * tangent  # on j
+            for k, r, sign in ((j, rb_, 1.0), (i, ra_, -1.0)):
+                axes = _box(body, x, k)[1]
+                out[k, :2] += sign * (axes @ f)
+                out[k, 2] += sign * (r[0] * f[1] - r[1] * f[0])
+    return out
+
+
 def body_rates(body: Body, act: actuators.Actuators, x: np.ndarray, force: np.ndarray, steer_cmd: np.ndarray,
-               wheel_cmd: np.ndarray) -> np.ndarray:  # fmt: skip
+               wheel_cmd: np.ndarray, contact: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
     """The dynamic body's rates under held forces, the numpy reference of
     :func:`carform_mj.kernels.dynamic_rates`.
 
@@ -219,6 +314,7 @@ def body_rates(body: Body, act: actuators.Actuators, x: np.ndarray, force: np.nd
         body, act: the N robots' bodies and actuators.
         x: ``(N, state_size)`` the state; force: ``(N, W, 3)`` the step's tyre forces (:func:`tyre_step`).
         steer_cmd: ``(N,)`` held steering targets [rad]; wheel_cmd: ``(N, W)`` wheel-rate targets [rad/s].
+        contact: ``(N, 3)`` the step's chassis contact forces (:func:`contact_forces`); ``None``: none.
 
     Returns:
         ``(N, state_size)`` the time derivative of ``x`` (0 for the deflections and the acceleration).
@@ -238,9 +334,10 @@ def body_rates(body: Body, act: actuators.Actuators, x: np.ndarray, force: np.nd
     out[:, kernels.X_BETA_RATE] = torque / act.steer_inertia
     fx, fy = force[..., 0], force[..., 1]
     rel = act.wheel_xy - body.cg[:, None, :]
-    out[:, kernels.X_U] = fx.sum(axis=1) / body.mass + r * w
-    out[:, kernels.X_W] = fy.sum(axis=1) / body.mass - r * u
-    out[:, kernels.X_R] = (rel[..., 0] * fy - rel[..., 1] * fx).sum(axis=1) / body.yaw_inertia
+    extra = np.zeros((len(x), 3)) if contact is None else contact
+    out[:, kernels.X_U] = (extra[:, 0] + fx.sum(axis=1)) / body.mass + r * w
+    out[:, kernels.X_W] = (extra[:, 1] + fy.sum(axis=1)) / body.mass - r * u
+    out[:, kernels.X_R] = (extra[:, 2] + (rel[..., 0] * fy - rel[..., 1] * fx).sum(axis=1)) / body.yaw_inertia
     spin = x[:, kernels.X_SPIN : kernels.X_SPIN + nw]
     drive = np.clip(act.wheel_kv * (wheel_cmd - spin), -act.wheel_force, act.wheel_force)
     torque = drive - body.spin_damping * spin - act.wheel_radius[:, None] * force[..., 2]
@@ -249,12 +346,16 @@ def body_rates(body: Body, act: actuators.Actuators, x: np.ndarray, force: np.nd
 
 
 def step(body: Body, act: actuators.Actuators, x: np.ndarray, steer_cmd: np.ndarray, wheel_cmd: np.ndarray,
-         stiffness: float, friction: float, h: float) -> np.ndarray:  # fmt: skip
+         stiffness: float, friction: float, h: float, contacts: bool = True) -> np.ndarray:  # fmt: skip
     """One step of ``h`` [s] in numpy, the reference of :func:`carform_mj.kernels.dynamic_step`:
-    :func:`tyre_step`, then RK4 of :func:`body_rates` under its forces."""
+    :func:`tyre_step` and :func:`contact_forces` (added to the stored acceleration), then RK4 of
+    :func:`body_rates` under their forces."""
     x, force = tyre_step(body, act, x, stiffness, friction, h)
-    k1 = body_rates(body, act, x, force, steer_cmd, wheel_cmd)
-    k2 = body_rates(body, act, x + 0.5 * h * k1, force, steer_cmd, wheel_cmd)
-    k3 = body_rates(body, act, x + 0.5 * h * k2, force, steer_cmd, wheel_cmd)
-    k4 = body_rates(body, act, x + h * k3, force, steer_cmd, wheel_cmd)
+    contact = contact_forces(body, x, h, contacts)
+    x[:, kernels.X_AX] += contact[:, 0] / body.mass
+    x[:, kernels.X_AY] += contact[:, 1] / body.mass
+    k1 = body_rates(body, act, x, force, steer_cmd, wheel_cmd, contact)
+    k2 = body_rates(body, act, x + 0.5 * h * k1, force, steer_cmd, wheel_cmd, contact)
+    k3 = body_rates(body, act, x + 0.5 * h * k2, force, steer_cmd, wheel_cmd, contact)
+    k4 = body_rates(body, act, x + h * k3, force, steer_cmd, wheel_cmd, contact)
     return x + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)

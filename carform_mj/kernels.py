@@ -2074,7 +2074,12 @@ def actuated_targets(b, x, vu, target, steer_cmd, wheel_cmd, a, dt, wheel_kv, wh
 # The actuated backend's dynamic body (with ``[physics] tyre = "slip"``, :mod:`carform_mj.dynamics`):
 # the car as a planar rigid body on slip tyres. Rows of its per-robot table ``dyn`` (NUM_DYN, B, N):
 D_MASS, D_YAW_INERTIA, D_CG_X, D_CG_Y, D_CG_HEIGHT, D_STIFFNESS, D_FRICTION = 0, 1, 2, 3, 4, 5, 6
-NUM_DYN = 7
+# the chassis box (centre x, half length, half width [m], chassis frame), its contact's friction,
+# MuJoCo solref (time constant [s], damping ratio), and whether the entry's cars collide (1) or not (0)
+D_BOX_X, D_BOX_HALF_LENGTH, D_BOX_HALF_WIDTH = 7, 8, 9
+D_BOX_FRICTION, D_BOX_TIMECONST, D_BOX_DAMPRATIO, D_CONTACTS = 10, 11, 12, 13
+NUM_DYN = 14
+CONTACT_REACH_SPEED = 40.0  # [m/s] faster than any point of a car's box moves (14 m/s cars, yaw included)
 # Columns of its state (B, N, DYN_BASE + 3·W) after the pose, β and β̇ (X_X … X_BETA_RATE): the centre
 # of mass's velocity in the chassis frame [m/s] and the yaw rate [rad/s]; the tyre forces' acceleration
 # of the centre of mass at the last step, chassis frame [m/s²] (the loads' transfer); then per wheel
@@ -2130,9 +2135,144 @@ def dynamic_tyres(b, x, a, dyn, load_map, wheel_xy, wheel_steer, ackermann, rela
 
 
 @numba.njit(cache=True)
-def dynamic_rates(x, force, steer_cmd, wheel_cmd, a, b, dyn, spin, wheel_kv, wheel_force, wheel_xy, rate):
-    """Rates ``rate`` (N, DYN_BASE + 3W) of entry ``b``'s dynamic body ``x`` under held servo targets
-    and the step's tyre forces ``force`` (N, W, 3) (:func:`dynamic_tyres`).
+def contact_pairs(b, x, dyn, margin, pairs):
+    """The pairs of entry ``b``'s robots whose chassis boxes' circumcircles come within ``margin`` [m]:
+    written into ``pairs`` (P, 2); returns their count. Called once per control period with a
+    margin the cars cannot close within it, so that :func:`chassis_contacts` checks only these."""
+    n, count = x.shape[0], 0
+    for i in range(n):
+        ci, si = math.cos(x[i, X_THETA]), math.sin(x[i, X_THETA])
+        xi = x[i, X_X] + ci * dyn[D_BOX_X, b, i]
+        yi = x[i, X_Y] + si * dyn[D_BOX_X, b, i]
+        ri = math.hypot(dyn[D_BOX_HALF_LENGTH, b, i], dyn[D_BOX_HALF_WIDTH, b, i])
+        for j in range(i + 1, n):
+            cj, sj = math.cos(x[j, X_THETA]), math.sin(x[j, X_THETA])
+            dx = x[j, X_X] + cj * dyn[D_BOX_X, b, j] - xi
+            dy = x[j, X_Y] + sj * dyn[D_BOX_X, b, j] - yi
+            rj = math.hypot(dyn[D_BOX_HALF_LENGTH, b, j], dyn[D_BOX_HALF_WIDTH, b, j])
+            if math.sqrt(dx * dx + dy * dy) < ri + rj + margin:
+                pairs[count, 0], pairs[count, 1] = i, j
+                count += 1
+    return count
+
+
+@numba.njit(cache=True)
+def _inside(px, py, cx, cy, c, s, hl, hw):
+    """Whether the point (px, py) lies in the box at (cx, cy), heading (c, s), half extents hl, hw."""
+    dx, dy = px - cx, py - cy
+    return abs(dx * c + dy * s) <= hl and abs(-dx * s + dy * c) <= hw
+
+
+@numba.njit(cache=True)
+def chassis_contacts(b, x, dyn, pairs, npairs, h, out):
+    """Entry ``b``'s chassis–chassis contact forces, written into ``out`` (N, 3): each robot's
+    ``(F_x, F_y)`` [N] in its chassis frame and moment ``M_z`` [N·m] about its centre of mass.
+
+    For each candidate pair (:func:`contact_pairs`) whose boxes overlap (the separating-axis test
+    on their four edge normals), the axis of least overlap is the normal n and the overlap the
+    depth δ; the contact point is the mean of the corners of either box inside the other (the
+    centres' midpoint if none is). The normal force is a spring-damper of the chassis contact's
+    MuJoCo ``solref`` (time constant τ, damping ratio ζ) on the pair's effective mass along n at
+    that point, ``F_n = m_eff·(δ/τ² − 2ζ·v_n/τ) ≥ 0``. Friction is Coulomb's with sticking: the
+    tangential force that would stop the sliding velocity v_t within the step ``h`` [s],
+    ``−m_t·v_t/h`` (m_t the pair's effective mass along the tangent), clipped to ``±μ·F_n``, so that
+    two cars pressed together stay put until the force along the contact exceeds μ·F_n, as
+    MuJoCo's frictional contacts do. Where either robot's ``D_CONTACTS`` is 0 the pair passes
+    through. :func:`carform_mj.dynamics.contact_forces` is the numpy reference."""
+    for i in range(x.shape[0]):
+        out[i, 0] = out[i, 1] = out[i, 2] = 0.0
+    for p in range(npairs):
+        i, j = pairs[p, 0], pairs[p, 1]
+        if dyn[D_CONTACTS, b, i] == 0.0 or dyn[D_CONTACTS, b, j] == 0.0:
+            continue
+        ca, sa = math.cos(x[i, X_THETA]), math.sin(x[i, X_THETA])
+        cb, sb = math.cos(x[j, X_THETA]), math.sin(x[j, X_THETA])
+        ax = x[i, X_X] + ca * dyn[D_BOX_X, b, i]
+        ay = x[i, X_Y] + sa * dyn[D_BOX_X, b, i]
+        bx = x[j, X_X] + cb * dyn[D_BOX_X, b, j]
+        by = x[j, X_Y] + sb * dyn[D_BOX_X, b, j]
+        hla, hwa = dyn[D_BOX_HALF_LENGTH, b, i], dyn[D_BOX_HALF_WIDTH, b, i]
+        hlb, hwb = dyn[D_BOX_HALF_LENGTH, b, j], dyn[D_BOX_HALF_WIDTH, b, j]
+        depth, nx, ny = np.inf, 0.0, 0.0
+        for k in range(4):  # the axes: A's x, A's y, B's x, B's y
+            if k == 0:
+                ux, uy = ca, sa
+            elif k == 1:
+                ux, uy = -sa, ca
+            elif k == 2:
+                ux, uy = cb, sb
+            else:
+                ux, uy = -sb, cb
+            ra = hla * abs(ca * ux + sa * uy) + hwa * abs(-sa * ux + ca * uy)
+            rb = hlb * abs(cb * ux + sb * uy) + hwb * abs(-sb * ux + cb * uy)
+            d = (bx - ax) * ux + (by - ay) * uy
+            overlap = ra + rb - abs(d)
+            if overlap <= 0.0:
+                depth = -1.0
+                break
+            if overlap < depth:
+                depth = overlap
+                nx, ny = (ux, uy) if d >= 0.0 else (-ux, -uy)  # from A towards B
+        if depth <= 0.0:
+            continue
+        px = py = 0.0
+        inside = 0
+        for k in range(4):
+            lx, ly = (1.0 if k in (1, 2) else -1.0), (1.0 if k >= 2 else -1.0)
+            qx, qy = bx + cb * lx * hlb - sb * ly * hwb, by + sb * lx * hlb + cb * ly * hwb
+            if _inside(qx, qy, ax, ay, ca, sa, hla, hwa):
+                px, py, inside = px + qx, py + qy, inside + 1
+            qx, qy = ax + ca * lx * hla - sa * ly * hwa, ay + sa * lx * hla + ca * ly * hwa
+            if _inside(qx, qy, bx, by, cb, sb, hlb, hwb):
+                px, py, inside = px + qx, py + qy, inside + 1
+        if inside > 0:
+            px, py = px / inside, py / inside
+        else:
+            px, py = 0.5 * (ax + bx), 0.5 * (ay + by)
+        # the centres of mass, their velocities (world frame) and the lever arms to the contact point
+        gax = x[i, X_X] + ca * dyn[D_CG_X, b, i] - sa * dyn[D_CG_Y, b, i]
+        gay = x[i, X_Y] + sa * dyn[D_CG_X, b, i] + ca * dyn[D_CG_Y, b, i]
+        gbx = x[j, X_X] + cb * dyn[D_CG_X, b, j] - sb * dyn[D_CG_Y, b, j]
+        gby = x[j, X_Y] + sb * dyn[D_CG_X, b, j] + cb * dyn[D_CG_Y, b, j]
+        rax, ray, rbx, rby = px - gax, py - gay, px - gbx, py - gby
+        wa, wb = x[i, X_R], x[j, X_R]
+        vax = ca * x[i, X_U] - sa * x[i, X_W] - wa * ray
+        vay = sa * x[i, X_U] + ca * x[i, X_W] + wa * rax
+        vbx = cb * x[j, X_U] - sb * x[j, X_W] - wb * rby
+        vby = sb * x[j, X_U] + cb * x[j, X_W] + wb * rbx
+        vx, vy = vbx - vax, vby - vay
+        vn = vx * nx + vy * ny
+        cross_a, cross_b = rax * ny - ray * nx, rbx * ny - rby * nx
+        inv = (1.0 / dyn[D_MASS, b, i] + 1.0 / dyn[D_MASS, b, j]
+               + cross_a * cross_a / dyn[D_YAW_INERTIA, b, i]
+               + cross_b * cross_b / dyn[D_YAW_INERTIA, b, j])  # fmt: skip
+        tau, zeta = dyn[D_BOX_TIMECONST, b, i], dyn[D_BOX_DAMPRATIO, b, i]
+        fn = (depth / (tau * tau) - 2.0 * zeta * vn / tau) / inv
+        if fn <= 0.0:
+            continue
+        tx, ty = -ny, nx
+        vt = vx * tx + vy * ty
+        mu = max(dyn[D_BOX_FRICTION, b, i], dyn[D_BOX_FRICTION, b, j])  # MuJoCo takes the larger
+        lever_a, lever_b = rax * ty - ray * tx, rbx * ty - rby * tx
+        inv_t = (1.0 / dyn[D_MASS, b, i] + 1.0 / dyn[D_MASS, b, j]
+                 + lever_a * lever_a / dyn[D_YAW_INERTIA, b, i]
+                 + lever_b * lever_b / dyn[D_YAW_INERTIA, b, j])  # fmt: skip
+        ft = min(max(-vt / (h * inv_t), -mu * fn), mu * fn)
+        fx, fy = fn * nx + ft * tx, fn * ny + ft * ty  # on B; −(fx, fy) on A
+        out[j, 0] += cb * fx + sb * fy
+        out[j, 1] += -sb * fx + cb * fy
+        out[j, 2] += rbx * fy - rby * fx
+        out[i, 0] -= ca * fx + sa * fy
+        out[i, 1] -= -sa * fx + ca * fy
+        out[i, 2] -= rax * fy - ray * fx
+
+
+@numba.njit(cache=True)
+def dynamic_rates(x, force, contact, steer_cmd, wheel_cmd, a, b, dyn, spin, wheel_kv, wheel_force, wheel_xy,
+                  rate):  # fmt: skip
+    """Rates ``rate`` (N, DYN_BASE + 3W) of entry ``b``'s dynamic body ``x`` under held servo targets,
+    the step's tyre forces ``force`` (N, W, 3) (:func:`dynamic_tyres`) and chassis contact forces
+    ``contact`` (N, 3) (:func:`chassis_contacts`).
 
     The planar rigid body (mass M, yaw inertia I_z about the centre of mass c, chassis frame):
     ``M·(u̇ − r·w) = ΣF_x``, ``M·(ẇ + r·u) = ΣF_y``, ``I_z·ṙ = Σ (p − c) × F``; the pose moves with
@@ -2155,7 +2295,7 @@ def dynamic_rates(x, force, steer_cmd, wheel_cmd, a, b, dyn, spin, wheel_kv, whe
         f = a[A_STEER_FORCE, b, i]
         torque = a[A_STEER_KP, b, i] * (steer_cmd[b, i] - beta) - a[A_STEER_KV, b, i] * beta_rate
         rate[i, X_BETA_RATE] = min(max(torque, -f), f) / a[A_STEER_INERTIA, b, i]
-        fx_sum = fy_sum = moment = 0.0
+        fx_sum, fy_sum, moment = contact[i, 0], contact[i, 1], contact[i, 2]
         for k in range(nw):
             fx, fy = force[i, k, 0], force[i, k, 1]
             fx_sum += fx
@@ -2177,26 +2317,41 @@ def dynamic_rates(x, force, steer_cmd, wheel_cmd, a, b, dyn, spin, wheel_kv, whe
 
 @numba.njit(cache=True)
 def dynamic_step(b, xb, h, steer_cmd, wheel_cmd, a, dyn, spin, load_map, wheel_kv, wheel_force, wheel_xy,
-                 wheel_steer, ackermann, relaxation, force, k1, k2, k3, k4, tmp):  # fmt: skip
+                 wheel_steer, ackermann, relaxation, pairs, npairs, force, contact, k1, k2, k3, k4,
+                 tmp):  # fmt: skip
     """One step of ``h`` [s] of entry ``b``'s dynamic body ``xb`` (N, DYN_BASE + 3W): the tyres
-    (:func:`dynamic_tyres`, their forces held over the step, as MuJoCo holds ``xfrc_applied``), then
-    RK4 of :func:`dynamic_rates`. ``force`` (N, W, 3) and ``k1``… ``tmp`` (N, DYN_BASE + 3W) are
-    work arrays."""
+    (:func:`dynamic_tyres`) and the chassis contacts of the ``npairs`` candidate ``pairs``
+    (:func:`chassis_contacts`), their forces held over the step as MuJoCo holds ``xfrc_applied``
+    (the stored acceleration, which sets the next loads, then includes the contacts'), then RK4 of
+    :func:`dynamic_rates`. ``force`` (N, W, 3), ``contact`` (N, 3) and ``k1``… ``tmp``
+    (N, DYN_BASE + 3W) are work arrays."""
     n, m = xb.shape[0], xb.shape[1]
     dynamic_tyres(b, xb, a, dyn, load_map, wheel_xy, wheel_steer, ackermann, relaxation, h, force)
-    dynamic_rates(xb, force, steer_cmd, wheel_cmd, a, b, dyn, spin, wheel_kv, wheel_force, wheel_xy, k1)
+    chassis_contacts(b, xb, dyn, pairs, npairs, h, contact)
+    for i in range(n):
+        xb[i, X_AX] += contact[i, 0] / dyn[D_MASS, b, i]
+        xb[i, X_AY] += contact[i, 1] / dyn[D_MASS, b, i]
+    dynamic_rates(
+        xb, force, contact, steer_cmd, wheel_cmd, a, b, dyn, spin, wheel_kv, wheel_force, wheel_xy, k1
+    )
     for i in range(n):
         for d in range(m):
             tmp[i, d] = xb[i, d] + 0.5 * h * k1[i, d]
-    dynamic_rates(tmp, force, steer_cmd, wheel_cmd, a, b, dyn, spin, wheel_kv, wheel_force, wheel_xy, k2)
+    dynamic_rates(
+        tmp, force, contact, steer_cmd, wheel_cmd, a, b, dyn, spin, wheel_kv, wheel_force, wheel_xy, k2
+    )
     for i in range(n):
         for d in range(m):
             tmp[i, d] = xb[i, d] + 0.5 * h * k2[i, d]
-    dynamic_rates(tmp, force, steer_cmd, wheel_cmd, a, b, dyn, spin, wheel_kv, wheel_force, wheel_xy, k3)
+    dynamic_rates(
+        tmp, force, contact, steer_cmd, wheel_cmd, a, b, dyn, spin, wheel_kv, wheel_force, wheel_xy, k3
+    )
     for i in range(n):
         for d in range(m):
             tmp[i, d] = xb[i, d] + h * k3[i, d]
-    dynamic_rates(tmp, force, steer_cmd, wheel_cmd, a, b, dyn, spin, wheel_kv, wheel_force, wheel_xy, k4)
+    dynamic_rates(
+        tmp, force, contact, steer_cmd, wheel_cmd, a, b, dyn, spin, wheel_kv, wheel_force, wheel_xy, k4
+    )
     for i in range(n):
         for d in range(m):
             xb[i, d] += h / 6.0 * (k1[i, d] + 2.0 * k2[i, d] + 2.0 * k3[i, d] + k4[i, d])
@@ -2243,6 +2398,9 @@ def actuated_entry(b, x, state, steer_cmd, wheel_cmd, step0, nsteps, final, h, p
     k4 = np.empty((n, x.shape[2]))
     tmp = np.empty((n, x.shape[2]))
     force = np.empty((n, wheel_xy.shape[2], 3))
+    contact = np.zeros((n, 3))
+    pairs = np.empty((max(n * (n - 1) // 2, 1), 2), dtype=np.int64)
+    npairs = 0
     scratch = np.empty((n, SCRATCH))
     bm = b if m_tab.shape[0] > 1 else 0
     dt = per_control * h
@@ -2279,6 +2437,8 @@ def actuated_entry(b, x, state, steer_cmd, wheel_cmd, step0, nsteps, final, h, p
                          speed)  # fmt: skip
             actuated_targets(b, x, vu, target, steer_cmd, wheel_cmd, a, dt, wheel_kv, wheel_xy, wheel_steer,
                              ackermann, a_ref)  # fmt: skip
+            if dyn is not None:  # the pairs that could touch before the next period
+                npairs = contact_pairs(b, xb, dyn, 2.0 * CONTACT_REACH_SPEED * dt, pairs)
         if g % every == 0:
             row = g // every
             for i in range(n):
@@ -2292,8 +2452,8 @@ def actuated_entry(b, x, state, steer_cmd, wheel_cmd, step0, nsteps, final, h, p
             break
         if dyn is not None:
             dynamic_step(b, xb, h, steer_cmd, wheel_cmd, a, dyn, spin, load_map, wheel_kv, wheel_force,
-                         wheel_xy, wheel_steer, ackermann, relaxation, force, k1, k2, k3, k4,
-                         tmp)  # fmt: skip
+                         wheel_xy, wheel_steer, ackermann, relaxation, pairs, npairs, force, contact, k1, k2,
+                         k3, k4, tmp)  # fmt: skip
             continue
         actuated_rates(xb, steer_cmd, wheel_cmd, a, b, wheel_kv, wheel_force, wheel_xy, wheel_steer,
                        ackermann, k1)  # fmt: skip

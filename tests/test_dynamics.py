@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 
-from carform_mj import actuators, dynamics, kernels, scenario, tyres, world
+from carform_mj import actuators, dynamics, kernels, kinematics, metrics, scenario, tyres, world
 from carform_mj.backends import actuated, physics
 from carform_mj.vehicle import GRAVITY, Vehicle
 
@@ -44,11 +44,12 @@ def _step(act, body, t, x, h, steer_cmd, wheel_cmd):
     """One compiled step of batch entry 0's tables on ``x`` (N, S), in place."""
     n, size = x.shape
     work = [np.empty((n, size)) for _ in range(5)]
-    force = np.empty((n, act.wheel_xy.shape[1], 3))
+    force, contact = np.empty((n, act.wheel_xy.shape[1], 3)), np.empty((n, 3))
+    pairs = np.array([(i, j) for i in range(n) for j in range(i + 1, n)], dtype=np.int64).reshape(-1, 2)
     kernels.dynamic_step(0, x, h, steer_cmd[None], wheel_cmd[None], t["a"], t["dyn"], t["spin"],
                          t["load_map"], act.wheel_kv[None], act.wheel_force[None], act.wheel_xy[None],
-                         act.wheel_steer, act.ackermann, dynamics.RELAXATION_LENGTH, force,
-                         *work)  # fmt: skip
+                         act.wheel_steer, act.ackermann, dynamics.RELAXATION_LENGTH, pairs, len(pairs), force,
+                         contact, *work)  # fmt: skip
     return x
 
 
@@ -60,7 +61,7 @@ def test_the_compiled_step_matches_the_numpy_reference(vehicle: Vehicle) -> None
     rng = np.random.default_rng(3)
     for trial in range(20):
         x = dynamics.initial_state(np.zeros((n, 4)), nw)
-        x[:, :2] = rng.uniform(-20, 20, (n, 2))
+        x[:, :2] = rng.uniform(-20, 20, (n, 2)) if trial % 2 else rng.uniform(-3, 3, (n, 2))  # touching
         x[:, kernels.X_THETA] = rng.uniform(-math.pi, math.pi, n)
         x[:, kernels.X_BETA] = rng.uniform(-1, 1, n) * act.steer_limit
         x[:, kernels.X_BETA_RATE] = rng.normal(0.0, 2.0, n)
@@ -79,6 +80,63 @@ def test_the_compiled_step_matches_the_numpy_reference(vehicle: Vehicle) -> None
         assert_allclose(mine, ref, rtol=1e-11, atol=1e-11)
     _, force = dynamics.tyre_step(body, act, x, *VEHICLE1, 0.001)
     assert np.abs(force).max() > 100.0  # the comparison saw real forces
+
+
+def _touching(rng: np.random.Generator, n: int) -> np.ndarray:
+    """A state of ``n`` cars piled within a few metres (their boxes overlap), moving."""
+    x = dynamics.initial_state(np.zeros((n, 4)), 3)
+    x[:, :2] = rng.uniform(-2.5, 2.5, (n, 2))
+    x[:, kernels.X_THETA] = rng.uniform(-math.pi, math.pi, n)
+    x[:, kernels.X_U : kernels.X_R + 1] = rng.normal(0.0, [3.0, 1.0, 0.5], (n, 3))
+    return x
+
+
+def test_chassis_contacts_match_the_numpy_reference_and_conserve_momentum() -> None:
+    n = 4
+    body = dynamics.Body.of_vehicles((Vehicle(),) * n)
+    dyn = dynamics.dyn_table([body], [VEHICLE1[0]], [VEHICLE1[1]])
+    pairs = np.empty((n * (n - 1) // 2, 2), dtype=np.int64)
+    rng = np.random.default_rng(11)
+    touched = 0
+    for _ in range(30):
+        x = _touching(rng, n)
+        count = kernels.contact_pairs(0, x, dyn, 0.0, pairs)
+        out = np.empty((n, 3))
+        kernels.chassis_contacts(0, x, dyn, pairs, count, 0.001, out)
+        ref = dynamics.contact_forces(body, x, 0.001)
+        assert_allclose(out, ref, rtol=1e-10, atol=1e-6)
+        # equal and opposite: the world-frame forces sum to zero, and so do the moments about the origin
+        th = x[:, kernels.X_THETA]
+        c, s = np.cos(th), np.sin(th)
+        world_f = np.stack([c * out[:, 0] - s * out[:, 1], s * out[:, 0] + c * out[:, 1]], axis=-1)
+        assert_allclose(world_f.sum(axis=0), 0.0, atol=1e-6 * max(1.0, np.abs(world_f).max()))
+        cg = x[:, :2] + np.stack(
+            [c * body.cg[:, 0] - s * body.cg[:, 1], s * body.cg[:, 0] + c * body.cg[:, 1]], -1
+        )
+        moment = out[:, 2] + cg[:, 0] * world_f[:, 1] - cg[:, 1] * world_f[:, 0]
+        assert moment.sum() == pytest.approx(0.0, abs=1e-6 * max(1.0, np.abs(moment).max()))
+        touched += np.abs(out).max() > 0
+    assert touched > 10
+    off = dynamics.dyn_table([body], [VEHICLE1[0]], [VEHICLE1[1]], [False])
+    kernels.chassis_contacts(0, x, off, pairs, count, 0.001, out)
+    assert not out.any()  # car_contacts = false: the cars pass through
+
+
+def test_two_cars_side_by_side_push_apart_as_a_spring_of_the_chassis_solref() -> None:
+    """Parallel, at rest, overlapping sideways by δ: the force along y is m_eff·δ/τ² on each, opposite,
+    at the mean of the corners inside the other box, abreast of the box centres: 1/m_eff =
+    2/M + 2·ℓ²/I_z with ℓ the box centre's lead on the centre of mass, which turns each car by ℓ·F."""
+    body = dynamics.Body.of_vehicles((Vehicle(), Vehicle()))
+    assert_allclose(body.box, kinematics.footprint(1.5, 3.0, 0.35)[None].repeat(2, 0), rtol=1e-12)
+    assert body.box_friction[0] == 0.5 and tuple(body.box_solref[0]) == (0.02, 1.0)  # MJCF, MuJoCo default
+    delta = 0.01
+    x = dynamics.initial_state(np.array([[0.0, 0.0, 0.0, 0.0], [0.0, 3.3 - delta, 0.0, 0.0]]), 3)
+    out = dynamics.contact_forces(body, x, 0.001)
+    lead = body.box[0, 0] - body.cg[0, 0]
+    expected = delta / 0.02**2 / (2 / body.mass[0] + 2 * lead**2 / body.yaw_inertia[0])
+    assert out[1, 1] == pytest.approx(expected, rel=1e-9) and out[0, 1] == pytest.approx(-expected, rel=1e-9)
+    assert_allclose(out[:, 0], 0.0, atol=1e-9)
+    assert_allclose(out[:, 2], [-lead * expected, lead * expected], rtol=1e-9)
 
 
 def slip_world(model: str) -> world.World:
@@ -228,3 +286,24 @@ def test_batches_equal_single_runs_and_keep_one_tyre(sim2_slip: scenario.Scenari
 def test_a_long_step_is_refused_with_the_key(sim2_slip: scenario.Scenario) -> None:
     with pytest.raises(ValueError, match=r"^sim\.dt: .*lower sim\.dt"):
         actuated.simulate(sim2_slip.replace(sim={"dt": 0.005, "record_dt": 0.01}))
+
+
+def test_head_on_cars_jam_as_the_mujoco_cars_do_and_pass_through_without_contacts() -> None:
+    """head_on_swap without its avoidance field, slip tyre, 20 s: the two cars drive into each other
+    and stay pressed nose to nose, their rear axles 7.0 m apart (each box reaches 3.5 m ahead of its
+    axle), `jammed`; measured, the MuJoCo cars end 6.99 m apart too, within 1 cm of the model. With
+    ``car_contacts = false`` both pass through each other."""
+    table = {k: v for k, v in scenario.load("head_on_swap").table.items() if k != "avoidance"}
+    sc = scenario.from_table({**table, "duration": 20.0, "physics": {"tyre": "slip"}})
+    gap = {}
+    for backend in (actuated, physics):
+        r = backend.simulate(sc)
+        axles = np.linalg.norm(r.pose[:, 0, :2] - r.pose[:, 1, :2], axis=-1)
+        assert axles.min() > 6.8  # the boxes overlap by at most a few centimetres
+        assert metrics.compute(r, tol=sc.metrics.tol)["outcome"]["reason"] == "jammed"
+        gap[backend] = axles[-1]
+    assert gap[actuated] == pytest.approx(gap[physics], abs=0.03)
+    through = _with(sc, "physics", car_contacts=False)
+    r = actuated.simulate(through)
+    assert np.linalg.norm(r.pose[:, 0, :2] - r.pose[:, 1, :2], axis=-1).min() < 1.0
+    assert "car_contacts" not in r.extras

@@ -22,8 +22,9 @@ steering angle and speed its servos reach, and under the physics backend's contr
 * **The body.** With the contact tyre (the default), eq. (2)'s rolling body, as above. With
   ``[physics] tyre = "slip"``, the MuJoCo car's planar rigid body on the same slip tyre
   (:mod:`carform_mj.dynamics`: side slip, yaw, every wheel's spin, Dugoff's forces on relaxed
-  deflections; :func:`carform_mj.kernels.dynamic_step`), state ``(B, N, 10 + 3W)``; the law, the
-  targets and the servos stay.
+  deflections, chassis contacts unless ``car_contacts = false``;
+  :func:`carform_mj.kernels.dynamic_step`), state ``(B, N, 10 + 3W)``; the law, the targets and the
+  servos stay.
 
 The state per robot (rolling body) is (x, y, θ, β, β̇, v); the law's anti-windup state and the held targets
 travel beside it. Batches: ``(B, N, 6)``, one kernel call per segment of control periods, each
@@ -95,8 +96,11 @@ def check(scenario: Scenario, prefix: str = "") -> None:
 def simulate(scenario: Scenario, *, progress: Callable[[float], None] | None = None) -> Rollout:
     """Roll ``scenario`` out on the actuated model and return its :class:`~carform_mj.rollout.Rollout`.
 
-    Extras: ``steer_target`` (T, N) the held steering servo target [rad]; ``control`` holds the
-    applied (v, u) as in physics (v after the wheel-speed limit), ``pose`` the β the servo reached.
+    Extras: ``steer_target`` (T, N) the held steering servo target [rad]; with the dynamic body
+    (``[physics] tyre = "slip"``) and ``car_contacts``, ``car_contacts`` (T,): 1 while two chassis
+    touch (their footprints overlap), as physics counts its contacts, so that a run can end
+    ``jammed`` (:func:`carform_mj.metrics.outcome`). ``control`` holds the applied (v, u) as in
+    physics (v after the wheel-speed limit), ``pose`` the β the servo reached.
 
     Raises:
         DivergenceError: the state or an input became non-finite, with the samples recorded before.
@@ -177,7 +181,8 @@ def _simulate(
     if dynamic:  # the planar rigid body on slip tyres (carform_mj.dynamics)
         bodies = [body(tuple(world.vehicles(sc))) for sc in scenarios]
         dyn = dynamics.dyn_table(bodies, [sc.physics.tyre_stiffness for sc in scenarios],
-                                 [sc.physics.friction for sc in scenarios])  # fmt: skip
+                                 [sc.physics.friction for sc in scenarios],
+                                 [sc.physics.car_contacts for sc in scenarios])  # fmt: skip
         spin = np.ascontiguousarray(np.stack([np.stack([bd.spin_inertia for bd in bodies]),
                                               np.stack([bd.spin_damping for bd in bodies])]))  # fmt: skip
         load_map = np.ascontiguousarray(np.stack([bd.load_map for bd in bodies]))
@@ -242,6 +247,8 @@ def _simulate(
         rollout = make_rollout(sc, t[:keep], out_pose[b, :keep].copy(), out_held[b, :keep].copy(),
                                out_vu[b, :keep].copy(), extras=extras,
                                steer_limit=plants[b].steer_limit)  # fmt: skip
+        if dynamic and sc.physics.car_contacts:  # the boxes push exactly while the footprints overlap
+            rollout.extras["car_contacts"] = (rollout.extras["chassis_distance"] <= 0.0).astype(np.int64)
         if valid[b] <= n_rec:
             message = (
                 f"actuated: the state or inputs became non-finite (the closed loop diverged) by "
