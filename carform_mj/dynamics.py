@@ -242,6 +242,29 @@ def _box(body: Body, x: np.ndarray, i: int) -> tuple[np.ndarray, np.ndarray, np.
     return x[i, :2] + body.box[i, 0] * axes[0], axes, body.box[i, 1:]
 
 
+def _relative(
+    body: Body, x: np.ndarray, i: int, j: int, p: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Robot j's velocity relative to robot i's at the point ``p`` (world frame), and the lever
+    arms from their centres of mass to it."""
+    ga, gb = (x[k, :2] + body.cg[k] @ _box(body, x, k)[1] for k in (i, j))
+    ra, rb = p - ga, p - gb
+
+    def velocity(k: int, r: np.ndarray) -> np.ndarray:
+        c, s = np.cos(x[k, kernels.X_THETA]), np.sin(x[k, kernels.X_THETA])
+        u, w, yaw = x[k, kernels.X_U], x[k, kernels.X_W], x[k, kernels.X_R]
+        return np.array([c * u - s * w - yaw * r[1], s * u + c * w + yaw * r[0]])
+
+    return velocity(j, rb) - velocity(i, ra), ra, rb
+
+
+def _inverse_mass(body: Body, i: int, j: int, ra: np.ndarray, rb: np.ndarray, direction: np.ndarray) -> float:
+    """1/m_eff of robots i and j pushed apart along ``direction`` at lever arms ``ra``, ``rb``."""
+    arms = [r[0] * direction[1] - r[1] * direction[0] for r in (ra, rb)]
+    return (1 / body.mass[i] + 1 / body.mass[j] + arms[0] ** 2 / body.yaw_inertia[i]
+            + arms[1] ** 2 / body.yaw_inertia[j])  # fmt: skip
+
+
 def contact_forces(body: Body, x: np.ndarray, h: float, contacts: bool = True) -> np.ndarray:
     """``(N, 3)`` every robot's chassis contact force ``(F_x, F_y)`` [N] (its chassis frame) and
     moment [N·m] about its centre of mass for a step of ``h`` [s], over every pair of robots (no
@@ -269,39 +292,29 @@ def contact_forces(body: Body, x: np.ndarray, h: float, contacts: bool = True) -
                 continue
             pb = cb + (corners * hb) @ axb  # (4, 2) world corners
             pa = ca + (corners * ha) @ axa
-            inside_b = [q for q in pb if (np.abs(axa @ (q - ca)) <= ha).all()]
-            inside_a = [q for q in pa if (np.abs(axb @ (q - cb)) <= hb).all()]
-            points = inside_b + inside_a
-            p = np.mean(points, axis=0) if points else 0.5 * (ca + cb)
-            ga, gb = (x[k, :2] + body.cg[k] @ _box(body, x, k)[1] for k in (i, j))
-            ra_, rb_ = p - ga, p - gb
-
-            def velocity(k: int, r: np.ndarray) -> np.ndarray:
-                c, s = np.cos(x[k, kernels.X_THETA]), np.sin(x[k, kernels.X_THETA])
-                u, w, yaw = x[k, kernels.X_U], x[k, kernels.X_W], x[k, kernels.X_R]
-                return np.array([c * u - s * w - yaw * r[1], s * u + c * w + yaw * r[0]])
-
-            v = velocity(j, rb_) - velocity(i, ra_)
-            vn = v @ normal
-            cross = [r[0] * normal[1] - r[1] * normal[0] for r in (ra_, rb_)]
-            inv = (1 / body.mass[i] + 1 / body.mass[j] + cross[0] ** 2 / body.yaw_inertia[i]
-                   + cross[1] ** 2 / body.yaw_inertia[j])  # fmt: skip
+            points = [q for q in pb if (np.abs(axa @ (q - ca)) <= ha).all()]
+            points += [q for q in pa if (np.abs(axb @ (q - cb)) <= hb).all()]
+            points = points or [0.5 * (ca + cb)]
+            count = len(points)
+            v, ra, rb = _relative(body, x, i, j, np.mean(points, axis=0))
             tau, zeta = body.box_solref[i]
-            fn = (best / tau**2 - 2 * zeta * vn / tau) / inv
+            fn = (
+                (best / tau**2 - 2 * zeta * (v @ normal) / tau)
+                / _inverse_mass(body, i, j, ra, rb, normal)
+                / count
+            )
             if fn <= 0:
                 continue
             tangent = np.array([-normal[1], normal[0]])
-            vt = v @ tangent
+            inv_t = _inverse_mass(body, i, j, ra, rb, tangent)
             mu = max(body.box_friction[i], body.box_friction[j])
-            lever = [r[0] * tangent[1] - r[1] * tangent[0] for r in (ra_, rb_)]
-            inv_t = (1 / body.mass[i] + 1 / body.mass[j] + lever[0] ** 2 / body.yaw_inertia[i]
-                     + lever[1] ** 2 / body.yaw_inertia[j])  # fmt: skip
-            ft = np.clip(-vt / (h * inv_t), -mu * fn, mu * fn)  # Coulomb, sticking within the step
-            f = fn * normal + ft * tangent  # on j
-            for k, r, sign in ((j, rb_, 1.0), (i, ra_, -1.0)):
-                axes = _box(body, x, k)[1]
-                out[k, :2] += sign * (axes @ f)
-                out[k, 2] += sign * (r[0] * f[1] - r[1] * f[0])
+            for p in points:  # friction at each point, sticking within the step
+                v, ra, rb = _relative(body, x, i, j, p)
+                ft = np.clip(-(v @ tangent) / (h * inv_t) / count, -mu * fn, mu * fn)
+                f = fn * normal + ft * tangent  # on j
+                for k, r, sign in ((j, rb, 1.0), (i, ra, -1.0)):
+                    out[k, :2] += sign * (_box(body, x, k)[1] @ f)
+                    out[k, 2] += sign * (r[0] * f[1] - r[1] * f[0])
     return out
 
 

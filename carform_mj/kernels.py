@@ -2164,23 +2164,64 @@ def _inside(px, py, cx, cy, c, s, hl, hw):
 
 
 @numba.njit(cache=True)
+def contact_velocity(b, x, dyn, i, j, px, py):
+    """The velocity (world frame) [m/s] of robot j's body relative to robot i's at the point
+    (px, py), and the lever arms ``(rax, ray, rbx, rby)`` [m] from their centres of mass to it."""
+    ca, sa = math.cos(x[i, X_THETA]), math.sin(x[i, X_THETA])
+    cb, sb = math.cos(x[j, X_THETA]), math.sin(x[j, X_THETA])
+    rax = px - (x[i, X_X] + ca * dyn[D_CG_X, b, i] - sa * dyn[D_CG_Y, b, i])
+    ray = py - (x[i, X_Y] + sa * dyn[D_CG_X, b, i] + ca * dyn[D_CG_Y, b, i])
+    rbx = px - (x[j, X_X] + cb * dyn[D_CG_X, b, j] - sb * dyn[D_CG_Y, b, j])
+    rby = py - (x[j, X_Y] + sb * dyn[D_CG_X, b, j] + cb * dyn[D_CG_Y, b, j])
+    wa, wb = x[i, X_R], x[j, X_R]
+    vx = cb * x[j, X_U] - sb * x[j, X_W] - wb * rby - (ca * x[i, X_U] - sa * x[i, X_W] - wa * ray)
+    vy = sb * x[j, X_U] + cb * x[j, X_W] + wb * rbx - (sa * x[i, X_U] + ca * x[i, X_W] + wa * rax)
+    return vx, vy, rax, ray, rbx, rby
+
+
+@numba.njit(cache=True)
+def pair_inverse_mass(b, dyn, i, j, rax, ray, rbx, rby, dx, dy):
+    """1/m_eff [1/kg] of robots i and j pushed apart along (dx, dy) at lever arms ``ra``, ``rb``."""
+    arm_a, arm_b = rax * dy - ray * dx, rbx * dy - rby * dx
+    return (1.0 / dyn[D_MASS, b, i] + 1.0 / dyn[D_MASS, b, j] + arm_a * arm_a / dyn[D_YAW_INERTIA, b, i]
+            + arm_b * arm_b / dyn[D_YAW_INERTIA, b, j])  # fmt: skip
+
+
+@numba.njit(cache=True)
+def add_contact_force(x, i, j, fx, fy, rax, ray, rbx, rby, out):
+    """Add the force (fx, fy) [N] (world frame) on robot j at lever arm ``rb``, and its opposite on
+    robot i at ``ra``, to ``out`` (N, 3) in each one's chassis frame."""
+    ca, sa = math.cos(x[i, X_THETA]), math.sin(x[i, X_THETA])
+    cb, sb = math.cos(x[j, X_THETA]), math.sin(x[j, X_THETA])
+    out[j, 0] += cb * fx + sb * fy
+    out[j, 1] += -sb * fx + cb * fy
+    out[j, 2] += rbx * fy - rby * fx
+    out[i, 0] -= ca * fx + sa * fy
+    out[i, 1] -= -sa * fx + ca * fy
+    out[i, 2] -= rax * fy - ray * fx
+
+
+@numba.njit(cache=True)
 def chassis_contacts(b, x, dyn, pairs, npairs, h, out):
     """Entry ``b``'s chassis–chassis contact forces, written into ``out`` (N, 3): each robot's
     ``(F_x, F_y)`` [N] in its chassis frame and moment ``M_z`` [N·m] about its centre of mass.
 
     For each candidate pair (:func:`contact_pairs`) whose boxes overlap (the separating-axis test
     on their four edge normals), the axis of least overlap is the normal n and the overlap the
-    depth δ; the contact point is the mean of the corners of either box inside the other (the
-    centres' midpoint if none is). The normal force is a spring-damper of the chassis contact's
-    MuJoCo ``solref`` (time constant τ, damping ratio ζ) on the pair's effective mass along n at
-    that point, ``F_n = m_eff·(δ/τ² − 2ζ·v_n/τ) ≥ 0``. Friction is Coulomb's with sticking: the
-    tangential force that would stop the sliding velocity v_t within the step ``h`` [s],
-    ``−m_t·v_t/h`` (m_t the pair's effective mass along the tangent), clipped to ``±μ·F_n``, so that
-    two cars pressed together stay put until the force along the contact exceeds μ·F_n, as
-    MuJoCo's frictional contacts do. Where either robot's ``D_CONTACTS`` is 0 the pair passes
-    through. :func:`carform_mj.dynamics.contact_forces` is the numpy reference."""
+    depth δ; the contact points are the corners of either box inside the other (the centres'
+    midpoint if none is), as MuJoCo's box–box contacts are several points. The normal force is a
+    spring-damper of the chassis contact's MuJoCo ``solref`` (time constant τ, damping ratio ζ) on
+    the pair's effective mass along n at the points' centroid, ``F_n = m_eff·(δ/τ² − 2ζ·v_n/τ) ≥ 0``,
+    shared equally by the K points. Friction is Coulomb's with sticking, at each point: the share
+    1/K of the tangential force that would stop its sliding velocity v_t within the step ``h`` [s],
+    ``−m_t·v_t/h`` (m_t the effective mass along the tangent at the centroid), clipped to ±μ·F_n/K.
+    So two cars pressed together stay put until the force along the contact exceeds μ·F_n, and
+    points apart resist the cars' turning about each other, as MuJoCo's frictional contacts do.
+    Where either robot's ``D_CONTACTS`` is 0 the pair passes through.
+    :func:`carform_mj.dynamics.contact_forces` is the numpy reference."""
     for i in range(x.shape[0]):
         out[i, 0] = out[i, 1] = out[i, 2] = 0.0
+    points = np.empty((8, 2))
     for p in range(npairs):
         i, j = pairs[p, 0], pairs[p, 1]
         if dyn[D_CONTACTS, b, i] == 0.0 or dyn[D_CONTACTS, b, j] == 0.0:
@@ -2215,56 +2256,38 @@ def chassis_contacts(b, x, dyn, pairs, npairs, h, out):
                 nx, ny = (ux, uy) if d >= 0.0 else (-ux, -uy)  # from A towards B
         if depth <= 0.0:
             continue
-        px = py = 0.0
-        inside = 0
+        # the contact points: the corners of either box inside the other (the centres' midpoint if none)
+        count = 0
         for k in range(4):
             lx, ly = (1.0 if k in (1, 2) else -1.0), (1.0 if k >= 2 else -1.0)
             qx, qy = bx + cb * lx * hlb - sb * ly * hwb, by + sb * lx * hlb + cb * ly * hwb
             if _inside(qx, qy, ax, ay, ca, sa, hla, hwa):
-                px, py, inside = px + qx, py + qy, inside + 1
+                points[count, 0], points[count, 1] = qx, qy
+                count += 1
             qx, qy = ax + ca * lx * hla - sa * ly * hwa, ay + sa * lx * hla + ca * ly * hwa
             if _inside(qx, qy, bx, by, cb, sb, hlb, hwb):
-                px, py, inside = px + qx, py + qy, inside + 1
-        if inside > 0:
-            px, py = px / inside, py / inside
-        else:
-            px, py = 0.5 * (ax + bx), 0.5 * (ay + by)
-        # the centres of mass, their velocities (world frame) and the lever arms to the contact point
-        gax = x[i, X_X] + ca * dyn[D_CG_X, b, i] - sa * dyn[D_CG_Y, b, i]
-        gay = x[i, X_Y] + sa * dyn[D_CG_X, b, i] + ca * dyn[D_CG_Y, b, i]
-        gbx = x[j, X_X] + cb * dyn[D_CG_X, b, j] - sb * dyn[D_CG_Y, b, j]
-        gby = x[j, X_Y] + sb * dyn[D_CG_X, b, j] + cb * dyn[D_CG_Y, b, j]
-        rax, ray, rbx, rby = px - gax, py - gay, px - gbx, py - gby
-        wa, wb = x[i, X_R], x[j, X_R]
-        vax = ca * x[i, X_U] - sa * x[i, X_W] - wa * ray
-        vay = sa * x[i, X_U] + ca * x[i, X_W] + wa * rax
-        vbx = cb * x[j, X_U] - sb * x[j, X_W] - wb * rby
-        vby = sb * x[j, X_U] + cb * x[j, X_W] + wb * rbx
-        vx, vy = vbx - vax, vby - vay
-        vn = vx * nx + vy * ny
-        cross_a, cross_b = rax * ny - ray * nx, rbx * ny - rby * nx
-        inv = (1.0 / dyn[D_MASS, b, i] + 1.0 / dyn[D_MASS, b, j]
-               + cross_a * cross_a / dyn[D_YAW_INERTIA, b, i]
-               + cross_b * cross_b / dyn[D_YAW_INERTIA, b, j])  # fmt: skip
+                points[count, 0], points[count, 1] = qx, qy
+                count += 1
+        if count == 0:
+            points[0, 0], points[0, 1] = 0.5 * (ax + bx), 0.5 * (ay + by)
+            count = 1
+        # the normal force of the pair at the points' centroid, shared equally by the points
+        cx = cy = 0.0
+        for k in range(count):
+            cx, cy = cx + points[k, 0] / count, cy + points[k, 1] / count
+        vx, vy, rax, ray, rbx, rby = contact_velocity(b, x, dyn, i, j, cx, cy)
         tau, zeta = dyn[D_BOX_TIMECONST, b, i], dyn[D_BOX_DAMPRATIO, b, i]
-        fn = (depth / (tau * tau) - 2.0 * zeta * vn / tau) / inv
+        inv = pair_inverse_mass(b, dyn, i, j, rax, ray, rbx, rby, nx, ny)
+        fn = (depth / (tau * tau) - 2.0 * zeta * (vx * nx + vy * ny) / tau) / inv / count
         if fn <= 0.0:
             continue
         tx, ty = -ny, nx
-        vt = vx * tx + vy * ty
+        inv_t = pair_inverse_mass(b, dyn, i, j, rax, ray, rbx, rby, tx, ty)
         mu = max(dyn[D_BOX_FRICTION, b, i], dyn[D_BOX_FRICTION, b, j])  # MuJoCo takes the larger
-        lever_a, lever_b = rax * ty - ray * tx, rbx * ty - rby * tx
-        inv_t = (1.0 / dyn[D_MASS, b, i] + 1.0 / dyn[D_MASS, b, j]
-                 + lever_a * lever_a / dyn[D_YAW_INERTIA, b, i]
-                 + lever_b * lever_b / dyn[D_YAW_INERTIA, b, j])  # fmt: skip
-        ft = min(max(-vt / (h * inv_t), -mu * fn), mu * fn)
-        fx, fy = fn * nx + ft * tx, fn * ny + ft * ty  # on B; −(fx, fy) on A
-        out[j, 0] += cb * fx + sb * fy
-        out[j, 1] += -sb * fx + cb * fy
-        out[j, 2] += rbx * fy - rby * fx
-        out[i, 0] -= ca * fx + sa * fy
-        out[i, 1] -= -sa * fx + ca * fy
-        out[i, 2] -= rax * fy - ray * fx
+        for k in range(count):  # friction at each point, of its own sliding velocity
+            vx, vy, rax, ray, rbx, rby = contact_velocity(b, x, dyn, i, j, points[k, 0], points[k, 1])
+            ft = min(max(-(vx * tx + vy * ty) / (h * inv_t) / count, -mu * fn), mu * fn)
+            add_contact_force(x, i, j, fn * nx + ft * tx, fn * ny + ft * ty, rax, ray, rbx, rby, out)
 
 
 @numba.njit(cache=True)
