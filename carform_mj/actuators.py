@@ -34,7 +34,7 @@ from typing import TYPE_CHECKING, Any
 import mujoco
 import numpy as np
 
-from carform_mj import kernels, kinematics, world
+from carform_mj import control, kernels, kinematics, world
 from carform_mj.resources import MODELS_DIR
 from carform_mj.trajectory import speed_change
 from carform_mj.vehicle import GRAVITY, LATERAL_GRIP, Vehicle
@@ -364,7 +364,8 @@ def reference_rollout(controller: Controller, act: Actuators, trajectory: Any, p
     """The actuated closed loop in numpy: the reference of :func:`carform_mj.kernels.actuated_entry`.
 
     Every ``control_dt`` (a multiple of ``h``): :meth:`~carform_mj.control.Controller.command` on
-    the state's pose (α by eq. 6 of the fed-back pose; v measured for the saturation-aware law),
+    the state's pose (α by eq. 6 of the fed-back pose; v measured for the saturation-aware law, and
+    its v through :func:`carform_mj.control.blocked_escape`),
     one explicit-Euler period of the anti-windup state, :func:`servo_commands`; in between, RK4 of
     :func:`actuated_rates` with step ``h`` under the held targets. Slow (numpy per step): for tests.
 
@@ -381,6 +382,7 @@ def reference_rollout(controller: Controller, act: Actuators, trajectory: Any, p
     x[:, :4] = poses
     state = np.array(poses[:, 3], dtype=np.float64)
     steer_cmd, wheel_cmd = state.copy(), np.zeros(act.wheel_kv.shape)
+    timer, direction = np.zeros(len(poses)), np.zeros(len(poses))  # the blocked-drive escape
     per_control = round(control_dt / h)
     times, states = [], []
     ks = controller.ks
@@ -400,6 +402,10 @@ def reference_rollout(controller: Controller, act: Actuators, trajectory: Any, p
         m, m_dot = m_tab[k], md_tab[k]
         speed = x[:, kernels.X_V] if controller.law == "saturation_aware" else None
         v, u = controller.command(x[:, :4], state, m, m_dot, speed=speed)
+        if speed is not None:  # a car held by another backs off, as in physics
+            v_max = np.where(np.isfinite(controller.v_max), controller.v_max, 0.0)
+            v, timer, direction = control.blocked_escape(v, speed, v_max, timer, direction, control_dt,
+                                                         controller.escape)  # fmt: skip
         limit = controller.steer_limit
         state = state + control_dt * (u - ks * (state - np.clip(state, -limit, limit)))
         lead_k = None if ref_accel is None else ref_accel[k]

@@ -2395,7 +2395,7 @@ def actuated_entry(b, x, state, steer_cmd, wheel_cmd, step0, nsteps, final, h, p
                    md_tab, k0, p, indptr, nbr, off, marching, leader, internal, ff_paper, ext, a, wheel_kv,
                    wheel_force, wheel_xy, wheel_steer, ackermann, pose, alpha, vu, held, target, speed,
                    md_prev, out_pose, out_held, out_vu, out_target, dyn, spin, load_map,
-                   relaxation):  # fmt: skip
+                   relaxation, blocked):  # fmt: skip
     """Advance entry ``b`` of the actuated closed loop ``nsteps`` RK4 steps of ``h`` from step ``step0``.
 
     At every step ``g`` that is a multiple of ``per_control`` (the control period ``per_control·h``)
@@ -2410,6 +2410,8 @@ def actuated_entry(b, x, state, steer_cmd, wheel_cmd, step0, nsteps, final, h, p
     at row ``g // every``. RK4 then integrates :func:`actuated_rates` under the held commands.
     With ``final`` the step ``step0 + nsteps`` is also controlled and recorded (the run's last sample).
 
+    With ``speed`` (the saturation-aware law) each car's v then passes the physics backend's
+    blocked-drive escape (:func:`escape_robots`; ``blocked`` (B, N, 2) its state, updated here).
     With ``dyn`` (``None``: the rolling body, compiled out) the body is the dynamic one of
     :func:`dynamic_step` on the slip tyre (``spin``, ``load_map``, ``relaxation`` L [m]): ``x`` is
     (B, N, DYN_BASE + 3W), and the saturation-aware law's v is :func:`dynamic_speed`.
@@ -2458,6 +2460,8 @@ def actuated_entry(b, x, state, steer_cmd, wheel_cmd, step0, nsteps, final, h, p
             control_step(b, pose, alpha, state, m_tab, md_tab, bm, tk, p, indptr, nbr, off, marching,
                          leader, internal, ff_paper, None, ext, None, dt, scratch, vu, held, target,
                          speed)  # fmt: skip
+            if speed is not None:  # the saturation-aware law: a car held by another backs off, as in physics
+                escape_robots(vu[b], speed[b], a[A_L3, b], p, b, blocked[b], dt)
             actuated_targets(b, x, vu, target, steer_cmd, wheel_cmd, a, dt, wheel_kv, wheel_xy, wheel_steer,
                              ackermann, a_ref)  # fmt: skip
             if dyn is not None:  # the pairs that could touch before the next period
@@ -2505,7 +2509,7 @@ def actuated_segment(active, x, state, steer_cmd, wheel_cmd, step0, nsteps, fina
                      m_tab, md_tab, k0, p, indptr, nbr, off, marching, leader, internal, ff_paper, ext, a,
                      wheel_kv, wheel_force, wheel_xy, wheel_steer, ackermann, pose, alpha, vu, held, target,
                      speed, md_prev, out_pose, out_held, out_vu, out_target, dyn, spin, load_map,
-                     relaxation):  # fmt: skip
+                     relaxation, blocked):  # fmt: skip
     """:func:`actuated_entry` for every active batch entry on numba's thread pool (one thread:
     one after the other). The entries share only read-only inputs and write their own rows, so
     the result is bitwise the same at any thread count."""
@@ -2516,4 +2520,4 @@ def actuated_segment(active, x, state, steer_cmd, wheel_cmd, step0, nsteps, fina
                            m_tab, md_tab, k0, p, indptr, nbr, off, marching, leader, internal, ff_paper, ext,
                            a, wheel_kv, wheel_force, wheel_xy, wheel_steer, ackermann, pose, alpha, vu, held,
                            target, speed, md_prev, out_pose, out_held, out_vu, out_target, dyn, spin,
-                           load_map, relaxation)  # fmt: skip
+                           load_map, relaxation, blocked)  # fmt: skip

@@ -198,6 +198,7 @@ def _simulate(
     held, target = np.zeros((nb, n)), np.zeros((nb, n))
     md_prev = np.full((nb, 2), np.nan)  # ṁ one control instant before (the drive lead's), as physics' Plant
     speed = np.zeros((nb, n)) if any(c.law == "saturation_aware" for c in controllers) else None
+    blocked = np.zeros((nb, n, 2))  # the saturation-aware law's blocked-drive escape: timer, direction
 
     h, control_dt, record_dt = ref.sim.dt, ref.physics.control_dt, ref.sim.record_dt
     per_control, every = round(control_dt / h), round(record_dt / h)
@@ -224,7 +225,7 @@ def _simulate(
                                  every, m_tab, md_tab, k0, p, indptr, nbr, off, *flags, ext, a, wheel_kv,
                                  wheel_force, wheel_xy, wheel_steer, ackermann, pose, alpha, vu, held, target,
                                  speed, md_prev, out_pose, out_held, out_vu, out_target, dyn, spin, load_map,
-                                 dynamics.RELAXATION_LENGTH)  # fmt: skip
+                                 dynamics.RELAXATION_LENGTH, blocked)  # fmt: skip
         lo, hi = -(-step // every), (step + nsteps) // every + (1 if final else 0)
         hi = max(hi, lo)
         rows = np.isfinite(out_pose[:, lo:hi]).all(axis=(-1, -2)) & np.isfinite(out_vu[:, lo:hi]).all(
