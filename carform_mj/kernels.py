@@ -17,6 +17,13 @@ the kinematic backend calls :func:`law` at every RK4 stage (:func:`closed_loop_r
 :func:`open_loop_servo_step` (the tables through :func:`servo_targets`) drive the scenarios that
 run no law (:mod:`carform_mj.openloop`).
 
+**The actuated backend.** :func:`actuated_segment` runs the law of :func:`control_step` at the
+physics backend's control period on a model car: the rolling body of eq. (2) behind the servos
+(:func:`actuated_rates`), or with the slip tyre the dynamic body (:func:`dynamic_step`: the
+slip tyre of :func:`tyre_deflection` and :func:`dugoff`, which MuJoCo's :func:`slip_tyre_forces`
+also runs, and the chassis contacts of :func:`chassis_contacts`). Their tables' rows are
+``A_*`` and ``D_*``, their state columns ``X_*``.
+
 **Layouts.** Per-robot parameters travel as one ``(NUM_PARAMS, B, N)`` table, built by
 :func:`param_table`, whose rows are named:
 
