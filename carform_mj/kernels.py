@@ -2431,7 +2431,10 @@ def actuated_entry(b, x, state, steer_cmd, wheel_cmd, step0, nsteps, final, h, p
     tmp = np.empty((n, x.shape[2]))
     force = np.empty((n, wheel_xy.shape[2], 3))
     contact = np.zeros((n, 3))
-    pairs = np.empty((max(n * (n - 1) // 2, 1), 2), dtype=np.int64)
+    capacity = 1  # the candidate contact pairs: the dynamic body's only
+    if dyn is not None:
+        capacity = max(n * (n - 1) // 2, 1)
+    pairs = np.empty((capacity, 2), dtype=np.int64)
     npairs = 0
     scratch = np.empty((n, SCRATCH))
     bm = b if m_tab.shape[0] > 1 else 0
