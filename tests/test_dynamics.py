@@ -307,3 +307,24 @@ def test_head_on_cars_jam_as_the_mujoco_cars_do_and_pass_through_without_contact
     r = actuated.simulate(through)
     assert np.linalg.norm(r.pose[:, 0, :2] - r.pose[:, 1, :2], axis=-1).min() < 1.0
     assert "car_contacts" not in r.extras
+
+
+def test_the_saturation_aware_law_backs_off_from_a_jam_as_in_physics() -> None:
+    """The same head-on course with the saturation-aware law: held nose to nose, each car's
+    blocked-drive escape reverses it, in the model as in MuJoCo. Measured: first touch at 4.86 s in
+    both, first reversing command at 5.96 s (MuJoCo 5.94 s), 3.46 s in contact (3.33 s), the rear
+    axles at x = ∓6.01 m at the end (MuJoCo ∓6.09 / 6.07 m)."""
+    table = {k: v for k, v in scenario.load("head_on_swap").table.items() if k != "avoidance"}
+    control = {**table["control"], "law": "saturation_aware"}
+    sc = scenario.from_table({**table, "duration": 30.0, "physics": {"tyre": "slip"}, "control": control})
+    out = {}
+    for backend in (actuated, physics):
+        r = backend.simulate(sc)
+        reverse = np.flatnonzero((r.control[:, :, 0] < 0).any(axis=1))
+        touching = r.extras["chassis_distance"] <= 0
+        out[backend] = (r.t[reverse[0]], touching.mean() * r.t[-1], r.pose[-1, :, :2])
+        assert not touching[-100:].any()  # free again
+    (t_back, t_touch, end), (t_back_mj, t_touch_mj, end_mj) = out[actuated], out[physics]
+    assert t_back == pytest.approx(t_back_mj, abs=0.1)
+    assert t_touch == pytest.approx(t_touch_mj, abs=0.5)
+    assert_allclose(end, end_mj, atol=0.2)
