@@ -328,3 +328,40 @@ def test_the_saturation_aware_law_backs_off_from_a_jam_as_in_physics() -> None:
     assert t_back == pytest.approx(t_back_mj, abs=0.1)
     assert t_touch == pytest.approx(t_touch_mj, abs=0.5)
     assert_allclose(end, end_mj, atol=0.2)
+
+
+def _glance(offset: float, seconds: float = 3.5) -> tuple[np.ndarray, np.ndarray]:
+    """Two tricycles driven open loop at each other from 24 m apart (every wheel at its no-slip rate
+    for a 14 m/s front wheel, steering 0, slip tyre), the second ``offset`` [m] to the side: the
+    final (x, y, θ) (2, 3) of MuJoCo's cars and of the dynamic body's."""
+    veh = (Vehicle(), Vehicle())
+    poses = np.array([[-12.0, 0.0, 0.0, 0.0], [12.0, offset, math.pi, 0.0]])
+    spec, m = world.assemble(list(veh), poses, friction=VEHICLE1[1], tyre="slip")
+    d = mujoco.MjData(m)
+    world.reset_home(m, d)
+    ix = world.WorldIndex.from_model(m, list(veh))
+    sim = physics.SingleSim(world.World(spec, m, d, ix))
+    sim.use_tyres(tyres.SlipTyres([m], [ix], [VEHICLE1[0]], [VEHICLE1[1]], m.opt.timestep))
+    act, body, t = _tables(veh)
+    x = dynamics.initial_state(poses, act.wheel_xy.shape[1])
+    with physics.QuietWarnings():
+        for _ in range(round(seconds / 0.02)):
+            world.apply_inputs(m, d, ix, np.full(2, 14.0 / 3.0), np.zeros(2), dt=0.02)
+            for _ in range(10):
+                sim.step(np.ones(1, dtype=np.bool_), 1)
+            wheel_cmd = actuators.rolling_rates(act, x[:, kernels.X_BETA]) * 14.0 / 3.0
+            for _ in range(20):
+                x = _step(act, body, t, x, 0.001, np.zeros(2), wheel_cmd)
+    assert not d.warning.number.any()
+    return world.pose_from_qpos(ix, d.qpos)[:, :3], x[:, :3]
+
+
+def test_glances_lock_and_pass_as_the_mujoco_cars_do() -> None:
+    """Measured (docs/actuated-backend.md, "Controlled glances"): with 0.3 m of box overlap across
+    both models lock corner to corner, 1 s after contact within 0.3 m; with 0.02 m
+    both pass each other (MuJoCo deflects its cars more: 0.75 m against 0.05 m to the side)."""
+    mj, mine = _glance(3.0)
+    assert_allclose(mine[:, :2], mj[:, :2], atol=0.35)
+    assert np.abs(mine[:, 0]).max() < 3.5  # nose to nose: neither has passed
+    mj, mine = _glance(3.28, 4.5)
+    assert mj[0, 0] > 5.0 and mine[0, 0] > 5.0  # both passed
