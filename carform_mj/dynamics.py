@@ -19,11 +19,12 @@ wheel spin                  ``J_w·ω̇ = clip(kv·(ω* − ω), ±τ_max) − d
 loads                       ``Fz = Fz⁰ − M·h_c·(P_x·a_x + P_y·a_y)``, clipped at 0: static loads and
                             the quasi-static transfer of the last step's acceleration
 steering                    the position servo on J_s, as the rolling body
-chassis contacts            where two chassis boxes overlap by δ (separating axes), a spring-damper
-                            of the chassis geom's MuJoCo ``solref`` (τ, ζ) on the pair's effective
-                            mass, ``F_n = m_eff·(δ/τ² − 2ζ·v_n/τ)``, and Coulomb friction with
-                            sticking (μ the chassis geom's), at the mean of the corners inside
-                            the other box; none with ``[physics] car_contacts = false``
+chassis contacts            where two chassis boxes overlap by δ (separating axes), at the corners
+                            of either box inside the other: a spring-damper of the chassis geom's
+                            MuJoCo ``solref`` (τ, ζ) on the pair's effective mass at their
+                            centroid, ``F_n = m_eff·(δ/τ² − 2ζ·v_n/τ)``, shared by the points, and
+                            Coulomb friction with sticking at each (μ the chassis geom's); none
+                            with ``[physics] car_contacts = false``
 ==========================  =======================================================================
 
 Each step of ``sim.dt`` first advances the tyres (deflections, forces) and the chassis contacts

@@ -124,7 +124,7 @@ def test_chassis_contacts_match_the_numpy_reference_and_conserve_momentum() -> N
 
 def test_two_cars_side_by_side_push_apart_as_a_spring_of_the_chassis_solref() -> None:
     """Parallel, at rest, overlapping sideways by δ: the force along y is m_eff·δ/τ² on each, opposite,
-    at the mean of the corners inside the other box, abreast of the box centres: 1/m_eff =
+    at the centroid of the corners inside the other box, abreast of the box centres: 1/m_eff =
     2/M + 2·ℓ²/I_z with ℓ the box centre's lead on the centre of mass, which turns each car by ℓ·F."""
     body = dynamics.Body.of_vehicles((Vehicle(), Vehicle()))
     assert_allclose(body.box, kinematics.footprint(1.5, 3.0, 0.35)[None].repeat(2, 0), rtol=1e-12)
