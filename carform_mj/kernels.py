@@ -2093,8 +2093,7 @@ CONTACT_REACH_SPEED = 40.0  # [m/s] faster than any point of a car's box moves (
 # w its spin [rad/s] at X_SPIN + w and its carcass deflection [m] at X_SPIN + W + w (along the wheel)
 # and X_SPIN + 2·W + w (across).
 X_U, X_W, X_R, X_AX, X_AY, X_SPIN = 5, 6, 7, 8, 9, 10
-DYN_BASE = 10
-GRAVITY_ACCEL = 9.81  # [m/s²] as carform_mj.vehicle.GRAVITY (kernels import nothing of the project)
+DYN_BASE = X_SPIN  # the body's columns; the per-wheel ones follow
 
 
 @numba.njit(cache=True)
@@ -2142,20 +2141,24 @@ def dynamic_tyres(b, x, a, dyn, load_map, wheel_xy, wheel_steer, ackermann, rela
 
 
 @numba.njit(cache=True)
+def box_centre(b, x, dyn, i):
+    """Robot ``i``'s chassis box centre (world frame) [m] and its heading's cos, sin."""
+    c, s = math.cos(x[i, X_THETA]), math.sin(x[i, X_THETA])
+    return x[i, X_X] + c * dyn[D_BOX_X, b, i], x[i, X_Y] + s * dyn[D_BOX_X, b, i], c, s
+
+
+@numba.njit(cache=True)
 def contact_pairs(b, x, dyn, margin, pairs):
     """The pairs of entry ``b``'s robots whose chassis boxes' circumcircles come within ``margin`` [m]:
     written into ``pairs`` (P, 2); returns their count. Called once per control period with a
     margin the cars cannot close within it, so that :func:`chassis_contacts` checks only these."""
     n, count = x.shape[0], 0
     for i in range(n):
-        ci, si = math.cos(x[i, X_THETA]), math.sin(x[i, X_THETA])
-        xi = x[i, X_X] + ci * dyn[D_BOX_X, b, i]
-        yi = x[i, X_Y] + si * dyn[D_BOX_X, b, i]
+        xi, yi, _, _ = box_centre(b, x, dyn, i)
         ri = math.hypot(dyn[D_BOX_HALF_LENGTH, b, i], dyn[D_BOX_HALF_WIDTH, b, i])
         for j in range(i + 1, n):
-            cj, sj = math.cos(x[j, X_THETA]), math.sin(x[j, X_THETA])
-            dx = x[j, X_X] + cj * dyn[D_BOX_X, b, j] - xi
-            dy = x[j, X_Y] + sj * dyn[D_BOX_X, b, j] - yi
+            xj, yj, _, _ = box_centre(b, x, dyn, j)
+            dx, dy = xj - xi, yj - yi
             rj = math.hypot(dyn[D_BOX_HALF_LENGTH, b, j], dyn[D_BOX_HALF_WIDTH, b, j])
             if math.sqrt(dx * dx + dy * dy) < ri + rj + margin:
                 pairs[count, 0], pairs[count, 1] = i, j
@@ -2233,12 +2236,8 @@ def chassis_contacts(b, x, dyn, pairs, npairs, h, out):
         i, j = pairs[p, 0], pairs[p, 1]
         if dyn[D_CONTACTS, b, i] == 0.0 or dyn[D_CONTACTS, b, j] == 0.0:
             continue
-        ca, sa = math.cos(x[i, X_THETA]), math.sin(x[i, X_THETA])
-        cb, sb = math.cos(x[j, X_THETA]), math.sin(x[j, X_THETA])
-        ax = x[i, X_X] + ca * dyn[D_BOX_X, b, i]
-        ay = x[i, X_Y] + sa * dyn[D_BOX_X, b, i]
-        bx = x[j, X_X] + cb * dyn[D_BOX_X, b, j]
-        by = x[j, X_Y] + sb * dyn[D_BOX_X, b, j]
+        ax, ay, ca, sa = box_centre(b, x, dyn, i)
+        bx, by, cb, sb = box_centre(b, x, dyn, j)
         hla, hwa = dyn[D_BOX_HALF_LENGTH, b, i], dyn[D_BOX_HALF_WIDTH, b, i]
         hlb, hwb = dyn[D_BOX_HALF_LENGTH, b, j], dyn[D_BOX_HALF_WIDTH, b, j]
         depth, nx, ny = np.inf, 0.0, 0.0
