@@ -83,7 +83,10 @@ class Body:
         box: ``(N, 3)`` the chassis collision box's centre x, half length and half width [m]
             (``chassis_collision``, the footprint of :func:`carform_mj.kinematics.footprint`).
         box_friction: its sliding friction; box_solref: ``(N, 2)`` its MuJoCo ``solref``
-            (time constant [s], damping ratio).
+            (time constant [s], damping ratio); box_solimp: ``(N, 5)`` its ``solimp``.
+        invweight: the chassis body's translational inverse weight [1/kg] (MuJoCo's
+            ``body_invweight0``, which scales the contact's regulariser R).
+        impratio: the model's ``opt.impratio``, the ratio of the contact's normal to frictional R.
     """
 
     mass: np.ndarray
@@ -96,6 +99,9 @@ class Body:
     box: np.ndarray
     box_friction: np.ndarray
     box_solref: np.ndarray
+    box_solimp: np.ndarray
+    invweight: np.ndarray
+    impratio: np.ndarray
 
     @classmethod
     def from_model(cls, model: mujoco.MjModel, index: world.WorldIndex) -> Body:
@@ -128,7 +134,9 @@ class Body:
                    spin_damping=model.dof_damping[dof].copy(),
                    load_map=load_map(index.wheel_xy, cg, height, mass), box=box,
                    box_friction=model.geom_friction[geom, 0].copy(),
-                   box_solref=model.geom_solref[geom].copy())  # fmt: skip
+                   box_solref=model.geom_solref[geom].copy(), box_solimp=model.geom_solimp[geom].copy(),
+                   invweight=model.body_invweight0[index.chassis_body, 0].copy(),
+                   impratio=np.full(n, model.opt.impratio))  # fmt: skip
 
     @classmethod
     def of_vehicles(cls, vehicles: Sequence[Vehicle]) -> Body:
@@ -181,6 +189,9 @@ def dyn_table(bodies: Sequence[Body], stiffness: Sequence[float], friction: Sequ
         out[kernels.D_BOX_FRICTION, b] = body.box_friction
         out[kernels.D_BOX_TIMECONST, b], out[kernels.D_BOX_DAMPRATIO, b] = body.box_solref.T
         out[kernels.D_CONTACTS, b] = 1.0 if contacts is None or contacts[b] else 0.0
+        out[kernels.D_IMP_MIN : kernels.D_IMP_POWER + 1, b] = body.box_solimp.T
+        out[kernels.D_IMPRATIO, b] = body.impratio
+        out[kernels.D_INVWEIGHT, b] = body.invweight
     return out
 
 
@@ -259,23 +270,51 @@ def _relative(
     return velocity(j, rb) - velocity(i, ra), ra, rb
 
 
-def _inverse_mass(body: Body, i: int, j: int, ra: np.ndarray, rb: np.ndarray, direction: np.ndarray) -> float:
-    """1/m_eff of robots i and j pushed apart along ``direction`` at lever arms ``ra``, ``rb``."""
-    arms = [r[0] * direction[1] - r[1] * direction[0] for r in (ra, rb)]
-    return (1 / body.mass[i] + 1 / body.mass[j] + arms[0] ** 2 / body.yaw_inertia[i]
-            + arms[1] ** 2 / body.yaw_inertia[j])  # fmt: skip
+def _impedance(body: Body, i: int, depth: float) -> float:
+    """MuJoCo's impedance of robot ``i``'s chassis contact at penetration ``depth`` [m] (its solimp)."""
+    d0, d1, width, mid, power = body.box_solimp[i]
+    if d0 == d1 or width <= 0 or depth >= width:
+        return float(d1)
+    x = depth / width
+    y = x**power / mid ** (power - 1) if x <= mid else 1 - (1 - x) ** power / (1 - mid) ** (power - 1)
+    return float(d0 + y * (d1 - d0))
 
 
-def contact_forces(body: Body, x: np.ndarray, h: float, contacts: bool = True) -> np.ndarray:
-    """``(N, 3)`` every robot's chassis contact force ``(F_x, F_y)`` [N] (its chassis frame) and
-    moment [N·m] about its centre of mass for a step of ``h`` [s], over every pair of robots (no
-    candidate list), the numpy reference of :func:`carform_mj.kernels.chassis_contacts`; zero
-    without ``contacts``."""
+@dataclass(frozen=True)
+class ContactProblem:
+    """One overlapping pair's contact problem: minimise ``½·fᵀ·H·f + fᵀ·q`` over ``f`` (K, 2) (per
+    point its normal and tangential force [N]) subject to ``|f_t| ≤ mu·f_n``.
+
+    Attributes:
+        i, j: the robots (the force acts on j, its opposite on i); points: ``(K, 2)`` world [m].
+        normal: (2,) from i towards j; tangent: (2,) the normal turned by +90°.
+        hess: ``(2K, 2K)`` H = A + R [1/kg]; q: ``(2K,)`` J·a₀ − a_ref [m/s²]; mu: the friction.
+    """
+
+    i: int
+    j: int
+    points: np.ndarray
+    normal: np.ndarray
+    tangent: np.ndarray
+    hess: np.ndarray
+    q: np.ndarray
+    mu: float
+
+
+def contact_problems(body: Body, x: np.ndarray, h: float, tyre_force: np.ndarray,
+                     wheel_xy: np.ndarray) -> list[ContactProblem]:  # fmt: skip
+    """The contact problem of every overlapping pair of robots (no candidate list), as
+    :func:`carform_mj.kernels.chassis_contacts` sets it up: ``tyre_force`` (N, W, 3) the step's tyre
+    forces (chassis frame) at ``wheel_xy`` (N, W, 2), which give the bodies' accelerations a₀."""
     n = len(x)
-    out = np.zeros((n, 3))
-    if not contacts:
-        return out
+    c, s = np.cos(x[:, kernels.X_THETA]), np.sin(x[:, kernels.X_THETA])
+    total = tyre_force[..., :2].sum(axis=1)
+    arm = wheel_xy - body.cg[:, None, :]
+    moment = (arm[..., 0] * tyre_force[..., 1] - arm[..., 1] * tyre_force[..., 0]).sum(axis=1)
+    world_total = np.stack([c * total[:, 0] - s * total[:, 1], s * total[:, 0] + c * total[:, 1]], -1)
+    accel = np.concatenate([world_total / body.mass[:, None], (moment / body.yaw_inertia)[:, None]], -1)
     corners = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], dtype=np.float64)
+    out = []
     for i in range(n):
         for j in range(i + 1, n):
             (ca, axa, ha), (cb, axb, hb) = _box(body, x, i), _box(body, x, j)
@@ -293,29 +332,70 @@ def contact_forces(body: Body, x: np.ndarray, h: float, contacts: bool = True) -
                 continue
             pb = cb + (corners * hb) @ axb  # (4, 2) world corners
             pa = ca + (corners * ha) @ axa
-            points = [q for q in pb if (np.abs(axa @ (q - ca)) <= ha).all()]
-            points += [q for q in pa if (np.abs(axb @ (q - cb)) <= hb).all()]
-            points = points or [0.5 * (ca + cb)]
-            count = len(points)
-            v, ra, rb = _relative(body, x, i, j, np.mean(points, axis=0))
-            tau, zeta = body.box_solref[i]
-            fn = (
-                (best / tau**2 - 2 * zeta * (v @ normal) / tau)
-                / _inverse_mass(body, i, j, ra, rb, normal)
-                / count
-            )
-            if fn <= 0:
-                continue
+            points = []  # in the kernel's order: B's corner k, then A's
+            for qb, qa in zip(pb, pa, strict=True):
+                points += [qb] if (np.abs(axa @ (qb - ca)) <= ha).all() else []
+                points += [qa] if (np.abs(axb @ (qa - cb)) <= hb).all() else []
+            points = np.array(points or [0.5 * (ca + cb)])
             tangent = np.array([-normal[1], normal[0]])
-            inv_t = _inverse_mass(body, i, j, ra, rb, tangent)
-            mu = max(body.box_friction[i], body.box_friction[j])
-            for p in points:  # friction at each point, sticking within the step
+            tau, zeta = max(body.box_solref[i, 0], 2 * h), body.box_solref[i, 1]
+            d_max, imp = body.box_solimp[i, 1], _impedance(body, i, best)
+            stiff, damp = 1 / (d_max * tau * zeta) ** 2, 2 / (d_max * tau)
+            reg_n = (1 - imp) / imp * (body.invweight[i] + body.invweight[j])
+            jac, q = [], []
+            for p in points:
                 v, ra, rb = _relative(body, x, i, j, p)
-                ft = np.clip(-(v @ tangent) / (h * inv_t) / count, -mu * fn, mu * fn)
-                f = fn * normal + ft * tangent  # on j
-                for k, r, sign in ((j, rb, 1.0), (i, ra, -1.0)):
-                    out[k, :2] += sign * (_box(body, x, k)[1] @ f)
-                    out[k, 2] += sign * (r[0] * f[1] - r[1] * f[0])
+                for k, direction in enumerate((normal, tangent)):
+                    cross_a = ra[0] * direction[1] - ra[1] * direction[0]
+                    cross_b = rb[0] * direction[1] - rb[1] * direction[0]
+                    row = np.array([*(-direction), -cross_a, *direction, cross_b])
+                    jac.append(row)
+                    a0 = row[:3] @ accel[i] + row[3:] @ accel[j]
+                    q.append(a0 + damp * (v @ direction) - (stiff * imp * best if k == 0 else 0.0))
+            jac = np.array(jac)
+            inv_mass = np.array([1 / body.mass[i], 1 / body.mass[i], 1 / body.yaw_inertia[i],
+                                 1 / body.mass[j], 1 / body.mass[j], 1 / body.yaw_inertia[j]])  # fmt: skip
+            reg = np.tile([reg_n, reg_n / body.impratio[i]], len(points))
+            hess = (jac * inv_mass) @ jac.T + np.diag(reg)
+            mu = float(max(body.box_friction[i], body.box_friction[j]))
+            out.append(ContactProblem(i, j, points, normal, tangent, hess, np.array(q), mu))
+    return out
+
+
+def solve_contact(problem: ContactProblem) -> np.ndarray:
+    """``(K, 2)`` the minimiser of ``problem``: each planar cone is the hull of its edges
+    ``(1, ±μ)``, so ``f = E·λ`` with ``λ ≥ 0`` and the problem is the nonnegative least-squares
+    problem ``min |Lᵀ·λ + L⁻¹·Eᵀ·q|`` (``L·Lᵀ = Eᵀ·H·E``), solved by scipy's NNLS: the numpy
+    reference of :func:`carform_mj.kernels.nonnegative_qp` in
+    :func:`carform_mj.kernels.chassis_contacts`."""
+    from scipy.optimize import nnls
+
+    k = len(problem.points)
+    edges = np.kron(np.eye(k), np.array([[1.0, 1.0], [problem.mu, -problem.mu]]))
+    gram, lin = edges.T @ problem.hess @ edges, edges.T @ problem.q
+    chol = np.linalg.cholesky(gram)
+    lam, _ = nnls(chol.T, -np.linalg.solve(chol, lin), maxiter=50 * len(lin))
+    return (edges @ lam).reshape(k, 2)
+
+
+def contact_forces(body: Body, x: np.ndarray, h: float, tyre_force: np.ndarray, wheel_xy: np.ndarray,
+                   contacts: bool = True) -> np.ndarray:  # fmt: skip
+    """``(N, 3)`` every robot's chassis contact force ``(F_x, F_y)`` [N] (its chassis frame) and
+    moment [N·m] about its centre of mass for a step of ``h`` [s] with the step's ``tyre_force``
+    (N, W, 3) at ``wheel_xy`` (N, W, 2): the numpy reference of
+    :func:`carform_mj.kernels.chassis_contacts` (:func:`contact_problems`, :func:`solve_contact`);
+    zero without ``contacts``."""
+    out = np.zeros((len(x), 3))
+    if not contacts:
+        return out
+    for problem in contact_problems(body, x, h, tyre_force, wheel_xy):
+        i, j = problem.i, problem.j
+        for p, (fn, ft) in zip(problem.points, solve_contact(problem), strict=True):
+            f = fn * problem.normal + ft * problem.tangent  # on j
+            _, ra, rb = _relative(body, x, i, j, p)
+            for k, r, sign in ((j, rb, 1.0), (i, ra, -1.0)):
+                out[k, :2] += sign * (_box(body, x, k)[1] @ f)
+                out[k, 2] += sign * (r[0] * f[1] - r[1] * f[0])
     return out
 
 
@@ -365,7 +445,7 @@ def step(body: Body, act: actuators.Actuators, x: np.ndarray, steer_cmd: np.ndar
     :func:`tyre_step` and :func:`contact_forces` (added to the stored acceleration), then RK4 of
     :func:`body_rates` under their forces."""
     x, force = tyre_step(body, act, x, stiffness, friction, h)
-    contact = contact_forces(body, x, h, contacts)
+    contact = contact_forces(body, x, h, force, act.wheel_xy, contacts)
     x[:, kernels.X_AX] += contact[:, 0] / body.mass
     x[:, kernels.X_AY] += contact[:, 1] / body.mass
     k1 = body_rates(body, act, x, force, steer_cmd, wheel_cmd, contact)

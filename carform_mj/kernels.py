@@ -2082,10 +2082,15 @@ def actuated_targets(b, x, vu, target, steer_cmd, wheel_cmd, a, dt, wheel_kv, wh
 # the car as a planar rigid body on slip tyres. Rows of its per-robot table ``dyn`` (NUM_DYN, B, N):
 D_MASS, D_YAW_INERTIA, D_CG_X, D_CG_Y, D_CG_HEIGHT, D_STIFFNESS, D_FRICTION = 0, 1, 2, 3, 4, 5, 6
 # the chassis box (centre x, half length, half width [m], chassis frame), its contact's friction,
-# MuJoCo solref (time constant [s], damping ratio), and whether the entry's cars collide (1) or not (0)
+# MuJoCo solref (time constant [s], damping ratio), and whether the entry's cars collide (1) or not (0);
+# then the contact's MuJoCo solimp (d_min, d_max, width [m], midpoint, power), the model's impratio and
+# the chassis body's translational inverse weight [1/kg] (MuJoCo's body_invweight0, which sets R)
 D_BOX_X, D_BOX_HALF_LENGTH, D_BOX_HALF_WIDTH = 7, 8, 9
 D_BOX_FRICTION, D_BOX_TIMECONST, D_BOX_DAMPRATIO, D_CONTACTS = 10, 11, 12, 13
-NUM_DYN = 14
+D_IMP_MIN, D_IMP_MAX, D_IMP_WIDTH, D_IMP_MID, D_IMP_POWER = 14, 15, 16, 17, 18
+D_IMPRATIO, D_INVWEIGHT = 19, 20
+NUM_DYN = 21
+MAX_CONTACT_POINTS = 8  # the corners of two boxes
 CONTACT_REACH_SPEED = 40.0  # [m/s] faster than any point of a car's box moves (14 m/s cars, yaw included)
 # Columns of its state (B, N, DYN_BASE + 3·W) after the pose, β and β̇ (X_X … X_BETA_RATE): the centre
 # of mass's velocity in the chassis frame [m/s] and the yaw rate [rad/s]; the tyre forces' acceleration
@@ -2190,14 +2195,6 @@ def contact_velocity(b, x, dyn, i, j, px, py):
 
 
 @numba.njit(cache=True)
-def pair_inverse_mass(b, dyn, i, j, rax, ray, rbx, rby, dx, dy):
-    """1/m_eff [1/kg] of robots i and j pushed apart along (dx, dy) at lever arms ``ra``, ``rb``."""
-    arm_a, arm_b = rax * dy - ray * dx, rbx * dy - rby * dx
-    return (1.0 / dyn[D_MASS, b, i] + 1.0 / dyn[D_MASS, b, j] + arm_a * arm_a / dyn[D_YAW_INERTIA, b, i]
-            + arm_b * arm_b / dyn[D_YAW_INERTIA, b, j])  # fmt: skip
-
-
-@numba.njit(cache=True)
 def add_contact_force(x, i, j, fx, fy, rax, ray, rbx, rby, out):
     """Add the force (fx, fy) [N] (world frame) on robot j at lever arm ``rb``, and its opposite on
     robot i at ``ra``, to ``out`` (N, 3) in each one's chassis frame."""
@@ -2212,26 +2209,139 @@ def add_contact_force(x, i, j, fx, fy, rax, ray, rbx, rby, out):
 
 
 @numba.njit(cache=True)
-def chassis_contacts(b, x, dyn, pairs, npairs, h, out):
+def impedance(dyn, b, i, depth):
+    """MuJoCo's impedance d ∈ (0, 1) of robot ``i``'s chassis contact at penetration ``depth`` [m]:
+    its solimp's sigmoid from d_min at 0 to d_max at ``width`` and beyond."""
+    d0, d1, width = dyn[D_IMP_MIN, b, i], dyn[D_IMP_MAX, b, i], dyn[D_IMP_WIDTH, b, i]
+    if d0 == d1 or width <= 0.0 or depth >= width:
+        return d1
+    x, mid, power = depth / width, dyn[D_IMP_MID, b, i], dyn[D_IMP_POWER, b, i]
+    if x <= mid:
+        y = x**power / mid ** (power - 1.0)
+    else:
+        y = 1.0 - (1.0 - x) ** power / (1.0 - mid) ** (power - 1.0)
+    return d0 + y * (d1 - d0)
+
+
+@numba.njit(cache=True)
+def nonnegative_qp(g, c, m, lam, passive, z, chol):
+    """The minimiser ``lam[:m]`` of ``½·λᵀ·G·λ + cᵀ·λ`` over ``λ ≥ 0`` (``g`` (≥m, ≥m) positive
+    definite): Lawson and Hanson's active-set method (their NNLS, on the quadratic), exact in
+    finitely many steps. ``passive`` (bool), ``z`` and ``chol`` are work arrays of m, m and m × m."""
+    scale = 0.0
+    for k in range(m):
+        lam[k] = 0.0
+        passive[k] = False
+        scale = max(scale, abs(c[k]))
+    tol = 1e-13 * scale
+    for _ in range(3 * m):
+        best, enter = tol, -1  # the bound variable whose gradient most wants it to grow
+        for k in range(m):
+            if not passive[k]:
+                w = -c[k]
+                for q in range(m):
+                    w -= g[k, q] * lam[q]
+                if w > best:
+                    best, enter = w, k
+        if enter < 0:
+            break
+        passive[enter] = True
+        for _ in range(3 * m):
+            # z: the unconstrained minimiser over the passive set (Cholesky of G on it)
+            for r in range(m):
+                for q in range(r + 1):
+                    if passive[r] and passive[q]:
+                        v = g[r, q]
+                        for k in range(q):
+                            if passive[k]:
+                                v -= chol[r, k] * chol[q, k]
+                        chol[r, q] = math.sqrt(v) if r == q else v / chol[q, q]
+            for r in range(m):
+                if passive[r]:
+                    v = -c[r]
+                    for k in range(r):
+                        if passive[k]:
+                            v -= chol[r, k] * z[k]
+                    z[r] = v / chol[r, r]
+                else:
+                    z[r] = 0.0
+            for r in range(m - 1, -1, -1):
+                if passive[r]:
+                    v = z[r]
+                    for k in range(r + 1, m):
+                        if passive[k]:
+                            v -= chol[k, r] * z[k]
+                    z[r] = v / chol[r, r]
+            alpha, block = 1.0, -1
+            for r in range(m):
+                if passive[r] and z[r] <= 0.0:
+                    ratio = lam[r] / (lam[r] - z[r])
+                    if ratio < alpha:
+                        alpha, block = ratio, r
+            if block < 0:
+                for r in range(m):
+                    lam[r] = z[r]
+                break
+            for r in range(m):  # step back to the boundary and release the variables that reach it
+                lam[r] += alpha * (z[r] - lam[r])
+                if passive[r] and (r == block or lam[r] <= 0.0):  # exactly, whatever the rounding
+                    lam[r] = 0.0
+                    passive[r] = False
+
+
+@numba.njit(cache=True)
+def chassis_contacts(b, x, dyn, pairs, npairs, h, force, wheel_xy, out):
     """Entry ``b``'s chassis–chassis contact forces, written into ``out`` (N, 3): each robot's
     ``(F_x, F_y)`` [N] in its chassis frame and moment ``M_z`` [N·m] about its centre of mass.
 
     For each candidate pair (:func:`contact_pairs`) whose boxes overlap (the separating-axis test
-    on their four edge normals), the axis of least overlap is the normal n and the overlap the
-    depth δ; the contact points are the corners of either box inside the other (the centres'
-    midpoint if none is), as MuJoCo's box–box contacts are several points. The normal force is a
-    spring-damper of the chassis contact's MuJoCo ``solref`` (time constant τ, damping ratio ζ) on
-    the pair's effective mass along n at the points' centroid, ``F_n = m_eff·(δ/τ² − 2ζ·v_n/τ) ≥ 0``,
-    shared equally by the K points. Friction is Coulomb's with sticking, at each point: the share
-    1/K of the tangential force that would stop its sliding velocity v_t within the step ``h`` [s],
-    ``−m_t·v_t/h`` (m_t the effective mass along the tangent at the centroid), clipped to ±μ·F_n/K.
-    So two cars pressed together stay put until the force along the contact exceeds μ·F_n, and
-    points apart resist the cars' turning about each other, as MuJoCo's frictional contacts do.
-    Where either robot's ``D_CONTACTS`` is 0 the pair passes through.
-    :func:`carform_mj.dynamics.contact_forces` is the numpy reference."""
-    for i in range(x.shape[0]):
+    on their four edge normals), the axis of least overlap is the normal n (from i to j) and the
+    overlap the depth δ; the contact points are the corners of either box inside the other (the
+    centres' midpoint if none is), as MuJoCo's box–box contacts are several points.
+
+    Their forces are MuJoCo's soft contacts (elliptic cones), solved for the pair: each point k has
+    a normal and a tangential row with the Jacobian of j's velocity relative to i's at the point,
+    and the forces ``f`` (K, 2) minimise ``½·fᵀ·(A + R)·f + fᵀ·(J·a₀ − a_ref)`` subject to
+    ``|f_t| ≤ μ·f_n`` at every point, the dual of MuJoCo's constraint problem:
+
+    * ``A = J·M⁻¹·Jᵀ`` over the two planar bodies (mass, yaw inertia about the centre of mass);
+    * ``a₀`` the bodies' accelerations from the step's tyre forces ``force`` (N, W, 3) at
+      ``wheel_xy`` alone;
+    * ``a_ref = −B·v − K·d·(−δ)`` (normal rows) and ``−B·v`` (tangential), v the rows' velocities,
+      ``B = 2/(d_max·τ)``, ``K = 1/(d_max²·τ²·ζ²)`` from the chassis geom's solref (τ ≥ 2h, as
+      MuJoCo keeps it) and solimp, d its impedance at δ (:func:`impedance`);
+    * ``R`` diagonal: ``(1 − d)/d`` times the pair's translational inverse weights (MuJoCo's
+      ``body_invweight0``) on the normal rows, that over ``impratio`` on the tangential ones.
+
+    So a contact sliding fast wants a large friction force, and the cone raises the normal force to
+    carry it: sliding chassis push each other apart, as MuJoCo's convex contacts do (and as
+    classical Coulomb friction does not). In the plane each cone is the hull of its two edges
+    ``(1, ±μ)``, so the problem is a quadratic in their nonnegative weights, solved exactly by
+    :func:`nonnegative_qp` (the pair's points are nearly dependent, which slows iterative
+    solvers to thousands of sweeps). Where either robot's
+    ``D_CONTACTS`` is 0 the pair passes through. :func:`carform_mj.dynamics.contact_forces` is the
+    numpy reference."""
+    n, nw = x.shape[0], wheel_xy.shape[2]
+    for i in range(n):
         out[i, 0] = out[i, 1] = out[i, 2] = 0.0
-    points = np.empty((8, 2))
+    points = np.empty((MAX_CONTACT_POINTS, 2))
+    rows = 2 * MAX_CONTACT_POINTS
+    jac = np.empty((rows, 6))  # per row: on i (x, y, yaw), on j (x, y, yaw)
+    hess, gram, chol = np.empty((rows, rows)), np.empty((rows, rows)), np.empty((rows, rows))
+    rhs, lin, lam, z, f = np.empty(rows), np.empty(rows), np.empty(rows), np.empty(rows), np.empty(rows)
+    passive = np.empty(rows, dtype=np.bool_)
+    accel = np.empty((n, 3))  # the tyres' acceleration of each centre of mass (world frame) and yaw
+    for i in range(n):
+        c, s = math.cos(x[i, X_THETA]), math.sin(x[i, X_THETA])
+        fx = fy = moment = 0.0
+        for k in range(nw):
+            fx += force[i, k, 0]
+            fy += force[i, k, 1]
+            moment += (wheel_xy[b, i, k, 0] - dyn[D_CG_X, b, i]) * force[i, k, 1]
+            moment -= (wheel_xy[b, i, k, 1] - dyn[D_CG_Y, b, i]) * force[i, k, 0]
+        accel[i, 0] = (c * fx - s * fy) / dyn[D_MASS, b, i]
+        accel[i, 1] = (s * fx + c * fy) / dyn[D_MASS, b, i]
+        accel[i, 2] = moment / dyn[D_YAW_INERTIA, b, i]
     for p in range(npairs):
         i, j = pairs[p, 0], pairs[p, 1]
         if dyn[D_CONTACTS, b, i] == 0.0 or dyn[D_CONTACTS, b, j] == 0.0:
@@ -2277,22 +2387,55 @@ def chassis_contacts(b, x, dyn, pairs, npairs, h, out):
         if count == 0:
             points[0, 0], points[0, 1] = 0.5 * (ax + bx), 0.5 * (ay + by)
             count = 1
-        # the normal force of the pair at the points' centroid, shared equally by the points
-        cx = cy = 0.0
-        for k in range(count):
-            cx, cy = cx + points[k, 0] / count, cy + points[k, 1] / count
-        vx, vy, rax, ray, rbx, rby = contact_velocity(b, x, dyn, i, j, cx, cy)
-        tau, zeta = dyn[D_BOX_TIMECONST, b, i], dyn[D_BOX_DAMPRATIO, b, i]
-        inv = pair_inverse_mass(b, dyn, i, j, rax, ray, rbx, rby, nx, ny)
-        fn = (depth / (tau * tau) - 2.0 * zeta * (vx * nx + vy * ny) / tau) / inv / count
-        if fn <= 0.0:
-            continue
-        tx, ty = -ny, nx
-        inv_t = pair_inverse_mass(b, dyn, i, j, rax, ray, rbx, rby, tx, ty)
+        # MuJoCo's reference acceleration and regulariser (the normal's; i's parameters, as both
+        # cars carry the same chassis geom)
+        tau = max(dyn[D_BOX_TIMECONST, b, i], 2.0 * h)
+        zeta, d_max = dyn[D_BOX_DAMPRATIO, b, i], dyn[D_IMP_MAX, b, i]
+        stiff, damp = 1.0 / (d_max * d_max * tau * tau * zeta * zeta), 2.0 / (d_max * tau)
+        imp = impedance(dyn, b, i, depth)
+        reg_n = (1.0 - imp) / imp * (dyn[D_INVWEIGHT, b, i] + dyn[D_INVWEIGHT, b, j])
+        reg_t = reg_n / dyn[D_IMPRATIO, b, i]
         mu = max(dyn[D_BOX_FRICTION, b, i], dyn[D_BOX_FRICTION, b, j])  # MuJoCo takes the larger
-        for k in range(count):  # friction at each point, of its own sliding velocity
+        tx, ty = -ny, nx
+        m = 2 * count
+        for k in range(count):
             vx, vy, rax, ray, rbx, rby = contact_velocity(b, x, dyn, i, j, points[k, 0], points[k, 1])
-            ft = min(max(-(vx * tx + vy * ty) / (h * inv_t) / count, -mu * fn), mu * fn)
+            for row, dx, dy in ((2 * k, nx, ny), (2 * k + 1, tx, ty)):
+                jac[row, 0], jac[row, 1], jac[row, 2] = -dx, -dy, -(rax * dy - ray * dx)
+                jac[row, 3], jac[row, 4], jac[row, 5] = dx, dy, rbx * dy - rby * dx
+                a0 = 0.0
+                for col in range(3):
+                    a0 += jac[row, col] * accel[i, col] + jac[row, 3 + col] * accel[j, col]
+                v = vx * dx + vy * dy
+                rhs[row] = a0 + damp * v - (stiff * imp * depth if row == 2 * k else 0.0)
+        for r in range(m):
+            for q in range(m):
+                hess[r, q] = (
+                    (jac[r, 0] * jac[q, 0] + jac[r, 1] * jac[q, 1]) / dyn[D_MASS, b, i]
+                    + jac[r, 2] * jac[q, 2] / dyn[D_YAW_INERTIA, b, i]
+                    + (jac[r, 3] * jac[q, 3] + jac[r, 4] * jac[q, 4]) / dyn[D_MASS, b, j]
+                    + jac[r, 5] * jac[q, 5] / dyn[D_YAW_INERTIA, b, j]
+                )
+            hess[r, r] += reg_n if r % 2 == 0 else reg_t
+        # the 2-D cone is the hull of its edges e± = (1, ±μ): f_k = λ₊·e₊ + λ₋·e₋ with λ ≥ 0
+        for r in range(m):
+            er_t = mu if r % 2 == 0 else -mu  # the edge's tangential part (its normal part is 1)
+            rk = 2 * (r // 2)
+            for q in range(m):
+                eq_t = mu if q % 2 == 0 else -mu
+                qk = 2 * (q // 2)
+                gram[r, q] = (hess[rk, qk] + er_t * hess[rk + 1, qk] + eq_t * hess[rk, qk + 1]
+                              + er_t * eq_t * hess[rk + 1, qk + 1])  # fmt: skip
+            lin[r] = rhs[rk] + er_t * rhs[rk + 1]
+        nonnegative_qp(gram, lin, m, lam, passive, z, chol)
+        for k in range(count):
+            f[2 * k] = lam[2 * k] + lam[2 * k + 1]
+            f[2 * k + 1] = mu * (lam[2 * k] - lam[2 * k + 1])
+        for k in range(count):
+            fn, ft = f[2 * k], f[2 * k + 1]
+            if fn == 0.0 and ft == 0.0:
+                continue
+            _, _, rax, ray, rbx, rby = contact_velocity(b, x, dyn, i, j, points[k, 0], points[k, 1])
             add_contact_force(x, i, j, fn * nx + ft * tx, fn * ny + ft * ty, rax, ray, rbx, rby, out)
 
 
@@ -2356,7 +2499,7 @@ def dynamic_step(b, xb, h, steer_cmd, wheel_cmd, a, dyn, spin, load_map, wheel_k
     (N, DYN_BASE + 3W) are work arrays."""
     n, m = xb.shape[0], xb.shape[1]
     dynamic_tyres(b, xb, a, dyn, load_map, wheel_xy, wheel_steer, ackermann, relaxation, h, force)
-    chassis_contacts(b, xb, dyn, pairs, npairs, h, contact)
+    chassis_contacts(b, xb, dyn, pairs, npairs, h, force, wheel_xy, contact)
     for i in range(n):
         xb[i, X_AX] += contact[i, 0] / dyn[D_MASS, b, i]
         xb[i, X_AY] += contact[i, 1] / dyn[D_MASS, b, i]

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 
-from carform_mj import actuators, dynamics, kernels, kinematics, metrics, scenario, tyres, world
+from carform_mj import actuators, dynamics, kernels, metrics, scenario, tyres, world
 from carform_mj.backends import actuated, physics
 from carform_mj.vehicle import GRAVITY, Vehicle
 
@@ -93,18 +93,20 @@ def _touching(rng: np.random.Generator, n: int) -> np.ndarray:
 
 def test_chassis_contacts_match_the_numpy_reference_and_conserve_momentum() -> None:
     n = 4
-    body = dynamics.Body.of_vehicles((Vehicle(),) * n)
-    dyn = dynamics.dyn_table([body], [VEHICLE1[0]], [VEHICLE1[1]])
+    vehicles = (Vehicle(),) * n
+    act, body, t = _tables(vehicles)
+    dyn = t["dyn"]
     pairs = np.empty((n * (n - 1) // 2, 2), dtype=np.int64)
     rng = np.random.default_rng(11)
     touched = 0
     for _ in range(30):
         x = _touching(rng, n)
+        tyre = rng.normal(0.0, 2000.0, (n, 3, 3))  # the step's tyre forces: they set a₀
         count = kernels.contact_pairs(0, x, dyn, 0.0, pairs)
         out = np.empty((n, 3))
-        kernels.chassis_contacts(0, x, dyn, pairs, count, 0.001, out)
-        ref = dynamics.contact_forces(body, x, 0.001)
-        assert_allclose(out, ref, rtol=1e-10, atol=1e-6)
+        kernels.chassis_contacts(0, x, dyn, pairs, count, 0.001, tyre, act.wheel_xy[None], out)
+        ref = dynamics.contact_forces(body, x, 0.001, tyre, act.wheel_xy)
+        assert_allclose(out, ref, rtol=1e-9, atol=1e-6)
         # equal and opposite: the world-frame forces sum to zero, and so do the moments about the origin
         th = x[:, kernels.X_THETA]
         c, s = np.cos(th), np.sin(th)
@@ -118,25 +120,76 @@ def test_chassis_contacts_match_the_numpy_reference_and_conserve_momentum() -> N
         touched += np.abs(out).max() > 0
     assert touched > 10
     off = dynamics.dyn_table([body], [VEHICLE1[0]], [VEHICLE1[1]], [False])
-    kernels.chassis_contacts(0, x, off, pairs, count, 0.001, out)
+    kernels.chassis_contacts(0, x, off, pairs, count, 0.001, tyre, act.wheel_xy[None], out)
     assert not out.any()  # car_contacts = false: the cars pass through
 
 
-def test_two_cars_side_by_side_push_apart_as_a_spring_of_the_chassis_solref() -> None:
-    """Parallel, at rest, overlapping sideways by δ: the force along y is m_eff·δ/τ² on each, opposite,
-    at the centroid of the corners inside the other box, abreast of the box centres: 1/m_eff =
-    2/M + 2·ℓ²/I_z with ℓ the box centre's lead on the centre of mass, which turns each car by ℓ·F."""
+def test_the_contact_forces_solve_the_cone_problem() -> None:
+    """The block Gauss–Seidel forces are the minimiser of each pair's problem: scipy's SLSQP on
+    the same objective and cone constraints finds no lower cost and the same forces."""
+    from scipy.optimize import minimize
+
+    n = 4
+    act, body, _ = _tables((Vehicle(),) * n)
+    rng = np.random.default_rng(5)
+    solved = 0
+    for _ in range(12):
+        x = _touching(rng, n)
+        tyre = rng.normal(0.0, 2000.0, (n, 3, 3))
+        for problem in dynamics.contact_problems(body, x, 0.001, tyre, act.wheel_xy):
+            f = dynamics.solve_contact(problem).ravel()
+            fn, ft = f[0::2], f[1::2]
+            assert (fn >= 0).all() and (np.abs(ft) <= problem.mu * fn * (1 + 1e-12) + 1e-9).all()
+
+            def cost(g, p=problem):
+                return 0.5 * g @ p.hess @ g + g @ p.q
+
+            def edge(g, k, sign, mu=problem.mu):
+                return mu * g[2 * k] - sign * g[2 * k + 1]
+
+            cone = [{"type": "ineq", "fun": edge, "args": (k, sign)}
+                    for k in range(len(problem.points)) for sign in (1.0, -1.0)]  # fmt: skip
+            options = {"ftol": 1e-16, "maxiter": 500}
+            best = minimize(cost, np.zeros_like(f), jac=lambda g, p=problem: p.hess @ g + p.q,
+                            constraints=cone, method="SLSQP", options=options)  # fmt: skip
+            assert cost(f) <= best.fun + 1e-9 * abs(best.fun) + 1e-6
+            assert_allclose(f, best.x, atol=1e-3 * max(1.0, np.abs(f).max()))
+            solved += np.abs(f).max() > 0
+    assert solved > 5
+
+
+def _rear_end(delta: float, lateral_speed: float = 0.0) -> tuple[dynamics.Body, np.ndarray]:
+    """Two cars heading along x, at rest, the second's box overlapping the first's front by δ [m],
+    the second sliding sideways at ``lateral_speed`` [m/s]: the contact points are the four corners
+    at the boxes' faces, mirror symmetric about the common axis."""
     body = dynamics.Body.of_vehicles((Vehicle(), Vehicle()))
-    assert_allclose(body.box, kinematics.footprint(1.5, 3.0, 0.35)[None].repeat(2, 0), rtol=1e-12)
+    length = 2 * body.box[0, 1]
+    x = dynamics.initial_state(np.array([[0.0, 0.0, 0.0, 0.0], [length - delta, 0.0, 0.0, 0.0]]), 3)
+    x[1, kernels.X_W] = lateral_speed
+    return body, x
+
+
+def test_cars_pressed_together_push_apart_with_mujocos_soft_contact() -> None:
+    """At rest, δ deep, no other force: MuJoCo's soft contact gives the reference acceleration
+    K·d·δ against the Delassus term and the regulariser. By the mirror symmetry the four normal
+    forces are equal, no friction acts, and no moment: F = K·d·δ / (2/M + R_n/4) along x, with
+    K = 1/(d_max·τ·ζ)², R_n = (1 − d)/d · (w_i + w_j) (the constants of the MJCF and MuJoCo's
+    defaults, solref (0.02, 1), solimp (0.9, 0.95, 1 mm))."""
+    body, x = _rear_end(0.01)
     assert body.box_friction[0] == 0.5 and tuple(body.box_solref[0]) == (0.02, 1.0)  # MJCF, MuJoCo default
-    delta = 0.01
-    x = dynamics.initial_state(np.array([[0.0, 0.0, 0.0, 0.0], [0.0, 3.3 - delta, 0.0, 0.0]]), 3)
-    out = dynamics.contact_forces(body, x, 0.001)
-    lead = body.box[0, 0] - body.cg[0, 0]
-    expected = delta / 0.02**2 / (2 / body.mass[0] + 2 * lead**2 / body.yaw_inertia[0])
-    assert out[1, 1] == pytest.approx(expected, rel=1e-9) and out[0, 1] == pytest.approx(-expected, rel=1e-9)
-    assert_allclose(out[:, 0], 0.0, atol=1e-9)
-    assert_allclose(out[:, 2], [-lead * expected, lead * expected], rtol=1e-9)
+    assert tuple(body.box_solimp[0, :3]) == (0.9, 0.95, 0.001) and body.impratio[0] == 10.0
+    out = dynamics.contact_forces(body, x, 0.001, np.zeros((2, 3, 3)), np.zeros((2, 3, 2)))
+    d = 0.95  # δ beyond the solimp width: d_max
+    stiff = 1.0 / (d * 0.02 * 1.0) ** 2
+    reg = (1 - d) / d * 2 * body.invweight[0]
+    expected = stiff * d * 0.01 / (2 / body.mass[0] + reg / 4)
+    assert out[1, 0] == pytest.approx(expected, rel=1e-8) and out[0, 0] == pytest.approx(-expected, rel=1e-8)
+    assert_allclose(out[:, 1:], 0.0, atol=1e-6 * expected)
+    # a sliding contact: the friction is saturated, and the cone raises the normal force to carry it
+    body, x = _rear_end(0.01, lateral_speed=5.0)
+    sliding = dynamics.contact_forces(body, x, 0.001, np.zeros((2, 3, 3)), np.zeros((2, 3, 2)))
+    assert sliding[1, 0] > 2 * expected
+    assert sliding[1, 1] == pytest.approx(-0.5 * sliding[1, 0], rel=1e-6)  # |F_t| = μ·F_n, against the slide
 
 
 def slip_world(model: str) -> world.World:
@@ -309,11 +362,24 @@ def test_head_on_cars_jam_as_the_mujoco_cars_do_and_pass_through_without_contact
     assert "car_contacts" not in r.extras
 
 
+def _clusters(t: np.ndarray, touching: np.ndarray, gap: float = 1.0) -> list[tuple[float, float]]:
+    """The (start, end) [s] of the runs of ``touching`` samples, runs less than ``gap`` apart merged."""
+    out: list[tuple[float, float]] = []
+    for k in np.flatnonzero(touching):
+        if out and t[k] - out[-1][1] < gap:
+            out[-1] = (out[-1][0], t[k])
+        else:
+            out.append((t[k], t[k]))
+    return out
+
+
 def test_the_saturation_aware_law_backs_off_from_a_jam_as_in_physics() -> None:
     """The same head-on course with the saturation-aware law: held nose to nose, each car's
-    blocked-drive escape reverses it, in the model as in MuJoCo. Measured: first touch at 4.86 s in
-    both, first reversing command at 5.96 s (MuJoCo 5.94 s), 3.46 s in contact (3.33 s), the rear
-    axles at x = ∓6.01 m at the end (MuJoCo ∓6.09 / 6.07 m)."""
+    blocked-drive escape reverses it, drives in again and bounces, in the model as in MuJoCo.
+    Measured: five bouts of pushing, each a train of short contacts, beginning and ending within
+    0.11 s of MuJoCo's (4.86–6.00 s against 4.86–5.96 s, …, 27.17–28.29 s against 27.11–28.18 s);
+    first reversing command at 5.96 s (MuJoCo 5.94 s); the rear axles at x = ∓5.91 m at the end
+    (MuJoCo ∓6.09 / 6.07 m)."""
     table = {k: v for k, v in scenario.load("head_on_swap").table.items() if k != "avoidance"}
     control = {**table["control"], "law": "saturation_aware"}
     sc = scenario.from_table({**table, "duration": 30.0, "physics": {"tyre": "slip"}, "control": control})
@@ -322,12 +388,13 @@ def test_the_saturation_aware_law_backs_off_from_a_jam_as_in_physics() -> None:
         r = backend.simulate(sc)
         reverse = np.flatnonzero((r.control[:, :, 0] < 0).any(axis=1))
         touching = r.extras["chassis_distance"] <= 0
-        out[backend] = (r.t[reverse[0]], touching.mean() * r.t[-1], r.pose[-1, :, :2])
+        out[backend] = (r.t[reverse[0]], _clusters(r.t, touching), r.pose[-1, :, :2])
         assert not touching[-100:].any()  # free again
-    (t_back, t_touch, end), (t_back_mj, t_touch_mj, end_mj) = out[actuated], out[physics]
+    (t_back, bouts, end), (t_back_mj, bouts_mj, end_mj) = out[actuated], out[physics]
     assert t_back == pytest.approx(t_back_mj, abs=0.1)
-    assert t_touch == pytest.approx(t_touch_mj, abs=0.5)
-    assert_allclose(end, end_mj, atol=0.2)
+    assert len(bouts) == len(bouts_mj) == 5
+    assert_allclose(np.array(bouts), np.array(bouts_mj), atol=0.15)
+    assert_allclose(end, end_mj, atol=0.25)
 
 
 def _glance(offset: float, seconds: float = 3.5) -> tuple[np.ndarray, np.ndarray]:
@@ -358,10 +425,13 @@ def _glance(offset: float, seconds: float = 3.5) -> tuple[np.ndarray, np.ndarray
 
 def test_glances_lock_and_pass_as_the_mujoco_cars_do() -> None:
     """Measured (docs/actuated-backend.md, "Controlled glances"): with 0.3 m of box overlap across
-    both models lock corner to corner, 1 s after contact within 0.3 m; with 0.02 m
-    both pass each other (MuJoCo deflects its cars more: 0.75 m against 0.05 m to the side)."""
+    both models lock corner to corner, 1 s after contact within 0.3 m; with 0.02 m both pass each
+    other, and the sliding contact deflects the cars alike, by 0.75 m (MuJoCo) and 0.82 m (the
+    model) to the side: the soft contact's cone raises the normal force to carry the friction."""
     mj, mine = _glance(3.0)
     assert_allclose(mine[:, :2], mj[:, :2], atol=0.35)
     assert np.abs(mine[:, 0]).max() < 3.5  # nose to nose: neither has passed
     mj, mine = _glance(3.28, 4.5)
     assert mj[0, 0] > 5.0 and mine[0, 0] > 5.0  # both passed
+    assert mj[0, 1] < -0.5 and mine[0, 1] == pytest.approx(mj[0, 1], abs=0.15)  # deflected alike
+    assert mine[:, 2] == pytest.approx(mj[:, 2], abs=0.03)
