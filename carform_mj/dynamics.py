@@ -20,11 +20,11 @@ loads                       ``Fz = Fz⁰ − M·h_c·(P_x·a_x + P_y·a_y)``, cl
                             the quasi-static transfer of the last step's acceleration
 steering                    the position servo on J_s, as the rolling body
 chassis contacts            where two chassis boxes overlap by δ (separating axes), at the corners
-                            of either box inside the other: a spring-damper of the chassis geom's
-                            MuJoCo ``solref`` (τ, ζ) on the pair's effective mass at their
-                            centroid, ``F_n = m_eff·(δ/τ² − 2ζ·v_n/τ)``, shared by the points, and
-                            Coulomb friction with sticking at each (μ the chassis geom's); none
-                            with ``[physics] car_contacts = false``
+                            of either box inside the other: MuJoCo's soft contact, the forces that
+                            minimise ``½·fᵀ·(A + R)·f + fᵀ·(J·a₀ − a_ref)`` within the friction
+                            cones, with the chassis geom's solref, solimp and μ, the model's
+                            impratio and the bodies' ``body_invweight0`` (:func:`contact_problems`);
+                            none with ``[physics] car_contacts = false``
 ==========================  =======================================================================
 
 Each step of ``sim.dt`` first advances the tyres (deflections, forces) and the chassis contacts
