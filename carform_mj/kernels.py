@@ -2324,24 +2324,11 @@ def chassis_contacts(b, x, dyn, pairs, npairs, h, force, wheel_xy, out):
     n, nw = x.shape[0], wheel_xy.shape[2]
     for i in range(n):
         out[i, 0] = out[i, 1] = out[i, 2] = 0.0
-    points = np.empty((MAX_CONTACT_POINTS, 2))
+    # work arrays, sized at the first overlapping pair (most steps have none)
     rows = 2 * MAX_CONTACT_POINTS
-    jac = np.empty((rows, 6))  # per row: on i (x, y, yaw), on j (x, y, yaw)
-    hess, gram, chol = np.empty((rows, rows)), np.empty((rows, rows)), np.empty((rows, rows))
-    rhs, lin, lam, z, f = np.empty(rows), np.empty(rows), np.empty(rows), np.empty(rows), np.empty(rows)
-    passive = np.empty(rows, dtype=np.bool_)
-    accel = np.empty((n, 3))  # the tyres' acceleration of each centre of mass (world frame) and yaw
-    for i in range(n):
-        c, s = math.cos(x[i, X_THETA]), math.sin(x[i, X_THETA])
-        fx = fy = moment = 0.0
-        for k in range(nw):
-            fx += force[i, k, 0]
-            fy += force[i, k, 1]
-            moment += (wheel_xy[b, i, k, 0] - dyn[D_CG_X, b, i]) * force[i, k, 1]
-            moment -= (wheel_xy[b, i, k, 1] - dyn[D_CG_Y, b, i]) * force[i, k, 0]
-        accel[i, 0] = (c * fx - s * fy) / dyn[D_MASS, b, i]
-        accel[i, 1] = (s * fx + c * fy) / dyn[D_MASS, b, i]
-        accel[i, 2] = moment / dyn[D_YAW_INERTIA, b, i]
+    points = jac = hess = gram = chol = accel = np.empty((0, 0))
+    rhs = lin = lam = z = f = np.empty(0)
+    passive = np.empty(0, dtype=np.bool_)
     for p in range(npairs):
         i, j = pairs[p, 0], pairs[p, 1]
         if dyn[D_CONTACTS, b, i] == 0.0 or dyn[D_CONTACTS, b, j] == 0.0:
@@ -2372,6 +2359,12 @@ def chassis_contacts(b, x, dyn, pairs, npairs, h, force, wheel_xy, out):
                 nx, ny = (ux, uy) if d >= 0.0 else (-ux, -uy)  # from A towards B
         if depth <= 0.0:
             continue
+        if points.shape[0] == 0:
+            points, jac, accel = np.empty((MAX_CONTACT_POINTS, 2)), np.empty((rows, 6)), np.empty((2, 3))
+            hess, gram, chol = np.empty((rows, rows)), np.empty((rows, rows)), np.empty((rows, rows))
+            rhs, lin, lam = np.empty(rows), np.empty(rows), np.empty(rows)
+            z, f = np.empty(rows), np.empty(rows)
+            passive = np.empty(rows, dtype=np.bool_)
         # the contact points: the corners of either box inside the other (the centres' midpoint if none)
         count = 0
         for k in range(4):
@@ -2387,6 +2380,18 @@ def chassis_contacts(b, x, dyn, pairs, npairs, h, force, wheel_xy, out):
         if count == 0:
             points[0, 0], points[0, 1] = 0.5 * (ax + bx), 0.5 * (ay + by)
             count = 1
+        # the tyres' acceleration of each body's centre of mass (world frame) and its yaw: a₀
+        for side, r in ((0, i), (1, j)):
+            c, s = math.cos(x[r, X_THETA]), math.sin(x[r, X_THETA])
+            fx = fy = moment = 0.0
+            for k in range(nw):
+                fx += force[r, k, 0]
+                fy += force[r, k, 1]
+                moment += (wheel_xy[b, r, k, 0] - dyn[D_CG_X, b, r]) * force[r, k, 1]
+                moment -= (wheel_xy[b, r, k, 1] - dyn[D_CG_Y, b, r]) * force[r, k, 0]
+            accel[side, 0] = (c * fx - s * fy) / dyn[D_MASS, b, r]
+            accel[side, 1] = (s * fx + c * fy) / dyn[D_MASS, b, r]
+            accel[side, 2] = moment / dyn[D_YAW_INERTIA, b, r]
         # MuJoCo's reference acceleration and regulariser (the normal's; i's parameters, as both
         # cars carry the same chassis geom)
         tau = max(dyn[D_BOX_TIMECONST, b, i], 2.0 * h)
@@ -2405,7 +2410,7 @@ def chassis_contacts(b, x, dyn, pairs, npairs, h, force, wheel_xy, out):
                 jac[row, 3], jac[row, 4], jac[row, 5] = dx, dy, rbx * dy - rby * dx
                 a0 = 0.0
                 for col in range(3):
-                    a0 += jac[row, col] * accel[i, col] + jac[row, 3 + col] * accel[j, col]
+                    a0 += jac[row, col] * accel[0, col] + jac[row, 3 + col] * accel[1, col]
                 v = vx * dx + vy * dy
                 rhs[row] = a0 + damp * v - (stiff * imp * depth if row == 2 * k else 0.0)
         for r in range(m):
