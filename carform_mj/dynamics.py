@@ -17,7 +17,9 @@ state (columns ``X_*``)     pose (x, y, θ) of the origin, β, β̇ as the rolli
 rigid body                  ``M·(u̇ − r·w) = ΣF_x``, ``M·(ẇ + r·u) = ΣF_y``, ``I_z·ṙ = Σ (p_w − c) × F_w``
 wheel spin                  ``J_w·ω̇ = clip(kv·(ω* − ω), ±τ_max) − d_w·ω − r_w·F_long``
 loads                       ``Fz = Fz⁰ − M·h_c·(P_x·a_x + P_y·a_y)``, clipped at 0: static loads and
-                            the quasi-static transfer of the last step's acceleration
+                            the quasi-static transfer of the last step's forces, ``a`` their
+                            acceleration of c with each contact force scaled by ``1 − z_box/h_c``
+                            (it acts at the box centre's height z_box, not at the floor)
 steering                    the position servo on J_s, as the rolling body
 chassis contacts            where two chassis boxes overlap by δ (separating axes), at the corners
                             of either box inside the other: MuJoCo's soft contact, the forces that
@@ -37,8 +39,8 @@ inertia (with armature) and damping. The load map ``(Fz⁰, P)`` is the least-no
 and of the transfer moments over the wheels: exact for the three-wheeled car, and for the
 four-wheeled one it leaves out the diagonal (warp) mode that a rigid chassis does not fix.
 
-Not modelled: roll and pitch (the loads follow the acceleration at once, and a contact force
-neither tilts nor lifts a car), the steering's reaction to yaw and the tyres' aligning torque, and
+Not modelled: roll and pitch (the loads follow the forces at once, and a contact force does not
+lift a car), the steering's reaction to yaw and the tyres' aligning torque, and
 wheel lift beyond a zero load (the car never tips).
 
 :func:`tyre_step`, :func:`contact_forces` and :func:`body_rates` are the numpy references of
@@ -87,6 +89,8 @@ class Body:
         invweight: the chassis body's translational inverse weight [1/kg] (MuJoCo's
             ``body_invweight0``, which scales the contact's regulariser R).
         impratio: the model's ``opt.impratio``, the ratio of the contact's normal to frictional R.
+        box_height: the collision box centre's height above the floor [m] (at home), where the
+            contact forces act.
     """
 
     mass: np.ndarray
@@ -102,6 +106,7 @@ class Body:
     box_solimp: np.ndarray
     invweight: np.ndarray
     impratio: np.ndarray
+    box_height: np.ndarray
 
     @classmethod
     def from_model(cls, model: mujoco.MjModel, index: world.WorldIndex) -> Body:
@@ -136,7 +141,8 @@ class Body:
                    box_friction=model.geom_friction[geom, 0].copy(),
                    box_solref=model.geom_solref[geom].copy(), box_solimp=model.geom_solimp[geom].copy(),
                    invweight=model.body_invweight0[index.chassis_body, 0].copy(),
-                   impratio=np.full(n, model.opt.impratio))  # fmt: skip
+                   impratio=np.full(n, model.opt.impratio),
+                   box_height=data.geom_xpos[geom, 2].copy())  # fmt: skip
 
     @classmethod
     def of_vehicles(cls, vehicles: Sequence[Vehicle]) -> Body:
@@ -192,6 +198,7 @@ def dyn_table(bodies: Sequence[Body], stiffness: Sequence[float], friction: Sequ
         out[kernels.D_IMP_MIN : kernels.D_IMP_POWER + 1, b] = body.box_solimp.T
         out[kernels.D_IMPRATIO, b] = body.impratio
         out[kernels.D_INVWEIGHT, b] = body.invweight
+        out[kernels.D_BOX_HEIGHT, b] = body.box_height
     return out
 
 
@@ -446,8 +453,9 @@ def step(body: Body, act: actuators.Actuators, x: np.ndarray, steer_cmd: np.ndar
     :func:`body_rates` under their forces."""
     x, force = tyre_step(body, act, x, stiffness, friction, h)
     contact = contact_forces(body, x, h, force, act.wheel_xy, contacts)
-    x[:, kernels.X_AX] += contact[:, 0] / body.mass
-    x[:, kernels.X_AY] += contact[:, 1] / body.mass
+    lever = (1.0 - body.box_height / body.cg_height) / body.mass  # the force acts at the box's height
+    x[:, kernels.X_AX] += contact[:, 0] * lever
+    x[:, kernels.X_AY] += contact[:, 1] * lever
     k1 = body_rates(body, act, x, force, steer_cmd, wheel_cmd, contact)
     k2 = body_rates(body, act, x + 0.5 * h * k1, force, steer_cmd, wheel_cmd, contact)
     k3 = body_rates(body, act, x + 0.5 * h * k2, force, steer_cmd, wheel_cmd, contact)

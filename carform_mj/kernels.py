@@ -2084,12 +2084,13 @@ D_MASS, D_YAW_INERTIA, D_CG_X, D_CG_Y, D_CG_HEIGHT, D_STIFFNESS, D_FRICTION = 0,
 # the chassis box (centre x, half length, half width [m], chassis frame), its contact's friction,
 # MuJoCo solref (time constant [s], damping ratio), and whether the entry's cars collide (1) or not (0);
 # then the contact's MuJoCo solimp (d_min, d_max, width [m], midpoint, power), the model's impratio and
-# the chassis body's translational inverse weight [1/kg] (MuJoCo's body_invweight0, which sets R)
+# the chassis body's translational inverse weight [1/kg] (MuJoCo's body_invweight0, which sets R);
+# and the box centre's height above the floor [m], where the contact forces act
 D_BOX_X, D_BOX_HALF_LENGTH, D_BOX_HALF_WIDTH = 7, 8, 9
 D_BOX_FRICTION, D_BOX_TIMECONST, D_BOX_DAMPRATIO, D_CONTACTS = 10, 11, 12, 13
 D_IMP_MIN, D_IMP_MAX, D_IMP_WIDTH, D_IMP_MID, D_IMP_POWER = 14, 15, 16, 17, 18
-D_IMPRATIO, D_INVWEIGHT = 19, 20
-NUM_DYN = 21
+D_IMPRATIO, D_INVWEIGHT, D_BOX_HEIGHT = 19, 20, 21
+NUM_DYN = 22
 MAX_CONTACT_POINTS = 8  # the corners of two boxes
 CONTACT_REACH_SPEED = 40.0  # [m/s] faster than any point of a car's box moves (14 m/s cars, yaw included)
 # Columns of its state (B, N, DYN_BASE + 3·W) after the pose, β and β̇ (X_X … X_BETA_RATE): the centre
@@ -2499,15 +2500,17 @@ def dynamic_step(b, xb, h, steer_cmd, wheel_cmd, a, dyn, spin, load_map, wheel_k
     """One step of ``h`` [s] of entry ``b``'s dynamic body ``xb`` (N, DYN_BASE + 3W): the tyres
     (:func:`dynamic_tyres`) and the chassis contacts of the ``npairs`` candidate ``pairs``
     (:func:`chassis_contacts`), their forces held over the step as MuJoCo holds ``xfrc_applied``
-    (the stored acceleration, which sets the next loads, then includes the contacts'), then RK4 of
+    (the stored acceleration, which sets the next loads, then includes the contacts', each scaled by
+    ``1 − z_box/h_c``: a force at the box's height tilts the car less than one at the floor), then RK4 of
     :func:`dynamic_rates`. ``force`` (N, W, 3), ``contact`` (N, 3) and ``k1``… ``tmp``
     (N, DYN_BASE + 3W) are work arrays."""
     n, m = xb.shape[0], xb.shape[1]
     dynamic_tyres(b, xb, a, dyn, load_map, wheel_xy, wheel_steer, ackermann, relaxation, h, force)
     chassis_contacts(b, xb, dyn, pairs, npairs, h, force, wheel_xy, contact)
-    for i in range(n):
-        xb[i, X_AX] += contact[i, 0] / dyn[D_MASS, b, i]
-        xb[i, X_AY] += contact[i, 1] / dyn[D_MASS, b, i]
+    for i in range(n):  # a contact force acts at the box's height, not the floor's: it tilts the car less
+        lever = (1.0 - dyn[D_BOX_HEIGHT, b, i] / dyn[D_CG_HEIGHT, b, i]) / dyn[D_MASS, b, i]
+        xb[i, X_AX] += contact[i, 0] * lever
+        xb[i, X_AY] += contact[i, 1] * lever
     dynamic_rates(
         xb, force, contact, steer_cmd, wheel_cmd, a, b, dyn, spin, wheel_kv, wheel_force, wheel_xy, k1
     )
