@@ -426,11 +426,11 @@ def _glance(offset: float, seconds: float = 3.5) -> tuple[np.ndarray, np.ndarray
 
 def test_glances_lock_and_pass_as_the_mujoco_cars_do() -> None:
     """Measured (docs/actuated-backend.md, "Controlled glances"): with 0.3 m of box overlap across
-    both models lock corner to corner, 1 s after contact within 0.3 m; with 0.02 m both pass each
-    other, and the sliding contact deflects the cars alike, by 0.75 m (MuJoCo) and 0.82 m (the
+    both models lock corner to corner, 1 s after contact within 0.05 m; with 0.02 m both pass each
+    other, and the sliding contact deflects the cars alike, by 0.75 m (MuJoCo) and 0.87 m (the
     model) to the side: the soft contact's cone raises the normal force to carry the friction."""
     mj, mine = _glance(3.0)
-    assert_allclose(mine[:, :2], mj[:, :2], atol=0.35)
+    assert_allclose(mine[:, :2], mj[:, :2], atol=0.1)
     assert np.abs(mine[:, 0]).max() < 3.5  # nose to nose: neither has passed
     mj, mine = _glance(3.28, 4.5)
     assert mj[0, 0] > 5.0 and mine[0, 0] > 5.0  # both passed
