@@ -340,6 +340,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         def extra(rollout: Any, folder: Path) -> list[Path]:
             return _render(args, sc, rollout, folder, name=sc.name, video=video)
 
+    runner.check_start(sc, args.backend)  # a refusal before the progress bar opens
     bar = _progress_bar(sc.duration, f"{sc.name} ({args.backend})", args.quiet)
 
     def progress(t: float) -> None:

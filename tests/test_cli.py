@@ -770,3 +770,14 @@ def test_console_script_reports_bad_input_without_traceback() -> None:
     assert "Traceback" not in proc.stderr
     assert proc.stderr.startswith("carform: error: scenario: 'does_not_exist' is neither")
     assert len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_a_run_the_backend_cannot_do_is_refused_before_the_progress_bar(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The actuated backend's dynamic body needs sim.dt <= 2 ms: one error line naming the key, exit
+    2, and no progress bar opened (the backend's check runs with the preflight, before it)."""
+    argv = ["run", "head_on_swap", "--backend", "actuated", "--set", "physics.tyre=slip",
+            "--set", "sim.dt=0.005", "--set", "sim.record_dt=0.01", "--out", str(tmp_path)]  # fmt: skip
+    assert_cli_error(capsys, argv, "sim.dt: 0.005 s", "lower sim.dt")
+    assert not any(tmp_path.iterdir())
