@@ -6,16 +6,16 @@ from __future__ import annotations
 
 import math
 
-import mujoco
 import numpy as np
 import pytest
+import slip_worlds  # tests/: the slip-tyre worlds shared with test_tyres
 from numpy.testing import assert_allclose, assert_array_equal
 
-from carform_mj import actuators, dynamics, kernels, metrics, scenario, tyres, world
+from carform_mj import actuators, dynamics, kernels, metrics, scenario, world
 from carform_mj.backends import actuated, physics
 from carform_mj.vehicle import GRAVITY, Vehicle
 
-VEHICLE1 = (20.89, 1.0489)  # commonroad's vehicle1 tyre: C_S [1/rad], μ
+VEHICLE1 = slip_worlds.VEHICLE1
 ROBOTS = [
     Vehicle(model="tricycle"),
     Vehicle(model="tricycle", drive="rear", l3=2.5, wheel_radius=0.3),
@@ -193,10 +193,7 @@ def test_cars_pressed_together_push_apart_with_mujocos_soft_contact() -> None:
 
 
 def slip_world(model: str) -> world.World:
-    spec, m = world.assemble([Vehicle(model=model)], np.zeros((1, 4)), friction=VEHICLE1[1], tyre="slip")
-    d = mujoco.MjData(m)
-    world.reset_home(m, d)
-    return world.World(spec, m, d, world.WorldIndex.from_model(m, [Vehicle(model=model)]))
+    return slip_worlds.slip_world([Vehicle(model=model)], np.zeros((1, 4)))
 
 
 @pytest.mark.parametrize("model", ["tricycle", "ackermann"])
@@ -211,8 +208,7 @@ def test_the_body_and_its_static_loads_are_mujocos(model: str) -> None:
     assert_allclose(body.spin_inertia, 1.47 + 0.1, rtol=1e-9)  # the wheel's axial inertia and armature
     # The weight on the wheels: what the slip tyre reads from MuJoCo at rest (cfrc_ext).
     w = slip_world(model)
-    sim = physics.SingleSim(w)
-    sim.use_tyres(tyres.SlipTyres([w.model], [w.index], [VEHICLE1[0]], [VEHICLE1[1]], w.model.opt.timestep))
+    sim = slip_worlds.slip_sim(w)
     with physics.QuietWarnings():
         for _ in range(500):
             sim.step(np.ones(1, dtype=np.bool_), 1)
@@ -259,8 +255,7 @@ def drive_mujoco(model: str, speed: float, steer: float, seconds: float) -> np.n
     """The MuJoCo car with the slip tyre under the same inputs (world.apply_inputs every 20 ms)."""
     w = slip_world(model)
     m, d, ix = w.model, w.data, w.index
-    sim = physics.SingleSim(w)
-    sim.use_tyres(tyres.SlipTyres([m], [ix], [VEHICLE1[0]], [VEHICLE1[1]], m.opt.timestep))
+    sim = slip_worlds.slip_sim(w)
     cx = dynamics.vehicle_body(Vehicle(model=model)).cg[0, 0]
     rows, active = [], np.ones(1, dtype=np.bool_)
     with physics.QuietWarnings():
@@ -404,12 +399,8 @@ def _glance(offset: float, seconds: float = 3.5) -> tuple[np.ndarray, np.ndarray
     final (x, y, θ) (2, 3) of MuJoCo's cars and of the dynamic body's."""
     veh = (Vehicle(), Vehicle())
     poses = np.array([[-12.0, 0.0, 0.0, 0.0], [12.0, offset, math.pi, 0.0]])
-    spec, m = world.assemble(list(veh), poses, friction=VEHICLE1[1], tyre="slip")
-    d = mujoco.MjData(m)
-    world.reset_home(m, d)
-    ix = world.WorldIndex.from_model(m, list(veh))
-    sim = physics.SingleSim(world.World(spec, m, d, ix))
-    sim.use_tyres(tyres.SlipTyres([m], [ix], [VEHICLE1[0]], [VEHICLE1[1]], m.opt.timestep))
+    w = slip_worlds.slip_world(veh, poses)
+    m, d, ix, sim = w.model, w.data, w.index, slip_worlds.slip_sim(w)
     act, body, t = _tables(veh)
     x = dynamics.initial_state(poses, act.wheel_xy.shape[1])
     with physics.QuietWarnings():
@@ -446,12 +437,8 @@ def test_cars_pushing_nose_to_nose_load_their_wheels_as_mujocos_do() -> None:
     veh = (Vehicle(), Vehicle())
     reach = 3.5  # each box's front, ahead of its rear axle [m]
     poses = np.array([[-reach - 0.5, 0.0, 0.0, 0.0], [reach + 0.5, 0.0, math.pi, 0.0]])
-    spec, m = world.assemble(list(veh), poses, friction=VEHICLE1[1], tyre="slip")
-    d = mujoco.MjData(m)
-    world.reset_home(m, d)
-    ix = world.WorldIndex.from_model(m, list(veh))
-    sim = physics.SingleSim(world.World(spec, m, d, ix))
-    sim.use_tyres(tyres.SlipTyres([m], [ix], [VEHICLE1[0]], [VEHICLE1[1]], m.opt.timestep))
+    w = slip_worlds.slip_world(veh, poses)
+    m, d, ix, sim = w.model, w.data, w.index, slip_worlds.slip_sim(w)
     act, body, t = _tables(veh)
     x = dynamics.initial_state(poses, act.wheel_xy.shape[1])
     wheel_body = m.geom_bodyid[ix.wheel_geom[0]]

@@ -10,6 +10,7 @@ import types
 import mujoco
 import numpy as np
 import pytest
+import slip_worlds  # tests/: the slip-tyre worlds shared with test_dynamics
 from numpy.testing import assert_allclose, assert_array_equal
 
 from carform_mj import kernels, kinematics, scenario, tyres, world
@@ -17,17 +18,14 @@ from carform_mj.backends import physics
 from carform_mj.vehicle import Vehicle
 
 G = 9.81
-VEHICLE1 = (20.89, 1.0489)  # commonroad's vehicle1 tyre: C_S = -p_ky1/p_dy1 [1/rad], μ = p_dy1
+VEHICLE1 = slip_worlds.VEHICLE1
 
 
-def slip_world(model: str = "tricycle", n: int = 1, friction: float = VEHICLE1[1]):
-    vehicles = [Vehicle(model=model)] * n
+def slip_world(model: str = "tricycle", n: int = 1, friction: float = VEHICLE1[1]) -> world.World:
+    """``n`` cars of ``model`` 20 m apart across, with the slip tyre."""
     poses = np.zeros((n, 4))
     poses[:, 1] = 20.0 * np.arange(n)
-    spec, m = world.assemble(vehicles, poses, friction=friction, tyre="slip")
-    d = mujoco.MjData(m)
-    world.reset_home(m, d)
-    return world.World(spec, m, d, world.WorldIndex.from_model(m, vehicles))
+    return slip_worlds.slip_world([Vehicle(model=model)] * n, poses, friction)
 
 
 @pytest.mark.parametrize("model", ["tricycle", "ackermann"])
@@ -193,8 +191,7 @@ def drive(w: world.World, speed: float, steer: float, seconds: float, steer_at: 
     ``steer`` [rad] from ``steer_at`` [s], through world.apply_inputs every 20 ms. Rows per 2 ms step:
     t, yaw rate, rear-axle speed, CoM speed, CoM slip angle, steering angle."""
     m, d, ix = w.model, w.data, w.index
-    sim = physics.SingleSim(w)
-    sim.use_tyres(tyres.SlipTyres([m], [ix], [VEHICLE1[0]], [VEHICLE1[1]], m.opt.timestep))
+    sim = slip_worlds.slip_sim(w)
     b_cg = mjcf_vehicle(w)["b"]
     active, rows = np.ones(1, dtype=np.bool_), []
     per = round(0.02 / m.opt.timestep)
