@@ -17,9 +17,10 @@ state (columns ``X_*``)     pose (x, y, θ) of the origin, β, β̇ as the rolli
 rigid body                  ``M·(u̇ − r·w) = ΣF_x``, ``M·(ẇ + r·u) = ΣF_y``, ``I_z·ṙ = Σ (p_w − c) × F_w``
 wheel spin                  ``J_w·ω̇ = clip(kv·(ω* − ω), ±τ_max) − d_w·ω − r_w·F_long``
 loads                       ``Fz = Fz⁰ − M·h_c·(P_x·a_x + P_y·a_y)``, clipped at 0: static loads and
-                            the quasi-static transfer of the last step's forces, ``a`` their
+                            the quasi-static transfer of the last step's moments, ``a`` the forces'
                             acceleration of c with each contact force scaled by ``1 − z_box/h_c``
-                            (it acts at the box centre's height z_box, not at the floor)
+                            (it acts at the box centre's height z_box, not at the floor), plus the
+                            wheels' spin momentum change ``Σ J_w·ω̇_w·(cos δ_w, sin δ_w)/(M·h_c)``
 steering                    the position servo on J_s, as the rolling body
 chassis contacts            where two chassis boxes overlap by δ (separating axes), at the corners
                             of either box inside the other: MuJoCo's soft contact, the forces that
@@ -449,8 +450,9 @@ def body_rates(body: Body, act: actuators.Actuators, x: np.ndarray, force: np.nd
 def step(body: Body, act: actuators.Actuators, x: np.ndarray, steer_cmd: np.ndarray, wheel_cmd: np.ndarray,
          stiffness: float, friction: float, h: float, contacts: bool = True) -> np.ndarray:  # fmt: skip
     """One step of ``h`` [s] in numpy, the reference of :func:`carform_mj.kernels.dynamic_step`:
-    :func:`tyre_step` and :func:`contact_forces` (added to the stored acceleration), then RK4 of
-    :func:`body_rates` under their forces."""
+    :func:`tyre_step` and :func:`contact_forces` (added to the stored acceleration at the box's
+    height), then RK4 of :func:`body_rates` under their forces, then the wheels' spin momentum
+    change added to the stored acceleration."""
     x, force = tyre_step(body, act, x, stiffness, friction, h)
     contact = contact_forces(body, x, h, force, act.wheel_xy, contacts)
     lever = (1.0 - body.box_height / body.cg_height) / body.mass  # the force acts at the box's height
@@ -460,4 +462,25 @@ def step(body: Body, act: actuators.Actuators, x: np.ndarray, steer_cmd: np.ndar
     k2 = body_rates(body, act, x + 0.5 * h * k1, force, steer_cmd, wheel_cmd, contact)
     k3 = body_rates(body, act, x + 0.5 * h * k2, force, steer_cmd, wheel_cmd, contact)
     k4 = body_rates(body, act, x + h * k3, force, steer_cmd, wheel_cmd, contact)
-    return x + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    rate = (k1 + 2.0 * k2 + 2.0 * k3 + k4) / 6.0
+    x = x + h * rate
+    nw = act.wheel_xy.shape[1]
+    spin_rate = rate[:, kernels.X_SPIN : kernels.X_SPIN + nw]
+    x[:, kernels.X_AX : kernels.X_AY + 1] = transfer_acceleration(
+        body, act, x[:, kernels.X_AX : kernels.X_AY + 1], spin_rate, x[:, kernels.X_BETA]
+    )
+    return x
+
+
+def transfer_acceleration(body: Body, act: actuators.Actuators, accel: np.ndarray, spin_rate: np.ndarray,
+                          beta: np.ndarray) -> np.ndarray:  # fmt: skip
+    """``(N, 2)`` the acceleration [m/s²] whose quasi-static transfer the loads carry (the input of
+    :attr:`Body.load_map`): ``accel`` (N, 2), the centre of mass's acceleration by the forces
+    (chassis frame; a chassis contact's already scaled to its height), plus the wheels' spin
+    momentum change ``Σ J_w·ω̇_w·(cos δ_w, sin δ_w)/(M·h_c)``: a wheel spinning up by ``spin_rate``
+    ω̇_w (N, W) [rad/s²] takes the moment ``J_w·ω̇_w`` about its axle (knuckle angle δ_w at the
+    steering angles ``beta`` (N,)) from the chassis, and its wheels' loads balance it."""
+    delta = actuators.knuckle_angles(act, beta)
+    torque = body.spin_inertia * spin_rate / (body.mass * body.cg_height)[:, None]
+    moment = np.stack([(torque * np.cos(delta)).sum(axis=-1), (torque * np.sin(delta)).sum(axis=-1)], -1)
+    return accel + moment

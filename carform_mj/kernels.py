@@ -2502,8 +2502,10 @@ def dynamic_step(b, xb, h, steer_cmd, wheel_cmd, a, dyn, spin, load_map, wheel_k
     (:func:`chassis_contacts`), their forces held over the step as MuJoCo holds ``xfrc_applied``
     (the stored acceleration, which sets the next loads, then includes the contacts', each scaled by
     ``1 − z_box/h_c``: a force at the box's height tilts the car less than one at the floor), then RK4 of
-    :func:`dynamic_rates`. ``force`` (N, W, 3), ``contact`` (N, 3) and ``k1``… ``tmp``
-    (N, DYN_BASE + 3W) are work arrays."""
+    :func:`dynamic_rates`; last the stored acceleration adds the wheels' spin momentum change,
+    ``Σ J_w·ω̇_w·(cos δ_w, sin δ_w)/(M·h_c)``, which the loads carry as the chassis would (a wheel that
+    spins down after a crash pushes its moment onto the front wheel). ``force`` (N, W, 3),
+    ``contact`` (N, 3) and ``k1``… ``tmp`` (N, DYN_BASE + 3W) are work arrays."""
     n, m = xb.shape[0], xb.shape[1]
     dynamic_tyres(b, xb, a, dyn, load_map, wheel_xy, wheel_steer, ackermann, relaxation, h, force)
     chassis_contacts(b, xb, dyn, pairs, npairs, h, force, wheel_xy, contact)
@@ -2535,6 +2537,17 @@ def dynamic_step(b, xb, h, steer_cmd, wheel_cmd, a, dyn, spin, load_map, wheel_k
     for i in range(n):
         for d in range(m):
             xb[i, d] += h / 6.0 * (k1[i, d] + 2.0 * k2[i, d] + 2.0 * k3[i, d] + k4[i, d])
+    # the wheels' spin momentum: its change is a pitch (and roll) moment the loads carry too
+    nw = wheel_xy.shape[2]
+    for i in range(n):
+        scale = 1.0 / (dyn[D_MASS, b, i] * dyn[D_CG_HEIGHT, b, i])
+        for k in range(nw):
+            c = X_SPIN + k
+            spin_rate = (k1[i, c] + 2.0 * k2[i, c] + 2.0 * k3[i, c] + k4[i, c]) / 6.0
+            delta = knuckle_angle(xb[i, X_BETA], wheel_steer[k], a[A_L1, b, i], a[A_L3, b, i], ackermann)
+            torque = spin[0, b, i, k] * spin_rate * scale
+            xb[i, X_AX] += torque * math.cos(delta)
+            xb[i, X_AY] += torque * math.sin(delta)
 
 
 @numba.njit(cache=True)

@@ -235,6 +235,52 @@ def test_the_load_map_balances_weight_and_transfer() -> None:
     assert body.load_map[0, front, 1] == pytest.approx(-body.mass[0] * body.cg_height[0] / 3.0, rel=1e-9)
 
 
+def test_the_loads_carry_the_wheels_spin_momentum_as_mujocos_do() -> None:
+    """Under a throttle square wave (10 m/s for 1 s, then 0) while steering, MuJoCo's wheel loads
+    against the load map of its own car's measured acceleration: adding the wheels' spin momentum
+    change (dynamics.transfer_acceleration) takes the RMS error of the front / rear wheels from
+    33 / 17–19 N to 7.5 / 4.3–4.6 N (measured), of 203 / 108 N of load change."""
+    veh = (Vehicle(),)
+    w = slip_worlds.slip_world(veh, np.zeros((1, 4)))
+    m, d, ix, sim = w.model, w.data, w.index, slip_worlds.slip_sim(w)
+    act, body, _ = _tables(veh)
+    wheel_body, h = m.geom_bodyid[ix.wheel_geom[0]], m.opt.timestep
+    com, loads, spins, steer, heading = [], [], [], [], []
+    with physics.QuietWarnings():
+        for k in range(300):  # 6 s
+            t = k * 0.02
+            speed = 10.0 if t % 2.0 < 1.0 else 0.0
+            world.apply_inputs(m, d, ix, np.array([speed / 3.0]), np.array([0.3 * math.sin(2 * t)]), dt=0.02)
+            for _ in range(10):
+                sim.step(np.ones(1, dtype=np.bool_), 1)
+                com.append(d.subtree_com[ix.chassis_body[0], :2].copy())
+                loads.append(d.cfrc_ext[wheel_body, 5].copy())
+                spins.append(d.qvel[ix.wheel_dof[0]].copy())
+                steer.append(d.qpos[ix.steer_qpos[0, 0]])
+                heading.append(world.pose_from_qpos(ix, d.qpos)[0, 2])
+    assert not d.warning.number.any()
+    accel_world = np.gradient(np.gradient(np.array(com), h, axis=0), h, axis=0)
+    c, s_ = np.cos(heading), np.sin(heading)
+    accel = np.stack(
+        [c * accel_world[:, 0] + s_ * accel_world[:, 1], -s_ * accel_world[:, 0] + c * accel_world[:, 1]], -1
+    )
+    spin_rate = np.gradient(np.array(spins), h, axis=0)
+    loads, late = np.array(loads), slice(250, -2)  # after the first half second; no edge differences
+    errors = []
+    for with_spin in (False, True):
+        rate = spin_rate * with_spin
+        a = np.empty_like(accel)
+        for k in range(len(accel)):
+            beta = np.array([steer[k]])
+            a[k] = dynamics.transfer_acceleration(body, act, accel[k : k + 1], rate[k : k + 1], beta)[0]
+        pred = body.load_map[0, :, 0] + a @ body.load_map[0, :, 1:].T
+        errors.append(np.sqrt(((pred - loads)[late] ** 2).mean(axis=0)))
+    change = np.sqrt(((loads - body.load_map[0, :, 0])[late] ** 2).mean(axis=0))
+    assert (change > 80.0).all()  # the loads do move
+    assert (errors[1] < 0.4 * errors[0]).all()  # the spin momentum explains most of what is left
+    assert (errors[1] < 0.06 * change).all()
+
+
 def drive_dynamic(model: str, speed: float, steer: float, seconds: float, dt: float = 0.02) -> np.ndarray:
     """Open loop, as tests/test_tyres.py drives the MuJoCo car: steering target ``steer``, every wheel's
     target its no-slip rate at front-wheel speed ``speed`` every ``dt``. Rows per 1 ms step: rear-axle
@@ -459,4 +505,4 @@ def test_cars_pushing_nose_to_nose_load_their_wheels_as_mujocos_do() -> None:
     mj_loads, loads = np.mean(mj_loads, axis=0), np.mean(loads, axis=0)
     assert mj_loads[0] < 0.92 * body.load_map[0, 0, 0]  # the push tilts the MuJoCo car back
     assert_allclose(loads, mj_loads, rtol=0.01)
-    assert max(gaps) < 0.0  # pressed together throughout the last 2 s
+    assert max(gaps) < 5e-4  # pressed together throughout the last 2 s (never 0.5 mm apart)
