@@ -418,8 +418,8 @@ def _clusters(t: np.ndarray, touching: np.ndarray, gap: float = 1.0) -> list[tup
 def test_the_saturation_aware_law_backs_off_from_a_jam_as_in_physics() -> None:
     """The same head-on course with the saturation-aware law: held nose to nose, each car's
     blocked-drive escape reverses it, drives in again and bounces, in the model as in MuJoCo.
-    Measured: five bouts of pushing, each a train of short contacts, lasting 1.13–1.20 s in the
-    model against MuJoCo's 1.05–1.12 s, with 4.45–4.50 s apart in both (MuJoCo 4.44–4.51 s); the
+    Measured: five bouts of pushing, each a train of short contacts, lasting 1.14–1.21 s in the
+    model against MuJoCo's 1.05–1.12 s, with 4.47–4.50 s apart in both (MuJoCo 4.44–4.51 s); the
     first reversing command at 6.04 s (MuJoCo 5.94 s)."""
     table = {k: v for k, v in scenario.load("head_on_swap").table.items() if k != "avoidance"}
     control = {**table["control"], "law": "saturation_aware"}
