@@ -12,7 +12,8 @@ Per robot (chassis frame: origin at the rear-axle midpoint, x forward; c the cen
 ==========================  =======================================================================
 state (columns ``X_*``)     pose (x, y, θ) of the origin, β, β̇ as the rolling body; the centre of
                             mass's velocity (u, w) [m/s] and the yaw rate r [rad/s]; the last
-                            step's acceleration (a_x, a_y) of c [m/s²]; per wheel its spin ω
+                            step's load-transfer acceleration (a_x, a_y) [m/s²] (the loads row);
+                            per wheel its spin ω
                             [rad/s] and carcass deflection (u_long, u_lat) [m]
 rigid body                  ``M·(u̇ − r·w) = ΣF_x``, ``M·(ẇ + r·u) = ΣF_y``, ``I_z·ṙ = Σ (p_w − c) × F_w``
 wheel spin                  ``J_w·ω̇ = clip(kv·(ω* − ω), ±τ_max) − d_w·ω − r_w·F_long``

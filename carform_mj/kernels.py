@@ -2094,8 +2094,9 @@ NUM_DYN = 22
 MAX_CONTACT_POINTS = 8  # the corners of two boxes
 CONTACT_REACH_SPEED = 40.0  # [m/s] faster than any point of a car's box moves (14 m/s cars, yaw included)
 # Columns of its state (B, N, DYN_BASE + 3·W) after the pose, β and β̇ (X_X … X_BETA_RATE): the centre
-# of mass's velocity in the chassis frame [m/s] and the yaw rate [rad/s]; the tyre forces' acceleration
-# of the centre of mass at the last step, chassis frame [m/s²] (the loads' transfer); then per wheel
+# of mass's velocity in the chassis frame [m/s] and the yaw rate [rad/s]; the last step's acceleration
+# whose quasi-static transfer the loads carry, chassis frame [m/s²] (the forces', a contact's scaled
+# to its height, and the wheels' spin momentum change: dynamics.transfer_acceleration); then per wheel
 # w its spin [rad/s] at X_SPIN + w and its carcass deflection [m] at X_SPIN + W + w (along the wheel)
 # and X_SPIN + 2·W + w (across).
 X_U, X_W, X_R, X_AX, X_AY, X_SPIN = 5, 6, 7, 8, 9, 10
