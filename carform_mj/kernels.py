@@ -2329,7 +2329,7 @@ def chassis_contacts(b, x, dyn, pairs, npairs, h, force, wheel_xy, out):
     # work arrays, sized at the first overlapping pair (most steps have none)
     rows = 2 * MAX_CONTACT_POINTS
     points = jac = hess = gram = chol = accel = np.empty((0, 0))
-    rhs = lin = lam = z = f = np.empty(0)
+    rhs = lin = lam = z = np.empty(0)
     passive = np.empty(0, dtype=np.bool_)
     for p in range(npairs):
         i, j = pairs[p, 0], pairs[p, 1]
@@ -2364,8 +2364,7 @@ def chassis_contacts(b, x, dyn, pairs, npairs, h, force, wheel_xy, out):
         if points.shape[0] == 0:
             points, jac, accel = np.empty((MAX_CONTACT_POINTS, 2)), np.empty((rows, 6)), np.empty((2, 3))
             hess, gram, chol = np.empty((rows, rows)), np.empty((rows, rows)), np.empty((rows, rows))
-            rhs, lin, lam = np.empty(rows), np.empty(rows), np.empty(rows)
-            z, f = np.empty(rows), np.empty(rows)
+            rhs, lin, lam, z = np.empty(rows), np.empty(rows), np.empty(rows), np.empty(rows)
             passive = np.empty(rows, dtype=np.bool_)
         # the contact points: the corners of either box inside the other (the centres' midpoint if none)
         count = 0
@@ -2436,10 +2435,7 @@ def chassis_contacts(b, x, dyn, pairs, npairs, h, force, wheel_xy, out):
             lin[r] = rhs[rk] + er_t * rhs[rk + 1]
         nonnegative_qp(gram, lin, m, lam, passive, z, chol)
         for k in range(count):
-            f[2 * k] = lam[2 * k] + lam[2 * k + 1]
-            f[2 * k + 1] = mu * (lam[2 * k] - lam[2 * k + 1])
-        for k in range(count):
-            fn, ft = f[2 * k], f[2 * k + 1]
+            fn, ft = lam[2 * k] + lam[2 * k + 1], mu * (lam[2 * k] - lam[2 * k + 1])  # back on the cone
             if fn == 0.0 and ft == 0.0:
                 continue
             _, _, rax, ray, rbx, rby = contact_velocity(b, x, dyn, i, j, points[k, 0], points[k, 1])
