@@ -162,7 +162,7 @@ class SimConfig:
 
 
 TYRES = ("contact", "slip")
-"""``[physics] tyre``: MuJoCo's friction contact (the default) or the slip tyre of :mod:`carform_mj.tyres`."""
+"""``[physics] tyre``: MuJoCo's friction contact, or the slip tyre of :mod:`carform_mj.tyres` (the default)."""
 DEFAULT_TYRE_STIFFNESS = 20.89
 """[1/rad] ``[physics] tyre_stiffness``, C_S: commonroad-vehicle-models' vehicle1 tyre (Ford Escort),
 C_S = −p_ky1/p_dy1 = 21.92/1.0489 (its parameters_tire.yaml); models/README.md."""
@@ -177,7 +177,9 @@ class PhysicsConfig:
         control_dt: period of the controller [s], a multiple of ``timestep``; the law runs on the
             measured state and its command is held until the next period (docs/physics.md).
         friction: tyre–floor sliding friction coefficient (the slip tyre's μ).
-        tyre: ``"contact"`` (MuJoCo's friction contact) or ``"slip"`` (:mod:`carform_mj.tyres`).
+        tyre: ``"slip"`` (:mod:`carform_mj.tyres`; the default: its wheels stay on the ground while
+            they slide) or ``"contact"`` (MuJoCo's friction constraint, whose sliding wheels hop:
+            docs/physics.md).
         tyre_stiffness: the slip tyre's C_S [1/rad]: its cornering stiffness is μ·C_S·Fz [N/rad].
         car_contacts: whether the cars' chassis collide with each other (the default), or pass
             through each other as the paper's simulated cars do; either way they rest on the floor.
@@ -186,7 +188,7 @@ class PhysicsConfig:
     timestep: float = 0.002
     control_dt: float = 0.02
     friction: float = 1.0
-    tyre: str = "contact"
+    tyre: str = "slip"
     tyre_stiffness: float = DEFAULT_TYRE_STIFFNESS
     car_contacts: bool = True
 
