@@ -67,6 +67,15 @@ def _nonnegative_int(text: str) -> int:
     return value
 
 
+def _path(text: str) -> Path:
+    """A path argument; an empty one is an error (``Path("")`` would be the current folder)."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError(
+            "an empty path names the current folder; give a folder (e.g. renders/NAME) or a file name"
+        )
+    return Path(text)
+
+
 def _positive_int(text: str) -> int:
     value = _nonnegative_int(text)
     if value < 1:
@@ -80,7 +89,19 @@ def parse_setting(text: str) -> tuple[str, Any]:
     key, sep, raw = text.partition("=")
     if not sep or not key.strip():
         raise argparse.ArgumentTypeError(f"expected KEY=VALUE, e.g. control.k=2, got {text!r}")
-    return key.strip(), _toml_value(raw.strip())
+    key = key.strip()
+    try:
+        value = _toml_value(raw.strip())
+    except RecursionError:  # tomllib's, on lists nested thousands deep: one line instead
+        raise argparse.ArgumentTypeError(
+            f"{key}: the value nests lists or tables too deeply to read (a scenario value nests a few "
+            f"levels, more than {config.MAX_DEPTH} are refused); remove the extra levels"
+        ) from None
+    try:
+        config.check_nesting(value, key)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+    return key, value
 
 
 def _toml_value(text: str) -> Any:
@@ -96,8 +117,9 @@ def _toml_value(text: str) -> Any:
     return value
 
 
-def _scenario_options(p: argparse.ArgumentParser) -> None:
-    """The options that change the loaded scenario before it runs (see :func:`_load`)."""
+def _scenario_options(p: argparse.ArgumentParser, *, out: bool = False) -> None:
+    """The options that change the loaded scenario before it runs (see :func:`_load`); ``out``: the
+    command writes an output folder (what ``--force`` also lifts)."""
     p.add_argument("--duration", type=float, help="override the scenario duration [s]")
     p.add_argument(
         "--set", dest="settings", action="append", default=[], type=parse_setting, metavar="KEY=VALUE",
@@ -106,16 +128,16 @@ def _scenario_options(p: argparse.ArgumentParser) -> None:
         "else a bare string; repeatable",
     )  # fmt: skip
     p.add_argument("--seed", type=_nonnegative_int, help="the scenario's seed (network loss and noise draws)")
-    _force_option(p)
+    _force_option(p, out=out)
 
 
-def _force_option(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--force",
-        action="store_true",
-        help="run what the up-front checks refuse (too big, an unstable step, overlapping starts; "
-        "docs/outputs.md)",
-    )
+def _force_option(p: argparse.ArgumentParser, *, out: bool = False) -> None:
+    what = "too big, an unstable step, overlapping starts"
+    if out:
+        what += "; an --out folder holding files carform did not write: written beside them, none removed or "
+        what += "overwritten"
+    p.add_argument("--force", action="store_true", help=f"run what the up-front checks refuse ({what}; "
+                   "docs/outputs.md)")  # fmt: skip
 
 
 def _video_options(p: argparse.ArgumentParser, *, default_on: bool) -> None:
@@ -150,10 +172,11 @@ def _parser() -> argparse.ArgumentParser:
         help="kinematic: ideal model (eq. 2), RK4; physics: MuJoCo cars through actuators; actuated: the "
         "ideal model behind the cars' servos and control period",
     )
-    _scenario_options(run)
+    _scenario_options(run, out=True)
     run.add_argument("--no-avoidance", action="store_true",
                      help="drop the [avoidance] table (outputs in renders/NAME_plain/)")  # fmt: skip
-    run.add_argument("--out", type=Path, help="output folder (default renders/NAME/)")
+    out_help = "; new, empty or a carform output folder (docs/outputs.md)"
+    run.add_argument("--out", type=_path, help=f"output folder (default renders/NAME/{out_help})")
     run.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     run.add_argument("--quiet", action="store_true", help="no progress bar or summary")
     video_help = "write NAME.mp4 and NAME_final.png (default: on for physics, off for kinematic)"
@@ -162,9 +185,9 @@ def _parser() -> argparse.ArgumentParser:
 
     comp = sub.add_parser("compare", help="run both backends and compare (compare.json, overlay figures)")
     comp.add_argument("scenario", help=scenario_help)
-    _scenario_options(comp)
+    _scenario_options(comp, out=True)
     comp.add_argument("--no-avoidance", action="store_true", help="drop the scenario's [avoidance] table")
-    comp.add_argument("--out", type=Path, help="output folder (default renders/NAME/compare/)")
+    comp.add_argument("--out", type=_path, help=f"output folder (default renders/NAME/compare/{out_help})")
     comp.add_argument(
         "--ladder",
         action="store_true",
@@ -182,8 +205,14 @@ def _parser() -> argparse.ArgumentParser:
     rend = sub.add_parser(
         "render", help="(re-)render a run folder's rollout.npz as video, without simulating"
     )
-    rend.add_argument("run_dir", type=Path, help="a folder written by carform run (or carform compare)")
-    rend.add_argument("--out", type=Path, help="output folder (default: the run folder)")
+    rend.add_argument("run_dir", type=_path, help="a folder written by carform run (or carform compare)")
+    rend.add_argument("--out", type=_path, help=f"output folder (default: the run folder{out_help})")
+    rend.add_argument(
+        "--force",
+        action="store_true",
+        help="write into an --out folder holding files carform did not write, beside them (none removed "
+        "or overwritten)",
+    )
     rend.add_argument("--quiet", action="store_true", help="no progress bar")
     rend.add_argument(
         "--no-video", dest="video", action="store_false", help="only the final still (and --gif)"
@@ -200,7 +229,7 @@ def _parser() -> argparse.ArgumentParser:
         "export", help="write the assembled MuJoCo world as MJCF (opens in MuJoCo's viewer)"
     )
     export.add_argument("scenario", help=scenario_help)
-    export.add_argument("output", type=Path, help="the .xml file to write")
+    export.add_argument("output", type=_path, help="the .xml file to write")
     _scenario_options(export)
 
     check = sub.add_parser("check", help="validate a scenario without running it")
@@ -212,7 +241,7 @@ def _parser() -> argparse.ArgumentParser:
 
     ident = sub.add_parser("identify", help="fit the actuated model's inertias to MuJoCo step responses")
     ident.add_argument("model", choices=("tricycle", "ackermann"), help="the robot file")
-    ident.add_argument("--out", type=Path, help="the JSON to write (default identified_MODEL.json here; "
+    ident.add_argument("--out", type=_path, help="the JSON to write (default identified_MODEL.json here; "
                        "the shipped constants are models/identified_MODEL.json)")  # fmt: skip
 
     _sweep_parser(sub)
@@ -226,7 +255,7 @@ def _sweep_parser(sub: Any) -> None:
     p.add_argument("--workers", type=_nonnegative_int, help="local worker processes (default: all cores; "
                    "0: in this process)")  # fmt: skip
     p.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="run on this Dask scheduler instead")
-    p.add_argument("--out", type=Path, help="output folder (default renders/sweeps/NAME/); rerun to resume")
+    p.add_argument("--out", type=_path, help="output folder (default renders/sweeps/NAME/); rerun to resume")
     p.add_argument("--chunk-size", type=_positive_int, help="rollouts per task (default: automatic)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
@@ -332,6 +361,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     sc = _load(args)
     out_dir = _check_out(args.out if args.out is not None else runner.default_out_dir(sc))
+    runner.check_out(out_dir, runner.run_outputs(sc.name))  # a folder of someone else: before anything
     _input_warnings(sc, args.backend)
     video = args.video if args.video is not None else args.backend == "physics"
     extra = None
@@ -359,7 +389,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
             bar.close()
     if not args.quiet:
         if result.removed:
-            names = ", ".join(p.name for p in result.removed)
+            names = ", ".join(str(p.relative_to(result.out_dir)) for p in result.removed)
             print(
                 f"carform: removed {_plural(len(result.removed), 'output')} of an older run from "
                 f"{result.out_dir}: {names}",
@@ -411,6 +441,8 @@ def _cmd_compare(args: argparse.Namespace) -> int:
                 f'--ladder: runs physics with tyre = "contact" and "slip", with and without car contacts, '
                 f"itself; drop --set {key}=..."
             )
+    folders = [*runner.LADDER, runner.FLOOR] if args.ladder else ["kinematic", "physics"]
+    runner.check_compare_out(out_dir, sc.name, folders)  # a folder of someone else: before anything
     _input_warnings(sc, "physics")
     bars: dict = {}
 
@@ -485,7 +517,7 @@ def _ladder_table(summary: dict[str, Any]) -> str:
 
 
 def _cmd_render(args: argparse.Namespace) -> int:
-    from carform_mj import render
+    from carform_mj import io, render, runner
 
     run_dir = args.run_dir
     if not run_dir.is_dir():
@@ -499,7 +531,15 @@ def _cmd_render(args: argparse.Namespace) -> int:
     else:
         sc, rollout = render.load_run(run_dir)
         ghost, name = None, sc.name
-    files = _render(args, sc, rollout, out_dir, name=name, video=args.video, ghost=ghost)
+    # What it writes, in place (not staged): listed in the folder's manifest, so that the run that
+    # next replaces the folder removes them; a name of someone else's is never overwritten.
+    names = [f"{name}_final.png"] + [
+        f"{name}.{ext}" for ext, on in (("mp4", args.video), ("gif", args.gif)) if on
+    ]
+    runner.check_out(out_dir, names)
+    record = {"written_by": "carform render", "carform_mj": __version__, "scenario": sc.name}
+    with io.listing(out_dir, names, {**record, "run_id": rollout.run_id}, legacy=runner.legacy_outputs):
+        files = _render(args, sc, rollout, out_dir, name=name, video=args.video, ghost=ghost)
     if not args.quiet:
         print(f"wrote {', '.join(str(f) for f in files)}")
     return 0

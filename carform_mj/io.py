@@ -11,6 +11,13 @@ into a staging folder inside the target and moved into place together by :meth:`
 (with SIGINT, SIGTERM and SIGHUP held back while the few renames run), which also removes the
 outputs of an older run that the new one did not produce.
 
+An output folder is the project's own, or it is not written at all: every commit writes a
+manifest (:data:`MANIFEST`, ``carform-manifest.json``) listing exactly the entries it put there,
+and a later commit removes only what that manifest lists. :func:`ownership` tells a folder of
+this project (new, empty, with a manifest, or an older version's run recognised by its files)
+from anyone else's, and :func:`check_folder` refuses a foreign one before any work starts; no
+file this project did not write is ever removed or overwritten.
+
 :func:`read_npz` reads an archive written by :func:`npz_bytes` without trusting it: any damage (a
 truncated or empty file, a member that is not a plain numeric array, a header that promises more
 data than the file holds) is a ``ValueError`` naming the file and what is wrong.
@@ -30,7 +37,8 @@ import signal
 import tempfile
 import threading
 import zipfile
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -41,8 +49,10 @@ import numpy as np
 _ZIP_EPOCH = (1980, 1, 1, 0, 0, 0)
 STAGE_PREFIX = ".carform-stage-"
 """Name prefix of a staging folder (``.carform-stage-PID-XXXX``) inside an output folder."""
-_TMP_NAME = re.compile(r"^\.(?P<target>.+)\.(?:(?P<pid>\d+)-)?[A-Za-z0-9_]+\.tmp$")
-_STAGE_NAME = re.compile(rf"^{re.escape(STAGE_PREFIX)}(?P<pid>\d+)-[A-Za-z0-9_]+$")
+# What tempfile.mkstemp/mkdtemp make of the prefixes below: the writer's pid, then random letters
+# of tempfile's alphabet (lower case, digits, underscore). Nothing else is ever taken for ours.
+_TMP_NAME = re.compile(r"^\.(?P<target>.+)\.(?P<pid>\d+)-[a-z0-9_]+\.tmp$")
+_STAGE_NAME = re.compile(rf"^{re.escape(STAGE_PREFIX)}(?P<pid>\d+)-[a-z0-9_]+$")
 OUTPUT_SUFFIXES = (".png", ".mp4", ".gif")
 """Suffixes of the figures and videos a run names after its scenario (``NAME_*.png``, ``NAME.mp4``)."""
 
@@ -287,11 +297,14 @@ def pid_alive(pid: int) -> bool:
 
 
 def remove_stale(folder: str | os.PathLike[str]) -> list[Path]:
-    """Remove the temporary files (``.NAME.PID-XXXX.tmp``) and staging folders (``.carform-stage-PID-*``)
+    """Remove the temporary files (``.NAME.PID-XXXX.tmp``) and staging folders (``.carform-stage-PID-XXXX``)
     that processes no longer running left in ``folder``; return what was removed.
 
-    A temporary file without a process id (written before 0.3) counts as stale. Those of a live
-    process (another run writing into the same folder) are kept.
+    Only names this project's writers make are candidates (:func:`is_transient`: a process id, then
+    the random letters of :mod:`tempfile`), a temporary file only if it is a plain file and a staging
+    folder only if it is a real folder (never a symbolic link). Those of a live process (another run
+    writing into the same folder) are kept. A temporary file without a process id (written before
+    0.3) is not recognised any more: a user's ``.notes.backup.tmp`` has the same form.
     """
     folder = Path(folder)
     removed: list[Path] = []
@@ -300,10 +313,12 @@ def remove_stale(folder: str | os.PathLike[str]) -> list[Path]:
     for entry in folder.iterdir():
         tmp, stage = _TMP_NAME.match(entry.name), _STAGE_NAME.match(entry.name)
         match = tmp or stage
-        if match is None or (tmp and not entry.is_file()) or (stage and not entry.is_dir()):
+        if match is None or entry.is_symlink():
             continue
-        pid = match.group("pid")
-        if pid is not None and (int(pid) == os.getpid() or pid_alive(int(pid))):
+        if (tmp and not entry.is_file()) or (stage and not entry.is_dir()):
+            continue
+        pid = int(match.group("pid"))
+        if pid == os.getpid() or pid_alive(pid):
             continue  # in use: this process's own, or another run writing into the same folder
         with contextlib.suppress(OSError):
             if stage:
@@ -312,6 +327,344 @@ def remove_stale(folder: str | os.PathLike[str]) -> list[Path]:
                 entry.unlink()
             removed.append(entry)
     return removed
+
+
+def is_transient(name: str) -> bool:
+    """Whether ``name`` is one of this project's temporary files or staging folders (of any process)."""
+    return bool(_TMP_NAME.match(name) or _STAGE_NAME.match(name))
+
+
+# --------------------------------------------------------------------------- output folders: manifests
+
+MANIFEST = "carform-manifest.json"
+"""The file in an output folder that lists the entries this project wrote there (docs/outputs.md)."""
+MANIFEST_FORMAT = "carform-mj output folder"
+"""``format`` of a manifest: with ``version`` what tells it from a user's file of the same name."""
+MANIFEST_VERSION = 1
+_MANIFEST_MAX_BYTES = 1 << 20
+
+Legacy = Callable[[Path], "frozenset[str] | None"]
+"""Recognises a folder written before manifests existed: the names of the outputs it holds (only
+those of the known output naming), or ``None`` when the folder does not hold such a run."""
+
+MISSING, EMPTY, MANIFESTED, LEGACY, FOREIGN = "missing", "empty", "manifest", "legacy", "foreign"
+
+
+@dataclass(frozen=True)
+class Ownership:
+    """Whose an output folder is (:func:`ownership`).
+
+    Attributes:
+        folder: the folder.
+        state: ``"missing"`` (does not exist), ``"empty"`` (holds nothing but this project's
+            temporary files and output folders), ``"manifest"`` (holds a valid :data:`MANIFEST`),
+            ``"legacy"`` (a run of a version before manifests, recognised by its files) or
+            ``"foreign"`` (holds entries of someone else, and no manifest).
+        owned: the entries this project wrote there (the manifest's, or the legacy run's), that
+            exist as what was written (a plain file or a real folder, not a symbolic link); a
+            later run may replace or remove exactly these.
+        foreign: every other entry, except the manifest, this project's temporary files and
+            output folders of its own (a ``compare/`` inside a run folder); never removed or
+            overwritten.
+        record: the manifest's content (``None`` without one).
+    """
+
+    folder: Path
+    state: str
+    owned: frozenset[str]
+    foreign: tuple[str, ...]
+    record: Mapping[str, Any] | None = None
+
+    @property
+    def ours(self) -> bool:
+        """Whether the folder is this project's to write (missing, empty, a manifest or a legacy run)."""
+        return self.state != FOREIGN
+
+
+def _plain_name(name: object) -> bool:
+    """A single entry name a manifest may list: no separator, not ``.``/``..``, nothing transient."""
+    return (
+        isinstance(name, str)
+        and name not in ("", ".", "..", MANIFEST)
+        and not any(c in name for c in "/\\\0")
+        and len(name.encode("utf-8", "surrogateescape")) <= 255
+        and not is_transient(name)
+    )
+
+
+def read_manifest(folder: str | os.PathLike[str]) -> dict[str, Any] | None:
+    """The manifest of ``folder``: its content if ``folder`` holds a valid :data:`MANIFEST`, else ``None``.
+
+    Valid means: a plain file (not a symbolic link) of at most 1 MiB of strict JSON, an object with
+    this project's ``format`` and ``version``, and ``files`` and ``folders`` lists of plain entry
+    names (no path separator, no ``..``). Anything else, a user's own ``carform-manifest.json``
+    included, is not a manifest, and the file is then the user's.
+    """
+    path = Path(folder) / MANIFEST
+    try:
+        if path.is_symlink() or not path.is_file() or path.stat().st_size > _MANIFEST_MAX_BYTES:
+            return None
+        record = json.loads(path.read_bytes().decode("utf-8"), parse_constant=_no_constant)
+    except (OSError, ValueError, RecursionError):
+        return None
+    if not isinstance(record, dict) or record.get("format") != MANIFEST_FORMAT:
+        return None
+    if record.get("version") != MANIFEST_VERSION:
+        return None
+    for key in ("files", "folders"):
+        names = record.get(key)
+        if not isinstance(names, list) or not all(_plain_name(n) for n in names):
+            return None
+    return record
+
+
+def _no_constant(token: str) -> Any:
+    raise ValueError(f"{token} is not JSON")
+
+
+def _is_file(path: Path) -> bool:
+    return path.is_file() and not path.is_symlink()
+
+
+def _is_folder(path: Path) -> bool:
+    return path.is_dir() and not path.is_symlink()
+
+
+def recognised(folder: str | os.PathLike[str], legacy: Legacy | None = None) -> bool:
+    """Whether ``folder`` is a real folder holding a manifest, or a run that ``legacy`` recognises."""
+    folder = Path(folder)
+    if not _is_folder(folder):
+        return False
+    return read_manifest(folder) is not None or (legacy is not None and legacy(folder) is not None)
+
+
+def ownership(folder: str | os.PathLike[str], legacy: Legacy | None = None) -> Ownership:
+    """Whose ``folder`` is: this project's (missing, empty, with a manifest, an older version's run
+    that ``legacy`` recognises) or someone else's (see :class:`Ownership`).
+
+    Raises:
+        ValueError: ``folder`` exists and is not a folder, or cannot be listed.
+    """
+    folder = Path(folder)
+    if not os.path.lexists(folder):
+        return Ownership(folder, MISSING, frozenset(), ())
+    if not folder.is_dir():
+        raise ValueError(f"{folder} exists and is not a folder")
+    try:
+        entries = {e.name: e for e in folder.iterdir() if not is_transient(e.name)}
+    except OSError as err:
+        raise ValueError(f"{folder}: cannot be listed ({err.strerror or err})") from None
+    record = read_manifest(folder)
+    if record is not None:
+        state = MANIFESTED
+        listed = [(n, _is_file) for n in record["files"]] + [(n, _is_folder) for n in record["folders"]]
+    else:
+        names = legacy(folder) if legacy is not None else None
+        state = LEGACY if names is not None else EMPTY
+        listed = [(n, lambda p: _is_file(p) or _is_folder(p)) for n in (names or ())]
+    owned = frozenset(n for n, kind in listed if n in entries and kind(entries[n]))
+    foreign = tuple(
+        sorted(
+            n
+            for n, entry in entries.items()
+            if n not in owned
+            and not (state == MANIFESTED and n == MANIFEST)
+            and not (_is_folder(entry) and recognised(entry, legacy))
+        )
+    )
+    if state == EMPTY and foreign:
+        state = FOREIGN
+    return Ownership(folder, state, owned, foreign, record)
+
+
+def check_folder(
+    folder: str | os.PathLike[str],
+    writes: Callable[[str], bool],
+    *,
+    legacy: Legacy | None = None,
+    force: bool = False,
+    option: str = "--out",
+) -> Ownership:
+    """Refuse, before any work starts, to write into a folder that is not this project's.
+
+    Args:
+        folder: the output folder.
+        writes: whether the work may write an entry of that name into ``folder`` (the manifest
+            always counts as written).
+        legacy: recognises a run of a version before manifests (:data:`Legacy`).
+        force: write into a foreign folder all the same, beside its entries (none is removed or
+            overwritten).
+        option: the option that named ``folder``, for the messages.
+
+    Returns:
+        The folder's :class:`Ownership`.
+
+    Raises:
+        ValueError: one line naming the folder: it is foreign (and not ``force``), or it holds an
+            entry that is not this project's under a name the work writes (forced or not: that
+            would overwrite it), or it is not a folder.
+    """
+    folder = Path(folder)
+    try:
+        claim = ownership(folder, legacy)
+    except ValueError as err:
+        raise ValueError(f"{option}: {err}; choose another {option}") from None
+    if claim.state == FOREIGN and not force:
+        shown = ", ".join(claim.foreign[:3]) + (", ..." if len(claim.foreign) > 3 else "")
+        raise ValueError(
+            f"{option}: {folder} is not a carform output folder (it holds {len(claim.foreign)} "
+            f"{'entry' if len(claim.foreign) == 1 else 'entries'} of someone else: {shown}); choose a "
+            f"new or empty {option}, or pass --force to write beside them (nothing of theirs is removed "
+            "or overwritten)"
+        )
+    clash = [n for n in claim.foreign if n == MANIFEST or writes(n)]
+    if clash:
+        raise ValueError(
+            f"{option}: {folder / clash[0]} was not written by carform and this run writes that name; "
+            f"move it away or choose another {option} (not even --force overwrites it)"
+        )
+    return claim
+
+
+def manifest_record(files: Iterable[str], folders: Iterable[str] = (), **record: Any) -> dict[str, Any]:
+    """A manifest's content: ``record`` (what wrote the folder: command, scenario, run id) with the
+    ``files`` and ``folders`` it wrote, sorted."""
+    return {
+        **record,
+        "format": MANIFEST_FORMAT,
+        "version": MANIFEST_VERSION,
+        "files": sorted(set(files)),
+        "folders": sorted(set(folders)),
+    }
+
+
+def write_manifest(folder: str | os.PathLike[str], record: Mapping[str, Any]) -> Path:
+    """Write ``record`` (:func:`manifest_record`) as ``folder``'s :data:`MANIFEST`, atomically."""
+    return write_json(Path(folder) / MANIFEST, record)
+
+
+def _entries(folder: Path) -> list[Path]:
+    return sorted(e for e in folder.iterdir() if e.name != MANIFEST and not is_transient(e.name))
+
+
+def _clash(src: Path, dest: Path, legacy: Legacy | None) -> Path | None:
+    """The first entry under ``dest`` that is not this project's and that merging ``src`` would replace."""
+    claim = ownership(dest, legacy)
+    for entry in _entries(src):
+        target = dest / entry.name
+        if (
+            entry.is_dir()
+            and _is_folder(target)
+            and (entry.name in claim.owned or recognised(target, legacy))
+        ):
+            found = _clash(entry, target, legacy)
+            if found is not None:
+                return found
+        elif os.path.lexists(target) and entry.name not in claim.owned:
+            return target
+    return None
+
+
+def _merge(
+    src: Path, dest: Path, record: Mapping[str, Any], legacy: Legacy | None, removed: list[Path]
+) -> None:
+    """Move the entries of ``src`` into ``dest``, then write its manifest (:meth:`StagedFolder.commit`)."""
+    claim = ownership(dest, legacy)
+    entries = _entries(src)
+    files = [e.name for e in entries if not e.is_dir()]
+    folders = [e.name for e in entries if e.is_dir()]
+    final = manifest_record(
+        files, folders, **{k: v for k, v in record.items() if k not in ("files", "folders")}
+    )
+    # First a manifest listing the older run's entries and the new ones: a kill between the renames
+    # below leaves nothing of this project's unlisted.
+    old_files = [n for n in claim.owned if _is_file(dest / n)]
+    old_folders = [n for n in claim.owned if _is_folder(dest / n)]
+    dest.mkdir(parents=True, exist_ok=True)
+    write_manifest(
+        dest, {**final, "files": sorted({*files, *old_files}), "folders": sorted({*folders, *old_folders})}
+    )
+    for entry in entries:
+        target = dest / entry.name
+        if entry.is_dir() and _is_folder(target):
+            sub = read_manifest(entry) or {}
+            _merge(entry, target, sub, legacy, removed)
+            shutil.rmtree(entry, ignore_errors=True)
+        else:
+            os.replace(entry, target)
+    for name in sorted(claim.owned - {*files, *folders}):
+        _retire(dest / name, legacy, removed)
+    write_manifest(dest, final)
+    fsync_folder(dest)
+
+
+def _retire(path: Path, legacy: Legacy | None, removed: list[Path]) -> None:
+    """Remove an older run's ``path``: a plain file, or of an output folder exactly what it owns."""
+    if _is_file(path):
+        with contextlib.suppress(OSError):
+            path.unlink()
+            removed.append(path)
+        return
+    if not _is_folder(path):
+        return
+    try:
+        claim = ownership(path, legacy)
+    except ValueError:
+        return
+    if claim.state not in (MANIFESTED, LEGACY):
+        return  # not (any more) an output folder: leave it as it is
+    for name in sorted(claim.owned):
+        _retire(path / name, legacy, removed)
+    if claim.state == MANIFESTED:
+        with contextlib.suppress(OSError):
+            (path / MANIFEST).unlink()
+    with contextlib.suppress(OSError):
+        path.rmdir()  # only if nothing else (a user's file) is left in it
+
+
+@contextlib.contextmanager
+def listing(
+    folder: str | os.PathLike[str],
+    names: Iterable[str],
+    record: Mapping[str, Any],
+    *,
+    legacy: Legacy | None = None,
+) -> Iterator[None]:
+    """List ``names`` in ``folder``'s manifest around a block that writes them there in place (not
+    staged: ``carform render``), so that the run that later replaces the folder removes them.
+
+    Before the block the manifest lists what it listed (or, in a folder without one, what
+    ``legacy`` recognises) and ``names``; after it, whether the block succeeded or not, only those
+    of ``names`` that are then plain files. A folder without a manifest gets one with ``record``
+    (none, and a folder this made is removed again, if the block wrote nothing); one with a
+    manifest keeps its own record. The caller checks first that ``folder`` is ours
+    (:func:`check_folder` with ``names``).
+    """
+    folder = Path(folder)
+    claim = ownership(folder, legacy)
+    base = {k: v for k, v in (claim.record or record).items() if k not in ("files", "folders")}
+    folders = {n for n in claim.owned if _is_folder(folder / n)}
+    files = set(claim.owned) - folders
+    names = set(names)
+    write_manifest(folder, manifest_record(files | names, folders, **base))
+
+    def final() -> None:
+        written = {n for n in names if _is_file(folder / n)}
+        if claim.record is None and not (files | folders | written):  # nothing of ours: leave no trace
+            (folder / MANIFEST).unlink()
+            if claim.state == MISSING:
+                with contextlib.suppress(OSError):
+                    folder.rmdir()
+            return
+        write_manifest(folder, manifest_record(files | written, folders, **base))
+
+    try:
+        yield
+    except BaseException:
+        with contextlib.suppress(OSError):
+            final()
+        raise
+    final()
 
 
 @contextlib.contextmanager
@@ -358,44 +711,36 @@ class StagedFolder:
         """Where a file written under :attr:`path` lands after :meth:`commit`."""
         return self.target / Path(path).relative_to(self.path)
 
-    def commit(self, stale_prefixes: Iterable[str] = (), stale_files: Iterable[str] = ()) -> list[Path]:
-        """Move every staged entry into the target, remove older outputs, drop the staging folder.
+    def commit(self, record: Mapping[str, Any] | None = None, *, legacy: Legacy | None = None) -> list[Path]:
+        """Move every staged entry into the target, remove the older run's outputs, drop the staging folder.
 
-        Older outputs are the target's files ending in :data:`OUTPUT_SUFFIXES` whose names start with
-        one of ``stale_prefixes`` (the scenario names of the new and of the older run) that the
-        new run did not write, and the files named in ``stale_files`` it did not write; they are
-        removed so that no figure, video or summary of another run stays beside the new rollout.
-        A staged folder (``kinematic/`` of a comparison) replaces the target's folder of that name
-        as a whole. SIGINT, SIGTERM and SIGHUP wait until the moves
-        are done.
+        The target's :data:`MANIFEST` then lists exactly the entries committed (with ``record``:
+        what wrote them). The older run's outputs are the entries its manifest lists (or, in a
+        folder of a version before manifests, those ``legacy`` names); those the new run did not
+        write are removed, so that no figure, video or summary of another run stays beside the new
+        rollout. Nothing else in the target is touched. A staged folder (``kinematic/`` of a
+        comparison) is merged the same way into the target's folder of that name, by its own
+        manifest. SIGINT, SIGTERM and SIGHUP wait until the moves are done.
 
         Returns:
             The final paths of the committed entries (sorted); :attr:`removed` lists what was removed.
+
+        Raises:
+            ValueError: an entry of the target that is not this project's has the name of a staged
+                one (made while the run went on; :func:`check_folder` refused it before); nothing
+                was moved.
         """
-        entries = sorted(self.path.iterdir())
-        names = {e.name for e in entries}
-        prefixes = tuple(p for p in stale_prefixes if p)
-        exact = set(stale_files)
-        committed = []
+        entries = _entries(self.path)
+        clash = _clash(self.path, self.target, legacy)  # nothing moves unless every name is free or ours
+        if clash is not None:
+            raise ValueError(
+                f"{clash} was not written by carform and this run writes that name (made while the run "
+                "went on); move it away and run again"
+            )
         with signals_held():
-            for entry in entries:
-                dest = self.target / entry.name
-                if entry.is_dir() and dest.is_dir():
-                    old = self.path / f".replaced-{entry.name}"
-                    os.replace(dest, old)
-                    os.replace(entry, dest)
-                else:
-                    os.replace(entry, dest)
-                committed.append(dest)
-            for old in sorted(self.target.iterdir()):
-                ours = (old.suffix in OUTPUT_SUFFIXES and old.name.startswith(prefixes)) or old.name in exact
-                if ours and old.name not in names and old.is_file():
-                    with contextlib.suppress(OSError):
-                        old.unlink()
-                        self.removed.append(old)
-            fsync_folder(self.target)
+            _merge(self.path, self.target, dict(record or {}), legacy, self.removed)
             shutil.rmtree(self.path, ignore_errors=True)
-        return committed
+        return [self.target / e.name for e in entries]
 
     def discard(self) -> None:
         """Remove the staging folder and everything in it; the target keeps what it held (a target

@@ -1,11 +1,15 @@
 """Run a scenario on a backend and write its outputs (``rollout.npz``, ``metrics.json``, figures).
 
 An output folder changes as a unit (docs/outputs.md): :func:`run` checks the scenario before it
-simulates (:func:`preflight`), removes the temporary files dead runs left, writes every output
-into a staging folder inside ``out_dir`` (:class:`carform_mj.io.StagedFolder`; creating it checks
-that ``out_dir`` is writable before any simulation) and moves them into place together at the end,
-removing the figures and videos of an older run that this one did not produce. ``rollout.npz`` and
-``metrics.json`` carry the same ``run_id``; readers refuse a pair that does not match.
+simulates (:func:`preflight`) and that ``out_dir`` is this project's to write (:func:`check_out`:
+new, empty, or holding a run of this project; a folder of someone else is refused unless forced,
+and even then nothing of theirs is removed or overwritten), removes the temporary files dead runs
+left, writes every output into a staging folder inside ``out_dir``
+(:class:`carform_mj.io.StagedFolder`; creating it checks that ``out_dir`` is writable before any
+simulation) and moves them into place together at the end, with a manifest
+(:data:`carform_mj.io.MANIFEST`) listing exactly what it wrote, removing the outputs the older
+run's manifest lists that this one did not produce. ``rollout.npz`` and ``metrics.json`` carry the
+same ``run_id``; readers refuse a pair that does not match.
 """
 
 from __future__ import annotations
@@ -14,7 +18,7 @@ import contextlib
 import json
 import platform
 import zipfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -68,8 +72,10 @@ class RunResult:
     rollout: Rollout
     metrics: dict[str, Any]
     files: list[Path] = field(default_factory=list)
+    """The outputs written (not counting the folder's manifest, :data:`carform_mj.io.MANIFEST`)."""
     removed: list[Path] = field(default_factory=list)
-    """Figures and videos of an older run that were removed from ``out_dir`` (not made this time)."""
+    """Outputs of the older run (listed in its manifest) that were removed from ``out_dir``, not
+    made this time."""
 
 
 def default_out_dir(scenario: Scenario) -> Path:
@@ -227,30 +233,115 @@ def check_start(scenario: Scenario, backend: str) -> None:
         raise ValueError(f"{problems[0]} (or pass --force to run it anyway)")
 
 
-def _old_name(folder: Path) -> str | None:
-    """The scenario name of the run an output folder holds (``metrics.json`` / ``compare.json``)."""
-    for name in ("metrics.json", "compare.json"):
-        try:
-            value = json.loads((folder / name).read_text(encoding="utf-8")).get("scenario")
-        except (OSError, ValueError, AttributeError):
-            continue
-        if isinstance(value, str):
-            return value
-    return None
+RUN_FIGURES = ("trajectories", "error", "controls", "steering", "distance", "final")
+"""The figures of a run, ``NAME_KIND.png`` (:mod:`carform_mj.plots`, and the video's last still)."""
+COMPARE_FIGURES = ("compare_paths", "compare_error", "compare_controls", "compare_steering", "ladder_paths")
+"""The figures of a comparison, ``NAME_KIND.png``; its video is ``NAME_compare.mp4`` (and ``.gif``,
+``NAME_compare_final.png``)."""
 
 
-def _stage(out_dir: Path) -> io.StagedFolder:
-    """Remove what dead runs left in ``out_dir``, then open its staging folder (the writability check)."""
+def run_outputs(name: str) -> frozenset[str]:
+    """Every name a run of scenario ``name`` may write into its folder (the manifest included)."""
+    return frozenset(
+        {"rollout.npz", "metrics.json", io.MANIFEST, f"{name}.mp4", f"{name}.gif"}
+        | {f"{name}_{kind}.png" for kind in RUN_FIGURES}
+    )
+
+
+def compare_outputs(name: str, folders: Iterable[str] = ()) -> frozenset[str]:
+    """Every name a comparison of scenario ``name`` may write into its folder, with its run ``folders``."""
+    video = f"{name}_compare"
+    return frozenset(
+        {"compare.json", io.MANIFEST, f"{video}.mp4", f"{video}.gif", f"{video}_final.png", *folders}
+        | {f"{name}_{kind}.png" for kind in COMPARE_FIGURES}
+    )
+
+
+def legacy_outputs(folder: Path) -> frozenset[str] | None:
+    """The outputs in ``folder`` of a run written before manifests (:data:`carform_mj.io.Legacy`).
+
+    A run folder is one with a ``metrics.json`` naming its ``scenario`` and ``run_id`` beside a
+    ``rollout.npz``; its outputs are those two and the files of :func:`run_outputs` (the exact
+    names of its figures and video). A comparison folder is one with a ``compare.json`` naming its
+    ``scenario`` and ``run_ids``; its outputs are that file, the names of :func:`compare_outputs`
+    and the run folders of its ``run_ids``. Nothing else is taken for an output.
+    """
+    names: set[str] = set()
+    summary = _json_object(folder / "metrics.json")
+    if (
+        isinstance(summary.get("scenario"), str)
+        and isinstance(summary.get(RUN_ID), str)
+        and (folder / "rollout.npz").is_file()
+    ):
+        names |= run_outputs(summary["scenario"]) - {io.MANIFEST}
+    summary = _json_object(folder / "compare.json")
+    ids = summary.get("run_ids")
+    if isinstance(summary.get("scenario"), str) and isinstance(ids, dict):
+        runs = [n for n in ids if isinstance(n, str) and n and "/" not in n and n not in (".", "..")]
+        names |= compare_outputs(summary["scenario"], runs) - {io.MANIFEST}
+    return frozenset(names) if names else None
+
+
+def _json_object(path: Path) -> dict[str, Any]:
+    """``path``'s JSON object, or ``{}`` if it is missing, unreadable, too big or not an object."""
+    try:
+        if not path.is_file() or path.stat().st_size > 64 << 20:
+            return {}
+        value = json.loads(path.read_bytes().decode("utf-8"))
+    except (OSError, ValueError, RecursionError):
+        return {}
+    return value if isinstance(value, dict) else {}
+
+
+def check_out(out_dir: Path | str, writes: Iterable[str], *, option: str = "--out") -> io.Ownership:
+    """Refuse, before anything runs, an ``out_dir`` that is not this project's to write.
+
+    ``out_dir`` may be missing, empty, hold a run of this project (its manifest, or an older
+    version's run: :func:`legacy_outputs`) or, when forced (``--force``,
+    :func:`carform_mj.config.forced`), the files of someone else, which the run then writes beside
+    (:func:`carform_mj.io.check_folder`). No entry of someone else under a name in ``writes`` is
+    ever overwritten, forced or not.
+
+    Raises:
+        ValueError: one line naming the folder and the way out (``--force`` or another ``--out``).
+    """
+    if not str(out_dir).strip():
+        raise ValueError(
+            f"{option}: an empty path names the current folder; give a folder, e.g. {option} renders/NAME"
+        )
+    names = frozenset(writes)
+    return io.check_folder(
+        Path(out_dir), names.__contains__, legacy=legacy_outputs, force=config.forced(), option=option
+    )
+
+
+def _stage(out_dir: Path, writes: Iterable[str]) -> io.StagedFolder:
+    """Check that ``out_dir`` is ours to write (:func:`check_out`), remove what dead runs left in it,
+    then open its staging folder (the writability check)."""
     if out_dir.exists() and not out_dir.is_dir():
         raise ValueError(f"--out: {out_dir} exists and is not a folder; choose another path")
+    check_out(out_dir, writes)
     io.remove_stale(out_dir)
     return io.StagedFolder(out_dir)
 
 
-def _commit(stage: io.StagedFolder, scenario: Scenario, removed: list[Path]) -> None:
-    names = {scenario.name, _old_name(stage.target) or ""}
-    stage.commit(stale_prefixes=sorted(names), stale_files=("rollout.npz", "metrics.json", "compare.json"))
+def _commit(stage: io.StagedFolder, record: dict[str, Any], removed: list[Path]) -> None:
+    """Commit ``stage`` with a manifest of ``record`` and the run id(s) its summary holds."""
+    if record["written_by"] == "carform compare":
+        record["run_ids"] = _json_object(stage.path / "compare.json").get("run_ids")
+    else:
+        record[RUN_ID] = _recorded_id(stage.path / "metrics.json")
+    stage.commit(record, legacy=legacy_outputs)
     removed += stage.removed
+
+
+def _record(command: str, scenario: Scenario, backend: str | None = None) -> dict[str, Any]:
+    """What a manifest says wrote the folder: the command, the package's version, the scenario."""
+    out: dict[str, Any] = {"written_by": f"carform {command}", "carform_mj": carform_mj.__version__}
+    out["scenario"] = scenario.name
+    if backend is not None:
+        out["backend"] = backend
+    return out
 
 
 def _lost(err: OSError, stage: io.StagedFolder, what: str) -> OSError:
@@ -292,10 +383,13 @@ def run(
         OSError: a full disk or an unwritable ``out_dir``, naming the path and what was lost.
         SimulationError: the run stopped early (its record is in ``out_dir``).
     """
+    if out_dir is not None and not str(out_dir).strip():
+        check_out(out_dir, ())  # an empty path: the current folder, never meant
     out_dir = Path(out_dir) if out_dir is not None else default_out_dir(scenario)
     check_start(scenario, backend)
     removed: list[Path] = []
-    with _stage(out_dir) as stage:
+    record = _record("run", scenario, backend)
+    with _stage(out_dir, run_outputs(scenario.name)) as stage:
         try:
             rollout = simulate(scenario, backend, progress=progress)
         except RolloutError as err:
@@ -309,7 +403,7 @@ def run(
                 )
             except OSError as os_err:
                 raise _lost(os_err, stage, what) from os_err
-            _commit(stage, scenario, removed)
+            _commit(stage, record, removed)
             raise SimulationError(f"{err}; {what} are in {out_dir}", out_dir) from err
         what = f"the {len(rollout.t)}-sample rollout ({rollout.t[-1]:.2f} s of {scenario.name})"
         files: list[Path] = []
@@ -322,9 +416,9 @@ def run(
         except BaseException:
             # An interrupt, a failed video: keep what is complete, if the run's pair is.
             if all((stage.path / f).is_file() for f in ("rollout.npz", "metrics.json")):
-                _commit(stage, scenario, removed)
+                _commit(stage, record, removed)
             raise
-        _commit(stage, scenario, removed)
+        _commit(stage, record, removed)
     final = [stage.final(f) for f in files]
     return RunResult(out_dir=out_dir, rollout=rollout, metrics=summary, files=final, removed=removed)
 
@@ -359,6 +453,8 @@ def compare(
     """
     from carform_mj import world  # imports mujoco: only for a comparison
 
+    if out_dir is not None and not str(out_dir).strip():
+        check_out(out_dir, ())  # an empty path: the current folder, never meant
     out_dir = Path(out_dir) if out_dir is not None else default_out_dir(scenario) / "compare"
     speed = world.effective_max_speed(scenario)
     kin_scenario = scenario.replace(robots=[{**r, "max_speed": float(s)} for r, s in zip(
@@ -378,7 +474,9 @@ def compare(
     for backend, sc in runs.values():
         check_start(sc, backend)
     removed: list[Path] = []
-    with _stage(out_dir) as stage:
+    record = _record("compare", scenario)
+    check_compare_out(out_dir, scenario.name, runs)
+    with _stage(out_dir, compare_outputs(scenario.name, runs)) as stage:
         results = {}
         for folder, (backend, sc) in runs.items():
             step = None if progress is None else (lambda t, b=folder: progress(b, t))
@@ -387,7 +485,7 @@ def compare(
                     sc, backend=backend, out_dir=stage.path / folder, plots=plots, progress=step
                 )
             except SimulationError as err:  # the record of the run that stopped is kept, in place
-                _commit(stage, scenario, removed)
+                _commit(stage, record, removed)
                 raise SimulationError(
                     str(err).replace(str(err.out_dir), str(out_dir / folder)), out_dir / folder
                 ) from err
@@ -435,10 +533,27 @@ def compare(
             raise _lost(err, stage, f"the comparison of {scenario.name}") from err
         except BaseException:
             if (stage.path / "compare.json").is_file():
-                _commit(stage, scenario, removed)
+                _commit(stage, record, removed)
             raise
-        _commit(stage, scenario, removed)
+        _commit(stage, record, removed)
     return summary
+
+
+def check_compare_out(
+    out_dir: Path | str, name: str, folders: Iterable[str], *, option: str = "--out"
+) -> None:
+    """:func:`check_out` for a comparison of scenario ``name``: its folder, and each of its run
+    ``folders`` that already exists there (each must be a run of this project, or empty).
+
+    Raises:
+        ValueError: as :func:`check_out`, naming the folder that is refused.
+    """
+    claim = check_out(out_dir, compare_outputs(name, folders), option=option)
+    if claim.state == io.MISSING:
+        return
+    for folder in folders:
+        if (Path(out_dir) / folder).is_dir():
+            check_out(Path(out_dir) / folder, run_outputs(name), option=option)
 
 
 LADDER = {

@@ -192,7 +192,11 @@ def test_duration_changes_the_rollout(sim2_run: Path, tmp_path: Path) -> None:
 
 def test_no_plots_writes_no_png(tmp_path: Path) -> None:
     run_ok("paper_marching", "--duration", "1", "--out", str(tmp_path), "--quiet", "--no-plots")
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["metrics.json", "rollout.npz"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "carform-manifest.json",
+        "metrics.json",
+        "rollout.npz",
+    ]
 
 
 def test_default_out_dir_is_renders_name(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -200,7 +204,7 @@ def test_default_out_dir_is_renders_name(tmp_path: Path, monkeypatch: pytest.Mon
     assert runner.default_out_dir(scenario.load("paper_marching")) == tmp_path / "renders" / "paper_marching"
     run_ok("paper_marching", "--duration", "1", "--quiet", "--no-plots")
     out = tmp_path / "renders" / "paper_marching"
-    assert sorted(p.name for p in out.iterdir()) == ["metrics.json", "rollout.npz"]
+    assert sorted(p.name for p in out.iterdir()) == ["carform-manifest.json", "metrics.json", "rollout.npz"]
 
 
 def test_summary_when_not_quiet(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -579,7 +583,11 @@ def test_plot_failure_keeps_rollout_and_metrics(tmp_path: Path, monkeypatch: pyt
     monkeypatch.setattr(plots, "write_figures", broken)
     with pytest.raises(RuntimeError, match="plotting exploded"):
         cli.main(["run", "paper_marching", "--duration", "1", "--out", str(tmp_path), "--quiet"])
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["metrics.json", "rollout.npz"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "carform-manifest.json",
+        "metrics.json",
+        "rollout.npz",
+    ]
     rollout = Rollout.load(tmp_path / "rollout.npz")
     assert rollout.t.shape == (101,)
     m = json.loads((tmp_path / "metrics.json").read_text(encoding="utf-8"))

@@ -160,7 +160,7 @@ def test_a_signal_while_encoding_stops_cleanly_and_keeps_the_complete_run(sig, o
     assert proc.returncode == 128 + sig, err
     assert f"interrupted ({sig.name})" in err and "Traceback" not in err
     assert leftovers(out) == []
-    assert sorted(p.name for p in out.iterdir()) == ["metrics.json", "rollout.npz"]
+    assert sorted(p.name for p in out.iterdir()) == [io.MANIFEST, "metrics.json", "rollout.npz"]
     rollout = Rollout.load(out / "rollout.npz")
     assert rollout.t[-1] == pytest.approx(20.0)
     assert strict_json(out / "metrics.json")[RUN_ID] == rollout.run_id
@@ -184,11 +184,14 @@ def test_an_interrupted_simulation_leaves_the_older_run_untouched(old_run, tmp_p
 
 def test_a_run_removes_stale_temporary_files_of_dead_runs_only(tmp_path, capsys):
     out = tmp_path / "run"
-    out.mkdir()
+    argv = ["run", "paper_marching", "--duration", "1", "--out", str(out), "--quiet", "--no-plots"]
+    assert cli.main(argv) == 0  # a run folder: temporary files are looked for only in one of ours
     dead = 2**22 + 12345  # above the default pid_max: no such process
-    stale = [out / f".rollout.npz.{dead}-abc123.tmp", out / ".metrics.json.k2j3h4l5.tmp"]  # one of 0.2
+    stale = [out / f".rollout.npz.{dead}-abc123.tmp", out / f".metrics.json.{dead}-k2j3h4l5.tmp"]
     for path in stale:
         path.write_bytes(b"half a file")
+    pidless = out / ".metrics.json.k2j3h4l5.tmp"  # the form of 0.2, and of a user's ".notes.backup.tmp"
+    pidless.write_bytes(b"not known to be ours")
     staging = out / f"{io.STAGE_PREFIX}{dead}-xyz"
     staging.mkdir()
     (staging / "rollout.npz").write_bytes(b"never committed")
@@ -201,9 +204,9 @@ def test_a_run_removes_stale_temporary_files_of_dead_runs_only(tmp_path, capsys)
         == 0
     )
     assert not any(p.exists() for p in [*stale, staging])
-    assert live.exists() and user.exists()
+    assert live.exists() and user.exists() and pidless.exists()
     assert sorted(p.name for p in out.iterdir()) == sorted(
-        [live.name, user.name, "metrics.json", "rollout.npz"]
+        [live.name, user.name, pidless.name, io.MANIFEST, "metrics.json", "rollout.npz"]
     )
 
 
@@ -351,13 +354,15 @@ def test_readers_refuse_a_folder_whose_files_disagree(old_run, tmp_path, capsys)
 def test_outputs_the_new_run_does_not_make_are_removed_with_a_message(old_run, tmp_path, capsys):
     out = tmp_path / "run"
     copy_of(old_run, out)
-    (out / "paper_marching.mp4").write_bytes(b"an older video")  # as carform render leaves it
+    with io.listing(out, ["paper_marching.mp4"], {}):  # as carform render leaves it: in the manifest
+        (out / "paper_marching.mp4").write_bytes(b"an older video")
     (out / "holiday.png").write_bytes(b"not a carform output")
     (out / "notes.txt").write_text("mine")
     assert cli.main(["run", "paper_marching", "--duration", "2", "--no-plots", "--out", str(out)]) == 0
     err = capsys.readouterr().err
     assert "removed 6 outputs of an older run" in err and "paper_marching.mp4" in err
     assert sorted(p.name for p in out.iterdir()) == [
+        io.MANIFEST,
         "holiday.png",
         "metrics.json",
         "notes.txt",
@@ -442,7 +447,7 @@ def test_a_full_disk_names_the_path_and_keeps_the_previous_run(tmp_path):
     assert code == 2, err
     line = one_error(err, "No space left on device", str(mount / "run" / "rollout.npz"))
     assert "the 501-sample rollout (5.00 s of paper_marching) was not saved" in line
-    assert result["same"] and result["names"] == ["metrics.json", "rollout.npz"]  # unchanged, nothing left
+    assert result["same"] and result["names"] == [io.MANIFEST, "metrics.json", "rollout.npz"]  # unchanged
 
 
 def _limit_file_size() -> None:
