@@ -21,7 +21,10 @@ Arrays (T = recorded instants, N = robots), SI units:
 
 Backends may add diagnostics under other names (``extras``); readers ignore what they do not know.
 A written file also holds ``run_id``, a string naming the run it belongs to (the same id is in the
-run's ``metrics.json``; :func:`run_id`), which readers compare before they use the pair.
+run's ``metrics.json``; :func:`run_id`), which readers compare before they use the pair. The id is
+a hash of the arrays and the run's provenance (scenario table, backend, error: what
+``metrics.json`` records), so a reader that has both recomputes it (:meth:`Rollout.check_id`,
+``Rollout.load(path, provenance=...)``): arrays changed after the run wrote them are refused.
 
 :meth:`Rollout.load` trusts nothing: a truncated, empty or damaged file, a member of the wrong type
 or shape, is a ``ValueError`` naming the file and what is wrong (:func:`carform_mj.io.read_npz`).
@@ -32,6 +35,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -114,14 +118,41 @@ class Rollout:
             arrays[RUN_ID] = np.array(str(run_id))
         return io.write_npz(path, arrays)
 
+    def check_id(self, path: str | os.PathLike[str], **provenance: object) -> None:
+        """Recompute :func:`run_id` from the arrays and ``provenance`` (``table``, ``backend`` and
+        ``error``, as ``metrics.json`` records them) and compare it with :attr:`run_id`.
+
+        A rollout without a ``run_id`` (written before run ids) passes.
+
+        Raises:
+            ValueError: starting with ``path``: the arrays (or the provenance) were changed after
+                the run wrote them.
+        """
+        if self.run_id is None:
+            return
+        expected = run_id(self, **provenance)
+        if expected != self.run_id:
+            raise ValueError(
+                f"{path}: its arrays do not match its run_id {self.run_id} (they hash to {expected} with "
+                "the scenario table, backend and error of metrics.json): the file, or metrics.json, was "
+                "changed after the run wrote it; run the scenario again into this folder"
+            )
+
     @classmethod
-    def load(cls, path: str | os.PathLike[str]) -> Rollout:
+    def load(cls, path: str | os.PathLike[str], *, provenance: Mapping[str, object] | None = None) -> Rollout:
         """Read a rollout written by :meth:`save`.
+
+        Args:
+            path: the ``rollout.npz``.
+            provenance: the run's ``table``, ``backend`` and ``error`` (from its ``metrics.json``):
+                if given, the ``run_id`` is recomputed from the arrays and checked
+                (:meth:`check_id`).
 
         Raises:
             ValueError: starting with ``path``, for a file that is not a complete carform rollout
                 (truncated, empty, not a zip, an array missing, of the wrong type or shape, a time
-                axis that is not finite and increasing).
+                axis that is not finite and increasing), or whose arrays do not match its
+                ``run_id`` (with ``provenance``).
         """
         data = io.read_npz(path, text=(RUN_ID,))
         missing = [name for name in CORE_FIELDS if name not in data]
@@ -150,9 +181,12 @@ class Rollout:
         run = data.pop(RUN_ID, None)
         extras = {name: value for name, value in data.items() if name not in CORE_FIELDS}
         try:
-            return cls(**core, extras=extras, run_id=None if run is None else str(run))
+            rollout = cls(**core, extras=extras, run_id=None if run is None else str(run))
         except ValueError as err:
             raise ValueError(f"{path}: {err}; write it again") from None
+        if provenance is not None:
+            rollout.check_id(path, **provenance)
+        return rollout
 
 
 class RolloutError(RuntimeError):

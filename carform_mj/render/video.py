@@ -627,8 +627,10 @@ def load_run(run_dir: str | os.PathLike[str]) -> tuple[Scenario, Rollout]:
 
     Raises:
         ValueError: if the folder does not hold a run, a file is damaged (naming it and what is
-            wrong), or ``rollout.npz`` and ``metrics.json`` belong to different runs (their
-            ``run_id`` differs).
+            wrong), ``rollout.npz`` and ``metrics.json`` belong to different runs (their
+            ``run_id`` differs), or the arrays do not hash to that ``run_id`` with the provenance
+            ``metrics.json`` records (:meth:`carform_mj.rollout.Rollout.check_id`: changed after
+            the run).
     """
     import json
 
@@ -658,6 +660,10 @@ def load_run(run_dir: str | os.PathLike[str]) -> tuple[Scenario, Rollout]:
             "written by different runs (an interrupted or mixed copy); run the scenario again into this "
             "folder"
         )
+    # The id is a hash of the arrays and the provenance metrics.json records: recompute it.
+    rollout.check_id(
+        run_dir / "rollout.npz", table=table, backend=summary.get("backend"), error=summary.get("error")
+    )
     try:
         with config.forcing():  # it ran: the up-front size limits do not apply to its record
             sc = scenario_mod.from_table(table)
