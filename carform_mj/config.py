@@ -14,6 +14,7 @@ import math
 import os
 import re
 from collections.abc import Iterable, Iterator, Mapping
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -208,7 +209,7 @@ def as_array(value: Any, name: str, shape: tuple[int | None, ...], *, what: str 
     """Convert ``value`` to a finite float64 array of the given shape or raise a named ``ValueError``."""
     expected = _shape_text(shape, what)
     if not _is_numeric_tree(value):
-        raise ValueError(f"{name}: expected {expected} of numbers, got {value!r}")
+        raise ValueError(f"{name}: expected {expected} of numbers, got {safe_repr(value)}")
     try:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError, OverflowError):
@@ -221,13 +222,157 @@ def as_array(value: Any, name: str, shape: tuple[int | None, ...], *, what: str 
 
 
 def _is_numeric_tree(value: Any) -> bool:
-    if isinstance(value, bool):
-        return False
-    if isinstance(value, int | float):
-        return True
-    if isinstance(value, list | tuple):
-        return all(_is_numeric_tree(v) for v in value)
-    return False
+    """Whether ``value`` is a number or (nested) lists of numbers; iterative, so that no nesting
+    depth (nor a list that holds itself) raises a ``RecursionError``."""
+    stack = [(value, 0)]
+    while stack:
+        node, depth = stack.pop()
+        if isinstance(node, bool):
+            return False
+        if isinstance(node, int | float):
+            continue
+        if not isinstance(node, list | tuple) or depth >= MAX_DEPTH:
+            return False
+        stack.extend((v, depth + 1) for v in node)
+    return True
+
+
+def safe_repr(value: Any) -> str:
+    """``repr(value)``, or a short stand-in where the value nests too deeply to be shown."""
+    try:
+        return repr(value)
+    except RecursionError:
+        return f"a {type(value).__name__} nested too deeply to show"
+
+
+MAX_DEPTH = 32
+"""Levels of nested tables and lists a scenario, a sweep spec or a ``--set`` value may have. A scenario
+nests four (``robots`` → a robot's table → ``pose`` → a number), a sweep spec a few more; far deeper
+input is a mistake or an attack, refused with a message instead of Python's ``RecursionError``."""
+
+
+def check_nesting(value: Any, where: str = "", limit: int = MAX_DEPTH) -> None:
+    """Refuse tables and lists nested more than ``limit`` levels deep (a structure that holds itself
+    included), naming where: checked without recursion, before anything walks the value.
+
+    Raises:
+        ValueError: ``"<where>.<key>: nested more than 32 levels deep; ..."``.
+    """
+    stack: list[tuple[Any, int, str]] = [(value, 0, where)]
+    while stack:
+        node, depth, path = stack.pop()
+        if isinstance(node, Mapping):
+            children = [(v, _child(path, k, depth)) for k, v in node.items()]
+        elif isinstance(node, list | tuple):
+            children = [(v, path if depth >= 3 else f"{path}[{i + 1}]") for i, v in enumerate(node)]
+        else:
+            continue
+        if depth >= limit and children:
+            raise ValueError(
+                f"{path or 'scenario'}: nested more than {limit} levels deep (tables and lists within "
+                "each other); a scenario value nests a few levels at most (a list of [x, y] rows): "
+                "remove the extra levels"
+            )
+        stack.extend((v, depth + 1, p) for v, p in children)
+
+
+def _child(path: str, key: Any, depth: int) -> str:
+    """The dotted path of ``path``'s entry ``key`` in messages (its first three levels: deeper ones
+    would only repeat brackets)."""
+    if depth >= 3:
+        return path
+    shown = key if isinstance(key, str) and re.fullmatch(r"[A-Za-z0-9_-]+", key) else json.dumps(str(key))
+    return f"{path}.{shown}" if path else shown
+
+
+def toml_text(text: str, name: str) -> dict[str, Any]:
+    """Parse TOML ``text`` (the file ``name``), any failure -- bad syntax, nesting too deep for the
+    parser -- as one ``ValueError`` naming the file; the table's nesting is checked too
+    (:func:`check_nesting`)."""
+    import tomllib
+
+    try:
+        table = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ValueError(f"{name}: not valid TOML: {err}") from None
+    except RecursionError:
+        raise ValueError(
+            f"{name}: not valid TOML: tables or lists nested too deeply to read (a scenario nests a "
+            f"few levels, more than {MAX_DEPTH} are refused); remove the extra levels"
+        ) from None
+    check_nesting(table, "")
+    return table
+
+
+def read_text(path: Path, what: str = "file", shown: str | None = None) -> str:
+    """The UTF-8 text of ``path``; a file that is not UTF-8 is a ``ValueError`` naming it (as
+    ``shown``, default the path)."""
+    data = path.read_bytes()
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise ValueError(
+            f"{shown or path}: not UTF-8 text (byte 0x{data[err.start]:02x} at offset {err.start}); a "
+            f"{what} is UTF-8 text: save it as UTF-8"
+        ) from None
+
+
+MAX_NAME_CHARS = 100
+"""The longest ``name`` of a scenario or sweep: it names the output folder, and its files append
+suffixes to it (``NAME_final.png``, ``NAME_plain/``, ``NAME_compare_steering.png``, 28 bytes at
+most), within the 255-byte file names of every common file system."""
+MAX_NAME_BYTES = 150
+"""The longest ``name`` in UTF-8 bytes (a character outside ASCII takes 2 to 4)."""
+NAME_FORBIDDEN = '/\\:*?"<>|'
+"""Characters a ``name`` may not hold (a path separator, or reserved on Windows), besides control
+characters."""
+_DEVICE_NAMES = {"CON", "PRN", "AUX", "NUL", *(f"{p}{i}" for p in ("COM", "LPT") for i in range(1, 10))}
+
+
+def name_problem(name: str) -> str | None:
+    """What makes ``name`` unfit to name a folder and files on every common file system, or ``None``."""
+    if not name:
+        return "it is empty"
+    if len(name) > MAX_NAME_CHARS:
+        return f"it is {len(name)} characters long, more than {MAX_NAME_CHARS}"
+    try:
+        size = len(name.encode("utf-8"))
+    except UnicodeEncodeError:
+        return "it holds a character that is not text (a lone surrogate)"
+    if size > MAX_NAME_BYTES:
+        return f"it takes {size} bytes in UTF-8, more than {MAX_NAME_BYTES}"
+    for c in name:
+        if c in NAME_FORBIDDEN:
+            return f"{c!r} is not allowed in a file name"
+        if ord(c) < 32 or 127 <= ord(c) < 160:
+            return f"the control character {c!r} is not allowed in a file name"
+    if name in (".", ".."):
+        return f"{name!r} names a folder itself"
+    if name[0] in " ." or name[-1] in " .":
+        return "it starts or ends with a space or a dot"
+    if name.split(".")[0].rstrip(" ").upper() in _DEVICE_NAMES:
+        return "it is a device name on Windows"
+    return None
+
+
+def check_name(name: str, where: str, what: str = "output folder") -> str:
+    """Refuse a ``where.name`` unfit for file names (:func:`name_problem`); return it."""
+    problem = name_problem(name)
+    if problem is not None:
+        shown = repr(name) if len(name) <= 40 else f"{name[:30]!r}... ({len(name)} characters)"
+        raise key_error(
+            where, "name", f"{shown} must be a plain file name (it names the {what}): {problem}; use at "
+            f"most {MAX_NAME_CHARS} characters without / \\ : * ? \" < > | or control characters, and "
+            "no space or dot at either end"
+        )  # fmt: skip
+    return name
+
+
+def outside(where: str, key: str, shown: str, allowed: str, fix: str) -> ValueError:
+    """The ``ValueError`` for a value beyond its physical plausibility limit (docs/scenarios.md,
+    "Limits"): ``"<where>.<key>: <shown> is outside the plausible range <allowed> (...); <fix>"``."""
+    return key_error(where, key, f"{shown} is outside the plausible range {allowed} (docs/scenarios.md, "
+                     f"Limits); {fix}")  # fmt: skip
 
 
 def _shape_text(shape: tuple[int | None, ...], what: str) -> str:
