@@ -11,7 +11,7 @@ from __future__ import annotations
 import importlib.util
 import math
 import os
-import tomllib
+import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -53,6 +53,24 @@ _KINEMATIC_SECONDS = 1.5e-7
 _PHYSICS_SECONDS = 2.5e-5
 _PAIR_SECONDS = 4e-9
 _SAMPLE_BYTES = {"kinematic": 256, "physics": 640}
+# Physical plausibility limits (docs/scenarios.md, "Limits"), checked by :func:`from_table` before a
+# run, never lifted by --force: far beyond every experiment this testbed is for, and well inside
+# where float64 keeps the geometry exact to micrometres and the metrics' squared distances finite.
+MAX_POSITION = 1e5
+"""[m] the world: |x|, |y| of every initial pose, formation shape and trajectory point (100 km)."""
+MAX_HEADING = 1e3
+"""[rad] |θ| of an initial pose (about 160 turns; beyond, the heading loses its precision)."""
+MAX_LENGTH = 100.0
+"""[m] the longest ``l1``, ``l3``, ``|e|`` and ``wheel_radius`` of a vehicle (the shortest is
+:data:`carform_mj.vehicle.MIN_LENGTH`)."""
+MAX_SPEED = 1e3
+"""[m/s] the fastest ``max_speed``, trajectory speed and open-loop input speed (3600 km/h)."""
+MAX_DURATION = 1e6
+"""[s] the longest ``duration`` (11.6 days simulated)."""
+WORLD_LIMIT = 1e7
+"""[m] the bounded world of a run: a robot whose |x| or |y| exceeds it has left every trajectory a
+valid scenario can drive (starts within :data:`MAX_POSITION`), and its run stops as diverged (exit
+3), as a non-finite state does, instead of ending "completed" with metrics that overflowed."""
 TOP_KEYS = ("name", "description", "duration", "seed", "vehicle", "control", "trajectory", "formation",
             "robots", "sim", "physics", "metrics", "avoidance", "network")  # fmt: skip
 
@@ -329,7 +347,12 @@ class Scenario:
         """The same scenario without its ``[avoidance]`` table (the paper's law), named
         ``NAME + suffix`` so that its outputs land beside the avoiding run's."""
         table = {k: v for k, v in self.table.items() if k != "avoidance"}
-        return from_table({**table, "name": f"{self.name}{suffix}"}, source=self.source)
+        name = f"{self.name}{suffix}"
+        problem = cfg.name_problem(name)
+        if problem is not None:
+            raise cfg.key_error("", "name", f"the run without avoidance is named NAME{suffix}, and {problem} "
+                                f"(at most {cfg.MAX_NAME_CHARS} characters); shorten the name")  # fmt: skip
+        return from_table({**table, "name": name}, source=self.source)
 
     def replace(self, **changes: Any) -> Scenario:
         """A copy with some fields changed (e.g. ``duration``), re-validated."""
@@ -344,14 +367,16 @@ def from_table(table: Mapping[str, Any], *, source: Path | None = None) -> Scena
     Raises:
         ValueError: naming the first offending key and how to fix it.
     """
+    cfg.check_nesting(table, "")  # before anything walks the table: no RecursionError
     cfg.check_keys(table, TOP_KEYS, "")
-    name = cfg.get_str(table, "name", "", required=True)
-    if not name or any(c in name for c in '/\\:*?"<>|\0') or name.startswith("."):
-        raise cfg.key_error("", "name", f"{name!r} must be a plain file name (it names the output folder)")
+    name = cfg.check_name(
+        cfg.get_str(table, "name", "", required=True), "", "output folder renders/NAME/ and its files"
+    )
     description = cfg.get_str(table, "description", "", "")
     duration = cfg.get_float(table, "duration", "", required=True, positive=True, unit="s")
     seed = cfg.get_int(table, "seed", "", 0, minimum=0)
     base = Vehicle.from_config(table.get("vehicle", {}), "vehicle")
+    _check_vehicle(base, table.get("vehicle", {}), "vehicle")
 
     robots = table.get("robots")
     if not isinstance(robots, list) or not robots:
@@ -363,8 +388,10 @@ def from_table(table: Mapping[str, Any], *, source: Path | None = None) -> Scena
             raise ValueError(f"{where}: expected a table with pose = [x, y, θ, β]")
         cfg.check_keys(entry, ("pose", *VEHICLE_KEYS), where)
         pose = cfg.get_array(entry, "pose", where, (4,), required=True, what="[x, y, θ, β]")
+        _check_pose(pose, where)
         overrides = {k: v for k, v in entry.items() if k != "pose"}
         vehicle = Vehicle.from_config(overrides, where, base)
+        _check_vehicle(vehicle, overrides, where)
         if vehicle.steer_limit is not None and abs(pose[3]) > vehicle.steer_limit:
             raise cfg.key_error(
                 where, "pose", f"initial β = {pose[3]} exceeds steer_limit = {vehicle.steer_limit}; reduce it"
@@ -384,16 +411,24 @@ def from_table(table: Mapping[str, Any], *, source: Path | None = None) -> Scena
                                  "control.inputs); remove it")  # fmt: skip
     elif "formation" not in table:
         raise ValueError("formation: missing; add a [formation] table with graph and offsets (or shape)")
+    if control.open_loop:
+        for k, row in enumerate(control.inputs):
+            if abs(row.speed) > MAX_SPEED:
+                raise cfg.outside(f"control.inputs[{k + 1}]", "speed", f"{row.speed:g} m/s",
+                                  f"|speed| ≤ {MAX_SPEED:g} m/s",
+                                  "give the front-wheel speed in m/s")  # fmt: skip
     graph = None
     if "formation" in table:
         _check_graph_size(table["formation"], n)
         graph = FormationGraph.from_config(table["formation"], n)
+        _check_formation(table["formation"], graph)
 
     trajectory = None
     if control.mode == "marching":
         if "trajectory" not in table:
             raise ValueError("trajectory: missing; marching mode needs a [trajectory] table with m(t)")
         trajectory = traj.from_config(table["trajectory"])
+        _check_trajectory(table["trajectory"])
         try:
             graph.check_marching(control.leader)
         except ValueError as err:
@@ -421,10 +456,14 @@ def from_table(table: Mapping[str, Any], *, source: Path | None = None) -> Scena
         raise cfg.key_error(
             "sim", "dt", f"{duration / sim.dt:.3g} steps for {duration} s (limit {MAX_STEPS:.0e}); raise it"
         )
+    if duration > MAX_DURATION:
+        raise cfg.outside("", "duration", f"{duration:g} s", f"duration ≤ {MAX_DURATION:g} s (11.6 days)",
+                          "shorten it")  # fmt: skip
     physics = PhysicsConfig.from_config(table.get("physics", {}))
     metrics = MetricsConfig.from_config(table.get("metrics", {}))
     avoidance = None if "avoidance" not in table else avoidance_from_config(table["avoidance"])
     network = NetworkConfig() if graph is None else NetworkConfig.from_config(table.get("network", {}), graph)
+    _check_delays(table.get("network"), network, duration)
     if not network.ideal:
         for key, step in (("sim.dt", sim.dt), ("physics.control_dt", physics.control_dt)):
             if not is_multiple(network.period, step):
@@ -448,6 +487,83 @@ def from_table(table: Mapping[str, Any], *, source: Path | None = None) -> Scena
         avoidance=avoidance,
         network=network,
     )
+
+
+def _check_pose(pose: np.ndarray, where: str) -> None:
+    """An initial pose within the world (:data:`MAX_POSITION`, :data:`MAX_HEADING`, |β| < π/2)."""
+    for k, axis in enumerate("xy"):
+        if abs(pose[k]) > MAX_POSITION:
+            raise cfg.outside(where, "pose", f"{axis} = {pose[k]:g} m", f"|{axis}| ≤ {MAX_POSITION:g} m",
+                              "give positions in metres, within 100 km of the origin")  # fmt: skip
+    if abs(pose[2]) > MAX_HEADING:
+        raise cfg.outside(where, "pose", f"θ = {pose[2]:g} rad", f"|θ| ≤ {MAX_HEADING:g} rad",
+                          "give the heading in radians (θ and θ + 2π are the same heading)")  # fmt: skip
+    if not abs(pose[3]) < math.pi / 2:
+        raise cfg.outside(where, "pose", f"β = {pose[3]:g} rad", "|β| < π/2",
+                          "a wheel turned 90° cannot roll: give the steering angle in radians")  # fmt: skip
+
+
+def _check_vehicle(vehicle: Vehicle, given: Any, where: str) -> None:
+    """The lengths and ``max_speed`` that ``given`` (the ``[vehicle]`` or ``[[robots]]`` table) sets,
+    within :data:`MAX_LENGTH` and :data:`MAX_SPEED`."""
+    if not isinstance(given, Mapping):
+        return
+    for key in ("l1", "l3", "e", "wheel_radius"):
+        value = getattr(vehicle, key)
+        if key in given and abs(value) > MAX_LENGTH:
+            lower = "|e|" if key == "e" else key
+            raise cfg.outside(where, key, f"{value:g} m", f"0.001 m ≤ {lower} ≤ {MAX_LENGTH:g} m",
+                              "give it in metres (a car is metres long)")  # fmt: skip
+    if "max_speed" in given and vehicle.max_speed is not None and vehicle.max_speed > MAX_SPEED:
+        raise cfg.outside(where, "max_speed", f"{vehicle.max_speed:g} m/s", f"max_speed ≤ {MAX_SPEED:g} m/s",
+                          "give it in m/s, or remove it for no limit")  # fmt: skip
+
+
+def _largest(value: Any) -> float:
+    return float(np.abs(np.asarray(value, dtype=np.float64)).max(initial=0.0))
+
+
+def _check_formation(formation: Mapping[str, Any], graph: FormationGraph) -> None:
+    """The formation's shape within the world, its offsets within its diameter."""
+    if "shape" in formation:
+        top = _largest(formation["shape"])
+        if top > MAX_POSITION:
+            raise cfg.outside("formation", "shape", f"a coordinate of {top:g} m",
+                              f"|x|, |y| ≤ {MAX_POSITION:g} m",
+                              "give the shape in metres, within 100 km of the origin")  # fmt: skip
+    elif graph.offsets.size and _largest(graph.offsets) > 2 * MAX_POSITION:
+        top = _largest(graph.offsets)
+        raise cfg.outside("formation", "offsets", f"an offset of {top:g} m",
+                          f"|cx|, |cy| ≤ {2 * MAX_POSITION:g} m",
+                          "give the offsets in metres (the world is 200 km across)")  # fmt: skip
+
+
+_TRAJECTORY_LIMITS = {"center": "m", "start": "m", "point": "m", "waypoints": "m", "radii": "m",
+                      "radius": "m", "size": "m", "vel": "m/s", "speed": "m/s"}  # fmt: skip
+
+
+def _check_trajectory(table: Mapping[str, Any]) -> None:
+    """m(t)'s points and lengths within the world, its speeds within :data:`MAX_SPEED` (the table
+    parsed already: every one of these keys holds numbers)."""
+    for key, unit in _TRAJECTORY_LIMITS.items():
+        if key not in table:
+            continue
+        top, limit = _largest(table[key]), MAX_SPEED if unit == "m/s" else MAX_POSITION
+        if top > limit:
+            fix = "give speeds in m/s" if unit == "m/s" else "give it in metres, within 100 km of the origin"
+            raise cfg.outside("trajectory", key, f"{top:g} {unit}", f"|{key}| ≤ {limit:g} {unit}", fix)
+
+
+def _check_delays(table: Any, network: NetworkConfig, duration: float) -> None:
+    """No delay longer than the run: nothing sent would arrive before the end, and the channel would
+    keep every α sent in between (memory that grows with the delay)."""
+    longest = max(network.delay, default=0.0)
+    base = table.get("delay") if isinstance(table, Mapping) else None
+    for key, value in (("delay" if base == longest else "delays", longest), ("own_delay", network.own_delay)):
+        if value > duration:
+            raise cfg.outside("network", key, f"{value:g} s", f"{key} ≤ duration = {duration:g} s",
+                              "nothing sent would arrive before the end of the run: shorten the "
+                              "delay")  # fmt: skip
 
 
 def edge_count(formation: Mapping[str, Any], n: int) -> int:
@@ -513,12 +629,24 @@ class Estimate:
     memory: float
     seconds: float
     what: str
+    channel: float = 0.0
+    """[B] of :attr:`memory`: the network channel's history of past α, which the longest delay sets."""
+    delay: str = ""
+    """The ``network`` key of that longest delay (``delay``, ``delays`` or ``own_delay``)."""
 
     def refusal(self) -> str | None:
-        """The message refusing this run (above :data:`MAX_RUN_SECONDS` or the memory limit), or ``None``."""
+        """The message refusing this run (above :data:`MAX_RUN_SECONDS` or the memory limit), or
+        ``None``; it names the key that asks for the memory: the delay, where the channel's history
+        of past α takes most of it, else the duration."""
         limit = MAX_RUN_MEMORY_FRACTION * machine_memory()
         if self.memory <= limit and self.seconds <= MAX_RUN_SECONDS:
             return None
+        if self.memory > limit and self.channel > self.memory / 2:
+            return (
+                f"network.{self.delay}: the channel keeps every α sent within the delay, about "
+                f"{_size(self.channel)} for {self.what} (limit {_size(limit)} in all); shorten the delay "
+                "or raise network.period"
+            )
         return (
             f"duration: {self.what} needs about {_size(self.memory)} of memory and {_time(self.seconds)} "
             f"(limits {_size(limit)}, {_time(MAX_RUN_SECONDS)}); shorten it, raise sim.record_dt or use "
@@ -540,9 +668,17 @@ def estimate(scenario: Scenario, backend: str = "kinematic") -> Estimate:
         edges = 0 if scenario.control.open_loop or scenario.graph is None else scenario.graph.num_edges
         sim = scenario.duration / scenario.sim.dt * (n + edges) * _KINEMATIC_SECONDS
     seconds = sim + 2 * samples * n * (n - 1) / 2 * _PAIR_SECONDS
-    memory = samples * n * _SAMPLE_BYTES.get(backend, 640)
+    net = scenario.network
+    lags = {
+        "delay" if len(set(net.delay)) <= 1 else "delays": max(net.delay, default=0.0),
+        "own_delay": net.own_delay,
+    }
+    delay = max(lags, key=lags.__getitem__)
+    # the channel's history: one (x, y) per robot and exchange within the longest delay
+    channel = 0.0 if net.ideal else (lags[delay] / net.period + 1) * n * 16.0
+    memory = samples * n * _SAMPLE_BYTES.get(backend, 640) + channel
     what = f"{scenario.duration:g} s of {n} robots ({samples:,} samples, {backend})"
-    return Estimate(memory=memory, seconds=seconds, what=what)
+    return Estimate(memory=memory, seconds=seconds, what=what, channel=channel, delay=delay)
 
 
 TURN_MARGIN = 0.9
@@ -706,55 +842,118 @@ def _names_in(folder: Path) -> set[str]:
 
 
 def _defines_scenario(path: Path) -> bool:
-    return "def scenario(" in path.read_text(encoding="utf-8")
+    return "def scenario(" in cfg.read_text(path, "scenario script")
+
+
+class ScenarioShadowWarning(UserWarning):
+    """A scenario name that means another file than the user may think: a file of
+    ``$CARFORM_SCENARIO_PATH`` shadowing a shipped scenario, or a file of that name in the current
+    folder that a bare name does not run."""
+
+
+_SEPARATORS = tuple(sorted({"/", os.sep, os.altsep or "/"}))
+
+
+def is_path(ref: str | os.PathLike[str]) -> bool:
+    """Whether a scenario (or sweep spec) reference is a path rather than a name: a ``Path``, or a
+    string holding a path separator or ending in ``.toml`` or ``.py``."""
+    if isinstance(ref, os.PathLike):
+        return True
+    return any(sep in ref for sep in _SEPARATORS) or ref.endswith((".toml", ".py"))
 
 
 def search_path() -> list[Path]:
-    """Where a scenario *name* is looked up, in order: the current folder, the folders of
-    ``$CARFORM_SCENARIO_PATH`` (``os.pathsep``-separated), then the shipped scenarios."""
-    extra = [Path(p) for p in os.environ.get(SCENARIO_PATH_ENV, "").split(os.pathsep) if p]
-    return [Path.cwd(), *extra, SCENARIOS_DIR]
+    """The folders of ``$CARFORM_SCENARIO_PATH`` (``os.pathsep``-separated), in order, where a scenario
+    *name* is looked up before the shipped scenarios. The current folder is never searched: a file
+    there runs when it is given as a path (``./NAME.toml``)."""
+    return [Path(p) for p in os.environ.get(SCENARIO_PATH_ENV, "").split(os.pathsep) if p]
 
 
-def resolve(ref: str | Path) -> Path:
-    """Find a scenario by path, or by name along :func:`search_path` (TOML before a script).
+def _scenario_in(folder: Path, name: str) -> Path | None:
+    """``NAME.toml``, else a ``NAME.py`` that defines ``scenario()``, in ``folder``."""
+    for candidate in (folder / f"{name}.toml", folder / f"{name}.py"):
+        if candidate.is_file() and (candidate.suffix == ".toml" or _defines_scenario(candidate)):
+            return candidate
+    return None
 
-    A reference ending in ``.toml`` or ``.py`` is a path. A name ``NAME`` is ``NAME.toml``, or a
-    ``NAME.py`` that defines ``scenario()``, in the first folder of :func:`search_path` that has one.
+
+def _same_folder(a: Path, b: Path) -> bool:
+    try:
+        return a.resolve() == b.resolve()
+    except OSError:
+        return False
+
+
+def resolve(ref: str | os.PathLike[str]) -> Path:
+    """The file of a scenario reference: a path, or a name (docs/scenarios.md, "Finding a scenario").
+
+    A ``Path``, or a string with a path separator or ending in ``.toml``/``.py``, is a path (relative
+    to the current folder). Anything else is a name ``NAME``: ``NAME.toml``, or a ``NAME.py`` that
+    defines ``scenario()``, in the first folder of ``$CARFORM_SCENARIO_PATH`` that has one
+    (:func:`search_path`), else the shipped scenario. A file of the search path that shadows a
+    shipped scenario draws a :class:`ScenarioShadowWarning` naming both; so does a file of that name
+    in the current folder, which a name never runs.
 
     Raises:
-        ValueError: naming the file that is missing, or every folder searched for a name.
+        ValueError: naming the file that is missing (or not a scenario file), or every place a name
+            was looked up in.
     """
-    path = Path(ref)
-    if path.suffix in (".toml", ".py"):
+    if is_path(ref):
+        path = Path(ref)
+        if path.suffix not in (".toml", ".py"):
+            raise ValueError(f"scenario: {str(path)!r} is not a .toml or .py file; give the scenario file's "
+                             "full name, or a scenario name without a folder")  # fmt: skip
         if path.is_file():
             return path
-        raise ValueError(f"scenario: file {str(path)!r} not found")
-    if path.name != str(ref) or not str(ref):
-        raise ValueError(f"scenario: {str(ref)!r} is not a scenario name; give a name or a .toml/.py path")
+        what = "is a folder, not a scenario file" if path.is_dir() else "not found"
+        raise ValueError(f"scenario: file {str(path)!r} {what}")
+    name = str(ref)
+    if cfg.name_problem(name) is not None:
+        raise ValueError(f"scenario: {name!r} is not a scenario name; give a name (see `carform list`) or "
+                         "a .toml/.py path")  # fmt: skip
     folders = search_path()
-    for folder in folders:
-        for candidate in (folder / f"{ref}.toml", folder / f"{ref}.py"):
-            if candidate.is_file() and (candidate.suffix == ".toml" or _defines_scenario(candidate)):
-                return candidate
-    searched = ", ".join(str(f) for f in folders)
+    shipped = _scenario_in(SCENARIOS_DIR, name)
+    found = next((p for p in (_scenario_in(f, name) for f in folders) if p is not None), None)
+    if found is not None and shipped is not None and not _same_folder(found.parent, SCENARIOS_DIR):
+        warnings.warn(
+            f"scenario {name!r} is {found} (${SCENARIO_PATH_ENV}), which shadows the shipped {shipped}; "
+            "give a path to choose one explicitly",
+            ScenarioShadowWarning,
+            stacklevel=2,
+        )
+    path = found or shipped
+    here = [p for p in (Path(f"{name}.toml"), Path(f"{name}.py")) if p.is_file()]
+    if here and (path is None or not _same_folder(path.parent, Path.cwd())):
+        local = f".{os.sep}{here[0]}"
+        if path is None:
+            raise ValueError(
+                f"scenario: {name!r} is not a shipped scenario nor one in ${SCENARIO_PATH_ENV}; the file "
+                f"{here[0]} in the current folder runs only when given as a path: {local}"
+            )
+        warnings.warn(
+            f"scenario {name!r} is {path}; {here[0]} in the current folder is not used (a name never runs "
+            f"a file from the current folder): give {local} to run it",
+            ScenarioShadowWarning,
+            stacklevel=2,
+        )
+    if path is not None:
+        return path
+    searched = f" nor in ${SCENARIO_PATH_ENV} ({', '.join(map(str, folders))})" if folders else ""
     raise ValueError(
-        f"scenario: {str(ref)!r} is neither a .toml/.py file nor a scenario in {searched} "
-        f"(${SCENARIO_PATH_ENV} adds folders); shipped: {', '.join(available())}"
+        f"scenario: {name!r} is neither a .toml/.py path nor a shipped scenario{searched}; shipped: "
+        f"{', '.join(available())}"
     )
 
 
-def load(ref: str | Path) -> Scenario:
-    """Load and validate a scenario by name (``paper_marching``) or by path (TOML or ``.py``).
+def load(ref: str | os.PathLike[str]) -> Scenario:
+    """Load and validate a scenario by name (``paper_marching``) or by path (TOML or ``.py``):
+    :func:`resolve` says which file.
 
     A ``.py`` scenario defines ``scenario() -> dict`` returning the same table a TOML file holds.
     """
     path = resolve(ref)
     if path.suffix == ".toml":
-        try:
-            table = tomllib.loads(path.read_text(encoding="utf-8"))
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
-            raise ValueError(f"{path.name}: not valid TOML: {err}") from None
+        table = cfg.toml_text(cfg.read_text(path, "scenario file", f"{path.name}: not valid TOML"), path.name)
     else:
         table = _table_from_script(path)
     return from_table(table, source=path)
