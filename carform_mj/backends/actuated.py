@@ -45,7 +45,7 @@ from carform_mj.backends import batch_key
 from carform_mj.config import is_multiple
 from carform_mj.network import is_ideal
 from carform_mj.rollout import Rollout, RolloutError, make_rollout
-from carform_mj.scenario import Scenario
+from carform_mj.scenario import WORLD_LIMIT, Scenario
 from carform_mj.vehicle import Vehicle
 
 NAME = "actuated"
@@ -211,6 +211,7 @@ def _simulate(
     trajectories = [sc.trajectory for sc in scenarios]
     active = np.ones(nb, dtype=np.bool_)
     valid = np.full(nb, n_rec + 1, dtype=np.int64)
+    escaped = np.zeros(nb, dtype=bool)  # stopped for leaving the world (finite but beyond WORLD_LIMIT)
     m_tab = md_tab = np.zeros((1, _BLOCK + 1, 2))
     step = 0
     while True:
@@ -228,12 +229,15 @@ def _simulate(
                                  dynamics.RELAXATION_LENGTH, blocked)  # fmt: skip
         lo, hi = -(-step // every), (step + nsteps) // every + (1 if final else 0)
         hi = max(hi, lo)
-        rows = np.isfinite(out_pose[:, lo:hi]).all(axis=(-1, -2)) & np.isfinite(out_vu[:, lo:hi]).all(
+        finite = np.isfinite(out_pose[:, lo:hi]).all(axis=(-1, -2)) & np.isfinite(out_vu[:, lo:hi]).all(
             axis=(-1, -2)
         )
+        # the bounded world: a runaway state stays finite long before it overflows (NaN is outside too)
+        rows = finite & (np.abs(out_pose[:, lo:hi, :, :2]) <= WORLD_LIMIT).all(axis=(-1, -2))
         for b in np.flatnonzero(active & ~(rows.all(axis=1) & np.isfinite(x).all(axis=(1, 2)))):
             bad = np.flatnonzero(~rows[b])
             valid[b] = lo + bad[0] if bad.size else hi
+            escaped[b] = bool(bad.size and finite[b, bad[0]])
             active[b] = False
         step += nsteps
         if progress is not None:
@@ -251,8 +255,13 @@ def _simulate(
         if dynamic and sc.physics.car_contacts:  # the boxes push exactly while the footprints overlap
             rollout.extras["car_contacts"] = (rollout.extras["chassis_distance"] <= 0.0).astype(np.int64)
         if valid[b] <= n_rec:
+            what = (
+                f"a robot left the world (|x| or |y| beyond {WORLD_LIMIT:g} m, docs/scenarios.md, Limits)"
+                if escaped[b]
+                else "the state or inputs became non-finite"
+            )
             message = (
-                f"actuated: the state or inputs became non-finite (the closed loop diverged) by "
+                f"actuated: {what} (the closed loop diverged) by "
                 f"t = {t[min(int(valid[b]), n_rec)]:.3f} s; the record up to t = {t[keep - 1]:.3f} s is kept "
                 "(lower control.k or physics.control_dt, or set vehicle limits)"
             )

@@ -24,8 +24,11 @@ compiled :func:`~carform_mj.kernels.open_loop_segment`: v = speed / l3 from each
 and β driven toward the row's steering target at ``max_steer_rate`` (in one step without one).
 
 Divergence is detected the way the physics backend detects it: after every segment the recorded
-states and inputs are checked for non-finite values. An entry that diverged keeps its record up to
-the last finite sample (:attr:`KinematicResult.valid`), and the run stops once every entry has;
+states and inputs are checked for non-finite values, and the positions for the bounded world
+(:data:`carform_mj.scenario.WORLD_LIMIT`: a state that runs away stays finite long before it
+overflows, and would end "completed" with metrics that did). An entry that diverged keeps its
+record up to the last sound sample (:attr:`KinematicResult.valid`), and the run stops once every
+entry has;
 :func:`simulate` raises a :class:`DivergenceError` carrying that record, :func:`simulate_batch`
 returns one in the entry's place.
 """
@@ -44,7 +47,7 @@ from carform_mj.control import Controller, sat
 from carform_mj.network import Channel, NetworkConfig, is_ideal
 from carform_mj.openloop import tables as open_loop_tables
 from carform_mj.rollout import Rollout, RolloutError, make_rollout
-from carform_mj.scenario import Scenario
+from carform_mj.scenario import WORLD_LIMIT, Scenario
 from carform_mj.trajectory import Trajectory
 
 NAME = "kinematic"
@@ -62,14 +65,17 @@ class DivergenceError(RolloutError):
 class KinematicResult:
     """Recorded ideal closed loop: ``t`` (T,), ``state`` (B, T, N, 4) with the anti-windup steering
     state in the last column, ``control`` (B, T, N, 2) applied (v, u). ``valid`` (B,): how many
-    leading samples of each entry are finite (T unless it diverged; NaN after them), ``robot`` (B,):
-    the 0-based robot whose state or input was first non-finite (−1 if none)."""
+    leading samples of each entry are finite and inside the world (T unless it diverged; NaN after
+    them), ``robot`` (B,): the 0-based robot whose state or input was first non-finite or outside
+    (−1 if none), ``escaped`` (B,): 1 where that robot was finite but outside the world
+    (:data:`~carform_mj.scenario.WORLD_LIMIT`), 2 where it became non-finite after, 0 otherwise."""
 
     t: np.ndarray
     state: np.ndarray
     control: np.ndarray
     valid: np.ndarray | None = None
     robot: np.ndarray | None = None
+    escaped: np.ndarray | None = None
 
     @property
     def diverged(self) -> np.ndarray:
@@ -203,9 +209,9 @@ def integrate(
             through(state, step, nsteps, dt, every, per_exchange, m_tab, md_tab, p, indptr, nbr, off, *flags,
                     net, ext, noise, chan, alpha_now, out_state, out_vu)  # fmt: skip
 
-    valid, robot = _run_segments(advance, state, out_state, out_vu, total, every, dt, progress)
+    valid, robot, escaped = _run_segments(advance, state, out_state, out_vu, total, every, dt, progress)
     t = np.arange(n_rec + 1) * record_dt
-    return KinematicResult(t=t, state=out_state, control=out_vu, valid=valid, robot=robot)
+    return KinematicResult(t=t, state=out_state, control=out_vu, valid=valid, robot=robot, escaped=escaped)
 
 
 def integrate_open_loop(
@@ -241,9 +247,9 @@ def integrate_open_loop(
     def advance(step: int, nsteps: int) -> None:
         segment(state, step, nsteps, dt, every, starts, v_tab, beta_tab, l3, u_max, out_state, out_vu)
 
-    valid, robot = _run_segments(advance, state, out_state, out_vu, total, every, dt, progress)
+    valid, robot, escaped = _run_segments(advance, state, out_state, out_vu, total, every, dt, progress)
     t = np.arange(n_rec + 1) * record_dt
-    return KinematicResult(t=t, state=out_state, control=out_vu, valid=valid, robot=robot)
+    return KinematicResult(t=t, state=out_state, control=out_vu, valid=valid, robot=robot, escaped=escaped)
 
 
 def _run_segments(
@@ -260,18 +266,19 @@ def _run_segments(
     ``advance(step, nsteps)`` runs the compiled segment from global step ``step`` (recording every
     ``every`` steps into ``out_state``/``out_vu`` (B, T, ...)); after each one the recorded rows are
     checked (:func:`_check_finite`) and ``progress`` is told the time reached. Stops once every
-    entry diverged; past a divergence the record is NaN. Returns ``(valid, robot)``
+    entry diverged; past a divergence the record is NaN. Returns ``(valid, robot, escaped)``
     (:class:`KinematicResult`)."""
     nb, n_rec = out_state.shape[0], out_state.shape[1] - 1
     valid = np.full(nb, n_rec + 1, dtype=np.int64)
     robot = np.full(nb, -1, dtype=np.int64)
+    escaped = np.zeros(nb, dtype=np.int8)
     step = 0
     while True:
         nsteps = min(SEGMENT_STEPS, total - step)
         advance(step, nsteps)
         lo = -(-step // every)  # the rows this segment recorded
         hi = -(-(step + nsteps) // every) if nsteps else lo + 1
-        _check_finite(out_state, out_vu, state, lo, hi, valid, robot)
+        _check_finite(out_state, out_vu, state, lo, hi, valid, robot, escaped)
         step += nsteps
         if progress is not None:
             progress(step * dt)
@@ -282,7 +289,12 @@ def _run_segments(
     for b in np.flatnonzero(valid <= n_rec):  # past a divergence the record is undefined
         out_state[b, valid[b] :] = np.nan
         out_vu[b, valid[b] :] = np.nan
-    return valid, robot
+    return valid, robot, escaped
+
+
+def _inside(state: np.ndarray) -> np.ndarray:
+    """(...) bool over the last axis: |x| and |y| within the world (False where NaN)."""
+    return (np.abs(state[..., :2]) <= WORLD_LIMIT).all(axis=-1)
 
 
 def _check_finite(
@@ -293,19 +305,27 @@ def _check_finite(
     hi: int,
     valid: np.ndarray,
     robot: np.ndarray,
+    escaped: np.ndarray,
 ) -> None:
-    """Mark, in ``valid`` and ``robot`` (−1: not yet diverged), the entries whose rows ``lo:hi`` or
-    current state are not finite."""
-    rows = np.isfinite(out_state[:, lo:hi]).all(axis=-1) & np.isfinite(out_vu[:, lo:hi]).all(axis=-1)
-    now = np.isfinite(state).all(axis=-1)  # (B, N): the state after the segment, recorded next
+    """Mark, in ``valid``, ``robot`` (−1: not yet diverged) and ``escaped``, the entries whose rows
+    ``lo:hi`` or current state are not finite, or outside the world."""
+    finite = np.isfinite(out_state[:, lo:hi]).all(axis=-1) & np.isfinite(out_vu[:, lo:hi]).all(axis=-1)
+    rows = finite & _inside(out_state[:, lo:hi])
+    now_finite = np.isfinite(state).all(axis=-1)  # (B, N): the state after the segment, recorded next
+    now = now_finite & _inside(state)
     for b in np.flatnonzero((robot < 0) & ~(rows.all(axis=(1, 2)) & now.all(axis=1))):
         bad = np.flatnonzero(~rows[b].all(axis=1))
         if bad.size:
             valid[b] = lo + bad[0]
             robot[b] = int(np.flatnonzero(~rows[b, bad[0]])[0])
+            outside = finite[b, bad[0], robot[b]]
         else:
             valid[b] = hi
             robot[b] = int(np.flatnonzero(~now[b])[0])
+            outside = now_finite[b, robot[b]]
+        if outside:  # escaped; and then overflowed within this segment?
+            later = (~finite[b, bad[0] :]).any() if bad.size else False
+            escaped[b] = 2 if later or not now_finite[b].all() else 1
 
 
 def simulate(scenario: Scenario, *, progress: Callable[[float], None] | None = None) -> Rollout:
@@ -385,9 +405,15 @@ def _simulate(
         rollout = make_rollout(sc, result.t[:keep], pose, state[..., 3].copy(), result.control[b, :keep])
         if result.diverged[b]:
             at = result.t[min(int(result.valid[b]), len(result.t) - 1)]
+            who, escaped = int(result.robot[b]) + 1, 0 if result.escaped is None else int(result.escaped[b])
+            world = f"left the world (|x| or |y| beyond {WORLD_LIMIT:g} m, docs/scenarios.md, Limits)"
+            what = {
+                0: f"the state or inputs of robot {who} became non-finite",
+                1: f"robot {who} {world}",
+                2: f"the state or inputs of robot {who} {world}, then became non-finite",
+            }[escaped]
             message = (
-                f"kinematic: the state or inputs of robot {int(result.robot[b]) + 1} became non-finite "
-                f"(the closed loop diverged) by t = {at:.3f} s; the record up to "
+                f"kinematic: {what} (the closed loop diverged) by t = {at:.3f} s; the record up to "
                 f"t = {result.t[keep - 1]:.3f} s is kept (lower control.k, shorten sim.dt, or set "
                 "vehicle limits)"
             )

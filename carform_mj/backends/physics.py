@@ -33,7 +33,7 @@ from carform_mj.control import Controller
 from carform_mj.network import Channel, is_ideal
 from carform_mj.openloop import tables as open_loop_tables
 from carform_mj.rollout import Rollout, RolloutError, make_rollout
-from carform_mj.scenario import Scenario
+from carform_mj.scenario import WORLD_LIMIT, Scenario
 from carform_mj.vehicle import GRAVITY as GRAVITY  # re-exported: it was defined here
 
 _MIN_SLIP_SPEED = 0.1  # [m/s] below this, slip ratios and angles are not meaningful
@@ -655,6 +655,17 @@ def run_loop(sim: SingleSim | BatchSim, scenarios: list[Scenario], progress: Cal
             if b not in stopped:
                 counts, lastinfo = sim.warning_stat(int(b))
                 stopped[int(b)] = _warning_message(sim.models[b], counts, lastinfo, step * phys.timestep)
+        # The bounded world: a runaway car stays finite (no MuJoCo warning) long before it overflows.
+        free = plant.index.free_qpos
+        inside = (np.abs(sim.qpos[:, free]) <= WORLD_LIMIT) & (np.abs(sim.qpos[:, free + 1]) <= WORLD_LIMIT)
+        for b in np.flatnonzero(active & ~inside.all(axis=1)):
+            if int(b) not in stopped:
+                robot = int(np.flatnonzero(~inside[b])[0]) + 1
+                stopped[int(b)] = (
+                    f"physics: robot {robot} left the world (|x| or |y| beyond {WORLD_LIMIT:g} m, "
+                    f"docs/scenarios.md, Limits) by t = {step * phys.timestep:.3f} s (the simulation "
+                    "diverged)"
+                )
         for b, message in stopped.items():
             if not message.startswith("physics:"):
                 message = f"physics: MuJoCo error at t = {step * phys.timestep:.3f} s: {message}"
