@@ -269,8 +269,10 @@ def check_row(
     ``index``, ``point``, ``repeat``, ``seed``: integers ≥ 0; ``converged``, ``collision``,
     ``completed``: booleans (``collision`` may be null); ``error``: text or null; every other
     result column a number or null (a non-finite number, from files written before 0.3, reads as
-    null); axis columns a number, a boolean or text. ``axis_keys`` (the spec's) makes the column
-    set exact; ``spec_hash`` must match the row's ``sweep`` tag where it has one.
+    null); axis columns a number, a boolean or text; integers of 64 bits at most. A converged row
+    completed and has a convergence time; a completed row has no error, a stopped one has.
+    ``axis_keys`` (the spec's) makes the column set exact; ``spec_hash`` must match the row's
+    ``sweep`` tag where it has one.
 
     Raises:
         ValueError: naming the column and what is wrong (the caller adds the file and line).
@@ -304,12 +306,52 @@ def check_row(
         elif key in RESULT_COLUMNS:
             if value is not None and (isinstance(value, bool) or not isinstance(value, int | float)):
                 raise ValueError(f"column {key!r} must be a number or null, got {_short(value)}")
+            if isinstance(value, int) and abs(value) > _MAX_INT:
+                raise ValueError(
+                    f"column {key!r} must be a number, got an integer beyond 64 bits: {_short(value)}"
+                )
             if isinstance(value, float) and not math.isfinite(value):
                 value = None
         elif not isinstance(value, str | int | float | bool):
             raise ValueError(f"column {key!r} must be a number, a boolean or text, got {_short(value)}")
+        elif isinstance(value, int) and not isinstance(value, bool) and abs(value) > _MAX_INT:
+            raise ValueError(
+                f"column {key!r} must be a value, got an integer beyond 64 bits: {_short(value)}"
+            )
         out[key] = value
+    # What result_row writes together: a rollout that converged completed, at a convergence time; a
+    # completed one has no error, a stopped one says why.
+    if out["converged"] and (out["convergence_time"] is None or not out["completed"]):
+        raise ValueError("column 'converged' is true, but 'convergence_time' is null or 'completed' false")
+    if out["completed"] != (out["error"] is None):
+        raise ValueError("columns 'completed' and 'error' disagree (a completed rollout has no error, a "
+                         "stopped one its message)")  # fmt: skip
     return out
+
+
+_MAX_INT = 2**63 - 1  # what a results.parquet integer column (int64) holds
+
+
+def check_plan(row: dict[str, Any], spec: SweepSpec) -> None:
+    """A checked row (:func:`check_row`) must be the rollout of ``spec`` its ``index`` says: the
+    same design point, repeat, seed and axis values (a hand-edited or foreign row is refused, not
+    merged). An index beyond the sweep is left to the caller.
+
+    Raises:
+        ValueError: naming the first column that differs and the value the sweep has.
+    """
+    index = row["index"]
+    if index >= len(spec):
+        return
+    point, repeat = spec.point_of(index)
+    expected: dict[str, Any] = {"point": point, "repeat": repeat, "seed": spec.seed_of(index)}
+    for axis, value in zip(spec.axes, spec.params(index), strict=True):
+        expected[axis.key] = value if isinstance(value, str | int | float | bool) else json.dumps(value)
+    for key, value in expected.items():
+        if json.dumps(row[key]) != json.dumps(value):
+            raise ValueError(
+                f"column {key!r} is {_short(row[key])}, but rollout {index} of this sweep has {_short(value)}"
+            )
 
 
 def _short(value: Any) -> str:
@@ -344,6 +386,8 @@ def read_parts(out_dir: str | os.PathLike[str], spec: SweepSpec | None = None) -
                 raise ValueError(f"{part}: line {n + 1} is not JSON; {fix}") from None
             try:
                 row = check_row(value, axis_keys, spec_hash)
+                if spec is not None:
+                    check_plan(row, spec)
             except ValueError as err:
                 raise ValueError(
                     f"{part}: line {n + 1} is not a result row of this sweep: {err}; {fix}"
@@ -482,7 +526,6 @@ def run(
         io.remove_stale(folder)
     _check_size(spec, len(spec) - len(done), workers)  # before anything that costs per rollout
     todo = [i for i in range(len(spec)) if i not in done]
-    io.write_json(out / MANIFEST, _manifest(spec, "running"))
 
     client = None
     own = executor is None
@@ -498,6 +541,9 @@ def run(
     try:
         slots = _slots(executor)
         chunks = plan_chunks(spec, todo, slots, chunk_size, progress=validating)
+        # Only a spec whose every rollout is valid claims the folder: a failed validation leaves
+        # nothing behind that would refuse the corrected spec.
+        io.write_json(out / MANIFEST, _manifest(spec, "running"))
         # in-process, one chunk at a time: each part is written before the next chunk starts
         window = 1 if isinstance(executor, InlineExecutor) else 2 * slots
         killed = isinstance(executor, cf.ProcessPoolExecutor) and own  # by stop_workers

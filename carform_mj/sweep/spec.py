@@ -17,7 +17,6 @@ import json
 import math
 import os
 import re
-import tomllib
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -372,6 +371,10 @@ def apply_settings(
         if key in seen:
             raise ValueError(f"{where}: {key!r} is given twice; keep one")
         seen.add(key)
+        try:
+            cfg.check_nesting(value, key)  # before the value is copied into the table
+        except ValueError as err:
+            raise ValueError(f"{where}: {err}") from None
         path = check_key(key, where, out)
         if path is None:
             if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
@@ -474,29 +477,36 @@ def load_spec(spec: str | os.PathLike[str] | Mapping[str, Any]) -> SweepSpec:
     """
     if isinstance(spec, Mapping):
         return from_table(spec)
-    path = Path(spec)
-    if path.suffix != ".toml" and not path.is_file():
-        candidate = SWEEPS_DIR / f"{spec}.toml"
-        if candidate.is_file():
-            path = candidate
-    if not path.is_file():
-        shipped = ", ".join(sorted(p.stem for p in SWEEPS_DIR.glob("*.toml")))
-        raise ValueError(f"spec: {str(spec)!r} is not a sweep spec file (shipped sweeps: {shipped})")
-    try:
-        table = tomllib.loads(path.read_text(encoding="utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
-        raise ValueError(f"{path.name}: not valid TOML: {err}") from None
-    return from_table(table, source=path)
+    shipped = ", ".join(sorted(p.stem for p in SWEEPS_DIR.glob("*.toml")))
+    if scn.is_path(spec):  # as for scenarios: a path has a separator or a suffix, else it is a name
+        path = Path(spec)
+        if not path.is_file():
+            raise ValueError(f"spec: {str(spec)!r} is not a sweep spec file (shipped sweeps: {shipped})")
+    else:
+        path = SWEEPS_DIR / f"{spec}.toml"
+        if cfg.name_problem(str(spec)) is not None or not path.is_file():
+            here = Path(f"{spec}.toml")
+            hint = (
+                f"; {here} in the current folder runs only when given as a path: .{os.sep}{here}"
+                if here.is_file()
+                else ""
+            )
+            raise ValueError(f"spec: {str(spec)!r} is not a shipped sweep nor a .toml path (shipped sweeps: "
+                             f"{shipped}){hint}")  # fmt: skip
+    return from_table(
+        cfg.toml_text(cfg.read_text(path, "sweep spec", f"{path.name}: not valid TOML"), path.name),
+        source=path,
+    )
 
 
 def from_table(table: Mapping[str, Any], *, source: Path | None = None) -> SweepSpec:
     """Validate a parsed sweep spec table (see :func:`load_spec`)."""
+    cfg.check_nesting(table, "")  # before anything walks the table: no RecursionError
     cfg.check_keys(table, SPEC_KEYS, "")
     name = cfg.get_str(table, "name", "", source.stem if source is not None else None)
     if name is None:
         raise ValueError("name: missing; give the sweep a name (it names the output folder)")
-    if not name or any(c in name for c in '/\\:*?"<>|\0') or name.startswith("."):
-        raise cfg.key_error("", "name", f"{name!r} must be a plain file name (it names the output folder)")
+    cfg.check_name(name, "", "output folder renders/sweeps/NAME/ and its figures")
     description = cfg.get_str(table, "description", "", "")
     base_ref = cfg.get_str(table, "base", "", required=True)
     base_table = _base_table(base_ref, source)
@@ -544,6 +554,8 @@ def from_table(table: Mapping[str, Any], *, source: Path | None = None) -> Sweep
         count = None
     else:
         count = cfg.get_int(table, "count", "", required=True, minimum=1, maximum=MAX_ROLLOUTS)
+    if mode == "grid":
+        _grid_size(table.get("axes"), repeats)
     axes = _axes(table, mode, base_table)
     settle = cfg.get_float(table, "settle", "", DEFAULT_SETTLE, nonnegative=True, unit="s")
     if settle >= base_sc.duration:
@@ -653,7 +665,7 @@ def _axis(entry: Mapping[str, Any], key: str, path: KeyPath | None, mode: str, w
     if spacing == "log" and low <= 0:
         raise cfg.key_error(where, "range", f"log spacing needs low > 0, got {low}")
     if mode == "grid":
-        samples = cfg.get_int(entry, "samples", where, required=True, minimum=1)
+        samples = _samples(entry, where)
         if samples == 1:
             grid = [low]
         else:  # rounded to 12 significant digits: 0.62, not 0.6199999999999999
@@ -665,6 +677,47 @@ def _axis(entry: Mapping[str, Any], key: str, path: KeyPath | None, mode: str, w
             where, "samples", f"only used in mode = 'grid'; mode = {mode!r} draws 'count' points"
         )
     return Axis(key=key, path=path, values=None, low=low, high=high, spacing=spacing, where=where)
+
+
+def _samples(entry: Mapping[str, Any], where: str) -> int:
+    """A grid range's ``samples``, refused before its values are made where they are more rollouts
+    than a sweep takes (:data:`MAX_ROLLOUTS`; ``MAX_UNFORCED_ROLLOUTS`` without ``--force``)."""
+    from carform_mj.sweep import execute  # the limit a sweep run applies (execute imports this module)
+
+    samples = cfg.get_int(entry, "samples", where, required=True, minimum=1)
+    limit = MAX_ROLLOUTS if cfg.forced() else min(MAX_ROLLOUTS, execute.MAX_UNFORCED_ROLLOUTS)
+    if samples > limit:
+        raise cfg.key_error(
+            where, "samples", f"{samples:,} samples make more rollouts than a sweep takes ({limit:,}"
+            f"{'' if limit == MAX_ROLLOUTS else f'; up to {MAX_ROLLOUTS:,} with --force'}); use fewer samples"
+        )  # fmt: skip
+    return samples
+
+
+def _grid_size(entries: Any, repeats: int) -> None:
+    """Refuse a grid of more than :data:`MAX_ROLLOUTS` rollouts before any axis makes its values."""
+    if not isinstance(entries, list):
+        return
+    size, largest = repeats, (0, "", "")
+    for k, entry in enumerate(entries):
+        if not isinstance(entry, Mapping):
+            return
+        values, samples = entry.get("values"), entry.get("samples")
+        if isinstance(values, list):
+            count, key = max(1, len(values)), "values"
+        elif isinstance(samples, int) and not isinstance(samples, bool) and samples > 0:
+            count, key = samples, "samples"
+        else:
+            continue
+        size *= count
+        largest = max(largest, (count, f"axes[{k + 1}]", key))
+    if size > MAX_ROLLOUTS:
+        count, where, key = largest
+        raise cfg.key_error(
+            where, key, f"{count:,} {'samples' if key == 'samples' else 'values'} make the grid {size:.3g} "
+            f"rollouts (every combination of the axes' values, times repeats; limit {MAX_ROLLOUTS:,}); use "
+            "fewer samples"
+        )  # fmt: skip
 
 
 def _pose_sigma(perturb: Any, n: int) -> np.ndarray | None:
