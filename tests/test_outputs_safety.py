@@ -564,3 +564,60 @@ def test_the_known_names_cover_what_a_run_writes(previous):
         runner.COMPARE_FIGURES
     )
     assert {p.name for p in previous.iterdir()} <= runner.run_outputs("base")
+
+
+# == the commit, without a simulation ===============================================================
+
+
+def _stage_run(stage: io.StagedFolder, folder: str, files: dict[str, bytes]) -> None:
+    """A sub-run folder inside ``stage`` as a run leaves it: its files and its own manifest."""
+    (stage.path / folder).mkdir()
+    _populate(stage.path / folder, files)
+    io.write_manifest(stage.path / folder, io.manifest_record(files, written_by="carform run"))
+
+
+def test_a_commit_retires_output_folders_the_new_run_does_not_make(tmp_path):
+    out = tmp_path / "cmp"
+    with io.StagedFolder(out) as stage:
+        for rung in ("ideal", "kinematic", "physics"):
+            _stage_run(stage, rung, {"rollout.npz": b"old " + rung.encode(), "metrics.json": b"{}"})
+        (stage.path / "compare.json").write_bytes(b"{}")
+        stage.commit({"written_by": "carform compare"})
+    assert manifest(out)["folders"] == ["ideal", "kinematic", "physics"]
+    (out / "ideal" / "notes.txt").write_bytes(b"mine")  # a user's file in a rung folder
+    (out / "physics" / "notes.txt").write_bytes(b"mine too")
+    with io.StagedFolder(out) as stage:  # a plain comparison: no ideal/ any more
+        for rung in ("kinematic", "physics"):
+            _stage_run(stage, rung, {"rollout.npz": b"new " + rung.encode(), "metrics.json": b"{}"})
+        (stage.path / "compare.json").write_bytes(b"{}")
+        stage.commit({"written_by": "carform compare"})
+        removed = sorted(str(p.relative_to(out)) for p in stage.removed)
+    assert removed == ["ideal/metrics.json", "ideal/rollout.npz"]
+    assert snapshot(out / "ideal") == {"notes.txt": b"mine"}  # the user's file, and so its folder, stay
+    assert (out / "physics" / "rollout.npz").read_bytes() == b"new physics"
+    assert (out / "physics" / "notes.txt").read_bytes() == b"mine too"
+    assert manifest(out)["folders"] == ["kinematic", "physics"]
+    assert manifest(out / "physics")["files"] == ["metrics.json", "rollout.npz"]
+    assert [p.name for p in out.iterdir() if io.is_transient(p.name)] == []  # no staging folder left
+
+
+def test_the_commit_lists_both_runs_while_it_moves(tmp_path, monkeypatch):
+    """A kill between the renames leaves nothing of this project's unlisted: the first manifest
+    the commit writes lists the older run's entries and the new ones."""
+    out = tmp_path / "run"
+    with io.StagedFolder(out) as stage:
+        _populate(stage.path, {"rollout.npz": b"old", "old_figure.png": b"old"})
+        stage.commit()
+    seen: list[list[str]] = []
+    real = io.write_manifest
+
+    def spy(folder: Any, record: Any) -> Path:
+        seen.append(list(record["files"]))
+        return real(folder, record)
+
+    monkeypatch.setattr(io, "write_manifest", spy)
+    with io.StagedFolder(out) as stage:
+        _populate(stage.path, {"rollout.npz": b"new", "new_figure.png": b"new"})
+        stage.commit()
+    assert seen == [["new_figure.png", "old_figure.png", "rollout.npz"], ["new_figure.png", "rollout.npz"]]
+    assert sorted(p.name for p in out.iterdir()) == [io.MANIFEST, "new_figure.png", "rollout.npz"]
