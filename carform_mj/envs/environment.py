@@ -8,7 +8,8 @@ observations are read once per control step in one compiled call
 (:class:`carform_mj.envs.readout.Readout`). So :meth:`CarformEnvironment.step` does, per control
 step:
 
-1. ``task.before_step`` (the input layer: one compiled call);
+1. ``task.before_step`` (the check of the action, :func:`carform_mj.envs.actions.check_action`,
+   then the input layer: one compiled call);
 2. per substep (with the slip tyre, first ``task.before_substep``: its forces), ``mj_step2`` then
    ``mj_step1`` (exactly ``Physics.step`` with ``legacy_step``, so the kinematics of the current
    state stay in ``data``), then the task's collision check (a compiled gate on the chassis'
@@ -17,7 +18,8 @@ step:
 3. ``task.after_step`` (the read-out), the reward, discount and termination.
 
 Resets are composer's own (``initialize_episode``; the observation comes from the same read-out),
-and so are the specs. A MuJoCo warning during a substep is a ``PhysicsError`` as in composer: with
+and so are the specs. The step that resets after a ``LAST`` ignores its action, as dm_env says, but
+checks it all the same. A MuJoCo warning during a substep is a ``PhysicsError`` as in composer: with
 ``raise_exception_on_physics_error=False`` the step is ``LAST`` with reward 0 and discount 0 (logged),
 else it raises.
 """
@@ -44,7 +46,8 @@ class CarformEnvironment(composer.Environment):
         return time_step._replace(observation=self._task.observation())
 
     def step(self, action) -> dm_env.TimeStep:
-        if self._reset_next_step:
+        if self._reset_next_step:  # the action is ignored, but it must still be one (tasks.check_action)
+            self._task.check_action(action)
             self._reset_next_step = False
             return self.reset()
         task, physics = self._task, self._physics

@@ -6,12 +6,15 @@ decentralized observations of robot i, and acts with its own ``(v, u)`` (a ``Box
 the action spec's bounds; ``action_mode="raw"`` is not supported here). Each agent's reward is
 its own term ``exp(−|e_i|²/σ²)`` of the task's reward (their mean is the dm_env reward). The
 episode ends for every agent at once: a collision or a physics error terminates, the time limit
-truncates. A missing agent's action (e.g. not given) counts as ``(0, 0)``.
+truncates. A missing agent's action (e.g. not given) counts as ``(0, 0)``; a given one must be
+exactly ``(2,)`` integers or floats, finite (:func:`carform_mj.envs.actions.check_action`), and an
+action for an agent that does not exist is an error (``ValueError``).
 """
 
 from __future__ import annotations
 
 import functools
+from collections.abc import Mapping
 from typing import ClassVar
 
 import dm_env
@@ -19,6 +22,10 @@ import gymnasium
 import numpy as np
 from pettingzoo import ParallelEnv
 from shimmy.utils.dm_env import dm_spec2gym_space
+
+from carform_mj.envs.actions import check_action
+
+_AGENT_LAYOUT = "this robot's v [1/s], u [rad/s]"
 
 
 class CarformParallelEnv(ParallelEnv):
@@ -92,11 +99,19 @@ class CarformParallelEnv(ParallelEnv):
         return self._split(time_step.observation), {a: {} for a in self.agents}
 
     def step(self, actions: dict):
+        if not isinstance(actions, Mapping):
+            kind = type(actions).__name__
+            raise ValueError(f"actions: expected a dict of agent name -> (v [1/s], u [rad/s]), got a {kind}")
+        unknown = [a for a in actions if a not in self._act_spaces]
+        if unknown:
+            raise ValueError(
+                f"actions: no agent {', '.join(map(repr, unknown))}; the agents are {self.possible_agents}"
+            )
         n = len(self.possible_agents)
         action = np.zeros((n, 2))
         for i, a in enumerate(self.possible_agents):
             if a in actions:
-                action[i] = np.asarray(actions[a], dtype=np.float64).reshape(2)
+                action[i] = check_action(actions[a], (2,), name=f"actions[{a!r}]", layout=_AGENT_LAYOUT)
         time_step = self._env.step(action.ravel())
         obs = self._split(time_step.observation)
         if time_step.step_type == dm_env.StepType.FIRST:  # the dm env reset itself

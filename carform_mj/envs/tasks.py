@@ -11,7 +11,10 @@ Per control step (``physics.control_dt``):
 * **action** (``action_mode="inputs"``, default): ``(2N,)`` = ``(v_0, u_0, v_1, u_1, ...)``, the
   paper's inputs, clipped to the action spec and passed through :class:`InputLayer` (the physics
   backend's actuator layer). ``action_mode="raw"``: one target per actuator in model order
-  (wheel speeds [rad/s], steering angles [rad]), clipped to the spec, written to ``ctrl``.
+  (wheel speeds [rad/s], steering angles [rad]), clipped to the spec, written to ``ctrl``. Before
+  that, :meth:`_CarformTask.check_action` (:func:`carform_mj.envs.actions.check_action`) refuses
+  with a ``ValueError`` any action that is not exactly of the spec's shape, not integers or
+  floats, or not finite.
 * **observations**, per robot ``car{i}/``: its own state (``CarLikeRobot``'s observables, plus
   ``steer_state`` in inputs mode), its neighbours' relative α (``α_j − α_i`` for j ∈ N_i in the
   order of ``graph.neighbours(i)``, zero-padded to the largest in-degree, with a mask and the
@@ -41,6 +44,7 @@ from dm_env import specs
 
 from carform_mj import kernels, tyres, world
 from carform_mj.envs import index as world_index
+from carform_mj.envs.actions import check_action
 from carform_mj.envs.actuation import InputLayer
 from carform_mj.envs.arena import CarformArena, half_size_for
 from carform_mj.envs.readout import GRAPH_KEYS, REFERENCE_KEYS, ROBOT_KEYS, SENSED_KEYS, Readout
@@ -155,6 +159,13 @@ class _CarformTask(composer.Task):
         self._scenario = scenario
         self._graph = scenario.graph
         self._action_mode = action_mode
+        # The action's shape and what its entries are, for check_action (raw: set in after_compile).
+        self._action_shape: tuple[int, ...] | None = (2 * n,) if action_mode == "inputs" else None
+        self._action_layout = (
+            f"2 per robot for {n} robot{'s' * (n != 1)}: v_0 [1/s], u_0 [rad/s], v_1, u_1, ..."
+            if action_mode == "inputs"
+            else ""
+        )
         self._terminate_on_collision = bool(terminate_on_collision)
         self._reward_scale = float(reward_scale)
         self._sensing_radius = float(sensing_radius)
@@ -440,6 +451,12 @@ class _CarformTask(composer.Task):
         if self._layer is not None:
             self._layer.reset(self._scenario.poses[:, 3])
         self._raw_low, self._raw_high = self._raw_bounds(physics)
+        if self._action_mode == "raw":
+            self._action_shape = self._raw_low.shape
+            self._action_layout = (
+                f"one target per actuator in model order for {self.num_robots} robot"
+                f"{'s' * (self.num_robots != 1)}: wheel speeds [rad/s], steering angles [rad]"
+            )
         self._steps = 0
         self._readout = self.make_readout(1)
         self._stamp = None
@@ -533,11 +550,33 @@ class _CarformTask(composer.Task):
         self._arena.set_reference(physics, self._m_tab[0])
         self.refresh(physics)
 
+    @property
+    def action_shape(self) -> tuple[int, ...] | None:
+        """The shape of an action (the action spec's): ``(2N,)`` inputs, ``(nu,)`` raw (``None`` until
+        the model is compiled)."""
+        return self._action_shape
+
+    @property
+    def action_layout(self) -> str:
+        """What an action's entries are (order, units), as the messages of :meth:`check_action` say."""
+        return self._action_layout
+
+    def check_action(self, action) -> np.ndarray:
+        """``action`` as the float64 array of :attr:`action_shape` that :meth:`before_step` applies.
+
+        :func:`carform_mj.envs.actions.check_action`: exactly the spec's shape, real numbers (integers
+        or floats, converted to float64), finite. Finite values outside the bounds are clipped later.
+
+        Raises:
+            ValueError: another shape, booleans, complex numbers, objects, strings, ``None``, NaN, ±inf.
+        """
+        return check_action(action, self._action_shape, layout=self._action_layout)
+
     def before_step(
         self, physics: mjcf.Physics, action: np.ndarray, random_state: np.random.RandomState
     ) -> None:
         del random_state
-        action = np.asarray(action, dtype=np.float64)
+        action = self.check_action(action)
         if self._layer is not None:
             self._layer.apply_action(physics, action, self._ref_accel[min(self._steps, self._max_steps)])
         else:

@@ -18,7 +18,10 @@ A ``gymnasium.vector.VectorEnv`` (optional extra ``gym``) whose environments are
 * each environment has its own ``RandomState`` for the initial-state noise: ``reset(seed=s)`` seeds
   environment i with ``s + i`` (a list seeds each), as ``SyncVectorEnv`` and shimmy do; the draws
   and the placement are the single environment's (:meth:`_CarformTask.draw_poses`, ``place``);
-* the spaces are the single environment's, batched (``gymnasium.vector.utils.batch_space``).
+* the spaces are the single environment's, batched (``gymnasium.vector.utils.batch_space``);
+* ``step`` checks the whole batch as the single environment checks its action
+  (:func:`carform_mj.envs.actions.check_action`): exactly ``(B, action size)``, integers or floats,
+  finite, the rows of environments being reset included; else a ``ValueError``.
 
 Environment i therefore equals ``gym_env(task, ...)`` reset with ``seed = s + i`` and stepped with
 the same actions, bit for bit (tested over 200 steps with resets).
@@ -38,6 +41,7 @@ from gymnasium.vector.utils import batch_space
 from shimmy.utils.dm_env import dm_spec2gym_space
 
 from carform_mj import tyres
+from carform_mj.envs.actions import check_action
 from carform_mj.envs.actuation import InputLayer
 
 _VEL = mujoco.mjtStage.mjSTAGE_VEL
@@ -91,6 +95,8 @@ class CarformVectorEnv(gymnasium.vector.VectorEnv):
             self._tyres = tyres.SlipTyres([model] * b, [ix] * b, stiffness, friction, phys.timestep)
             self._cfrc, self._xfrc = bt.bind("cfrc_ext"), bt.bind("xfrc_applied")
         self._n_sub = round(task.control_timestep / task.physics_timestep)
+        self._action_shape = (b, *task.action_shape)
+        self._action_layout = f"a row per environment ({b}), each {task.action_layout}"
         self._inputs = task.action_mode == "inputs"
         self._layer = InputLayer(
             ix,
@@ -174,10 +180,15 @@ class CarformVectorEnv(gymnasium.vector.VectorEnv):
     # -- stepping ------------------------------------------------------------------------------------
 
     def step(self, actions):
-        """One control step of every environment (those whose episode ended are reset instead)."""
+        """One control step of every environment (those whose episode ended are reset instead).
+
+        Args:
+            actions: ``(B, A)`` integers or floats, finite, ``A`` the single action spec's size; out of
+                bounds values are clipped. Anything else raises ``ValueError`` (``check_action``).
+        """
         if self._needs_reset:
             raise RuntimeError("reset the vector environment before stepping it")
-        actions = np.asarray(actions, dtype=np.float64).reshape(self.num_envs, -1)
+        actions = check_action(actions, self._action_shape, name="actions", layout=self._action_layout)
         restart = np.flatnonzero(self._done)
         if restart.size:
             self._reset_envs(restart)
