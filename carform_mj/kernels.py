@@ -1899,7 +1899,7 @@ def dugoff(ux, uy, size, load, c_s, mu, relaxation):
 
 @numba.njit(cache=True)
 def slip_tyre_forces(active, qpos, qvel, cfrc_ext, xfrc, free_qpos, free_dof, wheel_dof, wheel_body,
-                     steer_qpos, wheel_xy, wheel_steer, radius, stiffness, friction, relaxation, h,
+                     steer_qpos, wheel_xyz, wheel_steer, radius, stiffness, friction, relaxation, h,
                      deflection):  # fmt: skip
     """The slip tyre of :mod:`carform_mj.tyres` for one physics step of B simulations: advance each
     wheel's carcass deflection and write its tyre force, at the contact point, into ``xfrc``.
@@ -1911,7 +1911,8 @@ def slip_tyre_forces(active, qpos, qvel, cfrc_ext, xfrc, free_qpos, free_dof, wh
     gives the Dugoff force of load ``Fz`` (``cfrc_ext[b, body, 5]``, the floor's normal force on the
     wheel body) and ``xfrc[b, body]`` gets it, horizontal at the floor point under the wheel centre,
     with its moment about the wheel's centre of mass. ``stiffness`` C_S [1/rad], ``friction`` μ:
-    (B,); ``radius`` (B, N); ``wheel_xy`` (B, N, W, 2); ``relaxation`` L [m]. Inactive simulations
+    (B,); ``radius`` (B, N); ``wheel_xyz`` (B, N, W, 3) the wheel centres in the free joint's frame
+    (:func:`carform_mj.tyres.wheel_centres`); ``relaxation`` L [m]. Inactive simulations
     are left as they are. Compiled: it runs at every physics step. The numpy reference is
     :func:`carform_mj.tyres.tyre_forces_reference`.
     """
@@ -1930,8 +1931,10 @@ def slip_tyre_forces(active, qpos, qvel, cfrc_ext, xfrc, free_qpos, free_dof, wh
             oy = r10 * lx + r11 * ly + r12 * lz
             oz = r20 * lx + r21 * ly + r22 * lz
             for w in range(nw):
-                px, py = wheel_xy[b, i, w, 0], wheel_xy[b, i, w, 1]
-                ax, ay, az = r00 * px + r01 * py, r10 * px + r11 * py, r20 * px + r21 * py
+                px, py, pz = wheel_xyz[b, i, w, 0], wheel_xyz[b, i, w, 1], wheel_xyz[b, i, w, 2]
+                ax = r00 * px + r01 * py + r02 * pz
+                ay = r10 * px + r11 * py + r12 * pz
+                az = r20 * px + r21 * py + r22 * pz
                 vx = qvel[b, d] + (oy * az - oz * ay)
                 vy = qvel[b, d + 1] + (oz * ax - ox * az)
                 k = wheel_steer[w]
@@ -1950,7 +1953,9 @@ def slip_tyre_forces(active, qpos, qvel, cfrc_ext, xfrc, free_qpos, free_dof, wh
                 if size > 0.0 and load > 0.0:
                     f_long, f_lat = dugoff(ux, uy, size, load, c_s, mu, relaxation)
                     fx, fy = f_long * c - f_lat * s, f_long * s + f_lat * c
-                height = qpos[b, a + 2] + r20 * px + r21 * py  # wheel centre above the floor
+                # the wheel centre above the floor (summed in this order: the bits of a world's cars,
+                # whose pz is 0, stay those of the planar sum)
+                height = qpos[b, a + 2] + r20 * px + r21 * py + r22 * pz
                 xfrc[b, body, 0], xfrc[b, body, 1], xfrc[b, body, 2] = fx, fy, 0.0
                 xfrc[b, body, 3], xfrc[b, body, 4], xfrc[b, body, 5] = height * fy, -height * fx, 0.0
 

@@ -123,7 +123,7 @@ def tyre_forces_reference(index: WorldIndex, wheel_body: np.ndarray, qpos: np.nd
         ``(xfrc, deflection)``: the ``xfrc_applied`` rows (N, W, 6) of the wheel bodies and the new
         deflections (N, W, 2).
     """
-    n, w = index.wheel_geom.shape
+    n = index.wheel_geom.shape[0]
     quat = qpos[index.free_qpos[:, None] + np.arange(3, 7)]
     qw, qx, qy, qz = (quat / np.linalg.norm(quat, axis=-1, keepdims=True)).T
     rot = np.stack([
@@ -133,7 +133,7 @@ def tyre_forces_reference(index: WorldIndex, wheel_body: np.ndarray, qpos: np.nd
     ], axis=-1).reshape(n, 3, 3)  # fmt: skip
     theta = np.arctan2(2 * (qw * qz + qx * qy), qw * qw + qx * qx - qy * qy - qz * qz)
     omega = np.einsum("nij,nj->ni", rot, qvel[index.free_dof[:, None] + np.arange(3, 6)])
-    arm = np.einsum("nij,nwj->nwi", rot, np.concatenate((index.wheel_xy, np.zeros((n, w, 1))), axis=-1))
+    arm = np.einsum("nij,nwj->nwi", rot, wheel_centres(index))
     v = qvel[index.free_dof[:, None] + np.arange(3)][:, None] + np.cross(omega[:, None], arm)
     knuckles = qpos[index.steer_qpos]
     delta = np.where(index.wheel_steer >= 0, knuckles[:, np.maximum(index.wheel_steer, 0)], 0.0)
@@ -153,6 +153,13 @@ def tyre_forces_reference(index: WorldIndex, wheel_body: np.ndarray, qpos: np.nd
     return np.stack((fx, fy, zero, height * fy, -height * fx, zero), axis=-1), u
 
 
+def wheel_centres(index: WorldIndex) -> np.ndarray:
+    """The wheel centres in their free joint's frame [m], (N, W, 3): ``wheel_xy`` in the chassis
+    plane, moved by ``chassis_offset``."""
+    n, w = index.wheel_geom.shape
+    return np.concatenate((index.wheel_xy, np.zeros((n, w, 1))), axis=-1) + index.chassis_offset[:, None]
+
+
 class SlipTyres:
     """The slip tyres of B simulations of one world layout, for :func:`kernels.slip_tyre_forces`.
 
@@ -166,7 +173,7 @@ class SlipTyres:
         ix = indices[0]
         self.index = ix
         self.wheel_body = np.ascontiguousarray(models[0].geom_bodyid[ix.wheel_geom])
-        self.wheel_xy = np.ascontiguousarray(np.stack([i.wheel_xy for i in indices]))
+        self.wheel_xyz = np.ascontiguousarray(np.stack([wheel_centres(i) for i in indices]))
         self.radius = np.ascontiguousarray(np.stack([i.wheel_radius for i in indices]))
         self.stiffness = np.array(stiffness, dtype=np.float64)
         self.friction = np.array(friction, dtype=np.float64)
@@ -179,6 +186,6 @@ class SlipTyres:
         from the live ``qpos`` (B, nq), ``qvel`` (B, nv) and ``cfrc_ext`` (B, nbody, 6)."""
         ix = self.index
         kernels.slip_tyre_forces(active, qpos, qvel, cfrc_ext, xfrc, ix.free_qpos, ix.free_dof, ix.wheel_dof,
-                                 self.wheel_body, ix.steer_qpos, self.wheel_xy, ix.wheel_steer, self.radius,
+                                 self.wheel_body, ix.steer_qpos, self.wheel_xyz, ix.wheel_steer, self.radius,
                                  self.stiffness, self.friction, RELAXATION_LENGTH, self.timestep,
                                  self.deflection)  # fmt: skip

@@ -377,6 +377,9 @@ class WorldIndex:
             collision geoms of the wheels.
         driven: (N, W) bool, whether each wheel's servo has a gain.
         wheel_xy: (N, W, 2) wheel centres in the chassis frame [m].
+        chassis_offset: (N, 3) the chassis frame's origin in its free joint's frame [m]: zero in a
+            world of :func:`assemble` (the free joint is the chassis'), the chassis' offset from the
+            attachment frame that holds the free joint in the dm-control environments.
         wheel_steer: (W,) the steering column that turns each wheel, -1 for a fixed wheel.
         chassis_body, chassis_geom: (N,) chassis body and its collision envelope.
         alpha_site: (N,) site such that ``α = site_xy + alpha_offset·(cos(θ+β), sin(θ+β))``.
@@ -404,6 +407,7 @@ class WorldIndex:
     wheel_geom: np.ndarray
     driven: np.ndarray
     wheel_xy: np.ndarray
+    chassis_offset: np.ndarray
     wheel_steer: np.ndarray
     chassis_body: np.ndarray
     chassis_geom: np.ndarray
@@ -511,6 +515,7 @@ class WorldIndex:
             wheel_geom=np.array(ids(mujoco.mjtObj.mjOBJ_GEOM, [f"{w}_contact" for w in wheels])),
             driven=driven,
             wheel_xy=per_robot(xy),
+            chassis_offset=np.zeros((len(params), 3)),
             wheel_steer=np.array(_WHEEL_STEER[kind]),
             chassis_body=np.array(ids(mujoco.mjtObj.mjOBJ_BODY, ["chassis"]))[:, 0],
             chassis_geom=np.array(ids(mujoco.mjtObj.mjOBJ_GEOM, ["chassis_collision"]))[:, 0],

@@ -112,7 +112,7 @@ def test_relaxed_deflection_settles_on_the_steady_slip() -> None:
     [
         ({"tyre": "soft"}, "physics.tyre"),
         (
-            {"tyre_stiffness": 20.0},
+            {"tyre": "contact", "tyre_stiffness": 20.0},
             'physics.tyre_stiffness: is the slip tyre\'s parameter: set tyre = "slip"',
         ),
         ({"tyre": "slip", "tyre_stiffness": -1.0}, "physics.tyre_stiffness"),

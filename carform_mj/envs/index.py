@@ -36,6 +36,7 @@ _ID_FIELDS = {
 }
 _QPOS_FIELDS = ("free_qpos", "steer_qpos")
 _DOF_FIELDS = ("free_dof", "steer_dof", "wheel_dof")
+_FRAME_FIELDS = ("chassis_offset",)  # where the attachment frame puts the chassis: computed here
 _COPIED_FIELDS = (
     "model",
     "driven",
@@ -57,7 +58,7 @@ _TEMPLATE_ROOT = "root"  # the free joint of robot_spec, stripped from the dm_co
 
 
 def _check_fields() -> None:
-    known = {*_ID_FIELDS, *_QPOS_FIELDS, *_DOF_FIELDS, *_COPIED_FIELDS}
+    known = {*_ID_FIELDS, *_QPOS_FIELDS, *_DOF_FIELDS, *_COPIED_FIELDS, *_FRAME_FIELDS}
     names = {f.name for f in dataclasses.fields(world.WorldIndex)}
     if names != known:
         raise TypeError(
@@ -72,6 +73,24 @@ def _template(params: tuple[world.VehicleParams, ...]) -> tuple[mujoco.MjModel, 
     _check_fields()
     model = world.build_world(params, np.zeros((len(params), 4))).compile()
     return model, world.WorldIndex.from_model(model, params)
+
+
+def _chassis_offset(model: mujoco.MjModel, free_joint: int, chassis: int) -> np.ndarray:
+    """The chassis body's origin in the frame of the body that holds ``free_joint`` [m], (3,).
+
+    Raises:
+        ValueError: unless the chassis is that body or its child, unrotated (as ``add_free_entity``
+            attaches a robot).
+    """
+    holder = int(model.jnt_bodyid[free_joint])
+    if chassis == holder:
+        return np.zeros(3)
+    if int(model.body_parentid[chassis]) != holder or not np.array_equal(
+        model.body_quat[chassis], [1, 0, 0, 0]
+    ):
+        name = mujoco.mj_id2name(model, _OBJ.mjOBJ_BODY, int(chassis))
+        raise ValueError(f"robots: {name!r} must be the free joint's body or its unrotated child")
+    return model.body_pos[chassis].copy()
 
 
 def world_index(physics: mjcf.Physics, robots: Sequence) -> world.WorldIndex:
@@ -123,6 +142,8 @@ def world_index(physics: mjcf.Physics, robots: Sequence) -> world.WorldIndex:
         fields[name] = map_address(getattr(tpl, name), tpl_model.jnt_qposadr, model.jnt_qposadr)
     for name in _DOF_FIELDS:
         fields[name] = map_address(getattr(tpl, name), tpl_model.jnt_dofadr, model.jnt_dofadr)
+    fields["chassis_offset"] = np.array([_chassis_offset(model, free_joints[i], c)
+                                         for i, c in enumerate(fields["chassis_body"])])  # fmt: skip
     fields = {k: np.array(v) if isinstance(v, np.ndarray) else v for k, v in fields.items()}
     driven = model.actuator_gainprm[fields["wheel_actuator"], 0] != 0
     if not np.array_equal(driven, tpl.driven):
