@@ -539,7 +539,7 @@ def _check_formation(formation: Mapping[str, Any], graph: FormationGraph) -> Non
 
 
 _TRAJECTORY_LIMITS = {"center": "m", "start": "m", "point": "m", "waypoints": "m", "radii": "m",
-                      "radius": "m", "size": "m", "vel": "m/s", "speed": "m/s"}  # fmt: skip
+                      "radius": "m", "size": "m", "velocity": "m/s", "speed": "m/s"}  # fmt: skip
 
 
 def _check_trajectory(table: Mapping[str, Any]) -> None:
@@ -955,6 +955,7 @@ def load(ref: str | os.PathLike[str]) -> Scenario:
     if path.suffix == ".toml":
         table = cfg.toml_text(cfg.read_text(path, "scenario file", f"{path.name}: not valid TOML"), path.name)
     else:
+        cfg.read_text(path, "scenario script")  # not UTF-8: an error naming the file, not Python's
         table = _table_from_script(path)
     return from_table(table, source=path)
 

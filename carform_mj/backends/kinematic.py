@@ -287,8 +287,9 @@ def _run_segments(
         if (valid <= n_rec).all():  # every entry diverged: nothing left worth integrating
             break
     for b in np.flatnonzero(valid <= n_rec):  # past a divergence the record is undefined
-        out_state[b, valid[b] :] = np.nan
-        out_vu[b, valid[b] :] = np.nan
+        keep = max(1, int(valid[b]))  # the initial state is kept as given (it may start outside)
+        out_state[b, keep:] = np.nan
+        out_vu[b, keep:] = np.nan
     return valid, robot, escaped
 
 

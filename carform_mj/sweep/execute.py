@@ -297,6 +297,8 @@ def check_row(
         if key in _INT_COLUMNS:
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 raise ValueError(f"column {key!r} must be an integer >= 0, got {_short(value)}")
+            if value > _MAX_INT:
+                raise ValueError(f"column {key!r} must be an integer below 2**63, got {_short(value)}")
         elif key in _BOOL_COLUMNS:
             if not isinstance(value, bool) and not (value is None and key == "collision"):
                 raise ValueError(f"column {key!r} must be true or false, got {_short(value)}")
@@ -316,7 +318,7 @@ def check_row(
             raise ValueError(f"column {key!r} must be a number, a boolean or text, got {_short(value)}")
         elif isinstance(value, int) and not isinstance(value, bool) and abs(value) > _MAX_INT:
             raise ValueError(
-                f"column {key!r} must be a value, got an integer beyond 64 bits: {_short(value)}"
+                f"column {key!r} must be a number, got an integer beyond 64 bits: {_short(value)}"
             )
         out[key] = value
     # What result_row writes together: a rollout that converged completed, at a convergence time; a
