@@ -16,7 +16,8 @@ from carform_mj.vehicle import Vehicle
 
 @pytest.fixture(scope="module")
 def sim2() -> scenario.Scenario:
-    return scenario.load("paper_marching_saturated")
+    """Sim 2 on the rolling body (the contact tyre's model; the dynamic body is test_dynamics')."""
+    return scenario.load("paper_marching_saturated").replace(physics={"tyre": "contact"})
 
 
 ROBOTS = [
@@ -233,7 +234,7 @@ def test_a_sweep_runs_on_the_actuated_backend(tmp_path, sim2):
     rows = (out / "results.csv").read_text(encoding="utf-8").splitlines()
     header = rows[0].split(",")
     last = header.index("final_error_max")
-    single = actuated.simulate(sim2.replace(duration=2.0))
+    single = actuated.simulate(scenario.load("paper_marching_saturated").replace(duration=2.0))  # the spec's
     expected = metrics.compute(single, tol=sim2.metrics.tol)["final_error_max"]
     assert len(rows) == 3
     assert float(rows[2].split(",")[last]) == pytest.approx(expected, rel=1e-12)  # k = 5, the base's

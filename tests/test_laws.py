@@ -213,8 +213,10 @@ def steering_reversals(
 def test_the_paper_laws_sim2_failure_in_physics_is_a_jam():
     """From a start moved by σ, Sim 2's robots 1 and 3 meet in the saturated transient and, under
     the paper's law, stay chassis against chassis (docs/laws.md: 17 of 20 starts end so); the
-    saturation-aware law gets out of the same meeting and converges."""
-    start = perturbed(scenario.load("paper_marching_saturated").replace(duration=60.0), 2)[1]
+    saturation-aware law gets out of the same meeting and converges. One traced start, on the contact
+    tyre it was traced with (a chaotic transient: another tyre meets elsewhere)."""
+    sc = scenario.load("paper_marching_saturated").replace(duration=60.0, physics={"tyre": "contact"})
+    start = perturbed(sc, 2)[1]
     paper, aware = (physics.simulate(with_law(start, law)) for law in ("paper", "saturation_aware"))
     jam = metrics.compute(paper, tol=0.1)
     assert jam["outcome"]["robots"] == {"jammed": [1, 3], "saturated to the end": [2]}
@@ -269,8 +271,9 @@ def test_a_full_speed_reversal_is_not_a_block():
 
 def test_the_escape_gets_two_jammed_cars_out_of_the_corner(monkeypatch):
     """b* = 11π/32, ω = 0.013 rad/s (the basin's corner): robots 1 and 3 meet at ~4.5 s. Without
-    the escape they push into each other to the end; with it they back off and converge."""
-    sc = scenario.load("paper_marching_saturated").replace(duration=150.0)
+    the escape they push into each other to the end; with it they back off and converge. One traced
+    start, on the contact tyre it was traced with."""
+    sc = scenario.load("paper_marching_saturated").replace(duration=150.0, physics={"tyre": "contact"})
     sc = sc.replace(vehicle={**sc.table["vehicle"], "steer_limit": 11 * math.pi / 32},
                     trajectory={**sc.table["trajectory"], "omega": 0.01308996938995747})  # fmt: skip
     start = with_law(perturbed(sc, 1, seed=3)[0], "saturation_aware")

@@ -84,8 +84,10 @@ def test_rollout_slips_are_the_reference_of_its_own_record() -> None:
 
 @pytest.mark.parametrize("persistent", [True, False])
 def test_both_batch_kinds_record_the_single_loops_contacts(persistent: bool) -> None:
-    # Robots 1 and 3 of Sim 2 touch at 5.73 s; every wheel's normal force is read at every sample.
-    sc = scenario.load("paper_marching_saturated").replace(duration=6.0)
+    # Robots 1 and 3 of Sim 2 touch at 5.73 s; every wheel's normal force is read at every sample. The
+    # contact tyre: run_loop's steppers step whole chunks without tyre forces (the slip tyre's loop
+    # has its own test in test_tyres.py).
+    sc = scenario.load("paper_marching_saturated").replace(duration=6.0, physics={"tyre": "contact"})
     single = physics.simulate(sc)
     model = world.assemble_scenario(sc)[1]
     with physics.QuietWarnings():

@@ -130,7 +130,8 @@ def test_slip_tyre_batch_equals_single_runs_bit_for_bit() -> None:
     runs = [base.replace(physics={"tyre": "slip", "tyre_stiffness": s}, control={**control, "k": k})
             for s, k in ((20.89, 5.0), (12.0, 4.0))]  # fmt: skip
     singles = [physics.simulate(sc) for sc in runs]
-    contact = physics.simulate(base)
+    contact_base = base.replace(physics={"tyre": "contact"})
+    contact = physics.simulate(contact_base)
     assert not np.array_equal(singles[0].alpha, contact.alpha)  # the tyre acts
     for nthread, normal in ((1, False), (2, True)):
         batch = physics.simulate_batch(runs, nthread=nthread, normal_forces=normal)
@@ -138,7 +139,7 @@ def test_slip_tyre_batch_equals_single_runs_bit_for_bit() -> None:
             assert_array_equal(one.alpha, many.alpha)
             assert_array_equal(one.pose, many.pose)
             assert_array_equal(one.extras["wheel_slip"], many.extras["wheel_slip"])
-    mixed = [runs[0], base]
+    mixed = [runs[0], contact_base]
     with pytest.raises(ValueError, match=r"scenarios\[1\]\.physics\.tyre: 'contact' differs"):
         physics.simulate_batch(mixed)
     # The wheels carry the weight through their frictionless contacts.
