@@ -568,6 +568,18 @@ def test_the_product_of_two_axes_names_the_larger_and_force_lifts_the_soft_limit
         assert len(sweep.load_spec(table)) == 3_000_000  # within 1e7 with --force (values made, not run)
 
 
+def test_huge_repeats_are_refused_naming_them():
+    grid = {"name": "r", "base": "paper_marching", "duration": 1.0, "settle": 0.2,
+            "axes": [{"key": "control.k", "values": [1.0, 2.0]}]}  # fmt: skip
+    with pytest.raises(ValueError, match=r"^repeats: must be <= 10000000, got 9000000000000000000$"):
+        sweep.load_spec({**grid, "repeats": 9 * 10**18})  # len() of it would overflow
+    with pytest.raises(ValueError, match=r"^repeats: 6,000,000 repeats make the grid 1\.2e\+07 rollouts"):
+        sweep.load_spec({**grid, "repeats": 6_000_000})
+    sampled = {**grid, "mode": "random", "count": 100, "axes": [{"key": "control.k", "range": [1.0, 2.0]}]}
+    with pytest.raises(ValueError, match=r"^repeats: the sweep has 2e\+07 rollouts \(100 points x 200,000"):
+        sweep.load_spec({**sampled, "repeats": 200_000})
+
+
 def test_a_failed_sweep_validation_leaves_nothing_behind(tmp_path, capsys):
     spec = tmp_path / "fix.toml"
     body = 'name = "fix"\nbase = "paper_marching"\nduration = 1.0\nsettle = 0.2\n'

@@ -547,7 +547,7 @@ def from_table(table: Mapping[str, Any], *, source: Path | None = None) -> Sweep
     mode = cfg.get_str(table, "mode", "", "grid", choices=MODES)
     backend = cfg.get_str(table, "backend", "", "kinematic", choices=runner.BACKENDS)
     seed = cfg.get_int(table, "seed", "", 0, minimum=0, maximum=2**63 - 1)
-    repeats = cfg.get_int(table, "repeats", "", 1, minimum=1)
+    repeats = cfg.get_int(table, "repeats", "", 1, minimum=1, maximum=MAX_ROLLOUTS)
     if mode == "grid":
         if "count" in table:
             raise ValueError("count: only used in mode = 'random' or 'lhs'; a grid has one rollout per point")
@@ -578,9 +578,12 @@ def from_table(table: Mapping[str, Any], *, source: Path | None = None) -> Sweep
     digest = hashlib.sha256(json.dumps(content, sort_keys=True, default=str).encode()).hexdigest()
     spec = SweepSpec(name=name, description=description, base=base_ref, recipe=recipe, mode=mode, count=count,
                      repeats=repeats, seed=seed, table=dict(table), hash=digest, source=source)  # fmt: skip
-    if len(spec) > MAX_ROLLOUTS:
+    total = spec.num_points * spec.repeats  # not len(): beyond sys.maxsize it raises OverflowError
+    if total > MAX_ROLLOUTS:
+        key = "repeats" if spec.repeats > spec.num_points else "axes"
         raise ValueError(
-            f"axes: the sweep has {len(spec)} rollouts (limit {MAX_ROLLOUTS:.0e}); use fewer samples"
+            f"{key}: the sweep has {total:.3g} rollouts ({spec.num_points:,} points x {spec.repeats:,} "
+            f"repeats; limit {MAX_ROLLOUTS:.0e}); use fewer samples or repeats"
         )
     if len(spec) == 0:
         raise ValueError("axes: the sweep has no rollouts")
@@ -698,7 +701,7 @@ def _grid_size(entries: Any, repeats: int) -> None:
     """Refuse a grid of more than :data:`MAX_ROLLOUTS` rollouts before any axis makes its values."""
     if not isinstance(entries, list):
         return
-    size, largest = repeats, (0, "", "")
+    size, largest = repeats, (repeats, "", "repeats")
     for k, entry in enumerate(entries):
         if not isinstance(entry, Mapping):
             return
@@ -714,7 +717,7 @@ def _grid_size(entries: Any, repeats: int) -> None:
     if size > MAX_ROLLOUTS:
         count, where, key = largest
         raise cfg.key_error(
-            where, key, f"{count:,} {'samples' if key == 'samples' else 'values'} make the grid {size:.3g} "
+            where, key, f"{count:,} {key} make the grid {size:.3g} "
             f"rollouts (every combination of the axes' values, times repeats; limit {MAX_ROLLOUTS:,}); use "
             "fewer samples"
         )  # fmt: skip
