@@ -7,6 +7,8 @@
     python scenarios/law_study.py --maps docs/media/laws_basins.png   # the robust basin sweeps
     python scenarios/law_study.py --random 80          # both laws on 80 random formations (kinematic)
     python scenarios/law_study.py --only paper_marching_saturated --starts 20 --set physics.tyre=slip
+    python scenarios/law_study.py --only paper_marching_saturated --starts 40 --backend actuated \
+        --against physics                              # outcomes against physics' for the same starts
 
 ``--maps`` reads ``./renders/sweeps/basin_sim2{,_physics}_{robust,aware}/results.csv`` (run them with
 ``carform sweep NAME``) and draws each node's converged repeats with the feasibility boundary
@@ -17,7 +19,10 @@ starts for both laws), all starts of one law in one batched call. Writes
 ``./renders/laws/scenarios_BACKEND.json`` (every run's outcome; with ``--set``,
 ``scenarios_BACKEND_KEY=VALUE.json``) and prints the markdown table of
 docs/laws.md: converged starts, median convergence time, the closest two chassis came, and why the
-others did not converge.
+others did not converge. ``--against OTHER`` then compares each law's outcomes with those OTHER's
+file holds for the same starts and settings (run it first; this backend's results are reused where
+they have as many starts): the converged fractions, the medians, and the two-sample
+Kolmogorov–Smirnov p-value of the convergence times of the runs that converged.
 """
 
 from __future__ import annotations
@@ -84,6 +89,18 @@ def study(
                          "error": error})  # fmt: skip
         row[law] = {"runs": runs, "wall_time_s": time.perf_counter() - t0}
     return row
+
+
+def agreement(mine: dict, other: dict) -> str:
+    """One law's outcomes on two backends, ``mine`` and ``other`` (:func:`study` results of the same
+    starts): converged fractions and their difference, medians, and the KS p-value of the times."""
+    from scipy.stats import ks_2samp
+
+    times = [[r["convergence_time"] for r in res["runs"] if r["converged"]] for res in (mine, other)]
+    p = [len(t) / len(res["runs"]) for t, res in zip(times, (mine, other), strict=True)]
+    medians = " / ".join(f"{np.median(t):.1f} s" if t else "-" for t in times)
+    ks = f"{ks_2samp(*times).pvalue:.2f}" if all(len(t) > 1 for t in times) else "-"
+    return f"{p[0]:.2f} / {p[1]:.2f} (Δ {abs(p[0] - p[1]):.2f}); medians {medians}; KS p = {ks}"
 
 
 def cell(result: dict) -> str:
@@ -173,6 +190,11 @@ def main(argv: list[str] | None = None) -> int:
         "the results go to their own file",
     )  # fmt: skip
     parser.add_argument(
+        "--against",
+        choices=("physics", "actuated", "kinematic"),
+        help="compare each law's outcomes with this backend's file for the same starts and settings",
+    )
+    parser.add_argument(
         "--maps",
         type=Path,
         metavar="PNG",
@@ -198,6 +220,8 @@ def main(argv: list[str] | None = None) -> int:
         previous = done.get(name, {})
         # --law reruns one law where the other's row has as many starts; otherwise both run
         same = all(len(previous.get(law, {}).get("runs", ())) == args.starts for law in LAWS)
+        if args.against and same and not args.law:
+            continue  # compare what is there
         laws = (args.law,) if args.law and same else LAWS
         row = previous if len(laws) == 1 else None
         try:
@@ -210,6 +234,13 @@ def main(argv: list[str] | None = None) -> int:
     for name, row in done.items():
         print(f"| {name} | {row['robots']} | {cell(row['paper'])} | {cell(row['saturation_aware'])} |")
     print(f"wrote {out}", file=sys.stderr)
+    if args.against:
+        against = json.loads(out.with_name(out.name.replace(args.backend, args.against, 1)).read_text())
+        head = f"converged, {args.backend} / {args.against}; medians; KS p"
+        print(f"\n| scenario | law | {head} |\n|---|---|---|")
+        for name, row in done.items():
+            for law in LAWS:
+                print(f"| {name} | {law} | {agreement(row[law], against[name][law])} |")
     return 0
 
 
