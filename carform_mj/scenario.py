@@ -180,7 +180,7 @@ class SimConfig:
 
 
 TYRES = ("contact", "slip")
-"""``[physics] tyre``: MuJoCo's friction contact, or the slip tyre of :mod:`carform_mj.tyres` (the default)."""
+"""``[physics] tyre``: MuJoCo's friction contact, or the slip tyre of :mod:`carform_mj.tyres` (default)."""
 DEFAULT_TYRE_STIFFNESS = 20.89
 """[1/rad] ``[physics] tyre_stiffness``, C_S: commonroad-vehicle-models' vehicle1 tyre (Ford Escort),
 C_S = −p_ky1/p_dy1 = 21.92/1.0489 (its parameters_tire.yaml); models/README.md."""
