@@ -198,6 +198,14 @@ class RolloutError(RuntimeError):
         self.rollout = rollout
 
 
+class DivergenceError(RolloutError):
+    """A closed loop produced a non-finite state or input, or a robot left the bounded world
+    (:data:`carform_mj.scenario.WORLD_LIMIT`); ``rollout`` holds the samples recorded before (at
+    least the first). Raised (or returned by ``simulate_batch``) by the kinematic and actuated
+    backends; the physics backend stops with a :class:`~carform_mj.backends.physics.PhysicsError`
+    (a MuJoCo warning, or a robot leaving the world)."""
+
+
 def run_id(rollout: Rollout, **provenance: object) -> str:
     """The id of a run: 16 hex digits of the SHA-256 of the rollout's arrays and ``provenance``
     (scenario table, backend, error), so that a rerun of the same scenario gets the same id (its

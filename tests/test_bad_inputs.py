@@ -31,6 +31,7 @@ import pytest
 from carform_mj import cli, config, scenario, sweep
 from carform_mj.backends import actuated, kinematic, physics
 from carform_mj.resources import SCENARIOS_DIR
+from carform_mj.rollout import DivergenceError
 
 PYTHON = sys.executable
 
@@ -199,7 +200,7 @@ def test_a_batch_entry_leaving_the_world_stops_alone(monkeypatch):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         out = kinematic.simulate_batch([base, far, base])
-    assert isinstance(out[1], kinematic.DivergenceError)
+    assert isinstance(out[1], DivergenceError)
     assert "robot 3 left the world (|x| or |y| beyond 60 m" in str(out[1])
     assert len(out[1].rollout.t) == 1 and np.isfinite(out[1].rollout.pose).all()
     monkeypatch.setattr(kinematic, "WORLD_LIMIT", scenario.WORLD_LIMIT)

@@ -36,7 +36,7 @@ from hypothesis import strategies as st
 
 from carform_mj import cli, config, io, metrics, runner, scenario, sweep
 from carform_mj.backends import kinematic
-from carform_mj.rollout import RUN_ID, Rollout
+from carform_mj.rollout import RUN_ID, DivergenceError, Rollout
 
 REPO = Path(__file__).resolve().parent.parent
 PYTHON = sys.executable
@@ -520,7 +520,7 @@ def test_a_diverging_batch_entry_stops_alone(tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         out = kinematic.simulate_batch([base, bad, base])
-    assert isinstance(out[1], kinematic.DivergenceError) and out[1].rollout is not None
+    assert isinstance(out[1], DivergenceError) and out[1].rollout is not None
     assert np.isfinite(out[1].rollout.pose).all() and len(out[1].rollout.t) < 201
     single = kinematic.simulate(base)
     for r in (out[0], out[2]):

@@ -12,7 +12,9 @@ Every backend module offers the same two functions:
 
 from __future__ import annotations
 
+import contextlib
 import importlib
+from collections.abc import Iterator
 from types import ModuleType
 from typing import TYPE_CHECKING, Any
 
@@ -60,3 +62,20 @@ def batch_key(scenario: Scenario, backend: str) -> tuple[Any, ...]:
         phys = scenario.physics
         return (*law, models, scenario.sim.record_dt, phys.timestep, phys.control_dt, network, phys.tyre)
     raise ValueError(f"backend: {backend!r} is not available; use one of {BACKENDS}")
+
+
+@contextlib.contextmanager
+def numba_threads(nthread: int | None) -> Iterator[None]:
+    """Run the ``with`` body on ``nthread`` numba threads (clipped to ``[1, NUMBA_NUM_THREADS]``),
+    then restore the previous count; ``None`` leaves numba's setting as it is (and imports nothing)."""
+    if nthread is None:
+        yield
+        return
+    import numba
+
+    previous = numba.get_num_threads()
+    numba.set_num_threads(max(1, min(int(nthread), numba.config.NUMBA_NUM_THREADS)))
+    try:
+        yield
+    finally:
+        numba.set_num_threads(previous)

@@ -41,20 +41,15 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from carform_mj import actuators, dynamics, kernels, world
-from carform_mj.backends import batch_key
+from carform_mj.backends import batch_key, numba_threads
 from carform_mj.config import is_multiple
 from carform_mj.network import is_ideal
-from carform_mj.rollout import Rollout, RolloutError, make_rollout
+from carform_mj.rollout import DivergenceError, Rollout, make_rollout
 from carform_mj.scenario import WORLD_LIMIT, Scenario
 from carform_mj.vehicle import Vehicle
 
 NAME = "actuated"
 _BLOCK = 1024  # control periods per kernel call: m(t), ṁ(t) are tabulated per block
-
-
-class DivergenceError(RolloutError):
-    """The actuated closed loop produced a non-finite state or input; ``rollout`` holds the samples
-    recorded before (at least the first)."""
 
 
 @functools.lru_cache(maxsize=16)
@@ -127,7 +122,8 @@ def simulate_batch(
             result does not depend on it).
 
     Returns:
-        One entry per scenario: its rollout, or the :class:`DivergenceError` that stopped it.
+        One entry per scenario: its rollout, or the :class:`~carform_mj.rollout.DivergenceError`
+        that stopped it.
 
     Raises:
         ValueError: for scenarios that cannot share a batch, or that this backend cannot run.
@@ -142,16 +138,8 @@ def simulate_batch(
             raise ValueError(f"scenarios[{i}]: an actuated batch needs the robot count and model, graph "
                              "topology, mode, leader, time grid and physics.tyre of "
                              "scenarios[0]")  # fmt: skip
-    if nthread is None:
+    with numba_threads(nthread):
         return _simulate(scenarios, progress=None)
-    import numba
-
-    previous = numba.get_num_threads()
-    numba.set_num_threads(max(1, min(int(nthread), numba.config.NUMBA_NUM_THREADS)))
-    try:
-        return _simulate(scenarios, progress=None)
-    finally:
-        numba.set_num_threads(previous)
 
 
 def _simulate(

@@ -28,9 +28,8 @@ states and inputs are checked for non-finite values, and the positions for the b
 (:data:`carform_mj.scenario.WORLD_LIMIT`: a state that runs away stays finite long before it
 overflows, and would end "completed" with metrics that did). An entry that diverged keeps its
 record up to the last sound sample (:attr:`KinematicResult.valid`), and the run stops once every
-entry has;
-:func:`simulate` raises a :class:`DivergenceError` carrying that record, :func:`simulate_batch`
-returns one in the entry's place.
+entry has; :func:`simulate` raises a :class:`~carform_mj.rollout.DivergenceError` carrying that
+record, :func:`simulate_batch` returns one in the entry's place.
 """
 
 from __future__ import annotations
@@ -42,11 +41,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from carform_mj import kernels
-from carform_mj.backends import batch_key
+from carform_mj.backends import batch_key, numba_threads
 from carform_mj.control import Controller, sat
 from carform_mj.network import Channel, NetworkConfig, is_ideal
 from carform_mj.openloop import tables as open_loop_tables
-from carform_mj.rollout import Rollout, RolloutError, make_rollout
+from carform_mj.rollout import DivergenceError, Rollout, make_rollout
 from carform_mj.scenario import WORLD_LIMIT, Scenario
 from carform_mj.trajectory import Trajectory
 
@@ -54,11 +53,6 @@ NAME = "kinematic"
 DEFAULT_DT = 1e-3  # [s]: α error within 1e-6 relative of the closed form on the paper scenario
 DEFAULT_RECORD_DT = 1e-2  # [s]
 SEGMENT_STEPS = 2000  # trajectory samples are tabulated per segment to bound memory for batches
-
-
-class DivergenceError(RolloutError):
-    """The kinematic closed loop produced a non-finite state or input; ``rollout`` holds the samples
-    recorded before (at least the first)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -358,8 +352,8 @@ def simulate_batch(
             result does not depend on it).
 
     Returns:
-        One entry per scenario: its rollout, or the :class:`DivergenceError` that stopped it (with
-        the samples recorded before); the others run on.
+        One entry per scenario: its rollout, or the :class:`~carform_mj.rollout.DivergenceError`
+        that stopped it (with the samples recorded before); the others run on.
 
     Raises:
         ValueError: for scenarios that cannot share a batch.
@@ -372,16 +366,8 @@ def simulate_batch(
         if batch_key(sc, NAME) != key:
             raise ValueError(f"scenarios[{i}]: a kinematic batch needs the graph topology, mode, leader, "
                              "time grid and network period of scenarios[0]")  # fmt: skip
-    if nthread is None:
+    with numba_threads(nthread):
         return _simulate(scenarios, progress=None, parallel=True)
-    import numba
-
-    previous = numba.get_num_threads()
-    numba.set_num_threads(max(1, min(int(nthread), numba.config.NUMBA_NUM_THREADS)))
-    try:
-        return _simulate(scenarios, progress=None, parallel=True)
-    finally:
-        numba.set_num_threads(previous)
 
 
 def _simulate(
