@@ -4,9 +4,9 @@ Usage::
 
     .venv/bin/python benchmarks/actuated.py [--quick] [--repeats R]
 
-The target (issue 17): ``actuated`` costs at most 3x ``kinematic`` per rollout, with the rolling
-body (the contact tyre, the default) and with the dynamic body (``[physics] tyre = "slip"``,
-:mod:`carform_mj.dynamics`: 10 + 3 states per wheel and robot, the tyres at every step). All run through
+The aim: ``actuated`` costs at most 3x ``kinematic`` per rollout, with the dynamic body (the default
+slip tyre, :mod:`carform_mj.dynamics`: 10 + 3 states per wheel and robot, the tyres at every step)
+and with the rolling body (``[physics] tyre = "contact"``). All run through
 their scenario-level ``simulate`` (what ``carform run`` and the sweeps call, rollout assembly
 included) on the same scenarios: paper Sim 2 (250 s, 3 robots), ``group_grid_30`` (60 s, 30
 robots), and a batch of 16 perturbed Sim 2 starts through ``simulate_batch`` on one thread (a
@@ -38,9 +38,9 @@ def perturbed(sc: scenario.Scenario, count: int, seed: int = 0) -> list[scenario
     return out
 
 
-def slip(sc: scenario.Scenario) -> scenario.Scenario:
-    """``sc`` with the slip tyre: the actuated backend's dynamic body."""
-    return sc.replace(physics={**sc.table.get("physics", {}), "tyre": "slip"})
+def contact(sc: scenario.Scenario) -> scenario.Scenario:
+    """``sc`` with the contact tyre: the actuated backend's rolling body."""
+    return sc.replace(physics={**sc.table.get("physics", {}), "tyre": "contact"})
 
 
 def main() -> None:
@@ -61,11 +61,11 @@ def main() -> None:
     print(f"wall time per rollout [s], min / median of {args.repeats} alternating repeats; ratios to "
           "kinematic per repeat (min / median)")  # fmt: skip
     fmt = "{:<34} {:>17} {:>17} {:>13} {:>17} {:>13}"
-    print(fmt.format("case", "kinematic", "actuated", "ratio", "actuated, slip", "ratio"))
+    print(fmt.format("case", "kinematic", "actuated", "ratio", "actuated, rolling", "ratio"))
     for label, (scs, batched) in cases.items():
         runs = {}
         for name, backend, tyred in (("kinematic", kinematic, scs), ("actuated", actuated, scs),
-                                     ("actuated_slip", actuated, [slip(s) for s in scs])):  # fmt: skip
+                                     ("actuated_rolling", actuated, [contact(s) for s in scs])):  # fmt: skip
             if batched:
                 fn = functools.partial(backend.simulate_batch, tyred, nthread=1)
             else:
@@ -76,7 +76,7 @@ def main() -> None:
         t = alternating(runs, args.repeats)
         per = len(scs)
         cells = [f"{t.min(n) / per:.4f} / {t.median(n) / per:.4f}" for n in runs]
-        ratios = [min_med(t.ratio(n, "kinematic")) for n in ("actuated", "actuated_slip")]
+        ratios = [min_med(t.ratio(n, "kinematic")) for n in ("actuated", "actuated_rolling")]
         print(fmt.format(label, cells[0], cells[1], ratios[0], cells[2], ratios[1]), flush=True)
 
 
