@@ -681,6 +681,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     from carform_mj import sweep
 
     spec = sweep.load_spec(args.spec)
+    sweep.check_out(spec, args.out)  # a folder of someone else: before anything, the bar included
     bar = None
     if not args.quiet:
         from tqdm import tqdm

@@ -484,6 +484,8 @@ def check_folder(
     legacy: Legacy | None = None,
     force: bool = False,
     option: str = "--out",
+    accepts: Callable[[Mapping[str, Any]], bool] | None = None,
+    command: str = "this command",
 ) -> Ownership:
     """Refuse, before any work starts, to write into a folder that is not this project's.
 
@@ -495,6 +497,10 @@ def check_folder(
         force: write into a foreign folder all the same, beside its entries (none is removed or
             overwritten).
         option: the option that named ``folder``, for the messages.
+        accepts: whether the work may write into a folder of this manifest's record (a run never
+            into a sweep's folder, a sweep only into a sweep's: their outputs are of other kinds,
+            and one would remove or overwrite the other's); ``None`` accepts every manifest.
+        command: what the work is (``carform sweep``), for the messages.
 
     Returns:
         The folder's :class:`Ownership`.
@@ -502,13 +508,21 @@ def check_folder(
     Raises:
         ValueError: one line naming the folder: it is foreign (and not ``force``), or it holds an
             entry that is not this project's under a name the work writes (forced or not: that
-            would overwrite it), or it is not a folder.
+            would overwrite it), or its manifest is one that ``accepts`` refuses (forced or not),
+            or it is not a folder.
     """
     folder = Path(folder)
     try:
         claim = ownership(folder, legacy)
     except ValueError as err:
         raise ValueError(f"{option}: {err}; choose another {option}") from None
+    if claim.record is not None and accepts is not None and not accepts(claim.record):
+        by = claim.record.get("written_by")
+        by = by if isinstance(by, str) and by.isprintable() and len(by) <= 80 else "another command"
+        raise ValueError(
+            f"{option}: {folder} holds the outputs of {by} (its {MANIFEST}), which {command} does not "
+            f"write into; choose another {option} (not even --force mixes the two)"
+        )
     if claim.state == FOREIGN and not force:
         shown = ", ".join(claim.foreign[:3]) + (", ..." if len(claim.foreign) > 3 else "")
         raise ValueError(
@@ -629,34 +643,37 @@ def listing(
     record: Mapping[str, Any],
     *,
     legacy: Legacy | None = None,
+    folders: Iterable[str] = (),
 ) -> Iterator[None]:
     """List ``names`` in ``folder``'s manifest around a block that writes them there in place (not
-    staged: ``carform render``), so that the run that later replaces the folder removes them.
+    staged: ``carform render``, a sweep), so that the run that later replaces the folder removes them.
 
     Before the block the manifest lists what it listed (or, in a folder without one, what
-    ``legacy`` recognises) and ``names``; after it, whether the block succeeded or not, only those
-    of ``names`` that are then plain files. A folder without a manifest gets one with ``record``
-    (none, and a folder this made is removed again, if the block wrote nothing); one with a
-    manifest keeps its own record. The caller checks first that ``folder`` is ours
-    (:func:`check_folder` with ``names``).
+    ``legacy`` recognises), ``names`` and the sub-``folders`` the block writes (a sweep's
+    ``parts/``); after it, whether the block succeeded or not, only those of ``names`` that are
+    then plain files and those of ``folders`` that are then real folders. A folder without a
+    manifest gets one with ``record`` (none, and a folder this made is removed again, if the block
+    wrote nothing); one with a manifest keeps its own record. The caller checks first that
+    ``folder`` is ours (:func:`check_folder` with ``names`` and ``folders``).
     """
     folder = Path(folder)
     claim = ownership(folder, legacy)
     base = {k: v for k, v in (claim.record or record).items() if k not in ("files", "folders")}
-    folders = {n for n in claim.owned if _is_folder(folder / n)}
-    files = set(claim.owned) - folders
-    names = set(names)
-    write_manifest(folder, manifest_record(files | names, folders, **base))
+    owned_folders = {n for n in claim.owned if _is_folder(folder / n)}
+    files = set(claim.owned) - owned_folders
+    names, subfolders = set(names), set(folders)
+    write_manifest(folder, manifest_record(files | names, owned_folders | subfolders, **base))
 
     def final() -> None:
         written = {n for n in names if _is_file(folder / n)}
-        if claim.record is None and not (files | folders | written):  # nothing of ours: leave no trace
+        made = {n for n in subfolders if _is_folder(folder / n)}
+        if claim.record is None and not (files | owned_folders | written | made):  # nothing of ours
             (folder / MANIFEST).unlink()
             if claim.state == MISSING:
                 with contextlib.suppress(OSError):
                     folder.rmdir()
             return
-        write_manifest(folder, manifest_record(files | written, folders, **base))
+        write_manifest(folder, manifest_record(files | written, owned_folders | made, **base))
 
     try:
         yield

@@ -293,26 +293,47 @@ def _json_object(path: Path) -> dict[str, Any]:
     return value if isinstance(value, dict) else {}
 
 
-def check_out(out_dir: Path | str, writes: Iterable[str], *, option: str = "--out") -> io.Ownership:
+SWEEP_WRITER = "carform sweep"
+"""``written_by`` of a sweep folder's manifest: a run never writes into such a folder, a sweep only
+into such a folder (or a new, an empty or, forced, a foreign one)."""
+
+
+def check_out(
+    out_dir: Path | str,
+    writes: Iterable[str],
+    *,
+    option: str = "--out",
+    sweep: bool = False,
+    legacy: io.Legacy = legacy_outputs,
+) -> io.Ownership:
     """Refuse, before anything runs, an ``out_dir`` that is not this project's to write.
 
     ``out_dir`` may be missing, empty, hold a run of this project (its manifest, or an older
-    version's run: :func:`legacy_outputs`) or, when forced (``--force``,
+    version's run: ``legacy``, by default :func:`legacy_outputs`) or, when forced (``--force``,
     :func:`carform_mj.config.forced`), the files of someone else, which the run then writes beside
     (:func:`carform_mj.io.check_folder`). No entry of someone else under a name in ``writes`` is
-    ever overwritten, forced or not.
+    ever overwritten, forced or not. ``sweep``: the check of a sweep's folder
+    (:mod:`carform_mj.sweep`, its ``legacy`` recognising a sweep by its ``sweep.json``): the
+    folder must hold a sweep, not a run; without it, a folder whose manifest is a sweep's
+    (:data:`SWEEP_WRITER`) is refused, forced or not, as a sweep's results are not a run's to replace.
 
     Raises:
         ValueError: one line naming the folder and the way out (``--force`` or another ``--out``).
     """
     if not str(out_dir).strip():
+        example = "renders/sweeps/NAME" if sweep else "renders/NAME"
         raise ValueError(
-            f"{option}: an empty path names the current folder; give a folder, e.g. {option} renders/NAME"
+            f"{option}: an empty path names the current folder; give a folder, e.g. {option} {example}"
         )
     names = frozenset(writes)
+
+    def accepts(record: Any) -> bool:
+        return (record.get("written_by") == SWEEP_WRITER) == sweep
+
     return io.check_folder(
-        Path(out_dir), names.__contains__, legacy=legacy_outputs, force=config.forced(), option=option
-    )
+        Path(out_dir), names.__contains__, legacy=legacy, force=config.forced(), option=option,
+        accepts=accepts, command=SWEEP_WRITER if sweep else "a run",
+    )  # fmt: skip
 
 
 def _stage(out_dir: Path, writes: Iterable[str]) -> io.StagedFolder:

@@ -6,7 +6,9 @@ other folder is refused before the simulation starts (exit 2, one line naming th
 ``--force``); ``--force`` writes beside a user's files and never removes or overwrites one; a run
 replaces only what the older run's manifest lists; ``--out ""`` is an error; temporary files and
 staging folders are removed only in the exact form this project makes. ``carform render``
-recomputes the run id from the arrays and refuses a rollout changed after the run.
+recomputes the run id from the arrays and refuses a rollout changed after the run. A sweep
+follows the same rule (new, empty, or a sweep's folder, which it resumes; never a run's), and a
+run never writes into a sweep's folder.
 """
 
 from __future__ import annotations
@@ -621,3 +623,218 @@ def test_the_commit_lists_both_runs_while_it_moves(tmp_path, monkeypatch):
         stage.commit()
     assert seen == [["new_figure.png", "old_figure.png", "rollout.npz"], ["new_figure.png", "rollout.npz"]]
     assert sorted(p.name for p in out.iterdir()) == [io.MANIFEST, "new_figure.png", "rollout.npz"]
+
+
+# == sweeps: the same rule, and a sweep resumes ======================================================
+
+SWEEP_ARGS = ["--workers", "0", "--quiet", "--no-plots"]
+
+
+@pytest.fixture
+def spec(tmp_path: Path) -> Path:
+    """``base.toml``: a two-rollout sweep named ``base`` (its figure ``base_convergence.png``, its
+    table ``results.csv``), in a folder of its own."""
+    folder = tmp_path / "specs"
+    folder.mkdir()
+    path = folder / "base.toml"
+    path.write_text(
+        'name = "base"\nbase = "paper_marching_saturated"\nduration = 1.0\nsettle = 0.1\n'
+        '[[axes]]\nkey = "control.k"\nvalues = [3.0, 5.0]\n',
+        encoding="utf-8",
+    )
+    return path
+
+
+@pytest.fixture
+def no_rollout(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Fail the test if a sweep validates or runs a rollout: a refusal must come before."""
+
+    def never(*args: Any, **kw: Any) -> None:
+        raise AssertionError("a rollout was validated or run before the output folder was checked")
+
+    from carform_mj import sweep
+
+    monkeypatch.setattr(sweep.execute, "plan_chunks", never)
+    monkeypatch.setattr(sweep.execute, "run_chunk", never)
+
+
+def sweep_cli(spec: Path, out: Path, *extra: str) -> int:
+    return cli.main(["sweep", str(spec), "--out", str(out), *SWEEP_ARGS, *extra])
+
+
+SWEEP_USER_FILES = {
+    "prefixes": {
+        "base_convergence_old.png": b"a user's figure",
+        "results_2023.csv": b"a,b\n1,2\n",
+        "sweep.json.bak": b"{}",
+        "parts.txt": b"a user's list",
+    },
+    "unrelated": {"notes.txt": b"mine", "data.csv": b"1,2,3\n"},
+    "a user's results.csv": {"results.csv": b"the user's own table\n"},
+    "a user's sweep.json": {"sweep.json": b'{"name": "a tool of someone else"}'},
+    "a user's parts folder": {"parts/part-00000000-mine.jsonl": b"not a row\n"},
+    "a user's manifest": {io.MANIFEST: b'{"name": "my web app"}'},
+    "a run of an older version": {
+        "metrics.json": b'{"scenario": "base", "run_id": "0123456789abcdef"}',
+        "rollout.npz": b"not read",
+    },
+}
+
+
+@pytest.mark.parametrize("kind", sorted(SWEEP_USER_FILES))
+@pytest.mark.parametrize("quiet", [False, True], ids=["loud", "quiet"])
+def test_a_sweep_refuses_a_foreign_folder_before_any_rollout(kind, quiet, spec, tmp_path, capsys, no_rollout):
+    shared = tmp_path / "shared"
+    shared.mkdir()
+    _populate(shared, SWEEP_USER_FILES[kind])
+    before = snapshot(shared)
+    argv = ["sweep", str(spec), "--out", str(shared), "--workers", "0"] + (["--quiet"] if quiet else [])
+    line = refused(capsys, argv, f"--out: {shared} is not a carform output folder", "--force", "new or empty")
+    assert "--out" in line
+    assert snapshot(shared) == before  # byte for byte, nothing added, nothing removed
+
+
+@pytest.mark.parametrize(
+    "name",
+    ["results.csv", "results.parquet", "sweep.json", "base_convergence.png", "parts", io.MANIFEST],
+)
+def test_force_never_lets_a_sweep_overwrite_a_user_file_of_its_names(
+    name, spec, tmp_path, capsys, no_rollout
+):
+    shared = tmp_path / "shared"
+    shared.mkdir()
+    if name == "parts":
+        _populate(shared, {"parts/mine.txt": b"a user's folder"})
+    else:
+        (shared / name).write_bytes(b"the user's own")
+    (shared / "notes.txt").write_bytes(b"mine")
+    before = snapshot(shared)
+    line = refused(
+        capsys, ["sweep", str(spec), "--out", str(shared), *SWEEP_ARGS, "--force"], "not even --force"
+    )
+    assert f"{shared / name} was not written by carform" in line
+    assert snapshot(shared) == before
+
+
+@pytest.mark.parametrize("quiet", [False, True], ids=["loud", "quiet"])
+def test_force_writes_a_sweep_beside_user_files_and_it_resumes(quiet, spec, tmp_path, capsys):
+    from carform_mj import sweep
+
+    shared = tmp_path / "shared"
+    shared.mkdir()
+    user = {**SWEEP_USER_FILES["prefixes"], **SWEEP_USER_FILES["unrelated"], "photos/holiday.png": b"mine"}
+    _populate(shared, user)
+    q = [] if quiet else ["--quiet"]  # SWEEP_ARGS is quiet; loud: without it
+    argv = ["sweep", str(spec), "--out", str(shared), "--workers", "0", "--chunk-size", "1", "--force"]
+    assert cli.main(argv + q) == 0
+    record = manifest(shared)
+    assert record["written_by"] == "carform sweep" and record["folders"] == ["parts"]
+    assert set(record["files"]) == {"base_convergence.png", "results.csv", "sweep.json"} | (
+        {"results.parquet"} if (shared / "results.parquet").exists() else set()
+    )
+    assert all((shared / n).read_bytes() == data for n, data in user.items())
+    # The folder is now a sweep of ours: a rerun needs no --force, resumes, and keeps every user file.
+    part = sorted((shared / "parts").iterdir())[0]
+    part.unlink()
+    capsys.readouterr()
+    assert cli.main(["sweep", str(spec), "--out", str(shared), "--workers", "0", "--no-plots"]) == 0
+    assert "base: 2 rollouts (1 computed, 1 already done)" in capsys.readouterr().out
+    assert all((shared / n).read_bytes() == data for n, data in user.items())
+    assert (shared / "base_convergence.png").is_file()  # the first run's figure: the sweep's, kept
+    assert set(manifest(shared)["files"]) == set(record["files"])
+    table = (shared / "results.csv").read_text().splitlines()
+    assert (
+        len(table) == 3
+        and sweep.load_spec(spec).hash == json.loads((shared / "sweep.json").read_text())["spec_hash"]
+    )
+
+
+def test_a_resumed_sweep_still_resumes_with_or_without_its_manifest(spec, tmp_path, capsys):
+    out = tmp_path / "sweep"
+    assert sweep_cli(spec, out, "--chunk-size", "1") == 0
+    assert set(manifest(out)["files"]) - {"results.parquet"} == {"results.csv", "sweep.json"}
+    _populate(out, {"notes.txt": b"a user's note in the sweep's folder"})
+    for drop_manifest in (False, True):  # a sweep folder of a version before manifests: its sweep.json
+        if drop_manifest:
+            (out / io.MANIFEST).unlink()
+        sorted((out / "parts").iterdir())[-1].unlink()
+        assert cli.main(["sweep", str(spec), "--out", str(out), "--workers", "0", "--no-plots"]) == 0
+        assert "(1 computed, 1 already done)" in capsys.readouterr().out
+        assert manifest(out)["written_by"] == "carform sweep" and manifest(out)["folders"] == ["parts"]
+        assert (out / "notes.txt").read_bytes() == b"a user's note in the sweep's folder"
+    # another spec into it: refused as today (a different sweep), nothing changed
+    other = spec.with_name("other.toml")
+    other.write_text(spec.read_text().replace("[3.0, 5.0]", "[3.0, 6.0]"), encoding="utf-8")
+    before = snapshot(out)
+    refused(
+        capsys,
+        ["sweep", str(other), "--out", str(out), *SWEEP_ARGS],
+        "holds the results of a different sweep",
+    )
+    assert snapshot(out) == before
+
+
+def test_a_sweep_and_a_run_never_share_a_folder(spec, base, tmp_path, capsys, no_simulation):
+    """A run into a sweep's folder would remove its table; a sweep into a run's would mix them:
+    both refused, forced or not."""
+    sweep_dir, run_dir = tmp_path / "sweep", tmp_path / "run"
+    assert sweep_cli(spec, sweep_dir) == 0
+    run_dir.mkdir()
+    io.write_manifest(run_dir, io.manifest_record(["rollout.npz"], written_by="carform run"))
+    (run_dir / "rollout.npz").write_bytes(b"a run's")
+    before = snapshot(sweep_dir), snapshot(run_dir)
+    for force in ([], ["--force"]):
+        for command in ("run", "compare"):
+            argv = [command, str(base), *SHORT, "--out", str(sweep_dir), "--quiet", *force]
+            refused(
+                capsys, argv, f"--out: {sweep_dir} holds the outputs of carform sweep", "choose another --out"
+            )
+        argv = ["sweep", str(spec), "--out", str(run_dir), *SWEEP_ARGS, *force]
+        refused(capsys, argv, f"--out: {run_dir} holds the outputs of carform run", "carform sweep does not")
+    assert (snapshot(sweep_dir), snapshot(run_dir)) == before
+
+
+def test_a_user_file_made_during_the_sweep_is_not_overwritten(spec, tmp_path, monkeypatch):
+    from carform_mj import sweep
+
+    out = tmp_path / "sweep"
+    real = sweep.execute.run_chunk
+
+    def and_meanwhile(recipe: Any, items: Any) -> Any:
+        (out / "results.csv").write_bytes(b"the user's, made meanwhile")
+        return real(recipe, items)
+
+    monkeypatch.setattr(sweep.execute, "run_chunk", and_meanwhile)
+    with pytest.raises(ValueError, match=r"results\.csv was not written by carform"):
+        sweep.run(spec, out_dir=out, workers=0, plots=False)
+    assert (out / "results.csv").read_bytes() == b"the user's, made meanwhile"
+    assert "results.csv" not in manifest(out)["files"] and len(list((out / "parts").iterdir())) == 2
+    monkeypatch.setattr(sweep.execute, "run_chunk", real)
+    (out / "results.csv").unlink()  # moved away: the sweep resumes and writes its table
+    result = sweep.run(spec, out_dir=out, workers=0, plots=False)
+    assert (result.computed, result.skipped) == (0, 2) and "results.csv" in manifest(out)["files"]
+
+
+def test_the_sweep_api_refuses_an_empty_out_dir_and_a_foreign_folder(spec, tmp_path, monkeypatch, no_rollout):
+    from carform_mj import sweep
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "results.csv").write_bytes(b"a user's table in the current folder")
+    before = snapshot(tmp_path)
+    with pytest.raises(ValueError, match="empty path names the current folder"):
+        sweep.run(spec, out_dir="", workers=0)
+    with pytest.raises(ValueError, match=r"^--out: \. is not a carform output folder"):
+        sweep.run(spec, out_dir=".", workers=0)
+    assert snapshot(tmp_path) == before
+
+
+def test_a_failed_validation_in_an_empty_folder_leaves_it_empty(spec, tmp_path, capsys):
+    out = tmp_path / "sweep"
+    bad = spec.with_name("bad.toml")
+    bad.write_text(spec.read_text().replace('key = "control.k"', 'key = "vehicle.steer_limit"').replace(
+        "[3.0, 5.0]", "[0.3, 1.6]"), encoding="utf-8")  # fmt: skip
+    for folder_exists in (False, True):
+        if folder_exists:
+            out.mkdir()
+        refused(capsys, ["sweep", str(bad), "--out", str(out), *SWEEP_ARGS], "vehicle.steer_limit")
+        assert out.exists() == folder_exists and (not folder_exists or list(out.iterdir()) == [])

@@ -32,7 +32,12 @@ Outputs (``OUT/``, default ``renders/sweeps/NAME/``), each written atomically:
 * ``results.csv`` (always) and ``results.parquet`` (if ``pyarrow`` is installed): the merged table,
   one row per rollout, sorted by index;
 * ``NAME_convergence_map.png`` (2-axis grids), ``NAME_convergence.png`` (1 axis) or
-  ``NAME_samples.png`` (random/lhs): convergence figures.
+  ``NAME_samples.png`` (random/lhs): convergence figures;
+* ``carform-manifest.json``: what the sweep wrote there (:data:`carform_mj.io.MANIFEST`).
+
+The folder must be new, empty or a sweep's (:func:`check_out`): a folder of someone else is
+refused before anything runs (``--force`` writes beside its files), a run's folder always; a sweep
+removes nothing but its own dead temporary files and never overwrites a file it did not write.
 
 The package: :mod:`~carform_mj.sweep.spec` (key paths, axes, the spec and its loading),
 :mod:`~carform_mj.sweep.plan` (designs, rollout seeds, chunk planning),
@@ -47,9 +52,11 @@ from carform_mj.sweep.execute import (
     RESULT_COLUMNS,
     InlineExecutor,
     SweepResult,
+    check_out,
     columns,
     dask_executor,
     default_out_dir,
+    legacy_outputs,
     process_executor,
     read_parts,
     result_row,
@@ -57,6 +64,7 @@ from carform_mj.sweep.execute import (
     run_chunk,
     simulate_batch,
     summarize,
+    sweep_outputs,
     write_table,
 )
 from carform_mj.sweep.figures import write_figures
@@ -113,11 +121,13 @@ __all__ = [
     "apply_settings",
     "batch_key",
     "check_key",
+    "check_out",
     "columns",
     "dask_executor",
     "default_out_dir",
     "from_table",
     "grid_params",
+    "legacy_outputs",
     "load_spec",
     "physics_batch_key",
     "plan_chunks",
@@ -131,6 +141,7 @@ __all__ = [
     "sample_design",
     "simulate_batch",
     "summarize",
+    "sweep_outputs",
     "write_figures",
     "write_table",
 ]

@@ -25,11 +25,12 @@ from typing import Any
 
 import numpy as np
 
+import carform_mj
 from carform_mj import backends, config, io, metrics, processes, runner
 from carform_mj import scenario as scn
 from carform_mj.backends.kinematic import simulate_batch as simulate_batch  # the sweep's name since 0.1
 from carform_mj.rollout import Rollout, RolloutError
-from carform_mj.sweep.figures import write_figures
+from carform_mj.sweep.figures import FIGURE_KINDS, write_figures
 from carform_mj.sweep.plan import RolloutItem, plan_chunks
 from carform_mj.sweep.spec import Recipe, SweepSpec, load_spec
 
@@ -250,6 +251,77 @@ def default_out_dir(spec: SweepSpec) -> Path:
     return Path.cwd() / "renders" / "sweeps" / spec.name
 
 
+TABLE = "results"
+"""The merged table's stem: ``results.csv`` and ``results.parquet``."""
+
+
+def sweep_outputs(name: str) -> frozenset[str]:
+    """Every entry a sweep named ``name`` may write into its folder: ``sweep.json``, ``parts/``,
+    the table, its figures and the folder's manifest (:data:`carform_mj.io.MANIFEST`)."""
+    return frozenset(
+        {MANIFEST, PARTS, f"{TABLE}.csv", f"{TABLE}.parquet", io.MANIFEST}
+        | {f"{name}_{kind}.png" for kind in FIGURE_KINDS}
+    )
+
+
+def _sweep_record(folder: Path) -> dict[str, Any] | None:
+    """``folder``'s ``sweep.json`` if it is one a sweep wrote (a JSON object with the sweep's
+    ``name``, the 64 hex digits of its ``spec_hash`` and its ``spec`` table), else ``None``."""
+    path = folder / MANIFEST
+    try:
+        if path.is_symlink() or not path.is_file() or path.stat().st_size > 64 << 20:
+            return None
+        record = json.loads(path.read_bytes().decode("utf-8"))
+    except (OSError, ValueError, RecursionError):
+        return None
+    if not isinstance(record, dict):
+        return None
+    name, digest = record.get("name"), record.get("spec_hash")
+    if not (isinstance(name, str) and isinstance(digest, str) and isinstance(record.get("spec"), dict)):
+        return None
+    if len(digest) != 64 or any(c not in "0123456789abcdef" for c in digest):
+        return None
+    return record
+
+
+def legacy_outputs(folder: Path) -> frozenset[str] | None:
+    """The outputs in ``folder`` of a sweep written before manifests (:data:`carform_mj.io.Legacy`):
+    a folder whose ``sweep.json`` is a sweep's (its ``name``, ``spec_hash`` and ``spec``) holds
+    that file, ``parts/``, the table and the figures of that name (:func:`sweep_outputs`); nothing
+    else is taken for an output."""
+    record = _sweep_record(folder)
+    if record is None:
+        return None
+    return sweep_outputs(record["name"]) - {io.MANIFEST}
+
+
+def check_out(spec: SweepSpec, out_dir: str | os.PathLike[str] | None = None) -> Path:
+    """Refuse, before anything runs, an output folder that is not this sweep's to write.
+
+    The folder (default :func:`default_out_dir`) must be new, empty, or hold a sweep of this project
+    (its :data:`carform_mj.io.MANIFEST`, or a ``sweep.json`` of a sweep written before manifests:
+    :func:`legacy_outputs`); a folder of someone else is refused unless forced (``--force``: the
+    sweep then writes beside its entries), and a run's folder always
+    (:func:`carform_mj.runner.check_out` with ``sweep=True``). No entry of someone else under a
+    name the sweep writes (:func:`sweep_outputs`) is ever overwritten. Whether the sweep there is
+    this spec's is checked after (:func:`run`: a sweep of another spec is refused, one of this spec
+    resumes).
+
+    Returns:
+        The output folder.
+
+    Raises:
+        ValueError: one line naming the folder and the way out (``--force`` or another ``--out``).
+    """
+    if out_dir is not None and not str(out_dir).strip():
+        runner.check_out("", (), sweep=True)  # an empty path: the current folder, never meant
+    out = Path(out_dir) if out_dir is not None else default_out_dir(spec)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out: {out} exists and is not a folder; choose another path")
+    runner.check_out(out, sweep_outputs(spec.name), sweep=True, legacy=legacy_outputs)
+    return out
+
+
 def columns(spec: SweepSpec) -> list[str]:
     return ["index", "point", "repeat", "seed", *(a.key for a in spec.axes), *RESULT_COLUMNS]
 
@@ -425,9 +497,8 @@ def _write_part(out_dir: Path, rows: list[dict[str, Any]], spec_hash: str) -> Pa
 
 
 def _prepare(spec: SweepSpec, out_dir: Path) -> dict[int, dict[str, Any]]:
-    """Check that ``out_dir`` is new or holds this very sweep; return the rows already computed."""
-    if out_dir.exists() and not out_dir.is_dir():
-        raise ValueError(f"--out: {out_dir} exists and is not a folder; choose another path")
+    """Check that ``out_dir`` (ours to write: :func:`check_out`) is new or holds this very sweep;
+    return the rows already computed."""
     manifest = out_dir / MANIFEST
     if manifest.is_file():
         try:
@@ -495,8 +566,9 @@ def run(
 
     Args:
         spec: a :class:`SweepSpec`, a spec file path or name, or a parsed table.
-        out_dir: output folder (default ``renders/sweeps/NAME/``). Rollouts already in its part
-            files are skipped; a folder of another spec is refused.
+        out_dir: output folder (default ``renders/sweeps/NAME/``): new, empty, or a sweep's
+            (:func:`check_out`; a folder of someone else only when forced, never a run's). Rollouts
+            already in its part files are skipped; a folder of another spec is refused.
         workers: local processes; ``0`` runs in this process; default ``os.cpu_count()``.
         scheduler: ``tcp://HOST:PORT`` of a Dask scheduler instead of local processes.
         executor: any :class:`concurrent.futures.Executor` (not shut down here).
@@ -505,6 +577,10 @@ def run(
         progress: called as ``progress(done, total)`` after each chunk (rollouts of this run).
         validating: called as ``validating(done, total)`` while the rollouts are validated, before
             any runs (every 1000 rollouts).
+
+    Nothing but this project's dead temporary files (:func:`carform_mj.io.remove_stale`) is ever
+    removed from ``out_dir``, and nothing of someone else's overwritten; its
+    :data:`carform_mj.io.MANIFEST` lists what the sweep wrote there.
 
     Raises:
         ValueError: a bad spec, out dir or rollout value, naming it; more than
@@ -521,13 +597,19 @@ def run(
         raise ValueError(f"--workers: must be an integer >= 0, got {workers!r}")
     if chunk_size is not None and (not isinstance(chunk_size, int) or chunk_size < 1):
         raise ValueError(f"--chunk-size: must be an integer >= 1, got {chunk_size!r}")
-    out = Path(out_dir) if out_dir is not None else default_out_dir(spec)
+    out = check_out(spec, out_dir)
     t_start = time.perf_counter()
     done = _prepare(spec, out)
     for folder in (out, out / PARTS):  # what a killed sweep left half-written
         io.remove_stale(folder)
     _check_size(spec, len(spec) - len(done), workers)  # before anything that costs per rollout
     todo = [i for i in range(len(spec)) if i not in done]
+    record = {
+        "written_by": runner.SWEEP_WRITER,
+        "carform_mj": carform_mj.__version__,
+        "sweep": spec.name,
+        "spec_hash": spec.hash,
+    }
 
     client = None
     own = executor is None
@@ -544,12 +626,14 @@ def run(
         slots = _slots(executor)
         chunks = plan_chunks(spec, todo, slots, chunk_size, progress=validating)
         # Only a spec whose every rollout is valid claims the folder: a failed validation leaves
-        # nothing behind that would refuse the corrected spec.
-        io.write_json(out / MANIFEST, _manifest(spec, "running"))
-        # in-process, one chunk at a time: each part is written before the next chunk starts
-        window = 1 if isinstance(executor, InlineExecutor) else 2 * slots
-        killed = isinstance(executor, cf.ProcessPoolExecutor) and own  # by stop_workers
-        _execute(spec.recipe, executor, chunks, out, window, len(todo), progress, spec.hash, killed)
+        # nothing behind that would refuse the corrected spec. The folder's manifest lists
+        # sweep.json and parts/ before they are written (io.listing), whatever happens after.
+        with io.listing(out, [MANIFEST], record, legacy=legacy_outputs, folders=[PARTS]):
+            io.write_json(out / MANIFEST, _manifest(spec, "running"))
+            # in-process, one chunk at a time: each part is written before the next chunk starts
+            window = 1 if isinstance(executor, InlineExecutor) else 2 * slots
+            killed = isinstance(executor, cf.ProcessPoolExecutor) and own  # by stop_workers
+            _execute(spec.recipe, executor, chunks, out, window, len(todo), progress, spec.hash, killed)
     except BaseException as err:
         interrupted = not isinstance(err, Exception)
         raise
@@ -572,12 +656,17 @@ def run(
         raise ValueError(f"--out: rollouts {missing[:5]} are missing from {out / PARTS}; run the sweep again")
     cols = columns(spec)
     rows = [{c: rows_by_index[i].get(c) for c in cols} for i in range(len(spec))]
-    files = write_table(out / "results", rows, cols)
-    if plots:
-        files += write_figures(spec, rows, out)
-    summary = summarize(rows)
-    summary["wall_time_s_this_run"] = time.perf_counter() - t_start
-    files.insert(0, io.write_json(out / MANIFEST, _manifest(spec, "complete", summary)))
+    # Checked again: a file of someone else made under one of these names while the sweep ran
+    # is never overwritten (the parts stay; move it away and run again to write the table).
+    check_out(spec, out)
+    outputs = sweep_outputs(spec.name) - {PARTS, io.MANIFEST}
+    with io.listing(out, outputs, record, legacy=legacy_outputs):
+        files = write_table(out / TABLE, rows, cols)
+        if plots:
+            files += write_figures(spec, rows, out)
+        summary = summarize(rows)
+        summary["wall_time_s_this_run"] = time.perf_counter() - t_start
+        files.insert(0, io.write_json(out / MANIFEST, _manifest(spec, "complete", summary)))
     return SweepResult(spec=spec, out_dir=out, rows=rows, columns=cols, computed=len(todo), skipped=len(done),
                        files=files, wall_time=time.perf_counter() - t_start)  # fmt: skip
 

@@ -17,6 +17,9 @@ from carform_mj.common import new_figure, save_figure
 if TYPE_CHECKING:
     from carform_mj.sweep.spec import Axis, SweepSpec
 
+FIGURE_KINDS = ("convergence_map", "convergence", "samples")
+"""The figures a sweep may write, ``NAME_KIND.png`` (one of them, by the spec's mode and axes)."""
+
 
 def write_figures(spec: SweepSpec, rows: list[dict[str, Any]], out_dir: Path) -> list[Path]:
     """The convergence figures that fit the sweep (see the module docstring); atomic PNGs."""
