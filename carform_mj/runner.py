@@ -221,11 +221,9 @@ def overlapping_start(scenario: Scenario) -> str | None:
 
 
 def check_start(scenario: Scenario, backend: str) -> None:
-    """Raise what ``backend`` cannot run at all (its module's ``check``, if it has one, forced or
-    not), then the first :func:`preflight` problem unless forced, as a ``ValueError``."""
-    check = getattr(backends.get(backend), "check", None)
-    if check is not None:
-        check(scenario)
+    """Raise what ``backend`` cannot run at all (its module's ``check``, forced or not), then the
+    first :func:`preflight` problem unless forced, as a ``ValueError``."""
+    backends.get(backend).check(scenario)
     if config.forced():
         return
     problems = preflight(scenario, backend)

@@ -1,4 +1,11 @@
-"""What every backend shares: the numba thread guard and the one divergence error."""
+"""What every backend shares: the contract (:class:`carform_mj.backends.Backend`) and its registry,
+the numba thread guard and the one divergence error."""
+
+import ast
+import inspect
+import sys
+import types
+from pathlib import Path
 
 import numba
 import pytest
@@ -31,3 +38,59 @@ def test_both_closed_loops_stop_with_the_one_divergence_error(backend, monkeypat
     (out,) = module.simulate_batch([sc], nthread=1)
     assert isinstance(info.value, RolloutError) and info.value.rollout is not None
     assert type(out) is DivergenceError and str(out) == str(info.value)
+
+
+# -- the contract ---------------------------------------------------------------------------------------
+
+
+def _params(fn: object) -> list[tuple[str, object, object, object]]:
+    return [(p.name, p.kind, p.default, p.annotation) for p in inspect.signature(fn).parameters.values()]
+
+
+@pytest.mark.parametrize("name", backends.BACKENDS)
+def test_every_registered_backend_implements_the_contract(name):
+    module = backends.get(name)
+    assert isinstance(module, backends.Backend)
+    assert module.__name__ == f"carform_mj.backends.{name}" and module.NAME == name
+    for method in ("check", "batch_key", "simulate", "simulate_batch"):
+        want = _params(getattr(backends.Backend, method))[1:]  # without self
+        have = _params(getattr(module, method))
+        assert have[: len(want)] == want, f"{name}.{method}{inspect.signature(getattr(module, method))}"
+        for extra, kind, default, _ in have[len(want) :]:  # more options: keyword-only, with a default
+            assert kind is inspect.Parameter.KEYWORD_ONLY and default is not inspect.Parameter.empty, extra
+    sc = scenario.load("paper_marching")
+    module.check(sc)
+    module.check(sc, "scenarios[0].")
+    key = module.batch_key(sc)
+    assert isinstance(key, tuple) and hash(key) == hash(module.batch_key(sc.replace(seed=sc.seed + 1)))
+    assert backends.batch_key(sc, name) == key
+
+
+def test_a_module_missing_a_function_is_not_a_backend():
+    fake = types.ModuleType("carform_mj.backends.fake")
+    fake.NAME, fake.check, fake.batch_key, fake.simulate = "fake", print, print, print
+    assert not isinstance(fake, backends.Backend)
+    fake.simulate_batch = print
+    assert isinstance(fake, backends.Backend)
+
+
+def test_a_new_backend_is_its_module_and_its_name_in_the_registry(monkeypatch):
+    fake = types.ModuleType("carform_mj.backends.fake")
+    fake.NAME = "fake"
+    fake.check = lambda scenario, prefix="": None
+    fake.batch_key = lambda scenario: ("fake", scenario.num_robots)
+    fake.simulate = fake.simulate_batch = None
+    monkeypatch.setitem(sys.modules, "carform_mj.backends.fake", fake)
+    sc = scenario.load("paper_marching")
+    with pytest.raises(ValueError, match=r"^backend: 'fake' is not available; use one of \('kinematic', "):
+        backends.get("fake")
+    monkeypatch.setattr(backends, "BACKENDS", (*backends.BACKENDS, "fake"))
+    assert backends.get("fake") is fake
+    assert backends.batch_key(sc, "fake") == ("fake", 3)
+
+
+def test_the_registry_names_no_backend_outside_its_table():
+    tree = ast.parse(Path(backends.__file__).read_text(encoding="utf-8"))
+    table = next(n for n in tree.body if isinstance(n, ast.Assign) and n.targets[0].id == "BACKENDS")
+    named = [n for n in ast.walk(tree) if isinstance(n, ast.Constant) and n.value in backends.BACKENDS]
+    assert named and all(any(n is m for m in ast.walk(table)) for n in named)

@@ -1,31 +1,74 @@
 """The backends: one scenario, rolled out on the ideal kinematics, the actuated model or in MuJoCo physics.
 
-Every backend module offers the same two functions:
+A backend is one module, ``carform_mj.backends.NAME``, that implements :class:`Backend`:
 
+* ``NAME``: its name (the CLI's ``--backend``, the sweeps' ``backend``);
+* ``check(scenario, prefix="")``: what it cannot run, as a ``ValueError`` that starts with
+  ``prefix`` and the key;
+* ``batch_key(scenario)``: scenarios with equal keys can share one ``simulate_batch`` call;
 * ``simulate(scenario, *, progress=None) -> Rollout``: one rollout; a run stopped early raises a
   :class:`~carform_mj.rollout.RolloutError` carrying what was recorded;
-* ``simulate_batch(scenarios, *, nthread=...) -> list[Rollout | RolloutError]``: many rollouts in
+* ``simulate_batch(scenarios, *, nthread=None) -> list[Rollout | RolloutError]``: many rollouts in
   one call, each bitwise equal to its single ``simulate``.
 
-:func:`get` imports a backend by name, so that a kinematic run never imports MuJoCo.
+:data:`BACKENDS` is the registry: a new backend is its module and its name there, nothing else here
+names a backend. :func:`get` imports a backend by name, so that a kinematic run never imports
+MuJoCo. :func:`law_key` and :func:`network_key` are the parts of every batch key, and
+:func:`numba_threads` the thread guard of the compiled backends' ``simulate_batch``.
 """
 
 from __future__ import annotations
 
 import contextlib
 import importlib
-from collections.abc import Iterator
-from types import ModuleType
-from typing import TYPE_CHECKING, Any
+from collections.abc import Callable, Iterator, Sequence
+from typing import TYPE_CHECKING, Any, Protocol, cast, runtime_checkable
 
 if TYPE_CHECKING:
+    from carform_mj.rollout import Rollout, RolloutError
     from carform_mj.scenario import Scenario
 
 BACKENDS = ("kinematic", "physics", "actuated")
-"""Names accepted by :func:`get`, the CLI's ``--backend`` and the sweeps' ``backend``."""
+"""Names accepted by :func:`get`, the CLI's ``--backend`` and the sweeps' ``backend``: the registry,
+each the module ``carform_mj.backends.NAME``."""
 
 
-def get(name: str) -> ModuleType:
+@runtime_checkable
+class Backend(Protocol):
+    """What every backend module offers (module-level names; :func:`get` returns the module)."""
+
+    NAME: str
+    """The backend's name in :data:`BACKENDS`."""
+
+    def check(self, scenario: Scenario, prefix: str = "") -> None:
+        """Raise what this backend cannot run at all, as a ``ValueError`` whose message starts with
+        ``prefix`` (``"scenarios[i]."`` in a batch) and the key."""
+
+    def batch_key(self, scenario: Scenario) -> tuple[Any, ...]:
+        """Scenarios with equal keys can share one :meth:`simulate_batch` call (hashable)."""
+
+    def simulate(self, scenario: Scenario, *, progress: Callable[[float], None] | None = None) -> Rollout:
+        """One rollout; ``progress`` is called with the simulated time reached [s].
+
+        Raises:
+            RolloutError: the run stopped early, carrying what it recorded.
+            ValueError: for a scenario this backend cannot run (:meth:`check`).
+        """
+
+    def simulate_batch(
+        self, scenarios: Sequence[Scenario], *, nthread: int | None = None
+    ) -> Sequence[Rollout | RolloutError]:
+        """A list with one entry per scenario: its rollout, bitwise equal to its :meth:`simulate`
+        at any ``nthread``, or the :class:`~carform_mj.rollout.RolloutError` that stopped it (the
+        others run on). ``None``: the backend's default thread count.
+
+        Raises:
+            ValueError: for scenarios that cannot share a batch (:meth:`batch_key`), or that this
+                backend cannot run.
+        """
+
+
+def get(name: str) -> Backend:
     """The backend module ``name`` (:data:`BACKENDS`).
 
     Raises:
@@ -33,35 +76,33 @@ def get(name: str) -> ModuleType:
     """
     if name not in BACKENDS:
         raise ValueError(f"backend: {name!r} is not available; use one of {BACKENDS}")
-    return importlib.import_module(f"carform_mj.backends.{name}")
+    return cast(Backend, importlib.import_module(f"carform_mj.backends.{name}"))
 
 
 def batch_key(scenario: Scenario, backend: str) -> tuple[Any, ...]:
-    """Scenarios with equal keys can share one ``simulate_batch`` call of ``backend``.
+    """Scenarios with equal keys can share one ``simulate_batch`` call of ``backend``: its module's
+    ``batch_key`` (:class:`Backend`).
 
-    Both backends batch one graph topology, mode, leader, feedforward and steering feedback on one
-    time grid, with a network channel for every entry or for none (on one exchange period);
-    open-loop scenarios (no law, no graph) batch with each other, whatever their input tables.
-    Physics also needs one robot count and vehicle model (one world layout) and one
-    ``physics.timestep`` / ``control_dt`` / ``tyre``; the kinematic backend one ``sim.dt``; the
-    actuated backend one robot count and model, ``sim.dt``, ``physics.control_dt`` and ``tyre`` (its body).
+    Raises:
+        ValueError: for an unknown backend, as :func:`get`.
     """
+    return get(backend).batch_key(scenario)
+
+
+def law_key(scenario: Scenario) -> tuple[Any, ...]:
+    """The part of every backend's batch key that one compiled law needs: the robot count, graph
+    topology, mode, leader, feedforward, steering feedback and duration. Open-loop scenarios (no
+    law reads a graph) share theirs, whatever their input tables."""
     c = scenario.control
-    graph = None if scenario.control.open_loop else scenario.graph  # open loop: no law reads a graph
+    graph = None if c.open_loop else scenario.graph
     edges = () if graph is None else tuple(map(tuple, graph.edges.tolist()))
-    network = ("ideal",) if scenario.network.ideal else ("channel", scenario.network.period)
-    law = (scenario.num_robots, edges, c.mode, c.leader, c.feedforward, c.steer_feedback, scenario.duration)
-    if backend == "kinematic":
-        return (*law, scenario.sim.dt, scenario.sim.record_dt, network)
-    if backend == "actuated":  # one robot count and model (one actuator layout), on one time grid
-        models = tuple(v.model for v in scenario.vehicles)
-        timing = (scenario.sim.dt, scenario.sim.record_dt, scenario.physics.control_dt)
-        return (*law, models, *timing, network, scenario.physics.tyre)  # the tyre: the body's state
-    if backend == "physics":
-        models = tuple(v.model for v in scenario.vehicles)
-        phys = scenario.physics
-        return (*law, models, scenario.sim.record_dt, phys.timestep, phys.control_dt, network, phys.tyre)
-    raise ValueError(f"backend: {backend!r} is not available; use one of {BACKENDS}")
+    return (scenario.num_robots, edges, c.mode, c.leader, c.feedforward, c.steer_feedback, scenario.duration)
+
+
+def network_key(scenario: Scenario) -> tuple[Any, ...]:
+    """The part of every backend's batch key for the network: ideal, or a channel on one exchange
+    period (a batch has a channel for every entry or for none)."""
+    return ("ideal",) if scenario.network.ideal else ("channel", scenario.network.period)
 
 
 @contextlib.contextmanager

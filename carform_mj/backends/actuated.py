@@ -37,11 +37,12 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
 
 from carform_mj import actuators, dynamics, kernels, world
-from carform_mj.backends import batch_key, numba_threads
+from carform_mj.backends import law_key, network_key, numba_threads
 from carform_mj.config import is_multiple
 from carform_mj.network import is_ideal
 from carform_mj.rollout import DivergenceError, Rollout, make_rollout
@@ -88,6 +89,16 @@ def check(scenario: Scenario, prefix: str = "") -> None:
                          f"multiple of sim.dt = {scenario.sim.dt} s (the actuated step)")  # fmt: skip
 
 
+def batch_key(scenario: Scenario) -> tuple[Any, ...]:
+    """Scenarios with equal keys can share one :func:`simulate_batch` call: one compiled law and
+    network (:func:`~carform_mj.backends.law_key`, :func:`~carform_mj.backends.network_key`), one
+    robot model per car (one actuator layout), one time grid (``sim.dt``, ``sim.record_dt``,
+    ``physics.control_dt``) and one ``physics.tyre`` (the body's state)."""
+    models = tuple(v.model for v in scenario.vehicles)
+    timing = (scenario.sim.dt, scenario.sim.record_dt, scenario.physics.control_dt)
+    return (*law_key(scenario), models, *timing, network_key(scenario), scenario.physics.tyre)
+
+
 def simulate(scenario: Scenario, *, progress: Callable[[float], None] | None = None) -> Rollout:
     """Roll ``scenario`` out on the actuated model and return its :class:`~carform_mj.rollout.Rollout`.
 
@@ -115,9 +126,8 @@ def simulate_batch(
     bit for bit.
 
     Args:
-        scenarios: B scenarios sharing :func:`carform_mj.backends.batch_key` (robot count and
-            model, graph topology, mode, leader, time grid); gains, poses, geometry, limits and
-            trajectories may differ.
+        scenarios: B scenarios sharing :func:`batch_key` (robot count and model, graph topology,
+            mode, leader, time grid); gains, poses, geometry, limits and trajectories may differ.
         nthread: numba threads for the batch entries (``None``: numba's current setting; the
             result does not depend on it).
 
@@ -131,10 +141,10 @@ def simulate_batch(
     scenarios = list(scenarios)
     if not scenarios:
         return []
-    key = batch_key(scenarios[0], NAME)
+    key = batch_key(scenarios[0])
     for i, sc in enumerate(scenarios):
         check(sc, f"scenarios[{i}].")
-        if batch_key(sc, NAME) != key:
+        if batch_key(sc) != key:
             raise ValueError(f"scenarios[{i}]: an actuated batch needs the robot count and model, graph "
                              "topology, mode, leader, time grid and physics.tyre of "
                              "scenarios[0]")  # fmt: skip

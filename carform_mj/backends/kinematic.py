@@ -37,11 +37,12 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from carform_mj import kernels
-from carform_mj.backends import batch_key, numba_threads
+from carform_mj.backends import law_key, network_key, numba_threads
 from carform_mj.control import Controller, sat
 from carform_mj.network import Channel, NetworkConfig, is_ideal
 from carform_mj.openloop import tables as open_loop_tables
@@ -323,6 +324,18 @@ def _check_finite(
             escaped[b] = 2 if later or not now_finite[b].all() else 1
 
 
+def check(scenario: Scenario, prefix: str = "") -> None:
+    """What this backend cannot run: nothing, every valid scenario runs on the ideal kinematics (the
+    step's stability is a forcible :func:`carform_mj.runner.preflight` problem, not a refusal)."""
+
+
+def batch_key(scenario: Scenario) -> tuple[Any, ...]:
+    """Scenarios with equal keys can share one :func:`simulate_batch` call: one compiled law and
+    network (:func:`~carform_mj.backends.law_key`, :func:`~carform_mj.backends.network_key`) on one
+    time grid (``sim.dt``, ``sim.record_dt``)."""
+    return (*law_key(scenario), scenario.sim.dt, scenario.sim.record_dt, network_key(scenario))
+
+
 def simulate(scenario: Scenario, *, progress: Callable[[float], None] | None = None) -> Rollout:
     """Roll ``scenario`` out on the ideal kinematics and return its :class:`~carform_mj.rollout.Rollout`.
 
@@ -345,9 +358,8 @@ def simulate_batch(
     """Roll many scenarios out in ONE batched kernel call; each equals :func:`simulate` bit for bit.
 
     Args:
-        scenarios: B scenarios sharing :func:`carform_mj.backends.batch_key` (graph topology, mode,
-            leader, time grid, network period); gains, poses, geometry, limits and trajectories
-            may differ.
+        scenarios: B scenarios sharing :func:`batch_key` (graph topology, mode, leader, time grid,
+            network period); gains, poses, geometry, limits and trajectories may differ.
         nthread: numba threads for the batch entries (``None``: numba's current setting; the
             result does not depend on it).
 
@@ -361,9 +373,9 @@ def simulate_batch(
     scenarios = list(scenarios)
     if not scenarios:
         return []
-    key = batch_key(scenarios[0], NAME)
+    key = batch_key(scenarios[0])
     for i, sc in enumerate(scenarios):
-        if batch_key(sc, NAME) != key:
+        if batch_key(sc) != key:
             raise ValueError(f"scenarios[{i}]: a kinematic batch needs the graph topology, mode, leader, "
                              "time grid and network period of scenarios[0]")  # fmt: skip
     with numba_threads(nthread):

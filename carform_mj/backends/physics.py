@@ -28,6 +28,7 @@ import numpy as np
 
 from carform_mj import kernels, tyres, world
 from carform_mj.actuators import physical_controller as physical_controller  # re-exported: the envs' import
+from carform_mj.backends import law_key, network_key
 from carform_mj.config import is_multiple
 from carform_mj.control import Controller
 from carform_mj.network import Channel, is_ideal
@@ -36,6 +37,7 @@ from carform_mj.rollout import Rollout, RolloutError, make_rollout
 from carform_mj.scenario import WORLD_LIMIT, Scenario
 from carform_mj.vehicle import GRAVITY as GRAVITY  # re-exported: it was defined here
 
+NAME = "physics"
 _MIN_SLIP_SPEED = 0.1  # [m/s] below this, slip ratios and angles are not meaningful
 
 
@@ -300,6 +302,31 @@ class QuietWarnings:
         mujoco.set_mju_user_warning(self.previous)
 
 
+def check(scenario: Scenario, prefix: str = "") -> None:
+    """What this backend cannot run, as a ``ValueError`` that starts with ``prefix`` and the key.
+
+    Raises:
+        ValueError: for a ``sim.record_dt`` off the ``physics.timestep`` grid (the recording grid
+            must fall on physics steps).
+    """
+    if not is_multiple(scenario.sim.record_dt, scenario.physics.timestep):
+        raise ValueError(
+            f"{prefix}sim.record_dt: {scenario.sim.record_dt} must be a whole multiple of "
+            f"physics.timestep = {scenario.physics.timestep}"
+        )
+
+
+def batch_key(scenario: Scenario) -> tuple[Any, ...]:
+    """Scenarios with equal keys can share one :func:`simulate_batch` call: one compiled law and
+    network (:func:`~carform_mj.backends.law_key`, :func:`~carform_mj.backends.network_key`), one
+    world layout (the robot model of each car), and one ``sim.record_dt``, ``physics.timestep``,
+    ``physics.control_dt`` and ``physics.tyre``."""
+    models = tuple(v.model for v in scenario.vehicles)
+    phys = scenario.physics
+    return (*law_key(scenario), models, scenario.sim.record_dt, phys.timestep, phys.control_dt,
+            network_key(scenario), phys.tyre)  # fmt: skip
+
+
 def simulate(scenario: Scenario, *, progress: Callable[[float], None] | None = None) -> Rollout:
     """Roll the scenario out in MuJoCo and record the rollout contract plus diagnostics.
 
@@ -313,7 +340,7 @@ def simulate(scenario: Scenario, *, progress: Callable[[float], None] | None = N
         PhysicsError: on any MuJoCo warning, with the samples recorded so far.
         ValueError: for a scenario the physics backend cannot build.
     """
-    _check_timing(scenario, "")
+    check(scenario)
     w = world.World.from_scenario(scenario)
     with QuietWarnings():
         out = run_loop(SingleSim(w), [scenario], progress, normal_forces=True)[0]
@@ -325,7 +352,7 @@ def simulate(scenario: Scenario, *, progress: Callable[[float], None] | None = N
 def simulate_batch(
     scenarios: Sequence[Scenario],
     *,
-    nthread: int = 0,
+    nthread: int | None = None,
     normal_forces: bool = False,
     progress: Callable[[float], None] | None = None,
 ) -> list[Rollout | PhysicsError]:
@@ -346,7 +373,7 @@ def simulate_batch(
 
     Args:
         scenarios: the B scenarios.
-        nthread: the batch's threads (0: all CPUs).
+        nthread: the batch's threads (``None`` or 0: all CPUs).
         normal_forces: also record ``wheel_normal_force``, which needs each simulation's contacts
             at every sample (a copy of its ``MjData``, ~20 µs for 3 robots); off by default, the
             other diagnostics are always recorded.
@@ -363,7 +390,7 @@ def simulate_batch(
     if not scenarios:
         raise ValueError("scenarios: give at least one scenario")
     for i, sc in enumerate(scenarios):
-        _check_timing(sc, f"scenarios[{i}].")
+        check(sc, f"scenarios[{i}].")
     ref = scenarios[0]
     timing = ("duration", "sim.record_dt", "physics.timestep", "physics.control_dt")
 
@@ -387,17 +414,8 @@ def simulate_batch(
             models[key] = world.assemble_scenario(sc)[1]
         per_sim.append(models[key])
     with QuietWarnings():
-        sim = BatchSim(per_sim, nthread, persistent=normal_forces)
+        sim = BatchSim(per_sim, 0 if nthread is None else nthread, persistent=normal_forces)
         return run_loop(sim, scenarios, progress, normal_forces=normal_forces)
-
-
-def _check_timing(scenario: Scenario, prefix: str) -> None:
-    """The recording grid must fall on physics steps; the message starts with the key."""
-    if not is_multiple(scenario.sim.record_dt, scenario.physics.timestep):
-        raise ValueError(
-            f"{prefix}sim.record_dt: {scenario.sim.record_dt} must be a whole multiple of "
-            f"physics.timestep = {scenario.physics.timestep}"
-        )
 
 
 _NO_ERRORS: dict[int, str] = {}
