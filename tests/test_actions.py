@@ -5,6 +5,8 @@ resets after ``LAST``), the gymnasium wrapper and id, PettingZoo and the vector 
 goes through the one :func:`carform_mj.envs.actions.check_action`: exactly the spec's shape,
 integers or floats, finite; anything else is a ``ValueError`` naming what was expected and what was
 given, and nothing is applied. Correct actions give the results they gave before, bit for bit.
+At the end, issue 31's item 3 in the environments' own step loop: a car beyond the bounded world
+ends the episode as a physics error does, and an episode that stays inside is bitwise unchanged.
 """
 
 from __future__ import annotations
@@ -315,3 +317,104 @@ def test_the_vector_env_refuses_a_nan_in_any_row(vec):
         vec.step(actions)
     vec.step(np.zeros((4, 6), dtype=np.int64))
     vec.step(np.zeros((4, 6)).tolist())
+
+
+# -- the bounded world (issue 31, item 3, in the environments' own step loop) -----------------------------
+
+
+def world_xy(env) -> np.ndarray:
+    """``(N, 2)`` every car's free-joint x, y now (what the world check reads)."""
+    ix = env.task.index
+    return np.stack([env.physics.data.qpos[ix.free_qpos], env.physics.data.qpos[ix.free_qpos + 1]], axis=1)
+
+
+def test_a_car_beyond_the_world_ends_the_episode_as_a_physics_error():
+    from dm_control.rl import control as rl_control
+
+    from carform_mj import scenario
+
+    for strict in (False, True):
+        env = envs.load("marching", random_state=0, raise_exception_on_physics_error=strict, **SHORT)
+        env.reset()
+        env.physics.data.qpos[env.task.index.free_qpos[1]] = 2 * scenario.WORLD_LIMIT  # car1, finite
+        if strict:
+            with pytest.raises(
+                rl_control.PhysicsError, match=r"car1 left the world \(\|x\| or \|y\| beyond 1e\+07 m"
+            ):
+                env.step(np.zeros(6))
+            continue
+        ts = env.step(np.zeros(6))
+        assert ts.last() and ts.reward == 0.0 and ts.discount == 0.0  # terminal, as a MuJoCo warning
+        assert all(np.isfinite(v).all() for v in ts.observation.values())
+        assert env.step(np.zeros(6)).first()  # the next step starts a new episode, inside the world
+        assert (np.abs(world_xy(env)) < 1e3).all()
+
+
+def test_a_car_driving_out_of_the_world_ends_the_episode_and_nothing_before_changes(monkeypatch):
+    from carform_mj.envs import tasks
+
+    def episode() -> tuple[list, list[float]]:
+        env = envs.load("marching", random_state=3, time_limit=1.0)
+        steps, reach = [env.reset()], [float(np.abs(world_xy(env)).max())]
+        while not steps[-1].last():
+            steps.append(env.step(np.tile([0.5, 0.0], 3)))  # straight on
+            reach.append(float(np.abs(world_xy(env)).max()))
+        return steps, reach
+
+    reference, reach = episode()
+    assert len(reference) == 51 and reach[10] > max(reach[:10])
+    # a world that ends between the farthest car's position after steps 9 and 10
+    monkeypatch.setattr(tasks, "WORLD_LIMIT", (reach[9] + reach[10]) / 2)
+    bounded, _ = episode()
+    assert len(bounded) == 11 and bounded[10].last()
+    assert bounded[10].reward == 0.0 and bounded[10].discount == 0.0
+    for got, want in zip(bounded[:10], reference[:10], strict=True):  # bitwise, until the exit
+        assert got.step_type == want.step_type and got.reward == want.reward
+        assert got.discount == want.discount and same(got.observation, want.observation)
+    assert same(bounded[10].observation, reference[10].observation)  # the state it left in
+
+
+def test_gymnasium_and_pettingzoo_see_a_world_exit_as_terminated():
+    pytest.importorskip("gymnasium")
+    pytest.importorskip("shimmy")
+    pytest.importorskip("pettingzoo")
+    from carform_mj import scenario
+
+    env = envs.gym_env("marching", **SHORT)
+    env.reset(seed=0)
+    dm = env._env  # shimmy's DmControlCompatibilityV0 holds the dm-control environment
+    dm.physics.data.qpos[dm.task.index.free_qpos[2] + 1] = -3 * scenario.WORLD_LIMIT  # car2's y
+    _, reward, terminated, truncated, _ = env.step(np.zeros(6))
+    assert terminated and not truncated and reward == 0.0
+    env.close()
+    par = envs.parallel_env("marching", **SHORT)
+    par.reset(seed=0)
+    dm = par._env
+    dm.physics.data.qpos[dm.task.index.free_qpos[0]] = 3 * scenario.WORLD_LIMIT
+    _, rewards, terminations, truncations, _ = par.step({f"car{i}": np.zeros(2) for i in range(3)})
+    assert all(terminations.values()) and not any(truncations.values()) and set(rewards.values()) == {0.0}
+    par.close()
+
+
+def test_the_vector_env_ends_only_the_environment_whose_car_left_the_world():
+    pytest.importorskip("gymnasium")
+    pytest.importorskip("shimmy")
+    from carform_mj import scenario
+
+    runs = []
+    for escape in (False, True):
+        v = envs.vector_env("marching", 4, nthread=1, **SHORT)
+        v.reset(seed=0)
+        if escape:
+            v._qpos[2, v.task.index.free_qpos[0]] = 5 * scenario.WORLD_LIMIT  # env 2's car0
+        actions = np.tile([0.5, 0.1], (4, 3))
+        runs.append([v.step(actions), v.step(actions)])
+        v.close()
+    (plain, _), (escaped, after) = runs
+    obs, reward, terminated, truncated, info = escaped
+    assert terminated.tolist() == [False, False, True, False] and not truncated.any()
+    assert info["diverged"].tolist() == [False, False, True, False] and reward[2] == 0.0
+    for b in (0, 1, 3):  # the neighbours, bitwise as without the runaway
+        assert reward[b] == plain[1][b]
+        assert all(np.array_equal(obs[k][b], plain[0][k][b]) for k in obs)
+    assert not after[2][2] and after[1][2] == 0.0  # the next step resets env 2 (autoreset)

@@ -15,13 +15,16 @@ step:
    state stay in ``data``), then the task's collision check (a compiled gate on the chassis'
    distances, then ``data.contact`` only when two cars are near) and a check of MuJoCo's warning
    counters;
-3. ``task.after_step`` (the read-out), the reward, discount and termination.
+3. a check that every car is within the bounded world (``task.left_world``: its free joint's
+   |x| and |y| at most :data:`carform_mj.scenario.WORLD_LIMIT`, read once, not per substep);
+4. ``task.after_step`` (the read-out), the reward, discount and termination.
 
 Resets are composer's own (``initialize_episode``; the observation comes from the same read-out),
 and so are the specs. The step that resets after a ``LAST`` ignores its action, as dm_env says, but
 checks it all the same. A MuJoCo warning during a substep is a ``PhysicsError`` as in composer: with
 ``raise_exception_on_physics_error=False`` the step is ``LAST`` with reward 0 and discount 0 (logged),
-else it raises.
+else it raises. So does a car that left the bounded world (a runaway state, finite long before it
+overflows: the backends stop a run there as diverged), with a message naming the car.
 """
 
 from __future__ import annotations
@@ -70,6 +73,8 @@ class CarformEnvironment(composer.Environment):
                     f"Physics state is invalid. Warning(s) raised: {', '.join(names)}"
                 )
                 break
+        if diverged is None and task.left_world(data.qpos):
+            diverged = control.PhysicsError(f"Physics state is invalid: {task.world_exit(data.qpos)}")
         if diverged is not None and self._raise_exception_on_physics_error:
             raise diverged
         task.after_step(physics, self._random_state)

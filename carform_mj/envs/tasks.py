@@ -29,7 +29,10 @@ Per control step (``physics.control_dt``):
 * **termination**: a car-car collision (the chassis envelopes of two different cars in contact,
   checked after every physics substep) ends the episode with discount 0; the time limit ends it
   with discount 1 (a truncation); ``success`` is no collision and a mean |e_i| below
-  ``success_error`` at the end. Physics divergence: see :func:`carform_mj.envs.load`.
+  ``success_error`` at the end. Physics divergence: see :func:`carform_mj.envs.load`; a car that
+  leaves the bounded world (|x| or |y| of its free joint beyond
+  :data:`carform_mj.scenario.WORLD_LIMIT`, checked once per control step: :meth:`_CarformTask.left_world`)
+  ends the episode as a physics error does.
 """
 
 from __future__ import annotations
@@ -49,7 +52,7 @@ from carform_mj.envs.actuation import InputLayer
 from carform_mj.envs.arena import CarformArena, half_size_for
 from carform_mj.envs.readout import GRAPH_KEYS, REFERENCE_KEYS, ROBOT_KEYS, SENSED_KEYS, Readout
 from carform_mj.envs.robot import CarLikeRobot
-from carform_mj.scenario import Scenario
+from carform_mj.scenario import WORLD_LIMIT, Scenario
 from carform_mj.trajectory import speed_change
 
 ACTION_MODES = ("inputs", "raw")
@@ -425,6 +428,8 @@ class _CarformTask(composer.Task):
             raise ValueError("a wheel servo has no ctrlrange; the robot files always give one")
         self._chassis_of = np.full(model.ngeom, -1)
         self._chassis_of[index.chassis_geom] = np.arange(self.num_robots)
+        # x and y of every free joint in qpos, robot by robot: what left_world reads.
+        self._world_xy = np.stack([index.free_qpos, index.free_qpos + 1], axis=1).ravel()
         # The chassis envelopes' bounding spheres (centre in the free joint's frame, radius with the
         # margin and slack for rounding): two cars whose spheres do not overlap cannot touch.
         g = index.chassis_geom
@@ -526,6 +531,24 @@ class _CarformTask(composer.Task):
         the gate of the collision check (:func:`carform_mj.kernels.chassis_spheres_near`)."""
         kernels.chassis_spheres_near(
             qpos, active, self._index.free_qpos, self._sphere_offset, self._reach, out
+        )
+
+    def left_world(self, qpos: np.ndarray) -> np.ndarray:
+        """Whether a car is beyond the bounded world in ``qpos`` (``(nq,)``, or ``(B, nq)`` for B
+        environments): |x| or |y| of its free joint above :data:`carform_mj.scenario.WORLD_LIMIT`,
+        as the backends stop a run. A read of the 2N positions, once per control step; a NaN is not
+        beyond (MuJoCo's warnings catch it first). Returns a bool, or ``(B,)`` bools."""
+        if qpos.ndim == 1:  # the single environment, every control step: a few µs
+            return bool(np.abs(qpos[self._world_xy]).max() > WORLD_LIMIT)
+        return (np.abs(qpos[:, self._world_xy]) > WORLD_LIMIT).any(axis=1)
+
+    def world_exit(self, qpos: np.ndarray) -> str:
+        """The message of a car that :meth:`left_world` in ``qpos`` ``(nq,)``: which car, and where."""
+        xy = qpos[self._world_xy].reshape(-1, 2)
+        car = int(np.flatnonzero((np.abs(xy) > WORLD_LIMIT).any(axis=1))[0])
+        return (
+            f"car{car} left the world (|x| or |y| beyond {WORLD_LIMIT:g} m, docs/scenarios.md, Limits) at "
+            f"x = {xy[car, 0]:.6g} m, y = {xy[car, 1]:.6g} m"
         )
 
     def initialize_episode(self, physics: mjcf.Physics, random_state: np.random.RandomState) -> None:

@@ -19,6 +19,8 @@ A ``gymnasium.vector.VectorEnv`` (optional extra ``gym``) whose environments are
   environment i with ``s + i`` (a list seeds each), as ``SyncVectorEnv`` and shimmy do; the draws
   and the placement are the single environment's (:meth:`_CarformTask.draw_poses`, ``place``);
 * the spaces are the single environment's, batched (``gymnasium.vector.utils.batch_space``);
+* an environment with a MuJoCo warning, or a car beyond the bounded world (the task's
+  ``left_world``), ends its episode: ``terminated``, reward 0, ``info["diverged"]``;
 * ``step`` checks the whole batch as the single environment checks its action
   (:func:`carform_mj.envs.actions.check_action`): exactly ``(B, action size)``, integers or floats,
   finite, the rows of environments being reset included; else a ``ValueError``.
@@ -216,6 +218,8 @@ class CarformVectorEnv(gymnasium.vector.VectorEnv):
             diverged |= (warnings > before).any(axis=1) & active
             if record is not None:
                 self._check_contacts(ids, record)
+            # a car beyond the bounded world ends its episode as a physics error (the single env's check)
+            diverged |= self.task.left_world(self._qpos) & active
         stepped = np.ones(self.num_envs, dtype=bool)
         stepped[restart] = False
         self.steps[stepped] += 1
