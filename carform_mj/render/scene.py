@@ -36,6 +36,7 @@ __all__ = [
     "build_render_world",
 ]
 
+FLOOR = "floor"  # the arena's floor geom (models/arena.xml), drawn infinite in the render world
 SHADOW_HALF_WIDTH = 18.0  # [m] half-width of the shadow-casting box, centred on the group each frame
 GHOST_OPACITY = 0.3  # alpha of every material of a ghost car
 
@@ -80,8 +81,9 @@ def build_render_world(scenario: Scenario, *, ghosts: bool = False, size: tuple[
     Ghost car ``N + i`` has robot ``i``'s colour at :data:`GHOST_OPACITY` (tyres and metal too): the
     cars share one material per colour, role and opacity (:func:`carform_mj.world.build_world`), so
     a world of a thousand cars, ghosts included, stays within the renderer's material limit. The
-    offscreen buffer is enlarged to ``size`` if the scene's is smaller, and multisampling is set
-    from the ``quality`` preset.
+    offscreen buffer is enlarged to ``size`` if the scene's is smaller, multisampling is set from
+    the ``quality`` preset, and the floor is drawn infinite (its size sets nothing else: a plane
+    is infinite for contacts), so that the floor is behind the cars wherever the camera frames them.
 
     Args:
         scenario: gives the cars (geometry, start poses).
@@ -99,6 +101,8 @@ def assemble_render_world(scenario: Scenario, *, ghosts: bool = False, size: tup
                           quality: str = "draft") -> tuple[mujoco.MjSpec, mujoco.MjModel]:  # fmt: skip
     """:func:`build_render_world` and its compiled model, compiled once
     (:func:`carform_mj.world.assemble`; the visual settings are written into both)."""
+    import mujoco
+
     from carform_mj import world
 
     params = world.vehicles(scenario)
@@ -118,6 +122,14 @@ def assemble_render_world(scenario: Scenario, *, ghosts: bool = False, size: tup
         # llvmpipe. The renderer moves the light's axis onto the group each frame, so a
         # ±SHADOW_HALF_WIDTH box suffices.
         vis.map.shadowclip = SHADOW_HALF_WIDTH / spec.stat.extent
+    # The arena's floor is a 160 m square (a plane, infinite for contacts: its size only sets what
+    # is drawn); a group of hundreds of cars, or one that marches away, is framed beyond it, over
+    # black. Drawn infinite here, in the render world only (it is never stepped), the floor fills
+    # every frame; the physics worlds keep models/arena.xml as it is.
+    floor = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, FLOOR)
+    if floor >= 0 and model.geom_type[floor] == mujoco.mjtGeom.mjGEOM_PLANE:
+        model.geom_size[floor, :2] = 0.0
+        spec.geom(FLOOR).size[:2] = 0.0
     return spec, model
 
 
