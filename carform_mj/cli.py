@@ -779,8 +779,8 @@ def _dispatch(command: Any, args: argparse.Namespace) -> int:
         where = f"{err.filename}: " if err.filename else ""
         print(f"carform: error: {where}{err.strerror or err}", file=sys.stderr)
         return 2
-    except MemoryError as err:  # e.g. a --duration far too long for the recorded samples
-        print(f"carform: error: {err}; shorten the duration or raise sim.record_dt", file=sys.stderr)
+    except MemoryError as err:
+        print(f"carform: error: {_memory_message(err, args.command)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as err:
         how = processes.signal_name(err)
@@ -801,6 +801,20 @@ def _dispatch(command: Any, args: argparse.Namespace) -> int:
                 f"carform: interrupted ({how}); files already written are complete and kept", file=sys.stderr
             )
         return processes.exit_status(err)
+
+
+def _memory_message(err: MemoryError, command: str) -> str:
+    """What a ``MemoryError`` says: as it is where it names its cause (``runner.OutOfMemory``: the key
+    that asks for the memory, or that the run was estimated small), else that ``command`` ran out,
+    without guessing a key."""
+    runner = sys.modules.get("carform_mj.runner")  # not imported: the error cannot be one of its own
+    if runner is not None and isinstance(err, runner.OutOfMemory):
+        return str(err)
+    detail = f" ({err})" if str(err) else ""
+    return (
+        f"out of memory{detail} in carform {command}; the machine had less memory free than it needed: "
+        "free some, or give the command less to do"
+    )
 
 
 def run_script(script: str | Path, argv: Sequence[str] | None = None) -> int:

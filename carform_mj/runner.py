@@ -167,6 +167,46 @@ def _leader(scenario: Scenario) -> int | None:
     return scenario.control.leader if scenario.control.mode == "marching" else None
 
 
+class OutOfMemory(MemoryError):
+    """A ``MemoryError`` whose message says what is known to take the memory (:func:`out_of_memory`);
+    the command line prints it as it is."""
+
+
+MEMORY_CAUSE_FRACTION = 0.1
+"""A run estimated (:func:`carform_mj.scenario.estimate`) to need at least this fraction of the
+machine's memory is taken to have run out of memory for what the estimate says takes it (the
+network channel's history, the recorded samples), and the message names that key; below it, the
+estimate cannot explain the failure, and the message names none."""
+
+
+def out_of_memory(scenario: Scenario, backend: str, err: MemoryError) -> OutOfMemory:
+    """``err`` (raised while running ``scenario`` on ``backend``) as an :class:`OutOfMemory` whose
+    message names the key that asks for the memory where the estimate shows one (``network.delay``
+    for the channel's history, ``duration`` for the recorded samples), else none: the run is then
+    estimated small, and the machine had less memory free than that."""
+    if isinstance(err, OutOfMemory):
+        return err
+    est = scn.estimate(scenario, backend)
+    total = scn.machine_memory()
+    detail = f"out of memory ({err})" if str(err) else "out of memory"
+    size = scn._size
+    if est.memory >= MEMORY_CAUSE_FRACTION * total and est.channel > est.memory / 2:
+        return OutOfMemory(
+            f"network.{est.delay}: {detail}: the channel keeps every α sent within the delay, about "
+            f"{size(est.channel)} for {est.what}, on a machine of {size(total)}; shorten the delay or "
+            "raise network.period"
+        )
+    if est.memory >= MEMORY_CAUSE_FRACTION * total:
+        return OutOfMemory(
+            f"duration: {detail}: {est.what} needs about {size(est.memory)} of memory, on a machine of "
+            f"{size(total)}; shorten it, raise sim.record_dt or use fewer robots"
+        )
+    return OutOfMemory(
+        f"{detail} while running {scenario.name} on {backend}, estimated at only {size(est.memory)} of "
+        f"the {size(total)} this machine has: free some memory and run again"
+    )
+
+
 class SimulationError(RuntimeError):
     """A rollout stopped early (e.g. a MuJoCo warning); what it recorded was written to ``out_dir``."""
 
@@ -411,6 +451,8 @@ def run(
     with _stage(out_dir, run_outputs(scenario.name)) as stage:
         try:
             rollout = simulate(scenario, backend, progress=progress)
+        except MemoryError as err:
+            raise out_of_memory(scenario, backend, err) from None
         except RolloutError as err:
             partial = err.rollout
             if partial is None:
@@ -432,10 +474,12 @@ def run(
                 files += extra(rollout, stage.path)
         except OSError as err:
             raise _lost(err, stage, what) from err
-        except BaseException:
+        except BaseException as err:
             # An interrupt, a failed video: keep what is complete, if the run's pair is.
             if all((stage.path / f).is_file() for f in ("rollout.npz", "metrics.json")):
                 _commit(stage, record, removed)
+            if isinstance(err, MemoryError):  # the metrics or figures of a run that big
+                raise out_of_memory(scenario, backend, err) from None
             raise
         _commit(stage, record, removed)
     final = [stage.final(f) for f in files]

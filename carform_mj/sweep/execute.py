@@ -633,7 +633,8 @@ def run(
             # in-process, one chunk at a time: each part is written before the next chunk starts
             window = 1 if isinstance(executor, InlineExecutor) else 2 * slots
             killed = isinstance(executor, cf.ProcessPoolExecutor) and own  # by stop_workers
-            _execute(spec.recipe, executor, chunks, out, window, len(todo), progress, spec.hash, killed)
+            _execute(spec.recipe, executor, chunks, out, window, len(todo), progress, spec.hash, killed,
+                     slots=slots)  # fmt: skip
     except BaseException as err:
         interrupted = not isinstance(err, Exception)
         raise
@@ -704,8 +705,10 @@ def _execute(
     progress: Callable[[int, int], None] | None,
     spec_hash: str,
     killed_on_interrupt: bool = False,
+    slots: int = 1,
 ) -> None:
-    """Submit chunks (at most ``window`` in flight), writing each part file as its chunk completes.
+    """Submit chunks (at most ``window`` in flight, ``slots`` of them running at once), writing each
+    part file as its chunk completes.
 
     After a failed chunk no new chunk is submitted, the chunks in flight are still collected (and
     written), then the first error is raised. An interrupt cancels what has not started, unless
@@ -732,6 +735,9 @@ def _execute(
                 chunk = pending.pop(future)
                 try:
                     rows = future.result()
+                except MemoryError as err:
+                    first_error = first_error or _chunk_memory(recipe, chunk, err, slots)
+                    continue
                 except Exception as err:
                     first_error = first_error or err
                     continue
@@ -747,6 +753,36 @@ def _execute(
         raise
     if first_error is not None:
         raise first_error
+
+
+def _chunk_memory(recipe: Recipe, chunk: list[RolloutItem], err: MemoryError, slots: int) -> MemoryError:
+    """A chunk's ``MemoryError`` as a :class:`carform_mj.runner.OutOfMemory` naming its rollouts and
+    what is known to take the memory: one rollout's key (:func:`carform_mj.runner.out_of_memory`)
+    where a rollout alone is estimated big, the chunk size and the workers where the chunks running
+    at once are; else neither."""
+    indices = sorted(item[0] for item in chunk)
+    where = f"rollouts {indices[0]}..{indices[-1]} (a chunk of {len(chunk)})"
+    kept = "finished chunks are kept in OUT/parts/; rerun to resume"
+    try:
+        index, _, _, seed, params = chunk[0]
+        sc = recipe.scenario(index, seed, params)
+        one = scn.estimate(sc, recipe.backend).memory
+    except Exception:  # the error stands as it is
+        return runner.OutOfMemory(f"{where}: out of memory ({err}); {kept}")
+    total = scn.machine_memory()
+    if one >= runner.MEMORY_CAUSE_FRACTION * total:
+        return runner.OutOfMemory(f"{where}: {runner.out_of_memory(sc, recipe.backend, err)}; {kept}")
+    detail = f"out of memory ({err})" if str(err) else "out of memory"
+    if one * len(chunk) * slots >= runner.MEMORY_CAUSE_FRACTION * total:
+        return runner.OutOfMemory(
+            f"{where}: {detail}: {len(chunk)} rollouts of about {scn._size(one)} each per chunk, {slots} "
+            f"chunk{'s' * (slots != 1)} at once, on a machine of {scn._size(total)}; lower --chunk-size or "
+            f"--workers; {kept}"
+        )
+    return runner.OutOfMemory(
+        f"{where}: {detail}, although a rollout is estimated at only {scn._size(one)} of the "
+        f"{scn._size(total)} this machine has: free some memory; {kept}"
+    )
 
 
 # --------------------------------------------------------------------------- the results table
