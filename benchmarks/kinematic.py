@@ -24,7 +24,8 @@ import time
 import numpy as np
 from _timing import alternating, best_of, min_med  # benchmarks/ is on sys.path when a script runs
 
-from carform_mj import control, graph, kinematic, scenario
+from carform_mj import control, graph, scenario
+from carform_mj.backends import kinematic
 from carform_mj.control import Controller
 from carform_mj.scenario import NetworkConfig
 
@@ -71,7 +72,7 @@ def main() -> None:
     sim2 = scenario.load("paper_marching_saturated")
 
     t0 = time.perf_counter()
-    kinematic.simulate(sim2.controller(), sim2.trajectory, sim2.poses, 0.01)
+    kinematic.integrate(sim2.controller(), sim2.trajectory, sim2.poses, 0.01)
     print(f"first call (compile or load numba cache): {time.perf_counter() - t0:.2f} s")
 
     cases = [("paper Sim 2", sim2.controller(), sim2.trajectory, sim2.poses)]
@@ -94,14 +95,14 @@ def main() -> None:
         # Similar wall time per case: ~3e5 robot-steps (quick) or ~1.5e6 robot-steps.
         kin_dur = max(1.0, round((0.3 if args.quick else 1.5) * 1e6 * dt / n, 1))
         np_dur = 0.2 if args.quick else 1.0
-        t_kin = best_of(lambda: kinematic.simulate(ctrl, traj, poses, kin_dur, dt=dt), 3)  # noqa: B023
+        t_kin = best_of(lambda: kinematic.integrate(ctrl, traj, poses, kin_dur, dt=dt), 3)  # noqa: B023
         t_np = best_of(lambda: numpy_rk4(ctrl, traj, poses, np_dur, dt), 1)  # noqa: B023
         kin_sps, numpy_sps[label] = kin_dur / dt / t_kin, np_dur / dt / t_np
         print(f"{label:<12} {n:>4} {kin_sps:>15.3g} {kin_sps * n:>14.3g} {numpy_sps[label]:>14.3g} "
               f"{kin_sps / numpy_sps[label]:>7.1f}")  # fmt: skip
 
     ctrl = sim2.controller()
-    t_paper = best_of(lambda: kinematic.simulate(ctrl, sim2.trajectory, sim2.poses, sim2.duration), 3)
+    t_paper = best_of(lambda: kinematic.integrate(ctrl, sim2.trajectory, sim2.poses, sim2.duration), 3)
     t_numpy = sim2.duration / dt / numpy_sps["paper Sim 2"]
     print(f"\npaper Sim 2 ({sim2.duration:g} s simulated, {sim2.duration / dt:.0f} steps): "
           f"{t_paper:.3f} s wall; the numpy reference loop would take ~{t_numpy:.1f} s "
@@ -140,8 +141,8 @@ def beyond_the_paper(cases: list, dt: float, *, quick: bool, repeats: int = 3) -
         }
         runs = {}
         for name, (c, nw) in variants.items():
-            kinematic.simulate(c, traj, poses, 0.02, dt=dt, network=nw)  # compile or load the cache
-            runs[name] = functools.partial(kinematic.simulate, c, traj, poses, duration, dt=dt, network=nw)
+            kinematic.integrate(c, traj, poses, 0.02, dt=dt, network=nw)  # compile or load the cache
+            runs[name] = functools.partial(kinematic.integrate, c, traj, poses, duration, dt=dt, network=nw)
         t = alternating(runs, repeats)
         cells = [min_med(t.ratio(name, "plain", cpu=True)) for name in list(variants)[1:]]
         print(fmt.format(label, n, f"{t.min('plain', cpu=True):.3f}", *cells), flush=True)

@@ -154,7 +154,7 @@ def _video_options(p: argparse.ArgumentParser, *, default_on: bool) -> None:
 
 
 def _parser() -> argparse.ArgumentParser:
-    from carform_mj.runner import BACKENDS
+    from carform_mj.backends import BACKENDS
 
     p = _Parser(prog="carform", description="Formation and marching control of car-like robots.")
     p.add_argument("--version", action="version", version=f"carform-mj {__version__}")
@@ -581,14 +581,14 @@ def _cmd_view(args: argparse.Namespace) -> int:
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
-    from carform_mj import physics, world
+    from carform_mj import world
 
     sc = _load(args)
     if args.output.suffix != ".xml":
         raise ValueError(f"output: {args.output} should end in .xml")
     if args.output.is_dir():
         raise ValueError(f"output: {args.output} is a folder; give a file name ending in .xml")
-    path = world.export_xml(physics.build_spec(sc), args.output)
+    path = world.export_xml(world.build_spec(sc), args.output)
     robots = _plural(sc.num_robots, "robot")
     print(f"wrote {path} ({robots}); open it with: python -m mujoco.viewer --mjcf={path}")
     return 0

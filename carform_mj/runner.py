@@ -28,10 +28,9 @@ import numpy as np
 import carform_mj
 from carform_mj import backends, config, io, kinematics, metrics
 from carform_mj import scenario as scn
-from carform_mj.backends import BACKENDS as BACKENDS  # re-exported: the CLI's choices
+from carform_mj.backends import BACKENDS as BACKENDS  # re-exported: sweep/spec.py's choices
 from carform_mj.rollout import RUN_ID, Rollout, RolloutError
-from carform_mj.rollout import make_rollout as make_rollout  # their home before 0.2
-from carform_mj.rollout import reference as reference
+from carform_mj.rollout import reference as reference  # re-exported: sweep/spec.py's import
 from carform_mj.rollout import run_id as rollout_run_id
 from carform_mj.scenario import Scenario
 

@@ -64,10 +64,6 @@ PALETTE = (
     (0.090, 0.745, 0.812),
 )
 
-VehicleParams = Vehicle
-"""The robot type of earlier releases, now :class:`carform_mj.vehicle.Vehicle` (one type for the
-scenario and the world); kept for one release."""
-
 
 def build_world(params: Sequence[Vehicle], poses: ArrayLike, *, friction: float | None = None,
                 colours: ArrayLike | None = None, opacity: ArrayLike | None = None,

@@ -165,10 +165,10 @@ def test_chassis_distance_matches_brute_force_on_random_groups():
 
 
 def test_footprint_is_the_models_collision_box():
-    from carform_mj import physics
+    from carform_mj import world
 
     sc = scenario.load("formation_wedge")
-    w = physics.World.from_scenario(sc)
+    w = world.World.from_scenario(sc)
     g = w.index.chassis_geom
     shape = kinematics.footprint(*(sc.vehicle_array(k) for k in ("l1", "l3", "wheel_radius")))
     assert_allclose(w.model.geom_pos[g, 0], shape[:, 0], atol=1e-12)

@@ -26,9 +26,10 @@ from dm_control import mjcf
 from dm_control.rl import control as rl_control
 from dm_env import test_utils
 
-from carform_mj import control, envs, kernels, kinematics, physics, scenario, world
+from carform_mj import control, envs, kernels, kinematics, scenario, world
 from carform_mj import rollout as rollout_mod
-from carform_mj.backends.physics import physical_controller
+from carform_mj.actuators import physical_controller
+from carform_mj.backends import physics
 from carform_mj.control import Avoidance
 from carform_mj.envs import index as world_index
 from carform_mj.envs.tasks import DEFAULT_STEER_RATE_BOUND
@@ -137,7 +138,7 @@ def test_scenario_seeds_the_task() -> None:
     assert task.num_robots == sc.num_robots and task.leader == sc.control.leader
     assert task.max_steps == 5
     v_max, u_max = task.input_bounds
-    np.testing.assert_allclose(v_max, physics.effective_max_speed(sc) / 3.0)
+    np.testing.assert_allclose(v_max, world.effective_max_speed(sc) / 3.0)
     np.testing.assert_array_equal(u_max, DEFAULT_STEER_RATE_BOUND)  # the scenario sets no max_steer_rate
     limit = env.physics.model.jnt_range[env.physics.model.name2id("car0/steer", "joint")]
     np.testing.assert_allclose(limit, [-math.pi / 8, math.pi / 8])

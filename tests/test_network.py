@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from carform_mj import graph, metrics, network, physics, runner, scenario, sweep
+from carform_mj import graph, metrics, network, runner, scenario, sweep
+from carform_mj.backends import physics
 from carform_mj.scenario import NetworkConfig
 
 

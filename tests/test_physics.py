@@ -1,4 +1,4 @@
-"""Tests of the physics backend (carform_mj.physics) and of what runs on it: runner, metrics, CLI.
+"""Tests of the physics backend (carform_mj.backends.physics) and of what runs on it: runner, metrics, CLI.
 
 Every physics run here completed, and ``physics.simulate`` raises on any MuJoCo warning, so each
 completed run proves that ``data.warning`` stayed zero; where a test holds a ``MjData`` itself (a
@@ -30,7 +30,8 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from carform_mj import cli, graph, kinematics, metrics, physics, runner, scenario, world
+from carform_mj import cli, graph, kinematics, metrics, runner, scenario, world
+from carform_mj.backends import physics
 from carform_mj.control import Controller
 from carform_mj.kernels import CompiledLaw
 from carform_mj.rollout import CORE_FIELDS, Rollout
@@ -218,7 +219,7 @@ def test_smoke_rollout_has_the_contract_and_the_diagnostics(smoke, sim2):
     assert len(per_step) == 10_000  # every 2 ms step was watched, none warned
     # The law asks for far more than the car can do at first: wheels and steering at their limits.
     assert rollout.extras["actuator_saturated"][:100].any()
-    assert physics.effective_max_speed(sim2).tolist() == pytest.approx([14.0] * 3)
+    assert world.effective_max_speed(sim2).tolist() == pytest.approx([14.0] * 3)
 
 
 def test_smoke_steering_stays_at_the_stop(smoke):
@@ -387,7 +388,7 @@ def test_export_writes_mjcf_that_mujoco_and_dm_control_load(tmp_path, capsys):
     assert {b.split("/")[0] for b in bodies} == {"car0", "car1", "car2"}
     assert all(b.startswith(("car0/", "car1/", "car2/")) for b in bodies)
     assert {f"car{i}/chassis" for i in range(3)} <= set(bodies)
-    built = physics.World.from_scenario(scenario.load(SATURATED)).model
+    built = world.World.from_scenario(scenario.load(SATURATED)).model
     assert (model.nq, model.nv, model.nu, model.nbody) == (built.nq, built.nv, built.nu, built.nbody)
     data = mujoco.MjData(model)
     mujoco.mj_resetDataKeyframe(model, data, model.key("home").id)
@@ -515,7 +516,7 @@ def test_mixed_vehicle_models_are_refused_by_physics(sim2, tmp_path, capsys):
     table["robots"] = [dict(r) for r in table["robots"]]
     table["robots"][1]["model"] = "ackermann"
     sc = scenario.from_table(table | {"duration": 0.5})
-    for call in (physics.simulate, physics.build_spec, physics.effective_max_speed):
+    for call in (physics.simulate, world.build_spec, world.effective_max_speed):
         with pytest.raises(ValueError, match=r"vehicle\.model"):
             call(sc)
     script = scenario_script(tmp_path, table | {"duration": 0.5})

@@ -1,4 +1,4 @@
-"""Batched physics (:func:`carform_mj.physics.simulate_batch`): bit-for-bit the single-rollout loop.
+"""Batched physics (:func:`carform_mj.backends.physics.simulate_batch`): bit-for-bit the single-rollout loop.
 
 Short rollouts of the paper's Sim 2 (3 robots) and of an Ackermann formation, varied in what a
 sweep varies: gains, initial poses, steering limit (another compiled model), friction, trajectory.
@@ -9,8 +9,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from carform_mj import control, kinematics, physics, scenario, world
-from carform_mj.backends import physics as physics_backend
+from carform_mj import control, kinematics, scenario, world
+from carform_mj.backends import physics
 
 DURATION = 1.5  # [s]: 750 steps, enough for the servos, contacts and the law to act
 
@@ -96,7 +96,7 @@ def test_ackermann_batch_equals_single():
 
 
 def test_a_warning_stops_only_its_simulation(sim2, singles, monkeypatch):
-    real = physics_backend.BatchSim.step
+    real = physics.BatchSim.step
 
     def step(self, active, nstep):
         # From t = 0.5 s on, simulation 1 gets a NaN wheel speed before each step: MuJoCo's BADQVEL.
@@ -104,7 +104,7 @@ def test_a_warning_stops_only_its_simulation(sim2, singles, monkeypatch):
             self.qvel[1, self.models[1].joint("car1/front_roll").dofadr[0]] = np.nan
         return real(self, active, nstep)
 
-    monkeypatch.setattr(physics_backend.BatchSim, "step", step)
+    monkeypatch.setattr(physics.BatchSim, "step", step)
     out = physics.simulate_batch(variants(sim2)[:3], nthread=2)
     assert isinstance(out[1], physics.PhysicsError)
     assert "BADQVEL" in str(out[1]) and "robot 2" in str(out[1])
@@ -119,9 +119,9 @@ def test_control_step_is_the_numpy_reference_law(sim2):
     """One compiled control period against Controller.command, eq. (19) and world.apply_inputs."""
     rng = np.random.default_rng(7)
     sc = sim2
-    w = physics.World.from_scenario(sc)
+    w = world.World.from_scenario(sc)
     ctrl = sc.controller()
-    plant = physics_backend.Plant([w.model], [w.index], [ctrl])
+    plant = physics.Plant([w.model], [w.index], [ctrl])
     qpos = w.data.qpos.copy()
     n = sc.num_robots
     pose0 = sc.poses + rng.normal(scale=[1.0, 1.0, 0.3, 0.1], size=(n, 4))

@@ -17,7 +17,7 @@ from PIL import Image
 
 from carform_mj import render, runner, scenario, world
 from carform_mj.render import gl as render_gl
-from carform_mj.rollout import Rollout
+from carform_mj.rollout import Rollout, make_rollout
 
 SIZE = (160, 120)
 
@@ -260,8 +260,8 @@ def test_heading_crossing_pi_is_unwrapped(gl, sc, rollout):
 
 
 def test_gif_and_ghosts(gl, sc, rollout, tmp_path):
-    kinematic = runner.make_rollout(sc, rollout.t, rollout.pose + np.array([2.0, -1.0, 0.1, 0.0]),
-                                    rollout.steer_state, rollout.control)  # fmt: skip
+    kinematic = make_rollout(sc, rollout.t, rollout.pose + np.array([2.0, -1.0, 0.1, 0.0]),
+                             rollout.steer_state, rollout.control)  # fmt: skip
     paths = render.render_rollout(sc, rollout, tmp_path, name="g", fps=25, speed=1.0, size=SIZE,
                                   gif=True, video=False, ghost=kinematic)  # fmt: skip
     assert paths == [tmp_path / "g.gif", tmp_path / "g_final.png"]

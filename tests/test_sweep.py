@@ -17,6 +17,7 @@ from numpy.testing import assert_allclose, assert_array_equal
 
 from carform_mj import kinematics, runner, scenario, sweep
 from carform_mj.resources import SWEEPS_DIR
+from carform_mj.rollout import reference
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 BASE = "paper_marching_saturated"
@@ -243,7 +244,7 @@ def test_pose_perturbation_is_drawn_from_each_rollouts_own_seed():
 def test_initial_heading_offset_and_distance_scale():
     def error0(sc: scenario.Scenario) -> np.ndarray:
         alpha = kinematics.alpha(sc.poses[None], sc.vehicle_array("l3"), sc.vehicle_array("e"))
-        return (alpha - runner.reference(sc, np.zeros(1), alpha)[1])[0]
+        return (alpha - reference(sc, np.zeros(1), alpha)[1])[0]
 
     table = small(
         axes=[

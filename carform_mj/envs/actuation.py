@@ -1,7 +1,7 @@
 """The paper's inputs (v, u) through the physics backend's actuator layer, for composer robots.
 
 :class:`InputLayer` does, per control period and for every robot at once, what
-:func:`carform_mj.physics.simulate` does after its controller has produced (v, u):
+:func:`carform_mj.backends.physics.simulate` does after its controller has produced (v, u):
 
 0. the action is clipped to the action spec's bounds;
 1. the anti-windup steering state of eq. (19) is integrated over the coming period by explicit

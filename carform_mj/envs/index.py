@@ -22,6 +22,7 @@ import numpy as np
 from dm_control import mjcf
 
 from carform_mj import world
+from carform_mj.vehicle import Vehicle
 
 _OBJ = mujoco.mjtObj
 # How each WorldIndex field is carried over from the template: element ids of a type, qpos or dof
@@ -68,7 +69,7 @@ def _check_fields() -> None:
 
 
 @functools.lru_cache(maxsize=16)
-def _template(params: tuple[world.VehicleParams, ...]) -> tuple[mujoco.MjModel, world.WorldIndex]:
+def _template(params: tuple[Vehicle, ...]) -> tuple[mujoco.MjModel, world.WorldIndex]:
     """``build_world`` of ``params`` (all at the origin: it is only compiled) and its index."""
     _check_fields()
     model = world.build_world(params, np.zeros((len(params), 4))).compile()

@@ -39,6 +39,7 @@ from dm_control.composer.observation import observable
 
 from carform_mj import kernels, kinematics, world
 from carform_mj.envs import index as world_index
+from carform_mj.vehicle import Vehicle
 
 
 class CarLikeRobotObservables(composer.Observables):
@@ -83,7 +84,7 @@ class CarLikeRobot(composer.Robot):
     """A car-like robot of the paper (tricycle) or a four-wheel Ackermann car.
 
     Args (of the constructor, through ``_build``):
-        params: geometry and actuator limits (:class:`carform_mj.world.VehicleParams`: model
+        params: geometry and actuator limits (:class:`carform_mj.vehicle.Vehicle`: model
             ``tricycle``/``ackermann``, l1, l3, e, wheel radius, steering limit, wheel speed and
             torque limits, steering-rate limit, drive). ``None``: the paper's tricycle.
         name: the MJCF model name, which prefixes every element (``car0/chassis``).
@@ -99,7 +100,7 @@ class CarLikeRobot(composer.Robot):
 
     def _build(
         self,
-        params: world.VehicleParams | None = None,
+        params: Vehicle | None = None,
         *,
         name: str = "car",
         rgba: Sequence[float] | None = None,
@@ -109,7 +110,7 @@ class CarLikeRobot(composer.Robot):
         car_contacts: bool = True,
     ) -> None:
         self._reader = reader
-        self._params = world.VehicleParams() if params is None else params
+        self._params = Vehicle() if params is None else params
         spec = world.physical_robot_spec(self._params, friction, tyre, car_contacts)  # as a world's cars
         root = mjcf.from_xml_string(spec.to_xml())
         root.find("joint", "root").remove()
@@ -144,8 +145,8 @@ class CarLikeRobot(composer.Robot):
         return self._reader
 
     @property
-    def params(self) -> world.VehicleParams:
-        """The robot's :class:`~carform_mj.world.VehicleParams`."""
+    def params(self) -> Vehicle:
+        """The robot's :class:`~carform_mj.vehicle.Vehicle`."""
         return self._params
 
     @property
