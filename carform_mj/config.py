@@ -14,6 +14,7 @@ import math
 import os
 import re
 from collections.abc import Iterable, Iterator, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -42,6 +43,44 @@ def forcing(enabled: bool = True) -> Iterator[None]:
             os.environ.pop(FORCE_ENV, None)
         else:
             os.environ[FORCE_ENV] = previous
+
+
+@dataclass(frozen=True)
+class Key:
+    """One scenario key as docs/scenario-reference.md states it, kept beside the validator that reads it.
+
+    Each table's validator draws its accepted keys from a mapping ``{key: Key}`` next to it (e.g.
+    :data:`carform_mj.vehicle.KEY_DOCS`); ``docs/make_reference.py`` renders them, and
+    ``tests/test_reference_docs.py`` checks the bounds and defaults against the validator.
+
+    Attributes:
+        type: the TOML type as the reference shows it (``float``, ``int``, ``string``, ``[x, y]``).
+        unit: SI unit (``m``, ``rad/s``; ``""`` for none).
+        meaning: one line.
+        default: what holds when the key is absent, as shown; ``None``: the table dataclass's
+            field of that name (``required`` when ``required``).
+        required: the key must be given.
+        low, high: the accepted range (of ``|value|`` with ``magnitude``); ``None``: unbounded.
+        open_low, open_high: the bound itself is refused (``>`` / ``<`` rather than ``≥`` / ``≤``).
+        magnitude: the bounds apply to ``|value|`` (each entry of an array).
+        nonzero: 0 is refused.
+        choices: the accepted strings.
+        note: the rest of the range, in words (``a multiple of sim.dt``).
+    """
+
+    type: str
+    unit: str
+    meaning: str
+    default: str | None = None
+    required: bool = False
+    low: float | None = None
+    high: float | None = None
+    open_low: bool = False
+    open_high: bool = False
+    magnitude: bool = False
+    nonzero: bool = False
+    choices: tuple[str, ...] = ()
+    note: str = ""
 
 
 def key_error(where: str, key: str, message: str) -> ValueError:
@@ -249,6 +288,22 @@ MAX_DEPTH = 32
 """Levels of nested tables and lists a scenario, a sweep spec or a ``--set`` value may have. A scenario
 nests four (``robots`` → a robot's table → ``pose`` → a number), a sweep spec a few more; far deeper
 input is a mistake or an attack, refused with a message instead of Python's ``RecursionError``."""
+
+
+# Physical plausibility limits (docs/scenarios.md, "Limits"), checked by scenario.from_table before a
+# run, never lifted by --force: far beyond every experiment this testbed is for, and well inside
+# where float64 keeps the geometry exact to micrometres and the metrics' squared distances finite.
+MAX_POSITION = 1e5
+"""[m] the world: |x|, |y| of every initial pose, formation shape and trajectory point (100 km)."""
+MAX_HEADING = 1e3
+"""[rad] |θ| of an initial pose (about 160 turns; beyond, the heading loses its precision)."""
+MAX_LENGTH = 100.0
+"""[m] the longest ``l1``, ``l3``, ``|e|`` and ``wheel_radius`` of a vehicle (the shortest is
+:data:`carform_mj.vehicle.MIN_LENGTH`)."""
+MAX_SPEED = 1e3
+"""[m/s] the fastest ``max_speed``, trajectory speed and open-loop input speed (3600 km/h)."""
+MAX_DURATION = 1e6
+"""[s] the longest ``duration`` (11.6 days simulated)."""
 
 
 def check_nesting(value: Any, where: str = "", limit: int = MAX_DEPTH) -> None:

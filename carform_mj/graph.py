@@ -76,6 +76,7 @@ if TYPE_CHECKING:
     from scipy.sparse import csr_matrix
 
 __all__ = [
+    "CONFIG_DOCS",
     "CONFIG_KEYS",
     "GRAPH_NAMES",
     "TOLERANCE",
@@ -99,7 +100,27 @@ TOLERANCE = 1e-9
 # offsets along a spanning tree far from float overflow.
 _MAX_COORDINATE = 1e12  # [m]
 
-CONFIG_KEYS = ("graph", "edges", "directed", "center", "offsets", "shape")
+CONFIG_DOCS = {
+    "graph": config.Key("string", "", "the sensing pairs: every pair, a ring 1-2-…-N-1, a path 1-2-…-N, or a "
+                        "star around `center`", default='`"complete"` (unless `edges` is given)',
+                        choices=GRAPH_NAMES),
+    "edges": config.Key("[[j, i], ...]", "", "instead of `graph`: the sensing pairs, 1-based (robot i senses "
+                        "robot j), each pair once", default="none"),
+    "directed": config.Key("bool", "", "`true`: each pair [j, i] is one-way (only i senses j)",
+                           default="`false`"),
+    "center": config.Key("int", "", 'the hub of graph = `"star"` (1-based)', default="`1`", low=1,
+                         note="≤ N"),
+    "offsets": config.Key("[[j, i, cx, cy], ...]", "m", "desired α_i − α_j = (cx, cy) for every edge (the "
+                          "reverse of an undirected edge is derived)",
+                          default="exactly one of offsets / shape",
+                          note=f"|cx|, |cy| ≤ {2 * config.MAX_POSITION:g} m"),
+    "shape": config.Key("[[x, y], ...]", "m", "instead of `offsets`: the desired α of every robot, up to "
+                        "translation (one row per robot); the offsets are derived for every edge",
+                        default="exactly one of offsets / shape",
+                        note=f"|x|, |y| ≤ {config.MAX_POSITION:g} m"),
+}  # fmt: skip
+"""What each key of a ``[formation]`` table means (:class:`carform_mj.config.Key`)."""
+CONFIG_KEYS = tuple(CONFIG_DOCS)
 """Keys of a ``[formation]`` table (:meth:`FormationGraph.from_config`)."""
 
 

@@ -44,6 +44,32 @@ from carform_mj.config import is_multiple
 from carform_mj.graph import FormationGraph
 
 NETWORK_STREAM = 0x6E6574  # "net": the network's random stream of a scenario seed
+_EVERY = "a whole multiple of `period`, ≤ `duration`"
+NETWORK_DOCS = {
+    "period": cfg.Key("float", "s", "exchange period: every period each robot's α is sent over every edge",
+                      low=0.0, open_low=True, note="a whole multiple of `sim.dt` and `physics.control_dt`"),
+    "delay": cfg.Key("float", "s", "delay of every edge's messages", default="`0`", low=0.0, note=_EVERY),
+    "delays": cfg.Key("[[j, i, seconds], ...]", "s", "per-edge overrides of `delay` (edges of the formation "
+                      "graph)", default="`[]`", note=_EVERY),
+    "own_delay": cfg.Key("float", "s", "latency of each robot's own α in its law", low=0.0, note=_EVERY),
+    "loss": cfg.Key("float", "", "probability that a message (one edge, one exchange) is lost; the last "
+                    "value received is held", low=0.0, high=1.0, open_high=True),
+    "alpha_noise": cfg.Key("float", "m", "σ of the Gaussian noise on every received α", low=0.0),
+    "pose_noise": cfg.Key("[σx, σy, σθ]", "m, m, rad", "σ of the noise on each robot's own measured x, y "
+                          "and θ, drawn every exchange and held", note="each ≥ 0"),
+    "sensing_radius": cfg.Key("float", "m", "an edge exists only while its robots' α are within this "
+                              "distance", low=0.0, open_low=True),
+    "schedule": cfg.Key("array of tables", "", "switching topology: `[[network.schedule]]` rows "
+                        "`{ t, edges }` (below)", default="none: every edge, always"),
+}  # fmt: skip
+"""What each key of ``[network]`` means (:class:`carform_mj.config.Key`; docs/scenario-reference.md)."""
+SCHEDULE_DOCS = {
+    "t": cfg.Key("float", "s", "from when the row's edges are in use", required=True, low=0.0,
+                 note="the first row at 0, then increasing"),
+    "edges": cfg.Key("[[j, i], ...]", "", "the edges in use (edges of the formation graph); the others are "
+                     "not", required=True),
+}  # fmt: skip
+"""The keys of a ``[[network.schedule]]`` row."""
 
 
 @dataclass(frozen=True)
@@ -79,8 +105,7 @@ class NetworkConfig:
     sensing_radius: float = math.inf
     schedule: tuple[tuple[float, tuple[bool, ...]], ...] = ()
 
-    KEYS = ("period", "delay", "delays", "own_delay", "loss", "alpha_noise", "pose_noise", "sensing_radius",
-            "schedule")  # fmt: skip
+    KEYS = tuple(NETWORK_DOCS)
 
     @property
     def ideal(self) -> bool:
@@ -148,7 +173,7 @@ class NetworkConfig:
             at = f"{where}.schedule[{k + 1}]"
             if not isinstance(entry, Mapping):
                 raise ValueError(f"{at}: expected a table {{t = seconds, edges = [[j, i], ...]}}")
-            cfg.check_keys(entry, ("t", "edges"), at)
+            cfg.check_keys(entry, SCHEDULE_DOCS, at)
             t0 = cfg.get_float(entry, "t", at, required=True, nonnegative=True, unit="s")
             if (k == 0 and t0 != 0.0) or (k > 0 and t0 <= schedule[-1][0]):
                 raise cfg.key_error(at, "t", "the first entry starts at 0 and the times increase")

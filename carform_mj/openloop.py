@@ -28,7 +28,23 @@ if TYPE_CHECKING:
 OPEN_LOOP = "open_loop"
 """``[control] mode`` of driving without a law: every robot follows a table of inputs
 (:class:`InputRow`), in every backend (docs/scenarios.md, "Open-loop driving")."""
-INPUT_KEYS = ("t", "speed", "steer", "robot")
+INPUTS_DOC = cfg.Key("array of tables", "", "open_loop mode only: the input table, rows "
+                     "`{ t, speed, steer }` (`[[control.inputs]]` below)",
+                     default="required in open_loop mode")  # fmt: skip
+"""``[control] inputs`` (:class:`carform_mj.config.Key`; docs/scenario-reference.md)."""
+INPUT_DOCS = {
+    "t": cfg.Key("float", "s", "when the row takes effect (held until the next row for the same robot)",
+                 required=True, low=0.0, note="increasing, one row per time; every robot needs a row at 0"),
+    "speed": cfg.Key("float", "m/s", "front-wheel speed l3·v (negative: reversing)", required=True,
+                     high=cfg.MAX_SPEED, magnitude=True,
+                     note="clipped to the robot's max_speed, with a warning"),
+    "steer": cfg.Key("float", "rad", "steering-angle target β", required=True, high=math.pi / 2,
+                     open_high=True, magnitude=True, note="≤ the robot's steer_limit where set"),
+    "robot": cfg.Key("int", "", "the row applies to this robot only (1-based)", default="every robot", low=1,
+                     note="≤ N"),
+}  # fmt: skip
+"""The keys of a ``[[control.inputs]]`` row (:class:`carform_mj.config.Key`)."""
+INPUT_KEYS = tuple(INPUT_DOCS)
 LAW_KEYS = ("k", "ks", "leader", "feedforward", "steer_feedback", "law", "stall_speed")
 """``[control]`` keys of the laws, refused in open-loop mode."""
 

@@ -1,9 +1,11 @@
 """Scenarios: a TOML file (or a Python script returning the same table) describing one experiment.
 
-The schema is documented in ``docs/scenarios.md``. Each concern is a frozen dataclass validated on
-load; every error is a ``ValueError`` whose message starts with the offending key
-(``"vehicle.l3: must be > 0, got -1.0"``) and says how to fix it. Robots are numbered from 1 in
-files (like the paper); the Python API is 0-based.
+The schema is ``docs/scenario-reference.md``, generated from the :class:`carform_mj.config.Key`
+mappings beside each table's validator (:data:`TOP_DOCS`, :data:`CONTROL_DOCS`, ...); how to write
+one: ``docs/scenarios.md``. Each concern is a frozen dataclass validated on load; every error is a
+``ValueError`` whose message starts with the offending key (``"vehicle.l3: must be > 0, got -1.0"``)
+and says how to fix it. Robots are numbered from 1 in files (like the paper); the Python API is
+0-based.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ import numpy as np
 from carform_mj import config as cfg
 from carform_mj import openloop
 from carform_mj import trajectory as traj
-from carform_mj.config import is_multiple
+from carform_mj.config import MAX_DURATION, MAX_HEADING, MAX_LENGTH, MAX_POSITION, MAX_SPEED, is_multiple
 from carform_mj.control import FEEDFORWARD, FILTERS, LAWS, MODES, STEER_FEEDBACK, Avoidance, Controller
 from carform_mj.graph import FormationGraph
 from carform_mj.network import NetworkConfig
@@ -53,31 +55,73 @@ _KINEMATIC_SECONDS = 1.5e-7
 _PHYSICS_SECONDS = 2.5e-5
 _PAIR_SECONDS = 4e-9
 _SAMPLE_BYTES = {"kinematic": 256, "physics": 640}
-# Physical plausibility limits (docs/scenarios.md, "Limits"), checked by :func:`from_table` before a
-# run, never lifted by --force: far beyond every experiment this testbed is for, and well inside
-# where float64 keeps the geometry exact to micrometres and the metrics' squared distances finite.
-MAX_POSITION = 1e5
-"""[m] the world: |x|, |y| of every initial pose, formation shape and trajectory point (100 km)."""
-MAX_HEADING = 1e3
-"""[rad] |θ| of an initial pose (about 160 turns; beyond, the heading loses its precision)."""
-MAX_LENGTH = 100.0
-"""[m] the longest ``l1``, ``l3``, ``|e|`` and ``wheel_radius`` of a vehicle (the shortest is
-:data:`carform_mj.vehicle.MIN_LENGTH`)."""
-MAX_SPEED = 1e3
-"""[m/s] the fastest ``max_speed``, trajectory speed and open-loop input speed (3600 km/h)."""
-MAX_DURATION = 1e6
-"""[s] the longest ``duration`` (11.6 days simulated)."""
 WORLD_LIMIT = 1e7
 """[m] the bounded world of a run: a robot whose |x| or |y| exceeds it has left every trajectory a
 valid scenario can drive (starts within :data:`MAX_POSITION`), and its run stops as diverged (exit
 3), as a non-finite state does, instead of ending "completed" with metrics that overflowed."""
-TOP_KEYS = ("name", "description", "duration", "seed", "vehicle", "control", "trajectory", "formation",
-            "robots", "sim", "physics", "metrics", "avoidance", "network")  # fmt: skip
+_TABLE = "the defaults below"
+TOP_DOCS = {
+    "name": cfg.Key("string", "", "names the output folder renders/NAME/ and the files in it", required=True,
+                    note=f"a plain file name: at most {cfg.MAX_NAME_CHARS} characters "
+                    f"({cfg.MAX_NAME_BYTES} bytes of UTF-8), no path separator, no control character, no "
+                    "space or dot at either end (docs/scenarios.md, \"Names\")"),
+    "description": cfg.Key("string", "", "one line for humans (`carform list`)", default='`""`'),
+    "duration": cfg.Key("float", "s", "simulated time", required=True, low=0.0, open_low=True,
+                        high=MAX_DURATION, note="a whole multiple of `sim.record_dt`"),
+    "seed": cfg.Key("int", "", "root seed of every random draw (the network's loss and noise), recorded in "
+                    "metrics.json", default="`0`", low=0),
+    "vehicle": cfg.Key("table", "", "the vehicle of every robot; a `[[robots]]` entry overrides any key",
+                       default=_TABLE),
+    "control": cfg.Key("table", "", "the law and its gains, or the open-loop input table", required=True),
+    "trajectory": cfg.Key("table", "", "the marching reference m(t): required in marching mode, refused in "
+                          "the others", default="none"),
+    "formation": cfg.Key("table", "", "the formation graph (Definition 1): required but in open_loop mode, "
+                         "where it is optional and only drawn", default="none"),
+    "robots": cfg.Key("array of tables", "", "one `[[robots]]` table per robot, in order: their number is N",
+                      required=True),
+    "sim": cfg.Key("table", "", "the kinematic backend's step and the recording interval", default=_TABLE),
+    "physics": cfg.Key("table", "", "the MuJoCo backend (docs/physics.md)", default=_TABLE),
+    "metrics": cfg.Key("table", "", "the convergence tolerance of metrics.json", default=_TABLE),
+    "avoidance": cfg.Key("table", "", "a repulsive field and/or a CBF filter between robots (beyond the "
+                         "paper; docs/avoidance.md); refused in open_loop mode", default="none"),
+    "network": cfg.Key("table", "", "imperfect sensing and communication (beyond the paper; "
+                       "docs/network.md); refused in open_loop mode", default="ideal: none"),
+}  # fmt: skip
+"""The top-level keys of a scenario (:class:`carform_mj.config.Key`; docs/scenario-reference.md)."""
+TOP_KEYS = tuple(TOP_DOCS)
+ROBOT_DOCS = {
+    "pose": cfg.Key("[x, y, θ, β]", "m, m, rad, rad", "initial rear-axle midpoint, heading and steering "
+                    "angle", required=True, note=f"|x|, |y| ≤ {MAX_POSITION:g} m; |θ| ≤ {MAX_HEADING:g} rad; "
+                    "|β| < π/2, and |β| ≤ steer_limit where set"),
+}  # fmt: skip
+"""The keys of a ``[[robots]]`` entry besides the :data:`carform_mj.vehicle.KEYS` it may override."""
 
 
 CONTROL_MODES = (*MODES, OPEN_LOOP)
 """The accepted ``[control] mode`` values: the laws' modes and ``"open_loop"``
 (:mod:`carform_mj.openloop`)."""
+
+
+CONTROL_DOCS = {
+    "mode": cfg.Key("string", "", "law (13) or (15), or no law: the robots follow `[[control.inputs]]`",
+                    required=True, choices=CONTROL_MODES),
+    "k": cfg.Key("float", "1/s", "formation / marching gain", required=True, low=0.0, open_low=True),
+    "ks": cfg.Key("float", "1/s", "anti-windup gain of eq. (19)", low=0.0),
+    "leader": cfg.Key("int", "", "marching mode only: the robot that knows m(t) (1-based)",
+                      default="N (the last robot, as in the paper)", low=1, note="≤ N"),
+    "feedforward": cfg.Key("string", "", "sign of ṁ in eq. (15) (docs/conventions.md)", choices=FEEDFORWARD),
+    "steer_feedback": cfg.Key("string", "", "which β enters A and α: the measured wheel, the anti-windup "
+                              "state, or its saturation (the servo's target); docs/conventions.md, "
+                              "docs/laws.md",
+                              default='`"physical"`; `"commanded"` with law = `"saturation_aware"`',
+                              choices=STEER_FEEDBACK),
+    "law": cfg.Key("string", "", "the paper's law (13)/(15), or the law for bounded steering, speed and real "
+                   "actuators (docs/laws.md)", choices=LAWS),
+    "stall_speed": cfg.Key("float", "", "`saturation_aware` law only: the creep around the lock circle, as a "
+                           "share of |α̇|/l3 (docs/laws.md)", low=0.0, high=1.0),
+}  # fmt: skip
+"""The ``[control]`` keys of the laws' modes (:class:`carform_mj.config.Key`); open-loop mode takes
+``mode`` and :data:`carform_mj.openloop.INPUTS_DOC` instead."""
 
 
 @dataclass(frozen=True)
@@ -99,7 +143,7 @@ class ControlConfig:
     stall_speed: float = 0.2
     inputs: tuple[InputRow, ...] = ()
 
-    KEYS = ("mode", "k", "ks", "leader", "feedforward", "steer_feedback", "law", "stall_speed")
+    KEYS = tuple(CONTROL_DOCS)
     """The keys of the laws' modes; ``"open_loop"`` takes ``mode`` and ``inputs`` (the unknown-key
     message lists the keys of the table's mode)."""
 
@@ -158,6 +202,13 @@ class ControlConfig:
         )
 
 
+SIM_DOCS = {
+    "dt": cfg.Key("float", "s", "RK4 step of the kinematic backend", low=0.0, open_low=True, high=1.0),
+    "record_dt": cfg.Key("float", "s", "recording interval (the rollout's samples)", low=0.0, open_low=True,
+                         note="a whole multiple of `dt`"),
+}  # fmt: skip
+
+
 @dataclass(frozen=True)
 class SimConfig:
     """``[sim]``: integration step and recording interval of the kinematic backend [s]."""
@@ -165,7 +216,7 @@ class SimConfig:
     dt: float = 1e-3
     record_dt: float = 1e-2
 
-    KEYS = ("dt", "record_dt")
+    KEYS = tuple(SIM_DOCS)
 
     @classmethod
     def from_config(cls, table: Mapping[str, Any], where: str = "sim") -> SimConfig:
@@ -184,6 +235,24 @@ TYRES = ("contact", "slip")
 DEFAULT_TYRE_STIFFNESS = 20.89
 """[1/rad] ``[physics] tyre_stiffness``, C_S: commonroad-vehicle-models' vehicle1 tyre (Ford Escort),
 C_S = −p_ky1/p_dy1 = 21.92/1.0489 (its parameters_tire.yaml); models/README.md."""
+
+
+PHYSICS_DOCS = {
+    "timestep": cfg.Key("float", "s", "MuJoCo step", low=0.0, open_low=True, high=0.01),
+    "control_dt": cfg.Key("float", "s", "control period: the law runs on the measured state and its command "
+                          "is held until the next period", low=0.0, open_low=True, high=1.0,
+                          note="a whole multiple of `timestep`"),
+    "friction": cfg.Key("float", "", "tyre–floor friction μ (the contact tyre's sliding coefficient, the "
+                        "slip tyre's friction ellipse)", low=0.0, open_low=True),
+    "tyre": cfg.Key("string", "", '`"slip"`: the slip tyre (Dugoff, cornering stiffness μ·C_S·Fz, relaxation '
+                    'length 0.1 m; carform_mj/tyres.py); `"contact"`: MuJoCo\'s friction contact, no lateral '
+                    "give, whose sliding wheels hop (docs/physics.md)", choices=TYRES),
+    "tyre_stiffness": cfg.Key("float", "1/rad", "the slip tyre's C_S (commonroad's vehicle1 tyre)", low=0.0,
+                              open_low=True, note='only with tyre = `"slip"`'),
+    "car_contacts": cfg.Key("bool", "", "`false`: the cars' chassis pass through each other, as the paper's "
+                            "simulated cars and the other backends' do; they still rest on their wheels "
+                            "(docs/physics.md)"),
+}  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -210,7 +279,7 @@ class PhysicsConfig:
     tyre_stiffness: float = DEFAULT_TYRE_STIFFNESS
     car_contacts: bool = True
 
-    KEYS = ("timestep", "control_dt", "friction", "tyre", "tyre_stiffness", "car_contacts")
+    KEYS = tuple(PHYSICS_DOCS)
 
     @classmethod
     def from_config(cls, table: Mapping[str, Any], where: str = "physics") -> PhysicsConfig:
@@ -237,13 +306,18 @@ class PhysicsConfig:
         )
 
 
+METRICS_DOCS = {
+    "tol": cfg.Key("float", "m", "α error below which a robot counts as converged", low=0.0, open_low=True),
+}  # fmt: skip
+
+
 @dataclass(frozen=True)
 class MetricsConfig:
     """``[metrics]``: ``tol`` [m] is the α error below which a robot counts as converged."""
 
     tol: float = 0.1
 
-    KEYS = ("tol",)
+    KEYS = tuple(METRICS_DOCS)
 
     @classmethod
     def from_config(cls, table: Mapping[str, Any], where: str = "metrics") -> MetricsConfig:
@@ -251,7 +325,25 @@ class MetricsConfig:
         return cls(tol=cfg.get_float(table, "tol", where, cls.tol, positive=True))
 
 
-AVOIDANCE_KEYS = ("radius", "safety", "gain", "sensing_radius", "swirl", "max_rate", "filter", "cbf_rate")
+AVOIDANCE_DOCS = {
+    "radius": cfg.Key("float", "m", "detection radius R: the field acts between α closer than R",
+                      required=True, low=0.0, open_low=True),
+    "safety": cfg.Key("float", "m", "safety distance r: the potential is unbounded as the distance → r",
+                      required=True, low=0.0, open_low=True, note="< radius"),
+    "gain": cfg.Key("float", "m²/s", "k_a of the field", default='required; 0 with filter = `"cbf"` (the '
+                    "filter alone)", low=0.0, open_low=True, note='≥ 0 with filter = `"cbf"`'),
+    "sensing_radius": cfg.Key("float", "m", "a robot senses every robot within this distance (not only its "
+                              "graph neighbours); field and filter act within min(radius, sensing_radius)",
+                              default="none: radius", low=0.0, open_low=True),
+    "swirl": cfg.Key("float", "rad", "turn of the repulsion (positive: counter-clockwise; negative: keep "
+                     "right)", high=math.pi / 2, magnitude=True),
+    "max_rate": cfg.Key("float", "m/s", "bound on each robot's avoidance velocity", low=0.0, open_low=True),
+    "filter": cfg.Key("string", "", '`"cbf"`: also pass each robot\'s desired α̇ through the '
+                      "control-barrier-function filter", choices=FILTERS),
+    "cbf_rate": cfg.Key("float", "1/s", "γ of the filter's condition ḣ ≥ −γh", low=0.0, open_low=True),
+}  # fmt: skip
+"""The ``[avoidance]`` keys (:class:`carform_mj.config.Key`; :class:`carform_mj.control.Avoidance`)."""
+AVOIDANCE_KEYS = tuple(AVOIDANCE_DOCS)
 
 
 def avoidance_from_config(table: Mapping[str, Any], where: str = "avoidance") -> Avoidance:
@@ -386,7 +478,7 @@ def from_table(table: Mapping[str, Any], *, source: Path | None = None) -> Scena
         where = f"robots[{idx + 1}]"
         if not isinstance(entry, Mapping):
             raise ValueError(f"{where}: expected a table with pose = [x, y, θ, β]")
-        cfg.check_keys(entry, ("pose", *VEHICLE_KEYS), where)
+        cfg.check_keys(entry, (*ROBOT_DOCS, *VEHICLE_KEYS), where)
         pose = cfg.get_array(entry, "pose", where, (4,), required=True, what="[x, y, θ, β]")
         _check_pose(pose, where)
         overrides = {k: v for k, v in entry.items() if k != "pose"}

@@ -29,7 +29,17 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from carform_mj.config import check_keys, get_array, get_bool, get_float, get_str, key_error
+from carform_mj.config import (
+    MAX_POSITION,
+    MAX_SPEED,
+    Key,
+    check_keys,
+    get_array,
+    get_bool,
+    get_float,
+    get_str,
+    key_error,
+)
 
 __all__ = [
     "Circle",
@@ -498,6 +508,33 @@ TYPES: dict[str, type[Trajectory]] = {
 }
 KEY_OF_FIELD = {"vel": "velocity"}
 """The TOML key of a trajectory's field, where the two differ."""
+_WORLD = f"|x|, |y| ≤ {MAX_POSITION:g} m"
+KEY_DOCS = {
+    "type": Key("string", "", "the curve (formulas below)", required=True, choices=tuple(TYPES)),
+    "ramp": Key("float", "s", "start from rest: m(t) = curve(τ(t)), reaching the curve's speed at t = ramp "
+                "and running ramp/2 behind its clock after (`Ramped` below)", default="`0`: no ramp",
+                low=0.0),
+    "center": Key("[x, y]", "m", "centre of an ellipse, circle or lemniscate", default="`[0, 0]`",
+                  note=_WORLD),
+    "radii": Key("[a, b]", "m", "semi-axes of an ellipse, along x and y", note=f"each > 0; {_WORLD}"),
+    "radius": Key("float", "m", "radius of a circle", low=0.0, open_low=True, high=MAX_POSITION),
+    "omega": Key("float", "rad/s", "angular rate of the curve's parameter (positive: counter-clockwise)",
+                 nonzero=True),
+    "phase": Key("float", "rad", "the curve's parameter at t = 0"),
+    "size": Key("float", "m", "half the width of a lemniscate (its height is size/2)", low=0.0, open_low=True,
+                high=MAX_POSITION),
+    "start": Key("[x, y]", "m", "a line's point at t = 0", note=_WORLD),
+    "velocity": Key("[vx, vy]", "m/s", "a line's constant velocity", note=f"|vx|, |vy| ≤ {MAX_SPEED:g} m/s"),
+    "point": Key("[x, y]", "m", "the fixed point of a constant reference", note=_WORLD),
+    "waypoints": Key("[[x, y], ...]", "m", "the spline's waypoints, in order",
+                     note=f"at least 2 (3 when closed), no two in a row equal; {_WORLD}"),
+    "speed": Key("float or [float, ...]", "m/s", "speed along the spline: one value, or one per waypoint "
+                 "(linear in arc length between them)", low=0.0, open_low=True, high=MAX_SPEED),
+    "closed": Key("bool", "", "`true`: a periodic spline back to the first waypoint; `false`: natural ends, "
+                  "straight on along the end tangent after the last waypoint"),
+}  # fmt: skip
+"""What each ``[trajectory]`` key means (:class:`carform_mj.config.Key`; the TOML keys, not the field
+names). Which type takes which key: its fields (:data:`TYPES`, :data:`KEY_OF_FIELD`)."""
 
 
 def _pair(what: str) -> Callable[[Mapping[str, Any], str, str], Any]:

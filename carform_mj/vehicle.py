@@ -47,8 +47,43 @@ MIN_STEER_LIMIT = 0.01
 and the anti-windup state of eq. (19) is saturated all the time."""
 _LENGTHS = ("l1", "l3", "wheel_radius", "e")
 
-KEYS = ("model", "l1", "l3", "e", "wheel_radius", "steer_limit", "max_speed", "max_steer_rate",
-        "max_wheel_torque", "drive", "max_lateral_accel")  # fmt: skip
+KEY_DOCS = {
+    "model": cfg.Key("string", "", "the paper's (1,1) robot (one steered, driven front wheel), or a "
+                     "four-wheel car (two steered front wheels, driven rear axle)", choices=MODELS),
+    "l1": cfg.Key("float", "m", "half the rear track (also half the front track of the car)", low=MIN_LENGTH,
+                  high=cfg.MAX_LENGTH),
+    "l3": cfg.Key("float", "m", "wheelbase, rear axle to front wheel", low=MIN_LENGTH, high=cfg.MAX_LENGTH),
+    "e": cfg.Key("float", "m", "the control point α lies e ahead of the front wheel, along its heading (so "
+                 "l3 + e ahead of the rear axle)", low=MIN_LENGTH, high=cfg.MAX_LENGTH, magnitude=True,
+                 note="e < 0 (behind the front wheel) is taken with a warning: the paper's linearization "
+                 "has e > 0"),
+    "wheel_radius": cfg.Key("float", "m", "wheel radius r", low=MIN_LENGTH, high=cfg.MAX_LENGTH),
+    "steer_limit": cfg.Key("float", "rad", "b*, the steering range |β| ≤ b*", default="none: no limit in the "
+                           "kinematic backend; a MuJoCo robot keeps its mechanical stop (tricycle π/3, car "
+                           f"{MECHANICAL_STEER_LIMIT['ackermann']:g} rad)", low=MIN_STEER_LIMIT,
+                           high=math.pi / 2, open_high=True),
+    "max_speed": cfg.Key("float", "m/s", "bound on the front-wheel speed l3·|v|", default="none: no "
+                         "bound in the kinematic backend; a MuJoCo car keeps its wheel servos' "
+                         f"{MODEL_WHEEL_SPEED:g} rad/s limit "
+                         f"({MODEL_WHEEL_SPEED * DEFAULT_WHEEL_RADIUS:g} m/s at the default "
+                         f"{DEFAULT_WHEEL_RADIUS:g} m wheel)", low=0.0, open_low=True,
+                         high=cfg.MAX_SPEED),
+    "max_steer_rate": cfg.Key("float", "rad/s", "bound on the steering rate |β̇|", default="none",
+                              low=0.0, open_low=True),
+    "max_wheel_torque": cfg.Key("float", "N·m", "the torque limit of the MuJoCo car's wheel servos (their "
+                                "forcerange)", low=0.0, open_low=True),
+    "drive": cfg.Key("string", "", "which wheels the MuJoCo car drives: the steered front wheel(s), or the "
+                     "rear axle through an electronic differential; the others roll freely",
+                     default="the model's own: " + ", ".join(f'{m} `"{d}"`' for m, d in NATIVE_DRIVE.items()),
+                     choices=DRIVES),
+    "max_lateral_accel": cfg.Key("float", "m/s²", "`saturation_aware` law only: the front wheel's lateral "
+                                 "acceleration l3·v²·|sin β| it keeps within (docs/laws.md)",
+                                 default=f"none: no bound in the kinematic backend, {LATERAL_GRIP:g}·μ·g in "
+                                 "physics", low=0.0, open_low=True),
+}  # fmt: skip
+"""What each key of ``[vehicle]`` (and of a ``[[robots]]`` entry) means, its unit and range
+(:class:`carform_mj.config.Key`; docs/scenario-reference.md); :data:`KEYS` are its keys."""
+KEYS = tuple(KEY_DOCS)
 _OPTIONAL = ("steer_limit", "max_speed", "max_steer_rate", "max_lateral_accel")  # None: no limit
 
 
