@@ -20,6 +20,7 @@ import importlib
 from typing import TYPE_CHECKING, Any
 
 from carform_mj import gym_registration as _gym_registration
+from carform_mj.version import __version__ as __version__
 
 if TYPE_CHECKING:  # the names as type checkers and editors see them; at run time, __getattr__ below
     from carform_mj.api import (
@@ -33,8 +34,6 @@ if TYPE_CHECKING:  # the names as type checkers and editors see them; at run tim
         simulate,
         simulate_batch,
     )
-
-__version__ = "0.1.0"
 
 __all__ = [
     "Comparison",

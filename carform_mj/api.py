@@ -25,10 +25,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeAlias
 
-from carform_mj import __version__, backends, config, io, runner
+from carform_mj import backends, config, io, runner
 from carform_mj import scenario as scn
 from carform_mj.rollout import RUN_ID, Rollout, RolloutError
 from carform_mj.scenario import Scenario
+from carform_mj.version import __version__
 
 __all__ = [
     "Comparison",

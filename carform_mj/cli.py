@@ -28,7 +28,8 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from carform_mj import __version__, config, processes
+from carform_mj import config, processes
+from carform_mj.version import __version__
 
 if TYPE_CHECKING:  # the CLI imports the heavy modules only for the command it runs
     from carform_mj.scenario import Scenario

@@ -61,14 +61,15 @@ def test_every_public_name_is_in_the_api_reference():
 
 
 def test_import_stays_light():
-    """``import carform_mj`` loads only the package and its gymnasium hook; a name loads the rest."""
+    """``import carform_mj`` loads only the package, its version and its gymnasium hook; a name loads
+    the rest."""
     code = (
         "import sys, carform_mj; before = sorted(m for m in sys.modules if m.startswith('carform_mj')); "
         "heavy = [m for m in ('numpy', 'numba', 'mujoco', 'matplotlib') if m in sys.modules]; "
         "carform_mj.simulate; print(before, heavy, 'carform_mj.api' in sys.modules)"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
-    assert out.strip() == "['carform_mj', 'carform_mj.gym_registration'] [] True"
+    assert out.strip() == "['carform_mj', 'carform_mj.gym_registration', 'carform_mj.version'] [] True"
 
 
 @pytest.mark.parametrize("backend", ["kinematic", "physics"])

@@ -25,7 +25,6 @@ from typing import Any
 
 import numpy as np
 
-import carform_mj
 from carform_mj import backends, config, io, metrics, processes, runner
 from carform_mj import scenario as scn
 from carform_mj.backends.kinematic import simulate_batch as simulate_batch  # the sweep's name since 0.1
@@ -33,6 +32,7 @@ from carform_mj.rollout import Rollout, RolloutError
 from carform_mj.sweep.figures import FIGURE_KINDS, write_figures
 from carform_mj.sweep.plan import RolloutItem, plan_chunks
 from carform_mj.sweep.spec import Recipe, SweepSpec, load_spec
+from carform_mj.version import __version__
 
 MAX_UNFORCED_ROLLOUTS = 100_000
 """Rollouts one sweep run takes without ``--force``: each is validated before any work starts
@@ -606,7 +606,7 @@ def run(
     todo = [i for i in range(len(spec)) if i not in done]
     record = {
         "written_by": runner.SWEEP_WRITER,
-        "carform_mj": carform_mj.__version__,
+        "carform_mj": __version__,
         "sweep": spec.name,
         "spec_hash": spec.hash,
     }
