@@ -26,9 +26,9 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from carform_mj import kernels, kinematics
+from carform_mj import kernels
 
-if TYPE_CHECKING:  # the rollout module imports this one for chassis_distance
+if TYPE_CHECKING:
     from carform_mj.rollout import Rollout
 
 _DISTANCE_CHUNK = 4_000_000  # pair-distance entries computed per chunk, bounding memory for large N
@@ -95,29 +95,6 @@ def min_pair_distance_numpy(points: np.ndarray) -> tuple[float, float, int, int]
 
 def _opt(x: float) -> float | None:
     return None if not np.isfinite(x) else float(x)
-
-
-def chassis_distance(pose: np.ndarray, shape: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Smallest chassis-to-chassis distance at every sample and the pair it is between.
-
-    Args:
-        pose: ``(T, N, 4)`` poses (rear-axle midpoint, heading).
-        shape: ``(N, 3)`` footprints (:func:`carform_mj.kinematics.footprint`).
-
-    Returns:
-        ``(T,)`` distance [m] between the two closest footprint rectangles (0 where two overlap;
-        ``inf`` for one robot) and ``(T, 2)`` their 0-based indices (−1 for one robot). Exact
-        rectangle distance, with a bounding-circle test that skips pairs farther than the best so
-        far, so that large groups stay cheap.
-    """
-    pose = np.ascontiguousarray(pose, dtype=np.float64)
-    corners = np.ascontiguousarray(kinematics.footprint_corners(pose, shape))
-    centre = corners.mean(axis=-2)
-    radius = np.hypot(shape[:, 1], shape[:, 2])
-    dist = np.full(pose.shape[0], np.inf)
-    pair = np.full((pose.shape[0], 2), -1, dtype=np.int64)
-    kernels.chassis_distance(corners, np.ascontiguousarray(centre), radius, dist, pair)
-    return dist, pair
 
 
 SETTLE = 10.0

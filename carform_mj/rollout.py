@@ -20,6 +20,8 @@ Arrays (T = recorded instants, N = robots), SI units:
 ===============  ==========  ================================================================
 
 Backends may add diagnostics under other names (``extras``); readers ignore what they do not know.
+Every backend's rollout gets ``chassis_distance`` and ``chassis_pair`` from :func:`make_rollout`
+(:func:`chassis_distance`, which the metrics then read from the rollout).
 A written file also holds ``run_id``, a string naming the run it belongs to (the same id is in the
 run's ``metrics.json``; :func:`run_id`), which readers compare before they use the pair. The id is
 a hash of the arrays and the run's provenance (scenario table, backend, error: what
@@ -42,7 +44,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from carform_mj import io, kinematics, metrics
+from carform_mj import io, kernels, kinematics
 
 if TYPE_CHECKING:
     from carform_mj.scenario import Scenario
@@ -233,6 +235,29 @@ def reference(scenario: Scenario, t: np.ndarray, alpha: np.ndarray) -> tuple[np.
     return np.full((len(t), 2), np.nan), centroid + graph.shape()[None]
 
 
+def chassis_distance(pose: np.ndarray, shape: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Smallest chassis-to-chassis distance at every sample and the pair it is between.
+
+    Args:
+        pose: ``(T, N, 4)`` poses (rear-axle midpoint, heading).
+        shape: ``(N, 3)`` footprints (:func:`carform_mj.kinematics.footprint`).
+
+    Returns:
+        ``(T,)`` distance [m] between the two closest footprint rectangles (0 where two overlap;
+        ``inf`` for one robot) and ``(T, 2)`` their 0-based indices (−1 for one robot). Exact
+        rectangle distance, with a bounding-circle test that skips pairs farther than the best so
+        far, so that large groups stay cheap.
+    """
+    pose = np.ascontiguousarray(pose, dtype=np.float64)
+    corners = np.ascontiguousarray(kinematics.footprint_corners(pose, shape))
+    centre = corners.mean(axis=-2)
+    radius = np.hypot(shape[:, 1], shape[:, 2])
+    dist = np.full(pose.shape[0], np.inf)
+    pair = np.full((pose.shape[0], 2), -1, dtype=np.int64)
+    kernels.chassis_distance(corners, np.ascontiguousarray(centre), radius, dist, pair)
+    return dist, pair
+
+
 def make_rollout(
     scenario: Scenario,
     t: np.ndarray,
@@ -253,7 +278,7 @@ def make_rollout(
         extras: backend diagnostics. Both backends also get ``chassis_distance`` ``(T,)`` [m], the
             smallest chassis-to-chassis footprint distance (0 while two overlap), and
             ``chassis_pair`` ``(T, 2)``, the 0-based robots it is between
-            (:func:`carform_mj.metrics.chassis_distance`).
+            (:func:`chassis_distance`).
         steer_limit: ``(N,)`` the b* the robots steered within [rad] (physics: a robot without
             ``steer_limit`` has its model's mechanical range); default the scenario's (``inf``
             where unset).
@@ -263,7 +288,7 @@ def make_rollout(
         alpha = kinematics.alpha(pose, scenario.vehicle_array("l3"), scenario.vehicle_array("e"))
     ref, alpha_ref = reference(scenario, t, alpha)
     shape = kinematics.footprint(*(scenario.vehicle_array(k) for k in ("l1", "l3", "wheel_radius")))
-    gap, pair = metrics.chassis_distance(pose, shape)
+    gap, pair = chassis_distance(pose, shape)
     extras = {**(extras or {}), "chassis_distance": gap, "chassis_pair": pair}
     return Rollout(
         t=t,

@@ -25,14 +25,14 @@ from typing import Any
 
 import numpy as np
 
-import carform_mj
 from carform_mj import backends, config, io, kinematics, metrics
 from carform_mj import scenario as scn
 from carform_mj.backends import BACKENDS as BACKENDS  # re-exported: sweep/spec.py's choices
-from carform_mj.rollout import RUN_ID, Rollout, RolloutError
+from carform_mj.rollout import RUN_ID, Rollout, RolloutError, chassis_distance
 from carform_mj.rollout import reference as reference  # re-exported: sweep/spec.py's import
 from carform_mj.rollout import run_id as rollout_run_id
 from carform_mj.scenario import Scenario
+from carform_mj.version import __version__
 
 Extra = Callable[[Rollout, Path], list[Path]]
 """More outputs of a run (the CLI's video): called with the rollout and the staging folder to write
@@ -51,7 +51,7 @@ def versions(backend: str = "kinematic") -> dict[str, str]:
     import numba
 
     out = {
-        "carform_mj": carform_mj.__version__,
+        "carform_mj": __version__,
         "python": platform.python_version(),
         "numpy": np.__version__,
         "numba": numba.__version__,
@@ -246,7 +246,7 @@ def overlapping_start(scenario: Scenario) -> str | None:
     shape = kinematics.footprint(*(scenario.vehicle_array(k) for k in ("l1", "l3", "wheel_radius")))
     pose = scenario.poses.copy()
     pose[:, 3] = 0.0  # the chassis does not turn with the steering
-    gap, pair = metrics.chassis_distance(pose[None], shape)
+    gap, pair = chassis_distance(pose[None], shape)
     if not gap[0] <= 0.0:
         return None
     a, b = (int(i) + 1 for i in pair[0])
@@ -395,7 +395,7 @@ def _commit(stage: io.StagedFolder, record: dict[str, Any], removed: list[Path])
 
 def _record(command: str, scenario: Scenario, backend: str | None = None) -> dict[str, Any]:
     """What a manifest says wrote the folder: the command, the package's version, the scenario."""
-    out: dict[str, Any] = {"written_by": f"carform {command}", "carform_mj": carform_mj.__version__}
+    out: dict[str, Any] = {"written_by": f"carform {command}", "carform_mj": __version__}
     out["scenario"] = scenario.name
     if backend is not None:
         out["backend"] = backend

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from carform_mj import control, kernels, kinematics, metrics, runner, scenario
+from carform_mj import control, kernels, kinematics, metrics, rollout, runner, scenario
 from carform_mj.kernels import CompiledLaw
 
 FIELD = control.Avoidance(radius=10.0, safety=4.0, gain=30.0, swirl=-0.3, max_rate=40.0)
@@ -132,19 +132,19 @@ def test_chassis_distance_closed_form():
     shape = np.array([[1.0, 2.0, 1.0], [1.0, 2.0, 1.0]])  # centre 1 m ahead, 4 m x 2 m
     # Side by side, both heading +x, 5 m apart between rear axles in y: 5 − 2·1 = 3 m gap.
     pose = np.array([[[0.0, 0.0, 0.0, 0.0], [0.0, 5.0, 0.0, 0.0]]])
-    d, pair = metrics.chassis_distance(pose, shape)
+    d, pair = rollout.chassis_distance(pose, shape)
     assert d[0] == pytest.approx(3.0, abs=1e-12) and pair[0].tolist() == [0, 1]
     # Nose to nose along x: fronts at x = 3 and x = 10 − 3 = 7.
     pose = np.array([[[0.0, 0.0, 0.0, 0.0], [10.0, 0.0, math.pi, 0.0]]])
-    assert metrics.chassis_distance(pose, shape)[0][0] == pytest.approx(4.0, abs=1e-12)
+    assert rollout.chassis_distance(pose, shape)[0][0] == pytest.approx(4.0, abs=1e-12)
     # Corner to corner at 45°: the second box turned 90° about its rear axle at (6, 4).
     pose = np.array([[[0.0, 0.0, 0.0, 0.0], [7.0, 6.0, math.pi / 2, 0.0]]])
     corners = kinematics.footprint_corners(pose[0], shape)
     gap = corners[1][:, None, :] - corners[0][None, :, :]
-    assert metrics.chassis_distance(pose, shape)[0][0] <= np.linalg.norm(gap, axis=-1).min() + 1e-12
+    assert rollout.chassis_distance(pose, shape)[0][0] <= np.linalg.norm(gap, axis=-1).min() + 1e-12
     # Overlapping: 0.
     pose = np.array([[[0.0, 0.0, 0.0, 0.0], [1.0, 0.5, 0.3, 0.0]]])
-    assert metrics.chassis_distance(pose, shape)[0][0] == 0.0
+    assert rollout.chassis_distance(pose, shape)[0][0] == 0.0
 
 
 def test_chassis_distance_matches_brute_force_on_random_groups():
@@ -153,7 +153,7 @@ def test_chassis_distance_matches_brute_force_on_random_groups():
     shape = kinematics.footprint(np.full(n, 1.5), np.full(n, 3.0), np.full(n, 0.35))
     pose = np.concatenate((rng.uniform(-15, 15, (40, n, 2)), rng.uniform(-np.pi, np.pi, (40, n, 1)),
                            np.zeros((40, n, 1))), axis=-1)  # fmt: skip
-    d, pair = metrics.chassis_distance(pose, shape)
+    d, pair = rollout.chassis_distance(pose, shape)
     corners = kinematics.footprint_corners(pose, shape)
     for t in range(40):
         best = np.inf
