@@ -2,12 +2,15 @@
 
 The files hold the paper's default geometry (l1 = 1.5 m, l3 = 3.0 m, e = 0.5 m, r = 0.35 m);
 :func:`robot_spec` loads one and edits every number a vehicle sets (body positions, sizes,
-inertias, joint ranges, servo limits). :mod:`carform_mj.world` attaches such specs to the arena
-and reads the compiled worlds; the names here (``WHEELS``, ``STEER_JOINTS``) are the layout its
-index resolves.
+inertias, joint ranges, servo limits), and :func:`fit_tyre` fits it with the ``[physics] tyre``
+(the slip tyre's frictionless contacts and load sensor). :mod:`carform_mj.world` attaches such
+specs to the arena and reads the compiled worlds; the names here (``WHEELS``, ``STEER_JOINTS``) are
+the layout its index resolves.
 """
 
 from __future__ import annotations
+
+from collections.abc import Sequence
 
 import mujoco
 import numpy as np
@@ -34,6 +37,27 @@ _CLEARANCE = 0.15  # collision envelope: bottom above the floor
 _HEADROOM = 0.35  # collision envelope: top above the wheel tops
 _DECK_LIFT = 0.15  # deck / car body centre above the wheel tops
 MIN_L1 = 0.5  # [m] the chassis visuals need a track of at least 1 m
+
+
+LOAD_SENSOR = "tyre_loads"
+"""The accelerometer (and its site) on each slip-tyre chassis: its data are not used; it makes
+``mj_step`` compute ``cfrc_ext``, from which the tyres read their normal loads."""
+
+
+def fit_tyre(spec: mujoco.MjSpec, wheels: Sequence[str], tyre: str) -> None:
+    """Fit a robot spec with ``tyre`` (``[physics] tyre``; :mod:`carform_mj.tyres`): nothing for
+    ``"contact"``; for ``"slip"``, make its ``<w>_contact`` geoms (``wheels``: the names ``w``)
+    frictionless in the tangent plane (``condim = 1``; their ``priority`` makes that the contact's)
+    and add the :data:`LOAD_SENSOR` accelerometer on its chassis."""
+    if tyre == "contact":
+        return
+    if tyre != "slip":
+        raise ValueError(f"tyre: {tyre!r} is not a tyre; use 'contact' or 'slip'")
+    for wheel in wheels:
+        spec.geom(f"{wheel}_contact").condim = 1
+    spec.body("chassis").add_site(name=LOAD_SENSOR, size=[0.05, 0.0, 0.0], group=4)
+    spec.add_sensor(name=LOAD_SENSOR, type=mujoco.mjtSensor.mjSENS_ACCELEROMETER,
+                    objtype=mujoco.mjtObj.mjOBJ_SITE, objname=LOAD_SENSOR)  # fmt: skip
 
 
 def check_buildable(vehicle: Vehicle) -> None:

@@ -5,10 +5,11 @@ the wheel to the floor like a rail: the car corners on l3/tan β at any speed (d
 The slip tyre is a brush-type tyre with a cornering stiffness and a friction ellipse instead:
 
 * **The contact carries the normal load only.** The wheel–floor contacts get ``condim = 1``
-  (frictionless in the tangent plane, :func:`edit_spec`); MuJoCo's solver still computes
-  their normal forces, and an accelerometer on each chassis (the sensor :data:`LOAD_SENSOR`)
-  makes ``mj_step`` compute ``cfrc_ext``, where each wheel body's vertical external force is its
-  normal load Fz [N] (the floor is level; the tyre forces are horizontal).
+  (frictionless in the tangent plane, :func:`carform_mj.robots.fit_tyre`); MuJoCo's solver still
+  computes their normal forces, and an accelerometer on each chassis (the sensor
+  :data:`carform_mj.robots.LOAD_SENSOR`) makes ``mj_step`` compute ``cfrc_ext``, where each wheel
+  body's vertical external force is its normal load Fz [N] (the floor is level; the tyre forces are
+  horizontal).
 * **The tyre force is applied every physics step** by the compiled
   :func:`carform_mj.kernels.slip_tyre_forces` through ``xfrc_applied`` of the wheel body: the force
   at the floor point under the wheel centre plus the moment of its offset from the wheel's centre
@@ -58,25 +59,6 @@ if TYPE_CHECKING:
 RELAXATION_LENGTH = 0.1
 """[m] the tyres' relaxation length L: the shortest that keeps a wheel's spin against its carcass
 spring (μ·C_S·Fz·r²/L on 1.57 kg·m²) well below the 2 ms step's limit (ω·h ≈ 0.4 at a 2.1 kN load)."""
-LOAD_SENSOR = "tyre_loads"
-"""The accelerometer (and its site) on each slip-tyre chassis: its data are not used; it makes
-``mj_step`` compute ``cfrc_ext``, from which the tyres read their normal loads."""
-
-
-def edit_spec(spec: mujoco.MjSpec, wheels: Sequence[str], tyre: str) -> None:
-    """Fit a robot spec with ``tyre`` (``[physics] tyre``): nothing for ``"contact"``; for ``"slip"``,
-    make its ``<w>_contact`` geoms (``wheels``: the names ``w``) frictionless in the tangent plane
-    (``condim = 1``; their ``priority`` makes that the contact's) and add the :data:`LOAD_SENSOR`
-    accelerometer on its chassis."""
-    if tyre == "contact":
-        return
-    if tyre != "slip":
-        raise ValueError(f"tyre: {tyre!r} is not a tyre; use 'contact' or 'slip'")
-    for wheel in wheels:
-        spec.geom(f"{wheel}_contact").condim = 1
-    spec.body("chassis").add_site(name=LOAD_SENSOR, size=[0.05, 0.0, 0.0], group=4)
-    spec.add_sensor(name=LOAD_SENSOR, type=mujoco.mjtSensor.mjSENS_ACCELEROMETER,
-                    objtype=mujoco.mjtObj.mjOBJ_SITE, objname=LOAD_SENSOR)  # fmt: skip
 
 
 def dugoff_force(sigma: np.ndarray, load: np.ndarray, stiffness: float, friction: float) -> np.ndarray:

@@ -35,9 +35,9 @@ from numpy.typing import ArrayLike
 if TYPE_CHECKING:
     from carform_mj.scenario import Scenario
 
-from carform_mj import io, kernels, kinematics, mjlog, tyres
+from carform_mj import io, kernels, kinematics, mjlog
 from carform_mj.resources import MODELS_DIR
-from carform_mj.robots import STEER_JOINTS, WHEELS, check_buildable, pass_through, robot_spec
+from carform_mj.robots import STEER_JOINTS, WHEELS, check_buildable, fit_tyre, pass_through, robot_spec
 from carform_mj.vehicle import Vehicle
 
 SCENE_XML = MODELS_DIR / "arena.xml"
@@ -126,12 +126,12 @@ def physical_robot_spec(
 ) -> mujoco.MjSpec:
     """:func:`robot_spec` with the scenario's ``[physics]`` edits, for a world and for the dm-control
     entity alike: the wheels' sliding coefficient ``friction`` (``None``: the file's), the ``tyre``
-    (:func:`carform_mj.tyres.edit_spec`) and, without ``car_contacts``, :func:`pass_through`."""
+    (:func:`carform_mj.robots.fit_tyre`) and, without ``car_contacts``, :func:`pass_through`."""
     spec = robot_spec(p)
     if friction is not None:
         for wheel in WHEELS[p.model]:
             spec.geom(f"{wheel}_contact").friction[0] = friction
-    tyres.edit_spec(spec, WHEELS[p.model], tyre)
+    fit_tyre(spec, WHEELS[p.model], tyre)
     if not car_contacts:
         pass_through(spec)
     return spec

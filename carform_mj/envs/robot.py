@@ -90,7 +90,7 @@ class CarLikeRobot(composer.Robot):
         name: the MJCF model name, which prefixes every element (``car0/chassis``).
         rgba: paint colour of the body, or ``None`` for the robot file's.
         friction: tyre-floor sliding friction coefficient, or ``None`` for the file's (1.0).
-        tyre: ``"contact"`` or ``"slip"`` (:func:`carform_mj.tyres.edit_spec`; the task applies the
+        tyre: ``"contact"`` or ``"slip"`` (:func:`carform_mj.robots.fit_tyre`; the task applies the
             slip tyre's forces).
         car_contacts: ``False``: its chassis passes through other cars'
             (:func:`carform_mj.robots.pass_through`).
