@@ -22,7 +22,6 @@ import numpy as np
 from carform_mj import config as cfg
 
 if TYPE_CHECKING:
-    from carform_mj.scenario import Scenario
     from carform_mj.vehicle import Vehicle
 
 OPEN_LOOP = "open_loop"
@@ -148,8 +147,13 @@ def input_rows(
     return tuple(rows)
 
 
-def tables(scenarios: Sequence[Scenario], step: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The open-loop input tables of B scenarios on a grid of ``step`` [s] (RK4 steps, control periods).
+def tables(
+    runs: Sequence[tuple[Sequence[InputRow], Sequence[Vehicle]]], step: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The open-loop input tables of B runs on a grid of ``step`` [s] (RK4 steps, control periods).
+
+    ``runs`` holds each run's ``(inputs, vehicles)``: a scenario's ``control.inputs`` and
+    ``vehicles`` (one per robot, the same count in every run).
 
     A row takes effect at the first step at or after its ``t`` (to 1e-9 of a step, so that a ``t``
     on the grid is not moved by rounding). Entries with fewer rows are padded with rows that start
@@ -160,34 +164,36 @@ def tables(scenarios: Sequence[Scenario], step: float) -> tuple[np.ndarray, np.n
         ``starts`` ``(B, K)`` int64 first step of each row, ``v`` ``(B, K, N)`` inputs
         v = speed / l3 [1/s], ``beta`` ``(B, K, N)`` steering targets [rad].
     """
-    tables = [sc.control.schedule(sc.num_robots) for sc in scenarios]
+    tables = [schedule(inputs, len(vehicles)) for inputs, vehicles in runs]
     rows = max(len(t) for t, _, _ in tables)
-    nb, n = len(scenarios), scenarios[0].num_robots
+    nb, n = len(runs), len(runs[0][1])
     starts = np.full((nb, rows), np.iinfo(np.int64).max // 2, dtype=np.int64)
     v = np.zeros((nb, rows, n))
     beta = np.zeros((nb, rows, n))
-    for b, ((t, speed, steer), sc) in enumerate(zip(tables, scenarios, strict=True)):
+    for b, ((t, speed, steer), (_, vehicles)) in enumerate(zip(tables, runs, strict=True)):
         k = len(t)
         starts[b, :k] = np.ceil(t / step - 1e-9).astype(np.int64)
-        top = sc.vehicle_array("max_speed")
-        v[b, :k] = np.clip(speed, -top, top) / sc.vehicle_array("l3")
+        top = np.array([np.inf if x.max_speed is None else x.max_speed for x in vehicles], dtype=np.float64)
+        v[b, :k] = np.clip(speed, -top, top) / np.array([x.l3 for x in vehicles], dtype=np.float64)
         beta[b, :k] = steer
         v[b, k:], beta[b, k:] = v[b, k - 1], beta[b, k - 1]
     return starts, v, beta
 
 
-def warnings(scenario: Scenario, backend: str | None = None) -> list[str]:
-    """:func:`carform_mj.scenario.input_warnings` of an open-loop scenario: input rows beyond a
-    robot's limits, which the backends clip: a speed above its ``max_speed`` and, in physics,
-    above the MuJoCo car's wheel-speed limit, or a steering target beyond the mechanical stop of
-    a robot without ``steer_limit`` (a target beyond ``steer_limit`` is an error,
-    :func:`input_rows`)."""
+def warnings(
+    inputs: Sequence[InputRow], vehicles: Sequence[Vehicle], backend: str | None = None
+) -> list[str]:
+    """:func:`carform_mj.scenario.input_warnings` of an open-loop scenario (its ``control.inputs``
+    and ``vehicles``): input rows beyond a robot's limits, which the backends clip: a speed above
+    its ``max_speed`` and, in physics, above the MuJoCo car's wheel-speed limit, or a steering
+    target beyond the mechanical stop of a robot without ``steer_limit`` (a target beyond
+    ``steer_limit`` is an error, :func:`input_rows`)."""
     out = []
-    for k, row in enumerate(scenario.control.inputs):
+    for k, row in enumerate(inputs):
         at = f"control.inputs[{k + 1}]"
-        robots = range(scenario.num_robots) if row.robot is None else (row.robot,)
+        robots = range(len(vehicles)) if row.robot is None else (row.robot,)
         for i in robots:
-            v = scenario.vehicles[i]
+            v = vehicles[i]
             if v.max_speed is not None and abs(row.speed) > v.max_speed:
                 out.append(f"{at}.speed: {row.speed:g} m/s exceeds robot {i + 1}'s max_speed = "
                            f"{v.max_speed:g} m/s; it drives at max_speed")  # fmt: skip

@@ -856,7 +856,7 @@ def input_warnings(scenario: Scenario, backend: str | None = None) -> list[str]:
             ``"kinematic"``: the scenario's keys only.
     """
     if scenario.control.open_loop:
-        return openloop.warnings(scenario, backend)
+        return openloop.warnings(scenario.control.inputs, scenario.vehicles, backend)
     out = []
     robots = scenario.table.get("robots", [])
     for i, v in enumerate(scenario.vehicles):

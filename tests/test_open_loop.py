@@ -53,7 +53,7 @@ def test_shared_rows_and_a_robots_own_rows_resolve_per_robot() -> None:
     np.testing.assert_array_equal(speed, [[1, 1], [1, 4], [2, 3], [5, 5]])
     np.testing.assert_array_equal(steer, [[0, 0], [0, 0.3], [0.1, -0.2], [0, 0]])
     # Rows start on the first step at or after their t, also for a t that is not on the grid.
-    starts, v, _ = openloop.tables([sc], 0.3)
+    starts, v, _ = openloop.tables([(sc.control.inputs, sc.vehicles)], 0.3)
     np.testing.assert_array_equal(starts, [[0, 2, 4, 5]])
     np.testing.assert_allclose(v[0], speed / L3)
     assert scenario.rk4_bound(sc) is None
@@ -112,7 +112,7 @@ def test_inputs_outside_open_loop_and_speeds_beyond_max_speed() -> None:
     sc = scenario.from_table(
         table({"t": 0.0, "speed": -9.0, "steer": 0.0}, vehicle={"l3": L3, "max_speed": 4.0})
     )
-    assert openloop.tables([sc], 1e-3)[1][0, 0, 0] == -4.0 / L3
+    assert openloop.tables([(sc.control.inputs, sc.vehicles)], 1e-3)[1][0, 0, 0] == -4.0 / L3
     (warning,) = scenario.input_warnings(sc)
     assert warning.startswith("control.inputs[1].speed: -9 m/s exceeds robot 1's max_speed = 4 m/s")
     # In physics, also the cars' own limits: 14 m/s at the wheels, the tricycle's stop at π/3.

@@ -232,7 +232,7 @@ def integrate_open_loop(
     total = n_rec * every
     state = np.ascontiguousarray(np.stack([sc.poses for sc in scenarios]), dtype=np.float64)
     nb, n = state.shape[:2]
-    starts, v_tab, beta_tab = open_loop_tables(scenarios, dt)
+    starts, v_tab, beta_tab = open_loop_tables([(sc.control.inputs, sc.vehicles) for sc in scenarios], dt)
     l3 = np.ascontiguousarray(np.stack([sc.vehicle_array("l3") for sc in scenarios]))
     u_max = np.ascontiguousarray(np.stack([sc.vehicle_array("max_steer_rate") for sc in scenarios]))
     out_state = np.empty((nb, n_rec + 1, n, 4))

@@ -170,7 +170,8 @@ class OpenLoopDrive:
 
     def __init__(self, scenarios: Sequence[Scenario], plant: Plant, control_dt: float) -> None:
         self.plant = plant
-        self.starts, self.v, self.beta = open_loop_tables(scenarios, control_dt)
+        runs = [(sc.control.inputs, sc.vehicles) for sc in scenarios]
+        self.starts, self.v, self.beta = open_loop_tables(runs, control_dt)
         self.entries = np.arange(plant.nsim)
         plant.target[:] = np.stack([sc.poses[:, 3] for sc in scenarios])
 
