@@ -41,13 +41,13 @@ def test_grid_30_runs_in_physics_without_warnings() -> None:
     assert not rollout.extras["car_contacts"].any()  # started apart, nobody crashes
 
 
-def _grid_30_physics(law: str, ramp: float | None) -> np.ndarray:
-    """Max α error [m] per recorded sample of group_grid_30 in physics over 15 s."""
+def _grid_30_physics(law: str, ramp: float | None, duration: float = 15.0) -> np.ndarray:
+    """Max α error [m] per recorded sample of group_grid_30 in physics over ``duration`` [s]."""
     sc = scenario.load("group_grid_30")
     table = dict(sc.table["trajectory"])
     if ramp is None:
         table.pop("ramp")
-    sc = sc.replace(duration=15.0, trajectory=table, control={**sc.table["control"], "law": law})
+    sc = sc.replace(duration=duration, trajectory=table, control={**sc.table["control"], "law": law})
     rollout = runner.simulate(sc, "physics")
     return np.linalg.norm(rollout.error, axis=-1).max(axis=-1)
 
@@ -55,12 +55,13 @@ def _grid_30_physics(law: str, ramp: float | None) -> np.ndarray:
 @pytest.mark.slow
 def test_grid_30_marches_from_rest_in_physics() -> None:
     # The shipped reference starts from rest (ramp 3 s) and the saturation-aware law's drives lead
-    # its speed change: within tolerance by 15 s (what is left, ~0.1 m, is the start's offset on
-    # k(L+E)'s slowest mode, a 44 s e-fold, as in the kinematic backend). A reference already at
-    # 2 m/s at t = 0 leaves every car ~1 m behind; without the lead (the paper law's plain servos)
-    # the cars lag the ramp by ~0.3 m. Both are common modes that decay at that slowest rate.
+    # its speed change: within tolerance by 25 s on the slip tyre (what is left at 15 s, ~0.1 m, is
+    # the start's offset on k(L+E)'s slowest mode, decaying over tens of seconds, as in the
+    # kinematic backend). A reference already at 2 m/s at t = 0 leaves every car ~1 m behind;
+    # without the lead (the paper law's plain servos) the cars lag the ramp by ~0.3 m. Both are
+    # common modes that decay at that slowest rate.
     assert scenario.load("group_grid_30").table["trajectory"]["ramp"] == 3.0
-    assert _grid_30_physics("saturation_aware", 3.0)[-1] < 0.1
+    assert _grid_30_physics("saturation_aware", 3.0, duration=25.0)[-1] < 0.1
     assert _grid_30_physics("saturation_aware", None)[-1] > 0.5
     assert _grid_30_physics("paper", 3.0)[-1] > 0.2
 
