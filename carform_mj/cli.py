@@ -645,11 +645,11 @@ def _cmd_list(args: argparse.Namespace) -> int:
 def _catalogue() -> list[dict[str, str]]:
     """The shipped scenarios and sweep specs: ``name`` (what the commands take), ``kind``
     (``scenario`` / ``sweep``), a one-line ``description`` and the ``source`` file."""
-    from carform_mj import scenario
+    from carform_mj import scenario, scenario_files
     from carform_mj.resources import SCENARIOS_DIR, SWEEPS_DIR
 
     entries = []
-    for name in scenario.available():
+    for name in scenario_files.available():
         path = SCENARIOS_DIR / f"{name}.toml"  # a name is its TOML file before a script of that name
         if not path.is_file():
             path = SCENARIOS_DIR / f"{name}.py"

@@ -440,3 +440,12 @@ def is_multiple(value: float, step: float) -> bool:
     """Whether ``value`` is a whole, positive multiple of ``step`` (to 1e-9 relative)."""
     ratio = round(value / step)
     return ratio >= 1 and math.isclose(ratio * step, value, rel_tol=1e-9)
+
+
+def format_bytes(nbytes: float) -> str:
+    """A memory size as the refusals and out-of-memory messages write it: ``"1.6 GB"``, ``"400 B"``
+    (decimal units, one decimal from kB up)."""
+    for unit, scale in (("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if nbytes >= scale:
+            return f"{nbytes / scale:.1f} {unit}"
+    return f"{nbytes:.0f} B"

@@ -25,8 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from carform_mj import backends, config, io, kinematics, metrics
-from carform_mj import scenario as scn
+from carform_mj import backends, config, estimates, io, kinematics, metrics
 from carform_mj.backends import BACKENDS as BACKENDS  # re-exported: sweep/spec.py's choices
 from carform_mj.rollout import RUN_ID, Rollout, RolloutError, chassis_distance
 from carform_mj.rollout import reference as reference  # re-exported: sweep/spec.py's import
@@ -172,7 +171,7 @@ class OutOfMemory(MemoryError):
 
 
 MEMORY_CAUSE_FRACTION = 0.1
-"""A run estimated (:func:`carform_mj.scenario.estimate`) to need at least this fraction of the
+"""A run estimated (:func:`carform_mj.estimates.estimate`) to need at least this fraction of the
 machine's memory is taken to have run out of memory for what the estimate says takes it (the
 network channel's history, the recorded samples), and the message names that key; below it, the
 estimate cannot explain the failure, and the message names none."""
@@ -185,10 +184,10 @@ def out_of_memory(scenario: Scenario, backend: str, err: MemoryError) -> OutOfMe
     estimated small, and the machine had less memory free than that."""
     if isinstance(err, OutOfMemory):
         return err
-    est = scn.estimate(scenario, backend)
-    total = scn.machine_memory()
+    est = estimates.estimate(scenario, backend)
+    total = estimates.machine_memory()
     detail = f"out of memory ({err})" if str(err) else "out of memory"
-    size = scn._size
+    size = config.format_bytes
     if est.memory >= MEMORY_CAUSE_FRACTION * total and est.channel > est.memory / 2:
         return OutOfMemory(
             f"network.{est.delay}: {detail}: the channel keeps every α sent within the delay, about "
@@ -217,25 +216,25 @@ class SimulationError(RuntimeError):
 def preflight(scenario: Scenario, backend: str) -> list[str]:
     """What makes a run of ``scenario`` on ``backend`` unsafe to start, one message per problem.
 
-    * the kinematic backend's RK4 step beyond its stability limit (:func:`carform_mj.scenario.rk4_bound`);
+    * the kinematic backend's RK4 step beyond its stability limit (:func:`carform_mj.estimates.rk4_bound`);
     * physics: robots whose chassis overlap at t = 0 (MuJoCo would push them apart at once), unless
       the cars pass through each other (``[physics] car_contacts = false``);
-    * a run estimated above :data:`carform_mj.scenario.MAX_RUN_MEMORY_FRACTION` of the machine's
-      memory or :data:`carform_mj.scenario.MAX_RUN_SECONDS` (:func:`carform_mj.scenario.estimate`).
+    * a run estimated above :data:`carform_mj.estimates.MAX_RUN_MEMORY_FRACTION` of the machine's
+      memory or :data:`carform_mj.estimates.MAX_RUN_SECONDS` (:func:`carform_mj.estimates.estimate`).
 
     :func:`run` and :func:`compare` refuse such a run unless forced (``--force``,
     :func:`carform_mj.config.forcing`).
     """
     problems = []
     if backend == "kinematic":
-        problem = scn.rk4_bound(scenario)
+        problem = estimates.rk4_bound(scenario)
         if problem is not None:
             problems.append(problem)
     if backend == "physics" and scenario.num_robots > 1 and scenario.physics.car_contacts:
         problem = overlapping_start(scenario)
         if problem is not None:
             problems.append(problem)
-    problem = scn.estimate(scenario, backend).refusal()
+    problem = estimates.estimate(scenario, backend).refusal()
     if problem is not None:
         problems.append(problem)
     return problems

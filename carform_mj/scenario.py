@@ -6,14 +6,19 @@ one: ``docs/scenarios.md``. Each concern is a frozen dataclass validated on load
 ``ValueError`` whose message starts with the offending key (``"vehicle.l3: must be > 0, got -1.0"``)
 and says how to fix it. Robots are numbered from 1 in files (like the paper); the Python API is
 0-based.
+
+This module is the schema: the tables' dataclasses and keys, :func:`from_table` (the validation)
+and :class:`Scenario`, the warnings about inputs that are valid but probably not meant
+(:func:`input_warnings`), and :func:`load`. Finding a scenario's file by name or path and reading
+its table is :mod:`carform_mj.scenario_files` (below this module: it knows no schema); what a
+valid scenario will cost to run and whether RK4 is stable for it is :mod:`carform_mj.estimates`
+(above it: it reads a :class:`Scenario`).
 """
 
 from __future__ import annotations
 
-import importlib.util
 import math
 import os
-import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,19 +27,16 @@ from typing import Any
 import numpy as np
 
 from carform_mj import config as cfg
-from carform_mj import openloop
+from carform_mj import openloop, scenario_files
 from carform_mj import trajectory as traj
 from carform_mj.config import MAX_DURATION, MAX_HEADING, MAX_LENGTH, MAX_POSITION, MAX_SPEED, is_multiple
 from carform_mj.control import FEEDFORWARD, FILTERS, LAWS, MODES, STEER_FEEDBACK, Avoidance, Controller
 from carform_mj.graph import FormationGraph
 from carform_mj.network import NetworkConfig
 from carform_mj.openloop import LAW_KEYS, OPEN_LOOP, InputRow
-from carform_mj.resources import SCENARIOS_DIR
 from carform_mj.vehicle import KEYS as VEHICLE_KEYS
 from carform_mj.vehicle import Vehicle
 
-SCENARIO_PATH_ENV = "CARFORM_SCENARIO_PATH"
-"""Environment variable: more folders to look up scenario names in (``os.pathsep``-separated)."""
 MAX_RECORDED = 2e8  # robot-samples in one rollout (~6 GB of float64 state)
 MAX_STEPS = 1e10  # integration steps of one rollout
 MAX_EDGES = 1_000_000
@@ -43,18 +45,6 @@ checking Definition 1 costs about :data:`EDGE_SECONDS` and :data:`EDGE_BYTES` pe
 control step of every robot sums over its edges (a complete graph of 1000 robots has 999,000)."""
 EDGE_SECONDS = 5e-6  # [s] validation time per sensing edge (measured 1.8-5.6 µs)
 EDGE_BYTES = 400  # [B] peak memory per sensing edge while validating (measured ~370 B)
-MAX_RUN_SECONDS = 3600.0
-"""[s] estimated simulation and metrics time of one run above which it is refused unless forced."""
-MAX_RUN_MEMORY_FRACTION = 0.5
-"""Estimated peak memory of one run, as a fraction of the machine's RAM (8 GB where unknown), above
-which it is refused unless forced."""
-# Cost model of :func:`estimate` (measured on one core, docs/outputs.md): the kinematic RK4 per
-# step and robot-or-edge, a MuJoCo step per robot, metrics per robot pair and sample, and the
-# float64 values held per robot and recorded sample (state, inputs, rollout arrays, metrics).
-_KINEMATIC_SECONDS = 1.5e-7
-_PHYSICS_SECONDS = 2.5e-5
-_PAIR_SECONDS = 4e-9
-_SAMPLE_BYTES = {"kinematic": 256, "physics": 640}
 WORLD_LIMIT = 1e7
 """[m] the bounded world of a run: a robot whose |x| or |y| exceeds it has left every trajectory a
 valid scenario can drive (starts within :data:`MAX_POSITION`), and its run stops as diverged (exit
@@ -685,160 +675,14 @@ def _check_graph_size(formation: Any, n: int) -> None:
         "formation",
         "edges" if "edges" in formation else "graph",
         f"{what} has {edges:,} sensing edges (limit {MAX_EDGES:,}): checking it takes about "
-        f"{edges * EDGE_SECONDS:.0f} s and {_size(edges * EDGE_BYTES)}, and every control step sums over "
-        "them; use a sparser graph (ring, path, star, or an edges list), or pass --force",
+        f"{edges * EDGE_SECONDS:.0f} s and {cfg.format_bytes(edges * EDGE_BYTES)}, and every control step "
+        "sums over them; use a sparser graph (ring, path, star, or an edges list), or pass --force",
     )
-
-
-def _size(nbytes: float) -> str:
-    for unit, scale in (("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
-        if nbytes >= scale:
-            return f"{nbytes / scale:.1f} {unit}"
-    return f"{nbytes:.0f} B"
-
-
-def _time(seconds: float) -> str:
-    if seconds >= 3600:
-        return f"{seconds / 3600:.1f} h"
-    if seconds >= 60:
-        return f"{seconds / 60:.0f} min"
-    return f"{seconds:.1f} s"
-
-
-def machine_memory() -> float:
-    """[B] the machine's physical memory (8 GB where the platform does not say)."""
-    try:
-        return float(os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
-    except (ValueError, OSError, AttributeError):
-        return 8e9
-
-
-@dataclass(frozen=True)
-class Estimate:
-    """What one run of a scenario is expected to cost: peak memory [B] and time [s] (simulation and
-    metrics), from the cost model of :func:`estimate`."""
-
-    memory: float
-    seconds: float
-    what: str
-    channel: float = 0.0
-    """[B] of :attr:`memory`: the network channel's history of past α, which the longest delay sets."""
-    delay: str = ""
-    """The ``network`` key of that longest delay (``delay``, ``delays`` or ``own_delay``)."""
-
-    def refusal(self) -> str | None:
-        """The message refusing this run (above :data:`MAX_RUN_SECONDS` or the memory limit), or
-        ``None``; it names the key that asks for the memory: the delay, where the channel's history
-        of past α takes most of it, else the duration."""
-        limit = MAX_RUN_MEMORY_FRACTION * machine_memory()
-        if self.memory <= limit and self.seconds <= MAX_RUN_SECONDS:
-            return None
-        if self.memory > limit and self.channel > self.memory / 2:
-            return (
-                f"network.{self.delay}: the channel keeps every α sent within the delay, about "
-                f"{_size(self.channel)} for {self.what} (limit {_size(limit)} in all); shorten the delay "
-                "or raise network.period"
-            )
-        return (
-            f"duration: {self.what} needs about {_size(self.memory)} of memory and {_time(self.seconds)} "
-            f"(limits {_size(limit)}, {_time(MAX_RUN_SECONDS)}); shorten it, raise sim.record_dt or use "
-            "fewer robots"
-        )
-
-
-def estimate(scenario: Scenario, backend: str = "kinematic") -> Estimate:
-    """The expected peak memory and time of one run of ``scenario`` on ``backend``.
-
-    Simulation: RK4 steps × (robots + edges) (kinematic) or MuJoCo steps × robots (physics);
-    metrics: recorded samples × robot pairs (the smallest pair distances); memory: recorded samples ×
-    robots × the values held per robot and sample.
-    """
-    n, samples = scenario.num_robots, round(scenario.duration / scenario.sim.record_dt) + 1
-    if backend == "physics":
-        sim = scenario.duration / scenario.physics.timestep * n * _PHYSICS_SECONDS
-    else:
-        edges = 0 if scenario.control.open_loop or scenario.graph is None else scenario.graph.num_edges
-        sim = scenario.duration / scenario.sim.dt * (n + edges) * _KINEMATIC_SECONDS
-    seconds = sim + 2 * samples * n * (n - 1) / 2 * _PAIR_SECONDS
-    net = scenario.network
-    lags = {
-        "delay" if len(set(net.delay)) <= 1 else "delays": max(net.delay, default=0.0),
-        "own_delay": net.own_delay,
-    }
-    delay = max(lags, key=lags.__getitem__)
-    # the channel's history: one (x, y) per robot and exchange within the longest delay
-    channel = 0.0 if net.ideal else (lags[delay] / net.period + 1) * n * 16.0
-    memory = samples * n * _SAMPLE_BYTES.get(backend, 640) + channel
-    what = f"{scenario.duration:g} s of {n} robots ({samples:,} samples, {backend})"
-    return Estimate(memory=memory, seconds=seconds, what=what, channel=channel, delay=delay)
 
 
 TURN_MARGIN = 0.9
 """A trajectory draws a warning when it turns on a radius below this fraction of the smallest one a
 robot can drive at its steering limit (a few percent less only costs tracking error at the bends)."""
-RK4_LIMIT = 2.785
-"""|h·λ| at which RK4 stops being stable on the negative real axis (the closed loop's α modes)."""
-
-
-def _rk4_gain(z: np.ndarray) -> np.ndarray:
-    """|R(z)| of RK4, R(z) = 1 + z + z²/2 + z³/6 + z⁴/24: a mode ż = λz grows per step by this."""
-    return np.abs(1 + z + z**2 / 2 + z**3 / 6 + z**4 / 24)
-
-
-def rk4_bound(scenario: Scenario) -> str | None:
-    """Whether the kinematic backend's fixed RK4 step is stable for the scenario's gains.
-
-    Linearized, the α errors obey ``ė = −k M e`` with M the graph Laplacian L (formation) or
-    L + E_leader (marching), and the anti-windup state decays at ``ks``; RK4 with step ``sim.dt``
-    is stable if ``|R(−k·λ·dt)| ≤ 1`` for every eigenvalue λ of M (and for ``ks``): for real λ,
-    ``k·λ_max·dt ≤`` :data:`RK4_LIMIT`.
-
-    Returns:
-        A message naming the bound and how to meet it, or ``None`` when the step is stable.
-    """
-    graph, c, dt = scenario.graph, scenario.control, scenario.sim.dt
-    if c.open_loop or graph is None:  # no law, no α modes: RK4 of eq. (2) at held inputs
-        return None
-    marching = c.mode == "marching"
-    degree = np.diff(graph.indptr).astype(np.float64)
-    if marching:
-        degree[c.leader] += 1.0
-    # Gershgorin: every eigenvalue lies in a disc centred at d_i of radius d_i (L), so k·dt·max d_i ≤ 1
-    # puts every −k·λ·dt in the disc |z + 1| ≤ 1, inside RK4's region: stable without an eigensolve.
-    steer = float(_rk4_gain(np.array(-c.ks * dt))) > 1 + 1e-12
-    if c.k * dt * degree.max(initial=0.0) <= 1.0 and not steer:
-        return None
-    if steer:
-        return (
-            f"control.ks: ks·dt = {c.ks:g}·{dt:g} = {c.ks * dt:.3g} exceeds RK4's stability limit "
-            f"{RK4_LIMIT} (sim.dt = {dt:g} s); lower control.ks below {RK4_LIMIT / dt:.3g} or sim.dt below "
-            f"{RK4_LIMIT / max(c.ks, 1e-300):.3g} s"
-        )
-    lam = _spectrum(graph.leader_matrix(c.leader) if marching else graph.laplacian(), graph.directed)
-    if lam.size == 0 or float(_rk4_gain(-c.k * dt * lam).max()) <= 1 + 1e-12:
-        return None
-    top = float(np.abs(lam).max())
-    of = "L + E_leader" if marching else "L"
-    return (
-        f"control.k: k·λ_max·dt = {c.k:g}·{top:.4g}·{dt:g} = {c.k * top * dt:.3g} exceeds RK4's stability "
-        f"limit {RK4_LIMIT} (λ_max of {of} of the formation graph, sim.dt = {dt:g} s): the kinematic run "
-        f"would diverge; lower control.k below {RK4_LIMIT / (top * dt):.3g} or sim.dt below "
-        f"{RK4_LIMIT / (c.k * top):.3g} s"
-    )
-
-
-def _spectrum(matrix: np.ndarray, directed: bool) -> np.ndarray:
-    """The eigenvalues of ``matrix`` that decide RK4's stability: all of them up to 600 robots, else
-    the few of largest magnitude (ARPACK)."""
-    if matrix.shape[0] <= 600:
-        return np.linalg.eigvals(matrix) if directed else np.linalg.eigvalsh(matrix)
-    from scipy.sparse import csr_matrix
-    from scipy.sparse.linalg import eigs, eigsh
-
-    sparse = csr_matrix(matrix)
-    if directed:
-        return eigs(sparse, k=4, which="LM", return_eigenvectors=False)
-    return eigsh(sparse, k=2, which="LA", return_eigenvectors=False)
 
 
 def input_warnings(scenario: Scenario, backend: str | None = None) -> list[str]:
@@ -923,165 +767,12 @@ def input_warnings(scenario: Scenario, backend: str | None = None) -> list[str]:
     return out
 
 
-def available() -> list[str]:
-    """Names of the scenarios shipped with the package (TOML files and scenario scripts)."""
-    return sorted(_names_in(SCENARIOS_DIR))
-
-
-def _names_in(folder: Path) -> set[str]:
-    names = {p.stem for p in folder.glob("*.toml")}
-    return names | {p.stem for p in folder.glob("*.py") if _defines_scenario(p)}
-
-
-def _defines_scenario(path: Path) -> bool:
-    return "def scenario(" in cfg.read_text(path, "scenario script")
-
-
-class ScenarioShadowWarning(UserWarning):
-    """A scenario name that means another file than the user may think: a file of
-    ``$CARFORM_SCENARIO_PATH`` shadowing a shipped scenario, or a file of that name in the current
-    folder that a bare name does not run."""
-
-
-_SEPARATORS = tuple(sorted({"/", os.sep, os.altsep or "/"}))
-
-
-def is_path(ref: str | os.PathLike[str]) -> bool:
-    """Whether a scenario (or sweep spec) reference is a path rather than a name: a ``Path``, or a
-    string holding a path separator or ending in ``.toml`` or ``.py``."""
-    if isinstance(ref, os.PathLike):
-        return True
-    return any(sep in ref for sep in _SEPARATORS) or ref.endswith((".toml", ".py"))
-
-
-def search_path() -> list[Path]:
-    """The folders of ``$CARFORM_SCENARIO_PATH`` (``os.pathsep``-separated), in order, where a scenario
-    *name* is looked up before the shipped scenarios. The current folder is never searched: a file
-    there runs when it is given as a path (``./NAME.toml``)."""
-    return [Path(p) for p in os.environ.get(SCENARIO_PATH_ENV, "").split(os.pathsep) if p]
-
-
-def _scenario_in(folder: Path, name: str) -> Path | None:
-    """``NAME.toml``, else a ``NAME.py`` that defines ``scenario()``, in ``folder``."""
-    for candidate in (folder / f"{name}.toml", folder / f"{name}.py"):
-        if candidate.is_file() and (candidate.suffix == ".toml" or _defines_scenario(candidate)):
-            return candidate
-    return None
-
-
-def _same_folder(a: Path, b: Path) -> bool:
-    try:
-        return a.resolve() == b.resolve()
-    except OSError:
-        return False
-
-
-def resolve(ref: str | os.PathLike[str]) -> Path:
-    """The file of a scenario reference: a path, or a name (docs/scenarios.md, "Finding a scenario").
-
-    A ``Path``, or a string with a path separator or ending in ``.toml``/``.py``, is a path (relative
-    to the current folder). Anything else is a name ``NAME``: ``NAME.toml``, or a ``NAME.py`` that
-    defines ``scenario()``, in the first folder of ``$CARFORM_SCENARIO_PATH`` that has one
-    (:func:`search_path`), else the shipped scenario. A file of the search path that shadows a
-    shipped scenario draws a :class:`ScenarioShadowWarning` naming both; so does a file of that name
-    in the current folder, which a name never runs.
-
-    Raises:
-        ValueError: naming the file that is missing (or not a scenario file), or every place a name
-            was looked up in.
-    """
-    if is_path(ref):
-        path = Path(ref)
-        if path.suffix not in (".toml", ".py"):
-            raise ValueError(f"scenario: {str(path)!r} is not a .toml or .py file; give the scenario file's "
-                             "full name, or a scenario name without a folder")  # fmt: skip
-        if path.is_file():
-            return path
-        what = "is a folder, not a scenario file" if path.is_dir() else "not found"
-        raise ValueError(f"scenario: file {str(path)!r} {what}")
-    name = str(ref)
-    if cfg.name_problem(name) is not None:
-        raise ValueError(f"scenario: {name!r} is not a scenario name; give a name (see `carform list`) or "
-                         "a .toml/.py path")  # fmt: skip
-    folders = search_path()
-    shipped = _scenario_in(SCENARIOS_DIR, name)
-    found = next((p for p in (_scenario_in(f, name) for f in folders) if p is not None), None)
-    if found is not None and shipped is not None and not _same_folder(found.parent, SCENARIOS_DIR):
-        warnings.warn(
-            f"scenario {name!r} is {found} (${SCENARIO_PATH_ENV}), which shadows the shipped {shipped}; "
-            "give a path to choose one explicitly",
-            ScenarioShadowWarning,
-            stacklevel=2,
-        )
-    path = found or shipped
-    here = [p for p in (Path(f"{name}.toml"), Path(f"{name}.py")) if p.is_file()]
-    if here and (path is None or not _same_folder(path.parent, Path.cwd())):
-        local = f".{os.sep}{here[0]}"
-        if path is None:
-            raise ValueError(
-                f"scenario: {name!r} is not a shipped scenario nor one in ${SCENARIO_PATH_ENV}; the file "
-                f"{here[0]} in the current folder runs only when given as a path: {local}"
-            )
-        warnings.warn(
-            f"scenario {name!r} is {path}; {here[0]} in the current folder is not used (a name never runs "
-            f"a file from the current folder): give {local} to run it",
-            ScenarioShadowWarning,
-            stacklevel=2,
-        )
-    if path is not None:
-        return path
-    searched = f" nor in ${SCENARIO_PATH_ENV} ({', '.join(map(str, folders))})" if folders else ""
-    raise ValueError(
-        f"scenario: {name!r} is neither a .toml/.py path nor a shipped scenario{searched}; shipped: "
-        f"{', '.join(available())}"
-    )
-
-
 def load(ref: str | os.PathLike[str]) -> Scenario:
     """Load and validate a scenario by name (``paper_marching``) or by path (TOML or ``.py``):
-    :func:`resolve` says which file.
+    :func:`carform_mj.scenario_files.resolve` says which file, and
+    :func:`carform_mj.scenario_files.read_table` reads it.
 
     A ``.py`` scenario defines ``scenario() -> dict`` returning the same table a TOML file holds.
     """
-    path = resolve(ref)
-    if path.suffix == ".toml":
-        table = cfg.toml_text(cfg.read_text(path, "scenario file", f"{path.name}: not valid TOML"), path.name)
-    else:
-        cfg.read_text(path, "scenario script")  # not UTF-8: an error naming the file, not Python's
-        table = _table_from_script(path)
-    return from_table(table, source=path)
-
-
-def _raised(err: BaseException) -> str:
-    if isinstance(err, SystemExit):
-        return f"it called sys.exit({err.code!r}); a scenario script must return its table, not exit"
-    return f"{type(err).__name__}: {err}"
-
-
-def _table_from_script(path: Path) -> dict[str, Any]:
-    spec = importlib.util.spec_from_file_location(f"carform_scenario_{path.stem}", path)
-    if spec is None or spec.loader is None:
-        raise ValueError(f"{path.name}: cannot import")
-    module = importlib.util.module_from_spec(spec)
-    # The user's script is input: whatever it raises -- sys.exit() and any other BaseException
-    # included, which would otherwise end the command with its status as if it had succeeded --
-    # is reported in one line (the chain kept). Only an interrupt stays an interrupt.
-    try:
-        spec.loader.exec_module(module)
-    except KeyboardInterrupt:
-        raise
-    except BaseException as err:
-        raise ValueError(f"{path.name}: importing the script failed: {_raised(err)}") from err
-    if not callable(getattr(module, "scenario", None)):
-        raise ValueError(
-            f"{path.name}: a scenario script must define scenario() returning the scenario table"
-        )
-    try:
-        table = module.scenario()
-    except KeyboardInterrupt:
-        raise
-    except BaseException as err:
-        raise ValueError(f"{path.name}: scenario() failed: {_raised(err)}") from err
-    if not isinstance(table, Mapping):
-        raise ValueError(f"{path.name}: scenario() must return a dict, got {type(table).__name__}")
-    return dict(table)
+    path = scenario_files.resolve(ref)
+    return from_table(scenario_files.read_table(path), source=path)

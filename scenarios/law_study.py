@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from carform_mj import backends, groups, io, metrics, scenario, sweep
+from carform_mj import backends, groups, io, metrics, scenario, scenario_files, sweep
 from carform_mj.cli import parse_setting
 from carform_mj.rollout import RolloutError
 
@@ -211,7 +211,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"wrote {basin_maps(args.maps)}")
         return 0
     # an open-loop scenario runs no law
-    names = args.only or [n for n in scenario.available() if not scenario.load(n).control.open_loop]
+    names = args.only or [n for n in scenario_files.available() if not scenario.load(n).control.open_loop]
     tag = "".join(f"_{key}={value}" for key, value in args.settings).replace("/", "-")
     out = Path.cwd() / "renders" / "laws" / f"scenarios_{args.backend}{tag}.json"
     done = json.loads(out.read_text()) if out.is_file() else {}

@@ -13,6 +13,7 @@ import pytest
 
 import carform_mj
 from carform_mj import backends, rollout, runner, scenario
+from carform_mj.resources import SCENARIOS_DIR
 
 API_DOC = Path(__file__).resolve().parent.parent / "docs" / "api.md"
 SHORT = "paper_marching"  # three robots; every run here is cut to a few seconds
@@ -77,7 +78,7 @@ def test_simulate_is_the_backends_simulate_bitwise(backend, tmp_path):
     short = scenario.load(SHORT).replace(duration=2.0)
     path = tmp_path / "short.toml"
     path.write_text(
-        (scenario.SCENARIOS_DIR / f"{SHORT}.toml")
+        (SCENARIOS_DIR / f"{SHORT}.toml")
         .read_text(encoding="utf-8")
         .replace("duration = 250.0", "duration = 2.0"),
         encoding="utf-8",

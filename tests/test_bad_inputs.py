@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from carform_mj import cli, config, scenario, sweep
+from carform_mj import cli, config, estimates, scenario, scenario_files, sweep
 from carform_mj.backends import actuated, kinematic, physics
 from carform_mj.resources import SCENARIOS_DIR
 from carform_mj.rollout import DivergenceError
@@ -40,7 +40,7 @@ def env(**extra: str) -> dict[str, str]:
     out = dict(os.environ)
     out.pop("PYTHONPATH", None)
     out.pop(config.FORCE_ENV, None)
-    out.pop(scenario.SCENARIO_PATH_ENV, None)
+    out.pop(scenario_files.SCENARIO_PATH_ENV, None)
     out.update(extra)
     return out
 
@@ -157,18 +157,18 @@ def test_the_channels_memory_refusal_names_the_delay(monkeypatch):
     sc = scenario.load("delay_square").replace(
         duration=1e5, sim={"record_dt": 100.0}, network={"period": 0.02, "delay": 1e5}
     )
-    est = scenario.estimate(sc)
+    est = estimates.estimate(sc)
     assert est.channel > est.memory / 2 and est.delay == "delay"
-    monkeypatch.setattr(scenario, "machine_memory", lambda: 2 * est.channel)  # the limit is half of it
+    monkeypatch.setattr(estimates, "machine_memory", lambda: 2 * est.channel)  # the limit is half of it
     message = est.refusal()
     assert message is not None and message.startswith("network.delay: the channel keeps every α sent")
     assert "shorten the delay or raise network.period" in message
-    plain = scenario.estimate(scenario.load("delay_square"))
+    plain = estimates.estimate(scenario.load("delay_square"))
     assert plain.refusal() is None and 0 < plain.channel < 1e6
 
 
 def test_every_shipped_scenario_and_sweep_rollout_is_within_the_limits():
-    for name in scenario.available():
+    for name in scenario_files.available():
         scenario.load(name)
     for path in sorted(SCENARIOS_DIR.glob("sweeps/*.toml")):
         spec = sweep.load_spec(path)
@@ -339,7 +339,7 @@ def test_a_file_in_the_current_folder_never_shadows_a_shipped_name(tmp_path, suf
 def test_a_bare_name_of_a_file_in_the_cwd_is_an_error_giving_the_path(tmp_path, capsys, monkeypatch):
     _local_copy(tmp_path, "mine", ".toml")
     monkeypatch.chdir(tmp_path)
-    monkeypatch.delenv(scenario.SCENARIO_PATH_ENV, raising=False)
+    monkeypatch.delenv(scenario_files.SCENARIO_PATH_ENV, raising=False)
     cli_error(capsys, ["check", "mine"], "scenario: 'mine' is not a shipped scenario",
               "mine.toml in the current folder runs only when given as a path: ./mine.toml")  # fmt: skip
     cli_error(capsys, ["check", "nothing_here"], "'nothing_here' is neither a .toml/.py path nor a shipped",
@@ -368,17 +368,17 @@ def test_the_search_path_is_searched_first_and_shadowing_is_one_warning_naming_b
 
 
 def test_the_shipped_folder_in_the_search_path_is_no_shadow(monkeypatch, recwarn):
-    monkeypatch.setenv(scenario.SCENARIO_PATH_ENV, str(SCENARIOS_DIR))
-    assert scenario.resolve("paper_marching") == SCENARIOS_DIR / "paper_marching.toml"
+    monkeypatch.setenv(scenario_files.SCENARIO_PATH_ENV, str(SCENARIOS_DIR))
+    assert scenario_files.resolve("paper_marching") == SCENARIOS_DIR / "paper_marching.toml"
     monkeypatch.chdir(SCENARIOS_DIR)  # the shipped files themselves in the current folder
-    assert scenario.resolve("paper_marching") == SCENARIOS_DIR / "paper_marching.toml"
-    assert not [w for w in recwarn if issubclass(w.category, scenario.ScenarioShadowWarning)]
+    assert scenario_files.resolve("paper_marching") == SCENARIOS_DIR / "paper_marching.toml"
+    assert not [w for w in recwarn if issubclass(w.category, scenario_files.ScenarioShadowWarning)]
 
 
 def test_a_shadow_warning_from_the_api(tmp_path, monkeypatch):
     _local_copy(tmp_path / "sp", suffix=".toml")
-    monkeypatch.setenv(scenario.SCENARIO_PATH_ENV, str(tmp_path / "sp"))
-    with pytest.warns(scenario.ScenarioShadowWarning, match="shadows the shipped"):
+    monkeypatch.setenv(scenario_files.SCENARIO_PATH_ENV, str(tmp_path / "sp"))
+    with pytest.warns(scenario_files.ScenarioShadowWarning, match="shadows the shipped"):
         assert scenario.load("paper_marching").duration == 5.0
 
 

@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from carform_mj import cli, kinematics, runner, scenario, sweep
-from carform_mj.resources import SWEEPS_DIR
+from carform_mj import cli, kinematics, runner, scenario, scenario_files, sweep
+from carform_mj.resources import SCENARIOS_DIR, SWEEPS_DIR
 from carform_mj.rollout import CORE_FIELDS, Rollout
 
 REPO = Path(__file__).resolve().parent.parent
@@ -222,7 +222,7 @@ def test_quiet_prints_nothing(tmp_path: Path, capsys: pytest.CaptureFixture[str]
 
 
 def test_run_a_toml_file_by_path(tmp_path: Path) -> None:
-    text = (scenario.SCENARIOS_DIR / "paper_marching.toml").read_text(encoding="utf-8")
+    text = (SCENARIOS_DIR / "paper_marching.toml").read_text(encoding="utf-8")
     path = tmp_path / "mine.toml"
     path.write_text(text.replace('name = "paper_marching"', 'name = "mine"'), encoding="utf-8")
     run_ok(str(path), "--duration", "1", "--out", str(tmp_path / "out"), "--quiet", "--no-plots")
@@ -240,7 +240,7 @@ def test_unknown_scenario(capsys: pytest.CaptureFixture[str], tmp_path: Path) ->
 
 
 def test_toml_with_a_bad_key(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
-    text = (scenario.SCENARIOS_DIR / "paper_marching.toml").read_text(encoding="utf-8")
+    text = (SCENARIOS_DIR / "paper_marching.toml").read_text(encoding="utf-8")
     path = tmp_path / "bad.toml"
     path.write_text(text.replace("l3 = 3.0", "l33 = 3.0"), encoding="utf-8")
     assert_cli_error(
@@ -648,7 +648,7 @@ def shipped_sweeps() -> list[str]:
 def test_list(capsys: pytest.CaptureFixture[str]) -> None:
     assert cli.main(["list"]) == 0
     lines = capsys.readouterr().out.splitlines()
-    scenarios, sweeps = scenario.available(), shipped_sweeps()
+    scenarios, sweeps = scenario_files.available(), shipped_sweeps()
     assert lines[0] == "scenarios (carform run NAME):"
     assert lines[1 + len(scenarios)] == "sweep specs (carform sweep NAME):"
     assert len(lines) == 2 + len(scenarios) + len(sweeps)
@@ -665,7 +665,7 @@ def test_list_json(capsys: pytest.CaptureFixture[str]) -> None:
     assert cli.main(["list", "--json"]) == 0
     entries = json.loads(capsys.readouterr().out)
     assert [(e["name"], e["kind"]) for e in entries] == [
-        *((name, "scenario") for name in scenario.available()),
+        *((name, "scenario") for name in scenario_files.available()),
         *((name, "sweep") for name in shipped_sweeps()),
     ]
     for e in entries:
@@ -706,7 +706,7 @@ def test_version(capsys: pytest.CaptureFixture[str]) -> None:
 # -- every shipped scenario runs -------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("name", scenario.available())
+@pytest.mark.parametrize("name", scenario_files.available())
 def test_every_shipped_scenario_runs(name: str, tmp_path: Path) -> None:
     run_ok(name, "--duration", "1", "--no-plots", "--quiet", "--out", str(tmp_path))
     sc = scenario.load(name)

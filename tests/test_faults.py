@@ -34,7 +34,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from carform_mj import cli, config, io, metrics, runner, scenario, sweep
+from carform_mj import cli, config, estimates, io, metrics, runner, scenario, scenario_files, sweep
 from carform_mj.backends import kinematic
 from carform_mj.rollout import RUN_ID, DivergenceError, Rollout
 
@@ -537,8 +537,8 @@ def test_json_outputs_are_strict():
 
 
 def test_the_rk4_bound_accepts_every_shipped_scenario():
-    for name in scenario.available():
-        assert scenario.rk4_bound(scenario.load(name)) is None, name
+    for name in scenario_files.available():
+        assert estimates.rk4_bound(scenario.load(name)) is None, name
 
 
 # == 4. degenerate and dangerous inputs ================================================================
@@ -600,7 +600,7 @@ def test_overlapping_and_identical_starts_name_the_robots(tmp_path, capsys):
 
 
 def test_every_shipped_scenario_passes_the_preflight():
-    for name in scenario.available():
+    for name in scenario_files.available():
         sc = scenario.load(name)
         for backend in ("kinematic", "physics"):
             assert runner.preflight(sc, backend) == [], (name, backend)
@@ -671,9 +671,9 @@ def test_force_lifts_the_graph_limit(monkeypatch, tmp_path, capsys):
 
 def test_a_run_estimated_too_long_is_refused_with_the_estimate(monkeypatch, tmp_path, capsys):
     sc = scenario.load("paper_marching")
-    est = scenario.estimate(sc)
+    est = estimates.estimate(sc)
     assert 0 < est.seconds < 60 and 0 < est.memory < 1e9 and est.refusal() is None
-    monkeypatch.setattr(scenario, "MAX_RUN_SECONDS", est.seconds / 2)
+    monkeypatch.setattr(estimates, "MAX_RUN_SECONDS", est.seconds / 2)
     line = cli_error(
         capsys, ["run", "paper_marching", "--out", str(tmp_path), "--quiet"], "duration: 250 s of 3 robots"
     )

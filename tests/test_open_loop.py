@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from carform_mj import kernels, kinematics, metrics, openloop, runner, scenario
+from carform_mj import estimates, kernels, kinematics, metrics, openloop, runner, scenario
 from carform_mj.backends import kinematic
 from carform_mj.rollout import CORE_FIELDS
 
@@ -56,7 +56,7 @@ def test_shared_rows_and_a_robots_own_rows_resolve_per_robot() -> None:
     starts, v, _ = openloop.tables([(sc.control.inputs, sc.vehicles)], 0.3)
     np.testing.assert_array_equal(starts, [[0, 2, 4, 5]])
     np.testing.assert_allclose(v[0], speed / L3)
-    assert scenario.rk4_bound(sc) is None
+    assert estimates.rk4_bound(sc) is None
     with pytest.raises(ValueError, match=r"^control\.mode: 'ol' is open_loop and runs no law"):
         sc.controller()
 

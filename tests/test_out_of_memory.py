@@ -11,7 +11,7 @@ from typing import Any
 
 import pytest
 
-from carform_mj import cli, config, runner, scenario, sweep
+from carform_mj import cli, config, estimates, runner, sweep
 
 NUMPY_SAYS = "Unable to allocate 74.5 GiB for an array with shape (100000001, 100) and data type float64"
 
@@ -47,7 +47,7 @@ def run_argv(tmp_path: Any, *extra: str) -> list[str]:
 
 
 def test_the_channel_of_a_long_delay_is_named(no_memory, monkeypatch, tmp_path, capsys):
-    monkeypatch.setattr(scenario, "machine_memory", lambda: 1e9)
+    monkeypatch.setattr(estimates, "machine_memory", lambda: 1e9)
     # 2,000,000 exchanges within the delay, recorded once a second: the channel takes the memory
     sets = ["network.delay=40000.0", "sim.record_dt=1.0"]
     argv = run_argv(tmp_path, "--duration", "40000", *[a for s in sets for a in ("--set", s)])
@@ -58,7 +58,7 @@ def test_the_channel_of_a_long_delay_is_named(no_memory, monkeypatch, tmp_path, 
 
 
 def test_the_recorded_samples_of_a_long_run_are_named(no_memory, monkeypatch, tmp_path, capsys):
-    monkeypatch.setattr(scenario, "machine_memory", lambda: 1e9)
+    monkeypatch.setattr(estimates, "machine_memory", lambda: 1e9)
     line = memory_error(capsys, run_argv(tmp_path, "--duration", "100000", "--force"))
     assert line.startswith("carform: error: duration: out of memory (Unable to allocate")
     assert "shorten it, raise sim.record_dt or use fewer robots" in line and "network" not in line
@@ -101,9 +101,9 @@ def sweep_spec(tmp_path: Any) -> Any:
 def test_a_sweep_chunk_names_its_rollouts_and_what_is_known(case, no_memory, monkeypatch, tmp_path, capsys):
     path = sweep_spec(tmp_path)
     spec = sweep.load_spec(path)
-    one = scenario.estimate(spec.scenario(0), spec.backend).memory
+    one = estimates.estimate(spec.scenario(0), spec.backend).memory
     total = {"small": 100 * one, "chunks": 15 * one, "rollout": 5 * one}[case]
-    monkeypatch.setattr(scenario, "machine_memory", lambda: total)
+    monkeypatch.setattr(estimates, "machine_memory", lambda: total)
     argv = ["sweep", str(path), "--out", str(tmp_path / "out"), "--workers", "0", "--chunk-size", "2"]
     line = memory_error(capsys, [*argv, "--quiet", "--no-plots"])
     assert line.startswith("carform: error: rollouts 0..1 (a chunk of 2): ")

@@ -24,6 +24,7 @@ import numpy as np
 import pytest
 
 from carform_mj import cli, config, io, render, runner, scenario
+from carform_mj.resources import SCENARIOS_DIR
 from carform_mj.rollout import RUN_ID, Rollout
 
 SHORT = ["--duration", "1"]
@@ -38,7 +39,7 @@ def _unforced(monkeypatch: pytest.MonkeyPatch) -> None:
 def base(tmp_path: Path) -> Path:
     """``base.toml``: the shipped paper_marching renamed ``base`` (a prefix of ``baseline_result``),
     in a folder of its own."""
-    text = (scenario.SCENARIOS_DIR / "paper_marching.toml").read_text(encoding="utf-8")
+    text = (SCENARIOS_DIR / "paper_marching.toml").read_text(encoding="utf-8")
     folder = tmp_path / "scenarios"
     folder.mkdir()
     path = folder / "base.toml"

@@ -15,10 +15,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from carform_mj import scenario
+from carform_mj import scenario, scenario_files
+from carform_mj.resources import SCENARIOS_DIR
 from carform_mj.scenario import Scenario, Vehicle
 
-PAPER_TOML = scenario.SCENARIOS_DIR / "paper_marching_saturated.toml"
+PAPER_TOML = SCENARIOS_DIR / "paper_marching_saturated.toml"
 PAPER = tomllib.loads(PAPER_TOML.read_text(encoding="utf-8"))
 PAPER_OFFSETS = [[2, 1, 0.0, 11.0], [3, 2, 16.5, -11.0], [3, 1, 16.5, 0.0]]
 
@@ -53,7 +54,7 @@ def raises(table: dict[str, Any], *parts: str) -> str:
 
 
 def test_available_lists_the_shipped_scenarios() -> None:
-    names = scenario.available()
+    names = scenario_files.available()
     assert names == sorted(names)
     assert {"paper_marching", "paper_marching_saturated", "formation_wedge", "formation_hexagon"} <= set(
         names
@@ -62,12 +63,12 @@ def test_available_lists_the_shipped_scenarios() -> None:
     assert len(names) == len(set(names))
 
 
-@pytest.mark.parametrize("name", scenario.available())
+@pytest.mark.parametrize("name", scenario_files.available())
 def test_every_shipped_scenario_loads(name: str) -> None:
     sc = scenario.load(name)
     assert isinstance(sc, Scenario)
     assert sc.name == name
-    assert sc.source is not None and sc.source.parent == scenario.SCENARIOS_DIR
+    assert sc.source is not None and sc.source.parent == SCENARIOS_DIR
     assert sc.poses.shape == (sc.num_robots, 4)
     assert np.all(np.isfinite(sc.poses))
     assert sc.duration > 0
@@ -533,7 +534,7 @@ def test_toml_that_is_not_utf8(tmp_path: Path) -> None:
 def test_unknown_scenario_name_lists_the_shipped_ones() -> None:
     with pytest.raises(ValueError, match=r"^scenario: 'paper_marchin' is neither") as info:
         scenario.load("paper_marchin")
-    for name in scenario.available():
+    for name in scenario_files.available():
         assert name in str(info.value)
 
 

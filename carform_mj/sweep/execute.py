@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from carform_mj import backends, config, io, metrics, processes, runner
+from carform_mj import backends, config, estimates, io, metrics, processes, runner
 from carform_mj import scenario as scn
 from carform_mj.backends.kinematic import simulate_batch as simulate_batch  # the sweep's name since 0.1
 from carform_mj.rollout import Rollout, RolloutError
@@ -676,7 +676,7 @@ def _check_size(spec: SweepSpec, count: int, workers: int | None) -> None:
     """Refuse more than :data:`MAX_UNFORCED_ROLLOUTS` rollouts unless forced, with the estimates."""
     if count <= MAX_UNFORCED_ROLLOUTS or config.forced():
         return
-    one = scn.estimate(scn.from_table(spec.recipe.base_table), spec.backend).seconds
+    one = estimates.estimate(scn.from_table(spec.recipe.base_table), spec.backend).seconds
     slots = workers or os.cpu_count() or 1
     raise ValueError(
         f"axes: the sweep has {count:,} rollouts to run (limit {MAX_UNFORCED_ROLLOUTS:,} without --force): "
@@ -766,22 +766,23 @@ def _chunk_memory(recipe: Recipe, chunk: list[RolloutItem], err: MemoryError, sl
     try:
         index, _, _, seed, params = chunk[0]
         sc = recipe.scenario(index, seed, params)
-        one = scn.estimate(sc, recipe.backend).memory
+        one = estimates.estimate(sc, recipe.backend).memory
     except Exception:  # the error stands as it is
         return runner.OutOfMemory(f"{where}: out of memory ({err}); {kept}")
-    total = scn.machine_memory()
+    total = estimates.machine_memory()
     if one >= runner.MEMORY_CAUSE_FRACTION * total:
         return runner.OutOfMemory(f"{where}: {runner.out_of_memory(sc, recipe.backend, err)}; {kept}")
     detail = f"out of memory ({err})" if str(err) else "out of memory"
+    size = config.format_bytes
     if one * len(chunk) * slots >= runner.MEMORY_CAUSE_FRACTION * total:
         return runner.OutOfMemory(
-            f"{where}: {detail}: {len(chunk)} rollouts of about {scn._size(one)} each per chunk, {slots} "
-            f"chunk{'s' * (slots != 1)} at once, on a machine of {scn._size(total)}; lower --chunk-size or "
+            f"{where}: {detail}: {len(chunk)} rollouts of about {size(one)} each per chunk, {slots} "
+            f"chunk{'s' * (slots != 1)} at once, on a machine of {size(total)}; lower --chunk-size or "
             f"--workers; {kept}"
         )
     return runner.OutOfMemory(
-        f"{where}: {detail}, although a rollout is estimated at only {scn._size(one)} of the "
-        f"{scn._size(total)} this machine has: free some memory; {kept}"
+        f"{where}: {detail}, although a rollout is estimated at only {size(one)} of the "
+        f"{size(total)} this machine has: free some memory; {kept}"
     )
 
 

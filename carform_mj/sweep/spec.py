@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from carform_mj import config as cfg
-from carform_mj import kinematics, runner
+from carform_mj import kinematics, runner, scenario_files
 from carform_mj import scenario as scn
 from carform_mj.control import sat
 from carform_mj.resources import SWEEPS_DIR
@@ -478,7 +478,7 @@ def load_spec(spec: str | os.PathLike[str] | Mapping[str, Any]) -> SweepSpec:
     if isinstance(spec, Mapping):
         return from_table(spec)
     shipped = ", ".join(sorted(p.stem for p in SWEEPS_DIR.glob("*.toml")))
-    if scn.is_path(spec):  # as for scenarios: a path has a separator or a suffix, else it is a name
+    if scenario_files.is_path(spec):  # as for scenarios: a separator or a suffix makes a path, else a name
         path = Path(spec)
         if not path.is_file():
             raise ValueError(f"spec: {str(spec)!r} is not a sweep spec file (shipped sweeps: {shipped})")
