@@ -700,7 +700,7 @@ def test_a_huge_sweep_is_refused_before_validating(tmp_path, capsys):
 
 def test_long_phases_report_progress(tmp_path, monkeypatch):
     seen: list[tuple[int, int]] = []
-    monkeypatch.setattr(sweep.execute, "MAX_UNFORCED_ROLLOUTS", 10**9)
+    monkeypatch.setattr(sweep.spec, "MAX_UNFORCED_ROLLOUTS", 10**9)
     table = {
         "name": "v",
         "base": "paper_marching",

@@ -13,10 +13,11 @@ the backend. :func:`run` executes it on any :class:`concurrent.futures.Executor`
 
 Work is sent in chunks. A chunk holds rollouts that share graph topology, mode, leader and time
 grid (physics: also the robot count and vehicle model) and runs as ONE batched call with
-per-entry controllers, trajectories, initial states and, in physics, models: the kinematic
-:func:`carform_mj.kinematic.simulate` kernel, or :func:`carform_mj.physics.simulate_batch` on
-``mujoco.batch.Batch``. The results equal single rollouts bit for bit (tested), so neither the
-chunking nor the worker count changes a number.
+per-entry controllers, trajectories, initial states and, in physics, models: the backend's
+``simulate_batch`` (:func:`carform_mj.backends.kinematic.simulate_batch`, the kernel over all
+entries; :func:`carform_mj.backends.physics.simulate_batch`, on ``mujoco.batch.Batch``). The
+results equal single rollouts bit for bit (tested), so neither the chunking nor the worker count
+changes a number.
 
 Reproducibility: rollout ``i`` gets the seed ``SeedSequence(seed).spawn(n)[i]`` (derived from the
 root seed and the index alone, :func:`rollout_seed`), which is stored in its row, written into
@@ -39,25 +40,26 @@ The folder must be new, empty or a sweep's (:func:`check_out`): a folder of some
 refused before anything runs (``--force`` writes beside its files), a run's folder always; a sweep
 removes nothing but its own dead temporary files and never overwrites a file it did not write.
 
-The package: :mod:`~carform_mj.sweep.spec` (key paths, axes, the spec and its loading),
-:mod:`~carform_mj.sweep.plan` (designs, rollout seeds, chunk planning),
-:mod:`~carform_mj.sweep.execute` (running chunks, executors, part files, the results table) and
-:mod:`~carform_mj.sweep.figures`; their public names are all here. The command line
+The package, each module importing only those before it: :mod:`~carform_mj.sweep.keys` (key
+paths into a scenario table), :mod:`~carform_mj.sweep.design` (axes, grid and sampled designs,
+rollout seeds), :mod:`~carform_mj.sweep.spec` (the spec and its loading),
+:mod:`~carform_mj.sweep.plan` (chunk planning), :mod:`~carform_mj.sweep.figures`,
+:mod:`~carform_mj.sweep.executors` (in-process, process-pool and Dask executors) and
+:mod:`~carform_mj.sweep.execute` (running chunks, part files, the results table); their public
+names are all here. The command line
 (``carform sweep``, or ``python -m carform_mj.sweep``) is in :mod:`carform_mj.cli`.
 """
 
+from carform_mj.sweep.design import Axis, grid_params, rollout_seed, sample_design
 from carform_mj.sweep.execute import (
     MANIFEST,
     PARTS,
     RESULT_COLUMNS,
-    InlineExecutor,
     SweepResult,
     check_out,
     columns,
-    dask_executor,
     default_out_dir,
     legacy_outputs,
-    process_executor,
     read_parts,
     result_row,
     run,
@@ -67,16 +69,10 @@ from carform_mj.sweep.execute import (
     sweep_outputs,
     write_table,
 )
+from carform_mj.sweep.executors import InlineExecutor, dask_executor, process_executor
 from carform_mj.sweep.figures import write_figures
-from carform_mj.sweep.plan import (
-    RolloutItem,
-    batch_key,
-    grid_params,
-    physics_batch_key,
-    plan_chunks,
-    rollout_seed,
-    sample_design,
-)
+from carform_mj.sweep.keys import KeyPath
+from carform_mj.sweep.plan import RolloutItem, batch_key, physics_batch_key, plan_chunks
 from carform_mj.sweep.spec import (
     AXIS_KEYS,
     DEFAULT_SETTLE,
@@ -86,8 +82,6 @@ from carform_mj.sweep.spec import (
     PERTURB_KEYS,
     SPACINGS,
     SPEC_KEYS,
-    Axis,
-    KeyPath,
     Recipe,
     SweepSpec,
     apply_derived,

@@ -15,7 +15,6 @@ import hashlib
 import io as _stdio
 import json
 import math
-import multiprocessing
 import os
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -25,18 +24,17 @@ from typing import Any
 
 import numpy as np
 
-from carform_mj import backends, config, estimates, io, metrics, processes, runner
+from carform_mj import backends, config, estimates, io, metrics, runner
 from carform_mj import scenario as scn
 from carform_mj.backends.kinematic import simulate_batch as simulate_batch  # the sweep's name since 0.1
 from carform_mj.rollout import Rollout, RolloutError
+from carform_mj.sweep import spec as sweep_spec
+from carform_mj.sweep.executors import InlineExecutor, dask_executor, process_executor, stop_workers
 from carform_mj.sweep.figures import FIGURE_KINDS, write_figures
 from carform_mj.sweep.plan import RolloutItem, plan_chunks
 from carform_mj.sweep.spec import Recipe, SweepSpec, load_spec
 from carform_mj.version import __version__
 
-MAX_UNFORCED_ROLLOUTS = 100_000
-"""Rollouts one sweep run takes without ``--force``: each is validated before any work starts
-(about :data:`VALIDATE_SECONDS`), so a typo in a count should not mean hours of silent validation."""
 VALIDATE_SECONDS = 2e-3  # [s] validating one rollout's scenario (measured 1.6 ms, Sim 2)
 PARTS = "parts"
 MANIFEST = "sweep.json"
@@ -132,88 +130,6 @@ def run_chunk(recipe: Recipe, items: Sequence[RolloutItem]) -> list[dict[str, An
 
 
 # --------------------------------------------------------------------------- execution
-
-
-class InlineExecutor(cf.Executor):
-    """Runs each submitted call at once in this process (``workers=0``: debugging, tests)."""
-
-    def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> cf.Future:
-        future: cf.Future = cf.Future()
-        try:
-            future.set_result(fn(*args, **kwargs))
-        except Exception as err:
-            future.set_exception(err)
-        return future
-
-
-def start_worker(group: Any = None, parent: int = 0) -> None:
-    """Pool initializer: join the sweep's worker group (:func:`carform_mj.processes.join_worker_group`:
-    die with the parent, no terminal interrupts), and one numba thread, as the pool already spreads
-    chunks over the cores (numba's own pool would only oversubscribe them; results do not depend on it)."""
-    if group is not None:
-        processes.join_worker_group(group, parent)
-    import numba
-
-    numba.set_num_threads(1)
-
-
-def process_executor(workers: int) -> cf.ProcessPoolExecutor:
-    """A spawn-context process pool (safe with numba, MuJoCo and threads in the parent) whose workers
-    form one process group that dies with this process; :func:`stop_workers` kills them at once.
-    ``executor.worker_group`` holds the group id (0 until the first worker started)."""
-    context = multiprocessing.get_context("spawn")
-    _quiet_resource_tracker()
-    group = context.Value("q", 0)
-    executor = cf.ProcessPoolExecutor(
-        max_workers=workers, mp_context=context, initializer=start_worker, initargs=(group, os.getpid())
-    )
-    executor.worker_group = group  # type: ignore[attr-defined]
-    return executor
-
-
-def _quiet_resource_tracker() -> None:
-    """Start multiprocessing's resource tracker (if not yet running) with its leak warning off.
-
-    After a SIGKILL of this process the tracker still unlinks the pool's semaphores, but it would
-    also print a two-line warning about them into the caller's terminal; the clean-up is the point.
-    """
-    from multiprocessing import resource_tracker
-
-    previous = os.environ.get("PYTHONWARNINGS")
-    quiet = "ignore::UserWarning:multiprocessing.resource_tracker"
-    os.environ["PYTHONWARNINGS"] = quiet if not previous else f"{previous},{quiet}"
-    try:
-        resource_tracker.ensure_running()
-    finally:
-        if previous is None:
-            os.environ.pop("PYTHONWARNINGS", None)
-        else:
-            os.environ["PYTHONWARNINGS"] = previous
-
-
-def stop_workers(executor: cf.Executor) -> None:
-    """Kill a :func:`process_executor`'s workers now (an interrupt: the chunks in flight are lost,
-    the parts of finished ones are on disk) and shut the pool down without waiting."""
-    group = getattr(executor, "worker_group", None)
-    pids = list(getattr(executor, "_processes", None) or {})  # a worker that has not joined the group yet
-    processes.kill_group(group, pids)
-    # No cancel_futures: the killed pool fails every future it still holds (see _execute).
-    executor.shutdown(wait=False)
-
-
-def dask_executor(address: str) -> tuple[cf.Executor, Any]:
-    """``(executor, client)`` for a running Dask scheduler at ``address`` (``tcp://HOST:PORT``)."""
-    try:
-        from distributed import Client
-    except ImportError:
-        raise ValueError(
-            "--scheduler: needs dask.distributed; install it with pip install 'carform-mj[cluster]'"
-        ) from None
-    try:
-        client = Client(address, timeout="20s")
-    except (OSError, TimeoutError) as err:
-        raise ValueError(f"--scheduler: cannot reach the Dask scheduler at {address}: {err}") from None
-    return client.get_executor(pure=False), client
 
 
 def _slots(executor: cf.Executor) -> int:
@@ -584,9 +500,9 @@ def run(
 
     Raises:
         ValueError: a bad spec, out dir or rollout value, naming it; more than
-            :data:`MAX_UNFORCED_ROLLOUTS` rollouts to run, unless forced. Parts of finished chunks
-            are kept on any error or interrupt (an interrupt kills the pool's workers at once);
-            running again resumes.
+            :data:`~carform_mj.sweep.spec.MAX_UNFORCED_ROLLOUTS` rollouts to run, unless forced.
+            Parts of finished chunks are kept on any error or interrupt (an interrupt kills the
+            pool's workers at once); running again resumes.
     """
     if not isinstance(spec, SweepSpec):
         spec = load_spec(spec)
@@ -673,13 +589,15 @@ def run(
 
 
 def _check_size(spec: SweepSpec, count: int, workers: int | None) -> None:
-    """Refuse more than :data:`MAX_UNFORCED_ROLLOUTS` rollouts unless forced, with the estimates."""
-    if count <= MAX_UNFORCED_ROLLOUTS or config.forced():
+    """Refuse more than :data:`~carform_mj.sweep.spec.MAX_UNFORCED_ROLLOUTS` rollouts unless forced,
+    with the estimates."""
+    limit = sweep_spec.MAX_UNFORCED_ROLLOUTS
+    if count <= limit or config.forced():
         return
     one = estimates.estimate(scn.from_table(spec.recipe.base_table), spec.backend).seconds
     slots = workers or os.cpu_count() or 1
     raise ValueError(
-        f"axes: the sweep has {count:,} rollouts to run (limit {MAX_UNFORCED_ROLLOUTS:,} without --force): "
+        f"axes: the sweep has {count:,} rollouts to run (limit {limit:,} without --force): "
         f"validating them takes about {_hours(count * VALIDATE_SECONDS)} and running them about "
         f"{_hours(count * one / slots)} on {slots} workers; use fewer samples, or pass --force"
     )

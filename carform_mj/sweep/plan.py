@@ -1,8 +1,9 @@
-"""Sweep plans: the random / Latin-hypercube designs, the grid order, rollout seeds, chunks.
+"""Sweep plans: which rollouts share one batched simulation call, in chunks of what size.
 
-Everything here is a pure function of the spec: the axis values and seed of any rollout follow
-from its index alone (so any rollout can be replayed without the others), and
-:func:`plan_chunks` groups the rollouts that can share one batched simulation call.
+:func:`plan_chunks` validates every rollout of a spec (:mod:`carform_mj.sweep.spec`) and groups
+those with equal batch keys (:func:`batch_key`, :func:`physics_batch_key`) into chunks, a pure
+function of the spec; the axis values and seed of each rollout come from its index alone
+(:mod:`carform_mj.sweep.design`).
 """
 
 from __future__ import annotations
@@ -11,64 +12,17 @@ import math
 from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
 from carform_mj import backends
 
-if TYPE_CHECKING:  # spec.py imports this module: the types only, never at run time
+if TYPE_CHECKING:
     from carform_mj import scenario as scn
-    from carform_mj.sweep.spec import Axis, SweepSpec
+    from carform_mj.sweep.spec import SweepSpec
 
 RolloutItem = tuple[int, int, int, int, list[Any]]
 """One rollout of a chunk: ``(index, design point, repeat, seed, axis values)``."""
 
-_DESIGN_KEY = 2**63  # spawn key of the random/lhs design stream (rollout streams use 0, 1, 2, ...)
 _CHUNK_BYTES = 256e6  # chunks are sized to record about this much state at most
 _MAX_CHUNK = 32  # rollouts per chunk at most (a batch gains little beyond)
-
-
-def rollout_seed(root: int, index: int) -> int:
-    """Seed of rollout ``index``: the first 63 bits of ``SeedSequence(root).spawn(n)[index]``'s state.
-
-    Deterministic in ``(root, index)`` alone, so any rollout can be replayed without the others.
-    """
-    child = np.random.SeedSequence(root, spawn_key=(int(index),))
-    return int(child.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1))
-
-
-def sample_design(axes: Sequence[Axis], mode: str, count: int, seed: int) -> list[list[Any]]:
-    """Axis values of the ``count`` points of a random or Latin-hypercube design.
-
-    One joint draw from the root seed's design stream (``SeedSequence(seed, spawn_key=(2**63,))``,
-    apart from every rollout's stream): ``random`` draws uniform samples in [0, 1)^d, ``lhs``
-    one sample in each of ``count`` equal strata per axis with the strata shuffled; each axis maps
-    them onto its range or values (:meth:`~carform_mj.sweep.spec.Axis.from_unit`).
-
-    Returns:
-        ``count`` lists of ``len(axes)`` values, point by point.
-    """
-    if mode not in ("random", "lhs"):
-        raise ValueError(f"mode: {mode!r} has no sampled design; a grid takes every combination")
-    n, d = count, len(axes)
-    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(_DESIGN_KEY,)))
-    if mode == "random":
-        u = rng.random((n, d))
-    else:  # Latin hypercube: one sample in each of n equal strata per axis, strata shuffled
-        u = np.empty((n, d))
-        for j in range(d):
-            u[:, j] = (rng.permutation(n) + rng.random(n)) / n
-    cols = [axis.from_unit(u[:, j]) for j, axis in enumerate(axes)]
-    return [list(row) for row in zip(*cols, strict=True)] if d else [[] for _ in range(n)]
-
-
-def grid_params(axes: Sequence[Axis], point: int) -> list[Any]:
-    """Axis values of grid point ``point``: every combination, the first axis varying slowest."""
-    out = []
-    for axis in reversed(axes):
-        values = axis.values or ()
-        point, k = divmod(point, len(values))
-        out.append(values[k])
-    return out[::-1]
 
 
 def batch_key(sc: scn.Scenario) -> tuple[Any, ...]:

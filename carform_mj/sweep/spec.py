@@ -1,22 +1,22 @@
-"""Sweep specs: key paths into a scenario table, axes, the validated spec and its loading.
+"""Sweep specs: the validated spec and its loading, the derived keys and ``--set``.
 
-A :class:`KeyPath` addresses values of a scenario table (``robots[2].pose[3]``); an :class:`Axis`
-is one ``[[axes]]`` entry; a :class:`Recipe` is what a worker needs to build any rollout's scenario
-table from the resolved base; a :class:`SweepSpec` is the whole validated spec
-(:func:`load_spec`). :func:`apply_settings` sets key-path values on a scenario table outside a
-sweep, with the same checks and messages (``carform run --set KEY=VALUE``).
+A :class:`~carform_mj.sweep.keys.KeyPath` (:mod:`carform_mj.sweep.keys`) addresses values of a
+scenario table (``robots[2].pose[3]``); an :class:`~carform_mj.sweep.design.Axis`
+(:mod:`carform_mj.sweep.design`) is one ``[[axes]]`` entry; here, a :class:`Recipe` is what a
+worker needs to build any rollout's scenario table from the resolved base, and a
+:class:`SweepSpec` the whole validated spec (:func:`load_spec`). :func:`apply_settings` sets
+key-path values on a scenario table outside a sweep, with the same checks and messages
+(``carform run --set KEY=VALUE``).
 """
 
 from __future__ import annotations
 
 import copy
-import dataclasses
 import functools
 import hashlib
 import json
 import math
 import os
-import re
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,7 +29,8 @@ from carform_mj import kinematics, runner, scenario_files
 from carform_mj import scenario as scn
 from carform_mj.control import sat
 from carform_mj.resources import SWEEPS_DIR
-from carform_mj.sweep.plan import grid_params, rollout_seed, sample_design
+from carform_mj.sweep.design import Axis, grid_params, rollout_seed, sample_design
+from carform_mj.sweep.keys import KeyPath, kind_of
 
 SPEC_KEYS = ("name", "description", "base", "base_overrides", "base_remove", "duration", "axes", "mode",
              "count", "repeats", "backend", "seed", "perturb", "settle", "collision_distance")  # fmt: skip
@@ -43,200 +44,15 @@ and ``network.loop_delay``, which sets both ``network.delay`` and ``network.own_
 
 DEFAULT_SETTLE = 10.0  # [s] a converged rollout stays within tol for at least this long at the end
 MAX_ROLLOUTS = 10_000_000
-
-
-# --------------------------------------------------------------------------- key paths
-
-
-@dataclass(frozen=True)
-class KeyPath:
-    """A dotted path into a scenario table: ``vehicle.steer_limit``, ``robots[2].pose[3]``.
-
-    ``steps`` are ``("key", name)``, ``("index", i)`` (0-based; written 1-based) or ``("all", -1)``
-    for ``[*]``.
-    """
-
-    text: str
-    steps: tuple[tuple[str, Any], ...]
-
-    @classmethod
-    def parse(cls, text: str, where: str) -> KeyPath:
-        if not isinstance(text, str) or not text:
-            raise ValueError(
-                f"{where}: expected a dotted key path such as 'vehicle.steer_limit', got {text!r}"
-            )
-        steps: list[tuple[str, Any]] = []
-        for part in text.split("."):
-            m = re.fullmatch(r"([A-Za-z_][A-Za-z0-9_-]*)((?:\[[^\]]*\])*)", part)
-            if m is None:
-                raise ValueError(
-                    f"{where}: {text!r}: cannot read {part!r}; write names separated by dots, with "
-                    "1-based list indices in brackets, e.g. 'robots[2].pose[3]' or 'robots[*].pose[3]'"
-                )
-            steps.append(("key", m.group(1)))
-            for idx in re.findall(r"\[([^\]]*)\]", m.group(2)):
-                if idx == "*":
-                    steps.append(("all", -1))
-                elif idx.isdigit() and int(idx) >= 1:
-                    steps.append(("index", int(idx) - 1))
-                else:
-                    raise ValueError(
-                        f"{where}: {text!r}: [{idx}] is not a list index; indices are 1-based like the "
-                        "robot numbers of the scenario files ([1], [2], ...) or [*] for every entry"
-                    )
-        return cls(text, tuple(steps))
-
-    def targets(self, table: dict[str, Any], *, create: bool) -> list[tuple[Any, Any]]:
-        """``(container, key)`` pairs this path addresses in ``table`` (several for ``[*]``).
-
-        A missing key is accepted where the scenario schema allows it (e.g. ``vehicle.max_speed``
-        in a base that leaves it unset, ``physics.friction`` without a ``[physics]`` table); with
-        ``create`` the missing intermediate tables are added to ``table``.
-
-        Raises:
-            ValueError: saying which part of the path does not exist (``where`` is added by callers).
-        """
-        nodes: list[tuple[Any, str, tuple[str, ...]]] = [(table, "", ())]
-        out: list[tuple[Any, Any]] = []
-        last = len(self.steps) - 1
-        for n, (kind, arg) in enumerate(self.steps):
-            nxt = []
-            for node, shown, schema in nodes:
-                if kind == "key":
-                    here = shown or "the scenario table"
-                    if not isinstance(node, dict):
-                        what = f"{shown!r} is {_kind_of(node)}, not a table"
-                        raise ValueError(f"{self.text!r}: {what}; it has no key {arg!r}")
-                    child_schema = (*schema, arg)
-                    if arg not in node:
-                        allowed = _allowed_keys(schema, node)
-                        if allowed is None or arg not in allowed:
-                            accepted = f" (accepted keys: {', '.join(sorted(allowed))})" if allowed else ""
-                            if schema == ("robots", "[]") and arg in _POSE_NAMES:
-                                accepted += "; x, y, θ, β are pose[1] .. pose[4]"
-                            raise ValueError(f"{self.text!r}: {arg!r} does not exist in {here}{accepted}")
-                        if n < last:
-                            if not create:
-                                raise ValueError(f"{self.text!r}: {here} does not set {arg!r}")
-                            node[arg] = {} if self.steps[n + 1][0] == "key" else []
-                    name = f"{shown}.{arg}" if shown else arg
-                    if n == last:
-                        out.append((node, arg))
-                    else:
-                        nxt.append((node[arg], name, child_schema))
-                else:
-                    if not isinstance(node, list):
-                        raise ValueError(
-                            f"{self.text!r}: {shown!r} is {_kind_of(node)}, not a list; it has no [...]"
-                        )
-                    if kind == "index" and arg >= len(node):
-                        raise ValueError(
-                            f"{self.text!r}: {shown}[{arg + 1}] does not exist: {shown} has {len(node)} "
-                            f"entr{'y' if len(node) == 1 else 'ies'} (indices are 1-based)"
-                        )
-                    if not node:
-                        raise ValueError(f"{self.text!r}: {shown} is empty; [*] selects nothing")
-                    indices = range(len(node)) if kind == "all" else [arg]
-                    for i in indices:
-                        if n == last:
-                            out.append((node, i))
-                        else:
-                            nxt.append((node[i], f"{shown}[{i + 1}]", (*schema, "[]")))
-            nodes = nxt
-        return out
-
-    def get(self, table: dict[str, Any]) -> Any:
-        """The value at this path (the common value for ``[*]``; ``None`` if unset or they differ)."""
-        try:
-            targets = self.targets(copy.deepcopy(table), create=True)
-        except ValueError:
-            return None
-        values = [
-            c[k] if (isinstance(c, dict) and k in c) or isinstance(c, list) else None for c, k in targets
-        ]
-        return values[0] if all(v == values[0] for v in values) else None
-
-    def set(self, table: dict[str, Any], value: Any) -> None:
-        for container, key in self.targets(table, create=True):
-            container[key] = copy.deepcopy(value)
-
-
-_POSE_NAMES = ("x", "y", "theta", "θ", "beta", "β")  # what people try before pose[i]
-
-
-def _kind_of(value: Any) -> str:
-    if isinstance(value, bool):
-        return "a boolean"
-    if isinstance(value, int | float):
-        return "a number"
-    if isinstance(value, str):
-        return "a string"
-    if isinstance(value, list):
-        return "a list"
-    return f"a {type(value).__name__}"
-
-
-def _allowed_keys(schema: tuple[str, ...], node: Mapping[str, Any]) -> tuple[str, ...] | None:
-    """Keys the scenario schema accepts in the table at ``schema`` (``None``: only existing ones)."""
-    from carform_mj import graph as graph_mod
-
-    sections = {
-        (): scn.TOP_KEYS,
-        ("vehicle",): scn.Vehicle.KEYS,
-        ("robots", "[]"): ("pose", *scn.Vehicle.KEYS),
-        ("control",): scn.ControlConfig.KEYS,
-        ("sim",): scn.SimConfig.KEYS,
-        ("physics",): scn.PhysicsConfig.KEYS,
-        ("metrics",): scn.MetricsConfig.KEYS,
-        ("avoidance",): scn.AVOIDANCE_KEYS,
-        ("network",): scn.NetworkConfig.KEYS,
-        ("formation",): graph_mod.CONFIG_KEYS,
-    }
-    if schema == ("trajectory",):
-        return _trajectory_keys(node.get("type"))
-    keys = sections.get(schema)
-    return tuple(keys) if keys is not None else None
-
-
-def _trajectory_keys(kind: Any) -> tuple[str, ...] | None:
-    from carform_mj import trajectory as traj
-
-    types, rename = traj.TYPES, traj.KEY_OF_FIELD
-    # a table still being built (no type yet) may take the keys of any curve; from_table decides
-    kinds = [kind] if kind in types else list(types)
-    keys = {rename.get(f.name, f.name) for k in kinds for f in dataclasses.fields(types[k]) if f.init}
-    return ("type", *sorted(keys))
+"""Rollouts one sweep takes at most, even with ``--force``."""
+MAX_UNFORCED_ROLLOUTS = 100_000
+"""Rollouts one sweep run takes without ``--force``: each is validated before any work starts
+(about :data:`carform_mj.sweep.execute.VALIDATE_SECONDS`), so a typo in a count should not mean
+hours of silent validation; :func:`load_spec` refuses a grid range beyond it, and
+:func:`carform_mj.sweep.execute.run` the rollouts left to run."""
 
 
 # --------------------------------------------------------------------------- the spec
-
-
-@dataclass(frozen=True)
-class Axis:
-    """One ``[[axes]]`` entry: the key path and its grid values (or range for random/lhs)."""
-
-    key: str
-    path: KeyPath | None  # None for a derived key (DERIVED_KEYS)
-    values: tuple[Any, ...] | None  # explicit values, or the grid samples of a range
-    low: float | None = None
-    high: float | None = None
-    spacing: str = "linear"
-    where: str = ""
-
-    @property
-    def derived(self) -> bool:
-        return self.path is None
-
-    def from_unit(self, u: np.ndarray) -> list[Any]:
-        """Map uniform samples in [0, 1) to this axis (random/lhs)."""
-        if self.low is None:
-            assert self.values is not None
-            idx = np.minimum((u * len(self.values)).astype(np.int64), len(self.values) - 1)
-            return [self.values[i] for i in idx]
-        if self.spacing == "log":
-            lo, hi = math.log(self.low), math.log(self.high)
-            return [float(math.exp(lo + x * (hi - lo))) for x in u]
-        return [float(self.low + x * (self.high - self.low)) for x in u]
 
 
 @dataclass(frozen=True, eq=False)
@@ -422,7 +238,7 @@ class SweepSpec:
 
     @functools.cached_property
     def _design(self) -> list[list[Any]] | None:
-        """Per-point axis values of a random/lhs sweep (:func:`~carform_mj.sweep.plan.sample_design`)."""
+        """Per-point axis values of a random/lhs sweep (:func:`~carform_mj.sweep.design.sample_design`)."""
         if self.mode == "grid":
             return None
         return sample_design(self.axes, self.mode, self.num_points, self.seed)
@@ -605,7 +421,7 @@ def _base_table(ref: str, source: Path | None) -> dict[str, Any]:
 def _list(table: Mapping[str, Any], key: str, where: str) -> list[Any]:
     value = table.get(key, [])
     if not isinstance(value, list):
-        raise cfg.key_error(where, key, f"expected a list, got {_kind_of(value)}")
+        raise cfg.key_error(where, key, f"expected a list, got {kind_of(value)}")
     return value
 
 
@@ -684,11 +500,9 @@ def _axis(entry: Mapping[str, Any], key: str, path: KeyPath | None, mode: str, w
 
 def _samples(entry: Mapping[str, Any], where: str) -> int:
     """A grid range's ``samples``, refused before its values are made where they are more rollouts
-    than a sweep takes (:data:`MAX_ROLLOUTS`; ``MAX_UNFORCED_ROLLOUTS`` without ``--force``)."""
-    from carform_mj.sweep import execute  # the limit a sweep run applies (execute imports this module)
-
+    than a sweep takes (:data:`MAX_ROLLOUTS`; :data:`MAX_UNFORCED_ROLLOUTS` without ``--force``)."""
     samples = cfg.get_int(entry, "samples", where, required=True, minimum=1)
-    limit = MAX_ROLLOUTS if cfg.forced() else min(MAX_ROLLOUTS, execute.MAX_UNFORCED_ROLLOUTS)
+    limit = MAX_ROLLOUTS if cfg.forced() else min(MAX_ROLLOUTS, MAX_UNFORCED_ROLLOUTS)
     if samples > limit:
         raise cfg.key_error(
             where, "samples", f"{samples:,} samples make more rollouts than a sweep takes ({limit:,}"
