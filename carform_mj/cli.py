@@ -13,6 +13,13 @@ after the simulation outputs were written; 128 + the signal when interrupted (13
 SIGTERM, 129 SIGHUP: all three stop the same clean way). An output folder changes as a unit
 (docs/outputs.md): it holds the previous run or the new one, never a mix, and no temporary files.
 Warnings (doubtful inputs, MuJoCo's, Python's) are one ``carform: warning:`` line each.
+
+Why one module: every command is a few dozen lines of glue over the library (the work is in
+``runner``, ``sweep``, ``render``, ...), and what makes the commands behave alike is shared here:
+one parser with the common options (``--set``, ``--seed``, ``--force``, the video options), one
+loader of the scenario a command names, and one dispatcher (:func:`main`) that turns every error
+into its one-line message and the exit status above; ``docs/cli.md`` is generated from that one
+parser. A command that grows logic of its own moves it into the library, not into a second CLI file.
 """
 
 from __future__ import annotations
