@@ -2,12 +2,15 @@
 
 docs/architecture.md states these rules; this module enforces them on every ``carform_mj`` module
 by parsing its source (nothing is imported), so a cycle hidden in a function-level (lazy) import
-is found as well as a top-level one.
+or a type-only one (``if TYPE_CHECKING:``) is found as well as a top-level one. The layers are
+read from the table of docs/architecture.md: every module must be in it, and no module may
+import from a layer above its own.
 """
 
 from __future__ import annotations
 
 import ast
+import re
 import tomllib
 from pathlib import Path
 
@@ -15,6 +18,7 @@ import pytest
 
 PACKAGE = Path(__file__).resolve().parent.parent / "carform_mj"
 ROOT = PACKAGE.parent
+ARCHITECTURE = ROOT / "docs" / "architecture.md"
 MAX_LINES = 800
 LONG_REASON = "Why one module:"  # the docstring line a longer module must have
 
@@ -31,25 +35,14 @@ def _is_package(name: str) -> bool:
     return MODULES[name].name == "__init__.py"
 
 
-def _type_checking_only(node: ast.AST, parents: dict[ast.AST, ast.AST]) -> bool:
-    """Whether ``node`` sits under ``if TYPE_CHECKING:`` (never executed: not an import at run time)."""
-    while node in parents:
-        node = parents[node]
-        if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
-            return True
-    return False
-
-
 def _imports(name: str) -> list[tuple[str, list[str], int]]:
-    """``(module imported, names taken from it, line)`` for every run-time import in module ``name``,
-    lazy ones included; relative imports resolved; only ``carform_mj`` targets."""
+    """``(module imported, names taken from it, line)`` for every import in module ``name``, lazy
+    (function-level) and type-only (``if TYPE_CHECKING:``) ones included: a type a module names is
+    a dependency all the same; relative imports resolved; only ``carform_mj`` targets."""
     tree = ast.parse(MODULES[name].read_text(encoding="utf-8"))
-    parents = {child: node for node in ast.walk(tree) for child in ast.iter_child_nodes(node)}
     here = name if _is_package(name) else name.rpartition(".")[0]
     out = []
     for node in ast.walk(tree):
-        if _type_checking_only(node, parents):
-            continue
         if isinstance(node, ast.Import):
             out += [(a.name, [], node.lineno) for a in node.names if a.name.split(".")[0] == "carform_mj"]
         elif isinstance(node, ast.ImportFrom):
@@ -90,6 +83,66 @@ def test_the_package_has_no_import_cycle():
         if name not in state:
             visit(name, [name])
     assert not cycles, "import cycles: " + "; ".join(" -> ".join(c) for c in cycles)
+
+
+def _layer_table(text: str | None = None) -> dict[str, int]:
+    """``{module: layer}`` read from the table under "## Layers" of docs/architecture.md.
+
+    A row ``| N. title | `a.py`, `pkg/`, `pkg/b.py` | owns |`` puts ``carform_mj.a``, every module of
+    the package ``carform_mj.pkg`` and ``carform_mj.pkg.b`` in layer N; a file named in some row
+    takes precedence over its folder's row (``sweep/__main__.py`` is an entry point, the rest of
+    ``sweep/`` an application). An entry that is neither a ``.py`` file nor a folder, a file named
+    twice, or a folder that holds no module fails the test; so does a file that does not exist
+    (:func:`test_every_module_is_in_the_layer_table`).
+    """
+    text = ARCHITECTURE.read_text(encoding="utf-8") if text is None else text
+    section = text.partition("\n## Layers")[2].partition("\n## ")[0]
+    files: dict[str, int] = {}
+    folders: dict[str, int] = {}
+    for line in section.splitlines():
+        row = re.match(r"\|\s*(\d+)\.[^|]*\|([^|]*)\|", line)
+        if row is None:
+            continue
+        for entry in re.findall(r"`([^`]+)`", row[2]):
+            if entry.endswith("/"):
+                name = "carform_mj." + entry.strip("/").replace("/", ".")
+                assert name not in folders, f"docs/architecture.md: the folder {entry} is in two rows"
+                folders[name] = int(row[1])
+            elif entry.endswith(".py"):
+                name = _module_name(PACKAGE / entry)
+                assert name not in files, f"docs/architecture.md: {entry} is in two rows"
+                files[name] = int(row[1])
+            else:
+                raise AssertionError(
+                    f"docs/architecture.md: {entry!r} in the layer table is not a .py file or a folder/"
+                )
+    assert files or folders, "docs/architecture.md: no layer table found under '## Layers'"
+    table = dict(files)
+    for folder, level in folders.items():
+        inside = [m for m in MODULES if m == folder or m.startswith(folder + ".")]
+        assert inside, f"docs/architecture.md: the folder {folder} of the layer table holds no module"
+        table.update({m: level for m in inside if m not in files})
+    return table
+
+
+def test_every_module_is_in_the_layer_table():
+    table = _layer_table()
+    missing = sorted(set(MODULES) - set(table))
+    stale = sorted(set(table) - set(MODULES))
+    assert not missing, f"modules missing from the layer table of docs/architecture.md: {missing}"
+    assert not stale, f"the layer table of docs/architecture.md names modules that do not exist: {stale}"
+
+
+def test_imports_point_down_the_layers():
+    """A module imports only from its own layer or below (docs/architecture.md), type-only and lazy
+    imports included."""
+    table = _layer_table()
+    up = []
+    for name in sorted(MODULES):
+        for target, _, line in _imports(name):
+            if target in MODULES and target in table and name in table and table[target] > table[name]:
+                up.append(f"{name}:{line} (layer {table[name]}) imports {target} (layer {table[target]})")
+    assert not up, "imports from a higher layer:\n" + "\n".join(sorted(set(up)))
 
 
 def test_no_module_imports_a_private_name_of_another():
@@ -176,3 +229,40 @@ def test_the_cycle_finder_finds_a_cycle(cycle, monkeypatch):
     monkeypatch.setattr(__import__(__name__), "_graph", lambda: {"a": {"b"}, "b": {"a"}})
     with pytest.raises(AssertionError, match="a -> b -> a"):
         test_the_package_has_no_import_cycle()
+
+
+def test_the_layer_table_reader_reads_rows_and_folders():
+    """The layer checks are not vacuous: a table's files, folders and precedence are read."""
+    text = (
+        "# x\n\n## Layers\n\n| layer | modules | owns |\n|---|---|---|\n"
+        "| 0. data | `config.py`, `io.py` | a |\n| 6. apps | `sweep/` | b |\n"
+        "| 7. entry | `cli.py`, `sweep/__main__.py` | c |\n\n## Rules\n\n| 9. not a layer | `api.py` | d |\n"
+    )
+    table = _layer_table(text)
+    assert table["carform_mj.config"] == 0 and table["carform_mj.io"] == 0
+    assert table["carform_mj.sweep"] == 6 and table["carform_mj.sweep.spec"] == 6
+    assert table["carform_mj.sweep.__main__"] == 7 and table["carform_mj.cli"] == 7
+    assert "carform_mj.api" not in table  # only the Layers section is read
+    with pytest.raises(AssertionError, match="in two rows"):
+        _layer_table(text.replace("`io.py`", "`config.py`"))
+    with pytest.raises(AssertionError, match=r"not a \.py file"):
+        _layer_table(text.replace("`io.py`", "`io`"))
+
+
+def test_the_layer_check_finds_an_upward_import(monkeypatch):
+    """An import from a lower layer into a higher one, and a module the table lacks, are reported."""
+    module = __import__(__name__)
+    monkeypatch.setattr(module, "_layer_table", lambda: {"carform_mj.config": 0, "carform_mj.cli": 7})
+    monkeypatch.setattr(module, "MODULES", {"carform_mj.config": None, "carform_mj.cli": None})
+    monkeypatch.setattr(
+        module, "_imports", lambda name: [("carform_mj.cli", [], 3)] if name == "carform_mj.config" else []
+    )
+    with pytest.raises(
+        AssertionError, match=r"carform_mj.config:3 \(layer 0\) imports carform_mj.cli \(layer 7\)"
+    ):
+        test_imports_point_down_the_layers()
+    monkeypatch.setattr(
+        module, "MODULES", {"carform_mj.config": None, "carform_mj.cli": None, "carform_mj.new": None}
+    )
+    with pytest.raises(AssertionError, match=r"missing from the layer table.*carform_mj.new"):
+        test_every_module_is_in_the_layer_table()
