@@ -6,7 +6,7 @@ along the circle's tangent with its α within ``jitter`` of its place in the sha
 groups start collision-free and the law's tracking, not a pile-up, is what is measured.
 
 :func:`random_marching`: small random formations from random starts, the draws on which the two
-laws are compared (docs/laws.md, "Not a global result").
+laws are compared (docs/laws.md, "Not a global result"; the study: docs/notes/2026-12-21-laws.md).
 """
 
 from __future__ import annotations
@@ -46,15 +46,19 @@ def marching_group(
         radius, speed: the circle m(t) [m] and the speed along it [m/s]; the leader's slot starts
             on it at angle 0, moving counter-clockwise.
         ramp: [s] m(t) starts from rest and reaches ``speed`` after this long (``[trajectory] ramp``;
-            0: at full speed from t = 0). The cars start at rest, and in physics a reference
-            already at speed leaves every car ~1 m behind its slot in the first second; that
-            common-mode error decays only at the slowest rate of k(L+E), e-folds of 44–604 s for
-            the shipped groups. 3 s keeps the speed change at ≤ 1.5·speed/ramp = 1 m/s², under the
-            MuJoCo tricycle's 2.38 m/s² traction limit.
+            0: at full speed from t = 0). The cars start at rest; the ramp's speed change is at
+            most 1.5·speed/ramp [m/s²], which should stay under the cars' traction limit
+            (:func:`carform_mj.world.traction_limit`) for the drives to follow it. Why a reference
+            already at speed leaves a large group behind for long: docs/notes/2026-12-21-laws.md.
         leader: 0-based robot that knows m(t).
         jitter: half-width of the uniform initial α offset from the slot [m]; headings vary ±0.1 rad.
         seed: seeds the initial offsets.
         k: gain; vehicle: the ``[vehicle]`` table (default: b* = π/6, 6 m/s).
+        description: the scenario's one-line description.
+
+    Returns:
+        The scenario table (:func:`carform_mj.scenario.from_table` reads it): robots at rest on
+        their slots within ``jitter``, heading along the circle's tangent.
     """
     shape = np.asarray(shape, dtype=np.float64)
     shape = shape - shape.mean(axis=0)
@@ -96,6 +100,13 @@ def random_marching(seed: int, duration: float = 120.0) -> dict[str, Any]:
     (:func:`carform_mj.feasibility.alpha_turn_radius`; every robot follows a translated copy of it)
     and its speed below 0.8 of the limit; every car's pose uniform in ±60 m and ±π, at rest; the
     gain k in [0.5, 5] 1/s; robot 1 leads. The same ``seed`` gives the same table.
+
+    Args:
+        seed: seeds every draw; the table is named ``random_{seed}``.
+        duration: [s].
+
+    Returns:
+        The scenario table (:func:`carform_mj.scenario.from_table` reads it).
     """
     rng = np.random.default_rng(seed)
     n = int(rng.integers(3, 7))

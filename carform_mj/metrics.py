@@ -57,9 +57,9 @@ def convergence_time(t: np.ndarray, err: np.ndarray, tol: float) -> np.ndarray:
 def min_pair_distance(points: np.ndarray) -> tuple[float, float, int, int]:
     """Smallest distance between any two of N points over time.
 
-    Compiled (:func:`carform_mj.kernels.min_pair_distance`): a group of 2000 robots over 501
-    samples takes about 2 s, where the vectorized form took about a minute
-    (:func:`min_pair_distance_numpy`, its reference).
+    Compiled (:func:`carform_mj.kernels.min_pair_distance`; :func:`min_pair_distance_numpy` is its
+    reference): every pair at every sample, the exact distance taken only for a pair whose squared
+    distance can beat the best so far (its cost: docs/notes/2026-12-15-performance.md).
 
     Args:
         points: ``(T, N, 2)`` [m].
@@ -173,7 +173,18 @@ def _contact_share(rollout: Rollout, late: np.ndarray) -> np.ndarray:
 
 def compute(rollout: Rollout, *, tol: float, settle: float = SETTLE) -> dict[str, Any]:
     """All metrics of ``rollout`` as a JSON-ready dict (``None`` for undefined values); ``outcome``
-    says whether it converged and, if not, why (:func:`outcome`)."""
+    says whether it converged and, if not, why (:func:`outcome`).
+
+    Args:
+        rollout: any backend's rollout.
+        tol: [m] the convergence tolerance on each robot's α error.
+        settle: [s] how long the error must stay within ``tol`` before the end (at most half the
+            run).
+
+    Returns:
+        The ``metrics.json`` summary (docs/outputs.md): per robot under ``robots``, the group's
+        values beside them, ``min_distance``, ``outcome``, and ``physics`` for a physics rollout.
+    """
     t = rollout.t
     reference = has_reference(rollout)
     err = np.linalg.norm(rollout.error, axis=-1)  # all NaN without a reference: reported as None
@@ -272,7 +283,14 @@ def compare(a: Rollout, b: Rollout, *, tol: float) -> dict[str, Any]:
     """How far rollout ``b`` (physics) strays from ``a`` (kinematic) of the same scenario.
 
     Both must share the time grid. ``alpha_deviation`` is ``|α_b − α_a|`` per robot (RMS, max,
-    and when the max happens); errors and convergence times are those of :func:`compute`.
+    and when the max happens) [m]; errors and convergence times are those of :func:`compute`
+    with ``tol`` [m].
+
+    Returns:
+        The ``compare.json`` summary, JSON-ready.
+
+    Raises:
+        ValueError: the two rollouts do not share their time grid.
     """
     if a.t.shape != b.t.shape or not np.allclose(a.t, b.t):
         raise ValueError("compare: the two rollouts must share their time grid")
