@@ -19,12 +19,12 @@ steering angle and speed its servos reach, and under the physics backend's contr
   (:func:`carform_mj.kernels.actuated_rates`), with the constants of :class:`carform_mj.actuators.Actuators`:
   the servos and limits read from the compiled MJCF, the inertias identified in MuJoCo
   (``carform identify``, models/README.md).
-* **The body.** With the contact tyre (the default), eq. (2)'s rolling body, as above. With
-  ``[physics] tyre = "slip"``, the MuJoCo car's planar rigid body on the same slip tyre
-  (:mod:`carform_mj.dynamics`: side slip, yaw, every wheel's spin, Dugoff's forces on relaxed
-  deflections, chassis contacts unless ``car_contacts = false``;
-  :func:`carform_mj.kernels.dynamic_step`), state ``(B, N, 10 + 3W)``; the law, the targets and the
-  servos stay.
+* **The body.** With the slip tyre (``[physics] tyre = "slip"``, the default), the dynamic body:
+  the MuJoCo car's planar rigid body on the same slip tyre (:mod:`carform_mj.dynamics`: side slip,
+  yaw, every wheel's spin, Dugoff's forces on relaxed deflections, chassis contacts unless
+  ``car_contacts = false``; :func:`carform_mj.kernels.dynamic_step`), state ``(B, N, 10 + 3W)``.
+  With ``tyre = "contact"``, eq. (2)'s rolling body, as above. The law, the targets and the
+  servos are the same for both.
 
 The state per robot (rolling body) is (x, y, θ, β, β̇, v); the law's anti-windup state and the held targets
 travel beside it. Batches: ``(B, N, 6)``, one kernel call per segment of control periods, each
