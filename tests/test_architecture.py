@@ -187,10 +187,12 @@ def _private_getattr(node: ast.AST, aliases: dict[str, str]) -> bool:
     )
 
 
-def test_every_compiled_kernel_lives_in_the_kernels_module():
+def test_every_compiled_kernel_lives_in_the_kernels_package():
+    """Every numba-compiled function is in ``carform_mj/kernels/``, whose one cache stamp covers it
+    (tests/test_kernel_package.py checks the stamp and the package's own rules)."""
     outside = []
     for name, path in MODULES.items():
-        if name == "carform_mj.kernels":
+        if name == "carform_mj.kernels" or name.startswith("carform_mj.kernels."):
             continue
         tree = ast.parse(path.read_text(encoding="utf-8"))
         for node in ast.walk(tree):
@@ -198,7 +200,7 @@ def test_every_compiled_kernel_lives_in_the_kernels_module():
                 for deco in node.decorator_list:
                     if any(word in ast.unparse(deco) for word in ("njit", "jit", "vectorize", "jitclass")):
                         outside.append(f"{name}.{node.name}")
-    assert not outside, f"compiled outside carform_mj/kernels.py: {outside}"
+    assert not outside, f"compiled outside carform_mj/kernels/: {outside}"
 
 
 def test_long_modules_say_why():

@@ -1,0 +1,201 @@
+"""The non-ideal network as the kernels see it: the law's view of a
+:class:`carform_mj.network.Channel` (:class:`NetView`), the rest of its state
+(:class:`ChannelState`), the own-pose measurement error, and the compiled exchange
+(:func:`channel_exchange`, bit for bit :meth:`carform_mj.network.Channel.exchange`).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING, NamedTuple
+
+import numba
+import numpy as np
+
+from .cache import CACHE
+from .layout import S_AX, S_AY, S_CT, S_ST, S_TX, S_TY
+from .readout import measure_qpos
+
+if TYPE_CHECKING:
+    from carform_mj.network import Channel
+
+
+class NetView(NamedTuple):
+    """What the kernels read of a :class:`carform_mj.network.Channel` (its live arrays).
+
+    Attributes:
+        recv: ``(B, E, 2)`` the α last received over each edge [m].
+        on: ``(B, E)`` bool, whether each edge is in use now.
+        use_own: whether each robot's own α is the delayed ``own`` (``own_delay`` > 0).
+        own: ``(B, N, 2)`` each robot's own α as its law sees it [m].
+    """
+
+    recv: np.ndarray
+    on: np.ndarray
+    use_own: bool
+    own: np.ndarray
+
+
+class ChannelState(NamedTuple):
+    """The rest of a :class:`carform_mj.network.Channel` that :func:`channel_exchange` needs, beside
+    its :class:`NetView` and ``noise`` (built by :func:`channel_state`).
+
+    Attributes:
+        history: ``(B, D, N, 2)`` the α sent at the last D exchanges, slot ``k mod D`` [m].
+        lag, own_lag: ``(B, E)``, ``(B,)`` the edges' and the own delay in exchanges.
+        sender, receiver: ``(E,)`` each edge's robots j → i.
+        loss, alpha_sigma, radius: ``(B,)`` loss probability, α noise σ [m], sensing radius [m].
+        pose_sigma: ``(B, 3)`` own-pose noise σ (x, y [m], θ [rad]).
+        sched_t: ``(B, S)`` the schedule's start times [s] (``inf`` past the last), and
+        sched_on: ``(B, S, E)`` its edges in use; ``nsched`` ``(B,)`` entries (0: no schedule).
+        period: the exchange period [s].
+        rngs: one ``numpy.random.Generator`` per entry (a ``numba.typed.List``): the channel's own
+            streams, which the compiled exchange advances as :meth:`~carform_mj.network.Channel.exchange`
+            would.
+    """
+
+    history: np.ndarray
+    lag: np.ndarray
+    own_lag: np.ndarray
+    sender: np.ndarray
+    receiver: np.ndarray
+    loss: np.ndarray
+    alpha_sigma: np.ndarray
+    pose_sigma: np.ndarray
+    radius: np.ndarray
+    sched_t: np.ndarray
+    sched_on: np.ndarray
+    nsched: np.ndarray
+    period: float
+    rngs: object
+
+
+def net_view(channel: Channel) -> NetView:
+    """The :class:`NetView` of ``channel``'s live arrays, which the law reads."""
+    return NetView(channel.recv, channel.on, channel.use_own, channel.own)
+
+
+def channel_state(channel: Channel) -> ChannelState:
+    """The :class:`ChannelState` of ``channel``: views of its live arrays, its configurations'
+    parameters per entry, and its generators, so that :func:`channel_exchange` continues it."""
+    from numba.typed import List
+
+    configs = channel.configs
+    b, e = channel.recv.shape[:2]
+    nsched = np.array([len(c.schedule) for c in configs], dtype=np.int64)
+    sched_t = np.full((b, max(1, int(nsched.max()))), np.inf)
+    sched_on = np.ones((b, sched_t.shape[1], e), dtype=np.bool_)
+    for k, c in enumerate(configs):
+        for j, (start, edges) in enumerate(c.schedule):
+            sched_t[k, j], sched_on[k, j] = start, edges
+    return ChannelState(
+        history=channel.history,
+        lag=np.ascontiguousarray(channel.lag, dtype=np.int64),
+        own_lag=np.ascontiguousarray(channel.own_lag, dtype=np.int64),
+        sender=np.ascontiguousarray(channel.sender, dtype=np.int64),
+        receiver=np.ascontiguousarray(channel.receiver, dtype=np.int64),
+        loss=np.array([c.loss for c in configs]),
+        alpha_sigma=np.array([c.alpha_noise for c in configs]),
+        pose_sigma=np.array([c.pose_noise for c in configs], dtype=np.float64).reshape(b, 3),
+        radius=np.array([c.sensing_radius for c in configs]),
+        sched_t=sched_t,
+        sched_on=sched_on,
+        nsched=nsched,
+        period=float(channel.period),
+        rngs=List(channel.generators),
+    )
+
+
+@numba.njit(cache=CACHE)
+def measure_noisy(scratch, i, x, y, theta, noise, net, b):
+    """Robot i's own measurement with pose error ``noise`` (x, y, θ): α becomes
+    ``(p + n_xy) + R(n_θ)·(α − p)`` and the heading ``θ + n_θ`` (network.py), with α its own α of
+    ``own_delay`` earlier when ``net`` has one. The true α stays in ``S_TX``, ``S_TY``."""
+    c, s = math.cos(noise[2]), math.sin(noise[2])
+    ax, ay = scratch[i, S_TX], scratch[i, S_TY]
+    if net.use_own:
+        ax, ay = net.own[b, i, 0], net.own[b, i, 1]
+    dx, dy = ax - x, ay - y
+    scratch[i, S_AX] = x + noise[0] + c * dx - s * dy
+    scratch[i, S_AY] = y + noise[1] + s * dx + c * dy
+    scratch[i, S_CT] = math.cos(theta + noise[2])
+    scratch[i, S_ST] = math.sin(theta + noise[2])
+
+
+@numba.njit(cache=CACHE)
+def noisy_measurement(x, y, theta, ct, st, ax, ay, nx, ny, nt, c, s):
+    """:func:`measure_noisy` on scalars: robot i's α ``(ax, ay)`` and heading θ (cos/sin ``ct``,
+    ``st``) measured with the pose error ``(nx, ny, nt)`` (cos/sin ``c``, ``s``) about its rear
+    axle ``(x, y)``: the measured α and cos, sin of θ + nt (without a heading error, the true ones:
+    θ + 0 is θ, bitwise, but for θ = −0). Scalars only, so that the RK stage inlines it: a call with
+    array arguments costs their reference counting, ~0.1 µs per robot and stage."""
+    dx, dy = ax - x, ay - y
+    mx = x + nx + c * dx - s * dy
+    my = y + ny + s * dx + c * dy
+    if nt == 0.0 and theta != 0.0:
+        return mx, my, ct, st
+    return mx, my, math.cos(theta + nt), math.sin(theta + nt)
+
+
+@numba.njit(cache=CACHE)
+def channel_exchange(b, k, t, alpha, net, noise, chan):
+    """Exchange ``k`` (at time ``t`` [s]) of entry ``b`` given every robot's true α ``(N, 2)`` now:
+    :meth:`carform_mj.network.Channel.exchange`, compiled, bit for bit (the same draws from the
+    entry's generator in the same order: losses, α noise, pose noise; the same arithmetic). A
+    ``(B, N, 5)`` ``noise`` also gets the cos and sin of each heading error (:func:`closed_loop_rates`)."""
+    history, depth = chan.history, chan.history.shape[1]
+    n, e = alpha.shape[0], chan.sender.shape[0]
+    rng = chan.rngs[b]
+    slot_now = k % depth
+    for i in range(n):
+        for d in range(2):
+            if k == 0:  # every slot: α(0) until real messages arrive
+                for slot in range(depth):
+                    history[b, slot, i, d] = alpha[i, d]
+            else:
+                history[b, slot_now, i, d] = alpha[i, d]
+    lost = rng.random(e) < chan.loss[b]
+    jitter = rng.standard_normal((e, 2))
+    pose = rng.standard_normal((n, 3))
+    for i in range(n):
+        for d in range(3):
+            noise[b, i, d] = pose[i, d] * chan.pose_sigma[b, d]
+        if noise.shape[2] == 5:  # held until the next exchange: computed once, not per RK stage
+            noise[b, i, 3], noise[b, i, 4] = math.cos(noise[b, i, 2]), math.sin(noise[b, i, 2])
+    own = (k - min(chan.own_lag[b], k)) % depth
+    for i in range(n):
+        net.own[b, i, 0] = history[b, own, i, 0]
+        net.own[b, i, 1] = history[b, own, i, 1]
+    current = -1
+    if chan.nsched[b] > 0:  # the last schedule entry started by t (np.searchsorted, side "right")
+        x = t + 1e-9 * chan.period
+        for j in range(chan.nsched[b]):
+            if chan.sched_t[b, j] <= x:
+                current = j
+    for q in range(e):
+        if k == 0 or not lost[q]:
+            slot = (k - min(chan.lag[b, q], k)) % depth
+            j = chan.sender[q]
+            net.recv[b, q, 0] = history[b, slot, j, 0] + jitter[q, 0] * chan.alpha_sigma[b]
+            net.recv[b, q, 1] = history[b, slot, j, 1] + jitter[q, 1] * chan.alpha_sigma[b]
+        on = True
+        if current >= 0:
+            on = chan.sched_on[b, current, q]
+        if math.isfinite(chan.radius[b]):
+            i, j = chan.receiver[q], chan.sender[q]
+            on = on and np.hypot(alpha[i, 0] - alpha[j, 0], alpha[i, 1] - alpha[j, 1]) <= chan.radius[b]
+        net.on[b, q] = on
+
+
+@numba.njit(cache=CACHE)
+def measure_exchange(active, qpos, state, internal, free_qpos, steer_qpos, l1, l3, e, steer_limit, ackermann,
+                     pose, alpha, exchange, k, t, net, noise, chan):  # fmt: skip
+    """The physics loop's channel step before the law: :func:`measure_qpos`, then with ``exchange``
+    exchange ``k`` at time ``t`` [s] of every active simulation (:func:`channel_exchange` of the
+    measured α) -- one call where the loop measured, then ran the channel in numpy."""
+    measure_qpos(active, qpos, state, internal, free_qpos, steer_qpos, l1, l3, e, steer_limit, ackermann,
+                 pose, alpha)  # fmt: skip
+    if exchange:
+        for b in range(qpos.shape[0]):
+            if active[b]:
+                channel_exchange(b, k, t, alpha[b], net, noise, chan)
