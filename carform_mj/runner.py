@@ -26,9 +26,7 @@ from typing import Any
 import numpy as np
 
 from carform_mj import backends, config, estimates, io, kinematics, metrics
-from carform_mj.backends import BACKENDS as BACKENDS  # re-exported: sweep/spec.py's choices
 from carform_mj.rollout import RUN_ID, Rollout, RolloutError, chassis_distance
-from carform_mj.rollout import reference as reference  # re-exported: sweep/spec.py's import
 from carform_mj.rollout import run_id as rollout_run_id
 from carform_mj.scenario import Scenario
 from carform_mj.version import __version__
@@ -41,7 +39,8 @@ into; returns the paths written there. They are committed with the rest."""
 def simulate(
     scenario: Scenario, backend: str = "kinematic", *, progress: Callable[[float], None] | None = None
 ) -> Rollout:
-    """Roll the scenario out on ``backend`` (:data:`BACKENDS`) and return the recorded :class:`Rollout`."""
+    """Roll the scenario out on ``backend`` (one of :data:`carform_mj.backends.BACKENDS`) and return the
+    recorded :class:`Rollout`."""
     return backends.get(backend).simulate(scenario, progress=progress)
 
 

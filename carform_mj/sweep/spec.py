@@ -25,8 +25,9 @@ from typing import Any
 import numpy as np
 
 from carform_mj import config as cfg
-from carform_mj import kinematics, runner, scenario_files
+from carform_mj import kinematics, rollout, scenario_files
 from carform_mj import scenario as scn
+from carform_mj.backends import BACKENDS
 from carform_mj.control import sat
 from carform_mj.resources import SWEEPS_DIR
 from carform_mj.sweep.design import Axis, grid_params, rollout_seed, sample_design
@@ -110,7 +111,7 @@ def _scale_initial_error(table: dict[str, Any], s: float) -> None:
     pose = sc.poses.copy()
     pose[:, 3] = sat(pose[:, 3], sc.vehicle_array("steer_limit"))
     alpha = kinematics.alpha(pose[None], sc.vehicle_array("l3"), sc.vehicle_array("e"))
-    _, ref = runner.reference(sc, np.zeros(1), alpha)
+    _, ref = rollout.reference(sc, np.zeros(1), alpha)
     shift = (s - 1.0) * (alpha[0] - ref[0])
     for robot, d in zip(table["robots"], shift, strict=True):
         p = [float(x) for x in robot["pose"]]
@@ -361,7 +362,7 @@ def from_table(table: Mapping[str, Any], *, source: Path | None = None) -> Sweep
         ) from None
 
     mode = cfg.get_str(table, "mode", "", "grid", choices=MODES)
-    backend = cfg.get_str(table, "backend", "", "kinematic", choices=runner.BACKENDS)
+    backend = cfg.get_str(table, "backend", "", "kinematic", choices=BACKENDS)
     seed = cfg.get_int(table, "seed", "", 0, minimum=0, maximum=2**63 - 1)
     repeats = cfg.get_int(table, "repeats", "", 1, minimum=1, maximum=MAX_ROLLOUTS)
     if mode == "grid":
