@@ -5,6 +5,8 @@
     python scenarios/law_study.py --backend kinematic   # or actuated
     python scenarios/law_study.py --law saturation_aware   # rerun one law, keep the other's rows
     python scenarios/law_study.py --maps docs/media/laws_basins.png   # the robust basin sweeps
+    python scenarios/law_study.py --basins renders/sweeps/basin_sim2_actuated_aware \
+        renders/sweeps/basin_sim2_physics_aware      # two basin sweeps node by node
     python scenarios/law_study.py --random 80          # both laws on 80 random formations (kinematic)
     python scenarios/law_study.py --only paper_marching_saturated --starts 20 --set physics.tyre=slip
     python scenarios/law_study.py --only paper_marching_saturated --starts 40 --backend actuated \
@@ -103,6 +105,31 @@ def agreement(mine: dict, other: dict) -> str:
     return f"{p[0]:.2f} / {p[1]:.2f} (Δ {abs(p[0] - p[1]):.2f}); medians {medians}; KS p = {ks}"
 
 
+def basin_agreement(first: Path, second: Path) -> str:
+    """Two basin sweeps of the same grid and starts (their ``results.csv``), node by node: robust
+    nodes (every repeat converged) of each, the nodes where both agree on that, and the nodes whose
+    converged fractions are within one repeat of each other."""
+    import csv
+
+    counts = []
+    for folder in (first, second):
+        done: dict[int, list[bool]] = {}
+        for r in csv.DictReader((folder / "results.csv").open(encoding="utf-8")):
+            done.setdefault(int(r["point"]), []).append(r["converged"] == "true")
+        counts.append(done)
+    a, b = counts
+    if sorted(a) != sorted(b) or any(len(a[p]) != len(b[p]) for p in a):
+        raise ValueError(f"{first} and {second} are not sweeps of the same grid and repeats")
+    robust = [{p for p, v in c.items() if all(v)} for c in counts]
+    same = sum((p in robust[0]) == (p in robust[1]) for p in a)
+    close = sum(abs(sum(a[p]) - sum(b[p])) <= 1 for p in a)
+    return (
+        f"robust nodes {len(robust[0])} / {len(robust[1])}; the same robust or not at {same} of {len(a)} "
+        f"({same / len(a):.0%}); converged fractions within one repeat at {close}; rollouts converged "
+        f"{sum(map(sum, a.values()))} / {sum(map(sum, b.values()))}"
+    )
+
+
 def cell(result: dict) -> str:
     runs = result["runs"]
     ok = [r for r in runs if r["converged"]]
@@ -195,6 +222,13 @@ def main(argv: list[str] | None = None) -> int:
         help="compare each law's outcomes with this backend's file for the same starts and settings",
     )
     parser.add_argument(
+        "--basins",
+        nargs=2,
+        type=Path,
+        metavar="SWEEP_DIR",
+        help="compare two basin sweeps' results.csv node by node (e.g. actuated against physics)",
+    )
+    parser.add_argument(
         "--maps",
         type=Path,
         metavar="PNG",
@@ -206,6 +240,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.random:
         print(json.dumps(random_formations(args.random)))
+        return 0
+    if args.basins:
+        print(basin_agreement(*args.basins))
         return 0
     if args.maps is not None:
         print(f"wrote {basin_maps(args.maps)}")
