@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from cli_errors import cli_error, one_error  # tests/: the CLI's refusals
 
 from carform_mj import cli, config, estimates, scenario, scenario_files, sweep
 from carform_mj.backends import actuated, kinematic, physics
@@ -51,21 +52,6 @@ def carform(*argv: str, cwd: Path | None = None, **extra: str) -> subprocess.Com
         [PYTHON, "-m", "carform_mj", *argv], capture_output=True, text=True, timeout=300, env=env(**extra),
         cwd=cwd,
     )  # fmt: skip
-
-
-def one_error(stderr: str, *needles: str) -> str:
-    """The one ``carform: error:`` line of ``stderr`` (no traceback), containing every needle."""
-    assert "Traceback" not in stderr, stderr
-    lines = [line for line in stderr.splitlines() if line.startswith("carform: error: ")]
-    assert len(lines) == 1, stderr
-    for needle in needles:
-        assert needle in lines[0], f"{needle!r} not in {lines[0]!r}"
-    return lines[0]
-
-
-def cli_error(capsys: pytest.CaptureFixture[str], argv: list[str], *needles: str) -> str:
-    assert cli.main(argv) == 2
-    return one_error(capsys.readouterr().err, *needles)
 
 
 def warning_lines(stderr: str) -> list[str]:

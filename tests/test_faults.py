@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from cli_errors import cli_error, one_error  # tests/: the CLI's refusals
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -65,21 +66,6 @@ def start(*argv: str, **kw: Any) -> subprocess.Popen[str]:
         env=env(),
         **kw,
     )
-
-
-def one_error(stderr: str, *needles: str) -> str:
-    """The one ``carform: error:`` line of ``stderr`` (no traceback), containing every needle."""
-    assert "Traceback" not in stderr, stderr
-    lines = [line for line in stderr.splitlines() if line.startswith("carform: error: ")]
-    assert len(lines) == 1, stderr
-    for needle in needles:
-        assert needle in lines[0], f"{needle!r} not in {lines[0]!r}"
-    return lines[0]
-
-
-def cli_error(capsys: pytest.CaptureFixture[str], argv: list[str], *needles: str) -> str:
-    assert cli.main(argv) == 2
-    return one_error(capsys.readouterr().err, *needles)
 
 
 def leftovers(folder: Path) -> list[str]:

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from cli_errors import cli_error, one_error  # tests/: the CLI's refusals
 
 from carform_mj import cli, config, io, render, runner, scenario
 from carform_mj.resources import SCENARIOS_DIR
@@ -66,20 +67,6 @@ def snapshot(folder: Path) -> dict[str, bytes | None]:
     return out
 
 
-def one_error(stderr: str, *needles: str) -> str:
-    assert "Traceback" not in stderr, stderr
-    lines = [line for line in stderr.splitlines() if line.startswith("carform: error: ")]
-    assert len(lines) == 1, stderr
-    for needle in needles:
-        assert needle in lines[0], f"{needle!r} not in {lines[0]!r}"
-    return lines[0]
-
-
-def refused(capsys: pytest.CaptureFixture[str], argv: list[str], *needles: str) -> str:
-    assert cli.main(argv) == 2
-    return one_error(capsys.readouterr().err, *needles)
-
-
 def run(*argv: str) -> None:
     assert cli.main(["run", *argv]) == 0
 
@@ -120,7 +107,7 @@ def test_a_foreign_folder_is_refused_and_every_user_file_kept(
     _populate(shared, USER_FILES[kind])
     before = snapshot(shared)
     argv = ["run", str(base), *SHORT, "--out", str(shared)] + (["--quiet"] if quiet else [])
-    refused(capsys, argv, f"--out: {shared} is not a carform output folder", "--force", "new or empty")
+    cli_error(capsys, argv, f"--out: {shared} is not a carform output folder", "--force", "new or empty")
     assert snapshot(shared) == before  # byte for byte, nothing added, nothing removed
 
 
@@ -130,7 +117,7 @@ def test_compare_and_render_refuse_a_foreign_folder_too(kind, base, tmp_path, ca
     shared.mkdir()
     _populate(shared, USER_FILES[kind])
     before = snapshot(shared)
-    refused(capsys, ["compare", str(base), *SHORT, "--out", str(shared), "--quiet"], str(shared), "--force")
+    cli_error(capsys, ["compare", str(base), *SHORT, "--out", str(shared), "--quiet"], str(shared), "--force")
     assert snapshot(shared) == before
 
 
@@ -141,9 +128,9 @@ def test_render_refuses_a_foreign_out_folder(base, tmp_path, capsys):
     _populate(shared, {"base_final.png": b"a user's still", "notes.txt": b"mine"})
     before = snapshot(shared)
     argv = ["render", str(tmp_path / "run"), "--no-video", "--quiet", "--out", str(shared)]
-    refused(capsys, argv, str(shared), "--force")
+    cli_error(capsys, argv, str(shared), "--force")
     # forced, it still never overwrites the user's base_final.png
-    refused(capsys, [*argv, "--force"], str(shared / "base_final.png"), "not even --force")
+    cli_error(capsys, [*argv, "--force"], str(shared / "base_final.png"), "not even --force")
     assert snapshot(shared) == before
 
 
@@ -153,10 +140,10 @@ def test_a_subfolder_of_a_foreign_folder_is_foreign(base, tmp_path, capsys, no_s
     (shared / "rollout.npz").mkdir(parents=True)
     (shared / "rollout.npz" / "keep.txt").write_bytes(b"mine")
     before = snapshot(shared)
-    refused(
+    cli_error(
         capsys, ["run", str(base), *SHORT, "--out", str(shared), "--quiet"], "not a carform output folder"
     )
-    refused(capsys, ["run", str(base), *SHORT, "--out", str(shared), "--quiet", "--force"], "rollout.npz")
+    cli_error(capsys, ["run", str(base), *SHORT, "--out", str(shared), "--quiet", "--force"], "rollout.npz")
     assert snapshot(shared) == before
 
 
@@ -196,14 +183,14 @@ def test_the_api_refuses_an_empty_out_dir(tmp_path, monkeypatch, no_simulation):
 
 
 @pytest.mark.parametrize("quiet", [False, True], ids=["loud", "quiet"])
-def test_out_dot_holding_user_files_is_refused(quiet, base, tmp_path, capsys, monkeypatch, no_simulation):
+def test_out_dot_holding_user_files_is_cli_error(quiet, base, tmp_path, capsys, monkeypatch, no_simulation):
     here = tmp_path / "work"
     here.mkdir()
     _populate(here, {"base_trajectories.png": b"mine", "baseline.png": b"mine", "thesis.tex": b"mine"})
     monkeypatch.chdir(here)
     before = snapshot(here)
     argv = ["run", str(base), *SHORT, "--out", "."] + (["--quiet"] if quiet else [])
-    refused(capsys, argv, "--out: . is not a carform output folder", "--force")
+    cli_error(capsys, argv, "--out: . is not a carform output folder", "--force")
     assert snapshot(here) == before
 
 
@@ -255,7 +242,7 @@ def test_force_never_overwrites_a_user_file_of_an_output_name(name, base, tmp_pa
     (shared / "notes.txt").write_bytes(b"mine")
     before = snapshot(shared)
     argv = ["run", str(base), *SHORT, "--out", str(shared), "--quiet", "--force"]
-    refused(capsys, argv, f"{shared / name} was not written by carform", "not even --force")
+    cli_error(capsys, argv, f"{shared / name} was not written by carform", "not even --force")
     assert snapshot(shared) == before
 
 
@@ -329,7 +316,7 @@ def test_a_manifest_never_reaches_outside_its_folder(previous, base, tmp_path, c
     (previous / io.MANIFEST).write_text(json.dumps(record))
     assert io.read_manifest(previous) is None  # not a manifest any more: the file is someone else's
     argv = ["run", str(base), *SHORT, "--out", str(previous), "--quiet", "--force"]
-    refused(capsys, argv, f"{previous / io.MANIFEST} was not written by carform")
+    cli_error(capsys, argv, f"{previous / io.MANIFEST} was not written by carform")
     assert victim.read_bytes() == b"must stay"
 
 
@@ -342,7 +329,7 @@ def test_a_listed_file_that_is_now_a_link_is_not_followed_or_removed(previous, b
     # whether this run would plot), forced or not
     for extra in ([], ["--no-plots"], ["--force"]):
         argv = ["run", str(base), *SHORT, "--out", str(previous), "--quiet", *extra]
-        refused(capsys, argv, f"{previous / 'base_error.png'} was not written by carform")
+        cli_error(capsys, argv, f"{previous / 'base_error.png'} was not written by carform")
     assert (previous / "base_error.png").is_symlink() and victim.read_bytes() == b"must stay"
     (previous / "base_error.png").unlink()
     run(str(base), *SHORT, "--out", str(previous), "--quiet", "--no-plots")
@@ -385,7 +372,7 @@ def test_a_folder_that_only_looks_like_a_run_is_foreign(change, previous, base, 
         (previous / "rollout.npz").unlink()
     assert runner.legacy_outputs(previous) is None
     before = snapshot(previous)
-    refused(capsys, ["run", str(base), *SHORT, "--out", str(previous), "--quiet"], "not a carform output")
+    cli_error(capsys, ["run", str(base), *SHORT, "--out", str(previous), "--quiet"], "not a carform output")
     assert snapshot(previous) == before
 
 
@@ -427,7 +414,7 @@ def test_a_comparison_merges_into_its_run_folders_by_their_manifests(tmp_path, c
     (other / "physics").mkdir(parents=True)
     (other / "physics" / "rollout.npz").write_bytes(b"a user's file")
     before = snapshot(other)
-    refused(capsys, [*argv[:-1], str(other), "--force"], str(other / "physics"))
+    cli_error(capsys, [*argv[:-1], str(other), "--force"], str(other / "physics"))
     assert snapshot(other) == before
 
 
@@ -509,7 +496,7 @@ def test_a_genuine_rollout_passes_its_id_check(kinematic_run):
 def test_render_refuses_a_rollout_changed_after_the_run(what, kinematic_run, capsys):
     path = kinematic_run / "rollout.npz"
     _rewrite(path, TAMPER[what])
-    line = refused(
+    line = cli_error(
         capsys,
         ["render", str(kinematic_run), "--no-video", "--quiet"],
         f"{path}: ",
@@ -525,7 +512,7 @@ def test_render_refuses_a_metrics_file_whose_provenance_was_changed(key, kinemat
     summary[key] = {"scenario_table": {**summary["scenario_table"], "duration": 5.0}, "backend": "physics",
                     "error": "made up"}[key]  # fmt: skip
     path.write_text(json.dumps(summary))
-    refused(capsys, ["render", str(kinematic_run), "--no-video", "--quiet"], "rollout.npz: ", "run_id")
+    cli_error(capsys, ["render", str(kinematic_run), "--no-video", "--quiet"], "rollout.npz: ", "run_id")
 
 
 def test_render_refuses_a_changed_rollout_in_a_fresh_process(kinematic_run):
@@ -690,7 +677,9 @@ def test_a_sweep_refuses_a_foreign_folder_before_any_rollout(kind, quiet, spec, 
     _populate(shared, SWEEP_USER_FILES[kind])
     before = snapshot(shared)
     argv = ["sweep", str(spec), "--out", str(shared), "--workers", "0"] + (["--quiet"] if quiet else [])
-    line = refused(capsys, argv, f"--out: {shared} is not a carform output folder", "--force", "new or empty")
+    line = cli_error(
+        capsys, argv, f"--out: {shared} is not a carform output folder", "--force", "new or empty"
+    )
     assert "--out" in line
     assert snapshot(shared) == before  # byte for byte, nothing added, nothing removed
 
@@ -710,7 +699,7 @@ def test_force_never_lets_a_sweep_overwrite_a_user_file_of_its_names(
         (shared / name).write_bytes(b"the user's own")
     (shared / "notes.txt").write_bytes(b"mine")
     before = snapshot(shared)
-    line = refused(
+    line = cli_error(
         capsys, ["sweep", str(spec), "--out", str(shared), *SWEEP_ARGS, "--force"], "not even --force"
     )
     assert f"{shared / name} was not written by carform" in line
@@ -767,7 +756,7 @@ def test_a_resumed_sweep_still_resumes_with_or_without_its_manifest(spec, tmp_pa
     other = spec.with_name("other.toml")
     other.write_text(spec.read_text().replace("[3.0, 5.0]", "[3.0, 6.0]"), encoding="utf-8")
     before = snapshot(out)
-    refused(
+    cli_error(
         capsys,
         ["sweep", str(other), "--out", str(out), *SWEEP_ARGS],
         "holds the results of a different sweep",
@@ -787,11 +776,13 @@ def test_a_sweep_and_a_run_never_share_a_folder(spec, base, tmp_path, capsys, no
     for force in ([], ["--force"]):
         for command in ("run", "compare"):
             argv = [command, str(base), *SHORT, "--out", str(sweep_dir), "--quiet", *force]
-            refused(
+            cli_error(
                 capsys, argv, f"--out: {sweep_dir} holds the outputs of carform sweep", "choose another --out"
             )
         argv = ["sweep", str(spec), "--out", str(run_dir), *SWEEP_ARGS, *force]
-        refused(capsys, argv, f"--out: {run_dir} holds the outputs of carform run", "carform sweep does not")
+        cli_error(
+            capsys, argv, f"--out: {run_dir} holds the outputs of carform run", "carform sweep does not"
+        )
     assert (snapshot(sweep_dir), snapshot(run_dir)) == before
 
 
@@ -837,5 +828,5 @@ def test_a_failed_validation_in_an_empty_folder_leaves_it_empty(spec, tmp_path, 
     for folder_exists in (False, True):
         if folder_exists:
             out.mkdir()
-        refused(capsys, ["sweep", str(bad), "--out", str(out), *SWEEP_ARGS], "vehicle.steer_limit")
+        cli_error(capsys, ["sweep", str(bad), "--out", str(out), *SWEEP_ARGS], "vehicle.steer_limit")
         assert out.exists() == folder_exists and (not folder_exists or list(out.iterdir()) == [])
