@@ -105,18 +105,31 @@ def agreement(mine: dict, other: dict) -> str:
     return f"{p[0]:.2f} / {p[1]:.2f} (Δ {abs(p[0] - p[1]):.2f}); medians {medians}; KS p = {ks}"
 
 
+def node_outcomes(folder: Path) -> dict[int, list[bool]]:
+    """Per grid point of the sweep in ``folder`` (its ``results.csv``), whether each repeat converged.
+
+    Raises:
+        ValueError: the folder holds no readable ``results.csv``.
+    """
+    import csv
+
+    path = folder / "results.csv"
+    try:
+        with path.open(encoding="utf-8") as f:
+            rows = list(csv.DictReader(f))
+    except OSError as err:
+        raise ValueError(f"{path}: {err.strerror or err} (run its carform sweep first)") from None
+    done: dict[int, list[bool]] = {}
+    for r in rows:
+        done.setdefault(int(r["point"]), []).append(r["converged"] == "true")
+    return done
+
+
 def basin_agreement(first: Path, second: Path) -> str:
     """Two basin sweeps of the same grid and starts (their ``results.csv``), node by node: robust
     nodes (every repeat converged) of each, the nodes where both agree on that, and the nodes whose
     converged fractions are within one repeat of each other."""
-    import csv
-
-    counts = []
-    for folder in (first, second):
-        done: dict[int, list[bool]] = {}
-        for r in csv.DictReader((folder / "results.csv").open(encoding="utf-8")):
-            done.setdefault(int(r["point"]), []).append(r["converged"] == "true")
-        counts.append(done)
+    counts = [node_outcomes(folder) for folder in (first, second)]
     a, b = counts
     if sorted(a) != sorted(b) or any(len(a[p]) != len(b[p]) for p in a):
         raise ValueError(f"{first} and {second} are not sweeps of the same grid and repeats")
@@ -151,8 +164,6 @@ MAP_SWEEPS = {
 
 def basin_maps(path: Path) -> Path:
     """The 2 × 2 figure of the robust basin sweeps: backends × laws, feasibility boundary drawn."""
-    import csv
-
     from carform_mj import feasibility, sweep
     from carform_mj.common import new_figure, save_figure
 
@@ -163,10 +174,8 @@ def basin_maps(path: Path) -> Path:
         nb, nw = len(b_axis.values), len(w_axis.values)
         done = np.zeros((nb, nw))
         feasible = np.zeros((nb, nw), dtype=bool)
-        rows = list(csv.DictReader((Path.cwd() / "renders" / "sweeps" / name / "results.csv").open()))
-        for r in rows:
-            i, j = divmod(int(r["point"]), nw)
-            done[i, j] += r["converged"] == "true"
+        for point, converged in node_outcomes(Path.cwd() / "renders" / "sweeps" / name).items():
+            done[divmod(point, nw)] = sum(converged)
         for point in range(nb * nw):
             i, j = divmod(point, nw)
             feasible[i, j] = feasibility.feasibility(
@@ -242,7 +251,11 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(random_formations(args.random)))
         return 0
     if args.basins:
-        print(basin_agreement(*args.basins))
+        try:
+            print(basin_agreement(*args.basins))
+        except ValueError as err:
+            print(f"law_study: error: {err}", file=sys.stderr)
+            return 2
         return 0
     if args.maps is not None:
         print(f"wrote {basin_maps(args.maps)}")
@@ -252,6 +265,10 @@ def main(argv: list[str] | None = None) -> int:
     tag = "".join(f"_{key}={value}" for key, value in args.settings).replace("/", "-")
     out = Path.cwd() / "renders" / "laws" / f"scenarios_{args.backend}{tag}.json"
     done = json.loads(out.read_text()) if out.is_file() else {}
+    other = out.with_name(out.name.replace(args.backend, args.against or args.backend, 1))
+    if args.against and not other.is_file():
+        print(f"law_study: error: {other} is missing: run --backend {args.against} first", file=sys.stderr)
+        return 2
     for name in names:
         print(f"{name} ...", file=sys.stderr, flush=True)
         previous = done.get(name, {})
@@ -272,7 +289,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"| {name} | {row['robots']} | {cell(row['paper'])} | {cell(row['saturation_aware'])} |")
     print(f"wrote {out}", file=sys.stderr)
     if args.against:
-        against = json.loads(out.with_name(out.name.replace(args.backend, args.against, 1)).read_text())
+        against = json.loads(other.read_text())
         head = f"converged, {args.backend} / {args.against}; medians; KS p"
         print(f"\n| scenario | law | {head} |\n|---|---|---|")
         for name, row in done.items():
