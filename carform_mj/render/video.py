@@ -28,7 +28,7 @@ import numpy as np
 
 from carform_mj import io
 from carform_mj.common import check_name, check_positive
-from carform_mj.render.cameras import CAMERAS, ChaseCamera, TopCamera, fixed_cameras
+from carform_mj.render.cameras import CAMERAS, ChaseCamera, ObliqueCamera, TopCamera, fixed_cameras
 from carform_mj.render.gl import RenderError, ensure_gl
 from carform_mj.render.overlays import OverlayGeoms, OverlayPlan, TextBox, draw_overlays
 from carform_mj.render.scene import QUALITIES, Quality, RolloutScene
@@ -138,16 +138,17 @@ class RolloutRenderer(RolloutScene):
 
     A :class:`~carform_mj.render.scene.RolloutScene` (the world, 2N cars with a ghost; the
     resampled rollouts; :meth:`pose`) with a :class:`mujoco.Renderer` and the camera state.
-    :meth:`render` poses the cars at ``t``, places the camera (the ``top`` and ``chase`` cameras are
-    smoothed over video time, so call it with increasing ``t`` for a video; a first call, or a step
-    back in time, starts the camera afresh), adds the overlays, renders and draws the text box. Use
-    it as a context manager or call :meth:`close`.
+    :meth:`render` poses the cars at ``t``, places the camera (the ``top``, ``oblique`` and
+    ``chase`` cameras are smoothed over video time, so call it with increasing ``t`` for a video; a
+    first call, or a step back in time, starts the camera afresh), adds the overlays, renders and
+    draws the text box. Use it as a context manager or call :meth:`close`.
 
     Args:
         scenario: builds the world (the cars' geometry) and gives the formation graph.
         rollout: the recorded run to show.
         size: ``(width, height)`` [px], even.
-        camera: ``"top"``, ``"chase"`` or a fixed camera of the scene (``"oblique"``).
+        camera: ``"top"``, ``"oblique"`` (both frame the group), ``"chase"`` (one robot), or any
+            other fixed camera of the scene.
         chase_robot: 1-based robot the ``chase`` camera follows.
         quality: ``"draft"`` or ``"high"`` (:data:`QUALITIES`).
         ghost: a second rollout of the same scenario, drawn as translucent cars.
@@ -209,6 +210,7 @@ class RolloutRenderer(RolloutScene):
             TextBox(h, np.array(world.PALETTE), ghost_label if ghost is not None else None) if text else None
         )
         self._top = TopCamera(w / h)
+        self._oblique = ObliqueCamera(w / h)
         self._chase = ChaseCamera(float(self.index.l3[chase_robot - 1 if camera == "chase" else 0]))
         self._chase_robot = chase_robot - 1 if camera == "chase" else 0
         self._fixed_id = (
@@ -245,13 +247,14 @@ class RolloutRenderer(RolloutScene):
         if self._last_t is not None and t >= self._last_t:
             dt_video = (t - self._last_t) / self.speed
         self._last_t = t
-        if self.camera == "top":
+        if self.camera in ("top", "oblique"):
             pose = state["pose"]
             pts = [pose[:, :2], state["alpha"], state["alpha_ref"], state["ref"][None]]
             if "ghost_pose" in state:
                 pts += [state["ghost_pose"][:, :2], state["ghost_alpha"]]
-            cam = self._top.update(self.model, np.concatenate(pts), dt_video)
-            self._aim_lights(self._top.center)
+            follow = self._top if self.camera == "top" else self._oblique
+            cam = follow.update(self.model, np.concatenate(pts), dt_video)
+            self._aim_lights(follow.center)
             return cam
         if self.camera == "chase":
             pose = state["pose"][self._chase_robot]
