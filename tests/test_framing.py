@@ -1,7 +1,7 @@
 """Every video and still frames its cars: the floor behind them over the whole frame, and the group
 a sizeable part of the frame, for 3 to 300 robots (shipped scenarios, every camera the renderer has).
 
-Two measures of a frame (:func:`framing`):
+Two measures of a frame (:func:`framing_measures.framing`, in the helper module beside this one):
 
 * ``void``: the share of pixels that are the renderer's empty background (black, nothing drawn);
   the floor is grey and every car, overlay and the text box is drawn over it, so a frame that shows
@@ -11,10 +11,11 @@ Two measures of a frame (:func:`framing`):
   checked against the box of the cars' painted pixels. Before the fix the 300 robots spanned 9 %.
 
 The ``top`` and ``oblique`` cameras frame the group of each instant (they follow the group's box,
-smoothed in video time), so the measures hold for every frame of a video as for the final still;
-before ``oblique`` followed the group, it was the arena's fixed camera, aimed at the origin from
-90 m away. The ``chase`` camera follows one robot by design: it frames that robot
-(:func:`test_the_chase_camera_frames_its_robot`).
+smoothed in video time), so the measures hold for every frame of a video as for the final still.
+Before ``oblique`` followed the group it was the arena's fixed camera at (−40, −80, 55): Sim 2's
+three cars spanned 13 % of its frame and 300 cars left it. The ``chase`` camera follows one robot
+by design: it frames that robot (:func:`test_the_chase_camera_frames_its_robot`). The gallery's
+stills are held to the same measures (``tests/test_gallery.py``).
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from framing_measures import MAX_VOID, MIN_EXTENT, check_still, framing, reach_box  # tests/: the measures
 from PIL import Image
 
 from carform_mj import render, runner, scenario
@@ -33,75 +35,6 @@ from carform_mj import render, runner, scenario
 SHIPPED = [("paper_marching_saturated", 3.0), ("group_grid_30", 2.0), ("group_random_300", 1.0)]
 GROUP_CAMERAS = ("top", "oblique")  # the cameras that frame the whole group
 SIZE = (160, 120)
-MAX_VOID = 0.01  # at most this share of background pixels
-MIN_EXTENT = 0.4  # the cars span at least this share of the frame's width or height
-CAR_REACH = 2.5  # [m] about a car's half length: how far paint reaches beyond its axle and α
-CAR_HEIGHT = 1.5  # [m] above the floor, its roof and markers
-
-
-def void_share(frame: np.ndarray) -> float:
-    """Share of pixels of the empty background (pure black: nothing drawn there)."""
-    return float((frame.max(axis=-1) <= 8).mean())
-
-
-def paint_box(frame: np.ndarray) -> np.ndarray:
-    """``[[col0, row0], [col1, row1]]`` of the strongly coloured (painted car) pixels of a frame
-    rendered without overlays or text; the floor and tyres are grey."""
-    rgb = frame.astype(float)
-    hi, lo = rgb.max(axis=-1), rgb.min(axis=-1)
-    rows, cols = np.nonzero((hi - lo > 0.35 * hi) & (hi > 60))
-    return np.array([[cols.min(), rows.min()], [cols.max() + 1, rows.max() + 1]], dtype=float)
-
-
-def _points(state: dict[str, np.ndarray], robots: slice | None = None) -> np.ndarray:
-    """The cars' rear axles and α ((P, 2) world x, y), of ``robots`` only if given."""
-    robots = slice(None) if robots is None else robots
-    return np.concatenate([state["pose"][robots, :2], state["alpha"][robots]])
-
-
-def framing(rr: render.RolloutRenderer, t: float, frame: np.ndarray, robots: slice | None = None) -> dict:
-    """The measures of ``frame``, rendered by ``rr`` at ``t`` (its last render), for the cars of
-    ``robots`` (default all)."""
-    points = _points(rr.pose(t), robots)
-    pixels = rr.project(np.c_[points, np.zeros(len(points))])
-    lo, hi = pixels.min(axis=0), pixels.max(axis=0)
-    size = np.array(rr.size, dtype=float)
-    share = (hi - lo) / size
-    inside = bool((lo >= 0).all() and (hi <= size).all())
-    return {"void": void_share(frame), "extent": float(share.max()), "width": share[0], "height": share[1],
-            "inside": inside, "box": np.array([lo, hi])}  # fmt: skip
-
-
-def reach_box(rr: render.RolloutRenderer, t: float, robots: slice | None = None) -> np.ndarray:
-    """The pixel box that the cars' paint may cover at ``t`` (the last render): their axles and α
-    widened by :data:`CAR_REACH` on the floor and raised to :data:`CAR_HEIGHT`, projected."""
-    points = _points(rr.pose(t), robots)
-    steps = (-CAR_REACH, CAR_REACH)
-    corners = [np.c_[points + np.array([dx, dy]), np.full(len(points), z)]
-               for dx in steps for dy in steps for z in (0.0, CAR_HEIGHT)]  # fmt: skip
-    pixels = rr.project(np.concatenate(corners))
-    return np.array([pixels.min(axis=0), pixels.max(axis=0)])
-
-
-def check_still(rr: render.RolloutRenderer, still: np.ndarray, what: str) -> None:
-    """Assert that ``still`` (rendered by ``rr`` at its last instant, with its camera) frames the
-    cars: the measures of :func:`framing`, and the painted pixels of a bare frame within
-    :func:`reach_box` and as large as the projected box says. Leaves ``rr`` rendered bare."""
-    t = rr.t_end
-    m = framing(rr, t, still)
-    assert m["void"] <= MAX_VOID, f"{what}: {m['void']:.1%} of the still is background, not floor"
-    assert m["inside"], f"{what}: a car is out of the frame ({m['box'].tolist()} in {rr.size})"
-    assert m["extent"] >= MIN_EXTENT, f"{what}: the cars span {m['extent']:.0%} of the frame"
-    overlays, text, last = rr._plan, rr._text, rr._last_t
-    rr._plan, rr._text = None, None
-    try:
-        rr._last_t = None  # the same camera placement as the still's (jump to the instant)
-        bare = rr.render(t)
-    finally:
-        rr._plan, rr._text, rr._last_t = overlays, text, last
-    reach, paint = reach_box(rr, t), paint_box(bare)
-    assert (paint[0] >= reach[0] - 1).all() and (paint[1] <= reach[1] + 1).all(), (what, paint, reach)
-    assert ((paint[1] - paint[0]) / np.array(rr.size)).max() >= MIN_EXTENT - 0.05, (what, paint)
 
 
 @pytest.fixture(scope="module", params=SHIPPED, ids=[name for name, _ in SHIPPED])
