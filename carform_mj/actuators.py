@@ -282,6 +282,19 @@ def act_table(actuators: list[Actuators], laws: Sequence[str] | None = None) -> 
     return a
 
 
+def actuation(actuators: list[Actuators], laws: Sequence[str] | None = None) -> kernels.Actuation:
+    """The :class:`~carform_mj.kernels.Actuation` of B batch entries' actuators: :func:`act_table`
+    (``laws`` as there) and the wheel servos, stacked; the steering model is the first entry's."""
+    return kernels.Actuation(
+        table=act_table(actuators, laws),
+        wheel_kv=np.ascontiguousarray(np.stack([act.wheel_kv for act in actuators])),
+        wheel_force=np.ascontiguousarray(np.stack([act.wheel_force for act in actuators])),
+        wheel_xy=np.ascontiguousarray(np.stack([act.wheel_xy for act in actuators])),
+        wheel_steer=np.ascontiguousarray(actuators[0].wheel_steer, dtype=np.int64),
+        ackermann=actuators[0].ackermann,
+    )
+
+
 def knuckle_angles(act: Actuators, beta: np.ndarray) -> np.ndarray:
     """``(N, W)`` each wheel's steering-joint angle [rad] at the steering angles ``beta`` (N,)."""
     if act.ackermann:

@@ -161,13 +161,15 @@ class SlipTyres:
         self.friction = np.array(friction, dtype=np.float64)
         self.timestep = float(timestep)
         self.deflection = np.zeros((len(indices), *ix.wheel_geom.shape, 2))
+        # The kernel's bundles as plain tuples: it runs every physics step, and numba's dispatcher
+        # reads a named tuple's class and field names at every call (kernels/bundles.py).
+        self._index = tuple(kernels.mj_index(ix))
+        self._table = tuple(kernels.TyreTable(self.wheel_body, self.wheel_xyz, self.radius, self.stiffness,
+                                              self.friction, RELAXATION_LENGTH, self.timestep))  # fmt: skip
 
     def apply(self, active: np.ndarray, qpos: np.ndarray, qvel: np.ndarray, cfrc_ext: np.ndarray,
               xfrc: np.ndarray) -> None:  # fmt: skip
         """Advance the deflections by one step and write the tyre forces into ``xfrc`` (B, nbody, 6),
         from the live ``qpos`` (B, nq), ``qvel`` (B, nv) and ``cfrc_ext`` (B, nbody, 6)."""
-        ix = self.index
-        kernels.slip_tyre_forces(active, qpos, qvel, cfrc_ext, xfrc, ix.free_qpos, ix.free_dof, ix.wheel_dof,
-                                 self.wheel_body, ix.steer_qpos, self.wheel_xyz, ix.wheel_steer, self.radius,
-                                 self.stiffness, self.friction, RELAXATION_LENGTH, self.timestep,
+        kernels.slip_tyre_forces(active, qpos, qvel, cfrc_ext, xfrc, self._index, self._table,
                                  self.deflection)  # fmt: skip

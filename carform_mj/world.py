@@ -724,10 +724,7 @@ def apply_inputs(
             raise ValueError(f"accel: expected shape ({n},) for {n} robots, got {ref.shape}")
         lead = index.drive_lead
     applied = np.empty((n, 2))
-    kernels.servo_targets(
-        v, beta_cmd, 0.0 if dt is None else float(dt), data.ctrl, data.qpos, index.steer_actuator,
-        index.steer_qpos, index.wheel_actuator, index.wheel_xy, index.wheel_steer, index.driven, index.l1,
-        index.l3, index.wheel_radius, index.steer_limit, index.max_steer_rate, index.max_wheel_speed,
-        index.model == "ackermann", lead, index.drive_accel, ref, applied,
-    )  # fmt: skip
+    cars = kernels.cars([index], drive_lead=lead[None])  # one simulation: row 0
+    kernels.servo_targets(v, beta_cmd, 0.0 if dt is None else float(dt), data.ctrl, data.qpos,
+                          kernels.mj_index(index), cars, 0, ref, applied)  # fmt: skip
     return applied

@@ -51,9 +51,9 @@ def test_compiled_dynamics_and_targets_match_the_numpy_references(vehicle):
         steer_cmd = rng.uniform(-1, 1, n) * act.steer_limit
         wheel_cmd = rng.normal(0.0, 20.0, act.wheel_kv.shape)  # large errors: the torque limits act
         rate = np.empty((n, kernels.ACT_STATE))
-        kernels.actuated_rates(x, steer_cmd[None], wheel_cmd[None], a, 0, act.wheel_kv[None],
-                               act.wheel_force[None], act.wheel_xy[None], act.wheel_steer, act.ackermann,
-                               rate)  # fmt: skip
+        bundle = kernels.Actuation(a, act.wheel_kv[None], act.wheel_force[None], act.wheel_xy[None],
+                                   act.wheel_steer, act.ackermann)  # fmt: skip
+        kernels.actuated_rates(x, 0, kernels.Commands(steer_cmd[None], wheel_cmd[None]), bundle, rate)
         assert_allclose(rate, actuators.actuated_rates(act, x, steer_cmd, wheel_cmd), rtol=1e-12, atol=1e-12)
 
         v = rng.normal(0.0, 6.0, n)  # up to ~3x the wheel-speed limit: v is scaled down
@@ -62,8 +62,7 @@ def test_compiled_dynamics_and_targets_match_the_numpy_references(vehicle):
         vu = np.stack([v, np.zeros(n)], axis=-1)[None].copy()
         tgt, cmd, wheel = target[None].copy(), previous[None].copy(), np.zeros((1, *act.wheel_kv.shape))
         ref_accel = rng.normal(0.0, 4.0)  # the reference's speed change [m/s²]: the lead, clipped at times
-        kernels.actuated_targets(0, x[None], vu, tgt, cmd, wheel, a, 0.02, act.wheel_kv[None],
-                                 act.wheel_xy[None], act.wheel_steer, act.ackermann, ref_accel)  # fmt: skip
+        kernels.actuated_targets(0, x[None], vu, tgt, kernels.Commands(cmd, wheel), bundle, 0.02, ref_accel)
         goal, wheel_ref, v_ref = actuators.servo_commands(act, x, v, target, previous, 0.02, ref_accel)
         assert_allclose(cmd[0], goal, rtol=1e-13, atol=1e-15)
         assert_allclose(tgt[0], goal, rtol=1e-13, atol=1e-15)

@@ -173,9 +173,8 @@ def test_large_group_law_equals_the_numpy_reference_call_after_call(filter_: str
         got = law.command(pose, pose[:, 3], np.zeros(2), np.zeros(2), alpha)
         assert_allclose(got[:, 0], v, rtol=1e-12, atol=1e-12)
         assert_allclose(got[:, 1], u, rtol=1e-12, atol=1e-12)
-        off = g.offsets[None].copy()
-        flags = (False, 0, False, False)
-        graph_args = (indptr, nbr, off)
-        work = (scratch, rate, vu)
-        kernels.closed_loop_rates(pose, zeros, zeros, 0, 0, p, 0, *graph_args, *flags, None, p, None, *work)
+        # formation, leader 0, the physical steering angle, the corrected feedforward
+        laws = kernels.Laws(p, indptr, nbr, g.offsets[None].copy(), False, 0, kernels.FB_PHYSICAL, False)
+        traj = kernels.Trajectory(zeros, zeros)
+        kernels.closed_loop_rates(0, pose, laws, p, None, traj, 0, 0, scratch, rate, vu)
         assert_allclose(rate, ctrl.closed_loop_rate(pose, np.zeros(2), np.zeros(2)), rtol=1e-12, atol=1e-12)

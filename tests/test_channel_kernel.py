@@ -40,7 +40,7 @@ def test_compiled_exchange_is_the_channels_bit_for_bit(seed: int) -> None:
             active[1] = False  # a stopped simulation keeps its stream where it was
         reference.exchange(0.1 * k, alpha, active)
         for b in np.flatnonzero(active):
-            kernels.channel_exchange(b, k, 0.1 * k, alpha[b], view, compiled.noise, state)
+            kernels.channel_exchange(b, k, 0.1 * k, alpha[b], view, state)
         for name in ("recv", "on", "noise", "own", "history"):
             assert np.array_equal(getattr(compiled, name), getattr(reference, name)), (k, name)
     for a, b in zip(compiled.generators, reference.generators, strict=True):
@@ -84,16 +84,7 @@ def exchange_loop(sc: scenario.Scenario) -> kinematic.KinematicResult:
     channel = network.Channel([sc.network], ctrl.graph, [sc.seed])
     per_exchange = round(channel.period / dt)
     every, total = round(sc.sim.record_dt / dt), round(sc.duration / dt)
-    p = kernels.param_table([ctrl])
-    flags = (
-        ctrl.mode == "marching",
-        ctrl.leader,
-        ctrl.steer_feedback == "internal",
-        ctrl.feedforward == "paper",
-    )
-    indptr = np.ascontiguousarray(ctrl.graph.indptr, dtype=np.int64)
-    nbr = np.ascontiguousarray(ctrl.graph.edges[:, 0], dtype=np.int64)
-    graph_args = (indptr, nbr, ctrl.graph.offsets[None].copy())
+    laws, _ = kernels.law_tables([ctrl])
     state = sc.poses[None].copy()
     n_rec = total // every
     out_state, out_vu = np.empty((1, n_rec + 1, sc.num_robots, 4)), np.empty((1, n_rec + 1, sc.num_robots, 2))
@@ -102,11 +93,11 @@ def exchange_loop(sc: scenario.Scenario) -> kinematic.KinematicResult:
     step = 0
     while True:
         if step % per_exchange == 0:
-            kernels.alphas_now(state, p, flags[2], alpha)
+            kernels.alphas_now(state, laws.params, laws.feedback, alpha)
             channel.exchange(step * dt, alpha)
         nsteps = min(total - step, per_exchange - step % per_exchange)
-        kernels.rk4_segment(state, step, nsteps, dt, every, zeros, zeros, p, *graph_args, *flags,
-                            kernels.net_view(channel), None, channel.noise, out_state, out_vu)  # fmt: skip
+        seg, traj = kernels.Segment(step, nsteps, dt, every), kernels.Trajectory(zeros, zeros)
+        kernels.rk4_segment(state, seg, laws, None, kernels.net_view(channel), traj, out_state, out_vu)
         step += nsteps
         if nsteps == 0:
             break

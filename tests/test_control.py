@@ -149,10 +149,9 @@ def test_kernel_matches_numpy_reference(mode, feedforward, steer_feedback):
     m, md = np.array([2.0, -1.0]), np.array([0.5, 0.2])
     expected = ctrl.closed_loop_rate(state, m, md)
     rate, vu, scratch = np.empty((g.n, 4)), np.empty((g.n, 2)), np.empty((g.n, kernels.SCRATCH))
-    kernels.closed_loop_rates(state, m[None, None], md[None, None], 0, 0, kernels.param_table([ctrl]), 0,
-                              g.indptr, g.edges[:, 0].copy(), g.offsets[None].copy(), mode == "marching", 2,
-                              steer_feedback == "internal", feedforward == "paper", None, None, None, scratch,
-                              rate, vu)  # fmt: skip
+    laws, _ = kernels.law_tables([ctrl])
+    traj = kernels.Trajectory(m[None, None], md[None, None])
+    kernels.closed_loop_rates(0, state, laws, None, None, traj, 0, 0, scratch, rate, vu)
     assert_allclose(rate, expected, rtol=1e-12, atol=1e-12)
     pose = state.copy()
     pose[:, 3] = control.sat(state[:, 3], 0.4)

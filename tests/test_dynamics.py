@@ -46,10 +46,10 @@ def _step(act, body, t, x, h, steer_cmd, wheel_cmd):
     work = [np.empty((n, size)) for _ in range(5)]
     force, contact = np.empty((n, act.wheel_xy.shape[1], 3)), np.empty((n, 3))
     pairs = np.array([(i, j) for i in range(n) for j in range(i + 1, n)], dtype=np.int64).reshape(-1, 2)
-    kernels.dynamic_step(0, x, h, steer_cmd[None], wheel_cmd[None], t["a"], t["dyn"], t["spin"],
-                         t["load_map"], act.wheel_kv[None], act.wheel_force[None], act.wheel_xy[None],
-                         act.wheel_steer, act.ackermann, dynamics.RELAXATION_LENGTH, pairs, len(pairs), force,
-                         contact, *work)  # fmt: skip
+    cmd = kernels.Commands(steer_cmd[None], wheel_cmd[None])
+    dyn = kernels.DynamicBody(t["dyn"], t["spin"], t["load_map"], dynamics.RELAXATION_LENGTH)
+    act_bundle = actuators.actuation([act])
+    kernels.dynamic_step(0, x, h, cmd, act_bundle, dyn, pairs, len(pairs), force, contact, kernels.Stages(*work))
     return x
 
 

@@ -76,9 +76,8 @@ class _Channel:
     own: np.ndarray  # (N, 2)
 
     def view(self) -> kernels.NetView:
-        return kernels.NetView(
-            self.recv[None].copy(), self.on[None].copy(), self.use_own, self.own[None].copy()
-        )
+        recv, on, own, noise = (a[None].copy() for a in (self.recv, self.on, self.own, self.noise))
+        return kernels.NetView(recv, on, self.use_own, own, noise)
 
 
 def _channel(rng: np.random.Generator, ctrl: Controller, alpha: np.ndarray) -> _Channel:
@@ -114,21 +113,6 @@ def _reference_inputs(ctrl, pose, steer, m, m_dot, true_alpha, ch, speed=None):
     return ctrl.command(measured, steer, m, m_dot, alpha, sensed=true_alpha, speed=speed, **network)
 
 
-def _graph_arrays(ctrl: Controller) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    g = ctrl.graph
-    indptr = np.ascontiguousarray(g.indptr, dtype=np.int64)
-    return indptr, np.ascontiguousarray(g.edges[:, 0], dtype=np.int64), np.ascontiguousarray(g.offsets[None])
-
-
-def _flags(ctrl: Controller) -> tuple[bool, int, bool, bool]:
-    return (
-        ctrl.mode == "marching",
-        ctrl.leader,
-        ctrl.steer_feedback == "internal",
-        ctrl.feedforward == "paper",
-    )
-
-
 def _seed(*parts: str) -> int:
     return zlib.crc32(" ".join(parts).encode())
 
@@ -140,8 +124,8 @@ def test_control_step_is_the_numpy_law(mode, feedback, feedforward, limits, avoi
     exercised = {"clipped": 0, "field": 0, "dropped": 0, "held": 0}
     for _ in range(4):
         ctrl = _controller(rng, mode, feedback, feedforward, limits, avoidance, law)
-        n, p = ctrl.num_robots, kernels.param_table([ctrl])
-        av = None if ctrl.plain else p  # None: the plain law, its extensions compiled out
+        n = ctrl.num_robots
+        laws, av = kernels.law_tables([ctrl])  # av None: the plain law, its extensions compiled out
         for _ in range(5):
             steer = rng.uniform(-1.5, 1.5, n)
             pose = np.column_stack((rng.uniform(-8, 8, (n, 2)), rng.uniform(-np.pi, np.pi, n),
@@ -161,11 +145,13 @@ def test_control_step_is_the_numpy_law(mode, feedback, feedforward, limits, avoi
             state, vu = steer[None].copy(), np.empty((1, n, 2))
             held, target = np.empty((1, n)), np.empty((1, n))
             net = None if ch is None else ch.view()
-            noise = None if ch is None else ch.noise[None].copy()
-            kernels.control_step(0, pose[None].copy(), true_alpha[None].copy(), state, m[None, None].copy(),
-                                 m_dot[None, None].copy(), 0, 0, p, *_graph_arrays(ctrl), *_flags(ctrl), net,
-                                 av, noise, dt, np.empty((n, kernels.SCRATCH)), vu, held, target,
-                                 None if speed is None else speed[None].copy())  # fmt: skip
+            loop = kernels.LoopState(pose[None].copy(), true_alpha[None].copy(), state, held, target, vu,
+                                     np.empty((1, 2)), np.empty((1, n, 2)))  # fmt: skip
+            traj = kernels.Trajectory(m[None, None].copy(), m_dot[None, None].copy())
+            measured = None if speed is None else speed[None].copy()
+            kernels.control_step(
+                0, laws, av, net, traj, 0, 0, dt, loop, measured, np.empty((n, kernels.SCRATCH))
+            )
             assert_allclose(vu[0, :, 0], v, rtol=RTOL, atol=ATOL)
             assert_allclose(vu[0, :, 1], u, rtol=RTOL, atol=ATOL)
             assert_array_equal(held[0], steer)
@@ -199,7 +185,8 @@ def test_closed_loop_rates_are_the_numpy_closed_loop(
     rng = np.random.default_rng(_seed("rates", mode, feedback, feedforward, limits, avoidance, network, law))
     for _ in range(4):
         ctrl = _controller(rng, mode, feedback, feedforward, limits, avoidance, law)
-        n, p = ctrl.num_robots, kernels.param_table([ctrl])
+        n = ctrl.num_robots
+        laws, av = kernels.law_tables([ctrl])  # av None: the plain law, its extensions compiled out
         for _ in range(5):
             state = np.column_stack((rng.uniform(-8, 8, (n, 2)), rng.uniform(-np.pi, np.pi, n),
                                      rng.uniform(-1.5, 1.5, n)))  # fmt: skip
@@ -216,11 +203,9 @@ def test_closed_loop_rates_are_the_numpy_closed_loop(
                 expected[:, 3] = control.steer_state_rate(state[:, 3], u, ctrl.steer_limit, ctrl.ks)
             rate, vu = np.empty((n, 4)), np.empty((n, 2))
             net = None if ch is None else ch.view()
-            noise = None if ch is None else ch.noise[None].copy()
-            av = None if ctrl.plain else p  # None: the plain law, its extensions compiled out
-            kernels.closed_loop_rates(state, m[None, None], m_dot[None, None], 0, 0, p, 0,
-                                      *_graph_arrays(ctrl), *_flags(ctrl), net, av, noise,
-                                      np.empty((n, kernels.SCRATCH)), rate, vu)  # fmt: skip
+            traj = kernels.Trajectory(m[None, None], m_dot[None, None])
+            scratch = np.empty((n, kernels.SCRATCH))
+            kernels.closed_loop_rates(0, state, laws, av, net, traj, 0, 0, scratch, rate, vu)
             assert_allclose(rate, expected, rtol=RTOL, atol=ATOL)
 
 

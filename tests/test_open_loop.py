@@ -140,9 +140,8 @@ def test_open_loop_kernel_matches_the_numpy_rk4() -> None:
     state = x0[None].copy()
     out_state = np.zeros((1, nsteps // every + 1, n, 4))
     out_vu = np.zeros((1, nsteps // every + 1, n, 2))
-    kernels.open_loop_segment(
-        state, 0, nsteps, h, every, starts, v_tab, beta_tab, l3, u_max, out_state, out_vu
-    )
+    inputs = kernels.InputTable(starts, v_tab, beta_tab, l3, u_max)
+    kernels.open_loop_segment(state, kernels.Segment(0, nsteps, h, every), inputs, out_state, out_vu)
     x = x0.copy()
     for g in range(nsteps):
         r = np.searchsorted(starts[0], g, side="right") - 1
@@ -162,9 +161,7 @@ def test_open_loop_kernel_matches_the_numpy_rk4() -> None:
         x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
     np.testing.assert_allclose(state[0], x, rtol=0, atol=1e-12)
     # nsteps = 0 records the state reached (the last row), as the backend's final call does.
-    kernels.open_loop_segment(
-        state, nsteps, 0, h, every, starts, v_tab, beta_tab, l3, u_max, out_state, out_vu
-    )
+    kernels.open_loop_segment(state, kernels.Segment(nsteps, 0, h, every), inputs, out_state, out_vu)
     np.testing.assert_array_equal(out_state[0, -1], state[0])
     # The rate-limited robot reached its last target no faster than its max_steer_rate.
     assert np.all(np.abs(np.diff(out_state[0, :, 2, 3])) <= 0.5 * h * every + 1e-12)
@@ -293,12 +290,9 @@ def test_open_loop_servo_step_matches_apply_inputs() -> None:
     applied_ref = world.apply_inputs(model, ref, ix, v[0], beta[0], dt=dt)
     ctrl, qpos = data.ctrl[None].copy(), data.qpos[None].copy()
     vu, held, target = np.zeros((1, 2, 2)), np.zeros((1, 2)), np.array([[0.05, -0.05]])
-    names = ("l1", "l3", "wheel_radius", "steer_limit", "max_steer_rate", "max_wheel_speed")
-    kernels.open_loop_servo_step(
-        np.ones(1, dtype=np.bool_), qpos, ctrl, v, beta, dt, ix.steer_actuator, ix.steer_qpos,
-        ix.wheel_actuator, ix.wheel_xy[None], ix.wheel_steer, ix.driven[None],
-        *(getattr(ix, name)[None] for name in names), True, np.empty((2, 2)), vu, held, target,
-    )  # fmt: skip
+    cars = kernels.cars([ix], drive_lead=np.zeros((1, 2)))  # open loop: no drive feedforward
+    kernels.open_loop_servo_step(np.ones(1, dtype=np.bool_), qpos, ctrl, v, beta, dt, tuple(kernels.mj_index(ix)),
+                                 tuple(cars), vu, held, target)  # fmt: skip
     np.testing.assert_array_equal(ctrl[0], ref.ctrl)
     np.testing.assert_array_equal(vu[0, :, 0], applied_ref[:, 0])
     np.testing.assert_array_equal(target[0], applied_ref[:, 1])

@@ -158,54 +158,42 @@ def _simulate(
     ref = scenarios[0]
     plants = [plant(tuple(world.vehicles(sc))) for sc in scenarios]
     controllers = [actuators.physical_controller(sc, act) for sc, act in zip(scenarios, plants, strict=True)]
-    c0 = controllers[0]
     nb, n = len(scenarios), ref.num_robots
-    p = kernels.param_table(controllers)
-    ext = None if all(c.plain for c in controllers) else p  # None: the plain law, extensions compiled out
-    off = np.ascontiguousarray(np.stack([c.graph.offsets for c in controllers]))
-    indptr = np.ascontiguousarray(c0.graph.indptr, dtype=np.int64)
-    nbr = np.ascontiguousarray(c0.graph.edges[:, 0], dtype=np.int64)
-    flags = (c0.mode == "marching", c0.leader, kernels.FEEDBACK[c0.steer_feedback], c0.feedforward == "paper")
-    acts = plants
-    a = actuators.act_table(acts, [c.law for c in controllers])
-    wheel_kv = np.ascontiguousarray(np.stack([act.wheel_kv for act in acts]))
-    wheel_force = np.ascontiguousarray(np.stack([act.wheel_force for act in acts]))
-    wheel_xy = np.ascontiguousarray(np.stack([act.wheel_xy for act in acts]))
-    wheel_steer = np.ascontiguousarray(acts[0].wheel_steer, dtype=np.int64)
-    ackermann = acts[0].ackermann
+    laws, ext = kernels.law_tables(controllers)  # ext None: the plain law, extensions compiled out
+    act = actuators.actuation(plants, [c.law for c in controllers])
+    wheel_kv = act.wheel_kv
 
     poses = np.stack([sc.poses for sc in scenarios])
     dynamic = ref.physics.tyre == "slip"  # the batch key holds one tyre
     if dynamic:  # the planar rigid body on slip tyres (carform_mj.dynamics)
         bodies = [body(tuple(world.vehicles(sc))) for sc in scenarios]
-        dyn = dynamics.dyn_table(bodies, [sc.physics.tyre_stiffness for sc in scenarios],
-                                 [sc.physics.friction for sc in scenarios],
-                                 [sc.physics.car_contacts for sc in scenarios])  # fmt: skip
+        table = dynamics.dyn_table(bodies, [sc.physics.tyre_stiffness for sc in scenarios],
+                                   [sc.physics.friction for sc in scenarios],
+                                   [sc.physics.car_contacts for sc in scenarios])  # fmt: skip
         spin = np.ascontiguousarray(np.stack([np.stack([bd.spin_inertia for bd in bodies]),
                                               np.stack([bd.spin_damping for bd in bodies])]))  # fmt: skip
         load_map = np.ascontiguousarray(np.stack([bd.load_map for bd in bodies]))
+        dyn = kernels.DynamicBody(table, spin, load_map, dynamics.RELAXATION_LENGTH)
         x = dynamics.initial_state(poses, wheel_kv.shape[2])
-    else:  # the rolling body of eq. (2); the dynamic body's tables are unused
-        dyn, spin, load_map = None, np.zeros((2, 1, 1, 1)), np.zeros((1, 1, 1, 3))
+    else:  # the rolling body of eq. (2)
+        dyn = None
         x = np.zeros((nb, n, kernels.ACT_STATE))
         x[..., :4] = poses  # at rest, steered to the initial β, as the physics world's home keyframe
     state = np.ascontiguousarray(poses[..., 3])
-    steer_cmd = state.copy()
-    wheel_cmd = np.zeros(wheel_kv.shape)
-    pose, alpha, vu = np.zeros((nb, n, 4)), np.zeros((nb, n, 2)), np.zeros((nb, n, 2))
-    held, target = np.zeros((nb, n)), np.zeros((nb, n))
+    cmd = kernels.Commands(state.copy(), np.zeros(wheel_kv.shape))  # the held servo targets
     md_prev = np.full((nb, 2), np.nan)  # ṁ one control instant before (the drive lead's), as physics' Plant
-    speed = np.zeros((nb, n)) if any(c.law == "saturation_aware" for c in controllers) else None
     blocked = np.zeros((nb, n, 2))  # the saturation-aware law's blocked-drive escape: timer, direction
+    loop = kernels.LoopState(np.zeros((nb, n, 4)), np.zeros((nb, n, 2)), state, np.zeros((nb, n)),
+                             np.zeros((nb, n)), np.zeros((nb, n, 2)), md_prev, blocked)  # fmt: skip
+    speed = np.zeros((nb, n)) if any(c.law == "saturation_aware" for c in controllers) else None
 
     h, control_dt, record_dt = ref.sim.dt, ref.physics.control_dt, ref.sim.record_dt
     per_control, every = round(control_dt / h), round(record_dt / h)
     n_rec = round(ref.duration / record_dt)
     total = n_rec * every
-    out_pose = np.full((nb, n_rec + 1, n, 4), np.nan)
-    out_held = np.full((nb, n_rec + 1, n), np.nan)
-    out_vu = np.full((nb, n_rec + 1, n, 2), np.nan)
-    out_target = np.full((nb, n_rec + 1, n), np.nan)
+    out_pose, out_vu = np.full((nb, n_rec + 1, n, 4), np.nan), np.full((nb, n_rec + 1, n, 2), np.nan)
+    out_held, out_target = np.full((nb, n_rec + 1, n), np.nan), np.full((nb, n_rec + 1, n), np.nan)
+    record = kernels.Record(out_pose, out_held, out_vu, out_target)
     trajectories = [sc.trajectory for sc in scenarios]
     active = np.ones(nb, dtype=np.bool_)
     valid = np.full(nb, n_rec + 1, dtype=np.int64)
@@ -220,11 +208,9 @@ def _simulate(
             tabs = [tr.sample((k0 + np.arange(_BLOCK + 1)) * control_dt) for tr in trajectories]
             m_tab = np.ascontiguousarray(np.stack([m for m, _ in tabs]))
             md_tab = np.ascontiguousarray(np.stack([md for _, md in tabs]))
-        kernels.actuated_segment(active, x, state, steer_cmd, wheel_cmd, step, nsteps, final, h, per_control,
-                                 every, m_tab, md_tab, k0, p, indptr, nbr, off, *flags, ext, a, wheel_kv,
-                                 wheel_force, wheel_xy, wheel_steer, ackermann, pose, alpha, vu, held, target,
-                                 speed, md_prev, out_pose, out_held, out_vu, out_target, dyn, spin, load_map,
-                                 dynamics.RELAXATION_LENGTH, blocked)  # fmt: skip
+        seg = kernels.Segment(step, nsteps, float(h), every, final, per_control, k0)
+        traj = kernels.Trajectory(m_tab, md_tab)
+        kernels.actuated_segment(active, seg, laws, ext, traj, act, dyn, x, cmd, loop, speed, record)
         lo, hi = -(-step // every), (step + nsteps) // every + (1 if final else 0)
         hi = max(hi, lo)
         finite = np.isfinite(out_pose[:, lo:hi]).all(axis=(-1, -2)) & np.isfinite(out_vu[:, lo:hi]).all(

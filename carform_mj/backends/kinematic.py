@@ -148,13 +148,9 @@ def integrate(
         raise ValueError(f"duration: {duration} s must be a positive multiple of record_dt = {record_dt} s")
     total = n_rec * every
 
-    p = kernels.param_table(controllers)
-    off = np.ascontiguousarray(np.stack([c.graph.offsets for c in controllers]))
-    indptr = np.ascontiguousarray(ref.graph.indptr, dtype=np.int64)
-    nbr = np.ascontiguousarray(ref.graph.edges[:, 0], dtype=np.int64)
+    laws, ext = kernels.law_tables(controllers)  # ext None: the plain law, extensions compiled out
     out_state = np.empty((nb, n_rec + 1, n, 4))
     out_vu = np.empty((nb, n_rec + 1, n, 2))
-    flags = (marching, ref.leader, kernels.FEEDBACK[ref.steer_feedback], ref.feedforward == "paper")
     # Threads only pay for several entries; one rollout stays on the serial kernel.
     segment = kernels.rk4_segment_parallel if parallel and nb > 1 else kernels.rk4_segment
 
@@ -167,14 +163,13 @@ def integrate(
         per_exchange = round(channel.period / dt)
         if per_exchange < 1 or not math.isclose(per_exchange * dt, channel.period, rel_tol=1e-9):
             raise ValueError(f"network.period: {channel.period} s must be a multiple of sim.dt = {dt} s")
-    net = noise = None  # no channel: the law reads the neighbours' current α (see _law)
-    ext = None if all(c.plain for c in controllers) else p  # None: the plain law, extensions compiled out
+    net = None  # no channel: the law reads the neighbours' current α (see _law)
     if channel is not None:
         # The exchanges run inside the compiled segment (kernels.rk4_channel_entry), from the
         # channel's own arrays and generators: one call per segment, as without a channel.
-        net, chan = kernels.net_view(channel), kernels.channel_state(channel)
         noise = np.zeros((nb, n, 5))  # the pose errors and the cos, sin of the heading's
         noise[..., 3] = 1.0
+        net, chan = kernels.net_view(channel, noise), kernels.channel_state(channel)
         alpha_now = np.empty((nb, n, 2))
         threaded = parallel and nb > 1
         through = kernels.rk4_channel_segment_parallel if threaded else kernels.rk4_channel_segment
@@ -197,12 +192,11 @@ def integrate(
         first = 2 * (step - table_start)
         m_tab = np.ascontiguousarray(m_all[:, first : first + 2 * nsteps + 1])
         md_tab = np.ascontiguousarray(md_all[:, first : first + 2 * nsteps + 1])
+        seg, traj = kernels.Segment(step, nsteps, float(dt), every), kernels.Trajectory(m_tab, md_tab)
         if channel is None:
-            segment(state, step, nsteps, dt, every, m_tab, md_tab, p, indptr, nbr, off, *flags, net, ext,
-                    noise, out_state, out_vu)  # fmt: skip
+            segment(state, seg, laws, ext, net, traj, out_state, out_vu)
         else:
-            through(state, step, nsteps, dt, every, per_exchange, m_tab, md_tab, p, indptr, nbr, off, *flags,
-                    net, ext, noise, chan, alpha_now, out_state, out_vu)  # fmt: skip
+            through(state, seg, per_exchange, laws, ext, net, chan, traj, alpha_now, out_state, out_vu)
 
     valid, robot, escaped = _run_segments(advance, state, out_state, out_vu, total, every, dt, progress)
     t = np.arange(n_rec + 1) * record_dt
@@ -238,9 +232,10 @@ def integrate_open_loop(
     out_state = np.empty((nb, n_rec + 1, n, 4))
     out_vu = np.empty((nb, n_rec + 1, n, 2))
     segment = kernels.open_loop_segment_parallel if parallel and nb > 1 else kernels.open_loop_segment
+    inputs = kernels.InputTable(starts, v_tab, beta_tab, l3, u_max)
 
     def advance(step: int, nsteps: int) -> None:
-        segment(state, step, nsteps, dt, every, starts, v_tab, beta_tab, l3, u_max, out_state, out_vu)
+        segment(state, kernels.Segment(step, nsteps, float(dt), every), inputs, out_state, out_vu)
 
     valid, robot, escaped = _run_segments(advance, state, out_state, out_vu, total, every, dt, progress)
     t = np.arange(n_rec + 1) * record_dt

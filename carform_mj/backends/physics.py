@@ -52,9 +52,12 @@ class Plant:
     """B simulations of one layout as the compiled control step sees them.
 
     Addresses (qpos, actuators, geoms) come from the first :class:`~carform_mj.world.WorldIndex` and
-    must be those of every simulation; per-robot parameters are stacked ``(B, N)``, so the
-    simulations may differ in geometry, limits, gains and trajectory. ``controllers`` is ``None``
-    in open loop (no law; :class:`OpenLoopDrive` sets the servos, and :meth:`step` is not used).
+    must be those of every simulation (:attr:`mj_index`, a :class:`~carform_mj.kernels.MjIndex`);
+    per-robot parameters are stacked ``(B, N)`` (:attr:`cars`, the :class:`~carform_mj.kernels.Cars`;
+    :attr:`laws`, the :class:`~carform_mj.kernels.Laws`), so the simulations may differ in geometry,
+    limits, gains and trajectory; the bundles are kept as plain tuples (:mod:`carform_mj.kernels.bundles`).
+    ``controllers`` is ``None`` in open loop (no law; :class:`OpenLoopDrive` sets the servos, and
+    :meth:`step` is not used).
     """
 
     def __init__(self, models: Sequence[mujoco.MjModel], indices: Sequence[world.WorldIndex],
@@ -64,23 +67,10 @@ class Plant:
         self.indices = list(indices)
         self.nsim, n = len(indices), ix.num_robots
 
-        def stack(name: str) -> np.ndarray:
-            return np.ascontiguousarray(np.stack([getattr(i, name) for i in indices]))
-
-        names = ("l1", "l3", "e", "wheel_radius", "steer_limit", "max_steer_rate", "max_wheel_speed",
-                 "wheel_xy")  # fmt: skip
-        self.geometry = {name: stack(name) for name in names}
-        self.driven = stack("driven")
         if controllers is not None:
-            ref = controllers[0]
-            self.p = kernels.param_table(list(controllers))
-            self.ext = None if all(c.plain for c in controllers) else self.p  # None: the plain law
-            self.off = np.ascontiguousarray(np.stack([c.graph.offsets for c in controllers]))
-            self.indptr = np.ascontiguousarray(ref.graph.indptr, dtype=np.int64)
-            self.nbr = np.ascontiguousarray(ref.graph.edges[:, 0], dtype=np.int64)
-            self.flags = (ref.mode == "marching", ref.leader, kernels.FEEDBACK[ref.steer_feedback],
-                          ref.feedforward == "paper")  # fmt: skip
-        self.ackermann = ix.model == "ackermann"
+            laws, self.ext = kernels.law_tables(list(controllers))  # ext None: the plain law
+            self.feedback = laws.feedback
+            self.laws = tuple(laws)
         # Reach of each chassis collision geom from its car's origin, for the contact gate.
         g = ix.chassis_geom
         self.reach = np.stack([
@@ -91,8 +81,6 @@ class Plant:
         self.force_limit = np.stack(
             [np.abs(m.actuator_forcerange[self.actuators]).max(axis=-1) for m in models]
         )
-        self.scratch = np.empty((n, kernels.SCRATCH))
-        self.applied = np.empty((n, 2))
         self.pose = np.empty((self.nsim, n, 4))
         self.alpha = np.empty((self.nsim, n, 2))
         self.held = np.empty((self.nsim, n))
@@ -106,19 +94,23 @@ class Plant:
         # bounded-acceleration design; the paper law's cars keep the plain velocity servos.
         laws = ["open_loop"] * self.nsim if controllers is None else [c.law for c in controllers]
         uses_lead = np.array([[law == "saturation_aware"] for law in laws])
-        self.lead = np.ascontiguousarray(np.where(uses_lead, stack("drive_lead"), 0.0))
-        self.accel = stack("drive_accel")
-        self.ref = np.empty(n)
+        lead = np.where(uses_lead, np.stack([i.drive_lead for i in indices]), 0.0)
         self.md_prev = np.full((self.nsim, 2), np.nan)  # ṁ one period before (the drive lead's)
         # The saturation-aware law's blocked-drive escape: each car's timer and direction.
         self.blocked = np.zeros((self.nsim, n, 2))
+        # The kernels' bundles (Laws above), as plain tuples: these kernels run every control period,
+        # and numba's dispatcher reads a named tuple's class and field names at every call.
+        self.mj_index = tuple(kernels.mj_index(ix))
+        self.cars = tuple(kernels.cars(indices, drive_lead=lead))
+
+    def _loop(self, state: np.ndarray) -> tuple[np.ndarray, ...]:
+        """The :class:`~carform_mj.kernels.LoopState` of the loop's anti-windup ``state`` (B, N) and
+        this plant's arrays, as a plain tuple."""
+        return (self.pose, self.alpha, state, self.held, self.target, self.vu, self.md_prev, self.blocked)
 
     def measure(self, active: np.ndarray, qpos: np.ndarray, state: np.ndarray) -> None:
         """:func:`carform_mj.kernels.measure_qpos` into ``self.pose`` and ``self.alpha``."""
-        ix, g = self.index, self.geometry
-        kernels.measure_qpos(active, qpos, state, self.flags[2], ix.free_qpos, ix.steer_qpos, g["l1"],
-                             g["l3"], g["e"], g["steer_limit"], self.ackermann, self.pose,
-                             self.alpha)  # fmt: skip
+        kernels.measure_qpos(active, qpos, self.feedback, self.mj_index, self.cars, self._loop(state))
 
     def connect(self, channel: Channel) -> None:
         """Run the law through ``channel`` (a non-ideal ``[network]``): :meth:`measure_exchange` then
@@ -130,11 +122,8 @@ class Plant:
                          t: float) -> None:  # fmt: skip
         """:meth:`measure`, then exchange ``k`` at time ``t`` [s] over the channel unless ``k`` is
         ``None`` (:func:`carform_mj.kernels.measure_exchange`: one compiled call)."""
-        ix, g, c = self.index, self.geometry, self.channel
-        kernels.measure_exchange(active, qpos, state, self.flags[2], ix.free_qpos, ix.steer_qpos, g["l1"],
-                                 g["l3"], g["e"], g["steer_limit"], self.ackermann, self.pose, self.alpha,
-                                 k is not None, 0 if k is None else k, t, self._net, c.noise,
-                                 self._chan)  # fmt: skip
+        kernels.measure_exchange(active, qpos, self.feedback, self.mj_index, self.cars, self._loop(state),
+                                 -1 if k is None else k, t, self._net, self._chan)  # fmt: skip
 
     def step(self, active: np.ndarray, qpos: np.ndarray, qvel: np.ndarray, ctrl: np.ndarray,
              state: np.ndarray, m_tab: np.ndarray, md_tab: np.ndarray, tk: int,
@@ -142,19 +131,10 @@ class Plant:
         """:func:`carform_mj.kernels.physics_control_step` on the live ``qpos``, ``qvel``, ``ctrl``
         (B, nq), (B, nv), (B, nu) arrays. With a channel (:attr:`channel`), the caller measured first
         (:meth:`measure`) and exchanged."""
-        ix, g = self.index, self.geometry
-        if self.channel is None:
-            net, noise, measured = None, None, False
-        else:
-            net, noise, measured = self._net, self.channel.noise, True
-        kernels.physics_control_step(
-            active, qpos, ctrl, state, self.held, m_tab, md_tab, tk, self.p, self.indptr, self.nbr, self.off,
-            *self.flags, net, self.ext, noise, measured, dt, ix.free_qpos, ix.steer_qpos, ix.steer_actuator,
-            ix.wheel_actuator, ix.wheel_steer, g["wheel_xy"], self.driven, g["l1"], g["l3"], g["e"],
-            g["wheel_radius"], g["steer_limit"], g["max_steer_rate"], g["max_wheel_speed"], self.ackermann,
-            self.lead, self.accel, self.scratch, self.applied, self.ref, self.pose, self.alpha, self.vu,
-            self.target, qvel, ix.free_dof, self.speed, self.md_prev, self.blocked,
-        )  # fmt: skip
+        net = None if self.channel is None else self._net
+        sims, traj = (active, qpos, qvel, ctrl), (m_tab, md_tab)  # kernels.Sims, kernels.Trajectory
+        kernels.physics_control_step(sims, self.laws, self.ext, net, traj, tk, dt, self.mj_index, self.cars,
+                                     self._loop(state), self.speed)  # fmt: skip
 
 
 class OpenLoopDrive:
@@ -180,11 +160,8 @@ class OpenLoopDrive:
         row = (self.starts <= k).sum(axis=1) - 1  # (B,): the row in force at period k
         v = np.ascontiguousarray(self.v[self.entries, row])
         beta = np.ascontiguousarray(self.beta[self.entries, row])
-        plant, ix, g = self.plant, self.plant.index, self.plant.geometry
-        kernels.open_loop_servo_step(active, qpos, ctrl, v, beta, dt, ix.steer_actuator, ix.steer_qpos,
-                                     ix.wheel_actuator, g["wheel_xy"], ix.wheel_steer, plant.driven, g["l1"],
-                                     g["l3"], g["wheel_radius"], g["steer_limit"], g["max_steer_rate"],
-                                     g["max_wheel_speed"], plant.ackermann, plant.applied, plant.vu,
+        plant = self.plant
+        kernels.open_loop_servo_step(active, qpos, ctrl, v, beta, dt, plant.mj_index, plant.cars, plant.vu,
                                      plant.held, plant.target)  # fmt: skip
 
 
@@ -250,8 +227,8 @@ class Recorder:
         qpos, qvel = self.qpos[:rows, b], self.qvel[:rows, b]
         pose = world.pose_from_qpos(ix, qpos)
         slip, slip_angle = np.empty((rows, n, w)), np.empty((rows, n, w))
-        kernels.wheel_slips(np.ascontiguousarray(qpos), np.ascontiguousarray(qvel), ix.free_qpos, ix.free_dof,
-                            ix.wheel_dof, ix.steer_qpos, ix.wheel_xy, ix.wheel_steer, ix.wheel_radius, pose,
+        states = np.ascontiguousarray(qpos), np.ascontiguousarray(qvel)
+        kernels.wheel_slips(*states, kernels.mj_index(ix), ix.wheel_xy, ix.wheel_radius, pose,
                             _MIN_SLIP_SPEED, slip, slip_angle)  # fmt: skip
         force = self.force[:rows, b]
         force_limit = self.plant.force_limit[b]

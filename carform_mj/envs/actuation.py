@@ -59,6 +59,12 @@ class InputLayer:
         self.applied = np.zeros((self.num_envs, n, 2))
         self._all = np.ones(self.num_envs, dtype=np.bool_)
         self._no_accel = np.zeros(self.num_envs)
+        # The kernel's bundles (one row of cars: every environment has the same), as plain tuples: it
+        # runs every control period, and numba's dispatcher reads a named tuple's class and field
+        # names at every call (carform_mj/kernels/bundles.py).
+        self._inputs = tuple(kernels.EnvInputs(self.v_max, self.u_max, self.ks, self.control_dt))
+        self._index = tuple(kernels.mj_index(index))
+        self._cars = tuple(kernels.cars([index], drive_lead=self.lead[None]))
 
     def reset(self, beta: ArrayLike, env: int = 0) -> None:
         """Start environment ``env``'s anti-windup state at the robots' steering angles β ``(N,)`` [rad]."""
@@ -91,11 +97,7 @@ class InputLayer:
         from ``qpos`` (B, nq) for the ``active`` environments (B,); with ``drive_lead`` the driven
         wheels lead by the reference's speed change ``ref_accel`` (B,) [m/s²]
         (:func:`carform_mj.trajectory.speed_change`; ``None``: 0)."""
-        ix = self.index
         ref_accel = self._no_accel if ref_accel is None else np.ascontiguousarray(ref_accel, dtype=np.float64)
-        kernels.env_actuate(active, np.ascontiguousarray(action, dtype=np.float64), self.v_max, self.u_max,
-                            self.ks, self.control_dt, self.steer_state, ctrl, qpos, ix.steer_actuator,
-                            ix.steer_qpos, ix.wheel_actuator, ix.wheel_xy, ix.wheel_steer, ix.driven, ix.l1,
-                            ix.l3, ix.wheel_radius, ix.steer_limit, ix.max_steer_rate, ix.max_wheel_speed,
-                            ix.model == "ackermann", self.lead, ix.drive_accel, ref_accel,
-                            self.applied)  # fmt: skip
+        action = np.ascontiguousarray(action, dtype=np.float64)
+        kernels.env_actuate(active, action, self._inputs, self.steer_state, ctrl, qpos, self._index,
+                            self._cars, ref_accel, self.applied)  # fmt: skip

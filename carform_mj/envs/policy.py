@@ -119,17 +119,11 @@ class PaperController:
                 f"({task.sensing_radius} m); load the environment with sensing_radius={c.avoidance.reach}"
             )
         self._n = n
-        self._p = np.ascontiguousarray(kernels.param_table([c]))
-        self._ext = None if c.plain else self._p  # None compiles the extensions out
-        self._indptr = np.ascontiguousarray(c.graph.indptr, dtype=np.int64)
-        self._nbr = np.ascontiguousarray(c.graph.edges[:, 0], dtype=np.int64)
-        self._off = np.ascontiguousarray(c.graph.offsets[None], dtype=np.float64)
-        self._flags = (
-            c.mode == "marching",
-            c.leader,
-            kernels.FEEDBACK[c.steer_feedback],
-            c.feedforward == "paper",
-        )
+        laws, self._ext = kernels.law_tables([c])  # ext None compiles the extensions out
+        self._marching = laws.marching
+        # a plain tuple: observed_law runs every step, and numba's dispatcher reads a named tuple's
+        # class and field names at every call (carform_mj/kernels/bundles.py)
+        self._laws = tuple(laws)
         self._slots = np.ascontiguousarray(task.neighbour_slots, dtype=np.int64)
         self._speed = c.law == "saturation_aware"
         self._dt = float(task.control_timestep)
@@ -195,7 +189,7 @@ class PaperController:
             sensed, mask = get("sensed_alpha", k, 2), get("sensed_mask", k)
         else:
             sensed, mask = np.zeros((b, n, 0, 2)), np.zeros((b, n, 0))
-        if self._flags[0]:
+        if self._marching:
             m, m_dot = get("reference_position", 2), get("reference_velocity", 2)
         else:
             m = m_dot = np.zeros((b, n, 2))
@@ -203,30 +197,7 @@ class PaperController:
         if self.blocked is None or self.blocked.shape[0] != b:
             self.blocked = np.zeros((b, n, 2))
         vu = np.empty((b, n, 2))
-        marching, leader, internal, ff_paper = self._flags
-        kernels.observed_law(
-            pose,
-            steer,
-            alpha,
-            nbr,
-            self._slots,
-            sensed,
-            mask,
-            m,
-            m_dot,
-            speed,
-            self._p,
-            self._indptr,
-            self._nbr,
-            self._off,
-            marching,
-            leader,
-            internal,
-            ff_paper,
-            self._ext,
-            FAR,
-            self.blocked if self._speed else None,
-            self._dt,
-            vu,
-        )
+        observed = (pose, steer, alpha, nbr, sensed, mask, m, m_dot)  # a kernels.Observed, as a plain tuple
+        kernels.observed_law(observed, self._slots, speed, self._laws, self._ext, FAR,
+                             self.blocked if self._speed else None, self._dt, vu)  # fmt: skip
         return vu[0] if single else vu

@@ -85,6 +85,12 @@ class Readout:
         self.leader_flag = np.zeros((n, 1))
         if self.marching:
             self.leader_flag[self.leader] = 1.0
+        # env_observe's bundles as plain tuples: it runs every control period, and numba's dispatcher
+        # reads a named tuple's class and field names at every call (carform_mj/kernels/bundles.py).
+        self._index = tuple(kernels.mj_index(index))
+        self._cars = tuple(kernels.cars([index]))  # one row: every environment has the same cars
+        self._readout = tuple(kernels.EnvReadout(self.slots, self.anchor, self.height, self.marching,
+                                                 self.leader, self.sigma, self.radius))  # fmt: skip
         self.values: dict[str, np.ndarray] = {}
         self.compute(np.zeros(num_envs, dtype=np.bool_), None, None, np.zeros(num_envs, dtype=np.int64))
 
@@ -93,7 +99,7 @@ class Readout:
     ) -> dict[str, np.ndarray]:
         """Fresh output arrays for B environments, filled for the ``active`` ones from ``qpos`` (B, nq) and
         ``qvel`` (B, nv) at control steps ``steps`` (B,); the rows of inactive ones are zeros."""
-        b, n, ix = self.num_envs, self.n, self.index
+        b, n = self.num_envs, self.n
         d, k, w = self.slots.shape[1], self.sensed, self.wheel_dof.shape[1]
         out = {
             "pose4": np.zeros((b, n, 4)),
@@ -114,42 +120,13 @@ class Readout:
         if qpos is not None and active.any():
             steps = np.minimum(steps, self.m_tab.shape[0] - 1)
             m, md = self.m_tab[steps], self.md_tab[steps]
-            kernels.env_observe(
-                active,
-                qpos,
-                qvel,
-                ix.free_qpos,
-                ix.free_dof,
-                ix.steer_qpos,
-                self.wheel_dof,
-                ix.l1,
-                ix.l3,
-                ix.e,
-                self.height,
-                self.ackermann,
-                self.slots,
-                self.anchor,
-                self.marching,
-                m,
-                md,
-                self.leader,
-                self.sigma,
-                self.radius,
-                out["pose4"],
-                out["alpha"],
-                out["wheel_speeds"],
-                out["body_velocity"],
-                out["speed"][..., 0],
-                out["neighbour_alpha"],
-                out["sensed_alpha"],
-                out["sensed_heading"],
-                out["sensed_mask"],
-                out["reference_velocity"],
-                out["reference_position"],
-                out["errors"],
-                out["robot_rewards"],
-                out["reward"],
-            )
+            # the outputs: a kernels.Observations, as a plain tuple
+            kernels.env_observe(active, qpos, qvel, self._index, self._cars, self._readout, m, md,
+                                (out["pose4"], out["alpha"], out["wheel_speeds"], out["body_velocity"],
+                                 out["speed"][..., 0], out["neighbour_alpha"], out["sensed_alpha"],
+                                 out["sensed_heading"], out["sensed_mask"], out["reference_velocity"],
+                                 out["reference_position"], out["errors"], out["robot_rewards"],
+                                 out["reward"]))  # fmt: skip
         self.values = out
         return out
 

@@ -11,20 +11,23 @@ distances).
 module           holds
 ===============  ===================================================================================
 ``layout``       every row and column index of the kernels' tables and states, in one table
+``bundles``      the named bundles the kernels' arguments travel in (``Laws``, ``Cars``, ...)
 ``cache``        the one cache stamp over every file of this package (``CACHE``)
 ``geometry``     eq. (6), the Ackermann and wheel-rate relations, the free joint's rotation, the
                  distances between chassis
 ``avoidance``    the avoidance field, the CBF filter and its QP, the spatial grid
 ``network``      the non-ideal network: the law's view of a channel, the compiled exchange
 ``control``      the law (``law``), its saturation-aware parts, THE control step (``control_step``),
-                 the parameter table (``param_table``) and ``CompiledLaw``
-``integration``  RK4 of the closed loop (the kinematic backend) and of the open loop
+                 the parameter table (``param_table``), the law's bundle (``law_tables``) and
+                 ``CompiledLaw``
+``integration``  the one RK4 step (``rk4_stage``, ``rk4_combine``), RK4 of the closed loop (the
+                 kinematic backend) and of the open loop
 ``readout``      MuJoCo read-outs: poses, α, measured speed, wheel slips, contact forces
 ``servo``        the servo targets, the physics backend's control period, the open loop's
 ``tyres``        the slip tyre, in MuJoCo and in the dynamic body
 ``contacts``     the actuated backend's chassis–chassis contacts
 ``dynamics``     the actuated backend's dynamic body on slip tyres
-``actuated``     the actuated backend: the rolling body and the closed-loop segment
+``actuated``     the actuated backend: the rolling body, its RK4 step and the closed-loop segment
 ``envs``         the learning environments' read-out, input layer and observed law
 ===============  ===================================================================================
 
@@ -45,15 +48,45 @@ cannot be used, ``CACHE`` is False: no cache, never a stale one). The topic modu
 other relatively and nothing outside the package (numpy and numba aside), and their imports form no
 cycle.
 
+**Arguments travel in named bundles** (:mod:`.bundles`: the law's tables and graph ``Laws``, the
+trajectory tables ``Trajectory``, MuJoCo's addresses ``MjIndex``, the cars ``Cars``, a loop's
+state ``LoopState``, ...), built once per run by the callers; no kernel takes more than twelve
+arguments. Optional features are ``None``-typed arguments of their own (``net``, ``ext``,
+``speed``, ``dyn``) so that numba compiles the plain law without their branches; everything is
+indexed element by element (an array view in an inner loop costs more reference counting than the
+arithmetic).
+
 **A new kernel** goes into the topic module of what it computes, with a public name imported here,
-its layout constants (if any) in :mod:`.layout` and its table, and a numpy reference and a test.
-Optional features are ``None``-typed arguments (``net``, ``ext``) so that numba compiles the plain
-law without their branches; everything is indexed element by element (an array view in an inner
-loop costs more reference counting than the arithmetic).
+its layout constants (if any) in :mod:`.layout` and its table, its bundles (if new) in
+:mod:`.bundles`, and a numpy reference and a test.
 """
 
-from .actuated import actuated_entry, actuated_rates, actuated_segment, actuated_targets
+from .actuated import actuated_entry, actuated_rates, actuated_segment, actuated_step, actuated_targets
 from .avoidance import GRID_MIN, avoidance_field, cbf_filter, first_with, grid_build, grid_candidates, qp2
+from .bundles import (
+    Actuation,
+    Cars,
+    ChannelState,
+    Commands,
+    DynamicBody,
+    EnvInputs,
+    EnvReadout,
+    InputTable,
+    Laws,
+    LoopState,
+    MjIndex,
+    NetView,
+    Observations,
+    Observed,
+    Record,
+    Segment,
+    Sims,
+    Stages,
+    Trajectory,
+    TyreTable,
+    cars,
+    mj_index,
+)
 from .cache import CACHE
 from .contacts import (
     CONTACT_REACH_SPEED,
@@ -75,6 +108,7 @@ from .control import (
     control_steps,
     escape_robots,
     law,
+    law_tables,
     param_table,
     shaped_field,
     speed_bound,
@@ -102,9 +136,12 @@ from .integration import (
     rk4_channel_entry,
     rk4_channel_segment,
     rk4_channel_segment_parallel,
+    rk4_combine,
     rk4_entry,
     rk4_segment,
     rk4_segment_parallel,
+    rk4_stage,
+    rk4_work,
 )
 from .layout import (
     A_ACCEL,
@@ -206,8 +243,6 @@ from .layout import (
     X_Y,
 )
 from .network import (
-    ChannelState,
-    NetView,
     channel_exchange,
     channel_state,
     measure_exchange,
@@ -338,13 +373,32 @@ __all__ = [
     "X_W",
     "X_X",
     "X_Y",
+    "Actuation",
+    "Cars",
     "ChannelState",
+    "Commands",
     "CompiledLaw",
+    "DynamicBody",
+    "EnvInputs",
+    "EnvReadout",
+    "InputTable",
+    "Laws",
+    "LoopState",
+    "MjIndex",
     "NetView",
+    "Observations",
+    "Observed",
+    "Record",
+    "Segment",
+    "Sims",
+    "Stages",
+    "Trajectory",
+    "TyreTable",
     "ackermann_beta",
     "actuated_entry",
     "actuated_rates",
     "actuated_segment",
+    "actuated_step",
     "actuated_targets",
     "add_contact_force",
     "alpha_of_free_joint",
@@ -358,6 +412,7 @@ __all__ = [
     "blocked_escape",
     "box_centre",
     "capped_feedback",
+    "cars",
     "cbf_filter",
     "channel_exchange",
     "channel_state",
@@ -387,11 +442,13 @@ __all__ = [
     "impedance",
     "knuckle_angle",
     "law",
+    "law_tables",
     "measure_exchange",
     "measure_noisy",
     "measure_qpos",
     "measure_speed",
     "min_pair_distance",
+    "mj_index",
     "net_view",
     "noisy_measurement",
     "nonnegative_qp",
@@ -410,9 +467,12 @@ __all__ = [
     "rk4_channel_entry",
     "rk4_channel_segment",
     "rk4_channel_segment_parallel",
+    "rk4_combine",
     "rk4_entry",
     "rk4_segment",
     "rk4_segment_parallel",
+    "rk4_stage",
+    "rk4_work",
     "rolling_rate",
     "servo_targets",
     "shaped_field",

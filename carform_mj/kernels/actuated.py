@@ -18,6 +18,7 @@ from .contacts import CONTACT_REACH_SPEED, contact_pairs
 from .control import control_step, escape_robots
 from .dynamics import dynamic_speed, dynamic_step
 from .geometry import alpha_point, knuckle_angle, rolling_rate
+from .integration import rk4_combine, rk4_stage, rk4_work
 from .layout import (
     A_ACCEL,
     A_L1,
@@ -33,7 +34,6 @@ from .layout import (
     A_STEER_LIMIT,
     A_V_INERTIA,
     A_V_TURN,
-    ACT_STATE,
     D_CG_X,
     D_CG_Y,
     FB_COMMANDED,
@@ -53,8 +53,7 @@ from .servo import drive_feedforward, reference_accel
 
 
 @numba.njit(cache=CACHE)
-def actuated_rates(x, steer_cmd, wheel_cmd, a, b, wheel_kv, wheel_force, wheel_xy, wheel_steer, ackermann,
-                   rate):  # fmt: skip
+def actuated_rates(x, b, cmd, act, rate):
     """Rates ``rate`` (N, ACT_STATE) of entry ``b``'s state ``x`` (N, ACT_STATE) under held commands.
 
     Eq. (2) with the actual steering angle β and input v; the steering position servo (MuJoCo's
@@ -63,11 +62,15 @@ def actuated_rates(x, steer_cmd, wheel_cmd, a, b, wheel_kv, wheel_force, wheel_x
     ``ρ_w`` the wheel's no-slip rate per unit v, :func:`rolling_rate`) on the car's rolling inertia
     referred to v, ``J(β) = A_V_INERTIA + A_V_TURN·sin²β`` (a turning car moves its chassis less per
     unit v); Kane's equation for v is ``J(β)·v̇ + ½·J'(β)·β̇·v = Σ ρ_w·τ_w``, so that steering
-    exchanges no energy with the rolling motion. ``steer_cmd`` (B, N) the steering target [rad], ``wheel_cmd``
-    (B, N, W) the wheel-rate targets [rad/s], both held over the control period;
-    ``wheel_kv``/``wheel_force`` (B, N, W) the servos' gains [N·m·s/rad] (0: an undriven wheel) and
-    torque limits [N·m]. :func:`carform_mj.actuators.actuated_rates` is the numpy reference.
+    exchanges no energy with the rolling motion. ``cmd`` (:class:`~carform_mj.kernels.Commands`):
+    the steering target [rad] and the wheel-rate targets [rad/s], both held over the control
+    period; ``act`` (:class:`~carform_mj.kernels.Actuation`): the actuator table and the wheel
+    servos' gains (0: an undriven wheel) and torque limits. :func:`carform_mj.actuators.actuated_rates`
+    is the numpy reference.
     """
+    steer_cmd, wheel_cmd = cmd.steer, cmd.wheel
+    a, wheel_kv, wheel_force, wheel_xy = act.table, act.wheel_kv, act.wheel_force, act.wheel_xy
+    wheel_steer, ackermann = act.wheel_steer, act.ackermann
     for i in range(x.shape[0]):
         th, beta, beta_rate, v = x[i, X_THETA], x[i, X_BETA], x[i, X_BETA_RATE], x[i, X_V]
         l3 = a[A_L3, b, i]
@@ -95,17 +98,21 @@ def actuated_rates(x, steer_cmd, wheel_cmd, a, b, wheel_kv, wheel_force, wheel_x
 
 
 @numba.njit(cache=CACHE)
-def actuated_targets(b, x, vu, target, steer_cmd, wheel_cmd, a, dt, wheel_kv, wheel_xy, wheel_steer,
-                     ackermann, ref_accel):  # fmt: skip
+def actuated_targets(b, x, vu, target, cmd, act, dt, ref_accel):
     """The servo targets of entry ``b`` for the law's ``vu[b]`` and ``target[b]`` (the saturated
-    steering state): :func:`servo_targets` on the actuated state. The steering target moves from
-    the held one (``steer_cmd``) by at most ``max_steer_rate·dt``; every wheel gets its no-slip rate
-    at the current β times v, v scaled down so that no driven wheel exceeds ``max_wheel_speed``.
-    Writes ``steer_cmd[b]``, ``wheel_cmd[b]``, and the applied v and target into ``vu[b, :, 0]``,
-    ``target[b]``. Where ``A_LEAD`` > 0 (the saturation-aware law) each driven wheel's target gets
-    the physics backend's drive feedforward (:func:`drive_feedforward`) of the reference's speed
-    change ``ref_accel`` [m/s²] (:func:`reference_accel`, the same for every robot), at the wheel's
-    share ``ρ·r/l3`` of the front wheel's speed, as :func:`servo_targets` adds it."""
+    steering state): :func:`servo_targets` on the actuated state ``x`` (B, N, ·). The steering
+    target moves from the held one (``cmd.steer``) by at most ``max_steer_rate·dt``; every wheel
+    gets its no-slip rate at the current β times v, v scaled down so that no driven wheel exceeds
+    ``max_wheel_speed``. Writes ``cmd.steer[b]``, ``cmd.wheel[b]`` (:class:`~carform_mj.kernels.Commands`),
+    and the applied v and target into ``vu[b, :, 0]``, ``target[b]``. Where ``A_LEAD`` > 0 (the
+    saturation-aware law) each driven wheel's target gets the physics backend's drive feedforward
+    (:func:`drive_feedforward`) of the reference's speed change ``ref_accel`` [m/s²]
+    (:func:`reference_accel`, the same for every robot), at the wheel's share ``ρ·r/l3`` of the
+    front wheel's speed, as :func:`servo_targets` adds it. ``act``: the
+    :class:`~carform_mj.kernels.Actuation`."""
+    steer_cmd, wheel_cmd = cmd.steer, cmd.wheel
+    a, wheel_kv, wheel_xy = act.table, act.wheel_kv, act.wheel_xy
+    wheel_steer, ackermann = act.wheel_steer, act.ackermann
     nw = wheel_cmd.shape[2]
     for i in range(x.shape[1]):
         lim = a[A_STEER_LIMIT, b, i]
@@ -141,38 +148,58 @@ def actuated_targets(b, x, vu, target, steer_cmd, wheel_cmd, a, dt, wheel_kv, wh
 
 
 @numba.njit(cache=CACHE)
-def actuated_entry(b, x, state, steer_cmd, wheel_cmd, step0, nsteps, final, h, per_control, every, m_tab,
-                   md_tab, k0, p, indptr, nbr, off, marching, leader, internal, ff_paper, ext, a, wheel_kv,
-                   wheel_force, wheel_xy, wheel_steer, ackermann, pose, alpha, vu, held, target, speed,
-                   md_prev, out_pose, out_held, out_vu, out_target, dyn, spin, load_map,
-                   relaxation, blocked):  # fmt: skip
-    """Advance entry ``b`` of the actuated closed loop ``nsteps`` RK4 steps of ``h`` from step ``step0``.
+def actuated_step(b, x, h, cmd, act, st):
+    """One RK4 step of ``h`` [s] of entry ``b``'s rolling body ``x`` (N, ACT_STATE) in place, under
+    the held commands ``cmd``: :func:`actuated_rates` at RK4's stages (:func:`rk4_stage`,
+    :func:`rk4_combine`), ``st`` (:class:`~carform_mj.kernels.Stages`) the work arrays. The
+    actuated backend's step, and :func:`carform_mj.identify.replay`'s."""
+    actuated_rates(x, b, cmd, act, st.k1)
+    rk4_stage(x, st.k1, 0.5 * h, st.tmp)
+    actuated_rates(st.tmp, b, cmd, act, st.k2)
+    rk4_stage(x, st.k2, 0.5 * h, st.tmp)
+    actuated_rates(st.tmp, b, cmd, act, st.k3)
+    rk4_stage(x, st.k3, h, st.tmp)
+    actuated_rates(st.tmp, b, cmd, act, st.k4)
+    rk4_combine(x, h, st)
 
-    At every step ``g`` that is a multiple of ``per_control`` (the control period ``per_control·h``)
-    the law runs as :func:`physics_control_step` runs it: the measured pose and α of the state
-    (:func:`measure_qpos`'s rules for the feedback ``internal``), each car's v for the
-    saturation-aware law (``speed``, or ``None``), :func:`control_step` with m, ṁ =
-    ``m_tab[bm, g // per_control − k0]``, then :func:`actuated_targets` with the drive lead's
-    :func:`reference_accel` (marching only) from ṁ now and ``md_prev[b]`` (2,), ṁ one control
-    instant before (NaN before the first; updated here, so it carries across segments); the commands are held
-    until the next period (the zero-order hold). At every multiple of ``every`` the pose, the
-    state the command was computed from, the applied (v, u) and the steering target are recorded
-    at row ``g // every``. RK4 then integrates :func:`actuated_rates` under the held commands.
-    With ``final`` the step ``step0 + nsteps`` is also controlled and recorded (the run's last sample).
+
+@numba.njit(cache=CACHE)
+def actuated_entry(b, seg, laws, ext, traj, act, dyn, x, cmd, loop, speed, record):
+    """Advance entry ``b`` of the actuated closed loop ``seg.nsteps`` RK4 steps of ``seg.h`` from
+    step ``seg.step0`` (:class:`~carform_mj.kernels.Segment`).
+
+    At every step ``g`` that is a multiple of ``seg.per_control`` (the control period
+    ``per_control·h``) the law runs as :func:`physics_control_step` runs it: the measured pose and
+    α of the state into ``loop.pose``, ``loop.alpha`` (:func:`measure_qpos`'s rules for the
+    feedback ``laws.feedback``), each car's v for the saturation-aware law (``speed``, or ``None``),
+    :func:`control_step` with m, ṁ at row ``g // per_control − seg.k0`` of ``traj``, then
+    :func:`actuated_targets` with the drive lead's :func:`reference_accel` (marching only) from ṁ
+    now and ``loop.md_prev[b]`` (2,), ṁ one control instant before (NaN before the first; updated
+    here, so it carries across segments); the commands ``cmd`` (:class:`~carform_mj.kernels.Commands`)
+    are held until the next period (the zero-order hold). At every multiple of ``seg.every`` the
+    pose, the state the command was computed from, the applied (v, u) and the steering target are
+    recorded at row ``g // every`` of ``record`` (:class:`~carform_mj.kernels.Record`). RK4 then
+    integrates the body under the held commands. With ``seg.final`` the step ``step0 + nsteps`` is
+    also controlled and recorded (the run's last sample).
 
     With ``speed`` (the saturation-aware law) each car's v then passes the physics backend's
-    blocked-drive escape (:func:`escape_robots`; ``blocked`` (B, N, 2) its state, updated here).
-    With ``dyn`` (``None``: the rolling body, compiled out) the body is the dynamic one of
-    :func:`dynamic_step` on the slip tyre (``spin``, ``load_map``, ``relaxation`` L [m]): ``x`` is
+    blocked-drive escape (:func:`escape_robots`; ``loop.blocked`` (B, N, 2) its state, updated
+    here). ``act`` is the :class:`~carform_mj.kernels.Actuation`. ``dyn``: ``None`` (the rolling
+    body of :func:`actuated_step`, ``x`` (B, N, ACT_STATE); compiled out) or the
+    :class:`~carform_mj.kernels.DynamicBody` of :func:`dynamic_step` on the slip tyre: ``x`` is
     (B, N, DYN_BASE + 3W), and the saturation-aware law's v is :func:`dynamic_speed`.
     """
+    step0, nsteps, final, h, every = seg.step0, seg.nsteps, seg.final, seg.h, seg.every
+    per_control, k0 = seg.per_control, seg.k0
+    p, internal, marching, a = laws.params, laws.feedback, laws.marching, act.table
+    pose, alpha, state, held, vu, target = loop.pose, loop.alpha, loop.state, loop.held, loop.vu, loop.target
+    md_tab, md_prev = traj.m_dot, loop.md_prev
+    out_pose, out_held, out_vu, out_target = record.pose, record.held, record.vu, record.target
+    if dyn is not None:  # pruned for the rolling body
+        dyn_table = dyn.table
     n = x.shape[1]
-    k1 = np.empty((n, x.shape[2]))
-    k2 = np.empty((n, x.shape[2]))
-    k3 = np.empty((n, x.shape[2]))
-    k4 = np.empty((n, x.shape[2]))
-    tmp = np.empty((n, x.shape[2]))
-    force = np.empty((n, wheel_xy.shape[2], 3))
+    st = rk4_work(n, x.shape[2])
+    force = np.empty((n, act.wheel_xy.shape[2], 3))
     contact = np.zeros((n, 3))
     capacity = 1  # the candidate contact pairs: the dynamic body's only
     if dyn is not None:
@@ -180,7 +207,7 @@ def actuated_entry(b, x, state, steer_cmd, wheel_cmd, step0, nsteps, final, h, p
     pairs = np.empty((capacity, 2), dtype=np.int64)
     npairs = 0
     scratch = np.empty((n, SCRATCH))
-    bm = b if m_tab.shape[0] > 1 else 0
+    bm = b if traj.m.shape[0] > 1 else 0
     dt = per_control * h
     xb = x[b]
     for s in range(nsteps + 1):
@@ -203,22 +230,19 @@ def actuated_entry(b, x, state, steer_cmd, wheel_cmd, step0, nsteps, final, h, p
                     if dyn is None:
                         speed[b, i] = xb[i, X_V]
                     else:
-                        cx, cy = dyn[D_CG_X, b, i], dyn[D_CG_Y, b, i]
+                        cx, cy = dyn_table[D_CG_X, b, i], dyn_table[D_CG_Y, b, i]
                         speed[b, i] = dynamic_speed(xb, i, a[A_L3, b, i], cx, cy)
             tk = g // per_control - k0
             # The drive lead's reference speed change, as physics_control_step takes it: ṁ of the
             # last control instant lives in md_prev[b] across segments (their tables start anew).
             a_ref = reference_accel(md_tab[bm, tk], md_prev[b], dt) if marching else 0.0
             md_prev[b, 0], md_prev[b, 1] = md_tab[bm, tk, 0], md_tab[bm, tk, 1]
-            control_step(b, pose, alpha, state, m_tab, md_tab, bm, tk, p, indptr, nbr, off, marching,
-                         leader, internal, ff_paper, None, ext, None, dt, scratch, vu, held, target,
-                         speed)  # fmt: skip
+            control_step(b, laws, ext, None, traj, bm, tk, dt, loop, speed, scratch)
             if speed is not None:  # the saturation-aware law: a car held by another backs off, as in physics
-                escape_robots(vu[b], speed[b], a[A_L3, b], p, b, blocked[b], dt)
-            actuated_targets(b, x, vu, target, steer_cmd, wheel_cmd, a, dt, wheel_kv, wheel_xy, wheel_steer,
-                             ackermann, a_ref)  # fmt: skip
+                escape_robots(vu[b], speed[b], a[A_L3, b], p, b, loop.blocked[b], dt)
+            actuated_targets(b, x, vu, target, cmd, act, dt, a_ref)
             if dyn is not None:  # the pairs that could touch before the next period
-                npairs = contact_pairs(b, xb, dyn, 2.0 * CONTACT_REACH_SPEED * dt, pairs)
+                npairs = contact_pairs(b, xb, dyn_table, 2.0 * CONTACT_REACH_SPEED * dt, pairs)
         if g % every == 0:
             row = g // every
             for i in range(n):
@@ -231,46 +255,17 @@ def actuated_entry(b, x, state, steer_cmd, wheel_cmd, step0, nsteps, final, h, p
         if s == nsteps:
             break
         if dyn is not None:
-            dynamic_step(b, xb, h, steer_cmd, wheel_cmd, a, dyn, spin, load_map, wheel_kv, wheel_force,
-                         wheel_xy, wheel_steer, ackermann, relaxation, pairs, npairs, force, contact, k1, k2,
-                         k3, k4, tmp)  # fmt: skip
+            dynamic_step(b, xb, h, cmd, act, dyn, pairs, npairs, force, contact, st)
             continue
-        actuated_rates(xb, steer_cmd, wheel_cmd, a, b, wheel_kv, wheel_force, wheel_xy, wheel_steer,
-                       ackermann, k1)  # fmt: skip
-        for i in range(n):
-            for d in range(ACT_STATE):
-                tmp[i, d] = xb[i, d] + 0.5 * h * k1[i, d]
-        actuated_rates(tmp, steer_cmd, wheel_cmd, a, b, wheel_kv, wheel_force, wheel_xy, wheel_steer,
-                       ackermann, k2)  # fmt: skip
-        for i in range(n):
-            for d in range(ACT_STATE):
-                tmp[i, d] = xb[i, d] + 0.5 * h * k2[i, d]
-        actuated_rates(tmp, steer_cmd, wheel_cmd, a, b, wheel_kv, wheel_force, wheel_xy, wheel_steer,
-                       ackermann, k3)  # fmt: skip
-        for i in range(n):
-            for d in range(ACT_STATE):
-                tmp[i, d] = xb[i, d] + h * k3[i, d]
-        actuated_rates(tmp, steer_cmd, wheel_cmd, a, b, wheel_kv, wheel_force, wheel_xy, wheel_steer,
-                       ackermann, k4)  # fmt: skip
-        for i in range(n):
-            for d in range(ACT_STATE):
-                xb[i, d] += h / 6.0 * (k1[i, d] + 2.0 * k2[i, d] + 2.0 * k3[i, d] + k4[i, d])
+        actuated_step(b, xb, h, cmd, act, st)
 
 
 @numba.njit(cache=CACHE, parallel=True)
-def actuated_segment(active, x, state, steer_cmd, wheel_cmd, step0, nsteps, final, h, per_control, every,
-                     m_tab, md_tab, k0, p, indptr, nbr, off, marching, leader, internal, ff_paper, ext, a,
-                     wheel_kv, wheel_force, wheel_xy, wheel_steer, ackermann, pose, alpha, vu, held, target,
-                     speed, md_prev, out_pose, out_held, out_vu, out_target, dyn, spin, load_map,
-                     relaxation, blocked):  # fmt: skip
-    """:func:`actuated_entry` for every active batch entry on numba's thread pool (one thread:
-    one after the other). The entries share only read-only inputs and write their own rows, so
-    the result is bitwise the same at any thread count."""
+def actuated_segment(active, seg, laws, ext, traj, act, dyn, x, cmd, loop, speed, record):
+    """:func:`actuated_entry` for every active batch entry (``active`` ``(B,)`` bool) on numba's
+    thread pool (one thread: one after the other). The entries share only read-only inputs and
+    write their own rows, so the result is bitwise the same at any thread count."""
     for j in numba.prange(x.shape[0]):
         b = np.int64(j)
         if active[b]:
-            actuated_entry(b, x, state, steer_cmd, wheel_cmd, step0, nsteps, final, h, per_control, every,
-                           m_tab, md_tab, k0, p, indptr, nbr, off, marching, leader, internal, ff_paper, ext,
-                           a, wheel_kv, wheel_force, wheel_xy, wheel_steer, ackermann, pose, alpha, vu, held,
-                           target, speed, md_prev, out_pose, out_held, out_vu, out_target, dyn, spin,
-                           load_map, relaxation, blocked)  # fmt: skip
+            actuated_entry(b, seg, laws, ext, traj, act, dyn, x, cmd, loop, speed, record)

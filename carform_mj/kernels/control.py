@@ -25,6 +25,7 @@ import numba
 import numpy as np
 
 from .avoidance import avoidance_field, cbf_filter
+from .bundles import Laws, LoopState, Trajectory
 from .cache import CACHE
 from .layout import (
     FB_COMMANDED,
@@ -94,27 +95,59 @@ def param_table(controllers: Sequence[Controller]) -> np.ndarray:
     return p
 
 
+def law_tables(controllers: Sequence[Controller], *, repeat: int = 1) -> tuple[Laws, np.ndarray | None]:
+    """The :class:`~carform_mj.kernels.Laws` of B controllers of one graph topology, mode, leader,
+    feedforward and steering feedback (the first one's), and the kernels' ``ext``: ``None`` where
+    every law is plain (the paper's law without avoidance: its extensions compiled out), else the
+    parameter table. ``repeat``: each controller's entry ``repeat`` times over (B = that many)."""
+    c = controllers[0]
+    p = param_table(controllers)
+    offset = np.stack([k.graph.offsets for k in controllers]).astype(np.float64)
+    if repeat > 1:
+        p, offset = np.repeat(p, repeat, axis=1), np.repeat(offset, repeat, axis=0)
+    laws = Laws(
+        params=np.ascontiguousarray(p),
+        indptr=np.ascontiguousarray(c.graph.indptr, dtype=np.int64),
+        sender=np.ascontiguousarray(c.graph.edges[:, 0], dtype=np.int64),
+        offset=np.ascontiguousarray(offset),
+        marching=c.mode == "marching",
+        leader=int(c.leader),
+        feedback=FEEDBACK[c.steer_feedback],
+        ff_paper=c.feedforward == "paper",
+    )
+    return laws, None if all(k.plain for k in controllers) else laws.params
+
+
 @numba.njit(cache=CACHE)
-def law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leader, ff_paper, net, ext, vu):
+def law(b, laws, ext, net, traj, bm, tm, scratch, vu):
     """Limited inputs ``vu`` ``(N, 2)`` of the N robots of batch entry ``b`` (the law of control.py).
 
-    ``scratch`` ``(N, SCRATCH)`` holds each robot's α as it measures it, cos/sin of its fed-back β
-    and of its measured θ, and its true α (what the others sense, for the avoidance field); m, ṁ
-    are ``m_tab[bm, tm]``, ``md_tab[bm, tm]``; ``p`` is the ``(NUM_PARAMS, B, N)`` parameter table
-    of :func:`param_table`. Robot i reads its own row, the rows of its CSR neighbour block, if it is
-    the leader m(t), and with avoidance on the α of every robot within its reach (sensed).
-    ``net``: ``None`` (the neighbours' current α) or a :class:`NetView`: the
-    neighbours' α are then the values last received over each edge, ``recv[b, q]``, and edges with
-    ``on[b, q]`` false drop out (:class:`carform_mj.network.Channel`); the caller puts robot i's
-    own α as its law sees it in ``scratch[i, S_AX : S_AY + 1]`` (:func:`measure_noisy`). ``ext``:
-    ``None`` (no robot has avoidance) or anything else (the field and filter of the rows
-    ``P_RADIUS`` … ``P_CBF_RATE``).
-    Both are ``None`` on the plain path so that numba compiles it without those branches (it
-    prunes ``is None`` tests of ``None``-typed arguments): the paper's law costs what it did.
+    Args:
+        b: the batch entry: its column of ``laws.params`` and its row of ``laws.offset``.
+        laws: the :class:`~carform_mj.kernels.Laws` (parameter table, graph, mode). Robot i reads
+            its own row, the rows of its CSR neighbour block, if it is the leader m(t), and with
+            avoidance on the α of every robot within its reach (sensed).
+        ext: ``None`` (no robot has avoidance) or anything else (the field and filter of the rows
+            ``P_RADIUS`` … ``P_CBF_RATE``, the saturation-aware law's rows).
+        net: ``None`` (the neighbours' current α) or a :class:`~carform_mj.kernels.NetView`: the
+            neighbours' α are then the values last received over each edge, ``recv[b, q]``, and
+            edges with ``on[b, q]`` false drop out (:class:`carform_mj.network.Channel`); the caller
+            puts robot i's own α as its law sees it in ``scratch[i, S_AX : S_AY + 1]``
+            (:func:`measure_noisy`).
+        traj: the :class:`~carform_mj.kernels.Trajectory`; m, ṁ are ``m[bm, tm]``, ``m_dot[bm, tm]``.
+        bm, tm: the trajectory tables' row.
+        scratch: ``(N, SCRATCH)``, each robot's α as it measures it, cos/sin of its fed-back β and
+            of its measured θ, and its true α (what the others sense, for the avoidance field).
+        vu: ``(N, 2)`` out: (v [1/s], u [rad/s]).
 
-    Everything is indexed element by element: an array view in this inner loop costs more
+    ``ext`` and ``net`` are ``None`` on the plain path so that numba compiles it without those
+    branches (it prunes ``is None`` tests of ``None``-typed arguments): the paper's law costs what
+    it did. Everything is indexed element by element: an array view in this inner loop costs more
     reference counting than the arithmetic.
     """
+    p, indptr, sender, offset = laws.params, laws.indptr, laws.sender, laws.offset
+    marching, leader, ff_paper = laws.marching, laws.leader, laws.ff_paper
+    m_tab, md_tab = traj.m, traj.m_dot
     for i in range(scratch.shape[0]):
         l3, e, vmax, umax, k = p[P_L3, b, i], p[P_E, b, i], p[P_V_MAX, b, i], p[P_U_MAX, b, i], p[P_K, b, i]
         aware = ext is not None and p[P_AWARE, b, i] > 0.0
@@ -122,15 +155,15 @@ def law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leader
         gy = 0.0
         terms = 0  # the consensus sum's terms in use (the saturation-aware shaping's degree)
         for q in range(indptr[i], indptr[i + 1]):
-            j = nbr[q]
+            j = sender[q]
             if net is not None:  # what robot i last received over edge q (network.Channel), if in use
                 if not net.on[b, q]:
                     continue
                 ajx, ajy = net.recv[b, q, 0], net.recv[b, q, 1]
             else:
                 ajx, ajy = scratch[j, S_AX], scratch[j, S_AY]
-            gx += scratch[i, S_AX] - ajx - off[b, q, 0]
-            gy += scratch[i, S_AY] - ajy - off[b, q, 1]
+            gx += scratch[i, S_AX] - ajx - offset[b, q, 0]
+            gy += scratch[i, S_AY] - ajy - offset[b, q, 1]
             terms += 1
         ax = -k * gx
         ay = -k * gy
@@ -284,36 +317,37 @@ def escape_robots(vu, speed, l3, p, pb, blocked, dt):
 
 
 @numba.njit(cache=CACHE)
-def control_step(b, pose, alpha, state, m_tab, md_tab, bm, tm, p, indptr, nbr, off, marching, leader,
-                 internal, ff_paper, net, ext, noise, dt, scratch, vu, held, target, speed):  # fmt: skip
+def control_step(b, laws, ext, net, traj, bm, tm, dt, loop, speed, scratch):
     """One control period of batch entry ``b`` on a measured state: THE control step.
 
-    The physics backend (one simulation or a batch, :func:`physics_control_step`) and
-    :class:`CompiledLaw` (the dm-control ``PaperController``) run exactly this; the kinematic
-    backend runs the same :func:`law` inside :func:`closed_loop_rates`, where RK4 integrates the
-    anti-windup state instead of this explicit-Euler step.
+    The physics backend (one simulation or a batch, :func:`physics_control_step`), the actuated
+    backend and :class:`CompiledLaw` (the dm-control ``PaperController``) run exactly this; the
+    kinematic backend runs the same :func:`law` inside :func:`closed_loop_rates`, where RK4
+    integrates the anti-windup state instead of this explicit-Euler step.
 
     Args:
         b: the batch entry.
-        pose: ``(B, N, 4)`` measured (x, y, θ, β) with the physical β [m, m, rad, rad].
-        alpha: ``(B, N, 2)`` measured α [m] (a MuJoCo site, or eq. 6 of the fed-back pose).
-        state: ``(B, N)`` anti-windup steering states β of eq. (19) [rad]; row ``b`` is advanced by
-            one explicit-Euler step over ``dt`` in place.
-        m_tab, md_tab: m(t), ṁ(t) tables; the law reads ``m_tab[bm, tm]``, ``md_tab[bm, tm]``.
-        p: ``(NUM_PARAMS, B, N)`` parameter table (:func:`param_table`, rows ``P_*``).
-        indptr, nbr, off: the graph in CSR form by receiving robot, and ``(B, E, 2)`` offsets.
-        marching, leader, internal, ff_paper: mode, leader (0-based), the steering feedback
-            (:data:`FEEDBACK` code), paper-literal feedforward.
-        net: ``None``, or the channel's :class:`NetView`; ``noise``: ``(B, N, 3)`` own-pose noise.
-        ext: ``None`` (no avoidance: the branch is compiled out) or the table ``p``.
+        laws: the :class:`~carform_mj.kernels.Laws` (its ``feedback``: the steering angle fed back).
+        ext: ``None`` (no avoidance, the paper's law: the branches are compiled out) or the table
+            ``laws.params``.
+        net: ``None``, or the channel's :class:`~carform_mj.kernels.NetView` (with the own-pose
+            noise ``net.noise``).
+        traj: the :class:`~carform_mj.kernels.Trajectory`; the law reads row ``(bm, tm)``.
+        bm, tm: that row.
         dt: the control period [s].
-        scratch: ``(N, SCRATCH)`` work array.
-        vu: ``(B, N, 2)`` out: the limited inputs (v [1/s], u [rad/s]) of entry ``b``.
-        held: ``(B, N)`` out: the state the command was computed from.
-        target: ``(B, N)`` out: ``sat`` of the new state, the steering servo's target [rad].
+        loop: the :class:`~carform_mj.kernels.LoopState`: reads ``pose`` (the physical β) and
+            ``alpha`` (a MuJoCo site, or eq. 6 of the fed-back pose); advances row ``b`` of
+            ``state`` by one explicit-Euler step of eq. (19) over ``dt``; writes ``held`` (the
+            state the command was computed from), ``target`` (``sat`` of the new state, the
+            steering servo's target [rad]) and ``vu`` (the limited inputs of entry ``b``).
         speed: ``None``, or ``(B, N)`` each car's measured v [1/s] (:func:`measure_speed`), which
             the saturation-aware law's steering corrects for.
+        scratch: ``(N, SCRATCH)`` work array.
     """
+    pose, alpha, state, held, target, vu = loop.pose, loop.alpha, loop.state, loop.held, loop.target, loop.vu
+    p, internal = laws.params, laws.feedback
+    if net is not None:  # pruned with net None: the plain law
+        noise = net.noise
     n = pose.shape[1]
     for i in range(n):
         if internal == FB_INTERNAL:
@@ -335,7 +369,7 @@ def control_step(b, pose, alpha, state, m_tab, md_tab, bm, tm, p, indptr, nbr, o
             scratch[i, S_SPD] = math.nan if speed is None else speed[b, i]
         if net is not None:
             measure_noisy(scratch, i, pose[b, i, 0], pose[b, i, 1], pose[b, i, 2], noise[b, i], net, b)
-    law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leader, ff_paper, net, ext, vu[b])
+    law(b, laws, ext, net, traj, bm, tm, scratch, vu[b])
     for i in range(n):
         lim, ks = p[P_STEER_LIMIT, b, i], p[P_KS, b, i]
         s = state[b, i]
@@ -346,14 +380,12 @@ def control_step(b, pose, alpha, state, m_tab, md_tab, bm, tm, p, indptr, nbr, o
 
 
 @numba.njit(cache=CACHE)
-def control_steps(active, pose, alpha, state, m_tab, md_tab, tm, p, indptr, nbr, off, marching, leader,
-                  internal, ff_paper, net, ext, noise, dt, scratch, vu, held, target):  # fmt: skip
-    """:func:`control_step` of every active entry ``b``, each with its own m(t) row ``m_tab[b, tm]``."""
-    for b in range(pose.shape[0]):
+def control_steps(active, laws, ext, traj, tm, dt, loop, scratch):
+    """:func:`control_step` of every active entry ``b`` (``active`` ``(B,)`` bool), each with its
+    own m(t) row ``traj.m[b, tm]``; no channel, no measured speed."""
+    for b in range(loop.pose.shape[0]):
         if active[b]:
-            control_step(b, pose, alpha, state, m_tab, md_tab, b, tm, p, indptr, nbr, off, marching, leader,
-                         internal, ff_paper, net, ext, noise, dt, scratch, vu, held, target,
-                         None)  # fmt: skip
+            control_step(b, laws, ext, None, traj, b, tm, dt, loop, None, scratch)
 
 
 class CompiledLaw:
@@ -372,21 +404,12 @@ class CompiledLaw:
     def __init__(self, controller: Controller, *, batch: int = 1) -> None:
         self.controller = controller
         self.batch = int(batch)
-        n, g = controller.num_robots, controller.graph
-        self._p = np.ascontiguousarray(np.repeat(param_table([controller]), self.batch, axis=1))
-        self._ext = None if controller.plain else self._p  # None compiles the extensions out
-        self._indptr = np.ascontiguousarray(g.indptr, dtype=np.int64)
-        self._nbr = np.ascontiguousarray(g.edges[:, 0], dtype=np.int64)
-        self._off = np.ascontiguousarray(np.broadcast_to(g.offsets, (self.batch, *g.offsets.shape)))
-        c = controller
-        self._flags = (
-            c.mode == "marching",
-            c.leader,
-            FEEDBACK[c.steer_feedback],
-            c.feedforward == "paper",
-        )
+        n = controller.num_robots
+        self._laws, self._ext = law_tables([controller], repeat=self.batch)
         self._active = np.ones(self.batch, dtype=np.bool_)
         self._scratch = np.empty((n, SCRATCH))
+        # control_step's LoopState also carries the physical loops' memory, which it does not read
+        self._md_prev, self._blocked = np.empty((self.batch, 2)), np.empty((self.batch, n, 2))
 
     def command(
         self, pose: np.ndarray, steer_state: np.ndarray, m: np.ndarray, m_dot: np.ndarray, alpha: np.ndarray
@@ -415,11 +438,9 @@ class CompiledLaw:
         m_tab = np.ascontiguousarray(np.broadcast_to(m, (nb, 2)), dtype=np.float64)[:, None]
         md_tab = np.ascontiguousarray(np.broadcast_to(m_dot, (nb, 2)), dtype=np.float64)[:, None]
         vu, held, target = np.empty((nb, n, 2)), np.empty((nb, n)), np.empty((nb, n))
-        marching, leader, internal, ff_paper = self._flags
-        graph = (self._indptr, self._nbr, self._off)
-        control_steps(self._active, pose, alpha, state, m_tab, md_tab, 0, self._p, *graph, marching, leader,
-                      internal, ff_paper, None, self._ext, None, dt, self._scratch, vu, held,
-                      target)  # fmt: skip
+        loop = LoopState(pose, alpha, state, held, target, vu, self._md_prev, self._blocked)
+        traj = Trajectory(m_tab, md_tab)
+        control_steps(self._active, self._laws, self._ext, traj, 0, dt, loop, self._scratch)
         if single:
             return vu[0], state[0], target[0]
         return vu, state, target

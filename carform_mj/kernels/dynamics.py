@@ -13,6 +13,7 @@ import numba
 from .cache import CACHE
 from .contacts import chassis_contacts
 from .geometry import knuckle_angle
+from .integration import rk4_combine, rk4_stage
 from .layout import (
     A_L1,
     A_L3,
@@ -45,7 +46,7 @@ from .tyres import TYRE_MIN_LAMBDA, dugoff, tyre_deflection
 
 
 @numba.njit(cache=CACHE)
-def dynamic_tyres(b, x, a, dyn, load_map, wheel_xy, wheel_steer, ackermann, relaxation, h, force):
+def dynamic_tyres(b, x, act, dyn, h, force):
     """The slip tyres of entry ``b``'s dynamic body for one step of ``h`` [s]: advance every wheel's
     carcass deflection in ``x`` (N, DYN_BASE + 3W) and write its force into ``force`` (N, W, 3):
     ``(F_x, F_y)`` in the chassis frame and ``F_long`` along the wheel [N]; then ``x[:, X_AX:X_AY+1]``
@@ -55,13 +56,18 @@ def dynamic_tyres(b, x, a, dyn, load_map, wheel_xy, wheel_steer, ackermann, rela
     centre of mass's ``(X_U, X_W)`` and the yaw rate), its components along and across the wheel's
     knuckle angle (:func:`knuckle_angle`), the slip velocities ``(ω·r − v_long, −v_lat)``, the
     relaxed deflection (:func:`tyre_deflection`) and Dugoff's force (:func:`dugoff`). The load of
-    each wheel is ``load_map[b, i, w] · (1, a_x, a_y)``, clipped at 0: the static load and the quasi-
-    static load transfer of the last step's acceleration (the MuJoCo tyre also reads the load of the
-    step before). :func:`carform_mj.dynamics.tyre_step` is the numpy reference."""
+    each wheel is ``dyn.load_map[b, i, w] · (1, a_x, a_y)``, clipped at 0: the static load and the
+    quasi-static load transfer of the last step's acceleration (the MuJoCo tyre also reads the load
+    of the step before). ``act``: the :class:`~carform_mj.kernels.Actuation`; ``dyn``: the
+    :class:`~carform_mj.kernels.DynamicBody`. :func:`carform_mj.dynamics.tyre_step` is the numpy
+    reference."""
+    a, wheel_xy, wheel_steer, ackermann = act.table, act.wheel_xy, act.wheel_steer, act.ackermann
+    load_map, relaxation = dyn.load_map, dyn.relaxation
+    table = dyn.table
     nw = wheel_xy.shape[2]
     for i in range(x.shape[0]):
-        mass, cx, cy = dyn[D_MASS, b, i], dyn[D_CG_X, b, i], dyn[D_CG_Y, b, i]
-        c_s, mu = dyn[D_STIFFNESS, b, i], dyn[D_FRICTION, b, i]
+        mass, cx, cy = table[D_MASS, b, i], table[D_CG_X, b, i], table[D_CG_Y, b, i]
+        c_s, mu = table[D_STIFFNESS, b, i], table[D_FRICTION, b, i]
         limit = relaxation / (2.0 * c_s * TYRE_MIN_LAMBDA)
         beta, u, w, r = x[i, X_BETA], x[i, X_U], x[i, X_W], x[i, X_R]
         ax, ay = x[i, X_AX], x[i, X_AY]
@@ -89,22 +95,26 @@ def dynamic_tyres(b, x, a, dyn, load_map, wheel_xy, wheel_steer, ackermann, rela
 
 
 @numba.njit(cache=CACHE)
-def dynamic_rates(x, force, contact, steer_cmd, wheel_cmd, a, b, dyn, spin, wheel_kv, wheel_force, wheel_xy,
-                  rate):  # fmt: skip
-    """Rates ``rate`` (N, DYN_BASE + 3W) of entry ``b``'s dynamic body ``x`` under held servo targets,
-    the step's tyre forces ``force`` (N, W, 3) (:func:`dynamic_tyres`) and chassis contact forces
-    ``contact`` (N, 3) (:func:`chassis_contacts`).
+def dynamic_rates(x, b, cmd, act, dyn, force, contact, rate):
+    """Rates ``rate`` (N, DYN_BASE + 3W) of entry ``b``'s dynamic body ``x`` under the held servo
+    targets ``cmd`` (:class:`~carform_mj.kernels.Commands`), the step's tyre forces ``force``
+    (N, W, 3) (:func:`dynamic_tyres`) and chassis contact forces ``contact`` (N, 3)
+    (:func:`chassis_contacts`).
 
     The planar rigid body (mass M, yaw inertia I_z about the centre of mass c, chassis frame):
     ``M·(u̇ − r·w) = ΣF_x``, ``M·(ẇ + r·u) = ΣF_y``, ``I_z·ṙ = Σ (p − c) × F``; the pose moves with
     the rear-axle origin's velocity ``(u + r·c_y, w − r·c_x)``; the steering servo as in
     :func:`actuated_rates`; each wheel's spin ``J_w·ω̇ = clip(kv·(ω* − ω), ±F_w) − d_w·ω − r·F_long``
-    (``spin`` (2, B, N, W): J_w [kg·m²], the joint damping d_w [N·m·s/rad]). The deflections and the
-    stored acceleration do not change here. :func:`carform_mj.dynamics.body_rates` is the numpy
-    reference."""
+    (``dyn.spin`` (2, B, N, W): J_w [kg·m²], the joint damping d_w [N·m·s/rad]). The deflections
+    and the stored acceleration do not change here. ``act``: the
+    :class:`~carform_mj.kernels.Actuation`; ``dyn``: the :class:`~carform_mj.kernels.DynamicBody`.
+    :func:`carform_mj.dynamics.body_rates` is the numpy reference."""
+    steer_cmd, wheel_cmd = cmd.steer, cmd.wheel
+    a, wheel_kv, wheel_force, wheel_xy = act.table, act.wheel_kv, act.wheel_force, act.wheel_xy
+    spin, table = dyn.spin, dyn.table
     nw = wheel_xy.shape[2]
     for i in range(x.shape[0]):
-        mass, cx, cy = dyn[D_MASS, b, i], dyn[D_CG_X, b, i], dyn[D_CG_Y, b, i]
+        mass, cx, cy = table[D_MASS, b, i], table[D_CG_X, b, i], table[D_CG_Y, b, i]
         th, beta, beta_rate = x[i, X_THETA], x[i, X_BETA], x[i, X_BETA_RATE]
         u, w, r = x[i, X_U], x[i, X_W], x[i, X_R]
         vx, vy = u + r * cy, w - r * cx  # the rear-axle origin
@@ -131,59 +141,47 @@ def dynamic_rates(x, force, contact, steer_cmd, wheel_cmd, a, b, dyn, spin, whee
             rate[i, X_SPIN + 2 * nw + k] = 0.0
         rate[i, X_U] = fx_sum / mass + r * w
         rate[i, X_W] = fy_sum / mass - r * u
-        rate[i, X_R] = moment / dyn[D_YAW_INERTIA, b, i]
+        rate[i, X_R] = moment / table[D_YAW_INERTIA, b, i]
         rate[i, X_AX] = 0.0
         rate[i, X_AY] = 0.0
 
 
 @numba.njit(cache=CACHE)
-def dynamic_step(b, xb, h, steer_cmd, wheel_cmd, a, dyn, spin, load_map, wheel_kv, wheel_force, wheel_xy,
-                 wheel_steer, ackermann, relaxation, pairs, npairs, force, contact, k1, k2, k3, k4,
-                 tmp):  # fmt: skip
-    """One step of ``h`` [s] of entry ``b``'s dynamic body ``xb`` (N, DYN_BASE + 3W): the tyres
-    (:func:`dynamic_tyres`) and the chassis contacts of the ``npairs`` candidate ``pairs``
-    (:func:`chassis_contacts`), their forces held over the step as MuJoCo holds ``xfrc_applied``
-    (the stored acceleration, which sets the next loads, then includes the contacts', each scaled by
-    ``1 − z_box/h_c``: a force at the box's height tilts the car less than one at the floor), then RK4 of
-    :func:`dynamic_rates`; last the stored acceleration adds the wheels' spin momentum change,
-    ``Σ J_w·ω̇_w·(cos δ_w, sin δ_w)/(M·h_c)``, which the loads carry as the chassis would (a wheel that
-    spins down after a crash pushes its moment onto the front wheel). ``force`` (N, W, 3),
-    ``contact`` (N, 3) and ``k1``… ``tmp`` (N, DYN_BASE + 3W) are work arrays."""
-    n, m = xb.shape[0], xb.shape[1]
-    dynamic_tyres(b, xb, a, dyn, load_map, wheel_xy, wheel_steer, ackermann, relaxation, h, force)
-    chassis_contacts(b, xb, dyn, pairs, npairs, h, force, wheel_xy, contact)
+def dynamic_step(b, xb, h, cmd, act, dyn, pairs, npairs, force, contact, st):
+    """One step of ``h`` [s] of entry ``b``'s dynamic body ``xb`` (N, DYN_BASE + 3W) under the held
+    commands ``cmd`` (:class:`~carform_mj.kernels.Commands`): the tyres (:func:`dynamic_tyres`) and
+    the chassis contacts of the ``npairs`` candidate ``pairs`` (:func:`chassis_contacts`), their
+    forces held over the step as MuJoCo holds ``xfrc_applied`` (the stored acceleration, which sets
+    the next loads, then includes the contacts', each scaled by ``1 − z_box/h_c``: a force at the
+    box's height tilts the car less than one at the floor), then RK4 of :func:`dynamic_rates`
+    (:func:`rk4_stage`, :func:`rk4_combine`); last the stored acceleration adds the wheels' spin
+    momentum change, ``Σ J_w·ω̇_w·(cos δ_w, sin δ_w)/(M·h_c)``, which the loads carry as the chassis
+    would (a wheel that spins down after a crash pushes its moment onto the front wheel). ``act``:
+    the :class:`~carform_mj.kernels.Actuation`; ``dyn``: the :class:`~carform_mj.kernels.DynamicBody`;
+    ``force`` (N, W, 3), ``contact`` (N, 3) and ``st`` (:class:`~carform_mj.kernels.Stages`,
+    (N, DYN_BASE + 3W) each) are work arrays."""
+    n = xb.shape[0]
+    table, wheel_xy, wheel_steer, ackermann = dyn.table, act.wheel_xy, act.wheel_steer, act.ackermann
+    k1, k2, k3, k4, tmp = st.k1, st.k2, st.k3, st.k4, st.tmp
+    dynamic_tyres(b, xb, act, dyn, h, force)
+    chassis_contacts(b, xb, table, pairs, npairs, h, force, wheel_xy, contact)
     for i in range(n):  # a contact force acts at the box's height, not the floor's: it tilts the car less
-        lever = (1.0 - dyn[D_BOX_HEIGHT, b, i] / dyn[D_CG_HEIGHT, b, i]) / dyn[D_MASS, b, i]
+        lever = (1.0 - table[D_BOX_HEIGHT, b, i] / table[D_CG_HEIGHT, b, i]) / table[D_MASS, b, i]
         xb[i, X_AX] += contact[i, 0] * lever
         xb[i, X_AY] += contact[i, 1] * lever
-    dynamic_rates(
-        xb, force, contact, steer_cmd, wheel_cmd, a, b, dyn, spin, wheel_kv, wheel_force, wheel_xy, k1
-    )
-    for i in range(n):
-        for d in range(m):
-            tmp[i, d] = xb[i, d] + 0.5 * h * k1[i, d]
-    dynamic_rates(
-        tmp, force, contact, steer_cmd, wheel_cmd, a, b, dyn, spin, wheel_kv, wheel_force, wheel_xy, k2
-    )
-    for i in range(n):
-        for d in range(m):
-            tmp[i, d] = xb[i, d] + 0.5 * h * k2[i, d]
-    dynamic_rates(
-        tmp, force, contact, steer_cmd, wheel_cmd, a, b, dyn, spin, wheel_kv, wheel_force, wheel_xy, k3
-    )
-    for i in range(n):
-        for d in range(m):
-            tmp[i, d] = xb[i, d] + h * k3[i, d]
-    dynamic_rates(
-        tmp, force, contact, steer_cmd, wheel_cmd, a, b, dyn, spin, wheel_kv, wheel_force, wheel_xy, k4
-    )
-    for i in range(n):
-        for d in range(m):
-            xb[i, d] += h / 6.0 * (k1[i, d] + 2.0 * k2[i, d] + 2.0 * k3[i, d] + k4[i, d])
+    dynamic_rates(xb, b, cmd, act, dyn, force, contact, k1)
+    rk4_stage(xb, k1, 0.5 * h, tmp)
+    dynamic_rates(tmp, b, cmd, act, dyn, force, contact, k2)
+    rk4_stage(xb, k2, 0.5 * h, tmp)
+    dynamic_rates(tmp, b, cmd, act, dyn, force, contact, k3)
+    rk4_stage(xb, k3, h, tmp)
+    dynamic_rates(tmp, b, cmd, act, dyn, force, contact, k4)
+    rk4_combine(xb, h, st)
     # the wheels' spin momentum: its change is a pitch (and roll) moment the loads carry too
     nw = wheel_xy.shape[2]
+    a, spin = act.table, dyn.spin
     for i in range(n):
-        scale = 1.0 / (dyn[D_MASS, b, i] * dyn[D_CG_HEIGHT, b, i])
+        scale = 1.0 / (table[D_MASS, b, i] * table[D_CG_HEIGHT, b, i])
         for k in range(nw):
             c = X_SPIN + k
             spin_rate = (k1[i, c] + 2.0 * k2[i, c] + 2.0 * k3[i, c] + k4[i, c]) / 6.0

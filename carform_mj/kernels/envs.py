@@ -11,6 +11,7 @@ import math
 import numba
 import numpy as np
 
+from .bundles import Cars, EnvInputs, EnvReadout, Laws, LoopState, MjIndex, Observations, Observed, Trajectory
 from .cache import CACHE
 from .control import control_step, escape_robots
 from .geometry import alpha_point
@@ -31,14 +32,16 @@ def alphas_from_qpos_at(qpos, free_qpos, l3, e, height, ackermann, pose, out):
 
 
 @numba.njit(cache=CACHE)
-def env_observe(active, qpos, qvel, free_qpos, free_dof, steer_qpos, wheel_dof, l1, l3, e, height, ackermann,
-                slots, anchor, marching, m, m_dot, leader, sigma, radius, pose, alpha, wheels, body_velocity,
-                speed, neighbour_alpha, sensed_alpha, sensed_heading, sensed_mask, reference_velocity,
-                reference_position, errors, robot_rewards, reward):  # fmt: skip
+def env_observe(active, qpos, qvel, index, cars, readout, m, m_dot, out):
     """Every observation and the reward of B environments × N robots from their ``qpos`` (B, nq) and
     ``qvel`` (B, nv): the one read-out of :mod:`carform_mj.envs` (single and vector environments).
 
-    Per active environment ``b`` and robot ``i`` (the state read-out is the physics backend's):
+    ``index`` (:class:`~carform_mj.kernels.MjIndex`), ``cars`` (:class:`~carform_mj.kernels.Cars`,
+    one row: every environment has the same cars), ``readout``
+    (:class:`~carform_mj.kernels.EnvReadout`), ``m``, ``m_dot`` (B, 2) and ``out``
+    (:class:`~carform_mj.kernels.Observations`, the bundles or plain tuples of their fields:
+    :mod:`.bundles`). Per active environment ``b`` and robot ``i`` (the state read-out is the
+    physics backend's):
 
     * ``pose[b, i]`` (x, y, θ, β) by :func:`poses_from_qpos`, ``alpha[b, i]`` by :func:`alphas_from_qpos_at`
       (the α site ``height`` (N,) above the free joint),
@@ -53,8 +56,19 @@ def env_observe(active, qpos, qvel, free_qpos, free_dof, steer_qpos, wheel_dof, 
       the leader) or the α-centroid + ``anchor[i]`` (formation: the shape);
       ``robot_rewards[b, i]`` = exp(−|e_i|²/σ²) and ``reward[b]`` their mean;
     * marching: ``reference_velocity[b, i]`` = ṁ (every robot), ``reference_position[b, i]`` = m for
-      the leader, 0 for the others; ``m``, ``m_dot`` are (B, 2).
+      the leader, 0 for the others.
     """
+    index, cars, readout, out = MjIndex(*index), Cars(*cars), EnvReadout(*readout), Observations(*out)
+    free_qpos, free_dof, steer_qpos = index.free_qpos, index.free_dof, index.steer_qpos
+    wheel_dof = index.wheel_dof
+    ackermann, l1, l3, e = index.ackermann, cars.l1[0], cars.l3[0], cars.e[0]
+    slots, anchor, height, marching = readout.slots, readout.anchor, readout.height, readout.marching
+    leader, sigma, radius = readout.leader, readout.sigma, readout.radius
+    pose, alpha, wheels, body_velocity, speed = out.pose, out.alpha, out.wheels, out.body_velocity, out.speed
+    neighbour_alpha, sensed_alpha, sensed_heading = out.neighbour_alpha, out.sensed_alpha, out.sensed_heading
+    sensed_mask, reference_velocity = out.sensed_mask, out.reference_velocity
+    reference_position = out.reference_position
+    errors, robot_rewards, reward = out.errors, out.robot_rewards, out.reward
     n = free_qpos.shape[0]
     nk = sensed_mask.shape[2]
     big = radius * radius
@@ -130,15 +144,18 @@ def env_observe(active, qpos, qvel, free_qpos, free_dof, steer_qpos, wheel_dof, 
 
 
 @numba.njit(cache=CACHE)
-def env_actuate(active, action, v_max, u_max, ks, dt, steer_state, ctrl, qpos, steer_actuator, steer_qpos,
-                wheel_actuator, wheel_xy, wheel_steer, driven, l1, l3, r, steer_limit, max_steer_rate,
-                max_wheel_speed, ackermann, lead, accel, ref_accel, applied):  # fmt: skip
+def env_actuate(active, action, inputs, steer_state, ctrl, qpos, index, cars, ref_accel, applied):
     """The environments' input layer for B environments at once: actions ``(B, 2N)`` = (v_0, u_0, …)
-    clipped to ``±v_max``, ``±u_max`` (N,), the anti-windup state ``steer_state`` (B, N) advanced by one
-    explicit-Euler period of eq. (19) in place (:func:`carform_mj.control.steer_state_rate`), then
-    :func:`servo_targets` of v and sat(β_s) into ``ctrl[b]``, with the drive feedforward ``lead``,
-    ``accel`` (N,) of the reference's speed change ``ref_accel`` (B,) [m/s²]; ``applied``
-    (B, N, 2) gets (v, target)."""
+    clipped to ``±inputs.v_max``, ``±inputs.u_max`` (N,), the anti-windup state ``steer_state``
+    (B, N) advanced by one explicit-Euler period ``inputs.dt`` of eq. (19) with the gain
+    ``inputs.ks`` in place (:func:`carform_mj.control.steer_state_rate`), then :func:`servo_targets`
+    of v and sat(β_s) into ``ctrl[b]`` (B, nu) from ``qpos[b]`` (B, nq), with the cars' drive
+    feedforward of the reference's speed change ``ref_accel`` (B,) [m/s²]; ``applied`` (B, N, 2)
+    gets (v, target). ``inputs`` (:class:`~carform_mj.kernels.EnvInputs`), ``index``
+    (:class:`~carform_mj.kernels.MjIndex`), ``cars`` (:class:`~carform_mj.kernels.Cars`, one row):
+    the bundles or plain tuples of their fields (:mod:`.bundles`)."""
+    inputs, index, cars = EnvInputs(*inputs), MjIndex(*index), Cars(*cars)
+    v_max, u_max, ks, dt, steer_limit = inputs.v_max, inputs.u_max, inputs.ks, inputs.dt, cars.steer_limit[0]
     n = v_max.shape[0]
     v = np.empty(n)
     beta = np.empty(n)
@@ -154,32 +171,36 @@ def env_actuate(active, action, v_max, u_max, ks, dt, steer_state, ctrl, qpos, s
             s = s + dt * (u - ks * (s - min(max(s, -lim), lim)))
             steer_state[b, i] = s
             beta[i] = min(max(s, -lim), lim)
-        servo_targets(v, beta, dt, ctrl[b], qpos[b], steer_actuator, steer_qpos, wheel_actuator, wheel_xy,
-                      wheel_steer, driven, l1, l3, r, steer_limit, max_steer_rate, max_wheel_speed, ackermann,
-                      lead, accel, ref, applied[b])  # fmt: skip
+        servo_targets(v, beta, dt, ctrl[b], qpos[b], index, cars, 0, ref, applied[b])
 
 
 @numba.njit(cache=CACHE)
-def observed_law(pose, steer_state, alpha, neighbour_alpha, slots, sensed_alpha, sensed_mask, m, m_dot, speed,
-                 p, indptr, nbr, off, marching, leader, internal, ff_paper, ext, far, blocked, dt,
-                 vu_out):  # fmt: skip
+def observed_law(obs, slots, speed, laws, ext, far, blocked, dt, vu_out):
     """The law of :func:`control_step` for every robot of B environments from its observations only:
     the envs' ``PaperController``, in one call.
 
     For environment ``b`` and robot ``i`` a local view of the group is built in which row i holds robot
-    i's own pose (B, N, 4), anti-windup state (B, N), α (B, N, 2) (with the feedback ``internal``
-    :data:`FB_INTERNAL` or :data:`FB_COMMANDED`: the point of the fed-back pose, eq. 6) and measured
-    ``speed`` (B, N, or ``None``); the row of the robot in its neighbour slot k (``slots[i, k]``, −1 for
-    padding) holds ``α_i + neighbour_alpha[b, i, k]``; with avoidance (``ext`` not ``None``) every sensed
-    robot (``sensed_mask`` 1) that is not a graph neighbour (its relative α differs from every neighbour
-    slot's) takes one of the remaining rows at ``α_i + sensed_alpha[b, i, k]``, and the rows left over sit
-    ``far`` [m] apart, beyond any reach; without avoidance they hold robot i's own values (unread by row
-    i). m(t) and ṁ(t) are robot i's own ``m[b, i]``, ``m_dot[b, i]`` (B, N, 2). ``vu_out[b, i]`` is row i
-    of :func:`control_step` on that view, with ``p`` (NUM_PARAMS, 1, N) and ``off`` (1, E, 2) the law's
-    tables. With ``blocked`` (B, N, 2) (the saturation-aware law, with ``speed``) each robot's v then
-    passes its blocked-drive escape (:func:`escape_robots`, the physics backend's) over the control
-    period ``dt`` [s], and ``blocked`` is updated; ``None``: no escape.
+    i's own pose ``obs.pose`` (B, N, 4), anti-windup state ``obs.steer_state`` (B, N), α ``obs.alpha``
+    (B, N, 2) (with the feedback ``laws.feedback`` :data:`FB_INTERNAL` or :data:`FB_COMMANDED`: the
+    point of the fed-back pose, eq. 6) and measured ``speed`` (B, N, or ``None``); the row of the
+    robot in its neighbour slot k (``slots[i, k]``, −1 for padding) holds
+    ``α_i + obs.neighbour_alpha[b, i, k]``; with avoidance (``ext`` not ``None``) every sensed robot
+    (``obs.sensed_mask`` 1) that is not a graph neighbour (its relative α differs from every neighbour
+    slot's) takes one of the remaining rows at ``α_i + obs.sensed_alpha[b, i, k]``, and the rows left
+    over sit ``far`` [m] apart, beyond any reach; without avoidance they hold robot i's own values
+    (unread by row i). m(t) and ṁ(t) are robot i's own ``obs.m[b, i]``, ``obs.m_dot[b, i]``
+    (B, N, 2). ``vu_out[b, i]`` is row i of :func:`control_step` on that view, with ``laws`` the
+    law's :class:`~carform_mj.kernels.Laws` of one entry (``params`` (NUM_PARAMS, 1, N), ``offset``
+    (1, E, 2)). With ``blocked`` (B, N, 2) (the saturation-aware law, with ``speed``) each robot's v
+    then passes its blocked-drive escape (:func:`escape_robots`, the physics backend's) over the
+    control period ``dt`` [s], and ``blocked`` is updated; ``None``: no escape. ``obs``
+    (:class:`~carform_mj.kernels.Observed`) and ``laws``: the bundles or plain tuples of their
+    fields (:mod:`.bundles`).
     """
+    obs, laws = Observed(*obs), Laws(*laws)
+    pose, steer_state, alpha, sensed_mask = obs.pose, obs.steer_state, obs.alpha, obs.sensed_mask
+    neighbour_alpha, sensed_alpha, m, m_dot = obs.neighbour_alpha, obs.sensed_alpha, obs.m, obs.m_dot
+    p, internal = laws.params, laws.feedback
     nb, n = pose.shape[0], pose.shape[1]
     v_pose = np.empty((1, n, 4))
     v_alpha = np.empty((1, n, 2))
@@ -190,6 +211,9 @@ def observed_law(pose, steer_state, alpha, neighbour_alpha, slots, sensed_alpha,
     vu = np.empty((1, n, 2))
     held = np.empty((1, n))
     target = np.empty((1, n))
+    traj = Trajectory(m_tab, md_tab)
+    # the view's LoopState; control_step reads neither md_prev nor blocked
+    loop = LoopState(v_pose, v_alpha, v_state, held, target, vu, np.empty((1, 2)), np.empty((1, n, 2)))
     scratch = np.empty((n, SCRATCH))
     used = np.empty(n, dtype=np.bool_)
     for b in range(nb):
@@ -241,13 +265,9 @@ def observed_law(pose, steer_state, alpha, neighbour_alpha, slots, sensed_alpha,
             m_tab[0, 0, 0], m_tab[0, 0, 1] = m[b, i, 0], m[b, i, 1]
             md_tab[0, 0, 0], md_tab[0, 0, 1] = m_dot[b, i, 0], m_dot[b, i, 1]
             if speed is None:
-                control_step(0, v_pose, v_alpha, v_state, m_tab, md_tab, 0, 0, p, indptr, nbr, off, marching,
-                             leader, internal, ff_paper, None, ext, None, 0.0, scratch, vu, held, target,
-                             None)  # fmt: skip
+                control_step(0, laws, ext, None, traj, 0, 0, 0.0, loop, None, scratch)
             else:
-                control_step(0, v_pose, v_alpha, v_state, m_tab, md_tab, 0, 0, p, indptr, nbr, off, marching,
-                             leader, internal, ff_paper, None, ext, None, 0.0, scratch, vu, held, target,
-                             v_speed)  # fmt: skip
+                control_step(0, laws, ext, None, traj, 0, 0, 0.0, loop, v_speed, scratch)
             vu_out[b, i, 0] = vu[0, i, 0]
             vu_out[b, i, 1] = vu[0, i, 1]
         if blocked is not None and speed is not None:

@@ -1,4 +1,18 @@
-"""RK4 of the closed loop (the kinematic backend) and of the ideal open loop.
+"""RK4: the one step of every integrator, the closed loop (the kinematic backend) and the ideal
+open loop.
+
+**One RK4.** :func:`rk4_stage` and :func:`rk4_combine` are RK4's arithmetic (a stage's state, then
+the weighted update), used by every integrator of the package: the closed loop
+(:func:`rk4_entry`), the open loop (:func:`open_loop_entry`), the actuated rolling body
+(:func:`carform_mj.kernels.actuated_step`) and the dynamic body
+(:func:`carform_mj.kernels.dynamic_step`); inlined (``inline="always"``), they cost what the
+loops written out in each integrator did, bit for bit. The rate evaluations between them stay in
+each integrator: a step that takes the rate function as an argument makes its callers
+uncacheable (numba: "uses dynamic globals") and cost 15–35 % more on three robots (measured), and
+the stages differ in more than the function (the closed loop's stage times and recorded inputs,
+the dynamic body's held tyre forces). The numpy references keep their own RK4 (they are the
+independent check: :func:`carform_mj.actuators.reference_rollout`,
+:func:`carform_mj.dynamics.step`).
 
 :func:`rk4_segment` integrates eq. (2) with the law of :func:`carform_mj.kernels.law` at every
 stage (:func:`closed_loop_rates`) and the anti-windup state of eq. (19); :func:`rk4_channel_segment`
@@ -14,6 +28,7 @@ import math
 import numba
 import numpy as np
 
+from .bundles import Segment, Stages, Trajectory
 from .cache import CACHE
 from .control import law, steer_side
 from .geometry import alpha_point
@@ -38,14 +53,43 @@ from .layout import (
 from .network import channel_exchange, noisy_measurement
 
 
+@numba.njit(cache=CACHE, inline="always")
+def rk4_stage(x, k, scale, out):
+    """``out = x + scale·k`` (state-shaped 2-D arrays): the state at which RK4's next stage is
+    evaluated, ``scale`` ``h/2`` or ``h``."""
+    for i in range(x.shape[0]):
+        for d in range(x.shape[1]):
+            out[i, d] = x[i, d] + scale * k[i, d]
+
+
+@numba.njit(cache=CACHE, inline="always")
+def rk4_combine(x, h, stages):
+    """RK4's update of ``x`` in place over the step ``h``: ``x += h/6·(k1 + 2·k2 + 2·k3 + k4)``
+    with the stages' rates of ``stages`` (:class:`~carform_mj.kernels.Stages`)."""
+    k1, k2, k3, k4 = stages.k1, stages.k2, stages.k3, stages.k4
+    for i in range(x.shape[0]):
+        for d in range(x.shape[1]):
+            x[i, d] += h / 6.0 * (k1[i, d] + 2.0 * k2[i, d] + 2.0 * k3[i, d] + k4[i, d])
+
+
+@numba.njit(cache=CACHE, inline="always")
+def rk4_work(n, m):
+    """Fresh RK4 work arrays (:class:`~carform_mj.kernels.Stages`) for an ``(n, m)`` state."""
+    return Stages(np.empty((n, m)), np.empty((n, m)), np.empty((n, m)), np.empty((n, m)), np.empty((n, m)))
+
+
 @numba.njit(cache=CACHE)
-def closed_loop_rates(state, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leader, internal,
-                      ff_paper, net, ext, noise, scratch, rate, vu):  # fmt: skip
+def closed_loop_rates(b, state, laws, ext, net, traj, bm, tm, scratch, rate, vu):
     """Closed-loop rates ``rate`` ``(N, 4)`` and inputs ``vu`` of batch entry ``b`` at one RK stage.
 
-    ``state`` ``(N, 4)`` is (x, y, θ, β_state). Four trigonometric calls per robot (cos/sin of θ
+    ``state`` ``(N, 4)`` is (x, y, θ, β_state); ``laws``, ``ext``, ``net``, ``traj``, ``bm``,
+    ``tm``: the law's (:func:`law`), with the channel's own-pose errors ``net.noise``;
+    ``scratch`` ``(N, SCRATCH)`` its work array. Four trigonometric calls per robot (cos/sin of θ
     and of the fed-back β; θ+β by the addition formulas) keep this at tens of nanoseconds.
     """
+    p, internal = laws.params, laws.feedback
+    if net is not None:  # pruned with net None: the plain law
+        noise = net.noise
     n = state.shape[0]
     # Every robot's own α: what it broadcasts to its neighbours.
     for i in range(n):
@@ -77,7 +121,7 @@ def closed_loop_rates(state, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marc
             x, y, nx, ny = state[i, 0], state[i, 1], noise[b, i, 0], noise[b, i, 1]
             measured = noisy_measurement(x, y, state[i, 2], ct, st, ax, ay, nx, ny, nt, c, s)
             scratch[i, S_AX], scratch[i, S_AY], scratch[i, S_CT], scratch[i, S_ST] = measured
-    law(scratch, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marching, leader, ff_paper, net, ext, vu)
+    law(b, laws, ext, net, traj, bm, tm, scratch, vu)
     # The car moves with the physical angle sat(β_state): eq. (2), and the anti-windup (19).
     for i in range(n):
         l3, lim, ks = p[P_L3, b, i], p[P_STEER_LIMIT, b, i], p[P_KS, b, i]
@@ -97,55 +141,42 @@ def closed_loop_rates(state, m_tab, md_tab, bm, tm, p, b, indptr, nbr, off, marc
 
 
 @numba.njit(cache=CACHE)
-def rk4_entry(
-    b, state, step0, nsteps, h, every, m_tab, md_tab, p, indptr, nbr, off,
-    marching, leader, internal, ff_paper, net, ext, noise, out_state, out_vu,
-):  # fmt: skip
-    """Advance batch entry ``b`` ``nsteps`` RK4 steps in place, recording every ``every`` steps.
+def rk4_entry(b, state, seg, laws, ext, net, traj, out_state, out_vu):
+    """Advance batch entry ``b`` of ``state`` ``(B, N, 4)`` ``seg.nsteps`` RK4 steps of ``seg.h`` in
+    place from the global step ``seg.step0`` (:class:`~carform_mj.kernels.Segment`), recording every
+    ``seg.every`` steps.
 
-    ``m_tab``/``md_tab`` hold m and ṁ at the half-step grid of this segment, ``(Bm, 2·nsteps+1, 2)``
-    with ``Bm`` 1 (shared trajectory) or B. A step with global index s is recorded (state and the
-    inputs of its first stage) at row ``s // every`` when ``s % every == 0``; ``nsteps = 0`` only
-    records the current state. Each entry has its own scratch, so entries may run in parallel.
+    ``traj`` (:class:`~carform_mj.kernels.Trajectory`) holds m and ṁ at the half-step grid of this
+    segment, ``(Bm, 2·nsteps+1, 2)`` with ``Bm`` 1 (shared trajectory) or B; ``laws``, ``ext``,
+    ``net``: the law's (:func:`law`). A step with global index s is recorded (state and the inputs
+    of its first stage) at row ``s // every`` of ``out_state`` ``(B, R, N, 4)`` and ``out_vu``
+    ``(B, R, N, 2)`` when ``s % every == 0``; ``nsteps = 0`` only records the current state. Each
+    entry has its own scratch, so entries may run in parallel.
     """
+    step0, nsteps, h, every = seg.step0, seg.nsteps, seg.h, seg.every
     n = state.shape[1]
-    k1 = np.empty((n, 4))
-    k2 = np.empty((n, 4))
-    k3 = np.empty((n, 4))
-    k4 = np.empty((n, 4))
-    tmp = np.empty((n, 4))
+    st = rk4_work(n, 4)
+    k1, k2, k3, k4, tmp = st.k1, st.k2, st.k3, st.k4, st.tmp
     vu = np.empty((n, 2))
     vu_tmp = np.empty((n, 2))
     scratch = np.empty((n, SCRATCH))
-    bm = b if m_tab.shape[0] > 1 else 0
+    bm = b if traj.m.shape[0] > 1 else 0
     x = state[b]
     for s in range(max(nsteps, 1)):
         g = step0 + s
-        closed_loop_rates(x, m_tab, md_tab, bm, 2 * s, p, b, indptr, nbr, off,
-               marching, leader, internal, ff_paper, net, ext, noise, scratch, k1, vu)  # fmt: skip
+        closed_loop_rates(b, x, laws, ext, net, traj, bm, 2 * s, scratch, k1, vu)
         if g % every == 0:
             out_state[b, g // every] = x
             out_vu[b, g // every] = vu
         if nsteps == 0:
             break
-        for i in range(n):
-            for d in range(4):
-                tmp[i, d] = x[i, d] + 0.5 * h * k1[i, d]
-        closed_loop_rates(tmp, m_tab, md_tab, bm, 2 * s + 1, p, b, indptr, nbr, off,
-               marching, leader, internal, ff_paper, net, ext, noise, scratch, k2, vu_tmp)  # fmt: skip
-        for i in range(n):
-            for d in range(4):
-                tmp[i, d] = x[i, d] + 0.5 * h * k2[i, d]
-        closed_loop_rates(tmp, m_tab, md_tab, bm, 2 * s + 1, p, b, indptr, nbr, off,
-               marching, leader, internal, ff_paper, net, ext, noise, scratch, k3, vu_tmp)  # fmt: skip
-        for i in range(n):
-            for d in range(4):
-                tmp[i, d] = x[i, d] + h * k3[i, d]
-        closed_loop_rates(tmp, m_tab, md_tab, bm, 2 * s + 2, p, b, indptr, nbr, off,
-               marching, leader, internal, ff_paper, net, ext, noise, scratch, k4, vu_tmp)  # fmt: skip
-        for i in range(n):
-            for d in range(4):
-                x[i, d] += h / 6.0 * (k1[i, d] + 2.0 * k2[i, d] + 2.0 * k3[i, d] + k4[i, d])
+        rk4_stage(x, k1, 0.5 * h, tmp)
+        closed_loop_rates(b, tmp, laws, ext, net, traj, bm, 2 * s + 1, scratch, k2, vu_tmp)
+        rk4_stage(x, k2, 0.5 * h, tmp)
+        closed_loop_rates(b, tmp, laws, ext, net, traj, bm, 2 * s + 1, scratch, k3, vu_tmp)
+        rk4_stage(x, k3, h, tmp)
+        closed_loop_rates(b, tmp, laws, ext, net, traj, bm, 2 * s + 2, scratch, k4, vu_tmp)
+        rk4_combine(x, h, st)
 
 
 @numba.njit(cache=CACHE)
@@ -162,71 +193,60 @@ def alphas_now(state, p, internal, out):
 
 
 @numba.njit(cache=CACHE)
-def rk4_segment(state, step0, nsteps, h, every, m_tab, md_tab, p, indptr, nbr, off,
-                 marching, leader, internal, ff_paper, net, ext, noise, out_state, out_vu):  # fmt: skip
+def rk4_segment(state, seg, laws, ext, net, traj, out_state, out_vu):
     """:func:`rk4_entry` for every batch entry, one after the other."""
     for b in range(state.shape[0]):
-        rk4_entry(b, state, step0, nsteps, h, every, m_tab, md_tab, p, indptr, nbr, off,
-                   marching, leader, internal, ff_paper, net, ext, noise, out_state, out_vu)  # fmt: skip
+        rk4_entry(b, state, seg, laws, ext, net, traj, out_state, out_vu)
 
 
 @numba.njit(cache=CACHE, parallel=True)
-def rk4_segment_parallel(state, step0, nsteps, h, every, m_tab, md_tab, p, indptr, nbr, off,
-                          marching, leader, internal, ff_paper, net, ext, noise, out_state,
-                          out_vu):  # fmt: skip
+def rk4_segment_parallel(state, seg, laws, ext, net, traj, out_state, out_vu):
     """:func:`rk4_entry` for every batch entry on numba's thread pool. The entries share nothing
     but read-only inputs, so the result is bitwise that of :func:`rk4_segment` at any thread count."""
     for j in numba.prange(state.shape[0]):
         b = np.int64(j)  # prange's index is unsigned; mixed with int64 it would widen to float
-        rk4_entry(b, state, step0, nsteps, h, every, m_tab, md_tab, p, indptr, nbr, off,
-                   marching, leader, internal, ff_paper, net, ext, noise, out_state, out_vu)  # fmt: skip
+        rk4_entry(b, state, seg, laws, ext, net, traj, out_state, out_vu)
 
 
 @numba.njit(cache=CACHE)
-def rk4_channel_entry(b, state, step0, nsteps, h, every, per_exchange, m_tab, md_tab, p, indptr, nbr, off,
-                      marching, leader, internal, ff_paper, net, ext, noise, chan, alpha, out_state,
-                      out_vu):  # fmt: skip
-    """:func:`rk4_entry` through a network channel: at every step ``g`` that is a multiple of
-    ``per_exchange`` (the channel's period in steps) entry ``b`` first sends every robot's α at its
-    state (:func:`alphas_now`, into ``alpha`` ``(B, N, 2)``) over :func:`channel_exchange` (exchange
-    ``g // per_exchange`` at ``g·h``), then integrates on to the next one. Bit for bit the loop that
-    stopped the compiled segment at every exchange to run the channel in numpy, without leaving it."""
-    g, end = step0, step0 + nsteps
+def rk4_channel_entry(b, state, seg, per_exchange, laws, ext, net, chan, traj, alpha, out_state, out_vu):
+    """:func:`rk4_entry` through a network channel (``net``, ``chan``: its
+    :class:`~carform_mj.kernels.NetView` and :class:`~carform_mj.kernels.ChannelState`): at every
+    step ``g`` that is a multiple of ``per_exchange`` (the channel's period in steps) entry ``b``
+    first sends every robot's α at its state (:func:`alphas_now`, into ``alpha`` ``(B, N, 2)``) over
+    :func:`channel_exchange` (exchange ``g // per_exchange`` at ``g·h``), then integrates on to the
+    next one. Bit for bit the loop that stopped the compiled segment at every exchange to run the
+    channel in numpy, without leaving it."""
+    h, every = seg.h, seg.every
+    g, end = seg.step0, seg.step0 + seg.nsteps
     while True:
         if g % per_exchange == 0:
-            alphas_now(state[b : b + 1], p[:, b : b + 1], internal, alpha[b : b + 1])
-            channel_exchange(b, g // per_exchange, g * h, alpha[b], net, noise, chan)
+            alphas_now(state[b : b + 1], laws.params[:, b : b + 1], laws.feedback, alpha[b : b + 1])
+            channel_exchange(b, g // per_exchange, g * h, alpha[b], net, chan)
         ns = min(end - g, per_exchange - g % per_exchange)
-        first = 2 * (g - step0)
-        rk4_entry(b, state, g, ns, h, every, m_tab[:, first:], md_tab[:, first:], p, indptr, nbr, off,
-                  marching, leader, internal, ff_paper, net, ext, noise, out_state, out_vu)  # fmt: skip
+        first = 2 * (g - seg.step0)
+        part = Trajectory(traj.m[:, first:], traj.m_dot[:, first:])
+        rk4_entry(b, state, Segment(g, ns, h, every), laws, ext, net, part, out_state, out_vu)
         g += ns
         if g >= end:
             break
 
 
 @numba.njit(cache=CACHE)
-def rk4_channel_segment(state, step0, nsteps, h, every, per_exchange, m_tab, md_tab, p, indptr, nbr, off,
-                        marching, leader, internal, ff_paper, net, ext, noise, chan, alpha, out_state,
-                        out_vu):  # fmt: skip
+def rk4_channel_segment(state, seg, per_exchange, laws, ext, net, chan, traj, alpha, out_state, out_vu):
     """:func:`rk4_channel_entry` for every batch entry, one after the other."""
     for b in range(state.shape[0]):
-        rk4_channel_entry(b, state, step0, nsteps, h, every, per_exchange, m_tab, md_tab, p, indptr, nbr, off,
-                          marching, leader, internal, ff_paper, net, ext, noise, chan, alpha, out_state,
-                          out_vu)  # fmt: skip
+        rk4_channel_entry(b, state, seg, per_exchange, laws, ext, net, chan, traj, alpha, out_state, out_vu)
 
 
 @numba.njit(cache=CACHE, parallel=True)
-def rk4_channel_segment_parallel(state, step0, nsteps, h, every, per_exchange, m_tab, md_tab, p, indptr, nbr,
-                                 off, marching, leader, internal, ff_paper, net, ext, noise, chan, alpha,
-                                 out_state, out_vu):  # fmt: skip
+def rk4_channel_segment_parallel(state, seg, per_exchange, laws, ext, net, chan, traj, alpha, out_state,
+                                 out_vu):  # fmt: skip
     """:func:`rk4_channel_entry` for every batch entry on numba's thread pool: each entry draws from
     its own generator and writes its own rows, so the result is bitwise the serial one."""
     for j in numba.prange(state.shape[0]):
         b = np.int64(j)
-        rk4_channel_entry(b, state, step0, nsteps, h, every, per_exchange, m_tab, md_tab, p, indptr, nbr, off,
-                          marching, leader, internal, ff_paper, net, ext, noise, chan, alpha, out_state,
-                          out_vu)  # fmt: skip
+        rk4_channel_entry(b, state, seg, per_exchange, laws, ext, net, chan, traj, alpha, out_state, out_vu)
 
 
 @numba.njit(cache=CACHE)
@@ -243,23 +263,22 @@ def open_loop_rates(x, vu, l3, out):
 
 
 @numba.njit(cache=CACHE)
-def open_loop_entry(b, state, step0, nsteps, h, every, starts, v_tab, beta_tab, l3, u_max, out_state,
-                    out_vu):  # fmt: skip
-    """Advance batch entry ``b`` of the ideal open loop ``nsteps`` RK4 steps in place (eq. 2).
+def open_loop_entry(b, state, seg, inputs, out_state, out_vu):
+    """Advance batch entry ``b`` of the ideal open loop ``seg.nsteps`` RK4 steps of ``seg.h`` in
+    place (eq. 2), from the global step ``seg.step0`` (:class:`~carform_mj.kernels.Segment`).
 
-    Row ``r`` of the entry's input table holds from global step ``starts[b, r]`` on (``starts``
-    ``(B, K)`` increasing, padded with a step never reached): v = ``v_tab[b, r]`` [1/s] and the
-    steering target ``beta_tab[b, r]`` [rad] ``(B, K, N)``. Over each step the steering rate is
-    held at ``u = clip((target − β)/h, ±u_max)`` (``u_max`` ``(B, N)``, ``inf``: the target is
-    reached in one step), :func:`carform_mj.kinematics.open_loop_steer_rate`. Recorded like
-    :func:`rk4_entry`: at step s with ``s % every == 0``, the state and that step's inputs.
+    Row ``r`` of the entry's input table ``inputs`` (:class:`~carform_mj.kernels.InputTable`) holds
+    from global step ``starts[b, r]`` on: v = ``v[b, r]`` [1/s] and the steering target
+    ``beta[b, r]`` [rad]. Over each step the steering rate is held at
+    ``u = clip((target − β)/h, ±u_max)`` (``inf``: the target is reached in one step),
+    :func:`carform_mj.kinematics.open_loop_steer_rate`. Recorded like :func:`rk4_entry`: at step s
+    with ``s % every == 0``, the state and that step's inputs.
     """
+    step0, nsteps, h, every = seg.step0, seg.nsteps, seg.h, seg.every
+    starts, v_tab, beta_tab, l3, u_max = inputs.starts, inputs.v, inputs.beta, inputs.l3, inputs.u_max
     n = state.shape[1]
-    k1 = np.empty((n, 4))
-    k2 = np.empty((n, 4))
-    k3 = np.empty((n, 4))
-    k4 = np.empty((n, 4))
-    tmp = np.empty((n, 4))
+    st = rk4_work(n, 4)
+    k1, k2, k3, k4, tmp = st.k1, st.k2, st.k3, st.k4, st.tmp
     vu = np.empty((n, 2))
     x = state[b]
     r = 0
@@ -276,37 +295,25 @@ def open_loop_entry(b, state, step0, nsteps, h, every, starts, v_tab, beta_tab, 
         if nsteps == 0:
             break
         open_loop_rates(x, vu, l3[b], k1)
-        for i in range(n):
-            for d in range(4):
-                tmp[i, d] = x[i, d] + 0.5 * h * k1[i, d]
+        rk4_stage(x, k1, 0.5 * h, tmp)
         open_loop_rates(tmp, vu, l3[b], k2)
-        for i in range(n):
-            for d in range(4):
-                tmp[i, d] = x[i, d] + 0.5 * h * k2[i, d]
+        rk4_stage(x, k2, 0.5 * h, tmp)
         open_loop_rates(tmp, vu, l3[b], k3)
-        for i in range(n):
-            for d in range(4):
-                tmp[i, d] = x[i, d] + h * k3[i, d]
+        rk4_stage(x, k3, h, tmp)
         open_loop_rates(tmp, vu, l3[b], k4)
-        for i in range(n):
-            for d in range(4):
-                x[i, d] += h / 6.0 * (k1[i, d] + 2.0 * k2[i, d] + 2.0 * k3[i, d] + k4[i, d])
+        rk4_combine(x, h, st)
 
 
 @numba.njit(cache=CACHE)
-def open_loop_segment(state, step0, nsteps, h, every, starts, v_tab, beta_tab, l3, u_max, out_state,
-                      out_vu):  # fmt: skip
+def open_loop_segment(state, seg, inputs, out_state, out_vu):
     """:func:`open_loop_entry` for every batch entry, one after the other."""
     for b in range(state.shape[0]):
-        open_loop_entry(b, state, step0, nsteps, h, every, starts, v_tab, beta_tab, l3, u_max, out_state,
-                        out_vu)  # fmt: skip
+        open_loop_entry(b, state, seg, inputs, out_state, out_vu)
 
 
 @numba.njit(cache=CACHE, parallel=True)
-def open_loop_segment_parallel(state, step0, nsteps, h, every, starts, v_tab, beta_tab, l3, u_max, out_state,
-                               out_vu):  # fmt: skip
+def open_loop_segment_parallel(state, seg, inputs, out_state, out_vu):
     """:func:`open_loop_entry` for every batch entry on numba's thread pool (bitwise the serial one)."""
     for j in numba.prange(state.shape[0]):
         b = np.int64(j)
-        open_loop_entry(b, state, step0, nsteps, h, every, starts, v_tab, beta_tab, l3, u_max, out_state,
-                        out_vu)  # fmt: skip
+        open_loop_entry(b, state, seg, inputs, out_state, out_vu)

@@ -1,17 +1,19 @@
 """The non-ideal network as the kernels see it: the law's view of a
-:class:`carform_mj.network.Channel` (:class:`NetView`), the rest of its state
-(:class:`ChannelState`), the own-pose measurement error, and the compiled exchange
+:class:`carform_mj.network.Channel` (:func:`net_view`, a :class:`~carform_mj.kernels.NetView`), the
+rest of its state (:func:`channel_state`, a :class:`~carform_mj.kernels.ChannelState`; both bundles
+in :mod:`.bundles`), the own-pose measurement error, and the compiled exchange
 (:func:`channel_exchange`, bit for bit :meth:`carform_mj.network.Channel.exchange`).
 """
 
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, NamedTuple
+from typing import TYPE_CHECKING
 
 import numba
 import numpy as np
 
+from .bundles import Cars, ChannelState, LoopState, MjIndex, NetView
 from .cache import CACHE
 from .layout import S_AX, S_AY, S_CT, S_ST, S_TX, S_TY
 from .readout import measure_qpos
@@ -20,64 +22,18 @@ if TYPE_CHECKING:
     from carform_mj.network import Channel
 
 
-class NetView(NamedTuple):
-    """What the kernels read of a :class:`carform_mj.network.Channel` (its live arrays).
-
-    Attributes:
-        recv: ``(B, E, 2)`` the α last received over each edge [m].
-        on: ``(B, E)`` bool, whether each edge is in use now.
-        use_own: whether each robot's own α is the delayed ``own`` (``own_delay`` > 0).
-        own: ``(B, N, 2)`` each robot's own α as its law sees it [m].
-    """
-
-    recv: np.ndarray
-    on: np.ndarray
-    use_own: bool
-    own: np.ndarray
-
-
-class ChannelState(NamedTuple):
-    """The rest of a :class:`carform_mj.network.Channel` that :func:`channel_exchange` needs, beside
-    its :class:`NetView` and ``noise`` (built by :func:`channel_state`).
-
-    Attributes:
-        history: ``(B, D, N, 2)`` the α sent at the last D exchanges, slot ``k mod D`` [m].
-        lag, own_lag: ``(B, E)``, ``(B,)`` the edges' and the own delay in exchanges.
-        sender, receiver: ``(E,)`` each edge's robots j → i.
-        loss, alpha_sigma, radius: ``(B,)`` loss probability, α noise σ [m], sensing radius [m].
-        pose_sigma: ``(B, 3)`` own-pose noise σ (x, y [m], θ [rad]).
-        sched_t: ``(B, S)`` the schedule's start times [s] (``inf`` past the last), and
-        sched_on: ``(B, S, E)`` its edges in use; ``nsched`` ``(B,)`` entries (0: no schedule).
-        period: the exchange period [s].
-        rngs: one ``numpy.random.Generator`` per entry (a ``numba.typed.List``): the channel's own
-            streams, which the compiled exchange advances as :meth:`~carform_mj.network.Channel.exchange`
-            would.
-    """
-
-    history: np.ndarray
-    lag: np.ndarray
-    own_lag: np.ndarray
-    sender: np.ndarray
-    receiver: np.ndarray
-    loss: np.ndarray
-    alpha_sigma: np.ndarray
-    pose_sigma: np.ndarray
-    radius: np.ndarray
-    sched_t: np.ndarray
-    sched_on: np.ndarray
-    nsched: np.ndarray
-    period: float
-    rngs: object
-
-
-def net_view(channel: Channel) -> NetView:
-    """The :class:`NetView` of ``channel``'s live arrays, which the law reads."""
-    return NetView(channel.recv, channel.on, channel.use_own, channel.own)
+def net_view(channel: Channel, noise: np.ndarray | None = None) -> NetView:
+    """The :class:`~carform_mj.kernels.NetView` of ``channel``'s live arrays, which the law reads;
+    ``noise``: the own-pose errors' array the exchange fills (default ``channel.noise``; the
+    kinematic backend's ``(B, N, 5)`` one also holds the heading error's cos and sin)."""
+    noise = channel.noise if noise is None else noise
+    return NetView(channel.recv, channel.on, channel.use_own, channel.own, noise)
 
 
 def channel_state(channel: Channel) -> ChannelState:
-    """The :class:`ChannelState` of ``channel``: views of its live arrays, its configurations'
-    parameters per entry, and its generators, so that :func:`channel_exchange` continues it."""
+    """The :class:`~carform_mj.kernels.ChannelState` of ``channel``: views of its live arrays, its
+    configurations' parameters per entry, and its generators, so that :func:`channel_exchange`
+    continues it."""
     from numba.typed import List
 
     configs = channel.configs
@@ -138,11 +94,14 @@ def noisy_measurement(x, y, theta, ct, st, ax, ay, nx, ny, nt, c, s):
 
 
 @numba.njit(cache=CACHE)
-def channel_exchange(b, k, t, alpha, net, noise, chan):
+def channel_exchange(b, k, t, alpha, net, chan):
     """Exchange ``k`` (at time ``t`` [s]) of entry ``b`` given every robot's true α ``(N, 2)`` now:
     :meth:`carform_mj.network.Channel.exchange`, compiled, bit for bit (the same draws from the
-    entry's generator in the same order: losses, α noise, pose noise; the same arithmetic). A
-    ``(B, N, 5)`` ``noise`` also gets the cos and sin of each heading error (:func:`closed_loop_rates`)."""
+    entry's generator in the same order: losses, α noise, pose noise; the same arithmetic), into
+    ``net`` (:class:`~carform_mj.kernels.NetView`) and ``chan``
+    (:class:`~carform_mj.kernels.ChannelState`). A ``(B, N, 5)`` ``net.noise`` also gets the cos
+    and sin of each heading error (:func:`closed_loop_rates`)."""
+    noise = net.noise
     history, depth = chan.history, chan.history.shape[1]
     n, e = alpha.shape[0], chan.sender.shape[0]
     rng = chan.rngs[b]
@@ -188,14 +147,15 @@ def channel_exchange(b, k, t, alpha, net, noise, chan):
 
 
 @numba.njit(cache=CACHE)
-def measure_exchange(active, qpos, state, internal, free_qpos, steer_qpos, l1, l3, e, steer_limit, ackermann,
-                     pose, alpha, exchange, k, t, net, noise, chan):  # fmt: skip
-    """The physics loop's channel step before the law: :func:`measure_qpos`, then with ``exchange``
-    exchange ``k`` at time ``t`` [s] of every active simulation (:func:`channel_exchange` of the
-    measured α) -- one call where the loop measured, then ran the channel in numpy."""
-    measure_qpos(active, qpos, state, internal, free_qpos, steer_qpos, l1, l3, e, steer_limit, ackermann,
-                 pose, alpha)  # fmt: skip
-    if exchange:
+def measure_exchange(active, qpos, feedback, index, cars, loop, k, t, net, chan):
+    """The physics loop's channel step before the law: :func:`measure_qpos` (into ``loop.pose``,
+    ``loop.alpha``), then, unless ``k`` is −1, exchange ``k`` at time ``t`` [s] of every active
+    simulation (:func:`channel_exchange` of the measured α) -- one call where the loop measured,
+    then ran the channel in numpy. ``index``, ``cars``, ``loop``: the bundles or plain tuples of
+    their fields (:mod:`.bundles`: this runs every control period)."""
+    index, cars, loop = MjIndex(*index), Cars(*cars), LoopState(*loop)
+    measure_qpos(active, qpos, feedback, index, cars, loop)
+    if k >= 0:
         for b in range(qpos.shape[0]):
             if active[b]:
-                channel_exchange(b, k, t, alpha[b], net, noise, chan)
+                channel_exchange(b, k, t, loop.alpha[b], net, chan)

@@ -11,6 +11,7 @@ import math
 
 import numba
 
+from .bundles import Cars, LoopState, MjIndex
 from .cache import CACHE
 from .geometry import ackermann_beta, alpha_point, free_rotation
 from .layout import FB_COMMANDED, FB_PHYSICAL
@@ -78,21 +79,28 @@ def alphas_from_qpos_many(qpos, free_qpos, l3, e, ackermann, pose, out):
 
 
 @numba.njit(cache=CACHE)
-def measure_qpos(active, qpos, state, internal, free_qpos, steer_qpos, l1, l3, e, steer_limit, ackermann,
-                 pose, alpha):  # fmt: skip
-    """Pose ``(B, N, 4)`` and α ``(B, N, 2)`` of every active simulation from ``qpos[b]`` alone:
-    :func:`carform_mj.world.pose_from_qpos` and :func:`carform_mj.world.alpha_from_qpos`. With the
-    feedback ``internal`` (:data:`FB_INTERNAL`) α is the point of the pose with the anti-windup state
-    as β, with :data:`FB_COMMANDED` with its saturation ``steer_limit`` (B, N), the servo's target."""
+def measure_qpos(active, qpos, feedback, index, cars, loop):
+    """Pose ``loop.pose`` ``(B, N, 4)`` and α ``loop.alpha`` ``(B, N, 2)`` of every active
+    simulation from ``qpos[b]`` alone: :func:`carform_mj.world.pose_from_qpos` and
+    :func:`carform_mj.world.alpha_from_qpos`. With the feedback ``feedback`` :data:`FB_INTERNAL`
+    α is the point of the pose with the anti-windup state ``loop.state`` as β, with
+    :data:`FB_COMMANDED` with its saturation at ``cars.steer_limit``, the servo's target.
+    ``index`` (:class:`~carform_mj.kernels.MjIndex`), ``cars`` (:class:`~carform_mj.kernels.Cars`),
+    ``loop`` (:class:`~carform_mj.kernels.LoopState`): the bundles or plain tuples of their fields
+    (:mod:`.bundles`: this runs every control period)."""
+    index, cars, loop = MjIndex(*index), Cars(*cars), LoopState(*loop)
+    free_qpos, steer_qpos, ackermann = index.free_qpos, index.steer_qpos, index.ackermann
+    l1, l3, e, steer_limit = cars.l1, cars.l3, cars.e, cars.steer_limit
+    state, pose, alpha = loop.state, loop.pose, loop.alpha
     n = free_qpos.shape[0]
     for b in range(qpos.shape[0]):
         if not active[b]:
             continue
         poses_from_qpos(qpos[b : b + 1], free_qpos, steer_qpos, l1[b], l3[b], ackermann, pose[b : b + 1])
-        if internal != FB_PHYSICAL:  # α is then the point of the fed-back pose, not the site
+        if feedback != FB_PHYSICAL:  # α is then the point of the fed-back pose, not the site
             for i in range(n):
                 th, s = pose[b, i, 2], state[b, i]
-                if internal == FB_COMMANDED:
+                if feedback == FB_COMMANDED:
                     s = min(max(s, -steer_limit[b, i]), steer_limit[b, i])
                 alpha[b, i, 0], alpha[b, i, 1] = alpha_point(pose[b, i, 0], pose[b, i, 1], math.cos(th),
                                                              math.sin(th), math.cos(s), math.sin(s), l3[b, i],
@@ -138,8 +146,7 @@ def chassis_near(qpos, active, free_qpos, reach, out):
 
 
 @numba.njit(cache=CACHE)
-def wheel_slips(qpos, qvel, free_qpos, free_dof, wheel_dof, steer_qpos, wheel_xy, wheel_steer, radius, pose,
-                min_speed, slip, slip_angle):  # fmt: skip
+def wheel_slips(qpos, qvel, index, wheel_xy, radius, pose, min_speed, slip, slip_angle):
     """Each wheel's longitudinal slip ratio and slip angle at every recorded state, ``(T, N, W)``.
 
     A wheel centre at ``wheel_xy[i, w]`` (chassis frame) moves at the chassis origin's velocity
@@ -148,9 +155,13 @@ def wheel_slips(qpos, qvel, free_qpos, free_dof, wheel_dof, steer_qpos, wheel_xy
     and across the wheel's heading θ + δ (δ its knuckle angle, 0 for a fixed wheel), and the rim
     moves at ``φ̇·r``: slip = (rim − v_long) / max(|v_long|, |rim|, min_speed), slip angle =
     atan2(v_lat, max(|v_long|, min_speed)) (``min_speed`` [m/s]: below it slips mean nothing).
-    Compiled: vectorized over (T, N, W) with numpy it took ~5 % of a 100-robot run;
-    tests/test_physics_loop.py has the numpy reference.
+    ``qpos`` (T, nq), ``qvel`` (T, nv) the states, ``index`` their
+    :class:`~carform_mj.kernels.MjIndex`, ``wheel_xy`` (N, W, 2), ``radius`` (N,) the wheel radius
+    [m], ``pose`` (T, N, 4). Compiled: vectorized over (T, N, W) with numpy it took ~5 % of a
+    100-robot run; tests/test_physics_loop.py has the numpy reference.
     """
+    free_qpos, free_dof, wheel_dof = index.free_qpos, index.free_dof, index.wheel_dof
+    steer_qpos, wheel_steer = index.steer_qpos, index.wheel_steer
     nt, n, nw = slip.shape
     for t in range(nt):
         for i in range(n):

@@ -14,24 +14,42 @@ import math
 import numba
 import numpy as np
 
+from .bundles import Cars, Laws, LoopState, MjIndex, Sims, Trajectory
 from .cache import CACHE
 from .control import control_step, escape_robots
 from .geometry import ackermann_beta
+from .layout import SCRATCH
 from .readout import measure_qpos, measure_speed
 
 
 @numba.njit(cache=CACHE)
-def servo_targets(v, beta_cmd, dt, ctrl, qpos, steer_actuator, steer_qpos, wheel_actuator, wheel_xy,
-                   wheel_steer, driven, l1, l3, r, steer_limit, max_steer_rate, max_wheel_speed, ackermann,
-                   lead, accel, ref_accel, applied):  # fmt: skip
+def servo_targets(v, beta_cmd, dt, ctrl, qpos, index, cars, b, ref_accel, applied):
     """The body of :func:`apply_inputs`, compiled: it runs every control period, and on a few robots
     numpy's per-call overhead was as large as the MuJoCo steps between two periods.
 
+    Args:
+        v: ``(N,)`` the inputs v [1/s].
+        beta_cmd: ``(N,)`` the steering targets [rad].
+        dt: the time since the previous call [s] (the steering rate limit's step).
+        ctrl: ``(nu,)`` one simulation's actuator targets, written.
+        qpos: ``(nq,)`` its positions (the measured steering angles).
+        index: its :class:`~carform_mj.kernels.MjIndex`.
+        cars: the :class:`~carform_mj.kernels.Cars`, read at row ``b``.
+        b: that row.
+        ref_accel: ``(N,)`` the rate of change of speed the reference asks [m/s²], fed forward
+            where ``cars.drive_lead`` > 0 (:func:`drive_feedforward`).
+        applied: ``(N, 2)`` out: the applied (v, steering target).
+
     The Ackermann relations are those of :func:`carform_mj.kinematics.ackermann_angles` and
-    :func:`~carform_mj.kinematics.ackermann_beta`, written for scalars (tested equal). ``lead``,
-    ``accel``, ``ref_accel`` (N,): the drive feedforward (:func:`drive_feedforward`; ``lead`` 0:
-    none) of the rate of change of speed ``ref_accel`` [m/s²] that the reference asks.
+    :func:`~carform_mj.kinematics.ackermann_beta`, written for scalars (tested equal).
     """
+    steer_actuator, steer_qpos, wheel_actuator = index.steer_actuator, index.steer_qpos, index.wheel_actuator
+    wheel_steer, ackermann = index.wheel_steer, index.ackermann
+    l1, l3, r = cars.l1[b], cars.l3[b], cars.wheel_radius[b]
+    wheel_xy, driven = cars.wheel_xy[b], cars.driven[b]
+    steer_limit, max_steer_rate = cars.steer_limit[b], cars.max_steer_rate[b]
+    max_wheel_speed = cars.max_wheel_speed[b]
+    lead, accel = cars.drive_lead[b], cars.drive_accel[b]
     for i in range(v.shape[0]):
         target = min(max(beta_cmd[i], -steer_limit[i]), steer_limit[i])
         if math.isfinite(max_steer_rate[i]):
@@ -105,78 +123,90 @@ def reference_accel(md_now, md_prev, dt):
 
 
 @numba.njit(cache=CACHE)
-def physics_control_step(active, qpos, ctrl, state, held, m_tab, md_tab, tk, p, indptr, nbr, off, marching,
-                         leader, internal, ff_paper, net, ext, noise, measured, dt, free_qpos, steer_qpos,
-                         steer_actuator, wheel_actuator, wheel_steer, wheel_xy, driven, l1, l3, e, r,
-                         steer_limit, max_steer_rate, max_wheel_speed, ackermann, lead, accel, scratch,
-                         applied, ref, pose, alpha, vu, target, qvel, free_dof, speed,
-                         md_prev, blocked):  # fmt: skip
+def physics_control_step(sims, laws, ext, net, traj, tk, dt, index, cars, loop, speed):
     """One control period of every active simulation ``b``: the whole controller, compiled.
 
     From ``qpos[b]`` (nq,) alone: the measured pose (:func:`carform_mj.world.pose_from_qpos`) and α
-    (:func:`carform_mj.world.alpha_from_qpos`, or with ``internal`` the point of the pose with the
-    anti-windup state as β), the law (:func:`control_step`) with m, ṁ =
-    ``m_tab[b, tk]``, ``md_tab[b, tk]``, one explicit-Euler step of eq. (19) over ``dt`` (the
-    anti-windup ``state`` (B, N) is updated in place, ``held`` keeps the state the command was
+    (:func:`carform_mj.world.alpha_from_qpos`, or with the feedback ``laws.feedback`` the point of
+    the pose with the anti-windup state as β), the law (:func:`control_step`) with m, ṁ at row
+    ``(b, tk)`` of ``traj``, one explicit-Euler step of eq. (19) over ``dt`` (the anti-windup
+    ``loop.state`` (B, N) is updated in place, ``loop.held`` keeps the state the command was
     computed from), and the servo targets written to ``ctrl[b]``
-    (:func:`carform_mj.world.apply_inputs`). Outputs: ``vu`` (B, N, 2) with the applied v,
-    ``target`` (B, N) the applied steering target. With ``speed`` (B, N) (the saturation-aware law)
-    each car's v is first measured from ``qvel`` (B, nv) (:func:`measure_speed`). ``lead``, ``accel``
-    (B, N): the drive feedforward of :func:`drive_feedforward` (``lead`` 0: none) of the reference's
-    speed change :func:`reference_accel` (marching only), from ṁ now and ``md_prev`` (B, 2), ṁ one
-    period before (NaN at the start; updated here); ``ref`` (N,) is a work array. With ``speed``,
-    ``blocked`` (B, N, 2) is each car's :func:`blocked_escape` state (timer, direction; zero at the
-    start; updated here). One body for one simulation and for a batch, which is why the two agree
-    bit for bit.
+    (:func:`carform_mj.world.apply_inputs`); ``loop.vu`` (B, N, 2) gets the applied v,
+    ``loop.target`` (B, N) the applied steering target. One body for one simulation and for a
+    batch, which is why the two agree bit for bit.
+
+    Args:
+        sims: the :class:`~carform_mj.kernels.Sims` (``active``, ``qpos``, ``qvel``, ``ctrl``).
+        laws, ext: the law (:func:`control_step`).
+        net: ``None``, or the channel's :class:`~carform_mj.kernels.NetView`: then the caller has
+            measured and exchanged (:func:`measure_exchange`), and the law reads the channel.
+        traj: the :class:`~carform_mj.kernels.Trajectory` of this block of control instants.
+        tk: the row of this period in it.
+        dt: the control period [s].
+        index: the :class:`~carform_mj.kernels.MjIndex`.
+        cars: the :class:`~carform_mj.kernels.Cars`; their ``drive_lead`` (0: none) feeds the
+            reference's speed change :func:`reference_accel` (marching only) forward
+            (:func:`drive_feedforward`), from ṁ now and ``loop.md_prev`` (B, 2), ṁ one period
+            before (NaN at the start; updated here).
+        loop: the :class:`~carform_mj.kernels.LoopState`.
+        speed: ``None``, or ``(B, N)`` (the saturation-aware law): each car's v is first measured
+            from ``qvel`` (:func:`measure_speed`), and a car whose drive is blocked backs off
+            (:func:`blocked_escape`, its state ``loop.blocked`` (B, N, 2): timer, direction; zero
+            at the start; updated here).
+
+    ``sims``, ``laws``, ``traj``, ``index``, ``cars`` and ``loop`` may also come as plain tuples of
+    their fields (:mod:`.bundles`: this runs every control period).
     """
-    n = free_qpos.shape[0]
-    if not measured:
-        measure_qpos(active, qpos, state, internal, free_qpos, steer_qpos, l1, l3, e, steer_limit, ackermann,
-                     pose, alpha)  # fmt: skip
+    sims, laws, traj = Sims(*sims), Laws(*laws), Trajectory(*traj)
+    index, cars, loop = MjIndex(*index), Cars(*cars), LoopState(*loop)
+    active, qpos, qvel, ctrl = sims.active, sims.qpos, sims.qvel, sims.ctrl
+    md_tab, md_prev, vu, target = traj.m_dot, loop.md_prev, loop.vu, loop.target
+    n = index.free_qpos.shape[0]
+    ref = np.empty(n)  # the reference's speed change, the same for every robot
+    applied = np.empty((n, 2))
+    scratch = np.empty((n, SCRATCH))
+    if net is None:  # with a channel the caller measured before the exchange
+        measure_qpos(active, qpos, laws.feedback, index, cars, loop)
     for b in range(qpos.shape[0]):
         if not active[b]:
             continue
         if speed is not None:
-            measure_speed(qvel[b], free_dof, pose[b], l3[b], speed[b])
-        a_ref = reference_accel(md_tab[b, tk], md_prev[b], dt) if marching else 0.0
+            measure_speed(qvel[b], index.free_dof, loop.pose[b], cars.l3[b], speed[b])
+        a_ref = reference_accel(md_tab[b, tk], md_prev[b], dt) if laws.marching else 0.0
         md_prev[b, 0], md_prev[b, 1] = md_tab[b, tk, 0], md_tab[b, tk, 1]
         for i in range(n):
             ref[i] = a_ref
-        control_step(b, pose, alpha, state, m_tab, md_tab, b, tk, p, indptr, nbr, off, marching, leader,
-                     internal, ff_paper, net, ext, noise, dt, scratch, vu, held, target, speed)  # fmt: skip
+        control_step(b, laws, ext, net, traj, b, tk, dt, loop, speed, scratch)
         if speed is not None:  # the saturation-aware law: a car held by another backs off
-            escape_robots(vu[b], speed[b], l3[b], p, b, blocked[b], dt)
-        servo_targets(vu[b, :, 0], target[b], dt, ctrl[b], qpos[b], steer_actuator, steer_qpos,
-                      wheel_actuator, wheel_xy[b], wheel_steer, driven[b], l1[b], l3[b], r[b], steer_limit[b],
-                      max_steer_rate[b], max_wheel_speed[b], ackermann, lead[b], accel[b], ref,
-                      applied)  # fmt: skip
+            escape_robots(vu[b], speed[b], cars.l3[b], laws.params, b, loop.blocked[b], dt)
+        servo_targets(vu[b, :, 0], target[b], dt, ctrl[b], qpos[b], index, cars, b, ref, applied)
         for i in range(n):
             vu[b, i, 0] = applied[i, 0]
             target[b, i] = applied[i, 1]
 
 
 @numba.njit(cache=CACHE)
-def open_loop_servo_step(active, qpos, ctrl, v, beta, dt, steer_actuator, steer_qpos, wheel_actuator,
-                         wheel_xy, wheel_steer, driven, l1, l3, r, steer_limit, max_steer_rate,
-                         max_wheel_speed, ackermann, applied, vu, held, target):  # fmt: skip
+def open_loop_servo_step(active, qpos, ctrl, v, beta, dt, index, cars, vu, held, target):
     """One open-loop control period of every active simulation ``b``: the inputs ``v`` (B, N) [1/s]
     and steering targets ``beta`` (B, N) [rad] through :func:`servo_targets` into ``ctrl[b]`` (the
-    same wheel-speed, steering and rate limits as the law's commands).
+    same wheel-speed, steering and rate limits as the law's commands; no drive feedforward: the
+    cars' ``drive_lead`` is 0 in open loop).
 
     Outputs: ``vu`` (B, N, 2) the applied v and u = (new − previous applied target)/``dt``;
     ``held`` (B, N) the previous applied target (the ideal steering angle at this instant);
-    ``target`` (B, N), on entry the previous applied target, on return the new one.
-    Reference: :func:`carform_mj.world.apply_inputs` of each simulation.
+    ``target`` (B, N), on entry the previous applied target, on return the new one. ``index``,
+    ``cars``: the bundles or plain tuples of their fields (:mod:`.bundles`). Reference:
+    :func:`carform_mj.world.apply_inputs` of each simulation.
     """
+    index, cars = MjIndex(*index), Cars(*cars)
     n = v.shape[1]
-    no_lead = np.zeros(n)  # open loop drives the plain servos (no drive feedforward)
+    no_accel = np.zeros(n)
+    applied = np.empty((n, 2))
     for b in range(qpos.shape[0]):
         if not active[b]:
             continue
-        servo_targets(v[b], beta[b], dt, ctrl[b], qpos[b], steer_actuator, steer_qpos, wheel_actuator,
-                      wheel_xy[b], wheel_steer, driven[b], l1[b], l3[b], r[b], steer_limit[b],
-                      max_steer_rate[b], max_wheel_speed[b], ackermann, no_lead, no_lead, no_lead,
-                      applied)  # fmt: skip
+        servo_targets(v[b], beta[b], dt, ctrl[b], qpos[b], index, cars, b, no_accel, applied)
         for i in range(n):
             held[b, i] = target[b, i]
             vu[b, i, 0] = applied[i, 0]

@@ -9,6 +9,7 @@ import math
 
 import numba
 
+from .bundles import MjIndex, TyreTable
 from .cache import CACHE
 from .geometry import free_rotation
 
@@ -50,9 +51,7 @@ def dugoff(ux, uy, size, load, c_s, mu, relaxation):
 
 
 @numba.njit(cache=CACHE)
-def slip_tyre_forces(active, qpos, qvel, cfrc_ext, xfrc, free_qpos, free_dof, wheel_dof, wheel_body,
-                     steer_qpos, wheel_xyz, wheel_steer, radius, stiffness, friction, relaxation, h,
-                     deflection):  # fmt: skip
+def slip_tyre_forces(active, qpos, qvel, cfrc_ext, xfrc, index, tyres, deflection):
     """The slip tyre of :mod:`carform_mj.tyres` for one physics step of B simulations: advance each
     wheel's carcass deflection and write its tyre force, at the contact point, into ``xfrc``.
 
@@ -62,12 +61,18 @@ def slip_tyre_forces(active, qpos, qvel, cfrc_ext, xfrc, free_qpos, free_dof, wh
     towards them, ``u̇ = slip − |v_long|·u/L``, exactly over ``h`` [s]; the transient slip σ = u/L
     gives the Dugoff force of load ``Fz`` (``cfrc_ext[b, body, 5]``, the floor's normal force on the
     wheel body) and ``xfrc[b, body]`` gets it, horizontal at the floor point under the wheel centre,
-    with its moment about the wheel's centre of mass. ``stiffness`` C_S [1/rad], ``friction`` μ:
-    (B,); ``radius`` (B, N); ``wheel_xyz`` (B, N, W, 3) the wheel centres in the free joint's frame
-    (:func:`carform_mj.tyres.wheel_centres`); ``relaxation`` L [m]. Inactive simulations
-    are left as they are. Compiled: it runs at every physics step. The numpy reference is
-    :func:`carform_mj.tyres.tyre_forces_reference`.
+    with its moment about the wheel's centre of mass. ``index``: the robots'
+    :class:`~carform_mj.kernels.MjIndex`; ``tyres``: the :class:`~carform_mj.kernels.TyreTable`
+    (``wheel_xyz`` the wheel centres in the free joint's frame, :func:`carform_mj.tyres.wheel_centres`;
+    ``relaxation`` L, ``h``); both may come as plain tuples of their fields (:mod:`.bundles`: this
+    runs every physics step). Inactive simulations are left as they are. Compiled: it runs at every
+    physics step. The numpy reference is :func:`carform_mj.tyres.tyre_forces_reference`.
     """
+    index, tyres = MjIndex(*index), TyreTable(*tyres)
+    free_qpos, free_dof, wheel_dof = index.free_qpos, index.free_dof, index.wheel_dof
+    steer_qpos, wheel_steer = index.steer_qpos, index.wheel_steer
+    wheel_body, wheel_xyz, radius = tyres.wheel_body, tyres.wheel_xyz, tyres.radius
+    stiffness, friction, relaxation, h = tyres.stiffness, tyres.friction, tyres.relaxation, tyres.h
     nsim, n, nw = deflection.shape[0], deflection.shape[1], deflection.shape[2]
     for b in range(nsim):
         if not active[b]:
