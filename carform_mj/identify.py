@@ -132,25 +132,19 @@ def run_experiment(vehicle: Vehicle, exp: Experiment, physics: PhysicsConfig) ->
 
 def replay(act: actuators.Actuators, response: Response, h: float) -> np.ndarray:
     """``(T, 6)`` the actuated model's state along ``response``'s held targets, from its ``x0``, by RK4
-    of :func:`carform_mj.kernels.actuated_rates` with step ``h`` (the physics timestep)."""
-    a = actuators.act_table([act])
-    wheel_kv, wheel_force = act.wheel_kv[None], act.wheel_force[None]
-    wheel_xy, steer = act.wheel_xy[None], act.wheel_steer
+    of :func:`carform_mj.kernels.actuated_rates` with step ``h`` (the physics timestep): the actuated
+    backend's own step, :func:`carform_mj.kernels.actuated_step`."""
+    bundle = actuators.actuation([act])
+    stages = kernels.Stages(*(np.empty((1, kernels.ACT_STATE)) for _ in range(5)))
     x = response.x0[None].copy()
     out = np.empty((len(response.t), kernels.ACT_STATE))
     out[0] = x[0]
-    k1, k2, k3, k4 = (np.empty((1, kernels.ACT_STATE)) for _ in range(4))
     row = 1
     for k in range(len(response.steer_cmd)):
-        sc = np.array([[response.steer_cmd[k]]])
-        wc = response.wheel_cmd[k][None, None]
+        wheel = np.ascontiguousarray(response.wheel_cmd[k][None, None])
+        cmd = kernels.Commands(np.array([[response.steer_cmd[k]]]), wheel)
         for _ in range(response.per_control):
-            args = (sc, wc, a, 0, wheel_kv, wheel_force, wheel_xy, steer, act.ackermann)
-            kernels.actuated_rates(x, *args, k1)
-            kernels.actuated_rates(x + 0.5 * h * k1, *args, k2)
-            kernels.actuated_rates(x + 0.5 * h * k2, *args, k3)
-            kernels.actuated_rates(x + h * k3, *args, k4)
-            x = x + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+            kernels.actuated_step(0, x, h, cmd, bundle, stages)
             out[row] = x[0]
             row += 1
     return out
