@@ -159,7 +159,7 @@ def _simulate(
     plants = [plant(tuple(world.vehicles(sc))) for sc in scenarios]
     controllers = [actuators.physical_controller(sc, act) for sc, act in zip(scenarios, plants, strict=True)]
     nb, n = len(scenarios), ref.num_robots
-    laws, ext = kernels.law_tables(controllers)  # ext None: the plain law, extensions compiled out
+    laws, extensions = kernels.law_tables(controllers)  # None: the plain law, extensions compiled out
     act = actuators.actuation(plants, [c.law for c in controllers])
     wheel_kv = act.wheel_kv
 
@@ -210,7 +210,7 @@ def _simulate(
             md_tab = np.ascontiguousarray(np.stack([md for _, md in tabs]))
         seg = kernels.Segment(step, nsteps, float(h), every, final, per_control, k0)
         traj = kernels.Trajectory(m_tab, md_tab)
-        kernels.actuated_segment(active, seg, laws, ext, traj, act, dyn, x, cmd, loop, speed, record)
+        kernels.actuated_segment(active, seg, laws, extensions, traj, act, dyn, x, cmd, loop, speed, record)
         lo, hi = -(-step // every), (step + nsteps) // every + (1 if final else 0)
         hi = max(hi, lo)
         finite = np.isfinite(out_pose[:, lo:hi]).all(axis=(-1, -2)) & np.isfinite(out_vu[:, lo:hi]).all(

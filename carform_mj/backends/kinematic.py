@@ -148,7 +148,7 @@ def integrate(
         raise ValueError(f"duration: {duration} s must be a positive multiple of record_dt = {record_dt} s")
     total = n_rec * every
 
-    laws, ext = kernels.law_tables(controllers)  # ext None: the plain law, extensions compiled out
+    laws, extensions = kernels.law_tables(controllers)  # None: the plain law, extensions compiled out
     out_state = np.empty((nb, n_rec + 1, n, 4))
     out_vu = np.empty((nb, n_rec + 1, n, 2))
     # Threads only pay for several entries; one rollout stays on the serial kernel.
@@ -194,9 +194,9 @@ def integrate(
         md_tab = np.ascontiguousarray(md_all[:, first : first + 2 * nsteps + 1])
         seg, traj = kernels.Segment(step, nsteps, float(dt), every), kernels.Trajectory(m_tab, md_tab)
         if channel is None:
-            segment(state, seg, laws, ext, net, traj, out_state, out_vu)
+            segment(state, seg, laws, extensions, net, traj, out_state, out_vu)
         else:
-            through(state, seg, per_exchange, laws, ext, net, chan, traj, alpha_now, out_state, out_vu)
+            through(state, seg, per_exchange, laws, extensions, net, chan, traj, alpha_now, out_state, out_vu)
 
     valid, robot, escaped = _run_segments(advance, state, out_state, out_vu, total, every, dt, progress)
     t = np.arange(n_rec + 1) * record_dt

@@ -68,7 +68,7 @@ class Plant:
         self.nsim, n = len(indices), ix.num_robots
 
         if controllers is not None:
-            laws, self.ext = kernels.law_tables(list(controllers))  # ext None: the plain law
+            laws, self.extensions = kernels.law_tables(list(controllers))  # None: the plain law
             self.feedback = laws.feedback
             self.laws = tuple(laws)
         # Reach of each chassis collision geom from its car's origin, for the contact gate.
@@ -133,8 +133,8 @@ class Plant:
         (:meth:`measure`) and exchanged."""
         net = None if self.channel is None else self._net
         sims, traj = (active, qpos, qvel, ctrl), (m_tab, md_tab)  # kernels.Sims, kernels.Trajectory
-        kernels.physics_control_step(sims, self.laws, self.ext, net, traj, tk, dt, self.mj_index, self.cars,
-                                     self._loop(state), self.speed)  # fmt: skip
+        kernels.physics_control_step(sims, self.laws, self.extensions, net, traj, tk, dt, self.mj_index,
+                                     self.cars, self._loop(state), self.speed)  # fmt: skip
 
 
 class OpenLoopDrive:

@@ -119,7 +119,7 @@ class PaperController:
                 f"({task.sensing_radius} m); load the environment with sensing_radius={c.avoidance.reach}"
             )
         self._n = n
-        laws, self._ext = kernels.law_tables([c])  # ext None compiles the extensions out
+        laws, self._extensions = kernels.law_tables([c])  # None compiles the extensions out
         self._marching = laws.marching
         # a plain tuple: observed_law runs every step, and numba's dispatcher reads a named tuple's
         # class and field names at every call (carform_mj/kernels/bundles.py)
@@ -184,7 +184,7 @@ class PaperController:
         steer = get("steer_state", 1)[..., 0]
         alpha = get("alpha", 2)
         nbr = get("neighbour_alpha", self._slots.shape[1], 2)
-        if self._ext is not None:
+        if self._extensions is not None:
             k = np.shape(observation["car0/sensed_mask"])[-1]
             sensed, mask = get("sensed_alpha", k, 2), get("sensed_mask", k)
         else:
@@ -198,6 +198,6 @@ class PaperController:
             self.blocked = np.zeros((b, n, 2))
         vu = np.empty((b, n, 2))
         observed = (pose, steer, alpha, nbr, sensed, mask, m, m_dot)  # a kernels.Observed, as a plain tuple
-        kernels.observed_law(observed, self._slots, speed, self._laws, self._ext, FAR,
+        kernels.observed_law(observed, self._slots, speed, self._laws, self._extensions, FAR,
                              self.blocked if self._speed else None, self._dt, vu)  # fmt: skip
         return vu[0] if single else vu

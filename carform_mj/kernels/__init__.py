@@ -20,8 +20,8 @@ module           holds
 ``control``      the law (``law``), its saturation-aware parts, THE control step (``control_step``),
                  the parameter table (``param_table``), the law's bundle (``law_tables``) and
                  ``CompiledLaw``
-``integration``  the one RK4 step (``rk4_stage``, ``rk4_combine``), RK4 of the closed loop (the
-                 kinematic backend) and of the open loop
+``integration``  RK4 of the closed loop (the kinematic backend) and of the open loop (and why each
+                 integrator writes its RK4 out)
 ``readout``      MuJoCo read-outs: poses, α, measured speed, wheel slips, contact forces
 ``servo``        the servo targets, the physics backend's control period, the open loop's
 ``tyres``        the slip tyre, in MuJoCo and in the dynamic body
@@ -51,7 +51,7 @@ cycle.
 **Arguments travel in named bundles** (:mod:`.bundles`: the law's tables and graph ``Laws``, the
 trajectory tables ``Trajectory``, MuJoCo's addresses ``MjIndex``, the cars ``Cars``, a loop's
 state ``LoopState``, ...), built once per run by the callers; no kernel takes more than twelve
-arguments. Optional features are ``None``-typed arguments of their own (``net``, ``ext``,
+arguments. Optional features are ``None``-typed arguments of their own (``net``, ``extensions``,
 ``speed``, ``dyn``) so that numba compiles the plain law without their branches; everything is
 indexed element by element (an array view in an inner loop costs more reference counting than the
 arithmetic).
@@ -136,11 +136,9 @@ from .integration import (
     rk4_channel_entry,
     rk4_channel_segment,
     rk4_channel_segment_parallel,
-    rk4_combine,
     rk4_entry,
     rk4_segment,
     rk4_segment_parallel,
-    rk4_stage,
     rk4_work,
 )
 from .layout import (
@@ -467,11 +465,9 @@ __all__ = [
     "rk4_channel_entry",
     "rk4_channel_segment",
     "rk4_channel_segment_parallel",
-    "rk4_combine",
     "rk4_entry",
     "rk4_segment",
     "rk4_segment_parallel",
-    "rk4_stage",
     "rk4_work",
     "rolling_rate",
     "servo_targets",

@@ -18,7 +18,7 @@ from .contacts import CONTACT_REACH_SPEED, contact_pairs
 from .control import control_step, escape_robots
 from .dynamics import dynamic_speed, dynamic_step
 from .geometry import alpha_point, knuckle_angle, rolling_rate
-from .integration import rk4_combine, rk4_stage, rk4_work
+from .integration import rk4_work
 from .layout import (
     A_ACCEL,
     A_L1,
@@ -34,6 +34,7 @@ from .layout import (
     A_STEER_LIMIT,
     A_V_INERTIA,
     A_V_TURN,
+    ACT_STATE,
     D_CG_X,
     D_CG_Y,
     FB_COMMANDED,
@@ -147,24 +148,35 @@ def actuated_targets(b, x, vu, target, cmd, act, dt, ref_accel):
         target[b, i] = goal
 
 
-@numba.njit(cache=CACHE)
+@numba.njit(cache=CACHE, inline="always")  # inlined into actuated_entry: as fast as its loop was
 def actuated_step(b, x, h, cmd, act, st):
     """One RK4 step of ``h`` [s] of entry ``b``'s rolling body ``x`` (N, ACT_STATE) in place, under
-    the held commands ``cmd``: :func:`actuated_rates` at RK4's stages (:func:`rk4_stage`,
-    :func:`rk4_combine`), ``st`` (:class:`~carform_mj.kernels.Stages`) the work arrays. The
-    actuated backend's step, and :func:`carform_mj.identify.replay`'s."""
-    actuated_rates(x, b, cmd, act, st.k1)
-    rk4_stage(x, st.k1, 0.5 * h, st.tmp)
-    actuated_rates(st.tmp, b, cmd, act, st.k2)
-    rk4_stage(x, st.k2, 0.5 * h, st.tmp)
-    actuated_rates(st.tmp, b, cmd, act, st.k3)
-    rk4_stage(x, st.k3, h, st.tmp)
-    actuated_rates(st.tmp, b, cmd, act, st.k4)
-    rk4_combine(x, h, st)
+    the held commands ``cmd``: RK4 of :func:`actuated_rates`, ``st``
+    (:class:`~carform_mj.kernels.Stages`) the work arrays. The actuated backend's step, and
+    :func:`carform_mj.identify.replay`'s."""
+    k1, k2, k3, k4, tmp = st.k1, st.k2, st.k3, st.k4, st.tmp
+    n = x.shape[0]
+    # the column count a constant: a loop over x.shape[1] costs the cheap rolling body ~30 % (measured)
+    actuated_rates(x, b, cmd, act, k1)
+    for i in range(n):
+        for d in range(ACT_STATE):
+            tmp[i, d] = x[i, d] + 0.5 * h * k1[i, d]
+    actuated_rates(tmp, b, cmd, act, k2)
+    for i in range(n):
+        for d in range(ACT_STATE):
+            tmp[i, d] = x[i, d] + 0.5 * h * k2[i, d]
+    actuated_rates(tmp, b, cmd, act, k3)
+    for i in range(n):
+        for d in range(ACT_STATE):
+            tmp[i, d] = x[i, d] + h * k3[i, d]
+    actuated_rates(tmp, b, cmd, act, k4)
+    for i in range(n):
+        for d in range(ACT_STATE):
+            x[i, d] += h / 6.0 * (k1[i, d] + 2.0 * k2[i, d] + 2.0 * k3[i, d] + k4[i, d])
 
 
 @numba.njit(cache=CACHE)
-def actuated_entry(b, seg, laws, ext, traj, act, dyn, x, cmd, loop, speed, record):
+def actuated_entry(b, seg, laws, extensions, traj, act, dyn, x, cmd, loop, speed, record):
     """Advance entry ``b`` of the actuated closed loop ``seg.nsteps`` RK4 steps of ``seg.h`` from
     step ``seg.step0`` (:class:`~carform_mj.kernels.Segment`).
 
@@ -191,10 +203,11 @@ def actuated_entry(b, seg, laws, ext, traj, act, dyn, x, cmd, loop, speed, recor
     """
     step0, nsteps, final, h, every = seg.step0, seg.nsteps, seg.final, seg.h, seg.every
     per_control, k0 = seg.per_control, seg.k0
-    p, internal, marching, a = laws.params, laws.feedback, laws.marching, act.table
-    pose, alpha, state, held, vu, target = loop.pose, loop.alpha, loop.state, loop.held, loop.vu, loop.target
+    p, feedback, marching, a = laws.params, laws.feedback, laws.marching, act.table
+    pose, alpha, state, held, target = loop.pose, loop.alpha, loop.state, loop.held, loop.target
+    vu = loop.inputs  # (v, u)
     md_tab, md_prev = traj.m_dot, loop.md_prev
-    out_pose, out_held, out_vu, out_target = record.pose, record.held, record.vu, record.target
+    out_pose, out_held, out_vu, out_target = record.pose, record.held, record.inputs, record.target
     if dyn is not None:  # pruned for the rolling body
         dyn_table = dyn.table
     n = x.shape[1]
@@ -207,7 +220,7 @@ def actuated_entry(b, seg, laws, ext, traj, act, dyn, x, cmd, loop, speed, recor
     pairs = np.empty((capacity, 2), dtype=np.int64)
     npairs = 0
     scratch = np.empty((n, SCRATCH))
-    bm = b if traj.m.shape[0] > 1 else 0
+    traj_entry = b if traj.m.shape[0] > 1 else 0
     dt = per_control * h
     xb = x[b]
     for s in range(nsteps + 1):
@@ -219,9 +232,9 @@ def actuated_entry(b, seg, laws, ext, traj, act, dyn, x, cmd, loop, speed, recor
                 for d in range(4):
                     pose[b, i, d] = xb[i, d]
                 th, beta = xb[i, X_THETA], xb[i, X_BETA]
-                if internal == FB_INTERNAL:
+                if feedback == FB_INTERNAL:
                     beta = state[b, i]
-                elif internal == FB_COMMANDED:
+                elif feedback == FB_COMMANDED:
                     beta = min(max(state[b, i], -p[P_STEER_LIMIT, b, i]), p[P_STEER_LIMIT, b, i])
                 ax, ay = alpha_point(xb[i, X_X], xb[i, X_Y], math.cos(th), math.sin(th), math.cos(beta),
                                      math.sin(beta), p[P_L3, b, i], p[P_E, b, i])  # fmt: skip
@@ -232,12 +245,12 @@ def actuated_entry(b, seg, laws, ext, traj, act, dyn, x, cmd, loop, speed, recor
                     else:
                         cx, cy = dyn_table[D_CG_X, b, i], dyn_table[D_CG_Y, b, i]
                         speed[b, i] = dynamic_speed(xb, i, a[A_L3, b, i], cx, cy)
-            tk = g // per_control - k0
+            traj_step = g // per_control - k0
             # The drive lead's reference speed change, as physics_control_step takes it: ṁ of the
             # last control instant lives in md_prev[b] across segments (their tables start anew).
-            a_ref = reference_accel(md_tab[bm, tk], md_prev[b], dt) if marching else 0.0
-            md_prev[b, 0], md_prev[b, 1] = md_tab[bm, tk, 0], md_tab[bm, tk, 1]
-            control_step(b, laws, ext, None, traj, bm, tk, dt, loop, speed, scratch)
+            a_ref = reference_accel(md_tab[traj_entry, traj_step], md_prev[b], dt) if marching else 0.0
+            md_prev[b, 0], md_prev[b, 1] = md_tab[traj_entry, traj_step, 0], md_tab[traj_entry, traj_step, 1]
+            control_step(b, laws, extensions, None, traj, traj_entry, traj_step, dt, loop, speed, scratch)
             if speed is not None:  # the saturation-aware law: a car held by another backs off, as in physics
                 escape_robots(vu[b], speed[b], a[A_L3, b], p, b, loop.blocked[b], dt)
             actuated_targets(b, x, vu, target, cmd, act, dt, a_ref)
@@ -261,11 +274,11 @@ def actuated_entry(b, seg, laws, ext, traj, act, dyn, x, cmd, loop, speed, recor
 
 
 @numba.njit(cache=CACHE, parallel=True)
-def actuated_segment(active, seg, laws, ext, traj, act, dyn, x, cmd, loop, speed, record):
+def actuated_segment(active, seg, laws, extensions, traj, act, dyn, x, cmd, loop, speed, record):
     """:func:`actuated_entry` for every active batch entry (``active`` ``(B,)`` bool) on numba's
     thread pool (one thread: one after the other). The entries share only read-only inputs and
     write their own rows, so the result is bitwise the same at any thread count."""
     for j in numba.prange(x.shape[0]):
         b = np.int64(j)
         if active[b]:
-            actuated_entry(b, seg, laws, ext, traj, act, dyn, x, cmd, loop, speed, record)
+            actuated_entry(b, seg, laws, extensions, traj, act, dyn, x, cmd, loop, speed, record)

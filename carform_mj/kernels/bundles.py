@@ -9,10 +9,11 @@ iteration). Shapes: B batch entries (simulations, environments), N robots, W whe
 E graph edges, S steering joints per robot; dtypes are fixed (float64, int64, bool) so that one
 bundle type compiles one specialization.
 
-**Optional features stay out of the bundles.** numba compiles a branch ``if ext is not None`` out
-only where ``ext`` is an argument typed ``None``; a ``None`` field of a bundle is not pruned (and its
-branch does not type). So ``ext``, ``net``, ``speed``, ``dyn`` and ``blocked`` remain arguments of
-their own, as before.
+**Optional features stay out of the bundles.** numba compiles a branch ``if extensions is not
+None`` out only where ``extensions`` is an argument typed ``None``; a ``None`` field of a bundle is
+not pruned (and its branch does not type). So ``extensions`` (``None``: the paper's law without
+avoidance, else the parameter table), ``net``, ``speed``, ``dyn`` and ``blocked`` remain arguments
+of their own, as before.
 
 **Plain tuples on the per-step paths.** numba's dispatcher fingerprints a named tuple's class and
 field names at every call (about 0.5 µs a tuple and 0.1 µs a field, measured), a plain tuple's
@@ -73,7 +74,8 @@ class Laws(NamedTuple):
 
 class Trajectory(NamedTuple):
     """m(t) and ṁ(t) tabulated on a kernel's time grid (the kinematic backend's half steps, the
-    physics and actuated backends' control instants); the law reads row ``(bm, tm)``.
+    physics and actuated backends' control instants); the law reads its row
+    ``(traj_entry, traj_step)`` (the entry 0 where a batch shares one trajectory).
 
     Attributes:
         m: ``(Bm, T, 2)`` float64 [m], the reference point m; ``Bm`` 1 (shared) or B.
@@ -110,7 +112,7 @@ class Segment(NamedTuple):
 class LoopState(NamedTuple):
     """A control loop's arrays: what the law measured, its state, its outputs
     (:func:`carform_mj.kernels.control_step` reads ``pose``, ``alpha``, ``state`` and writes
-    ``state``, ``held``, ``target``, ``vu``; the physical loops keep ``md_prev`` and ``blocked``).
+    ``state``, ``held``, ``target``, ``inputs``; the physical loops keep ``md_prev`` and ``blocked``).
 
     Attributes:
         pose: ``(B, N, 4)`` the measured (x, y, θ, β), physical β [m, m, rad, rad].
@@ -118,7 +120,7 @@ class LoopState(NamedTuple):
         state: ``(B, N)`` the anti-windup steering states β_s of eq. (19) [rad].
         held: ``(B, N)`` the state the last command was computed from [rad].
         target: ``(B, N)`` the steering servos' targets ``sat(β_s)`` [rad].
-        vu: ``(B, N, 2)`` the applied inputs (v [1/s], u [rad/s]).
+        inputs: ``(B, N, 2)`` the applied inputs (v [1/s], u [rad/s]) (the kernels' ``vu``).
         md_prev: ``(B, 2)`` ṁ one control period before [m/s] (NaN at the start): the drive
             feedforward's reference speed change (:func:`carform_mj.kernels.reference_accel`).
         blocked: ``(B, N, 2)`` each car's blocked-drive escape state, (timer [s], direction)
@@ -130,7 +132,7 @@ class LoopState(NamedTuple):
     state: np.ndarray
     held: np.ndarray
     target: np.ndarray
-    vu: np.ndarray
+    inputs: np.ndarray
     md_prev: np.ndarray
     blocked: np.ndarray
 
@@ -293,13 +295,13 @@ class Record(NamedTuple):
     Attributes:
         pose: ``(B, R, N, 4)`` the pose (x, y, θ, β) [m, m, rad, rad].
         held: ``(B, R, N)`` the anti-windup state the command was computed from [rad].
-        vu: ``(B, R, N, 2)`` the applied (v [1/s], u [rad/s]).
+        inputs: ``(B, R, N, 2)`` the applied inputs (v [1/s], u [rad/s]).
         target: ``(B, R, N)`` the steering target [rad].
     """
 
     pose: np.ndarray
     held: np.ndarray
-    vu: np.ndarray
+    inputs: np.ndarray
     target: np.ndarray
 
 

@@ -10,7 +10,7 @@ advances the anti-windup state of eq. (19) by one explicit-Euler period: the phy
 (:func:`carform_mj.kernels.closed_loop_rates`). Per-robot parameters travel as one
 ``(NUM_PARAMS, B, N)`` table (:func:`param_table`, rows ``P_*`` of :mod:`.layout`).
 
-Optional features are ``None``-typed arguments (``net``, ``ext``) so that numba compiles the plain
+Optional features are ``None``-typed arguments (``net``, ``extensions``) so that numba compiles the plain
 law without their branches: the paper's law costs what it did. Everything is indexed element by
 element: an array view in an inner loop costs more reference counting than the arithmetic.
 """
@@ -97,7 +97,7 @@ def param_table(controllers: Sequence[Controller]) -> np.ndarray:
 
 def law_tables(controllers: Sequence[Controller], *, repeat: int = 1) -> tuple[Laws, np.ndarray | None]:
     """The :class:`~carform_mj.kernels.Laws` of B controllers of one graph topology, mode, leader,
-    feedforward and steering feedback (the first one's), and the kernels' ``ext``: ``None`` where
+    feedforward and steering feedback (the first one's), and the kernels' ``extensions``: ``None`` where
     every law is plain (the paper's law without avoidance: its extensions compiled out), else the
     parameter table. ``repeat``: each controller's entry ``repeat`` times over (B = that many)."""
     c = controllers[0]
@@ -119,7 +119,7 @@ def law_tables(controllers: Sequence[Controller], *, repeat: int = 1) -> tuple[L
 
 
 @numba.njit(cache=CACHE)
-def law(b, laws, ext, net, traj, bm, tm, scratch, vu):
+def law(b, laws, extensions, net, traj, traj_entry, traj_step, scratch, vu):
     """Limited inputs ``vu`` ``(N, 2)`` of the N robots of batch entry ``b`` (the law of control.py).
 
     Args:
@@ -127,20 +127,22 @@ def law(b, laws, ext, net, traj, bm, tm, scratch, vu):
         laws: the :class:`~carform_mj.kernels.Laws` (parameter table, graph, mode). Robot i reads
             its own row, the rows of its CSR neighbour block, if it is the leader m(t), and with
             avoidance on the α of every robot within its reach (sensed).
-        ext: ``None`` (no robot has avoidance) or anything else (the field and filter of the rows
-            ``P_RADIUS`` … ``P_CBF_RATE``, the saturation-aware law's rows).
+        extensions: ``None`` (the paper's law, no robot with avoidance) or anything else (the field
+            and filter of the rows ``P_RADIUS`` … ``P_CBF_RATE``, the saturation-aware law's rows).
         net: ``None`` (the neighbours' current α) or a :class:`~carform_mj.kernels.NetView`: the
             neighbours' α are then the values last received over each edge, ``recv[b, q]``, and
             edges with ``on[b, q]`` false drop out (:class:`carform_mj.network.Channel`); the caller
             puts robot i's own α as its law sees it in ``scratch[i, S_AX : S_AY + 1]``
             (:func:`measure_noisy`).
-        traj: the :class:`~carform_mj.kernels.Trajectory`; m, ṁ are ``m[bm, tm]``, ``m_dot[bm, tm]``.
-        bm, tm: the trajectory tables' row.
+        traj: the :class:`~carform_mj.kernels.Trajectory`; m, ṁ are its row
+            ``(traj_entry, traj_step)``.
+        traj_entry, traj_step: that row: the trajectory's entry (0 where the batch shares one) and
+            the time step of its grid.
         scratch: ``(N, SCRATCH)``, each robot's α as it measures it, cos/sin of its fed-back β and
             of its measured θ, and its true α (what the others sense, for the avoidance field).
         vu: ``(N, 2)`` out: (v [1/s], u [rad/s]).
 
-    ``ext`` and ``net`` are ``None`` on the plain path so that numba compiles it without those
+    ``extensions`` and ``net`` are ``None`` on the plain path so that numba compiles it without those
     branches (it prunes ``is None`` tests of ``None``-typed arguments): the paper's law costs what
     it did. Everything is indexed element by element: an array view in this inner loop costs more
     reference counting than the arithmetic.
@@ -150,7 +152,7 @@ def law(b, laws, ext, net, traj, bm, tm, scratch, vu):
     m_tab, md_tab = traj.m, traj.m_dot
     for i in range(scratch.shape[0]):
         l3, e, vmax, umax, k = p[P_L3, b, i], p[P_E, b, i], p[P_V_MAX, b, i], p[P_U_MAX, b, i], p[P_K, b, i]
-        aware = ext is not None and p[P_AWARE, b, i] > 0.0
+        aware = extensions is not None and p[P_AWARE, b, i] > 0.0
         gx = 0.0
         gy = 0.0
         terms = 0  # the consensus sum's terms in use (the saturation-aware shaping's degree)
@@ -171,15 +173,15 @@ def law(b, laws, ext, net, traj, bm, tm, scratch, vu):
         fy = 0.0
         if marching:
             if i == leader:
-                ax -= k * (scratch[i, S_AX] - m_tab[bm, tm, 0])
-                ay -= k * (scratch[i, S_AY] - m_tab[bm, tm, 1])
+                ax -= k * (scratch[i, S_AX] - m_tab[traj_entry, traj_step, 0])
+                ay -= k * (scratch[i, S_AY] - m_tab[traj_entry, traj_step, 1])
                 terms += 1
             ff = -0.5 * k if ff_paper else 1.0
-            fx = ff * md_tab[bm, tm, 0]
-            fy = ff * md_tab[bm, tm, 1]
+            fx = ff * md_tab[traj_entry, traj_step, 0]
+            fy = ff * md_tab[traj_entry, traj_step, 1]
             ax += fx
             ay += fy
-        if ext is not None:
+        if extensions is not None:
             bound = 0.0
             if aware:  # α̇ within what the car can do now: capped below, its direction kept
                 field = p[P_GAIN, b, i] > 0.0 or p[P_CBF_RATE, b, i] > 0.0
@@ -317,7 +319,7 @@ def escape_robots(vu, speed, l3, p, pb, blocked, dt):
 
 
 @numba.njit(cache=CACHE)
-def control_step(b, laws, ext, net, traj, bm, tm, dt, loop, speed, scratch):
+def control_step(b, laws, extensions, net, traj, traj_entry, traj_step, dt, loop, speed, scratch):
     """One control period of batch entry ``b`` on a measured state: THE control step.
 
     The physics backend (one simulation or a batch, :func:`physics_control_step`), the actuated
@@ -328,31 +330,33 @@ def control_step(b, laws, ext, net, traj, bm, tm, dt, loop, speed, scratch):
     Args:
         b: the batch entry.
         laws: the :class:`~carform_mj.kernels.Laws` (its ``feedback``: the steering angle fed back).
-        ext: ``None`` (no avoidance, the paper's law: the branches are compiled out) or the table
+        extensions: ``None`` (no avoidance, the paper's law: the branches are compiled out) or the table
             ``laws.params``.
         net: ``None``, or the channel's :class:`~carform_mj.kernels.NetView` (with the own-pose
             noise ``net.noise``).
-        traj: the :class:`~carform_mj.kernels.Trajectory`; the law reads row ``(bm, tm)``.
-        bm, tm: that row.
+        traj: the :class:`~carform_mj.kernels.Trajectory`; the law reads its row
+            ``(traj_entry, traj_step)``.
+        traj_entry, traj_step: that row.
         dt: the control period [s].
         loop: the :class:`~carform_mj.kernels.LoopState`: reads ``pose`` (the physical β) and
             ``alpha`` (a MuJoCo site, or eq. 6 of the fed-back pose); advances row ``b`` of
             ``state`` by one explicit-Euler step of eq. (19) over ``dt``; writes ``held`` (the
             state the command was computed from), ``target`` (``sat`` of the new state, the
-            steering servo's target [rad]) and ``vu`` (the limited inputs of entry ``b``).
+            steering servo's target [rad]) and ``inputs`` (the limited (v, u) of entry ``b``).
         speed: ``None``, or ``(B, N)`` each car's measured v [1/s] (:func:`measure_speed`), which
             the saturation-aware law's steering corrects for.
         scratch: ``(N, SCRATCH)`` work array.
     """
-    pose, alpha, state, held, target, vu = loop.pose, loop.alpha, loop.state, loop.held, loop.target, loop.vu
-    p, internal = laws.params, laws.feedback
+    pose, alpha, state, held, target = loop.pose, loop.alpha, loop.state, loop.held, loop.target
+    vu = loop.inputs  # (v, u)
+    p, feedback = laws.params, laws.feedback
     if net is not None:  # pruned with net None: the plain law
         noise = net.noise
     n = pose.shape[1]
     for i in range(n):
-        if internal == FB_INTERNAL:
+        if feedback == FB_INTERNAL:
             beta_fb = state[b, i]
-        elif internal == FB_COMMANDED:  # the servo's target, sat of the state
+        elif feedback == FB_COMMANDED:  # the servo's target, sat of the state
             beta_fb = min(max(state[b, i], -p[P_STEER_LIMIT, b, i]), p[P_STEER_LIMIT, b, i])
         else:
             beta_fb = pose[b, i, 3]
@@ -364,12 +368,12 @@ def control_step(b, laws, ext, net, traj, bm, tm, dt, loop, speed, scratch):
         scratch[i, S_ST] = math.sin(pose[b, i, 2])
         scratch[i, S_TX] = alpha[b, i, 0]
         scratch[i, S_TY] = alpha[b, i, 1]
-        if ext is not None:
+        if extensions is not None:
             scratch[i, S_SAT] = steer_side(state[b, i], p[P_STEER_LIMIT, b, i])
             scratch[i, S_SPD] = math.nan if speed is None else speed[b, i]
         if net is not None:
             measure_noisy(scratch, i, pose[b, i, 0], pose[b, i, 1], pose[b, i, 2], noise[b, i], net, b)
-    law(b, laws, ext, net, traj, bm, tm, scratch, vu[b])
+    law(b, laws, extensions, net, traj, traj_entry, traj_step, scratch, vu[b])
     for i in range(n):
         lim, ks = p[P_STEER_LIMIT, b, i], p[P_KS, b, i]
         s = state[b, i]
@@ -380,12 +384,12 @@ def control_step(b, laws, ext, net, traj, bm, tm, dt, loop, speed, scratch):
 
 
 @numba.njit(cache=CACHE)
-def control_steps(active, laws, ext, traj, tm, dt, loop, scratch):
+def control_steps(active, laws, extensions, traj, traj_step, dt, loop, scratch):
     """:func:`control_step` of every active entry ``b`` (``active`` ``(B,)`` bool), each with its
-    own m(t) row ``traj.m[b, tm]``; no channel, no measured speed."""
+    own m(t) row ``traj.m[b, traj_step]``; no channel, no measured speed."""
     for b in range(loop.pose.shape[0]):
         if active[b]:
-            control_step(b, laws, ext, None, traj, b, tm, dt, loop, None, scratch)
+            control_step(b, laws, extensions, None, traj, b, traj_step, dt, loop, None, scratch)
 
 
 class CompiledLaw:
@@ -405,7 +409,7 @@ class CompiledLaw:
         self.controller = controller
         self.batch = int(batch)
         n = controller.num_robots
-        self._laws, self._ext = law_tables([controller], repeat=self.batch)
+        self._laws, self._extensions = law_tables([controller], repeat=self.batch)
         self._active = np.ones(self.batch, dtype=np.bool_)
         self._scratch = np.empty((n, SCRATCH))
         # control_step's LoopState also carries the physical loops' memory, which it does not read
@@ -440,7 +444,7 @@ class CompiledLaw:
         vu, held, target = np.empty((nb, n, 2)), np.empty((nb, n)), np.empty((nb, n))
         loop = LoopState(pose, alpha, state, held, target, vu, self._md_prev, self._blocked)
         traj = Trajectory(m_tab, md_tab)
-        control_steps(self._active, self._laws, self._ext, traj, 0, dt, loop, self._scratch)
+        control_steps(self._active, self._laws, self._extensions, traj, 0, dt, loop, self._scratch)
         if single:
             return vu[0], state[0], target[0]
         return vu, state, target

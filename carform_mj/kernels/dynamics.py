@@ -13,7 +13,6 @@ import numba
 from .cache import CACHE
 from .contacts import chassis_contacts
 from .geometry import knuckle_angle
-from .integration import rk4_combine, rk4_stage
 from .layout import (
     A_L1,
     A_L3,
@@ -153,14 +152,14 @@ def dynamic_step(b, xb, h, cmd, act, dyn, pairs, npairs, force, contact, st):
     the chassis contacts of the ``npairs`` candidate ``pairs`` (:func:`chassis_contacts`), their
     forces held over the step as MuJoCo holds ``xfrc_applied`` (the stored acceleration, which sets
     the next loads, then includes the contacts', each scaled by ``1 − z_box/h_c``: a force at the
-    box's height tilts the car less than one at the floor), then RK4 of :func:`dynamic_rates`
-    (:func:`rk4_stage`, :func:`rk4_combine`); last the stored acceleration adds the wheels' spin
+    box's height tilts the car less than one at the floor), then RK4 of :func:`dynamic_rates`; last
+    the stored acceleration adds the wheels' spin
     momentum change, ``Σ J_w·ω̇_w·(cos δ_w, sin δ_w)/(M·h_c)``, which the loads carry as the chassis
     would (a wheel that spins down after a crash pushes its moment onto the front wheel). ``act``:
     the :class:`~carform_mj.kernels.Actuation`; ``dyn``: the :class:`~carform_mj.kernels.DynamicBody`;
     ``force`` (N, W, 3), ``contact`` (N, 3) and ``st`` (:class:`~carform_mj.kernels.Stages`,
     (N, DYN_BASE + 3W) each) are work arrays."""
-    n = xb.shape[0]
+    n, m = xb.shape[0], xb.shape[1]
     table, wheel_xy, wheel_steer, ackermann = dyn.table, act.wheel_xy, act.wheel_steer, act.ackermann
     k1, k2, k3, k4, tmp = st.k1, st.k2, st.k3, st.k4, st.tmp
     dynamic_tyres(b, xb, act, dyn, h, force)
@@ -170,13 +169,21 @@ def dynamic_step(b, xb, h, cmd, act, dyn, pairs, npairs, force, contact, st):
         xb[i, X_AX] += contact[i, 0] * lever
         xb[i, X_AY] += contact[i, 1] * lever
     dynamic_rates(xb, b, cmd, act, dyn, force, contact, k1)
-    rk4_stage(xb, k1, 0.5 * h, tmp)
+    for i in range(n):
+        for d in range(m):
+            tmp[i, d] = xb[i, d] + 0.5 * h * k1[i, d]
     dynamic_rates(tmp, b, cmd, act, dyn, force, contact, k2)
-    rk4_stage(xb, k2, 0.5 * h, tmp)
+    for i in range(n):
+        for d in range(m):
+            tmp[i, d] = xb[i, d] + 0.5 * h * k2[i, d]
     dynamic_rates(tmp, b, cmd, act, dyn, force, contact, k3)
-    rk4_stage(xb, k3, h, tmp)
+    for i in range(n):
+        for d in range(m):
+            tmp[i, d] = xb[i, d] + h * k3[i, d]
     dynamic_rates(tmp, b, cmd, act, dyn, force, contact, k4)
-    rk4_combine(xb, h, st)
+    for i in range(n):
+        for d in range(m):
+            xb[i, d] += h / 6.0 * (k1[i, d] + 2.0 * k2[i, d] + 2.0 * k3[i, d] + k4[i, d])
     # the wheels' spin momentum: its change is a pitch (and roll) moment the loads carry too
     nw = wheel_xy.shape[2]
     a, spin = act.table, dyn.spin

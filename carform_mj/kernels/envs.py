@@ -175,7 +175,7 @@ def env_actuate(active, action, inputs, steer_state, ctrl, qpos, index, cars, re
 
 
 @numba.njit(cache=CACHE)
-def observed_law(obs, slots, speed, laws, ext, far, blocked, dt, vu_out):
+def observed_law(obs, slots, speed, laws, extensions, far, blocked, dt, vu_out):
     """The law of :func:`control_step` for every robot of B environments from its observations only:
     the envs' ``PaperController``, in one call.
 
@@ -184,7 +184,7 @@ def observed_law(obs, slots, speed, laws, ext, far, blocked, dt, vu_out):
     (B, N, 2) (with the feedback ``laws.feedback`` :data:`FB_INTERNAL` or :data:`FB_COMMANDED`: the
     point of the fed-back pose, eq. 6) and measured ``speed`` (B, N, or ``None``); the row of the
     robot in its neighbour slot k (``slots[i, k]``, −1 for padding) holds
-    ``α_i + obs.neighbour_alpha[b, i, k]``; with avoidance (``ext`` not ``None``) every sensed robot
+    ``α_i + obs.neighbour_alpha[b, i, k]``; with avoidance (``extensions`` not ``None``) every sensed robot
     (``obs.sensed_mask`` 1) that is not a graph neighbour (its relative α differs from every neighbour
     slot's) takes one of the remaining rows at ``α_i + obs.sensed_alpha[b, i, k]``, and the rows left
     over sit ``far`` [m] apart, beyond any reach; without avoidance they hold robot i's own values
@@ -200,7 +200,7 @@ def observed_law(obs, slots, speed, laws, ext, far, blocked, dt, vu_out):
     obs, laws = Observed(*obs), Laws(*laws)
     pose, steer_state, alpha, sensed_mask = obs.pose, obs.steer_state, obs.alpha, obs.sensed_mask
     neighbour_alpha, sensed_alpha, m, m_dot = obs.neighbour_alpha, obs.sensed_alpha, obs.m, obs.m_dot
-    p, internal = laws.params, laws.feedback
+    p, feedback = laws.params, laws.feedback
     nb, n = pose.shape[0], pose.shape[1]
     v_pose = np.empty((1, n, 4))
     v_alpha = np.empty((1, n, 2))
@@ -219,9 +219,9 @@ def observed_law(obs, slots, speed, laws, ext, far, blocked, dt, vu_out):
     for b in range(nb):
         for i in range(n):
             ax, ay = alpha[b, i, 0], alpha[b, i, 1]
-            if internal != FB_PHYSICAL:  # the law's own α is the point of the fed-back pose
+            if feedback != FB_PHYSICAL:  # the law's own α is the point of the fed-back pose
                 th, st = pose[b, i, 2], steer_state[b, i]
-                if internal == FB_COMMANDED:
+                if feedback == FB_COMMANDED:
                     st = min(max(st, -p[P_STEER_LIMIT, 0, i]), p[P_STEER_LIMIT, 0, i])
                 ax, ay = alpha_point(pose[b, i, 0], pose[b, i, 1], math.cos(th), math.sin(th), math.cos(st),
                                      math.sin(st), p[P_L3, 0, i], p[P_E, 0, i])  # fmt: skip
@@ -231,7 +231,7 @@ def observed_law(obs, slots, speed, laws, ext, far, blocked, dt, vu_out):
                 v_state[0, j] = steer_state[b, i]
                 if speed is not None:
                     v_speed[0, j] = speed[b, i]
-                offset = far * (j + 1) if ext is not None and j != i else 0.0
+                offset = far * (j + 1) if extensions is not None and j != i else 0.0
                 v_alpha[0, j, 0] = ax + offset
                 v_alpha[0, j, 1] = ay
                 used[j] = j == i
@@ -241,7 +241,7 @@ def observed_law(obs, slots, speed, laws, ext, far, blocked, dt, vu_out):
                     v_alpha[0, j, 0] = alpha[b, i, 0] + neighbour_alpha[b, i, k, 0]
                     v_alpha[0, j, 1] = alpha[b, i, 1] + neighbour_alpha[b, i, k, 1]
                     used[j] = True
-            if ext is not None:
+            if extensions is not None:
                 free = 0
                 for k in range(sensed_mask.shape[2]):
                     if sensed_mask[b, i, k] == 0.0:
@@ -265,9 +265,9 @@ def observed_law(obs, slots, speed, laws, ext, far, blocked, dt, vu_out):
             m_tab[0, 0, 0], m_tab[0, 0, 1] = m[b, i, 0], m[b, i, 1]
             md_tab[0, 0, 0], md_tab[0, 0, 1] = m_dot[b, i, 0], m_dot[b, i, 1]
             if speed is None:
-                control_step(0, laws, ext, None, traj, 0, 0, 0.0, loop, None, scratch)
+                control_step(0, laws, extensions, None, traj, 0, 0, 0.0, loop, None, scratch)
             else:
-                control_step(0, laws, ext, None, traj, 0, 0, 0.0, loop, v_speed, scratch)
+                control_step(0, laws, extensions, None, traj, 0, 0, 0.0, loop, v_speed, scratch)
             vu_out[b, i, 0] = vu[0, i, 0]
             vu_out[b, i, 1] = vu[0, i, 1]
         if blocked is not None and speed is not None:

@@ -1,24 +1,26 @@
-"""RK4: the one step of every integrator, the closed loop (the kinematic backend) and the ideal
-open loop.
-
-**One RK4.** :func:`rk4_stage` and :func:`rk4_combine` are RK4's arithmetic (a stage's state, then
-the weighted update), used by every integrator of the package: the closed loop
-(:func:`rk4_entry`), the open loop (:func:`open_loop_entry`), the actuated rolling body
-(:func:`carform_mj.kernels.actuated_step`) and the dynamic body
-(:func:`carform_mj.kernels.dynamic_step`); inlined (``inline="always"``), they cost what the
-loops written out in each integrator did, bit for bit. The rate evaluations between them stay in
-each integrator: a step that takes the rate function as an argument makes its callers
-uncacheable (numba: "uses dynamic globals") and cost 15–35 % more on three robots (measured), and
-the stages differ in more than the function (the closed loop's stage times and recorded inputs,
-the dynamic body's held tyre forces). The numpy references keep their own RK4 (they are the
-independent check: :func:`carform_mj.actuators.reference_rollout`,
-:func:`carform_mj.dynamics.step`).
+"""RK4 of the closed loop (the kinematic backend) and of the ideal open loop.
 
 :func:`rk4_segment` integrates eq. (2) with the law of :func:`carform_mj.kernels.law` at every
 stage (:func:`closed_loop_rates`) and the anti-windup state of eq. (19); :func:`rk4_channel_segment`
 does so through a network channel, exchanging at its period without leaving compiled code.
 :func:`open_loop_segment` integrates eq. (2) under input tables (:mod:`carform_mj.openloop`). Each
 has a ``_parallel`` form on numba's thread pool, bitwise the serial one.
+
+**Why each integrator writes its RK4 out.** Four kernels step RK4: the closed loop
+(:func:`rk4_entry`) and the open loop (:func:`open_loop_entry`), both eq. (2) on ``(N, 4)``; the
+actuated backend's rolling body (:func:`carform_mj.kernels.actuated_step`, also
+:func:`carform_mj.identify.replay`'s step) and its dynamic body
+(:func:`carform_mj.kernels.dynamic_step`). Where two copies integrated one ODE they are one step
+now (the rolling body's: the backend's and the identification's); the four stay four because one
+generic step costs speed, measured on three robots (Sim 2): a step that takes the rate function as
+an argument makes every caller uncacheable (numba: "uses dynamic globals") and costs 15–35 %; a
+shared helper for the stages' arithmetic alone (``out = x + c·k``, the weighted update), inlined,
+costs the rolling body 30 % (its rates are cheap, and the helper's loop over ``x.shape[1]`` where
+each integrator's runs to a constant column count, 4 or ``ACT_STATE``). The stages also differ in
+more than the rate function: the closed loop's stage times and recorded inputs, the dynamic body's
+tyre and contact forces held over the step. The numpy references keep their own RK4 on purpose,
+as the independent check (:func:`carform_mj.actuators.reference_rollout`,
+:func:`carform_mj.dynamics.step`).
 """
 
 from __future__ import annotations
@@ -54,47 +56,29 @@ from .network import channel_exchange, noisy_measurement
 
 
 @numba.njit(cache=CACHE, inline="always")
-def rk4_stage(x, k, scale, out):
-    """``out = x + scale·k`` (state-shaped 2-D arrays): the state at which RK4's next stage is
-    evaluated, ``scale`` ``h/2`` or ``h``."""
-    for i in range(x.shape[0]):
-        for d in range(x.shape[1]):
-            out[i, d] = x[i, d] + scale * k[i, d]
-
-
-@numba.njit(cache=CACHE, inline="always")
-def rk4_combine(x, h, stages):
-    """RK4's update of ``x`` in place over the step ``h``: ``x += h/6·(k1 + 2·k2 + 2·k3 + k4)``
-    with the stages' rates of ``stages`` (:class:`~carform_mj.kernels.Stages`)."""
-    k1, k2, k3, k4 = stages.k1, stages.k2, stages.k3, stages.k4
-    for i in range(x.shape[0]):
-        for d in range(x.shape[1]):
-            x[i, d] += h / 6.0 * (k1[i, d] + 2.0 * k2[i, d] + 2.0 * k3[i, d] + k4[i, d])
-
-
-@numba.njit(cache=CACHE, inline="always")
 def rk4_work(n, m):
     """Fresh RK4 work arrays (:class:`~carform_mj.kernels.Stages`) for an ``(n, m)`` state."""
     return Stages(np.empty((n, m)), np.empty((n, m)), np.empty((n, m)), np.empty((n, m)), np.empty((n, m)))
 
 
 @numba.njit(cache=CACHE)
-def closed_loop_rates(b, state, laws, ext, net, traj, bm, tm, scratch, rate, vu):
+def closed_loop_rates(b, state, laws, extensions, net, traj, traj_entry, traj_step, scratch, rate, vu):
     """Closed-loop rates ``rate`` ``(N, 4)`` and inputs ``vu`` of batch entry ``b`` at one RK stage.
 
-    ``state`` ``(N, 4)`` is (x, y, θ, β_state); ``laws``, ``ext``, ``net``, ``traj``, ``bm``,
-    ``tm``: the law's (:func:`law`), with the channel's own-pose errors ``net.noise``;
+    ``state`` ``(N, 4)`` is (x, y, θ, β_state); ``laws``, ``extensions``, ``net``, ``traj``,
+    ``traj_entry``, ``traj_step``: the law's (:func:`law`), with the channel's own-pose errors
+    ``net.noise``;
     ``scratch`` ``(N, SCRATCH)`` its work array. Four trigonometric calls per robot (cos/sin of θ
     and of the fed-back β; θ+β by the addition formulas) keep this at tens of nanoseconds.
     """
-    p, internal = laws.params, laws.feedback
+    p, feedback = laws.params, laws.feedback
     if net is not None:  # pruned with net None: the plain law
         noise = net.noise
     n = state.shape[0]
     # Every robot's own α: what it broadcasts to its neighbours.
     for i in range(n):
         l3, e, lim = p[P_L3, b, i], p[P_E, b, i], p[P_STEER_LIMIT, b, i]
-        beta_fb = state[i, 3] if internal == FB_INTERNAL else min(max(state[i, 3], -lim), lim)
+        beta_fb = state[i, 3] if feedback == FB_INTERNAL else min(max(state[i, 3], -lim), lim)
         ct, st = math.cos(state[i, 2]), math.sin(state[i, 2])
         cb, sb = math.cos(beta_fb), math.sin(beta_fb)
         scratch[i, S_AX], scratch[i, S_AY] = alpha_point(state[i, 0], state[i, 1], ct, st, cb, sb, l3, e)
@@ -102,10 +86,10 @@ def closed_loop_rates(b, state, laws, ext, net, traj, bm, tm, scratch, rate, vu)
         scratch[i, S_SB] = sb
         scratch[i, S_CT] = ct
         scratch[i, S_ST] = st
-        if ext is not None:
+        if extensions is not None:
             scratch[i, S_SAT] = steer_side(state[i, 3], lim)
             scratch[i, S_SPD] = math.nan
-        if net is not None or ext is not None:  # the true α, which the others sense
+        if net is not None or extensions is not None:  # the true α, which the others sense
             scratch[i, S_TX] = scratch[i, S_AX]
             scratch[i, S_TY] = scratch[i, S_AY]
         if net is not None:  # its own measurement (measure_noisy), with the errors drawn at the exchange
@@ -121,7 +105,7 @@ def closed_loop_rates(b, state, laws, ext, net, traj, bm, tm, scratch, rate, vu)
             x, y, nx, ny = state[i, 0], state[i, 1], noise[b, i, 0], noise[b, i, 1]
             measured = noisy_measurement(x, y, state[i, 2], ct, st, ax, ay, nx, ny, nt, c, s)
             scratch[i, S_AX], scratch[i, S_AY], scratch[i, S_CT], scratch[i, S_ST] = measured
-    law(b, laws, ext, net, traj, bm, tm, scratch, vu)
+    law(b, laws, extensions, net, traj, traj_entry, traj_step, scratch, vu)
     # The car moves with the physical angle sat(β_state): eq. (2), and the anti-windup (19).
     for i in range(n):
         l3, lim, ks = p[P_L3, b, i], p[P_STEER_LIMIT, b, i], p[P_KS, b, i]
@@ -130,7 +114,7 @@ def closed_loop_rates(b, state, laws, ext, net, traj, bm, tm, scratch, rate, vu)
             ct, st = rate[i, 0], rate[i, 1]
         beta_state = state[i, 3]
         beta = min(max(beta_state, -lim), lim)
-        if internal == FB_INTERNAL:
+        if feedback == FB_INTERNAL:
             cb, sb = math.cos(beta), math.sin(beta)
         v = vu[i, 0]
         speed = l3 * cb * v
@@ -141,13 +125,13 @@ def closed_loop_rates(b, state, laws, ext, net, traj, bm, tm, scratch, rate, vu)
 
 
 @numba.njit(cache=CACHE)
-def rk4_entry(b, state, seg, laws, ext, net, traj, out_state, out_vu):
+def rk4_entry(b, state, seg, laws, extensions, net, traj, out_state, out_vu):
     """Advance batch entry ``b`` of ``state`` ``(B, N, 4)`` ``seg.nsteps`` RK4 steps of ``seg.h`` in
     place from the global step ``seg.step0`` (:class:`~carform_mj.kernels.Segment`), recording every
     ``seg.every`` steps.
 
     ``traj`` (:class:`~carform_mj.kernels.Trajectory`) holds m and ṁ at the half-step grid of this
-    segment, ``(Bm, 2·nsteps+1, 2)`` with ``Bm`` 1 (shared trajectory) or B; ``laws``, ``ext``,
+    segment, ``(Bm, 2·nsteps+1, 2)`` with ``Bm`` 1 (shared trajectory) or B; ``laws``, ``extensions``,
     ``net``: the law's (:func:`law`). A step with global index s is recorded (state and the inputs
     of its first stage) at row ``s // every`` of ``out_state`` ``(B, R, N, 4)`` and ``out_vu``
     ``(B, R, N, 2)`` when ``s % every == 0``; ``nsteps = 0`` only records the current state. Each
@@ -160,56 +144,66 @@ def rk4_entry(b, state, seg, laws, ext, net, traj, out_state, out_vu):
     vu = np.empty((n, 2))
     vu_tmp = np.empty((n, 2))
     scratch = np.empty((n, SCRATCH))
-    bm = b if traj.m.shape[0] > 1 else 0
+    traj_entry = b if traj.m.shape[0] > 1 else 0
     x = state[b]
     for s in range(max(nsteps, 1)):
         g = step0 + s
-        closed_loop_rates(b, x, laws, ext, net, traj, bm, 2 * s, scratch, k1, vu)
+        closed_loop_rates(b, x, laws, extensions, net, traj, traj_entry, 2 * s, scratch, k1, vu)
         if g % every == 0:
             out_state[b, g // every] = x
             out_vu[b, g // every] = vu
         if nsteps == 0:
             break
-        rk4_stage(x, k1, 0.5 * h, tmp)
-        closed_loop_rates(b, tmp, laws, ext, net, traj, bm, 2 * s + 1, scratch, k2, vu_tmp)
-        rk4_stage(x, k2, 0.5 * h, tmp)
-        closed_loop_rates(b, tmp, laws, ext, net, traj, bm, 2 * s + 1, scratch, k3, vu_tmp)
-        rk4_stage(x, k3, h, tmp)
-        closed_loop_rates(b, tmp, laws, ext, net, traj, bm, 2 * s + 2, scratch, k4, vu_tmp)
-        rk4_combine(x, h, st)
+        for i in range(n):
+            for d in range(4):
+                tmp[i, d] = x[i, d] + 0.5 * h * k1[i, d]
+        closed_loop_rates(b, tmp, laws, extensions, net, traj, traj_entry, 2 * s + 1, scratch, k2, vu_tmp)
+        for i in range(n):
+            for d in range(4):
+                tmp[i, d] = x[i, d] + 0.5 * h * k2[i, d]
+        closed_loop_rates(b, tmp, laws, extensions, net, traj, traj_entry, 2 * s + 1, scratch, k3, vu_tmp)
+        for i in range(n):
+            for d in range(4):
+                tmp[i, d] = x[i, d] + h * k3[i, d]
+        closed_loop_rates(b, tmp, laws, extensions, net, traj, traj_entry, 2 * s + 2, scratch, k4, vu_tmp)
+        for i in range(n):
+            for d in range(4):
+                x[i, d] += h / 6.0 * (k1[i, d] + 2.0 * k2[i, d] + 2.0 * k3[i, d] + k4[i, d])
 
 
 @numba.njit(cache=CACHE)
-def alphas_now(state, p, internal, out):
+def alphas_now(state, p, feedback, out):
     """Every robot's α ``(B, N, 2)`` at ``state`` ``(B, N, 4)``, as :func:`closed_loop_rates` computes it for
-    the law (the physical β ``sat(β_state)``, or the state itself with ``internal``)."""
+    the law (the physical β ``sat(β_state)``, or the state itself with the feedback ``FB_INTERNAL``)."""
     for b in range(state.shape[0]):
         for i in range(state.shape[1]):
             l3, e, lim = p[P_L3, b, i], p[P_E, b, i], p[P_STEER_LIMIT, b, i]
-            beta = state[b, i, 3] if internal == FB_INTERNAL else min(max(state[b, i, 3], -lim), lim)
+            beta = state[b, i, 3] if feedback == FB_INTERNAL else min(max(state[b, i, 3], -lim), lim)
             ct, st = math.cos(state[b, i, 2]), math.sin(state[b, i, 2])
             cb, sb = math.cos(beta), math.sin(beta)
             out[b, i, 0], out[b, i, 1] = alpha_point(state[b, i, 0], state[b, i, 1], ct, st, cb, sb, l3, e)
 
 
 @numba.njit(cache=CACHE)
-def rk4_segment(state, seg, laws, ext, net, traj, out_state, out_vu):
+def rk4_segment(state, seg, laws, extensions, net, traj, out_state, out_vu):
     """:func:`rk4_entry` for every batch entry, one after the other."""
     for b in range(state.shape[0]):
-        rk4_entry(b, state, seg, laws, ext, net, traj, out_state, out_vu)
+        rk4_entry(b, state, seg, laws, extensions, net, traj, out_state, out_vu)
 
 
 @numba.njit(cache=CACHE, parallel=True)
-def rk4_segment_parallel(state, seg, laws, ext, net, traj, out_state, out_vu):
+def rk4_segment_parallel(state, seg, laws, extensions, net, traj, out_state, out_vu):
     """:func:`rk4_entry` for every batch entry on numba's thread pool. The entries share nothing
     but read-only inputs, so the result is bitwise that of :func:`rk4_segment` at any thread count."""
     for j in numba.prange(state.shape[0]):
         b = np.int64(j)  # prange's index is unsigned; mixed with int64 it would widen to float
-        rk4_entry(b, state, seg, laws, ext, net, traj, out_state, out_vu)
+        rk4_entry(b, state, seg, laws, extensions, net, traj, out_state, out_vu)
 
 
 @numba.njit(cache=CACHE)
-def rk4_channel_entry(b, state, seg, per_exchange, laws, ext, net, chan, traj, alpha, out_state, out_vu):
+def rk4_channel_entry(
+    b, state, seg, per_exchange, laws, extensions, net, chan, traj, alpha, out_state, out_vu
+):
     """:func:`rk4_entry` through a network channel (``net``, ``chan``: its
     :class:`~carform_mj.kernels.NetView` and :class:`~carform_mj.kernels.ChannelState`): at every
     step ``g`` that is a multiple of ``per_exchange`` (the channel's period in steps) entry ``b``
@@ -226,27 +220,33 @@ def rk4_channel_entry(b, state, seg, per_exchange, laws, ext, net, chan, traj, a
         ns = min(end - g, per_exchange - g % per_exchange)
         first = 2 * (g - seg.step0)
         part = Trajectory(traj.m[:, first:], traj.m_dot[:, first:])
-        rk4_entry(b, state, Segment(g, ns, h, every), laws, ext, net, part, out_state, out_vu)
+        rk4_entry(b, state, Segment(g, ns, h, every), laws, extensions, net, part, out_state, out_vu)
         g += ns
         if g >= end:
             break
 
 
 @numba.njit(cache=CACHE)
-def rk4_channel_segment(state, seg, per_exchange, laws, ext, net, chan, traj, alpha, out_state, out_vu):
+def rk4_channel_segment(
+    state, seg, per_exchange, laws, extensions, net, chan, traj, alpha, out_state, out_vu
+):
     """:func:`rk4_channel_entry` for every batch entry, one after the other."""
     for b in range(state.shape[0]):
-        rk4_channel_entry(b, state, seg, per_exchange, laws, ext, net, chan, traj, alpha, out_state, out_vu)
+        rk4_channel_entry(
+            b, state, seg, per_exchange, laws, extensions, net, chan, traj, alpha, out_state, out_vu
+        )
 
 
 @numba.njit(cache=CACHE, parallel=True)
-def rk4_channel_segment_parallel(state, seg, per_exchange, laws, ext, net, chan, traj, alpha, out_state,
-                                 out_vu):  # fmt: skip
+def rk4_channel_segment_parallel(state, seg, per_exchange, laws, extensions, net, chan, traj, alpha,
+                                 out_state, out_vu):  # fmt: skip
     """:func:`rk4_channel_entry` for every batch entry on numba's thread pool: each entry draws from
     its own generator and writes its own rows, so the result is bitwise the serial one."""
     for j in numba.prange(state.shape[0]):
         b = np.int64(j)
-        rk4_channel_entry(b, state, seg, per_exchange, laws, ext, net, chan, traj, alpha, out_state, out_vu)
+        rk4_channel_entry(
+            b, state, seg, per_exchange, laws, extensions, net, chan, traj, alpha, out_state, out_vu
+        )
 
 
 @numba.njit(cache=CACHE)
@@ -295,13 +295,21 @@ def open_loop_entry(b, state, seg, inputs, out_state, out_vu):
         if nsteps == 0:
             break
         open_loop_rates(x, vu, l3[b], k1)
-        rk4_stage(x, k1, 0.5 * h, tmp)
+        for i in range(n):
+            for d in range(4):
+                tmp[i, d] = x[i, d] + 0.5 * h * k1[i, d]
         open_loop_rates(tmp, vu, l3[b], k2)
-        rk4_stage(x, k2, 0.5 * h, tmp)
+        for i in range(n):
+            for d in range(4):
+                tmp[i, d] = x[i, d] + 0.5 * h * k2[i, d]
         open_loop_rates(tmp, vu, l3[b], k3)
-        rk4_stage(x, k3, h, tmp)
+        for i in range(n):
+            for d in range(4):
+                tmp[i, d] = x[i, d] + h * k3[i, d]
         open_loop_rates(tmp, vu, l3[b], k4)
-        rk4_combine(x, h, st)
+        for i in range(n):
+            for d in range(4):
+                x[i, d] += h / 6.0 * (k1[i, d] + 2.0 * k2[i, d] + 2.0 * k3[i, d] + k4[i, d])
 
 
 @numba.njit(cache=CACHE)

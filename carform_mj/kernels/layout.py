@@ -38,7 +38,7 @@ name                   row  meaning
 ``NUM_PARAMS``         24   the table's rows
 =====================  ===  =========================================================================
 
-The steering angle the law feeds back (the kernels' ``internal`` argument;
+The steering angle the law feeds back (the kernels' ``feedback``, :class:`~carform_mj.kernels.Laws`;
 ``FEEDBACK`` maps :data:`carform_mj.control.STEER_FEEDBACK`'s names to these codes):
 
 =====================  ====  ========================================================================
@@ -161,7 +161,7 @@ P_AWARE, P_ALPHA_SPEED, P_LATERAL, P_STALL, P_FIELD_STEER = 14, 15, 16, 17, 18
 P_BLOCK_COMMAND, P_BLOCK_RATIO, P_BLOCK_TIME, P_ESCAPE_TIME, P_ESCAPE_SPEED = 19, 20, 21, 22, 23
 NUM_PARAMS = 24
 
-# The steering angle the law feeds back (``internal`` argument): the measured wheel, the anti-windup
+# The steering angle the law feeds back (Laws.feedback): the measured wheel, the anti-windup
 # state, or its saturation, the servo's target (control.STEER_FEEDBACK).
 FB_PHYSICAL, FB_INTERNAL, FB_COMMANDED = 0, 1, 2
 FEEDBACK = {"physical": FB_PHYSICAL, "internal": FB_INTERNAL, "commanded": FB_COMMANDED}

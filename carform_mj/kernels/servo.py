@@ -123,26 +123,26 @@ def reference_accel(md_now, md_prev, dt):
 
 
 @numba.njit(cache=CACHE)
-def physics_control_step(sims, laws, ext, net, traj, tk, dt, index, cars, loop, speed):
+def physics_control_step(sims, laws, extensions, net, traj, traj_step, dt, index, cars, loop, speed):
     """One control period of every active simulation ``b``: the whole controller, compiled.
 
     From ``qpos[b]`` (nq,) alone: the measured pose (:func:`carform_mj.world.pose_from_qpos`) and α
     (:func:`carform_mj.world.alpha_from_qpos`, or with the feedback ``laws.feedback`` the point of
     the pose with the anti-windup state as β), the law (:func:`control_step`) with m, ṁ at row
-    ``(b, tk)`` of ``traj``, one explicit-Euler step of eq. (19) over ``dt`` (the anti-windup
+    ``(b, traj_step)`` of ``traj``, one explicit-Euler step of eq. (19) over ``dt`` (the anti-windup
     ``loop.state`` (B, N) is updated in place, ``loop.held`` keeps the state the command was
     computed from), and the servo targets written to ``ctrl[b]``
-    (:func:`carform_mj.world.apply_inputs`); ``loop.vu`` (B, N, 2) gets the applied v,
+    (:func:`carform_mj.world.apply_inputs`); ``loop.inputs`` (B, N, 2) gets the applied v,
     ``loop.target`` (B, N) the applied steering target. One body for one simulation and for a
     batch, which is why the two agree bit for bit.
 
     Args:
         sims: the :class:`~carform_mj.kernels.Sims` (``active``, ``qpos``, ``qvel``, ``ctrl``).
-        laws, ext: the law (:func:`control_step`).
+        laws, extensions: the law (:func:`control_step`).
         net: ``None``, or the channel's :class:`~carform_mj.kernels.NetView`: then the caller has
             measured and exchanged (:func:`measure_exchange`), and the law reads the channel.
         traj: the :class:`~carform_mj.kernels.Trajectory` of this block of control instants.
-        tk: the row of this period in it.
+        traj_step: the row of this period in it.
         dt: the control period [s].
         index: the :class:`~carform_mj.kernels.MjIndex`.
         cars: the :class:`~carform_mj.kernels.Cars`; their ``drive_lead`` (0: none) feeds the
@@ -161,7 +161,7 @@ def physics_control_step(sims, laws, ext, net, traj, tk, dt, index, cars, loop, 
     sims, laws, traj = Sims(*sims), Laws(*laws), Trajectory(*traj)
     index, cars, loop = MjIndex(*index), Cars(*cars), LoopState(*loop)
     active, qpos, qvel, ctrl = sims.active, sims.qpos, sims.qvel, sims.ctrl
-    md_tab, md_prev, vu, target = traj.m_dot, loop.md_prev, loop.vu, loop.target
+    md_tab, md_prev, vu, target = traj.m_dot, loop.md_prev, loop.inputs, loop.target
     n = index.free_qpos.shape[0]
     ref = np.empty(n)  # the reference's speed change, the same for every robot
     applied = np.empty((n, 2))
@@ -173,11 +173,11 @@ def physics_control_step(sims, laws, ext, net, traj, tk, dt, index, cars, loop, 
             continue
         if speed is not None:
             measure_speed(qvel[b], index.free_dof, loop.pose[b], cars.l3[b], speed[b])
-        a_ref = reference_accel(md_tab[b, tk], md_prev[b], dt) if laws.marching else 0.0
-        md_prev[b, 0], md_prev[b, 1] = md_tab[b, tk, 0], md_tab[b, tk, 1]
+        a_ref = reference_accel(md_tab[b, traj_step], md_prev[b], dt) if laws.marching else 0.0
+        md_prev[b, 0], md_prev[b, 1] = md_tab[b, traj_step, 0], md_tab[b, traj_step, 1]
         for i in range(n):
             ref[i] = a_ref
-        control_step(b, laws, ext, net, traj, b, tk, dt, loop, speed, scratch)
+        control_step(b, laws, extensions, net, traj, b, traj_step, dt, loop, speed, scratch)
         if speed is not None:  # the saturation-aware law: a car held by another backs off
             escape_robots(vu[b], speed[b], cars.l3[b], laws.params, b, loop.blocked[b], dt)
         servo_targets(vu[b, :, 0], target[b], dt, ctrl[b], qpos[b], index, cars, b, ref, applied)
