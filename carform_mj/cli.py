@@ -153,7 +153,8 @@ def _video_options(p: argparse.ArgumentParser, *, default_on: bool) -> None:
     g = p.add_argument_group(f"video ({what}; docs/rendering.md)")
     g.add_argument("--fps", type=float, default=30.0, help="frames per second of video (default 30)")
     g.add_argument("--speed", type=float, help="playback speed-up (default: the video lasts at most ~30 s)")
-    g.add_argument("--camera", default="top", help="top | oblique | chase | another fixed camera of the scene")
+    g.add_argument("--camera", default="top",
+                   help="top | oblique | chase | another fixed camera of the scene")  # fmt: skip
     g.add_argument("--chase-robot", type=int, default=1, help="robot the chase camera follows (1-based)")
     g.add_argument("--size", default="640x480", help="frame size WxH, even numbers (default 640x480)")
     g.add_argument("--quality", choices=("draft", "high"), default="draft",
