@@ -148,7 +148,7 @@ def actuated_targets(b, x, vu, target, cmd, act, dt, ref_accel):
         target[b, i] = goal
 
 
-@numba.njit(cache=CACHE, inline="always")  # inlined into actuated_entry: as fast as its loop was
+@numba.njit(cache=CACHE, inline="always")  # inlined: a call per step cost the rolling body ~10 %
 def actuated_step(b, x, h, cmd, act, st):
     """One RK4 step of ``h`` [s] of entry ``b``'s rolling body ``x`` (N, ACT_STATE) in place, under
     the held commands ``cmd``: RK4 of :func:`actuated_rates`, ``st``
