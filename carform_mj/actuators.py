@@ -73,7 +73,9 @@ def physical_controller(scenario: Scenario, index: world.WorldIndex | Actuators)
     at that range. The saturation-aware law also bounds its α̇ by what the wheels can do: its
     ``v_max`` is the cars' effective front-wheel speed bound over l3
     (:func:`carform_mj.world.effective_max_speed`), and a robot without ``max_lateral_accel`` keeps
-    its front wheel within :data:`carform_mj.vehicle.LATERAL_GRIP` of the tyres' friction limit.
+    its front wheel within :data:`carform_mj.vehicle.LATERAL_GRIP` of the tyres' friction limit;
+    its feedback is never faster than the drive can brake from, at its traction limit
+    ``drive_accel`` (:func:`carform_mj.control.braking_feedback`).
     The physics and the actuated backends both run this law.
     """
     c = scenario.controller()
@@ -84,6 +86,7 @@ def physical_controller(scenario: Scenario, index: world.WorldIndex | Actuators)
         changes["v_max"] = np.minimum(c.v_max, index.max_wheel_speed * index.wheel_radius / index.l3)
         grip = LATERAL_GRIP * scenario.physics.friction * GRAVITY
         changes["lateral_accel"] = np.where(np.isfinite(c.lateral_accel), c.lateral_accel, grip)
+        changes["brake_accel"] = np.array(index.drive_accel, dtype=np.float64)
     return dataclasses.replace(c, **changes) if changes else c
 
 
@@ -341,15 +344,17 @@ def actuated_rates(act: Actuators, x: np.ndarray, steer_cmd: np.ndarray, wheel_c
 
 
 def servo_commands(act: Actuators, x: np.ndarray, v: np.ndarray, target: np.ndarray, steer_cmd: np.ndarray,
-                   dt: float, ref_accel: float | None = None
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+                   dt: float, ref_accel: float | None = None, measured: np.ndarray | None = None,
+                   slip_gain: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
     """The servo targets for the law's ``v`` (N,) [1/s] and steering ``target`` (N,) [rad], the numpy
     reference of :func:`carform_mj.kernels.actuated_targets` (that of
     :func:`carform_mj.world.apply_inputs` on the actuated state ``x`` (N, 6)).
 
     With ``ref_accel``, the reference's speed change d|ṁ|/dt [m/s²]
     (:func:`carform_mj.trajectory.speed_change`), each driven wheel's target also gets the drive
-    feedforward ``drive_lead·clip(ρ·r/l3·ref_accel, ±drive_accel)``.
+    feedforward ``drive_lead·clip(ρ·r/l3·ref_accel, ±drive_accel)``, and with ``measured`` (N,) each
+    car's measured v [1/s], its wheels turn at :func:`carform_mj.world.drive_speed` of ``slip_gain``
+    (the dynamic body's cars, as the physics backend's on the slip tyre).
 
     Returns:
         ``(steer_cmd, wheel_cmd, v)``: the new steering target (moved from the held ``steer_cmd``
@@ -363,7 +368,10 @@ def servo_commands(act: Actuators, x: np.ndarray, v: np.ndarray, target: np.ndar
     peak = np.where(act.wheel_kv != 0, np.abs(rho), 0.0).max(axis=1)
     over = peak * np.abs(v) > act.max_wheel_speed
     v = np.where(over, v * act.max_wheel_speed / np.where(over, peak * np.abs(v), 1.0), v)
-    wheel = rho * v[:, None]
+    drive = v
+    if ref_accel is not None and measured is not None:
+        drive = world.drive_speed(v, measured, slip_gain)
+    wheel = rho * drive[:, None]
     if ref_accel is not None:
         accel = np.clip(rho * (act.wheel_radius / act.l3)[:, None] * ref_accel, -act.drive_accel[:, None],
                         act.drive_accel[:, None])  # fmt: skip
@@ -395,7 +403,7 @@ def reference_rollout(controller: Controller, act: Actuators, trajectory: Any, p
     x[:, :4] = poses
     state = np.array(poses[:, 3], dtype=np.float64)
     steer_cmd, wheel_cmd = state.copy(), np.zeros(act.wheel_kv.shape)
-    timer, direction = np.zeros(len(poses)), np.zeros(len(poses))  # the blocked-drive escape
+    timer, direction, along = np.zeros(len(poses)), np.zeros(len(poses)), np.zeros(len(poses))  # the escape
     per_control = round(control_dt / h)
     times, states = [], []
     ks = controller.ks
@@ -417,8 +425,8 @@ def reference_rollout(controller: Controller, act: Actuators, trajectory: Any, p
         v, u = controller.command(x[:, :4], state, m, m_dot, speed=speed)
         if speed is not None:  # a car held by another backs off, as in physics
             v_max = np.where(np.isfinite(controller.v_max), controller.v_max, 0.0)
-            v, timer, direction = control.blocked_escape(v, speed, v_max, timer, direction, control_dt,
-                                                         controller.escape)  # fmt: skip
+            v, timer, direction, along = control.blocked_escape(v, speed, v_max, timer, direction, along,
+                                                                control_dt, controller.escape)  # fmt: skip
         limit = controller.steer_limit
         state = state + control_dt * (u - ks * (state - np.clip(state, -limit, limit)))
         lead_k = None if ref_accel is None else ref_accel[k]

@@ -326,9 +326,8 @@ BLOCKED_COMMAND = 0.2
 """A drive counts as blocked only while its command |v| exceeds this share of ``v_max``
 (:func:`blocked_escape`)."""
 BLOCKED_RATIO = 0.1
-"""... and the car's measured v along the command stays below this share of the command, and above
-minus half of it: a car moving against its command faster than that is braking, not blocked (a
-full-speed reversal passes through the whole ±share band in 1.2 s, longer than ``BLOCKED_TIME``)."""
+"""... and the car's measured v along the command stays below this share of the command (a car moving
+against its command counts too, unless it is braking: ``BLOCKED_DECEL``)."""
 BLOCKED_TIME = 1.0
 """[s] ... for this long. From rest the 2.38 m/s² motor reaches a tenth of a 14 m/s command in
 0.6 s, so a start is not a block."""
@@ -336,9 +335,15 @@ ESCAPE_TIME = 2.0
 """[s] how long a blocked car backs off."""
 ESCAPE_SPEED = 0.3
 """The speed it backs off at, a share of ``v_max``, against the direction it was blocked in."""
+BLOCKED_DECEL = 0.1
+"""[1/s] A car that moves against its command faster than half of ``BLOCKED_RATIO`` of it is braking,
+not blocked, while its speed along the command rises by more than this share of ``v_max`` per second
+(0.1: 1.4 m/s² at the tricycle's 14 m/s, where its drive brakes at 2.38 m/s²). One that another car
+pushes backwards does not slow down so: it is blocked. Without this rule two cars that meet head-on,
+one pushing the other slowly backwards, pushed on for 20 s in Sim 2, neither counting as blocked."""
 
 
-ESCAPE = (BLOCKED_COMMAND, BLOCKED_RATIO, BLOCKED_TIME, ESCAPE_TIME, ESCAPE_SPEED)
+ESCAPE = (BLOCKED_COMMAND, BLOCKED_RATIO, BLOCKED_TIME, ESCAPE_TIME, ESCAPE_SPEED, BLOCKED_DECEL)
 """The escape's constants in :func:`blocked_escape`'s order (``Controller.escape``)."""
 
 
@@ -348,41 +353,50 @@ def blocked_escape(
     v_max: ArrayLike,
     timer: ArrayLike,
     direction: ArrayLike,
+    previous: ArrayLike,
     dt: float,
-    escape: tuple[float, float, float, float, float] = ESCAPE,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The saturation-aware law's escape from a blocked drive (physics): ``(v, timer, direction)``.
+    escape: tuple[float, float, float, float, float, float] = ESCAPE,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The saturation-aware law's escape from a blocked drive (physics): ``(v, timer, direction, along)``.
 
     A car that commands ``|v| > BLOCKED_COMMAND·v_max`` while it moves at less than
-    ``BLOCKED_RATIO`` of that command (and not braking against it faster than half of that) for
-    ``BLOCKED_TIME`` is held by something: on the MuJoCo cars, another car's chassis (two cars that
-    meet in a saturated transient otherwise push into each other for the rest of the run,
-    ``metrics.outcome``'s ``jammed``). It then backs off for
-    ``ESCAPE_TIME`` at ``ESCAPE_SPEED·v_max`` against the blocked direction, steering as the law
-    says, and the law resumes. Uses only the car's own measured speed. In the ideal model the car
-    moves at its command and is never blocked.
+    ``BLOCKED_RATIO`` of that command for ``BLOCKED_TIME`` is held by something: on the MuJoCo
+    cars, another car's chassis (two cars that meet in a saturated transient otherwise push into
+    each other for the rest of the run, ``metrics.outcome``'s ``jammed``). Moving against the
+    command faster than half of ``BLOCKED_RATIO`` of it counts only while the car does not slow down
+    as braking does (``BLOCKED_DECEL``): a car pushed backwards is blocked, a braking one is not. It
+    then backs off for ``ESCAPE_TIME`` at ``ESCAPE_SPEED·v_max`` against the blocked direction,
+    steering as the law says, and the law resumes. Uses only the car's own measured speed. In the
+    ideal model the car moves at its command and is never blocked.
 
     Args:
         v: ``(..., N)`` the law's commanded v [1/s]; measured: the car's measured v [1/s].
         v_max: ``(..., N)`` the bound on |v| [1/s].
         timer: ``(..., N)`` [s] the time blocked so far (≥ 0), or while backing off, minus the time
             left (< 0); direction: ``(..., N)`` ±1, the sign of the command that was blocked.
+        previous: ``(..., N)`` the car's speed along its command one period before [1/s] (the
+            ``along`` this returned then; 0 at the start).
         dt: the control period [s].
         escape: the constants (:data:`ESCAPE`).
+
+    Returns:
+        The v to drive, the new timer and direction, and ``along``, the car's measured speed along
+        the law's command [1/s] (the next call's ``previous``).
     """
-    command, ratio, t_block, t_escape, s_escape = escape
+    command, ratio, t_block, t_escape, s_escape, decel = escape
     v, measured = np.asarray(v, dtype=np.float64), np.asarray(measured, dtype=np.float64)
     v_max, timer = np.asarray(v_max, dtype=np.float64), np.asarray(timer, dtype=np.float64)
     direction = np.asarray(direction, dtype=np.float64)
     escaping = timer < 0.0
     along = np.where(v > 0, measured, -measured)  # the car's speed in the commanded direction
-    pushing = (np.abs(v) > command * v_max) & (-0.5 * ratio * np.abs(v) < along) & (along < ratio * np.abs(v))
+    braking = (along <= -0.5 * ratio * np.abs(v)) & (along - np.asarray(previous, dtype=np.float64) > decel * v_max * dt)
+    pushing = (np.abs(v) > command * v_max) & (along < ratio * np.abs(v)) & ~braking
     blocked = np.where(pushing, timer + dt, 0.0)
     starts = ~escaping & pushing & (blocked > t_block)
     new_timer = np.where(escaping, np.minimum(timer + dt, 0.0), np.where(starts, -t_escape, blocked))
     new_direction = np.where(starts, np.where(v > 0, 1.0, -1.0), direction)
     new_v = np.where(escaping, -direction * s_escape * v_max, v)
-    return new_v, new_timer, new_direction
+    return new_v, new_timer, new_direction, along
 
 
 def shaped_field(field: ArrayLike, heading: ArrayLike, share: float) -> np.ndarray:
@@ -405,6 +419,28 @@ def shaped_field(field: ArrayLike, heading: ArrayLike, share: float) -> np.ndarr
     along = field[..., 0] * c + field[..., 1] * s
     across = (-field[..., 0] * s + field[..., 1] * c) * share
     return np.stack([along * c - across * s, along * s + across * c], axis=-1)
+
+
+def braking_feedback(feedback: ArrayLike, terms: ArrayLike, k: float, brake_accel: ArrayLike) -> np.ndarray:
+    """The feedback ``(..., N, 2)`` [m/s] no faster than a car can still brake from before its target.
+
+    The feedback ``−k·Σ(α_i − α_j − c_ji)`` (+ the leader's ``α_n − m``) vanishes where α_i is at
+    ``α_i + feedback/(k·terms)``, a distance ``D = |feedback|/(k·terms)`` away (``terms`` ``(..., N)``
+    the sum's terms). A drive that brakes at ``brake_accel`` [m/s²] stops from ``√(2·brake_accel·D)``
+    within D; a larger feedback is scaled down to that, its direction kept. The linear law asks for
+    ``k·terms·D``, which exceeds it beyond ``D = 2·brake_accel/(k·terms)²`` (0.05 m in Sim 2 for the
+    tricycle's 2.38 m/s²): so on a physical car the law closes in on its slot at what the drive can
+    undo, and a car no longer overshoots its slot at 14 m/s and turns back around its lock circle
+    (the slow half of Sim 2's starts before this bound). ``inf`` (or robots without terms): no bound.
+    """
+    fb = np.asarray(feedback, dtype=np.float64)
+    terms = np.asarray(terms, dtype=np.float64)
+    brake = np.broadcast_to(np.asarray(brake_accel, dtype=np.float64), terms.shape)
+    norm = np.hypot(fb[..., 0], fb[..., 1])
+    on = np.isfinite(brake) & (terms > 0)
+    cap = np.sqrt(2.0 * np.where(on, brake, 0.0) * norm / (k * np.where(on, terms, 1.0)))
+    scale = np.where(on & (norm > cap), cap / np.where(norm > 0, norm, 1.0), 1.0)
+    return fb * scale[..., None]
 
 
 def capped_feedback(feedback: ArrayLike, feedforward: ArrayLike, bound: ArrayLike) -> np.ndarray:
@@ -508,6 +544,9 @@ class Controller:
         v_max: ``(N,)`` bound on |v| [1/s], ``inf`` for none; u_max: ``(N,)`` bound on |u| [rad/s].
         feedforward: ``"corrected"`` | ``"paper"``; steer_feedback: ``"physical"`` | ``"internal"``.
         avoidance: the repulsive field added to every robot's desired α̇, or ``None``.
+        law: ``"paper"`` | ``"saturation_aware"``; the rest is the saturation-aware law's:
+        lateral_accel: ``(N,)`` the grip bound of :func:`speed_bound` [m/s²] (``inf``: none).
+        brake_accel: ``(N,)`` the deceleration of :func:`braking_feedback` [m/s²] (``inf``: none).
     """
 
     graph: FormationGraph
@@ -525,9 +564,10 @@ class Controller:
     avoidance: Avoidance | None = None
     law: str = "paper"
     lateral_accel: np.ndarray = np.inf
+    brake_accel: np.ndarray = np.inf
     stall_speed: float = 0.2
     field_steer_share: float = FIELD_STEER_SHARE
-    escape: tuple[float, float, float, float, float] = ESCAPE
+    escape: tuple[float, float, float, float, float, float] = ESCAPE
 
     def __post_init__(self) -> None:
         n = self.graph.n
@@ -546,7 +586,7 @@ class Controller:
         if not 0.0 <= self.stall_speed <= 1.0:
             message = f"must be in [0, 1] (a fraction of the speed bound), got {self.stall_speed}"
             raise ValueError(f"stall_speed: {message}")
-        for name in ("l3", "e", "steer_limit", "v_max", "u_max", "lateral_accel"):
+        for name in ("l3", "e", "steer_limit", "v_max", "u_max", "lateral_accel", "brake_accel"):
             arr = np.array(np.broadcast_to(np.asarray(getattr(self, name), dtype=np.float64), (n,)))
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)
@@ -659,7 +699,8 @@ class Controller:
     ) -> np.ndarray:
         """The saturation-aware law's desired α̇ ``(..., N, 2)`` [m/s].
 
-        Without avoidance, the paper's α̇ (eq. 13 / 15, feedforward plus feedback) scaled down to
+        The feedback first within what the car can brake (:func:`braking_feedback` of
+        ``brake_accel``). Without avoidance, the paper's α̇ (eq. 13 / 15, feedforward plus feedback) scaled down to
         the grip part of :func:`speed_bound` of the fed-back ``pose`` (none without a
         ``lateral_accel``), its direction kept; the speed limit then clips v as in the paper's law.
         With avoidance, the bound is the whole :func:`speed_bound`: first the feedback alone is
@@ -671,16 +712,17 @@ class Controller:
         pose = np.asarray(pose, dtype=np.float64)
         paper = dataclasses.replace(self, avoidance=None, law="paper")
         total = paper.alpha_rate(alpha, m, m_dot, received=received, on=on)
+        ff = np.zeros(alpha.shape)
+        if self.mode == "marching":
+            gain = 1.0 if self.feedforward == "corrected" else -0.5 * self.k
+            ff = np.broadcast_to(gain * np.asarray(m_dot, dtype=np.float64)[..., None, :], alpha.shape)
+        total = ff + braking_feedback(total - ff, self.feedback_terms(on), self.k, self.brake_accel)
         a = self.avoidance
         field = a is not None and (a.gain > 0 or a.filter == "cbf")
         v_max = self.v_max if field else np.inf  # without a field only the grip bounds α̇
         bound = speed_bound(self.l3, np.sin(pose[..., 3]), v_max, self.lateral_accel)
         rate = total
         if field:
-            ff = np.zeros(alpha.shape)
-            if self.mode == "marching":
-                gain = 1.0 if self.feedforward == "corrected" else -0.5 * self.k
-                ff = np.broadcast_to(gain * np.asarray(m_dot, dtype=np.float64)[..., None, :], alpha.shape)
             rate = capped_feedback(total - ff, ff, bound)
         if a is not None:
             true_alpha = alpha if sensed is None else sensed
@@ -690,6 +732,22 @@ class Controller:
             if a.filter == "cbf":
                 rate = cbf_filter(true_alpha, rate, a)
         return capped_feedback(rate, np.zeros(rate.shape), bound)
+
+    def feedback_terms(self, on: ArrayLike | None = None) -> np.ndarray:
+        """``(..., N)`` the number of terms of each robot's feedback sum: its edges in use (``on``, as
+        :func:`consensus_term`; ``None``: all), plus the leader's own term in marching."""
+        g = self.graph
+        if on is None:
+            terms = np.diff(g.indptr).astype(np.float64)
+        else:
+            used = np.asarray(on, dtype=np.float64)
+            terms = np.zeros((*used.shape[:-1], g.n))
+            has_edges = np.diff(g.indptr) > 0
+            if g.num_edges:
+                terms[..., has_edges] = np.add.reduceat(used, g.indptr[:-1][has_edges], axis=-1)
+        if self.mode == "marching":
+            terms = terms + (np.arange(g.n) == self.leader)
+        return terms
 
     def closed_loop_rate(self, state: ArrayLike, m: ArrayLike, m_dot: ArrayLike) -> np.ndarray:
         """Right-hand side of the ideal closed loop (eq. 2 + 19) for state (x, y, θ, β_state).

@@ -680,6 +680,8 @@ def apply_inputs(
     *,
     dt: float | None = None,
     accel: ArrayLike | None = None,
+    measured: ArrayLike | None = None,
+    slip_gain: float = 0.0,
 ) -> np.ndarray:
     """Write the servo targets in ``data.ctrl`` for the inputs ``v`` and steering targets ``beta_cmd``.
 
@@ -701,6 +703,10 @@ def apply_inputs(
             by the drive feedforward :func:`carform_mj.kernels.drive_feedforward` of
             :attr:`WorldIndex.drive_lead` (what the saturation-aware law's cars run with the
             reference's speed change); ``None``: no lead.
+        measured: (N,) each car's measured v [1/s] (:func:`carform_mj.kernels.measure_speed`):
+            with a ``slip_gain`` > 0 the wheels turn at :func:`drive_speed` of the applied v (what
+            the saturation-aware law's cars run on the slip tyre); ``None``: at v.
+        slip_gain: :func:`drive_speed`'s gain.
 
     Returns:
         (N, 2) the applied ``(v, β target)`` after the limits.
@@ -724,7 +730,24 @@ def apply_inputs(
             raise ValueError(f"accel: expected shape ({n},) for {n} robots, got {ref.shape}")
         lead = index.drive_lead
     applied = np.empty((n, 2))
-    cars = kernels.cars([index], drive_lead=lead[None])  # one simulation: row 0
-    kernels.servo_targets(v, beta_cmd, 0.0 if dt is None else float(dt), data.ctrl, data.qpos,
-                          kernels.mj_index(index), cars, 0, ref, applied)  # fmt: skip
+    args = (v, beta_cmd, 0.0 if dt is None else float(dt), data.ctrl, data.qpos, kernels.mj_index(index))
+    if measured is None:
+        cars = kernels.cars([index], drive_lead=lead[None])  # one simulation: row 0
+        kernels.servo_targets(*args, cars, 0, ref, applied)
+    else:
+        measured = np.ascontiguousarray(measured, dtype=np.float64)
+        if measured.shape != (n,):
+            raise ValueError(f"measured: expected shape ({n},) for {n} robots, got {measured.shape}")
+        cars = kernels.cars([index], drive_lead=lead[None], drive_slip=np.full((1, n), float(slip_gain)))
+        kernels.servo_targets(*args, cars, 0, ref, applied, measured)
     return applied
+
+
+def drive_speed(v: ArrayLike, measured: ArrayLike, gain: ArrayLike) -> np.ndarray:
+    """The speed [1/s] the wheels are driven at for the law's ``v`` (N,) [1/s] and the car's
+    ``measured`` v (N,) [1/s]: ``v + clip(gain·(v − measured), ±DRIVE_SLIP_CAP·|v|)``; the numpy
+    reference of :func:`carform_mj.kernels.drive_speed` (why: there)."""
+    v = np.asarray(v, dtype=np.float64)
+    cap = kernels.DRIVE_SLIP_CAP * np.abs(v)
+    error = np.asarray(gain, dtype=np.float64) * (v - np.asarray(measured, dtype=np.float64))
+    return v + np.clip(error, -cap, cap)

@@ -80,6 +80,21 @@ def test_compiled_dynamics_and_targets_match_the_numpy_references(vehicle):
                     data.qpos[index.steer_qpos[i, col]] = steer[i, w]
         world.apply_inputs(model, data, index, v, target, dt=0.02, accel=np.full(n, ref_accel))
         assert_allclose(data.ctrl[index.wheel_actuator], wheel[0], rtol=1e-12, atol=1e-12)
+        # The slip tyre's drive closes on the car's measured speed (kernels.drive_speed), the same
+        # in the actuated kernel, its numpy reference and the physics backend's servo targets.
+        measured = v * rng.uniform(0.5, 1.5, n)
+        vu[0, :, 0], tgt[0], cmd[0] = v, target, previous
+        kernels.actuated_targets(0, x[None], vu, tgt, cmd, wheel, a, 0.02, act.wheel_kv[None],
+                                 act.wheel_xy[None], act.wheel_steer, act.ackermann, ref_accel, measured,
+                                 kernels.DRIVE_SLIP_GAIN)  # fmt: skip
+        slipping = actuators.servo_commands(act, x, v, target, previous, 0.02, ref_accel, measured,
+                                            kernels.DRIVE_SLIP_GAIN)  # fmt: skip
+        assert_allclose(wheel[0], slipping[1], rtol=1e-12, atol=1e-12)
+        assert_allclose(vu[0, :, 0], slipping[2], rtol=1e-13, atol=1e-15)  # the applied v is the law's
+        assert np.abs(wheel[0] - wheel_ref).max() > 1e-3  # the drive acts
+        world.apply_inputs(model, data, index, v, target, dt=0.02, accel=np.full(n, ref_accel),
+                           measured=measured, slip_gain=kernels.DRIVE_SLIP_GAIN)  # fmt: skip
+        assert_allclose(data.ctrl[index.wheel_actuator], wheel[0], rtol=1e-12, atol=1e-12)
     # The wheel rates per unit v are those the physics backend commands (world.wheel_rates).
     beta = rng.uniform(-1, 1, n) * act.steer_limit
     knuckles = kinematics.ackermann_angles(beta, act.l1, act.l3) if act.ackermann else beta[:, None]
@@ -237,3 +252,18 @@ def test_a_sweep_runs_on_the_actuated_backend(tmp_path, sim2):
     expected = metrics.compute(single, tol=sim2.metrics.tol)["final_error_max"]
     assert len(rows) == 3
     assert float(rows[2].split(",")[last]) == pytest.approx(expected, rel=1e-12)  # k = 5, the base's
+
+
+def test_the_drive_speed_closes_on_the_measured_speed_within_its_cap():
+    rng = np.random.default_rng(3)
+    v, measured = rng.normal(0.0, 4.0, 200), rng.normal(0.0, 4.0, 200)
+    v[:20] = 0.0  # no command, no correction
+    measured[20:60] = v[20:60] * rng.uniform(0.99, 1.01, 40)  # slip-sized deficits: the gain acts in full
+    out = world.drive_speed(v, measured, kernels.DRIVE_SLIP_GAIN)
+    compiled = [kernels.drive_speed(a, b, kernels.DRIVE_SLIP_GAIN) for a, b in zip(v, measured, strict=True)]
+    assert_allclose(compiled, out, rtol=0, atol=0)
+    assert (out[:20] == 0.0).all()
+    assert_allclose(out[20:60], v[20:60] + kernels.DRIVE_SLIP_GAIN * (v[20:60] - measured[20:60]), rtol=1e-12)
+    assert (np.abs(out - v) <= kernels.DRIVE_SLIP_CAP * np.abs(v) + 1e-15).all()
+    capped = np.isclose(np.abs(out[60:] - v[60:]), kernels.DRIVE_SLIP_CAP * np.abs(v[60:]), rtol=1e-12)
+    assert capped.sum() > 100  # large errors: the cap holds

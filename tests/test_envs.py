@@ -412,7 +412,7 @@ def test_paper_controller_is_the_core_law(task: str, name: str | None, options: 
         np.testing.assert_array_equal(law.v_max, expected_law.v_max)
     low, high = env.action_spec().minimum, env.action_spec().maximum
     time_step, checked = env.reset(), 0
-    timer, direction = np.zeros(env.task.num_robots), np.zeros(env.task.num_robots)
+    timer, direction, along = (np.zeros(env.task.num_robots) for _ in range(3))
     while not time_step.last():
         ph, t = env.physics, env.task
         traj = t.scenario.trajectory
@@ -434,7 +434,7 @@ def test_paper_controller_is_the_core_law(task: str, name: str | None, options: 
                 v[i], u[i] = vi[i], ui[i]
         if speed is not None:
             dt = t.control_timestep
-            v, timer, direction = control.blocked_escape(v, speed, law.v_max, timer, direction, dt)
+            v, timer, direction, along = control.blocked_escape(v, speed, law.v_max, timer, direction, along, dt)
         expected = np.stack([v, u], axis=1).ravel()
         np.testing.assert_allclose(raw.action(time_step.observation), expected, rtol=1e-9, atol=1e-9)
         np.testing.assert_allclose(policy(time_step), np.clip(expected, low, high), rtol=1e-9, atol=1e-9)
@@ -456,13 +456,13 @@ def test_paper_controller_runs_the_escape_and_forgets_it_at_an_episode_start() -
     v_law = policy.action(obs, first=True)[0::2]
     pushing = np.abs(v_law) > control.ESCAPE[0] * law.v_max
     assert pushing.any()
-    timer, direction = policy_step(v_law, law, dt).T  # the first call was one period
+    timer, direction, along = policy_step(v_law, law, dt).T  # the first call was one period
     backed_off = np.zeros_like(pushing)
     for _ in range(200):  # 4 s: blocked for 1 s, then 2 s backing off, then the law again
         got = policy.action(obs)[0::2]
-        want, timer, direction = control.blocked_escape(v_law, 0.0, law.v_max, timer, direction, dt)
+        want, timer, direction, along = control.blocked_escape(v_law, 0.0, law.v_max, timer, direction, along, dt)
         np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
-        np.testing.assert_allclose(policy.blocked[0], np.stack([timer, direction], axis=1), atol=1e-12)
+        np.testing.assert_allclose(policy.blocked[0], np.stack([timer, direction, along], axis=1), atol=1e-12)
         backed_off |= np.sign(got) == -np.sign(v_law)
     np.testing.assert_array_equal(backed_off, pushing)
     # Batched: environment 0 starts an episode, environment 1 keeps its timers.
@@ -483,8 +483,8 @@ def test_paper_controller_runs_the_escape_and_forgets_it_at_an_episode_start() -
 def policy_step(v_law, law, dt):
     """The escape state after one control period of cars held at rest, from zero."""
     zero = np.zeros_like(v_law)
-    _, timer, direction = control.blocked_escape(v_law, 0.0, law.v_max, zero, zero, dt)
-    return np.stack([timer, direction], axis=1)
+    _, timer, direction, along = control.blocked_escape(v_law, 0.0, law.v_max, zero, zero, zero, dt)
+    return np.stack([timer, direction, along], axis=1)
 
 
 def test_paper_controller_options() -> None:

@@ -62,6 +62,7 @@ def _controller(rng: np.random.Generator, mode: str, feedback: str, feedforward:
         u_max=rng.uniform(0.3, 3.0, n) if limited else inf,
         feedforward=feedforward, steer_feedback=feedback, avoidance=_avoidance(avoidance), law=law,
         lateral_accel=rng.uniform(2.0, 8.0, n) if limited else inf, stall_speed=float(rng.uniform(0.1, 0.5)),
+        brake_accel=rng.uniform(0.5, 3.0, n) if limited else inf,
     )  # fmt: skip
 
 

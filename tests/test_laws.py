@@ -233,16 +233,19 @@ def test_blocked_escape_kernel_equals_its_reference():
     v_max = rng.uniform(1.0, 5.0, n)
     timer = rng.choice([0.0, 0.5, 0.99, 1.5, -0.01, -1.0, -2.0], n)
     direction = rng.choice([-1.0, 1.0], n)
-    want = control.blocked_escape(v, measured, v_max, timer, direction, 0.02)
+    # one period before: as fast (pushed back at a steady speed), or slower by a braking drive's change
+    along = np.where(v > 0, measured, -measured)
+    previous = along - rng.choice([0.0, 0.001, 0.5], n) * v_max * 0.02 * 10
+    want = control.blocked_escape(v, measured, v_max, timer, direction, previous, 0.02)
     got = np.array([kernels.blocked_escape(*args, 0.02, *control.ESCAPE)
-                    for args in zip(v, measured, v_max, timer, direction, strict=True)])  # fmt: skip
-    for k in range(3):
+                    for args in zip(v, measured, v_max, timer, direction, previous, strict=True)])  # fmt: skip
+    for k in range(4):
         np.testing.assert_array_equal(got[:, k], want[k])
     # closed forms: a car pushing at full command without moving backs off after BLOCKED_TIME,
     # for ESCAPE_TIME at ESCAPE_SPEED·v_max against its push, and then follows the law again
-    t, d, out = np.zeros(1), np.zeros(1), []
+    t, d, a, out = np.zeros(1), np.zeros(1), np.zeros(1), []
     for _ in range(200):
-        vv, t, d = control.blocked_escape(np.array([3.0]), np.array([0.0]), np.array([3.0]), t, d, 0.02)
+        vv, t, d, a = control.blocked_escape(np.array([3.0]), np.array([0.0]), np.array([3.0]), t, d, a, 0.02)
         out.append(vv[0])
     out = np.array(out)
     first = int(np.argmax(out < 0))
@@ -251,18 +254,34 @@ def test_blocked_escape_kernel_equals_its_reference():
     assert out[first + 101] == 3.0 and np.sum(out < 0) <= 2 * 101  # then the law, and blocked again
     # a car that moves is never blocked, and the ideal model moves at its command
     assert control.blocked_escape(np.array([3.0]), np.array([3.0]), np.array([3.0]), np.array([0.9]),
-                                  np.array([1.0]), 0.02)[1][0] == 0.0  # fmt: skip
+                                  np.array([1.0]), np.array([3.0]), 0.02)[1][0] == 0.0  # fmt: skip
+
+
+def test_a_car_pushed_backwards_is_blocked():
+    """Two cars meet head-on and one pushes the other backwards at a steady 0.7 m/s: the pushed car
+    moves against its full command without slowing as a brake would, so it counts as blocked and
+    backs off after BLOCKED_TIME (before, "braking" let it push on to the end)."""
+    v_max, dt = 14.0 / 3.0, 0.02
+    t, d, a = np.zeros(1), np.zeros(1), np.zeros(1)
+    out = []
+    for _ in range(100):
+        v, t, d, a = control.blocked_escape(np.array([v_max]), np.array([-0.7 / 3.0]), np.array([v_max]), t, d,
+                                            a, dt)  # fmt: skip
+        out.append(v[0])
+    first = int(np.argmax(np.array(out) < 0))
+    assert 0 < first and abs(first - control.BLOCKED_TIME / dt) <= 2
 
 
 def test_a_full_speed_reversal_is_not_a_block():
     """Commanded from +v_max to −v_max, the MuJoCo car's 2.38 m/s² motor takes 2·0.1·14 / 2.38 =
-    1.18 s to pass through a tenth of the command. Braking (moving against the command) counts only
-    within half that band, so the timer stays under BLOCKED_TIME and the law is left alone."""
+    1.18 s to pass through a tenth of the command. Moving against the command counts only within
+    half that band or while the car does not slow down as a braking drive does, so the timer stays
+    under BLOCKED_TIME and the law is left alone."""
     l3, v_max, accel, dt = 3.0, 14.0 / 3.0, 2.38, 0.02
-    t, d = np.zeros(1), np.zeros(1)
+    t, d, a = np.zeros(1), np.zeros(1), np.zeros(1)
     speed, longest = v_max, 0.0
     for _ in range(int(2 * v_max * l3 / accel / dt) + 50):
-        v, t, d = control.blocked_escape(np.array([-v_max]), np.array([speed]), np.array([v_max]), t, d, dt)
+        v, t, d, a = control.blocked_escape(np.array([-v_max]), np.array([speed]), np.array([v_max]), t, d, a, dt)
         assert v[0] == -v_max  # never backs off
         longest = max(longest, t[0])
         speed = max(speed - accel * dt / l3, -v_max)
@@ -272,20 +291,22 @@ def test_a_full_speed_reversal_is_not_a_block():
 def test_the_escape_gets_two_jammed_cars_out_of_the_corner(monkeypatch):
     """b* = 11π/32, ω = 0.013 rad/s (the basin's corner): robots 1 and 3 meet at ~4.5 s. Without
     the escape they push into each other to the end; with it they back off and converge. One traced
-    start, on the contact tyre it was traced with."""
+    start, on the contact tyre it was traced with, and without the braking bound of the feedback
+    (with it these cars no longer jam: the escape is tested on a law that needs it)."""
     sc = scenario.load("paper_marching_saturated").replace(duration=150.0, physics={"tyre": "contact"})
     sc = sc.replace(vehicle={**sc.table["vehicle"], "steer_limit": 11 * math.pi / 32},
                     trajectory={**sc.table["trajectory"], "omega": 0.01308996938995747})  # fmt: skip
     start = with_law(perturbed(sc, 1, seed=3)[0], "saturation_aware")
+    physical = physics.physical_controller
+
+    def unbraked(scenario_, index, escape=control.ESCAPE):
+        return dataclasses.replace(physical(scenario_, index), brake_accel=np.inf, escape=escape)
+
+    monkeypatch.setattr(physics, "physical_controller", unbraked)
     out = metrics.compute(physics.simulate(start), tol=0.1)
     assert out["outcome"]["converged"], out["outcome"]
-    no_escape = physics.physical_controller
-
-    def without(scenario_, index):
-        c = no_escape(scenario_, index)
-        return dataclasses.replace(c, escape=(*control.ESCAPE[:2], math.inf, *control.ESCAPE[3:]))
-
-    monkeypatch.setattr(physics, "physical_controller", without)
+    without = (*control.ESCAPE[:2], math.inf, *control.ESCAPE[3:])
+    monkeypatch.setattr(physics, "physical_controller", lambda s, i: unbraked(s, i, without))
     jam = metrics.compute(physics.simulate(start), tol=0.1)
     assert jam["outcome"]["reason"] == "jammed", jam["outcome"]
 

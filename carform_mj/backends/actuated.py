@@ -182,7 +182,7 @@ def _simulate(
     state = np.ascontiguousarray(poses[..., 3])
     cmd = kernels.Commands(state.copy(), np.zeros(wheel_kv.shape))  # the held servo targets
     md_prev = np.full((nb, 2), np.nan)  # ṁ one control instant before (the drive lead's), as physics' Plant
-    blocked = np.zeros((nb, n, 2))  # the saturation-aware law's blocked-drive escape: timer, direction
+    blocked = np.zeros((nb, n, 3))  # the saturation-aware law's blocked-drive escape: timer, direction, along
     loop = kernels.LoopState(np.zeros((nb, n, 4)), np.zeros((nb, n, 2)), state, np.zeros((nb, n)),
                              np.zeros((nb, n)), np.zeros((nb, n, 2)), md_prev, blocked)  # fmt: skip
     speed = np.zeros((nb, n)) if any(c.law == "saturation_aware" for c in controllers) else None

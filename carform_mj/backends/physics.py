@@ -61,7 +61,7 @@ class Plant:
     """
 
     def __init__(self, models: Sequence[mujoco.MjModel], indices: Sequence[world.WorldIndex],
-                 controllers: Sequence[Controller] | None) -> None:  # fmt: skip
+                 controllers: Sequence[Controller] | None, *, slip_tyre: bool = False) -> None:  # fmt: skip
         ix = indices[0]
         self.index = ix
         self.indices = list(indices)
@@ -96,12 +96,14 @@ class Plant:
         uses_lead = np.array([[law == "saturation_aware"] for law in laws])
         lead = np.where(uses_lead, np.stack([i.drive_lead for i in indices]), 0.0)
         self.md_prev = np.full((self.nsim, 2), np.nan)  # ṁ one period before (the drive lead's)
-        # The saturation-aware law's blocked-drive escape: each car's timer and direction.
-        self.blocked = np.zeros((self.nsim, n, 2))
+        # ... and so is closing the drive on the car's speed where the tyre slips (kernels.drive_speed).
+        slip = np.where(uses_lead, kernels.DRIVE_SLIP_GAIN if slip_tyre else 0.0, 0.0) * np.ones((1, n))
+        # The saturation-aware law's blocked-drive escape: each car's timer, direction and speed along.
+        self.blocked = np.zeros((self.nsim, n, 3))
         # The kernels' bundles (Laws above), as plain tuples: these kernels run every control period,
         # and numba's dispatcher reads a named tuple's class and field names at every call.
         self.mj_index = tuple(kernels.mj_index(ix))
-        self.cars = tuple(kernels.cars(indices, drive_lead=lead))
+        self.cars = tuple(kernels.cars(indices, drive_lead=lead, drive_slip=slip))
 
     def _loop(self, state: np.ndarray) -> tuple[np.ndarray, ...]:
         """The :class:`~carform_mj.kernels.LoopState` of the loop's anti-windup ``state`` (B, N) and
@@ -585,7 +587,7 @@ def run_loop(sim: SingleSim | BatchSim, scenarios: list[Scenario], progress: Cal
             if not same or not np.array_equal(c.graph.edges, c0.graph.edges):
                 raise ValueError(f"scenarios[{i}]: a batch shares the graph topology, mode, leader, "
                                  "feedforward and steer_feedback of scenarios[0]")  # fmt: skip
-    plant = Plant(sim.models, indices, controllers)
+    plant = Plant(sim.models, indices, controllers, slip_tyre=phys.tyre == "slip")
     drive = OpenLoopDrive(scenarios, plant, phys.control_dt) if controllers is None else None
     if phys.tyre == "slip":
         sim.use_tyres(tyres.SlipTyres(sim.models, indices, [sc.physics.tyre_stiffness for sc in scenarios],

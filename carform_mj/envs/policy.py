@@ -74,8 +74,9 @@ class PaperController:
             avoidance that reaches farther than the environment senses.
 
     Attributes:
-        blocked: ``(B, N, 2)`` the saturation-aware law's blocked-drive escape state per environment
-            and car (timer [s], direction; :func:`carform_mj.control.blocked_escape`), zeros at an
+        blocked: ``(B, N, 3)`` the saturation-aware law's blocked-drive escape state per environment
+            and car (timer [s], direction, the speed along the command one period before [1/s];
+            :func:`carform_mj.control.blocked_escape`), zeros at an
             episode's start; ``None`` before the first action. The paper law has none (always zeros).
 
     Works with ``dm_control.viewer.launch(env, policy=PaperController(env))``.
@@ -195,7 +196,7 @@ class PaperController:
             m = m_dot = np.zeros((b, n, 2))
         speed = get("speed", 1)[..., 0] if self._speed else None
         if self.blocked is None or self.blocked.shape[0] != b:
-            self.blocked = np.zeros((b, n, 2))
+            self.blocked = np.zeros((b, n, 3))
         vu = np.empty((b, n, 2))
         observed = (pose, steer, alpha, nbr, sensed, mask, m, m_dot)  # a kernels.Observed, as a plain tuple
         kernels.observed_law(observed, self._slots, speed, self._laws, self._extensions, FAR,

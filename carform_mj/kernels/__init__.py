@@ -190,6 +190,8 @@ from .layout import (
     P_ALPHA_SPEED,
     P_AWARE,
     P_BLOCK_COMMAND,
+    P_BLOCK_DECEL,
+    P_BRAKE,
     P_BLOCK_RATIO,
     P_BLOCK_TIME,
     P_CBF_RATE,
@@ -260,7 +262,10 @@ from .readout import (
     wheel_slips,
 )
 from .servo import (
+    DRIVE_SLIP_CAP,
+    DRIVE_SLIP_GAIN,
     drive_feedforward,
+    drive_speed,
     open_loop_servo_step,
     physics_control_step,
     reference_accel,
@@ -270,6 +275,8 @@ from .tyres import TYRE_MIN_LAMBDA, dugoff, slip_tyre_forces, tyre_deflection
 
 __all__ = [
     "ACT_STATE",
+    "DRIVE_SLIP_CAP",
+    "DRIVE_SLIP_GAIN",
     "A_ACCEL",
     "A_L1",
     "A_L3",
@@ -321,6 +328,8 @@ __all__ = [
     "P_ALPHA_SPEED",
     "P_AWARE",
     "P_BLOCK_COMMAND",
+    "P_BLOCK_DECEL",
+    "P_BRAKE",
     "P_BLOCK_RATIO",
     "P_BLOCK_TIME",
     "P_CBF_RATE",
@@ -425,6 +434,7 @@ __all__ = [
     "control_step",
     "control_steps",
     "drive_feedforward",
+    "drive_speed",
     "dugoff",
     "dynamic_rates",
     "dynamic_speed",

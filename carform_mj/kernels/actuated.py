@@ -50,7 +50,7 @@ from .layout import (
     X_X,
     X_Y,
 )
-from .servo import drive_feedforward, reference_accel
+from .servo import DRIVE_SLIP_GAIN, drive_feedforward, drive_speed, reference_accel
 
 
 @numba.njit(cache=CACHE)
@@ -99,7 +99,7 @@ def actuated_rates(x, b, cmd, act, rate):
 
 
 @numba.njit(cache=CACHE)
-def actuated_targets(b, x, vu, target, cmd, act, dt, ref_accel):
+def actuated_targets(b, x, vu, target, cmd, act, dt, ref_accel, measured=None, slip_gain=0.0):
     """The servo targets of entry ``b`` for the law's ``vu[b]`` and ``target[b]`` (the saturated
     steering state): :func:`servo_targets` on the actuated state ``x`` (B, N, ·). The steering
     target moves from the held one (``cmd.steer``) by at most ``max_steer_rate·dt``; every wheel
@@ -110,7 +110,9 @@ def actuated_targets(b, x, vu, target, cmd, act, dt, ref_accel):
     (:func:`drive_feedforward`) of the reference's speed change ``ref_accel`` [m/s²]
     (:func:`reference_accel`, the same for every robot), at the wheel's share ``ρ·r/l3`` of the
     front wheel's speed, as :func:`servo_targets` adds it. ``act``: the
-    :class:`~carform_mj.kernels.Actuation`."""
+    :class:`~carform_mj.kernels.Actuation`. With ``measured`` (N,) each car's measured v [1/s], the
+    wheels of those cars turn at :func:`drive_speed` of ``slip_gain`` instead (the dynamic body, as
+    physics on the slip tyre)."""
     steer_cmd, wheel_cmd = cmd.steer, cmd.wheel
     a, wheel_kv, wheel_xy = act.table, act.wheel_kv, act.wheel_xy
     wheel_steer, ackermann = act.wheel_steer, act.ackermann
@@ -135,12 +137,15 @@ def actuated_targets(b, x, vu, target, cmd, act, dt, ref_accel):
         v = vu[b, i, 0]
         if peak * abs(v) > a[A_MAX_WHEEL_SPEED, b, i]:
             v *= a[A_MAX_WHEEL_SPEED, b, i] / (peak * abs(v))
+        lead = a[A_LEAD, b, i]
+        drive = v
+        if measured is not None and lead > 0.0:
+            drive = drive_speed(v, measured[i], slip_gain)
         for w in range(nw):
             delta = knuckle_angle(beta, wheel_steer[w], l1, l3, ackermann)
             px, py = wheel_xy[b, i, w, 0], wheel_xy[b, i, w, 1]
             rho = rolling_rate(px, py, delta, cb, sb, l3, r)
-            omega = rho * v  # [rad/s] the wheel's no-slip rate
-            lead = a[A_LEAD, b, i]
+            omega = rho * drive  # [rad/s] the wheel's no-slip rate
             if lead > 0.0 and wheel_kv[b, i, w] != 0.0:  # as servo_targets adds it
                 omega += drive_feedforward(rho * r / l3 * ref_accel, lead, a[A_ACCEL, b, i])
             wheel_cmd[b, i, w] = omega
@@ -195,7 +200,7 @@ def actuated_entry(b, seg, laws, extensions, traj, act, dyn, x, cmd, loop, speed
     also controlled and recorded (the run's last sample).
 
     With ``speed`` (the saturation-aware law) each car's v then passes the physics backend's
-    blocked-drive escape (:func:`escape_robots`; ``loop.blocked`` (B, N, 2) its state, updated
+    blocked-drive escape (:func:`escape_robots`; ``loop.blocked`` (B, N, 3) its state, updated
     here). ``act`` is the :class:`~carform_mj.kernels.Actuation`. ``dyn``: ``None`` (the rolling
     body of :func:`actuated_step`, ``x`` (B, N, ACT_STATE); compiled out) or the
     :class:`~carform_mj.kernels.DynamicBody` of :func:`dynamic_step` on the slip tyre: ``x`` is
@@ -253,7 +258,10 @@ def actuated_entry(b, seg, laws, extensions, traj, act, dyn, x, cmd, loop, speed
             control_step(b, laws, extensions, None, traj, traj_entry, traj_step, dt, loop, speed, scratch)
             if speed is not None:  # the saturation-aware law: a car held by another backs off, as in physics
                 escape_robots(vu[b], speed[b], a[A_L3, b], p, b, loop.blocked[b], dt)
-            actuated_targets(b, x, vu, target, cmd, act, dt, a_ref)
+            if dyn is not None and speed is not None:  # the slip tyre's drive closes on the car's speed
+                actuated_targets(b, x, vu, target, cmd, act, dt, a_ref, speed[b], DRIVE_SLIP_GAIN)
+            else:
+                actuated_targets(b, x, vu, target, cmd, act, dt, a_ref)
             if dyn is not None:  # the pairs that could touch before the next period
                 npairs = contact_pairs(b, xb, dyn_table, 2.0 * CONTACT_REACH_SPEED * dt, pairs)
         if g % every == 0:

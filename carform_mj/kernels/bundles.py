@@ -197,6 +197,8 @@ class Cars(NamedTuple):
         drive_lead: ``(B, N)`` the drive feedforward's lead [s] (0: none,
             :func:`carform_mj.kernels.drive_feedforward`).
         drive_accel: ``(B, N)`` its traction limit [m/s²].
+        drive_slip: ``(B, N)`` the gain with which the drive closes on the car's measured speed
+            (0: none, :func:`carform_mj.kernels.drive_speed`).
     """
 
     l1: np.ndarray
@@ -210,6 +212,7 @@ class Cars(NamedTuple):
     driven: np.ndarray
     drive_lead: np.ndarray
     drive_accel: np.ndarray
+    drive_slip: np.ndarray
 
 
 class TyreTable(NamedTuple):
@@ -501,9 +504,11 @@ def mj_index(index: _WorldIndex) -> MjIndex:
                    index.wheel_actuator, index.wheel_steer, index.model == "ackermann")  # fmt: skip
 
 
-def cars(indices: Sequence[_WorldIndex], *, drive_lead: np.ndarray | None = None) -> Cars:
+def cars(indices: Sequence[_WorldIndex], *, drive_lead: np.ndarray | None = None,
+         drive_slip: np.ndarray | None = None) -> Cars:  # fmt: skip
     """The :class:`Cars` of B simulations, one :class:`~carform_mj.world.WorldIndex` each, stacked;
-    ``drive_lead`` ``(B, N)`` replaces the indices' leads (0 where the cars run without one)."""
+    ``drive_lead`` ``(B, N)`` replaces the indices' leads (0 where the cars run without one);
+    ``drive_slip`` ``(B, N)`` the drive's speed-loop gain (default 0: none)."""
 
     def stack(name: str) -> np.ndarray:
         return np.ascontiguousarray(np.stack([getattr(i, name) for i in indices]))
@@ -511,4 +516,5 @@ def cars(indices: Sequence[_WorldIndex], *, drive_lead: np.ndarray | None = None
     lead = stack("drive_lead") if drive_lead is None else np.ascontiguousarray(drive_lead, dtype=np.float64)
     return Cars(stack("l1"), stack("l3"), stack("e"), stack("wheel_radius"), stack("steer_limit"),
                 stack("max_steer_rate"), stack("max_wheel_speed"), stack("wheel_xy"), stack("driven"), lead,
-                stack("drive_accel"))  # fmt: skip
+                stack("drive_accel"),
+                np.zeros(lead.shape) if drive_slip is None else np.ascontiguousarray(drive_slip, dtype=np.float64))  # fmt: skip

@@ -35,6 +35,8 @@ from .layout import (
     P_ALPHA_SPEED,
     P_AWARE,
     P_BLOCK_COMMAND,
+    P_BLOCK_DECEL,
+    P_BRAKE,
     P_BLOCK_RATIO,
     P_BLOCK_TIME,
     P_CBF_RATE,
@@ -91,7 +93,9 @@ def param_table(controllers: Sequence[Controller]) -> np.ndarray:
             p[P_LATERAL, b] = np.where(np.isfinite(c.lateral_accel), c.lateral_accel, 0.0)
             p[P_STALL, b] = c.stall_speed
             p[P_FIELD_STEER, b] = c.field_steer_share
-            p[P_BLOCK_COMMAND : P_ESCAPE_SPEED + 1, b] = np.array(c.escape)[:, None]
+            p[P_BLOCK_COMMAND : P_ESCAPE_SPEED + 1, b] = np.array(c.escape[:5])[:, None]
+            p[P_BLOCK_DECEL, b] = c.escape[5]
+            p[P_BRAKE, b] = np.where(np.isfinite(c.brake_accel), c.brake_accel, 0.0)
     return p
 
 
@@ -183,6 +187,14 @@ def law(b, laws, extensions, net, traj, traj_entry, traj_step, scratch, vu):
             ay += fy
         if extensions is not None:
             bound = 0.0
+            if aware and p[P_BRAKE, b, i] > 0.0 and terms > 0:
+                # the feedback no faster than the car can brake before its target (braking_feedback)
+                fbx, fby = ax - fx, ay - fy
+                fbn = math.hypot(fbx, fby)
+                cap = math.sqrt(2.0 * p[P_BRAKE, b, i] * fbn / (k * terms))
+                if fbn > cap:
+                    ax = fx + fbx * cap / fbn
+                    ay = fy + fby * cap / fbn
             if aware:  # α̇ within what the car can do now: capped below, its direction kept
                 field = p[P_GAIN, b, i] > 0.0 or p[P_CBF_RATE, b, i] > 0.0
                 # without avoidance only the grip bounds α̇, and the speed limit clips v as in the
@@ -289,33 +301,38 @@ def steer_side(state, limit):
 
 
 @numba.njit(cache=CACHE)
-def blocked_escape(v, measured, v_max, timer, direction, dt, command, ratio, t_block, t_escape, s_escape):
-    """The escape from a blocked drive for one car: ``(v, timer, direction)``
+def blocked_escape(v, measured, v_max, timer, direction, previous, dt, command, ratio, t_block, t_escape,
+                   s_escape, decel):  # fmt: skip
+    """The escape from a blocked drive for one car: ``(v, timer, direction, along)``
     (:func:`carform_mj.control.blocked_escape`, its numpy reference, whose constants are
-    ``command, ratio, t_block, t_escape, s_escape``: rows ``P_BLOCK_COMMAND`` … ``P_ESCAPE_SPEED``)."""
-    if timer < 0.0:  # backing off
-        return -direction * s_escape * v_max, min(timer + dt, 0.0), direction
+    ``command, ratio, t_block, t_escape, s_escape, decel``: rows ``P_BLOCK_COMMAND`` …
+    ``P_BLOCK_DECEL``); ``previous`` is the car's speed along its command one period before, and
+    ``along`` the one now."""
     along = measured if v > 0 else -measured  # the car's speed in the commanded direction
-    if abs(v) > command * v_max and -0.5 * ratio * abs(v) < along < ratio * abs(v):
+    if timer < 0.0:  # backing off
+        return -direction * s_escape * v_max, min(timer + dt, 0.0), direction, along
+    # moving against its command is braking only while the car slows down as a drive brakes it
+    braking = along <= -0.5 * ratio * abs(v) and along - previous > decel * v_max * dt
+    if abs(v) > command * v_max and along < ratio * abs(v) and not braking:
         timer += dt
         if timer > t_block:
-            return v, -t_escape, 1.0 if v > 0 else -1.0
-        return v, timer, direction
-    return v, 0.0, direction
+            return v, -t_escape, 1.0 if v > 0 else -1.0, along
+        return v, timer, direction, along
+    return v, 0.0, direction, along
 
 
 @numba.njit(cache=CACHE)
 def escape_robots(vu, speed, l3, p, pb, blocked, dt):
     """:func:`blocked_escape` of every robot of one simulation, in place: ``vu`` (N, 2) the law's
     ``(v, u)``, whose v becomes the escape's; ``speed`` (N,) the measured v [1/s]; ``l3`` (N,) [m];
-    ``p`` the param table, read at column ``pb``; ``blocked`` (N, 2) the state (timer [s], direction),
-    updated; ``dt`` the control period [s]. The physics backend and the envs' ``PaperController`` both
-    run this."""
+    ``p`` the param table, read at column ``pb``; ``blocked`` (N, 3) the state (timer [s], direction,
+    the speed along the command one period before [1/s]), updated; ``dt`` the control period [s].
+    The physics backend and the envs' ``PaperController`` both run this."""
     for i in range(vu.shape[0]):
-        vu[i, 0], blocked[i, 0], blocked[i, 1] = blocked_escape(
-            vu[i, 0], speed[i], p[P_ALPHA_SPEED, pb, i] / l3[i], blocked[i, 0], blocked[i, 1], dt,
-            p[P_BLOCK_COMMAND, pb, i], p[P_BLOCK_RATIO, pb, i], p[P_BLOCK_TIME, pb, i],
-            p[P_ESCAPE_TIME, pb, i], p[P_ESCAPE_SPEED, pb, i])  # fmt: skip
+        vu[i, 0], blocked[i, 0], blocked[i, 1], blocked[i, 2] = blocked_escape(
+            vu[i, 0], speed[i], p[P_ALPHA_SPEED, pb, i] / l3[i], blocked[i, 0], blocked[i, 1], blocked[i, 2],
+            dt, p[P_BLOCK_COMMAND, pb, i], p[P_BLOCK_RATIO, pb, i], p[P_BLOCK_TIME, pb, i],
+            p[P_ESCAPE_TIME, pb, i], p[P_ESCAPE_SPEED, pb, i], p[P_BLOCK_DECEL, pb, i])  # fmt: skip
 
 
 @numba.njit(cache=CACHE)

@@ -191,7 +191,7 @@ def observed_law(obs, slots, speed, laws, extensions, far, blocked, dt, vu_out):
     (unread by row i). m(t) and ṁ(t) are robot i's own ``obs.m[b, i]``, ``obs.m_dot[b, i]``
     (B, N, 2). ``vu_out[b, i]`` is row i of :func:`control_step` on that view, with ``laws`` the
     law's :class:`~carform_mj.kernels.Laws` of one entry (``params`` (NUM_PARAMS, 1, N), ``offset``
-    (1, E, 2)). With ``blocked`` (B, N, 2) (the saturation-aware law, with ``speed``) each robot's v
+    (1, E, 2)). With ``blocked`` (B, N, 3) (the saturation-aware law, with ``speed``) each robot's v
     then passes its blocked-drive escape (:func:`escape_robots`, the physics backend's) over the
     control period ``dt`` [s], and ``blocked`` is updated; ``None``: no escape. ``obs``
     (:class:`~carform_mj.kernels.Observed`) and ``laws``: the bundles or plain tuples of their

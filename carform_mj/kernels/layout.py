@@ -35,7 +35,9 @@ name                   row  meaning
 ``P_BLOCK_TIME``       21   blocked drive: the time it must last [s]
 ``P_ESCAPE_TIME``      22   the escape's back-off time [s]
 ``P_ESCAPE_SPEED``     23   the escape's speed, a fraction of v_max
-``NUM_PARAMS``         24   the table's rows
+``P_BLOCK_DECEL``      24   blocked drive: the slowing [v_max/s] that makes moving against it braking
+``P_BRAKE``            25   the deceleration the feedback can be braked from [m/s²] (0: none)
+``NUM_PARAMS``         26   the table's rows
 =====================  ===  =========================================================================
 
 The steering angle the law feeds back (the kernels' ``feedback``, :class:`~carform_mj.kernels.Laws`;
@@ -159,7 +161,9 @@ P_RADIUS, P_SAFETY, P_GAIN, P_REACH, P_SWIRL, P_MAX_RATE, P_CBF_RATE = 7, 8, 9, 
 P_AWARE, P_ALPHA_SPEED, P_LATERAL, P_STALL, P_FIELD_STEER = 14, 15, 16, 17, 18
 # The saturation-aware law's blocked-drive escape (control.blocked_escape: its constants).
 P_BLOCK_COMMAND, P_BLOCK_RATIO, P_BLOCK_TIME, P_ESCAPE_TIME, P_ESCAPE_SPEED = 19, 20, 21, 22, 23
-NUM_PARAMS = 24
+P_BLOCK_DECEL = 24
+P_BRAKE = 25
+NUM_PARAMS = 26
 
 # The steering angle the law feeds back (Laws.feedback): the measured wheel, the anti-windup
 # state, or its saturation, the servo's target (control.STEER_FEEDBACK).

@@ -23,7 +23,7 @@ from .readout import measure_qpos, measure_speed
 
 
 @numba.njit(cache=CACHE)
-def servo_targets(v, beta_cmd, dt, ctrl, qpos, index, cars, b, ref_accel, applied):
+def servo_targets(v, beta_cmd, dt, ctrl, qpos, index, cars, b, ref_accel, applied, measured=None):
     """The body of :func:`apply_inputs`, compiled: it runs every control period, and on a few robots
     numpy's per-call overhead was as large as the MuJoCo steps between two periods.
 
@@ -39,6 +39,8 @@ def servo_targets(v, beta_cmd, dt, ctrl, qpos, index, cars, b, ref_accel, applie
         ref_accel: ``(N,)`` the rate of change of speed the reference asks [m/s²], fed forward
             where ``cars.drive_lead`` > 0 (:func:`drive_feedforward`).
         applied: ``(N, 2)`` out: the applied (v, steering target).
+        measured: ``(N,)`` each car's measured v [1/s], or ``None``: with it the wheels of the cars
+            whose ``cars.drive_slip`` > 0 turn at :func:`drive_speed` of the applied v.
 
     The Ackermann relations are those of :func:`carform_mj.kinematics.ackermann_angles` and
     :func:`~carform_mj.kinematics.ackermann_beta`, written for scalars (tested equal).
@@ -49,7 +51,7 @@ def servo_targets(v, beta_cmd, dt, ctrl, qpos, index, cars, b, ref_accel, applie
     wheel_xy, driven = cars.wheel_xy[b], cars.driven[b]
     steer_limit, max_steer_rate = cars.steer_limit[b], cars.max_steer_rate[b]
     max_wheel_speed = cars.max_wheel_speed[b]
-    lead, accel = cars.drive_lead[b], cars.drive_accel[b]
+    lead, accel, slip = cars.drive_lead[b], cars.drive_accel[b], cars.drive_slip[b]
     for i in range(v.shape[0]):
         target = min(max(beta_cmd[i], -steer_limit[i]), steer_limit[i])
         if math.isfinite(max_steer_rate[i]):
@@ -85,14 +87,41 @@ def servo_targets(v, beta_cmd, dt, ctrl, qpos, index, cars, b, ref_accel, applie
         vi = v[i]
         if peak * abs(vi) > max_wheel_speed[i]:
             vi *= max_wheel_speed[i] / (peak * abs(vi))
+        drive = vi
+        if measured is not None and slip[i] > 0.0:
+            drive = drive_speed(vi, measured[i], slip[i])
         for w in range(nw):
-            ctrl[wheel_actuator[i, w]] = rates[w] * vi
+            ctrl[wheel_actuator[i, w]] = rates[w] * drive
             if lead[i] > 0.0 and driven[i, w]:
                 # The reference's speed change, at this wheel's share of the front wheel's speed.
                 wheel_accel = rates[w] * r[i] / l3[i] * ref_accel[i]
                 ctrl[wheel_actuator[i, w]] += drive_feedforward(wheel_accel, lead[i], accel[i])
         applied[i, 0] = vi
         applied[i, 1] = target
+
+
+DRIVE_SLIP_GAIN = 4.0
+"""The gain of :func:`drive_speed` on the slip tyre (the saturation-aware law's cars)."""
+DRIVE_SLIP_CAP = 0.1
+""":func:`drive_speed`'s correction is at most this share of the commanded |v|."""
+
+
+@numba.njit(cache=CACHE)
+def drive_speed(v, measured, gain):
+    """The speed [1/s] a car's wheels are driven at for the law's ``v`` [1/s], given its ``measured``
+    v [1/s] (:func:`carform_mj.kernels.measure_speed`):
+    ``v + clip(gain·(v − measured), ±DRIVE_SLIP_CAP·|v|)``.
+
+    A tyre that transmits force by slipping (the slip tyre) rolls the car slower than its wheels
+    turn: driving the wheels at the no-slip rate of v leaves the car a few per cent short of v, and
+    the marching law turns a speed deficit δ that the whole group shares into a steady α error of
+    about 4δ/k in Sim 2's graph. Closing the drive's loop on the car's measured speed makes the
+    deficit ``1 + gain·(1 − κ)`` times smaller (κ the longitudinal slip); the cap keeps the loop to
+    slip-sized corrections, so that it does not drive harder in a saturated transient, where the
+    servo is at its torque limit anyway. Numpy reference: :func:`carform_mj.world.drive_speed`.
+    """
+    cap = DRIVE_SLIP_CAP * abs(v)
+    return v + min(max(gain * (v - measured), -cap), cap)
 
 
 @numba.njit(cache=CACHE)
@@ -148,12 +177,13 @@ def physics_control_step(sims, laws, extensions, net, traj, traj_step, dt, index
         cars: the :class:`~carform_mj.kernels.Cars`; their ``drive_lead`` (0: none) feeds the
             reference's speed change :func:`reference_accel` (marching only) forward
             (:func:`drive_feedforward`), from ṁ now and ``loop.md_prev`` (B, 2), ṁ one period
-            before (NaN at the start; updated here).
+            before (NaN at the start; updated here); with ``speed``, their ``drive_slip`` closes
+            the drive on the measured speed (:func:`drive_speed`).
         loop: the :class:`~carform_mj.kernels.LoopState`.
         speed: ``None``, or ``(B, N)`` (the saturation-aware law): each car's v is first measured
             from ``qvel`` (:func:`measure_speed`), and a car whose drive is blocked backs off
-            (:func:`blocked_escape`, its state ``loop.blocked`` (B, N, 2): timer, direction; zero
-            at the start; updated here).
+            (:func:`blocked_escape`, its state ``loop.blocked`` (B, N, 3): timer, direction, the
+            speed along the command one period before; zero at the start; updated here).
 
     ``sims``, ``laws``, ``traj``, ``index``, ``cars`` and ``loop`` may also come as plain tuples of
     their fields (:mod:`.bundles`: this runs every control period).
@@ -180,7 +210,9 @@ def physics_control_step(sims, laws, extensions, net, traj, traj_step, dt, index
         control_step(b, laws, extensions, net, traj, b, traj_step, dt, loop, speed, scratch)
         if speed is not None:  # the saturation-aware law: a car held by another backs off
             escape_robots(vu[b], speed[b], cars.l3[b], laws.params, b, loop.blocked[b], dt)
-        servo_targets(vu[b, :, 0], target[b], dt, ctrl[b], qpos[b], index, cars, b, ref, applied)
+            servo_targets(vu[b, :, 0], target[b], dt, ctrl[b], qpos[b], index, cars, b, ref, applied, speed[b])
+        else:
+            servo_targets(vu[b, :, 0], target[b], dt, ctrl[b], qpos[b], index, cars, b, ref, applied)
         for i in range(n):
             vu[b, i, 0] = applied[i, 0]
             target[b, i] = applied[i, 1]
