@@ -389,7 +389,8 @@ def blocked_escape(
     direction = np.asarray(direction, dtype=np.float64)
     escaping = timer < 0.0
     along = np.where(v > 0, measured, -measured)  # the car's speed in the commanded direction
-    braking = (along <= -0.5 * ratio * np.abs(v)) & (along - np.asarray(previous, dtype=np.float64) > decel * v_max * dt)
+    slowing = along - np.asarray(previous, dtype=np.float64) > decel * v_max * dt
+    braking = (along <= -0.5 * ratio * np.abs(v)) & slowing
     pushing = (np.abs(v) > command * v_max) & (along < ratio * np.abs(v)) & ~braking
     blocked = np.where(pushing, timer + dt, 0.0)
     starts = ~escaping & pushing & (blocked > t_block)
@@ -700,8 +701,8 @@ class Controller:
         """The saturation-aware law's desired α̇ ``(..., N, 2)`` [m/s].
 
         The feedback first within what the car can brake (:func:`braking_feedback` of
-        ``brake_accel``). Without avoidance, the paper's α̇ (eq. 13 / 15, feedforward plus feedback) scaled down to
-        the grip part of :func:`speed_bound` of the fed-back ``pose`` (none without a
+        ``brake_accel``). Without avoidance, the paper's α̇ (eq. 13 / 15, feedforward plus
+        feedback) scaled down to the grip part of :func:`speed_bound` of the fed-back ``pose`` (none without a
         ``lateral_accel``), its direction kept; the speed limit then clips v as in the paper's law.
         With avoidance, the bound is the whole :func:`speed_bound`: first the feedback alone is
         capped by :func:`capped_feedback` beside the whole feedforward (so that a large feedback

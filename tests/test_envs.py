@@ -434,7 +434,8 @@ def test_paper_controller_is_the_core_law(task: str, name: str | None, options: 
                 v[i], u[i] = vi[i], ui[i]
         if speed is not None:
             dt = t.control_timestep
-            v, timer, direction, along = control.blocked_escape(v, speed, law.v_max, timer, direction, along, dt)
+            v, timer, direction, along = control.blocked_escape(v, speed, law.v_max, timer, direction, along,
+                                                                dt)  # fmt: skip
         expected = np.stack([v, u], axis=1).ravel()
         np.testing.assert_allclose(raw.action(time_step.observation), expected, rtol=1e-9, atol=1e-9)
         np.testing.assert_allclose(policy(time_step), np.clip(expected, low, high), rtol=1e-9, atol=1e-9)
@@ -460,7 +461,8 @@ def test_paper_controller_runs_the_escape_and_forgets_it_at_an_episode_start() -
     backed_off = np.zeros_like(pushing)
     for _ in range(200):  # 4 s: blocked for 1 s, then 2 s backing off, then the law again
         got = policy.action(obs)[0::2]
-        want, timer, direction, along = control.blocked_escape(v_law, 0.0, law.v_max, timer, direction, along, dt)
+        want, timer, direction, along = control.blocked_escape(v_law, 0.0, law.v_max, timer, direction, along,
+                                                               dt)  # fmt: skip
         np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(policy.blocked[0], np.stack([timer, direction, along], axis=1), atol=1e-12)
         backed_off |= np.sign(got) == -np.sign(v_law)

@@ -238,7 +238,8 @@ def test_blocked_escape_kernel_equals_its_reference():
     previous = along - rng.choice([0.0, 0.001, 0.5], n) * v_max * 0.02 * 10
     want = control.blocked_escape(v, measured, v_max, timer, direction, previous, 0.02)
     got = np.array([kernels.blocked_escape(*args, 0.02, *control.ESCAPE)
-                    for args in zip(v, measured, v_max, timer, direction, previous, strict=True)])  # fmt: skip
+                    for args in zip(v, measured, v_max, timer, direction, previous,
+                                    strict=True)])  # fmt: skip
     for k in range(4):
         np.testing.assert_array_equal(got[:, k], want[k])
     # closed forms: a car pushing at full command without moving backs off after BLOCKED_TIME,
@@ -265,8 +266,8 @@ def test_a_car_pushed_backwards_is_blocked():
     t, d, a = np.zeros(1), np.zeros(1), np.zeros(1)
     out = []
     for _ in range(100):
-        v, t, d, a = control.blocked_escape(np.array([v_max]), np.array([-0.7 / 3.0]), np.array([v_max]), t, d,
-                                            a, dt)  # fmt: skip
+        pushed = np.array([-0.7 / 3.0])  # [1/s]: 0.7 m/s backwards on the 3 m wheelbase
+        v, t, d, a = control.blocked_escape(np.array([v_max]), pushed, np.array([v_max]), t, d, a, dt)
         out.append(v[0])
     first = int(np.argmax(np.array(out) < 0))
     assert 0 < first and abs(first - control.BLOCKED_TIME / dt) <= 2
@@ -281,7 +282,8 @@ def test_a_full_speed_reversal_is_not_a_block():
     t, d, a = np.zeros(1), np.zeros(1), np.zeros(1)
     speed, longest = v_max, 0.0
     for _ in range(int(2 * v_max * l3 / accel / dt) + 50):
-        v, t, d, a = control.blocked_escape(np.array([-v_max]), np.array([speed]), np.array([v_max]), t, d, a, dt)
+        v, t, d, a = control.blocked_escape(np.array([-v_max]), np.array([speed]), np.array([v_max]), t, d, a,
+                                            dt)  # fmt: skip
         assert v[0] == -v_max  # never backs off
         longest = max(longest, t[0])
         speed = max(speed - accel * dt / l3, -v_max)

@@ -514,7 +514,7 @@ def cars(indices: Sequence[_WorldIndex], *, drive_lead: np.ndarray | None = None
         return np.ascontiguousarray(np.stack([getattr(i, name) for i in indices]))
 
     lead = stack("drive_lead") if drive_lead is None else np.ascontiguousarray(drive_lead, dtype=np.float64)
+    slip = np.zeros(lead.shape) if drive_slip is None else np.ascontiguousarray(drive_slip, dtype=np.float64)
     return Cars(stack("l1"), stack("l3"), stack("e"), stack("wheel_radius"), stack("steer_limit"),
                 stack("max_steer_rate"), stack("max_wheel_speed"), stack("wheel_xy"), stack("driven"), lead,
-                stack("drive_accel"),
-                np.zeros(lead.shape) if drive_slip is None else np.ascontiguousarray(drive_slip, dtype=np.float64))  # fmt: skip
+                stack("drive_accel"), slip)  # fmt: skip

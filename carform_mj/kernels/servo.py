@@ -210,7 +210,9 @@ def physics_control_step(sims, laws, extensions, net, traj, traj_step, dt, index
         control_step(b, laws, extensions, net, traj, b, traj_step, dt, loop, speed, scratch)
         if speed is not None:  # the saturation-aware law: a car held by another backs off
             escape_robots(vu[b], speed[b], cars.l3[b], laws.params, b, loop.blocked[b], dt)
-            servo_targets(vu[b, :, 0], target[b], dt, ctrl[b], qpos[b], index, cars, b, ref, applied, speed[b])
+            servo_targets(
+                vu[b, :, 0], target[b], dt, ctrl[b], qpos[b], index, cars, b, ref, applied, speed[b]
+            )  # the slip tyre's drive closes on the measured speed (drive_speed)
         else:
             servo_targets(vu[b, :, 0], target[b], dt, ctrl[b], qpos[b], index, cars, b, ref, applied)
         for i in range(n):
