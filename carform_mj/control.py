@@ -433,6 +433,9 @@ def braking_feedback(feedback: ArrayLike, terms: ArrayLike, k: float, brake_acce
     tricycle's 2.38 m/s²): so on a physical car the law closes in on its slot at what the drive can
     undo, and a car no longer overshoots its slot at 14 m/s and turns back around its lock circle
     (the slow half of Sim 2's starts before this bound). ``inf`` (or robots without terms): no bound.
+    The saturation-aware law applies it without an avoidance field only: beside a field, a feedback
+    bounded so weakens against the field that cars swapping places stall (``swap_square``: 3 of 5
+    perturbed starts converged with it, 5 of 5 without).
     """
     fb = np.asarray(feedback, dtype=np.float64)
     terms = np.asarray(terms, dtype=np.float64)
@@ -700,8 +703,8 @@ class Controller:
     ) -> np.ndarray:
         """The saturation-aware law's desired α̇ ``(..., N, 2)`` [m/s].
 
-        The feedback first within what the car can brake (:func:`braking_feedback` of
-        ``brake_accel``). Without avoidance, the paper's α̇ (eq. 13 / 15, feedforward plus
+        Without avoidance, the feedback first within what the car can brake
+        (:func:`braking_feedback` of ``brake_accel``). Without avoidance, the paper's α̇ (eq. 13 / 15, feedforward plus
         feedback) scaled down to the grip part of :func:`speed_bound` of the fed-back ``pose`` (none without a
         ``lateral_accel``), its direction kept; the speed limit then clips v as in the paper's law.
         With avoidance, the bound is the whole :func:`speed_bound`: first the feedback alone is
@@ -717,9 +720,10 @@ class Controller:
         if self.mode == "marching":
             gain = 1.0 if self.feedforward == "corrected" else -0.5 * self.k
             ff = np.broadcast_to(gain * np.asarray(m_dot, dtype=np.float64)[..., None, :], alpha.shape)
-        total = ff + braking_feedback(total - ff, self.feedback_terms(on), self.k, self.brake_accel)
         a = self.avoidance
         field = a is not None and (a.gain > 0 or a.filter == "cbf")
+        if not field:  # with a field, its capped feedback (below) shapes the approach instead
+            total = ff + braking_feedback(total - ff, self.feedback_terms(on), self.k, self.brake_accel)
         v_max = self.v_max if field else np.inf  # without a field only the grip bounds α̇
         bound = speed_bound(self.l3, np.sin(pose[..., 3]), v_max, self.lateral_accel)
         rate = total

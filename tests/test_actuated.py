@@ -84,9 +84,8 @@ def test_compiled_dynamics_and_targets_match_the_numpy_references(vehicle):
         # in the actuated kernel, its numpy reference and the physics backend's servo targets.
         measured = v * rng.uniform(0.5, 1.5, n)
         vu[0, :, 0], tgt[0], cmd[0] = v, target, previous
-        kernels.actuated_targets(0, x[None], vu, tgt, cmd, wheel, a, 0.02, act.wheel_kv[None],
-                                 act.wheel_xy[None], act.wheel_steer, act.ackermann, ref_accel, measured,
-                                 kernels.DRIVE_SLIP_GAIN)  # fmt: skip
+        kernels.actuated_targets(0, x[None], vu, tgt, kernels.Commands(cmd, wheel), bundle, 0.02, ref_accel,
+                                 measured, kernels.DRIVE_SLIP_GAIN)  # fmt: skip
         slipping = actuators.servo_commands(act, x, v, target, previous, 0.02, ref_accel, measured,
                                             kernels.DRIVE_SLIP_GAIN)  # fmt: skip
         assert_allclose(wheel[0], slipping[1], rtol=1e-12, atol=1e-12)

@@ -49,7 +49,9 @@ def _step(act, body, t, x, h, steer_cmd, wheel_cmd):
     cmd = kernels.Commands(steer_cmd[None], wheel_cmd[None])
     dyn = kernels.DynamicBody(t["dyn"], t["spin"], t["load_map"], dynamics.RELAXATION_LENGTH)
     act_bundle = actuators.actuation([act])
-    kernels.dynamic_step(0, x, h, cmd, act_bundle, dyn, pairs, len(pairs), force, contact, kernels.Stages(*work))
+    kernels.dynamic_step(
+        0, x, h, cmd, act_bundle, dyn, pairs, len(pairs), force, contact, kernels.Stages(*work)
+    )
     return x
 
 

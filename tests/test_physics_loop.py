@@ -53,7 +53,9 @@ def test_compiled_wheel_slips_equal_the_numpy_reference(model: str) -> None:
     qvel[:8] *= 1e-3  # slow samples: the 0.1 m/s floor of both ratios
     slip, angle = np.empty((64, *ix.wheel_geom.shape)), np.empty((64, *ix.wheel_geom.shape))
     pose = world.pose_from_qpos(ix, qpos)
-    kernels.wheel_slips(qpos, qvel, kernels.mj_index(ix), ix.wheel_xy, ix.wheel_radius, pose, 0.1, slip, angle)
+    kernels.wheel_slips(
+        qpos, qvel, kernels.mj_index(ix), ix.wheel_xy, ix.wheel_radius, pose, 0.1, slip, angle
+    )
     ref_slip, ref_angle = wheel_slips_numpy(ix, qpos, qvel, 0.1)
     assert_allclose(slip, ref_slip, rtol=0, atol=1e-12)
     assert_allclose(angle, ref_angle, rtol=0, atol=1e-12)

@@ -11,7 +11,9 @@
    angles; slew-limited by the vehicle's ``max_steer_rate``), every wheel velocity servo gets the
    no-slip wheel rate for v at the measured steering, and v is scaled down for the whole robot if
    a driven wheel would exceed its speed limit; with ``drive_lead`` (the saturation-aware law's
-   cars) each driven wheel's target leads by :func:`carform_mj.kernels.drive_feedforward`.
+   cars) each driven wheel's target leads by :func:`carform_mj.kernels.drive_feedforward`, and with
+   ``drive_slip`` (theirs on the slip tyre) the drive closes on the car's measured speed
+   (:func:`carform_mj.kernels.drive_speed`).
 
 The targets are then held for the period (the composer environment steps the physics
 ``control_dt / timestep`` times).
@@ -42,10 +44,14 @@ class InputLayer:
         num_envs: B.
         drive_lead: the driven wheels lead their servos under acceleration as the saturation-aware
             law's cars do in the physics backend (:attr:`carform_mj.world.WorldIndex.drive_lead`).
+        drive_slip: with ``drive_lead``, the drive closes on the car's measured speed as the
+            saturation-aware law's cars do on the slip tyre (:func:`carform_mj.kernels.drive_speed`);
+            :meth:`actuate` then needs ``qvel``.
     """
 
     def __init__(self, index: world.WorldIndex, *, ks: float, control_dt: float, v_max: ArrayLike = np.inf,
-                 u_max: ArrayLike = np.inf, num_envs: int = 1, drive_lead: bool = False) -> None:  # fmt: skip
+                 u_max: ArrayLike = np.inf, num_envs: int = 1, drive_lead: bool = False,
+                 drive_slip: bool = False) -> None:  # fmt: skip
         n = index.num_robots
         self.lead = np.ascontiguousarray(index.drive_lead if drive_lead else np.zeros(n))
         self.index = index
@@ -64,7 +70,11 @@ class InputLayer:
         # names at every call (carform_mj/kernels/bundles.py).
         self._inputs = tuple(kernels.EnvInputs(self.v_max, self.u_max, self.ks, self.control_dt))
         self._index = tuple(kernels.mj_index(index))
-        self._cars = tuple(kernels.cars([index], drive_lead=self.lead[None]))
+        self._slip = bool(drive_lead and drive_slip)
+        slip = np.full((1, n), kernels.DRIVE_SLIP_GAIN if self._slip else 0.0)
+        self._cars = tuple(kernels.cars([index], drive_lead=self.lead[None], drive_slip=slip))
+        self._pose = np.zeros((self.num_envs, n, 4))
+        self._speed = np.zeros((self.num_envs, n))
 
     def reset(self, beta: ArrayLike, env: int = 0) -> None:
         """Start environment ``env``'s anti-windup state at the robots' steering angles β ``(N,)`` [rad]."""
@@ -88,16 +98,31 @@ class InputLayer:
         """:meth:`actuate` of the ``(2N,)`` action ``(v_0, u_0, v_1, …)`` on the single ``physics``."""
         data = physics.data.ptr
         self.actuate(self._all, np.asarray(action, dtype=np.float64).reshape(1, -1), data.ctrl[None],
-                     data.qpos[None], np.array([ref_accel]))  # fmt: skip
+                     data.qpos[None], np.array([ref_accel]), data.qvel[None])  # fmt: skip
         return self.applied[0].copy()
 
     def actuate(self, active: np.ndarray, action: np.ndarray, ctrl: np.ndarray, qpos: np.ndarray,
-                ref_accel: np.ndarray | None = None) -> None:  # fmt: skip
+                ref_accel: np.ndarray | None = None, qvel: np.ndarray | None = None) -> None:  # fmt: skip
         """Clip the actions ``(B, 2N)`` to the bounds, integrate the steering states, write ``ctrl`` (B, nu)
         from ``qpos`` (B, nq) for the ``active`` environments (B,); with ``drive_lead`` the driven
         wheels lead by the reference's speed change ``ref_accel`` (B,) [m/s²]
-        (:func:`carform_mj.trajectory.speed_change`; ``None``: 0)."""
+        (:func:`carform_mj.trajectory.speed_change`; ``None``: 0); with ``drive_slip`` the drive
+        closes on each car's speed measured from ``qvel`` (B, nv) (:func:`carform_mj.kernels.measure_speed`).
+
+        Raises:
+            ValueError: with ``drive_slip`` and no ``qvel``.
+        """
         ref_accel = self._no_accel if ref_accel is None else np.ascontiguousarray(ref_accel, dtype=np.float64)
         action = np.ascontiguousarray(action, dtype=np.float64)
+        if not self._slip:
+            kernels.env_actuate(active, action, self._inputs, self.steer_state, ctrl, qpos, self._index,
+                                self._cars, ref_accel, self.applied)  # fmt: skip
+            return
+        if qvel is None:
+            raise ValueError("qvel: the drive closes on the measured speed (drive_slip); pass the velocities")
+        ix = self.index
+        self._pose[:] = world.pose_from_qpos(ix, qpos)
+        for b in np.flatnonzero(active):
+            kernels.measure_speed(qvel[b], ix.free_dof, self._pose[b], ix.l3, self._speed[b])
         kernels.env_actuate(active, action, self._inputs, self.steer_state, ctrl, qpos, self._index,
-                            self._cars, ref_accel, self.applied)  # fmt: skip
+                            self._cars, ref_accel, self.applied, self._speed)  # fmt: skip

@@ -449,6 +449,7 @@ class _CarformTask(composer.Task):
                 v_max=self._v_max,
                 u_max=self._u_max,
                 drive_lead=self._scenario.control.law == "saturation_aware",
+                drive_slip=self._scenario.physics.tyre == "slip",
             )
             if self._action_mode == "inputs"
             else None

@@ -108,6 +108,7 @@ class CarformVectorEnv(gymnasium.vector.VectorEnv):
             u_max=task.input_bounds[1],
             num_envs=b,
             drive_lead=task.scenario.control.law == "saturation_aware",
+            drive_slip=task.scenario.physics.tyre == "slip",
         )
         if not self._inputs:
             self._raw_low, self._raw_high = task.raw_bounds
@@ -198,7 +199,7 @@ class CarformVectorEnv(gymnasium.vector.VectorEnv):
         active[restart] = False
         if self._inputs:
             accel = self.task.reference_accel[np.minimum(self.steps, self.task.max_steps)]
-            self._layer.actuate(active, actions, self._ctrl, self._qpos, accel)
+            self._layer.actuate(active, actions, self._ctrl, self._qpos, accel, self._qvel)
         else:
             limited = np.minimum(np.maximum(actions, self._raw_low), self._raw_high)
             self._ctrl[active] = limited[active]

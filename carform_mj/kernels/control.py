@@ -187,7 +187,8 @@ def law(b, laws, extensions, net, traj, traj_entry, traj_step, scratch, vu):
             ay += fy
         if extensions is not None:
             bound = 0.0
-            if aware and p[P_BRAKE, b, i] > 0.0 and terms > 0:
+            shaped = p[P_GAIN, b, i] > 0.0 or p[P_CBF_RATE, b, i] > 0.0  # a field shapes the approach
+            if aware and p[P_BRAKE, b, i] > 0.0 and terms > 0 and not shaped:
                 # the feedback no faster than the car can brake before its target (braking_feedback)
                 fbx, fby = ax - fx, ay - fy
                 fbn = math.hypot(fbx, fby)

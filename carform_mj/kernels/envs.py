@@ -144,7 +144,7 @@ def env_observe(active, qpos, qvel, index, cars, readout, m, m_dot, out):
 
 
 @numba.njit(cache=CACHE)
-def env_actuate(active, action, inputs, steer_state, ctrl, qpos, index, cars, ref_accel, applied):
+def env_actuate(active, action, inputs, steer_state, ctrl, qpos, index, cars, ref_accel, applied, speed=None):
     """The environments' input layer for B environments at once: actions ``(B, 2N)`` = (v_0, u_0, …)
     clipped to ``±inputs.v_max``, ``±inputs.u_max`` (N,), the anti-windup state ``steer_state``
     (B, N) advanced by one explicit-Euler period ``inputs.dt`` of eq. (19) with the gain
@@ -153,7 +153,9 @@ def env_actuate(active, action, inputs, steer_state, ctrl, qpos, index, cars, re
     feedforward of the reference's speed change ``ref_accel`` (B,) [m/s²]; ``applied`` (B, N, 2)
     gets (v, target). ``inputs`` (:class:`~carform_mj.kernels.EnvInputs`), ``index``
     (:class:`~carform_mj.kernels.MjIndex`), ``cars`` (:class:`~carform_mj.kernels.Cars`, one row):
-    the bundles or plain tuples of their fields (:mod:`.bundles`)."""
+    the bundles or plain tuples of their fields (:mod:`.bundles`). With ``speed`` (B, N) the cars'
+    measured v [1/s], the drive closes on it where the cars' ``drive_slip`` > 0
+    (:func:`drive_speed`, as in the physics backend)."""
     inputs, index, cars = EnvInputs(*inputs), MjIndex(*index), Cars(*cars)
     v_max, u_max, ks, dt, steer_limit = inputs.v_max, inputs.u_max, inputs.ks, inputs.dt, cars.steer_limit[0]
     n = v_max.shape[0]
@@ -171,7 +173,10 @@ def env_actuate(active, action, inputs, steer_state, ctrl, qpos, index, cars, re
             s = s + dt * (u - ks * (s - min(max(s, -lim), lim)))
             steer_state[b, i] = s
             beta[i] = min(max(s, -lim), lim)
-        servo_targets(v, beta, dt, ctrl[b], qpos[b], index, cars, 0, ref, applied[b])
+        if speed is not None:
+            servo_targets(v, beta, dt, ctrl[b], qpos[b], index, cars, 0, ref, applied[b], speed[b])
+        else:
+            servo_targets(v, beta, dt, ctrl[b], qpos[b], index, cars, 0, ref, applied[b])
 
 
 @numba.njit(cache=CACHE)
