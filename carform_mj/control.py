@@ -703,9 +703,9 @@ class Controller:
     ) -> np.ndarray:
         """The saturation-aware law's desired α̇ ``(..., N, 2)`` [m/s].
 
-        Without avoidance, the feedback first within what the car can brake
-        (:func:`braking_feedback` of ``brake_accel``). Without avoidance, the paper's α̇ (eq. 13 / 15, feedforward plus
-        feedback) scaled down to the grip part of :func:`speed_bound` of the fed-back ``pose`` (none without a
+        Without avoidance: the paper's α̇ (eq. 13 / 15, feedforward plus feedback), its feedback
+        within what the car can brake (:func:`braking_feedback` of ``brake_accel``), scaled down to
+        the grip part of :func:`speed_bound` of the fed-back ``pose`` (none without a
         ``lateral_accel``), its direction kept; the speed limit then clips v as in the paper's law.
         With avoidance, the bound is the whole :func:`speed_bound`: first the feedback alone is
         capped by :func:`capped_feedback` beside the whole feedforward (so that a large feedback

@@ -291,7 +291,8 @@ def test_open_loop_servo_step_matches_apply_inputs() -> None:
     ctrl, qpos = data.ctrl[None].copy(), data.qpos[None].copy()
     vu, held, target = np.zeros((1, 2, 2)), np.zeros((1, 2)), np.array([[0.05, -0.05]])
     cars = kernels.cars([ix], drive_lead=np.zeros((1, 2)))  # open loop: no drive feedforward
-    kernels.open_loop_servo_step(np.ones(1, dtype=np.bool_), qpos, ctrl, v, beta, dt, tuple(kernels.mj_index(ix)),
+    index = tuple(kernels.mj_index(ix))
+    kernels.open_loop_servo_step(np.ones(1, dtype=np.bool_), qpos, ctrl, v, beta, dt, index,
                                  tuple(cars), vu, held, target)  # fmt: skip
     np.testing.assert_array_equal(ctrl[0], ref.ctrl)
     np.testing.assert_array_equal(vu[0, :, 0], applied_ref[:, 0])
