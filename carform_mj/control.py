@@ -339,8 +339,7 @@ BLOCKED_DECEL = 0.1
 """[1/s] A car that moves against its command faster than half of ``BLOCKED_RATIO`` of it is braking,
 not blocked, while its speed along the command rises by more than this share of ``v_max`` per second
 (0.1: 1.4 m/s² at the tricycle's 14 m/s, where its drive brakes at 2.38 m/s²). One that another car
-pushes backwards does not slow down so: it is blocked. Without this rule two cars that meet head-on,
-one pushing the other slowly backwards, pushed on for 20 s in Sim 2, neither counting as blocked."""
+pushes backwards does not slow down so: it is blocked (docs/laws.md, item 8)."""
 
 
 ESCAPE = (BLOCKED_COMMAND, BLOCKED_RATIO, BLOCKED_TIME, ESCAPE_TIME, ESCAPE_SPEED, BLOCKED_DECEL)
@@ -429,13 +428,11 @@ def braking_feedback(feedback: ArrayLike, terms: ArrayLike, k: float, brake_acce
     ``α_i + feedback/(k·terms)``, a distance ``D = |feedback|/(k·terms)`` away (``terms`` ``(..., N)``
     the sum's terms). A drive that brakes at ``brake_accel`` [m/s²] stops from ``√(2·brake_accel·D)``
     within D; a larger feedback is scaled down to that, its direction kept. The linear law asks for
-    ``k·terms·D``, which exceeds it beyond ``D = 2·brake_accel/(k·terms)²`` (0.05 m in Sim 2 for the
-    tricycle's 2.38 m/s²): so on a physical car the law closes in on its slot at what the drive can
-    undo, and a car no longer overshoots its slot at 14 m/s and turns back around its lock circle
-    (the slow half of Sim 2's starts before this bound). ``inf`` (or robots without terms): no bound.
+    ``k·terms·D``, which exceeds it beyond ``D = 2·brake_accel/(k·terms)²``: so on a physical car the
+    law closes in on its slot at what the drive can undo, and a car no longer overshoots its slot at
+    full speed and turns back around its lock circle. ``inf`` (or robots without terms): no bound.
     The saturation-aware law applies it without an avoidance field only: beside a field, a feedback
-    bounded so weakens against the field that cars swapping places stall (``swap_square``: 3 of 5
-    perturbed starts converged with it, 5 of 5 without).
+    bounded so weakens against the field, and cars swapping places stall (docs/laws.md, item 9).
     """
     fb = np.asarray(feedback, dtype=np.float64)
     terms = np.asarray(terms, dtype=np.float64)
