@@ -74,20 +74,30 @@ def consensus_term(
         is bitwise independent of every robot outside ``N_i ∪ {i}``.
     """
     alpha = np.asarray(alpha, dtype=np.float64)
-    out = np.zeros_like(alpha)
     if graph.num_edges == 0:
-        return out
+        return np.zeros_like(alpha)
     j, i = graph.edges[:, 0], graph.edges[:, 1]
     neighbour = alpha[..., j, :] if received is None else np.asarray(received, dtype=np.float64)
     diff = alpha[..., i, :] - neighbour - graph.offsets
     if on is not None:
         diff = np.where(np.asarray(on, dtype=bool)[..., None], diff, 0.0)
-    starts = graph.indptr[:-1]
+    return _sum_by_receiver(diff, graph, -2)
+
+
+def _sum_by_receiver(values: np.ndarray, graph: FormationGraph, axis: int) -> np.ndarray:
+    """Per-edge ``values`` summed over each receiving robot's edges along ``axis`` (E → N), in
+    the edges' order; 0 for a robot without edges."""
+    shape = list(values.shape)
+    shape[axis] = graph.n
+    out = np.zeros(shape)
+    if graph.num_edges == 0:
+        return out
     has_edges = np.diff(graph.indptr) > 0
     # reduceat sums each robot's contiguous block of edges; robots without edges are skipped
     # because reduceat would return the next block's first element for an empty block.
-    sums = np.add.reduceat(diff, starts[has_edges], axis=-2)
-    out[..., has_edges, :] = sums
+    where = [slice(None)] * values.ndim
+    where[axis] = has_edges
+    out[tuple(where)] = np.add.reduceat(values, graph.indptr[:-1][has_edges], axis=axis)
     return out
 
 
@@ -742,11 +752,7 @@ class Controller:
         if on is None:
             terms = np.diff(g.indptr).astype(np.float64)
         else:
-            used = np.asarray(on, dtype=np.float64)
-            terms = np.zeros((*used.shape[:-1], g.n))
-            has_edges = np.diff(g.indptr) > 0
-            if g.num_edges:
-                terms[..., has_edges] = np.add.reduceat(used, g.indptr[:-1][has_edges], axis=-1)
+            terms = _sum_by_receiver(np.asarray(on, dtype=np.float64), g, -1)
         if self.mode == "marching":
             terms = terms + (np.arange(g.n) == self.leader)
         return terms
