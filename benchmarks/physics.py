@@ -39,7 +39,7 @@ import mujoco
 import numpy as np
 from _timing import alternating, min_med  # benchmarks/ is on sys.path when a script runs
 
-from carform_mj import graph, groups, kinematics, runner, scenario, world
+from carform_mj import carmodel, graph, groups, runner, scenario, world
 from carform_mj.backends import physics
 
 
@@ -86,7 +86,7 @@ def one_by_one(sc: scenario.Scenario, *, scan: bool = False) -> mujoco.MjModel:
     angles = (
         poses[:, 3:4]
         if index.model == "tricycle"
-        else kinematics.ackermann_angles(poses[:, 3], index.l1, index.l3)
+        else carmodel.ackermann_angles(poses[:, 3], index.l1, index.l3)
     )
     qpos[index.steer_qpos], ctrl[index.steer_actuator] = angles, angles
     spec.add_key(name=world.HOME_KEY, qpos=qpos, ctrl=ctrl)

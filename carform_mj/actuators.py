@@ -34,7 +34,7 @@ from typing import TYPE_CHECKING, Any
 import mujoco
 import numpy as np
 
-from carform_mj import control, kernels, kinematics, world
+from carform_mj import carmodel, control, kernels, world
 from carform_mj.resources import MODELS_DIR
 from carform_mj.trajectory import speed_change
 from carform_mj.vehicle import GRAVITY, LATERAL_GRIP, Vehicle
@@ -115,9 +115,7 @@ def rolling_inertia(model: mujoco.MjModel, index: world.WorldIndex, beta: float)
     n = index.num_robots
     betas = np.full(n, float(beta))
     knuckles = (
-        kinematics.ackermann_angles(betas, index.l1, index.l3)
-        if index.model == "ackermann"
-        else betas[:, None]
+        carmodel.ackermann_angles(betas, index.l1, index.l3) if index.model == "ackermann" else betas[:, None]
     )
     data.qpos[index.steer_qpos] = knuckles
     mujoco.mj_forward(model, data)
@@ -301,7 +299,7 @@ def actuation(actuators: list[Actuators], laws: Sequence[str] | None = None) -> 
 def knuckle_angles(act: Actuators, beta: np.ndarray) -> np.ndarray:
     """``(N, W)`` each wheel's steering-joint angle [rad] at the steering angles ``beta`` (N,)."""
     if act.ackermann:
-        knuckles = kinematics.ackermann_angles(beta, act.l1, act.l3)
+        knuckles = carmodel.ackermann_angles(beta, act.l1, act.l3)
     else:
         knuckles = beta[:, None]
     steered = act.wheel_steer >= 0

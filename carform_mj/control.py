@@ -38,7 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
-from carform_mj import kinematics
+from carform_mj import carmodel
 from carform_mj.graph import FormationGraph
 
 FEEDFORWARD = ("corrected", "paper")
@@ -506,7 +506,7 @@ def aware_inputs(
     pose = np.asarray(pose, dtype=np.float64)
     rate = np.asarray(rate, dtype=np.float64)
     l3, e = np.asarray(l3, dtype=np.float64), np.asarray(e, dtype=np.float64)
-    v, u = kinematics.inputs_for_alpha_rate(pose, rate, l3, e)
+    v, u = carmodel.inputs_for_alpha_rate(pose, rate, l3, e)
     heading, sb = pose[..., 2] + pose[..., 3], np.sin(pose[..., 3])
     c, s = np.cos(heading), np.sin(heading)
     if speed is not None:
@@ -601,7 +601,7 @@ class Controller:
             arr = np.array(np.broadcast_to(np.asarray(getattr(self, name), dtype=np.float64), (n,)))
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)
-        kinematics.inputs_for_alpha_rate(np.zeros((n, 4)), np.zeros((n, 2)), self.l3, self.e)
+        carmodel.inputs_for_alpha_rate(np.zeros((n, 4)), np.zeros((n, 2)), self.l3, self.e)
 
     @property
     def num_robots(self) -> int:
@@ -687,14 +687,14 @@ class Controller:
                 and communication, :mod:`carform_mj.network`).
         """
         fb = self.feedback_pose(pose, steer_state)
-        a = kinematics.alpha(fb, self.l3, self.e) if alpha is None else np.asarray(alpha, dtype=np.float64)
+        a = carmodel.alpha(fb, self.l3, self.e) if alpha is None else np.asarray(alpha, dtype=np.float64)
         if self.law == "saturation_aware":
             rate = self.aware_alpha_rate(a, fb, m, m_dot, **network)
             side = steer_side(steer_state, self.steer_limit)
             v, u = aware_inputs(fb, rate, side, self.l3, self.e, self.stall_speed, speed=speed)
         else:
             rate = self.alpha_rate(a, m, m_dot, **network)
-            v, u = kinematics.inputs_for_alpha_rate(fb, rate, self.l3, self.e)
+            v, u = carmodel.inputs_for_alpha_rate(fb, rate, self.l3, self.e)
         return apply_limits(v, u, self.v_max, self.u_max)
 
     def aware_alpha_rate(
@@ -767,6 +767,6 @@ class Controller:
         pose = state.copy()
         pose[..., 3] = sat(state[..., 3], self.steer_limit)
         v, u = self.command(pose, state[..., 3], m, m_dot)
-        rate = kinematics.pose_rate(pose, v, u, self.l3)
+        rate = carmodel.pose_rate(pose, v, u, self.l3)
         rate[..., 3] = steer_state_rate(state[..., 3], u, self.steer_limit, self.ks)
         return rate

@@ -85,7 +85,7 @@ class Body:
         load_map: ``(N, W, 3)`` each wheel's load ``Fz = load_map·(1, a_x, a_y)`` [N, N·s²/m]: its
             static load and its change with the centre of mass's acceleration (chassis frame).
         box: ``(N, 3)`` the chassis collision box's centre x, half length and half width [m]
-            (``chassis_collision``, the footprint of :func:`carform_mj.kinematics.footprint`).
+            (``chassis_collision``, the footprint of :func:`carform_mj.carmodel.footprint`).
         box_friction: its sliding friction; box_solref: ``(N, 2)`` its MuJoCo ``solref``
             (time constant [s], damping ratio); box_solimp: ``(N, 5)`` its ``solimp``.
         invweight: the chassis body's translational inverse weight [1/kg] (MuJoCo's

@@ -15,7 +15,7 @@ from collections.abc import Sequence
 import mujoco
 import numpy as np
 
-from carform_mj import kinematics
+from carform_mj import carmodel
 from carform_mj.config import key_error
 from carform_mj.resources import MODELS_DIR
 from carform_mj.vehicle import Vehicle
@@ -124,8 +124,8 @@ def _edit_chassis(spec: mujoco.MjSpec, p: Vehicle) -> None:
     envelope = spec.geom("chassis_collision")
     envelope.pos = [p.l3 / 2, 0.0, (_CLEARANCE + _HEADROOM) / 2]
     envelope.size = [
-        p.l3 / 2 + r + kinematics.CHASSIS_OVERHANG,
-        p.l1 + half_width + kinematics.CHASSIS_SIDE_MARGIN,
+        p.l3 / 2 + r + carmodel.CHASSIS_OVERHANG,
+        p.l1 + half_width + carmodel.CHASSIS_SIDE_MARGIN,
         r + (_HEADROOM - _CLEARANCE) / 2,
     ]
     chassis = spec.body("chassis")
@@ -194,7 +194,7 @@ def _edit_steering(spec: mujoco.MjSpec, p: Vehicle) -> None:
     else:
         # The virtual range ±b* maps to an asymmetric range of each knuckle: the wheel on the
         # inside of the turn steers further.
-        left, right = np.moveaxis(kinematics.ackermann_angles(np.array([-limit, limit]), p.l1, p.l3), -1, 0)
+        left, right = np.moveaxis(carmodel.ackermann_angles(np.array([-limit, limit]), p.l1, p.l3), -1, 0)
         ranges = {"steer_left": tuple(left), "steer_right": tuple(right)}
     for name, bounds in ranges.items():
         # The files' joints and servos carry their mechanical range, so the compiler's autolimits

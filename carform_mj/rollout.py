@@ -44,7 +44,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from carform_mj import io, kernels, kinematics
+from carform_mj import carmodel, io, kernels
 
 if TYPE_CHECKING:
     from carform_mj.scenario import Scenario
@@ -240,7 +240,7 @@ def chassis_distance(pose: np.ndarray, shape: np.ndarray) -> tuple[np.ndarray, n
 
     Args:
         pose: ``(T, N, 4)`` poses (rear-axle midpoint, heading).
-        shape: ``(N, 3)`` footprints (:func:`carform_mj.kinematics.footprint`).
+        shape: ``(N, 3)`` footprints (:func:`carform_mj.carmodel.footprint`).
 
     Returns:
         ``(T,)`` distance [m] between the two closest footprint rectangles (0 where two overlap;
@@ -249,7 +249,7 @@ def chassis_distance(pose: np.ndarray, shape: np.ndarray) -> tuple[np.ndarray, n
         far, so that large groups stay cheap.
     """
     pose = np.ascontiguousarray(pose, dtype=np.float64)
-    corners = np.ascontiguousarray(kinematics.footprint_corners(pose, shape))
+    corners = np.ascontiguousarray(carmodel.footprint_corners(pose, shape))
     centre = corners.mean(axis=-2)
     radius = np.hypot(shape[:, 1], shape[:, 2])
     dist = np.full(pose.shape[0], np.inf)
@@ -285,9 +285,9 @@ def make_rollout(
     """
     limit = scenario.vehicle_array("steer_limit") if steer_limit is None else np.asarray(steer_limit)
     if alpha is None:
-        alpha = kinematics.alpha(pose, scenario.vehicle_array("l3"), scenario.vehicle_array("e"))
+        alpha = carmodel.alpha(pose, scenario.vehicle_array("l3"), scenario.vehicle_array("e"))
     ref, alpha_ref = reference(scenario, t, alpha)
-    shape = kinematics.footprint(*(scenario.vehicle_array(k) for k in ("l1", "l3", "wheel_radius")))
+    shape = carmodel.footprint(*(scenario.vehicle_array(k) for k in ("l1", "l3", "wheel_radius")))
     gap, pair = chassis_distance(pose, shape)
     extras = {**(extras or {}), "chassis_distance": gap, "chassis_pair": pair}
     return Rollout(

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from carform_mj import backends, config, estimates, io, kinematics, metrics
+from carform_mj import backends, carmodel, config, estimates, io, metrics
 from carform_mj.rollout import RUN_ID, Rollout, RolloutError, chassis_distance
 from carform_mj.rollout import run_id as rollout_run_id
 from carform_mj.scenario import Scenario
@@ -241,7 +241,7 @@ def preflight(scenario: Scenario, backend: str) -> list[str]:
 
 def overlapping_start(scenario: Scenario) -> str | None:
     """A message naming two robots whose chassis footprints overlap at t = 0, or ``None``."""
-    shape = kinematics.footprint(*(scenario.vehicle_array(k) for k in ("l1", "l3", "wheel_radius")))
+    shape = carmodel.footprint(*(scenario.vehicle_array(k) for k in ("l1", "l3", "wheel_radius")))
     pose = scenario.poses.copy()
     pose[:, 3] = 0.0  # the chassis does not turn with the steering
     gap, pair = chassis_distance(pose[None], shape)
@@ -253,7 +253,7 @@ def overlapping_start(scenario: Scenario) -> str | None:
     )
     return (
         f"robots[{a}].pose: robots {a} and {b} start with overlapping chassis{same}, which physics "
-        "pushes apart at t = 0; move them apart (kinematics.footprint gives each chassis)"
+        "pushes apart at t = 0; move them apart (carmodel.footprint gives each chassis)"
     )
 
 

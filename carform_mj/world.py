@@ -35,7 +35,7 @@ from numpy.typing import ArrayLike
 if TYPE_CHECKING:
     from carform_mj.scenario import Scenario
 
-from carform_mj import io, kernels, kinematics, mjlog
+from carform_mj import carmodel, io, kernels, mjlog
 from carform_mj.resources import MODELS_DIR
 from carform_mj.robots import STEER_JOINTS, WHEELS, check_buildable, fit_tyre, pass_through, robot_spec
 from carform_mj.vehicle import Vehicle
@@ -534,14 +534,14 @@ def _knuckle_angles(index: WorldIndex, beta: np.ndarray) -> np.ndarray:
     """Steering joint angles (N, S) that realise the (virtual) steering angles ``beta`` (N,)."""
     if index.model == "tricycle":
         return beta[:, None]
-    return kinematics.ackermann_angles(beta, index.l1, index.l3)
+    return carmodel.ackermann_angles(beta, index.l1, index.l3)
 
 
 def steering_angle(index: WorldIndex, knuckles: np.ndarray) -> np.ndarray:
     """(Virtual) steering angles ``(..., N)`` of steering joint angles ``(..., N, S)``."""
     if index.model == "tricycle":
         return knuckles[..., 0]
-    return kinematics.ackermann_beta(knuckles[..., 0], knuckles[..., 1], index.l1, index.l3)
+    return carmodel.ackermann_beta(knuckles[..., 0], knuckles[..., 1], index.l1, index.l3)
 
 
 def pose_from_qpos(index: WorldIndex, qpos: np.ndarray) -> np.ndarray:
@@ -549,7 +549,7 @@ def pose_from_qpos(index: WorldIndex, qpos: np.ndarray) -> np.ndarray:
 
     ``(x, y)`` and the heading θ (the yaw of the chassis quaternion, in (−π, π]) come from the free
     joint, whose body frame is the rear-axle midpoint; β from the steering joint (Ackermann: the
-    virtual angle of the two knuckles, :func:`carform_mj.kinematics.ackermann_beta`). Works on one
+    virtual angle of the two knuckles, :func:`carform_mj.carmodel.ackermann_beta`). Works on one
     state or on a recorded sequence of them.
     """
     qpos = np.asarray(qpos, dtype=np.float64)
@@ -687,7 +687,7 @@ def apply_inputs(
 
     Steering: ``beta_cmd`` (the integrated ``u``) is clipped to ±b* and, for robots with a
     ``max_steer_rate``, moved from the previous target (the servo's current ctrl) by at most
-    ``max_steer_rate·dt``; the Ackermann knuckles get :func:`carform_mj.kinematics.ackermann_angles` of it.
+    ``max_steer_rate·dt``; the Ackermann knuckles get :func:`carform_mj.carmodel.ackermann_angles` of it.
     Wheels: every wheel servo gets the rate :func:`wheel_rates` for the measured steering, so that
     driven wheels (front: ``l3·v/r``; rear: the electronic differential) and freely rolling ones
     agree. If a driven wheel would exceed ``max_wheel_speed``, ``v`` is scaled down for the whole

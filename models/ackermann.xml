@@ -5,7 +5,7 @@
     tricycle.xml: track 2 l1 = 3.0 m, wheelbase l3 = 3.0 m, wheel radius r = 0.35 m. The paper's
     steering angle beta is that of a virtual wheel at the front-axle centre; the two knuckle angles
     follow cot(beta_left) = cot(beta) - l1/l3, cot(beta_right) = cot(beta) + l1/l3
-    (carform_mj.kinematics.ackermann_angles; docs/conventions.md explains why not the paper's
+    (carform_mj.carmodel.ackermann_angles; docs/conventions.md explains why not the paper's
     2 l1/l3).
     carform_mj.world.robot_spec() edits the numbers marked [l1], [l3], [r] for other VehicleParams.
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 
-from carform_mj import actuators, cli, identify, kernels, kinematics, metrics, runner, scenario, world
+from carform_mj import actuators, carmodel, cli, identify, kernels, metrics, runner, scenario, world
 from carform_mj.backends import actuated, kinematic, physics
 from carform_mj.vehicle import Vehicle
 
@@ -96,7 +96,7 @@ def test_compiled_dynamics_and_targets_match_the_numpy_references(vehicle):
         assert_allclose(data.ctrl[index.wheel_actuator], wheel[0], rtol=1e-12, atol=1e-12)
     # The wheel rates per unit v are those the physics backend commands (world.wheel_rates).
     beta = rng.uniform(-1, 1, n) * act.steer_limit
-    knuckles = kinematics.ackermann_angles(beta, act.l1, act.l3) if act.ackermann else beta[:, None]
+    knuckles = carmodel.ackermann_angles(beta, act.l1, act.l3) if act.ackermann else beta[:, None]
     assert_allclose(actuators.rolling_rates(act, beta), world.wheel_rates(index, beta, knuckles), rtol=1e-13)
 
 

@@ -57,9 +57,9 @@ def one_by_one(params: list[Vehicle], poses: np.ndarray, friction: float) -> muj
     if index.model == "tricycle":
         angles = poses[:, 3:4]
     else:
-        from carform_mj import kinematics
+        from carform_mj import carmodel
 
-        angles = kinematics.ackermann_angles(poses[:, 3], index.l1, index.l3)
+        angles = carmodel.ackermann_angles(poses[:, 3], index.l1, index.l3)
     qpos[index.steer_qpos] = angles
     ctrl[index.steer_actuator] = angles
     spec.add_key(name=world.HOME_KEY, qpos=qpos, ctrl=ctrl)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from carform_mj import control, kernels, kinematics, metrics, rollout, runner, scenario
+from carform_mj import carmodel, control, kernels, metrics, rollout, runner, scenario
 from carform_mj.kernels import CompiledLaw
 
 FIELD = control.Avoidance(radius=10.0, safety=4.0, gain=30.0, swirl=-0.3, max_rate=40.0)
@@ -105,7 +105,7 @@ def test_compiled_field_equals_the_numpy_reference(mode):
                                 rng.uniform(-0.3, 0.3, n)))  # fmt: skip
         steer = pose[:, 3].copy()
         m, m_dot = rng.uniform(-5, 5, 2), rng.uniform(-1, 1, 2)
-        alpha = kinematics.alpha(pose, ctrl.l3, ctrl.e)
+        alpha = carmodel.alpha(pose, ctrl.l3, ctrl.e)
         v, u = ctrl.command(pose, steer, m, m_dot, alpha)
         got = law.command(pose, steer, m, m_dot, alpha)
         assert_allclose(got[:, 0], v, rtol=1e-12, atol=1e-12)
@@ -139,7 +139,7 @@ def test_chassis_distance_closed_form():
     assert rollout.chassis_distance(pose, shape)[0][0] == pytest.approx(4.0, abs=1e-12)
     # Corner to corner at 45°: the second box turned 90° about its rear axle at (6, 4).
     pose = np.array([[[0.0, 0.0, 0.0, 0.0], [7.0, 6.0, math.pi / 2, 0.0]]])
-    corners = kinematics.footprint_corners(pose[0], shape)
+    corners = carmodel.footprint_corners(pose[0], shape)
     gap = corners[1][:, None, :] - corners[0][None, :, :]
     assert rollout.chassis_distance(pose, shape)[0][0] <= np.linalg.norm(gap, axis=-1).min() + 1e-12
     # Overlapping: 0.
@@ -150,11 +150,11 @@ def test_chassis_distance_closed_form():
 def test_chassis_distance_matches_brute_force_on_random_groups():
     rng = np.random.default_rng(3)
     n = 6
-    shape = kinematics.footprint(np.full(n, 1.5), np.full(n, 3.0), np.full(n, 0.35))
+    shape = carmodel.footprint(np.full(n, 1.5), np.full(n, 3.0), np.full(n, 0.35))
     pose = np.concatenate((rng.uniform(-15, 15, (40, n, 2)), rng.uniform(-np.pi, np.pi, (40, n, 1)),
                            np.zeros((40, n, 1))), axis=-1)  # fmt: skip
     d, pair = rollout.chassis_distance(pose, shape)
-    corners = kinematics.footprint_corners(pose, shape)
+    corners = carmodel.footprint_corners(pose, shape)
     for t in range(40):
         best = np.inf
         for i in range(n):
@@ -170,7 +170,7 @@ def test_footprint_is_the_models_collision_box():
     sc = scenario.load("formation_wedge")
     w = world.World.from_scenario(sc)
     g = w.index.chassis_geom
-    shape = kinematics.footprint(*(sc.vehicle_array(k) for k in ("l1", "l3", "wheel_radius")))
+    shape = carmodel.footprint(*(sc.vehicle_array(k) for k in ("l1", "l3", "wheel_radius")))
     assert_allclose(w.model.geom_pos[g, 0], shape[:, 0], atol=1e-12)
     assert_allclose(w.model.geom_size[g, :2], shape[:, 1:], atol=1e-12)
 
@@ -250,7 +250,7 @@ def test_compiled_filter_equals_the_numpy_reference(mode):
             pose = np.column_stack((rng.uniform(-9, 9, (n, 2)), rng.uniform(-np.pi, np.pi, n),
                                     rng.uniform(-0.3, 0.3, n)))  # fmt: skip
             m, m_dot = rng.uniform(-5, 5, 2), rng.uniform(-1, 1, 2)
-            alpha = kinematics.alpha(pose, ctrl.l3, ctrl.e)
+            alpha = carmodel.alpha(pose, ctrl.l3, ctrl.e)
             v, u = ctrl.command(pose, pose[:, 3], m, m_dot, alpha)
             got = law.command(pose, pose[:, 3], m, m_dot, alpha)
             assert_allclose(got[:, 0], v, rtol=1e-12, atol=1e-12)

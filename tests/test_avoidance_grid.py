@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from carform_mj import control, graph, kernels, kinematics
+from carform_mj import carmodel, control, graph, kernels
 from carform_mj.control import Controller
 from carform_mj.kernels import (
     P_CBF_RATE,
@@ -168,7 +168,7 @@ def test_large_group_law_equals_the_numpy_reference_call_after_call(filter_: str
     for _ in range(6):
         pose = np.column_stack((shape + rng.normal(0, 3.0, (n, 2)), rng.uniform(-np.pi, np.pi, n),
                                 rng.uniform(-0.3, 0.3, n)))  # fmt: skip
-        alpha = kinematics.alpha(pose, ctrl.l3, ctrl.e)
+        alpha = carmodel.alpha(pose, ctrl.l3, ctrl.e)
         v, u = ctrl.command(pose, pose[:, 3], np.zeros(2), np.zeros(2), alpha)
         got = law.command(pose, pose[:, 3], np.zeros(2), np.zeros(2), alpha)
         assert_allclose(got[:, 0], v, rtol=1e-12, atol=1e-12)

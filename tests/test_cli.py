@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from carform_mj import cli, kinematics, runner, scenario, scenario_files, sweep
+from carform_mj import carmodel, cli, runner, scenario, scenario_files, sweep
 from carform_mj.resources import SCENARIOS_DIR, SWEEPS_DIR
 from carform_mj.rollout import CORE_FIELDS, Rollout
 
@@ -95,7 +95,7 @@ def test_run_writes_rollout_with_documented_shapes(sim2_run: Path) -> None:
     )
     # α is the control point of eq. (6) of the recorded pose.
     np.testing.assert_allclose(
-        arrays["alpha"], kinematics.alpha(arrays["pose"], np.full(3, 3.0), np.full(3, 0.5)), atol=1e-9
+        arrays["alpha"], carmodel.alpha(arrays["pose"], np.full(3, 3.0), np.full(3, 0.5)), atol=1e-9
     )
     x, _, th, b = np.moveaxis(arrays["pose"], -1, 0)
     np.testing.assert_allclose(arrays["alpha"][..., 0], x + 3 * np.cos(th) + 0.5 * np.cos(th + b), atol=1e-9)

@@ -5,7 +5,7 @@ import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 from scipy.linalg import expm
 
-from carform_mj import control, graph, kernels, kinematics
+from carform_mj import carmodel, control, graph, kernels
 from carform_mj.backends.kinematic import integrate
 from carform_mj.control import Controller
 from carform_mj.trajectory import Ellipse, Line
@@ -39,7 +39,7 @@ def test_marching_linear_error_decay_matches_expm():
     g = paper_graph()
     ctrl = make_controller(g)
     res = integrate(ctrl, PAPER_M, PAPER_POSES, 4.0)
-    alpha = kinematics.alpha(res.state[0], 3.0, 0.5)
+    alpha = carmodel.alpha(res.state[0], 3.0, 0.5)
     err = tracking_error(g, 2, alpha, PAPER_M.position(res.t))
     m = ctrl.k * g.leader_matrix(2)
     assert_allclose(np.sort(np.linalg.eigvalsh(g.leader_matrix(2))), [2 - np.sqrt(3), 3, 2 + np.sqrt(3)])
@@ -60,7 +60,7 @@ def test_formation_centroid_is_invariant_for_undirected_graph():
     drift = {}
     for dt in (1e-3, 5e-4):
         res = integrate(ctrl, None, poses, 5.0, dt=dt)
-        alpha = kinematics.alpha(res.state[0], 3.0, 0.5)
+        alpha = carmodel.alpha(res.state[0], 3.0, 0.5)
         centroid = alpha.mean(axis=1)
         drift[dt] = np.abs(centroid - centroid[0]).max()
     assert drift[1e-3] < 1e-6
@@ -81,7 +81,7 @@ def test_paper_literal_feedforward_has_the_predicted_steady_state_error():
     for ff, expect_zero in (("paper", False), ("corrected", True)):
         ctrl = make_controller(g, feedforward=ff)
         res = integrate(ctrl, m, poses, 25.0)
-        alpha = kinematics.alpha(res.state[0, -1], 3.0, 0.5)
+        alpha = carmodel.alpha(res.state[0, -1], 3.0, 0.5)
         err = tracking_error(g, 2, alpha[None], m.position(res.t[-1:]))[0]
         if expect_zero:
             assert np.abs(err).max() < 1e-9

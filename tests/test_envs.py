@@ -26,7 +26,7 @@ from dm_control import mjcf
 from dm_control.rl import control as rl_control
 from dm_env import test_utils
 
-from carform_mj import control, envs, kernels, kinematics, scenario, world
+from carform_mj import carmodel, control, envs, kernels, scenario, world
 from carform_mj import rollout as rollout_mod
 from carform_mj.actuators import physical_controller
 from carform_mj.backends import physics
@@ -425,7 +425,7 @@ def test_paper_controller_is_the_core_law(task: str, name: str | None, options: 
         if law.steer_feedback == "physical":
             v, u = law.command(pose, t.steer_state, m, m_dot, alpha=alpha, speed=speed)
         else:  # robot i's own α is that of its fed-back pose, its neighbours' the observed sites
-            own = kinematics.alpha(law.feedback_pose(pose, t.steer_state), law.l3, law.e)
+            own = carmodel.alpha(law.feedback_pose(pose, t.steer_state), law.l3, law.e)
             v, u = np.empty(t.num_robots), np.empty(t.num_robots)
             for i in range(t.num_robots):
                 view = alpha.copy()

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from carform_mj import graph, groups, kinematics, runner, scenario
+from carform_mj import carmodel, graph, groups, runner, scenario
 
 
 @pytest.mark.parametrize(
@@ -22,7 +22,7 @@ def test_marching_group_places_alpha_near_its_slot() -> None:
     shape = graph.grid(3, 4, 10.0)
     table = groups.marching_group("g", shape, graph.knn(shape, 3), 5.0, jitter=0.5, seed=3)
     sc = scenario.from_table(table)
-    alpha = kinematics.alpha(sc.poses, 3.0, 0.5)
+    alpha = carmodel.alpha(sc.poses, 3.0, 0.5)
     want = shape - shape.mean(axis=0)
     assert np.abs(alpha - want).max() <= 0.5 + 1e-12
     # the leader's slot is on m(0)

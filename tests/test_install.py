@@ -150,7 +150,7 @@ def test_the_sdist_carries_the_project_and_its_tests_run(installed):
     tests = [
         "tests/test_scenario.py",
         "tests/test_models.py",
-        "tests/test_kinematics.py",
+        "tests/test_carmodel.py",
         "tests/test_architecture.py",
     ]
     # The pytest script, not `python -m pytest`: the tests import the installed package, not the

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 
-from carform_mj import control, graph, kernels, kinematics
+from carform_mj import carmodel, control, graph, kernels
 from carform_mj.control import Avoidance, Controller
 
 MODES = ("formation", "marching")
@@ -132,7 +132,7 @@ def test_control_step_is_the_numpy_law(mode, feedback, feedforward, limits, avoi
             pose = np.column_stack((rng.uniform(-8, 8, (n, 2)), rng.uniform(-np.pi, np.pi, n),
                                     control.sat(steer, ctrl.steer_limit)))  # fmt: skip
             # A site reading: near eq. (6) of the fed-back pose, not equal to it.
-            true_alpha = kinematics.alpha(ctrl.feedback_pose(pose, steer), ctrl.l3, ctrl.e)
+            true_alpha = carmodel.alpha(ctrl.feedback_pose(pose, steer), ctrl.l3, ctrl.e)
             true_alpha += rng.normal(0, 0.05, (n, 2))
             m, m_dot = rng.uniform(-10, 10, 2), rng.uniform(-3, 3, 2)
             ch = _channel(rng, ctrl, true_alpha) if network == "channel" else None
@@ -194,13 +194,13 @@ def test_closed_loop_rates_are_the_numpy_closed_loop(
             m, m_dot = rng.uniform(-10, 10, 2), rng.uniform(-3, 3, 2)
             pose = state.copy()
             pose[:, 3] = control.sat(state[:, 3], ctrl.steer_limit)
-            true_alpha = kinematics.alpha(ctrl.feedback_pose(pose, state[:, 3]), ctrl.l3, ctrl.e)
+            true_alpha = carmodel.alpha(ctrl.feedback_pose(pose, state[:, 3]), ctrl.l3, ctrl.e)
             ch = _channel(rng, ctrl, true_alpha) if network == "channel" else None
             if ch is None:
                 expected = ctrl.closed_loop_rate(state, m, m_dot)
             else:
                 v, u = _reference_inputs(ctrl, pose, state[:, 3], m, m_dot, true_alpha, ch)
-                expected = kinematics.pose_rate(pose, v, u, ctrl.l3)
+                expected = carmodel.pose_rate(pose, v, u, ctrl.l3)
                 expected[:, 3] = control.steer_state_rate(state[:, 3], u, ctrl.steer_limit, ctrl.ks)
             rate, vu = np.empty((n, 4)), np.empty((n, 2))
             net = None if ch is None else ch.view()
@@ -219,7 +219,7 @@ def test_compiled_law_batch_rows_are_single_calls():
     steer = rng.uniform(-1, 1, (b, n))
     pose = np.concatenate((rng.uniform(-8, 8, (b, n, 2)), rng.uniform(-3, 3, (b, n, 1)),
                            control.sat(steer, ctrl.steer_limit)[..., None]), axis=-1)  # fmt: skip
-    alpha = kinematics.alpha(pose, ctrl.l3, ctrl.e)
+    alpha = carmodel.alpha(pose, ctrl.l3, ctrl.e)
     m, m_dot = rng.uniform(-5, 5, (b, 2)), rng.uniform(-1, 1, (b, 2))
     vu, state, target = batch.step(pose, steer, m, m_dot, alpha, 0.02)
     for k in range(b):
@@ -236,15 +236,15 @@ def test_alpha_point_is_eq6():
     rows = zip(pose[:, 0], pose[:, 1], th, beta, l3, e, strict=True)
     got = np.array([kernels.alpha_point(x, y, np.cos(t), np.sin(t), np.cos(b), np.sin(b), a, c)
                     for x, y, t, b, a, c in rows])  # fmt: skip
-    assert_allclose(got, kinematics.alpha(pose, l3, e), rtol=1e-13, atol=1e-12)
+    assert_allclose(got, carmodel.alpha(pose, l3, e), rtol=1e-13, atol=1e-12)
 
 
 def test_ackermann_beta_is_the_numpy_relation():
     rng = np.random.default_rng(2)
     beta, l1, l3 = rng.uniform(-0.7, 0.7, 100), rng.uniform(0.5, 2, 100), rng.uniform(1.5, 5, 100)
-    left, right = np.moveaxis(kinematics.ackermann_angles(beta, l1, l3), -1, 0)
+    left, right = np.moveaxis(carmodel.ackermann_angles(beta, l1, l3), -1, 0)
     got = np.array(
         [kernels.ackermann_beta(a, b, c, d) for a, b, c, d in zip(left, right, l1, l3, strict=True)]
     )
-    assert_allclose(got, kinematics.ackermann_beta(left, right, l1, l3), rtol=1e-13, atol=1e-13)
+    assert_allclose(got, carmodel.ackermann_beta(left, right, l1, l3), rtol=1e-13, atol=1e-13)
     assert_allclose(got, beta, atol=1e-12)

@@ -12,12 +12,12 @@ from numpy.testing import assert_allclose
 from scipy.linalg import expm
 
 from carform_mj import (
+    carmodel,
     control,
     feasibility,
     graph,
     groups,
     kernels,
-    kinematics,
     metrics,
     scenario,
     sweep,
@@ -62,7 +62,7 @@ def test_in_the_linear_region_the_command_is_the_paper_laws():
     for _ in range(200):
         pose = np.column_stack((rng.uniform(-20, 20, (4, 2)), rng.uniform(-np.pi, np.pi, 4),
                                 rng.uniform(-0.2, 0.2, 4)))  # fmt: skip
-        alpha = kinematics.alpha(pose, 3.0, 0.5)
+        alpha = carmodel.alpha(pose, 3.0, 0.5)
         m = alpha[2] + rng.normal(0, 0.05, 2)
         # The neighbours' α near their slots: the consensus errors are a few cm.
         shape = g.shape()
@@ -99,7 +99,7 @@ def test_without_a_field_only_the_grip_bounds_the_alpha_rate():
     for _ in range(100):
         pose = np.column_stack((rng.uniform(-30, 30, (3, 2)), rng.uniform(-np.pi, np.pi, 3),
                                 rng.uniform(-0.5, 0.5, 3)))  # fmt: skip
-        alpha = kinematics.alpha(pose, 3.0, 0.5)
+        alpha = carmodel.alpha(pose, 3.0, 0.5)
         m, m_dot = rng.uniform(-30, 30, 2), rng.uniform(-3, 3, 2)
         rate = paper.alpha_rate(alpha, m, m_dot)
         assert (np.hypot(*rate.T) > 3.0 * 2.0).any()  # errors of metres: α̇ over l3·v_max

@@ -14,7 +14,7 @@ import pytest
 from numpy.testing import assert_allclose
 from scipy.stats import qmc
 
-from carform_mj import kernels, kinematics, robots, scenario, trajectory, world
+from carform_mj import carmodel, kernels, robots, scenario, trajectory, world
 from carform_mj.resources import MODELS_DIR
 from carform_mj.vehicle import MECHANICAL_STEER_LIMIT, Vehicle
 
@@ -390,7 +390,7 @@ def test_measured_pose_returns_the_placed_pose(kind):
     assert_allclose(wrap(pose[:, 2] - poses[:, 2]), 0.0, atol=1e-6)
     assert_allclose(world.measured_alpha(model, data, index), formula_alpha(poses, 3.0, 0.5), atol=1e-6)
     # The steering servos start at β, so that the first step does not steer back to 0.
-    knuckles = poses[:, 3:] if kind == "tricycle" else kinematics.ackermann_angles(poses[:, 3], 1.5, 3.0)
+    knuckles = poses[:, 3:] if kind == "tricycle" else carmodel.ackermann_angles(poses[:, 3], 1.5, 3.0)
     assert_allclose(data.ctrl[index.steer_actuator], knuckles, atol=1e-12)
 
 
@@ -431,7 +431,7 @@ def test_steer_limit_sets_joint_and_servo_ranges(kind):
     if kind == "tricycle":
         assert_allclose(ranges, [[-b, b]])
     else:
-        inner, outer = np.moveaxis(kinematics.ackermann_angles(b, p.l1, p.l3), -1, 0)
+        inner, outer = np.moveaxis(carmodel.ackermann_angles(b, p.l1, p.l3), -1, 0)
         assert_allclose(ranges, [[-outer, inner], [-inner, outer]])
     # Without steer_limit the robot keeps its mechanical stop, the file's range.
     default = world.robot_spec(Vehicle(model=kind)).compile()
@@ -441,7 +441,7 @@ def test_steer_limit_sets_joint_and_servo_ranges(kind):
     if kind == "tricycle":
         assert_allclose(mechanical, [[-stop, stop]])
     else:
-        inner, outer = np.moveaxis(kinematics.ackermann_angles(stop, p.l1, p.l3), -1, 0)
+        inner, outer = np.moveaxis(carmodel.ackermann_angles(stop, p.l1, p.l3), -1, 0)
         assert_allclose(mechanical, [[-outer, inner], [-inner, outer]])
     assert_allclose(np.array([default.actuator(n).ctrlrange for n in names]), mechanical)
     file_model = mujoco.MjModel.from_xml_path(str(robots.ROBOT_XML[kind]))
@@ -485,13 +485,13 @@ def test_apply_inputs_limits_speed_steering_and_rate():
 
 
 def test_apply_inputs_ackermann_matches_the_numpy_relations():
-    """The compiled mapping against kinematics.ackermann_angles / ackermann_beta and wheel_rates."""
+    """The compiled mapping against carmodel.ackermann_angles / ackermann_beta and wheel_rates."""
     rng = np.random.default_rng(5)
     params = [Vehicle(model="ackermann", max_steer_rate=0.8, max_speed=15.0 * 0.35) for _ in range(3)]
     poses = [[30.0 * i, 0.0, 0.0, b] for i, b in enumerate(rng.uniform(-0.4, 0.4, 3))]
     model, data, index = compile_world(params, poses)
     data.qpos[index.steer_qpos] += rng.uniform(-0.02, 0.02, index.steer_qpos.shape)  # off Ackermann a bit
-    previous = kinematics.ackermann_beta(
+    previous = carmodel.ackermann_beta(
         *np.moveaxis(data.ctrl[index.steer_actuator], -1, 0), index.l1, index.l3
     )
     beta_cmd, v = rng.uniform(-0.6, 0.6, 3), rng.uniform(-8.0, 8.0, 3)
@@ -499,7 +499,7 @@ def test_apply_inputs_ackermann_matches_the_numpy_relations():
     target = previous + np.clip(beta_cmd - previous, -0.04, 0.04)
     assert_allclose(applied[:, 1], target, atol=1e-12)
     assert_allclose(
-        data.ctrl[index.steer_actuator], kinematics.ackermann_angles(target, index.l1, index.l3), atol=1e-12
+        data.ctrl[index.steer_actuator], carmodel.ackermann_angles(target, index.l1, index.l3), atol=1e-12
     )
     knuckles = data.qpos[index.steer_qpos]
     rates = world.wheel_rates(index, world.steering_angle(index, knuckles), knuckles)
@@ -609,7 +609,7 @@ def test_ackermann_wheel_axes_meet_on_the_rear_axle_line():
     for beta in np.linspace(-1.2, 1.2, 25):
         if abs(beta) < 1e-9:
             continue
-        left, right = np.moveaxis(kinematics.ackermann_angles(beta, l1, l3), -1, 0)
+        left, right = np.moveaxis(carmodel.ackermann_angles(beta, l1, l3), -1, 0)
         # Each wheel axle: through the wheel centre, perpendicular to the wheel's heading.
         points = np.array([[l3, l1], [l3, -l1]])
         dirs = np.array([[-math.sin(left), math.cos(left)], [-math.sin(right), math.cos(right)]])
@@ -624,9 +624,9 @@ def test_ackermann_wheel_axes_meet_on_the_rear_axle_line():
 def test_ackermann_inverse_round_trip():
     beta = np.linspace(-1.4, 1.4, 57)
     for l1, l3 in [(1.5, 3.0), (0.8, 2.6)]:
-        left, right = np.moveaxis(kinematics.ackermann_angles(beta, l1, l3), -1, 0)
-        assert_allclose(kinematics.ackermann_beta(left, right, l1, l3), beta, atol=1e-12)
-    assert_allclose(kinematics.ackermann_angles(0.0, 1.5, 3.0), [0.0, 0.0])
+        left, right = np.moveaxis(carmodel.ackermann_angles(beta, l1, l3), -1, 0)
+        assert_allclose(carmodel.ackermann_beta(left, right, l1, l3), beta, atol=1e-12)
+    assert_allclose(carmodel.ackermann_angles(0.0, 1.5, 3.0), [0.0, 0.0])
 
 
 # --- Vehicle --------------------------------------------------------------------------------

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from carform_mj import estimates, kernels, kinematics, metrics, openloop, runner, scenario
+from carform_mj import carmodel, estimates, kernels, metrics, openloop, runner, scenario
 from carform_mj.backends import kinematic
 from carform_mj.rollout import CORE_FIELDS
 
@@ -127,8 +127,8 @@ def test_inputs_outside_open_loop_and_speeds_beyond_max_speed() -> None:
 
 
 def test_open_loop_kernel_matches_the_numpy_rk4() -> None:
-    """:func:`kernels.open_loop_segment` against RK4 of :func:`kinematics.pose_rate` with the steering
-    rate of :func:`kinematics.open_loop_steer_rate`: rows switching, one robot rate-limited."""
+    """:func:`kernels.open_loop_segment` against RK4 of :func:`carmodel.pose_rate` with the steering
+    rate of :func:`carmodel.open_loop_steer_rate`: rows switching, one robot rate-limited."""
     rng = np.random.default_rng(3)
     n, h, nsteps, every = 3, 0.01, 60, 4
     x0 = np.column_stack([rng.normal(size=(n, 3)), rng.uniform(-0.3, 0.3, n)])
@@ -146,13 +146,13 @@ def test_open_loop_kernel_matches_the_numpy_rk4() -> None:
     for g in range(nsteps):
         r = np.searchsorted(starts[0], g, side="right") - 1
         v = v_tab[0, r]
-        u = kinematics.open_loop_steer_rate(x[:, 3], beta_tab[0, r], h, u_max[0])
+        u = carmodel.open_loop_steer_rate(x[:, 3], beta_tab[0, r], h, u_max[0])
         if g % every == 0:
             np.testing.assert_allclose(out_state[0, g // every], x, rtol=0, atol=1e-13)
             np.testing.assert_allclose(out_vu[0, g // every], np.column_stack([v, u]), rtol=0, atol=1e-12)
 
         def f(y: np.ndarray, v: np.ndarray = v, u: np.ndarray = u) -> np.ndarray:
-            return kinematics.pose_rate(y, v, u, l3[0])
+            return carmodel.pose_rate(y, v, u, l3[0])
 
         k1 = f(x)
         k2 = f(x + 0.5 * h * k1)

@@ -30,7 +30,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from carform_mj import cli, graph, kinematics, metrics, runner, scenario, world
+from carform_mj import carmodel, cli, graph, metrics, runner, scenario, world
 from carform_mj.backends import physics
 from carform_mj.control import Controller
 from carform_mj.kernels import CompiledLaw
@@ -183,7 +183,7 @@ def test_compiled_law_equals_numpy_reference(mode, feedforward, steer_feedback, 
                 v, u = ctrl.command(pose, steer_state, m, m_dot, alpha)
             else:  # what physics passes without a site: eq. (6) of the fed-back pose
                 v, u = ctrl.command(pose, steer_state, m, m_dot)
-                alpha = kinematics.alpha(ctrl.feedback_pose(pose, steer_state), ctrl.l3, ctrl.e)
+                alpha = carmodel.alpha(ctrl.feedback_pose(pose, steer_state), ctrl.l3, ctrl.e)
             got = law.command(pose, steer_state, m, m_dot, alpha)
             assert got.shape == (n, 2)
             assert_allclose(got[:, 0], v, rtol=1e-12, atol=1e-12)

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from carform_mj import control, kinematics, scenario, world
+from carform_mj import carmodel, control, scenario, world
 from carform_mj.backends import physics
 
 DURATION = 1.5  # [s]: 750 steps, enough for the servos, contacts and the law to act
@@ -141,7 +141,7 @@ def test_control_step_is_the_numpy_reference_law(sim2):
 
     pose = world.pose_from_qpos(w.index, qpos)
     alpha = world.alpha_from_qpos(w.index, qpos)
-    np.testing.assert_allclose(alpha, kinematics.alpha(pose, ctrl.l3, ctrl.e), atol=1e-12)
+    np.testing.assert_allclose(alpha, carmodel.alpha(pose, ctrl.l3, ctrl.e), atol=1e-12)
     vu = np.stack(ctrl.command(pose, held, m, md, alpha=alpha), axis=-1)
     np.testing.assert_allclose(plant.held[0], held, rtol=0, atol=0)
     rate = control.steer_state_rate(held, vu[:, 1], ctrl.steer_limit, ctrl.ks)

@@ -94,22 +94,22 @@ def test_formation_wedge_slots_are_apart_and_optimally_assigned() -> None:
     """The V is one physical cars can hold, reached without crossing the group (its TOML says why)."""
     from scipy.optimize import linear_sum_assignment
 
-    from carform_mj import kinematics
+    from carform_mj import carmodel
 
     sc = scenario.load("formation_wedge")
     shape = sc.graph.shape()
     # Slots farther apart than two cars reach from their α: no headings make two chassis overlap.
     v = sc.vehicles[0]
-    box = kinematics.footprint(v.l1, v.l3, v.wheel_radius)
+    box = carmodel.footprint(v.l1, v.l3, v.wheel_radius)
     beta = np.linspace(-np.pi / 2, np.pi / 2, 181)
-    corners = kinematics.footprint_corners(np.c_[np.zeros((181, 3)), beta][:, None], box[None])[:, 0]
-    tip = kinematics.alpha(np.c_[np.zeros((181, 3)), beta], v.l3, v.e)
+    corners = carmodel.footprint_corners(np.c_[np.zeros((181, 3)), beta][:, None], box[None])[:, 0]
+    tip = carmodel.alpha(np.c_[np.zeros((181, 3)), beta], v.l3, v.e)
     reach = np.linalg.norm(corners - tip[:, None], axis=-1).max()
     gaps = np.linalg.norm(shape[:, None] - shape[None], axis=-1)[np.triu_indices(sc.num_robots, 1)]
     assert gaps.min() > 2 * reach
     # Robot i's slot is row i of the optimal assignment of slots to the starting α (the squared
     # distances, the translation being free: both centred).
-    start = kinematics.alpha(sc.poses, sc.vehicle_array("l3"), sc.vehicle_array("e"))
+    start = carmodel.alpha(sc.poses, sc.vehicle_array("l3"), sc.vehicle_array("e"))
     a, c = start - start.mean(axis=0), shape - shape.mean(axis=0)
     cost = ((a[:, None] - c[None]) ** 2).sum(axis=-1)
     _, cols = linear_sum_assignment(cost)

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 
-from carform_mj import kinematics, runner, scenario, sweep
+from carform_mj import carmodel, runner, scenario, sweep
 from carform_mj.resources import SWEEPS_DIR
 from carform_mj.rollout import reference
 
@@ -243,7 +243,7 @@ def test_pose_perturbation_is_drawn_from_each_rollouts_own_seed():
 
 def test_initial_heading_offset_and_distance_scale():
     def error0(sc: scenario.Scenario) -> np.ndarray:
-        alpha = kinematics.alpha(sc.poses[None], sc.vehicle_array("l3"), sc.vehicle_array("e"))
+        alpha = carmodel.alpha(sc.poses[None], sc.vehicle_array("l3"), sc.vehicle_array("e"))
         return (alpha - reference(sc, np.zeros(1), alpha)[1])[0]
 
     table = small(

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from carform_mj import cli, kinematics, scenario
+from carform_mj import carmodel, cli, scenario
 from carform_mj.rollout import Rollout
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -78,13 +78,13 @@ def test_the_spacing_is_the_chassis_reach() -> None:
     v = scenario.load(ROOT / "scenarios" / "paper_marching.toml").vehicles[0]  # the default car
     beta = np.linspace(-np.pi / 2, np.pi / 2, 721)
     poses = np.c_[np.zeros((beta.size, 3)), beta]
-    corners = kinematics.footprint_corners(
-        poses[:, None], kinematics.footprint(v.l1, v.l3, v.wheel_radius)[None]
+    corners = carmodel.footprint_corners(
+        poses[:, None], carmodel.footprint(v.l1, v.l3, v.wheel_radius)[None]
     )[:, 0]
-    reach = np.linalg.norm(corners - kinematics.alpha(poses, v.l3, v.e)[:, None], axis=-1).max()
+    reach = np.linalg.norm(corners - carmodel.alpha(poses, v.l3, v.e)[:, None], axis=-1).max()
     assert f"{2 * reach:.2f} m" == "8.74 m" and f"{reach:.2f} m" == "4.37 m"
     assert "**8.74 m**" in TEXT and "4.37 m from α" in TEXT
-    box = kinematics.footprint(v.l1, v.l3, v.wheel_radius)
+    box = carmodel.footprint(v.l1, v.l3, v.wheel_radius)
     assert f"{2 * box[1]:.1f} m × {2 * box[2]:.1f} m box" in TEXT
     assert box[0] + box[1] == pytest.approx(v.l3 + v.e)  # "α sits at its front edge"
 

@@ -13,7 +13,7 @@ import pytest
 import slip_worlds  # tests/: the slip-tyre worlds shared with test_dynamics
 from numpy.testing import assert_allclose, assert_array_equal
 
-from carform_mj import kernels, kinematics, scenario, tyres, world
+from carform_mj import carmodel, kernels, scenario, tyres, world
 from carform_mj.backends import physics
 from carform_mj.vehicle import Vehicle
 
@@ -280,7 +280,7 @@ def test_the_ackermann_cars_radius_grows_as_the_single_tracks_at_low_lateral_acc
             yaw, speed, v_cg = (rows[:, i].mean() for i in range(1, 4))
             ix = w.index
             left, right = w.data.qpos[ix.steer_qpos[0]]
-            delta = float(kinematics.ackermann_beta(left, right, ix.l1[0], ix.l3[0]))
+            delta = float(carmodel.ackermann_beta(left, right, ix.l1[0], ix.l3[0]))
             yaw_st, slip_st = st_steady(st, p, v_cg, delta)
             v_y = v_cg * math.sin(slip_st)
             radius, radius_st = (

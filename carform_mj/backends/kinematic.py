@@ -214,7 +214,7 @@ def integrate_open_loop(
     (:func:`carform_mj.openloop.tables`).
 
     The steering angle follows each target at the robot's ``max_steer_rate`` (u held over each
-    step, :func:`carform_mj.kinematics.open_loop_steer_rate`), and within one step without one.
+    step, :func:`carform_mj.carmodel.open_loop_steer_rate`), and within one step without one.
 
     Returns:
         A :class:`KinematicResult` (state's last column: β; ``control``: the applied (v, u)).

@@ -37,7 +37,7 @@ import numpy as np
 from dm_control import composer, mjcf
 from dm_control.composer.observation import observable
 
-from carform_mj import kernels, kinematics, world
+from carform_mj import carmodel, kernels, world
 from carform_mj.envs import index as world_index
 from carform_mj.vehicle import Vehicle
 
@@ -290,7 +290,7 @@ class CarLikeRobot(composer.Robot):
         """Steering joint angles that realise the (virtual) steering angle β, shape (S,)."""
         if self._params.model == "tricycle":
             return np.array([beta])
-        return kinematics.ackermann_angles(beta, self._params.l1, self._params.l3)
+        return carmodel.ackermann_angles(beta, self._params.l1, self._params.l3)
 
 
 # Attributes that robot_spec edits, per element kind: MjSpec.to_xml writes numbers with 6

@@ -3,7 +3,7 @@
 The backends (:mod:`carform_mj.backends`), the MuJoCo world read-outs (:mod:`carform_mj.world`), the
 metrics and the envs call these functions as ``kernels.NAME``: this module gathers the topic
 modules' public names, and that is the package's API. Each kernel has a numpy reference elsewhere
-that the tests compare it with on random inputs (``control.py`` for the laws, ``kinematics.py`` for
+that the tests compare it with on random inputs (``control.py`` for the laws, ``carmodel.py`` for
 eq. 6 and the Ackermann relations, ``world.wheel_rates`` for the wheel rates, brute force for the
 distances).
 

@@ -1,7 +1,7 @@
 """The kernels' geometry: eq. (6), the Ackermann and wheel-rate relations, the free joint's
 rotation, and the distances between cars' chassis that the metrics take.
 
-Numpy references: :func:`carform_mj.kinematics.alpha` (eq. 6), :mod:`carform_mj.kinematics`'
+Numpy references: :func:`carform_mj.carmodel.alpha` (eq. 6), :mod:`carform_mj.carmodel`'
 Ackermann relations, :func:`carform_mj.world.wheel_rates`, brute force for the distances
 (:func:`carform_mj.metrics.min_pair_distance`).
 """
@@ -20,13 +20,13 @@ from .cache import CACHE
 def alpha_point(x, y, ct, st, cb, sb, l3, e):
     """Eq. (6), the one compiled form: α = (x, y) + l3·(cos θ, sin θ) + e·(cos(θ+β), sin(θ+β)),
     from cos/sin of θ (``ct``, ``st``) and of β (``cb``, ``sb``), θ+β by the addition formulas.
-    :func:`carform_mj.kinematics.alpha` is its numpy reference."""
+    :func:`carform_mj.carmodel.alpha` is its numpy reference."""
     return x + l3 * ct + e * (ct * cb - st * sb), y + l3 * st + e * (st * cb + ct * sb)
 
 
 @numba.njit(cache=CACHE)
 def ackermann_beta(left, right, l1, l3):
-    """Scalar :func:`carform_mj.kinematics.ackermann_beta` for the compiled read-outs and servo targets."""
+    """Scalar :func:`carform_mj.carmodel.ackermann_beta` for the compiled read-outs and servo targets."""
     from_left = math.atan2(l3 * math.sin(left), l3 * math.cos(left) + l1 * math.sin(left))
     from_right = math.atan2(l3 * math.sin(right), l3 * math.cos(right) - l1 * math.sin(right))
     return 0.5 * (from_left + from_right)
@@ -37,7 +37,7 @@ def knuckle_angle(beta, wheel_steer, l1, l3, ackermann):
     """The steering-joint angle [rad] that turns a wheel with steering column ``wheel_steer`` (−1:
     a fixed wheel, 0 rad) when the car's (virtual) steering angle is ``beta``: β itself on the
     tricycle, the Ackermann left (column 0) and right (1) angles of
-    :func:`carform_mj.kinematics.ackermann_angles` (the scalar forms of :func:`servo_targets`)."""
+    :func:`carform_mj.carmodel.ackermann_angles` (the scalar forms of :func:`servo_targets`)."""
     if wheel_steer < 0:
         return 0.0
     if not ackermann:

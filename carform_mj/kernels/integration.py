@@ -252,7 +252,7 @@ def rk4_channel_segment_parallel(state, seg, per_exchange, laws, extensions, net
 @numba.njit(cache=CACHE)
 def open_loop_rates(x, vu, l3, out):
     """Rates ``out`` ``(N, 4)`` of eq. (2) with β̇ = u at the state ``x`` ``(N, 4)`` (x, y, θ, β) and
-    inputs ``vu`` ``(N, 2)`` (v [1/s], u [rad/s]): :func:`carform_mj.kinematics.pose_rate`, compiled."""
+    inputs ``vu`` ``(N, 2)`` (v [1/s], u [rad/s]): :func:`carform_mj.carmodel.pose_rate`, compiled."""
     for i in range(x.shape[0]):
         v = vu[i, 0]
         speed = l3[i] * math.cos(x[i, 3]) * v
@@ -271,7 +271,7 @@ def open_loop_entry(b, state, seg, inputs, out_state, out_vu):
     from global step ``starts[b, r]`` on: v = ``v[b, r]`` [1/s] and the steering target
     ``beta[b, r]`` [rad]. Over each step the steering rate is held at
     ``u = clip((target − β)/h, ±u_max)`` (``inf``: the target is reached in one step),
-    :func:`carform_mj.kinematics.open_loop_steer_rate`. Recorded like :func:`rk4_entry`: at step s
+    :func:`carform_mj.carmodel.open_loop_steer_rate`. Recorded like :func:`rk4_entry`: at step s
     with ``s % every == 0``, the state and that step's inputs.
     """
     step0, nsteps, h, every = seg.step0, seg.nsteps, seg.h, seg.every

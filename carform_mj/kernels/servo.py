@@ -42,8 +42,8 @@ def servo_targets(v, beta_cmd, dt, ctrl, qpos, index, cars, b, ref_accel, applie
         measured: ``(N,)`` each car's measured v [1/s], or ``None``: with it the wheels of the cars
             whose ``cars.drive_slip`` > 0 turn at :func:`drive_speed` of the applied v.
 
-    The Ackermann relations are those of :func:`carform_mj.kinematics.ackermann_angles` and
-    :func:`~carform_mj.kinematics.ackermann_beta`, written for scalars (tested equal).
+    The Ackermann relations are those of :func:`carform_mj.carmodel.ackermann_angles` and
+    :func:`~carform_mj.carmodel.ackermann_beta`, written for scalars (tested equal).
     """
     steer_actuator, steer_qpos, wheel_actuator = index.steer_actuator, index.steer_qpos, index.wheel_actuator
     wheel_steer, ackermann = index.wheel_steer, index.ackermann

@@ -160,7 +160,7 @@ class Track:
             index: the world's :class:`~carform_mj.world.WorldIndex` (car geometry, wheels).
             n: the number of robots of the rollout (the world may hold 2n cars, with ghosts).
         """
-        from carform_mj import kinematics
+        from carform_mj import carmodel
 
         pose = np.array(rollout.pose, dtype=np.float64)
         pose[..., 2:] = np.unwrap(pose[..., 2:], axis=0)
@@ -169,7 +169,7 @@ class Track:
         if index.model == "tricycle":
             knuckles = beta[..., None]
         else:
-            knuckles = kinematics.ackermann_angles(beta, l1, l3)
+            knuckles = carmodel.ackermann_angles(beta, l1, l3)
         # Each wheel's rolling angle: the distance its centre moved along its heading, over r.
         xy = index.wheel_xy[:n]  # (N, W, 2) chassis frame
         c, s = np.cos(pose[..., 2])[..., None], np.sin(pose[..., 2])[..., None]

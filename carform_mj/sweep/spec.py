@@ -24,8 +24,8 @@ from typing import Any
 
 import numpy as np
 
+from carform_mj import carmodel, rollout, scenario_files
 from carform_mj import config as cfg
-from carform_mj import kinematics, rollout, scenario_files
 from carform_mj import scenario as scn
 from carform_mj.backends import BACKENDS
 from carform_mj.control import sat
@@ -110,7 +110,7 @@ def _scale_initial_error(table: dict[str, Any], s: float) -> None:
         raise ValueError(f"initial.distance_scale needs a valid scenario first: {err}") from None
     pose = sc.poses.copy()
     pose[:, 3] = sat(pose[:, 3], sc.vehicle_array("steer_limit"))
-    alpha = kinematics.alpha(pose[None], sc.vehicle_array("l3"), sc.vehicle_array("e"))
+    alpha = carmodel.alpha(pose[None], sc.vehicle_array("l3"), sc.vehicle_array("e"))
     _, ref = rollout.reference(sc, np.zeros(1), alpha)
     shift = (s - 1.0) * (alpha[0] - ref[0])
     for robot, d in zip(table["robots"], shift, strict=True):

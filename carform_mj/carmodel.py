@@ -1,4 +1,5 @@
-"""Ideal kinematics of the (1,1) car-like robot: eq. (2), (3), (6), (8)-(10) of the paper.
+"""The (1,1) car-like robot's ideal model: its kinematics, eq. (2), (3), (6), (8)-(10) of the paper,
+and its chassis footprint (the box the cars collide with; :func:`footprint`).
 
 Conventions (see ``docs/conventions.md``):
 
