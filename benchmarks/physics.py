@@ -39,21 +39,25 @@ import mujoco
 import numpy as np
 from _timing import alternating, min_med  # benchmarks/ is on sys.path when a script runs
 
-from carform_mj import carmodel, graph, groups, runner, scenario, world
+from carform_mj import carmodel, graph, marching_groups, runner, scenario, world
 from carform_mj.backends import physics
 
 
 def grid_march(rows: int, cols: int, duration: float, *, spacing: float = 12.0, seed: int = 0) -> dict:
     """A scenario table: rows·cols robots on a grid (4-NN graph) marching along a circle."""
     shape = graph.grid(rows, cols, spacing)
-    return groups.marching_group(f"bench_grid_{rows * cols}", shape, graph.knn(shape, 4), duration, seed=seed)
+    return marching_groups.marching_group(
+        f"bench_grid_{rows * cols}", shape, graph.knn(shape, 4), duration, seed=seed
+    )
 
 
 def group_of(n: int, duration: float = 1.0) -> dict:
     """A scenario table: n robots on the first n places of a 12 m grid, marching (4-NN graph)."""
     cols = math.isqrt(n - 1) + 1
     shape = graph.grid(-(-n // cols), cols, 12.0)[:n]
-    return groups.marching_group(f"bench_group_{n}", shape, graph.knn(shape, min(4, n - 1)), duration)
+    return marching_groups.marching_group(
+        f"bench_group_{n}", shape, graph.knn(shape, min(4, n - 1)), duration
+    )
 
 
 # -- 1. build --------------------------------------------------------------------------------------

@@ -2,14 +2,14 @@
 marching along a circle (issue 6: many robots, both backends).
 
 Run: ``python scenarios/group_grid_30.py [--backend physics] [carform run options]`` or
-``carform run group_grid_30``. The table comes from :func:`carform_mj.groups.marching_group`.
+``carform run group_grid_30``. The table comes from :func:`carform_mj.marching_groups.marching_group`.
 """
 
 import sys
 
 from carform_mj import graph
 from carform_mj.cli import run_script
-from carform_mj.groups import marching_group
+from carform_mj.marching_groups import marching_group
 
 
 def scenario() -> dict:

@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from carform_mj import backends, groups, io, metrics, scenario, scenario_files, sweep
+from carform_mj import backends, io, marching_groups, metrics, scenario, scenario_files, sweep
 from carform_mj.cli import parse_setting
 from carform_mj.rollout import RolloutError
 
@@ -195,8 +195,8 @@ def basin_maps(path: Path) -> Path:
 
 
 def random_case(seed: int) -> scenario.Scenario:
-    """The random formation :func:`carform_mj.groups.random_marching` of ``seed``."""
-    return scenario.from_table(groups.random_marching(seed))
+    """The random formation :func:`carform_mj.marching_groups.random_marching` of ``seed``."""
+    return scenario.from_table(marching_groups.random_marching(seed))
 
 
 def random_formations(count: int) -> dict:

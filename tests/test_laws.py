@@ -16,8 +16,8 @@ from carform_mj import (
     control,
     feasibility,
     graph,
-    groups,
     kernels,
+    marching_groups,
     metrics,
     scenario,
     sweep,
@@ -118,10 +118,10 @@ def test_without_a_field_only_the_grip_bounds_the_alpha_rate():
 
 @pytest.mark.slow
 def test_on_random_formations_the_new_law_converges_more_often():
-    """docs/laws.md, "Not a global result": over the first 80 draws of ``groups.random_marching``
+    """docs/laws.md, "Not a global result": over the first 80 draws of ``marching_groups.random_marching``
     (kinematic, 120 s) the saturation-aware law converges in more than the paper's law (74 and 67
     when written). Not a superset: 2 converge only with the paper's law, which no test asserts."""
-    scenarios = [scenario.from_table(groups.random_marching(seed)) for seed in range(80)]
+    scenarios = [scenario.from_table(marching_groups.random_marching(seed)) for seed in range(80)]
     converged = {}
     for law in ("paper", "saturation_aware"):
         runs = [kinematic.simulate(with_law(sc, law)) for sc in scenarios]

@@ -10,13 +10,13 @@ import mujoco
 import numpy as np
 import pytest
 
-from carform_mj import cli, graph, groups, render, runner, scenario
+from carform_mj import cli, graph, marching_groups, render, runner, scenario
 
 
 @pytest.fixture(scope="module")
 def thousand() -> tuple[scenario.Scenario, object]:
     shape = graph.grid(25, 40, 10.0)
-    sc = scenario.from_table(groups.marching_group("group_1000", shape, graph.knn(shape, 4), 1.0))
+    sc = scenario.from_table(marching_groups.marching_group("group_1000", shape, graph.knn(shape, 4), 1.0))
     return sc, runner.simulate(sc)
 
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from carform_mj import carmodel, graph, groups, runner, scenario
+from carform_mj import carmodel, graph, marching_groups, runner, scenario
 
 
 @pytest.mark.parametrize(
@@ -20,7 +20,7 @@ def test_shipped_groups_load_and_start_apart(name: str, n: int) -> None:
 
 def test_marching_group_places_alpha_near_its_slot() -> None:
     shape = graph.grid(3, 4, 10.0)
-    table = groups.marching_group("g", shape, graph.knn(shape, 3), 5.0, jitter=0.5, seed=3)
+    table = marching_groups.marching_group("g", shape, graph.knn(shape, 3), 5.0, jitter=0.5, seed=3)
     sc = scenario.from_table(table)
     alpha = carmodel.alpha(sc.poses, 3.0, 0.5)
     want = shape - shape.mean(axis=0)
@@ -73,8 +73,8 @@ def test_random_marching_draws_formations_within_the_cars_limits():
 
     sizes = set()
     for seed in range(40):
-        table = groups.random_marching(seed)
-        assert table == groups.random_marching(seed)
+        table = marching_groups.random_marching(seed)
+        assert table == marching_groups.random_marching(seed)
         sc = scenario.from_table(table)
         sizes.add(sc.num_robots)
         v, tr = sc.vehicles[0], sc.trajectory
