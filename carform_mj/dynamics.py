@@ -60,7 +60,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from carform_mj import actuators, kernels, tyres, world
+from carform_mj import kernels, mujoco_car, tyres, world
 from carform_mj.vehicle import GRAVITY, Vehicle
 
 RELAXATION_LENGTH = tyres.RELAXATION_LENGTH
@@ -157,7 +157,7 @@ class Body:
 @functools.lru_cache(maxsize=64)
 def vehicle_body(vehicle: Vehicle) -> Body:
     """The (1-robot) :class:`Body` of ``vehicle``, from its one-car world (cached)."""
-    return Body.from_model(*actuators.vehicle_world((vehicle,)))
+    return Body.from_model(*mujoco_car.vehicle_world((vehicle,)))
 
 
 def load_map(wheel_xy: np.ndarray, cg: np.ndarray, height: np.ndarray, mass: np.ndarray) -> np.ndarray:
@@ -216,7 +216,7 @@ def initial_state(poses: np.ndarray, num_wheels: int) -> np.ndarray:
     return x
 
 
-def tyre_step(body: Body, act: actuators.Actuators, x: np.ndarray, stiffness: float, friction: float,
+def tyre_step(body: Body, act: mujoco_car.Actuators, x: np.ndarray, stiffness: float, friction: float,
               h: float) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """The tyres of one step, the numpy reference of :func:`carform_mj.kernels.dynamic_tyres`.
 
@@ -234,7 +234,7 @@ def tyre_step(body: Body, act: actuators.Actuators, x: np.ndarray, stiffness: fl
     u, w, r = x[:, kernels.X_U, None], x[:, kernels.X_W, None], x[:, kernels.X_R, None]
     rel = act.wheel_xy - body.cg[:, None, :]
     vx, vy = u - r * rel[..., 1], w + r * rel[..., 0]
-    delta = actuators.knuckle_angles(act, x[:, kernels.X_BETA])
+    delta = mujoco_car.knuckle_angles(act, x[:, kernels.X_BETA])
     c, s = np.cos(delta), np.sin(delta)
     v_long, v_lat = vx * c + vy * s, -vx * s + vy * c
     spin = x[:, kernels.X_SPIN : kernels.X_SPIN + nw]
@@ -408,7 +408,7 @@ def contact_forces(body: Body, x: np.ndarray, h: float, tyre_force: np.ndarray, 
     return out
 
 
-def body_rates(body: Body, act: actuators.Actuators, x: np.ndarray, force: np.ndarray, steer_cmd: np.ndarray,
+def body_rates(body: Body, act: mujoco_car.Actuators, x: np.ndarray, force: np.ndarray, steer_cmd: np.ndarray,
                wheel_cmd: np.ndarray, contact: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
     """The dynamic body's rates under held forces, the numpy reference of
     :func:`carform_mj.kernels.dynamic_rates`.
@@ -448,7 +448,7 @@ def body_rates(body: Body, act: actuators.Actuators, x: np.ndarray, force: np.nd
     return out
 
 
-def step(body: Body, act: actuators.Actuators, x: np.ndarray, steer_cmd: np.ndarray, wheel_cmd: np.ndarray,
+def step(body: Body, act: mujoco_car.Actuators, x: np.ndarray, steer_cmd: np.ndarray, wheel_cmd: np.ndarray,
          stiffness: float, friction: float, h: float, contacts: bool = True) -> np.ndarray:  # fmt: skip
     """One step of ``h`` [s] in numpy, the reference of :func:`carform_mj.kernels.dynamic_step`:
     :func:`tyre_step` and :func:`contact_forces` (added to the stored acceleration at the box's
@@ -473,7 +473,7 @@ def step(body: Body, act: actuators.Actuators, x: np.ndarray, steer_cmd: np.ndar
     return x
 
 
-def transfer_acceleration(body: Body, act: actuators.Actuators, accel: np.ndarray, spin_rate: np.ndarray,
+def transfer_acceleration(body: Body, act: mujoco_car.Actuators, accel: np.ndarray, spin_rate: np.ndarray,
                           beta: np.ndarray) -> np.ndarray:  # fmt: skip
     """``(N, 2)`` the acceleration [m/s²] whose quasi-static transfer the loads carry (the input of
     :attr:`Body.load_map`): ``accel`` (N, 2), the centre of mass's acceleration by the forces
@@ -481,7 +481,7 @@ def transfer_acceleration(body: Body, act: actuators.Actuators, accel: np.ndarra
     momentum change ``Σ J_w·ω̇_w·(cos δ_w, sin δ_w)/(M·h_c)``: a wheel spinning up by ``spin_rate``
     ω̇_w (N, W) [rad/s²] takes the moment ``J_w·ω̇_w`` about its axle (knuckle angle δ_w at the
     steering angles ``beta`` (N,)) from the chassis, and its wheels' loads balance it."""
-    delta = actuators.knuckle_angles(act, beta)
+    delta = mujoco_car.knuckle_angles(act, beta)
     torque = body.spin_inertia * spin_rate / (body.mass * body.cg_height)[:, None]
     moment = np.stack([(torque * np.cos(delta)).sum(axis=-1), (torque * np.sin(delta)).sum(axis=-1)], -1)
     return accel + moment

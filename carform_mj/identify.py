@@ -15,7 +15,7 @@ backend, and records β, β̇ and v at every timestep. The model replays the sam
 from the same state with :func:`carform_mj.kernels.actuated_rates` (the backend's dynamics, RK4 at
 the physics timestep), and each inertia minimizes the summed squared error, each experiment's
 normalized by its amplitude. The fit's residuals (RMS, and RMS over the amplitude) are written with
-the constants; the mass-matrix inertias (:func:`carform_mj.actuators.mass_matrix_inertias`) are
+the constants; the mass-matrix inertias (:func:`carform_mj.mujoco_car.mass_matrix_inertias`) are
 written beside them, to show what the fit adds.
 """
 
@@ -29,7 +29,7 @@ import mujoco
 import numpy as np
 from scipy.optimize import minimize_scalar
 
-from carform_mj import actuators, kernels, world
+from carform_mj import kernels, mujoco_car, world
 from carform_mj.scenario import PhysicsConfig
 from carform_mj.vehicle import MODELS, Vehicle
 
@@ -53,7 +53,7 @@ def experiments(model: mujoco.MjModel, index: world.WorldIndex, vehicle: Vehicle
     """The four steps of ``vehicle``, sized from its servos: small ones at 30 % (steering) and 70 %
     (wheels) of the torque limit over the gain, large ones that saturate (85 % of the steering
     range; 4 m/s, torque-limited for about a second)."""
-    act = actuators.Actuators.from_model(model, index, inertias=(np.ones(1), np.ones(1)))
+    act = mujoco_car.Actuators.from_model(model, index, inertias=(np.ones(1), np.ones(1)))
     driven = act.wheel_kv[0] != 0
     steer_small = 0.3 * act.steer_force[0] / act.steer_kp[0]
     wheel_small = 0.7 * (act.wheel_force[0][driven] / act.wheel_kv[0][driven]).min() * vehicle.wheel_radius
@@ -130,11 +130,11 @@ def run_experiment(vehicle: Vehicle, exp: Experiment, physics: PhysicsConfig) ->
                     np.array(v))  # fmt: skip
 
 
-def replay(act: actuators.Actuators, response: Response, h: float) -> np.ndarray:
+def replay(act: mujoco_car.Actuators, response: Response, h: float) -> np.ndarray:
     """``(T, 6)`` the actuated model's state along ``response``'s held targets, from its ``x0``, by RK4
     of :func:`carform_mj.kernels.actuated_rates` with step ``h`` (the physics timestep): the actuated
     backend's own step, :func:`carform_mj.kernels.actuated_step`."""
-    bundle = actuators.actuation([act])
+    bundle = mujoco_car.actuation([act])
     stages = kernels.Stages(*(np.empty((1, kernels.ACT_STATE)) for _ in range(5)))
     x = response.x0[None].copy()
     out = np.empty((len(response.t), kernels.ACT_STATE))
@@ -150,7 +150,7 @@ def replay(act: actuators.Actuators, response: Response, h: float) -> np.ndarray
     return out
 
 
-def _error(act: actuators.Actuators, exp: Experiment, response: Response, h: float, l3: float) -> np.ndarray:
+def _error(act: mujoco_car.Actuators, exp: Experiment, response: Response, h: float, l3: float) -> np.ndarray:
     """The model's error along ``response``: β [rad] for a steering step, front-wheel speed l3·v
     [m/s] for a wheel step."""
     x = replay(act, response, h)
@@ -174,8 +174,8 @@ def identify(model_name: str, *, physics: PhysicsConfig | None = None) -> dict[s
         raise ValueError(f"model: {model_name!r} is not a robot file; use one of {MODELS}")
     physics = physics or PhysicsConfig()
     vehicle = Vehicle(model=model_name)
-    model, index = actuators.vehicle_world((vehicle,))
-    steer_mm, roll_mm, _ = (float(x[0]) for x in actuators.mass_matrix_inertias(model, index))
+    model, index = mujoco_car.vehicle_world((vehicle,))
+    steer_mm, roll_mm, _ = (float(x[0]) for x in mujoco_car.mass_matrix_inertias(model, index))
     exps = experiments(model, index, vehicle)
     responses = {e.name: run_experiment(vehicle, e, physics) for e in exps}
     h, l3 = physics.timestep, float(index.l3[0])
@@ -192,10 +192,10 @@ def identify(model_name: str, *, physics: PhysicsConfig | None = None) -> dict[s
     for name, kind, start in (("steer_inertia", "steer", steer_mm), ("roll_inertia", "wheel", roll_mm)):
         chosen = [e for e in exps if e.kind == kind]
 
-        def act_of(j: float, name: str = name) -> actuators.Actuators:
+        def act_of(j: float, name: str = name) -> mujoco_car.Actuators:
             inertias = (np.array([j if name == "steer_inertia" else steer_mm]),
                         np.array([j if name == "roll_inertia" else roll_mm]))  # fmt: skip
-            return actuators.Actuators.from_model(model, index, inertias=inertias)
+            return mujoco_car.Actuators.from_model(model, index, inertias=inertias)
 
         def cost(log_j: float, chosen: list[Experiment] = chosen, act_of=act_of) -> float:
             act = act_of(math.exp(log_j))
@@ -216,7 +216,7 @@ def identify(model_name: str, *, physics: PhysicsConfig | None = None) -> dict[s
             "residual_relative": {e.name: round(rms[e.name] / e.amplitude, 6) for e in chosen},
             "residual_unit": "rad" if kind == "steer" else "m/s (front-wheel speed)",
         }
-    act = actuators.Actuators.from_model(model, index, inertias=(np.ones(1), np.ones(1)))  # the MJCF servos
+    act = mujoco_car.Actuators.from_model(model, index, inertias=(np.ones(1), np.ones(1)))  # the MJCF servos
     record.update(fits)
     record["servos"] = {
         "steer_kp": float(act.steer_kp[0]), "steer_kv": float(act.steer_kv[0]),

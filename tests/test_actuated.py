@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 
-from carform_mj import actuators, carmodel, cli, identify, kernels, metrics, runner, scenario, world
+from carform_mj import carmodel, cli, identify, kernels, metrics, mujoco_car, runner, scenario, world
 from carform_mj.backends import actuated, kinematic, physics
 from carform_mj.vehicle import Vehicle
 
@@ -41,10 +41,10 @@ def _random_state(rng: np.random.Generator, n: int, limit: float) -> np.ndarray:
 @pytest.mark.parametrize("vehicle", ROBOTS, ids=lambda v: f"{v.model}-{v.drive_axle}")
 def test_compiled_dynamics_and_targets_match_the_numpy_references(vehicle):
     n = 3
-    model, index = actuators.vehicle_world((vehicle,) * n)
-    act = actuators.Actuators.from_model(model, index)
-    a = actuators.act_table([act], ["saturation_aware"])  # with the drive feedforward
-    assert (a[kernels.A_LEAD] > 0).all() and not actuators.act_table([act])[kernels.A_LEAD].any()
+    model, index = mujoco_car.vehicle_world((vehicle,) * n)
+    act = mujoco_car.Actuators.from_model(model, index)
+    a = mujoco_car.act_table([act], ["saturation_aware"])  # with the drive feedforward
+    assert (a[kernels.A_LEAD] > 0).all() and not mujoco_car.act_table([act])[kernels.A_LEAD].any()
     rng = np.random.default_rng(7)
     for _ in range(20):
         x = _random_state(rng, n, act.steer_limit[0])
@@ -54,7 +54,7 @@ def test_compiled_dynamics_and_targets_match_the_numpy_references(vehicle):
         bundle = kernels.Actuation(a, act.wheel_kv[None], act.wheel_force[None], act.wheel_xy[None],
                                    act.wheel_steer, act.ackermann)  # fmt: skip
         kernels.actuated_rates(x, 0, kernels.Commands(steer_cmd[None], wheel_cmd[None]), bundle, rate)
-        assert_allclose(rate, actuators.actuated_rates(act, x, steer_cmd, wheel_cmd), rtol=1e-12, atol=1e-12)
+        assert_allclose(rate, mujoco_car.actuated_rates(act, x, steer_cmd, wheel_cmd), rtol=1e-12, atol=1e-12)
 
         v = rng.normal(0.0, 6.0, n)  # up to ~3x the wheel-speed limit: v is scaled down
         target = rng.uniform(-1.5, 1.5, n) * act.steer_limit
@@ -63,17 +63,17 @@ def test_compiled_dynamics_and_targets_match_the_numpy_references(vehicle):
         tgt, cmd, wheel = target[None].copy(), previous[None].copy(), np.zeros((1, *act.wheel_kv.shape))
         ref_accel = rng.normal(0.0, 4.0)  # the reference's speed change [m/s²]: the lead, clipped at times
         kernels.actuated_targets(0, x[None], vu, tgt, kernels.Commands(cmd, wheel), bundle, 0.02, ref_accel)
-        goal, wheel_ref, v_ref = actuators.servo_commands(act, x, v, target, previous, 0.02, ref_accel)
+        goal, wheel_ref, v_ref = mujoco_car.servo_commands(act, x, v, target, previous, 0.02, ref_accel)
         assert_allclose(cmd[0], goal, rtol=1e-13, atol=1e-15)
         assert_allclose(tgt[0], goal, rtol=1e-13, atol=1e-15)
         assert_allclose(wheel[0], wheel_ref, rtol=1e-12, atol=1e-12)
         assert_allclose(vu[0, :, 0], v_ref, rtol=1e-13, atol=1e-15)
-        plain = actuators.servo_commands(act, x, v, target, previous, 0.02)[1]
+        plain = mujoco_car.servo_commands(act, x, v, target, previous, 0.02)[1]
         assert np.abs(wheel[0] - plain).max() > 1e-3  # the lead acts
         # The lead and the wheel targets are the physics backend's (world.apply_inputs on MuJoCo's
         # steering joints at the same β, with the same speed change for every robot).
         data = mujoco.MjData(model)
-        steer = actuators.knuckle_angles(act, x[:, kernels.X_BETA])
+        steer = mujoco_car.knuckle_angles(act, x[:, kernels.X_BETA])
         for i in range(n):
             for w, col in enumerate(act.wheel_steer):
                 if col >= 0:
@@ -86,7 +86,7 @@ def test_compiled_dynamics_and_targets_match_the_numpy_references(vehicle):
         vu[0, :, 0], tgt[0], cmd[0] = v, target, previous
         kernels.actuated_targets(0, x[None], vu, tgt, kernels.Commands(cmd, wheel), bundle, 0.02, ref_accel,
                                  measured, kernels.DRIVE_SLIP_GAIN)  # fmt: skip
-        slipping = actuators.servo_commands(act, x, v, target, previous, 0.02, ref_accel, measured,
+        slipping = mujoco_car.servo_commands(act, x, v, target, previous, 0.02, ref_accel, measured,
                                             kernels.DRIVE_SLIP_GAIN)  # fmt: skip
         assert_allclose(wheel[0], slipping[1], rtol=1e-12, atol=1e-12)
         assert_allclose(vu[0, :, 0], slipping[2], rtol=1e-13, atol=1e-15)  # the applied v is the law's
@@ -97,23 +97,23 @@ def test_compiled_dynamics_and_targets_match_the_numpy_references(vehicle):
     # The wheel rates per unit v are those the physics backend commands (world.wheel_rates).
     beta = rng.uniform(-1, 1, n) * act.steer_limit
     knuckles = carmodel.ackermann_angles(beta, act.l1, act.l3) if act.ackermann else beta[:, None]
-    assert_allclose(actuators.rolling_rates(act, beta), world.wheel_rates(index, beta, knuckles), rtol=1e-13)
+    assert_allclose(mujoco_car.rolling_rates(act, beta), world.wheel_rates(index, beta, knuckles), rtol=1e-13)
 
 
 @pytest.mark.parametrize("model", ["tricycle", "ackermann"])
 def test_the_turning_inertia_is_exact_in_sin_squared_beta(model):
-    m, index = actuators.vehicle_world((Vehicle(model=model),))
-    _, roll, turn = actuators.mass_matrix_inertias(m, index)
+    m, index = mujoco_car.vehicle_world((Vehicle(model=model),))
+    _, roll, turn = mujoco_car.mass_matrix_inertias(m, index)
     scale = (index.l3 / index.wheel_radius) ** 2
     for beta in (0.15, 0.3, 0.5):
         expected = scale * (roll + turn * math.sin(beta) ** 2)
-        assert_allclose(actuators.rolling_inertia(m, index, beta), expected, rtol=1e-9)
+        assert_allclose(mujoco_car.rolling_inertia(m, index, beta), expected, rtol=1e-9)
     assert turn[0] < 0  # a turning car moves its heavy chassis less per unit v
 
 
 @pytest.mark.parametrize("model", ["tricycle", "ackermann"])
 def test_the_shipped_constants_re_identify_within_tolerance(model, tmp_path, capsys):
-    shipped = json.loads(actuators.identified_path(model).read_text(encoding="utf-8"))
+    shipped = json.loads(mujoco_car.identified_path(model).read_text(encoding="utf-8"))
     out = tmp_path / "fit.json"
     assert cli.main(["identify", model, "--out", str(out)]) == 0
     assert f"wrote {out}" in capsys.readouterr().out
@@ -126,14 +126,14 @@ def test_the_shipped_constants_re_identify_within_tolerance(model, tmp_path, cap
     assert fresh["servos"] == shipped["servos"]
     # The fit is not the mass matrix's value in disguise: a 20 % wrong inertia fits clearly worse.
     vehicle = Vehicle(model=model)
-    m, index = actuators.vehicle_world((vehicle,))
+    m, index = mujoco_car.vehicle_world((vehicle,))
     exp = identify.experiments(m, index, vehicle)[0]
     response = identify.run_experiment(vehicle, exp, scenario.PhysicsConfig())
     j = fresh["steer_inertia"]["value"]
     roll = np.array([fresh["roll_inertia"]["value"]])
 
     def rms(js: float) -> float:
-        act = actuators.Actuators.from_model(m, index, inertias=(np.array([js]), roll))
+        act = mujoco_car.Actuators.from_model(m, index, inertias=(np.array([js]), roll))
         x = identify.replay(act, response, 0.002)
         return float(np.sqrt(np.mean((x[:, kernels.X_BETA] - response.beta) ** 2)))
 
@@ -217,14 +217,14 @@ def test_refusals_name_the_key(sim2):
 @pytest.mark.parametrize("law", ["paper", pytest.param("saturation_aware", marks=pytest.mark.slow)])
 def test_the_compiled_loop_matches_its_numpy_reference(sim2, law, monkeypatch):
     """actuated_entry (law at control instants, hold, servo targets, RK4 of the actuators) against
-    actuators.reference_rollout over 2 s of Sim 2, on the 20 ms grid the two share; the drive
+    mujoco_car.reference_rollout over 2 s of Sim 2, on the 20 ms grid the two share; the drive
     lead's ṁ of the last control instant carries across the kernel's segments (blocks of 7
     periods give the same rollout bit for bit)."""
     sc = sim2.replace(duration=2.0, sim={"dt": 0.002, "record_dt": 0.02},
                       control={**sim2.table["control"], "law": law})  # fmt: skip
-    act = actuators.Actuators.of_vehicles(tuple(world.vehicles(sc)))
-    controller = actuators.physical_controller(sc, act)
-    t, x = actuators.reference_rollout(controller, act, sc.trajectory, sc.poses, sc.duration, h=0.002,
+    act = mujoco_car.Actuators.of_vehicles(tuple(world.vehicles(sc)))
+    controller = mujoco_car.physical_controller(sc, act)
+    t, x = mujoco_car.reference_rollout(controller, act, sc.trajectory, sc.poses, sc.duration, h=0.002,
                                        control_dt=0.02)  # fmt: skip
     r = actuated.simulate(sc)
     assert_allclose(r.t, t)

@@ -11,7 +11,7 @@ import pytest
 import slip_worlds  # tests/: the slip-tyre worlds shared with test_tyres
 from numpy.testing import assert_allclose, assert_array_equal
 
-from carform_mj import actuators, dynamics, kernels, metrics, scenario, world
+from carform_mj import dynamics, kernels, metrics, mujoco_car, scenario, world
 from carform_mj.backends import actuated, physics
 from carform_mj.vehicle import GRAVITY, Vehicle
 
@@ -25,9 +25,9 @@ ROBOTS = [
 
 
 def _tables(vehicles: tuple[Vehicle, ...], c_s: float = VEHICLE1[0], mu: float = VEHICLE1[1]):
-    act, body = actuators.Actuators.of_vehicles(vehicles), dynamics.Body.of_vehicles(vehicles)
+    act, body = mujoco_car.Actuators.of_vehicles(vehicles), dynamics.Body.of_vehicles(vehicles)
     tables = {
-        "a": actuators.act_table([act]),
+        "a": mujoco_car.act_table([act]),
         "dyn": dynamics.dyn_table([body], [c_s], [mu]),
         "spin": np.stack([body.spin_inertia[None], body.spin_damping[None]]),
         "load_map": body.load_map[None],
@@ -48,7 +48,7 @@ def _step(act, body, t, x, h, steer_cmd, wheel_cmd):
     pairs = np.array([(i, j) for i in range(n) for j in range(i + 1, n)], dtype=np.int64).reshape(-1, 2)
     cmd = kernels.Commands(steer_cmd[None], wheel_cmd[None])
     dyn = kernels.DynamicBody(t["dyn"], t["spin"], t["load_map"], dynamics.RELAXATION_LENGTH)
-    act_bundle = actuators.actuation([act])
+    act_bundle = mujoco_car.actuation([act])
     kernels.dynamic_step(
         0, x, h, cmd, act_bundle, dyn, pairs, len(pairs), force, contact, kernels.Stages(*work)
     )
@@ -233,7 +233,7 @@ def test_the_load_map_balances_weight_and_transfer() -> None:
             assert_allclose((load * rel[..., 1]).sum(axis=1), -mass * height * ay, atol=1e-8)
     # The tricycle: braking at 1 m/s² moves M·h/l3 per m/s² onto the front wheel.
     body = dynamics.vehicle_body(Vehicle(model="tricycle"))
-    front = np.flatnonzero(actuators.vehicle_actuators(Vehicle(model="tricycle")).wheel_steer >= 0)[0]
+    front = np.flatnonzero(mujoco_car.vehicle_actuators(Vehicle(model="tricycle")).wheel_steer >= 0)[0]
     assert body.load_map[0, front, 1] == pytest.approx(-body.mass[0] * body.cg_height[0] / 3.0, rel=1e-9)
 
 
@@ -291,7 +291,7 @@ def drive_dynamic(model: str, speed: float, steer: float, seconds: float, dt: fl
     x = dynamics.initial_state(np.zeros((1, 4)), act.wheel_xy.shape[1])
     rows = []
     for _ in range(round(seconds / dt)):
-        wheel_cmd = actuators.rolling_rates(act, x[:, kernels.X_BETA]) * speed / act.l3[:, None]
+        wheel_cmd = mujoco_car.rolling_rates(act, x[:, kernels.X_BETA]) * speed / act.l3[:, None]
         for _ in range(round(dt / 0.001)):
             x = _step(act, body, t, x, 0.001, np.array([steer]), wheel_cmd)
             u, w, r = x[0, kernels.X_U : kernels.X_R + 1]
@@ -456,7 +456,7 @@ def _glance(offset: float, seconds: float = 3.5) -> tuple[np.ndarray, np.ndarray
             world.apply_inputs(m, d, ix, np.full(2, 14.0 / 3.0), np.zeros(2), dt=0.02)
             for _ in range(10):
                 sim.step(np.ones(1, dtype=np.bool_), 1)
-            wheel_cmd = actuators.rolling_rates(act, x[:, kernels.X_BETA]) * 14.0 / 3.0
+            wheel_cmd = mujoco_car.rolling_rates(act, x[:, kernels.X_BETA]) * 14.0 / 3.0
             for _ in range(20):
                 x = _step(act, body, t, x, 0.001, np.zeros(2), wheel_cmd)
     assert not d.warning.number.any()
@@ -494,7 +494,7 @@ def test_cars_pushing_nose_to_nose_load_their_wheels_as_mujocos_do() -> None:
     with physics.QuietWarnings():
         for k in range(200):  # 4 s
             world.apply_inputs(m, d, ix, np.full(2, 14.0 / 3.0), np.zeros(2), dt=0.02)
-            wheel_cmd = actuators.rolling_rates(act, x[:, kernels.X_BETA]) * 14.0 / 3.0
+            wheel_cmd = mujoco_car.rolling_rates(act, x[:, kernels.X_BETA]) * 14.0 / 3.0
             for _ in range(10):
                 sim.step(np.ones(1, dtype=np.bool_), 1)
                 x = _step(act, body, t, x, 0.001, np.zeros(2), wheel_cmd)

@@ -28,11 +28,11 @@ from dm_env import test_utils
 
 from carform_mj import carmodel, control, envs, kernels, scenario, world
 from carform_mj import rollout as rollout_mod
-from carform_mj.actuators import physical_controller
 from carform_mj.backends import physics
 from carform_mj.control import Avoidance
 from carform_mj.envs import index as world_index
 from carform_mj.envs.tasks import DEFAULT_STEER_RATE_BOUND
+from carform_mj.mujoco_car import physical_controller
 from carform_mj.vehicle import Vehicle
 
 QUIET = {"position_noise": 0.0, "heading_noise": 0.0, "steer_noise": 0.0}

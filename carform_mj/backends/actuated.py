@@ -5,7 +5,7 @@ Between the ideal closed loop (:mod:`carform_mj.backends.kinematic`) and MuJoCo
 steering angle and speed its servos reach, and under the physics backend's control schedule.
 
 * **The law as in physics.** Every ``physics.control_dt`` the law of
-  :func:`carform_mj.actuators.physical_controller` (the same controller the physics backend
+  :func:`carform_mj.mujoco_car.physical_controller` (the same controller the physics backend
   builds) runs through :func:`carform_mj.kernels.control_step`, the same compiled step, on the
   model's state read as the physics backend reads MuJoCo's (pose, α, and v for the
   saturation-aware law); its anti-windup state advances by the same explicit-Euler period.
@@ -16,7 +16,7 @@ steering angle and speed its servos reach, and under the physics backend's contr
   zero-order hold).
 * **The actuators.** Between periods RK4 at ``sim.dt`` integrates the steering position servo on
   the steering inertia and the wheel velocity servos, torque-limited, on the rolling inertia
-  (:func:`carform_mj.kernels.actuated_rates`), with the constants of :class:`carform_mj.actuators.Actuators`:
+  (:func:`carform_mj.kernels.actuated_rates`), with the constants of :class:`carform_mj.mujoco_car.Actuators`:
   the servos and limits read from the compiled MJCF, the inertias identified in MuJoCo
   (``carform identify``, models/README.md).
 * **The body.** With the slip tyre (``[physics] tyre = "slip"``, the default), the dynamic body:
@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from carform_mj import actuators, dynamics, kernels, world
+from carform_mj import dynamics, kernels, mujoco_car, world
 from carform_mj.backends import law_key, network_key, numba_threads
 from carform_mj.config import is_multiple
 from carform_mj.network import is_ideal
@@ -60,10 +60,10 @@ def body(vehicles: tuple[Vehicle, ...]) -> dynamics.Body:
 
 
 @functools.lru_cache(maxsize=16)
-def plant(vehicles: tuple[Vehicle, ...]) -> actuators.Actuators:
-    """The :class:`~carform_mj.actuators.Actuators` of ``vehicles`` (cached: a sweep's scenarios
+def plant(vehicles: tuple[Vehicle, ...]) -> mujoco_car.Actuators:
+    """The :class:`~carform_mj.mujoco_car.Actuators` of ``vehicles`` (cached: a sweep's scenarios
     share their robots)."""
-    return actuators.Actuators.of_vehicles(vehicles)
+    return mujoco_car.Actuators.of_vehicles(vehicles)
 
 
 def check(scenario: Scenario, prefix: str = "") -> None:
@@ -157,10 +157,10 @@ def _simulate(
 ) -> list[Rollout | DivergenceError]:
     ref = scenarios[0]
     plants = [plant(tuple(world.vehicles(sc))) for sc in scenarios]
-    controllers = [actuators.physical_controller(sc, act) for sc, act in zip(scenarios, plants, strict=True)]
+    controllers = [mujoco_car.physical_controller(sc, act) for sc, act in zip(scenarios, plants, strict=True)]
     nb, n = len(scenarios), ref.num_robots
     laws, extensions = kernels.law_tables(controllers)  # None: the plain law, extensions compiled out
-    act = actuators.actuation(plants, [c.law for c in controllers])
+    act = mujoco_car.actuation(plants, [c.law for c in controllers])
     wheel_kv = act.wheel_kv
 
     poses = np.stack([sc.poses for sc in scenarios])

@@ -27,10 +27,10 @@ import mujoco.batch
 import numpy as np
 
 from carform_mj import kernels, tyres, world
-from carform_mj.actuators import physical_controller
 from carform_mj.backends import law_key, network_key
 from carform_mj.config import is_multiple
 from carform_mj.control import Controller
+from carform_mj.mujoco_car import physical_controller
 from carform_mj.network import Channel, is_ideal
 from carform_mj.openloop import tables as open_loop_tables
 from carform_mj.rollout import Rollout, RolloutError, make_rollout

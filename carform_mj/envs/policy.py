@@ -4,7 +4,7 @@ It acts from the observations alone, as a learned agent would, and computes each
 with :func:`carform_mj.kernels.observed_law`, which runs :func:`carform_mj.kernels.control_step`, the
 very control step the physics backend runs (and the numpy reference
 :meth:`carform_mj.control.Controller.command` is tested against), on the law the physics backend
-builds: :func:`carform_mj.actuators.physical_controller` (the mechanical steering range
+builds: :func:`carform_mj.mujoco_car.physical_controller` (the mechanical steering range
 where a robot has no ``steer_limit``; for ``law = "saturation_aware"`` also the wheels' speed bound
 and the tyres' lateral grip). Robot i's row of the law reads only robot i's pose, steering state,
 α and measured speed, the α of its neighbours, -- with avoidance -- the α of the robots it senses,
@@ -43,8 +43,8 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from carform_mj import control, kernels
-from carform_mj.actuators import physical_controller
 from carform_mj.control import Avoidance
+from carform_mj.mujoco_car import physical_controller
 
 FAR = 1.0e9  # [m] where the rows of robots a car neither senses nor talks to are put
 DEFAULT_AVOIDANCE = {"safety": 5.0, "gain": 40.0, "swirl": -0.6, "max_rate": 20.0}
@@ -61,7 +61,7 @@ class PaperController:
             :func:`carform_mj.envs.vector_env` of one: then :meth:`action` takes its batched
             observations).
         controller: the law; ``None`` for the scenario's, as the physics backend builds it
-            (:func:`carform_mj.actuators.physical_controller`).
+            (:func:`carform_mj.mujoco_car.physical_controller`).
         law: ``None`` (the controller's), ``"paper"`` or ``"saturation_aware"`` (control.LAWS).
         avoidance: ``None`` (the controller's), ``False`` (none), ``True`` (the scenario's
             ``[avoidance]``, else :data:`DEFAULT_AVOIDANCE` with the environment's sensing radius) or

@@ -3,7 +3,7 @@
 the rolling body of eq. (2) behind the servos (:func:`actuated_rates`) or with the slip tyre the
 dynamic body (:func:`carform_mj.kernels.dynamic_step`), in one segment per batch entry
 (:func:`actuated_segment`). Tables' rows ``A_*`` and ``D_*``, state columns ``X_*``
-(:mod:`.layout`). :mod:`carform_mj.actuators` holds the numpy references.
+(:mod:`.layout`). :mod:`carform_mj.mujoco_car` holds the numpy references.
 """
 
 from __future__ import annotations
@@ -66,7 +66,7 @@ def actuated_rates(x, b, cmd, act, rate):
     exchanges no energy with the rolling motion. ``cmd`` (:class:`~carform_mj.kernels.Commands`):
     the steering target [rad] and the wheel-rate targets [rad/s], both held over the control
     period; ``act`` (:class:`~carform_mj.kernels.Actuation`): the actuator table and the wheel
-    servos' gains (0: an undriven wheel) and torque limits. :func:`carform_mj.actuators.actuated_rates`
+    servos' gains (0: an undriven wheel) and torque limits. :func:`carform_mj.mujoco_car.actuated_rates`
     is the numpy reference.
     """
     steer_cmd, wheel_cmd = cmd.steer, cmd.wheel

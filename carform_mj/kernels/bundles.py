@@ -239,12 +239,12 @@ class TyreTable(NamedTuple):
 
 
 class Actuation(NamedTuple):
-    """The actuated backend's cars (:mod:`carform_mj.actuators`): the actuator table and the
+    """The actuated backend's cars (:mod:`carform_mj.mujoco_car`): the actuator table and the
     wheels' servos.
 
     Attributes:
         table: ``(NUM_ACT, B, N)`` the actuator table (rows ``A_*``,
-            :func:`carform_mj.actuators.act_table`).
+            :func:`carform_mj.mujoco_car.act_table`).
         wheel_kv: ``(B, N, W)`` each wheel servo's gain [N·m·s/rad] (0: an undriven wheel).
         wheel_force: ``(B, N, W)`` its torque limit [N·m].
         wheel_xy: ``(B, N, W, 2)`` the wheel centres in the chassis frame [m].

@@ -19,7 +19,7 @@ costs the rolling body 30 % (its rates are cheap, and the helper's loop over ``x
 each integrator's runs to a constant column count, 4 or ``ACT_STATE``). The stages also differ in
 more than the rate function: the closed loop's stage times and recorded inputs, the dynamic body's
 tyre and contact forces held over the step. The numpy references keep their own RK4 on purpose,
-as the independent check (:func:`carform_mj.actuators.reference_rollout`,
+as the independent check (:func:`carform_mj.mujoco_car.reference_rollout`,
 :func:`carform_mj.dynamics.step`).
 """
 

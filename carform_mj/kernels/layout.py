@@ -75,7 +75,7 @@ name                   col  meaning
 =====================  ===  =========================================================================
 
 The actuated backend's per-robot actuator table ``a`` ``(NUM_ACT, B, N)``, built by
-:func:`carform_mj.actuators.act_table`:
+:func:`carform_mj.mujoco_car.act_table`:
 
 =====================  ===  =========================================================================
 name                   row  meaning
@@ -178,7 +178,7 @@ SCRATCH = 13
 S_HEAD, S_NEXT, S_LIST, S_META = SCRATCH, SCRATCH + 1, SCRATCH + 2, SCRATCH + 3
 SCRATCH += 4
 
-# The actuated backend's actuator table (actuators.act_table).
+# The actuated backend's actuator table (mujoco_car.act_table).
 A_STEER_INERTIA, A_STEER_KP, A_STEER_KV, A_STEER_FORCE, A_V_INERTIA, A_V_TURN = 0, 1, 2, 3, 4, 5
 A_L1, A_L3, A_RADIUS, A_STEER_LIMIT, A_MAX_STEER_RATE, A_MAX_WHEEL_SPEED = 6, 7, 8, 9, 10, 11
 A_LEAD, A_ACCEL = 12, 13  # the drive feedforward's lead [s] (0: none) and traction limit [m/s²]

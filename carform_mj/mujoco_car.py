@@ -1,4 +1,4 @@
-"""The MuJoCo cars' actuators as a model: the constants the actuated backend runs on, and its references.
+"""The MuJoCo car as the controller and the actuated model see it: its law, actuators and references.
 
 Three things both the physics backend and the actuated backend (:mod:`carform_mj.backends.actuated`)
 need, kept here so that neither imports the other:
