@@ -11,7 +11,7 @@ Both forms of :func:`gymnasium.make` work (docs/envs.md):
 gymnasium is already loaded, :func:`register_when_imported` registers the ids at once; otherwise it
 puts a finder on ``sys.meta_path`` that registers them right after ``gymnasium`` itself has been
 executed, and then removes itself. (gymnasium 1.x has no plugin entry points, so nothing else runs
-at its import.) Making an env imports :mod:`carform_mj.envs.gym_ids`: dm_control, shimmy, the tasks.
+at its import.) Making an env imports :mod:`carform_mj.envs.gym_make`: dm_control, shimmy, the tasks.
 
 The keyword arguments of ``gymnasium.make`` are those of :func:`carform_mj.envs.load` (``scenario``,
 ``num_robots``, ``random_state``, the task and environment options such as ``time_limit``) plus
@@ -51,7 +51,7 @@ def register_envs() -> None:
         if env_id not in registry:  # re-registering would warn "Overriding environment"
             # Entry points as strings: the tasks (dm_control) load only when an env is made. No
             # max_episode_steps: it would be one number for every scenario (the module docstring).
-            register(id=env_id, entry_point=f"carform_mj.envs.gym_ids:make_{task}", max_episode_steps=None)
+            register(id=env_id, entry_point=f"carform_mj.envs.gym_make:make_{task}", max_episode_steps=None)
 
 
 def register_when_imported() -> None:

@@ -106,7 +106,7 @@ def test_register_envs_is_idempotent() -> None:
         register_envs()
         register_envs()
     for env_id in IDS:
-        assert gymnasium.spec(env_id).entry_point.startswith("carform_mj.envs.gym_ids:make_")
+        assert gymnasium.spec(env_id).entry_point.startswith("carform_mj.envs.gym_make:make_")
 
 
 # -- the made environments --------------------------------------------------------------------------------

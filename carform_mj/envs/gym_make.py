@@ -1,4 +1,4 @@
-"""The environments behind the gymnasium ids ``carform/Formation-v0`` and ``carform/Marching-v0``.
+"""The make functions behind the gymnasium ids ``carform/Formation-v0`` and ``carform/Marching-v0``.
 
 The ids are registered by :mod:`carform_mj.gym_registration` (light: ``import carform_mj`` does it);
 ``gymnasium.make`` imports this module, which needs the optional extra ``gym``, only to make an env.
