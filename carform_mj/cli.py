@@ -35,7 +35,7 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from carform_mj import config, processes
+from carform_mj import processes, validation
 from carform_mj.version import __version__
 
 if TYPE_CHECKING:  # the CLI imports the heavy modules only for the command it runs
@@ -103,10 +103,10 @@ def parse_setting(text: str) -> tuple[str, Any]:
     except RecursionError:  # tomllib's, on lists nested thousands deep: one line instead
         raise argparse.ArgumentTypeError(
             f"{key}: the value nests lists or tables too deeply to read (a scenario value nests a few "
-            f"levels, more than {config.MAX_DEPTH} are refused); remove the extra levels"
+            f"levels, more than {validation.MAX_DEPTH} are refused); remove the extra levels"
         ) from None
     try:
-        config.check_nesting(value, key)
+        validation.check_nesting(value, key)
     except ValueError as err:
         raise argparse.ArgumentTypeError(str(err)) from None
     return key, value
@@ -763,7 +763,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         stack.enter_context(processes.interrupts())  # SIGTERM, SIGHUP: the same clean stop as SIGINT
         stack.enter_context(_one_line_warnings())
         if getattr(args, "force", False):
-            stack.enter_context(config.forcing())
+            stack.enter_context(validation.forcing())
         return _dispatch(command, args)
 
 

@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from carform_mj.config import format_bytes
+from carform_mj.validation import format_bytes
 
 if TYPE_CHECKING:
     from carform_mj.scenario import Scenario

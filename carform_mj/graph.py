@@ -51,7 +51,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from carform_mj import config
+from carform_mj import validation
 from carform_mj.topology import (
     GRAPH_NAMES,
     as_points,
@@ -101,25 +101,25 @@ TOLERANCE = 1e-9
 _MAX_COORDINATE = 1e12  # [m]
 
 CONFIG_DOCS = {
-    "graph": config.Key("string", "", "the sensing pairs: every pair, a ring 1-2-…-N-1, a path 1-2-…-N, or a "
-                        "star around `center`", default='`"complete"` (unless `edges` is given)',
-                        choices=GRAPH_NAMES),
-    "edges": config.Key("[[j, i], ...]", "", "instead of `graph`: the sensing pairs, 1-based (robot i senses "
-                        "robot j), each pair once", default="none"),
-    "directed": config.Key("bool", "", "`true`: each pair [j, i] is one-way (only i senses j)",
-                           default="`false`"),
-    "center": config.Key("int", "", 'the hub of graph = `"star"` (1-based)', default="`1`", low=1,
-                         note="≤ N"),
-    "offsets": config.Key("[[j, i, cx, cy], ...]", "m", "desired α_i − α_j = (cx, cy) for every edge (the "
-                          "reverse of an undirected edge is derived)",
-                          default="exactly one of offsets / shape",
-                          note=f"|cx|, |cy| ≤ {2 * config.MAX_POSITION:g} m"),
-    "shape": config.Key("[[x, y], ...]", "m", "instead of `offsets`: the desired α of every robot, up to "
-                        "translation (one row per robot); the offsets are derived for every edge",
-                        default="exactly one of offsets / shape",
-                        note=f"|x|, |y| ≤ {config.MAX_POSITION:g} m"),
+    "graph": validation.Key("string", "", "the sensing pairs: every pair, a ring 1-2-…-N-1, a path 1-2-…-N, "
+                            "or a star around `center`", default='`"complete"` (unless `edges` is given)',
+                            choices=GRAPH_NAMES),
+    "edges": validation.Key("[[j, i], ...]", "", "instead of `graph`: the sensing pairs, 1-based (robot i "
+                            "senses robot j), each pair once", default="none"),
+    "directed": validation.Key("bool", "", "`true`: each pair [j, i] is one-way (only i senses j)",
+                               default="`false`"),
+    "center": validation.Key("int", "", 'the hub of graph = `"star"` (1-based)', default="`1`", low=1,
+                             note="≤ N"),
+    "offsets": validation.Key("[[j, i, cx, cy], ...]", "m", "desired α_i − α_j = (cx, cy) for every edge "
+                              "(the reverse of an undirected edge is derived)",
+                              default="exactly one of offsets / shape",
+                              note=f"|cx|, |cy| ≤ {2 * validation.MAX_POSITION:g} m"),
+    "shape": validation.Key("[[x, y], ...]", "m", "instead of `offsets`: the desired α of every robot, up "
+                            "to translation (one row per robot); the offsets are derived for every edge",
+                            default="exactly one of offsets / shape",
+                            note=f"|x|, |y| ≤ {validation.MAX_POSITION:g} m"),
 }  # fmt: skip
-"""What each key of a ``[formation]`` table means (:class:`carform_mj.config.Key`)."""
+"""What each key of a ``[formation]`` table means (:class:`carform_mj.validation.Key`)."""
 CONFIG_KEYS = tuple(CONFIG_DOCS)
 """Keys of a ``[formation]`` table (:meth:`FormationGraph.from_config`)."""
 
@@ -270,9 +270,9 @@ class FormationGraph:
             >>> g.relative_to(2).tolist()
             [[16.5, 0.0], [16.5, -11.0], [0.0, 0.0]]
         """
-        config.check_keys(table, CONFIG_KEYS, where)
+        validation.check_keys(table, CONFIG_KEYS, where)
         n = check_count(n, "n")
-        directed = config.get_bool(table, "directed", where, False)
+        directed = validation.get_bool(table, "directed", where, False)
         pairs = config_edges(table, n, where, directed)
         if ("offsets" in table) == ("shape" in table):
             problem = "both 'offsets' and 'shape' are given" if "offsets" in table else "no formation given"
@@ -281,7 +281,7 @@ class FormationGraph:
                 "α_i − α_j = (cx, cy)) or 'shape' (one [x, y] per robot)"
             )
         if "shape" in table:
-            shape = config.get_array(table, "shape", where, (n, 2), what="(one [x, y] per robot)")
+            shape = validation.get_array(table, "shape", where, (n, 2), what="(one [x, y] per robot)")
             build = functools.partial(cls.from_shape, n, pairs, shape, directed=directed)
         else:
             edges, offsets = config_offsets(table, n, where, pairs, directed)

@@ -39,9 +39,9 @@ from typing import Any
 
 import numpy as np
 
-from carform_mj import config as cfg
-from carform_mj.config import is_multiple
+from carform_mj import validation as cfg
 from carform_mj.graph import FormationGraph
+from carform_mj.validation import is_multiple
 
 NETWORK_STREAM = 0x6E6574  # "net": the network's random stream of a scenario seed
 _EVERY = "a whole multiple of `period`, ≤ `duration`"
@@ -62,7 +62,7 @@ NETWORK_DOCS = {
     "schedule": cfg.Key("array of tables", "", "switching topology: `[[network.schedule]]` rows "
                         "`{ t, edges }` (below)", default="none: every edge, always"),
 }  # fmt: skip
-"""What each key of ``[network]`` means (:class:`carform_mj.config.Key`; docs/scenario-reference.md)."""
+"""What each key of ``[network]`` means (:class:`carform_mj.validation.Key`; docs/scenario-reference.md)."""
 SCHEDULE_DOCS = {
     "t": cfg.Key("float", "s", "from when the row's edges are in use", required=True, low=0.0,
                  note="the first row at 0, then increasing"),

@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from carform_mj import config as cfg
+from carform_mj import validation as cfg
 
 if TYPE_CHECKING:
     from carform_mj.vehicle import Vehicle
@@ -30,7 +30,7 @@ OPEN_LOOP = "open_loop"
 INPUTS_DOC = cfg.Key("array of tables", "", "open_loop mode only: the input table, rows "
                      "`{ t, speed, steer }` (`[[control.inputs]]` below)",
                      default="required in open_loop mode")  # fmt: skip
-"""``[control] inputs`` (:class:`carform_mj.config.Key`; docs/scenario-reference.md)."""
+"""``[control] inputs`` (:class:`carform_mj.validation.Key`; docs/scenario-reference.md)."""
 INPUT_DOCS = {
     "t": cfg.Key("float", "s", "when the row takes effect (held until the next row for the same robot)",
                  required=True, low=0.0, note="increasing, one row per time; every robot needs a row at 0"),
@@ -42,7 +42,7 @@ INPUT_DOCS = {
     "robot": cfg.Key("int", "", "the row applies to this robot only (1-based)", default="every robot", low=1,
                      note="≤ N"),
 }  # fmt: skip
-"""The keys of a ``[[control.inputs]]`` row (:class:`carform_mj.config.Key`)."""
+"""The keys of a ``[[control.inputs]]`` row (:class:`carform_mj.validation.Key`)."""
 INPUT_KEYS = tuple(INPUT_DOCS)
 LAW_KEYS = ("k", "ks", "leader", "feedforward", "steer_feedback", "law", "stall_speed")
 """``[control]`` keys of the laws, refused in open-loop mode."""

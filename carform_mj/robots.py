@@ -16,8 +16,8 @@ import mujoco
 import numpy as np
 
 from carform_mj import carmodel
-from carform_mj.config import key_error
 from carform_mj.resources import MODELS_DIR
+from carform_mj.validation import key_error
 from carform_mj.vehicle import Vehicle
 
 ROBOT_XML = {"tricycle": MODELS_DIR / "tricycle.xml", "ackermann": MODELS_DIR / "ackermann.xml"}

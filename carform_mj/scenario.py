@@ -1,6 +1,6 @@
 """Scenarios: a TOML file (or a Python script returning the same table) describing one experiment.
 
-The schema is ``docs/scenario-reference.md``, generated from the :class:`carform_mj.config.Key`
+The schema is ``docs/scenario-reference.md``, generated from the :class:`carform_mj.validation.Key`
 mappings beside each table's validator (:data:`TOP_DOCS`, :data:`CONTROL_DOCS`, ...); how to write
 one: ``docs/scenarios.md``. Each concern is a frozen dataclass validated on load; every error is a
 ``ValueError`` whose message starts with the offending key (``"vehicle.l3: must be > 0, got -1.0"``)
@@ -26,14 +26,14 @@ from typing import Any
 
 import numpy as np
 
-from carform_mj import config as cfg
 from carform_mj import openloop, scenario_files
 from carform_mj import trajectory as traj
-from carform_mj.config import MAX_DURATION, MAX_HEADING, MAX_LENGTH, MAX_POSITION, MAX_SPEED, is_multiple
+from carform_mj import validation as cfg
 from carform_mj.control import FEEDFORWARD, FILTERS, LAWS, MODES, STEER_FEEDBACK, Avoidance, Controller
 from carform_mj.graph import FormationGraph
 from carform_mj.network import NetworkConfig
 from carform_mj.openloop import LAW_KEYS, OPEN_LOOP, InputRow
+from carform_mj.validation import MAX_DURATION, MAX_HEADING, MAX_LENGTH, MAX_POSITION, MAX_SPEED, is_multiple
 from carform_mj.vehicle import KEYS as VEHICLE_KEYS
 from carform_mj.vehicle import Vehicle
 
@@ -77,7 +77,7 @@ TOP_DOCS = {
     "network": cfg.Key("table", "", "imperfect sensing and communication (beyond the paper; "
                        "docs/network.md); refused in open_loop mode", default="ideal: none"),
 }  # fmt: skip
-"""The top-level keys of a scenario (:class:`carform_mj.config.Key`; docs/scenario-reference.md)."""
+"""The top-level keys of a scenario (:class:`carform_mj.validation.Key`; docs/scenario-reference.md)."""
 TOP_KEYS = tuple(TOP_DOCS)
 ROBOT_DOCS = {
     "pose": cfg.Key("[x, y, θ, β]", "m, m, rad, rad", "initial rear-axle midpoint, heading and steering "
@@ -110,7 +110,7 @@ CONTROL_DOCS = {
     "stall_speed": cfg.Key("float", "", "`saturation_aware` law only: the creep around the lock circle, as a "
                            "share of |α̇|/l3 (docs/laws.md)", low=0.0, high=1.0),
 }  # fmt: skip
-"""The ``[control]`` keys of the laws' modes (:class:`carform_mj.config.Key`); open-loop mode takes
+"""The ``[control]`` keys of the laws' modes (:class:`carform_mj.validation.Key`); open-loop mode takes
 ``mode`` and :data:`carform_mj.openloop.INPUTS_DOC` instead."""
 
 
@@ -332,7 +332,7 @@ AVOIDANCE_DOCS = {
                       "control-barrier-function filter", choices=FILTERS),
     "cbf_rate": cfg.Key("float", "1/s", "γ of the filter's condition ḣ ≥ −γh", low=0.0, open_low=True),
 }  # fmt: skip
-"""The ``[avoidance]`` keys (:class:`carform_mj.config.Key`; :class:`carform_mj.control.Avoidance`)."""
+"""The ``[avoidance]`` keys (:class:`carform_mj.validation.Key`; :class:`carform_mj.control.Avoidance`)."""
 AVOIDANCE_KEYS = tuple(AVOIDANCE_DOCS)
 
 

@@ -18,7 +18,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from carform_mj import config as cfg
+from carform_mj import validation as cfg
 from carform_mj.resources import SCENARIOS_DIR
 
 SCENARIO_PATH_ENV = "CARFORM_SCENARIO_PATH"

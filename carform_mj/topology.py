@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from carform_mj import config
+from carform_mj import validation
 
 __all__ = [
     "GRAPH_NAMES",
@@ -333,13 +333,13 @@ def as_points(value: Any, n: int | None, name: str) -> np.ndarray:
 def _config_robot(value: Any, n: int, where: str, name: str) -> int:
     """A 1-based robot number from the scenario, returned 0-based."""
     if isinstance(value, bool) or not isinstance(value, int):
-        raise config.key_error(where, name, f"robot numbers must be integers 1..{n}, got {value!r}")
+        raise validation.key_error(where, name, f"robot numbers must be integers 1..{n}, got {value!r}")
     if value == 0:
-        raise config.key_error(
+        raise validation.key_error(
             where, name, "robot numbers start at 1, like the paper; got 0 (add 1 to 0-based indices)"
         )
     if not 1 <= value <= n:
-        raise config.key_error(where, name, f"robot {value} does not exist; robots are 1..{n}")
+        raise validation.key_error(where, name, f"robot {value} does not exist; robots are 1..{n}")
     return value - 1
 
 
@@ -347,11 +347,11 @@ def _config_row(row: Any, n: int, where: str, name: str, layout: str) -> tuple[i
     """Parse ``[j, i, ...]`` with 1-based, distinct robots; return 0-based j, i and the rest."""
     length = len(layout.split(","))
     if not isinstance(row, list | tuple) or len(row) != length:
-        raise config.key_error(where, name, f"expected a row {layout}, got {row!r}")
+        raise validation.key_error(where, name, f"expected a row {layout}, got {row!r}")
     j = _config_robot(row[0], n, where, name)
     i = _config_robot(row[1], n, where, name)
     if i == j:
-        raise config.key_error(where, name, f"robot {i + 1} cannot sense itself; remove this row")
+        raise validation.key_error(where, name, f"robot {i + 1} cannot sense itself; remove this row")
     return j, i, list(row[2:])
 
 
@@ -376,25 +376,25 @@ def config_edges(table: Mapping[str, Any], n: int, where: str, directed: bool) -
         ValueError: starting with the key path of the offending value and saying how to fix it.
     """
     if "edges" not in table:
-        name = config.get_str(table, "graph", where, "complete", choices=GRAPH_NAMES)
+        name = validation.get_str(table, "graph", where, "complete", choices=GRAPH_NAMES)
         if "center" in table and name != "star":
-            raise config.key_error(
+            raise validation.key_error(
                 where, "center", f'only applies to graph = "star", not {name!r}; remove it'
             )
         if name == "star":
-            return star(n, config.get_int(table, "center", where, 1, minimum=1, maximum=n) - 1)
+            return star(n, validation.get_int(table, "center", where, 1, minimum=1, maximum=n) - 1)
         return {"complete": complete, "ring": ring, "path": path}[name](n)
     if "graph" in table:
-        raise config.key_error(
+        raise validation.key_error(
             where,
             "edges",
             f"cannot be combined with {where}.graph; give a graph name or an edge list, not both",
         )
     if "center" in table:
-        raise config.key_error(where, "center", 'only applies to graph = "star"; remove it')
+        raise validation.key_error(where, "center", 'only applies to graph = "star"; remove it')
     rows = table["edges"]
     if not isinstance(rows, list):
-        raise config.key_error(
+        raise validation.key_error(
             where, "edges", f"expected a list of [j, i] pairs (robots 1..{n}), got {rows!r}"
         )
     pairs: list[tuple[int, int]] = []
@@ -404,7 +404,9 @@ def config_edges(table: Mapping[str, Any], n: int, where: str, directed: bool) -
         j, i, _ = _config_row(row, n, where, name, "[j, i]")
         edge = _pair_key(j, i, directed)
         if edge in row_of:
-            raise config.key_error(where, name, f"repeats {where}.edges[{row_of[edge]}]; list each edge once")
+            raise validation.key_error(
+                where, name, f"repeats {where}.edges[{row_of[edge]}]; list each edge once"
+            )
         row_of[edge] = k
         pairs.append((j, i))
     return np.array(pairs, dtype=np.int64).reshape(-1, 2)
@@ -435,7 +437,7 @@ def config_offsets(
     graph_edges = {_pair_key(j, i, directed) for j, i in pairs.tolist()}
     rows = table["offsets"]
     if not isinstance(rows, list):
-        raise config.key_error(where, "offsets", f"expected a list of [j, i, cx, cy] rows, got {rows!r}")
+        raise validation.key_error(where, "offsets", f"expected a list of [j, i, cx, cy] rows, got {rows!r}")
     edges: list[tuple[int, int]] = []
     offsets: list[tuple[float, float]] = []
     row_of: dict[tuple[int, int], int] = {}
@@ -444,7 +446,7 @@ def config_offsets(
         j, i, vec = _config_row(row, n, where, name, "[j, i, cx, cy]")
         offset = _config_vector(vec, where, name)
         if (j, i) in row_of:
-            raise config.key_error(
+            raise validation.key_error(
                 where,
                 name,
                 f"repeats {where}.offsets[{row_of[j, i]}] for edge ({j + 1}, {i + 1}); give it once",
@@ -459,7 +461,7 @@ def config_offsets(
             else:
                 edge_list = f"{where}.edges" if "edges" in table else f"{where}.edges (instead of graph)"
                 fix = f"add the edge [{j + 1}, {i + 1}] to {edge_list} or give the formation as 'shape'"
-            raise config.key_error(
+            raise validation.key_error(
                 where, name, f"robots {j + 1} and {i + 1} are not linked by an edge; {fix}"
             )
         edges.append((j, i))
@@ -469,7 +471,7 @@ def config_offsets(
     missing = [(j, i) for j, i in pairs.tolist() if _pair_key(j, i, directed) not in given]
     if missing:
         listed = ", ".join(f"({j + 1}, {i + 1})" for j, i in missing)
-        raise config.key_error(
+        raise validation.key_error(
             where,
             "offsets",
             f"no offset for edge{'s' if len(missing) > 1 else ''} {listed}; add a row [j, i, cx, cy] "
@@ -482,11 +484,11 @@ def _config_vector(values: list[Any], where: str, name: str) -> tuple[float, flo
     """The ``cx, cy`` of an offsets row: finite numbers [m]."""
     for value in values:
         if isinstance(value, bool) or not isinstance(value, int | float):
-            raise config.key_error(where, name, f"cx and cy must be numbers (metres), got {value!r}")
+            raise validation.key_error(where, name, f"cx and cy must be numbers (metres), got {value!r}")
         try:
             finite = math.isfinite(float(value))
         except OverflowError:  # an int too large for a float
             finite = False
         if not finite:
-            raise config.key_error(where, name, f"cx and cy must be finite, got {value!r}")
+            raise validation.key_error(where, name, f"cx and cy must be finite, got {value!r}")
     return float(values[0]), float(values[1])

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from carform_mj.config import (
+from carform_mj.validation import (
     MAX_POSITION,
     MAX_SPEED,
     Key,
@@ -533,7 +533,7 @@ KEY_DOCS = {
     "closed": Key("bool", "", "`true`: a periodic spline back to the first waypoint; `false`: natural ends, "
                   "straight on along the end tangent after the last waypoint"),
 }  # fmt: skip
-"""What each ``[trajectory]`` key means (:class:`carform_mj.config.Key`; the TOML keys, not the field
+"""What each ``[trajectory]`` key means (:class:`carform_mj.validation.Key`; the TOML keys, not the field
 names). Which type takes which key: its fields (:data:`TYPES`, :data:`KEY_OF_FIELD`)."""
 
 

@@ -13,7 +13,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from typing import Any
 
-from carform_mj import config as cfg
+from carform_mj import validation as cfg
 
 MODELS = ("tricycle", "ackermann")
 DRIVES = ("front", "rear")
@@ -82,7 +82,7 @@ KEY_DOCS = {
                                  "physics", low=0.0, open_low=True),
 }  # fmt: skip
 """What each key of ``[vehicle]`` (and of a ``[[robots]]`` entry) means, its unit and range
-(:class:`carform_mj.config.Key`; docs/scenario-reference.md); :data:`KEYS` are its keys."""
+(:class:`carform_mj.validation.Key`; docs/scenario-reference.md); :data:`KEYS` are its keys."""
 KEYS = tuple(KEY_DOCS)
 _OPTIONAL = ("steer_limit", "max_speed", "max_steer_rate", "max_lateral_accel")  # None: no limit
 

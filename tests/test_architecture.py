@@ -237,16 +237,16 @@ def test_the_layer_table_reader_reads_rows_and_folders():
     """The layer checks are not vacuous: a table's files, folders and precedence are read."""
     text = (
         "# x\n\n## Layers\n\n| layer | modules | owns |\n|---|---|---|\n"
-        "| 0. data | `config.py`, `io.py` | a |\n| 6. apps | `sweep/` | b |\n"
+        "| 0. data | `validation.py`, `io.py` | a |\n| 6. apps | `sweep/` | b |\n"
         "| 7. entry | `cli.py`, `sweep/__main__.py` | c |\n\n## Rules\n\n| 9. not a layer | `api.py` | d |\n"
     )
     table = _layer_table(text)
-    assert table["carform_mj.config"] == 0 and table["carform_mj.io"] == 0
+    assert table["carform_mj.validation"] == 0 and table["carform_mj.io"] == 0
     assert table["carform_mj.sweep"] == 6 and table["carform_mj.sweep.spec"] == 6
     assert table["carform_mj.sweep.__main__"] == 7 and table["carform_mj.cli"] == 7
     assert "carform_mj.api" not in table  # only the Layers section is read
     with pytest.raises(AssertionError, match="in two rows"):
-        _layer_table(text.replace("`io.py`", "`config.py`"))
+        _layer_table(text.replace("`io.py`", "`validation.py`"))
     with pytest.raises(AssertionError, match=r"not a \.py file"):
         _layer_table(text.replace("`io.py`", "`io`"))
 
@@ -254,17 +254,19 @@ def test_the_layer_table_reader_reads_rows_and_folders():
 def test_the_layer_check_finds_an_upward_import(monkeypatch):
     """An import from a lower layer into a higher one, and a module the table lacks, are reported."""
     module = __import__(__name__)
-    monkeypatch.setattr(module, "_layer_table", lambda: {"carform_mj.config": 0, "carform_mj.cli": 7})
-    monkeypatch.setattr(module, "MODULES", {"carform_mj.config": None, "carform_mj.cli": None})
+    monkeypatch.setattr(module, "_layer_table", lambda: {"carform_mj.validation": 0, "carform_mj.cli": 7})
+    monkeypatch.setattr(module, "MODULES", {"carform_mj.validation": None, "carform_mj.cli": None})
     monkeypatch.setattr(
-        module, "_imports", lambda name: [("carform_mj.cli", [], 3)] if name == "carform_mj.config" else []
+        module,
+        "_imports",
+        lambda name: [("carform_mj.cli", [], 3)] if name == "carform_mj.validation" else [],
     )
     with pytest.raises(
-        AssertionError, match=r"carform_mj.config:3 \(layer 0\) imports carform_mj.cli \(layer 7\)"
+        AssertionError, match=r"carform_mj.validation:3 \(layer 0\) imports carform_mj.cli \(layer 7\)"
     ):
         test_imports_point_down_the_layers()
     monkeypatch.setattr(
-        module, "MODULES", {"carform_mj.config": None, "carform_mj.cli": None, "carform_mj.new": None}
+        module, "MODULES", {"carform_mj.validation": None, "carform_mj.cli": None, "carform_mj.new": None}
     )
     with pytest.raises(AssertionError, match=r"missing from the layer table.*carform_mj.new"):
         test_every_module_is_in_the_layer_table()

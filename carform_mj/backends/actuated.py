@@ -43,10 +43,10 @@ import numpy as np
 
 from carform_mj import dynamics, kernels, mujoco_car, world
 from carform_mj.backends import law_key, network_key, numba_threads
-from carform_mj.config import is_multiple
 from carform_mj.network import is_ideal
 from carform_mj.rollout import DivergenceError, Rollout, make_rollout
 from carform_mj.scenario import WORLD_LIMIT, Scenario
+from carform_mj.validation import is_multiple
 from carform_mj.vehicle import Vehicle
 
 NAME = "actuated"

@@ -28,13 +28,13 @@ import numpy as np
 
 from carform_mj import kernels, tyres, world
 from carform_mj.backends import law_key, network_key
-from carform_mj.config import is_multiple
 from carform_mj.control import Controller
 from carform_mj.mujoco_car import physical_controller
 from carform_mj.network import Channel, is_ideal
 from carform_mj.openloop import tables as open_loop_tables
 from carform_mj.rollout import Rollout, RolloutError, make_rollout
 from carform_mj.scenario import WORLD_LIMIT, Scenario
+from carform_mj.validation import is_multiple
 
 NAME = "physics"
 _MIN_SLIP_SPEED = 0.1  # [m/s] below this, slip ratios and angles are not meaningful

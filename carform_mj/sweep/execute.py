@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from carform_mj import backends, config, estimates, io, metrics, runner
+from carform_mj import backends, estimates, io, metrics, runner, validation
 from carform_mj import scenario as scn
 from carform_mj.backends.kinematic import simulate_batch as simulate_batch  # the sweep's name since 0.1
 from carform_mj.rollout import Rollout, RolloutError
@@ -592,7 +592,7 @@ def _check_size(spec: SweepSpec, count: int, workers: int | None) -> None:
     """Refuse more than :data:`~carform_mj.sweep.spec.MAX_UNFORCED_ROLLOUTS` rollouts unless forced,
     with the estimates."""
     limit = sweep_spec.MAX_UNFORCED_ROLLOUTS
-    if count <= limit or config.forced():
+    if count <= limit or validation.forced():
         return
     one = estimates.estimate(scn.from_table(spec.recipe.base_table), spec.backend).seconds
     slots = workers or os.cpu_count() or 1
@@ -691,7 +691,7 @@ def _chunk_memory(recipe: Recipe, chunk: list[RolloutItem], err: MemoryError, sl
     if one >= runner.MEMORY_CAUSE_FRACTION * total:
         return runner.OutOfMemory(f"{where}: {runner.out_of_memory(sc, recipe.backend, err)}; {kept}")
     detail = f"out of memory ({err})" if str(err) else "out of memory"
-    size = config.format_bytes
+    size = validation.format_bytes
     if one * len(chunk) * slots >= runner.MEMORY_CAUSE_FRACTION * total:
         return runner.OutOfMemory(
             f"{where}: {detail}: {len(chunk)} rollouts of about {size(one)} each per chunk, {slots} "

@@ -25,8 +25,8 @@ from typing import Any
 import numpy as np
 
 from carform_mj import carmodel, rollout, scenario_files
-from carform_mj import config as cfg
 from carform_mj import scenario as scn
+from carform_mj import validation as cfg
 from carform_mj.backends import BACKENDS
 from carform_mj.control import sat
 from carform_mj.resources import SWEEPS_DIR
