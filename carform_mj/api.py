@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeAlias
 
-from carform_mj import backends, io, runner, validation
+from carform_mj import backends, force_switch, io, runner
 from carform_mj import scenario as scn
 from carform_mj.rollout import RUN_ID, Rollout, RolloutError
 from carform_mj.scenario import Scenario
@@ -122,7 +122,7 @@ def _check_start(scenario: Scenario, backend: str, module: Any, force: bool) -> 
     check = getattr(module, "check", None)
     if check is not None:
         check(scenario)
-    if force or validation.forced():
+    if force or force_switch.forced():
         return
     problems = runner.preflight(scenario, backend)
     if problems:
@@ -290,7 +290,7 @@ def compare(
 
     with contextlib.ExitStack() as stack:
         if force:
-            stack.enter_context(validation.forcing())
+            stack.enter_context(force_switch.forcing())
         if out_dir is None:
             folder = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="carform-compare-")))
             target, plots = folder / "compare", False
@@ -359,7 +359,7 @@ def save_run(
         raise ValueError(f"out_dir: {out} exists and is not a folder; choose another path")
     with contextlib.ExitStack() as stack:
         if force:
-            stack.enter_context(validation.forcing())
+            stack.enter_context(force_switch.forcing())
         runner.check_out(out, runner.run_outputs(sc.name), option="out_dir")
         io.remove_stale(out)
         stage = stack.enter_context(io.StagedFolder(out))

@@ -35,7 +35,7 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from carform_mj import processes, validation
+from carform_mj import force_switch, processes, validation
 from carform_mj.version import __version__
 
 if TYPE_CHECKING:  # the CLI imports the heavy modules only for the command it runs
@@ -763,7 +763,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         stack.enter_context(processes.interrupts())  # SIGTERM, SIGHUP: the same clean stop as SIGINT
         stack.enter_context(_one_line_warnings())
         if getattr(args, "force", False):
-            stack.enter_context(validation.forcing())
+            stack.enter_context(force_switch.forcing())
         return _dispatch(command, args)
 
 

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from carform_mj import backends, carmodel, estimates, io, metrics, validation
+from carform_mj import backends, carmodel, estimates, force_switch, io, metrics, validation
 from carform_mj.rollout import RUN_ID, Rollout, RolloutError, chassis_distance
 from carform_mj.rollout import run_id as rollout_run_id
 from carform_mj.scenario import Scenario
@@ -222,7 +222,7 @@ def preflight(scenario: Scenario, backend: str) -> list[str]:
       memory or :data:`carform_mj.estimates.MAX_RUN_SECONDS` (:func:`carform_mj.estimates.estimate`).
 
     :func:`run` and :func:`compare` refuse such a run unless forced (``--force``,
-    :func:`carform_mj.validation.forcing`).
+    :func:`carform_mj.force_switch.forcing`).
     """
     problems = []
     if backend == "kinematic":
@@ -261,7 +261,7 @@ def check_start(scenario: Scenario, backend: str) -> None:
     """Raise what ``backend`` cannot run at all (its module's ``check``, forced or not), then the
     first :func:`preflight` problem unless forced, as a ``ValueError``."""
     backends.get(backend).check(scenario)
-    if validation.forced():
+    if force_switch.forced():
         return
     problems = preflight(scenario, backend)
     if problems:
@@ -345,7 +345,7 @@ def check_out(
 
     ``out_dir`` may be missing, empty, hold a run of this project (its manifest, or an older
     version's run: ``legacy``, by default :func:`legacy_outputs`) or, when forced (``--force``,
-    :func:`carform_mj.validation.forced`), the files of someone else, which the run then writes beside
+    :func:`carform_mj.force_switch.forced`), the files of someone else, which the run then writes beside
     (:func:`carform_mj.io.check_folder`). No entry of someone else under a name in ``writes`` is
     ever overwritten, forced or not. ``sweep``: the check of a sweep's folder
     (:mod:`carform_mj.sweep`, its ``legacy`` recognising a sweep by its ``sweep.json``): the
@@ -366,7 +366,7 @@ def check_out(
         return (record.get("written_by") == SWEEP_WRITER) == sweep
 
     return io.check_folder(
-        Path(out_dir), names.__contains__, legacy=legacy, force=validation.forced(), option=option,
+        Path(out_dir), names.__contains__, legacy=legacy, force=force_switch.forced(), option=option,
         accepts=accepts, command=SWEEP_WRITER if sweep else "a run",
     )  # fmt: skip
 

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from carform_mj import openloop, scenario_files
+from carform_mj import force_switch, openloop, scenario_files
 from carform_mj import trajectory as traj
 from carform_mj import validation as cfg
 from carform_mj.control import FEEDFORWARD, FILTERS, LAWS, MODES, STEER_FEEDBACK, Avoidance, Controller
@@ -664,7 +664,7 @@ def edge_count(formation: Mapping[str, Any], n: int) -> int:
 
 def _check_graph_size(formation: Any, n: int) -> None:
     edges = edge_count(formation, n)
-    if edges <= MAX_EDGES or cfg.forced():
+    if edges <= MAX_EDGES or force_switch.forced():
         return
     what = (
         f"a {formation.get('graph', 'complete')} graph of {n} robots"

@@ -7,42 +7,16 @@ Every scenario section is parsed by the module that owns the concept (``graph``,
 
 from __future__ import annotations
 
-import contextlib
 import difflib
 import json
 import math
-import os
 import re
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-FORCE_ENV = "CARFORM_FORCE"
-"""Environment variable: ``1`` lifts the up-front refusals of work that is too big or unsafe to start
-(``--force``); processes a sweep spawns inherit it."""
-
-
-def forced() -> bool:
-    """Whether the up-front refusals are lifted (``--force``, :func:`forcing`, ``CARFORM_FORCE=1``)."""
-    return os.environ.get(FORCE_ENV, "") == "1"
-
-
-@contextlib.contextmanager
-def forcing(enabled: bool = True) -> Iterator[None]:
-    """Lift (or, with ``enabled=False``, keep) the up-front refusals for the block, for this process
-    and the processes it starts."""
-    previous = os.environ.get(FORCE_ENV)
-    os.environ[FORCE_ENV] = "1" if enabled else "0"
-    try:
-        yield
-    finally:
-        if previous is None:
-            os.environ.pop(FORCE_ENV, None)
-        else:
-            os.environ[FORCE_ENV] = previous
 
 
 @dataclass(frozen=True)

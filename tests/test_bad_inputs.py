@@ -29,7 +29,7 @@ import numpy as np
 import pytest
 from cli_errors import cli_error, one_error  # tests/: the CLI's refusals
 
-from carform_mj import cli, estimates, scenario, scenario_files, sweep, validation
+from carform_mj import cli, estimates, force_switch, scenario, scenario_files, sweep, validation
 from carform_mj.backends import actuated, kinematic, physics
 from carform_mj.resources import SCENARIOS_DIR
 from carform_mj.rollout import DivergenceError
@@ -40,7 +40,7 @@ PYTHON = sys.executable
 def env(**extra: str) -> dict[str, str]:
     out = dict(os.environ)
     out.pop("PYTHONPATH", None)
-    out.pop(validation.FORCE_ENV, None)
+    out.pop(force_switch.FORCE_ENV, None)
     out.pop(scenario_files.SCENARIO_PATH_ENV, None)
     out.update(extra)
     return out
@@ -551,7 +551,7 @@ def test_the_product_of_two_axes_names_the_larger_and_force_lifts_the_soft_limit
         sweep.load_spec({**table, "repeats": 100})
     with pytest.raises(ValueError, match=r"^axes\[2\]\.samples: 150,000 samples make more rollouts"):
         sweep.load_spec(table)
-    with validation.forcing():
+    with force_switch.forcing():
         assert len(sweep.load_spec(table)) == 3_000_000  # within 1e7 with --force (values made, not run)
 
 

@@ -35,7 +35,7 @@ from cli_errors import cli_error, one_error  # tests/: the CLI's refusals
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from carform_mj import cli, estimates, io, metrics, runner, scenario, scenario_files, sweep, validation
+from carform_mj import cli, estimates, force_switch, io, metrics, runner, scenario, scenario_files, sweep
 from carform_mj.backends import kinematic
 from carform_mj.rollout import RUN_ID, DivergenceError, Rollout
 
@@ -46,7 +46,7 @@ PYTHON = sys.executable
 def env() -> dict[str, str]:
     out = dict(os.environ)
     out.pop("PYTHONPATH", None)
-    out.pop(validation.FORCE_ENV, None)
+    out.pop(force_switch.FORCE_ENV, None)
     return out
 
 
@@ -652,7 +652,7 @@ def test_force_lifts_the_graph_limit(monkeypatch, tmp_path, capsys):
     path.write_text(f"def scenario():\n    return {_circle(20)!r}\n")
     cli_error(capsys, ["check", str(path)], "380 sensing edges (limit 100)")
     assert cli.main(["check", str(path), "--force"]) == 0
-    assert validation.FORCE_ENV not in os.environ  # restored after the command
+    assert force_switch.FORCE_ENV not in os.environ  # restored after the command
 
 
 def test_a_run_estimated_too_long_is_refused_with_the_estimate(monkeypatch, tmp_path, capsys):

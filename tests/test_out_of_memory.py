@@ -11,14 +11,14 @@ from typing import Any
 
 import pytest
 
-from carform_mj import cli, estimates, runner, sweep, validation
+from carform_mj import cli, estimates, force_switch, runner, sweep
 
 NUMPY_SAYS = "Unable to allocate 74.5 GiB for an array with shape (100000001, 100) and data type float64"
 
 
 @pytest.fixture(autouse=True)
 def _unforced(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.delenv(validation.FORCE_ENV, raising=False)
+    monkeypatch.delenv(force_switch.FORCE_ENV, raising=False)
 
 
 @pytest.fixture

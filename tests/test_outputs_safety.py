@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 from cli_errors import cli_error, one_error  # tests/: the CLI's refusals
 
-from carform_mj import cli, io, render, runner, scenario, validation
+from carform_mj import cli, force_switch, io, render, runner, scenario
 from carform_mj.resources import SCENARIOS_DIR
 from carform_mj.rollout import RUN_ID, Rollout
 
@@ -33,7 +33,7 @@ SHORT = ["--duration", "1"]
 
 @pytest.fixture(autouse=True)
 def _unforced(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.delenv(validation.FORCE_ENV, raising=False)
+    monkeypatch.delenv(force_switch.FORCE_ENV, raising=False)
 
 
 @pytest.fixture
@@ -519,7 +519,7 @@ def test_render_refuses_a_changed_rollout_in_a_fresh_process(kinematic_run):
     import subprocess
 
     _rewrite(kinematic_run / "rollout.npz", TAMPER["a pose"])
-    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", validation.FORCE_ENV)}
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", force_switch.FORCE_ENV)}
     proc = subprocess.run(
         [sys.executable, "-m", "carform_mj", "render", str(kinematic_run), "--no-video", "--quiet"],
         capture_output=True,

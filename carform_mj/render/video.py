@@ -637,8 +637,8 @@ def load_run(run_dir: str | os.PathLike[str]) -> tuple[Scenario, Rollout]:
     """
     import json
 
+    from carform_mj import force_switch
     from carform_mj import scenario as scenario_mod
-    from carform_mj import validation
     from carform_mj.rollout import RUN_ID
 
     run_dir = Path(run_dir)
@@ -668,7 +668,7 @@ def load_run(run_dir: str | os.PathLike[str]) -> tuple[Scenario, Rollout]:
         run_dir / "rollout.npz", table=table, backend=summary.get("backend"), error=summary.get("error")
     )
     try:
-        with validation.forcing():  # it ran: the up-front size limits do not apply to its record
+        with force_switch.forcing():  # it ran: the up-front size limits do not apply to its record
             sc = scenario_mod.from_table(table)
     except ValueError as err:
         raise ValueError(

@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from carform_mj import backends, estimates, io, metrics, runner, validation
+from carform_mj import backends, estimates, force_switch, io, metrics, runner, validation
 from carform_mj import scenario as scn
 from carform_mj.backends.kinematic import simulate_batch as simulate_batch  # the sweep's name since 0.1
 from carform_mj.rollout import Rollout, RolloutError
@@ -592,7 +592,7 @@ def _check_size(spec: SweepSpec, count: int, workers: int | None) -> None:
     """Refuse more than :data:`~carform_mj.sweep.spec.MAX_UNFORCED_ROLLOUTS` rollouts unless forced,
     with the estimates."""
     limit = sweep_spec.MAX_UNFORCED_ROLLOUTS
-    if count <= limit or validation.forced():
+    if count <= limit or force_switch.forced():
         return
     one = estimates.estimate(scn.from_table(spec.recipe.base_table), spec.backend).seconds
     slots = workers or os.cpu_count() or 1

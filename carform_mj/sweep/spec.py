@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from carform_mj import carmodel, rollout, scenario_files
+from carform_mj import carmodel, force_switch, rollout, scenario_files
 from carform_mj import scenario as scn
 from carform_mj import validation as cfg
 from carform_mj.backends import BACKENDS
@@ -503,7 +503,7 @@ def _samples(entry: Mapping[str, Any], where: str) -> int:
     """A grid range's ``samples``, refused before its values are made where they are more rollouts
     than a sweep takes (:data:`MAX_ROLLOUTS`; :data:`MAX_UNFORCED_ROLLOUTS` without ``--force``)."""
     samples = cfg.get_int(entry, "samples", where, required=True, minimum=1)
-    limit = MAX_ROLLOUTS if cfg.forced() else min(MAX_ROLLOUTS, MAX_UNFORCED_ROLLOUTS)
+    limit = MAX_ROLLOUTS if force_switch.forced() else min(MAX_ROLLOUTS, MAX_UNFORCED_ROLLOUTS)
     if samples > limit:
         raise cfg.key_error(
             where, "samples", f"{samples:,} samples make more rollouts than a sweep takes ({limit:,}"
