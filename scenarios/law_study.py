@@ -165,7 +165,7 @@ MAP_SWEEPS = {
 def basin_maps(path: Path) -> Path:
     """The 2 × 2 figure of the robust basin sweeps: backends × laws, feasibility boundary drawn."""
     from carform_mj import feasibility, sweep
-    from carform_mj.common import new_figure, save_figure
+    from carform_mj.figures import new_figure, save_figure
 
     fig, axes = new_figure(2, 2, size=(11.0, 9.0))
     for ax, ((backend, law), name) in zip(axes, MAP_SWEEPS.items(), strict=True):

@@ -27,8 +27,8 @@ argument checks and line helpers that they all share). Every public name is re-e
 
 Only the :class:`~carform_mj.rollout.Rollout` contract is read. Figures are built on
 :class:`matplotlib.figure.Figure` with an explicit Agg canvas -- never pyplot's global state -- so
-plotting works headless and from several threads at once (:func:`carform_mj.common.new_figure`).
-Every file is written atomically (:func:`carform_mj.common.save_figure`): an interrupted call
+plotting works headless and from several threads at once (:func:`carform_mj.figures.new_figure`).
+Every file is written atomically (:func:`carform_mj.figures.save_figure`): an interrupted call
 leaves either the previous file or the complete new one, never a partial or temporary file.
 
 Robots are labelled R1..Rn (1-based, as in the paper) and keep the same colour in every figure.

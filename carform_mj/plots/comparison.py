@@ -16,7 +16,7 @@ from typing import Any
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
-from carform_mj.common import check_name, new_figure, save_figure
+from carform_mj.figures import check_name, new_figure, save_figure
 from carform_mj.plots.paper import controls_figure, error_figure, steering_figure
 from carform_mj.plots.style import (
     FIGSIZE,

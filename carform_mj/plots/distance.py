@@ -6,7 +6,7 @@ import os
 from collections.abc import Mapping
 from pathlib import Path
 
-from carform_mj.common import check_name, new_figure, save_figure
+from carform_mj.figures import check_name, new_figure, save_figure
 from carform_mj.plots.style import FIGSIZE, check_nonempty, plain
 from carform_mj.rollout import Rollout
 

@@ -19,7 +19,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch, Polygon
 
-from carform_mj.common import check_name, new_figure, save_figure
+from carform_mj.figures import check_name, new_figure, save_figure
 from carform_mj.plots.style import (
     FIGSIZE,
     LINESTYLES,
@@ -81,7 +81,7 @@ def write_figures(
 
     Raises:
         ValueError: on an unknown ``mode``, a ``leader`` outside ``0..N-1``, a ``name`` that is not
-            a plain file name (:func:`carform_mj.common.check_name`), or an empty rollout.
+            a plain file name (:func:`carform_mj.figures.check_name`), or an empty rollout.
     """
     check_mode(mode)
     title = plain(check_name(name))

@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from carform_mj import io
-from carform_mj.common import check_name, check_positive
+from carform_mj.figures import check_name, check_positive
 from carform_mj.render.cameras import CAMERAS, ChaseCamera, ObliqueCamera, TopCamera, fixed_cameras
 from carform_mj.render.gl import RenderError, ensure_gl
 from carform_mj.render.overlays import OverlayGeoms, OverlayPlan, TextBox, draw_overlays

@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from carform_mj import scenario as scn
-from carform_mj.common import new_figure, save_figure
+from carform_mj.figures import new_figure, save_figure
 
 if TYPE_CHECKING:
     from carform_mj.sweep.spec import Axis, SweepSpec
