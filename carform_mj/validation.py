@@ -1,8 +1,10 @@
-"""Small helpers that validate TOML tables and name the offending key in every error.
+"""Small helpers that validate TOML tables and arguments and name the offending key in every error.
 
 Every scenario section is parsed by the module that owns the concept (``graph``, ``trajectory``,
 ``scenario``) with these helpers, so that an error always reads
-``"<where>.<key>: <what is wrong>; <how to fix it>"`` and is raised as a ``ValueError``.
+``"<where>.<key>: <what is wrong>; <how to fix it>"`` and is raised as a ``ValueError``. The
+argument validators of the plotting and rendering functions (:func:`check_positive`,
+:func:`check_file_stem`) start their messages with the argument's name in the same way.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import math
 import re
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
+from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
@@ -394,6 +397,54 @@ def check_name(name: str, where: str, what: str = "output folder") -> str:
             f"most {MAX_NAME_CHARS} characters without / \\ : * ? \" < > | or control characters, and "
             "no space or dot at either end"
         )  # fmt: skip
+    return name
+
+
+def check_positive(value: Any, name: str) -> float:
+    """``value`` as a float, checked to be a finite number > 0.
+
+    Args:
+        value: an int, float, numpy number or :class:`fractions.Fraction` (not a bool).
+        name: the key the value was given as; it starts the error message.
+
+    Returns:
+        ``float(value)``.
+
+    Raises:
+        ValueError: ``"NAME: ..."`` if ``value`` is not a number, not finite, or not > 0.
+    """
+    if isinstance(value, bool) or not isinstance(value, int | float | np.number | Fraction):
+        raise ValueError(f"{name}: expected a number > 0, got {value!r}")
+    value = float(value)
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"{name}: must be a finite number > 0, got {value!r}")
+    return value
+
+
+# Characters that a file stem may not hold on any of the platforms the outputs are copied to
+# (NAME_FORBIDDEN and NUL; the other control characters are check_name's stricter business).
+_BAD_STEM_CHARS = '/\\:*?"<>|\0'
+
+
+def check_file_stem(name: str) -> str:
+    """``name`` checked to be a plain file name, the stem of output files (``NAME.mp4``, ``NAME.png``).
+
+    The lenient check of a plotting or rendering function's ``name`` argument, not the portable one
+    of a scenario's or sweep's ``name`` key (:func:`check_name`, which also bounds the length and
+    refuses control characters, device names and a space or dot at either end).
+
+    Args:
+        name: a non-empty string without path separators, ``: * ? " < > |`` or NUL, not starting
+            with ``.`` (no hidden files, no ``..``).
+
+    Returns:
+        ``name`` unchanged.
+
+    Raises:
+        ValueError: ``"name: ..."`` if ``name`` is not such a string.
+    """
+    if not isinstance(name, str) or not name or any(c in name for c in _BAD_STEM_CHARS) or name[0] == ".":
+        raise ValueError(f"name: {name!r} must be a plain file name (it names the output files)")
     return name
 
 

@@ -16,7 +16,7 @@ from typing import Any
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
-from carform_mj.figures import check_name, new_figure, save_figure
+from carform_mj.figures import new_figure, save_figure
 from carform_mj.plots.paper import controls_figure, error_figure, steering_figure
 from carform_mj.plots.style import (
     FIGSIZE,
@@ -34,6 +34,7 @@ from carform_mj.plots.style import (
     thin,
 )
 from carform_mj.rollout import Rollout
+from carform_mj.validation import check_file_stem
 
 COMPARISON_KINDS = ("compare_paths", "compare_error", "compare_controls", "compare_steering")
 """File suffixes written by :func:`write_comparison_figures`, in the order returned."""
@@ -86,7 +87,7 @@ def write_comparison_figures(
             empty rollout, or rollouts with different numbers of robots.
     """
     check_mode(mode)
-    title = plain(check_name(name))
+    title = plain(check_file_stem(name))
     check_nonempty(a, "a")
     check_nonempty(b, "b")
     if a.num_robots != b.num_robots:
@@ -186,7 +187,7 @@ def write_ladder_figure(
             ``mode``, ``leader`` or ``name``.
     """
     check_mode(mode)
-    title = plain(check_name(name))
+    title = plain(check_file_stem(name))
     if not 1 <= len(rollouts) <= len(LADDER_LINESTYLES):
         raise ValueError(
             f"write_ladder_figure: give 1 to {len(LADDER_LINESTYLES)} rollouts, got {len(rollouts)}"

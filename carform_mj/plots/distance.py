@@ -6,9 +6,10 @@ import os
 from collections.abc import Mapping
 from pathlib import Path
 
-from carform_mj.figures import check_name, new_figure, save_figure
+from carform_mj.figures import new_figure, save_figure
 from carform_mj.plots.style import FIGSIZE, check_nonempty, plain
 from carform_mj.rollout import Rollout
+from carform_mj.validation import check_file_stem
 
 __all__ = ["write_distance_figure"]
 
@@ -37,7 +38,7 @@ def write_distance_figure(
         ValueError: on a ``name`` that is not a plain file name, an empty rollout, or one without
             the ``chassis_distance`` extra.
     """
-    title = plain(check_name(name))
+    title = plain(check_file_stem(name))
     fig, (ax,) = new_figure(1, size=FIGSIZE, sharex=True)
     for k, (label, r) in enumerate(rollouts.items()):
         check_nonempty(r, label)

@@ -19,7 +19,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch, Polygon
 
-from carform_mj.figures import check_name, new_figure, save_figure
+from carform_mj.figures import new_figure, save_figure
 from carform_mj.plots.style import (
     FIGSIZE,
     LINESTYLES,
@@ -38,6 +38,7 @@ from carform_mj.plots.style import (
     time_limits,
 )
 from carform_mj.rollout import Rollout
+from carform_mj.validation import check_file_stem
 
 FIGURE_KINDS = ("trajectories", "error", "controls", "steering")
 """File suffixes written by :func:`write_figures`, in the order returned."""
@@ -81,10 +82,10 @@ def write_figures(
 
     Raises:
         ValueError: on an unknown ``mode``, a ``leader`` outside ``0..N-1``, a ``name`` that is not
-            a plain file name (:func:`carform_mj.figures.check_name`), or an empty rollout.
+            a plain file name (:func:`carform_mj.validation.check_file_stem`), or an empty rollout.
     """
     check_mode(mode)
-    title = plain(check_name(name))
+    title = plain(check_file_stem(name))
     check_nonempty(rollout, "rollout")
     n = rollout.num_robots
     check_leader(leader, n)

@@ -27,12 +27,12 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from carform_mj import io
-from carform_mj.figures import check_name, check_positive
 from carform_mj.render.cameras import CAMERAS, ChaseCamera, ObliqueCamera, TopCamera, fixed_cameras
 from carform_mj.render.gl import RenderError, ensure_gl
 from carform_mj.render.overlays import OverlayGeoms, OverlayPlan, TextBox, draw_overlays
 from carform_mj.render.scene import QUALITIES, Quality, RolloutScene
 from carform_mj.rollout import Rollout
+from carform_mj.validation import check_file_stem, check_positive
 
 if TYPE_CHECKING:  # mujoco is imported only once a GL backend is chosen (gl.ensure_gl)
     import mujoco
@@ -582,7 +582,7 @@ def render_rollout(
         RenderError: no OpenGL backend, the encoder failed, or the disk is full; the files of an
             earlier render stay as they were.
     """
-    name = check_name(scenario.name if name is None else name)
+    name = check_file_stem(scenario.name if name is None else name)
     fps = check_positive(fps, "fps")
     duration = float(rollout.t[-1] - rollout.t[0]) if isinstance(rollout, Rollout) and len(rollout.t) else 0.0
     speed = default_speed(duration) if speed is None else check_positive(speed, "speed")

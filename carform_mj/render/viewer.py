@@ -12,10 +12,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from carform_mj.figures import check_positive
 from carform_mj.render.gl import check_display
 from carform_mj.render.overlays import OverlayGeoms, OverlayPlan, draw_overlays
 from carform_mj.render.scene import RolloutScene
+from carform_mj.validation import check_positive
 
 if TYPE_CHECKING:
     from carform_mj.rollout import Rollout
