@@ -29,6 +29,7 @@ import time
 import mujoco
 import mujoco.batch
 import numpy as np
+from _replay import step_case  # benchmarks/ is on sys.path when a script runs
 
 from carform_mj import envs
 
@@ -51,31 +52,6 @@ def singles_case(singles: list, actions: np.ndarray, done: list[bool]) -> float:
                 _, _, terminated, truncated, _ = env.step(a[i])
                 done[i] = terminated or truncated
     return time.perf_counter() - t0
-
-
-def step_case(env, actions: np.ndarray) -> tuple[float, float]:
-    """(env.step time, bare substeps time) over the actions, alternating step by step."""
-    physics, task = env.physics, env.task
-    model, data = physics.model.ptr, physics.data.ptr
-    n_sub = round(task.control_timestep / task.physics_timestep)
-    full = bare = 0.0
-    for a in actions:
-        t0 = time.perf_counter()
-        ts = env.step(a)
-        full += time.perf_counter() - t0
-        if ts.last():
-            env.reset()
-        state = mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_INTEGRATION)
-        saved = np.empty(state)
-        mujoco.mj_getState(model, data, saved, mujoco.mjtState.mjSTATE_INTEGRATION)
-        t0 = time.perf_counter()
-        for _ in range(n_sub):
-            mujoco.mj_step2(model, data)
-            mujoco.mj_step1(model, data)
-        bare += time.perf_counter() - t0
-        mujoco.mj_setState(model, data, saved, mujoco.mjtState.mjSTATE_INTEGRATION)
-        mujoco.mj_forward(model, data)
-    return full, bare
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -37,7 +37,8 @@ from pathlib import Path
 
 import mujoco
 import numpy as np
-from _timing import alternating, min_med  # benchmarks/ is on sys.path when a script runs
+from _replay import Instrument, bare_replay, logged  # benchmarks/ is on sys.path when a script runs
+from _timing import alternating, min_med
 
 from carform_mj import carmodel, graph, marching_groups, runner, scenario, world
 from carform_mj.backends import physics
@@ -128,63 +129,6 @@ def bench_build(sizes: list[int], repeats: int) -> None:
 # -- 2. and 3. controlled runs against the bare replay ----------------------------------------------
 
 
-class _Instrument:
-    """Wraps ``World.from_scenario`` (time and keep each world) and, when logging, the control step."""
-
-    def __init__(self, log_ctrl: bool) -> None:
-        self.log_ctrl = log_ctrl
-        self.ctrl: list[np.ndarray] = []
-        self.worlds: list[world.World] = []
-        self.build_s = self.build_cpu = 0.0
-
-    def __enter__(self) -> _Instrument:
-        self._from_scenario = world.World.__dict__["from_scenario"]  # the classmethod object
-        self._step = physics.Plant.step
-        real_build = world.World.from_scenario
-
-        def from_scenario(sc: scenario.Scenario) -> world.World:
-            t0, c0 = time.perf_counter(), time.process_time()
-            w = real_build(sc)
-            self.build_s += time.perf_counter() - t0
-            self.build_cpu += time.process_time() - c0
-            self.worlds.append(w)
-            return w
-
-        world.World.from_scenario = from_scenario
-        if self.log_ctrl:
-            real_step = self._step
-
-            def step(plant, active, qpos, qvel, ctrl, *args):
-                real_step(plant, active, qpos, qvel, ctrl, *args)
-                self.ctrl.append(ctrl.copy())
-
-            physics.Plant.step = step
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        world.World.from_scenario = self._from_scenario
-        physics.Plant.step = self._step
-
-
-def bare_replay(model: mujoco.MjModel, ctrl: list[np.ndarray], per_control: int, total: int) -> mujoco.MjData:
-    """``mj_step`` alone over the logged servo targets, from the home keyframe."""
-    data = mujoco.MjData(model)
-    world.reset_home(model, data)
-    for k in range(-(-total // per_control)):
-        data.ctrl[:] = ctrl[k][0]
-        mujoco.mj_step(model, data, nstep=min(per_control, total - k * per_control))
-    if data.warning.number.any():
-        raise RuntimeError("bare replay: MuJoCo warned")
-    return data
-
-
-def logged(sc: scenario.Scenario) -> tuple[world.World, list[np.ndarray], int, int]:
-    with _Instrument(log_ctrl=True) as log:
-        physics.simulate(sc)
-    per_control = round(sc.physics.control_dt / sc.physics.timestep)
-    return log.worlds[0], log.ctrl, per_control, round(sc.duration / sc.physics.timestep)
-
-
 def bench_single(cases: list[tuple[str, scenario.Scenario]], repeats: int) -> None:
     print("\n2. one physics rollout (physics.simulate) against the bare mj_step replay of its motion")
     print("   ratio = (full - build) / bare, per repeat: min / median; wall, and process CPU time")
@@ -199,7 +143,7 @@ def bench_single(cases: list[tuple[str, scenario.Scenario]], repeats: int) -> No
         build_cpu: list[float] = []
 
         def full(sc=sc, out=out, build=build, build_cpu=build_cpu) -> None:
-            with _Instrument(log_ctrl=False) as timed:
+            with Instrument(log_ctrl=False) as timed:
                 out["rollout"] = physics.simulate(sc)
             build.append(timed.build_s)
             build_cpu.append(timed.build_cpu)

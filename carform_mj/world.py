@@ -179,25 +179,7 @@ def assemble(
     named for its cars, ``car{first}-{last}/``, that the robots' classes (``car{i}/main`` …) nest in.
     """
     params = tuple(params)
-    poses, n = np.asarray(poses, dtype=np.float64), len(params)
-    if not params:
-        raise ValueError("params: give at least one Vehicle")
-    if poses.shape != (n, 4):
-        raise ValueError(f"poses: expected shape ({n}, 4) for {n} robots, got {poses.shape}")
-    if not np.all(np.isfinite(poses)):
-        raise ValueError("poses: every entry must be finite")
-    for i, p in enumerate(params):
-        if not isinstance(p, Vehicle):
-            raise ValueError(f"params[{i}]: expected Vehicle, got {type(p).__name__}")
-        if p.model != params[0].model:
-            raise ValueError(
-                f"params[{i}].model: {p.model!r} differs from params[0].model {params[0].model!r}; "
-                "a world holds robots of one model"
-            )
-        limit = p.physical_steer_limit
-        if abs(poses[i, 3]) > limit:
-            message = f"|β| = {abs(poses[i, 3])!r} exceeds the steering range {limit!r}"
-            raise ValueError(f"poses[{i}][3]: {message}")
+    poses, n = _checked_poses(params, poses), len(params)
     colours = np.arange(n) % len(PALETTE) if colours is None else np.asarray(colours)
     if colours.shape != (n,) or colours.dtype.kind not in "iu" or not np.all((colours >= 0) & (colours < 10)):
         raise ValueError(f"colours: expected ({n},) integers in [0, {len(PALETTE)}), got {colours!r}")
@@ -260,6 +242,71 @@ def assemble(
     home.qpos, home.ctrl = qpos, ctrl
     model.key_qpos[0], model.key_ctrl[0] = qpos, ctrl
     return world, model
+
+
+def _checked_poses(params: tuple[Vehicle, ...], poses: ArrayLike) -> np.ndarray:
+    """``poses`` as a float array (N, 4), checked against the robots ``params``.
+
+    Raises:
+        ValueError: naming the argument (``params[i]``, ``poses[i][3]``) and what is wrong.
+    """
+    poses, n = np.asarray(poses, dtype=np.float64), len(params)
+    if not params:
+        raise ValueError("params: give at least one Vehicle")
+    if poses.shape != (n, 4):
+        raise ValueError(f"poses: expected shape ({n}, 4) for {n} robots, got {poses.shape}")
+    if not np.all(np.isfinite(poses)):
+        raise ValueError("poses: every entry must be finite")
+    for i, p in enumerate(params):
+        if not isinstance(p, Vehicle):
+            raise ValueError(f"params[{i}]: expected Vehicle, got {type(p).__name__}")
+        if p.model != params[0].model:
+            raise ValueError(
+                f"params[{i}].model: {p.model!r} differs from params[0].model {params[0].model!r}; "
+                "a world holds robots of one model"
+            )
+        limit = p.physical_steer_limit
+        if abs(poses[i, 3]) > limit:
+            message = f"|β| = {float(abs(poses[i, 3])):.6g} rad exceeds the steering range {limit:.6g} rad"
+            raise ValueError(f"poses[{i}][3]: {message}")
+    return poses
+
+
+START_FIELDS = ("body_pos", "body_quat", "qpos0", "qpos_spring", "key_qpos", "key_ctrl")
+"""The model fields that the robots' start poses set in a world of :func:`assemble`
+(:func:`start_fields`); ``mj_setConst`` derives the rest of what depends on them."""
+
+
+def start_fields(model: mujoco.MjModel, params: Sequence[Vehicle], poses: ArrayLike) -> dict[str, np.ndarray]:
+    """The :data:`START_FIELDS` of ``model``, a world of :func:`assemble` of the robots ``params``,
+    for the start ``poses`` (N, 4) ``(x [m], y [m], θ [rad], β [rad])`` instead of its own.
+
+    With these written into a copy of ``model`` (or a batch's per-simulation fields) and
+    ``mj_setConst`` run on it, every array of the model is bit for bit that of :func:`assemble` at
+    ``poses`` (tested): worlds that differ only in their start poses share one compile. (The
+    compiler's ``stat.meaninertia`` keeps ``model``'s value; MuJoCo's dynamics no longer read it.)
+
+    Raises:
+        ValueError: for poses :func:`assemble` refuses (the same messages).
+    """
+    params = tuple(params)
+    poses = _checked_poses(params, poses)
+    index = WorldIndex.from_model(model, params)
+    out = {name: getattr(model, name).copy() for name in START_FIELDS}
+    body, free = index.chassis_body, index.free_qpos
+    out["body_pos"][body, :2] = poses[:, :2]
+    out["body_quat"][body] = [_yaw_quat(theta) for theta in poses[:, 2]]
+    for i, b in enumerate(body):  # a free joint's qpos0 is its body's placement
+        for name in ("qpos0", "qpos_spring"):
+            out[name][free[i] : free[i] + 3] = out["body_pos"][b]
+            out[name][free[i] + 3 : free[i] + 7] = out["body_quat"][b]
+    home = model.key(HOME_KEY).id
+    angles = _knuckle_angles(index, poses[:, 3])
+    out["key_qpos"][home] = out["qpos0"]
+    out["key_qpos"][home, index.steer_qpos] = angles
+    out["key_ctrl"][home] = 0.0
+    out["key_ctrl"][home, index.steer_actuator] = angles
+    return out
 
 
 def vehicles(scenario: Scenario) -> list[Vehicle]:

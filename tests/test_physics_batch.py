@@ -6,6 +6,9 @@ sweep varies: gains, initial poses, steering limit (another compiled model), fri
 
 from __future__ import annotations
 
+import copy
+
+import mujoco
 import numpy as np
 import pytest
 
@@ -74,14 +77,69 @@ def test_the_variants_really_differ(singles):
             assert not np.allclose(finals[i], finals[j])
 
 
+def moved_starts(base: scenario.Scenario, count: int, seed: int = 0) -> list[scenario.Scenario]:
+    """``count`` copies of ``base`` from other start poses (x, y, θ and β), of one world layout."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(count):
+        robots = [dict(r) for r in base.table["robots"]]
+        for r in robots:
+            x, y, theta, _ = r["pose"]
+            r["pose"] = [x + rng.normal(0, 0.5), y + rng.normal(0, 0.5), theta + rng.normal(0, 0.3),
+                         rng.uniform(-0.3, 0.3)]  # fmt: skip
+        out.append(base.replace(robots=robots))
+    return out
+
+
+@pytest.mark.parametrize("model", ["tricycle", "ackermann"])
+def test_start_fields_and_set_const_are_the_compile_at_those_poses(model):
+    base = scenario.load("formation_wedge")
+    sc = base.replace(robots=[{**r, "model": model} for r in base.table["robots"]])
+    cars, p = world.vehicles(sc), sc.physics
+    compiled = world.assemble_scenario(sc)[1]
+    for other in moved_starts(sc, 3, seed=1):
+        expected = world.assemble_scenario(other)[1]
+        got = copy.copy(compiled)
+        for name, value in world.start_fields(compiled, cars, other.poses).items():
+            getattr(got, name)[:] = value
+        mujoco.mj_setConst(got, mujoco.MjData(got))
+        differ = [name for name in dir(got) if not name.startswith("_")
+                  and isinstance(getattr(got, name), np.ndarray)
+                  and getattr(got, name).tobytes() != getattr(expected, name).tobytes()]  # fmt: skip
+        assert differ == [], (model, p.tyre)
+
+
+def test_start_fields_refuse_what_assemble_refuses(sim2):
+    cars, model = world.vehicles(sim2), world.assemble_scenario(sim2)[1]
+    poses = sim2.poses.copy()
+    poses[1, 3] = 2.0
+    expected = r"poses\[1\]\[3\]: \|β\| = 2 rad exceeds the steering range 0.392699 rad"
+    with pytest.raises(ValueError, match=expected):
+        world.start_fields(model, cars, poses)
+
+
+def test_a_batch_of_start_poses_compiles_one_world(sim2, monkeypatch):
+    scenarios = [*moved_starts(sim2, 3), sim2.replace(control={**sim2.table["control"], "k": 3.0})]
+    singles = [physics.simulate(sc) for sc in scenarios]
+    compiles = []
+    real = world.assemble_scenario
+    monkeypatch.setattr(world, "assemble_scenario", lambda sc: compiles.append(sc) or real(sc))
+    batched = physics.simulate_batch(scenarios, nthread=2, normal_forces=True)
+    assert len(compiles) == 1
+    for single, b in zip(singles, batched, strict=True):
+        assert_same(single, b)
+
+
 def test_car_contacts_match_the_single_loop_through_a_crash(sim2):
-    # Robots 1 and 3 of Sim 2 touch at 5.73 s: the gated contact read-out must count the same.
+    # Robots 1 and 3 of Sim 2 touch at 5.73 s: the gated contact read-out must count the same, on
+    # each simulation's own model (its start poses set its constraint weights).
     sc = sim2.replace(duration=6.5)
-    single = physics.simulate(sc)
-    assert single.extras["car_contacts"].sum() > 0
-    (b,) = physics.simulate_batch([sc], nthread=1)
-    assert np.array_equal(b.extras["car_contacts"], single.extras["car_contacts"])
-    assert_same(single, b)
+    scenarios = [sc, *moved_starts(sc, 1, seed=3)]
+    singles = [physics.simulate(s) for s in scenarios]
+    assert singles[0].extras["car_contacts"].sum() > 0
+    for single, b in zip(singles, physics.simulate_batch(scenarios, nthread=1), strict=True):
+        assert np.array_equal(b.extras["car_contacts"], single.extras["car_contacts"])
+        assert_same(single, b)
 
 
 def test_ackermann_batch_equals_single():

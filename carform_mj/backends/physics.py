@@ -19,7 +19,8 @@ with a :class:`PhysicsError` naming the robot and joint, carrying what was recor
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+import copy
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import mujoco
@@ -347,8 +348,10 @@ def simulate_batch(
     The scenarios must share the robot count, vehicle model, graph topology, mode, leader,
     feedforward and steering interpretation, the timing (duration, ``sim.record_dt``,
     ``physics.timestep``, ``physics.control_dt``) and ``physics.tyre``. Anything else may differ:
-    initial poses, gains, trajectory, steering limits, geometry, friction, tyre stiffness (scenarios
-    whose worlds differ run on their own compiled models, ``Batch.set_models``).
+    initial poses, gains, trajectory, steering limits, geometry, friction, tyre stiffness. Each
+    world layout is compiled once; the start poses are per-simulation fields of it
+    (:func:`carform_mj.world.start_fields`, then ``mj_setConst``), so a batch of one layout steps
+    one model (several layouts: a copy per simulation, ``Batch.set_models``).
 
     Args:
         scenarios: the B scenarios.
@@ -384,17 +387,29 @@ def simulate_batch(
         if sc.physics.tyre != ref.physics.tyre:
             raise ValueError(f"scenarios[{i}].physics.tyre: {sc.physics.tyre!r} differs from scenarios[0]'s "
                              f"{ref.physics.tyre!r}; a batch runs one tyre model")  # fmt: skip
+    # One compile per world layout; each simulation's start poses are model fields of their own
+    # (world.start_fields, then mj_setConst), bit for bit the compile at those poses.
     models: dict[tuple[Any, ...], mujoco.MjModel] = {}
-    per_sim = []
+    per_sim, starts = [], []
     for sc in scenarios:
-        key = (tuple(world.vehicles(sc)), sc.poses.tobytes(), sc.physics.timestep, sc.physics.friction,
-               sc.physics.tyre, sc.physics.car_contacts)  # fmt: skip
+        cars = tuple(world.vehicles(sc))
+        key = (cars, sc.physics.timestep, sc.physics.friction, sc.physics.tyre, sc.physics.car_contacts)
         if key not in models:
             models[key] = world.assemble_scenario(sc)[1]
         per_sim.append(models[key])
+        starts.append(world.start_fields(models[key], cars, sc.poses))
     with QuietWarnings():
-        sim = BatchSim(per_sim, 0 if nthread is None else nthread, persistent=normal_forces)
+        sim = BatchSim(per_sim, 0 if nthread is None else nthread, persistent=normal_forces, starts=starts)
         return run_loop(sim, scenarios, progress, normal_forces=normal_forces)
+
+
+def _with_fields(model: mujoco.MjModel, fields: Mapping[str, np.ndarray]) -> mujoco.MjModel:
+    """A copy of ``model`` with ``fields`` written into it and ``mj_setConst`` run on it."""
+    out = copy.copy(model)
+    for name, value in fields.items():
+        getattr(out, name)[:] = value
+    mujoco.mj_setConst(out, mujoco.MjData(out))
+    return out
 
 
 _NO_ERRORS: dict[int, str] = {}
@@ -441,6 +456,10 @@ class SingleSim:
 class BatchSim:
     """B simulations on a :class:`mujoco.batch.Batch`, reset to each model's ``home`` keyframe.
 
+    ``starts`` (one mapping of :data:`carform_mj.world.START_FIELDS` per simulation) sets each
+    simulation's start poses: on one model, as the batch's per-simulation fields; on several, in a
+    copy of its model each.
+
     ``persistent`` keeps one ``MjData`` per simulation, whose contacts are then read back after
     each chunk. Without it (what :func:`simulate_batch` uses unless the wheel normal forces are
     recorded) the batch steps every simulation on one ``MjData`` per thread, which costs ~10 %
@@ -450,7 +469,8 @@ class BatchSim:
     simulations whose chassis are near enough to touch, which takes the chunk in two calls.
     """
 
-    def __init__(self, models: Sequence[mujoco.MjModel], nthread: int, *, persistent: bool = True) -> None:
+    def __init__(self, models: Sequence[mujoco.MjModel], nthread: int, *, persistent: bool = True,
+                 starts: Sequence[Mapping[str, np.ndarray]] | None = None) -> None:  # fmt: skip
         first = models[0]
         for i, m in enumerate(models):
             sizes = ("nq", "nv", "nu", "nbody", "ngeom", "nsite")
@@ -459,9 +479,19 @@ class BatchSim:
                     raise ValueError(f"scenarios[{i}]: its world has another layout ({size} "
                                      f"{getattr(m, size)} vs {getattr(first, size)}); batch worlds of "
                                      "one robot count and vehicle model")  # fmt: skip
-        self.models = list(models)
         self.persistent = persistent
         self.batch = mujoco.batch.Batch(first, len(models), nthread=nthread, persistent=persistent)
+        if starts is not None and all(m is first for m in models):
+            # One model: the start fields become the batch's per-simulation values.
+            for name in world.START_FIELDS:
+                self.batch.expand(name)[:] = [fields[name] for fields in starts]
+            self.batch.set_const()
+        elif starts is not None:  # several layouts: a copy of its layout's model per simulation
+            models = [_with_fields(m, fields) for m, fields in zip(models, starts, strict=True)]
+        # What the loop reads of a model (addresses, geometry, names) does not depend on the start
+        # poses; the contacts a sample records do (model_of).
+        self.models = list(models)
+        self._exact: dict[int, mujoco.MjModel] = {}
         if any(m is not first for m in models):
             self.batch.set_models(self.models)
         self.batch.reset(keyframe=np.array([m.key(world.HOME_KEY).id for m in models]))
@@ -539,8 +569,16 @@ class BatchSim:
             which = ids
         for b in which:
             self.batch.get_data(int(b), self._scratch)
-            mujoco.mj_forward(self.models[b], self._scratch)
+            mujoco.mj_forward(self.model_of(int(b)), self._scratch)
             recorder.contacts(self._scratch, int(b), row)
+
+    def model_of(self, b: int) -> mujoco.MjModel:
+        """Simulation ``b``'s whole model, its per-simulation fields included (copied once)."""
+        if self.batch.models is not None:
+            return self.models[b]
+        if b not in self._exact:
+            self._exact[b] = self.batch.get_model(b)
+        return self._exact[b]
 
     def warned(self, active: np.ndarray) -> Sequence[int]:
         """The active simulations whose MuJoCo warning counters are set."""
@@ -572,8 +610,13 @@ def run_loop(sim: SingleSim | BatchSim, scenarios: list[Scenario], progress: Cal
     """The physics loop of :func:`simulate` and :func:`simulate_batch`, for B simulations at once."""
     ref = scenarios[0]
     sim_cfg, phys = ref.sim, ref.physics
-    pairs = zip(sim.models, scenarios, strict=True)
-    indices = [world.WorldIndex.from_model(m, world.vehicles(sc)) for m, sc in pairs]
+    resolved: dict[tuple[int, tuple[Any, ...]], world.WorldIndex] = {}  # one per model and cars
+    indices = []
+    for m, sc in zip(sim.models, scenarios, strict=True):
+        cars = tuple(world.vehicles(sc))
+        if (id(m), cars) not in resolved:
+            resolved[id(m), cars] = world.WorldIndex.from_model(m, cars)
+        indices.append(resolved[id(m), cars])
     open_loop = [sc.control.open_loop for sc in scenarios]
     if any(open_loop) and not all(open_loop):
         raise ValueError("scenarios: a batch is open-loop for every entry or for none")
