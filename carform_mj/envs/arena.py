@@ -10,6 +10,7 @@ in the simulation (tested).
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 from dm_control import composer, mjcf
@@ -71,6 +72,7 @@ class CarformArena(composer.Arena):
                     )
                 )
         self._reference = None
+        self._mocap: tuple[Any, int] = (None, -1)  # (MjData, the reference's mocap row in it)
         if reference:
             body = root.worldbody.add("body", name="reference", mocap=True, pos=[cx, cy, 0.05])
             body.add("site", name="reference", type="sphere", size=[0.6], rgba=list(REFERENCE_RGBA), group=2)
@@ -92,9 +94,14 @@ class CarformArena(composer.Arena):
 
     def set_reference(self, physics: mjcf.Physics, m: ArrayLike) -> None:
         """Move the reference marker to ``m`` (x, y) [m]; a no-op without one."""
-        if self._reference is not None:
-            m = np.asarray(m, dtype=np.float64)
-            physics.bind(self._reference).mocap_pos = [m[0], m[1], 0.05]
+        if self._reference is None:
+            return
+        data = physics.data.ptr
+        if self._mocap[0] is not data:  # resolved once per MjData: bind() costs more than the write
+            body = physics.model.ptr.body(self._reference.full_identifier)
+            self._mocap = (data, int(body.mocapid[0]))
+        row = data.mocap_pos[self._mocap[1]]
+        row[0], row[1], row[2] = m[0], m[1], 0.05
 
 
 def half_size_for(points: ArrayLike, center: ArrayLike, margin: float = 20.0) -> float:

@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import collections
 import math
+from typing import Any
 
 import numpy as np
 from dm_control import composer, mjcf
@@ -439,6 +440,7 @@ class _CarformTask(composer.Task):
         self._sphere_offset = np.ascontiguousarray(model.body_pos[body] + model.geom_pos[g])
         self._reach = np.ascontiguousarray(model.geom_rbound[g] + model.geom_margin[g] + CONTACT_SLACK)
         self._near_out = np.zeros(1, dtype=np.bool_)
+        self._views: tuple[Any, tuple[np.ndarray, ...]] = (None, ())  # (MjData, its (1, ...) views)
         # The α site sits at the chassis frame's height above the free joint (on the floor).
         self._alpha_height = np.ascontiguousarray(model.body_pos[index.chassis_body, 2])
         self._layer = (
@@ -616,8 +618,7 @@ class _CarformTask(composer.Task):
     ) -> None:
         del action, random_state
         if self._tyres is not None:  # the slip tyre's forces for the coming physics step
-            d = physics.data.ptr
-            self._tyres.apply(_ONE, d.qpos[None], d.qvel[None], d.cfrc_ext[None], d.xfrc_applied[None])
+            self._tyres.apply(_ONE, *self._state_views(physics))
 
     def after_substep(self, physics: mjcf.Physics, random_state: np.random.RandomState) -> None:
         del random_state
@@ -626,8 +627,18 @@ class _CarformTask(composer.Task):
 
     def _near(self, physics: mjcf.Physics) -> bool:
         out = self._near_out
-        self.chassis_near(physics.data.ptr.qpos[None], _ONE, out)
+        self.chassis_near(self._state_views(physics)[0], _ONE, out)
         return bool(out[0])
+
+    def _state_views(self, physics: mjcf.Physics) -> tuple[np.ndarray, ...]:
+        """``(qpos, qvel, cfrc_ext, xfrc_applied)`` of ``physics``' ``MjData`` as live (1, ...) views,
+        made once per ``MjData``: each substep reads them, and making a view of an ``MjData`` field
+        costs more than the compiled calls that read it."""
+        data = physics.data.ptr
+        if self._views[0] is not data:
+            views = (data.qpos[None], data.qvel[None], data.cfrc_ext[None], data.xfrc_applied[None])
+            self._views = (data, views)
+        return self._views[1]
 
     def after_step(self, physics: mjcf.Physics, random_state: np.random.RandomState) -> None:
         del random_state
