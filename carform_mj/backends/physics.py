@@ -534,7 +534,7 @@ class BatchSim:
         if self.tyres is not None:
             return self._call_slip(ids, nstep)
         try:
-            self.batch.step(ids=ids, nstep=nstep)
+            self.batch.step(ids=self._all(ids), nstep=nstep)
         except mujoco.batch.SimulationError as err:
             return {int(i): self.batch.error(int(i)) for i in err.ids}
         return {}
@@ -549,12 +549,16 @@ class BatchSim:
         for _ in range(nstep):
             self.tyres.apply(stepping, self.qpos, self.qvel, cfrc, xfrc)
             try:
-                b.step(ids=ids, nstep=1)
+                b.step(ids=self._all(ids), nstep=1)
             except mujoco.batch.SimulationError as err:
                 errors.update({int(i): b.error(int(i)) for i in err.ids})
                 stepping[list(errors)] = False
                 ids = np.flatnonzero(stepping)
         return errors
+
+    def _all(self, ids: np.ndarray) -> np.ndarray | None:
+        """``ids``, or ``None`` where they are every simulation (the batch then checks none)."""
+        return None if len(ids) == len(self.models) else ids
 
     def _read_contacts(self, ids: np.ndarray, row: int) -> None:
         """Recorder row ``row``'s contact diagnostics of the simulations ``ids`` (a non-persistent
