@@ -167,6 +167,13 @@ class SlipTyres:
         self._table = tuple(kernels.TyreTable(self.wheel_body, self.wheel_xyz, self.radius, self.stiffness,
                                               self.friction, RELAXATION_LENGTH, self.timestep))  # fmt: skip
 
+    @property
+    def kernel_args(self) -> tuple[tuple, tuple, np.ndarray]:
+        """``(index, table, deflection)``: what :func:`carform_mj.kernels.slip_tyre_forces` takes after
+        the state arrays, for a caller that fuses it with other per-step work (the deflection is
+        live: the kernel advances it)."""
+        return self._index, self._table, self.deflection
+
     def apply(self, active: np.ndarray, qpos: np.ndarray, qvel: np.ndarray, cfrc_ext: np.ndarray,
               xfrc: np.ndarray) -> None:  # fmt: skip
         """Advance the deflections by one step and write the tyre forces into ``xfrc`` (B, nbody, 6),

@@ -709,6 +709,38 @@ def test_the_collision_gate_never_misses_a_contact(head_on_pair) -> None:
     assert touching > 0 and env.task.collided
 
 
+def test_fused_substeps_are_the_hooks_bit_for_bit(head_on_pair) -> None:
+    """``task.substeps`` (one compiled call after each substep) is composer's loop of the task's
+    ``before_substep`` and ``after_substep`` hooks exactly: the state, the tyres and the collision
+    flag at every step, through a crash, on the slip tyre."""
+    fused, hooks = (envs.load("formation", scenario=head_on_pair, terminate_on_collision=False, **QUIET)
+                    for _ in range(2))  # fmt: skip
+    forward = np.tile([fused.task.input_bounds[0][0], 0.0], 2)
+    fused.reset()
+    hooks.reset()
+    task, physics = hooks.task, hooks.physics
+    assert task.slip_tyres is not None
+    n_sub = round(task.control_timestep / task.physics_timestep)
+    model, data = physics.model.ptr, physics.data.ptr
+    crashed = 0
+    for _ in range(100):
+        fused.step(forward)
+        task.before_step(physics, forward, None)
+        for _ in range(n_sub):
+            task.before_substep(physics, forward, None)
+            mujoco.mj_step2(model, data)
+            mujoco.mj_step1(model, data)
+            task.after_substep(physics, None)
+        task.after_step(physics, None)
+        got = fused.physics.data.ptr
+        for name in ("qpos", "qvel", "ctrl", "xfrc_applied"):
+            assert np.array_equal(getattr(got, name), getattr(data, name)), name
+        assert np.array_equal(fused.task.slip_tyres.deflection, task.slip_tyres.deflection)
+        assert fused.task.collided == task.collided
+        crashed += task.collided
+    assert crashed > 0
+
+
 @pytest.mark.parametrize("task", envs.TASKS)
 def test_paper_controller_beats_a_random_policy(task: str) -> None:
     """Over 10 s of the default task, 3 seeds: the paper's law (with the task's avoidance) earns more

@@ -10,11 +10,12 @@ step:
 
 1. ``task.before_step`` (the check of the action, :func:`carform_mj.envs.actions.check_action`,
    then the input layer: one compiled call);
-2. per substep (with the slip tyre, first ``task.before_substep``: its forces), ``mj_step2`` then
+2. ``task.substeps``: per substep (with the slip tyre, first its forces), ``mj_step2`` then
    ``mj_step1`` (exactly ``Physics.step`` with ``legacy_step``, so the kinematics of the current
    state stay in ``data``), then the task's collision check (a compiled gate on the chassis'
    distances, then ``data.contact`` only when two cars are near) and a check of MuJoCo's warning
-   counters;
+   counters: what the task's ``before_substep`` and ``after_substep`` hooks do, in one compiled
+   call per substep;
 3. a check that every car is within the bounded world (``task.left_world``: its free joint's
    |x| and |y| at most :data:`carform_mj.scenario.WORLD_LIMIT`, read once, not per substep);
 4. ``task.after_step`` (the read-out), the reward, discount and termination.
@@ -31,7 +32,6 @@ from __future__ import annotations
 
 import dm_env
 import mujoco
-import numpy as np
 from absl import logging
 from dm_control import composer
 from dm_control.rl import control
@@ -55,24 +55,14 @@ class CarformEnvironment(composer.Environment):
             return self.reset()
         task, physics = self._task, self._physics
         task.before_step(physics, action, self._random_state)
-        model, data = physics.model.ptr, physics.data.ptr
-        warnings = data.warning.number
-        before = warnings.copy()
-        clean = not before.any()  # the usual case: then any warning at all is a new one
+        data = physics.data.ptr
         diverged = None
-        slip = task.slip_tyres is not None
-        for _ in range(self._n_sub_steps):
-            if slip:  # the slip tyre's forces, before every physics step (tasks.py, tyres.py)
-                task.before_substep(physics, action, self._random_state)
-            mujoco.mj_step2(model, data)
-            mujoco.mj_step1(model, data)
-            task.after_substep(physics, self._random_state)
-            if warnings.any() if clean else (warnings > before).any():
-                names = [mujoco.mjtWarning(k).name for k in np.flatnonzero(warnings > before)]
-                diverged = control.PhysicsError(
-                    f"Physics state is invalid. Warning(s) raised: {', '.join(names)}"
-                )
-                break
+        raised = task.substeps(physics, self._n_sub_steps)  # the hooks' work, fused (tasks.py)
+        if raised is not None:
+            names = [mujoco.mjtWarning(k).name for k in raised]
+            diverged = control.PhysicsError(
+                f"Physics state is invalid. Warning(s) raised: {', '.join(names)}"
+            )
         if diverged is None and task.left_world(data.qpos):
             diverged = control.PhysicsError(f"Physics state is invalid: {task.world_exit(data.qpos)}")
         if diverged is not None and self._raise_exception_on_physics_error:

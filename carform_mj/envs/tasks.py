@@ -41,6 +41,7 @@ import collections
 import math
 from typing import Any
 
+import mujoco
 import numpy as np
 from dm_control import composer, mjcf
 from dm_control.composer.observation import observable
@@ -440,6 +441,7 @@ class _CarformTask(composer.Task):
         self._sphere_offset = np.ascontiguousarray(model.body_pos[body] + model.geom_pos[g])
         self._reach = np.ascontiguousarray(model.geom_rbound[g] + model.geom_margin[g] + CONTACT_SLACK)
         self._near_out = np.zeros(1, dtype=np.bool_)
+        self._gate = (index.free_qpos, self._sphere_offset, self._reach)  # kernels.env_after_substep's
         self._views: tuple[Any, tuple[np.ndarray, ...]] = (None, ())  # (MjData, its (1, ...) views)
         # The α site sits at the chassis frame's height above the free joint (on the floor).
         self._alpha_height = np.ascontiguousarray(model.body_pos[index.chassis_body, 2])
@@ -624,6 +626,36 @@ class _CarformTask(composer.Task):
         del random_state
         if not self._collided and self._near(physics) and self.car_contact(physics.data.ptr):
             self._collided = True
+
+    def substeps(self, physics: mjcf.Physics, count: int) -> np.ndarray | None:
+        """Take ``count`` physics substeps as :meth:`before_substep`, ``mj_step2`` + ``mj_step1``
+        (``Physics.step`` with ``legacy_step``) and :meth:`after_substep` would, stopping after
+        the first substep that raised a MuJoCo warning counter.
+
+        After each substep one compiled call (:func:`carform_mj.kernels.env_after_substep`) gates the
+        collision check, reads the warning counters and computes the slip tyre's forces for the next
+        substep: bit for bit the hooks, in a quarter of their calls.
+
+        Returns:
+            The indices of the warning counters that rose (``mjtWarning``), or ``None``.
+        """
+        model, data = physics.model.ptr, physics.data.ptr
+        views = self._state_views(physics)
+        warnings = data.warning.number
+        before = warnings.copy()
+        tyre = None if self._tyres is None else self._tyres.kernel_args
+        if tyre is not None:
+            self._tyres.apply(_ONE, *views)
+        for k in range(count):
+            mujoco.mj_step2(model, data)
+            mujoco.mj_step1(model, data)
+            flags = kernels.env_after_substep(*views, warnings, before, _ONE, self._gate,
+                                              tyre if k + 1 < count else None, self._near_out)  # fmt: skip
+            if flags & kernels.SUBSTEP_NEAR and not self._collided and self.car_contact(data):
+                self._collided = True
+            if flags & kernels.SUBSTEP_WARNED:
+                return np.flatnonzero(warnings > before)
+        return None
 
     def _near(self, physics: mjcf.Physics) -> bool:
         out = self._near_out

@@ -115,7 +115,16 @@ from .control import (
     steer_side,
 )
 from .dynamics import dynamic_rates, dynamic_speed, dynamic_step, dynamic_tyres
-from .envs import alphas_from_qpos_at, chassis_spheres_near, env_actuate, env_observe, observed_law
+from .envs import (
+    SUBSTEP_NEAR,
+    SUBSTEP_WARNED,
+    alphas_from_qpos_at,
+    chassis_spheres_near,
+    env_actuate,
+    env_after_substep,
+    env_observe,
+    observed_law,
+)
 from .geometry import (
     ackermann_beta,
     alpha_point,
@@ -352,6 +361,8 @@ __all__ = [
     "P_U_MAX",
     "P_V_MAX",
     "SCRATCH",
+    "SUBSTEP_NEAR",
+    "SUBSTEP_WARNED",
     "S_AX",
     "S_AY",
     "S_CB",
@@ -441,6 +452,7 @@ __all__ = [
     "dynamic_step",
     "dynamic_tyres",
     "env_actuate",
+    "env_after_substep",
     "env_observe",
     "escape_robots",
     "first_with",

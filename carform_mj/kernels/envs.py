@@ -18,6 +18,7 @@ from .geometry import alpha_point
 from .layout import FB_COMMANDED, FB_PHYSICAL, P_E, P_L3, P_STEER_LIMIT, SCRATCH
 from .readout import alpha_of_free_joint, measure_speed, poses_from_qpos
 from .servo import servo_targets
+from .tyres import slip_tyre_forces
 
 
 @numba.njit(cache=CACHE)
@@ -317,3 +318,32 @@ def chassis_spheres_near(qpos, active, free_qpos, offset, reach, out):
                     break
             if out[b]:
                 break
+
+
+SUBSTEP_WARNED = 1
+"""Bit of :func:`env_after_substep`'s result: a MuJoCo warning counter rose."""
+SUBSTEP_NEAR = 2
+"""Bit of :func:`env_after_substep`'s result: two chassis are near enough to touch."""
+
+
+@numba.njit(cache=CACHE)
+def env_after_substep(qpos, qvel, cfrc_ext, xfrc, warnings, before, active, gate, tyre, near):
+    """What a single environment does after each physics substep, in one call: the collision gate
+    on the new state (:func:`chassis_spheres_near` with ``gate`` = ``(free_qpos, offset, reach)``,
+    into ``near`` (1,)), the check of MuJoCo's ``warnings`` counters (nwarn,) against ``before``,
+    and, unless one rose, the slip tyre's forces for the next substep (:func:`slip_tyre_forces`
+    with ``tyre`` = ``(index, table, deflection)``; ``None``: none, the contact tyre or the last
+    substep). ``qpos`` … ``xfrc`` are the (1, ...) views of the environment's ``MjData``.
+
+    Returns:
+        :data:`SUBSTEP_NEAR` where the gate let the state through, plus :data:`SUBSTEP_WARNED`
+        where a counter rose (no tyre forces then).
+    """
+    chassis_spheres_near(qpos, active, gate[0], gate[1], gate[2], near)
+    flags = SUBSTEP_NEAR if near[0] else 0
+    for k in range(warnings.shape[0]):
+        if warnings[k] > before[k]:
+            return flags | SUBSTEP_WARNED
+    if tyre is not None:
+        slip_tyre_forces(active, qpos, qvel, cfrc_ext, xfrc, tyre[0], tyre[1], tyre[2])
+    return flags
