@@ -33,6 +33,11 @@ Per control step (``physics.control_dt``):
   leaves the bounded world (|x| or |y| of its free joint beyond
   :data:`carform_mj.scenario.WORLD_LIMIT`, checked once per control step: :meth:`_CarformTask.left_world`)
   ends the episode as a physics error does.
+
+Why one module: it is one ``composer.Task`` class (``Formation`` and ``Marching`` differ in a few
+lines), whose hooks and the substep loop share its state (the index, the input layer, the tyres,
+the collision gate); the work per step is compiled in ``kernels``, the observations' read-out in
+``readout.py`` and the actuation in ``actuation.py``.
 """
 
 from __future__ import annotations
