@@ -1,11 +1,11 @@
 """Kinematic backend: fixed-step RK4 of the ideal closed loop (eq. 2 + 19), compiled with numba.
 
-Why compiled: a numpy RK4 step over 3 robots costs ~50 µs in call overhead alone, so the paper's
-250 s scenario at the 1 ms step it needs for accuracy would take ~14 s. The kernel below is the
+Why compiled: a numpy RK4 step over 3 robots is all call overhead, which the paper's 250 s
+scenario pays at each of the 250 000 steps of 1 ms it needs for accuracy. The kernel below is the
 same closed loop as :meth:`carform_mj.control.Controller.closed_loop_rate` (the numpy reference,
 which the tests compare it with to 1e-12) written as scalar loops in :mod:`carform_mj.kernels`
-(:func:`~carform_mj.kernels.rk4_segment`), so one step over N robots costs a few hundred
-nanoseconds per robot and the paper scenario runs in tens of milliseconds. The kernels are cached
+(:func:`~carform_mj.kernels.rk4_segment`), so that a step costs the arithmetic per robot, not the
+calls (docs/kinematic-backend.md has the timings). The kernels are cached
 on disk by numba (``cache=True``): only the first run of an install pays the compilation. See
 ``docs/kinematic-backend.md``.
 

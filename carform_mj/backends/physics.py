@@ -357,7 +357,7 @@ def simulate_batch(
         scenarios: the B scenarios.
         nthread: the batch's threads (``None`` or 0: all CPUs).
         normal_forces: also record ``wheel_normal_force``, which needs each simulation's contacts
-            at every sample (a copy of its ``MjData``, ~20 µs for 3 robots); off by default, the
+            at every sample (a copy of its ``MjData``, about a step's cost); off by default, the
             other diagnostics are always recorded.
         progress: called with the simulated time reached, every ~500 samples.
 
@@ -462,8 +462,8 @@ class BatchSim:
 
     ``persistent`` keeps one ``MjData`` per simulation, whose contacts are then read back after
     each chunk. Without it (what :func:`simulate_batch` uses unless the wheel normal forces are
-    recorded) the batch steps every simulation on one ``MjData`` per thread, which costs ~10 %
-    less CPU per step (256 persistent ``MjData`` do not stay in the cache between calls); the
+    recorded) the batch steps every simulation on one ``MjData`` per thread, which costs less CPU
+    per step (hundreds of persistent ``MjData`` do not stay in the cache between calls); the
     contacts a sample records, those ``mj_step`` found at the start of the chunk's last substep,
     are then recomputed there (``mj_forward`` of that state, bit for bit ``mj_step``'s) for the
     simulations whose chassis are near enough to touch, which takes the chunk in two calls.

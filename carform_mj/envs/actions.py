@@ -55,7 +55,7 @@ def check_action(
         ValueError: for another shape, a dtype that is not integer or float, or a NaN or ±inf.
     """
     # The usual case, an array of the spec's shape and dtype, costs three comparisons and one
-    # isfinite of the action (about 1 µs; an env.step is some hundreds).
+    # isfinite of the action: nothing next to an env.step.
     if type(action) is np.ndarray and action.dtype is _FLOAT64 and action.shape == shape:
         array = action
     else:

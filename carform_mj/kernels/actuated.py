@@ -153,7 +153,7 @@ def actuated_targets(b, x, vu, target, cmd, act, dt, ref_accel, measured=None, s
         target[b, i] = goal
 
 
-@numba.njit(cache=CACHE, inline="always")  # inlined: a call per step cost the rolling body ~10 %
+@numba.njit(cache=CACHE, inline="always")  # inlined: a call per step is a measurable share of the cheap body
 def actuated_step(b, x, h, cmd, act, st):
     """One RK4 step of ``h`` [s] of entry ``b``'s rolling body ``x`` (N, ACT_STATE) in place, under
     the held commands ``cmd``: RK4 of :func:`actuated_rates`, ``st``
@@ -161,7 +161,7 @@ def actuated_step(b, x, h, cmd, act, st):
     :func:`carform_mj.identify.replay`'s."""
     k1, k2, k3, k4, tmp = st.k1, st.k2, st.k3, st.k4, st.tmp
     n = x.shape[0]
-    # the column count a constant: a loop over x.shape[1] costs the cheap rolling body ~30 % (measured)
+    # the column count a constant: numba unrolls it, and a loop over x.shape[1] slows the cheap body
     actuated_rates(x, b, cmd, act, k1)
     for i in range(n):
         for d in range(ACT_STATE):

@@ -16,8 +16,8 @@ avoidance, else the parameter table), ``net``, ``speed``, ``dyn`` and ``blocked`
 of their own, as before.
 
 **Plain tuples on the per-step paths.** numba's dispatcher fingerprints a named tuple's class and
-field names at every call (about 0.5 µs a tuple and 0.1 µs a field, measured), a plain tuple's
-items only (what separate arguments cost). The kernels called every physics step or control
+field names at every call, a plain tuple's items only (what separate arguments cost); on a
+3-robot physics step that difference is a few per cent. The kernels called every physics step or control
 period from Python (:func:`carform_mj.kernels.slip_tyre_forces`,
 :func:`~carform_mj.kernels.physics_control_step`, :func:`~carform_mj.kernels.measure_qpos`,
 :func:`~carform_mj.kernels.measure_exchange`, :func:`~carform_mj.kernels.open_loop_servo_step`,

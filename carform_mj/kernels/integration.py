@@ -12,14 +12,14 @@ actuated backend's rolling body (:func:`carform_mj.kernels.actuated_step`, also
 :func:`carform_mj.identify.replay`'s step) and its dynamic body
 (:func:`carform_mj.kernels.dynamic_step`). Where two copies integrated one ODE they are one step
 now (the rolling body's: the backend's and the identification's); the four stay four because one
-generic step costs speed, measured on three robots (Sim 2): a step that takes the rate function as
-an argument makes every caller uncacheable (numba: "uses dynamic globals") and costs 15–35 %; a
-shared helper for the stages' arithmetic alone (``out = x + c·k``, the weighted update), inlined,
-costs the rolling body 30 % (its rates are cheap, and the helper's loop over ``x.shape[1]`` where
-each integrator's runs to a constant column count, 4 or ``ACT_STATE``). The stages also differ in
-more than the rate function: the closed loop's stage times and recorded inputs, the dynamic body's
-tyre and contact forces held over the step. The numpy references keep their own RK4 on purpose,
-as the independent check (:func:`carform_mj.mujoco_car.reference_rollout`,
+generic step is slower: a step that takes the rate function as an argument makes every caller
+uncacheable (numba: "uses dynamic globals") and slower, and a shared helper for the stages'
+arithmetic alone (``out = x + c·k``, the weighted update), inlined, slows the rolling body, whose
+rates are cheap, by its loop over ``x.shape[1]`` where each integrator's runs to a constant
+column count, 4 or ``ACT_STATE`` (measured: docs/notes/2026-12-24-house-speed.md). The stages
+also differ in more than the rate function: the closed loop's stage times and recorded inputs,
+the dynamic body's tyre and contact forces held over the step. The numpy references keep their
+own RK4 on purpose, as the independent check (:func:`carform_mj.mujoco_car.reference_rollout`,
 :func:`carform_mj.dynamics.step`).
 """
 

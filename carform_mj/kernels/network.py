@@ -84,7 +84,7 @@ def noisy_measurement(x, y, theta, ct, st, ax, ay, nx, ny, nt, c, s):
     ``st``) measured with the pose error ``(nx, ny, nt)`` (cos/sin ``c``, ``s``) about its rear
     axle ``(x, y)``: the measured α and cos, sin of θ + nt (without a heading error, the true ones:
     θ + 0 is θ, bitwise, but for θ = −0). Scalars only, so that the RK stage inlines it: a call with
-    array arguments costs their reference counting, ~0.1 µs per robot and stage."""
+    array arguments costs their reference counting at every robot and stage."""
     dx, dy = ax - x, ay - y
     mx = x + nx + c * dx - s * dy
     my = y + ny + s * dx + c * dy

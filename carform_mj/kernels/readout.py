@@ -157,8 +157,8 @@ def wheel_slips(qpos, qvel, index, wheel_xy, radius, pose, min_speed, slip, slip
     atan2(v_lat, max(|v_long|, min_speed)) (``min_speed`` [m/s]: below it slips mean nothing).
     ``qpos`` (T, nq), ``qvel`` (T, nv) the states, ``index`` their
     :class:`~carform_mj.kernels.MjIndex`, ``wheel_xy`` (N, W, 2), ``radius`` (N,) the wheel radius
-    [m], ``pose`` (T, N, 4). Compiled: vectorized over (T, N, W) with numpy it took ~5 % of a
-    100-robot run; tests/test_physics_loop.py has the numpy reference.
+    [m], ``pose`` (T, N, 4). Compiled, as the numpy form's (T, N, W) temporaries were a visible
+    share of a large group's run; tests/test_physics_loop.py has the numpy reference.
     """
     free_qpos, free_dof, wheel_dof = index.free_qpos, index.free_dof, index.wheel_dof
     steer_qpos, wheel_steer = index.steer_qpos, index.wheel_steer

@@ -136,8 +136,8 @@ class OverlayPlan:
     """What the overlays draw, fixed for a whole video.
 
     Every overlay geom is opaque except the few desired-α ghosts: MuJoCo depth-sorts transparent
-    geoms and draws them twice, which on llvmpipe cost ~50 µs each against ~8 µs for an opaque
-    line. Trails therefore fade by blending their colour into the floor's, not by alpha; the paths
+    geoms and draws them twice, which on a software renderer (llvmpipe) costs several times an
+    opaque line. Trails therefore fade by blending their colour into the floor's, not by alpha; the paths
     are simplified (Ramer-Douglas-Peucker, :data:`PATH_TOLERANCE`) so that a trail has a vertex
     where it bends, not every recorded sample.
     """
@@ -304,7 +304,7 @@ class TextBox:
     """The text box drawn onto the frame pixels with Pillow's built-in font.
 
     Each glyph is rasterized once (per font size) and cached as a coverage mask; a frame's text is
-    then a few small numpy blends, ~0.2 ms, instead of a FreeType layout per frame.
+    then a few small numpy blends instead of a FreeType layout per frame.
     """
 
     def __init__(self, height: int, colors: np.ndarray, ghost_label: str | None) -> None:
