@@ -25,8 +25,8 @@ from typing import Any
 
 import numpy as np
 
-from carform_mj import backends, carmodel, estimates, force_switch, io, metrics, validation
-from carform_mj.rollout import RUN_ID, Rollout, RolloutError, chassis_distance
+from carform_mj import backends, estimates, force_switch, io, metrics, validation
+from carform_mj.rollout import RUN_ID, Rollout, RolloutError
 from carform_mj.rollout import run_id as rollout_run_id
 from carform_mj.scenario import Scenario
 from carform_mj.version import __version__
@@ -215,46 +215,22 @@ class SimulationError(RuntimeError):
 def preflight(scenario: Scenario, backend: str) -> list[str]:
     """What makes a run of ``scenario`` on ``backend`` unsafe to start, one message per problem.
 
-    * the kinematic backend's RK4 step beyond its stability limit (:func:`carform_mj.estimates.rk4_bound`);
-    * physics: robots whose chassis overlap at t = 0 (MuJoCo would push them apart at once), unless
-      the cars pass through each other (``[physics] car_contacts = false``);
+    * the backend's own (:meth:`carform_mj.backends.Backend.preflight`: e.g. the kinematic RK4
+      step beyond its stability limit, robots whose chassis overlap at t = 0 in physics);
     * a run estimated above :data:`carform_mj.estimates.MAX_RUN_MEMORY_FRACTION` of the machine's
       memory or :data:`carform_mj.estimates.MAX_RUN_SECONDS` (:func:`carform_mj.estimates.estimate`).
 
     :func:`run` and :func:`compare` refuse such a run unless forced (``--force``,
     :func:`carform_mj.force_switch.forcing`).
+
+    Raises:
+        ValueError: for an unknown backend (:func:`carform_mj.backends.get`).
     """
-    problems = []
-    if backend == "kinematic":
-        problem = estimates.rk4_bound(scenario)
-        if problem is not None:
-            problems.append(problem)
-    if backend == "physics" and scenario.num_robots > 1 and scenario.physics.car_contacts:
-        problem = overlapping_start(scenario)
-        if problem is not None:
-            problems.append(problem)
+    problems = list(backends.get(backend).preflight(scenario))
     problem = estimates.estimate(scenario, backend).refusal()
     if problem is not None:
         problems.append(problem)
     return problems
-
-
-def overlapping_start(scenario: Scenario) -> str | None:
-    """A message naming two robots whose chassis footprints overlap at t = 0, or ``None``."""
-    shape = carmodel.footprint(*(scenario.vehicle_array(k) for k in ("l1", "l3", "wheel_radius")))
-    pose = scenario.poses.copy()
-    pose[:, 3] = 0.0  # the chassis does not turn with the steering
-    gap, pair = chassis_distance(pose[None], shape)
-    if not gap[0] <= 0.0:
-        return None
-    a, b = (int(i) + 1 for i in pair[0])
-    same = (
-        " (identical poses)" if np.array_equal(scenario.poses[a - 1, :3], scenario.poses[b - 1, :3]) else ""
-    )
-    return (
-        f"robots[{a}].pose: robots {a} and {b} start with overlapping chassis{same}, which physics "
-        "pushes apart at t = 0; move them apart (carmodel.footprint gives each chassis)"
-    )
 
 
 def check_start(scenario: Scenario, backend: str) -> None:

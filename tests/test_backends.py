@@ -10,7 +10,7 @@ from pathlib import Path
 import numba
 import pytest
 
-from carform_mj import backends, scenario
+from carform_mj import backends, runner, scenario
 from carform_mj.rollout import DivergenceError, RolloutError
 
 
@@ -52,7 +52,7 @@ def test_every_registered_backend_implements_the_contract(name):
     module = backends.get(name)
     assert isinstance(module, backends.Backend)
     assert module.__name__ == f"carform_mj.backends.{name}" and module.NAME == name
-    for method in ("check", "batch_key", "simulate", "simulate_batch"):
+    for method in ("check", "preflight", "batch_key", "simulate", "simulate_batch"):
         want = _params(getattr(backends.Backend, method))[1:]  # without self
         have = _params(getattr(module, method))
         assert have[: len(want)] == want, f"{name}.{method}{inspect.signature(getattr(module, method))}"
@@ -61,14 +61,47 @@ def test_every_registered_backend_implements_the_contract(name):
     sc = scenario.load("paper_marching")
     module.check(sc)
     module.check(sc, "scenarios[0].")
+    assert module.preflight(sc) == []
     key = module.batch_key(sc)
     assert isinstance(key, tuple) and hash(key) == hash(module.batch_key(sc.replace(seed=sc.seed + 1)))
     assert backends.batch_key(sc, name) == key
 
 
+def _overlapping(sc: scenario.Scenario) -> scenario.Scenario:
+    """``sc`` with robot 3 started on robot 1's pose."""
+    robots = [dict(r) for r in sc.table["robots"]]
+    robots[2] = {"pose": list(robots[0]["pose"])}
+    return sc.replace(robots=robots)
+
+
+@pytest.mark.parametrize("name", backends.BACKENDS)
+def test_each_backend_owns_its_preflight(name):
+    # Where a start is unsafe depends on the backend: RK4's stability only where RK4 integrates
+    # the closed loop, chassis overlapping at t = 0 only where MuJoCo's contacts push them apart.
+    module = backends.get(name)
+    sc = scenario.load("paper_marching")
+    unstable = sc.replace(control={**sc.table["control"], "k": 5000.0})
+    overlapping = _overlapping(sc)
+    refused = {
+        "unstable": [m.split(":")[0] for m in module.preflight(unstable)],
+        "overlapping": [m.split(":")[0] for m in module.preflight(overlapping)],
+        "passing through": module.preflight(overlapping.replace(physics={"car_contacts": False})),
+    }
+    expected = {
+        "kinematic": {"unstable": ["control.k"], "overlapping": [], "passing through": []},
+        "physics": {"unstable": [], "overlapping": ["robots[1].pose"], "passing through": []},
+        "actuated": {"unstable": [], "overlapping": [], "passing through": []},
+    }
+    assert refused == expected[name]
+    # runner.preflight is the backend's own, then the estimate's refusal (none here)
+    assert runner.preflight(unstable, name) == module.preflight(unstable)
+    assert runner.preflight(overlapping, name) == module.preflight(overlapping)
+
+
 def test_a_module_missing_a_function_is_not_a_backend():
     fake = types.ModuleType("carform_mj.backends.fake")
     fake.NAME, fake.check, fake.batch_key, fake.simulate = "fake", print, print, print
+    fake.preflight = print
     assert not isinstance(fake, backends.Backend)
     fake.simulate_batch = print
     assert isinstance(fake, backends.Backend)
@@ -79,6 +112,7 @@ def test_a_new_backend_is_its_module_and_its_name_in_the_registry(monkeypatch):
     fake.NAME = "fake"
     fake.check = lambda scenario, prefix="": None
     fake.batch_key = lambda scenario: ("fake", scenario.num_robots)
+    fake.preflight = lambda scenario: [f"control.k: {scenario.control.k:g} is too much for fake; lower it"]
     fake.simulate = fake.simulate_batch = None
     monkeypatch.setitem(sys.modules, "carform_mj.backends.fake", fake)
     sc = scenario.load("paper_marching")
@@ -87,6 +121,7 @@ def test_a_new_backend_is_its_module_and_its_name_in_the_registry(monkeypatch):
     monkeypatch.setattr(backends, "BACKENDS", (*backends.BACKENDS, "fake"))
     assert backends.get("fake") is fake
     assert backends.batch_key(sc, "fake") == ("fake", 3)
+    assert runner.preflight(sc, "fake") == ["control.k: 5 is too much for fake; lower it"]
 
 
 def test_the_registry_names_no_backend_outside_its_table():

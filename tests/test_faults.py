@@ -36,7 +36,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from carform_mj import cli, estimates, force_switch, io, metrics, runner, scenario, scenario_files, sweep
-from carform_mj.backends import kinematic
+from carform_mj.backends import kinematic, physics
 from carform_mj.rollout import RUN_ID, DivergenceError, Rollout
 
 REPO = Path(__file__).resolve().parent.parent
@@ -572,13 +572,13 @@ def test_overlapping_and_identical_starts_name_the_robots(tmp_path, capsys):
     robots = [dict(r) for r in base["robots"]]
     robots[2] = {"pose": list(robots[0]["pose"])}
     sc = scenario.from_table({**base, "robots": robots, "duration": 1.0})
-    message = runner.overlapping_start(sc)
+    message = physics.overlapping_start(sc)
     assert (
         message is not None and "robots 1 and 3 start with overlapping chassis (identical poses)" in message
     )
     with pytest.raises(ValueError, match=r"robots\[1\]\.pose: robots 1 and 3 .*--force"):
         runner.run(sc, backend="physics", out_dir=tmp_path, plots=False)
-    assert runner.overlapping_start(scenario.load("paper_marching")) is None
+    assert physics.overlapping_start(scenario.load("paper_marching")) is None
     # a kinematic run has no chassis to collide, nor has a physics run whose cars pass through
     # each other: not refused
     assert runner.preflight(sc, "kinematic") == []

@@ -5,6 +5,9 @@ A backend is one module, ``carform_mj.backends.NAME``, that implements :class:`B
 * ``NAME``: its name (the CLI's ``--backend``, the sweeps' ``backend``);
 * ``check(scenario, prefix="")``: what it cannot run, as a ``ValueError`` that starts with
   ``prefix`` and the key;
+* ``preflight(scenario) -> list[str]``: what it can run but makes a run unsafe to start (the
+  kinematic RK4 step beyond its stability limit, chassis overlapping at t = 0 in physics), one
+  message each, refused unless forced;
 * ``batch_key(scenario)``: scenarios with equal keys can share one ``simulate_batch`` call;
 * ``simulate(scenario, *, progress=None) -> Rollout``: one rollout; a run stopped early raises a
   :class:`~carform_mj.rollout.RolloutError` carrying what was recorded;
@@ -43,6 +46,11 @@ class Backend(Protocol):
     def check(self, scenario: Scenario, prefix: str = "") -> None:
         """Raise what this backend cannot run at all, as a ``ValueError`` whose message starts with
         ``prefix`` (``"scenarios[i]."`` in a batch) and the key."""
+
+    def preflight(self, scenario: Scenario) -> list[str]:
+        """What makes a run of ``scenario`` on this backend unsafe to start, one message each
+        (naming the key and the fix), though the backend can run it (:meth:`check`): refused unless
+        forced (:func:`carform_mj.runner.preflight`, which adds the run's estimated cost)."""
 
     def batch_key(self, scenario: Scenario) -> tuple[Any, ...]:
         """Scenarios with equal keys can share one :meth:`simulate_batch` call (hashable)."""

@@ -89,6 +89,14 @@ def check(scenario: Scenario, prefix: str = "") -> None:
                          f"multiple of sim.dt = {scenario.sim.dt} s (the actuated step)")  # fmt: skip
 
 
+def preflight(scenario: Scenario) -> list[str]:
+    """What makes a run unsafe to start: nothing; what this backend cannot run is refused by
+    :func:`check` (e.g. a ``sim.dt`` too long for the dynamic body's tyres). Its law runs once per
+    ``physics.control_dt``, outside the RK4 step whose stability
+    :func:`carform_mj.estimates.rk4_bound` bounds on the kinematic backend."""
+    return []
+
+
 def batch_key(scenario: Scenario) -> tuple[Any, ...]:
     """Scenarios with equal keys can share one :func:`simulate_batch` call: one compiled law and
     network (:func:`~carform_mj.backends.law_key`, :func:`~carform_mj.backends.network_key`), one

@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from carform_mj import kernels
+from carform_mj import estimates, kernels
 from carform_mj.backends import law_key, network_key, numba_threads
 from carform_mj.control import Controller, sat
 from carform_mj.network import Channel, NetworkConfig, is_ideal
@@ -321,7 +321,14 @@ def _check_finite(
 
 def check(scenario: Scenario, prefix: str = "") -> None:
     """What this backend cannot run: nothing, every valid scenario runs on the ideal kinematics (the
-    step's stability is a forcible :func:`carform_mj.runner.preflight` problem, not a refusal)."""
+    step's stability is a forcible :func:`preflight` problem, not a refusal)."""
+
+
+def preflight(scenario: Scenario) -> list[str]:
+    """What makes a run unsafe to start: the fixed RK4 step ``sim.dt`` beyond its stability limit
+    for the law's gains (:func:`carform_mj.estimates.rk4_bound`), where the run would diverge."""
+    problem = estimates.rk4_bound(scenario)
+    return [] if problem is None else [problem]
 
 
 def batch_key(scenario: Scenario) -> tuple[Any, ...]:

@@ -27,13 +27,13 @@ import mujoco
 import mujoco.batch
 import numpy as np
 
-from carform_mj import kernels, tyres, world
+from carform_mj import carmodel, kernels, tyres, world
 from carform_mj.backends import law_key, network_key
 from carform_mj.control import Controller
 from carform_mj.mujoco_car import physical_controller
 from carform_mj.network import Channel, is_ideal
 from carform_mj.openloop import tables as open_loop_tables
-from carform_mj.rollout import Rollout, RolloutError, make_rollout
+from carform_mj.rollout import Rollout, RolloutError, chassis_distance, make_rollout
 from carform_mj.scenario import WORLD_LIMIT, Scenario
 from carform_mj.validation import is_multiple
 
@@ -294,6 +294,34 @@ def check(scenario: Scenario, prefix: str = "") -> None:
             f"{prefix}sim.record_dt: {scenario.sim.record_dt} must be a whole multiple of "
             f"physics.timestep = {scenario.physics.timestep}"
         )
+
+
+def preflight(scenario: Scenario) -> list[str]:
+    """What makes a run unsafe to start: robots whose chassis overlap at t = 0
+    (:func:`overlapping_start`: MuJoCo would push them apart at once), unless the cars pass through
+    each other (``[physics] car_contacts = false``)."""
+    if scenario.num_robots < 2 or not scenario.physics.car_contacts:
+        return []
+    problem = overlapping_start(scenario)
+    return [] if problem is None else [problem]
+
+
+def overlapping_start(scenario: Scenario) -> str | None:
+    """A message naming two robots whose chassis footprints overlap at t = 0, or ``None``."""
+    shape = carmodel.footprint(*(scenario.vehicle_array(k) for k in ("l1", "l3", "wheel_radius")))
+    pose = scenario.poses.copy()
+    pose[:, 3] = 0.0  # the chassis does not turn with the steering
+    gap, pair = chassis_distance(pose[None], shape)
+    if not gap[0] <= 0.0:
+        return None
+    a, b = (int(i) + 1 for i in pair[0])
+    same = (
+        " (identical poses)" if np.array_equal(scenario.poses[a - 1, :3], scenario.poses[b - 1, :3]) else ""
+    )
+    return (
+        f"robots[{a}].pose: robots {a} and {b} start with overlapping chassis{same}, which physics "
+        "pushes apart at t = 0; move them apart (carmodel.footprint gives each chassis)"
+    )
 
 
 def batch_key(scenario: Scenario) -> tuple[Any, ...]:
