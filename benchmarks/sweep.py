@@ -33,6 +33,7 @@ import numpy as np
 from _timing import best_of  # benchmarks/ is on sys.path when a script runs
 
 from carform_mj import metrics, runner, scenario, sweep
+from carform_mj.backends import kinematic
 
 
 def spec_table(n: int, duration: float) -> dict:
@@ -97,7 +98,7 @@ def main() -> None:
         t = best_of(batched, args.repeats)
         label = f"batched, chunks of {size}, 1 proc"
         print(f"{label:<34} {t:>9.2f} {n / t:>11.2f} {3600 * n / t:>11.0f} {t_loop / t:>8.2f}")
-    t_kernel = best_of(lambda: sweep.simulate_batch(scenarios), 1)
+    t_kernel = best_of(lambda: kinematic.simulate_batch(scenarios), 1)
     print(f"{'  of which the kernel alone (all)':<34} {t_kernel:>9.2f} {n / t_kernel:>11.2f}")
 
     with tempfile.TemporaryDirectory() as tmp:

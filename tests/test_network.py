@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from carform_mj import graph, metrics, network, runner, scenario, sweep
-from carform_mj.backends import physics
+from carform_mj import graph, metrics, network, runner, scenario
+from carform_mj.backends import kinematic, physics
 from carform_mj.scenario import NetworkConfig
 
 
@@ -140,7 +140,7 @@ def test_imperfect_network_is_reproducible_per_seed(square):
 
 def test_batched_kinematic_and_physics_equal_single_rollouts(square):
     scs = [with_network(square, **NOISY).replace(seed=s) for s in (0, 1, 2)]
-    for sc, b in zip(scs, sweep.simulate_batch(scs), strict=True):
+    for sc, b in zip(scs, kinematic.simulate_batch(scs), strict=True):
         assert np.array_equal(runner.simulate(sc).pose, b.pose)
     short = [sc.replace(duration=1.0) for sc in scs]
     for sc, b in zip(short, physics.simulate_batch(short, nthread=2), strict=True):

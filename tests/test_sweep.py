@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import concurrent.futures as cf
 import copy
 import csv
 import json
@@ -16,6 +17,7 @@ import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 
 from carform_mj import carmodel, runner, scenario, sweep
+from carform_mj.backends import kinematic
 from carform_mj.resources import SWEEPS_DIR
 from carform_mj.rollout import reference
 
@@ -274,7 +276,7 @@ def test_replay_reproduces_a_row_exactly(clean):
             spec.recipe, i, spec.seed_of(i), spec.params(i), sc, rollout, wall_time=0.0, point=i, repeat=0
         )
         assert strip([row]) == strip([clean.rows[i]])
-        batched = sweep.simulate_batch([sweep.replay(spec, j) for j in range(len(spec))])[i]
+        batched = kinematic.simulate_batch([sweep.replay(spec, j) for j in range(len(spec))])[i]
         for name, value in rollout.arrays().items():
             assert_array_equal(batched.arrays()[name], value, err_msg=name)
 
@@ -293,7 +295,7 @@ def test_batched_chunk_equals_single_rollouts_bitwise():
     )
     spec = sweep.load_spec(table)
     scenarios = [spec.scenario(i) for i in range(len(spec))]
-    batch = sweep.simulate_batch(scenarios)
+    batch = kinematic.simulate_batch(scenarios)
     for sc, b in zip(scenarios, batch, strict=True):
         single = runner.simulate(sc, "kinematic")
         for name, value in single.arrays().items():
@@ -374,6 +376,47 @@ def test_tiny_physics_sweep(tmp_path):
     # Both rollouts in one batched chunk, or each alone: the same numbers (physics.simulate_batch).
     alone = sweep.run(table, out_dir=tmp_path / "alone", workers=0, chunk_size=1)
     assert strip(alone.rows) == strip(result.rows)
+
+
+def test_a_physics_rollout_mujoco_cannot_build_is_named_before_any_runs(tmp_path, monkeypatch):
+    # The physics backend's check refuses a track MuJoCo's chassis is not modelled for; the sweep
+    # names the rollout and its values, and the chunk stops before simulating its valid rollout.
+    def never(*args: Any, **kw: Any) -> None:
+        raise AssertionError("a chunk with a rollout physics cannot build was simulated")
+
+    from carform_mj.backends import physics
+
+    monkeypatch.setattr(physics, "simulate_batch", never)
+    table = {"name": "narrow", "base": BASE, "backend": "physics", "duration": 1.0, "settle": 0.2,
+             "axes": [{"key": "vehicle.l1", "values": [1.0, 0.3]}]}  # fmt: skip
+    with pytest.raises(
+        ValueError, match=r"^rollout 1 \(vehicle\.l1 = 0\.3\): robots\[1\]: .*l1.*must be >= 0\.5"
+    ):
+        sweep.run(table, out_dir=tmp_path, workers=0, chunk_size=2, plots=False)
+
+
+class _Elsewhere(cf.Executor):
+    """An executor the sweep does not know (not its InlineExecutor), running each call at once."""
+
+    def submit(self, fn: Any, /, *args: Any, **kwargs: Any) -> cf.Future:
+        return sweep.InlineExecutor().submit(fn, *args, **kwargs)
+
+
+def test_chunks_run_on_one_thread_unless_they_run_alone_in_this_process(tmp_path, monkeypatch):
+    threads: list[int | None] = []
+    real = sweep.execute.run_chunk
+
+    def counting(recipe: Any, items: Any, **kw: Any) -> Any:
+        threads.append(kw.get("nthread"))
+        return real(recipe, items, **kw)
+
+    monkeypatch.setattr(sweep.execute, "run_chunk", counting)
+    sweep.run(small(), out_dir=tmp_path / "inline", workers=0, chunk_size=3, plots=False)
+    assert threads == [None, None]  # the backend's default: one chunk at a time, all its threads
+    threads.clear()
+    # any other executor may run chunks side by side: one thread each
+    sweep.run(small(), out_dir=tmp_path / "elsewhere", executor=_Elsewhere(), chunk_size=3, plots=False)
+    assert threads == [1, 1]
 
 
 # -- outputs and resuming -----------------------------------------------------------------------------

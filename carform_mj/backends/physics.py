@@ -287,13 +287,18 @@ def check(scenario: Scenario, prefix: str = "") -> None:
 
     Raises:
         ValueError: for a ``sim.record_dt`` off the ``physics.timestep`` grid (the recording grid
-            must fall on physics steps).
+            must fall on physics steps), or robots MuJoCo cannot build (:func:`carform_mj.world.vehicles`:
+            ``robots[i]: ...`` naming the field, or robots of more than one ``vehicle.model``).
     """
     if not is_multiple(scenario.sim.record_dt, scenario.physics.timestep):
         raise ValueError(
             f"{prefix}sim.record_dt: {scenario.sim.record_dt} must be a whole multiple of "
             f"physics.timestep = {scenario.physics.timestep}"
         )
+    try:
+        world.vehicles(scenario)
+    except ValueError as err:
+        raise ValueError(f"{prefix}{err}") from None
 
 
 def preflight(scenario: Scenario) -> list[str]:

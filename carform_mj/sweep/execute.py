@@ -26,7 +26,6 @@ import numpy as np
 
 from carform_mj import backends, estimates, force_switch, io, metrics, runner, validation
 from carform_mj import scenario as scn
-from carform_mj.backends.kinematic import simulate_batch as simulate_batch  # the sweep's name since 0.1
 from carform_mj.rollout import Rollout, RolloutError
 from carform_mj.sweep import spec as sweep_spec
 from carform_mj.sweep.executors import InlineExecutor, dask_executor, process_executor, stop_workers
@@ -90,29 +89,29 @@ def result_row(recipe: Recipe, index: int, seed: int, params: Sequence[Any], sc:
     return row
 
 
-def run_chunk(recipe: Recipe, items: Sequence[RolloutItem]) -> list[dict[str, Any]]:
+def run_chunk(
+    recipe: Recipe, items: Sequence[RolloutItem], *, nthread: int | None = None
+) -> list[dict[str, Any]]:
     """Simulate one chunk ``[(index, point, repeat, seed, params), ...]`` and return its rows.
 
     Module-level (importable by spawned processes and Dask workers). A chunk runs as one batch
-    (the backend's ``simulate_batch`` on one thread), each result equal to its single rollout bit
-    for bit; a rollout stopped early (a MuJoCo warning) becomes a row with ``completed = false``
-    and its ``error`` instead of failing the sweep.
-    """
-    scenarios = [recipe.scenario(index, seed, params) for index, _, _, seed, params in items]
-    if recipe.backend == "physics":
-        from carform_mj import world  # imports mujoco: only in workers that run physics
+    (the backend's ``simulate_batch`` on ``nthread`` threads, ``None``: the backend's default), each
+    result equal to its single rollout bit for bit; a rollout stopped early (a MuJoCo warning)
+    becomes a row with ``completed = false`` and its ``error`` instead of failing the sweep.
 
-        for (index, _, _, _, params), sc in zip(items, scenarios, strict=True):
-            try:
-                world.vehicles(sc)
-            except ValueError as err:
-                raise ValueError(f"rollout {index} ({recipe.describe(params)}): {err}") from None
+    Raises:
+        ValueError: for a rollout the backend cannot run (its ``check``), naming the rollout and
+            its axis values.
+    """
+    backend = backends.get(recipe.backend)
+    scenarios = [recipe.scenario(index, seed, params) for index, _, _, seed, params in items]
+    for (index, _, _, _, params), sc in zip(items, scenarios, strict=True):
+        try:
+            backend.check(sc)
+        except ValueError as err:
+            raise ValueError(f"rollout {index} ({recipe.describe(params)}): {err}") from None
     t0 = time.perf_counter()
-    # Physics: one thread per chunk, as the pool (or the cluster) already spreads chunks over the
-    # cores; a kinematic chunk keeps numba's setting (one thread in a pool worker, all inline).
-    # The results do not depend on the thread count.
-    nthread = 1 if recipe.backend == "physics" else None
-    outcomes = backends.get(recipe.backend).simulate_batch(scenarios, nthread=nthread)
+    outcomes = backend.simulate_batch(scenarios, nthread=nthread)
     share = (time.perf_counter() - t0) / len(items)
     rows = []
     for (index, point, repeat, seed, params), sc, out in zip(items, scenarios, outcomes, strict=True):
@@ -633,6 +632,12 @@ def _execute(
     ``killed_on_interrupt`` (the caller kills the pool, which fails every future it holds: Python
     3.11's process pool raises InvalidStateError in its manager thread on a cancelled one).
     """
+    # One thread per chunk wherever chunks run side by side (a process pool, a Dask cluster, any
+    # executor given), as the executor already spreads them over the cores and a batch's own
+    # threads would only oversubscribe them; in this process (InlineExecutor, one chunk at a time)
+    # the backend's default, its whole thread pool. Whatever the backend: results do not depend on
+    # the thread count (bitwise), only the speed does.
+    threads = {} if isinstance(executor, InlineExecutor) else {"nthread": 1}
     pending: dict[cf.Future, list[RolloutItem]] = {}
     queue = iter(chunks)
     finished = 0
@@ -643,7 +648,7 @@ def _execute(
             chunk = next(queue, None)
             if chunk is None:
                 return
-            pending[executor.submit(run_chunk, recipe, chunk)] = chunk
+            pending[executor.submit(run_chunk, recipe, chunk, **threads)] = chunk
 
     try:
         fill()
