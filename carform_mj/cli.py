@@ -344,10 +344,10 @@ def _warn(message: str) -> None:
     print(f"carform: warning: {' '.join(str(message).split())}", file=sys.stderr)
 
 
-def _input_warnings(sc: Scenario, backend: str | None) -> None:
-    from carform_mj import scenario
+def _input_warnings(sc: Scenario, backend: str) -> None:
+    from carform_mj import backends, scenario
 
-    for message in scenario.input_warnings(sc, backend):
+    for message in scenario.input_warnings(sc, mujoco_cars=backends.get(backend).MUJOCO_CARS):
         _warn(message)
 
 
@@ -604,12 +604,12 @@ def _cmd_export(args: argparse.Namespace) -> int:
 
 
 def _cmd_check(args: argparse.Namespace) -> int:
-    from carform_mj import runner, scenario
+    from carform_mj import backends, runner, scenario
 
     sc = _load(args)
     seen = set()
     for backend in ("kinematic", "physics"):
-        for message in scenario.input_warnings(sc, backend):
+        for message in scenario.input_warnings(sc, mujoco_cars=backends.get(backend).MUJOCO_CARS):
             if message not in seen:
                 seen.add(message)
                 _warn(message if backend == "kinematic" else f"({backend}) {message}")

@@ -1,10 +1,11 @@
 """What a valid scenario is expected to cost, and whether the kinematic backend's RK4 step is stable for it.
 
 :func:`estimate` gives one run's peak memory and time from a cost model measured on one core
-(docs/outputs.md), and :meth:`Estimate.refusal` the message that refuses a run beyond
-:data:`MAX_RUN_SECONDS` or :data:`MAX_RUN_MEMORY_FRACTION` of the machine's memory
-(:func:`machine_memory`); :func:`rk4_bound` says when the closed loop's gains and ``sim.dt`` leave
-RK4's stability region. :func:`carform_mj.runner.preflight` refuses such runs unless forced, a
+(docs/outputs.md; the simulation's part is the backend's :class:`Cost`, its ``COST``), and
+:meth:`Estimate.refusal` the message that refuses a run beyond :data:`MAX_RUN_SECONDS` or
+:data:`MAX_RUN_MEMORY_FRACTION` of the machine's memory (:func:`machine_memory`); :func:`rk4_bound`
+says when the closed loop's gains and ``sim.dt`` leave RK4's stability region (the kinematic
+backend's ``preflight``). :func:`carform_mj.runner.preflight` refuses such runs unless forced, a
 sweep sizes its chunks' memory with the same estimate, and the out-of-memory messages name the key
 it blames (:func:`carform_mj.runner.out_of_memory`). The scenario's own limits (what a file may
 ask for at all) are validated on load, in :mod:`carform_mj.scenario`.
@@ -12,6 +13,7 @@ ask for at all) are validated on load, in :mod:`carform_mj.scenario`.
 
 from __future__ import annotations
 
+import functools
 import os
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -28,13 +30,9 @@ MAX_RUN_SECONDS = 3600.0
 MAX_RUN_MEMORY_FRACTION = 0.5
 """Estimated peak memory of one run, as a fraction of the machine's RAM (8 GB where unknown), above
 which it is refused unless forced."""
-# Cost model of :func:`estimate` (measured on one core, docs/outputs.md): the kinematic RK4 per
-# step and robot-or-edge, a MuJoCo step per robot, metrics per robot pair and sample, and the
-# float64 values held per robot and recorded sample (state, inputs, rollout arrays, metrics).
-_KINEMATIC_SECONDS = 1.5e-7
-_PHYSICS_SECONDS = 2.5e-5
+# The metrics' part of :func:`estimate`'s cost model (measured on one core, docs/outputs.md): per
+# robot pair and recorded sample; each backend's simulation part is its Cost.
 _PAIR_SECONDS = 4e-9
-_SAMPLE_BYTES = {"kinematic": 256, "physics": 640}
 
 
 def _time(seconds: float) -> str:
@@ -51,6 +49,24 @@ def machine_memory() -> float:
         return float(os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
     except (ValueError, OSError, AttributeError):
         return 8e9
+
+
+@dataclass(frozen=True)
+class Cost:
+    """A backend's part of :func:`estimate`'s cost model (its ``COST``, measured on one core,
+    docs/outputs.md): the simulation's time per step and the memory per recorded sample."""
+
+    backend: str
+    """The backend's name, as the estimate's messages say it."""
+    step: str
+    """The scenario key of the step the simulation's time counts, e.g. ``"sim.dt"``."""
+    step_seconds: float
+    """[s] per step and robot (and per edge of the law's graph, where :attr:`edges`)."""
+    edges: bool
+    """Whether each edge of the law's graph costs a robot's time per step (the kinematic RK4
+    evaluates the law, which sums over the edges, in every stage)."""
+    sample_bytes: int
+    """[B] held per robot and recorded sample at a run's peak (state, inputs, rollout arrays, metrics)."""
 
 
 @dataclass(frozen=True)
@@ -86,19 +102,20 @@ class Estimate:
         )
 
 
-def estimate(scenario: Scenario, backend: str = "kinematic") -> Estimate:
-    """The expected peak memory and time of one run of ``scenario`` on ``backend``.
+def estimate(scenario: Scenario, cost: Cost) -> Estimate:
+    """The expected peak memory and time of one run of ``scenario`` on the backend whose cost model
+    is ``cost`` (its ``COST``).
 
-    Simulation: RK4 steps × (robots + edges) (kinematic) or MuJoCo steps × robots (physics);
-    metrics: recorded samples × robot pairs (the smallest pair distances); memory: recorded samples ×
-    robots × the values held per robot and sample.
+    Simulation: steps of ``cost.step`` × robots (and edges, where ``cost.edges``: the kinematic RK4)
+    × ``cost.step_seconds``; metrics: recorded samples × robot pairs (the smallest pair distances);
+    memory: recorded samples × robots × ``cost.sample_bytes``.
     """
     n, samples = scenario.num_robots, round(scenario.duration / scenario.sim.record_dt) + 1
-    if backend == "physics":
-        sim = scenario.duration / scenario.physics.timestep * n * _PHYSICS_SECONDS
-    else:
-        edges = 0 if scenario.control.open_loop or scenario.graph is None else scenario.graph.num_edges
-        sim = scenario.duration / scenario.sim.dt * (n + edges) * _KINEMATIC_SECONDS
+    edges = 0
+    if cost.edges and not scenario.control.open_loop and scenario.graph is not None:
+        edges = scenario.graph.num_edges
+    step = functools.reduce(getattr, cost.step.split("."), scenario)
+    sim = scenario.duration / step * (n + edges) * cost.step_seconds
     seconds = sim + 2 * samples * n * (n - 1) / 2 * _PAIR_SECONDS
     net = scenario.network
     lags = {
@@ -108,8 +125,8 @@ def estimate(scenario: Scenario, backend: str = "kinematic") -> Estimate:
     delay = max(lags, key=lags.__getitem__)
     # the channel's history: one (x, y) per robot and exchange within the longest delay
     channel = 0.0 if net.ideal else (lags[delay] / net.period + 1) * n * 16.0
-    memory = samples * n * _SAMPLE_BYTES.get(backend, 640) + channel
-    what = f"{scenario.duration:g} s of {n} robots ({samples:,} samples, {backend})"
+    memory = samples * n * cost.sample_bytes + channel
+    what = f"{scenario.duration:g} s of {n} robots ({samples:,} samples, {cost.backend})"
     return Estimate(memory=memory, seconds=seconds, what=what, channel=channel, delay=delay)
 
 

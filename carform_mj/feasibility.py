@@ -124,12 +124,15 @@ class Feasibility:
         return self.geometry and self.speed and self.acceleration
 
 
-def feasibility(scenario: Scenario, backend: str = "kinematic") -> Feasibility:
-    """The conditions of the module docstring for ``scenario`` on ``backend``.
+def feasibility(scenario: Scenario, *, mujoco_cars: bool = False) -> Feasibility:
+    """The conditions of the module docstring for ``scenario``.
 
-    On the physics and actuated backends a robot without ``steer_limit`` steers within its
-    mechanical range, moves no faster than its wheels allow and accelerates no harder than its
-    motors and tyres allow; on the kinematic backend the scenario's limits are all.
+    Args:
+        scenario: a marching scenario.
+        mujoco_cars: on a backend that drives the MuJoCo cars (its ``MUJOCO_CARS``: physics and
+            actuated), a robot without ``steer_limit`` steers within its mechanical range, moves
+            no faster than its wheels allow and accelerates no harder than its motors and tyres
+            allow; without (the kinematic backend) the scenario's limits are all.
 
     Raises:
         ValueError: for a scenario without a trajectory (formation mode).
@@ -138,7 +141,7 @@ def feasibility(scenario: Scenario, backend: str = "kinematic") -> Feasibility:
         raise ValueError("feasibility: a formation scenario has no reference m(t) to track")
     l3, e = scenario.vehicle_array("l3"), scenario.vehicle_array("e")
     n = len(scenario.vehicles)
-    if backend in ("physics", "actuated"):  # the MuJoCo cars' limits, which the actuated model keeps
+    if mujoco_cars:
         from carform_mj import world  # the MuJoCo model's masses and motors
 
         limits = np.array([v.physical_steer_limit for v in scenario.vehicles])

@@ -181,13 +181,13 @@ def tables(
 
 
 def warnings(
-    inputs: Sequence[InputRow], vehicles: Sequence[Vehicle], backend: str | None = None
+    inputs: Sequence[InputRow], vehicles: Sequence[Vehicle], *, mujoco_cars: bool = False
 ) -> list[str]:
     """:func:`carform_mj.scenario.input_warnings` of an open-loop scenario (its ``control.inputs``
     and ``vehicles``): input rows beyond a robot's limits, which the backends clip: a speed above
-    its ``max_speed`` and, in physics, above the MuJoCo car's wheel-speed limit, or a steering
-    target beyond the mechanical stop of a robot without ``steer_limit`` (a target beyond
-    ``steer_limit`` is an error, :func:`input_rows`)."""
+    its ``max_speed`` and, with ``mujoco_cars`` (a backend driving the MuJoCo cars: physics),
+    above the MuJoCo car's wheel-speed limit, or a steering target beyond the mechanical stop of
+    a robot without ``steer_limit`` (a target beyond ``steer_limit`` is an error, :func:`input_rows`)."""
     out = []
     for k, row in enumerate(inputs):
         at = f"control.inputs[{k + 1}]"
@@ -198,7 +198,7 @@ def warnings(
                 out.append(f"{at}.speed: {row.speed:g} m/s exceeds robot {i + 1}'s max_speed = "
                            f"{v.max_speed:g} m/s; it drives at max_speed")  # fmt: skip
                 break
-            if backend != "physics":
+            if not mujoco_cars:
                 continue
             if abs(row.speed) > v.effective_max_speed * (1 + 1e-12):
                 out.append(f"{at}.speed: {row.speed:g} m/s is beyond robot {i + 1}'s wheel-speed limit "

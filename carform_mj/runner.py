@@ -45,7 +45,12 @@ def simulate(
 
 
 def versions(backend: str = "kinematic") -> dict[str, str]:
-    """Versions of the software that produced a result (written into metrics.json)."""
+    """Versions of the software that produced a result of ``backend`` (written into metrics.json):
+    MuJoCo's too where the backend drives the MuJoCo cars (:attr:`carform_mj.backends.Backend.MUJOCO_CARS`).
+
+    Raises:
+        ValueError: for an unknown backend (:func:`carform_mj.backends.get`).
+    """
     import numba
 
     out = {
@@ -54,7 +59,7 @@ def versions(backend: str = "kinematic") -> dict[str, str]:
         "numpy": np.__version__,
         "numba": numba.__version__,
     }
-    if backend in ("physics", "actuated"):  # the actuated backend reads its constants from the MJCF
+    if backends.get(backend).MUJOCO_CARS:  # stepped in MuJoCo, or constants read from its compiled MJCF
         import mujoco
 
         out["mujoco"] = mujoco.__version__
@@ -183,7 +188,7 @@ def out_of_memory(scenario: Scenario, backend: str, err: MemoryError) -> OutOfMe
     estimated small, and the machine had less memory free than that."""
     if isinstance(err, OutOfMemory):
         return err
-    est = estimates.estimate(scenario, backend)
+    est = estimates.estimate(scenario, backends.get(backend).COST)
     total = estimates.machine_memory()
     detail = f"out of memory ({err})" if str(err) else "out of memory"
     size = validation.format_bytes
@@ -226,8 +231,9 @@ def preflight(scenario: Scenario, backend: str) -> list[str]:
     Raises:
         ValueError: for an unknown backend (:func:`carform_mj.backends.get`).
     """
-    problems = list(backends.get(backend).preflight(scenario))
-    problem = estimates.estimate(scenario, backend).refusal()
+    module = backends.get(backend)
+    problems = list(module.preflight(scenario))
+    problem = estimates.estimate(scenario, module.COST).refusal()
     if problem is not None:
         problems.append(problem)
     return problems

@@ -685,22 +685,23 @@ TURN_MARGIN = 0.9
 robot can drive at its steering limit (a few percent less only costs tracking error at the bends)."""
 
 
-def input_warnings(scenario: Scenario, backend: str | None = None) -> list[str]:
+def input_warnings(scenario: Scenario, *, mujoco_cars: bool = False) -> list[str]:
     """One-line warnings about inputs the scenario takes but that are probably not what was meant.
 
     * ``e < 0``: the control point behind the front wheel (the paper's linearization takes
       ``e > 0``; at ``e = −l3`` it sits on the rear axle, which cannot move sideways);
     * a trajectory whose speed exceeds a robot's ``max_speed``, or that turns clearly tighter than a
-      robot can at its steering limit (:data:`TURN_MARGIN`; in physics also the cars' wheel-speed
+      robot can at its steering limit (:data:`TURN_MARGIN`; with ``mujoco_cars`` also the cars' wheel-speed
       limit and mechanical stop);
     * an ``omega`` so fast that m(t) turns by more than half a radian per integration step.
 
     Args:
-        backend: ``"physics"`` or ``"actuated"`` adds the MuJoCo cars' own limits; ``None`` or
-            ``"kinematic"``: the scenario's keys only.
+        mujoco_cars: for a backend that drives the MuJoCo cars (its ``MUJOCO_CARS``: physics and
+            actuated): adds their own limits, and the law's step is ``physics.control_dt``;
+            without, the scenario's keys only and the step ``sim.dt``.
     """
     if scenario.control.open_loop:
-        return openloop.warnings(scenario.control.inputs, scenario.vehicles, backend)
+        return openloop.warnings(scenario.control.inputs, scenario.vehicles, mujoco_cars=mujoco_cars)
     out = []
     robots = scenario.table.get("robots", [])
     for i, v in enumerate(scenario.vehicles):
@@ -722,11 +723,10 @@ def input_warnings(scenario: Scenario, backend: str | None = None) -> list[str]:
     tr = scenario.trajectory
     if tr is None:
         return out
-    physics = backend in ("physics", "actuated")  # the cars' own limits and the law's control period
-    step = scenario.physics.control_dt if physics else scenario.sim.dt
+    step = scenario.physics.control_dt if mujoco_cars else scenario.sim.dt  # the law's step
     omega = getattr(tr, "omega", None)
     if isinstance(omega, float) and abs(omega) * step > 0.5:
-        key = "physics.control_dt" if physics else "sim.dt"
+        key = "physics.control_dt" if mujoco_cars else "sim.dt"
         out.append(
             f"trajectory.omega: {omega:g} rad/s turns m(t) by {abs(omega) * step:.3g} rad per {key} "
             f"= {step:g} s step, so the law sees it aliased; lower omega or {key}"
@@ -736,7 +736,7 @@ def input_warnings(scenario: Scenario, backend: str | None = None) -> list[str]:
     speed = np.hypot(vel[:, 0], vel[:, 1])
     top = float(speed.max())
     limits = [
-        (v.effective_max_speed if physics and v.max_speed is None else v.max_speed, i)
+        (v.effective_max_speed if mujoco_cars and v.max_speed is None else v.max_speed, i)
         for i, v in enumerate(scenario.vehicles)
     ]
     known = [(s, i) for s, i in limits if s is not None]
@@ -754,7 +754,7 @@ def input_warnings(scenario: Scenario, backend: str | None = None) -> list[str]:
     # the curve's true bend: read the curvature where it moves at 1 % of its top speed or more.
     kappa = float(np.nanmax(np.where(speed > max(1e-9, 1e-2 * top), curvature, 0.0)))
     for i, v in enumerate(scenario.vehicles):
-        limit = v.physical_steer_limit if physics else v.steer_limit
+        limit = v.physical_steer_limit if mujoco_cars else v.steer_limit
         if limit is None or not kappa > 0:
             continue
         radius = math.hypot(v.l3 / math.sin(limit), v.e)  # α's smallest turning radius

@@ -179,7 +179,7 @@ def basin_maps(path: Path) -> Path:
         for point in range(nb * nw):
             i, j = divmod(point, nw)
             feasible[i, j] = feasibility.feasibility(
-                sweep.replay(spec, point * spec.repeats), backend
+                sweep.replay(spec, point * spec.repeats), mujoco_cars=backends.get(backend).MUJOCO_CARS
             ).feasible
         image = ax.imshow(done / spec.repeats, origin="lower", cmap="viridis", vmin=0, vmax=1, aspect="auto")
         ax.contour(feasible.astype(float), levels=[0.5], colors="white", linewidths=2)

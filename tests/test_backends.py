@@ -10,7 +10,7 @@ from pathlib import Path
 import numba
 import pytest
 
-from carform_mj import backends, runner, scenario
+from carform_mj import backends, estimates, runner, scenario
 from carform_mj.rollout import DivergenceError, RolloutError
 
 
@@ -62,6 +62,11 @@ def test_every_registered_backend_implements_the_contract(name):
     module.check(sc)
     module.check(sc, "scenarios[0].")
     assert module.preflight(sc) == []
+    assert type(module.MUJOCO_CARS) is bool
+    assert ("mujoco" in runner.versions(name)) is module.MUJOCO_CARS  # provenance follows it
+    assert isinstance(module.COST, estimates.Cost) and module.COST.backend == name
+    est = estimates.estimate(sc, module.COST)  # its step key resolves on a scenario
+    assert est.seconds > 0 and est.memory > 0 and est.what.endswith(f", {name})")
     key = module.batch_key(sc)
     assert isinstance(key, tuple) and hash(key) == hash(module.batch_key(sc.replace(seed=sc.seed + 1)))
     assert backends.batch_key(sc, name) == key
@@ -98,13 +103,24 @@ def test_each_backend_owns_its_preflight(name):
     assert runner.preflight(overlapping, name) == module.preflight(overlapping)
 
 
-def test_a_module_missing_a_function_is_not_a_backend():
+MEMBERS = ("NAME", "MUJOCO_CARS", "COST", "check", "preflight", "batch_key", "simulate", "simulate_batch")
+
+
+def test_the_contract_is_these_members():
+    protocol = {n for n in vars(backends.Backend) if not n.startswith("_")} | set(
+        backends.Backend.__annotations__
+    )
+    assert protocol == set(MEMBERS)
+
+
+@pytest.mark.parametrize("missing", MEMBERS)
+def test_a_module_missing_a_member_is_not_a_backend(missing):
     fake = types.ModuleType("carform_mj.backends.fake")
-    fake.NAME, fake.check, fake.batch_key, fake.simulate = "fake", print, print, print
-    fake.preflight = print
-    assert not isinstance(fake, backends.Backend)
-    fake.simulate_batch = print
+    for member in MEMBERS:
+        setattr(fake, member, print)
     assert isinstance(fake, backends.Backend)
+    delattr(fake, missing)
+    assert not isinstance(fake, backends.Backend)
 
 
 def test_a_new_backend_is_its_module_and_its_name_in_the_registry(monkeypatch):
@@ -113,6 +129,8 @@ def test_a_new_backend_is_its_module_and_its_name_in_the_registry(monkeypatch):
     fake.check = lambda scenario, prefix="": None
     fake.batch_key = lambda scenario: ("fake", scenario.num_robots)
     fake.preflight = lambda scenario: [f"control.k: {scenario.control.k:g} is too much for fake; lower it"]
+    fake.MUJOCO_CARS = False
+    fake.COST = estimates.Cost("fake", "physics.control_dt", 1.0, edges=False, sample_bytes=8)
     fake.simulate = fake.simulate_batch = None
     monkeypatch.setitem(sys.modules, "carform_mj.backends.fake", fake)
     sc = scenario.load("paper_marching")
@@ -121,7 +139,13 @@ def test_a_new_backend_is_its_module_and_its_name_in_the_registry(monkeypatch):
     monkeypatch.setattr(backends, "BACKENDS", (*backends.BACKENDS, "fake"))
     assert backends.get("fake") is fake
     assert backends.batch_key(sc, "fake") == ("fake", 3)
-    assert runner.preflight(sc, "fake") == ["control.k: 5 is too much for fake; lower it"]
+    assert "mujoco" not in runner.versions("fake")
+    # its own cost model: a second per robot and control period, so 250 s of 3 robots is too long
+    est = estimates.estimate(sc, fake.COST)
+    assert est.seconds >= 3 * sc.duration / sc.physics.control_dt and est.what.endswith(", fake)")
+    own, too_long = runner.preflight(sc, "fake")
+    assert own == "control.k: 5 is too much for fake; lower it"
+    assert too_long.startswith("duration: 250 s of 3 robots (25,001 samples, fake) needs about")
 
 
 def test_the_registry_names_no_backend_outside_its_table():

@@ -143,13 +143,13 @@ def test_the_channels_memory_refusal_names_the_delay(monkeypatch):
     sc = scenario.load("delay_square").replace(
         duration=1e5, sim={"record_dt": 100.0}, network={"period": 0.02, "delay": 1e5}
     )
-    est = estimates.estimate(sc)
+    est = estimates.estimate(sc, kinematic.COST)
     assert est.channel > est.memory / 2 and est.delay == "delay"
     monkeypatch.setattr(estimates, "machine_memory", lambda: 2 * est.channel)  # the limit is half of it
     message = est.refusal()
     assert message is not None and message.startswith("network.delay: the channel keeps every α sent")
     assert "shorten the delay or raise network.period" in message
-    plain = estimates.estimate(scenario.load("delay_square"))
+    plain = estimates.estimate(scenario.load("delay_square"), kinematic.COST)
     assert plain.refusal() is None and 0 < plain.channel < 1e6
 
 

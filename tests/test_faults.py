@@ -35,7 +35,18 @@ from cli_errors import cli_error, one_error  # tests/: the CLI's refusals
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from carform_mj import cli, estimates, force_switch, io, metrics, runner, scenario, scenario_files, sweep
+from carform_mj import (
+    backends,
+    cli,
+    estimates,
+    force_switch,
+    io,
+    metrics,
+    runner,
+    scenario,
+    scenario_files,
+    sweep,
+)
 from carform_mj.backends import kinematic, physics
 from carform_mj.rollout import RUN_ID, DivergenceError, Rollout
 
@@ -657,7 +668,7 @@ def test_force_lifts_the_graph_limit(monkeypatch, tmp_path, capsys):
 
 def test_a_run_estimated_too_long_is_refused_with_the_estimate(monkeypatch, tmp_path, capsys):
     sc = scenario.load("paper_marching")
-    est = estimates.estimate(sc)
+    est = estimates.estimate(sc, kinematic.COST)
     assert 0 < est.seconds < 60 and 0 < est.memory < 1e9 and est.refusal() is None
     monkeypatch.setattr(estimates, "MAX_RUN_SECONDS", est.seconds / 2)
     line = cli_error(
@@ -998,6 +1009,7 @@ def test_a_reference_ramping_up_from_rest_draws_no_turn_warning(backend):
     # the shipped groups bends as gently as the circle itself.
     sc = scenario.load("group_grid_30")
     assert sc.table["trajectory"]["ramp"] > 0
-    assert scenario.input_warnings(sc, backend) == []
+    cars = backends.get(backend).MUJOCO_CARS
+    assert scenario.input_warnings(sc, mujoco_cars=cars) == []
     tight = sc.replace(trajectory={**sc.table["trajectory"], "radius": 4.0})
-    assert any("tighter than robot 1 can" in w for w in scenario.input_warnings(tight, backend))
+    assert any("tighter than robot 1 can" in w for w in scenario.input_warnings(tight, mujoco_cars=cars))

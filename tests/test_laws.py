@@ -388,12 +388,13 @@ def test_feasibility_of_the_basin_grids():
         30.6, 15.4, 10.3]  # fmt: skip
     assert world.traction_limit(vehicle.Vehicle()) == pytest.approx(400.0 / (480.449 * 0.35), rel=1e-4)
     omega = sweep.replay(sweep.load_spec("basin_sim2_physics"), 4 * 12 + 10)  # b* = 5π/32, ω = 0.419
-    f = feasibility.feasibility(omega, "physics")
+    f = feasibility.feasibility(omega, mujoco_cars=physics.MUJOCO_CARS)
     assert f.geometry and f.speed and not f.acceleration
     assert f.reference_tangential == pytest.approx(0.5 * 30.0 * 0.41887902**2, rel=0.01)  # a/2·ω² for a = 2b
-    for name, backend, count in (("basin_sim2", "kinematic", 108), ("basin_sim2_physics", "physics", 90)):
+    for name, backend, count in (("basin_sim2", kinematic, 108), ("basin_sim2_physics", physics, 90)):
         spec = sweep.load_spec(name)
-        feasible = [feasibility.feasibility(sweep.replay(spec, i), backend) for i in range(len(spec))]
+        runs = [sweep.replay(spec, i) for i in range(len(spec))]
+        feasible = [feasibility.feasibility(sc, mujoco_cars=backend.MUJOCO_CARS) for sc in runs]
         assert sum(f.feasible for f in feasible) == count
-    sim2 = feasibility.feasibility(scenario.load("paper_marching_saturated"), "physics")
+    sim2 = feasibility.feasibility(scenario.load("paper_marching_saturated"), mujoco_cars=physics.MUJOCO_CARS)
     assert sim2.feasible and sim2.reference_radius == pytest.approx(15.0**2 / 30.0, rel=1e-3)

@@ -115,12 +115,16 @@ def test_inputs_outside_open_loop_and_speeds_beyond_max_speed() -> None:
     assert openloop.tables([(sc.control.inputs, sc.vehicles)], 1e-3)[1][0, 0, 0] == -4.0 / L3
     (warning,) = scenario.input_warnings(sc)
     assert warning.startswith("control.inputs[1].speed: -9 m/s exceeds robot 1's max_speed = 4 m/s")
+
+    def keys(sc: scenario.Scenario) -> list[str]:
+        return [w.split(":")[0] for w in scenario.input_warnings(sc, mujoco_cars=True)]
+
     # In physics, also the cars' own limits: 14 m/s at the wheels, the tricycle's stop at π/3.
     sc = scenario.from_table(table({"t": 0.0, "speed": 20.0, "steer": 1.2}))
-    assert [w.split(":")[0] for w in scenario.input_warnings(sc, "physics")] == ["control.inputs[1].speed"]
+    assert keys(sc) == ["control.inputs[1].speed"]
     sc = scenario.from_table(table({"t": 0.0, "speed": 2.0, "steer": 1.2}))
-    assert [w.split(":")[0] for w in scenario.input_warnings(sc, "physics")] == ["control.inputs[1].steer"]
-    assert scenario.input_warnings(sc, "kinematic") == []
+    assert keys(sc) == ["control.inputs[1].steer"]
+    assert scenario.input_warnings(sc, mujoco_cars=kinematic.MUJOCO_CARS) == []
 
 
 # -- the kinematic backend ------------------------------------------------------------------------

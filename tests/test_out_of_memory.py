@@ -11,7 +11,7 @@ from typing import Any
 
 import pytest
 
-from carform_mj import cli, estimates, force_switch, runner, sweep
+from carform_mj import backends, cli, estimates, force_switch, runner, sweep
 
 NUMPY_SAYS = "Unable to allocate 74.5 GiB for an array with shape (100000001, 100) and data type float64"
 
@@ -101,7 +101,7 @@ def sweep_spec(tmp_path: Any) -> Any:
 def test_a_sweep_chunk_names_its_rollouts_and_what_is_known(case, no_memory, monkeypatch, tmp_path, capsys):
     path = sweep_spec(tmp_path)
     spec = sweep.load_spec(path)
-    one = estimates.estimate(spec.scenario(0), spec.backend).memory
+    one = estimates.estimate(spec.scenario(0), backends.get(spec.backend).COST).memory
     total = {"small": 100 * one, "chunks": 15 * one, "rollout": 5 * one}[case]
     monkeypatch.setattr(estimates, "machine_memory", lambda: total)
     argv = ["sweep", str(path), "--out", str(tmp_path / "out"), "--workers", "0", "--chunk-size", "2"]

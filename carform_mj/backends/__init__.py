@@ -3,6 +3,8 @@
 A backend is one module, ``carform_mj.backends.NAME``, that implements :class:`Backend`:
 
 * ``NAME``: its name (the CLI's ``--backend``, the sweeps' ``backend``);
+* ``MUJOCO_CARS``: whether it drives the MuJoCo cars, whose own limits then bind;
+* ``COST``: its part of the cost model of :func:`carform_mj.estimates.estimate`;
 * ``check(scenario, prefix="")``: what it cannot run, as a ``ValueError`` that starts with
   ``prefix`` and the key;
 * ``preflight(scenario) -> list[str]``: what it can run but makes a run unsafe to start (the
@@ -28,6 +30,7 @@ from collections.abc import Callable, Iterator, Sequence
 from typing import TYPE_CHECKING, Any, Protocol, cast, runtime_checkable
 
 if TYPE_CHECKING:
+    from carform_mj.estimates import Cost
     from carform_mj.rollout import Rollout, RolloutError
     from carform_mj.scenario import Scenario
 
@@ -42,6 +45,15 @@ class Backend(Protocol):
 
     NAME: str
     """The backend's name in :data:`BACKENDS`."""
+    MUJOCO_CARS: bool
+    """Whether it drives the MuJoCo cars (stepped in MuJoCo, or modelled from their compiled MJCF):
+    then their own limits bind where the scenario sets none (mechanical steering stop, wheel speed,
+    motors and tyres: :func:`carform_mj.feasibility.feasibility`,
+    :func:`carform_mj.scenario.input_warnings`), the law runs every ``physics.control_dt``, and
+    MuJoCo's version is part of a result's provenance (:func:`carform_mj.runner.versions`)."""
+    COST: Cost
+    """Its part of the cost model of :func:`carform_mj.estimates.estimate` (time per step, memory
+    per recorded sample)."""
 
     def check(self, scenario: Scenario, prefix: str = "") -> None:
         """Raise what this backend cannot run at all, as a ``ValueError`` whose message starts with

@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from carform_mj import dynamics, kernels, mujoco_car, world
+from carform_mj import dynamics, estimates, kernels, mujoco_car, world
 from carform_mj.backends import law_key, network_key, numba_threads
 from carform_mj.network import is_ideal
 from carform_mj.rollout import DivergenceError, Rollout, make_rollout
@@ -50,6 +50,10 @@ from carform_mj.validation import is_multiple
 from carform_mj.vehicle import Vehicle
 
 NAME = "actuated"
+MUJOCO_CARS = True  # the MuJoCo cars' servos, limits and inertias, read from their compiled MJCF
+COST = estimates.Cost(NAME, "sim.dt", 1.5e-7, edges=True, sample_bytes=640)
+"""Not measured on this backend: the kinematic RK4's time per step and robot-or-edge, and the
+physics backend's memory per robot and recorded sample."""
 _BLOCK = 1024  # control periods per kernel call: m(t), ṁ(t) are tabulated per block
 
 

@@ -27,7 +27,7 @@ import mujoco
 import mujoco.batch
 import numpy as np
 
-from carform_mj import carmodel, kernels, tyres, world
+from carform_mj import carmodel, estimates, kernels, tyres, world
 from carform_mj.backends import law_key, network_key
 from carform_mj.control import Controller
 from carform_mj.mujoco_car import physical_controller
@@ -38,6 +38,10 @@ from carform_mj.scenario import WORLD_LIMIT, Scenario
 from carform_mj.validation import is_multiple
 
 NAME = "physics"
+MUJOCO_CARS = True  # stepped in MuJoCo
+COST = estimates.Cost(NAME, "physics.timestep", 2.5e-5, edges=False, sample_bytes=640)
+"""A MuJoCo step's time per robot and the float64 values held per robot and recorded sample
+(measured on one core, docs/outputs.md)."""
 _MIN_SLIP_SPEED = 0.1  # [m/s] below this, slip ratios and angles are not meaningful
 
 

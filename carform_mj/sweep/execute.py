@@ -593,7 +593,7 @@ def _check_size(spec: SweepSpec, count: int, workers: int | None) -> None:
     limit = sweep_spec.MAX_UNFORCED_ROLLOUTS
     if count <= limit or force_switch.forced():
         return
-    one = estimates.estimate(scn.from_table(spec.recipe.base_table), spec.backend).seconds
+    one = estimates.estimate(scn.from_table(spec.recipe.base_table), backends.get(spec.backend).COST).seconds
     slots = workers or os.cpu_count() or 1
     raise ValueError(
         f"axes: the sweep has {count:,} rollouts to run (limit {limit:,} without --force): "
@@ -689,7 +689,7 @@ def _chunk_memory(recipe: Recipe, chunk: list[RolloutItem], err: MemoryError, sl
     try:
         index, _, _, seed, params = chunk[0]
         sc = recipe.scenario(index, seed, params)
-        one = estimates.estimate(sc, recipe.backend).memory
+        one = estimates.estimate(sc, backends.get(recipe.backend).COST).memory
     except Exception:  # the error stands as it is
         return runner.OutOfMemory(f"{where}: out of memory ({err}); {kept}")
     total = estimates.machine_memory()
