@@ -54,7 +54,8 @@ def machine_memory() -> float:
 @dataclass(frozen=True)
 class Cost:
     """A backend's part of :func:`estimate`'s cost model (its ``COST``, measured on one core,
-    docs/outputs.md): the simulation's time per step and the memory per recorded sample."""
+    docs/outputs.md): the simulation's time per step and the memory per recorded sample, in a run
+    and in a batch."""
 
     backend: str
     """The backend's name, as the estimate's messages say it."""
@@ -67,6 +68,9 @@ class Cost:
     evaluates the law, which sums over the edges, in every stage)."""
     sample_bytes: int
     """[B] held per robot and recorded sample at a run's peak (state, inputs, rollout arrays, metrics)."""
+    batch_bytes: int
+    """[B] recorded per robot and sample while a batch runs, which sizes a sweep's chunks
+    (:func:`carform_mj.sweep.plan_chunks`)."""
 
 
 @dataclass(frozen=True)

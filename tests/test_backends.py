@@ -130,7 +130,7 @@ def test_a_new_backend_is_its_module_and_its_name_in_the_registry(monkeypatch):
     fake.batch_key = lambda scenario: ("fake", scenario.num_robots)
     fake.preflight = lambda scenario: [f"control.k: {scenario.control.k:g} is too much for fake; lower it"]
     fake.MUJOCO_CARS = False
-    fake.COST = estimates.Cost("fake", "physics.control_dt", 1.0, edges=False, sample_bytes=8)
+    fake.COST = estimates.Cost("fake", "physics.control_dt", 1.0, edges=False, sample_bytes=8, batch_bytes=8)
     fake.simulate = fake.simulate_batch = None
     monkeypatch.setitem(sys.modules, "carform_mj.backends.fake", fake)
     sc = scenario.load("paper_marching")
@@ -146,6 +146,33 @@ def test_a_new_backend_is_its_module_and_its_name_in_the_registry(monkeypatch):
     own, too_long = runner.preflight(sc, "fake")
     assert own == "control.k: 5 is too much for fake; lower it"
     assert too_long.startswith("duration: 250 s of 3 robots (25,001 samples, fake) needs about")
+
+
+# Where code outside the backends may still say a backend's name: the command line's own choices
+# (a physics run records a video by default; compare's and check's two runs and their folders).
+NAMES_ALLOWED_IN = {"carform_mj/cli.py"}
+
+
+def test_no_module_outside_the_backends_branches_on_a_backend_name():
+    # A backend's properties are its contract's members (MUJOCO_CARS, COST, preflight, check):
+    # `backend == "physics"` elsewhere would need an edit there for every new backend.
+    def named(node: ast.AST) -> bool:
+        if isinstance(node, ast.Constant):
+            return node.value in backends.BACKENDS
+        return isinstance(node, ast.Tuple | ast.List | ast.Set) and any(named(e) for e in node.elts)
+
+    root = Path(backends.__file__).parents[2]
+    found = []
+    for path in sorted((root / "carform_mj").rglob("*.py")):
+        where = path.relative_to(root).as_posix()
+        if where.startswith("carform_mj/backends/") or where in NAMES_ALLOWED_IN:
+            continue
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.Compare) and any(named(x) for x in [node.left, *node.comparators]):
+                text = ast.unparse(node)
+                if "backend" in text:  # not e.g. the metrics' "physics" section
+                    found.append(f"{where}:{node.lineno}: {text}")
+    assert not found, found
 
 
 def test_the_registry_names_no_backend_outside_its_table():

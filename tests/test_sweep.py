@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 
-from carform_mj import carmodel, runner, scenario, sweep
+from carform_mj import backends, carmodel, runner, scenario, sweep
 from carform_mj.backends import kinematic
 from carform_mj.resources import SWEEPS_DIR
 from carform_mj.rollout import reference
@@ -324,6 +324,25 @@ def test_different_topologies_run_in_separate_batches(tmp_path):
         assert strip([ref]) == strip([row])
     assert [r["formation.graph"] for r in result.rows] == ["complete"] * 2 + ["path"] * 2 + ["star"] * 2
     assert (tmp_path / "small_convergence_map.png").read_bytes().startswith(PNG_MAGIC)  # a categorical axis
+
+
+@pytest.mark.parametrize(
+    ("backend", "key", "values", "groups"),
+    [
+        ("actuated", "sim.dt", [1e-3, 5e-4], 2),  # the actuated step: one batch per grid
+        ("actuated", "physics.timestep", [2e-3, 1e-3], 1),  # not the actuated model's
+        ("physics", "physics.timestep", [2e-3, 1e-3], 2),
+        ("physics", "sim.dt", [1e-3, 5e-4], 1),
+        ("kinematic", "sim.dt", [1e-3, 5e-4], 2),
+    ],
+)
+def test_chunks_share_their_backends_batch_key(backend, key, values, groups):
+    spec = sweep.load_spec(small(backend=backend, axes=[{"key": key, "values": values}], duration=1.0))
+    chunks = sweep.plan_chunks(spec, range(len(spec)), slots=1, chunk_size=10)
+    assert len(chunks) == groups
+    for chunk in chunks:
+        keys = {backends.batch_key(spec.scenario(item[0]), backend) for item in chunk}
+        assert len(keys) == 1
 
 
 @pytest.mark.parametrize("workers", [1, 2])

@@ -52,9 +52,10 @@ from carform_mj.trajectory import Trajectory
 
 NAME = "kinematic"
 MUJOCO_CARS = False  # the ideal car of eq. (2): the scenario's limits only, no MuJoCo
-COST = estimates.Cost(NAME, "sim.dt", 1.5e-7, edges=True, sample_bytes=256)
+COST = estimates.Cost(NAME, "sim.dt", 1.5e-7, edges=True, sample_bytes=256, batch_bytes=6 * 4 * 8)
 """The RK4 step's time per robot and edge and the float64 values held per robot and recorded sample
-(measured on one core, docs/outputs.md)."""
+(measured on one core, docs/outputs.md); a batch records 6 × 4 per robot and sample (state, control
+and the rollout's arrays)."""
 DEFAULT_DT = 1e-3  # [s]: α error within 1e-6 relative of the closed form on the paper scenario
 DEFAULT_RECORD_DT = 1e-2  # [s]
 SEGMENT_STEPS = 2000  # trajectory samples are tabulated per segment to bound memory for batches

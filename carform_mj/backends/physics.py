@@ -39,9 +39,11 @@ from carform_mj.validation import is_multiple
 
 NAME = "physics"
 MUJOCO_CARS = True  # stepped in MuJoCo
-COST = estimates.Cost(NAME, "physics.timestep", 2.5e-5, edges=False, sample_bytes=640)
+COST = estimates.Cost(NAME, "physics.timestep", 2.5e-5, edges=False, sample_bytes=640,
+                      batch_bytes=(6 * 4 + 40) * 8)  # fmt: skip
 """A MuJoCo step's time per robot and the float64 values held per robot and recorded sample
-(measured on one core, docs/outputs.md)."""
+(measured on one core, docs/outputs.md); a batch records the kinematic backend's 6 × 4 per robot
+and sample, and keeps qpos, qvel and the actuator forces until its end (~40 more)."""
 _MIN_SLIP_SPEED = 0.1  # [m/s] below this, slip ratios and angles are not meaningful
 
 

@@ -1,8 +1,9 @@
 """Sweep plans: which rollouts share one batched simulation call, in chunks of what size.
 
 :func:`plan_chunks` validates every rollout of a spec (:mod:`carform_mj.sweep.spec`) and groups
-those with equal batch keys (:func:`batch_key`, :func:`physics_batch_key`) into chunks, a pure
-function of the spec; the axis values and seed of each rollout come from its index alone
+those with equal batch keys of its backend (:func:`carform_mj.backends.batch_key`; the kinematic
+and physics ones: :func:`batch_key`, :func:`physics_batch_key`) into chunks, a pure function of
+the spec; the axis values and seed of each rollout come from its index alone
 (:mod:`carform_mj.sweep.design`).
 """
 
@@ -44,11 +45,13 @@ def plan_chunks(
 ) -> list[list[RolloutItem]]:
     """Validate every rollout in ``todo`` and split them into chunks.
 
-    Rollouts are grouped by :func:`batch_key` (kinematic) or :func:`physics_batch_key` (one batched
-    call per chunk), in index order within a group; by default a chunk holds about a quarter of a
-    group's share per slot, at most 32 rollouts and about 256 MB of recorded state. ``progress``
+    Rollouts are grouped by the spec's backend's batch key (:func:`carform_mj.backends.batch_key`:
+    one batched call per chunk), in index order within a group; by default a chunk holds about a
+    quarter of a group's share per slot, at most 32 rollouts and about 256 MB of recorded state (the
+    backend's ``COST.batch_bytes`` per robot and sample). ``progress``
     is called as ``progress(validated, total)`` every 1000 rollouts and at the end.
     """
+    backend = backends.get(spec.backend)
     groups: dict[tuple[Any, ...], list[RolloutItem]] = {}
     sizes: dict[tuple[Any, ...], int] = {}
     for count, index in enumerate(todo):
@@ -57,13 +60,10 @@ def plan_chunks(
         point, repeat = spec.point_of(index)
         seed, params = spec.seed_of(index), spec.params(index)
         sc = spec.recipe.scenario(index, seed, params)  # validates: a bad value fails before any work
-        kinematic_backend = spec.backend == "kinematic"
-        key = batch_key(sc) if kinematic_backend else physics_batch_key(sc)
+        key = backend.batch_key(sc)
         groups.setdefault(key, []).append((index, point, repeat, seed, params))
-        # Recorded float64 values per robot and sample: state, control and rollout arrays; physics
-        # also keeps qpos, qvel and actuator forces until the end of the batch (~40 per robot).
-        per_robot = 6 * 4 if kinematic_backend else 6 * 4 + 40
-        sizes[key] = int(round(sc.duration / sc.sim.record_dt) + 1) * sc.num_robots * per_robot * 8
+        samples = int(round(sc.duration / sc.sim.record_dt) + 1)
+        sizes[key] = samples * sc.num_robots * backend.COST.batch_bytes
     if progress is not None:
         progress(len(todo), len(todo))
     chunks = []
