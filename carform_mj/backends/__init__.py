@@ -3,8 +3,10 @@
 A backend is one module, ``carform_mj.backends.NAME``, that implements :class:`Backend`:
 
 * ``NAME``: its name (the CLI's ``--backend``, the sweeps' ``backend``);
-* ``MUJOCO_CARS``: whether it drives the MuJoCo cars, whose own limits then bind;
-* ``COST``: its part of the cost model of :func:`carform_mj.estimates.estimate`;
+* ``MUJOCO_CARS``: whether it drives the MuJoCo cars (stepped in MuJoCo, or modelled from their
+  compiled MJCF), whose own limits then bind and whose MuJoCo version a result records;
+* ``COST``: its part of the cost model (:class:`carform_mj.estimates.Cost`: time per step, memory
+  per recorded sample) that estimates a run and sizes a sweep's chunks;
 * ``check(scenario, prefix="")``: what it cannot run, as a ``ValueError`` that starts with
   ``prefix`` and the key;
 * ``preflight(scenario) -> list[str]``: what it can run but makes a run unsafe to start (the
@@ -17,7 +19,11 @@ A backend is one module, ``carform_mj.backends.NAME``, that implements :class:`B
   one call, each bitwise equal to its single ``simulate``.
 
 :data:`BACKENDS` is the registry: a new backend is its module and its name there, nothing else here
-names a backend. :func:`get` imports a backend by name, so that a kinematic run never imports
+names a backend. What differs between backends is a member above, never a branch on a name
+elsewhere (:func:`carform_mj.runner.preflight`, :func:`carform_mj.runner.versions`, the sweeps,
+the estimates, the feasibility and input warnings read the members; ``tests/test_backends.py``
+checks every registered backend and that no module outside the backends and the command line
+branches on a name). :func:`get` imports a backend by name, so that a kinematic run never imports
 MuJoCo. :func:`law_key` and :func:`network_key` are the parts of every batch key, and
 :func:`numba_threads` the thread guard of the compiled backends' ``simulate_batch``.
 """
