@@ -73,8 +73,7 @@ class InputLayer:
         self._slip = bool(drive_lead and drive_slip)
         slip = np.full((1, n), kernels.DRIVE_SLIP_GAIN if self._slip else 0.0)
         self._cars = tuple(kernels.cars([index], drive_lead=self.lead[None], drive_slip=slip))
-        self._pose = np.zeros((self.num_envs, n, 4))
-        self._speed = np.zeros((self.num_envs, n))
+        self._speed = np.zeros((self.num_envs, n))  # each car's measured v, where the drive closes on it
 
     def reset(self, beta: ArrayLike, env: int = 0) -> None:
         """Start environment ``env``'s anti-windup state at the robots' steering angles β ``(N,)`` [rad]."""
@@ -120,9 +119,5 @@ class InputLayer:
             return
         if qvel is None:
             raise ValueError("qvel: the drive closes on the measured speed (drive_slip); pass the velocities")
-        ix = self.index
-        self._pose[:] = world.pose_from_qpos(ix, qpos)
-        for b in np.flatnonzero(active):
-            kernels.measure_speed(qvel[b], ix.free_dof, self._pose[b], ix.l3, self._speed[b])
         kernels.env_actuate(active, action, self._inputs, self.steer_state, ctrl, qpos, self._index,
-                            self._cars, ref_accel, self.applied, self._speed)  # fmt: skip
+                            self._cars, ref_accel, self.applied, qvel, self._speed)  # fmt: skip

@@ -15,10 +15,9 @@ step:
    state stay in ``data``), then the task's collision check (a compiled gate on the chassis'
    distances, then ``data.contact`` only when two cars are near) and a check of MuJoCo's warning
    counters: what the task's ``before_substep`` and ``after_substep`` hooks do, in one compiled
-   call per substep;
-3. a check that every car is within the bounded world (``task.left_world``: its free joint's
-   |x| and |y| at most :data:`carform_mj.scenario.WORLD_LIMIT`, read once, not per substep);
-4. ``task.after_step`` (the read-out), the reward, discount and termination.
+   call per substep; after the last one, that every car is within the bounded world (its free
+   joint's |x| and |y| at most :data:`carform_mj.scenario.WORLD_LIMIT`, ``task.left_world``);
+3. ``task.after_step`` (the read-out), the reward, discount and termination.
 
 Resets are composer's own (``initialize_episode``; the observation comes from the same read-out),
 and so are the specs. The step that resets after a ``LAST`` ignores its action, as dm_env says, but
@@ -31,7 +30,6 @@ overflows: the backends stop a run there as diverged), with a message naming the
 from __future__ import annotations
 
 import dm_env
-import mujoco
 from absl import logging
 from dm_control import composer
 from dm_control.rl import control
@@ -55,16 +53,8 @@ class CarformEnvironment(composer.Environment):
             return self.reset()
         task, physics = self._task, self._physics
         task.before_step(physics, action, self._random_state)
-        data = physics.data.ptr
-        diverged = None
-        raised = task.substeps(physics, self._n_sub_steps)  # the hooks' work, fused (tasks.py)
-        if raised is not None:
-            names = [mujoco.mjtWarning(k).name for k in raised]
-            diverged = control.PhysicsError(
-                f"Physics state is invalid. Warning(s) raised: {', '.join(names)}"
-            )
-        if diverged is None and task.left_world(data.qpos):
-            diverged = control.PhysicsError(f"Physics state is invalid: {task.world_exit(data.qpos)}")
+        invalid = task.substeps(physics, self._n_sub_steps)  # the hooks' work, fused (tasks.py)
+        diverged = None if invalid is None else control.PhysicsError(invalid)
         if diverged is not None and self._raise_exception_on_physics_error:
             raise diverged
         task.after_step(physics, self._random_state)

@@ -447,6 +447,7 @@ class _CarformTask(composer.Task):
         self._reach = np.ascontiguousarray(model.geom_rbound[g] + model.geom_margin[g] + CONTACT_SLACK)
         self._near_out = np.zeros(1, dtype=np.bool_)
         self._gate = (index.free_qpos, self._sphere_offset, self._reach)  # kernels.env_after_substep's
+        self._bounds = (self._world_xy, WORLD_LIMIT)  # ... and the bounded world's (left_world)
         self._views: tuple[Any, tuple[np.ndarray, ...]] = (None, ())  # (MjData, its (1, ...) views)
         # The α site sits at the chassis frame's height above the free joint (on the floor).
         self._alpha_height = np.ascontiguousarray(model.body_pos[index.chassis_body, 2])
@@ -632,17 +633,19 @@ class _CarformTask(composer.Task):
         if not self._collided and self._near(physics) and self.car_contact(physics.data.ptr):
             self._collided = True
 
-    def substeps(self, physics: mjcf.Physics, count: int) -> np.ndarray | None:
+    def substeps(self, physics: mjcf.Physics, count: int) -> str | None:
         """Take ``count`` physics substeps as :meth:`before_substep`, ``mj_step2`` + ``mj_step1``
         (``Physics.step`` with ``legacy_step``) and :meth:`after_substep` would, stopping after
-        the first substep that raised a MuJoCo warning counter.
+        the first substep that raised a MuJoCo warning counter; then check that every car is
+        within the bounded world (:meth:`left_world`).
 
         After each substep one compiled call (:func:`carform_mj.kernels.env_after_substep`) gates the
         collision check, reads the warning counters and computes the slip tyre's forces for the next
-        substep: bit for bit the hooks, in a quarter of their calls.
+        substep (after the last one: the bounded world): bit for bit the hooks and :meth:`left_world`.
 
         Returns:
-            The indices of the warning counters that rose (``mjtWarning``), or ``None``.
+            What makes the state invalid, as composer's ``PhysicsError`` says it (the warnings
+            raised, or the car that left the world), or ``None``.
         """
         model, data = physics.model.ptr, physics.data.ptr
         views = self._state_views(physics)
@@ -654,12 +657,17 @@ class _CarformTask(composer.Task):
         for k in range(count):
             mujoco.mj_step2(model, data)
             mujoco.mj_step1(model, data)
+            last = k + 1 == count
             flags = kernels.env_after_substep(*views, warnings, before, _ONE, self._gate,
-                                              tyre if k + 1 < count else None, self._near_out)  # fmt: skip
+                                              None if last else tyre, self._bounds if last else None,
+                                              self._near_out)  # fmt: skip
             if flags & kernels.SUBSTEP_NEAR and not self._collided and self.car_contact(data):
                 self._collided = True
             if flags & kernels.SUBSTEP_WARNED:
-                return np.flatnonzero(warnings > before)
+                names = ", ".join(mujoco.mjtWarning(j).name for j in np.flatnonzero(warnings > before))
+                return f"Physics state is invalid. Warning(s) raised: {names}"
+            if flags & kernels.SUBSTEP_LEFT:
+                return f"Physics state is invalid: {self.world_exit(data.qpos)}"
         return None
 
     def _near(self, physics: mjcf.Physics) -> bool:

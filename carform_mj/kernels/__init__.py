@@ -116,6 +116,7 @@ from .control import (
 )
 from .dynamics import dynamic_rates, dynamic_speed, dynamic_step, dynamic_tyres
 from .envs import (
+    SUBSTEP_LEFT,
     SUBSTEP_NEAR,
     SUBSTEP_WARNED,
     alphas_from_qpos_at,
@@ -361,6 +362,7 @@ __all__ = [
     "P_U_MAX",
     "P_V_MAX",
     "SCRATCH",
+    "SUBSTEP_LEFT",
     "SUBSTEP_NEAR",
     "SUBSTEP_WARNED",
     "S_AX",

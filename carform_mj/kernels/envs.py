@@ -145,7 +145,8 @@ def env_observe(active, qpos, qvel, index, cars, readout, m, m_dot, out):
 
 
 @numba.njit(cache=CACHE)
-def env_actuate(active, action, inputs, steer_state, ctrl, qpos, index, cars, ref_accel, applied, speed=None):
+def env_actuate(active, action, inputs, steer_state, ctrl, qpos, index, cars, ref_accel, applied, qvel=None,
+                speed=None):  # fmt: skip
     """The environments' input layer for B environments at once: actions ``(B, 2N)`` = (v_0, u_0, …)
     clipped to ``±inputs.v_max``, ``±inputs.u_max`` (N,), the anti-windup state ``steer_state``
     (B, N) advanced by one explicit-Euler period ``inputs.dt`` of eq. (19) with the gain
@@ -154,18 +155,23 @@ def env_actuate(active, action, inputs, steer_state, ctrl, qpos, index, cars, re
     feedforward of the reference's speed change ``ref_accel`` (B,) [m/s²]; ``applied`` (B, N, 2)
     gets (v, target). ``inputs`` (:class:`~carform_mj.kernels.EnvInputs`), ``index``
     (:class:`~carform_mj.kernels.MjIndex`), ``cars`` (:class:`~carform_mj.kernels.Cars`, one row):
-    the bundles or plain tuples of their fields (:mod:`.bundles`). With ``speed`` (B, N) the cars'
-    measured v [1/s], the drive closes on it where the cars' ``drive_slip`` > 0
-    (:func:`drive_speed`, as in the physics backend)."""
+    the bundles or plain tuples of their fields (:mod:`.bundles`). With ``qvel`` (B, nv), each
+    car's v [1/s] is measured (:func:`measure_speed`, into ``speed`` (B, N)) and the drive closes
+    on it where the cars' ``drive_slip`` > 0 (:func:`drive_speed`, as in the physics backend)."""
     inputs, index, cars = EnvInputs(*inputs), MjIndex(*index), Cars(*cars)
     v_max, u_max, ks, dt, steer_limit = inputs.v_max, inputs.u_max, inputs.ks, inputs.dt, cars.steer_limit[0]
     n = v_max.shape[0]
     v = np.empty(n)
     beta = np.empty(n)
     ref = np.empty(n)  # the reference's speed change, the same for every robot
+    pose = np.empty((1, n, 4))
     for b in range(action.shape[0]):
         if not active[b]:
             continue
+        if qvel is not None:  # the measured speed, of the state the targets are written from
+            poses_from_qpos(qpos[b : b + 1], index.free_qpos, index.steer_qpos, cars.l1[0], cars.l3[0],
+                            index.ackermann, pose)  # fmt: skip
+            measure_speed(qvel[b], index.free_dof, pose[0], cars.l3[0], speed[b])
         for i in range(n):
             ref[i] = ref_accel[b]
             v[i] = min(max(action[b, 2 * i], -v_max[i]), v_max[i])
@@ -174,7 +180,7 @@ def env_actuate(active, action, inputs, steer_state, ctrl, qpos, index, cars, re
             s = s + dt * (u - ks * (s - min(max(s, -lim), lim)))
             steer_state[b, i] = s
             beta[i] = min(max(s, -lim), lim)
-        if speed is not None:
+        if qvel is not None:
             servo_targets(v, beta, dt, ctrl[b], qpos[b], index, cars, 0, ref, applied[b], speed[b])
         else:
             servo_targets(v, beta, dt, ctrl[b], qpos[b], index, cars, 0, ref, applied[b])
@@ -324,20 +330,25 @@ SUBSTEP_WARNED = 1
 """Bit of :func:`env_after_substep`'s result: a MuJoCo warning counter rose."""
 SUBSTEP_NEAR = 2
 """Bit of :func:`env_after_substep`'s result: two chassis are near enough to touch."""
+SUBSTEP_LEFT = 4
+"""Bit of :func:`env_after_substep`'s result: a car is beyond the bounded world."""
 
 
 @numba.njit(cache=CACHE)
-def env_after_substep(qpos, qvel, cfrc_ext, xfrc, warnings, before, active, gate, tyre, near):
+def env_after_substep(qpos, qvel, cfrc_ext, xfrc, warnings, before, active, gate, tyre, bounds, near):
     """What a single environment does after each physics substep, in one call: the collision gate
     on the new state (:func:`chassis_spheres_near` with ``gate`` = ``(free_qpos, offset, reach)``,
     into ``near`` (1,)), the check of MuJoCo's ``warnings`` counters (nwarn,) against ``before``,
     and, unless one rose, the slip tyre's forces for the next substep (:func:`slip_tyre_forces`
     with ``tyre`` = ``(index, table, deflection)``; ``None``: none, the contact tyre or the last
-    substep). ``qpos`` … ``xfrc`` are the (1, ...) views of the environment's ``MjData``.
+    substep) and the bounded world (``bounds`` = ``(world_xy, limit)``: whether ``|qpos[0, j]|``
+    exceeds ``limit`` [m] at a free joint's x or y, ``world_xy``; ``None``: not checked, as before the
+    last substep). ``qpos`` … ``xfrc`` are the (1, ...) views of the environment's ``MjData``.
 
     Returns:
         :data:`SUBSTEP_NEAR` where the gate let the state through, plus :data:`SUBSTEP_WARNED`
-        where a counter rose (no tyre forces then).
+        where a counter rose (nothing else is done then), plus :data:`SUBSTEP_LEFT` where a car
+        left the world.
     """
     chassis_spheres_near(qpos, active, gate[0], gate[1], gate[2], near)
     flags = SUBSTEP_NEAR if near[0] else 0
@@ -346,4 +357,9 @@ def env_after_substep(qpos, qvel, cfrc_ext, xfrc, warnings, before, active, gate
             return flags | SUBSTEP_WARNED
     if tyre is not None:
         slip_tyre_forces(active, qpos, qvel, cfrc_ext, xfrc, tyre[0], tyre[1], tyre[2])
+    if bounds is not None:
+        world_xy, limit = bounds
+        for j in world_xy:
+            if abs(qpos[0, j]) > limit:
+                return flags | SUBSTEP_LEFT
     return flags
