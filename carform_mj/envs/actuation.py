@@ -21,6 +21,8 @@ The targets are then held for the period (the composer environment steps the phy
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from dm_control import mjcf
 from numpy.typing import ArrayLike
@@ -74,6 +76,8 @@ class InputLayer:
         slip = np.full((1, n), kernels.DRIVE_SLIP_GAIN if self._slip else 0.0)
         self._cars = tuple(kernels.cars([index], drive_lead=self.lead[None], drive_slip=slip))
         self._speed = np.zeros((self.num_envs, n))  # each car's measured v, where the drive closes on it
+        self._ref = np.zeros(1)  # the single environment's reference speed change [m/s²]
+        self._views: tuple[Any, tuple[np.ndarray, ...]] = (None, ())  # (MjData, its (1, ...) views)
 
     def reset(self, beta: ArrayLike, env: int = 0) -> None:
         """Start environment ``env``'s anti-windup state at the robots' steering angles β ``(N,)`` [rad]."""
@@ -94,11 +98,20 @@ class InputLayer:
         return self.apply_action(physics, action.ravel())
 
     def apply_action(self, physics: mjcf.Physics, action: np.ndarray, ref_accel: float = 0.0) -> np.ndarray:
-        """:meth:`actuate` of the ``(2N,)`` action ``(v_0, u_0, v_1, …)`` on the single ``physics``."""
-        data = physics.data.ptr
-        self.actuate(self._all, np.asarray(action, dtype=np.float64).reshape(1, -1), data.ctrl[None],
-                     data.qpos[None], np.array([ref_accel]), data.qvel[None])  # fmt: skip
+        """:meth:`actuate` of the ``(2N,)`` action ``(v_0, u_0, v_1, …)`` on the single ``physics``;
+        returns the applied ``(N, 2)`` (a copy)."""
+        self.step_single(physics, action, ref_accel)
         return self.applied[0].copy()
+
+    def step_single(self, physics: mjcf.Physics, action: np.ndarray, ref_accel: float) -> None:
+        """:meth:`apply_action` without the copy of what it applied: the single environment's step."""
+        data = physics.data.ptr
+        if self._views[0] is not data:  # (1, ...) views of its MjData, made once per MjData
+            self._views = (data, (data.ctrl[None], data.qpos[None], data.qvel[None]))
+        ctrl, qpos, qvel = self._views[1]
+        self._ref[0] = ref_accel
+        action = np.asarray(action, dtype=np.float64).reshape(1, -1)
+        self.actuate(self._all, action, ctrl, qpos, self._ref, qvel)
 
     def actuate(self, active: np.ndarray, action: np.ndarray, ctrl: np.ndarray, qpos: np.ndarray,
                 ref_accel: np.ndarray | None = None, qvel: np.ndarray | None = None) -> None:  # fmt: skip

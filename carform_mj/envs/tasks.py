@@ -612,7 +612,7 @@ class _CarformTask(composer.Task):
         del random_state
         action = self.check_action(action)
         if self._layer is not None:
-            self._layer.apply_action(physics, action, self._ref_accel[min(self._steps, self._max_steps)])
+            self._layer.step_single(physics, action, self._ref_accel[min(self._steps, self._max_steps)])
         else:
             physics.set_control(np.minimum(np.maximum(action, self._raw_low), self._raw_high))
 
