@@ -16,7 +16,9 @@ in alternating repeats (``benchmarks/_timing.py``), min / median reported (aims 
    every step; the batch every ``sim.record_dt``.
 2. **env.step** (aim ≤ 1.5): one composer ``env.step`` of the marching task against its bare
    substeps (``mj_step2`` + ``mj_step1`` × 10 on the same model and data), interleaved
-   (:func:`_replay.step_case`), 100 steps of each per repeat.
+   (:func:`_replay.step_case`), 100 steps of each per repeat; on the default slip tyre, whose
+   forces the environment computes between the substeps and the bare substeps leave out, and on
+   the contact tyre (``[physics] tyre = "contact"``).
 3. **300 robots** (aim ≤ 1.3): :func:`carform_mj.backends.physics.simulate` of ``group_random_300``
    for 10 s, less its world build, against the bare ``mj_step`` replay of its servo targets from
    the same keyframe (:func:`_replay.bare_replay`: the same motion, bit for bit).
@@ -100,8 +102,10 @@ def bench_batch(args: argparse.Namespace) -> Timings:
     return alternating(variants, args.repeats)
 
 
-def bench_env(repeats: int, steps: int = 100) -> Timings:
-    env = envs.load("marching", random_state=0)
+def bench_env(repeats: int, tyre: str, steps: int = 100) -> Timings:
+    sc = envs.load("marching", random_state=0).task.scenario
+    sc = sc.replace(physics={**sc.table.get("physics", {}), "tyre": tyre})
+    env = envs.load("marching", scenario=sc, random_state=0)
     env.reset()
     spec = env.action_spec()
     actions = np.random.default_rng(0).uniform(spec.minimum, spec.maximum, (repeats + 1, steps, *spec.shape))
@@ -146,10 +150,12 @@ def main() -> None:
           f"{min_med(t.stats('simulate_batch'))} s; mujoco.rollout {min_med(t.stats('mujoco.rollout'))} s; "
           f"ratio {min_med(t.ratio('simulate_batch', 'mujoco.rollout'))} (aim <= 1.5)",
           flush=True)  # fmt: skip
-    t = bench_env(args.repeats)
-    print(f"2. env.step of the marching task, 100 steps: {min_med(t.stats('env.step'), 3)} s; its substeps "
-          f"{min_med(t.stats('substeps'), 3)} s; ratio {min_med(t.ratio('env.step', 'substeps'))} "
-          "(aim <= 1.5)", flush=True)  # fmt: skip
+    for tyre in ("slip", "contact"):
+        t = bench_env(args.repeats, tyre)
+        ratio = min_med(t.ratio("env.step", "substeps"))
+        print(f"2. env.step of the marching task ({tyre} tyre), 100 steps: {min_med(t.stats('env.step'), 3)} "
+              f"s; its substeps {min_med(t.stats('substeps'), 3)} s; ratio {ratio} (aim <= 1.5)",
+              flush=True)  # fmt: skip
     t = bench_group(args.repeats)
     print(f"3. simulate group_random_300, 10 s, less the build: {min_med(t.stats('loop'))} s; bare mj_step "
           f"{min_med(t.stats('bare'))} s; ratio {min_med(t.ratio('loop', 'bare'))} (aim <= 1.3)")  # fmt: skip
