@@ -71,7 +71,7 @@ from carform_mj.sweep.execute import (
 from carform_mj.sweep.executors import InlineExecutor, dask_executor, process_executor
 from carform_mj.sweep.figures import write_figures
 from carform_mj.sweep.keys import KeyPath
-from carform_mj.sweep.plan import RolloutItem, batch_key, physics_batch_key, plan_chunks
+from carform_mj.sweep.plan import RolloutItem, plan_chunks
 from carform_mj.sweep.spec import (
     AXIS_KEYS,
     DEFAULT_SETTLE,
@@ -112,7 +112,6 @@ __all__ = [
     "SweepSpec",
     "apply_derived",
     "apply_settings",
-    "batch_key",
     "check_key",
     "check_out",
     "columns",
@@ -122,7 +121,6 @@ __all__ = [
     "grid_params",
     "legacy_outputs",
     "load_spec",
-    "physics_batch_key",
     "plan_chunks",
     "process_executor",
     "read_parts",

@@ -1,9 +1,8 @@
 """Sweep plans: which rollouts share one batched simulation call, in chunks of what size.
 
 :func:`plan_chunks` validates every rollout of a spec (:mod:`carform_mj.sweep.spec`) and groups
-those with equal batch keys of its backend (:func:`carform_mj.backends.batch_key`; the kinematic
-and physics ones: :func:`batch_key`, :func:`physics_batch_key`) into chunks, a pure function of
-the spec; the axis values and seed of each rollout come from its index alone
+those with equal batch keys of its backend (:func:`carform_mj.backends.batch_key`) into chunks, a
+pure function of the spec; the axis values and seed of each rollout come from its index alone
 (:mod:`carform_mj.sweep.design`).
 """
 
@@ -16,7 +15,6 @@ from typing import TYPE_CHECKING, Any
 from carform_mj import backends
 
 if TYPE_CHECKING:
-    from carform_mj import scenario as scn
     from carform_mj.sweep.spec import SweepSpec
 
 RolloutItem = tuple[int, int, int, int, list[Any]]
@@ -24,16 +22,6 @@ RolloutItem = tuple[int, int, int, int, list[Any]]
 
 _CHUNK_BYTES = 256e6  # chunks are sized to record about this much state at most
 _MAX_CHUNK = 32  # rollouts per chunk at most (a batch gains little beyond)
-
-
-def batch_key(sc: scn.Scenario) -> tuple[Any, ...]:
-    """Rollouts with equal keys can share one batched kinematic call (:func:`backends.batch_key`)."""
-    return backends.batch_key(sc, "kinematic")
-
-
-def physics_batch_key(sc: scn.Scenario) -> tuple[Any, ...]:
-    """Rollouts with equal keys can share one physics ``simulate_batch`` call."""
-    return backends.batch_key(sc, "physics")
 
 
 def plan_chunks(
