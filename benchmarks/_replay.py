@@ -13,7 +13,7 @@ import time
 import mujoco
 import numpy as np
 
-from carform_mj import scenario, world
+from carform_mj import scenario, tyres, world
 from carform_mj.backends import physics
 
 
@@ -55,16 +55,35 @@ class Instrument:
         physics.Plant.step = self._step
 
 
-def bare_replay(model: mujoco.MjModel, ctrl: list[np.ndarray], per_control: int, total: int) -> mujoco.MjData:
-    """``mj_step`` alone over the logged servo targets, from the home keyframe."""
+def bare_replay(model: mujoco.MjModel, ctrl: list[np.ndarray], per_control: int, total: int,
+                slip: tyres.SlipTyres | None = None) -> mujoco.MjData:  # fmt: skip
+    """``mj_step`` alone over the logged servo targets, from the home keyframe; with ``slip`` (a
+    fresh :class:`~carform_mj.tyres.SlipTyres` of the run's world, :func:`slip_tyres`) the slip tyre's
+    forces before every step, as the physics loop applies them: then the same motion, bit for bit."""
     data = mujoco.MjData(model)
     world.reset_home(model, data)
+    views = (data.qpos[None], data.qvel[None], data.cfrc_ext[None], data.xfrc_applied[None])
+    one = np.ones(1, dtype=np.bool_)
     for k in range(-(-total // per_control)):
         data.ctrl[:] = ctrl[k][0]
-        mujoco.mj_step(model, data, nstep=min(per_control, total - k * per_control))
+        steps = min(per_control, total - k * per_control)
+        if slip is None:
+            mujoco.mj_step(model, data, nstep=steps)
+            continue
+        for _ in range(steps):
+            slip.apply(one, *views)
+            mujoco.mj_step(model, data)
     if data.warning.number.any():
         raise RuntimeError("bare replay: MuJoCo warned")
     return data
+
+
+def slip_tyres(w: world.World, sc: scenario.Scenario) -> tyres.SlipTyres | None:
+    """The slip tyre of ``sc``'s run in world ``w``, its deflections at rest; ``None`` on the contact tyre."""
+    p = sc.physics
+    if p.tyre != "slip":
+        return None
+    return tyres.SlipTyres([w.model], [w.index], [p.tyre_stiffness], [p.friction], p.timestep)
 
 
 def logged(sc: scenario.Scenario) -> tuple[world.World, list[np.ndarray], int, int]:

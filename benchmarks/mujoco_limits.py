@@ -21,7 +21,8 @@ in alternating repeats (``benchmarks/_timing.py``), min / median reported (aims 
    the contact tyre (``[physics] tyre = "contact"``).
 3. **300 robots** (aim ≤ 1.3): :func:`carform_mj.backends.physics.simulate` of ``group_random_300``
    for 10 s, less its world build, against the bare ``mj_step`` replay of its servo targets from
-   the same keyframe (:func:`_replay.bare_replay`: the same motion, bit for bit).
+   the same keyframe (:func:`_replay.bare_replay`), and against that replay with the slip tyre's
+   forces before every step (the scenario's tyre): the same motion, bit for bit.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ import time
 import mujoco
 import mujoco.rollout
 import numpy as np
-from _replay import Instrument, bare_replay, logged, step_case  # benchmarks/ is on sys.path
+from _replay import Instrument, bare_replay, logged, slip_tyres, step_case  # benchmarks/ is on sys.path
 from _timing import Timings, alternating, min_med
 
 from carform_mj import envs, scenario, world
@@ -72,18 +73,9 @@ def rollout_inputs(scenarios: list[scenario.Scenario], threads: int) -> tuple:
         state = np.empty(mujoco.mj_stateSize(model, spec))
         mujoco.mj_getState(model, data, state, spec)
         initial.append(state)
-    ctrl: list[np.ndarray] = []
-    real = physics.Plant.step
-
-    def step(plant, active, qpos, qvel, ctrl_out, *args):
-        real(plant, active, qpos, qvel, ctrl_out, *args)
-        ctrl.append(ctrl_out.copy())
-
-    physics.Plant.step = step
-    try:
+    with Instrument(log_ctrl=True) as log:  # the batched run's servo targets, (B, nu) per period
         physics.simulate_batch(scenarios, nthread=threads)
-    finally:
-        physics.Plant.step = real
+    ctrl = log.ctrl
     per_control = round(ref.physics.control_dt / ref.physics.timestep)
     nstep = round(ref.duration / ref.physics.timestep)
     control = np.repeat(np.stack(ctrl, axis=1), per_control, axis=1)[:, :nstep]
@@ -131,7 +123,10 @@ def bench_group(repeats: int, duration: float = 10.0) -> Timings:
     def bare() -> None:
         bare_replay(w.model, ctrl, per_control, total)
 
-    t = alternating({"simulate": full, "bare": bare}, repeats)
+    def tyred() -> None:
+        bare_replay(w.model, ctrl, per_control, total, slip_tyres(w, sc))
+
+    t = alternating({"simulate": full, "bare": bare, "bare + tyre": tyred}, repeats)
     t.wall["loop"] = [f - b for f, b in zip(t.wall["simulate"], build, strict=True)]
     return t
 
@@ -157,8 +152,10 @@ def main() -> None:
               f"s; its substeps {min_med(t.stats('substeps'), 3)} s; ratio {ratio} (aim <= 1.5)",
               flush=True)  # fmt: skip
     t = bench_group(args.repeats)
+    tyred = min_med(t.ratio("loop", "bare + tyre"))
     print(f"3. simulate group_random_300, 10 s, less the build: {min_med(t.stats('loop'))} s; bare mj_step "
-          f"{min_med(t.stats('bare'))} s; ratio {min_med(t.ratio('loop', 'bare'))} (aim <= 1.3)")  # fmt: skip
+          f"{min_med(t.stats('bare'))} s, ratio {min_med(t.ratio('loop', 'bare'))} (aim <= 1.3); with the "
+          f"tyre {min_med(t.stats('bare + tyre'))} s, ratio {tyred}")  # fmt: skip
     print(f"(benchmark wall time {time.perf_counter() - wall:.0f} s)")
 
 

@@ -19,9 +19,10 @@ baseline measured in the same repeat (``benchmarks/_timing.py``):
    recording, warning checks, the diagnostics at the end), for the paper's Sim 2 (3 robots) and
    marching grids of 30 and 100 robots that never meet, against the bare loop: a fresh ``MjData``
    of the same model at its ``home`` keyframe doing nothing but ``data.ctrl[:] = logged[k]`` and
-   ``mj_step(model, data, nstep=control_dt / timestep)`` per control period, with the servo
-   targets of an untimed logged run. The replay reproduces the run bit for bit (``same``), so
-   both loops do the same motion with the same contacts. ``ratio = (full − build) / bare``.
+   ``mj_step(model, data, nstep=control_dt / timestep)`` per control period (on the slip tyre,
+   the default, one ``mj_step`` at a time after the tyre's forces: the tyre model is physics),
+   with the servo targets of an untimed logged run. The replay reproduces the run bit for bit
+   (``same``), so both loops do the same motion with the same contacts. ``ratio = (full − build) / bare``.
 3. **group**: the whole ``carform run group_random_300 --backend physics --duration 10`` in
    process (build, loop, rollout.npz, metrics.json, the figures; the video off), against the bare
    replay of its motion; and the same without the figures (``--no-plots``).
@@ -37,7 +38,7 @@ from pathlib import Path
 
 import mujoco
 import numpy as np
-from _replay import Instrument, bare_replay, logged  # benchmarks/ is on sys.path when a script runs
+from _replay import Instrument, bare_replay, logged, slip_tyres  # benchmarks/ is on sys.path
 from _timing import alternating, min_med
 
 from carform_mj import carmodel, graph, marching_groups, runner, scenario, world
@@ -148,8 +149,8 @@ def bench_single(cases: list[tuple[str, scenario.Scenario]], repeats: int) -> No
             build.append(timed.build_s)
             build_cpu.append(timed.build_cpu)
 
-        def bare(w=w, ctrl=ctrl, per_control=per_control, total=total, out=out) -> None:
-            out["data"] = bare_replay(w.model, ctrl, per_control, total)
+        def bare(w=w, ctrl=ctrl, per_control=per_control, total=total, out=out, sc=sc) -> None:
+            out["data"] = bare_replay(w.model, ctrl, per_control, total, slip_tyres(w, sc))
 
         t = alternating({"full": full, "bare": bare}, repeats)
         t.wall["loop"] = [f - b for f, b in zip(t.wall["full"], build, strict=True)]
@@ -175,8 +176,10 @@ def bench_group(duration: float, repeats: int) -> None:
                 sc, backend="physics", out_dir=Path(tmp) / ("plots" if plots else "no_plots"), plots=plots
             )
 
-        variants = {"run": lambda: run(True), "run --no-plots": lambda: run(False),
-                    "bare": lambda: bare_replay(w.model, ctrl, per_control, total)}  # fmt: skip
+        def bare() -> None:
+            bare_replay(w.model, ctrl, per_control, total, slip_tyres(w, sc))
+
+        variants = {"run": lambda: run(True), "run --no-plots": lambda: run(False), "bare": bare}
         t = alternating(variants, repeats)
     for name in variants:
         ratio = "" if name == "bare" else f"   ratio to bare {min_med(t.ratio(name, 'bare'))}"

@@ -7,7 +7,10 @@ Usage::
 
 The case: ``--rollouts`` copies of the paper's Sim 2 (3 robots, saturated marching), each with its
 own gain k (spread over 4 … 6) so that every simulation moves differently, for ``--duration``
-simulated seconds, on one compiled world. Timed, alternating, ``--repeats`` times (min / median):
+simulated seconds, on one compiled world, on the contact tyre: the slip tyre's forces are computed
+between every two steps, which the bare ``Batch`` baselines below cannot do
+(``benchmarks/mujoco_limits.py`` times the default tyre against ``mujoco.rollout``). Timed,
+alternating, ``--repeats`` times (min / median):
 
 1. **loop**: the single-rollout physics loop (:func:`carform_mj.backends.physics.simulate`'s, one
    ``MjData`` and ``mj_step``) over the rollouts one after the other, worlds built beforehand (and
@@ -41,14 +44,15 @@ import threading
 import mujoco
 import mujoco.batch
 import numpy as np
-from _timing import alternating, min_med  # benchmarks/ is on sys.path when a script runs
+from _replay import Instrument  # benchmarks/ is on sys.path when a script runs
+from _timing import alternating, min_med
 
 from carform_mj import scenario, world
 from carform_mj.backends import physics
 
 
 def cases(n: int, duration: float) -> list[scenario.Scenario]:
-    base = scenario.load("paper_marching_saturated").replace(duration=duration)
+    base = scenario.load("paper_marching_saturated").replace(duration=duration, physics={"tyre": "contact"})
     control = base.table.get("control", {})
     return [base.replace(control={**control, "k": 4.0 + 2.0 * i / max(n - 1, 1)}) for i in range(n)]
 
@@ -67,19 +71,9 @@ def run_batched(model: mujoco.MjModel, scenarios: list[scenario.Scenario], threa
 
 def logged_ctrl(model: mujoco.MjModel, scenarios: list[scenario.Scenario], threads: int) -> list[np.ndarray]:
     """The servo targets of every control period of the batched run, (B, nu) each."""
-    log: list[np.ndarray] = []
-    real = physics.Plant.step
-
-    def step(plant, active, qpos, qvel, ctrl, *args):
-        real(plant, active, qpos, qvel, ctrl, *args)
-        log.append(ctrl.copy())
-
-    physics.Plant.step = step
-    try:
+    with Instrument(log_ctrl=True) as log:
         run_batched(model, scenarios, threads)
-    finally:
-        physics.Plant.step = real
-    return log
+    return log.ctrl
 
 
 def bare(model: mujoco.MjModel, ctrl: list[np.ndarray], per_control: int, per_record: int, total: int,
