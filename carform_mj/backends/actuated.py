@@ -52,8 +52,9 @@ from carform_mj.vehicle import Vehicle
 NAME = "actuated"
 MUJOCO_CARS = True  # the MuJoCo cars' servos, limits and inertias, read from their compiled MJCF
 COST = estimates.Cost(NAME, "sim.dt", 1.5e-7, edges=True, sample_bytes=640, batch_bytes=(6 * 4 + 40) * 8)
-"""Not measured on this backend: the kinematic RK4's time per step and robot-or-edge, and the
-physics backend's memory per robot and recorded sample, in a run and in a batch."""
+"""The kinematic RK4's time per step and robot-or-edge, which the actuated step's matches within
+a factor 1.6 on 3 and 30 robots (measured: docs/notes/2026-12-24-house-speed.md), and the physics
+backend's memory per robot and recorded sample, in a run and in a batch."""
 _BLOCK = 1024  # control periods per kernel call: m(t), ṁ(t) are tabulated per block
 
 
