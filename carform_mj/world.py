@@ -277,7 +277,8 @@ START_FIELDS = ("body_pos", "body_quat", "qpos0", "qpos_spring", "key_qpos", "ke
 (:func:`start_fields`); ``mj_setConst`` derives the rest of what depends on them."""
 
 
-def start_fields(model: mujoco.MjModel, params: Sequence[Vehicle], poses: ArrayLike) -> dict[str, np.ndarray]:
+def start_fields(model: mujoco.MjModel, params: Sequence[Vehicle], poses: ArrayLike, *,
+                 index: WorldIndex | None = None) -> dict[str, np.ndarray]:  # fmt: skip
     """The :data:`START_FIELDS` of ``model``, a world of :func:`assemble` of the robots ``params``,
     for the start ``poses`` (N, 4) ``(x [m], y [m], θ [rad], β [rad])`` instead of its own.
 
@@ -285,13 +286,15 @@ def start_fields(model: mujoco.MjModel, params: Sequence[Vehicle], poses: ArrayL
     ``mj_setConst`` run on it, every array of the model is bit for bit that of :func:`assemble` at
     ``poses`` (tested): worlds that differ only in their start poses share one compile. (The
     compiler's ``stat.meaninertia`` keeps ``model``'s value; MuJoCo's dynamics no longer read it.)
+    ``index``: ``model``'s :class:`WorldIndex` for ``params``, where the caller has it (``None``:
+    resolved here).
 
     Raises:
         ValueError: for poses :func:`assemble` refuses (the same messages).
     """
     params = tuple(params)
     poses = _checked_poses(params, poses)
-    index = WorldIndex.from_model(model, params)
+    index = WorldIndex.from_model(model, params) if index is None else index
     out = {name: getattr(model, name).copy() for name in START_FIELDS}
     body, free = index.chassis_body, index.free_qpos
     out["body_pos"][body, :2] = poses[:, :2]

@@ -428,15 +428,17 @@ def simulate_batch(
                              f"{ref.physics.tyre!r}; a batch runs one tyre model")  # fmt: skip
     # One compile per world layout; each simulation's start poses are model fields of their own
     # (world.start_fields, then mj_setConst), bit for bit the compile at those poses.
-    models: dict[tuple[Any, ...], mujoco.MjModel] = {}
+    models: dict[tuple[Any, ...], tuple[mujoco.MjModel, world.WorldIndex]] = {}
     per_sim, starts = [], []
     for sc in scenarios:
         cars = tuple(world.vehicles(sc))
         key = (cars, sc.physics.timestep, sc.physics.friction, sc.physics.tyre, sc.physics.car_contacts)
         if key not in models:
-            models[key] = world.assemble_scenario(sc)[1]
-        per_sim.append(models[key])
-        starts.append(world.start_fields(models[key], cars, sc.poses))
+            model = world.assemble_scenario(sc)[1]
+            models[key] = (model, world.WorldIndex.from_model(model, cars))
+        model, index = models[key]
+        per_sim.append(model)
+        starts.append(world.start_fields(model, cars, sc.poses, index=index))
     with QuietWarnings():
         sim = BatchSim(per_sim, 0 if nthread is None else nthread, persistent=normal_forces, starts=starts)
         return run_loop(sim, scenarios, progress, normal_forces=normal_forces)

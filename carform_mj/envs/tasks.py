@@ -652,8 +652,7 @@ class _CarformTask(composer.Task):
         warnings = data.warning.number
         before = warnings.copy()
         tyre = None if self._tyres is None else self._tyres.kernel_args
-        if tyre is not None:
-            self._tyres.apply(_ONE, *views)
+        self.before_substep(physics, None, None)  # the first substep's tyre forces
         for k in range(count):
             mujoco.mj_step2(model, data)
             mujoco.mj_step1(model, data)
