@@ -286,23 +286,20 @@ def start_fields(model: mujoco.MjModel, params: Sequence[Vehicle], poses: ArrayL
     ``mj_setConst`` run on it, every array of the model is bit for bit that of :func:`assemble` at
     ``poses`` (tested): worlds that differ only in their start poses share one compile. (The
     compiler's ``stat.meaninertia`` keeps ``model``'s value; MuJoCo's dynamics no longer read it.)
-    ``index``: ``model``'s :class:`WorldIndex` for ``params``, where the caller has it (``None``:
-    resolved here).
+    ``index``: ``model``'s :class:`WorldIndex` for ``params``, where the caller has one (else resolved).
 
     Raises:
         ValueError: for poses :func:`assemble` refuses (the same messages).
     """
-    params = tuple(params)
-    poses = _checked_poses(params, poses)
+    poses = _checked_poses(tuple(params), poses)
     index = WorldIndex.from_model(model, params) if index is None else index
     out = {name: getattr(model, name).copy() for name in START_FIELDS}
-    body, free = index.chassis_body, index.free_qpos
+    body = index.chassis_body
     out["body_pos"][body, :2] = poses[:, :2]
     out["body_quat"][body] = [_yaw_quat(theta) for theta in poses[:, 2]]
-    for i, b in enumerate(body):  # a free joint's qpos0 is its body's placement
-        for name in ("qpos0", "qpos_spring"):
-            out[name][free[i] : free[i] + 3] = out["body_pos"][b]
-            out[name][free[i] + 3 : free[i] + 7] = out["body_quat"][b]
+    placement = np.concatenate((out["body_pos"][body], out["body_quat"][body]), axis=1)
+    for name in ("qpos0", "qpos_spring"):  # a free joint's qpos0 is its body's placement
+        out[name][index.free_qpos[:, None] + np.arange(7)] = placement
     home = model.key(HOME_KEY).id
     angles = _knuckle_angles(index, poses[:, 3])
     out["key_qpos"][home] = out["qpos0"]
