@@ -48,7 +48,7 @@ setup() {
   want=$(cat pyproject.toml dev.sh | sha256sum | cut -d' ' -f1)
   if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
     echo "dev.sh: installing carform-mj and its dependencies into .venv" >&2
-    .venv/bin/python -m pip install --quiet -e '.[test,gym,cluster]'
+    .venv/bin/python -m pip install --quiet -e '.[test,gym,cluster,warp]'
     echo "$want" > "$stamp"
   fi
 }

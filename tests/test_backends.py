@@ -96,6 +96,7 @@ def test_each_backend_owns_its_preflight(name):
         "kinematic": {"unstable": ["control.k"], "overlapping": [], "passing through": []},
         "physics": {"unstable": [], "overlapping": ["robots[1].pose"], "passing through": []},
         "actuated": {"unstable": [], "overlapping": [], "passing through": []},
+        "warp": {"unstable": [], "overlapping": ["robots[1].pose"], "passing through": []},
     }
     assert refused == expected[name]
     # runner.preflight is the backend's own, then the estimate's refusal (none here)

@@ -40,7 +40,7 @@ if TYPE_CHECKING:
     from carform_mj.rollout import Rollout, RolloutError
     from carform_mj.scenario import Scenario
 
-BACKENDS = ("kinematic", "physics", "actuated")
+BACKENDS = ("kinematic", "physics", "actuated", "warp")
 """Names accepted by :func:`get`, the CLI's ``--backend`` and the sweeps' ``backend``: the registry,
 each the module ``carform_mj.backends.NAME``."""
 

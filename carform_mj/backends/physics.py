@@ -408,6 +408,21 @@ def simulate_batch(
         ValueError: for scenarios that cannot share a batch (naming the entry and the field).
     """
     scenarios = list(scenarios)
+    per_sim, starts = batch_models(scenarios)
+    with QuietWarnings():
+        sim = BatchSim(per_sim, 0 if nthread is None else nthread, persistent=normal_forces, starts=starts)
+        return run_loop(sim, scenarios, progress, normal_forces=normal_forces)
+
+
+def batch_models(scenarios: Sequence[Scenario]) -> tuple[list[mujoco.MjModel], list[dict[str, np.ndarray]]]:
+    """The compiled model of each scenario of a batch and its start fields
+    (:data:`carform_mj.world.START_FIELDS`, :func:`carform_mj.world.start_fields`): one compile per
+    world layout, the same model object for the scenarios of one layout.
+
+    Raises:
+        ValueError: for no scenarios, one this backend cannot run (:func:`check`), or scenarios of
+            another timing or tyre than the first (naming the entry and the field).
+    """
     if not scenarios:
         raise ValueError("scenarios: give at least one scenario")
     for i, sc in enumerate(scenarios):
@@ -439,12 +454,10 @@ def simulate_batch(
         model, index = models[key]
         per_sim.append(model)
         starts.append(world.start_fields(model, cars, sc.poses, index=index))
-    with QuietWarnings():
-        sim = BatchSim(per_sim, 0 if nthread is None else nthread, persistent=normal_forces, starts=starts)
-        return run_loop(sim, scenarios, progress, normal_forces=normal_forces)
+    return per_sim, starts
 
 
-def _with_fields(model: mujoco.MjModel, fields: Mapping[str, np.ndarray]) -> mujoco.MjModel:
+def with_fields(model: mujoco.MjModel, fields: Mapping[str, np.ndarray]) -> mujoco.MjModel:
     """A copy of ``model`` with ``fields`` written into it and ``mj_setConst`` run on it."""
     out = copy.copy(model)
     for name, value in fields.items():
@@ -528,7 +541,7 @@ class BatchSim:
                 self.batch.expand(name)[:] = [fields[name] for fields in starts]
             self.batch.set_const()
         elif starts is not None:  # several layouts: a copy of its layout's model per simulation
-            models = [_with_fields(m, fields) for m, fields in zip(models, starts, strict=True)]
+            models = [with_fields(m, fields) for m, fields in zip(models, starts, strict=True)]
         # What the loop reads of a model (addresses, geometry, names) does not depend on the start
         # poses; the contacts a sample records do (model_of).
         self.models = list(models)

@@ -1,0 +1,33 @@
+"""MuJoCo Warp (``mujoco-warp``): the ``warp`` backend's device side.
+
+:mod:`.worlds` turns a batch's compiled C models into one MuJoCo Warp model whose per-world fields
+carry what differs between them, :mod:`.control` holds the control period's kernels, :mod:`.tyre`
+the slip tyre's, and :mod:`.loop` steps and records the worlds. Everything here runs on warp's CUDA
+device where there is one and on its CPU device otherwise (slowly: a correctness path).
+
+Nothing in this package is imported unless the ``warp`` backend runs; :func:`require` names the extra
+to install where ``warp-lang`` or ``mujoco-warp`` is missing.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+
+WARP_EXTRA = "pip install 'carform-mj[warp]'"
+"""How to install what this package needs."""
+
+
+def available() -> bool:
+    """Whether ``warp-lang`` and ``mujoco-warp`` are importable."""
+    return all(importlib.util.find_spec(name) is not None for name in ("warp", "mujoco_warp"))
+
+
+def require(prefix: str = "") -> None:
+    """Raise where MuJoCo Warp is missing.
+
+    Raises:
+        ValueError: naming the backend and the install command, after ``prefix``.
+    """
+    if not available():
+        raise ValueError(f"{prefix}backend: 'warp' needs MuJoCo Warp (warp-lang and mujoco-warp); "
+                         f"install them with {WARP_EXTRA}, or use backend 'physics'")  # fmt: skip

@@ -1,0 +1,193 @@
+"""The warp backend: its control kernels against the numba control step, a short batch against the C
+physics backend, what it refuses, and its stopped worlds. On warp's CPU device (no GPU needed)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from carform_mj import backends, mjwarp, scenario, world
+from carform_mj.backends import physics
+from carform_mj.mujoco_car import physical_controller
+
+wp = pytest.importorskip("warp")
+pytest.importorskip("mujoco_warp")
+pytestmark = pytest.mark.slow  # the first run compiles MuJoCo Warp's kernels (cached afterwards)
+
+from carform_mj.backends import warp as warp_backend  # noqa: E402  (needs warp)
+from carform_mj.mjwarp import control, loop  # noqa: E402
+
+SIM2 = "paper_marching_saturated"
+
+
+def _variant(name: str, *, vehicle: dict | None = None, control_: dict | None = None,
+             shift: float = 0.0, **top: object) -> scenario.Scenario:  # fmt: skip
+    """A scenario with some keys changed (``None``: removed) and robot 1's start moved by ``shift``
+    [m] in x."""
+    sc = scenario.load(name)
+    table = dict(sc.table)
+    if vehicle:
+        table["vehicle"] = {**table["vehicle"], **vehicle}
+    if control_:
+        table["control"] = {k: v for k, v in {**table["control"], **control_}.items() if v is not None}
+    robots = [dict(r) for r in table["robots"]]
+    pose = list(robots[0]["pose"])
+    pose[0] += shift
+    robots[0]["pose"] = pose
+    table["robots"] = robots
+    table.update(top)
+    table = {k: v for k, v in table.items() if v is not None}
+    return scenario.from_table(table)
+
+
+CASES = {
+    "paper law, tricycle": {},
+    "saturation-aware law": {"control_": {"law": "saturation_aware"}},
+    "saturation-aware law, Ackermann": {
+        "control_": {"law": "saturation_aware"},
+        "vehicle": {"model": "ackermann"},
+    },
+    "paper feedforward, internal β": {"control_": {"feedforward": "paper", "steer_feedback": "internal"}},
+    "formation, commanded β": {
+        "control_": {"mode": "formation", "leader": None, "steer_feedback": "commanded"},
+        "trajectory": None,
+    },
+}
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_the_control_kernels_are_the_numba_control_step(case):
+    # Three worlds of one layout, each with its own steering limit and start, at random states
+    # (poses, steering, wheel spin, velocities, the previous servo targets, the anti-windup state
+    # inside and beyond the limit, the escape's timers): one period of the Warp kernels against
+    # physics_control_step on the same (float32-rounded) inputs.
+    rng = np.random.default_rng(7)
+    kw = CASES[case]
+    scs = [_variant(SIM2, **{**kw, "vehicle": {**kw.get("vehicle", {}), "steer_limit": 0.3 + 0.1 * b}},
+                    shift=0.5 * b) for b in range(3)]  # fmt: skip
+    per_sim, starts = physics.batch_models(scs)
+    models = [physics.with_fields(m, f) for m, f in zip(per_sim, starts, strict=True)]
+    cars = [tuple(world.vehicles(sc)) for sc in scs]
+    indices = [world.WorldIndex.from_model(m, c) for m, c in zip(models, cars, strict=True)]
+    controllers = [physical_controller(sc, ix) for sc, ix in zip(scs, indices, strict=True)]
+    plant = physics.Plant(models, indices, controllers, slip_tyre=True)
+    ix = plant.index
+    nworld, n = plant.nsim, ix.num_robots
+    qpos = np.stack([m.key(world.HOME_KEY).qpos for m in models])
+    for i in range(n):
+        a = ix.free_qpos[i]
+        qpos[:, a : a + 2] += rng.normal(0.0, 2.0, (nworld, 2))
+        yaw = rng.uniform(-np.pi, np.pi, nworld)
+        qpos[:, a + 3 : a + 7] = np.stack([np.cos(yaw / 2), 0 * yaw, 0 * yaw, np.sin(yaw / 2)], axis=-1)
+    qpos[:, ix.steer_qpos.ravel()] = rng.uniform(-0.5, 0.5, (nworld, ix.steer_qpos.size))
+    qvel = rng.normal(0.0, 2.0, (nworld, models[0].nv))
+    ctrl = rng.uniform(-0.4, 0.4, (nworld, models[0].nu))
+    state = rng.uniform(-0.8, 0.8, (nworld, n))
+    blocked = np.stack([rng.uniform(-0.3, 0.6, (nworld, n)), rng.choice([-1.0, 1.0], (nworld, n)),
+                        rng.normal(0.0, 1.0, (nworld, n))], axis=-1)  # fmt: skip
+    m_tab = rng.normal(0.0, 30.0, (nworld, 4, 2))
+    md_tab = rng.normal(0.0, 2.0, (nworld, 4, 2))
+    md_prev = rng.normal(0.0, 2.0, (nworld, 2))
+    md_prev[0] = np.nan  # the first period: no reference acceleration yet
+    f32 = lambda a: np.asarray(a, np.float32).astype(np.float64)  # noqa: E731 (the kernels' inputs)
+    qpos, qvel, ctrl, state, blocked, m_tab, md_tab, md_prev = map(
+        f32, (qpos, qvel, ctrl, state, blocked, m_tab, md_tab, md_prev)
+    )
+    dt, row = 0.02, 2
+
+    with wp.ScopedDevice("cpu"):
+        law = control.DeviceControl(plant, list(state), dt, rows=4)
+        law.blocked.assign(blocked.astype(np.float32))
+        law.md_prev.assign(md_prev.astype(np.float32))
+        law.m_tab.assign(m_tab.astype(np.float32))
+        law.md_tab.assign(md_tab.astype(np.float32))
+        law.clock.assign(np.array([row, 0], dtype=np.int32))
+        d_qpos, d_qvel = control.float_array(qpos), control.float_array(qvel)
+        d_ctrl = control.float_array(ctrl)
+        law.launch(d_qpos, d_qvel, d_ctrl)
+        got = {"ctrl": d_ctrl.numpy(), "state": law.state.numpy(), "held": law.held.numpy(),
+               "target": law.target.numpy(), "vu": law.vu.numpy(), "blocked": law.blocked.numpy(),
+               "md_prev": law.md_prev.numpy(), "clock": law.clock.numpy()}  # fmt: skip
+
+    plant.blocked[:] = blocked
+    plant.md_prev[:] = md_prev
+    active = np.ones(nworld, dtype=np.bool_)
+    ref_ctrl, ref_state = ctrl.copy(), state.copy()
+    plant.step(active, qpos, qvel, ref_ctrl, ref_state, m_tab, md_tab, row, dt)
+    want = {"ctrl": ref_ctrl, "state": ref_state, "held": plant.held, "target": plant.target, "vu": plant.vu,
+            "blocked": plant.blocked, "md_prev": plant.md_prev}  # fmt: skip
+    assert got.pop("clock").tolist() == [row + 1, 0]
+    for key, value in want.items():
+        # float32 arithmetic on float32 inputs: ~1e-6 relative per operation; the wheel targets
+        # reach ~50 rad/s and the steering rate ~1e3 rad/s (random states far from any real one)
+        scale = np.abs(value).max() + 1.0
+        assert np.allclose(got[key], value, rtol=2e-5, atol=2e-5 * scale), (key, got[key], value)
+    if "aware" in case:  # the escape ran (timers advanced or reset) somewhere
+        assert not np.array_equal(want["blocked"][..., 0], blocked[..., 0])
+
+
+def _perturbed(
+    n: int, *, tyre: str = "slip", law: str = "paper", duration: float = 2.0
+) -> list[scenario.Scenario]:
+    """Sim 2, ``n`` starts each moved by σ = (5 cm, 5 cm, 0.01 rad) per robot."""
+    rng = np.random.default_rng(11)
+    base = scenario.load(SIM2)
+    out = []
+    for _ in range(n):
+        robots = [{"pose": [*(np.array(r["pose"][:3]) + rng.normal(0, [0.05, 0.05, 0.01])), r["pose"][3]]}
+                  for r in base.table["robots"]]  # fmt: skip
+        out.append(base.replace(duration=duration, robots=robots, physics={"tyre": tyre},
+                                control={**base.table["control"], "law": law}))  # fmt: skip
+    return out
+
+
+@pytest.mark.parametrize(("tyre", "law"), [("slip", "paper"), ("contact", "saturation_aware")])
+def test_a_short_sim2_batch_follows_the_c_physics(tyre, law):
+    # After 2 s of Sim 2 every world's α is within a few centimetres of the C backend's rollout of
+    # its scenario (float32 against float64; the cars do not touch), and identical scenarios give
+    # bitwise identical worlds.
+    scs = _perturbed(3, tyre=tyre, law=law)
+    scs.append(scs[0])
+    got = warp_backend.simulate_batch(scs)
+    want = physics.simulate_batch(scs[:3])
+    for g, w in zip(got, want, strict=False):
+        assert g.t.shape == w.t.shape and set(g.extras) == set(w.extras)
+        error = np.abs(g.alpha - w.alpha).max()
+        assert error < 0.03, error
+        assert np.abs(g.control[..., 0] - w.control[..., 0]).max() < 0.05
+    assert np.array_equal(got[0].alpha, got[3].alpha) and np.array_equal(got[0].pose, got[3].pose)
+    assert all((r.extras["car_contacts"] == 0).all() for r in got)
+    if tyre == "contact":  # a batch entry is its single run, bit for bit (on one device)
+        single = warp_backend.simulate(scs[1])
+        assert all(np.array_equal(single.extras[k], got[1].extras[k]) for k in single.extras)
+        assert np.array_equal(single.alpha, got[1].alpha) and np.array_equal(single.control, got[1].control)
+
+
+def test_a_world_that_overflows_stops_alone(monkeypatch):
+    # Buffers too small for one world's contacts: every world stops at its first step with a message
+    # naming the overflow, carrying the sample before; nothing is silently dropped.
+    monkeypatch.setattr(loop.worlds, "buffer_sizes", lambda model, n: (2, 4))
+    out = warp_backend.simulate_batch(_perturbed(2, tyre="contact", duration=0.1))
+    for entry in out:
+        assert isinstance(entry, physics.PhysicsError)
+        assert any(
+            f"MuJoCo Warp raised {flag}" in str(entry) for flag in ("NEFC", "BROADPHASE", "NARROWPHASE")
+        )
+        assert str(entry).startswith("warp: world ") and entry.rollout.t.shape == (1,)
+
+
+def test_what_the_warp_backend_refuses(monkeypatch):
+    sc = scenario.load(SIM2)
+    warp_backend.check(sc)
+    refused = {
+        "avoidance": scenario.load("head_on_swap"),
+        "network": scenario.load("delay_square"),
+        "control.mode": scenario.load("open_loop_step_steer"),
+    }
+    assert refused["avoidance"].avoidance is not None and not refused["network"].network.ideal
+    for key, bad in refused.items():
+        with pytest.raises(ValueError, match=rf"^scenarios\[2\]\.{key}: the warp backend does not run"):
+            warp_backend.check(bad, "scenarios[2].")
+    monkeypatch.setattr(mjwarp, "available", lambda: False)
+    with pytest.raises(ValueError, match=r"needs MuJoCo Warp .*pip install 'carform-mj\[warp\]'"):
+        backends.get("warp").check(sc)
