@@ -179,7 +179,8 @@ def _parser() -> argparse.ArgumentParser:
         choices=BACKENDS,
         default="kinematic",
         help="kinematic: ideal model (eq. 2), RK4; physics: MuJoCo cars through actuators; actuated: the "
-        "ideal model behind the cars' servos and control period",
+        "ideal model behind the cars' servos and control period; warp: the physics cars on MuJoCo Warp "
+        "(a GPU, the warp extra; docs/warp.md)",
     )
     _scenario_options(run, out=True)
     run.add_argument("--no-avoidance", action="store_true",

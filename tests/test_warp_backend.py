@@ -20,6 +20,13 @@ from carform_mj.mjwarp import control, loop  # noqa: E402
 SIM2 = "paper_marching_saturated"
 
 
+@pytest.fixture(autouse=True)
+def _cpu_device():
+    """Every test on warp's CPU device, where a run is repeatable bit for bit, GPU or not."""
+    with wp.ScopedDevice("cpu"):
+        yield
+
+
 def _variant(name: str, *, vehicle: dict | None = None, control_: dict | None = None,
              shift: float = 0.0, **top: object) -> scenario.Scenario:  # fmt: skip
     """A scenario with some keys changed (``None``: removed) and robot 1's start moved by ``shift``
@@ -95,19 +102,18 @@ def test_the_control_kernels_are_the_numba_control_step(case):
     )
     dt, row = 0.02, 2
 
-    with wp.ScopedDevice("cpu"):
-        law = control.DeviceControl(plant, list(state), dt, rows=4)
-        law.blocked.assign(blocked.astype(np.float32))
-        law.md_prev.assign(md_prev.astype(np.float32))
-        law.m_tab.assign(m_tab.astype(np.float32))
-        law.md_tab.assign(md_tab.astype(np.float32))
-        law.clock.assign(np.array([row, 0], dtype=np.int32))
-        d_qpos, d_qvel = control.float_array(qpos), control.float_array(qvel)
-        d_ctrl = control.float_array(ctrl)
-        law.launch(d_qpos, d_qvel, d_ctrl)
-        got = {"ctrl": d_ctrl.numpy(), "state": law.state.numpy(), "held": law.held.numpy(),
-               "target": law.target.numpy(), "vu": law.vu.numpy(), "blocked": law.blocked.numpy(),
-               "md_prev": law.md_prev.numpy(), "clock": law.clock.numpy()}  # fmt: skip
+    law = control.DeviceControl(plant, list(state), dt, rows=4)
+    law.blocked.assign(blocked.astype(np.float32))
+    law.md_prev.assign(md_prev.astype(np.float32))
+    law.m_tab.assign(m_tab.astype(np.float32))
+    law.md_tab.assign(md_tab.astype(np.float32))
+    law.clock.assign(np.array([row, 0], dtype=np.int32))
+    d_qpos, d_qvel = control.float_array(qpos), control.float_array(qvel)
+    d_ctrl = control.float_array(ctrl)
+    law.launch(d_qpos, d_qvel, d_ctrl)
+    got = {"ctrl": d_ctrl.numpy(), "state": law.state.numpy(), "held": law.held.numpy(),
+           "target": law.target.numpy(), "vu": law.vu.numpy(), "blocked": law.blocked.numpy(),
+           "md_prev": law.md_prev.numpy(), "clock": law.clock.numpy()}  # fmt: skip
 
     plant.blocked[:] = blocked
     plant.md_prev[:] = md_prev

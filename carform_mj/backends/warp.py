@@ -85,7 +85,9 @@ def simulate_batch(
     nthread: int | None = None,
     progress: Callable[[float], None] | None = None,
 ) -> list[Rollout | physics.PhysicsError]:
-    """Roll many scenarios out as the worlds of one MuJoCo Warp model, on warp's preferred device.
+    """Roll many scenarios out as the worlds of one MuJoCo Warp model, on warp's current device (the
+    first CUDA GPU if there is one, else the CPU; ``wp.ScopedDevice`` or ``wp.set_device`` choose
+    another).
 
     The batch's scenarios are those of one :func:`batch_key`; each world's model is its C model
     (:func:`carform_mj.backends.physics.batch_models`: the compile of its layout, with its own start
@@ -120,6 +122,6 @@ def simulate_batch(
 
     from carform_mj.mjwarp import loop
 
-    wp.config.quiet = True
-    with wp.ScopedDevice(wp.get_preferred_device()):
-        return loop.run(models, scenarios, progress)
+    # Warp logs every module it loads at INFO; a run reports its own progress.
+    wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)
+    return loop.run(models, scenarios, progress)

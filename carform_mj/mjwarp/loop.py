@@ -152,6 +152,33 @@ def next_row(clock: wp.array(dtype=int)):
     clock[1] = clock[1] + 1
 
 
+class Chunks:
+    """The loop's chunks of device work, by kind: ``(controls, records, nstep)``.
+
+    On a CUDA device each kind is captured once as a CUDA graph (``wp.ScopedCapture``) and replayed
+    (``wp.capture_launch``): a chunk's dozens of MuJoCo Warp kernels then cost one launch, where
+    launching them one by one from Python would bound the speed. What changes between chunks is in
+    device arrays (the clock, the trajectory tables, the recording chunk's start), so the graphs
+    stay valid. On the CPU there are no graphs and the work is launched directly.
+    """
+
+    def __init__(self, device: wp.context.Device, work: Callable[[bool, bool, int], None]) -> None:
+        self.work = work
+        self.graphs: dict[tuple[bool, bool, int], object] | None = {} if device.is_cuda else None
+        self.device = device
+
+    def __call__(self, controls: bool, records: bool, nstep: int) -> None:
+        if self.graphs is None:
+            self.work(controls, records, nstep)
+            return
+        key = (controls, records, nstep)
+        if key not in self.graphs:
+            with wp.ScopedCapture(device=self.device) as capture:
+                self.work(controls, records, nstep)
+            self.graphs[key] = capture.graph
+        wp.capture_launch(self.graphs[key])
+
+
 def run(models: Sequence[mujoco.MjModel], scenarios: Sequence[Scenario],
         progress: Callable[[float], None] | None = None) -> list:  # fmt: skip
     """The rollouts of ``scenarios`` (one world each, on the C ``models`` of one layout, each with its
@@ -234,43 +261,53 @@ def run(models: Sequence[mujoco.MjModel], scenarios: Sequence[Scenario],
 
     checks = [d.qpos, d.qvel, d.overflow, free_qpos, fatal_overflows(), float(WORLD_LIMIT), clock, home,
               active, reason, stop_row]  # fmt: skip
-    trajectories = [sc.trajectory for sc in scenarios]
-    k0 = -_BLOCK
-    step = 0
-    recorded = 0
-    while True:
-        if step % per_control == 0:
-            k = step // per_control
-            if k >= k0 + _BLOCK:  # m(t), ṁ(t) at the next block of control instants, per world
-                k0 = k
-                if trajectories[0] is not None:
-                    t_block = np.arange(k0, k0 + _BLOCK) * phys.control_dt
-                    tabs = [tr.sample(t_block) for tr in trajectories]
-                    law.m_tab.assign(np.stack([a for a, _ in tabs]).astype(np.float32))
-                    law.md_tab.assign(np.stack([b for _, b in tabs]).astype(np.float32))
-                clock.assign(np.array([0, recorded], dtype=np.int32))
+
+    def device_chunk(controls: bool, records: bool, nstep: int) -> None:
+        """One chunk's launches: the control period, the sample, then ``nstep`` steps and the checks."""
+        if controls:
             law.launch(d.qpos, d.qvel, d.ctrl)
-        if step % per_record == 0:
-            if recorded - recorder.rows == rows:
-                flush(recorded)
+        if records:
             wp.launch(record, dim=nworld, inputs=[d.qpos, d.qvel, d.actuator_force, vu, held, target, clock,
                                                   chunk_start, *chunk.values()])  # fmt: skip
             wp.launch(count_car_contacts, dim=d.naconmax, inputs=[d.nacon, d.contact.geom, d.contact.worldid,
                                                                   chassis_robot, clock, chunk_start,
                                                                   chunk["contacts"]])  # fmt: skip
             wp.launch(next_row, dim=1, inputs=[clock])
+        for _ in range(nstep):
+            if tyres is not None:
+                tyres.launch(d.qpos, d.qvel, d.cfrc_ext, d.xfrc_applied)
+            mjw.step(m, d)
+        if nstep:
+            wp.launch(check_worlds, dim=nworld, inputs=checks)
+
+    launch = Chunks(device, device_chunk)
+    trajectories = [sc.trajectory for sc in scenarios]
+    k0 = -_BLOCK
+    step = 0
+    recorded = 0
+    while True:
+        controls, records = step % per_control == 0, step % per_record == 0
+        if controls and step // per_control >= k0 + _BLOCK:  # m(t), ṁ(t) at the next block of instants
+            k0 = step // per_control
+            if trajectories[0] is not None:
+                t_block = np.arange(k0, k0 + _BLOCK) * phys.control_dt
+                tabs = [tr.sample(t_block) for tr in trajectories]
+                law.m_tab.assign(np.stack([a for a, _ in tabs]).astype(np.float32))
+                law.md_tab.assign(np.stack([b for _, b in tabs]).astype(np.float32))
+            clock.assign(np.array([0, recorded], dtype=np.int32))
+        if records and recorded - recorder.rows == rows:
+            flush(recorded)
+        nxt = step
+        if step < total:
+            nxt = min((step // per_control + 1) * per_control, (step // per_record + 1) * per_record, total)
+        launch(controls, records, nxt - step)
+        if records:
             recorded += 1
             if progress is not None and recorded % 500 == 0:
                 progress(step * phys.timestep)
         if step == total:
             break
-        nxt = min((step // per_control + 1) * per_control, (step // per_record + 1) * per_record, total)
-        for _ in range(nxt - step):
-            if tyres is not None:
-                tyres.launch(d.qpos, d.qvel, d.cfrc_ext, d.xfrc_applied)
-            mjw.step(m, d)
         step = nxt
-        wp.launch(check_worlds, dim=nworld, inputs=checks)
     flush(recorded)
     if progress is not None:
         progress(ref.duration)
