@@ -60,7 +60,8 @@ case "$cmd" in
   run)   setup; ensure_gl; exec .venv/bin/carform run paper_marching_saturated --backend physics "$@" ;;
   test)  setup; ensure_gl
          .venv/bin/ruff check .
-         # One worker per core (pytest-xdist); pass -n 0 to run in this process.
-         exec .venv/bin/python -m pytest -n auto "$@" ;;
+         # One worker per core (pytest-xdist), the warp tests together on one of them (one compile of
+         # their kernels); pass -n 0 to run in this process.
+         exec .venv/bin/python -m pytest -n auto --dist loadgroup "$@" ;;
   *) echo "usage: ./dev.sh [setup|run|test] [options]" >&2; exit 2 ;;
 esac

@@ -15,6 +15,7 @@ same ``run_id``; readers refuse a pair that does not match.
 from __future__ import annotations
 
 import contextlib
+import importlib.metadata
 import json
 import platform
 import zipfile
@@ -46,7 +47,8 @@ def simulate(
 
 def versions(backend: str = "kinematic") -> dict[str, str]:
     """Versions of the software that produced a result of ``backend`` (written into metrics.json):
-    MuJoCo's too where the backend drives the MuJoCo cars (:attr:`carform_mj.backends.Backend.MUJOCO_CARS`).
+    those of its :attr:`~carform_mj.backends.Backend.PACKAGES` too (MuJoCo's where it drives the MuJoCo
+    cars, MuJoCo Warp's on the warp backend), by their distribution names.
 
     Raises:
         ValueError: for an unknown backend (:func:`carform_mj.backends.get`).
@@ -59,10 +61,11 @@ def versions(backend: str = "kinematic") -> dict[str, str]:
         "numpy": np.__version__,
         "numba": numba.__version__,
     }
-    if backends.get(backend).MUJOCO_CARS:  # stepped in MuJoCo, or constants read from its compiled MJCF
-        import mujoco
-
-        out["mujoco"] = mujoco.__version__
+    for package in backends.get(backend).PACKAGES:
+        try:
+            out[package] = importlib.metadata.version(package)
+        except importlib.metadata.PackageNotFoundError:  # an optional backend's: it refuses to run
+            out[package] = "not installed"
     return out
 
 

@@ -63,7 +63,9 @@ def test_every_registered_backend_implements_the_contract(name):
     module.check(sc, "scenarios[0].")
     assert module.preflight(sc) == []
     assert type(module.MUJOCO_CARS) is bool
-    assert ("mujoco" in runner.versions(name)) is module.MUJOCO_CARS  # provenance follows it
+    # provenance: its packages, MuJoCo's wherever it drives the MuJoCo cars
+    assert set(module.PACKAGES) <= set(runner.versions(name))
+    assert ("mujoco" in module.PACKAGES) is module.MUJOCO_CARS
     assert isinstance(module.COST, estimates.Cost) and module.COST.backend == name
     est = estimates.estimate(sc, module.COST)  # its step key resolves on a scenario
     assert est.seconds > 0 and est.memory > 0 and est.what.endswith(f", {name})")
@@ -104,7 +106,8 @@ def test_each_backend_owns_its_preflight(name):
     assert runner.preflight(overlapping, name) == module.preflight(overlapping)
 
 
-MEMBERS = ("NAME", "MUJOCO_CARS", "COST", "check", "preflight", "batch_key", "simulate", "simulate_batch")
+MEMBERS = ("NAME", "MUJOCO_CARS", "PACKAGES", "COST", "check", "preflight", "batch_key", "simulate",
+           "simulate_batch")  # fmt: skip
 
 
 def test_the_contract_is_these_members():
@@ -131,6 +134,7 @@ def test_a_new_backend_is_its_module_and_its_name_in_the_registry(monkeypatch):
     fake.batch_key = lambda scenario: ("fake", scenario.num_robots)
     fake.preflight = lambda scenario: [f"control.k: {scenario.control.k:g} is too much for fake; lower it"]
     fake.MUJOCO_CARS = False
+    fake.PACKAGES = ()
     fake.COST = estimates.Cost("fake", "physics.control_dt", 1.0, edges=False, sample_bytes=8, batch_bytes=8)
     fake.simulate = fake.simulate_batch = None
     monkeypatch.setitem(sys.modules, "carform_mj.backends.fake", fake)

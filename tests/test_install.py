@@ -1,10 +1,11 @@
 """The package as a user gets it: built from a clean export, installed into a fresh venv, used elsewhere.
 
-Slow (it builds an sdist and a wheel and installs the dependencies twice), and CI runs it: the
-project must work outside its checkout, not only in it. The sdist is built from the exported
-tree, the wheel from the unpacked sdist (so the sdist builds a working wheel), and the wheel is
-installed non-editable into a new virtual environment; everything below runs in an empty
-temporary folder outside any checkout.
+Slow (it builds an sdist and a wheel and installs the dependencies), and CI runs it: the project
+must work outside its checkout, not only in it. The sdist is built from the exported tree, the
+wheel from the unpacked sdist (so the sdist builds a working wheel), and the wheel is installed
+non-editable, with the gym and test extras, into a new virtual environment; everything below runs
+in an empty temporary folder outside any checkout, and the sdist's own tests run against that
+installed wheel.
 """
 
 from __future__ import annotations
@@ -67,7 +68,7 @@ def installed(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     _run(sys.executable, "-m", "build", "--wheel", "--outdir", dist, source, cwd=base)
     (wheel,) = dist.glob("carform_mj-*.whl")
     bin_dir = _venv(base / "venv")
-    _run(bin_dir / "python", "-m", "pip", "install", "--quiet", f"{wheel}[gym]", cwd=base)
+    _run(bin_dir / "python", "-m", "pip", "install", "--quiet", f"{wheel}[gym,test]", cwd=base)
     work = base / "elsewhere"
     work.mkdir()
     where = "import carform_mj, pathlib; print(pathlib.Path(carform_mj.__file__).parent)"
@@ -139,12 +140,10 @@ def test_envs_and_gymnasium_ids_work_installed(installed):
 
 
 def test_the_sdist_carries_the_project_and_its_tests_run(installed):
-    source, base = installed["source"], installed["base"]
+    source, bin_dir = installed["source"], installed["bin"]
     for name in ("LICENSE", "README.md", "models/tricycle.xml", "scenarios/paper_marching.toml",
                  "docs/architecture.md", "tests/conftest.py"):  # fmt: skip
         assert (source / name).is_file(), name
-    bin_dir = _venv(base / "venv-sdist")
-    _run(bin_dir / "python", "-m", "pip", "install", "--quiet", f"{source}[test]", cwd=base)
     # Pure-Python modules: the installed kernels are compiled and run by the runs test above, and
     # test_kernels here would spend ~40 s compiling them cold once more.
     tests = [

@@ -15,7 +15,7 @@ mjw = pytest.importorskip("mujoco_warp")
 
 from carform_mj.mjwarp import tyre as warp_tyre  # noqa: E402  (imports warp: only where it is installed)
 
-pytestmark = pytest.mark.slow  # the kernel's first compile takes seconds
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("warp")]  # compiled once, on one xdist worker
 
 NWORLD = 4
 STIFFNESS = np.array([20.89, 12.0, 30.0, 25.0])  # C_S [1/rad], one per world

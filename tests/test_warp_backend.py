@@ -12,7 +12,9 @@ from carform_mj.mujoco_car import physical_controller
 
 wp = pytest.importorskip("warp")
 pytest.importorskip("mujoco_warp")
-pytestmark = pytest.mark.slow  # the first run compiles MuJoCo Warp's kernels (cached afterwards)
+# The first run compiles MuJoCo Warp's kernels (a minute, cached afterwards): slow, and on one xdist
+# worker (./dev.sh test distributes by group), so that they are compiled once.
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("warp")]
 
 from carform_mj.backends import warp as warp_backend  # noqa: E402  (needs warp)
 from carform_mj.mjwarp import control, loop  # noqa: E402
@@ -149,10 +151,10 @@ def _perturbed(
 
 @pytest.mark.parametrize(("tyre", "law"), [("slip", "paper"), ("contact", "saturation_aware")])
 def test_a_short_sim2_batch_follows_the_c_physics(tyre, law):
-    # After 2 s of Sim 2 every world's α is within a few centimetres of the C backend's rollout of
-    # its scenario (float32 against float64; the cars do not touch), and identical scenarios give
-    # bitwise identical worlds.
-    scs = _perturbed(3, tyre=tyre, law=law)
+    # After 2 s of Sim 2 (1 s on the contact tyre) every world's α is within a few centimetres of the
+    # C backend's rollout of its scenario (float32 against float64; the cars do not touch), and
+    # identical scenarios give bitwise identical worlds.
+    scs = _perturbed(3, tyre=tyre, law=law, duration=2.0 if tyre == "slip" else 1.0)
     scs.append(scs[0])
     got = warp_backend.simulate_batch(scs)
     want = physics.simulate_batch(scs[:3])

@@ -4,7 +4,8 @@ A backend is one module, ``carform_mj.backends.NAME``, that implements :class:`B
 
 * ``NAME``: its name (the CLI's ``--backend``, the sweeps' ``backend``);
 * ``MUJOCO_CARS``: whether it drives the MuJoCo cars (stepped in MuJoCo, or modelled from their
-  compiled MJCF), whose own limits then bind and whose MuJoCo version a result records;
+  compiled MJCF), whose own limits then bind;
+* ``PACKAGES``: the distributions whose versions a result of it records (MuJoCo's, MuJoCo Warp's);
 * ``COST``: its part of the cost model (:class:`carform_mj.estimates.Cost`: time per step, memory
   per recorded sample) that estimates a run and sizes a sweep's chunks;
 * ``check(scenario, prefix="")``: what it cannot run, as a ``ValueError`` that starts with
@@ -55,8 +56,11 @@ class Backend(Protocol):
     """Whether it drives the MuJoCo cars (stepped in MuJoCo, or modelled from their compiled MJCF):
     then their own limits bind where the scenario sets none (mechanical steering stop, wheel speed,
     motors and tyres: :func:`carform_mj.feasibility.feasibility`,
-    :func:`carform_mj.scenario.input_warnings`), the law runs every ``physics.control_dt``, and
-    MuJoCo's version is part of a result's provenance (:func:`carform_mj.runner.versions`)."""
+    :func:`carform_mj.scenario.input_warnings`) and the law runs every ``physics.control_dt``."""
+    PACKAGES: tuple[str, ...]
+    """The distributions (beyond Python, numpy and numba) whose versions are part of a result's
+    provenance (:func:`carform_mj.runner.versions`): ``"mujoco"`` where the backend drives the MuJoCo
+    cars, and the engine that steps them."""
     COST: Cost
     """Its part of the cost model of :func:`carform_mj.estimates.estimate` (time per step, memory
     per recorded sample)."""

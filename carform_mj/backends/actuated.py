@@ -51,6 +51,7 @@ from carform_mj.vehicle import Vehicle
 
 NAME = "actuated"
 MUJOCO_CARS = True  # the MuJoCo cars' servos, limits and inertias, read from their compiled MJCF
+PACKAGES = ("mujoco",)  # its constants come from MuJoCo's compile
 COST = estimates.Cost(NAME, "sim.dt", 1.5e-7, edges=True, sample_bytes=640, batch_bytes=(6 * 4 + 40) * 8)
 """The kinematic RK4's time per step and robot-or-edge, which the actuated step's matches within
 a factor 1.6 on 3 and 30 robots (measured: docs/notes/2026-12-24-house-speed.md), and the physics

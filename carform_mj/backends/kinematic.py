@@ -52,6 +52,7 @@ from carform_mj.trajectory import Trajectory
 
 NAME = "kinematic"
 MUJOCO_CARS = False  # the ideal car of eq. (2): the scenario's limits only, no MuJoCo
+PACKAGES: tuple[str, ...] = ()
 COST = estimates.Cost(NAME, "sim.dt", 1.5e-7, edges=True, sample_bytes=256, batch_bytes=6 * 4 * 8)
 """The RK4 step's time per robot and edge and the float64 values held per robot and recorded sample
 (measured on one core, docs/outputs.md); a batch records 6 × 4 per robot and sample (state, control

@@ -39,6 +39,7 @@ from carform_mj.validation import is_multiple
 
 NAME = "physics"
 MUJOCO_CARS = True  # stepped in MuJoCo
+PACKAGES = ("mujoco",)
 COST = estimates.Cost(NAME, "physics.timestep", 2.5e-5, edges=False, sample_bytes=640,
                       batch_bytes=(6 * 4 + 40) * 8)  # fmt: skip
 """A MuJoCo step's time per robot and the float64 values held per robot and recorded sample

@@ -26,6 +26,7 @@ from carform_mj.scenario import Scenario
 
 NAME = "warp"
 MUJOCO_CARS = True  # MuJoCo's cars, stepped by MuJoCo Warp
+PACKAGES = ("mujoco", "mujoco-warp", "warp-lang")  # compiled by MuJoCo, stepped by MuJoCo Warp
 COST = estimates.Cost(NAME, "physics.timestep", 2.5e-5, edges=False, sample_bytes=640,
                       batch_bytes=(6 * 4 + 40) * 8)  # fmt: skip
 """The physics backend's cost model: on warp's CPU device a world steps slower than C MuJoCo, on a
