@@ -216,7 +216,7 @@ def random_formations(count: int) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--backend", choices=("physics", "actuated", "kinematic"), default="physics")
+    parser.add_argument("--backend", choices=backends.BACKENDS, default="physics")
     parser.add_argument("--starts", type=int, default=5, help="perturbed starts per scenario and law")
     parser.add_argument("--only", action="append", help="scenario name (repeatable; default: all shipped)")
     parser.add_argument("--law", choices=LAWS, help="run this law only; the other's results are kept")
@@ -227,7 +227,7 @@ def main(argv: list[str] | None = None) -> int:
     )  # fmt: skip
     parser.add_argument(
         "--against",
-        choices=("physics", "actuated", "kinematic"),
+        choices=backends.BACKENDS,
         help="compare each law's outcomes with this backend's file for the same starts and settings",
     )
     parser.add_argument(

@@ -120,7 +120,10 @@ PYTHON_BLOCKS = [b for page in GUIDES for b in fenced(page, "python")]
 
 
 def _param(b: Block) -> object:
-    return pytest.param(b, id=b.name, marks=[pytest.mark.slow] if b.mark == "slow" else [])
+    marks = [pytest.mark.slow] if b.mark == "slow" else []
+    if 'backend="warp"' in b.code:  # with the warp tests, whose kernels one worker compiles once
+        marks.append(pytest.mark.xdist_group("warp"))
+    return pytest.param(b, id=b.name, marks=marks)
 
 
 def test_marks_are_known() -> None:

@@ -27,10 +27,11 @@ from carform_mj.scenario import Scenario
 NAME = "warp"
 MUJOCO_CARS = True  # MuJoCo's cars, stepped by MuJoCo Warp
 PACKAGES = ("mujoco", "mujoco-warp", "warp-lang")  # compiled by MuJoCo, stepped by MuJoCo Warp
-COST = estimates.Cost(NAME, "physics.timestep", 2.5e-5, edges=False, sample_bytes=640,
+COST = estimates.Cost(NAME, "physics.timestep", 2.9e-3, edges=False, sample_bytes=640,
                       batch_bytes=(6 * 4 + 40) * 8)  # fmt: skip
-"""The physics backend's cost model: on warp's CPU device a world steps slower than C MuJoCo, on a
-GPU a batch of many worlds faster (docs/notes/2026-12-24-warp-backend.md)."""
+"""One world's step per robot on warp's CPU device, where a step costs about the same for one world
+as for a few (measured: docs/notes/2026-12-24-warp-backend.md; unmeasured on a GPU), and the physics
+backend's memory per robot and sample (the same recorder)."""
 
 
 def check(scenario: Scenario, prefix: str = "") -> None:
