@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from carform_mj import backends, mjwarp, scenario, world
+from carform_mj import backends, mjwarp, scenario, sweep, world
 from carform_mj.backends import physics
 from carform_mj.mujoco_car import physical_controller
 
@@ -199,3 +199,19 @@ def test_what_the_warp_backend_refuses(monkeypatch):
     monkeypatch.setattr(mjwarp, "available", lambda: False)
     with pytest.raises(ValueError, match=r"needs MuJoCo Warp .*pip install 'carform-mj\[warp\]'"):
         backends.get("warp").check(sc)
+
+
+def test_a_sweep_runs_on_the_warp_backend(tmp_path):
+    # backend = "warp" in a spec: its chunks are warp batches, and their rows are those of the same
+    # sweep on the C physics backend to within float32 over the short run.
+    table = {"name": "warp_small", "base": SIM2, "duration": 0.4, "settle": 0.2, "seed": 7,
+             "axes": [{"key": "vehicle.steer_limit", "values": [0.3, 0.5]}]}  # fmt: skip
+    rows = {}
+    for backend in ("warp", "physics"):
+        result = sweep.run({**table, "backend": backend}, out_dir=tmp_path / backend, workers=0, plots=False)
+        rows[backend] = result.rows
+    assert len(rows["warp"]) == 2 and result.spec.backend == "physics"
+    for w, c in zip(rows["warp"], rows["physics"], strict=True):
+        assert w["completed"] and c["completed"] and w["error"] is None, (w, c)
+        assert abs(w["final_error_max"] - c["final_error_max"]) < 1e-3, (w, c)
+        assert w["slip_rms"] == pytest.approx(c["slip_rms"], rel=1e-2, abs=1e-4)
