@@ -21,7 +21,9 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-pytestmark = pytest.mark.slow
+# One xdist worker for the module (./dev.sh test groups by xdist_group): its fixture builds and
+# installs the package once, where a module fixture is built once per worker.
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("install")]
 _SKIP_IN_EXPORT = {".venv", ".git", "renders", "build", "dist", "__pycache__", ".pytest_cache", ".ruff_cache",
                    ".hypothesis", "MUJOCO_LOG.TXT"}  # fmt: skip
 

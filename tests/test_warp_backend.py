@@ -134,27 +134,29 @@ def test_the_control_kernels_are_the_numba_control_step(case):
         assert not np.array_equal(want["blocked"][..., 0], blocked[..., 0])
 
 
-def _perturbed(
-    n: int, *, tyre: str = "slip", law: str = "paper", duration: float = 2.0
-) -> list[scenario.Scenario]:
-    """Sim 2, ``n`` starts each moved by σ = (5 cm, 5 cm, 0.01 rad) per robot."""
+def _perturbed(n: int, *, law: str = "paper", duration: float = 2.0) -> list[scenario.Scenario]:
+    """Sim 2 (the slip tyre), ``n`` starts each moved by σ = (5 cm, 5 cm, 0.01 rad) per robot."""
     rng = np.random.default_rng(11)
     base = scenario.load(SIM2)
     out = []
     for _ in range(n):
         robots = [{"pose": [*(np.array(r["pose"][:3]) + rng.normal(0, [0.05, 0.05, 0.01])), r["pose"][3]]}
                   for r in base.table["robots"]]  # fmt: skip
-        out.append(base.replace(duration=duration, robots=robots, physics={"tyre": tyre},
-                                control={**base.table["control"], "law": law}))  # fmt: skip
+        out.append(
+            base.replace(duration=duration, robots=robots, control={**base.table["control"], "law": law})
+        )
     return out
 
 
-@pytest.mark.parametrize(("tyre", "law"), [("slip", "paper"), ("contact", "saturation_aware")])
-def test_a_short_sim2_batch_follows_the_c_physics(tyre, law):
-    # After 2 s of Sim 2 (1 s on the contact tyre) every world's α is within a few centimetres of the
+# One world layout, the default slip tyre's, for every test that steps: MuJoCo Warp compiles its
+# kernels per layout (a minute cold), and the contact tyre's world adds nothing the C backend's
+# tests and the warp note do not cover.
+@pytest.mark.parametrize(("law", "duration"), [("paper", 2.0), ("saturation_aware", 1.0)])
+def test_a_short_sim2_batch_follows_the_c_physics(law, duration):
+    # After 2 s of Sim 2 (1 s for the second law) every world's α is within a few centimetres of the
     # C backend's rollout of its scenario (float32 against float64; the cars do not touch), and
     # identical scenarios give bitwise identical worlds.
-    scs = _perturbed(3, tyre=tyre, law=law, duration=2.0 if tyre == "slip" else 1.0)
+    scs = _perturbed(3, law=law, duration=duration)
     scs.append(scs[0])
     got = warp_backend.simulate_batch(scs)
     want = physics.simulate_batch(scs[:3])
@@ -165,7 +167,7 @@ def test_a_short_sim2_batch_follows_the_c_physics(tyre, law):
         assert np.abs(g.control[..., 0] - w.control[..., 0]).max() < 0.05
     assert np.array_equal(got[0].alpha, got[3].alpha) and np.array_equal(got[0].pose, got[3].pose)
     assert all((r.extras["car_contacts"] == 0).all() for r in got)
-    if tyre == "contact":  # a batch entry is its single run, bit for bit (on one device)
+    if law == "saturation_aware":  # a batch entry is its single run, bit for bit (on one device)
         single = warp_backend.simulate(scs[1])
         assert all(np.array_equal(single.extras[k], got[1].extras[k]) for k in single.extras)
         assert np.array_equal(single.alpha, got[1].alpha) and np.array_equal(single.control, got[1].control)
@@ -175,7 +177,7 @@ def test_a_world_that_overflows_stops_alone(monkeypatch):
     # Buffers too small for one world's contacts: every world stops at its first step with a message
     # naming the overflow, carrying the sample before; nothing is silently dropped.
     monkeypatch.setattr(loop.worlds, "buffer_sizes", lambda model, n: (2, 4))
-    out = warp_backend.simulate_batch(_perturbed(2, tyre="contact", duration=0.1))
+    out = warp_backend.simulate_batch(_perturbed(2, duration=0.1))
     for entry in out:
         assert isinstance(entry, physics.PhysicsError)
         assert any(
