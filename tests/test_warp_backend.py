@@ -49,6 +49,11 @@ def _variant(name: str, *, vehicle: dict | None = None, control_: dict | None = 
     return scenario.from_table(table)
 
 
+# Sim 2's robots start 42 m apart: a field of radius 80 m acts on every pair, and a filter of safety
+# 40 m holds pairs that approach (the mutations of the field's swirl and of the filter fail the test).
+FIELD = {"radius": 80.0, "safety": 20.0, "gain": 400.0, "swirl": -0.3, "max_rate": 50.0}
+FILTER = {"radius": 80.0, "safety": 40.0, "gain": 0.0, "filter": "cbf", "cbf_rate": 1.0}
+
 CASES = {
     "paper law, tricycle": {},
     "saturation-aware law": {"control_": {"law": "saturation_aware"}},
@@ -57,6 +62,12 @@ CASES = {
         "vehicle": {"model": "ackermann"},
     },
     "paper feedforward, internal β": {"control_": {"feedforward": "paper", "steer_feedback": "internal"}},
+    "paper law, avoidance field": {"avoidance": FIELD},
+    "saturation-aware law, field and CBF filter": {
+        "control_": {"law": "saturation_aware"},
+        "avoidance": {**FIELD, "filter": "cbf", "cbf_rate": 2.0},
+    },
+    "paper law, CBF filter alone": {"avoidance": FILTER},
     "formation, commanded β": {
         "control_": {"mode": "formation", "leader": None, "steer_feedback": "commanded"},
         "trajectory": None,
@@ -134,6 +145,38 @@ def test_the_control_kernels_are_the_numba_control_step(case):
         assert not np.array_equal(want["blocked"][..., 0], blocked[..., 0])
 
 
+@wp.kernel
+def _filter_each(alpha: wp.array3d(dtype=float), p: wp.array3d(dtype=float), desired: wp.array(dtype=wp.vec2),
+                 cbf: wp.array4d(dtype=float), out: wp.array(dtype=wp.vec2)):  # fmt: skip
+    i = wp.tid()
+    out[i] = control._cbf_filter(alpha, p, 0, i, desired[i][0], desired[i][1], cbf)
+
+
+def test_the_cbf_filter_is_the_numba_filter():
+    # The filter's 2-D QP on random states of 4 robots, many with two or three active constraints:
+    # the same candidate (projection or vertex) as kernels.cbf_filter, to float32.
+    from carform_mj import kernels
+    from carform_mj.kernels.layout import NUM_PARAMS, P_CBF_RATE, P_REACH, P_SAFETY, S_TX, S_TY, SCRATCH
+
+    rng = np.random.default_rng(3)
+    n, active = 4, 0
+    p = np.zeros((NUM_PARAMS, 1, n))
+    p[P_SAFETY], p[P_REACH], p[P_CBF_RATE] = 40.0, 80.0, 1.0
+    for _ in range(100):
+        alpha = np.asarray(rng.normal(0.0, 25.0, (1, n, 2)), np.float32).astype(np.float64)
+        desired = np.asarray(rng.normal(0.0, 30.0, (n, 2)), np.float32).astype(np.float64)
+        scratch = np.zeros((n, SCRATCH))
+        scratch[:, S_TX], scratch[:, S_TY] = alpha[0, :, 0], alpha[0, :, 1]
+        want = np.array([kernels.cbf_filter(scratch, i, p, 0, *desired[i]) for i in range(n)])
+        out = wp.zeros(n, dtype=wp.vec2)
+        wp.launch(_filter_each, dim=n, inputs=[control.float_array(alpha), control.float_array(p),
+                                               wp.array(desired.astype(np.float32), dtype=wp.vec2),
+                                               control.float_array(np.zeros((1, n, n, 3))), out])  # fmt: skip
+        np.testing.assert_allclose(out.numpy(), want, rtol=1e-4, atol=1e-3)
+        active += int((np.abs(want - desired) > 1e-3).any(axis=1).sum())
+    assert active > 100  # the constraints bind in most of the 400 calls
+
+
 def _perturbed(n: int, *, law: str = "paper", duration: float = 2.0) -> list[scenario.Scenario]:
     """Sim 2 (the slip tyre), ``n`` starts each moved by σ = (5 cm, 5 cm, 0.01 rad) per robot."""
     rng = np.random.default_rng(11)
@@ -187,14 +230,14 @@ def test_a_world_that_overflows_stops_alone(monkeypatch):
 
 
 def test_what_the_warp_backend_refuses(monkeypatch):
+    warp_backend.check(scenario.load("head_on_swap"))  # avoidance runs
     sc = scenario.load(SIM2)
     warp_backend.check(sc)
     refused = {
-        "avoidance": scenario.load("head_on_swap"),
         "network": scenario.load("delay_square"),
         "control.mode": scenario.load("open_loop_step_steer"),
     }
-    assert refused["avoidance"].avoidance is not None and not refused["network"].network.ideal
+    assert not refused["network"].network.ideal
     for key, bad in refused.items():
         with pytest.raises(ValueError, match=rf"^scenarios\[2\]\.{key}: the warp backend does not run"):
             warp_backend.check(bad, "scenarios[2].")

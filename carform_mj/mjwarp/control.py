@@ -8,8 +8,9 @@ and robot:
    site's offset, or of the fed-back steering angle), its measured v from ``qvel`` where the
    saturation-aware law runs, and (robot 0's thread) the reference's speed change d|ṁ|/dt;
 2. :func:`command` runs the law of robot i on its own state and its neighbours' α: formation (13) or
-   marching (15) with the paper's or the unit feedforward, the saturation-aware law's braking cap,
-   grip bound and allocation, the actuator limits, one explicit-Euler step of the anti-windup state
+   marching (15) with the paper's or the unit feedforward, the avoidance field and the CBF filter of
+   every robot within its reach, the saturation-aware law's braking cap, speed and grip bounds,
+   shaped field and allocation, the actuator limits, one explicit-Euler step of the anti-windup state
    (19), the blocked-drive escape, then the servo targets: the steering target within its rate
    limit (the Ackermann knuckles), the wheel rates of the applied v within the wheel-speed limit,
    closed on the measured speed on the slip tyre, with the drive lead.
@@ -19,9 +20,9 @@ Numpy and numba references: :mod:`carform_mj.control` (the law), :func:`carform_
 :func:`carform_mj.world.pose_from_qpos`, :func:`carform_mj.world.alpha_from_qpos`; the tests compare
 these kernels with the numba step on the same states.
 
-Not ported (the backend refuses them, :func:`carform_mj.backends.warp.check`): the avoidance field and
-CBF filter, a non-ideal ``[network]``, and the open loop. Every argument is a device array so that the
-period can be captured once in a CUDA graph: ``clock[0]`` is the period's row of the trajectory tables.
+Not ported (the backend refuses them, :func:`carform_mj.backends.warp.check`): a non-ideal
+``[network]`` and the open loop. Every argument is a device array so that the period can be
+captured once in a CUDA graph: ``clock[0]`` is the period's row of the trajectory tables.
 """
 
 from __future__ import annotations
@@ -42,15 +43,23 @@ from carform_mj.kernels.layout import (
     P_BLOCK_RATIO,
     P_BLOCK_TIME,
     P_BRAKE,
+    P_CBF_RATE,
     P_E,
     P_ESCAPE_SPEED,
     P_ESCAPE_TIME,
+    P_FIELD_STEER,
+    P_GAIN,
     P_K,
     P_KS,
     P_L3,
     P_LATERAL,
+    P_MAX_RATE,
+    P_RADIUS,
+    P_REACH,
+    P_SAFETY,
     P_STALL,
     P_STEER_LIMIT,
+    P_SWIRL,
     P_U_MAX,
     P_V_MAX,
 )
@@ -78,6 +87,11 @@ _P_BLOCK_COMMAND, _P_BLOCK_RATIO = wp.constant(P_BLOCK_COMMAND), wp.constant(P_B
 _P_BLOCK_TIME, _P_ESCAPE_TIME = wp.constant(P_BLOCK_TIME), wp.constant(P_ESCAPE_TIME)
 _P_ESCAPE_SPEED, _P_BLOCK_DECEL = wp.constant(P_ESCAPE_SPEED), wp.constant(P_BLOCK_DECEL)
 _DRIVE_SLIP_CAP = wp.constant(DRIVE_SLIP_CAP)
+_P_GAIN, _P_CBF_RATE = wp.constant(P_GAIN), wp.constant(P_CBF_RATE)
+_P_FIELD_STEER = wp.constant(P_FIELD_STEER)
+_P_RADIUS, _P_SAFETY, _P_REACH = wp.constant(P_RADIUS), wp.constant(P_SAFETY), wp.constant(P_REACH)
+_P_SWIRL, _P_MAX_RATE = wp.constant(P_SWIRL), wp.constant(P_MAX_RATE)
+_QP_TOL = wp.constant(1e-5)  # the CBF filter's feasibility tolerance, relative (see _cbf_filter)
 
 
 @wp.func
@@ -99,12 +113,137 @@ def ackermann_beta(left: float, right: float, l1: float, l3: float) -> float:
 
 
 @wp.func
-def _speed_bound(l3: float, sin_beta: float, lateral: float) -> float:
-    """:func:`carform_mj.kernels.speed_bound` without the avoidance field's speed bound (0: none)."""
-    bound = float(0.0)
+def _speed_bound(l3: float, sin_beta: float, alpha_speed: float, lateral: float) -> float:
+    """:func:`carform_mj.kernels.speed_bound`: the bound on |α̇| [m/s] (0: none)."""
+    bound = alpha_speed
     if lateral > 0.0 and sin_beta != 0.0:
-        bound = l3 * wp.sqrt(lateral / (l3 * wp.abs(sin_beta)))
+        grip = l3 * wp.sqrt(lateral / (l3 * wp.abs(sin_beta)))
+        if bound <= 0.0:
+            bound = grip
+        else:
+            bound = wp.min(bound, grip)
     return bound
+
+
+@wp.func
+def _avoidance_field(alpha: wp.array3d(dtype=float), p: wp.array3d(dtype=float), w: int, i: int) -> wp.vec2:
+    """Robot i's avoidance field (:func:`carform_mj.kernels.avoidance_field`) from the α of every
+    robot within its reach, in increasing j (the numba kernel's order; it finds them on a grid from
+    64 robots on, with the same terms in the same order), turned by the swirl, bounded."""
+    big = p[_P_RADIUS, w, i] * p[_P_RADIUS, w, i]
+    small = p[_P_SAFETY, w, i] * p[_P_SAFETY, w, i]
+    reach = p[_P_REACH, w, i] * p[_P_REACH, w, i]
+    px = float(0.0)
+    py = float(0.0)
+    for j in range(alpha.shape[1]):
+        dx = alpha[w, i, 0] - alpha[w, j, 0]
+        dy = alpha[w, i, 1] - alpha[w, j, 1]
+        d2 = dx * dx + dy * dy
+        if j != i and d2 < reach:
+            den = wp.max(d2 - small, 1e-3 * (big - small))
+            coef = 4.0 * (big - d2) * (big - small) / (den * den * den)
+            px += coef * dx
+            py += coef * dy
+    swirl, gain = p[_P_SWIRL, w, i], p[_P_GAIN, w, i]
+    cs = float(1.0)
+    sn = swirl  # cos, sin of ±0 exactly
+    if swirl != 0.0:
+        cs = wp.cos(swirl)
+        sn = wp.sin(swirl)
+    rx = gain * (cs * px - sn * py)
+    ry = gain * (sn * px + cs * py)
+    bound = p[_P_MAX_RATE, w, i]
+    norm = _hypot(rx, ry)
+    if norm > bound:
+        rx *= bound / norm
+        ry *= bound / norm
+    return wp.vec2(rx, ry)
+
+
+@wp.func
+def _qp_worst(cbf: wp.array4d(dtype=float), w: int, i: int, m: int, x: float, y: float) -> float:
+    out = float(-wp.inf)
+    for q in range(m):
+        out = wp.max(out, cbf[w, i, q, 2] - cbf[w, i, q, 0] * x - cbf[w, i, q, 1] * y)
+    return out
+
+
+@wp.func
+def _cbf_filter(
+    alpha: wp.array3d(dtype=float), p: wp.array3d(dtype=float), w: int, i: int, ax: float, ay: float,
+    cbf: wp.array4d(dtype=float),
+) -> wp.vec2:  # fmt: skip
+    """Robot i's α̇ through the CBF filter (:func:`carform_mj.kernels.cbf_filter`): one constraint
+    row per robot within reach in ``cbf[w, i]`` ``(N, 3)``, then the 2-D QP by enumerating its active
+    sets in :func:`carform_mj.kernels.qp2`'s order. Its feasibility tolerance is float32's: 1e-5 of
+    the rows' scale (float64's 1e-12 is below float32's rounding of the same products)."""
+    small = p[_P_SAFETY, w, i] * p[_P_SAFETY, w, i]
+    reach = p[_P_REACH, w, i] * p[_P_REACH, w, i]
+    rate = p[_P_CBF_RATE, w, i]
+    m = int(0)
+    scale = float(1.0)
+    for j in range(alpha.shape[1]):
+        dx = alpha[w, i, 0] - alpha[w, j, 0]
+        dy = alpha[w, i, 1] - alpha[w, j, 1]
+        d2 = dx * dx + dy * dy
+        if j != i and d2 < reach:
+            cbf[w, i, m, 0] = 2.0 * dx
+            cbf[w, i, m, 1] = 2.0 * dy
+            cbf[w, i, m, 2] = -0.5 * rate * (d2 - small)
+            scale = wp.max(scale, wp.max(wp.abs(2.0 * dx), wp.max(wp.abs(2.0 * dy), wp.abs(cbf[w, i, m, 2]))))
+            m += 1
+    tol = _QP_TOL * scale
+    if m == 0 or _qp_worst(cbf, w, i, m, ax, ay) <= tol:  # no active constraint: α̇ itself
+        return wp.vec2(ax, ay)
+    # One assignment per name: Warp does not carry a tuple assignment's targets through a loop.
+    bx = float(ax)
+    by = float(ay)
+    best = float(wp.inf)
+    lx = float(ax)
+    ly = float(ay)
+    least = float(wp.inf)
+    for k in range(m + m * (m - 1) // 2):
+        x = float(0.0)
+        y = float(0.0)
+        ok = bool(True)
+        if k < m:  # the projection onto constraint line k
+            a0, a1, c0 = cbf[w, i, k, 0], cbf[w, i, k, 1], cbf[w, i, k, 2]
+            nn = a0 * a0 + a1 * a1
+            if nn > 0.0:
+                t = (c0 - a0 * ax - a1 * ay) / nn
+                x = ax + t * a0
+                y = ay + t * a1
+            else:
+                ok = False
+        else:  # the vertex of constraint lines (q, r)
+            idx = k - m
+            q = int(0)
+            while idx >= m - 1 - q:
+                idx -= m - 1 - q
+                q += 1
+            r = q + 1 + idx
+            a0, a1, c0 = cbf[w, i, q, 0], cbf[w, i, q, 1], cbf[w, i, q, 2]
+            b0, b1, c1 = cbf[w, i, r, 0], cbf[w, i, r, 1], cbf[w, i, r, 2]
+            det = a0 * b1 - a1 * b0
+            if wp.abs(det) > 1e-12 * scale * scale:
+                x = (c0 * b1 - a1 * c1) / det
+                y = (a0 * c1 - c0 * b0) / det
+            else:
+                ok = False
+        if ok:
+            worst = _qp_worst(cbf, w, i, m, x, y)
+            cost = (x - ax) * (x - ax) + (y - ay) * (y - ay)
+            if worst <= tol and cost < best:
+                bx = x
+                by = y
+                best = cost
+            if worst < least:
+                lx = x
+                ly = y
+                least = worst
+    if best < wp.inf:
+        return wp.vec2(bx, by)
+    return wp.vec2(lx, ly)
 
 
 @wp.kernel
@@ -264,6 +403,7 @@ def command(
     target: wp.array2d(dtype=float),
     vu: wp.array3d(dtype=float),
     blocked: wp.array3d(dtype=float),
+    cbf: wp.array4d(dtype=float),
     ctrl: wp.array2d(dtype=float),
 ):
     """Robot i of world w: the law, anti-windup, escape and servo targets into ``ctrl`` ``(W, nu)``;
@@ -315,9 +455,12 @@ def command(
         beta_fb = _sat(state_now, lim)
     cb, sb = wp.cos(beta_fb), wp.sin(beta_fb)
     ct, st = wp.cos(pose[w, i, 2]), wp.sin(pose[w, i, 2])
+    gain, cbf_rate = params[_P_GAIN, w, i], params[_P_CBF_RATE, w, i]
+    field = gain > 0.0 or cbf_rate > 0.0  # a field or a filter shapes the approach
+    bound = float(0.0)
     if aware:
         brake = params[_P_BRAKE, w, i]
-        if brake > 0.0 and terms > 0:  # the feedback no faster than the car can brake before its target
+        if brake > 0.0 and terms > 0 and not field:  # no faster than the car can brake before its target
             fbx = ax - fx
             fby = ay - fy
             fbn = _hypot(fbx, fby)
@@ -325,12 +468,41 @@ def command(
             if fbn > cap:
                 ax = fx + fbx * cap / fbn
                 ay = fy + fby * cap / fbn
-        bound = _speed_bound(l3, sb, params[_P_LATERAL, w, i])
-        if bound > 0.0:  # α̇ within what the grip allows, its direction kept
-            norm = _hypot(ax, ay)
-            if norm > bound:
-                ax *= bound / norm
-                ay *= bound / norm
+        # without avoidance only the grip bounds α̇; with it the speed bound too
+        alpha_speed = float(0.0)
+        if field:
+            alpha_speed = params[_P_ALPHA_SPEED, w, i]
+        bound = _speed_bound(l3, sb, alpha_speed, params[_P_LATERAL, w, i])
+        if bound > 0.0 and field:  # the feedback capped beside the feedforward, before the field
+            fbx = ax - fx
+            fby = ay - fy
+            norm = _hypot(fbx, fby)
+            room = wp.max(bound - _hypot(fx, fy), 0.0)
+            if norm > room:
+                fbx *= room / norm
+                fby *= room / norm
+            ax = fx + fbx
+            ay = fy + fby
+    if gain > 0.0:  # the avoidance field of every sensed robot
+        repulsion = _avoidance_field(alpha, params, w, i)
+        rx, ry = repulsion[0], repulsion[1]
+        if aware:  # its part across the wheel shaped down (carform_mj.kernels.shaped_field)
+            dc = ct * cb - st * sb
+            ds = st * cb + ct * sb
+            along = rx * dc + ry * ds
+            across = (-rx * ds + ry * dc) * params[_P_FIELD_STEER, w, i]
+            rx = along * dc - across * ds
+            ry = along * ds + across * dc
+        ax += rx
+        ay += ry
+    if cbf_rate > 0.0:
+        filtered = _cbf_filter(alpha, params, w, i, ax, ay, cbf)
+        ax, ay = filtered[0], filtered[1]
+    if bound > 0.0:  # the whole α̇ within the bound, its direction kept
+        norm = _hypot(ax, ay)
+        if norm > bound:
+            ax *= bound / norm
+            ay *= bound / norm
     c = ct * cb - st * sb  # cos, sin of θ + β
     s = st * cb + ct * sb
     v = (c * ax + s * ay) / l3  # (v, u) = A⁻¹(θ, β)·α̇ in closed form (det A = e·l3)
@@ -511,6 +683,8 @@ class DeviceControl:
         self.held, self.target = f(np.zeros((nworld, n))), f(np.zeros((nworld, n)))
         self.vu, self.blocked = f(np.zeros((nworld, n, 2))), f(np.zeros((nworld, n, 3)))
         self.clock = i(np.zeros(2))
+        # The CBF filter's constraint rows, one per robot within reach (a placeholder without it).
+        self.cbf = f(np.zeros((nworld, n, n, 3) if (params[P_CBF_RATE] > 0).any() else (1, 1, 1, 3)))
         self.m_tab, self.md_tab = f(np.zeros((nworld, rows, 2))), f(np.zeros((nworld, rows, 2)))
         self.dim = (nworld, n)
         use_speed = int(plant.speed is not None)
@@ -527,7 +701,7 @@ class DeviceControl:
                          int(ackermann), car_l1, car_l3, car_limit, f(radius), f(max_steer_rate),
                          f(max_wheel_speed), f(wheel_xy), i(driven), f(lead), f(accel), f(slip), self.pose,
                          self.alpha, self.speed, self.ref_accel, self.state, self.held, self.target,
-                         self.vu, self.blocked, None]  # fmt: skip
+                         self.vu, self.blocked, self.cbf, None]  # fmt: skip
 
     def launch(self, qpos: wp.array, qvel: wp.array, ctrl: wp.array) -> None:
         """One control period on the worlds' ``qpos`` ``(W, nq)``, ``qvel`` ``(W, nv)``, writing
