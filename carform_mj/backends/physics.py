@@ -664,14 +664,20 @@ class BatchSim:
             recorder.contacts(self._scratch, int(b))
 
 
-def run_loop(sim: SingleSim | BatchSim, scenarios: list[Scenario], progress: Callable[[float], None] | None,
-         *, normal_forces: bool) -> list[Rollout | PhysicsError]:  # fmt: skip
-    """The physics loop of :func:`simulate` and :func:`simulate_batch`, for B simulations at once."""
-    ref = scenarios[0]
-    sim_cfg, phys = ref.sim, ref.physics
+def batch_plant(models: Sequence[mujoco.MjModel], scenarios: Sequence[Scenario],
+                ) -> tuple[Plant, list[Controller] | None, tyres.SlipTyres | None]:  # fmt: skip
+    """The :class:`Plant` of a batch's simulations (one model and scenario each), their controllers
+    (``None`` in open loop) and, on the slip tyre, their :class:`~carform_mj.tyres.SlipTyres`: what
+    the physics loop and the warp backend's device loop step.
+
+    Raises:
+        ValueError: for a batch open-loop in some entries only, or whose laws differ in graph
+            topology, mode, leader, feedforward or steer_feedback.
+    """
+    phys = scenarios[0].physics
     resolved: dict[tuple[int, tuple[Any, ...]], world.WorldIndex] = {}  # one per model and cars
     indices = []
-    for m, sc in zip(sim.models, scenarios, strict=True):
+    for m, sc in zip(models, scenarios, strict=True):
         cars = tuple(world.vehicles(sc))
         if (id(m), cars) not in resolved:
             resolved[id(m), cars] = world.WorldIndex.from_model(m, cars)
@@ -689,17 +695,29 @@ def run_loop(sim: SingleSim | BatchSim, scenarios: list[Scenario], progress: Cal
             if not same or not np.array_equal(c.graph.edges, c0.graph.edges):
                 raise ValueError(f"scenarios[{i}]: a batch shares the graph topology, mode, leader, "
                                  "feedforward and steer_feedback of scenarios[0]")  # fmt: skip
-    plant = Plant(sim.models, indices, controllers, slip_tyre=phys.tyre == "slip")
-    drive = OpenLoopDrive(scenarios, plant, phys.control_dt) if controllers is None else None
+    plant = Plant(models, indices, controllers, slip_tyre=phys.tyre == "slip")
+    slip = None
     if phys.tyre == "slip":
-        sim.use_tyres(tyres.SlipTyres(sim.models, indices, [sc.physics.tyre_stiffness for sc in scenarios],
-                                      [sc.physics.friction for sc in scenarios], phys.timestep))  # fmt: skip
+        slip = tyres.SlipTyres(models, indices, [sc.physics.tyre_stiffness for sc in scenarios],
+                               [sc.physics.friction for sc in scenarios], phys.timestep)  # fmt: skip
+    return plant, controllers, slip
+
+
+def run_loop(sim: SingleSim | BatchSim, scenarios: list[Scenario], progress: Callable[[float], None] | None,
+         *, normal_forces: bool) -> list[Rollout | PhysicsError]:  # fmt: skip
+    """The physics loop of :func:`simulate` and :func:`simulate_batch`, for B simulations at once."""
+    ref = scenarios[0]
+    sim_cfg, phys = ref.sim, ref.physics
+    plant, controllers, slip = batch_plant(sim.models, scenarios)
+    drive = OpenLoopDrive(scenarios, plant, phys.control_dt) if controllers is None else None
+    if slip is not None:
+        sim.use_tyres(slip)
     networks = [sc.network for sc in scenarios]
     per_exchange = 0
     if not is_ideal(networks):
         if any(nw.ideal for nw in networks):
             raise ValueError("scenarios: a batch runs a [network] channel for every entry or for none")
-        plant.connect(Channel(networks, c0.graph, [sc.seed for sc in scenarios]))
+        plant.connect(Channel(networks, controllers[0].graph, [sc.seed for sc in scenarios]))
         per_exchange = round(plant.channel.period / phys.control_dt)
     nsim = plant.nsim
 

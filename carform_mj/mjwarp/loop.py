@@ -21,10 +21,8 @@ import mujoco
 import numpy as np
 import warp as wp
 
-from carform_mj import world
 from carform_mj.backends import physics
 from carform_mj.mjwarp import control, worlds
-from carform_mj.mujoco_car import physical_controller
 from carform_mj.scenario import WORLD_LIMIT, Scenario
 
 _BLOCK = 1024  # control instants of m(t), ṁ(t) tabulated at once, as the physics backend
@@ -191,12 +189,8 @@ def run(models: Sequence[mujoco.MjModel], scenarios: Sequence[Scenario],
     ref = scenarios[0]
     sim_cfg, phys = ref.sim, ref.physics
     nworld = len(models)
-    cars = [tuple(world.vehicles(sc)) for sc in scenarios]
-    indices = [world.WorldIndex.from_model(m, c) for m, c in zip(models, cars, strict=True)]
-    controllers = [physical_controller(sc, ix) for sc, ix in zip(scenarios, indices, strict=True)]
-    plant = physics.Plant(models, indices, controllers, slip_tyre=phys.tyre == "slip")
-    ix = plant.index
-    n = ix.num_robots
+    plant, _, slip = physics.batch_plant(models, scenarios)
+    n = plant.index.num_robots
 
     m = worlds.put_models(models)
     nconmax, njmax = worlds.buffer_sizes(models[0], n)
@@ -213,13 +207,9 @@ def run(models: Sequence[mujoco.MjModel], scenarios: Sequence[Scenario],
     held, target, vu = law.held, law.target, law.vu
 
     tyres = None
-    if phys.tyre == "slip":
-        from carform_mj import tyres as slip_tyres
+    if slip is not None:
         from carform_mj.mjwarp.tyre import DeviceTyres
 
-        stiffness = [sc.physics.tyre_stiffness for sc in scenarios]
-        friction = [sc.physics.friction for sc in scenarios]
-        slip = slip_tyres.SlipTyres(models, indices, stiffness, friction, phys.timestep)
         tyres = DeviceTyres(slip, device=str(device))
 
     per_record = round(sim_cfg.record_dt / phys.timestep)

@@ -20,6 +20,7 @@ import numpy as np
 import warp as wp
 
 from carform_mj.kernels.tyres import TYRE_MIN_LAMBDA
+from carform_mj.mjwarp.control import float_array, int_array
 from carform_mj.tyres import RELAXATION_LENGTH, SlipTyres
 
 _TYRE_MIN_LAMBDA = wp.constant(wp.float32(TYRE_MIN_LAMBDA))
@@ -207,14 +208,6 @@ def slip_tyre_step(
         xfrc_applied[b, body] = wp.spatial_vector(fx, fy, 0.0, height * fy, -height * fx, 0.0)
 
 
-def _ints(values: np.ndarray, device: wp.Device) -> wp.array:
-    return wp.array(np.ascontiguousarray(values, dtype=np.int32), dtype=int, device=device)
-
-
-def _floats(values: np.ndarray, device: wp.Device) -> wp.array:
-    return wp.array(np.ascontiguousarray(values, dtype=np.float32), dtype=float, device=device)
-
-
 class DeviceTyres:
     """The slip tyres of nworld worlds of one layout on a Warp device, for :func:`slip_tyre_step`.
 
@@ -254,12 +247,12 @@ class DeviceTyres:
         self.relaxation = float(RELAXATION_LENGTH)
         self.h = float(slip.timestep)
         dev = self.device
-        self.free_qpos, self.free_dof = _ints(ix.free_qpos, dev), _ints(ix.free_dof, dev)
-        self.wheel_dof, self.steer_qpos = _ints(ix.wheel_dof, dev), _ints(ix.steer_qpos, dev)
-        self.wheel_steer, self.wheel_body = _ints(ix.wheel_steer, dev), _ints(slip.wheel_body, dev)
-        self.wheel_xyz, self.radius = _floats(slip.wheel_xyz, dev), _floats(slip.radius, dev)
-        self.stiffness, self.friction = _floats(slip.stiffness, dev), _floats(slip.friction, dev)
-        self.deflection = _floats(slip.deflection, dev)
+        self.free_qpos, self.free_dof = int_array(ix.free_qpos, dev), int_array(ix.free_dof, dev)
+        self.wheel_dof, self.steer_qpos = int_array(ix.wheel_dof, dev), int_array(ix.steer_qpos, dev)
+        self.wheel_steer, self.wheel_body = int_array(ix.wheel_steer, dev), int_array(slip.wheel_body, dev)
+        self.wheel_xyz, self.radius = float_array(slip.wheel_xyz, dev), float_array(slip.radius, dev)
+        self.stiffness, self.friction = float_array(slip.stiffness, dev), float_array(slip.friction, dev)
+        self.deflection = float_array(slip.deflection, dev)
         # the smallest (nq, nv, nbody) the state arrays may have: warp does not check the indices
         self._needs = (int(np.max(ix.free_qpos)) + 7, int(np.max(ix.free_dof)) + 6,
                        int(np.max(slip.wheel_body)) + 1)  # fmt: skip
