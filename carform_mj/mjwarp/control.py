@@ -15,6 +15,10 @@ and robot:
    limit (the Ackermann knuckles), the wheel rates of the applied v within the wheel-speed limit,
    closed on the measured speed on the slip tyre, with the drive lead.
 
+The pose read-out (:func:`pose_from_qpos`), the measured speed (:func:`measure_speed`) and the servo
+targets (:func:`servo_targets`) are ``wp.func`` that the environments' input layer
+(:mod:`carform_mj.envs.warp_inputs`) shares.
+
 Numpy and numba references: :mod:`carform_mj.control` (the law), :func:`carform_mj.kernels.control_step`,
 :func:`carform_mj.kernels.servo_targets`, :func:`carform_mj.kernels.blocked_escape`,
 :func:`carform_mj.world.pose_from_qpos`, :func:`carform_mj.world.alpha_from_qpos`; the tests compare
@@ -95,12 +99,14 @@ _QP_TOL = wp.constant(1e-5)  # the CBF filter's feasibility tolerance, relative 
 
 
 @wp.func
-def _sat(x: float, limit: float) -> float:
+def sat(x: float, limit: float) -> float:
+    """``x`` clipped to ±``limit``."""
     return wp.min(wp.max(x, -limit), limit)
 
 
 @wp.func
-def _hypot(x: float, y: float) -> float:
+def hypot(x: float, y: float) -> float:
+    """√(x² + y²)."""
     return wp.sqrt(x * x + y * y)
 
 
@@ -153,7 +159,7 @@ def _avoidance_field(alpha: wp.array3d(dtype=float), p: wp.array3d(dtype=float),
     rx = gain * (cs * px - sn * py)
     ry = gain * (sn * px + cs * py)
     bound = p[_P_MAX_RATE, w, i]
-    norm = _hypot(rx, ry)
+    norm = hypot(rx, ry)
     if norm > bound:
         rx *= bound / norm
         ry *= bound / norm
@@ -246,6 +252,44 @@ def _cbf_filter(
     return wp.vec2(lx, ly)
 
 
+@wp.func
+def beta_from_qpos(
+    qpos: wp.array2d(dtype=float), w: int, steer_qpos: wp.array2d(dtype=int), i: int, ackermann: int,
+    l1: float, l3: float,
+) -> float:  # fmt: skip
+    """Robot i's measured steering angle β [rad] in world w: its steering joint's, or the Ackermann
+    knuckles' (:func:`ackermann_beta`)."""
+    if ackermann != 0:
+        return ackermann_beta(qpos[w, steer_qpos[i, 0]], qpos[w, steer_qpos[i, 1]], l1, l3)
+    return qpos[w, steer_qpos[i, 0]]
+
+
+@wp.func
+def pose_from_qpos(
+    qpos: wp.array2d(dtype=float), w: int, free_qpos: wp.array(dtype=int), steer_qpos: wp.array2d(dtype=int),
+    i: int, ackermann: int, l1: float, l3: float,
+) -> wp.vec4:  # fmt: skip
+    """Robot i's pose ``(x, y, θ, β)`` [m, m, rad, rad] in world w
+    (:func:`carform_mj.kernels.poses_from_qpos`): the yaw of its free joint's quaternion (exact for
+    any norm) and :func:`beta_from_qpos`."""
+    a = free_qpos[i]
+    qw, qx, qy, qz = qpos[w, a + 3], qpos[w, a + 4], qpos[w, a + 5], qpos[w, a + 6]
+    th = wp.atan2(2.0 * (qw * qz + qx * qy), qw * qw + qx * qx - qy * qy - qz * qz)
+    beta = beta_from_qpos(qpos, w, steer_qpos, i, ackermann, l1, l3)
+    return wp.vec4(qpos[w, a], qpos[w, a + 1], th, beta)
+
+
+@wp.func
+def measure_speed(qvel: wp.array2d(dtype=float), w: int, d: int, th: float, beta: float, l3: float) -> float:
+    """The measured v [1/s] of the car whose free joint's dofs start at ``d``, at heading θ and steering
+    β [rad] (:func:`carform_mj.kernels.measure_speed`): its front wheel's centre along the wheel's
+    heading θ + β, over l3 (eq. 2)."""
+    yaw_rate = qvel[w, d + 5]
+    fx = qvel[w, d] - yaw_rate * l3 * wp.sin(th)
+    fy = qvel[w, d + 1] + yaw_rate * l3 * wp.cos(th)
+    return (fx * wp.cos(th + beta) + fy * wp.sin(th + beta)) / l3
+
+
 @wp.kernel
 def measure(
     active: wp.array(dtype=int),
@@ -280,20 +324,10 @@ def measure(
     if active[w] == 0:
         return
     a = free_qpos[i]
-    qw, qx, qy, qz = (
-        float(qpos[w, a + 3]),
-        float(qpos[w, a + 4]),
-        float(qpos[w, a + 5]),
-        float(qpos[w, a + 6]),
-    )
-    th = wp.atan2(2.0 * (qw * qz + qx * qy), qw * qw + qx * qx - qy * qy - qz * qz)
-    beta = float(0.0)
-    if ackermann != 0:
-        beta = ackermann_beta(qpos[w, steer_qpos[i, 0]], qpos[w, steer_qpos[i, 1]], l1[w, i], l3[w, i])
-    else:
-        beta = float(qpos[w, steer_qpos[i, 0]])
-    pose[w, i, 0] = qpos[w, a]
-    pose[w, i, 1] = qpos[w, a + 1]
+    xytb = pose_from_qpos(qpos, w, free_qpos, steer_qpos, i, ackermann, l1[w, i], l3[w, i])
+    th, beta = xytb[2], xytb[3]
+    pose[w, i, 0] = xytb[0]
+    pose[w, i, 1] = xytb[1]
     pose[w, i, 2] = th
     pose[w, i, 3] = beta
     ax = float(0.0)
@@ -301,12 +335,18 @@ def measure(
     if feedback != 0:  # α of the pose with the fed-back steering angle (eq. 6)
         s = float(state[w, i])
         if feedback == _FB_COMMANDED:
-            s = _sat(s, steer_limit[w, i])
+            s = sat(s, steer_limit[w, i])
         ct, st = wp.cos(th), wp.sin(th)
         cb, sb = wp.cos(s), wp.sin(s)
         ax = qpos[w, a] + l3[w, i] * ct + e[w, i] * (ct * cb - st * sb)
         ay = qpos[w, a + 1] + l3[w, i] * st + e[w, i] * (st * cb + ct * sb)
     else:  # the alpha site: (l3 + e cos β, e sin β) in the chassis frame (Ackermann: l3, then e along θ + β)
+        qw, qx, qy, qz = (
+            float(qpos[w, a + 3]),
+            float(qpos[w, a + 4]),
+            float(qpos[w, a + 5]),
+            float(qpos[w, a + 6]),
+        )
         norm = wp.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
         qw, qx, qy, qz = qw / norm, qx / norm, qy / norm, qz / norm
         r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
@@ -325,18 +365,14 @@ def measure(
             ay += e[w, i] * wp.sin(th + beta)
     alpha[w, i, 0] = ax
     alpha[w, i, 1] = ay
-    if use_speed != 0:  # the front wheel's centre along its heading, over l3 (eq. 2)
-        d = free_dof[i]
-        yaw_rate = qvel[w, d + 5]
-        fx = qvel[w, d] - yaw_rate * l3[w, i] * wp.sin(th)
-        fy = qvel[w, d + 1] + yaw_rate * l3[w, i] * wp.cos(th)
-        speed[w, i] = (fx * wp.cos(th + beta) + fy * wp.sin(th + beta)) / l3[w, i]
+    if use_speed != 0:
+        speed[w, i] = measure_speed(qvel, w, free_dof[i], th, beta, l3[w, i])
     if i == 0:
         k = clock[0]
         ref = float(0.0)
         if marching != 0 and md_prev[w, 0] == md_prev[w, 0]:  # NaN before the first period
-            now = _hypot(md_tab[w, k, 0], md_tab[w, k, 1])
-            ref = (now - _hypot(md_prev[w, 0], md_prev[w, 1])) / dt
+            now = hypot(md_tab[w, k, 0], md_tab[w, k, 1])
+            ref = (now - hypot(md_prev[w, 0], md_prev[w, 1])) / dt
         ref_accel[w] = ref
         md_prev[w, 0] = md_tab[w, k, 0]
         md_prev[w, 1] = md_tab[w, k, 1]
@@ -355,10 +391,98 @@ def _aware_inputs(
         gy = l3 * s + e * sb * c
         v = (gx * ax + gy * ay) / (gx * gx + gy * gy)
         u = 0.0
-        creep = stall * _hypot(ax, ay) / l3
+        creep = stall * hypot(ax, ay) / l3
         if wp.abs(v) < creep:
             v = creep
     return v, u
+
+
+@wp.func
+def _wheel_rate(
+    qpos: wp.array2d(dtype=float), w: int, i: int, c: int, wh: int, wheel_xy: wp.array4d(dtype=float),
+    wheel_steer: wp.array(dtype=int), steer_qpos: wp.array2d(dtype=int), l3: float, sb: float, cb: float,
+    r: float,
+) -> float:  # fmt: skip
+    """Wheel ``wh``'s no-slip rate per unit v [rad/s per 1/s] at the measured β (``sb``, ``cb``) of
+    robot i in world w, the car of row c."""
+    px, py = wheel_xy[c, i, wh, 0], wheel_xy[c, i, wh, 1]
+    vx = l3 * cb - py * sb
+    vy = px * sb
+    delta = float(0.0)
+    if wheel_steer[wh] >= 0:
+        delta = qpos[w, steer_qpos[i, wheel_steer[wh]]]
+    return (vx * wp.cos(delta) + vy * wp.sin(delta)) / r
+
+
+@wp.func
+def servo_targets(
+    qpos: wp.array2d(dtype=float), ctrl: wp.array2d(dtype=float), w: int, i: int, c: int, v: float,
+    beta_cmd: float, dt: float, closed: int, measured: float, ref_accel: float,
+    steer_actuator: wp.array2d(dtype=int), steer_qpos: wp.array2d(dtype=int),
+    wheel_actuator: wp.array2d(dtype=int), wheel_steer: wp.array(dtype=int), ackermann: int,
+    l1: wp.array2d(dtype=float), l3: wp.array2d(dtype=float), steer_limit: wp.array2d(dtype=float),
+    radius: wp.array2d(dtype=float), max_steer_rate: wp.array2d(dtype=float),
+    max_wheel_speed: wp.array2d(dtype=float), wheel_xy: wp.array4d(dtype=float),
+    driven: wp.array3d(dtype=int), drive_lead: wp.array2d(dtype=float), drive_accel: wp.array2d(dtype=float),
+    drive_slip: wp.array2d(dtype=float),
+) -> wp.vec2:  # fmt: skip
+    """Robot i's servo targets in world w (:func:`carform_mj.kernels.servo_targets`), its car's
+    geometry and limits at row c of the cars' ``(C, N, ...)`` arrays (c = w: one car per world; 0:
+    every world has the same cars).
+
+    The steering target sat(``beta_cmd``) within the car's steering limit [rad], moved at most
+    ``max_steer_rate``·``dt`` from the previous target in ``ctrl[w]`` (the Ackermann knuckles: their
+    angles and their β); every wheel's no-slip rate of v [1/s] at the steering measured in
+    ``qpos[w]``, v scaled down where a driven wheel would pass ``max_wheel_speed``; with ``closed``
+    and ``drive_slip`` > 0 the drive closes on the ``measured`` v [1/s]
+    (:func:`carform_mj.kernels.drive_speed`), and with ``drive_lead`` > 0 each driven wheel leads by
+    the reference's speed change ``ref_accel`` [m/s²] (:func:`carform_mj.kernels.drive_feedforward`).
+    Writes ``ctrl[w]``'s actuators of robot i; returns the applied ``(v, steering target)``.
+    """
+    car_l3 = l3[c, i]
+    tgt = sat(beta_cmd, steer_limit[c, i])
+    l1i = l1[c, i]
+    if wp.isfinite(max_steer_rate[c, i]):
+        previous_target = float(ctrl[w, steer_actuator[i, 0]])
+        if ackermann != 0:
+            previous_target = ackermann_beta(
+                ctrl[w, steer_actuator[i, 0]], ctrl[w, steer_actuator[i, 1]], l1i, car_l3
+            )
+        step = max_steer_rate[c, i] * dt
+        tgt = previous_target + sat(tgt - previous_target, step)
+    if ackermann != 0:
+        ts, tc = wp.sin(tgt), wp.cos(tgt)
+        ctrl[w, steer_actuator[i, 0]] = wp.atan2(car_l3 * ts, car_l3 * tc - l1i * ts)
+        ctrl[w, steer_actuator[i, 1]] = wp.atan2(car_l3 * ts, car_l3 * tc + l1i * ts)
+    else:
+        ctrl[w, steer_actuator[i, 0]] = tgt
+    beta = beta_from_qpos(qpos, w, steer_qpos, i, ackermann, l1i, car_l3)
+    sbm, cbm = wp.sin(beta), wp.cos(beta)
+    r = radius[c, i]
+    nw = wheel_actuator.shape[1]
+    # Each wheel's no-slip rate per unit v, computed once: its target holds it until the drive is known.
+    peak = float(0.0)
+    for wh in range(nw):
+        rate = _wheel_rate(qpos, w, i, c, wh, wheel_xy, wheel_steer, steer_qpos, car_l3, sbm, cbm, r)
+        ctrl[w, wheel_actuator[i, wh]] = rate
+        if driven[c, i, wh] != 0:
+            peak = wp.max(peak, wp.abs(rate))
+    if peak * wp.abs(v) > max_wheel_speed[c, i]:
+        v *= max_wheel_speed[c, i] / (peak * wp.abs(v))
+    drive = v
+    slip = drive_slip[c, i]
+    if closed != 0 and slip > 0.0:  # closed on the measured speed (carform_mj.kernels.drive_speed)
+        cap = _DRIVE_SLIP_CAP * wp.abs(v)
+        drive = v + sat(slip * (v - measured), cap)
+    lead = drive_lead[c, i]
+    for wh in range(nw):
+        rate = ctrl[w, wheel_actuator[i, wh]]
+        value = rate * drive
+        if lead > 0.0 and driven[c, i, wh] != 0:  # the reference's speed change, this wheel's share
+            wheel_accel = rate * r / car_l3 * ref_accel
+            value += lead * sat(wheel_accel, drive_accel[c, i])
+        ctrl[w, wheel_actuator[i, wh]] = value
+    return wp.vec2(v, tgt)
 
 
 @wp.kernel
@@ -452,7 +576,7 @@ def command(
     if feedback == _FB_INTERNAL:
         beta_fb = state_now
     elif feedback == _FB_COMMANDED:
-        beta_fb = _sat(state_now, lim)
+        beta_fb = sat(state_now, lim)
     cb, sb = wp.cos(beta_fb), wp.sin(beta_fb)
     ct, st = wp.cos(pose[w, i, 2]), wp.sin(pose[w, i, 2])
     gain, cbf_rate = params[_P_GAIN, w, i], params[_P_CBF_RATE, w, i]
@@ -463,7 +587,7 @@ def command(
         if brake > 0.0 and terms > 0 and not field:  # no faster than the car can brake before its target
             fbx = ax - fx
             fby = ay - fy
-            fbn = _hypot(fbx, fby)
+            fbn = hypot(fbx, fby)
             cap = wp.sqrt(2.0 * brake * fbn / (k * float(terms)))
             if fbn > cap:
                 ax = fx + fbx * cap / fbn
@@ -476,8 +600,8 @@ def command(
         if bound > 0.0 and field:  # the feedback capped beside the feedforward, before the field
             fbx = ax - fx
             fby = ay - fy
-            norm = _hypot(fbx, fby)
-            room = wp.max(bound - _hypot(fx, fy), 0.0)
+            norm = hypot(fbx, fby)
+            room = wp.max(bound - hypot(fx, fy), 0.0)
             if norm > room:
                 fbx *= room / norm
                 fby *= room / norm
@@ -499,7 +623,7 @@ def command(
         filtered = _cbf_filter(alpha, params, w, i, ax, ay, cbf)
         ax, ay = filtered[0], filtered[1]
     if bound > 0.0:  # the whole α̇ within the bound, its direction kept
-        norm = _hypot(ax, ay)
+        norm = hypot(ax, ay)
         if norm > bound:
             ax *= bound / norm
             ay *= bound / norm
@@ -517,13 +641,13 @@ def command(
         elif state_now <= -lim:
             side = -1.0
         v, u = _aware_inputs(v, u, ax, ay, c, s, sb, l3, e, side, measured, params[_P_STALL, w, i])
-    v = _sat(v, vmax)
-    u = _sat(u, umax)
+    v = sat(v, vmax)
+    u = sat(u, umax)
     # Anti-windup (19), one explicit-Euler period.
     held[w, i] = state_now
-    s_new = state_now + dt * (u - params[_P_KS, w, i] * (state_now - _sat(state_now, lim)))
+    s_new = state_now + dt * (u - params[_P_KS, w, i] * (state_now - sat(state_now, lim)))
     state[w, i] = s_new
-    beta_cmd = _sat(s_new, lim)
+    beta_cmd = sat(s_new, lim)
     vu[w, i, 1] = u
     # The servo side reads the car's own geometry and limits (carform_mj.kernels.Cars).
     l3 = car_l3[w, i]
@@ -557,67 +681,12 @@ def command(
         blocked[w, i, 0] = timer
         blocked[w, i, 1] = direction
         blocked[w, i, 2] = along
-    # The servo targets (carform_mj.kernels.servo_targets).
-    tgt = _sat(beta_cmd, car_steer_limit[w, i])
-    l1i = l1[w, i]
-    if wp.isfinite(max_steer_rate[w, i]):
-        previous_target = float(ctrl[w, steer_actuator[i, 0]])
-        if ackermann != 0:
-            previous_target = ackermann_beta(
-                ctrl[w, steer_actuator[i, 0]], ctrl[w, steer_actuator[i, 1]], l1i, l3
-            )
-        step = max_steer_rate[w, i] * dt
-        tgt = previous_target + _sat(tgt - previous_target, step)
-    beta = float(0.0)
-    if ackermann != 0:
-        ts, tc = wp.sin(tgt), wp.cos(tgt)
-        ctrl[w, steer_actuator[i, 0]] = wp.atan2(l3 * ts, l3 * tc - l1i * ts)
-        ctrl[w, steer_actuator[i, 1]] = wp.atan2(l3 * ts, l3 * tc + l1i * ts)
-        beta = ackermann_beta(qpos[w, steer_qpos[i, 0]], qpos[w, steer_qpos[i, 1]], l1i, l3)
-    else:
-        ctrl[w, steer_actuator[i, 0]] = tgt
-        beta = float(qpos[w, steer_qpos[i, 0]])
-    sbm, cbm = wp.sin(beta), wp.cos(beta)
-    r = radius[w, i]
-    nw = wheel_actuator.shape[1]
-    peak = float(0.0)
-    for wh in range(nw):
-        rate = _wheel_rate(qpos, w, i, wh, wheel_xy, wheel_steer, steer_qpos, l3, sbm, cbm, r)
-        if driven[w, i, wh] != 0:
-            peak = wp.max(peak, wp.abs(rate))
-    if peak * wp.abs(v) > max_wheel_speed[w, i]:
-        v *= max_wheel_speed[w, i] / (peak * wp.abs(v))
-    drive = v
-    slip = drive_slip[w, i]
-    if use_speed != 0 and slip > 0.0:  # closed on the measured speed (carform_mj.kernels.drive_speed)
-        cap = _DRIVE_SLIP_CAP * wp.abs(v)
-        drive = v + _sat(slip * (v - measured), cap)
-    lead = drive_lead[w, i]
-    for wh in range(nw):
-        rate = _wheel_rate(qpos, w, i, wh, wheel_xy, wheel_steer, steer_qpos, l3, sbm, cbm, r)
-        value = rate * drive
-        if lead > 0.0 and driven[w, i, wh] != 0:  # the reference's speed change, this wheel's share
-            wheel_accel = rate * r / l3 * ref_accel[w]
-            value += lead * _sat(wheel_accel, drive_accel[w, i])
-        ctrl[w, wheel_actuator[i, wh]] = value
-    vu[w, i, 0] = v
-    target[w, i] = tgt
-
-
-@wp.func
-def _wheel_rate(
-    qpos: wp.array2d(dtype=float), w: int, i: int, wh: int, wheel_xy: wp.array4d(dtype=float),
-    wheel_steer: wp.array(dtype=int), steer_qpos: wp.array2d(dtype=int), l3: float, sb: float, cb: float,
-    r: float,
-) -> float:  # fmt: skip
-    """Wheel ``wh``'s no-slip rate per unit v [rad/s per 1/s] at the measured β (``sb``, ``cb``)."""
-    px, py = wheel_xy[w, i, wh, 0], wheel_xy[w, i, wh, 1]
-    vx = l3 * cb - py * sb
-    vy = px * sb
-    delta = float(0.0)
-    if wheel_steer[wh] >= 0:
-        delta = qpos[w, steer_qpos[i, wheel_steer[wh]]]
-    return (vx * wp.cos(delta) + vy * wp.sin(delta)) / r
+    applied = servo_targets(qpos, ctrl, w, i, w, v, beta_cmd, dt, use_speed, measured, ref_accel[w],
+                            steer_actuator, steer_qpos, wheel_actuator, wheel_steer, ackermann, l1, car_l3,
+                            car_steer_limit, radius, max_steer_rate, max_wheel_speed, wheel_xy, driven,
+                            drive_lead, drive_accel, drive_slip)  # fmt: skip
+    vu[w, i, 0] = applied[0]
+    target[w, i] = applied[1]
 
 
 @wp.kernel
