@@ -119,10 +119,8 @@ def simulate_batch(
         raise ValueError("scenarios: a warp batch has one world layout (robot count and vehicle model)")
     models = [physics.with_fields(m, fields) for m, fields in zip(per_sim, starts, strict=True)]
 
-    import warp as wp
-
+    from carform_mj import mjwarp
     from carform_mj.mjwarp import loop
 
-    # Warp logs every module it loads at INFO; a run reports its own progress.
-    wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)
+    mjwarp.quiet()
     return loop.run(models, scenarios, progress)

@@ -61,6 +61,9 @@ _TASK_CLASSES = {"formation": Formation, "marching": Marching}
 TASKS: tuple[str, ...] = tuple(_TASK_CLASSES)
 """Names accepted by :func:`load`."""
 
+VECTOR_BACKENDS: tuple[str, ...] = ("mujoco", "warp")
+"""What :func:`vector_env` steps its environments on."""
+
 # composer.Environment arguments that load() passes through, with its own defaults. legacy_step is
 # not among them: the observables read site positions that only legacy stepping keeps current.
 _ENV_DEFAULTS: dict[str, Any] = {
@@ -168,22 +171,45 @@ def vector_env(
     scenario: str | Path | Scenario | None = None,
     random_state: int | Sequence[int] | None = None,
     nthread: int = 0,
+    backend: str = "mujoco",
+    device: str | None = None,
+    array: str = "warp",
     **overrides: Any,
 ):
-    """A ``gymnasium.vector.VectorEnv`` of ``num_envs`` environments of a task on one MuJoCo batch.
+    """A ``gymnasium.vector.VectorEnv`` of ``num_envs`` environments of a task.
 
-    Needs the optional extra ``gym``. Environment i equals :func:`gym_env` of the same arguments
-    reset with seed ``random_state + i`` (or ``random_state[i]``) and stepped with the same actions,
-    bit for bit; ``reset(seed=s)`` reseeds environment i with ``s + i``. Autoreset: gymnasium 1.x
-    ``NEXT_STEP``. See :class:`carform_mj.envs.vector.CarformVectorEnv`.
+    Needs the optional extra ``gym``. ``backend="mujoco"`` steps them on one MuJoCo batch
+    (:class:`carform_mj.envs.vector.CarformVectorEnv`): environment i equals :func:`gym_env` of the
+    same arguments reset with seed ``random_state + i`` (or ``random_state[i]``) and stepped with the
+    same actions, bit for bit. ``backend="warp"`` (the extra ``warp``) steps them as the worlds of
+    one MuJoCo Warp model on a GPU or warp's CPU device, with the observations, rewards and resets on
+    the device (:class:`carform_mj.envs.warp_vector.WarpVectorEnv`, docs/warp.md): float32, the same
+    episode starts. ``reset(seed=s)`` reseeds environment i with ``s + i``. Autoreset: gymnasium 1.x
+    ``NEXT_STEP``.
 
     Args:
         task_name, scenario, **overrides: as :func:`load` (task and environment options).
         num_envs: B.
         random_state: ``None``, a seed s (environment i gets s + i) or one seed per environment.
-        nthread: the batch's threads (0: every CPU).
+        nthread: the MuJoCo batch's threads (0: every CPU); ``backend="mujoco"`` only.
+        backend: ``"mujoco"`` or ``"warp"``.
+        device: the warp device (``None``: warp's current one); ``backend="warp"`` only.
+        array: what the warp environment returns its outputs as: ``"warp"``, ``"torch"``, ``"jax"``
+            (without a copy) or ``"numpy"``; ``backend="warp"`` only.
+
+    Raises:
+        ValueError: for an unknown ``backend``, or ``"warp"`` without its extra (naming it).
     """
+    if backend not in VECTOR_BACKENDS:
+        raise ValueError(f"backend: {backend!r} is not known; use one of {VECTOR_BACKENDS}")
+    env = load(task_name, scenario=scenario, random_state=0, **overrides)
+    if backend == "warp":
+        from carform_mj import mjwarp
+
+        mjwarp.require("vector_env: ", instead="mujoco")
+        from carform_mj.envs.warp_vector import WarpVectorEnv
+
+        return WarpVectorEnv(env, num_envs, random_state=random_state, device=device, array=array)
     from carform_mj.envs.vector import CarformVectorEnv
 
-    env = load(task_name, scenario=scenario, random_state=0, **overrides)
     return CarformVectorEnv(env, num_envs, random_state=random_state, nthread=nthread)

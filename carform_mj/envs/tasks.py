@@ -537,6 +537,12 @@ class _CarformTask(composer.Task):
             return False
         return bool(np.any((cars.min(axis=1) >= 0) & (cars[:, 0] != cars[:, 1])))
 
+    @property
+    def chassis_robot(self) -> np.ndarray:
+        """``(ngeom,)`` the robot whose chassis envelope each geom is, −1 for the others (what
+        :meth:`car_contact` reads)."""
+        return self._chassis_of.copy()
+
     def chassis_near(self, qpos: np.ndarray, active: np.ndarray, out: np.ndarray) -> None:
         """``out[b]``: whether two chassis envelopes' bounding spheres overlap in ``qpos[b]`` (B, nq):
         the gate of the collision check (:func:`carform_mj.kernels.chassis_spheres_near`)."""

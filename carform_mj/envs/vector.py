@@ -45,9 +45,31 @@ from shimmy.utils.dm_env import dm_spec2gym_space
 from carform_mj import tyres
 from carform_mj.envs.actions import check_action
 from carform_mj.envs.actuation import InputLayer
+from carform_mj.envs.tasks import MAX_PLACEMENT_TRIES
 
 _VEL = mujoco.mjtStage.mjSTAGE_VEL
 _NONE = mujoco.mjtStage.mjSTAGE_NONE
+
+
+def place_episode(task, model: mujoco.MjModel, scratch: mujoco.MjData, rng: np.random.RandomState,
+                  env: int) -> np.ndarray:  # fmt: skip
+    """An episode's start in ``scratch`` (reset, placed, ``mj_forward``-ed): the single environment's
+    draw of the initial poses from ``rng`` and its placement, redrawn while two cars touch.
+
+    Returns:
+        ``(N, 4)`` the poses placed.
+
+    Raises:
+        RuntimeError: no placement without touching cars in MAX_PLACEMENT_TRIES draws (environment ``env``).
+    """
+    mujoco.mj_resetData(model, scratch)
+    for _ in range(MAX_PLACEMENT_TRIES):  # as composer's reset tries
+        poses = task.draw_poses(rng)
+        task.place(scratch.qpos, scratch.qvel, scratch.ctrl, poses)
+        mujoco.mj_forward(model, scratch)
+        if not task.car_contact(scratch):
+            return poses
+    raise RuntimeError(f"environment {env}: no placement without touching cars; reduce position_noise")
 
 
 class CarformVectorEnv(gymnasium.vector.VectorEnv):
@@ -143,17 +165,7 @@ class CarformVectorEnv(gymnasium.vector.VectorEnv):
         task, model, scratch = self.task, self.model, self._scratch
         self.batch.reset(ids=ids, stage=_NONE)
         for b in ids:
-            mujoco.mj_resetData(model, scratch)
-            for _ in range(100):  # tasks.MAX_PLACEMENT_TRIES, as composer's reset tries
-                poses = task.draw_poses(self._rng[b])
-                task.place(scratch.qpos, scratch.qvel, scratch.ctrl, poses)
-                mujoco.mj_forward(model, scratch)
-                if not task.car_contact(scratch):
-                    break
-            else:
-                raise RuntimeError(
-                    f"environment {b}: no placement without touching cars; reduce position_noise"
-                )
+            poses = place_episode(task, model, scratch, self._rng[b], b)
             self._qpos[b] = scratch.qpos
             self._qvel[b] = scratch.qvel
             self._ctrl[b] = scratch.ctrl

@@ -2,8 +2,10 @@
 
 :mod:`.worlds` turns a batch's compiled C models into one MuJoCo Warp model whose per-world fields
 carry what differs between them, :mod:`.control` holds the control period's kernels, :mod:`.tyre`
-the slip tyre's, and :mod:`.loop` steps and records the worlds. Everything here runs on warp's CUDA
-device where there is one and on its CPU device otherwise (slowly: a correctness path).
+the slip tyre's, and :mod:`.loop` steps and records the worlds. The device vector environment
+(:mod:`carform_mj.envs.warp_vector`) steps its worlds with these parts.
+Everything here runs on warp's CUDA device where there is one and on its CPU device otherwise
+(slowly: a correctness path).
 
 Nothing in this package is imported unless the ``warp`` backend runs; :func:`require` names the extra
 to install where ``warp-lang`` or ``mujoco-warp`` is missing.
@@ -22,12 +24,20 @@ def available() -> bool:
     return all(importlib.util.find_spec(name) is not None for name in ("warp", "mujoco_warp"))
 
 
-def require(prefix: str = "") -> None:
+def require(prefix: str = "", instead: str = "physics") -> None:
     """Raise where MuJoCo Warp is missing.
 
     Raises:
-        ValueError: naming the backend and the install command, after ``prefix``.
+        ValueError: naming the backend, the install command and the backend ``instead``, after
+            ``prefix``.
     """
     if not available():
         raise ValueError(f"{prefix}backend: 'warp' needs MuJoCo Warp (warp-lang and mujoco-warp); "
-                         f"install them with {WARP_EXTRA}, or use backend 'physics'")  # fmt: skip
+                         f"install them with {WARP_EXTRA}, or use backend {instead!r}")  # fmt: skip
+
+
+def quiet() -> None:
+    """Keep warp to warnings: it logs every module it loads at INFO, and a run reports its own progress."""
+    import warp as wp
+
+    wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)

@@ -54,17 +54,20 @@ def differing_fields(models: Sequence[mujoco.MjModel]) -> list[str]:
     return out
 
 
-def buffer_sizes(model: mujoco.MjModel, num_robots: int) -> tuple[int, int]:
+def buffer_sizes(model: mujoco.MjModel, num_robots: int,
+                 data: mujoco.MjData | None = None) -> tuple[int, int]:  # fmt: skip
     """``(nconmax, njmax)``: contacts and constraint rows per world.
 
-    The ``home`` state's contacts (every wheel on the floor) twice over, plus 16 per robot for
-    car–car contacts (a box–box pair has up to 8 contact points, and a crashed car rarely touches
-    more than two others at once); three rows per contact (the elliptic cone of a condim-3 chassis
-    contact) plus one per joint for the limits.
+    The contacts of a state with every car on its wheels (``data`` after ``mj_forward``; ``None``:
+    the ``home`` keyframe's) twice over, plus 16 per robot for car–car contacts (a box–box pair has
+    up to 8 contact points, and a crashed car rarely touches more than two others at once); three
+    rows per contact (the elliptic cone of a condim-3 chassis contact) plus one per joint for the
+    limits.
     """
-    data = mujoco.MjData(model)
-    mujoco.mj_resetDataKeyframe(model, data, model.key(world.HOME_KEY).id)
-    mujoco.mj_forward(model, data)
+    if data is None:
+        data = mujoco.MjData(model)
+        mujoco.mj_resetDataKeyframe(model, data, model.key(world.HOME_KEY).id)
+        mujoco.mj_forward(model, data)
     nconmax = max(2 * int(data.ncon), 8) + 16 * num_robots
     return nconmax, 3 * nconmax + int(model.njnt)
 
