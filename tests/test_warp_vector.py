@@ -48,8 +48,9 @@ def scale_of(obs: np.ndarray, layout: dict) -> np.ndarray:
 # velocities within ~2e-2: the wheels' contacts chatter (the slip tyre's wheels carry the load,
 # MuJoCo's friction constraint the rest), and the chatter moves the velocities step by step. The
 # wheels' spin rates are not compared sample by sample at all: in the C environment alone, rounding
-# the start state to float32 moves a front wheel's rate by up to 1 rad/s within one step (measured),
-# so only their mean magnitude over the run is compared (WHEEL_RTOL).
+# the start state to float32 moves a front wheel's rate by 0.24 rad/s after one step and by 1 rad/s
+# after four (docs/notes/2026-12-24-warp-vector-env.md), so only their mean magnitude over the run is
+# compared (WHEEL_RTOL).
 RTOL = {"body_velocity": 5e-2, "speed": 5e-2}
 DEFAULT_RTOL = 1e-3
 WHEEL_RTOL = 0.1
