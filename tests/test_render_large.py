@@ -30,9 +30,23 @@ def test_a_thousand_cars_render_a_few_frames(gl: str, thousand) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("quality", list(render.QUALITIES))
-def test_a_thousand_cars_with_ghosts_render_in_both_qualities(gl: str, thousand, quality: str) -> None:
+def test_a_thousand_cars_with_ghosts_render(gl: str, thousand) -> None:
+    """2 000 cars: past MuJoCo's 999 materials (with a skybox) unless the cars share theirs."""
     sc, rollout = thousand
+    with render.RolloutRenderer(sc, rollout, ghost=rollout, size=(160, 120), quality="draft") as rr:
+        assert rr.model.nmat == 1 + 2 * (10 + 3)
+        frame = rr.render(0.5)
+    assert frame.std() > 5
+
+
+@pytest.mark.parametrize("quality", list(render.QUALITIES))
+def test_the_material_count_does_not_grow_with_the_cars(gl: str, quality: str) -> None:
+    """In either quality the ghosts and cars share ten paints, metal and tyre: a thousand cars have
+    the materials of twenty (the thousand-car world compiles in about half a minute, so it is
+    rendered once, above)."""
+    shape = graph.grid(4, 5, 10.0)
+    sc = scenario.from_table(marching_groups.marching_group("group_20", shape, graph.knn(shape, 4), 1.0))
+    rollout = runner.simulate(sc.replace(duration=1.0))
     with render.RolloutRenderer(sc, rollout, ghost=rollout, size=(160, 120), quality=quality) as rr:
         assert rr.model.nmat == 1 + 2 * (10 + 3)
         frame = rr.render(0.5)

@@ -433,7 +433,7 @@ class WarpVectorEnv(gymnasium.vector.VectorEnv):
         task, model, scratch, pool = self.task, self.model, self._scratch, self._pool
         slip = self._tyres is not None
         changed = False
-        for b in range(self.num_envs):
+        for b in np.flatnonzero(self._drawn - used < POOL):
             while self._drawn[b] - used[b] < POOL:
                 poses = place_episode(task, model, scratch, self._rng[b], b)
                 slot = self._drawn[b] % POOL
