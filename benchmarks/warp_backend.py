@@ -18,11 +18,14 @@ untimed warm-up call of each (the very first warp call, which compiles the kerne
    does (on CUDA a recording interval's steps captured once as a graph and replayed, as the backend's
    ``loop.Chunks``): device model and data built in the call (``worlds.put_models``, ``mjw.make_data`` with
    ``worlds.buffer_sizes``), the C models before (untimed). warp / bare is what control, recording
-   and bookkeeping (and the C models' compile) cost;
-3. **physics**: :func:`carform_mj.backends.physics.simulate_batch` on ``--threads`` threads.
+   and bookkeeping (and the C models' compile) cost; both run MuJoCo Warp's deterministic mode
+   (``worlds.put_models``);
+3. **bare-nd**: the same without the deterministic mode: bare / bare-nd is what it costs (on a GPU;
+   on the CPU device the threads do not race);
+4. **physics**: :func:`carform_mj.backends.physics.simulate_batch` on ``--threads`` threads.
 
 Reported per nworld: world-steps/s (nworld × steps / wall s, min and median over the repeats), the
-ratios warp / bare and warp / physics (per repeat, min / median), and the sanity line max |Δα|
+ratios warp / bare, bare / bare-nd and warp / physics (per repeat, min / median), and the sanity line max |Δα|
 between the warp and C rollouts of the last repeat. Both warp variants run on ``--device`` (default:
 warp's preferred device, the first GPU if there is one).
 
@@ -75,8 +78,9 @@ def steps_of(sc: scenario.Scenario) -> int:
     return round(sc.duration / sc.sim.record_dt) * per_record
 
 
-def bare(scenarios: list[scenario.Scenario], device: wp.Device) -> Any:
-    """A call that steps the scenarios' worlds with MuJoCo Warp alone (and the slip tyre's kernel).
+def bare(scenarios: list[scenario.Scenario], device: wp.Device, deterministic: bool = True) -> Any:
+    """A call that steps the scenarios' worlds with MuJoCo Warp alone (and the slip tyre's kernel),
+    in its deterministic mode as the backend runs it, or (``deterministic=False``) without it.
 
     The C models, indices and tyre tables are built here, untimed, as the backend builds them
     (``physics.batch_models`` + ``physics.with_fields``, ``loop.run``).
@@ -100,7 +104,7 @@ def bare(scenarios: list[scenario.Scenario], device: wp.Device) -> Any:
 
     def run() -> None:
         with wp.ScopedDevice(device):
-            m = worlds.put_models(models)
+            m = worlds.put_models(models, deterministic=deterministic)
             nconmax, njmax = worlds.buffer_sizes(models[0], indices[0].num_robots)
             d = mjw.make_data(models[0], nworld=nworld, nconmax=nconmax, njmax=njmax)
             qpos, ctrl = worlds.start_state(models)
@@ -152,7 +156,12 @@ def batch_bench(args: argparse.Namespace, device: wp.Device) -> None:
         def c_call(scenarios: list[scenario.Scenario] = scenarios, out: dict[str, list] = out) -> None:
             out["physics"] = physics.simulate_batch(scenarios, nthread=args.threads)
 
-        variants = {"warp": warp_call, "bare": bare(scenarios, device), "physics": c_call}
+        variants = {
+            "warp": warp_call,
+            "bare": bare(scenarios, device),
+            "bare-nd": bare(scenarios, device, deterministic=False),
+            "physics": c_call,
+        }
         for name, fn in variants.items():  # warm-up, untimed: kernels, numba's cache, the model compile
             t0 = time.perf_counter()
             fn()
@@ -168,6 +177,7 @@ def batch_bench(args: argparse.Namespace, device: wp.Device) -> None:
             print(f"  {name:<8} world-steps/s {world_steps / low:>10.1f} (min time) / "
                   f"{world_steps / med:>10.1f} (median time); wall {min_med((low, med))} s")  # fmt: skip
         print(f"  warp / bare    {min_med(t.ratio('warp', 'bare'))} (wall, per repeat, min / median)")
+        print(f"  bare / bare-nd {min_med(t.ratio('bare', 'bare-nd'))} (the deterministic mode's cost)")
         print(f"  warp / physics {min_med(t.ratio('warp', 'physics'))}")
         print(f"  accuracy (sanity): max |α_warp − α_C| = {alpha_error(out['warp'], out['physics']):.2e} m")
 

@@ -17,7 +17,7 @@ pytest.importorskip("mujoco_warp")
 pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("warp")]
 
 from carform_mj.backends import warp as warp_backend  # noqa: E402  (needs warp)
-from carform_mj.mjwarp import control, loop  # noqa: E402
+from carform_mj.mjwarp import control, loop, worlds  # noqa: E402
 
 SIM2 = "paper_marching_saturated"
 
@@ -214,6 +214,16 @@ def test_a_short_sim2_batch_follows_the_c_physics(law, duration):
         single = warp_backend.simulate(scs[1])
         assert all(np.array_equal(single.extras[k], got[1].extras[k]) for k in single.extras)
         assert np.array_equal(single.alpha, got[1].alpha) and np.array_equal(single.control, got[1].control)
+
+
+def test_the_worlds_step_in_mujoco_warps_deterministic_mode():
+    # On a GPU the contacts' order and the atomic sums race; the deterministic mode fixes both, so
+    # that a batch gives the same rollouts on every run, as the C backends do.
+    from mujoco_warp import DeterminismType
+
+    model = world.World.from_scenario(scenario.load("paper_marching_saturated")).model
+    assert worlds.put_models([model]).opt.deterministic == DeterminismType.ALL
+    assert worlds.put_models([model], deterministic=False).opt.deterministic == DeterminismType.NONE
 
 
 def test_a_world_that_overflows_stops_alone(monkeypatch):

@@ -195,3 +195,7 @@ def test_bad_arguments_name_the_field() -> None:
         envs.vector_env("marching", 2, backend="warp", array="cupy")
     with pytest.raises(ValueError, match="num_envs"):
         envs.vector_env("marching", 0, backend="warp")
+    with pytest.raises(ValueError, match="array: only backend 'warp' takes it"):
+        envs.vector_env("marching", 2, array="numpy")
+    with pytest.raises(ValueError, match="nthread: only backend 'mujoco' takes it"):
+        envs.vector_env("marching", 2, backend="warp", nthread=2)

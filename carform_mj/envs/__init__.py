@@ -61,8 +61,6 @@ _TASK_CLASSES = {"formation": Formation, "marching": Marching}
 TASKS: tuple[str, ...] = tuple(_TASK_CLASSES)
 """Names accepted by :func:`load`."""
 
-VECTOR_BACKENDS: tuple[str, ...] = ("mujoco", "warp")
-"""What :func:`vector_env` steps its environments on."""
 
 # composer.Environment arguments that load() passes through, with its own defaults. legacy_step is
 # not among them: the observables read site positions that only legacy stepping keeps current.
@@ -164,16 +162,37 @@ def parallel_env(task_name: str, *, render_mode: str | None = None, **kwargs):
     return CarformParallelEnv(load(task_name, **kwargs), render_mode=render_mode)
 
 
+def _on_mujoco(env, num_envs: int, random_state, options: dict[str, Any]):
+    """The CPU vector environment (:class:`carform_mj.envs.vector.CarformVectorEnv`)."""
+    from carform_mj.envs.vector import CarformVectorEnv
+
+    return CarformVectorEnv(env, num_envs, random_state=random_state, **options)
+
+
+def _on_warp(env, num_envs: int, random_state, options: dict[str, Any]):
+    """The device vector environment (:class:`carform_mj.envs.warp_vector.WarpVectorEnv`)."""
+    from carform_mj import mjwarp
+
+    mjwarp.require("vector_env: ", instead="mujoco")
+    from carform_mj.envs.warp_vector import WarpVectorEnv
+
+    return WarpVectorEnv(env, num_envs, random_state=random_state, **options)
+
+
+# Each vector backend: what makes it, and the options only it takes.
+_VECTOR = {"mujoco": (_on_mujoco, ("nthread",)), "warp": (_on_warp, ("device", "array"))}
+
+
 def vector_env(
     task_name: str,
     num_envs: int,
     *,
     scenario: str | Path | Scenario | None = None,
     random_state: int | Sequence[int] | None = None,
-    nthread: int = 0,
     backend: str = "mujoco",
+    nthread: int | None = None,
     device: str | None = None,
-    array: str = "warp",
+    array: str | None = None,
     **overrides: Any,
 ):
     """A ``gymnasium.vector.VectorEnv`` of ``num_envs`` environments of a task.
@@ -191,25 +210,28 @@ def vector_env(
         task_name, scenario, **overrides: as :func:`load` (task and environment options).
         num_envs: B.
         random_state: ``None``, a seed s (environment i gets s + i) or one seed per environment.
-        nthread: the MuJoCo batch's threads (0: every CPU); ``backend="mujoco"`` only.
-        backend: ``"mujoco"`` or ``"warp"``.
-        device: the warp device (``None``: warp's current one); ``backend="warp"`` only.
-        array: what the warp environment returns its outputs as: ``"warp"``, ``"torch"``, ``"jax"``
-            (without a copy) or ``"numpy"``; ``backend="warp"`` only.
+        backend: one of :data:`VECTOR_BACKENDS`, ``"mujoco"`` or ``"warp"``.
+        nthread: ``backend="mujoco"``: the MuJoCo batch's threads (``None`` or 0: every CPU).
+        device: ``backend="warp"``: the warp device (``None``: warp's current one).
+        array: ``backend="warp"``: what the outputs are, ``"warp"`` (``None``), ``"torch"``,
+            ``"jax"`` (without a copy) or ``"numpy"``.
 
     Raises:
-        ValueError: for an unknown ``backend``, or ``"warp"`` without its extra (naming it).
+        ValueError: for an unknown ``backend``, an option the backend does not take, or ``"warp"``
+            without its extra (naming it).
     """
-    if backend not in VECTOR_BACKENDS:
+    if backend not in _VECTOR:
         raise ValueError(f"backend: {backend!r} is not known; use one of {VECTOR_BACKENDS}")
+    make, takes = _VECTOR[backend]
+    given = {"nthread": nthread, "device": device, "array": array}
+    for name, value in given.items():
+        if value is not None and name not in takes:
+            owner = next(b for b, (_, names) in _VECTOR.items() if name in names)
+            raise ValueError(f"{name}: only backend {owner!r} takes it (backend is {backend!r})")
+    options = {name: value for name, value in given.items() if value is not None}
     env = load(task_name, scenario=scenario, random_state=0, **overrides)
-    if backend == "warp":
-        from carform_mj import mjwarp
+    return make(env, num_envs, random_state, options)
 
-        mjwarp.require("vector_env: ", instead="mujoco")
-        from carform_mj.envs.warp_vector import WarpVectorEnv
 
-        return WarpVectorEnv(env, num_envs, random_state=random_state, device=device, array=array)
-    from carform_mj.envs.vector import CarformVectorEnv
-
-    return CarformVectorEnv(env, num_envs, random_state=random_state, nthread=nthread)
+VECTOR_BACKENDS: tuple[str, ...] = tuple(_VECTOR)
+"""What :func:`vector_env` steps its environments on."""

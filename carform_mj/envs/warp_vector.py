@@ -343,8 +343,7 @@ class WarpVectorEnv(gymnasium.vector.VectorEnv):
         mujoco.mj_forward(model, start)
         nconmax, njmax = worlds.buffer_sizes(model, n, start)
         with wp.ScopedDevice(dev):
-            self._m = mjw.put_model(model)
-            self._m.opt.warn_overflow = 0  # check() reads the overflow flags, world by world
+            self._m = worlds.put_models([model])  # deterministic; check() reads the overflow flags
             self._d = d = mjw.make_data(model, nworld=b, nconmax=nconmax, njmax=njmax)
             for name in ("qpos", "qvel", "ctrl", "mocap_pos", "mocap_quat"):
                 value = getattr(start, name)

@@ -72,8 +72,13 @@ def buffer_sizes(model: mujoco.MjModel, num_robots: int,
     return nconmax, 3 * nconmax + int(model.njnt)
 
 
-def put_models(models: Sequence[mujoco.MjModel]):
+def put_models(models: Sequence[mujoco.MjModel], *, deterministic: bool = True):
     """The :class:`mujoco_warp.Model` of ``models`` (C models of one layout), one world each.
+
+    With ``deterministic`` MuJoCo Warp orders its contacts and constraint rows canonically and sums
+    its atomic reductions in a fixed order (``opt.deterministic``, every ``DeterminismType``): on a
+    GPU, where threads race, the same batch then gives the same rollouts bit for bit, as the C
+    backends do. ``False`` trades that for speed (a benchmark's comparison).
 
     Raises:
         ValueError: where the models differ in a field MuJoCo Warp cannot batch, naming it.
@@ -95,6 +100,7 @@ def put_models(models: Sequence[mujoco.MjModel]):
         getattr(m, name).assign(np.stack([getattr(mi, name) for mi in models]))
     # The loop reports overflows itself, once per world (loop.WorldChecks).
     m.opt.warn_overflow = 0
+    m.opt.deterministic = bool(deterministic)
     return m
 
 
