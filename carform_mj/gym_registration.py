@@ -15,7 +15,9 @@ at its import.) Making an env imports :mod:`carform_mj.envs.gym_make`: dm_contro
 
 The keyword arguments of ``gymnasium.make`` are those of :func:`carform_mj.envs.load` (``scenario``,
 ``num_robots``, ``random_state``, the task and environment options such as ``time_limit``) plus
-``render_mode`` and ``render_kwargs`` of :func:`carform_mj.envs.gym_env`.
+``render_mode`` and ``render_kwargs`` of :func:`carform_mj.envs.gym_env`. ``gymnasium.make_vec(id,
+num_envs, **kwargs)`` makes :func:`carform_mj.envs.vector_env` of the task (its own vector entry
+point: ``backend="warp"`` and the other options of ``vector_env`` pass through ``kwargs``).
 
 **Episode length.** The horizon is ``round(time_limit / control_dt)`` control steps, ``time_limit``
 defaulting to the scenario's ``duration``: 40 s / 20 ms = 2000 steps for the default marching
@@ -51,7 +53,9 @@ def register_envs() -> None:
         if env_id not in registry:  # re-registering would warn "Overriding environment"
             # Entry points as strings: the tasks (dm_control) load only when an env is made. No
             # max_episode_steps: it would be one number for every scenario (the module docstring).
-            register(id=env_id, entry_point=f"carform_mj.envs.gym_make:make_{task}", max_episode_steps=None)
+            register(id=env_id, entry_point=f"carform_mj.envs.gym_make:make_{task}",
+                     vector_entry_point=f"carform_mj.envs.gym_make:make_{task}_vector",
+                     max_episode_steps=None)  # fmt: skip
 
 
 def register_when_imported() -> None:

@@ -139,6 +139,22 @@ def test_make_vec_sync_steps() -> None:
     vec.close()
 
 
+def test_make_vec_defaults_to_the_batched_vector_env() -> None:
+    """``make_vec`` without a mode takes the ids' vector entry point: :func:`envs.vector_env` (one
+    MuJoCo batch), with its options passed through; environment i equals the sync one's."""
+    from carform_mj.envs.vector import CarformVectorEnv
+
+    vec = gymnasium.make_vec("carform/Marching-v0", num_envs=2, nthread=1, **SHORT)
+    sync = gymnasium.make_vec("carform/Marching-v0", num_envs=2, vectorization_mode="sync", **SHORT)
+    assert isinstance(vec, CarformVectorEnv) and vec.spec.id == "carform/Marching-v0"
+    obs, _ = vec.reset(seed=0)
+    expected, _ = sync.reset(seed=0)
+    for key, value in expected.items():
+        assert np.array_equal(obs[key], value), key
+    vec.close()
+    sync.close()
+
+
 def test_max_episode_steps_is_the_task_horizon() -> None:
     # Registered without one: it would be a single number for every scenario.
     assert all(gymnasium.spec(env_id).max_episode_steps is None for env_id in IDS)

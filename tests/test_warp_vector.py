@@ -199,3 +199,11 @@ def test_bad_arguments_name_the_field() -> None:
         envs.vector_env("marching", 2, array="numpy")
     with pytest.raises(ValueError, match="nthread: only backend 'mujoco' takes it"):
         envs.vector_env("marching", 2, backend="warp", nthread=2)
+
+
+def test_gymnasium_make_vec_reaches_the_device_env() -> None:
+    vec = gymnasium.make_vec("carform/Marching-v0", num_envs=B, backend="warp", array="numpy", **SHORT)
+    assert isinstance(vec, warp_vector.WarpVectorEnv)
+    obs, _ = vec.reset(seed=0)
+    assert obs.shape == (B, vec.single_observation_space.shape[0])
+    vec.close()

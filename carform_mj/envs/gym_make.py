@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from carform_mj.envs import load
+from carform_mj.envs import load, vector_env
 
 try:
     from gymnasium.wrappers import TimeLimit
@@ -20,7 +20,14 @@ except ImportError as err:  # pragma: no cover - depends on the installed extra
         "the carform gymnasium ids need the optional extra: pip install 'carform-mj[gym]'"
     ) from err
 
-__all__ = ["TaskTimeLimit", "make_env", "make_formation", "make_marching"]
+__all__ = [
+    "TaskTimeLimit",
+    "make_env",
+    "make_formation",
+    "make_formation_vector",
+    "make_marching",
+    "make_marching_vector",
+]
 
 
 class TaskTimeLimit(TimeLimit):
@@ -73,3 +80,15 @@ def make_formation(**kwargs: Any) -> TaskTimeLimit:
 def make_marching(**kwargs: Any) -> TaskTimeLimit:
     """Entry point of ``carform/Marching-v0``: :func:`make_env` of ``"marching"``."""
     return make_env("marching", **kwargs)
+
+
+def make_formation_vector(num_envs: int = 1, **kwargs: Any):
+    """Vector entry point of ``carform/Formation-v0`` (``gymnasium.make_vec``):
+    :func:`carform_mj.envs.vector_env` of ``"formation"``."""
+    return vector_env("formation", num_envs, **kwargs)
+
+
+def make_marching_vector(num_envs: int = 1, **kwargs: Any):
+    """Vector entry point of ``carform/Marching-v0`` (``gymnasium.make_vec``):
+    :func:`carform_mj.envs.vector_env` of ``"marching"``."""
+    return vector_env("marching", num_envs, **kwargs)
