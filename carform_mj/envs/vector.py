@@ -51,6 +51,23 @@ _VEL = mujoco.mjtStage.mjSTAGE_VEL
 _NONE = mujoco.mjtStage.mjSTAGE_NONE
 
 
+def seeded(seed: int | Sequence[int] | None, num_envs: int) -> list[np.random.RandomState]:
+    """Each environment's ``RandomState``: fresh entropy (``None``), ``seed + i`` (an int), or one
+    seed each (a sequence of ``num_envs``).
+
+    Raises:
+        ValueError: a sequence of another length.
+    """
+    if seed is None:
+        return [np.random.RandomState() for _ in range(num_envs)]
+    if isinstance(seed, int | np.integer) and not isinstance(seed, bool):
+        return [np.random.RandomState(int(seed) + i) for i in range(num_envs)]
+    seeds = list(seed)
+    if len(seeds) != num_envs:
+        raise ValueError(f"seed: give one seed per environment ({num_envs}), got {len(seeds)}")
+    return [np.random.RandomState(int(s)) for s in seeds]
+
+
 def place_episode(task, model: mujoco.MjModel, scratch: mujoco.MjData, rng: np.random.RandomState,
                   env: int) -> np.ndarray:  # fmt: skip
     """An episode's start in ``scratch`` (reset, placed, ``mj_forward``-ed): the single environment's
@@ -144,21 +161,10 @@ class CarformVectorEnv(gymnasium.vector.VectorEnv):
         self.collided = np.zeros(b, dtype=bool)
         self._done = np.zeros(b, dtype=bool)
         self._all = np.ones(b, dtype=np.bool_)
-        self._rng = self._seeded(random_state)
+        self._rng = seeded(random_state, b)
         self._needs_reset = True
 
     # -- seeding and resets ------------------------------------------------------------------------
-
-    def _seeded(self, seed) -> list[np.random.RandomState]:
-        b = self.num_envs
-        if seed is None:
-            return [np.random.RandomState() for _ in range(b)]
-        if isinstance(seed, int | np.integer) and not isinstance(seed, bool):
-            return [np.random.RandomState(int(seed) + i) for i in range(b)]
-        seeds = list(seed)
-        if len(seeds) != b:
-            raise ValueError(f"seed: give one seed per environment ({b}), got {len(seeds)}")
-        return [np.random.RandomState(int(s)) for s in seeds]
 
     def _reset_envs(self, ids: np.ndarray) -> None:
         """New episodes of environments ``ids``: the single environment's draw and placement."""
@@ -186,7 +192,7 @@ class CarformVectorEnv(gymnasium.vector.VectorEnv):
         """Reset every environment; ``seed`` reseeds them (``s + i``, or one each)."""
         del options
         if seed is not None:
-            self._rng = self._seeded(seed)
+            self._rng = seeded(seed, self.num_envs)
         self._reset_envs(np.arange(self.num_envs))
         self._needs_reset = False
         self._readout.compute(self._all, self._qpos, self._qvel, self.steps)

@@ -55,7 +55,7 @@ from shimmy.utils.dm_env import dm_spec2gym_space
 from carform_mj import mjwarp
 from carform_mj.envs.actions import check_action
 from carform_mj.envs.actuation import InputLayer
-from carform_mj.envs.vector import place_episode
+from carform_mj.envs.vector import place_episode, seeded
 from carform_mj.envs.warp_inputs import DeviceInputs, clip_raw
 from carform_mj.envs.warp_readout import DeviceReadout
 from carform_mj.mjwarp import control, loop, worlds
@@ -302,7 +302,8 @@ class WarpVectorEnv(gymnasium.vector.VectorEnv):
         observation_layout: each observation key's ``(columns, shape)`` in the flat observation.
 
     Raises:
-        ValueError: for a ``num_envs`` below 1, an unknown ``array``, or a task the device cannot run.
+        ValueError: for a ``num_envs`` below 1, an unknown ``array``, or a ``random_state`` list of
+            another length.
     """
 
     metadata: dict[str, Any] = {"autoreset_mode": AutoresetMode.NEXT_STEP}  # noqa: RUF012 - gymnasium's
@@ -392,6 +393,8 @@ class WarpVectorEnv(gymnasium.vector.VectorEnv):
                 "load": np.zeros((b, POOL, model.nbody, 6) if self._tyres is not None else (1, 1, 1, 6)),
             }
             self._pool_dev = {k: f(v) for k, v in self._pool.items()}
+            self._all = wp.ones(b, dtype=int)  # the read-out reads every world
+            self._no_deflection = wp.zeros((1, 1, 1, 2), dtype=float)  # reset_worlds without the slip tyre
             flag = lambda: wp.zeros(b, dtype=wp.bool)  # noqa: E731
             self._terminated, self._truncated = flag(), flag()
             self._collided_out, self._diverged_out = flag(), flag()
@@ -401,7 +404,7 @@ class WarpVectorEnv(gymnasium.vector.VectorEnv):
         self._mocap = int(env.physics.bind(reference).mocapid) if reference is not None else -1
         self._terminate = int(task.terminate_on_collision)
         self._graph = None
-        self._rng = self._seeded(random_state)
+        self._rng = seeded(random_state, b)
         self._needs_reset = True
 
         self.observation_layout = self._readout.layout
@@ -415,17 +418,6 @@ class WarpVectorEnv(gymnasium.vector.VectorEnv):
         self.render_mode = None
 
     # -- seeding and the start pools -------------------------------------------------------------
-
-    def _seeded(self, seed) -> list[np.random.RandomState]:
-        b = self.num_envs
-        if seed is None:
-            return [np.random.RandomState() for _ in range(b)]
-        if isinstance(seed, int | np.integer) and not isinstance(seed, bool):
-            return [np.random.RandomState(int(seed) + i) for i in range(b)]
-        seeds = list(seed)
-        if len(seeds) != b:
-            raise ValueError(f"seed: give one seed per environment ({b}), got {len(seeds)}")
-        return [np.random.RandomState(int(s)) for s in seeds]
 
     def _refill(self, used: np.ndarray) -> None:
         """Draw the starts that replace those used, so that every ring holds :data:`POOL` unused ones."""
@@ -498,18 +490,6 @@ class WarpVectorEnv(gymnasium.vector.VectorEnv):
                                          self._terminated, self._truncated, self._collided_out,
                                          self._diverged_out])  # fmt: skip
 
-    @property
-    def _all(self) -> wp.array:
-        if not hasattr(self, "_ones"):
-            self._ones = wp.ones(self.num_envs, dtype=int, device=self.device)
-        return self._ones
-
-    @property
-    def _no_deflection(self) -> wp.array:
-        if not hasattr(self, "_no_tyres"):
-            self._no_tyres = wp.zeros((1, 1, 1, 2), dtype=float, device=self.device)
-        return self._no_tyres
-
     # -- gymnasium's API -----------------------------------------------------------------------------
 
     def reset(self, *, seed: int | Sequence[int] | None = None, options: dict | None = None):
@@ -517,7 +497,7 @@ class WarpVectorEnv(gymnasium.vector.VectorEnv):
         del options
         if seed is not None or self._needs_reset:
             if seed is not None:
-                self._rng = self._seeded(seed)
+                self._rng = seeded(seed, self.num_envs)
             self._drawn[:] = 0
             with wp.ScopedDevice(self.device):
                 self._used.zero_()
