@@ -21,7 +21,7 @@ flattened in C order; :func:`observation_layout` gives each key's columns and sh
 
 Numpy and numba references: :class:`carform_mj.envs.readout.Readout` (``compute`` and
 ``observation``), :func:`carform_mj.kernels.env_observe`, :func:`carform_mj.world.pose_from_qpos`;
-tests/test_mjwarp_readout.py compares the kernels with them on the same float32 states. Every
+tests/test_warp_readout.py compares the kernels with them on the same float32 states. Every
 argument of :meth:`DeviceReadout.launch` is a device array (the control step of an environment is
 its ``steps`` entry), so the read-out can be captured in a CUDA graph with the physics steps.
 """
