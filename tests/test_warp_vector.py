@@ -207,3 +207,15 @@ def test_gymnasium_make_vec_reaches_the_device_env() -> None:
     obs, _ = vec.reset(seed=0)
     assert obs.shape == (B, vec.single_observation_space.shape[0])
     vec.close()
+
+
+def test_resets_draw_the_cpu_envs_starts_in_turn() -> None:
+    """``reset()`` again takes each environment's next start, ``reset(seed=...)`` redraws them all:
+    as the CPU environment's draws, in the same order."""
+    cpu = envs.vector_env("formation", B, nthread=1, **SHORT)
+    dev = envs.vector_env("formation", B, backend="warp", array="numpy", **SHORT)
+    layout = dev.observation_layout
+    for seed in (3, None, None, 5):
+        expected = flat(cpu.reset(seed=seed)[0], layout)
+        got = dev.reset(seed=seed)[0]
+        np.testing.assert_allclose(got, expected, rtol=0, atol=1e-5 * scale_of(expected, layout).max())
