@@ -48,7 +48,8 @@ setup() {
   want=$(cat pyproject.toml dev.sh | sha256sum | cut -d' ' -f1)
   if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
     echo "dev.sh: installing carform-mj and its dependencies into .venv" >&2
-    .venv/bin/python -m pip install --quiet -e '.[test,gym,cluster,warp]'
+    # --no-compile: byte-compiling every dependency is half the install; imports compile what they load
+    .venv/bin/python -m pip install --quiet --no-compile -e '.[test,gym,cluster,warp]'
     echo "$want" > "$stamp"
   fi
 }

@@ -70,7 +70,10 @@ def installed(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     _run(sys.executable, "-m", "build", "--wheel", "--outdir", dist, source, cwd=base)
     (wheel,) = dist.glob("carform_mj-*.whl")
     bin_dir = _venv(base / "venv")
-    _run(bin_dir / "python", "-m", "pip", "install", "--quiet", f"{wheel}[gym,test]", cwd=base)
+    # --no-compile: byte-compiling every dependency at install is half the install; imports compile
+    # what they load.
+    pip = (bin_dir / "python", "-m", "pip", "install", "--quiet", "--no-compile")
+    _run(*pip, f"{wheel}[gym,test]", cwd=base)
     work = base / "elsewhere"
     work.mkdir()
     where = "import carform_mj, pathlib; print(pathlib.Path(carform_mj.__file__).parent)"
