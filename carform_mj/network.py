@@ -242,6 +242,27 @@ class Channel:
         the same objects, so the compiled exchange and :meth:`exchange` continue each other."""
         return self._rng
 
+    def draw(self, b: int, num_edges: int, num_robots: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One exchange's random draws of simulation ``b``, from its generator in THE order (losses,
+        α noise, pose noise) that :meth:`exchange` and :func:`carform_mj.kernels.channel_exchange`
+        draw them: ``lost`` ``(E,)`` bool, the α noise ``(E, 2)`` [m] and the own-pose errors
+        ``(N, 3)`` (x, y [m], θ [rad]), scaled by the configuration's σ. The warp backend tabulates
+        its device draws with this (:class:`carform_mj.mjwarp.network.DeviceChannel`)."""
+        rng = self._rng[b]
+        lost = rng.random(num_edges) < self._loss[b]
+        jitter = rng.standard_normal((num_edges, 2)) * self._alpha_sigma[b]
+        noise = rng.standard_normal((num_robots, 3)) * self._pose_sigma[b]
+        return lost, jitter, noise
+
+    def schedule_entry(self, b: int, t: float) -> int:
+        """The row of simulation ``b``'s ``schedule`` in use at time ``t`` [s] (the last that starts
+        by ``t``, to 1e-9 of a period), or −1 without a schedule."""
+        schedule = self.configs[b].schedule
+        if not schedule:
+            return -1
+        start = [s for s, _ in schedule]
+        return int(np.searchsorted(start, t + 1e-9 * self.period, "right")) - 1
+
     def exchange(self, t: float, alpha: np.ndarray, active: np.ndarray | None = None) -> None:
         """The exchange at time ``t`` [s], given every robot's true α ``(B, N, 2)`` [m] now.
 
@@ -258,21 +279,16 @@ class Channel:
                 self.history[b] = alpha[b]  # every slot: α(0) until real messages arrive
             else:
                 self.history[b, k % depth] = alpha[b]
-            rng = self._rng[b]
-            lost = rng.random(e) < self._loss[b]
-            jitter = rng.standard_normal((e, 2)) * self._alpha_sigma[b]
-            self.noise[b] = rng.standard_normal((n, 3)) * self._pose_sigma[b]
+            lost, jitter, self.noise[b] = self.draw(b, e, n)
             slot = (k - np.minimum(self.lag[b], k)) % depth
             sent = self.history[b, slot, self.sender]
             self.own[b] = self.history[b, (k - min(int(self.own_lag[b]), k)) % depth]
             update = np.ones(e, dtype=bool) if k == 0 else ~lost
             self.recv[b, update] = sent[update] + jitter[update]
             on = np.ones(e, dtype=bool)
-            cfg = self.configs[b]
-            if cfg.schedule:
-                start = [s for s, _ in cfg.schedule]
-                current = int(np.searchsorted(start, t + 1e-9 * self.period, "right")) - 1
-                on &= np.asarray(cfg.schedule[current][1])
+            current = self.schedule_entry(b, t)
+            if current >= 0:
+                on &= np.asarray(self.configs[b].schedule[current][1])
             if np.isfinite(self._radius[b]):
                 gap = alpha[b, self.receiver] - alpha[b, self.sender]
                 on &= np.hypot(gap[:, 0], gap[:, 1]) <= self._radius[b]

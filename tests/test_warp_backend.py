@@ -243,11 +243,10 @@ def test_what_the_warp_backend_refuses(monkeypatch):
     warp_backend.check(scenario.load("head_on_swap"))  # avoidance runs
     sc = scenario.load(SIM2)
     warp_backend.check(sc)
-    refused = {
-        "network": scenario.load("delay_square"),
-        "control.mode": scenario.load("open_loop_step_steer"),
-    }
-    assert not refused["network"].network.ideal
+    network = scenario.load("delay_square")
+    assert not network.network.ideal
+    warp_backend.check(network)  # the channel runs on the device (tests/test_warp_network.py)
+    refused = {"control.mode": scenario.load("open_loop_step_steer")}
     for key, bad in refused.items():
         with pytest.raises(ValueError, match=rf"^scenarios\[2\]\.{key}: the warp backend does not run"):
             warp_backend.check(bad, "scenarios[2].")

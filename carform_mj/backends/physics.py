@@ -703,6 +703,24 @@ def batch_plant(models: Sequence[mujoco.MjModel], scenarios: Sequence[Scenario],
     return plant, controllers, slip
 
 
+def batch_channel(scenarios: Sequence[Scenario], controllers: Sequence[Controller] | None
+                  ) -> tuple[Channel | None, int]:  # fmt: skip
+    """The batch's :class:`~carform_mj.network.Channel` (``None`` for an ideal ``[network]`` or the
+    open loop) and the control periods per exchange (0 without one): the physics loop's and the
+    warp loop's, so that both draw from the same generators.
+
+    Raises:
+        ValueError: where only some of the batch's networks are ideal.
+    """
+    networks = [sc.network for sc in scenarios]
+    if controllers is None or is_ideal(networks):
+        return None, 0
+    if any(nw.ideal for nw in networks):
+        raise ValueError("scenarios: a batch runs a [network] channel for every entry or for none")
+    channel = Channel(networks, controllers[0].graph, [sc.seed for sc in scenarios])
+    return channel, round(channel.period / scenarios[0].physics.control_dt)
+
+
 def run_loop(sim: SingleSim | BatchSim, scenarios: list[Scenario], progress: Callable[[float], None] | None,
          *, normal_forces: bool) -> list[Rollout | PhysicsError]:  # fmt: skip
     """The physics loop of :func:`simulate` and :func:`simulate_batch`, for B simulations at once."""
@@ -712,13 +730,9 @@ def run_loop(sim: SingleSim | BatchSim, scenarios: list[Scenario], progress: Cal
     drive = OpenLoopDrive(scenarios, plant, phys.control_dt) if controllers is None else None
     if slip is not None:
         sim.use_tyres(slip)
-    networks = [sc.network for sc in scenarios]
-    per_exchange = 0
-    if not is_ideal(networks):
-        if any(nw.ideal for nw in networks):
-            raise ValueError("scenarios: a batch runs a [network] channel for every entry or for none")
-        plant.connect(Channel(networks, controllers[0].graph, [sc.seed for sc in scenarios]))
-        per_exchange = round(plant.channel.period / phys.control_dt)
+    channel, per_exchange = batch_channel(scenarios, controllers)
+    if channel is not None:
+        plant.connect(channel)
     nsim = plant.nsim
 
     per_record = round(sim_cfg.record_dt / phys.timestep)

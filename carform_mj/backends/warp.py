@@ -8,9 +8,10 @@ between its scenarios (start poses, steering limit, gains, geometry, friction, t
 per-world fields of one model and per-world parameters of the kernels. Results agree with the C
 backend's in distribution, not bit for bit (float32; docs/physics.md, "MuJoCo Warp").
 
-What it does not run (:func:`check`): a non-ideal ``[network]`` and the open loop, whose kernels are
-not ported; those run on ``physics``. It needs the ``warp``
-extra (``pip install 'carform-mj[warp]'``).
+A non-ideal ``[network]`` runs its channel on the device, its random draws those of the C backend
+(:mod:`carform_mj.mjwarp.network`). What it does not run (:func:`check`): the open loop, whose
+kernels are not ported; that runs on ``physics``. It needs the ``warp`` extra
+(``pip install 'carform-mj[warp]'``).
 """
 
 from __future__ import annotations
@@ -39,15 +40,12 @@ def check(scenario: Scenario, prefix: str = "") -> None:
 
     Raises:
         ValueError: without MuJoCo Warp installed (naming the extra); for what the physics backend
-            cannot run (:func:`carform_mj.backends.physics.check`); for a non-ideal ``[network]`` or
-            ``mode = "open_loop"``, whose kernels the Warp backend has not.
+            cannot run (:func:`carform_mj.backends.physics.check`); for ``mode = "open_loop"``,
+            whose kernels the Warp backend has not.
     """
     require(prefix)
     physics.check(scenario, prefix)
-    unsupported = (
-        ("network", not scenario.network.ideal, "a non-ideal network"),
-        ("control.mode", scenario.control.open_loop, "the open loop"),
-    )
+    unsupported = (("control.mode", scenario.control.open_loop, "the open loop"),)
     for key, refused, what in unsupported:
         if refused:
             raise ValueError(f"{prefix}{key}: the warp backend does not run {what} yet; "

@@ -24,8 +24,9 @@ Numpy and numba references: :mod:`carform_mj.control` (the law), :func:`carform_
 :func:`carform_mj.world.pose_from_qpos`, :func:`carform_mj.world.alpha_from_qpos`; the tests compare
 these kernels with the numba step on the same states.
 
-Not ported (the backend refuses them, :func:`carform_mj.backends.warp.check`): a non-ideal
-``[network]`` and the open loop. Every argument is a device array so that the period can be
+A non-ideal ``[network]`` runs its exchange between the two (:mod:`.network`), and :func:`command`
+reads the channel. Not ported (the backend refuses it, :func:`carform_mj.backends.warp.check`): the
+open loop. Every argument is a device array so that the period can be
 captured once in a CUDA graph: ``clock[0]`` is the period's row of the trajectory tables.
 """
 
@@ -68,9 +69,11 @@ from carform_mj.kernels.layout import (
     P_V_MAX,
 )
 from carform_mj.kernels.servo import DRIVE_SLIP_CAP
+from carform_mj.mjwarp.network import placeholders
 
 if TYPE_CHECKING:
     from carform_mj.backends.physics import Plant
+    from carform_mj.mjwarp.network import DeviceChannel
 
 _FB_INTERNAL = wp.constant(FB_INTERNAL)
 _FB_COMMANDED = wp.constant(FB_COMMANDED)
@@ -528,12 +531,25 @@ def command(
     vu: wp.array3d(dtype=float),
     blocked: wp.array3d(dtype=float),
     cbf: wp.array4d(dtype=float),
+    network: int,
+    use_own: int,
+    recv: wp.array3d(dtype=float),
+    on: wp.array2d(dtype=int),
+    noise: wp.array3d(dtype=float),
+    own: wp.array2d(dtype=wp.vec2),
     ctrl: wp.array2d(dtype=float),
 ):
     """Robot i of world w: the law, anti-windup, escape and servo targets into ``ctrl`` ``(W, nu)``;
     ``vu`` ``(W, N, 2)`` gets the applied v and the law's u, ``held`` the anti-windup state the
     command came from, ``state`` its next value, ``target`` the applied steering target, all
-    ``(W, N)``; ``blocked`` ``(W, N, 3)`` the escape's state. After :func:`measure`; ``dim=(W, N)``."""
+    ``(W, N)``; ``blocked`` ``(W, N, 3)`` the escape's state. After :func:`measure`; ``dim=(W, N)``.
+
+    With ``network`` (a non-ideal ``[network]``, after :func:`carform_mj.mjwarp.network.exchange`)
+    the law reads the channel as :func:`carform_mj.kernels.control_step` does: each neighbour's α
+    is ``recv[w, q]`` of its edge q, edges with ``on[w, q]`` 0 drop out, and robot i's own α and
+    heading are measured with its pose error ``noise[w, i]`` (x, y [m], θ [rad]) about its rear axle
+    (:func:`carform_mj.kernels.measure_noisy`), its α that of ``own[w, i]`` (``use_own``: the own
+    delay). The avoidance field and filter sense the true α. Without it (0) these are not read."""
     w, i = wp.tid()
     if active[w] == 0:
         return
@@ -547,14 +563,29 @@ def command(
     aware = params[_P_AWARE, w, i] > 0.0
     # The law (carform_mj.kernels.law), on α as measured (:func:`measure`).
     own_x, own_y = float(alpha[w, i, 0]), float(alpha[w, i, 1])
+    if network != 0:  # its own α as its law sees it: delayed, with the pose error (measure_noisy)
+        if use_own != 0:
+            own_x = own[w, i][0]
+            own_y = own[w, i][1]
+        px, py, nt = pose[w, i, 0], pose[w, i, 1], noise[w, i, 2]
+        cn, sn = wp.cos(nt), wp.sin(nt)
+        dx = own_x - px
+        dy = own_y - py
+        own_x = px + noise[w, i, 0] + cn * dx - sn * dy
+        own_y = py + noise[w, i, 1] + sn * dx + cn * dy
     gx = float(0.0)
     gy = float(0.0)
     terms = int(0)
     for q in range(indptr[i], indptr[i + 1]):
         j = sender[q]
-        gx += own_x - alpha[w, j, 0] - offset[w, q, 0]
-        gy += own_y - alpha[w, j, 1] - offset[w, q, 1]
-        terms += 1
+        if network == 0:
+            gx += own_x - alpha[w, j, 0] - offset[w, q, 0]
+            gy += own_y - alpha[w, j, 1] - offset[w, q, 1]
+            terms += 1
+        elif on[w, q] != 0:  # what robot i last received over edge q, if the edge is in use
+            gx += own_x - recv[w, q, 0] - offset[w, q, 0]
+            gy += own_y - recv[w, q, 1] - offset[w, q, 1]
+            terms += 1
     ax = -k * gx
     ay = -k * gy
     fx = float(0.0)
@@ -579,6 +610,9 @@ def command(
         beta_fb = sat(state_now, lim)
     cb, sb = wp.cos(beta_fb), wp.sin(beta_fb)
     ct, st = wp.cos(pose[w, i, 2]), wp.sin(pose[w, i, 2])
+    if network != 0:  # the measured heading θ + n_θ
+        ct = wp.cos(pose[w, i, 2] + noise[w, i, 2])
+        st = wp.sin(pose[w, i, 2] + noise[w, i, 2])
     gain, cbf_rate = params[_P_GAIN, w, i], params[_P_CBF_RATE, w, i]
     field = gain > 0.0 or cbf_rate > 0.0  # a field or a filter shapes the approach
     bound = float(0.0)
@@ -720,10 +754,14 @@ class DeviceControl:
         dt: the control period [s].
         device: the warp device.
         rows: T, the trajectory tables' rows.
+        network: the batch's channel on the device (a non-ideal ``[network]``,
+            :class:`~carform_mj.mjwarp.network.DeviceChannel`), exchanged between :func:`measure`
+            and :func:`command`; ``None``: the plain law.
     """
 
     def __init__(self, plant: Plant, start_beta: Sequence[np.ndarray], dt: float,
-                 device: wp.context.Device | str | None = None, rows: int = 1024) -> None:  # fmt: skip
+                 device: wp.context.Device | str | None = None, rows: int = 1024,
+                 network: DeviceChannel | None = None) -> None:  # fmt: skip
         nworld, n = plant.nsim, plant.index.num_robots
         params, indptr, sender, offset, marching, leader, feedback, ff_paper = plant.laws
         free_qpos, free_dof, steer_qpos, steer_actuator, _, wheel_actuator, wheel_steer, ackermann = (
@@ -770,7 +808,13 @@ class DeviceControl:
                          int(ackermann), car_l1, car_l3, car_limit, f(radius), f(max_steer_rate),
                          f(max_wheel_speed), f(wheel_xy), i(driven), f(lead), f(accel), f(slip), self.pose,
                          self.alpha, self.speed, self.ref_accel, self.state, self.held, self.target,
-                         self.vu, self.blocked, self.cbf, None]  # fmt: skip
+                         self.vu, self.blocked, self.cbf]  # fmt: skip
+        self.network = network
+        if network is None:
+            self._command += [0, 0, *placeholders(device), None]
+        else:
+            self._command += [1, int(network.use_own), network.recv, network.on, network.noise, network.own,
+                              None]  # fmt: skip
 
     def launch(self, qpos: wp.array, qvel: wp.array, ctrl: wp.array) -> None:
         """One control period on the worlds' ``qpos`` ``(W, nq)``, ``qvel`` ``(W, nv)``, writing
@@ -778,5 +822,7 @@ class DeviceControl:
         self._measure[1], self._measure[2] = qpos, qvel
         self._command[1], self._command[-1] = qpos, ctrl
         wp.launch(measure, dim=self.dim, inputs=self._measure)
+        if self.network is not None:
+            self.network.launch(self.arrays["active"], self.clock, self.alpha)
         wp.launch(command, dim=self.dim, inputs=self._command)
         wp.launch(tick, dim=1, inputs=[self.clock])

@@ -189,7 +189,7 @@ def run(models: Sequence[mujoco.MjModel], scenarios: Sequence[Scenario],
     ref = scenarios[0]
     sim_cfg, phys = ref.sim, ref.physics
     nworld = len(models)
-    plant, _, slip = physics.batch_plant(models, scenarios)
+    plant, controllers, slip = physics.batch_plant(models, scenarios)
     n = plant.index.num_robots
 
     m = worlds.put_models(models)
@@ -200,7 +200,15 @@ def run(models: Sequence[mujoco.MjModel], scenarios: Sequence[Scenario],
     d.ctrl.assign(home_ctrl.astype(np.float32))
     mjw.forward(m, d)  # the loads (cfrc_ext) of the first tyre step, and the contacts of the first sample
 
-    law = control.DeviceControl(plant, [sc.poses[:, 3] for sc in scenarios], phys.control_dt, device)
+    # A non-ideal [network]: the C loop's channel, whose generators the device's draws come from.
+    channel, per_exchange = physics.batch_channel(scenarios, controllers)
+    net = None
+    if channel is not None:
+        from carform_mj.mjwarp.network import DeviceChannel
+
+        net = DeviceChannel(channel, n, per_exchange, phys.control_dt, _BLOCK, device)
+    law = control.DeviceControl(plant, [sc.poses[:, 3] for sc in scenarios], phys.control_dt, device,
+                                rows=_BLOCK, network=net)  # fmt: skip
     clock = law.clock
     free_qpos = law.arrays["free_qpos"]
     active = law.arrays["active"]
@@ -284,6 +292,8 @@ def run(models: Sequence[mujoco.MjModel], scenarios: Sequence[Scenario],
                 tabs = [tr.sample(t_block) for tr in trajectories]
                 law.m_tab.assign(np.stack([a for a, _ in tabs]).astype(np.float32))
                 law.md_tab.assign(np.stack([b for _, b in tabs]).astype(np.float32))
+            if net is not None:  # the channel's draws of the block's exchanges
+                net.tabulate(k0)
             clock.assign(np.array([0, recorded], dtype=np.int32))
         if records and recorded - recorder.rows == rows:
             flush(recorded)
