@@ -296,6 +296,23 @@ class Channel:
         self.exchanges += 1
 
 
+def batch_channel(configs: Sequence[NetworkConfig], graph: FormationGraph, seeds: Sequence[int],
+                  control_dt: float) -> tuple[Channel | None, int]:  # fmt: skip
+    """The :class:`Channel` of a batch of simulations (``None`` where every configuration is ideal)
+    and the control periods of ``control_dt`` [s] per exchange (0 without one): the physics loop's
+    and the warp loop's, so that both draw from the same generators.
+
+    Raises:
+        ValueError: where only some of the configurations are ideal.
+    """
+    if is_ideal(configs):
+        return None, 0
+    if any(c.ideal for c in configs):
+        raise ValueError("scenarios: a batch runs a [network] channel for every entry or for none")
+    channel = Channel(configs, graph, seeds)
+    return channel, round(channel.period / control_dt)
+
+
 def is_ideal(configs: Sequence[NetworkConfig]) -> bool:
     """True when no configuration has any imperfection: the plain law runs without a channel."""
     return all(c.ideal for c in configs)

@@ -80,8 +80,9 @@ def _check_against_numba(case: str, mutate=None) -> None:
     ix = plant.index
     nworld, n = plant.nsim, ix.num_robots
     dt, periods = 0.02, 6
-    host, per_exchange = physics.batch_channel(scs, controllers)
-    reference, _ = physics.batch_channel(scs, controllers)  # the same seeds: the same draws
+    args = ([sc.network for sc in scs], scs[0].graph, [sc.seed for sc in scs], dt)
+    host, per_exchange = network.batch_channel(*args)
+    reference, _ = network.batch_channel(*args)  # the same seeds: the same draws
     plant.connect(reference)
     net = DeviceChannel(host, n, per_exchange, dt, periods)
     net.tabulate(0)
@@ -156,14 +157,13 @@ def test_a_short_network_batch_follows_the_c_physics(monkeypatch):
 
     monkeypatch.setattr(DeviceChannel, "tabulate", spy)
     channels = []
-    batch_channel = physics.batch_channel
+    init = network.Channel.__init__
 
-    def keep(*args):
-        out = batch_channel(*args)
-        channels.append(out[0])
-        return out
+    def keep(self, *args):
+        init(self, *args)
+        channels.append(self)
 
-    monkeypatch.setattr(physics, "batch_channel", keep)
+    monkeypatch.setattr(network.Channel, "__init__", keep)
     got = warp_backend.simulate_batch(scs)
     want = physics.simulate_batch(scs)
     for g, w in zip(got, want, strict=True):

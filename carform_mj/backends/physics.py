@@ -31,7 +31,7 @@ from carform_mj import carmodel, estimates, kernels, tyres, world
 from carform_mj.backends import law_key, network_key
 from carform_mj.control import Controller
 from carform_mj.mujoco_car import physical_controller
-from carform_mj.network import Channel, is_ideal
+from carform_mj.network import Channel, batch_channel
 from carform_mj.openloop import tables as open_loop_tables
 from carform_mj.rollout import Rollout, RolloutError, chassis_distance, make_rollout
 from carform_mj.scenario import WORLD_LIMIT, Scenario
@@ -703,24 +703,6 @@ def batch_plant(models: Sequence[mujoco.MjModel], scenarios: Sequence[Scenario],
     return plant, controllers, slip
 
 
-def batch_channel(scenarios: Sequence[Scenario], controllers: Sequence[Controller] | None
-                  ) -> tuple[Channel | None, int]:  # fmt: skip
-    """The batch's :class:`~carform_mj.network.Channel` (``None`` for an ideal ``[network]`` or the
-    open loop) and the control periods per exchange (0 without one): the physics loop's and the
-    warp loop's, so that both draw from the same generators.
-
-    Raises:
-        ValueError: where only some of the batch's networks are ideal.
-    """
-    networks = [sc.network for sc in scenarios]
-    if controllers is None or is_ideal(networks):
-        return None, 0
-    if any(nw.ideal for nw in networks):
-        raise ValueError("scenarios: a batch runs a [network] channel for every entry or for none")
-    channel = Channel(networks, controllers[0].graph, [sc.seed for sc in scenarios])
-    return channel, round(channel.period / scenarios[0].physics.control_dt)
-
-
 def run_loop(sim: SingleSim | BatchSim, scenarios: list[Scenario], progress: Callable[[float], None] | None,
          *, normal_forces: bool) -> list[Rollout | PhysicsError]:  # fmt: skip
     """The physics loop of :func:`simulate` and :func:`simulate_batch`, for B simulations at once."""
@@ -730,7 +712,9 @@ def run_loop(sim: SingleSim | BatchSim, scenarios: list[Scenario], progress: Cal
     drive = OpenLoopDrive(scenarios, plant, phys.control_dt) if controllers is None else None
     if slip is not None:
         sim.use_tyres(slip)
-    channel, per_exchange = batch_channel(scenarios, controllers)
+    graph = None if controllers is None else controllers[0].graph  # the open loop: no law, no channel
+    channel, per_exchange = batch_channel([sc.network for sc in scenarios], graph,
+                                          [sc.seed for sc in scenarios], phys.control_dt)  # fmt: skip
     if channel is not None:
         plant.connect(channel)
     nsim = plant.nsim

@@ -1,9 +1,10 @@
 """MuJoCo Warp (``mujoco-warp``): the ``warp`` backend's device side.
 
 :mod:`.worlds` turns a batch's compiled C models into one MuJoCo Warp model whose per-world fields
-carry what differs between them, :mod:`.control` holds the control period's kernels, :mod:`.tyre`
-the slip tyre's, and :mod:`.loop` steps and records the worlds. The device vector environment
-(:mod:`carform_mj.envs.warp_vector`) steps its worlds with these parts.
+carry what differs between them, :mod:`.control` holds the control period's kernels, :mod:`.network`
+the exchange of a non-ideal ``[network]``, :mod:`.tyre` the slip tyre's, and :mod:`.loop` steps and
+records the worlds. The device vector environment (:mod:`carform_mj.envs.warp_vector`) steps its
+worlds with these parts.
 Everything here runs on warp's CUDA device where there is one and on its CPU device otherwise
 (slowly: a correctness path).
 

@@ -1,7 +1,8 @@
 """The physics backend's control period as Warp kernels: read-out, the law, anti-windup, servos.
 
 The Warp port of :func:`carform_mj.kernels.physics_control_step` for the worlds of one MuJoCo Warp
-model, in float32 (MuJoCo Warp's ``float``). Two launches per control period, one thread per world
+model, in float32 (MuJoCo Warp's ``float``). Two launches per control period (three with a
+network channel: :func:`carform_mj.mjwarp.network.exchange` between them), one thread per world
 and robot:
 
 1. :func:`measure` reads each car's pose ``(x, y, θ, β)`` and α from ``qpos`` (eq. 6 at the ``alpha``
@@ -28,6 +29,11 @@ A non-ideal ``[network]`` runs its exchange between the two (:mod:`.network`), a
 reads the channel. Not ported (the backend refuses it, :func:`carform_mj.backends.warp.check`): the
 open loop. Every argument is a device array so that the period can be
 captured once in a CUDA graph: ``clock[0]`` is the period's row of the trajectory tables.
+
+Why one module: it is the port of one numba step, :func:`carform_mj.kernels.physics_control_step`;
+its two kernels inline the same ``wp.func`` parts (the read-out, the law's pieces, the servo
+targets, which the environments' input layer imports from here too), and :class:`DeviceControl`
+holds the arguments they share; apart, a kernel would sit away from the functions it inlines.
 """
 
 from __future__ import annotations

@@ -21,6 +21,7 @@ import mujoco
 import numpy as np
 import warp as wp
 
+from carform_mj import network
 from carform_mj.backends import physics
 from carform_mj.mjwarp import control, worlds
 from carform_mj.scenario import WORLD_LIMIT, Scenario
@@ -201,7 +202,8 @@ def run(models: Sequence[mujoco.MjModel], scenarios: Sequence[Scenario],
     mjw.forward(m, d)  # the loads (cfrc_ext) of the first tyre step, and the contacts of the first sample
 
     # A non-ideal [network]: the C loop's channel, whose generators the device's draws come from.
-    channel, per_exchange = physics.batch_channel(scenarios, controllers)
+    channel, per_exchange = network.batch_channel([sc.network for sc in scenarios], controllers[0].graph,
+                                                  [sc.seed for sc in scenarios], phys.control_dt)  # fmt: skip
     net = None
     if channel is not None:
         from carform_mj.mjwarp.network import DeviceChannel
