@@ -255,10 +255,12 @@ from .layout import (
 from .network import (
     channel_exchange,
     channel_state,
+    exchange_draws,
     measure_exchange,
     measure_noisy,
     net_view,
     noisy_measurement,
+    tabulate_draws,
 )
 from .readout import (
     alpha_of_free_joint,
@@ -457,6 +459,7 @@ __all__ = [
     "env_after_substep",
     "env_observe",
     "escape_robots",
+    "exchange_draws",
     "first_with",
     "free_rotation",
     "grid_build",
@@ -499,6 +502,7 @@ __all__ = [
     "slip_tyre_forces",
     "speed_bound",
     "steer_side",
+    "tabulate_draws",
     "tyre_deflection",
     "wheel_slips",
 ]

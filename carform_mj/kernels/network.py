@@ -2,7 +2,8 @@
 :class:`carform_mj.network.Channel` (:func:`net_view`, a :class:`~carform_mj.kernels.NetView`), the
 rest of its state (:func:`channel_state`, a :class:`~carform_mj.kernels.ChannelState`; both bundles
 in :mod:`.bundles`), the own-pose measurement error, and the compiled exchange
-(:func:`channel_exchange`, bit for bit :meth:`carform_mj.network.Channel.exchange`).
+(:func:`channel_exchange`, bit for bit :meth:`carform_mj.network.Channel.exchange`), its draw order
+(:func:`exchange_draws`) and the warp backend's tables of draws (:func:`tabulate_draws`).
 """
 
 from __future__ import annotations
@@ -94,6 +95,39 @@ def noisy_measurement(x, y, theta, ct, st, ax, ay, nx, ny, nt, c, s):
 
 
 @numba.njit(cache=CACHE)
+def exchange_draws(rng, e, n):
+    """THE draw order of one exchange from an entry's generator (:meth:`carform_mj.network.Channel.draw`
+    in numpy): ``(E,)`` uniforms (an edge's message is lost below ``loss``), ``(E, 2)`` and ``(N, 3)``
+    standard normals (the α noise and the own-pose errors before their σ)."""
+    uniform = rng.random(e)
+    jitter = rng.standard_normal((e, 2))
+    pose = rng.standard_normal((n, 3))
+    return uniform, jitter, pose
+
+
+@numba.njit(cache=CACHE)
+def tabulate_draws(rngs, loss, alpha_sigma, pose_sigma, count, lost, jitter, pose):
+    """The draws of the next ``count`` exchanges of every entry b (its generator ``rngs[b]``, in
+    exchange order, :func:`exchange_draws`), scaled as :func:`channel_exchange` and
+    :meth:`carform_mj.network.Channel.draw` scale them (``loss``, ``alpha_sigma`` ``(B,)``,
+    ``pose_sigma`` ``(B, 3)``), into ``lost`` ``(X, B, E)`` (1: lost), ``jitter`` ``(X, B, E, 2)``
+    [m] and ``pose`` ``(X, B, N, 3)`` [m, m, rad], rows ``0 … count − 1``: the warp backend's
+    device tables (:class:`carform_mj.mjwarp.network.DeviceChannel`)."""
+    e, n = lost.shape[2], pose.shape[2]
+    for b in range(lost.shape[1]):
+        rng = rngs[b]
+        for x in range(count):
+            uniform, normal, errors = exchange_draws(rng, e, n)
+            for q in range(e):
+                lost[x, b, q] = 1 if uniform[q] < loss[b] else 0
+                jitter[x, b, q, 0] = normal[q, 0] * alpha_sigma[b]
+                jitter[x, b, q, 1] = normal[q, 1] * alpha_sigma[b]
+            for i in range(n):
+                for d in range(3):
+                    pose[x, b, i, d] = errors[i, d] * pose_sigma[b, d]
+
+
+@numba.njit(cache=CACHE)
 def channel_exchange(b, k, t, alpha, net, chan):
     """Exchange ``k`` (at time ``t`` [s]) of entry ``b`` given every robot's true α ``(N, 2)`` now:
     :meth:`carform_mj.network.Channel.exchange`, compiled, bit for bit (the same draws from the
@@ -104,7 +138,6 @@ def channel_exchange(b, k, t, alpha, net, chan):
     noise = net.noise
     history, depth = chan.history, chan.history.shape[1]
     n, e = alpha.shape[0], chan.sender.shape[0]
-    rng = chan.rngs[b]
     slot_now = k % depth
     for i in range(n):
         for d in range(2):
@@ -113,9 +146,8 @@ def channel_exchange(b, k, t, alpha, net, chan):
                     history[b, slot, i, d] = alpha[i, d]
             else:
                 history[b, slot_now, i, d] = alpha[i, d]
-    lost = rng.random(e) < chan.loss[b]
-    jitter = rng.standard_normal((e, 2))
-    pose = rng.standard_normal((n, 3))
+    uniform, jitter, pose = exchange_draws(chan.rngs[b], e, n)
+    lost = uniform < chan.loss[b]
     for i in range(n):
         for d in range(3):
             noise[b, i, d] = pose[i, d] * chan.pose_sigma[b, d]

@@ -23,6 +23,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
+from carform_mj import kernels
 from carform_mj.network import Channel
 
 
@@ -165,12 +166,15 @@ class DeviceChannel:
             wp.array(channel.receiver.astype(i32), dtype=int, device=device),
         ]
         self._num = (w, e, n, nx)
+        self._scheduled = any(c.schedule for c in channel.configs)
+        state = kernels.channel_state(channel)
+        self._rngs, self._sigmas = state.rngs, (state.loss, state.alpha_sigma, state.pose_sigma)
 
     def tabulate(self, k0: int) -> None:
         """The draws of every exchange at control instants ``k0 … k0 + block − 1``, every world's
-        from its generator in exchange order (:meth:`carform_mj.network.Channel.draw`), with each
-        exchange's schedule row, uploaded into the device tables (the same arrays: a captured
-        period stays valid)."""
+        from its generator in exchange order (:func:`carform_mj.kernels.tabulate_draws`, the order
+        of :meth:`carform_mj.network.Channel.draw`), with each exchange's schedule row, uploaded
+        into the device tables (the same arrays: a captured period stays valid)."""
         w, e, n, nx = self._num
         pe = self.per_exchange
         first = -(-k0 // pe) * pe  # the block's first instant with an exchange
@@ -183,10 +187,12 @@ class DeviceChannel:
         current = np.full((nx, w), -1, dtype=np.int32)
         for x, k in enumerate(instants):
             rows[k - k0], index[x] = x, k // pe
-        for b in range(w):  # per world, its exchanges in order: its stream as the C loop draws it
-            for x, k in enumerate(instants):
-                lost[x, b], jitter[x, b], pose[x, b] = self.channel.draw(b, e, n)
-                current[x, b] = self.channel.schedule_entry(b, k * self.control_dt)
+            if self._scheduled:
+                for b in range(w):
+                    current[x, b] = self.channel.schedule_entry(b, k * self.control_dt)
+        # per world, its exchanges in order: its stream as the C loop draws it (compiled: the
+        # channel's draw order, Channel.draw, at a fraction of a microsecond per exchange and world)
+        kernels.tabulate_draws(self._rngs, *self._sigmas, len(instants), lost, jitter, pose)
         self.row_exchange.assign(rows)
         self.exchange_index.assign(index)
         self.lost.assign(lost)
