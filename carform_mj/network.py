@@ -246,8 +246,8 @@ class Channel:
         """One exchange's random draws of simulation ``b``, from its generator in THE order (losses,
         α noise, pose noise) that :meth:`exchange` and :func:`carform_mj.kernels.channel_exchange`
         draw them: ``lost`` ``(E,)`` bool, the α noise ``(E, 2)`` [m] and the own-pose errors
-        ``(N, 3)`` (x, y [m], θ [rad]), scaled by the configuration's σ. The warp backend tabulates
-        its device draws with this (:class:`carform_mj.mjwarp.network.DeviceChannel`)."""
+        ``(N, 3)`` (x, y [m], θ [rad]), scaled by the configuration's σ. The warp backend's device tables
+        (:func:`carform_mj.kernels.tabulate_draws`, compiled) are tested against it."""
         rng = self._rng[b]
         lost = rng.random(num_edges) < self._loss[b]
         jitter = rng.standard_normal((num_edges, 2)) * self._alpha_sigma[b]
