@@ -59,6 +59,7 @@ from carform_mj.envs.vector import place_episode, seeded
 from carform_mj.envs.warp_inputs import DeviceInputs, clip_raw
 from carform_mj.envs.warp_readout import DeviceReadout
 from carform_mj.mjwarp import control, loop, worlds
+from carform_mj.mjwarp.loop import RUNNING_, world_fault
 from carform_mj.scenario import WORLD_LIMIT
 
 POOL = 4
@@ -136,19 +137,7 @@ def check(
     its episode's start, at rest. ``dim=B``."""
     w = wp.tid()
     if active[w] != 0:
-        bad = int(0)
-        for j in range(qpos.shape[1]):
-            if not wp.isfinite(qpos[w, j]):
-                bad = 1
-        for j in range(qvel.shape[1]):
-            if not wp.isfinite(qvel[w, j]):
-                bad = 1
-        for i in range(free_qpos.shape[0]):
-            if wp.abs(qpos[w, free_qpos[i]]) > limit or wp.abs(qpos[w, free_qpos[i] + 1]) > limit:
-                bad = 1
-        if (overflow[w] & fatal) != 0:
-            bad = 1
-        if bad == 0:
+        if world_fault(qpos, qvel, overflow, free_qpos, fatal, limit, w) == RUNNING_:
             return
         active[w] = 0
         diverged[w] = 1

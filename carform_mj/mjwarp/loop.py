@@ -44,6 +44,29 @@ def fatal_overflows() -> int:
     return int(O.NEFC | O.NJMAX_NNZ | O.BROADPHASE | O.NARROWPHASE | O.CCD | O.BADQACC)
 
 
+@wp.func
+def world_fault(
+    qpos: wp.array2d(dtype=float), qvel: wp.array2d(dtype=float), overflow: wp.array(dtype=int),
+    free_qpos: wp.array(dtype=int), fatal: int, limit: float, w: int,
+) -> int:  # fmt: skip
+    """Why world w's state cannot go on (:data:`NOT_FINITE`, :data:`LEFT_WORLD` (a car beyond
+    ``limit`` [m] in x or y), :data:`OVERFLOW` (an overflow bit of ``fatal``)), or :data:`RUNNING`."""
+    why = int(RUNNING_)
+    for j in range(qpos.shape[1]):
+        if not wp.isfinite(qpos[w, j]):
+            why = NOT_FINITE_
+    for j in range(qvel.shape[1]):
+        if not wp.isfinite(qvel[w, j]):
+            why = NOT_FINITE_
+    if why == RUNNING_:
+        for i in range(free_qpos.shape[0]):
+            if wp.abs(qpos[w, free_qpos[i]]) > limit or wp.abs(qpos[w, free_qpos[i] + 1]) > limit:
+                why = LEFT_WORLD_
+    if (overflow[w] & fatal) != 0:
+        why = OVERFLOW_
+    return why
+
+
 @wp.kernel
 def check_worlds(
     qpos: wp.array2d(dtype=float),
@@ -63,19 +86,7 @@ def check_worlds(
     set; park a stopped world at ``home`` (its qpos) at rest. ``dim=W``."""
     w = wp.tid()
     if active[w] != 0:
-        why = int(RUNNING_)
-        for j in range(qpos.shape[1]):
-            if not wp.isfinite(qpos[w, j]):
-                why = NOT_FINITE_
-        for j in range(qvel.shape[1]):
-            if not wp.isfinite(qvel[w, j]):
-                why = NOT_FINITE_
-        if why == RUNNING_:
-            for i in range(free_qpos.shape[0]):
-                if wp.abs(qpos[w, free_qpos[i]]) > limit or wp.abs(qpos[w, free_qpos[i] + 1]) > limit:
-                    why = LEFT_WORLD_
-        if (overflow[w] & fatal) != 0:
-            why = OVERFLOW_
+        why = world_fault(qpos, qvel, overflow, free_qpos, fatal, limit, w)
         if why == RUNNING_:
             return
         active[w] = 0
