@@ -35,7 +35,7 @@ import numpy as np
 import warp as wp
 
 from carform_mj import kernels
-from carform_mj.mjwarp.control import ackermann_beta, float_array, hypot, int_array
+from carform_mj.mjwarp.control import float_array, hypot, int_array, measure_speed, pose_from_qpos
 
 if TYPE_CHECKING:
     from carform_mj.envs.readout import Readout
@@ -167,12 +167,9 @@ def _robot(
     qy = qpos[b, a + 5]
     qz = qpos[b, a + 6]
     # The yaw of the quaternion as it is (exact for any norm), α of the normalized one (as MuJoCo).
-    th = wp.atan2(2.0 * (qw * qz + qx * qy), qw * qw + qx * qx - qy * qy - qz * qz)
-    beta = float(0.0)
-    if ackermann != 0:
-        beta = ackermann_beta(qpos[b, steer_qpos[j, 0]], qpos[b, steer_qpos[j, 1]], l1[j], l3[j])
-    else:
-        beta = qpos[b, steer_qpos[j, 0]]
+    pose = pose_from_qpos(qpos, b, free_qpos, steer_qpos, j, ackermann, l1[j], l3[j])
+    th = pose[2]
+    beta = pose[3]
     norm = wp.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
     qw = qw / norm
     qx = qx / norm
@@ -268,10 +265,7 @@ def observe(
     vx = qvel[b, d]
     vy = qvel[b, d + 1]
     yaw_rate = qvel[b, d + 5]
-    # The measured v: the front wheel's centre, l3 ahead, along its heading θ + β, over l3 (eq. 2).
-    fx = vx - yaw_rate * l3[i] * st
-    fy = vy + yaw_rate * l3[i] * ct
-    speed = (fx * wp.cos(th + beta) + fy * wp.sin(th + beta)) / l3[i]
+    speed = measure_speed(qvel, b, d, th, beta, l3[i])
 
     col = columns[i, _F_POSE]
     _put(obs, b, col, 0, qpos[b, a])
